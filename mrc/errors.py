@@ -1,0 +1,46 @@
+"""Exception hierarchy of the MRC engine.
+
+Every error a user can cause (a bad file, a bad parameter, a sequence the method cannot
+handle) is an :class:`MRCError`; the command-line tools turn it into a one-line message and
+a non-zero exit code. Anything else is a bug.
+"""
+
+from __future__ import annotations
+
+__all__ = [
+    "InputError",
+    "MRCError",
+    "ModelError",
+    "NotEnoughCornersError",
+    "SequenceError",
+    "TrackingLostError",
+    "UnsupportedMethodError",
+]
+
+
+class MRCError(Exception):
+    """Base class of every error the MRC package raises on purpose."""
+
+
+class InputError(MRCError, ValueError):
+    """An argument (array, parameter, mask) is not what the function expects."""
+
+
+class SequenceError(InputError):
+    """A sequence (file, folder, array) cannot be read or is not a 2D grey-level cine."""
+
+
+class NotEnoughCornersError(MRCError, ValueError):
+    """Shi-Tomasi found too few corners in a region to build the model."""
+
+
+class ModelError(MRCError, ValueError):
+    """The motion-related model cannot be learnt from the contrasted frames."""
+
+
+class TrackingLostError(MRCError, RuntimeError):
+    """Tracking failed so badly that no roadmap can be trusted."""
+
+
+class UnsupportedMethodError(MRCError, ValueError):
+    """A method cannot run on this sequence (e.g. CRD without a visible diaphragm)."""
