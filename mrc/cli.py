@@ -1,0 +1,297 @@
+"""The ``mrc`` command: phantom generation, compensation and evaluation.
+
+Every user mistake ends as one line on stderr, ``mrc: error: ...``, and exit code 2 for a
+bad command line or 1 for a bad input; no traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import logging
+import sys
+from collections.abc import Sequence as SequenceABC
+from pathlib import Path
+
+import numpy as np
+
+from mrc.config import PRESETS, MRCConfig
+from mrc.errors import InputError, MRCError
+from mrc.metrics import summarize
+from mrc.pipeline import (
+    atomic_write,
+    load_run,
+    parse_frame_range,
+    run_sequence,
+    save_run,
+    score_run,
+)
+
+__all__ = ["main", "resolve_run_inputs"]
+
+log = logging.getLogger("mrc")
+
+
+def _add_method_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--method", default="mrc", help="mrc (default) or a baseline")
+    p.add_argument("--preset", default="paper", choices=sorted(PRESETS), help="parameter preset")
+    p.add_argument("--rho-th", type=float, default=None, help="Pearson threshold (paper: 0.9)")
+    p.add_argument("--gof", dest="gof", action="store_true", default=None, help="use GOF (paper)")
+    p.add_argument("--no-gof", dest="gof", action="store_false", help="the paper's ablation")
+    p.add_argument("--vascular-corners", type=int, default=None, help="corner budget in the mask")
+    p.add_argument("--nonvascular-corners", type=int, default=None, help="corner budget outside")
+
+
+def add_run_args(p: argparse.ArgumentParser) -> None:
+    """Arguments shared by ``mrc compensate`` and ``mrc-viewer run``."""
+    p.add_argument(
+        "input",
+        help="sequence: DICOM file or folder, video, image folder, .npy/.npz, phantom folder",
+    )
+    p.add_argument("--reference", default=None, help="reference frame index, or 'auto'")
+    p.add_argument("--mask", default=None, help="vessel mask PNG of the reference frame, or 'auto'")
+    p.add_argument(
+        "--contrast-frames", default=None, help="contrasted frames, A-B inclusive, or 'auto'"
+    )
+    p.add_argument("--fov", default=None, help="field-of-view mask PNG, 'auto' or 'none'")
+    p.add_argument(
+        "--pixel-mm", type=float, default=None, help="pixel spacing when the file has none"
+    )
+    _add_method_args(p)
+
+
+def config_from_args(args: argparse.Namespace) -> MRCConfig:
+    """The configuration a command line asks for."""
+    cfg = MRCConfig.preset(args.preset)
+    changes = {}
+    if args.rho_th is not None:
+        changes["rho_th"] = args.rho_th
+    if args.gof is not None:
+        changes["gof"] = args.gof
+    if args.vascular_corners is not None:
+        changes["max_vascular_corners"] = args.vascular_corners
+    if args.nonvascular_corners is not None:
+        changes["max_nonvascular_corners"] = args.nonvascular_corners
+    return cfg.replace(**changes) if changes else cfg
+
+
+def resolve_run_inputs(seq, args: argparse.Namespace):
+    """Reference, contrasted frames, mask and FOV from the flags, the sequence or 'auto'.
+
+    Returns ``(reference, contrast_frames, mask, fov_mask, notes)`` where ``notes`` lists
+    what was chosen automatically.
+    """
+    from mrc import auto
+    from mrc.io import load_mask
+
+    n = seq.frames.shape[0]
+    notes: list[str] = []
+    if args.contrast_frames in (None, "auto") and (
+        args.contrast_frames == "auto" or seq.contrast_frames is None
+    ):
+        phase = auto.detect_contrast_phase(seq.frames)
+        contrast = phase.frames
+        notes.append(f"contrast frames {contrast[0]}-{contrast[-1]} detected automatically")
+    elif args.contrast_frames is None:
+        contrast = tuple(seq.contrast_frames)
+    else:
+        contrast = parse_frame_range(args.contrast_frames, n)
+
+    if args.reference in (None, "auto") and (args.reference == "auto" or seq.reference is None):
+        reference = auto.pick_reference(seq.frames, contrast)
+        notes.append(f"reference frame {reference} picked automatically")
+    elif args.reference is None:
+        reference = int(seq.reference)
+    else:
+        try:
+            reference = int(args.reference)
+        except ValueError:
+            raise InputError(
+                f"--reference: expected a frame index or 'auto', got {args.reference!r}"
+            ) from None
+
+    if args.mask in (None, "auto") and (args.mask == "auto" or seq.mask is None):
+        mask = auto.segment_vessels(seq.frames[reference])
+        notes.append(f"vessel mask segmented automatically ({int(mask.sum())} pixels)")
+    elif args.mask is None:
+        mask = seq.mask
+    else:
+        mask = load_mask(args.mask, seq.frames.shape[1:])
+
+    if args.fov == "none":
+        fov = None
+    elif args.fov is None and seq.fov_mask is not None:
+        fov = seq.fov_mask
+    elif args.fov in (None, "auto"):
+        from mrc.fov import detect_field_of_view
+
+        fov = detect_field_of_view(seq.frames)
+        if fov.all():
+            fov = None
+        else:
+            notes.append(f"field of view detected ({fov.mean():.0%} of the image)")
+    else:
+        fov = load_mask(args.fov, seq.frames.shape[1:])
+    return reference, contrast, mask, fov, notes
+
+
+def _cmd_phantom(args: argparse.Namespace) -> int:
+    from mrc.phantom import make_phantom, write_phantom
+
+    ph = make_phantom(
+        seed=args.seed,
+        size=args.size,
+        realistic=args.realistic,
+        n_frames=args.frames,
+        n_contrast=args.contrast,
+    )
+    out = write_phantom(ph, args.out_dir)
+    print(
+        f"wrote {ph.frames.shape[0]} frames of {ph.frames.shape[1]}x{ph.frames.shape[2]} to {out} "
+        f"(reference {ph.reference}, contrasted {ph.contrast_frames[0]}-{ph.contrast_frames[-1]}, "
+        f"{ph.pixel_spacing_mm:.3f} mm/px)"
+    )
+    return 0
+
+
+def _truth_for(input_path: Path):
+    if input_path.is_dir() and (input_path / "truth.npz").is_file():
+        from mrc.phantom import load_truth
+
+        return load_truth(input_path)
+    return None
+
+
+def _cmd_compensate(args: argparse.Namespace) -> int:
+    from mrc.io import load_sequence
+
+    seq = load_sequence(args.input, pixel_mm=args.pixel_mm)
+    config = config_from_args(args)
+    reference, contrast, mask, fov, notes = resolve_run_inputs(seq, args)
+    for note in notes:
+        print(f"{seq.name}: {note}")
+    run = run_sequence(
+        seq.frames,
+        reference=reference,
+        contrast_frames=contrast,
+        mask=mask,
+        method=args.method,
+        config=config,
+        fov_mask=fov,
+    )
+    out = Path(args.out) if args.out else Path(f"{seq.name}-{args.method}.npz")
+    save_run(out, run, pixel_spacing_mm=seq.pixel_spacing_mm)
+    live = run.live_frames
+    n_lost = int(run.lost[live].sum())
+    line = (
+        f"{seq.name}: {args.method} on {len(live)} live frames, "
+        f"learning {run.learning_time_s:.3f} s, "
+        f"{np.median(run.ms_per_frame[live]):.1f} ms/frame (median), {n_lost} frames lost"
+    )
+    truth = _truth_for(Path(args.input))
+    if truth is not None:
+        scores = score_run(
+            run.masks, truth.masks, live, pixel_spacing_mm=seq.pixel_spacing_mm, lost=run.lost
+        )
+        summary = summarize(scores)
+        line += f"; {summary.line()}"
+    print(line)
+    print(f"wrote {out}")
+    return 0
+
+
+def _cmd_evaluate(args: argparse.Namespace) -> int:
+    from mrc.phantom import load_truth
+
+    run, spacing = load_run(args.run)
+    truth = load_truth(args.truth_dir)
+    if spacing is None:
+        spacing = truth.pixel_spacing_mm
+    frames = np.arange(run.masks.shape[0]) if args.all_frames else run.live_frames
+    scores = score_run(run.masks, truth.masks, frames, pixel_spacing_mm=spacing, lost=run.lost)
+    unit = scores[0].unit
+    contrast = set(run.contrast_frames)
+    rows = [
+        {
+            "frame": s.frame,
+            "phase": "contrast" if s.frame in contrast else "live",
+            "lost": bool(run.lost[s.frame]),
+            f"md_{unit}": s.md,
+            "r": s.r,
+        }
+        for s in scores
+    ]
+    if args.verbose:
+        for row in rows:
+            print(
+                f"frame {row['frame']:4d}  {row['phase']:8s}  "
+                f"MD {row[f'md_{unit}']:.3f} {unit}  R {row['r']:.3f}"
+            )
+    summary = summarize(scores)
+    print(f"{Path(args.run).name} ({run.method}): {summary.line()}")
+    csv_path = Path(args.csv) if args.csv else Path(args.run).with_suffix(".csv")
+
+    def write(tmp: Path) -> None:
+        with open(tmp, "w", newline="") as fh:
+            writer = csv.DictWriter(fh, fieldnames=list(rows[0]))
+            writer.writeheader()
+            writer.writerows(rows)
+
+    atomic_write(csv_path, write)
+    print(f"wrote {csv_path}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The ``mrc`` argument parser."""
+    parser = argparse.ArgumentParser(
+        prog="mrc", description="Motion-Related Compensation of vascular roadmaps (Yang et al.)"
+    )
+    parser.add_argument("-v", "--verbose", action="store_true", help="more output")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("phantom", help="write a phantom sequence with ground truth")
+    p.add_argument("out_dir")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--size", type=int, default=512, choices=(512, 1024))
+    p.add_argument(
+        "--realistic", action="store_true", help="real hepatic tree and breathing (TACE case)"
+    )
+    p.add_argument("--frames", type=int, default=60, help="number of frames")
+    p.add_argument("--contrast", type=int, default=14, help="number of contrasted frames")
+    p.set_defaults(func=_cmd_phantom)
+
+    p = sub.add_parser("compensate", help="run a method over a sequence")
+    add_run_args(p)
+    p.add_argument("--out", default=None, help="output .npz (default NAME-METHOD.npz)")
+    p.set_defaults(func=_cmd_compensate)
+
+    p = sub.add_parser("evaluate", help="score a run against a phantom's truth")
+    p.add_argument("run", help="RUN.npz written by 'mrc compensate'")
+    p.add_argument("truth_dir", help="phantom folder with truth.npz")
+    p.add_argument("--csv", default=None, help="per-frame CSV (default RUN.csv)")
+    p.add_argument("--all-frames", action="store_true", help="score the contrasted frames too")
+    p.set_defaults(func=_cmd_evaluate)
+
+    return parser
+
+
+def main(argv: SequenceABC[str] | None = None) -> int:
+    """Entry point of ``mrc``; returns the exit code."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    logging.basicConfig(
+        level=logging.INFO if args.verbose else logging.WARNING, format="mrc: %(message)s"
+    )
+    try:
+        return int(args.func(args))
+    except MRCError as exc:
+        print(f"mrc: error: {exc}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print("mrc: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

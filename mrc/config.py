@@ -1,0 +1,195 @@
+"""Configuration of the MRC engine: one frozen dataclass with the paper's defaults.
+
+The ``paper`` preset reproduces the method of Yang et al. as published: Shi-Tomasi corners,
+pyramidal Lucas-Kanade with its status flag only, Pearson threshold ``rho_th = 0.9`` and the
+Gaussian 3-sigma outlier filter (GOF). Improvements are separate, named options that are
+off in the ``paper`` preset and switched on by the ``robust`` preset.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Any
+
+from mrc.errors import InputError
+
+__all__ = ["PRESETS", "MRCConfig"]
+
+
+@dataclass(frozen=True, kw_only=True)
+class MRCConfig:
+    """Parameters of the MRC pipeline.
+
+    Parameters
+    ----------
+    max_vascular_corners : int
+        Shi-Tomasi corner budget inside the (dilated) vessel mask.
+    max_nonvascular_corners : int
+        Shi-Tomasi corner budget outside the vessel mask.
+    quality_level : float
+        Shi-Tomasi quality level, relative to the best corner response (OpenCV).
+    min_distance : float
+        Minimum distance between corners, pixels.
+    block_size : int
+        Shi-Tomasi neighbourhood size, pixels.
+    vessel_dilation_px : int
+        The vessel mask is dilated by this radius before taking vascular corners, so
+        corners on the vessel wall (where the gradient is) are counted as vascular.
+    nonvascular_margin_px : int
+        Non-vascular corners keep at least this distance from the vessel mask.
+    fov_margin_px : int
+        Corners keep this distance from the border of the field-of-view mask.
+    min_vascular_corners, min_nonvascular_corners : int
+        Fewer corners than this is an error (:class:`~mrc.errors.NotEnoughCornersError`).
+    lk_win_size : int
+        Lucas-Kanade window side, pixels (OpenCV default 21).
+    lk_max_level : int
+        Number of pyramid levels above the base image (OpenCV ``maxLevel``).
+    lk_max_iter, lk_epsilon : int, float
+        Lucas-Kanade stopping criteria.
+    fb_max_error : float or None
+        Forward-backward check: a track is kept only if tracking it back to the reference
+        lands within this many pixels of where it started. ``None`` (paper) keeps every
+        point with LK status 1.
+    rho_th : float
+        Pearson threshold of Algorithm 1 (paper: 0.9).
+    gof : bool
+        Apply the Gaussian outlier filter of Algorithm 2 (paper: True; False is the paper's
+        ablation "without GOF").
+    gof_sigma : float
+        Width of the GOF bound in standard deviations (paper: 3).
+    min_valid_vascular_fraction : float
+        A live frame is reported as lost when fewer than this share of the modelled vascular
+        corners get a prediction.
+    min_tracked_nonvascular_fraction : float
+        A live frame is reported as lost when fewer than this share of the non-vascular
+        corners are tracked.
+    warp_sigma_px : float
+        Spatial scale of the smooth dense displacement interpolated from the sparse vascular
+        flows for mask mapping, pixels.
+    warp_grid_step : int
+        The dense displacement is computed on a grid of this step, then upsampled.
+
+    References
+    ----------
+    .. [1] K. Yang et al., "Optical flow-based vascular respiratory motion compensation",
+       Algorithms 1 and 2, Eqs. (1)-(6).
+
+    Examples
+    --------
+    >>> cfg = MRCConfig.paper()
+    >>> cfg.rho_th, cfg.gof, cfg.gof_sigma
+    (0.9, True, 3.0)
+    >>> cfg.replace(gof=False).gof
+    False
+    """
+
+    max_vascular_corners: int = 300
+    max_nonvascular_corners: int = 500
+    quality_level: float = 0.01
+    min_distance: float = 5.0
+    block_size: int = 5
+    vessel_dilation_px: int = 2
+    nonvascular_margin_px: int = 4
+    fov_margin_px: int = 8
+    min_vascular_corners: int = 5
+    min_nonvascular_corners: int = 10
+    lk_win_size: int = 21
+    lk_max_level: int = 3
+    lk_max_iter: int = 30
+    lk_epsilon: float = 0.01
+    fb_max_error: float | None = None
+    rho_th: float = 0.9
+    gof: bool = True
+    gof_sigma: float = 3.0
+    min_valid_vascular_fraction: float = 0.3
+    min_tracked_nonvascular_fraction: float = 0.25
+    warp_sigma_px: float = 24.0
+    warp_grid_step: int = 8
+
+    def __post_init__(self) -> None:
+        positive_int = (
+            "max_vascular_corners",
+            "max_nonvascular_corners",
+            "block_size",
+            "lk_win_size",
+            "lk_max_iter",
+            "min_vascular_corners",
+            "min_nonvascular_corners",
+            "warp_grid_step",
+        )
+        for name in positive_int:
+            value = getattr(self, name)
+            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+                raise InputError(f"MRCConfig.{name}: expected a positive int, got {value!r}")
+        for name in (
+            "vessel_dilation_px",
+            "nonvascular_margin_px",
+            "fov_margin_px",
+            "lk_max_level",
+        ):
+            value = getattr(self, name)
+            if not isinstance(value, int) or isinstance(value, bool) or value < 0:
+                raise InputError(f"MRCConfig.{name}: expected an int >= 0, got {value!r}")
+        if not 0.0 < self.quality_level < 1.0:
+            raise InputError(
+                f"MRCConfig.quality_level: expected 0 < q < 1, got {self.quality_level!r}"
+            )
+        if not -1.0 <= self.rho_th < 1.0:
+            raise InputError(f"MRCConfig.rho_th: expected -1 <= rho_th < 1, got {self.rho_th!r}")
+        if self.gof_sigma <= 0:
+            raise InputError(f"MRCConfig.gof_sigma: expected > 0, got {self.gof_sigma!r}")
+        if self.fb_max_error is not None and self.fb_max_error <= 0:
+            raise InputError(
+                f"MRCConfig.fb_max_error: expected None or > 0 pixels, got {self.fb_max_error!r}"
+            )
+        for name in ("min_valid_vascular_fraction", "min_tracked_nonvascular_fraction"):
+            value = getattr(self, name)
+            if not 0.0 <= value <= 1.0:
+                raise InputError(f"MRCConfig.{name}: expected a fraction in [0, 1], got {value!r}")
+        if self.min_distance <= 0 or self.lk_epsilon <= 0 or self.warp_sigma_px <= 0:
+            raise InputError(
+                "MRCConfig: min_distance, lk_epsilon and warp_sigma_px must be > 0, got "
+                f"{self.min_distance!r}, {self.lk_epsilon!r}, {self.warp_sigma_px!r}"
+            )
+        if self.lk_win_size % 2 == 0:
+            raise InputError(f"MRCConfig.lk_win_size: expected an odd size, got {self.lk_win_size}")
+
+    @classmethod
+    def paper(cls) -> MRCConfig:
+        """The method as published (the default)."""
+        return cls()
+
+    @classmethod
+    def robust(cls) -> MRCConfig:
+        """The paper's method plus a forward-backward check on every track.
+
+        The check drops non-vascular tracks that do not return to their start within
+        1 pixel, which removes gross LK failures before the model sees them.
+        """
+        return cls(fb_max_error=1.0)
+
+    @classmethod
+    def preset(cls, name: str) -> MRCConfig:
+        """Return a named preset (``"paper"`` or ``"robust"``)."""
+        try:
+            return PRESETS[name]()
+        except KeyError:
+            raise InputError(
+                f"unknown preset {name!r}: expected one of {', '.join(sorted(PRESETS))}"
+            ) from None
+
+    def replace(self, **changes: Any) -> MRCConfig:
+        """Return a copy with some fields changed (validated again)."""
+        unknown = set(changes) - {f.name for f in dataclasses.fields(self)}
+        if unknown:
+            raise InputError(f"MRCConfig has no parameter(s) {', '.join(sorted(unknown))}")
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain dictionary of every parameter (for logs and recordings)."""
+        return dataclasses.asdict(self)
+
+
+PRESETS = {"paper": MRCConfig.paper, "robust": MRCConfig.robust}

@@ -1,0 +1,186 @@
+"""Evaluation criteria of the paper: R (centerline coverage) and MD (mean distance).
+
+Convention: masks are ``(H, W)`` bool arrays indexed ``[row, col]``; distances are in
+millimetres when a pixel spacing is given, else in pixels.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import ndimage
+from skimage.morphology import skeletonize
+
+from mrc.errors import InputError
+
+__all__ = [
+    "FrameScore",
+    "SequenceSummary",
+    "centerline",
+    "coverage_ratio",
+    "mean_distance",
+    "score_frame",
+    "summarize",
+]
+
+
+def centerline(mask: np.ndarray) -> np.ndarray:
+    """Centerline of a vessel mask by skeletonisation (the paper's g), (H, W) bool."""
+    if mask.ndim != 2:
+        raise InputError(f"mask: expected (H, W), got shape {mask.shape}")
+    return skeletonize(mask.astype(bool))
+
+
+def coverage_ratio(true_centerline: np.ndarray, predicted_mask: np.ndarray) -> float:
+    """R of Eq. (8): share of the true centerline covered by the predicted mask.
+
+    Parameters
+    ----------
+    true_centerline : ndarray, shape (H, W), bool
+        M_gt, the labelled centerline.
+    predicted_mask : ndarray, shape (H, W), bool
+        The mapped roadmap M(M_r, F~^v_q).
+
+    Returns
+    -------
+    float
+        In [0, 1]; NaN when the true centerline is empty.
+
+    Examples
+    --------
+    >>> gt = np.zeros((10, 10), bool); gt[5, 2:8] = True
+    >>> pred = np.zeros((10, 10), bool); pred[4:7, 2:5] = True
+    >>> coverage_ratio(gt, pred)
+    0.5
+    """
+    n = int(true_centerline.sum())
+    if n == 0:
+        return float("nan")
+    return float((true_centerline & predicted_mask).sum()) / n
+
+
+def mean_distance(
+    true_centerline: np.ndarray, predicted_centerline: np.ndarray, pixel_spacing_mm: float | None
+) -> float:
+    """MD of Eq. (9): mean distance from each true centerline point to the predicted one.
+
+    Parameters
+    ----------
+    true_centerline, predicted_centerline : ndarray, shape (H, W), bool
+    pixel_spacing_mm : float or None
+        mm per pixel; None gives pixels.
+
+    Returns
+    -------
+    float
+        NaN when either centerline is empty.
+
+    Examples
+    --------
+    >>> a = np.zeros((20, 20), bool); a[5, 2:18] = True
+    >>> b = np.roll(a, 3, axis=0)
+    >>> mean_distance(a, b, 0.5)
+    1.5
+    """
+    if not true_centerline.any() or not predicted_centerline.any():
+        return float("nan")
+    dist = ndimage.distance_transform_edt(~predicted_centerline)
+    scale = 1.0 if pixel_spacing_mm is None else float(pixel_spacing_mm)
+    return float(dist[true_centerline].mean()) * scale
+
+
+@dataclass(frozen=True)
+class FrameScore:
+    """R and MD of one frame (MD in mm, or pixels when ``unit == "px"``)."""
+
+    frame: int
+    r: float
+    md: float
+    unit: str
+
+
+def score_frame(
+    true_mask: np.ndarray,
+    predicted_mask: np.ndarray,
+    *,
+    pixel_spacing_mm: float | None,
+    frame: int = 0,
+    true_centerline: np.ndarray | None = None,
+) -> FrameScore:
+    """Score one predicted roadmap against the true vessel mask.
+
+    Parameters
+    ----------
+    true_mask : ndarray, shape (H, W), bool
+        True vessel mask (its centerline is the reference of R and MD).
+    predicted_mask : ndarray, shape (H, W), bool
+    pixel_spacing_mm : float or None
+    frame : int
+        Frame index, carried into the result.
+    true_centerline : ndarray, shape (H, W), bool, optional
+        Precomputed centerline of ``true_mask``.
+
+    Returns
+    -------
+    FrameScore
+        ``md`` is NaN when the prediction is empty (e.g. tracking lost).
+    """
+    if true_mask.shape != predicted_mask.shape:
+        raise InputError(
+            f"predicted mask shape {predicted_mask.shape} differs from the true mask "
+            f"{true_mask.shape}"
+        )
+    gt = centerline(true_mask) if true_centerline is None else true_centerline
+    pred_cl = centerline(predicted_mask)
+    return FrameScore(
+        frame=int(frame),
+        r=coverage_ratio(gt, predicted_mask),
+        md=mean_distance(gt, pred_cl, pixel_spacing_mm),
+        unit="px" if pixel_spacing_mm is None else "mm",
+    )
+
+
+@dataclass(frozen=True)
+class SequenceSummary:
+    """Per-sequence summary over the scored frames.
+
+    ``n_lost`` frames had no roadmap; their MD is NaN and they are excluded from the MD
+    statistics but count as R = 0.
+    """
+
+    n_frames: int
+    n_lost: int
+    md_mean: float
+    md_median: float
+    r_mean: float
+    r_median: float
+    unit: str
+
+    def line(self) -> str:
+        """One human-readable line."""
+        return (
+            f"MD {self.md_mean:.3f} {self.unit} (median {self.md_median:.3f}), "
+            f"R {self.r_mean:.3f} (median {self.r_median:.3f}), "
+            f"{self.n_frames} frames, {self.n_lost} without roadmap"
+        )
+
+
+def summarize(scores: list[FrameScore]) -> SequenceSummary:
+    """Mean and median of R and MD over frames."""
+    if not scores:
+        raise InputError("summarize: no frame scores")
+    md = np.array([s.md for s in scores], float)
+    r = np.array([0.0 if math.isnan(s.r) else s.r for s in scores], float)
+    ok = np.isfinite(md)
+    nan = float("nan")
+    return SequenceSummary(
+        n_frames=len(scores),
+        n_lost=int((~ok).sum()),
+        md_mean=float(md[ok].mean()) if ok.any() else nan,
+        md_median=float(np.median(md[ok])) if ok.any() else nan,
+        r_mean=float(r.mean()),
+        r_median=float(np.median(r)),
+        unit=scores[0].unit,
+    )

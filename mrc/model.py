@@ -1,0 +1,247 @@
+"""The motion-related model (Algorithm 1 of the paper), vectorised and sparse.
+
+For every (vascular corner i, non-vascular corner j) pair the Pearson coefficient of their
+flows over the k contrasted frames is the product of the x and y coefficients (Eq. 1). The
+pairs above ``rho_th`` get a per-axis least-squares line ``d_v = a * d_n + b`` (Eq. 2) and
+a weight equal to their coefficient, normalised over the selected pairs of the vascular
+corner. Only selected pairs are stored, so the model stays small and fast when most pairs
+are rejected.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from mrc.errors import InputError, ModelError
+
+__all__ = ["MotionModel", "fit_motion_model", "pearson_matrix"]
+
+# Standard deviations below this (pixels) make a Pearson coefficient undefined: a corner
+# that does not move carries no correlation information.
+_MIN_STD_PX = 1e-6
+
+
+@dataclass(frozen=True)
+class MotionModel:
+    """Selected pairs of the motion-related model, in sparse form.
+
+    Attributes
+    ----------
+    n_vascular, n_nonvascular : int
+        N_v and N_n, the number of corners the indices refer to.
+    pair_vascular, pair_nonvascular : ndarray, shape (P,), int32
+        Indices of the selected pairs, sorted by vascular index.
+    rho : ndarray, shape (P,), float64
+        Pearson coefficient of each selected pair (> rho_th).
+    weight : ndarray, shape (P,), float64
+        rho normalised over the pairs of the same vascular corner (W of Algorithm 1).
+    slope, intercept : ndarray, shape (P, 2), float64
+        Per-axis least-squares lines (L^A and L^B), columns x and y.
+    rho_th : float
+        The threshold used.
+
+    Examples
+    --------
+    >>> d_n = np.arange(5.0)[:, None, None] * np.ones((1, 1, 2))      # (k, 1, 2)
+    >>> d_v = 2 * d_n + 1                                             # a = 2, b = 1
+    >>> m = fit_motion_model(d_v, d_n)
+    >>> m.slope.tolist(), m.intercept.tolist()
+    ([[2.0, 2.0]], [[1.0, 1.0]])
+    """
+
+    n_vascular: int
+    n_nonvascular: int
+    pair_vascular: np.ndarray
+    pair_nonvascular: np.ndarray
+    rho: np.ndarray
+    weight: np.ndarray
+    slope: np.ndarray
+    intercept: np.ndarray
+    rho_th: float
+
+    @property
+    def n_pairs(self) -> int:
+        """Number of selected pairs P."""
+        return int(self.pair_vascular.size)
+
+    @property
+    def pairs_per_vascular(self) -> np.ndarray:
+        """Number of selected pairs of each vascular corner, shape (N_v,), int."""
+        return np.bincount(self.pair_vascular, minlength=self.n_vascular)
+
+    @property
+    def unmodelled(self) -> np.ndarray:
+        """Indices of vascular corners with no selected pair (no prediction possible)."""
+        return np.flatnonzero(self.pairs_per_vascular == 0)
+
+    def predict_pairs(self, nonvascular_flow: np.ndarray) -> np.ndarray:
+        """Per-pair predictions of the vascular flow (Eq. 5).
+
+        Parameters
+        ----------
+        nonvascular_flow : ndarray, shape (N_n, 2)
+            Live non-vascular flows F^n_q.
+
+        Returns
+        -------
+        ndarray, shape (P, 2), float64
+            ``slope * F^n_q[pair_nonvascular] + intercept``.
+        """
+        return self.slope * nonvascular_flow[self.pair_nonvascular] + self.intercept
+
+    def to_dense(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The model as the paper's dense matrices.
+
+        Returns
+        -------
+        W : ndarray, shape (N_v, N_n)
+            Normalised weights, zero for unselected pairs.
+        LA, LB : ndarray, shape (N_v, N_n, 2)
+            Slopes and intercepts, zero for unselected pairs.
+        """
+        w = np.zeros((self.n_vascular, self.n_nonvascular))
+        la = np.zeros((self.n_vascular, self.n_nonvascular, 2))
+        lb = np.zeros_like(la)
+        w[self.pair_vascular, self.pair_nonvascular] = self.weight
+        la[self.pair_vascular, self.pair_nonvascular] = self.slope
+        lb[self.pair_vascular, self.pair_nonvascular] = self.intercept
+        return w, la, lb
+
+
+def _axis_stats(v: np.ndarray, n: np.ndarray) -> tuple[np.ndarray, ...]:
+    """Covariance and standard deviations of one axis; v (k, Nv), n (k, Nn)."""
+    k = v.shape[0]
+    vc = v - v.mean(axis=0)
+    nc = n - n.mean(axis=0)
+    cov = vc.T @ nc / k  # (Nv, Nn)
+    std_v = np.sqrt((vc * vc).mean(axis=0))
+    std_n = np.sqrt((nc * nc).mean(axis=0))
+    return cov, std_v, std_n
+
+
+def pearson_matrix(vascular_flows: np.ndarray, nonvascular_flows: np.ndarray) -> np.ndarray:
+    """Pearson coefficient of every pair, x-coefficient times y-coefficient (Eq. 1).
+
+    Parameters
+    ----------
+    vascular_flows : ndarray, shape (k, N_v, 2)
+        Training flows D^v of the vascular corners over the k contrasted frames.
+    nonvascular_flows : ndarray, shape (k, N_n, 2)
+        Training flows D^n of the non-vascular corners.
+
+    Returns
+    -------
+    ndarray, shape (N_v, N_n), float64
+        rho_ij in [-1, 1]; 0 where a corner does not move along an axis (undefined).
+
+    References
+    ----------
+    .. [1] Yang et al., Eq. (1).
+    """
+    v = np.asarray(vascular_flows, dtype=np.float64)
+    n = np.asarray(nonvascular_flows, dtype=np.float64)
+    rho = np.ones((v.shape[1], n.shape[1]))
+    for axis in (0, 1):
+        cov, std_v, std_n = _axis_stats(v[..., axis], n[..., axis])
+        denom = std_v[:, None] * std_n[None, :]
+        defined = denom > _MIN_STD_PX**2
+        r = np.divide(cov, denom, out=np.zeros_like(cov), where=defined)
+        rho *= np.clip(r, -1.0, 1.0)
+    return rho
+
+
+def fit_motion_model(
+    vascular_flows: np.ndarray,
+    nonvascular_flows: np.ndarray,
+    *,
+    rho_th: float = 0.9,
+    vascular_valid: np.ndarray | None = None,
+    nonvascular_valid: np.ndarray | None = None,
+) -> MotionModel:
+    """Learn the motion-related model from the contrasted frames (Algorithm 1).
+
+    Parameters
+    ----------
+    vascular_flows : ndarray, shape (k, N_v, 2)
+        Flows of the vascular corners, reference -> contrasted frame m.
+    nonvascular_flows : ndarray, shape (k, N_n, 2)
+        Flows of the non-vascular corners.
+    rho_th : float
+        Pairs with rho > rho_th are selected (paper: 0.9).
+    vascular_valid, nonvascular_valid : ndarray, shape (N_v,) / (N_n,), bool, optional
+        Corners tracked in every contrasted frame; the others take part in no pair.
+
+    Returns
+    -------
+    MotionModel
+
+    Raises
+    ------
+    InputError
+        Inconsistent shapes or fewer than 3 frames.
+    ModelError
+        No pair passes the threshold.
+
+    Convention
+    ----------
+    Flows are ``(dx, dy)`` pixels, reference -> frame.
+
+    References
+    ----------
+    .. [1] Yang et al., Algorithm 1 and Eqs. (1)-(2).
+    """
+    v = np.asarray(vascular_flows, dtype=np.float64)
+    n = np.asarray(nonvascular_flows, dtype=np.float64)
+    if v.ndim != 3 or v.shape[2] != 2 or n.ndim != 3 or n.shape[2] != 2 or v.shape[0] != n.shape[0]:
+        raise InputError(
+            "fit_motion_model: expected vascular flows (k, Nv, 2) and non-vascular flows "
+            f"(k, Nn, 2) with the same k, got {v.shape} and {n.shape}"
+        )
+    k, nv, _ = v.shape
+    nn = n.shape[1]
+    if k < 3:
+        raise InputError(
+            f"fit_motion_model: need at least 3 contrasted frames to estimate correlations, got {k}"
+        )
+    rho = pearson_matrix(v, n)
+    selected = rho > rho_th
+    if vascular_valid is not None:
+        selected &= np.asarray(vascular_valid, bool)[:, None]
+    if nonvascular_valid is not None:
+        selected &= np.asarray(nonvascular_valid, bool)[None, :]
+    iv, jn = np.nonzero(selected)
+    if iv.size == 0:
+        raise ModelError(
+            f"no (vascular, non-vascular) corner pair has a Pearson coefficient above rho_th="
+            f"{rho_th} over the {k} contrasted frames: the contrasted frames may show too "
+            "little breathing motion; use more contrasted frames or lower rho_th"
+        )
+    slope = np.empty((iv.size, 2))
+    intercept = np.empty((iv.size, 2))
+    vm = v.mean(axis=0)
+    nm = n.mean(axis=0)
+    for axis in (0, 1):
+        vc = v[..., axis] - vm[:, axis]
+        nc = n[..., axis] - nm[:, axis]
+        # Least squares of Eq. (2): a = cov(d_n, d_v) / var(d_n), b = mean(d_v) - a mean(d_n).
+        cov = np.einsum("kp,kp->p", vc[:, iv], nc[:, jn]) / k
+        var_n = (nc * nc).mean(axis=0)[jn]
+        a = cov / var_n  # var_n > 0 for every selected pair (rho would be 0 otherwise)
+        slope[:, axis] = a
+        intercept[:, axis] = vm[iv, axis] - a * nm[jn, axis]
+    r = rho[iv, jn]
+    sums = np.bincount(iv, weights=r, minlength=nv)
+    weight = r / sums[iv]
+    return MotionModel(
+        n_vascular=nv,
+        n_nonvascular=nn,
+        pair_vascular=iv.astype(np.int32),
+        pair_nonvascular=jn.astype(np.int32),
+        rho=r,
+        weight=weight,
+        slope=slope,
+        intercept=intercept,
+        rho_th=float(rho_th),
+    )

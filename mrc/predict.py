@@ -1,0 +1,154 @@
+"""Prediction of the vascular flows from the live non-vascular flows (Eqs. 3-7).
+
+Convention: flows are ``(dx, dy)`` pixels, reference -> frame.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from mrc.model import MotionModel
+from mrc.outliers import gaussian_outlier_filter
+
+__all__ = [
+    "VascularFlowPrediction",
+    "active_pairs",
+    "combine_pair_predictions",
+    "predict_vascular_flow",
+]
+
+
+@dataclass(frozen=True)
+class VascularFlowPrediction:
+    """Predicted vascular flows of one live frame.
+
+    Attributes
+    ----------
+    flow : ndarray, shape (N_v, 2), float64
+        Predicted flow of every vascular corner; NaN where no pair is left.
+    valid : ndarray, shape (N_v,), bool
+        Vascular corners with a prediction.
+    pair_predictions : ndarray, shape (P, 2), float64
+        Per-pair predictions P_hat (Eq. 5).
+    active : ndarray, shape (P,), bool
+        Pairs whose non-vascular corner was tracked.
+    inlier : ndarray, shape (P,), bool
+        Pairs kept after GOF (equal to ``active`` when GOF is off).
+    """
+
+    flow: np.ndarray
+    valid: np.ndarray
+    pair_predictions: np.ndarray
+    active: np.ndarray
+    inlier: np.ndarray
+
+    @property
+    def rejected(self) -> np.ndarray:
+        """Pairs that GOF removed, shape (P,), bool."""
+        return self.active & ~self.inlier
+
+
+def predict_vascular_flow(
+    model: MotionModel,
+    nonvascular_flow: np.ndarray,
+    nonvascular_tracked: np.ndarray | None = None,
+    *,
+    gof: bool = True,
+    n_sigma: float = 3.0,
+) -> VascularFlowPrediction:
+    """Predict every vascular flow as the weighted mean of its pairs' predictions.
+
+    Without GOF this is Eq. (3); with GOF the outlying pairs are dropped and the weights of
+    the remaining ones renormalised (Algorithm 2, Eq. 7). Pairs whose non-vascular corner
+    was not tracked in this frame are dropped the same way, before GOF.
+
+    Parameters
+    ----------
+    model : MotionModel
+    nonvascular_flow : ndarray, shape (N_n, 2)
+        Live flows F^n_q of the non-vascular corners.
+    nonvascular_tracked : ndarray, shape (N_n,), bool, optional
+        Tracking status; all tracked when omitted.
+    gof : bool
+        Apply the Gaussian outlier filter.
+    n_sigma : float
+        GOF bound.
+
+    Returns
+    -------
+    VascularFlowPrediction
+
+    References
+    ----------
+    .. [1] Yang et al., Eqs. (3)-(7), Algorithm 2.
+
+    Examples
+    --------
+    >>> from mrc.model import fit_motion_model
+    >>> t = np.linspace(0, 1, 8)[:, None, None]
+    >>> d_n = np.concatenate([t, 2 * t], axis=1) * np.ones((1, 1, 2))   # (8, 2, 2)
+    >>> m = fit_motion_model(3 * d_n[:, :1], d_n)                       # vascular = 3 * first
+    >>> pred = predict_vascular_flow(m, np.array([[1.0, 1.0], [2.0, 2.0]]))
+    >>> np.round(pred.flow, 6).tolist()
+    [[3.0, 3.0]]
+    """
+    flow_n = np.asarray(nonvascular_flow, dtype=np.float64)
+    pairs = model.predict_pairs(flow_n)
+    active = active_pairs(model, pairs, nonvascular_tracked)
+    if gof:
+        inlier = gaussian_outlier_filter(
+            pairs, model.pair_vascular, model.n_vascular, active=active, n_sigma=n_sigma
+        )
+    else:
+        inlier = active
+    flow, valid = combine_pair_predictions(model, pairs, inlier)
+    return VascularFlowPrediction(
+        flow=flow, valid=valid, pair_predictions=pairs, active=active, inlier=inlier
+    )
+
+
+def active_pairs(
+    model: MotionModel, pairs: np.ndarray, nonvascular_tracked: np.ndarray | None
+) -> np.ndarray:
+    """Pairs whose non-vascular corner is tracked and whose prediction is finite, (P,) bool."""
+    if nonvascular_tracked is None:
+        active = np.ones(model.n_pairs, bool)
+    else:
+        active = np.asarray(nonvascular_tracked, bool)[model.pair_nonvascular]
+    return active & np.isfinite(pairs).all(axis=1)
+
+
+def combine_pair_predictions(
+    model: MotionModel, pairs: np.ndarray, keep: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Weighted mean of the kept pair predictions of each vascular corner (Eq. 7).
+
+    The weights of the kept pairs are renormalised per vascular corner.
+
+    Parameters
+    ----------
+    model : MotionModel
+    pairs : ndarray, shape (P, 2)
+        Per-pair predictions.
+    keep : ndarray, shape (P,), bool
+        Pairs to use.
+
+    Returns
+    -------
+    flow : ndarray, shape (N_v, 2), float64
+        NaN where no pair is kept.
+    valid : ndarray, shape (N_v,), bool
+    """
+    w = np.where(keep, model.weight, 0.0)
+    wsum = np.bincount(model.pair_vascular, weights=w, minlength=model.n_vascular)
+    valid = wsum > 0
+    flow = np.full((model.n_vascular, 2), np.nan)
+    safe_pairs = np.where(keep[:, None], pairs, 0.0)
+    for axis in (0, 1):
+        num = np.bincount(
+            model.pair_vascular, weights=w * safe_pairs[:, axis], minlength=model.n_vascular
+        )
+        flow[valid, axis] = num[valid] / wsum[valid]
+    return flow, valid

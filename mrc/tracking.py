@@ -1,0 +1,137 @@
+"""Pyramidal Lucas-Kanade tracking from the reference frame to any frame.
+
+Convention: points are ``(x, y)`` pixels, origin top-left; flows go reference -> frame.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from mrc.config import MRCConfig
+from mrc.errors import InputError
+
+__all__ = ["ReferenceTracker", "TrackResult"]
+
+
+@dataclass(frozen=True)
+class TrackResult:
+    """Points tracked from the reference frame into one frame.
+
+    Attributes
+    ----------
+    points : ndarray, shape (N, 2), float32
+        Positions in the frame, ``(x, y)``.
+    flow : ndarray, shape (N, 2), float32
+        ``points - reference_points``.
+    tracked : ndarray, shape (N,), bool
+        LK status 1, inside the image, and (when enabled) forward-backward error below
+        ``config.fb_max_error``.
+    fb_error : ndarray, shape (N,), float32 or None
+        Forward-backward distance in pixels, when the check is enabled.
+    """
+
+    points: np.ndarray
+    flow: np.ndarray
+    tracked: np.ndarray
+    fb_error: np.ndarray | None = None
+
+
+class ReferenceTracker:
+    """Track fixed reference points into frames with pyramidal Lucas-Kanade.
+
+    Parameters
+    ----------
+    reference : ndarray, shape (H, W), uint8
+        The reference frame I_r.
+    config : MRCConfig, optional
+        Uses the ``lk_*`` parameters and ``fb_max_error``.
+
+    Notes
+    -----
+    OpenCV's C++ API can reuse a reference pyramid built once with
+    ``buildOpticalFlowPyramid``, but its Python binding of ``calcOpticalFlowPyrLK`` accepts
+    only single images (``InputArray``), so the reference pyramid is rebuilt inside each
+    call. Measured with ``benchmarks/bench_engine.py``, building it costs about a tenth of
+    the tracking time at 512x512.
+
+    References
+    ----------
+    .. [1] J.-Y. Bouguet, "Pyramidal implementation of the Lucas Kanade feature tracker",
+       Intel, 2001. Yang et al., Sec. III-B.
+
+    Examples
+    --------
+    >>> rng = np.random.default_rng(0)
+    >>> ref = cv2.GaussianBlur(rng.integers(0, 255, (128, 128)).astype(np.uint8), (0, 0), 2)
+    >>> frame = np.roll(ref, 2, axis=1)  # 2 px to the right
+    >>> pts = np.array([[64.0, 64.0]], np.float32)
+    >>> res = ReferenceTracker(ref).track(frame, pts)
+    >>> np.round(res.flow, 1).tolist()
+    [[2.0, 0.0]]
+    """
+
+    def __init__(self, reference: np.ndarray, config: MRCConfig | None = None) -> None:
+        _check_frame(reference, "reference")
+        self.reference = reference
+        self.config = config or MRCConfig.paper()
+        c = self.config
+        self._lk = {
+            "winSize": (c.lk_win_size, c.lk_win_size),
+            "maxLevel": c.lk_max_level,
+            "criteria": (
+                cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT,
+                c.lk_max_iter,
+                c.lk_epsilon,
+            ),
+        }
+
+    def track(self, frame: np.ndarray, points: np.ndarray) -> TrackResult:
+        """Track reference ``points`` into ``frame``.
+
+        Parameters
+        ----------
+        frame : ndarray, shape (H, W), uint8
+            A frame of the same size as the reference.
+        points : ndarray, shape (N, 2), float32
+            Reference positions ``(x, y)``.
+
+        Returns
+        -------
+        TrackResult
+
+        Convention
+        ----------
+        ``(x, y)`` pixels, origin top-left; ``flow = tracked - reference``.
+        """
+        _check_frame(frame, "frame", self.reference.shape)
+        pts = np.ascontiguousarray(points, dtype=np.float32).reshape(-1, 1, 2)
+        n = pts.shape[0]
+        if n == 0:
+            empty = np.empty((0, 2), np.float32)
+            return TrackResult(empty, empty.copy(), np.zeros(0, bool))
+        nxt, status, _ = cv2.calcOpticalFlowPyrLK(self.reference, frame, pts, None, **self._lk)
+        nxt = nxt.reshape(n, 2)
+        tracked = status.reshape(n).astype(bool)
+        h, w = frame.shape
+        tracked &= np.isfinite(nxt).all(axis=1)
+        tracked &= (nxt[:, 0] >= 0) & (nxt[:, 0] <= w - 1) & (nxt[:, 1] >= 0) & (nxt[:, 1] <= h - 1)
+        fb = None
+        if self.config.fb_max_error is not None:
+            back, status_b, _ = cv2.calcOpticalFlowPyrLK(
+                frame, self.reference, nxt.reshape(-1, 1, 2), None, **self._lk
+            )
+            fb = np.linalg.norm(back.reshape(n, 2) - pts.reshape(n, 2), axis=1).astype(np.float32)
+            tracked &= status_b.reshape(n).astype(bool) & (fb < self.config.fb_max_error)
+        flow = (nxt - pts.reshape(n, 2)).astype(np.float32)
+        return TrackResult(points=nxt.astype(np.float32), flow=flow, tracked=tracked, fb_error=fb)
+
+
+def _check_frame(frame: np.ndarray, name: str, shape: tuple[int, ...] | None = None) -> None:
+    if not isinstance(frame, np.ndarray) or frame.ndim != 2 or frame.dtype != np.uint8:
+        desc = f"shape {getattr(frame, 'shape', None)} dtype {getattr(frame, 'dtype', type(frame))}"
+        raise InputError(f"{name}: expected an (H, W) uint8 image, got {desc}")
+    if shape is not None and frame.shape != shape:
+        raise InputError(f"{name}: expected shape {shape} (the reference size), got {frame.shape}")

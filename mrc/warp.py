@@ -1,0 +1,315 @@
+"""Mapping the reference vessel mask onto a live frame from sparse vascular flows.
+
+The sparse predicted flows of the vascular corners are turned into a smooth dense
+displacement by normalised Gaussian convolution on a coarse grid (far from every corner the
+field tends to the weighted mean flow), and the mask is warped backwards through it, so the
+mapped roadmap has no holes and no speckle.
+
+Convention: points are ``(x, y)`` pixels, origin top-left; flows and displacements go
+reference -> frame; dense fields are ``(H, W, 2)`` of ``(dx, dy)`` at reference pixels.
+"""
+
+from __future__ import annotations
+
+import functools
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from mrc.errors import InputError
+
+__all__ = ["MaskMapper", "SparseField", "dense_displacement", "map_mask"]
+
+# Weight (relative to the densest cell) of the global mean flow in normalised convolution:
+# it only matters where no corner is near.
+_PRIOR_WEIGHT = 1e-3
+
+
+@dataclass(frozen=True)
+class SparseField:
+    """A smooth displacement interpolated from sparse flows, stored on a coarse grid.
+
+    Attributes
+    ----------
+    coarse : ndarray, shape (gh, gw, 2), float32
+        ``(dx, dy)`` at the grid nodes; node ``(i, j)`` sits at pixel
+        ``(j * step, i * step)``.
+    step : int
+        Grid step in pixels.
+    shape : tuple of int
+        ``(H, W)`` of the full-resolution image.
+    """
+
+    coarse: np.ndarray
+    step: int
+    shape: tuple[int, int]
+
+    @classmethod
+    def from_points(
+        cls,
+        points: np.ndarray,
+        flows: np.ndarray,
+        shape: tuple[int, int],
+        *,
+        sigma_px: float = 24.0,
+        step: int = 8,
+    ) -> SparseField:
+        """Interpolate sparse ``flows`` at ``points`` (both (N, 2), no NaN) on a grid."""
+        pts = np.asarray(points, np.float64).reshape(-1, 2)
+        fl = np.asarray(flows, np.float64).reshape(-1, 2)
+        if pts.shape != fl.shape:
+            raise InputError(
+                f"points and flows must have the same (N, 2) shape, got {pts.shape} and {fl.shape}"
+            )
+        if len(pts) == 0 or not np.isfinite(fl).all() or not np.isfinite(pts).all():
+            raise InputError("SparseField needs at least one point with a finite flow")
+        h, w = shape
+        gh, gw = (h - 1) // step + 2, (w - 1) // step + 2
+        # Bilinear splatting onto the grid nodes.
+        gx = np.clip(pts[:, 0] / step, 0, gw - 1.000001)
+        gy = np.clip(pts[:, 1] / step, 0, gh - 1.000001)
+        x0 = np.floor(gx).astype(np.int64)
+        y0 = np.floor(gy).astype(np.int64)
+        fx, fy = gx - x0, gy - y0
+        den = np.zeros(gh * gw)
+        num = np.zeros((2, gh * gw))
+        for dy, dx, wgt in (
+            (0, 0, (1 - fx) * (1 - fy)),
+            (0, 1, fx * (1 - fy)),
+            (1, 0, (1 - fx) * fy),
+            (1, 1, fx * fy),
+        ):
+            idx = (y0 + dy) * gw + (x0 + dx)
+            den += np.bincount(idx, weights=wgt, minlength=gh * gw)
+            for a in (0, 1):
+                num[a] += np.bincount(idx, weights=wgt * fl[:, a], minlength=gh * gw)
+        s = sigma_px / step
+        ksize = 2 * int(np.ceil(3 * s)) + 1
+        blur = lambda img: cv2.GaussianBlur(  # noqa: E731
+            img.reshape(gh, gw), (ksize, ksize), s, borderType=cv2.BORDER_CONSTANT
+        )
+        den_b = blur(den)
+        mean = fl.mean(axis=0)
+        eps = _PRIOR_WEIGHT * max(float(den_b.max()), 1e-12)
+        coarse = np.empty((gh, gw, 2), np.float32)
+        for a in (0, 1):
+            coarse[..., a] = (blur(num[a]) + eps * mean[a]) / (den_b + eps)
+        return cls(coarse=coarse, step=step, shape=(int(h), int(w)))
+
+    def sample(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Displacement at pixel coordinates ``x``, ``y`` (float32 arrays of one shape)."""
+        mx = (x / self.step).astype(np.float32)
+        my = (y / self.step).astype(np.float32)
+        dx = cv2.remap(
+            self.coarse[..., 0], mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE
+        )
+        dy = cv2.remap(
+            self.coarse[..., 1], mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE
+        )
+        return dx, dy
+
+    def sample_box(self, r0: int, r1: int, c0: int, c1: int) -> tuple[np.ndarray, np.ndarray]:
+        """Displacement on the pixel box ``[r0:r1, c0:c1]``, two (r1-r0, c1-c0) float32 arrays."""
+        inv = 1.0 / self.step
+        m = np.float32([[inv, 0, c0 * inv], [0, inv, r0 * inv]])
+        size = (c1 - c0, r1 - r0)
+        flags = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
+        dx = cv2.warpAffine(
+            self.coarse[..., 0], m, size, flags=flags, borderMode=cv2.BORDER_REPLICATE
+        )
+        dy = cv2.warpAffine(
+            self.coarse[..., 1], m, size, flags=flags, borderMode=cv2.BORDER_REPLICATE
+        )
+        return dx, dy
+
+    def inverse(self, iterations: int = 4) -> SparseField:
+        """The backward field ``v`` with ``x + v(x) = p`` where ``p + u(p) = x``.
+
+        Solved at the coarse grid nodes by the fixed point ``v(x) = -u(x + v(x))``; for the
+        smooth fields of breathing motion four iterations leave a residual below 0.01 px at
+        the nodes, and bilinear interpolation between them adds about a tenth of a pixel
+        where the field bends most.
+        """
+        gh, gw, _ = self.coarse.shape
+        gy, gx = np.mgrid[0:gh, 0:gw].astype(np.float32) * self.step
+        vx = -self.coarse[..., 0].copy()
+        vy = -self.coarse[..., 1].copy()
+        for _ in range(iterations):
+            ux, uy = self.sample(gx + vx, gy + vy)
+            vx, vy = -ux, -uy
+        return SparseField(coarse=np.stack([vx, vy], axis=-1), step=self.step, shape=self.shape)
+
+    def dense(self) -> np.ndarray:
+        """Full-resolution field, shape (H, W, 2), float32."""
+        h, w = self.shape
+        dx, dy = self.sample_box(0, h, 0, w)
+        return np.stack([dx, dy], axis=-1)
+
+
+@functools.lru_cache(maxsize=4)
+def _pixel_grid(h: int, w: int) -> tuple[np.ndarray, np.ndarray]:
+    """Read-only pixel coordinate grids ``(y, x)`` of an (h, w) image, cached per size."""
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+    yy.flags.writeable = False
+    xx.flags.writeable = False
+    return yy, xx
+
+
+def dense_displacement(
+    points: np.ndarray,
+    flows: np.ndarray,
+    shape: tuple[int, int],
+    *,
+    sigma_px: float = 24.0,
+    step: int = 8,
+) -> np.ndarray:
+    """Smooth dense displacement interpolated from sparse flows.
+
+    Parameters
+    ----------
+    points : ndarray, shape (N, 2)
+        Reference positions ``(x, y)``.
+    flows : ndarray, shape (N, 2)
+        Their flows ``(dx, dy)``; rows with NaN are ignored.
+    shape : tuple of int
+        ``(H, W)``.
+    sigma_px : float
+        Spatial scale of the interpolation.
+    step : int
+        Coarse grid step.
+
+    Returns
+    -------
+    ndarray, shape (H, W, 2), float32
+
+    Convention
+    ----------
+    ``(x, y)`` pixels, reference -> frame, field stored at reference pixels ``[row, col]``.
+
+    Examples
+    --------
+    >>> f = dense_displacement(np.array([[10.0, 10.0], [50.0, 40.0]]),
+    ...                        np.array([[2.0, -1.0], [2.0, -1.0]]), (64, 64))
+    >>> np.allclose(f, [2.0, -1.0], atol=1e-4)
+    True
+    """
+    pts, fl = _finite(points, flows)
+    return SparseField.from_points(pts, fl, shape, sigma_px=sigma_px, step=step).dense()
+
+
+def _finite(points: np.ndarray, flows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    pts = np.asarray(points, np.float64).reshape(-1, 2)
+    fl = np.asarray(flows, np.float64).reshape(-1, 2)
+    keep = np.isfinite(fl).all(axis=1) & np.isfinite(pts).all(axis=1)
+    return pts[keep], fl[keep]
+
+
+class MaskMapper:
+    """Maps one reference vessel mask onto live frames; precomputes what never changes.
+
+    Parameters
+    ----------
+    mask : ndarray, shape (H, W), bool
+        Reference vessel mask M_r.
+    sigma_px, step : float, int
+        Interpolation scale and coarse grid step of the displacement.
+
+    Convention
+    ----------
+    ``(x, y)`` pixels, reference -> frame.
+    """
+
+    def __init__(self, mask: np.ndarray, *, sigma_px: float = 24.0, step: int = 8) -> None:
+        if mask.ndim != 2:
+            raise InputError(f"mask: expected (H, W), got shape {mask.shape}")
+        self.mask = mask.astype(bool)
+        self.sigma_px = float(sigma_px)
+        self.step = int(step)
+        self._src = np.where(self.mask, np.uint8(255), np.uint8(0))
+        rows, cols = np.nonzero(self.mask)
+        self._bbox = (
+            (int(rows.min()), int(rows.max()), int(cols.min()), int(cols.max()))
+            if rows.size
+            else None
+        )
+
+    def field(self, points: np.ndarray, flows: np.ndarray) -> SparseField | None:
+        """Smooth displacement from the finite flows, or None when there is none."""
+        pts, fl = _finite(points, flows)
+        if len(pts) == 0:
+            return None
+        return SparseField.from_points(
+            pts, fl, self.mask.shape, sigma_px=self.sigma_px, step=self.step
+        )
+
+    def __call__(self, points: np.ndarray, flows: np.ndarray) -> np.ndarray:
+        """The mapped mask, (H, W) bool; all False when no flow is finite."""
+        h, w = self.mask.shape
+        out = np.zeros((h, w), bool)
+        field = self.field(points, flows)
+        if field is None or self._bbox is None:
+            return out
+        inverse = field.inverse()
+        reach = int(np.ceil(np.abs(field.coarse).max())) + 2
+        rmin, rmax, cmin, cmax = self._bbox
+        r0, r1 = max(rmin - reach, 0), min(rmax + reach + 1, h)
+        c0, c1 = max(cmin - reach, 0), min(cmax + reach + 1, w)
+        dx, dy = inverse.sample_box(r0, r1, c0, c1)
+        base_y, base_x = _pixel_grid(h, w)
+        dx += base_x[r0:r1, c0:c1]
+        dy += base_y[r0:r1, c0:c1]
+        sampled = cv2.remap(
+            self._src, dx, dy, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0
+        )
+        out[r0:r1, c0:c1] = sampled >= 128
+        return out
+
+
+def map_mask(
+    mask: np.ndarray,
+    points: np.ndarray,
+    flows: np.ndarray,
+    *,
+    sigma_px: float = 24.0,
+    step: int = 8,
+) -> np.ndarray:
+    """Map the reference vessel mask onto a live frame (the paper's M(M_r, F~^v_q)).
+
+    The displacement is interpolated from the vascular flows, inverted on the coarse grid
+    (:meth:`SparseField.inverse`) and the mask sampled bilinearly through the inverse and
+    thresholded at one half. Only the bounding box of the mask grown by the largest flow is
+    computed. For many frames of one mask, :class:`MaskMapper` avoids repeated set-up.
+
+    Parameters
+    ----------
+    mask : ndarray, shape (H, W), bool
+        Reference vessel mask M_r.
+    points : ndarray, shape (N, 2)
+        Reference positions of the vascular corners ``(x, y)``.
+    flows : ndarray, shape (N, 2)
+        Their predicted flows; NaN rows are ignored.
+    sigma_px, step : float, int
+        Interpolation scale and grid step.
+
+    Returns
+    -------
+    ndarray, shape (H, W), bool
+        The mapped mask; all False when no flow is finite.
+
+    Convention
+    ----------
+    ``(x, y)`` pixels, reference -> frame.
+
+    References
+    ----------
+    .. [1] Yang et al., Sec. III-D, last paragraph.
+
+    Examples
+    --------
+    >>> m = np.zeros((64, 64), bool); m[20:30, 10:40] = True
+    >>> out = map_mask(m, np.array([[20.0, 25.0]]), np.array([[3.0, 5.0]]))
+    >>> bool((out == np.roll(np.roll(m, 5, axis=0), 3, axis=1)).all())
+    True
+    """
+    return MaskMapper(mask, sigma_px=sigma_px, step=step)(points, flows)

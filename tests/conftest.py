@@ -1,0 +1,68 @@
+"""Shared generators and fixtures of the test suite (never copied between test files)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+SHARED_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+
+
+def textured_image(size: int = 256, *, seed: int = 0, sigma: float = 3.0) -> np.ndarray:
+    """A smooth random texture with many Shi-Tomasi corners, (size, size) uint8."""
+    rng = np.random.default_rng(seed)
+    pad = 64
+    noise = rng.normal(0.0, 1.0, (size + 2 * pad, size + 2 * pad)).astype(np.float32)
+    tex = cv2.GaussianBlur(noise, (0, 0), sigma)
+    tex = (tex - tex.mean()) / tex.std()
+    return np.clip(128 + 40 * tex, 0, 255).astype(np.uint8)
+
+
+def shifted(texture: np.ndarray, dx: float, dy: float, size: int) -> np.ndarray:
+    """Crop of ``texture`` moved by ``(dx, dy)`` pixels: content at p goes to p + d."""
+    pad = (texture.shape[0] - size) // 2
+    m = np.float32([[1, 0, dx - pad], [0, 1, dy - pad]])
+    return cv2.warpAffine(
+        texture, m, (size, size), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT
+    )
+
+
+def line_mask(size: int, p0: tuple[int, int], p1: tuple[int, int], width: int = 5) -> np.ndarray:
+    """A straight 'vessel' mask from p0 to p1 ((x, y) pixels), (size, size) bool."""
+    m = np.zeros((size, size), np.uint8)
+    cv2.line(m, p0, p1, 1, width)
+    return m.astype(bool)
+
+
+@pytest.fixture(scope="session")
+def texture256() -> np.ndarray:
+    return textured_image(256, seed=1)
+
+
+@pytest.fixture(scope="session")
+def small_phantom():
+    """A short synthetic phantom shared by the accuracy tests (seed 0)."""
+    from mrc.phantom import make_phantom
+
+    return make_phantom(seed=0, n_frames=40, n_contrast=14)
+
+
+@pytest.fixture(scope="session")
+def phantom_dir(tmp_path_factory, small_phantom) -> Path:
+    """The small phantom written as a folder by ``write_phantom``."""
+    from mrc.phantom import write_phantom
+
+    out = tmp_path_factory.mktemp("phantom") / "seq0"
+    write_phantom(small_phantom, out)
+    return out
+
+
+def require_shared_data(*parts: str) -> Path:
+    """Path under ../shared/data, or skip the test when the data is absent."""
+    path = SHARED_DATA.joinpath(*parts)
+    if not path.exists():
+        pytest.skip(f"shared test data not available: {path}")
+    return path

@@ -1,0 +1,85 @@
+import numpy as np
+import pytest
+
+from mrc.errors import InputError, ModelError
+from mrc.model import fit_motion_model, pearson_matrix
+
+
+def _signals(k=12, seed=0):
+    rng = np.random.default_rng(seed)
+    t = np.linspace(0, 2 * np.pi, k)
+    base = np.stack([np.sin(t), 1.7 * np.sin(t + 0.3)], axis=-1)  # (k, 2) x and y differ
+    return rng, base
+
+
+def test_recovers_known_linear_relation_exactly():
+    rng, base = _signals()
+    nn, nv = 6, 4
+    d_n = base[:, None, :] * rng.uniform(0.5, 2.0, (1, nn, 2)) + rng.uniform(-1, 1, (1, nn, 2))
+    a = rng.uniform(0.3, 3.0, (nv, 2))
+    b = rng.uniform(-2, 2, (nv, 2))
+    d_v = a[None] * d_n[:, :nv] + b[None]  # vascular i is linear in non-vascular i
+    m = fit_motion_model(d_v, d_n, rho_th=0.9)
+    # all pairs are perfectly correlated (same time course): every pair is selected
+    assert m.n_pairs == nv * nn
+    for i in range(nv):
+        sel = (m.pair_vascular == i) & (m.pair_nonvascular == i)
+        np.testing.assert_allclose(m.slope[sel][0], a[i], rtol=1e-10)
+        np.testing.assert_allclose(m.intercept[sel][0], b[i], atol=1e-10)
+    # weights are normalised per vascular corner
+    np.testing.assert_allclose(np.bincount(m.pair_vascular, weights=m.weight), 1.0)
+
+
+def test_pearson_is_product_of_axes_and_axis_order_is_pinned():
+    _, base = _signals()
+    d_v = base[:, None, :]
+    flipped = base.copy()
+    flipped[:, 1] *= -1  # y anti-correlated, x correlated
+    d_n = np.stack([base, flipped], axis=1)
+    rho = pearson_matrix(d_v, d_n)
+    np.testing.assert_allclose(rho, [[1.0, -1.0]], atol=1e-12)
+    noisy = d_n.copy()
+    rng = np.random.default_rng(3)
+    noisy[:, 0, 0] += rng.normal(0, 0.5, len(base))  # only x degraded
+    r = pearson_matrix(d_v, noisy)[0, 0]
+    rx = np.corrcoef(d_v[:, 0, 0], noisy[:, 0, 0])[0, 1]
+    ry = np.corrcoef(d_v[:, 0, 1], noisy[:, 0, 1])[0, 1]
+    assert r == pytest.approx(rx * ry, abs=1e-12)
+
+
+def test_threshold_and_unmodelled_are_reported():
+    rng, base = _signals()
+    d_n = base[:, None, :] + rng.normal(0, 0.01, (len(base), 3, 2))
+    d_v = np.stack([2 * base, rng.normal(0, 1, base.shape)], axis=1)  # second is noise
+    m = fit_motion_model(d_v, d_n, rho_th=0.9)
+    assert set(m.pair_vascular.tolist()) == {0}
+    assert m.unmodelled.tolist() == [1]
+    assert (m.rho > 0.9).all()
+    w, la, lb = m.to_dense()
+    assert w.shape == (2, 3) and la.shape == (2, 3, 2) and lb.shape == (2, 3, 2)
+    assert (w[1] == 0).all() and np.allclose(w[0].sum(), 1.0)
+
+
+def test_static_corner_has_no_correlation():
+    _, base = _signals()
+    d_n = np.stack([base, np.zeros_like(base)], axis=1)
+    rho = pearson_matrix(base[:, None, :], d_n)
+    assert rho[0, 1] == 0.0
+
+
+def test_invalid_corners_take_no_pair():
+    _, base = _signals()
+    d = base[:, None, :].repeat(3, axis=1)
+    m = fit_motion_model(d, d, nonvascular_valid=np.array([True, False, True]))
+    assert 1 not in m.pair_nonvascular.tolist()
+
+
+def test_errors():
+    _, base = _signals()
+    with pytest.raises(InputError, match="at least 3 contrasted frames"):
+        fit_motion_model(base[:2, None], base[:2, None])
+    with pytest.raises(InputError, match=r"\(k, Nv, 2\)"):
+        fit_motion_model(base[:, None, :1], base[:, None])
+    rng = np.random.default_rng(0)
+    with pytest.raises(ModelError, match="rho_th"):
+        fit_motion_model(rng.normal(size=(10, 2, 2)), rng.normal(size=(10, 2, 2)), rho_th=0.99)
