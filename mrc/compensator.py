@@ -318,13 +318,12 @@ class Compensator:
             flows[m] = res.flow
             tracked[m] = res.tracked
         t1 = time.perf_counter()
-        valid = tracked.all(axis=0)
         model = fit_motion_model(
             flows[:, :nv],
             flows[:, nv:],
             rho_th=config.rho_th,
-            vascular_valid=valid[:nv],
-            nonvascular_valid=valid[nv:],
+            vascular_tracked=tracked[:, :nv],
+            nonvascular_tracked=tracked[:, nv:],
         )
         t2 = time.perf_counter()
         n_unmodelled = model.unmodelled.size

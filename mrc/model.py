@@ -110,18 +110,63 @@ class MotionModel:
         return w, la, lb
 
 
-def _axis_stats(v: np.ndarray, n: np.ndarray) -> tuple[np.ndarray, ...]:
-    """Covariance and standard deviations of one axis; v (k, Nv), n (k, Nn)."""
-    k = v.shape[0]
-    vc = v - v.mean(axis=0)
-    nc = n - n.mean(axis=0)
-    cov = vc.T @ nc / k  # (Nv, Nn)
-    std_v = np.sqrt((vc * vc).mean(axis=0))
-    std_n = np.sqrt((nc * nc).mean(axis=0))
-    return cov, std_v, std_n
+@dataclass(frozen=True)
+class _PairStats:
+    """Moments of every (vascular, non-vascular) pair over their common tracked frames.
+
+    Arrays of shape (N_v, N_n, 2) except ``count`` (N_v, N_n).
+    """
+
+    count: np.ndarray
+    mean_v: np.ndarray
+    mean_n: np.ndarray
+    cov: np.ndarray
+    var_v: np.ndarray
+    var_n: np.ndarray
 
 
-def pearson_matrix(vascular_flows: np.ndarray, nonvascular_flows: np.ndarray) -> np.ndarray:
+def _pair_stats(
+    v: np.ndarray, n: np.ndarray, mv: np.ndarray | None, mn: np.ndarray | None
+) -> _PairStats:
+    """Pairwise-complete moments; v (k, Nv, 2), n (k, Nn, 2), masks (k, Nv) / (k, Nn)."""
+    mv = np.ones(v.shape[:2]) if mv is None else mv.astype(np.float64)
+    mn = np.ones(n.shape[:2]) if mn is None else mn.astype(np.float64)
+    count = mv.T @ mn  # frames where both corners are tracked
+    safe = np.maximum(count, 1.0)
+    out = {name: np.empty((*count.shape, 2)) for name in ("mean_v", "mean_n", "cov", "var_v", "var_n")}
+    for axis in (0, 1):
+        # Centre each corner on its own mean first: the moments below then lose no precision.
+        cv = v[..., axis] - (v[..., axis] * mv).sum(0) / np.maximum(mv.sum(0), 1.0)
+        cn = n[..., axis] - (n[..., axis] * mn).sum(0) / np.maximum(mn.sum(0), 1.0)
+        cv *= mv
+        cn *= mn
+        sv, sn = cv.T @ mn, mv.T @ cn
+        mean_v, mean_n = sv / safe, sn / safe
+        out["cov"][..., axis] = (cv.T @ cn) / safe - mean_v * mean_n
+        out["var_v"][..., axis] = np.maximum(((cv * cv).T @ mn) / safe - mean_v**2, 0.0)
+        out["var_n"][..., axis] = np.maximum((mv.T @ (cn * cn)) / safe - mean_n**2, 0.0)
+        # Back to absolute means for the intercepts.
+        vbar = (v[..., axis] * mv).sum(0) / np.maximum(mv.sum(0), 1.0)
+        nbar = (n[..., axis] * mn).sum(0) / np.maximum(mn.sum(0), 1.0)
+        out["mean_v"][..., axis] = mean_v + vbar[:, None]
+        out["mean_n"][..., axis] = mean_n + nbar[None, :]
+    return _PairStats(count=count, **out)
+
+
+def _rho(stats: _PairStats) -> np.ndarray:
+    denom = np.sqrt(stats.var_v * stats.var_n)
+    defined = denom > _MIN_STD_PX**2
+    r = np.divide(stats.cov, denom, out=np.zeros_like(stats.cov), where=defined)
+    r = np.clip(r, -1.0, 1.0)
+    return r[..., 0] * r[..., 1]
+
+
+def pearson_matrix(
+    vascular_flows: np.ndarray,
+    nonvascular_flows: np.ndarray,
+    vascular_tracked: np.ndarray | None = None,
+    nonvascular_tracked: np.ndarray | None = None,
+) -> np.ndarray:
     """Pearson coefficient of every pair, x-coefficient times y-coefficient (Eq. 1).
 
     Parameters
@@ -130,6 +175,9 @@ def pearson_matrix(vascular_flows: np.ndarray, nonvascular_flows: np.ndarray) ->
         Training flows D^v of the vascular corners over the k contrasted frames.
     nonvascular_flows : ndarray, shape (k, N_n, 2)
         Training flows D^n of the non-vascular corners.
+    vascular_tracked, nonvascular_tracked : ndarray, shape (k, N_v) / (k, N_n), bool, optional
+        Frames in which each corner was tracked; a pair's coefficient uses the frames where
+        both are tracked (pairwise-complete). All frames when omitted.
 
     Returns
     -------
@@ -142,14 +190,7 @@ def pearson_matrix(vascular_flows: np.ndarray, nonvascular_flows: np.ndarray) ->
     """
     v = np.asarray(vascular_flows, dtype=np.float64)
     n = np.asarray(nonvascular_flows, dtype=np.float64)
-    rho = np.ones((v.shape[1], n.shape[1]))
-    for axis in (0, 1):
-        cov, std_v, std_n = _axis_stats(v[..., axis], n[..., axis])
-        denom = std_v[:, None] * std_n[None, :]
-        defined = denom > _MIN_STD_PX**2
-        r = np.divide(cov, denom, out=np.zeros_like(cov), where=defined)
-        rho *= np.clip(r, -1.0, 1.0)
-    return rho
+    return _rho(_pair_stats(v, n, vascular_tracked, nonvascular_tracked))
 
 
 def fit_motion_model(
@@ -157,8 +198,9 @@ def fit_motion_model(
     nonvascular_flows: np.ndarray,
     *,
     rho_th: float = 0.9,
-    vascular_valid: np.ndarray | None = None,
-    nonvascular_valid: np.ndarray | None = None,
+    vascular_tracked: np.ndarray | None = None,
+    nonvascular_tracked: np.ndarray | None = None,
+    min_common_fraction: float = 0.5,
 ) -> MotionModel:
     """Learn the motion-related model from the contrasted frames (Algorithm 1).
 
@@ -170,8 +212,12 @@ def fit_motion_model(
         Flows of the non-vascular corners.
     rho_th : float
         Pairs with rho > rho_th are selected (paper: 0.9).
-    vascular_valid, nonvascular_valid : ndarray, shape (N_v,) / (N_n,), bool, optional
-        Corners tracked in every contrasted frame; the others take part in no pair.
+    vascular_tracked, nonvascular_tracked : ndarray, shape (k, N_v) / (k, N_n), bool, optional
+        Frames in which each corner was tracked. A pair is fitted on the frames where both
+        corners are tracked (pairwise-complete); all frames when omitted, which is the
+        paper's setting.
+    min_common_fraction : float
+        A pair needs at least this share of the k frames (and at least 3) in common.
 
     Returns
     -------
@@ -205,12 +251,17 @@ def fit_motion_model(
         raise InputError(
             f"fit_motion_model: need at least 3 contrasted frames to estimate correlations, got {k}"
         )
-    rho = pearson_matrix(v, n)
-    selected = rho > rho_th
-    if vascular_valid is not None:
-        selected &= np.asarray(vascular_valid, bool)[:, None]
-    if nonvascular_valid is not None:
-        selected &= np.asarray(nonvascular_valid, bool)[None, :]
+    mv = None if vascular_tracked is None else np.asarray(vascular_tracked, bool)
+    mn = None if nonvascular_tracked is None else np.asarray(nonvascular_tracked, bool)
+    if (mv is not None and mv.shape != (k, nv)) or (mn is not None and mn.shape != (k, nn)):
+        raise InputError(
+            f"fit_motion_model: tracking masks must be ({k}, {nv}) and ({k}, {nn}), got "
+            f"{None if mv is None else mv.shape} and {None if mn is None else mn.shape}"
+        )
+    stats = _pair_stats(v, n, mv, mn)
+    rho = _rho(stats)
+    min_common = max(3, int(np.ceil(min_common_fraction * k)))
+    selected = (rho > rho_th) & (stats.count >= min_common)
     iv, jn = np.nonzero(selected)
     if iv.size == 0:
         raise ModelError(
@@ -218,19 +269,10 @@ def fit_motion_model(
             f"{rho_th} over the {k} contrasted frames: the contrasted frames may show too "
             "little breathing motion; use more contrasted frames or lower rho_th"
         )
-    slope = np.empty((iv.size, 2))
-    intercept = np.empty((iv.size, 2))
-    vm = v.mean(axis=0)
-    nm = n.mean(axis=0)
-    for axis in (0, 1):
-        vc = v[..., axis] - vm[:, axis]
-        nc = n[..., axis] - nm[:, axis]
-        # Least squares of Eq. (2): a = cov(d_n, d_v) / var(d_n), b = mean(d_v) - a mean(d_n).
-        cov = np.einsum("kp,kp->p", vc[:, iv], nc[:, jn]) / k
-        var_n = (nc * nc).mean(axis=0)[jn]
-        a = cov / var_n  # var_n > 0 for every selected pair (rho would be 0 otherwise)
-        slope[:, axis] = a
-        intercept[:, axis] = vm[iv, axis] - a * nm[jn, axis]
+    # Least squares of Eq. (2): a = cov(d_n, d_v) / var(d_n), b = mean(d_v) - a mean(d_n);
+    # var_n > 0 for every selected pair (rho would be 0 otherwise).
+    slope = stats.cov[iv, jn] / stats.var_n[iv, jn]
+    intercept = stats.mean_v[iv, jn] - slope * stats.mean_n[iv, jn]
     r = rho[iv, jn]
     sums = np.bincount(iv, weights=r, minlength=nv)
     weight = r / sums[iv]

@@ -67,11 +67,27 @@ def test_static_corner_has_no_correlation():
     assert rho[0, 1] == 0.0
 
 
-def test_invalid_corners_take_no_pair():
-    _, base = _signals()
-    d = base[:, None, :].repeat(3, axis=1)
-    m = fit_motion_model(d, d, nonvascular_valid=np.array([True, False, True]))
-    assert 1 not in m.pair_nonvascular.tolist()
+def test_untracked_frames_are_left_out_pairwise():
+    rng, base = _signals(k=12)
+    d_n = base[:, None, :] * np.array([1.0, 2.0, 0.5])[None, :, None]
+    d_v = 3 * d_n[:, :1] + 1
+    tracked_n = np.ones((12, 3), bool)
+    corrupt = d_n.copy()
+    corrupt[4, 0] = 1e3  # a wild value in a frame where corner 0 was not tracked
+    tracked_n[4, 0] = False
+    tracked_n[:, 1] = False  # corner 1 never tracked
+    tracked_n[:9, 1] = True  # ... except in 9 of 12 frames: enough (>= half)
+    tracked_n[:, 2] = False
+    tracked_n[:5, 2] = True  # 5 of 12 frames: too few
+    m = fit_motion_model(d_v, corrupt, nonvascular_tracked=tracked_n)
+    assert sorted(m.pair_nonvascular.tolist()) == [0, 1]
+    sel = m.pair_nonvascular == 0
+    np.testing.assert_allclose(m.slope[sel][0], [3.0, 3.0], rtol=1e-9)
+    np.testing.assert_allclose(m.intercept[sel][0], [1.0, 1.0], atol=1e-9)
+    full = pearson_matrix(d_v, d_n)
+    pairwise = pearson_matrix(d_v, corrupt, None, tracked_n)
+    np.testing.assert_allclose(pairwise[0, :2], full[0, :2], atol=1e-12)
+    del rng
 
 
 def test_errors():

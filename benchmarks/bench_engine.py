@@ -1,0 +1,132 @@
+"""Speed and memory of the MRC engine, measured side by side with bare LK tracking.
+
+Run on demand (not part of the tests)::
+
+    .venv/bin/python benchmarks/bench_engine.py            # 512 and 1024, paper preset
+    .venv/bin/python benchmarks/bench_engine.py --sizes 512 --preset robust
+
+For each frame size it builds a phantom, fits MRC on the contrasted frames with about
+300 vascular and 500 non-vascular corners, then for every live frame times
+
+* the bare Lucas-Kanade tracking of the non-vascular corners (one direct
+  ``cv2.calcOpticalFlowPyrLK`` call with the same parameters: the floor), and
+* ``Compensator.predict`` (tracking + prediction + GOF + mask mapping), per stage,
+
+interleaved frame by frame so both see the same machine state, and reports medians and
+their ratio. It also reports the learning time (tracking the contrasted frames and fitting)
+and the peak memory of the prediction loop as the number of frames grows.
+"""
+
+from __future__ import annotations
+
+import argparse
+import gc
+import json
+import platform
+import statistics
+import time
+import tracemalloc
+
+import cv2
+import numpy as np
+
+from mrc import Compensator, MRCConfig
+from mrc.phantom import make_phantom
+
+
+def _median(xs: list[float]) -> float:
+    return float(statistics.median(xs))
+
+
+def bench_size(size: int, preset: str, repeats: int, n_frames: int) -> dict:
+    ph = make_phantom(seed=0, size=size, n_frames=n_frames, n_contrast=14)
+    scale = size // 512
+    cfg = MRCConfig.preset(preset).replace(
+        max_vascular_corners=300,
+        max_nonvascular_corners=500,
+        quality_level=0.001,
+        min_distance=5.0 * scale,
+        warp_sigma_px=24.0 * scale,
+        warp_grid_step=8 * scale,
+    )
+    contrast = ph.frames[list(ph.contrast_frames)]
+    learn = []
+    for _ in range(repeats):
+        comp = Compensator.fit(contrast, ph.contrast_frames.index(ph.reference), ph.reference_mask, cfg)
+        learn.append((comp.training.track_s, comp.training.fit_s))
+    lk = {
+        "winSize": (cfg.lk_win_size, cfg.lk_win_size),
+        "maxLevel": cfg.lk_max_level,
+        "criteria": (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, cfg.lk_max_iter, cfg.lk_epsilon),
+    }
+    pts = comp.nonvascular_corners.reshape(-1, 1, 2)
+    ref = comp.reference_frame
+    live = [i for i in range(ph.frames.shape[0]) if i not in ph.contrast_frames]
+    bare, total, stages = [], [], {"track_ms": [], "predict_ms": [], "gof_ms": [], "warp_ms": []}
+    for _ in range(repeats):
+        for i in live:
+            frame = ph.frames[i]
+            t0 = time.perf_counter()
+            cv2.calcOpticalFlowPyrLK(ref, frame, pts, None, **lk)
+            bare.append((time.perf_counter() - t0) * 1e3)
+            t0 = time.perf_counter()
+            pred = comp.predict(frame)
+            total.append((time.perf_counter() - t0) * 1e3)
+            for k in stages:
+                stages[k].append(getattr(pred.timings, k))
+
+    # Memory of the prediction loop keeping every roadmap (what a run holds), by frame count.
+    memory = {}
+    for n in (len(live) // 2, len(live)):
+        gc.collect()
+        tracemalloc.start()
+        kept = [comp.predict(ph.frames[i]).mask for i in live[:n]]
+        _, peak = tracemalloc.get_traced_memory()
+        tracemalloc.stop()
+        memory[n] = peak / 2**20
+        del kept
+    return {
+        "size": size,
+        "preset": preset,
+        "n_vascular": int(len(comp.vascular_corners)),
+        "n_nonvascular": int(len(comp.nonvascular_corners)),
+        "n_pairs": comp.model.n_pairs,
+        "bare_lk_ms": _median(bare),
+        "predict_total_ms": _median(total),
+        "ratio_total_over_lk": _median(total) / _median(bare),
+        "stages_ms": {k: _median(v) for k, v in stages.items()},
+        "learning_ms": _median([(a + b) * 1e3 for a, b in learn]),
+        "fit_ms": _median([b * 1e3 for _, b in learn]),
+        "k_contrast": len(ph.contrast_frames),
+        "peak_mib_by_frames": memory,
+    }
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--sizes", type=int, nargs="+", default=[512, 1024])
+    ap.add_argument("--preset", default="paper")
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--frames", type=int, default=60)
+    ap.add_argument("--json", default=None, help="also write the results here")
+    args = ap.parse_args()
+    print(f"# {platform.processor() or platform.machine()}, {cv2.getNumThreads()} OpenCV threads")
+    results = [bench_size(s, args.preset, args.repeats, args.frames) for s in args.sizes]
+    for r in results:
+        st = r["stages_ms"]
+        print(
+            f"{r['size']}x{r['size']} {r['preset']}: Nv={r['n_vascular']} Nn={r['n_nonvascular']} "
+            f"pairs={r['n_pairs']} | bare LK {r['bare_lk_ms']:.2f} ms, predict {r['predict_total_ms']:.2f} ms "
+            f"(x{r['ratio_total_over_lk']:.2f}) = track {st['track_ms']:.2f} + predict {st['predict_ms']:.2f} "
+            f"+ GOF {st['gof_ms']:.2f} + warp {st['warp_ms']:.2f} | learning {r['learning_ms']:.1f} ms "
+            f"(fit {r['fit_ms']:.2f} ms, k={r['k_contrast']}) | peak MiB by frames {r['peak_mib_by_frames']}"
+        )
+    if len(results) > 1:
+        print(f"1024/512 predict time ratio: {results[1]['predict_total_ms'] / results[0]['predict_total_ms']:.2f}")
+    if args.json:
+        with open(args.json, "w") as fh:
+            json.dump(results, fh, indent=2)
+
+
+if __name__ == "__main__":
+    main()
