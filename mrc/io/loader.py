@@ -1,0 +1,307 @@
+"""`load_sequence`: one entry point for every supported cine source."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+
+from mrc.errors import InputError, MRCError
+from mrc.io._common import LOGGER, _describe, _error, _natural_key
+from mrc.io.dicom import _is_dicom_file, read_dicom, read_dicom_series
+from mrc.io.images import (
+    IMAGE_EXTENSIONS,
+    VIDEO_EXTENSIONS,
+    _decode_images,
+    _list_files,
+    read_array,
+    read_image_files,
+    read_video,
+)
+from mrc.io.sequence import Sequence
+
+__all__ = ["SUPPORTED_FORMATS", "load_sequence"]
+
+SUPPORTED_FORMATS = (
+    "DICOM XA/RF cines (X-Ray Angiographic, X-Ray Radiofluoroscopic, Enhanced XA/XRF; "
+    "native, RLE, JPEG Lossless, JPEG baseline, JPEG-LS, JPEG 2000)",
+    "a folder of single-frame DICOM files (one series)",
+    "video: .mp4, .avi, .mov (grey-level uint8)",
+    "a PNG/TIFF file or a folder of PNG/TIFF frames (natural name order, full bit depth)",
+    ".npy / .npz arrays of shape (T, H, W) (.npz key 'frames')",
+    "an MRC phantom folder (meta.json with format 'mrc-phantom')",
+)
+_DICOM_EXTENSIONS = frozenset({".dcm", ".dicom", ".dic", ".ima"})
+_ARRAY_EXTENSIONS = frozenset({".npy", ".npz"})
+_BITS_BY_DTYPE = {"uint8": 8, "int8": 8, "uint16": 16, "int16": 16}
+
+
+def _check_pixel_mm(pixel_mm: float | None) -> float | None:
+    if pixel_mm is None:
+        return None
+    try:
+        value = float(pixel_mm)
+    except (TypeError, ValueError) as exc:
+        raise InputError(f"pixel_mm must be a number of mm; got {pixel_mm!r}") from exc
+    if not math.isfinite(value) or value <= 0:
+        raise InputError(f"pixel_mm must be a positive number of mm; got {pixel_mm!r}")
+    return value
+
+
+def _resolve_spacing(
+    file_mm: float | None, file_source: str, pixel_mm: float | None, path: Path
+) -> tuple[float | None, str]:
+    """The file's spacing wins; `pixel_mm` fills in only when the file has none."""
+    if file_mm is not None:
+        if pixel_mm is not None and abs(pixel_mm - file_mm) > 0.01 * file_mm:
+            LOGGER.warning(
+                "%s: pixel spacing %.4g mm from %s is used; --pixel-mm %.4g mm ignored",
+                path,
+                file_mm,
+                file_source,
+                pixel_mm,
+            )
+        return file_mm, file_source
+    if pixel_mm is not None:
+        return pixel_mm, "--pixel-mm"
+    return None, "none"
+
+
+def _bits_of(arr: np.ndarray) -> int:
+    return _BITS_BY_DTYPE.get(arr.dtype.name, arr.dtype.itemsize * 8)
+
+
+def _load_phantom(folder: Path, meta: dict, pixel_mm: float | None) -> Sequence:
+    files = sorted(folder.glob("frame_*.png"), key=lambda p: _natural_key(p.name))
+    if not files:
+        raise _error(folder, "phantom folder has no frame_*.png files")
+    frames = read_image_files(files)
+    mask_path = folder / "mask.png"
+    if not mask_path.is_file():
+        raise _error(folder, "phantom folder has no mask.png")
+    from mrc.io.images import check_mask
+
+    mask = check_mask(_decode_images(mask_path)[0], frames.shape, source=str(mask_path))
+    fov_path = folder / "fov.png"
+    fov = None
+    if fov_path.is_file():
+        fov = check_mask(_decode_images(fov_path)[0], frames.shape, source=str(fov_path))
+    try:
+        reference = int(meta.get("reference", 0))
+        contrast = tuple(int(i) for i in meta.get("contrast_frames", []))
+        spacing = meta.get("pixel_spacing_mm")
+        spacing = None if spacing is None else float(spacing)
+        ft = meta.get("frame_time_ms")
+        ft = None if ft is None else float(ft)
+    except (TypeError, ValueError) as exc:
+        raise _error(folder / "meta.json", f"invalid value ({_describe(exc)})") from exc
+    t = frames.shape[0]
+    if not 0 <= reference < t or any(not 0 <= i < t for i in contrast):
+        raise _error(
+            folder / "meta.json",
+            f"reference {reference} or contrast_frames {list(contrast)} outside 0..{t - 1}",
+        )
+    spacing_mm, source = _resolve_spacing(
+        spacing if spacing and spacing > 0 else None, "meta.json", pixel_mm, folder
+    )
+    metadata = {
+        k: meta[k]
+        for k in ("format", "version", "seed", "realistic", "size")
+        if k in meta and isinstance(meta[k], str | int | float | bool | list)
+    }
+    metadata["n_frames"] = t
+    return Sequence(
+        frames=frames,
+        pixel_spacing_mm=spacing_mm,
+        spacing_source=source,
+        frame_time_ms=ft,
+        name=folder.name,
+        source=str(folder),
+        metadata=metadata,
+        bits_stored=_bits_of(frames),
+        window=None,
+        reference=reference,
+        contrast_frames=contrast,
+        mask=mask,
+        fov_mask=fov,
+    )
+
+
+def _from_dicom_parts(parts, path: Path, pixel_mm: float | None, name: str) -> Sequence:
+    spacing_mm, source = _resolve_spacing(parts.spacing_mm, parts.spacing_source, pixel_mm, path)
+    parts.metadata["spacing_source"] = source
+    return Sequence(
+        frames=parts.frames,
+        pixel_spacing_mm=spacing_mm,
+        spacing_source=source,
+        frame_time_ms=parts.frame_time_ms,
+        name=name,
+        source=str(path),
+        metadata=parts.metadata,
+        bits_stored=parts.bits_stored,
+        window=parts.window,
+    )
+
+
+def _plain_sequence(
+    frames: np.ndarray,
+    path: Path,
+    pixel_mm: float | None,
+    frame_time: float | None,
+    kind: str,
+) -> Sequence:
+    spacing_mm, source = _resolve_spacing(None, "none", pixel_mm, path)
+    return Sequence(
+        frames=frames,
+        pixel_spacing_mm=spacing_mm,
+        spacing_source=source,
+        frame_time_ms=frame_time,
+        name=path.stem if path.is_file() else path.name,
+        source=str(path),
+        metadata={
+            "format": kind,
+            "n_frames": int(frames.shape[0]),
+            "rows": int(frames.shape[1]),
+            "columns": int(frames.shape[2]),
+            "dtype": frames.dtype.name,
+            "spacing_source": source,
+        },
+        bits_stored=_bits_of(frames),
+    )
+
+
+def _load_folder(folder: Path, pixel_mm: float | None, keep_identifiers: bool) -> Sequence:
+    meta_path = folder / "meta.json"
+    if meta_path.is_file():
+        try:
+            meta = json.loads(meta_path.read_text(encoding="utf-8"))
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise _error(meta_path, f"cannot read meta.json ({_describe(exc)})") from exc
+        if isinstance(meta, dict) and meta.get("format") == "mrc-phantom":
+            return _load_phantom(folder, meta, pixel_mm)
+    entries = sorted(
+        (p for p in folder.iterdir() if p.is_file() and not p.name.startswith(".")),
+        key=lambda p: _natural_key(p.name),
+    )
+    dicoms = [
+        p
+        for p in entries
+        if p.name.upper() != "DICOMDIR"
+        and (p.suffix.lower() in _DICOM_EXTENSIONS or _is_dicom_file(p))
+    ]
+    if dicoms:
+        parts, _ = read_dicom_series(dicoms, keep_identifiers=keep_identifiers)
+        parts.metadata["format"] = "dicom-series" if len(dicoms) > 1 else "dicom"
+        return _from_dicom_parts(parts, folder, pixel_mm, folder.name)
+    images = _list_files(folder, IMAGE_EXTENSIONS)
+    if images:
+        frames = read_image_files(images)
+        return _plain_sequence(frames, folder, pixel_mm, None, "image-folder")
+    raise _error(
+        folder,
+        "empty folder: no DICOM, PNG or TIFF frames",
+        "pass a folder of frames, a DICOM/video/.npy file, or a phantom folder",
+    )
+
+
+def load_sequence(
+    path: str | Path, *, pixel_mm: float | None = None, keep_identifiers: bool = False
+) -> Sequence:
+    """Load a 2D grey-level cine from any supported source.
+
+    Supported: DICOM XA/RF cines (classic and Enhanced; native, RLE, JPEG Lossless,
+    JPEG baseline, JPEG-LS, JPEG 2000 via python-gdcm), folders of single-frame DICOM files
+    (ordered by InstanceNumber, then AcquisitionTime/ContentTime), .mp4/.avi/.mov videos,
+    PNG/TIFF files and folders (natural name order, full bit depth), .npy/.npz arrays of
+    shape (T, H, W), and MRC phantom folders (``meta.json`` with ``"format":
+    "mrc-phantom"``).
+
+    Pixel spacing: for DICOM, (0018,1164) ImagerPixelSpacing / (0018,1114)
+    EstimatedRadiographicMagnificationFactor, else (0028,0030) PixelSpacing, else
+    ImagerPixelSpacing corrected by SOD/SID, else ImagerPixelSpacing at the detector
+    (Enhanced objects: the functional groups too). Non-square pixels: the mean of row and
+    column spacing, both kept in ``metadata["pixel_spacing_row_col_mm"]`` (a warning is
+    logged when they differ by more than 1 %). The file's spacing always wins over
+    `pixel_mm`, which is used only when the source has none; a conflict (> 1 %) is logged
+    as a warning on the ``mrc.io`` logger.
+
+    Parameters
+    ----------
+    path : str or Path
+        File or folder.
+    pixel_mm : float, optional
+        Pixel size in mm to use when the source states none (``spacing_source`` is then
+        ``"--pixel-mm"``).
+    keep_identifiers : bool
+        Explicit opt-in: DICOM patient/study identifiers are added to
+        ``metadata["identifiers"]``. Otherwise nothing identifying reaches the result, the
+        log or error messages.
+
+    Returns
+    -------
+    Sequence
+        ``frames`` of shape (T, H, W) at full bit depth.
+
+    Raises
+    ------
+    SequenceError
+        One-line message naming the file and the problem (with a remedy where there is
+        one): missing path, unknown format, not an image, colour or volume data, missing
+        decoder, truncated or corrupt data, frames of different sizes, empty folder,
+        unreadable video.
+    InputError
+        `pixel_mm` is not a positive number.
+
+    Examples
+    --------
+    >>> import numpy as np, tempfile, pathlib
+    >>> tmp = pathlib.Path(tempfile.mkdtemp()) / "cine.npy"
+    >>> np.save(tmp, np.zeros((3, 8, 8), np.uint16))
+    >>> seq = load_sequence(tmp, pixel_mm=0.2)
+    >>> seq.frames.shape, seq.pixel_spacing_mm, seq.spacing_source
+    ((3, 8, 8), 0.2, '--pixel-mm')
+    """
+    pixel_mm = _check_pixel_mm(pixel_mm)
+    path = Path(path)
+    try:
+        exists = path.exists()
+    except OSError as exc:
+        raise _error(path, f"cannot access path ({_describe(exc)})") from exc
+    if not exists:
+        raise _error(path, "no such file or folder", "check the path")
+    try:
+        if path.is_dir():
+            seq = _load_folder(path, pixel_mm, keep_identifiers)
+        else:
+            suffix = path.suffix.lower()
+            if suffix in VIDEO_EXTENSIONS:
+                frames, ft = read_video(path)
+                seq = _plain_sequence(frames, path, pixel_mm, ft, "video")
+            elif suffix in IMAGE_EXTENSIONS:
+                frames = read_image_files([path])
+                seq = _plain_sequence(frames, path, pixel_mm, None, "image")
+            elif suffix in _ARRAY_EXTENSIONS:
+                seq = _plain_sequence(read_array(path), path, pixel_mm, None, "array")
+            else:
+                parts = read_dicom(path, keep_identifiers=keep_identifiers)
+                parts.metadata["format"] = "dicom"
+                seq = _from_dicom_parts(parts, path, pixel_mm, path.stem)
+    except MRCError:
+        raise
+    except MemoryError as exc:
+        raise _error(path, "not enough memory to load the sequence") from exc
+    except Exception as exc:  # a library failure must not escape as a bare exception
+        raise _error(path, f"cannot read ({_describe(exc)})") from exc
+    LOGGER.info(
+        "%s: %d frames %dx%d %s, spacing %s (%s)",
+        seq.name,
+        seq.n_frames,
+        seq.frames.shape[1],
+        seq.frames.shape[2],
+        seq.frames.dtype,
+        seq.pixel_spacing_mm,
+        seq.spacing_source,
+    )
+    return seq
