@@ -1,0 +1,22 @@
+"""Deterministic X-ray fluoroscopy phantom of the liver with exact ground truth.
+
+The oracle of every accuracy test: :func:`make_phantom` renders contrasted then live frames
+of a breathing abdomen (soft-tissue texture, lung and diaphragm, ribs, static spine, table
+edge and ruler, collimator, quantum noise) with a hepatic artery tree and a catheter, and
+returns the true vessel mask and the true forward displacement of every frame.
+:func:`write_phantom` stores it as a phantom folder, :func:`load_truth` reads the truth back.
+
+Examples
+--------
+>>> from mrc.phantom import make_phantom
+>>> ph = make_phantom(seed=0, n_frames=6, n_contrast=3)
+>>> ph.reference in ph.contrast_frames
+True
+"""
+
+from mrc.phantom._io import Truth, load_truth, write_phantom
+from mrc.phantom._motion import invert_displacement
+from mrc.phantom._phantom import Phantom, make_phantom
+
+__all__ = ["Phantom", "Truth", "invert_displacement", "load_truth", "make_phantom",
+           "write_phantom"]

@@ -1,0 +1,429 @@
+"""The phantom generator: layers in reference space, warped by known respiratory motion."""
+
+from __future__ import annotations
+
+import importlib.resources
+import io
+import numbers
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from mrc.errors import InputError
+from mrc.phantom._anatomy import (
+    Diaphragm,
+    VesselTree,
+    render_ribs,
+    render_static,
+    render_tissue,
+    render_tree,
+    smooth_noise,
+    synthetic_tree,
+    tree_from_graph,
+)
+from mrc.phantom._motion import BreathingPattern, invert_displacement, make_breathing
+
+__all__ = ["Phantom", "make_phantom"]
+
+FRAME_TIME_MS = 1000.0 / 7.5
+"""Pulsed fluoroscopy at 7.5 frames/s (a common abdominal rate; 3-5 s breaths span 22-38
+frames, as the ~20-25-frame breaths of the Ambrosini TACE run)."""
+
+_DETECTOR_PIXEL_MM = 0.25355859375  # Ambrosini case, 1024 x 1024 detector
+_SYNTHETIC_PIXEL_MM_512 = 0.35
+_I0 = 380.0          # unattenuated intensity (grey levels before the log-free display)
+_I_COLLIMATOR = 9.0  # mean grey level behind the collimator leaves
+_QUANTUM = 0.05      # variance / intensity of the Poisson-like noise (grey levels)
+_VESSEL_MU = 0.5     # attenuation of a fully opacified 4.5 px (512-scale) vessel
+_CATHETER_MU = 0.55
+_DATA_FILE = "liver_tace_dataset1.npz"
+_TIP_NODE = 294      # m_FusionTipVesselId of the Ambrosini case: the catheter tip node
+
+
+@dataclass(frozen=True)
+class Phantom:
+    """A synthetic fluoroscopy run with its exact ground truth.
+
+    Attributes
+    ----------
+    frames : ndarray, shape (T, H, W), uint8
+        The images (MONOCHROME2: attenuating structures dark).
+    contrast : ndarray, shape (T,), bool
+        Frame shows contrast agent; the first ``n_contrast`` frames.
+    contrast_frames : tuple of int
+        ``0 .. n_contrast - 1``.
+    reference : int
+        Contrasted frame at peak opacification, at end-expiration.
+    reference_mask : ndarray, shape (H, W), bool
+        Vessel mask of the reference frame (``true_masks[reference]``).
+    true_masks : ndarray, shape (T, H, W), bool
+        Vessel mask in every frame (contrasted or not), same renderer as the reference.
+    true_displacement : ndarray, shape (T, H, W, 2), float32
+        Forward displacement reference -> frame t of the soft tissue and vessels, ``(dx,
+        dy)`` stored at reference pixel ``[row, col]``: reference point ``(x, y)`` lies at
+        ``(x, y) + true_displacement[t, y, x]`` in frame t. Zero at ``reference``.
+    pixel_spacing_mm : float
+        Detector pixel spacing (0.35 mm at 512 synthetic, 0.507 mm at 512 realistic;
+        halved at 1024).
+    frame_time_ms : float
+        133.3 ms (7.5 frames/s).
+    fov_mask : ndarray, shape (H, W), bool
+        Exposed region inside the circular collimator.
+    respiratory_state : ndarray, shape (T,), float64
+        Breathing signal of the main motion mode: 0 at full expiration, about 1 at a typical
+        full inspiration.
+    diaphragm_visible : bool
+        The right hemidiaphragm dome lies inside the field of view.
+    seed : int
+    realistic : bool
+    contrast_level : ndarray, shape (T,), float64
+        Vessel opacification, 1 at ``reference``, 0 in live frames.
+    static_mask : ndarray, shape (H, W), bool
+        Where a structure that does not move dominates (spine, table edge, ruler).
+    catheter_mask : ndarray, shape (H, W), bool
+        The catheter in the reference frame (it moves with the vessels).
+    rib_displacement_max_px : float
+        Largest rib displacement from the reference (ribs move with their own field).
+    """
+
+    frames: np.ndarray
+    contrast: np.ndarray
+    contrast_frames: tuple[int, ...]
+    reference: int
+    reference_mask: np.ndarray
+    true_masks: np.ndarray
+    true_displacement: np.ndarray
+    pixel_spacing_mm: float
+    frame_time_ms: float
+    fov_mask: np.ndarray
+    respiratory_state: np.ndarray
+    diaphragm_visible: bool
+    seed: int
+    realistic: bool
+    contrast_level: np.ndarray
+    static_mask: np.ndarray
+    catheter_mask: np.ndarray
+    rib_displacement_max_px: float
+
+    @property
+    def size(self) -> int:
+        """Image side in pixels."""
+        return int(self.frames.shape[1])
+
+    @property
+    def n_frames(self) -> int:
+        """Number of frames ``T``."""
+        return int(self.frames.shape[0])
+
+
+def _check_int(name: str, value: object, lo: int, hi: int | None = None) -> int:
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral):
+        raise InputError(f"make_phantom: {name} must be an int, got {value!r} "
+                         f"({type(value).__name__})")
+    v = int(value)
+    if v < lo or (hi is not None and v > hi):
+        expected = f">= {lo}" if hi is None else f"in [{lo}, {hi}]"
+        raise InputError(f"make_phantom: {name} must be {expected}, got {v}")
+    return v
+
+
+def _validate(seed: object, size: object, realistic: object, n_frames: object,
+              n_contrast: object) -> tuple[int, int, bool, int, int]:
+    seed_i = _check_int("seed", seed, 0)
+    if isinstance(size, bool) or not isinstance(size, numbers.Integral) or size not in (512, 1024):
+        raise InputError(f"make_phantom: size must be 512 or 1024, got {size!r}")
+    if not isinstance(realistic, bool | np.bool_):
+        raise InputError(f"make_phantom: realistic must be a bool, got {realistic!r}")
+    n_c = _check_int("n_contrast", n_contrast, 3)
+    n_f = _check_int("n_frames", n_frames, 4, 9999)
+    if n_c >= n_f:
+        raise InputError(f"make_phantom: n_contrast must be < n_frames ({n_f}) so that live "
+                         f"frames follow the contrasted ones, got n_contrast={n_c}")
+    return seed_i, int(size), bool(realistic), n_f, n_c
+
+
+def _contrast_curve(rng: np.random.Generator, n_frames: int, n_contrast: int
+                    ) -> tuple[np.ndarray, int]:
+    """Wash-in, peak, wash-out over the first ``n_contrast`` frames; 0 afterwards."""
+    peak = round(0.4 * (n_contrast - 1)) + int(rng.integers(-1, 2))
+    peak = int(np.clip(peak, 1, n_contrast - 2))
+    t = np.arange(n_frames, dtype=np.float64)
+    w_in = max(peak / 1.6, 0.6)
+    w_out = max((n_contrast - 1 - peak) / 1.3, 0.6)
+    w = np.where(t < peak, w_in, w_out)
+    c = 0.35 + 0.65 * np.exp(-(((t - peak) / w) ** 2))
+    c[n_contrast:] = 0.0
+    c[peak] = 1.0
+    return c, peak
+
+
+def _load_dataset() -> dict[str, np.ndarray]:
+    ref = importlib.resources.files("mrc.phantom").joinpath("data", _DATA_FILE)
+    with np.load(io.BytesIO(ref.read_bytes())) as z:
+        return {k: z[k] for k in z.files}
+
+
+def _reflect_index(i: np.ndarray, n: int) -> np.ndarray:
+    period = 2 * (n - 1)
+    i = np.mod(i, period)
+    return np.where(i < n, i, period - i)
+
+
+def _real_breathing(rng: np.random.Generator, centroid_y: np.ndarray, n_frames: int,
+                    reference: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Main, lagged and rib signals from the real catheter trajectory (reflected in time)."""
+    from scipy.ndimage import gaussian_filter1d
+
+    y = gaussian_filter1d(centroid_y.astype(np.float64), 0.8, mode="nearest")
+    sig = (y - y.min()) / max(float(np.ptp(y)), 1e-6)
+    n = len(sig)
+    ext_idx = np.arange(2 * (n - 1))
+    ext = sig[_reflect_index(ext_idx, n)]
+    minima = [i for i in range(len(ext))
+              if ext[i] <= ext[i - 1] and ext[i] <= ext[(i + 1) % len(ext)] and ext[i] < 0.25]
+    m = int(rng.choice(minima))
+    offset = m - reference
+
+    def at(frames: np.ndarray) -> np.ndarray:
+        period = len(ext)
+        f = np.mod(frames, period)
+        return np.interp(f, np.arange(period + 1), np.r_[ext, ext[0]])
+
+    t = np.arange(n_frames, dtype=np.float64) + offset
+    s1 = at(t)
+    s2 = rng.uniform(0.7, 1.0) * at(t - rng.uniform(1.5, 3.0))
+    s_rib = rng.uniform(0.8, 1.1) * at(t + rng.uniform(0.5, 1.5))
+    return s1, s2, s_rib
+
+
+def _synthetic_breathing(rng: np.random.Generator, n_frames: int, reference: int, dt: float
+                         ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    times = np.arange(n_frames) * dt
+    anchor = reference * dt + rng.uniform(-0.1, 0.1)
+    pattern = make_breathing(rng, t_start=-3.0, t_end=times[-1] + 3.0, t_anchor=anchor)
+    k = len(pattern.depths)
+    s1 = pattern.evaluate(times)
+    lag = rng.uniform(0.25, 0.5)
+    s2 = BreathingPattern(pattern.starts, pattern.depths).evaluate(
+        times - lag, gains=pattern.depths * rng.uniform(0.6, 1.4, size=k))
+    lead = rng.uniform(0.1, 0.35)
+    s_rib = pattern.evaluate(times + lead, gains=pattern.depths * rng.uniform(0.8, 1.2, size=k))
+    return s1, s2, s_rib
+
+
+def _diaphragm_weight(ydia: np.ndarray, ys: np.ndarray, scale: float, height: int) -> np.ndarray:
+    """Motion amplitude profile: 1 at the diaphragm, decaying to ~0.45 far from it."""
+    length = 0.5 * height
+    eps = 10.0 * scale
+    d = np.sqrt((ys - ydia) ** 2 + eps ** 2)
+    w = 0.3 + 0.7 * np.exp(-d / length)
+    return w / (0.3 + 0.7 * np.exp(-eps / length))
+
+
+def make_phantom(*, seed: int = 0, size: int = 512, realistic: bool = False,
+                 n_frames: int = 60, n_contrast: int = 14) -> Phantom:
+    """Render a deterministic fluoroscopy run of the liver with exact ground truth.
+
+    The run starts with ``n_contrast`` contrasted frames (wash-in, peak at ``reference``,
+    wash-out) followed by live frames where only the catheter stays visible. Soft tissue,
+    vessels and catheter move together with a smooth non-rigid respiratory field (two modes
+    with correlated, irregular time courses, largest at the diaphragm); ribs have their own
+    smaller motion; spine, table edge and ruler are static; a circular collimator masks the
+    outside. Every frame is rendered by inverting the forward field, so
+    ``true_displacement`` and ``true_masks`` are exactly the motion that made the images.
+
+    Parameters
+    ----------
+    seed : int, keyword-only
+        Seed of ``np.random.default_rng``; the only source of randomness.
+    size : {512, 1024}
+        Image side; 1024 has half the pixel spacing and the same anatomy.
+    realistic : bool
+        Use the real hepatic arterial tree and the real catheter breathing trajectory of the
+        Ambrosini liver TACE case (shipped in ``mrc/phantom/data``) instead of a synthetic
+        tree and breathing pattern.
+    n_frames : int
+        Number of frames ``T`` (>= 4).
+    n_contrast : int
+        Number of contrasted frames, ``3 <= n_contrast < n_frames``.
+
+    Returns
+    -------
+    Phantom
+
+    Raises
+    ------
+    mrc.errors.InputError
+        On a bad argument (the message names it, the expected and the actual value).
+
+    Notes
+    -----
+    Convention: points are (x, y) in pixels, origin at the top-left pixel centre; the
+    displacement goes reference -> frame and is stored at the reference pixel ``[row, col]``.
+
+    References
+    ----------
+    The phantom stands in for the contrasted + live sequences I and R of the MRC paper
+    (Sec. II); realistic mode uses Ambrosini et al., IJCARS 10 (2015) 1357-1370.
+
+    Examples
+    --------
+    >>> ph = make_phantom(seed=1, n_frames=8, n_contrast=4)
+    >>> ph.frames.shape, ph.frames.dtype.name, ph.true_displacement.shape
+    ((8, 512, 512), 'uint8', (8, 512, 512, 2))
+    >>> bool((ph.true_displacement[ph.reference] == 0).all())
+    True
+    """
+    seed, size, realistic, n_frames, n_contrast = _validate(
+        seed, size, realistic, n_frames, n_contrast)
+    rng = np.random.default_rng(seed)
+    rng_time, rng_anat, rng_tree, rng_noise = rng.spawn(4)
+
+    h = w = size
+    scale = size / 512.0
+    pad = round(64 * scale)
+    hp, wp = h + 2 * pad, w + 2 * pad
+    dt = FRAME_TIME_MS / 1000.0
+    contrast_level, reference = _contrast_curve(rng_time, n_frames, n_contrast)
+
+    fov_center = np.array([w / 2.0 - 0.5, h / 2.0 - 0.5])
+    fov_radius = 0.47 * size
+
+    # Anatomy in canvas coordinates (frame + pad).
+    right_apex = np.array([rng_anat.uniform(0.26, 0.34) * w, rng_anat.uniform(0.2, 0.27) * h])
+    left_apex = np.array([rng_anat.uniform(0.72, 0.8) * w,
+                          right_apex[1] + rng_anat.uniform(0.03, 0.06) * h])
+    curvature = rng_anat.uniform(0.8, 1.2, size=2) * 0.0045 / scale
+    apex_x = np.array([right_apex[0], left_apex[0]]) + pad
+    apex_y = np.array([right_apex[1], left_apex[1]]) + pad
+
+    if realistic:
+        data = _load_dataset()
+        pixel_mm = _DETECTOR_PIXEL_MM * 1024 / size
+        nodes = data["nodes"].astype(np.float64) * (size / 1024.0) + pad
+        radius = data["radius"].astype(np.float64) * (size / 1024.0)
+        root_idx = int(data["root"])
+        root = nodes[root_idx]
+        # Keep the whole hepatic tree below the dome (the arteries are in the liver).
+        probe = Diaphragm(apex_x, apex_y, curvature, 8.0 * scale)
+        lift = float(np.max(probe.y_at(nodes[:, 0]) - nodes[:, 1])) + 15 * scale
+        apex_y = apex_y - max(lift, 0.0)
+        diaphragm = Diaphragm(apex_x, apex_y, curvature, 8.0 * scale)
+        tree: VesselTree = tree_from_graph(nodes, data["edges"], radius, root_idx, _TIP_NODE,
+                                           scale)
+        s1, s2, s_rib = _real_breathing(rng_time, data["catheter_centroid"][:, 1],
+                                        n_frames, reference)
+        centroid = data["catheter_centroid"].astype(np.float64) * (size / 1024.0) + pad
+        real_amp_px = float(np.ptp(data["catheter_centroid"][:, 1])) * (size / 1024.0)
+    else:
+        pixel_mm = _SYNTHETIC_PIXEL_MM_512 * 512 / size
+        diaphragm = Diaphragm(apex_x, apex_y, curvature, 8.0 * scale)
+        root = np.array([rng_anat.uniform(0.56, 0.62) * w, rng_anat.uniform(0.72, 0.78) * h]) + pad
+        tree = synthetic_tree(rng_tree, root=root, scale=scale, diaphragm=diaphragm,
+                              fov_center=fov_center, fov_radius=fov_radius, pad=pad)
+        s1, s2, s_rib = _synthetic_breathing(rng_time, n_frames, reference, dt)
+    spine_x = float(root[0]) - pad + rng_anat.uniform(0.0, 0.02) * w  # frame column
+
+    # Spatial motion modes on the canvas, pixels per unit of signal.
+    ys, xs = np.mgrid[0:hp, 0:wp].astype(np.float64)
+    ydia_cols = diaphragm.y_at(np.arange(wp, dtype=np.float64))[None, :]
+    weight = _diaphragm_weight(ydia_cols, ys, scale, h)
+    xc, yc = wp / 2.0, hp / 2.0
+    mode1 = np.stack([weight * (0.15 + 0.1 * (ys - yc) / h),
+                      weight * (1.0 + 0.15 * (xc - xs) / w)], axis=-1)
+    if realistic:
+        cy, cx = np.mean(centroid[:, 1]), np.mean(centroid[:, 0])
+        at_cath = float(mode1[round(float(cy)), round(float(cx)), 1])
+        amp1 = real_amp_px / at_cath
+    else:
+        amp1 = rng_anat.uniform(8.0, 10.5) / pixel_mm
+    mode1 *= amp1
+    mode2 = np.stack([smooth_noise(rng_anat, (hp, wp), 0.3 * size) + 1.5 * (xs - xc) / w,
+                      smooth_noise(rng_anat, (hp, wp), 0.3 * size) + 0.8 * (ys - yc) / h],
+                     axis=-1)
+    inner = mode2[pad:pad + h, pad:pad + w]
+    mode2 *= rng_anat.uniform(2.5, 4.0) / pixel_mm / float(np.linalg.norm(inner, axis=-1).max())
+    rib_axis = np.array([spine_x + pad, apex_y.min()])
+    theta = 0.3 / w
+    rib_mode = np.stack([0.25 - theta * (ys - rib_axis[1]), -1.0 + theta * (xs - rib_axis[0])],
+                        axis=-1) * (rng_anat.uniform(2.0, 3.5) / pixel_mm)
+    mode1 = mode1.astype(np.float32)
+    mode2 = mode2.astype(np.float32)
+    rib_mode = rib_mode.astype(np.float32)
+    del ys, xs, weight
+
+    # Layers, rendered once.
+    tissue = render_tissue(rng_anat, (hp, wp), scale, diaphragm, spine_x + pad)
+    coverage, thickness, catheter = render_tree(tree, (hp, wp), scale)
+    ribs = render_ribs(rng_anat, (hp, wp), scale, spine_x + pad, float(apex_y.min()) - 40 * scale)
+    static_mu, static_mask = render_static(rng_anat, (h, w), scale, spine_x, pixel_mm)
+    moving = np.ascontiguousarray(np.stack([tissue, thickness, coverage, catheter], axis=-1))
+
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+    r = np.hypot(xx - fov_center[0], yy - fov_center[1])
+    fov_frac = np.clip(fov_radius - r + 0.5, 0.0, 1.0).astype(np.float32)
+    fov_mask = r <= fov_radius - 1.0
+    dia_y = float(diaphragm.y_at(apex_x[:1])[0]) - pad
+    diaphragm_visible = bool(np.hypot(apex_x[0] - pad - fov_center[0],
+                                      dia_y - fov_center[1]) < fov_radius - 20 * scale)
+
+    frames = np.empty((n_frames, h, w), np.uint8)
+    masks = np.empty((n_frames, h, w), bool)
+    displacement = np.empty((n_frames, h, w, 2), np.float32)
+    a1 = s1 - s1[reference]
+    a2 = s2 - s2[reference]
+    a_rib = s_rib - s_rib[reference]
+    rib_norm_max = float(np.linalg.norm(rib_mode[pad:pad + h, pad:pad + w], axis=-1).max())
+    rib_max = float(np.abs(a_rib).max()) * rib_norm_max
+    q = q_rib = None
+    crop = (slice(pad, pad + h), slice(pad, pad + w))
+    for t in range(n_frames):
+        if t == reference:
+            layer = moving[crop]
+            rib_t = ribs[crop]
+            displacement[t] = 0.0
+        else:
+            field = np.float32(a1[t]) * mode1 + np.float32(a2[t]) * mode2
+            displacement[t] = field[crop]
+            q = invert_displacement(field, offset=pad, shape=(h, w), initial=q)
+            layer = cv2.remap(moving, q, None, cv2.INTER_LINEAR,
+                              borderMode=cv2.BORDER_REFLECT_101)
+            rib_field = np.float32(a_rib[t]) * rib_mode
+            q_rib = invert_displacement(rib_field, offset=pad, shape=(h, w), n_iter=6,
+                                        tol=0.01, initial=q_rib)
+            rib_t = cv2.remap(ribs, q_rib, None, cv2.INTER_LINEAR,
+                              borderMode=cv2.BORDER_REFLECT_101)
+        masks[t] = layer[..., 2] >= 0.5
+        mu = (layer[..., 0] + rib_t + static_mu
+              + np.float32(_VESSEL_MU * contrast_level[t]) * layer[..., 1]
+              + np.float32(_CATHETER_MU) * layer[..., 3])
+        intensity = np.float32(_I0) * np.exp(-mu)
+        intensity = intensity * fov_frac + np.float32(_I_COLLIMATOR) * (1.0 - fov_frac)
+        noise = rng_noise.standard_normal((h, w), dtype=np.float32)
+        intensity += np.sqrt(np.float32(_QUANTUM) * intensity) * noise
+        frames[t] = np.clip(np.rint(intensity), 0, 255).astype(np.uint8)
+
+    contrast = np.zeros(n_frames, bool)
+    contrast[:n_contrast] = True
+    catheter_mask = moving[crop][..., 3] >= 0.5
+    return Phantom(
+        frames=frames,
+        contrast=contrast,
+        contrast_frames=tuple(range(n_contrast)),
+        reference=reference,
+        reference_mask=masks[reference].copy(),
+        true_masks=masks,
+        true_displacement=displacement,
+        pixel_spacing_mm=float(pixel_mm),
+        frame_time_ms=float(FRAME_TIME_MS),
+        fov_mask=fov_mask,
+        respiratory_state=s1.astype(np.float64),
+        diaphragm_visible=diaphragm_visible,
+        seed=seed,
+        realistic=realistic,
+        contrast_level=contrast_level,
+        static_mask=static_mask,
+        catheter_mask=catheter_mask,
+        rib_displacement_max_px=rib_max,
+    )

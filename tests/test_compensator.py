@@ -1,0 +1,159 @@
+import numpy as np
+import pytest
+from conftest import line_mask, shifted, textured_image
+
+from mrc import Compensator, MRCConfig
+from mrc.errors import InputError, NotEnoughCornersError
+from mrc.metrics import summarize
+from mrc.pipeline import run_sequence, score_run
+
+SIZE = 256
+
+
+def _translation_sequence(k=12, amp=(2.0, 5.0)):
+    """Texture + dark vessel translating rigidly along a breathing signal."""
+    tex = textured_image(SIZE, seed=5)
+    vessel = line_mask(SIZE + 128, (40, 180), (330, 200), 7) | line_mask(SIZE + 128, (180, 190), (200, 320), 5)
+    tex = np.where(vessel, tex // 3, tex).astype(np.uint8)
+    s = np.sin(np.linspace(0, 2 * np.pi, k))
+    frames = np.stack([shifted(tex, amp[0] * v, amp[1] * v, SIZE) for v in s])
+    mask = shifted(vessel.astype(np.uint8) * 255, 0, 0, SIZE) > 127
+    return tex, vessel, frames, mask, s
+
+
+def test_pure_translation_is_recovered():
+    tex, _, frames, mask, _ = _translation_sequence()
+    comp = Compensator.fit(frames, 0, mask)
+    pred = comp.predict(shifted(tex, 1.3, 3.1, SIZE))
+    assert not pred.lost
+    med = np.nanmedian(pred.vascular_flow[pred.vascular_valid], axis=0)
+    np.testing.assert_allclose(med, [1.3, 3.1], atol=0.1)
+    expected = shifted(mask.astype(np.uint8) * 255, 1.3, 3.1, SIZE) > 127
+    iou = (pred.mask & expected).sum() / (pred.mask | expected).sum()
+    assert iou > 0.9
+
+
+def test_reference_frame_predicts_no_motion(small_phantom):
+    ph = small_phantom
+    cf = list(ph.contrast_frames)
+    comp = Compensator.fit(ph.frames[cf], cf.index(ph.reference), ph.reference_mask)
+    pred = comp.predict(ph.frames[ph.reference])
+    assert np.nanmax(np.abs(pred.vascular_flow)) < 0.5
+    iou = (pred.mask & ph.reference_mask).sum() / (pred.mask | ph.reference_mask).sum()
+    assert iou > 0.9
+
+
+def test_prediction_fields_and_model_exposed(small_phantom):
+    ph = small_phantom
+    cf = list(ph.contrast_frames)
+    comp = Compensator.fit(ph.frames[cf], cf.index(ph.reference), ph.reference_mask)
+    nv, nn = len(comp.vascular_corners), len(comp.nonvascular_corners)
+    w, la, lb = comp.model.to_dense()
+    assert w.shape == (nv, nn) and la.shape == lb.shape == (nv, nn, 2)
+    assert comp.learning_time_s > 0 and comp.training.vascular_flows.shape == (len(cf), nv, 2)
+    pred = comp.predict(ph.frames[-1])
+    assert pred.mask.shape == ph.frames.shape[1:] and pred.mask.dtype == bool
+    for name, n in (("vascular_points", nv), ("vascular_flow", nv), ("nonvascular_points", nn)):
+        arr = getattr(pred, name)
+        assert arr.shape == (n, 2) and arr.dtype == np.float32, name
+    assert pred.gof_rejected_pairs.shape[1] == 2 and len(pred.gof_rejected_points) == len(pred.gof_rejected_pairs)
+    t = pred.timings
+    assert t.total_ms >= t.track_ms > 0
+    assert np.isnan(pred.vascular_flow[~pred.vascular_valid]).all()
+
+
+def test_gof_drops_an_injected_outlier(small_phantom):
+    ph = small_phantom
+    cf = list(ph.contrast_frames)
+    comp = Compensator.fit(ph.frames[cf], cf.index(ph.reference), ph.reference_mask)
+    clean = comp.predict(ph.frames[-1])
+    flow = clean.nonvascular_flow.copy()
+    used = np.bincount(comp.model.pair_nonvascular, minlength=len(flow)).argmax()
+    flow[used] += 60.0  # one wildly wrong non-vascular track
+    bad = comp.predict_from_flow(flow, clean.nonvascular_tracked)
+    rejected_n = set(bad.gof_rejected_pairs[:, 1].tolist())
+    assert used in rejected_n
+    both = clean.vascular_valid & bad.vascular_valid
+    err = np.abs(bad.vascular_flow[both] - clean.vascular_flow[both]).max()
+    no_gof = Compensator.fit(ph.frames[cf], cf.index(ph.reference), ph.reference_mask, MRCConfig.paper().replace(gof=False))
+    raw = no_gof.predict_from_flow(flow, clean.nonvascular_tracked)
+    raw_err = np.nanmax(np.abs(raw.vascular_flow - no_gof.predict_from_flow(clean.nonvascular_flow).vascular_flow))
+    assert err < 0.2 * raw_err
+
+
+def test_lost_tracking_is_reported_not_drawn(small_phantom):
+    ph = small_phantom
+    cf = list(ph.contrast_frames)
+    comp = Compensator.fit(ph.frames[cf], cf.index(ph.reference), ph.reference_mask)
+    nn = len(comp.nonvascular_corners)
+    tracked = np.zeros(nn, bool)
+    tracked[: nn // 10] = True
+    pred = comp.predict_from_flow(np.zeros((nn, 2)), tracked)
+    assert pred.lost and "non-vascular corners were tracked" in pred.lost_reason
+    assert not pred.mask.any()
+    black = comp.predict(np.zeros_like(ph.frames[0]))
+    assert black.lost and not black.mask.any()
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_mrc_beats_static_roadmap_by_three_and_gof_no_worse(seed):
+    from mrc.phantom import make_phantom
+
+    ph = make_phantom(seed=seed, n_frames=40, n_contrast=14)
+    static = np.repeat(ph.reference_mask[None], ph.frames.shape[0], axis=0)
+    results = {}
+    for name, cfg in (("gof", MRCConfig.paper()), ("nogof", MRCConfig.paper().replace(gof=False))):
+        run = run_sequence(
+            ph.frames, reference=ph.reference, contrast_frames=ph.contrast_frames,
+            mask=ph.reference_mask, config=cfg,
+        )
+        live = run.live_frames
+        scores = score_run(run.masks, ph.true_masks, live, pixel_spacing_mm=ph.pixel_spacing_mm, lost=run.lost)
+        results[name] = summarize(scores)
+    static_md = summarize(
+        score_run(static, ph.true_masks, live, pixel_spacing_mm=ph.pixel_spacing_mm)
+    ).md_mean
+    assert results["gof"].n_lost == 0
+    assert results["gof"].md_mean <= static_md / 3
+    assert results["gof"].md_mean <= results["nogof"].md_mean * 1.02
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "exc", "match"),
+    [
+        ({"reference": 20}, InputError, "out of range"),
+        ({"reference": -1}, InputError, "out of range"),
+        ({"mask": np.zeros((SIZE, SIZE), bool)}, InputError, "empty"),
+        ({"mask": np.ones((10, 10), bool)}, InputError, "expected shape"),
+        ({"mask": np.full((SIZE, SIZE), 7, np.uint8)}, InputError, "binary mask"),
+        ({"frames": np.zeros((SIZE, SIZE), np.uint8)}, InputError, r"\(k, H, W\)"),
+        ({"frames": "frames"}, InputError, "numpy array"),
+        ({"frames": np.zeros((2, SIZE, SIZE), np.uint8), "reference": 0}, InputError, "at least 3"),
+        ({"frames": np.full((5, SIZE, SIZE), np.nan)}, InputError, "NaN"),
+        ({"frames": np.full((5, SIZE, SIZE), 90, np.uint8)}, NotEnoughCornersError, "corners"),
+    ],
+)
+def test_fit_errors(kwargs, exc, match):
+    _, _, frames, mask, _ = _translation_sequence()
+    args = {"frames": frames, "reference": 0, "mask": mask} | kwargs
+    with pytest.raises(exc, match=match):
+        Compensator.fit(args["frames"], args["reference"], args["mask"])
+
+
+def test_predict_shape_error():
+    _, _, frames, mask, _ = _translation_sequence()
+    comp = Compensator.fit(frames, 0, mask)
+    with pytest.raises(InputError, match="expected shape"):
+        comp.predict(frames[0, :100])
+
+
+def test_uint16_input_uses_one_window():
+    _, _, frames, mask, _ = _translation_sequence()
+    deep = frames.astype(np.uint16) * 16 + 100  # 12-bit-like data
+    comp8 = Compensator.fit(frames, 0, mask)
+    comp16 = Compensator.fit(deep, 0, mask)
+    assert comp16.window.low == float(deep.min()) and not comp16.window.identity
+    p8, p16 = comp8.predict(frames[5]), comp16.predict(deep[5])
+    np.testing.assert_allclose(
+        np.nanmedian(p8.vascular_flow, axis=0), np.nanmedian(p16.vascular_flow, axis=0), atol=0.1
+    )
