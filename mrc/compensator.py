@@ -324,6 +324,9 @@ class Compensator:
             rho_th=config.rho_th,
             vascular_tracked=tracked[:, :nv],
             nonvascular_tracked=tracked[:, nv:],
+            locality_sigma_px=config.locality_sigma_px,
+            vascular_points=corners.vascular,
+            nonvascular_points=corners.nonvascular,
         )
         t2 = time.perf_counter()
         n_unmodelled = model.unmodelled.size

@@ -65,6 +65,9 @@ class MRCConfig:
     min_tracked_nonvascular_fraction : float
         A live frame is reported as lost when fewer than this share of the non-vascular
         corners are tracked.
+    locality_sigma_px : float or None
+        Not in the paper (None). Weights each selected pair by a Gaussian of the distance
+        between its two corners (pixels), so nearby tissue dominates the prediction.
     warp_sigma_px : float
         Spatial scale of the smooth dense displacement interpolated from the sparse vascular
         flows for mask mapping, pixels.
@@ -105,6 +108,7 @@ class MRCConfig:
     gof_sigma: float = 3.0
     min_valid_vascular_fraction: float = 0.3
     min_tracked_nonvascular_fraction: float = 0.25
+    locality_sigma_px: float | None = None
     warp_sigma_px: float = 24.0
     warp_grid_step: int = 8
 
@@ -140,6 +144,11 @@ class MRCConfig:
             raise InputError(f"MRCConfig.rho_th: expected -1 <= rho_th < 1, got {self.rho_th!r}")
         if self.gof_sigma <= 0:
             raise InputError(f"MRCConfig.gof_sigma: expected > 0, got {self.gof_sigma!r}")
+        if self.locality_sigma_px is not None and self.locality_sigma_px <= 0:
+            raise InputError(
+                f"MRCConfig.locality_sigma_px: expected None or > 0 pixels, got "
+                f"{self.locality_sigma_px!r}"
+            )
         if self.fb_max_error is not None and self.fb_max_error <= 0:
             raise InputError(
                 f"MRCConfig.fb_max_error: expected None or > 0 pixels, got {self.fb_max_error!r}"
@@ -163,12 +172,16 @@ class MRCConfig:
 
     @classmethod
     def robust(cls) -> MRCConfig:
-        """The paper's method plus a forward-backward check on every track.
+        """The paper's method plus two named improvements (not in the paper).
 
-        The check drops non-vascular tracks that do not return to their start within
-        1 pixel, which removes gross LK failures before the model sees them.
+        ``fb_max_error=1.0``: a forward-backward check drops tracks that do not return to
+        their start within 1 pixel, removing gross LK failures before the model sees them.
+        ``locality_sigma_px=40``: pair weights decay with the distance between the two
+        corners (tuned at 512x512; double it at 1024x1024), so the tissue next to a vessel,
+        which shares its mix of breathing modes, dominates the prediction. The gains are
+        measured by ``benchmarks/bench_accuracy.py`` and listed in ``docs/RESULTS.md``.
         """
-        return cls(fb_max_error=1.0)
+        return cls(fb_max_error=1.0, locality_sigma_px=40.0)
 
     @classmethod
     def preset(cls, name: str) -> MRCConfig:

@@ -133,7 +133,9 @@ def _pair_stats(
     mn = np.ones(n.shape[:2]) if mn is None else mn.astype(np.float64)
     count = mv.T @ mn  # frames where both corners are tracked
     safe = np.maximum(count, 1.0)
-    out = {name: np.empty((*count.shape, 2)) for name in ("mean_v", "mean_n", "cov", "var_v", "var_n")}
+    out = {
+        name: np.empty((*count.shape, 2)) for name in ("mean_v", "mean_n", "cov", "var_v", "var_n")
+    }
     for axis in (0, 1):
         # Centre each corner on its own mean first: the moments below then lose no precision.
         cv = v[..., axis] - (v[..., axis] * mv).sum(0) / np.maximum(mv.sum(0), 1.0)
@@ -201,6 +203,9 @@ def fit_motion_model(
     vascular_tracked: np.ndarray | None = None,
     nonvascular_tracked: np.ndarray | None = None,
     min_common_fraction: float = 0.5,
+    locality_sigma_px: float | None = None,
+    vascular_points: np.ndarray | None = None,
+    nonvascular_points: np.ndarray | None = None,
 ) -> MotionModel:
     """Learn the motion-related model from the contrasted frames (Algorithm 1).
 
@@ -218,6 +223,13 @@ def fit_motion_model(
         paper's setting.
     min_common_fraction : float
         A pair needs at least this share of the k frames (and at least 3) in common.
+    locality_sigma_px : float, optional
+        Not in the paper (None there). When set, each selected pair's weight is its rho
+        times ``exp(-d^2 / (2 sigma^2))``, d the distance between the two corners in the
+        reference frame, so nearby tissue, whose motion mixes the breathing modes like the
+        vessel's, dominates the prediction.
+    vascular_points, nonvascular_points : ndarray, shape (N_v, 2) / (N_n, 2), optional
+        Reference corner positions ``(x, y)``, needed with ``locality_sigma_px``.
 
     Returns
     -------
@@ -274,8 +286,21 @@ def fit_motion_model(
     slope = stats.cov[iv, jn] / stats.var_n[iv, jn]
     intercept = stats.mean_v[iv, jn] - slope * stats.mean_n[iv, jn]
     r = rho[iv, jn]
-    sums = np.bincount(iv, weights=r, minlength=nv)
-    weight = r / sums[iv]
+    prior = r
+    if locality_sigma_px is not None:
+        if vascular_points is None or nonvascular_points is None:
+            raise InputError("fit_motion_model: locality_sigma_px needs the corner positions")
+        d2 = np.sum(
+            (
+                np.asarray(vascular_points, np.float64)[iv]
+                - np.asarray(nonvascular_points, np.float64)[jn]
+            )
+            ** 2,
+            axis=1,
+        )
+        prior = r * np.exp(-d2 / (2.0 * locality_sigma_px**2))
+    sums = np.bincount(iv, weights=prior, minlength=nv)
+    weight = prior / sums[iv]
     return MotionModel(
         n_vascular=nv,
         n_nonvascular=nn,

@@ -18,7 +18,7 @@ def test_robust_differs_only_by_named_options():
     diff = {
         k for k, v in MRCConfig.robust().to_dict().items() if MRCConfig.paper().to_dict()[k] != v
     }
-    assert diff == {"fb_max_error"}
+    assert diff == {"fb_max_error", "locality_sigma_px"}
 
 
 @pytest.mark.parametrize(
@@ -29,6 +29,7 @@ def test_robust_differs_only_by_named_options():
         ({"gof_sigma": -1.0}, "gof_sigma"),
         ({"lk_win_size": 20}, "odd"),
         ({"fb_max_error": 0.0}, "fb_max_error"),
+        ({"locality_sigma_px": -3.0}, "locality_sigma_px"),
         ({"min_valid_vascular_fraction": 2.0}, "fraction"),
         ({"no_such_field": 1}, "no parameter"),
     ],
