@@ -5,7 +5,7 @@ Run on demand (not part of the tests)::
     .venv/bin/python benchmarks/bench_engine.py            # 512 and 1024, paper preset
     .venv/bin/python benchmarks/bench_engine.py --sizes 512 --preset robust
 
-For each frame size it builds a phantom, fits MRC on the contrasted frames with about
+For each frame size it builds the realistic phantom (real hepatic tree), fits MRC on the contrasted frames with about
 300 vascular and 500 non-vascular corners, then for every live frame times
 
 * the bare Lucas-Kanade tracking of the non-vascular corners (one direct
@@ -39,7 +39,7 @@ def _median(xs: list[float]) -> float:
 
 
 def bench_size(size: int, preset: str, repeats: int, n_frames: int) -> dict:
-    ph = make_phantom(seed=0, size=size, n_frames=n_frames, n_contrast=14)
+    ph = make_phantom(seed=0, size=size, n_frames=n_frames, n_contrast=14, realistic=True)
     scale = size // 512
     cfg = MRCConfig.preset(preset).replace(
         max_vascular_corners=300,

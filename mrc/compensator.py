@@ -15,7 +15,7 @@ from mrc.config import MRCConfig
 from mrc.corners import detect_corners
 from mrc.errors import InputError
 from mrc.model import MotionModel, fit_motion_model
-from mrc.outliers import gaussian_outlier_filter
+from mrc.outliers import gof_inliers
 from mrc.predict import active_pairs, combine_pair_predictions
 from mrc.tracking import ReferenceTracker
 from mrc.warp import MaskMapper
@@ -229,6 +229,7 @@ class Compensator:
         self.training = training
         self.fov_mask = fov_mask
         self._tracker = tracker
+        self._modelled = model.pairs_per_vascular > 0
         self._mapper = MaskMapper(
             reference_mask, sigma_px=config.warp_sigma_px, step=config.warp_grid_step
         )
@@ -419,20 +420,16 @@ class Compensator:
             else np.asarray(nonvascular_tracked, bool)
         )
         tp = time.perf_counter()
-        pairs = model.predict_pairs(flow_n)
-        active = active_pairs(model, pairs, tracked)
+        flow_t = np.ascontiguousarray(flow_n.T)
+        pairs_t = model.predict_pairs_t(flow_t)
+        active = active_pairs(model, tracked, flow_t)
         tg = time.perf_counter()
-        if cfg.gof:
-            inlier = gaussian_outlier_filter(
-                pairs, model.pair_vascular, model.n_vascular, active=active, n_sigma=cfg.gof_sigma
-            )
-        else:
-            inlier = active
+        inlier = gof_inliers(pairs_t, model.groups, active, cfg.gof_sigma) if cfg.gof else active
         tw = time.perf_counter()
-        flow_v, valid = combine_pair_predictions(model, pairs, inlier)
+        flow_v, valid = combine_pair_predictions(model, pairs_t, inlier)
         rejected = active & ~inlier
 
-        modelled = model.pairs_per_vascular > 0
+        modelled = self._modelled
         tracked_frac = float(tracked.mean()) if nn else 0.0
         valid_frac = float(valid[modelled].mean()) if modelled.any() else 0.0
         lost_reason = ""
@@ -460,7 +457,7 @@ class Compensator:
         rej_pairs = np.stack(
             [model.pair_vascular[rej_idx], model.pair_nonvascular[rej_idx]], axis=1
         )
-        rej_points = self.vascular_corners[model.pair_vascular[rej_idx]] + pairs[rej_idx]
+        rej_points = self.vascular_corners[model.pair_vascular[rej_idx]] + pairs_t[:, rej_idx].T
         norms = np.linalg.norm(flow_v[valid], axis=1)
         flow_n32 = flow_n.astype(np.float32)
         return Prediction(

@@ -10,11 +10,12 @@ are rejected.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from mrc.errors import InputError, ModelError
+from mrc.outliers import PairGroups
 
 __all__ = ["MotionModel", "fit_motion_model", "pearson_matrix"]
 
@@ -60,6 +61,18 @@ class MotionModel:
     slope: np.ndarray
     intercept: np.ndarray
     rho_th: float
+    groups: PairGroups = field(init=False, repr=False, compare=False)
+    _slope_t: np.ndarray = field(init=False, repr=False, compare=False)
+    _intercept_t: np.ndarray = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        # Axis-major copies and the group index make per-frame prediction a few
+        # contiguous passes over memory (see mrc.outliers).
+        object.__setattr__(
+            self, "groups", PairGroups.from_sorted(self.pair_vascular, self.n_vascular)
+        )
+        object.__setattr__(self, "_slope_t", np.ascontiguousarray(self.slope.T))
+        object.__setattr__(self, "_intercept_t", np.ascontiguousarray(self.intercept.T))
 
     @property
     def n_pairs(self) -> int:
@@ -89,7 +102,14 @@ class MotionModel:
         ndarray, shape (P, 2), float64
             ``slope * F^n_q[pair_nonvascular] + intercept``.
         """
-        return self.slope * nonvascular_flow[self.pair_nonvascular] + self.intercept
+        return self.predict_pairs_t(np.ascontiguousarray(np.asarray(nonvascular_flow).T)).T
+
+    def predict_pairs_t(self, nonvascular_flow_t: np.ndarray) -> np.ndarray:
+        """Axis-major :meth:`predict_pairs`: flows (2, N_n) -> predictions (2, P), float64."""
+        out = np.take(np.asarray(nonvascular_flow_t, np.float64), self.pair_nonvascular, axis=1)
+        out *= self._slope_t
+        out += self._intercept_t
+        return out
 
     def to_dense(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The model as the paper's dense matrices.
@@ -129,9 +149,11 @@ def _pair_stats(
     v: np.ndarray, n: np.ndarray, mv: np.ndarray | None, mn: np.ndarray | None
 ) -> _PairStats:
     """Pairwise-complete moments; v (k, Nv, 2), n (k, Nn, 2), masks (k, Nv) / (k, Nn)."""
+    if (mv is None or mv.all()) and (mn is None or mn.all()):
+        return _complete_stats(v, n)
     mv = np.ones(v.shape[:2]) if mv is None else mv.astype(np.float64)
     mn = np.ones(n.shape[:2]) if mn is None else mn.astype(np.float64)
-    count = mv.T @ mn  # frames where both corners are tracked
+    count = np.ascontiguousarray(mv.T) @ mn  # frames where both corners are tracked
     safe = np.maximum(count, 1.0)
     out = {
         name: np.empty((*count.shape, 2)) for name in ("mean_v", "mean_n", "cov", "var_v", "var_n")
@@ -142,17 +164,46 @@ def _pair_stats(
         cn = n[..., axis] - (n[..., axis] * mn).sum(0) / np.maximum(mn.sum(0), 1.0)
         cv *= mv
         cn *= mn
-        sv, sn = cv.T @ mn, mv.T @ cn
+        # Contiguous operands: numpy's matmul is ~10x slower on strided views here.
+        cvt, mvt = np.ascontiguousarray(cv.T), np.ascontiguousarray(mv.T)
+        sv, sn = cvt @ mn, mvt @ cn
         mean_v, mean_n = sv / safe, sn / safe
-        out["cov"][..., axis] = (cv.T @ cn) / safe - mean_v * mean_n
-        out["var_v"][..., axis] = np.maximum(((cv * cv).T @ mn) / safe - mean_v**2, 0.0)
-        out["var_n"][..., axis] = np.maximum((mv.T @ (cn * cn)) / safe - mean_n**2, 0.0)
+        out["cov"][..., axis] = (cvt @ cn) / safe - mean_v * mean_n
+        out["var_v"][..., axis] = np.maximum(((cvt * cvt) @ mn) / safe - mean_v**2, 0.0)
+        out["var_n"][..., axis] = np.maximum((mvt @ (cn * cn)) / safe - mean_n**2, 0.0)
         # Back to absolute means for the intercepts.
         vbar = (v[..., axis] * mv).sum(0) / np.maximum(mv.sum(0), 1.0)
         nbar = (n[..., axis] * mn).sum(0) / np.maximum(mn.sum(0), 1.0)
         out["mean_v"][..., axis] = mean_v + vbar[:, None]
         out["mean_n"][..., axis] = mean_n + nbar[None, :]
     return _PairStats(count=count, **out)
+
+
+def _complete_stats(v: np.ndarray, n: np.ndarray) -> _PairStats:
+    """Moments when every corner is tracked in every frame (the common case).
+
+    Per-corner means and variances are broadcast views, so only the covariances take
+    (N_v, N_n, 2) memory.
+    """
+    k, nv, _ = v.shape
+    nn = n.shape[1]
+    mean_v, mean_n = v.mean(axis=0), n.mean(axis=0)
+    cv, cn = v - mean_v, n - mean_n
+    cov = np.empty((nv, nn, 2))
+    for axis in (0, 1):
+        # Contiguous operands: numpy's matmul is ~10x slower on strided views here.
+        a = np.ascontiguousarray(cv[..., axis].T)
+        b = np.ascontiguousarray(cn[..., axis])
+        cov[..., axis] = a @ b / k
+    full = (nv, nn, 2)
+    return _PairStats(
+        count=np.broadcast_to(np.float64(k), (nv, nn)),
+        mean_v=np.broadcast_to(mean_v[:, None, :], full),
+        mean_n=np.broadcast_to(mean_n[None, :, :], full),
+        cov=cov,
+        var_v=np.broadcast_to((cv * cv).mean(axis=0)[:, None, :], full),
+        var_n=np.broadcast_to((cn * cn).mean(axis=0)[None, :, :], full),
+    )
 
 
 def _rho(stats: _PairStats) -> np.ndarray:

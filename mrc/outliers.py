@@ -1,17 +1,101 @@
 """Gaussian-based outlier filter (GOF) of Algorithm 2.
 
+The pairs of one vascular corner are contiguous (the model stores them sorted by vascular
+index), so every per-corner statistic is a segmented reduction (``np.add.reduceat``) over
+axis-major ``(2, P)`` arrays, which keeps the filter well under a millisecond for tens of
+thousands of pairs.
+
 Convention: predictions are vascular flows ``(dx, dy)`` in pixels, reference -> frame.
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
-__all__ = ["gaussian_outlier_filter", "grouped_mean_std"]
+from mrc.errors import InputError
+
+__all__ = ["PairGroups", "gaussian_outlier_filter", "gof_inliers", "grouped_mean_std"]
 
 # Deviations this small (pixels) are rounding, not motion: they never make an outlier. It
 # also keeps groups whose spread underflows to zero.
 _ABS_TOL_PX = 1e-9
+
+
+@dataclass(frozen=True)
+class PairGroups:
+    """Contiguous groups of pairs (one group per vascular corner that has pairs).
+
+    Attributes
+    ----------
+    offsets : ndarray, shape (G,), int64
+        Start of each non-empty group in the pair arrays.
+    segment : ndarray, shape (P,), int64
+        Index of each pair's group in ``0..G-1``.
+    group_ids : ndarray, shape (G,), int64
+        Vascular index of each group.
+    n_groups : int
+        N_v, the number of vascular corners (groups may be empty).
+    """
+
+    offsets: np.ndarray
+    segment: np.ndarray
+    group_ids: np.ndarray
+    n_groups: int
+
+    @classmethod
+    def from_sorted(cls, groups: np.ndarray, n_groups: int) -> PairGroups:
+        """Build from group indices sorted in ascending order, shape (P,)."""
+        g = np.asarray(groups, np.int64)
+        if g.size and (np.diff(g) < 0).any():
+            raise InputError("PairGroups.from_sorted: group indices must be sorted")
+        starts = np.flatnonzero(np.r_[True, g[1:] != g[:-1]]) if g.size else np.empty(0, np.int64)
+        segment = np.repeat(np.arange(starts.size), np.diff(np.r_[starts, g.size]))
+        return cls(offsets=starts, segment=segment, group_ids=g[starts], n_groups=int(n_groups))
+
+    def sum(self, values: np.ndarray) -> np.ndarray:
+        """Sum over each group along the last axis: (..., P) -> (..., G)."""
+        if self.offsets.size == 0:
+            return np.zeros((*values.shape[:-1], 0))
+        return np.add.reduceat(values, self.offsets, axis=-1)
+
+    def spread(self, per_group: np.ndarray) -> np.ndarray:
+        """Broadcast per-group values back to the pairs: (..., G) -> (..., P)."""
+        return np.take(per_group, self.segment, axis=-1)
+
+    def scatter(self, per_group: np.ndarray, fill: float = np.nan) -> np.ndarray:
+        """Per-group values onto all N_v vascular corners: (..., G) -> (..., N_v)."""
+        out = np.full((*per_group.shape[:-1], self.n_groups), fill, dtype=np.float64)
+        out[..., self.group_ids] = per_group
+        return out
+
+
+def _moments(
+    values_t: np.ndarray, pg: PairGroups, active: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Mean, variance and count per group, and deviations per pair, over active pairs."""
+    a = active.astype(np.float64)
+    count = pg.sum(a)
+    inv = 1.0 / np.maximum(count, 1.0)
+    mean = pg.sum(values_t * a) * inv
+    dev = values_t - pg.spread(mean)
+    var = pg.sum(dev * dev * a) * inv
+    return mean, var, count, dev
+
+
+def gof_inliers(
+    values_t: np.ndarray, pg: PairGroups, active: np.ndarray, n_sigma: float = 3.0
+) -> np.ndarray:
+    """GOF on axis-major predictions ``(2, P)``; True for kept pairs, shape (P,).
+
+    The fast core of :func:`gaussian_outlier_filter`, for pairs sorted by group.
+    """
+    _, var, _, dev = _moments(values_t, pg, active)
+    bound = n_sigma * np.sqrt(var) + _ABS_TOL_PX
+    with np.errstate(invalid="ignore"):
+        inside = (dev * dev <= pg.spread(bound * bound)).all(axis=0)
+    return inside & active
 
 
 def grouped_mean_std(
@@ -36,19 +120,23 @@ def grouped_mean_std(
         NaN for groups without an active row.
     count : ndarray, shape (n_groups,), int
     """
-    w = np.ones(len(groups)) if active is None else np.asarray(active, np.float64)
-    count = np.bincount(groups, weights=w, minlength=n_groups)
-    safe = np.where(count > 0, count, np.nan)
-    mean = np.empty((n_groups, 2))
-    std = np.empty((n_groups, 2))
-    for axis in (0, 1):
-        mean[:, axis] = np.bincount(groups, weights=w * values[:, axis], minlength=n_groups) / safe
-        dev = values[:, axis] - mean[groups, axis]
-        dev = np.where(w > 0, dev, 0.0)
-        std[:, axis] = np.sqrt(
-            np.bincount(groups, weights=w * dev * dev, minlength=n_groups) / safe
-        )
-    return mean, std, count.astype(int)
+    _, pg, vt, act = _sorted(values, groups, n_groups, active)
+    mean, var, count, _ = _moments(vt, pg, act)
+    mean = np.where(count > 0, mean, np.nan)
+    std = np.where(count > 0, np.sqrt(var), np.nan)
+    counts = pg.scatter(count, fill=0.0).astype(int)
+    return pg.scatter(mean).T, pg.scatter(std).T, counts
+
+
+def _sorted(
+    values: np.ndarray, groups: np.ndarray, n_groups: int, active: np.ndarray | None
+) -> tuple[np.ndarray, PairGroups, np.ndarray, np.ndarray]:
+    g = np.asarray(groups, np.int64)
+    order = np.argsort(g, kind="stable")
+    pg = PairGroups.from_sorted(g[order], n_groups)
+    vt = np.ascontiguousarray(np.asarray(values, np.float64)[order].T)
+    act = np.ones(g.size, bool) if active is None else np.asarray(active, bool)[order]
+    return order, pg, vt, act
 
 
 def gaussian_outlier_filter(
@@ -102,10 +190,8 @@ def gaussian_outlier_filter(
     >>> gaussian_outlier_filter(p, np.zeros(21, int), 1).tolist()[-2:]
     [True, False]
     """
-    active_b = np.ones(len(groups), bool) if active is None else np.asarray(active, bool)
-    mean, std, _ = grouped_mean_std(predictions, groups, n_groups, active_b)
-    dev = np.abs(predictions - mean[groups])
-    bound = n_sigma * std[groups] + _ABS_TOL_PX
-    with np.errstate(invalid="ignore"):
-        inside = (dev <= bound).all(axis=1)
-    return inside & active_b
+    order, pg, vt, act = _sorted(predictions, groups, n_groups, active)
+    inl_sorted = gof_inliers(vt, pg, act, n_sigma)
+    out = np.empty_like(inl_sorted)
+    out[order] = inl_sorted
+    return out

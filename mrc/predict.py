@@ -10,7 +10,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from mrc.model import MotionModel
-from mrc.outliers import gaussian_outlier_filter
+from mrc.outliers import gof_inliers
 
 __all__ = [
     "VascularFlowPrediction",
@@ -31,7 +31,7 @@ class VascularFlowPrediction:
     valid : ndarray, shape (N_v,), bool
         Vascular corners with a prediction.
     pair_predictions : ndarray, shape (P, 2), float64
-        Per-pair predictions P_hat (Eq. 5).
+        Per-pair predictions P_hat (Eq. 5) (a transposed view of the axis-major array).
     active : ndarray, shape (P,), bool
         Pairs whose non-vascular corner was tracked.
     inlier : ndarray, shape (P,), bool
@@ -94,34 +94,32 @@ def predict_vascular_flow(
     >>> np.round(pred.flow, 6).tolist()
     [[3.0, 3.0]]
     """
-    flow_n = np.asarray(nonvascular_flow, dtype=np.float64)
-    pairs = model.predict_pairs(flow_n)
-    active = active_pairs(model, pairs, nonvascular_tracked)
-    if gof:
-        inlier = gaussian_outlier_filter(
-            pairs, model.pair_vascular, model.n_vascular, active=active, n_sigma=n_sigma
-        )
-    else:
-        inlier = active
-    flow, valid = combine_pair_predictions(model, pairs, inlier)
+    flow_t = np.ascontiguousarray(np.asarray(nonvascular_flow, dtype=np.float64).T)
+    tracked = None if nonvascular_tracked is None else np.asarray(nonvascular_tracked, bool)
+    pairs_t = model.predict_pairs_t(flow_t)
+    active = active_pairs(model, tracked, flow_t)
+    inlier = gof_inliers(pairs_t, model.groups, active, n_sigma) if gof else active
+    flow, valid = combine_pair_predictions(model, pairs_t, inlier)
     return VascularFlowPrediction(
-        flow=flow, valid=valid, pair_predictions=pairs, active=active, inlier=inlier
+        flow=flow, valid=valid, pair_predictions=pairs_t.T, active=active, inlier=inlier
     )
 
 
 def active_pairs(
-    model: MotionModel, pairs: np.ndarray, nonvascular_tracked: np.ndarray | None
+    model: MotionModel, nonvascular_tracked: np.ndarray | None, nonvascular_flow_t: np.ndarray
 ) -> np.ndarray:
-    """Pairs whose non-vascular corner is tracked and whose prediction is finite, (P,) bool."""
-    if nonvascular_tracked is None:
-        active = np.ones(model.n_pairs, bool)
-    else:
-        active = np.asarray(nonvascular_tracked, bool)[model.pair_nonvascular]
-    return active & np.isfinite(pairs).all(axis=1)
+    """Pairs whose non-vascular corner is tracked with a finite flow, shape (P,), bool.
+
+    ``nonvascular_flow_t`` is the axis-major flow array, shape (2, N_n).
+    """
+    ok = np.isfinite(nonvascular_flow_t).all(axis=0)
+    if nonvascular_tracked is not None:
+        ok &= nonvascular_tracked
+    return np.take(ok, model.pair_nonvascular)
 
 
 def combine_pair_predictions(
-    model: MotionModel, pairs: np.ndarray, keep: np.ndarray
+    model: MotionModel, pairs_t: np.ndarray, keep: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
     """Weighted mean of the kept pair predictions of each vascular corner (Eq. 7).
 
@@ -130,8 +128,8 @@ def combine_pair_predictions(
     Parameters
     ----------
     model : MotionModel
-    pairs : ndarray, shape (P, 2)
-        Per-pair predictions.
+    pairs_t : ndarray, shape (2, P)
+        Per-pair predictions, axis-major.
     keep : ndarray, shape (P,), bool
         Pairs to use.
 
@@ -141,14 +139,12 @@ def combine_pair_predictions(
         NaN where no pair is kept.
     valid : ndarray, shape (N_v,), bool
     """
-    w = np.where(keep, model.weight, 0.0)
-    wsum = np.bincount(model.pair_vascular, weights=w, minlength=model.n_vascular)
-    valid = wsum > 0
-    flow = np.full((model.n_vascular, 2), np.nan)
-    safe_pairs = np.where(keep[:, None], pairs, 0.0)
-    for axis in (0, 1):
-        num = np.bincount(
-            model.pair_vascular, weights=w * safe_pairs[:, axis], minlength=model.n_vascular
-        )
-        flow[valid, axis] = num[valid] / wsum[valid]
+    pg = model.groups
+    w = model.weight * keep
+    wsum = pg.sum(w)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        flow_g = pg.sum(pairs_t * w) / wsum
+    flow_g[:, wsum <= 0] = np.nan
+    flow = pg.scatter(flow_g).T
+    valid = np.isfinite(flow).all(axis=1)
     return flow, valid

@@ -66,94 +66,108 @@ class SparseField:
             raise InputError("SparseField needs at least one point with a finite flow")
         h, w = shape
         gh, gw = (h - 1) // step + 2, (w - 1) // step + 2
-        # Bilinear splatting onto the grid nodes.
+        # Bilinear splatting onto the grid nodes: the four neighbours of every point at once.
         gx = np.clip(pts[:, 0] / step, 0, gw - 1.000001)
         gy = np.clip(pts[:, 1] / step, 0, gh - 1.000001)
         x0 = np.floor(gx).astype(np.int64)
         y0 = np.floor(gy).astype(np.int64)
         fx, fy = gx - x0, gy - y0
-        den = np.zeros(gh * gw)
-        num = np.zeros((2, gh * gw))
-        for dy, dx, wgt in (
-            (0, 0, (1 - fx) * (1 - fy)),
-            (0, 1, fx * (1 - fy)),
-            (1, 0, (1 - fx) * fy),
-            (1, 1, fx * fy),
-        ):
-            idx = (y0 + dy) * gw + (x0 + dx)
-            den += np.bincount(idx, weights=wgt, minlength=gh * gw)
-            for a in (0, 1):
-                num[a] += np.bincount(idx, weights=wgt * fl[:, a], minlength=gh * gw)
+        base = y0 * gw + x0
+        idx = np.concatenate([base, base + 1, base + gw, base + gw + 1])
+        wgt = np.concatenate([(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy])
+        n = gh * gw
+        acc = np.empty((gh, gw, 3), np.float32)
+        acc[..., 0] = np.bincount(idx, weights=wgt * np.tile(fl[:, 0], 4), minlength=n).reshape(
+            gh, gw
+        )
+        acc[..., 1] = np.bincount(idx, weights=wgt * np.tile(fl[:, 1], 4), minlength=n).reshape(
+            gh, gw
+        )
+        acc[..., 2] = np.bincount(idx, weights=wgt, minlength=n).reshape(gh, gw)
         s = sigma_px / step
         ksize = 2 * int(np.ceil(3 * s)) + 1
-        blur = lambda img: cv2.GaussianBlur(  # noqa: E731
-            img.reshape(gh, gw), (ksize, ksize), s, borderType=cv2.BORDER_CONSTANT
+        acc = cv2.GaussianBlur(acc, (ksize, ksize), s, borderType=cv2.BORDER_CONSTANT)
+        den = acc[..., 2:3]
+        # Far from every corner the field tends to the mean flow (normalised convolution
+        # with a weak constant prior).
+        eps = np.float32(_PRIOR_WEIGHT * max(float(den.max()), 1e-12))
+        mean = fl.mean(axis=0).astype(np.float32)
+        coarse = (acc[..., :2] + eps * mean) / (den + eps)
+        return cls(
+            coarse=np.ascontiguousarray(coarse, np.float32), step=step, shape=(int(h), int(w))
         )
-        den_b = blur(den)
-        mean = fl.mean(axis=0)
-        eps = _PRIOR_WEIGHT * max(float(den_b.max()), 1e-12)
-        coarse = np.empty((gh, gw, 2), np.float32)
-        for a in (0, 1):
-            coarse[..., a] = (blur(num[a]) + eps * mean[a]) / (den_b + eps)
-        return cls(coarse=coarse, step=step, shape=(int(h), int(w)))
 
     def sample(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Displacement at pixel coordinates ``x``, ``y`` (float32 arrays of one shape)."""
-        mx = (x / self.step).astype(np.float32)
-        my = (y / self.step).astype(np.float32)
-        dx = cv2.remap(
-            self.coarse[..., 0], mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE
+        inv = np.float32(1.0 / self.step)
+        d = cv2.remap(
+            self.coarse, x * inv, y * inv, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE
         )
-        dy = cv2.remap(
-            self.coarse[..., 1], mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE
-        )
-        return dx, dy
+        return d[..., 0], d[..., 1]
 
     def sample_box(self, r0: int, r1: int, c0: int, c1: int) -> tuple[np.ndarray, np.ndarray]:
-        """Displacement on the pixel box ``[r0:r1, c0:c1]``, two (r1-r0, c1-c0) float32 arrays."""
+        """Displacement on the pixel box ``[r0:r1, c0:c1]``: dx, dy, each (r1-r0, c1-c0).
+
+        One single-channel warp per axis: OpenCV's two-channel paths are several times
+        slower here (measured).
+        """
         inv = 1.0 / self.step
         m = np.float32([[inv, 0, c0 * inv], [0, inv, r0 * inv]])
         size = (c1 - c0, r1 - r0)
         flags = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
-        dx = cv2.warpAffine(
-            self.coarse[..., 0], m, size, flags=flags, borderMode=cv2.BORDER_REPLICATE
+        return tuple(
+            cv2.warpAffine(self._channel(a), m, size, flags=flags, borderMode=cv2.BORDER_REPLICATE)
+            for a in (0, 1)
         )
-        dy = cv2.warpAffine(
-            self.coarse[..., 1], m, size, flags=flags, borderMode=cv2.BORDER_REPLICATE
-        )
-        return dx, dy
+
+    def _channel(self, axis: int) -> np.ndarray:
+        return np.ascontiguousarray(self.coarse[..., axis])
 
     def inverse(self, iterations: int = 4) -> SparseField:
         """The backward field ``v`` with ``x + v(x) = p`` where ``p + u(p) = x``.
 
-        Solved at the coarse grid nodes by the fixed point ``v(x) = -u(x + v(x))``; for the
-        smooth fields of breathing motion four iterations leave a residual below 0.01 px at
-        the nodes, and bilinear interpolation between them adds about a tenth of a pixel
-        where the field bends most.
+        Solved at the coarse grid nodes by the fixed point ``v(x) = -u(x + v(x))``. For the
+        smooth fields of breathing motion four iterations leave a residual of a few
+        hundredths of a pixel at the nodes (OpenCV interpolates with fixed-point weights of
+        1/32 of a grid cell), and bilinear interpolation between nodes adds up to about a
+        tenth of a pixel where the field bends most.
         """
         gh, gw, _ = self.coarse.shape
-        gy, gx = np.mgrid[0:gh, 0:gw].astype(np.float32) * self.step
-        vx = -self.coarse[..., 0].copy()
-        vy = -self.coarse[..., 1].copy()
+        nodes = _node_grid(gh, gw)  # (gh, gw, 2) node coordinates in grid units
+        inv_step = np.float32(1.0 / self.step)
+        v = -self.coarse
         for _ in range(iterations):
-            ux, uy = self.sample(gx + vx, gy + vy)
-            vx, vy = -ux, -uy
-        return SparseField(coarse=np.stack([vx, vy], axis=-1), step=self.step, shape=self.shape)
+            v = -cv2.remap(
+                self.coarse,
+                nodes + v * inv_step,
+                None,
+                cv2.INTER_LINEAR,
+                borderMode=cv2.BORDER_REPLICATE,
+            )
+        return SparseField(coarse=v, step=self.step, shape=self.shape)
 
     def dense(self) -> np.ndarray:
         """Full-resolution field, shape (H, W, 2), float32."""
         h, w = self.shape
-        dx, dy = self.sample_box(0, h, 0, w)
-        return np.stack([dx, dy], axis=-1)
+        return np.stack(self.sample_box(0, h, 0, w), axis=-1)
+
+
+@functools.lru_cache(maxsize=8)
+def _node_grid(gh: int, gw: int) -> np.ndarray:
+    """Read-only (gh, gw, 2) float32 map of the node coordinates ``(j, i)``, cached."""
+    yy, xx = np.mgrid[0:gh, 0:gw].astype(np.float32)
+    grid = np.stack([xx, yy], axis=-1)
+    grid.flags.writeable = False
+    return grid
 
 
 @functools.lru_cache(maxsize=4)
 def _pixel_grid(h: int, w: int) -> tuple[np.ndarray, np.ndarray]:
-    """Read-only pixel coordinate grids ``(y, x)`` of an (h, w) image, cached per size."""
+    """Read-only pixel coordinate grids ``(x, y)`` of an (h, w) image, cached per size."""
     yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
-    yy.flags.writeable = False
     xx.flags.writeable = False
-    return yy, xx
+    yy.flags.writeable = False
+    return xx, yy
 
 
 def dense_displacement(
@@ -255,14 +269,14 @@ class MaskMapper:
         rmin, rmax, cmin, cmax = self._bbox
         r0, r1 = max(rmin - reach, 0), min(rmax + reach + 1, h)
         c0, c1 = max(cmin - reach, 0), min(cmax + reach + 1, w)
-        dx, dy = inverse.sample_box(r0, r1, c0, c1)
-        base_y, base_x = _pixel_grid(h, w)
-        dx += base_x[r0:r1, c0:c1]
-        dy += base_y[r0:r1, c0:c1]
+        map_x, map_y = inverse.sample_box(r0, r1, c0, c1)
+        grid_x, grid_y = _pixel_grid(h, w)
+        map_x += grid_x[r0:r1, c0:c1]
+        map_y += grid_y[r0:r1, c0:c1]
         sampled = cv2.remap(
-            self._src, dx, dy, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0
+            self._src, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0
         )
-        out[r0:r1, c0:c1] = sampled >= 128
+        np.greater_equal(sampled, 128, out=out[r0:r1, c0:c1])
         return out
 
 

@@ -50,7 +50,9 @@ def test_inverse_round_trip_is_identity():
     flows = np.column_stack([4 * np.sin(pts[:, 1] / 40), 3 * np.cos(pts[:, 0] / 50)])
     f = SparseField.from_points(pts, flows, (SIZE, SIZE))
     inv = f.inverse()
-    for grid_step, tol in ((f.step, 0.01), (5, 0.15)):  # exact at the nodes, interpolated between
+    # At the nodes only OpenCV's fixed-point interpolation weights (1/32 of a cell) limit
+    # the residual; between nodes bilinear interpolation of the inverse adds to it.
+    for grid_step, tol in ((f.step, 0.05), (5, 0.15)):
         yy, xx = np.mgrid[0:SIZE:grid_step, 0:SIZE:grid_step].astype(np.float32)
         vx, vy = inv.sample(xx, yy)
         ux, uy = f.sample(xx + vx, yy + vy)

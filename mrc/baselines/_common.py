@@ -1,0 +1,181 @@
+"""Helpers shared by the baselines: input checks, affine mask mapping, result assembly.
+
+Convention: points are ``(x, y)`` pixels, origin top-left; flows go reference -> frame; a
+2x3 affine ``A`` maps a reference point ``p`` to ``A @ [x, y, 1]`` in the frame.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from mrc.compensator import IntensityWindow, Prediction, StageTimings, check_stack, check_vessel_mask
+from mrc.config import MRCConfig
+from mrc.errors import InputError
+
+__all__: list[str] = []
+
+EMPTY_POINTS = np.empty((0, 2), np.float32)
+
+
+@dataclass(frozen=True)
+class FitInputs:
+    """Validated inputs of a baseline's ``fit``: 8-bit frames and bool masks."""
+
+    config: MRCConfig
+    frames8: np.ndarray
+    reference: int
+    reference8: np.ndarray
+    mask: np.ndarray
+    fov_mask: np.ndarray | None
+    window: IntensityWindow
+
+
+def check_fit_inputs(
+    contrast_frames: np.ndarray,
+    reference: int,
+    mask: np.ndarray,
+    config: MRCConfig | None,
+    fov_mask: np.ndarray | None,
+    window: IntensityWindow | None,
+) -> FitInputs:
+    """The checks of :meth:`mrc.Compensator.fit`, shared by every baseline."""
+    config = config or MRCConfig.paper()
+    if not isinstance(config, MRCConfig):
+        raise InputError(f"config: expected an MRCConfig, got {type(config).__name__}")
+    check_stack(contrast_frames)
+    k = contrast_frames.shape[0]
+    if isinstance(reference, bool) or not isinstance(reference, (int, np.integer)):
+        raise InputError(f"reference: expected an int frame index, got {reference!r}")
+    if not 0 <= reference < k:
+        raise InputError(
+            f"reference: index {reference} is out of range for {k} contrasted frames "
+            f"(expected 0..{k - 1})"
+        )
+    if k < 3:
+        raise InputError(f"contrast_frames: need at least 3 contrasted frames, got {k}")
+    shape = contrast_frames.shape[1:]
+    vessel = check_vessel_mask(mask, shape)
+    fov = None if fov_mask is None else check_vessel_mask(fov_mask, shape, "fov_mask")
+    window = window or IntensityWindow.from_frames(contrast_frames)
+    frames8 = np.ascontiguousarray(window.apply(contrast_frames))
+    return FitInputs(
+        config=config,
+        frames8=frames8,
+        reference=int(reference),
+        reference8=np.ascontiguousarray(frames8[reference]),
+        mask=vessel,
+        fov_mask=fov,
+        window=window,
+    )
+
+
+def check_live_frame(frame: np.ndarray, shape: tuple[int, ...], window: IntensityWindow) -> np.ndarray:
+    """Validate a live frame against the reference size and window it to uint8."""
+    frame = np.asarray(frame)
+    if frame.shape != tuple(shape):
+        raise InputError(
+            f"frame: expected shape {tuple(shape)} (the reference size), got {frame.shape}"
+        )
+    return np.ascontiguousarray(window.apply(frame))
+
+
+def warp_mask_affine(mask: np.ndarray, affine: np.ndarray) -> np.ndarray:
+    """Map a reference mask forward through a 2x3 affine (bilinear, threshold one half).
+
+    Convention: ``affine`` maps reference ``(x, y)`` to frame ``(x, y)``.
+    """
+    h, w = mask.shape
+    src = np.where(mask, np.uint8(255), np.uint8(0))
+    out = cv2.warpAffine(
+        src, np.asarray(affine, np.float64), (w, h), flags=cv2.INTER_LINEAR,
+        borderMode=cv2.BORDER_CONSTANT, borderValue=0,
+    )
+    return out >= 128
+
+
+def apply_affine(affine: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Images of ``points`` (N, 2) under a 2x3 affine, (N, 2) float64."""
+    pts = np.asarray(points, np.float64).reshape(-1, 2)
+    a = np.asarray(affine, np.float64)
+    return pts @ a[:, :2].T + a[:, 2]
+
+
+def mask_grid_points(mask: np.ndarray, step: int) -> np.ndarray:
+    """Pixels of ``mask`` on a regular grid of ``step`` pixels, (N, 2) float32 ``(x, y)``.
+
+    When the grid misses a thin mask entirely, every mask pixel is returned instead.
+    """
+    sub = np.zeros_like(mask)
+    sub[step // 2 :: step, step // 2 :: step] = True
+    rows, cols = np.nonzero(mask & sub)
+    if rows.size == 0:
+        rows, cols = np.nonzero(mask)
+    return np.stack([cols, rows], axis=1).astype(np.float32)
+
+
+def even_subsample(points: np.ndarray, n_max: int) -> np.ndarray:
+    """At most ``n_max`` rows of ``points`` taken evenly along their order."""
+    if len(points) <= n_max:
+        return points
+    idx = np.linspace(0, len(points) - 1, n_max).round().astype(int)
+    return points[idx]
+
+
+def make_prediction(
+    *,
+    mask: np.ndarray,
+    vascular_ref: np.ndarray,
+    vascular_flow: np.ndarray,
+    nonvascular_ref: np.ndarray = EMPTY_POINTS,
+    nonvascular_flow: np.ndarray = EMPTY_POINTS,
+    nonvascular_tracked: np.ndarray | None = None,
+    t_start: float,
+    track_ms: float,
+    predict_ms: float,
+    warp_ms: float,
+    lost_reason: str = "",
+) -> Prediction:
+    """Assemble a :class:`~mrc.compensator.Prediction` for a method without GOF.
+
+    ``vascular_flow`` rows with NaN are "not predicted". The mask is emptied when the
+    prediction is lost.
+    """
+    flow_v = np.asarray(vascular_flow, np.float32).reshape(-1, 2)
+    ref_v = np.asarray(vascular_ref, np.float32).reshape(-1, 2)
+    flow_n = np.asarray(nonvascular_flow, np.float32).reshape(-1, 2)
+    ref_n = np.asarray(nonvascular_ref, np.float32).reshape(-1, 2)
+    tracked = (
+        np.ones(len(ref_n), bool) if nonvascular_tracked is None
+        else np.asarray(nonvascular_tracked, bool)
+    )
+    valid = np.isfinite(flow_v).all(axis=1)
+    norms = np.linalg.norm(flow_v[valid], axis=1)
+    lost = bool(lost_reason)
+    return Prediction(
+        mask=np.zeros_like(mask) if lost else mask,
+        vascular_points=ref_v + flow_v,
+        vascular_flow=flow_v,
+        vascular_valid=valid,
+        nonvascular_points=ref_n + flow_n,
+        nonvascular_flow=flow_n,
+        nonvascular_tracked=tracked,
+        failed_points=ref_n[~tracked],
+        gof_rejected_pairs=np.empty((0, 2), np.int32),
+        gof_rejected_points=EMPTY_POINTS.copy(),
+        n_inlier_pairs=0,
+        gof_rejection_rate=0.0,
+        mean_displacement=float(norms.mean()) if norms.size else float("nan"),
+        timings=StageTimings(
+            track_ms=track_ms,
+            predict_ms=predict_ms,
+            gof_ms=0.0,
+            warp_ms=warp_ms,
+            total_ms=(time.perf_counter() - t_start) * 1e3,
+        ),
+        lost=lost,
+        lost_reason=lost_reason,
+    )

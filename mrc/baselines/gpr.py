@@ -1,0 +1,522 @@
+"""GPR baseline (supplement of Yang et al.): per-pair Gaussian process regression.
+
+For every (vascular corner i, non-vascular corner j) pair and axis, a 1-D Gaussian process
+with an RBF kernel ``k(x, x') = c exp(-|x - x'|^2 / (2 eta^2))`` and noise ``sigma_n``
+maps the non-vascular flow to the vascular flow over the k contrasted frames
+(Algorithm 1 of the supplement). A live frame gets one prediction and one variance per
+pair; the pairs are combined with inverse-variance weights normalised per vascular corner
+and axis, the combined variance is Eq. (combination variance), and vascular corners whose
+combined variance exceeds ``variance_threshold_px2`` are not predicted (Algorithm 2).
+
+Efficiency. All pairs are tiny (k ~ 14 points), and the kernel matrix of a pair depends on
+the non-vascular corner's inputs and ``eta`` only, not on the vascular corner. The
+hyperparameters are chosen on a shared grid of ``(c, eta)`` by the log marginal likelihood:
+for each non-vascular corner, axis and ``eta`` the kernel ``K`` is eigendecomposed once,
+``K = U diag(lambda) U^T``, so for *every* vascular corner and every ``c``,
+``log|cK + s^2 I| = sum log(c lambda + s^2)`` and ``y^T (cK + s^2 I)^-1 y =
+sum (U^T y)^2 / (c lambda + s^2)`` cost O(k) instead of a Cholesky each. That beats
+batched per-pair Cholesky factorisations by a factor N_v * n_c on the factorisations,
+and the grid (unlike gradient steps) cannot diverge on the near-singular kernels that
+``sigma_n = 0.01`` px gives.
+
+Convention: points are ``(x, y)`` pixels, origin top-left; flows go reference -> frame.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from mrc.baselines._common import check_fit_inputs, check_live_frame
+from mrc.compensator import IntensityWindow, Prediction, StageTimings
+from mrc.config import MRCConfig
+from mrc.corners import detect_corners
+from mrc.errors import InputError
+from mrc.model import pearson_matrix
+from mrc.tracking import ReferenceTracker
+from mrc.warp import MaskMapper
+
+__all__ = ["GPRCompensator", "GPRModel", "fit_gpr_model"]
+
+#: Kernel length scales, in units of the training standard deviation of the input.
+ETA_GRID = np.geomspace(0.3, 10.0, 8)
+#: Kernel amplitudes, in units of the training variance of the output.
+C_GRID = np.geomspace(0.1, 1000.0, 9)
+_MIN_INPUT_STD_PX = 0.1  # inputs that barely move are scaled as if they moved this much
+_MIN_VARIANCE = 1e-12
+_CHUNK_PAIRS = 20_000  # pairs per block of the hyperparameter search (memory bound)
+
+
+@dataclass(frozen=True)
+class GPRModel:
+    """Fitted per-pair Gaussian processes, batched.
+
+    ``M`` is the number of non-vascular partners of each vascular corner (``N_n`` for all
+    pairs). Axis order of the last-but-one dimension is ``(x, y)``.
+
+    Attributes
+    ----------
+    partners : ndarray, shape (N_v, M), int64
+        Non-vascular index of each pair.
+    x_train : ndarray, shape (N_n, 2, k), float64
+        Standardised training inputs.
+    x_mean, x_std : ndarray, shape (N_n, 2), float64
+        Standardisation of the inputs (pixels).
+    y_mean : ndarray, shape (N_v, 2), float64
+        Constant mean function of each vascular corner and axis (training mean).
+    eta_index : ndarray, shape (N_v, M, 2), int8
+        Chosen ``eta`` (index into :data:`ETA_GRID`).
+    c : ndarray, shape (N_v, M, 2), float64
+        Chosen kernel amplitude, pixels^2.
+    basis : ndarray, shape (N_n, 2, E, k, k), float64
+        Eigenvectors ``U`` of the unit-amplitude kernels.
+    inv_diag : ndarray, shape (N_v, M, 2, k), float32
+        ``1 / (c lambda + sigma_n^2)`` of each pair.
+    beta : ndarray, shape (N_v, M, 2, k), float32
+        ``inv_diag * U^T (y - y_mean)``.
+    noise_std_px : float
+    log_likelihood : ndarray, shape (N_v, M, 2), float32
+        Log marginal likelihood at the chosen hyperparameters.
+    """
+
+    partners: np.ndarray
+    x_train: np.ndarray
+    x_mean: np.ndarray
+    x_std: np.ndarray
+    y_mean: np.ndarray
+    eta_index: np.ndarray
+    c: np.ndarray
+    basis: np.ndarray
+    inv_diag: np.ndarray
+    beta: np.ndarray
+    noise_std_px: float
+    log_likelihood: np.ndarray
+
+    def predict_pairs(self, nonvascular_flow: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Mean and variance of every pair's prediction (Eq. GPR predicting).
+
+        Parameters
+        ----------
+        nonvascular_flow : ndarray, shape (N_n, 2)
+
+        Returns
+        -------
+        mean, var : ndarray, shape (N_v, M, 2), float64
+            Predicted vascular flow and its variance (pixels, pixels^2).
+        """
+        f = np.asarray(nonvascular_flow, np.float64)
+        xq = (f - self.x_mean) / self.x_std  # (Nn, 2)
+        diff = self.x_train - xq[..., None]  # (Nn, 2, k)
+        eta = ETA_GRID[None, None, :, None]
+        kvec = np.exp(-0.5 * (diff[:, :, None, :] / eta) ** 2)  # (Nn, 2, E, k)
+        proj = np.einsum("naemk,naem->naek", self.basis, kvec)  # U^T k, (Nn, 2, E, k)
+        axis = np.arange(2)[None, None, :]
+        q = proj[self.partners[..., None], axis, self.eta_index]  # (Nv, M, 2, k)
+        mean = self.y_mean[:, None, :] + self.c * np.einsum("vmak,vmak->vma", q, self.beta)
+        var = self.c - self.c**2 * np.einsum("vmak,vmak->vma", q * q, self.inv_diag)
+        return mean, np.maximum(var, _MIN_VARIANCE)
+
+
+def fit_gpr_model(
+    vascular_flows: np.ndarray,
+    nonvascular_flows: np.ndarray,
+    *,
+    noise_std_px: float = 0.01,
+    n_partners: int | None = None,
+) -> GPRModel:
+    """Fit one GP per (vascular, non-vascular) pair and axis (supplement, Algorithm 1).
+
+    Hyperparameters ``(c, eta)`` maximise the log marginal likelihood over the grid
+    ``C_GRID * var(y)`` x ``ETA_GRID * std(x)``, evaluated in batch through one
+    eigendecomposition per non-vascular corner, axis and ``eta`` (see the module notes).
+
+    Parameters
+    ----------
+    vascular_flows : ndarray, shape (k, N_v, 2)
+        Training flows of the vascular corners, reference -> contrasted frame.
+    nonvascular_flows : ndarray, shape (k, N_n, 2)
+    noise_std_px : float
+        ``sigma_n`` (supplement: 0.01).
+    n_partners : int, optional
+        Keep only the ``n_partners`` non-vascular corners with the largest ``|rho|``
+        (Eq. 1) per vascular corner; all ``N_n`` when omitted (the supplement). Fitting and
+        prediction cost grow linearly with it.
+
+    Returns
+    -------
+    GPRModel
+
+    Raises
+    ------
+    InputError
+
+    References
+    ----------
+    .. [1] Yang et al., supplementary material, Algorithm 1 and Eqs. (GPR function) and
+       (hyperpara optimize).
+    .. [2] C. E. Rasmussen, C. K. I. Williams, "Gaussian Processes for Machine Learning",
+       MIT Press, 2006, Ch. 2 and 5.
+
+    Examples
+    --------
+    >>> t = np.linspace(-1, 1, 12)[:, None, None] * np.ones((1, 1, 2))
+    >>> m = fit_gpr_model(np.sin(2 * t), 3 * t)
+    >>> mean, var = m.predict_pairs(np.array([[1.5, 1.5]]))
+    >>> bool(np.allclose(mean, np.sin(1.0), atol=0.05)), bool((var < 0.01).all())
+    (True, True)
+    """
+    v = np.asarray(vascular_flows, np.float64)
+    n = np.asarray(nonvascular_flows, np.float64)
+    if v.ndim != 3 or n.ndim != 3 or v.shape[2] != 2 or n.shape[2] != 2 or v.shape[0] != n.shape[0]:
+        raise InputError(
+            "fit_gpr_model: expected vascular flows (k, Nv, 2) and non-vascular flows "
+            f"(k, Nn, 2) with the same k, got {v.shape} and {n.shape}"
+        )
+    k, nv, _ = v.shape
+    nn = n.shape[1]
+    if k < 3:
+        raise InputError(f"fit_gpr_model: need at least 3 training frames, got {k}")
+    if noise_std_px <= 0:
+        raise InputError(f"noise_std_px: expected > 0, got {noise_std_px!r}")
+    if n_partners is None or n_partners >= nn:
+        partners = np.broadcast_to(np.arange(nn), (nv, nn)).copy()
+    else:
+        if n_partners < 1:
+            raise InputError(f"n_partners: expected None or >= 1, got {n_partners!r}")
+        score = np.abs(pearson_matrix(v, n))
+        partners = np.sort(np.argsort(-score, axis=1, kind="stable")[:, :n_partners], axis=1)
+    m_p = partners.shape[1]
+    s2 = noise_std_px**2
+
+    x = np.moveaxis(n, 0, -1)  # (Nn, 2, k)
+    x_mean = x.mean(axis=-1)
+    x_std = np.maximum(x.std(axis=-1), _MIN_INPUT_STD_PX)
+    xs = (x - x_mean[..., None]) / x_std[..., None]
+    d2 = (xs[..., :, None] - xs[..., None, :]) ** 2  # (Nn, 2, k, k)
+    kern = np.exp(-0.5 * d2[:, :, None] / ETA_GRID[None, None, :, None, None] ** 2)
+    lam, basis = np.linalg.eigh(kern)  # (Nn, 2, E, k), (Nn, 2, E, k, k)
+    lam = np.maximum(lam, 0.0)
+
+    y = np.moveaxis(v, 0, -1)  # (Nv, 2, k)
+    y_mean = y.mean(axis=-1)
+    yc = y - y_mean[..., None]
+    y_var = np.maximum(yc.var(axis=-1), 1e-6)  # (Nv, 2)
+
+    n_e, n_c = len(ETA_GRID), len(C_GRID)
+    eta_index = np.zeros((nv, m_p, 2), np.int8)
+    c_best = np.zeros((nv, m_p, 2))
+    loglik = np.zeros((nv, m_p, 2), np.float32)
+    inv_diag = np.zeros((nv, m_p, 2, k), np.float32)
+    beta = np.zeros((nv, m_p, 2, k), np.float32)
+    rows_per_chunk = max(1, _CHUNK_PAIRS // max(m_p, 1))
+    # U^T y for every vascular corner as one matrix product per axis: (k, Nn E k) columns.
+    u_cols = [
+        np.ascontiguousarray(np.moveaxis(basis[:, a], 2, 0).reshape(k, -1)) for a in (0, 1)
+    ]
+    for i0 in range(0, nv, rows_per_chunk):
+        sl = slice(i0, min(i0 + rows_per_chunk, nv))
+        jn = partners[sl]  # (b, M)
+        b = jn.shape[0]
+        z = np.empty((b, m_p, 2, n_e, k))
+        for a in (0, 1):
+            za = (yc[sl, a] @ u_cols[a]).reshape(b, nn, n_e, k)
+            z[:, :, a] = np.take_along_axis(za, jn[:, :, None, None], 1)
+        lam_p = lam[jn]  # (b, M, 2, E, k)
+        c = y_var[sl][:, None, :, None] * C_GRID  # (b, 1, 2, C)
+        # The grid search only ranks likelihoods: float32 halves its cost.
+        z32, lam32, c32 = z.astype(np.float32), lam_p.astype(np.float32), c.astype(np.float32)
+        best = np.full(z.shape[:3], -np.inf)
+        best_e = np.zeros(z.shape[:3], np.int64)
+        best_c = np.zeros(z.shape[:3])
+        for e in range(n_e):
+            den = c32[..., None] * lam32[:, :, :, e, None, :] + np.float32(s2)  # (b,M,2,C,k)
+            ll = -0.5 * (
+                np.log(den).sum(-1) + (z32[:, :, :, e, None, :] ** 2 / den).sum(-1)
+                + np.float32(k * np.log(2 * np.pi))
+            )  # (b, M, 2, C)
+            ci = ll.argmax(-1)
+            val = np.take_along_axis(ll, ci[..., None], -1)[..., 0]
+            better = val > best
+            best = np.where(better, val, best)
+            best_e = np.where(better, e, best_e)
+            c_sel = np.take_along_axis(np.broadcast_to(c, ll.shape), ci[..., None], -1)
+            best_c = np.where(better, c_sel[..., 0], best_c)
+        lam_sel = np.take_along_axis(lam_p, best_e[..., None, None], 3)[:, :, :, 0]
+        z_sel = np.take_along_axis(z, best_e[..., None, None], 3)[:, :, :, 0]
+        inv = 1.0 / (best_c[..., None] * lam_sel + s2)
+        eta_index[sl] = best_e
+        c_best[sl] = best_c
+        loglik[sl] = best
+        inv_diag[sl] = inv
+        beta[sl] = inv * z_sel
+    return GPRModel(
+        partners=partners,
+        x_train=xs,
+        x_mean=x_mean,
+        x_std=x_std,
+        y_mean=y_mean,
+        eta_index=eta_index,
+        c=c_best,
+        basis=basis,
+        inv_diag=inv_diag,
+        beta=beta,
+        noise_std_px=float(noise_std_px),
+        log_likelihood=loglik,
+    )
+
+
+def combine_gpr_predictions(
+    mean: np.ndarray, var: np.ndarray, active: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """Inverse-variance combination per vascular corner and axis (supplement, Algorithm 2).
+
+    Parameters
+    ----------
+    mean, var : ndarray, shape (N_v, M, 2)
+        Pair predictions and variances.
+    active : ndarray, shape (N_v, M), bool, optional
+        Pairs whose non-vascular corner is tracked.
+
+    Returns
+    -------
+    flow : ndarray, shape (N_v, 2), float64
+        ``sum_j w_j p_j`` with ``w_j = (1 / v_j) / sum_j (1 / v_j)``; NaN without pairs.
+    combined_var : ndarray, shape (N_v, 2), float64
+        ``sum_j w_j v_j`` (Eq. combination variance), the harmonic mean of the variances.
+    """
+    inv = 1.0 / var
+    if active is not None:
+        inv = np.where(active[..., None], inv, 0.0)
+    total = inv.sum(axis=1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        flow = (inv * np.where(inv > 0, mean, 0.0)).sum(axis=1) / total
+        combined = (inv * var).sum(axis=1) / total
+    flow[total <= 0] = np.nan
+    combined[total <= 0] = np.inf
+    return flow, combined
+
+
+class GPRCompensator:
+    """MRC with per-pair Gaussian processes in place of the linear pairs (supplement).
+
+    Use :meth:`fit`. Corners and Lucas-Kanade tracking are MRC's; the model is
+    :func:`fit_gpr_model`; the mask is mapped by :class:`~mrc.warp.MaskMapper`.
+
+    Attributes
+    ----------
+    model : GPRModel
+    vascular_corners, nonvascular_corners : ndarray, shape (N_v, 2) / (N_n, 2), float32
+    variance_threshold_px2 : float
+        ``v_th``: vascular corners with a larger combined variance on either axis are not
+        predicted.
+
+    References
+    ----------
+    .. [1] Yang et al., supplementary material, Algorithms 1-2.
+
+    Examples
+    --------
+    >>> from mrc.phantom import make_phantom
+    >>> ph = make_phantom(seed=0, n_frames=20, n_contrast=14)
+    >>> m = GPRCompensator.fit(ph.frames[:14], ph.reference, ph.reference_mask,
+    ...                        fov_mask=ph.fov_mask, n_partners=50)
+    >>> m.predict(ph.frames[18]).lost
+    False
+    """
+
+    method_name = "gpr"
+
+    def __init__(
+        self,
+        *,
+        config: MRCConfig,
+        reference_mask: np.ndarray,
+        window: IntensityWindow,
+        tracker: ReferenceTracker,
+        vascular_corners: np.ndarray,
+        nonvascular_corners: np.ndarray,
+        model: GPRModel,
+        variance_threshold_px2: float,
+        learning_time_s: float,
+    ) -> None:
+        self.config = config
+        self.reference_mask = reference_mask
+        self.window = window
+        self.vascular_corners = vascular_corners
+        self.nonvascular_corners = nonvascular_corners
+        self.model = model
+        self.variance_threshold_px2 = variance_threshold_px2
+        self.learning_time_s = learning_time_s
+        self._tracker = tracker
+        self._mapper = MaskMapper(
+            reference_mask, sigma_px=config.warp_sigma_px, step=config.warp_grid_step
+        )
+
+    @classmethod
+    def fit(
+        cls,
+        contrast_frames: np.ndarray,
+        reference: int,
+        mask: np.ndarray,
+        config: MRCConfig | None = None,
+        *,
+        fov_mask: np.ndarray | None = None,
+        window: IntensityWindow | None = None,
+        noise_std_px: float = 0.01,
+        n_partners: int | None = 50,
+        variance_threshold_px2: float = 1.0,
+    ) -> GPRCompensator:
+        """Track the contrasted frames and fit the per-pair GPs (supplement, Algorithm 1).
+
+        Parameters
+        ----------
+        contrast_frames : ndarray, shape (k, H, W)
+        reference : int
+        mask : ndarray, shape (H, W), bool
+        config : MRCConfig, optional
+            Corner detection, tracking, loss and mask-mapping parameters (as MRC).
+        fov_mask : ndarray, shape (H, W), bool, optional
+        window : IntensityWindow, optional
+        noise_std_px : float, keyword-only
+            ``sigma_n`` (0.01, supplement).
+        n_partners : int, keyword-only, optional
+            Non-vascular partners per vascular corner, the most correlated (``|rho|``)
+            first; ``None`` uses all pairs as the supplement does. Default 50: with all
+            pairs the many uncorrelated pairs that happen to get a small variance dominate
+            the inverse-variance weights (MD 0.99 mm instead of 0.27 mm on
+            ``make_phantom(seed=0)``). Measured for 300 x 500 corners and k = 14: all pairs
+            fit in about 5 s and predict in 35 ms per frame, 50 partners in 1 s and 6 ms.
+        variance_threshold_px2 : float, keyword-only
+            ``v_th`` of Algorithm 2, pixels^2.
+
+        Returns
+        -------
+        GPRCompensator
+
+        Raises
+        ------
+        InputError, NotEnoughCornersError
+        """
+        t0 = time.perf_counter()
+        inp = check_fit_inputs(contrast_frames, reference, mask, config, fov_mask, window)
+        if variance_threshold_px2 <= 0:
+            raise InputError(
+                f"variance_threshold_px2: expected > 0, got {variance_threshold_px2!r}"
+            )
+        cfg = inp.config
+        corners = detect_corners(inp.reference8, inp.mask, cfg, fov_mask=inp.fov_mask)
+        tracker = ReferenceTracker(inp.reference8, cfg)
+        nv = len(corners.vascular)
+        pts = np.concatenate([corners.vascular, corners.nonvascular])
+        k = inp.frames8.shape[0]
+        flows = np.zeros((k, len(pts), 2), np.float32)
+        for m in range(k):
+            if m != inp.reference:
+                flows[m] = tracker.track(inp.frames8[m], pts).flow
+        model = fit_gpr_model(
+            flows[:, :nv], flows[:, nv:], noise_std_px=noise_std_px, n_partners=n_partners
+        )
+        return cls(
+            config=cfg,
+            reference_mask=inp.mask,
+            window=inp.window,
+            tracker=tracker,
+            vascular_corners=corners.vascular,
+            nonvascular_corners=corners.nonvascular,
+            model=model,
+            variance_threshold_px2=float(variance_threshold_px2),
+            learning_time_s=time.perf_counter() - t0,
+        )
+
+    def predict(self, frame: np.ndarray) -> Prediction:
+        """Roadmap of a live frame (supplement, Algorithm 2).
+
+        Parameters
+        ----------
+        frame : ndarray, shape (H, W)
+
+        Returns
+        -------
+        Prediction
+        """
+        t0 = time.perf_counter()
+        frame8 = check_live_frame(frame, self.reference_mask.shape, self.window)
+        res = self._tracker.track(frame8, self.nonvascular_corners)
+        t1 = time.perf_counter()
+        return self.predict_from_flow(res.flow, res.tracked, track_ms=(t1 - t0) * 1e3,
+                                      t_start=t0)
+
+    def predict_from_flow(
+        self,
+        nonvascular_flow: np.ndarray,
+        nonvascular_tracked: np.ndarray | None = None,
+        *,
+        track_ms: float = 0.0,
+        t_start: float | None = None,
+    ) -> Prediction:
+        """Roadmap from given non-vascular flows, shape (N_n, 2) (no image tracking)."""
+        t_start = time.perf_counter() if t_start is None else t_start
+        tp = time.perf_counter()
+        nn = len(self.nonvascular_corners)
+        flow_n = np.asarray(nonvascular_flow, np.float64)
+        if flow_n.shape != (nn, 2):
+            raise InputError(f"nonvascular_flow: expected shape ({nn}, 2), got {flow_n.shape}")
+        tracked = (
+            np.ones(nn, bool) if nonvascular_tracked is None
+            else np.asarray(nonvascular_tracked, bool)
+        )
+        mean, var = self.model.predict_pairs(flow_n)
+        active = tracked[self.model.partners]
+        flow_v, combined = combine_gpr_predictions(mean, var, active)
+        confident = (combined <= self.variance_threshold_px2).all(axis=1)
+        flow_v[~confident] = np.nan
+        valid = confident & np.isfinite(flow_v).all(axis=1)
+        t_warp = time.perf_counter()
+        cfg = self.config
+        tracked_frac = float(tracked.mean()) if nn else 0.0
+        valid_frac = float(valid.mean()) if valid.size else 0.0
+        reason = ""
+        if tracked_frac < cfg.min_tracked_nonvascular_fraction:
+            reason = (
+                f"only {tracked_frac:.0%} of the non-vascular corners were tracked "
+                f"(minimum {cfg.min_tracked_nonvascular_fraction:.0%})"
+            )
+        elif valid_frac < cfg.min_valid_vascular_fraction:
+            reason = (
+                f"only {valid_frac:.0%} of the vascular corners have a GPR variance below "
+                f"v_th={self.variance_threshold_px2:g} px^2 "
+                f"(minimum {cfg.min_valid_vascular_fraction:.0%})"
+            )
+        mask = (
+            np.zeros_like(self.reference_mask) if reason
+            else self._mapper(self.vascular_corners, flow_v)
+        )
+        t_end = time.perf_counter()
+        norms = np.linalg.norm(flow_v[valid], axis=1)
+        flow_n32 = flow_n.astype(np.float32)
+        return Prediction(
+            mask=mask,
+            vascular_points=(self.vascular_corners + flow_v).astype(np.float32),
+            vascular_flow=flow_v.astype(np.float32),
+            vascular_valid=valid,
+            nonvascular_points=(self.nonvascular_corners + flow_n32).astype(np.float32),
+            nonvascular_flow=flow_n32,
+            nonvascular_tracked=tracked,
+            failed_points=self.nonvascular_corners[~tracked],
+            gof_rejected_pairs=np.empty((0, 2), np.int32),
+            gof_rejected_points=np.empty((0, 2), np.float32),
+            n_inlier_pairs=int(active.sum()),
+            gof_rejection_rate=0.0,
+            mean_displacement=float(norms.mean()) if norms.size else float("nan"),
+            timings=StageTimings(
+                track_ms=track_ms,
+                predict_ms=(t_warp - tp) * 1e3,
+                gof_ms=0.0,
+                warp_ms=(t_end - t_warp) * 1e3,
+                total_ms=(t_end - t_start) * 1e3,
+            ),
+            lost=bool(reason),
+            lost_reason=reason,
+        )
