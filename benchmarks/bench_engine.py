@@ -5,7 +5,8 @@ Run on demand (not part of the tests)::
     .venv/bin/python benchmarks/bench_engine.py            # 512 and 1024, paper preset
     .venv/bin/python benchmarks/bench_engine.py --sizes 512 --preset robust
 
-For each frame size it builds the realistic phantom (real hepatic tree), fits MRC on the contrasted frames with about
+For each frame size it builds the realistic phantom (real hepatic tree), fits MRC on the
+contrasted frames with about
 300 vascular and 500 non-vascular corners, then for every live frame times
 
 * the bare Lucas-Kanade tracking of the non-vascular corners (one direct
@@ -28,7 +29,6 @@ import time
 import tracemalloc
 
 import cv2
-import numpy as np
 
 from mrc import Compensator, MRCConfig
 from mrc.phantom import make_phantom
@@ -52,12 +52,18 @@ def bench_size(size: int, preset: str, repeats: int, n_frames: int) -> dict:
     contrast = ph.frames[list(ph.contrast_frames)]
     learn = []
     for _ in range(repeats):
-        comp = Compensator.fit(contrast, ph.contrast_frames.index(ph.reference), ph.reference_mask, cfg)
+        comp = Compensator.fit(
+            contrast, ph.contrast_frames.index(ph.reference), ph.reference_mask, cfg
+        )
         learn.append((comp.training.track_s, comp.training.fit_s))
     lk = {
         "winSize": (cfg.lk_win_size, cfg.lk_win_size),
         "maxLevel": cfg.lk_max_level,
-        "criteria": (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, cfg.lk_max_iter, cfg.lk_epsilon),
+        "criteria": (
+            cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT,
+            cfg.lk_max_iter,
+            cfg.lk_epsilon,
+        ),
     }
     pts = comp.nonvascular_corners.reshape(-1, 1, 2)
     ref = comp.reference_frame
@@ -88,8 +94,8 @@ def bench_size(size: int, preset: str, repeats: int, n_frames: int) -> dict:
     return {
         "size": size,
         "preset": preset,
-        "n_vascular": int(len(comp.vascular_corners)),
-        "n_nonvascular": int(len(comp.nonvascular_corners)),
+        "n_vascular": len(comp.vascular_corners),
+        "n_nonvascular": len(comp.nonvascular_corners),
         "n_pairs": comp.model.n_pairs,
         "bare_lk_ms": _median(bare),
         "predict_total_ms": _median(total),
@@ -115,14 +121,19 @@ def main() -> None:
     for r in results:
         st = r["stages_ms"]
         print(
-            f"{r['size']}x{r['size']} {r['preset']}: Nv={r['n_vascular']} Nn={r['n_nonvascular']} "
-            f"pairs={r['n_pairs']} | bare LK {r['bare_lk_ms']:.2f} ms, predict {r['predict_total_ms']:.2f} ms "
-            f"(x{r['ratio_total_over_lk']:.2f}) = track {st['track_ms']:.2f} + predict {st['predict_ms']:.2f} "
-            f"+ GOF {st['gof_ms']:.2f} + warp {st['warp_ms']:.2f} | learning {r['learning_ms']:.1f} ms "
-            f"(fit {r['fit_ms']:.2f} ms, k={r['k_contrast']}) | peak MiB by frames {r['peak_mib_by_frames']}"
+            f"{r['size']}x{r['size']} {r['preset']}: Nv={r['n_vascular']} "
+            f"Nn={r['n_nonvascular']} pairs={r['n_pairs']}\n"
+            f"  bare LK {r['bare_lk_ms']:.2f} ms, predict {r['predict_total_ms']:.2f} ms "
+            f"(x{r['ratio_total_over_lk']:.2f} the bare LK)\n"
+            f"  = track {st['track_ms']:.2f} + predict {st['predict_ms']:.2f} "
+            f"+ GOF {st['gof_ms']:.2f} + warp {st['warp_ms']:.2f}\n"
+            f"  learning {r['learning_ms']:.1f} ms "
+            f"(fit {r['fit_ms']:.2f} ms, k={r['k_contrast']})\n"
+            f"  peak MiB by live frames kept {r['peak_mib_by_frames']}"
         )
     if len(results) > 1:
-        print(f"1024/512 predict time ratio: {results[1]['predict_total_ms'] / results[0]['predict_total_ms']:.2f}")
+        ratio = results[1]["predict_total_ms"] / results[0]["predict_total_ms"]
+        print(f"1024/512 predict time ratio: {ratio:.2f}")
     if args.json:
         with open(args.json, "w") as fh:
             json.dump(results, fh, indent=2)

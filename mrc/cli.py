@@ -11,6 +11,7 @@ import csv
 import logging
 import sys
 from collections.abc import Sequence as SequenceABC
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -27,7 +28,14 @@ from mrc.pipeline import (
     score_run,
 )
 
-__all__ = ["main", "resolve_run_inputs"]
+__all__ = [
+    "RunInputs",
+    "add_run_args",
+    "config_from_args",
+    "main",
+    "resolve_run_inputs",
+    "save_mask",
+]
 
 log = logging.getLogger("mrc")
 
@@ -75,21 +83,35 @@ def config_from_args(args: argparse.Namespace) -> MRCConfig:
     return cfg.replace(**changes) if changes else cfg
 
 
-def resolve_run_inputs(seq, args: argparse.Namespace):
+@dataclass(frozen=True)
+class RunInputs:
+    """What a run needs besides the frames, and how each was chosen."""
+
+    reference: int
+    contrast_frames: tuple[int, ...]
+    mask: np.ndarray
+    fov_mask: np.ndarray | None
+    notes: tuple[str, ...]
+    mask_is_auto: bool
+
+
+def resolve_run_inputs(seq, args: argparse.Namespace) -> RunInputs:
     """Reference, contrasted frames, mask and FOV from the flags, the sequence or 'auto'.
 
-    Returns ``(reference, contrast_frames, mask, fov_mask, notes)`` where ``notes`` lists
-    what was chosen automatically.
+    Flags win; a phantom folder supplies its own values; anything else is chosen
+    automatically (:mod:`mrc.auto`, :mod:`mrc.fov`) and listed in ``notes``.
     """
     from mrc import auto
     from mrc.io import load_mask
 
     n = seq.frames.shape[0]
     notes: list[str] = []
+    energy = None
     if args.contrast_frames in (None, "auto") and (
         args.contrast_frames == "auto" or seq.contrast_frames is None
     ):
         phase = auto.detect_contrast_phase(seq.frames)
+        energy = phase.energy
         contrast = phase.frames
         notes.append(f"contrast frames {contrast[0]}-{contrast[-1]} detected automatically")
     elif args.contrast_frames is None:
@@ -98,7 +120,7 @@ def resolve_run_inputs(seq, args: argparse.Namespace):
         contrast = parse_frame_range(args.contrast_frames, n)
 
     if args.reference in (None, "auto") and (args.reference == "auto" or seq.reference is None):
-        reference = auto.pick_reference(seq.frames, contrast)
+        reference = auto.pick_reference(seq.frames, contrast, energy=energy)
         notes.append(f"reference frame {reference} picked automatically")
     elif args.reference is None:
         reference = int(seq.reference)
@@ -109,14 +131,6 @@ def resolve_run_inputs(seq, args: argparse.Namespace):
             raise InputError(
                 f"--reference: expected a frame index or 'auto', got {args.reference!r}"
             ) from None
-
-    if args.mask in (None, "auto") and (args.mask == "auto" or seq.mask is None):
-        mask = auto.segment_vessels(seq.frames[reference])
-        notes.append(f"vessel mask segmented automatically ({int(mask.sum())} pixels)")
-    elif args.mask is None:
-        mask = seq.mask
-    else:
-        mask = load_mask(args.mask, seq.frames.shape[1:])
 
     if args.fov == "none":
         fov = None
@@ -132,7 +146,41 @@ def resolve_run_inputs(seq, args: argparse.Namespace):
             notes.append(f"field of view detected ({fov.mean():.0%} of the image)")
     else:
         fov = load_mask(args.fov, seq.frames.shape[1:])
-    return reference, contrast, mask, fov, notes
+    mask_is_auto = args.mask in (None, "auto") and (args.mask == "auto" or seq.mask is None)
+    if mask_is_auto:
+        response = auto.vessel_response(seq.frames, reference, contrast, fov_mask=fov)
+        min_size = max(16, round(100 * seq.frames[0].size / 512**2))
+        mask = auto.segment_vessels(response, min_size=min_size)
+        notes.append(
+            f"vessel mask segmented automatically from the {response.kind} image "
+            f"({int(mask.sum())} pixels)"
+        )
+    elif args.mask is None:
+        mask = seq.mask
+    else:
+        mask = load_mask(args.mask, seq.frames.shape[1:])
+
+    return RunInputs(
+        reference=reference,
+        contrast_frames=tuple(contrast),
+        mask=mask,
+        fov_mask=fov,
+        notes=tuple(notes),
+        mask_is_auto=mask_is_auto,
+    )
+
+
+def save_mask(path: str | Path, mask: np.ndarray) -> Path:
+    """Write a vessel mask as an 8-bit PNG (0/255), atomically."""
+    import cv2
+
+    def write(tmp: Path) -> None:
+        ok, buf = cv2.imencode(".png", mask.astype(np.uint8) * 255)
+        if not ok:
+            raise InputError(f"{path}: could not encode the mask as PNG")
+        tmp.write_bytes(buf.tobytes())
+
+    return atomic_write(path, write)
 
 
 def _cmd_phantom(args: argparse.Namespace) -> int:
@@ -167,29 +215,40 @@ def _cmd_compensate(args: argparse.Namespace) -> int:
 
     seq = load_sequence(args.input, pixel_mm=args.pixel_mm)
     config = config_from_args(args)
-    reference, contrast, mask, fov, notes = resolve_run_inputs(seq, args)
-    for note in notes:
+    inputs = resolve_run_inputs(seq, args)
+    for note in inputs.notes:
         print(f"{seq.name}: {note}")
+    out = Path(args.out) if args.out else Path(f"{seq.name}-{args.method}.npz")
+    if inputs.mask_is_auto:
+        mask_path = out.with_name(f"{out.stem}-mask.png")
+        save_mask(mask_path, inputs.mask)
+        print(f"{seq.name}: saved the automatic vessel mask to {mask_path} (edit it, pass --mask)")
     run = run_sequence(
         seq.frames,
-        reference=reference,
-        contrast_frames=contrast,
-        mask=mask,
+        reference=inputs.reference,
+        contrast_frames=inputs.contrast_frames,
+        mask=inputs.mask,
         method=args.method,
         config=config,
-        fov_mask=fov,
+        fov_mask=inputs.fov_mask,
     )
-    out = Path(args.out) if args.out else Path(f"{seq.name}-{args.method}.npz")
     save_run(out, run, pixel_spacing_mm=seq.pixel_spacing_mm)
     live = run.live_frames
     n_lost = int(run.lost[live].sum())
-    line = (
-        f"{seq.name}: {args.method} on {len(live)} live frames, "
-        f"learning {run.learning_time_s:.3f} s, "
-        f"{np.median(run.ms_per_frame[live]):.1f} ms/frame (median), {n_lost} frames lost"
+    if len(live):
+        line = f"{seq.name}: {args.method} on {len(live)} live frames"
+        timed = live
+    else:
+        line = (
+            f"{seq.name}: {args.method}: all {len(run.lost)} frames are contrasted, no live frame"
+        )
+        timed = np.arange(len(run.lost))
+    line += (
+        f", learning {run.learning_time_s:.3f} s, "
+        f"{np.median(run.ms_per_frame[timed]):.1f} ms/frame (median), {n_lost} frames lost"
     )
     truth = _truth_for(Path(args.input))
-    if truth is not None:
+    if truth is not None and len(live):
         scores = score_run(
             run.masks, truth.masks, live, pixel_spacing_mm=seq.pixel_spacing_mm, lost=run.lost
         )

@@ -12,7 +12,13 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from mrc.compensator import IntensityWindow, Prediction, StageTimings, check_stack, check_vessel_mask
+from mrc.compensator import (
+    IntensityWindow,
+    Prediction,
+    StageTimings,
+    check_stack,
+    check_vessel_mask,
+)
 from mrc.config import MRCConfig
 from mrc.errors import InputError
 
@@ -73,7 +79,9 @@ def check_fit_inputs(
     )
 
 
-def check_live_frame(frame: np.ndarray, shape: tuple[int, ...], window: IntensityWindow) -> np.ndarray:
+def check_live_frame(
+    frame: np.ndarray, shape: tuple[int, ...], window: IntensityWindow
+) -> np.ndarray:
     """Validate a live frame against the reference size and window it to uint8."""
     frame = np.asarray(frame)
     if frame.shape != tuple(shape):

@@ -143,7 +143,8 @@ class DenseFlowCompensator:
             vascular = even_subsample(grid_points(vascular_region, 1), max_vascular_points)
         nonvascular = even_subsample(grid_points(nonvascular_region, nonvascular_step),
                                      max_nonvascular_points)
-        if len(vascular) < cfg.min_vascular_corners or len(nonvascular) < cfg.min_nonvascular_corners:
+        n_v, n_n = len(vascular), len(nonvascular)
+        if n_v < cfg.min_vascular_corners or n_n < cfg.min_nonvascular_corners:
             raise NotEnoughCornersError(
                 f"dense: {len(vascular)} vascular and {len(nonvascular)} non-vascular grid "
                 f"points (need {cfg.min_vascular_corners} and {cfg.min_nonvascular_corners}); "

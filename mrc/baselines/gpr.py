@@ -204,7 +204,7 @@ def fit_gpr_model(
     yc = y - y_mean[..., None]
     y_var = np.maximum(yc.var(axis=-1), 1e-6)  # (Nv, 2)
 
-    n_e, n_c = len(ETA_GRID), len(C_GRID)
+    n_e = len(ETA_GRID)
     eta_index = np.zeros((nv, m_p, 2), np.int8)
     c_best = np.zeros((nv, m_p, 2))
     loglik = np.zeros((nv, m_p, 2), np.float32)
@@ -322,7 +322,7 @@ class GPRCompensator:
     >>> ph = make_phantom(seed=0, n_frames=20, n_contrast=14)
     >>> m = GPRCompensator.fit(ph.frames[:14], ph.reference, ph.reference_mask,
     ...                        fov_mask=ph.fov_mask, n_partners=50)
-    >>> m.predict(ph.frames[18]).lost
+    >>> m.predict(ph.frames[10]).lost  # inside the training range of the breathing
     False
     """
 

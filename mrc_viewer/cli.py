@@ -1,0 +1,180 @@
+"""The ``mrc-viewer`` command: Rerun review recordings of MRC runs, and the app.
+
+``mrc-viewer run INPUT [...]`` records a run (live to a viewer, or to an ``.rrd``);
+``mrc-viewer`` alone or ``mrc-viewer app [...]`` starts the app (:mod:`mrc_viewer.app`)
+when it is installed. Every user mistake ends as one line on stderr,
+``mrc-viewer: error: ...``, and exit code 2 for a bad command line or 1 for a bad input.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import importlib.util
+import logging
+import sys
+from collections.abc import Sequence as SequenceABC
+from pathlib import Path
+
+import rerun as rr
+
+from mrc.cli import add_run_args, config_from_args, resolve_run_inputs
+from mrc.errors import MRCError
+
+__all__ = ["build_parser", "main"]
+
+PROG = "mrc-viewer"
+
+
+def _jpeg_quality(text: str) -> int:
+    try:
+        q = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a quality 1..100, got {text!r}") from None
+    if not 1 <= q <= 100:
+        raise argparse.ArgumentTypeError(f"expected a quality in 1..100, got {q}")
+    return q
+
+
+def _opacity(text: str) -> float:
+    try:
+        a = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number in [0, 1], got {text!r}") from None
+    if not 0.0 <= a <= 1.0:
+        raise argparse.ArgumentTypeError(f"expected a number in [0, 1], got {a}")
+    return a
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The ``mrc-viewer`` argument parser."""
+    parser = argparse.ArgumentParser(
+        prog=PROG, description="Rerun review recordings of MRC runs, and the MRC app"
+    )
+    parser.add_argument("-v", "--verbose", action="store_true", help="more output")
+    sub = parser.add_subparsers(dest="command")
+    p = sub.add_parser(
+        "run",
+        help="record a run: live to a viewer or to an .rrd file",
+        conflict_handler="resolve",  # --method below replaces the single-valued one
+        description="Fit, predict every frame and log it all to Rerun. Without --save, "
+        "--connect, --serve or --stdout the recording goes to "
+        "recordings/<sequence>-<method>-<UTC time>.rrd.",
+    )
+    add_run_args(p)
+    p.add_argument(
+        "--method",
+        action="append",
+        default=None,
+        help="mrc (default) or a baseline; repeat it or give a comma list (mrc,static) "
+        "to compare methods side by side",
+    )
+    p.add_argument("--jpeg", type=_jpeg_quality, default=None, metavar="Q",
+                   help="JPEG-compress the live image at quality Q (default: lossless PNG)")
+    p.add_argument("--opacity", type=_opacity, default=0.5, metavar="A",
+                   help="opacity of the roadmap overlay in the default layout (default 0.5)")
+    rr.script_add_args(p)
+    sub.add_parser("app", help="start the MRC app", add_help=False)
+    return parser
+
+
+def _run_app(argv: list[str]) -> int:
+    if importlib.util.find_spec("mrc_viewer.app") is None:
+        print(f"{PROG}: error: the app is not installed (no module mrc_viewer.app); "
+              f"use '{PROG} run INPUT' to record a run", file=sys.stderr)
+        return 1
+    try:
+        app = importlib.import_module("mrc_viewer.app")
+    except ImportError as exc:
+        print(f"{PROG}: error: the app cannot start: {exc}", file=sys.stderr)
+        return 1
+    return int(app.main(argv) or 0)
+
+
+def _cmd_run(args: argparse.Namespace) -> int:
+    from mrc.io import load_sequence
+    from mrc_viewer.recording import parse_methods, record_run
+    from mrc_viewer.sinks import APPLICATION_ID, default_recording_path, file_recording
+
+    seq = load_sequence(args.input, pixel_mm=args.pixel_mm)
+    config = config_from_args(args)
+    methods = parse_methods(args.method or ["mrc"])
+    inputs = resolve_run_inputs(seq, args)
+    for note in inputs.notes:
+        print(f"{seq.name}: {note}")
+    truth = None
+    input_path = Path(args.input)
+    if input_path.is_dir() and (input_path / "truth.npz").is_file():
+        from mrc.phantom import load_truth
+
+        truth = load_truth(input_path)
+    run_kwargs = dict(
+        reference=inputs.reference, contrast_frames=inputs.contrast_frames, mask=inputs.mask,
+        fov_mask=inputs.fov_mask, method=methods, config=config, truth=truth,
+        jpeg_quality=args.jpeg, opacity=args.opacity, notes=inputs.notes,
+    )
+    name = f"{seq.name} · {', '.join(methods)}"
+    if args.stdout or args.serve or args.connect or args.url:
+        rec = rr.RecordingStream(APPLICATION_ID)
+        if args.stdout:
+            rec.stdout()
+        elif args.serve:
+            rr.serve_web_viewer(open_browser=True, connect_to=rec.serve_grpc())
+        else:
+            rec.connect_grpc(args.url)
+        rec.send_recording_name(name)
+        summary = record_run(seq, recording=rec, **run_kwargs)
+        rec.flush()
+        where = "the viewer"
+    else:
+        out = Path(args.save) if args.save else default_recording_path(seq.name, methods)
+        try:
+            with file_recording(out, recording_name=name) as rec:
+                summary = record_run(seq, recording=rec, **run_kwargs)
+        except KeyboardInterrupt:
+            from mrc_viewer.sinks import partial_path
+
+            print(f"{PROG}: interrupted; partial recording kept at {partial_path(out)}",
+                  file=sys.stderr)
+            return 130
+        where = str(out)
+    if not args.stdout:
+        for s in summary.methods:
+            print(f"{seq.name}: {s.line()}")
+        print(f"{seq.name}: {summary.n_frames} frames recorded at "
+              f"{summary.median_loop_ms:.1f} ms/frame (median loop); wrote {where}")
+    if args.serve:
+        rr.script_teardown(args)
+    return 0
+
+
+def main(argv: SequenceABC[str] | None = None) -> int:
+    """Entry point of ``mrc-viewer``; returns the exit code."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] == "app":
+        return _run_app(argv[1:])
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.command != "run":
+        parser.print_usage(sys.stderr)
+        print(f"{PROG}: error: expected a command: run or app", file=sys.stderr)
+        return 2
+    root = logging.getLogger()
+    if not root.handlers:  # like logging.basicConfig, but the level is the handler's: the
+        # recording still receives the INFO messages that the terminal does not show
+        handler = logging.StreamHandler()
+        handler.setFormatter(logging.Formatter(f"{PROG}: %(message)s"))
+        handler.setLevel(logging.INFO if args.verbose else logging.WARNING)
+        root.addHandler(handler)
+    try:
+        return _cmd_run(args)
+    except MRCError as exc:
+        print(f"{PROG}: error: {exc}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print(f"{PROG}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

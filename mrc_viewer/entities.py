@@ -1,0 +1,210 @@
+"""Entity paths, class ids and the default blueprint of MRC review recordings.
+
+The paths are a contract (documented in ``docs/RECORDINGS.md``): the app and any script
+that reads a recording back rely on them, so change them only together with that file.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import rerun as rr
+import rerun.blueprint as rrb
+
+__all__ = [
+    "CLASSES",
+    "LIVE_IMAGE",
+    "LIVE_TRUTH",
+    "LOGS",
+    "LOOP_MS",
+    "REFERENCE_IMAGE",
+    "REFERENCE_MASK",
+    "RUN_INFO",
+    "SUMMARY",
+    "ClassId",
+    "MethodPaths",
+    "annotation_context",
+    "make_blueprint",
+]
+
+#: Sequence-level entities (shared by every method of a recording).
+LIVE_IMAGE = "/live/image"
+LIVE_TRUTH = "/live/truth"
+REFERENCE_IMAGE = "/reference/image"
+REFERENCE_MASK = "/reference/vessel_mask"
+RUN_INFO = "/info/run"
+SUMMARY = "/info/summary"
+LOGS = "/logs"
+LOOP_MS = "/timing/loop_ms"
+
+
+class ClassId:
+    """Class ids of the annotation context (segmentation classes and point kinds)."""
+
+    BACKGROUND = 0
+    ROADMAP = 1
+    TRUE_VESSELS = 2
+    REFERENCE_VESSELS = 3
+    VASCULAR = 10
+    NONVASCULAR = 11
+    FAILED = 12
+    GOF_REJECTED = 13
+    TRAINING_VASCULAR = 14
+    TRAINING_NONVASCULAR = 15
+    MODELLED = 16
+    UNMODELLED = 17
+
+
+#: (id, label, RGBA colour) of every class.
+CLASSES: tuple[tuple[int, str, tuple[int, int, int, int]], ...] = (
+    (ClassId.BACKGROUND, "background", (0, 0, 0, 0)),
+    (ClassId.ROADMAP, "predicted roadmap", (255, 80, 40, 255)),
+    (ClassId.TRUE_VESSELS, "true vessels (phantom)", (40, 220, 90, 255)),
+    (ClassId.REFERENCE_VESSELS, "reference vessel mask", (40, 150, 255, 255)),
+    (ClassId.VASCULAR, "vascular corner (predicted)", (255, 190, 0, 255)),
+    (ClassId.NONVASCULAR, "non-vascular corner (tracked)", (0, 220, 255, 255)),
+    (ClassId.FAILED, "non-vascular corner (tracking failed)", (255, 0, 255, 255)),
+    (ClassId.GOF_REJECTED, "pair prediction rejected by GOF", (255, 30, 30, 255)),
+    (ClassId.TRAINING_VASCULAR, "vascular corner (training)", (255, 190, 0, 255)),
+    (ClassId.TRAINING_NONVASCULAR, "non-vascular corner (training)", (0, 220, 255, 255)),
+    (ClassId.MODELLED, "modelled vascular corner (radius ~ pairs)", (255, 190, 0, 255)),
+    (ClassId.UNMODELLED, "unmodelled vascular corner", (160, 160, 160, 255)),
+)
+
+
+def annotation_context() -> rr.AnnotationContext:
+    """The annotation context logged statically at the root of every recording."""
+    return rr.AnnotationContext(
+        [rr.AnnotationInfo(id=i, label=label, color=color) for i, label, color in CLASSES]
+    )
+
+
+class MethodPaths:
+    """Entity paths of one method, all under ``/methods/<name>``."""
+
+    def __init__(self, method: str) -> None:
+        self.method = method
+        self.root = f"/methods/{rr.escape_entity_path_part(method)}"
+        r = self.root
+        self.roadmap = f"{r}/roadmap"
+        self.lost = f"{r}/lost"
+        self.events = f"{r}/events"
+        self.vascular = f"{r}/points/vascular"
+        self.nonvascular = f"{r}/points/nonvascular"
+        self.failed = f"{r}/points/failed"
+        self.gof_rejected = f"{r}/points/gof_rejected"
+        self.vascular_flow = f"{r}/flows/vascular"
+        self.nonvascular_flow = f"{r}/flows/nonvascular"
+        self.training_vascular = f"{r}/training/vascular"
+        self.training_nonvascular = f"{r}/training/nonvascular"
+        self.modelled = f"{r}/training/modelled_corners"
+        self.pairs_chart = f"{r}/training/pairs_per_vascular"
+        self.timing = f"{r}/timing_ms"
+        self.inlier_pairs = f"{r}/tracking/inlier_pairs"
+        self.gof_rate = f"{r}/tracking/gof_rejection_rate"
+        self.displacement = f"{r}/tracking/mean_displacement_px"
+        self.lost_flag = f"{r}/tracking/lost"
+        self.accuracy = f"{r}/accuracy"
+
+    def timing_stage(self, stage: str) -> str:
+        """Series of one stage (``track``, ``predict``, ``gof``, ``warp``, ``total``)."""
+        return f"{self.timing}/{stage}"
+
+    def md(self, unit: str) -> str:
+        """Mean distance series; ``unit`` is ``"mm"`` or ``"px"`` (no pixel spacing)."""
+        return f"{self.accuracy}/md_{unit}"
+
+    @property
+    def r(self) -> str:
+        """Centerline coverage series."""
+        return f"{self.accuracy}/r"
+
+    @property
+    def per_frame(self) -> tuple[str, ...]:
+        """Entities logged on every frame of the live loop."""
+        return (
+            self.roadmap,
+            self.vascular,
+            self.nonvascular,
+            self.failed,
+            self.gof_rejected,
+            self.vascular_flow,
+            self.nonvascular_flow,
+            *(self.timing_stage(s) for s in ("track", "predict", "gof", "warp", "total")),
+            self.inlier_pairs,
+            self.gof_rate,
+            self.displacement,
+            self.lost_flag,
+        )
+
+
+def make_blueprint(
+    methods: Sequence[str], *, has_truth: bool, opacity: float = 0.5, md_unit: str = "mm"
+) -> rrb.Blueprint:
+    """The default layout: live views on top, reference beside them, series below.
+
+    One live view per method (image, predicted roadmap at ``opacity``, true mask in
+    phantom runs, corners and flows); the reference frame with its vessel mask and the
+    modelled corners beside them, above tabs with the run's configuration, the summary,
+    the pairs per vascular corner and the log; time series of stage timings, tracking and
+    (with truth) accuracy below.
+    """
+    if not 0.0 <= opacity <= 1.0:
+        raise ValueError(f"opacity: expected a value in [0, 1], got {opacity}")
+    paths = [MethodPaths(m) for m in methods]
+    seg = rr.SegmentationImage.from_fields(opacity=opacity).visualizer
+    live_views = []
+    for p in paths:
+        contents = [LIVE_IMAGE, p.roadmap, p.lost, f"{p.root}/points/**", f"{p.root}/flows/**",
+                    p.training_vascular, p.training_nonvascular]
+        overrides = {p.roadmap: seg()}
+        if has_truth:
+            contents.append(LIVE_TRUTH)
+            overrides[LIVE_TRUTH] = seg()
+        live_views.append(
+            rrb.Spatial2DView(
+                name=f"live · {p.method}", origin="/", contents=contents, overrides=overrides
+            )
+        )
+    reference = rrb.Spatial2DView(
+        name="reference",
+        origin="/",
+        contents=[REFERENCE_IMAGE, REFERENCE_MASK, *(p.modelled for p in paths)],
+        overrides={REFERENCE_MASK: seg()},
+    )
+    tabs = rrb.Tabs(
+        rrb.TextDocumentView(name="configuration", origin=RUN_INFO),
+        rrb.TextDocumentView(name="summary", origin=SUMMARY),
+        *(rrb.BarChartView(name=f"pairs per vascular corner · {p.method}", origin=p.pairs_chart)
+          for p in paths),
+        rrb.TextLogView(name="log", contents=[f"{LOGS}/**", *(p.events for p in paths)]),
+    )
+    top = rrb.Horizontal(
+        *live_views,
+        rrb.Vertical(reference, tabs, row_shares=[3, 2]),
+        column_shares=[3] * len(live_views) + [2],
+    )
+    series = [
+        rrb.TimeSeriesView(
+            name="ms per stage", contents=[LOOP_MS, *(f"{p.timing}/**" for p in paths)]
+        ),
+        rrb.Tabs(
+            rrb.TimeSeriesView(name="inlier pairs", contents=[p.inlier_pairs for p in paths]),
+            rrb.TimeSeriesView(name="GOF rejection rate", contents=[p.gof_rate for p in paths]),
+            rrb.TimeSeriesView(
+                name="mean displacement (px)", contents=[p.displacement for p in paths]
+            ),
+            rrb.TimeSeriesView(name="tracking lost", contents=[p.lost_flag for p in paths]),
+        ),
+    ]
+    if has_truth:
+        series.append(
+            rrb.Tabs(
+                rrb.TimeSeriesView(name=f"MD ({md_unit})", contents=[p.md(md_unit) for p in paths]),
+                rrb.TimeSeriesView(name="R", contents=[p.r for p in paths]),
+            )
+        )
+    return rrb.Blueprint(
+        rrb.Vertical(top, rrb.Horizontal(*series), row_shares=[3, 2]),
+        collapse_panels=False,
+    )

@@ -1,0 +1,619 @@
+"""Turn an MRC run into a Rerun recording: images, roadmaps, corners, flows and series.
+
+:class:`RecordingLogger` maps engine results (a :class:`mrc.Prediction`, a fitted method,
+frame scores) onto the entities of :mod:`mrc_viewer.entities`, into any
+``rr.RecordingStream`` (file, viewer, memory or binary stream). :func:`record_run` is the
+work function behind ``mrc-viewer run``: fit, predict every frame, log as it goes.
+
+Convention: frame indices are positions in the whole sequence; points are ``(x, y)``
+pixels, origin top-left; flows go reference -> frame.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import cv2
+import numpy as np
+import rerun as rr
+
+from mrc.compensator import Prediction
+from mrc.config import MRCConfig
+from mrc.errors import InputError
+from mrc.metrics import FrameScore, SequenceSummary, centerline, score_frame, summarize
+from mrc.pipeline import Method, fit_method, validate_run_spec
+from mrc_viewer.entities import (
+    LIVE_IMAGE,
+    LIVE_TRUTH,
+    LOGS,
+    LOOP_MS,
+    REFERENCE_IMAGE,
+    REFERENCE_MASK,
+    RUN_INFO,
+    SUMMARY,
+    ClassId,
+    MethodPaths,
+    annotation_context,
+    make_blueprint,
+)
+
+__all__ = [
+    "MethodSummary",
+    "RecordingLogHandler",
+    "RecordingLogger",
+    "RunSummary",
+    "parse_methods",
+    "record_run",
+]
+
+log = logging.getLogger("mrc.viewer")
+
+_STAGES = ("track", "predict", "gof", "warp", "total")
+
+
+class RecordingLogHandler(rr.LoggingHandler):
+    """Python logging into one given recording, as ``TextLog`` rows at ``entity``.
+
+    ``rr.LoggingHandler`` writes to the thread's active recording; this one writes to the
+    stream it was given, so a run never leaks its log into another recording.
+    """
+
+    def __init__(self, recording: rr.RecordingStream, entity: str = LOGS) -> None:
+        super().__init__(entity)
+        self._recording = recording
+
+    def emit(self, record: logging.LogRecord) -> None:
+        """Log ``record`` as a ``TextLog`` on the current frame."""
+        try:
+            level = self.LVL2NAME.get(record.levelno) or rr.TextLogLevel(record.levelname)
+            text = f"{record.name}: {record.getMessage()}"
+            self._recording.log(self.path_prefix, rr.TextLog(text, level=level))
+        except Exception:  # a logging handler must never raise into the caller
+            self.handleError(record)
+
+
+@dataclass
+class MethodSummary:
+    """What one method did over the sequence."""
+
+    method: str
+    learning_time_s: float
+    ms_per_frame: list[float] = field(default_factory=list)
+    live_ms: list[float] = field(default_factory=list)
+    n_lost: int = 0
+    accuracy: SequenceSummary | None = None
+
+    @property
+    def median_ms(self) -> float:
+        """Median prediction time over the live frames, ms (NaN if none)."""
+        values = self.live_ms or self.ms_per_frame
+        return float(np.median(values)) if values else float("nan")
+
+    def line(self) -> str:
+        """One human-readable line."""
+        text = (
+            f"{self.method}: learning {self.learning_time_s:.3f} s, "
+            f"{self.median_ms:.1f} ms/frame (median over live frames), {self.n_lost} frames lost"
+        )
+        return text + (f"; {self.accuracy.line()}" if self.accuracy is not None else "")
+
+
+@dataclass
+class RunSummary:
+    """What :func:`record_run` recorded."""
+
+    n_frames: int
+    methods: list[MethodSummary]
+    loop_ms: list[float] = field(default_factory=list)
+
+    @property
+    def median_loop_ms(self) -> float:
+        """Median wall time of one frame of the loop (all methods and logging), ms."""
+        return float(np.median(self.loop_ms)) if self.loop_ms else float("nan")
+
+
+def _fmt(value: Any) -> str:
+    if isinstance(value, float):
+        return "—" if math.isnan(value) else f"{value:.4g}"
+    return str(value)
+
+
+class RecordingLogger:
+    """Logs MRC results into one recording stream.
+
+    Parameters
+    ----------
+    recording : rr.RecordingStream
+        Where to log (its sinks are the caller's business).
+    methods : sequence of str
+        Method names; each gets the entities of :class:`MethodPaths`.
+    shape : (int, int)
+        ``(H, W)`` of the frames.
+    jpeg_quality : int, optional
+        Compress the live image as JPEG at this quality (1-100); default lossless PNG.
+    lossless : {"png", "raw"}
+        Lossless encoding of the live image when ``jpeg_quality`` is None.
+    opacity : float
+        Opacity of the segmentation overlays in the default blueprint.
+    has_truth : bool
+        Phantom run: a true mask per frame and accuracy series.
+    md_unit : {"mm", "px"}
+        Unit of MD (``"px"`` when the sequence has no pixel spacing).
+    """
+
+    def __init__(
+        self,
+        recording: rr.RecordingStream,
+        *,
+        methods: Sequence[str],
+        shape: tuple[int, int],
+        jpeg_quality: int | None = None,
+        lossless: str = "png",
+        opacity: float = 0.5,
+        has_truth: bool = False,
+        md_unit: str = "mm",
+    ) -> None:
+        if jpeg_quality is not None and not (
+            isinstance(jpeg_quality, int) and 1 <= jpeg_quality <= 100
+        ):
+            raise InputError(f"--jpeg: expected a quality in 1..100, got {jpeg_quality!r}")
+        if lossless not in ("png", "raw"):
+            raise InputError(f"lossless: expected 'png' or 'raw', got {lossless!r}")
+        if not 0.0 <= float(opacity) <= 1.0:
+            raise InputError(f"--opacity: expected a value in [0, 1], got {opacity!r}")
+        if md_unit not in ("mm", "px"):
+            raise InputError(f"md_unit: expected 'mm' or 'px', got {md_unit!r}")
+        if not methods:
+            raise InputError("methods: need at least one method")
+        self.recording = recording
+        self.methods = list(methods)
+        self.paths = {m: MethodPaths(m) for m in self.methods}
+        self.shape = tuple(int(v) for v in shape)
+        self.jpeg_quality = jpeg_quality
+        self.lossless = lossless
+        self.opacity = float(opacity)
+        self.has_truth = has_truth
+        self.md_unit = md_unit
+        self._lost: dict[str, bool] = dict.fromkeys(self.methods, False)
+        self._training_end: dict[str, int] = {}
+
+    # ------------------------------------------------------------------ static content
+
+    def blueprint(self):
+        """The default blueprint of this recording (see :func:`make_blueprint`)."""
+        return make_blueprint(
+            self.methods, has_truth=self.has_truth, opacity=self.opacity, md_unit=self.md_unit
+        )
+
+    def send_blueprint(self) -> None:
+        """Send the default blueprint (active and default) with the recording."""
+        self.recording.send_blueprint(self.blueprint(), make_active=True, make_default=True)
+
+    def log_setup(self) -> None:
+        """Static annotation context and the names of every time series."""
+        rec = self.recording
+        rec.log("/", annotation_context(), static=True)
+        rec.log(LOOP_MS, rr.SeriesLines(names="loop (all methods + logging)"), static=True)
+        for m, p in self.paths.items():
+            for stage in _STAGES:
+                rec.log(p.timing_stage(stage), rr.SeriesLines(names=f"{m} {stage}"), static=True)
+            rec.log(p.inlier_pairs, rr.SeriesLines(names=f"{m} inlier pairs"), static=True)
+            rec.log(p.gof_rate, rr.SeriesLines(names=f"{m} GOF rejection"), static=True)
+            rec.log(p.displacement, rr.SeriesLines(names=f"{m} mean displacement px"),
+                    static=True)
+            rec.log(p.lost_flag, rr.SeriesLines(names=f"{m} lost"), static=True)
+            if self.has_truth:
+                rec.log(p.md(self.md_unit), rr.SeriesLines(names=f"{m} MD {self.md_unit}"),
+                        static=True)
+                rec.log(p.r, rr.SeriesLines(names=f"{m} R"), static=True)
+
+    def log_run_info(
+        self,
+        *,
+        name: str,
+        shape: tuple[int, ...],
+        dtype: str,
+        metadata: dict[str, Any],
+        reference: int,
+        contrast_frames: Sequence[int],
+        configs: dict[str, dict[str, Any]],
+        pixel_spacing_mm: float | None = None,
+        spacing_source: str = "none",
+        frame_time_ms: Any = None,
+        notes: Sequence[str] = (),
+    ) -> None:
+        """Static markdown document: sequence, metadata, inputs and configuration.
+
+        ``name`` must be the sequence's file stem and ``metadata`` its de-identified
+        metadata: nothing else about the source (e.g. its absolute path) is logged.
+        """
+        if isinstance(frame_time_ms, np.ndarray):
+            ft = f"per frame, median {float(np.median(frame_time_ms)):.2f} ms"
+        else:
+            ft = "unknown" if frame_time_ms is None else f"{float(frame_time_ms):.2f} ms"
+        cf = list(contrast_frames)
+        lines = [
+            f"# MRC run: {name}",
+            "",
+            "| | |",
+            "| --- | --- |",
+            f"| frames | {shape[0]} x {shape[1]} x {shape[2]} ({dtype}) |",
+            f"| pixel spacing | {_fmt(pixel_spacing_mm)} mm ({spacing_source}) |",
+            f"| frame time | {ft} |",
+            f"| reference frame | {reference} |",
+            f"| contrasted frames | {cf[0]}-{cf[-1]} ({len(cf)}) |",
+            f"| methods | {', '.join(self.methods)} |",
+            f"| live image | {self._image_codec()} |",
+        ]
+        if notes:
+            lines += ["", "## Chosen automatically", "", *(f"- {n}" for n in notes)]
+        lines += ["", "## Sequence metadata (de-identified)", ""]
+        if metadata:
+            lines += ["| field | value |", "| --- | --- |"]
+            lines += [f"| {k} | {_fmt(v)} |" for k, v in sorted(metadata.items())]
+        else:
+            lines.append("none")
+        for m, cfg in configs.items():
+            lines += ["", f"## Configuration: {m}", "", "```json",
+                      json.dumps(cfg, indent=2, sort_keys=True, default=str), "```"]
+        self.recording.log(
+            RUN_INFO, rr.TextDocument("\n".join(lines), media_type=rr.MediaType.MARKDOWN),
+            static=True,
+        )
+
+    def log_reference(self, image: np.ndarray, mask: np.ndarray) -> None:
+        """Static reference frame (display uint8) and its vessel mask."""
+        rec = self.recording
+        rec.log(REFERENCE_IMAGE, self._image(image, lossless_only=True), static=True)
+        seg = np.where(np.asarray(mask, bool), ClassId.REFERENCE_VESSELS, 0).astype(np.uint8)
+        rec.log(REFERENCE_MASK, rr.SegmentationImage(seg), static=True)
+
+    def log_training(self, method: str, comp: Method, contrast_frames: Sequence[int]) -> None:
+        """Tracked corners on the contrasted frames and the pairs per vascular corner.
+
+        Methods without corners (dense baselines) log nothing here.
+        """
+        p = self.paths[method]
+        corners_v = getattr(comp, "vascular_corners", None)
+        training = getattr(comp, "training", None)
+        if corners_v is None or training is None:
+            return
+        rec = self.recording
+        corners_n = comp.nonvascular_corners
+        cf = list(contrast_frames)
+        for m, frame in enumerate(cf):
+            self._set_frame(frame, None)
+            tv = training.vascular_tracked[m]
+            tn = training.nonvascular_tracked[m]
+            rec.log(p.training_vascular, rr.Points2D(
+                (corners_v + training.vascular_flows[m])[tv],
+                class_ids=np.full(int(tv.sum()), ClassId.TRAINING_VASCULAR, np.uint16),
+                radii=2.0))
+            rec.log(p.training_nonvascular, rr.Points2D(
+                (corners_n + training.nonvascular_flows[m])[tn],
+                class_ids=np.full(int(tn.sum()), ClassId.TRAINING_NONVASCULAR, np.uint16),
+                radii=1.5))
+        self._training_end[method] = max(cf) + 1
+        pairs = np.asarray(training.pairs_per_vascular, np.int64)
+        modelled = pairs > 0
+        rec.log(p.pairs_chart, rr.BarChart(pairs.astype(np.float64)), static=True)
+        rec.log(p.modelled, rr.Points2D(
+            corners_v,
+            class_ids=np.where(modelled, ClassId.MODELLED, ClassId.UNMODELLED).astype(np.uint16),
+            radii=np.where(modelled, 1.0 + np.sqrt(pairs), 1.5).astype(np.float32),
+            labels=[str(int(n)) for n in pairs],
+            show_labels=False), static=True)
+
+    # ------------------------------------------------------------------ per frame
+
+    def set_time(self, frame: int, time_s: float | None) -> None:
+        """Move the recording to ``frame`` (and acquisition ``time`` when known)."""
+        self._set_frame(frame, time_s)
+
+    def log_frame(self, frame: int, image: np.ndarray, true_mask: np.ndarray | None = None,
+                  time_s: float | None = None) -> None:
+        """The live image (display uint8) and, in phantom runs, the true mask."""
+        self._set_frame(frame, time_s)
+        self.recording.log(LIVE_IMAGE, self._image(image))
+        if true_mask is not None:
+            seg = np.where(true_mask, ClassId.TRUE_VESSELS, 0).astype(np.uint8)
+            self.recording.log(LIVE_TRUTH, rr.SegmentationImage(seg, draw_order=0.5))
+
+    def log_prediction(self, method: str, frame: int, pred: Prediction) -> None:
+        """Roadmap, points, flows and per-frame series of one prediction.
+
+        Call after :meth:`log_frame` (same frame). On a lost frame the roadmap is cleared,
+        not drawn, and a "tracking lost: <reason>" banner and log line are logged instead.
+        """
+        rec = self.recording
+        p = self.paths[method]
+        if frame == self._training_end.get(method):
+            rec.log(p.training_vascular, rr.Clear(recursive=False))
+            rec.log(p.training_nonvascular, rr.Clear(recursive=False))
+        if pred.lost:
+            rec.log(p.roadmap, rr.Clear(recursive=False))
+            message = f"tracking lost: {pred.lost_reason or 'no confident roadmap'}"
+            h, w = self.shape
+            rec.log(p.lost, rr.Boxes2D(mins=[0.0, 0.0], sizes=[w - 1.0, h - 1.0],
+                                       labels=[message], colors=[(255, 40, 40)],
+                                       show_labels=True))
+            rec.log(p.events, rr.TextLog(f"frame {frame}: {message}", level=rr.TextLogLevel.WARN))
+        else:
+            seg = np.where(pred.mask, ClassId.ROADMAP, 0).astype(np.uint8)
+            rec.log(p.roadmap, rr.SegmentationImage(seg, draw_order=1.0))
+            if self._lost[method]:
+                rec.log(p.lost, rr.Clear(recursive=False))
+        self._lost[method] = bool(pred.lost)
+
+        valid = np.asarray(pred.vascular_valid, bool)
+        tracked = np.asarray(pred.nonvascular_tracked, bool)
+        self._points(p.vascular, pred.vascular_points[valid], ClassId.VASCULAR, 2.5)
+        self._points(p.nonvascular, pred.nonvascular_points[tracked], ClassId.NONVASCULAR, 1.5)
+        self._points(p.failed, pred.failed_points, ClassId.FAILED, 2.0)
+        self._points(p.gof_rejected, pred.gof_rejected_points, ClassId.GOF_REJECTED, 1.5)
+        self._arrows(p.vascular_flow, pred.vascular_points[valid] - pred.vascular_flow[valid],
+                     pred.vascular_flow[valid], ClassId.VASCULAR)
+        self._arrows(p.nonvascular_flow,
+                     pred.nonvascular_points[tracked] - pred.nonvascular_flow[tracked],
+                     pred.nonvascular_flow[tracked], ClassId.NONVASCULAR)
+        t = pred.timings
+        for stage, value in zip(
+            _STAGES, (t.track_ms, t.predict_ms, t.gof_ms, t.warp_ms, t.total_ms), strict=True
+        ):
+            rec.log(p.timing_stage(stage), rr.Scalars(value))
+        rec.log(p.inlier_pairs, rr.Scalars(float(pred.n_inlier_pairs)))
+        rec.log(p.gof_rate, rr.Scalars(float(pred.gof_rejection_rate)))
+        rec.log(p.displacement, rr.Scalars(float(pred.mean_displacement)))
+        rec.log(p.lost_flag, rr.Scalars(float(pred.lost)))
+
+    def log_loop_ms(self, ms: float) -> None:
+        """Wall time of the current frame of the loop (every method and the logging)."""
+        self.recording.log(LOOP_MS, rr.Scalars(float(ms)))
+
+    def log_scores(self, method: str, scores: Sequence[FrameScore],
+                   times_s: np.ndarray | None = None) -> None:
+        """MD and R series of a method, sent as columns (precomputed after the loop)."""
+        if not scores:
+            return
+        p = self.paths[method]
+        frames = np.array([s.frame for s in scores], np.int64)
+        indexes = [rr.TimeColumn("frame", sequence=frames)]
+        if times_s is not None:
+            indexes.append(rr.TimeColumn("time", duration=np.asarray(times_s)[frames]))
+        unit = scores[0].unit
+        self.recording.send_columns(
+            p.md(unit), indexes=indexes,
+            columns=rr.Scalars.columns(scalars=np.array([s.md for s in scores], np.float64)))
+        self.recording.send_columns(
+            p.r, indexes=indexes,
+            columns=rr.Scalars.columns(scalars=np.array([s.r for s in scores], np.float64)))
+
+    def log_summary(self, summary: RunSummary) -> None:
+        """Static markdown summary of the run."""
+        lines = ["# Summary", "", f"{summary.n_frames} frames; loop "
+                 f"{summary.median_loop_ms:.1f} ms/frame (median, all methods and logging)", "",
+                 "| method | learning s | ms/frame (median, live) | frames lost | MD | R |",
+                 "| --- | --- | --- | --- | --- | --- |"]
+        for ms in summary.methods:
+            acc = ms.accuracy
+            md = ("—" if acc is None
+                  else f"{acc.md_mean:.3f} {acc.unit} (median {acc.md_median:.3f})")
+            r = "—" if acc is None else f"{acc.r_mean:.3f} (median {acc.r_median:.3f})"
+            lines.append(f"| {ms.method} | {ms.learning_time_s:.3f} | {ms.median_ms:.1f} | "
+                         f"{ms.n_lost} | {md} | {r} |")
+        self.recording.log(
+            SUMMARY, rr.TextDocument("\n".join(lines), media_type=rr.MediaType.MARKDOWN),
+            static=True,
+        )
+
+    # ------------------------------------------------------------------ helpers
+
+    def _image_codec(self) -> str:
+        if self.jpeg_quality is not None:
+            return f"JPEG quality {self.jpeg_quality}"
+        return "lossless (PNG)" if self.lossless == "png" else "lossless (raw)"
+
+    def _image(self, image: np.ndarray, *, lossless_only: bool = False):
+        image = np.asarray(image)
+        if image.dtype != np.uint8 or image.ndim != 2:
+            raise InputError(
+                f"image: expected a (H, W) uint8 display frame, got {image.shape} {image.dtype}"
+            )
+        if self.jpeg_quality is not None and not lossless_only:
+            return rr.Image(image).compress(jpeg_quality=self.jpeg_quality)
+        if self.lossless == "png":
+            ok, buf = cv2.imencode(".png", image, [cv2.IMWRITE_PNG_COMPRESSION, 1])
+            if ok:
+                return rr.EncodedImage(contents=buf.tobytes(), media_type="image/png")
+        return rr.Image(image)
+
+    def _set_frame(self, frame: int, time_s: float | None) -> None:
+        self.recording.set_time("frame", sequence=int(frame))
+        if time_s is not None:
+            self.recording.set_time("time", duration=float(time_s))
+
+    def _points(self, entity: str, points: np.ndarray, class_id: int, radius: float) -> None:
+        pts = np.asarray(points, np.float32).reshape(-1, 2)
+        self.recording.log(entity, rr.Points2D(
+            pts, class_ids=np.full(len(pts), class_id, np.uint16), radii=radius))
+
+    def _arrows(self, entity: str, origins: np.ndarray, vectors: np.ndarray,
+                class_id: int) -> None:
+        o = np.asarray(origins, np.float32).reshape(-1, 2)
+        self.recording.log(entity, rr.Arrows2D(
+            origins=o, vectors=np.asarray(vectors, np.float32).reshape(-1, 2),
+            class_ids=np.full(len(o), class_id, np.uint16)))
+
+
+def parse_methods(method: str | Sequence[str]) -> list[str]:
+    """Method names from ``"mrc"``, ``"mrc,static"`` or a list of either, in order, unique."""
+    names = [method] if isinstance(method, str) else list(method)
+    out: list[str] = []
+    for name in names:
+        for part in str(name).split(","):
+            part = part.strip()
+            if part and part not in out:
+                out.append(part)
+    if not out:
+        raise InputError("--method: no method given")
+    return out
+
+
+def _true_masks(truth: Any, shape: tuple[int, ...]) -> np.ndarray | None:
+    if truth is None:
+        return None
+    masks = np.asarray(getattr(truth, "masks", truth))
+    if masks.shape != tuple(shape):
+        raise InputError(
+            f"truth: expected true masks of shape {tuple(shape)} (the sequence), "
+            f"got {masks.shape}; is it the truth of another sequence?"
+        )
+    return masks.astype(bool, copy=False)
+
+
+def record_run(
+    seq,
+    *,
+    reference: int,
+    contrast_frames: Sequence[int],
+    mask: np.ndarray,
+    fov_mask: np.ndarray | None,
+    method: str | Sequence[str],
+    config: MRCConfig | None,
+    recording: rr.RecordingStream,
+    truth: Any = None,
+    jpeg_quality: int | None = None,
+    lossless: str = "png",
+    opacity: float = 0.5,
+    notes: Sequence[str] = (),
+    send_blueprint: bool = True,
+    on_frame: Callable[[int, RecordingLogger], None] | None = None,
+) -> RunSummary:
+    """Fit each method, predict every frame and log everything to ``recording``.
+
+    Parameters
+    ----------
+    seq : mrc.io.Sequence
+        The sequence (only its file stem ``seq.name`` and de-identified metadata are logged).
+    reference, contrast_frames, mask, fov_mask, config
+        As for :func:`mrc.pipeline.fit_method`.
+    method : str or sequence of str
+        One method, several, or a comma list (``"mrc,static"``); side by side in one
+        recording.
+    recording : rr.RecordingStream
+        Destination; its sinks are set up by the caller.
+    truth : mrc.phantom.Truth or ndarray (T, H, W), optional
+        True masks (phantom): logged per frame and used to score MD and R.
+    jpeg_quality : int, optional
+        JPEG quality of the live image; default lossless.
+    lossless : {"png", "raw"}
+    opacity : float
+        Opacity of the roadmap overlay in the default blueprint.
+    notes : sequence of str
+        What was chosen automatically (from :func:`mrc.cli.resolve_run_inputs`).
+    send_blueprint : bool
+        Send the default blueprint with the recording.
+    on_frame : callable, optional
+        Called with ``(frame index, logger)`` after each frame is logged.
+
+    Returns
+    -------
+    RunSummary
+    """
+    methods = parse_methods(method)
+    config = config or MRCConfig.paper()
+    frames = seq.frames
+    t_frames, h, w = frames.shape
+    reference, cf = validate_run_spec(t_frames, reference, contrast_frames)
+    true_masks = _true_masks(truth, frames.shape)
+    spacing = seq.pixel_spacing_mm
+    ts_ms = seq.timestamps_ms()
+    times_s = None if ts_ms is None else np.asarray(ts_ms, np.float64) / 1e3
+    display = seq.display_frames()
+
+    logger = RecordingLogger(
+        recording, methods=methods, shape=(h, w), jpeg_quality=jpeg_quality, lossless=lossless,
+        opacity=opacity, has_truth=true_masks is not None,
+        md_unit="px" if spacing is None else "mm",
+    )
+    handler = RecordingLogHandler(recording)
+    handler.setLevel(logging.INFO)
+    mrc_log = logging.getLogger("mrc")
+    old_level = mrc_log.level
+    if mrc_log.getEffectiveLevel() > logging.INFO:
+        mrc_log.setLevel(logging.INFO)
+    mrc_log.addHandler(handler)
+    try:
+        if send_blueprint:
+            logger.send_blueprint()
+        logger.log_setup()
+        logger.log_run_info(
+            name=seq.name, shape=frames.shape, dtype=str(frames.dtype),
+            metadata=dict(seq.metadata), reference=reference, contrast_frames=cf,
+            configs={m: config.to_dict() for m in methods}, pixel_spacing_mm=spacing,
+            spacing_source=seq.spacing_source, frame_time_ms=seq.frame_time_ms, notes=notes,
+        )
+        logger.log_reference(display[reference], mask)
+        for note in notes:
+            log.info("%s: %s", seq.name, note)
+
+        fitted: dict[str, Method] = {}
+        summaries: dict[str, MethodSummary] = {}
+        for m in methods:
+            logger.set_time(reference, None if times_s is None else times_s[reference])
+            comp = fit_method(m, frames, reference=reference, contrast_frames=cf, mask=mask,
+                              config=config, fov_mask=fov_mask)
+            fitted[m] = comp
+            summaries[m] = MethodSummary(m, float(comp.learning_time_s))
+            log.info("%s: learnt in %.3f s", m, comp.learning_time_s)
+            logger.log_training(m, comp, cf)
+
+        contrast = set(cf)
+        packed: dict[str, list[np.ndarray]] = {m: [] for m in methods}
+        run = RunSummary(n_frames=t_frames, methods=list(summaries.values()))
+        for i in range(t_frames):
+            t0 = time.perf_counter()
+            t_s = None if times_s is None else float(times_s[i])
+            logger.log_frame(i, display[i], None if true_masks is None else true_masks[i], t_s)
+            for m in methods:
+                pred = fitted[m].predict(frames[i])
+                logger.log_prediction(m, i, pred)
+                s = summaries[m]
+                s.ms_per_frame.append(pred.timings.total_ms)
+                if i not in contrast:
+                    s.live_ms.append(pred.timings.total_ms)
+                    s.n_lost += int(pred.lost)
+                if true_masks is not None:
+                    packed[m].append(np.packbits(pred.mask & ~np.bool_(pred.lost)))
+            loop_ms = (time.perf_counter() - t0) * 1e3
+            logger.log_loop_ms(loop_ms)
+            run.loop_ms.append(loop_ms)
+            if on_frame is not None:
+                on_frame(i, logger)
+
+        if true_masks is not None:
+            live = [i for i in range(t_frames) if i not in contrast]
+            true_cl = [centerline(true_masks[i]) for i in range(t_frames)]
+            for m in methods:
+                scores = [
+                    score_frame(true_masks[i],
+                                np.unpackbits(packed[m][i], count=h * w).reshape(h, w).view(bool),
+                                pixel_spacing_mm=spacing, frame=i, true_centerline=true_cl[i])
+                    for i in range(t_frames)
+                ]
+                logger.log_scores(m, scores, times_s)
+                if live:
+                    summaries[m].accuracy = summarize([scores[i] for i in live])
+        logger.log_summary(run)
+        for s in run.methods:
+            log.info("%s", s.line())
+        return run
+    finally:
+        mrc_log.removeHandler(handler)
+        mrc_log.setLevel(old_level)

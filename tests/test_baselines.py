@@ -1,0 +1,322 @@
+"""Tests of mrc/baselines: each baseline recovers the motion it models and fails honestly."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+from conftest import line_mask, textured_image
+
+from mrc.baselines import (
+    BASELINES,
+    CRDCompensator,
+    DenseFlowCompensator,
+    GPRCompensator,
+    StaticRoadmap,
+    WSSDCompensator,
+)
+from mrc.baselines.crd import find_diaphragm
+from mrc.baselines.gpr import combine_gpr_predictions, fit_gpr_model
+from mrc.compensator import Compensator, Prediction
+from mrc.config import MRCConfig
+from mrc.errors import InputError, UnsupportedMethodError
+from mrc.metrics import score_frame, summarize
+from mrc.pipeline import METHODS, _registry, run_sequence, score_run
+
+SIZE = 256
+N_FRAMES = 24
+N_CONTRAST = 12
+
+
+def _breathing(n: int) -> np.ndarray:
+    """Breathing signal in [0, 1], 0 at the reference (frame 0); period 9 frames."""
+    return 0.5 * (1.0 - np.cos(2 * np.pi * np.arange(n) / 9.0))
+
+
+def _vessel() -> np.ndarray:
+    return line_mask(SIZE, (60, 150), (200, 185), width=7)
+
+
+def _render(tex: np.ndarray, maps: list[tuple[np.ndarray, np.ndarray]], vessel: np.ndarray,
+            static: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+    """Frames and true masks from backward maps (frame pixel -> reference pixel)."""
+    pad = (tex.shape[0] - SIZE) // 2
+    frames, masks = [], []
+    v8 = vessel.astype(np.float32)
+    for t, (mx, my) in enumerate(maps):
+        mx, my = mx.astype(np.float32), my.astype(np.float32)
+        img = cv2.remap(tex.astype(np.float32), mx + pad, my + pad, cv2.INTER_LINEAR,
+                        borderMode=cv2.BORDER_REFLECT)
+        vm = cv2.remap(v8, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+        if t < N_CONTRAST:  # contrast agent darkens the vessels
+            img -= 60.0 * vm
+        if static is not None:  # an opaque static structure hides the tissue behind it
+            img = np.where(np.isnan(static), img, static)
+        frames.append(np.clip(img, 0, 255).astype(np.uint8))
+        masks.append(vm >= 0.5)
+    return np.stack(frames), np.stack(masks)
+
+
+def affine_sequence(*, diaphragm: bool = False, static_band: bool = False, seed: int = 3):
+    """Texture + vessel moved by affines driven by a 1-D breathing signal.
+
+    Returns frames (T, H, W) uint8, true masks (T, H, W) bool, affines (T, 2, 3), the
+    reference mask and the static-band mask.
+    """
+    tex = textured_image(SIZE, seed=seed).astype(np.float32)
+    pad = (tex.shape[0] - SIZE) // 2
+    if diaphragm:  # bright lung above a horizontal edge at reference row 60
+        tex[: pad + 60] += 80.0
+        tex = np.clip(tex, 0, 255)
+    static = None
+    band = np.zeros((SIZE, SIZE), bool)
+    if static_band:  # opaque vertical bars that never move (a table-edge/ruler stand-in)
+        band[215:245, 20:236] = True
+        bars = (np.arange(SIZE) // 6) % 2 == 0
+        static = np.where(band, np.where(bars[None, :], 60.0, 200.0), np.nan)
+        static = static.astype(np.float32)
+    yy, xx = np.mgrid[0:SIZE, 0:SIZE].astype(np.float64)
+    affines, maps = [], []
+    for b in _breathing(N_FRAMES):
+        a = np.array([[1.0 + 0.01 * b, 0.02 * b, 3.0 * b], [0.01 * b, 1.0 + 0.04 * b, 10.0 * b]])
+        c = np.array([SIZE / 2, SIZE / 2])
+        a[:, 2] += c - a[:, :2] @ c  # about the centre
+        inv = cv2.invertAffineTransform(a)
+        maps.append(((inv[0, 0] * xx + inv[0, 1] * yy + inv[0, 2]).astype(np.float32),
+                     (inv[1, 0] * xx + inv[1, 1] * yy + inv[1, 2]).astype(np.float32)))
+        affines.append(a)
+    vessel = _vessel()
+    frames, masks = _render(tex, maps, vessel, static)
+    return frames, masks, np.stack(affines), vessel, band
+
+
+def nonrigid_sequence(seed: int = 3):
+    """Vessels move 10 px with breathing, the tissue far from them about 3 px."""
+    tex = textured_image(SIZE, seed=seed)
+    yy, xx = np.mgrid[0:SIZE, 0:SIZE].astype(np.float32)
+    bump = 0.3 + 0.7 * np.exp(-((xx - 130) ** 2 + (yy - 168) ** 2) / (2 * 45.0**2))
+    maps = [(xx - 2.0 * b * bump, yy - 10.0 * b * bump) for b in _breathing(N_FRAMES)]
+    vessel = _vessel()
+    frames, masks = _render(tex, maps, vessel, None)
+    return frames, masks, vessel
+
+
+def _iou(a: np.ndarray, b: np.ndarray) -> float:
+    return float((a & b).sum()) / float((a | b).sum())
+
+
+def _live() -> range:
+    return range(N_CONTRAST, N_FRAMES)
+
+
+@pytest.fixture(scope="module")
+def affine_seq():
+    return affine_sequence(diaphragm=True, static_band=True)
+
+
+# --- interface -------------------------------------------------------------------------
+
+
+def test_registry_has_every_baseline():
+    registry = _registry()
+    assert {"static", "wssd", "crd", "gpr", "dense"} <= set(registry)
+    assert set(BASELINES) == {"static", "wssd", "crd", "gpr", "dense"}
+    for name, cls in BASELINES.items():
+        assert cls.method_name == name
+        assert METHODS[name].__name__ == f"_fit_{name}"
+
+
+@pytest.mark.parametrize("name", ["static", "wssd", "crd", "gpr", "dense"])
+def test_every_baseline_returns_a_prediction(affine_seq, name):
+    frames, _, _, vessel, _ = affine_seq
+    model = BASELINES[name].fit(frames[:N_CONTRAST], 0, vessel)
+    pred = model.predict(frames[N_FRAMES - 3])
+    assert isinstance(pred, Prediction)
+    assert pred.mask.shape == vessel.shape and pred.mask.dtype == bool
+    assert pred.vascular_points.shape == pred.vascular_flow.shape
+    assert pred.vascular_valid.shape == (len(pred.vascular_flow),)
+    assert pred.nonvascular_points.shape[1] == 2 and pred.failed_points.shape[1] == 2
+    assert pred.timings.total_ms >= pred.timings.track_ms >= 0.0
+    assert model.learning_time_s >= 0.0 and model.reference_mask is not None
+    assert not pred.lost and pred.lost_reason == ""
+
+
+@pytest.mark.parametrize("cls", list(BASELINES.values()))
+def test_bad_inputs_raise(affine_seq, cls):
+    frames, _, _, vessel, _ = affine_seq
+    with pytest.raises(InputError, match="reference: index 40 is out of range"):
+        cls.fit(frames[:N_CONTRAST], 40, vessel)
+    with pytest.raises(InputError, match=r"mask: expected shape \(256, 256\)"):
+        cls.fit(frames[:N_CONTRAST], 0, vessel[:100])
+    model = cls.fit(frames[:N_CONTRAST], 0, vessel)
+    with pytest.raises(InputError, match=r"frame: expected shape \(256, 256\)"):
+        model.predict(frames[0, :64])
+
+
+def test_baseline_parameter_errors(affine_seq):
+    frames, _, _, vessel, _ = affine_seq
+    with pytest.raises(InputError, match="static_scale_px: expected > 0"):
+        WSSDCompensator.fit(frames[:N_CONTRAST], 0, vessel, static_scale_px=0.0)
+    with pytest.raises(InputError, match="min_ncc: expected 0 < min_ncc < 1"):
+        CRDCompensator.fit(frames[:N_CONTRAST], 0, vessel, min_ncc=1.5)
+    with pytest.raises(InputError, match="variance_threshold_px2: expected > 0"):
+        GPRCompensator.fit(frames[:N_CONTRAST], 0, vessel, variance_threshold_px2=0.0)
+    with pytest.raises(InputError, match="n_partners: expected None or >= 1"):
+        fit_gpr_model(np.zeros((5, 2, 2)), np.ones((5, 3, 2)), n_partners=0)
+    with pytest.raises(InputError, match="need at least 3 training frames"):
+        fit_gpr_model(np.zeros((2, 2, 2)), np.ones((2, 3, 2)))
+
+
+# --- static ------------------------------------------------------------------------------
+
+
+def test_static_keeps_the_reference_mask_and_misses_breathing(small_phantom):
+    ph = small_phantom
+    live = [i for i in range(ph.n_frames) if i not in ph.contrast_frames]
+    summaries = {}
+    for method in ("static", "mrc"):
+        run = run_sequence(ph.frames, reference=ph.reference, contrast_frames=ph.contrast_frames,
+                           mask=ph.reference_mask, method=method, fov_mask=ph.fov_mask)
+        summaries[method] = summarize(score_run(run.masks, ph.true_masks, live,
+                                                pixel_spacing_mm=ph.pixel_spacing_mm))
+        if method == "static":
+            assert (run.masks == ph.reference_mask).all()
+    assert summaries["static"].md_mean > 0.8  # mm
+    assert summaries["static"].md_mean > 2.5 * summaries["mrc"].md_mean
+
+
+# --- WSSD --------------------------------------------------------------------------------
+
+
+def test_wssd_recovers_an_affine_motion_despite_a_static_band(affine_seq):
+    frames, masks, affines, vessel, band = affine_seq
+    model = WSSDCompensator.fit(frames[:N_CONTRAST], 0, vessel)
+    tissue = (model.weights > 0) & ~band
+    assert model.weights[band].mean() < 0.5 * model.weights[tissue].mean()
+    for t in _live():
+        fit = model.estimate(frames[t])
+        np.testing.assert_allclose(fit.affine[:, :2], affines[t][:, :2], atol=0.01)
+        np.testing.assert_allclose(fit.affine[:, 2], affines[t][:, 2], atol=0.5)
+        assert _iou(model.predict(frames[t]).mask, masks[t]) > 0.9
+
+
+def test_wssd_is_worse_than_mrc_on_non_rigid_motion():
+    frames, masks, vessel = nonrigid_sequence()
+    md = {}
+    for cls in (WSSDCompensator, Compensator):
+        model = cls.fit(frames[:N_CONTRAST], 0, vessel)
+        scores = [score_frame(masks[t], model.predict(frames[t]).mask, pixel_spacing_mm=None)
+                  for t in _live()]
+        md[cls.method_name] = summarize(scores).md_mean
+    assert md["wssd"] > 2.0 * md["mrc"]
+
+
+# --- CRD ---------------------------------------------------------------------------------
+
+
+def test_crd_predicts_the_affine_from_the_diaphragm(affine_seq):
+    frames, masks, _, vessel, _ = affine_seq
+    model = CRDCompensator.fit(frames[:N_CONTRAST], 0, vessel)
+    assert abs(model.tracker.edge.y - 60) <= 3
+    # The edge row moves by the affine's y at row 60: the state tracks the breathing.
+    b = _breathing(N_CONTRAST)
+    assert np.corrcoef(model.states, b)[0, 1] > 0.99
+    for t in _live():
+        pred = model.predict(frames[t])
+        assert not pred.lost
+        assert _iou(pred.mask, masks[t]) > 0.9
+
+
+def test_crd_refuses_without_a_diaphragm(affine_seq, small_phantom):
+    frames, _, _, vessel, _ = affine_seq
+    with pytest.raises(UnsupportedMethodError, match="CRD needs the diaphragm in the field"):
+        CRDCompensator.fit(frames[:N_CONTRAST, 100:], 0, vessel[100:])
+    ph = small_phantom
+    assert ph.diaphragm_visible
+    edge, _ = find_diaphragm(ph.frames[ph.reference], ph.fov_mask)
+    assert edge is not None
+    crop = slice(230, None)  # below the dome
+    cf = list(ph.contrast_frames)
+    with pytest.raises(UnsupportedMethodError, match="none found in the reference frame"):
+        CRDCompensator.fit(ph.frames[cf, crop], ph.reference, ph.reference_mask[crop],
+                           fov_mask=ph.fov_mask[crop])
+
+
+def test_crd_refuses_a_diaphragm_that_does_not_move(affine_seq):
+    frames, _, _, vessel, _ = affine_seq
+    still = np.repeat(frames[:1], N_CONTRAST, axis=0)
+    with pytest.raises(UnsupportedMethodError, match="CRD needs a moving diaphragm"):
+        CRDCompensator.fit(still, 0, vessel)
+
+
+# --- GPR ---------------------------------------------------------------------------------
+
+
+def test_gpr_learns_a_nonlinear_relation_better_than_a_line():
+    rng = np.random.default_rng(0)
+    s = np.linspace(-2.0, 2.0, 14)
+    rng.shuffle(s)
+    gains = np.array([1.0, 1.5, 2.0])
+    x = s[:, None, None] * gains[None, :, None] * np.ones((1, 1, 2))  # (k, 3, 2)
+    y = 3.0 * np.sin(s)[:, None, None] * np.ones((1, 1, 2))  # (k, 1, 2)
+    model = fit_gpr_model(y, x)
+    s_test = rng.uniform(-1.9, 1.9, 25)
+    err_gpr, err_lin = [], []
+    slope, icpt = np.polyfit(s, 3.0 * np.sin(s), 1)
+    for st in s_test:
+        mean, var = model.predict_pairs(st * gains[:, None] * np.ones((1, 2)))
+        flow, _ = combine_gpr_predictions(mean, var)
+        err_gpr.append(abs(flow[0, 0] - 3.0 * np.sin(st)))
+        err_lin.append(abs(slope * st + icpt - 3.0 * np.sin(st)))
+    assert np.mean(err_gpr) < 0.1 * np.mean(err_lin)
+    assert np.mean(err_gpr) < 0.05  # px
+
+
+def test_gpr_combination_is_inverse_variance():
+    mean = np.array([[[1.0, 0.0], [3.0, 0.0]]])  # (1, 2, 2)
+    var = np.array([[[1.0, 1.0], [3.0, 1.0]]])
+    flow, combined = combine_gpr_predictions(mean, var)
+    np.testing.assert_allclose(flow[0, 0], (1.0 + 3.0 / 3.0) / (1.0 + 1.0 / 3.0))
+    np.testing.assert_allclose(combined[0, 0], 2.0 / (1.0 + 1.0 / 3.0))  # harmonic mean
+
+
+def test_gpr_deletes_predictions_far_outside_the_training_range(affine_seq):
+    frames, masks, _, vessel, _ = affine_seq
+    model = GPRCompensator.fit(frames[:N_CONTRAST], 0, vessel)
+    inside = model.predict(frames[4])
+    assert inside.vascular_valid.mean() > 0.8 and _iou(inside.mask, masks[4]) > 0.8
+    far = np.full((len(model.nonvascular_corners), 2), 80.0)
+    pred = model.predict_from_flow(far)
+    assert not pred.vascular_valid.any()
+    assert np.isnan(pred.vascular_flow).all()
+    assert pred.lost and "variance below v_th" in pred.lost_reason
+    assert not pred.mask.any()
+
+
+# --- dense -------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("gof", [True, False])
+def test_dense_recovers_a_translation(texture256, gof):
+    tex = textured_image(SIZE, seed=5)
+    pad = (tex.shape[0] - SIZE) // 2
+    shifts = np.stack([3.0 * _breathing(N_FRAMES), -2.0 * _breathing(N_FRAMES)], axis=1)
+    frames = np.stack([
+        cv2.warpAffine(tex, np.float32([[1, 0, dx - pad], [0, 1, dy - pad]]), (SIZE, SIZE),
+                       flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+        for dx, dy in shifts
+    ])
+    vessel = _vessel()
+    model = DenseFlowCompensator.fit(frames[:N_CONTRAST], 0, vessel, MRCConfig(gof=gof))
+    for t in (14, 16, 18):
+        pred = model.predict(frames[t])
+        assert pred.vascular_valid.all()
+        np.testing.assert_allclose(np.median(pred.vascular_flow, axis=0), shifts[t], atol=0.3)
+        assert (pred.gof_rejection_rate == 0.0) if not gof else pred.gof_rejection_rate < 0.3
+
+
+def test_static_roadmap_has_no_points(affine_seq):
+    frames, _, _, vessel, _ = affine_seq
+    pred = StaticRoadmap.fit(frames[:N_CONTRAST], 0, vessel).predict(frames[-1])
+    assert pred.vascular_points.shape == (0, 2) and pred.nonvascular_points.shape == (0, 2)
+    assert (pred.mask == vessel).all()
