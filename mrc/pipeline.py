@@ -79,20 +79,20 @@ def parse_frame_range(
     (0, 1, 2, 3)
     """
     parts: list[int] = []
-    try:
-        for chunk in text.split(","):
-            chunk = chunk.strip()
-            if "-" in chunk:
-                a, b = (int(v) for v in chunk.split("-", 1))
-                if b < a:
-                    raise InputError(f"{name}: range {chunk!r} ends before it starts")
-                parts.extend(range(a, b + 1))
-            else:
-                parts.append(int(chunk))
-    except ValueError:
-        raise InputError(
-            f"{name}: expected A-B or a comma-separated list of frame indices, got {text!r}"
-        ) from None
+    for chunk in text.split(","):
+        chunk = chunk.strip()
+        try:
+            bounds = [int(v) for v in chunk.split("-", 1)]
+        except ValueError:
+            raise InputError(
+                f"{name}: expected A-B or a comma-separated list of frame indices, got {text!r}"
+            ) from None
+        if len(bounds) == 2:
+            if bounds[1] < bounds[0]:
+                raise InputError(f"{name}: range {chunk!r} ends before it starts")
+            parts.extend(range(bounds[0], bounds[1] + 1))
+        else:
+            parts.append(bounds[0])
     idx = tuple(sorted(set(parts)))
     bad = [i for i in idx if not 0 <= i < n_frames]
     if bad:

@@ -1,0 +1,98 @@
+import csv
+import re
+
+import numpy as np
+import pytest
+
+from mrc.cli import main
+from mrc.pipeline import load_run
+
+
+def _run(argv, capsys):
+    code = main([str(a) for a in argv])
+    out = capsys.readouterr()
+    return code, out.out, out.err
+
+
+def test_phantom_compensate_evaluate_round_trip(tmp_path, capsys):
+    seq = tmp_path / "seq"
+    code, out, _ = _run(
+        ["phantom", seq, "--seed", "3", "--frames", "24", "--contrast", "10"], capsys
+    )
+    assert code == 0 and "wrote 24 frames" in out
+    assert sorted(p.name for p in seq.iterdir())[:2] == ["fov.png", "frame_0000.png"]
+    run_path = tmp_path / "run.npz"
+    code, out, _ = _run(["compensate", seq, "--out", run_path], capsys)
+    assert code == 0 and "MD" in out and "R " in out and "ms/frame" in out
+    run, spacing = load_run(run_path)
+    assert run.masks.shape == (24, 512, 512) and run.ms_per_frame.shape == (24,)
+    assert spacing == pytest.approx(0.35, rel=0.5)
+    with np.load(run_path) as z:
+        assert z["masks"].dtype == np.uint8 and z["vascular_flows"].shape[0] == 24
+    code, out, _ = _run(["evaluate", run_path, seq, "--csv", tmp_path / "scores.csv"], capsys)
+    assert code == 0 and "MD" in out
+    with open(tmp_path / "scores.csv", newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    assert len(rows) == 14 and {"frame", "phase", "md_mm", "r"} <= set(rows[0])
+    assert all(r["phase"] == "live" for r in rows)
+
+
+def test_flags_override_phantom_defaults_and_no_gof(tmp_path, capsys, phantom_dir):
+    out_path = tmp_path / "r.npz"
+    code, out, _ = _run(
+        [
+            "compensate",
+            phantom_dir,
+            "--contrast-frames",
+            "0-11",
+            "--reference",
+            "5",
+            "--no-gof",
+            "--out",
+            out_path,
+        ],
+        capsys,
+    )
+    assert code == 0
+    run, _ = load_run(out_path)
+    assert run.contrast_frames == tuple(range(12)) and run.reference == 5
+    assert run.config["gof"] is False
+
+
+def test_auto_mask_is_saved_next_to_the_run(tmp_path, capsys, phantom_dir):
+    out_path = tmp_path / "auto.npz"
+    code, out, _ = _run(["compensate", phantom_dir, "--mask", "auto", "--out", out_path], capsys)
+    assert code == 0 and "segmented automatically" in out
+    assert (tmp_path / "auto-mask.png").is_file()
+
+
+@pytest.mark.parametrize(
+    ("argv", "match"),
+    [
+        (["compensate", "{tmp}/missing"], "no such file"),
+        (["compensate", "{seq}", "--reference", "99"], "out of range"),
+        (["compensate", "{seq}", "--reference", "30"], "not one of the contrasted frames"),
+        (["compensate", "{seq}", "--reference", "x"], "expected a frame index"),
+        (["compensate", "{seq}", "--contrast-frames", "9-3"], "ends before it starts"),
+        (["compensate", "{seq}", "--contrast-frames", "0-1"], "at least 3"),
+        (["compensate", "{seq}", "--mask", "{tmp}/small.png"], "mask"),
+        (["compensate", "{seq}", "--mask", "{tmp}/empty.png"], "empty"),
+        (["compensate", "{seq}", "--method", "nosuch"], "unknown method"),
+        (["compensate", "{seq}", "--rho-th", "2"], "rho_th"),
+        (["evaluate", "{tmp}/nope.npz", "{seq}"], "run file not found"),
+        (["compensate", "{tmp}/ragged.npy"], r"\(T, H, W\)"),
+    ],
+)
+def test_bad_inputs_are_one_line_errors(argv, match, tmp_path, capsys, phantom_dir):
+    import cv2
+
+    cv2.imwrite(str(tmp_path / "small.png"), np.full((10, 10), 255, np.uint8))
+    cv2.imwrite(str(tmp_path / "empty.png"), np.zeros((512, 512), np.uint8))
+    np.save(tmp_path / "ragged.npy", np.zeros((64, 64), np.uint8))
+    argv = [a.format(tmp=tmp_path, seq=phantom_dir) for a in argv]
+    code, _, err = _run(argv, capsys)
+    assert code == 1
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("mrc: error:")
+    assert re.search(match, lines[0]), lines[0]
+    assert "Traceback" not in err
