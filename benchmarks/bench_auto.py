@@ -57,7 +57,8 @@ def main() -> None:
         print(
             f"{'realistic' if realistic else 'synthetic'} median: contrast accuracy "
             f"{statistics.median(acc):.3f}, precision {statistics.median(prec):.2f}, "
-            f"reference contrast {statistics.median(level):.2f}, mask Dice {statistics.median(dice):.3f}"
+            f"reference contrast {statistics.median(level):.2f}, "
+            f"mask Dice {statistics.median(dice):.3f}"
         )
 
 

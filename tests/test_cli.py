@@ -39,7 +39,7 @@ def test_phantom_compensate_evaluate_round_trip(tmp_path, capsys):
 
 def test_flags_override_phantom_defaults_and_no_gof(tmp_path, capsys, phantom_dir):
     out_path = tmp_path / "r.npz"
-    code, out, _ = _run(
+    code, _, _ = _run(
         [
             "compensate",
             phantom_dir,
