@@ -5,7 +5,7 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 DEMO   ?= demo-data/phantom-seed0
 
-.PHONY: setup demo test lint bench clean app
+.PHONY: setup demo test lint bench clean app browser
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -22,10 +22,22 @@ demo: $(STAMP)
 	$(BIN)/mrc evaluate $(DEMO)/mrc-run.npz $(DEMO)
 	$(BIN)/mrc-viewer run $(DEMO) --save recordings/demo.rrd
 
+## Debian's Chromium for the browser end-to-end test (installed as root, never downloaded).
+browser:
+	@if [ -x /usr/lib/chromium/chromium ]; then :; \
+	elif [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
+		apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium; \
+	else echo "chromium is not installed and this is not root: the browser test will be skipped"; fi
+
 ## Lint and run the whole test suite.
-test: $(STAMP)
+test: $(STAMP) browser
 	$(BIN)/ruff check .
 	$(BIN)/python -m pytest
+
+## Open the clinician's browser app on the demo phantom.
+app: $(STAMP)
+	test -f $(DEMO)/meta.json || $(BIN)/mrc phantom $(DEMO) --seed 0
+	$(BIN)/mrc-viewer app $(DEMO)
 
 lint: $(STAMP)
 	$(BIN)/ruff check .
