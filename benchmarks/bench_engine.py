@@ -68,13 +68,19 @@ def bench_size(size: int, preset: str, repeats: int, n_frames: int) -> dict:
     pts = comp.nonvascular_corners.reshape(-1, 1, 2)
     ref = comp.reference_frame
     live = [i for i in range(ph.frames.shape[0]) if i not in ph.contrast_frames]
-    bare, total, stages = [], [], {"track_ms": [], "predict_ms": [], "gof_ms": [], "warp_ms": []}
+    bare, total, pyramid = [], [], []
+    stages = {"track_ms": [], "predict_ms": [], "gof_ms": [], "warp_ms": []}
     for _ in range(repeats):
         for i in live:
             frame = ph.frames[i]
             t0 = time.perf_counter()
             cv2.calcOpticalFlowPyrLK(ref, frame, pts, None, **lk)
             bare.append((time.perf_counter() - t0) * 1e3)
+            # What reusing a prebuilt reference pyramid would save (OpenCV's Python binding
+            # cannot pass one to calcOpticalFlowPyrLK).
+            t0 = time.perf_counter()
+            cv2.buildOpticalFlowPyramid(ref, lk["winSize"], lk["maxLevel"], withDerivatives=True)
+            pyramid.append((time.perf_counter() - t0) * 1e3)
             t0 = time.perf_counter()
             pred = comp.predict(frame)
             total.append((time.perf_counter() - t0) * 1e3)
@@ -98,6 +104,7 @@ def bench_size(size: int, preset: str, repeats: int, n_frames: int) -> dict:
         "n_nonvascular": len(comp.nonvascular_corners),
         "n_pairs": comp.model.n_pairs,
         "bare_lk_ms": _median(bare),
+        "reference_pyramid_ms": _median(pyramid),
         "predict_total_ms": _median(total),
         "ratio_total_over_lk": _median(total) / _median(bare),
         "stages_ms": {k: _median(v) for k, v in stages.items()},
@@ -124,7 +131,8 @@ def main() -> None:
             f"{r['size']}x{r['size']} {r['preset']}: Nv={r['n_vascular']} "
             f"Nn={r['n_nonvascular']} pairs={r['n_pairs']}\n"
             f"  bare LK {r['bare_lk_ms']:.2f} ms, predict {r['predict_total_ms']:.2f} ms "
-            f"(x{r['ratio_total_over_lk']:.2f} the bare LK)\n"
+            f"(x{r['ratio_total_over_lk']:.2f} the bare LK); building the reference pyramid "
+            f"{r['reference_pyramid_ms']:.2f} ms\n"
             f"  = track {st['track_ms']:.2f} + predict {st['predict_ms']:.2f} "
             f"+ GOF {st['gof_ms']:.2f} + warp {st['warp_ms']:.2f}\n"
             f"  learning {r['learning_ms']:.1f} ms "
