@@ -226,6 +226,21 @@ def _tag(keyword: str) -> str:
 # --------------------------------------------------------------------------- metadata
 
 
+def _registered_uid_name(source: Dataset | None, keyword: str) -> str | None:
+    """The registered name of a UID element (e.g. a SOP class), never the raw UID.
+
+    A malformed element gives None: metadata is informative and never fatal.
+    """
+    if source is None:
+        return None
+    try:
+        value = source.get(keyword)
+        name = UID(str(value)).name if value else None
+    except Exception:
+        return None
+    return name if name and name != str(value) else None
+
+
 def deidentified_metadata(ds: Dataset, *, keep_identifiers: bool = False) -> dict[str, Any]:
     """Build the non-identifying metadata of a DICOM dataset from an allow-list.
 
@@ -261,22 +276,14 @@ def deidentified_metadata(ds: Dataset, *, keep_identifiers: bool = False) -> dic
             continue
         if value is not None and value != "" and value != []:
             out[kw] = value
-    try:
-        sop = ds.get("SOPClassUID")
-        if sop:
-            name = UID(str(sop)).name
-            if name != str(sop):  # a registered class name; never a raw UID
-                out["SOPClassName"] = name
-    except Exception:
-        pass
-    try:
-        ts = ds.file_meta.get("TransferSyntaxUID") if hasattr(ds, "file_meta") else None
-        if ts:
-            name = UID(str(ts)).name
-            if name != str(ts):
-                out["TransferSyntaxName"] = name
-    except Exception:
-        pass
+    meta = ds.file_meta if hasattr(ds, "file_meta") else None
+    for key, source, tag in (
+        ("SOPClassName", ds, "SOPClassUID"),
+        ("TransferSyntaxName", meta, "TransferSyntaxUID"),
+    ):
+        name = _registered_uid_name(source, tag)
+        if name is not None:
+            out[key] = name
     if keep_identifiers:
         ids: dict[str, Any] = {}
         for kw in _IDENTIFYING_KEYWORDS:
