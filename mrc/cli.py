@@ -332,6 +332,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--all-frames", action="store_true", help="score the contrasted frames too")
     p.set_defaults(func=_cmd_evaluate)
 
+    from mrc.suite import add_suite_parser
+
+    add_suite_parser(sub)
     return parser
 
 

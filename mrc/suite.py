@@ -1,0 +1,717 @@
+"""The paper's experiments on a set of sequences: ``mrc evaluate-suite``.
+
+Every method (MRC as published, MRC's ``robust`` preset and the baselines) runs on every
+sequence (phantom seeds rendered in memory, or phantom-format folders with ``truth.npz``),
+the live frames are scored against the true masks (R and MD, Eqs. (8)-(9)) and
+:mod:`mrc.suite_report` writes the paper's tables (Tables III-VI) and box plots (Figures
+4-5) as Markdown, CSV and PNG.
+
+Sequences run in parallel, one process per sequence; each process prints one progress line
+per finished sequence x method to stderr. A method that refuses a sequence
+(:class:`~mrc.errors.UnsupportedMethodError`, e.g. CRD without a diaphragm) or cannot be
+fitted on it (another :class:`~mrc.errors.MRCError`) is recorded with its reason and shown
+as ``-`` in the tables; any other exception is a bug and propagates.
+
+Convention: frame indices are positions in the whole sequence; MD in millimetres.
+
+Examples
+--------
+>>> parse_seeds("0-2,5", "--seeds")
+(0, 1, 2, 5)
+>>> VARIANTS["mrc-robust"].config().fb_max_error
+1.0
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import multiprocessing
+import os
+import sys
+import time
+from collections.abc import Callable, Sequence
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from mrc.config import MRCConfig
+from mrc.errors import InputError, MRCError, UnsupportedMethodError
+
+__all__ = [
+    "ABLATION",
+    "DEFAULT_METHODS",
+    "VARIANTS",
+    "SequenceInfo",
+    "SequenceSpec",
+    "SuiteResult",
+    "Variant",
+    "VariantResult",
+    "add_suite_parser",
+    "discover_folders",
+    "evaluate_sequence",
+    "parse_methods",
+    "parse_seeds",
+    "phantom_specs",
+    "run_evaluations",
+    "run_suite",
+]
+
+
+@dataclass(frozen=True)
+class Variant:
+    """One row of the result tables: a registered method with a configuration.
+
+    Attributes
+    ----------
+    label : str
+        Row name in the tables (``"mrc"``, ``"mrc-robust"``, ``"dense-nogof"``...).
+    method : str
+        Key of :data:`mrc.pipeline.METHODS`.
+    preset : str
+        :class:`~mrc.config.MRCConfig` preset name.
+    changes : tuple of (str, Any)
+        Fields changed from the preset.
+    description : str
+    """
+
+    label: str
+    method: str
+    preset: str = "paper"
+    changes: tuple[tuple[str, Any], ...] = ()
+    description: str = ""
+
+    def config(self) -> MRCConfig:
+        """The configuration this row runs with."""
+        cfg = MRCConfig.preset(self.preset)
+        return cfg.replace(**dict(self.changes)) if self.changes else cfg
+
+
+#: Every row the suite knows, by label.
+VARIANTS: dict[str, Variant] = {
+    v.label: v
+    for v in (
+        Variant("mrc", "mrc", description="MRC as published (sparse flow, GOF; paper preset)"),
+        Variant(
+            "mrc-robust",
+            "mrc",
+            "robust",
+            description="MRC + forward-backward check + locality weighting (ours, not in the "
+            "paper)",
+        ),
+        Variant(
+            "mrc-nogof",
+            "mrc",
+            changes=(("gof", False),),
+            description="ablation: sparse flow without GOF",
+        ),
+        Variant("static", "static", description="static roadmap (no compensation)"),
+        Variant("wssd", "wssd", description="WSSD (Zhu et al. 2010)"),
+        Variant("crd", "crd", description="CRD (Wagner et al. 2021), needs the diaphragm"),
+        Variant("gpr", "gpr", description="GPR in place of the linear model (supplement)"),
+        Variant("dense", "dense", description="ablation: dense flow (DIS) with GOF"),
+        Variant(
+            "dense-nogof",
+            "dense",
+            changes=(("gof", False),),
+            description="ablation: dense flow (DIS) without GOF",
+        ),
+    )
+}
+
+#: Rows of the main tables unless ``--methods`` says otherwise.
+DEFAULT_METHODS = ("mrc", "mrc-robust", "static", "wssd", "crd", "gpr", "dense")
+
+#: Table VI: (paper's row name, variant label).
+ABLATION = (
+    ("sparse with GOF", "mrc"),
+    ("sparse without GOF", "mrc-nogof"),
+    ("dense with GOF", "dense"),
+    ("dense without GOF", "dense-nogof"),
+)
+
+
+@dataclass(frozen=True)
+class SequenceSpec:
+    """Where a sequence comes from: a phantom seed (rendered in memory) or a folder.
+
+    Attributes
+    ----------
+    name : str
+        Column name in the tables (``syn-0``, ``real-2`` or the folder name).
+    seed : int or None
+        Phantom seed; None for a folder.
+    realistic : bool
+        Realistic phantom (real hepatic tree and breathing).
+    size, n_frames, n_contrast : int
+        Phantom geometry (ignored for folders).
+    path : str or None
+        Phantom-format folder with ``truth.npz``.
+    """
+
+    name: str
+    seed: int | None = None
+    realistic: bool = False
+    size: int = 512
+    n_frames: int = 60
+    n_contrast: int = 14
+    path: str | None = None
+
+    @property
+    def kind(self) -> str:
+        """``"synthetic"``, ``"realistic"`` or ``"folder"``."""
+        if self.path is not None:
+            return "folder"
+        return "realistic" if self.realistic else "synthetic"
+
+
+@dataclass(frozen=True)
+class SequenceInfo:
+    """What was run on: size, frames, spacing, and the phantom's diaphragm flag."""
+
+    name: str
+    kind: str
+    source: str
+    shape: tuple[int, int, int]
+    n_live: int
+    pixel_spacing_mm: float | None
+    reference: int
+    contrast_frames: tuple[int, ...]
+    diaphragm_visible: bool | None
+
+
+@dataclass(frozen=True)
+class VariantResult:
+    """One method on one sequence, scored on the live frames.
+
+    ``status`` is ``"ok"``, ``"refused"`` (:class:`~mrc.errors.UnsupportedMethodError`) or
+    ``"failed"`` (another :class:`~mrc.errors.MRCError` while fitting); ``reason`` says why.
+    Per-frame arrays cover the live frames in order (``frames``); ``md`` is NaN where the
+    frame has no roadmap. ``lost_frames`` are the frames the method reported lost (R = 0,
+    MD excluded; ``lost_reasons`` says why, frame by frame). Times: ``learning_time_s`` as
+    reported by the method, ``pred_s`` per live frame in seconds.
+    """
+
+    sequence: str
+    label: str
+    status: str
+    reason: str = ""
+    unit: str = "mm"
+    frames: np.ndarray = field(default_factory=lambda: np.empty(0, np.int64))
+    md: np.ndarray = field(default_factory=lambda: np.empty(0))
+    r: np.ndarray = field(default_factory=lambda: np.empty(0))
+    lost_frames: tuple[int, ...] = ()
+    lost_reasons: tuple[str, ...] = ()
+    learning_time_s: float = float("nan")
+    pred_s: np.ndarray = field(default_factory=lambda: np.empty(0))
+    wall_s: float = 0.0
+
+    @property
+    def ok(self) -> bool:
+        """The method ran on the sequence."""
+        return self.status == "ok"
+
+    @property
+    def n_no_roadmap(self) -> int:
+        """Live frames without a roadmap (lost or empty), excluded from MD."""
+        return int((~np.isfinite(self.md)).sum())
+
+
+@dataclass(frozen=True)
+class SuiteResult:
+    """Everything a suite run produced, in sequence order then label order."""
+
+    sequences: tuple[SequenceInfo, ...]
+    results: tuple[VariantResult, ...]
+    methods: tuple[str, ...]
+    ablation: bool
+    wall_s: float
+    jobs: int
+
+    def get(self, sequence: str, label: str) -> VariantResult | None:
+        """The result of ``label`` on ``sequence`` (None when it was not run)."""
+        for res in self.results:
+            if res.sequence == sequence and res.label == label:
+                return res
+        return None
+
+    @property
+    def labels(self) -> tuple[str, ...]:
+        """Every label that ran: the methods, then the ablation rows not among them."""
+        extra = [lab for _, lab in ABLATION if self.ablation and lab not in self.methods]
+        return (*self.methods, *extra)
+
+
+# --- arguments ---------------------------------------------------------------------------
+
+
+def parse_seeds(text: str | None, name: str) -> tuple[int, ...]:
+    """Parse ``"A-B"`` (inclusive), ``"A,B,C"``, a mix, or ``"none"``/``""`` into seeds.
+
+    Examples
+    --------
+    >>> parse_seeds("3,0-1", "--seeds")
+    (0, 1, 3)
+    >>> parse_seeds("none", "--seeds")
+    ()
+    """
+    if text is None or text.strip().lower() in ("", "none"):
+        return ()
+    seeds: set[int] = set()
+    for chunk in text.split(","):
+        chunk = chunk.strip()
+        try:
+            a, b = (int(v) for v in chunk.split("-", 1)) if "-" in chunk else (int(chunk),) * 2
+        except ValueError:
+            raise InputError(
+                f"{name}: expected seeds as A-B, A,B,C or 'none' (integers >= 0), got {text!r}"
+            ) from None
+        if b < a:
+            raise InputError(f"{name}: range {chunk!r} ends before it starts")
+        seeds.update(range(a, b + 1))
+    if min(seeds) < 0:
+        raise InputError(f"{name}: seeds must be >= 0, got {min(seeds)}")
+    return tuple(sorted(seeds))
+
+
+def parse_methods(text: str | Sequence[str]) -> tuple[str, ...]:
+    """Validate a comma-separated list (or sequence) of row labels of :data:`VARIANTS`."""
+    items = text.split(",") if isinstance(text, str) else list(text)
+    labels = [s.strip() for s in items if s.strip()]
+    if not labels:
+        raise InputError(f"--methods: expected one or more of {', '.join(VARIANTS)}, got none")
+    unknown = [lab for lab in labels if lab not in VARIANTS]
+    if unknown:
+        raise InputError(
+            f"--methods: unknown method {unknown[0]!r}; expected some of {', '.join(VARIANTS)}"
+        )
+    return tuple(dict.fromkeys(labels))
+
+
+def phantom_specs(
+    seeds: Sequence[int],
+    realistic_seeds: Sequence[int],
+    *,
+    size: int = 512,
+    n_frames: int = 60,
+    n_contrast: int = 14,
+) -> list[SequenceSpec]:
+    """Specs of synthetic (``syn-S``) then realistic (``real-S``) phantom sequences."""
+    if size not in (512, 1024):
+        raise InputError(f"--size: expected 512 or 1024, got {size}")
+    if not 3 <= n_contrast < n_frames:
+        raise InputError(
+            f"--frames/--contrast: need 3 <= contrasted frames < frames, got {n_contrast} "
+            f"contrasted of {n_frames}"
+        )
+    common = {"size": size, "n_frames": n_frames, "n_contrast": n_contrast}
+    return [SequenceSpec(f"syn-{s}", seed=s, **common) for s in seeds] + [
+        SequenceSpec(f"real-{s}", seed=s, realistic=True, **common) for s in realistic_seeds
+    ]
+
+
+def _is_sequence_folder(p: Path) -> bool:
+    return p.is_dir() and (p / "truth.npz").is_file() and (p / "meta.json").is_file()
+
+
+def discover_folders(folders: Sequence[str | os.PathLike]) -> list[SequenceSpec]:
+    """Sequences of phantom-format folders.
+
+    Each argument is a sequence folder itself (``truth.npz`` and ``meta.json``) or a folder
+    whose subfolders are; names are the folder names and must be unique.
+    """
+    specs: list[SequenceSpec] = []
+    for folder in folders:
+        p = Path(folder)
+        if not p.is_dir():
+            raise InputError(f"{p}: not a folder")
+        found = [p] if _is_sequence_folder(p) else sorted(
+            c for c in p.iterdir() if _is_sequence_folder(c)
+        )
+        if not found:
+            raise InputError(
+                f"{p}: no sequence folder with truth.npz and meta.json (write phantoms with "
+                "`mrc phantom OUT_DIR`, or omit FOLDER to use phantom seeds)"
+            )
+        specs.extend(SequenceSpec(c.name, path=str(c)) for c in found)
+    names = [s.name for s in specs]
+    dup = next((n for n in names if names.count(n) > 1), None)
+    if dup is not None:
+        raise InputError(f"two sequence folders are both named {dup!r}; rename one")
+    return specs
+
+
+# --- one sequence ------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class _Loaded:
+    frames: np.ndarray
+    reference: int
+    contrast_frames: tuple[int, ...]
+    mask: np.ndarray
+    fov_mask: np.ndarray | None
+    true_masks: np.ndarray
+    info: SequenceInfo
+
+
+def _load(spec: SequenceSpec) -> _Loaded:
+    if spec.path is None:
+        from mrc.phantom import make_phantom
+
+        ph = make_phantom(
+            seed=spec.seed, size=spec.size, realistic=spec.realistic,
+            n_frames=spec.n_frames, n_contrast=spec.n_contrast,
+        )
+        frames, ref, cf = ph.frames, ph.reference, tuple(ph.contrast_frames)
+        mask, fov, truth, spacing = ph.reference_mask, ph.fov_mask, ph.true_masks, (
+            ph.pixel_spacing_mm
+        )
+        source = f"make_phantom(seed={spec.seed}, realistic={spec.realistic}, size={spec.size})"
+        diaphragm = bool(ph.diaphragm_visible)
+    else:
+        from mrc.io import load_sequence
+        from mrc.phantom import load_truth
+
+        seq = load_sequence(spec.path)
+        t = load_truth(spec.path)
+        if seq.reference is None or seq.contrast_frames is None or seq.mask is None:
+            raise InputError(f"{spec.path}: not a phantom folder (no reference, frames or mask)")
+        frames, ref, cf, mask, fov = (
+            seq.frames, int(seq.reference), tuple(seq.contrast_frames), seq.mask, seq.fov_mask
+        )
+        truth = t.masks
+        spacing = seq.pixel_spacing_mm or t.pixel_spacing_mm
+        source = str(spec.path)
+        diaphragm = None
+    if truth.shape != frames.shape:
+        raise InputError(
+            f"{spec.name}: truth masks {truth.shape} do not match the frames {frames.shape}"
+        )
+    n_live = frames.shape[0] - len(set(cf))
+    info = SequenceInfo(
+        name=spec.name, kind=spec.kind, source=source, shape=tuple(frames.shape),
+        n_live=n_live, pixel_spacing_mm=spacing, reference=int(ref), contrast_frames=cf,
+        diaphragm_visible=diaphragm,
+    )
+    return _Loaded(frames, int(ref), cf, mask, fov, truth, info)
+
+
+def _progress_line(res: VariantResult) -> str:
+    head = f"{res.sequence:>10s} {res.label:<12s}"
+    if not res.ok:
+        return f"{head} {res.status}: {res.reason}"
+    md = res.md[np.isfinite(res.md)]
+    md_text = f"{md.mean():.3f}" if md.size else "  nan"
+    return (
+        f"{head} MD {md_text} {res.unit}  R {res.r.mean():.3f}  lost {len(res.lost_frames)}/"
+        f"{len(res.frames)}  learn {res.learning_time_s:.3f} s  "
+        f"{1e3 * res.pred_s.mean():.1f} ms/frame  ({res.wall_s:.1f} s)"
+    )
+
+
+def _run_variant(data: _Loaded, variant: Variant) -> VariantResult:
+    from mrc.pipeline import run_sequence, score_run
+
+    t0 = time.perf_counter()
+    name = data.info.name
+    reasons: dict[int, str] = {}
+
+    def on_frame(i: int, pred) -> None:
+        if pred.lost:
+            reasons[i] = pred.lost_reason
+
+    try:
+        run = run_sequence(
+            data.frames, reference=data.reference, contrast_frames=data.contrast_frames,
+            mask=data.mask, method=variant.method, config=variant.config(),
+            fov_mask=data.fov_mask, on_frame=on_frame,
+        )
+    except UnsupportedMethodError as exc:
+        return VariantResult(name, variant.label, "refused", str(exc),
+                             wall_s=time.perf_counter() - t0)
+    except MRCError as exc:
+        return VariantResult(name, variant.label, "failed", f"{type(exc).__name__}: {exc}",
+                             wall_s=time.perf_counter() - t0)
+    live = run.live_frames
+    scores = score_run(run.masks, data.true_masks, live,
+                       pixel_spacing_mm=data.info.pixel_spacing_mm, lost=run.lost)
+    return VariantResult(
+        sequence=name,
+        label=variant.label,
+        status="ok",
+        unit=scores[0].unit if scores else "mm",
+        frames=np.asarray(live, np.int64),
+        md=np.array([s.md for s in scores], float),
+        r=np.array([0.0 if np.isnan(s.r) else s.r for s in scores], float),
+        lost_frames=tuple(int(i) for i in live[run.lost[live]]),
+        lost_reasons=tuple(reasons.get(int(i), "") for i in live[run.lost[live]]),
+        learning_time_s=float(run.learning_time_s),
+        pred_s=np.asarray(run.ms_per_frame[live], float) / 1e3,
+        wall_s=time.perf_counter() - t0,
+    )
+
+
+def evaluate_sequence(
+    spec: SequenceSpec, labels: Sequence[str], *, progress: bool = True
+) -> tuple[SequenceInfo, list[VariantResult]]:
+    """Run every row ``labels`` on one sequence and score its live frames.
+
+    Parameters
+    ----------
+    spec : SequenceSpec
+    labels : sequence of str
+        Keys of :data:`VARIANTS`.
+    progress : bool
+        Print one line per finished method to stderr.
+
+    Returns
+    -------
+    SequenceInfo, list of VariantResult
+    """
+    data = _load(spec)
+    if data.info.n_live == 0:
+        raise InputError(f"{spec.name}: every frame is contrasted; no live frame to score")
+    results = []
+    # The engine's per-fit warnings (unmodelled corners...) would drown the progress lines;
+    # what matters of them ends up in the scores.
+    engine_log = logging.getLogger("mrc")
+    old_level = engine_log.level
+    engine_log.setLevel(logging.ERROR)
+    try:
+        for label in labels:
+            res = _run_variant(data, VARIANTS[label])
+            results.append(res)
+            if progress:
+                print(_progress_line(res), file=sys.stderr, flush=True)
+    finally:
+        engine_log.setLevel(old_level)
+    return data.info, results
+
+
+def _init_worker(threads: int) -> None:
+    import cv2
+
+    cv2.setNumThreads(threads)
+
+
+def run_evaluations(
+    specs: Sequence[SequenceSpec],
+    labels: Sequence[str],
+    *,
+    jobs: int = 1,
+    progress: bool = True,
+    on_sequence: Callable[[int, int, SequenceInfo, float], None] | None = None,
+) -> list[tuple[SequenceInfo, list[VariantResult]]]:
+    """:func:`evaluate_sequence` over many sequences, ``jobs`` processes at a time.
+
+    Results come back in the order of ``specs``. With ``jobs > 1`` each worker process
+    runs one sequence at a time (spawned, OpenCV limited to ``cpu_count // jobs`` threads
+    so concurrent sequences do not oversubscribe the cores).
+    """
+    if isinstance(jobs, bool) or not isinstance(jobs, int) or jobs < 1:
+        raise InputError(f"--jobs: expected a positive int, got {jobs!r}")
+    if not specs:
+        raise InputError("no sequences to evaluate (give FOLDER, --seeds or --realistic-seeds)")
+    out: list[Any] = [None] * len(specs)
+    t_start = time.perf_counter()
+    if jobs == 1 or len(specs) == 1:
+        for i, spec in enumerate(specs):
+            out[i] = evaluate_sequence(spec, labels, progress=progress)
+            if on_sequence is not None:
+                on_sequence(i + 1, len(specs), out[i][0], time.perf_counter() - t_start)
+        return out
+    threads = max(1, (os.cpu_count() or 1) // jobs)
+    ctx = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(
+        max_workers=min(jobs, len(specs)), mp_context=ctx, initializer=_init_worker,
+        initargs=(threads,),
+    ) as pool:
+        futures = {
+            pool.submit(evaluate_sequence, spec, tuple(labels), progress=progress): i
+            for i, spec in enumerate(specs)
+        }
+        pending = set(futures)
+        try:
+            while pending:
+                done, pending = wait(pending, return_when=FIRST_COMPLETED)
+                for fut in done:
+                    i = futures[fut]
+                    out[i] = fut.result()
+                    if on_sequence is not None:
+                        n_done = sum(r is not None for r in out)
+                        on_sequence(n_done, len(specs), out[i][0], time.perf_counter() - t_start)
+        except BaseException:
+            pool.shutdown(wait=True, cancel_futures=True)
+            raise
+    return out
+
+
+# --- the suite ---------------------------------------------------------------------------
+
+
+def run_suite(
+    specs: Sequence[SequenceSpec],
+    methods: Sequence[str] = DEFAULT_METHODS,
+    *,
+    ablation: bool = True,
+    jobs: int = 1,
+    progress: bool = True,
+) -> SuiteResult:
+    """Run every method (and the ablation rows) on every sequence.
+
+    Parameters
+    ----------
+    specs : sequence of SequenceSpec
+        From :func:`phantom_specs` and/or :func:`discover_folders`.
+    methods : sequence of str
+        Rows of the main tables (keys of :data:`VARIANTS`).
+    ablation : bool
+        Also run the rows of Table VI (:data:`ABLATION`).
+    jobs : int
+        Worker processes.
+    progress : bool
+        Progress lines on stderr.
+
+    Returns
+    -------
+    SuiteResult
+    """
+    methods = parse_methods(methods)
+    names = [s.name for s in specs]
+    dup = next((n for n in names if names.count(n) > 1), None)
+    if dup is not None:
+        raise InputError(f"two sequences are both named {dup!r}")
+    labels = list(methods)
+    if ablation:
+        labels += [lab for _, lab in ABLATION if lab not in labels]
+
+    def on_sequence(n_done: int, n_all: int, info: SequenceInfo, elapsed: float) -> None:
+        if progress:
+            print(f"[{n_done}/{n_all}] {info.name} done ({elapsed:.0f} s elapsed)",
+                  file=sys.stderr, flush=True)
+
+    t0 = time.perf_counter()
+    done = run_evaluations(specs, labels, jobs=jobs, progress=progress, on_sequence=on_sequence)
+    return SuiteResult(
+        sequences=tuple(info for info, _ in done),
+        results=tuple(r for _, rs in done for r in rs),
+        methods=tuple(methods),
+        ablation=ablation,
+        wall_s=time.perf_counter() - t0,
+        jobs=jobs,
+    )
+
+
+def _default_jobs() -> int:
+    return max(1, min(2, os.cpu_count() or 1))
+
+
+def _command_line(args: argparse.Namespace, seeds, realistic, methods, frames, contrast) -> str:
+    parts = ["mrc", "evaluate-suite", *args.folders]
+    parts += ["--seeds", ",".join(map(str, seeds)) if seeds else "none"]
+    parts += ["--realistic-seeds", ",".join(map(str, realistic)) if realistic else "none"]
+    parts += ["--methods", ",".join(methods), "--frames", str(frames), "--contrast",
+              str(contrast), "--size", str(args.size), "--out", str(args.out), "--jobs",
+              str(args.jobs)]
+    if not args.ablation:
+        parts.append("--no-ablation")
+    if args.scores:
+        parts += ["--scores", str(args.scores)]
+    return " ".join(_compact_ranges(p) for p in parts)
+
+
+def _compact_ranges(text: str) -> str:
+    """``"0,1,2,3"`` -> ``"0-3"`` (leaves anything else alone)."""
+    try:
+        nums = [int(v) for v in text.split(",")]
+    except ValueError:
+        return text
+    if len(nums) > 2 and nums == list(range(nums[0], nums[-1] + 1)):
+        return f"{nums[0]}-{nums[-1]}"
+    return text
+
+
+def _cmd_evaluate_suite(args: argparse.Namespace) -> int:
+    from mrc.suite_report import read_scores, write_reports
+
+    if args.quick:
+        frames = args.frames if args.frames is not None else 30
+        contrast = args.contrast if args.contrast is not None else 12
+        seeds_text = args.seeds if args.seeds is not None else ("none" if args.folders else "0")
+        real_text = args.realistic_seeds if args.realistic_seeds is not None else (
+            "none" if args.folders else "0"
+        )
+    else:
+        frames = args.frames if args.frames is not None else 60
+        contrast = args.contrast if args.contrast is not None else 14
+        seeds_text = args.seeds if args.seeds is not None else ("none" if args.folders else "0-4")
+        real_text = args.realistic_seeds if args.realistic_seeds is not None else (
+            "none" if args.folders else "0-2"
+        )
+    seeds = parse_seeds(seeds_text, "--seeds")
+    realistic = parse_seeds(real_text, "--realistic-seeds")
+    methods = parse_methods(args.methods)
+    if isinstance(args.jobs, int) and args.jobs < 1:
+        raise InputError(f"--jobs: expected a positive int, got {args.jobs}")
+    specs = discover_folders(args.folders) if args.folders else []
+    specs += phantom_specs(seeds, realistic, size=args.size, n_frames=frames,
+                           n_contrast=contrast)
+    if not specs:
+        raise InputError("no sequences to evaluate (give FOLDER, --seeds or --realistic-seeds)")
+    names = {s.name for s in specs}
+    # Read the grades before the long run so a bad sheet fails fast.
+    scores = read_scores(args.scores, names, methods) if args.scores else None
+    command = _command_line(args, seeds, realistic, methods, frames, contrast)
+    print(f"mrc evaluate-suite: {len(specs)} sequences x {len(methods)} methods"
+          f"{' + ablation' if args.ablation else ''}, {args.jobs} jobs", file=sys.stderr,
+          flush=True)
+    result = run_suite(specs, methods, ablation=args.ablation, jobs=args.jobs)
+    written = write_reports(result, args.out, command=command, scores=scores)
+    for path in written:
+        print(f"wrote {path}")
+    print(f"suite took {result.wall_s:.0f} s")
+    return 0
+
+
+def add_suite_parser(subparsers: Any) -> argparse.ArgumentParser:
+    """Register ``evaluate-suite`` on the ``mrc`` subparsers (``set_defaults(func=...)``).
+
+    The command's function takes the parsed namespace and returns an exit code; user
+    mistakes raise :class:`~mrc.errors.MRCError` for the CLI to print as one line.
+    """
+    p = subparsers.add_parser(
+        "evaluate-suite",
+        help="run every method on a set of sequences and write the paper's tables",
+        description="Run MRC and the baselines on phantom seeds (default) or phantom-format "
+        "folders, and write the paper's result tables (Markdown, CSV) and box plots (PNG).",
+    )
+    p.add_argument("folders", nargs="*", metavar="FOLDER",
+                   help="phantom-format sequence folder(s) with truth.npz, or folders of them")
+    p.add_argument("--seeds", default=None,
+                   help="synthetic phantom seeds, A-B or A,B,C or 'none' (default 0-4; none "
+                   "when FOLDER is given)")
+    p.add_argument("--realistic-seeds", default=None,
+                   help="realistic phantom seeds (default 0-2; none when FOLDER is given)")
+    p.add_argument("--methods", default=",".join(DEFAULT_METHODS),
+                   help=f"rows of the tables, from {', '.join(VARIANTS)} "
+                   f"(default {','.join(DEFAULT_METHODS)})")
+    p.add_argument("--no-ablation", dest="ablation", action="store_false",
+                   help="skip the extra rows of the ablation table (Table VI)")
+    p.add_argument("--frames", type=int, default=None, help="phantom frames (default 60)")
+    p.add_argument("--contrast", type=int, default=None,
+                   help="phantom contrasted frames (default 14)")
+    p.add_argument("--size", type=int, default=512, choices=(512, 1024), help="phantom size")
+    p.add_argument("--out", default="docs",
+                   help="output folder: RESULTS.md, figures/*.png, results/*.csv")
+    p.add_argument("--jobs", type=int, default=_default_jobs(),
+                   help="sequences run in parallel (default min(2, cpu count))")
+    p.add_argument("--scores", default=None,
+                   help="clinicians' grades CSV: sequence,method,reviewer,grade[,comment]")
+    p.add_argument("--quick", action="store_true",
+                   help="smoke run: seeds 0 and realistic 0, 30 frames (explicit flags win)")
+    p.set_defaults(func=_cmd_evaluate_suite)
+    return p

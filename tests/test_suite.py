@@ -1,0 +1,296 @@
+"""Tests of mrc/suite.py and mrc/suite_report.py: the paper's experiments end to end."""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mrc.errors import InputError
+from mrc.suite import (
+    ABLATION,
+    SequenceInfo,
+    SuiteResult,
+    VariantResult,
+    add_suite_parser,
+    discover_folders,
+    parse_methods,
+    parse_seeds,
+    phantom_specs,
+    run_evaluations,
+    run_suite,
+)
+from mrc.suite_report import BEGIN_MARKER, END_MARKER, read_scores, render_markdown, write_reports
+
+N_FRAMES = 24
+N_CONTRAST = 10
+CROP = slice(230, None)  # rows below the diaphragm dome: CRD must refuse
+
+
+def _read_csv(path: Path) -> list[dict[str, str]]:
+    with open(path, newline="") as fh:
+        return list(csv.DictReader(fh))
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="mrc")
+    add_suite_parser(parser.add_subparsers(dest="command", required=True))
+    return parser
+
+
+@pytest.fixture(scope="module")
+def crop_dir(tmp_path_factory) -> Path:
+    """A phantom folder cropped below the diaphragm (CRD has nothing to track)."""
+    from mrc.phantom import make_phantom, write_phantom
+
+    ph = make_phantom(seed=1, n_frames=N_FRAMES, n_contrast=N_CONTRAST)
+    crop = dataclasses.replace(
+        ph,
+        frames=ph.frames[:, CROP],
+        reference_mask=ph.reference_mask[CROP],
+        fov_mask=ph.fov_mask[CROP],
+        true_masks=ph.true_masks[:, CROP],
+        true_displacement=ph.true_displacement[:, CROP],
+    )
+    return write_phantom(crop, tmp_path_factory.mktemp("suite") / "below-dome")
+
+
+@pytest.fixture(scope="module")
+def suite(crop_dir) -> SuiteResult:
+    """static and crd plus the ablation rows on a phantom seed and the cropped folder."""
+    specs = [*phantom_specs([0], [], n_frames=N_FRAMES, n_contrast=N_CONTRAST),
+             *discover_folders([crop_dir])]
+    return run_suite(specs, ["static", "crd"], jobs=1, progress=False)
+
+
+@pytest.fixture(scope="module")
+def reports(suite, tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("reports")
+    write_reports(suite, out, command="mrc evaluate-suite (test)", machine="test machine")
+    return out
+
+
+def test_suite_runs_every_row_on_every_sequence(suite):
+    assert [s.name for s in suite.sequences] == ["syn-0", "below-dome"]
+    assert suite.labels == ("static", "crd", "mrc", "mrc-nogof", "dense", "dense-nogof")
+    assert len(suite.results) == 2 * 6
+    for res in suite.results:
+        if res.ok:
+            assert len(res.frames) == N_FRAMES - N_CONTRAST
+            assert res.md.shape == res.r.shape == res.pred_s.shape == res.frames.shape
+            assert np.all((res.r >= 0) & (res.r <= 1))
+    refused = suite.get("below-dome", "crd")
+    assert refused.status == "refused"
+    assert "CRD needs the diaphragm" in refused.reason
+    assert suite.get("syn-0", "crd").ok
+    # compensation beats the static roadmap on the phantom
+    assert np.nanmean(suite.get("syn-0", "mrc").md) < np.nanmean(suite.get("syn-0", "static").md)
+
+
+def test_reports_write_every_file(reports):
+    expected = [
+        "RESULTS.md", "figures/md_boxplot.png", "figures/r_boxplot.png",
+        *(f"results/{n}" for n in (
+            "sequences.csv", "runs.csv", "frames.csv", "lost_frames.csv", "md.csv", "r.csv",
+            "learning_time.csv", "prediction_time.csv", "ablation.csv",
+            "score_sheet_template.csv")),
+    ]
+    for name in expected:
+        assert (reports / name).is_file(), name
+    assert (reports / "figures/md_boxplot.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert not list(reports.rglob("*.tmp"))
+
+
+def test_tables_have_the_right_rows_and_columns(reports):
+    md = _read_csv(reports / "results/md.csv")
+    assert [row["method"] for row in md] == ["static", "crd"]
+    assert list(md[0]) == ["method", "syn-0", "below-dome", "overall mean", "overall median",
+                           "sequences"]
+    crd = md[1]
+    assert crd["below-dome"] == "-"
+    assert crd["sequences"] == "1/2"
+    assert float(crd["syn-0"]) == pytest.approx(float(crd["overall mean"]))
+    assert list(_read_csv(reports / "results/learning_time.csv")[0]) == [
+        "method", "syn-0", "below-dome", "mean"]
+    ablation = _read_csv(reports / "results/ablation.csv")
+    assert [row["row"] for row in ablation] == [name for name, _ in ABLATION]
+    assert all(row["sequences"] == "2" for row in ablation)
+    runs = _read_csv(reports / "results/runs.csv")
+    assert len(runs) == 12
+    template = _read_csv(reports / "results/score_sheet_template.csv")
+    assert [(r["sequence"], r["method"]) for r in template] == [
+        ("syn-0", "static"), ("syn-0", "crd"), ("below-dome", "static"), ("below-dome", "crd")]
+    assert all(r["grade"] == "" for r in template)
+
+    text = (reports / "RESULTS.md").read_text()
+    assert text.count(BEGIN_MARKER) == text.count(END_MARKER) == 1
+    assert "mrc evaluate-suite (test)" in text and "test machine" in text
+    md_table = text.split("### MD [mm]", 1)[1].split("###", 1)[0]
+    assert "| method | syn-0 | below-dome | overall mean | overall median | sequences |" in md_table
+    crd_line = next(line for line in md_table.splitlines() if line.startswith("| crd |"))
+    assert crd_line.split("|")[3].strip() == "-"
+    assert "`-` crd refused on below-dome: CRD needs the diaphragm" in text
+    assert "| sparse with GOF (`mrc`) |" in text and "| dense without GOF (`dense-nogof`) |" in text
+    assert "No grades yet" in text
+    assert "1.086" in text  # the paper's numbers, labelled as such
+    assert "These are the paper's numbers, not ours" in text
+
+
+def test_score_sheet_merges_into_table_three(suite, tmp_path):
+    sheet = tmp_path / "grades.csv"
+    sheet.write_text(
+        "sequence,method,reviewer,grade,comment\n"
+        "syn-0,static,A,3,\n"
+        "syn-0,static,B,4,drifts\n"
+        "below-dome,static,A,2,\n"
+        "syn-0,crd,A,1,\n"
+        "below-dome,crd,A,,\n"  # unfilled rows of the template are skipped
+    )
+    scores = read_scores(sheet, ["syn-0", "below-dome"], ["static", "crd"])
+    assert scores == {("syn-0", "static"): [3.0, 4.0], ("below-dome", "static"): [2.0],
+                      ("syn-0", "crd"): [1.0]}
+    write_reports(suite, tmp_path / "out", command="c", machine="m", scores=scores)
+    table = {r["method"]: r for r in _read_csv(tmp_path / "out/results/table3_scores.csv")}
+    assert float(table["static"]["syn-0"]) == pytest.approx(3.5)
+    assert float(table["static"]["mean"]) == pytest.approx(2.75)
+    assert table["crd"]["below-dome"] == "-"
+    assert float(table["crd"]["mean"]) == pytest.approx(1.0)
+    text = (tmp_path / "out/RESULTS.md").read_text()
+    assert "| static | 3.50 | 2.00 | 2.75 |" in text
+
+
+@pytest.mark.parametrize(
+    ("content", "match"),
+    [
+        ("sequence,method,grade\nsyn-0,static,3\n", "lacks column\\(s\\) reviewer"),
+        ("sequence,method,reviewer,grade\nsyn-0,static,A,7\n", "row 2: grade 7 is outside 0-5"),
+        ("sequence,method,reviewer,grade\nsyn-0,static,A,good\n", "is not a number"),
+        ("sequence,method,reviewer,grade\nsyn-9,static,A,3\n", "unknown sequence 'syn-9'"),
+        ("sequence,method,reviewer,grade\nsyn-0,wssd,A,3\n", "unknown method 'wssd'"),
+        ("sequence,method,reviewer,grade\nsyn-0,static,A,3\nsyn-0,static,A,4\n",
+         "row 3: reviewer 'A' graded syn-0/static twice"),
+    ],
+)
+def test_bad_score_sheets_are_one_line_errors(tmp_path, content, match):
+    sheet = tmp_path / "grades.csv"
+    sheet.write_text(content)
+    with pytest.raises(InputError, match=match):
+        read_scores(sheet, ["syn-0"], ["static"])
+
+
+def test_missing_score_sheet(tmp_path):
+    with pytest.raises(InputError, match=r"--scores: .* not found"):
+        read_scores(tmp_path / "none.csv", ["syn-0"], ["static"])
+
+
+def test_cli_with_two_jobs_matches_one_job(suite, crop_dir, tmp_path, capfd):
+    out = tmp_path / "docs"
+    args = _parser().parse_args([
+        "evaluate-suite", str(crop_dir), "--seeds", "0", "--frames", str(N_FRAMES),
+        "--contrast", str(N_CONTRAST), "--methods", "static,mrc", "--no-ablation",
+        "--jobs", "2", "--out", str(out),
+    ])
+    assert args.func(args) == 0
+    err = capfd.readouterr().err
+    assert err.count(" static ") == 2 and err.count(" mrc ") == 2  # one line per seq x method
+    assert "[2/2]" in err
+    runs = {(r["sequence"], r["method"]): r for r in _read_csv(out / "results/runs.csv")}
+    assert set(runs) == {(s, m) for s in ("below-dome", "syn-0") for m in ("static", "mrc")}
+    # deterministic: the same numbers in worker processes as in-process
+    for seq in ("syn-0", "below-dome"):
+        one_job = suite.get(seq, "static")
+        assert float(runs[(seq, "static")]["md_mean_mm"]) == pytest.approx(
+            np.nanmean(one_job.md), rel=1e-5)
+        assert float(runs[(seq, "mrc")]["r_mean"]) == pytest.approx(
+            suite.get(seq, "mrc").r.mean(), rel=1e-5)
+    assert not (out / "results/ablation.csv").exists()
+    text = (out / "RESULTS.md").read_text()
+    assert (f"mrc evaluate-suite {crop_dir} --seeds 0 --realistic-seeds none --methods "
+            "static,mrc --frames 24 --contrast 10") in text
+    assert "### Table VI: ablation" not in text
+
+
+def test_rerun_keeps_the_hand_written_text(suite, tmp_path):
+    path = tmp_path / "RESULTS.md"
+    path.write_text(f"# Results\n\nintro\n\n{BEGIN_MARKER}\nold tables\n{END_MARKER}\n\n"
+                    "## Discussion\n\nwhy\n")
+    write_reports(suite, tmp_path, command="c", machine="m")
+    text = path.read_text()
+    assert text.startswith("# Results\n\nintro\n\n" + BEGIN_MARKER)
+    assert text.endswith(END_MARKER + "\n\n## Discussion\n\nwhy\n")
+    assert "old tables" not in text and "### Table IV" in text
+
+
+def test_lost_frames_count_r_zero_and_leave_md(tmp_path):
+    frames = np.arange(10, 14)
+    res = VariantResult(
+        "s", "gpr", "ok", frames=frames, md=np.array([0.5, np.nan, 1.5, np.nan]),
+        r=np.array([1.0, 0.0, 0.5, 0.0]), lost_frames=(11, 13), lost_reasons=("drift", "drift"),
+        learning_time_s=1.0,
+        pred_s=np.full(4, 0.01),
+    )
+    info = SequenceInfo("s", "synthetic", "test", (14, 8, 8), 4, 0.5, 0, tuple(range(10)), True)
+    result = SuiteResult((info,), (res,), ("gpr",), False, 1.0, 1)
+    text = render_markdown(result, command="c", machine="m")
+    assert "| gpr | 1.000 | 1.000 | 1.000 | 1/1 |" in text  # MD over the 2 frames with a roadmap
+    assert "| gpr | 0.375 |" in text  # R: lost frames count 0
+    assert "| gpr | 2/4 |" in text
+    assert "- gpr on s: frames 11, 13 (first reason: drift)" in text
+    write_reports(result, tmp_path, command="c", machine="m")
+    lost = _read_csv(tmp_path / "results/lost_frames.csv")
+    assert [(r["method"], r["frame"], r["reason"]) for r in lost] == [
+        ("gpr", "11", "drift"), ("gpr", "13", "drift")]
+
+
+@pytest.mark.parametrize(
+    ("call", "match"),
+    [
+        (lambda: parse_methods("mrc,foo"), "--methods: unknown method 'foo'"),
+        (lambda: parse_methods(" , "), "--methods: expected one or more"),
+        (lambda: parse_seeds("0-x", "--seeds"), "--seeds: expected seeds as A-B"),
+        (lambda: parse_seeds("4-1", "--seeds"), "--seeds: range '4-1' ends before it starts"),
+        (lambda: parse_seeds("-2", "--realistic-seeds"), "--realistic-seeds: expected seeds"),
+        (lambda: phantom_specs([0], [], size=300), "--size: expected 512 or 1024"),
+        (lambda: phantom_specs([0], [], n_frames=10, n_contrast=10), "contrasted frames <"),
+        (lambda: run_evaluations([], ["mrc"]), "no sequences to evaluate"),
+        (lambda: run_evaluations(phantom_specs([0], []), ["mrc"], jobs=0), "--jobs: expected"),
+    ],
+)
+def test_bad_arguments_are_one_line_errors(call, match):
+    with pytest.raises(InputError, match=match):
+        call()
+
+
+def test_bad_folders(tmp_path):
+    with pytest.raises(InputError, match=r"no sequence folder with truth\.npz"):
+        discover_folders([tmp_path])
+    with pytest.raises(InputError, match="not a folder"):
+        discover_folders([tmp_path / "missing"])
+
+
+@pytest.mark.parametrize(
+    ("argv", "match"),
+    [
+        (["--methods", "mrc,bogus"], "unknown method 'bogus'"),
+        (["--seeds", "a-b"], "--seeds: expected seeds"),
+        (["--seeds", "none", "--realistic-seeds", "none"], "no sequences to evaluate"),
+        (["--jobs", "0"], "--jobs: expected a positive int"),
+    ],
+)
+def test_cli_rejects_bad_arguments_before_running(tmp_path, argv, match):
+    args = _parser().parse_args(["evaluate-suite", "--out", str(tmp_path), *argv])
+    with pytest.raises(InputError, match=match):
+        args.func(args)
+    assert not list(tmp_path.iterdir())
+
+
+def test_cli_rejects_an_empty_folder(tmp_path):
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    args = _parser().parse_args(["evaluate-suite", str(empty), "--out", str(tmp_path / "o")])
+    with pytest.raises(InputError, match="empty: no sequence folder"):
+        args.func(args)
