@@ -78,8 +78,8 @@ def review_paths(recording: str | Path, reviewer: str) -> tuple[Path, Path]:
     """``<recording stem>.review-<reviewer>.json`` and ``.csv`` beside the recording."""
     rec = Path(recording)
     stem = rec.name[:-4] if rec.name.endswith(".rrd") else rec.name
-    base = rec.with_name(f"{stem}.review-{_safe(reviewer)}")
-    return base.with_suffix(".json"), base.with_suffix(".csv")
+    base = f"{stem}.review-{_safe(reviewer)}"
+    return rec.with_name(f"{base}.json"), rec.with_name(f"{base}.csv")
 
 
 def save_review(review: Review, json_path: str | Path, csv_path: str | Path) -> tuple[Path, Path]:

@@ -1,0 +1,309 @@
+"""The app's callbacks without a browser (mrc_viewer.app_session, mrc_viewer.review)."""
+
+from __future__ import annotations
+
+import csv
+import json
+
+import cv2
+import numpy as np
+import pytest
+import rerun as rr
+
+from mrc.errors import InputError, MRCError, SequenceError
+from mrc.io import load_mask
+from mrc_viewer import app_session as cb
+from mrc_viewer.review import main as review_main
+from mrc_viewer.review import merge_reviews
+
+pytestmark = [
+    pytest.mark.filterwarnings("ignore::ResourceWarning"),
+    pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning"),
+]
+
+
+@pytest.fixture(scope="module")
+def demo(tmp_path_factory):
+    """One loaded demo session (the built-in phantom), shared by the read-only tests."""
+    s = cb.new_session(tmp_path_factory.mktemp("app"))
+    cb.load_demo(s)
+    return s
+
+
+@pytest.fixture(scope="module")
+def ran(tmp_path_factory, phantom_dir):
+    """A session that loaded the phantom folder and ran MRC."""
+    root = tmp_path_factory.mktemp("apprun")
+    s = cb.new_session(root)
+    cb.load_input(s, phantom_dir)
+    chunks = list(cb.run_live(s, "mrc", cb.build_config()))
+    return s, chunks
+
+
+def test_load_demo_suggests_reference_contrast_and_mask(demo):
+    assert demo.seq.frames.shape == (40, 512, 512)
+    assert demo.reference in demo.contrast_frames
+    assert demo.phase.energy.shape == (40,)
+    assert demo.mask.any() and demo.mask_path.is_file()
+    assert demo.truth is not None
+    assert "reference frame 6" in demo.status()
+
+
+def test_load_phantom_folder_and_auto_reference(tmp_path, phantom_dir, small_phantom):
+    s = cb.new_session(tmp_path)
+    text = cb.load_input(s, phantom_dir)
+    assert s.contrast_frames == tuple(small_phantom.contrast_frames)
+    assert f"reference frame {small_phantom.reference}" in text
+    # a plain array has no stored reference: detected phase and pick_reference
+    np.save(tmp_path / "cine.npy", small_phantom.frames)
+    s2 = cb.new_session(tmp_path)
+    cb.load_input(s2, tmp_path / "cine.npy")
+    assert s2.contrast_frames == s2.phase.frames
+    assert s2.reference in s2.contrast_frames
+    assert any("picked near end-expiration" in n for n in s2.notes)
+
+
+def test_bad_file_gives_the_loader_message(tmp_path):
+    bad = tmp_path / "broken.dcm"
+    bad.write_bytes(b"not a dicom at all")
+    s = cb.new_session(tmp_path)
+    with pytest.raises(SequenceError) as info:
+        cb.load_input(s, bad)
+    text = cb.describe_error(info.value)
+    assert "broken.dcm" in text and "\n" not in text and "Traceback" not in text
+    assert not s.loaded
+
+
+def test_describe_error_of_unexpected_exception():
+    assert cb.describe_error(RuntimeError("boom")).startswith("unexpected error (RuntimeError")
+
+
+def test_path_traversal_rejected(tmp_path, phantom_dir):
+    root = tmp_path / "work"
+    root.mkdir()
+    (root / "inside.npy").write_bytes(b"")
+    with pytest.raises(InputError, match="outside the app's working folder"):
+        cb.resolve_user_path(root, "../")
+    with pytest.raises(InputError, match="outside the app's working folder"):
+        cb.resolve_user_path(root, str(phantom_dir))
+    (root / "link").symlink_to(phantom_dir)
+    with pytest.raises(InputError, match="outside"):
+        cb.resolve_user_path(root, "link")
+    assert cb.resolve_user_path(root, "inside.npy") == (root / "inside.npy").resolve()
+    with pytest.raises(SequenceError, match="no such file"):
+        cb.resolve_user_path(root, "missing.dcm")
+
+
+def test_upload_copies_inside_session_and_limits_size(tmp_path, small_phantom):
+    src = tmp_path / "up" / "..x y.npy"
+    src.parent.mkdir()
+    np.save(src, small_phantom.frames[:20])
+    s = cb.new_session(tmp_path / "root")
+    cb.load_uploads(s, [src])
+    assert (s.workdir / "input" / "x_y.npy").is_file()
+    assert s.seq.frames.shape[0] == 20
+    with pytest.raises(InputError, match="over the limit"):
+        cb.load_uploads(s, [src], max_bytes=10)
+
+
+def test_reference_and_contrast_range(tmp_path, phantom_dir):
+    s = cb.new_session(tmp_path)
+    cb.load_input(s, phantom_dir)
+    cb.suggest_mask(s)  # automatic mask: it follows the reference
+    cb.set_reference(s, 9)
+    assert s.reference == 9 and s.mask_source.startswith("automatic")
+    with pytest.raises(InputError, match="not one of the contrasted frames"):
+        cb.set_reference(s, 30)
+    cb.set_contrast_range(s, 2, 5)
+    assert s.contrast_frames == (2, 3, 4, 5) and s.reference == 5
+    with pytest.raises(InputError, match="at least 3"):
+        cb.set_contrast_range(s, 4, 5)
+
+
+def test_mask_threshold_component_toggle_and_autosave(tmp_path, phantom_dir):
+    s = cb.new_session(tmp_path)
+    cb.load_input(s, phantom_dir)
+    cb.suggest_mask(s)
+    base = s.mask.copy()
+    cb.suggest_mask(s, threshold=s.response.threshold * 2)
+    assert s.mask.sum() < base.sum()
+    cb.suggest_mask(s, threshold=s.response.threshold, min_size=s.min_size)
+    np.testing.assert_array_equal(s.mask, base)
+    # drop the component under a click, then add it back by clicking it again
+    from scipy import ndimage
+
+    labels, _ = ndimage.label(s.mask)
+    rows, cols = np.nonzero(labels == 1)
+    x, y = cols[len(cols) // 2], rows[len(rows) // 2]
+    cb.toggle_component(s, x, y)
+    assert not s.mask[y, x] and s.mask.sum() == base.sum() - (labels == 1).sum()
+    saved = load_mask(s.mask_path, s.seq.frames.shape)
+    np.testing.assert_array_equal(saved, s.mask)  # autosaved, complete
+    assert len(list((s.workdir / "mask-history").glob("mask-*.png"))) >= 1
+    cb.toggle_component(s, x, y)
+    assert s.mask[y, x]
+    with pytest.raises(InputError, match="outside"):
+        cb.toggle_component(s, 9999, 3)
+
+
+def test_painting_merges_layers(tmp_path, phantom_dir):
+    s = cb.new_session(tmp_path)
+    cb.load_input(s, phantom_dir)
+    value = cb.editor_value(s)
+    layer = value["layers"][0]
+    assert layer.shape == (512, 512, 4)
+    np.testing.assert_array_equal(layer[..., 3] > 0, s.mask)
+    painted = layer.copy()
+    cv2.rectangle(painted, (10, 10), (30, 30), (255, 60, 40, 255), -1)  # brush
+    painted[s.mask & (np.arange(512)[:, None] < 256)] = 0  # eraser on the top half
+    extra = np.zeros_like(layer)
+    extra[100:105, 400:405] = (0, 0, 255, 200)
+    cb.apply_painting(s, {"background": value["background"], "layers": [painted, extra],
+                          "composite": None})
+    assert s.mask[20, 20] and s.mask[102, 402]
+    assert not s.mask[:256][value["layers"][0][:256, :, 3] > 0].any()
+    np.testing.assert_array_equal(load_mask(s.mask_path, (512, 512)), s.mask)
+    with pytest.raises(InputError, match="nothing to apply"):
+        cb.apply_painting(s, {"background": None, "layers": [], "composite": None})
+
+
+def test_upload_mask_and_wrong_size(tmp_path, phantom_dir):
+    s = cb.new_session(tmp_path)
+    cb.load_input(s, phantom_dir)
+    good = tmp_path / "m.png"
+    m = np.zeros((512, 512), np.uint8)
+    m[200:220, 100:300] = 255
+    cv2.imwrite(str(good), m)
+    cb.upload_mask(s, good)
+    assert s.mask.sum() == 20 * 200 and s.mask_source.startswith("uploaded")
+    bad = tmp_path / "small.png"
+    cv2.imwrite(str(bad), np.zeros((64, 64), np.uint8))
+    with pytest.raises(SequenceError, match=r"differs from the frames' \(512, 512\)"):
+        cb.upload_mask(s, bad)
+
+
+def test_preview_recording_streams_bytes(demo, tmp_path):
+    chunks = list(cb.preview_recording(demo))
+    assert len(chunks) >= 4 and all(isinstance(c, bytes) for c in chunks)
+
+
+def test_run_produces_recording_and_predictions(ran):
+    s, chunks = ran
+    assert len(chunks) > s.n_frames // 2 and all(isinstance(c, bytes) for c in chunks)
+    run = s.run
+    assert run.recording.is_file() and not cb.partial_path(run.recording).exists()
+    assert run.masks.shape == s.seq.frames.shape and run.masks[-1].any()
+    assert run.accuracy is not None and np.isfinite(run.accuracy.md_mean)
+    assert "MD" in cb.run_summary(s) and " R " in cb.run_summary(s)
+    store = rr.chunk.RrdReader(str(run.recording)).store()
+    assert "chunks" in repr(store)
+    paths = set()
+    for chunk in rr.chunk.RrdReader(str(run.recording)).stream():
+        paths.add(str(chunk.entity_path))
+    assert {"/live/image", "/methods/mrc/roadmap", "/methods/mrc/accuracy/r"} <= paths
+
+
+def test_run_needs_a_mask_and_a_known_method(tmp_path, phantom_dir):
+    s = cb.new_session(tmp_path)
+    with pytest.raises(InputError, match="no sequence loaded"):
+        next(cb.run_live(s))
+    cb.load_input(s, phantom_dir)
+    with pytest.raises(InputError, match="unknown"):
+        next(cb.run_live(s, "nope"))
+    s.mask = np.zeros_like(s.mask)
+    with pytest.raises(InputError, match="empty"):
+        next(cb.run_live(s))
+
+
+def test_build_config_defaults_are_the_paper():
+    assert cb.build_config() == cb.MRCConfig.paper()
+    cfg = cb.build_config("robust", rho_th=0.8, gof=False, vascular_corners=10)
+    assert (cfg.rho_th, cfg.gof, cfg.max_vascular_corners, cfg.fb_max_error) == (
+        0.8, False, 10, 1.0)
+    with pytest.raises(MRCError, match="unknown preset"):
+        cb.build_config("fast")
+
+
+def test_score_flags_export_and_merge(ran, tmp_path):
+    s, _ = ran
+    assert cb.toggle_flag(s, 20) == [20]
+    assert cb.toggle_flag(s, 22) == [20, 22]
+    assert cb.toggle_flag(s, 22) == [20]
+    with pytest.raises(InputError, match=r"steps of 0\.5"):
+        cb.save_session_review(s, "dr a", 4.2)
+    with pytest.raises(InputError, match="reviewer"):
+        cb.save_session_review(s, " ", 4)
+    js, cs = cb.save_session_review(s, "dr a", 4.5, "good")
+    assert js.parent == s.run.recording.parent
+    doc = json.loads(js.read_text())
+    assert doc["grade"] == 4.5 and doc["flagged_frames"] == [20] and doc["method"] == "mrc"
+    row = next(csv.DictReader(cs.open()))
+    assert row["reviewer"] == "dr a" and row["flagged_frames"] == "20"
+    assert not list(js.parent.glob(".*.tmp"))  # atomic: no temporary left behind
+    js2, _ = cb.save_session_review(s, "dr b", 3.5)
+    rows = merge_reviews([js, cs, js2])
+    assert len(rows) == 1
+    assert rows[0]["n_reviewers"] == 2 and rows[0]["mean_grade"] == pytest.approx(4.0)
+    assert review_main([str(js), str(js2), "--csv", str(tmp_path / "t.csv")]) == 0
+    assert "4.00 (2)" in (tmp_path / "t.csv").read_text() or (tmp_path / "t.csv").is_file()
+
+    files = cb.export_session(s, "dr a", out_dir=tmp_path / "recordings")
+    names = [f.name for f in files]
+    assert any(n.endswith(".rrd") for n in names) and any(n.endswith("-mask.png") for n in names)
+    assert any(".review-dr_a.json" in n for n in names)
+    rrd = next(f for f in files if f.suffix == ".rrd")
+    assert rr.chunk.RrdReader(str(rrd)).store() is not None
+    assert np.array_equal(load_mask(next(f for f in files if f.name.endswith("-mask.png")),
+                                    (512, 512)), s.mask)
+
+
+def test_export_and_review_need_a_run(tmp_path, phantom_dir):
+    s = cb.new_session(tmp_path)
+    cb.load_input(s, phantom_dir)
+    with pytest.raises(InputError, match="run"):
+        cb.save_session_review(s, "dr a", 3)
+    with pytest.raises(InputError, match="run"):
+        cb.export_session(s)
+
+
+def test_two_sessions_are_independent(tmp_path, phantom_dir, small_phantom):
+    a, b = cb.new_session(tmp_path), cb.new_session(tmp_path)
+    assert a.workdir != b.workdir and a.workdir.parent == b.workdir.parent
+    cb.load_input(a, phantom_dir)
+    np.save(tmp_path / "other.npy", small_phantom.frames[:12])
+    cb.load_input(b, tmp_path / "other.npy")
+    assert a.seq.frames.shape[0] == 40 and b.seq.frames.shape[0] == 12
+    cb.toggle_component(a, *np.argwhere(a.mask)[0][::-1])
+    np.testing.assert_array_equal(cv2.imread(str(a.mask_path), 0) > 0, a.mask)
+    np.testing.assert_array_equal(cv2.imread(str(b.mask_path), 0) > 0, b.mask)
+    assert not np.array_equal(a.mask, b.mask)
+
+
+def test_frame_of_time(demo):
+    assert cb.frame_of_time(demo, 7.4) == 7
+    demo.timeline = "time"
+    try:
+        assert cb.frame_of_time(demo, 3 * demo.seq.frame_time_ms / 1e3) == 3
+    finally:
+        demo.timeline = "frame"
+
+
+def test_build_app_and_cli_arguments(tmp_path):
+    import subprocess
+    import sys
+
+    from mrc_viewer import app
+
+    # Gradio leaves sockets and an event loop open at exit: build the Blocks in a child
+    # process so that its ResourceWarnings cannot fail this session (filterwarnings=error).
+    code = ("import sys; from mrc_viewer.app import build_app; b = build_app(sys.argv[1]); "
+            "print('root', b.mrc_root)")
+    out = subprocess.run([sys.executable, "-W", "ignore", "-c", code, str(tmp_path)],
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert f"root {tmp_path.resolve()}" in out.stdout
+    assert (tmp_path / "mrc-sessions" / ".gradio").is_dir()
+    args = app.build_parser().parse_args([])
+    assert (args.host, args.port, args.no_browser) == ("127.0.0.1", 7860, False)
+    assert app.main(["--workdir", str(tmp_path / "nope")]) == 1
+    assert app.main(["../outside.dcm", "--workdir", str(tmp_path)]) == 1

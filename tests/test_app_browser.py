@@ -1,0 +1,251 @@
+"""End to end: the app in headless Chromium (Playwright), against a server the test starts.
+
+Load the demo, change the reference by clicking the viewer's timeline, drop a vessel from
+the mask by clicking it, run MRC, grade it, export; screenshots go to ``test-artifacts/``
+and ``docs/images/app.png``. Skipped when ``MRC_SKIP_BROWSER=1`` or Chromium is missing.
+See /work/shared/notes/browser-testing.md for the launch flags and init scripts.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import socket
+import subprocess
+import sys
+import time
+import urllib.request
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+CHROMIUM = Path("/usr/lib/chromium/chromium")
+REPO = Path(__file__).resolve().parents[1]
+ARTIFACTS = REPO / "test-artifacts"
+DOC_IMAGE = REPO / "docs" / "images" / "app.png"
+
+pytestmark = [
+    pytest.mark.browser,
+    pytest.mark.skipif(os.environ.get("MRC_SKIP_BROWSER") == "1",
+                       reason="MRC_SKIP_BROWSER=1: browser tests switched off"),
+    pytest.mark.skipif(not CHROMIUM.is_file(),
+                       reason=f"Chromium not installed at {CHROMIUM} (apt-get install chromium)"),
+    pytest.mark.filterwarnings("ignore::ResourceWarning"),
+    pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning"),
+    pytest.mark.filterwarnings("ignore::DeprecationWarning"),
+]
+
+_INIT_SCRIPT = """
+Object.defineProperty(navigator, 'gpu', {get: () => undefined, configurable: true});
+console.debug = () => {};
+"""
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def app_server(tmp_path_factory):
+    """``mrc-viewer app`` in a subprocess on a free loopback port; yields (url, workdir)."""
+    workdir = tmp_path_factory.mktemp("appwork")
+    port = _free_port()
+    log_path = ARTIFACTS / "app-server.log"
+    ARTIFACTS.mkdir(exist_ok=True)
+    env = {**os.environ, "PYTHONWARNINGS": "ignore"}
+    with open(log_path, "w") as log:
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "mrc_viewer.cli", "app", "--workdir", str(workdir),
+             "--port", str(port), "--no-browser"],
+            cwd=workdir, stdout=log, stderr=subprocess.STDOUT, env=env)
+        url = f"http://127.0.0.1:{port}/"
+        deadline = time.monotonic() + 60
+        while True:
+            try:
+                urllib.request.urlopen(url, timeout=2).close()
+                break
+            except OSError:
+                if proc.poll() is not None or time.monotonic() > deadline:
+                    proc.kill()
+                    pytest.fail(f"the app did not start; see {log_path}")
+                time.sleep(0.5)
+        try:
+            yield url, workdir
+        finally:
+            proc.terminate()
+            try:
+                proc.wait(15)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+
+
+def _status(page) -> str:
+    return page.locator("#status").inner_text()
+
+
+def _wait_status(page, pattern: str, timeout_ms: int) -> str:
+    page.wait_for_function(
+        "p => new RegExp(p).test(document.querySelector('#status').innerText)",
+        arg=pattern, timeout=timeout_ms)
+    return _status(page)
+
+
+def _reference(page) -> int:
+    return int(re.search(r"reference frame (\d+)", _status(page)).group(1))
+
+
+def _timeline_x(box: dict, frame: int, n_frames: int) -> float:
+    # The time panel spans the viewer's width right of the streams list; frame 0 sits about
+    # 23 % in and the last frame about 3 % before the right edge (measured at 1600x1000).
+    left, right = box["x"] + 0.233 * box["width"], box["x"] + 0.967 * box["width"]
+    return left + (right - left) * frame / (n_frames - 1)
+
+
+def _click_timeline(page, frame: int, n_frames: int) -> None:
+    box = page.locator("#viewer canvas").bounding_box()
+    x, y = _timeline_x(box, frame, n_frames), box["y"] + box["height"] - 52  # a stream row
+    page.mouse.move(x, y)
+    page.wait_for_timeout(300)
+    page.mouse.click(x, y)
+
+
+def test_app_end_to_end(app_server):
+    from playwright.sync_api import sync_playwright
+
+    url, workdir = app_server
+    timings: dict[str, float | str] = {}
+    with sync_playwright() as pw:
+        browser = pw.chromium.launch(executable_path=str(CHROMIUM), headless=True,
+                                     args=["--disable-dev-shm-usage", "--disable-quic"])
+        try:
+            ctx = browser.new_context(viewport={"width": 1600, "height": 1000})
+            ctx.add_init_script(_INIT_SCRIPT)
+            ctx.route("**/*", lambda route: route.continue_()
+                      if route.request.url.startswith("http://127.0.0.1:") else route.abort())
+            page = ctx.new_page()
+            page.set_default_timeout(90_000)
+            t0 = time.monotonic()
+            page.goto(url)
+            page.wait_for_selector("#viewer canvas", timeout=90_000)
+            timings["viewer_canvas_s"] = time.monotonic() - t0
+
+            # 1. load the demo: status, then the sequence streams into the viewer
+            t1 = time.monotonic()
+            page.click("#load-demo")
+            _wait_status(page, "demo-phantom: 40 frames", 90_000)
+            timings["demo_loaded_s"] = time.monotonic() - t1
+            page.wait_for_timeout(8000)  # the preview recording streams in and renders
+            page.screenshot(path=str(ARTIFACTS / "app-1-loaded.png"))
+            assert _reference(page) == 6
+
+            # 2. reference by a click on the viewer's timeline (retried: clicks can drop)
+            how = "slider"
+            for attempt in range(4):
+                _click_timeline(page, 9 + (attempt % 2), 40)
+                try:
+                    _wait_status(page, r"reference frame (?!6\b)\d+", 8000)
+                    how = "timeline click"
+                    break
+                except Exception:
+                    continue
+            if how == "slider":  # fallback: the slider's number box
+                page.get_by_role("tab", name="2 · Reference").click()
+                box = page.locator("#ref-slider input[type=number]")
+                box.fill("9")
+                box.press("Enter")
+                _wait_status(page, r"reference frame 9\b", 30_000)
+            timings["reference_changed_by"] = how
+            new_ref = _reference(page)
+            assert new_ref != 6 and 0 <= new_ref <= 13
+
+            # 3. drop one vessel component by clicking it on the mask preview
+            page.get_by_role("tab", name="3 · Mask").click()
+            session_dir = next((workdir / "mrc-sessions").glob("[0-9a-f]*"))
+            from scipy import ndimage
+
+            from mrc.io import load_mask
+
+            before = load_mask(session_dir / "mask.png", (512, 512))
+            labels, n = ndimage.label(before)
+            sizes = ndimage.sum(before, labels, range(1, n + 1))
+            smallest = int(np.argmin(sizes)) + 1
+            rows, cols = np.nonzero(labels == smallest)
+            k = len(rows) // 2
+            img = page.locator("#mask-overlay img")
+            img.wait_for(state="visible")
+            ib = img.bounding_box()
+            xy = (ib["x"] + (cols[k] + 0.5) * ib["width"] / 512,
+                  ib["y"] + (rows[k] + 0.5) * ib["height"] / 512)
+            page.mouse.click(*xy)
+            _wait_status(page, "dropped the component", 30_000)
+            after = cv2.imread(str(session_dir / "mask.png"), cv2.IMREAD_GRAYSCALE) > 0
+            assert after.sum() == before.sum() - sizes[smallest - 1]  # autosaved at once
+            assert list((session_dir / "mask-history").glob("mask-*.png"))
+            page.mouse.click(*xy)  # the same click adds the vessel found there back
+            _wait_status(page, "added the component", 30_000)
+            assert (cv2.imread(str(session_dir / "mask.png"), cv2.IMREAD_GRAYSCALE) > 0).any()
+            page.screenshot(path=str(ARTIFACTS / "app-2-mask.png"))
+
+            # 4. run: streamed into the viewer; the summary shows MD and R
+            page.get_by_role("tab", name="4 · Run").click()
+            t2 = time.monotonic()
+            page.click("#run")
+            page.wait_for_function(
+                "document.querySelector('#run-summary').innerText.includes(' R ')",
+                timeout=120_000)
+            timings["run_s"] = time.monotonic() - t2
+            text = page.locator("#run-summary").inner_text()
+            timings["app_fps"] = float(re.search(r"([\d.]+) frames/s in the app", text).group(1))
+            page.wait_for_timeout(5000)
+            page.screenshot(path=str(ARTIFACTS / "app-3-run.png"))
+            DOC_IMAGE.parent.mkdir(parents=True, exist_ok=True)
+            page.screenshot(path=str(DOC_IMAGE))
+
+            # 5. flag a frame by a timeline click in "flag" mode, then grade and save
+            page.get_by_role("tab", name="2 · Reference").click()
+            page.get_by_label("flag 'roadmap off'").check()
+            flagged = False
+            for attempt in range(4):
+                page.wait_for_timeout(2500)  # events right after a run are ignored briefly
+                _click_timeline(page, 25 + attempt, 40)
+                try:
+                    _wait_status(page, "flagged 'roadmap off'", 8000)
+                    flagged = True
+                    break
+                except Exception:
+                    continue
+            timings["flag_by_timeline"] = str(flagged)
+            page.get_by_role("tab", name="5 · Score & export").click()
+            page.fill("#reviewer textarea, #reviewer input", "dr-test")
+            gbox = page.locator("#grade input[type=number]")
+            gbox.fill("4.5")
+            gbox.press("Enter")
+            page.wait_for_timeout(500)
+            page.click("#save-review")
+            _wait_status(page, "review saved", 30_000)
+
+            # 6. export into recordings/
+            page.click("#export")
+            _wait_status(page, "exported to recordings/", 30_000)
+            page.screenshot(path=str(ARTIFACTS / "app-4-exported.png"))
+        finally:
+            browser.close()
+
+    (ARTIFACTS / "app-browser-timings.json").write_text(json.dumps(timings, indent=2))
+    out = workdir / "recordings"
+    rrds = list(out.glob("*.rrd"))
+    assert len(rrds) == 1 and list(out.glob("*-mask.png"))
+    review = json.loads(next(out.glob("*.review-dr-test.json")).read_text())
+    assert review["grade"] == 4.5 and review["method"] == "mrc"
+    assert review["reviewer"] == "dr-test"
+    assert flagged, "no timeline click in flag mode reached the app (4 tries)"
+    assert review["flagged_frames"]
+    import rerun as rr
+
+    store = rr.chunk.RrdReader(str(rrds[0])).store()
+    assert "LazyStore" in repr(store)
