@@ -123,14 +123,15 @@ class SparseField:
     def _channel(self, axis: int) -> np.ndarray:
         return np.ascontiguousarray(self.coarse[..., axis])
 
-    def inverse(self, iterations: int = 4) -> SparseField:
+    def inverse(self, iterations: int = 3) -> SparseField:
         """The backward field ``v`` with ``x + v(x) = p`` where ``p + u(p) = x``.
 
-        Solved at the coarse grid nodes by the fixed point ``v(x) = -u(x + v(x))``. For the
-        smooth fields of breathing motion four iterations leave a residual of a few
-        hundredths of a pixel at the nodes (OpenCV interpolates with fixed-point weights of
-        1/32 of a grid cell), and bilinear interpolation between nodes adds up to about a
-        tenth of a pixel where the field bends most.
+        Solved at the coarse grid nodes by the fixed point ``v(x) = -u(x + v(x))``, which
+        contracts by the field's gradient (a few percent for breathing) each iteration:
+        three iterations leave a residual of a few hundredths of a pixel at the nodes
+        (OpenCV interpolates with fixed-point weights of 1/32 of a grid cell), and bilinear
+        interpolation between nodes adds up to about a tenth of a pixel where the field
+        bends most.
         """
         gh, gw, _ = self.coarse.shape
         nodes = _node_grid(gh, gw)  # (gh, gw, 2) node coordinates in grid units
@@ -159,15 +160,6 @@ def _node_grid(gh: int, gw: int) -> np.ndarray:
     grid = np.stack([xx, yy], axis=-1)
     grid.flags.writeable = False
     return grid
-
-
-@functools.lru_cache(maxsize=4)
-def _pixel_grid(h: int, w: int) -> tuple[np.ndarray, np.ndarray]:
-    """Read-only pixel coordinate grids ``(x, y)`` of an (h, w) image, cached per size."""
-    yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
-    xx.flags.writeable = False
-    yy.flags.writeable = False
-    return xx, yy
 
 
 def dense_displacement(
@@ -269,10 +261,15 @@ class MaskMapper:
         rmin, rmax, cmin, cmax = self._bbox
         r0, r1 = max(rmin - reach, 0), min(rmax + reach + 1, h)
         c0, c1 = max(cmin - reach, 0), min(cmax + reach + 1, w)
-        map_x, map_y = inverse.sample_box(r0, r1, c0, c1)
-        grid_x, grid_y = _pixel_grid(h, w)
-        map_x += grid_x[r0:r1, c0:c1]
-        map_y += grid_y[r0:r1, c0:c1]
+        # Bilinear interpolation reproduces the node positions exactly, so sampling
+        # "node position + displacement" gives the absolute source map in one pass.
+        gh, gw, _ = inverse.coarse.shape
+        absolute = SparseField(
+            coarse=inverse.coarse + _node_grid(gh, gw) * np.float32(inverse.step),
+            step=inverse.step,
+            shape=inverse.shape,
+        )
+        map_x, map_y = absolute.sample_box(r0, r1, c0, c1)
         sampled = cv2.remap(
             self._src, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0
         )
