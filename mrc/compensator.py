@@ -17,7 +17,7 @@ from mrc.errors import InputError
 from mrc.model import MotionModel, fit_motion_model
 from mrc.outliers import gof_inliers
 from mrc.predict import active_pairs, combine_pair_predictions
-from mrc.tracking import ReferenceTracker
+from mrc.tracking import ReferenceTracker, TrackResult
 from mrc.warp import MaskMapper
 
 __all__ = [
@@ -188,6 +188,28 @@ def check_vessel_mask(mask: np.ndarray, shape: tuple[int, ...], name: str = "mas
     return mask
 
 
+def _warm_track(
+    tracker: ReferenceTracker,
+    frame8: np.ndarray,
+    points: np.ndarray,
+    previous: TrackResult,
+    max_level: int,
+) -> TrackResult:
+    """Track from the neighbouring frame's positions; failures are tracked from scratch."""
+    res = tracker.track(frame8, points, initial=previous.points, max_level=max_level)
+    retry = ~res.tracked
+    if not retry.any():
+        return res
+    cold = tracker.track(frame8, points[retry])
+    pts, flow, ok = res.points.copy(), res.flow.copy(), res.tracked.copy()
+    pts[retry], flow[retry], ok[retry] = cold.points, cold.flow, cold.tracked
+    fb = None
+    if res.fb_error is not None and cold.fb_error is not None:
+        fb = res.fb_error.copy()
+        fb[retry] = cold.fb_error
+    return TrackResult(points=pts, flow=flow, tracked=ok, fb_error=fb)
+
+
 class Compensator:
     """The MRC method: a model learnt on contrasted frames that maps the roadmap.
 
@@ -312,12 +334,19 @@ class Compensator:
         all_pts = np.concatenate([corners.vascular, corners.nonvascular])
         flows = np.zeros((k, nv + nn, 2), np.float32)
         tracked = np.ones((k, nv + nn), bool)
-        for m in range(k):
-            if m == reference:
-                continue  # flow to itself is zero by definition
-            res = tracker.track(np.ascontiguousarray(frames8[m]), all_pts)
-            flows[m] = res.flow
-            tracked[m] = res.tracked
+        # Outwards from the reference, so a warm start can use the neighbour's tracks; the
+        # reference's own flow is zero by definition.
+        for order in (range(reference + 1, k), range(reference - 1, -1, -1)):
+            previous = None
+            for m in order:
+                frame8 = np.ascontiguousarray(frames8[m])
+                if config.lk_warm_start and previous is not None:
+                    res = _warm_track(tracker, frame8, all_pts, previous, config.lk_warm_max_level)
+                else:
+                    res = tracker.track(frame8, all_pts)
+                flows[m] = res.flow
+                tracked[m] = res.tracked
+                previous = res
         t1 = time.perf_counter()
         model = fit_motion_model(
             flows[:, :nv],

@@ -52,6 +52,13 @@ class MRCConfig:
         Forward-backward check: a track is kept only if tracking it back to the reference
         lands within this many pixels of where it started. ``None`` (paper) keeps every
         point with LK status 1.
+    lk_warm_start : bool
+        Not in the paper (False). Track the contrasted frames outwards from the reference,
+        each starting from its neighbour's tracks with ``lk_warm_max_level`` pyramid levels
+        (points that fail are tracked again from scratch): the same LK estimate, found
+        with less work.
+    lk_warm_max_level : int
+        Pyramid levels of a warm-started track.
     rho_th : float
         Pearson threshold of Algorithm 1 (paper: 0.9).
     gof : bool
@@ -103,6 +110,8 @@ class MRCConfig:
     lk_max_iter: int = 30
     lk_epsilon: float = 0.01
     fb_max_error: float | None = None
+    lk_warm_start: bool = False
+    lk_warm_max_level: int = 1
     rho_th: float = 0.9
     gof: bool = True
     gof_sigma: float = 3.0
@@ -132,6 +141,7 @@ class MRCConfig:
             "nonvascular_margin_px",
             "fov_margin_px",
             "lk_max_level",
+            "lk_warm_max_level",
         ):
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < 0:
@@ -180,8 +190,11 @@ class MRCConfig:
         corners (tuned at 512x512; double it at 1024x1024), so the tissue next to a vessel,
         which shares its mix of breathing modes, dominates the prediction. The gains are
         measured by ``benchmarks/bench_accuracy.py`` and listed in ``docs/RESULTS.md``.
+        ``lk_warm_start=True``: the contrasted frames are tracked from their neighbour's
+        tracks with fewer pyramid levels, which shortens learning
+        (``benchmarks/bench_engine.py --preset robust``).
         """
-        return cls(fb_max_error=1.0, locality_sigma_px=40.0)
+        return cls(fb_max_error=1.0, locality_sigma_px=40.0, lk_warm_start=True)
 
     @classmethod
     def preset(cls, name: str) -> MRCConfig:

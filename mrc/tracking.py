@@ -88,7 +88,14 @@ class ReferenceTracker:
             ),
         }
 
-    def track(self, frame: np.ndarray, points: np.ndarray) -> TrackResult:
+    def track(
+        self,
+        frame: np.ndarray,
+        points: np.ndarray,
+        *,
+        initial: np.ndarray | None = None,
+        max_level: int | None = None,
+    ) -> TrackResult:
         """Track reference ``points`` into ``frame``.
 
         Parameters
@@ -97,6 +104,12 @@ class ReferenceTracker:
             A frame of the same size as the reference.
         points : ndarray, shape (N, 2), float32
             Reference positions ``(x, y)``.
+        initial : ndarray, shape (N, 2), float32, optional
+            Initial guess of the positions in ``frame`` (e.g. the track in a neighbouring
+            frame); LK then refines it (``OPTFLOW_USE_INITIAL_FLOW``).
+        max_level : int, optional
+            Pyramid levels for this call (default ``config.lk_max_level``); a good initial
+            guess needs fewer.
 
         Returns
         -------
@@ -112,7 +125,16 @@ class ReferenceTracker:
         if n == 0:
             empty = np.empty((0, 2), np.float32)
             return TrackResult(empty, empty.copy(), np.zeros(0, bool))
-        nxt, status, _ = cv2.calcOpticalFlowPyrLK(self.reference, frame, pts, None, **self._lk)
+        lk = dict(self._lk)
+        if max_level is not None:
+            lk["maxLevel"] = int(max_level)
+        if initial is None:
+            nxt, status, _ = cv2.calcOpticalFlowPyrLK(self.reference, frame, pts, None, **lk)
+        else:
+            guess = np.array(initial, dtype=np.float32).reshape(n, 1, 2)
+            nxt, status, _ = cv2.calcOpticalFlowPyrLK(
+                self.reference, frame, pts, guess, flags=cv2.OPTFLOW_USE_INITIAL_FLOW, **lk
+            )
         nxt = nxt.reshape(n, 2)
         tracked = status.reshape(n).astype(bool)
         h, w = frame.shape
@@ -121,7 +143,12 @@ class ReferenceTracker:
         fb = None
         if self.config.fb_max_error is not None:
             back, status_b, _ = cv2.calcOpticalFlowPyrLK(
-                frame, self.reference, nxt.reshape(-1, 1, 2), None, **self._lk
+                frame,
+                self.reference,
+                nxt.reshape(-1, 1, 2),
+                None if initial is None else pts.copy(),
+                flags=0 if initial is None else cv2.OPTFLOW_USE_INITIAL_FLOW,
+                **lk,
             )
             fb = np.linalg.norm(back.reshape(n, 2) - pts.reshape(n, 2), axis=1).astype(np.float32)
             tracked &= status_b.reshape(n).astype(bool) & (fb < self.config.fb_max_error)

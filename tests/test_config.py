@@ -18,7 +18,7 @@ def test_robust_differs_only_by_named_options():
     diff = {
         k for k, v in MRCConfig.robust().to_dict().items() if MRCConfig.paper().to_dict()[k] != v
     }
-    assert diff == {"fb_max_error", "locality_sigma_px"}
+    assert diff == {"fb_max_error", "locality_sigma_px", "lk_warm_start"}
 
 
 @pytest.mark.parametrize(

@@ -60,3 +60,15 @@ def test_bad_frames_are_clear_errors(tex):
     with pytest.raises(InputError, match="uint8"):
         tr.track(ref.astype(np.float32), _grid())
     assert tr.track(ref, np.empty((0, 2), np.float32)).flow.shape == (0, 2)
+
+
+def test_warm_start_gives_the_same_track_with_fewer_levels(tex):
+    ref = shifted(tex, 0, 0, SIZE)
+    near = shifted(tex, 5.5, -4.0, SIZE)
+    far = shifted(tex, 6.0, -4.5, SIZE)
+    tr = ReferenceTracker(ref)
+    cold = tr.track(far, _grid())
+    warm = tr.track(far, _grid(), initial=tr.track(near, _grid()).points, max_level=1)
+    ok = cold.tracked & warm.tracked
+    assert ok.mean() > 0.95
+    np.testing.assert_allclose(warm.points[ok], cold.points[ok], atol=0.05)
