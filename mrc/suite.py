@@ -99,8 +99,8 @@ VARIANTS: dict[str, Variant] = {
             "mrc-robust",
             "mrc",
             "robust",
-            description="MRC + forward-backward check + locality weighting (ours, not in the "
-            "paper)",
+            description="MRC + forward-backward check + locality weighting + warm-started "
+            "training tracks (ours, not in the paper)",
         ),
         Variant(
             "mrc-nogof",

@@ -89,7 +89,8 @@ def build_app(root: str | os.PathLike = ".", *, max_upload_bytes: int = cb.DEFAU
                       else (resp.threshold if resp else 0.5), step=(hi - lo) / 200 or 0.001),
             gr.update(value=s.min_size),
             cb.mask_overlay(s),
-            cb.editor_value(s),
+            gr.update(value=cb.editor_value(s), canvas_size=(s.seq.frames.shape[2],
+                                                             s.seq.frames.shape[1])),
             ", ".join(map(str, sorted(s.flags))) or "none",
         )
 
@@ -147,7 +148,7 @@ def build_app(root: str | os.PathLike = ".", *, max_upload_bytes: int = cb.DEFAU
                         eraser=gr.Eraser(default_size=10),
                         layers=gr.LayerOptions(allow_additional_layers=False,
                                                layers=["mask"]),
-                        height=460,
+                        canvas_size=(512, 512), height=460,
                     )
                     apply_btn = gr.Button("Use the painted mask", elem_id="apply-paint")
                     mask_file = gr.File(label="or upload a mask PNG (nonzero = vessel)",
@@ -355,12 +356,15 @@ def build_app(root: str | os.PathLike = ".", *, max_upload_bytes: int = cb.DEFAU
         viewer.selection_change(on_viewer_select, [state], mask_outputs,
                                 trigger_mode="always_last")
 
-        editor.input(lambda st, v: mask_call(st, lambda s: cb.apply_painting(s, v),
-                                             editor_too=False),
-                     [state, editor], mask_outputs, trigger_mode="always_last")
-        apply_btn.click(lambda st, v: mask_call(st, lambda s: cb.apply_painting(s, v),
-                                                editor_too=False),
-                        [state, editor], mask_outputs)
+        def on_paint(state, value):
+            # the editor is not an output here: updating it would reload its layer and lose
+            # strokes made while the event runs
+            return mask_call(state, lambda s: cb.apply_painting(s, value))[:3]
+
+        paint_outputs = [state, status, overlay]
+        editor.input(on_paint, [state, editor], paint_outputs, trigger_mode="always_last",
+                     show_progress="hidden")
+        apply_btn.click(on_paint, [state, editor], paint_outputs)
         mask_file.upload(lambda st, f: mask_call(st, lambda s: cb.upload_mask(
             s, getattr(f, "name", f))), [state, mask_file], mask_outputs)
 

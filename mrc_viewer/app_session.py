@@ -455,6 +455,8 @@ def apply_painting(session: Session, value: dict | None) -> str:
         if arr.shape[:2] != (h, w):
             arr = cv2.resize(arr, (w, h), interpolation=cv2.INTER_NEAREST)
         mask |= arr[..., 3] >= 128
+    if session.mask is not None and np.array_equal(mask, session.mask):
+        return session.status()  # the editor echoes its value unchanged: nothing to save
     _set_mask(session, mask, "painted")
     return session.status()
 

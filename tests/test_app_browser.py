@@ -1,7 +1,8 @@
 """End to end: the app in headless Chromium (Playwright), against a server the test starts.
 
 Load the demo, change the reference by clicking the viewer's timeline, drop a vessel from
-the mask by clicking it, run MRC, grade it, export; screenshots go to ``test-artifacts/``
+the mask and add it back by clicking it in the viewer's reference view and on the overlay
+image, paint one brush and one eraser stroke in the mask editor, run MRC, grade it, export; screenshots go to ``test-artifacts/``
 and ``docs/images/app.png``. Skipped when ``MRC_SKIP_BROWSER=1`` or Chromium is missing.
 See /work/shared/notes/browser-testing.md for the launch flags and init scripts.
 """
@@ -114,6 +115,60 @@ def _click_timeline(page, frame: int, n_frames: int) -> None:
     page.mouse.click(x, y)
 
 
+def _poll_mask(page, path: Path, changed, timeout_s: float = 20.0) -> np.ndarray:
+    """The autosaved mask once ``changed(mask)`` holds (polled inside Playwright calls)."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        mask = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE) > 0
+        if changed(mask) or time.monotonic() > deadline:
+            return mask
+        page.wait_for_timeout(250)
+
+
+def _reference_vessel_xy(page) -> tuple[float, float] | None:
+    """A page position on the blue vessel mask of the viewer's reference view."""
+    from scipy import ndimage
+
+    vb = page.locator("#viewer canvas").bounding_box()
+    shot = cv2.imdecode(np.frombuffer(page.screenshot(), np.uint8), cv2.IMREAD_COLOR)
+    x0, y0 = int(vb["x"] + 0.6 * vb["width"]), int(vb["y"])  # the right column, top view
+    sub = shot[y0:y0 + 460, x0:int(vb["x"] + vb["width"])].astype(int)
+    blue = ndimage.binary_erosion((sub[..., 0] > 150) & (sub[..., 2] < 120)
+                                  & (sub[..., 1] < 160))
+    ys, xs = np.nonzero(blue)
+    if not len(ys):
+        return None
+    i = len(ys) // 2
+    return x0 + xs[i] + 0.5, y0 + ys[i] + 0.5
+
+
+def _click_reference_vessel(page, expect: str, tries: int = 4) -> int:
+    """Hover then click a vessel in the viewer's reference view until ``expect`` shows."""
+    for attempt in range(tries):
+        xy = _reference_vessel_xy(page)
+        assert xy is not None, "no vessel mask visible in the viewer's reference view"
+        page.mouse.move(xy[0] - 3, xy[1])
+        page.wait_for_timeout(300)
+        page.mouse.move(*xy)
+        page.wait_for_timeout(1000)  # the viewer needs a hover before a click selects
+        page.mouse.click(*xy)
+        try:
+            _wait_status(page, expect, 8000)
+            return attempt + 1
+        except Exception:
+            continue
+    raise AssertionError(f"no click on the viewer's reference view gave {expect!r} "
+                         f"({tries} tries)")
+
+
+def _stroke(page, points) -> None:
+    page.mouse.move(*points[0])
+    page.mouse.down()
+    for p in points[1:]:
+        page.mouse.move(*p, steps=3)
+    page.mouse.up()
+
+
 def test_app_end_to_end(app_server):
     from playwright.sync_api import sync_playwright
 
@@ -163,9 +218,22 @@ def test_app_end_to_end(app_server):
             new_ref = _reference(page)
             assert new_ref != 6 and 0 <= new_ref <= 13
 
-            # 3. drop one vessel component by clicking it on the mask preview
-            page.get_by_role("tab", name="3 · Mask").click()
+            # 3a. drop the vessel by clicking it in the viewer's reference view, add it back
             session_dir = next((workdir / "mrc-sessions").glob("[0-9a-f]*"))
+            mask_png = session_dir / "mask.png"
+            before = cv2.imread(str(mask_png), cv2.IMREAD_GRAYSCALE) > 0
+            t3 = time.monotonic()
+            tries = _click_reference_vessel(page, "dropped the component")
+            dropped = _poll_mask(page, mask_png, lambda m: m.sum() < before.sum())
+            assert dropped.sum() < before.sum()
+            tries += _click_reference_vessel(page, "added the component")
+            assert (_poll_mask(page, mask_png, lambda m: m.sum() > dropped.sum()).sum()
+                    > dropped.sum())
+            timings["viewer_vessel_clicks"] = tries  # 2 when no click was dropped
+            timings["viewer_vessel_s"] = time.monotonic() - t3
+
+            # 3b. drop one vessel component by clicking it on the mask preview
+            page.get_by_role("tab", name="3 · Mask").click()
             from scipy import ndimage
 
             from mrc.io import load_mask
@@ -190,6 +258,42 @@ def test_app_end_to_end(app_server):
             _wait_status(page, "added the component", 30_000)
             assert (cv2.imread(str(session_dir / "mask.png"), cv2.IMREAD_GRAYSCALE) > 0).any()
             page.screenshot(path=str(ARTIFACTS / "app-2-mask.png"))
+
+            # 3c. one brush stroke and one eraser stroke in the editor change the saved mask
+            t4 = time.monotonic()
+            page.wait_for_timeout(2000)  # the editor reloads the mask layer after the clicks
+            canvas = page.locator("#mask-editor canvas").first
+            canvas.scroll_into_view_if_needed()
+            page.wait_for_timeout(500)
+            cbox = canvas.bounding_box()
+            zoom = float(re.search(r"(\d+)%", page.locator("#mask-editor").inner_text())
+                         .group(1)) / 100
+            cx, cy = cbox["x"] + cbox["width"] / 2, cbox["y"] + cbox["height"] / 2
+
+            def on_canvas(col, row):  # the image is centred in the canvas at the shown zoom
+                return cx + (col - 256) * zoom, cy + (row - 256) * zoom
+
+            m0 = cv2.imread(str(mask_png), cv2.IMREAD_GRAYSCALE) > 0
+            _stroke(page, [on_canvas(c, 100) for c in range(100, 201, 10)])  # brush
+            m1 = _poll_mask(page, mask_png, lambda m: (m & ~m0).any())
+            ys, xs = np.nonzero(m1 & ~m0)
+            assert len(ys) > 300, "the brush stroke did not reach the saved mask"
+            assert 85 <= ys.min() and ys.max() <= 115 and 85 <= xs.min() and xs.max() <= 215
+            assert not (m0 & ~m1).any()
+            _wait_status(page, r"\(painted\)", 10_000)
+            labels, _ = ndimage.label(m1 & ~(np.arange(512)[:, None] < 130))
+            rows, cols = np.nonzero(labels == np.argmax(np.bincount(labels.ravel())[1:]) + 1)
+            k = len(rows) // 2
+            page.get_by_role("button", name="Erase").click()
+            page.wait_for_timeout(500)
+            _stroke(page, [on_canvas(cols[k] + d, rows[k]) for d in range(-8, 9, 2)])
+            m2 = _poll_mask(page, mask_png, lambda m: (m1 & ~m).any())
+            ys, xs = np.nonzero(m1 & ~m2)
+            assert len(ys) > 20, "the eraser stroke did not reach the saved mask"
+            assert abs(np.median(ys) - rows[k]) < 12 and abs(np.median(xs) - cols[k]) < 12
+            assert not (m2 & ~m1).any()
+            timings["editor_strokes_s"] = time.monotonic() - t4
+            page.screenshot(path=str(ARTIFACTS / "app-2b-painted.png"))
 
             # 4. run: streamed into the viewer; the summary shows MD and R
             page.get_by_role("tab", name="4 · Run").click()
