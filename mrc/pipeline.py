@@ -46,8 +46,7 @@ class Method(Protocol):
     learning_time_s: float
 
     def predict(self, frame: np.ndarray) -> Prediction:  # pragma: no cover - protocol
-        """Roadmap of one live frame."""
-        ...
+        """Roadmap of one live frame (a protocol method: implementations provide it)."""
 
 
 def _fit_mrc(frames, reference, mask, config, fov_mask, window):
