@@ -89,8 +89,7 @@ def build_app(root: str | os.PathLike = ".", *, max_upload_bytes: int = cb.DEFAU
                       else (resp.threshold if resp else 0.5), step=(hi - lo) / 200 or 0.001),
             gr.update(value=s.min_size),
             cb.mask_overlay(s),
-            gr.update(value=cb.editor_value(s), canvas_size=(s.seq.frames.shape[2],
-                                                             s.seq.frames.shape[1])),
+            cb.editor_value(s),
             ", ".join(map(str, sorted(s.flags))) or "none",
         )
 
@@ -356,15 +355,15 @@ def build_app(root: str | os.PathLike = ".", *, max_upload_bytes: int = cb.DEFAU
         viewer.selection_change(on_viewer_select, [state], mask_outputs,
                                 trigger_mode="always_last")
 
-        def on_paint(state, value):
+        def on_paint(state, value, force=False):
             # the editor is not an output here: updating it would reload its layer and lose
             # strokes made while the event runs
-            return mask_call(state, lambda s: cb.apply_painting(s, value))[:3]
+            return mask_call(state, lambda s: cb.apply_painting(s, value, force=force))[:3]
 
         paint_outputs = [state, status, overlay]
         editor.input(on_paint, [state, editor], paint_outputs, trigger_mode="always_last",
                      show_progress="hidden")
-        apply_btn.click(on_paint, [state, editor], paint_outputs)
+        apply_btn.click(lambda st, v: on_paint(st, v, True), [state, editor], paint_outputs)
         mask_file.upload(lambda st, f: mask_call(st, lambda s: cb.upload_mask(
             s, getattr(f, "name", f))), [state, mask_file], mask_outputs)
 

@@ -112,6 +112,7 @@ class Session:
     mask: np.ndarray | None = None
     mask_source: str = ""
     mask_edits: int = 0
+    editor_sent: list[bytes] = field(default_factory=list)  # masks given to the editor
     notes: list[str] = field(default_factory=list)
     run: RunOutcome | None = None
     flags: set[int] = field(default_factory=set)
@@ -429,17 +430,26 @@ def editor_value(session: Session) -> dict | None:
     if session.display is None or session.mask is None:
         return None
     h, w = session.mask.shape
+    session.editor_sent = [*session.editor_sent[-31:], _digest(session.mask)]
     layer = np.zeros((h, w, 4), np.uint8)
     layer[session.mask] = _MASK_RGBA
     bg = np.dstack([_rgb(session.display[session.reference]), np.full((h, w), 255, np.uint8)])
     return {"background": bg, "layers": [layer], "composite": None}
 
 
-def apply_painting(session: Session, value: dict | None) -> str:
+def _digest(mask: np.ndarray) -> bytes:
+    import hashlib
+
+    return hashlib.sha1(np.packbits(np.asarray(mask, bool)).tobytes()).digest()
+
+
+def apply_painting(session: Session, value: dict | None, *, force: bool = False) -> str:
     """The mask is every pixel painted (alpha >= 128) on any layer of the editor.
 
     The editor starts with the current mask as its layer, so the brush adds vessel and the
-    eraser removes it.
+    eraser removes it. The editor also fires its input event with values it was given
+    (sometimes late, after a click edit): unless ``force``, a value equal to one of the
+    last 32 masks given to the editor is such an echo and is ignored.
     """
     session.require_loaded()
     if not value or not value.get("layers"):
@@ -456,8 +466,12 @@ def apply_painting(session: Session, value: dict | None) -> str:
             arr = cv2.resize(arr, (w, h), interpolation=cv2.INTER_NEAREST)
         mask |= arr[..., 3] >= 128
     if session.mask is not None and np.array_equal(mask, session.mask):
-        return session.status()  # the editor echoes its value unchanged: nothing to save
+        return session.status()
+    if not force and _digest(mask) in session.editor_sent:
+        # the editor echoes a value it was given (even late, after a click edit): no edit
+        return session.status()
     _set_mask(session, mask, "painted")
+    session.editor_sent = [*session.editor_sent[-31:], _digest(mask)]
     return session.status()
 
 
