@@ -306,7 +306,7 @@ class RecordingLogger:
         rec.log(p.modelled, rr.Points2D(
             corners_v,
             class_ids=np.where(modelled, ClassId.MODELLED, ClassId.UNMODELLED).astype(np.uint16),
-            radii=np.where(modelled, 1.0 + np.sqrt(pairs), 1.5).astype(np.float32),
+            radii=np.where(modelled, 1.5 + 0.5 * np.log1p(pairs), 1.5).astype(np.float32),
             labels=[str(int(n)) for n in pairs],
             show_labels=False), static=True)
 
