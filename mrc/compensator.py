@@ -22,10 +22,12 @@ from mrc.warp import MaskMapper
 
 __all__ = [
     "Compensator",
+    "FitInputs",
     "IntensityWindow",
     "Prediction",
     "StageTimings",
     "TrainingResult",
+    "check_fit_inputs",
     "check_stack",
     "check_vessel_mask",
 ]
@@ -210,6 +212,58 @@ def _warm_track(
     return TrackResult(points=pts, flow=flow, tracked=ok, fb_error=fb)
 
 
+@dataclass(frozen=True)
+class FitInputs:
+    """Validated inputs of a method's ``fit``: 8-bit frames and bool masks."""
+
+    config: MRCConfig
+    frames8: np.ndarray
+    reference: int
+    reference8: np.ndarray
+    mask: np.ndarray
+    fov_mask: np.ndarray | None
+    window: IntensityWindow
+
+
+def check_fit_inputs(
+    contrast_frames: np.ndarray,
+    reference: int,
+    mask: np.ndarray,
+    config: MRCConfig | None,
+    fov_mask: np.ndarray | None,
+    window: IntensityWindow | None,
+) -> FitInputs:
+    """Validate the inputs of a method's ``fit`` (MRC and every baseline)."""
+    config = config or MRCConfig.paper()
+    if not isinstance(config, MRCConfig):
+        raise InputError(f"config: expected an MRCConfig, got {type(config).__name__}")
+    check_stack(contrast_frames)
+    k = contrast_frames.shape[0]
+    if isinstance(reference, bool) or not isinstance(reference, (int, np.integer)):
+        raise InputError(f"reference: expected an int frame index, got {reference!r}")
+    if not 0 <= reference < k:
+        raise InputError(
+            f"reference: index {reference} is out of range for {k} contrasted frames "
+            f"(expected 0..{k - 1})"
+        )
+    if k < 3:
+        raise InputError(f"contrast_frames: need at least 3 contrasted frames, got {k}")
+    shape = contrast_frames.shape[1:]
+    vessel = check_vessel_mask(mask, shape)
+    fov = None if fov_mask is None else check_vessel_mask(fov_mask, shape, "fov_mask")
+    window = window or IntensityWindow.from_frames(contrast_frames)
+    frames8 = np.ascontiguousarray(window.apply(contrast_frames))
+    return FitInputs(
+        config=config,
+        frames8=frames8,
+        reference=int(reference),
+        reference8=np.ascontiguousarray(frames8[reference]),
+        mask=vessel,
+        fov_mask=fov,
+        window=window,
+    )
+
+
 class Compensator:
     """The MRC method: a model learnt on contrasted frames that maps the roadmap.
 
@@ -306,26 +360,15 @@ class Compensator:
         ----------
         .. [1] Yang et al., Sec. III-B and III-C, Algorithm 1.
         """
-        config = config or MRCConfig.paper()
-        if not isinstance(config, MRCConfig):
-            raise InputError(f"config: expected an MRCConfig, got {type(config).__name__}")
-        check_stack(contrast_frames)
-        k = contrast_frames.shape[0]
-        if isinstance(reference, bool) or not isinstance(reference, (int, np.integer)):
-            raise InputError(f"reference: expected an int frame index, got {reference!r}")
-        if not 0 <= reference < k:
-            raise InputError(
-                f"reference: index {reference} is out of range for {k} contrasted frames "
-                f"(expected 0..{k - 1})"
-            )
-        if k < 3:
-            raise InputError(f"contrast_frames: need at least 3 contrasted frames, got {k}")
-        shape = contrast_frames.shape[1:]
-        vessel = check_vessel_mask(mask, shape)
-        fov = None if fov_mask is None else check_vessel_mask(fov_mask, shape, "fov_mask")
-        window = window or IntensityWindow.from_frames(contrast_frames)
-        frames8 = window.apply(contrast_frames)
-        ref8 = np.ascontiguousarray(frames8[reference])
+        inputs = check_fit_inputs(contrast_frames, reference, mask, config, fov_mask, window)
+        config, reference, vessel, fov = (
+            inputs.config,
+            inputs.reference,
+            inputs.mask,
+            inputs.fov_mask,
+        )
+        window, frames8, ref8 = inputs.window, inputs.frames8, inputs.reference8
+        k = frames8.shape[0]
 
         t0 = time.perf_counter()
         corners = detect_corners(ref8, vessel, config, fov_mask=fov)

@@ -7,76 +7,22 @@ Convention: points are ``(x, y)`` pixels, origin top-left; flows go reference ->
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
-from mrc.compensator import (
+from mrc.compensator import (  # noqa: F401 - FitInputs/check_fit_inputs re-exported
+    FitInputs,
     IntensityWindow,
     Prediction,
     StageTimings,
-    check_stack,
-    check_vessel_mask,
+    check_fit_inputs,
 )
-from mrc.config import MRCConfig
 from mrc.errors import InputError
 
 __all__: list[str] = []
 
 EMPTY_POINTS = np.empty((0, 2), np.float32)
-
-
-@dataclass(frozen=True)
-class FitInputs:
-    """Validated inputs of a baseline's ``fit``: 8-bit frames and bool masks."""
-
-    config: MRCConfig
-    frames8: np.ndarray
-    reference: int
-    reference8: np.ndarray
-    mask: np.ndarray
-    fov_mask: np.ndarray | None
-    window: IntensityWindow
-
-
-def check_fit_inputs(
-    contrast_frames: np.ndarray,
-    reference: int,
-    mask: np.ndarray,
-    config: MRCConfig | None,
-    fov_mask: np.ndarray | None,
-    window: IntensityWindow | None,
-) -> FitInputs:
-    """The checks of :meth:`mrc.Compensator.fit`, shared by every baseline."""
-    config = config or MRCConfig.paper()
-    if not isinstance(config, MRCConfig):
-        raise InputError(f"config: expected an MRCConfig, got {type(config).__name__}")
-    check_stack(contrast_frames)
-    k = contrast_frames.shape[0]
-    if isinstance(reference, bool) or not isinstance(reference, (int, np.integer)):
-        raise InputError(f"reference: expected an int frame index, got {reference!r}")
-    if not 0 <= reference < k:
-        raise InputError(
-            f"reference: index {reference} is out of range for {k} contrasted frames "
-            f"(expected 0..{k - 1})"
-        )
-    if k < 3:
-        raise InputError(f"contrast_frames: need at least 3 contrasted frames, got {k}")
-    shape = contrast_frames.shape[1:]
-    vessel = check_vessel_mask(mask, shape)
-    fov = None if fov_mask is None else check_vessel_mask(fov_mask, shape, "fov_mask")
-    window = window or IntensityWindow.from_frames(contrast_frames)
-    frames8 = np.ascontiguousarray(window.apply(contrast_frames))
-    return FitInputs(
-        config=config,
-        frames8=frames8,
-        reference=int(reference),
-        reference8=np.ascontiguousarray(frames8[reference]),
-        mask=vessel,
-        fov_mask=fov,
-        window=window,
-    )
 
 
 def check_live_frame(
@@ -99,8 +45,12 @@ def warp_mask_affine(mask: np.ndarray, affine: np.ndarray) -> np.ndarray:
     h, w = mask.shape
     src = np.where(mask, np.uint8(255), np.uint8(0))
     out = cv2.warpAffine(
-        src, np.asarray(affine, np.float64), (w, h), flags=cv2.INTER_LINEAR,
-        borderMode=cv2.BORDER_CONSTANT, borderValue=0,
+        src,
+        np.asarray(affine, np.float64),
+        (w, h),
+        flags=cv2.INTER_LINEAR,
+        borderMode=cv2.BORDER_CONSTANT,
+        borderValue=0,
     )
     return out >= 128
 
@@ -157,7 +107,8 @@ def make_prediction(
     flow_n = np.asarray(nonvascular_flow, np.float32).reshape(-1, 2)
     ref_n = np.asarray(nonvascular_ref, np.float32).reshape(-1, 2)
     tracked = (
-        np.ones(len(ref_n), bool) if nonvascular_tracked is None
+        np.ones(len(ref_n), bool)
+        if nonvascular_tracked is None
         else np.asarray(nonvascular_tracked, bool)
     )
     valid = np.isfinite(flow_v).all(axis=1)
