@@ -123,30 +123,6 @@ class SparseField:
     def _channel(self, axis: int) -> np.ndarray:
         return np.ascontiguousarray(self.coarse[..., axis])
 
-    def inverse(self, iterations: int = 3) -> SparseField:
-        """The backward field ``v`` with ``x + v(x) = p`` where ``p + u(p) = x``.
-
-        Solved at the coarse grid nodes by the fixed point ``v(x) = -u(x + v(x))``, which
-        contracts by the field's gradient (a few percent for breathing) each iteration:
-        three iterations leave a residual of a few hundredths of a pixel at the nodes
-        (OpenCV interpolates with fixed-point weights of 1/32 of a grid cell), and bilinear
-        interpolation between nodes adds up to about a tenth of a pixel where the field
-        bends most.
-        """
-        gh, gw, _ = self.coarse.shape
-        nodes = _node_grid(gh, gw)  # (gh, gw, 2) node coordinates in grid units
-        inv_step = np.float32(1.0 / self.step)
-        v = -self.coarse
-        for _ in range(iterations):
-            v = -cv2.remap(
-                self.coarse,
-                nodes + v * inv_step,
-                None,
-                cv2.INTER_LINEAR,
-                borderMode=cv2.BORDER_REPLICATE,
-            )
-        return SparseField(coarse=v, step=self.step, shape=self.shape)
-
     def dense(self) -> np.ndarray:
         """Full-resolution field, shape (H, W, 2), float32."""
         h, w = self.shape
@@ -240,34 +216,29 @@ class MaskMapper:
             else None
         )
 
-    def field(self, points: np.ndarray, flows: np.ndarray) -> SparseField | None:
-        """Smooth displacement from the finite flows, or None when there is none."""
-        pts, fl = _finite(points, flows)
-        if len(pts) == 0:
-            return None
-        return SparseField.from_points(
-            pts, fl, self.mask.shape, sigma_px=self.sigma_px, step=self.step
-        )
-
     def __call__(self, points: np.ndarray, flows: np.ndarray) -> np.ndarray:
         """The mapped mask, (H, W) bool; all False when no flow is finite."""
         h, w = self.mask.shape
         out = np.zeros((h, w), bool)
-        field = self.field(points, flows)
-        if field is None or self._bbox is None:
+        pts, fl = _finite(points, flows)
+        if len(pts) == 0 or self._bbox is None:
             return out
-        inverse = field.inverse()
-        reach = int(np.ceil(np.abs(field.coarse).max())) + 2
+        # The backward field is interpolated directly where each corner lands (p + u, with
+        # value -u): no inversion of the forward field is needed.
+        backward = SparseField.from_points(
+            pts + fl, -fl, self.mask.shape, sigma_px=self.sigma_px, step=self.step
+        )
+        reach = int(np.ceil(np.abs(backward.coarse).max())) + 2
         rmin, rmax, cmin, cmax = self._bbox
         r0, r1 = max(rmin - reach, 0), min(rmax + reach + 1, h)
         c0, c1 = max(cmin - reach, 0), min(cmax + reach + 1, w)
         # Bilinear interpolation reproduces the node positions exactly, so sampling
         # "node position + displacement" gives the absolute source map in one pass.
-        gh, gw, _ = inverse.coarse.shape
+        gh, gw, _ = backward.coarse.shape
         absolute = SparseField(
-            coarse=inverse.coarse + _node_grid(gh, gw) * np.float32(inverse.step),
-            step=inverse.step,
-            shape=inverse.shape,
+            coarse=backward.coarse + _node_grid(gh, gw) * np.float32(backward.step),
+            step=backward.step,
+            shape=backward.shape,
         )
         map_x, map_y = absolute.sample_box(r0, r1, c0, c1)
         sampled = cv2.remap(
@@ -287,10 +258,11 @@ def map_mask(
 ) -> np.ndarray:
     """Map the reference vessel mask onto a live frame (the paper's M(M_r, F~^v_q)).
 
-    The displacement is interpolated from the vascular flows, inverted on the coarse grid
-    (:meth:`SparseField.inverse`) and the mask sampled bilinearly through the inverse and
-    thresholded at one half. Only the bounding box of the mask grown by the largest flow is
-    computed. For many frames of one mask, :class:`MaskMapper` avoids repeated set-up.
+    The backward displacement is interpolated from the vascular flows at the positions the
+    corners move to (value ``-flow`` at ``point + flow``), so no inversion is needed, and the
+    mask is sampled bilinearly through it and thresholded at one half. Only the bounding box
+    of the mask grown by the largest flow is computed. For many frames of one mask,
+    :class:`MaskMapper` avoids repeated set-up.
 
     Parameters
     ----------

@@ -44,19 +44,24 @@ def test_smooth_field_no_holes_no_speckle():
     assert abs(out.sum() - m.sum()) / m.sum() < 0.1
 
 
-def test_inverse_round_trip_is_identity():
+def test_non_uniform_field_maps_mask_points_where_the_field_sends_them():
     rng = np.random.default_rng(2)
-    pts = rng.uniform(0, SIZE, (60, 2))
-    flows = np.column_stack([4 * np.sin(pts[:, 1] / 40), 3 * np.cos(pts[:, 0] / 50)])
-    f = SparseField.from_points(pts, flows, (SIZE, SIZE))
-    inv = f.inverse()
-    # At the nodes only OpenCV's fixed-point interpolation weights (1/32 of a cell) limit
-    # the residual; between nodes bilinear interpolation of the inverse adds to it.
-    for grid_step, tol in ((f.step, 0.05), (5, 0.15)):
-        yy, xx = np.mgrid[0:SIZE:grid_step, 0:SIZE:grid_step].astype(np.float32)
-        vx, vy = inv.sample(xx, yy)
-        ux, uy = f.sample(xx + vx, yy + vy)
-        assert np.abs(vx + ux).max() < tol and np.abs(vy + uy).max() < tol
+    pts = rng.uniform(0, SIZE, (80, 2))
+
+    def field(p):
+        return np.column_stack([3 + 0.02 * p[:, 1], -2 + 0.015 * p[:, 0]])  # smooth, affine
+
+    mask = np.zeros((SIZE, SIZE), bool)
+    mask[90:96, 30:170] = True
+    out = map_mask(mask, pts, field(pts))
+    rows, cols = np.nonzero(mask)
+    src = np.column_stack([cols, rows]).astype(float)
+    dst = np.round(src + field(src)).astype(int)  # forward-mapped mask pixels
+    hit = out[dst[:, 1], dst[:, 0]].mean()
+    assert hit > 0.95
+    assert abs(int(out.sum()) - int(mask.sum())) / mask.sum() < 0.05
+    centroid = np.array(np.nonzero(out)).mean(axis=1)[::-1]
+    np.testing.assert_allclose(centroid, (src + field(src)).mean(axis=0), atol=0.3)
 
 
 def test_nan_flows_are_ignored_and_all_nan_gives_empty():
