@@ -12,6 +12,7 @@ on a sequence is ``-`` with its reason in a note. Every file is written atomical
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import datetime
 import io
@@ -254,13 +255,11 @@ def machine_description() -> str:
     import cv2
 
     cpu = platform.processor() or platform.machine()
-    try:
+    with contextlib.suppress(OSError):  # not Linux: keep platform's name
         for line in Path("/proc/cpuinfo").read_text().splitlines():
             if line.startswith("model name"):
                 cpu = line.split(":", 1)[1].strip()
                 break
-    except OSError:
-        pass
     date = datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d %H:%M UTC")
     return (
         f"{platform.system()} {platform.machine()}, {cpu}, {os.cpu_count()} cores, CPU only "

@@ -12,6 +12,7 @@ Convention: images ``[row, col]``; clicked positions ``(x, y)`` pixels, origin t
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import re
@@ -557,10 +558,9 @@ def preview_recording(session: Session, *, chunk_frames: int = 10) -> Iterator[b
 
 def available_methods() -> list[str]:
     """Names of the registered methods, ``mrc`` first."""
-    try:  # the baselines register themselves in METHODS on import
+    # The baselines register themselves in METHODS on import; the engine works without them.
+    with contextlib.suppress(ImportError):
         import mrc.baselines  # noqa: F401
-    except ImportError:  # pragma: no cover - engine installed without its baselines
-        pass
     names = sorted(METHODS)
     return ["mrc", *[n for n in names if n != "mrc"]] if "mrc" in names else names
 
