@@ -96,8 +96,11 @@ def make_prediction(
     predict_ms: float,
     warp_ms: float,
     lost_reason: str = "",
+    n_inlier_pairs: int = 0,
 ) -> Prediction:
     """Assemble a :class:`~mrc.compensator.Prediction` for a method without GOF.
+
+    ``n_inlier_pairs`` counts the pairs that took part (0 for methods without pairs).
 
     ``vascular_flow`` rows with NaN are "not predicted". The mask is emptied when the
     prediction is lost.
@@ -125,7 +128,7 @@ def make_prediction(
         failed_points=ref_n[~tracked],
         gof_rejected_pairs=np.empty((0, 2), np.int32),
         gof_rejected_points=EMPTY_POINTS.copy(),
-        n_inlier_pairs=0,
+        n_inlier_pairs=int(n_inlier_pairs),
         gof_rejection_rate=0.0,
         mean_displacement=float(norms.mean()) if norms.size else float("nan"),
         timings=StageTimings(

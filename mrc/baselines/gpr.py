@@ -29,8 +29,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mrc.baselines._common import check_fit_inputs, check_live_frame
-from mrc.compensator import IntensityWindow, Prediction, StageTimings
+from mrc.baselines._common import check_fit_inputs, check_live_frame, make_prediction
+from mrc.compensator import IntensityWindow, Prediction
 from mrc.config import MRCConfig
 from mrc.corners import detect_corners
 from mrc.errors import InputError
@@ -493,30 +493,17 @@ class GPRCompensator:
             np.zeros_like(self.reference_mask) if reason
             else self._mapper(self.vascular_corners, flow_v)
         )
-        t_end = time.perf_counter()
-        norms = np.linalg.norm(flow_v[valid], axis=1)
-        flow_n32 = flow_n.astype(np.float32)
-        return Prediction(
+        return make_prediction(
             mask=mask,
-            vascular_points=(self.vascular_corners + flow_v).astype(np.float32),
-            vascular_flow=flow_v.astype(np.float32),
-            vascular_valid=valid,
-            nonvascular_points=(self.nonvascular_corners + flow_n32).astype(np.float32),
-            nonvascular_flow=flow_n32,
+            vascular_ref=self.vascular_corners,
+            vascular_flow=flow_v,
+            nonvascular_ref=self.nonvascular_corners,
+            nonvascular_flow=flow_n,
             nonvascular_tracked=tracked,
-            failed_points=self.nonvascular_corners[~tracked],
-            gof_rejected_pairs=np.empty((0, 2), np.int32),
-            gof_rejected_points=np.empty((0, 2), np.float32),
-            n_inlier_pairs=int(active.sum()),
-            gof_rejection_rate=0.0,
-            mean_displacement=float(norms.mean()) if norms.size else float("nan"),
-            timings=StageTimings(
-                track_ms=track_ms,
-                predict_ms=(t_warp - tp) * 1e3,
-                gof_ms=0.0,
-                warp_ms=(t_end - t_warp) * 1e3,
-                total_ms=(t_end - t_start) * 1e3,
-            ),
-            lost=bool(reason),
+            t_start=t_start,
+            track_ms=track_ms,
+            predict_ms=(t_warp - tp) * 1e3,
+            warp_ms=(time.perf_counter() - t_warp) * 1e3,
             lost_reason=reason,
+            n_inlier_pairs=int(active.sum()),
         )
