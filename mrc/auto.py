@@ -1,7 +1,22 @@
 """Automatic choices: contrast phase, reference frame and vessel mask.
 
 These give a clinician a starting point (``--contrast-frames auto``, ``--reference auto``,
-``--mask auto``); every choice can be overridden.
+``--mask auto``); every choice can be overridden, and each one exposes the numbers it was
+made from (the per-frame contrast score, the vessel response) so a user can see why.
+
+They are built for real X-ray angiograms (checked on the real runs of the test data) as
+well as the phantom:
+
+* X-ray attenuation is multiplicative, so every image is analysed in the log domain: a
+  vessel then has the same contrast over a bright lung field and a dark spine.
+* The contrast score of a frame is the energy of the dark ridges that are *not* present in
+  every frame (catheter, collimator edge, ribs and spine edges are; vessels are only while
+  contrasted), so no share of contrasted frames is assumed: contrast may come late and
+  last to the end (a coronary run) or come first and wash out (a TACE roadmap run).
+* The vessel mask is grown by hysteresis from seeds that are both tubular and darker than
+  a registered frame without contrast (digital subtraction), through the multi-scale
+  vesselness; the collimator border is suppressed and the catheter, connected to the
+  vessels it injects, is kept.
 
 Convention: frames are ``(T, H, W)`` with vessels darker than the background (X-ray
 MONOCHROME2 display); masks are ``(H, W)`` bool.
@@ -9,11 +24,14 @@ MONOCHROME2 display); masks are ``(H, W)`` bool.
 
 from __future__ import annotations
 
+import dataclasses
+import logging
 from dataclasses import dataclass
 
 import cv2
 import numpy as np
-from skimage.filters import sato, threshold_otsu
+from scipy import ndimage as ndi
+from skimage.filters import frangi
 from skimage.morphology import remove_small_holes, remove_small_objects
 
 from mrc.errors import InputError
@@ -21,7 +39,9 @@ from mrc.errors import InputError
 __all__ = [
     "ContrastPhase",
     "VesselResponse",
+    "contrast_score",
     "detect_contrast_phase",
+    "mask_area_note",
     "pick_reference",
     "respiratory_shift",
     "segment_vessels",
@@ -29,14 +49,53 @@ __all__ = [
     "vesselness",
 ]
 
+log = logging.getLogger("mrc")
+
 # Frames are analysed at about this size for the time curves (speed; vessels stay visible).
 _ANALYSIS_SIZE = 256
+# Ridge scales (pixels at the analysis size) of the contrast score.
+_SCORE_SIGMAS = (1.0, 2.0)
+# Vesselness scales at 512x512 (scaled with the image): thin branches to a proximal RCA.
+_VESSEL_SIGMAS_512 = (1.0, 2.0, 3.0, 4.5, 6.0)
+# Contrast-phase decision: a frame is contrasted when its score exceeds the baseline by
+# this many noise standard deviations and by this share of the peak's excess.
+_PHASE_NOISE_K = 6.0
+_PHASE_PEAK_FRACTION = 0.04
+# A rise smaller than this share of the peak score is no contrast injection at all.
+_PHASE_MIN_RISE = 0.5
+# Default cut of the vessel response (in units of its 99.5th percentile in the field of
+# view) and the hysteresis ratio of the growing cut.
+_MASK_THRESHOLD = 0.2
+_MASK_LOW_FRACTION = 0.5
+# Subtraction z-score at which a pixel counts as fully "darker than without contrast".
+_SUBTRACTION_Z = 3.0
+# A subtraction z-score that seeds as strongly as a typical vessel's vesselness (1.0).
+_SUBTRACTION_UNIT = 20.0
+# Lumen: pixels this much darker than without contrast (z-score), near the grown mask.
+_LUMEN_Z = 5.0
+_LUMEN_REACH_512 = 4
+# Surroundings (Gaussian sigma at 512x512) and the darkness a mask pixel must exceed.
+_DARKNESS_SIGMA_512 = 8.0
+_MIN_DARKNESS = 0.0
+# Share of a mask component that must be tubular (vesselness above the growing cut).
+_MIN_TUBE_SHARE = 0.1
+# The usual area of a vessel mask, as a share of the field of view.
+MASK_AREA_RANGE = (0.01, 0.15)
 
 
 def _normalised(frames: np.ndarray) -> np.ndarray:
     f = frames.astype(np.float32)
     lo, hi = np.percentile(f, (0.5, 99.5))
     return np.clip((f - lo) / max(hi - lo, 1e-6), 0, 1)
+
+
+def _log_image(frame: np.ndarray) -> np.ndarray:
+    """Log of the grey levels (attenuation is multiplicative), float32, (H, W)."""
+    f = frame.astype(np.float32)
+    lo = float(f.min())
+    # An offset keeps the log finite and stops the darkest pixels from dominating.
+    scale = max(float(np.percentile(f, 99.5)) - lo, 1e-6)
+    return np.log1p(50.0 * (f - lo) / scale).astype(np.float32)
 
 
 def _downsample(frame: np.ndarray) -> tuple[np.ndarray, float]:
@@ -48,30 +107,78 @@ def _downsample(frame: np.ndarray) -> tuple[np.ndarray, float]:
     return cv2.resize(frame, size, interpolation=cv2.INTER_AREA), scale
 
 
-def vesselness(frame: np.ndarray, *, sigmas: tuple[float, ...] = (1.0, 2.0, 3.0)) -> np.ndarray:
-    """Multi-scale ridge filter response of dark tubular structures (Sato).
+def _inner_fov(fov: np.ndarray | None, shape: tuple[int, int], margin: int) -> np.ndarray:
+    """The field of view shrunk by ``margin`` pixels; the image border counts as outside."""
+    inside = np.ones(shape, bool) if fov is None else np.asarray(fov, bool)
+    if margin <= 0:
+        return inside.copy()
+    k = 2 * margin + 1
+    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k))
+    out = cv2.erode(
+        inside.astype(np.uint8), kernel, borderType=cv2.BORDER_CONSTANT, borderValue=0
+    )
+    return out.astype(bool)
+
+
+def _disk(radius: int) -> np.ndarray:
+    return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1, 2 * radius + 1))
+
+
+def _hessian_ridges(image: np.ndarray, sigmas: tuple[float, ...]) -> np.ndarray:
+    """Fast dark-ridge response: scale-normalised largest Hessian eigenvalue, clipped at 0."""
+    out = np.zeros(image.shape, np.float32)
+    for s in sigmas:
+        g = cv2.GaussianBlur(image, (0, 0), s)
+        hxx = cv2.Sobel(g, cv2.CV_32F, 2, 0, ksize=3)
+        hyy = cv2.Sobel(g, cv2.CV_32F, 0, 2, ksize=3)
+        hxy = cv2.Sobel(g, cv2.CV_32F, 1, 1, ksize=3)
+        lam = 0.5 * (hxx + hyy + np.sqrt((hxx - hyy) ** 2 + 4.0 * hxy**2))
+        np.maximum(out, np.maximum(lam, 0.0) * (s * s), out=out)
+    return out
+
+
+def vesselness(
+    frame: np.ndarray,
+    *,
+    sigmas: tuple[float, ...] | None = None,
+    fov_mask: np.ndarray | None = None,
+) -> np.ndarray:
+    """Multi-scale Frangi vesselness of dark tubular structures, in the log domain.
 
     Parameters
     ----------
     frame : ndarray, shape (H, W)
-        Any grey-level dtype; normalised to [0, 1] by its robust range.
-    sigmas : tuple of float
-        Scales in pixels of ``frame``.
+        Any grey-level dtype.
+    sigmas : tuple of float, optional
+        Scales in pixels; by default 1-6 px at 512x512, scaled with the image size.
+    fov_mask : ndarray, shape (H, W), bool, optional
+        Field of view: the response is zero outside it and within the largest scale of its
+        border (the collimator edge is a strong, static ridge).
 
     Returns
     -------
     ndarray, shape (H, W), float32
-        Non-negative response, large on dark vessels.
+        Non-negative, in units of its 99.5th percentile inside the field of view (so 1 is
+        a typical vessel value and a threshold transfers between runs).
 
     References
     ----------
-    .. [1] Y. Sato et al., "Three-dimensional multi-scale line filter for segmentation and
-       visualization of curvilinear structures in medical images", MedIA 2(2), 1998.
+    .. [1] A. F. Frangi et al., "Multiscale vessel enhancement filtering", MICCAI 1998.
     """
+    frame = np.asarray(frame)
     if frame.ndim != 2:
         raise InputError(f"frame: expected (H, W), got shape {frame.shape}")
-    f = _normalised(frame)
-    return sato(f, sigmas=sigmas, black_ridges=True, mode="reflect").astype(np.float32)
+    if sigmas is None:
+        k = max(frame.shape) / 512.0
+        sigmas = tuple(max(0.75, s * k) for s in _VESSEL_SIGMAS_512)
+    v = frangi(_log_image(frame), sigmas=sigmas, black_ridges=True, mode="reflect")
+    v = np.asarray(v, np.float32)
+    inner = _inner_fov(fov_mask, frame.shape, margin=int(np.ceil(2 * max(sigmas))))
+    if not inner.any():
+        inner = np.ones(frame.shape, bool)
+    v[~inner] = 0.0
+    scale = float(np.percentile(v[inner], 99.5))
+    return v / scale if scale > 0 else v
 
 
 @dataclass(frozen=True)
@@ -83,76 +190,126 @@ class ContrastPhase:
     frames : tuple of int
         Contiguous indices of the contrasted frames.
     energy : ndarray, shape (T,), float64
-        Vesselness energy of every frame (the curve shown to the user).
+        Contrast score of every frame (:func:`contrast_score`; the curve shown to the
+        user and logged to recordings).
     threshold : float
-        Energy above which a frame counts as contrasted.
+        Score above which a frame counts as contrasted.
     peak : int
-        Frame of maximum energy.
+        Frame of maximum score.
+    baseline : float
+        Score of the frames without contrast (median of those below the threshold).
+    kind : str
+        ``"rise"`` when the score rises clearly above its baseline; ``"uniform"`` when it
+        does not (contrast in every frame, or in none): then every frame is returned and
+        ``note`` says so.
+    note : str
+        Why these frames were chosen, in one line.
     """
 
     frames: tuple[int, ...]
     energy: np.ndarray
     threshold: float
     peak: int
+    baseline: float = 0.0
+    kind: str = "rise"
+    note: str = ""
+
+    @property
+    def onset(self) -> int:
+        """First contrasted frame."""
+        return self.frames[0]
 
 
-def _ridge_stack(
-    frames: np.ndarray, max_frames: int | None = None
-) -> tuple[np.ndarray, np.ndarray]:
-    """Downsampled vesselness of frames, shape (T', h, w), and the frame indices used."""
-    t = frames.shape[0]
-    idx = (
-        np.arange(t)
-        if max_frames is None or t <= max_frames
-        else np.linspace(0, t - 1, max_frames).round().astype(int)
-    )
-    norm = _normalised(frames[idx])
-    out = []
-    for k in range(len(idx)):
-        small, _ = _downsample(norm[k])
-        out.append(
-            sato(small, sigmas=(1.0, 2.0), black_ridges=True, mode="reflect").astype(np.float32)
-        )
-    return np.stack(out), idx
+def contrast_score(frames: np.ndarray, *, fov_mask: np.ndarray | None = None) -> np.ndarray:
+    """Per-frame energy of the dark ridges that are not present in every frame.
 
+    Each frame is downsampled to about 256 px, taken to the log domain and filtered by a
+    fast multi-scale Hessian ridge detector. The temporal minimum of the ridge maps,
+    grey-dilated by about 1/12 of the image so that structures moving with breathing or
+    the heart still cover themselves, is what every frame shows (catheter, collimator
+    edge, ribs, spine); the score is the mean excess over it inside the field of view.
 
-def _persistent_ridges(ridges: np.ndarray, reach_px: int, percentile: float = 25.0) -> np.ndarray:
-    """What is ridge-like in most frames (catheter, ribs, edges), tolerant to breathing.
+    Parameters
+    ----------
+    frames : ndarray, shape (T, H, W)
+    fov_mask : ndarray, shape (H, W), bool, optional
+        Field of view; detected from the frames when omitted.
 
-    A grey dilation by ``reach_px`` lets a structure that moves by up to that much still
-    cover its own ridge in every frame; the low temporal percentile keeps what is present
-    in most frames and drops the vessels, which are visible only while contrasted.
+    Returns
+    -------
+    ndarray, shape (T,), float64
+        Non-negative; near zero on frames without contrast, largest when the vessels are
+        filled.
     """
-    k = 2 * reach_px + 1
-    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k))
-    dilated = np.stack([cv2.dilate(r, kernel) for r in ridges])
-    return np.percentile(dilated, percentile, axis=0).astype(np.float32)
+    frames = np.asarray(frames)
+    if frames.ndim != 3:
+        raise InputError(f"frames: expected (T, H, W), got shape {frames.shape}")
+    if fov_mask is None:
+        from mrc.fov import detect_field_of_view
+
+        fov_mask = detect_field_of_view(frames)
+    small = [_downsample(_log_image(f))[0] for f in frames]
+    h, w = small[0].shape
+    fov_small = cv2.resize(
+        np.asarray(fov_mask, np.uint8), (w, h), interpolation=cv2.INTER_NEAREST
+    ).astype(bool)
+    inner = _inner_fov(fov_small, (h, w), margin=4)
+    if not inner.any():
+        inner = np.ones((h, w), bool)
+    ridges = np.stack([_hessian_ridges(s, _SCORE_SIGMAS) for s in small])
+    reach = max(2, h // 12)
+    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * reach + 1, 2 * reach + 1))
+    background = np.min([cv2.dilate(r, kernel) for r in ridges], axis=0)
+    excess = np.maximum(ridges - background, 0.0)[:, inner]
+    return excess.mean(axis=1, dtype=np.float64)
 
 
-def _energy_curve(frames: np.ndarray) -> np.ndarray:
-    """Energy of the transient ridges of every frame (contrast filling the vessels)."""
-    ridges, _ = _ridge_stack(frames)
-    background = _persistent_ridges(ridges, reach_px=max(2, ridges.shape[1] // 12))
-    excess = np.maximum(ridges - background, 0.0)
-    return excess.reshape(len(ridges), -1).mean(axis=1).astype(np.float64)
+def _phase_threshold(score: np.ndarray) -> tuple[float, float, float]:
+    """(threshold, baseline, noise) of a contrast curve, assuming no share of contrast.
+
+    The baseline is the median of the lowest 5 % of the frames (at least 3): frames
+    without contrast exist in any run that has a contrast rise, however short. The noise
+    is read from the frame-to-frame changes of the frames in the lower quarter of the
+    score's range, through their lower quartile (the slow wash-in ramp also lives there,
+    and is a minority of those changes).
+    """
+    t = score.size
+    peak = float(score.max())
+    n0 = min(t, max(3, int(np.ceil(0.05 * t))))
+    base = float(np.median(np.sort(score)[:n0]))
+    low = score <= base + 0.25 * (peak - base)
+    both = low[1:] & low[:-1]
+    steps = np.abs(np.diff(score))[both]
+    # For Gaussian noise the lower quartile of |x_t - x_t-1| is 0.3186 * sqrt(2) * sigma.
+    noise = float(np.percentile(steps, 25) / (0.3186 * np.sqrt(2))) if steps.size >= 3 else 0.0
+    thr = base + max(_PHASE_NOISE_K * noise, _PHASE_PEAK_FRACTION * (peak - base))
+    return thr, base, noise
 
 
-def detect_contrast_phase(frames: np.ndarray, *, min_frames: int = 3) -> ContrastPhase:
-    """Find the contrasted frames from the vesselness energy over time.
+def detect_contrast_phase(
+    frames: np.ndarray,
+    *,
+    min_frames: int = 3,
+    fov_mask: np.ndarray | None = None,
+) -> ContrastPhase:
+    """Find the contrasted frames from the per-frame contrast score.
 
-    Ridges (multi-scale Sato vesselness) that are present in most frames, such as the
-    catheter, ribs and edges, are removed with a breathing-tolerant temporal background;
-    what remains rises when contrast fills the vessels. The baseline is the median energy
-    of the least contrasted half of the sequence; frames whose energy exceeds the baseline
-    by more than a third of the peak's excess form the contrast phase (the contiguous run
-    around the peak). This assumes the contrast phase covers under three quarters of the
-    sequence.
+    The baseline of the score is that of its lowest frames and its noise is read from the
+    frame-to-frame changes of the low frames; a frame is contrasted when its score exceeds
+    the baseline by 6 noise standard deviations and by 4 % of the peak's excess. The phase
+    is the contiguous run of such frames around the peak, so no share of contrasted frames
+    and no order (contrast first or last) is assumed. When the score does not rise from a
+    baseline to at least twice it, or stays in its upper half on fewer than ``min_frames``
+    frames (contrast in every frame, or in none, or a transient), every frame is returned
+    with ``kind="uniform"`` and a note saying so.
 
     Parameters
     ----------
     frames : ndarray, shape (T, H, W)
     min_frames : int
         The run is widened around the peak to at least this many frames.
+    fov_mask : ndarray, shape (H, W), bool, optional
+        Field of view; detected from the frames when omitted.
 
     Returns
     -------
@@ -161,8 +318,9 @@ def detect_contrast_phase(frames: np.ndarray, *, min_frames: int = 3) -> Contras
     Raises
     ------
     InputError
-        Fewer than ``min_frames`` frames, or no contrast rise at all.
+        Fewer than ``min_frames`` frames, or a flat sequence (no ridge in any frame).
     """
+    frames = np.asarray(frames)
     if frames.ndim != 3:
         raise InputError(f"frames: expected (T, H, W), got shape {frames.shape}")
     t = frames.shape[0]
@@ -170,29 +328,59 @@ def detect_contrast_phase(frames: np.ndarray, *, min_frames: int = 3) -> Contras
         raise InputError(
             f"frames: need at least {min_frames} frames to find a contrast phase, got {t}"
         )
-    energy = _energy_curve(frames)
-    baseline = float(np.median(np.sort(energy)[: max(1, t // 2)]))
-    peak = int(np.argmax(energy))
-    excess = energy[peak] - baseline
-    if excess <= 1e-3 * max(abs(baseline), 1e-6):
+    score = contrast_score(frames, fov_mask=fov_mask)
+    peak = int(np.argmax(score))
+    if score[peak] <= 1e-9:
         raise InputError(
-            "no contrast phase found: the vesselness energy is flat over the sequence; "
-            "give --contrast-frames A-B"
+            "no contrast phase found: no frame shows a vessel-like structure that the "
+            "others lack; give the contrasted frames (--contrast-frames A-B)"
         )
-    threshold = baseline + excess / 3.0
-    above = energy > threshold
+    thr, base, noise = _phase_threshold(score)
+    rise = score[peak] - base
+    # An injection fills the vessels for several frames; a one- or two-frame spike (a
+    # device moving, a flash) is not one.
+    n_high = int(np.sum(score >= base + 0.5 * rise))
+    if (
+        rise < _PHASE_MIN_RISE * score[peak]
+        or rise < 2 * _PHASE_NOISE_K * noise
+        or n_high < min_frames
+    ):
+        return ContrastPhase(
+            frames=tuple(range(t)),
+            energy=score,
+            threshold=float(thr),
+            peak=peak,
+            baseline=base,
+            kind="uniform",
+            note=(
+                f"no contrast rise over the {t} frames (the score rises {rise / score[peak]:.0%}"
+                f" above its baseline, and stays in the upper half on {n_high} frames): "
+                "contrast is in every frame or in none; all frames are taken as contrasted, "
+                "so there is no live frame; give the contrasted frames if this is wrong"
+            ),
+        )
+    above = score > thr
     lo = hi = peak
     while lo > 0 and above[lo - 1]:
         lo -= 1
     while hi < t - 1 and above[hi + 1]:
         hi += 1
     while hi - lo + 1 < min_frames:
-        if lo > 0 and (hi == t - 1 or energy[lo - 1] >= energy[hi + 1]):
+        if lo > 0 and (hi == t - 1 or score[lo - 1] >= score[hi + 1]):
             lo -= 1
         else:
             hi += 1
     return ContrastPhase(
-        frames=tuple(range(lo, hi + 1)), energy=energy, threshold=threshold, peak=peak
+        frames=tuple(range(lo, hi + 1)),
+        energy=score,
+        threshold=float(thr),
+        peak=peak,
+        baseline=base,
+        kind="rise",
+        note=(
+            f"contrast score above {thr:.3g} (baseline {base:.3g}, peak "
+            f"{score[peak]:.3g} at frame {peak}) from frame {lo} to {hi}"
+        ),
     )
 
 
@@ -230,17 +418,18 @@ def pick_reference(
     *,
     energy: np.ndarray | None = None,
 ) -> int:
-    """Best-contrasted frame near end-expiration among the contrasted frames.
+    """Best-filled frame near end-expiration among the contrasted frames.
 
-    Among the contrasted frames whose vesselness energy is within 85 % of the best, take the
-    most cranial one (end-expiration is the most reproducible breathing state).
+    Among the contrasted frames whose contrast score is within 85 % of the best (the
+    well-filled part of the phase, never the wash-in), take the most cranial one
+    (end-expiration is the most reproducible breathing state).
 
     Parameters
     ----------
     frames : ndarray, shape (T, H, W)
     contrast_frames : sequence of int
     energy : ndarray, shape (T,), optional
-        The contrast energy of every frame (:attr:`ContrastPhase.energy`); computed when
+        The contrast score of every frame (:attr:`ContrastPhase.energy`); computed when
         omitted.
 
     Returns
@@ -251,7 +440,7 @@ def pick_reference(
     cf = tuple(int(i) for i in contrast_frames)
     if not cf:
         raise InputError("pick_reference: no contrasted frames given")
-    energy = (_energy_curve(frames) if energy is None else np.asarray(energy))[list(cf)]
+    energy = (contrast_score(frames) if energy is None else np.asarray(energy))[list(cf)]
     lo, hi = energy.min(), energy.max()
     good = energy >= lo + 0.85 * (hi - lo) if hi > lo else np.ones(len(cf), bool)
     shift = respiratory_shift(frames, cf)
@@ -266,21 +455,89 @@ class VesselResponse:
     Attributes
     ----------
     image : ndarray, shape (H, W), float32
-        The response (zero outside the field of view).
+        The seed response: the vesselness, gated by the subtraction image where there is
+        one (zero outside the field of view). A pixel above ``threshold`` seeds a vessel.
     kind : str
-        ``"subtraction"`` (a breathing-matched non-contrast frame minus the reference, the
-        digital-subtraction image) or ``"vesselness"`` (Sato filter of the reference alone,
-        when no non-contrast frame exists).
+        ``"subtraction"`` (vesselness gated by a registered frame without contrast minus
+        the reference: the digital-subtraction image) or ``"vesselness"`` (the reference
+        alone, when every frame is contrasted).
     threshold : float
-        Otsu's threshold of the response inside the field of view (the default cut).
+        The default cut of ``image`` (the app's slider moves it).
     matched_frame : int or None
-        The non-contrast frame subtracted.
+        The frame without contrast that was subtracted.
+    support : ndarray, shape (H, W), float32, optional
+        The vesselness alone, through which seeds grow (hysteresis at
+        ``low_fraction * threshold``): it carries the catheter and the faint ends of
+        branches that the subtraction misses.
+    low_fraction : float
+        Ratio of the growing cut to the seed cut.
+    subtraction : ndarray, shape (H, W), float32, optional
+        Z-score of the digital-subtraction image (positive where the reference is darker
+        than the registered frame without contrast); fills the lumen around the grown
+        centre lines.
+    darkness : ndarray, shape (H, W), float32, optional
+        How much darker than its surroundings each pixel is (log domain, in robust
+        standard deviations); the mask keeps only pixels darker than their surroundings,
+        so the wide responses of the large scales do not fatten thin vessels.
     """
 
     image: np.ndarray
     kind: str
     threshold: float
     matched_frame: int | None
+    support: np.ndarray | None = None
+    low_fraction: float = _MASK_LOW_FRACTION
+    subtraction: np.ndarray | None = None
+    darkness: np.ndarray | None = None
+
+
+def _darkness(frame: np.ndarray) -> np.ndarray:
+    """Local darkness of each pixel: (surroundings - pixel) / robust std, log domain."""
+    log_img = _log_image(frame)
+    sigma = _DARKNESS_SIGMA_512 * max(frame.shape) / 512.0
+    diff = cv2.GaussianBlur(log_img, (0, 0), sigma) - log_img
+    noise = float(1.4826 * np.median(np.abs(diff - np.median(diff)))) or 1e-6
+    return (diff / noise).astype(np.float32)
+
+
+def _subtraction_z(
+    frames: np.ndarray, reference: int, others: list[int], inner: np.ndarray
+) -> tuple[np.ndarray, int]:
+    """Log-domain digital subtraction: (z-score image, frame subtracted), (H, W) float32."""
+    h, w = frames.shape[1:]
+    ref = _log_image(frames[reference])
+
+    def blur(x: np.ndarray, sigma: float) -> np.ndarray:
+        return cv2.GaussianBlur(x, (0, 0), sigma)
+
+    ref_b = blur(ref, 3.0)
+    logs = {i: _log_image(frames[i]) for i in others}
+    cost = [float(np.mean(np.abs(blur(logs[i], 3.0) - ref_b)[inner])) for i in others]
+    match = others[int(np.argmin(cost))]
+    lo, hi = np.percentile(ref[inner], (0.5, 99.5))
+
+    def to8(x: np.ndarray) -> np.ndarray:
+        return np.clip((blur(x, 4.0) - lo) / max(hi - lo, 1e-6) * 255, 0, 255).astype(np.uint8)
+
+    # Blurred images: the flow follows breathing and the heart, not the vessels.
+    flow = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM).calc(
+        to8(ref), to8(logs[match]), None
+    )
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+    warped = cv2.remap(
+        logs[match],
+        xx + flow[..., 0],
+        yy + flow[..., 1],
+        cv2.INTER_LINEAR,
+        borderMode=cv2.BORDER_REPLICATE,
+    )
+    diff = blur(warped - ref, 1.0).astype(np.float32)
+    vals = diff[inner]
+    med = float(np.median(vals))
+    noise = float(1.4826 * np.median(np.abs(vals - med))) or 1e-6
+    z = (diff - med) / noise
+    z[~inner] = 0.0
+    return z, match
 
 
 def vessel_response(
@@ -290,14 +547,17 @@ def vessel_response(
     *,
     fov_mask: np.ndarray | None = None,
 ) -> VesselResponse:
-    """Vessel response of the reference frame, by digital subtraction where possible.
+    """Vessel response of the reference frame: vesselness gated by digital subtraction.
 
-    Among the frames without contrast, the one closest to the reference in appearance
-    (same breathing state) is registered onto it with DIS optical flow computed on
-    heavily blurred images (so the flow follows breathing, not the vessels), and the
+    The vesselness (:func:`vesselness`) finds every dark tube, including the catheter,
+    rib and spine edges and noise texture. Among the frames without contrast (before the
+    injection or after the wash-out), the one closest to the reference in appearance is
+    registered onto it with DIS optical flow on heavily blurred log images and the
     reference is subtracted from it: contrast-filled vessels are the bright part of the
-    difference. With no frame outside the contrast phase, the Sato vesselness of the
-    reference is used instead.
+    difference. The seed response is the vesselness times the subtraction's z-score
+    clipped to [0, 1] at 3 standard deviations, so only tubes that became darker with
+    contrast seed the mask. With no frame outside the contrast phase, the vesselness
+    alone seeds it.
 
     Parameters
     ----------
@@ -310,39 +570,29 @@ def vessel_response(
     -------
     VesselResponse
     """
+    frames = np.asarray(frames)
     if frames.ndim != 3:
         raise InputError(f"frames: expected (T, H, W), got shape {frames.shape}")
     t, h, w = frames.shape
-    fov = np.ones((h, w), bool) if fov_mask is None else fov_mask
-    norm = _normalised(frames)
-    ref = norm[reference]
-    others = [i for i in range(t) if i not in set(contrast_frames)]
+    if not 0 <= int(reference) < t:
+        raise InputError(f"reference: frame {reference} is out of range for {t} frames")
+    support = vesselness(frames[reference], fov_mask=fov_mask)
+    darkness = _darkness(frames[reference])
+    contrast = {int(i) for i in contrast_frames}
+    others = [i for i in range(t) if i not in contrast]
     if not others:
-        v = vesselness(frames[reference])
-        v[~fov] = 0
-        return VesselResponse(v, "vesselness", float(threshold_otsu(v[fov])), None)
-
-    def blur(x: np.ndarray, sigma: float) -> np.ndarray:
-        return cv2.GaussianBlur(x, (0, 0), sigma)
-
-    ref_b = blur(ref, 3.0)
-    cost = [float(np.mean(np.abs(blur(norm[i], 3.0) - ref_b)[fov])) for i in others]
-    match = others[int(np.argmin(cost))]
-    to8 = lambda x: np.clip(blur(x, 4.0) * 255, 0, 255).astype(np.uint8)  # noqa: E731
-    flow = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM).calc(
-        to8(ref), to8(norm[match]), None
+        return VesselResponse(
+            support, "vesselness", _MASK_THRESHOLD, None, support, darkness=darkness
+        )
+    inner = _inner_fov(fov_mask, (h, w), margin=4)
+    if not inner.any():
+        inner = np.ones((h, w), bool)
+    z, match = _subtraction_z(frames, int(reference), others, inner)
+    gate = np.clip(z / _SUBTRACTION_Z, 0.0, 1.0)
+    seed = (gate * np.maximum(support, z / _SUBTRACTION_UNIT)).astype(np.float32)
+    return VesselResponse(
+        seed, "subtraction", _MASK_THRESHOLD, match, support, subtraction=z, darkness=darkness
     )
-    yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
-    warped = cv2.remap(
-        norm[match],
-        xx + flow[..., 0],
-        yy + flow[..., 1],
-        cv2.INTER_LINEAR,
-        borderMode=cv2.BORDER_REPLICATE,
-    )
-    diff = blur(warped - ref, 1.0).astype(np.float32)
-    diff[~fov] = 0
-    return VesselResponse(diff, "subtraction", float(threshold_otsu(diff[fov])), match)
 
 
 def segment_vessels(
@@ -352,14 +602,15 @@ def segment_vessels(
     min_size: int = 100,
     fov_mask: np.ndarray | None = None,
 ) -> np.ndarray:
-    """Vessel mask: the response thresholded, small components removed, holes filled.
+    """Vessel mask: seeds above the threshold grown by hysteresis, small parts removed.
 
     Parameters
     ----------
     response : VesselResponse or ndarray, shape (H, W)
         From :func:`vessel_response`; a bare frame is segmented by its vesselness.
     threshold : float, optional
-        Cut on the response; Otsu's threshold by default (the app's slider moves it).
+        Seed cut on ``response.image`` (``response.threshold`` by default); the growing
+        cut on ``response.support`` is ``response.low_fraction`` times it.
     min_size : int
         Connected components of this many pixels or fewer are removed (scale it with the
         image area: 100 at 512x512).
@@ -377,15 +628,45 @@ def segment_vessels(
     """
     if not isinstance(response, VesselResponse):
         frame = np.asarray(response)
-        v = vesselness(frame)
-        fov = np.ones(frame.shape, bool) if fov_mask is None else fov_mask
-        v[~fov] = 0
-        response = VesselResponse(v, "vesselness", float(threshold_otsu(v[fov])), None)
+        response = VesselResponse(
+            vesselness(frame, fov_mask=fov_mask), "vesselness", _MASK_THRESHOLD, None,
+            darkness=_darkness(frame),
+        )
+        response = dataclasses.replace(response, support=response.image)
     cut = response.threshold if threshold is None else float(threshold)
-    mask = response.image > cut
+    seeds = response.image > cut
+    if response.support is not None:
+        # Hysteresis: a component of the growing cut is kept when it holds enough seed
+        # pixels (a few noise seeds must not pull in a rib or spine edge).
+        grown = response.support > cut * response.low_fraction
+        labels, n = ndi.label(grown | seeds)
+        n_seeds = np.bincount(labels[seeds], minlength=n + 1)
+        n_seeds[0] = 0
+        mask = (n_seeds >= max(1, min_size // 2))[labels]
+    else:
+        mask = seeds
+    if response.subtraction is not None and mask.any():
+        # The vesselness peaks on the centre line; the subtraction shows the whole lumen.
+        reach = max(2, round(_LUMEN_REACH_512 * max(mask.shape) / 512))
+        near = cv2.dilate(mask.astype(np.uint8), _disk(reach)).astype(bool)
+        dark = cv2.morphologyEx(
+            (response.subtraction > _LUMEN_Z).astype(np.uint8), cv2.MORPH_OPEN, _disk(1)
+        ).astype(bool)
+        mask |= near & dark
+        if response.support is not None:
+            # A vessel is a tube: drop blobs that the lumen step grew around a stray seed.
+            labels, n = ndi.label(mask)
+            tube = response.support > cut * response.low_fraction
+            share = np.bincount(labels[tube & mask], minlength=n + 1) / np.maximum(
+                np.bincount(labels.ravel(), minlength=n + 1), 1
+            )
+            share[0] = 0.0
+            mask = (share >= _MIN_TUBE_SHARE)[labels]
+    if response.darkness is not None:
+        mask &= response.darkness > _MIN_DARKNESS
     if min_size > 1:
         mask = remove_small_objects(mask, max_size=min_size)
-    mask = remove_small_holes(mask, max_size=16)
+    mask = remove_small_holes(mask, max_size=64)
     if not mask.any():
         raise InputError(
             f"segment_vessels: no vessel left after thresholding the {response.kind} image at "
@@ -393,3 +674,28 @@ def segment_vessels(
             "threshold or min_size"
         )
     return mask
+
+
+def mask_area_note(mask: np.ndarray, fov_mask: np.ndarray | None = None) -> str | None:
+    """A warning when a vessel mask's area is outside the usual 1-15 % of the field of view.
+
+    Returns
+    -------
+    str or None
+        The warning, or None when the area is usual.
+    """
+    mask = np.asarray(mask, bool)
+    fov = np.ones(mask.shape, bool) if fov_mask is None else np.asarray(fov_mask, bool)
+    share = float(mask[fov].mean()) if fov.any() else float(mask.mean())
+    lo, hi = MASK_AREA_RANGE
+    if share < lo:
+        return (
+            f"the vessel mask covers only {share:.1%} of the field of view (usual: "
+            f"{lo:.0%}-{hi:.0%}): vessels may be missing; lower the threshold or paint them"
+        )
+    if share > hi:
+        return (
+            f"the vessel mask covers {share:.1%} of the field of view (usual: {lo:.0%}-"
+            f"{hi:.0%}): it likely holds background; raise the threshold or erase it"
+        )
+    return None

@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+from scipy import ndimage as ndi
 
 from mrc import auto
 from mrc.errors import InputError
@@ -22,7 +23,7 @@ def test_contrast_phase_matches_truth(phantom):
     phase = auto.detect_contrast_phase(phantom.frames)
     truth = set(phantom.contrast_frames)
     detected = set(phase.frames)
-    assert detected <= truth  # no live frame is ever taken for a contrasted one
+    assert detected <= truth  # no live frame is ever taken for a contrasted one (seed 1)
     accuracy = np.mean([(i in truth) == (i in detected) for i in range(phantom.frames.shape[0])])
     assert accuracy >= 0.8
     assert phase.energy.shape == (phantom.frames.shape[0],)
@@ -42,6 +43,10 @@ def test_auto_mask_dice_against_true_mask(phantom):
     )
     assert resp.kind == "subtraction" and resp.matched_frame not in phantom.contrast_frames
     mask = auto.segment_vessels(resp)
+    # The mask keeps the catheter on purpose (it enters the vessels it injects); the
+    # phantom's truth holds the vessels alone, so the catheter is left out of this score.
+    scored = ~ndi.binary_dilation(phantom.catheter_mask & ~phantom.reference_mask, iterations=3)
+    assert _dice(mask & scored, phantom.reference_mask & scored) >= 0.85
     assert _dice(mask, phantom.reference_mask) >= 0.8
     looser = auto.segment_vessels(resp, threshold=resp.threshold * 0.5)
     assert looser.sum() > mask.sum()  # the threshold slider moves the cut
@@ -63,3 +68,92 @@ def test_errors():
     resp = auto.VesselResponse(np.zeros((64, 64), np.float32), "subtraction", 0.5, 1)
     with pytest.raises(InputError, match="no vessel left"):
         auto.segment_vessels(resp)
+
+
+# ------------------------------------------------------------------ real angiograms
+
+RCA = ("xa-rca-fodicom", "HasFragmentSequence.dcm")
+# Points on the contrasted right coronary artery of frame 70 ((x, y) pixels, checked by
+# eye on the frame: dark lumen) and on background tissue away from any vessel.
+RCA_VESSEL_POINTS = [(125, 260), (177, 150), (116, 300), (146, 200), (190, 372), (215, 125)]
+RCA_BACKGROUND_POINTS = [(400, 250), (60, 100), (300, 200), (250, 450), (30, 300)]
+
+
+@pytest.fixture(scope="module")
+def rca():
+    from mrc.fov import detect_field_of_view
+    from mrc.io import load_sequence
+
+    from conftest import require_shared_data
+
+    seq = load_sequence(require_shared_data(*RCA))
+    fov = detect_field_of_view(seq.frames)
+    return seq.frames, fov, auto.detect_contrast_phase(seq.frames, fov_mask=fov)
+
+
+def test_real_rca_contrast_phase_starts_at_the_onset(rca):
+    frames, _, phase = rca
+    # The dye leaves the catheter at frame 15 and fills the artery from 16-17 (by eye);
+    # the phase must start within 3 frames of that and never before it.
+    assert phase.kind == "rise"
+    assert 15 <= phase.onset <= 18
+    assert phase.frames[-1] == frames.shape[0] - 1  # contrast stays to the end of the run
+    assert phase.energy.shape == (frames.shape[0],)
+    assert phase.energy[:15].max() < phase.threshold < phase.energy[phase.peak]
+
+
+@pytest.mark.parametrize(
+    ("start", "stop", "reverse"),
+    [(8, 96, False), (12, 96, False), (0, 40, False), (0, 24, False), (0, 96, True)],
+    ids=["89pct", "93pct", "55pct", "25pct", "reversed"],
+)
+def test_real_rca_phase_for_any_share_and_order(rca, start, stop, reverse):
+    frames, fov, _ = rca
+    idx = np.arange(start, stop)[:: -1 if reverse else 1]
+    phase = auto.detect_contrast_phase(frames[idx], fov_mask=fov)
+    detected = idx[list(phase.frames)]
+    assert phase.kind == "rise"
+    assert 15 <= detected.min() <= 18 + 1  # the onset, whatever comes before or after
+    assert detected.max() == stop - 1
+
+
+def test_real_rca_reference_and_mask(rca):
+    frames, fov, phase = rca
+    ref = auto.pick_reference(frames, phase.frames, energy=phase.energy)
+    score = phase.energy
+    assert ref in phase.frames
+    assert score[ref] >= 0.8 * score.max()  # the well-filled part, never the wash-in
+    resp = auto.vessel_response(frames, 70, phase.frames, fov_mask=fov)
+    assert resp.kind == "subtraction" and resp.matched_frame < phase.onset
+    mask = auto.segment_vessels(resp)
+    assert 0.02 <= mask.mean() <= 0.10
+    assert auto.mask_area_note(mask, fov) is None
+    for x, y in RCA_VESSEL_POINTS:
+        assert mask[y, x], f"vessel point {(x, y)} is outside the mask"
+    for x, y in RCA_BACKGROUND_POINTS:
+        assert not mask[y - 3 : y + 4, x - 3 : x + 4].any(), f"background {(x, y)} in mask"
+    # no part of the mask on the collimator border
+    assert not (mask & ~ndi.binary_erosion(fov, iterations=6)).any()
+
+
+def test_real_xa_without_injection_is_uniform():
+    from mrc.io import load_sequence
+
+    from conftest import require_shared_data
+
+    frames = load_sequence(require_shared_data("xa", "XA-MONO2-8-12x-catheter.dcm")).frames
+    phase = auto.detect_contrast_phase(frames)
+    assert phase.kind == "uniform"
+    assert phase.frames == tuple(range(frames.shape[0]))
+    assert "no contrast rise" in phase.note
+
+
+def test_mask_area_note():
+    mask = np.zeros((100, 100), bool)
+    mask[:5, :10] = True
+    assert "only 0.5%" in auto.mask_area_note(mask)
+    mask[:50] = True
+    assert "likely holds background" in auto.mask_area_note(mask)
+    mask[:] = False
+    mask[:10, :50] = True
+    assert auto.mask_area_note(mask) is None

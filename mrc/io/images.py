@@ -8,50 +8,163 @@ import cv2
 import numpy as np
 
 from mrc.errors import MRCError
-from mrc.io._common import _describe, _error, _natural_key
+from mrc.io._common import LOGGER, _describe, _error, _natural_key
 
 __all__ = [
     "IMAGE_EXTENSIONS",
+    "NEAR_GREY_LEVELS",
     "VIDEO_EXTENSIONS",
     "check_mask",
+    "image_format",
+    "list_image_frames",
     "load_mask",
     "read_array",
     "read_image_files",
     "read_video",
 ]
 
-IMAGE_EXTENSIONS = frozenset({".png", ".tif", ".tiff"})
+IMAGE_EXTENSIONS = frozenset({".png", ".tif", ".tiff", ".jpg", ".jpeg", ".bmp", ".gif"})
 VIDEO_EXTENSIONS = frozenset({".mp4", ".avi", ".mov"})
 _ARRAY_KINDS = "uif"  # unsigned, signed, float; never bool/complex/object
 
+# Image format (family) of each extension: a folder holds frames of one format only.
+_FORMAT_BY_SUFFIX = {
+    ".png": "PNG",
+    ".tif": "TIFF",
+    ".tiff": "TIFF",
+    ".jpg": "JPEG",
+    ".jpeg": "JPEG",
+    ".bmp": "BMP",
+    ".gif": "GIF",
+}
+# Files that may hold several frames (multi-page TIFF, animated GIF).
+_MULTI_PAGE_FORMATS = frozenset({"TIFF", "GIF"})
+# Largest channel spread (max - min of B, G, R at any pixel, in 8-bit grey levels) still
+# read as grey in a lossy file (JPEG, GIF): chroma quantisation of a grey image saved as
+# colour leaves the channels a few levels apart. Lossless formats need equal channels.
+NEAR_GREY_LEVELS = 8
 
-def _grey(img: np.ndarray, path: Path) -> np.ndarray:
-    """A decoded image as (H, W): colour only if its three channels are equal."""
+
+def _sniff_format(buf: np.ndarray, path: Path) -> str | None:
+    """The image format from the file's signature, else from its extension."""
+    head = buf[:8].tobytes()
+    if head.startswith(b"\xff\xd8\xff"):
+        return "JPEG"
+    if head.startswith((b"GIF87a", b"GIF89a")):
+        return "GIF"
+    if head.startswith(b"\x89PNG"):
+        return "PNG"
+    if head.startswith((b"II*\x00", b"MM\x00*")):
+        return "TIFF"
+    if head.startswith(b"BM"):
+        return "BMP"
+    return _FORMAT_BY_SUFFIX.get(path.suffix.lower())
+
+
+def _grey(img: np.ndarray, path: Path, *, lossy: bool = False) -> np.ndarray:
+    """A decoded image as (H, W) grey levels, or a :class:`SequenceError` if it is colour.
+
+    Parameters
+    ----------
+    img : ndarray
+        As decoded by OpenCV: (H, W), (H, W, 1), BGR (H, W, 3) or BGRA (H, W, 4).
+    path : Path
+        The file, named in error messages.
+    lossy : bool
+        The file is JPEG or GIF (lossy colour coding).
+
+    Returns
+    -------
+    ndarray, shape (H, W)
+        Same dtype as `img`.
+
+    Notes
+    -----
+    A colour image is read as grey when its three channels are equal (channel 0 is
+    returned, exactly), or, for an 8-bit lossy file (JPEG, GIF) only, when they differ by
+    at most :data:`NEAR_GREY_LEVELS` grey levels at every pixel; it is then converted to
+    the ITU-R BT.601 luma ``Y = 0.299 R + 0.587 G + 0.114 B`` rounded to the nearest
+    integer (``cv2.COLOR_BGR2GRAY``), the luminance a JPEG encoder stores. Any larger
+    difference is refused as colour. An alpha channel must be fully opaque.
+    """
     if img.ndim == 2:
         return img
     if img.ndim == 3 and img.shape[2] == 1:
         return img[:, :, 0]
-    if img.ndim == 3 and img.shape[2] in (3, 4):
-        b, g, r = img[:, :, 0], img[:, :, 1], img[:, :, 2]
-        if np.array_equal(b, g) and np.array_equal(b, r):
-            return b.copy()
-        raise _error(
-            path,
-            f"colour image ({img.shape[2]} channels that differ) where grey levels are expected",
-            "export the frames as grey-level images",
+    if img.ndim != 3 or img.shape[2] not in (3, 4):
+        raise _error(path, f"unsupported image shape {img.shape}")
+    if img.shape[2] == 4:
+        opaque = np.iinfo(img.dtype).max if img.dtype.kind in "ui" else 1.0
+        alpha = img[:, :, 3]
+        if not np.all(alpha == opaque):
+            n = int(np.count_nonzero(alpha != opaque))
+            raise _error(
+                path,
+                f"image has transparent pixels ({n} of {alpha.size} not fully opaque) where "
+                "opaque grey levels are expected",
+                "export the frames as grey-level images without transparency",
+            )
+    b, g, r = img[:, :, 0], img[:, :, 1], img[:, :, 2]
+    if np.array_equal(b, g) and np.array_equal(b, r):
+        return b.copy()
+    if img.dtype.kind in "ui":
+        bgr = img[:, :, :3]
+        spread = int((bgr.max(axis=2).astype(np.int64) - bgr.min(axis=2)).max())
+        if lossy and img.dtype == np.uint8 and spread <= NEAR_GREY_LEVELS:
+            LOGGER.debug(
+                "%s: near-grey colour image (channels within %d levels) read as BT.601 luma",
+                path,
+                spread,
+            )
+            return cv2.cvtColor(np.ascontiguousarray(bgr), cv2.COLOR_BGR2GRAY)
+        limit = (
+            f"; up to {NEAR_GREY_LEVELS} is read as grey in 8-bit JPEG/GIF"
+            if lossy
+            else "; a lossless image must have equal channels"
         )
-    raise _error(path, f"unsupported image shape {img.shape}")
+        found = f"R, G, B channels that differ by up to {spread} grey levels{limit}"
+    else:
+        found = "R, G, B channels that differ"
+    raise _error(
+        path,
+        f"colour image ({found}) where grey levels are expected",
+        "export the frames as grey-level images",
+    )
+
+
+def _decode_gif_pillow(buf: np.ndarray, path: Path) -> list[np.ndarray]:
+    """All frames of a GIF as BGRA with Pillow (fallback), or [] if Pillow is absent."""
+    try:
+        from PIL import Image, ImageSequence
+    except ImportError:
+        return []
+    import io
+
+    try:
+        with Image.open(io.BytesIO(buf.tobytes()), formats=["GIF"]) as im:
+            return [
+                cv2.cvtColor(np.asarray(frame.convert("RGBA")), cv2.COLOR_RGBA2BGRA)
+                for frame in ImageSequence.Iterator(im)
+            ]
+    except Exception as exc:  # Pillow raises many types on corrupt data
+        raise _error(path, f"cannot decode GIF ({_describe(exc)})") from exc
 
 
 def _decode_images(path: Path) -> list[np.ndarray]:
-    """All pages of an image file at full bit depth (IMREAD_UNCHANGED), as (H, W)."""
+    """All pages of an image file at full bit depth (IMREAD_UNCHANGED), as (H, W).
+
+    A multi-page TIFF gives all its pages and an animated GIF all its frames (composited
+    as displayed), both with ``cv2.imdecodemulti``; when this OpenCV build has no GIF
+    decoder, Pillow decodes the GIF if it is installed. Colour is handled by :func:`_grey`.
+    """
     try:
         buf = np.fromfile(path, np.uint8)  # robust to non-ASCII paths, unlike cv2.imread
     except OSError as exc:
         raise _error(path, f"cannot read file ({_describe(exc)})") from exc
+    fmt = _sniff_format(buf, path)
     try:
         pages: list[np.ndarray] = []
-        if path.suffix.lower() in (".tif", ".tiff"):
+        if fmt in _MULTI_PAGE_FORMATS:
             ok, multi = cv2.imdecodemulti(buf, cv2.IMREAD_UNCHANGED)
             if ok:
                 pages = list(multi)
@@ -61,28 +174,50 @@ def _decode_images(path: Path) -> list[np.ndarray]:
                 pages = [img]
     except cv2.error as exc:
         raise _error(path, f"cannot decode image ({_describe(exc)})") from exc
+    if not pages and fmt == "GIF":
+        pages = _decode_gif_pillow(buf, path)
+        if not pages:
+            raise _error(
+                path,
+                "cannot decode GIF (this OpenCV build has no GIF decoder and Pillow is not "
+                "installed)",
+                "pip install pillow, or convert the GIF to a folder of PNG frames",
+            )
     if not pages:
         raise _error(path, "cannot decode image (corrupt or unsupported encoding)")
-    return [_grey(p, path) for p in pages]
+    lossy = fmt in ("JPEG", "GIF")
+    return [_grey(p, path, lossy=lossy) for p in pages]
 
 
 def read_image_files(paths: list[Path]) -> np.ndarray:
-    """Stack grey-level PNG/TIFF files (in the given order) into (T, H, W).
+    """Stack grey-level image files (in the given order) into (T, H, W).
 
     Parameters
     ----------
     paths : list of Path
-        Image files; a multi-page TIFF contributes all its pages.
+        PNG, TIFF, JPEG, BMP or GIF files; a multi-page TIFF contributes all its pages and
+        an animated GIF all its frames.
 
     Returns
     -------
     ndarray, shape (T, H, W)
-        dtype as stored (uint8, uint16, float32...).
+        dtype as stored (uint8, uint16, float32...); JPEG, BMP and GIF give uint8.
 
     Raises
     ------
     SequenceError
-        A file cannot be decoded, is colour, or differs in size/dtype from the first.
+        A file cannot be decoded, is colour or transparent, or differs in size/dtype from
+        the first.
+
+    Notes
+    -----
+    Grey or colour (see :func:`_grey`): a 3- or 4-channel image is grey when its channels
+    are equal. An 8-bit JPEG or GIF whose B, G, R differ by at most
+    :data:`NEAR_GREY_LEVELS` (8) grey levels at every pixel, as lossy coding leaves a grey
+    image saved as colour, is read as its BT.601 luma ``0.299 R + 0.587 G + 0.114 B``
+    (rounded). Anything else with differing channels is refused as colour; so is an image
+    with a transparent pixel. A GIF's palette indices become the grey levels of their
+    palette entries.
     """
     frames: list[np.ndarray] = []
     first: Path | None = None
@@ -100,6 +235,63 @@ def read_image_files(paths: list[Path]) -> np.ndarray:
                 first = p
             frames.append(img)
     return np.stack(frames, axis=0)
+
+
+def image_format(path: Path) -> str:
+    """The image format a file's extension names.
+
+    Parameters
+    ----------
+    path : Path
+
+    Returns
+    -------
+    str
+        ``"PNG"``, ``"TIFF"``, ``"JPEG"``, ``"BMP"`` or ``"GIF"`` (``.jpg``/``.jpeg`` and
+        ``.tif``/``.tiff`` are one format); otherwise the extension in capitals.
+
+    Examples
+    --------
+    >>> image_format(Path("frame10.JPEG"))
+    'JPEG'
+    """
+    return _FORMAT_BY_SUFFIX.get(path.suffix.lower(), path.suffix.lower().lstrip(".").upper())
+
+
+def list_image_frames(folder: Path) -> list[Path]:
+    """The image files of a folder in natural name order, all of one format.
+
+    Parameters
+    ----------
+    folder : Path
+
+    Returns
+    -------
+    list of Path
+        PNG, TIFF, JPEG, BMP or GIF files (not hidden), ``frame2`` before ``frame10``;
+        ``.jpg``/``.jpeg`` and ``.tif``/``.tiff`` count as one format. Empty if none.
+
+    Raises
+    ------
+    SequenceError
+        The folder mixes image formats (e.g. PNG and JPEG): one cine is one format, and a
+        stray file (a snapshot, a thumbnail) must not slip in as a frame.
+    """
+    files = _list_files(folder, IMAGE_EXTENSIONS)
+    counts: dict[str, list[Path]] = {}
+    for f in files:
+        counts.setdefault(image_format(f), []).append(f)
+    if len(counts) > 1:
+        parts = ", ".join(
+            f"{len(v)} {k} ({v[0].name}{', ...' if len(v) > 1 else ''})"
+            for k, v in sorted(counts.items(), key=lambda kv: -len(kv[1]))
+        )
+        raise _error(
+            folder,
+            f"mixed image formats in one folder: {parts}; one format is expected",
+            "keep the frames of one cine, in one format, alone in the folder",
+        )
+    return files
 
 
 def read_video(path: Path) -> tuple[np.ndarray, float | None]:

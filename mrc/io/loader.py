@@ -15,7 +15,8 @@ from mrc.io.images import (
     IMAGE_EXTENSIONS,
     VIDEO_EXTENSIONS,
     _decode_images,
-    _list_files,
+    image_format,
+    list_image_frames,
     read_array,
     read_image_files,
     read_video,
@@ -29,7 +30,8 @@ SUPPORTED_FORMATS = (
     "native, RLE, JPEG Lossless, JPEG baseline, JPEG-LS, JPEG 2000)",
     "a folder of single-frame DICOM files (one series)",
     "video: .mp4, .avi, .mov (grey-level uint8)",
-    "a PNG/TIFF file or a folder of PNG/TIFF frames (natural name order, full bit depth)",
+    "a PNG/TIFF/JPEG/BMP file or a folder of such frames (one format; natural name order; "
+    "full bit depth), a multi-page TIFF, an animated GIF",
     ".npy / .npz arrays of shape (T, H, W) (.npz key 'frames')",
     "an MRC phantom folder (meta.json with format 'mrc-phantom')",
 )
@@ -195,13 +197,15 @@ def _load_folder(folder: Path, pixel_mm: float | None, keep_identifiers: bool) -
         parts, _ = read_dicom_series(dicoms, keep_identifiers=keep_identifiers)
         parts.metadata["format"] = "dicom-series" if len(dicoms) > 1 else "dicom"
         return _from_dicom_parts(parts, folder, pixel_mm, folder.name)
-    images = _list_files(folder, IMAGE_EXTENSIONS)
+    images = list_image_frames(folder)
     if images:
         frames = read_image_files(images)
-        return _plain_sequence(frames, folder, pixel_mm, None, "image-folder")
+        seq = _plain_sequence(frames, folder, pixel_mm, None, "image-folder")
+        seq.metadata["image_format"] = image_format(images[0])
+        return seq
     raise _error(
         folder,
-        "empty folder: no DICOM, PNG or TIFF frames",
+        "empty folder: no DICOM, PNG, TIFF, JPEG, BMP or GIF frames",
         "pass a folder of frames, a DICOM/video/.npy file, or a phantom folder",
     )
 
@@ -214,9 +218,18 @@ def load_sequence(
     Supported: DICOM XA/RF cines (classic and Enhanced; native, RLE, JPEG Lossless,
     JPEG baseline, JPEG-LS, JPEG 2000 via python-gdcm), folders of single-frame DICOM files
     (ordered by InstanceNumber, then AcquisitionTime/ContentTime), .mp4/.avi/.mov videos,
-    PNG/TIFF files and folders (natural name order, full bit depth), .npy/.npz arrays of
-    shape (T, H, W), and MRC phantom folders (``meta.json`` with ``"format":
-    "mrc-phantom"``).
+    PNG/TIFF/JPEG/BMP files and folders (natural name order, ``frame2`` before
+    ``frame10``; full bit depth), multi-page TIFF and animated GIF files (all pages/frames,
+    as one sequence), .npy/.npz arrays of shape (T, H, W), and MRC phantom folders
+    (``meta.json`` with ``"format": "mrc-phantom"``).
+
+    Image folders hold one format (``.jpg``/``.jpeg`` and ``.tif``/``.tiff`` count as one);
+    a folder mixing e.g. PNG and JPEG is refused. Images must be grey: a colour image is
+    accepted when its channels are equal, or, in an 8-bit JPEG or GIF, when they differ by
+    at most 8 grey levels at every pixel (lossy coding of a grey image saved as colour); it
+    is then read as its BT.601 luma ``0.299 R + 0.587 G + 0.114 B``. Other colour images
+    and transparent images are refused. GIF palette entries become their grey levels.
+    ``metadata["image_format"]`` names the format (``"JPEG"``...).
 
     Pixel spacing: for DICOM, (0018,1164) ImagerPixelSpacing / (0018,1114)
     EstimatedRadiographicMagnificationFactor, else (0028,0030) PixelSpacing, else
@@ -249,8 +262,8 @@ def load_sequence(
     SequenceError
         One-line message naming the file and the problem (with a remedy where there is
         one): missing path, unknown format, not an image, colour or volume data, missing
-        decoder, truncated or corrupt data, frames of different sizes, empty folder,
-        unreadable video.
+        decoder, truncated or corrupt data, frames of different sizes, mixed image formats
+        in a folder, empty folder, unreadable video.
     InputError
         `pixel_mm` is not a positive number.
 
@@ -282,6 +295,7 @@ def load_sequence(
             elif suffix in IMAGE_EXTENSIONS:
                 frames = read_image_files([path])
                 seq = _plain_sequence(frames, path, pixel_mm, None, "image")
+                seq.metadata["image_format"] = image_format(path)
             elif suffix in _ARRAY_EXTENSIONS:
                 seq = _plain_sequence(read_array(path), path, pixel_mm, None, "array")
             else:
