@@ -345,6 +345,11 @@ def detect_contrast_phase(
         or rise < 2 * _PHASE_NOISE_K * noise
         or n_high < min_frames
     ):
+        why = (
+            f"the score peaks on {n_high} frame{'s' if n_high != 1 else ''} only, a transient"
+            if n_high < min_frames and rise >= _PHASE_MIN_RISE * score[peak]
+            else f"the score rises only {rise / max(base, 1e-12):.1f} times its baseline"
+        )
         return ContrastPhase(
             frames=tuple(range(t)),
             energy=score,
@@ -353,10 +358,9 @@ def detect_contrast_phase(
             baseline=base,
             kind="uniform",
             note=(
-                f"no contrast rise over the {t} frames (the score rises {rise / score[peak]:.0%}"
-                f" above its baseline, and stays in the upper half on {n_high} frames): "
-                "contrast is in every frame or in none; all frames are taken as contrasted, "
-                "so there is no live frame; give the contrasted frames if this is wrong"
+                f"no contrast injection found in the {t} frames ({why}): contrast is in "
+                "every frame or in none; all frames are taken as contrasted, so there is no "
+                "live frame; give the contrasted frames if this is wrong"
             ),
         )
     above = score > thr

@@ -46,6 +46,13 @@ def _add_method_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--rho-th", type=float, default=None, help="Pearson threshold (paper: 0.9)")
     p.add_argument("--gof", dest="gof", action="store_true", default=None, help="use GOF (paper)")
     p.add_argument("--no-gof", dest="gof", action="store_false", help="the paper's ablation")
+    p.add_argument(
+        "--no-fallback",
+        dest="fallback",
+        action="store_false",
+        default=None,
+        help="no low-confidence fallback where the paper's model gives no roadmap (strict)",
+    )
     p.add_argument("--vascular-corners", type=int, default=None, help="corner budget in the mask")
     p.add_argument("--nonvascular-corners", type=int, default=None, help="corner budget outside")
 
@@ -76,6 +83,8 @@ def config_from_args(args: argparse.Namespace) -> MRCConfig:
         changes["rho_th"] = args.rho_th
     if args.gof is not None:
         changes["gof"] = args.gof
+    if getattr(args, "fallback", None) is not None:
+        changes["fallback"] = args.fallback
     if args.vascular_corners is not None:
         changes["max_vascular_corners"] = args.vascular_corners
     if args.nonvascular_corners is not None:
@@ -93,6 +102,7 @@ class RunInputs:
     fov_mask: np.ndarray | None
     notes: tuple[str, ...]
     mask_is_auto: bool
+    contrast_score: np.ndarray | None = None
 
 
 def resolve_run_inputs(seq, args: argparse.Namespace) -> RunInputs:
@@ -107,13 +117,17 @@ def resolve_run_inputs(seq, args: argparse.Namespace) -> RunInputs:
     n = seq.frames.shape[0]
     notes: list[str] = []
     energy = None
+    fov = _resolve_fov(seq, args, notes)
+    phase = None
     if args.contrast_frames in (None, "auto") and (
         args.contrast_frames == "auto" or seq.contrast_frames is None
     ):
-        phase = auto.detect_contrast_phase(seq.frames)
+        phase = auto.detect_contrast_phase(seq.frames, fov_mask=fov)
         energy = phase.energy
         contrast = phase.frames
-        notes.append(f"contrast frames {contrast[0]}-{contrast[-1]} detected automatically")
+        notes.append(
+            f"contrast frames {contrast[0]}-{contrast[-1]} detected automatically ({phase.note})"
+        )
     elif args.contrast_frames is None:
         contrast = tuple(seq.contrast_frames)
     else:
@@ -132,29 +146,21 @@ def resolve_run_inputs(seq, args: argparse.Namespace) -> RunInputs:
                 f"--reference: expected a frame index or 'auto', got {args.reference!r}"
             ) from None
 
-    if args.fov == "none":
-        fov = None
-    elif args.fov is None and seq.fov_mask is not None:
-        fov = seq.fov_mask
-    elif args.fov in (None, "auto"):
-        from mrc.fov import detect_field_of_view
-
-        fov = detect_field_of_view(seq.frames)
-        if fov.all():
-            fov = None
-        else:
-            notes.append(f"field of view detected ({fov.mean():.0%} of the image)")
-    else:
-        fov = load_mask(args.fov, seq.frames.shape[1:])
     mask_is_auto = args.mask in (None, "auto") and (args.mask == "auto" or seq.mask is None)
     if mask_is_auto:
         response = auto.vessel_response(seq.frames, reference, contrast, fov_mask=fov)
         min_size = max(16, round(100 * seq.frames[0].size / 512**2))
         mask = auto.segment_vessels(response, min_size=min_size)
-        notes.append(
-            f"vessel mask segmented automatically from the {response.kind} image "
-            f"({int(mask.sum())} pixels)"
+        matched = (
+            f" minus frame {response.matched_frame}" if response.matched_frame is not None else ""
         )
+        notes.append(
+            f"vessel mask segmented automatically from the {response.kind} image{matched} "
+            f"({int(mask.sum())} pixels, {mask.mean():.1%} of the image)"
+        )
+        warning = auto.mask_area_note(mask, fov)
+        if warning:
+            notes.append(f"warning: {warning}")
     elif args.mask is None:
         mask = seq.mask
     else:
@@ -167,7 +173,27 @@ def resolve_run_inputs(seq, args: argparse.Namespace) -> RunInputs:
         fov_mask=fov,
         notes=tuple(notes),
         mask_is_auto=mask_is_auto,
+        contrast_score=energy,
     )
+
+
+def _resolve_fov(seq, args: argparse.Namespace, notes: list[str]) -> np.ndarray | None:
+    """The field of view from ``--fov``, the sequence, or detected (then noted)."""
+    from mrc.io import load_mask
+
+    if args.fov == "none":
+        return None
+    if args.fov is None and seq.fov_mask is not None:
+        return seq.fov_mask
+    if args.fov in (None, "auto"):
+        from mrc.fov import detect_field_of_view
+
+        fov = detect_field_of_view(seq.frames)
+        if fov.all():
+            return None
+        notes.append(f"field of view detected ({fov.mean():.0%} of the image)")
+        return fov
+    return load_mask(args.fov, seq.frames.shape[1:])
 
 
 def save_mask(path: str | Path, mask: np.ndarray) -> Path:
@@ -183,15 +209,42 @@ def save_mask(path: str | Path, mask: np.ndarray) -> Path:
     return atomic_write(path, write)
 
 
+def _background_frames(args: argparse.Namespace) -> tuple[np.ndarray, np.ndarray | None]:
+    """Real frames without contrast for ``mrc phantom --background``, as uint8 (K, H, W)."""
+    from mrc.io import load_mask, load_sequence
+    from mrc.io.sequence import to_display_uint8
+
+    seq = load_sequence(args.background)
+    n = seq.frames.shape[0]
+    idx = (
+        parse_frame_range(args.background_frames, n, name="--background-frames")
+        if args.background_frames
+        else tuple(range(n))
+    )
+    frames = seq.frames[list(idx)]
+    if frames.dtype != np.uint8:
+        frames = to_display_uint8(frames)
+    fov = load_mask(args.background_fov, frames.shape[1:]) if args.background_fov else None
+    return frames, fov
+
+
 def _cmd_phantom(args: argparse.Namespace) -> int:
     from mrc.phantom import make_phantom, write_phantom
 
+    background = background_fov = None
+    size = args.size
+    if args.background:
+        background, background_fov = _background_frames(args)
+        if size is None:
+            size = int(background.shape[-1])
     ph = make_phantom(
         seed=args.seed,
-        size=args.size,
+        size=512 if size is None else size,
         realistic=args.realistic,
         n_frames=args.frames,
         n_contrast=args.contrast,
+        background=background,
+        background_fov=background_fov,
     )
     out = write_phantom(ph, args.out_dir)
     print(
@@ -247,6 +300,15 @@ def _cmd_compensate(args: argparse.Namespace) -> int:
         f", learning {run.learning_time_s:.3f} s, "
         f"{np.median(run.ms_per_frame[timed]):.1f} ms/frame (median), {n_lost} frames lost"
     )
+    n_low = int((run.low_confidence[live] & ~run.lost[live]).sum()) if len(live) else 0
+    if n_low:
+        tiers = {t: int((run.fallback[live] == t).sum()) for t in ("floor", "affine")}
+        line += (
+            f", {n_low} low-confidence (fallback: {tiers['floor']} floor, "
+            f"{tiers['affine']} affine)"
+        )
+    if run.model_fallback:
+        print(f"{seq.name}: warning: the model fell back ({run.model_fallback}): {run.model_note}")
     truth = _truth_for(Path(args.input))
     if truth is not None and len(live):
         scores = score_run(
@@ -275,6 +337,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
             "frame": s.frame,
             "phase": "contrast" if s.frame in contrast else "live",
             "lost": bool(run.lost[s.frame]),
+            "low_confidence": bool(run.low_confidence[s.frame]),
             f"md_{unit}": s.md,
             "r": s.r,
         }
@@ -312,9 +375,23 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("phantom", help="write a phantom sequence with ground truth")
     p.add_argument("out_dir")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--size", type=int, default=512, choices=(512, 1024))
+    p.add_argument(
+        "--size", type=int, default=None, choices=(512, 1024),
+        help="frame size (default 512, or the background's)",
+    )
     p.add_argument(
         "--realistic", action="store_true", help="real hepatic tree and breathing (TACE case)"
+    )
+    p.add_argument(
+        "--background",
+        default=None,
+        help="a real run whose frames without contrast become the moving anatomy",
+    )
+    p.add_argument(
+        "--background-frames", default=None, help="its frames before contrast, e.g. 0-12"
+    )
+    p.add_argument(
+        "--background-fov", default=None, help="PNG: where the patient is seen unshadowed"
     )
     p.add_argument("--frames", type=int, default=60, help="number of frames")
     p.add_argument("--contrast", type=int, default=14, help="number of contrasted frames")

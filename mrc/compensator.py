@@ -9,11 +9,12 @@ import logging
 import time
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
 from mrc.config import MRCConfig
 from mrc.corners import detect_corners
-from mrc.errors import InputError
+from mrc.errors import InputError, ModelError
 from mrc.model import MotionModel, fit_motion_model
 from mrc.outliers import gof_inliers
 from mrc.predict import active_pairs, combine_pair_predictions
@@ -76,8 +77,18 @@ class Prediction:
         Mean norm of the valid vascular flows, pixels (NaN when none).
     timings : StageTimings
     lost : bool
-        True when tracking is too poor for a confident roadmap.
+        True when tracking is too poor for any roadmap (the mask is empty).
     lost_reason : str
+    low_confidence : bool
+        Not in the paper. True when the roadmap came through a fallback tier (the paper's
+        method gave no answer for this frame): usable, but not the paper's prediction.
+        Never True on a lost frame.
+    fallback : {"", "floor", "affine"}
+        The deepest fallback tier used: ``""`` the paper's method, ``"floor"`` pairs
+        above ``fallback_rho_floor`` (tier 1), ``"affine"`` a RANSAC affine fit of the
+        non-vascular flows (tier 2). See :class:`~mrc.config.MRCConfig`.
+    confidence_reason : str
+        Why the frame is low-confidence (which tier and why); "" otherwise.
     """
 
     mask: np.ndarray
@@ -96,6 +107,9 @@ class Prediction:
     timings: StageTimings
     lost: bool = False
     lost_reason: str = ""
+    low_confidence: bool = False
+    fallback: str = ""
+    confidence_reason: str = ""
 
 
 @dataclass(frozen=True)
@@ -306,6 +320,12 @@ class Compensator:
         self.fov_mask = fov_mask
         self._tracker = tracker
         self._modelled = model.pairs_per_vascular > 0
+        self._floor = model.floor if config.fallback else None
+        self._floor_covered = (
+            self._modelled
+            if self._floor is None
+            else self._modelled | (self._floor.pairs_per_vascular > 0)
+        )
         self._mapper = MaskMapper(
             reference_mask, sigma_px=config.warp_sigma_px, step=config.warp_grid_step
         )
@@ -319,6 +339,11 @@ class Compensator:
     def unmodelled(self) -> np.ndarray:
         """Vascular corners with no correlated non-vascular corner (never predicted)."""
         return self.model.unmodelled
+
+    @property
+    def model_fallback(self) -> str:
+        """``""`` for the paper's model; ``"floor"`` or ``"affine"`` for a fallback model."""
+        return self.model.fallback
 
     @classmethod
     def fit(
@@ -354,7 +379,11 @@ class Compensator:
 
         Raises
         ------
-        InputError, NotEnoughCornersError, ModelError
+        InputError, NotEnoughCornersError
+        ModelError
+            Only with ``config.fallback=False`` (strict): no pair passes ``rho_th``. With
+            the fallback on, learning falls back to the "floor" or "affine" tier instead
+            (``model_fallback``, logged as a warning) and every roadmap is low-confidence.
 
         References
         ----------
@@ -391,25 +420,51 @@ class Compensator:
                 tracked[m] = res.tracked
                 previous = res
         t1 = time.perf_counter()
-        model = fit_motion_model(
-            flows[:, :nv],
-            flows[:, nv:],
-            rho_th=config.rho_th,
-            vascular_tracked=tracked[:, :nv],
-            nonvascular_tracked=tracked[:, nv:],
-            locality_sigma_px=config.locality_sigma_px,
-            vascular_points=corners.vascular,
-            nonvascular_points=corners.nonvascular,
-        )
+        paper_error = ""
+        try:
+            model = fit_motion_model(
+                flows[:, :nv],
+                flows[:, nv:],
+                rho_th=config.rho_th,
+                vascular_tracked=tracked[:, :nv],
+                nonvascular_tracked=tracked[:, nv:],
+                locality_sigma_px=config.locality_sigma_px,
+                vascular_points=corners.vascular,
+                nonvascular_points=corners.nonvascular,
+                fallback_rho_floor=config.fallback_rho_floor if config.fallback else None,
+                fallback_max_pairs=config.fallback_max_pairs,
+            )
+        except ModelError as exc:
+            if not config.fallback:
+                raise
+            paper_error = str(exc)
+            floor = config.fallback_rho_floor
+            model = MotionModel.empty(
+                nv,
+                nn,
+                config.rho_th,
+                note=f"no pair has rho > rho_th={config.rho_th:g}"
+                + ("" if floor is None else f" nor > fallback_rho_floor={floor:g}"),
+            )
         t2 = time.perf_counter()
+        if model.fallback:
+            log.warning(
+                "fallback %r (not the paper's model, every roadmap is low-confidence): %s%s",
+                model.fallback,
+                model.note,
+                f" (the paper's method stops here: {paper_error})" if paper_error else "",
+            )
         n_unmodelled = model.unmodelled.size
-        if n_unmodelled:
+        if n_unmodelled and not model.fallback:
             log.warning(
                 "%d of %d vascular corners have no non-vascular corner with rho > %.2f and "
-                "will not be predicted",
+                "will not be predicted%s",
                 n_unmodelled,
                 nv,
                 config.rho_th,
+                " (except through the fallback, on frames the paper's model cannot predict)"
+                if config.fallback
+                else "",
             )
         training = TrainingResult(
             vascular_flows=flows[:, :nv],
@@ -477,6 +532,17 @@ class Compensator:
         Returns
         -------
         Prediction
+
+        Notes
+        -----
+        Faithful first (not in the paper, ``config.fallback``): the paper's prediction is
+        made first and returned unchanged whenever it is a roadmap. Only when fewer than
+        ``min_valid_vascular_fraction`` of the modelled vascular corners get a prediction
+        (the paper would report the frame lost) are the missing corners filled, first from
+        the floor pairs (tier 1, ``"floor"``), then, if still too few, by a RANSAC affine fit
+        of the tracked non-vascular corners (tier 2, ``"affine"``); the result is marked
+        ``low_confidence`` with the tier and the reason. Too few tracked non-vascular
+        corners is still ``lost``.
         """
         includes_tracking = t_start is not None
         t_start = time.perf_counter() if t_start is None else t_start
@@ -505,17 +571,56 @@ class Compensator:
         tracked_frac = float(tracked.mean()) if nn else 0.0
         valid_frac = float(valid[modelled].mean()) if modelled.any() else 0.0
         lost_reason = ""
+        # Fallback tier and why: a fallback model (learning found no paper pair) makes every
+        # frame low-confidence; otherwise only frames the paper's model cannot predict.
+        tier = model.fallback
+        why = [model.note] if model.fallback else []
+        extra_rejected = extra_inlier = None
         if tracked_frac < cfg.min_tracked_nonvascular_fraction:
             lost_reason = (
                 f"only {tracked_frac:.0%} of the non-vascular corners were tracked "
                 f"(minimum {cfg.min_tracked_nonvascular_fraction:.0%})"
             )
         elif valid_frac < cfg.min_valid_vascular_fraction:
-            lost_reason = (
+            reason = (
                 f"only {valid_frac:.0%} of the modelled vascular corners could be predicted "
                 f"(minimum {cfg.min_valid_vascular_fraction:.0%})"
             )
+            if not cfg.fallback:
+                lost_reason = reason
+            else:
+                # Faithful first: the paper's model gives no roadmap here; fill the
+                # corners it cannot predict, tier by tier, and mark the frame.
+                if model.fallback != "affine":
+                    why.append(reason)
+                enough = False
+                if self._floor is not None:
+                    floor = self._fill_from_floor(flow_t, tracked, flow_v, valid)
+                    flow_v, valid, extra_inlier, extra_rejected, n_filled = floor
+                    covered = self._floor_covered
+                    frac = float(valid[covered].mean()) if covered.any() else 0.0
+                    tier = "floor"
+                    why.append(
+                        f"{n_filled} vascular corners predicted from pairs with rho > "
+                        f"fallback_rho_floor={cfg.fallback_rho_floor:g}"
+                        if n_filled
+                        else f"no pair with rho > fallback_rho_floor={cfg.fallback_rho_floor:g} "
+                        "could predict a missing corner"
+                    )
+                    enough = frac >= cfg.min_valid_vascular_fraction
+                if not enough:
+                    affine = self._fill_from_affine(flow_n, tracked, flow_v, valid)
+                    if isinstance(affine, str):
+                        lost_reason = "; ".join([*why, f"affine fallback failed: {affine}"])
+                    else:
+                        flow_v, valid, note = affine
+                        tier = "affine"
+                        why.append(note)
         lost = bool(lost_reason)
+        low_confidence = bool(tier) and not lost
+        confidence_reason = f"fallback {tier}: {'; '.join(why)}" if low_confidence else ""
+        if low_confidence:
+            log.debug("low-confidence roadmap: %s", confidence_reason)
         t_warp = time.perf_counter()
         if lost:
             mask = np.zeros_like(self.reference_mask)
@@ -530,6 +635,12 @@ class Compensator:
             [model.pair_vascular[rej_idx], model.pair_nonvascular[rej_idx]], axis=1
         )
         rej_points = self.vascular_corners[model.pair_vascular[rej_idx]] + pairs_t[:, rej_idx].T
+        if extra_rejected is not None:  # the floor pairs that predicted a filled corner
+            extra_pairs, extra_points = extra_rejected
+            n_rej += len(extra_pairs)
+            n_in += int(extra_inlier)
+            rej_pairs = np.concatenate([rej_pairs, extra_pairs])
+            rej_points = np.concatenate([rej_points, extra_points])
         norms = np.linalg.norm(flow_v[valid], axis=1)
         flow_n32 = flow_n.astype(np.float32)
         return Prediction(
@@ -555,4 +666,93 @@ class Compensator:
             ),
             lost=lost,
             lost_reason=lost_reason,
+            low_confidence=low_confidence,
+            fallback=tier if low_confidence else "",
+            confidence_reason=confidence_reason,
         )
+
+    def _fill_from_floor(
+        self,
+        flow_t: np.ndarray,
+        tracked: np.ndarray,
+        flow_v: np.ndarray,
+        valid: np.ndarray,
+    ) -> tuple[np.ndarray, np.ndarray, int, tuple[np.ndarray, np.ndarray], int]:
+        """Tier 1: predict the corners without a paper prediction from the floor pairs.
+
+        The floor pairs go through the same Algorithm 2 (tracked pairs, GOF when on,
+        weighted mean); corners the paper's model predicts keep its prediction.
+
+        Returns
+        -------
+        flow_v : ndarray, shape (N_v, 2), float64
+        valid : ndarray, shape (N_v,), bool
+        n_inlier : int
+            Floor pairs used for the filled corners.
+        rejected : tuple of ndarray, shapes (R, 2) int32 and (R, 2) float64
+            GOF-rejected floor pairs of the filled corners and where they predicted them.
+        n_filled : int
+        """
+        fm = self._floor
+        assert fm is not None
+        pairs_f = fm.predict_pairs_t(flow_t)
+        active_f = active_pairs(fm, tracked, flow_t)
+        cfg = self.config
+        inlier_f = gof_inliers(pairs_f, fm.groups, active_f, cfg.gof_sigma) if cfg.gof else active_f
+        flow_f, valid_f = combine_pair_predictions(fm, pairs_f, inlier_f)
+        fill = valid_f & ~valid
+        flow_v = np.where(fill[:, None], flow_f, flow_v)
+        of_filled = fill[fm.pair_vascular]
+        rej = np.flatnonzero(active_f & ~inlier_f & of_filled)
+        rej_pairs = np.stack([fm.pair_vascular[rej], fm.pair_nonvascular[rej]], axis=1)
+        rej_points = self.vascular_corners[fm.pair_vascular[rej]] + pairs_f[:, rej].T
+        n_inlier = int((inlier_f & of_filled).sum())
+        return flow_v, valid | fill, n_inlier, (rej_pairs, rej_points), int(fill.sum())
+
+    def _fill_from_affine(
+        self,
+        flow_n: np.ndarray,
+        tracked: np.ndarray,
+        flow_v: np.ndarray,
+        valid: np.ndarray,
+    ) -> tuple[np.ndarray, np.ndarray, str] | str:
+        """Tier 2: predict the corners still without a prediction by a robust affine fit.
+
+        The affine map reference -> frame is fitted by RANSAC (threshold
+        ``fallback_ransac_px``, then refined on the inliers) to the tracked non-vascular
+        corners and applied to the vascular corners.
+
+        Returns
+        -------
+        (flow_v, valid, note) or str
+            The filled flows (N_v, 2), their validity (all True) and a note; or why the fit
+            failed.
+        """
+        ok = tracked & np.isfinite(flow_n).all(axis=1)
+        n_ok = int(ok.sum())
+        if n_ok < 3:
+            return f"only {n_ok} tracked non-vascular corners (need 3)"
+        src = self.nonvascular_corners[ok].astype(np.float32)
+        dst = (src + flow_n[ok]).astype(np.float32)
+        affine, inliers = cv2.estimateAffine2D(
+            src,
+            dst,
+            method=cv2.RANSAC,
+            ransacReprojThreshold=float(self.config.fallback_ransac_px),
+            maxIters=2000,
+            confidence=0.995,
+            refineIters=10,
+        )
+        n_in = 0 if inliers is None else int(np.count_nonzero(inliers))
+        if affine is None or n_in < 3 or not np.isfinite(affine).all():
+            return f"RANSAC found no affine map ({n_in} inliers of {n_ok} corners)"
+        pts = self.vascular_corners.astype(np.float64)
+        moved = pts @ affine[:, :2].T + affine[:, 2]
+        fill = ~valid
+        flow_v = np.where(fill[:, None], moved - pts, flow_v)
+        note = (
+            f"{int(fill.sum())} vascular corners predicted by an affine fit of "
+            f"{n_in} of {n_ok} tracked non-vascular corners (RANSAC "
+            f"{self.config.fallback_ransac_px:g} px)"
+        )
+        return flow_v, np.ones_like(valid), note

@@ -4,6 +4,24 @@ The ``paper`` preset reproduces the method of Yang et al. as published: Shi-Toma
 pyramidal Lucas-Kanade with its status flag only, Pearson threshold ``rho_th = 0.9`` and the
 Gaussian 3-sigma outlier filter (GOF). Improvements are separate, named options that are
 off in the ``paper`` preset and switched on by the ``robust`` preset.
+
+Faithful first: both presets keep the *fallback* on (``fallback=True``), a graceful
+degradation that is not in the paper but acts only where the paper's method gives no
+answer at all, and always marks what it produced as low-confidence:
+
+* tier 1, ``"floor"``: when no (vascular, non-vascular) pair passes ``rho_th`` (the paper
+  stops with a :class:`~mrc.errors.ModelError`), the model is made of each vascular
+  corner's best pairs above ``fallback_rho_floor`` (at most ``fallback_max_pairs``), fitted
+  by the same least squares; and on a live frame the paper model would report lost because
+  too few of its vascular corners can be predicted, the missing corners are predicted from
+  such floor pairs;
+* tier 2, ``"affine"``: when the floor gives nothing either (or still too few corners),
+  the missing vascular flows come from a RANSAC affine fit of the tracked non-vascular
+  corners' flows.
+
+Wherever the paper's own model produces a roadmap, the result is bit-for-bit the paper's.
+A frame whose non-vascular tracking failed stays ``lost`` (no roadmap). ``fallback=False``
+restores the strict behaviour (ModelError, lost frames).
 """
 
 from __future__ import annotations
@@ -80,6 +98,21 @@ class MRCConfig:
         flows for mask mapping, pixels.
     warp_grid_step : int
         The dense displacement is computed on a grid of this step, then upsampled.
+    fallback : bool
+        Not in the paper. Degrade instead of giving up (see the module docstring, "Faithful
+        first"): only where the paper's method would give no roadmap (a ModelError at
+        learning, or a live frame lost for lack of predicted vascular corners), predict
+        through the "floor" then the "affine" tier and mark the frame
+        ``Prediction.low_confidence``. False: strict, the paper's behaviour. True in both
+        presets; it never changes a frame the paper's model can predict.
+    fallback_rho_floor : float or None
+        Tier 1: the lower Pearson floor of the fallback pairs (default 0.5). None skips
+        tier 1 (straight to the affine tier). A floor at or above ``rho_th`` adds no pair
+        the paper would not select.
+    fallback_max_pairs : int
+        Tier 1: at most this many floor pairs per vascular corner, the highest rho first.
+    fallback_ransac_px : float
+        Tier 2: RANSAC reprojection threshold of the affine fit, pixels.
 
     References
     ----------
@@ -93,6 +126,8 @@ class MRCConfig:
     (0.9, True, 3.0)
     >>> cfg.replace(gof=False).gof
     False
+    >>> cfg.fallback, cfg.fallback_rho_floor, cfg.replace(fallback=False).fallback
+    (True, 0.5, False)
     """
 
     max_vascular_corners: int = 300
@@ -120,6 +155,10 @@ class MRCConfig:
     locality_sigma_px: float | None = None
     warp_sigma_px: float = 24.0
     warp_grid_step: int = 8
+    fallback: bool = True
+    fallback_rho_floor: float | None = 0.5
+    fallback_max_pairs: int = 20
+    fallback_ransac_px: float = 3.0
 
     def __post_init__(self) -> None:
         positive_int = (
@@ -131,6 +170,7 @@ class MRCConfig:
             "min_vascular_corners",
             "min_nonvascular_corners",
             "warp_grid_step",
+            "fallback_max_pairs",
         )
         for name in positive_int:
             value = getattr(self, name)
@@ -172,6 +212,20 @@ class MRCConfig:
                 "MRCConfig: min_distance, lk_epsilon and warp_sigma_px must be > 0, got "
                 f"{self.min_distance!r}, {self.lk_epsilon!r}, {self.warp_sigma_px!r}"
             )
+        if not isinstance(self.fallback, bool):
+            raise InputError(f"MRCConfig.fallback: expected True or False, got {self.fallback!r}")
+        floor = self.fallback_rho_floor
+        if floor is not None and (
+            isinstance(floor, bool)
+            or not isinstance(floor, (int, float))
+            or not -1.0 <= floor < 1.0
+        ):
+            raise InputError(
+                f"MRCConfig.fallback_rho_floor: expected None or -1 <= floor < 1, got {floor!r}"
+            )
+        ransac = self.fallback_ransac_px
+        if isinstance(ransac, bool) or not isinstance(ransac, (int, float)) or not ransac > 0:
+            raise InputError(f"MRCConfig.fallback_ransac_px: expected > 0 pixels, got {ransac!r}")
         if self.lk_win_size % 2 == 0:
             raise InputError(f"MRCConfig.lk_win_size: expected an odd size, got {self.lk_win_size}")
 

@@ -6,6 +6,13 @@ pairs above ``rho_th`` get a per-axis least-squares line ``d_v = a * d_n + b`` (
 a weight equal to their coefficient, normalised over the selected pairs of the vascular
 corner. Only selected pairs are stored, so the model stays small and fast when most pairs
 are rejected.
+
+Not in the paper: with ``fallback_rho_floor`` set, :func:`fit_motion_model` also fits a
+*floor* model, for every vascular corner its best pairs above the lower floor (at most
+``fallback_max_pairs``), with the same least squares. It is attached to the paper model as
+:attr:`MotionModel.floor` and used only on frames the paper model cannot predict; when no
+pair passes ``rho_th`` at all, the floor selection *is* the model (``fallback="floor"``)
+instead of a :class:`~mrc.errors.ModelError`.
 """
 
 from __future__ import annotations
@@ -17,7 +24,11 @@ import numpy as np
 from mrc.errors import InputError, ModelError
 from mrc.outliers import PairGroups
 
-__all__ = ["MotionModel", "fit_motion_model", "pearson_matrix"]
+__all__ = ["FALLBACK_TIERS", "MotionModel", "fit_motion_model", "pearson_matrix"]
+
+#: Fallback tiers, in order: "" (the paper's method), "floor" (pairs above the lower
+#: ``fallback_rho_floor``), "affine" (a robust affine fit of the non-vascular flows).
+FALLBACK_TIERS = ("", "floor", "affine")
 
 # Standard deviations below this (pixels) make a Pearson coefficient undefined: a corner
 # that does not move carries no correlation information.
@@ -35,13 +46,26 @@ class MotionModel:
     pair_vascular, pair_nonvascular : ndarray, shape (P,), int32
         Indices of the selected pairs, sorted by vascular index.
     rho : ndarray, shape (P,), float64
-        Pearson coefficient of each selected pair (> rho_th).
+        Pearson coefficient of each selected pair (> rho_th; > the floor for a
+        ``fallback="floor"`` model).
     weight : ndarray, shape (P,), float64
         rho normalised over the pairs of the same vascular corner (W of Algorithm 1).
     slope, intercept : ndarray, shape (P, 2), float64
         Per-axis least-squares lines (L^A and L^B), columns x and y.
     rho_th : float
         The threshold used.
+    fallback : {"", "floor", "affine"}
+        How the pairs were selected. ``""``: the paper's rule (rho > rho_th). ``"floor"``:
+        no pair passed rho_th, so these are each vascular corner's best pairs above the
+        lower floor; every prediction of such a model is low-confidence. ``"affine"``: no
+        pair at all (an empty model, see :meth:`empty`); predictions come from the affine
+        fallback of :class:`~mrc.compensator.Compensator`.
+    note : str
+        Why a fallback model was made ("" for the paper's model).
+    floor : MotionModel or None
+        Only on a paper model fitted with ``fallback_rho_floor``: the floor selection (each
+        vascular corner's best pairs with rho above the floor), used only on frames the
+        paper model cannot predict. None otherwise.
 
     Examples
     --------
@@ -61,6 +85,9 @@ class MotionModel:
     slope: np.ndarray
     intercept: np.ndarray
     rho_th: float
+    fallback: str = ""
+    note: str = ""
+    floor: MotionModel | None = field(default=None, repr=False, compare=False)
     groups: PairGroups = field(init=False, repr=False, compare=False)
     _slope_t: np.ndarray = field(init=False, repr=False, compare=False)
     _intercept_t: np.ndarray = field(init=False, repr=False, compare=False)
@@ -73,6 +100,25 @@ class MotionModel:
         )
         object.__setattr__(self, "_slope_t", np.ascontiguousarray(self.slope.T))
         object.__setattr__(self, "_intercept_t", np.ascontiguousarray(self.intercept.T))
+
+    @classmethod
+    def empty(
+        cls, n_vascular: int, n_nonvascular: int, rho_th: float, *, note: str = ""
+    ) -> MotionModel:
+        """A model without any pair (``fallback="affine"``): no corner is modelled."""
+        return cls(
+            n_vascular=int(n_vascular),
+            n_nonvascular=int(n_nonvascular),
+            pair_vascular=np.empty(0, np.int32),
+            pair_nonvascular=np.empty(0, np.int32),
+            rho=np.empty(0),
+            weight=np.empty(0),
+            slope=np.empty((0, 2)),
+            intercept=np.empty((0, 2)),
+            rho_th=float(rho_th),
+            fallback="affine",
+            note=note,
+        )
 
     @property
     def n_pairs(self) -> int:
@@ -257,6 +303,8 @@ def fit_motion_model(
     locality_sigma_px: float | None = None,
     vascular_points: np.ndarray | None = None,
     nonvascular_points: np.ndarray | None = None,
+    fallback_rho_floor: float | None = None,
+    fallback_max_pairs: int = 20,
 ) -> MotionModel:
     """Learn the motion-related model from the contrasted frames (Algorithm 1).
 
@@ -281,6 +329,15 @@ def fit_motion_model(
         vessel's, dominates the prediction.
     vascular_points, nonvascular_points : ndarray, shape (N_v, 2) / (N_n, 2), optional
         Reference corner positions ``(x, y)``, needed with ``locality_sigma_px``.
+    fallback_rho_floor : float, optional
+        Not in the paper (None there: strict). When set, also select for every vascular
+        corner its best pairs (at most ``fallback_max_pairs``, by rho) with rho above this
+        lower floor, fitted by the same least squares. Where some pair passes ``rho_th`` the
+        returned model is exactly the paper's and carries this selection as
+        :attr:`MotionModel.floor` (for frames the paper model cannot predict); where none
+        does, the floor selection is returned itself with ``fallback="floor"``.
+    fallback_max_pairs : int
+        Cap of floor pairs per vascular corner.
 
     Returns
     -------
@@ -291,7 +348,7 @@ def fit_motion_model(
     InputError
         Inconsistent shapes or fewer than 3 frames.
     ModelError
-        No pair passes the threshold.
+        No pair passes the threshold (nor, with ``fallback_rho_floor``, the floor).
 
     Convention
     ----------
@@ -321,17 +378,91 @@ def fit_motion_model(
             f"fit_motion_model: tracking masks must be ({k}, {nv}) and ({k}, {nn}), got "
             f"{None if mv is None else mv.shape} and {None if mn is None else mn.shape}"
         )
+    if fallback_rho_floor is not None and not -1.0 <= fallback_rho_floor < 1.0:
+        raise InputError(
+            f"fit_motion_model: fallback_rho_floor must be None or in [-1, 1), got "
+            f"{fallback_rho_floor!r}"
+        )
+    if isinstance(fallback_max_pairs, bool) or int(fallback_max_pairs) < 1:
+        raise InputError(
+            f"fit_motion_model: fallback_max_pairs must be a positive int, got "
+            f"{fallback_max_pairs!r}"
+        )
     stats = _pair_stats(v, n, mv, mn)
     rho = _rho(stats)
     min_common = max(3, int(np.ceil(min_common_fraction * k)))
-    selected = (rho > rho_th) & (stats.count >= min_common)
-    iv, jn = np.nonzero(selected)
-    if iv.size == 0:
-        raise ModelError(
+    eligible = stats.count >= min_common
+    selected = (rho > rho_th) & eligible
+    floor_sel = None
+    if fallback_rho_floor is not None:
+        floor_sel = _top_pairs(rho, eligible & (rho > fallback_rho_floor), int(fallback_max_pairs))
+    locality = (locality_sigma_px, vascular_points, nonvascular_points)
+    if not selected.any():
+        message = (
             f"no (vascular, non-vascular) corner pair has a Pearson coefficient above rho_th="
             f"{rho_th} over the {k} contrasted frames: the contrasted frames may show too "
             "little breathing motion; use more contrasted frames or lower rho_th"
         )
+        if floor_sel is None:
+            raise ModelError(message)
+        if not floor_sel.any():
+            raise ModelError(
+                f"{message} (no pair is above the fallback floor fallback_rho_floor="
+                f"{fallback_rho_floor} either)"
+            )
+        best = float(rho[eligible].max()) if eligible.any() else float("nan")
+        note = (
+            f"no pair has rho > rho_th={rho_th:g} (best {best:.3f}); the model uses each "
+            f"vascular corner's best pairs with rho > fallback_rho_floor="
+            f"{fallback_rho_floor:g} (at most {int(fallback_max_pairs)})"
+        )
+        return _build_model(stats, rho, floor_sel, rho_th, *locality, fallback="floor", note=note)
+    floor = None
+    if floor_sel is not None and floor_sel.any():
+        floor = _build_model(
+            stats,
+            rho,
+            floor_sel,
+            rho_th,
+            *locality,
+            fallback="floor",
+            note=(
+                f"pairs with rho > fallback_rho_floor={fallback_rho_floor:g} (at most "
+                f"{int(fallback_max_pairs)} per vascular corner)"
+            ),
+        )
+    return _build_model(stats, rho, selected, rho_th, *locality, floor=floor)
+
+
+def _top_pairs(rho: np.ndarray, candidate: np.ndarray, max_pairs: int) -> np.ndarray:
+    """The ``max_pairs`` candidates of highest rho in each row, shape (N_v, N_n), bool."""
+    nv, nn = rho.shape
+    if nn <= max_pairs:
+        return candidate.copy()
+    score = np.where(candidate, rho, -np.inf)
+    top = np.argpartition(-score, max_pairs - 1, axis=1)[:, :max_pairs]
+    out = np.zeros((nv, nn), bool)
+    rows = np.arange(nv)[:, None]
+    out[rows, top] = candidate[rows, top]
+    return out
+
+
+def _build_model(
+    stats: _PairStats,
+    rho: np.ndarray,
+    selected: np.ndarray,
+    rho_th: float,
+    locality_sigma_px: float | None,
+    vascular_points: np.ndarray | None,
+    nonvascular_points: np.ndarray | None,
+    *,
+    fallback: str = "",
+    note: str = "",
+    floor: MotionModel | None = None,
+) -> MotionModel:
+    """Least squares (Eq. 2) and weights of the ``selected`` (N_v, N_n) pairs."""
+    nv, nn = rho.shape
+    iv, jn = np.nonzero(selected)
     # Least squares of Eq. (2): a = cov(d_n, d_v) / var(d_n), b = mean(d_v) - a mean(d_n);
     # var_n > 0 for every selected pair (rho would be 0 otherwise).
     slope = stats.cov[iv, jn] / stats.var_n[iv, jn]
@@ -362,4 +493,7 @@ def fit_motion_model(
         slope=slope,
         intercept=intercept,
         rho_th=float(rho_th),
+        fallback=fallback,
+        note=note,
+        floor=floor,
     )

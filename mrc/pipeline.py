@@ -22,6 +22,7 @@ from mrc.compensator import Compensator, IntensityWindow, Prediction, check_stac
 from mrc.config import MRCConfig
 from mrc.errors import InputError, SequenceError, UnsupportedMethodError
 from mrc.metrics import FrameScore, centerline, score_frame
+from mrc.model import FALLBACK_TIERS
 
 __all__ = [
     "METHODS",
@@ -37,6 +38,10 @@ __all__ = [
     "score_run",
     "validate_run_spec",
 ]
+
+
+# Fixed-width unicode: saved into .npz without pickling.
+_TIER_DTYPE = f"<U{max(len(t) for t in FALLBACK_TIERS)}"
 
 
 class Method(Protocol):
@@ -193,6 +198,18 @@ class RunResult:
     learning_time_s : float
     method : str
     config : dict
+    low_confidence : ndarray, shape (T,), bool
+        Frames whose roadmap came through a fallback tier (``Prediction.low_confidence``);
+        all False when omitted (older run files, methods without a fallback).
+    fallback : ndarray, shape (T,), str
+        Fallback tier of each frame, one of :data:`mrc.model.FALLBACK_TIERS`: ``""`` the
+        paper's method (or a lost frame), ``"floor"`` tier 1, ``"affine"`` tier 2; all
+        ``""`` when omitted.
+    model_fallback : str
+        ``""`` when the method learnt the paper's model; ``"floor"`` or ``"affine"`` when
+        learning fell back (then every frame is low-confidence).
+    model_note : str
+        Why the model fell back ("" otherwise).
     """
 
     masks: np.ndarray
@@ -205,6 +222,33 @@ class RunResult:
     learning_time_s: float
     method: str
     config: dict[str, Any]
+    low_confidence: np.ndarray | None = None
+    fallback: np.ndarray | None = None
+    model_fallback: str = ""
+    model_note: str = ""
+
+    def __post_init__(self) -> None:
+        t = len(self.lost)
+        low = np.zeros(t, bool) if self.low_confidence is None else self.low_confidence
+        tiers = np.full(t, "", _TIER_DTYPE) if self.fallback is None else self.fallback
+        low, tiers = np.asarray(low, bool), np.asarray(tiers, _TIER_DTYPE)
+        if low.shape != (t,) or tiers.shape != (t,):
+            raise InputError(
+                f"RunResult: low_confidence and fallback must have shape ({t},), got "
+                f"{low.shape} and {tiers.shape}"
+            )
+        if not np.isin(tiers, FALLBACK_TIERS).all():
+            raise InputError(
+                f"RunResult: fallback tiers must be one of {FALLBACK_TIERS}, got "
+                f"{sorted(set(tiers.tolist()) - set(FALLBACK_TIERS))}"
+            )
+        object.__setattr__(self, "low_confidence", low)
+        object.__setattr__(self, "fallback", tiers)
+
+    @property
+    def n_low_confidence(self) -> int:
+        """Number of low-confidence frames (all frames, contrasted ones included)."""
+        return int(np.count_nonzero(self.low_confidence))
 
     @property
     def live_frames(self) -> np.ndarray:
@@ -252,12 +296,16 @@ def run_sequence(
     t, h, w = frames.shape
     masks = np.zeros((t, h, w), bool)
     lost = np.zeros(t, bool)
+    low = np.zeros(t, bool)
+    tiers = np.full(t, "", _TIER_DTYPE)
     ms = np.zeros(t)
     corners = np.asarray(getattr(comp, "vascular_corners", np.empty((0, 2))), np.float32)
     flows = np.full((t, len(corners), 2), np.nan, np.float32)
     for i, pred in iter_predictions(comp, frames):
         masks[i] = pred.mask
         lost[i] = pred.lost
+        low[i] = pred.low_confidence
+        tiers[i] = pred.fallback
         ms[i] = pred.timings.total_ms
         if len(corners):
             flows[i] = pred.vascular_flow
@@ -274,6 +322,10 @@ def run_sequence(
         learning_time_s=float(comp.learning_time_s),
         method=method,
         config=config.to_dict(),
+        low_confidence=low,
+        fallback=tiers,
+        model_fallback=str(getattr(comp, "model_fallback", "")),
+        model_note=str(getattr(getattr(comp, "model", None), "note", "")),
     )
 
 
@@ -303,7 +355,10 @@ def save_run(
 
     Keys: ``masks`` (T, H, W) uint8, ``lost`` (T,), ``reference``, ``contrast_frames``,
     ``ms_per_frame`` (T,), ``vascular_flows`` (T, N_v, 2), ``vascular_corners`` (N_v, 2),
-    ``learning_time_s``, ``method``, ``config`` (JSON), ``pixel_spacing_mm`` (NaN if none).
+    ``learning_time_s``, ``method``, ``config`` (JSON), ``pixel_spacing_mm`` (NaN if none),
+    ``low_confidence`` (T,) bool, ``fallback`` (T,) str (``""``, ``"floor"`` or
+    ``"affine"``), ``model_fallback`` and ``model_note`` (str). Everything is stored
+    without pickling.
     """
 
     def write(tmp: Path) -> None:
@@ -323,13 +378,21 @@ def save_run(
                 pixel_spacing_mm=np.float64(
                     np.nan if pixel_spacing_mm is None else pixel_spacing_mm
                 ),
+                low_confidence=run.low_confidence,
+                fallback=run.fallback,
+                model_fallback=np.str_(run.model_fallback),
+                model_note=np.str_(run.model_note),
             )
 
     return atomic_write(path, write)
 
 
 def load_run(path: str | os.PathLike) -> tuple[RunResult, float | None]:
-    """Read a run written by :func:`save_run`; returns the run and its pixel spacing."""
+    """Read a run written by :func:`save_run`; returns the run and its pixel spacing.
+
+    Files written before the fallback existed (no ``low_confidence``, ``fallback``,
+    ``model_fallback``, ``model_note``) load with no low-confidence frame.
+    """
     p = Path(path)
     if not p.is_file():
         raise SequenceError(f"{p}: run file not found")
@@ -347,6 +410,10 @@ def load_run(path: str | os.PathLike) -> tuple[RunResult, float | None]:
                 learning_time_s=float(z["learning_time_s"]),
                 method=str(z["method"]),
                 config=json.loads(str(z["config"])),
+                low_confidence=z["low_confidence"] if "low_confidence" in z else None,
+                fallback=z["fallback"] if "fallback" in z else None,
+                model_fallback=str(z["model_fallback"]) if "model_fallback" in z else "",
+                model_note=str(z["model_note"]) if "model_note" in z else "",
             )
     except (KeyError, ValueError, OSError) as exc:
         raise SequenceError(f"{p}: not a run file written by 'mrc compensate' ({exc})") from exc

@@ -152,8 +152,14 @@ class Session:
             f"contrasted (training) frames {cf[0]}-{cf[-1]}; reference frame {self.reference}"
             if cf else "no contrasted frames",
         ]
+        if self.phase is not None:
+            lines.append(_score_line(self.phase, cf))
         if self.mask is not None:
-            lines.append(f"vessel mask: {int(self.mask.sum())} pixels ({self.mask_source})")
+            lines.append(f"vessel mask: {int(self.mask.sum())} pixels, "
+                         f"{self.mask.mean():.1%} of the image ({self.mask_source})")
+            warning = auto.mask_area_note(self.mask, self.fov_mask)
+            if warning:
+                lines.append(f"**warning:** {warning}")
         return "  \n".join(lines)
 
     @property
@@ -163,6 +169,18 @@ class Session:
             return None
         ft = float(np.median(ft)) if isinstance(ft, np.ndarray) else float(ft)
         return 1000.0 / ft if ft > 0 else None
+
+
+def _score_line(phase: auto.ContrastPhase, chosen: tuple[int, ...]) -> str:
+    """The per-frame contrast score as a one-line sparkline, chosen frames marked."""
+    bars = " ▁▂▃▄▅▆▇█"
+    score = np.asarray(phase.energy, float)
+    top = float(score.max()) or 1.0
+    chosen_set = set(chosen)
+    spark = "".join(bars[min(8, int(8 * v / top + 0.5))] for v in score)
+    marks = "".join("^" if i in chosen_set else "·" for i in range(score.size))
+    return (f"contrast score per frame (why these frames; threshold {phase.threshold:.3g}):"
+            f"  \n`{spark}`  \n`{marks}`")
 
 
 def new_session(root: str | os.PathLike) -> Session:
@@ -208,7 +226,14 @@ def _set_sequence(session: Session, seq, truth, progress: Callable | None) -> st
     if progress:
         progress(0.3, desc="detecting the contrast phase")
     session.display = seq.display_frames()
-    session.phase = auto.detect_contrast_phase(frames)
+    if seq.fov_mask is not None:
+        session.fov_mask = seq.fov_mask
+    else:
+        from mrc.fov import detect_field_of_view
+
+        fov = detect_field_of_view(frames)
+        session.fov_mask = None if fov.all() else fov
+    session.phase = auto.detect_contrast_phase(frames, fov_mask=session.fov_mask)
     if seq.contrast_frames is not None:
         session.contrast_frames = tuple(int(i) for i in seq.contrast_frames)
         session.notes.append(
@@ -218,7 +243,8 @@ def _set_sequence(session: Session, seq, truth, progress: Callable | None) -> st
     else:
         session.contrast_frames = tuple(session.phase.frames)
         session.notes.append(f"contrasted frames {session.contrast_frames[0]}-"
-                             f"{session.contrast_frames[-1]} detected automatically")
+                             f"{session.contrast_frames[-1]} detected automatically: "
+                             f"{session.phase.note}")
     if progress:
         progress(0.6, desc="picking the reference frame")
     if seq.reference is not None:
@@ -228,13 +254,6 @@ def _set_sequence(session: Session, seq, truth, progress: Callable | None) -> st
         session.reference = auto.pick_reference(frames, session.contrast_frames,
                                                 energy=session.phase.energy)
         session.notes.append(f"reference frame {session.reference} picked near end-expiration")
-    if seq.fov_mask is not None:
-        session.fov_mask = seq.fov_mask
-    else:
-        from mrc.fov import detect_field_of_view
-
-        fov = detect_field_of_view(frames)
-        session.fov_mask = None if fov.all() else fov
     session.min_size = max(16, round(100 * frames[0].size / 512**2))
     if progress:
         progress(0.8, desc="suggesting the vessel mask")
@@ -668,6 +687,7 @@ def run_live(session: Session, method: str = "mrc", config: MRCConfig | None = N
             if i not in contrast:
                 ms.live_ms.append(pred.timings.total_ms)
                 ms.n_lost += int(pred.lost)
+                ms.n_low_confidence += int(pred.low_confidence and not pred.lost)
             loop_ms = (time.perf_counter() - t0) * 1e3
             logger.log_loop_ms(loop_ms)
             summary.loop_ms.append(loop_ms)

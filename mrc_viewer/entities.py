@@ -45,6 +45,7 @@ class ClassId:
     ROADMAP = 1
     TRUE_VESSELS = 2
     REFERENCE_VESSELS = 3
+    LOW_CONFIDENCE_ROADMAP = 4
     VASCULAR = 10
     NONVASCULAR = 11
     FAILED = 12
@@ -61,6 +62,8 @@ CLASSES: tuple[tuple[int, str, tuple[int, int, int, int]], ...] = (
     (ClassId.ROADMAP, "predicted roadmap", (255, 80, 40, 255)),
     (ClassId.TRUE_VESSELS, "true vessels (phantom)", (40, 220, 90, 255)),
     (ClassId.REFERENCE_VESSELS, "reference vessel mask", (40, 150, 255, 255)),
+    (ClassId.LOW_CONFIDENCE_ROADMAP, "predicted roadmap, low confidence (fallback)",
+     (190, 90, 255, 255)),
     (ClassId.VASCULAR, "vascular corner (predicted)", (255, 190, 0, 255)),
     (ClassId.NONVASCULAR, "non-vascular corner (tracked)", (0, 220, 255, 255)),
     (ClassId.FAILED, "non-vascular corner (tracking failed)", (255, 0, 255, 255)),
@@ -88,6 +91,7 @@ class MethodPaths:
         r = self.root
         self.roadmap = f"{r}/roadmap"
         self.lost = f"{r}/lost"
+        self.low_confidence = f"{r}/low_confidence"
         self.events = f"{r}/events"
         self.vascular = f"{r}/points/vascular"
         self.nonvascular = f"{r}/points/nonvascular"
@@ -104,6 +108,8 @@ class MethodPaths:
         self.gof_rate = f"{r}/tracking/gof_rejection_rate"
         self.displacement = f"{r}/tracking/mean_displacement_px"
         self.lost_flag = f"{r}/tracking/lost"
+        self.low_confidence_flag = f"{r}/tracking/low_confidence"
+        self.fallback_tier = f"{r}/tracking/fallback_tier"
         self.accuracy = f"{r}/accuracy"
 
     def timing_stage(self, stage: str) -> str:
@@ -135,6 +141,8 @@ class MethodPaths:
             self.gof_rate,
             self.displacement,
             self.lost_flag,
+            self.low_confidence_flag,
+            self.fallback_tier,
         )
 
 
@@ -147,7 +155,8 @@ def make_blueprint(
     phantom runs, corners and flows); the reference frame with its vessel mask and the
     modelled corners beside them, above tabs with the run's configuration, the summary,
     the pairs per vascular corner and the log; time series of stage timings, tracking and
-    (with truth) accuracy below.
+    (with truth) accuracy below. Low-confidence (fallback) roadmaps are drawn in their
+    own class colour with a badge, and have their own series tab.
     """
     if not 0.0 <= opacity <= 1.0:
         raise ValueError(f"opacity: expected a value in [0, 1], got {opacity}")
@@ -155,8 +164,8 @@ def make_blueprint(
     seg = rr.SegmentationImage.from_fields(opacity=opacity).visualizer
     live_views = []
     for p in paths:
-        contents = [LIVE_IMAGE, p.roadmap, p.lost, f"{p.root}/points/**", f"{p.root}/flows/**",
-                    p.training_vascular, p.training_nonvascular]
+        contents = [LIVE_IMAGE, p.roadmap, p.lost, p.low_confidence, f"{p.root}/points/**",
+                    f"{p.root}/flows/**", p.training_vascular, p.training_nonvascular]
         overrides = {p.roadmap: seg()}
         if has_truth:
             contents.append(LIVE_TRUTH)
@@ -195,6 +204,10 @@ def make_blueprint(
                 name="mean displacement (px)", contents=[p.displacement for p in paths]
             ),
             rrb.TimeSeriesView(name="tracking lost", contents=[p.lost_flag for p in paths]),
+            rrb.TimeSeriesView(
+                name="low confidence (fallback)",
+                contents=[e for p in paths for e in (p.low_confidence_flag, p.fallback_tier)],
+            ),
         ),
     ]
     if has_truth:

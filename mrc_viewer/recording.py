@@ -55,6 +55,8 @@ __all__ = [
 log = logging.getLogger("mrc.viewer")
 
 _STAGES = ("track", "predict", "gof", "warp", "total")
+# Series value of each fallback tier (see mrc.model.FALLBACK_TIERS).
+_TIER_CODE = {"": 0, "floor": 1, "affine": 2}
 
 
 class RecordingLogHandler(rr.LoggingHandler):
@@ -80,13 +82,18 @@ class RecordingLogHandler(rr.LoggingHandler):
 
 @dataclass
 class MethodSummary:
-    """What one method did over the sequence."""
+    """What one method did over the sequence.
+
+    ``n_lost`` and ``n_low_confidence`` count live frames: without a roadmap, and with a
+    roadmap from the fallback (``Prediction.low_confidence``).
+    """
 
     method: str
     learning_time_s: float
     ms_per_frame: list[float] = field(default_factory=list)
     live_ms: list[float] = field(default_factory=list)
     n_lost: int = 0
+    n_low_confidence: int = 0
     accuracy: SequenceSummary | None = None
 
     @property
@@ -101,6 +108,8 @@ class MethodSummary:
             f"{self.method}: learning {self.learning_time_s:.3f} s, "
             f"{self.median_ms:.1f} ms/frame (median over live frames), {self.n_lost} frames lost"
         )
+        if self.n_low_confidence:
+            text += f", {self.n_low_confidence} low-confidence (fallback)"
         return text + (f"; {self.accuracy.line()}" if self.accuracy is not None else "")
 
 
@@ -181,6 +190,7 @@ class RecordingLogger:
         self.has_truth = has_truth
         self.md_unit = md_unit
         self._lost: dict[str, bool] = dict.fromkeys(self.methods, False)
+        self._low: dict[str, bool] = dict.fromkeys(self.methods, False)
         self._training_end: dict[str, int] = {}
 
     # ------------------------------------------------------------------ static content
@@ -208,6 +218,11 @@ class RecordingLogger:
             rec.log(p.displacement, rr.SeriesLines(names=f"{m} mean displacement px"),
                     static=True)
             rec.log(p.lost_flag, rr.SeriesLines(names=f"{m} lost"), static=True)
+            rec.log(p.low_confidence_flag, rr.SeriesLines(names=f"{m} low confidence"),
+                    static=True)
+            rec.log(p.fallback_tier,
+                    rr.SeriesLines(names=f"{m} fallback tier (0 paper, 1 floor, 2 affine)"),
+                    static=True)
             if self.has_truth:
                 rec.log(p.md(self.md_unit), rr.SeriesLines(names=f"{m} MD {self.md_unit}"),
                         static=True)
@@ -303,6 +318,11 @@ class RecordingLogger:
         pairs = np.asarray(training.pairs_per_vascular, np.int64)
         modelled = pairs > 0
         rec.log(p.pairs_chart, rr.BarChart(pairs.astype(np.float64)), static=True)
+        model = getattr(comp, "model", None)
+        if getattr(model, "fallback", ""):
+            rec.log(p.events, rr.TextLog(
+                f"model fallback {model.fallback!r} (every roadmap is low-confidence): "
+                f"{model.note}", level=rr.TextLogLevel.WARN))
         rec.log(p.modelled, rr.Points2D(
             corners_v,
             class_ids=np.where(modelled, ClassId.MODELLED, ClassId.UNMODELLED).astype(np.uint16),
@@ -330,12 +350,16 @@ class RecordingLogger:
 
         Call after :meth:`log_frame` (same frame). On a lost frame the roadmap is cleared,
         not drawn, and a "tracking lost: <reason>" banner and log line are logged instead.
+        A low-confidence (fallback) roadmap is drawn in its own class
+        (:attr:`ClassId.LOW_CONFIDENCE_ROADMAP`) with a "low confidence: <reason>" badge and
+        log line.
         """
         rec = self.recording
         p = self.paths[method]
         if frame == self._training_end.get(method):
             rec.log(p.training_vascular, rr.Clear(recursive=False))
             rec.log(p.training_nonvascular, rr.Clear(recursive=False))
+        low = bool(getattr(pred, "low_confidence", False)) and not pred.lost
         if pred.lost:
             rec.log(p.roadmap, rr.Clear(recursive=False))
             message = f"tracking lost: {pred.lost_reason or 'no confident roadmap'}"
@@ -345,11 +369,22 @@ class RecordingLogger:
                                        show_labels=True))
             rec.log(p.events, rr.TextLog(f"frame {frame}: {message}", level=rr.TextLogLevel.WARN))
         else:
-            seg = np.where(pred.mask, ClassId.ROADMAP, 0).astype(np.uint8)
+            cls = ClassId.LOW_CONFIDENCE_ROADMAP if low else ClassId.ROADMAP
+            seg = np.where(pred.mask, cls, 0).astype(np.uint8)
             rec.log(p.roadmap, rr.SegmentationImage(seg, draw_order=1.0))
             if self._lost[method]:
                 rec.log(p.lost, rr.Clear(recursive=False))
+        if low:
+            message = f"low confidence: {pred.confidence_reason or pred.fallback}"
+            h, w = self.shape
+            rec.log(p.low_confidence, rr.Boxes2D(
+                mins=[2.0, 2.0], sizes=[w - 5.0, h - 5.0], labels=[message],
+                colors=[(190, 90, 255)], show_labels=True))
+            rec.log(p.events, rr.TextLog(f"frame {frame}: {message}", level=rr.TextLogLevel.WARN))
+        elif self._low[method]:
+            rec.log(p.low_confidence, rr.Clear(recursive=False))
         self._lost[method] = bool(pred.lost)
+        self._low[method] = low
 
         valid = np.asarray(pred.vascular_valid, bool)
         tracked = np.asarray(pred.nonvascular_tracked, bool)
@@ -371,6 +406,9 @@ class RecordingLogger:
         rec.log(p.gof_rate, rr.Scalars(float(pred.gof_rejection_rate)))
         rec.log(p.displacement, rr.Scalars(float(pred.mean_displacement)))
         rec.log(p.lost_flag, rr.Scalars(float(pred.lost)))
+        rec.log(p.low_confidence_flag, rr.Scalars(float(low)))
+        tier = getattr(pred, "fallback", "") if low else ""
+        rec.log(p.fallback_tier, rr.Scalars(float(_TIER_CODE.get(tier, 0))))
 
     def log_loop_ms(self, ms: float) -> None:
         """Wall time of the current frame of the loop (every method and the logging)."""
@@ -398,15 +436,16 @@ class RecordingLogger:
         """Static markdown summary of the run."""
         lines = ["# Summary", "", f"{summary.n_frames} frames; loop "
                  f"{summary.median_loop_ms:.1f} ms/frame (median, all methods and logging)", "",
-                 "| method | learning s | ms/frame (median, live) | frames lost | MD | R |",
-                 "| --- | --- | --- | --- | --- | --- |"]
+                 "| method | learning s | ms/frame (median, live) | frames lost | "
+                 "low confidence (fallback) | MD | R |",
+                 "| --- | --- | --- | --- | --- | --- | --- |"]
         for ms in summary.methods:
             acc = ms.accuracy
             md = ("—" if acc is None
                   else f"{acc.md_mean:.3f} {acc.unit} (median {acc.md_median:.3f})")
             r = "—" if acc is None else f"{acc.r_mean:.3f} (median {acc.r_median:.3f})"
             lines.append(f"| {ms.method} | {ms.learning_time_s:.3f} | {ms.median_ms:.1f} | "
-                         f"{ms.n_lost} | {md} | {r} |")
+                         f"{ms.n_lost} | {ms.n_low_confidence} | {md} | {r} |")
         self.recording.log(
             SUMMARY, rr.TextDocument("\n".join(lines), media_type=rr.MediaType.MARKDOWN),
             static=True,
@@ -589,6 +628,7 @@ def record_run(
                 if i not in contrast:
                     s.live_ms.append(pred.timings.total_ms)
                     s.n_lost += int(pred.lost)
+                    s.n_low_confidence += int(pred.low_confidence and not pred.lost)
                 if true_masks is not None:
                     packed[m].append(np.packbits(pred.mask & ~np.bool_(pred.lost)))
             loop_ms = (time.perf_counter() - t0) * 1e3

@@ -81,10 +81,10 @@ RCA_BACKGROUND_POINTS = [(400, 250), (60, 100), (300, 200), (250, 450), (30, 300
 
 @pytest.fixture(scope="module")
 def rca():
+    from conftest import require_shared_data
+
     from mrc.fov import detect_field_of_view
     from mrc.io import load_sequence
-
-    from conftest import require_shared_data
 
     seq = load_sequence(require_shared_data(*RCA))
     fov = detect_field_of_view(seq.frames)
@@ -137,15 +137,15 @@ def test_real_rca_reference_and_mask(rca):
 
 
 def test_real_xa_without_injection_is_uniform():
-    from mrc.io import load_sequence
-
     from conftest import require_shared_data
+
+    from mrc.io import load_sequence
 
     frames = load_sequence(require_shared_data("xa", "XA-MONO2-8-12x-catheter.dcm")).frames
     phase = auto.detect_contrast_phase(frames)
     assert phase.kind == "uniform"
     assert phase.frames == tuple(range(frames.shape[0]))
-    assert "no contrast rise" in phase.note
+    assert "no contrast injection" in phase.note and "transient" in phase.note
 
 
 def test_mask_area_note():

@@ -96,3 +96,52 @@ def test_bad_inputs_are_one_line_errors(argv, match, tmp_path, capsys, phantom_d
     assert len(lines) == 1 and lines[0].startswith("mrc: error:")
     assert re.search(match, lines[0]), lines[0]
     assert "Traceback" not in err
+
+
+def test_phantom_on_a_real_background_and_fallback_counts(tmp_path, capsys):
+    from conftest import textured_image
+
+    # A background with the texture statistics of nothing in particular (no shared data).
+    bg = np.stack([textured_image(512, seed=s, sigma=4.0)[64:576, 64:576] for s in range(3)])
+    np.save(tmp_path / "bg.npy", bg)
+    seq = tmp_path / "seq"
+    code, out, _ = _run(
+        ["phantom", seq, "--frames", "24", "--contrast", "10", "--background",
+         tmp_path / "bg.npy", "--background-frames", "0-2"],
+        capsys,
+    )
+    assert code == 0 and "wrote 24 frames of 512x512" in out
+    import json
+
+    assert json.loads((seq / "meta.json").read_text())["real_background"] is True
+    code, out, err = _run(
+        ["compensate", seq, "--rho-th", "0.99999", "--out", tmp_path / "r.npz"], capsys
+    )
+    assert code == 0, err
+    assert "the model fell back (floor)" in out
+    assert re.search(r"14 low-confidence \(fallback: \d+ floor, \d+ affine\)", out)
+    run, _ = load_run(tmp_path / "r.npz")
+    assert run.low_confidence[run.live_frames].all()
+    code, _, err = _run(
+        ["compensate", seq, "--rho-th", "0.99999", "--no-fallback", "--out",
+         tmp_path / "s.npz"],
+        capsys,
+    )
+    assert code == 1 and "no (vascular, non-vascular) corner pair" in err
+    code, _, err = _run(["phantom", tmp_path / "x", "--background", tmp_path / "bg.npy",
+                         "--background-frames", "0-9"], capsys)
+    assert code == 1 and "--background-frames" in err
+
+
+def test_auto_choices_are_explained(tmp_path, capsys):
+    from conftest import require_shared_data
+
+    dcm = require_shared_data("xa", "XA-MONO2-8-12x-catheter.dcm")
+    code, out, err = _run(
+        ["compensate", dcm, "--reference", "auto", "--mask", "auto", "--contrast-frames",
+         "auto", "--out", tmp_path / "xa.npz"],
+        capsys,
+    )
+    assert code == 0, err
+    assert "no contrast injection found" in out  # why every frame was taken
+    assert "of the image)" in out and (tmp_path / "xa-mask.png").is_file()

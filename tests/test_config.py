@@ -32,6 +32,11 @@ def test_robust_differs_only_by_named_options():
         ({"locality_sigma_px": -3.0}, "locality_sigma_px"),
         ({"min_valid_vascular_fraction": 2.0}, "fraction"),
         ({"no_such_field": 1}, "no parameter"),
+        ({"fallback": "yes"}, "MRCConfig.fallback:"),
+        ({"fallback_rho_floor": 1.0}, "fallback_rho_floor"),
+        ({"fallback_rho_floor": float("nan")}, "fallback_rho_floor"),
+        ({"fallback_max_pairs": 0}, "fallback_max_pairs"),
+        ({"fallback_ransac_px": 0.0}, "fallback_ransac_px"),
     ],
 )
 def test_bad_values_are_rejected(changes, match):
@@ -42,3 +47,10 @@ def test_bad_values_are_rejected(changes, match):
 def test_unknown_preset():
     with pytest.raises(InputError, match="unknown preset"):
         MRCConfig.preset("fast")
+
+
+def test_fallback_is_on_in_both_presets_and_can_be_switched_off():
+    for cfg in (MRCConfig.paper(), MRCConfig.robust()):
+        assert (cfg.fallback, cfg.fallback_rho_floor, cfg.fallback_max_pairs) == (True, 0.5, 20)
+    strict = MRCConfig.paper().replace(fallback=False, fallback_rho_floor=None)
+    assert not strict.fallback and strict.fallback_rho_floor is None

@@ -99,3 +99,22 @@ def test_errors():
     rng = np.random.default_rng(0)
     with pytest.raises(ModelError, match="rho_th"):
         fit_motion_model(rng.normal(size=(10, 2, 2)), rng.normal(size=(10, 2, 2)), rho_th=0.99)
+
+
+def test_empty_model_predicts_nothing():
+    from mrc.model import MotionModel
+    from mrc.predict import predict_vascular_flow
+
+    m = MotionModel.empty(3, 4, 0.9, note="none")
+    assert (m.fallback, m.note, m.n_pairs) == ("affine", "none", 0)
+    assert m.unmodelled.tolist() == [0, 1, 2]
+    pred = predict_vascular_flow(m, np.zeros((4, 2)))
+    assert pred.flow.shape == (3, 2) and not pred.valid.any()
+
+
+def test_bad_fallback_arguments():
+    _, base = _signals()
+    with pytest.raises(InputError, match="fallback_rho_floor"):
+        fit_motion_model(base[:, None], base[:, None], fallback_rho_floor=1.0)
+    with pytest.raises(InputError, match="fallback_max_pairs"):
+        fit_motion_model(base[:, None], base[:, None], fallback_rho_floor=0.5, fallback_max_pairs=0)

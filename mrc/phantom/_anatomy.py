@@ -16,7 +16,7 @@ import cv2
 import numpy as np
 
 __all__ = ["Diaphragm", "VesselTree", "render_ribs", "render_static", "render_tissue",
-           "render_tree", "synthetic_tree", "tree_from_graph"]
+           "render_tree", "render_tree_profile", "synthetic_tree", "tree_from_graph"]
 
 _SS = 4  # supersampling factor of the vessel and catheter rasterisation
 
@@ -427,3 +427,70 @@ def render_static(rng: np.random.Generator, shape: tuple[int, int], scale: float
     mu += 0.5 * cv2.GaussianBlur(markers, (0, 0), 0.7 * scale)
     static[:, max(0, int(ruler_x - 8 * scale)):int(ruler_x + 30 * scale) + 1] = 1
     return mu.astype(np.float32), static.astype(bool)
+
+
+def _path_length(polylines: list[tuple[np.ndarray, np.ndarray]], big: tuple[int, int]
+                 ) -> np.ndarray:
+    """Chord length through the nearest tube, supersampled pixels, shape ``big``."""
+    shift = 4
+    centre = np.full(big, 255, np.uint8)
+    rad = np.zeros(big, np.float32)
+    for pts, radii in polylines:
+        p = np.round(pts * _SS * (1 << shift) + (_SS - 1) / 2 * (1 << shift)).astype(np.int64)
+        for i in range(len(pts) - 1):
+            a, b = (int(p[i, 0]), int(p[i, 1])), (int(p[i + 1, 0]), int(p[i + 1, 1]))
+            cv2.line(centre, a, b, 0, thickness=1, lineType=cv2.LINE_8, shift=shift)
+            r = float(0.5 * (radii[i] + radii[i + 1]) * _SS)
+            cv2.line(rad, a, b, r, thickness=1, lineType=cv2.LINE_8, shift=shift)
+    if not (centre == 0).any():
+        return np.zeros(big, np.float32)
+    dist, labels = cv2.distanceTransformWithLabels(centre, cv2.DIST_L2, 5,
+                                                   labelType=cv2.DIST_LABEL_PIXEL)
+    on = centre == 0
+    lut = np.zeros(int(labels.max()) + 1, np.float32)
+    lut[labels[on]] = rad[on]
+    r_near = lut[labels]
+    return 2.0 * np.sqrt(np.maximum(r_near * r_near - dist * dist, 0.0)).astype(np.float32)
+
+
+def render_tree_profile(tree: VesselTree, shape: tuple[int, int], scale: float,
+                        catheter_radius: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Lumen path lengths of the tree and the catheter as round tubes (real-background mode).
+
+    A contrast-filled vessel of radius ``r`` attenuates along its chord, ``2 sqrt(r^2 - d^2)``
+    at distance ``d`` from its centreline: darkest on the axis, fading to its edge, as in a
+    real angiogram. Rasterised with 4x supersampling (the footprint is that of
+    :func:`render_tree`).
+
+    Parameters
+    ----------
+    tree : VesselTree
+    shape : (int, int)
+        Canvas ``(Hp, Wp)``.
+    scale : float
+        ``size / 512``.
+    catheter_radius : float
+        Catheter radius, canvas pixels.
+
+    Returns
+    -------
+    vessels : ndarray, shape (Hp, Wp), float32
+        Chord length through the lumen, pixels (0 off the tree).
+    catheter : ndarray, shape (Hp, Wp), float32
+        Chord length through the catheter, pixels.
+    catheter_coverage : ndarray, shape (Hp, Wp), float32
+        Fraction of each pixel covered by the catheter (its mask is ``>= 0.5``).
+    """
+    del scale  # the radii are already in canvas pixels
+    h, w = shape
+    big = (h * _SS, w * _SS)
+    order = sorted(range(len(tree.segments)), key=lambda i: float(tree.segments[i][1].mean()))
+    vessels = _path_length([tree.segments[i] for i in order], big)
+    cath_r = np.full(len(tree.catheter), float(catheter_radius))
+    catheter = _path_length([(tree.catheter, cath_r)], big)
+
+    def down(a: np.ndarray) -> np.ndarray:
+        return cv2.resize(a, (w, h), interpolation=cv2.INTER_AREA).astype(np.float32)
+
+    return (down(vessels) / _SS, down(catheter) / _SS,
+            down((catheter > 0).astype(np.float32)))

@@ -73,9 +73,10 @@ def write_phantom(phantom: Phantom, out_dir: str | os.PathLike[str]) -> pathlib.
 
     Writes ``frame_0000.png``... (8-bit), ``mask.png`` (reference vessel mask, 0/255),
     ``fov.png`` (collimator mask, 0/255), ``truth.npz`` (``masks`` uint8 (T, H, W),
-    ``displacement`` float32 (T, H, W, 2)) and, last, ``meta.json``. Each file is written
-    under a temporary name in the folder and renamed into place, so no file is ever
-    half-written. Frame files of an earlier, longer phantom in the folder are removed.
+    ``displacement`` float32 (T, H, W, 2)) and, last, ``meta.json`` (with
+    ``"real_background": true`` when the frames were drawn on a real background). Each
+    file is written under a temporary name in the folder and renamed into place, so no file
+    is ever half-written. Frame files of an earlier, longer phantom in the folder are removed.
 
     Parameters
     ----------
@@ -115,6 +116,8 @@ def write_phantom(phantom: Phantom, out_dir: str | os.PathLike[str]) -> pathlib.
         "size": phantom.size,
         "n_frames": n,
     }
+    if phantom.real_background:
+        meta["real_background"] = True
     _atomic_write(out / "meta.json", (json.dumps(meta, indent=2) + "\n").encode())
     return out
 

@@ -18,10 +18,12 @@ from mrc.phantom._anatomy import (
     render_static,
     render_tissue,
     render_tree,
+    render_tree_profile,
     smooth_noise,
     synthetic_tree,
     tree_from_graph,
 )
+from mrc.phantom._background import Background, prepare_background
 from mrc.phantom._motion import BreathingPattern, invert_displacement, make_breathing
 
 __all__ = ["Phantom", "make_phantom"]
@@ -37,6 +39,15 @@ _I_COLLIMATOR = 9.0  # mean grey level behind the collimator leaves
 _QUANTUM = 0.05      # variance / intensity of the Poisson-like noise (grey levels)
 _VESSEL_MU = 0.5     # attenuation of a fully opacified 4.5 px (512-scale) vessel
 _CATHETER_MU = 0.55
+# Real-background mode, tuned so that the phantom's vessel contrast matches the real
+# right-coronary run of the shared data (benchmarks/bench_phantom_realism.py): a contrasted
+# lumen darkens the display by exp(-mu * chord), chord in pixels at 512 (halved per pixel
+# at 1024); the real display is close to linear in transmitted intensity there (the artery
+# keeps 65 % of the grey level around it whatever that level).
+_BG_VESSEL_MU = 0.048
+_BG_CATHETER_RADIUS_MM = 0.83   # 5 F
+_BG_CATHETER_MU_AXIS = 0.26     # attenuation on the catheter axis (the real one keeps 77 %)
+_BG_PSF_PX = 0.7                # focal spot + detector blur of the vessels, 512 px
 _DATA_FILE = "liver_tace_dataset1.npz"
 _TIP_NODE = 294      # m_FusionTipVesselId of the Ambrosini case: the catheter tip node
 
@@ -69,22 +80,29 @@ class Phantom:
     frame_time_ms : float
         133.3 ms (7.5 frames/s).
     fov_mask : ndarray, shape (H, W), bool
-        Exposed region inside the circular collimator.
+        Exposed region inside the circular collimator (on a real background: its exposed
+        region, ``detect_field_of_view`` of the background or'ed with ``background_fov``).
     respiratory_state : ndarray, shape (T,), float64
         Breathing signal of the main motion mode: 0 at full expiration, about 1 at a typical
         full inspiration.
     diaphragm_visible : bool
-        The right hemidiaphragm dome lies inside the field of view.
+        The right hemidiaphragm dome lies inside the field of view (never on a real
+        background, which has its own anatomy).
     seed : int
     realistic : bool
     contrast_level : ndarray, shape (T,), float64
         Vessel opacification, 1 at ``reference``, 0 in live frames.
     static_mask : ndarray, shape (H, W), bool
-        Where a structure that does not move dominates (spine, table edge, ruler).
+        Where a structure that does not move dominates (spine, table edge, ruler; on a real
+        background everything outside ``background_fov``: collimator, leaves, wedge,
+        tube-fixed markers).
     catheter_mask : ndarray, shape (H, W), bool
         The catheter in the reference frame (it moves with the vessels).
     rib_displacement_max_px : float
-        Largest rib displacement from the reference (ribs move with their own field).
+        Largest rib displacement from the reference (ribs move with their own field; 0 on
+        a real background, whose ribs move with the soft tissue).
+    real_background : bool
+        The frames are drawn on a real X-ray background (``make_phantom(background=...)``).
     """
 
     frames: np.ndarray
@@ -105,6 +123,7 @@ class Phantom:
     static_mask: np.ndarray
     catheter_mask: np.ndarray
     rib_displacement_max_px: float
+    real_background: bool = False
 
     @property
     def size(self) -> int:
@@ -141,6 +160,53 @@ def _validate(seed: object, size: object, realistic: object, n_frames: object,
         raise InputError(f"make_phantom: n_contrast must be < n_frames ({n_f}) so that live "
                          f"frames follow the contrasted ones, got n_contrast={n_c}")
     return seed_i, int(size), bool(realistic), n_f, n_c
+
+
+def _validate_background(background: object, background_fov: object, size: int
+                         ) -> tuple[np.ndarray | None, np.ndarray | None]:
+    if background is None:
+        if background_fov is not None:
+            raise InputError("make_phantom: background_fov needs a background (the real "
+                             "before-contrast frames it outlines)")
+        return None, None
+    if not isinstance(background, np.ndarray):
+        raise InputError(f"make_phantom: background must be a numpy array (H, W) or "
+                         f"(K, H, W), got {type(background).__name__}")
+    if background.dtype.kind not in "uif":
+        raise InputError(f"make_phantom: background must hold grey levels (integer or float), "
+                         f"got dtype {background.dtype}")
+    arr = background[np.newaxis] if background.ndim == 2 else background
+    if arr.ndim != 3 or arr.shape[0] == 0:
+        raise InputError(f"make_phantom: background must have shape (H, W) or (K, H, W) with "
+                         f"K >= 1, got {background.shape}")
+    if arr.shape[1:] != (size, size):
+        raise InputError(f"make_phantom: background frames are {arr.shape[2]}x{arr.shape[1]} "
+                         f"but size={size}; pass size={arr.shape[1]} (512 or 1024) or resize "
+                         f"the background to {size}x{size}")
+    arr = arr.astype(np.float32)
+    if not np.isfinite(arr).all():
+        raise InputError("make_phantom: background holds NaN or infinite values")
+    lo, hi = float(arr.min()), float(arr.max())
+    if lo < 0.0 or hi > 255.0:
+        raise InputError(f"make_phantom: background grey levels must lie in [0, 255] (an "
+                         f"8-bit display), got [{lo:g}, {hi:g}]; convert with "
+                         f"mrc.io.to_display_uint8")
+    if hi - lo < 1.0:
+        raise InputError("make_phantom: background is constant; pass real X-ray frames")
+    fov = None
+    if background_fov is not None:
+        if (not isinstance(background_fov, np.ndarray) or background_fov.dtype != bool
+                or background_fov.shape != arr.shape[1:]):
+            shape = getattr(background_fov, "shape", None)
+            dtype = getattr(background_fov, "dtype", type(background_fov).__name__)
+            raise InputError(f"make_phantom: background_fov must be a bool array of shape "
+                             f"{arr.shape[1:]}, got {dtype} {shape}")
+        if background_fov.mean() < 0.05:
+            raise InputError(f"make_phantom: background_fov covers "
+                             f"{100 * background_fov.mean():.1f} % of the image; expected the "
+                             f"collimator's opening (at least 5 %)")
+        fov = background_fov.copy()
+    return arr, fov
 
 
 def _contrast_curve(rng: np.random.Generator, n_frames: int, n_contrast: int
@@ -222,7 +288,9 @@ def _diaphragm_weight(ydia: np.ndarray, ys: np.ndarray, scale: float, height: in
 
 
 def make_phantom(*, seed: int = 0, size: int = 512, realistic: bool = False,
-                 n_frames: int = 60, n_contrast: int = 14) -> Phantom:
+                 n_frames: int = 60, n_contrast: int = 14,
+                 background: np.ndarray | None = None,
+                 background_fov: np.ndarray | None = None) -> Phantom:
     """Render a deterministic fluoroscopy run of the liver with exact ground truth.
 
     The run starts with ``n_contrast`` contrasted frames (wash-in, peak at ``reference``,
@@ -247,6 +315,24 @@ def make_phantom(*, seed: int = 0, size: int = 512, realistic: bool = False,
         Number of frames ``T`` (>= 4).
     n_contrast : int
         Number of contrasted frames, ``3 <= n_contrast < n_frames``.
+    background : ndarray, shape (H, W) or (K, H, W), optional
+        Real X-ray frames without contrast (the before-contrast frames of a real run), grey
+        levels of an 8-bit display in [0, 255], ``H = W = size``. They replace the rendered
+        tissue, ribs, spine and collimator: their temporal median (after matching each
+        frame's gain and offset) is the static anatomy, moved by the phantom's motion field
+        (the real run's own motion is averaged out); the vessels and the catheter are drawn
+        on it as round tubes with the contrast measured on a real run; fresh quantum noise
+        with the variance and correlation measured on the background frames (``K >= 3``;
+        else those of the real coronary run) is added to every frame. Outside the exposed
+        region the frames equal the background in every frame; collimator leaves, penumbra
+        and wedge filters outside ``background_fov`` stay put and shade the anatomy moving
+        under them. Ground truth (masks, displacement, reference) is exactly that of the
+        same ``seed`` and ``realistic`` without a background.
+    background_fov : ndarray, shape (H, W), bool, optional
+        Where the background shows the patient unshadowed: inside the collimator, outside
+        any semi-transparent leaf, wedge filter or marker fixed to the tube (these stay
+        put). Default: the exposed region (:func:`mrc.fov.detect_field_of_view` of the
+        background) eroded by 16 px at 512 (a collimator penumbra).
 
     Returns
     -------
@@ -277,6 +363,7 @@ def make_phantom(*, seed: int = 0, size: int = 512, realistic: bool = False,
     """
     seed, size, realistic, n_frames, n_contrast = _validate(
         seed, size, realistic, n_frames, n_contrast)
+    bg_frames, bg_fov = _validate_background(background, background_fov, size)
     rng = np.random.default_rng(seed)
     rng_time, rng_anat, rng_tree, rng_noise = rng.spawn(4)
 
@@ -353,20 +440,38 @@ def make_phantom(*, seed: int = 0, size: int = 512, realistic: bool = False,
     rib_mode = rib_mode.astype(np.float32)
     del ys, xs, weight
 
-    # Layers, rendered once.
-    tissue = render_tissue(rng_anat, (hp, wp), scale, diaphragm, spine_x + pad)
+    crop = (slice(pad, pad + h), slice(pad, pad + w))
     coverage, thickness, catheter = render_tree(tree, (hp, wp), scale)
-    ribs = render_ribs(rng_anat, (hp, wp), scale, spine_x + pad, float(apex_y.min()) - 40 * scale)
-    static_mu, static_mask = render_static(rng_anat, (h, w), scale, spine_x, pixel_mm)
-    moving = np.ascontiguousarray(np.stack([tissue, thickness, coverage, catheter], axis=-1))
-
     yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
     r = np.hypot(xx - fov_center[0], yy - fov_center[1])
-    fov_frac = np.clip(fov_radius - r + 0.5, 0.0, 1.0).astype(np.float32)
-    fov_mask = r <= fov_radius - 1.0
+    if bg_frames is None:
+        tissue = render_tissue(rng_anat, (hp, wp), scale, diaphragm, spine_x + pad)
+        ribs = render_ribs(rng_anat, (hp, wp), scale, spine_x + pad,
+                           float(apex_y.min()) - 40 * scale)
+        static_mu, static_mask = render_static(rng_anat, (h, w), scale, spine_x, pixel_mm)
+        moving = np.ascontiguousarray(np.stack([tissue, thickness, coverage, catheter], axis=-1))
+        fov_frac = np.clip(fov_radius - r + 0.5, 0.0, 1.0).astype(np.float32)
+        fov_mask = r <= fov_radius - 1.0
+        catheter_mask = moving[crop][..., 3] >= 0.5
+        bg = None
+    else:
+        bg = prepare_background(bg_frames, bg_fov, pad=pad, scale=scale)
+        radius_px = _BG_CATHETER_RADIUS_MM / pixel_mm
+        chord, cath_chord, cath_cov = render_tree_profile(tree, (hp, wp), scale, radius_px)
+        psf = _BG_PSF_PX * scale
+        mu_vessel = cv2.GaussianBlur(chord * np.float32(_BG_VESSEL_MU / scale), (0, 0), psf)
+        mu_cath = cv2.GaussianBlur(cath_chord * np.float32(_BG_CATHETER_MU_AXIS
+                                                          / (2.0 * radius_px)), (0, 0), psf)
+        moving = np.ascontiguousarray(np.stack([bg.anatomy, mu_vessel, coverage, mu_cath],
+                                               axis=-1))
+        fov_mask = bg.exposed.copy()
+        static_mask = ~bg.fov
+        catheter_mask = cath_cov[crop] >= 0.5
+        ribs = None
     dia_y = float(diaphragm.y_at(apex_x[:1])[0]) - pad
-    diaphragm_visible = bool(np.hypot(apex_x[0] - pad - fov_center[0],
-                                      dia_y - fov_center[1]) < fov_radius - 20 * scale)
+    diaphragm_visible = bg is None and bool(
+        np.hypot(apex_x[0] - pad - fov_center[0], dia_y - fov_center[1])
+        < fov_radius - 20 * scale)
 
     frames = np.empty((n_frames, h, w), np.uint8)
     masks = np.empty((n_frames, h, w), bool)
@@ -375,13 +480,12 @@ def make_phantom(*, seed: int = 0, size: int = 512, realistic: bool = False,
     a2 = s2 - s2[reference]
     a_rib = s_rib - s_rib[reference]
     rib_norm_max = float(np.linalg.norm(rib_mode[pad:pad + h, pad:pad + w], axis=-1).max())
-    rib_max = float(np.abs(a_rib).max()) * rib_norm_max
+    rib_max = float(np.abs(a_rib).max()) * rib_norm_max if bg is None else 0.0
     q = q_rib = None
-    crop = (slice(pad, pad + h), slice(pad, pad + w))
     for t in range(n_frames):
         if t == reference:
             layer = moving[crop]
-            rib_t = ribs[crop]
+            rib_t = ribs[crop] if ribs is not None else None
             displacement[t] = 0.0
         else:
             field = np.float32(a1[t]) * mode1 + np.float32(a2[t]) * mode2
@@ -389,24 +493,33 @@ def make_phantom(*, seed: int = 0, size: int = 512, realistic: bool = False,
             q = invert_displacement(field, offset=pad, shape=(h, w), initial=q)
             layer = cv2.remap(moving, q, None, cv2.INTER_LINEAR,
                               borderMode=cv2.BORDER_REFLECT_101)
-            rib_field = np.float32(a_rib[t]) * rib_mode
-            q_rib = invert_displacement(rib_field, offset=pad, shape=(h, w), n_iter=6,
-                                        tol=0.01, initial=q_rib)
-            rib_t = cv2.remap(ribs, q_rib, None, cv2.INTER_LINEAR,
-                              borderMode=cv2.BORDER_REFLECT_101)
+            if bg is not None:
+                # Real texture: bicubic, so that moving it does not blur it (bilinear
+                # resampling at half-pixel shifts would smooth the live frames).
+                layer[..., 0] = cv2.remap(bg.anatomy, q, None, cv2.INTER_CUBIC,
+                                          borderMode=cv2.BORDER_REFLECT_101)
+            if ribs is not None:
+                rib_field = np.float32(a_rib[t]) * rib_mode
+                q_rib = invert_displacement(rib_field, offset=pad, shape=(h, w), n_iter=6,
+                                            tol=0.01, initial=q_rib)
+                rib_t = cv2.remap(ribs, q_rib, None, cv2.INTER_LINEAR,
+                                  borderMode=cv2.BORDER_REFLECT_101)
         masks[t] = layer[..., 2] >= 0.5
-        mu = (layer[..., 0] + rib_t + static_mu
-              + np.float32(_VESSEL_MU * contrast_level[t]) * layer[..., 1]
-              + np.float32(_CATHETER_MU) * layer[..., 3])
-        intensity = np.float32(_I0) * np.exp(-mu)
-        intensity = intensity * fov_frac + np.float32(_I_COLLIMATOR) * (1.0 - fov_frac)
-        noise = rng_noise.standard_normal((h, w), dtype=np.float32)
-        intensity += np.sqrt(np.float32(_QUANTUM) * intensity) * noise
+        if bg is None:
+            mu = (layer[..., 0] + rib_t + static_mu
+                  + np.float32(_VESSEL_MU * contrast_level[t]) * layer[..., 1]
+                  + np.float32(_CATHETER_MU) * layer[..., 3])
+            intensity = np.float32(_I0) * np.exp(-mu)
+            intensity = intensity * fov_frac + np.float32(_I_COLLIMATOR) * (1.0 - fov_frac)
+            noise = rng_noise.standard_normal((h, w), dtype=np.float32)
+            intensity += np.sqrt(np.float32(_QUANTUM) * intensity) * noise
+        else:
+            intensity = _render_on_background(bg, layer, moving[crop][..., 0],
+                                              float(contrast_level[t]), rng_noise)
         frames[t] = np.clip(np.rint(intensity), 0, 255).astype(np.uint8)
 
     contrast = np.zeros(n_frames, bool)
     contrast[:n_contrast] = True
-    catheter_mask = moving[crop][..., 3] >= 0.5
     return Phantom(
         frames=frames,
         contrast=contrast,
@@ -426,4 +539,23 @@ def make_phantom(*, seed: int = 0, size: int = 512, realistic: bool = False,
         static_mask=static_mask,
         catheter_mask=catheter_mask,
         rib_displacement_max_px=rib_max,
+        real_background=bg is not None,
     )
+
+
+def _render_on_background(bg: Background, layer: np.ndarray, anatomy_ref: np.ndarray,
+                          contrast_level: float, rng: np.random.Generator) -> np.ndarray:
+    """One frame on a real background: moved anatomy, vessels, tube-fixed shadows, noise.
+
+    ``layer`` holds the warped (anatomy, vessel attenuation, coverage, catheter attenuation)
+    of the frame; ``anatomy_ref`` the unwarped anatomy. Where the patient is unshadowed the
+    frame is the moved anatomy times the vessels' transmission; a tube-fixed shadow
+    multiplies that by its static transmission (``bg.weight``); outside the exposure it is
+    the background itself. Fresh noise, scaled to the noiseless grey level, is added over
+    the exposure only.
+    """
+    mu = np.float32(contrast_level) * layer[..., 1] + layer[..., 3]
+    patient = layer[..., 0] * np.exp(-mu)
+    clean = bg.static + bg.weight * (patient - anatomy_ref)
+    noise = bg.noise.sample(rng, clean.shape) * bg.noise.std(np.maximum(clean, 0.0))
+    return np.where(bg.exposed, clean + noise, bg.static)

@@ -1,0 +1,954 @@
+"""Evaluation on real runs without ground truth: ``mrc evaluate-real``.
+
+A real angiogram comes without labelled vessels, but its contrasted frames show them. So
+the run's contrast phase is split in two: each method learns from the first part (the
+training frames, which hold the reference) and predicts the roadmap of the later
+contrasted frames (the test frames); each predicted roadmap is scored (R and MD, Eqs.
+(8)-(9) of the paper) against the vessels segmented automatically in that very frame
+(:func:`mrc.auto.vessel_response` and :func:`mrc.auto.segment_vessels`). The static
+roadmap (the reference mask, never moved) is always scored too: it is the yardstick, and
+``MD / static MD`` below 1 means the method follows the motion.
+
+What this measures, honestly:
+
+* The "truth" is an automatic segmentation, not a physician's labelling: it misses faint
+  branches, may hold the catheter, and changes from frame to frame with the filling and
+  the noise, so even a perfect motion compensation does not score MD = 0 or R = 1.
+* The test frames are contrasted: the vessels are visible in them, unlike the live frames
+  the paper scores (where the contrast has washed out). Methods that register image
+  content (WSSD, dense flow) can lock onto the visible vessels here, which they could not
+  do on a live frame; MRC tracks only the non-vascular corners, as on live frames.
+* MD is in pixels when the run has no pixel spacing (many anonymised XA files have none).
+
+Convention: frame indices are positions in the whole sequence.
+
+Examples
+--------
+>>> from mrc.evaluate_real import default_split
+>>> default_split(tuple(range(18, 96)))
+((18, 19, 20, 21, 22, 23, 24, 25, 26, 27, 28, 29, 30, 31, 32, 33, 34, 35, 36, 37, 38, 39, \
+40, 41, 42, 43, 44, 45, 46, 47, 48), (49, 50, 51, 52, 53, 54, 55, 56, 57, 58, 59, 60, 61, \
+62, 63, 64, 65, 66, 67, 68, 69, 70, 71, 72, 73, 74, 75, 76, 77, 78, 79, 80, 81, 82, 83, 84, \
+85, 86, 87, 88, 89, 90, 91, 92, 93, 94, 95))
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import logging
+import math
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from scipy import ndimage
+
+from mrc.config import PRESETS, MRCConfig
+from mrc.errors import InputError, MRCError, UnsupportedMethodError
+from mrc.metrics import FrameScore, SequenceSummary, centerline, score_frame, summarize
+
+__all__ = [
+    "TRAIN_SHARE",
+    "MethodResult",
+    "RealEvaluation",
+    "add_evaluate_real_parser",
+    "default_split",
+    "evaluate_real",
+    "parse_method_labels",
+    "save_overlay",
+    "write_csv",
+]
+
+log = logging.getLogger("mrc")
+
+#: Share of the contrast phase used for training by default (at least 3 frames).
+TRAIN_SHARE = 0.4
+# The paper's premise: motion over a breathing cycle (3-6 s at rest).
+_BREATH_S = 3.0
+# Order of the registered methods under ``--method all``.
+_ALL_ORDER = ("mrc", "static", "wssd", "crd", "gpr", "dense")
+
+
+@dataclass(frozen=True)
+class MethodResult:
+    """One method on the test frames of a real run.
+
+    Attributes
+    ----------
+    label : str
+        Row name (``"mrc"``, ``"mrc-robust"``, ``"static"``...).
+    method : str
+        Key of :data:`mrc.pipeline.METHODS`.
+    preset : str
+        Configuration preset name (``"paper"``, ``"robust"``) or ``"custom"``.
+    status : str
+        ``"ok"``, ``"not applicable"`` (the method refused the run,
+        :class:`~mrc.errors.UnsupportedMethodError`, e.g. CRD without a diaphragm) or
+        ``"failed"`` (another :class:`~mrc.errors.MRCError` while fitting or predicting).
+    reason : str
+        Why it is not ``"ok"`` ("" otherwise).
+    scores : tuple of FrameScore
+        One per scored test frame, in frame order (MD NaN where the frame has no roadmap).
+    lost : tuple of int
+        Test frames the method reported lost (R = 0, MD excluded).
+    low_confidence : tuple of int
+        Test frames whose roadmap came through a fallback tier (MRC only).
+    learning_time_s : float
+    ms_per_frame : tuple of float
+        Prediction time of each scored test frame.
+    md_back : tuple of float
+        Not in the paper: the reverse MD of each scored frame, from the predicted
+        roadmap's centerline to the segmented one (NaN without a roadmap). The paper's MD
+        runs from the truth to the prediction, so vessels segmented in a test frame but
+        absent from the reference mask (branches that filled later) raise it for every
+        method alike; the reverse MD is blind to them.
+    masks : ndarray, shape (N_test, H, W), bool, or None
+        Predicted roadmaps of the test frames (``keep_masks=True`` only).
+    model_note : str
+        For MRC-like methods: how many vascular corners the learnt model can predict (a
+        pair with rho above the threshold), and its fallback tier if any; "" otherwise.
+    """
+
+    label: str
+    method: str
+    preset: str
+    status: str
+    reason: str = ""
+    scores: tuple[FrameScore, ...] = ()
+    lost: tuple[int, ...] = ()
+    low_confidence: tuple[int, ...] = ()
+    learning_time_s: float = float("nan")
+    ms_per_frame: tuple[float, ...] = ()
+    md_back: tuple[float, ...] = ()
+    masks: np.ndarray | None = field(default=None, repr=False)
+    model_note: str = ""
+
+    @property
+    def ok(self) -> bool:
+        """The method ran on the run."""
+        return self.status == "ok"
+
+    @property
+    def summary(self) -> SequenceSummary | None:
+        """Mean and median of MD and R over the scored frames (None unless ``ok``)."""
+        return summarize(list(self.scores)) if self.ok and self.scores else None
+
+    @property
+    def md_back_mean(self) -> float:
+        """Mean reverse MD over the frames with a roadmap (NaN when none)."""
+        v = np.asarray(self.md_back, float)
+        return float(v[np.isfinite(v)].mean()) if np.isfinite(v).any() else float("nan")
+
+    @property
+    def median_ms(self) -> float:
+        """Median prediction time per frame (NaN unless ``ok``)."""
+        return float(np.median(self.ms_per_frame)) if self.ms_per_frame else float("nan")
+
+
+@dataclass(frozen=True)
+class RealEvaluation:
+    """Every method scored on the later contrasted frames of a real run.
+
+    Attributes
+    ----------
+    name : str
+        Sequence name.
+    shape : tuple of int
+        ``(T, H, W)`` of the whole sequence.
+    phase : tuple of int
+        The contrasted frames (detected, or given).
+    phase_kind : str
+        ``"rise"`` (a contrast injection was detected), ``"uniform"`` (no rise: every
+        frame counts as contrasted) or ``"given"``.
+    train, test : tuple of int
+        Training frames (the reference among them) and scored test frames.
+    reference : int
+    reference_mask : ndarray, shape (H, W), bool
+        The roadmap every method maps: the segmentation of the reference frame.
+    truth_masks : ndarray, shape (N_scored, H, W), bool
+        The automatic segmentation of each scored test frame (``scored`` order).
+    scored : tuple of int
+        Test frames with a segmentation (a frame where nothing was segmented is skipped,
+        with a note).
+    segmentation : str
+        How the vessels were segmented, in one line.
+    unit : str
+        ``"mm"`` or ``"px"`` (no pixel spacing).
+    pixel_spacing_mm : float or None
+    results : tuple of MethodResult
+        In the order asked, ``static`` included (added when not asked: the yardstick).
+    notes : tuple of str
+        How each choice was made and what limits the evaluation.
+    """
+
+    name: str
+    shape: tuple[int, int, int]
+    phase: tuple[int, ...]
+    phase_kind: str
+    train: tuple[int, ...]
+    test: tuple[int, ...]
+    reference: int
+    reference_mask: np.ndarray = field(repr=False)
+    truth_masks: np.ndarray = field(repr=False)
+    scored: tuple[int, ...]
+    segmentation: str
+    unit: str
+    pixel_spacing_mm: float | None
+    results: tuple[MethodResult, ...]
+    notes: tuple[str, ...] = ()
+
+    def get(self, label: str) -> MethodResult | None:
+        """The result of ``label`` (None when it was not run)."""
+        return next((r for r in self.results if r.label == label), None)
+
+    def ratio_to_static(self, label: str) -> float:
+        """Mean MD of ``label`` over the static roadmap's mean MD (NaN when unavailable).
+
+        Below 1: the method moves the roadmap closer to the vessels than not moving it.
+        """
+        res, static = self.get(label), self.get("static")
+        if res is None or static is None or res.summary is None or static.summary is None:
+            return float("nan")
+        base = static.summary.md_mean
+        return res.summary.md_mean / base if base > 0 else float("nan")
+
+    def lines(self) -> list[str]:
+        """The human-readable report: setup, notes, one line per method."""
+        out = [
+            f"{self.name}: train {_ranges(self.train)} ({len(self.train)} frames, reference "
+            f"{self.reference}), test {_ranges(self.test)} ({len(self.scored)} scored), "
+            f"truth: {self.segmentation}"
+        ]
+        out += [f"{self.name}: note: {n}" for n in self.notes]
+        for res in self.results:
+            head = f"{self.name}: {res.label:<10s}"
+            if not res.ok:
+                out.append(f"{head} {res.status}: {res.reason}")
+                continue
+            s = res.summary
+            assert s is not None
+            low = f" ({len(res.low_confidence)} low-confidence)" if res.low_confidence else ""
+            out.append(
+                f"{head} MD {s.md_mean:.2f} {s.unit} (median {s.md_median:.2f}), "
+                f"R {s.r_mean:.3f}, MD back {res.md_back_mean:.2f}, "
+                f"{len(res.lost)}/{s.n_frames} frames lost{low}, "
+                f"MD/static {self.ratio_to_static(res.label):.2f}, learning "
+                f"{res.learning_time_s:.2f} s, {res.median_ms:.1f} ms/frame"
+                + (f"; {res.model_note}" if res.model_note else "")
+            )
+        return out
+
+
+# --- choices -------------------------------------------------------------------------------
+
+
+def default_split(
+    phase: Sequence[int], *, share: float = TRAIN_SHARE
+) -> tuple[tuple[int, ...], tuple[int, ...]]:
+    """The first ``share`` of the contrast phase (at least 3 frames) and the rest.
+
+    Raises
+    ------
+    InputError
+        When the phase has fewer than 4 frames (3 to train and 1 to test).
+    """
+    ph = tuple(sorted({int(i) for i in phase}))
+    if len(ph) < 4:
+        raise InputError(
+            f"train: the contrast phase has only {len(ph)} frames; need at least 4 (3 to train, "
+            "1 to test): give the frames (--train A-B --test C-D)"
+        )
+    n = min(len(ph) - 1, max(3, math.ceil(share * len(ph))))
+    return ph[:n], ph[n:]
+
+
+def _as_frames(value: Any, n: int, name: str) -> tuple[int, ...]:
+    if isinstance(value, str):
+        from mrc.pipeline import parse_frame_range
+
+        return parse_frame_range(value, n, name=name)
+    try:
+        idx = sorted({int(i) for i in value})
+    except (TypeError, ValueError):
+        raise InputError(f"{name}: expected frame indices (or 'A-B'), got {value!r}") from None
+    bad = [i for i in idx if not 0 <= i < n]
+    if bad:
+        raise InputError(f"{name}: frame {bad[0]} is out of range for {n} frames (0..{n - 1})")
+    return tuple(idx)
+
+
+def _ranges(idx: Sequence[int]) -> str:
+    """``(0, 1, 2, 5)`` -> ``"0-2,5"``."""
+    parts: list[str] = []
+    idx = list(idx)
+    i = 0
+    while i < len(idx):
+        j = i
+        while j + 1 < len(idx) and idx[j + 1] == idx[j] + 1:
+            j += 1
+        parts.append(str(idx[i]) if i == j else f"{idx[i]}-{idx[j]}")
+        i = j + 1
+    return ",".join(parts) or "none"
+
+
+def _check_split(train: tuple[int, ...], test: tuple[int, ...]) -> None:
+    if len(train) < 3:
+        raise InputError(f"train: need at least 3 training frames, got {len(train)}")
+    if not test:
+        raise InputError("test: no test frame; give at least one frame to predict")
+    both = sorted(set(train) & set(test))
+    if both:
+        raise InputError(
+            f"test: frame(s) {_ranges(both)} are also training frames; train and test must "
+            "not overlap"
+        )
+
+
+def parse_method_labels(text: str | Sequence[str]) -> tuple[str, ...]:
+    """Method labels from ``"a,b"``: registered methods or rows of :data:`mrc.suite.VARIANTS`.
+
+    ``"all"`` is every registered method (``mrc`` with the chosen preset and each
+    baseline); labels such as ``mrc-robust`` name a method with its own preset.
+
+    Examples
+    --------
+    >>> parse_method_labels("mrc, static")
+    ('mrc', 'static')
+    """
+    from mrc.pipeline import _registry
+    from mrc.suite import VARIANTS
+
+    registry = _registry()
+    items = text.split(",") if isinstance(text, str) else list(text)
+    labels: list[str] = []
+    for item in (s.strip() for s in items):
+        if not item:
+            continue
+        if item == "all":
+            labels += [k for k in _ALL_ORDER if k in registry]
+            labels += sorted(k for k in registry if k not in _ALL_ORDER)
+        elif item in registry or item in VARIANTS:
+            labels.append(item)
+        else:
+            known = sorted(set(registry) | set(VARIANTS))
+            raise InputError(
+                f"--method: unknown method {item!r}; expected 'all' or some of {', '.join(known)}"
+            )
+    if not labels:
+        raise InputError("--method: expected one or more methods, got none")
+    return tuple(dict.fromkeys(labels))
+
+
+def _preset_name(cfg: MRCConfig) -> str:
+    return next((name for name, make in PRESETS.items() if make() == cfg), "custom")
+
+
+def _resolve(label: str, config: MRCConfig) -> tuple[str, MRCConfig]:
+    """(registered method, configuration) of a label."""
+    from mrc.pipeline import _registry
+    from mrc.suite import VARIANTS
+
+    if label in _registry():
+        return label, config
+    if label in VARIANTS:
+        v = VARIANTS[label]
+        return v.method, v.config()
+    raise InputError(f"--method: unknown method {label!r}")
+
+
+# --- the evaluation ------------------------------------------------------------------------
+
+
+def _model_note(comp: Any) -> str:
+    """How much of the roadmap the learnt motion-related model covers."""
+    model = getattr(comp, "model", None)
+    n_v = getattr(model, "n_vascular", None)
+    unmodelled = getattr(model, "unmodelled", None)
+    if model is None or n_v is None or unmodelled is None:
+        return ""
+    note = f"{n_v - len(unmodelled)} of {n_v} vascular corners modelled (rho > {model.rho_th:.2f})"
+    if getattr(model, "fallback", ""):
+        note += f", fallback model {model.fallback!r}"
+    return note
+
+
+def _run_method(
+    label: str,
+    frames: np.ndarray,
+    *,
+    reference: int,
+    train: tuple[int, ...],
+    scored: tuple[int, ...],
+    mask: np.ndarray,
+    config: MRCConfig,
+    fov_mask: np.ndarray | None,
+    truth: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]],
+    spacing: float | None,
+    keep_masks: bool,
+) -> MethodResult:
+    from mrc.pipeline import fit_method
+
+    method, cfg = _resolve(label, config)
+    preset = _preset_name(cfg)
+    try:
+        comp = fit_method(
+            method,
+            frames,
+            reference=reference,
+            contrast_frames=train,
+            mask=mask,
+            config=cfg,
+            fov_mask=fov_mask,
+        )
+    except UnsupportedMethodError as exc:
+        return MethodResult(label, method, preset, "not applicable", str(exc))
+    except MRCError as exc:
+        return MethodResult(label, method, preset, "failed", f"{type(exc).__name__}: {exc}")
+    model_note = _model_note(comp)
+    scores, lost, low, ms, back = [], [], [], [], []
+    scale = 1.0 if spacing is None else float(spacing)
+    masks = np.zeros((len(scored), *frames.shape[1:]), bool) if keep_masks else None
+    try:
+        for j, k in enumerate(scored):
+            t0 = time.perf_counter()
+            pred = comp.predict(frames[k])
+            ms.append((time.perf_counter() - t0) * 1e3)
+            roadmap = np.zeros(mask.shape, bool) if pred.lost else np.asarray(pred.mask, bool)
+            if masks is not None:
+                masks[j] = roadmap
+            true_mask, true_cl, true_dist = truth[k]
+            scores.append(
+                score_frame(
+                    true_mask, roadmap, pixel_spacing_mm=spacing, frame=k, true_centerline=true_cl
+                )
+            )
+            pred_cl = centerline(roadmap)
+            back.append(float(true_dist[pred_cl].mean()) * scale if pred_cl.any() else float("nan"))
+            if pred.lost:
+                lost.append(k)
+            elif getattr(pred, "low_confidence", False):
+                low.append(k)
+    except MRCError as exc:
+        return MethodResult(label, method, preset, "failed", f"{type(exc).__name__}: {exc}")
+    return MethodResult(
+        label=label,
+        method=method,
+        preset=preset,
+        status="ok",
+        scores=tuple(scores),
+        lost=tuple(lost),
+        low_confidence=tuple(low),
+        learning_time_s=float(comp.learning_time_s),
+        ms_per_frame=tuple(ms),
+        md_back=tuple(back),
+        masks=masks,
+        model_note=model_note,
+    )
+
+
+def evaluate_real(
+    seq_or_frames: Any,
+    *,
+    train: Sequence[int] | str | None = None,
+    test: Sequence[int] | str | None = None,
+    methods: Sequence[str] | str = ("mrc", "static"),
+    config: MRCConfig | None = None,
+    reference: int | None = None,
+    fov_mask: np.ndarray | None = None,
+    pixel_spacing_mm: float | None = None,
+    contrast_frames: Sequence[int] | str | None = None,
+    keep_masks: bool = False,
+    progress: bool = False,
+) -> RealEvaluation:
+    """Train on the first part of the contrast phase, score the roadmaps of the rest.
+
+    Parameters
+    ----------
+    seq_or_frames : Sequence, Phantom or ndarray of shape (T, H, W)
+        A loaded sequence (:func:`mrc.io.load_sequence`), anything with ``frames`` (and
+        optionally ``pixel_spacing_mm``, ``fov_mask``, ``frame_time_ms``), or the frames.
+    train : sequence of int or str, optional
+        Training frames (``"A-B"`` accepted). Default: the first 40 % of the contrast phase,
+        at least 3 frames (of the phase without the test frames, when ``test`` is given).
+    test : sequence of int or str, optional
+        Scored frames. Default: the contrasted frames after the last training frame.
+    methods : sequence of str or str
+        Registered methods (``"mrc"``, ``"static"``, ``"wssd"``, ``"crd"``, ``"gpr"``,
+        ``"dense"``), rows of :data:`mrc.suite.VARIANTS` (``"mrc-robust"``...) or
+        ``"all"``. ``static`` is added when missing (the yardstick).
+    config : MRCConfig, optional
+        Configuration of the registered methods (the paper preset by default); a
+        ``VARIANTS`` row keeps its own.
+    reference : int, optional
+        Reference frame, one of the training frames. Default: :func:`mrc.auto.pick_reference`
+        among the training frames.
+    fov_mask : ndarray, shape (H, W), bool, optional
+        Default: the sequence's, else detected (:func:`mrc.fov.detect_field_of_view`).
+    pixel_spacing_mm : float, optional
+        Used when the sequence has none; without any, MD is in pixels.
+    contrast_frames : sequence of int or str, optional
+        The contrast phase; detected (:func:`mrc.auto.detect_contrast_phase`) when omitted.
+        Frames outside it are those the segmentation subtracts.
+    keep_masks : bool
+        Keep the predicted roadmaps of the test frames (``MethodResult.masks``).
+    progress : bool
+        Log one line per finished method (``mrc`` logger, INFO).
+
+    Returns
+    -------
+    RealEvaluation
+
+    Raises
+    ------
+    InputError
+        Bad frames (naming ``train``, ``test`` or ``reference``: out of range, overlapping,
+        fewer than 3 training frames, an empty test, a reference outside the training
+        frames), or no vessel segmented in the reference frame.
+
+    Notes
+    -----
+    The truth of each test frame ``k`` is ``segment_vessels(vessel_response(frames, k,
+    contrasted))``, where ``contrasted`` is the contrast phase together with the training
+    and test frames: the vesselness of frame ``k`` in the log domain, gated by its digital
+    subtraction from the most similar registered frame outside ``contrasted``, grown by
+    hysteresis. When every frame is contrasted (no contrast rise) there is nothing to
+    subtract and the vesselness alone is segmented: every dark tube (catheter, guidewire,
+    rib edges) then counts as a vessel. The reference mask is the same segmentation of the
+    reference frame.
+    """
+    from mrc import auto
+
+    frames = np.asarray(getattr(seq_or_frames, "frames", seq_or_frames))
+    if frames.ndim != 3:
+        raise InputError(f"frames: expected (T, H, W), got shape {frames.shape}")
+    t, h, w = frames.shape
+    name = str(getattr(seq_or_frames, "name", "") or "sequence")
+    spacing = getattr(seq_or_frames, "pixel_spacing_mm", None)
+    spacing = pixel_spacing_mm if spacing is None else float(spacing)
+    config = config or MRCConfig.paper()
+    labels = parse_method_labels(methods)
+    if "static" not in labels:
+        labels = (*labels, "static")
+    notes: list[str] = []
+
+    # Explicit frames are checked first: a mistake is reported before any slow step.
+    tr = None if train is None else _as_frames(train, t, "train")
+    te = None if test is None else _as_frames(test, t, "test")
+    if tr is not None and len(tr) < 3:
+        raise InputError(f"train: need at least 3 training frames, got {len(tr)}")
+    if tr is not None and te is not None:
+        _check_split(tr, te)
+    if te is not None and not te:
+        raise InputError("test: no test frame; give at least one frame to predict")
+    if reference is not None and tr is not None and int(reference) not in tr:
+        raise InputError(
+            f"reference: frame {int(reference)} is not one of the training frames {_ranges(tr)}"
+        )
+
+    if fov_mask is None:
+        fov_mask = getattr(seq_or_frames, "fov_mask", None)
+    if fov_mask is None:
+        from mrc.fov import detect_field_of_view
+
+        fov_mask = detect_field_of_view(frames)
+        if fov_mask.all():
+            fov_mask = None
+        else:
+            notes.append(f"field of view detected ({fov_mask.mean():.0%} of the image)")
+    elif np.asarray(fov_mask).shape != (h, w):
+        raise InputError(f"fov_mask: expected shape {(h, w)}, got {np.asarray(fov_mask).shape}")
+    fov = None if fov_mask is None else np.asarray(fov_mask, bool)
+
+    # The contrast phase (what the segmentation may not subtract).
+    energy = None
+    if contrast_frames is None:
+        ph = auto.detect_contrast_phase(frames, fov_mask=fov)
+        phase, kind, energy = tuple(ph.frames), ph.kind, ph.energy
+        notes.append(f"contrast phase {_ranges(phase)} detected ({ph.kind}): {ph.note}")
+    else:
+        phase, kind = _as_frames(contrast_frames, t, "contrast_frames"), "given"
+        if not phase:
+            raise InputError("contrast_frames: no frame given")
+
+    if tr is None:
+        pool = tuple(i for i in phase if te is None or i not in te)
+        tr = default_split(pool)[0]
+    if te is None:
+        te = tuple(i for i in phase if i > tr[-1])
+        if not te:
+            raise InputError(
+                f"test: no contrasted frame after the training frames (phase "
+                f"{_ranges(phase)}, train {_ranges(tr)}); give the test frames"
+            )
+    _check_split(tr, te)
+    if reference is None:
+        reference = auto.pick_reference(frames, tr, energy=energy)
+        notes.append(f"reference frame {reference} picked automatically among the training frames")
+    else:
+        reference = int(reference)
+        if reference not in tr:
+            raise InputError(
+                f"reference: frame {reference} is not one of the training frames {_ranges(tr)}"
+            )
+
+    contrasted = tuple(sorted(set(phase) | set(tr) | set(te)))
+    outside = sorted((set(tr) | set(te)) - set(phase))
+    if outside:
+        notes.append(
+            f"frames {_ranges(outside)} lie outside the contrast phase; they are segmented as "
+            "contrasted frames"
+        )
+    min_size = max(16, round(100 * h * w / 512**2))
+
+    def segment(k: int) -> tuple[np.ndarray, str]:
+        response = auto.vessel_response(frames, k, contrasted, fov_mask=fov)
+        return auto.segment_vessels(response, min_size=min_size), response.kind
+
+    ref_mask, ref_kind = segment(reference)
+    truth: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+    kinds: set[str] = {ref_kind}
+    empty: list[int] = []
+    for k in te:
+        try:
+            m, kind_k = segment(k)
+        except InputError:
+            empty.append(k)
+            continue
+        kinds.add(kind_k)
+        cl = centerline(m)
+        truth[k] = (m, cl, ndimage.distance_transform_edt(~cl))
+    if empty:
+        notes.append(f"no vessel segmented in test frame(s) {_ranges(empty)}: not scored")
+    scored = tuple(k for k in te if k in truth)
+    if not scored:
+        raise InputError(f"test: no vessel segmented in any test frame ({_ranges(te)})")
+    how = " + ".join(sorted(kinds))
+    segmentation = (
+        f"automatic segmentation of each frame (mrc.auto, {how} image, hysteresis, "
+        f"components > {min_size} px), not a ground truth"
+    )
+    if "vesselness" in kinds:
+        notes.append(
+            "no frame without contrast to subtract: the vessels are segmented from the "
+            "vesselness alone, so every dark tube (catheter, guidewire, edges) counts"
+        )
+    unit = "px" if spacing is None else "mm"
+    if spacing is None:
+        notes.append("no pixel spacing: MD in pixels")
+    dt = getattr(seq_or_frames, "frame_time_ms", None)
+    if dt is not None:
+        step = float(np.median(np.diff(dt))) if np.ndim(dt) else float(dt)
+        span = step * (tr[-1] - tr[0]) / 1e3
+        if 0 < span < _BREATH_S:
+            notes.append(
+                f"the training frames span {span:.1f} s, less than one breathing cycle "
+                f"(about {_BREATH_S:.0f}-6 s): the model sees only part of any breathing motion"
+            )
+
+    engine_log = logging.getLogger("mrc")
+    old_level = engine_log.level
+    if not progress:
+        engine_log.setLevel(logging.ERROR)
+    results = []
+    try:
+        for label in labels:
+            t0 = time.perf_counter()
+            res = _run_method(
+                label,
+                frames,
+                reference=reference,
+                train=tr,
+                scored=scored,
+                mask=ref_mask,
+                config=config,
+                fov_mask=fov,
+                truth=truth,
+                spacing=spacing,
+                keep_masks=keep_masks,
+            )
+            results.append(res)
+            log.info("%s: %s %s (%.1f s)", name, label, res.status, time.perf_counter() - t0)
+    finally:
+        engine_log.setLevel(old_level)
+
+    return RealEvaluation(
+        name=name,
+        shape=(t, h, w),
+        phase=phase,
+        phase_kind=kind,
+        train=tr,
+        test=te,
+        reference=int(reference),
+        reference_mask=ref_mask,
+        truth_masks=np.stack([truth[k][0] for k in scored]),
+        scored=scored,
+        segmentation=segmentation,
+        unit=unit,
+        pixel_spacing_mm=spacing,
+        results=tuple(results),
+        notes=tuple(notes),
+    )
+
+
+# --- outputs -------------------------------------------------------------------------------
+
+
+def write_csv(path: str | Path, ev: RealEvaluation) -> Path:
+    """Per-frame rows (method, frame, lost, MD, R, reverse MD, static MD), written atomically.
+
+    A method that did not run gets one row with its status and reason and no frame.
+    """
+    from mrc.pipeline import atomic_write
+
+    unit = ev.unit
+    static = ev.get("static")
+    static_md = {s.frame: s.md for s in static.scores} if static is not None else {}
+    fields = [
+        "method",
+        "status",
+        "frame",
+        "lost",
+        "low_confidence",
+        f"md_{unit}",
+        "r",
+        f"md_back_{unit}",
+        f"static_md_{unit}",
+        "ms",
+        "reason",
+    ]
+    rows: list[dict[str, Any]] = []
+    for res in ev.results:
+        if not res.ok:
+            rows.append({"method": res.label, "status": res.status, "reason": res.reason})
+            continue
+        for s, ms, back in zip(res.scores, res.ms_per_frame, res.md_back, strict=True):
+            rows.append(
+                {
+                    "method": res.label,
+                    "status": res.status,
+                    "frame": s.frame,
+                    "lost": s.frame in res.lost,
+                    "low_confidence": s.frame in res.low_confidence,
+                    f"md_{unit}": s.md,
+                    "r": s.r,
+                    f"md_back_{unit}": back,
+                    f"static_md_{unit}": static_md.get(s.frame),
+                    "ms": round(ms, 3),
+                    "reason": "",
+                }
+            )
+
+    def write(tmp: Path) -> None:
+        with open(tmp, "w", newline="") as fh:
+            writer = csv.DictWriter(fh, fieldnames=fields)
+            writer.writeheader()
+            writer.writerows(rows)
+
+    return atomic_write(path, write)
+
+
+def save_overlay(
+    path: str | Path,
+    frames: np.ndarray,
+    ev: RealEvaluation,
+    *,
+    frame: int | None = None,
+    labels: Sequence[str] = ("mrc", "static"),
+) -> Path:
+    """A PNG of one test frame: its segmentation, then each method's roadmap over it.
+
+    Needs ``evaluate_real(..., keep_masks=True)``. By default the frame is the scored one
+    where the static roadmap is farthest from the vessels (where motion matters most).
+    Green: the segmented vessels (the "truth") of that frame; red: the predicted roadmap.
+    """
+    import cv2
+
+    from mrc.pipeline import atomic_write
+
+    static = ev.get("static")
+    if frame is None:
+        md = np.array([s.md for s in static.scores]) if static is not None else np.zeros(0)
+        ok = np.isfinite(md)
+        frame = (
+            ev.scored[int(np.nanargmax(np.where(ok, md, -np.inf)))] if ok.any() else (ev.scored[0])
+        )
+    if frame not in ev.scored:
+        raise InputError(f"frame: {frame} is not a scored test frame ({_ranges(ev.scored)})")
+    j = ev.scored.index(frame)
+    img = np.asarray(frames[frame], np.float32)
+    lo, hi = np.percentile(img, (0.5, 99.5))
+    grey = np.clip((img - lo) / max(hi - lo, 1e-6) * 255, 0, 255).astype(np.uint8)
+    base = cv2.cvtColor(grey, cv2.COLOR_GRAY2BGR)
+
+    def outline(mask: np.ndarray, colour: tuple[int, int, int]) -> np.ndarray:
+        out = base.copy()
+        over = out.copy()
+        over[mask] = colour
+        out = cv2.addWeighted(over, 0.45, out, 0.55, 0)
+        contours, _ = cv2.findContours(
+            mask.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE
+        )
+        cv2.drawContours(out, contours, -1, colour, 1)
+        return out
+
+    def caption(img: np.ndarray, text: str) -> np.ndarray:
+        strip = np.zeros((28, img.shape[1], 3), np.uint8)
+        cv2.putText(
+            strip, text, (6, 19), cv2.FONT_HERSHEY_SIMPLEX, 0.55, (255, 255, 255), 1, cv2.LINE_AA
+        )
+        return np.concatenate([strip, img], axis=0)
+
+    truth = ev.truth_masks[j]
+    panels = [
+        caption(base.copy(), f"frame {frame}"),
+        caption(outline(truth, (0, 200, 0)), "segmented vessels (truth)"),
+    ]
+    for label in labels:
+        res = ev.get(label)
+        if res is None or not res.ok or res.masks is None:
+            raise InputError(f"labels: no roadmap kept for {label!r} (run it with keep_masks=True)")
+        s = res.scores[j]
+        both = outline(res.masks[j], (0, 0, 255))
+        contours, _ = cv2.findContours(
+            truth.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE
+        )
+        cv2.drawContours(both, contours, -1, (0, 200, 0), 1)
+        panels.append(caption(both, f"{label}: MD {s.md:.1f} {s.unit}, R {s.r:.2f}"))
+    sheet = np.concatenate(panels, axis=1)
+
+    def write(tmp: Path) -> None:
+        ok, buf = cv2.imencode(".png", sheet)
+        if not ok:
+            raise InputError(f"{path}: could not encode the image as PNG")
+        tmp.write_bytes(buf.tobytes())
+
+    return atomic_write(path, write)
+
+
+# --- command line --------------------------------------------------------------------------
+
+
+def _cmd_evaluate_real(args: argparse.Namespace) -> int:
+    from mrc.io import load_sequence
+    from mrc.pipeline import parse_frame_range
+
+    seq = load_sequence(args.input, pixel_mm=args.pixel_mm)
+    n = seq.frames.shape[0]
+    train = None if args.train is None else parse_frame_range(args.train, n, name="--train")
+    test = None if args.test is None else parse_frame_range(args.test, n, name="--test")
+    contrast = (
+        None
+        if args.contrast_frames in (None, "auto")
+        else parse_frame_range(args.contrast_frames, n)
+    )
+    reference = None
+    if args.reference not in (None, "auto"):
+        try:
+            reference = int(args.reference)
+        except ValueError:
+            raise InputError(
+                f"--reference: expected a frame index or 'auto', got {args.reference!r}"
+            ) from None
+    ev = evaluate_real(
+        seq,
+        train=train,
+        test=test,
+        methods=parse_method_labels(args.method),
+        config=MRCConfig.preset(args.preset),
+        reference=reference,
+        contrast_frames=contrast,
+        keep_masks=args.image is not None,
+        progress=bool(getattr(args, "verbose", False)),
+    )
+    for line in ev.lines():
+        print(line)
+    if args.csv:
+        print(f"wrote {write_csv(args.csv, ev)}")
+    if args.image:
+        shown = [lab for lab in ("mrc", "static") if (r := ev.get(lab)) is not None and r.ok]
+        print(f"wrote {save_overlay(args.image, seq.frames, ev, labels=shown)}")
+    return 0
+
+
+def add_evaluate_real_parser(subparsers: Any) -> argparse.ArgumentParser:
+    """Add ``evaluate-real`` to the ``mrc`` sub-commands; returns its parser."""
+    p = subparsers.add_parser(
+        "evaluate-real",
+        help="score methods on a real run without ground truth (later contrasted frames)",
+        description=(
+            "Train on the first part of the contrast phase, predict the later contrasted "
+            "frames and score each roadmap (MD, R) against the vessels segmented "
+            "automatically in that frame (not a ground truth); the static roadmap is the "
+            "yardstick. MD is in pixels when the run has no pixel spacing."
+        ),
+    )
+    p.add_argument("input", help="sequence: DICOM file or folder, video, images, .npy/.npz")
+    p.add_argument(
+        "--train",
+        default=None,
+        help="training frames, A-B inclusive (default: first 40%% of the phase)",
+    )
+    p.add_argument(
+        "--test", default=None, help="scored frames, C-D inclusive (default: the rest of the phase)"
+    )
+    p.add_argument(
+        "--method",
+        default="mrc,static",
+        help="comma-separated methods (mrc, static, wssd, crd, gpr, dense, "
+        "mrc-robust...) or 'all' (default: mrc,static)",
+    )
+    p.add_argument(
+        "--preset",
+        default="paper",
+        choices=sorted(PRESETS),
+        help="parameter preset of the registered methods",
+    )
+    p.add_argument("--reference", default=None, help="reference frame (a training frame) or auto")
+    p.add_argument(
+        "--contrast-frames",
+        default=None,
+        help="the contrast phase, A-B, or 'auto' (default: detected)",
+    )
+    p.add_argument(
+        "--pixel-mm",
+        type=float,
+        default=None,
+        help="pixel spacing when the file has none (else MD in px)",
+    )
+    p.add_argument("--csv", default=None, help="per-frame CSV (OUT.csv)")
+    p.add_argument(
+        "--image", default=None, help="PNG of one test frame: segmentation, MRC and static roadmaps"
+    )
+    p.set_defaults(func=_cmd_evaluate_real)
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``python -m mrc.evaluate_real INPUT [flags]``: the same as ``mrc evaluate-real``."""
+    import sys
+
+    parser = argparse.ArgumentParser(prog="mrc")
+    parser.add_argument("-v", "--verbose", action="store_true", help="more output")
+    add_evaluate_real_parser(parser.add_subparsers(dest="command", required=True))
+    argv = list(sys.argv[1:] if argv is None else argv)
+    verbose = "-v" in argv or "--verbose" in argv
+    argv = [a for a in argv if a not in ("-v", "--verbose")]
+    args = parser.parse_args(
+        ["-v", "evaluate-real", *argv] if verbose else ["evaluate-real", *argv]
+    )
+    logging.basicConfig(
+        level=logging.INFO if args.verbose else logging.WARNING, format="mrc: %(message)s"
+    )
+    try:
+        return int(args.func(args))
+    except MRCError as exc:
+        print(f"mrc: error: {exc}", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
