@@ -103,6 +103,7 @@ class RunInputs:
     notes: tuple[str, ...]
     mask_is_auto: bool
     contrast_score: np.ndarray | None = None
+    contrast_threshold: float | None = None
 
 
 def resolve_run_inputs(seq, args: argparse.Namespace) -> RunInputs:
@@ -174,6 +175,7 @@ def resolve_run_inputs(seq, args: argparse.Namespace) -> RunInputs:
         notes=tuple(notes),
         mask_is_auto=mask_is_auto,
         contrast_score=energy,
+        contrast_threshold=None if phase is None else phase.threshold,
     )
 
 

@@ -658,6 +658,8 @@ def run_live(session: Session, method: str = "mrc", config: MRCConfig | None = N
             configs={method: config.to_dict()}, pixel_spacing_mm=spacing,
             spacing_source=seq.spacing_source, frame_time_ms=seq.frame_time_ms,
             notes=[*session.notes, f"vessel mask: {session.mask_source}"])
+        if session.phase is not None:
+            logger.log_contrast_score(session.phase.energy, session.phase.threshold, times_s)
         logger.log_reference(session.display[reference], session.mask)
         logger.set_time(reference, None if times_s is None else times_s[reference])
         comp = fit_method(method, frames, reference=reference, contrast_frames=cf,

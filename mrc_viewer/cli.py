@@ -112,6 +112,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
         reference=inputs.reference, contrast_frames=inputs.contrast_frames, mask=inputs.mask,
         fov_mask=inputs.fov_mask, method=methods, config=config, truth=truth,
         jpeg_quality=args.jpeg, opacity=args.opacity, notes=inputs.notes,
+        contrast_score=inputs.contrast_score, contrast_threshold=inputs.contrast_threshold,
     )
     name = f"{seq.name} · {', '.join(methods)}"
     if args.stdout or args.serve or args.connect or args.url:

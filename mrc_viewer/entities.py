@@ -13,6 +13,8 @@ import rerun.blueprint as rrb
 
 __all__ = [
     "CLASSES",
+    "CONTRAST_SCORE",
+    "CONTRAST_THRESHOLD",
     "LIVE_IMAGE",
     "LIVE_TRUTH",
     "LOGS",
@@ -36,6 +38,9 @@ RUN_INFO = "/info/run"
 SUMMARY = "/info/summary"
 LOGS = "/logs"
 LOOP_MS = "/timing/loop_ms"
+# Per-frame contrast score of the automatic contrast phase (why frames were chosen).
+CONTRAST_SCORE = "/sequence/contrast_score"
+CONTRAST_THRESHOLD = "/sequence/contrast_threshold"
 
 
 class ClassId:
@@ -198,6 +203,9 @@ def make_blueprint(
             name="ms per stage", contents=[LOOP_MS, *(f"{p.timing}/**" for p in paths)]
         ),
         rrb.Tabs(
+            rrb.TimeSeriesView(
+                name="contrast score", contents=[CONTRAST_SCORE, CONTRAST_THRESHOLD]
+            ),
             rrb.TimeSeriesView(name="inlier pairs", contents=[p.inlier_pairs for p in paths]),
             rrb.TimeSeriesView(name="GOF rejection rate", contents=[p.gof_rate for p in paths]),
             rrb.TimeSeriesView(

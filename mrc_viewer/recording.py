@@ -29,6 +29,8 @@ from mrc.errors import InputError
 from mrc.metrics import FrameScore, SequenceSummary, centerline, score_frame, summarize
 from mrc.pipeline import Method, fit_method, validate_run_spec
 from mrc_viewer.entities import (
+    CONTRAST_SCORE,
+    CONTRAST_THRESHOLD,
     LIVE_IMAGE,
     LIVE_TRUTH,
     LOGS,
@@ -414,6 +416,23 @@ class RecordingLogger:
         """Wall time of the current frame of the loop (every method and the logging)."""
         self.recording.log(LOOP_MS, rr.Scalars(float(ms)))
 
+    def log_contrast_score(self, score: np.ndarray, threshold: float | None,
+                           times_s: np.ndarray | None = None) -> None:
+        """The per-frame contrast score (and its threshold) as series, sent as columns."""
+        score = np.asarray(score, np.float64)
+        frames = np.arange(score.size, dtype=np.int64)
+        indexes = [rr.TimeColumn("frame", sequence=frames)]
+        if times_s is not None:
+            indexes.append(rr.TimeColumn("time", duration=np.asarray(times_s)[frames]))
+        rec = self.recording
+        rec.log(CONTRAST_SCORE, rr.SeriesLines(names="contrast score"), static=True)
+        rec.send_columns(CONTRAST_SCORE, indexes=indexes,
+                         columns=rr.Scalars.columns(scalars=score))
+        if threshold is not None:
+            rec.log(CONTRAST_THRESHOLD, rr.SeriesLines(names="threshold"), static=True)
+            rec.send_columns(CONTRAST_THRESHOLD, indexes=indexes,
+                             columns=rr.Scalars.columns(scalars=np.full(score.size, threshold)))
+
     def log_scores(self, method: str, scores: Sequence[FrameScore],
                    times_s: np.ndarray | None = None) -> None:
         """MD and R series of a method, sent as columns (precomputed after the loop)."""
@@ -533,6 +552,8 @@ def record_run(
     notes: Sequence[str] = (),
     send_blueprint: bool = True,
     on_frame: Callable[[int, RecordingLogger], None] | None = None,
+    contrast_score: np.ndarray | None = None,
+    contrast_threshold: float | None = None,
 ) -> RunSummary:
     """Fit each method, predict every frame and log everything to ``recording``.
 
@@ -560,6 +581,10 @@ def record_run(
         Send the default blueprint with the recording.
     on_frame : callable, optional
         Called with ``(frame index, logger)`` after each frame is logged.
+    contrast_score : ndarray, shape (T,), optional
+        Per-frame contrast score of the automatic contrast phase
+        (:attr:`mrc.auto.ContrastPhase.energy`), logged as a series with its threshold.
+    contrast_threshold : float, optional
 
     Returns
     -------
@@ -598,6 +623,8 @@ def record_run(
             configs={m: config.to_dict() for m in methods}, pixel_spacing_mm=spacing,
             spacing_source=seq.spacing_source, frame_time_ms=seq.frame_time_ms, notes=notes,
         )
+        if contrast_score is not None:
+            logger.log_contrast_score(contrast_score, contrast_threshold, times_s)
         logger.log_reference(display[reference], mask)
         for note in notes:
             log.info("%s: %s", seq.name, note)

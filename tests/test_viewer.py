@@ -449,3 +449,22 @@ def test_rerun_cli_verifies_the_recording(phantom_run) -> None:
     res = subprocess.run([exe, "rrd", "verify", str(out)], capture_output=True, text=True,
                          timeout=120, check=False)
     assert res.returncode == 0, res.stderr
+
+
+def test_contrast_score_is_logged_when_the_phase_is_automatic(phantom_dir, tmp_path) -> None:
+    from mrc_viewer.entities import CONTRAST_SCORE, CONTRAST_THRESHOLD
+
+    out = tmp_path / "auto.rrd"
+    argv = ["run", str(phantom_dir), "--contrast-frames", "auto", "--save", str(out)]
+    assert main(argv) == 0
+    rrd = Rrd(out)
+    n = load_sequence(phantom_dir).n_frames
+    assert rrd.frames(CONTRAST_SCORE, "Scalars:scalars") == list(range(n))
+    assert rrd.frames(CONTRAST_THRESHOLD, "Scalars:scalars") == list(range(n))
+
+
+def test_no_contrast_score_when_the_phase_is_given(phantom_run) -> None:
+    from mrc_viewer.entities import CONTRAST_SCORE
+
+    _, _, rrd = phantom_run  # a phantom folder brings its own contrast frames
+    assert not rrd.by_entity[CONTRAST_SCORE]
