@@ -411,9 +411,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--all-frames", action="store_true", help="score the contrasted frames too")
     p.set_defaults(func=_cmd_evaluate)
 
+    from mrc.evaluate_real import add_evaluate_real_parser
     from mrc.suite import add_suite_parser
 
     add_suite_parser(sub)
+    add_evaluate_real_parser(sub)
     return parser
 
 

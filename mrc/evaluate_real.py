@@ -25,11 +25,9 @@ Convention: frame indices are positions in the whole sequence.
 Examples
 --------
 >>> from mrc.evaluate_real import default_split
->>> default_split(tuple(range(18, 96)))
-((18, 19, 20, 21, 22, 23, 24, 25, 26, 27, 28, 29, 30, 31, 32, 33, 34, 35, 36, 37, 38, 39, \
-40, 41, 42, 43, 44, 45, 46, 47, 48), (49, 50, 51, 52, 53, 54, 55, 56, 57, 58, 59, 60, 61, \
-62, 63, 64, 65, 66, 67, 68, 69, 70, 71, 72, 73, 74, 75, 76, 77, 78, 79, 80, 81, 82, 83, 84, \
-85, 86, 87, 88, 89, 90, 91, 92, 93, 94, 95))
+>>> train, test = default_split(range(18, 96))      # the RCA run's contrast phase
+>>> (train[0], train[-1]), (test[0], test[-1])
+((18, 49), (50, 95))
 """
 
 from __future__ import annotations
@@ -95,6 +93,8 @@ class MethodResult:
         One per scored test frame, in frame order (MD NaN where the frame has no roadmap).
     lost : tuple of int
         Test frames the method reported lost (R = 0, MD excluded).
+    lost_reasons : tuple of str
+        Why, frame by frame (``Prediction.lost_reason``).
     low_confidence : tuple of int
         Test frames whose roadmap came through a fallback tier (MRC only).
     learning_time_s : float
@@ -120,6 +120,7 @@ class MethodResult:
     reason: str = ""
     scores: tuple[FrameScore, ...] = ()
     lost: tuple[int, ...] = ()
+    lost_reasons: tuple[str, ...] = ()
     low_confidence: tuple[int, ...] = ()
     learning_time_s: float = float("nan")
     ms_per_frame: tuple[float, ...] = ()
@@ -239,6 +240,7 @@ class RealEvaluation:
                 f"MD/static {self.ratio_to_static(res.label):.2f}, learning "
                 f"{res.learning_time_s:.2f} s, {res.median_ms:.1f} ms/frame"
                 + (f"; {res.model_note}" if res.model_note else "")
+                + (f"; lost: {res.lost_reasons[0]}" if res.lost_reasons else "")
             )
         return out
 
@@ -409,7 +411,7 @@ def _run_method(
     except MRCError as exc:
         return MethodResult(label, method, preset, "failed", f"{type(exc).__name__}: {exc}")
     model_note = _model_note(comp)
-    scores, lost, low, ms, back = [], [], [], [], []
+    scores, lost, low, ms, back, reasons = [], [], [], [], [], []
     scale = 1.0 if spacing is None else float(spacing)
     masks = np.zeros((len(scored), *frames.shape[1:]), bool) if keep_masks else None
     try:
@@ -430,6 +432,7 @@ def _run_method(
             back.append(float(true_dist[pred_cl].mean()) * scale if pred_cl.any() else float("nan"))
             if pred.lost:
                 lost.append(k)
+                reasons.append(str(getattr(pred, "lost_reason", "")))
             elif getattr(pred, "low_confidence", False):
                 low.append(k)
     except MRCError as exc:
@@ -441,6 +444,7 @@ def _run_method(
         status="ok",
         scores=tuple(scores),
         lost=tuple(lost),
+        lost_reasons=tuple(reasons),
         low_confidence=tuple(low),
         learning_time_s=float(comp.learning_time_s),
         ms_per_frame=tuple(ms),
@@ -725,6 +729,7 @@ def write_csv(path: str | Path, ev: RealEvaluation) -> Path:
         if not res.ok:
             rows.append({"method": res.label, "status": res.status, "reason": res.reason})
             continue
+        why = dict(zip(res.lost, res.lost_reasons, strict=True))
         for s, ms, back in zip(res.scores, res.ms_per_frame, res.md_back, strict=True):
             rows.append(
                 {
@@ -738,7 +743,7 @@ def write_csv(path: str | Path, ev: RealEvaluation) -> Path:
                     f"md_back_{unit}": back,
                     f"static_md_{unit}": static_md.get(s.frame),
                     "ms": round(ms, 3),
-                    "reason": "",
+                    "reason": why.get(s.frame, ""),
                 }
             )
 

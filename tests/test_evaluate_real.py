@@ -182,3 +182,18 @@ def test_cli_bad_range_is_an_mrc_error(tmp_path, small_phantom):
     np.save(path, np.ascontiguousarray(small_phantom.frames[:4, ::2, ::2]))
     with pytest.raises(MRCError, match=r"^--train: frame 4 is out of range for 4 frames"):
         _cli(["evaluate-real", str(path), "--train", "0-9", "--test", "3"])
+
+
+def test_xa_run_without_injection_reports_crd_not_applicable():
+    from mrc.io import load_sequence
+
+    seq = load_sequence(require_shared_data("xa", "XA-MONO2-8-12x-catheter.dcm"))
+    ev = evaluate_real(seq, methods=("crd",))
+    assert ev.phase_kind == "uniform" and ev.phase == tuple(range(12))
+    assert ev.train == (0, 1, 2, 3, 4) and ev.test == tuple(range(5, 12))
+    assert "vesselness" in ev.segmentation
+    assert any("vesselness alone" in n for n in ev.notes)
+    crd = ev.get("crd")
+    assert crd.status == "not applicable" and "diaphragm" in crd.reason
+    assert ev.get("static").ok and math.isnan(ev.ratio_to_static("crd"))
+    assert any("not applicable" in line for line in ev.lines())
