@@ -15,9 +15,9 @@ What this measures, honestly:
   branches, may hold the catheter, and changes from frame to frame with the filling and
   the noise, so even a perfect motion compensation does not score MD = 0 or R = 1.
 * The test frames are contrasted: the vessels are visible in them, unlike the live frames
-  the paper scores (where the contrast has washed out). Methods that register image
-  content (WSSD, dense flow) can lock onto the visible vessels here, which they could not
-  do on a live frame; MRC tracks only the non-vascular corners, as on live frames.
+  the paper scores (where the contrast has washed out), so a test frame looks like the
+  reference and tracking is easier than in practice, most of all for the dense-flow
+  baseline, whose flow is computed over the whole image, vessels included.
 * MD is in pixels when the run has no pixel spacing (many anonymised XA files have none).
 
 Convention: frame indices are positions in the whole sequence.
