@@ -155,8 +155,8 @@ class Session:
         if self.phase is not None:
             lines.append(_score_line(self.phase, cf))
         if self.mask is not None:
-            lines.append(f"vessel mask: {int(self.mask.sum())} pixels, "
-                         f"{self.mask.mean():.1%} of the image ({self.mask_source})")
+            lines.append(f"vessel mask: {int(self.mask.sum())} pixels ({self.mask_source}), "
+                         f"{self.mask.mean():.1%} of the image")
             warning = auto.mask_area_note(self.mask, self.fov_mask)
             if warning:
                 lines.append(f"**warning:** {warning}")
@@ -412,7 +412,13 @@ def toggle_component(session: Session, x: float, y: float) -> str:
         if session.response is None:
             _compute_response(session)
         thr = session.response.threshold if session.threshold is None else session.threshold
-        cand = session.response.image > thr
+        # the components the automatic mask is made of (seeds grown by hysteresis), so a
+        # dropped component comes back whole
+        try:
+            cand = auto.segment_vessels(session.response, threshold=thr,
+                                        min_size=session.min_size)
+        except InputError:
+            cand = np.zeros(mask.shape, bool)
         if not cand[row, col]:
             # a click beside a thin vessel: take the strongest response within 3 pixels
             r0, c0 = max(row - 3, 0), max(col - 3, 0)

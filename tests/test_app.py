@@ -142,6 +142,13 @@ def test_mask_threshold_component_toggle_and_autosave(tmp_path, phantom_dir):
     assert len(list((s.workdir / "mask-history").glob("mask-*.png"))) >= 1
     cb.toggle_component(s, x, y)
     assert s.mask[y, x]
+    np.testing.assert_array_equal(s.mask, base)  # the component comes back whole
+    sizes = np.bincount(labels.ravel())[1:]
+    rows, cols = np.nonzero(labels == np.argmin(sizes) + 1)  # also a small, grown one
+    x, y = cols[len(cols) // 2], rows[len(rows) // 2]
+    cb.toggle_component(s, x, y)
+    cb.toggle_component(s, x, y)
+    np.testing.assert_array_equal(s.mask, base)
     with pytest.raises(InputError, match="outside"):
         cb.toggle_component(s, 9999, 3)
 
