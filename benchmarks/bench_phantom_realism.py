@@ -24,11 +24,17 @@ import time
 
 import cv2
 import numpy as np
-from scipy import ndimage as ndi
 
 from mrc.fov import detect_field_of_view
 from mrc.io import load_sequence
-from mrc.phantom import HALFWIDTH_BINS, Realism, make_phantom, measure_realism, noise_std
+from mrc.phantom import (
+    HALFWIDTH_BINS,
+    Realism,
+    make_phantom,
+    measure_realism,
+    noise_std,
+    unshadowed_fov,
+)
 
 RCA = "xa-rca-fodicom/HasFragmentSequence.dcm"
 XA12 = "xa/XA-MONO2-8-12x-catheter.dcm"
@@ -44,12 +50,8 @@ def rca_background_fov(frames: np.ndarray) -> np.ndarray:
     leaf at the bottom (rows > 451), the wedge filter on the left (columns < 54) and two
     radiopaque markers (static over all 96 frames while the heart moves).
     """
-    exposed = detect_field_of_view(frames, margin_px=0)
-    depth = ndi.distance_transform_edt(np.pad(exposed, 1, constant_values=True))[1:-1, 1:-1]
-    fov = depth > 16
-    fov[:22] = False
-    fov[452:] = False
-    fov[:, :54] = False
+    fov = unshadowed_fov(frames)
+    fov[:22], fov[452:], fov[:, :54] = False, False, False
     yy, xx = np.mgrid[0:frames.shape[1], 0:frames.shape[2]]
     for x, y in ((326, 33), (473, 181)):
         fov &= np.hypot(xx - x, yy - y) > 7

@@ -24,7 +24,6 @@ MONOCHROME2 display); masks are ``(H, W)`` bool.
 
 from __future__ import annotations
 
-import dataclasses
 import logging
 from dataclasses import dataclass
 
@@ -40,6 +39,7 @@ __all__ = [
     "ContrastPhase",
     "VesselResponse",
     "contrast_score",
+    "default_min_size",
     "detect_contrast_phase",
     "mask_area_note",
     "pick_reference",
@@ -107,21 +107,19 @@ def _downsample(frame: np.ndarray) -> tuple[np.ndarray, float]:
     return cv2.resize(frame, size, interpolation=cv2.INTER_AREA), scale
 
 
+def _disk(radius: int) -> np.ndarray:
+    return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1, 2 * radius + 1))
+
+
 def _inner_fov(fov: np.ndarray | None, shape: tuple[int, int], margin: int) -> np.ndarray:
     """The field of view shrunk by ``margin`` pixels; the image border counts as outside."""
     inside = np.ones(shape, bool) if fov is None else np.asarray(fov, bool)
     if margin <= 0:
         return inside.copy()
-    k = 2 * margin + 1
-    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k))
     out = cv2.erode(
-        inside.astype(np.uint8), kernel, borderType=cv2.BORDER_CONSTANT, borderValue=0
+        inside.astype(np.uint8), _disk(margin), borderType=cv2.BORDER_CONSTANT, borderValue=0
     )
     return out.astype(bool)
-
-
-def _disk(radius: int) -> np.ndarray:
-    return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1, 2 * radius + 1))
 
 
 def _hessian_ridges(image: np.ndarray, sigmas: tuple[float, ...]) -> np.ndarray:
@@ -168,14 +166,22 @@ def vesselness(
     frame = np.asarray(frame)
     if frame.ndim != 2:
         raise InputError(f"frame: expected (H, W), got shape {frame.shape}")
+    return _vesselness_of_log(_log_image(frame), sigmas, fov_mask)
+
+
+def _vesselness_of_log(
+    log_img: np.ndarray, sigmas: tuple[float, ...] | None, fov_mask: np.ndarray | None
+) -> np.ndarray:
+    """:func:`vesselness` of an image already in the log domain (:func:`_log_image`)."""
+    shape = log_img.shape
     if sigmas is None:
-        k = max(frame.shape) / 512.0
+        k = max(shape) / 512.0
         sigmas = tuple(max(0.75, s * k) for s in _VESSEL_SIGMAS_512)
-    v = frangi(_log_image(frame), sigmas=sigmas, black_ridges=True, mode="reflect")
+    v = frangi(log_img, sigmas=sigmas, black_ridges=True, mode="reflect")
     v = np.asarray(v, np.float32)
-    inner = _inner_fov(fov_mask, frame.shape, margin=int(np.ceil(2 * max(sigmas))))
+    inner = _inner_fov(fov_mask, shape, margin=int(np.ceil(2 * max(sigmas))))
     if not inner.any():
-        inner = np.ones(frame.shape, bool)
+        inner = np.ones(shape, bool)
     v[~inner] = 0.0
     scale = float(np.percentile(v[inner], 99.5))
     return v / scale if scale > 0 else v
@@ -257,8 +263,7 @@ def contrast_score(frames: np.ndarray, *, fov_mask: np.ndarray | None = None) ->
     if not inner.any():
         inner = np.ones((h, w), bool)
     ridges = np.stack([_hessian_ridges(s, _SCORE_SIGMAS) for s in small])
-    reach = max(2, h // 12)
-    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * reach + 1, 2 * reach + 1))
+    kernel = _disk(max(2, h // 12))
     background = np.min([cv2.dilate(r, kernel) for r in ridges], axis=0)
     excess = np.maximum(ridges - background, 0.0)[:, inner]
     return excess.mean(axis=1, dtype=np.float64)
@@ -495,29 +500,28 @@ class VesselResponse:
     darkness: np.ndarray | None = None
 
 
-def _darkness(frame: np.ndarray) -> np.ndarray:
-    """Local darkness of each pixel: (surroundings - pixel) / robust std, log domain."""
-    log_img = _log_image(frame)
-    sigma = _DARKNESS_SIGMA_512 * max(frame.shape) / 512.0
+def _darkness(log_img: np.ndarray) -> np.ndarray:
+    """Local darkness of each pixel of a log image: (surroundings - pixel) / robust std."""
+    sigma = _DARKNESS_SIGMA_512 * max(log_img.shape) / 512.0
     diff = cv2.GaussianBlur(log_img, (0, 0), sigma) - log_img
     noise = float(1.4826 * np.median(np.abs(diff - np.median(diff)))) or 1e-6
     return (diff / noise).astype(np.float32)
 
 
 def _subtraction_z(
-    frames: np.ndarray, reference: int, others: list[int], inner: np.ndarray
+    frames: np.ndarray, ref: np.ndarray, others: list[int], inner: np.ndarray
 ) -> tuple[np.ndarray, int]:
-    """Log-domain digital subtraction: (z-score image, frame subtracted), (H, W) float32."""
+    """Log-domain digital subtraction of the log reference ``ref``: (z-score, frame used)."""
     h, w = frames.shape[1:]
-    ref = _log_image(frames[reference])
 
     def blur(x: np.ndarray, sigma: float) -> np.ndarray:
         return cv2.GaussianBlur(x, (0, 0), sigma)
 
     ref_b = blur(ref, 3.0)
-    logs = {i: _log_image(frames[i]) for i in others}
-    cost = [float(np.mean(np.abs(blur(logs[i], 3.0) - ref_b)[inner])) for i in others]
+    cost = [float(np.mean(np.abs(blur(_log_image(frames[i]), 3.0) - ref_b)[inner]))
+            for i in others]
     match = others[int(np.argmin(cost))]
+    matched = _log_image(frames[match])
     lo, hi = np.percentile(ref[inner], (0.5, 99.5))
 
     def to8(x: np.ndarray) -> np.ndarray:
@@ -525,11 +529,11 @@ def _subtraction_z(
 
     # Blurred images: the flow follows breathing and the heart, not the vessels.
     flow = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM).calc(
-        to8(ref), to8(logs[match]), None
+        to8(ref), to8(matched), None
     )
     yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
     warped = cv2.remap(
-        logs[match],
+        matched,
         xx + flow[..., 0],
         yy + flow[..., 1],
         cv2.INTER_LINEAR,
@@ -580,8 +584,9 @@ def vessel_response(
     t, h, w = frames.shape
     if not 0 <= int(reference) < t:
         raise InputError(f"reference: frame {reference} is out of range for {t} frames")
-    support = vesselness(frames[reference], fov_mask=fov_mask)
-    darkness = _darkness(frames[reference])
+    ref_log = _log_image(frames[reference])
+    support = _vesselness_of_log(ref_log, None, fov_mask)
+    darkness = _darkness(ref_log)
     contrast = {int(i) for i in contrast_frames}
     others = [i for i in range(t) if i not in contrast]
     if not others:
@@ -591,12 +596,24 @@ def vessel_response(
     inner = _inner_fov(fov_mask, (h, w), margin=4)
     if not inner.any():
         inner = np.ones((h, w), bool)
-    z, match = _subtraction_z(frames, int(reference), others, inner)
+    z, match = _subtraction_z(frames, ref_log, others, inner)
     gate = np.clip(z / _SUBTRACTION_Z, 0.0, 1.0)
     seed = (gate * np.maximum(support, z / _SUBTRACTION_UNIT)).astype(np.float32)
     return VesselResponse(
         seed, "subtraction", _MASK_THRESHOLD, match, support, subtraction=z, darkness=darkness
     )
+
+
+def default_min_size(shape: tuple[int, ...]) -> int:
+    """The smallest vessel component kept by default: 100 px at 512x512, scaled by area.
+
+    Parameters
+    ----------
+    shape : tuple of int
+        ``(H, W)`` or ``(T, H, W)``; the last two are the frame size.
+    """
+    h, w = shape[-2:]
+    return max(16, round(100 * h * w / 512**2))
 
 
 def segment_vessels(
@@ -632,11 +649,13 @@ def segment_vessels(
     """
     if not isinstance(response, VesselResponse):
         frame = np.asarray(response)
+        if frame.ndim != 2:
+            raise InputError(f"response: expected (H, W), got shape {frame.shape}")
+        log_img = _log_image(frame)
+        v = _vesselness_of_log(log_img, None, fov_mask)
         response = VesselResponse(
-            vesselness(frame, fov_mask=fov_mask), "vesselness", _MASK_THRESHOLD, None,
-            darkness=_darkness(frame),
+            v, "vesselness", _MASK_THRESHOLD, None, v, darkness=_darkness(log_img)
         )
-        response = dataclasses.replace(response, support=response.image)
     cut = response.threshold if threshold is None else float(threshold)
     seeds = response.image > cut
     if response.support is not None:

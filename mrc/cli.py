@@ -150,7 +150,7 @@ def resolve_run_inputs(seq, args: argparse.Namespace) -> RunInputs:
     mask_is_auto = args.mask in (None, "auto") and (args.mask == "auto" or seq.mask is None)
     if mask_is_auto:
         response = auto.vessel_response(seq.frames, reference, contrast, fov_mask=fov)
-        min_size = max(16, round(100 * seq.frames[0].size / 512**2))
+        min_size = auto.default_min_size(seq.frames.shape)
         mask = auto.segment_vessels(response, min_size=min_size)
         matched = (
             f" minus frame {response.matched_frame}" if response.matched_frame is not None else ""

@@ -432,8 +432,8 @@ def _run_method(
             back.append(float(true_dist[pred_cl].mean()) * scale if pred_cl.any() else float("nan"))
             if pred.lost:
                 lost.append(k)
-                reasons.append(str(getattr(pred, "lost_reason", "")))
-            elif getattr(pred, "low_confidence", False):
+                reasons.append(pred.lost_reason)
+            elif pred.low_confidence:
                 low.append(k)
     except MRCError as exc:
         return MethodResult(label, method, preset, "failed", f"{type(exc).__name__}: {exc}")
@@ -606,7 +606,7 @@ def evaluate_real(
             f"frames {_ranges(outside)} lie outside the contrast phase; they are segmented as "
             "contrasted frames"
         )
-    min_size = max(16, round(100 * h * w / 512**2))
+    min_size = auto.default_min_size((h, w))
 
     def segment(k: int) -> tuple[np.ndarray, str]:
         response = auto.vessel_response(frames, k, contrasted, fov_mask=fov)
@@ -936,23 +936,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     """``python -m mrc.evaluate_real INPUT [flags]``: the same as ``mrc evaluate-real``."""
     import sys
 
-    parser = argparse.ArgumentParser(prog="mrc")
-    parser.add_argument("-v", "--verbose", action="store_true", help="more output")
-    add_evaluate_real_parser(parser.add_subparsers(dest="command", required=True))
+    from mrc.cli import main as cli_main
+
     argv = list(sys.argv[1:] if argv is None else argv)
-    verbose = "-v" in argv or "--verbose" in argv
-    argv = [a for a in argv if a not in ("-v", "--verbose")]
-    args = parser.parse_args(
-        ["-v", "evaluate-real", *argv] if verbose else ["evaluate-real", *argv]
-    )
-    logging.basicConfig(
-        level=logging.INFO if args.verbose else logging.WARNING, format="mrc: %(message)s"
-    )
-    try:
-        return int(args.func(args))
-    except MRCError as exc:
-        print(f"mrc: error: {exc}", file=sys.stderr)
-        return 1
+    verbose = [a for a in argv if a in ("-v", "--verbose")][:1]  # a flag of ``mrc`` itself
+    return cli_main([*verbose, "evaluate-real", *(a for a in argv if a not in verbose)])
 
 
 if __name__ == "__main__":

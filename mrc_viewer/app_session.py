@@ -254,7 +254,7 @@ def _set_sequence(session: Session, seq, truth, progress: Callable | None) -> st
         session.reference = auto.pick_reference(frames, session.contrast_frames,
                                                 energy=session.phase.energy)
         session.notes.append(f"reference frame {session.reference} picked near end-expiration")
-    session.min_size = max(16, round(100 * frames[0].size / 512**2))
+    session.min_size = auto.default_min_size(frames.shape)
     if progress:
         progress(0.8, desc="suggesting the vessel mask")
     if seq.mask is not None:

@@ -66,3 +66,40 @@ def require_shared_data(*parts: str) -> Path:
     if not path.exists():
         pytest.skip(f"shared test data not available: {path}")
     return path
+
+
+@pytest.fixture()
+def rerun_strict_mode():
+    """Rerun's strict mode on for the test (a bad log call raises instead of warning)."""
+    import rerun as rr
+
+    before = rr.strict_mode()
+    rr.set_strict_mode(True)
+    yield
+    rr.set_strict_mode(before)
+
+
+def lk_error_against_truth(
+    ph, t: int, allowed: np.ndarray, max_corners: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Pyramidal LK of Shi-Tomasi corners from a phantom's reference to frame ``t``.
+
+    Returns
+    -------
+    tracked : ndarray, shape (N,), bool
+        LK status of each corner.
+    error : ndarray, shape (N,), float
+        Distance of each tracked flow from the true displacement, pixels.
+    true : ndarray, shape (N, 2), float
+        The true displacement at each corner, pixels.
+    """
+    ref = ph.frames[ph.reference]
+    corners = cv2.goodFeaturesToTrack(ref, max_corners, 0.01, 7, mask=allowed)
+    assert corners is not None
+    p0 = corners.reshape(-1, 2).astype(np.float32)
+    p1, status, _ = cv2.calcOpticalFlowPyrLK(
+        ref, ph.frames[t], p0, None, winSize=(21, 21), maxLevel=3,
+        criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01))
+    xi, yi = np.rint(p0[:, 0]).astype(int), np.rint(p0[:, 1]).astype(int)
+    true = ph.true_displacement[t, yi, xi]
+    return status.ravel() == 1, np.linalg.norm(p1 - p0 - true, axis=1), true

@@ -28,13 +28,7 @@ from mrc_viewer.sinks import file_recording
 OLD_MESSAGE = r"no \(vascular, non-vascular\) corner pair has a Pearson coefficient above rho_th"
 
 
-@pytest.fixture(autouse=True)
-def strict_mode():
-    """Recordings of these tests are made with Rerun's strict mode on."""
-    before = rr.strict_mode()
-    rr.set_strict_mode(True)
-    yield
-    rr.set_strict_mode(before)
+pytestmark = pytest.mark.usefixtures("rerun_strict_mode")
 
 
 @pytest.fixture(scope="module")

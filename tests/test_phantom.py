@@ -7,6 +7,7 @@ import json
 import cv2
 import numpy as np
 import pytest
+from conftest import lk_error_against_truth
 
 from mrc.errors import InputError, SequenceError
 from mrc.phantom import Phantom, invert_displacement, load_truth, make_phantom, write_phantom
@@ -264,21 +265,11 @@ def test_realistic_mode() -> None:
 
 
 def test_lk_tracks_soft_tissue(ph: Phantom) -> None:
-    ref = ph.frames[ph.reference]
     vessels = cv2.dilate((ph.reference_mask | ph.catheter_mask).astype(np.uint8), _disk(15)) > 0
     fov = cv2.erode(ph.fov_mask.astype(np.uint8), _disk(81)) > 0
     allowed = (fov & ~vessels & ~ph.static_mask).astype(np.uint8) * 255
-    corners = cv2.goodFeaturesToTrack(ref, 1000, 0.01, 7, mask=allowed)
-    assert corners is not None and len(corners) >= 300
-    p0 = corners.reshape(-1, 2).astype(np.float32)
-    t = 45
-    p1, status, _ = cv2.calcOpticalFlowPyrLK(
-        ref, ph.frames[t], p0, None, winSize=(21, 21), maxLevel=3,
-        criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01))
-    ok = status.ravel() == 1
-    xi, yi = np.rint(p0[:, 0]).astype(int), np.rint(p0[:, 1]).astype(int)
-    true = ph.true_displacement[t, yi, xi]
+    ok, err, true = lk_error_against_truth(ph, 45, allowed, 1000)
+    assert len(ok) >= 300
     assert np.linalg.norm(true, axis=1).max() > 10
-    err = np.linalg.norm(p1 - p0 - true, axis=1)[ok]
     assert ok.mean() > 0.95
-    assert np.median(err) < 0.5
+    assert np.median(err[ok]) < 0.5

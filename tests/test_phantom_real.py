@@ -12,11 +12,20 @@ import json
 import cv2
 import numpy as np
 import pytest
+from conftest import lk_error_against_truth
 from scipy import ndimage as ndi
 
 from mrc.errors import InputError
 from mrc.fov import detect_field_of_view
-from mrc.phantom import Phantom, load_truth, make_phantom, measure_realism, noise_std, write_phantom
+from mrc.phantom import (
+    Phantom,
+    load_truth,
+    make_phantom,
+    measure_realism,
+    noise_std,
+    unshadowed_fov,
+    write_phantom,
+)
 
 RCA = ("xa-rca-fodicom", "HasFragmentSequence.dcm")
 MARKERS = ((326, 33), (473, 181))  # radiopaque markers fixed to the tube in the RCA run
@@ -30,13 +39,13 @@ SATO_OFF_TOL = 0.25        # relative, vesselness away from the arteries (textur
 
 
 def _rca_fov(frames: np.ndarray) -> np.ndarray:
-    """Unshadowed field of view of the RCA run (as benchmarks/bench_phantom_realism.py)."""
-    exposed = detect_field_of_view(frames, margin_px=0)
-    depth = ndi.distance_transform_edt(np.pad(exposed, 1, constant_values=True))[1:-1, 1:-1]
-    fov = depth > 16
-    fov[:22] = False
-    fov[452:] = False
-    fov[:, :54] = False
+    """Unshadowed field of view of the RCA run (as benchmarks/bench_phantom_realism.py).
+
+    The exposure less its penumbra, less what is fixed to the tube there: the top penumbra
+    at the image edge, the leaf at the bottom, the wedge filter on the left and two markers.
+    """
+    fov = unshadowed_fov(frames)
+    fov[:22], fov[452:], fov[:, :54] = False, False, False
     yy, xx = np.mgrid[0:frames.shape[1], 0:frames.shape[2]]
     for x, y in MARKERS:
         fov &= np.hypot(xx - x, yy - y) > 7
@@ -197,25 +206,16 @@ def test_existing_modes_are_far_noisier_than_the_real_run(background: np.ndarray
 
 
 def test_lk_tracks_the_real_texture(ph: Phantom) -> None:
-    ref = ph.frames[ph.reference]
     vessels = cv2.dilate((ph.reference_mask | ph.catheter_mask).astype(np.uint8),
                          np.ones((15, 15), np.uint8)) > 0
     inner = ndi.distance_transform_edt(~ph.static_mask) > 30
     allowed = (inner & ~vessels).astype(np.uint8) * 255
-    corners = cv2.goodFeaturesToTrack(ref, 500, 0.01, 7, mask=allowed)
-    assert corners is not None and len(corners) >= 100
-    p0 = corners.reshape(-1, 2).astype(np.float32)
-    t = ph.n_frames - 1 - int(np.argmax(ph.respiratory_state[::-1]))
-    p1, status, _ = cv2.calcOpticalFlowPyrLK(
-        ref, ph.frames[t], p0, None, winSize=(21, 21), maxLevel=3,
-        criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01))
-    ok = status.ravel() == 1
-    xi, yi = np.rint(p0[:, 0]).astype(int), np.rint(p0[:, 1]).astype(int)
-    true = ph.true_displacement[t, yi, xi]
+    deepest = ph.n_frames - 1 - int(np.argmax(ph.respiratory_state[::-1]))
+    ok, err, true = lk_error_against_truth(ph, deepest, allowed, 500)
+    assert len(ok) >= 100
     assert np.linalg.norm(true, axis=1).max() > 8
-    err = np.linalg.norm(p1 - p0 - true, axis=1)[ok]
     assert ok.mean() > 0.9
-    assert np.median(err) < 0.5
+    assert np.median(err[ok]) < 0.5
 
 
 def test_write_phantom_marks_the_real_background(background: np.ndarray, fov: np.ndarray,

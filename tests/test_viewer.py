@@ -50,13 +50,7 @@ SECRETS = ("Doe^Jane", "12345", "General Hospital")
 # --------------------------------------------------------------------------- helpers
 
 
-@pytest.fixture(autouse=True)
-def strict_mode():
-    """Every recording of these tests is made with Rerun's strict mode on."""
-    before = rr.strict_mode()
-    rr.set_strict_mode(True)
-    yield
-    rr.set_strict_mode(before)
+pytestmark = pytest.mark.usefixtures("rerun_strict_mode")
 
 
 class Rrd:

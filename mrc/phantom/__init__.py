@@ -18,10 +18,12 @@ Examples
 True
 """
 
+from mrc.phantom._background import unshadowed_fov
 from mrc.phantom._io import Truth, load_truth, write_phantom
 from mrc.phantom._motion import invert_displacement
 from mrc.phantom._phantom import Phantom, make_phantom
 from mrc.phantom._realism import HALFWIDTH_BINS, Realism, measure_realism, noise_std
 
 __all__ = ["HALFWIDTH_BINS", "Phantom", "Realism", "Truth", "invert_displacement",
-           "load_truth", "make_phantom", "measure_realism", "noise_std", "write_phantom"]
+           "load_truth", "make_phantom", "measure_realism", "noise_std", "unshadowed_fov",
+           "write_phantom"]

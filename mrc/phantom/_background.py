@@ -284,6 +284,32 @@ def _extend(img: np.ndarray, valid: np.ndarray, decay: float) -> np.ndarray:
     return np.where(valid, img, out).astype(np.float32)
 
 
+def unshadowed_fov(frames: np.ndarray, *, penumbra_px: float = _SHADOW_PX) -> np.ndarray:
+    """Where the patient is seen unshadowed, by default: the exposure less its penumbra.
+
+    Parameters
+    ----------
+    frames : ndarray, shape (K, H, W)
+        Real frames before contrast.
+    penumbra_px : float
+        Width of the collimator penumbra removed from the exposed region, pixels.
+
+    Returns
+    -------
+    ndarray, shape (H, W), bool
+        The exposed region (:func:`mrc.fov.detect_field_of_view`) eroded by ``penumbra_px``.
+    """
+    from mrc.fov import detect_field_of_view
+
+    return _inside_by(detect_field_of_view(frames, margin_px=0), penumbra_px)
+
+
+def _inside_by(region: np.ndarray, px: float) -> np.ndarray:
+    """The pixels of ``region`` more than ``px`` from its border (the image edge is not one)."""
+    depth = ndi.distance_transform_edt(np.pad(region, 1, constant_values=True))[1:-1, 1:-1]
+    return depth > px
+
+
 def prepare_background(frames: np.ndarray, fov: np.ndarray | None, *, pad: int,
                        scale: float) -> Background:
     """Static anatomy, collimator transmission and noise model of a real background.
@@ -319,13 +345,12 @@ def prepare_background(frames: np.ndarray, fov: np.ndarray | None, *, pad: int,
     integer_valued = bool(np.all(frames == np.round(frames)))
     exposed = detect_field_of_view(frames, margin_px=0)
     if fov is None:
-        depth = ndi.distance_transform_edt(np.pad(exposed, 1, constant_values=True))[1:-1, 1:-1]
-        fov = depth > _SHADOW_PX * scale
+        fov = _inside_by(exposed, _SHADOW_PX * scale)
         if fov.sum() < 0.05 * h * w:
             fov = exposed
     exposed = exposed | fov
-    depth = ndi.distance_transform_edt(np.pad(exposed, 1, constant_values=True))[1:-1, 1:-1]
-    region = (depth > 15) if (depth > 15).sum() > 2000 else exposed
+    inner = _inside_by(exposed, 15)
+    region = inner if inner.sum() > 2000 else exposed
     if k >= 2:
         first = np.median(frames, axis=0).astype(np.float32)
         matched = match_gain(frames, first, region)
