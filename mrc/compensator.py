@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import logging
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
@@ -276,6 +276,19 @@ def check_fit_inputs(
         fov_mask=fov,
         window=window,
     )
+
+
+@dataclass
+class _Degraded:
+    """What :meth:`Compensator._degrade` made of a frame the paper's model cannot predict."""
+
+    flow_v: np.ndarray
+    valid: np.ndarray
+    tier: str = ""
+    why: list[str] = field(default_factory=list)
+    n_inlier: int | None = None
+    rejected: tuple[np.ndarray, np.ndarray] | None = None
+    failed: bool = False
 
 
 class Compensator:
@@ -589,33 +602,15 @@ class Compensator:
             if not cfg.fallback:
                 lost_reason = reason
             else:
-                # Faithful first: the paper's model gives no roadmap here; fill the
-                # corners it cannot predict, tier by tier, and mark the frame.
+                fb = self._degrade(flow_n, flow_t, tracked, flow_v, valid)
+                flow_v, valid, extra_inlier, extra_rejected = (
+                    fb.flow_v, fb.valid, fb.n_inlier, fb.rejected
+                )
+                tier = fb.tier or tier
                 if model.fallback != "affine":
                     why.append(reason)
-                enough = False
-                if self._floor is not None:
-                    floor = self._fill_from_floor(flow_t, tracked, flow_v, valid)
-                    flow_v, valid, extra_inlier, extra_rejected, n_filled = floor
-                    covered = self._floor_covered
-                    frac = float(valid[covered].mean()) if covered.any() else 0.0
-                    tier = "floor"
-                    why.append(
-                        f"{n_filled} vascular corners predicted from pairs with rho > "
-                        f"fallback_rho_floor={cfg.fallback_rho_floor:g}"
-                        if n_filled
-                        else f"no pair with rho > fallback_rho_floor={cfg.fallback_rho_floor:g} "
-                        "could predict a missing corner"
-                    )
-                    enough = frac >= cfg.min_valid_vascular_fraction
-                if not enough:
-                    affine = self._fill_from_affine(flow_n, tracked, flow_v, valid)
-                    if isinstance(affine, str):
-                        lost_reason = "; ".join([*why, f"affine fallback failed: {affine}"])
-                    else:
-                        flow_v, valid, note = affine
-                        tier = "affine"
-                        why.append(note)
+                why.extend(fb.why)
+                lost_reason = "; ".join(why) if fb.failed else ""
         lost = bool(lost_reason)
         low_confidence = bool(tier) and not lost
         confidence_reason = f"fallback {tier}: {'; '.join(why)}" if low_confidence else ""
@@ -670,6 +665,47 @@ class Compensator:
             fallback=tier if low_confidence else "",
             confidence_reason=confidence_reason,
         )
+
+    def _degrade(
+        self,
+        flow_n: np.ndarray,
+        flow_t: np.ndarray,
+        tracked: np.ndarray,
+        flow_v: np.ndarray,
+        valid: np.ndarray,
+    ) -> _Degraded:
+        """Fill the vascular corners the paper's model cannot predict, tier by tier.
+
+        Tier 1 (when a floor selection exists) takes the floor pairs; tier 2, when the
+        corners covered are still under ``min_valid_vascular_fraction``, the affine fit.
+        """
+        cfg = self.config
+        out = _Degraded(flow_v, valid)
+        if self._floor is not None:
+            flow_v, valid, out.n_inlier, out.rejected, n_filled = self._fill_from_floor(
+                flow_t, tracked, flow_v, valid
+            )
+            out.flow_v, out.valid, out.tier = flow_v, valid, "floor"
+            out.why.append(
+                f"{n_filled} vascular corners predicted from pairs with rho > "
+                f"fallback_rho_floor={cfg.fallback_rho_floor:g}"
+                if n_filled
+                else f"no pair with rho > fallback_rho_floor={cfg.fallback_rho_floor:g} "
+                "could predict a missing corner"
+            )
+            covered = self._floor_covered
+            frac = float(valid[covered].mean()) if covered.any() else 0.0
+            if frac >= cfg.min_valid_vascular_fraction:
+                return out
+        affine = self._fill_from_affine(flow_n, tracked, flow_v, valid)
+        if isinstance(affine, str):
+            out.why.append(f"affine fallback failed: {affine}")
+            out.failed = True
+        else:
+            out.flow_v, out.valid, note = affine
+            out.tier = "affine"
+            out.why.append(note)
+        return out
 
     def _fill_from_floor(
         self,
