@@ -11,13 +11,13 @@ import csv
 import logging
 import sys
 from collections.abc import Sequence as SequenceABC
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from mrc.config import PRESETS, MRCConfig
-from mrc.errors import InputError, MRCError
+from mrc.errors import MRCError
+from mrc.inputs import RunInputs, build_config, resolve_run_inputs, save_mask, truth_beside
 from mrc.metrics import summarize
 from mrc.pipeline import (
     atomic_write,
@@ -29,12 +29,10 @@ from mrc.pipeline import (
 )
 
 __all__ = [
-    "RunInputs",
     "add_run_args",
     "config_from_args",
+    "inputs_from_args",
     "main",
-    "resolve_run_inputs",
-    "save_mask",
 ]
 
 log = logging.getLogger("mrc")
@@ -77,138 +75,25 @@ def add_run_args(p: argparse.ArgumentParser) -> None:
 
 def config_from_args(args: argparse.Namespace) -> MRCConfig:
     """The configuration a command line asks for."""
-    cfg = MRCConfig.preset(args.preset)
-    changes = {}
-    if args.rho_th is not None:
-        changes["rho_th"] = args.rho_th
-    if args.gof is not None:
-        changes["gof"] = args.gof
-    if getattr(args, "fallback", None) is not None:
-        changes["fallback"] = args.fallback
-    if args.vascular_corners is not None:
-        changes["max_vascular_corners"] = args.vascular_corners
-    if args.nonvascular_corners is not None:
-        changes["max_nonvascular_corners"] = args.nonvascular_corners
-    return cfg.replace(**changes) if changes else cfg
-
-
-@dataclass(frozen=True)
-class RunInputs:
-    """What a run needs besides the frames, and how each was chosen."""
-
-    reference: int
-    contrast_frames: tuple[int, ...]
-    mask: np.ndarray
-    fov_mask: np.ndarray | None
-    notes: tuple[str, ...]
-    mask_is_auto: bool
-    contrast_score: np.ndarray | None = None
-    contrast_threshold: float | None = None
-
-
-def resolve_run_inputs(seq, args: argparse.Namespace) -> RunInputs:
-    """Reference, contrasted frames, mask and FOV from the flags, the sequence or 'auto'.
-
-    Flags win; a phantom folder supplies its own values; anything else is chosen
-    automatically (:mod:`mrc.auto`, :mod:`mrc.fov`) and listed in ``notes``.
-    """
-    from mrc import auto
-    from mrc.io import load_mask
-
-    n = seq.frames.shape[0]
-    notes: list[str] = []
-    energy = None
-    fov = _resolve_fov(seq, args, notes)
-    phase = None
-    if args.contrast_frames in (None, "auto") and (
-        args.contrast_frames == "auto" or seq.contrast_frames is None
-    ):
-        phase = auto.detect_contrast_phase(seq.frames, fov_mask=fov)
-        energy = phase.energy
-        contrast = phase.frames
-        notes.append(
-            f"contrast frames {contrast[0]}-{contrast[-1]} detected automatically ({phase.note})"
-        )
-    elif args.contrast_frames is None:
-        contrast = tuple(seq.contrast_frames)
-    else:
-        contrast = parse_frame_range(args.contrast_frames, n)
-
-    if args.reference in (None, "auto") and (args.reference == "auto" or seq.reference is None):
-        reference = auto.pick_reference(seq.frames, contrast, energy=energy)
-        notes.append(f"reference frame {reference} picked automatically")
-    elif args.reference is None:
-        reference = int(seq.reference)
-    else:
-        try:
-            reference = int(args.reference)
-        except ValueError:
-            raise InputError(
-                f"--reference: expected a frame index or 'auto', got {args.reference!r}"
-            ) from None
-
-    mask_is_auto = args.mask in (None, "auto") and (args.mask == "auto" or seq.mask is None)
-    if mask_is_auto:
-        response = auto.vessel_response(seq.frames, reference, contrast, fov_mask=fov)
-        min_size = auto.default_min_size(seq.frames.shape)
-        mask = auto.segment_vessels(response, min_size=min_size)
-        matched = (
-            f" minus frame {response.matched_frame}" if response.matched_frame is not None else ""
-        )
-        notes.append(
-            f"vessel mask segmented automatically from the {response.kind} image{matched} "
-            f"({int(mask.sum())} pixels, {mask.mean():.1%} of the image)"
-        )
-        warning = auto.mask_area_note(mask, fov)
-        if warning:
-            notes.append(f"warning: {warning}")
-    elif args.mask is None:
-        mask = seq.mask
-    else:
-        mask = load_mask(args.mask, seq.frames.shape[1:])
-
-    return RunInputs(
-        reference=reference,
-        contrast_frames=tuple(contrast),
-        mask=mask,
-        fov_mask=fov,
-        notes=tuple(notes),
-        mask_is_auto=mask_is_auto,
-        contrast_score=energy,
-        contrast_threshold=None if phase is None else phase.threshold,
+    return build_config(
+        args.preset,
+        rho_th=args.rho_th,
+        gof=args.gof,
+        fallback=getattr(args, "fallback", None),
+        vascular_corners=args.vascular_corners,
+        nonvascular_corners=args.nonvascular_corners,
     )
 
 
-def _resolve_fov(seq, args: argparse.Namespace, notes: list[str]) -> np.ndarray | None:
-    """The field of view from ``--fov``, the sequence, or detected (then noted)."""
-    from mrc.io import load_mask
-
-    if args.fov == "none":
-        return None
-    if args.fov is None and seq.fov_mask is not None:
-        return seq.fov_mask
-    if args.fov in (None, "auto"):
-        from mrc.fov import detect_field_of_view
-
-        fov = detect_field_of_view(seq.frames)
-        if fov.all():
-            return None
-        notes.append(f"field of view detected ({fov.mean():.0%} of the image)")
-        return fov
-    return load_mask(args.fov, seq.frames.shape[1:])
-
-
-def save_mask(path: str | Path, mask: np.ndarray) -> Path:
-    """Write a vessel mask as an 8-bit PNG (0/255), atomically."""
-    import cv2
-
-    def write(tmp: Path) -> None:
-        ok, buf = cv2.imencode(".png", mask.astype(np.uint8) * 255)
-        if not ok:
-            raise InputError(f"{path}: could not encode the mask as PNG")
-        tmp.write_bytes(buf.tobytes())
-
-    return atomic_write(path, write)
+def inputs_from_args(seq, args: argparse.Namespace) -> RunInputs:
+    """:func:`mrc.inputs.resolve_run_inputs` with the values of the run flags."""
+    return resolve_run_inputs(
+        seq,
+        reference=args.reference,
+        contrast_frames=args.contrast_frames,
+        mask=args.mask,
+        fov=args.fov,
+    )
 
 
 def _background_frames(args: argparse.Namespace) -> tuple[np.ndarray, np.ndarray | None]:
@@ -257,20 +142,12 @@ def _cmd_phantom(args: argparse.Namespace) -> int:
     return 0
 
 
-def _truth_for(input_path: Path):
-    if input_path.is_dir() and (input_path / "truth.npz").is_file():
-        from mrc.phantom import load_truth
-
-        return load_truth(input_path)
-    return None
-
-
 def _cmd_compensate(args: argparse.Namespace) -> int:
     from mrc.io import load_sequence
 
     seq = load_sequence(args.input, pixel_mm=args.pixel_mm)
     config = config_from_args(args)
-    inputs = resolve_run_inputs(seq, args)
+    inputs = inputs_from_args(seq, args)
     for note in inputs.notes:
         print(f"{seq.name}: {note}")
     out = Path(args.out) if args.out else Path(f"{seq.name}-{args.method}.npz")
@@ -311,7 +188,7 @@ def _cmd_compensate(args: argparse.Namespace) -> int:
         )
     if run.model_fallback:
         print(f"{seq.name}: warning: the model fell back ({run.model_fallback}): {run.model_note}")
-    truth = _truth_for(Path(args.input))
+    truth = truth_beside(args.input)
     if truth is not None and len(live):
         scores = score_run(
             run.masks, truth.masks, live, pixel_spacing_mm=seq.pixel_spacing_mm, lost=run.lost

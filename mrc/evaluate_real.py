@@ -338,10 +338,10 @@ def parse_method_labels(text: str | Sequence[str]) -> tuple[str, ...]:
         else:
             known = sorted(set(registry) | set(VARIANTS))
             raise InputError(
-                f"--method: unknown method {item!r}; expected 'all' or some of {', '.join(known)}"
+                f"methods: unknown method {item!r}; expected 'all' or some of {', '.join(known)}"
             )
     if not labels:
-        raise InputError("--method: expected one or more methods, got none")
+        raise InputError("methods: expected one or more methods, got none")
     return tuple(dict.fromkeys(labels))
 
 
@@ -359,7 +359,7 @@ def _resolve(label: str, config: MRCConfig) -> tuple[str, MRCConfig]:
     if label in VARIANTS:
         v = VARIANTS[label]
         return v.method, v.config()
-    raise InputError(f"--method: unknown method {label!r}")
+    raise InputError(f"methods: unknown method {label!r}")
 
 
 # --- the evaluation ------------------------------------------------------------------------
@@ -848,7 +848,7 @@ def _cmd_evaluate_real(args: argparse.Namespace) -> int:
     contrast = (
         None
         if args.contrast_frames in (None, "auto")
-        else parse_frame_range(args.contrast_frames, n)
+        else parse_frame_range(args.contrast_frames, n, name="--contrast-frames")
     )
     reference = None
     if args.reference not in (None, "auto"):

@@ -73,7 +73,7 @@ def _registry() -> dict[str, Callable[..., Method]]:
 
 
 def parse_frame_range(
-    text: str, n_frames: int, *, name: str = "--contrast-frames"
+    text: str, n_frames: int, *, name: str = "contrast_frames"
 ) -> tuple[int, ...]:
     """Parse ``"A-B"`` (inclusive), ``"A,B,C"`` or ``"A"`` into sorted frame indices.
 
@@ -162,7 +162,7 @@ def fit_method(
     registry = _registry()
     if method not in registry:
         raise UnsupportedMethodError(
-            f"--method: unknown method {method!r}; expected one of {', '.join(sorted(registry))}"
+            f"method: unknown method {method!r}; expected one of {', '.join(sorted(registry))}"
         )
     check_stack(frames, "frames")
     reference, cf = validate_run_spec(frames.shape[0], reference, contrast_frames)

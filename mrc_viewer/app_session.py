@@ -31,9 +31,9 @@ import rerun.blueprint as rrb
 from scipy import ndimage
 
 from mrc import auto
-from mrc.cli import save_mask
 from mrc.config import MRCConfig
 from mrc.errors import InputError, MRCError, SequenceError
+from mrc.inputs import build_config, save_mask, truth_beside
 from mrc.io import check_mask, load_mask, load_sequence
 from mrc.metrics import summarize
 from mrc.pipeline import METHODS, atomic_write, fit_method, score_run, validate_run_spec
@@ -273,12 +273,7 @@ def load_input(session: Session, path: str | os.PathLike, *, progress: Callable 
     if progress:
         progress(0.05, desc=f"reading {path.name}")
     seq = load_sequence(path)
-    truth = None
-    if path.is_dir() and (path / "truth.npz").is_file():
-        from mrc.phantom import load_truth
-
-        truth = load_truth(path)
-    return _set_sequence(session, seq, truth, progress)
+    return _set_sequence(session, seq, truth_beside(path), progress)
 
 
 def load_demo(session: Session, *, n_frames: int = 40, n_contrast: int = 14, seed: int = 0,
@@ -588,23 +583,6 @@ def available_methods() -> list[str]:
         import mrc.baselines  # noqa: F401
     names = sorted(METHODS)
     return ["mrc", *[n for n in names if n != "mrc"]] if "mrc" in names else names
-
-
-def build_config(preset: str = "paper", *, rho_th: float | None = None,
-                 vascular_corners: int | None = None, nonvascular_corners: int | None = None,
-                 gof: bool | None = None) -> MRCConfig:
-    """The configuration from the run panel (the preset's values where None)."""
-    cfg = MRCConfig.preset(preset)
-    changes: dict[str, Any] = {}
-    if rho_th is not None:
-        changes["rho_th"] = float(rho_th)
-    if vascular_corners is not None:
-        changes["max_vascular_corners"] = int(vascular_corners)
-    if nonvascular_corners is not None:
-        changes["max_nonvascular_corners"] = int(nonvascular_corners)
-    if gof is not None:
-        changes["gof"] = bool(gof)
-    return cfg.replace(**changes) if changes else cfg
 
 
 def _recording_name(seq_name: str, method: str) -> str:

@@ -18,8 +18,9 @@ from pathlib import Path
 
 import rerun as rr
 
-from mrc.cli import add_run_args, config_from_args, resolve_run_inputs
+from mrc.cli import add_run_args, config_from_args, inputs_from_args
 from mrc.errors import MRCError
+from mrc.inputs import truth_beside
 
 __all__ = ["build_parser", "main"]
 
@@ -99,15 +100,10 @@ def _cmd_run(args: argparse.Namespace) -> int:
     seq = load_sequence(args.input, pixel_mm=args.pixel_mm)
     config = config_from_args(args)
     methods = parse_methods(args.method or ["mrc"])
-    inputs = resolve_run_inputs(seq, args)
+    inputs = inputs_from_args(seq, args)
     for note in inputs.notes:
         print(f"{seq.name}: {note}")
-    truth = None
-    input_path = Path(args.input)
-    if input_path.is_dir() and (input_path / "truth.npz").is_file():
-        from mrc.phantom import load_truth
-
-        truth = load_truth(input_path)
+    truth = truth_beside(args.input)
     run_kwargs = dict(
         reference=inputs.reference, contrast_frames=inputs.contrast_frames, mask=inputs.mask,
         fov_mask=inputs.fov_mask, method=methods, config=config, truth=truth,

@@ -519,7 +519,7 @@ def parse_methods(method: str | Sequence[str]) -> list[str]:
             if part and part not in out:
                 out.append(part)
     if not out:
-        raise InputError("--method: no method given")
+        raise InputError("method: no method given")
     return out
 
 
@@ -576,7 +576,7 @@ def record_run(
     opacity : float
         Opacity of the roadmap overlay in the default blueprint.
     notes : sequence of str
-        What was chosen automatically (from :func:`mrc.cli.resolve_run_inputs`).
+        What was chosen automatically (from :func:`mrc.inputs.resolve_run_inputs`).
     send_blueprint : bool
         Send the default blueprint with the recording.
     on_frame : callable, optional

@@ -62,7 +62,7 @@ def test_default_split_takes_the_first_part_of_the_phase():
 def test_method_labels():
     assert parse_method_labels("all") == ("mrc", "static", "wssd", "crd", "gpr", "dense")
     assert parse_method_labels("mrc,mrc-robust,mrc") == ("mrc", "mrc-robust")
-    with pytest.raises(InputError, match=r"^--method: unknown method 'nope'"):
+    with pytest.raises(InputError, match=r"^methods: unknown method 'nope'"):
         parse_method_labels("mrc,nope")
 
 
@@ -108,7 +108,7 @@ def test_rca_overlay_image(tmp_path, rca_frames, rca_eval):
         ({"train": [-1, 0, 1], "test": [5]}, r"^train: frame -1 is out of range"),
         ({"train": "0-7", "test": []}, r"^test: no test frame"),
         ({"train": "0-7", "test": "8-13", "reference": 9}, r"^reference: frame 9 is not one of"),
-        ({"train": "0-7", "test": "8-13", "methods": "nope"}, r"^--method: unknown method"),
+        ({"train": "0-7", "test": "8-13", "methods": "nope"}, r"^methods: unknown method"),
     ],
 )
 def test_bad_ranges_raise_input_error(small_phantom, kwargs, match):

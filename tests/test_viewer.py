@@ -371,7 +371,7 @@ def test_failed_run_leaves_no_file(tmp_path: Path, phantom_dir: Path, capsys) ->
     out = tmp_path / "bad.rrd"
     assert main(["run", str(phantom_dir), "--method", "nope", "--save", str(out)]) == 1
     err = capsys.readouterr().err
-    assert err.startswith("mrc-viewer: error: --method: unknown method 'nope'")
+    assert err.startswith("mrc-viewer: error: method: unknown method 'nope'")
     assert err.count("\n") == 1
     assert not out.exists() and not partial_path(out).exists()
 
@@ -380,8 +380,8 @@ def test_failed_run_leaves_no_file(tmp_path: Path, phantom_dir: Path, capsys) ->
     ("argv", "match"),
     [
         (["run", "{tmp}/missing"], "no such file"),
-        (["run", "{phantom}", "--reference", "x"], "--reference"),
-        (["run", "{phantom}", "--contrast-frames", "5-2"], "--contrast-frames"),
+        (["run", "{phantom}", "--reference", "x"], "reference: expected a frame index"),
+        (["run", "{phantom}", "--contrast-frames", "5-2"], "contrast_frames: range"),
     ],
 )
 def test_bad_input_is_one_line_and_exit_1(

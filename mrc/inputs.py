@@ -1,0 +1,242 @@
+"""What a run is given: the policy for automatic choices and the configuration.
+
+One place for what the command line, ``mrc-viewer run`` and the browser app share: the
+reference frame, the contrasted frames, the vessel mask and the field of view (given,
+from a phantom folder, or chosen automatically, each choice noted), the configuration
+from plain values, the phantom truth beside an input, and saving a mask. No argparse here:
+errors name the parameters (``reference``, ``contrast_frames``, ``mask``, ``fov``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence as SequenceABC
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from mrc.config import MRCConfig
+from mrc.errors import InputError
+from mrc.pipeline import atomic_write, parse_frame_range
+
+if TYPE_CHECKING:
+    from mrc.io import Sequence
+
+__all__ = [
+    "RunInputs",
+    "build_config",
+    "resolve_run_inputs",
+    "save_mask",
+    "truth_beside",
+]
+
+
+def build_config(
+    preset: str = "paper",
+    *,
+    rho_th: float | None = None,
+    gof: bool | None = None,
+    fallback: bool | None = None,
+    vascular_corners: int | None = None,
+    nonvascular_corners: int | None = None,
+) -> MRCConfig:
+    """A preset with the given values changed (``None`` keeps the preset's).
+
+    Examples
+    --------
+    >>> build_config("paper", rho_th=0.8).rho_th
+    0.8
+    """
+    cfg = MRCConfig.preset(preset)
+    changes: dict[str, Any] = {}
+    if rho_th is not None:
+        changes["rho_th"] = float(rho_th)
+    if gof is not None:
+        changes["gof"] = bool(gof)
+    if fallback is not None:
+        changes["fallback"] = bool(fallback)
+    if vascular_corners is not None:
+        changes["max_vascular_corners"] = int(vascular_corners)
+    if nonvascular_corners is not None:
+        changes["max_nonvascular_corners"] = int(nonvascular_corners)
+    return cfg.replace(**changes) if changes else cfg
+
+
+def truth_beside(path: str | Path):
+    """The phantom truth of a phantom folder (``truth.npz`` inside), else None."""
+    p = Path(path)
+    if p.is_dir() and (p / "truth.npz").is_file():
+        from mrc.phantom import load_truth
+
+        return load_truth(p)
+    return None
+
+
+@dataclass(frozen=True)
+class RunInputs:
+    """What a run needs besides the frames, and how each was chosen."""
+
+    reference: int
+    contrast_frames: tuple[int, ...]
+    mask: np.ndarray
+    fov_mask: np.ndarray | None
+    notes: tuple[str, ...]
+    mask_is_auto: bool
+    contrast_score: np.ndarray | None = None
+    contrast_threshold: float | None = None
+
+
+def resolve_run_inputs(
+    seq: Sequence,
+    *,
+    reference: int | str | None = None,
+    contrast_frames: str | SequenceABC[int] | None = None,
+    mask: str | Path | np.ndarray | None = None,
+    fov: str | Path | np.ndarray | None = None,
+) -> RunInputs:
+    """Reference, contrasted frames, mask and field of view: given, from the sequence, or auto.
+
+    A given value wins; ``None`` takes the sequence's own (a phantom folder has all of them)
+    and chooses automatically what it lacks; ``"auto"`` always chooses automatically
+    (:mod:`mrc.auto`, :mod:`mrc.fov`). Every automatic choice is listed in ``notes``.
+
+    Parameters
+    ----------
+    seq : mrc.io.Sequence
+    reference : int, str or None
+        A frame index (an int or its text) or ``"auto"``.
+    contrast_frames : str, sequence of int, or None
+        ``"A-B"``, ``"A,B,C"``, indices, or ``"auto"``.
+    mask : str, Path, ndarray (H, W) bool, or None
+        A mask PNG, an array, or ``"auto"``.
+    fov : str, Path, ndarray (H, W) bool, or None
+        A mask PNG, an array, ``"auto"`` or ``"none"`` (no field of view).
+
+    Returns
+    -------
+    RunInputs
+    """
+    from mrc import auto
+
+    n = seq.frames.shape[0]
+    notes: list[str] = []
+    energy = None
+    fov_mask = _resolve_fov(seq, fov, notes)
+    phase = None
+    if _is_auto(contrast_frames) and (
+        contrast_frames == "auto" or seq.contrast_frames is None
+    ):
+        phase = auto.detect_contrast_phase(seq.frames, fov_mask=fov_mask)
+        energy = phase.energy
+        contrast = phase.frames
+        notes.append(
+            f"contrast frames {contrast[0]}-{contrast[-1]} detected automatically ({phase.note})"
+        )
+    elif contrast_frames is None:
+        contrast = tuple(seq.contrast_frames)
+    elif isinstance(contrast_frames, str):
+        contrast = parse_frame_range(contrast_frames, n, name="contrast_frames")
+    else:
+        contrast = tuple(sorted({int(i) for i in contrast_frames}))
+
+    if _is_auto(reference) and (reference == "auto" or seq.reference is None):
+        reference = auto.pick_reference(seq.frames, contrast, energy=energy)
+        notes.append(f"reference frame {reference} picked automatically")
+    elif reference is None:
+        reference = int(seq.reference)
+    else:
+        try:
+            reference = int(reference)
+        except ValueError:
+            raise InputError(
+                f"reference: expected a frame index or 'auto', got {reference!r}"
+            ) from None
+
+    mask_is_auto = _is_auto(mask) and (
+        (isinstance(mask, str) and mask == "auto") or seq.mask is None
+    )
+    if mask_is_auto:
+        response = auto.vessel_response(seq.frames, reference, contrast, fov_mask=fov_mask)
+        min_size = auto.default_min_size(seq.frames.shape)
+        mask = auto.segment_vessels(response, min_size=min_size)
+        matched = (
+            f" minus frame {response.matched_frame}" if response.matched_frame is not None else ""
+        )
+        notes.append(
+            f"vessel mask segmented automatically from the {response.kind} image{matched} "
+            f"({int(mask.sum())} pixels, {mask.mean():.1%} of the image)"
+        )
+        warning = auto.mask_area_note(mask, fov_mask)
+        if warning:
+            notes.append(f"warning: {warning}")
+    elif mask is None:
+        mask = seq.mask
+    else:
+        mask = _load_mask(mask, seq.frames.shape[1:], "mask")
+
+    return RunInputs(
+        reference=reference,
+        contrast_frames=tuple(contrast),
+        mask=mask,
+        fov_mask=fov_mask,
+        notes=tuple(notes),
+        mask_is_auto=mask_is_auto,
+        contrast_score=energy,
+        contrast_threshold=None if phase is None else phase.threshold,
+    )
+
+
+def _is_auto(value: object) -> bool:
+    return value is None or (isinstance(value, str) and value == "auto")
+
+
+def _load_mask(value: str | Path | np.ndarray, shape: tuple[int, ...], name: str) -> np.ndarray:
+    from mrc.io import load_mask
+
+    if isinstance(value, np.ndarray):
+        from mrc.compensator import check_vessel_mask
+
+        if name == "mask":
+            return check_vessel_mask(value, tuple(shape), name=name)
+        if value.shape != tuple(shape) or value.dtype != bool:
+            raise InputError(
+                f"{name}: expected a bool array of shape {tuple(shape)}, got "
+                f"{value.dtype} {value.shape}"
+            )
+        return value
+    return load_mask(value, shape)
+
+
+def _resolve_fov(
+    seq: Sequence, fov: str | Path | np.ndarray | None, notes: list[str]
+) -> np.ndarray | None:
+    """The field of view given, the sequence's, or detected (then noted); "none": no FOV."""
+    if isinstance(fov, str) and fov == "none":
+        return None
+    if fov is None and seq.fov_mask is not None:
+        return seq.fov_mask
+    if _is_auto(fov):
+        from mrc.fov import detect_field_of_view
+
+        fov = detect_field_of_view(seq.frames)
+        if fov.all():
+            return None
+        notes.append(f"field of view detected ({fov.mean():.0%} of the image)")
+        return fov
+    return _load_mask(fov, seq.frames.shape[1:], "fov")
+
+
+def save_mask(path: str | Path, mask: np.ndarray) -> Path:
+    """Write a vessel mask as an 8-bit PNG (0/255), atomically."""
+    import cv2
+
+    def write(tmp: Path) -> None:
+        ok, buf = cv2.imencode(".png", mask.astype(np.uint8) * 255)
+        if not ok:
+            raise InputError(f"{path}: could not encode the mask as PNG")
+        tmp.write_bytes(buf.tobytes())
+
+    return atomic_write(path, write)
+
+

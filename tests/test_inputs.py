@@ -1,0 +1,60 @@
+"""The input policy shared by both CLIs and the app (mrc/inputs.py)."""
+
+import numpy as np
+import pytest
+
+from mrc.config import MRCConfig
+from mrc.errors import InputError
+from mrc.inputs import build_config, resolve_run_inputs, save_mask, truth_beside
+from mrc.io import load_mask, load_sequence
+
+
+def test_phantom_folder_supplies_everything(phantom_dir, small_phantom):
+    seq = load_sequence(phantom_dir)
+    got = resolve_run_inputs(seq)
+    assert got.reference == small_phantom.reference
+    assert got.contrast_frames == tuple(small_phantom.contrast_frames)
+    np.testing.assert_array_equal(got.mask, small_phantom.reference_mask)
+    assert not got.mask_is_auto and got.contrast_score is None
+    assert not any("automatically" in n for n in got.notes)
+
+
+def test_plain_values_win_and_auto_is_noted(phantom_dir, small_phantom):
+    seq = load_sequence(phantom_dir)
+    mask = small_phantom.reference_mask.copy()
+    mask[:, :256] = False
+    got = resolve_run_inputs(seq, reference="3", contrast_frames=[5, 0, 1, 2, 3, 4], mask=mask,
+                             fov="none")
+    assert got.reference == 3 and got.contrast_frames == (0, 1, 2, 3, 4, 5)
+    np.testing.assert_array_equal(got.mask, mask)
+    assert got.fov_mask is None
+    auto = resolve_run_inputs(seq, contrast_frames="auto", reference="auto")
+    assert auto.contrast_score.shape == (seq.n_frames,)
+    assert auto.contrast_threshold is not None and auto.reference in auto.contrast_frames
+    assert any(n.startswith("contrast frames") and "automatically" in n for n in auto.notes)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        ({"reference": "x"}, r"^reference: expected a frame index or 'auto'"),
+        ({"contrast_frames": "9-3"}, r"^contrast_frames: range '9-3' ends before it starts"),
+        ({"contrast_frames": "0-999"}, r"^contrast_frames: frame 40 is out of range"),
+        ({"mask": np.zeros((512, 512), bool)}, r"^mask: the vessel mask is empty"),
+        ({"fov": np.ones((3, 3), bool)}, r"^fov: expected a bool array of shape \(512, 512\)"),
+    ],
+)
+def test_errors_name_the_parameter_not_a_flag(phantom_dir, kwargs, match):
+    with pytest.raises(InputError, match=match):
+        resolve_run_inputs(load_sequence(phantom_dir), **kwargs)
+
+
+def test_build_config_and_truth_and_mask_round_trip(tmp_path, phantom_dir, small_phantom):
+    assert build_config() == MRCConfig.paper()
+    cfg = build_config("robust", rho_th=0.8, fallback=False, nonvascular_corners=50)
+    assert (cfg.rho_th, cfg.fallback, cfg.max_nonvascular_corners) == (0.8, False, 50)
+    assert cfg.fb_max_error == MRCConfig.robust().fb_max_error
+    assert truth_beside(phantom_dir).masks.shape == small_phantom.true_masks.shape
+    assert truth_beside(tmp_path) is None
+    path = save_mask(tmp_path / "m.png", small_phantom.reference_mask)
+    np.testing.assert_array_equal(load_mask(path, (512, 512)), small_phantom.reference_mask)
