@@ -16,10 +16,16 @@ from mrc_viewer import app_session as cb
 from mrc_viewer.review import main as review_main
 from mrc_viewer.review import merge_reviews
 
-pytestmark = [
-    pytest.mark.filterwarnings("ignore::ResourceWarning"),
-    pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning"),
-]
+
+def _rows_per_entity(rrd) -> dict[str, int]:
+    """Rows logged on the timelines (static rows left out) to each entity path of a recording."""
+    rows: dict[str, int] = {}
+    for chunk in rr.chunk.RrdReader(str(rrd)).store().stream():
+        if chunk.is_static:  # e.g. a series' style, logged once
+            continue
+        path = str(chunk.entity_path)
+        rows[path] = rows.get(path, 0) + chunk.num_rows
+    return rows
 
 
 @pytest.fixture(scope="module")
@@ -45,7 +51,7 @@ def test_load_demo_suggests_reference_contrast_and_mask(demo):
     assert demo.reference in demo.contrast_frames
     assert demo.phase.energy.shape == (40,)
     assert demo.mask.any() and demo.mask_path.is_file()
-    assert demo.truth is not None
+    assert demo.truth.masks.shape == demo.seq.frames.shape  # the phantom's ground truth
     assert "reference frame 6" in demo.status()
 
 
@@ -202,12 +208,10 @@ def test_run_produces_recording_and_predictions(ran):
     assert run.masks.shape == s.seq.frames.shape and run.masks[-1].any()
     assert run.accuracy is not None and np.isfinite(run.accuracy.md_mean)
     assert "MD" in cb.run_summary(s) and " R " in cb.run_summary(s)
-    store = rr.chunk.RrdReader(str(run.recording)).store()
-    assert "chunks" in repr(store)
-    paths = set()
-    for chunk in rr.chunk.RrdReader(str(run.recording)).stream():
-        paths.add(str(chunk.entity_path))
-    assert {"/live/image", "/methods/mrc/roadmap", "/methods/mrc/accuracy/r"} <= paths
+    rows = _rows_per_entity(run.recording)
+    # one live image, true mask, roadmap and accuracy value per frame
+    assert rows["/live/image"] == rows["/live/truth"] == s.n_frames
+    assert rows["/methods/mrc/roadmap"] == rows["/methods/mrc/accuracy/r"] == s.n_frames
 
 
 def test_run_needs_a_mask_and_a_known_method(tmp_path, phantom_dir):
@@ -231,7 +235,7 @@ def test_build_config_defaults_are_the_paper():
         cb.build_config("fast")
 
 
-def test_score_flags_export_and_merge(ran, tmp_path):
+def test_score_flags_export_and_merge(ran, tmp_path, capsys):
     s, _ = ran
     assert cb.toggle_flag(s, 20) == [20]
     assert cb.toggle_flag(s, 22) == [20, 22]
@@ -244,22 +248,32 @@ def test_score_flags_export_and_merge(ran, tmp_path):
     assert js.parent == s.run.recording.parent
     doc = json.loads(js.read_text())
     assert doc["grade"] == 4.5 and doc["flagged_frames"] == [20] and doc["method"] == "mrc"
-    row = next(csv.DictReader(cs.open()))
+    with cs.open(newline="", encoding="utf-8") as fh:
+        row = next(csv.DictReader(fh))
     assert row["reviewer"] == "dr a" and row["flagged_frames"] == "20"
     assert not list(js.parent.glob(".*.tmp"))  # atomic: no temporary left behind
     js2, _ = cb.save_session_review(s, "dr b", 3.5)
     rows = merge_reviews([js, cs, js2])
     assert len(rows) == 1
     assert rows[0]["n_reviewers"] == 2 and rows[0]["mean_grade"] == pytest.approx(4.0)
-    assert review_main([str(js), str(js2), "--csv", str(tmp_path / "t.csv")]) == 0
-    assert "4.00 (2)" in (tmp_path / "t.csv").read_text() or (tmp_path / "t.csv").is_file()
+    capsys.readouterr()
+    table = tmp_path / "t.csv"
+    assert review_main([str(js), str(js2), "--csv", str(table)]) == 0
+    name = s.seq.name
+    assert f"| {name} | 4.00 (2) |" in capsys.readouterr().out  # mean grade (reviewers)
+    assert table.is_file()
+    with table.open(newline="", encoding="utf-8") as fh:
+        assert list(csv.DictReader(fh)) == [
+            {"sequence": name, "method": "mrc", "n_reviewers": "2", "mean_grade": "4.000",
+             "grades": "dr a=4.5;dr b=3.5"}]
 
     files = cb.export_session(s, "dr a", out_dir=tmp_path / "recordings")
     names = [f.name for f in files]
     assert any(n.endswith(".rrd") for n in names) and any(n.endswith("-mask.png") for n in names)
     assert any(".review-dr_a.json" in n for n in names)
     rrd = next(f for f in files if f.suffix == ".rrd")
-    assert rr.chunk.RrdReader(str(rrd)).store() is not None
+    assert rrd.read_bytes() == s.run.recording.read_bytes()  # a copy of the recording
+    assert _rows_per_entity(rrd)["/methods/mrc/roadmap"] == s.n_frames
     assert np.array_equal(load_mask(next(f for f in files if f.name.endswith("-mask.png")),
                                     (512, 512)), s.mask)
 
@@ -301,13 +315,22 @@ def test_build_app_and_cli_arguments(tmp_path):
 
     from mrc_viewer import app
 
-    # Gradio leaves sockets and an event loop open at exit: build the Blocks in a child
-    # process so that its ResourceWarnings cannot fail this session (filterwarnings=error).
-    code = ("import sys; from mrc_viewer.app import build_app; b = build_app(sys.argv[1]); "
-            "print('root', b.mrc_root)")
-    out = subprocess.run([sys.executable, "-W", "ignore", "-c", code, str(tmp_path)],
+    # build_app sets GRADIO_TEMP_DIR for its process: build the Blocks in a child process.
+    # Outside a running event loop gradio.utils.safe_get_lock/safe_get_stop_event (gradio
+    # 6.33) open a new asyncio event loop per lock and never close them (ResourceWarning:
+    # unclosed event loop), so the child builds inside asyncio.run, whose loop gradio reuses
+    # and which closes it. Every warning is an error in the child; a leak found at garbage
+    # collection is only printed ("Exception ignored"), hence the check of stderr.
+    code = ("import asyncio, sys\n"
+            "from mrc_viewer.app import build_app\n"
+            "async def build():\n"
+            "    return build_app(sys.argv[1])\n"
+            "b = asyncio.run(build())\n"
+            "print('root', b.mrc_root)\n")
+    out = subprocess.run([sys.executable, "-W", "error", "-c", code, str(tmp_path)],
                          capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr[-2000:]
+    assert "Warning" not in out.stderr and "Exception ignored" not in out.stderr, out.stderr
     assert f"root {tmp_path.resolve()}" in out.stdout
     assert (tmp_path / "mrc-sessions" / ".gradio").is_dir()
     args = app.build_parser().parse_args([])

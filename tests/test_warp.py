@@ -38,8 +38,8 @@ def test_smooth_field_no_holes_no_speckle():
         0, 0.3, (80, 2)
     )
     out = map_mask(m, pts, flows)
-    n_in, _ = ndimage.label(m)[1], None
-    assert ndimage.label(out)[1] == ndimage.label(m)[1] == n_in  # no speckle
+    assert ndimage.label(m)[1] == 1  # the two branches of the tree touch
+    assert ndimage.label(out)[1] == 1  # no speckle: the mapped tree stays one component
     assert not (ndimage.binary_fill_holes(out) & ~out).any()  # no holes
     assert abs(out.sum() - m.sum()) / m.sum() < 0.1
 
