@@ -358,6 +358,11 @@ class Compensator:
         """``""`` for the paper's model; ``"floor"`` or ``"affine"`` for a fallback model."""
         return self.model.fallback
 
+    @property
+    def model_note(self) -> str:
+        """Why the model fell back (``""`` for the paper's model)."""
+        return self.model.note
+
     @classmethod
     def fit(
         cls,

@@ -321,10 +321,9 @@ def parse_method_labels(text: str | Sequence[str]) -> tuple[str, ...]:
     >>> parse_method_labels("mrc, static")
     ('mrc', 'static')
     """
-    from mrc.pipeline import _registry
+    from mrc.methods import METHODS as registry
     from mrc.suite import VARIANTS
 
-    registry = _registry()
     items = text.split(",") if isinstance(text, str) else list(text)
     labels: list[str] = []
     for item in (s.strip() for s in items):
@@ -351,10 +350,10 @@ def _preset_name(cfg: MRCConfig) -> str:
 
 def _resolve(label: str, config: MRCConfig) -> tuple[str, MRCConfig]:
     """(registered method, configuration) of a label."""
-    from mrc.pipeline import _registry
+    from mrc.methods import METHODS
     from mrc.suite import VARIANTS
 
-    if label in _registry():
+    if label in METHODS:
         return label, config
     if label in VARIANTS:
         v = VARIANTS[label]
@@ -373,8 +372,8 @@ def _model_note(comp: Any) -> str:
     if model is None or n_v is None or unmodelled is None:
         return ""
     note = f"{n_v - len(unmodelled)} of {n_v} vascular corners modelled (rho > {model.rho_th:.2f})"
-    if getattr(model, "fallback", ""):
-        note += f", fallback model {model.fallback!r}"
+    if comp.model_fallback:
+        note += f", fallback model {comp.model_fallback!r}"
     return note
 
 

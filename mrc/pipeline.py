@@ -11,18 +11,17 @@ from __future__ import annotations
 import json
 import os
 import tempfile
-from collections.abc import Callable, Iterator, Sequence
-from dataclasses import dataclass
+from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any, Protocol
 
 import numpy as np
 
-from mrc.compensator import Compensator, IntensityWindow, Prediction, check_stack
+from mrc.compensator import Prediction
 from mrc.config import MRCConfig
-from mrc.errors import InputError, SequenceError, UnsupportedMethodError
+from mrc.errors import InputError, SequenceError
+from mrc.methods import METHODS, Method
 from mrc.metrics import FrameScore, centerline, score_frame
-from mrc.model import FALLBACK_TIERS
+from mrc.run import RunLoop, RunResult, fit_method, validate_run_spec
 
 __all__ = [
     "METHODS",
@@ -30,7 +29,6 @@ __all__ = [
     "RunResult",
     "atomic_write",
     "fit_method",
-    "iter_predictions",
     "load_run",
     "parse_frame_range",
     "run_sequence",
@@ -38,38 +36,6 @@ __all__ = [
     "score_run",
     "validate_run_spec",
 ]
-
-
-# Fixed-width unicode: saved into .npz without pickling.
-_TIER_DTYPE = f"<U{max(len(t) for t in FALLBACK_TIERS)}"
-
-
-class Method(Protocol):
-    """What every compensation method offers (MRC and the baselines)."""
-
-    method_name: str
-    learning_time_s: float
-
-    def predict(self, frame: np.ndarray) -> Prediction:  # pragma: no cover - protocol
-        """Roadmap of one live frame (a protocol method: implementations provide it)."""
-
-
-def _fit_mrc(frames, reference, mask, config, fov_mask, window):
-    return Compensator.fit(frames, reference, mask, config, fov_mask=fov_mask, window=window)
-
-
-#: Registered methods: name -> fit function (contrast_frames, reference, mask, config,
-#: fov_mask, window) -> Method. Baselines register themselves in :mod:`mrc.baselines`.
-METHODS: dict[str, Callable[..., Method]] = {"mrc": _fit_mrc}
-
-
-def _registry() -> dict[str, Callable[..., Method]]:
-    try:  # baselines are optional extras of the engine, registered on import
-        import mrc.baselines  # noqa: F401
-    except ImportError as exc:  # pragma: no cover - only when the subpackage is absent
-        if exc.name != "mrc.baselines":
-            raise
-    return METHODS
 
 
 def parse_frame_range(
@@ -106,158 +72,6 @@ def parse_frame_range(
     return idx
 
 
-def validate_run_spec(
-    n_frames: int, reference: int, contrast_frames: Sequence[int]
-) -> tuple[int, tuple[int, ...]]:
-    """Check reference and contrasted frames against the sequence length."""
-    cf = tuple(int(i) for i in contrast_frames)
-    if len(cf) < 3:
-        raise InputError(f"contrast frames: need at least 3 contrasted frames, got {len(cf)}")
-    if not all(0 <= i < n_frames for i in cf):
-        raise InputError(f"contrast frames {cf} fall outside the sequence of {n_frames} frames")
-    if not 0 <= reference < n_frames:
-        raise InputError(
-            f"reference: frame {reference} is out of range for {n_frames} frames "
-            f"(0..{n_frames - 1})"
-        )
-    if reference not in cf:
-        raise InputError(
-            f"reference: frame {reference} is not one of the contrasted frames "
-            f"{cf[0]}..{cf[-1]}; pick a contrasted frame"
-        )
-    return int(reference), cf
-
-
-def fit_method(
-    method: str,
-    frames: np.ndarray,
-    *,
-    reference: int,
-    contrast_frames: Sequence[int],
-    mask: np.ndarray,
-    config: MRCConfig | None = None,
-    fov_mask: np.ndarray | None = None,
-) -> Method:
-    """Fit ``method`` on the contrasted frames of a sequence.
-
-    Parameters
-    ----------
-    method : str
-        A key of :data:`METHODS` (``"mrc"`` or a baseline).
-    frames : ndarray, shape (T, H, W)
-        The whole sequence.
-    reference : int
-        Reference frame index in the sequence.
-    contrast_frames : sequence of int
-        Indices of the contrasted frames (they include the reference).
-    mask : ndarray, shape (H, W), bool
-        Vessel mask of the reference frame.
-    config : MRCConfig, optional
-    fov_mask : ndarray, shape (H, W), bool, optional
-
-    Returns
-    -------
-    Method
-    """
-    registry = _registry()
-    if method not in registry:
-        raise UnsupportedMethodError(
-            f"method: unknown method {method!r}; expected one of {', '.join(sorted(registry))}"
-        )
-    check_stack(frames, "frames")
-    reference, cf = validate_run_spec(frames.shape[0], reference, contrast_frames)
-    window = IntensityWindow.from_frames(frames)
-    stack = frames[list(cf)]
-    return registry[method](stack, cf.index(reference), mask, config, fov_mask, window)
-
-
-def iter_predictions(
-    comp: Method, frames: np.ndarray, indices: Sequence[int] | None = None
-) -> Iterator[tuple[int, Prediction]]:
-    """Predict frame after frame; yields ``(frame index, Prediction)``."""
-    for i in range(frames.shape[0]) if indices is None else indices:
-        yield i, comp.predict(frames[i])
-
-
-@dataclass(frozen=True)
-class RunResult:
-    """Everything a run of one method over one sequence produced.
-
-    Attributes
-    ----------
-    masks : ndarray, shape (T, H, W), bool
-        Predicted roadmap of every frame (training frames included).
-    lost : ndarray, shape (T,), bool
-    ms_per_frame : ndarray, shape (T,), float64
-        Wall time of each prediction.
-    vascular_flows : ndarray, shape (T, N_v, 2), float32
-        Predicted flows (NaN where not predicted); N_v = 0 for dense baselines.
-    vascular_corners : ndarray, shape (N_v, 2), float32
-        Reference positions of the vascular corners.
-    reference, contrast_frames : int, tuple of int
-    learning_time_s : float
-    method : str
-    config : dict
-    low_confidence : ndarray, shape (T,), bool
-        Frames whose roadmap came through a fallback tier (``Prediction.low_confidence``);
-        all False when omitted (older run files, methods without a fallback).
-    fallback : ndarray, shape (T,), str
-        Fallback tier of each frame, one of :data:`mrc.model.FALLBACK_TIERS`: ``""`` the
-        paper's method (or a lost frame), ``"floor"`` tier 1, ``"affine"`` tier 2; all
-        ``""`` when omitted.
-    model_fallback : str
-        ``""`` when the method learnt the paper's model; ``"floor"`` or ``"affine"`` when
-        learning fell back (then every frame is low-confidence).
-    model_note : str
-        Why the model fell back ("" otherwise).
-    """
-
-    masks: np.ndarray
-    lost: np.ndarray
-    ms_per_frame: np.ndarray
-    vascular_flows: np.ndarray
-    vascular_corners: np.ndarray
-    reference: int
-    contrast_frames: tuple[int, ...]
-    learning_time_s: float
-    method: str
-    config: dict[str, Any]
-    low_confidence: np.ndarray | None = None
-    fallback: np.ndarray | None = None
-    model_fallback: str = ""
-    model_note: str = ""
-
-    def __post_init__(self) -> None:
-        t = len(self.lost)
-        low = np.zeros(t, bool) if self.low_confidence is None else self.low_confidence
-        tiers = np.full(t, "", _TIER_DTYPE) if self.fallback is None else self.fallback
-        low, tiers = np.asarray(low, bool), np.asarray(tiers, _TIER_DTYPE)
-        if low.shape != (t,) or tiers.shape != (t,):
-            raise InputError(
-                f"RunResult: low_confidence and fallback must have shape ({t},), got "
-                f"{low.shape} and {tiers.shape}"
-            )
-        if not np.isin(tiers, FALLBACK_TIERS).all():
-            raise InputError(
-                f"RunResult: fallback tiers must be one of {FALLBACK_TIERS}, got "
-                f"{sorted(set(tiers.tolist()) - set(FALLBACK_TIERS))}"
-            )
-        object.__setattr__(self, "low_confidence", low)
-        object.__setattr__(self, "fallback", tiers)
-
-    @property
-    def n_low_confidence(self) -> int:
-        """Number of low-confidence frames (all frames, contrasted ones included)."""
-        return int(np.count_nonzero(self.low_confidence))
-
-    @property
-    def live_frames(self) -> np.ndarray:
-        """Indices of the frames that are not contrasted."""
-        live = np.ones(self.masks.shape[0], bool)
-        live[list(self.contrast_frames)] = False
-        return np.flatnonzero(live)
-
-
 def run_sequence(
     frames: np.ndarray,
     *,
@@ -283,50 +97,21 @@ def run_sequence(
     -------
     RunResult
     """
-    config = config or MRCConfig.paper()
-    comp = fit_method(
-        method,
+    loop = RunLoop(
         frames,
         reference=reference,
         contrast_frames=contrast_frames,
         mask=mask,
+        methods=[method],
         config=config,
         fov_mask=fov_mask,
     )
-    t, h, w = frames.shape
-    masks = np.zeros((t, h, w), bool)
-    lost = np.zeros(t, bool)
-    low = np.zeros(t, bool)
-    tiers = np.full(t, "", _TIER_DTYPE)
-    ms = np.zeros(t)
-    corners = np.asarray(getattr(comp, "vascular_corners", np.empty((0, 2))), np.float32)
-    flows = np.full((t, len(corners), 2), np.nan, np.float32)
-    for i, pred in iter_predictions(comp, frames):
-        masks[i] = pred.mask
-        lost[i] = pred.lost
-        low[i] = pred.low_confidence
-        tiers[i] = pred.fallback
-        ms[i] = pred.timings.total_ms
-        if len(corners):
-            flows[i] = pred.vascular_flow
+    for _ in loop.fit():
+        pass
+    for i, preds in loop.predict():
         if on_frame is not None:
-            on_frame(i, pred)
-    return RunResult(
-        masks=masks,
-        lost=lost,
-        ms_per_frame=ms,
-        vascular_flows=flows,
-        vascular_corners=corners,
-        reference=int(reference),
-        contrast_frames=tuple(int(i) for i in contrast_frames),
-        learning_time_s=float(comp.learning_time_s),
-        method=method,
-        config=config.to_dict(),
-        low_confidence=low,
-        fallback=tiers,
-        model_fallback=str(getattr(comp, "model_fallback", "")),
-        model_note=str(getattr(getattr(comp, "model", None), "note", "")),
-    )
+            on_frame(i, preds[method])
+    return loop.result(method)
 
 
 def atomic_write(path: str | os.PathLike, write: Callable[[Path], None]) -> Path:

@@ -12,7 +12,6 @@ Convention: images ``[row, col]``; clicked positions ``(x, y)`` pixels, origin t
 
 from __future__ import annotations
 
-import contextlib
 import logging
 import os
 import re
@@ -35,9 +34,8 @@ from mrc.config import MRCConfig
 from mrc.errors import InputError, MRCError, SequenceError
 from mrc.inputs import build_config, save_mask, truth_beside
 from mrc.io import check_mask, load_mask, load_sequence
-from mrc.metrics import summarize
-from mrc.pipeline import METHODS, atomic_write, fit_method, score_run, validate_run_spec
-from mrc_viewer.recording import MethodSummary, RecordingLogger, RecordingLogHandler, RunSummary
+from mrc.pipeline import METHODS, atomic_write, validate_run_spec
+from mrc_viewer.recording import RunRecorder, RunSummary
 from mrc_viewer.review import Review, review_paths, save_review
 from mrc_viewer.sinks import APPLICATION_ID, partial_path
 
@@ -577,12 +575,8 @@ def preview_recording(session: Session, *, chunk_frames: int = 10) -> Iterator[b
 
 
 def available_methods() -> list[str]:
-    """Names of the registered methods, ``mrc`` first."""
-    # The baselines register themselves in METHODS on import; the engine works without them.
-    with contextlib.suppress(ImportError):
-        import mrc.baselines  # noqa: F401
-    names = sorted(METHODS)
-    return ["mrc", *[n for n in names if n != "mrc"]] if "mrc" in names else names
+    """Names of the registered methods, ``mrc`` first (the registry's order)."""
+    return list(METHODS)
 
 
 def _recording_name(seq_name: str, method: str) -> str:
@@ -605,94 +599,44 @@ def run_live(session: Session, method: str = "mrc", config: MRCConfig | None = N
                          f"{', '.join(available_methods())}")
     if session.mask is None or not session.mask.any():
         raise InputError("mask: the vessel mask is empty; suggest, paint or upload one")
-    seq, frames = session.seq, session.seq.frames
-    config = config or MRCConfig.paper()
-    t_frames, h, w = frames.shape
-    reference, cf = validate_run_spec(t_frames, session.reference, session.contrast_frames)
-    spacing = seq.pixel_spacing_mm
-    ts = seq.timestamps_ms()
-    times_s = None if ts is None else np.asarray(ts, np.float64) / 1e3
+    seq = session.seq
+    t_frames = seq.frames.shape[0]
     dest = session.workdir / f"{_recording_name(seq.name, method)}.rrd"
     tmp = partial_path(dest)
     rec = rr.RecordingStream(APPLICATION_ID, recording_id=uuid.uuid4().hex)
     stream = rec.binary_stream()
     rec.set_sinks(rr.FileSink(str(tmp)), stream)
     rec.send_recording_name(f"{seq.name} · {method}")
-    has_truth = session.truth is not None
-    logger = RecordingLogger(rec, methods=[method], shape=(h, w), has_truth=has_truth,
-                             md_unit="px" if spacing is None else "mm")
-    handler = RecordingLogHandler(rec)
-    handler.setLevel(logging.INFO)
-    mrc_log = logging.getLogger("mrc")
-    old_level = mrc_log.level
-    if mrc_log.getEffectiveLevel() > logging.INFO:
-        mrc_log.setLevel(logging.INFO)
-    mrc_log.addHandler(handler)
     session.running = True
     n_bytes = 0
     try:
-        bp = logger.blueprint()
+        recorder = RunRecorder(
+            seq, reference=session.reference, contrast_frames=session.contrast_frames,
+            mask=session.mask, fov_mask=session.fov_mask, method=[method], config=config,
+            recording=rec, truth=session.truth,
+            notes=[*session.notes, f"vessel mask: {session.mask_source}"],
+            contrast_score=None if session.phase is None else session.phase.energy,
+            contrast_threshold=None if session.phase is None else session.phase.threshold,
+            display=session.display,
+        )
+        bp = recorder.logger.blueprint()
         if session.fps:
             bp.time_panel = rrb.TimePanel(timeline="frame", fps=session.fps)
-        rec.send_blueprint(bp, make_active=True, make_default=True)
-        logger.log_setup()
-        logger.log_run_info(
-            name=seq.name, shape=frames.shape, dtype=str(frames.dtype),
-            metadata=dict(seq.metadata), reference=reference, contrast_frames=cf,
-            configs={method: config.to_dict()}, pixel_spacing_mm=spacing,
-            spacing_source=seq.spacing_source, frame_time_ms=seq.frame_time_ms,
-            notes=[*session.notes, f"vessel mask: {session.mask_source}"])
-        if session.phase is not None:
-            logger.log_contrast_score(session.phase.energy, session.phase.threshold, times_s)
-        logger.log_reference(session.display[reference], session.mask)
-        logger.set_time(reference, None if times_s is None else times_s[reference])
-        comp = fit_method(method, frames, reference=reference, contrast_frames=cf,
-                          mask=session.mask, config=config, fov_mask=session.fov_mask)
-        log.info("%s: learnt in %.3f s", method, comp.learning_time_s)
-        logger.log_training(method, comp, cf)
-        data = stream.read()
-        if data:
-            n_bytes += len(data)
-            yield data
-        ms = MethodSummary(method, float(comp.learning_time_s))
-        summary = RunSummary(n_frames=t_frames, methods=[ms])
-        masks = np.zeros((t_frames, h, w), bool)
-        lost = np.zeros(t_frames, bool)
-        contrast = set(cf)
-        truth_masks = None if not has_truth else np.asarray(session.truth.masks, bool)
-        t_start = time.perf_counter()
-        for i in range(t_frames):
-            t0 = time.perf_counter()
-            logger.log_frame(i, session.display[i],
-                             None if truth_masks is None else truth_masks[i],
-                             None if times_s is None else float(times_s[i]))
-            pred = comp.predict(frames[i])
-            logger.log_prediction(method, i, pred)
-            masks[i], lost[i] = pred.mask, pred.lost
-            ms.ms_per_frame.append(pred.timings.total_ms)
-            if i not in contrast:
-                ms.live_ms.append(pred.timings.total_ms)
-                ms.n_lost += int(pred.lost)
-                ms.n_low_confidence += int(pred.low_confidence and not pred.lost)
-            loop_ms = (time.perf_counter() - t0) * 1e3
-            logger.log_loop_ms(loop_ms)
-            summary.loop_ms.append(loop_ms)
-            if on_progress:
-                on_progress(i + 1, t_frames)
-            if (i + 1) % chunk_frames == 0:
+        recorder.send_blueprint = bp
+        t_start = t_end = time.perf_counter()
+        for i in recorder.steps():
+            if i is None:  # fitted: the reference and the training are in the stream
+                t_start = time.perf_counter()
+            else:
+                t_end = time.perf_counter()
+                if on_progress:
+                    on_progress(i + 1, t_frames)
+            if i is None or (i + 1) % chunk_frames == 0:
                 data = stream.read()
                 if data:
                     n_bytes += len(data)
                     yield data
-        fps = t_frames / max(time.perf_counter() - t_start, 1e-9)
-        if truth_masks is not None:
-            scores = score_run(masks, truth_masks, range(t_frames), pixel_spacing_mm=spacing,
-                               lost=lost)
-            logger.log_scores(method, scores, times_s)
-            live = [s for s in scores if s.frame not in contrast]
-            if live:
-                ms.accuracy = summarize(live)
-        logger.log_summary(summary)
+        fps = t_frames / max(t_end - t_start, 1e-9)
         rec.flush()
         rec.disconnect()
         data = stream.read()
@@ -700,8 +644,10 @@ def run_live(session: Session, method: str = "mrc", config: MRCConfig | None = N
             n_bytes += len(data)
             yield data
         os.replace(tmp, dest)
-        session.run = RunOutcome(method=method, recording=dest, masks=masks, lost=lost,
-                                 summary=summary, fps=fps, n_bytes=n_bytes)
+        result = recorder.loop.result(method)
+        session.run = RunOutcome(method=method, recording=dest, masks=result.masks,
+                                 lost=result.lost, summary=recorder.summary, fps=fps,
+                                 n_bytes=n_bytes)
         session.flags = set()
     except BaseException:
         rec.disconnect()
@@ -709,8 +655,6 @@ def run_live(session: Session, method: str = "mrc", config: MRCConfig | None = N
         raise
     finally:
         session.running = False
-        mrc_log.removeHandler(handler)
-        mrc_log.setLevel(old_level)
 
 
 def run_summary(session: Session) -> str:

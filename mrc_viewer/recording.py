@@ -15,7 +15,7 @@ import json
 import logging
 import math
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -26,8 +26,9 @@ import rerun as rr
 from mrc.compensator import Prediction
 from mrc.config import MRCConfig
 from mrc.errors import InputError
-from mrc.metrics import FrameScore, SequenceSummary, centerline, score_frame, summarize
-from mrc.pipeline import Method, fit_method, validate_run_spec
+from mrc.metrics import FrameScore, SequenceSummary, summarize
+from mrc.pipeline import Method, score_run
+from mrc.run import RunLoop
 from mrc_viewer.entities import (
     CONTRAST_SCORE,
     CONTRAST_THRESHOLD,
@@ -49,6 +50,7 @@ __all__ = [
     "MethodSummary",
     "RecordingLogHandler",
     "RecordingLogger",
+    "RunRecorder",
     "RunSummary",
     "parse_methods",
     "record_run",
@@ -297,10 +299,10 @@ class RecordingLogger:
         Methods without corners (dense baselines) log nothing here.
         """
         p = self.paths[method]
-        corners_v = getattr(comp, "vascular_corners", None)
-        training = getattr(comp, "training", None)
-        if corners_v is None or training is None:
+        training = getattr(comp, "training", None)  # only methods that track corners to learn
+        if training is None:
             return
+        corners_v = comp.vascular_corners
         rec = self.recording
         corners_n = comp.nonvascular_corners
         cf = list(contrast_frames)
@@ -320,11 +322,10 @@ class RecordingLogger:
         pairs = np.asarray(training.pairs_per_vascular, np.int64)
         modelled = pairs > 0
         rec.log(p.pairs_chart, rr.BarChart(pairs.astype(np.float64)), static=True)
-        model = getattr(comp, "model", None)
-        if getattr(model, "fallback", ""):
+        if comp.model_fallback:
             rec.log(p.events, rr.TextLog(
-                f"model fallback {model.fallback!r} (every roadmap is low-confidence): "
-                f"{model.note}", level=rr.TextLogLevel.WARN))
+                f"model fallback {comp.model_fallback!r} (every roadmap is low-confidence): "
+                f"{comp.model_note}", level=rr.TextLogLevel.WARN))
         rec.log(p.modelled, rr.Points2D(
             corners_v,
             class_ids=np.where(modelled, ClassId.MODELLED, ClassId.UNMODELLED).astype(np.uint16),
@@ -550,7 +551,7 @@ def record_run(
     lossless: str = "png",
     opacity: float = 0.5,
     notes: Sequence[str] = (),
-    send_blueprint: bool = True,
+    send_blueprint: bool | Any = True,
     on_frame: Callable[[int, RecordingLogger], None] | None = None,
     contrast_score: np.ndarray | None = None,
     contrast_threshold: float | None = None,
@@ -562,7 +563,7 @@ def record_run(
     seq : mrc.io.Sequence
         The sequence (only its file stem ``seq.name`` and de-identified metadata are logged).
     reference, contrast_frames, mask, fov_mask, config
-        As for :func:`mrc.pipeline.fit_method`.
+        As for :func:`mrc.run.fit_method`.
     method : str or sequence of str
         One method, several, or a comma list (``"mrc,static"``); side by side in one
         recording.
@@ -577,8 +578,8 @@ def record_run(
         Opacity of the roadmap overlay in the default blueprint.
     notes : sequence of str
         What was chosen automatically (from :func:`mrc.inputs.resolve_run_inputs`).
-    send_blueprint : bool
-        Send the default blueprint with the recording.
+    send_blueprint : bool or rerun.blueprint.Blueprint
+        Send the default blueprint with the recording, or this one.
     on_frame : callable, optional
         Called with ``(frame index, logger)`` after each frame is logged.
     contrast_score : ndarray, shape (T,), optional
@@ -590,97 +591,140 @@ def record_run(
     -------
     RunSummary
     """
-    methods = parse_methods(method)
-    config = config or MRCConfig.paper()
-    frames = seq.frames
-    t_frames, h, w = frames.shape
-    reference, cf = validate_run_spec(t_frames, reference, contrast_frames)
-    true_masks = _true_masks(truth, frames.shape)
-    spacing = seq.pixel_spacing_mm
-    ts_ms = seq.timestamps_ms()
-    times_s = None if ts_ms is None else np.asarray(ts_ms, np.float64) / 1e3
-    display = seq.display_frames()
-
-    logger = RecordingLogger(
-        recording, methods=methods, shape=(h, w), jpeg_quality=jpeg_quality, lossless=lossless,
-        opacity=opacity, has_truth=true_masks is not None,
-        md_unit="px" if spacing is None else "mm",
+    recorder = RunRecorder(
+        seq, reference=reference, contrast_frames=contrast_frames, mask=mask,
+        fov_mask=fov_mask, method=method, config=config, recording=recording, truth=truth,
+        jpeg_quality=jpeg_quality, lossless=lossless, opacity=opacity, notes=notes,
+        send_blueprint=send_blueprint, contrast_score=contrast_score,
+        contrast_threshold=contrast_threshold,
     )
-    handler = RecordingLogHandler(recording)
-    handler.setLevel(logging.INFO)
-    mrc_log = logging.getLogger("mrc")
-    old_level = mrc_log.level
-    if mrc_log.getEffectiveLevel() > logging.INFO:
-        mrc_log.setLevel(logging.INFO)
-    mrc_log.addHandler(handler)
-    try:
-        if send_blueprint:
+    for i in recorder.steps():
+        if i is not None and on_frame is not None:
+            on_frame(i, recorder.logger)
+    return recorder.summary
+
+
+class RunRecorder:
+    """The run loop (:class:`mrc.run.RunLoop`) observed by a :class:`RecordingLogger`.
+
+    :func:`record_run` and the browser app drive :meth:`steps`; it logs the set-up, each
+    method's training, every frame and, at the end, the scores and the summary. The
+    parameters are those of :func:`record_run`; ``display`` replaces the sequence's own
+    display frames (T, H, W) uint8 when given.
+
+    Attributes
+    ----------
+    loop : mrc.run.RunLoop
+        Per-method results (:meth:`mrc.run.RunLoop.result`) once :meth:`steps` is done.
+    logger : RecordingLogger
+    summary : RunSummary or None
+        Set when :meth:`steps` is done.
+    """
+
+    def __init__(self, seq, *, reference: int, contrast_frames: Sequence[int],
+                 mask: np.ndarray, fov_mask: np.ndarray | None, method: str | Sequence[str],
+                 config: MRCConfig | None, recording: rr.RecordingStream, truth: Any = None,
+                 jpeg_quality: int | None = None, lossless: str = "png",
+                 opacity: float = 0.5, notes: Sequence[str] = (),
+                 send_blueprint: bool | Any = True, contrast_score: np.ndarray | None = None,
+                 contrast_threshold: float | None = None,
+                 display: np.ndarray | None = None) -> None:
+        self.seq = seq
+        self.methods = parse_methods(method)
+        self.loop = RunLoop(seq.frames, reference=reference, contrast_frames=contrast_frames,
+                            mask=mask, methods=self.methods, config=config, fov_mask=fov_mask)
+        self.recording = recording
+        self.true_masks = _true_masks(truth, seq.frames.shape)
+        self.notes = tuple(notes)
+        self.send_blueprint = send_blueprint
+        self.contrast = (contrast_score, contrast_threshold)
+        self.display = seq.display_frames() if display is None else display
+        ts_ms = seq.timestamps_ms()
+        self.times_s = None if ts_ms is None else np.asarray(ts_ms, np.float64) / 1e3
+        h, w = seq.frames.shape[1:]
+        self.logger = RecordingLogger(
+            recording, methods=self.methods, shape=(h, w), jpeg_quality=jpeg_quality,
+            lossless=lossless, opacity=opacity, has_truth=self.true_masks is not None,
+            md_unit="px" if seq.pixel_spacing_mm is None else "mm",
+        )
+        self.summary: RunSummary | None = None
+
+    def _time(self, i: int) -> float | None:
+        return None if self.times_s is None else float(self.times_s[i])
+
+    def steps(self) -> Iterator[int | None]:
+        """Run and log; yields None once every method is fitted, then each frame index."""
+        handler = RecordingLogHandler(self.recording)
+        handler.setLevel(logging.INFO)
+        mrc_log = logging.getLogger("mrc")
+        old_level = mrc_log.level
+        if mrc_log.getEffectiveLevel() > logging.INFO:
+            mrc_log.setLevel(logging.INFO)
+        mrc_log.addHandler(handler)
+        try:
+            yield from self._steps()
+        finally:
+            mrc_log.removeHandler(handler)
+            mrc_log.setLevel(old_level)
+
+    def _steps(self) -> Iterator[int | None]:
+        seq, loop, logger = self.seq, self.loop, self.logger
+        frames, reference, cf = seq.frames, loop.reference, loop.contrast_frames
+        if self.send_blueprint is True:
             logger.send_blueprint()
+        elif self.send_blueprint:
+            self.recording.send_blueprint(self.send_blueprint, make_active=True,
+                                          make_default=True)
         logger.log_setup()
         logger.log_run_info(
             name=seq.name, shape=frames.shape, dtype=str(frames.dtype),
             metadata=dict(seq.metadata), reference=reference, contrast_frames=cf,
-            configs={m: config.to_dict() for m in methods}, pixel_spacing_mm=spacing,
-            spacing_source=seq.spacing_source, frame_time_ms=seq.frame_time_ms, notes=notes,
+            configs={m: loop.config.to_dict() for m in self.methods},
+            pixel_spacing_mm=seq.pixel_spacing_mm, spacing_source=seq.spacing_source,
+            frame_time_ms=seq.frame_time_ms, notes=self.notes,
         )
-        if contrast_score is not None:
-            logger.log_contrast_score(contrast_score, contrast_threshold, times_s)
-        logger.log_reference(display[reference], mask)
-        for note in notes:
+        if self.contrast[0] is not None:
+            logger.log_contrast_score(*self.contrast, self.times_s)
+        logger.log_reference(self.display[reference], loop.mask)
+        for note in self.notes:
             log.info("%s: %s", seq.name, note)
 
-        fitted: dict[str, Method] = {}
-        summaries: dict[str, MethodSummary] = {}
-        for m in methods:
-            logger.set_time(reference, None if times_s is None else times_s[reference])
-            comp = fit_method(m, frames, reference=reference, contrast_frames=cf, mask=mask,
-                              config=config, fov_mask=fov_mask)
-            fitted[m] = comp
-            summaries[m] = MethodSummary(m, float(comp.learning_time_s))
+        logger.set_time(reference, self._time(reference))
+        for m, comp in loop.fit():
             log.info("%s: learnt in %.3f s", m, comp.learning_time_s)
             logger.log_training(m, comp, cf)
+            logger.set_time(reference, self._time(reference))
+        yield None
 
-        contrast = set(cf)
-        packed: dict[str, list[np.ndarray]] = {m: [] for m in methods}
-        run = RunSummary(n_frames=t_frames, methods=list(summaries.values()))
-        for i in range(t_frames):
-            t0 = time.perf_counter()
-            t_s = None if times_s is None else float(times_s[i])
-            logger.log_frame(i, display[i], None if true_masks is None else true_masks[i], t_s)
-            for m in methods:
-                pred = fitted[m].predict(frames[i])
+        run = RunSummary(n_frames=frames.shape[0], methods=[])
+        t0 = time.perf_counter()
+        for i, preds in loop.predict():
+            true_mask = None if self.true_masks is None else self.true_masks[i]
+            logger.log_frame(i, self.display[i], true_mask, self._time(i))
+            for m, pred in preds.items():
                 logger.log_prediction(m, i, pred)
-                s = summaries[m]
-                s.ms_per_frame.append(pred.timings.total_ms)
-                if i not in contrast:
-                    s.live_ms.append(pred.timings.total_ms)
-                    s.n_lost += int(pred.lost)
-                    s.n_low_confidence += int(pred.low_confidence and not pred.lost)
-                if true_masks is not None:
-                    packed[m].append(np.packbits(pred.mask & ~np.bool_(pred.lost)))
             loop_ms = (time.perf_counter() - t0) * 1e3
             logger.log_loop_ms(loop_ms)
             run.loop_ms.append(loop_ms)
-            if on_frame is not None:
-                on_frame(i, logger)
+            yield i
+            t0 = time.perf_counter()
 
-        if true_masks is not None:
-            live = [i for i in range(t_frames) if i not in contrast]
-            true_cl = [centerline(true_masks[i]) for i in range(t_frames)]
-            for m in methods:
-                scores = [
-                    score_frame(true_masks[i],
-                                np.unpackbits(packed[m][i], count=h * w).reshape(h, w).view(bool),
-                                pixel_spacing_mm=spacing, frame=i, true_centerline=true_cl[i])
-                    for i in range(t_frames)
-                ]
-                logger.log_scores(m, scores, times_s)
-                if live:
-                    summaries[m].accuracy = summarize([scores[i] for i in live])
+        live = loop.live_frames
+        for m in self.methods:
+            res = loop.result(m)
+            s = MethodSummary(m, res.learning_time_s)
+            s.ms_per_frame = res.ms_per_frame.tolist()
+            s.live_ms = res.ms_per_frame[live].tolist()
+            s.n_lost = int(res.lost[live].sum())
+            s.n_low_confidence = int((res.low_confidence & ~res.lost)[live].sum())
+            if self.true_masks is not None:
+                scores = score_run(res.masks, self.true_masks, range(frames.shape[0]),
+                                   pixel_spacing_mm=seq.pixel_spacing_mm, lost=res.lost)
+                logger.log_scores(m, scores, self.times_s)
+                if len(live):
+                    s.accuracy = summarize([scores[i] for i in live])
+            run.methods.append(s)
         logger.log_summary(run)
         for s in run.methods:
             log.info("%s", s.line())
-        return run
-    finally:
-        mrc_log.removeHandler(handler)
-        mrc_log.setLevel(old_level)
+        self.summary = run

@@ -20,8 +20,9 @@ from mrc.baselines.gpr import combine_gpr_predictions, fit_gpr_model
 from mrc.compensator import Compensator, Prediction
 from mrc.config import MRCConfig
 from mrc.errors import InputError, UnsupportedMethodError
+from mrc.methods import METHODS
 from mrc.metrics import score_frame, summarize
-from mrc.pipeline import METHODS, _registry, run_sequence, score_run
+from mrc.pipeline import run_sequence, score_run
 
 SIZE = 256
 N_FRAMES = 24
@@ -118,27 +119,39 @@ def affine_seq():
 
 
 def test_registry_has_every_baseline():
-    registry = _registry()
-    assert {"static", "wssd", "crd", "gpr", "dense"} <= set(registry)
     assert set(BASELINES) == {"static", "wssd", "crd", "gpr", "dense"}
+    assert set(METHODS) == {"mrc", *BASELINES}
+    assert METHODS["mrc"] is Compensator
     for name, cls in BASELINES.items():
         assert cls.method_name == name
-        assert METHODS[name].__name__ == f"_fit_{name}"
+        assert METHODS[name] is cls
 
 
 @pytest.mark.parametrize("name", ["static", "wssd", "crd", "gpr", "dense"])
 def test_every_baseline_returns_a_prediction(affine_seq, name):
-    frames, _, _, vessel, _ = affine_seq
+    frames, masks, _, vessel, _ = affine_seq
+    t = N_FRAMES - 3
     model = BASELINES[name].fit(frames[:N_CONTRAST], 0, vessel)
-    pred = model.predict(frames[N_FRAMES - 3])
+    pred = model.predict(frames[t])
     assert isinstance(pred, Prediction)
     assert pred.mask.shape == vessel.shape and pred.mask.dtype == bool
     assert pred.vascular_points.shape == pred.vascular_flow.shape
     assert pred.vascular_valid.shape == (len(pred.vascular_flow),)
     assert pred.nonvascular_points.shape[1] == 2 and pred.failed_points.shape[1] == 2
-    assert pred.timings.total_ms >= pred.timings.track_ms >= 0.0
-    assert model.learning_time_s >= 0.0 and model.reference_mask is not None
+    tm = pred.timings
+    stages = np.array([tm.track_ms, tm.predict_ms, tm.gof_ms, tm.warp_ms])
+    assert np.isfinite(stages).all() and (stages >= 0.0).all()
+    assert np.isfinite(tm.total_ms) and 0.0 < tm.total_ms and stages.sum() <= tm.total_ms + 1e-6
+    np.testing.assert_array_equal(model.reference_mask, vessel)
+    assert np.isfinite(model.learning_time_s)
     assert not pred.lost and pred.lost_reason == ""
+    if name == "static":  # nothing to learn: the reference roadmap, however far it is off
+        assert model.learning_time_s == 0.0
+        np.testing.assert_array_equal(pred.mask, vessel)
+        assert _iou(pred.mask, masks[t]) < 0.2
+    else:  # a fitted model follows the breathing (the vessel moved off its reference mask)
+        assert model.learning_time_s > 0.0
+        assert _iou(pred.mask, masks[t]) > 0.9
 
 
 @pytest.mark.parametrize("cls", list(BASELINES.values()))
@@ -234,8 +247,8 @@ def test_crd_refuses_without_a_diaphragm(affine_seq, small_phantom):
     ph = small_phantom
     assert ph.diaphragm_visible
     edge, _ = find_diaphragm(ph.frames[ph.reference], ph.fov_mask)
-    assert edge is not None
     crop = slice(230, None)  # below the dome
+    assert edge is not None and edge.y < crop.start - 50
     cf = list(ph.contrast_frames)
     with pytest.raises(UnsupportedMethodError, match="none found in the reference frame"):
         CRDCompensator.fit(ph.frames[cf, crop], ph.reference, ph.reference_mask[crop],

@@ -272,7 +272,7 @@ def test_logger_rejects_bad_options(kwargs: dict, match: str) -> None:
 def test_several_methods_side_by_side(tmp_path: Path, phantom_dir: Path, monkeypatch) -> None:
     from mrc import pipeline
 
-    others = sorted(set(pipeline._registry()) - {"mrc"})
+    others = sorted(set(pipeline.METHODS) - {"mrc"})
     if not others:  # only MRC registered today: a second name for it exercises the path
         monkeypatch.setitem(pipeline.METHODS, "mrc_copy", pipeline.METHODS["mrc"])
         others = ["mrc_copy"]

@@ -25,6 +25,16 @@ __all__: list[str] = []
 EMPTY_POINTS = np.empty((0, 2), np.float32)
 
 
+class BaselineMethod:
+    """What every baseline shares of :class:`mrc.methods.Method` without writing it out.
+
+    A baseline is the method as published: it never falls back.
+    """
+
+    model_fallback: str = ""
+    model_note: str = ""
+
+
 def check_live_frame(
     frame: np.ndarray, shape: tuple[int, ...], window: IntensityWindow
 ) -> np.ndarray:

@@ -25,6 +25,7 @@ import cv2
 import numpy as np
 
 from mrc.baselines._common import (
+    BaselineMethod,
     apply_affine,
     check_fit_inputs,
     check_live_frame,
@@ -224,7 +225,7 @@ class DiaphragmTracker:
         return float(shifts[i] + sub), float(ncc[i]) if not at_bound else float("nan")
 
 
-class CRDCompensator:
+class CRDCompensator(BaselineMethod):
     """Roadmap moved by an affine transform predicted linearly from the diaphragm state.
 
     Use :meth:`fit`. The prediction's vascular points are the vascular Shi-Tomasi corners

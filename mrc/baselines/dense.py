@@ -21,7 +21,7 @@ import time
 import cv2
 import numpy as np
 
-from mrc.baselines._common import check_fit_inputs, check_live_frame, even_subsample
+from mrc.baselines._common import BaselineMethod, check_fit_inputs, check_live_frame, even_subsample
 from mrc.compensator import Compensator, IntensityWindow, Prediction, TrainingResult
 from mrc.config import MRCConfig
 from mrc.errors import NotEnoughCornersError
@@ -46,7 +46,7 @@ def grid_points(region: np.ndarray, step: int) -> np.ndarray:
     return np.stack([cols, rows], axis=1).astype(np.float32)
 
 
-class DenseFlowCompensator:
+class DenseFlowCompensator(BaselineMethod):
     """MRC's model on grid points tracked by dense optical flow (the paper's ablation).
 
     Use :meth:`fit`. ``config.gof`` switches the Gaussian outlier filter as for MRC.

@@ -29,7 +29,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mrc.baselines._common import check_fit_inputs, check_live_frame, make_prediction
+from mrc.baselines._common import (
+    BaselineMethod,
+    check_fit_inputs,
+    check_live_frame,
+    make_prediction,
+)
 from mrc.compensator import IntensityWindow, Prediction
 from mrc.config import MRCConfig
 from mrc.corners import detect_corners
@@ -298,7 +303,7 @@ def combine_gpr_predictions(
     return flow, combined
 
 
-class GPRCompensator:
+class GPRCompensator(BaselineMethod):
     """MRC with per-pair Gaussian processes in place of the linear pairs (supplement).
 
     Use :meth:`fit`. Corners and Lucas-Kanade tracking are MRC's; the model is

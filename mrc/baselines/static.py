@@ -9,14 +9,20 @@ import time
 
 import numpy as np
 
-from mrc.baselines._common import EMPTY_POINTS, check_fit_inputs, check_live_frame, make_prediction
+from mrc.baselines._common import (
+    EMPTY_POINTS,
+    BaselineMethod,
+    check_fit_inputs,
+    check_live_frame,
+    make_prediction,
+)
 from mrc.compensator import IntensityWindow, Prediction
 from mrc.config import MRCConfig
 
 __all__ = ["StaticRoadmap"]
 
 
-class StaticRoadmap:
+class StaticRoadmap(BaselineMethod):
     """No motion compensation: every live frame gets the reference mask unchanged.
 
     Use :meth:`fit`. The prediction has no points (``(0, 2)`` arrays) and is never lost.

@@ -22,6 +22,7 @@ import numpy as np
 
 from mrc.baselines._common import (
     EMPTY_POINTS,
+    BaselineMethod,
     apply_affine,
     check_fit_inputs,
     check_live_frame,
@@ -225,7 +226,7 @@ def _n_levels(shape: tuple[int, int], coarsest_px: int = 48) -> int:
     return n
 
 
-class WSSDCompensator:
+class WSSDCompensator(BaselineMethod):
     """Roadmap moved by the affine motion of the soft tissue (Zhu et al. 2010).
 
     Use :meth:`fit`. Learning estimates the static layer and the static-structure weights on
