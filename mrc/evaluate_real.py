@@ -32,7 +32,6 @@ Examples
 
 from __future__ import annotations
 
-import argparse
 import csv
 import logging
 import math
@@ -53,7 +52,6 @@ __all__ = [
     "TRAIN_SHARE",
     "MethodResult",
     "RealEvaluation",
-    "add_evaluate_real_parser",
     "default_split",
     "evaluate_real",
     "parse_method_labels",
@@ -831,116 +829,3 @@ def save_overlay(
         tmp.write_bytes(buf.tobytes())
 
     return atomic_write(path, write)
-
-
-# --- command line --------------------------------------------------------------------------
-
-
-def _cmd_evaluate_real(args: argparse.Namespace) -> int:
-    from mrc.io import load_sequence
-    from mrc.pipeline import parse_frame_range
-
-    seq = load_sequence(args.input, pixel_mm=args.pixel_mm)
-    n = seq.frames.shape[0]
-    train = None if args.train is None else parse_frame_range(args.train, n, name="--train")
-    test = None if args.test is None else parse_frame_range(args.test, n, name="--test")
-    contrast = (
-        None
-        if args.contrast_frames in (None, "auto")
-        else parse_frame_range(args.contrast_frames, n, name="--contrast-frames")
-    )
-    reference = None
-    if args.reference not in (None, "auto"):
-        try:
-            reference = int(args.reference)
-        except ValueError:
-            raise InputError(
-                f"--reference: expected a frame index or 'auto', got {args.reference!r}"
-            ) from None
-    ev = evaluate_real(
-        seq,
-        train=train,
-        test=test,
-        methods=parse_method_labels(args.method),
-        config=MRCConfig.preset(args.preset),
-        reference=reference,
-        contrast_frames=contrast,
-        keep_masks=args.image is not None,
-        progress=bool(getattr(args, "verbose", False)),
-    )
-    for line in ev.lines():
-        print(line)
-    if args.csv:
-        print(f"wrote {write_csv(args.csv, ev)}")
-    if args.image:
-        shown = [lab for lab in ("mrc", "static") if (r := ev.get(lab)) is not None and r.ok]
-        print(f"wrote {save_overlay(args.image, seq.frames, ev, labels=shown)}")
-    return 0
-
-
-def add_evaluate_real_parser(subparsers: Any) -> argparse.ArgumentParser:
-    """Add ``evaluate-real`` to the ``mrc`` sub-commands; returns its parser."""
-    p = subparsers.add_parser(
-        "evaluate-real",
-        help="score methods on a real run without ground truth (later contrasted frames)",
-        description=(
-            "Train on the first part of the contrast phase, predict the later contrasted "
-            "frames and score each roadmap (MD, R) against the vessels segmented "
-            "automatically in that frame (not a ground truth); the static roadmap is the "
-            "yardstick. MD is in pixels when the run has no pixel spacing."
-        ),
-    )
-    p.add_argument("input", help="sequence: DICOM file or folder, video, images, .npy/.npz")
-    p.add_argument(
-        "--train",
-        default=None,
-        help="training frames, A-B inclusive (default: first 40%% of the phase)",
-    )
-    p.add_argument(
-        "--test", default=None, help="scored frames, C-D inclusive (default: the rest of the phase)"
-    )
-    p.add_argument(
-        "--method",
-        default="mrc,static",
-        help="comma-separated methods (mrc, static, wssd, crd, gpr, dense, "
-        "mrc-robust...) or 'all' (default: mrc,static)",
-    )
-    p.add_argument(
-        "--preset",
-        default="paper",
-        choices=sorted(PRESETS),
-        help="parameter preset of the registered methods",
-    )
-    p.add_argument("--reference", default=None, help="reference frame (a training frame) or auto")
-    p.add_argument(
-        "--contrast-frames",
-        default=None,
-        help="the contrast phase, A-B, or 'auto' (default: detected)",
-    )
-    p.add_argument(
-        "--pixel-mm",
-        type=float,
-        default=None,
-        help="pixel spacing when the file has none (else MD in px)",
-    )
-    p.add_argument("--csv", default=None, help="per-frame CSV (OUT.csv)")
-    p.add_argument(
-        "--image", default=None, help="PNG of one test frame: segmentation, MRC and static roadmaps"
-    )
-    p.set_defaults(func=_cmd_evaluate_real)
-    return p
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    """``python -m mrc.evaluate_real INPUT [flags]``: the same as ``mrc evaluate-real``."""
-    import sys
-
-    from mrc.cli import main as cli_main
-
-    argv = list(sys.argv[1:] if argv is None else argv)
-    verbose = [a for a in argv if a in ("-v", "--verbose")][:1]  # a flag of ``mrc`` itself
-    return cli_main([*verbose, "evaluate-real", *(a for a in argv if a not in verbose)])
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

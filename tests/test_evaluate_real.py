@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 from conftest import require_shared_data
 
+from mrc.cli.evaluate_real import add_evaluate_real_parser
 from mrc.errors import InputError, MRCError
 from mrc.evaluate_real import (
-    add_evaluate_real_parser,
     default_split,
     evaluate_real,
     parse_method_labels,

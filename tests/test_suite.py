@@ -10,13 +10,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from mrc.cli.suite import add_suite_parser
 from mrc.errors import InputError
 from mrc.suite import (
     ABLATION,
     SequenceInfo,
     SuiteResult,
     VariantResult,
-    add_suite_parser,
     discover_folders,
     parse_methods,
     parse_seeds,

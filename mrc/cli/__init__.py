@@ -288,8 +288,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--all-frames", action="store_true", help="score the contrasted frames too")
     p.set_defaults(func=_cmd_evaluate)
 
-    from mrc.evaluate_real import add_evaluate_real_parser
-    from mrc.suite import add_suite_parser
+    from mrc.cli.evaluate_real import add_evaluate_real_parser
+    from mrc.cli.suite import add_suite_parser
 
     add_suite_parser(sub)
     add_evaluate_real_parser(sub)

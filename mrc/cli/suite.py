@@ -1,0 +1,131 @@
+"""``mrc evaluate-suite``: the command line of :mod:`mrc.suite` and :mod:`mrc.suite_report`."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from typing import Any
+
+from mrc.errors import InputError
+from mrc.suite import (
+    DEFAULT_METHODS,
+    VARIANTS,
+    discover_folders,
+    parse_methods,
+    parse_seeds,
+    phantom_specs,
+    run_suite,
+)
+from mrc.suite_report import read_scores, write_reports
+
+__all__ = ["add_suite_parser"]
+
+
+def _default_jobs() -> int:
+    return max(1, min(2, os.cpu_count() or 1))
+
+
+def _command_line(args: argparse.Namespace, seeds, realistic, methods, frames, contrast) -> str:
+    parts = ["mrc", "evaluate-suite", *args.folders]
+    parts += ["--seeds", ",".join(map(str, seeds)) if seeds else "none"]
+    parts += ["--realistic-seeds", ",".join(map(str, realistic)) if realistic else "none"]
+    parts += ["--methods", ",".join(methods), "--frames", str(frames), "--contrast",
+              str(contrast), "--size", str(args.size), "--out", str(args.out), "--jobs",
+              str(args.jobs)]
+    if not args.ablation:
+        parts.append("--no-ablation")
+    if args.scores:
+        parts += ["--scores", str(args.scores)]
+    return " ".join(_compact_ranges(p) for p in parts)
+
+
+def _compact_ranges(text: str) -> str:
+    """``"0,1,2,3"`` -> ``"0-3"`` (leaves anything else alone)."""
+    try:
+        nums = [int(v) for v in text.split(",")]
+    except ValueError:
+        return text
+    if len(nums) > 2 and nums == list(range(nums[0], nums[-1] + 1)):
+        return f"{nums[0]}-{nums[-1]}"
+    return text
+
+
+def _cmd_evaluate_suite(args: argparse.Namespace) -> int:
+    if args.quick:
+        frames = args.frames if args.frames is not None else 30
+        contrast = args.contrast if args.contrast is not None else 12
+        seeds_text = args.seeds if args.seeds is not None else ("none" if args.folders else "0")
+        real_text = args.realistic_seeds if args.realistic_seeds is not None else (
+            "none" if args.folders else "0"
+        )
+    else:
+        frames = args.frames if args.frames is not None else 60
+        contrast = args.contrast if args.contrast is not None else 14
+        seeds_text = args.seeds if args.seeds is not None else ("none" if args.folders else "0-4")
+        real_text = args.realistic_seeds if args.realistic_seeds is not None else (
+            "none" if args.folders else "0-2"
+        )
+    seeds = parse_seeds(seeds_text, "--seeds")
+    realistic = parse_seeds(real_text, "--realistic-seeds")
+    methods = parse_methods(args.methods)
+    if isinstance(args.jobs, int) and args.jobs < 1:
+        raise InputError(f"--jobs: expected a positive int, got {args.jobs}")
+    specs = discover_folders(args.folders) if args.folders else []
+    specs += phantom_specs(seeds, realistic, size=args.size, n_frames=frames,
+                           n_contrast=contrast)
+    if not specs:
+        raise InputError("no sequences to evaluate (give FOLDER, --seeds or --realistic-seeds)")
+    names = {s.name for s in specs}
+    # Read the grades before the long run so a bad sheet fails fast.
+    scores = read_scores(args.scores, names, methods) if args.scores else None
+    command = _command_line(args, seeds, realistic, methods, frames, contrast)
+    print(f"mrc evaluate-suite: {len(specs)} sequences x {len(methods)} methods"
+          f"{' + ablation' if args.ablation else ''}, {args.jobs} jobs", file=sys.stderr,
+          flush=True)
+    result = run_suite(specs, methods, ablation=args.ablation, jobs=args.jobs)
+    written = write_reports(result, args.out, command=command, scores=scores)
+    for path in written:
+        print(f"wrote {path}")
+    print(f"suite took {result.wall_s:.0f} s")
+    return 0
+
+
+def add_suite_parser(subparsers: Any) -> argparse.ArgumentParser:
+    """Register ``evaluate-suite`` on the ``mrc`` subparsers (``set_defaults(func=...)``).
+
+    The command's function takes the parsed namespace and returns an exit code; user
+    mistakes raise :class:`~mrc.errors.MRCError` for the CLI to print as one line.
+    """
+    p = subparsers.add_parser(
+        "evaluate-suite",
+        help="run every method on a set of sequences and write the paper's tables",
+        description="Run MRC and the baselines on phantom seeds (default) or phantom-format "
+        "folders, and write the paper's result tables (Markdown, CSV) and box plots (PNG).",
+    )
+    p.add_argument("folders", nargs="*", metavar="FOLDER",
+                   help="phantom-format sequence folder(s) with truth.npz, or folders of them")
+    p.add_argument("--seeds", default=None,
+                   help="synthetic phantom seeds, A-B or A,B,C or 'none' (default 0-4; none "
+                   "when FOLDER is given)")
+    p.add_argument("--realistic-seeds", default=None,
+                   help="realistic phantom seeds (default 0-2; none when FOLDER is given)")
+    p.add_argument("--methods", default=",".join(DEFAULT_METHODS),
+                   help=f"rows of the tables, from {', '.join(VARIANTS)} "
+                   f"(default {','.join(DEFAULT_METHODS)})")
+    p.add_argument("--no-ablation", dest="ablation", action="store_false",
+                   help="skip the extra rows of the ablation table (Table VI)")
+    p.add_argument("--frames", type=int, default=None, help="phantom frames (default 60)")
+    p.add_argument("--contrast", type=int, default=None,
+                   help="phantom contrasted frames (default 14)")
+    p.add_argument("--size", type=int, default=512, choices=(512, 1024), help="phantom size")
+    p.add_argument("--out", default="docs",
+                   help="output folder: RESULTS.md, figures/*.png, results/*.csv")
+    p.add_argument("--jobs", type=int, default=_default_jobs(),
+                   help="sequences run in parallel (default min(2, cpu count))")
+    p.add_argument("--scores", default=None,
+                   help="clinicians' grades CSV: sequence,method,reviewer,grade[,comment]")
+    p.add_argument("--quick", action="store_true",
+                   help="smoke run: seeds 0 and realistic 0, 30 frames (explicit flags win)")
+    p.set_defaults(func=_cmd_evaluate_suite)
+    return p
