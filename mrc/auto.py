@@ -33,6 +33,7 @@ from scipy import ndimage as ndi
 from skimage.filters import frangi
 from skimage.morphology import remove_small_holes, remove_small_objects
 
+from mrc._morphology import disk as _disk
 from mrc.errors import InputError
 
 __all__ = [
@@ -105,10 +106,6 @@ def _downsample(frame: np.ndarray) -> tuple[np.ndarray, float]:
         return frame, 1.0
     size = (max(1, round(w * scale)), max(1, round(h * scale)))
     return cv2.resize(frame, size, interpolation=cv2.INTER_AREA), scale
-
-
-def _disk(radius: int) -> np.ndarray:
-    return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1, 2 * radius + 1))
 
 
 def _inner_fov(fov: np.ndarray | None, shape: tuple[int, int], margin: int) -> np.ndarray:

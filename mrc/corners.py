@@ -10,6 +10,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from mrc._morphology import disk as _disk
 from mrc.config import MRCConfig
 from mrc.errors import InputError, NotEnoughCornersError
 
@@ -30,10 +31,6 @@ class CornerSet:
 
     vascular: np.ndarray
     nonvascular: np.ndarray
-
-
-def _disk(radius: int) -> np.ndarray:
-    return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1, 2 * radius + 1))
 
 
 def corner_regions(

@@ -21,6 +21,7 @@ import time
 import cv2
 import numpy as np
 
+from mrc._morphology import disk as _disk
 from mrc.baselines._common import BaselineMethod, check_fit_inputs, check_live_frame, even_subsample
 from mrc.compensator import Compensator, IntensityWindow, Prediction, TrainingResult
 from mrc.config import MRCConfig
@@ -29,10 +30,6 @@ from mrc.model import fit_motion_model
 from mrc.tracking import ReferenceTracker
 
 __all__ = ["DenseFlowCompensator", "grid_points"]
-
-
-def _disk(radius: int) -> np.ndarray:
-    return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1, 2 * radius + 1))
 
 
 def grid_points(region: np.ndarray, step: int) -> np.ndarray:

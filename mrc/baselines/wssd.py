@@ -20,6 +20,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from mrc._morphology import disk as _disk
 from mrc.baselines._common import (
     EMPTY_POINTS,
     BaselineMethod,
@@ -39,10 +40,6 @@ __all__ = ["AffineFit", "WSSDCompensator", "estimate_affine_wssd", "static_struc
 _BLUR_SIGMA = 1.0  # pre-smoothing against quantum noise, pixels
 _GRAD_FLOOR = 1.0  # grey levels per pixel added to the gradient norm (flat regions)
 _ROW = 512  # width of the point maps handed to cv2.remap
-
-
-def _disk(radius: int) -> np.ndarray:
-    return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1, 2 * radius + 1))
 
 
 def _smooth(img: np.ndarray) -> np.ndarray:
