@@ -19,7 +19,7 @@ import sys
 import numpy as np
 
 from mrc.errors import MRCError
-from mrc.suite import parse_seeds, phantom_specs, run_evaluations
+from mrc.experiments.suite import parse_seeds, phantom_specs, run_evaluations
 
 LABELS = ("mrc", "mrc-robust", "static")
 

@@ -10,8 +10,14 @@ outlier filter, and mapping of the reference vessel mask onto every live frame.
 0.9
 """
 
-from mrc.compensator import Compensator, IntensityWindow, Prediction, StageTimings, TrainingResult
 from mrc.config import MRCConfig
+from mrc.engine.compensator import (
+    Compensator,
+    IntensityWindow,
+    Prediction,
+    StageTimings,
+    TrainingResult,
+)
 from mrc.errors import (
     InputError,
     ModelError,

@@ -1,6 +1,6 @@
 """Every compensation method behind one interface, and the registry of them by name.
 
-MRC (:class:`~mrc.compensator.Compensator`) and the baselines (:mod:`mrc.baselines`)
+MRC (:class:`~mrc.engine.compensator.Compensator`) and the baselines (:mod:`mrc.baselines`)
 implement :class:`Method`; :data:`METHODS` maps each ``method_name`` to its class. The
 registry is written out here, not filled by importing a package, so what is registered is
 what this file says.
@@ -18,8 +18,8 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 
 from mrc.baselines import BASELINES
-from mrc.compensator import Compensator, IntensityWindow, Prediction
 from mrc.config import MRCConfig
+from mrc.engine.compensator import Compensator, IntensityWindow, Prediction
 from mrc.errors import UnsupportedMethodError
 
 __all__ = ["METHODS", "Method", "get_method"]

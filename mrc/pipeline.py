@@ -16,8 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
-from mrc.compensator import Prediction
 from mrc.config import MRCConfig
+from mrc.engine.compensator import Prediction
 from mrc.errors import InputError, SequenceError
 from mrc.methods import METHODS, Method
 from mrc.metrics import FrameScore, centerline, score_frame

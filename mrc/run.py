@@ -17,11 +17,11 @@ from typing import Any
 
 import numpy as np
 
-from mrc.compensator import IntensityWindow, Prediction, check_stack
 from mrc.config import MRCConfig
+from mrc.engine.compensator import IntensityWindow, Prediction, check_stack
+from mrc.engine.model import FALLBACK_TIERS
 from mrc.errors import InputError
 from mrc.methods import Method, get_method
-from mrc.model import FALLBACK_TIERS
 
 __all__ = ["RunLoop", "RunResult", "fit_method", "validate_run_spec"]
 
@@ -114,7 +114,7 @@ class RunResult:
         Frames whose roadmap came through a fallback tier (``Prediction.low_confidence``);
         all False when omitted (older run files, methods without a fallback).
     fallback : ndarray, shape (T,), str
-        Fallback tier of each frame, one of :data:`mrc.model.FALLBACK_TIERS`: ``""`` the
+        Fallback tier of each frame, one of :data:`mrc.engine.model.FALLBACK_TIERS`: ``""`` the
         paper's method (or a lost frame), ``"floor"`` tier 1, ``"affine"`` tier 2; all
         ``""`` when omitted.
     model_fallback : str

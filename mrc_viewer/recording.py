@@ -23,8 +23,8 @@ import cv2
 import numpy as np
 import rerun as rr
 
-from mrc.compensator import Prediction
 from mrc.config import MRCConfig
+from mrc.engine.compensator import Prediction
 from mrc.errors import InputError
 from mrc.metrics import FrameScore, SequenceSummary, summarize
 from mrc.pipeline import Method, score_run
@@ -59,7 +59,7 @@ __all__ = [
 log = logging.getLogger("mrc.viewer")
 
 _STAGES = ("track", "predict", "gof", "warp", "total")
-# Series value of each fallback tier (see mrc.model.FALLBACK_TIERS).
+# Series value of each fallback tier (see mrc.engine.model.FALLBACK_TIERS).
 _TIER_CODE = {"": 0, "floor": 1, "affine": 2}
 
 

@@ -17,8 +17,8 @@ from mrc.baselines import (
 )
 from mrc.baselines.crd import find_diaphragm
 from mrc.baselines.gpr import combine_gpr_predictions, fit_gpr_model
-from mrc.compensator import Compensator, Prediction
 from mrc.config import MRCConfig
+from mrc.engine.compensator import Compensator, Prediction
 from mrc.errors import InputError, UnsupportedMethodError
 from mrc.methods import METHODS
 from mrc.metrics import score_frame, summarize

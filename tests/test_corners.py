@@ -3,7 +3,7 @@ import pytest
 from conftest import line_mask, shifted, textured_image
 
 from mrc.config import MRCConfig
-from mrc.corners import corner_regions, detect_corners
+from mrc.engine.corners import corner_regions, detect_corners
 from mrc.errors import InputError, NotEnoughCornersError
 
 SIZE = 256

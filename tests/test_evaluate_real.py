@@ -12,7 +12,7 @@ from conftest import require_shared_data
 
 from mrc.cli.evaluate_real import add_evaluate_real_parser
 from mrc.errors import InputError, MRCError
-from mrc.evaluate_real import (
+from mrc.experiments.real import (
     default_split,
     evaluate_real,
     parse_method_labels,

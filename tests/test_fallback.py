@@ -16,9 +16,9 @@ import pytest
 import rerun as rr
 
 from mrc import Compensator, MRCConfig
+from mrc.engine.model import fit_motion_model
 from mrc.errors import ModelError
 from mrc.metrics import summarize
-from mrc.model import fit_motion_model
 from mrc.phantom import make_phantom
 from mrc.pipeline import load_run, run_sequence, save_run, score_run
 from mrc_viewer.entities import ClassId, MethodPaths
@@ -94,7 +94,7 @@ def test_floor_model_when_no_pair_passes_rho_th():
     assert np.all(m.pairs_per_vascular == 5)
     assert np.all((m.rho > 0.2) & (m.rho <= 0.95))
     # The cap keeps the best pairs of each vascular corner.
-    from mrc.model import pearson_matrix
+    from mrc.engine.model import pearson_matrix
 
     rho = pearson_matrix(d_v, d_n)
     for i in range(2):

@@ -1,8 +1,8 @@
 import numpy as np
 import pytest
 
+from mrc.engine.model import fit_motion_model, pearson_matrix
 from mrc.errors import InputError, ModelError
-from mrc.model import fit_motion_model, pearson_matrix
 
 
 def _signals(k=12, seed=0):
@@ -102,8 +102,8 @@ def test_errors():
 
 
 def test_empty_model_predicts_nothing():
-    from mrc.model import MotionModel
-    from mrc.predict import predict_vascular_flow
+    from mrc.engine.model import MotionModel
+    from mrc.engine.predict import predict_vascular_flow
 
     m = MotionModel.empty(3, 4, 0.9, note="none")
     assert (m.fallback, m.note, m.n_pairs) == ("affine", "none", 0)

@@ -3,7 +3,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from mrc.outliers import gaussian_outlier_filter, grouped_mean_std
+from mrc.engine.outliers import gaussian_outlier_filter, grouped_mean_std
 
 
 def test_removes_injected_outlier_per_axis():

@@ -1,4 +1,4 @@
-"""Tests of mrc/suite.py and mrc/suite_report.py: the paper's experiments end to end."""
+"""Tests of mrc.experiments (suite and report): the paper's experiments end to end."""
 
 from __future__ import annotations
 
@@ -12,7 +12,14 @@ import pytest
 
 from mrc.cli.suite import add_suite_parser
 from mrc.errors import InputError
-from mrc.suite import (
+from mrc.experiments.report import (
+    BEGIN_MARKER,
+    END_MARKER,
+    read_scores,
+    render_markdown,
+    write_reports,
+)
+from mrc.experiments.suite import (
     ABLATION,
     SequenceInfo,
     SuiteResult,
@@ -24,7 +31,6 @@ from mrc.suite import (
     run_evaluations,
     run_suite,
 )
-from mrc.suite_report import BEGIN_MARKER, END_MARKER, read_scores, render_markdown, write_reports
 
 N_FRAMES = 24
 N_CONTRAST = 10

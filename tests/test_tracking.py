@@ -3,8 +3,8 @@ import pytest
 from conftest import shifted, textured_image
 
 from mrc.config import MRCConfig
+from mrc.engine.tracking import ReferenceTracker
 from mrc.errors import InputError
-from mrc.tracking import ReferenceTracker
 
 SIZE = 256
 

@@ -25,7 +25,7 @@ import rerun as rr
 from pydicom.dataset import Dataset, FileMetaDataset
 from pydicom.uid import ExplicitVRLittleEndian, XRayAngiographicImageStorage, generate_uid
 
-from mrc.compensator import Prediction, StageTimings
+from mrc.engine.compensator import Prediction, StageTimings
 from mrc.errors import InputError
 from mrc.io import load_sequence
 from mrc.phantom import load_truth

@@ -3,8 +3,8 @@ import pytest
 from conftest import line_mask
 from scipy import ndimage
 
+from mrc.engine.warp import MaskMapper, SparseField, dense_displacement, map_mask
 from mrc.errors import InputError
-from mrc.warp import MaskMapper, SparseField, dense_displacement, map_mask
 
 SIZE = 200
 

@@ -2,7 +2,7 @@
 
 Each class has ``method_name``, a classmethod ``fit(contrast_frames, reference, mask,
 config=None, *, fov_mask=None, window=None)``, ``learning_time_s``, ``reference_mask`` and
-``predict(frame) -> mrc.compensator.Prediction`` (:class:`mrc.methods.Method`);
+``predict(frame) -> mrc.engine.compensator.Prediction`` (:class:`mrc.methods.Method`);
 :data:`mrc.methods.METHODS` lists them with MRC.
 
 >>> sorted(BASELINES)

@@ -11,7 +11,7 @@ import time
 import cv2
 import numpy as np
 
-from mrc.compensator import (  # noqa: F401 - FitInputs/check_fit_inputs re-exported
+from mrc.engine.compensator import (  # noqa: F401 - FitInputs/check_fit_inputs re-exported
     FitInputs,
     IntensityWindow,
     Prediction,
@@ -108,7 +108,7 @@ def make_prediction(
     lost_reason: str = "",
     n_inlier_pairs: int = 0,
 ) -> Prediction:
-    """Assemble a :class:`~mrc.compensator.Prediction` for a method without GOF.
+    """Assemble a :class:`~mrc.engine.compensator.Prediction` for a method without GOF.
 
     ``n_inlier_pairs`` counts the pairs that took part (0 for methods without pairs).
 

@@ -32,11 +32,11 @@ from mrc.baselines._common import (
     make_prediction,
     warp_mask_affine,
 )
-from mrc.compensator import IntensityWindow, Prediction
 from mrc.config import MRCConfig
-from mrc.corners import detect_corners
+from mrc.engine.compensator import IntensityWindow, Prediction
+from mrc.engine.corners import detect_corners
+from mrc.engine.tracking import ReferenceTracker
 from mrc.errors import InputError, UnsupportedMethodError
-from mrc.tracking import ReferenceTracker
 
 __all__ = ["CRDCompensator", "DiaphragmTracker", "find_diaphragm"]
 

@@ -5,7 +5,7 @@ The flow from the reference to each frame is computed for every pixel
 every ``nonvascular_step`` pixels outside the dilated vessel mask (and inside the field of
 view), vascular ones every ``vascular_step`` pixels inside the mask. The motion-related
 model, GOF (``config.gof``), prediction and mask mapping are MRC's own
-(:func:`mrc.model.fit_motion_model`, :class:`mrc.Compensator.predict_from_flow`).
+(:func:`mrc.engine.model.fit_motion_model`, :class:`mrc.Compensator.predict_from_flow`).
 
 Memory: the model's pair statistics are ``(N_v, N_n, 2)`` float64 arrays (several at once
 while fitting), so the grids are subsampled evenly to at most ``max_vascular_points`` x
@@ -23,11 +23,11 @@ import numpy as np
 
 from mrc._morphology import disk as _disk
 from mrc.baselines._common import BaselineMethod, check_fit_inputs, check_live_frame, even_subsample
-from mrc.compensator import Compensator, IntensityWindow, Prediction, TrainingResult
 from mrc.config import MRCConfig
+from mrc.engine.compensator import Compensator, IntensityWindow, Prediction, TrainingResult
+from mrc.engine.model import fit_motion_model
+from mrc.engine.tracking import ReferenceTracker
 from mrc.errors import NotEnoughCornersError
-from mrc.model import fit_motion_model
-from mrc.tracking import ReferenceTracker
 
 __all__ = ["DenseFlowCompensator", "grid_points"]
 

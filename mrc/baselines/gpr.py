@@ -35,13 +35,13 @@ from mrc.baselines._common import (
     check_live_frame,
     make_prediction,
 )
-from mrc.compensator import IntensityWindow, Prediction
 from mrc.config import MRCConfig
-from mrc.corners import detect_corners
+from mrc.engine.compensator import IntensityWindow, Prediction
+from mrc.engine.corners import detect_corners
+from mrc.engine.model import pearson_matrix
+from mrc.engine.tracking import ReferenceTracker
+from mrc.engine.warp import MaskMapper
 from mrc.errors import InputError
-from mrc.model import pearson_matrix
-from mrc.tracking import ReferenceTracker
-from mrc.warp import MaskMapper
 
 __all__ = ["GPRCompensator", "GPRModel", "fit_gpr_model"]
 
@@ -307,7 +307,7 @@ class GPRCompensator(BaselineMethod):
     """MRC with per-pair Gaussian processes in place of the linear pairs (supplement).
 
     Use :meth:`fit`. Corners and Lucas-Kanade tracking are MRC's; the model is
-    :func:`fit_gpr_model`; the mask is mapped by :class:`~mrc.warp.MaskMapper`.
+    :func:`fit_gpr_model`; the mask is mapped by :class:`~mrc.engine.warp.MaskMapper`.
 
     Attributes
     ----------

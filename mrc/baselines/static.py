@@ -16,8 +16,8 @@ from mrc.baselines._common import (
     check_live_frame,
     make_prediction,
 )
-from mrc.compensator import IntensityWindow, Prediction
 from mrc.config import MRCConfig
+from mrc.engine.compensator import IntensityWindow, Prediction
 
 __all__ = ["StaticRoadmap"]
 

@@ -31,8 +31,8 @@ from mrc.baselines._common import (
     mask_grid_points,
     warp_mask_affine,
 )
-from mrc.compensator import IntensityWindow, Prediction
 from mrc.config import MRCConfig
+from mrc.engine.compensator import IntensityWindow, Prediction
 from mrc.errors import InputError
 
 __all__ = ["AffineFit", "WSSDCompensator", "estimate_affine_wssd", "static_structure_weights"]

@@ -1,4 +1,4 @@
-"""``mrc evaluate-real``: the command line of :mod:`mrc.evaluate_real`."""
+"""``mrc evaluate-real``: the command line of :mod:`mrc.experiments.real`."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ from typing import Any
 
 from mrc.config import PRESETS, MRCConfig
 from mrc.errors import InputError
-from mrc.evaluate_real import evaluate_real, parse_method_labels, save_overlay, write_csv
+from mrc.experiments.real import evaluate_real, parse_method_labels, save_overlay, write_csv
 
 __all__ = ["add_evaluate_real_parser"]
 

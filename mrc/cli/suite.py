@@ -1,4 +1,4 @@
-"""``mrc evaluate-suite``: the command line of :mod:`mrc.suite` and :mod:`mrc.suite_report`."""
+"""``mrc evaluate-suite``: the command line of :mod:`mrc.experiments.suite` and its report."""
 
 from __future__ import annotations
 
@@ -8,7 +8,8 @@ import sys
 from typing import Any
 
 from mrc.errors import InputError
-from mrc.suite import (
+from mrc.experiments.report import read_scores, write_reports
+from mrc.experiments.suite import (
     DEFAULT_METHODS,
     VARIANTS,
     discover_folders,
@@ -17,7 +18,6 @@ from mrc.suite import (
     phantom_specs,
     run_suite,
 )
-from mrc.suite_report import read_scores, write_reports
 
 __all__ = ["add_suite_parser"]
 

@@ -21,8 +21,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from mrc.engine.outliers import PairGroups
 from mrc.errors import InputError, ModelError
-from mrc.outliers import PairGroups
 
 __all__ = ["FALLBACK_TIERS", "MotionModel", "fit_motion_model", "pearson_matrix"]
 
@@ -59,7 +59,7 @@ class MotionModel:
         no pair passed rho_th, so these are each vascular corner's best pairs above the
         lower floor; every prediction of such a model is low-confidence. ``"affine"``: no
         pair at all (an empty model, see :meth:`empty`); predictions come from the affine
-        fallback of :class:`~mrc.compensator.Compensator`.
+        fallback of :class:`~mrc.engine.compensator.Compensator`.
     note : str
         Why a fallback model was made ("" for the paper's model).
     floor : MotionModel or None
@@ -94,7 +94,7 @@ class MotionModel:
 
     def __post_init__(self) -> None:
         # Axis-major copies and the group index make per-frame prediction a few
-        # contiguous passes over memory (see mrc.outliers).
+        # contiguous passes over memory (see mrc.engine.outliers).
         object.__setattr__(
             self, "groups", PairGroups.from_sorted(self.pair_vascular, self.n_vascular)
         )

@@ -9,8 +9,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mrc.model import MotionModel
-from mrc.outliers import gof_inliers
+from mrc.engine.model import MotionModel
+from mrc.engine.outliers import gof_inliers
 
 __all__ = [
     "VascularFlowPrediction",
@@ -86,7 +86,7 @@ def predict_vascular_flow(
 
     Examples
     --------
-    >>> from mrc.model import fit_motion_model
+    >>> from mrc.engine.model import fit_motion_model
     >>> t = np.linspace(0, 1, 8)[:, None, None]
     >>> d_n = np.concatenate([t, 2 * t], axis=1) * np.ones((1, 1, 2))   # (8, 2, 2)
     >>> m = fit_motion_model(3 * d_n[:, :1], d_n)                       # vascular = 3 * first

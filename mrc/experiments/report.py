@@ -1,7 +1,7 @@
 """Tables, CSVs and box plots of ``mrc evaluate-suite`` (the paper's Tables III-VI, Figs. 4-5).
 
-:func:`write_reports` turns a :class:`~mrc.suite.SuiteResult` into ``RESULTS.md`` (only the
-part between the generated-section markers is replaced, so hand-written discussion around
+:func:`write_reports` turns a :class:`~mrc.experiments.suite.SuiteResult` into ``RESULTS.md``
+(only the part between the generated-section markers is replaced, so hand-written discussion around
 it survives a rerun), ``figures/md_boxplot.png`` and ``figures/r_boxplot.png``, and CSVs in
 ``results/``. :func:`read_scores` reads the clinicians' score sheet (Table III).
 
@@ -25,8 +25,8 @@ from pathlib import Path
 import numpy as np
 
 from mrc.errors import InputError
+from mrc.experiments.suite import ABLATION, VARIANTS, SuiteResult, VariantResult
 from mrc.pipeline import atomic_write
-from mrc.suite import ABLATION, VARIANTS, SuiteResult, VariantResult
 
 __all__ = [
     "BEGIN_MARKER",

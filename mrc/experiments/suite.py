@@ -3,7 +3,7 @@
 Every method (MRC as published, MRC's ``robust`` preset and the baselines) runs on every
 sequence (phantom seeds rendered in memory, or phantom-format folders with ``truth.npz``),
 the live frames are scored against the true masks (R and MD, Eqs. (8)-(9)) and
-:mod:`mrc.suite_report` writes the paper's tables (Tables III-VI) and box plots (Figures
+:mod:`mrc.experiments.report` writes the paper's tables (Tables III-VI) and box plots (Figures
 4-5) as Markdown, CSV and PNG.
 
 Sequences run in parallel, one process per sequence; each process prints one progress line

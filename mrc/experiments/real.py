@@ -24,7 +24,7 @@ Convention: frame indices are positions in the whole sequence.
 
 Examples
 --------
->>> from mrc.evaluate_real import default_split
+>>> from mrc.experiments.real import default_split
 >>> train, test = default_split(range(18, 96))      # the RCA run's contrast phase
 >>> (train[0], train[-1]), (test[0], test[-1])
 ((18, 49), (50, 95))
@@ -309,7 +309,8 @@ def _check_split(train: tuple[int, ...], test: tuple[int, ...]) -> None:
 
 
 def parse_method_labels(text: str | Sequence[str]) -> tuple[str, ...]:
-    """Method labels from ``"a,b"``: registered methods or rows of :data:`mrc.suite.VARIANTS`.
+    """Method labels from ``"a,b"``: registered methods or rows of
+    :data:`mrc.experiments.suite.VARIANTS`.
 
     ``"all"`` is every registered method (``mrc`` with the chosen preset and each
     baseline); labels such as ``mrc-robust`` name a method with its own preset.
@@ -319,8 +320,8 @@ def parse_method_labels(text: str | Sequence[str]) -> tuple[str, ...]:
     >>> parse_method_labels("mrc, static")
     ('mrc', 'static')
     """
+    from mrc.experiments.suite import VARIANTS
     from mrc.methods import METHODS as registry
-    from mrc.suite import VARIANTS
 
     items = text.split(",") if isinstance(text, str) else list(text)
     labels: list[str] = []
@@ -348,8 +349,8 @@ def _preset_name(cfg: MRCConfig) -> str:
 
 def _resolve(label: str, config: MRCConfig) -> tuple[str, MRCConfig]:
     """(registered method, configuration) of a label."""
+    from mrc.experiments.suite import VARIANTS
     from mrc.methods import METHODS
-    from mrc.suite import VARIANTS
 
     if label in METHODS:
         return label, config
@@ -479,7 +480,7 @@ def evaluate_real(
         Scored frames. Default: the contrasted frames after the last training frame.
     methods : sequence of str or str
         Registered methods (``"mrc"``, ``"static"``, ``"wssd"``, ``"crd"``, ``"gpr"``,
-        ``"dense"``), rows of :data:`mrc.suite.VARIANTS` (``"mrc-robust"``...) or
+        ``"dense"``), rows of :data:`mrc.experiments.suite.VARIANTS` (``"mrc-robust"``...) or
         ``"all"``. ``static`` is added when missing (the yardstick).
     config : MRCConfig, optional
         Configuration of the registered methods (the paper preset by default); a

@@ -13,13 +13,13 @@ import cv2
 import numpy as np
 
 from mrc.config import MRCConfig
-from mrc.corners import detect_corners
+from mrc.engine.corners import detect_corners
+from mrc.engine.model import MotionModel, fit_motion_model
+from mrc.engine.outliers import gof_inliers
+from mrc.engine.predict import active_pairs, combine_pair_predictions
+from mrc.engine.tracking import ReferenceTracker, TrackResult
+from mrc.engine.warp import MaskMapper
 from mrc.errors import InputError, ModelError
-from mrc.model import MotionModel, fit_motion_model
-from mrc.outliers import gof_inliers
-from mrc.predict import active_pairs, combine_pair_predictions
-from mrc.tracking import ReferenceTracker, TrackResult
-from mrc.warp import MaskMapper
 
 __all__ = [
     "Compensator",
