@@ -8,8 +8,14 @@ are computed on copies.
 
 from __future__ import annotations
 
+import contextlib
 import datetime as _dt
+import logging
 import math
+import os
+import sys
+import tempfile
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -22,7 +28,9 @@ from pydicom.multival import MultiValue
 from pydicom.uid import UID
 
 from mrc.errors import MRCError
-from mrc.io._common import LOGGER, _describe, _error, _natural_key, _quiet_pydicom
+from mrc.io._common import LOGGER, _describe, _error, _natural_key, _quiet_pydicom, _redact
+from mrc.io.limits import check_decoded_size, format_bytes, resolve_memory_limit
+from mrc.io.paths import check_input_path
 
 __all__ = ["deidentified_metadata", "read_dicom", "read_dicom_series"]
 
@@ -124,7 +132,10 @@ _REMEDY_BY_PREFIX = (
     ("1.2.840.10008.1.2.5", "pip install pylibjpeg pylibjpeg-rle"),  # RLE
 )
 
-_MAX_PIXEL_BYTES = 8 * 2**30  # refuse to allocate more than 8 GiB of frames
+# Where a DICOM image's pixels are: a dataset without them, from a file whose meta says it
+# is an image, was cut short (the pixel data come last).
+_PIXEL_KEYWORDS = ("PixelData", "FloatPixelData", "DoubleFloatPixelData")
+_NUMERIC_TEXT = frozenset("0123456789+-.eE ")
 
 
 @dataclass
@@ -439,13 +450,60 @@ def _rescale(ds: Dataset, n_frames: int) -> list[tuple[float, float]]:
 # --------------------------------------------------------------------------- pixels
 
 
+def _int_element(ds: Dataset, keyword: str, path: Path, *, default: int) -> int:
+    """An integer element (IS/US/SS), `default` when absent; a damaged value names the tag."""
+    try:
+        raw = ds.get(keyword)
+    except Exception as exc:  # pydicom parses values lazily; a damaged one raises here
+        raise _error(
+            path,
+            f"{_tag(keyword)} cannot be read ({_describe(exc)})",
+            "the file header is damaged; copy or export the file again",
+        ) from exc
+    if isinstance(raw, MultiValue | list | tuple):
+        raw = raw[0] if len(raw) else None
+    if raw is None or (isinstance(raw, str | bytes) and not raw.strip()):
+        return default
+    try:
+        value = float(raw)
+        if not math.isfinite(value) or value != int(value):
+            raise ValueError(raw)
+        return int(value)
+    except (TypeError, ValueError):
+        text = str(raw)
+        found = (
+            f"'{text.strip()}'"
+            if len(text) <= 16 and set(text) <= _NUMERIC_TEXT
+            else "a value that is not a number"
+        )
+        raise _error(
+            path,
+            f"{_tag(keyword)} is {found} where an integer is expected",
+            "the file header is damaged; copy or export the file again",
+        ) from None
+
+
+def _sop_class_name(ds: Dataset) -> tuple[str, str]:
+    """The SOP class UID (dataset, else file meta) and its registered name."""
+    sop = str(ds.get("SOPClassUID", "") or "")
+    if not sop and hasattr(ds, "file_meta"):
+        sop = str(ds.file_meta.get("MediaStorageSOPClassUID", "") or "")
+    if not sop:
+        return "", "unknown SOP class"
+    name = UID(sop).name
+    return sop, ("unregistered SOP class" if name == sop else name)
+
+
 def _check_image(ds: Dataset, path: Path) -> None:
     """Refuse what is not a 2D grey-level projection cine (no pixels, colour, volume)."""
-    sop = str(ds.get("SOPClassUID", "") or "")
-    sop_name = UID(sop).name if sop else "unknown SOP class"
-    if sop_name == sop:
-        sop_name = "unregistered SOP class"
-    if not any(k in ds for k in ("PixelData", "FloatPixelData", "DoubleFloatPixelData")):
+    sop, sop_name = _sop_class_name(ds)
+    if not any(k in ds for k in _PIXEL_KEYWORDS):
+        if "Image Storage" in sop_name or "Rows" in ds:
+            raise _error(
+                path,
+                f"truncated: the file ends before its (7FE0,0010) PixelData ({sop_name})",
+                "the file is incomplete; copy or export it again",
+            )
         raise _error(
             path,
             f"DICOM object is not an image: no (7FE0,0010) PixelData ({sop_name})",
@@ -458,24 +516,43 @@ def _check_image(ds: Dataset, path: Path) -> None:
             f"3D volume ({sop_name}, Modality {modality or 'unknown'})",
             "a 2D projection cine (XA/RF, DX/CR) is expected",
         )
-    spp = int(ds.get("SamplesPerPixel", 1) or 1)
-    photometric = str(ds.get("PhotometricInterpretation", "MONOCHROME2") or "").upper()
+    spp = _int_element(ds, "SamplesPerPixel", path, default=1)
+    photometric = str(ds.get("PhotometricInterpretation", "") or "").strip().upper()
+    if not photometric:
+        raise _error(
+            path,
+            "(0028,0004) PhotometricInterpretation is missing (MONOCHROME1 or MONOCHROME2 "
+            "expected)",
+            "the file is incomplete; export it again with its image pixel attributes",
+        )
     if spp != 1 or photometric not in ("MONOCHROME1", "MONOCHROME2"):
         raise _error(
             path,
             f"colour image ((0028,0002) SamplesPerPixel {spp}, (0028,0004) "
-            f"PhotometricInterpretation {photometric or 'missing'})",
+            f"PhotometricInterpretation {photometric[:16]})",
             "a grey-level (MONOCHROME1/2) 2D cine is expected",
         )
-    rows, cols = int(ds.get("Rows", 0) or 0), int(ds.get("Columns", 0) or 0)
+    rows = _int_element(ds, "Rows", path, default=0)
+    cols = _int_element(ds, "Columns", path, default=0)
     if rows <= 0 or cols <= 0:
-        raise _error(path, f"invalid image size (0028,0010) Rows {rows} x Columns {cols}")
-    bits = int(ds.get("BitsAllocated", 0) or 0)
+        raise _error(
+            path,
+            f"invalid image size (0028,0010) Rows {rows} x (0028,0011) Columns {cols}",
+            "the file header is damaged; copy or export the file again",
+        )
+    bits = _int_element(ds, "BitsAllocated", path, default=0)
     if bits not in (8, 16, 32, 64):
         raise _error(
             path,
             f"unsupported (0028,0100) BitsAllocated {bits}",
             "8, 16 or 32 bits per pixel are supported",
+        )
+    n_frames = _int_element(ds, "NumberOfFrames", path, default=1)
+    if n_frames < 1:
+        raise _error(
+            path,
+            f"(0028,0008) NumberOfFrames is {n_frames}; at least 1 is expected",
+            "the file header is damaged; copy or export the file again",
         )
 
 
@@ -494,7 +571,9 @@ def _check_decoder(ds: Dataset, path: Path) -> None:
         decoder = get_decoder(ts)
     except NotImplementedError as exc:
         raise _error(
-            path, f"transfer syntax {ts.name} has no pixel data decoder in pydicom"
+            path,
+            f"transfer syntax {ts.name} has no pixel data decoder in pydicom",
+            "export the file uncompressed or as JPEG Lossless",
         ) from exc
     if not decoder.is_available:
         remedy = next((r for p, r in _REMEDY_BY_PREFIX if str(ts).startswith(p)), "")
@@ -508,8 +587,6 @@ def _check_decoder(ds: Dataset, path: Path) -> None:
 
         expected = get_expected_length(ds, "bytes")
         got = len(ds.PixelData)
-        if expected > _MAX_PIXEL_BYTES:
-            raise _error(path, f"pixel data of {expected} bytes is too large to load")
         if got < expected:
             raise _error(
                 path,
@@ -518,26 +595,94 @@ def _check_decoder(ds: Dataset, path: Path) -> None:
             )
 
 
-def _decode(ds: Dataset, path: Path) -> tuple[np.ndarray, list[str], tuple[float, float]]:
+@contextlib.contextmanager
+def _silenced_decoders(path: Path) -> Iterator[None]:
+    """Keep the pixel decoders' own output off the terminal while they run.
+
+    pydicom's decoders log failures (with tracebacks) on child loggers such as
+    ``pydicom.pixels.decoders.base``, whose records a filter on the ``pydicom`` logger
+    does not see; they are stopped at the ``pydicom`` logger here. The JPEG codecs of
+    python-gdcm print to the C ``stderr`` ("Corrupt JPEG data: ..."), which is redirected
+    to a temporary file. Both are logged, redacted, at DEBUG on ``mrc.io``: the failure
+    itself becomes one :class:`SequenceError`.
+    """
+    pyd = logging.getLogger("pydicom")
+    records: list[str] = []
+
+    class _Collect(logging.Handler):
+        def emit(self, record: logging.LogRecord) -> None:
+            records.append(_redact(record.getMessage()))
+
+    handler = _Collect(logging.DEBUG)
+    old_propagate = pyd.propagate
+    pyd.addHandler(handler)
+    pyd.propagate = False
+    saved_fd = None
+    capture = None
+    try:
+        sys.stderr.flush()
+        capture = tempfile.TemporaryFile()
+        saved_fd = os.dup(2)
+        os.dup2(capture.fileno(), 2)
+    except (OSError, ValueError, AttributeError):  # no usable fd 2 (embedded): logs only
+        if capture is not None:
+            capture.close()
+        saved_fd, capture = None, None
+    try:
+        yield
+    finally:
+        if saved_fd is not None and capture is not None:
+            os.dup2(saved_fd, 2)
+            os.close(saved_fd)
+            capture.seek(0)
+            text = capture.read(4096).decode("utf-8", "replace")
+            capture.close()
+            records.extend(_redact(line) for line in text.splitlines() if line.strip())
+        pyd.removeHandler(handler)
+        pyd.propagate = old_propagate
+        for line in dict.fromkeys(records):
+            LOGGER.debug("%s: pixel decoder: %s", path, line)
+
+
+def _decode(
+    ds: Dataset, path: Path, limit: tuple[int, str]
+) -> tuple[np.ndarray, list[str], tuple[float, float]]:
     """Frames (T, H, W) after Modality LUT and MONOCHROME1 inversion, notes, output range.
 
     The output range is the Modality LUT output of the stored range (used to mirror the
-    window of MONOCHROME1 data).
+    window of MONOCHROME1 data). The declared size is checked against `limit` first.
     """
+    n_frames = _int_element(ds, "NumberOfFrames", path, default=1)
+    rows = _int_element(ds, "Rows", path, default=0)
+    cols = _int_element(ds, "Columns", path, default=0)
+    bits_alloc = _int_element(ds, "BitsAllocated", path, default=0)
+    # Decoded bytes per pixel; a non-identity rescale gives float32 besides the stored array.
+    per_pixel = bits_alloc // 8 + (4 if "RescaleSlope" in ds or "ModalityLUTSequence" in ds
+                                   or "PerFrameFunctionalGroupsSequence" in ds else 0)
+    check_decoded_size(
+        path,
+        n_frames * rows * cols * per_pixel,
+        what=f"{n_frames} frames of {rows}x{cols} at {bits_alloc} bits",
+        limit=limit,
+    )
     _check_decoder(ds, path)
-    n_frames = int(ds.get("NumberOfFrames", 1) or 1)
-    rows, cols = int(ds.Rows), int(ds.Columns)
-    if rows * cols * n_frames * int(ds.BitsAllocated) // 8 > _MAX_PIXEL_BYTES:
-        raise _error(path, f"{n_frames} frames of {rows}x{cols} are too large to load")
     try:
-        arr = ds.pixel_array
+        with _silenced_decoders(path):
+            arr = ds.pixel_array
     except MRCError:
         raise
+    except MemoryError as exc:
+        raise _error(path, "not enough memory to decode the pixel data",
+                     "close other programs or load a shorter sequence") from exc
     except Exception as exc:
+        LOGGER.debug("%s: pixel decoding failed: %s", path, _describe(exc))
+        ts = ds.file_meta.get("TransferSyntaxUID") if hasattr(ds, "file_meta") else None
+        ts_name = UID(str(ts)).name if ts else "unknown transfer syntax"
         raise _error(
             path,
-            f"cannot decode (7FE0,0010) PixelData ({_describe(exc)})",
-            "the pixel data may be truncated or corrupt",
+            f"cannot decode the (7FE0,0010) PixelData ({ts_name}): the compressed data are "
+            "corrupt or truncated",
+            "the file is damaged; copy or export it again",
         ) from exc
     if arr.ndim == 2:
         arr = arr[np.newaxis]
@@ -548,8 +693,14 @@ def _decode(ds: Dataset, path: Path) -> tuple[np.ndarray, list[str], tuple[float
             f"({n_frames}, {rows}, {cols}) from NumberOfFrames, Rows and Columns",
         )
     notes: list[str] = []
-    bits_stored = int(ds.get("BitsStored", ds.BitsAllocated) or ds.BitsAllocated)
-    signed = int(ds.get("PixelRepresentation", 0) or 0) == 1
+    bits_stored = _int_element(ds, "BitsStored", path, default=bits_alloc)
+    if not 1 <= bits_stored <= bits_alloc:
+        raise _error(
+            path,
+            f"(0028,0101) BitsStored {bits_stored} outside 1..{bits_alloc} (BitsAllocated)",
+            "the file header is damaged; copy or export the file again",
+        )
+    signed = _int_element(ds, "PixelRepresentation", path, default=0) == 1
     if arr.dtype.kind == "u" and bits_stored < arr.dtype.itemsize * 8:
         # Bits above BitsStored are not pixel data (old files keep overlays there).
         arr = arr & np.array((1 << bits_stored) - 1, arr.dtype)
@@ -589,9 +740,17 @@ def _decode(ds: Dataset, path: Path) -> tuple[np.ndarray, list[str], tuple[float
     return np.ascontiguousarray(arr), notes, (float(lo_o), float(hi_o))
 
 
-def _read_dataset(path: Path) -> Dataset:
-    """Read a DICOM file (pydicom warnings logged redacted); SequenceError if not DICOM."""
-    with _quiet_pydicom(path):
+def _read_dataset(path: Path, limit: tuple[int, str]) -> Dataset:
+    """Read a DICOM file (pydicom warnings logged redacted); SequenceError if not DICOM.
+
+    The file must be a regular file (never a FIFO or a device) no larger than `limit`:
+    pydicom reads it whole.
+    """
+    check_input_path(path)
+    size = path.stat().st_size
+    if size > limit[0]:
+        check_decoded_size(path, size, what=f"a DICOM file of {format_bytes(size)}", limit=limit)
+    with _quiet_pydicom(path), _silenced_decoders(path):
         try:
             return pydicom.dcmread(path)
         except InvalidDicomError as exc:
@@ -608,15 +767,28 @@ def _read_dataset(path: Path) -> Dataset:
             ) from exc
         except MRCError:
             raise
+        except EOFError as exc:
+            raise _error(
+                path, "truncated: the file ends inside its header",
+                "the file is incomplete; copy or export it again",
+            ) from exc
+        except MemoryError as exc:
+            raise _error(path, "not enough memory to read the file",
+                         "close other programs or load a shorter sequence") from exc
         except Exception as exc:
-            raise _error(path, f"cannot read DICOM file ({_describe(exc)})") from exc
+            raise _error(
+                path, f"cannot read DICOM file ({_describe(exc)})",
+                "the file is damaged or not DICOM; copy or export it again",
+            ) from exc
 
 
-def _parts_from_dataset(ds: Dataset, path: Path, *, keep_identifiers: bool) -> _DicomParts:
+def _parts_from_dataset(
+    ds: Dataset, path: Path, *, keep_identifiers: bool, limit: tuple[int, str]
+) -> _DicomParts:
     with _quiet_pydicom(path):
         try:
             _check_image(ds, path)
-            frames, notes, (lo_o, hi_o) = _decode(ds, path)
+            frames, notes, (lo_o, hi_o) = _decode(ds, path, limit)
             n_frames = frames.shape[0]
             spacing, source, rc = _spacing(ds)
             frame_time, ft_source = _frame_time(ds, n_frames)
@@ -642,7 +814,10 @@ def _parts_from_dataset(ds: Dataset, path: Path, *, keep_identifiers: bool) -> _
             t_acq = _parse_tm(ds.get("AcquisitionTime")) or _parse_tm(ds.get("ContentTime"))
             return _DicomParts(
                 frames=frames,
-                bits_stored=int(ds.get("BitsStored", ds.BitsAllocated) or ds.BitsAllocated),
+                bits_stored=_int_element(
+                    ds, "BitsStored", path, default=_int_element(ds, "BitsAllocated", path,
+                                                                 default=8)
+                ),
                 window=window,
                 spacing_mm=spacing,
                 spacing_source=source,
@@ -658,11 +833,19 @@ def _parts_from_dataset(ds: Dataset, path: Path, *, keep_identifiers: bool) -> _
             )
         except MRCError:
             raise
+        except MemoryError as exc:
+            raise _error(path, "not enough memory to read the image",
+                         "close other programs or load a shorter sequence") from exc
         except Exception as exc:
-            raise _error(path, f"cannot read DICOM image ({_describe(exc)})") from exc
+            raise _error(
+                path, f"cannot read DICOM image ({_describe(exc)})",
+                "the file is damaged; copy or export it again",
+            ) from exc
 
 
-def read_dicom(path: Path | str, *, keep_identifiers: bool = False) -> _DicomParts:
+def read_dicom(
+    path: Path | str, *, keep_identifiers: bool = False, memory_limit: int | str | None = None
+) -> _DicomParts:
     """Read one DICOM image file (multi-frame or single-frame).
 
     Parameters
@@ -671,6 +854,9 @@ def read_dicom(path: Path | str, *, keep_identifiers: bool = False) -> _DicomPar
         A DICOM Part 10 file (or a preamble-less dataset with PixelData).
     keep_identifiers : bool
         Add identifiers to the metadata under ``"identifiers"`` (explicit opt-in).
+    memory_limit : int, str or None
+        Bytes the decoded frames may take (see :mod:`mrc.io.limits`); checked against the
+        declared size before decoding.
 
     Returns
     -------
@@ -680,15 +866,19 @@ def read_dicom(path: Path | str, *, keep_identifiers: bool = False) -> _DicomPar
     Raises
     ------
     SequenceError
-        Not DICOM, not an image, colour, volume, no decoder, truncated or corrupt.
+        Not DICOM, not an image, colour, volume, no decoder, truncated or corrupt, above
+        the memory limit, a damaged integer element (named).
     """
     path = Path(path)
-    ds = _read_dataset(path)
-    return _parts_from_dataset(ds, path, keep_identifiers=keep_identifiers)
+    limit = (
+        memory_limit if isinstance(memory_limit, tuple) else resolve_memory_limit(memory_limit)
+    )
+    ds = _read_dataset(path, limit)
+    return _parts_from_dataset(ds, path, keep_identifiers=keep_identifiers, limit=limit)
 
 
 def read_dicom_series(
-    paths: list[Path], *, keep_identifiers: bool = False
+    paths: list[Path], *, keep_identifiers: bool = False, memory_limit: int | str | None = None
 ) -> tuple[_DicomParts, list[Path]]:
     """Read single-frame DICOM files of one series as one cine.
 
@@ -701,13 +891,28 @@ def read_dicom_series(
         DICOM files (at least one).
     keep_identifiers : bool
         As in :func:`read_dicom`.
+    memory_limit : int, str or None
+        As in :func:`read_dicom`, for all the files together.
 
     Returns
     -------
     (_DicomParts, list of Path)
         The stacked parts (frames (T, H, W)) and the files in frame order.
     """
-    parts = [(p, read_dicom(p, keep_identifiers=keep_identifiers)) for p in paths]
+    limit = (
+        memory_limit if isinstance(memory_limit, tuple) else resolve_memory_limit(memory_limit)
+    )
+    parts: list[tuple[Path, _DicomParts]] = []
+    used = 0
+    for p in paths:
+        x = read_dicom(p, keep_identifiers=keep_identifiers, memory_limit=limit)
+        used += x.frames.nbytes
+        parts.append((p, x))
+        if len(paths) > 1:  # the frames, then their stack: twice the frames' bytes
+            check_decoded_size(
+                p.parent, 2 * used * len(paths) // len(parts),
+                what=f"{len(paths)} DICOM files like {p.name}", limit=limit,
+            )
     if len(parts) == 1:
         return parts[0][1], [parts[0][0]]
     multi = [p for p, x in parts if x.frames.shape[0] > 1]

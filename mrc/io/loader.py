@@ -21,6 +21,8 @@ from mrc.io.images import (
     read_image_files,
     read_video,
 )
+from mrc.io.limits import resolve_memory_limit
+from mrc.io.paths import check_input_path, display_text
 from mrc.io.sequence import Sequence
 
 __all__ = ["SUPPORTED_FORMATS", "load_sequence"]
@@ -75,21 +77,28 @@ def _bits_of(arr: np.ndarray) -> int:
     return _BITS_BY_DTYPE.get(arr.dtype.name, arr.dtype.itemsize * 8)
 
 
-def _load_phantom(folder: Path, meta: dict, pixel_mm: float | None) -> Sequence:
-    files = sorted(folder.glob("frame_*.png"), key=lambda p: _natural_key(p.name))
+def _load_phantom(folder: Path, meta: dict, pixel_mm: float | None, limit) -> Sequence:
+    files = sorted(
+        (p for p in folder.glob("frame_*.png") if p.is_file()), key=lambda p: _natural_key(p.name)
+    )
     if not files:
-        raise _error(folder, "phantom folder has no frame_*.png files")
-    frames = read_image_files(files)
+        raise _error(
+            folder, "phantom folder has no frame_*.png files",
+            "write the phantom again with 'mrc phantom'",
+        )
+    frames = read_image_files(files, memory_limit=limit)
     mask_path = folder / "mask.png"
     if not mask_path.is_file():
-        raise _error(folder, "phantom folder has no mask.png")
+        raise _error(
+            folder, "phantom folder has no mask.png", "write the phantom again with 'mrc phantom'"
+        )
     from mrc.io.images import check_mask
 
-    mask = check_mask(_decode_images(mask_path)[0], frames.shape, source=str(mask_path))
+    mask = check_mask(_decode_images(mask_path, limit)[0], frames.shape, source=str(mask_path))
     fov_path = folder / "fov.png"
     fov = None
     if fov_path.is_file():
-        fov = check_mask(_decode_images(fov_path)[0], frames.shape, source=str(fov_path))
+        fov = check_mask(_decode_images(fov_path, limit)[0], frames.shape, source=str(fov_path))
     try:
         reference = int(meta.get("reference", 0))
         contrast = tuple(int(i) for i in meta.get("contrast_frames", []))
@@ -97,13 +106,17 @@ def _load_phantom(folder: Path, meta: dict, pixel_mm: float | None) -> Sequence:
         spacing = None if spacing is None else float(spacing)
         ft = meta.get("frame_time_ms")
         ft = None if ft is None else float(ft)
-    except (TypeError, ValueError) as exc:
-        raise _error(folder / "meta.json", f"invalid value ({_describe(exc)})") from exc
+    except (TypeError, ValueError, OverflowError) as exc:
+        raise _error(
+            folder / "meta.json", f"invalid value ({_describe(exc)})",
+            "write the phantom again with 'mrc phantom'",
+        ) from exc
     t = frames.shape[0]
     if not 0 <= reference < t or any(not 0 <= i < t for i in contrast):
         raise _error(
             folder / "meta.json",
-            f"reference {reference} or contrast_frames {list(contrast)} outside 0..{t - 1}",
+            f"reference {reference} or contrast_frames {list(contrast)[:8]} outside 0..{t - 1}",
+            "write the phantom again with 'mrc phantom'",
         )
     spacing_mm, source = _resolve_spacing(
         spacing if spacing and spacing > 0 else None, "meta.json", pixel_mm, folder
@@ -119,7 +132,7 @@ def _load_phantom(folder: Path, meta: dict, pixel_mm: float | None) -> Sequence:
         pixel_spacing_mm=spacing_mm,
         spacing_source=source,
         frame_time_ms=ft,
-        name=folder.name,
+        name=display_text(folder.name),
         source=str(folder),
         metadata=metadata,
         bits_stored=_bits_of(frames),
@@ -139,7 +152,7 @@ def _from_dicom_parts(parts, path: Path, pixel_mm: float | None, name: str) -> S
         pixel_spacing_mm=spacing_mm,
         spacing_source=source,
         frame_time_ms=parts.frame_time_ms,
-        name=name,
+        name=display_text(name),
         source=str(path),
         metadata=parts.metadata,
         bits_stored=parts.bits_stored,
@@ -160,7 +173,7 @@ def _plain_sequence(
         pixel_spacing_mm=spacing_mm,
         spacing_source=source,
         frame_time_ms=frame_time,
-        name=path.stem if path.is_file() else path.name,
+        name=display_text(path.stem if path.is_file() else path.name),
         source=str(path),
         metadata={
             "format": kind,
@@ -174,15 +187,25 @@ def _plain_sequence(
     )
 
 
-def _load_folder(folder: Path, pixel_mm: float | None, keep_identifiers: bool) -> Sequence:
+_MAX_META_BYTES = 1 << 20  # a phantom's meta.json is a few hundred bytes
+
+
+def _load_folder(
+    folder: Path, pixel_mm: float | None, keep_identifiers: bool, limit
+) -> Sequence:
     meta_path = folder / "meta.json"
     if meta_path.is_file():
         try:
+            if meta_path.stat().st_size > _MAX_META_BYTES:
+                raise ValueError(f"larger than {_MAX_META_BYTES} bytes")
             meta = json.loads(meta_path.read_text(encoding="utf-8"))
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-            raise _error(meta_path, f"cannot read meta.json ({_describe(exc)})") from exc
+        except (OSError, UnicodeDecodeError, ValueError, RecursionError) as exc:
+            raise _error(
+                meta_path, f"cannot read meta.json ({_describe(exc)})",
+                "fix or delete meta.json (a phantom folder's is written by 'mrc phantom')",
+            ) from exc
         if isinstance(meta, dict) and meta.get("format") == "mrc-phantom":
-            return _load_phantom(folder, meta, pixel_mm)
+            return _load_phantom(folder, meta, pixel_mm, limit)
     entries = sorted(
         (p for p in folder.iterdir() if p.is_file() and not p.name.startswith(".")),
         key=lambda p: _natural_key(p.name),
@@ -194,12 +217,14 @@ def _load_folder(folder: Path, pixel_mm: float | None, keep_identifiers: bool) -
         and (p.suffix.lower() in _DICOM_EXTENSIONS or _is_dicom_file(p))
     ]
     if dicoms:
-        parts, _ = read_dicom_series(dicoms, keep_identifiers=keep_identifiers)
+        parts, _ = read_dicom_series(
+            dicoms, keep_identifiers=keep_identifiers, memory_limit=limit
+        )
         parts.metadata["format"] = "dicom-series" if len(dicoms) > 1 else "dicom"
         return _from_dicom_parts(parts, folder, pixel_mm, folder.name)
     images = list_image_frames(folder)
     if images:
-        frames = read_image_files(images)
+        frames = read_image_files(images, memory_limit=limit)
         seq = _plain_sequence(frames, folder, pixel_mm, None, "image-folder")
         seq.metadata["image_format"] = image_format(images[0])
         return seq
@@ -210,8 +235,32 @@ def _load_folder(folder: Path, pixel_mm: float | None, keep_identifiers: bool) -
     )
 
 
+def _check_finite(frames: np.ndarray, path: Path) -> None:
+    """Refuse NaN or infinite pixels (tracking and display need numbers), naming the frame."""
+    if frames.dtype.kind != "f":
+        return
+    for i in range(frames.shape[0]):
+        bad = ~np.isfinite(frames[i])
+        if bad.any():
+            n_bad_frames = sum(
+                1 for j in range(i, frames.shape[0]) if not np.isfinite(frames[j]).all()
+            )
+            row, col = (int(v) for v in np.argwhere(bad)[0])
+            whole = " (all of it)" if bad.all() else ""
+            raise _error(
+                path,
+                f"frame {i} has {int(bad.sum())} NaN or infinite pixels{whole}, first at row "
+                f"{row}, column {col} ({n_bad_frames} of {frames.shape[0]} frames have some)",
+                "replace them by numbers (e.g. numpy.nan_to_num) or drop those frames",
+            )
+
+
 def load_sequence(
-    path: str | Path, *, pixel_mm: float | None = None, keep_identifiers: bool = False
+    path: str | Path,
+    *,
+    pixel_mm: float | None = None,
+    keep_identifiers: bool = False,
+    memory_limit: int | str | None = None,
 ) -> Sequence:
     """Load a 2D grey-level cine from any supported source.
 
@@ -251,6 +300,12 @@ def load_sequence(
         Explicit opt-in: DICOM patient/study identifiers are added to
         ``metadata["identifiers"]``. Otherwise nothing identifying reaches the result, the
         log or error messages.
+    memory_limit : int or str, optional
+        Bytes the decoded frames may take (``"8G"`` works too); default the environment
+        variable ``MRC_MEMORY_LIMIT``, else half of the available memory
+        (:mod:`mrc.io.limits`). What the source declares (DICOM Rows, Columns,
+        NumberOfFrames, BitsAllocated; image headers; the video's frame count; the
+        ``.npy`` header) is checked against it before anything is decoded.
 
     Returns
     -------
@@ -260,12 +315,13 @@ def load_sequence(
     Raises
     ------
     SequenceError
-        One-line message naming the file and the problem (with a remedy where there is
-        one): missing path, unknown format, not an image, colour or volume data, missing
-        decoder, truncated or corrupt data, frames of different sizes, mixed image formats
-        in a folder, empty folder, unreadable video.
+        One-line message naming the file, the problem and a remedy: missing path, not a
+        regular file (FIFO, device), unknown format, not an image, colour or volume data,
+        missing decoder, truncated or corrupt data, a damaged element (named), frames of
+        different sizes, mixed image formats in a folder, empty folder, unreadable video,
+        declared frames above the memory limit, NaN or infinite pixels (frame named).
     InputError
-        `pixel_mm` is not a positive number.
+        `pixel_mm` or `memory_limit` is not a positive number.
 
     Examples
     --------
@@ -277,37 +333,44 @@ def load_sequence(
     ((3, 8, 8), 0.2, '--pixel-mm')
     """
     pixel_mm = _check_pixel_mm(pixel_mm)
+    limit = resolve_memory_limit(memory_limit)
     path = Path(path)
-    try:
-        exists = path.exists()
-    except OSError as exc:
-        raise _error(path, f"cannot access path ({_describe(exc)})") from exc
-    if not exists:
-        raise _error(path, "no such file or folder", "check the path")
+    if not str(path).strip():
+        raise InputError("path: empty; give a DICOM file, video, image folder or .npy file")
+    if "\x00" in str(path):
+        raise InputError("path: contains a NUL character; give a file or folder name")
+    check_input_path(path)
     try:
         if path.is_dir():
-            seq = _load_folder(path, pixel_mm, keep_identifiers)
+            seq = _load_folder(path, pixel_mm, keep_identifiers, limit)
         else:
             suffix = path.suffix.lower()
             if suffix in VIDEO_EXTENSIONS:
-                frames, ft = read_video(path)
+                frames, ft = read_video(path, memory_limit=limit)
                 seq = _plain_sequence(frames, path, pixel_mm, ft, "video")
             elif suffix in IMAGE_EXTENSIONS:
-                frames = read_image_files([path])
+                frames = read_image_files([path], memory_limit=limit)
                 seq = _plain_sequence(frames, path, pixel_mm, None, "image")
                 seq.metadata["image_format"] = image_format(path)
             elif suffix in _ARRAY_EXTENSIONS:
-                seq = _plain_sequence(read_array(path), path, pixel_mm, None, "array")
+                frames = read_array(path, memory_limit=limit)
+                seq = _plain_sequence(frames, path, pixel_mm, None, "array")
             else:
-                parts = read_dicom(path, keep_identifiers=keep_identifiers)
+                parts = read_dicom(path, keep_identifiers=keep_identifiers, memory_limit=limit)
                 parts.metadata["format"] = "dicom"
                 seq = _from_dicom_parts(parts, path, pixel_mm, path.stem)
+        _check_finite(seq.frames, path)
     except MRCError:
         raise
     except MemoryError as exc:
-        raise _error(path, "not enough memory to load the sequence") from exc
+        raise _error(
+            path, "not enough memory to load the sequence",
+            "close other programs, or lower MRC_MEMORY_LIMIT to refuse such files up front",
+        ) from exc
     except Exception as exc:  # a library failure must not escape as a bare exception
-        raise _error(path, f"cannot read ({_describe(exc)})") from exc
+        raise _error(
+            path, f"cannot read ({_describe(exc)})", "the file may be damaged; export it again"
+        ) from exc
     LOGGER.info(
         "%s: %d frames %dx%d %s, spacing %s (%s)",
         seq.name,

@@ -1,0 +1,429 @@
+"""Checks on the paths a run reads and writes, made before any work starts.
+
+Inputs: a path that is not a regular file or folder (a FIFO, a device, a socket) or that
+lies under ``/proc`` or ``/sys`` is refused before it is opened, so a read never blocks
+on a pipe or runs forever on ``/dev/zero``.
+
+Outputs: :func:`check_output_file` and :func:`check_output_folder` refuse, in one line
+naming the path, the problem and a remedy, an output that is an existing folder (or, for a
+folder output, an existing file), whose parent is missing or is a file, that cannot be
+written (read-only folder or file system, permission), that is not a regular file (a FIFO,
+``/dev/null``), that lies under ``/proc``, ``/sys`` or ``/dev``, or that *is* one of the
+inputs (same resolved path, or the same inode and device: a hard link or a symbolic link
+to the input), or a frame-like file inside an input folder (it would become a frame of
+the next run). :func:`write_error` turns an :class:`OSError` raised while writing (disk
+full, read-only) into one :class:`OutputError`.
+
+Library errors name the parameter (``out``, ``csv``...), never a command-line flag.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import errno
+import os
+import stat
+import tempfile
+from collections.abc import Iterable
+from pathlib import Path
+
+from mrc.errors import MRCError, SequenceError
+
+__all__ = [
+    "OutputError",
+    "check_input_path",
+    "check_output_file",
+    "check_output_folder",
+    "display_text",
+    "is_valid_utf8",
+    "same_file",
+    "write_error",
+]
+
+# Pseudo file systems: reading them never ends or gives no file, writing them is harmful.
+_SYSTEM_ROOTS = ("/proc", "/sys")
+_DEVICE_ROOT = "/dev"
+_DEVICE_ALLOWED = ("/dev/shm",)  # a plain tmpfs
+# Files a folder input would read as frames (images, DICOM): never written into one.
+_FRAME_SUFFIXES = frozenset(
+    {".png", ".tif", ".tiff", ".jpg", ".jpeg", ".bmp", ".gif", ".dcm", ".dicom", ".dic", ".ima"}
+)
+
+
+class OutputError(MRCError, OSError):
+    """An output path cannot be written (checked up front, or failed during the write).
+
+    Also an :class:`OSError`, so code that caught the write's own error keeps working.
+    """
+
+
+def display_text(text: str) -> str:
+    """`text` printable as UTF-8: undecodable bytes of a file name become U+FFFD.
+
+    Python keeps the bytes of a file name that is not valid UTF-8 as lone surrogates
+    (``os.fsdecode``); they cannot be printed to a UTF-8 stream nor sent to Rerun.
+
+    Examples
+    --------
+    >>> display_text(os.fsdecode(b"run\\xff"))
+    'run\\ufffd'
+    """
+    return str(text).encode("utf-8", "surrogateescape").decode("utf-8", "replace")
+
+
+def is_valid_utf8(path: str | os.PathLike[str]) -> bool:
+    """True when the path's name can be encoded as UTF-8 (no undecodable bytes)."""
+    try:
+        os.fspath(path).encode("utf-8")
+    except UnicodeEncodeError:
+        return False
+    return True
+
+
+def _kind_of_mode(mode: int) -> str | None:
+    """What a non-regular, non-folder file is, or None for a regular file or a folder."""
+    if stat.S_ISREG(mode) or stat.S_ISDIR(mode):
+        return None
+    if stat.S_ISFIFO(mode):
+        return "a FIFO (named pipe)"
+    if stat.S_ISCHR(mode):
+        return "a character device"
+    if stat.S_ISBLK(mode):
+        return "a block device"
+    if stat.S_ISSOCK(mode):
+        return "a socket"
+    return "not a regular file"
+
+
+def _under(resolved: str, root: str) -> bool:
+    return resolved == root or resolved.startswith(root.rstrip("/") + "/")
+
+
+def _system_root(resolved: str, *, devices: bool) -> str | None:
+    for root in _SYSTEM_ROOTS:
+        if _under(resolved, root):
+            return root
+    if devices and _under(resolved, _DEVICE_ROOT):
+        if not any(_under(resolved, ok) for ok in _DEVICE_ALLOWED):
+            return _DEVICE_ROOT
+    return None
+
+
+def _describe_os_error(exc: OSError) -> str:
+    """A short reason for an OSError, without its (possibly long) file names."""
+    reasons = {
+        errno.ENOSPC: "disk full (no space left on device)",
+        errno.EDQUOT: "disk quota exceeded",
+        errno.EROFS: "read-only file system",
+        errno.EACCES: "permission denied",
+        errno.EPERM: "operation not permitted",
+        errno.ENOENT: "no such file or folder",
+        errno.ENOTDIR: "a parent is not a folder",
+        errno.EISDIR: "is a folder",
+        errno.ENAMETOOLONG: "file name too long",
+        errno.EFBIG: "file too large for the file system",
+        errno.EIO: "input/output error",
+    }
+    if exc.errno in reasons:
+        return reasons[exc.errno]
+    return exc.strerror or type(exc).__name__
+
+
+def write_error(path: str | os.PathLike[str], exc: OSError, *, name: str = "path") -> OutputError:
+    """One-line :class:`OutputError` for an OSError raised while writing `path`.
+
+    Parameters
+    ----------
+    path : path-like
+        The destination.
+    exc : OSError
+        What the write raised.
+    name : str
+        The parameter that named the destination (``out``, ``csv``...).
+
+    Returns
+    -------
+    OutputError
+        To raise ``from exc``. The message says the previous file (if any) is unchanged,
+        which holds for writes through :func:`mrc.pipeline.atomic_write`.
+    """
+    reason = _describe_os_error(exc)
+    if exc.errno in (errno.ENOSPC, errno.EDQUOT, errno.EFBIG):
+        remedy = "free some space or write elsewhere"
+    elif exc.errno in (errno.EROFS, errno.EACCES, errno.EPERM):
+        remedy = f"choose a writable folder for {name}"
+    else:
+        remedy = f"check {name}"
+    return OutputError(
+        f"{display_text(os.fspath(path))}: cannot write ({reason}); nothing was written and "
+        f"any previous file is unchanged; {remedy}"
+    )
+
+
+def check_input_path(path: str | os.PathLike[str], *, name: str = "path") -> Path:
+    """Refuse an input that is not a regular file or a folder, before it is opened.
+
+    Parameters
+    ----------
+    path : path-like
+    name : str
+        The parameter that named the input (for the message).
+
+    Returns
+    -------
+    Path
+        `path`, unchanged, when it exists and is a regular file or a folder.
+
+    Raises
+    ------
+    SequenceError
+        Missing; a FIFO, device or socket (reading it could block or never end); under
+        ``/proc`` or ``/sys``.
+
+    Examples
+    --------
+    >>> check_input_path("/dev/zero")  # doctest: +ELLIPSIS
+    Traceback (most recent call last):
+    ...
+    mrc.errors.SequenceError: /dev/zero: a character device, not a regular file; ...
+    """
+    p = Path(path)
+    shown = display_text(os.fspath(p))
+    try:
+        st = p.stat()  # stat never opens: safe on a FIFO
+    except FileNotFoundError:
+        raise SequenceError(f"{shown}: no such file or folder; check the path") from None
+    except OSError as exc:
+        raise SequenceError(
+            f"{shown}: cannot access {name} ({_describe_os_error(exc)}); check the path"
+        ) from exc
+    kind = _kind_of_mode(st.st_mode)
+    if kind is not None:
+        raise SequenceError(
+            f"{shown}: {kind}, not a regular file; pass a file or folder on disk"
+        )
+    root = _system_root(os.path.realpath(p), devices=False)
+    if root is not None:
+        raise SequenceError(
+            f"{shown}: under {root}, a system folder, not a sequence; pass a file or folder "
+            "on disk"
+        )
+    return p
+
+
+def same_file(a: str | os.PathLike[str], b: str | os.PathLike[str]) -> bool:
+    """True when `a` and `b` are one file: same resolved path, or same inode and device."""
+    if os.path.realpath(a) == os.path.realpath(b):
+        return True
+    try:
+        sa, sb = os.stat(a), os.stat(b)
+    except OSError:
+        return False
+    return (sa.st_ino, sa.st_dev) == (sb.st_ino, sb.st_dev)
+
+
+def _check_not_an_input(p: Path, inputs: Iterable[str | os.PathLike[str]], name: str) -> None:
+    shown = display_text(os.fspath(p))
+    resolved = os.path.realpath(p)
+    for inp in inputs:
+        if inp is None:
+            continue
+        if same_file(p, inp):
+            raise OutputError(
+                f"{shown}: {name} is the input {display_text(os.fspath(inp))}; writing it "
+                f"would destroy the input; choose another file name for {name}"
+            )
+        inp_resolved = os.path.realpath(inp)
+        if (
+            os.path.isdir(inp_resolved)
+            and _under(resolved, inp_resolved)
+            and p.suffix.lower() in _FRAME_SUFFIXES
+        ):
+            raise OutputError(
+                f"{shown}: {name} lies inside the input folder {display_text(os.fspath(inp))} "
+                f"and would be read as one of its frames next time; write {name} outside it"
+            )
+
+
+def _probe_writable(folder: Path, name: str, shown: str) -> None:
+    """Create and remove a temporary file in `folder` (what the write will need)."""
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=".mrc-write-check.", suffix=".tmp", dir=folder)
+    except OSError as exc:
+        raise OutputError(
+            f"{shown}: cannot write in {display_text(os.fspath(folder))} "
+            f"({_describe_os_error(exc)}); choose a writable folder for {name}"
+        ) from exc
+    os.close(fd)
+    with contextlib.suppress(OSError):
+        os.unlink(tmp)
+
+
+def _existing_ancestor(p: Path) -> Path:
+    cur = p.parent if str(p.parent) else Path(".")
+    while not os.path.lexists(cur) and cur != cur.parent:
+        cur = cur.parent
+    return cur
+
+
+def check_output_file(
+    path: str | os.PathLike[str],
+    *,
+    inputs: Iterable[str | os.PathLike[str] | None] = (),
+    name: str = "out",
+    create_parents: bool = False,
+    require_utf8: bool = False,
+) -> Path:
+    """Check, before any work, that a file can be written at `path` without harm.
+
+    Parameters
+    ----------
+    path : path-like
+        The file to be written (through a temporary sibling and a rename).
+    inputs : iterable of path-like
+        Files and folders the run reads: `path` must be none of them (resolved paths and
+        inode/device compared) and must not be a frame-like file (image, DICOM) inside an
+        input folder.
+    name : str
+        The parameter that names the output, used in the messages.
+    create_parents : bool
+        Missing parent folders will be created: the nearest existing ancestor must then be
+        a writable folder. By default the parent must exist.
+    require_utf8 : bool
+        Refuse a name that is not valid UTF-8 (Rerun cannot write to such a path).
+
+    Returns
+    -------
+    Path
+        `path` as a :class:`~pathlib.Path`.
+
+    Raises
+    ------
+    OutputError
+        One line naming the path, the problem and the remedy.
+
+    Examples
+    --------
+    >>> import tempfile
+    >>> folder = tempfile.mkdtemp()
+    >>> check_output_file(folder, name="out")  # doctest: +ELLIPSIS
+    Traceback (most recent call last):
+    ...
+    mrc.io.paths.OutputError: ...: out is an existing folder; give a file name ...
+    """
+    p = Path(path)
+    shown = display_text(os.fspath(p))
+    if not os.fspath(p).strip():
+        raise OutputError(f"{name}: empty file name; give a file name for {name}")
+    if require_utf8 and not is_valid_utf8(p):
+        raise OutputError(
+            f"{shown}: {name} is not valid UTF-8 and cannot be written by Rerun; choose a "
+            f"UTF-8 file name for {name}"
+        )
+    root = _system_root(os.path.realpath(p), devices=True)
+    if root is not None:
+        raise OutputError(
+            f"{shown}: {name} is under {root}, a system folder; write {name} to a folder on disk"
+        )
+    if os.path.lexists(p) or p.exists():
+        try:
+            st = p.stat()
+        except OSError as exc:
+            raise OutputError(
+                f"{shown}: cannot access {name} ({_describe_os_error(exc)}); check {name}"
+            ) from exc
+        if stat.S_ISDIR(st.st_mode):
+            raise OutputError(
+                f"{shown}: {name} is an existing folder; give a file name (e.g. "
+                f"{display_text(os.fspath(p / 'result'))}) for {name}"
+            )
+        kind = _kind_of_mode(st.st_mode)
+        if kind is not None:
+            raise OutputError(
+                f"{shown}: {name} is {kind}, not a regular file; give a file name on disk "
+                f"for {name}"
+            )
+    _check_not_an_input(p, inputs, name)
+    parent = p.parent if str(p.parent) else Path(".")
+    if os.path.lexists(parent) and not parent.is_dir():
+        raise OutputError(
+            f"{shown}: the parent {display_text(os.fspath(parent))} is not a folder; "
+            f"choose a file in an existing folder for {name}"
+        )
+    if not parent.is_dir():
+        if not create_parents:
+            raise OutputError(
+                f"{shown}: the folder {display_text(os.fspath(parent))} does not exist; "
+                f"create it first or choose an existing folder for {name}"
+            )
+        parent = _existing_ancestor(p)
+        if not parent.is_dir():
+            raise OutputError(
+                f"{shown}: {display_text(os.fspath(parent))} is not a folder; choose a file "
+                f"in a folder for {name}"
+            )
+    _probe_writable(parent, name, shown)
+    return p
+
+
+def check_output_folder(
+    path: str | os.PathLike[str],
+    *,
+    inputs: Iterable[str | os.PathLike[str] | None] = (),
+    name: str = "out",
+) -> Path:
+    """Check, before any work, that a folder of results can be written at `path`.
+
+    The folder may exist (it must then be a writable folder) or not (its parent must then
+    be an existing, writable folder; the writer creates it).
+
+    Parameters
+    ----------
+    path : path-like
+    inputs : iterable of path-like
+        Files and folders the run reads: `path` must be none of them.
+    name : str
+        The parameter that names the folder, used in the messages.
+
+    Returns
+    -------
+    Path
+
+    Raises
+    ------
+    OutputError
+        `path` is a file, a system path, an input, or cannot be written; its parent is
+        missing or a file.
+    """
+    p = Path(path)
+    shown = display_text(os.fspath(p))
+    if not os.fspath(p).strip():
+        raise OutputError(f"{name}: empty folder name; give a folder for {name}")
+    root = _system_root(os.path.realpath(p), devices=True)
+    if root is not None:
+        raise OutputError(
+            f"{shown}: {name} is under {root}, a system folder; write {name} to a folder on disk"
+        )
+    for inp in inputs:
+        if inp is not None and same_file(p, inp):
+            raise OutputError(
+                f"{shown}: {name} is the input {display_text(os.fspath(inp))}; choose another "
+                f"folder for {name}"
+            )
+    if os.path.lexists(p) or p.exists():
+        if not p.is_dir():
+            raise OutputError(
+                f"{shown}: {name} exists and is not a folder; give a new or existing folder "
+                f"for {name}"
+            )
+        _probe_writable(p, name, shown)
+        return p
+    parent = p.parent if str(p.parent) else Path(".")
+    if not parent.is_dir():
+        what = "is not a folder" if os.path.lexists(parent) else "does not exist"
+        raise OutputError(
+            f"{shown}: the parent {display_text(os.fspath(parent))} {what}; create it first "
+            f"or choose another folder for {name}"
+        )
+    _probe_writable(parent, name, shown)
+    return p
