@@ -13,13 +13,26 @@ import cv2
 import numpy as np
 
 from mrc.config import MRCConfig
-from mrc.engine.corners import detect_corners
+from mrc.engine.checks import (
+    FitInputs,
+    check_fit_inputs,
+    check_live_frame,
+    check_nonvascular_flow,
+    check_stack,
+    check_vessel_mask,
+)
+from mrc.engine.corners import CornerSet, detect_corners
 from mrc.engine.model import MotionModel, fit_motion_model
-from mrc.engine.outliers import gof_inliers
-from mrc.engine.predict import active_pairs, combine_pair_predictions
-from mrc.engine.tracking import ReferenceTracker, TrackResult
+from mrc.engine.predict import (
+    VascularFlowPrediction,
+    predict_vascular_flow,
+    too_few_predicted,
+    too_few_tracked,
+)
+from mrc.engine.tracking import ReferenceTracker, track_contrasted
 from mrc.engine.warp import MaskMapper
-from mrc.errors import InputError, ModelError
+from mrc.engine.window import IntensityWindow
+from mrc.errors import ModelError
 
 __all__ = [
     "Compensator",
@@ -136,158 +149,40 @@ class TrainingResult:
     track_s: float
     fit_s: float
 
-
-@dataclass(frozen=True)
-class IntensityWindow:
-    """One linear map of a sequence's grey levels to the 8 bits Lucas-Kanade needs.
-
-    The same window is applied to every frame, so brightness is never renormalised per
-    frame. For uint8 input it is the identity.
-    """
-
-    low: float
-    high: float
-    identity: bool = False
-
     @classmethod
-    def from_frames(cls, frames: np.ndarray) -> IntensityWindow:
-        """Window spanning the full range of ``frames`` (identity for uint8)."""
-        if frames.dtype == np.uint8:
-            return cls(0.0, 255.0, identity=True)
-        lo, hi = float(np.min(frames)), float(np.max(frames))
-        return cls(lo, hi if hi > lo else lo + 1.0)
-
-    def apply(self, frame: np.ndarray) -> np.ndarray:
-        """Map one frame or a stack to uint8 with this window."""
-        if self.identity and frame.dtype == np.uint8:
-            return frame
-        scaled = (frame.astype(np.float32) - self.low) * (255.0 / (self.high - self.low))
-        return np.clip(scaled + 0.5, 0, 255).astype(np.uint8)
-
-
-def check_stack(frames: np.ndarray, name: str = "contrast_frames") -> None:
-    """Validate an image stack ``(k, H, W)`` of real grey levels, or raise InputError."""
-    if not isinstance(frames, np.ndarray):
-        raise InputError(f"{name}: expected a numpy array (k, H, W), got {type(frames).__name__}")
-    if frames.ndim != 3:
-        raise InputError(
-            f"{name}: expected a stack of shape (k, H, W), got {frames.ndim}-D shape {frames.shape}"
+    def from_tracks(
+        cls,
+        flows: np.ndarray,
+        tracked: np.ndarray,
+        n_vascular: int,
+        model: MotionModel,
+        *,
+        track_s: float,
+        fit_s: float,
+    ) -> TrainingResult:
+        """Split tracks ``(k, N_v + N_n, 2)`` / ``(k, N_v + N_n)``, vascular corners first."""
+        return cls(
+            vascular_flows=flows[:, :n_vascular],
+            nonvascular_flows=flows[:, n_vascular:],
+            vascular_tracked=tracked[:, :n_vascular],
+            nonvascular_tracked=tracked[:, n_vascular:],
+            pairs_per_vascular=model.pairs_per_vascular,
+            track_s=track_s,
+            fit_s=fit_s,
         )
-    if frames.dtype == bool or not (
-        np.issubdtype(frames.dtype, np.integer) or np.issubdtype(frames.dtype, np.floating)
-    ):
-        raise InputError(f"{name}: expected integer or float grey levels, got dtype {frames.dtype}")
-    if min(frames.shape[1:]) < 32:
-        raise InputError(
-            f"{name}: frames of {frames.shape[1:]} pixels are too small (need >= 32x32)"
-        )
-    if np.issubdtype(frames.dtype, np.floating) and not np.isfinite(frames).all():
-        raise InputError(f"{name}: contains NaN or infinite values")
-
-
-def check_vessel_mask(mask: np.ndarray, shape: tuple[int, ...], name: str = "mask") -> np.ndarray:
-    """Validate a vessel mask of the frame size and return it as bool, or raise InputError."""
-    mask = np.asarray(mask)
-    if mask.shape != tuple(shape):
-        raise InputError(
-            f"{name}: expected shape {tuple(shape)} (the frame size), got {mask.shape}"
-        )
-    if mask.dtype != bool:
-        values = np.unique(mask)
-        if not np.isin(values, (0, 1, 255)).all():
-            raise InputError(
-                f"{name}: expected a binary mask (bool, 0/1 or 0/255), found values {values[:6]}"
-            )
-        mask = mask > 0
-    if not mask.any():
-        raise InputError(f"{name}: the vessel mask is empty; draw or segment the vessels first")
-    return mask
-
-
-def _warm_track(
-    tracker: ReferenceTracker,
-    frame8: np.ndarray,
-    points: np.ndarray,
-    previous: TrackResult,
-    max_level: int,
-) -> TrackResult:
-    """Track from the neighbouring frame's positions; failures are tracked from scratch."""
-    res = tracker.track(frame8, points, initial=previous.points, max_level=max_level)
-    retry = ~res.tracked
-    if not retry.any():
-        return res
-    cold = tracker.track(frame8, points[retry])
-    pts, flow, ok = res.points.copy(), res.flow.copy(), res.tracked.copy()
-    pts[retry], flow[retry], ok[retry] = cold.points, cold.flow, cold.tracked
-    fb = None
-    if res.fb_error is not None and cold.fb_error is not None:
-        fb = res.fb_error.copy()
-        fb[retry] = cold.fb_error
-    return TrackResult(points=pts, flow=flow, tracked=ok, fb_error=fb)
-
-
-@dataclass(frozen=True)
-class FitInputs:
-    """Validated inputs of a method's ``fit``: 8-bit frames and bool masks."""
-
-    config: MRCConfig
-    frames8: np.ndarray
-    reference: int
-    reference8: np.ndarray
-    mask: np.ndarray
-    fov_mask: np.ndarray | None
-    window: IntensityWindow
-
-
-def check_fit_inputs(
-    contrast_frames: np.ndarray,
-    reference: int,
-    mask: np.ndarray,
-    config: MRCConfig | None,
-    fov_mask: np.ndarray | None,
-    window: IntensityWindow | None,
-) -> FitInputs:
-    """Validate the inputs of a method's ``fit`` (MRC and every baseline)."""
-    config = config or MRCConfig.paper()
-    if not isinstance(config, MRCConfig):
-        raise InputError(f"config: expected an MRCConfig, got {type(config).__name__}")
-    check_stack(contrast_frames)
-    k = contrast_frames.shape[0]
-    if isinstance(reference, bool) or not isinstance(reference, (int, np.integer)):
-        raise InputError(f"reference: expected an int frame index, got {reference!r}")
-    if not 0 <= reference < k:
-        raise InputError(
-            f"reference: index {reference} is out of range for {k} contrasted frames "
-            f"(expected 0..{k - 1})"
-        )
-    if k < 3:
-        raise InputError(f"contrast_frames: need at least 3 contrasted frames, got {k}")
-    shape = contrast_frames.shape[1:]
-    vessel = check_vessel_mask(mask, shape)
-    fov = None if fov_mask is None else check_vessel_mask(fov_mask, shape, "fov_mask")
-    window = window or IntensityWindow.from_frames(contrast_frames)
-    frames8 = np.ascontiguousarray(window.apply(contrast_frames))
-    return FitInputs(
-        config=config,
-        frames8=frames8,
-        reference=int(reference),
-        reference8=np.ascontiguousarray(frames8[reference]),
-        mask=vessel,
-        fov_mask=fov,
-        window=window,
-    )
 
 
 @dataclass
-class _Degraded:
-    """What :meth:`Compensator._degrade` made of a frame the paper's model cannot predict."""
+class _Outcome:
+    """What the loss policy and the fallback tiers made of one live frame."""
 
     flow_v: np.ndarray
     valid: np.ndarray
     tier: str = ""
     why: list[str] = field(default_factory=list)
-    n_inlier: int | None = None
-    rejected: tuple[np.ndarray, np.ndarray] | None = None
+    lost_reason: str = ""
+    extra_inlier: int = 0
+    extra_rejected: tuple[np.ndarray, np.ndarray] | None = None
     failed: bool = False
 
 
@@ -408,102 +303,33 @@ class Compensator:
         .. [1] Yang et al., Sec. III-B and III-C, Algorithm 1.
         """
         inputs = check_fit_inputs(contrast_frames, reference, mask, config, fov_mask, window)
-        config, reference, vessel, fov = (
-            inputs.config,
-            inputs.reference,
-            inputs.mask,
-            inputs.fov_mask,
-        )
-        window, frames8, ref8 = inputs.window, inputs.frames8, inputs.reference8
-        k = frames8.shape[0]
-
+        config = inputs.config
         t0 = time.perf_counter()
-        corners = detect_corners(ref8, vessel, config, fov_mask=fov)
-        tracker = ReferenceTracker(ref8, config)
-        nv, nn = len(corners.vascular), len(corners.nonvascular)
-        all_pts = np.concatenate([corners.vascular, corners.nonvascular])
-        flows = np.zeros((k, nv + nn, 2), np.float32)
-        tracked = np.ones((k, nv + nn), bool)
-        # Outwards from the reference, so a warm start can use the neighbour's tracks; the
-        # reference's own flow is zero by definition.
-        for order in (range(reference + 1, k), range(reference - 1, -1, -1)):
-            previous = None
-            for m in order:
-                frame8 = np.ascontiguousarray(frames8[m])
-                if config.lk_warm_start and previous is not None:
-                    res = _warm_track(tracker, frame8, all_pts, previous, config.lk_warm_max_level)
-                else:
-                    res = tracker.track(frame8, all_pts)
-                flows[m] = res.flow
-                tracked[m] = res.tracked
-                previous = res
-        t1 = time.perf_counter()
-        paper_error = ""
-        try:
-            model = fit_motion_model(
-                flows[:, :nv],
-                flows[:, nv:],
-                rho_th=config.rho_th,
-                vascular_tracked=tracked[:, :nv],
-                nonvascular_tracked=tracked[:, nv:],
-                locality_sigma_px=config.locality_sigma_px,
-                vascular_points=corners.vascular,
-                nonvascular_points=corners.nonvascular,
-                fallback_rho_floor=config.fallback_rho_floor if config.fallback else None,
-                fallback_max_pairs=config.fallback_max_pairs,
-            )
-        except ModelError as exc:
-            if not config.fallback:
-                raise
-            paper_error = str(exc)
-            floor = config.fallback_rho_floor
-            model = MotionModel.empty(
-                nv,
-                nn,
-                config.rho_th,
-                note=f"no pair has rho > rho_th={config.rho_th:g}"
-                + ("" if floor is None else f" nor > fallback_rho_floor={floor:g}"),
-            )
-        t2 = time.perf_counter()
-        if model.fallback:
-            log.warning(
-                "fallback %r (not the paper's model, every roadmap is low-confidence): %s%s",
-                model.fallback,
-                model.note,
-                f" (the paper's method stops here: {paper_error})" if paper_error else "",
-            )
-        n_unmodelled = model.unmodelled.size
-        if n_unmodelled and not model.fallback:
-            log.warning(
-                "%d of %d vascular corners have no non-vascular corner with rho > %.2f and "
-                "will not be predicted%s",
-                n_unmodelled,
-                nv,
-                config.rho_th,
-                " (except through the fallback, on frames the paper's model cannot predict)"
-                if config.fallback
-                else "",
-            )
-        training = TrainingResult(
-            vascular_flows=flows[:, :nv],
-            nonvascular_flows=flows[:, nv:],
-            vascular_tracked=tracked[:, :nv],
-            nonvascular_tracked=tracked[:, nv:],
-            pairs_per_vascular=model.pairs_per_vascular,
-            track_s=t1 - t0,
-            fit_s=t2 - t1,
+        corners = detect_corners(inputs.reference8, inputs.mask, config, fov_mask=inputs.fov_mask)
+        tracker = ReferenceTracker(inputs.reference8, config)
+        flows, tracked = track_contrasted(
+            tracker,
+            inputs.frames8,
+            inputs.reference,
+            np.concatenate([corners.vascular, corners.nonvascular]),
         )
+        t1 = time.perf_counter()
+        model, paper_error = _learn_model(flows, tracked, corners, config)
+        t2 = time.perf_counter()
+        _warn_about_model(model, paper_error, config)
         return cls(
             config=config,
-            reference_frame=ref8,
-            reference_mask=vessel,
-            window=window,
+            reference_frame=inputs.reference8,
+            reference_mask=inputs.mask,
+            window=inputs.window,
             vascular_corners=corners.vascular,
             nonvascular_corners=corners.nonvascular,
             model=model,
-            training=training,
+            training=TrainingResult.from_tracks(
+                flows, tracked, len(corners.vascular), model, track_s=t1 - t0, fit_s=t2 - t1
+            ),
             tracker=tracker,
-            fov_mask=fov,
+            fov_mask=inputs.fov_mask,
         )
 
     def predict(self, frame: np.ndarray) -> Prediction:
@@ -519,13 +345,7 @@ class Compensator:
         Prediction
         """
         t0 = time.perf_counter()
-        frame = np.asarray(frame)
-        if frame.shape != self.reference_frame.shape:
-            raise InputError(
-                f"frame: expected shape {self.reference_frame.shape} (the reference size), "
-                f"got {frame.shape}"
-            )
-        frame8 = np.ascontiguousarray(self.window.apply(frame))
+        frame8 = check_live_frame(frame, self.reference_frame.shape, self.window)
         res = self._tracker.track(frame8, self.nonvascular_corners)
         t1 = time.perf_counter()
         return self.predict_from_flow(res.flow, res.tracked, track_ms=(t1 - t0) * 1e3, t_start=t0)
@@ -546,6 +366,11 @@ class Compensator:
             Flows of the non-vascular corners, reference -> live frame.
         nonvascular_tracked : ndarray, shape (N_n,), bool, optional
             Tracking status (all tracked when omitted).
+        track_ms : float, keyword-only
+            Time already spent tracking this frame, milliseconds.
+        t_start : float, keyword-only, optional
+            ``time.perf_counter()`` when the frame's tracking started (``total_ms`` then
+            counts from there); by default ``total_ms`` is this call plus ``track_ms``.
 
         Returns
         -------
@@ -564,83 +389,87 @@ class Compensator:
         """
         includes_tracking = t_start is not None
         t_start = time.perf_counter() if t_start is None else t_start
-        cfg = self.config
-        model = self.model
-        flow_n = np.asarray(nonvascular_flow, np.float64)
-        nn = len(self.nonvascular_corners)
-        if flow_n.shape != (nn, 2):
-            raise InputError(f"nonvascular_flow: expected shape ({nn}, 2), got {flow_n.shape}")
-        tracked = (
-            np.ones(nn, bool)
-            if nonvascular_tracked is None
-            else np.asarray(nonvascular_tracked, bool)
+        flow_n, tracked = check_nonvascular_flow(
+            nonvascular_flow, nonvascular_tracked, len(self.nonvascular_corners)
         )
         tp = time.perf_counter()
-        flow_t = np.ascontiguousarray(flow_n.T)
-        pairs_t = model.predict_pairs_t(flow_t)
-        active = active_pairs(model, tracked, flow_t)
-        tg = time.perf_counter()
-        inlier = gof_inliers(pairs_t, model.groups, active, cfg.gof_sigma) if cfg.gof else active
-        tw = time.perf_counter()
-        flow_v, valid = combine_pair_predictions(model, pairs_t, inlier)
-        rejected = active & ~inlier
-
-        modelled = self._modelled
-        tracked_frac = float(tracked.mean()) if nn else 0.0
-        valid_frac = float(valid[modelled].mean()) if modelled.any() else 0.0
-        lost_reason = ""
-        # Fallback tier and why: a fallback model (learning found no paper pair) makes every
-        # frame low-confidence; otherwise only frames the paper's model cannot predict.
-        tier = model.fallback
-        why = [model.note] if model.fallback else []
-        extra_rejected = extra_inlier = None
-        if tracked_frac < cfg.min_tracked_nonvascular_fraction:
-            lost_reason = (
-                f"only {tracked_frac:.0%} of the non-vascular corners were tracked "
-                f"(minimum {cfg.min_tracked_nonvascular_fraction:.0%})"
-            )
-        elif valid_frac < cfg.min_valid_vascular_fraction:
-            reason = (
-                f"only {valid_frac:.0%} of the modelled vascular corners could be predicted "
-                f"(minimum {cfg.min_valid_vascular_fraction:.0%})"
-            )
-            if not cfg.fallback:
-                lost_reason = reason
-            else:
-                fb = self._degrade(flow_n, flow_t, tracked, flow_v, valid)
-                flow_v, valid, extra_inlier, extra_rejected = (
-                    fb.flow_v, fb.valid, fb.n_inlier, fb.rejected
-                )
-                tier = fb.tier or tier
-                if model.fallback != "affine":
-                    why.append(reason)
-                why.extend(fb.why)
-                lost_reason = "; ".join(why) if fb.failed else ""
-        lost = bool(lost_reason)
-        low_confidence = bool(tier) and not lost
-        confidence_reason = f"fallback {tier}: {'; '.join(why)}" if low_confidence else ""
-        if low_confidence:
-            log.debug("low-confidence roadmap: %s", confidence_reason)
-        t_warp = time.perf_counter()
-        if lost:
-            mask = np.zeros_like(self.reference_mask)
-        else:
-            mask = self._mapper(self.vascular_corners, flow_v)
-        t_end = time.perf_counter()
-
-        n_rej = int(rejected.sum())
-        n_in = int(inlier.sum())
-        rej_idx = np.flatnonzero(rejected)
-        rej_pairs = np.stack(
-            [model.pair_vascular[rej_idx], model.pair_nonvascular[rej_idx]], axis=1
+        cfg = self.config
+        paper = predict_vascular_flow(
+            self.model, flow_n, tracked, gof=cfg.gof, n_sigma=cfg.gof_sigma
         )
-        rej_points = self.vascular_corners[model.pair_vascular[rej_idx]] + pairs_t[:, rej_idx].T
-        if extra_rejected is not None:  # the floor pairs that predicted a filled corner
-            extra_pairs, extra_points = extra_rejected
+        out = self._judge(flow_n, tracked, paper)
+        t_warp = time.perf_counter()
+        lost = bool(out.lost_reason)
+        mask = (
+            np.zeros_like(self.reference_mask)
+            if lost
+            else self._mapper(self.vascular_corners, out.flow_v)
+        )
+        t_end = time.perf_counter()
+        timings = StageTimings(
+            track_ms=track_ms,
+            predict_ms=(t_warp - tp) * 1e3 - paper.gof_ms,
+            gof_ms=paper.gof_ms,
+            warp_ms=(t_end - t_warp) * 1e3,
+            total_ms=(t_end - t_start) * 1e3 + (0.0 if includes_tracking else track_ms),
+        )
+        return self._assemble(flow_n, tracked, paper, out, mask, timings)
+
+    def _judge(
+        self, flow_n: np.ndarray, tracked: np.ndarray, paper: VascularFlowPrediction
+    ) -> _Outcome:
+        """The loss policy: the paper's prediction, degraded or lost, and why.
+
+        A fallback model (learning found no paper pair) makes every frame low-confidence;
+        otherwise only the frames the paper's model cannot predict go through the tiers.
+        """
+        model, cfg = self.model, self.config
+        out = _Outcome(
+            paper.flow, paper.valid, tier=model.fallback, why=[model.note] if model.fallback else []
+        )
+        out.lost_reason = too_few_tracked(cfg, tracked)
+        if out.lost_reason:
+            return out
+        reason = too_few_predicted(cfg, paper.valid[self._modelled])
+        if reason and not cfg.fallback:
+            out.lost_reason = reason
+        elif reason:
+            if model.fallback != "affine":
+                out.why.append(reason)
+            self._degrade(flow_n, tracked, out)
+            out.lost_reason = "; ".join(out.why) if out.failed else ""
+        return out
+
+    def _assemble(
+        self,
+        flow_n: np.ndarray,
+        tracked: np.ndarray,
+        paper: VascularFlowPrediction,
+        out: _Outcome,
+        mask: np.ndarray,
+        timings: StageTimings,
+    ) -> Prediction:
+        """The :class:`Prediction` of one frame, with the GOF-rejected pairs of every tier."""
+        model = self.model
+        rejected = np.flatnonzero(paper.rejected)
+        rej_pairs = np.stack(
+            [model.pair_vascular[rejected], model.pair_nonvascular[rejected]], axis=1
+        )
+        rej_points = (
+            self.vascular_corners[model.pair_vascular[rejected]] + paper.pair_predictions[rejected]
+        )
+        n_rej, n_in = len(rejected), int(paper.inlier.sum()) + out.extra_inlier
+        if out.extra_rejected is not None:  # the floor pairs that predicted a filled corner
+            extra_pairs, extra_points = out.extra_rejected
             n_rej += len(extra_pairs)
-            n_in += int(extra_inlier)
             rej_pairs = np.concatenate([rej_pairs, extra_pairs])
             rej_points = np.concatenate([rej_points, extra_points])
+        lost = bool(out.lost_reason)
+        low_confidence = bool(out.tier) and not lost
+        confidence_reason = f"fallback {out.tier}: {'; '.join(out.why)}" if low_confidence else ""
+        if low_confidence:
+            log.debug("low-confidence roadmap: %s", confidence_reason)
+        flow_v, valid = out.flow_v, out.valid
         norms = np.linalg.norm(flow_v[valid], axis=1)
         flow_n32 = flow_n.astype(np.float32)
         return Prediction(
@@ -657,40 +486,25 @@ class Compensator:
             n_inlier_pairs=n_in,
             gof_rejection_rate=n_rej / (n_rej + n_in) if (n_rej + n_in) else 0.0,
             mean_displacement=float(norms.mean()) if norms.size else float("nan"),
-            timings=StageTimings(
-                track_ms=track_ms,
-                predict_ms=(tg - tp) * 1e3 + (t_warp - tw) * 1e3,
-                gof_ms=(tw - tg) * 1e3,
-                warp_ms=(t_end - t_warp) * 1e3,
-                total_ms=(t_end - t_start) * 1e3 + (0.0 if includes_tracking else track_ms),
-            ),
+            timings=timings,
             lost=lost,
-            lost_reason=lost_reason,
+            lost_reason=out.lost_reason,
             low_confidence=low_confidence,
-            fallback=tier if low_confidence else "",
+            fallback=out.tier if low_confidence else "",
             confidence_reason=confidence_reason,
         )
 
-    def _degrade(
-        self,
-        flow_n: np.ndarray,
-        flow_t: np.ndarray,
-        tracked: np.ndarray,
-        flow_v: np.ndarray,
-        valid: np.ndarray,
-    ) -> _Degraded:
+    def _degrade(self, flow_n: np.ndarray, tracked: np.ndarray, out: _Outcome) -> None:
         """Fill the vascular corners the paper's model cannot predict, tier by tier.
 
         Tier 1 (when a floor selection exists) takes the floor pairs; tier 2, when the
         corners covered are still under ``min_valid_vascular_fraction``, the affine fit.
+        ``out`` is updated in place; ``out.failed`` when no tier gives a roadmap.
         """
         cfg = self.config
-        out = _Degraded(flow_v, valid)
         if self._floor is not None:
-            flow_v, valid, out.n_inlier, out.rejected, n_filled = self._fill_from_floor(
-                flow_t, tracked, flow_v, valid
-            )
-            out.flow_v, out.valid, out.tier = flow_v, valid, "floor"
+            n_filled = self._fill_from_floor(flow_n, tracked, out)
+            out.tier = "floor"
             out.why.append(
                 f"{n_filled} vascular corners predicted from pairs with rho > "
                 f"fallback_rho_floor={cfg.fallback_rho_floor:g}"
@@ -699,10 +513,10 @@ class Compensator:
                 "could predict a missing corner"
             )
             covered = self._floor_covered
-            frac = float(valid[covered].mean()) if covered.any() else 0.0
+            frac = float(out.valid[covered].mean()) if covered.any() else 0.0
             if frac >= cfg.min_valid_vascular_fraction:
-                return out
-        affine = self._fill_from_affine(flow_n, tracked, flow_v, valid)
+                return
+        affine = self._fill_from_affine(flow_n, tracked, out.flow_v, out.valid)
         if isinstance(affine, str):
             out.why.append(f"affine fallback failed: {affine}")
             out.failed = True
@@ -710,45 +524,36 @@ class Compensator:
             out.flow_v, out.valid, note = affine
             out.tier = "affine"
             out.why.append(note)
-        return out
 
-    def _fill_from_floor(
-        self,
-        flow_t: np.ndarray,
-        tracked: np.ndarray,
-        flow_v: np.ndarray,
-        valid: np.ndarray,
-    ) -> tuple[np.ndarray, np.ndarray, int, tuple[np.ndarray, np.ndarray], int]:
+    def _fill_from_floor(self, flow_n: np.ndarray, tracked: np.ndarray, out: _Outcome) -> int:
         """Tier 1: predict the corners without a paper prediction from the floor pairs.
 
         The floor pairs go through the same Algorithm 2 (tracked pairs, GOF when on,
-        weighted mean); corners the paper's model predicts keep its prediction.
+        weighted mean); corners the paper's model predicts keep its prediction. ``out``
+        gains the filled flows, the floor pairs used for them (``extra_inlier``) and the
+        GOF-rejected floor pairs of the filled corners with where they predicted them
+        (``extra_rejected``, shapes (R, 2) int and (R, 2) float64).
 
         Returns
         -------
-        flow_v : ndarray, shape (N_v, 2), float64
-        valid : ndarray, shape (N_v,), bool
-        n_inlier : int
-            Floor pairs used for the filled corners.
-        rejected : tuple of ndarray, shapes (R, 2) int32 and (R, 2) float64
-            GOF-rejected floor pairs of the filled corners and where they predicted them.
-        n_filled : int
+        int
+            Vascular corners filled.
         """
         fm = self._floor
         assert fm is not None
-        pairs_f = fm.predict_pairs_t(flow_t)
-        active_f = active_pairs(fm, tracked, flow_t)
         cfg = self.config
-        inlier_f = gof_inliers(pairs_f, fm.groups, active_f, cfg.gof_sigma) if cfg.gof else active_f
-        flow_f, valid_f = combine_pair_predictions(fm, pairs_f, inlier_f)
-        fill = valid_f & ~valid
-        flow_v = np.where(fill[:, None], flow_f, flow_v)
+        floor = predict_vascular_flow(fm, flow_n, tracked, gof=cfg.gof, n_sigma=cfg.gof_sigma)
+        fill = floor.valid & ~out.valid
+        out.flow_v = np.where(fill[:, None], floor.flow, out.flow_v)
+        out.valid = out.valid | fill
         of_filled = fill[fm.pair_vascular]
-        rej = np.flatnonzero(active_f & ~inlier_f & of_filled)
-        rej_pairs = np.stack([fm.pair_vascular[rej], fm.pair_nonvascular[rej]], axis=1)
-        rej_points = self.vascular_corners[fm.pair_vascular[rej]] + pairs_f[:, rej].T
-        n_inlier = int((inlier_f & of_filled).sum())
-        return flow_v, valid | fill, n_inlier, (rej_pairs, rej_points), int(fill.sum())
+        rej = np.flatnonzero(floor.rejected & of_filled)
+        out.extra_rejected = (
+            np.stack([fm.pair_vascular[rej], fm.pair_nonvascular[rej]], axis=1),
+            self.vascular_corners[fm.pair_vascular[rej]] + floor.pair_predictions[rej],
+        )
+        out.extra_inlier = int((floor.inlier & of_filled).sum())
+        return int(fill.sum())
 
     def _fill_from_affine(
         self,
@@ -797,3 +602,60 @@ class Compensator:
             f"{self.config.fallback_ransac_px:g} px)"
         )
         return flow_v, np.ones_like(valid), note
+
+
+def _learn_model(
+    flows: np.ndarray, tracked: np.ndarray, corners: CornerSet, config: MRCConfig
+) -> tuple[MotionModel, str]:
+    """Algorithm 1 on the training tracks, or the fallback's empty model.
+
+    Returns the model and, when the paper's model could not be learnt (fallback on), the
+    error the paper's method stops with; ``""`` otherwise.
+    """
+    nv = len(corners.vascular)
+    try:
+        model = fit_motion_model(
+            flows[:, :nv],
+            flows[:, nv:],
+            rho_th=config.rho_th,
+            vascular_tracked=tracked[:, :nv],
+            nonvascular_tracked=tracked[:, nv:],
+            locality_sigma_px=config.locality_sigma_px,
+            vascular_points=corners.vascular,
+            nonvascular_points=corners.nonvascular,
+            fallback_rho_floor=config.fallback_rho_floor if config.fallback else None,
+            fallback_max_pairs=config.fallback_max_pairs,
+        )
+    except ModelError as exc:
+        if not config.fallback:
+            raise
+        floor = config.fallback_rho_floor
+        note = f"no pair has rho > rho_th={config.rho_th:g}" + (
+            "" if floor is None else f" nor > fallback_rho_floor={floor:g}"
+        )
+        return MotionModel.empty(nv, len(corners.nonvascular), config.rho_th, note=note), str(exc)
+    return model, ""
+
+
+def _warn_about_model(model: MotionModel, paper_error: str, config: MRCConfig) -> None:
+    """Log a fallback model, or the vascular corners the paper's model cannot predict."""
+    if model.fallback:
+        log.warning(
+            "fallback %r (not the paper's model, every roadmap is low-confidence): %s%s",
+            model.fallback,
+            model.note,
+            f" (the paper's method stops here: {paper_error})" if paper_error else "",
+        )
+        return
+    n_unmodelled = model.unmodelled.size
+    if n_unmodelled:
+        log.warning(
+            "%d of %d vascular corners have no non-vascular corner with rho > %.2f and "
+            "will not be predicted%s",
+            n_unmodelled,
+            model.n_vascular,
+            config.rho_th,
+            " (except through the fallback, on frames the paper's model cannot predict)"
+            if config.fallback
+            else "",
+        )

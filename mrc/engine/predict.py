@@ -5,10 +5,12 @@ Convention: flows are ``(dx, dy)`` pixels, reference -> frame.
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 
 import numpy as np
 
+from mrc.config import MRCConfig
 from mrc.engine.model import MotionModel
 from mrc.engine.outliers import gof_inliers
 
@@ -17,6 +19,8 @@ __all__ = [
     "active_pairs",
     "combine_pair_predictions",
     "predict_vascular_flow",
+    "too_few_predicted",
+    "too_few_tracked",
 ]
 
 
@@ -36,6 +40,8 @@ class VascularFlowPrediction:
         Pairs whose non-vascular corner was tracked.
     inlier : ndarray, shape (P,), bool
         Pairs kept after GOF (equal to ``active`` when GOF is off).
+    gof_ms : float
+        Wall time of the outlier filter, milliseconds (0 without GOF).
     """
 
     flow: np.ndarray
@@ -43,6 +49,7 @@ class VascularFlowPrediction:
     pair_predictions: np.ndarray
     active: np.ndarray
     inlier: np.ndarray
+    gof_ms: float = 0.0
 
     @property
     def rejected(self) -> np.ndarray:
@@ -98,10 +105,17 @@ def predict_vascular_flow(
     tracked = None if nonvascular_tracked is None else np.asarray(nonvascular_tracked, bool)
     pairs_t = model.predict_pairs_t(flow_t)
     active = active_pairs(model, tracked, flow_t)
+    t_gof = time.perf_counter()
     inlier = gof_inliers(pairs_t, model.groups, active, n_sigma) if gof else active
+    gof_ms = (time.perf_counter() - t_gof) * 1e3
     flow, valid = combine_pair_predictions(model, pairs_t, inlier)
     return VascularFlowPrediction(
-        flow=flow, valid=valid, pair_predictions=pairs_t.T, active=active, inlier=inlier
+        flow=flow,
+        valid=valid,
+        pair_predictions=pairs_t.T,
+        active=active,
+        inlier=inlier,
+        gof_ms=gof_ms,
     )
 
 
@@ -148,3 +162,44 @@ def combine_pair_predictions(
     flow = pg.scatter(flow_g).T
     valid = np.isfinite(flow).all(axis=1)
     return flow, valid
+
+
+def too_few_tracked(config: MRCConfig, nonvascular_tracked: np.ndarray) -> str:
+    """Why a live frame is lost for lack of tracked non-vascular corners; "" if it is not.
+
+    The frame is lost when fewer than ``config.min_tracked_nonvascular_fraction`` of the
+    non-vascular corners (shape (N_n,), bool) were tracked; no corner at all is 0%.
+
+    Examples
+    --------
+    >>> too_few_tracked(MRCConfig.paper(), np.array([True, False, False, False, False]))
+    'only 20% of the non-vascular corners were tracked (minimum 25%)'
+    """
+    return _too_few(
+        nonvascular_tracked,
+        config.min_tracked_nonvascular_fraction,
+        "of the non-vascular corners were tracked",
+    )
+
+
+def too_few_predicted(
+    config: MRCConfig,
+    vascular_valid: np.ndarray,
+    *,
+    what: str = "of the modelled vascular corners could be predicted",
+) -> str:
+    """Why a live frame is lost for lack of predicted vascular corners; "" if it is not.
+
+    The frame is lost when fewer than ``config.min_valid_vascular_fraction`` of the
+    vascular corners given (shape (N,), bool: those the method models) have a prediction;
+    ``what`` says what "predicted" means for the method, in the message.
+    """
+    return _too_few(vascular_valid, config.min_valid_vascular_fraction, what)
+
+
+def _too_few(flags: np.ndarray, minimum: float, what: str) -> str:
+    flags = np.asarray(flags, bool)
+    frac = float(flags.mean()) if flags.size else 0.0
+    if frac >= minimum:
+        return ""
+    return f"only {frac:.0%} {what} (minimum {minimum:.0%})"

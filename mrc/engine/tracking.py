@@ -11,9 +11,9 @@ import cv2
 import numpy as np
 
 from mrc.config import MRCConfig
-from mrc.errors import InputError
+from mrc.engine.checks import check_image
 
-__all__ = ["ReferenceTracker", "TrackResult"]
+__all__ = ["ReferenceTracker", "TrackResult", "track_contrasted"]
 
 
 @dataclass(frozen=True)
@@ -74,7 +74,7 @@ class ReferenceTracker:
     """
 
     def __init__(self, reference: np.ndarray, config: MRCConfig | None = None) -> None:
-        _check_frame(reference, "reference")
+        check_image(reference, "reference", dtype=np.uint8)
         self.reference = reference
         self.config = config or MRCConfig.paper()
         c = self.config
@@ -119,7 +119,7 @@ class ReferenceTracker:
         ----------
         ``(x, y)`` pixels, origin top-left; ``flow = tracked - reference``.
         """
-        _check_frame(frame, "frame", self.reference.shape)
+        check_image(frame, "frame", self.reference.shape, dtype=np.uint8)
         pts = np.ascontiguousarray(points, dtype=np.float32).reshape(-1, 1, 2)
         n = pts.shape[0]
         if n == 0:
@@ -156,9 +156,90 @@ class ReferenceTracker:
         return TrackResult(points=nxt.astype(np.float32), flow=flow, tracked=tracked, fb_error=fb)
 
 
-def _check_frame(frame: np.ndarray, name: str, shape: tuple[int, ...] | None = None) -> None:
-    if not isinstance(frame, np.ndarray) or frame.ndim != 2 or frame.dtype != np.uint8:
-        desc = f"shape {getattr(frame, 'shape', None)} dtype {getattr(frame, 'dtype', type(frame))}"
-        raise InputError(f"{name}: expected an (H, W) uint8 image, got {desc}")
-    if shape is not None and frame.shape != shape:
-        raise InputError(f"{name}: expected shape {shape} (the reference size), got {frame.shape}")
+def track_contrasted(
+    tracker: ReferenceTracker,
+    frames8: np.ndarray,
+    reference: int,
+    points: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Track reference ``points`` into every contrasted frame (the training tracks).
+
+    The frames are visited outwards from the reference. With ``config.lk_warm_start``
+    (the tracker's config) each frame starts from its neighbour's tracks with
+    ``lk_warm_max_level`` pyramid levels, and the points that fail are tracked again from
+    scratch; otherwise every frame is tracked from scratch. The reference's own flow is
+    zero and tracked by definition.
+
+    Parameters
+    ----------
+    tracker : ReferenceTracker
+        Built on ``frames8[reference]``.
+    frames8 : ndarray, shape (k, H, W), uint8
+        The contrasted frames, windowed.
+    reference : int
+        Index of the reference frame in ``frames8``.
+    points : ndarray, shape (N, 2), float32
+        Reference positions ``(x, y)``.
+
+    Returns
+    -------
+    flows : ndarray, shape (k, N, 2), float32
+        Reference -> frame.
+    tracked : ndarray, shape (k, N), bool
+        :attr:`TrackResult.tracked` of each frame (True at the reference).
+
+    Convention
+    ----------
+    ``(x, y)`` pixels, origin top-left; flows go reference -> frame.
+
+    References
+    ----------
+    .. [1] Yang et al., Sec. III-B (tracking of the contrasted frames, Algorithm 1).
+
+    Examples
+    --------
+    >>> rng = np.random.default_rng(0)
+    >>> ref = cv2.GaussianBlur(rng.integers(0, 255, (128, 128)).astype(np.uint8), (0, 0), 2)
+    >>> frames = np.stack([ref, np.roll(ref, 1, axis=1), np.roll(ref, 2, axis=1)])
+    >>> flows, ok = track_contrasted(ReferenceTracker(ref), frames, 0, [[64.0, 64.0]])
+    >>> np.round(flows[:, 0, 0], 1).tolist(), bool(ok.all())
+    ([0.0, 1.0, 2.0], True)
+    """
+    pts = np.ascontiguousarray(points, dtype=np.float32).reshape(-1, 2)
+    k = frames8.shape[0]
+    flows = np.zeros((k, len(pts), 2), np.float32)
+    tracked = np.ones((k, len(pts)), bool)
+    cfg = tracker.config
+    for order in (range(reference + 1, k), range(reference - 1, -1, -1)):
+        previous = None
+        for m in order:
+            frame8 = np.ascontiguousarray(frames8[m])
+            if cfg.lk_warm_start and previous is not None:
+                res = _warm_track(tracker, frame8, pts, previous, cfg.lk_warm_max_level)
+            else:
+                res = tracker.track(frame8, pts)
+            flows[m], tracked[m] = res.flow, res.tracked
+            previous = res
+    return flows, tracked
+
+
+def _warm_track(
+    tracker: ReferenceTracker,
+    frame8: np.ndarray,
+    points: np.ndarray,
+    previous: TrackResult,
+    max_level: int,
+) -> TrackResult:
+    """Track from the neighbouring frame's positions; failures are tracked from scratch."""
+    res = tracker.track(frame8, points, initial=previous.points, max_level=max_level)
+    retry = ~res.tracked
+    if not retry.any():
+        return res
+    cold = tracker.track(frame8, points[retry])
+    pts, flow, ok = res.points.copy(), res.flow.copy(), res.tracked.copy()
+    pts[retry], flow[retry], ok[retry] = cold.points, cold.flow, cold.tracked
+    fb = None
+    if res.fb_error is not None and cold.fb_error is not None:
+        fb = res.fb_error.copy()
+        fb[retry] = cold.fb_error
+    return TrackResult(points=pts, flow=flow, tracked=ok, fb_error=fb)

@@ -7,6 +7,9 @@ from typing import Any
 
 import numpy as np
 
+from mrc.engine.checks import check_shape
+from mrc.engine.window import IntensityWindow
+
 __all__ = ["Sequence", "frame_timestamps_ms", "to_display_uint8", "to_tracking_uint8"]
 
 # Robust display window when the file brings none: percentiles over the whole sequence.
@@ -148,12 +151,7 @@ def frame_timestamps_ms(
 
 
 def _check_stack(frames: np.ndarray) -> np.ndarray:
-    frames = np.asarray(frames)
-    if frames.ndim != 3:
-        from mrc.errors import InputError
-
-        raise InputError(f"frames must have shape (T, H, W); got shape {frames.shape}")
-    return frames
+    return check_shape(frames, "frames", (None, None, None), layout="(T, H, W)")
 
 
 def _robust_window(frames: np.ndarray) -> tuple[float, float]:
@@ -212,9 +210,11 @@ def to_display_uint8(frames: np.ndarray, window: tuple[float, float] | None = No
 def to_tracking_uint8(frames: np.ndarray) -> np.ndarray:
     """Map a sequence linearly to ``uint8`` with ONE scale for all frames.
 
-    ``uint8`` input is returned unchanged (no copy); any other dtype maps the sequence's
-    minimum to 0 and its maximum to 255 (a constant sequence maps to 0), so that the
-    brightness constancy assumed by Lucas-Kanade holds across frames.
+    This is :class:`~mrc.engine.window.IntensityWindow` (the window every method tracks
+    with) spanning the sequence: ``uint8`` input is returned unchanged (no copy); any other
+    dtype maps the sequence's finite minimum to 0 and its maximum to 255, rounding half
+    up (a constant sequence maps to 0, NaN to 0), so that the brightness constancy assumed
+    by Lucas-Kanade holds across frames.
 
     Parameters
     ----------
@@ -231,22 +231,4 @@ def to_tracking_uint8(frames: np.ndarray) -> np.ndarray:
     [[[0, 255]]]
     """
     frames = _check_stack(frames)
-    if frames.dtype == np.uint8:
-        return frames
-    if frames.dtype.kind == "f":
-        finite = np.isfinite(frames)
-        if not finite.any():
-            return np.zeros(frames.shape, np.uint8)
-        lo = float(frames[finite].min())
-        hi = float(frames[finite].max())
-    else:
-        lo, hi = float(frames.min()), float(frames.max())
-    out = np.zeros(frames.shape, np.uint8)
-    if hi <= lo:
-        return out
-    scale = 255.0 / (hi - lo)
-    for i, frame in enumerate(frames):
-        val = (frame.astype(np.float64) - lo) * scale
-        np.clip(np.nan_to_num(val, nan=0.0), 0.0, 255.0, out=val)
-        out[i] = np.rint(val).astype(np.uint8)
-    return out
+    return IntensityWindow.from_frames(frames).apply(frames)

@@ -1,0 +1,77 @@
+"""The one sequence-wide map of grey levels to the 8 bits Lucas-Kanade needs.
+
+Every method windows its frames with :class:`IntensityWindow`, and
+:func:`mrc.io.sequence.to_tracking_uint8` is this window applied to a whole sequence, so a
+frame gets the same 8-bit image wherever it is converted.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["IntensityWindow"]
+
+
+@dataclass(frozen=True)
+class IntensityWindow:
+    """One linear map of a sequence's grey levels to the 8 bits Lucas-Kanade needs.
+
+    The same window is applied to every frame, so brightness is never renormalised per
+    frame. For uint8 input it is the identity.
+
+    Attributes
+    ----------
+    low, high : float
+        Grey levels mapped to 0 and 255 (``high > low``).
+    identity : bool
+        uint8 frames pass through unchanged (no copy).
+
+    Examples
+    --------
+    >>> w = IntensityWindow.from_frames(np.array([[[100, 4195]]], np.uint16))
+    >>> w.apply(np.array([[100, 2148, 4195]], np.uint16)).tolist()
+    [[0, 128, 255]]
+    """
+
+    low: float
+    high: float
+    identity: bool = False
+
+    @classmethod
+    def from_frames(cls, frames: np.ndarray) -> IntensityWindow:
+        """Window spanning the finite range of ``frames`` (identity for uint8).
+
+        A constant sequence gets a window one grey level wide (it maps to 0); one without
+        any finite value the window ``[0, 1]``.
+        """
+        if frames.dtype == np.uint8:
+            return cls(0.0, 255.0, identity=True)
+        values = frames
+        if frames.dtype.kind == "f":
+            values = frames[np.isfinite(frames)]
+            if values.size == 0:
+                return cls(0.0, 1.0)
+        lo, hi = float(np.min(values)), float(np.max(values))
+        return cls(lo, hi if hi > lo else lo + 1.0)
+
+    def apply(self, frame: np.ndarray) -> np.ndarray:
+        """Map one frame ``(H, W)`` or a stack ``(T, H, W)`` to uint8 with this window.
+
+        Rounds half up (``floor(x + 0.5)``) in float32; NaN maps to 0. A stack is mapped a
+        frame at a time, so long cines never hold a float copy of the whole sequence.
+        """
+        if self.identity and frame.dtype == np.uint8:
+            return frame
+        if frame.ndim == 3:
+            out = np.empty(frame.shape, np.uint8)
+            for i, plane in enumerate(frame):
+                out[i] = self._apply_2d(plane)
+            return out
+        return self._apply_2d(frame)
+
+    def _apply_2d(self, frame: np.ndarray) -> np.ndarray:
+        scaled = (frame.astype(np.float32) - self.low) * (255.0 / (self.high - self.low))
+        scaled = np.nan_to_num(scaled + 0.5, nan=0.0)
+        return np.clip(scaled, 0, 255).astype(np.uint8)
