@@ -46,7 +46,9 @@ from scipy import ndimage
 
 from mrc.config import PRESETS, MRCConfig
 from mrc.errors import InputError, MRCError, UnsupportedMethodError
+from mrc.experiments._common import engine_log_quiet
 from mrc.metrics import FrameScore, SequenceSummary, centerline, score_frame, summarize
+from mrc.run import RunLoop, RunResult
 
 __all__ = [
     "TRAIN_SHARE",
@@ -260,7 +262,7 @@ def default_split(
     if len(ph) < 4:
         raise InputError(
             f"train: the contrast phase has only {len(ph)} frames; need at least 4 (3 to train, "
-            "1 to test): give the frames (--train A-B --test C-D)"
+            "1 to test): give the training and test frames explicitly"
         )
     n = min(len(ph) - 1, max(3, math.ceil(share * len(ph))))
     return ph[:n], ph[n:]
@@ -363,6 +365,20 @@ def _resolve(label: str, config: MRCConfig) -> tuple[str, MRCConfig]:
 # --- the evaluation ------------------------------------------------------------------------
 
 
+@dataclass(frozen=True)
+class _Truth:
+    """The automatic segmentation a run is scored against.
+
+    ``frames`` maps each scored test frame ``k`` to its mask, the mask's centerline and the
+    distance to that centerline (all (H, W)); ``description`` says how they were made.
+    """
+
+    reference_mask: np.ndarray
+    frames: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]]
+    scored: tuple[int, ...]
+    description: str
+
+
 def _model_note(comp: Any) -> str:
     """How much of the roadmap the learnt motion-related model covers."""
     model = getattr(comp, "model", None)
@@ -376,80 +392,279 @@ def _model_note(comp: Any) -> str:
     return note
 
 
+def _predict_until(loop: RunLoop, method: str, last: int) -> tuple[RunResult, dict[int, str]]:
+    """Run the loop's predictions up to frame ``last``; the run and why frames were lost."""
+    reasons: dict[int, str] = {}
+    for i, preds in loop.predict():
+        if preds[method].lost:
+            reasons[i] = preds[method].lost_reason
+        if i == last:
+            break
+    return loop.result(method), reasons
+
+
+def _score_roadmap(
+    roadmap: np.ndarray, k: int, truth: _Truth, spacing: float | None
+) -> tuple[FrameScore, float]:
+    """R and MD of one roadmap against frame ``k``'s segmentation, and the reverse MD."""
+    true_mask, true_cl, true_dist = truth.frames[k]
+    score = score_frame(
+        true_mask, roadmap, pixel_spacing_mm=spacing, frame=k, true_centerline=true_cl
+    )
+    pred_cl = centerline(roadmap)
+    scale = 1.0 if spacing is None else float(spacing)
+    back = float(true_dist[pred_cl].mean()) * scale if pred_cl.any() else float("nan")
+    return score, back
+
+
+def _scored_result(
+    label: str,
+    preset: str,
+    comp: Any,
+    run: RunResult,
+    reasons: dict[int, str],
+    truth: _Truth,
+    *,
+    spacing: float | None,
+    keep_masks: bool,
+) -> MethodResult:
+    """A method's :class:`MethodResult` from its run over the scored test frames."""
+    scored = truth.scored
+    roadmaps = [np.zeros_like(run.masks[k]) if run.lost[k] else run.masks[k] for k in scored]
+    pairs = [_score_roadmap(m, k, truth, spacing) for m, k in zip(roadmaps, scored, strict=True)]
+    lost = tuple(k for k in scored if run.lost[k])
+    return MethodResult(
+        label=label,
+        method=run.method,
+        preset=preset,
+        status="ok",
+        scores=tuple(score for score, _ in pairs),
+        lost=lost,
+        lost_reasons=tuple(reasons[k] for k in lost),
+        low_confidence=tuple(k for k in scored if run.low_confidence[k] and not run.lost[k]),
+        learning_time_s=float(run.learning_time_s),
+        ms_per_frame=tuple(float(run.ms_per_frame[k]) for k in scored),
+        md_back=tuple(back for _, back in pairs),
+        masks=np.stack(roadmaps) if keep_masks else None,
+        model_note=_model_note(comp),
+    )
+
+
 def _run_method(
     label: str,
     frames: np.ndarray,
     *,
     reference: int,
     train: tuple[int, ...],
-    scored: tuple[int, ...],
-    mask: np.ndarray,
     config: MRCConfig,
     fov_mask: np.ndarray | None,
-    truth: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]],
+    truth: _Truth,
     spacing: float | None,
     keep_masks: bool,
 ) -> MethodResult:
-    from mrc.pipeline import fit_method
-
+    """Fit one row on the training frames (:class:`~mrc.run.RunLoop`) and score it."""
     method, cfg = _resolve(label, config)
     preset = _preset_name(cfg)
     try:
-        comp = fit_method(
-            method,
+        loop = RunLoop(
             frames,
             reference=reference,
             contrast_frames=train,
-            mask=mask,
+            mask=truth.reference_mask,
+            methods=[method],
             config=cfg,
             fov_mask=fov_mask,
         )
+        for _ in loop.fit():
+            pass
     except UnsupportedMethodError as exc:
         return MethodResult(label, method, preset, "not applicable", str(exc))
     except MRCError as exc:
         return MethodResult(label, method, preset, "failed", f"{type(exc).__name__}: {exc}")
-    model_note = _model_note(comp)
-    scores, lost, low, ms, back, reasons = [], [], [], [], [], []
-    scale = 1.0 if spacing is None else float(spacing)
-    masks = np.zeros((len(scored), *frames.shape[1:]), bool) if keep_masks else None
     try:
-        for j, k in enumerate(scored):
-            t0 = time.perf_counter()
-            pred = comp.predict(frames[k])
-            ms.append((time.perf_counter() - t0) * 1e3)
-            roadmap = np.zeros(mask.shape, bool) if pred.lost else np.asarray(pred.mask, bool)
-            if masks is not None:
-                masks[j] = roadmap
-            true_mask, true_cl, true_dist = truth[k]
-            scores.append(
-                score_frame(
-                    true_mask, roadmap, pixel_spacing_mm=spacing, frame=k, true_centerline=true_cl
-                )
-            )
-            pred_cl = centerline(roadmap)
-            back.append(float(true_dist[pred_cl].mean()) * scale if pred_cl.any() else float("nan"))
-            if pred.lost:
-                lost.append(k)
-                reasons.append(pred.lost_reason)
-            elif pred.low_confidence:
-                low.append(k)
+        run, reasons = _predict_until(loop, method, truth.scored[-1])
     except MRCError as exc:
         return MethodResult(label, method, preset, "failed", f"{type(exc).__name__}: {exc}")
-    return MethodResult(
-        label=label,
-        method=method,
-        preset=preset,
-        status="ok",
-        scores=tuple(scores),
-        lost=tuple(lost),
-        lost_reasons=tuple(reasons),
-        low_confidence=tuple(low),
-        learning_time_s=float(comp.learning_time_s),
-        ms_per_frame=tuple(ms),
-        md_back=tuple(back),
-        masks=masks,
-        model_note=model_note,
+    return _scored_result(
+        label, preset, loop.fitted[method], run, reasons, truth,
+        spacing=spacing, keep_masks=keep_masks,
     )
+
+
+def _given_frames(
+    train: Sequence[int] | str | None,
+    test: Sequence[int] | str | None,
+    reference: int | None,
+    n: int,
+) -> tuple[tuple[int, ...] | None, tuple[int, ...] | None]:
+    """Check the frames the caller gave (before any slow step); None where not given."""
+    tr = None if train is None else _as_frames(train, n, "train")
+    te = None if test is None else _as_frames(test, n, "test")
+    if tr is not None and len(tr) < 3:
+        raise InputError(f"train: need at least 3 training frames, got {len(tr)}")
+    if tr is not None and te is not None:
+        _check_split(tr, te)
+    if te is not None and not te:
+        raise InputError("test: no test frame; give at least one frame to predict")
+    if reference is not None and tr is not None and int(reference) not in tr:
+        raise InputError(
+            f"reference: frame {int(reference)} is not one of the training frames {_ranges(tr)}"
+        )
+    return tr, te
+
+
+def _field_of_view(
+    seq_or_frames: Any, fov_mask: np.ndarray | None, frames: np.ndarray, notes: list[str]
+) -> np.ndarray | None:
+    """The given field of view, the sequence's, or the detected one (None: everything)."""
+    if fov_mask is None:
+        fov_mask = getattr(seq_or_frames, "fov_mask", None)
+    if fov_mask is None:
+        from mrc.fov import detect_field_of_view
+
+        fov_mask = detect_field_of_view(frames)
+        if fov_mask.all():
+            return None
+        notes.append(f"field of view detected ({fov_mask.mean():.0%} of the image)")
+    elif np.asarray(fov_mask).shape != frames.shape[1:]:
+        raise InputError(
+            f"fov_mask: expected shape {frames.shape[1:]}, got {np.asarray(fov_mask).shape}"
+        )
+    return np.asarray(fov_mask, bool)
+
+
+def _contrast_phase(
+    frames: np.ndarray,
+    contrast_frames: Sequence[int] | str | None,
+    fov: np.ndarray | None,
+    notes: list[str],
+) -> tuple[tuple[int, ...], str, np.ndarray | None]:
+    """The contrast phase (given or detected), its kind and the contrast energy (or None)."""
+    from mrc import auto
+
+    if contrast_frames is None:
+        ph = auto.detect_contrast_phase(frames, fov_mask=fov)
+        phase = tuple(ph.frames)
+        notes.append(f"contrast phase {_ranges(phase)} detected ({ph.kind}): {ph.note}")
+        return phase, ph.kind, ph.energy
+    phase = _as_frames(contrast_frames, frames.shape[0], "contrast_frames")
+    if not phase:
+        raise InputError("contrast_frames: no frame given")
+    return phase, "given", None
+
+
+def _complete_split(
+    phase: tuple[int, ...], tr: tuple[int, ...] | None, te: tuple[int, ...] | None
+) -> tuple[tuple[int, ...], tuple[int, ...]]:
+    """Training and test frames: the given ones, else the default split of the phase."""
+    if tr is None:
+        pool = tuple(i for i in phase if te is None or i not in te)
+        tr = default_split(pool)[0]
+    if te is None:
+        te = tuple(i for i in phase if i > tr[-1])
+        if not te:
+            raise InputError(
+                f"test: no contrasted frame after the training frames (phase "
+                f"{_ranges(phase)}, train {_ranges(tr)}); give the test frames"
+            )
+    _check_split(tr, te)
+    return tr, te
+
+
+def _pick_reference(
+    frames: np.ndarray,
+    train: tuple[int, ...],
+    reference: int | None,
+    energy: np.ndarray | None,
+    notes: list[str],
+) -> int:
+    """The given reference (checked against the training frames), else picked among them."""
+    from mrc import auto
+
+    if reference is None:
+        reference = auto.pick_reference(frames, train, energy=energy)
+        notes.append(f"reference frame {reference} picked automatically among the training frames")
+        return int(reference)
+    reference = int(reference)
+    if reference not in train:
+        raise InputError(
+            f"reference: frame {reference} is not one of the training frames {_ranges(train)}"
+        )
+    return reference
+
+
+def _segment_truth(
+    frames: np.ndarray,
+    *,
+    phase: tuple[int, ...],
+    train: tuple[int, ...],
+    test: tuple[int, ...],
+    reference: int,
+    fov: np.ndarray | None,
+    notes: list[str],
+) -> _Truth:
+    """Segment the reference frame and every test frame (the frames without a vessel are
+    left unscored, with a note)."""
+    from mrc import auto
+
+    contrasted = tuple(sorted(set(phase) | set(train) | set(test)))
+    outside = sorted((set(train) | set(test)) - set(phase))
+    if outside:
+        notes.append(
+            f"frames {_ranges(outside)} lie outside the contrast phase; they are segmented as "
+            "contrasted frames"
+        )
+    min_size = auto.default_min_size(frames.shape[1:])
+
+    def segment(k: int) -> tuple[np.ndarray, str]:
+        response = auto.vessel_response(frames, k, contrasted, fov_mask=fov)
+        return auto.segment_vessels(response, min_size=min_size), response.kind
+
+    ref_mask, ref_kind = segment(reference)
+    per_frame: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+    kinds: set[str] = {ref_kind}
+    empty: list[int] = []
+    for k in test:
+        try:
+            m, kind_k = segment(k)
+        except InputError:
+            empty.append(k)
+            continue
+        kinds.add(kind_k)
+        cl = centerline(m)
+        per_frame[k] = (m, cl, ndimage.distance_transform_edt(~cl))
+    if empty:
+        notes.append(f"no vessel segmented in test frame(s) {_ranges(empty)}: not scored")
+    scored = tuple(k for k in test if k in per_frame)
+    if not scored:
+        raise InputError(f"test: no vessel segmented in any test frame ({_ranges(test)})")
+    if "vesselness" in kinds:
+        notes.append(
+            "no frame without contrast to subtract: the vessels are segmented from the "
+            "vesselness alone, so every dark tube (catheter, guidewire, edges) counts"
+        )
+    description = (
+        f"automatic segmentation of each frame (mrc.auto, {' + '.join(sorted(kinds))} image, "
+        f"hysteresis, components > {min_size} px), not a ground truth"
+    )
+    return _Truth(ref_mask, per_frame, scored, description)
+
+
+def _limit_notes(seq_or_frames: Any, spacing: float | None, train: tuple[int, ...]) -> list[str]:
+    """What limits the evaluation: no pixel spacing, training shorter than a breath."""
+    notes = []
+    if spacing is None:
+        notes.append("no pixel spacing: MD in pixels")
+    dt = getattr(seq_or_frames, "frame_time_ms", None)
+    if dt is not None:
+        step = float(np.median(np.diff(dt))) if np.ndim(dt) else float(dt)
+        span = step * (train[-1] - train[0]) / 1e3
+        if 0 < span < _BREATH_S:
+            notes.append(
+                f"the training frames span {span:.1f} s, less than one breathing cycle "
+                f"(about {_BREATH_S:.0f}-6 s): the model sees only part of any breathing motion"
+            )
+    return notes
 
 
 def evaluate_real(
@@ -522,12 +737,9 @@ def evaluate_real(
     rib edges) then counts as a vessel. The reference mask is the same segmentation of the
     reference frame.
     """
-    from mrc import auto
-
     frames = np.asarray(getattr(seq_or_frames, "frames", seq_or_frames))
     if frames.ndim != 3:
         raise InputError(f"frames: expected (T, H, W), got shape {frames.shape}")
-    t, h, w = frames.shape
     name = str(getattr(seq_or_frames, "name", "") or "sequence")
     spacing = getattr(seq_or_frames, "pixel_spacing_mm", None)
     spacing = pixel_spacing_mm if spacing is None else float(spacing)
@@ -538,125 +750,18 @@ def evaluate_real(
     notes: list[str] = []
 
     # Explicit frames are checked first: a mistake is reported before any slow step.
-    tr = None if train is None else _as_frames(train, t, "train")
-    te = None if test is None else _as_frames(test, t, "test")
-    if tr is not None and len(tr) < 3:
-        raise InputError(f"train: need at least 3 training frames, got {len(tr)}")
-    if tr is not None and te is not None:
-        _check_split(tr, te)
-    if te is not None and not te:
-        raise InputError("test: no test frame; give at least one frame to predict")
-    if reference is not None and tr is not None and int(reference) not in tr:
-        raise InputError(
-            f"reference: frame {int(reference)} is not one of the training frames {_ranges(tr)}"
-        )
-
-    if fov_mask is None:
-        fov_mask = getattr(seq_or_frames, "fov_mask", None)
-    if fov_mask is None:
-        from mrc.fov import detect_field_of_view
-
-        fov_mask = detect_field_of_view(frames)
-        if fov_mask.all():
-            fov_mask = None
-        else:
-            notes.append(f"field of view detected ({fov_mask.mean():.0%} of the image)")
-    elif np.asarray(fov_mask).shape != (h, w):
-        raise InputError(f"fov_mask: expected shape {(h, w)}, got {np.asarray(fov_mask).shape}")
-    fov = None if fov_mask is None else np.asarray(fov_mask, bool)
-
-    # The contrast phase (what the segmentation may not subtract).
-    energy = None
-    if contrast_frames is None:
-        ph = auto.detect_contrast_phase(frames, fov_mask=fov)
-        phase, kind, energy = tuple(ph.frames), ph.kind, ph.energy
-        notes.append(f"contrast phase {_ranges(phase)} detected ({ph.kind}): {ph.note}")
-    else:
-        phase, kind = _as_frames(contrast_frames, t, "contrast_frames"), "given"
-        if not phase:
-            raise InputError("contrast_frames: no frame given")
-
-    if tr is None:
-        pool = tuple(i for i in phase if te is None or i not in te)
-        tr = default_split(pool)[0]
-    if te is None:
-        te = tuple(i for i in phase if i > tr[-1])
-        if not te:
-            raise InputError(
-                f"test: no contrasted frame after the training frames (phase "
-                f"{_ranges(phase)}, train {_ranges(tr)}); give the test frames"
-            )
-    _check_split(tr, te)
-    if reference is None:
-        reference = auto.pick_reference(frames, tr, energy=energy)
-        notes.append(f"reference frame {reference} picked automatically among the training frames")
-    else:
-        reference = int(reference)
-        if reference not in tr:
-            raise InputError(
-                f"reference: frame {reference} is not one of the training frames {_ranges(tr)}"
-            )
-
-    contrasted = tuple(sorted(set(phase) | set(tr) | set(te)))
-    outside = sorted((set(tr) | set(te)) - set(phase))
-    if outside:
-        notes.append(
-            f"frames {_ranges(outside)} lie outside the contrast phase; they are segmented as "
-            "contrasted frames"
-        )
-    min_size = auto.default_min_size((h, w))
-
-    def segment(k: int) -> tuple[np.ndarray, str]:
-        response = auto.vessel_response(frames, k, contrasted, fov_mask=fov)
-        return auto.segment_vessels(response, min_size=min_size), response.kind
-
-    ref_mask, ref_kind = segment(reference)
-    truth: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
-    kinds: set[str] = {ref_kind}
-    empty: list[int] = []
-    for k in te:
-        try:
-            m, kind_k = segment(k)
-        except InputError:
-            empty.append(k)
-            continue
-        kinds.add(kind_k)
-        cl = centerline(m)
-        truth[k] = (m, cl, ndimage.distance_transform_edt(~cl))
-    if empty:
-        notes.append(f"no vessel segmented in test frame(s) {_ranges(empty)}: not scored")
-    scored = tuple(k for k in te if k in truth)
-    if not scored:
-        raise InputError(f"test: no vessel segmented in any test frame ({_ranges(te)})")
-    how = " + ".join(sorted(kinds))
-    segmentation = (
-        f"automatic segmentation of each frame (mrc.auto, {how} image, hysteresis, "
-        f"components > {min_size} px), not a ground truth"
+    tr, te = _given_frames(train, test, reference, frames.shape[0])
+    fov = _field_of_view(seq_or_frames, fov_mask, frames, notes)
+    phase, kind, energy = _contrast_phase(frames, contrast_frames, fov, notes)
+    tr, te = _complete_split(phase, tr, te)
+    reference = _pick_reference(frames, tr, reference, energy, notes)
+    truth = _segment_truth(
+        frames, phase=phase, train=tr, test=te, reference=reference, fov=fov, notes=notes
     )
-    if "vesselness" in kinds:
-        notes.append(
-            "no frame without contrast to subtract: the vessels are segmented from the "
-            "vesselness alone, so every dark tube (catheter, guidewire, edges) counts"
-        )
-    unit = "px" if spacing is None else "mm"
-    if spacing is None:
-        notes.append("no pixel spacing: MD in pixels")
-    dt = getattr(seq_or_frames, "frame_time_ms", None)
-    if dt is not None:
-        step = float(np.median(np.diff(dt))) if np.ndim(dt) else float(dt)
-        span = step * (tr[-1] - tr[0]) / 1e3
-        if 0 < span < _BREATH_S:
-            notes.append(
-                f"the training frames span {span:.1f} s, less than one breathing cycle "
-                f"(about {_BREATH_S:.0f}-6 s): the model sees only part of any breathing motion"
-            )
+    notes += _limit_notes(seq_or_frames, spacing, tr)
 
-    engine_log = logging.getLogger("mrc")
-    old_level = engine_log.level
-    if not progress:
-        engine_log.setLevel(logging.ERROR)
     results = []
-    try:
+    with engine_log_quiet(not progress):
         for label in labels:
             t0 = time.perf_counter()
             res = _run_method(
@@ -664,8 +769,6 @@ def evaluate_real(
                 frames,
                 reference=reference,
                 train=tr,
-                scored=scored,
-                mask=ref_mask,
                 config=config,
                 fov_mask=fov,
                 truth=truth,
@@ -674,22 +777,20 @@ def evaluate_real(
             )
             results.append(res)
             log.info("%s: %s %s (%.1f s)", name, label, res.status, time.perf_counter() - t0)
-    finally:
-        engine_log.setLevel(old_level)
 
     return RealEvaluation(
         name=name,
-        shape=(t, h, w),
+        shape=frames.shape,
         phase=phase,
         phase_kind=kind,
         train=tr,
         test=te,
-        reference=int(reference),
-        reference_mask=ref_mask,
-        truth_masks=np.stack([truth[k][0] for k in scored]),
-        scored=scored,
-        segmentation=segmentation,
-        unit=unit,
+        reference=reference,
+        reference_mask=truth.reference_mask,
+        truth_masks=np.stack([truth.frames[k][0] for k in truth.scored]),
+        scored=truth.scored,
+        segmentation=truth.description,
+        unit="px" if spacing is None else "mm",
         pixel_spacing_mm=spacing,
         results=tuple(results),
         notes=tuple(notes),
