@@ -26,6 +26,7 @@ if TYPE_CHECKING:
 __all__ = [
     "RunInputs",
     "build_config",
+    "input_paths",
     "resolve_run_inputs",
     "save_mask",
     "truth_beside",
@@ -61,6 +62,29 @@ def build_config(
     if nonvascular_corners is not None:
         changes["max_nonvascular_corners"] = int(nonvascular_corners)
     return cfg.replace(**changes) if changes else cfg
+
+
+def input_paths(
+    path: str | Path,
+    *,
+    mask: str | Path | np.ndarray | None = None,
+    fov: str | Path | np.ndarray | None = None,
+) -> list[str]:
+    """The files and folders a run reads: the sequence and any mask or FOV file given.
+
+    What :func:`mrc.io.check_output_file` must keep every output away from (``"auto"``,
+    ``"none"``, arrays and None read nothing).
+
+    Examples
+    --------
+    >>> input_paths("cine.dcm", mask="auto", fov="fov.png")
+    ['cine.dcm', 'fov.png']
+    """
+    out = [str(path)]
+    for value in (mask, fov):
+        if isinstance(value, str | Path) and str(value) not in ("auto", "none"):
+            out.append(str(value))
+    return out
 
 
 def truth_beside(path: str | Path):
@@ -228,7 +252,10 @@ def _resolve_fov(
 
 
 def save_mask(path: str | Path, mask: np.ndarray) -> Path:
-    """Write a vessel mask as an 8-bit PNG (0/255), atomically."""
+    """Write a vessel mask as an 8-bit PNG (0/255), atomically.
+
+    Raises :class:`mrc.io.OutputError` (one line) when the file cannot be written.
+    """
     import cv2
 
     def write(tmp: Path) -> None:
@@ -237,6 +264,6 @@ def save_mask(path: str | Path, mask: np.ndarray) -> Path:
             raise InputError(f"{path}: could not encode the mask as PNG")
         tmp.write_bytes(buf.tobytes())
 
-    return atomic_write(path, write)
+    return atomic_write(path, write, name="mask file")
 
 

@@ -114,19 +114,57 @@ def run_sequence(
     return loop.result(method)
 
 
-def atomic_write(path: str | os.PathLike, write: Callable[[Path], None]) -> Path:
+def atomic_write(
+    path: str | os.PathLike, write: Callable[[Path], None], *, name: str = "path"
+) -> Path:
     """Write a file through a temporary sibling and rename it into place.
 
-    ``write`` receives the temporary path; if it raises, the destination is untouched.
+    ``write`` receives the temporary path ``.<name>.<random>.tmp`` in the destination's
+    folder (created with its parents if missing); if it raises, the temporary file is
+    removed and the destination is untouched.
+
+    Parameters
+    ----------
+    path : path-like
+        The destination.
+    write : callable
+        Writes the whole file at the path it is given.
+    name : str
+        The parameter that named the destination, used in error messages.
+
+    Returns
+    -------
+    Path
+        The destination.
+
+    Raises
+    ------
+    mrc.io.OutputError
+        An :class:`OSError` while writing (disk full, read-only folder or file system,
+        permission, the destination is a folder), as one line naming the file; it is also
+        an ``OSError``. The previous file, if any, is unchanged.
     """
+    from mrc.errors import MRCError
+    from mrc.io.paths import write_error
+
     dest = Path(path)
-    dest.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp_name = tempfile.mkstemp(prefix=f".{dest.name}.", suffix=".tmp", dir=dest.parent)
+    try:
+        dest.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp_name = tempfile.mkstemp(
+            prefix=f".{dest.name[:64]}.", suffix=".tmp", dir=dest.parent
+        )
+    except OSError as exc:
+        raise write_error(dest, exc, name=name) from exc
     os.close(fd)
     tmp = Path(tmp_name)
     try:
         write(tmp)
         os.replace(tmp, dest)
+    except OSError as exc:
+        tmp.unlink(missing_ok=True)
+        if isinstance(exc, MRCError):
+            raise
+        raise write_error(dest, exc, name=name) from exc
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
@@ -136,7 +174,7 @@ def atomic_write(path: str | os.PathLike, write: Callable[[Path], None]) -> Path
 def save_run(
     path: str | os.PathLike, run: RunResult, *, pixel_spacing_mm: float | None = None
 ) -> Path:
-    """Save a run as ``.npz`` (atomically).
+    """Save a run as ``.npz`` (atomically; see :func:`atomic_write` for the errors).
 
     Keys: ``masks`` (T, H, W) uint8, ``lost`` (T,), ``reference``, ``contrast_frames``,
     ``ms_per_frame`` (T,), ``vascular_flows`` (T, N_v, 2), ``vascular_corners`` (N_v, 2),
@@ -178,9 +216,14 @@ def load_run(path: str | os.PathLike) -> tuple[RunResult, float | None]:
     Files written before the fallback existed (no ``low_confidence``, ``fallback``,
     ``model_fallback``, ``model_note``) load with no low-confidence frame.
     """
+    from mrc.io.paths import check_input_path
+
     p = Path(path)
+    if not p.exists():
+        raise SequenceError(f"{p}: run file not found; check the path")
+    check_input_path(p, name="run")
     if not p.is_file():
-        raise SequenceError(f"{p}: run file not found")
+        raise SequenceError(f"{p}: is a folder, not a run file; pass the RUN.npz file")
     try:
         with np.load(p, allow_pickle=False) as z:
             spacing = float(z["pixel_spacing_mm"])
@@ -200,8 +243,13 @@ def load_run(path: str | os.PathLike) -> tuple[RunResult, float | None]:
                 model_fallback=str(z["model_fallback"]) if "model_fallback" in z else "",
                 model_note=str(z["model_note"]) if "model_note" in z else "",
             )
-    except (KeyError, ValueError, OSError) as exc:
-        raise SequenceError(f"{p}: not a run file written by 'mrc compensate' ({exc})") from exc
+    except Exception as exc:  # numpy and zipfile raise many types on a damaged file
+        from mrc.io._common import _describe
+
+        raise SequenceError(
+            f"{p}: not a run file written by 'mrc compensate' ({_describe(exc)}); run "
+            "'mrc compensate' again to write it"
+        ) from exc
     return run, (None if np.isnan(spacing) else spacing)
 
 

@@ -3,7 +3,8 @@
 ``mrc-viewer run INPUT [...]`` records a run (live to a viewer, or to an ``.rrd``);
 ``mrc-viewer`` alone or ``mrc-viewer app [...]`` starts the app (:mod:`mrc_viewer.app`)
 when it is installed. Every user mistake ends as one line on stderr,
-``mrc-viewer: error: ...``, and exit code 2 for a bad command line or 1 for a bad input.
+``mrc-viewer: error: ...``, and exit code 2 for a bad command line, 1 for a bad input or
+output (``--save`` is checked before any work starts), 130 when interrupted.
 """
 
 from __future__ import annotations
@@ -18,9 +19,17 @@ from pathlib import Path
 
 import rerun as rr
 
-from mrc.cli import add_run_args, config_from_args, inputs_from_args
+from mrc.cli import (
+    add_run_args,
+    config_from_args,
+    inputs_from_args,
+    printable_streams,
+    report_error,
+    run_input_paths,
+)
 from mrc.errors import MRCError
 from mrc.inputs import truth_beside
+from mrc.io.paths import display_text
 
 __all__ = ["build_parser", "main"]
 
@@ -95,11 +104,25 @@ def _run_app(argv: list[str]) -> int:
 def _cmd_run(args: argparse.Namespace) -> int:
     from mrc.io import load_sequence
     from mrc_viewer.recording import parse_methods, record_run
-    from mrc_viewer.sinks import APPLICATION_ID, default_recording_path, file_recording
+    from mrc_viewer.sinks import (
+        APPLICATION_ID,
+        check_recording_path,
+        default_recording_path,
+        file_recording,
+    )
 
+    streaming = bool(args.stdout or args.serve or args.connect or args.url)
+    reads = run_input_paths(args)
+    if args.save and not streaming:  # before any work: a bad --save must not cost a run
+        check_recording_path(args.save, inputs=reads, name="--save")
     seq = load_sequence(args.input, pixel_mm=args.pixel_mm)
     config = config_from_args(args)
     methods = parse_methods(args.method or ["mrc"])
+    out = None
+    if not streaming:
+        out = Path(args.save) if args.save else default_recording_path(seq.name, methods)
+        if not args.save:
+            check_recording_path(out, inputs=reads, name="the recording", create_parents=True)
     inputs = inputs_from_args(seq, args)
     for note in inputs.notes:
         print(f"{seq.name}: {note}")
@@ -110,8 +133,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
         jpeg_quality=args.jpeg, opacity=args.opacity, notes=inputs.notes,
         contrast_score=inputs.contrast_score, contrast_threshold=inputs.contrast_threshold,
     )
-    name = f"{seq.name} · {', '.join(methods)}"
-    if args.stdout or args.serve or args.connect or args.url:
+    name = display_text(f"{seq.name} · {', '.join(methods)}")
+    if streaming:
         rec = rr.RecordingStream(APPLICATION_ID)
         if args.stdout:
             rec.stdout()
@@ -124,7 +147,6 @@ def _cmd_run(args: argparse.Namespace) -> int:
         rec.flush()
         where = "the viewer"
     else:
-        out = Path(args.save) if args.save else default_recording_path(seq.name, methods)
         try:
             with file_recording(out, recording_name=name) as rec:
                 summary = record_run(seq, recording=rec, **run_kwargs)
@@ -156,6 +178,7 @@ def main(argv: SequenceABC[str] | None = None) -> int:
         parser.print_usage(sys.stderr)
         print(f"{PROG}: error: expected a command: run or app", file=sys.stderr)
         return 2
+    printable_streams()
     root = logging.getLogger()
     if not root.handlers:  # like logging.basicConfig, but the level is the handler's: the
         # recording still receives the INFO messages that the terminal does not show
@@ -165,9 +188,8 @@ def main(argv: SequenceABC[str] | None = None) -> int:
         root.addHandler(handler)
     try:
         return _cmd_run(args)
-    except MRCError as exc:
-        print(f"{PROG}: error: {exc}", file=sys.stderr)
-        return 1
+    except (MRCError, OSError, MemoryError) as exc:
+        return report_error(PROG, exc)
     except KeyboardInterrupt:
         print(f"{PROG}: interrupted", file=sys.stderr)
         return 130

@@ -26,6 +26,7 @@ import rerun as rr
 from mrc.config import MRCConfig
 from mrc.engine.compensator import Prediction
 from mrc.errors import InputError
+from mrc.io.paths import display_text
 from mrc.metrics import FrameScore, SequenceSummary, summarize
 from mrc.pipeline import Method, score_run
 from mrc.run import RunLoop
@@ -252,6 +253,7 @@ class RecordingLogger:
         ``name`` must be the sequence's file stem and ``metadata`` its de-identified
         metadata: nothing else about the source (e.g. its absolute path) is logged.
         """
+        name = display_text(name)
         if isinstance(frame_time_ms, np.ndarray):
             ft = f"per frame, median {float(np.median(frame_time_ms)):.2f} ms"
         else:

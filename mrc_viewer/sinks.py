@@ -3,12 +3,14 @@
 A file recording is written to ``<stem>.partial.rrd`` beside the destination and renamed
 into place only when the run succeeds, so the destination is never half-written. Rerun
 writes chunks as it goes, so a run killed part way leaves a readable ``.partial.rrd`` with
-the frames logged so far.
+the frames logged so far; a run that fails with an error removes it. The destination is
+checked before the run (:func:`check_recording_path`).
 """
 
 from __future__ import annotations
 
 import datetime as _dt
+import errno
 import os
 import re
 from collections.abc import Iterator, Sequence
@@ -17,7 +19,15 @@ from pathlib import Path
 
 import rerun as rr
 
-__all__ = ["APPLICATION_ID", "default_recording_path", "file_recording", "partial_path"]
+from mrc.io.paths import OutputError, check_output_file, display_text, write_error
+
+__all__ = [
+    "APPLICATION_ID",
+    "check_recording_path",
+    "default_recording_path",
+    "file_recording",
+    "partial_path",
+]
 
 APPLICATION_ID = "mrc"
 
@@ -29,7 +39,33 @@ def default_recording_path(
     now = now or _dt.datetime.now(_dt.UTC)
     stamp = now.astimezone(_dt.UTC).strftime("%Y%m%dT%H%M%SZ")
     safe = re.sub(r"[^A-Za-z0-9._+-]+", "_", f"{sequence_name}-{'+'.join(methods)}")
-    return Path("recordings") / f"{safe}-{stamp}.rrd"
+    return Path("recordings") / f"{safe.lstrip('.')[:120] or 'run'}-{stamp}.rrd"
+
+
+def check_recording_path(
+    dest: str | os.PathLike,
+    *,
+    inputs: Sequence[str | os.PathLike] = (),
+    name: str = "dest",
+    create_parents: bool = False,
+) -> Path:
+    """Check, before the run, that a recording can be written at `dest` and its partial file.
+
+    :func:`mrc.io.check_output_file` on `dest` (a UTF-8 name: Rerun cannot write to any
+    other) and on its ``.partial.rrd``; neither may be one of `inputs`.
+
+    Raises
+    ------
+    mrc.io.OutputError
+    """
+    dest = check_output_file(
+        dest, inputs=inputs, name=name, create_parents=create_parents, require_utf8=True
+    )
+    check_output_file(
+        partial_path(dest), inputs=inputs, name=f"the partial file of {name}",
+        create_parents=create_parents, require_utf8=True,
+    )
+    return dest
 
 
 def partial_path(dest: str | os.PathLike) -> Path:
@@ -48,16 +84,28 @@ def file_recording(
     On success the stream is flushed, the file finalised (footer written) and renamed to
     ``dest``. On an :class:`Exception` the partial file is removed and ``dest`` untouched;
     on ``KeyboardInterrupt`` (or a kill) the partial file is kept: it opens in the viewer
-    with the frames logged so far.
+    with the frames logged so far. A name that is not valid UTF-8, or a failure to write
+    or rename the file (disk full, read-only), is one :class:`mrc.io.OutputError`; the
+    destination is then untouched.
     """
     dest = Path(dest)
-    dest.parent.mkdir(parents=True, exist_ok=True)
     tmp = partial_path(dest)
-    rec = rr.RecordingStream(application_id)
-    rec.save(tmp)
-    if recording_name:
-        rec.send_recording_name(recording_name)
     try:
+        os.fspath(dest).encode("utf-8")
+    except UnicodeEncodeError:
+        raise OutputError(
+            f"{display_text(os.fspath(dest))}: the recording's file name is not valid UTF-8 "
+            "(Rerun cannot write to it); choose a UTF-8 file name"
+        ) from None
+    try:
+        dest.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise write_error(dest, exc, name="dest") from exc
+    rec = rr.RecordingStream(application_id)
+    try:
+        rec.save(tmp)
+        if recording_name:
+            rec.send_recording_name(display_text(recording_name))
         yield rec
     except KeyboardInterrupt:
         _close(rec)
@@ -67,7 +115,13 @@ def file_recording(
         tmp.unlink(missing_ok=True)
         raise
     _close(rec)
-    os.replace(tmp, dest)
+    try:
+        if not tmp.is_file() or tmp.stat().st_size == 0:
+            raise OSError(errno.EIO, "Rerun wrote no recording", os.fspath(tmp))
+        os.replace(tmp, dest)
+    except OSError as exc:
+        tmp.unlink(missing_ok=True)
+        raise write_error(dest, exc, name="dest") from exc
 
 
 def _close(rec: rr.RecordingStream) -> None:

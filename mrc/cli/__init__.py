@@ -1,7 +1,8 @@
 """The ``mrc`` command: phantom generation, compensation and evaluation.
 
 Every user mistake ends as one line on stderr, ``mrc: error: ...``, and exit code 2 for a
-bad command line or 1 for a bad input; no traceback.
+bad command line or 1 for a bad input or output (an output path is checked before any
+work starts), 130 when interrupted; no traceback (docs/HARDENING.md).
 """
 
 from __future__ import annotations
@@ -17,7 +18,15 @@ import numpy as np
 
 from mrc.config import PRESETS, MRCConfig
 from mrc.errors import MRCError
-from mrc.inputs import RunInputs, build_config, resolve_run_inputs, save_mask, truth_beside
+from mrc.inputs import (
+    RunInputs,
+    build_config,
+    input_paths,
+    resolve_run_inputs,
+    save_mask,
+    truth_beside,
+)
+from mrc.io.paths import check_output_file, check_output_folder, display_text
 from mrc.metrics import summarize
 from mrc.pipeline import (
     atomic_write,
@@ -33,6 +42,9 @@ __all__ = [
     "config_from_args",
     "inputs_from_args",
     "main",
+    "printable_streams",
+    "report_error",
+    "run_input_paths",
 ]
 
 log = logging.getLogger("mrc")
@@ -85,6 +97,11 @@ def config_from_args(args: argparse.Namespace) -> MRCConfig:
     )
 
 
+def run_input_paths(args: argparse.Namespace) -> list[str]:
+    """The files and folders a run reads (input, mask and field-of-view files given)."""
+    return input_paths(args.input, mask=args.mask, fov=args.fov)
+
+
 def inputs_from_args(seq, args: argparse.Namespace) -> RunInputs:
     """:func:`mrc.inputs.resolve_run_inputs` with the values of the run flags."""
     return resolve_run_inputs(
@@ -118,6 +135,9 @@ def _background_frames(args: argparse.Namespace) -> tuple[np.ndarray, np.ndarray
 def _cmd_phantom(args: argparse.Namespace) -> int:
     from mrc.phantom import make_phantom, write_phantom
 
+    check_output_folder(
+        args.out_dir, inputs=[args.background, args.background_fov], name="OUT_DIR"
+    )
     background = background_fov = None
     size = args.size
     if args.background:
@@ -145,16 +165,21 @@ def _cmd_phantom(args: argparse.Namespace) -> int:
 def _cmd_compensate(args: argparse.Namespace) -> int:
     from mrc.io import load_sequence
 
+    reads = run_input_paths(args)
+    if args.out:  # before any work: a bad --out must not cost a whole run
+        check_output_file(args.out, inputs=reads, name="--out")
     seq = load_sequence(args.input, pixel_mm=args.pixel_mm)
     config = config_from_args(args)
+    out = Path(args.out) if args.out else Path(f"{seq.name}-{args.method}.npz")
+    mask_path = out.with_name(f"{out.stem}-mask.png")
+    if not args.out:
+        check_output_file(out, inputs=reads, name="--out")
+    if args.mask == "auto" or (args.mask is None and seq.mask is None):
+        # An automatic mask will be saved beside the output: its file is checked now too.
+        check_output_file(mask_path, inputs=reads, name="the automatic mask file")
     inputs = inputs_from_args(seq, args)
     for note in inputs.notes:
         print(f"{seq.name}: {note}")
-    out = Path(args.out) if args.out else Path(f"{seq.name}-{args.method}.npz")
-    if inputs.mask_is_auto:
-        mask_path = out.with_name(f"{out.stem}-mask.png")
-        save_mask(mask_path, inputs.mask)
-        print(f"{seq.name}: saved the automatic vessel mask to {mask_path} (edit it, pass --mask)")
     run = run_sequence(
         seq.frames,
         reference=inputs.reference,
@@ -165,6 +190,9 @@ def _cmd_compensate(args: argparse.Namespace) -> int:
         fov_mask=inputs.fov_mask,
     )
     save_run(out, run, pixel_spacing_mm=seq.pixel_spacing_mm)
+    if inputs.mask_is_auto:  # written only once the run has succeeded
+        save_mask(mask_path, inputs.mask)
+        print(f"{seq.name}: saved the automatic vessel mask to {mask_path} (edit it, pass --mask)")
     live = run.live_frames
     n_lost = int(run.lost[live].sum())
     if len(live):
@@ -203,6 +231,8 @@ def _cmd_compensate(args: argparse.Namespace) -> int:
 def _cmd_evaluate(args: argparse.Namespace) -> int:
     from mrc.phantom import load_truth
 
+    csv_path = Path(args.csv) if args.csv else Path(args.run).with_suffix(".csv")
+    check_output_file(csv_path, inputs=[args.run, args.truth_dir], name="--csv")
     run, spacing = load_run(args.run)
     truth = load_truth(args.truth_dir)
     if spacing is None:
@@ -229,8 +259,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
                 f"MD {row[f'md_{unit}']:.3f} {unit}  R {row['r']:.3f}"
             )
     summary = summarize(scores)
-    print(f"{Path(args.run).name} ({run.method}): {summary.line()}")
-    csv_path = Path(args.csv) if args.csv else Path(args.run).with_suffix(".csv")
+    print(f"{display_text(Path(args.run).name)} ({run.method}): {summary.line()}")
 
     def write(tmp: Path) -> None:
         with open(tmp, "w", newline="") as fh:
@@ -238,7 +267,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
             writer.writeheader()
             writer.writerows(rows)
 
-    atomic_write(csv_path, write)
+    atomic_write(csv_path, write, name="--csv")
     print(f"wrote {csv_path}")
     return 0
 
@@ -296,8 +325,39 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def printable_streams() -> None:
+    """Let stdout print any file name: undecodable bytes are shown escaped, never fatal."""
+    for stream in (sys.stdout, sys.stderr):
+        reconfigure = getattr(stream, "reconfigure", None)
+        if reconfigure is not None:
+            try:
+                reconfigure(errors="backslashreplace")
+            except (ValueError, OSError):  # detached or closed stream: leave it
+                pass
+
+
+def report_error(prog: str, exc: BaseException) -> int:
+    """One line on stderr for an error the user can act on; the exit code.
+
+    :class:`MRCError` (bad input or output) and the environment's own failures
+    (:class:`OSError` such as a full disk, :class:`MemoryError`) give 1.
+    """
+    if isinstance(exc, MRCError):
+        text = str(exc)
+    elif isinstance(exc, MemoryError):
+        text = ("not enough memory; load a shorter or smaller sequence, or close other "
+                "programs (MRC_MEMORY_LIMIT refuses such inputs up front)")
+    else:
+        from mrc.io.paths import os_error_message
+
+        text = os_error_message(exc) if isinstance(exc, OSError) else str(exc)
+    print(f"{prog}: error: {display_text(' '.join(text.split()))}", file=sys.stderr)
+    return 1
+
+
 def main(argv: SequenceABC[str] | None = None) -> int:
     """Entry point of ``mrc``; returns the exit code."""
+    printable_streams()
     parser = build_parser()
     args = parser.parse_args(argv)
     logging.basicConfig(
@@ -305,9 +365,8 @@ def main(argv: SequenceABC[str] | None = None) -> int:
     )
     try:
         return int(args.func(args))
-    except MRCError as exc:
-        print(f"mrc: error: {exc}", file=sys.stderr)
-        return 1
+    except (MRCError, OSError, MemoryError) as exc:
+        return report_error("mrc", exc)
     except KeyboardInterrupt:
         print("mrc: interrupted", file=sys.stderr)
         return 130

@@ -24,7 +24,7 @@ import errno
 import os
 import stat
 import tempfile
-from collections.abc import Iterable
+from collections.abc import Iterable, Mapping
 from pathlib import Path
 
 from mrc.errors import MRCError, SequenceError
@@ -33,9 +33,11 @@ __all__ = [
     "OutputError",
     "check_input_path",
     "check_output_file",
+    "check_output_files",
     "check_output_folder",
     "display_text",
     "is_valid_utf8",
+    "os_error_message",
     "same_file",
     "write_error",
 ]
@@ -127,6 +129,20 @@ def _describe_os_error(exc: OSError) -> str:
     if exc.errno in reasons:
         return reasons[exc.errno]
     return exc.strerror or type(exc).__name__
+
+
+def os_error_message(exc: OSError) -> str:
+    """One line for an :class:`OSError` from anywhere: the file, the reason, a remedy."""
+    where = exc.filename if exc.filename is not None else "a file"
+    where = display_text(os.fsdecode(where) if isinstance(where, bytes) else str(where))
+    reason = _describe_os_error(exc)
+    if exc.errno in (errno.ENOSPC, errno.EDQUOT, errno.EFBIG):
+        remedy = "free some space or write elsewhere"
+    elif exc.errno in (errno.EROFS, errno.EACCES, errno.EPERM):
+        remedy = "check the permissions, or use another folder"
+    else:
+        remedy = "check the path and the disk"
+    return f"{where}: {reason}; {remedy}"
 
 
 def write_error(path: str | os.PathLike[str], exc: OSError, *, name: str = "path") -> OutputError:
@@ -427,3 +443,43 @@ def check_output_folder(
         )
     _probe_writable(parent, name, shown)
     return p
+
+
+def check_output_files(
+    outputs: Mapping[str, str | os.PathLike[str] | None],
+    *,
+    inputs: Iterable[str | os.PathLike[str] | None] = (),
+) -> dict[str, Path]:
+    """:func:`check_output_file` on each named output given, and no two the same.
+
+    Parameters
+    ----------
+    outputs : mapping of str to path-like or None
+        ``{name: path}``; None entries (output not asked for) are skipped.
+    inputs : iterable of path-like
+        As in :func:`check_output_file`.
+
+    Returns
+    -------
+    dict of str to Path
+        The outputs given.
+
+    Examples
+    --------
+    >>> check_output_files({"csv": None, "image": None})
+    {}
+    """
+    inputs = [i for i in inputs if i is not None]
+    checked: dict[str, Path] = {}
+    for name, value in outputs.items():
+        if value is None:
+            continue
+        p = check_output_file(value, inputs=inputs, name=name)
+        for other, q in checked.items():
+            if os.path.realpath(p) == os.path.realpath(q):
+                raise OutputError(
+                    f"{display_text(os.fspath(p))}: {name} and {other} are the same file; "
+                    f"give each its own file name"
+                )
+        checked[name] = p
+    return checked
