@@ -176,7 +176,7 @@ def test_baseline_parameter_errors(affine_seq):
         GPRCompensator.fit(frames[:N_CONTRAST], 0, vessel, variance_threshold_px2=0.0)
     with pytest.raises(InputError, match="n_partners: expected None or >= 1"):
         fit_gpr_model(np.zeros((5, 2, 2)), np.ones((5, 3, 2)), n_partners=0)
-    with pytest.raises(InputError, match="need at least 3 training frames"):
+    with pytest.raises(InputError, match="need at least 3 contrasted frames"):
         fit_gpr_model(np.zeros((2, 2, 2)), np.ones((2, 3, 2)))
 
 
@@ -333,3 +333,73 @@ def test_static_roadmap_has_no_points(affine_seq):
     pred = StaticRoadmap.fit(frames[:N_CONTRAST], 0, vessel).predict(frames[-1])
     assert pred.vascular_points.shape == (0, 2) and pred.nonvascular_points.shape == (0, 2)
     assert (pred.mask == vessel).all()
+
+
+# --- the drift fixes: each baseline uses what MRC uses ------------------------------------
+
+
+def test_gpr_leaves_failed_tracks_out_of_its_fit():
+    k = 12
+    s = np.linspace(-1.0, 1.0, k)[:, None, None] * np.ones((1, 1, 2))
+    x = s * np.array([1.0, 2.0, 3.0])[None, :, None]  # (k, 3, 2)
+    y = 4.0 * s * np.ones((1, 2, 1))  # (k, 2, 2)
+    bad_x, bad_y = x.copy(), y.copy()
+    bad_x[5, 0], bad_y[7, 1] = 90.0, -90.0  # two failed tracks with garbage flows
+    tracked_n = np.ones((k, 3), bool)
+    tracked_v = np.ones((k, 2), bool)
+    tracked_n[5, 0] = tracked_v[7, 1] = False
+    model = fit_gpr_model(bad_y, bad_x, vascular_tracked=tracked_v, nonvascular_tracked=tracked_n)
+    assert 0 not in model.partners  # a failed non-vascular corner is never a partner
+    np.testing.assert_array_equal(model.modelled, [True, False])
+    live = 0.5 * np.array([1.0, 2.0, 3.0])[:, None] * np.ones((1, 2))
+    flow, _ = combine_gpr_predictions(*model.predict_pairs(live))
+    np.testing.assert_allclose(flow[0], [2.0, 2.0], atol=0.05)  # the garbage did not enter
+    assert np.isnan(flow[1]).all()  # the failed vascular corner is not predicted
+
+
+def test_gpr_fit_passes_the_tracking_flags(affine_seq):
+    from mrc.engine.tracking import ReferenceTracker, track_contrasted
+
+    frames, _, _, vessel, _ = affine_seq
+    frames = frames[:N_CONTRAST].copy()
+    frames[5, :, :50] = 128  # flat: Lucas-Kanade fails there in this frame
+    model = GPRCompensator.fit(frames, 0, vessel, n_partners=None)
+    _, tracked = track_contrasted(
+        ReferenceTracker(frames[0]), frames, 0, model.nonvascular_corners
+    )
+    failed = ~tracked.all(axis=0)
+    assert failed.sum() >= 5
+    for row in model.model.partners:  # every corner tracked throughout, and only those
+        np.testing.assert_array_equal(row, np.flatnonzero(~failed))
+
+
+def test_dense_honours_locality_sigma(affine_seq):
+    from mrc.engine.model import fit_motion_model
+
+    frames, _, _, vessel, _ = affine_seq
+    local = DenseFlowCompensator.fit(
+        frames[:N_CONTRAST], 0, vessel, MRCConfig(locality_sigma_px=40.0)
+    ).compensator
+    plain = DenseFlowCompensator.fit(frames[:N_CONTRAST], 0, vessel).compensator
+    tr = local.training
+    expected = fit_motion_model(
+        tr.vascular_flows,
+        tr.nonvascular_flows,
+        rho_th=local.config.rho_th,
+        locality_sigma_px=40.0,
+        vascular_points=local.vascular_corners,
+        nonvascular_points=local.nonvascular_corners,
+    )
+    np.testing.assert_allclose(local.model.weight, expected.weight)
+    assert not np.allclose(local.model.weight, plain.model.weight)
+
+
+def test_wssd_samples_the_vessel_every_warp_grid_step(affine_seq):
+    from mrc.baselines._common import mask_grid_points
+
+    frames, _, _, vessel, _ = affine_seq
+    fine = WSSDCompensator.fit(frames[:N_CONTRAST], 0, vessel, MRCConfig(warp_grid_step=4))
+    coarse = WSSDCompensator.fit(frames[:N_CONTRAST], 0, vessel)
+    np.testing.assert_array_equal(fine.vascular_corners, mask_grid_points(vessel, 4))
+    np.testing.assert_array_equal(coarse.vascular_corners, mask_grid_points(vessel, 8))
+    assert len(fine.vascular_corners) > 3 * len(coarse.vascular_corners)

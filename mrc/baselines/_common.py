@@ -1,4 +1,9 @@
-"""Helpers shared by the baselines: input checks, affine mask mapping, result assembly.
+"""Helpers shared by the baselines: their base class, affine mask mapping, result assembly.
+
+Input checks are the engine's (:mod:`mrc.engine.checks`), the contrasted-frame tracking is
+:func:`mrc.engine.tracking.track_contrasted` and the loss policy of methods with
+non-vascular corners :func:`mrc.engine.predict.too_few_tracked` /
+:func:`~mrc.engine.predict.too_few_predicted`.
 
 Convention: points are ``(x, y)`` pixels, origin top-left; flows go reference -> frame; a
 2x3 affine ``A`` maps a reference point ``p`` to ``A @ [x, y, 1]`` in the frame.
@@ -11,14 +16,12 @@ import time
 import cv2
 import numpy as np
 
-from mrc.engine.compensator import (  # noqa: F401 - FitInputs/check_fit_inputs re-exported
+from mrc.engine.checks import (  # noqa: F401 - re-exported for the baselines
     FitInputs,
-    IntensityWindow,
-    Prediction,
-    StageTimings,
     check_fit_inputs,
+    check_live_frame,
 )
-from mrc.errors import InputError
+from mrc.engine.compensator import Prediction, StageTimings
 
 __all__: list[str] = []
 
@@ -33,18 +36,6 @@ class BaselineMethod:
 
     model_fallback: str = ""
     model_note: str = ""
-
-
-def check_live_frame(
-    frame: np.ndarray, shape: tuple[int, ...], window: IntensityWindow
-) -> np.ndarray:
-    """Validate a live frame against the reference size and window it to uint8."""
-    frame = np.asarray(frame)
-    if frame.shape != tuple(shape):
-        raise InputError(
-            f"frame: expected shape {tuple(shape)} (the reference size), got {frame.shape}"
-        )
-    return np.ascontiguousarray(window.apply(frame))
 
 
 def warp_mask_affine(mask: np.ndarray, affine: np.ndarray) -> np.ndarray:

@@ -24,18 +24,13 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from mrc.baselines._common import (
-    BaselineMethod,
-    apply_affine,
-    check_fit_inputs,
-    check_live_frame,
-    make_prediction,
-    warp_mask_affine,
-)
+from mrc.baselines._common import BaselineMethod, apply_affine, make_prediction, warp_mask_affine
 from mrc.config import MRCConfig
-from mrc.engine.compensator import IntensityWindow, Prediction
+from mrc.engine.checks import check_fit_inputs, check_live_frame
+from mrc.engine.compensator import Prediction
 from mrc.engine.corners import detect_corners
-from mrc.engine.tracking import ReferenceTracker
+from mrc.engine.tracking import ReferenceTracker, track_contrasted
+from mrc.engine.window import IntensityWindow
 from mrc.errors import InputError, UnsupportedMethodError
 
 __all__ = ["CRDCompensator", "DiaphragmTracker", "find_diaphragm"]
@@ -225,6 +220,28 @@ class DiaphragmTracker:
         return float(shifts[i] + sub), float(ncc[i]) if not at_bound else float("nan")
 
 
+def _vessel_affines(
+    tracker: ReferenceTracker, frames8: np.ndarray, reference: int, vascular: np.ndarray
+) -> np.ndarray:
+    """Affine reference -> frame of the tracked vascular corners in each contrasted frame.
+
+    Returns ``(k, 2, 3)`` float64: the identity at the reference, NaN where fewer than 3
+    corners were tracked or RANSAC found no affine.
+    """
+    flows, tracked = track_contrasted(tracker, frames8, reference, vascular)
+    affines = np.full((len(frames8), 2, 3), np.nan)
+    affines[reference] = np.eye(2, 3)
+    for m, (flow, ok) in enumerate(zip(flows, tracked, strict=True)):
+        if m == reference or ok.sum() < 3:
+            continue
+        a, _ = cv2.estimateAffine2D(
+            vascular[ok], (vascular + flow)[ok], method=cv2.RANSAC, ransacReprojThreshold=2.0
+        )
+        if a is not None:
+            affines[m] = a
+    return affines
+
+
 class CRDCompensator(BaselineMethod):
     """Roadmap moved by an affine transform predicted linearly from the diaphragm state.
 
@@ -356,23 +373,12 @@ class CRDCompensator(BaselineMethod):
                 f"CRD needs a moving diaphragm; the edge at y={edge.y} moves by only "
                 f"{np.ptp(states):.2f} px over the contrasted frames (need >= {min_motion_px:g})"
             )
-        corners = detect_corners(inp.reference8, inp.mask, inp.config, fov_mask=inp.fov_mask)
-        vascular = corners.vascular
-        lk = ReferenceTracker(inp.reference8, inp.config)
-        affines = np.full((k, 2, 3), np.nan)
-        affines[inp.reference] = np.eye(2, 3)
-        for m in range(k):
-            if m == inp.reference:
-                continue
-            res = lk.track(inp.frames8[m], vascular)
-            if res.tracked.sum() < 3:
-                continue
-            a, _ = cv2.estimateAffine2D(
-                vascular[res.tracked], res.points[res.tracked], method=cv2.RANSAC,
-                ransacReprojThreshold=2.0,
-            )
-            if a is not None:
-                affines[m] = a
+        vascular = detect_corners(
+            inp.reference8, inp.mask, inp.config, fov_mask=inp.fov_mask
+        ).vascular
+        affines = _vessel_affines(
+            ReferenceTracker(inp.reference8, inp.config), inp.frames8, inp.reference, vascular
+        )
         use = np.isfinite(affines).all(axis=(1, 2)) & np.isfinite(nccs)
         if use.sum() < 3:
             raise UnsupportedMethodError(

@@ -4,8 +4,10 @@ The flow from the reference to each frame is computed for every pixel
 (``cv2.DISOpticalFlow``, preset MEDIUM). The "corners" are grid pixels: non-vascular ones
 every ``nonvascular_step`` pixels outside the dilated vessel mask (and inside the field of
 view), vascular ones every ``vascular_step`` pixels inside the mask. The motion-related
-model, GOF (``config.gof``), prediction and mask mapping are MRC's own
-(:func:`mrc.engine.model.fit_motion_model`, :class:`mrc.Compensator.predict_from_flow`).
+model (with ``config.locality_sigma_px`` as MRC), GOF (``config.gof``), prediction and
+mask mapping are MRC's own (:func:`mrc.engine.model.fit_motion_model`,
+:meth:`mrc.Compensator.predict_from_flow`); the contrasted frames are tracked by
+:func:`mrc.engine.tracking.track_contrasted` with :class:`DenseTracker`.
 
 Memory: the model's pair statistics are ``(N_v, N_n, 2)`` float64 arrays (several at once
 while fitting), so the grids are subsampled evenly to at most ``max_vascular_points`` x
@@ -21,15 +23,17 @@ import time
 import cv2
 import numpy as np
 
-from mrc._morphology import disk as _disk
-from mrc.baselines._common import BaselineMethod, check_fit_inputs, check_live_frame, even_subsample
+from mrc.baselines._common import BaselineMethod, even_subsample
 from mrc.config import MRCConfig
-from mrc.engine.compensator import Compensator, IntensityWindow, Prediction, TrainingResult
+from mrc.engine.checks import check_fit_inputs, check_image, check_live_frame
+from mrc.engine.compensator import Compensator, Prediction, TrainingResult
+from mrc.engine.corners import corner_regions
 from mrc.engine.model import fit_motion_model
-from mrc.engine.tracking import ReferenceTracker
-from mrc.errors import NotEnoughCornersError
+from mrc.engine.tracking import ReferenceTracker, TrackResult, track_contrasted
+from mrc.engine.window import IntensityWindow
+from mrc.errors import InputError, NotEnoughCornersError
 
-__all__ = ["DenseFlowCompensator", "grid_points"]
+__all__ = ["DenseFlowCompensator", "DenseTracker", "grid_points"]
 
 
 def grid_points(region: np.ndarray, step: int) -> np.ndarray:
@@ -41,6 +45,50 @@ def grid_points(region: np.ndarray, step: int) -> np.ndarray:
     sub[step // 2 :: step, step // 2 :: step] = True
     rows, cols = np.nonzero(region & sub)
     return np.stack([cols, rows], axis=1).astype(np.float32)
+
+
+class DenseTracker:
+    """Reference points moved by DIS dense optical flow (a :class:`PointTracker`).
+
+    Each call computes the flow reference -> frame at every pixel and reads it at the
+    points' nearest pixels; a point is tracked where that flow is finite. DIS takes no
+    warm start (``warm_max_level`` is None).
+
+    Parameters
+    ----------
+    reference : ndarray, shape (H, W), uint8
+
+    Convention
+    ----------
+    ``(x, y)`` pixels, origin top-left; flows go reference -> frame.
+    """
+
+    warm_max_level: int | None = None
+
+    def __init__(self, reference: np.ndarray) -> None:
+        self.reference = check_image(reference, "reference", dtype=np.uint8)
+        self._dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)
+
+    def dense_flow(self, frame8: np.ndarray) -> np.ndarray:
+        """DIS flow reference -> ``frame8`` (H, W) uint8, shape (H, W, 2) float32 ``(dx, dy)``."""
+        check_image(frame8, "frame", self.reference.shape, dtype=np.uint8)
+        return self._dis.calc(self.reference, frame8, None)
+
+    def track(
+        self,
+        frame: np.ndarray,
+        points: np.ndarray,
+        *,
+        initial: np.ndarray | None = None,
+        max_level: int | None = None,
+    ) -> TrackResult:
+        """The dense flow at ``points`` ``(N, 2)``; ``initial``/``max_level`` are refused."""
+        if initial is not None or max_level is not None:
+            raise InputError("DenseTracker.track: DIS takes no initial guess nor max_level")
+        pts = np.asarray(points, np.float32).reshape(-1, 2)
+        idx = np.rint(pts).astype(np.int64)
+        flow = self.dense_flow(frame)[idx[:, 1], idx[:, 0]]
+        return TrackResult(points=pts + flow, flow=flow, tracked=np.isfinite(flow).all(axis=1))
 
 
 class DenseFlowCompensator(BaselineMethod):
@@ -73,15 +121,15 @@ class DenseFlowCompensator(BaselineMethod):
 
     method_name = "dense"
 
-    def __init__(self, *, compensator: Compensator, learning_time_s: float) -> None:
+    def __init__(
+        self, *, compensator: Compensator, tracker: DenseTracker, learning_time_s: float
+    ) -> None:
         self.compensator = compensator
         self.reference_mask = compensator.reference_mask
         self.vascular_corners = compensator.vascular_corners
         self.nonvascular_corners = compensator.nonvascular_corners
         self.learning_time_s = learning_time_s
-        self._ref8 = compensator.reference_frame
-        self._idx = np.rint(self.nonvascular_corners).astype(np.int64)
-        self._dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)
+        self._tracker = tracker
 
     @classmethod
     def fit(
@@ -125,50 +173,35 @@ class DenseFlowCompensator(BaselineMethod):
         t0 = time.perf_counter()
         inp = check_fit_inputs(contrast_frames, reference, mask, config, fov_mask, window)
         cfg = inp.config
-        m8 = inp.mask.astype(np.uint8)
-        vascular_region = inp.mask
-        nonvascular_region = (
-            cv2.dilate(m8, _disk(cfg.vessel_dilation_px + cfg.nonvascular_margin_px)) == 0
+        vascular, nonvascular = _grid_corners(
+            inp.mask,
+            corner_regions(inp.mask, cfg, inp.fov_mask)[1] > 0,
+            (vascular_step, nonvascular_step),
+            (max_vascular_points, max_nonvascular_points),
         )
-        if inp.fov_mask is not None:
-            nonvascular_region &= (
-                cv2.erode(inp.fov_mask.astype(np.uint8), _disk(cfg.fov_margin_px)) > 0
-            )
-        vascular = even_subsample(grid_points(vascular_region, vascular_step),
-                                  max_vascular_points)
-        if len(vascular) == 0:
-            vascular = even_subsample(grid_points(vascular_region, 1), max_vascular_points)
-        nonvascular = even_subsample(grid_points(nonvascular_region, nonvascular_step),
-                                     max_nonvascular_points)
         n_v, n_n = len(vascular), len(nonvascular)
         if n_v < cfg.min_vascular_corners or n_n < cfg.min_nonvascular_corners:
             raise NotEnoughCornersError(
-                f"dense: {len(vascular)} vascular and {len(nonvascular)} non-vascular grid "
-                f"points (need {cfg.min_vascular_corners} and {cfg.min_nonvascular_corners}); "
+                f"dense: {n_v} vascular and {n_n} non-vascular grid points (need "
+                f"{cfg.min_vascular_corners} and {cfg.min_nonvascular_corners}); "
                 "use smaller grid steps"
             )
-        dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)
-        pts = np.concatenate([vascular, nonvascular])
-        idx = np.rint(pts).astype(np.int64)
-        k = inp.frames8.shape[0]
-        flows = np.zeros((k, len(pts), 2), np.float32)
-        for m in range(k):
-            if m != inp.reference:
-                field = dis.calc(inp.reference8, inp.frames8[m], None)
-                flows[m] = field[idx[:, 1], idx[:, 0]]
-        t1 = time.perf_counter()
-        nv = len(vascular)
-        model = fit_motion_model(flows[:, :nv], flows[:, nv:], rho_th=cfg.rho_th)
-        t2 = time.perf_counter()
-        training = TrainingResult(
-            vascular_flows=flows[:, :nv],
-            nonvascular_flows=flows[:, nv:],
-            vascular_tracked=np.ones((k, nv), bool),
-            nonvascular_tracked=np.ones((k, len(nonvascular)), bool),
-            pairs_per_vascular=model.pairs_per_vascular,
-            track_s=t1 - t0,
-            fit_s=t2 - t1,
+        tracker = DenseTracker(inp.reference8)
+        flows, tracked = track_contrasted(
+            tracker, inp.frames8, inp.reference, np.concatenate([vascular, nonvascular])
         )
+        t1 = time.perf_counter()
+        model = fit_motion_model(
+            flows[:, :n_v],
+            flows[:, n_v:],
+            rho_th=cfg.rho_th,
+            vascular_tracked=tracked[:, :n_v],
+            nonvascular_tracked=tracked[:, n_v:],
+            locality_sigma_px=cfg.locality_sigma_px,
+            vascular_points=vascular,
+            nonvascular_points=nonvascular,
+        )
+        t2 = time.perf_counter()
         comp = Compensator(
             config=cfg,
             reference_frame=inp.reference8,
@@ -177,32 +210,41 @@ class DenseFlowCompensator(BaselineMethod):
             vascular_corners=vascular,
             nonvascular_corners=nonvascular,
             model=model,
-            training=training,
+            training=TrainingResult.from_tracks(
+                flows, tracked, n_v, model, track_s=t1 - t0, fit_s=t2 - t1
+            ),
             tracker=ReferenceTracker(inp.reference8, cfg),
             fov_mask=inp.fov_mask,
         )
-        return cls(compensator=comp, learning_time_s=time.perf_counter() - t0)
+        return cls(compensator=comp, tracker=tracker, learning_time_s=time.perf_counter() - t0)
 
     def dense_flow(self, frame: np.ndarray) -> np.ndarray:
         """DIS flow reference -> ``frame``, shape (H, W, 2) float32 ``(dx, dy)``."""
         frame8 = check_live_frame(frame, self.reference_mask.shape, self.compensator.window)
-        return self._dis.calc(self._ref8, frame8, None)
+        return self._tracker.dense_flow(frame8)
 
     def predict(self, frame: np.ndarray) -> Prediction:
-        """Roadmap of a live frame (MRC's Algorithm 2 on dense-flow grid points).
-
-        Parameters
-        ----------
-        frame : ndarray, shape (H, W)
-
-        Returns
-        -------
-        Prediction
-        """
+        """Roadmap of a live frame (MRC's Algorithm 2 on dense-flow grid points)."""
         t0 = time.perf_counter()
-        field = self.dense_flow(frame)
-        flow_n = field[self._idx[:, 1], self._idx[:, 0]]
+        frame8 = check_live_frame(frame, self.reference_mask.shape, self.compensator.window)
+        res = self._tracker.track(frame8, self.nonvascular_corners)
         t1 = time.perf_counter()
         return self.compensator.predict_from_flow(
-            flow_n, np.isfinite(flow_n).all(axis=1), track_ms=(t1 - t0) * 1e3, t_start=t0
+            res.flow, res.tracked, track_ms=(t1 - t0) * 1e3, t_start=t0
         )
+
+
+def _grid_corners(
+    vascular_region: np.ndarray,
+    nonvascular_region: np.ndarray,
+    steps: tuple[int, int],
+    caps: tuple[int, int],
+) -> tuple[np.ndarray, np.ndarray]:
+    """Vascular and non-vascular grid points, evenly subsampled to the caps.
+
+    A vessel too thin for the vascular grid gets every vessel pixel (before the cap).
+    """
+    vascular = even_subsample(grid_points(vascular_region, steps[0]), caps[0])
+    if len(vascular) == 0:
+        vascular = even_subsample(grid_points(vascular_region, 1), caps[0])
+    return vascular, even_subsample(grid_points(nonvascular_region, steps[1]), caps[1])

@@ -29,19 +29,23 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mrc.baselines._common import (
-    BaselineMethod,
+from mrc.baselines._common import BaselineMethod, make_prediction
+from mrc.config import MRCConfig
+from mrc.engine.checks import (
     check_fit_inputs,
     check_live_frame,
-    make_prediction,
+    check_nonvascular_flow,
+    check_shape,
+    check_training_flows,
 )
-from mrc.config import MRCConfig
-from mrc.engine.compensator import IntensityWindow, Prediction
+from mrc.engine.compensator import Prediction
 from mrc.engine.corners import detect_corners
 from mrc.engine.model import pearson_matrix
-from mrc.engine.tracking import ReferenceTracker
+from mrc.engine.predict import too_few_predicted, too_few_tracked
+from mrc.engine.tracking import ReferenceTracker, track_contrasted
 from mrc.engine.warp import MaskMapper
-from mrc.errors import InputError
+from mrc.engine.window import IntensityWindow
+from mrc.errors import InputError, ModelError
 
 __all__ = ["GPRCompensator", "GPRModel", "fit_gpr_model"]
 
@@ -64,7 +68,7 @@ class GPRModel:
     Attributes
     ----------
     partners : ndarray, shape (N_v, M), int64
-        Non-vascular index of each pair.
+        Non-vascular index of each pair (only corners tracked in every training frame).
     x_train : ndarray, shape (N_n, 2, k), float64
         Standardised training inputs.
     x_mean, x_std : ndarray, shape (N_n, 2), float64
@@ -84,6 +88,8 @@ class GPRModel:
     noise_std_px : float
     log_likelihood : ndarray, shape (N_v, M, 2), float32
         Log marginal likelihood at the chosen hyperparameters.
+    modelled : ndarray, shape (N_v,), bool
+        Vascular corners tracked in every training frame; the others are never predicted.
     """
 
     partners: np.ndarray
@@ -98,6 +104,7 @@ class GPRModel:
     beta: np.ndarray
     noise_std_px: float
     log_likelihood: np.ndarray
+    modelled: np.ndarray
 
     def predict_pairs(self, nonvascular_flow: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Mean and variance of every pair's prediction (Eq. GPR predicting).
@@ -109,7 +116,8 @@ class GPRModel:
         Returns
         -------
         mean, var : ndarray, shape (N_v, M, 2), float64
-            Predicted vascular flow and its variance (pixels, pixels^2).
+            Predicted vascular flow and its variance (pixels, pixels^2); the variance is
+            infinite for the vascular corners that are not :attr:`modelled`.
         """
         f = np.asarray(nonvascular_flow, np.float64)
         xq = (f - self.x_mean) / self.x_std  # (Nn, 2)
@@ -121,13 +129,16 @@ class GPRModel:
         q = proj[self.partners[..., None], axis, self.eta_index]  # (Nv, M, 2, k)
         mean = self.y_mean[:, None, :] + self.c * np.einsum("vmak,vmak->vma", q, self.beta)
         var = self.c - self.c**2 * np.einsum("vmak,vmak->vma", q * q, self.inv_diag)
-        return mean, np.maximum(var, _MIN_VARIANCE)
+        var = np.where(self.modelled[:, None, None], np.maximum(var, _MIN_VARIANCE), np.inf)
+        return mean, var
 
 
 def fit_gpr_model(
     vascular_flows: np.ndarray,
     nonvascular_flows: np.ndarray,
     *,
+    vascular_tracked: np.ndarray | None = None,
+    nonvascular_tracked: np.ndarray | None = None,
     noise_std_px: float = 0.01,
     n_partners: int | None = None,
 ) -> GPRModel:
@@ -137,11 +148,18 @@ def fit_gpr_model(
     ``C_GRID * var(y)`` x ``ETA_GRID * std(x)``, evaluated in batch through one
     eigendecomposition per non-vascular corner, axis and ``eta`` (see the module notes).
 
+    A corner whose track failed in any training frame is left out, since its failed flow
+    would enter every GP it is part of: a non-vascular one is never a partner, a vascular
+    one is not modelled (never predicted). Every pair shares the k frames, so dropping a
+    pair's failed samples instead would cost one decomposition per pair.
+
     Parameters
     ----------
     vascular_flows : ndarray, shape (k, N_v, 2)
         Training flows of the vascular corners, reference -> contrasted frame.
     nonvascular_flows : ndarray, shape (k, N_n, 2)
+    vascular_tracked, nonvascular_tracked : ndarray, shape (k, N_v) / (k, N_n), bool, optional
+        Tracking status of each training flow (all tracked when omitted).
     noise_std_px : float
         ``sigma_n`` (supplement: 0.01).
     n_partners : int, optional
@@ -156,6 +174,8 @@ def fit_gpr_model(
     Raises
     ------
     InputError
+    ModelError
+        No non-vascular corner was tracked in every training frame.
 
     References
     ----------
@@ -172,29 +192,72 @@ def fit_gpr_model(
     >>> bool(np.allclose(mean, np.sin(1.0), atol=0.05)), bool((var < 0.01).all())
     (True, True)
     """
-    v = np.asarray(vascular_flows, np.float64)
-    n = np.asarray(nonvascular_flows, np.float64)
-    if v.ndim != 3 or n.ndim != 3 or v.shape[2] != 2 or n.shape[2] != 2 or v.shape[0] != n.shape[0]:
-        raise InputError(
-            "fit_gpr_model: expected vascular flows (k, Nv, 2) and non-vascular flows "
-            f"(k, Nn, 2) with the same k, got {v.shape} and {n.shape}"
-        )
-    k, nv, _ = v.shape
-    nn = n.shape[1]
-    if k < 3:
-        raise InputError(f"fit_gpr_model: need at least 3 training frames, got {k}")
+    v, n = check_training_flows(vascular_flows, nonvascular_flows, "fit_gpr_model")
     if noise_std_px <= 0:
         raise InputError(f"noise_std_px: expected > 0, got {noise_std_px!r}")
-    if n_partners is None or n_partners >= nn:
-        partners = np.broadcast_to(np.arange(nn), (nv, nn)).copy()
-    else:
-        if n_partners < 1:
-            raise InputError(f"n_partners: expected None or >= 1, got {n_partners!r}")
-        score = np.abs(pearson_matrix(v, n))
-        partners = np.sort(np.argsort(-score, axis=1, kind="stable")[:, :n_partners], axis=1)
-    m_p = partners.shape[1]
-    s2 = noise_std_px**2
+    if n_partners is not None and n_partners < 1:
+        raise InputError(f"n_partners: expected None or >= 1, got {n_partners!r}")
+    ok_v = _tracked_throughout(vascular_tracked, v, "vascular_tracked")
+    ok_n = _tracked_throughout(nonvascular_tracked, n, "nonvascular_tracked")
+    if not ok_n.any():
+        raise ModelError(
+            "fit_gpr_model: no non-vascular corner was tracked in every training frame; "
+            "use contrasted frames with less motion or a more tolerant tracker"
+        )
+    # A left-out corner's flows are zeroed: finite, so the batched algebra stays defined.
+    v = np.where(ok_v[None, :, None], v, 0.0)
+    n = np.where(ok_n[None, :, None], n, 0.0)
+    partners = _select_partners(v, n, ok_n, n_partners)
+    inputs = _input_kernels(n)
+    search = _search_hyperparameters(v, partners, inputs, noise_std_px**2)
+    return GPRModel(
+        partners=partners,
+        x_train=inputs.xs,
+        x_mean=inputs.x_mean,
+        x_std=inputs.x_std,
+        noise_std_px=float(noise_std_px),
+        modelled=ok_v,
+        **search,
+    )
 
+
+def _tracked_throughout(tracked: np.ndarray | None, flows: np.ndarray, name: str) -> np.ndarray:
+    """Corners tracked in every frame, shape (N,), bool (all when ``tracked`` is None)."""
+    k, n_corners = flows.shape[:2]
+    if tracked is None:
+        return np.ones(n_corners, bool)
+    flags = check_shape(tracked, name, (k, n_corners), layout=f"({k}, {n_corners})")
+    return flags.astype(bool).all(axis=0)
+
+
+def _select_partners(
+    v: np.ndarray, n: np.ndarray, eligible: np.ndarray, n_partners: int | None
+) -> np.ndarray:
+    """Non-vascular partners of each vascular corner, shape (N_v, M), int64, sorted.
+
+    All eligible corners, or the ``n_partners`` eligible ones with the largest ``|rho|``.
+    """
+    nv = v.shape[1]
+    candidates = np.flatnonzero(eligible)
+    if n_partners is None or n_partners >= len(candidates):
+        return np.broadcast_to(candidates, (nv, len(candidates))).copy()
+    score = np.where(eligible[None, :], np.abs(pearson_matrix(v, n)), -np.inf)
+    return np.sort(np.argsort(-score, axis=1, kind="stable")[:, :n_partners], axis=1)
+
+
+@dataclass(frozen=True)
+class _InputKernels:
+    """Standardised training inputs and the eigendecomposed unit-amplitude kernels."""
+
+    xs: np.ndarray  # (N_n, 2, k)
+    x_mean: np.ndarray  # (N_n, 2)
+    x_std: np.ndarray  # (N_n, 2)
+    lam: np.ndarray  # (N_n, 2, E, k), clipped at 0
+    basis: np.ndarray  # (N_n, 2, E, k, k)
+
+
+def _input_kernels(n: np.ndarray) -> _InputKernels:
+    """``K = U diag(lambda) U^T`` of every non-vascular corner, axis and ``eta``."""
     x = np.moveaxis(n, 0, -1)  # (Nn, 2, k)
     x_mean = x.mean(axis=-1)
     x_std = np.maximum(x.std(axis=-1), _MIN_INPUT_STD_PX)
@@ -202,74 +265,87 @@ def fit_gpr_model(
     d2 = (xs[..., :, None] - xs[..., None, :]) ** 2  # (Nn, 2, k, k)
     kern = np.exp(-0.5 * d2[:, :, None] / ETA_GRID[None, None, :, None, None] ** 2)
     lam, basis = np.linalg.eigh(kern)  # (Nn, 2, E, k), (Nn, 2, E, k, k)
-    lam = np.maximum(lam, 0.0)
+    return _InputKernels(xs, x_mean, x_std, np.maximum(lam, 0.0), basis)
 
+
+def _search_hyperparameters(
+    v: np.ndarray, partners: np.ndarray, inputs: _InputKernels, s2: float
+) -> dict[str, np.ndarray]:
+    """The grid search of ``(c, eta)`` for every pair, in blocks of vascular corners.
+
+    Returns the :class:`GPRModel` fields ``y_mean``, ``eta_index``, ``c``, ``basis``,
+    ``inv_diag``, ``beta`` and ``log_likelihood``.
+    """
+    k, nv, _ = v.shape
+    nn = inputs.lam.shape[0]
+    m_p = partners.shape[1]
     y = np.moveaxis(v, 0, -1)  # (Nv, 2, k)
     y_mean = y.mean(axis=-1)
     yc = y - y_mean[..., None]
     y_var = np.maximum(yc.var(axis=-1), 1e-6)  # (Nv, 2)
-
-    n_e = len(ETA_GRID)
-    eta_index = np.zeros((nv, m_p, 2), np.int8)
-    c_best = np.zeros((nv, m_p, 2))
-    loglik = np.zeros((nv, m_p, 2), np.float32)
-    inv_diag = np.zeros((nv, m_p, 2, k), np.float32)
-    beta = np.zeros((nv, m_p, 2, k), np.float32)
-    rows_per_chunk = max(1, _CHUNK_PAIRS // max(m_p, 1))
+    out = {
+        "eta_index": np.zeros((nv, m_p, 2), np.int8),
+        "c": np.zeros((nv, m_p, 2)),
+        "log_likelihood": np.zeros((nv, m_p, 2), np.float32),
+        "inv_diag": np.zeros((nv, m_p, 2, k), np.float32),
+        "beta": np.zeros((nv, m_p, 2, k), np.float32),
+    }
     # U^T y for every vascular corner as one matrix product per axis: (k, Nn E k) columns.
     u_cols = [
-        np.ascontiguousarray(np.moveaxis(basis[:, a], 2, 0).reshape(k, -1)) for a in (0, 1)
+        np.ascontiguousarray(np.moveaxis(inputs.basis[:, a], 2, 0).reshape(k, -1)) for a in (0, 1)
     ]
+    rows_per_chunk = max(1, _CHUNK_PAIRS // max(m_p, 1))
     for i0 in range(0, nv, rows_per_chunk):
         sl = slice(i0, min(i0 + rows_per_chunk, nv))
         jn = partners[sl]  # (b, M)
-        b = jn.shape[0]
-        z = np.empty((b, m_p, 2, n_e, k))
+        z = np.empty((jn.shape[0], m_p, 2, len(ETA_GRID), k))
         for a in (0, 1):
-            za = (yc[sl, a] @ u_cols[a]).reshape(b, nn, n_e, k)
+            za = (yc[sl, a] @ u_cols[a]).reshape(jn.shape[0], nn, len(ETA_GRID), k)
             z[:, :, a] = np.take_along_axis(za, jn[:, :, None, None], 1)
-        lam_p = lam[jn]  # (b, M, 2, E, k)
+        lam_p = inputs.lam[jn]  # (b, M, 2, E, k)
         c = y_var[sl][:, None, :, None] * C_GRID  # (b, 1, 2, C)
-        # The grid search only ranks likelihoods: float32 halves its cost.
-        z32, lam32, c32 = z.astype(np.float32), lam_p.astype(np.float32), c.astype(np.float32)
-        best = np.full(z.shape[:3], -np.inf)
-        best_e = np.zeros(z.shape[:3], np.int64)
-        best_c = np.zeros(z.shape[:3])
-        for e in range(n_e):
-            den = c32[..., None] * lam32[:, :, :, e, None, :] + np.float32(s2)  # (b,M,2,C,k)
-            ll = -0.5 * (
-                np.log(den).sum(-1) + (z32[:, :, :, e, None, :] ** 2 / den).sum(-1)
-                + np.float32(k * np.log(2 * np.pi))
-            )  # (b, M, 2, C)
-            ci = ll.argmax(-1)
-            val = np.take_along_axis(ll, ci[..., None], -1)[..., 0]
-            better = val > best
-            best = np.where(better, val, best)
-            best_e = np.where(better, e, best_e)
-            c_sel = np.take_along_axis(np.broadcast_to(c, ll.shape), ci[..., None], -1)
-            best_c = np.where(better, c_sel[..., 0], best_c)
+        best, best_e, best_c = _best_on_grid(z, lam_p, c, s2)
         lam_sel = np.take_along_axis(lam_p, best_e[..., None, None], 3)[:, :, :, 0]
         z_sel = np.take_along_axis(z, best_e[..., None, None], 3)[:, :, :, 0]
         inv = 1.0 / (best_c[..., None] * lam_sel + s2)
-        eta_index[sl] = best_e
-        c_best[sl] = best_c
-        loglik[sl] = best
-        inv_diag[sl] = inv
-        beta[sl] = inv * z_sel
-    return GPRModel(
-        partners=partners,
-        x_train=xs,
-        x_mean=x_mean,
-        x_std=x_std,
-        y_mean=y_mean,
-        eta_index=eta_index,
-        c=c_best,
-        basis=basis,
-        inv_diag=inv_diag,
-        beta=beta,
-        noise_std_px=float(noise_std_px),
-        log_likelihood=loglik,
-    )
+        out["eta_index"][sl] = best_e
+        out["c"][sl] = best_c
+        out["log_likelihood"][sl] = best
+        out["inv_diag"][sl] = inv
+        out["beta"][sl] = inv * z_sel
+    return {"y_mean": y_mean, "basis": inputs.basis, **out}
+
+
+def _best_on_grid(
+    z: np.ndarray, lam_p: np.ndarray, c: np.ndarray, s2: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Largest log marginal likelihood over ``eta`` and ``c`` of a block of pairs.
+
+    ``z`` (b, M, 2, E, k) is ``U^T (y - y_mean)``, ``lam_p`` (b, M, 2, E, k) the kernel
+    eigenvalues, ``c`` (b, 1, 2, C) the amplitudes. Returns the likelihood, the ``eta``
+    index and the amplitude, each (b, M, 2).
+    """
+    k = z.shape[-1]
+    # The grid search only ranks likelihoods: float32 halves its cost.
+    z32, lam32, c32 = z.astype(np.float32), lam_p.astype(np.float32), c.astype(np.float32)
+    best = np.full(z.shape[:3], -np.inf)
+    best_e = np.zeros(z.shape[:3], np.int64)
+    best_c = np.zeros(z.shape[:3])
+    for e in range(len(ETA_GRID)):
+        den = c32[..., None] * lam32[:, :, :, e, None, :] + np.float32(s2)  # (b,M,2,C,k)
+        ll = -0.5 * (
+            np.log(den).sum(-1)
+            + (z32[:, :, :, e, None, :] ** 2 / den).sum(-1)
+            + np.float32(k * np.log(2 * np.pi))
+        )  # (b, M, 2, C)
+        ci = ll.argmax(-1)
+        val = np.take_along_axis(ll, ci[..., None], -1)[..., 0]
+        better = val > best
+        best = np.where(better, val, best)
+        best_e = np.where(better, e, best_e)
+        c_sel = np.take_along_axis(np.broadcast_to(c, ll.shape), ci[..., None], -1)
+        best_c = np.where(better, c_sel[..., 0], best_c)
+    return best, best_e, best_c
 
 
 def combine_gpr_predictions(
@@ -414,14 +490,19 @@ class GPRCompensator(BaselineMethod):
         corners = detect_corners(inp.reference8, inp.mask, cfg, fov_mask=inp.fov_mask)
         tracker = ReferenceTracker(inp.reference8, cfg)
         nv = len(corners.vascular)
-        pts = np.concatenate([corners.vascular, corners.nonvascular])
-        k = inp.frames8.shape[0]
-        flows = np.zeros((k, len(pts), 2), np.float32)
-        for m in range(k):
-            if m != inp.reference:
-                flows[m] = tracker.track(inp.frames8[m], pts).flow
+        flows, tracked = track_contrasted(
+            tracker,
+            inp.frames8,
+            inp.reference,
+            np.concatenate([corners.vascular, corners.nonvascular]),
+        )
         model = fit_gpr_model(
-            flows[:, :nv], flows[:, nv:], noise_std_px=noise_std_px, n_partners=n_partners
+            flows[:, :nv],
+            flows[:, nv:],
+            vascular_tracked=tracked[:, :nv],
+            nonvascular_tracked=tracked[:, nv:],
+            noise_std_px=noise_std_px,
+            n_partners=n_partners,
         )
         return cls(
             config=cfg,
@@ -450,8 +531,7 @@ class GPRCompensator(BaselineMethod):
         frame8 = check_live_frame(frame, self.reference_mask.shape, self.window)
         res = self._tracker.track(frame8, self.nonvascular_corners)
         t1 = time.perf_counter()
-        return self.predict_from_flow(res.flow, res.tracked, track_ms=(t1 - t0) * 1e3,
-                                      t_start=t0)
+        return self.predict_from_flow(res.flow, res.tracked, track_ms=(t1 - t0) * 1e3, t_start=t0)
 
     def predict_from_flow(
         self,
@@ -461,16 +541,15 @@ class GPRCompensator(BaselineMethod):
         track_ms: float = 0.0,
         t_start: float | None = None,
     ) -> Prediction:
-        """Roadmap from given non-vascular flows, shape (N_n, 2) (no image tracking)."""
+        """Roadmap from given non-vascular flows, shape (N_n, 2) (no image tracking).
+
+        Lost as MRC's frames are (:func:`~mrc.engine.predict.too_few_tracked`), or when
+        too few of the modelled vascular corners have a combined variance under ``v_th``.
+        """
         t_start = time.perf_counter() if t_start is None else t_start
         tp = time.perf_counter()
-        nn = len(self.nonvascular_corners)
-        flow_n = np.asarray(nonvascular_flow, np.float64)
-        if flow_n.shape != (nn, 2):
-            raise InputError(f"nonvascular_flow: expected shape ({nn}, 2), got {flow_n.shape}")
-        tracked = (
-            np.ones(nn, bool) if nonvascular_tracked is None
-            else np.asarray(nonvascular_tracked, bool)
+        flow_n, tracked = check_nonvascular_flow(
+            nonvascular_flow, nonvascular_tracked, len(self.nonvascular_corners)
         )
         mean, var = self.model.predict_pairs(flow_n)
         active = tracked[self.model.partners]
@@ -479,23 +558,15 @@ class GPRCompensator(BaselineMethod):
         flow_v[~confident] = np.nan
         valid = confident & np.isfinite(flow_v).all(axis=1)
         t_warp = time.perf_counter()
-        cfg = self.config
-        tracked_frac = float(tracked.mean()) if nn else 0.0
-        valid_frac = float(valid.mean()) if valid.size else 0.0
-        reason = ""
-        if tracked_frac < cfg.min_tracked_nonvascular_fraction:
-            reason = (
-                f"only {tracked_frac:.0%} of the non-vascular corners were tracked "
-                f"(minimum {cfg.min_tracked_nonvascular_fraction:.0%})"
-            )
-        elif valid_frac < cfg.min_valid_vascular_fraction:
-            reason = (
-                f"only {valid_frac:.0%} of the vascular corners have a GPR variance below "
-                f"v_th={self.variance_threshold_px2:g} px^2 "
-                f"(minimum {cfg.min_valid_vascular_fraction:.0%})"
-            )
+        reason = too_few_tracked(self.config, tracked) or too_few_predicted(
+            self.config,
+            valid[self.model.modelled],
+            what=f"of the modelled vascular corners have a GPR variance below "
+            f"v_th={self.variance_threshold_px2:g} px^2",
+        )
         mask = (
-            np.zeros_like(self.reference_mask) if reason
+            np.zeros_like(self.reference_mask)
+            if reason
             else self._mapper(self.vascular_corners, flow_v)
         )
         return make_prediction(

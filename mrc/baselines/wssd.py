@@ -25,14 +25,14 @@ from mrc.baselines._common import (
     EMPTY_POINTS,
     BaselineMethod,
     apply_affine,
-    check_fit_inputs,
-    check_live_frame,
     make_prediction,
     mask_grid_points,
     warp_mask_affine,
 )
 from mrc.config import MRCConfig
-from mrc.engine.compensator import IntensityWindow, Prediction
+from mrc.engine.checks import check_fit_inputs, check_live_frame
+from mrc.engine.compensator import Prediction
+from mrc.engine.window import IntensityWindow
 from mrc.errors import InputError
 
 __all__ = ["AffineFit", "WSSDCompensator", "estimate_affine_wssd", "static_structure_weights"]
@@ -272,13 +272,14 @@ class WSSDCompensator(BaselineMethod):
         levels: list[_Level],
         learning_time_s: float,
         max_iter: int,
+        grid_step: int,
     ) -> None:
         self.reference_mask = reference_mask
         self.window = window
         self.weights = weights
         self.static_layer = static_layer
         self.learning_time_s = learning_time_s
-        self.vascular_corners = mask_grid_points(reference_mask, 8)
+        self.vascular_corners = mask_grid_points(reference_mask, grid_step)
         self._levels = levels
         self._max_iter = max_iter
 
@@ -309,7 +310,8 @@ class WSSDCompensator(BaselineMethod):
             Vessel mask of the reference frame; it is excluded from the WSSD (grown by
             ``config.vessel_dilation_px + config.nonvascular_margin_px``).
         config : MRCConfig, optional
-            Uses the vessel and field-of-view margins.
+            Uses the vessel and field-of-view margins and ``warp_grid_step`` (the spacing
+            of the vessel sample points).
         fov_mask : ndarray, shape (H, W), bool, optional
             Field of view; its border (eroded by ``config.fov_margin_px``) is excluded.
         window : IntensityWindow, optional
@@ -377,6 +379,7 @@ class WSSDCompensator(BaselineMethod):
             levels=levels,
             learning_time_s=time.perf_counter() - t0,
             max_iter=max_iter,
+            grid_step=cfg.warp_grid_step,
         )
 
     def estimate(self, frame: np.ndarray) -> AffineFit:

@@ -6,6 +6,7 @@ Convention: points are ``(x, y)`` pixels, origin top-left; flows go reference ->
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Protocol
 
 import cv2
 import numpy as np
@@ -13,7 +14,7 @@ import numpy as np
 from mrc.config import MRCConfig
 from mrc.engine.checks import check_image
 
-__all__ = ["ReferenceTracker", "TrackResult", "track_contrasted"]
+__all__ = ["PointTracker", "ReferenceTracker", "TrackResult", "track_contrasted"]
 
 
 @dataclass(frozen=True)
@@ -37,6 +38,30 @@ class TrackResult:
     flow: np.ndarray
     tracked: np.ndarray
     fb_error: np.ndarray | None = None
+
+
+class PointTracker(Protocol):
+    """What :func:`track_contrasted` needs of a tracker (LK here, DIS in the dense ablation).
+
+    Attributes
+    ----------
+    warm_max_level : int or None
+        Pyramid levels of a warm-started track; None when the tracker is never warm-started
+        (then ``track`` is called without ``initial`` or ``max_level``).
+    """
+
+    warm_max_level: int | None
+
+    def track(
+        self,
+        frame: np.ndarray,
+        points: np.ndarray,
+        *,
+        initial: np.ndarray | None = None,
+        max_level: int | None = None,
+    ) -> TrackResult:  # pragma: no cover - protocol
+        """Track reference ``points`` ``(N, 2)`` into ``frame`` ``(H, W)`` uint8."""
+        ...
 
 
 class ReferenceTracker:
@@ -87,6 +112,11 @@ class ReferenceTracker:
                 c.lk_epsilon,
             ),
         }
+
+    @property
+    def warm_max_level(self) -> int | None:
+        """``config.lk_warm_max_level`` with ``config.lk_warm_start``, else None."""
+        return self.config.lk_warm_max_level if self.config.lk_warm_start else None
 
     def track(
         self,
@@ -157,23 +187,24 @@ class ReferenceTracker:
 
 
 def track_contrasted(
-    tracker: ReferenceTracker,
+    tracker: PointTracker,
     frames8: np.ndarray,
     reference: int,
     points: np.ndarray,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Track reference ``points`` into every contrasted frame (the training tracks).
 
-    The frames are visited outwards from the reference. With ``config.lk_warm_start``
-    (the tracker's config) each frame starts from its neighbour's tracks with
-    ``lk_warm_max_level`` pyramid levels, and the points that fail are tracked again from
-    scratch; otherwise every frame is tracked from scratch. The reference's own flow is
-    zero and tracked by definition.
+    The frames are visited outwards from the reference. When the tracker warm-starts
+    (:attr:`ReferenceTracker.warm_max_level`, from ``config.lk_warm_start``) each frame
+    starts from its neighbour's tracks with that many pyramid levels, and the points that
+    fail are tracked again from scratch; otherwise every frame is tracked from scratch. The
+    reference's own flow is zero and tracked by definition. MRC, GPR, CRD and the dense
+    ablation all learn from these tracks.
 
     Parameters
     ----------
-    tracker : ReferenceTracker
-        Built on ``frames8[reference]``.
+    tracker : PointTracker
+        Built on ``frames8[reference]`` (:class:`ReferenceTracker` for Lucas-Kanade).
     frames8 : ndarray, shape (k, H, W), uint8
         The contrasted frames, windowed.
     reference : int
@@ -209,13 +240,13 @@ def track_contrasted(
     k = frames8.shape[0]
     flows = np.zeros((k, len(pts), 2), np.float32)
     tracked = np.ones((k, len(pts)), bool)
-    cfg = tracker.config
+    warm = tracker.warm_max_level
     for order in (range(reference + 1, k), range(reference - 1, -1, -1)):
         previous = None
         for m in order:
             frame8 = np.ascontiguousarray(frames8[m])
-            if cfg.lk_warm_start and previous is not None:
-                res = _warm_track(tracker, frame8, pts, previous, cfg.lk_warm_max_level)
+            if warm is not None and previous is not None:
+                res = _warm_track(tracker, frame8, pts, previous, warm)
             else:
                 res = tracker.track(frame8, pts)
             flows[m], tracked[m] = res.flow, res.tracked
@@ -224,7 +255,7 @@ def track_contrasted(
 
 
 def _warm_track(
-    tracker: ReferenceTracker,
+    tracker: PointTracker,
     frame8: np.ndarray,
     points: np.ndarray,
     previous: TrackResult,
