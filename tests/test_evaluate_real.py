@@ -177,11 +177,20 @@ def test_cli_end_to_end(tmp_path, small_phantom, capsys):
     assert len(rows) == 2 * 4 and "md_mm" in rows[0]
 
 
-def test_cli_bad_range_is_an_mrc_error(tmp_path, small_phantom):
+@pytest.mark.parametrize(
+    ("argv", "match"),
+    [
+        (["--train", "0-9", "--test", "3"], r"^--train: frame 4 is out of range for 4 frames"),
+        (["--train", "0-2", "--test", "3", "--method", "nope"], r"^--method: unknown method"),
+        (["--train", "0-2", "--test", "2-3"], r"^--test: frame\(s\) 2 are also training"),
+        (["--train", "0-2", "--test", "3", "--reference", "3"], r"^--reference: frame 3 is not"),
+    ],
+)
+def test_cli_errors_name_the_flags(tmp_path, small_phantom, argv, match):
     path = tmp_path / "half.npy"
     np.save(path, np.ascontiguousarray(small_phantom.frames[:4, ::2, ::2]))
-    with pytest.raises(MRCError, match=r"^--train: frame 4 is out of range for 4 frames"):
-        _cli(["evaluate-real", str(path), "--train", "0-9", "--test", "3"])
+    with pytest.raises(MRCError, match=match):
+        _cli(["evaluate-real", str(path), *argv])
 
 
 def test_xa_run_without_injection_reports_crd_not_applicable():

@@ -189,7 +189,7 @@ def test_bad_score_sheets_are_one_line_errors(tmp_path, content, match):
 
 
 def test_missing_score_sheet(tmp_path):
-    with pytest.raises(InputError, match=r"--scores: .* not found"):
+    with pytest.raises(InputError, match=r"^path: score sheet .*none\.csv not found"):
         read_scores(tmp_path / "none.csv", ["syn-0"], ["static"])
 
 
@@ -255,15 +255,16 @@ def test_lost_frames_count_r_zero_and_leave_md(tmp_path):
 @pytest.mark.parametrize(
     ("call", "match"),
     [
-        (lambda: parse_methods("mrc,foo"), "--methods: unknown method 'foo'"),
-        (lambda: parse_methods(" , "), "--methods: expected one or more"),
-        (lambda: parse_seeds("0-x", "--seeds"), "--seeds: expected seeds as A-B"),
-        (lambda: parse_seeds("4-1", "--seeds"), "--seeds: range '4-1' ends before it starts"),
-        (lambda: parse_seeds("-2", "--realistic-seeds"), "--realistic-seeds: expected seeds"),
-        (lambda: phantom_specs([0], [], size=300), "--size: expected 512 or 1024"),
-        (lambda: phantom_specs([0], [], n_frames=10, n_contrast=10), "contrasted frames <"),
-        (lambda: run_evaluations([], ["mrc"]), "no sequences to evaluate"),
-        (lambda: run_evaluations(phantom_specs([0], []), ["mrc"], jobs=0), "--jobs: expected"),
+        (lambda: parse_methods("mrc,foo"), "^methods: unknown method 'foo'"),
+        (lambda: parse_methods(" , "), "^methods: expected one or more"),
+        (lambda: parse_seeds("0-x", "seeds"), "^seeds: expected seeds as A-B"),
+        (lambda: parse_seeds("4-1", "seeds"), "^seeds: range '4-1' ends before it starts"),
+        (lambda: parse_seeds("-2", "realistic_seeds"), "^realistic_seeds: expected seeds"),
+        (lambda: phantom_specs([0], [], size=300), "^size: expected 512 or 1024"),
+        (lambda: phantom_specs([0], [], n_frames=10, n_contrast=10),
+         r"^n_contrast: need 3 <= n_contrast < n_frames, got n_contrast=10 and n_frames=10"),
+        (lambda: run_evaluations([], ["mrc"]), "^specs: no sequences to evaluate"),
+        (lambda: run_evaluations(phantom_specs([0], []), ["mrc"], jobs=0), "^jobs: expected"),
     ],
 )
 def test_bad_arguments_are_one_line_errors(call, match):
@@ -281,10 +282,12 @@ def test_bad_folders(tmp_path):
 @pytest.mark.parametrize(
     ("argv", "match"),
     [
-        (["--methods", "mrc,bogus"], "unknown method 'bogus'"),
-        (["--seeds", "a-b"], "--seeds: expected seeds"),
-        (["--seeds", "none", "--realistic-seeds", "none"], "no sequences to evaluate"),
-        (["--jobs", "0"], "--jobs: expected a positive int"),
+        (["--methods", "mrc,bogus"], "^--methods: unknown method 'bogus'"),
+        (["--seeds", "a-b"], "^--seeds: expected seeds"),
+        (["--seeds", "none", "--realistic-seeds", "none"], "^no sequences to evaluate"),
+        (["--jobs", "0"], "^--jobs: expected a positive int"),
+        (["--frames", "10", "--contrast", "10"], "^--contrast: need 3 <= n_contrast < n_frames"),
+        (["--scores", "missing.csv"], "^--scores: score sheet missing.csv not found"),
     ],
 )
 def test_cli_rejects_bad_arguments_before_running(tmp_path, argv, match):

@@ -5,11 +5,21 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
+from mrc.cli._flags import flag_names
 from mrc.config import PRESETS, MRCConfig
 from mrc.errors import InputError
 from mrc.experiments.real import evaluate_real, parse_method_labels, save_overlay, write_csv
 
 __all__ = ["add_evaluate_real_parser"]
+
+# The library's parameter names and the flags that set them.
+_FLAGS = {
+    "methods": "--method",
+    "train": "--train",
+    "test": "--test",
+    "reference": "--reference",
+    "contrast_frames": "--contrast-frames",
+}
 
 
 def _cmd_evaluate_real(args: argparse.Namespace) -> int:
@@ -33,17 +43,18 @@ def _cmd_evaluate_real(args: argparse.Namespace) -> int:
             raise InputError(
                 f"--reference: expected a frame index or 'auto', got {args.reference!r}"
             ) from None
-    ev = evaluate_real(
-        seq,
-        train=train,
-        test=test,
-        methods=parse_method_labels(args.method),
-        config=MRCConfig.preset(args.preset),
-        reference=reference,
-        contrast_frames=contrast,
-        keep_masks=args.image is not None,
-        progress=bool(getattr(args, "verbose", False)),
-    )
+    with flag_names(_FLAGS):
+        ev = evaluate_real(
+            seq,
+            train=train,
+            test=test,
+            methods=parse_method_labels(args.method),
+            config=MRCConfig.preset(args.preset),
+            reference=reference,
+            contrast_frames=contrast,
+            keep_masks=args.image is not None,
+            progress=bool(getattr(args, "verbose", False)),
+        )
     for line in ev.lines():
         print(line)
     if args.csv:

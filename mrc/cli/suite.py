@@ -7,6 +7,7 @@ import os
 import sys
 from typing import Any
 
+from mrc.cli._flags import flag_names
 from mrc.errors import InputError
 from mrc.experiments.report import read_scores, write_reports
 from mrc.experiments.suite import (
@@ -20,6 +21,15 @@ from mrc.experiments.suite import (
 )
 
 __all__ = ["add_suite_parser"]
+
+# The library's parameter names and the flags that set them.
+_FLAGS = {
+    "methods": "--methods",
+    "size": "--size",
+    "n_contrast": "--contrast",
+    "jobs": "--jobs",
+    "path": "--scores",
+}
 
 
 def _default_jobs() -> int:
@@ -51,39 +61,44 @@ def _compact_ranges(text: str) -> str:
     return text
 
 
+def _sequence_texts(args: argparse.Namespace) -> tuple[int, int, str, str]:
+    """Frames, contrasted frames and the seed texts: explicit flags, else the defaults of
+    a full or a ``--quick`` run (no phantom seeds by default when FOLDER is given)."""
+    full, quick = (60, 14, "0-4", "0-2"), (30, 12, "0", "0")
+    frames, contrast, seeds, real = quick if args.quick else full
+    if args.folders:
+        seeds = real = "none"
+    return (
+        args.frames if args.frames is not None else frames,
+        args.contrast if args.contrast is not None else contrast,
+        args.seeds if args.seeds is not None else seeds,
+        args.realistic_seeds if args.realistic_seeds is not None else real,
+    )
+
+
 def _cmd_evaluate_suite(args: argparse.Namespace) -> int:
-    if args.quick:
-        frames = args.frames if args.frames is not None else 30
-        contrast = args.contrast if args.contrast is not None else 12
-        seeds_text = args.seeds if args.seeds is not None else ("none" if args.folders else "0")
-        real_text = args.realistic_seeds if args.realistic_seeds is not None else (
-            "none" if args.folders else "0"
-        )
-    else:
-        frames = args.frames if args.frames is not None else 60
-        contrast = args.contrast if args.contrast is not None else 14
-        seeds_text = args.seeds if args.seeds is not None else ("none" if args.folders else "0-4")
-        real_text = args.realistic_seeds if args.realistic_seeds is not None else (
-            "none" if args.folders else "0-2"
-        )
+    frames, contrast, seeds_text, real_text = _sequence_texts(args)
     seeds = parse_seeds(seeds_text, "--seeds")
     realistic = parse_seeds(real_text, "--realistic-seeds")
-    methods = parse_methods(args.methods)
     if isinstance(args.jobs, int) and args.jobs < 1:
         raise InputError(f"--jobs: expected a positive int, got {args.jobs}")
-    specs = discover_folders(args.folders) if args.folders else []
-    specs += phantom_specs(seeds, realistic, size=args.size, n_frames=frames,
-                           n_contrast=contrast)
-    if not specs:
-        raise InputError("no sequences to evaluate (give FOLDER, --seeds or --realistic-seeds)")
-    names = {s.name for s in specs}
-    # Read the grades before the long run so a bad sheet fails fast.
-    scores = read_scores(args.scores, names, methods) if args.scores else None
+    with flag_names(_FLAGS):
+        methods = parse_methods(args.methods)
+        specs = discover_folders(args.folders) if args.folders else []
+        specs += phantom_specs(seeds, realistic, size=args.size, n_frames=frames,
+                               n_contrast=contrast)
+        if not specs:
+            raise InputError("no sequences to evaluate (give FOLDER, --seeds or "
+                             "--realistic-seeds)")
+        # Read the grades before the long run so a bad sheet fails fast.
+        names = {s.name for s in specs}
+        scores = read_scores(args.scores, names, methods) if args.scores else None
     command = _command_line(args, seeds, realistic, methods, frames, contrast)
     print(f"mrc evaluate-suite: {len(specs)} sequences x {len(methods)} methods"
           f"{' + ablation' if args.ablation else ''}, {args.jobs} jobs", file=sys.stderr,
           flush=True)
-    result = run_suite(specs, methods, ablation=args.ablation, jobs=args.jobs)
+    with flag_names(_FLAGS):
+        result = run_suite(specs, methods, ablation=args.ablation, jobs=args.jobs)
     written = write_reports(result, args.out, command=command, scores=scores)
     for path in written:
         print(f"wrote {path}")

@@ -97,15 +97,15 @@ def read_scores(
     try:
         text = p.read_text(encoding="utf-8-sig")
     except FileNotFoundError:
-        raise InputError(f"--scores: {p} not found") from None
+        raise InputError(f"path: score sheet {p} not found") from None
     except (OSError, UnicodeDecodeError) as exc:
-        raise InputError(f"--scores: cannot read {p} ({exc})") from None
+        raise InputError(f"path: cannot read the score sheet {p} ({exc})") from None
     reader = csv.DictReader(io.StringIO(text))
     header = [h.strip() for h in (reader.fieldnames or [])]
     missing = [c for c in _SCORE_COLUMNS if c not in header]
     if missing:
         raise InputError(
-            f"--scores: {p} lacks column(s) {', '.join(missing)}; expected a header "
+            f"path: score sheet {p} lacks column(s) {', '.join(missing)}; expected a header "
             "sequence,method,reviewer,grade[,comment]"
         )
     grades: dict[tuple[str, str], list[float]] = {}
@@ -115,7 +115,7 @@ def read_scores(
         if not row.get("grade"):
             continue
         seq, meth, who = row["sequence"], row["method"], row["reviewer"]
-        where = f"--scores: {p} row {n}"
+        where = f"path: score sheet {p} row {n}"
         if seq not in seqs:
             raise InputError(f"{where}: unknown sequence {seq!r}; this suite has "
                              f"{', '.join(sorted(seqs))}")
@@ -388,36 +388,30 @@ def _paper_section() -> str:
     ])
 
 
-def render_markdown(
-    result: SuiteResult,
-    *,
-    command: str,
-    machine: str,
-    scores: dict[tuple[str, str], list[float]] | None = None,
-    figures: Sequence[str] = ("figures/md_boxplot.png", "figures/r_boxplot.png"),
-) -> str:
-    """The generated section of ``RESULTS.md`` (between the markers, markers included)."""
-    methods = list(result.methods)
-    seqs = [s.name for s in result.sequences]
-    parts = [BEGIN_MARKER, "", "Regenerate with:", "", "```sh", command, "```", "",
-             f"Machine: {machine}. Suite wall time {result.wall_s:.0f} s with {result.jobs} "
-             f"job(s) (sequences run concurrently, so per-frame times are measured with "
-             f"{result.jobs} sequence(s) sharing the cores)."]
+def _header_lines(result: SuiteResult, command: str, machine: str) -> list[str]:
+    return [BEGIN_MARKER, "", "Regenerate with:", "", "```sh", command, "```", "",
+            f"Machine: {machine}. Suite wall time {result.wall_s:.0f} s with {result.jobs} "
+            f"job(s) (sequences run concurrently, so per-frame times are measured with "
+            f"{result.jobs} sequence(s) sharing the cores)."]
 
-    parts += ["", "### Sequences", ""]
+
+def _sequence_lines(result: SuiteResult) -> list[str]:
     rows = [[s.name, s.kind, f"{s.shape[1]}x{s.shape[2]}", str(s.shape[0]), str(s.n_live),
              _fmt(s.pixel_spacing_mm or float("nan")),
              _DASH if s.diaphragm_visible is None else ("yes" if s.diaphragm_visible else "no")]
             for s in result.sequences]
-    parts.append(_md_table(["sequence", "kind", "size", "frames", "live frames (scored)",
-                            "mm/px", "diaphragm in view"], rows))
-    parts += ["", "Rows: " + "; ".join(f"`{lab}`: {VARIANTS[lab].description}"
-                                      for lab in result.labels) + "."]
+    return ["", "### Sequences", "",
+            _md_table(["sequence", "kind", "size", "frames", "live frames (scored)", "mm/px",
+                       "diaphragm in view"], rows),
+            "", "Rows: " + "; ".join(f"`{lab}`: {VARIANTS[lab].description}"
+                                    for lab in result.labels) + "."]
 
-    parts += ["", "### Ranking", "", *_ranking(result, methods)]
 
+def _accuracy_lines(result: SuiteResult, figures: Sequence[str]) -> list[str]:
+    """Figs. 4-5 as tables (MD, R), the notes on methods that did not run, the box plots."""
+    parts: list[str] = []
     for key, title, digits in (("md", "MD [mm] (Fig. 4)", 3), ("r", "R (Fig. 5)", 3)):
-        header, md_rows, _ = _wide(result, methods, key, digits, "pooled")
+        header, md_rows, _ = _wide(result, list(result.methods), key, digits, "pooled")
         parts += ["", f"### {title}", "",
                   "Mean over the live frames of each sequence; overall = pooled over every "
                   "scored frame of the sequences the method ran on."
@@ -427,9 +421,11 @@ def render_markdown(
     notes = _notes(result, result.labels)
     if notes:
         parts += ["", "Notes:", "", *(f"- {n}" for n in notes)]
-    parts += ["", f"![MD box plots]({figures[0]})", "", f"![R box plots]({figures[1]})"]
+    return [*parts, "", f"![MD box plots]({figures[0]})", "", f"![R box plots]({figures[1]})"]
 
-    parts += ["", "### Lost frames", ""]
+
+def _lost_lines(result: SuiteResult) -> list[str]:
+    seqs = [s.name for s in result.sequences]
     lost_rows, lost_lists = [], []
     for lab in result.labels:
         cells, any_lost = [], False
@@ -447,47 +443,86 @@ def render_markdown(
                                   + (f" (first reason: {why})" if why else ""))
         if any_lost:
             lost_rows.append([lab, *cells])
-    if lost_rows:
-        parts += ["Live frames a method reported lost (no roadmap: R = 0, excluded from MD); "
-                  "only methods that lost any frame are listed.", "",
-                  _md_table(["method", *seqs], lost_rows), "", *lost_lists]
-    else:
-        parts.append("No method lost a frame.")
+    parts = ["", "### Lost frames", ""]
+    if not lost_rows:
+        return [*parts, "No method lost a frame."]
+    return [*parts,
+            "Live frames a method reported lost (no roadmap: R = 0, excluded from MD); only "
+            "methods that lost any frame are listed.", "",
+            _md_table(["method", *seqs], lost_rows), "", *lost_lists]
 
-    parts += ["", "### Table III: clinicians' grades (0-5)", ""]
-    if scores:
-        rows = []
-        for lab in methods:
-            per = [_mean(scores.get((s, lab), [])) for s in seqs]
-            rows.append([lab, *(_fmt(v, 2) for v in [*per, _mean(per)])])
-        n_rev = max((len(v) for v in scores.values()), default=0)
-        parts += [f"Mean grade per sequence over the reviewers (up to {n_rev} per cell); "
-                  "mean = mean of the sequence means.", "",
-                  _md_table(["method", *seqs, "mean"], rows)]
-    else:
-        parts.append("No grades yet: clinicians fill in `results/score_sheet_template.csv` "
-                     "(one row per sequence x method x reviewer, grade 0-5) and the suite is "
-                     "rerun with `--scores FILE.csv`.")
 
+def _grade_rows(result: SuiteResult, scores: dict[tuple[str, str], list[float]]
+                ) -> list[tuple[str, list[float]]]:
+    """Per method: the mean grade of each sequence, then the mean of those means."""
+    rows = []
+    for lab in result.methods:
+        per = [_mean(scores.get((s.name, lab), [])) for s in result.sequences]
+        rows.append((lab, [*per, _mean(per)]))
+    return rows
+
+
+def _grade_lines(result: SuiteResult, scores: dict[tuple[str, str], list[float]] | None
+                 ) -> list[str]:
+    parts = ["", "### Table III: clinicians' grades (0-5)", ""]
+    if not scores:
+        return [*parts, "No grades yet: clinicians fill in `results/score_sheet_template.csv` "
+                "(one row per sequence x method x reviewer, grade 0-5) and the suite is "
+                "rerun with `--scores FILE.csv`."]
+    rows = [[lab, *(_fmt(v, 2) for v in vals)] for lab, vals in _grade_rows(result, scores)]
+    n_rev = max((len(v) for v in scores.values()), default=0)
+    return [*parts,
+            f"Mean grade per sequence over the reviewers (up to {n_rev} per cell); mean = mean "
+            "of the sequence means.", "",
+            _md_table(["method", *(s.name for s in result.sequences), "mean"], rows)]
+
+
+def _time_lines(result: SuiteResult) -> list[str]:
+    parts: list[str] = []
     for key, title, digits in (("learning", "Table IV: learning time [s]", 3),
                                ("pred", "Table V: prediction time per live frame [s]", 4)):
-        header, md_rows, _ = _wide(result, methods, key, digits, "mean")
+        header, md_rows, _ = _wide(result, list(result.methods), key, digits, "mean")
         parts += ["", f"### {title}", "", _md_table(header, md_rows)]
+    return parts
 
-    if result.ablation:
-        rows = []
-        for name, lab in ABLATION:
-            ov = _overall(result, lab)
-            rows.append([f"{name} (`{lab}`)", _fmt(ov["md_mean"]), _fmt(ov["r_mean"]),
-                         _fmt(ov["pred_s"], 4), _fmt(ov["learning_s"], 3),
-                         f"{ov['n_seq']}/{len(seqs)}"])
-        parts += ["", "### Table VI: ablation (sparse/dense x with/without GOF)", "",
-                  "MD and R pooled over all scored frames; times are means of the "
-                  "per-sequence means.", "",
-                  _md_table(["", "MD [mm]", "R", "prediction time [s]", "learning time [s]",
-                             "sequences"], rows)]
 
-    parts += ["", _paper_section(), "", END_MARKER]
+def _ablation_lines(result: SuiteResult) -> list[str]:
+    if not result.ablation:
+        return []
+    n_seqs = len(result.sequences)
+    rows = []
+    for name, lab in ABLATION:
+        ov = _overall(result, lab)
+        rows.append([f"{name} (`{lab}`)", _fmt(ov["md_mean"]), _fmt(ov["r_mean"]),
+                     _fmt(ov["pred_s"], 4), _fmt(ov["learning_s"], 3),
+                     f"{ov['n_seq']}/{n_seqs}"])
+    return ["", "### Table VI: ablation (sparse/dense x with/without GOF)", "",
+            "MD and R pooled over all scored frames; times are means of the "
+            "per-sequence means.", "",
+            _md_table(["", "MD [mm]", "R", "prediction time [s]", "learning time [s]",
+                       "sequences"], rows)]
+
+
+def render_markdown(
+    result: SuiteResult,
+    *,
+    command: str,
+    machine: str,
+    scores: dict[tuple[str, str], list[float]] | None = None,
+    figures: Sequence[str] = ("figures/md_boxplot.png", "figures/r_boxplot.png"),
+) -> str:
+    """The generated section of ``RESULTS.md`` (between the markers, markers included)."""
+    parts = [
+        *_header_lines(result, command, machine),
+        *_sequence_lines(result),
+        "", "### Ranking", "", *_ranking(result, list(result.methods)),
+        *_accuracy_lines(result, figures),
+        *_lost_lines(result),
+        *_grade_lines(result, scores),
+        *_time_lines(result),
+        *_ablation_lines(result),
+        "", _paper_section(), "", END_MARKER,
+    ]
     return "\n".join(parts) + "\n"
 
 
@@ -515,11 +550,8 @@ def _write_text(path: Path, text: str) -> Path:
     return atomic_write(path, write)
 
 
-def _csv_files(result: SuiteResult, scores) -> dict[str, str]:
-    methods = list(result.methods)
-    seqs = [s.name for s in result.sequences]
-    files: dict[str, str] = {}
-    files["sequences.csv"] = _csv_text(
+def _sequences_csv(result: SuiteResult) -> str:
+    return _csv_text(
         ["sequence", "kind", "source", "frames", "height", "width", "live_frames",
          "pixel_spacing_mm", "reference", "contrast_frames", "diaphragm_visible"],
         [[s.name, s.kind, s.source, s.shape[0], s.shape[1], s.shape[2], s.n_live,
@@ -527,6 +559,9 @@ def _csv_files(result: SuiteResult, scores) -> dict[str, str]:
           " ".join(map(str, s.contrast_frames)),
           "" if s.diaphragm_visible is None else int(s.diaphragm_visible)]
          for s in result.sequences])
+
+
+def _runs_csv(result: SuiteResult) -> str:
     runs = []
     for res in result.results:
         runs.append([
@@ -537,10 +572,14 @@ def _csv_files(result: SuiteResult, scores) -> dict[str, str]:
             _csv_num(float(res.pred_s.mean()) if res.pred_s.size else float("nan")),
             _csv_num(_median(res.pred_s)), f"{res.wall_s:.3f}", res.reason,
         ])
-    files["runs.csv"] = _csv_text(
+    return _csv_text(
         ["sequence", "method", "status", "live_frames", "lost", "no_roadmap", "md_mean_mm",
          "md_median_mm", "r_mean", "r_median", "learning_time_s", "pred_s_mean",
          "pred_s_median", "wall_s", "reason"], runs)
+
+
+def _frame_csvs(result: SuiteResult) -> tuple[str, str]:
+    """``frames.csv`` (one row per scored frame) and ``lost_frames.csv``."""
     frames, lost = [], []
     for res in result.results:
         lost_set = set(res.lost_frames)
@@ -551,9 +590,25 @@ def _csv_files(result: SuiteResult, scores) -> dict[str, str]:
         reasons = res.lost_reasons or ("",) * len(res.lost_frames)
         lost += [[res.sequence, res.label, f, why]
                  for f, why in zip(res.lost_frames, reasons, strict=True)]
-    files["frames.csv"] = _csv_text(
-        ["sequence", "method", "frame", "lost", "md_mm", "r", "pred_s"], frames)
-    files["lost_frames.csv"] = _csv_text(["sequence", "method", "frame", "reason"], lost)
+    return (_csv_text(["sequence", "method", "frame", "lost", "md_mm", "r", "pred_s"], frames),
+            _csv_text(["sequence", "method", "frame", "reason"], lost))
+
+
+def _ablation_csv(result: SuiteResult) -> str:
+    rows = []
+    for name, lab in ABLATION:
+        ov = _overall(result, lab)
+        rows.append([name, lab, _csv_num(ov["md_mean"]), _csv_num(ov["r_mean"]),
+                     _csv_num(ov["pred_s"]), _csv_num(ov["learning_s"]), ov["n_seq"]])
+    return _csv_text(["row", "method", "md_mm", "r", "prediction_time_s", "learning_time_s",
+                      "sequences"], rows)
+
+
+def _csv_files(result: SuiteResult, scores) -> dict[str, str]:
+    methods = list(result.methods)
+    seqs = [s.name for s in result.sequences]
+    files = {"sequences.csv": _sequences_csv(result), "runs.csv": _runs_csv(result)}
+    files["frames.csv"], files["lost_frames.csv"] = _frame_csvs(result)
     for key, name, digits in (("md", "md.csv", 3), ("r", "r.csv", 3)):
         header, _, rows = _wide(result, methods, key, digits, "pooled")
         files[name] = _csv_text(header, rows)
@@ -561,20 +616,11 @@ def _csv_files(result: SuiteResult, scores) -> dict[str, str]:
         header, _, rows = _wide(result, methods, key, 3, "mean")
         files[name] = _csv_text(header, rows)
     if result.ablation:
-        rows = []
-        for name, lab in ABLATION:
-            ov = _overall(result, lab)
-            rows.append([name, lab, _csv_num(ov["md_mean"]), _csv_num(ov["r_mean"]),
-                         _csv_num(ov["pred_s"]), _csv_num(ov["learning_s"]), ov["n_seq"]])
-        files["ablation.csv"] = _csv_text(
-            ["row", "method", "md_mm", "r", "prediction_time_s", "learning_time_s",
-             "sequences"], rows)
+        files["ablation.csv"] = _ablation_csv(result)
     if scores:
-        rows = []
-        for lab in methods:
-            per = [_mean(scores.get((s, lab), [])) for s in seqs]
-            rows.append([lab, *(_csv_num(v) for v in [*per, _mean(per)])])
-        files["table3_scores.csv"] = _csv_text(["method", *seqs, "mean"], rows)
+        files["table3_scores.csv"] = _csv_text(
+            ["method", *seqs, "mean"],
+            [[lab, *(_csv_num(v) for v in vals)] for lab, vals in _grade_rows(result, scores)])
     files["score_sheet_template.csv"] = _csv_text(
         ["sequence", "method", "reviewer", "grade", "comment"],
         [[s, lab, "", "", ""] for s in seqs for lab in methods])

@@ -16,7 +16,7 @@ Convention: frame indices are positions in the whole sequence; MD in millimetres
 
 Examples
 --------
->>> parse_seeds("0-2,5", "--seeds")
+>>> parse_seeds("0-2,5", "seeds")
 (0, 1, 2, 5)
 >>> VARIANTS["mrc-robust"].config().fb_max_error
 1.0
@@ -24,7 +24,6 @@ Examples
 
 from __future__ import annotations
 
-import logging
 import multiprocessing
 import os
 import sys
@@ -39,6 +38,7 @@ import numpy as np
 
 from mrc.config import MRCConfig
 from mrc.errors import InputError, MRCError, UnsupportedMethodError
+from mrc.experiments._common import engine_log_quiet
 
 __all__ = [
     "ABLATION",
@@ -251,9 +251,9 @@ def parse_seeds(text: str | None, name: str) -> tuple[int, ...]:
 
     Examples
     --------
-    >>> parse_seeds("3,0-1", "--seeds")
+    >>> parse_seeds("3,0-1", "seeds")
     (0, 1, 3)
-    >>> parse_seeds("none", "--seeds")
+    >>> parse_seeds("none", "seeds")
     ()
     """
     if text is None or text.strip().lower() in ("", "none"):
@@ -280,11 +280,11 @@ def parse_methods(text: str | Sequence[str]) -> tuple[str, ...]:
     items = text.split(",") if isinstance(text, str) else list(text)
     labels = [s.strip() for s in items if s.strip()]
     if not labels:
-        raise InputError(f"--methods: expected one or more of {', '.join(VARIANTS)}, got none")
+        raise InputError(f"methods: expected one or more of {', '.join(VARIANTS)}, got none")
     unknown = [lab for lab in labels if lab not in VARIANTS]
     if unknown:
         raise InputError(
-            f"--methods: unknown method {unknown[0]!r}; expected some of {', '.join(VARIANTS)}"
+            f"methods: unknown method {unknown[0]!r}; expected some of {', '.join(VARIANTS)}"
         )
     return tuple(dict.fromkeys(labels))
 
@@ -299,11 +299,11 @@ def phantom_specs(
 ) -> list[SequenceSpec]:
     """Specs of synthetic (``syn-S``) then realistic (``real-S``) phantom sequences."""
     if size not in (512, 1024):
-        raise InputError(f"--size: expected 512 or 1024, got {size}")
+        raise InputError(f"size: expected 512 or 1024, got {size}")
     if not 3 <= n_contrast < n_frames:
         raise InputError(
-            f"--frames/--contrast: need 3 <= contrasted frames < frames, got {n_contrast} "
-            f"contrasted of {n_frames}"
+            f"n_contrast: need 3 <= n_contrast < n_frames, got n_contrast={n_contrast} and "
+            f"n_frames={n_frames}"
         )
     common = {"size": size, "n_frames": n_frames, "n_contrast": n_contrast}
     return [SequenceSpec(f"syn-{s}", seed=s, **common) for s in seeds] + [
@@ -356,46 +356,68 @@ class _Loaded:
     info: SequenceInfo
 
 
-def _load(spec: SequenceSpec) -> _Loaded:
-    if spec.path is None:
-        from mrc.phantom import make_phantom
+def _load_phantom(spec: SequenceSpec) -> _Loaded:
+    """Render a phantom seed in memory."""
+    from mrc.phantom import make_phantom
 
-        ph = make_phantom(
-            seed=spec.seed, size=spec.size, realistic=spec.realistic,
-            n_frames=spec.n_frames, n_contrast=spec.n_contrast,
-        )
-        frames, ref, cf = ph.frames, ph.reference, tuple(ph.contrast_frames)
-        mask, fov, truth, spacing = ph.reference_mask, ph.fov_mask, ph.true_masks, (
-            ph.pixel_spacing_mm
-        )
-        source = f"make_phantom(seed={spec.seed}, realistic={spec.realistic}, size={spec.size})"
-        diaphragm = bool(ph.diaphragm_visible)
-    else:
-        from mrc.io import load_sequence
-        from mrc.phantom import load_truth
+    ph = make_phantom(
+        seed=spec.seed, size=spec.size, realistic=spec.realistic,
+        n_frames=spec.n_frames, n_contrast=spec.n_contrast,
+    )
+    source = f"make_phantom(seed={spec.seed}, realistic={spec.realistic}, size={spec.size})"
+    return _loaded(
+        spec, frames=ph.frames, reference=ph.reference, contrast_frames=ph.contrast_frames,
+        mask=ph.reference_mask, fov_mask=ph.fov_mask, true_masks=ph.true_masks,
+        spacing=ph.pixel_spacing_mm, source=source, diaphragm=bool(ph.diaphragm_visible),
+    )
 
-        seq = load_sequence(spec.path)
-        t = load_truth(spec.path)
-        if seq.reference is None or seq.contrast_frames is None or seq.mask is None:
-            raise InputError(f"{spec.path}: not a phantom folder (no reference, frames or mask)")
-        frames, ref, cf, mask, fov = (
-            seq.frames, int(seq.reference), tuple(seq.contrast_frames), seq.mask, seq.fov_mask
-        )
-        truth = t.masks
-        spacing = seq.pixel_spacing_mm or t.pixel_spacing_mm
-        source = str(spec.path)
-        diaphragm = None
-    if truth.shape != frames.shape:
+
+def _load_folder(spec: SequenceSpec) -> _Loaded:
+    """Read a phantom-format folder and its truth."""
+    from mrc.io import load_sequence
+    from mrc.phantom import load_truth
+
+    seq = load_sequence(spec.path)
+    t = load_truth(spec.path)
+    if seq.reference is None or seq.contrast_frames is None or seq.mask is None:
+        raise InputError(f"{spec.path}: not a phantom folder (no reference, frames or mask)")
+    return _loaded(
+        spec, frames=seq.frames, reference=int(seq.reference),
+        contrast_frames=seq.contrast_frames, mask=seq.mask, fov_mask=seq.fov_mask,
+        true_masks=t.masks, spacing=seq.pixel_spacing_mm or t.pixel_spacing_mm,
+        source=str(spec.path), diaphragm=None,
+    )
+
+
+def _loaded(
+    spec: SequenceSpec,
+    *,
+    frames: np.ndarray,
+    reference: int,
+    contrast_frames: Sequence[int],
+    mask: np.ndarray,
+    fov_mask: np.ndarray | None,
+    true_masks: np.ndarray,
+    spacing: float | None,
+    source: str,
+    diaphragm: bool | None,
+) -> _Loaded:
+    """Check the truth against the frames and describe the sequence."""
+    if true_masks.shape != frames.shape:
         raise InputError(
-            f"{spec.name}: truth masks {truth.shape} do not match the frames {frames.shape}"
+            f"{spec.name}: truth masks {true_masks.shape} do not match the frames {frames.shape}"
         )
-    n_live = frames.shape[0] - len(set(cf))
+    cf = tuple(contrast_frames)
     info = SequenceInfo(
         name=spec.name, kind=spec.kind, source=source, shape=tuple(frames.shape),
-        n_live=n_live, pixel_spacing_mm=spacing, reference=int(ref), contrast_frames=cf,
-        diaphragm_visible=diaphragm,
+        n_live=frames.shape[0] - len(set(cf)), pixel_spacing_mm=spacing,
+        reference=int(reference), contrast_frames=cf, diaphragm_visible=diaphragm,
     )
-    return _Loaded(frames, int(ref), cf, mask, fov, truth, info)
+    return _Loaded(frames, int(reference), cf, mask, fov_mask, true_masks, info)
+
+
+def _load(spec: SequenceSpec) -> _Loaded:
+    return _load_phantom(spec) if spec.path is None else _load_folder(spec)
 
 
 def _progress_line(res: VariantResult) -> str:
@@ -474,19 +496,12 @@ def evaluate_sequence(
     if data.info.n_live == 0:
         raise InputError(f"{spec.name}: every frame is contrasted; no live frame to score")
     results = []
-    # The engine's per-fit warnings (unmodelled corners...) would drown the progress lines;
-    # what matters of them ends up in the scores.
-    engine_log = logging.getLogger("mrc")
-    old_level = engine_log.level
-    engine_log.setLevel(logging.ERROR)
-    try:
+    with engine_log_quiet():
         for label in labels:
             res = _run_variant(data, VARIANTS[label])
             results.append(res)
             if progress:
                 print(_progress_line(res), file=sys.stderr, flush=True)
-    finally:
-        engine_log.setLevel(old_level)
     return data.info, results
 
 
@@ -511,17 +526,46 @@ def run_evaluations(
     so concurrent sequences do not oversubscribe the cores).
     """
     if isinstance(jobs, bool) or not isinstance(jobs, int) or jobs < 1:
-        raise InputError(f"--jobs: expected a positive int, got {jobs!r}")
+        raise InputError(f"jobs: expected a positive int, got {jobs!r}")
     if not specs:
-        raise InputError("no sequences to evaluate (give FOLDER, --seeds or --realistic-seeds)")
+        raise InputError(
+            "specs: no sequences to evaluate; give phantom seeds (phantom_specs) or phantom "
+            "folders (discover_folders)"
+        )
+    if jobs == 1 or len(specs) == 1:
+        return _evaluate_here(specs, labels, progress=progress, on_sequence=on_sequence)
+    return _evaluate_in_pool(specs, labels, jobs=jobs, progress=progress,
+                             on_sequence=on_sequence)
+
+
+def _evaluate_here(
+    specs: Sequence[SequenceSpec],
+    labels: Sequence[str],
+    *,
+    progress: bool,
+    on_sequence: Callable[[int, int, SequenceInfo, float], None] | None,
+) -> list[tuple[SequenceInfo, list[VariantResult]]]:
+    """:func:`evaluate_sequence` over the specs, one after the other, in this process."""
+    out = []
+    t_start = time.perf_counter()
+    for spec in specs:
+        out.append(evaluate_sequence(spec, labels, progress=progress))
+        if on_sequence is not None:
+            on_sequence(len(out), len(specs), out[-1][0], time.perf_counter() - t_start)
+    return out
+
+
+def _evaluate_in_pool(
+    specs: Sequence[SequenceSpec],
+    labels: Sequence[str],
+    *,
+    jobs: int,
+    progress: bool,
+    on_sequence: Callable[[int, int, SequenceInfo, float], None] | None,
+) -> list[tuple[SequenceInfo, list[VariantResult]]]:
+    """:func:`evaluate_sequence` over the specs in ``jobs`` spawned worker processes."""
     out: list[Any] = [None] * len(specs)
     t_start = time.perf_counter()
-    if jobs == 1 or len(specs) == 1:
-        for i, spec in enumerate(specs):
-            out[i] = evaluate_sequence(spec, labels, progress=progress)
-            if on_sequence is not None:
-                on_sequence(i + 1, len(specs), out[i][0], time.perf_counter() - t_start)
-        return out
     threads = max(1, (os.cpu_count() or 1) // jobs)
     ctx = multiprocessing.get_context("spawn")
     with ProcessPoolExecutor(
