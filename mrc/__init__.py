@@ -24,7 +24,6 @@ from mrc.errors import (
     MRCError,
     NotEnoughCornersError,
     SequenceError,
-    TrackingLostError,
     UnsupportedMethodError,
 )
 
@@ -41,7 +40,6 @@ __all__ = [
     "Prediction",
     "SequenceError",
     "StageTimings",
-    "TrackingLostError",
     "TrainingResult",
     "UnsupportedMethodError",
     "__version__",

@@ -2,7 +2,9 @@
 
 Every error a user can cause (a bad file, a bad parameter, a sequence the method cannot
 handle) is an :class:`MRCError`; the command-line tools turn it into a one-line message and
-a non-zero exit code. Anything else is a bug.
+a non-zero exit code. Anything else is a bug. A live frame that tracking cannot follow is
+not an error: it comes back as a :class:`~mrc.engine.compensator.Prediction` with
+``lost=True`` and the reason.
 """
 
 from __future__ import annotations
@@ -13,7 +15,6 @@ __all__ = [
     "ModelError",
     "NotEnoughCornersError",
     "SequenceError",
-    "TrackingLostError",
     "UnsupportedMethodError",
 ]
 
@@ -36,10 +37,6 @@ class NotEnoughCornersError(MRCError, ValueError):
 
 class ModelError(MRCError, ValueError):
     """The motion-related model cannot be learnt from the contrasted frames."""
-
-
-class TrackingLostError(MRCError, RuntimeError):
-    """Tracking failed so badly that no roadmap can be trusted."""
 
 
 class UnsupportedMethodError(MRCError, ValueError):

@@ -198,3 +198,51 @@ def test_uint16_input_uses_one_window():
     np.testing.assert_allclose(
         np.nanmedian(p8.vascular_flow, axis=0), np.nanmedian(p16.vascular_flow, axis=0), atol=0.1
     )
+
+
+def test_one_window_for_the_engine_and_the_sequence():
+    from mrc.engine.window import IntensityWindow
+    from mrc.io.sequence import to_tracking_uint8
+
+    # 0..510 onto 0..255: every odd value lands on a half, where rounding rules differ.
+    deep = np.arange(511, dtype=np.uint16).reshape(1, 7, 73)
+    window = IntensityWindow.from_frames(deep)
+    engine = window.apply(deep)
+    np.testing.assert_array_equal(to_tracking_uint8(deep), engine)
+    np.testing.assert_array_equal(engine[0, 0, :4], [0, 1, 1, 2])  # half up, not to even
+    np.testing.assert_array_equal(window.apply(deep[0]), engine[0])  # a frame as in the stack
+    floats = np.array([[[np.nan, 0.0, 2.0]]])
+    assert to_tracking_uint8(floats).tolist() == [[[0, 0, 255]]]  # NaN maps to 0
+
+
+def test_loss_policy_thresholds():
+    from mrc.engine.predict import too_few_predicted, too_few_tracked
+
+    cfg = MRCConfig.paper().replace(
+        min_tracked_nonvascular_fraction=0.5, min_valid_vascular_fraction=0.5
+    )
+    assert too_few_tracked(cfg, np.array([True, False])) == ""  # at the minimum: kept
+    assert too_few_tracked(cfg, np.array([True, False, False])).startswith("only 33% ")
+    assert too_few_tracked(cfg, np.zeros(0, bool)).startswith("only 0% ")
+    assert too_few_predicted(cfg, np.array([True, True, False])) == ""
+    assert "modelled vascular corners" in too_few_predicted(cfg, np.array([False, True, False]))
+
+
+@pytest.mark.parametrize(
+    ("call", "match"),
+    [
+        (lambda c: c.predict_from_flow(np.zeros((3, 2))), r"nonvascular_flow: expected shape \("),
+        (
+            lambda c: c.predict_from_flow(
+                np.zeros((len(c.nonvascular_corners), 2)), np.ones(2, bool)
+            ),
+            r"nonvascular_tracked: expected shape \(",
+        ),
+        (lambda c: c.predict(np.zeros((3, SIZE, SIZE))), r"frame: expected shape \(256, 256\)"),
+    ],
+)
+def test_predict_input_errors_name_the_parameter(call, match):
+    _, _, frames, mask, _ = _translation_sequence()
+    comp = Compensator.fit(frames, 0, mask)
+    with pytest.raises(InputError, match=match):
+        call(comp)

@@ -72,3 +72,20 @@ def test_warm_start_gives_the_same_track_with_fewer_levels(tex):
     ok = cold.tracked & warm.tracked
     assert ok.mean() > 0.95
     np.testing.assert_allclose(warm.points[ok], cold.points[ok], atol=0.05)
+
+
+@pytest.mark.parametrize("warm", [False, True], ids=["cold", "warm"])
+def test_track_contrasted_follows_every_frame_from_the_reference(tex, warm):
+    from mrc.engine.tracking import track_contrasted
+
+    shifts = [(-2.0, 1.0), (-1.0, 0.5), (0.0, 0.0), (1.5, -1.0), (3.0, -2.0), (4.5, -3.0)]
+    frames = np.stack([shifted(tex, dx, dy, SIZE) for dx, dy in shifts])
+    config = MRCConfig.paper().replace(lk_warm_start=warm)
+    tracker = ReferenceTracker(frames[2], config)
+    assert tracker.warm_max_level == (config.lk_warm_max_level if warm else None)
+    flows, tracked = track_contrasted(tracker, frames, 2, _grid())
+    assert flows.shape == (6, len(_grid()), 2) and tracked.shape == (6, len(_grid()))
+    assert tracked[2].all() and not flows[2].any()  # the reference: zero by definition
+    for m, shift in enumerate(shifts):
+        assert tracked[m].mean() > 0.95
+        np.testing.assert_allclose(np.median(flows[m][tracked[m]], axis=0), shift, atol=0.1)
