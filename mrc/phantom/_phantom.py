@@ -287,6 +287,301 @@ def _diaphragm_weight(ydia: np.ndarray, ys: np.ndarray, scale: float, height: in
     return w / (0.3 + 0.7 * np.exp(-eps / length))
 
 
+@dataclass(frozen=True)
+class _Canvas:
+    """The frame and the padded canvas the moving layers are drawn on.
+
+    Convention: canvas coordinates are frame coordinates + ``pad``; the collimator circle is
+    given in frame coordinates.
+    """
+
+    size: int
+    scale: float
+    pad: int
+    fov_center: np.ndarray
+    fov_radius: float
+
+    @classmethod
+    def of(cls, size: int) -> _Canvas:
+        scale = size / 512.0
+        return cls(size, scale, round(64 * scale), np.array([size / 2.0 - 0.5, size / 2.0 - 0.5]),
+                   0.47 * size)
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        """``(Hp, Wp)``."""
+        return self.size + 2 * self.pad, self.size + 2 * self.pad
+
+    @property
+    def crop(self) -> tuple[slice, slice]:
+        """The frame inside the canvas."""
+        return slice(self.pad, self.pad + self.size), slice(self.pad, self.pad + self.size)
+
+
+@dataclass(frozen=True)
+class _Anatomy:
+    """What moves: the diaphragm dome, the vessel tree and the breathing signals.
+
+    ``apex_x``, ``apex_y`` are the canvas positions of the right and left dome apexes,
+    ``spine_x`` the frame column of the spine, ``signals`` the main, lagged and rib
+    breathing signals (T,), and ``catheter`` (realistic mode only) the real catheter
+    centroid trajectory on the canvas and its vertical excursion in pixels.
+    """
+
+    pixel_mm: float
+    diaphragm: Diaphragm
+    apex_x: np.ndarray
+    apex_y: np.ndarray
+    tree: VesselTree
+    spine_x: float
+    signals: tuple[np.ndarray, np.ndarray, np.ndarray]
+    catheter: tuple[np.ndarray, float] | None = None
+
+
+@dataclass(frozen=True)
+class _Modes:
+    """Spatial motion modes on the canvas, (Hp, Wp, 2) float32 pixels per unit of signal."""
+
+    main: np.ndarray
+    lagged: np.ndarray
+    rib: np.ndarray
+
+
+@dataclass(frozen=True)
+class _Layers:
+    """The rendered scene at the reference: what moves and what stays.
+
+    ``moving`` is (Hp, Wp, 4) float32 on the canvas: (tissue or real anatomy, vessel
+    attenuation, vessel coverage, catheter attenuation or coverage). Synthetic scenes have
+    ``ribs`` (canvas), ``static_mu`` and ``fov_frac`` (frame); real-background scenes have
+    ``background``.
+    """
+
+    moving: np.ndarray
+    fov_mask: np.ndarray
+    static_mask: np.ndarray
+    catheter_mask: np.ndarray
+    ribs: np.ndarray | None = None
+    static_mu: np.ndarray | None = None
+    fov_frac: np.ndarray | None = None
+    background: Background | None = None
+
+
+def _dome(rng: np.random.Generator, canvas: _Canvas
+          ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Canvas apexes (x, y) of the right and left hemidiaphragm and their curvatures."""
+    w = h = canvas.size
+    right_apex = np.array([rng.uniform(0.26, 0.34) * w, rng.uniform(0.2, 0.27) * h])
+    left_apex = np.array([rng.uniform(0.72, 0.8) * w, right_apex[1] + rng.uniform(0.03, 0.06) * h])
+    curvature = rng.uniform(0.8, 1.2, size=2) * 0.0045 / canvas.scale
+    apex_x = np.array([right_apex[0], left_apex[0]]) + canvas.pad
+    apex_y = np.array([right_apex[1], left_apex[1]]) + canvas.pad
+    return apex_x, apex_y, curvature
+
+
+def _spine_column(rng: np.random.Generator, canvas: _Canvas, root: np.ndarray) -> float:
+    """Frame column of the spine, next to the root of the tree."""
+    return float(root[0]) - canvas.pad + rng.uniform(0.0, 0.02) * canvas.size
+
+
+def _realistic_anatomy(rng_anat: np.random.Generator, rng_time: np.random.Generator,
+                       canvas: _Canvas, n_frames: int, reference: int) -> _Anatomy:
+    """The real hepatic tree and catheter breathing of the Ambrosini case, under the dome."""
+    size, scale, pad = canvas.size, canvas.scale, canvas.pad
+    apex_x, apex_y, curvature = _dome(rng_anat, canvas)
+    data = _load_dataset()
+    nodes = data["nodes"].astype(np.float64) * (size / 1024.0) + pad
+    radius = data["radius"].astype(np.float64) * (size / 1024.0)
+    root_idx = int(data["root"])
+    # Keep the whole hepatic tree below the dome (the arteries are in the liver).
+    probe = Diaphragm(apex_x, apex_y, curvature, 8.0 * scale)
+    lift = float(np.max(probe.y_at(nodes[:, 0]) - nodes[:, 1])) + 15 * scale
+    apex_y = apex_y - max(lift, 0.0)
+    tree = tree_from_graph(nodes, data["edges"], radius, root_idx, _TIP_NODE, scale)
+    signals = _real_breathing(rng_time, data["catheter_centroid"][:, 1], n_frames, reference)
+    centroid = data["catheter_centroid"].astype(np.float64) * (size / 1024.0) + pad
+    amplitude_px = float(np.ptp(data["catheter_centroid"][:, 1])) * (size / 1024.0)
+    return _Anatomy(
+        pixel_mm=_DETECTOR_PIXEL_MM * 1024 / size,
+        diaphragm=Diaphragm(apex_x, apex_y, curvature, 8.0 * scale),
+        apex_x=apex_x, apex_y=apex_y, tree=tree,
+        spine_x=_spine_column(rng_anat, canvas, nodes[root_idx]),
+        signals=signals, catheter=(centroid, amplitude_px),
+    )
+
+
+def _synthetic_anatomy(rng_anat: np.random.Generator, rng_tree: np.random.Generator,
+                       rng_time: np.random.Generator, canvas: _Canvas, n_frames: int,
+                       reference: int) -> _Anatomy:
+    """A synthetic hepatic tree under a random dome, and a synthetic breathing pattern."""
+    w = h = canvas.size
+    apex_x, apex_y, curvature = _dome(rng_anat, canvas)
+    diaphragm = Diaphragm(apex_x, apex_y, curvature, 8.0 * canvas.scale)
+    root = np.array([rng_anat.uniform(0.56, 0.62) * w,
+                     rng_anat.uniform(0.72, 0.78) * h]) + canvas.pad
+    tree = synthetic_tree(rng_tree, root=root, scale=canvas.scale, diaphragm=diaphragm,
+                          fov_center=canvas.fov_center, fov_radius=canvas.fov_radius,
+                          pad=canvas.pad)
+    signals = _synthetic_breathing(rng_time, n_frames, reference, FRAME_TIME_MS / 1000.0)
+    return _Anatomy(
+        pixel_mm=_SYNTHETIC_PIXEL_MM_512 * 512 / canvas.size, diaphragm=diaphragm,
+        apex_x=apex_x, apex_y=apex_y, tree=tree,
+        spine_x=_spine_column(rng_anat, canvas, root), signals=signals,
+    )
+
+
+def _motion_modes(rng: np.random.Generator, canvas: _Canvas, anatomy: _Anatomy) -> _Modes:
+    """The main mode (largest at the diaphragm), a smooth lagged mode and the ribs' mode."""
+    hp, wp = canvas.shape
+    h = w = canvas.size
+    pixel_mm = anatomy.pixel_mm
+    ys, xs = np.mgrid[0:hp, 0:wp].astype(np.float64)
+    ydia_cols = anatomy.diaphragm.y_at(np.arange(wp, dtype=np.float64))[None, :]
+    weight = _diaphragm_weight(ydia_cols, ys, canvas.scale, h)
+    xc, yc = wp / 2.0, hp / 2.0
+    main = np.stack([weight * (0.15 + 0.1 * (ys - yc) / h),
+                     weight * (1.0 + 0.15 * (xc - xs) / w)], axis=-1)
+    if anatomy.catheter is not None:
+        # Scaled so that the catheter moves as much as the real one did.
+        centroid, amplitude_px = anatomy.catheter
+        cy, cx = np.mean(centroid[:, 1]), np.mean(centroid[:, 0])
+        main *= amplitude_px / float(main[round(float(cy)), round(float(cx)), 1])
+    else:
+        main *= rng.uniform(8.0, 10.5) / pixel_mm
+    lagged = np.stack([smooth_noise(rng, (hp, wp), 0.3 * canvas.size) + 1.5 * (xs - xc) / w,
+                       smooth_noise(rng, (hp, wp), 0.3 * canvas.size) + 0.8 * (ys - yc) / h],
+                      axis=-1)
+    inner = lagged[canvas.crop]
+    lagged *= rng.uniform(2.5, 4.0) / pixel_mm / float(np.linalg.norm(inner, axis=-1).max())
+    rib_axis = np.array([anatomy.spine_x + canvas.pad, anatomy.apex_y.min()])
+    theta = 0.3 / w
+    rib = np.stack([0.25 - theta * (ys - rib_axis[1]), -1.0 + theta * (xs - rib_axis[0])],
+                   axis=-1) * (rng.uniform(2.0, 3.5) / pixel_mm)
+    return _Modes(main.astype(np.float32), lagged.astype(np.float32), rib.astype(np.float32))
+
+
+def _synthetic_layers(rng: np.random.Generator, canvas: _Canvas, anatomy: _Anatomy
+                      ) -> _Layers:
+    """Rendered tissue, ribs, static structures and collimator around the vessel tree."""
+    h = w = canvas.size
+    spine_canvas = anatomy.spine_x + canvas.pad
+    coverage, thickness, catheter = render_tree(anatomy.tree, canvas.shape, canvas.scale)
+    tissue = render_tissue(rng, canvas.shape, canvas.scale, anatomy.diaphragm, spine_canvas)
+    ribs = render_ribs(rng, canvas.shape, canvas.scale, spine_canvas,
+                       float(anatomy.apex_y.min()) - 40 * canvas.scale)
+    static_mu, static_mask = render_static(rng, (h, w), canvas.scale, anatomy.spine_x,
+                                           anatomy.pixel_mm)
+    moving = np.ascontiguousarray(np.stack([tissue, thickness, coverage, catheter], axis=-1))
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+    r = np.hypot(xx - canvas.fov_center[0], yy - canvas.fov_center[1])
+    return _Layers(
+        moving=moving,
+        fov_mask=r <= canvas.fov_radius - 1.0,
+        static_mask=static_mask,
+        catheter_mask=moving[canvas.crop][..., 3] >= 0.5,
+        ribs=ribs,
+        static_mu=static_mu,
+        fov_frac=np.clip(canvas.fov_radius - r + 0.5, 0.0, 1.0).astype(np.float32),
+    )
+
+
+def _background_layers(frames: np.ndarray, fov: np.ndarray | None, canvas: _Canvas,
+                       anatomy: _Anatomy) -> _Layers:
+    """The real background's anatomy with the vessels and catheter as round tubes."""
+    scale = canvas.scale
+    coverage = render_tree(anatomy.tree, canvas.shape, scale)[0]
+    bg = prepare_background(frames, fov, pad=canvas.pad, scale=scale)
+    radius_px = _BG_CATHETER_RADIUS_MM / anatomy.pixel_mm
+    chord, cath_chord, cath_cov = render_tree_profile(anatomy.tree, canvas.shape, scale,
+                                                      radius_px)
+    psf = _BG_PSF_PX * scale
+    mu_vessel = cv2.GaussianBlur(chord * np.float32(_BG_VESSEL_MU / scale), (0, 0), psf)
+    mu_cath = cv2.GaussianBlur(cath_chord * np.float32(_BG_CATHETER_MU_AXIS / (2.0 * radius_px)),
+                               (0, 0), psf)
+    return _Layers(
+        moving=np.ascontiguousarray(np.stack([bg.anatomy, mu_vessel, coverage, mu_cath],
+                                             axis=-1)),
+        fov_mask=bg.exposed.copy(),
+        static_mask=~bg.fov,
+        catheter_mask=cath_cov[canvas.crop] >= 0.5,
+        background=bg,
+    )
+
+
+def _diaphragm_visible(canvas: _Canvas, anatomy: _Anatomy, layers: _Layers) -> bool:
+    """The right dome's apex lies well inside the collimator (never on a real background)."""
+    pad = canvas.pad
+    dia_y = float(anatomy.diaphragm.y_at(anatomy.apex_x[:1])[0]) - pad
+    return layers.background is None and bool(
+        np.hypot(anatomy.apex_x[0] - pad - canvas.fov_center[0], dia_y - canvas.fov_center[1])
+        < canvas.fov_radius - 20 * canvas.scale)
+
+
+def _warp(image: np.ndarray, q: np.ndarray, interpolation: int = cv2.INTER_LINEAR) -> np.ndarray:
+    return cv2.remap(image, q, None, interpolation, borderMode=cv2.BORDER_REFLECT_101)
+
+
+def _expose(layers: _Layers, layer: np.ndarray, ribs: np.ndarray, contrast_level: float,
+            rng: np.random.Generator) -> np.ndarray:
+    """One synthetic frame's intensity: Beer-Lambert through every layer, collimator, noise."""
+    mu = (layer[..., 0] + ribs + layers.static_mu
+          + np.float32(_VESSEL_MU * contrast_level) * layer[..., 1]
+          + np.float32(_CATHETER_MU) * layer[..., 3])
+    intensity = np.float32(_I0) * np.exp(-mu)
+    intensity = intensity * layers.fov_frac + np.float32(_I_COLLIMATOR) * (1.0 - layers.fov_frac)
+    noise = rng.standard_normal(intensity.shape, dtype=np.float32)
+    intensity += np.sqrt(np.float32(_QUANTUM) * intensity) * noise
+    return intensity
+
+
+def _render_frames(canvas: _Canvas, anatomy: _Anatomy, modes: _Modes, layers: _Layers,
+                   contrast_level: np.ndarray, reference: int, rng: np.random.Generator
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Every frame, its vessel mask and its displacement from the reference.
+
+    Each frame's layers are the reference layers pulled back through the inverse of its
+    forward field (each inversion warm-started from the previous frame's).
+
+    Returns
+    -------
+    frames : ndarray, shape (T, H, W), uint8
+    masks : ndarray, shape (T, H, W), bool
+    displacement : ndarray, shape (T, H, W, 2), float32
+    """
+    n_frames, h, w = len(contrast_level), canvas.size, canvas.size
+    pad, crop = canvas.pad, canvas.crop
+    frames = np.empty((n_frames, h, w), np.uint8)
+    masks = np.empty((n_frames, h, w), bool)
+    displacement = np.empty((n_frames, h, w, 2), np.float32)
+    a1, a2, a_rib = (s - s[reference] for s in anatomy.signals)
+    bg, ribs = layers.background, layers.ribs
+    q = q_rib = None
+    for t in range(n_frames):
+        if t == reference:
+            layer = layers.moving[crop]
+            rib_t = ribs[crop] if ribs is not None else None
+            displacement[t] = 0.0
+        else:
+            field = np.float32(a1[t]) * modes.main + np.float32(a2[t]) * modes.lagged
+            displacement[t] = field[crop]
+            q = invert_displacement(field, offset=pad, shape=(h, w), initial=q)
+            layer = _warp(layers.moving, q)
+            if bg is not None:
+                # Real texture: bicubic, so that moving it does not blur it (bilinear
+                # resampling at half-pixel shifts would smooth the live frames).
+                layer[..., 0] = _warp(bg.anatomy, q, cv2.INTER_CUBIC)
+            if ribs is not None:
+                q_rib = invert_displacement(np.float32(a_rib[t]) * modes.rib, offset=pad,
+                                            shape=(h, w), n_iter=6, tol=0.01, initial=q_rib)
+                rib_t = _warp(ribs, q_rib)
+        masks[t] = layer[..., 2] >= 0.5
+        if bg is None:
+            intensity = _expose(layers, layer, rib_t, float(contrast_level[t]), rng)
+        else:
+            intensity = _render_on_background(bg, layer, layers.moving[crop][..., 0],
+                                              float(contrast_level[t]), rng)
+        frames[t] = np.clip(np.rint(intensity), 0, 255).astype(np.uint8)
+    return frames, masks, displacement
 def make_phantom(*, seed: int = 0, size: int = 512, realistic: bool = False,
                  n_frames: int = 60, n_contrast: int = 14,
                  background: np.ndarray | None = None,
@@ -367,157 +662,19 @@ def make_phantom(*, seed: int = 0, size: int = 512, realistic: bool = False,
     rng = np.random.default_rng(seed)
     rng_time, rng_anat, rng_tree, rng_noise = rng.spawn(4)
 
-    h = w = size
-    scale = size / 512.0
-    pad = round(64 * scale)
-    hp, wp = h + 2 * pad, w + 2 * pad
-    dt = FRAME_TIME_MS / 1000.0
+    canvas = _Canvas.of(size)
     contrast_level, reference = _contrast_curve(rng_time, n_frames, n_contrast)
+    anatomy = (_realistic_anatomy(rng_anat, rng_time, canvas, n_frames, reference) if realistic
+               else _synthetic_anatomy(rng_anat, rng_tree, rng_time, canvas, n_frames,
+                                       reference))
+    modes = _motion_modes(rng_anat, canvas, anatomy)
+    layers = (_synthetic_layers(rng_anat, canvas, anatomy) if bg_frames is None
+              else _background_layers(bg_frames, bg_fov, canvas, anatomy))
+    frames, masks, displacement = _render_frames(canvas, anatomy, modes, layers,
+                                                 contrast_level, reference, rng_noise)
 
-    fov_center = np.array([w / 2.0 - 0.5, h / 2.0 - 0.5])
-    fov_radius = 0.47 * size
-
-    # Anatomy in canvas coordinates (frame + pad).
-    right_apex = np.array([rng_anat.uniform(0.26, 0.34) * w, rng_anat.uniform(0.2, 0.27) * h])
-    left_apex = np.array([rng_anat.uniform(0.72, 0.8) * w,
-                          right_apex[1] + rng_anat.uniform(0.03, 0.06) * h])
-    curvature = rng_anat.uniform(0.8, 1.2, size=2) * 0.0045 / scale
-    apex_x = np.array([right_apex[0], left_apex[0]]) + pad
-    apex_y = np.array([right_apex[1], left_apex[1]]) + pad
-
-    if realistic:
-        data = _load_dataset()
-        pixel_mm = _DETECTOR_PIXEL_MM * 1024 / size
-        nodes = data["nodes"].astype(np.float64) * (size / 1024.0) + pad
-        radius = data["radius"].astype(np.float64) * (size / 1024.0)
-        root_idx = int(data["root"])
-        root = nodes[root_idx]
-        # Keep the whole hepatic tree below the dome (the arteries are in the liver).
-        probe = Diaphragm(apex_x, apex_y, curvature, 8.0 * scale)
-        lift = float(np.max(probe.y_at(nodes[:, 0]) - nodes[:, 1])) + 15 * scale
-        apex_y = apex_y - max(lift, 0.0)
-        diaphragm = Diaphragm(apex_x, apex_y, curvature, 8.0 * scale)
-        tree: VesselTree = tree_from_graph(nodes, data["edges"], radius, root_idx, _TIP_NODE,
-                                           scale)
-        s1, s2, s_rib = _real_breathing(rng_time, data["catheter_centroid"][:, 1],
-                                        n_frames, reference)
-        centroid = data["catheter_centroid"].astype(np.float64) * (size / 1024.0) + pad
-        real_amp_px = float(np.ptp(data["catheter_centroid"][:, 1])) * (size / 1024.0)
-    else:
-        pixel_mm = _SYNTHETIC_PIXEL_MM_512 * 512 / size
-        diaphragm = Diaphragm(apex_x, apex_y, curvature, 8.0 * scale)
-        root = np.array([rng_anat.uniform(0.56, 0.62) * w, rng_anat.uniform(0.72, 0.78) * h]) + pad
-        tree = synthetic_tree(rng_tree, root=root, scale=scale, diaphragm=diaphragm,
-                              fov_center=fov_center, fov_radius=fov_radius, pad=pad)
-        s1, s2, s_rib = _synthetic_breathing(rng_time, n_frames, reference, dt)
-    spine_x = float(root[0]) - pad + rng_anat.uniform(0.0, 0.02) * w  # frame column
-
-    # Spatial motion modes on the canvas, pixels per unit of signal.
-    ys, xs = np.mgrid[0:hp, 0:wp].astype(np.float64)
-    ydia_cols = diaphragm.y_at(np.arange(wp, dtype=np.float64))[None, :]
-    weight = _diaphragm_weight(ydia_cols, ys, scale, h)
-    xc, yc = wp / 2.0, hp / 2.0
-    mode1 = np.stack([weight * (0.15 + 0.1 * (ys - yc) / h),
-                      weight * (1.0 + 0.15 * (xc - xs) / w)], axis=-1)
-    if realistic:
-        cy, cx = np.mean(centroid[:, 1]), np.mean(centroid[:, 0])
-        at_cath = float(mode1[round(float(cy)), round(float(cx)), 1])
-        amp1 = real_amp_px / at_cath
-    else:
-        amp1 = rng_anat.uniform(8.0, 10.5) / pixel_mm
-    mode1 *= amp1
-    mode2 = np.stack([smooth_noise(rng_anat, (hp, wp), 0.3 * size) + 1.5 * (xs - xc) / w,
-                      smooth_noise(rng_anat, (hp, wp), 0.3 * size) + 0.8 * (ys - yc) / h],
-                     axis=-1)
-    inner = mode2[pad:pad + h, pad:pad + w]
-    mode2 *= rng_anat.uniform(2.5, 4.0) / pixel_mm / float(np.linalg.norm(inner, axis=-1).max())
-    rib_axis = np.array([spine_x + pad, apex_y.min()])
-    theta = 0.3 / w
-    rib_mode = np.stack([0.25 - theta * (ys - rib_axis[1]), -1.0 + theta * (xs - rib_axis[0])],
-                        axis=-1) * (rng_anat.uniform(2.0, 3.5) / pixel_mm)
-    mode1 = mode1.astype(np.float32)
-    mode2 = mode2.astype(np.float32)
-    rib_mode = rib_mode.astype(np.float32)
-    del ys, xs, weight
-
-    crop = (slice(pad, pad + h), slice(pad, pad + w))
-    coverage, thickness, catheter = render_tree(tree, (hp, wp), scale)
-    yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
-    r = np.hypot(xx - fov_center[0], yy - fov_center[1])
-    if bg_frames is None:
-        tissue = render_tissue(rng_anat, (hp, wp), scale, diaphragm, spine_x + pad)
-        ribs = render_ribs(rng_anat, (hp, wp), scale, spine_x + pad,
-                           float(apex_y.min()) - 40 * scale)
-        static_mu, static_mask = render_static(rng_anat, (h, w), scale, spine_x, pixel_mm)
-        moving = np.ascontiguousarray(np.stack([tissue, thickness, coverage, catheter], axis=-1))
-        fov_frac = np.clip(fov_radius - r + 0.5, 0.0, 1.0).astype(np.float32)
-        fov_mask = r <= fov_radius - 1.0
-        catheter_mask = moving[crop][..., 3] >= 0.5
-        bg = None
-    else:
-        bg = prepare_background(bg_frames, bg_fov, pad=pad, scale=scale)
-        radius_px = _BG_CATHETER_RADIUS_MM / pixel_mm
-        chord, cath_chord, cath_cov = render_tree_profile(tree, (hp, wp), scale, radius_px)
-        psf = _BG_PSF_PX * scale
-        mu_vessel = cv2.GaussianBlur(chord * np.float32(_BG_VESSEL_MU / scale), (0, 0), psf)
-        mu_cath = cv2.GaussianBlur(cath_chord * np.float32(_BG_CATHETER_MU_AXIS
-                                                          / (2.0 * radius_px)), (0, 0), psf)
-        moving = np.ascontiguousarray(np.stack([bg.anatomy, mu_vessel, coverage, mu_cath],
-                                               axis=-1))
-        fov_mask = bg.exposed.copy()
-        static_mask = ~bg.fov
-        catheter_mask = cath_cov[crop] >= 0.5
-        ribs = None
-    dia_y = float(diaphragm.y_at(apex_x[:1])[0]) - pad
-    diaphragm_visible = bg is None and bool(
-        np.hypot(apex_x[0] - pad - fov_center[0], dia_y - fov_center[1])
-        < fov_radius - 20 * scale)
-
-    frames = np.empty((n_frames, h, w), np.uint8)
-    masks = np.empty((n_frames, h, w), bool)
-    displacement = np.empty((n_frames, h, w, 2), np.float32)
-    a1 = s1 - s1[reference]
-    a2 = s2 - s2[reference]
-    a_rib = s_rib - s_rib[reference]
-    rib_norm_max = float(np.linalg.norm(rib_mode[pad:pad + h, pad:pad + w], axis=-1).max())
-    rib_max = float(np.abs(a_rib).max()) * rib_norm_max if bg is None else 0.0
-    q = q_rib = None
-    for t in range(n_frames):
-        if t == reference:
-            layer = moving[crop]
-            rib_t = ribs[crop] if ribs is not None else None
-            displacement[t] = 0.0
-        else:
-            field = np.float32(a1[t]) * mode1 + np.float32(a2[t]) * mode2
-            displacement[t] = field[crop]
-            q = invert_displacement(field, offset=pad, shape=(h, w), initial=q)
-            layer = cv2.remap(moving, q, None, cv2.INTER_LINEAR,
-                              borderMode=cv2.BORDER_REFLECT_101)
-            if bg is not None:
-                # Real texture: bicubic, so that moving it does not blur it (bilinear
-                # resampling at half-pixel shifts would smooth the live frames).
-                layer[..., 0] = cv2.remap(bg.anatomy, q, None, cv2.INTER_CUBIC,
-                                          borderMode=cv2.BORDER_REFLECT_101)
-            if ribs is not None:
-                rib_field = np.float32(a_rib[t]) * rib_mode
-                q_rib = invert_displacement(rib_field, offset=pad, shape=(h, w), n_iter=6,
-                                            tol=0.01, initial=q_rib)
-                rib_t = cv2.remap(ribs, q_rib, None, cv2.INTER_LINEAR,
-                                  borderMode=cv2.BORDER_REFLECT_101)
-        masks[t] = layer[..., 2] >= 0.5
-        if bg is None:
-            mu = (layer[..., 0] + rib_t + static_mu
-                  + np.float32(_VESSEL_MU * contrast_level[t]) * layer[..., 1]
-                  + np.float32(_CATHETER_MU) * layer[..., 3])
-            intensity = np.float32(_I0) * np.exp(-mu)
-            intensity = intensity * fov_frac + np.float32(_I_COLLIMATOR) * (1.0 - fov_frac)
-            noise = rng_noise.standard_normal((h, w), dtype=np.float32)
-            intensity += np.sqrt(np.float32(_QUANTUM) * intensity) * noise
-        else:
-            intensity = _render_on_background(bg, layer, moving[crop][..., 0],
-                                              float(contrast_level[t]), rng_noise)
-        frames[t] = np.clip(np.rint(intensity), 0, 255).astype(np.uint8)
-
+    a_rib = anatomy.signals[2] - anatomy.signals[2][reference]
+    rib_norm_max = float(np.linalg.norm(modes.rib[canvas.crop], axis=-1).max())
     contrast = np.zeros(n_frames, bool)
     contrast[:n_contrast] = True
     return Phantom(
@@ -528,18 +685,19 @@ def make_phantom(*, seed: int = 0, size: int = 512, realistic: bool = False,
         reference_mask=masks[reference].copy(),
         true_masks=masks,
         true_displacement=displacement,
-        pixel_spacing_mm=float(pixel_mm),
+        pixel_spacing_mm=float(anatomy.pixel_mm),
         frame_time_ms=float(FRAME_TIME_MS),
-        fov_mask=fov_mask,
-        respiratory_state=s1.astype(np.float64),
-        diaphragm_visible=diaphragm_visible,
+        fov_mask=layers.fov_mask,
+        respiratory_state=anatomy.signals[0].astype(np.float64),
+        diaphragm_visible=_diaphragm_visible(canvas, anatomy, layers),
         seed=seed,
         realistic=realistic,
         contrast_level=contrast_level,
-        static_mask=static_mask,
-        catheter_mask=catheter_mask,
-        rib_displacement_max_px=rib_max,
-        real_background=bg is not None,
+        static_mask=layers.static_mask,
+        catheter_mask=layers.catheter_mask,
+        rib_displacement_max_px=(float(np.abs(a_rib).max()) * rib_norm_max
+                                 if layers.background is None else 0.0),
+        real_background=layers.background is not None,
     )
 
 
