@@ -450,20 +450,8 @@ class Compensator:
         timings: StageTimings,
     ) -> Prediction:
         """The :class:`Prediction` of one frame, with the GOF-rejected pairs of every tier."""
-        model = self.model
-        rejected = np.flatnonzero(paper.rejected)
-        rej_pairs = np.stack(
-            [model.pair_vascular[rejected], model.pair_nonvascular[rejected]], axis=1
-        )
-        rej_points = (
-            self.vascular_corners[model.pair_vascular[rejected]] + paper.pair_predictions[rejected]
-        )
-        n_rej, n_in = len(rejected), int(paper.inlier.sum()) + out.extra_inlier
-        if out.extra_rejected is not None:  # the floor pairs that predicted a filled corner
-            extra_pairs, extra_points = out.extra_rejected
-            n_rej += len(extra_pairs)
-            rej_pairs = np.concatenate([rej_pairs, extra_pairs])
-            rej_points = np.concatenate([rej_points, extra_points])
+        rej_pairs, rej_points = self._rejected_pairs(paper, out)
+        n_rej, n_in = len(rej_pairs), int(paper.inlier.sum()) + out.extra_inlier
         lost = bool(out.lost_reason)
         low_confidence = bool(out.tier) and not lost
         confidence_reason = f"fallback {out.tier}: {'; '.join(out.why)}" if low_confidence else ""
@@ -493,6 +481,24 @@ class Compensator:
             fallback=out.tier if low_confidence else "",
             confidence_reason=confidence_reason,
         )
+
+    def _rejected_pairs(
+        self, paper: VascularFlowPrediction, out: _Outcome
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """GOF-rejected pairs ``(R, 2)`` (vascular, non-vascular) and where they predicted.
+
+        The paper model's rejected pairs, then the floor pairs rejected for a filled corner.
+        """
+        model = self.model
+        rejected = np.flatnonzero(paper.rejected)
+        pairs = np.stack([model.pair_vascular[rejected], model.pair_nonvascular[rejected]], axis=1)
+        points = (
+            self.vascular_corners[model.pair_vascular[rejected]] + paper.pair_predictions[rejected]
+        )
+        if out.extra_rejected is None:
+            return pairs, points
+        extra_pairs, extra_points = out.extra_rejected
+        return np.concatenate([pairs, extra_pairs]), np.concatenate([points, extra_points])
 
     def _degrade(self, flow_n: np.ndarray, tracked: np.ndarray, out: _Outcome) -> None:
         """Fill the vascular corners the paper's model cannot predict, tier by tier.

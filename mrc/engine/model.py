@@ -21,6 +21,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from mrc.engine.checks import check_shape, check_training_flows
 from mrc.engine.outliers import PairGroups
 from mrc.errors import InputError, ModelError
 
@@ -358,26 +359,11 @@ def fit_motion_model(
     ----------
     .. [1] Yang et al., Algorithm 1 and Eqs. (1)-(2).
     """
-    v = np.asarray(vascular_flows, dtype=np.float64)
-    n = np.asarray(nonvascular_flows, dtype=np.float64)
-    if v.ndim != 3 or v.shape[2] != 2 or n.ndim != 3 or n.shape[2] != 2 or v.shape[0] != n.shape[0]:
-        raise InputError(
-            "fit_motion_model: expected vascular flows (k, Nv, 2) and non-vascular flows "
-            f"(k, Nn, 2) with the same k, got {v.shape} and {n.shape}"
-        )
+    v, n = check_training_flows(vascular_flows, nonvascular_flows, "fit_motion_model")
     k, nv, _ = v.shape
     nn = n.shape[1]
-    if k < 3:
-        raise InputError(
-            f"fit_motion_model: need at least 3 contrasted frames to estimate correlations, got {k}"
-        )
-    mv = None if vascular_tracked is None else np.asarray(vascular_tracked, bool)
-    mn = None if nonvascular_tracked is None else np.asarray(nonvascular_tracked, bool)
-    if (mv is not None and mv.shape != (k, nv)) or (mn is not None and mn.shape != (k, nn)):
-        raise InputError(
-            f"fit_motion_model: tracking masks must be ({k}, {nv}) and ({k}, {nn}), got "
-            f"{None if mv is None else mv.shape} and {None if mn is None else mn.shape}"
-        )
+    mv = _tracking_mask(vascular_tracked, "vascular_tracked", (k, nv))
+    mn = _tracking_mask(nonvascular_tracked, "nonvascular_tracked", (k, nn))
     if fallback_rho_floor is not None and not -1.0 <= fallback_rho_floor < 1.0:
         raise InputError(
             f"fit_motion_model: fallback_rho_floor must be None or in [-1, 1), got "
@@ -497,3 +483,12 @@ def _build_model(
         note=note,
         floor=floor,
     )
+
+
+def _tracking_mask(
+    tracked: np.ndarray | None, name: str, shape: tuple[int, int]
+) -> np.ndarray | None:
+    """A ``(k, N)`` tracking status as bool, or None when not given."""
+    if tracked is None:
+        return None
+    return check_shape(tracked, name, shape, layout=str(shape)).astype(bool)

@@ -17,6 +17,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from mrc.engine.checks import check_image, check_points
 from mrc.errors import InputError
 
 __all__ = ["MaskMapper", "SparseField", "dense_displacement", "map_mask"]
@@ -56,12 +57,8 @@ class SparseField:
         step: int = 8,
     ) -> SparseField:
         """Interpolate sparse ``flows`` at ``points`` (both (N, 2), no NaN) on a grid."""
-        pts = np.asarray(points, np.float64).reshape(-1, 2)
-        fl = np.asarray(flows, np.float64).reshape(-1, 2)
-        if pts.shape != fl.shape:
-            raise InputError(
-                f"points and flows must have the same (N, 2) shape, got {pts.shape} and {fl.shape}"
-            )
+        pts = check_points(points, "points")
+        fl = check_points(flows, "flows", len(pts))
         if len(pts) == 0 or not np.isfinite(fl).all() or not np.isfinite(pts).all():
             raise InputError("SparseField needs at least one point with a finite flow")
         h, w = shape
@@ -181,8 +178,8 @@ def dense_displacement(
 
 
 def _finite(points: np.ndarray, flows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    pts = np.asarray(points, np.float64).reshape(-1, 2)
-    fl = np.asarray(flows, np.float64).reshape(-1, 2)
+    pts = check_points(points, "points")
+    fl = check_points(flows, "flows", len(pts))
     keep = np.isfinite(fl).all(axis=1) & np.isfinite(pts).all(axis=1)
     return pts[keep], fl[keep]
 
@@ -203,9 +200,7 @@ class MaskMapper:
     """
 
     def __init__(self, mask: np.ndarray, *, sigma_px: float = 24.0, step: int = 8) -> None:
-        if mask.ndim != 2:
-            raise InputError(f"mask: expected (H, W), got shape {mask.shape}")
-        self.mask = mask.astype(bool)
+        self.mask = check_image(mask, "mask").astype(bool)
         self.sigma_px = float(sigma_px)
         self.step = int(step)
         self._src = np.where(self.mask, np.uint8(255), np.uint8(0))
