@@ -29,7 +29,7 @@ from mrc.engine.checks import check_fit_inputs, check_image, check_live_frame
 from mrc.engine.compensator import Compensator, Prediction, TrainingResult
 from mrc.engine.corners import corner_regions
 from mrc.engine.model import fit_motion_model
-from mrc.engine.tracking import ReferenceTracker, TrackResult, track_contrasted
+from mrc.engine.tracking import TrackResult, track_contrasted
 from mrc.engine.window import IntensityWindow
 from mrc.errors import InputError, NotEnoughCornersError
 
@@ -213,7 +213,7 @@ class DenseFlowCompensator(BaselineMethod):
             training=TrainingResult.from_tracks(
                 flows, tracked, n_v, model, track_s=t1 - t0, fit_s=t2 - t1
             ),
-            tracker=ReferenceTracker(inp.reference8, cfg),
+            tracker=tracker,
             fov_mask=inp.fov_mask,
         )
         return cls(compensator=comp, tracker=tracker, learning_time_s=time.perf_counter() - t0)
@@ -225,13 +225,7 @@ class DenseFlowCompensator(BaselineMethod):
 
     def predict(self, frame: np.ndarray) -> Prediction:
         """Roadmap of a live frame (MRC's Algorithm 2 on dense-flow grid points)."""
-        t0 = time.perf_counter()
-        frame8 = check_live_frame(frame, self.reference_mask.shape, self.compensator.window)
-        res = self._tracker.track(frame8, self.nonvascular_corners)
-        t1 = time.perf_counter()
-        return self.compensator.predict_from_flow(
-            res.flow, res.tracked, track_ms=(t1 - t0) * 1e3, t_start=t0
-        )
+        return self.compensator.predict(frame)
 
 
 def _grid_corners(

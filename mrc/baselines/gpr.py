@@ -33,12 +33,11 @@ from mrc.baselines._common import BaselineMethod, make_prediction
 from mrc.config import MRCConfig
 from mrc.engine.checks import (
     check_fit_inputs,
-    check_live_frame,
     check_nonvascular_flow,
     check_shape,
     check_training_flows,
 )
-from mrc.engine.compensator import Prediction
+from mrc.engine.compensator import LiveCornerTracking, Prediction
 from mrc.engine.corners import detect_corners
 from mrc.engine.model import pearson_matrix
 from mrc.engine.predict import too_few_predicted, too_few_tracked
@@ -379,7 +378,7 @@ def combine_gpr_predictions(
     return flow, combined
 
 
-class GPRCompensator(BaselineMethod):
+class GPRCompensator(LiveCornerTracking, BaselineMethod):
     """MRC with per-pair Gaussian processes in place of the linear pairs (supplement).
 
     Use :meth:`fit`. Corners and Lucas-Kanade tracking are MRC's; the model is
@@ -515,23 +514,6 @@ class GPRCompensator(BaselineMethod):
             variance_threshold_px2=float(variance_threshold_px2),
             learning_time_s=time.perf_counter() - t0,
         )
-
-    def predict(self, frame: np.ndarray) -> Prediction:
-        """Roadmap of a live frame (supplement, Algorithm 2).
-
-        Parameters
-        ----------
-        frame : ndarray, shape (H, W)
-
-        Returns
-        -------
-        Prediction
-        """
-        t0 = time.perf_counter()
-        frame8 = check_live_frame(frame, self.reference_mask.shape, self.window)
-        res = self._tracker.track(frame8, self.nonvascular_corners)
-        t1 = time.perf_counter()
-        return self.predict_from_flow(res.flow, res.tracked, track_ms=(t1 - t0) * 1e3, t_start=t0)
 
     def predict_from_flow(
         self,

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import logging
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import cv2
@@ -29,7 +30,7 @@ from mrc.engine.predict import (
     too_few_predicted,
     too_few_tracked,
 )
-from mrc.engine.tracking import ReferenceTracker, track_contrasted
+from mrc.engine.tracking import PointTracker, ReferenceTracker, track_contrasted
 from mrc.engine.warp import MaskMapper
 from mrc.engine.window import IntensityWindow
 from mrc.errors import ModelError
@@ -38,6 +39,7 @@ __all__ = [
     "Compensator",
     "FitInputs",
     "IntensityWindow",
+    "LiveCornerTracking",
     "Prediction",
     "StageTimings",
     "TrainingResult",
@@ -186,10 +188,36 @@ class _Outcome:
     failed: bool = False
 
 
-class Compensator:
+class LiveCornerTracking:
+    """``predict`` of the methods that track their non-vascular corners into a live frame.
+
+    MRC, GPR and the dense ablation (through MRC): the frame is checked against the
+    reference size and windowed, the reference's non-vascular corners are tracked into it,
+    and ``predict_from_flow(flow, tracked, track_ms=..., t_start=...)`` makes the roadmap.
+    A subclass provides ``window``, ``reference_mask``, ``nonvascular_corners``, the
+    tracker ``_tracker`` and ``predict_from_flow``.
+    """
+
+    window: IntensityWindow
+    reference_mask: np.ndarray
+    nonvascular_corners: np.ndarray
+    _tracker: PointTracker
+    predict_from_flow: Callable[..., Prediction]
+
+    def predict(self, frame: np.ndarray) -> Prediction:
+        """Roadmap of a live frame ``(H, W)``, the dtype family of the contrasted frames."""
+        t0 = time.perf_counter()
+        frame8 = check_live_frame(frame, self.reference_mask.shape, self.window)
+        res = self._tracker.track(frame8, self.nonvascular_corners)
+        t1 = time.perf_counter()
+        return self.predict_from_flow(res.flow, res.tracked, track_ms=(t1 - t0) * 1e3, t_start=t0)
+
+
+class Compensator(LiveCornerTracking):
     """The MRC method: a model learnt on contrasted frames that maps the roadmap.
 
-    Use :meth:`fit`; the constructor is internal.
+    Use :meth:`fit`; the constructor is internal. :meth:`predict` (Algorithm 2) tracks
+    the non-vascular corners into the live frame, then :meth:`predict_from_flow`.
 
     Examples
     --------
@@ -214,7 +242,7 @@ class Compensator:
         nonvascular_corners: np.ndarray,
         model: MotionModel,
         training: TrainingResult,
-        tracker: ReferenceTracker,
+        tracker: PointTracker,
         fov_mask: np.ndarray | None,
     ) -> None:
         self.config = config
@@ -331,24 +359,6 @@ class Compensator:
             tracker=tracker,
             fov_mask=inputs.fov_mask,
         )
-
-    def predict(self, frame: np.ndarray) -> Prediction:
-        """Predict the roadmap of a live frame (Algorithm 2).
-
-        Parameters
-        ----------
-        frame : ndarray, shape (H, W)
-            A live frame R_q with the dtype family of the contrasted frames.
-
-        Returns
-        -------
-        Prediction
-        """
-        t0 = time.perf_counter()
-        frame8 = check_live_frame(frame, self.reference_frame.shape, self.window)
-        res = self._tracker.track(frame8, self.nonvascular_corners)
-        t1 = time.perf_counter()
-        return self.predict_from_flow(res.flow, res.tracked, track_ms=(t1 - t0) * 1e3, t_start=t0)
 
     def predict_from_flow(
         self,
