@@ -268,10 +268,11 @@ class CRDCompensator(BaselineMethod):
     --------
     >>> from mrc.phantom import make_phantom
     >>> ph = make_phantom(seed=0, n_frames=20, n_contrast=14)
-    >>> m = CRDCompensator.fit(ph.frames[:14], ph.reference, ph.reference_mask,
-    ...                        fov_mask=ph.fov_mask)
-    >>> m.predict(ph.frames[18]).lost
-    False
+    >>> crd = CRDCompensator.fit(ph.frames[:14], ph.reference, ph.reference_mask,
+    ...                          fov_mask=ph.fov_mask)
+    >>> shift, ncc = crd.tracker.state(crd.window.apply(ph.frames[18]))
+    >>> bool(ncc > crd.min_ncc), crd.predict(ph.frames[18]).lost
+    (True, False)
     """
 
     method_name = "crd"
@@ -315,17 +316,11 @@ class CRDCompensator(BaselineMethod):
     ) -> CRDCompensator:
         """Find the diaphragm and fit the state -> vessel affine regression.
 
+        The parameters below are CRD's own; the common ones are :meth:`mrc.Compensator.fit`'s
+        (``config`` for the vascular corners and their Lucas-Kanade tracks).
+
         Parameters
         ----------
-        contrast_frames : ndarray, shape (k, H, W)
-        reference : int
-            Index of the reference frame in ``contrast_frames``.
-        mask : ndarray, shape (H, W), bool
-            Vessel mask of the reference frame.
-        config : MRCConfig, optional
-            Corner detection and Lucas-Kanade parameters for the vascular corners.
-        fov_mask : ndarray, shape (H, W), bool, optional
-        window : IntensityWindow, optional
         min_contrast : float, keyword-only
             Grey-level step the diaphragm edge must reach (:func:`find_diaphragm`).
         min_ncc : float, keyword-only
@@ -405,17 +400,10 @@ class CRDCompensator(BaselineMethod):
         return np.eye(2, 3) + (self.coef[0] * state + self.coef[1]).reshape(2, 3)
 
     def predict(self, frame: np.ndarray) -> Prediction:
-        """Roadmap of a live frame from its diaphragm state.
+        """Roadmap of a live frame ``(H, W)`` from its diaphragm state.
 
-        Parameters
-        ----------
-        frame : ndarray, shape (H, W)
-
-        Returns
-        -------
-        Prediction
-            ``lost`` when the diaphragm profile is not found (correlation below
-            ``min_ncc`` or the shift at the end of the search range).
+        ``lost`` when the diaphragm profile is not found (correlation below ``min_ncc`` or
+        the shift at the end of the search range).
         """
         t0 = time.perf_counter()
         frame8 = check_live_frame(frame, self.reference_mask.shape, self.window)

@@ -113,10 +113,12 @@ class DenseFlowCompensator(BaselineMethod):
     --------
     >>> from mrc.phantom import make_phantom
     >>> ph = make_phantom(seed=0, n_frames=20, n_contrast=14)
-    >>> m = DenseFlowCompensator.fit(ph.frames[:14], ph.reference, ph.reference_mask,
-    ...                              fov_mask=ph.fov_mask)
-    >>> m.predict(ph.frames[18]).lost
-    False
+    >>> dense = DenseFlowCompensator.fit(ph.frames[:14], ph.reference, ph.reference_mask,
+    ...                                  fov_mask=ph.fov_mask)
+    >>> dense.dense_flow(ph.frames[18]).shape == (*ph.frames.shape[1:], 2)
+    True
+    >>> bool(dense.predict(ph.frames[18]).vascular_valid.any())
+    True
     """
 
     method_name = "dense"
@@ -148,15 +150,12 @@ class DenseFlowCompensator(BaselineMethod):
     ) -> DenseFlowCompensator:
         """Dense flows of the contrasted frames, then MRC's model on the grid points.
 
+        The parameters below are the ablation's own; the common ones are
+        :meth:`mrc.Compensator.fit`'s (``config`` for ``rho_th``, ``locality_sigma_px``,
+        ``gof``, the margins, loss and mask mapping).
+
         Parameters
         ----------
-        contrast_frames : ndarray, shape (k, H, W)
-        reference : int
-        mask : ndarray, shape (H, W), bool
-        config : MRCConfig, optional
-            ``rho_th``, ``gof``, margins, loss and mask-mapping parameters.
-        fov_mask : ndarray, shape (H, W), bool, optional
-        window : IntensityWindow, optional
         nonvascular_step, vascular_step : int, keyword-only
             Grid steps, pixels.
         max_vascular_points, max_nonvascular_points : int, keyword-only

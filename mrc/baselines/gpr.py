@@ -450,15 +450,11 @@ class GPRCompensator(LiveCornerTracking, BaselineMethod):
     ) -> GPRCompensator:
         """Track the contrasted frames and fit the per-pair GPs (supplement, Algorithm 1).
 
+        The parameters below are GPR's own; the common ones are :meth:`mrc.Compensator.fit`'s
+        (``config`` for corners, tracking, loss and mask mapping, as MRC).
+
         Parameters
         ----------
-        contrast_frames : ndarray, shape (k, H, W)
-        reference : int
-        mask : ndarray, shape (H, W), bool
-        config : MRCConfig, optional
-            Corner detection, tracking, loss and mask-mapping parameters (as MRC).
-        fov_mask : ndarray, shape (H, W), bool, optional
-        window : IntensityWindow, optional
         noise_std_px : float, keyword-only
             ``sigma_n`` (0.01, supplement).
         n_partners : int, keyword-only, optional

@@ -58,41 +58,14 @@ class StaticRoadmap(BaselineMethod):
     ) -> StaticRoadmap:
         """Validate the inputs and keep the reference mask (nothing is learnt).
 
-        Parameters
-        ----------
-        contrast_frames : ndarray, shape (k, H, W)
-        reference : int
-            Index of the reference frame in ``contrast_frames``.
-        mask : ndarray, shape (H, W), bool
-            Vessel mask of the reference frame.
-        config : MRCConfig, optional
-            Unused; accepted for the common interface.
-        fov_mask : ndarray, shape (H, W), bool, optional
-            Unused; validated.
-        window : IntensityWindow, optional
-
-        Returns
-        -------
-        StaticRoadmap
-
-        Raises
-        ------
-        InputError
+        The parameters are :meth:`mrc.Compensator.fit`'s; ``config`` is unused and
+        ``fov_mask`` only validated. Raises InputError on bad inputs.
         """
         inputs = check_fit_inputs(contrast_frames, reference, mask, config, fov_mask, window)
         return cls(inputs.mask, inputs.window)
 
     def predict(self, frame: np.ndarray) -> Prediction:
-        """The reference mask, whatever ``frame`` shows.
-
-        Parameters
-        ----------
-        frame : ndarray, shape (H, W)
-
-        Returns
-        -------
-        Prediction
-        """
+        """The reference mask, whatever the live ``frame`` ``(H, W)`` shows."""
         t0 = time.perf_counter()
         check_live_frame(frame, self.reference_mask.shape, self.window)
         return make_prediction(

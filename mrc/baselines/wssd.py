@@ -254,10 +254,11 @@ class WSSDCompensator(BaselineMethod):
     --------
     >>> from mrc.phantom import make_phantom
     >>> ph = make_phantom(seed=0, n_frames=20, n_contrast=10)
-    >>> m = WSSDCompensator.fit(ph.frames[:10], ph.reference, ph.reference_mask,
-    ...                         fov_mask=ph.fov_mask)
-    >>> m.predict(ph.frames[15]).lost
-    False
+    >>> wssd = WSSDCompensator.fit(ph.frames[:10], ph.reference, ph.reference_mask,
+    ...                            fov_mask=ph.fov_mask)
+    >>> affine = wssd.estimate(ph.frames[15]).affine  # (2, 3), reference -> frame
+    >>> bool(0.9 < np.linalg.det(affine[:, :2]) < 1.1), wssd.predict(ph.frames[15]).lost
+    (True, False)
     """
 
     method_name = "wssd"
@@ -300,21 +301,14 @@ class WSSDCompensator(BaselineMethod):
     ) -> WSSDCompensator:
         """Learn the static-structure weights and the template pyramid.
 
+        The parameters below are WSSD's own; the common ones are :meth:`mrc.Compensator.fit`'s.
+        The vessel mask, grown by ``config.vessel_dilation_px +
+        config.nonvascular_margin_px``, and the border of the field of view (eroded by
+        ``config.fov_margin_px``) are excluded from the WSSD; ``config.warp_grid_step`` spaces
+        the vessel sample points.
+
         Parameters
         ----------
-        contrast_frames : ndarray, shape (k, H, W)
-            The contrasted frames (uint8, uint16 or float).
-        reference : int
-            Index of the reference frame in ``contrast_frames``.
-        mask : ndarray, shape (H, W), bool
-            Vessel mask of the reference frame; it is excluded from the WSSD (grown by
-            ``config.vessel_dilation_px + config.nonvascular_margin_px``).
-        config : MRCConfig, optional
-            Uses the vessel and field-of-view margins and ``warp_grid_step`` (the spacing
-            of the vessel sample points).
-        fov_mask : ndarray, shape (H, W), bool, optional
-            Field of view; its border (eroded by ``config.fov_margin_px``) is excluded.
-        window : IntensityWindow, optional
         static_scale_px : float, keyword-only
             Displacement scale below which a pixel counts as static
             (:func:`static_structure_weights`).
@@ -389,17 +383,10 @@ class WSSDCompensator(BaselineMethod):
         return estimate_affine_wssd(self._levels, pyr, max_iter=self._max_iter)
 
     def predict(self, frame: np.ndarray) -> Prediction:
-        """Roadmap of a live frame: the reference mask moved by the tissue's affine.
+        """Roadmap of a live frame ``(H, W)``: the reference mask moved by the tissue's affine.
 
-        Parameters
-        ----------
-        frame : ndarray, shape (H, W)
-
-        Returns
-        -------
-        Prediction
-            ``lost`` when the alignment diverges (non-finite, a scale outside [0.7, 1.4]
-            or a shift beyond half the image).
+        ``lost`` when the alignment diverges (non-finite, a scale outside [0.7, 1.4] or a
+        shift beyond half the image).
         """
         t0 = time.perf_counter()
         fit = self.estimate(frame)
