@@ -31,6 +31,7 @@ import tracemalloc
 import cv2
 
 from mrc import Compensator, MRCConfig
+from mrc.engine.tracking import lk_parameters
 from mrc.phantom import make_phantom
 
 
@@ -56,15 +57,7 @@ def bench_size(size: int, preset: str, repeats: int, n_frames: int) -> dict:
             contrast, ph.contrast_frames.index(ph.reference), ph.reference_mask, cfg
         )
         learn.append((comp.training.track_s, comp.training.fit_s))
-    lk = {
-        "winSize": (cfg.lk_win_size, cfg.lk_win_size),
-        "maxLevel": cfg.lk_max_level,
-        "criteria": (
-            cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT,
-            cfg.lk_max_iter,
-            cfg.lk_epsilon,
-        ),
-    }
+    lk = lk_parameters(cfg)
     pts = comp.nonvascular_corners.reshape(-1, 1, 2)
     ref = comp.reference_frame
     live = [i for i in range(ph.frames.shape[0]) if i not in ph.contrast_frames]

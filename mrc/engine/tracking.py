@@ -14,7 +14,7 @@ import numpy as np
 from mrc.config import MRCConfig
 from mrc.engine.checks import check_image
 
-__all__ = ["PointTracker", "ReferenceTracker", "TrackResult", "track_contrasted"]
+__all__ = ["PointTracker", "ReferenceTracker", "TrackResult", "lk_parameters", "track_contrasted"]
 
 
 @dataclass(frozen=True)
@@ -38,6 +38,25 @@ class TrackResult:
     flow: np.ndarray
     tracked: np.ndarray
     fb_error: np.ndarray | None = None
+
+
+def lk_parameters(config: MRCConfig) -> dict[str, object]:
+    """Keyword arguments of ``cv2.calcOpticalFlowPyrLK`` from the ``lk_*`` parameters.
+
+    Examples
+    --------
+    >>> lk_parameters(MRCConfig.paper())["winSize"]
+    (21, 21)
+    """
+    return {
+        "winSize": (config.lk_win_size, config.lk_win_size),
+        "maxLevel": config.lk_max_level,
+        "criteria": (
+            cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT,
+            config.lk_max_iter,
+            config.lk_epsilon,
+        ),
+    }
 
 
 class PointTracker(Protocol):
@@ -102,16 +121,7 @@ class ReferenceTracker:
         check_image(reference, "reference", dtype=np.uint8)
         self.reference = reference
         self.config = config or MRCConfig.paper()
-        c = self.config
-        self._lk = {
-            "winSize": (c.lk_win_size, c.lk_win_size),
-            "maxLevel": c.lk_max_level,
-            "criteria": (
-                cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT,
-                c.lk_max_iter,
-                c.lk_epsilon,
-            ),
-        }
+        self._lk = lk_parameters(self.config)
 
     @property
     def warm_max_level(self) -> int | None:
