@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import cv2
@@ -209,10 +210,58 @@ def test_write_and_load_round_trip(small: Phantom, tmp_path) -> None:
     assert truth.frame_time_ms == small.frame_time_ms
 
 
-def test_write_removes_stale_frames(small: Phantom, tmp_path) -> None:
-    (tmp_path / "frame_0009.png").write_bytes(b"old")
-    write_phantom(small, tmp_path)
-    assert not (tmp_path / "frame_0009.png").exists()
+def _siblings(folder) -> list[str]:
+    """Hidden temporaries write_phantom might leave next to its folder."""
+    return sorted(p.name for p in folder.parent.iterdir() if p.name.startswith("."))
+
+
+def test_rewrite_replaces_a_phantom_and_keeps_the_users_files(small: Phantom, tmp_path) -> None:
+    longer = dataclasses.replace(small, frames=np.concatenate([small.frames, small.frames[:3]]))
+    out = write_phantom(longer, tmp_path / "ph")
+    assert (out / "frame_0008.png").is_file()
+    (out / "run.npz").write_bytes(b"a run the user saved here")
+    assert write_phantom(small, out) == out
+    names = sorted(p.name for p in out.iterdir())
+    assert names == sorted([f"frame_{i:04d}.png" for i in range(6)]
+                           + ["mask.png", "fov.png", "truth.npz", "meta.json", "run.npz"])
+    assert (out / "run.npz").read_bytes() == b"a run the user saved here"
+    assert json.loads((out / "meta.json").read_text())["n_frames"] == 6
+    assert _siblings(out) == []
+
+
+def test_write_into_an_empty_folder(small: Phantom, tmp_path) -> None:
+    (tmp_path / "empty").mkdir()
+    out = write_phantom(small, tmp_path / "empty")
+    assert load_truth(out).reference == small.reference
+    assert _siblings(out) == []
+
+
+def test_write_refuses_a_folder_that_is_not_a_phantom(small: Phantom, tmp_path) -> None:
+    folder = tmp_path / "data"
+    folder.mkdir()
+    (folder / "notes.txt").write_text("mine")
+    with pytest.raises(InputError, match=r"^out_dir: .*data is a folder that is neither empty "
+                       r"nor a phantom folder"):
+        write_phantom(small, folder)
+    assert [p.name for p in folder.iterdir()] == ["notes.txt"]
+    (tmp_path / "file").write_text("x")
+    with pytest.raises(InputError, match=r"^out_dir: .*file exists and is not a folder"):
+        write_phantom(small, tmp_path / "file")
+    assert _siblings(folder) == []
+
+
+def test_failed_write_leaves_nothing_and_keeps_the_previous_phantom(small: Phantom,
+                                                                     tmp_path) -> None:
+    broken = dataclasses.replace(small, seed=object())  # meta.json, written last, fails
+    with pytest.raises(TypeError):
+        write_phantom(broken, tmp_path / "new")
+    assert not (tmp_path / "new").exists() and _siblings(tmp_path / "new") == []
+    out = write_phantom(small, tmp_path / "ph")
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    with pytest.raises(TypeError):
+        write_phantom(dataclasses.replace(broken, frames=small.frames[:4]), out)
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before
+    assert _siblings(out) == []
 
 
 def test_load_truth_errors(small: Phantom, tmp_path) -> None:

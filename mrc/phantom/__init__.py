@@ -6,9 +6,9 @@ edge and ruler, collimator, quantum noise) with a hepatic artery tree and a cath
 returns the true vessel mask and the true forward displacement of every frame. Given the
 before-contrast frames of a real run (``background=``) it draws the same tree and motion on
 that real X-ray background instead (real texture, ribs, collimator; noise and vessel
-contrast measured on real runs). :func:`write_phantom` stores a phantom as a folder,
-:func:`load_truth` reads the truth back, :func:`measure_realism` measures noise, vessel
-contrast and vesselness the same way on a phantom and on a real run.
+contrast measured on real runs). :func:`write_phantom` stores a phantom as a folder (whole or
+not at all), :func:`load_truth` reads the truth back, :func:`measure_realism` measures noise,
+vessel contrast and vesselness the same way on a phantom and on a real run.
 
 Examples
 --------
@@ -19,11 +19,11 @@ True
 """
 
 from mrc.phantom._background import unshadowed_fov
-from mrc.phantom._io import Truth, load_truth, write_phantom
+from mrc.phantom._io import Truth, check_phantom_folder, load_truth, write_phantom
 from mrc.phantom._motion import invert_displacement
 from mrc.phantom._phantom import Phantom, make_phantom
 from mrc.phantom._realism import HALFWIDTH_BINS, Realism, measure_realism, noise_std
 
-__all__ = ["HALFWIDTH_BINS", "Phantom", "Realism", "Truth", "invert_displacement",
-           "load_truth", "make_phantom", "measure_realism", "noise_std", "unshadowed_fov",
-           "write_phantom"]
+__all__ = ["HALFWIDTH_BINS", "Phantom", "Realism", "Truth", "check_phantom_folder",
+           "invert_displacement", "load_truth", "make_phantom", "measure_realism", "noise_std",
+           "unshadowed_fov", "write_phantom"]

@@ -2,26 +2,27 @@
 
 from __future__ import annotations
 
-import io
 import json
 import os
 import pathlib
 import re
-import tempfile
+import shutil
+import uuid
 import zipfile
 from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
-from mrc.errors import SequenceError
+from mrc.errors import InputError, SequenceError
 from mrc.phantom._phantom import Phantom
 
-__all__ = ["FORMAT", "VERSION", "Truth", "load_truth", "write_phantom"]
+__all__ = ["FORMAT", "VERSION", "Truth", "check_phantom_folder", "load_truth", "write_phantom"]
 
 FORMAT = "mrc-phantom"
 VERSION = 1
 _FRAME_RE = re.compile(r"^frame_(\d{4,})\.png$")
+_PHANTOM_FILES = frozenset({"mask.png", "fov.png", "truth.npz", "meta.json"})
 
 
 @dataclass(frozen=True)
@@ -49,18 +50,6 @@ class Truth:
     frame_time_ms: float
 
 
-def _atomic_write(path: pathlib.Path, data: bytes) -> None:
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
 def _png(image: np.ndarray) -> bytes:
     ok, buf = cv2.imencode(".png", image)
     if not ok:
@@ -68,42 +57,69 @@ def _png(image: np.ndarray) -> bytes:
     return buf.tobytes()
 
 
-def write_phantom(phantom: Phantom, out_dir: str | os.PathLike[str]) -> pathlib.Path:
-    """Write a phantom as a folder readable by ``mrc.io.load_sequence`` and ``load_truth``.
+def _is_phantom_file(name: str) -> bool:
+    """A file :func:`write_phantom` writes (or an earlier, longer phantom's frame)."""
+    return name in _PHANTOM_FILES or _FRAME_RE.match(name) is not None
 
-    Writes ``frame_0000.png``... (8-bit), ``mask.png`` (reference vessel mask, 0/255),
-    ``fov.png`` (collimator mask, 0/255), ``truth.npz`` (``masks`` uint8 (T, H, W),
-    ``displacement`` float32 (T, H, W, 2)) and, last, ``meta.json`` (with
-    ``"real_background": true`` when the frames were drawn on a real background). Each
-    file is written under a temporary name in the folder and renamed into place, so no file
-    is ever half-written. Frame files of an earlier, longer phantom in the folder are removed.
+
+def _is_phantom_folder(folder: pathlib.Path) -> bool:
+    try:
+        meta = json.loads((folder / "meta.json").read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+        return False
+    return isinstance(meta, dict) and meta.get("format") == FORMAT
+
+
+def check_phantom_folder(out_dir: str | os.PathLike[str]) -> pathlib.Path:
+    """Check that :func:`write_phantom` may write ``out_dir``, before any work.
+
+    It may: be missing, be an empty folder, or be a phantom folder (its ``meta.json`` has
+    ``format: "mrc-phantom"``), which the new phantom then replaces.
 
     Parameters
     ----------
-    phantom : Phantom
     out_dir : str or PathLike
-        Created (with parents) if missing.
 
     Returns
     -------
     pathlib.Path
         ``out_dir``.
+
+    Raises
+    ------
+    mrc.errors.InputError
+        ``out_dir`` is a file, or a non-empty folder that is not a phantom folder (its
+        files are never touched).
+
+    Examples
+    --------
+    >>> import tempfile
+    >>> check_phantom_folder(pathlib.Path(tempfile.mkdtemp()) / "new").name
+    'new'
     """
     out = pathlib.Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    if not (out.exists() or out.is_symlink()):
+        return out
+    if not out.is_dir():
+        raise InputError(f"out_dir: {out} exists and is not a folder; give a new folder, an "
+                         "empty one or a phantom folder to replace")
+    if any(out.iterdir()) and not _is_phantom_folder(out):
+        raise InputError(f"out_dir: {out} is a folder that is neither empty nor a phantom "
+                         f"folder (no meta.json of format {FORMAT!r}); nothing was written; "
+                         "give a new or empty folder")
+    return out
+
+
+def _write_files(phantom: Phantom, folder: pathlib.Path) -> None:
+    """Every file of a phantom folder into ``folder`` (which exists), ``meta.json`` last."""
     n = phantom.frames.shape[0]
     for i in range(n):
-        _atomic_write(out / f"frame_{i:04d}.png", _png(phantom.frames[i]))
-    for p in out.iterdir():
-        m = _FRAME_RE.match(p.name)
-        if m and int(m.group(1)) >= n:
-            p.unlink()
-    _atomic_write(out / "mask.png", _png(phantom.reference_mask.astype(np.uint8) * 255))
-    _atomic_write(out / "fov.png", _png(phantom.fov_mask.astype(np.uint8) * 255))
-    buf = io.BytesIO()
-    np.savez_compressed(buf, masks=phantom.true_masks.astype(np.uint8),
-                        displacement=phantom.true_displacement.astype(np.float32))
-    _atomic_write(out / "truth.npz", buf.getvalue())
+        (folder / f"frame_{i:04d}.png").write_bytes(_png(phantom.frames[i]))
+    (folder / "mask.png").write_bytes(_png(phantom.reference_mask.astype(np.uint8) * 255))
+    (folder / "fov.png").write_bytes(_png(phantom.fov_mask.astype(np.uint8) * 255))
+    with open(folder / "truth.npz", "wb") as fh:
+        np.savez_compressed(fh, masks=phantom.true_masks.astype(np.uint8),
+                            displacement=phantom.true_displacement.astype(np.float32))
     meta = {
         "format": FORMAT,
         "version": VERSION,
@@ -118,7 +134,93 @@ def write_phantom(phantom: Phantom, out_dir: str | os.PathLike[str]) -> pathlib.
     }
     if phantom.real_background:
         meta["real_background"] = True
-    _atomic_write(out / "meta.json", (json.dumps(meta, indent=2) + "\n").encode())
+    (folder / "meta.json").write_text(json.dumps(meta, indent=2) + "\n")
+
+
+def _sibling(out: pathlib.Path, kind: str) -> pathlib.Path:
+    """A new, empty hidden folder next to ``out`` (``.NAME.<random>.<kind>``)."""
+    path = out.parent / f".{out.name}.{uuid.uuid4().hex[:12]}.{kind}"
+    path.mkdir()
+    return path
+
+
+def _replace_folder(new: pathlib.Path, out: pathlib.Path) -> None:
+    """Put the folder ``new`` in the place of the phantom folder ``out``.
+
+    The previous phantom is renamed aside, ``new`` renamed into place (the previous one is
+    put back if that fails), then the files the user added to the previous folder are
+    moved into the new one and the rest of the previous phantom is removed.
+    """
+    old = _sibling(out, "old")
+    try:
+        os.replace(out, old)
+    except BaseException:
+        old.rmdir()
+        raise
+    try:
+        os.replace(new, out)
+    except BaseException:
+        os.replace(old, out)
+        raise
+    for entry in old.iterdir():
+        if not _is_phantom_file(entry.name):
+            os.replace(entry, out / entry.name)
+    shutil.rmtree(old, ignore_errors=True)
+
+
+def write_phantom(phantom: Phantom, out_dir: str | os.PathLike[str]) -> pathlib.Path:
+    """Write a phantom as a folder readable by ``mrc.io.load_sequence`` and ``load_truth``.
+
+    Writes ``frame_0000.png``... (8-bit), ``mask.png`` (reference vessel mask, 0/255),
+    ``fov.png`` (collimator mask, 0/255), ``truth.npz`` (``masks`` uint8 (T, H, W),
+    ``displacement`` float32 (T, H, W, 2)) and, last, ``meta.json`` (with
+    ``"real_background": true`` when the frames were drawn on a real background).
+
+    The folder appears whole or not at all: the files are written into a temporary
+    sibling folder (``.NAME.<random>.partial``), which is renamed to ``out_dir`` at the end
+    and removed on any failure. A previous phantom folder at ``out_dir`` is replaced as a
+    whole (its frames, masks, truth and meta; files the user added there, such as a run,
+    are kept); for the instant between the two renames it sits at ``.NAME.<random>.old``.
+    A folder that is neither empty nor a phantom folder is refused
+    (:func:`check_phantom_folder`).
+
+    Parameters
+    ----------
+    phantom : Phantom
+    out_dir : str or PathLike
+        Created (with parents) if missing.
+
+    Returns
+    -------
+    pathlib.Path
+        ``out_dir``.
+
+    Raises
+    ------
+    mrc.errors.InputError
+        ``out_dir`` is a file or a folder that is not a phantom folder.
+    mrc.io.paths.OutputError
+        The files cannot be written (disk full, read-only, permission); nothing was
+        written and a previous phantom folder is unchanged.
+    """
+    from mrc.io.paths import write_error
+
+    out = check_phantom_folder(out_dir)
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        tmp = _sibling(out, "partial")
+    except OSError as exc:
+        raise write_error(out, exc, name="out_dir") from exc
+    try:
+        _write_files(phantom, tmp)
+        if out.is_dir() and any(out.iterdir()):
+            _replace_folder(tmp, out)
+        else:
+            os.replace(tmp, out)  # a missing or empty folder: one rename
+    except OSError as exc:
+        raise write_error(out, exc, name="out_dir") from exc
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
     return out
 
 
