@@ -60,6 +60,8 @@ def test_bad_frames_are_clear_errors(tex):
     with pytest.raises(InputError, match="uint8"):
         tr.track(ref.astype(np.float32), _grid())
     assert tr.track(ref, np.empty((0, 2), np.float32)).flow.shape == (0, 2)
+    with pytest.raises(InputError, match=r"points: expected shape \(N, 2\), got shape \(4, 3\)"):
+        tr.track(ref, np.zeros((4, 3), np.float32))
 
 
 def test_warm_start_gives_the_same_track_with_fewer_levels(tex):

@@ -25,7 +25,7 @@ import numpy as np
 
 from mrc.baselines._common import BaselineMethod, even_subsample
 from mrc.config import MRCConfig
-from mrc.engine.checks import check_fit_inputs, check_image, check_live_frame
+from mrc.engine.checks import check_fit_inputs, check_image, check_live_frame, check_shape
 from mrc.engine.compensator import Compensator, Prediction, TrainingResult
 from mrc.engine.corners import corner_regions
 from mrc.engine.model import fit_motion_model
@@ -85,7 +85,7 @@ class DenseTracker:
         """The dense flow at ``points`` ``(N, 2)``; ``initial``/``max_level`` are refused."""
         if initial is not None or max_level is not None:
             raise InputError("DenseTracker.track: DIS takes no initial guess nor max_level")
-        pts = np.asarray(points, np.float32).reshape(-1, 2)
+        pts = check_shape(points, "points", (None, 2), layout="(N, 2)").astype(np.float32)
         idx = np.rint(pts).astype(np.int64)
         flow = self.dense_flow(frame)[idx[:, 1], idx[:, 0]]
         return TrackResult(points=pts + flow, flow=flow, tracked=np.isfinite(flow).all(axis=1))

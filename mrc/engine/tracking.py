@@ -12,7 +12,7 @@ import cv2
 import numpy as np
 
 from mrc.config import MRCConfig
-from mrc.engine.checks import check_image
+from mrc.engine.checks import check_image, check_shape
 
 __all__ = ["PointTracker", "ReferenceTracker", "TrackResult", "lk_parameters", "track_contrasted"]
 
@@ -160,7 +160,7 @@ class ReferenceTracker:
         ``(x, y)`` pixels, origin top-left; ``flow = tracked - reference``.
         """
         check_image(frame, "frame", self.reference.shape, dtype=np.uint8)
-        pts = np.ascontiguousarray(points, dtype=np.float32).reshape(-1, 1, 2)
+        pts = _check_points32(points).reshape(-1, 1, 2)
         n = pts.shape[0]
         if n == 0:
             empty = np.empty((0, 2), np.float32)
@@ -246,7 +246,7 @@ def track_contrasted(
     >>> np.round(flows[:, 0, 0], 1).tolist(), bool(ok.all())
     ([0.0, 1.0, 2.0], True)
     """
-    pts = np.ascontiguousarray(points, dtype=np.float32).reshape(-1, 2)
+    pts = _check_points32(points)
     k = frames8.shape[0]
     flows = np.zeros((k, len(pts), 2), np.float32)
     tracked = np.ones((k, len(pts)), bool)
@@ -262,6 +262,12 @@ def track_contrasted(
             flows[m], tracked[m] = res.flow, res.tracked
             previous = res
     return flows, tracked
+
+
+def _check_points32(points: np.ndarray) -> np.ndarray:
+    """Reference points ``(N, 2)`` as contiguous float32 (what OpenCV's LK takes)."""
+    pts = check_shape(points, "points", (None, 2), layout="(N, 2)")
+    return np.ascontiguousarray(pts, dtype=np.float32)
 
 
 def _warm_track(
