@@ -12,9 +12,6 @@ import contextlib
 import datetime as _dt
 import logging
 import math
-import os
-import sys
-import tempfile
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -28,7 +25,8 @@ from pydicom.multival import MultiValue
 from pydicom.uid import UID
 
 from mrc.errors import MRCError
-from mrc.io._common import LOGGER, _describe, _error, _natural_key, _quiet_pydicom, _redact
+from mrc.io._common import LOGGER, _describe, _error, _natural_key, _quiet_pydicom
+from mrc.io._quiet import quiet_stderr
 from mrc.io.limits import check_decoded_size, format_bytes, resolve_memory_limit
 from mrc.io.paths import check_input_path
 
@@ -554,6 +552,13 @@ def _check_image(ds: Dataset, path: Path) -> None:
             f"(0028,0008) NumberOfFrames is {n_frames}; at least 1 is expected",
             "the file header is damaged; copy or export the file again",
         )
+    bits_stored = _int_element(ds, "BitsStored", path, default=bits)
+    if not 1 <= bits_stored <= bits:
+        raise _error(
+            path,
+            f"(0028,0101) BitsStored {bits_stored} outside 1..{bits} (BitsAllocated)",
+            "the file header is damaged; copy or export the file again",
+        )
 
 
 def _check_decoder(ds: Dataset, path: Path) -> None:
@@ -602,46 +607,27 @@ def _silenced_decoders(path: Path) -> Iterator[None]:
     pydicom's decoders log failures (with tracebacks) on child loggers such as
     ``pydicom.pixels.decoders.base``, whose records a filter on the ``pydicom`` logger
     does not see; they are stopped at the ``pydicom`` logger here. The JPEG codecs of
-    python-gdcm print to the C ``stderr`` ("Corrupt JPEG data: ..."), which is redirected
-    to a temporary file. Both are logged, redacted, at DEBUG on ``mrc.io``: the failure
-    itself becomes one :class:`SequenceError`.
+    python-gdcm print to the C ``stderr`` ("Corrupt JPEG data: ..."), which
+    :func:`~mrc.io._quiet.quiet_stderr` redirects. Both are logged, redacted, at DEBUG on
+    ``mrc.io``: the failure itself becomes one :class:`SequenceError`.
     """
     pyd = logging.getLogger("pydicom")
     records: list[str] = []
 
     class _Collect(logging.Handler):
         def emit(self, record: logging.LogRecord) -> None:
-            records.append(_redact(record.getMessage()))
+            records.append(record.getMessage())
 
     handler = _Collect(logging.DEBUG)
     old_propagate = pyd.propagate
     pyd.addHandler(handler)
     pyd.propagate = False
-    saved_fd = None
-    capture = None
     try:
-        sys.stderr.flush()
-        capture = tempfile.TemporaryFile()
-        saved_fd = os.dup(2)
-        os.dup2(capture.fileno(), 2)
-    except (OSError, ValueError, AttributeError):  # no usable fd 2 (embedded): logs only
-        if capture is not None:
-            capture.close()
-        saved_fd, capture = None, None
-    try:
-        yield
+        with quiet_stderr(path, records):
+            yield
     finally:
-        if saved_fd is not None and capture is not None:
-            os.dup2(saved_fd, 2)
-            os.close(saved_fd)
-            capture.seek(0)
-            text = capture.read(4096).decode("utf-8", "replace")
-            capture.close()
-            records.extend(_redact(line) for line in text.splitlines() if line.strip())
         pyd.removeHandler(handler)
         pyd.propagate = old_propagate
-        for line in dict.fromkeys(records):
-            LOGGER.debug("%s: pixel decoder: %s", path, line)
 
 
 def _decode(
@@ -677,11 +663,16 @@ def _decode(
     except Exception as exc:
         LOGGER.debug("%s: pixel decoding failed: %s", path, _describe(exc))
         ts = ds.file_meta.get("TransferSyntaxUID") if hasattr(ds, "file_meta") else None
-        ts_name = UID(str(ts)).name if ts else "unknown transfer syntax"
+        ts = UID(str(ts)) if ts else None
+        what = (
+            "the compressed data are corrupt or truncated"
+            if ts is not None and ts.is_encapsulated
+            else f"they do not match the image attributes ({_describe(exc)})"
+        )
         raise _error(
             path,
-            f"cannot decode the (7FE0,0010) PixelData ({ts_name}): the compressed data are "
-            "corrupt or truncated",
+            f"cannot decode the (7FE0,0010) PixelData "
+            f"({ts.name if ts is not None else 'unknown transfer syntax'}): {what}",
             "the file is damaged; copy or export it again",
         ) from exc
     if arr.ndim == 2:
@@ -694,12 +685,6 @@ def _decode(
         )
     notes: list[str] = []
     bits_stored = _int_element(ds, "BitsStored", path, default=bits_alloc)
-    if not 1 <= bits_stored <= bits_alloc:
-        raise _error(
-            path,
-            f"(0028,0101) BitsStored {bits_stored} outside 1..{bits_alloc} (BitsAllocated)",
-            "the file header is damaged; copy or export the file again",
-        )
     signed = _int_element(ds, "PixelRepresentation", path, default=0) == 1
     if arr.dtype.kind == "u" and bits_stored < arr.dtype.itemsize * 8:
         # Bits above BitsStored are not pixel data (old files keep overlays there).

@@ -12,6 +12,7 @@ import numpy as np
 
 from mrc.errors import MRCError
 from mrc.io._common import LOGGER, _describe, _error, _natural_key
+from mrc.io._quiet import quiet_stderr
 from mrc.io.limits import check_decoded_size, format_bytes, resolve_memory_limit
 from mrc.io.paths import check_input_path
 
@@ -245,14 +246,15 @@ def _decode_images(
     fmt = _sniff_format(buf, path)
     try:
         pages: list[np.ndarray] = []
-        if fmt in _MULTI_PAGE_FORMATS:
-            ok, multi = cv2.imdecodemulti(buf, cv2.IMREAD_UNCHANGED)
-            if ok:
-                pages = list(multi)
-        if not pages:
-            img = cv2.imdecode(buf, cv2.IMREAD_UNCHANGED)
-            if img is not None:
-                pages = [img]
+        with quiet_stderr(path):
+            if fmt in _MULTI_PAGE_FORMATS:
+                ok, multi = cv2.imdecodemulti(buf, cv2.IMREAD_UNCHANGED)
+                if ok:
+                    pages = list(multi)
+            if not pages:
+                img = cv2.imdecode(buf, cv2.IMREAD_UNCHANGED)
+                if img is not None:
+                    pages = [img]
     except cv2.error as exc:
         raise _error(
             path, f"cannot decode image ({_describe(exc)})",
@@ -448,7 +450,8 @@ def read_video(
     """
     limit = _limit(memory_limit)
     check_input_path(path)
-    cap = cv2.VideoCapture(str(path))
+    with quiet_stderr(path):
+        cap = cv2.VideoCapture(str(path))
     try:
         if not cap.isOpened():
             raise _error(
@@ -469,7 +472,8 @@ def read_video(
             )
         frames: list[np.ndarray] = []
         while True:
-            ok, img = cap.read()
+            with quiet_stderr(path):
+                ok, img = cap.read()
             if not ok or img is None:
                 break
             if img.ndim == 3 and img.shape[2] >= 3:
@@ -696,7 +700,9 @@ def load_mask(path: Path | str, shape: tuple[int, ...]) -> np.ndarray:
         )
     limit = resolve_memory_limit(None)
     try:
-        img = cv2.imdecode(_read_bounded(path, limit), cv2.IMREAD_UNCHANGED)
+        data = _read_bounded(path, limit)
+        with quiet_stderr(path):
+            img = cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
     except cv2.error as exc:
         raise _error(
             path, f"cannot read mask ({_describe(exc)})", "save the mask again as a PNG"

@@ -334,9 +334,9 @@ def load_sequence(
     """
     pixel_mm = _check_pixel_mm(pixel_mm)
     limit = resolve_memory_limit(memory_limit)
-    path = Path(path)
     if not str(path).strip():
         raise InputError("path: empty; give a DICOM file, video, image folder or .npy file")
+    path = Path(path)
     if "\x00" in str(path):
         raise InputError("path: contains a NUL character; give a file or folder name")
     check_input_path(path)
