@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 from conftest import lk_error_against_truth
 
+from mrc._morphology import disk
 from mrc.errors import InputError, SequenceError
 from mrc.phantom import Phantom, invert_displacement, load_truth, make_phantom, write_phantom
 from mrc.phantom._phantom import _contrast_curve, _synthetic_breathing
@@ -23,10 +24,6 @@ def ph() -> Phantom:
 @pytest.fixture(scope="module")
 def small() -> Phantom:
     return make_phantom(seed=3, n_frames=6, n_contrast=3)
-
-
-def _disk(d: int) -> np.ndarray:
-    return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (d, d))
 
 
 def _pull_back(frame: np.ndarray, disp: np.ndarray) -> np.ndarray:
@@ -78,10 +75,10 @@ def test_determinism() -> None:
 def test_vessels_visible_only_with_contrast(ph: Phantom) -> None:
     # Vessel pixels vs a ring around them, both read at their true position in every frame;
     # the live frames give the no-contrast baseline of the texture under the tree.
-    excluded = (cv2.dilate(ph.catheter_mask.astype(np.uint8), _disk(9)) > 0) | ph.static_mask
+    excluded = (cv2.dilate(ph.catheter_mask.astype(np.uint8), disk(4)) > 0) | ph.static_mask
     inside = ph.reference_mask & ~excluded & ph.fov_mask
-    near = cv2.dilate(ph.reference_mask.astype(np.uint8), _disk(9)) > 0
-    ring = near & ~(cv2.dilate(ph.reference_mask.astype(np.uint8), _disk(5)) > 0)
+    near = cv2.dilate(ph.reference_mask.astype(np.uint8), disk(4)) > 0
+    ring = near & ~(cv2.dilate(ph.reference_mask.astype(np.uint8), disk(2)) > 0)
     ring &= ~excluded & ph.fov_mask
     assert inside.sum() > 500 and ring.sum() > 500
     darkening = []
@@ -100,8 +97,8 @@ def test_vessels_visible_only_with_contrast(ph: Phantom) -> None:
 
 def test_catheter_visible_in_live_frames(ph: Phantom) -> None:
     cath = ph.catheter_mask & ph.fov_mask
-    around = (cv2.dilate(ph.catheter_mask.astype(np.uint8), _disk(15)) > 0) & ~(
-        cv2.dilate(ph.catheter_mask.astype(np.uint8), _disk(9)) > 0) & ph.fov_mask
+    around = (cv2.dilate(ph.catheter_mask.astype(np.uint8), disk(7)) > 0) & ~(
+        cv2.dilate(ph.catheter_mask.astype(np.uint8), disk(4)) > 0) & ph.fov_mask
     t = ph.frames.shape[0] - 1
     img = _pull_back(ph.frames[t], ph.true_displacement[t])
     assert img[around].mean() - img[cath].mean() > 10
@@ -314,8 +311,8 @@ def test_realistic_mode() -> None:
 
 
 def test_lk_tracks_soft_tissue(ph: Phantom) -> None:
-    vessels = cv2.dilate((ph.reference_mask | ph.catheter_mask).astype(np.uint8), _disk(15)) > 0
-    fov = cv2.erode(ph.fov_mask.astype(np.uint8), _disk(81)) > 0
+    vessels = cv2.dilate((ph.reference_mask | ph.catheter_mask).astype(np.uint8), disk(7)) > 0
+    fov = cv2.erode(ph.fov_mask.astype(np.uint8), disk(40)) > 0
     allowed = (fov & ~vessels & ~ph.static_mask).astype(np.uint8) * 255
     ok, err, true = lk_error_against_truth(ph, 45, allowed, 1000)
     assert len(ok) >= 300

@@ -29,7 +29,7 @@ import cv2
 import numpy as np
 from scipy import ndimage as ndi
 
-__all__ = ["Background", "NoiseModel", "estimate_noise", "prepare_background"]
+__all__ = ["Background", "NoiseModel", "estimate_noise", "inside_by", "prepare_background"]
 
 _SHADOW_PX = 16.0         # default: the collimator penumbra, 512 px (the RCA run's is ~15)
 _SHADOW_SMOOTH_PX = 3.0   # smoothing of the shadow's transmission, 512 px
@@ -301,11 +301,22 @@ def unshadowed_fov(frames: np.ndarray, *, penumbra_px: float = _SHADOW_PX) -> np
     """
     from mrc.fov import detect_field_of_view
 
-    return _inside_by(detect_field_of_view(frames, margin_px=0), penumbra_px)
+    return inside_by(detect_field_of_view(frames, margin_px=0), penumbra_px)
 
 
-def _inside_by(region: np.ndarray, px: float) -> np.ndarray:
-    """The pixels of ``region`` more than ``px`` from its border (the image edge is not one)."""
+def inside_by(region: np.ndarray, px: float) -> np.ndarray:
+    """The pixels of ``region`` more than ``px`` from its border (the image edge is not one).
+
+    Parameters
+    ----------
+    region : ndarray, shape (H, W), bool
+    px : float
+        Euclidean distance in pixels.
+
+    Returns
+    -------
+    ndarray, shape (H, W), bool
+    """
     depth = ndi.distance_transform_edt(np.pad(region, 1, constant_values=True))[1:-1, 1:-1]
     return depth > px
 
@@ -345,11 +356,11 @@ def prepare_background(frames: np.ndarray, fov: np.ndarray | None, *, pad: int,
     integer_valued = bool(np.all(frames == np.round(frames)))
     exposed = detect_field_of_view(frames, margin_px=0)
     if fov is None:
-        fov = _inside_by(exposed, _SHADOW_PX * scale)
+        fov = inside_by(exposed, _SHADOW_PX * scale)
         if fov.sum() < 0.05 * h * w:
             fov = exposed
     exposed = exposed | fov
-    inner = _inside_by(exposed, 15)
+    inner = inside_by(exposed, 15)
     region = inner if inner.sum() > 2000 else exposed
     if k >= 2:
         first = np.median(frames, axis=0).astype(np.float32)

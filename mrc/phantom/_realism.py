@@ -27,8 +27,9 @@ import cv2
 import numpy as np
 from scipy import ndimage as ndi
 
+from mrc._morphology import disk
 from mrc.errors import InputError
-from mrc.phantom._background import match_gain
+from mrc.phantom._background import inside_by, match_gain
 
 __all__ = ["HALFWIDTH_BINS", "Realism", "artery_mask", "measure_realism", "noise_std"]
 
@@ -82,15 +83,6 @@ class Realism:
         return asdict(self)
 
 
-def _inner(fov: np.ndarray) -> np.ndarray:
-    depth = ndi.distance_transform_edt(np.pad(fov, 1, constant_values=True))[1:-1, 1:-1]
-    return depth > _MARGIN_PX
-
-
-def _disk(d: int) -> np.ndarray:
-    return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (d, d))
-
-
 def noise_std(frames: np.ndarray, fov: np.ndarray) -> float:
     """Quantum noise standard deviation (grey levels) from consecutive frames.
 
@@ -112,7 +104,7 @@ def noise_std(frames: np.ndarray, fov: np.ndarray) -> float:
     frames = np.asarray(frames, dtype=np.float32)
     if frames.ndim != 3 or frames.shape[0] < 2:
         raise InputError(f"noise_std: need (K >= 2, H, W) frames, got {frames.shape}")
-    inner = _inner(fov)
+    inner = inside_by(fov, _MARGIN_PX)
     sig = []
     for k in range(frames.shape[0] - 1):
         pair = frames[k:k + 2]
@@ -144,10 +136,10 @@ def artery_mask(filled: np.ndarray, before: np.ndarray, fov: np.ndarray
     from skimage.filters import sato
 
     filled = np.asarray(filled, dtype=np.float32)
-    inner = _inner(fov)
+    inner = inside_by(fov, _MARGIN_PX)
     response = sato(filled.astype(np.float64), sigmas=_SATO_SIGMAS, black_ridges=True)
     ridge = inner & (response > np.percentile(response[inner], _SATO_PERCENTILE))
-    plain = inner & ~(cv2.dilate(ridge.astype(np.uint8), _disk(7)) > 0)
+    plain = inner & ~(cv2.dilate(ridge.astype(np.uint8), disk(3)) > 0)
     before_m = match_gain(np.asarray(before, np.float32)[np.newaxis], filled, plain)[0]
     darker = cv2.GaussianBlur(before_m - filled, (0, 0), 1.0)
     mask = ridge & (darker > _DARKENING_MIN)
@@ -185,10 +177,10 @@ def measure_realism(no_contrast: np.ndarray, filled: np.ndarray, fov: np.ndarray
     filled = np.asarray(filled, dtype=np.float32)
     before = np.median(no_contrast, axis=0)
     mask, response = artery_mask(filled, before, fov)
-    inner = _inner(fov)
+    inner = inside_by(fov, _MARGIN_PX)
     m8 = mask.astype(np.uint8)
-    ring = (cv2.dilate(m8, _disk(13)) > 0) & ~(cv2.dilate(m8, _disk(7)) > 0) & inner
-    away = inner & ~(cv2.dilate(m8, _disk(15)) > 0)
+    ring = (cv2.dilate(m8, disk(6)) > 0) & ~(cv2.dilate(m8, disk(3)) > 0) & inner
+    away = inner & ~(cv2.dilate(m8, disk(7)) > 0)
     by_size = (float("nan"),) * len(HALFWIDTH_BINS)
     if mask.sum() == 0 or ring.sum() == 0:
         contrast = rel = peak = float("nan")
