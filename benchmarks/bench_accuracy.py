@@ -18,6 +18,7 @@ import sys
 
 import numpy as np
 
+from mrc.cli._flags import flag_names
 from mrc.errors import MRCError
 from mrc.experiments.suite import parse_seeds, phantom_specs, run_evaluations
 
@@ -49,10 +50,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--jobs", type=int, default=max(1, min(2, os.cpu_count() or 1)))
     args = p.parse_args(argv)
     try:
-        specs = phantom_specs(parse_seeds(args.seeds, "--seeds"),
-                              parse_seeds(args.realistic_seeds, "--realistic-seeds"),
-                              n_frames=args.frames, n_contrast=args.contrast)
-        done = run_evaluations(specs, LABELS, jobs=args.jobs, progress=False)
+        with flag_names({"n_contrast": "--contrast", "jobs": "--jobs"}):
+            specs = phantom_specs(parse_seeds(args.seeds, "--seeds"),
+                                  parse_seeds(args.realistic_seeds, "--realistic-seeds"),
+                                  n_frames=args.frames, n_contrast=args.contrast)
+            done = run_evaluations(specs, LABELS, jobs=args.jobs, progress=False)
     except MRCError as exc:
         print(f"bench_accuracy: error: {exc}", file=sys.stderr)
         return 1
