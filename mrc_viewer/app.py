@@ -1,33 +1,49 @@
 """The clinician's browser app: load a sequence, pick reference and mask, run MRC, score it.
 
 ``mrc-viewer`` (no arguments) or ``mrc-viewer app [INPUT] [--port N] [--host H]
-[--no-browser] [--workdir DIR] [--max-upload-mb MB]`` serves a Gradio page on
-http://127.0.0.1 only (unless ``--host`` says otherwise) with the Rerun web viewer embedded
-(``gradio_rerun``). The callbacks are plain functions of a per-tab
-:class:`~mrc_viewer.app_session.Session` (:mod:`mrc_viewer.app_session`); this module only
-lays them out and turns their :class:`~mrc.errors.MRCError` into one-line warnings.
+[--no-browser] [--workdir DIR] [--max-upload-mb MB] [--session-ttl-min MIN]
+[--max-runs N]`` serves a Gradio page on http://127.0.0.1 only (unless ``--host`` says
+otherwise) with the Rerun web viewer embedded (``gradio_rerun``).
 
-Gradio is imported inside :func:`build_app` and :func:`main`, after ``GRADIO_TEMP_DIR`` has
-been pointed into the app's working folder, so uploads never land outside it.
+The work is done by plain functions of a per-tab :class:`~mrc_viewer.app_session.Session`
+(:mod:`mrc_viewer.app_session`). This module lays them out (:func:`build_app`, a few short
+layout functions) and connects them through :class:`AppController`, whose methods are the
+Gradio callbacks: they find the tab's session, call the session function, turn an
+:class:`~mrc.errors.MRCError` into a one-line warning and return the page's updates.
+
+Isolation: the file route serves no folder of the working folder (``allowed_paths`` is
+empty); a download is a copy in the session's own folder inside Gradio's upload folder
+(``mrc-sessions/.gradio/mrc-<session id>/``), and :class:`UploadGuard` refuses an upload
+(size, type, file name) before Gradio stores a byte of it. Gradio reads
+``GRADIO_TEMP_DIR`` when the Blocks and the server are made, so :func:`build_app` points
+it into the working folder first.
 """
+
+from __future__ import annotations
 
 import argparse
 import logging
 import os
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
+
+import gradio as gr
+from gradio_rerun import Rerun
+from gradio_rerun.events import SelectionChange, TimelineChange, TimeUpdate
 
 from mrc_viewer import app_session as cb
 
-__all__ = ["build_app", "build_parser", "main"]
+__all__ = ["AppController", "UploadGuard", "build_app", "build_parser", "main"]
 
 log = logging.getLogger("mrc.app")
 
 PROG = "mrc-viewer app"
 _CLICK_MODES = ("set the reference frame", "flag 'roadmap off'", "do nothing")
-_EVENT_GRACE_S = 2.0
+_MULTIPART_SLACK = 1 << 20  # multipart headers around the files of one upload request
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -44,394 +60,746 @@ def build_parser() -> argparse.ArgumentParser:
                    "there, and typed paths must be inside it (default: the current folder)")
     p.add_argument("--max-upload-mb", type=float, default=cb.DEFAULT_MAX_UPLOAD_BYTES / 1024**2,
                    help="largest upload in MiB (default 2048)")
+    p.add_argument("--session-ttl-min", type=float, default=cb.DEFAULT_SESSION_TTL_S / 60,
+                   help="a session idle this long (minutes) is closed and its folder "
+                   "removed; reviews are kept in recordings/ (default 60)")
+    p.add_argument("--max-runs", type=int, default=cb.DEFAULT_MAX_RUNS,
+                   help="runs at once; further runs wait in a queue (default 2)")
     return p
 
 
 def _prepare_workdir(root: Path) -> Path:
     root = root.resolve()
-    (root / cb.SESSIONS_DIR / ".gradio").mkdir(parents=True, exist_ok=True)
-    os.environ["GRADIO_TEMP_DIR"] = str(root / cb.SESSIONS_DIR / ".gradio")
+    (root / cb.SESSIONS_DIR / cb.GRADIO_DIR).mkdir(parents=True, exist_ok=True)
+    os.environ["GRADIO_TEMP_DIR"] = str(root / cb.SESSIONS_DIR / cb.GRADIO_DIR)
     os.environ.setdefault("GRADIO_ANALYTICS_ENABLED", "False")
     os.environ.setdefault("GRADIO_TELEMETRY_ENABLED", "False")
     return root
 
 
-def build_app(root: str | os.PathLike = ".", *, max_upload_bytes: int = cb.DEFAULT_MAX_UPLOAD_BYTES,
-              initial_input: str | None = None):
-    """The Gradio Blocks of the app, serving sessions under ``root``."""
-    root = _prepare_workdir(Path(root))
-    import gradio as gr
-    from gradio_rerun import Rerun
-    from gradio_rerun.events import SelectionChange, TimelineChange, TimeUpdate
+# ---------------------------------------------------------------------------- uploads
 
-    methods = cb.available_methods()
 
+class UploadGuard:
+    """ASGI middleware: an upload is checked before Gradio stores a byte of it.
+
+    On ``POST .../upload`` (Gradio's upload route) a declared ``Content-Length`` over the
+    limit is refused at once (413); the multipart body is read part by part and a file
+    name refused by :func:`~mrc_viewer.app_session.check_upload_name` (NUL, control
+    characters, a path, a type the app does not read) or a body growing over the limit
+    stops the upload (400 or 413): the part is never handed to Gradio, and files Gradio
+    already stored from earlier parts of the same request are deleted.
+
+    Parameters
+    ----------
+    app : ASGI application
+    max_bytes : int
+        Largest upload, all files of one request together.
+    upload_dir : path
+        Gradio's upload folder (where it stores parts as ``tmp*`` files).
+    """
+
+    def __init__(self, app, *, max_bytes: int, upload_dir: str | os.PathLike) -> None:
+        self.app = app
+        self.max_bytes = int(max_bytes)
+        self.upload_dir = Path(upload_dir)
+
+    async def __call__(self, scope, receive, send) -> None:
+        if (scope["type"] != "http" or scope.get("method") != "POST"
+                or not scope.get("path", "").endswith("/upload")):
+            await self.app(scope, receive, send)
+            return
+        headers = dict(scope.get("headers") or [])
+        declared = headers.get(b"content-length", b"")
+        if declared.isdigit() and int(declared) > self.max_bytes + _MULTIPART_SLACK:
+            await _plain_response(send, 413, _too_large(int(declared), self.max_bytes))
+            return
+        scanner = _PartScanner(headers.get(b"content-type", b""), self.max_bytes)
+        started = time.time()
+
+        async def guarded_receive():
+            message = await receive()
+            if message["type"] == "http.request" and scanner.refusal is None:
+                scanner.feed(message.get("body", b""))
+            return {"type": "http.disconnect"} if scanner.refusal else message
+
+        async def guarded_send(message) -> None:
+            if scanner.refusal is None:
+                await send(message)
+
+        try:
+            await self.app(scope, guarded_receive, guarded_send)
+        except Exception:
+            if scanner.refusal is None:
+                raise
+        if scanner.refusal is not None:
+            n = _delete_stored_parts(self.upload_dir, scanner.part_sizes, started)
+            log.warning("upload refused (%s); %d stored part(s) deleted", scanner.refusal[1], n)
+            await _plain_response(send, *scanner.refusal)
+
+
+def _too_large(n_bytes: int, max_bytes: int) -> str:
+    try:
+        cb.check_upload_size(n_bytes, max_bytes)
+    except cb.InputError as exc:
+        return str(exc)
+    return "upload: too large"
+
+
+class _PartScanner:
+    """Reads the part headers of a multipart body as it streams; sets ``refusal``."""
+
+    def __init__(self, content_type: bytes, max_bytes: int) -> None:
+        from python_multipart.multipart import MultipartParser, parse_options_header
+
+        self.refusal: tuple[int, str] | None = None
+        self.part_sizes: list[int] = []
+        self.max_bytes = max_bytes
+        self._total = 0
+        self._field = self._value = b""
+        self._disposition = b""
+        self._parse_options = parse_options_header
+        _, params = parse_options_header(content_type)
+        boundary = params.get(b"boundary")
+        self._parser = None if not boundary else MultipartParser(boundary, {
+            "on_part_begin": self._on_part_begin,
+            "on_part_data": self._on_part_data,
+            "on_header_field": self._on_header_field,
+            "on_header_value": self._on_header_value,
+            "on_header_end": self._on_header_end,
+            "on_headers_finished": self._on_headers_finished,
+        })
+
+    def feed(self, body: bytes) -> None:
+        self._total += len(body)
+        if self._total > self.max_bytes + _MULTIPART_SLACK:
+            self.refusal = (413, _too_large(self._total, self.max_bytes))
+            return
+        if self._parser is None or not body:
+            return
+        try:
+            self._parser.write(body)
+        except cb.InputError as exc:
+            self.refusal = (400, str(exc))
+        except Exception:  # a malformed body: Gradio answers it (400)
+            self._parser = None
+
+    def _on_part_begin(self) -> None:
+        self._disposition = b""
+        self.part_sizes.append(0)
+
+    def _on_part_data(self, data: bytes, start: int, end: int) -> None:
+        self.part_sizes[-1] += end - start
+
+    def _on_header_field(self, data: bytes, start: int, end: int) -> None:
+        self._field += data[start:end]
+
+    def _on_header_value(self, data: bytes, start: int, end: int) -> None:
+        self._value += data[start:end]
+
+    def _on_header_end(self) -> None:
+        if self._field.lower() == b"content-disposition":
+            self._disposition = self._value
+        self._field = self._value = b""
+
+    def _on_headers_finished(self) -> None:
+        _, options = self._parse_options(self._disposition)
+        if b"filename" in options:
+            raw = options[b"filename"]
+            try:
+                name = raw.decode("utf-8")
+            except UnicodeDecodeError:
+                name = raw.decode("latin-1")
+            cb.check_upload_name(name, suffixes=cb.UPLOAD_SUFFIXES)
+
+
+def _delete_stored_parts(upload_dir: Path, sizes: Sequence[int], since: float) -> int:
+    """Gradio's ``tmp*`` files of this request: made since ``since``, of a part's size."""
+    wanted = {n for n in sizes if n > 0}  # a part refused at its name never reached Gradio
+    n = 0
+    for entry in os.scandir(upload_dir) if upload_dir.is_dir() else ():
+        try:
+            st = entry.stat()
+        except OSError:
+            continue
+        if (entry.is_file() and entry.name.startswith("tmp") and st.st_mtime >= since - 1
+                and st.st_size in wanted):
+            Path(entry.path).unlink(missing_ok=True)
+            n += 1
+    return n
+
+
+async def _plain_response(send, status: int, text: str) -> None:
+    body = text.encode("utf-8")
+    await send({"type": "http.response.start", "status": status,
+                "headers": [(b"content-type", b"text/plain; charset=utf-8"),
+                            (b"content-length", str(len(body)).encode())]})
+    await send({"type": "http.response.body", "body": body})
+
+
+# ---------------------------------------------------------------------------- callbacks
+
+
+@dataclass
+class AppController:
+    """The Gradio callbacks of one app: each finds the tab's session and calls
+    :mod:`mrc_viewer.app_session`.
+
+    Parameters
+    ----------
+    root : Path
+        The app's working folder (resolved).
+    registry : SessionRegistry
+        Open sessions; closed on tab close (:meth:`on_unload`) and idle expiry.
+    runs : RunQueue
+        Runs at once (the layout gives the run event the same concurrency limit).
+    max_upload_bytes : int
+    blocks : gr.Blocks or None
+        Set by :func:`build_app`; its streams of finished runs are released
+        (:meth:`release_streams`).
+    """
+
+    root: Path
+    registry: cb.SessionRegistry
+    runs: cb.RunQueue
+    max_upload_bytes: int = cb.DEFAULT_MAX_UPLOAD_BYTES
+    blocks: Any = None
+
+    # ------------------------------------------------------------ plumbing
+
+    def session(self, state: cb.Session | None, request: gr.Request | None = None
+                ) -> cb.Session:
+        """The tab's session: ``state``, or a new one when there is none or it closed."""
+        if state is None or state.closed:
+            state = self.registry.new(getattr(request, "session_hash", None))
+        state.touch()
+        return state
+
+    @staticmethod
     def warn(exc: BaseException) -> str:
+        """A warning toast and the status line for ``exc`` (never a traceback)."""
         msg = cb.describe_error(exc)
         if not isinstance(exc, cb.MRCError):
             log.exception("app callback failed")
         gr.Warning(msg)
         return f"**Error:** {msg}"
 
-    def session_of(state: cb.Session | None) -> cb.Session:
-        return state if state is not None else cb.new_session(root)
+    def release_streams(self, request: gr.Request | None) -> int:
+        """Forget the finished viewer streams of the tab; returns how many went.
 
-    def loaded_updates(s: cb.Session):
-        """Values of the controls that depend on the loaded sequence."""
-        last = max(s.n_frames - 1, 1)
-        resp = s.response
-        lo, hi = (float(resp.image.min()), float(resp.image.max())) if resp else (0.0, 1.0)
-        return (
-            gr.update(maximum=last, value=s.reference),
-            gr.update(maximum=last, value=s.contrast_frames[0]),
-            gr.update(maximum=last, value=s.contrast_frames[-1]),
-            gr.update(minimum=lo, maximum=hi, value=s.threshold if s.threshold is not None
-                      else (resp.threshold if resp else 0.5), step=(hi - lo) / 200 or 0.001),
-            gr.update(value=s.min_size),
-            cb.mask_overlay(s),
-            cb.editor_value(s),
-            ", ".join(map(str, sorted(s.flags))) or "none",
-        )
+        Gradio (6.33) keeps every chunk a streaming event yielded, per tab and run, until
+        the tab closes (``Blocks.pending_streams``): 10-20 MB a run. A stream that ended
+        has been handed to the viewer; a new stream of the same tab replaces it, so it is
+        dropped when the next one starts.
+        """
+        key = getattr(request, "session_hash", None)
+        runs = getattr(self.blocks, "pending_streams", {}).get(key) if key else None
+        if not runs:
+            return 0
+        done = [run for run, streams in list(runs.items())
+                if all(getattr(s, "ended", False) for s in streams.values())]
+        for run in done:
+            runs.pop(run, None)
+        return len(done)
 
-    n_loaded = 8
+    # ------------------------------------------------------------ load
 
-    def mask_updates(s: cb.Session, *, editor: bool = True):
-        return (cb.mask_overlay(s), cb.editor_value(s) if editor else gr.skip())
+    def _finish_load(self, s: cb.Session, load: Callable[[], str]):
+        try:
+            text = load()
+        except Exception as exc:  # the loader's one-line message, never a traceback
+            return (s, self.warn(exc), *[gr.skip()] * len(_LOADED))
+        return (s, text, *loaded_updates(s))
 
-    with gr.Blocks(title="MRC: dynamic roadmaps") as demo:
-        state = gr.State(None)
-        gr.Markdown(
-            "## MRC · vascular respiratory motion compensation (dynamic roadmaps)\n"
-            "1 load a sequence · 2 check the reference frame and the contrasted frames · "
-            "3 check the vessel mask · 4 run · 5 grade it and export. "
-            "Served on this machine only; files stay in the app's working folder."
-        )
-        with gr.Row():
-            with gr.Column(scale=2, min_width=420):
-                with gr.Tab("1 · Load"):
-                    demo_btn = gr.Button("Load the demo phantom", variant="primary",
-                                         elem_id="load-demo")
-                    upload = gr.File(label="or upload a cine (DICOM, video, PNG/TIFF frames, "
-                                     ".npy/.npz; several files = one folder)",
-                                     file_count="multiple", elem_id="upload")
-                    with gr.Row():
-                        path_box = gr.Textbox(label="or a file/folder in the working folder",
-                                              placeholder="e.g. data/run1.dcm", scale=4)
-                        path_btn = gr.Button("Open", scale=1)
-                with gr.Tab("2 · Reference"):
-                    ref_slider = gr.Slider(0, 1, step=1, value=0, label="reference frame",
-                                           elem_id="ref-slider")
-                    with gr.Row():
-                        cf_first = gr.Slider(0, 1, step=1, value=0,
-                                             label="first contrasted frame")
-                        cf_last = gr.Slider(0, 1, step=1, value=1,
-                                            label="last contrasted frame")
-                    click_mode = gr.Radio(list(_CLICK_MODES), value=_CLICK_MODES[0],
-                                          label="a click on the viewer's timeline will",
-                                          elem_id="click-mode")
-                with gr.Tab("3 · Mask"):
-                    with gr.Row():
-                        thr = gr.Slider(0, 1, value=0.5, label="threshold (automatic mask)")
-                        min_size = gr.Number(value=100, precision=0, minimum=0,
-                                             label="minimum component size, pixels")
-                    suggest_btn = gr.Button("Suggest the mask again")
-                    overlay = gr.Image(label="mask over the reference frame: click a vessel "
-                                       "to add or drop it", interactive=False, type="numpy",
-                                       elem_id="mask-overlay", height=420)
-                    editor = gr.ImageEditor(
-                        label="paint (brush) or erase (eraser) the mask; it is saved on "
-                        "every stroke", type="numpy", image_mode="RGBA", format="png",
-                        sources=(), transforms=(), elem_id="mask-editor",
-                        brush=gr.Brush(colors=["#ff3c28"], color_mode="fixed",
-                                       default_size=6),
-                        eraser=gr.Eraser(default_size=10),
-                        layers=gr.LayerOptions(allow_additional_layers=False,
-                                               layers=["mask"]),
-                        canvas_size=(512, 512), height=460,
-                    )
-                    apply_btn = gr.Button("Use the painted mask", elem_id="apply-paint")
-                    mask_file = gr.File(label="or upload a mask PNG (nonzero = vessel)",
-                                        file_types=[".png", ".tif", ".tiff"])
-                with gr.Tab("4 · Run"):
-                    method = gr.Dropdown(methods, value="mrc", label="method")
-                    preset = gr.Radio(["paper", "robust"], value="paper", label="preset")
-                    rho = gr.Slider(0.0, 0.99, value=0.9, step=0.01,
-                                    label="rho_th (Pearson threshold, paper 0.9)")
-                    with gr.Row():
-                        nv = gr.Number(value=300, precision=0, minimum=1,
-                                       label="vascular corners (paper 300)")
-                        nn = gr.Number(value=500, precision=0, minimum=1,
-                                       label="non-vascular corners (paper 500)")
-                    gof = gr.Checkbox(value=True, label="Gaussian outlier filter (paper: on)")
-                    run_btn = gr.Button("Run", variant="primary", elem_id="run")
-                    summary = gr.Markdown("No run yet.", elem_id="run-summary")
-                with gr.Tab("5 · Score & export"):
-                    reviewer = gr.Textbox(label="reviewer", elem_id="reviewer")
-                    grade = gr.Slider(0, 5, step=0.5, value=3, label="grade 0-5 (Table III)",
-                                      elem_id="grade")
-                    comment = gr.Textbox(label="comment (optional)", lines=2)
-                    flags_box = gr.Textbox(label="frames flagged 'roadmap off' (choose "
-                                           "\"flag\" in tab 2, click the timeline)",
-                                           value="none", interactive=False,
-                                           elem_id="flags")
-                    save_btn = gr.Button("Save the review", elem_id="save-review")
-                    export_btn = gr.Button("Export recording, mask and review",
-                                           elem_id="export")
-                    exported = gr.File(label="exported files", file_count="multiple",
-                                       interactive=False, elem_id="exported")
-            with gr.Column(scale=3):
-                viewer = Rerun(streaming=True, height=760, elem_id="viewer",
-                               panel_states={"blueprint": "collapsed",
-                                             "selection": "collapsed", "time": "expanded"})
-                status = gr.Markdown("No sequence loaded.", elem_id="status")
+    def on_demo(self, state, request: gr.Request, progress=gr.Progress()):
+        s = self.session(state, request)
+        return self._finish_load(s, lambda: cb.load_demo(s, progress=progress))
 
-        loaded_outputs = [ref_slider, cf_first, cf_last, thr, min_size, overlay, editor,
-                          flags_box]
+    def on_upload(self, state, files, request: gr.Request, progress=gr.Progress()):
+        s = self.session(state, request)
+        if not files:
+            return (s, gr.skip(), *[gr.skip()] * len(_LOADED))
+        paths = [getattr(f, "name", f) for f in files]
 
-        # ------------------------------------------------------------ load
-
-        def finish_load(s: cb.Session, load):
+        def load() -> str:
             try:
-                text = load()
-            except Exception as exc:  # the loader's one-line message, never a traceback
-                return (s, warn(exc), *[gr.skip()] * n_loaded)
-            return (s, text, *loaded_updates(s))
+                return cb.load_uploads(s, paths, max_bytes=self.max_upload_bytes,
+                                       progress=progress)
+            finally:  # moved into the session when accepted; deleted when refused
+                cb.discard_uploads(self.root, paths)
 
-        def on_demo(state, progress=gr.Progress()):
-            s = session_of(state)
-            return finish_load(s, lambda: cb.load_demo(s, progress=progress))
+        return self._finish_load(s, load)
 
-        def on_upload(state, files, progress=gr.Progress()):
-            s = session_of(state)
-            if not files:
-                return (s, gr.skip(), *[gr.skip()] * n_loaded)
-            paths = [getattr(f, "name", f) for f in files]
-            return finish_load(s, lambda: cb.load_uploads(
-                s, paths, max_bytes=max_upload_bytes, progress=progress))
+    def on_path(self, state, text, request: gr.Request, progress=gr.Progress()):
+        s = self.session(state, request)
 
-        def on_path(state, text, progress=gr.Progress()):
-            s = session_of(state)
+        def load() -> str:
+            if (text or "").strip() == "demo":
+                return cb.load_demo(s, progress=progress)
+            return cb.load_input(s, cb.resolve_user_path(self.root, text), progress=progress)
 
-            def load():
-                if (text or "").strip() == "demo":
-                    return cb.load_demo(s, progress=progress)
-                return cb.load_input(s, cb.resolve_user_path(root, text), progress=progress)
+        return self._finish_load(s, load)
 
-            return finish_load(s, load)
+    def stream_preview(self, state, request: gr.Request):
+        if state is None or not state.loaded:
+            return
+        self.release_streams(request)
+        yield from cb.preview_recording(state)
 
-        def stream_preview(state):
-            if state is None or not state.loaded:
-                return
-            state.ignore_events_until = float("inf")
-            try:
-                yield from cb.preview_recording(state)
-            finally:
-                state.ignore_events_until = time.monotonic() + _EVENT_GRACE_S
+    # ------------------------------------------------------------ reference
 
-        common = dict(outputs=[state, status, *loaded_outputs])
-        demo_btn.click(on_demo, [state], **common).then(stream_preview, [state], [viewer])
-        upload.upload(on_upload, [state, upload], **common).then(stream_preview, [state],
-                                                                  [viewer])
-        path_btn.click(on_path, [state, path_box], **common).then(stream_preview, [state],
-                                                                   [viewer])
-        path_box.submit(on_path, [state, path_box], **common).then(stream_preview, [state],
-                                                                   [viewer])
+    def on_reference(self, state, frame, request: gr.Request):
+        s = self.session(state, request)
+        if not s.loaded or int(frame) == s.reference:
+            return (s, gr.skip(), gr.skip(), gr.skip(), gr.skip())
+        try:
+            text = cb.set_reference(s, frame)
+        except Exception as exc:
+            return (s, self.warn(exc), gr.update(value=s.reference), gr.skip(), gr.skip())
+        return (s, text, gr.skip(), *mask_updates(s))
 
-        # ------------------------------------------------------------ reference
+    def on_range(self, state, first, last, request: gr.Request):
+        s = self.session(state, request)
+        if not s.loaded:
+            return (s, gr.skip(), gr.skip(), gr.skip(), gr.skip())
+        try:
+            text = cb.set_contrast_range(s, first, last)
+        except Exception as exc:
+            return (s, self.warn(exc), gr.skip(), gr.skip(), gr.skip())
+        return (s, text, gr.update(value=s.reference), *mask_updates(s))
 
-        def on_reference(state, frame):
-            s = session_of(state)
-            if not s.loaded or int(frame) == s.reference:
-                return (s, gr.skip(), gr.skip(), gr.skip(), gr.skip())
-            try:
-                text = cb.set_reference(s, frame)
-            except Exception as exc:
-                return (s, warn(exc), gr.update(value=s.reference), gr.skip(), gr.skip())
-            return (s, text, gr.skip(), *mask_updates(s))
-
-        ref_slider.change(on_reference, [state, ref_slider],
-                          [state, status, ref_slider, overlay, editor],
-                          trigger_mode="always_last")
-
-        def on_range(state, first, last):
-            s = session_of(state)
-            if not s.loaded:
-                return (s, gr.skip(), gr.skip(), gr.skip(), gr.skip())
-            try:
-                text = cb.set_contrast_range(s, first, last)
-            except Exception as exc:
-                return (s, warn(exc), gr.skip(), gr.skip(), gr.skip())
-            return (s, text, gr.update(value=s.reference), *mask_updates(s))
-
-        for sl in (cf_first, cf_last):
-            sl.change(on_range, [state, cf_first, cf_last],
-                      [state, status, ref_slider, overlay, editor], trigger_mode="always_last")
-
-        def on_time(state, mode, evt: TimeUpdate):
-            s = session_of(state)
-            log.debug("viewer time_update %s (mode %s)", evt.payload.time, mode)
-            skip = (s, gr.skip(), gr.skip(), gr.skip(), gr.skip(), gr.skip())
-            t = float(evt.payload.time)
-            # playback moves the time in fractions of a frame; a click lands on a frame
-            if (not s.loaded or s.running or (s.playing and t != round(t))
-                    or time.monotonic() < s.ignore_events_until):
+    def on_time(self, state, mode, evt: TimeUpdate, request: gr.Request):
+        s = self.session(state, request)
+        skip = (s, gr.skip(), gr.skip(), gr.skip(), gr.skip(), gr.skip())
+        t = float(evt.payload.time)
+        why = "no sequence" if not s.loaded else "a run in progress" if s.running else (
+            "playback" if s.playing and t != round(t) else
+            s.gate.accept(getattr(evt.payload, "recording_id", None)))
+        log.debug("viewer time_update %s (mode %s): %s", t, mode, why or "taken as a click")
+        if why:
+            return skip
+        frame = cb.frame_of_time(s, t)
+        try:
+            if mode == _CLICK_MODES[1]:
+                flags = cb.toggle_flag(s, frame)
+                return (s, f"frame {frame} {'flagged' if frame in s.flags else 'unflagged'}"
+                        " 'roadmap off'", gr.skip(), ", ".join(map(str, flags)) or "none",
+                        gr.skip(), gr.skip())
+            if mode != _CLICK_MODES[0] or frame == s.reference:
                 return skip
-            frame = cb.frame_of_time(s, evt.payload.time)
+            if frame not in s.contrast_frames:
+                return (s, f"frame {frame} is not a contrasted frame "
+                        f"({s.contrast_frames[0]}-{s.contrast_frames[-1]}): the reference "
+                        "is unchanged", gr.skip(), gr.skip(), gr.skip(), gr.skip())
+            text = cb.set_reference(s, frame)
+        except Exception as exc:
+            return (s, self.warn(exc), gr.skip(), gr.skip(), gr.skip(), gr.skip())
+        return (s, text, gr.update(value=s.reference), gr.skip(), *mask_updates(s))
+
+    def on_timeline(self, state, evt: TimelineChange, request: gr.Request):
+        s = self.session(state, request)
+        s.timeline = evt.payload.timeline
+        return s
+
+    def on_play(self, state, request: gr.Request):
+        s = self.session(state, request)
+        s.playing = True
+        return s
+
+    def on_pause(self, state, request: gr.Request):
+        s = self.session(state, request)
+        s.playing = False
+        return s
+
+    # ------------------------------------------------------------ mask
+
+    def _mask_call(self, s: cb.Session, fn: Callable[[cb.Session], str], *,
+                   editor: bool = True):
+        try:
+            text = fn(s)
+        except Exception as exc:
+            return (s, self.warn(exc), gr.skip(), gr.skip())
+        return (s, text, *mask_updates(s, editor=editor))
+
+    def on_suggest(self, state, threshold, min_size, request: gr.Request):
+        s = self.session(state, request)
+        return self._mask_call(s, lambda ss: cb.suggest_mask(ss, threshold=threshold,
+                                                             min_size=min_size))
+
+    def on_overlay_click(self, state, evt: gr.SelectData, request: gr.Request):
+        s = self.session(state, request)
+        x, y = evt.index[0], evt.index[1]
+        return self._mask_call(s, lambda ss: cb.toggle_component(ss, x, y))
+
+    def on_viewer_select(self, state, evt: SelectionChange, request: gr.Request):
+        s = self.session(state, request)
+        for item in evt.payload.items:
+            path = getattr(item, "entity_path", "") or ""
+            pos = getattr(item, "position", None)
+            if path.startswith("/reference") and pos is not None and not s.running:
+                return self._mask_call(s, lambda ss, p=pos: cb.toggle_component(ss, p[0], p[1]))
+        return (s, gr.skip(), gr.skip(), gr.skip())
+
+    def on_paint(self, state, value, request: gr.Request):
+        # the editor is not an output here: updating it would reload its layer and lose
+        # strokes made while the event runs
+        s = self.session(state, request)
+        return self._mask_call(s, lambda ss: cb.apply_painting(ss, value))[:3]
+
+    def on_apply_paint(self, state, value, request: gr.Request):
+        s = self.session(state, request)
+        return self._mask_call(s, lambda ss: cb.apply_painting(ss, value, force=True))[:3]
+
+    def on_mask_file(self, state, file, request: gr.Request):
+        s = self.session(state, request)
+        path = getattr(file, "name", file)
+
+        def upload(ss: cb.Session) -> str:
             try:
-                if mode == _CLICK_MODES[1]:
-                    flags = cb.toggle_flag(s, frame)
-                    return (s, f"frame {frame} {'flagged' if frame in s.flags else 'unflagged'}"
-                            " 'roadmap off'", gr.skip(), ", ".join(map(str, flags)) or "none",
-                            gr.skip(), gr.skip())
-                if mode != _CLICK_MODES[0] or frame == s.reference:
-                    return skip
-                if frame not in s.contrast_frames:
-                    return (s, f"frame {frame} is not a contrasted frame "
-                            f"({s.contrast_frames[0]}-{s.contrast_frames[-1]}): the reference "
-                            "is unchanged", gr.skip(), gr.skip(), gr.skip(), gr.skip())
-                text = cb.set_reference(s, frame)
-            except Exception as exc:
-                return (s, warn(exc), gr.skip(), gr.skip(), gr.skip(), gr.skip())
-            return (s, text, gr.update(value=s.reference), gr.skip(), *mask_updates(s))
-
-        viewer.time_update(on_time, [state, click_mode],
-                           [state, status, ref_slider, flags_box, overlay, editor],
-                           trigger_mode="always_last")
-
-        def on_timeline(state, evt: TimelineChange):
-            s = session_of(state)
-            s.timeline = evt.payload.timeline
-            return s
-
-        viewer.timeline_change(on_timeline, [state], [state], trigger_mode="always_last")
-
-        def on_play(state):
-            s = session_of(state)
-            s.playing = True
-            return s
-
-        def on_pause(state):
-            s = session_of(state)
-            s.playing = False
-            return s
-
-        viewer.play(on_play, [state], [state], trigger_mode="always_last")
-        viewer.pause(on_pause, [state], [state], trigger_mode="always_last")
-
-        # ------------------------------------------------------------ mask
-
-        def mask_call(state, fn, *, editor_too: bool = True):
-            s = session_of(state)
-            try:
-                text = fn(s)
-            except Exception as exc:
-                return (s, warn(exc), gr.skip(), gr.skip())
-            return (s, text, *mask_updates(s, editor=editor_too))
-
-        mask_outputs = [state, status, overlay, editor]
-        suggest_btn.click(lambda st, t, m: mask_call(st, lambda s: cb.suggest_mask(
-            s, threshold=t, min_size=m)), [state, thr, min_size], mask_outputs)
-        thr.release(lambda st, t, m: mask_call(st, lambda s: cb.suggest_mask(
-            s, threshold=t, min_size=m)), [state, thr, min_size], mask_outputs,
-            trigger_mode="always_last")
-        min_size.submit(lambda st, t, m: mask_call(st, lambda s: cb.suggest_mask(
-            s, threshold=t, min_size=m)), [state, thr, min_size], mask_outputs)
-
-        def on_overlay_click(state, evt: gr.SelectData):
-            x, y = evt.index[0], evt.index[1]
-            return mask_call(state, lambda s: cb.toggle_component(s, x, y))
-
-        overlay.select(on_overlay_click, [state], mask_outputs)
-
-        def on_viewer_select(state, evt: SelectionChange):
-            s = session_of(state)
-            for item in evt.payload.items:
-                path = getattr(item, "entity_path", "") or ""
-                pos = getattr(item, "position", None)
-                if path.startswith("/reference") and pos is not None and not s.running:
-                    return mask_call(s, lambda ss, p=pos: cb.toggle_component(ss, p[0], p[1]))
-            return (s, gr.skip(), gr.skip(), gr.skip())
-
-        viewer.selection_change(on_viewer_select, [state], mask_outputs,
-                                trigger_mode="always_last")
-
-        def on_paint(state, value, force=False):
-            # the editor is not an output here: updating it would reload its layer and lose
-            # strokes made while the event runs
-            return mask_call(state, lambda s: cb.apply_painting(s, value, force=force))[:3]
-
-        paint_outputs = [state, status, overlay]
-        editor.input(on_paint, [state, editor], paint_outputs, trigger_mode="always_last",
-                     show_progress="hidden")
-        apply_btn.click(lambda st, v: on_paint(st, v, True), [state, editor], paint_outputs)
-        mask_file.upload(lambda st, f: mask_call(st, lambda s: cb.upload_mask(
-            s, getattr(f, "name", f))), [state, mask_file], mask_outputs)
-
-        # ------------------------------------------------------------ run
-
-        def on_run(state, m, pre, r, a, b, g, progress=gr.Progress()):
-            s = session_of(state)
-            s.last_error = ""
-            try:
-                cfg = cb.build_config(pre, rho_th=r, vascular_corners=a,
-                                      nonvascular_corners=b, gof=g)
-                s.ignore_events_until = float("inf")
-                yield from cb.run_live(s, m or "mrc", cfg, on_progress=lambda i, n: progress(
-                    i / n, desc=f"frame {i}/{n}"))
-            except Exception as exc:
-                s.last_error = warn(exc)
+                if path:
+                    cb.check_upload_name(Path(path).name, suffixes=cb.MASK_SUFFIXES)
+                return cb.upload_mask(ss, path)
             finally:
-                s.ignore_events_until = time.monotonic() + _EVENT_GRACE_S
+                if path:
+                    cb.discard_uploads(self.root, [path])
 
-        def after_run(state):
-            s = session_of(state)
-            if getattr(s, "last_error", ""):
-                return s, s.last_error, gr.skip()
-            if s.run is None:
-                return s, gr.skip(), gr.skip()
-            return (s, f"recorded {s.run.recording.name} ({s.run.n_bytes / 1e6:.1f} MB)",
-                    cb.run_summary(s))
+        return self._mask_call(s, upload)
 
-        run_btn.click(on_run, [state, method, preset, rho, nv, nn, gof], [viewer]).then(
-            after_run, [state], [state, status, summary])
+    # ------------------------------------------------------------ run
 
-        def on_preset(p):
-            cfg = cb.build_config(p)
-            return cfg.rho_th, cfg.max_vascular_corners, cfg.max_nonvascular_corners, cfg.gof
+    def on_run_requested(self, state, request: gr.Request):
+        """Before the queued run: its place in the queue, shown when it has to wait."""
+        s = self.session(state, request)
+        s.last_error = ""
+        message = self.runs.busy_message(self.runs.request(s.session_id))
+        return s, message or gr.skip()
 
-        preset.change(on_preset, [preset], [rho, nv, nn, gof])
+    def on_run(self, state, method, preset, rho, n_vascular, n_nonvascular, gof,
+               request: gr.Request, progress=gr.Progress()):
+        s = self.session(state, request)
+        self.runs.started(s.session_id)
+        try:
+            cfg = cb.build_config(preset, rho_th=rho, vascular_corners=n_vascular,
+                                  nonvascular_corners=n_nonvascular, gof=gof)
+            self.release_streams(request)
+            yield from cb.run_live(s, method or "mrc", cfg, on_progress=lambda i, n: progress(
+                i / n, desc=f"frame {i}/{n}"))
+        except Exception as exc:
+            s.last_error = self.warn(exc)
+        finally:
+            self.runs.finished(s.session_id)
 
-        # ------------------------------------------------------------ review
+    def after_run(self, state, request: gr.Request):
+        s = self.session(state, request)
+        if s.last_error:
+            return s, s.last_error, gr.skip()
+        if s.run is None:
+            return s, gr.skip(), gr.skip()
+        return (s, f"recorded {s.run.recording.name} ({s.run.n_bytes / 1e6:.1f} MB)",
+                cb.run_summary(s))
 
-        def on_save(state, who, g, text):
-            s = session_of(state)
-            try:
-                js, cs = cb.save_session_review(s, who, g, text)
-            except Exception as exc:
-                return s, warn(exc)
-            return s, f"review saved: {js.name} and {cs.name}"
+    @staticmethod
+    def on_preset(preset):
+        cfg = cb.build_config(preset)
+        return cfg.rho_th, cfg.max_vascular_corners, cfg.max_nonvascular_corners, cfg.gof
 
-        save_btn.click(on_save, [state, reviewer, grade, comment], [state, status])
+    # ------------------------------------------------------------ review
 
-        def on_export(state, who):
-            s = session_of(state)
-            try:
-                files = cb.export_session(s, who)
-            except Exception as exc:
-                return s, warn(exc), gr.skip()
-            return (s, "exported to recordings/: " + ", ".join(f.name for f in files),
-                    [str(f) for f in files])
+    def on_save(self, state, reviewer, grade, comment, request: gr.Request):
+        s = self.session(state, request)
+        try:
+            js, cs = cb.save_session_review(s, reviewer, grade, comment)
+        except Exception as exc:
+            return s, self.warn(exc)
+        return s, f"review saved: {js.name} and {cs.name}"
 
-        export_btn.click(on_export, [state, reviewer], [state, status, exported])
+    def on_export(self, state, reviewer, request: gr.Request):
+        s = self.session(state, request)
+        try:
+            files = cb.export_session(s, reviewer)
+            offered = cb.download_copies(s, files)
+        except Exception as exc:
+            return s, self.warn(exc), gr.skip()
+        return (s, "exported to recordings/: " + ", ".join(f.name for f in files),
+                [str(f) for f in offered])
 
-        if initial_input:
-            def on_start(state, progress=gr.Progress()):
-                return on_path(state, initial_input, progress)
+    # ------------------------------------------------------------ session end
 
-            demo.load(on_start, [state], **common).then(stream_preview, [state], [viewer])
+    def on_unload(self, request: gr.Request):
+        """The tab was closed or reloaded: its session ends (its run, if any, first)."""
+        key = getattr(request, "session_hash", None)
+        if key:
+            self.registry.close_key(key, "the browser tab was closed")
 
+    def on_state_deleted(self, state) -> None:
+        """Gradio dropped the tab's state (expiry): close the session it held."""
+        if isinstance(state, cb.Session):
+            self.runs.finished(state.session_id)
+            self.registry.close(state, "expired")
+
+
+# ---------------------------------------------------------------------------- page updates
+
+
+_LOADED = ("ref_slider", "cf_first", "cf_last", "thr", "min_size", "overlay", "editor",
+           "flags_box")
+
+
+def loaded_updates(s: cb.Session) -> tuple:
+    """Values of the controls that depend on the loaded sequence (in ``_LOADED`` order)."""
+    last = max(s.n_frames - 1, 1)
+    resp = s.response
+    lo, hi = (float(resp.image.min()), float(resp.image.max())) if resp else (0.0, 1.0)
+    threshold = s.threshold if s.threshold is not None else (resp.threshold if resp else 0.5)
+    return (
+        gr.update(maximum=last, value=s.reference),
+        gr.update(maximum=last, value=s.contrast_frames[0]),
+        gr.update(maximum=last, value=s.contrast_frames[-1]),
+        gr.update(minimum=lo, maximum=hi, value=threshold, step=(hi - lo) / 200 or 0.001),
+        gr.update(value=s.min_size),
+        cb.mask_overlay(s),
+        cb.editor_value(s),
+        ", ".join(map(str, sorted(s.flags))) or "none",
+    )
+
+
+def mask_updates(s: cb.Session, *, editor: bool = True) -> tuple:
+    """The overlay image and (unless ``editor`` is False) the mask editor."""
+    return (cb.mask_overlay(s), cb.editor_value(s) if editor else gr.skip())
+
+
+# ---------------------------------------------------------------------------- layout
+
+
+class _Page(dict):
+    """The page's components by name (``page.status`` or ``page["status"]``)."""
+
+    __getattr__ = dict.__getitem__
+
+
+def _load_tab(page: _Page) -> None:
+    with gr.Tab("1 · Load"):
+        page["demo_btn"] = gr.Button("Load the demo phantom", variant="primary",
+                                     elem_id="load-demo")
+        page["upload"] = gr.File(label="or upload a cine (DICOM, video, PNG/TIFF frames, "
+                                 ".npy/.npz; several files = one folder)",
+                                 file_count="multiple", elem_id="upload")
+        with gr.Row():
+            page["path_box"] = gr.Textbox(label="or a file/folder in the working folder",
+                                          placeholder="e.g. data/run1.dcm", scale=4)
+            page["path_btn"] = gr.Button("Open", scale=1)
+
+
+def _reference_tab(page: _Page) -> None:
+    with gr.Tab("2 · Reference"):
+        page["ref_slider"] = gr.Slider(0, 1, step=1, value=0, label="reference frame",
+                                       elem_id="ref-slider")
+        with gr.Row():
+            page["cf_first"] = gr.Slider(0, 1, step=1, value=0, label="first contrasted frame")
+            page["cf_last"] = gr.Slider(0, 1, step=1, value=1, label="last contrasted frame")
+        page["click_mode"] = gr.Radio(list(_CLICK_MODES), value=_CLICK_MODES[0],
+                                      label="a click on the viewer's timeline will",
+                                      elem_id="click-mode")
+
+
+def _mask_tab(page: _Page) -> None:
+    with gr.Tab("3 · Mask"):
+        with gr.Row():
+            page["thr"] = gr.Slider(0, 1, value=0.5, label="threshold (automatic mask)")
+            page["min_size"] = gr.Number(value=100, precision=0, minimum=0,
+                                         label="minimum component size, pixels")
+        page["suggest_btn"] = gr.Button("Suggest the mask again")
+        page["overlay"] = gr.Image(label="mask over the reference frame: click a vessel to "
+                                   "add or drop it", interactive=False, type="numpy",
+                                   elem_id="mask-overlay", height=420)
+        page["editor"] = gr.ImageEditor(
+            label="paint (brush) or erase (eraser) the mask; it is saved on every stroke",
+            type="numpy", image_mode="RGBA", format="png", sources=(), transforms=(),
+            elem_id="mask-editor",
+            brush=gr.Brush(colors=["#ff3c28"], color_mode="fixed", default_size=6),
+            eraser=gr.Eraser(default_size=10),
+            layers=gr.LayerOptions(allow_additional_layers=False, layers=["mask"]),
+            canvas_size=(512, 512), height=460,
+        )
+        page["apply_btn"] = gr.Button("Use the painted mask", elem_id="apply-paint")
+        page["mask_file"] = gr.File(label="or upload a mask PNG (nonzero = vessel)",
+                                    file_types=sorted(cb.MASK_SUFFIXES))
+
+
+def _run_tab(page: _Page) -> None:
+    with gr.Tab("4 · Run"):
+        page["method"] = gr.Dropdown(cb.available_methods(), value="mrc", label="method")
+        page["preset"] = gr.Radio(["paper", "robust"], value="paper", label="preset")
+        page["rho"] = gr.Slider(0.0, 0.99, value=0.9, step=0.01,
+                                label="rho_th (Pearson threshold, paper 0.9)")
+        with gr.Row():
+            page["nv"] = gr.Number(value=300, precision=0, minimum=1,
+                                   label="vascular corners (paper 300)")
+            page["nn"] = gr.Number(value=500, precision=0, minimum=1,
+                                   label="non-vascular corners (paper 500)")
+        page["gof"] = gr.Checkbox(value=True, label="Gaussian outlier filter (paper: on)")
+        page["run_btn"] = gr.Button("Run", variant="primary", elem_id="run")
+        page["summary"] = gr.Markdown("No run yet.", elem_id="run-summary")
+
+
+def _review_tab(page: _Page) -> None:
+    with gr.Tab("5 · Score & export"):
+        page["reviewer"] = gr.Textbox(label="reviewer", elem_id="reviewer")
+        page["grade"] = gr.Slider(0, 5, step=0.5, value=3, label="grade 0-5 (Table III)",
+                                  elem_id="grade")
+        page["comment"] = gr.Textbox(label="comment (optional)", lines=2)
+        page["flags_box"] = gr.Textbox(label="frames flagged 'roadmap off' (choose \"flag\" "
+                                       "in tab 2, click the timeline)", value="none",
+                                       interactive=False, elem_id="flags")
+        page["save_btn"] = gr.Button("Save the review", elem_id="save-review")
+        page["export_btn"] = gr.Button("Export recording, mask and review", elem_id="export")
+        page["exported"] = gr.File(label="exported files", file_count="multiple",
+                                   interactive=False, elem_id="exported")
+
+
+def _viewer_column(page: _Page) -> None:
+    page["viewer"] = Rerun(streaming=True, height=760, elem_id="viewer",
+                           panel_states={"blueprint": "collapsed", "selection": "collapsed",
+                                         "time": "expanded"})
+    page["status"] = gr.Markdown("No sequence loaded.", elem_id="status")
+
+
+_INTRO = ("## MRC · vascular respiratory motion compensation (dynamic roadmaps)\n"
+          "1 load a sequence · 2 check the reference frame and the contrasted frames · "
+          "3 check the vessel mask · 4 run · 5 grade it and export. "
+          "Served on this machine only; files stay in the app's working folder.")
+
+
+def _layout(page: _Page) -> None:
+    gr.Markdown(_INTRO)
+    with gr.Row():
+        with gr.Column(scale=2, min_width=420):
+            _load_tab(page)
+            _reference_tab(page)
+            _mask_tab(page)
+            _run_tab(page)
+            _review_tab(page)
+        with gr.Column(scale=3):
+            _viewer_column(page)
+
+
+# ---------------------------------------------------------------------------- events
+
+
+def _wire_load(p: _Page, ctl: AppController, initial_input: str | None) -> None:
+    loaded = dict(outputs=[p.state, p.status, *(p[k] for k in _LOADED)])
+    preview = dict(fn=ctl.stream_preview, inputs=[p.state], outputs=[p.viewer])
+    p.demo_btn.click(ctl.on_demo, [p.state], **loaded).then(**preview)
+    p.upload.upload(ctl.on_upload, [p.state, p.upload], **loaded).then(**preview)
+    p.path_btn.click(ctl.on_path, [p.state, p.path_box], **loaded).then(**preview)
+    p.path_box.submit(ctl.on_path, [p.state, p.path_box], **loaded).then(**preview)
+    if initial_input:
+        start = gr.Textbox(initial_input, visible=False)
+        p.demo.load(ctl.on_path, [p.state, start], **loaded).then(**preview)
+
+
+def _wire_reference(p: _Page, ctl: AppController) -> None:
+    always = dict(trigger_mode="always_last")
+    p.ref_slider.change(ctl.on_reference, [p.state, p.ref_slider],
+                        [p.state, p.status, p.ref_slider, p.overlay, p.editor], **always)
+    for slider in (p.cf_first, p.cf_last):
+        slider.change(ctl.on_range, [p.state, p.cf_first, p.cf_last],
+                      [p.state, p.status, p.ref_slider, p.overlay, p.editor], **always)
+    p.viewer.time_update(ctl.on_time, [p.state, p.click_mode],
+                         [p.state, p.status, p.ref_slider, p.flags_box, p.overlay, p.editor],
+                         **always)
+    p.viewer.timeline_change(ctl.on_timeline, [p.state], [p.state], **always)
+    p.viewer.play(ctl.on_play, [p.state], [p.state], **always)
+    p.viewer.pause(ctl.on_pause, [p.state], [p.state], **always)
+
+
+def _wire_mask(p: _Page, ctl: AppController) -> None:
+    mask_out = [p.state, p.status, p.overlay, p.editor]
+    suggest = [p.state, p.thr, p.min_size]
+    p.suggest_btn.click(ctl.on_suggest, suggest, mask_out)
+    p.thr.release(ctl.on_suggest, suggest, mask_out, trigger_mode="always_last")
+    p.min_size.submit(ctl.on_suggest, suggest, mask_out)
+    p.overlay.select(ctl.on_overlay_click, [p.state], mask_out)
+    p.viewer.selection_change(ctl.on_viewer_select, [p.state], mask_out,
+                              trigger_mode="always_last")
+    paint_out = [p.state, p.status, p.overlay]
+    p.editor.input(ctl.on_paint, [p.state, p.editor], paint_out, trigger_mode="always_last",
+                   show_progress="hidden")
+    p.apply_btn.click(ctl.on_apply_paint, [p.state, p.editor], paint_out)
+    p.mask_file.upload(ctl.on_mask_file, [p.state, p.mask_file], mask_out)
+
+
+def _wire_run(p: _Page, ctl: AppController) -> None:
+    settings = [p.method, p.preset, p.rho, p.nv, p.nn, p.gof]
+    (p.run_btn.click(ctl.on_run_requested, [p.state], [p.state, p.status], queue=False)
+     .then(ctl.on_run, [p.state, *settings], [p.viewer], concurrency_limit=ctl.runs.limit,
+           concurrency_id="run")
+     .then(ctl.after_run, [p.state], [p.state, p.status, p.summary]))
+    p.preset.change(ctl.on_preset, [p.preset], [p.rho, p.nv, p.nn, p.gof])
+
+
+def _wire_review(p: _Page, ctl: AppController) -> None:
+    p.save_btn.click(ctl.on_save, [p.state, p.reviewer, p.grade, p.comment],
+                     [p.state, p.status])
+    p.export_btn.click(ctl.on_export, [p.state, p.reviewer], [p.state, p.status, p.exported])
+
+
+def build_app(root: str | os.PathLike = ".", *,
+              max_upload_bytes: int = cb.DEFAULT_MAX_UPLOAD_BYTES,
+              initial_input: str | None = None,
+              session_ttl_s: float = cb.DEFAULT_SESSION_TTL_S,
+              max_runs: int = cb.DEFAULT_MAX_RUNS) -> gr.Blocks:
+    """The Gradio Blocks of the app, serving sessions under ``root``.
+
+    ``session_ttl_s``: a session idle this long is closed (folder removed, reviews kept);
+    ``max_runs``: runs at once, the others wait in Gradio's queue. The returned Blocks
+    carries ``mrc_root``, ``mrc_controller`` and ``mrc_launch_kwargs`` (what
+    :meth:`gradio.Blocks.launch` needs for the isolation: no allowed paths, the upload
+    guard, the upload size limit).
+    """
+    root = _prepare_workdir(Path(root))
+    ctl = AppController(root=root, registry=cb.SessionRegistry(root, ttl_s=session_ttl_s),
+                        runs=cb.RunQueue(max_runs), max_upload_bytes=int(max_upload_bytes))
+    page = _Page()
+    # Gradio's cache (uploads, images and files sent to the page) is emptied of files
+    # older than the session time-to-live, as often as the sweeper runs
+    cache_every = int(max(60.0, min(session_ttl_s / 4, 3600.0)))
+    with gr.Blocks(title="MRC: dynamic roadmaps",
+                   delete_cache=(cache_every, int(session_ttl_s))) as demo:
+        page["demo"] = demo
+        page["state"] = gr.State(None, delete_callback=ctl.on_state_deleted)
+        _layout(page)
+        _wire_load(page, ctl, initial_input)
+        _wire_reference(page, ctl)
+        _wire_mask(page, ctl)
+        _wire_run(page, ctl)
+        _wire_review(page, ctl)
+        demo.unload(ctl.on_unload)
+    ctl.blocks = demo
     demo.mrc_root = root
+    demo.mrc_controller = ctl
+    demo.mrc_launch_kwargs = _launch_kwargs(root, int(max_upload_bytes))
     return demo
+
+
+def _launch_kwargs(root: Path, max_upload_bytes: int) -> dict:
+    from starlette.middleware import Middleware
+
+    upload_dir = root / cb.SESSIONS_DIR / cb.GRADIO_DIR
+    return dict(
+        max_file_size=max_upload_bytes, allowed_paths=[], show_error=False, footer_links=[],
+        app_kwargs={"middleware": [Middleware(UploadGuard, max_bytes=max_upload_bytes,
+                                              upload_dir=upload_dir)]},
+    )
+
+
+def serve(app: gr.Blocks, *, host: str = "127.0.0.1", port: int = 7860,
+          open_browser: bool = False, block: bool = True) -> gr.Blocks:
+    """Start the sweeper and the server of a :func:`build_app` Blocks."""
+    app.mrc_controller.registry.start()
+    app.launch(server_name=host, server_port=port, inbrowser=open_browser,
+               prevent_thread_lock=not block, **app.mrc_launch_kwargs)
+    return app
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -440,6 +808,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     if not 0 < args.port < 65536:
         print(f"{PROG}: error: --port: expected 1..65535, got {args.port}", file=sys.stderr)
         return 2
+    for flag, value in (("--session-ttl-min", args.session_ttl_min),
+                        ("--max-runs", args.max_runs), ("--max-upload-mb", args.max_upload_mb)):
+        if not value > 0:
+            print(f"{PROG}: error: {flag}: expected a number > 0, got {value}",
+                  file=sys.stderr)
+            return 2
     root = Path(args.workdir)
     if not root.is_dir():
         print(f"{PROG}: error: --workdir: {root} is not a folder", file=sys.stderr)
@@ -452,11 +826,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             return 1
     max_bytes = int(args.max_upload_mb * 1024**2)
     logging.basicConfig(level=logging.INFO, format=f"{PROG}: %(message)s")
-    app = build_app(root, max_upload_bytes=max_bytes, initial_input=args.input)
+    app = build_app(root, max_upload_bytes=max_bytes, initial_input=args.input,
+                    session_ttl_s=args.session_ttl_min * 60, max_runs=args.max_runs)
     app.queue(default_concurrency_limit=2)
-    app.launch(server_name=args.host, server_port=args.port, inbrowser=not args.no_browser,
-               max_file_size=max_bytes, allowed_paths=[str(app.mrc_root)],
-               show_error=False, footer_links=[])
+    serve(app, host=args.host, port=args.port, open_browser=not args.no_browser)
     return 0
 
 

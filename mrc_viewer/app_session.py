@@ -1,21 +1,32 @@
 """The clinician app's state and callbacks, as plain Python (no Gradio, no browser).
 
 One :class:`Session` per browser tab, each with its own working folder under
-``<app folder>/mrc-sessions/<id>/``. Every callback takes the session and plain values,
-changes the session, and returns what the page shows; user mistakes raise
-:class:`mrc.errors.MRCError` with a one-line message (the layout in :mod:`mrc_viewer.app`
-shows it as a warning). Nothing painted is lost: every mask edit is saved atomically to
-``mask.png`` in the session folder, and the previous mask to ``mask-history/``.
+``<app folder>/mrc-sessions/<id>/`` (``id``: 32 random hex digits, never shown to another
+session). Every callback takes the session and plain values, changes the session, and
+returns what the page shows; user mistakes raise :class:`mrc.errors.MRCError` with a
+one-line message (the layout in :mod:`mrc_viewer.app` shows it as a warning). Nothing
+painted is lost: every mask edit is saved atomically to ``mask.png`` in the session folder,
+and the previous mask to ``mask-history/``.
+
+Around the sessions: :class:`SessionRegistry` closes sessions (their folder removed, their
+memory released; saved reviews kept in ``recordings/``) when the tab goes or after an idle
+time; :class:`RunQueue` says where a run stands when all run slots are taken;
+:class:`ViewerEventGate` tells a click on the viewer's timeline from the viewer's own time
+changes; :func:`check_upload_name` and :func:`check_upload_size` vet an upload before it is
+stored.
 
 Convention: images ``[row, col]``; clicked positions ``(x, y)`` pixels, origin top-left.
 """
 
 from __future__ import annotations
 
+import contextlib
+import gc
 import logging
 import os
 import re
 import shutil
+import threading
 import time
 import uuid
 from collections.abc import Callable, Iterator, Sequence
@@ -27,6 +38,7 @@ import cv2
 import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
+from rerun import bindings as _rr_bindings
 from scipy import ndimage
 
 from mrc import auto
@@ -34,19 +46,31 @@ from mrc.config import MRCConfig
 from mrc.errors import InputError, MRCError, SequenceError
 from mrc.inputs import build_config, save_mask, truth_beside
 from mrc.io import check_mask, load_mask, load_sequence
+from mrc.io.images import IMAGE_EXTENSIONS, VIDEO_EXTENSIONS
 from mrc.pipeline import METHODS, atomic_write, validate_run_spec
 from mrc_viewer.recording import RunRecorder, RunSummary
 from mrc_viewer.review import Review, review_paths, save_review
 from mrc_viewer.sinks import APPLICATION_ID, partial_path
 
 __all__ = [
+    "DEFAULT_MAX_RUNS",
     "DEFAULT_MAX_UPLOAD_BYTES",
+    "DEFAULT_SESSION_TTL_S",
+    "MASK_SUFFIXES",
+    "UPLOAD_SUFFIXES",
     "RunOutcome",
+    "RunQueue",
     "Session",
+    "SessionRegistry",
+    "ViewerEventGate",
     "apply_painting",
     "available_methods",
     "build_config",
+    "check_upload_name",
+    "check_upload_size",
     "describe_error",
+    "discard_uploads",
+    "download_copies",
     "editor_value",
     "export_session",
     "frame_of_time",
@@ -56,6 +80,7 @@ __all__ = [
     "mask_overlay",
     "new_session",
     "preview_recording",
+    "release_session",
     "resolve_user_path",
     "run_live",
     "save_session_review",
@@ -70,8 +95,18 @@ __all__ = [
 log = logging.getLogger("mrc.app")
 
 DEFAULT_MAX_UPLOAD_BYTES = 2 * 1024**3
+DEFAULT_SESSION_TTL_S = 3600.0
+DEFAULT_MAX_RUNS = 2
 SESSIONS_DIR = "mrc-sessions"
+GRADIO_DIR = ".gradio"  # Gradio's upload and output cache, inside SESSIONS_DIR
+REVIEWS_KEPT_DIR = "reviews-of-closed-sessions"  # under recordings/
 _MASK_RGBA = (255, 60, 40, 255)
+_DICOM_SUFFIXES = frozenset({".dcm", ".dicom", ".dic", ".ima"})
+UPLOAD_SUFFIXES = frozenset(
+    _DICOM_SUFFIXES | {".npy", ".npz"} | IMAGE_EXTENSIONS | VIDEO_EXTENSIONS | {""})
+"""File name endings an upload may have ("" is a DICOM file without an extension)."""
+MASK_SUFFIXES = frozenset({".png", ".tif", ".tiff"})
+"""File name endings a mask upload may have."""
 
 
 @dataclass
@@ -93,11 +128,64 @@ class RunOutcome:
 
 
 @dataclass
+class ViewerEventGate:
+    """Tells a click on the viewer's timeline from the viewer's own time changes.
+
+    The embedded viewer reports a ``time_update`` when the user clicks its timeline, but
+    also when it opens a recording (the cursor is placed) and while it catches up with
+    streamed data, sometimes seconds late. A recording streamed into the viewer opens a new
+    generation (:meth:`begin`, :meth:`end`). An event is taken as a click only when it
+    comes from the recording of the current generation, that recording is no longer
+    streaming, the viewer has already reported it once (its first event places the
+    cursor), and no other event of it arrived within ``settle_s`` (the viewer catching up
+    sends bursts; each event pushes the settling time on).
+    """
+
+    settle_s: float = 2.0
+    generation: int = 0
+    recording_id: str = ""
+    streaming: bool = False
+    seen: bool = False
+    quiet_until: float = 0.0
+
+    def begin(self, recording_id: str) -> int:
+        """A new recording streams into the viewer; returns its generation."""
+        self.generation += 1
+        self.recording_id = recording_id
+        self.streaming, self.seen, self.quiet_until = True, False, float("inf")
+        return self.generation
+
+    def end(self, generation: int, *, now: float | None = None) -> None:
+        """The stream of ``generation`` is complete (an older generation changes nothing)."""
+        if generation == self.generation:
+            self.streaming = False
+            self.quiet_until = (time.monotonic() if now is None else now) + self.settle_s
+
+    def accept(self, recording_id: str | None, *, now: float | None = None) -> str:
+        """Why an event of ``recording_id`` is not a click, or "" when it is one."""
+        now = time.monotonic() if now is None else now
+        if recording_id and self.recording_id and recording_id != self.recording_id:
+            return "from an earlier recording"
+        if self.streaming:
+            self.seen = True
+            return "while the recording streams in"
+        if not self.seen:
+            self.seen = True
+            self.quiet_until = max(self.quiet_until, now + self.settle_s)
+            return "the viewer opening the recording"
+        if now < self.quiet_until:
+            self.quiet_until = now + self.settle_s
+            return "the viewer catching up"
+        return ""
+
+
+@dataclass
 class Session:
     """State of one browser tab."""
 
     root: Path
     workdir: Path
+    session_id: str = ""
     seq: Any = None
     display: np.ndarray | None = None
     truth: Any = None
@@ -118,8 +206,10 @@ class Session:
     running: bool = False
     playing: bool = False
     timeline: str = "frame"
-    ignore_events_until: float = 0.0
+    gate: ViewerEventGate = field(default_factory=ViewerEventGate)
     last_error: str = ""
+    last_used: float = field(default_factory=time.time)
+    closed: str = ""  # why the session was closed ("" while it is open)
 
     @property
     def loaded(self) -> bool:
@@ -133,7 +223,19 @@ class Session:
     def mask_path(self) -> Path:
         return self.workdir / "mask.png"
 
+    @property
+    def downloads(self) -> Path:
+        """This session's files for the browser (inside Gradio's upload folder)."""
+        return self.root / SESSIONS_DIR / GRADIO_DIR / f"mrc-{self.session_id}"
+
+    def touch(self) -> None:
+        """Mark the session used now (idle expiry counts from here)."""
+        self.last_used = time.time()
+
     def require_loaded(self) -> None:
+        if self.closed:
+            raise InputError(f"this session was closed ({self.closed}): load the sequence "
+                             "again to start a new one")
         if self.seq is None:
             raise InputError("no sequence loaded: load a file, a folder or the demo first")
 
@@ -182,22 +284,301 @@ def _score_line(phase: auto.ContrastPhase, chosen: tuple[int, ...]) -> str:
 
 
 def new_session(root: str | os.PathLike) -> Session:
-    """A fresh session with its own working folder under ``root/mrc-sessions/``."""
+    """A fresh session with its own working folder ``root/mrc-sessions/<id>/``.
+
+    ``id`` is 32 random hex digits (``uuid4``): the folder name cannot be guessed from
+    another session.
+    """
     root = Path(root).resolve()
-    workdir = root / SESSIONS_DIR / uuid.uuid4().hex[:12]
+    session_id = uuid.uuid4().hex
+    workdir = root / SESSIONS_DIR / session_id
     workdir.mkdir(parents=True)
-    return Session(root=root, workdir=workdir)
+    return Session(root=root, workdir=workdir, session_id=session_id)
+
+
+def release_session(session: Session, reason: str) -> None:
+    """Close ``session``: drop its arrays and remove its folder (reviews are kept).
+
+    Reviews saved in the session folder are moved to
+    ``<root>/recordings/reviews-of-closed-sessions/`` first: a clinician's grading is never
+    removed. Called by :class:`SessionRegistry`; a running session is closed by its run
+    when the run ends.
+    """
+    session.closed = reason
+    session.seq = session.display = session.truth = session.phase = None
+    session.fov_mask = session.response = session.mask = session.run = None
+    session.editor_sent = []
+    _keep_reviews(session.workdir, session.root / "recordings" / REVIEWS_KEPT_DIR)
+    for folder in (session.workdir, session.downloads):
+        _remove_tree(folder)
+
+
+def _keep_reviews(folder: Path, dest: Path) -> None:
+    for src in sorted(folder.glob("*.review-*")) if folder.is_dir() else ():
+        target = dest / f"{folder.name}-{src.name}"
+        try:
+            atomic_write(target, lambda tmp, src=src: shutil.copyfile(src, tmp))
+        except OSError as exc:  # the folder stays: nothing graded is lost
+            raise InputError(f"{src}: could not keep the review in {dest} ({exc}); the "
+                             "session folder is left in place") from exc
+
+
+def _remove_tree(folder: Path) -> None:
+    if folder.is_dir():
+        shutil.rmtree(folder, onerror=lambda _f, p, exc: log.warning(
+            "could not remove %s: %s", p, exc[1]))
+
+
+class SessionRegistry:
+    """The open sessions of the app, closed when the tab goes or after ``ttl_s`` idle.
+
+    :meth:`sweep` (at start-up and every ``ttl_s / 4``, at most 60 s, by :meth:`start`)
+    closes sessions idle for longer than ``ttl_s`` and removes session folders no open
+    session owns (left by an earlier server) once they are older than ``ttl_s``, and
+    Gradio's temporary upload files abandoned for longer than ``ttl_s``. A session is
+    closed with :func:`release_session`; one whose run is in progress is closed when the
+    run ends.
+
+    Parameters
+    ----------
+    root : path
+        The app's working folder.
+    ttl_s : float
+        Idle time (seconds since a callback last used the session) after which a session
+        is closed; > 0.
+    """
+
+    def __init__(self, root: str | os.PathLike, *, ttl_s: float = DEFAULT_SESSION_TTL_S
+                 ) -> None:
+        if not ttl_s > 0:
+            raise InputError(f"session_ttl_s: expected a time > 0 seconds, got {ttl_s}")
+        self.root = Path(root).resolve()
+        self.ttl_s = float(ttl_s)
+        self._sessions: dict[str, Session] = {}  # by session id
+        self._by_key: dict[str, str] = {}  # browser key (Gradio session hash) -> id
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    @property
+    def sessions_dir(self) -> Path:
+        return self.root / SESSIONS_DIR
+
+    def new(self, key: str | None = None) -> Session:
+        """A new session, owned by the browser ``key`` (a tab) when given."""
+        session = new_session(self.root)
+        with self._lock:
+            self._sessions[session.session_id] = session
+            if key:
+                self._by_key[key] = session.session_id
+        return session
+
+    def open_sessions(self) -> list[Session]:
+        with self._lock:
+            return list(self._sessions.values())
+
+    def close(self, session: Session | None, reason: str) -> None:
+        """Close ``session`` now, or when its run ends if one is in progress."""
+        if session is None or session.closed:
+            return
+        with self._lock:
+            self._sessions.pop(session.session_id, None)
+            for key in [k for k, v in self._by_key.items() if v == session.session_id]:
+                del self._by_key[key]
+        if session.running:
+            session.closed = f"pending: {reason}"  # the run closes it (run_live)
+            return
+        release_session(session, reason)
+        log.info("session %s closed (%s)", session.session_id[:8], reason)
+
+    def close_key(self, key: str, reason: str) -> None:
+        """Close the session of the browser ``key`` (its tab was closed)."""
+        with self._lock:
+            sid = self._by_key.get(key)
+            session = self._sessions.get(sid) if sid else None
+        self.close(session, reason)
+
+    def sweep(self, *, now: float | None = None) -> list[Path]:
+        """Close idle sessions, remove stale folders; returns what was removed."""
+        now = time.time() if now is None else now
+        removed = []
+        for session in self.open_sessions():
+            if not session.running and now - session.last_used > self.ttl_s:
+                self.close(session, f"idle for more than {self.ttl_s / 60:.0f} min")
+                removed.append(session.workdir)
+        with self._lock:
+            live = set(self._sessions)
+        if self.sessions_dir.is_dir():
+            for folder in self.sessions_dir.iterdir():
+                if (folder.name in live or folder.name.startswith(".") or not folder.is_dir()
+                        or now - _newest_mtime(folder) <= self.ttl_s):
+                    continue
+                _keep_reviews(folder, self.root / "recordings" / REVIEWS_KEPT_DIR)
+                _remove_tree(folder)
+                removed.append(folder)
+        removed += self._sweep_gradio(live, now)
+        return removed
+
+    def _sweep_gradio(self, live: set[str], now: float) -> list[Path]:
+        """Abandoned download folders and upload files in Gradio's folder."""
+        gradio = self.sessions_dir / GRADIO_DIR
+        removed = []
+        for entry in gradio.iterdir() if gradio.is_dir() else ():
+            if entry.name.startswith("mrc-"):
+                stale = entry.name[4:] not in live
+            else:  # Gradio's own: uploads (refused ones included) and cached outputs
+                stale = now - _newest_mtime(entry) > self.ttl_s
+            if stale:
+                if entry.is_dir():
+                    _remove_tree(entry)
+                else:
+                    entry.unlink(missing_ok=True)
+                removed.append(entry)
+        return removed
+
+    def start(self) -> None:
+        """Sweep now, then every ``ttl_s / 4`` (at most 60 s) in a daemon thread."""
+        self.sweep()
+        if self._thread is None:
+            self._thread = threading.Thread(target=self._sweep_forever, name="mrc-sweeper",
+                                            daemon=True)
+            self._thread.start()
+
+    def stop(self) -> None:
+        """Stop the sweeper thread."""
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=5)
+            self._thread = None
+
+    def _sweep_forever(self) -> None:
+        while not self._stop.wait(min(self.ttl_s / 4, 60.0)):
+            try:
+                self.sweep()
+            except Exception:  # the sweeper must outlive one bad folder
+                log.exception("session sweep failed")
+
+
+def _newest_mtime(path: Path) -> float:
+    newest = path.stat().st_mtime
+    if path.is_dir():
+        for p in path.rglob("*"):
+            with contextlib.suppress(OSError):
+                newest = max(newest, p.stat().st_mtime)
+    return newest
+
+
+class RunQueue:
+    """At most ``limit`` runs at once; where a waiting run stands.
+
+    The layout lets Gradio's queue hold the runs over the limit (a concurrency limit on
+    the run event); this class keeps the same order so the page can say "position k".
+
+    Parameters
+    ----------
+    limit : int
+        Runs at once, >= 1.
+    """
+
+    def __init__(self, limit: int = DEFAULT_MAX_RUNS) -> None:
+        if isinstance(limit, bool) or not isinstance(limit, int) or limit < 1:
+            raise InputError(f"max_runs: expected an integer >= 1, got {limit!r}")
+        self.limit = limit
+        self._running: list[str] = []
+        self._waiting: list[str] = []
+        self._lock = threading.Lock()
+
+    def request(self, key: str) -> int:
+        """``key`` asks for a run: 0 if it starts at once, else its position k >= 1."""
+        with self._lock:
+            if key not in self._waiting and key not in self._running:
+                self._waiting.append(key)
+            return self._position(key)
+
+    def _position(self, key: str) -> int:
+        if key not in self._waiting:
+            return 0
+        free = self.limit - len(self._running)
+        return max(0, self._waiting.index(key) + 1 - free)
+
+    def position(self, key: str) -> int:
+        with self._lock:
+            return self._position(key)
+
+    def started(self, key: str) -> None:
+        with self._lock:
+            if key in self._waiting:
+                self._waiting.remove(key)
+            if key not in self._running:
+                self._running.append(key)
+
+    def finished(self, key: str) -> None:
+        """``key``'s run ended (or it will not run: its tab was closed)."""
+        with self._lock:
+            for group in (self._waiting, self._running):
+                if key in group:
+                    group.remove(key)
+
+    @property
+    def running(self) -> int:
+        return len(self._running)
+
+    def busy_message(self, position: int) -> str:
+        """The page's line for a run at ``position`` (0: it starts now)."""
+        if position <= 0:
+            return ""
+        return (f"**Busy:** {self.running} runs in progress (at most {self.limit} at once); "
+                f"your run is position {position} in the queue and starts when one ends.")
+
+
+_CONTROL = re.compile(r"[\x00-\x1f\x7f]")
+
+
+def check_upload_name(name: str, *, suffixes: frozenset[str] = UPLOAD_SUFFIXES) -> str:
+    """The file name of an upload, refused when unsafe or of a type the app cannot read.
+
+    Refused: an empty name, a NUL byte or another control character, a path (``/``,
+    ``\\``, ``..``) and endings not in ``suffixes``. Returns the name unchanged (it is made
+    safe for the disk when stored: leading dots and other characters replaced).
+    """
+    shown = repr(name)[:80]
+    if not name or not name.strip():
+        raise InputError("upload: the file has no name; give it one (e.g. run1.dcm)")
+    if _CONTROL.search(name):
+        raise InputError(f"upload: the file name {shown} holds a NUL byte or a control "
+                         "character; rename the file")
+    if "/" in name or "\\" in name or name in (".", ".."):
+        raise InputError(f"upload: the file name {shown} is a path; upload the file "
+                         "itself, under a plain name")
+    suffix = Path(name).suffix.lower()
+    if suffix not in suffixes:
+        kinds = ", ".join(sorted(x for x in suffixes if x))
+        raise InputError(f"upload: {shown} is not a type the app reads (got "
+                         f"{suffix!r}; expected {kinds} or a DICOM file without extension)")
+    return name
+
+
+def check_upload_size(total: int, max_bytes: int) -> None:
+    """Refuse an upload of ``total`` bytes over ``max_bytes``."""
+    if total > max_bytes:
+        raise InputError(f"upload: {total / 2**20:.0f} MiB is over the limit of "
+                         f"{max_bytes / 2**20:.0f} MiB (the app's upload limit): copy the "
+                         "file into the app's working folder and open it by its path")
 
 
 def resolve_user_path(root: str | os.PathLike, text: str) -> Path:
     """A path typed by the user, resolved inside the app's working folder ``root``.
 
     Relative paths are taken from ``root``; anything that resolves outside it (``..``,
-    absolute paths elsewhere, symbolic links leading out) is refused.
+    absolute paths elsewhere, symbolic links leading out) is refused, and so is a NUL byte
+    or another control character.
     """
     text = (text or "").strip()
     if not text:
         raise InputError("path: type a file or folder inside the app's working folder")
+    if _CONTROL.search(text):
+        raise InputError(f"path: {repr(text)[:80]} holds a NUL byte or a control character "
+                         "(pasted from elsewhere?); type the path again")
     root = Path(root).resolve()
     candidate = Path(text).expanduser()
     resolved = (candidate if candidate.is_absolute() else root / candidate).resolve()
@@ -293,28 +674,35 @@ def _safe_name(name: str) -> str:
 
 
 def load_uploads(session: Session, files: Sequence[str | os.PathLike], *,
-                 max_bytes: int = DEFAULT_MAX_UPLOAD_BYTES, progress: Callable | None = None
-                 ) -> str:
-    """Copy uploaded files into the session folder and load them.
+                 max_bytes: int = DEFAULT_MAX_UPLOAD_BYTES, progress: Callable | None = None,
+                 names: Sequence[str] | None = None) -> str:
+    """Move uploaded files into the session folder and load them.
 
     One file is loaded as is (DICOM, video, array, image); several are one image/DICOM
-    folder. Files over ``max_bytes`` in total are refused.
+    folder. The names (``names``, the browser's, else the files' own) are checked by
+    :func:`check_upload_name` and the total size against ``max_bytes`` first; refused
+    files are left where they are (the layout deletes its temporary copies). Accepted
+    files are moved (renamed: no copy of a large cine) into ``<session>/input/``.
     """
     files = [Path(f) for f in files or []]
     if not files:
         raise InputError("upload: no file given")
-    total = sum(f.stat().st_size for f in files)
-    if total > max_bytes:
-        raise InputError(f"upload: {total / 1e6:.0f} MB is over the limit of "
-                         f"{max_bytes / 1e6:.0f} MB (start the app with --max-upload-mb)")
+    names = [f.name for f in files] if names is None else list(names)
+    if len(names) != len(files):
+        raise InputError(f"upload: {len(files)} files but {len(names)} names")
+    for name in names:
+        check_upload_name(name)
+    check_upload_size(sum(f.stat().st_size for f in files), max_bytes)
     dest = session.workdir / "input"
     if dest.exists():
         shutil.rmtree(dest)
     dest.mkdir()
-    for f in files:
-        shutil.copyfile(f, dest / _safe_name(f.name))
-    target = dest if len(files) > 1 else dest / _safe_name(files[0].name)
-    return load_input(session, target, progress=progress)
+    targets = [dest / _safe_name(n) for n in names]
+    if len(set(targets)) != len(targets):
+        raise InputError("upload: two files have the same name; rename one")
+    for f, target in zip(files, targets, strict=True):
+        shutil.move(f, target)
+    return load_input(session, dest if len(files) > 1 else targets[0], progress=progress)
 
 
 # ---------------------------------------------------------------------------- reference
@@ -505,6 +893,81 @@ def upload_mask(session: Session, path: str | os.PathLike) -> str:
 # ---------------------------------------------------------------------------- viewer
 
 
+class _LiveRecording:
+    """A recording streamed to the viewer as bytes, and to ``dest`` when given.
+
+    The file is written as ``<dest stem>.partial.rrd`` and renamed to ``dest`` by
+    :meth:`finish`; :meth:`abort` removes it. Each recording opens a generation of the
+    session's :class:`ViewerEventGate`. :meth:`release` must end every use: rerun-sdk
+    0.39 keeps two threads and about 1 MB per recording stream until
+    ``flush_and_cleanup_orphaned_recordings`` runs after the last reference is gone.
+    """
+
+    def __init__(self, session: Session, name: str, *, dest: Path | None = None) -> None:
+        recording_id = uuid.uuid4().hex
+        self.rec: rr.RecordingStream | None = rr.RecordingStream(
+            APPLICATION_ID, recording_id=recording_id)
+        self.stream = self.rec.binary_stream()
+        self.dest = dest
+        self.tmp = None if dest is None else partial_path(dest)
+        if self.tmp is not None:
+            self.rec.set_sinks(rr.FileSink(str(self.tmp)), self.stream)
+        self.rec.send_recording_name(name)
+        self.n_bytes = 0
+        self._gate = session.gate
+        self._generation = session.gate.begin(recording_id)
+
+    def read(self) -> bytes:
+        """The bytes logged since the last read (may be empty)."""
+        data = self.stream.read() or b""
+        self.n_bytes += len(data)
+        return data
+
+    def finish(self) -> bytes:
+        """Flush and close the recording, rename the file into place; the last bytes."""
+        self.rec.flush()
+        self.rec.disconnect()
+        data = self.read()
+        if self.tmp is not None:
+            os.replace(self.tmp, self.dest)
+        return data
+
+    def abort(self) -> None:
+        """Close the recording and remove its partial file."""
+        if self.rec is not None:
+            self.rec.disconnect()
+        if self.tmp is not None:
+            self.tmp.unlink(missing_ok=True)
+
+    def release(self) -> None:
+        """Drop the recording and free what rerun keeps of it; the viewer may settle."""
+        self.rec = self.stream = None
+        gc.collect()  # a recorder in a reference cycle would keep the stream alive
+        _rr_bindings.flush_and_cleanup_orphaned_recordings()
+        self._gate.end(self._generation)
+
+
+def _send_blueprint(rec: rr.RecordingStream, blueprint: rrb.Blueprint) -> None:
+    """``rec.send_blueprint(blueprint)`` (active and default), without its leak.
+
+    rerun-sdk 0.39's ``send_blueprint`` logs the blueprint into a temporary blueprint
+    stream that it never disconnects: two threads and about 1 MB stay per call. This is
+    the same sequence of calls (``rerun.blueprint.api.create_in_memory_blueprint``) with
+    the temporary stream disconnected.
+    """
+    app_id = rec.get_application_id()
+    bp_stream = rr.RecordingStream._from_native(_rr_bindings.new_blueprint(
+        application_id=app_id, make_default=False, make_thread_default=False,
+        default_enabled=True))
+    try:
+        bp_stream.set_time("blueprint", sequence=0)
+        blueprint.to_blueprint()._log_to_stream(bp_stream)
+        storage = bp_stream.memory_recording().storage
+        _rr_bindings.send_blueprint(storage, True, True, recording=rec.to_native())
+    finally:
+        bp_stream.disconnect()
+
+
 def preview_recording(session: Session, *, chunk_frames: int = 10) -> Iterator[bytes]:
     """The loaded sequence for the viewer, at its frame rate, with the contrast energy.
 
@@ -513,12 +976,29 @@ def preview_recording(session: Session, *, chunk_frames: int = 10) -> Iterator[b
     and ``/contrast/contrasted`` (1 on the training frames) as time series. Only the
     ``frame`` timeline: a click on it is a frame index.
     """
+    session.require_loaded()
+    live = _LiveRecording(session, f"{session.seq.name} · sequence")
+    try:
+        _log_preview_setup(session, live.rec)
+        for i in range(session.n_frames):
+            live.rec.set_time("frame", sequence=i)
+            live.rec.log("/live/image",
+                         rr.Image(session.display[i]).compress(jpeg_quality=85))
+            if (i + 1) % chunk_frames == 0 and (data := live.read()):
+                yield data
+        if data := live.finish():
+            yield data
+    except BaseException:
+        live.abort()
+        raise
+    finally:
+        live.release()
+
+
+def _log_preview_setup(session: Session, rec: rr.RecordingStream) -> None:
+    """Blueprint, reference image and mask, and the contrast series of the preview."""
     from mrc_viewer.entities import REFERENCE_IMAGE, REFERENCE_MASK, annotation_context
 
-    session.require_loaded()
-    rec = rr.RecordingStream(APPLICATION_ID, recording_id=uuid.uuid4().hex)
-    stream = rec.binary_stream()
-    rec.send_recording_name(f"{session.seq.name} · sequence")
     cf = session.contrast_frames
     bp = rrb.Blueprint(
         rrb.Horizontal(
@@ -535,7 +1015,7 @@ def preview_recording(session: Session, *, chunk_frames: int = 10) -> Iterator[b
                       if cf else None),
         collapse_panels=False,
     )
-    rec.send_blueprint(bp, make_active=True, make_default=True)
+    _send_blueprint(rec, bp)
     rec.log("/", annotation_context(), static=True)
     buf = cv2.imencode(".png", session.display[session.reference])[1]
     rec.log(REFERENCE_IMAGE, rr.EncodedImage(contents=buf.tobytes(), media_type="image/png"),
@@ -557,18 +1037,6 @@ def preview_recording(session: Session, *, chunk_frames: int = 10) -> Iterator[b
     flag[list(cf)] = float(np.max(energy))
     rec.send_columns("/contrast/contrasted", indexes=idx,
                      columns=rr.Scalars.columns(scalars=np.where(flag > 0, flag, np.nan)))
-    for i in range(n):
-        rec.set_time("frame", sequence=i)
-        rec.log("/live/image", rr.Image(session.display[i]).compress(jpeg_quality=85))
-        if (i + 1) % chunk_frames == 0:
-            data = stream.read()
-            if data:
-                yield data
-    rec.flush()
-    rec.disconnect()
-    data = stream.read()
-    if data:
-        yield data
 
 
 # ---------------------------------------------------------------------------- run
@@ -591,70 +1059,82 @@ def run_live(session: Session, method: str = "mrc", config: MRCConfig | None = N
     Yields encoded Rerun bytes (for the embedded viewer) as frames are computed; the same
     recording is written to ``<session>/<sequence>-<method>.rrd`` (``.partial.rrd`` until
     it is complete). Entities are those of ``mrc-viewer run`` (:class:`RecordingLogger`).
-    When the generator is done, ``session.run`` holds the :class:`RunOutcome`.
+    When the generator is done, ``session.run`` holds the :class:`RunOutcome`; the
+    recording stream is released whatever happens, and a session closed during the run
+    is released when it ends.
     """
+    _check_run(session, method)
+    dest = session.workdir / f"{_recording_name(session.seq.name, method)}.rrd"
+    live = _LiveRecording(session, f"{session.seq.name} · {method}", dest=dest)
+    session.running = True
+    recorder = None
+    try:
+        recorder = _run_recorder(session, method, config, live.rec)
+        fps = yield from _stream_steps(recorder, live, session.n_frames, chunk_frames,
+                                       on_progress)
+        if data := live.finish():
+            yield data
+        result = recorder.loop.result(method)
+        session.run = RunOutcome(method=method, recording=dest, masks=result.masks,
+                                 lost=result.lost, summary=recorder.summary, fps=fps,
+                                 n_bytes=live.n_bytes)
+        session.flags = set()
+    except BaseException:
+        live.abort()
+        raise
+    finally:
+        recorder = None
+        live.release()
+        session.running = False
+        if session.closed.startswith("pending: "):
+            release_session(session, session.closed.removeprefix("pending: "))
+
+
+def _check_run(session: Session, method: str) -> None:
     session.require_loaded()
     if method not in available_methods():
         raise InputError(f"method: unknown {method!r}; expected one of "
                          f"{', '.join(available_methods())}")
     if session.mask is None or not session.mask.any():
         raise InputError("mask: the vessel mask is empty; suggest, paint or upload one")
-    seq = session.seq
-    t_frames = seq.frames.shape[0]
-    dest = session.workdir / f"{_recording_name(seq.name, method)}.rrd"
-    tmp = partial_path(dest)
-    rec = rr.RecordingStream(APPLICATION_ID, recording_id=uuid.uuid4().hex)
-    stream = rec.binary_stream()
-    rec.set_sinks(rr.FileSink(str(tmp)), stream)
-    rec.send_recording_name(f"{seq.name} · {method}")
-    session.running = True
-    n_bytes = 0
-    try:
-        recorder = RunRecorder(
-            seq, reference=session.reference, contrast_frames=session.contrast_frames,
-            mask=session.mask, fov_mask=session.fov_mask, method=[method], config=config,
-            recording=rec, truth=session.truth,
-            notes=[*session.notes, f"vessel mask: {session.mask_source}"],
-            contrast_score=None if session.phase is None else session.phase.energy,
-            contrast_threshold=None if session.phase is None else session.phase.threshold,
-            display=session.display,
-        )
-        bp = recorder.logger.blueprint()
-        if session.fps:
-            bp.time_panel = rrb.TimePanel(timeline="frame", fps=session.fps)
-        recorder.send_blueprint = bp
-        t_start = t_end = time.perf_counter()
-        for i in recorder.steps():
-            if i is None:  # fitted: the reference and the training are in the stream
-                t_start = time.perf_counter()
-            else:
-                t_end = time.perf_counter()
-                if on_progress:
-                    on_progress(i + 1, t_frames)
-            if i is None or (i + 1) % chunk_frames == 0:
-                data = stream.read()
-                if data:
-                    n_bytes += len(data)
-                    yield data
-        fps = t_frames / max(t_end - t_start, 1e-9)
-        rec.flush()
-        rec.disconnect()
-        data = stream.read()
-        if data:
-            n_bytes += len(data)
+
+
+def _run_recorder(session: Session, method: str, config: MRCConfig | None,
+                  rec: rr.RecordingStream) -> RunRecorder:
+    """The run loop of ``method`` on the session's inputs, logged to ``rec``."""
+    phase = session.phase
+    recorder = RunRecorder(
+        session.seq, reference=session.reference, contrast_frames=session.contrast_frames,
+        mask=session.mask, fov_mask=session.fov_mask, method=[method], config=config,
+        recording=rec, truth=session.truth,
+        notes=[*session.notes, f"vessel mask: {session.mask_source}"],
+        contrast_score=None if phase is None else phase.energy,
+        contrast_threshold=None if phase is None else phase.threshold,
+        display=session.display,
+    )
+    bp = recorder.logger.blueprint()
+    if session.fps:
+        bp.time_panel = rrb.TimePanel(timeline="frame", fps=session.fps)
+    _send_blueprint(rec, bp)  # first in the stream, as the recorder would send it
+    recorder.send_blueprint = False
+    return recorder
+
+
+def _stream_steps(recorder: RunRecorder, live: _LiveRecording, n_frames: int,
+                  chunk_frames: int, on_progress: Callable[[int, int], None] | None
+                  ) -> Iterator[bytes]:
+    """Drive the recorder, yielding the bytes logged; returns the frames/s of the loop."""
+    t_start = t_end = time.perf_counter()
+    for i in recorder.steps():
+        if i is None:  # fitted: the reference and the training are in the stream
+            t_start = time.perf_counter()
+        else:
+            t_end = time.perf_counter()
+            if on_progress:
+                on_progress(i + 1, n_frames)
+        if (i is None or (i + 1) % chunk_frames == 0) and (data := live.read()):
             yield data
-        os.replace(tmp, dest)
-        result = recorder.loop.result(method)
-        session.run = RunOutcome(method=method, recording=dest, masks=result.masks,
-                                 lost=result.lost, summary=recorder.summary, fps=fps,
-                                 n_bytes=n_bytes)
-        session.flags = set()
-    except BaseException:
-        rec.disconnect()
-        tmp.unlink(missing_ok=True)
-        raise
-    finally:
-        session.running = False
+    return n_frames / max(t_end - t_start, 1e-9)
 
 
 def run_summary(session: Session) -> str:
@@ -737,6 +1217,41 @@ def export_session(session: Session, reviewer: str = "", *, out_dir: str | Path 
         suffix = src.name.split(".review-", 1)[1]
         written.append(atomic_write(out / f"{base}.review-{suffix}", copier(src)))
     return written
+
+
+def download_copies(session: Session, files: Sequence[Path]) -> list[Path]:
+    """Copies of ``files`` in the session's own download folder, for the browser.
+
+    The app's file route serves nothing of the working folder itself; a file the page
+    offers for download is copied to ``<root>/mrc-sessions/.gradio/mrc-<session id>/``,
+    named by the session's secret id and removed with the session.
+    """
+    out = []
+    for src in files:
+        dest = session.downloads / Path(src).name
+        out.append(atomic_write(dest, lambda tmp, src=src: shutil.copyfile(src, tmp)))
+    return out
+
+
+def discard_uploads(root: str | os.PathLike, paths: Sequence[str | os.PathLike]) -> int:
+    """Delete Gradio's temporary copies of uploads; returns how many files went.
+
+    Only files inside ``<root>/mrc-sessions/.gradio/`` are touched; the folder Gradio made
+    for a file goes too once empty.
+    """
+    gradio = (Path(root).resolve() / SESSIONS_DIR / GRADIO_DIR).resolve()
+    n = 0
+    for p in paths:
+        path = Path(p).resolve()
+        if gradio not in path.parents:
+            continue
+        if path.is_file():
+            path.unlink()
+            n += 1
+        with contextlib.suppress(OSError):  # not empty, or already gone
+            if path.parent != gradio:
+                path.parent.rmdir()
+    return n
 
 
 def describe_error(exc: BaseException) -> str:

@@ -98,18 +98,65 @@ def test_path_traversal_rejected(tmp_path, phantom_dir):
     assert cb.resolve_user_path(root, "inside.npy") == (root / "inside.npy").resolve()
     with pytest.raises(SequenceError, match="no such file"):
         cb.resolve_user_path(root, "missing.dcm")
+    with pytest.raises(InputError, match="NUL byte or a control character"):
+        cb.resolve_user_path(root, "inside.npy\x00.png")
+    with pytest.raises(InputError, match="control character"):
+        cb.resolve_user_path(root, "in\tside.npy")
 
 
-def test_upload_copies_inside_session_and_limits_size(tmp_path, small_phantom):
+def test_upload_moves_into_session_and_limits_size(tmp_path, small_phantom):
     src = tmp_path / "up" / "..x y.npy"
     src.parent.mkdir()
     np.save(src, small_phantom.frames[:20])
     s = cb.new_session(tmp_path / "root")
     cb.load_uploads(s, [src])
     assert (s.workdir / "input" / "x_y.npy").is_file()
+    assert not src.exists()  # moved, not copied: a large cine is not stored twice
     assert s.seq.frames.shape[0] == 20
+    np.save(src, small_phantom.frames[:20])
     with pytest.raises(InputError, match="over the limit"):
         cb.load_uploads(s, [src], max_bytes=10)
+    assert src.is_file() and (s.workdir / "input" / "x_y.npy").is_file()  # nothing moved
+    with pytest.raises(InputError, match="same name"):
+        cb.load_uploads(s, [src, src], names=["a b.npy", "a_b.npy"])
+
+
+@pytest.mark.parametrize(("name", "match"), [
+    ("", "no name"),
+    ("run\x00.dcm", "NUL byte or a control character"),
+    ("run\x1b[31m.dcm", "control character"),
+    ("line\nbreak.png", "control character"),
+    ("../../etc/passwd.png", "is a path"),
+    ("..\\boot.ini.png", "is a path"),
+    ("..", "is a path"),
+    ("notes.txt", "not a type the app reads"),
+    ("page.html", "not a type the app reads"),
+])
+def test_upload_names_refused(name, match):
+    with pytest.raises(InputError, match=match):
+        cb.check_upload_name(name)
+
+
+@pytest.mark.parametrize("name", ["IM0001", "run1.DCM", "cine.mp4", "f.npz", "frame_01.tif",
+                                  "..x y.npy"])
+def test_upload_names_accepted(name):
+    assert cb.check_upload_name(name) == name
+
+
+def test_mask_upload_names_are_images_only():
+    assert cb.check_upload_name("m.png", suffixes=cb.MASK_SUFFIXES) == "m.png"
+    with pytest.raises(InputError, match="not a type"):
+        cb.check_upload_name("m.npy", suffixes=cb.MASK_SUFFIXES)
+
+
+def test_discard_uploads_only_inside_gradio_folder(tmp_path):
+    gradio = tmp_path / "mrc-sessions" / ".gradio" / "abc123"
+    gradio.mkdir(parents=True)
+    inside, outside = gradio / "x.dcm", tmp_path / "keep.dcm"
+    inside.write_bytes(b"x")
+    outside.write_bytes(b"x")
+    assert cb.discard_uploads(tmp_path, [inside, outside]) == 1
+    assert not inside.exists() and not gradio.exists() and outside.is_file()
 
 
 def test_reference_and_contrast_range(tmp_path, phantom_dir):

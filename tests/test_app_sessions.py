@@ -1,0 +1,164 @@
+"""The app's session life cycle without a browser: expiry, clean-up, run queue, viewer
+events, and what a run or a preview leaves in memory (mrc_viewer.app_session)."""
+
+from __future__ import annotations
+
+import os
+import time
+
+import numpy as np
+import pytest
+
+from mrc.errors import InputError
+from mrc_viewer import app_session as cb
+
+
+def _threads() -> int:
+    return len(os.listdir("/proc/self/task"))
+
+
+@pytest.fixture
+def registry(tmp_path):
+    reg = cb.SessionRegistry(tmp_path, ttl_s=60)
+    yield reg
+    reg.stop()
+
+
+def test_session_ids_are_long_and_random(tmp_path):
+    a, b = cb.new_session(tmp_path), cb.new_session(tmp_path)
+    assert len(a.session_id) == 32 and a.session_id != b.session_id
+    assert a.workdir.name == a.session_id
+
+
+def test_close_removes_folder_and_memory_keeps_reviews(registry, phantom_dir):
+    s = registry.new("tab-1")
+    cb.load_input(s, phantom_dir)
+    (s.workdir / "run-mrc.review-dr_a.json").write_text("{}")
+    s.downloads.mkdir(parents=True)
+    (s.downloads / "x.rrd").write_bytes(b"x")
+    registry.close_key("tab-1", "the browser tab was closed")
+    assert not s.workdir.exists() and not s.downloads.exists()
+    assert s.seq is None and s.mask is None and s.display is None
+    kept = registry.root / "recordings" / cb.REVIEWS_KEPT_DIR
+    assert [p.name for p in kept.iterdir()] == [f"{s.session_id}-run-mrc.review-dr_a.json"]
+    assert registry.open_sessions() == []
+    with pytest.raises(InputError, match=r"session was closed .*tab was closed"):
+        cb.set_reference(s, 3)
+
+
+def test_idle_sessions_expire_and_stale_folders_go(registry):
+    fresh, idle = registry.new(), registry.new()
+    idle.last_used -= 120
+    stale = registry.sessions_dir / ("f" * 32)  # left by an earlier server
+    stale.mkdir()
+    (stale / "mask.png").write_bytes(b"x")
+    old = time.time() - 3600
+    os.utime(stale / "mask.png", (old, old))
+    os.utime(stale, (old, old))
+    young = registry.sessions_dir / ("e" * 32)
+    young.mkdir()
+    gradio = registry.sessions_dir / cb.GRADIO_DIR
+    gradio.mkdir()
+    (gradio / "tmpabandoned").write_bytes(b"x")
+    os.utime(gradio / "tmpabandoned", (old, old))
+    (gradio / "tmprecent").write_bytes(b"x")
+    (gradio / "mrc-0123").mkdir()  # the downloads of no open session
+    removed = registry.sweep()
+    assert idle.workdir in removed and not idle.workdir.exists() and idle.closed
+    assert fresh.workdir.is_dir() and not fresh.closed
+    assert not stale.exists() and young.is_dir()
+    assert not (gradio / "tmpabandoned").exists() and (gradio / "tmprecent").exists()
+    assert not (gradio / "mrc-0123").exists()
+    assert registry.open_sessions() == [fresh]
+
+
+def test_sweeper_thread_runs_at_start(tmp_path):
+    reg = cb.SessionRegistry(tmp_path, ttl_s=0.4)
+    s = reg.new()
+    s.last_used -= 10
+    reg.start()
+    try:
+        assert s.closed and not s.workdir.exists()  # the sweep at start-up
+        t = reg.new()
+        deadline = time.monotonic() + 10
+        while not t.closed and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert t.closed  # the periodic sweep
+    finally:
+        reg.stop()
+    with pytest.raises(InputError, match="session_ttl_s"):
+        cb.SessionRegistry(tmp_path, ttl_s=0)
+
+
+def test_session_closed_during_a_run_is_released_when_it_ends(registry, phantom_dir):
+    s = registry.new("tab")
+    cb.load_input(s, phantom_dir)
+    run = cb.run_live(s, "mrc", cb.build_config())
+    next(run)  # the run is in progress
+    registry.close_key("tab", "the browser tab was closed")
+    assert s.workdir.is_dir() and s.closed.startswith("pending")
+    for _ in run:
+        pass
+    assert not s.workdir.exists() and s.seq is None
+    assert s.closed == "the browser tab was closed"
+
+
+def test_preview_and_runs_release_their_recording_streams(tmp_path, phantom_dir):
+    # rerun-sdk keeps two threads (and ~1 MB) per recording and per blueprint sent until
+    # released: a session that previews and runs repeatedly must not grow
+    s = cb.new_session(tmp_path)
+    cb.load_input(s, phantom_dir)
+    list(cb.preview_recording(s))
+    list(cb.run_live(s, "mrc", cb.build_config()))
+    before = _threads()
+    for _ in range(2):
+        list(cb.preview_recording(s))
+        list(cb.run_live(s, "mrc", cb.build_config()))
+    assert _threads() <= before
+
+
+def test_run_queue_positions():
+    q = cb.RunQueue(2)
+    assert q.request("a") == 0 and q.request("b") == 0  # two slots free
+    assert q.request("c") == 1 and q.request("d") == 2
+    q.started("a")
+    q.started("b")
+    assert q.position("c") == 1 and q.position("d") == 2
+    assert "position 2" in q.busy_message(2) and "2 runs in progress" in q.busy_message(2)
+    assert q.busy_message(0) == ""
+    q.finished("a")
+    assert q.position("c") == 0 and q.position("d") == 1
+    q.finished("c")  # its tab was closed before it ran
+    assert q.position("d") == 0
+    for bad in (0, 1.5, True):
+        with pytest.raises(InputError, match="max_runs"):
+            cb.RunQueue(bad)
+
+
+def test_gate_drops_stale_opening_and_catch_up_events():
+    gate = cb.ViewerEventGate(settle_s=2.0)
+    g1 = gate.begin("rec-1")
+    assert gate.accept("rec-1", now=0.0) == "while the recording streams in"
+    gate.end(g1, now=10.0)
+    assert gate.accept("rec-1", now=11.0) == "the viewer catching up"  # within 2 s
+    assert gate.accept("rec-1", now=12.5) == "the viewer catching up"  # a burst goes on
+    assert gate.accept("rec-1", now=15.0) == ""  # quiet for 2 s: a click
+    g2 = gate.begin("rec-2")
+    gate.end(g1, now=20.0)  # an older stream ending changes nothing
+    assert gate.streaming
+    gate.end(g2, now=20.0)
+    assert gate.accept("rec-1", now=30.0) == "from an earlier recording"
+    # the first event of a recording the viewer had not reported places its cursor
+    assert gate.accept("rec-2", now=30.0) == "the viewer opening the recording"
+    assert gate.accept("rec-2", now=33.0) == ""
+
+
+def test_release_session_keeps_nothing_large(tmp_path, phantom_dir):
+    s = cb.new_session(tmp_path)
+    cb.load_input(s, phantom_dir)
+    list(cb.run_live(s, "mrc", cb.build_config()))
+    assert isinstance(s.run.masks, np.ndarray)
+    cb.release_session(s, "test")
+    assert all(getattr(s, name) is None for name in (
+        "seq", "display", "truth", "phase", "fov_mask", "response", "mask", "run"))
+    assert not s.workdir.exists()
