@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import tempfile
 import warnings
 from pathlib import Path
@@ -12,19 +13,23 @@ import cv2
 import numpy as np
 import pydicom
 import pytest
+from bad_inputs import (
+    dicom_dataset,
+    jpeg_baseline_dicom,
+    mutate,
+    random_frames,
+    save_dicom,
+)
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-from pydicom.dataset import Dataset, FileMetaDataset
+from pydicom.dataset import Dataset
 from pydicom.sequence import Sequence as DicomSequence
 from pydicom.uid import (
     UID,
     CTImageStorage,
     EnhancedXAImageStorage,
-    ExplicitVRLittleEndian,
     RLELossless,
-    XRayAngiographicImageStorage,
     XRayRadiofluoroscopicImageStorage,
-    generate_uid,
 )
 
 from mrc.errors import InputError, SequenceError
@@ -46,44 +51,10 @@ HTJ2K_LOSSLESS = UID("1.2.840.10008.1.2.4.201")
 # --------------------------------------------------------------------------- builders
 
 
-def _frames(t: int = 3, h: int = 16, w: int = 20, *, bits: int = 8, seed: int = 0) -> np.ndarray:
-    rng = np.random.default_rng(seed)
-    dtype = np.uint8 if bits <= 8 else np.uint16
-    return rng.integers(0, 2**bits, (t, h, w), dtype=dtype)
-
-
-def _dataset(
-    arr: np.ndarray | None,
-    *,
-    bits_stored: int | None = None,
-    photometric: str = "MONOCHROME2",
-    sop: str = XRayAngiographicImageStorage,
-    modality: str = "XA",
-    **elements: object,
-) -> Dataset:
-    """A minimal XA/RF dataset; `elements` are set as keywords (e.g. FrameTime=33)."""
-    ds = Dataset()
-    ds.file_meta = FileMetaDataset()
-    ds.file_meta.TransferSyntaxUID = ExplicitVRLittleEndian
-    ds.file_meta.MediaStorageSOPClassUID = sop
-    ds.file_meta.MediaStorageSOPInstanceUID = generate_uid()
-    ds.SOPClassUID = sop
-    ds.SOPInstanceUID = ds.file_meta.MediaStorageSOPInstanceUID
-    ds.StudyInstanceUID = generate_uid()
-    ds.SeriesInstanceUID = "1.2.826.0.1.3680043.8.498.1"
-    ds.Modality = modality
-    if arr is not None:
-        ds.set_pixel_data(arr, photometric, bits_stored or arr.dtype.itemsize * 8)
-        if arr.ndim == 3 and "NumberOfFrames" not in ds:
-            ds.NumberOfFrames = arr.shape[0]
-    for key, value in elements.items():
-        setattr(ds, key, value)
-    return ds
-
-
-def _save(ds: Dataset, path: Path) -> Path:
-    ds.save_as(path, enforce_file_format=True)
-    return path
+# The DICOM builders are shared with the bad-input corpus (tests/bad_inputs.py).
+_frames = random_frames
+_dataset = dicom_dataset
+_save = save_dicom
 
 
 # --------------------------------------------------------------------------- real file
@@ -675,19 +646,7 @@ _mutation = st.one_of(
 )
 
 
-def _mutate(data: bytes, ops: list[tuple]) -> bytes:
-    buf = bytearray(data)
-    for kind, pos, arg in ops:
-        pos = min(pos, len(buf))
-        if kind == "flip" and pos < len(buf):
-            buf[pos] ^= arg
-        elif kind == "insert":
-            buf[pos:pos] = arg
-        elif kind == "delete":
-            del buf[pos : pos + arg]
-        elif kind == "truncate":
-            del buf[pos:]
-    return bytes(buf)
+_mutate = mutate
 
 
 @settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
@@ -703,3 +662,120 @@ def test_mutated_dicom_returns_sequence_or_sequence_error(ops: list[tuple]) -> N
             assert "Doe^Jane" not in str(exc)
         else:
             assert seq.frames.ndim == 3
+
+
+# Compressed DICOM and image files: the same mutations, at positions relative to the size.
+_relative_mutation = st.one_of(
+    st.tuples(st.just("flip"), st.floats(0, 1, exclude_max=True), st.integers(1, 255)),
+    st.tuples(st.just("insert"), st.floats(0, 1), st.binary(min_size=1, max_size=8)),
+    st.tuples(st.just("delete"), st.floats(0, 1, exclude_max=True), st.integers(1, 16)),
+    st.tuples(st.just("truncate"), st.floats(0, 1, exclude_max=True), st.just(0)),
+)
+SHARED_JPEG_LOSSLESS = REAL_XA
+SHARED_JPEG_BASELINE = Path("/work/shared/data/xa-rca-fodicom/HasFragmentSequence.dcm")
+
+
+def _first_frames_of(path: Path, n: int = 3) -> bytes | None:
+    """The file's first `n` compressed frames, re-encapsulated as-is (the real bitstreams)."""
+    from pydicom.encaps import encapsulate, generate_frames
+
+    if not path.is_file():
+        return None
+    with warnings.catch_warnings():  # the shared files carry values pydicom warns about
+        warnings.simplefilter("ignore")
+        return _cut_frames(path, n, encapsulate, generate_frames)
+
+
+def _cut_frames(path: Path, n: int, encapsulate, generate_frames) -> bytes:
+    ds = pydicom.dcmread(path)
+    total = int(ds.get("NumberOfFrames", 1) or 1)
+    frames = [f for _, f in zip(range(n), generate_frames(ds.PixelData, number_of_frames=total),
+                                strict=False)]
+    ds.PixelData = encapsulate(frames)
+    ds.NumberOfFrames = len(frames)
+    ds.PatientName = "Doe^Jane"
+    for kw in ("FrameTimeVector", "FrameIncrementPointer"):
+        if kw in ds:
+            delattr(ds, kw)
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "cut.dcm"
+        ds.save_as(out, enforce_file_format=True)
+        return out.read_bytes()
+
+
+def _image_bytes(ext: str) -> bytes:
+    rng = np.random.default_rng(7)
+    img = rng.integers(0, 255, (24, 20), dtype=np.uint8)
+    if ext == "png16":
+        ok, buf = cv2.imencode(".png", img.astype(np.uint16) * 257)
+    elif ext == "tif":
+        ok, buf = cv2.imencodemulti(".tif", [img, 255 - img])
+    else:
+        ok, buf = cv2.imencode(f".{ext}", img)
+    assert ok
+    return buf.tobytes()
+
+
+def _jpeg_dicom_bytes() -> bytes:
+    with tempfile.TemporaryDirectory() as tmp:
+        p = jpeg_baseline_dicom(Path(tmp) / "j.dcm", _frames(2, 32, 32), PatientName="Doe^Jane")
+        return p.read_bytes()
+
+
+_FUZZ_SEEDS = {
+    "jpeg-baseline-generated.dcm": _jpeg_dicom_bytes,
+    "jpeg-lossless-shared.dcm": lambda: _first_frames_of(SHARED_JPEG_LOSSLESS),
+    "jpeg-baseline-shared.dcm": lambda: _first_frames_of(SHARED_JPEG_BASELINE),
+    "png8.png": lambda: _image_bytes("png"),
+    "png16.png": lambda: _image_bytes("png16"),
+    "jpeg.jpg": lambda: _image_bytes("jpg"),
+    "pages.tif": lambda: _image_bytes("tif"),
+}
+_SEED_CACHE: dict[str, bytes | None] = {}
+
+
+def _seed(name: str) -> bytes | None:
+    if name not in _SEED_CACHE:
+        _SEED_CACHE[name] = _FUZZ_SEEDS[name]()
+    return _SEED_CACHE[name]
+
+
+def _load_capturing_stderr(path: Path):
+    """load_sequence(path) with fd 2 captured: (sequence or error, what reached stderr)."""
+    with tempfile.TemporaryFile() as cap:
+        saved = os.dup(2)
+        os.dup2(cap.fileno(), 2)
+        try:
+            try:
+                result = load_sequence(path)
+            except SequenceError as exc:
+                result = exc
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+        cap.seek(0)
+        return result, cap.read().decode("utf-8", "replace")
+
+
+@pytest.mark.parametrize("seed", list(_FUZZ_SEEDS))
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(ops=st.lists(_relative_mutation, min_size=1, max_size=4))
+def test_mutated_compressed_dicom_and_images_give_sequence_or_one_line(
+    seed: str, ops: list[tuple]
+) -> None:
+    """JPEG Baseline/Lossless DICOM (generated, and cut from the shared runs), PNG, JPEG,
+    multi-page TIFF: a mutated file loads or raises one SequenceError, prints nothing."""
+    data = _seed(seed)
+    if data is None:
+        pytest.skip(f"shared run absent for {seed} (/work/shared/data not mounted)")
+    absolute = [(k, int(pos * len(data)), arg) for k, pos, arg in ops]
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / seed
+        path.write_bytes(mutate(data, absolute))
+        result, err = _load_capturing_stderr(path)
+    assert err == "", err
+    if isinstance(result, SequenceError):
+        assert "\n" not in str(result)
+        assert "Doe^Jane" not in str(result)
+    else:
+        assert result.frames.ndim == 3 and result.frames.shape[0] >= 1
