@@ -855,6 +855,57 @@ def write_csv(path: str | Path, ev: RealEvaluation) -> Path:
     return atomic_write(path, write)
 
 
+_GREEN = (0, 200, 0)  # BGR: the segmented vessels
+_RED = (0, 0, 255)    # BGR: a roadmap
+
+
+def _worst_static_frame(ev: RealEvaluation) -> int:
+    """The scored frame where the static roadmap is farthest from the vessels."""
+    static = ev.get("static")
+    md = np.array([s.md for s in static.scores]) if static is not None else np.zeros(0)
+    ok = np.isfinite(md)
+    return ev.scored[int(np.nanargmax(np.where(ok, md, -np.inf)))] if ok.any() else ev.scored[0]
+
+
+def _display_bgr(frame: np.ndarray) -> np.ndarray:
+    """An (H, W) frame as 8-bit BGR, stretched between its 0.5 and 99.5 percentiles."""
+    import cv2
+
+    img = np.asarray(frame, np.float32)
+    lo, hi = np.percentile(img, (0.5, 99.5))
+    grey = np.clip((img - lo) / max(hi - lo, 1e-6) * 255, 0, 255).astype(np.uint8)
+    return cv2.cvtColor(grey, cv2.COLOR_GRAY2BGR)
+
+
+def _draw_contours(img: np.ndarray, mask: np.ndarray, colour: tuple[int, int, int]) -> None:
+    import cv2
+
+    contours, _ = cv2.findContours(mask.astype(np.uint8), cv2.RETR_EXTERNAL,
+                                   cv2.CHAIN_APPROX_NONE)
+    cv2.drawContours(img, contours, -1, colour, 1)
+
+
+def _outlined(base: np.ndarray, mask: np.ndarray, colour: tuple[int, int, int]) -> np.ndarray:
+    """``base`` with ``mask`` tinted and outlined in ``colour``."""
+    import cv2
+
+    over = base.copy()
+    over[mask] = colour
+    out = cv2.addWeighted(over, 0.45, base.copy(), 0.55, 0)
+    _draw_contours(out, mask, colour)
+    return out
+
+
+def _captioned(img: np.ndarray, text: str) -> np.ndarray:
+    """``img`` under a black strip with ``text``."""
+    import cv2
+
+    strip = np.zeros((28, img.shape[1], 3), np.uint8)
+    cv2.putText(strip, text, (6, 19), cv2.FONT_HERSHEY_SIMPLEX, 0.55, (255, 255, 255), 1,
+                cv2.LINE_AA)
+    return np.concatenate([strip, img], axis=0)
+
+
 def save_overlay(
     path: str | Path,
     frames: np.ndarray,
@@ -873,55 +924,24 @@ def save_overlay(
 
     from mrc.pipeline import atomic_write
 
-    static = ev.get("static")
-    if frame is None:
-        md = np.array([s.md for s in static.scores]) if static is not None else np.zeros(0)
-        ok = np.isfinite(md)
-        frame = (
-            ev.scored[int(np.nanargmax(np.where(ok, md, -np.inf)))] if ok.any() else (ev.scored[0])
-        )
+    frame = _worst_static_frame(ev) if frame is None else frame
     if frame not in ev.scored:
         raise InputError(f"frame: {frame} is not a scored test frame ({_ranges(ev.scored)})")
     j = ev.scored.index(frame)
-    img = np.asarray(frames[frame], np.float32)
-    lo, hi = np.percentile(img, (0.5, 99.5))
-    grey = np.clip((img - lo) / max(hi - lo, 1e-6) * 255, 0, 255).astype(np.uint8)
-    base = cv2.cvtColor(grey, cv2.COLOR_GRAY2BGR)
-
-    def outline(mask: np.ndarray, colour: tuple[int, int, int]) -> np.ndarray:
-        out = base.copy()
-        over = out.copy()
-        over[mask] = colour
-        out = cv2.addWeighted(over, 0.45, out, 0.55, 0)
-        contours, _ = cv2.findContours(
-            mask.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE
-        )
-        cv2.drawContours(out, contours, -1, colour, 1)
-        return out
-
-    def caption(img: np.ndarray, text: str) -> np.ndarray:
-        strip = np.zeros((28, img.shape[1], 3), np.uint8)
-        cv2.putText(
-            strip, text, (6, 19), cv2.FONT_HERSHEY_SIMPLEX, 0.55, (255, 255, 255), 1, cv2.LINE_AA
-        )
-        return np.concatenate([strip, img], axis=0)
-
+    base = _display_bgr(frames[frame])
     truth = ev.truth_masks[j]
     panels = [
-        caption(base.copy(), f"frame {frame}"),
-        caption(outline(truth, (0, 200, 0)), "segmented vessels (truth)"),
+        _captioned(base.copy(), f"frame {frame}"),
+        _captioned(_outlined(base, truth, _GREEN), "segmented vessels (truth)"),
     ]
     for label in labels:
         res = ev.get(label)
         if res is None or not res.ok or res.masks is None:
             raise InputError(f"labels: no roadmap kept for {label!r} (run it with keep_masks=True)")
+        both = _outlined(base, res.masks[j], _RED)
+        _draw_contours(both, truth, _GREEN)
         s = res.scores[j]
-        both = outline(res.masks[j], (0, 0, 255))
-        contours, _ = cv2.findContours(
-            truth.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE
-        )
-        cv2.drawContours(both, contours, -1, (0, 200, 0), 1)
-        panels.append(caption(both, f"{label}: MD {s.md:.1f} {s.unit}, R {s.r:.2f}"))
+        panels.append(_captioned(both, f"{label}: MD {s.md:.1f} {s.unit}, R {s.r:.2f}"))
     sheet = np.concatenate(panels, axis=1)
 
     def write(tmp: Path) -> None:

@@ -94,6 +94,27 @@ def read_scores(
     """
     p = Path(path)
     seqs, meths = set(sequences), set(methods)
+    grades: dict[tuple[str, str], list[float]] = {}
+    seen: set[tuple[str, str, str]] = set()
+    for n, row in _score_rows(p):
+        seq, meth, who = row["sequence"], row["method"], row["reviewer"]
+        where = f"path: score sheet {p} row {n}"
+        if seq not in seqs:
+            raise InputError(f"{where}: unknown sequence {seq!r}; this suite has "
+                             f"{', '.join(sorted(seqs))}")
+        if meth not in meths:
+            raise InputError(f"{where}: unknown method {meth!r}; this suite has "
+                             f"{', '.join(sorted(meths))}")
+        grade = _grade(row["grade"], where)
+        if (seq, meth, who) in seen:
+            raise InputError(f"{where}: reviewer {who!r} graded {seq}/{meth} twice")
+        seen.add((seq, meth, who))
+        grades.setdefault((seq, meth), []).append(grade)
+    return grades
+
+
+def _score_rows(p: Path) -> list[tuple[int, dict[str, str]]]:
+    """``(line number, row)`` of each graded row of a score sheet, values stripped."""
     try:
         text = p.read_text(encoding="utf-8-sig")
     except FileNotFoundError:
@@ -108,31 +129,23 @@ def read_scores(
             f"path: score sheet {p} lacks column(s) {', '.join(missing)}; expected a header "
             "sequence,method,reviewer,grade[,comment]"
         )
-    grades: dict[tuple[str, str], list[float]] = {}
-    seen: set[tuple[str, str, str]] = set()
+    rows = []
     for n, raw in enumerate(reader, start=2):
         row = {(k or "").strip(): (v or "").strip() for k, v in raw.items() if k is not None}
-        if not row.get("grade"):
-            continue
-        seq, meth, who = row["sequence"], row["method"], row["reviewer"]
-        where = f"path: score sheet {p} row {n}"
-        if seq not in seqs:
-            raise InputError(f"{where}: unknown sequence {seq!r}; this suite has "
-                             f"{', '.join(sorted(seqs))}")
-        if meth not in meths:
-            raise InputError(f"{where}: unknown method {meth!r}; this suite has "
-                             f"{', '.join(sorted(meths))}")
-        try:
-            grade = float(row["grade"])
-        except ValueError:
-            raise InputError(f"{where}: grade {row['grade']!r} is not a number 0-5") from None
-        if not 0.0 <= grade <= 5.0:
-            raise InputError(f"{where}: grade {grade:g} is outside 0-5")
-        if (seq, meth, who) in seen:
-            raise InputError(f"{where}: reviewer {who!r} graded {seq}/{meth} twice")
-        seen.add((seq, meth, who))
-        grades.setdefault((seq, meth), []).append(grade)
-    return grades
+        if row.get("grade"):  # an empty grade: the unfilled template
+            rows.append((n, row))
+    return rows
+
+
+def _grade(text: str, where: str) -> float:
+    """A grade 0-5 from its text."""
+    try:
+        grade = float(text)
+    except ValueError:
+        raise InputError(f"{where}: grade {text!r} is not a number 0-5") from None
+    if not 0.0 <= grade <= 5.0:
+        raise InputError(f"{where}: grade {grade:g} is outside 0-5")
+    return grade
 
 
 # --- numbers -----------------------------------------------------------------------------
@@ -271,8 +284,44 @@ def machine_description() -> str:
 # --- figures -----------------------------------------------------------------------------
 
 
+_BOX_STYLE = {"widths": 0.8, "patch_artist": True, "manage_ticks": False,
+              "medianprops": {"color": "black"}, "flierprops": {"markersize": 2}}
+
+
+def _values(res: VariantResult, metric: str) -> np.ndarray:
+    """A run's per-frame ``md`` (frames with a roadmap) or ``r`` (every frame)."""
+    v = getattr(res, metric)
+    return _finite(v) if metric == "md" else v
+
+
+def _draw_boxes(ax_seq, ax_all, result: SuiteResult, labels: Sequence[str], metric: str,
+                colors: Sequence[str]) -> None:
+    """One box per sequence x method on ``ax_seq``, one pooled box per method on ``ax_all``."""
+    seqs = [s.name for s in result.sequences]
+    n_m = max(len(labels), 1)
+    for j, lab in enumerate(labels):
+        data, pos = [], []
+        for i, s in enumerate(seqs):
+            res = result.get(s, lab)
+            if res is None or not res.ok:
+                continue
+            v = _values(res, metric)
+            if v.size:
+                data.append(v)
+                pos.append(i * (n_m + 1) + j)
+        if data:
+            bp = ax_seq.boxplot(data, positions=pos, **_BOX_STYLE)
+            for box in bp["boxes"]:
+                box.set_facecolor(colors[j])
+        pooled = _pooled(result, lab, metric)
+        if pooled.size:
+            bp = ax_all.boxplot([pooled], positions=[j], **_BOX_STYLE)
+            bp["boxes"][0].set_facecolor(colors[j])
+
+
 def _box_figure(result: SuiteResult, labels: Sequence[str], metric: str, ylabel: str,
                 title: str, path: Path) -> Path:
+    """Fig. 4 or 5: (a) the metric per sequence and method, (b) pooled per method."""
     from matplotlib.figure import Figure
     from matplotlib.patches import Patch
 
@@ -282,27 +331,7 @@ def _box_figure(result: SuiteResult, labels: Sequence[str], metric: str, ylabel:
     width = min(22.0, 4.0 + 0.28 * len(seqs) * (n_m + 1))
     fig = Figure(figsize=(width, 4.8), layout="constrained")
     ax_a, ax_b = fig.subplots(1, 2, width_ratios=[max(len(seqs), 1), 1.8])
-    box_kw = {"widths": 0.8, "patch_artist": True, "manage_ticks": False,
-              "medianprops": {"color": "black"}, "flierprops": {"markersize": 2}}
-    for j, lab in enumerate(labels):
-        data, pos = [], []
-        for i, s in enumerate(seqs):
-            res = result.get(s, lab)
-            if res is None or not res.ok:
-                continue
-            v = getattr(res, metric)
-            v = _finite(v) if metric == "md" else v
-            if v.size:
-                data.append(v)
-                pos.append(i * (n_m + 1) + j)
-        if data:
-            bp = ax_a.boxplot(data, positions=pos, **box_kw)
-            for box in bp["boxes"]:
-                box.set_facecolor(colors[j])
-        pooled = _pooled(result, lab, metric)
-        if pooled.size:
-            bp = ax_b.boxplot([pooled], positions=[j], **box_kw)
-            bp["boxes"][0].set_facecolor(colors[j])
+    _draw_boxes(ax_a, ax_b, result, labels, metric, colors)
     ax_a.set_xticks([i * (n_m + 1) + (n_m - 1) / 2 for i in range(len(seqs))], seqs,
                     rotation=45, ha="right")
     ax_a.set_xlim(-1, len(seqs) * (n_m + 1) - 1)
