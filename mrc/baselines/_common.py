@@ -16,11 +16,6 @@ import time
 import cv2
 import numpy as np
 
-from mrc.engine.checks import (  # noqa: F401 - re-exported for the baselines
-    FitInputs,
-    check_fit_inputs,
-    check_live_frame,
-)
 from mrc.engine.compensator import Prediction, StageTimings
 
 __all__: list[str] = []
