@@ -174,13 +174,15 @@ class _PartScanner:
         self._total += len(body)
         if self._total > self.max_bytes + _MULTIPART_SLACK:
             self.refusal = (413, _too_large(self._total, self.max_bytes))
-            return
+            return  # this chunk is not parsed: the sizes are those handed on
         if self._parser is None or not body:
             return
+        forwarded = list(self.part_sizes)  # what Gradio has been given of each part
         try:
             self._parser.write(body)
         except cb.InputError as exc:
             self.refusal = (400, str(exc))
+            self.part_sizes = forwarded  # this chunk is not handed on
         except Exception:  # a malformed body: Gradio answers it (400)
             self._parser = None
 
