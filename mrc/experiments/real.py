@@ -67,7 +67,7 @@ log = logging.getLogger("mrc")
 TRAIN_SHARE = 0.4
 # The paper's premise: motion over a breathing cycle (3-6 s at rest).
 _BREATH_S = 3.0
-# Order of the registered methods under ``--method all``.
+# Order of the registered methods under ``methods="all"``.
 _ALL_ORDER = ("mrc", "static", "wssd", "crd", "gpr", "dense")
 
 
@@ -491,6 +491,26 @@ def _run_method(
     )
 
 
+def _run_methods(
+    labels: Sequence[str],
+    frames: np.ndarray,
+    *,
+    name: str,
+    progress: bool,
+    **run: Any,
+) -> tuple[MethodResult, ...]:
+    """:func:`_run_method` for each label in turn (``run``: its keyword arguments), the
+    engine's warnings silenced unless ``progress``; logs one line per method."""
+    results = []
+    with engine_log_quiet(not progress):
+        for label in labels:
+            t0 = time.perf_counter()
+            res = _run_method(label, frames, **run)
+            results.append(res)
+            log.info("%s: %s %s (%.1f s)", name, label, res.status, time.perf_counter() - t0)
+    return tuple(results)
+
+
 def _given_frames(
     train: Sequence[int] | str | None,
     test: Sequence[int] | str | None,
@@ -760,24 +780,10 @@ def evaluate_real(
     )
     notes += _limit_notes(seq_or_frames, spacing, tr)
 
-    results = []
-    with engine_log_quiet(not progress):
-        for label in labels:
-            t0 = time.perf_counter()
-            res = _run_method(
-                label,
-                frames,
-                reference=reference,
-                train=tr,
-                config=config,
-                fov_mask=fov,
-                truth=truth,
-                spacing=spacing,
-                keep_masks=keep_masks,
-            )
-            results.append(res)
-            log.info("%s: %s %s (%.1f s)", name, label, res.status, time.perf_counter() - t0)
-
+    results = _run_methods(
+        labels, frames, name=name, reference=reference, train=tr, config=config, fov_mask=fov,
+        truth=truth, spacing=spacing, keep_masks=keep_masks, progress=progress,
+    )
     return RealEvaluation(
         name=name,
         shape=frames.shape,
@@ -792,7 +798,7 @@ def evaluate_real(
         segmentation=truth.description,
         unit="px" if spacing is None else "mm",
         pixel_spacing_mm=spacing,
-        results=tuple(results),
+        results=results,
         notes=tuple(notes),
     )
 

@@ -120,7 +120,7 @@ VARIANTS: dict[str, Variant] = {
     )
 }
 
-#: Rows of the main tables unless ``--methods`` says otherwise.
+#: Rows of the main tables unless ``methods`` says otherwise.
 DEFAULT_METHODS = ("mrc", "mrc-robust", "static", "wssd", "crd", "gpr", "dense")
 
 #: Table VI: (paper's row name, variant label).
