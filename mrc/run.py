@@ -17,13 +17,14 @@ from typing import Any
 
 import numpy as np
 
+from mrc.confidence import SIGNAL_LABELS, ConfidenceAssessor, ConfidencePolicy, refresh_advice
 from mrc.config import MRCConfig
 from mrc.engine.compensator import IntensityWindow, Prediction, check_stack
 from mrc.engine.model import FALLBACK_TIERS
 from mrc.errors import InputError
 from mrc.methods import Method, get_method
 
-__all__ = ["RunLoop", "RunResult", "fit_method", "validate_run_spec"]
+__all__ = ["FrameVerdict", "RunLoop", "RunResult", "fit_method", "judge", "validate_run_spec"]
 
 
 # Fixed-width unicode: saved into .npz without pickling.
@@ -122,6 +123,12 @@ class RunResult:
         learning fell back (then every frame is low-confidence).
     model_note : str
         Why the model fell back ("" otherwise).
+    expected_error_px : ndarray, shape (T,), float64
+        Expected MD of each frame's roadmap, pixels (:mod:`mrc.confidence`); NaN where
+        undefined (lost frames, a method without a calibration, older run files).
+    confidence_reason : ndarray, shape (T,), str
+        Why a frame is low-confidence: the fallback tier, or the expected error with the
+        signal that tripped; "" on confident frames.
     """
 
     masks: np.ndarray
@@ -138,16 +145,22 @@ class RunResult:
     fallback: np.ndarray | None = None
     model_fallback: str = ""
     model_note: str = ""
+    expected_error_px: np.ndarray | None = None
+    confidence_reason: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         t = len(self.lost)
         low = np.zeros(t, bool) if self.low_confidence is None else self.low_confidence
         tiers = np.full(t, "", _TIER_DTYPE) if self.fallback is None else self.fallback
+        err = np.full(t, np.nan) if self.expected_error_px is None else self.expected_error_px
+        why = np.full(t, "") if self.confidence_reason is None else self.confidence_reason
         low, tiers = np.asarray(low, bool), np.asarray(tiers, _TIER_DTYPE)
-        if low.shape != (t,) or tiers.shape != (t,):
+        err, why = np.asarray(err, np.float64), np.asarray(why, dtype=str)
+        if any(a.shape != (t,) for a in (low, tiers, err, why)):
             raise InputError(
-                f"RunResult: low_confidence and fallback must have shape ({t},), got "
-                f"{low.shape} and {tiers.shape}"
+                f"RunResult: low_confidence, fallback, expected_error_px and "
+                f"confidence_reason must have shape ({t},), got {low.shape}, {tiers.shape}, "
+                f"{err.shape} and {why.shape}"
             )
         if not np.isin(tiers, FALLBACK_TIERS).all():
             raise InputError(
@@ -156,6 +169,21 @@ class RunResult:
             )
         object.__setattr__(self, "low_confidence", low)
         object.__setattr__(self, "fallback", tiers)
+        object.__setattr__(self, "expected_error_px", err)
+        object.__setattr__(self, "confidence_reason", why)
+
+    def refresh_advice(self, run_length: int = ConfidencePolicy.refresh_after_frames) -> str:
+        """A call for a new contrast injection after ``run_length`` low-confidence live
+        frames in a row ("" when none)."""
+        found = refresh_advice(self.low_confidence, np.isin(
+            np.arange(len(self.lost)), self.live_frames), run_length)
+        if found is None:
+            return ""
+        first, n = found
+        return (
+            f"{n} low-confidence live frames in a row from frame {first}: the roadmap should "
+            "be refreshed (a new contrast injection)"
+        )
 
     @property
     def n_low_confidence(self) -> int:
@@ -172,6 +200,54 @@ class RunResult:
 
 
 
+@dataclass(frozen=True)
+class FrameVerdict:
+    """The confidence of one frame's roadmap, as the run loop judged it.
+
+    Attributes
+    ----------
+    expected_error_px : float
+        NaN where undefined.
+    low : bool
+        The expected error passed the policy's threshold.
+    reason : str
+        Why it is low ("" otherwise), for people: the error in mm (px without spacing)
+        and the signal with the largest share of it.
+    signal : str
+        That signal's key in :data:`mrc.confidence.SIGNALS` ("" when not low).
+    """
+
+    expected_error_px: float
+    low: bool
+    reason: str = ""
+    signal: str = ""
+
+
+def judge(
+    assessor: ConfidenceAssessor,
+    pred: Prediction,
+    policy: ConfidencePolicy,
+    pixel_spacing_mm: float | None,
+) -> FrameVerdict:
+    """Expected error of ``pred`` and whether it passes the policy's threshold."""
+    conf = assessor.assess(pred)
+    err = conf.expected_error_px
+    if pixel_spacing_mm is None:
+        threshold, value, unit = policy.threshold_px, err, "px"
+    else:
+        threshold = policy.threshold_mm / pixel_spacing_mm
+        value, unit = err * pixel_spacing_mm, "mm"
+    low = conf.is_low(threshold)
+    if not low:
+        return FrameVerdict(err, False)
+    limit = policy.threshold_px if pixel_spacing_mm is None else policy.threshold_mm
+    reason = (
+        f"expected error {value:.2f} {unit} > {limit:g} {unit}: "
+        f"{SIGNAL_LABELS.get(conf.reason, conf.reason)}"
+    )
+    return FrameVerdict(err, True, reason, conf.reason)
+
+
 class _Kept:
     """Per-frame results of one method (roadmaps bit-packed: 1/8 of a bool stack)."""
 
@@ -183,15 +259,23 @@ class _Kept:
         self.fallback = [""] * n_frames
         self.ms = np.zeros(n_frames)
         self.flows = np.full((n_frames, n_corners, 2), np.nan, np.float32)
+        self.expected_px = np.full(n_frames, np.nan)
+        self.reason = [""] * n_frames
 
-    def add(self, i: int, pred: Prediction) -> None:
+    def add(self, i: int, pred: Prediction, conf: FrameVerdict | None = None) -> None:
         self.packed[i] = np.packbits(pred.mask)
         self.lost[i] = pred.lost
         self.low_confidence[i] = pred.low_confidence
         self.fallback[i] = pred.fallback
+        self.reason[i] = pred.confidence_reason
         self.ms[i] = pred.timings.total_ms
         if self.flows.shape[1]:
             self.flows[i] = pred.vascular_flow
+        if conf is not None:
+            self.expected_px[i] = conf.expected_error_px
+            if conf.low:
+                self.low_confidence[i] = True
+                self.reason[i] = "; ".join(r for r in (pred.confidence_reason, conf.reason) if r)
 
     def masks(self) -> np.ndarray:
         h, w = self.shape
@@ -220,6 +304,11 @@ class RunLoop:
     config : MRCConfig, optional
         The paper's by default.
     fov_mask : ndarray, shape (H, W), bool, optional
+    pixel_spacing_mm : float, optional
+        Detector pixel spacing; the confidence threshold is in mm with it, in px without.
+    confidence : ConfidencePolicy or None, optional
+        How low-confidence frames are found (:mod:`mrc.confidence`; defaults); None skips
+        the expected error (NaN) and flags only fallback frames.
 
     Examples
     --------
@@ -244,7 +333,20 @@ class RunLoop:
         methods: Sequence[str] = ("mrc",),
         config: MRCConfig | None = None,
         fov_mask: np.ndarray | None = None,
+        pixel_spacing_mm: float | None = None,
+        confidence: ConfidencePolicy | None = ConfidencePolicy(),  # noqa: B008 (frozen)
     ) -> None:
+        if pixel_spacing_mm is not None and not (
+            isinstance(pixel_spacing_mm, (int, float)) and np.isfinite(pixel_spacing_mm)
+            and pixel_spacing_mm > 0
+        ):
+            raise InputError(
+                f"pixel_spacing_mm: expected None or a positive number of mm, got "
+                f"{pixel_spacing_mm!r}"
+            )
+        self.pixel_spacing_mm = None if pixel_spacing_mm is None else float(pixel_spacing_mm)
+        self.confidence = confidence
+        self._assessors: dict[str, ConfidenceAssessor] = {}
         self.frames = frames
         self.reference, self.contrast_frames = validate_run_spec(
             frames.shape[0], reference, contrast_frames
@@ -279,19 +381,37 @@ class RunLoop:
             )
             self.fitted[name] = comp
             self._kept[name] = _Kept(t, (h, w), len(comp.vascular_corners))
+            if self.confidence is not None:
+                self._assessors[name] = ConfidenceAssessor(
+                    comp, name, self.confidence.calibrations()
+                )
             yield name, comp
 
     def predict(self) -> Iterator[tuple[int, dict[str, Prediction]]]:
-        """Predict every frame with every fitted method; yields ``(index, {name: pred})``."""
+        """Predict every frame with every fitted method; yields ``(index, {name: pred})``.
+
+        The confidence of each prediction is in :meth:`verdict` while its frame is current.
+        """
         if not self.fitted:
             raise RuntimeError("RunLoop.predict: call fit() first")
         for i in range(self.frames.shape[0]):
             preds = {}
+            self._verdicts: dict[str, FrameVerdict] = {}
             for name, comp in self.fitted.items():
                 pred = comp.predict(self.frames[i])
-                self._kept[name].add(i, pred)
+                verdict = None
+                if name in self._assessors:
+                    verdict = judge(
+                        self._assessors[name], pred, self.confidence, self.pixel_spacing_mm
+                    )
+                    self._verdicts[name] = verdict
+                self._kept[name].add(i, pred, verdict)
                 preds[name] = pred
             yield i, preds
+
+    def verdict(self, name: str) -> FrameVerdict | None:
+        """The confidence of method ``name`` on the frame :meth:`predict` just yielded."""
+        return getattr(self, "_verdicts", {}).get(name)
 
     def result(self, name: str) -> RunResult:
         """The :class:`RunResult` of one method (after :meth:`predict`)."""
@@ -311,4 +431,6 @@ class RunLoop:
             fallback=np.array(kept.fallback, _TIER_DTYPE),
             model_fallback=comp.model_fallback,
             model_note=comp.model_note,
+            expected_error_px=kept.expected_px.copy(),
+            confidence_reason=np.array(kept.reason, dtype=str),
         )

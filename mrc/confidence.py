@@ -1,0 +1,493 @@
+"""How far off is this roadmap? A per-frame expected error and a low-confidence alarm.
+
+Not in the paper. No published dynamic-roadmap method reports its own error; a roadmap
+that is 2 mm off and drawn as confidently as a good one misleads the clinician. This
+module turns what a fitted method sees at prediction time into an *expected error* of the
+frame's roadmap, in pixels (mm once the pixel spacing is known), and flags frames whose
+expected error passes a threshold, with the signal that tripped.
+
+Signals (all computed from the :class:`~mrc.engine.compensator.Prediction` of a frame and
+what the method learnt; none needs the truth):
+
+``spread_px``
+    Weighted standard deviation of the per-pair predictions of each vascular corner,
+    over the pairs that survived GOF and tracking; median over the vascular corners.
+    Pairs that agree give a tight prediction; pairs that disagree signal a motion the
+    model does not explain.
+``extrapolation_px``
+    How far the live flows of the modelled non-vascular corners lie outside the box of
+    flows seen on the contrasted frames (per corner and axis); mean over the corners. A
+    breath deeper than every contrasted one, or a shift of the whole patient, drives it up.
+``untracked_share``
+    Share of the modelled non-vascular corners whose live track failed.
+``unpredicted_share``
+    Share of the modelled vascular corners without a prediction.
+``gof_rejection_rate``
+    Share of the pairs dropped by the Gaussian outlier filter.
+``field_residual_px``
+    RMS residual of a quadratic displacement field fitted to the predicted vascular flows
+    (breathing moves the liver smoothly; a ragged predicted field is suspect).
+``fallback``
+    1 when the frame came through a fallback tier (floor or affine), else 0.
+
+The expected error is a non-negative linear combination of the signals,
+``e = c0 + sum_i c_i s_i`` (pixels), calibrated on phantom runs with ground truth
+(``benchmarks/calibrate_confidence.py``, one calibration per MRC preset, held-out split by
+sequence) as the **80th percentile** of the true MD given the signals (linear quantile
+regression with ``c_i >= 0``): a bound the frame's error stays under four times in five,
+rather than a mean that a safety alarm would cross too late. The coefficients and their
+held-out scores ship in ``mrc/data/confidence.json`` and are described in
+``docs/CONFIDENCE.md``. The reason given for a flagged frame is the signal with the
+largest share ``c_i s_i`` of the error.
+
+Conventions: flows go reference -> frame, ``(x, y)`` pixels, as everywhere in the engine.
+"""
+
+from __future__ import annotations
+
+import json
+import warnings
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass, field
+from importlib import resources
+from typing import Any
+
+import numpy as np
+
+from mrc.engine.compensator import Compensator, Prediction
+from mrc.errors import InputError
+
+__all__ = [
+    "SIGNALS",
+    "SIGNAL_LABELS",
+    "Calibration",
+    "ConfidenceAssessor",
+    "ConfidencePolicy",
+    "FrameConfidence",
+    "calibration_key",
+    "load_calibration",
+    "refresh_advice",
+]
+
+SIGNALS: tuple[str, ...] = (
+    "spread_px",
+    "extrapolation_px",
+    "untracked_share",
+    "unpredicted_share",
+    "gof_rejection_rate",
+    "field_residual_px",
+    "fallback",
+)
+
+#: What to tell a user when a signal is the main contributor of a flagged frame.
+SIGNAL_LABELS: dict[str, str] = {
+    "spread_px": "the corner pairs disagree (spread of the pair predictions)",
+    "extrapolation_px": "motion beyond the range seen on the contrasted frames",
+    "untracked_share": "non-vascular tracks lost",
+    "unpredicted_share": "vascular corners without a prediction",
+    "gof_rejection_rate": "many pairs rejected as outliers (GOF)",
+    "field_residual_px": "the predicted vessel motion is not smooth",
+    "fallback": "the roadmap came through a fallback tier",
+}
+
+
+@dataclass(frozen=True)
+class Calibration:
+    """Coefficients of the expected error of one method, pixels.
+
+    Attributes
+    ----------
+    method : str
+        The calibration's key (:func:`calibration_key`: ``"mrc/paper"``, ``"mrc/robust"``).
+    intercept_px : float
+        ``c0``, the error floor of a frame with no warning signal.
+    coefficients : dict of str to float
+        ``c_i >= 0`` per signal of :data:`SIGNALS`; a signal that is missing is 0.
+    heldout : dict
+        Scores of the calibration on the held-out sequences (AUROC, Spearman, shares).
+    source : str
+        How the calibration was made (command, suites, date).
+    """
+
+    method: str
+    intercept_px: float
+    coefficients: dict[str, float]
+    heldout: dict[str, Any] = field(default_factory=dict)
+    source: str = ""
+
+    def __post_init__(self) -> None:
+        unknown = set(self.coefficients) - set(SIGNALS)
+        if unknown:
+            raise InputError(
+                f"Calibration.coefficients: unknown signal(s) {sorted(unknown)}; "
+                f"expected names from {SIGNALS}"
+            )
+        bad = {k: v for k, v in self.coefficients.items() if not (np.isfinite(v) and v >= 0)}
+        if bad or not (np.isfinite(self.intercept_px) and self.intercept_px >= 0):
+            raise InputError(
+                f"Calibration {self.method!r}: coefficients must be finite and >= 0, got "
+                f"intercept {self.intercept_px!r}, {bad}"
+            )
+
+    def vector(self) -> np.ndarray:
+        """Coefficients in the order of :data:`SIGNALS`, shape (S,)."""
+        return np.array([self.coefficients.get(s, 0.0) for s in SIGNALS], np.float64)
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain dictionary (for ``confidence.json``)."""
+        return {
+            "method": self.method,
+            "intercept_px": float(self.intercept_px),
+            "coefficients": {s: float(self.coefficients.get(s, 0.0)) for s in SIGNALS},
+            "heldout": self.heldout,
+            "source": self.source,
+        }
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> Calibration:
+        """Inverse of :meth:`to_dict`."""
+        try:
+            return cls(
+                method=str(data["method"]),
+                intercept_px=float(data["intercept_px"]),
+                coefficients={str(k): float(v) for k, v in data["coefficients"].items()},
+                heldout=dict(data.get("heldout", {})),
+                source=str(data.get("source", "")),
+            )
+        except (KeyError, TypeError, ValueError, AttributeError) as exc:
+            raise InputError(
+                f"confidence calibration: expected keys method, intercept_px, coefficients "
+                f"({exc!r})"
+            ) from None
+
+
+def calibration_key(name: str, config: Any) -> str:
+    """The calibration a fitted method uses: ``"mrc/robust"`` or ``"mrc/paper"``, else its name.
+
+    MRC's signals mean different things with and without the forward-backward check (the
+    paper's preset lets badly tracked points into the pair spread), so MRC has one
+    calibration per preset; a custom configuration uses the robust one when it has a
+    forward-backward check (``fb_max_error``), the paper's otherwise.
+
+    >>> from mrc.config import MRCConfig
+    >>> calibration_key("mrc", MRCConfig.paper()), calibration_key("mrc", MRCConfig.robust())
+    ('mrc/paper', 'mrc/robust')
+    """
+    if name == "mrc":
+        fb = getattr(config, "fb_max_error", None)
+        return "mrc/robust" if fb is not None else "mrc/paper"
+    return name
+
+
+@dataclass(frozen=True)
+class ConfidencePolicy:
+    """When a frame's roadmap is low-confidence, and when to ask for a new injection.
+
+    Attributes
+    ----------
+    threshold_mm : float
+        A frame is low-confidence when its expected error passes this (runs with a pixel
+        spacing). Default 1 mm.
+    threshold_px : float
+        The same for runs without a pixel spacing (default 3 px, about 1 mm at 0.35 mm/px).
+    refresh_after_frames : int
+        This many low-confidence live frames in a row call for refreshing the roadmap (a
+        new contrast injection). Default 5 (under a second at 7.5 frames/s).
+    calibration_path : str or None
+        A ``confidence.json`` of one's own (None: the one shipped with the package).
+    """
+
+    threshold_mm: float = 1.0
+    threshold_px: float = 3.0
+    refresh_after_frames: int = 5
+    calibration_path: str | None = None
+
+    def __post_init__(self) -> None:
+        for name in ("threshold_mm", "threshold_px"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not value > 0:
+                raise InputError(f"{name}: expected a positive number, got {value!r}")
+        n = self.refresh_after_frames
+        if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+            raise InputError(f"refresh_after_frames: expected an int >= 1, got {n!r}")
+
+    def calibrations(self) -> dict[str, Calibration]:
+        """The calibrations this policy uses (read once per path)."""
+        return _cached_calibration(self.calibration_path)
+
+
+def _cached_calibration(path: str | None) -> dict[str, Calibration]:
+    if path not in _CALIBRATIONS:
+        _CALIBRATIONS[path] = load_calibration(path)
+    return _CALIBRATIONS[path]
+
+
+_CALIBRATIONS: dict[str | None, dict[str, Calibration]] = {}
+
+
+def load_calibration(path: str | None = None) -> dict[str, Calibration]:
+    """Calibrations by method name, from ``path`` or the one shipped with the package.
+
+    Parameters
+    ----------
+    path : str, optional
+        A ``confidence.json`` written by ``benchmarks/calibrate_confidence.py``.
+
+    Returns
+    -------
+    dict of str to Calibration
+    """
+    if path is None:
+        text = resources.files("mrc").joinpath("data/confidence.json").read_text("utf-8")
+        where = "mrc/data/confidence.json"
+    else:
+        where = str(path)
+        try:
+            with open(path, encoding="utf-8") as fh:
+                text = fh.read()
+        except OSError as exc:
+            raise InputError(f"{where}: cannot read the calibration ({exc.strerror})") from None
+    try:
+        data = json.loads(text)
+        entries = data["calibrations"]
+    except (ValueError, KeyError, TypeError):
+        raise InputError(
+            f"{where}: expected JSON with a 'calibrations' list (made by "
+            "benchmarks/calibrate_confidence.py)"
+        ) from None
+    cals = [Calibration.from_dict(e) for e in entries]
+    return {c.method: c for c in cals}
+
+
+@dataclass(frozen=True)
+class FrameConfidence:
+    """The confidence of one frame's roadmap.
+
+    Attributes
+    ----------
+    expected_error_px : float
+        Expected MD of the roadmap, pixels; NaN when undefined (lost frame, a method
+        without a calibration).
+    signals : dict of str to float
+        The value of each signal of :data:`SIGNALS` (NaN where the method has none).
+    reason : str
+        The signal with the largest share of the error (a key of :data:`SIGNALS`), ""
+        when undefined.
+    """
+
+    expected_error_px: float
+    signals: dict[str, float]
+    reason: str = ""
+
+    def is_low(self, threshold_px: float) -> bool:
+        """True when the expected error passes ``threshold_px``."""
+        return bool(np.isfinite(self.expected_error_px) and self.expected_error_px > threshold_px)
+
+
+class _ModelPairs:
+    """The per-pair lines of a fitted MRC model, flattened for per-frame use."""
+
+    def __init__(self, comp: Compensator) -> None:
+        model = comp.model
+        self.n_vascular = int(model.n_vascular)
+        self.n_nonvascular = int(model.n_nonvascular)
+        self.pv = np.asarray(model.pair_vascular, np.int64)
+        self.pn = np.asarray(model.pair_nonvascular, np.int64)
+        self.slope = np.asarray(model.slope, np.float32)
+        self.intercept = np.asarray(model.intercept, np.float32)
+        self.weight = np.asarray(model.weight, np.float32)
+        self.keys = self.pv * max(self.n_nonvascular, 1) + self.pn
+        # Scratch flags of the GOF-rejected pairs, indexed by key (O(P) per frame).
+        self._rejected = np.zeros(self.n_vascular * max(self.n_nonvascular, 1), bool)
+        # Start of each vascular corner's group (pairs are sorted by vascular index).
+        self.starts = np.flatnonzero(np.r_[True, self.pv[1:] != self.pv[:-1]])[: self.pv.size]
+        self.used_nonvascular = np.unique(self.pn)
+        self.modelled_vascular = np.bincount(self.pv, minlength=self.n_vascular) > 0
+        tr = comp.training
+        flows = np.asarray(tr.nonvascular_flows, np.float64)
+        ok = np.asarray(tr.nonvascular_tracked, bool)
+        masked = np.where(ok[..., None], flows, np.nan)
+        with warnings.catch_warnings():  # all-NaN columns: corners never tracked
+            warnings.simplefilter("ignore", RuntimeWarning)
+            self.lo = np.nanmin(masked, axis=0)  # (Nn, 2)
+            self.hi = np.nanmax(masked, axis=0)
+
+    def spread(self, pred: Prediction) -> float:
+        d = np.asarray(pred.nonvascular_flow, np.float32)
+        ok = np.asarray(pred.nonvascular_tracked, bool)[self.pn] & np.isfinite(d[self.pn]).all(1)
+        rej = np.asarray(pred.gof_rejected_pairs)
+        if rej.size:
+            self._rejected[:] = False
+            keys = rej[:, 0].astype(np.int64) * max(self.n_nonvascular, 1) + rej[:, 1]
+            self._rejected[keys] = True
+            ok &= ~self._rejected[self.keys]
+        if not ok.any() or not self.pv.size:
+            return float("nan")
+        w = np.where(ok, self.weight, np.float32(0.0))
+        p = self.slope * d[self.pn] + self.intercept  # (P, 2), every pair's prediction
+        p[~ok] = 0.0
+        # Pairs are sorted by vascular corner: one reduceat per moment over the groups.
+        wp = w[:, None] * p
+        sw = np.add.reduceat(w, self.starts, dtype=np.float64)
+        m1 = np.add.reduceat(wp, self.starts, axis=0, dtype=np.float64)
+        m2 = np.add.reduceat(wp * p, self.starts, axis=0, dtype=np.float64)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            mean = m1 / sw[:, None]
+            var = np.maximum(m2 / sw[:, None] - mean**2, 0.0).sum(axis=1)
+        has = sw > 0
+        return float(np.median(np.sqrt(var[has]))) if has.any() else float("nan")
+
+    def extrapolation(self, pred: Prediction) -> float:
+        idx = self.used_nonvascular
+        d = np.asarray(pred.nonvascular_flow, np.float64)[idx]
+        ok = np.asarray(pred.nonvascular_tracked, bool)[idx] & np.isfinite(d).all(1)
+        lo, hi = self.lo[idx], self.hi[idx]
+        ok &= np.isfinite(lo).all(1) & np.isfinite(hi).all(1)
+        if not ok.any():
+            return float("nan")
+        out = np.maximum(np.maximum(lo[ok] - d[ok], d[ok] - hi[ok]), 0.0)
+        return float(np.mean(np.hypot(out[:, 0], out[:, 1])))
+
+    def untracked(self, pred: Prediction) -> float:
+        tracked = np.asarray(pred.nonvascular_tracked, bool)
+        if not self.used_nonvascular.size:
+            return float("nan")
+        return float(1.0 - tracked[self.used_nonvascular].mean())
+
+    def unpredicted(self, pred: Prediction) -> float:
+        if not self.modelled_vascular.any():
+            return float("nan")
+        valid = np.asarray(pred.vascular_valid, bool)
+        return float(1.0 - valid[self.modelled_vascular].mean())
+
+
+def _field_residual(points: np.ndarray, flows: np.ndarray, valid: np.ndarray) -> float:
+    """RMS residual of a quadratic field ``(x, y) -> (dx, dy)`` fitted to valid flows."""
+    ok = valid & np.isfinite(flows).all(1)
+    if np.count_nonzero(ok) < 12:
+        return float("nan")
+    p = points[ok].astype(np.float64)
+    centre, scale = p.mean(0), max(float(np.ptp(p, axis=0).max()), 1.0)
+    x, y = ((p - centre) / scale).T
+    basis = np.stack([np.ones_like(x), x, y, x * x, x * y, y * y], axis=1)
+    f = flows[ok].astype(np.float64)
+    coef, *_ = np.linalg.lstsq(basis, f, rcond=None)
+    res = f - basis @ coef
+    return float(np.sqrt(np.mean(np.sum(res**2, axis=1))))
+
+
+class ConfidenceAssessor:
+    """Compute the expected error of every prediction of one fitted method.
+
+    Parameters
+    ----------
+    method : Method
+        A fitted method (:class:`~mrc.engine.compensator.Compensator`, or a baseline: those
+        without a motion model get the signals their predictions carry).
+    name : str
+        The method's name; with its configuration it picks the calibration
+        (:func:`calibration_key`).
+    calibrations : dict of str to Calibration, optional
+        From :func:`load_calibration` (the shipped one by default).
+
+    Examples
+    --------
+    >>> from mrc.phantom import make_phantom
+    >>> ph = make_phantom(seed=0, n_frames=24, n_contrast=10)
+    >>> comp = Compensator.fit(ph.frames[:10], ph.reference, ph.reference_mask)
+    >>> conf = ConfidenceAssessor(comp, "mrc").assess(comp.predict(ph.frames[20]))
+    >>> bool(0.0 < conf.expected_error_px < 5.0), sorted(conf.signals) == sorted(SIGNALS)
+    (True, True)
+    """
+
+    def __init__(
+        self,
+        method: Any,
+        name: str,
+        calibrations: Mapping[str, Calibration] | None = None,
+    ) -> None:
+        cals = load_calibration() if calibrations is None else calibrations
+        self.name = name
+        self.key = calibration_key(name, getattr(method, "config", None))
+        self.calibration = cals.get(self.key)
+        comp = method if isinstance(method, Compensator) else getattr(method, "compensator", None)
+        self._pairs = _ModelPairs(comp) if isinstance(comp, Compensator) else None
+        self._corners = np.asarray(method.vascular_corners, np.float64)
+
+    def signals(self, pred: Prediction) -> dict[str, float]:
+        """The signals of :data:`SIGNALS` for one prediction (NaN where undefined)."""
+        nan = float("nan")
+        pairs = self._pairs
+        has_nv = np.asarray(pred.nonvascular_tracked).size > 0
+        out = {
+            "spread_px": pairs.spread(pred) if pairs else nan,
+            "extrapolation_px": pairs.extrapolation(pred) if pairs else nan,
+            "untracked_share": pairs.untracked(pred)
+            if pairs
+            else (float(1.0 - np.mean(pred.nonvascular_tracked)) if has_nv else nan),
+            "unpredicted_share": pairs.unpredicted(pred)
+            if pairs
+            else (float(1.0 - np.mean(pred.vascular_valid)) if pred.vascular_valid.size else nan),
+            "gof_rejection_rate": float(pred.gof_rejection_rate),
+            "field_residual_px": _field_residual(
+                self._corners, np.asarray(pred.vascular_flow), np.asarray(pred.vascular_valid)
+            )
+            if len(self._corners)
+            else nan,
+            "fallback": 1.0 if pred.fallback else 0.0,
+        }
+        return out
+
+    def assess(self, pred: Prediction) -> FrameConfidence:
+        """Expected error of one prediction; NaN on a lost frame or without calibration."""
+        sig = self.signals(pred)
+        if pred.lost or self.calibration is None:
+            return FrameConfidence(float("nan"), sig, "")
+        values = np.array([sig[s] for s in SIGNALS], np.float64)
+        terms = self.calibration.vector() * np.nan_to_num(values, nan=0.0)
+        err = float(self.calibration.intercept_px + terms.sum())
+        reason = SIGNALS[int(np.argmax(terms))] if terms.max() > 0 else ""
+        return FrameConfidence(err, sig, reason)
+
+
+def refresh_advice(
+    low_confidence: Iterable[bool], live: Iterable[bool], run_length: int
+) -> tuple[int, int] | None:
+    """The first run of ``run_length`` low-confidence live frames in a row, if any.
+
+    Parameters
+    ----------
+    low_confidence : iterable of bool, length T
+    live : iterable of bool, length T
+        Frames outside the contrast phase (only those count).
+    run_length : int
+        How many low-confidence live frames in a row call for a new contrast injection.
+
+    Returns
+    -------
+    tuple (first frame, length of the run) or None
+
+    Examples
+    --------
+    >>> refresh_advice([0, 1, 1, 1, 0], [1, 1, 1, 1, 1], 3)
+    (1, 3)
+    >>> refresh_advice([0, 1, 1, 0, 1], [1, 1, 1, 1, 1], 3) is None
+    True
+    """
+    if run_length < 1:
+        raise InputError(f"run_length: expected >= 1, got {run_length!r}")
+    start, n, best = -1, 0, None
+    for i, (low, is_live) in enumerate(zip(low_confidence, live, strict=True)):
+        if not is_live:
+            continue
+        if low:
+            if n == 0:
+                start = i
+            n += 1
+            if n >= run_length and (best is None or best[0] == start):
+                best = (start, n)
+        else:
+            if best is not None:
+                return best
+            n = 0
+    return best

@@ -1,0 +1,194 @@
+"""Tests of mrc.confidence: the per-frame expected error, the alarm and the refresh advice."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from mrc.confidence import (
+    SIGNALS,
+    Calibration,
+    ConfidenceAssessor,
+    ConfidencePolicy,
+    calibration_key,
+    load_calibration,
+    refresh_advice,
+)
+from mrc.config import MRCConfig
+from mrc.errors import InputError
+from mrc.phantom import make_phantom
+from mrc.phantom.stress import STRESS_KINDS, bulk_shift, noise_burst, stress
+from mrc.run import RunLoop, fit_method
+
+
+@pytest.fixture(scope="module")
+def case():
+    ph = make_phantom(seed=3, n_frames=34, n_contrast=14)
+    comp = fit_method(
+        "mrc",
+        ph.frames,
+        reference=ph.reference,
+        contrast_frames=ph.contrast_frames,
+        mask=ph.reference_mask,
+        config=MRCConfig.robust(),
+        fov_mask=ph.fov_mask,
+    )
+    live = [i for i in range(ph.frames.shape[0]) if i not in ph.contrast_frames]
+    return ph, comp, live
+
+
+def _expected(comp, frames, idx) -> np.ndarray:
+    assessor = ConfidenceAssessor(comp, "mrc")
+    return np.array([assessor.assess(comp.predict(frames[i])).expected_error_px for i in idx])
+
+
+def test_shipped_calibration_is_valid_and_scored_on_held_out_sequences():
+    cals = load_calibration()
+    assert set(cals) == {"mrc/paper", "mrc/robust"}
+    for cal in cals.values():
+        assert set(cal.coefficients) == set(SIGNALS)
+        assert cal.intercept_px >= 0 and (cal.vector() >= 0).all()
+        assert cal.heldout["frames"] > 1000 and "held-out" in cal.source
+    # The issue's targets, robust preset, on the held-out sequences with failure cases.
+    held = cals["mrc/robust"].heldout
+    assert held["auroc_md_gt_0.5mm"] >= 0.9 and held["spearman"] >= 0.7
+    assert held["flagged_share_md_gt_1mm"] >= 0.9
+    assert held["flagged_share_md_lt_0.3mm"] <= 0.05
+
+
+def test_calibration_key_follows_the_preset():
+    assert calibration_key("mrc", MRCConfig.paper()) == "mrc/paper"
+    assert calibration_key("mrc", MRCConfig.robust()) == "mrc/robust"
+    assert calibration_key("mrc", MRCConfig.paper().replace(fb_max_error=2.0)) == "mrc/robust"
+    assert calibration_key("gpr", MRCConfig.robust()) == "gpr"
+
+
+@pytest.mark.parametrize("kind", STRESS_KINDS)
+def test_expected_error_rises_on_each_injected_failure(case, kind):
+    ph, comp, live = case
+    frames, _masks, stressed = stress(kind, ph.frames, ph.true_masks, ph.true_displacement, live)
+    idx = np.flatnonzero(stressed)
+    clean = _expected(comp, ph.frames, idx)
+    hit = _expected(comp, frames, idx)
+    assert np.isfinite(clean).all() and np.isfinite(hit).all()
+    assert np.median(hit) > 1.3 * np.median(clean), (kind, np.median(clean), np.median(hit))
+
+
+def test_clean_frames_stay_below_the_alarm(case):
+    ph, comp, live = case
+    err_mm = _expected(comp, ph.frames, live) * ph.pixel_spacing_mm
+    assert np.mean(err_mm > ConfidencePolicy().threshold_mm) <= 0.05, err_mm
+
+
+def test_signals_are_deterministic(case):
+    ph, comp, live = case
+    a = ConfidenceAssessor(comp, "mrc")
+    s1 = a.signals(comp.predict(ph.frames[live[-1]]))
+    s2 = a.signals(comp.predict(ph.frames[live[-1]]))
+    assert s1 == s2 and set(s1) == set(SIGNALS)
+
+
+def test_extrapolation_signal_sees_a_bulk_shift(case):
+    ph, comp, live = case
+    a = ConfidenceAssessor(comp, "mrc")
+    frames, _ = bulk_shift(ph.frames, ph.true_masks, [live[0]], (0.0, 12.0))
+    before = a.signals(comp.predict(ph.frames[live[0]]))["extrapolation_px"]
+    after = a.signals(comp.predict(frames[live[0]]))["extrapolation_px"]
+    assert after > before + 5.0, (before, after)
+
+
+def test_noise_burst_changes_only_the_named_frames():
+    frames = np.full((4, 8, 8), 100, np.uint8)
+    out = noise_burst(frames, [2], 30.0, seed=1)
+    assert (out[[0, 1, 3]] == 100).all() and (out[2] != 100).any()
+    assert (frames == 100).all()  # input untouched
+
+
+def test_run_loop_flags_frames_over_the_threshold_with_a_reason(case):
+    ph, _comp, live = case
+    frames, _m, stressed = stress("shift", ph.frames, ph.true_masks, ph.true_displacement, live)
+    loop = RunLoop(
+        frames,
+        reference=ph.reference,
+        contrast_frames=ph.contrast_frames,
+        mask=ph.reference_mask,
+        config=MRCConfig.robust(),
+        fov_mask=ph.fov_mask,
+        pixel_spacing_mm=ph.pixel_spacing_mm,
+        confidence=ConfidencePolicy(threshold_mm=0.05, refresh_after_frames=3),
+    )
+    list(loop.fit())
+    verdicts = []
+    for _i, _preds in loop.predict():
+        verdicts.append(loop.verdict("mrc"))
+    run = loop.result("mrc")
+    assert run.expected_error_px.shape == (frames.shape[0],)
+    finite = np.isfinite(run.expected_error_px)
+    assert finite[~run.lost].all()
+    # A 0.05 mm threshold flags (almost) everything, each with a reason naming the unit.
+    assert run.low_confidence[finite].mean() > 0.9
+    flagged = np.flatnonzero(run.low_confidence & finite)
+    assert all("expected error" in r and " mm" in r for r in run.confidence_reason[flagged])
+    assert verdicts[flagged[0]].low and verdicts[flagged[0]].signal in SIGNALS
+    assert "refreshed" in run.refresh_advice(3)
+    calm = np.zeros_like(stressed)
+    calm[live] = True
+    calm &= ~stressed
+    assert np.median(run.expected_error_px[stressed]) > np.median(run.expected_error_px[calm])
+
+
+def test_run_loop_without_confidence_keeps_nan_and_fallback_flags_only(case):
+    ph, _comp, _live = case
+    loop = RunLoop(
+        ph.frames[:20],
+        reference=ph.reference,
+        contrast_frames=ph.contrast_frames,
+        mask=ph.reference_mask,
+        confidence=None,
+    )
+    list(loop.fit())
+    list(loop.predict())
+    run = loop.result("mrc")
+    assert np.isnan(run.expected_error_px).all()
+    assert run.refresh_advice() == ""
+
+
+def test_baselines_without_calibration_get_nan(case):
+    ph, _comp, _live = case
+    static = fit_method(
+        "static",
+        ph.frames,
+        reference=ph.reference,
+        contrast_frames=ph.contrast_frames,
+        mask=ph.reference_mask,
+    )
+    conf = ConfidenceAssessor(static, "static").assess(static.predict(ph.frames[-1]))
+    assert np.isnan(conf.expected_error_px) and conf.reason == ""
+
+
+def test_refresh_advice_counts_live_frames_only():
+    # Contrasted frames between two low live frames do not break the run.
+    assert refresh_advice([1, 1, 0, 1], [1, 1, 0, 1], 3) == (0, 3)
+    assert refresh_advice([1, 1, 1], [0, 0, 0], 1) is None
+    with pytest.raises(InputError, match="run_length"):
+        refresh_advice([1], [1], 0)
+
+
+def test_bad_calibrations_and_policies_name_the_field(tmp_path):
+    with pytest.raises(InputError, match="unknown signal"):
+        Calibration("mrc", 0.1, {"nope": 1.0})
+    with pytest.raises(InputError, match=">= 0"):
+        Calibration("mrc", 0.1, {"spread_px": -1.0})
+    bad = tmp_path / "c.json"
+    bad.write_text(json.dumps({"calibrations": [{"method": "mrc"}]}))
+    with pytest.raises(InputError, match="intercept_px"):
+        load_calibration(str(bad))
+    bad.write_text("not json")
+    with pytest.raises(InputError, match=r"c\.json"):
+        load_calibration(str(bad))
+    with pytest.raises(InputError, match="threshold_mm"):
+        ConfidencePolicy(threshold_mm=0)
+    with pytest.raises(InputError, match="refresh_after_frames"):
+        ConfidencePolicy(refresh_after_frames=0)
