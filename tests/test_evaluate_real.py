@@ -149,6 +149,20 @@ def test_phantom_explicit_split_and_csv(tmp_path, small_phantom):
     assert not list(tmp_path.glob(".*.tmp"))
 
 
+def test_roadmaps_are_those_of_the_run_loop(small_phantom):
+    # evaluate-real has no predict loop of its own: its roadmaps are mrc compensate's.
+    from mrc.pipeline import run_sequence
+
+    ev = evaluate_real(small_phantom, train="0-7", test="8-13", methods="mrc", reference=5,
+                       keep_masks=True)
+    run = run_sequence(small_phantom.frames, reference=5, contrast_frames=range(8),
+                       mask=ev.reference_mask, method="mrc", fov_mask=small_phantom.fov_mask)
+    mrc = ev.get("mrc")
+    assert mrc.ok and len(ev.scored) >= 5
+    for j, k in enumerate(ev.scored):
+        assert np.array_equal(mrc.masks[j], run.masks[k]), k
+
+
 def test_cli_end_to_end(tmp_path, small_phantom, capsys):
     # A half-size copy of the phantom keeps the command quick.
     path = tmp_path / "half.npy"
