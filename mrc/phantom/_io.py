@@ -149,7 +149,8 @@ def _replace_folder(new: pathlib.Path, out: pathlib.Path) -> None:
 
     The previous phantom is renamed aside, ``new`` renamed into place (the previous one is
     put back if that fails), then the files the user added to the previous folder are
-    moved into the new one and the rest of the previous phantom is removed.
+    moved into the new one and the rest of the previous phantom is removed (kept, and named
+    in the error, if a file cannot be moved).
     """
     old = _sibling(out, "old")
     try:
@@ -162,9 +163,16 @@ def _replace_folder(new: pathlib.Path, out: pathlib.Path) -> None:
     except BaseException:
         os.replace(old, out)
         raise
-    for entry in old.iterdir():
-        if not _is_phantom_file(entry.name):
-            os.replace(entry, out / entry.name)
+    try:
+        for entry in old.iterdir():
+            if not _is_phantom_file(entry.name):
+                os.replace(entry, out / entry.name)
+    except OSError as exc:
+        from mrc.io.paths import OutputError, os_error_message
+
+        raise OutputError(f"out_dir: the new phantom is in {out}, but the files added to the "
+                          f"previous one could not all be moved back; they are in {old} "
+                          f"({os_error_message(exc)})") from exc
     shutil.rmtree(old, ignore_errors=True)
 
 
@@ -203,7 +211,7 @@ def write_phantom(phantom: Phantom, out_dir: str | os.PathLike[str]) -> pathlib.
         The files cannot be written (disk full, read-only, permission); nothing was
         written and a previous phantom folder is unchanged.
     """
-    from mrc.io.paths import write_error
+    from mrc.io.paths import OutputError, write_error
 
     out = check_phantom_folder(out_dir)
     try:
@@ -217,6 +225,8 @@ def write_phantom(phantom: Phantom, out_dir: str | os.PathLike[str]) -> pathlib.
             _replace_folder(tmp, out)
         else:
             os.replace(tmp, out)  # a missing or empty folder: one rename
+    except OutputError:
+        raise
     except OSError as exc:
         raise write_error(out, exc, name="out_dir") from exc
     finally:
