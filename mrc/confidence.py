@@ -293,8 +293,9 @@ class _ModelPairs:
         self.n_nonvascular = int(model.n_nonvascular)
         self.pv = np.asarray(model.pair_vascular, np.int64)
         self.pn = np.asarray(model.pair_nonvascular, np.int64)
-        self.slope = np.asarray(model.slope, np.float32)
-        self.intercept = np.asarray(model.intercept, np.float32)
+        # Axis-major copies: per-frame work is contiguous 1-D passes.
+        self.slope_t = np.ascontiguousarray(np.asarray(model.slope, np.float32).T)
+        self.intercept_t = np.ascontiguousarray(np.asarray(model.intercept, np.float32).T)
         self.weight = np.asarray(model.weight, np.float32)
         self.keys = self.pv * max(self.n_nonvascular, 1) + self.pn
         # Scratch flags of the GOF-rejected pairs, indexed by key (O(P) per frame).
@@ -314,26 +315,30 @@ class _ModelPairs:
 
     def spread(self, pred: Prediction) -> float:
         d = np.asarray(pred.nonvascular_flow, np.float32)
-        ok = np.asarray(pred.nonvascular_tracked, bool)[self.pn] & np.isfinite(d[self.pn]).all(1)
+        usable = np.asarray(pred.nonvascular_tracked, bool) & np.isfinite(d).all(axis=1)
+        if not self.pv.size or not usable.any():
+            return float("nan")
+        d = np.where(usable[:, None], d, np.float32(0.0))
+        ok = usable[self.pn]  # (P,)
         rej = np.asarray(pred.gof_rejected_pairs)
         if rej.size:
             self._rejected[:] = False
             keys = rej[:, 0].astype(np.int64) * max(self.n_nonvascular, 1) + rej[:, 1]
             self._rejected[keys] = True
             ok &= ~self._rejected[self.keys]
-        if not ok.any() or not self.pv.size:
-            return float("nan")
-        w = np.where(ok, self.weight, np.float32(0.0))
-        p = self.slope * d[self.pn] + self.intercept  # (P, 2), every pair's prediction
-        p[~ok] = 0.0
-        # Pairs are sorted by vascular corner: one reduceat per moment over the groups.
-        wp = w[:, None] * p
-        sw = np.add.reduceat(w, self.starts, dtype=np.float64)
-        m1 = np.add.reduceat(wp, self.starts, axis=0, dtype=np.float64)
-        m2 = np.add.reduceat(wp * p, self.starts, axis=0, dtype=np.float64)
+        w = self.weight * ok
+        # Pairs are sorted by vascular corner: one reduceat per moment and axis.
+        sw = np.add.reduceat(w, self.starts)
+        var = np.zeros(sw.shape, np.float32)
         with np.errstate(invalid="ignore", divide="ignore"):
-            mean = m1 / sw[:, None]
-            var = np.maximum(m2 / sw[:, None] - mean**2, 0.0).sum(axis=1)
+            for ax in range(2):
+                p = self.slope_t[ax] * np.take(np.ascontiguousarray(d[:, ax]), self.pn)
+                p += self.intercept_t[ax]  # every pair's prediction on this axis, (P,)
+                wp = w * p
+                mean = np.add.reduceat(wp, self.starts) / sw
+                var += np.maximum(
+                    np.add.reduceat(wp * p, self.starts) / sw - mean**2, 0.0
+                )
         has = sw > 0
         return float(np.median(np.sqrt(var[has]))) if has.any() else float("nan")
 
