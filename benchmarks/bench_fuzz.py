@@ -129,6 +129,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--n", type=int, default=10_000, help="mutated inputs (default 10000)")
     parser.add_argument("--seed", type=int, default=0, help="random seed")
     parser.add_argument("--timeout", type=float, default=10.0, help="seconds per input")
+    parser.add_argument("--keep", default=None,
+                        help="folder: keep a copy of the input being read (last.* there), to "
+                        "find the input that crashed the process")
     args = parser.parse_args(argv)
 
     rng = np.random.default_rng(args.seed)
@@ -158,7 +161,11 @@ def main(argv: list[str] | None = None) -> int:
             name = names[i % len(names)]
             data = seeds[name]
             path = work / f"in-{i % 50}-{name}"
-            path.write_bytes(mutate(data, random_mutations(rng, len(data))))
+            mutated = mutate(data, random_mutations(rng, len(data)))
+            path.write_bytes(mutated)
+            if args.keep:
+                Path(args.keep, f"last-{name}").write_bytes(mutated)
+                Path(args.keep, "last.txt").write_text(f"{i} {name}\n")
             last[0] = time.monotonic()
             signal.setitimer(signal.ITIMER_REAL, args.timeout)
             try:

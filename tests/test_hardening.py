@@ -458,3 +458,22 @@ def test_a_good_jpeg_baseline_cine_still_loads(tmp_path: Path) -> None:
     frames = random_frames(3, 64, 64)
     seq = load_sequence(jpeg_baseline_dicom(tmp_path / "ok.dcm", frames))
     assert seq.frames.shape == (3, 64, 64) and seq.frames.dtype == np.uint8
+
+
+def test_a_decoder_that_aborts_the_process_is_contained(tmp_path: Path, monkeypatch) -> None:
+    """python-gdcm aborts on some damaged JPEG streams (found by benchmarks/bench_fuzz.py):
+    gdcm decodes in a forked child, whose death becomes one SequenceError."""
+    from pydicom.dataset import Dataset
+
+    if not hasattr(os, "fork"):
+        pytest.skip("no os.fork on this platform: gdcm decodes in the process")
+    p = jpeg_baseline_dicom(tmp_path / "abort.dcm", random_frames(2, 32, 32))
+
+    def abort(self):
+        os.abort()  # what gdcm's std::terminate does, in the child only
+
+    monkeypatch.setattr("mrc.io.dicom._plugins", lambda ds: ("gdcm",))
+    monkeypatch.setattr(Dataset, "pixel_array", property(abort))
+    with pytest.raises(SequenceError, match=r"abort\.dcm: the pixel data decoder crashed "
+                                            r"\(signal 6\).*; the file is damaged"):
+        load_sequence(p)

@@ -12,6 +12,9 @@ import contextlib
 import datetime as _dt
 import logging
 import math
+import os
+import struct
+import warnings
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -630,6 +633,108 @@ def _silenced_decoders(path: Path) -> Iterator[None]:
         pyd.propagate = old_propagate
 
 
+def _plugins(ds: Dataset) -> tuple[str, ...]:
+    """The pixel decoder plugins installed for the dataset's transfer syntax."""
+    from pydicom.pixels.decoders.base import get_decoder
+
+    try:
+        ts = UID(str(ds.file_meta.TransferSyntaxUID))
+        return tuple(get_decoder(ts).available_plugins)
+    except Exception:  # _check_decoder has named the problem already
+        return ()
+
+
+def _pixel_array(ds: Dataset, path: Path) -> np.ndarray:
+    """Decode the pixel data, keeping the process alive whatever the bytes hold.
+
+    python-gdcm aborts the whole process (a C++ exception through ``std::terminate``) on
+    some damaged JPEG streams. So a syntax Pillow decodes too (JPEG Baseline/Extended,
+    JPEG 2000) is decoded by Pillow first, and gdcm runs in a forked child process whose
+    crash becomes one :class:`SequenceError`. Where ``os.fork`` does not exist the decoder
+    runs in this process.
+    """
+    plugins = _plugins(ds)
+    if "pillow" in plugins:
+        try:
+            ds.pixel_array_options(decoding_plugin="pillow")
+            return ds.pixel_array
+        except Exception as exc:  # e.g. 12-bit JPEG, which Pillow does not decode
+            LOGGER.debug("%s: Pillow could not decode the pixel data: %s", path, _describe(exc))
+        finally:
+            ds.pixel_array_options(decoding_plugin="")
+    if "gdcm" in plugins and hasattr(os, "fork"):
+        ds.pixel_array_options(decoding_plugin="gdcm")
+        try:
+            return _decode_in_child(ds, path)
+        finally:
+            ds.pixel_array_options(decoding_plugin="")
+    return ds.pixel_array
+
+
+def _decode_in_child(ds: Dataset, path: Path) -> np.ndarray:
+    """``ds.pixel_array`` computed in a forked child and sent back through a pipe.
+
+    The child writes a small JSON header (dtype, shape, or the error) and the raw array;
+    the parent reads it into one preallocated array. A child killed by a signal (the
+    decoder aborted) gives a :class:`SequenceError` naming the file.
+    """
+    import json
+
+    r, w = os.pipe()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)  # fork with threads: the
+        pid = os.fork()  # child only decodes and writes to the pipe, then _exit()s
+    if pid == 0:  # pragma: no cover - the child
+        code = 0
+        try:
+            os.close(r)
+            with os.fdopen(w, "wb") as out:
+                try:
+                    arr = np.ascontiguousarray(ds.pixel_array)
+                    head = {"dtype": arr.dtype.str, "shape": list(arr.shape)}
+                except Exception as exc:
+                    arr, head = None, {"error": _describe(exc)}
+                    code = 1
+                raw = json.dumps(head).encode()
+                out.write(struct.pack("<I", len(raw)) + raw)
+                if arr is not None:
+                    out.write(memoryview(arr).cast("B"))
+        finally:
+            os._exit(code)
+    os.close(w)
+    arr = None
+    head: dict[str, Any] = {}
+    try:
+        with os.fdopen(r, "rb") as inp:
+            size = inp.read(4)
+            if len(size) == 4:
+                n = struct.unpack("<I", size)[0]
+                head = json.loads(inp.read(min(n, 1 << 16)) or b"{}")
+            if "shape" in head:
+                arr = np.empty(head["shape"], np.dtype(head["dtype"]))
+                view = memoryview(arr).cast("B")
+                got = 0
+                while got < view.nbytes:
+                    k = inp.readinto(view[got:])
+                    if not k:
+                        break
+                    got += k
+                if got < view.nbytes:
+                    arr = None
+    finally:
+        _, status = os.waitpid(pid, 0)
+    if os.WIFSIGNALED(status):
+        raise _error(
+            path,
+            f"the pixel data decoder crashed (signal {os.WTERMSIG(status)}) on the compressed "
+            "(7FE0,0010) PixelData: the data are corrupt",
+            "the file is damaged; copy or export it again",
+        )
+    if arr is None:
+        raise RuntimeError(head.get("error", "the decoder returned no pixel data"))
+    return arr
+
+
 def _decode(
     ds: Dataset, path: Path, limit: tuple[int, str]
 ) -> tuple[np.ndarray, list[str], tuple[float, float]]:
@@ -654,7 +759,7 @@ def _decode(
     _check_decoder(ds, path)
     try:
         with _silenced_decoders(path):
-            arr = ds.pixel_array
+            arr = _pixel_array(ds, path)
     except MRCError:
         raise
     except MemoryError as exc:
