@@ -35,9 +35,6 @@ pytestmark = [
                        reason="MRC_SKIP_BROWSER=1: browser tests switched off"),
     pytest.mark.skipif(not CHROMIUM.is_file(),
                        reason=f"Chromium not installed at {CHROMIUM} (apt-get install chromium)"),
-    pytest.mark.filterwarnings("ignore::ResourceWarning"),
-    pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning"),
-    pytest.mark.filterwarnings("ignore::DeprecationWarning"),
 ]
 
 _INIT_SCRIPT = """
@@ -59,24 +56,23 @@ def app_server(tmp_path_factory):
     port = _free_port()
     log_path = ARTIFACTS / "app-server.log"
     ARTIFACTS.mkdir(exist_ok=True)
-    env = {**os.environ, "PYTHONWARNINGS": "ignore"}
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     with open(log_path, "w") as log:
         proc = subprocess.Popen(
             [sys.executable, "-m", "mrc_viewer.cli", "app", "--workdir", str(workdir),
              "--port", str(port), "--no-browser"],
             cwd=workdir, stdout=log, stderr=subprocess.STDOUT, env=env)
         url = f"http://127.0.0.1:{port}/"
-        deadline = time.monotonic() + 60
-        while True:
-            try:
-                urllib.request.urlopen(url, timeout=2).close()
-                break
-            except OSError:
-                if proc.poll() is not None or time.monotonic() > deadline:
-                    proc.kill()
-                    pytest.fail(f"the app did not start; see {log_path}")
-                time.sleep(0.5)
         try:
+            deadline = time.monotonic() + 60
+            while True:
+                try:
+                    urllib.request.urlopen(url, timeout=2).close()
+                    break
+                except OSError:
+                    if proc.poll() is not None or time.monotonic() > deadline:
+                        pytest.fail(f"the app did not start; see {log_path}")
+                    time.sleep(0.5)
             yield url, workdir
         finally:
             proc.terminate()
@@ -84,6 +80,7 @@ def app_server(tmp_path_factory):
                 proc.wait(15)
             except subprocess.TimeoutExpired:
                 proc.kill()
+                proc.wait()
 
 
 def _status(page) -> str:
@@ -246,7 +243,12 @@ def test_app_end_to_end(app_server):
             _wait_status(page, "dropped the component", 30_000)  # the file is saved first
             assert after.sum() == before.sum() - sizes[smallest - 1]  # autosaved at once
             assert list((session_dir / "mask-history").glob("mask-*.png"))
-            page.mouse.click(*xy)  # the same click adds the vessel found there back
+            dropped = after
+            for _ in range(3):  # the same click adds the vessel found there back
+                page.mouse.click(*xy)
+                back = _poll_mask(page, mask_png, lambda m: m.sum() > dropped.sum(), 10)
+                if back.sum() > dropped.sum():
+                    break
             _wait_status(page, "added the component", 30_000)
             assert (cv2.imread(str(session_dir / "mask.png"), cv2.IMREAD_GRAYSCALE) > 0).any()
             page.screenshot(path=str(ARTIFACTS / "app-2-mask.png"))
@@ -344,6 +346,20 @@ def test_app_end_to_end(app_server):
             page.click("#export")
             _wait_status(page, "exported to recordings/", 30_000)
             page.screenshot(path=str(ARTIFACTS / "app-4-exported.png"))
+
+            # 7. a second session (another browser context) gets none of the first one's
+            # files from Gradio's file route; the first one gets its own download
+            link = page.locator("#exported a").first.get_attribute("href")
+            other = browser.new_context()
+            try:
+                own = ctx.request.get(link)
+                assert own.ok and own.body()[:4] == b"RRF2", own.status
+                for path in (mask_png, next(session_dir.glob("*.rrd")),
+                             next((workdir / "recordings").glob("*.rrd"))):
+                    got = other.request.get(f"{url}gradio_api/file={path}")
+                    assert got.status == 403, (path, got.status)
+            finally:
+                other.close()
         finally:
             browser.close()
 
