@@ -145,3 +145,21 @@ def test_auto_choices_are_explained(tmp_path, capsys):
     assert code == 0, err
     assert "no contrast injection found" in out  # why every frame was taken
     assert "of the image)" in out and (tmp_path / "xa-mask.png").is_file()
+
+
+def test_a_damaged_truth_fails_before_the_run(tmp_path, capsys, phantom_dir, monkeypatch):
+    import shutil
+
+    import mrc.cli
+
+    seq = tmp_path / "ph"
+    shutil.copytree(phantom_dir, seq)
+    (seq / "truth.npz").write_bytes(b"garbage")
+
+    def no_run(*_a, **_k):
+        raise AssertionError("the run started before the truth was read")
+
+    monkeypatch.setattr(mrc.cli, "run_sequence", no_run)
+    code, _, err = _run(["compensate", seq, "--out", tmp_path / "r.npz"], capsys)
+    assert code == 1 and "truth.npz" in err and err.count("\n") == 1
+    assert not (tmp_path / "r.npz").exists()

@@ -180,6 +180,7 @@ def _cmd_compensate(args: argparse.Namespace) -> int:
     inputs = inputs_from_args(seq, args)
     for note in inputs.notes:
         print(f"{seq.name}: {note}")
+    truth = truth_beside(args.input)  # a damaged truth.npz fails before the run, not after
     run = run_sequence(
         seq.frames,
         reference=inputs.reference,
@@ -216,7 +217,6 @@ def _cmd_compensate(args: argparse.Namespace) -> int:
         )
     if run.model_fallback:
         print(f"{seq.name}: warning: the model fell back ({run.model_fallback}): {run.model_note}")
-    truth = truth_beside(args.input)
     if truth is not None and len(live):
         scores = score_run(
             run.masks, truth.masks, live, pixel_spacing_mm=seq.pixel_spacing_mm, lost=run.lost
