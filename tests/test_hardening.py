@@ -477,3 +477,33 @@ def test_a_decoder_that_aborts_the_process_is_contained(tmp_path: Path, monkeypa
     with pytest.raises(SequenceError, match=r"abort\.dcm: the pixel data decoder crashed "
                                             r"\(signal 6\).*; the file is damaged"):
         load_sequence(p)
+
+
+def test_concurrent_decodes_restore_the_logger_and_stderr(tmp_path: Path) -> None:
+    """The app loads in several threads: the silencing never leaves fd 2 or pydicom's
+    logger changed behind it."""
+    import threading
+
+    paths = [jpeg_baseline_dicom(tmp_path / f"{i}.dcm", random_frames(4, 64, 64, seed=i),
+                                 corrupt="scan" if i % 2 else None) for i in range(6)]
+    before = os.fstat(2)
+    errors: list[BaseException] = []
+
+    def load(p: Path) -> None:
+        for _ in range(3):
+            try:
+                load_sequence(p)
+            except SequenceError:
+                pass
+            except BaseException as exc:  # pragma: no cover - reported below
+                errors.append(exc)
+
+    threads = [threading.Thread(target=load, args=(p,)) for p in paths]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(timeout=120)
+    assert not errors
+    after = os.fstat(2)
+    assert (after.st_ino, after.st_dev) == (before.st_ino, before.st_dev)
+    assert logging.getLogger("pydicom").propagate is True

@@ -6,7 +6,8 @@ that :mod:`mrc.io` raises. :func:`quiet_stderr` points file descriptor 2 at a te
 file while a decoder runs and logs what was written, redacted, at DEBUG on ``mrc.io``.
 
 The redirection is process-wide for its (short) duration: a message another thread writes
-to ``stderr`` meanwhile is logged at DEBUG instead of shown.
+to ``stderr`` meanwhile is logged at DEBUG instead of shown, and decoders in other threads
+wait for it to end (:data:`QUIET_LOCK`).
 """
 
 from __future__ import annotations
@@ -22,7 +23,9 @@ from mrc.io._common import LOGGER, _redact
 
 __all__: list[str] = []
 
-_LOCK = threading.RLock()
+# Held while fd 2 is redirected: a second thread waits rather than redirect on top (its
+# restore would leave fd 2 pointing at the first thread's deleted file).
+QUIET_LOCK = threading.RLock()
 _MAX_KEPT = 4096  # bytes of decoder chatter kept for the debug log
 
 
@@ -37,7 +40,7 @@ def quiet_stderr(source: object, extra: list[str] | None = None) -> Iterator[Non
     extra : list of str, optional
         More lines (e.g. collected log records) to log with them.
     """
-    with _LOCK:
+    with QUIET_LOCK:
         saved_fd = None
         capture = None
         try:

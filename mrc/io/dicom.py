@@ -29,7 +29,7 @@ from pydicom.uid import UID
 
 from mrc.errors import MRCError
 from mrc.io._common import LOGGER, _describe, _error, _natural_key, _quiet_pydicom
-from mrc.io._quiet import quiet_stderr
+from mrc.io._quiet import QUIET_LOCK, quiet_stderr
 from mrc.io.limits import check_decoded_size, format_bytes, resolve_memory_limit
 from mrc.io.paths import check_input_path
 
@@ -612,7 +612,8 @@ def _silenced_decoders(path: Path) -> Iterator[None]:
     does not see; they are stopped at the ``pydicom`` logger here. The JPEG codecs of
     python-gdcm print to the C ``stderr`` ("Corrupt JPEG data: ..."), which
     :func:`~mrc.io._quiet.quiet_stderr` redirects. Both are logged, redacted, at DEBUG on
-    ``mrc.io``: the failure itself becomes one :class:`SequenceError`.
+    ``mrc.io``: the failure itself becomes one :class:`SequenceError`. Decodes in other
+    threads wait meanwhile (the logger and fd 2 are process-wide).
     """
     pyd = logging.getLogger("pydicom")
     records: list[str] = []
@@ -622,15 +623,16 @@ def _silenced_decoders(path: Path) -> Iterator[None]:
             records.append(record.getMessage())
 
     handler = _Collect(logging.DEBUG)
-    old_propagate = pyd.propagate
-    pyd.addHandler(handler)
-    pyd.propagate = False
-    try:
-        with quiet_stderr(path, records):
-            yield
-    finally:
-        pyd.removeHandler(handler)
-        pyd.propagate = old_propagate
+    with QUIET_LOCK:  # one decode at a time changes the logger (and fd 2): no interleaving
+        old_propagate = pyd.propagate
+        pyd.addHandler(handler)
+        pyd.propagate = False
+        try:
+            with quiet_stderr(path, records):
+                yield
+        finally:
+            pyd.removeHandler(handler)
+            pyd.propagate = old_propagate
 
 
 def _plugins(ds: Dataset) -> tuple[str, ...]:
