@@ -462,3 +462,35 @@ def test_no_contrast_score_when_the_phase_is_given(phantom_run) -> None:
 
     _, _, rrd = phantom_run  # a phantom folder brings its own contrast frames
     assert not rrd.by_entity[CONTRAST_SCORE]
+
+
+def test_file_recording_removes_its_partial_file_when_setup_fails(tmp_path: Path,
+                                                                  monkeypatch) -> None:
+    from mrc.io import OutputError
+    from mrc_viewer.sinks import file_recording, partial_path
+
+    def refuse(self, name):
+        raise RuntimeError("the viewer refused the name")
+
+    monkeypatch.setattr(rr.RecordingStream, "send_recording_name", refuse)
+    dest = tmp_path / "r.rrd"
+    with pytest.raises(RuntimeError, match="refused the name"), file_recording(
+        dest, recording_name="x"
+    ):
+        pass
+    assert not dest.exists() and not partial_path(dest).exists()
+    bad = Path(os.fsdecode(os.fsencode(tmp_path) + b"/r\xff.rrd"))
+    with pytest.raises(OutputError, match="not valid UTF-8"), file_recording(bad):
+        pass
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_check_recording_path_checks_the_partial_file_too(tmp_path: Path) -> None:
+    from mrc.io import OutputError
+    from mrc_viewer.sinks import check_recording_path, partial_path
+
+    dest = tmp_path / "r.rrd"
+    partial_path(dest).mkdir()
+    with pytest.raises(OutputError, match=r"r\.partial\.rrd: the partial file of --save is an "
+                                          r"existing folder"):
+        check_recording_path(dest, name="--save")
