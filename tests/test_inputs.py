@@ -1,5 +1,7 @@
 """The input policy shared by both CLIs and the app (mrc/inputs.py)."""
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -58,3 +60,12 @@ def test_build_config_and_truth_and_mask_round_trip(tmp_path, phantom_dir, small
     assert truth_beside(tmp_path) is None
     path = save_mask(tmp_path / "m.png", small_phantom.reference_mask)
     np.testing.assert_array_equal(load_mask(path, (512, 512)), small_phantom.reference_mask)
+
+
+def test_input_paths_lists_what_a_run_reads(tmp_path):
+    from mrc.inputs import input_paths
+
+    assert input_paths(tmp_path / "cine.dcm") == [str(tmp_path / "cine.dcm")]
+    assert input_paths("c.npy", mask="m.png", fov="none") == ["c.npy", "m.png"]
+    assert input_paths("c.npy", mask="auto", fov=Path("f.png")) == ["c.npy", "f.png"]
+    assert input_paths("c.npy", mask=np.ones((2, 2), bool)) == ["c.npy"]
