@@ -752,9 +752,11 @@ def _decode(
     # Decoded bytes per pixel; a non-identity rescale gives float32 besides the stored array.
     per_pixel = bits_alloc // 8 + (4 if "RescaleSlope" in ds or "ModalityLUTSequence" in ds
                                    or "PerFrameFunctionalGroupsSequence" in ds else 0)
+    # The file's bytes stay in memory while the frames are decoded.
+    held = path.stat().st_size if path.is_file() else 0
     check_decoded_size(
         path,
-        n_frames * rows * cols * per_pixel,
+        n_frames * rows * cols * per_pixel + held,
         what=f"{n_frames} frames of {rows}x{cols} at {bits_alloc} bits",
         limit=limit,
     )
@@ -795,7 +797,11 @@ def _decode(
     signed = _int_element(ds, "PixelRepresentation", path, default=0) == 1
     if arr.dtype.kind == "u" and bits_stored < arr.dtype.itemsize * 8:
         # Bits above BitsStored are not pixel data (old files keep overlays there).
-        arr = arr & np.array((1 << bits_stored) - 1, arr.dtype)
+        keep = np.array((1 << bits_stored) - 1, arr.dtype)
+        if arr.flags.writeable and arr.flags.owndata:  # in place: no second copy in memory
+            np.bitwise_and(arr, keep, out=arr)
+        else:
+            arr = arr & keep
     if arr.dtype.kind in "ui":
         lo_s = -(1 << (bits_stored - 1)) if signed else 0
         hi_s = (1 << (bits_stored - 1)) - 1 if signed else (1 << bits_stored) - 1
