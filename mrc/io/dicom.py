@@ -13,6 +13,7 @@ import datetime as _dt
 import logging
 import math
 import os
+import signal
 import struct
 import warnings
 from collections.abc import Iterator
@@ -726,9 +727,17 @@ def _decode_in_child(ds: Dataset, path: Path) -> np.ndarray:
     finally:
         _, status = os.waitpid(pid, 0)
     if os.WIFSIGNALED(status):
+        sig = os.WTERMSIG(status)
+        if sig == signal.SIGKILL:  # the kernel's out-of-memory killer, most likely
+            raise _error(
+                path,
+                "the pixel data decoder was killed (signal 9) while decoding, most likely "
+                "for lack of memory",
+                "close other programs, or lower MRC_MEMORY_LIMIT to refuse such files up front",
+            )
         raise _error(
             path,
-            f"the pixel data decoder crashed (signal {os.WTERMSIG(status)}) on the compressed "
+            f"the pixel data decoder crashed (signal {sig}) on the compressed "
             "(7FE0,0010) PixelData: the data are corrupt",
             "the file is damaged; copy or export it again",
         )
