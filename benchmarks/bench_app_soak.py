@@ -45,11 +45,13 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def _start_server(workdir: Path, max_runs: int) -> tuple[subprocess.Popen, str]:
+def _start_server(workdir: Path, max_runs: int | None) -> tuple[subprocess.Popen, str]:
     port = _free_port()
     log = open(workdir / "server.log", "w")  # closed by _stop_server
     cmd = [sys.executable, "-m", "mrc_viewer.cli", "app", "--workdir", str(workdir),
-           "--port", str(port), "--no-browser", "--max-runs", str(max_runs)]
+           "--port", str(port), "--no-browser"]
+    if max_runs is not None:  # (an app before issue 12 has no --max-runs)
+        cmd += ["--max-runs", str(max_runs)]
     proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, cwd=workdir,
                             env={**os.environ, "PYTHONUNBUFFERED": "1"})
     proc.mrc_log = log
@@ -125,7 +127,7 @@ def _http_session(url: str, n_runs: int, meter: _Meter, times: list, errors: lis
         client.close()
 
 
-def soak_http(n_runs: int, n_sessions: int, max_runs: int, verbose: bool) -> dict:
+def soak_http(n_runs: int, n_sessions: int, max_runs: int | None, verbose: bool) -> dict:
     with tempfile.TemporaryDirectory(prefix="mrc-soak-") as tmp:
         proc, url = _start_server(Path(tmp), max_runs)
         try:
@@ -214,8 +216,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--mode", choices=["http", "session"], default="http")
     p.add_argument("--runs", type=int, default=50, help="runs per session (default 50)")
     p.add_argument("--sessions", type=int, default=1, help="sessions at once (default 1)")
-    p.add_argument("--max-runs", type=int, default=2,
-                   help="the server's runs at once (http mode; default 2)")
+    p.add_argument("--max-runs", type=int, default=None,
+                   help="the server's runs at once (http mode; default: the app's, 2)")
     p.add_argument("--warmup", type=int, default=5,
                    help="runs left out of the growth slope (default 5)")
     p.add_argument("--json", type=Path, default=None, help="write the results here")

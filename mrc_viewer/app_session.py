@@ -21,7 +21,6 @@ Convention: images ``[row, col]``; clicked positions ``(x, y)`` pixels, origin t
 from __future__ import annotations
 
 import contextlib
-import gc
 import logging
 import os
 import re
@@ -941,8 +940,7 @@ class _LiveRecording:
 
     def release(self) -> None:
         """Drop the recording and free what rerun keeps of it; the viewer may settle."""
-        self.rec = self.stream = None
-        gc.collect()  # a recorder in a reference cycle would keep the stream alive
+        self.rec = self.stream = None  # (the recorder holding it is dropped first)
         _rr_bindings.flush_and_cleanup_orphaned_recordings()
         self._gate.end(self._generation)
 
