@@ -9,6 +9,7 @@ checked before the run (:func:`check_recording_path`).
 
 from __future__ import annotations
 
+import contextlib
 import datetime as _dt
 import errno
 import os
@@ -110,11 +111,22 @@ def file_recording(
     except KeyboardInterrupt:
         _close(rec)
         raise
-    except BaseException:
-        _close(rec)
+    except BaseException as exc:
+        with contextlib.suppress(Exception):  # the sink may be broken (disk full)
+            _close(rec)
         tmp.unlink(missing_ok=True)
+        os_exc = _rerun_os_error(exc, tmp)
+        if os_exc is not None:
+            raise write_error(dest, os_exc, name="dest") from exc
         raise
-    _close(rec)
+    try:
+        _close(rec)
+    except Exception as exc:
+        tmp.unlink(missing_ok=True)
+        os_exc = _rerun_os_error(exc, tmp)
+        if os_exc is None:
+            raise
+        raise write_error(dest, os_exc, name="dest") from exc
     try:
         if not tmp.is_file() or tmp.stat().st_size == 0:
             raise OSError(errno.EIO, "Rerun wrote no recording", os.fspath(tmp))
@@ -122,6 +134,35 @@ def file_recording(
     except OSError as exc:
         tmp.unlink(missing_ok=True)
         raise write_error(dest, exc, name="dest") from exc
+
+
+_OS_ERROR = re.compile(r"\(os error (\d+)\)")
+
+
+def _rerun_os_error(exc: BaseException, path: Path) -> OSError | None:
+    """The OSError inside a Rerun error, or None when it is not a write failure.
+
+    Rerun reports ``... No space left on device (os error 28)`` when the file cannot be
+    created, and only ``File-writer thread shut down prematurely`` when a write fails
+    during the run: the folder's free space then tells a full disk from another failure.
+    """
+    if isinstance(exc, OSError):
+        return exc
+    if not isinstance(exc, RuntimeError):
+        return None
+    m = _OS_ERROR.search(str(exc))
+    if m:
+        code = int(m.group(1))
+        return OSError(code, os.strerror(code), os.fspath(path))
+    if "file-writer" in str(exc).lower() or "failed to write" in str(exc).lower():
+        try:
+            st = os.statvfs(path.parent)
+            full = st.f_bavail * st.f_frsize < 1 << 20
+        except OSError:
+            full = False
+        code = errno.ENOSPC if full else errno.EIO
+        return OSError(code, os.strerror(code), os.fspath(path))
+    return None
 
 
 def _close(rec: rr.RecordingStream) -> None:

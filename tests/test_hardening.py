@@ -11,6 +11,7 @@ See docs/HARDENING.md.
 
 from __future__ import annotations
 
+import contextlib
 import errno
 import logging
 import os
@@ -507,3 +508,65 @@ def test_concurrent_decodes_restore_the_logger_and_stderr(tmp_path: Path) -> Non
     after = os.fstat(2)
     assert (after.st_ino, after.st_dev) == (before.st_ino, before.st_dev)
     assert logging.getLogger("pydicom").propagate is True
+
+
+def test_rerun_write_failures_become_os_errors(tmp_path: Path, monkeypatch) -> None:
+    from mrc_viewer.sinks import _rerun_os_error
+
+    exc = RuntimeError("Failed to encode LogMsg: Failed to write: No space left on device "
+                       "(os error 28)")
+    assert _rerun_os_error(exc, tmp_path / "r.rrd").errno == errno.ENOSPC
+    stopped = RuntimeError("File-writer thread shut down prematurely")
+
+    class Full:
+        f_bavail, f_frsize = 0, 4096
+
+    monkeypatch.setattr(os, "statvfs", lambda _p: Full())
+    assert _rerun_os_error(stopped, tmp_path / "r.rrd").errno == errno.ENOSPC
+    assert _rerun_os_error(RuntimeError("something else"), tmp_path) is None
+
+
+@pytest.fixture()
+def tiny_disk(tmp_path: Path):
+    """A 200 KiB tmpfs, filled up (root only, where mounting is allowed): a real full disk."""
+    mnt = tmp_path / "tiny"
+    mnt.mkdir()
+    res = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=200k", "tmpfs", str(mnt)],
+                         capture_output=True)
+    if res.returncode != 0:
+        pytest.skip("cannot mount a tmpfs here (needs root and CAP_SYS_ADMIN)")
+    try:
+        yield mnt
+    finally:
+        subprocess.run(["umount", str(mnt)], check=False)
+
+
+def test_a_real_full_disk_keeps_every_previous_output(
+    tiny_disk: Path, phantom_dir: Path, tmp_path: Path
+) -> None:
+    good = tmp_path / "good.npz"
+    assert subprocess.run([sys.executable, "-c", "import sys; from mrc.cli import main; "
+                           "sys.exit(main(sys.argv[1:]))", "compensate", str(phantom_dir),
+                           "--out", str(good)], capture_output=True).returncode == 0
+    for name in ("run.npz", "rec.rrd", "s.csv"):
+        (tiny_disk / name).write_text("previous")
+    with open(tiny_disk / "filler", "wb") as fh, contextlib.suppress(OSError):
+        fh.write(bytes(1 << 20))
+    runs = {
+        "run.npz": ("mrc.cli", ["compensate", str(phantom_dir), "--out",
+                                str(tiny_disk / "run.npz")]),
+        "rec.rrd": ("mrc_viewer.cli", ["run", str(phantom_dir), "--save",
+                                       str(tiny_disk / "rec.rrd")]),
+        "s.csv": ("mrc.cli", ["evaluate", str(good), str(phantom_dir), "--csv",
+                              str(tiny_disk / "s.csv")]),
+    }
+    for name, (module, argv) in runs.items():
+        code = f"import sys; from {module} import main; sys.exit(main(sys.argv[1:]))"
+        res = subprocess.run([sys.executable, "-c", code, *argv], capture_output=True,
+                             text=True, timeout=300)
+        assert res.returncode == 1, res.stderr
+        assert "Traceback" not in res.stderr
+        assert f"{name}: cannot write (disk full" in res.stderr
+        assert (tiny_disk / name).read_text() == "previous"
+    assert sorted(p.name for p in tiny_disk.iterdir()) == ["filler", "rec.rrd", "run.npz",
+                                                          "s.csv"]
