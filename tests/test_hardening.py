@@ -570,3 +570,26 @@ def test_a_real_full_disk_keeps_every_previous_output(
         assert (tiny_disk / name).read_text() == "previous"
     assert sorted(p.name for p in tiny_disk.iterdir()) == ["filler", "rec.rrd", "run.npz",
                                                           "s.csv"]
+
+
+def test_a_real_read_only_mount_is_refused_before_any_work(
+    tmp_path: Path, good_npy: Path, monkeypatch, capsys
+) -> None:
+    mnt = tmp_path / "ro"
+    mnt.mkdir()
+    res = subprocess.run(["mount", "-t", "tmpfs", "-o", "ro,size=64k", "tmpfs", str(mnt)],
+                         capture_output=True)
+    if res.returncode != 0:
+        pytest.skip("cannot mount a tmpfs here (needs root and CAP_SYS_ADMIN)")
+    try:
+        def refuse(*_a, **_k):
+            raise AssertionError("the sequence was read before the output was checked")
+
+        monkeypatch.setattr("mrc.io.load_sequence", refuse)
+        assert mrc.cli.main(["compensate", str(good_npy), "--out", str(mnt / "r.npz")]) == 1
+        assert mrc_viewer.cli.main(["run", str(good_npy), "--save", str(mnt / "r.rrd")]) == 1
+        assert mrc.cli.main(["phantom", str(mnt / "ph")]) == 1
+        err = capsys.readouterr().err
+        assert err.count("read-only file system") == 3 and "Traceback" not in err
+    finally:
+        subprocess.run(["umount", str(mnt)], check=False)
