@@ -163,3 +163,18 @@ def test_a_damaged_truth_fails_before_the_run(tmp_path, capsys, phantom_dir, mon
     code, _, err = _run(["compensate", seq, "--out", tmp_path / "r.npz"], capsys)
     assert code == 1 and "truth.npz" in err and err.count("\n") == 1
     assert not (tmp_path / "r.npz").exists()
+
+
+def test_phantom_refuses_a_foreign_folder_before_any_work(tmp_path, capsys, monkeypatch):
+    import mrc.phantom
+
+    def no_work(*_a, **_k):
+        raise AssertionError("the phantom was made before OUT_DIR was checked")
+
+    monkeypatch.setattr(mrc.phantom, "make_phantom", no_work)
+    folder = tmp_path / "mine"
+    folder.mkdir()
+    (folder / "notes.txt").write_text("keep me")
+    code, _, err = _run(["phantom", folder], capsys)
+    assert code == 1 and "neither empty nor a phantom folder" in err
+    assert (folder / "notes.txt").read_text() == "keep me"

@@ -133,11 +133,13 @@ def _background_frames(args: argparse.Namespace) -> tuple[np.ndarray, np.ndarray
 
 
 def _cmd_phantom(args: argparse.Namespace) -> int:
-    from mrc.phantom import make_phantom, write_phantom
+    from mrc.phantom import check_phantom_folder, make_phantom, write_phantom
 
+    # Before any work: a writable place that is no input, and a folder the writer may use.
     check_output_folder(
         args.out_dir, inputs=[args.background, args.background_fov], name="OUT_DIR"
     )
+    check_phantom_folder(args.out_dir)
     background = background_fov = None
     size = args.size
     if args.background:
