@@ -414,7 +414,9 @@ def test_three_30000_pixel_pngs_are_refused_without_decoding(tmp_path: Path) -> 
         f"    load_sequence({str(folder)!r})\n"
         "except SequenceError as exc:\n"
         "    print(exc)\n"
-        "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)\n"
+        # VmHWM is this process's own peak; ru_maxrss may include the parent's at fork.
+        "hwm = [ln.split()[1] for ln in open('/proc/self/status') if ln.startswith('VmHWM')]\n"
+        "print(hwm[0] if hwm else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)\n"
     )
     env = {k: v for k, v in os.environ.items() if k != "MRC_MEMORY_LIMIT"}
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
