@@ -569,8 +569,9 @@ def resolve_user_path(root: str | os.PathLike, text: str) -> Path:
     """A path typed by the user, resolved inside the app's working folder ``root``.
 
     Relative paths are taken from ``root``; anything that resolves outside it (``..``,
-    absolute paths elsewhere, symbolic links leading out) is refused, and so is a NUL byte
-    or another control character.
+    absolute paths elsewhere, symbolic links leading out) is refused, and so are the
+    sessions' folders (``mrc-sessions/``, other sessions' files) and a NUL byte or another
+    control character.
     """
     text = (text or "").strip()
     if not text:
@@ -586,6 +587,10 @@ def resolve_user_path(root: str | os.PathLike, text: str) -> Path:
             f"path: {text!r} is outside the app's working folder {root}; "
             "copy the file there or upload it"
         )
+    sessions = root / SESSIONS_DIR
+    if resolved == sessions or sessions in resolved.parents:
+        raise InputError(f"path: {text!r} is inside {SESSIONS_DIR}/, the sessions' own "
+                         "folders; open your input from elsewhere in the working folder")
     if not resolved.exists():
         raise SequenceError(f"{text}: no such file or folder in the app's working folder")
     return resolved

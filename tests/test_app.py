@@ -102,6 +102,12 @@ def test_path_traversal_rejected(tmp_path, phantom_dir):
         cb.resolve_user_path(root, "inside.npy\x00.png")
     with pytest.raises(InputError, match="control character"):
         cb.resolve_user_path(root, "in\tside.npy")
+    other = cb.new_session(root)  # another session's files cannot be opened by path
+    (other.workdir / "input").mkdir()
+    (other.workdir / "input" / "cine.npy").write_bytes(b"")
+    for text in ("mrc-sessions", f"mrc-sessions/{other.session_id}/input/cine.npy"):
+        with pytest.raises(InputError, match="sessions' own folders"):
+            cb.resolve_user_path(root, text)
 
 
 def test_upload_moves_into_session_and_limits_size(tmp_path, small_phantom):

@@ -193,3 +193,31 @@ def test_busy_message_gives_the_position(client):
     second = b.predict(api_name="/on_run_requested")
     assert "Busy" not in str(first)
     assert "position 1 in the queue" in second and "at most 1 at once" in second
+
+
+def test_finished_viewer_streams_of_a_tab_are_released(tmp_path):
+    # Gradio keeps every chunk of every streaming event per tab until the tab closes;
+    # the controller drops a tab's finished streams when its next stream starts
+    import asyncio
+
+    import gradio as gr
+    from gradio.route_utils import MediaStream
+
+    from mrc_viewer import app_session as cb
+    from mrc_viewer.app import AppController
+
+    async def build():  # inside a running loop: gradio opens no loop of its own
+        return gr.Blocks()
+
+    blocks = asyncio.run(build())
+    ctl = AppController(root=tmp_path, registry=cb.SessionRegistry(tmp_path),
+                        runs=cb.RunQueue(1), blocks=blocks)
+    done, streaming, other = MediaStream(), MediaStream(), MediaStream()
+    done.end_stream()
+    other.end_stream()
+    blocks.pending_streams["tab"] = {"run-1": {7: done}, "run-2": {7: streaming}}
+    blocks.pending_streams["other-tab"] = {"run-1": {7: other}}
+    assert ctl.release_streams(gr.Request(session_hash="tab")) == 1
+    assert blocks.pending_streams["tab"] == {"run-2": {7: streaming}}
+    assert blocks.pending_streams["other-tab"] == {"run-1": {7: other}}
+    assert ctl.release_streams(None) == 0
