@@ -11,7 +11,9 @@ what the method learnt; none needs the truth):
 
 ``spread_px``
     Weighted standard deviation of the per-pair predictions of each vascular corner,
-    over the pairs that survived GOF and tracking; median over the vascular corners.
+    over the pairs that survived GOF and tracking, with the weights the prediction used
+    (``Prediction.pair_spread_px``, computed where the engine combines the pairs); median
+    over the vascular corners that have one.
     Pairs that agree give a tight prediction; pairs that disagree signal a motion the
     model does not explain.
 ``extrapolation_px``
@@ -293,15 +295,6 @@ class _ModelPairs:
         self.n_nonvascular = int(model.n_nonvascular)
         self.pv = np.asarray(model.pair_vascular, np.int64)
         self.pn = np.asarray(model.pair_nonvascular, np.int64)
-        # Axis-major copies: per-frame work is contiguous 1-D passes.
-        self.slope_t = np.ascontiguousarray(np.asarray(model.slope, np.float32).T)
-        self.intercept_t = np.ascontiguousarray(np.asarray(model.intercept, np.float32).T)
-        self.weight = np.asarray(model.weight, np.float32)
-        self.keys = self.pv * max(self.n_nonvascular, 1) + self.pn
-        # Scratch flags of the GOF-rejected pairs, indexed by key (O(P) per frame).
-        self._rejected = np.zeros(self.n_vascular * max(self.n_nonvascular, 1), bool)
-        # Start of each vascular corner's group (pairs are sorted by vascular index).
-        self.starts = np.flatnonzero(np.r_[True, self.pv[1:] != self.pv[:-1]])[: self.pv.size]
         self.used_nonvascular = np.unique(self.pn)
         self.modelled_vascular = np.bincount(self.pv, minlength=self.n_vascular) > 0
         tr = comp.training
@@ -312,35 +305,6 @@ class _ModelPairs:
             warnings.simplefilter("ignore", RuntimeWarning)
             self.lo = np.nanmin(masked, axis=0)  # (Nn, 2)
             self.hi = np.nanmax(masked, axis=0)
-
-    def spread(self, pred: Prediction) -> float:
-        d = np.asarray(pred.nonvascular_flow, np.float32)
-        usable = np.asarray(pred.nonvascular_tracked, bool) & np.isfinite(d).all(axis=1)
-        if not self.pv.size or not usable.any():
-            return float("nan")
-        d = np.where(usable[:, None], d, np.float32(0.0))
-        ok = usable[self.pn]  # (P,)
-        rej = np.asarray(pred.gof_rejected_pairs)
-        if rej.size:
-            self._rejected[:] = False
-            keys = rej[:, 0].astype(np.int64) * max(self.n_nonvascular, 1) + rej[:, 1]
-            self._rejected[keys] = True
-            ok &= ~self._rejected[self.keys]
-        w = self.weight * ok
-        # Pairs are sorted by vascular corner: one reduceat per moment and axis.
-        sw = np.add.reduceat(w, self.starts)
-        var = np.zeros(sw.shape, np.float32)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            for ax in range(2):
-                p = self.slope_t[ax] * np.take(np.ascontiguousarray(d[:, ax]), self.pn)
-                p += self.intercept_t[ax]  # every pair's prediction on this axis, (P,)
-                wp = w * p
-                mean = np.add.reduceat(wp, self.starts) / sw
-                var += np.maximum(
-                    np.add.reduceat(wp * p, self.starts) / sw - mean**2, 0.0
-                )
-        has = sw > 0
-        return float(np.median(np.sqrt(var[has]))) if has.any() else float("nan")
 
     def extrapolation(self, pred: Prediction) -> float:
         idx = self.used_nonvascular
@@ -364,6 +328,13 @@ class _ModelPairs:
             return float("nan")
         valid = np.asarray(pred.vascular_valid, bool)
         return float(1.0 - valid[self.modelled_vascular].mean())
+
+
+def _median_spread(pred: Prediction) -> float:
+    """Median of ``pred.pair_spread_px`` over the corners that have one (NaN if none)."""
+    spread = np.asarray(pred.pair_spread_px)
+    spread = spread[np.isfinite(spread)]
+    return float(np.median(spread)) if spread.size else float("nan")
 
 
 def _field_residual(points: np.ndarray, flows: np.ndarray, valid: np.ndarray) -> float:
@@ -425,7 +396,7 @@ class ConfidenceAssessor:
         pairs = self._pairs
         has_nv = np.asarray(pred.nonvascular_tracked).size > 0
         out = {
-            "spread_px": pairs.spread(pred) if pairs else nan,
+            "spread_px": _median_spread(pred),
             "extrapolation_px": pairs.extrapolation(pred) if pairs else nan,
             "untracked_share": pairs.untracked(pred)
             if pairs

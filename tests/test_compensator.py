@@ -94,6 +94,57 @@ def test_gof_drops_an_injected_outlier(small_phantom):
     assert err < 0.2 * raw_err
 
 
+def test_pair_spread_is_the_weighted_std_of_the_pairs_the_prediction_used(small_phantom):
+    ph = small_phantom
+    cf = list(ph.contrast_frames)
+    comp = Compensator.fit(ph.frames[cf], cf.index(ph.reference), ph.reference_mask)
+    clean = comp.predict(ph.frames[-1])
+    flow = clean.nonvascular_flow.astype(np.float64)
+    m = comp.model
+    used = np.bincount(m.pair_nonvascular, minlength=len(flow)).argmax()
+    flow[used] += 60.0  # an outlier GOF drops: its pairs must not count
+    tracked = clean.nonvascular_tracked.copy()
+    tracked[np.flatnonzero(tracked)[:5]] = False  # untracked corners: their pairs neither
+    pred = comp.predict_from_flow(flow, tracked)
+    assert pred.pair_spread_px.shape == (len(comp.vascular_corners),)
+    assert pred.pair_spread_px.dtype == np.float32
+    rejected = {tuple(p) for p in pred.gof_rejected_pairs.tolist()}
+    expected = np.full(len(comp.vascular_corners), np.nan)
+    for v in range(len(comp.vascular_corners)):
+        rows = [
+            i
+            for i in np.flatnonzero(m.pair_vascular == v)
+            if tracked[m.pair_nonvascular[i]] and (v, m.pair_nonvascular[i]) not in rejected
+        ]
+        if not rows:
+            continue
+        p = m.slope[rows] * flow[m.pair_nonvascular[rows]] + m.intercept[rows]
+        w = m.weight[rows] / m.weight[rows].sum()
+        mean = w @ p
+        expected[v] = np.sqrt(w @ ((p - mean) ** 2).sum(axis=1))
+    got = pred.pair_spread_px
+    assert np.array_equal(np.isnan(got), np.isnan(expected))
+    assert np.isfinite(got).sum() > 10 and (got[np.isfinite(got)] > 0).any()
+    np.testing.assert_allclose(got[np.isfinite(got)], expected[np.isfinite(expected)], atol=1e-4)
+    assert np.isnan(got[~pred.vascular_valid]).all()
+
+
+def test_baselines_have_no_pair_spread(small_phantom):
+    from mrc.run import fit_method
+
+    ph = small_phantom
+    for name in ("static", "wssd"):
+        method = fit_method(
+            name,
+            ph.frames,
+            reference=ph.reference,
+            contrast_frames=ph.contrast_frames,
+            mask=ph.reference_mask,
+        )
+        spread = method.predict(ph.frames[-1]).pair_spread_px
+        assert spread.shape == (len(method.vascular_corners),) and np.isnan(spread).all()
+
+
 def test_lost_tracking_is_reported_not_drawn(small_phantom):
     ph = small_phantom
     cf = list(ph.contrast_frames)

@@ -97,6 +97,7 @@ def make_prediction(
     """Assemble a :class:`~mrc.engine.compensator.Prediction` for a method without GOF.
 
     ``n_inlier_pairs`` counts the pairs that took part (0 for methods without pairs).
+    ``pair_spread_px`` is all NaN: no baseline combines per-pair predictions.
 
     ``vascular_flow`` rows with NaN are "not predicted". The mask is emptied when the
     prediction is lost.
@@ -136,4 +137,5 @@ def make_prediction(
         ),
         lost=lost,
         lost_reason=lost_reason,
+        pair_spread_px=np.full(len(flow_v), np.nan, np.float32),  # no pairs
     )

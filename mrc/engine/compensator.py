@@ -104,6 +104,14 @@ class Prediction:
         non-vascular flows (tier 2). See :class:`~mrc.config.MRCConfig`.
     confidence_reason : str
         Why the frame is low-confidence (which tier and why); "" otherwise.
+    pair_spread_px : ndarray, shape (N_v,), float32
+        Not in the paper. Weighted standard deviation ``sqrt(var_x + var_y)`` of the
+        per-pair predictions of each vascular corner over the pairs its prediction used
+        (after tracking and GOF, with the renormalised weights of Eq. 7; floor pairs for a
+        corner filled by the floor tier), pixels; NaN where no pair predicted the corner
+        (unmodelled, affine-filled, lost pairs) and everywhere for methods without pairs
+        (the baselines). Read by :mod:`mrc.confidence`. None when constructing means all
+        NaN.
     """
 
     mask: np.ndarray
@@ -125,6 +133,12 @@ class Prediction:
     low_confidence: bool = False
     fallback: str = ""
     confidence_reason: str = ""
+    pair_spread_px: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        if self.pair_spread_px is None:
+            n = len(self.vascular_valid)
+            object.__setattr__(self, "pair_spread_px", np.full(n, np.nan, np.float32))
 
 
 @dataclass(frozen=True)
@@ -180,6 +194,7 @@ class _Outcome:
 
     flow_v: np.ndarray
     valid: np.ndarray
+    spread: np.ndarray
     tier: str = ""
     why: list[str] = field(default_factory=list)
     lost_reason: str = ""
@@ -435,7 +450,10 @@ class Compensator(LiveCornerTracking):
         """
         model, cfg = self.model, self.config
         out = _Outcome(
-            paper.flow, paper.valid, tier=model.fallback, why=[model.note] if model.fallback else []
+            paper.flow,
+            paper.valid,
+            paper.spread,
+            tier=model.fallback, why=[model.note] if model.fallback else []
         )
         out.lost_reason = too_few_tracked(cfg, tracked)
         if out.lost_reason:
@@ -490,6 +508,7 @@ class Compensator(LiveCornerTracking):
             low_confidence=low_confidence,
             fallback=out.tier if low_confidence else "",
             confidence_reason=confidence_reason,
+            pair_spread_px=np.where(valid, out.spread, np.nan).astype(np.float32),
         )
 
     def _rejected_pairs(
@@ -561,6 +580,7 @@ class Compensator(LiveCornerTracking):
         floor = predict_vascular_flow(fm, flow_n, tracked, gof=cfg.gof, n_sigma=cfg.gof_sigma)
         fill = floor.valid & ~out.valid
         out.flow_v = np.where(fill[:, None], floor.flow, out.flow_v)
+        out.spread = np.where(fill, floor.spread, out.spread)
         out.valid = out.valid | fill
         of_filled = fill[fm.pair_vascular]
         rej = np.flatnonzero(floor.rejected & of_filled)

@@ -40,6 +40,10 @@ class VascularFlowPrediction:
         Pairs whose non-vascular corner was tracked.
     inlier : ndarray, shape (P,), bool
         Pairs kept after GOF (equal to ``active`` when GOF is off).
+    spread : ndarray, shape (N_v,), float64
+        Weighted standard deviation of the kept pairs' predictions of each vascular corner,
+        ``sqrt(var_x + var_y)`` pixels, with the weights of ``flow``; NaN where no pair is
+        left (see :func:`combine_pair_predictions`).
     gof_ms : float
         Wall time of the outlier filter, milliseconds (0 without GOF).
     """
@@ -49,6 +53,7 @@ class VascularFlowPrediction:
     pair_predictions: np.ndarray
     active: np.ndarray
     inlier: np.ndarray
+    spread: np.ndarray
     gof_ms: float = 0.0
 
     @property
@@ -108,13 +113,14 @@ def predict_vascular_flow(
     t_gof = time.perf_counter()
     inlier = gof_inliers(pairs_t, model.groups, active, n_sigma) if gof else active
     gof_ms = (time.perf_counter() - t_gof) * 1e3
-    flow, valid = combine_pair_predictions(model, pairs_t, inlier)
+    flow, valid, spread = combine_pair_predictions(model, pairs_t, inlier)
     return VascularFlowPrediction(
         flow=flow,
         valid=valid,
         pair_predictions=pairs_t.T,
         active=active,
         inlier=inlier,
+        spread=spread,
         gof_ms=gof_ms,
     )
 
@@ -134,10 +140,15 @@ def active_pairs(
 
 def combine_pair_predictions(
     model: MotionModel, pairs_t: np.ndarray, keep: np.ndarray
-) -> tuple[np.ndarray, np.ndarray]:
-    """Weighted mean of the kept pair predictions of each vascular corner (Eq. 7).
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Weighted mean of the kept pair predictions of each vascular corner (Eq. 7), and
+    their weighted spread.
 
-    The weights of the kept pairs are renormalised per vascular corner.
+    The weights of the kept pairs are renormalised per vascular corner. The spread (not
+    in the paper) is the weighted standard deviation of the same predictions with the
+    same weights, ``sqrt(var_x + var_y)``: pairs that disagree about a corner mean a
+    motion the model does not explain (:mod:`mrc.confidence`). It costs one more
+    segmented sum over the pairs.
 
     Parameters
     ----------
@@ -152,16 +163,35 @@ def combine_pair_predictions(
     flow : ndarray, shape (N_v, 2), float64
         NaN where no pair is kept.
     valid : ndarray, shape (N_v,), bool
+    spread : ndarray, shape (N_v,), float64
+        Pixels; NaN where no pair is kept, 0 for a single pair.
+
+    Examples
+    --------
+    >>> from mrc.engine.model import fit_motion_model
+    >>> t = np.linspace(0, 1, 8)[:, None, None]
+    >>> d_n = np.concatenate([t, 2 * t], axis=1) * np.ones((1, 1, 2))   # (8, 2, 2)
+    >>> m = fit_motion_model(3 * d_n[:, :1], d_n)                       # two pairs
+    >>> pairs_t = np.array([[1.0, 3.0], [0.0, 0.0]])                   # they disagree in x
+    >>> flow, valid, spread = combine_pair_predictions(m, pairs_t, np.array([True, True]))
+    >>> flow.tolist(), spread.tolist()
+    ([[2.0, 0.0]], [1.0])
     """
     pg = model.groups
     w = model.weight * keep
     wsum = pg.sum(w)
+    wp = pairs_t * w
+    second = wp * pairs_t
     with np.errstate(invalid="ignore", divide="ignore"):
-        flow_g = pg.sum(pairs_t * w) / wsum
+        flow_g = pg.sum(wp) / wsum
+        var_g = pg.sum(second[0] + second[1]) / wsum - (flow_g * flow_g).sum(axis=0)
     flow_g[:, wsum <= 0] = np.nan
+    # E[p^2] - E[p]^2 may round below zero for pairs that agree.
+    spread_g = np.sqrt(np.maximum(var_g, 0.0))
+    spread_g[wsum <= 0] = np.nan
     flow = pg.scatter(flow_g).T
     valid = np.isfinite(flow).all(axis=1)
-    return flow, valid
+    return flow, valid, pg.scatter(spread_g)
 
 
 def too_few_tracked(config: MRCConfig, nonvascular_tracked: np.ndarray) -> str:
