@@ -474,6 +474,9 @@ def _run_method(
             methods=[method],
             config=cfg,
             fov_mask=fov_mask,
+            # Low-confidence stays "through a fallback tier" (MethodResult.low_confidence):
+            # the automatic segmentation, not an expected error, is what scores here.
+            confidence=None,
         )
         for _ in loop.fit():
             pass
