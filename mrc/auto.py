@@ -34,6 +34,7 @@ from skimage.filters import frangi
 from skimage.morphology import remove_small_holes, remove_small_objects
 
 from mrc._morphology import disk as _disk
+from mrc.engine.checks import check_image, check_shape
 from mrc.errors import InputError
 
 __all__ = [
@@ -161,8 +162,7 @@ def vesselness(
     .. [1] A. F. Frangi et al., "Multiscale vessel enhancement filtering", MICCAI 1998.
     """
     frame = np.asarray(frame)
-    if frame.ndim != 2:
-        raise InputError(f"frame: expected (H, W), got shape {frame.shape}")
+    check_image(frame, "frame")
     return _vesselness_of_log(_log_image(frame), sigmas, fov_mask)
 
 
@@ -245,8 +245,7 @@ def contrast_score(frames: np.ndarray, *, fov_mask: np.ndarray | None = None) ->
         filled.
     """
     frames = np.asarray(frames)
-    if frames.ndim != 3:
-        raise InputError(f"frames: expected (T, H, W), got shape {frames.shape}")
+    check_shape(frames, "frames", (None, None, None), layout="(T, H, W)")
     if fov_mask is None:
         from mrc.fov import detect_field_of_view
 
@@ -323,8 +322,7 @@ def detect_contrast_phase(
         Fewer than ``min_frames`` frames, or a flat sequence (no ridge in any frame).
     """
     frames = np.asarray(frames)
-    if frames.ndim != 3:
-        raise InputError(f"frames: expected (T, H, W), got shape {frames.shape}")
+    check_shape(frames, "frames", (None, None, None), layout="(T, H, W)")
     t = frames.shape[0]
     if t < min_frames:
         raise InputError(
@@ -515,8 +513,7 @@ def _subtraction_z(
         return cv2.GaussianBlur(x, (0, 0), sigma)
 
     ref_b = blur(ref, 3.0)
-    cost = [float(np.mean(np.abs(blur(_log_image(frames[i]), 3.0) - ref_b)[inner]))
-            for i in others]
+    cost = [float(np.mean(np.abs(blur(_log_image(frames[i]), 3.0) - ref_b)[inner])) for i in others]
     match = others[int(np.argmin(cost))]
     matched = _log_image(frames[match])
     lo, hi = np.percentile(ref[inner], (0.5, 99.5))
@@ -576,8 +573,7 @@ def vessel_response(
     VesselResponse
     """
     frames = np.asarray(frames)
-    if frames.ndim != 3:
-        raise InputError(f"frames: expected (T, H, W), got shape {frames.shape}")
+    check_shape(frames, "frames", (None, None, None), layout="(T, H, W)")
     t, h, w = frames.shape
     if not 0 <= int(reference) < t:
         raise InputError(f"reference: frame {reference} is out of range for {t} frames")
@@ -646,8 +642,7 @@ def segment_vessels(
     """
     if not isinstance(response, VesselResponse):
         frame = np.asarray(response)
-        if frame.ndim != 2:
-            raise InputError(f"response: expected (H, W), got shape {frame.shape}")
+        check_image(frame, "response")
         log_img = _log_image(frame)
         v = _vesselness_of_log(log_img, None, fov_mask)
         response = VesselResponse(

@@ -13,6 +13,7 @@ import logging
 import numpy as np
 from scipy import ndimage as ndi
 
+from mrc.engine.checks import check_shape
 from mrc.errors import InputError
 
 __all__ = ["detect_field_of_view"]
@@ -77,8 +78,9 @@ def detect_field_of_view(
     arr = np.asarray(frames)
     if arr.ndim == 2:
         arr = arr[np.newaxis]
-    if arr.ndim != 3 or min(arr.shape) == 0:
-        raise InputError(f"frames must have shape (T, H, W) or (H, W); got {np.shape(frames)}")
+    check_shape(arr, "frames", (None, None, None), layout="(T, H, W) or (H, W)")
+    if min(arr.shape) == 0:
+        raise InputError(f"frames: expected a non-empty stack, got shape {np.shape(frames)}")
     if margin_px < 0:
         raise InputError(f"margin_px must be >= 0; got {margin_px}")
     t, h, w = arr.shape

@@ -65,7 +65,12 @@ class Method(Protocol):
         fov_mask: np.ndarray | None = None,
         window: IntensityWindow | None = None,
     ) -> Method:  # pragma: no cover - protocol
-        """Learn on the contrasted frames ``(k, H, W)``; ``reference`` indexes them."""
+        """Learn on the contrasted frames ``(k, H, W)``; ``reference`` indexes them.
+
+        The parameters are those of :meth:`mrc.engine.compensator.Compensator.fit`,
+        documented there once; each baseline lists only its own additions. Inputs are
+        checked by :func:`mrc.engine.checks.check_fit_inputs`.
+        """
         ...
 
     def predict(self, frame: np.ndarray) -> Prediction:  # pragma: no cover - protocol

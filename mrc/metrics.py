@@ -13,6 +13,7 @@ import numpy as np
 from scipy import ndimage
 from skimage.morphology import skeletonize
 
+from mrc.engine.checks import check_image
 from mrc.errors import InputError
 
 __all__ = [
@@ -28,8 +29,7 @@ __all__ = [
 
 def centerline(mask: np.ndarray) -> np.ndarray:
     """Centerline of a vessel mask by skeletonisation (the paper's g), (H, W) bool."""
-    if mask.ndim != 2:
-        raise InputError(f"mask: expected (H, W), got shape {mask.shape}")
+    check_image(mask, "mask")
     return skeletonize(mask.astype(bool))
 
 
@@ -127,11 +127,8 @@ def score_frame(
     FrameScore
         ``md`` is NaN when the prediction is empty (e.g. tracking lost).
     """
-    if true_mask.shape != predicted_mask.shape:
-        raise InputError(
-            f"predicted mask shape {predicted_mask.shape} differs from the true mask "
-            f"{true_mask.shape}"
-        )
+    check_image(true_mask, "true_mask")
+    check_image(predicted_mask, "predicted_mask", true_mask.shape, why=" (the true mask's size)")
     gt = centerline(true_mask) if true_centerline is None else true_centerline
     pred_cl = centerline(predicted_mask)
     return FrameScore(

@@ -157,3 +157,24 @@ def test_mask_area_note():
     mask[:] = False
     mask[:10, :50] = True
     assert auto.mask_area_note(mask) is None
+
+
+@pytest.mark.parametrize(
+    ("call", "match"),
+    [
+        (lambda: auto.vesselness(np.zeros((2, 8, 8))), r"frame: expected shape \(H, W\)"),
+        (lambda: auto.contrast_score(np.zeros((8, 8))), r"frames: expected shape \(T, H, W\)"),
+        (
+            lambda: auto.detect_contrast_phase(np.zeros((8, 8))),
+            r"frames: expected shape \(T, H, W\)",
+        ),
+        (
+            lambda: auto.vessel_response(np.zeros((8, 8)), 0, [0]),
+            r"frames: expected shape \(T, H, W\)",
+        ),
+        (lambda: auto.segment_vessels(np.zeros(8)), r"response: expected shape \(H, W\)"),
+    ],
+)
+def test_shape_errors_name_the_parameter(call, match):
+    with pytest.raises(InputError, match=match):
+        call()

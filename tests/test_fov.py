@@ -76,6 +76,8 @@ def test_no_collimator_gives_all_true() -> None:
 def test_bad_arguments() -> None:
     with pytest.raises(InputError, match=r"\(T, H, W\) or \(H, W\)"):
         detect_field_of_view(np.zeros((2, 2, 2, 2)))
+    with pytest.raises(InputError, match="frames: expected a non-empty stack"):
+        detect_field_of_view(np.zeros((0, 8, 8)))
     with pytest.raises(InputError, match="margin_px must be >= 0"):
         detect_field_of_view(np.zeros((2, 8, 8)), margin_px=-1)
 

@@ -43,5 +43,9 @@ def test_centerline_is_thin():
 
 
 def test_shape_mismatch():
-    with pytest.raises(InputError, match="differs"):
+    with pytest.raises(InputError, match=r"predicted_mask: expected shape \(4, 4\) \(the true"):
         score_frame(np.zeros((4, 4), bool), np.zeros((5, 4), bool), pixel_spacing_mm=1)
+    with pytest.raises(InputError, match=r"true_mask: expected shape \(H, W\)"):
+        score_frame(np.zeros((2, 4, 4), bool), np.zeros((4, 4), bool), pixel_spacing_mm=1)
+    with pytest.raises(InputError, match=r"mask: expected shape \(H, W\), got shape \(4,\)"):
+        centerline(np.zeros(4, bool))

@@ -453,7 +453,8 @@ class Compensator(LiveCornerTracking):
             paper.flow,
             paper.valid,
             paper.spread,
-            tier=model.fallback, why=[model.note] if model.fallback else []
+            tier=model.fallback,
+            why=[model.note] if model.fallback else [],
         )
         out.lost_reason = too_few_tracked(cfg, tracked)
         if out.lost_reason:

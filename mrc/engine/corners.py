@@ -12,7 +12,8 @@ import numpy as np
 
 from mrc._morphology import disk as _disk
 from mrc.config import MRCConfig
-from mrc.errors import InputError, NotEnoughCornersError
+from mrc.engine.checks import check_image
+from mrc.errors import NotEnoughCornersError
 
 __all__ = ["CornerSet", "corner_regions", "detect_corners"]
 
@@ -136,19 +137,10 @@ def detect_corners(
     True
     """
     config = config or MRCConfig.paper()
-    if reference.ndim != 2 or reference.dtype != np.uint8:
-        raise InputError(
-            f"reference: expected an (H, W) uint8 image, got shape {reference.shape} "
-            f"dtype {reference.dtype}"
-        )
-    if vessel_mask.shape != reference.shape:
-        raise InputError(
-            f"mask: expected shape {reference.shape} (the frame size), got {vessel_mask.shape}"
-        )
-    if fov_mask is not None and fov_mask.shape != reference.shape:
-        raise InputError(
-            f"fov_mask: expected shape {reference.shape} (the frame size), got {fov_mask.shape}"
-        )
+    check_image(reference, "reference", dtype=np.uint8)
+    check_image(vessel_mask, "mask", reference.shape, why=" (the frame size)")
+    if fov_mask is not None:
+        check_image(fov_mask, "fov_mask", reference.shape, why=" (the frame size)")
     vascular_region, nonvascular_region = corner_regions(vessel_mask, config, fov_mask)
     vascular = _good_features(reference, vascular_region, config.max_vascular_corners, config)
     nonvascular = _good_features(
