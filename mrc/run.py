@@ -347,6 +347,7 @@ class RunLoop:
         self.pixel_spacing_mm = None if pixel_spacing_mm is None else float(pixel_spacing_mm)
         self.confidence = confidence
         self._assessors: dict[str, ConfidenceAssessor] = {}
+        self._verdicts: dict[str, FrameVerdict] = {}
         self.frames = frames
         self.reference, self.contrast_frames = validate_run_spec(
             frames.shape[0], reference, contrast_frames
@@ -387,16 +388,29 @@ class RunLoop:
                 )
             yield name, comp
 
-    def predict(self) -> Iterator[tuple[int, dict[str, Prediction]]]:
-        """Predict every frame with every fitted method; yields ``(index, {name: pred})``.
+    def predict(
+        self, frames: Sequence[int] | None = None
+    ) -> Iterator[tuple[int, dict[str, Prediction]]]:
+        """Predict frames with every fitted method; yields ``(index, {name: pred})``.
+
+        Parameters
+        ----------
+        frames : sequence of int, optional
+            Frame indices to predict, in this order (default: all, in order). A frame not
+            predicted keeps an empty roadmap and a NaN expected error in :meth:`result`.
 
         The confidence of each prediction is in :meth:`verdict` while its frame is current.
         """
         if not self.fitted:
             raise RuntimeError("RunLoop.predict: call fit() first")
-        for i in range(self.frames.shape[0]):
+        t = self.frames.shape[0]
+        order = range(t) if frames is None else [int(i) for i in frames]
+        bad = [i for i in order if not 0 <= i < t]
+        if bad:
+            raise InputError(f"frames: indices {bad[:5]} fall outside 0..{t - 1}")
+        for i in order:
             preds = {}
-            self._verdicts: dict[str, FrameVerdict] = {}
+            self._verdicts = {}
             for name, comp in self.fitted.items():
                 pred = comp.predict(self.frames[i])
                 verdict = None
@@ -411,7 +425,7 @@ class RunLoop:
 
     def verdict(self, name: str) -> FrameVerdict | None:
         """The confidence of method ``name`` on the frame :meth:`predict` just yielded."""
-        return getattr(self, "_verdicts", {}).get(name)
+        return self._verdicts.get(name)
 
     def result(self, name: str) -> RunResult:
         """The :class:`RunResult` of one method (after :meth:`predict`)."""

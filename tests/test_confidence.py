@@ -192,3 +192,24 @@ def test_bad_calibrations_and_policies_name_the_field(tmp_path):
         ConfidencePolicy(threshold_mm=0)
     with pytest.raises(InputError, match="refresh_after_frames"):
         ConfidencePolicy(refresh_after_frames=0)
+
+
+def test_run_loop_predicts_only_the_frames_asked_for(case):
+    ph, _comp, live = case
+    loop = RunLoop(
+        ph.frames,
+        reference=ph.reference,
+        contrast_frames=ph.contrast_frames,
+        mask=ph.reference_mask,
+        pixel_spacing_mm=ph.pixel_spacing_mm,
+    )
+    list(loop.fit())
+    assert [i for i, _ in loop.predict([live[2], live[0]])] == [live[2], live[0]]
+    run = loop.result("mrc")
+    done = np.zeros(ph.frames.shape[0], bool)
+    done[[live[0], live[2]]] = True
+    assert run.masks[done].any(axis=(1, 2)).all() and not run.masks[~done].any()
+    assert np.isfinite(run.expected_error_px[done]).all()
+    assert np.isnan(run.expected_error_px[~done]).all()
+    with pytest.raises(InputError, match="frames"):
+        next(loop.predict([ph.frames.shape[0]]))
