@@ -8,6 +8,7 @@ Convention: frame indices are positions in the whole sequence; points ``(x, y)``
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import tempfile
@@ -16,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from mrc.confidence import ConfidencePolicy
 from mrc.config import MRCConfig
 from mrc.engine.compensator import Prediction
 from mrc.errors import InputError, SequenceError
@@ -28,6 +30,8 @@ __all__ = [
     "Method",
     "RunResult",
     "atomic_write",
+    "confidence_counts",
+    "confidence_policy",
     "fit_method",
     "load_run",
     "parse_frame_range",
@@ -72,6 +76,55 @@ def parse_frame_range(
     return idx
 
 
+def confidence_policy(
+    confidence: bool | ConfidencePolicy | None = True,
+    *,
+    threshold_mm: float | None = None,
+) -> ConfidencePolicy | None:
+    """The :class:`~mrc.confidence.ConfidencePolicy` a run uses, from plain values.
+
+    Parameters
+    ----------
+    confidence : bool, ConfidencePolicy or None
+        True (default): the default policy (1 mm, or 3 px without pixel spacing); a
+        policy: that one; False or None: no expected error (only fallback frames are
+        low-confidence).
+    threshold_mm : float, optional
+        Replaces the policy's ``threshold_mm`` (> 0). Refused when ``confidence`` is off.
+
+    Examples
+    --------
+    >>> confidence_policy(threshold_mm=0.5).threshold_mm
+    0.5
+    >>> confidence_policy(False) is None
+    True
+    """
+    if confidence is None or confidence is False:
+        if threshold_mm is not None:
+            raise InputError(
+                f"confidence_threshold_mm: given ({threshold_mm!r}) but the expected error is "
+                "turned off (confidence=False); drop one of the two"
+            )
+        return None
+    if confidence is True:
+        policy = ConfidencePolicy()
+    elif isinstance(confidence, ConfidencePolicy):
+        policy = confidence
+    else:
+        raise InputError(
+            f"confidence: expected True, False or a ConfidencePolicy, got {confidence!r}"
+        )
+    if threshold_mm is None:
+        return policy
+    if isinstance(threshold_mm, bool) or not isinstance(threshold_mm, (int, float)) or not (
+        np.isfinite(threshold_mm) and threshold_mm > 0
+    ):
+        raise InputError(
+            f"confidence_threshold_mm: expected a positive number of mm, got {threshold_mm!r}"
+        )
+    return dataclasses.replace(policy, threshold_mm=float(threshold_mm))
+
+
 def run_sequence(
     frames: np.ndarray,
     *,
@@ -82,8 +135,14 @@ def run_sequence(
     config: MRCConfig | None = None,
     fov_mask: np.ndarray | None = None,
     on_frame: Callable[[int, Prediction], None] | None = None,
+    pixel_spacing_mm: float | None = None,
+    confidence: bool | ConfidencePolicy | None = True,
+    confidence_threshold_mm: float | None = None,
 ) -> RunResult:
     """Fit ``method`` and predict every frame of the sequence.
+
+    Every frame gets an expected error and a low-confidence flag (:mod:`mrc.confidence`,
+    docs/CONFIDENCE.md) unless ``confidence`` is False.
 
     Parameters
     ----------
@@ -92,11 +151,31 @@ def run_sequence(
         See :func:`fit_method`.
     on_frame : callable, optional
         Called with ``(index, prediction)`` after each frame (progress, logging).
+    pixel_spacing_mm : float, optional
+        The sequence's pixel spacing (``Sequence.pixel_spacing_mm``): the confidence
+        threshold is then in mm; without it in px (``ConfidencePolicy.threshold_px``).
+    confidence : bool or ConfidencePolicy
+        See :func:`confidence_policy`.
+    confidence_threshold_mm : float, optional
+        A frame is low-confidence when its expected error passes this (default 1 mm).
+        Needs ``pixel_spacing_mm``: without a spacing the error is in pixels and a mm
+        threshold would mean nothing, so it is refused (give the spacing, or a policy
+        with ``threshold_px``).
 
     Returns
     -------
     RunResult
+        ``expected_error_px`` NaN everywhere and ``low_confidence`` only on fallback
+        frames when ``confidence`` is False.
     """
+    policy = confidence_policy(confidence, threshold_mm=confidence_threshold_mm)
+    if confidence_threshold_mm is not None and pixel_spacing_mm is None:
+        raise InputError(
+            f"confidence_threshold_mm: {confidence_threshold_mm!r} mm given but the sequence "
+            "has no pixel spacing, so the expected error is in pixels (threshold "
+            f"{policy.threshold_px:g} px); give the pixel spacing (pixel_mm) or leave the "
+            "threshold out"
+        )
     loop = RunLoop(
         frames,
         reference=reference,
@@ -105,6 +184,8 @@ def run_sequence(
         methods=[method],
         config=config,
         fov_mask=fov_mask,
+        pixel_spacing_mm=pixel_spacing_mm,
+        confidence=policy,
     )
     for _ in loop.fit():
         pass
@@ -112,6 +193,24 @@ def run_sequence(
         if on_frame is not None:
             on_frame(i, preds[method])
     return loop.result(method)
+
+
+def confidence_counts(run: RunResult) -> tuple[int, int, int]:
+    """Low-confidence live frames of a run: ``(all, by the expected error only, fallback)``.
+
+    Lost frames are never counted (they have no roadmap). A fallback frame whose expected
+    error also passed the threshold counts as fallback.
+
+    Returns
+    -------
+    tuple of int
+        ``n_low == n_expected_only + n_fallback``.
+    """
+    live = np.zeros(len(run.lost), bool)
+    live[run.live_frames] = True
+    low = run.low_confidence & ~run.lost & live
+    fallback = low & (run.fallback != "")
+    return int(low.sum()), int((low & ~fallback).sum()), int(fallback.sum())
 
 
 def atomic_write(
@@ -172,17 +271,49 @@ def atomic_write(
 
 
 def save_run(
-    path: str | os.PathLike, run: RunResult, *, pixel_spacing_mm: float | None = None
+    path: str | os.PathLike,
+    run: RunResult,
+    *,
+    pixel_spacing_mm: float | None = None,
+    confidence: ConfidencePolicy | None = None,
 ) -> Path:
     """Save a run as ``.npz`` (atomically; see :func:`atomic_write` for the errors).
 
     Keys: ``masks`` (T, H, W) uint8, ``lost`` (T,), ``reference``, ``contrast_frames``,
     ``ms_per_frame`` (T,), ``vascular_flows`` (T, N_v, 2), ``vascular_corners`` (N_v, 2),
     ``learning_time_s``, ``method``, ``config`` (JSON), ``pixel_spacing_mm`` (NaN if none),
-    ``low_confidence`` (T,) bool, ``fallback`` (T,) str (``""``, ``"floor"`` or
-    ``"affine"``), ``model_fallback`` and ``model_note`` (str). Everything is stored
-    without pickling.
+    ``low_confidence`` (T,) bool (a fallback tier **or** an expected error over the
+    threshold), ``fallback`` (T,) str (``""``, ``"floor"`` or ``"affine"``),
+    ``model_fallback`` and ``model_note`` (str), and the expected error
+    (docs/CONFIDENCE.md):
+
+    ``expected_error_px`` (T,) float64
+        Expected MD of each frame's roadmap, pixels; NaN where undefined (lost frames,
+        a method without a calibration, the expected error turned off).
+    ``expected_error_mm`` (T,) float64
+        The same in mm; NaN everywhere when the run has no pixel spacing (then only
+        ``expected_error_px`` is meaningful). Both keys are always written.
+    ``confidence_reason`` (T,) str
+        Why a frame is low-confidence ("" on confident frames).
+    ``confidence_threshold_mm``, ``confidence_threshold_px`` float64
+        The threshold ``confidence`` applied (the mm one NaN without spacing, the px one
+        converted with it); both NaN when ``confidence`` is None (not given, or off).
+    ``refresh_advice`` str
+        :meth:`RunResult.refresh_advice` with ``confidence.refresh_after_frames`` (the
+        default 5 when ``confidence`` is None), "" when there is none.
+
+    Everything is stored without pickling.
     """
+    spacing = np.nan if pixel_spacing_mm is None else float(pixel_spacing_mm)
+    threshold_mm = threshold_px = np.nan
+    if confidence is not None:
+        if pixel_spacing_mm is None:
+            threshold_px = confidence.threshold_px
+        else:
+            threshold_mm = confidence.threshold_mm
+            threshold_px = confidence.threshold_mm / spacing
+    run_length = (ConfidencePolicy.refresh_after_frames if confidence is None
+                  else confidence.refresh_after_frames)
 
     def write(tmp: Path) -> None:
         with open(tmp, "wb") as fh:
@@ -198,13 +329,17 @@ def save_run(
                 learning_time_s=np.float64(run.learning_time_s),
                 method=np.str_(run.method),
                 config=np.str_(json.dumps(run.config)),
-                pixel_spacing_mm=np.float64(
-                    np.nan if pixel_spacing_mm is None else pixel_spacing_mm
-                ),
+                pixel_spacing_mm=np.float64(spacing),
                 low_confidence=run.low_confidence,
                 fallback=run.fallback,
                 model_fallback=np.str_(run.model_fallback),
                 model_note=np.str_(run.model_note),
+                expected_error_px=run.expected_error_px,
+                expected_error_mm=run.expected_error_px * spacing,
+                confidence_reason=np.asarray(run.confidence_reason, dtype=str),
+                confidence_threshold_mm=np.float64(threshold_mm),
+                confidence_threshold_px=np.float64(threshold_px),
+                refresh_advice=np.str_(run.refresh_advice(run_length)),
             )
 
     return atomic_write(path, write)
@@ -214,7 +349,9 @@ def load_run(path: str | os.PathLike) -> tuple[RunResult, float | None]:
     """Read a run written by :func:`save_run`; returns the run and its pixel spacing.
 
     Files written before the fallback existed (no ``low_confidence``, ``fallback``,
-    ``model_fallback``, ``model_note``) load with no low-confidence frame.
+    ``model_fallback``, ``model_note``) load with no low-confidence frame; files written
+    before the expected error (no ``expected_error_px``, ``confidence_reason``) load with
+    NaN expected errors and empty reasons.
     """
     from mrc.io.paths import check_input_path
 
@@ -242,6 +379,12 @@ def load_run(path: str | os.PathLike) -> tuple[RunResult, float | None]:
                 fallback=z["fallback"] if "fallback" in z else None,
                 model_fallback=str(z["model_fallback"]) if "model_fallback" in z else "",
                 model_note=str(z["model_note"]) if "model_note" in z else "",
+                expected_error_px=(
+                    z["expected_error_px"] if "expected_error_px" in z else None
+                ),
+                confidence_reason=(
+                    z["confidence_reason"] if "confidence_reason" in z else None
+                ),
             )
     except Exception as exc:  # numpy and zipfile raise many types on a damaged file
         from mrc.io._common import _describe

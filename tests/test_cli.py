@@ -119,7 +119,9 @@ def test_phantom_on_a_real_background_and_fallback_counts(tmp_path, capsys):
     )
     assert code == 0, err
     assert "the model fell back (floor)" in out
-    assert re.search(r"14 low-confidence \(fallback: \d+ floor, \d+ affine\)", out)
+    m = re.search(r"14 low-confidence \(0 by the expected error only, 14 fallback: (\d+) floor, "
+                  r"(\d+) affine\)", out)
+    assert m and int(m[1]) + int(m[2]) == 14, out
     run, _ = load_run(tmp_path / "r.npz")
     assert run.low_confidence[run.live_frames].all()
     code, _, err = _run(

@@ -16,8 +16,9 @@ from pathlib import Path
 
 import numpy as np
 
+from mrc.confidence import ConfidencePolicy
 from mrc.config import PRESETS, MRCConfig
-from mrc.errors import MRCError
+from mrc.errors import InputError, MRCError
 from mrc.inputs import (
     RunInputs,
     build_config,
@@ -30,6 +31,8 @@ from mrc.io.paths import check_output_file, check_output_folder, display_text
 from mrc.metrics import summarize
 from mrc.pipeline import (
     atomic_write,
+    confidence_counts,
+    confidence_policy,
     load_run,
     parse_frame_range,
     run_sequence,
@@ -39,6 +42,8 @@ from mrc.pipeline import (
 
 __all__ = [
     "add_run_args",
+    "confidence_from_args",
+    "confidence_text",
     "config_from_args",
     "inputs_from_args",
     "main",
@@ -65,6 +70,21 @@ def _add_method_args(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--vascular-corners", type=int, default=None, help="corner budget in the mask")
     p.add_argument("--nonvascular-corners", type=int, default=None, help="corner budget outside")
+    p.add_argument(
+        "--confidence-threshold-mm",
+        type=float,
+        default=None,
+        metavar="MM",
+        help="a frame is low-confidence when its expected error passes MM (default 1 mm; "
+        "needs a pixel spacing, else the threshold is 3 px)",
+    )
+    p.add_argument(
+        "--no-confidence",
+        dest="confidence",
+        action="store_false",
+        default=True,
+        help="no expected error per frame (only fallback frames are low-confidence)",
+    )
 
 
 def add_run_args(p: argparse.ArgumentParser) -> None:
@@ -94,6 +114,47 @@ def config_from_args(args: argparse.Namespace) -> MRCConfig:
         fallback=getattr(args, "fallback", None),
         vascular_corners=args.vascular_corners,
         nonvascular_corners=args.nonvascular_corners,
+    )
+
+
+def confidence_from_args(
+    args: argparse.Namespace, pixel_spacing_mm: float | None
+) -> ConfidencePolicy | None:
+    """The confidence policy the flags ask for (None with ``--no-confidence``).
+
+    Refuses ``--confidence-threshold-mm`` together with ``--no-confidence``, and for a
+    sequence without pixel spacing (its expected error is in pixels).
+    """
+    from mrc.cli._flags import flag_names
+
+    threshold = getattr(args, "confidence_threshold_mm", None)
+    with flag_names({"confidence_threshold_mm": "--confidence-threshold-mm"}):
+        if threshold is not None and not getattr(args, "confidence", True):
+            raise InputError(
+                "confidence_threshold_mm: cannot be used with --no-confidence; drop one of "
+                "the two"
+            )
+        policy = confidence_policy(getattr(args, "confidence", True), threshold_mm=threshold)
+    if threshold is not None and pixel_spacing_mm is None:
+        raise InputError(
+            f"--confidence-threshold-mm: the sequence has no pixel spacing, so the expected "
+            f"error is in pixels (threshold {policy.threshold_px:g} px); give --pixel-mm or "
+            "leave the threshold out"
+        )
+    return policy
+
+
+def confidence_text(run) -> str:
+    """``", N low-confidence (J by the expected error only, F fallback: ...)"`` or ""."""
+    n_low, n_expected, n_fallback = confidence_counts(run)
+    if not n_low:
+        return ""
+    live = run.live_frames
+    low = run.low_confidence[live] & ~run.lost[live]
+    tiers = {t: int((low & (run.fallback[live] == t)).sum()) for t in ("floor", "affine")}
+    return (
+        f", {n_low} low-confidence ({n_expected} by the expected error only, {n_fallback} "
+        f"fallback: {tiers['floor']} floor, {tiers['affine']} affine)"
     )
 
 
@@ -183,6 +244,7 @@ def _cmd_compensate(args: argparse.Namespace) -> int:
     for note in inputs.notes:
         print(f"{seq.name}: {note}")
     truth = truth_beside(args.input)  # a damaged truth.npz fails before the run, not after
+    policy = confidence_from_args(args, seq.pixel_spacing_mm)
     run = run_sequence(
         seq.frames,
         reference=inputs.reference,
@@ -191,8 +253,10 @@ def _cmd_compensate(args: argparse.Namespace) -> int:
         method=args.method,
         config=config,
         fov_mask=inputs.fov_mask,
+        pixel_spacing_mm=seq.pixel_spacing_mm,
+        confidence=policy if policy is not None else False,
     )
-    save_run(out, run, pixel_spacing_mm=seq.pixel_spacing_mm)
+    save_run(out, run, pixel_spacing_mm=seq.pixel_spacing_mm, confidence=policy)
     if inputs.mask_is_auto:  # written only once the run has succeeded
         save_mask(mask_path, inputs.mask)
         print(f"{seq.name}: saved the automatic vessel mask to {mask_path} (edit it, pass --mask)")
@@ -210,13 +274,7 @@ def _cmd_compensate(args: argparse.Namespace) -> int:
         f", learning {run.learning_time_s:.3f} s, "
         f"{np.median(run.ms_per_frame[timed]):.1f} ms/frame (median), {n_lost} frames lost"
     )
-    n_low = int((run.low_confidence[live] & ~run.lost[live]).sum()) if len(live) else 0
-    if n_low:
-        tiers = {t: int((run.fallback[live] == t).sum()) for t in ("floor", "affine")}
-        line += (
-            f", {n_low} low-confidence (fallback: {tiers['floor']} floor, "
-            f"{tiers['affine']} affine)"
-        )
+    line += confidence_text(run)
     if run.model_fallback:
         print(f"{seq.name}: warning: the model fell back ({run.model_fallback}): {run.model_note}")
     if truth is not None and len(live):
@@ -226,6 +284,11 @@ def _cmd_compensate(args: argparse.Namespace) -> int:
         summary = summarize(scores)
         line += f"; {summary.line()}"
     print(line)
+    advice = run.refresh_advice(
+        ConfidencePolicy.refresh_after_frames if policy is None else policy.refresh_after_frames
+    )
+    if advice:
+        print(f"{seq.name}: warning: {advice}")
     print(f"wrote {out}")
     return 0
 
@@ -243,6 +306,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     scores = score_run(run.masks, truth.masks, frames, pixel_spacing_mm=spacing, lost=run.lost)
     unit = scores[0].unit
     contrast = set(run.contrast_frames)
+    expected = run.expected_error_px * (spacing if unit == "mm" else 1.0)
     rows = [
         {
             "frame": s.frame,
@@ -251,6 +315,8 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
             "low_confidence": bool(run.low_confidence[s.frame]),
             f"md_{unit}": s.md,
             "r": s.r,
+            f"expected_error_{unit}": float(expected[s.frame]),
+            "confidence_reason": str(run.confidence_reason[s.frame]),
         }
         for s in scores
     ]
