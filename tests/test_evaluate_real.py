@@ -220,3 +220,24 @@ def test_xa_run_without_injection_reports_crd_not_applicable():
     assert crd.status == "not applicable" and "diaphragm" in crd.reason
     assert ev.get("static").ok and math.isnan(ev.ratio_to_static("crd"))
     assert any("not applicable" in line for line in ev.lines())
+
+
+@pytest.mark.parametrize(
+    ("outputs", "match"),
+    [
+        (lambda src, d: ["--csv", str(src)], r"--csv is the input"),
+        (lambda src, d: ["--csv", str(d / "a"), "--image", str(d / "a")],
+         r"--image and --csv are the same file"),
+        (lambda src, d: ["--image", str(d)], r"--image is an existing folder"),
+        (lambda src, d: ["--csv", str(d / "missing" / "a.csv")], r"--csv"),
+    ],
+)
+def test_cli_checks_the_outputs_before_any_work(tmp_path, outputs, match):
+    from mrc.io.paths import OutputError
+
+    # Not a sequence at all: reading it would fail, so the output check must come first.
+    src = tmp_path / "not-a-sequence.npy"
+    src.write_bytes(b"junk")
+    with pytest.raises(OutputError, match=match):
+        _cli(["evaluate-real", str(src), *outputs(src, tmp_path)])
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["not-a-sequence.npy"]

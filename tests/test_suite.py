@@ -303,3 +303,22 @@ def test_cli_rejects_an_empty_folder(tmp_path):
     args = _parser().parse_args(["evaluate-suite", str(empty), "--out", str(tmp_path / "o")])
     with pytest.raises(InputError, match="empty: no sequence folder"):
         args.func(args)
+
+
+def test_cli_checks_the_output_folder_before_running(tmp_path):
+    from mrc.io.paths import OutputError
+
+    afile = tmp_path / "afile"
+    afile.write_text("x")
+    args = _parser().parse_args(["evaluate-suite", "--out", str(afile), "--seeds", "bogus"])
+    with pytest.raises(OutputError, match="--out exists and is not a folder"):
+        args.func(args)
+    args = _parser().parse_args(
+        ["evaluate-suite", "--out", str(tmp_path / "no" / "such"), "--seeds", "bogus"])
+    with pytest.raises(OutputError, match=r"does not exist; create it first .* for --out"):
+        args.func(args)
+    # The input folder itself is refused as --out (the run would write into its data).
+    args = _parser().parse_args(["evaluate-suite", str(tmp_path), "--out", str(tmp_path)])
+    with pytest.raises(OutputError, match="--out is the input"):
+        args.func(args)
+    assert afile.read_text() == "x" and sorted(p.name for p in tmp_path.iterdir()) == ["afile"]

@@ -9,6 +9,7 @@ from mrc.cli._flags import flag_names
 from mrc.config import PRESETS, MRCConfig
 from mrc.errors import InputError
 from mrc.experiments.real import evaluate_real, parse_method_labels, save_overlay, write_csv
+from mrc.io.paths import check_output_files
 
 __all__ = ["add_evaluate_real_parser"]
 
@@ -25,6 +26,9 @@ _FLAGS = {
 def _cmd_evaluate_real(args: argparse.Namespace) -> int:
     from mrc.io import load_sequence
     from mrc.pipeline import parse_frame_range
+
+    # Before any work: a bad --csv/--image fails before the sequence is read.
+    check_output_files({"--csv": args.csv, "--image": args.image}, inputs=[args.input])
 
     seq = load_sequence(args.input, pixel_mm=args.pixel_mm)
     n = seq.frames.shape[0]

@@ -19,6 +19,7 @@ from mrc.experiments.suite import (
     phantom_specs,
     run_suite,
 )
+from mrc.io.paths import check_output_folder
 
 __all__ = ["add_suite_parser"]
 
@@ -77,6 +78,7 @@ def _sequence_texts(args: argparse.Namespace) -> tuple[int, int, str, str]:
 
 
 def _cmd_evaluate_suite(args: argparse.Namespace) -> int:
+    check_output_folder(args.out, inputs=args.folders, name="--out")
     frames, contrast, seeds_text, real_text = _sequence_texts(args)
     seeds = parse_seeds(seeds_text, "--seeds")
     realistic = parse_seeds(real_text, "--realistic-seeds")
