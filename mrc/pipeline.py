@@ -80,6 +80,7 @@ def confidence_policy(
     confidence: bool | ConfidencePolicy | None = True,
     *,
     threshold_mm: float | None = None,
+    has_spacing: bool = True,
 ) -> ConfidencePolicy | None:
     """The :class:`~mrc.confidence.ConfidencePolicy` a run uses, from plain values.
 
@@ -90,7 +91,12 @@ def confidence_policy(
         policy: that one; False or None: no expected error (only fallback frames are
         low-confidence).
     threshold_mm : float, optional
-        Replaces the policy's ``threshold_mm`` (> 0). Refused when ``confidence`` is off.
+        Replaces the policy's ``threshold_mm`` (> 0). Refused when ``confidence`` is off,
+        and when ``has_spacing`` is False.
+    has_spacing : bool
+        Whether the run has a pixel spacing. Without one the expected error is in pixels
+        and a mm threshold would mean nothing: ``threshold_mm`` is then refused (give the
+        spacing, or a policy with ``threshold_px``).
 
     Examples
     --------
@@ -121,6 +127,13 @@ def confidence_policy(
     ):
         raise InputError(
             f"confidence_threshold_mm: expected a positive number of mm, got {threshold_mm!r}"
+        )
+    if not has_spacing:
+        raise InputError(
+            f"confidence_threshold_mm: {threshold_mm!r} mm given but the sequence has no pixel "
+            "spacing, so the expected error is in pixels (threshold "
+            f"{policy.threshold_px:g} px); give the pixel spacing (pixel_mm) or leave the "
+            "threshold out"
         )
     return dataclasses.replace(policy, threshold_mm=float(threshold_mm))
 
@@ -158,9 +171,7 @@ def run_sequence(
         See :func:`confidence_policy`.
     confidence_threshold_mm : float, optional
         A frame is low-confidence when its expected error passes this (default 1 mm).
-        Needs ``pixel_spacing_mm``: without a spacing the error is in pixels and a mm
-        threshold would mean nothing, so it is refused (give the spacing, or a policy
-        with ``threshold_px``).
+        Needs ``pixel_spacing_mm`` (see :func:`confidence_policy`).
 
     Returns
     -------
@@ -168,14 +179,9 @@ def run_sequence(
         ``expected_error_px`` NaN everywhere and ``low_confidence`` only on fallback
         frames when ``confidence`` is False.
     """
-    policy = confidence_policy(confidence, threshold_mm=confidence_threshold_mm)
-    if confidence_threshold_mm is not None and pixel_spacing_mm is None:
-        raise InputError(
-            f"confidence_threshold_mm: {confidence_threshold_mm!r} mm given but the sequence "
-            "has no pixel spacing, so the expected error is in pixels (threshold "
-            f"{policy.threshold_px:g} px); give the pixel spacing (pixel_mm) or leave the "
-            "threshold out"
-        )
+    policy = confidence_policy(
+        confidence, threshold_mm=confidence_threshold_mm, has_spacing=pixel_spacing_mm is not None
+    )
     loop = RunLoop(
         frames,
         reference=reference,

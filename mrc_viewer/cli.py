@@ -21,6 +21,7 @@ import rerun as rr
 
 from mrc.cli import (
     add_run_args,
+    confidence_from_args,
     config_from_args,
     inputs_from_args,
     printable_streams,
@@ -127,7 +128,9 @@ def _cmd_run(args: argparse.Namespace) -> int:
     for note in inputs.notes:
         print(f"{seq.name}: {note}")
     truth = truth_beside(args.input)
+    policy = confidence_from_args(args, seq.pixel_spacing_mm)
     run_kwargs = dict(
+        confidence=policy if policy is not None else False,
         reference=inputs.reference, contrast_frames=inputs.contrast_frames, mask=inputs.mask,
         fov_mask=inputs.fov_mask, method=methods, config=config, truth=truth,
         jpeg_quality=args.jpeg, opacity=args.opacity, notes=inputs.notes,
@@ -160,6 +163,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
     if not args.stdout:
         for s in summary.methods:
             print(f"{seq.name}: {s.line()}")
+            if s.refresh_advice:
+                print(f"{seq.name}: warning: {s.method}: {s.refresh_advice}")
         print(f"{seq.name}: {summary.n_frames} frames recorded at "
               f"{summary.median_loop_ms:.1f} ms/frame (median loop); wrote {where}")
     if args.serve:

@@ -13,6 +13,7 @@ import rerun.blueprint as rrb
 
 __all__ = [
     "CLASSES",
+    "CONFIDENCE_THRESHOLD",
     "CONTRAST_SCORE",
     "CONTRAST_THRESHOLD",
     "LIVE_IMAGE",
@@ -26,6 +27,7 @@ __all__ = [
     "ClassId",
     "MethodPaths",
     "annotation_context",
+    "confidence_threshold",
     "make_blueprint",
 ]
 
@@ -41,6 +43,14 @@ LOOP_MS = "/timing/loop_ms"
 # Per-frame contrast score of the automatic contrast phase (why frames were chosen).
 CONTRAST_SCORE = "/sequence/contrast_score"
 CONTRAST_THRESHOLD = "/sequence/contrast_threshold"
+# The low-confidence threshold of the expected error (same for every method), as a series
+# beside each method's expected error: ``/confidence/threshold_mm`` (``_px`` without spacing).
+CONFIDENCE_THRESHOLD = "/confidence/threshold"
+
+
+def confidence_threshold(unit: str) -> str:
+    """The threshold series, ``"/confidence/threshold_mm"`` or ``"..._px"``."""
+    return f"{CONFIDENCE_THRESHOLD}_{unit}"
 
 
 class ClassId:
@@ -67,7 +77,8 @@ CLASSES: tuple[tuple[int, str, tuple[int, int, int, int]], ...] = (
     (ClassId.ROADMAP, "predicted roadmap", (255, 80, 40, 255)),
     (ClassId.TRUE_VESSELS, "true vessels (phantom)", (40, 220, 90, 255)),
     (ClassId.REFERENCE_VESSELS, "reference vessel mask", (40, 150, 255, 255)),
-    (ClassId.LOW_CONFIDENCE_ROADMAP, "predicted roadmap, low confidence (fallback)",
+    (ClassId.LOW_CONFIDENCE_ROADMAP,
+     "predicted roadmap, low confidence (fallback tier or expected error over the threshold)",
      (190, 90, 255, 255)),
     (ClassId.VASCULAR, "vascular corner (predicted)", (255, 190, 0, 255)),
     (ClassId.NONVASCULAR, "non-vascular corner (tracked)", (0, 220, 255, 255)),
@@ -116,6 +127,7 @@ class MethodPaths:
         self.low_confidence_flag = f"{r}/tracking/low_confidence"
         self.fallback_tier = f"{r}/tracking/fallback_tier"
         self.accuracy = f"{r}/accuracy"
+        self.confidence = f"{r}/confidence"
 
     def timing_stage(self, stage: str) -> str:
         """Series of one stage (``track``, ``predict``, ``gof``, ``warp``, ``total``)."""
@@ -124,6 +136,10 @@ class MethodPaths:
     def md(self, unit: str) -> str:
         """Mean distance series; ``unit`` is ``"mm"`` or ``"px"`` (no pixel spacing)."""
         return f"{self.accuracy}/md_{unit}"
+
+    def expected_error(self, unit: str) -> str:
+        """Expected error series (:mod:`mrc.confidence`); ``unit`` ``"mm"`` or ``"px"``."""
+        return f"{self.confidence}/expected_error_{unit}"
 
     @property
     def r(self) -> str:
@@ -152,7 +168,12 @@ class MethodPaths:
 
 
 def make_blueprint(
-    methods: Sequence[str], *, has_truth: bool, opacity: float = 0.5, md_unit: str = "mm"
+    methods: Sequence[str],
+    *,
+    has_truth: bool,
+    opacity: float = 0.5,
+    md_unit: str = "mm",
+    confidence_unit: str | None = None,
 ) -> rrb.Blueprint:
     """The default layout: live views on top, reference beside them, series below.
 
@@ -160,11 +181,16 @@ def make_blueprint(
     phantom runs, corners and flows); the reference frame with its vessel mask and the
     modelled corners beside them, above tabs with the run's configuration, the summary,
     the pairs per vascular corner and the log; time series of stage timings, tracking and
-    (with truth) accuracy below. Low-confidence (fallback) roadmaps are drawn in their
-    own class colour with a badge, and have their own series tab.
+    (with truth) accuracy below. Low-confidence roadmaps (a fallback tier, or an expected
+    error over the threshold) are drawn in their own class colour with a badge, and have
+    their own series tab. With ``confidence_unit`` (``"mm"`` or ``"px"``; None: the run
+    has no expected error) the expected error of each method and the threshold are shown
+    in the MD view (phantom runs) or in a view of their own.
     """
     if not 0.0 <= opacity <= 1.0:
         raise ValueError(f"opacity: expected a value in [0, 1], got {opacity}")
+    if confidence_unit not in (None, "mm", "px"):
+        raise ValueError(f"confidence_unit: expected None, 'mm' or 'px', got {confidence_unit!r}")
     paths = [MethodPaths(m) for m in methods]
     seg = rr.SegmentationImage.from_fields(opacity=opacity).visualizer
     live_views = []
@@ -198,6 +224,10 @@ def make_blueprint(
         rrb.Vertical(reference, tabs, row_shares=[3, 2]),
         column_shares=[3] * len(live_views) + [2],
     )
+    expected: list[str] = []
+    if confidence_unit is not None:
+        expected = [*(p.expected_error(confidence_unit) for p in paths),
+                    confidence_threshold(confidence_unit)]
     series = [
         rrb.TimeSeriesView(
             name="ms per stage", contents=[LOOP_MS, *(f"{p.timing}/**" for p in paths)]
@@ -213,17 +243,23 @@ def make_blueprint(
             ),
             rrb.TimeSeriesView(name="tracking lost", contents=[p.lost_flag for p in paths]),
             rrb.TimeSeriesView(
-                name="low confidence (fallback)",
+                name="low confidence",
                 contents=[e for p in paths for e in (p.low_confidence_flag, p.fallback_tier)],
             ),
         ),
     ]
     if has_truth:
+        md_name = f"MD ({md_unit})" + (" and expected error" if expected else "")
         series.append(
             rrb.Tabs(
-                rrb.TimeSeriesView(name=f"MD ({md_unit})", contents=[p.md(md_unit) for p in paths]),
+                rrb.TimeSeriesView(name=md_name,
+                                   contents=[*(p.md(md_unit) for p in paths), *expected]),
                 rrb.TimeSeriesView(name="R", contents=[p.r for p in paths]),
             )
+        )
+    elif expected:
+        series.append(
+            rrb.TimeSeriesView(name=f"expected error ({confidence_unit})", contents=expected)
         )
     return rrb.Blueprint(
         rrb.Vertical(top, rrb.Horizontal(*series), row_shares=[3, 2]),

@@ -23,13 +23,14 @@ import cv2
 import numpy as np
 import rerun as rr
 
+from mrc.confidence import ConfidencePolicy
 from mrc.config import MRCConfig
 from mrc.engine.compensator import Prediction
 from mrc.errors import InputError
 from mrc.io.paths import display_text
 from mrc.metrics import FrameScore, SequenceSummary, summarize
-from mrc.pipeline import Method, score_run
-from mrc.run import RunLoop
+from mrc.pipeline import Method, confidence_counts, confidence_policy, score_run
+from mrc.run import FrameVerdict, RunLoop
 from mrc_viewer.entities import (
     CONTRAST_SCORE,
     CONTRAST_THRESHOLD,
@@ -44,6 +45,7 @@ from mrc_viewer.entities import (
     ClassId,
     MethodPaths,
     annotation_context,
+    confidence_threshold,
     make_blueprint,
 )
 
@@ -90,7 +92,12 @@ class MethodSummary:
     """What one method did over the sequence.
 
     ``n_lost`` and ``n_low_confidence`` count live frames: without a roadmap, and with a
-    roadmap from the fallback (``Prediction.low_confidence``).
+    low-confidence roadmap (a fallback tier, or an expected error over the threshold);
+    ``n_fallback`` and ``n_expected_error`` split the latter (a fallback frame whose
+    expected error also passed counts as fallback). ``expected_error_median`` (in
+    ``confidence_unit``) is the median over the live frames where it is defined (NaN if
+    none); ``threshold`` the low-confidence threshold in that unit (None: the expected
+    error was off); ``refresh_advice`` "" or the call for a new contrast injection.
     """
 
     method: str
@@ -100,6 +107,25 @@ class MethodSummary:
     n_lost: int = 0
     n_low_confidence: int = 0
     accuracy: SequenceSummary | None = None
+    n_fallback: int = 0
+    n_expected_error: int = 0
+    expected_error_median: float = float("nan")
+    confidence_unit: str = "mm"
+    threshold: float | None = None
+    refresh_advice: str = ""
+
+    def confidence_text(self) -> str:
+        """``"N low-confidence (...)"`` or "" when no live frame was low-confidence."""
+        n = self.n_low_confidence
+        if not n:
+            return ""
+        over = (f"expected error > {self.threshold:g} {self.confidence_unit}"
+                if self.threshold is not None else "expected error")
+        if n == self.n_expected_error:
+            return f"{n} low-confidence ({over})"
+        if not self.n_expected_error:
+            return f"{n} low-confidence (fallback)"
+        return f"{n} low-confidence ({self.n_fallback} fallback, {self.n_expected_error} {over})"
 
     @property
     def median_ms(self) -> float:
@@ -114,7 +140,7 @@ class MethodSummary:
             f"{self.median_ms:.1f} ms/frame (median over live frames), {self.n_lost} frames lost"
         )
         if self.n_low_confidence:
-            text += f", {self.n_low_confidence} low-confidence (fallback)"
+            text += f", {self.confidence_text()}"
         return text + (f"; {self.accuracy.line()}" if self.accuracy is not None else "")
 
 
@@ -159,6 +185,13 @@ class RecordingLogger:
         Phantom run: a true mask per frame and accuracy series.
     md_unit : {"mm", "px"}
         Unit of MD (``"px"`` when the sequence has no pixel spacing).
+    confidence : mrc.confidence.ConfidencePolicy, optional
+        The policy the run loop judges frames with: the expected error of each frame
+        (:meth:`log_prediction`'s ``verdict``) and the threshold are then logged as series
+        (:meth:`log_confidence_threshold`). None (default): no expected error.
+    pixel_spacing_mm : float, optional
+        Converts the expected error to mm (and the threshold is ``threshold_mm``); without
+        it both are in px (``threshold_px``), like :class:`mrc.run.RunLoop`.
     """
 
     def __init__(
@@ -172,6 +205,8 @@ class RecordingLogger:
         opacity: float = 0.5,
         has_truth: bool = False,
         md_unit: str = "mm",
+        confidence: ConfidencePolicy | None = None,
+        pixel_spacing_mm: float | None = None,
     ) -> None:
         if jpeg_quality is not None and not (
             isinstance(jpeg_quality, int) and 1 <= jpeg_quality <= 100
@@ -185,6 +220,22 @@ class RecordingLogger:
             raise InputError(f"md_unit: expected 'mm' or 'px', got {md_unit!r}")
         if not methods:
             raise InputError("methods: need at least one method")
+        if confidence is not None and not isinstance(confidence, ConfidencePolicy):
+            raise InputError(
+                f"confidence: expected None or a ConfidencePolicy, got {confidence!r}"
+            )
+        if pixel_spacing_mm is not None and not (
+            isinstance(pixel_spacing_mm, (int, float)) and math.isfinite(pixel_spacing_mm)
+            and pixel_spacing_mm > 0
+        ):
+            raise InputError(
+                f"pixel_spacing_mm: expected None or a positive number of mm, got "
+                f"{pixel_spacing_mm!r}"
+            )
+        self.confidence = confidence
+        self.pixel_spacing_mm = None if pixel_spacing_mm is None else float(pixel_spacing_mm)
+        #: Unit of the expected error and its threshold.
+        self.confidence_unit = "px" if pixel_spacing_mm is None else "mm"
         self.recording = recording
         self.methods = list(methods)
         self.paths = {m: MethodPaths(m) for m in self.methods}
@@ -203,8 +254,17 @@ class RecordingLogger:
     def blueprint(self):
         """The default blueprint of this recording (see :func:`make_blueprint`)."""
         return make_blueprint(
-            self.methods, has_truth=self.has_truth, opacity=self.opacity, md_unit=self.md_unit
+            self.methods, has_truth=self.has_truth, opacity=self.opacity, md_unit=self.md_unit,
+            confidence_unit=None if self.confidence is None else self.confidence_unit,
         )
+
+    @property
+    def threshold(self) -> float | None:
+        """The low-confidence threshold in :attr:`confidence_unit` (None without a policy)."""
+        if self.confidence is None:
+            return None
+        return (self.confidence.threshold_px if self.pixel_spacing_mm is None
+                else self.confidence.threshold_mm)
 
     def send_blueprint(self) -> None:
         """Send the default blueprint (active and default) with the recording."""
@@ -232,6 +292,16 @@ class RecordingLogger:
                 rec.log(p.md(self.md_unit), rr.SeriesLines(names=f"{m} MD {self.md_unit}"),
                         static=True)
                 rec.log(p.r, rr.SeriesLines(names=f"{m} R"), static=True)
+            if self.confidence is not None:
+                unit = self.confidence_unit
+                rec.log(p.expected_error(unit),
+                        rr.SeriesLines(names=f"{m} expected error {unit}", widths=2.0),
+                        static=True)
+        if self.confidence is not None:
+            rec.log(confidence_threshold(self.confidence_unit),
+                    rr.SeriesLines(names=f"low-confidence threshold {self.confidence_unit}",
+                                   colors=[(190, 90, 255)]),
+                    static=True)
 
     def log_run_info(
         self,
@@ -350,21 +420,26 @@ class RecordingLogger:
             seg = np.where(true_mask, ClassId.TRUE_VESSELS, 0).astype(np.uint8)
             self.recording.log(LIVE_TRUTH, rr.SegmentationImage(seg, draw_order=0.5))
 
-    def log_prediction(self, method: str, frame: int, pred: Prediction) -> None:
+    def log_prediction(self, method: str, frame: int, pred: Prediction,
+                       verdict: FrameVerdict | None = None) -> None:
         """Roadmap, points, flows and per-frame series of one prediction.
 
         Call after :meth:`log_frame` (same frame). On a lost frame the roadmap is cleared,
         not drawn, and a "tracking lost: <reason>" banner and log line are logged instead.
-        A low-confidence (fallback) roadmap is drawn in its own class
+        A low-confidence roadmap (a fallback tier, ``Prediction.low_confidence``, or an
+        expected error over the threshold, ``verdict.low``) is drawn in its own class
         (:attr:`ClassId.LOW_CONFIDENCE_ROADMAP`) with a "low confidence: <reason>" badge and
-        log line.
+        log line. ``verdict`` (from :meth:`mrc.run.RunLoop.verdict`) also gives the
+        expected error series when the logger has a confidence policy.
         """
         rec = self.recording
         p = self.paths[method]
         if frame == self._training_end.get(method):
             rec.log(p.training_vascular, rr.Clear(recursive=False))
             rec.log(p.training_nonvascular, rr.Clear(recursive=False))
-        low = bool(getattr(pred, "low_confidence", False)) and not pred.lost
+        fallback_low = bool(getattr(pred, "low_confidence", False))
+        alarm = verdict is not None and verdict.low
+        low = (fallback_low or alarm) and not pred.lost
         if pred.lost:
             rec.log(p.roadmap, rr.Clear(recursive=False))
             message = f"tracking lost: {pred.lost_reason or 'no confident roadmap'}"
@@ -380,7 +455,12 @@ class RecordingLogger:
             if self._lost[method]:
                 rec.log(p.lost, rr.Clear(recursive=False))
         if low:
-            message = f"low confidence: {pred.confidence_reason or pred.fallback}"
+            reasons = []
+            if fallback_low:
+                reasons.append(pred.confidence_reason or f"fallback {pred.fallback}")
+            if alarm:
+                reasons.append(verdict.reason or "expected error over the threshold")
+            message = f"low confidence: {'; '.join(reasons)}"
             h, w = self.shape
             rec.log(p.low_confidence, rr.Boxes2D(
                 mins=[2.0, 2.0], sizes=[w - 5.0, h - 5.0], labels=[message],
@@ -390,6 +470,11 @@ class RecordingLogger:
             rec.log(p.low_confidence, rr.Clear(recursive=False))
         self._lost[method] = bool(pred.lost)
         self._low[method] = low
+        if self.confidence is not None and verdict is not None:
+            err = float(verdict.expected_error_px)
+            if self.pixel_spacing_mm is not None:
+                err *= self.pixel_spacing_mm
+            rec.log(p.expected_error(self.confidence_unit), rr.Scalars(err))
 
         valid = np.asarray(pred.vascular_valid, bool)
         tracked = np.asarray(pred.nonvascular_tracked, bool)
@@ -412,7 +497,7 @@ class RecordingLogger:
         rec.log(p.displacement, rr.Scalars(float(pred.mean_displacement)))
         rec.log(p.lost_flag, rr.Scalars(float(pred.lost)))
         rec.log(p.low_confidence_flag, rr.Scalars(float(low)))
-        tier = getattr(pred, "fallback", "") if low else ""
+        tier = getattr(pred, "fallback", "") if low and fallback_low else ""
         rec.log(p.fallback_tier, rr.Scalars(float(_TIER_CODE.get(tier, 0))))
 
     def log_loop_ms(self, ms: float) -> None:
@@ -436,6 +521,23 @@ class RecordingLogger:
             rec.send_columns(CONTRAST_THRESHOLD, indexes=indexes,
                              columns=rr.Scalars.columns(scalars=np.full(score.size, threshold)))
 
+    def log_confidence_threshold(self, n_frames: int,
+                                 times_s: np.ndarray | None = None) -> None:
+        """The low-confidence threshold as a flat series over all frames, sent as columns.
+
+        Beside each method's expected error (``/confidence/threshold_mm``, ``_px`` without
+        pixel spacing); nothing without a confidence policy.
+        """
+        if self.confidence is None or n_frames < 1:
+            return
+        frames = np.arange(int(n_frames), dtype=np.int64)
+        indexes = [rr.TimeColumn("frame", sequence=frames)]
+        if times_s is not None:
+            indexes.append(rr.TimeColumn("time", duration=np.asarray(times_s)[frames]))
+        self.recording.send_columns(
+            confidence_threshold(self.confidence_unit), indexes=indexes,
+            columns=rr.Scalars.columns(scalars=np.full(frames.size, float(self.threshold))))
+
     def log_scores(self, method: str, scores: Sequence[FrameScore],
                    times_s: np.ndarray | None = None) -> None:
         """MD and R series of a method, sent as columns (precomputed after the loop)."""
@@ -456,18 +558,33 @@ class RecordingLogger:
 
     def log_summary(self, summary: RunSummary) -> None:
         """Static markdown summary of the run."""
+        unit = self.confidence_unit
+        threshold = self.threshold
         lines = ["# Summary", "", f"{summary.n_frames} frames; loop "
                  f"{summary.median_loop_ms:.1f} ms/frame (median, all methods and logging)", "",
                  "| method | learning s | ms/frame (median, live) | frames lost | "
-                 "low confidence (fallback) | MD | R |",
-                 "| --- | --- | --- | --- | --- | --- | --- |"]
+                 "low confidence (fallback / expected error only) | "
+                 f"expected error (median, live, {unit}) | MD | R |",
+                 "| --- | --- | --- | --- | --- | --- | --- | --- |"]
         for ms in summary.methods:
             acc = ms.accuracy
             md = ("—" if acc is None
                   else f"{acc.md_mean:.3f} {acc.unit} (median {acc.md_median:.3f})")
             r = "—" if acc is None else f"{acc.r_mean:.3f} (median {acc.r_median:.3f})"
+            low = f"{ms.n_low_confidence} ({ms.n_fallback} / {ms.n_expected_error})"
             lines.append(f"| {ms.method} | {ms.learning_time_s:.3f} | {ms.median_ms:.1f} | "
-                         f"{ms.n_lost} | {ms.n_low_confidence} | {md} | {r} |")
+                         f"{ms.n_lost} | {low} | {_fmt(ms.expected_error_median)} | {md} | "
+                         f"{r} |")
+        lines.append("")
+        if threshold is None:
+            lines.append("Expected error: off (only fallback frames are low-confidence).")
+        else:
+            lines.append(f"A roadmap is low-confidence when it comes through a fallback tier "
+                         f"or its expected error passes {threshold:g} {unit} "
+                         "(docs/CONFIDENCE.md).")
+        for ms in summary.methods:
+            if ms.refresh_advice:
+                lines += ["", f"**{ms.method}: {ms.refresh_advice}.**"]
         self.recording.log(
             SUMMARY, rr.TextDocument("\n".join(lines), media_type=rr.MediaType.MARKDOWN),
             static=True,
@@ -557,6 +674,8 @@ def record_run(
     on_frame: Callable[[int, RecordingLogger], None] | None = None,
     contrast_score: np.ndarray | None = None,
     contrast_threshold: float | None = None,
+    confidence: bool | ConfidencePolicy | None = True,
+    confidence_threshold_mm: float | None = None,
 ) -> RunSummary:
     """Fit each method, predict every frame and log everything to ``recording``.
 
@@ -588,6 +707,12 @@ def record_run(
         Per-frame contrast score of the automatic contrast phase
         (:attr:`mrc.auto.ContrastPhase.energy`), logged as a series with its threshold.
     contrast_threshold : float, optional
+    confidence : bool or mrc.confidence.ConfidencePolicy
+        The expected error of every frame and the low-confidence alarm (default on; see
+        :func:`mrc.pipeline.confidence_policy`); False: only fallback frames are
+        low-confidence and no expected error is logged.
+    confidence_threshold_mm : float, optional
+        The alarm's threshold (default 1 mm; needs the sequence's pixel spacing).
 
     Returns
     -------
@@ -598,7 +723,8 @@ def record_run(
         fov_mask=fov_mask, method=method, config=config, recording=recording, truth=truth,
         jpeg_quality=jpeg_quality, lossless=lossless, opacity=opacity, notes=notes,
         send_blueprint=send_blueprint, contrast_score=contrast_score,
-        contrast_threshold=contrast_threshold,
+        contrast_threshold=contrast_threshold, confidence=confidence,
+        confidence_threshold_mm=confidence_threshold_mm,
     )
     for i in recorder.steps():
         if i is not None and on_frame is not None:
@@ -612,7 +738,9 @@ class RunRecorder:
     :func:`record_run` and the browser app drive :meth:`steps`; it logs the set-up, each
     method's training, every frame and, at the end, the scores and the summary. The
     parameters are those of :func:`record_run`; ``display`` replaces the sequence's own
-    display frames (T, H, W) uint8 when given.
+    display frames (T, H, W) uint8 when given. The run loop gets the sequence's pixel
+    spacing and the confidence policy, so each frame's expected error and alarm
+    (:meth:`mrc.run.RunLoop.verdict`) reach the recording.
 
     Attributes
     ----------
@@ -630,11 +758,18 @@ class RunRecorder:
                  opacity: float = 0.5, notes: Sequence[str] = (),
                  send_blueprint: bool | Any = True, contrast_score: np.ndarray | None = None,
                  contrast_threshold: float | None = None,
-                 display: np.ndarray | None = None) -> None:
+                 display: np.ndarray | None = None,
+                 confidence: bool | ConfidencePolicy | None = True,
+                 confidence_threshold_mm: float | None = None) -> None:
         self.seq = seq
         self.methods = parse_methods(method)
+        spacing = seq.pixel_spacing_mm
+        self.confidence = confidence_policy(
+            confidence, threshold_mm=confidence_threshold_mm, has_spacing=spacing is not None
+        )
         self.loop = RunLoop(seq.frames, reference=reference, contrast_frames=contrast_frames,
-                            mask=mask, methods=self.methods, config=config, fov_mask=fov_mask)
+                            mask=mask, methods=self.methods, config=config, fov_mask=fov_mask,
+                            pixel_spacing_mm=spacing, confidence=self.confidence)
         self.recording = recording
         self.true_masks = _true_masks(truth, seq.frames.shape)
         self.notes = tuple(notes)
@@ -648,6 +783,7 @@ class RunRecorder:
             recording, methods=self.methods, shape=(h, w), jpeg_quality=jpeg_quality,
             lossless=lossless, opacity=opacity, has_truth=self.true_masks is not None,
             md_unit="px" if seq.pixel_spacing_mm is None else "mm",
+            confidence=self.confidence, pixel_spacing_mm=spacing,
         )
         self.summary: RunSummary | None = None
 
@@ -678,6 +814,7 @@ class RunRecorder:
             self.recording.send_blueprint(self.send_blueprint, make_active=True,
                                           make_default=True)
         logger.log_setup()
+        logger.log_confidence_threshold(frames.shape[0], self.times_s)
         logger.log_run_info(
             name=seq.name, shape=frames.shape, dtype=str(frames.dtype),
             metadata=dict(seq.metadata), reference=reference, contrast_frames=cf,
@@ -704,7 +841,7 @@ class RunRecorder:
             true_mask = None if self.true_masks is None else self.true_masks[i]
             logger.log_frame(i, self.display[i], true_mask, self._time(i))
             for m, pred in preds.items():
-                logger.log_prediction(m, i, pred)
+                logger.log_prediction(m, i, pred, loop.verdict(m))
             loop_ms = (time.perf_counter() - t0) * 1e3
             logger.log_loop_ms(loop_ms)
             run.loop_ms.append(loop_ms)
@@ -712,13 +849,24 @@ class RunRecorder:
             t0 = time.perf_counter()
 
         live = loop.live_frames
+        spacing = seq.pixel_spacing_mm
         for m in self.methods:
             res = loop.result(m)
             s = MethodSummary(m, res.learning_time_s)
             s.ms_per_frame = res.ms_per_frame.tolist()
             s.live_ms = res.ms_per_frame[live].tolist()
             s.n_lost = int(res.lost[live].sum())
-            s.n_low_confidence = int((res.low_confidence & ~res.lost)[live].sum())
+            s.n_low_confidence, s.n_expected_error, s.n_fallback = confidence_counts(res)
+            s.confidence_unit = logger.confidence_unit
+            s.threshold = logger.threshold
+            if len(live) and np.isfinite(res.expected_error_px[live]).any():
+                scale = 1.0 if spacing is None else spacing
+                s.expected_error_median = float(np.nanmedian(res.expected_error_px[live]) * scale)
+            policy = self.confidence or ConfidencePolicy()
+            s.refresh_advice = res.refresh_advice(policy.refresh_after_frames)
+            if s.refresh_advice:
+                self.recording.log(logger.paths[m].events, rr.TextLog(
+                    f"{m}: {s.refresh_advice}", level=rr.TextLogLevel.WARN))
             if self.true_masks is not None:
                 scores = score_run(res.masks, self.true_masks, range(frames.shape[0]),
                                    pixel_spacing_mm=seq.pixel_spacing_mm, lost=res.lost)
