@@ -536,7 +536,6 @@ class AppController:
     def on_state_deleted(self, state) -> None:
         """Gradio dropped the tab's state (expiry): close the session it held."""
         if isinstance(state, cb.Session):
-            self.runs.finished(state.session_id)
             self.registry.close(state, "expired")
 
 
@@ -760,8 +759,11 @@ def build_app(root: str | os.PathLike = ".", *,
     guard, the upload size limit).
     """
     root = _prepare_workdir(Path(root))
-    ctl = AppController(root=root, registry=cb.SessionRegistry(root, ttl_s=session_ttl_s),
-                        runs=cb.RunQueue(max_runs), max_upload_bytes=int(max_upload_bytes))
+    runs = cb.RunQueue(max_runs)
+    registry = cb.SessionRegistry(root, ttl_s=session_ttl_s,
+                                  on_close=lambda s: runs.finished(s.session_id))
+    ctl = AppController(root=root, registry=registry, runs=runs,
+                        max_upload_bytes=int(max_upload_bytes))
     page = _Page()
     # Gradio's cache (uploads, images and files sent to the page) is emptied of files
     # older than the session time-to-live, as often as the sweeper runs

@@ -345,14 +345,17 @@ class SessionRegistry:
     ttl_s : float
         Idle time (seconds since a callback last used the session) after which a session
         is closed; > 0.
+    on_close : callable or None
+        Called with each session as it is closed (e.g. to take it out of a run queue).
     """
 
-    def __init__(self, root: str | os.PathLike, *, ttl_s: float = DEFAULT_SESSION_TTL_S
-                 ) -> None:
+    def __init__(self, root: str | os.PathLike, *, ttl_s: float = DEFAULT_SESSION_TTL_S,
+                 on_close: Callable[[Session], None] | None = None) -> None:
         if not ttl_s > 0:
             raise InputError(f"session_ttl_s: expected a time > 0 seconds, got {ttl_s}")
         self.root = Path(root).resolve()
         self.ttl_s = float(ttl_s)
+        self.on_close = on_close
         self._sessions: dict[str, Session] = {}  # by session id
         self._by_key: dict[str, str] = {}  # browser key (Gradio session hash) -> id
         self._lock = threading.Lock()
@@ -384,6 +387,8 @@ class SessionRegistry:
             self._sessions.pop(session.session_id, None)
             for key in [k for k, v in self._by_key.items() if v == session.session_id]:
                 del self._by_key[key]
+        if self.on_close is not None:
+            self.on_close(session)
         if session.running:
             session.closed = f"pending: {reason}"  # the run closes it (run_live)
             return

@@ -377,7 +377,7 @@ def test_build_app_and_cli_arguments(tmp_path):
     code = ("import asyncio, sys\n"
             "from mrc_viewer.app import build_app\n"
             "async def build():\n"
-            "    return build_app(sys.argv[1])\n"
+            "    return build_app(sys.argv[1], initial_input='demo', max_runs=3)\n"
             "b = asyncio.run(build())\n"
             "print('root', b.mrc_root)\n")
     out = subprocess.run([sys.executable, "-W", "error", "-c", code, str(tmp_path)],
@@ -390,3 +390,5 @@ def test_build_app_and_cli_arguments(tmp_path):
     assert (args.host, args.port, args.no_browser) == ("127.0.0.1", 7860, False)
     assert app.main(["--workdir", str(tmp_path / "nope")]) == 1
     assert app.main(["../outside.dcm", "--workdir", str(tmp_path)]) == 1
+    for bad in (["--max-runs", "0"], ["--session-ttl-min", "0"], ["--max-upload-mb", "-1"]):
+        assert app.main([*bad, "--workdir", str(tmp_path)]) == 2

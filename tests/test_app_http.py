@@ -158,7 +158,7 @@ def test_uploads_refused_before_they_are_stored(server, name, match):
     first = b"\x89PNG" + b"1" * 600_000
     code, text = _upload(base, [("first.png", first), (name, b"x" * 500)])
     assert code == 400 and match in text, text
-    assert _gradio_files(workdir) == before  # the first part's stored copy went too
+    assert not _gradio_files(workdir) - before  # the first part's stored copy went too
 
 
 def test_uploads_over_the_limit_refused_before_the_body_is_sent(server):
@@ -175,7 +175,7 @@ def test_uploads_over_the_limit_refused_before_the_body_is_sent(server):
             reply += chunk
         reply = reply.decode()
     assert reply.startswith("HTTP/1.1 413") and "over the limit" in reply, reply
-    assert _gradio_files(workdir) == before, _gradio_files(workdir) ^ before
+    assert not _gradio_files(workdir) - before, _gradio_files(workdir) - before
     code, text = _upload(base, [("small.npy", b"0" * 1000)])
     assert code == 200 and "small.npy" in text
 

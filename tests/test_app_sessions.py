@@ -31,7 +31,11 @@ def test_session_ids_are_long_and_random(tmp_path):
 
 
 def test_close_removes_folder_and_memory_keeps_reviews(registry, phantom_dir):
+    queue = cb.RunQueue(1)
+    registry.on_close = lambda closed: queue.finished(closed.session_id)
     s = registry.new("tab-1")
+    queue.request("someone else")
+    queue.request(s.session_id)  # waiting for a run when its tab closes
     cb.load_input(s, phantom_dir)
     (s.workdir / "run-mrc.review-dr_a.json").write_text("{}")
     s.downloads.mkdir(parents=True)
@@ -42,6 +46,7 @@ def test_close_removes_folder_and_memory_keeps_reviews(registry, phantom_dir):
     kept = registry.root / "recordings" / cb.REVIEWS_KEPT_DIR
     assert [p.name for p in kept.iterdir()] == [f"{s.session_id}-run-mrc.review-dr_a.json"]
     assert registry.open_sessions() == []
+    assert queue.request("a third") == 1  # the closed session left the queue (else 2)
     with pytest.raises(InputError, match=r"session was closed .*tab was closed"):
         cb.set_reference(s, 3)
 
