@@ -24,12 +24,15 @@ from mrc.experiments.suite import (
     SequenceInfo,
     SuiteResult,
     VariantResult,
+    confidence_labels,
     discover_folders,
     parse_methods,
     parse_seeds,
+    parse_stress,
     phantom_specs,
     run_evaluations,
     run_suite,
+    stress_specs,
 )
 
 N_FRAMES = 24
@@ -322,3 +325,157 @@ def test_cli_checks_the_output_folder_before_running(tmp_path):
     with pytest.raises(OutputError, match="--out is the input"):
         args.func(args)
     assert afile.read_text() == "x" and sorted(p.name for p in tmp_path.iterdir()) == ["afile"]
+
+
+# --- the expected error and the failure cases (issue 10) ---------------------------------
+
+
+def test_confidence_scores_rank_and_share():
+    from mrc.experiments.report import confidence_scores
+
+    md = np.array([0.1, 0.2, 0.4, 0.6, 1.2, 2.0, np.nan])
+    flagged = np.array([False, True, False, False, True, False, True])
+    perfect = confidence_scores(md, md * 1.5, flagged)
+    assert perfect["frames"] == 6  # the frame without a roadmap is left out
+    assert perfect["auroc"] == 1.0 and perfect["spearman"] == pytest.approx(1.0)
+    assert perfect["under_expected"] == 1.0
+    assert perfect["frames_md_gt_1mm"] == 2
+    assert perfect["flagged_gt_1mm"] == 0.5 and perfect["flagged_lt_0.3mm"] == 0.5
+    backwards = confidence_scores(md, 3.0 - md, flagged)
+    assert backwards["auroc"] == 0.0 and backwards["spearman"] == pytest.approx(-1.0)
+    assert backwards["under_expected"] == pytest.approx(5 / 6)
+    # one class only, or a constant expected error: undefined, not a number
+    none_big = confidence_scores(md[:3], md[:3], flagged[:3])
+    assert np.isnan(none_big["auroc"]) and np.isnan(none_big["flagged_gt_1mm"])
+    assert np.isnan(confidence_scores(md, np.ones_like(md), flagged)["spearman"])
+
+
+@pytest.mark.parametrize(
+    ("call", "match"),
+    [
+        (lambda: parse_stress("shift,quake"), r"^stress: unknown failure case 'quake'"),
+        (lambda: stress_specs(phantom_specs([0], []), ["shift"], severity=0),
+         r"^stress_severity: expected a positive number, got 0"),
+        (lambda: stress_specs(phantom_specs([0], []), ["shift"], severity=float("nan")),
+         r"^stress_severity: expected a positive number"),
+        (lambda: stress_specs(stress_specs(phantom_specs([0], []), ["shift"]), ["noise"]),
+         r"^specs: syn-0\+shift is already a failure case"),
+        (lambda: run_suite(phantom_specs([0], []), ["static"], stress="shift"),
+         r"^stress: none of the methods \(static\) has an expected error"),
+    ],
+)
+def test_bad_failure_cases_are_one_line_errors(call, match):
+    with pytest.raises(InputError, match=match):
+        call()
+
+
+def test_failure_case_specs_and_labels():
+    specs = stress_specs(phantom_specs([0], [1]), parse_stress("all"), severity=2)
+    assert [s.name for s in specs] == [
+        "syn-0+shift", "syn-0+noise", "syn-0+deeper",
+        "real-1+shift", "real-1+noise", "real-1+deeper"]
+    assert {s.severity for s in specs} == {2.0} and specs[3].realistic
+    assert parse_stress("none") == () and parse_stress("deeper,deeper") == ("deeper",)
+    # the baselines have no calibration yet: only MRC's rows run on the failure cases
+    assert confidence_labels(["static", "mrc", "wssd", "mrc-robust", "dense"]) == (
+        "mrc", "mrc-robust")
+
+
+@pytest.fixture(scope="module")
+def clean_suite() -> SuiteResult:
+    specs = phantom_specs([0], [], n_frames=N_FRAMES, n_contrast=N_CONTRAST)
+    return run_suite(specs, ["mrc", "static"], ablation=False, jobs=1, progress=False)
+
+
+@pytest.fixture(scope="module")
+def stress_suite() -> SuiteResult:
+    specs = phantom_specs([0], [], n_frames=N_FRAMES, n_contrast=N_CONTRAST)
+    return run_suite(specs, ["mrc", "static"], ablation=False, jobs=1, progress=False,
+                     stress="shift,noise")
+
+
+def test_failure_cases_run_apart_from_the_paper_tables(clean_suite, stress_suite):
+    assert [s.name for s in stress_suite.sequences] == ["syn-0"]
+    assert [s.name for s in stress_suite.stress_sequences] == ["syn-0+shift", "syn-0+noise"]
+    assert stress_suite.stress_labels == ("mrc",)
+    assert [(r.sequence, r.label) for r in stress_suite.stress_results] == [
+        ("syn-0+shift", "mrc"), ("syn-0+noise", "mrc")]
+    shift = stress_suite.stress_sequences[0]
+    live = [i for i in range(N_FRAMES) if i not in shift.contrast_frames]
+    assert shift.stress == "shift" and shift.base == "syn-0"
+    assert shift.stressed_frames == tuple(live[len(live) // 2:])
+    # the sequences as they are give the same results with and without the option
+    for a, b in zip(clean_suite.results, stress_suite.results, strict=True):
+        assert (a.sequence, a.label) == (b.sequence, b.label)
+        np.testing.assert_array_equal(a.md, b.md)
+        np.testing.assert_array_equal(a.expected_error, b.expected_error)
+    # the expected error rises where the whole patient moved, and the alarm goes off
+    clean = stress_suite.get("syn-0", "mrc")
+    moved = stress_suite.get("syn-0+shift", "mrc")
+    hit = np.isin(moved.frames, shift.stressed_frames)
+    assert np.all(np.isfinite(clean.expected_error))
+    assert np.all(moved.expected_error[hit] > clean.expected_error[hit])
+    assert moved.expected_error[hit].mean() > clean.expected_error[hit].mean() + 0.25  # mm
+    np.testing.assert_allclose(moved.expected_error[~hit], clean.expected_error[~hit])
+    assert moved.low_confidence[hit].mean() > 0.5
+    assert not stress_suite.get("syn-0", "static").low_confidence.any()
+    assert np.isnan(stress_suite.get("syn-0", "static").expected_error).all()
+
+
+def test_confidence_report(stress_suite, tmp_path):
+    # the failure cases never reach the paper's tables; the confidence section grows
+    without = dataclasses.replace(stress_suite, stress_sequences=(), stress_results=(),
+                                  stress_labels=())
+    plain = render_markdown(without, command="c", machine="m")
+    text = render_markdown(stress_suite, command="c", machine="m")
+    start = "### Expected error and low-confidence alarm"
+    assert plain.split(start)[0] == text.split(start)[0]
+    assert plain.split("### Table III")[1] == text.split("### Table III")[1]
+    conf = text.split(start)[1].split("### Table III")[0]
+    assert "syn-0+shift" not in plain and "`<sequence>+<case>`" in conf
+    assert "| static | n/a | n/a |" in conf
+    assert "| mrc | shift |" in conf and "| mrc | clean |" in conf
+    assert "Per case" not in plain and "![Expected vs true error]" in plain
+    write_reports(stress_suite, tmp_path, command="c", machine="m")
+    rows = _read_csv(tmp_path / "results/confidence.csv")
+    assert [(r["method"], r["case"]) for r in rows] == [
+        ("mrc", "all"), ("static", "all"), ("mrc", "clean"), ("mrc", "shift"),
+        ("mrc", "noise")]
+    assert rows[1]["auroc_md_gt_0.5mm"] == "-"
+    n_live = len(stress_suite.get("syn-0", "mrc").frames)
+    n_hit = len(stress_suite.stress_sequences[0].stressed_frames)
+    assert int(rows[2]["frames"]) == n_live - len(stress_suite.get("syn-0", "mrc").lost_frames)
+    assert int(rows[0]["frames"]) + int(rows[0]["lost"]) == n_live + 2 * n_hit
+    frames = _read_csv(tmp_path / "results/confidence_frames.csv")
+    assert len(frames) == 3 * n_live and {r["method"] for r in frames} == {"mrc"}
+    assert sum(int(r["pooled"]) for r in frames) == n_live + 2 * n_hit
+    shifted = [r for r in frames if r["case"] == "shift" and r["stressed"] == "1"]
+    assert len(shifted) == n_hit and all(r["base"] == "syn-0" for r in shifted)
+    png = tmp_path / "figures/confidence_calibration.png"
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_no_expected_error_no_calibration_plot(reports):
+    # static and crd only (the suite fixture): every confidence cell is n/a, no figure
+    text = (reports / "RESULTS.md").read_text()
+    assert "| crd | n/a | n/a | n/a |" in text and "Expected vs true error" not in text
+    assert not (reports / "figures/confidence_calibration.png").exists()
+    assert not (reports / "results/confidence_frames.csv").exists()
+
+
+def test_cli_stress_option(tmp_path, capfd):
+    out = tmp_path / "docs"
+    args = _parser().parse_args([
+        "evaluate-suite", "--seeds", "0", "--realistic-seeds", "none", "--frames",
+        str(N_FRAMES), "--contrast", str(N_CONTRAST), "--methods", "mrc,static",
+        "--no-ablation", "--jobs", "1", "--out", str(out), "--stress", "deeper",
+        "--stress-severity", "1.5",
+    ])
+    assert args.func(args) == 0
+    assert "+ 1 failure-case sequences" in capfd.readouterr().err
+    text = (out / "RESULTS.md").read_text()
+    assert "--stress deeper --stress-severity 1.5" in text
+    assert "severity 1.5" in text and "| mrc | deeper |" in text
+    bad = _parser().parse_args(["evaluate-suite", "--out", str(tmp_path), "--stress", "x"])
+    with pytest.raises(InputError, match=r"^--stress: unknown failure case 'x'"):
+        bad.func(bad)

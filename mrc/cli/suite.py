@@ -16,8 +16,10 @@ from mrc.experiments.suite import (
     discover_folders,
     parse_methods,
     parse_seeds,
+    parse_stress,
     phantom_specs,
     run_suite,
+    stress_specs,
 )
 from mrc.io.paths import check_output_folder
 
@@ -30,6 +32,8 @@ _FLAGS = {
     "n_contrast": "--contrast",
     "jobs": "--jobs",
     "path": "--scores",
+    "stress": "--stress",
+    "stress_severity": "--stress-severity",
 }
 
 
@@ -48,6 +52,10 @@ def _command_line(args: argparse.Namespace, seeds, realistic, methods, frames, c
         parts.append("--no-ablation")
     if args.scores:
         parts += ["--scores", str(args.scores)]
+    if args.stress:
+        parts += ["--stress", ",".join(parse_stress(args.stress))]
+        if args.stress_severity != 1.0:
+            parts += ["--stress-severity", f"{args.stress_severity:g}"]
     return " ".join(_compact_ranges(p) for p in parts)
 
 
@@ -92,15 +100,19 @@ def _cmd_evaluate_suite(args: argparse.Namespace) -> int:
         if not specs:
             raise InputError("no sequences to evaluate (give FOLDER, --seeds or "
                              "--realistic-seeds)")
+        kinds = parse_stress(args.stress)
+        n_stressed = len(stress_specs(specs, kinds, severity=args.stress_severity))
         # Read the grades before the long run so a bad sheet fails fast.
         names = {s.name for s in specs}
         scores = read_scores(args.scores, names, methods) if args.scores else None
     command = _command_line(args, seeds, realistic, methods, frames, contrast)
     print(f"mrc evaluate-suite: {len(specs)} sequences x {len(methods)} methods"
-          f"{' + ablation' if args.ablation else ''}, {args.jobs} jobs", file=sys.stderr,
-          flush=True)
+          f"{' + ablation' if args.ablation else ''}"
+          f"{f' + {n_stressed} failure-case sequences' if n_stressed else ''}, {args.jobs} jobs",
+          file=sys.stderr, flush=True)
     with flag_names(_FLAGS):
-        result = run_suite(specs, methods, ablation=args.ablation, jobs=args.jobs)
+        result = run_suite(specs, methods, ablation=args.ablation, jobs=args.jobs,
+                           stress=kinds, stress_severity=args.stress_severity)
     written = write_reports(result, args.out, command=command, scores=scores)
     for path in written:
         print(f"wrote {path}")
@@ -142,6 +154,13 @@ def add_suite_parser(subparsers: Any) -> argparse.ArgumentParser:
                    help="sequences run in parallel (default min(2, cpu count))")
     p.add_argument("--scores", default=None,
                    help="clinicians' grades CSV: sequence,method,reviewer,grade[,comment]")
+    p.add_argument("--stress", default=None,
+                   help="also run each sequence with failure cases injected into the second "
+                   "half of its live frames (shift, noise, deeper, a comma list, or all), by "
+                   "the methods with an expected error, to score the low-confidence alarm "
+                   "(default: none)")
+    p.add_argument("--stress-severity", type=float, default=1.0,
+                   help="scale of the failure cases (default 1)")
     p.add_argument("--quick", action="store_true",
                    help="smoke run: seeds 0 and realistic 0, 30 frames (explicit flags win)")
     p.set_defaults(func=_cmd_evaluate_suite)

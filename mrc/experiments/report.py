@@ -5,6 +5,13 @@
 it survives a rerun), ``figures/md_boxplot.png`` and ``figures/r_boxplot.png``, and CSVs in
 ``results/``. :func:`read_scores` reads the clinicians' score sheet (Table III).
 
+Not in the paper: the expected error and its low-confidence alarm (:mod:`mrc.confidence`)
+are scored against the true MD (:func:`confidence_scores`: AUROC for frames with MD > 0.5
+mm, Spearman correlation, the share of frames > 1 mm flagged and of frames < 0.3 mm flagged
+by mistake), on the sequences as they are and on the failure cases of the suite's
+``stress`` option, with a calibration plot (``figures/confidence_calibration.png``) and
+``results/confidence.csv``, ``results/confidence_frames.csv``.
+
 Conventions: MD in mm (pooled over the live frames that have a roadmap), R pooled over all
 live frames (a lost frame counts R = 0); times in seconds; a method that refused or failed
 on a sequence is ``-`` with its reason in a note. Every file is written atomically.
@@ -24,14 +31,16 @@ from pathlib import Path
 
 import numpy as np
 
+from mrc.confidence import ConfidencePolicy
 from mrc.errors import InputError
-from mrc.experiments.suite import ABLATION, VARIANTS, SuiteResult, VariantResult
+from mrc.experiments.suite import ABLATION, VARIANTS, SequenceInfo, SuiteResult, VariantResult
 from mrc.pipeline import atomic_write
 
 __all__ = [
     "BEGIN_MARKER",
     "END_MARKER",
     "PAPER",
+    "confidence_scores",
     "machine_description",
     "read_scores",
     "render_markdown",
@@ -67,6 +76,7 @@ PAPER = {
 }
 
 _SCORE_COLUMNS = ("sequence", "method", "reviewer", "grade")
+_CONFIDENCE_FIGURE = "figures/confidence_calibration.png"
 _DASH = "-"
 
 
@@ -352,6 +362,291 @@ def _box_figure(result: SuiteResult, labels: Sequence[str], metric: str, ylabel:
     return atomic_write(path, write)
 
 
+# --- the expected error (not in the paper) ----------------------------------------------
+
+#: Scores of the expected error: positives of the AUROC, the alarm's targets (mm).
+_AUROC_MM, _BIG_MM, _SMALL_MM = 0.5, 1.0, 0.3
+#: The alarm's threshold in the suite's runs (the default policy).
+_THRESHOLD_MM = ConfidencePolicy().threshold_mm
+_NA = "n/a"
+
+
+def _auroc(score: np.ndarray, positive: np.ndarray) -> float:
+    """Area under the ROC curve (Mann-Whitney, ties counted half); NaN without both classes."""
+    from scipy.stats import rankdata
+
+    n_pos, n_neg = int(positive.sum()), int((~positive).sum())
+    if n_pos == 0 or n_neg == 0:
+        return float("nan")
+    ranks = rankdata(score)
+    return float((ranks[positive].sum() - n_pos * (n_pos + 1) / 2) / (n_pos * n_neg))
+
+
+def _spearman(a: np.ndarray, b: np.ndarray) -> float:
+    """Spearman's rank correlation (Pearson of the ranks, ties averaged); NaN with fewer
+    than 3 frames or a constant side."""
+    from scipy.stats import rankdata
+
+    if a.size < 3 or np.ptp(a) == 0 or np.ptp(b) == 0:
+        return float("nan")
+    return float(np.corrcoef(rankdata(a), rankdata(b))[0, 1])
+
+
+def confidence_scores(
+    md_mm: np.ndarray, expected_mm: np.ndarray, flagged: np.ndarray
+) -> dict[str, float]:
+    """How well an expected error tells the wrong roadmaps from the good ones.
+
+    Parameters
+    ----------
+    md_mm : ndarray, shape (N,), float
+        True MD of each frame (NaN: no roadmap, left out).
+    expected_mm : ndarray, shape (N,), float
+        Expected error of each frame (NaN: undefined, left out).
+    flagged : ndarray, shape (N,), bool
+        The low-confidence alarm of each frame.
+
+    Returns
+    -------
+    dict
+        ``frames`` (scored: both finite), ``frames_md_gt_1mm``, ``auroc`` (of the expected
+        error for the frames with MD > 0.5 mm), ``spearman`` (expected vs true MD),
+        ``flagged_gt_1mm`` (share of the frames with MD > 1 mm flagged),
+        ``flagged_lt_0.3mm`` (share of the frames with MD < 0.3 mm flagged by mistake),
+        ``under_expected`` (share of frames whose MD is at most the expected error) and
+        ``md_mean``; NaN where undefined (no such frame, or a single class).
+
+    Examples
+    --------
+    >>> s = confidence_scores(np.array([0.1, 0.2, 0.8, 1.5]), np.array([0.3, 0.2, 1.2, 1.4]),
+    ...                       np.array([False, False, True, True]))
+    >>> s["auroc"], s["flagged_gt_1mm"], s["flagged_lt_0.3mm"], s["under_expected"]
+    (1.0, 1.0, 0.0, 0.75)
+    """
+    md, exp = np.asarray(md_mm, float), np.asarray(expected_mm, float)
+    flag = np.asarray(flagged, bool)
+    keep = np.isfinite(md) & np.isfinite(exp)
+    md, exp, flag = md[keep], exp[keep], flag[keep]
+    big, small = md > _BIG_MM, md < _SMALL_MM
+
+    def share(sel: np.ndarray) -> float:
+        return float(flag[sel].mean()) if sel.any() else float("nan")
+
+    return {
+        "frames": int(md.size),
+        "frames_md_gt_1mm": int(big.sum()),
+        "auroc": _auroc(exp, md > _AUROC_MM),
+        "spearman": _spearman(exp, md),
+        "flagged_gt_1mm": share(big),
+        "flagged_lt_0.3mm": share(small),
+        "under_expected": float((md <= exp).mean()) if md.size else float("nan"),
+        "md_mean": float(md.mean()) if md.size else float("nan"),
+    }
+
+
+def _has_expected_error(result: SuiteResult, label: str) -> bool:
+    """Some run of ``label`` has an expected error (the method has a calibration)."""
+    return any(res.label == label and res.ok and np.isfinite(res.expected_error).any()
+               for res in (*result.results, *result.stress_results))
+
+
+def _case_frames(info: SequenceInfo, res: VariantResult) -> np.ndarray:
+    """Which live frames of a run the confidence scores pool: every live frame of a
+    sequence as it is, only the stressed ones of a failure case (its first half is the
+    clean sequence's again)."""
+    if not info.stress:
+        return np.ones(len(res.frames), bool)
+    return np.isin(res.frames, info.stressed_frames)
+
+
+def _confidence_pool(result: SuiteResult, label: str) -> dict[str, dict[str, np.ndarray]]:
+    """Per case (``"clean"`` and each failure kind): pooled ``md``, ``expected``,
+    ``flagged`` and ``lost`` of ``label`` over the runs in mm."""
+    pools: dict[str, dict[str, list[np.ndarray]]] = {}
+    for info in (*result.sequences, *result.stress_sequences):
+        res = result.get(info.name, label)
+        if res is None or not res.ok or res.unit != "mm" or res.expected_error.size == 0:
+            continue
+        sel = _case_frames(info, res)
+        pool = pools.setdefault(info.stress or "clean", {"md": [], "expected": [],
+                                                         "flagged": [], "lost": []})
+        pool["md"].append(res.md[sel])
+        pool["expected"].append(res.expected_error[sel])
+        pool["flagged"].append(res.low_confidence[sel])
+        pool["lost"].append(np.isin(res.frames[sel], res.lost_frames))
+    return {case: {k: np.concatenate(v) for k, v in p.items()} for case, p in pools.items()}
+
+
+def _confidence_rows(result: SuiteResult) -> list[tuple[str, str, dict[str, float] | None]]:
+    """``(method, case, scores)``: ``"all"`` for every method of the tables (scores None
+    without an expected error), then each case of the methods that have one."""
+    rows: list[tuple[str, str, dict[str, float] | None]] = []
+    per_case: list[tuple[str, str, dict[str, float] | None]] = []
+    for lab in result.methods:
+        if not _has_expected_error(result, lab):
+            rows.append((lab, "all", None))
+            continue
+        pools = _confidence_pool(result, lab)
+        if not pools:
+            rows.append((lab, "all", None))
+            continue
+        every = {k: np.concatenate([p[k] for p in pools.values()]) for k in
+                 ("md", "expected", "flagged", "lost")}
+        rows.append((lab, "all", {**confidence_scores(every["md"], every["expected"],
+                                                      every["flagged"]),
+                                  "lost": int(every["lost"].sum())}))
+        for case, p in pools.items():
+            per_case.append((lab, case, {**confidence_scores(p["md"], p["expected"],
+                                                             p["flagged"]),
+                                         "lost": int(p["lost"].sum())}))
+    return rows + per_case
+
+
+def _pct(x: float) -> str:
+    return _DASH if not math.isfinite(x) else f"{100 * x:.1f} %"
+
+
+_CONF_COLUMNS = ("frames", "frames MD > 1 mm", "AUROC (MD > 0.5 mm)", "Spearman",
+                 "MD > 1 mm flagged", "MD < 0.3 mm flagged", "MD under the expected error")
+
+
+def _confidence_cells(sc: dict[str, float] | None) -> list[str]:
+    if sc is None:
+        return [_NA] * len(_CONF_COLUMNS)
+    return [str(sc["frames"]), str(sc["frames_md_gt_1mm"]), _fmt(sc["auroc"]),
+            _fmt(sc["spearman"]), _pct(sc["flagged_gt_1mm"]), _pct(sc["flagged_lt_0.3mm"]),
+            _pct(sc["under_expected"])]
+
+
+def _stress_description(result: SuiteResult) -> str:
+    kinds = list(dict.fromkeys(s.stress for s in result.stress_sequences))
+    sev_text = ", ".join(f"{v:g}" for v in sorted({s.severity for s in result.stress_sequences}))
+    return (
+        f"Failure cases (not in the paper): each sequence above again with "
+        f"{', '.join(kinds)} injected into the second half of its live frames "
+        f"(`mrc.phantom.stress`, severity {sev_text}; at severity 1 a bulk shift of (5, 12) "
+        f"px, a noise burst of 60 grey levels, a breath 2.2x as deep; truth kept exact): "
+        f"{len(result.stress_sequences)} sequences named `<sequence>+<case>`, run with "
+        f"{', '.join(f'`{lab}`' for lab in result.stress_labels)} (the methods with an "
+        f"expected error). Their stressed frames are pooled with the live frames of the "
+        f"sequences above (their first half is those sequences again); the paper's tables "
+        f"above do not include them."
+    )
+
+
+def _confidence_lines(result: SuiteResult, figure: str | None) -> list[str]:
+    """The expected error against the true MD, per method and per case, and its plot."""
+    rows = _confidence_rows(result)
+    head = ["", "### Expected error and low-confidence alarm (not in the paper)", "",
+            "Every frame of a method with a calibration gets an expected error (mm; "
+            "docs/CONFIDENCE.md) and is flagged low-confidence when it passes 1 mm or came "
+            "through a fallback tier. Scored against the true MD of the live frames with a "
+            "roadmap: the AUROC of the expected error for the frames with MD > 0.5 mm, its "
+            "Spearman correlation with the true MD, the share of the frames with MD > 1 mm "
+            "that were flagged, the share of the frames with MD < 0.3 mm flagged by mistake, "
+            "and the share of frames whose MD stays under the expected error (calibrated "
+            "as the 80th percentile). `n/a`: no expected error (the baselines have no "
+            "calibration yet); `-`: no such frame."]
+    if result.stress_sequences:
+        head += ["", _stress_description(result)]
+    table = [[lab, *_confidence_cells(sc)] for lab, case, sc in rows if case == "all"]
+    parts = [*head, "", _md_table(["method", *_CONF_COLUMNS], table)]
+    cases = [(lab, case, sc) for lab, case, sc in rows if case != "all"]
+    if result.stress_sequences and cases:
+        parts += ["", "Per case (clean: the live frames of the sequences as they are; a "
+                  "failure case: its stressed frames; lost frames have no roadmap and are "
+                  "left out of the scores):", "",
+                  _md_table(["method", "case", "mean MD [mm]", "lost", *_CONF_COLUMNS],
+                            [[lab, case, _fmt(sc["md_mean"]), str(sc["lost"]),
+                              *_confidence_cells(sc)] for lab, case, sc in cases])]
+    if figure is not None:
+        parts += ["", f"![Expected vs true error]({figure})"]
+    return parts
+
+
+def _confidence_labels(result: SuiteResult) -> list[str]:
+    return [lab for lab in result.methods if _has_expected_error(result, lab)
+            and _confidence_pool(result, lab)]
+
+
+def _confidence_figure(result: SuiteResult, path: Path) -> Path:
+    """Expected error against true MD, one panel per method with an expected error."""
+    from matplotlib.figure import Figure
+
+    labels = _confidence_labels(result)
+    fig = Figure(figsize=(5.2 * len(labels), 4.8), layout="constrained")
+    axes = np.atleast_1d(fig.subplots(1, len(labels), squeeze=False)[0])
+    floor = 0.02  # mm: log axes; a perfect roadmap (MD 0) is drawn at the floor
+    for ax, lab in zip(axes, labels, strict=True):
+        pools = _confidence_pool(result, lab)
+        top = 0.0
+        for j, (case, p) in enumerate(pools.items()):
+            ok = np.isfinite(p["md"]) & np.isfinite(p["expected"])
+            x, y = np.maximum(p["expected"][ok], floor), np.maximum(p["md"][ok], floor)
+            if x.size:
+                top = max(top, float(x.max()), float(y.max()))
+                ax.scatter(x, y, s=8, alpha=0.5, color=f"C{j % 10}", label=f"{case} ({x.size})",
+                           linewidths=0)
+        top = max(2 * top, 2.0)
+        ax.plot([floor, top], [floor, top], color="black", lw=0.8, label="MD = expected")
+        ax.axvline(1.0, color="grey", ls="--", lw=0.8)
+        ax.axhline(1.0, color="grey", ls=":", lw=0.8)
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.set_xlim(floor, top)
+        ax.set_ylim(floor, top)
+        ax.set_xlabel("expected error [mm] (alarm at 1 mm, dashed)")
+        ax.set_ylabel("true MD [mm]")
+        ax.set_title(lab)
+        ax.grid(alpha=0.3, which="both")
+        ax.legend(fontsize="small", loc="upper left", markerscale=2)
+
+    def write(tmp: Path) -> None:
+        fig.savefig(tmp, format="png", dpi=100, metadata={"Software": None})
+
+    return atomic_write(path, write)
+
+
+def _confidence_csv(result: SuiteResult) -> str:
+    out = []
+    for lab, case, sc in _confidence_rows(result):
+        if sc is None:
+            out.append([lab, case, *([_DASH] * 10)])
+            continue
+        out.append([lab, case, sc["frames"], sc["frames_md_gt_1mm"], _csv_num(sc["auroc"]),
+                    _csv_num(sc["spearman"]), _csv_num(sc["flagged_gt_1mm"]),
+                    _csv_num(sc["flagged_lt_0.3mm"]), _csv_num(sc["under_expected"]),
+                    _csv_num(sc["md_mean"]), sc["lost"], f"{_THRESHOLD_MM:g}"])
+    return _csv_text(["method", "case", "frames", "frames_md_gt_1mm", "auroc_md_gt_0.5mm",
+                      "spearman", "flagged_share_md_gt_1mm", "flagged_share_md_lt_0.3mm",
+                      "share_md_under_expected", "md_mean_mm", "lost", "threshold_mm"], out)
+
+
+def _confidence_frames_csv(result: SuiteResult) -> str:
+    """One row per live frame of every run of a method with an expected error; ``pooled``
+    says whether the confidence tables count it (lost frames have no roadmap)."""
+    labels = set(_confidence_labels(result))
+    rows = []
+    for info in (*result.sequences, *result.stress_sequences):
+        for lab in result.methods:
+            res = result.get(info.name, lab)
+            if lab not in labels or res is None or not res.ok:
+                continue
+            pooled = _case_frames(info, res) & (res.unit == "mm")
+            stressed = set(info.stressed_frames)
+            lost = set(res.lost_frames)
+            reasons = res.confidence_reason or ("",) * len(res.frames)
+            for j, f in enumerate(res.frames):
+                rows.append([info.name, info.base or info.name, info.stress or "clean", lab,
+                             int(f), int(int(f) in stressed), int(int(f) in lost),
+                             int(pooled[j]), _csv_num(res.md[j]),
+                             _csv_num(res.expected_error[j]), int(res.low_confidence[j]),
+                             reasons[j]])
+    return _csv_text(["sequence", "base", "case", "method", "frame", "stressed", "lost",
+                      "pooled", "md_mm", "expected_error_mm", "low_confidence",
+                      "reason"], rows)
+
+
 # --- Markdown ----------------------------------------------------------------------------
 
 
@@ -539,14 +834,19 @@ def render_markdown(
     machine: str,
     scores: dict[tuple[str, str], list[float]] | None = None,
     figures: Sequence[str] = ("figures/md_boxplot.png", "figures/r_boxplot.png"),
+    confidence_figure: str | None = _CONFIDENCE_FIGURE,
 ) -> str:
-    """The generated section of ``RESULTS.md`` (between the markers, markers included)."""
+    """The generated section of ``RESULTS.md`` (between the markers, markers included).
+
+    ``confidence_figure`` is linked only when some method has an expected error.
+    """
     parts = [
         *_header_lines(result, command, machine),
         *_sequence_lines(result),
         "", "### Ranking", "", *_ranking(result, list(result.methods)),
         *_accuracy_lines(result, figures),
         *_lost_lines(result),
+        *_confidence_lines(result, confidence_figure if _confidence_labels(result) else None),
         *_grade_lines(result, scores),
         *_time_lines(result),
         *_ablation_lines(result),
@@ -646,6 +946,9 @@ def _csv_files(result: SuiteResult, scores) -> dict[str, str]:
         files[name] = _csv_text(header, rows)
     if result.ablation:
         files["ablation.csv"] = _ablation_csv(result)
+    files["confidence.csv"] = _confidence_csv(result)
+    if _confidence_labels(result):
+        files["confidence_frames.csv"] = _confidence_frames_csv(result)
     if scores:
         files["table3_scores.csv"] = _csv_text(
             ["method", *seqs, "mean"],
@@ -680,6 +983,8 @@ def write_reports(
                                out / "figures" / "md_boxplot.png"))
     written.append(_box_figure(result, labels, "r", "R", "R",
                                out / "figures" / "r_boxplot.png"))
+    if _confidence_labels(result):
+        written.append(_confidence_figure(result, out / _CONFIDENCE_FIGURE))
     section = render_markdown(result, command=command, scores=scores,
                               machine=machine or machine_description())
     md_path = out / "RESULTS.md"

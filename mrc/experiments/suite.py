@@ -6,6 +6,13 @@ the live frames are scored against the true masks (R and MD, Eqs. (8)-(9)) and
 :mod:`mrc.experiments.report` writes the paper's tables (Tables III-VI) and box plots (Figures
 4-5) as Markdown, CSV and PNG.
 
+Not in the paper: optional failure-case sequences (``stress``): each sequence again with a
+failure injected into the second half of its live frames (:func:`mrc.phantom.stress.stress`:
+a bulk shift, a noise burst, a deeper breath; named ``syn-0+shift``...), run with the
+methods that have an expected error (:mod:`mrc.confidence`), to score the low-confidence
+alarm where the training never saw the motion. They are kept apart from the paper's tables
+(:attr:`SuiteResult.stress_sequences`).
+
 Sequences run in parallel, one process per sequence; each process prints one progress line
 per finished sequence x method to stderr. A method that refuses a sequence
 (:class:`~mrc.errors.UnsupportedMethodError`, e.g. CRD without a diaphragm) or cannot be
@@ -20,17 +27,22 @@ Examples
 (0, 1, 2, 5)
 >>> VARIANTS["mrc-robust"].config().fb_max_error
 1.0
+>>> parse_stress("shift,noise")
+('shift', 'noise')
+>>> [s.name for s in stress_specs(phantom_specs([0], []), ["shift"])]
+['syn-0+shift']
 """
 
 from __future__ import annotations
 
+import math
 import multiprocessing
 import os
 import sys
 import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -39,6 +51,7 @@ import numpy as np
 from mrc.config import MRCConfig
 from mrc.errors import InputError, MRCError, UnsupportedMethodError
 from mrc.experiments._common import engine_log_quiet
+from mrc.phantom.stress import STRESS_KINDS
 
 __all__ = [
     "ABLATION",
@@ -49,13 +62,16 @@ __all__ = [
     "SuiteResult",
     "Variant",
     "VariantResult",
+    "confidence_labels",
     "discover_folders",
     "evaluate_sequence",
     "parse_methods",
     "parse_seeds",
+    "parse_stress",
     "phantom_specs",
     "run_evaluations",
     "run_suite",
+    "stress_specs",
 ]
 
 
@@ -148,6 +164,12 @@ class SequenceSpec:
         Phantom geometry (ignored for folders).
     path : str or None
         Phantom-format folder with ``truth.npz``.
+    stress : str
+        ``""`` (the sequence as it is) or a failure case of
+        :data:`mrc.phantom.stress.STRESS_KINDS` injected into the second half of the live
+        frames (:func:`stress_specs`).
+    severity : float
+        Scale of that failure (``mrc.phantom.stress.stress``'s ``severity``).
     """
 
     name: str
@@ -157,6 +179,8 @@ class SequenceSpec:
     n_frames: int = 60
     n_contrast: int = 14
     path: str | None = None
+    stress: str = ""
+    severity: float = 1.0
 
     @property
     def kind(self) -> str:
@@ -168,7 +192,11 @@ class SequenceSpec:
 
 @dataclass(frozen=True)
 class SequenceInfo:
-    """What was run on: size, frames, spacing, and the phantom's diaphragm flag."""
+    """What was run on: size, frames, spacing, and the phantom's diaphragm flag.
+
+    ``stress`` is ``""`` for a sequence as it is, else the failure injected into its
+    ``stressed_frames`` (of the sequence ``base``, at ``severity``; :func:`stress_specs`).
+    """
 
     name: str
     kind: str
@@ -179,6 +207,10 @@ class SequenceInfo:
     reference: int
     contrast_frames: tuple[int, ...]
     diaphragm_visible: bool | None
+    stress: str = ""
+    stressed_frames: tuple[int, ...] = ()
+    base: str = ""
+    severity: float = 1.0
 
 
 @dataclass(frozen=True)
@@ -191,6 +223,11 @@ class VariantResult:
     frame has no roadmap. ``lost_frames`` are the frames the method reported lost (R = 0,
     MD excluded; ``lost_reasons`` says why, frame by frame). Times: ``learning_time_s`` as
     reported by the method, ``pred_s`` per live frame in seconds.
+
+    Not in the paper (:mod:`mrc.confidence`): ``expected_error`` is the expected MD of each
+    live frame in ``unit`` (NaN where undefined: a lost frame, a method without a
+    calibration), ``low_confidence`` the alarm (a fallback tier, or the expected error over
+    1 mm; 3 px without a pixel spacing) and ``confidence_reason`` why, frame by frame.
     """
 
     sequence: str
@@ -206,6 +243,9 @@ class VariantResult:
     learning_time_s: float = float("nan")
     pred_s: np.ndarray = field(default_factory=lambda: np.empty(0))
     wall_s: float = 0.0
+    expected_error: np.ndarray = field(default_factory=lambda: np.empty(0))
+    low_confidence: np.ndarray = field(default_factory=lambda: np.empty(0, bool))
+    confidence_reason: tuple[str, ...] = ()
 
     @property
     def ok(self) -> bool:
@@ -220,7 +260,13 @@ class VariantResult:
 
 @dataclass(frozen=True)
 class SuiteResult:
-    """Everything a suite run produced, in sequence order then label order."""
+    """Everything a suite run produced, in sequence order then label order.
+
+    ``sequences`` and ``results`` are the paper's tables; the failure-case sequences
+    (``stress``) and their results are kept apart in ``stress_sequences`` and
+    ``stress_results`` (run with ``stress_labels``), so the paper's tables stay those of
+    the sequences as they are.
+    """
 
     sequences: tuple[SequenceInfo, ...]
     results: tuple[VariantResult, ...]
@@ -228,10 +274,13 @@ class SuiteResult:
     ablation: bool
     wall_s: float
     jobs: int
+    stress_sequences: tuple[SequenceInfo, ...] = ()
+    stress_results: tuple[VariantResult, ...] = ()
+    stress_labels: tuple[str, ...] = ()
 
     def get(self, sequence: str, label: str) -> VariantResult | None:
         """The result of ``label`` on ``sequence`` (None when it was not run)."""
-        for res in self.results:
+        for res in (*self.results, *self.stress_results):
             if res.sequence == sequence and res.label == label:
                 return res
         return None
@@ -287,6 +336,76 @@ def parse_methods(text: str | Sequence[str]) -> tuple[str, ...]:
             f"methods: unknown method {unknown[0]!r}; expected some of {', '.join(VARIANTS)}"
         )
     return tuple(dict.fromkeys(labels))
+
+
+def parse_stress(text: str | Sequence[str] | None) -> tuple[str, ...]:
+    """Failure cases from ``"shift,noise"``, ``"all"`` or ``"none"``/``""`` (none).
+
+    Examples
+    --------
+    >>> parse_stress("all")
+    ('shift', 'noise', 'deeper')
+    >>> parse_stress(None)
+    ()
+    """
+    if text is None:
+        return ()
+    items = text.split(",") if isinstance(text, str) else list(text)
+    kinds: list[str] = []
+    for item in (str(s).strip() for s in items):
+        if item in ("", "none"):
+            continue
+        if item == "all":
+            kinds += STRESS_KINDS
+        elif item in STRESS_KINDS:
+            kinds.append(item)
+        else:
+            raise InputError(
+                f"stress: unknown failure case {item!r}; expected some of "
+                f"{', '.join(STRESS_KINDS)}, 'all' or 'none'"
+            )
+    return tuple(dict.fromkeys(kinds))
+
+
+def stress_specs(
+    specs: Sequence[SequenceSpec], kinds: Sequence[str], *, severity: float = 1.0
+) -> list[SequenceSpec]:
+    """Each spec again with each failure case, named ``"<name>+<kind>"`` (spec order).
+
+    Parameters
+    ----------
+    specs : sequence of SequenceSpec
+        Sequences as they are (phantom seeds or folders with ``truth.npz``).
+    kinds : sequence of str
+        From :func:`parse_stress`.
+    severity : float
+        Scale of the failures (> 0; 1 is :func:`mrc.phantom.stress.stress`'s default).
+    """
+    kinds = parse_stress(kinds)
+    if (isinstance(severity, bool) or not isinstance(severity, (int, float))
+            or not math.isfinite(severity) or severity <= 0):
+        raise InputError(f"stress_severity: expected a positive number, got {severity!r}")
+    stressed = [s for s in specs if s.stress]
+    if stressed:
+        raise InputError(f"specs: {stressed[0].name} is already a failure case")
+    return [replace(s, name=f"{s.name}+{k}", stress=k, severity=float(severity))
+            for s in specs for k in kinds]
+
+
+def confidence_labels(labels: Sequence[str]) -> tuple[str, ...]:
+    """The rows of ``labels`` whose method has an expected error (a calibration in
+    :func:`mrc.confidence.load_calibration`; the baselines have none yet).
+
+    Examples
+    --------
+    >>> confidence_labels(["mrc", "static", "mrc-robust"])
+    ('mrc', 'mrc-robust')
+    """
+    from mrc.confidence import calibration_key, load_calibration
+
+    cals = load_calibration()
+    return tuple(lab for lab in labels if calibration_key(
+        VARIANTS[lab].method, VARIANTS[lab].config()) in cals)
 
 
 def phantom_specs(
@@ -365,11 +484,39 @@ def _load_phantom(spec: SequenceSpec) -> _Loaded:
         n_frames=spec.n_frames, n_contrast=spec.n_contrast,
     )
     source = f"make_phantom(seed={spec.seed}, realistic={spec.realistic}, size={spec.size})"
+    frames, true_masks, stressed = _stressed(
+        spec, ph.frames, ph.true_masks, ph.true_displacement, ph.contrast_frames)
     return _loaded(
-        spec, frames=ph.frames, reference=ph.reference, contrast_frames=ph.contrast_frames,
-        mask=ph.reference_mask, fov_mask=ph.fov_mask, true_masks=ph.true_masks,
-        spacing=ph.pixel_spacing_mm, source=source, diaphragm=bool(ph.diaphragm_visible),
+        spec, frames=frames, reference=ph.reference, contrast_frames=ph.contrast_frames,
+        mask=ph.reference_mask, fov_mask=ph.fov_mask, true_masks=true_masks,
+        spacing=ph.pixel_spacing_mm, source=source + _stress_note(spec),
+        diaphragm=bool(ph.diaphragm_visible), stressed=stressed,
     )
+
+
+def _stressed(
+    spec: SequenceSpec,
+    frames: np.ndarray,
+    true_masks: np.ndarray,
+    displacement: np.ndarray | None,
+    contrast_frames: Sequence[int],
+) -> tuple[np.ndarray, np.ndarray, tuple[int, ...]]:
+    """Frames and truth with ``spec.stress`` injected (unchanged without), and the frames
+    it changed."""
+    if not spec.stress:
+        return frames, true_masks, ()
+    from mrc.phantom.stress import stress
+
+    if displacement is None:
+        raise InputError(f"{spec.name}: no true displacement to inject {spec.stress!r} with")
+    live = [i for i in range(frames.shape[0]) if i not in set(contrast_frames)]
+    f, m, changed = stress(spec.stress, frames, true_masks, displacement, live,
+                           seed=spec.seed or 0, severity=spec.severity)
+    return f, m, tuple(int(i) for i in np.flatnonzero(changed))
+
+
+def _stress_note(spec: SequenceSpec) -> str:
+    return f" + stress({spec.stress!r}, severity={spec.severity:g})" if spec.stress else ""
 
 
 def _load_folder(spec: SequenceSpec) -> _Loaded:
@@ -381,11 +528,15 @@ def _load_folder(spec: SequenceSpec) -> _Loaded:
     t = load_truth(spec.path)
     if seq.reference is None or seq.contrast_frames is None or seq.mask is None:
         raise InputError(f"{spec.path}: not a phantom folder (no reference, frames or mask)")
+    frames, true_masks, stressed = seq.frames, t.masks, ()
+    if spec.stress and t.masks.shape == seq.frames.shape:
+        frames, true_masks, stressed = _stressed(
+            spec, seq.frames, t.masks, t.displacement, seq.contrast_frames)
     return _loaded(
-        spec, frames=seq.frames, reference=int(seq.reference),
+        spec, frames=frames, reference=int(seq.reference),
         contrast_frames=seq.contrast_frames, mask=seq.mask, fov_mask=seq.fov_mask,
-        true_masks=t.masks, spacing=seq.pixel_spacing_mm or t.pixel_spacing_mm,
-        source=str(spec.path), diaphragm=None,
+        true_masks=true_masks, spacing=seq.pixel_spacing_mm or t.pixel_spacing_mm,
+        source=str(spec.path) + _stress_note(spec), diaphragm=None, stressed=stressed,
     )
 
 
@@ -401,6 +552,7 @@ def _loaded(
     spacing: float | None,
     source: str,
     diaphragm: bool | None,
+    stressed: tuple[int, ...] = (),
 ) -> _Loaded:
     """Check the truth against the frames and describe the sequence."""
     if true_masks.shape != frames.shape:
@@ -412,6 +564,8 @@ def _loaded(
         name=spec.name, kind=spec.kind, source=source, shape=tuple(frames.shape),
         n_live=frames.shape[0] - len(set(cf)), pixel_spacing_mm=spacing,
         reference=int(reference), contrast_frames=cf, diaphragm_visible=diaphragm,
+        stress=spec.stress, stressed_frames=stressed,
+        base=spec.name.rsplit("+", 1)[0] if spec.stress else "", severity=spec.severity,
     )
     return _Loaded(frames, int(reference), cf, mask, fov_mask, true_masks, info)
 
@@ -449,6 +603,7 @@ def _run_variant(data: _Loaded, variant: Variant) -> VariantResult:
             data.frames, reference=data.reference, contrast_frames=data.contrast_frames,
             mask=data.mask, method=variant.method, config=variant.config(),
             fov_mask=data.fov_mask, on_frame=on_frame,
+            pixel_spacing_mm=data.info.pixel_spacing_mm,
         )
     except UnsupportedMethodError as exc:
         return VariantResult(name, variant.label, "refused", str(exc),
@@ -457,6 +612,7 @@ def _run_variant(data: _Loaded, variant: Variant) -> VariantResult:
         return VariantResult(name, variant.label, "failed", f"{type(exc).__name__}: {exc}",
                              wall_s=time.perf_counter() - t0)
     live = run.live_frames
+    spacing = data.info.pixel_spacing_mm
     scores = score_run(run.masks, data.true_masks, live,
                        pixel_spacing_mm=data.info.pixel_spacing_mm, lost=run.lost)
     return VariantResult(
@@ -472,6 +628,9 @@ def _run_variant(data: _Loaded, variant: Variant) -> VariantResult:
         learning_time_s=float(run.learning_time_s),
         pred_s=np.asarray(run.ms_per_frame[live], float) / 1e3,
         wall_s=time.perf_counter() - t0,
+        expected_error=run.expected_error_px[live] * (1.0 if spacing is None else spacing),
+        low_confidence=run.low_confidence[live] & ~run.lost[live],
+        confidence_reason=tuple(str(r) for r in run.confidence_reason[live]),
     )
 
 
@@ -518,12 +677,14 @@ def run_evaluations(
     jobs: int = 1,
     progress: bool = True,
     on_sequence: Callable[[int, int, SequenceInfo, float], None] | None = None,
+    stress_labels: Sequence[str] | None = None,
 ) -> list[tuple[SequenceInfo, list[VariantResult]]]:
     """:func:`evaluate_sequence` over many sequences, ``jobs`` processes at a time.
 
     Results come back in the order of ``specs``. With ``jobs > 1`` each worker process
     runs one sequence at a time (spawned, OpenCV limited to ``cpu_count // jobs`` threads
-    so concurrent sequences do not oversubscribe the cores).
+    so concurrent sequences do not oversubscribe the cores). ``stress_labels`` (default
+    ``labels``) are the rows run on the failure-case specs (``spec.stress``).
     """
     if isinstance(jobs, bool) or not isinstance(jobs, int) or jobs < 1:
         raise InputError(f"jobs: expected a positive int, got {jobs!r}")
@@ -532,24 +693,27 @@ def run_evaluations(
             "specs: no sequences to evaluate; give phantom seeds (phantom_specs) or phantom "
             "folders (discover_folders)"
         )
+    per_spec = [tuple(stress_labels if s.stress and stress_labels is not None else labels)
+                for s in specs]
     if jobs == 1 or len(specs) == 1:
-        return _evaluate_here(specs, labels, progress=progress, on_sequence=on_sequence)
-    return _evaluate_in_pool(specs, labels, jobs=jobs, progress=progress,
+        return _evaluate_here(specs, per_spec, progress=progress, on_sequence=on_sequence)
+    return _evaluate_in_pool(specs, per_spec, jobs=jobs, progress=progress,
                              on_sequence=on_sequence)
 
 
 def _evaluate_here(
     specs: Sequence[SequenceSpec],
-    labels: Sequence[str],
+    labels: Sequence[Sequence[str]],
     *,
     progress: bool,
     on_sequence: Callable[[int, int, SequenceInfo, float], None] | None,
 ) -> list[tuple[SequenceInfo, list[VariantResult]]]:
-    """:func:`evaluate_sequence` over the specs, one after the other, in this process."""
+    """:func:`evaluate_sequence` over the specs (``labels[i]`` on ``specs[i]``), one after
+    the other, in this process."""
     out = []
     t_start = time.perf_counter()
-    for spec in specs:
-        out.append(evaluate_sequence(spec, labels, progress=progress))
+    for spec, spec_labels in zip(specs, labels, strict=True):
+        out.append(evaluate_sequence(spec, spec_labels, progress=progress))
         if on_sequence is not None:
             on_sequence(len(out), len(specs), out[-1][0], time.perf_counter() - t_start)
     return out
@@ -557,13 +721,14 @@ def _evaluate_here(
 
 def _evaluate_in_pool(
     specs: Sequence[SequenceSpec],
-    labels: Sequence[str],
+    labels: Sequence[Sequence[str]],
     *,
     jobs: int,
     progress: bool,
     on_sequence: Callable[[int, int, SequenceInfo, float], None] | None,
 ) -> list[tuple[SequenceInfo, list[VariantResult]]]:
-    """:func:`evaluate_sequence` over the specs in ``jobs`` spawned worker processes."""
+    """:func:`evaluate_sequence` over the specs (``labels[i]`` on ``specs[i]``) in ``jobs``
+    spawned worker processes."""
     out: list[Any] = [None] * len(specs)
     t_start = time.perf_counter()
     threads = max(1, (os.cpu_count() or 1) // jobs)
@@ -573,7 +738,7 @@ def _evaluate_in_pool(
         initargs=(threads,),
     ) as pool:
         futures = {
-            pool.submit(evaluate_sequence, spec, tuple(labels), progress=progress): i
+            pool.submit(evaluate_sequence, spec, tuple(labels[i]), progress=progress): i
             for i, spec in enumerate(specs)
         }
         pending = set(futures)
@@ -602,6 +767,8 @@ def run_suite(
     ablation: bool = True,
     jobs: int = 1,
     progress: bool = True,
+    stress: Sequence[str] | str | None = (),
+    stress_severity: float = 1.0,
 ) -> SuiteResult:
     """Run every method (and the ablation rows) on every sequence.
 
@@ -617,12 +784,27 @@ def run_suite(
         Worker processes.
     progress : bool
         Progress lines on stderr.
+    stress : sequence of str or str
+        Failure cases (:func:`parse_stress`: ``"shift"``, ``"noise"``, ``"deeper"``,
+        ``"all"``): each sequence is also run with each of them injected
+        (:func:`stress_specs`), by the methods that have an expected error
+        (:func:`confidence_labels`). None by default.
+    stress_severity : float
+        Scale of the failures (> 0).
 
     Returns
     -------
     SuiteResult
     """
     methods = parse_methods(methods)
+    kinds = parse_stress(stress)
+    extra = stress_specs(specs, kinds, severity=stress_severity)
+    stress_labels = confidence_labels(methods) if kinds else ()
+    if kinds and not stress_labels:
+        raise InputError(
+            f"stress: none of the methods ({', '.join(methods)}) has an expected error to "
+            f"score on the failure cases; add mrc or mrc-robust"
+        )
     names = [s.name for s in specs]
     dup = next((n for n in names if names.count(n) > 1), None)
     if dup is not None:
@@ -637,12 +819,17 @@ def run_suite(
                   file=sys.stderr, flush=True)
 
     t0 = time.perf_counter()
-    done = run_evaluations(specs, labels, jobs=jobs, progress=progress, on_sequence=on_sequence)
+    done = run_evaluations([*specs, *extra], labels, jobs=jobs, progress=progress,
+                           on_sequence=on_sequence, stress_labels=stress_labels)
+    clean, stressed = done[:len(specs)], done[len(specs):]
     return SuiteResult(
-        sequences=tuple(info for info, _ in done),
-        results=tuple(r for _, rs in done for r in rs),
+        sequences=tuple(info for info, _ in clean),
+        results=tuple(r for _, rs in clean for r in rs),
         methods=tuple(methods),
         ablation=ablation,
         wall_s=time.perf_counter() - t0,
         jobs=jobs,
+        stress_sequences=tuple(info for info, _ in stressed),
+        stress_results=tuple(r for _, rs in stressed for r in rs),
+        stress_labels=stress_labels,
     )
