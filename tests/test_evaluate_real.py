@@ -155,12 +155,38 @@ def test_roadmaps_are_those_of_the_run_loop(small_phantom):
 
     ev = evaluate_real(small_phantom, train="0-7", test="8-13", methods="mrc", reference=5,
                        keep_masks=True)
+    spacing = small_phantom.pixel_spacing_mm
     run = run_sequence(small_phantom.frames, reference=5, contrast_frames=range(8),
-                       mask=ev.reference_mask, method="mrc", fov_mask=small_phantom.fov_mask)
+                       mask=ev.reference_mask, method="mrc", fov_mask=small_phantom.fov_mask,
+                       pixel_spacing_mm=spacing)
     mrc = ev.get("mrc")
     assert mrc.ok and len(ev.scored) >= 5
     for j, k in enumerate(ev.scored):
         assert np.array_equal(mrc.masks[j], run.masks[k]), k
+    # ... and so is the expected error of each scored frame (mm with the phantom's spacing)
+    np.testing.assert_allclose(mrc.expected_error,
+                               run.expected_error_px[list(ev.scored)] * spacing)
+    assert mrc.over_threshold == tuple(
+        k for k in ev.scored if run.expected_error_px[k] * spacing > 1.0)
+    assert mrc.low_confidence == tuple(k for k in ev.scored if run.fallback[k])
+
+
+def test_expected_error_of_the_test_frames(tmp_path, small_phantom):
+    ev = evaluate_real(small_phantom, train="0-7", test="8-13", methods="mrc", reference=5)
+    mrc, static = ev.get("mrc"), ev.get("static")
+    assert len(mrc.expected_error) == len(ev.scored)
+    ok = [k not in mrc.lost for k in ev.scored]
+    assert np.all(np.isfinite(np.asarray(mrc.expected_error)[ok]))
+    assert 0 < mrc.expected_error_mean < 5  # mm: a phantom's small motion
+    assert np.isnan(static.expected_error).all() and math.isnan(static.expected_error_mean)
+    text = "\n".join(ev.lines())
+    mrc_line = next(line for line in ev.lines() if " mrc " in line)
+    assert f"expected error {mrc.expected_error_mean:.2f} mm (" in mrc_line
+    assert "over 1 mm)" in mrc_line and "expected error" not in text.split(" static ")[1]
+    rows = _rows(write_csv(tmp_path / "rows.csv", ev))
+    got = [float(r["expected_error_mm"]) for r in rows if r["method"] == "mrc"]
+    np.testing.assert_allclose(got, mrc.expected_error, atol=1e-4)
+    assert {r["expected_error_mm"] for r in rows if r["method"] == "static"} == {""}
 
 
 def test_cli_end_to_end(tmp_path, small_phantom, capsys):

@@ -44,6 +44,7 @@ from typing import Any
 import numpy as np
 from scipy import ndimage
 
+from mrc.confidence import ConfidencePolicy
 from mrc.config import PRESETS, MRCConfig
 from mrc.errors import InputError, MRCError, UnsupportedMethodError
 from mrc.experiments._common import engine_log_quiet
@@ -97,6 +98,13 @@ class MethodResult:
         Why, frame by frame (``Prediction.lost_reason``).
     low_confidence : tuple of int
         Test frames whose roadmap came through a fallback tier (MRC only).
+    expected_error : tuple of float
+        Not in the paper: the expected error of each scored frame's roadmap
+        (:mod:`mrc.confidence`, calibrated on phantoms), in ``unit``; NaN where undefined
+        (a lost frame, a method without a calibration: the baselines).
+    over_threshold : tuple of int
+        Scored frames whose expected error passes the default alarm threshold (1 mm; 3 px
+        without a pixel spacing).
     learning_time_s : float
     ms_per_frame : tuple of float
         Prediction time of each scored test frame.
@@ -122,6 +130,8 @@ class MethodResult:
     lost: tuple[int, ...] = ()
     lost_reasons: tuple[str, ...] = ()
     low_confidence: tuple[int, ...] = ()
+    expected_error: tuple[float, ...] = ()
+    over_threshold: tuple[int, ...] = ()
     learning_time_s: float = float("nan")
     ms_per_frame: tuple[float, ...] = ()
     md_back: tuple[float, ...] = ()
@@ -142,6 +152,12 @@ class MethodResult:
     def md_back_mean(self) -> float:
         """Mean reverse MD over the frames with a roadmap (NaN when none)."""
         v = np.asarray(self.md_back, float)
+        return float(v[np.isfinite(v)].mean()) if np.isfinite(v).any() else float("nan")
+
+    @property
+    def expected_error_mean(self) -> float:
+        """Mean expected error over the scored frames that have one (NaN when none)."""
+        v = np.asarray(self.expected_error, float)
         return float(v[np.isfinite(v)].mean()) if np.isfinite(v).any() else float("nan")
 
     @property
@@ -233,16 +249,28 @@ class RealEvaluation:
             s = res.summary
             assert s is not None
             low = f" ({len(res.low_confidence)} low-confidence)" if res.low_confidence else ""
+            exp = res.expected_error_mean
+            expected = (
+                f", expected error {exp:.2f} {s.unit} ({len(res.over_threshold)} over "
+                f"{_threshold_text(self.unit)})"
+                if math.isfinite(exp)
+                else ""
+            )
             out.append(
                 f"{head} MD {s.md_mean:.2f} {s.unit} (median {s.md_median:.2f}), "
                 f"R {s.r_mean:.3f}, MD back {res.md_back_mean:.2f}, "
-                f"{len(res.lost)}/{s.n_frames} frames lost{low}, "
+                f"{len(res.lost)}/{s.n_frames} frames lost{low}{expected}, "
                 f"MD/static {self.ratio_to_static(res.label):.2f}, learning "
                 f"{res.learning_time_s:.2f} s, {res.median_ms:.1f} ms/frame"
                 + (f"; {res.model_note}" if res.model_note else "")
                 + (f"; lost: {res.lost_reasons[0]}" if res.lost_reasons else "")
             )
         return out
+
+
+def _threshold_text(unit: str) -> str:
+    policy = ConfidencePolicy()
+    return f"{policy.threshold_mm:g} mm" if unit == "mm" else f"{policy.threshold_px:g} px"
 
 
 # --- choices -------------------------------------------------------------------------------
@@ -392,14 +420,14 @@ def _model_note(comp: Any) -> str:
     return note
 
 
-def _predict_until(loop: RunLoop, method: str, last: int) -> tuple[RunResult, dict[int, str]]:
-    """Run the loop's predictions up to frame ``last``; the run and why frames were lost."""
+def _predict_frames(
+    loop: RunLoop, method: str, frames: Sequence[int]
+) -> tuple[RunResult, dict[int, str]]:
+    """Predict only ``frames`` (the scored test frames); the run and why frames were lost."""
     reasons: dict[int, str] = {}
-    for i, preds in loop.predict():
+    for i, preds in loop.predict(frames):
         if preds[method].lost:
             reasons[i] = preds[method].lost_reason
-        if i == last:
-            break
     return loop.result(method), reasons
 
 
@@ -433,6 +461,9 @@ def _scored_result(
     roadmaps = [np.zeros_like(run.masks[k]) if run.lost[k] else run.masks[k] for k in scored]
     pairs = [_score_roadmap(m, k, truth, spacing) for m, k in zip(roadmaps, scored, strict=True)]
     lost = tuple(k for k in scored if run.lost[k])
+    scale = 1.0 if spacing is None else float(spacing)
+    policy = ConfidencePolicy()
+    limit_px = policy.threshold_px if spacing is None else policy.threshold_mm / scale
     return MethodResult(
         label=label,
         method=run.method,
@@ -441,7 +472,10 @@ def _scored_result(
         scores=tuple(score for score, _ in pairs),
         lost=lost,
         lost_reasons=tuple(reasons[k] for k in lost),
-        low_confidence=tuple(k for k in scored if run.low_confidence[k] and not run.lost[k]),
+        # Fallback tiers only: the expected error has its own fields.
+        low_confidence=tuple(k for k in scored if run.fallback[k] and not run.lost[k]),
+        expected_error=tuple(float(run.expected_error_px[k]) * scale for k in scored),
+        over_threshold=tuple(k for k in scored if run.expected_error_px[k] > limit_px),
         learning_time_s=float(run.learning_time_s),
         ms_per_frame=tuple(float(run.ms_per_frame[k]) for k in scored),
         md_back=tuple(back for _, back in pairs),
@@ -474,9 +508,7 @@ def _run_method(
             methods=[method],
             config=cfg,
             fov_mask=fov_mask,
-            # Low-confidence stays "through a fallback tier" (MethodResult.low_confidence):
-            # the automatic segmentation, not an expected error, is what scores here.
-            confidence=None,
+            pixel_spacing_mm=spacing,
         )
         for _ in loop.fit():
             pass
@@ -485,7 +517,7 @@ def _run_method(
     except MRCError as exc:
         return MethodResult(label, method, preset, "failed", f"{type(exc).__name__}: {exc}")
     try:
-        run, reasons = _predict_until(loop, method, truth.scored[-1])
+        run, reasons = _predict_frames(loop, method, truth.scored)
     except MRCError as exc:
         return MethodResult(label, method, preset, "failed", f"{type(exc).__name__}: {exc}")
     return _scored_result(
@@ -810,7 +842,8 @@ def evaluate_real(
 
 
 def write_csv(path: str | Path, ev: RealEvaluation) -> Path:
-    """Per-frame rows (method, frame, lost, MD, R, reverse MD, static MD), written atomically.
+    """Per-frame rows (method, frame, lost, low-confidence, expected error, MD, R, reverse MD,
+    static MD), written atomically.
 
     A method that did not run gets one row with its status and reason and no frame.
     """
@@ -825,6 +858,7 @@ def write_csv(path: str | Path, ev: RealEvaluation) -> Path:
         "frame",
         "lost",
         "low_confidence",
+        f"expected_error_{unit}",
         f"md_{unit}",
         "r",
         f"md_back_{unit}",
@@ -838,7 +872,10 @@ def write_csv(path: str | Path, ev: RealEvaluation) -> Path:
             rows.append({"method": res.label, "status": res.status, "reason": res.reason})
             continue
         why = dict(zip(res.lost, res.lost_reasons, strict=True))
-        for s, ms, back in zip(res.scores, res.ms_per_frame, res.md_back, strict=True):
+        expected = res.expected_error or (float("nan"),) * len(res.scores)
+        for s, ms, back, exp in zip(
+            res.scores, res.ms_per_frame, res.md_back, expected, strict=True
+        ):
             rows.append(
                 {
                     "method": res.label,
@@ -846,6 +883,7 @@ def write_csv(path: str | Path, ev: RealEvaluation) -> Path:
                     "frame": s.frame,
                     "lost": s.frame in res.lost,
                     "low_confidence": s.frame in res.low_confidence,
+                    f"expected_error_{unit}": "" if math.isnan(exp) else round(exp, 4),
                     f"md_{unit}": s.md,
                     "r": s.r,
                     f"md_back_{unit}": back,

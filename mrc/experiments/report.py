@@ -630,7 +630,7 @@ def _confidence_frames_csv(result: SuiteResult) -> str:
     for info in (*result.sequences, *result.stress_sequences):
         for lab in result.methods:
             res = result.get(info.name, lab)
-            if lab not in labels or res is None or not res.ok:
+            if lab not in labels or res is None or not res.ok or not res.expected_error.size:
                 continue
             pooled = _case_frames(info, res) & (res.unit == "mm")
             stressed = set(info.stressed_frames)
