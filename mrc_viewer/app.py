@@ -269,10 +269,14 @@ class AppController:
 
     # ------------------------------------------------------------ plumbing
 
-    def session(self, state: cb.Session | None, request: gr.Request | None = None
-                ) -> cb.Session:
-        """The tab's session: ``state``, or a new one when there is none or it closed."""
-        if state is None or state.closed:
+    def session(self, state: cb.Session | None, request: gr.Request | None = None, *,
+                reopen: bool = False) -> cb.Session:
+        """The tab's session: ``state``, or a new one when there is none.
+
+        A closed (expired) session stays, so the action says "this session was closed:
+        load the sequence again"; a load (``reopen``) starts a new one.
+        """
+        if state is None or (reopen and state.closed):
             state = self.registry.new(getattr(request, "session_hash", None))
         state.touch()
         return state
@@ -314,11 +318,11 @@ class AppController:
         return (s, text, *loaded_updates(s))
 
     def on_demo(self, state, request: gr.Request, progress=gr.Progress()):
-        s = self.session(state, request)
+        s = self.session(state, request, reopen=True)
         return self._finish_load(s, lambda: cb.load_demo(s, progress=progress))
 
     def on_upload(self, state, files, request: gr.Request, progress=gr.Progress()):
-        s = self.session(state, request)
+        s = self.session(state, request, reopen=True)
         if not files:
             return (s, gr.skip(), *[gr.skip()] * len(_LOADED))
         paths = [getattr(f, "name", f) for f in files]
@@ -333,7 +337,7 @@ class AppController:
         return self._finish_load(s, load)
 
     def on_path(self, state, text, request: gr.Request, progress=gr.Progress()):
-        s = self.session(state, request)
+        s = self.session(state, request, reopen=True)
 
         def load() -> str:
             if (text or "").strip() == "demo":

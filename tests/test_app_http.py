@@ -221,3 +221,18 @@ def test_finished_viewer_streams_of_a_tab_are_released(tmp_path):
     assert blocks.pending_streams["tab"] == {"run-2": {7: streaming}}
     assert blocks.pending_streams["other-tab"] == {"run-1": {7: other}}
     assert ctl.release_streams(None) == 0
+
+
+def test_a_closed_session_says_so_until_a_load_starts_a_new_one(tmp_path):
+    from mrc_viewer import app_session as cb
+    from mrc_viewer.app import AppController
+
+    ctl = AppController(root=tmp_path, registry=cb.SessionRegistry(tmp_path),
+                        runs=cb.RunQueue(1))
+    s = ctl.session(None)
+    ctl.registry.close(s, "idle for more than 60 min")
+    assert ctl.session(s) is s  # an action in the old tab: the closed session
+    with pytest.raises(cb.InputError, match="session was closed"):
+        s.require_loaded()
+    fresh = ctl.session(s, reopen=True)  # a load
+    assert fresh is not s and not fresh.closed and fresh.workdir.is_dir()
