@@ -81,6 +81,12 @@ def test_auto_mask_is_saved_next_to_the_run(tmp_path, capsys, phantom_dir):
         (["compensate", "{seq}", "--rho-th", "2"], "rho_th"),
         (["evaluate", "{tmp}/nope.npz", "{seq}"], "run file not found"),
         (["compensate", "{tmp}/ragged.npy"], r"\(T, H, W\)"),
+        (["compensate", "{seq}", "--confidence-threshold-mm", "0"],
+         "--confidence-threshold-mm: expected a positive number of mm"),
+        (["compensate", "{seq}", "--confidence-threshold-mm", "nan"],
+         "--confidence-threshold-mm: expected a positive number of mm"),
+        (["compensate", "{seq}", "--no-confidence", "--confidence-threshold-mm", "1"],
+         "--confidence-threshold-mm: cannot be used with --no-confidence"),
     ],
 )
 def test_bad_inputs_are_one_line_errors(argv, match, tmp_path, capsys, phantom_dir):

@@ -157,6 +157,8 @@ def test_per_frame_entities_have_one_row_per_frame(phantom_run) -> None:
         assert rrd.frames(entity) == list(range(n)), entity
     for entity in (p.md("mm"), p.r):  # sent as columns after the loop
         assert rrd.frames(entity) == list(range(n)), entity
+    assert rrd.frames(p.expected_error("mm")) == list(range(n))  # the expected error, mm
+    assert rrd.frames("/confidence/threshold_mm") == list(range(n))  # sent at the start
 
 
 def test_acquisition_time_timeline(phantom_run, phantom_dir: Path) -> None:
@@ -207,7 +209,8 @@ def test_blueprint_is_sent_with_the_recording(phantom_run) -> None:
     assert "/viewport" in paths
     assert any(path.endswith("overrides/methods/mrc/roadmap/visualizers") for path in paths)
     text = rrd.text()
-    for name in ("live · mrc", "reference", "configuration", "ms per stage", "MD (mm)"):
+    for name in ("live · mrc", "reference", "configuration", "ms per stage",
+                 "MD (mm) and expected error", "/methods/mrc/confidence/expected_error_mm"):
         assert name in text
     overrides = [c for c in rrd.blueprint_chunks
                  if "overrides/methods/mrc/roadmap/visualizers/" in c.entity_path]
