@@ -11,11 +11,14 @@ contrasted frames with about
 
 * the bare Lucas-Kanade tracking of the non-vascular corners (one direct
   ``cv2.calcOpticalFlowPyrLK`` call with the same parameters: the floor), and
-* ``Compensator.predict`` (tracking + prediction + GOF + mask mapping), per stage,
+* ``Compensator.predict`` (tracking + prediction + GOF + mask mapping), per stage, with
+  and without warm-started live tracking (``lk_live_warm_start``),
 
-interleaved frame by frame so both see the same machine state, and reports medians and
-their ratio. It also reports the learning time (tracking the contrasted frames and fitting)
-and the peak memory of the prediction loop as the number of frames grows.
+interleaved frame by frame so all see the same machine state, and reports medians and
+their ratios. With a forward-backward check (``--preset robust``) the bare floor is two
+LK passes (forward, then back to the reference), as the preset needs. It also reports the
+learning time (tracking the contrasted frames and fitting) and the peak memory of the
+prediction loop as the number of frames grows.
 """
 
 from __future__ import annotations
@@ -60,25 +63,39 @@ def bench_size(size: int, preset: str, repeats: int, n_frames: int) -> dict:
     lk = lk_parameters(cfg)
     pts = comp.nonvascular_corners.reshape(-1, 1, 2)
     ref = comp.reference_frame
+    # The same model with warm-started live tracking (lk_live_warm_start), predicted on the
+    # same frames in the same loop.
+    warm = Compensator.fit(
+        contrast,
+        ph.contrast_frames.index(ph.reference),
+        ph.reference_mask,
+        cfg.replace(lk_live_warm_start=True),
+    )
+    passes = 1 if cfg.fb_max_error is None else 2  # the forward-backward check tracks back
     live = [i for i in range(ph.frames.shape[0]) if i not in ph.contrast_frames]
-    bare, total, pyramid = [], [], []
-    stages = {"track_ms": [], "predict_ms": [], "gof_ms": [], "warp_ms": []}
+    bare, pyramid = [], []
+    total = {"cold": [], "warm": []}
+    stages = {v: {"track_ms": [], "predict_ms": [], "gof_ms": [], "warp_ms": []} for v in total}
     for _ in range(repeats):
+        warm.reset_live_tracking()
         for i in live:
             frame = ph.frames[i]
             t0 = time.perf_counter()
-            cv2.calcOpticalFlowPyrLK(ref, frame, pts, None, **lk)
+            nxt, _, _ = cv2.calcOpticalFlowPyrLK(ref, frame, pts, None, **lk)
+            if passes == 2:
+                cv2.calcOpticalFlowPyrLK(frame, ref, nxt, None, **lk)
             bare.append((time.perf_counter() - t0) * 1e3)
             # What reusing a prebuilt reference pyramid would save (OpenCV's Python binding
             # cannot pass one to calcOpticalFlowPyrLK).
             t0 = time.perf_counter()
             cv2.buildOpticalFlowPyramid(ref, lk["winSize"], lk["maxLevel"], withDerivatives=True)
             pyramid.append((time.perf_counter() - t0) * 1e3)
-            t0 = time.perf_counter()
-            pred = comp.predict(frame)
-            total.append((time.perf_counter() - t0) * 1e3)
-            for k in stages:
-                stages[k].append(getattr(pred.timings, k))
+            for variant, method in (("cold", comp), ("warm", warm)):
+                t0 = time.perf_counter()
+                pred = method.predict(frame)
+                total[variant].append((time.perf_counter() - t0) * 1e3)
+                for k, values in stages[variant].items():
+                    values.append(getattr(pred.timings, k))
 
     # Memory of the prediction loop keeping every roadmap (what a run holds), by frame count.
     memory = {}
@@ -96,11 +113,15 @@ def bench_size(size: int, preset: str, repeats: int, n_frames: int) -> dict:
         "n_vascular": len(comp.vascular_corners),
         "n_nonvascular": len(comp.nonvascular_corners),
         "n_pairs": comp.model.n_pairs,
+        "lk_passes": passes,
         "bare_lk_ms": _median(bare),
         "reference_pyramid_ms": _median(pyramid),
-        "predict_total_ms": _median(total),
-        "ratio_total_over_lk": _median(total) / _median(bare),
-        "stages_ms": {k: _median(v) for k, v in stages.items()},
+        "predict_total_ms": _median(total["cold"]),
+        "ratio_total_over_lk": _median(total["cold"]) / _median(bare),
+        "stages_ms": {k: _median(v) for k, v in stages["cold"].items()},
+        "warm_predict_total_ms": _median(total["warm"]),
+        "warm_ratio_total_over_lk": _median(total["warm"]) / _median(bare),
+        "warm_stages_ms": {k: _median(v) for k, v in stages["warm"].items()},
         "learning_ms": _median([(a + b) * 1e3 for a, b in learn]),
         "fit_ms": _median([b * 1e3 for _, b in learn]),
         "k_contrast": len(ph.contrast_frames),
@@ -119,22 +140,29 @@ def main() -> None:
     print(f"# {platform.processor() or platform.machine()}, {cv2.getNumThreads()} OpenCV threads")
     results = [bench_size(s, args.preset, args.repeats, args.frames) for s in args.sizes]
     for r in results:
-        st = r["stages_ms"]
         print(
             f"{r['size']}x{r['size']} {r['preset']}: Nv={r['n_vascular']} "
             f"Nn={r['n_nonvascular']} pairs={r['n_pairs']}\n"
-            f"  bare LK {r['bare_lk_ms']:.2f} ms, predict {r['predict_total_ms']:.2f} ms "
-            f"(x{r['ratio_total_over_lk']:.2f} the bare LK); building the reference pyramid "
-            f"{r['reference_pyramid_ms']:.2f} ms\n"
-            f"  = track {st['track_ms']:.2f} + predict {st['predict_ms']:.2f} "
-            f"+ GOF {st['gof_ms']:.2f} + warp {st['warp_ms']:.2f}\n"
+            f"  bare LK from scratch ({r['lk_passes']} pass(es)) {r['bare_lk_ms']:.2f} ms; "
+            f"building the reference pyramid {r['reference_pyramid_ms']:.2f} ms"
+        )
+        for label, key in (("predict", ""), ("predict, lk_live_warm_start", "warm_")):
+            st = r[f"{key}stages_ms"]
+            print(
+                f"  {label} {r[f'{key}predict_total_ms']:.2f} ms "
+                f"(x{r[f'{key}ratio_total_over_lk']:.2f} the bare LK) "
+                f"= track {st['track_ms']:.2f} + predict {st['predict_ms']:.2f} "
+                f"+ GOF {st['gof_ms']:.2f} + warp {st['warp_ms']:.2f}"
+            )
+        print(
             f"  learning {r['learning_ms']:.1f} ms "
             f"(fit {r['fit_ms']:.2f} ms, k={r['k_contrast']})\n"
             f"  peak MiB by live frames kept {r['peak_mib_by_frames']}"
         )
     if len(results) > 1:
-        ratio = results[1]["predict_total_ms"] / results[0]["predict_total_ms"]
-        print(f"1024/512 predict time ratio: {ratio:.2f}")
+        for key in ("", "warm_"):
+            ratio = results[1][f"{key}predict_total_ms"] / results[0][f"{key}predict_total_ms"]
+            print(f"1024/512 {key or 'cold_'}predict time ratio: {ratio:.2f}")
     if args.json:
         with open(args.json, "w") as fh:
             json.dump(results, fh, indent=2)

@@ -76,7 +76,16 @@ class MRCConfig:
         (points that fail are tracked again from scratch): the same LK estimate, found
         with less work.
     lk_warm_max_level : int
-        Pyramid levels of a warm-started track.
+        Pyramid levels of a warm-started track (contrasted and live frames).
+    lk_live_warm_start : bool
+        Not in the paper (False). Each live frame is still tracked from the reference (the
+        paper's estimate, no drift) but starts from the previous live frame's tracks with
+        ``lk_warm_max_level`` pyramid levels; points that fail (LK status, the image
+        border, the forward-backward check) are tracked again with the full pyramid. With
+        ``fb_max_error`` the backward pass is warm-started too (from the reference
+        positions). Makes ``predict`` depend on the order of the frames: the first live
+        frame, a frame after a lost one, and a frame after ``reset_live_tracking()`` start
+        cold (:class:`~mrc.engine.compensator.LiveCornerTracking`).
     rho_th : float
         Pearson threshold of Algorithm 1 (paper: 0.9).
     gof : bool
@@ -147,6 +156,7 @@ class MRCConfig:
     fb_max_error: float | None = None
     lk_warm_start: bool = False
     lk_warm_max_level: int = 1
+    lk_live_warm_start: bool = False
     rho_th: float = 0.9
     gof: bool = True
     gof_sigma: float = 3.0
@@ -212,8 +222,10 @@ class MRCConfig:
                 "MRCConfig: min_distance, lk_epsilon and warp_sigma_px must be > 0, got "
                 f"{self.min_distance!r}, {self.lk_epsilon!r}, {self.warp_sigma_px!r}"
             )
-        if not isinstance(self.fallback, bool):
-            raise InputError(f"MRCConfig.fallback: expected True or False, got {self.fallback!r}")
+        for name in ("fallback", "lk_warm_start", "lk_live_warm_start"):
+            value = getattr(self, name)
+            if not isinstance(value, bool):
+                raise InputError(f"MRCConfig.{name}: expected True or False, got {value!r}")
         floor = self.fallback_rho_floor
         if floor is not None and (
             isinstance(floor, bool)

@@ -145,6 +145,47 @@ def test_baselines_have_no_pair_spread(small_phantom):
         assert spread.shape == (len(method.vascular_corners),) and np.isnan(spread).all()
 
 
+def test_live_warm_start_keeps_the_previous_tracks_and_starts_cold_after_a_loss(small_phantom):
+    ph = small_phantom
+    cf = list(ph.contrast_frames)
+    live = [i for i in range(len(ph.frames)) if i not in cf]
+    args = (ph.frames[cf], cf.index(ph.reference), ph.reference_mask)
+    for preset in ("paper", "robust"):
+        cold = Compensator.fit(*args, MRCConfig.preset(preset))
+        warm = Compensator.fit(*args, MRCConfig.preset(preset).replace(lk_live_warm_start=True))
+        calls = []
+        track = warm._tracker.track
+
+        def spy(frame, points, *, track=track, calls=calls, **kw):
+            calls.append(kw.get("initial") is not None)
+            return track(frame, points, **kw)
+
+        warm._tracker.track = spy
+        diffs, first_calls = [], []
+        for i in live:
+            calls.clear()
+            a, b = cold.predict(ph.frames[i]), warm.predict(ph.frames[i])
+            first_calls.append(calls[0])  # later calls are the cold retries of failed points
+            both = a.vascular_valid & b.vascular_valid
+            diffs.append(np.median(np.abs(a.vascular_flow[both] - b.vascular_flow[both])))
+        assert first_calls == [False] + [True] * (len(live) - 1), preset  # cold, then warm
+        assert cold._live_previous is None  # without the option: no state
+        if preset == "robust":
+            # The paper's preset lets badly tracked points in, which a warm start may
+            # settle elsewhere; the forward-backward check removes them.
+            # per frame, median over the corners
+            assert np.median(diffs) < 0.05 and max(diffs) < 0.2, diffs
+        lost = warm.predict(np.zeros_like(ph.frames[0]))
+        assert lost.lost and warm._live_previous is None
+        calls.clear()
+        warm.predict(ph.frames[live[-1]])
+        assert calls[0] is False  # after a lost frame: cold
+        warm.reset_live_tracking()
+        calls.clear()
+        warm.predict(ph.frames[live[-1]])
+        assert calls[0] is False
+
+
 def test_lost_tracking_is_reported_not_drawn(small_phantom):
     ph = small_phantom
     cf = list(ph.contrast_frames)

@@ -33,6 +33,8 @@ def test_robust_differs_only_by_named_options():
         ({"min_valid_vascular_fraction": 2.0}, "fraction"),
         ({"no_such_field": 1}, "no parameter"),
         ({"fallback": "yes"}, "MRCConfig.fallback:"),
+        ({"lk_warm_start": 1}, "MRCConfig.lk_warm_start: expected True or False"),
+        ({"lk_live_warm_start": "on"}, "MRCConfig.lk_live_warm_start: expected True or False"),
         ({"fallback_rho_floor": 1.0}, "fallback_rho_floor"),
         ({"fallback_rho_floor": float("nan")}, "fallback_rho_floor"),
         ({"fallback_max_pairs": 0}, "fallback_max_pairs"),

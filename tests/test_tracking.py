@@ -91,3 +91,84 @@ def test_track_contrasted_follows_every_frame_from_the_reference(tex, warm):
     for m, shift in enumerate(shifts):
         assert tracked[m].mean() > 0.95
         np.testing.assert_allclose(np.median(flows[m][tracked[m]], axis=0), shift, atol=0.1)
+
+
+class _CallLog:
+    """A ReferenceTracker that records how each ``track`` call was made."""
+
+    def __init__(self, tracker):
+        self._tracker = tracker
+        self.warm_max_level = tracker.warm_max_level
+        self.live_warm_max_level = tracker.live_warm_max_level
+        self.calls = []
+        self.backward_from_step = []
+
+    def track(self, frame, points, *, initial=None, max_level=None, backward_from_step=False):
+        self.calls.append((len(points), initial is not None, max_level))
+        self.backward_from_step.append(backward_from_step)
+        return self._tracker.track(
+            frame,
+            points,
+            initial=initial,
+            max_level=max_level,
+            backward_from_step=backward_from_step,
+        )
+
+
+@pytest.mark.parametrize("fb", [None, 1.0], ids=["paper", "fb"])
+def test_track_live_warm_starts_from_the_previous_frame(tex, fb):
+    from mrc.engine.tracking import track_live
+
+    config = MRCConfig.paper().replace(lk_live_warm_start=True, fb_max_error=fb)
+    ref = shifted(tex, 0.0, 0.0, SIZE)
+    log = _CallLog(ReferenceTracker(ref, config))
+    assert log.live_warm_max_level == config.lk_warm_max_level
+    first = track_live(log, shifted(tex, 3.0, -2.0, SIZE), _grid())  # no previous: cold
+    assert log.calls == [(len(_grid()), False, None)]
+    frame = shifted(tex, 3.5, -2.5, SIZE)
+    warm = track_live(log, frame, _grid(), first)
+    assert log.calls[1] == (len(_grid()), True, config.lk_warm_max_level)
+    assert log.backward_from_step[1]  # the backward pass does not start at its answer
+    cold = ReferenceTracker(ref, config).track(frame, _grid())
+    ok = warm.tracked & cold.tracked
+    assert ok.mean() > 0.95
+    np.testing.assert_allclose(warm.points[ok], cold.points[ok], atol=0.05)
+    # Still measured from the reference: the flow is the whole shift, not the step.
+    np.testing.assert_allclose(np.median(warm.flow[ok], axis=0), (3.5, -2.5), atol=0.1)
+
+
+def test_track_live_retries_failed_points_with_the_full_pyramid(tex):
+    from mrc.engine.tracking import TrackResult, track_live
+
+    config = MRCConfig.paper().replace(lk_live_warm_start=True, lk_warm_max_level=0)
+    log = _CallLog(ReferenceTracker(shifted(tex, 0.0, 0.0, SIZE), config))
+    frame = shifted(tex, 6.0, 4.0, SIZE)
+    pts = _grid()
+    good = log._tracker.track(frame, pts)
+    # A previous frame whose tracks of the first 10 points lay outside the image (a
+    # one-level pass from there fails) and which lost 5 others: those 15 are tracked from
+    # scratch, the 5 lost ones without a warm try.
+    wrong = good.points.copy()
+    wrong[:10] = -40.0
+    was_tracked = good.tracked.copy()
+    was_tracked[10:15] = False
+    previous = TrackResult(wrong, wrong - pts, was_tracked)
+    res = track_live(log, frame, pts, previous)
+    assert log.calls[0] == (len(pts) - 5, True, 0)
+    assert len(log.calls) == 2 and log.calls[1][1:] == (False, None)
+    assert 15 <= log.calls[1][0] < len(pts) // 2
+    assert res.tracked.mean() > 0.95
+    np.testing.assert_allclose(np.median(res.flow[res.tracked], axis=0), (6.0, 4.0), atol=0.1)
+
+
+def test_track_live_is_cold_without_the_option(tex):
+    from mrc.engine.tracking import track_live
+
+    tracker = ReferenceTracker(shifted(tex, 0.0, 0.0, SIZE))
+    assert tracker.live_warm_max_level is None
+    log = _CallLog(tracker)
+    frame = shifted(tex, 2.0, 1.0, SIZE)
+    first = track_live(log, frame, _grid())
+    again = track_live(log, frame, _grid(), first)
+    assert [c[1:] for c in log.calls] == [(False, None), (False, None)]
+    assert np.array_equal(first.points, again.points)

@@ -52,7 +52,7 @@ class DenseTracker:
 
     Each call computes the flow reference -> frame at every pixel and reads it at the
     points' nearest pixels; a point is tracked where that flow is finite. DIS takes no
-    warm start (``warm_max_level`` is None).
+    warm start (``warm_max_level`` and ``live_warm_max_level`` are None).
 
     Parameters
     ----------
@@ -64,6 +64,7 @@ class DenseTracker:
     """
 
     warm_max_level: int | None = None
+    live_warm_max_level: int | None = None
 
     def __init__(self, reference: np.ndarray) -> None:
         self.reference = check_image(reference, "reference", dtype=np.uint8)
@@ -81,9 +82,10 @@ class DenseTracker:
         *,
         initial: np.ndarray | None = None,
         max_level: int | None = None,
+        backward_from_step: bool = False,
     ) -> TrackResult:
-        """The dense flow at ``points`` ``(N, 2)``; ``initial``/``max_level`` are refused."""
-        if initial is not None or max_level is not None:
+        """The dense flow at ``points`` ``(N, 2)``; the warm-start arguments are refused."""
+        if initial is not None or max_level is not None or backward_from_step:
             raise InputError("DenseTracker.track: DIS takes no initial guess nor max_level")
         pts = check_shape(points, "points", (None, 2), layout="(N, 2)").astype(np.float32)
         idx = np.rint(pts).astype(np.int64)

@@ -30,7 +30,13 @@ from mrc.engine.predict import (
     too_few_predicted,
     too_few_tracked,
 )
-from mrc.engine.tracking import PointTracker, ReferenceTracker, track_contrasted
+from mrc.engine.tracking import (
+    PointTracker,
+    ReferenceTracker,
+    TrackResult,
+    track_contrasted,
+    track_live,
+)
 from mrc.engine.warp import MaskMapper
 from mrc.engine.window import IntensityWindow
 from mrc.errors import ModelError
@@ -211,6 +217,13 @@ class LiveCornerTracking:
     and ``predict_from_flow(flow, tracked, track_ms=..., t_start=...)`` makes the roadmap.
     A subclass provides ``window``, ``reference_mask``, ``nonvascular_corners``, the
     tracker ``_tracker`` and ``predict_from_flow``.
+
+    With ``config.lk_live_warm_start`` (not in the paper; the tracker's
+    ``live_warm_max_level``) the tracks of the last predicted frame are kept as state and
+    the next frame's tracking starts from them (:func:`~mrc.engine.tracking.track_live`):
+    ``predict`` then depends on the order of the frames it is given (predict them in
+    acquisition order). The first frame, a frame after a lost one and a frame after
+    :meth:`reset_live_tracking` start cold. Without the option ``predict`` keeps no state.
     """
 
     window: IntensityWindow
@@ -218,14 +231,29 @@ class LiveCornerTracking:
     nonvascular_corners: np.ndarray
     _tracker: PointTracker
     predict_from_flow: Callable[..., Prediction]
+    _live_previous: TrackResult | None = None
 
     def predict(self, frame: np.ndarray) -> Prediction:
         """Roadmap of a live frame ``(H, W)``, the dtype family of the contrasted frames."""
         t0 = time.perf_counter()
         frame8 = check_live_frame(frame, self.reference_mask.shape, self.window)
-        res = self._tracker.track(frame8, self.nonvascular_corners)
+        warm = getattr(self._tracker, "live_warm_max_level", None) is not None
+        res = track_live(
+            self._tracker, frame8, self.nonvascular_corners, self._live_previous if warm else None
+        )
         t1 = time.perf_counter()
-        return self.predict_from_flow(res.flow, res.tracked, track_ms=(t1 - t0) * 1e3, t_start=t0)
+        pred = self.predict_from_flow(res.flow, res.tracked, track_ms=(t1 - t0) * 1e3, t_start=t0)
+        if warm:
+            self._live_previous = None if pred.lost else res
+        return pred
+
+    def reset_live_tracking(self) -> None:
+        """Forget the previous live frame: the next :meth:`predict` tracks it cold.
+
+        Only matters with ``config.lk_live_warm_start`` (e.g. before jumping to a frame
+        that does not follow the last one predicted).
+        """
+        self._live_previous = None
 
 
 class Compensator(LiveCornerTracking):

@@ -14,7 +14,14 @@ import numpy as np
 from mrc.config import MRCConfig
 from mrc.engine.checks import check_image, check_shape
 
-__all__ = ["PointTracker", "ReferenceTracker", "TrackResult", "lk_parameters", "track_contrasted"]
+__all__ = [
+    "PointTracker",
+    "ReferenceTracker",
+    "TrackResult",
+    "lk_parameters",
+    "track_contrasted",
+    "track_live",
+]
 
 
 @dataclass(frozen=True)
@@ -65,11 +72,15 @@ class PointTracker(Protocol):
     Attributes
     ----------
     warm_max_level : int or None
-        Pyramid levels of a warm-started track; None when the tracker is never warm-started
-        (then ``track`` is called without ``initial`` or ``max_level``).
+        Pyramid levels of a warm-started track of the contrasted frames; None when they
+        are never warm-started (then ``track`` is called without ``initial`` or
+        ``max_level``).
+    live_warm_max_level : int or None
+        The same for live frames (:func:`track_live`).
     """
 
     warm_max_level: int | None
+    live_warm_max_level: int | None
 
     def track(
         self,
@@ -78,6 +89,7 @@ class PointTracker(Protocol):
         *,
         initial: np.ndarray | None = None,
         max_level: int | None = None,
+        backward_from_step: bool = False,
     ) -> TrackResult:  # pragma: no cover - protocol
         """Track reference ``points`` ``(N, 2)`` into ``frame`` ``(H, W)`` uint8."""
         ...
@@ -122,11 +134,21 @@ class ReferenceTracker:
         self.reference = reference
         self.config = config or MRCConfig.paper()
         self._lk = lk_parameters(self.config)
+        # One keyword set per pyramid depth, built once (no per-call dict).
+        self._lk_by_level = {
+            level: {**self._lk, "maxLevel": level}
+            for level in {self.config.lk_max_level, self.config.lk_warm_max_level}
+        }
 
     @property
     def warm_max_level(self) -> int | None:
         """``config.lk_warm_max_level`` with ``config.lk_warm_start``, else None."""
         return self.config.lk_warm_max_level if self.config.lk_warm_start else None
+
+    @property
+    def live_warm_max_level(self) -> int | None:
+        """``config.lk_warm_max_level`` with ``config.lk_live_warm_start``, else None."""
+        return self.config.lk_warm_max_level if self.config.lk_live_warm_start else None
 
     def track(
         self,
@@ -135,6 +157,7 @@ class ReferenceTracker:
         *,
         initial: np.ndarray | None = None,
         max_level: int | None = None,
+        backward_from_step: bool = False,
     ) -> TrackResult:
         """Track reference ``points`` into ``frame``.
 
@@ -150,6 +173,13 @@ class ReferenceTracker:
         max_level : int, optional
             Pyramid levels for this call (default ``config.lk_max_level``); a good initial
             guess needs fewer.
+        backward_from_step : bool
+            With ``initial`` and the forward-backward check: the backward pass starts from
+            the tracked positions moved back by the initial flow (``initial - points``),
+            so it starts as far from its answer as the forward pass did. By default it
+            starts at the reference points, its own answer, which lets tracks in flat
+            texture pass the check (live warm start, :func:`track_live`, measured on the
+            realistic phantom); the contrasted frames' warm start keeps the default.
 
         Returns
         -------
@@ -165,9 +195,8 @@ class ReferenceTracker:
         if n == 0:
             empty = np.empty((0, 2), np.float32)
             return TrackResult(empty, empty.copy(), np.zeros(0, bool))
-        lk = dict(self._lk)
-        if max_level is not None:
-            lk["maxLevel"] = int(max_level)
+        level = self.config.lk_max_level if max_level is None else int(max_level)
+        lk = self._lk_by_level.get(level) or {**self._lk, "maxLevel": level}
         if initial is None:
             nxt, status, _ = cv2.calcOpticalFlowPyrLK(self.reference, frame, pts, None, **lk)
         else:
@@ -182,11 +211,17 @@ class ReferenceTracker:
         tracked &= (nxt[:, 0] >= 0) & (nxt[:, 0] <= w - 1) & (nxt[:, 1] >= 0) & (nxt[:, 1] <= h - 1)
         fb = None
         if self.config.fb_max_error is not None:
+            if initial is None:
+                back_guess = None
+            elif backward_from_step:
+                back_guess = nxt.reshape(-1, 1, 2) - (guess - pts)
+            else:
+                back_guess = pts.copy()
             back, status_b, _ = cv2.calcOpticalFlowPyrLK(
                 frame,
                 self.reference,
                 nxt.reshape(-1, 1, 2),
-                None if initial is None else pts.copy(),
+                back_guess,
                 flags=0 if initial is None else cv2.OPTFLOW_USE_INITIAL_FLOW,
                 **lk,
             )
@@ -256,7 +291,7 @@ def track_contrasted(
         for m in order:
             frame8 = np.ascontiguousarray(frames8[m])
             if warm is not None and previous is not None:
-                res = _warm_track(tracker, frame8, pts, previous, warm)
+                res = _warm_track(tracker, frame8, pts, previous.points, warm)
             else:
                 res = tracker.track(frame8, pts)
             flows[m], tracked[m] = res.flow, res.tracked
@@ -270,15 +305,100 @@ def _check_points32(points: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(pts, dtype=np.float32)
 
 
+def track_live(
+    tracker: PointTracker,
+    frame8: np.ndarray,
+    points: np.ndarray,
+    previous: TrackResult | None = None,
+) -> TrackResult:
+    """Track reference ``points`` into a live frame, warm-started when the tracker says so.
+
+    Every live frame is tracked from the reference (the paper's estimate: no drift). When
+    ``tracker.live_warm_max_level`` is set (``config.lk_live_warm_start``) and the previous
+    live frame's :class:`TrackResult` is given, the points it tracked start where it found
+    them, with that many pyramid levels; with the forward-backward check the backward pass
+    starts from the tracked positions moved back by the previous flow (as far from its
+    answer as the forward pass: starting it at the reference points, its own answer, let
+    tracks in flat texture pass the check and cost the robust preset 50 % MD on a realistic
+    phantom). The points the previous frame lost and those the warm pass fails (LK
+    status, the image border, the forward-backward check) are tracked from scratch with
+    the full pyramid, as :func:`track_contrasted` does.
+
+    Parameters
+    ----------
+    tracker : PointTracker
+    frame8 : ndarray, shape (H, W), uint8
+        The live frame, windowed.
+    points : ndarray, shape (N, 2), float32
+        Reference positions ``(x, y)``.
+    previous : TrackResult, optional
+        The previous live frame's tracks of the same points (None: cold).
+
+    Returns
+    -------
+    TrackResult
+
+    Convention
+    ----------
+    ``(x, y)`` pixels, origin top-left; flows go reference -> frame.
+
+    Examples
+    --------
+    >>> rng = np.random.default_rng(0)
+    >>> ref = cv2.GaussianBlur(rng.integers(0, 255, (128, 128)).astype(np.uint8), (0, 0), 2)
+    >>> tracker = ReferenceTracker(ref, MRCConfig.paper().replace(lk_live_warm_start=True))
+    >>> pts = np.array([[64.0, 64.0]], np.float32)
+    >>> first = track_live(tracker, np.roll(ref, 2, axis=1), pts)           # cold
+    >>> second = track_live(tracker, np.roll(ref, 3, axis=1), pts, first)   # warm
+    >>> bool(np.abs(second.flow - [3.0, 0.0]).max() < 0.05), bool(second.tracked[0])
+    (True, True)
+    """
+    level = tracker.live_warm_max_level
+    if level is None or previous is None or len(previous.points) != len(points):
+        return tracker.track(frame8, points)
+    pts = _check_points32(points)
+    warm = np.flatnonzero(previous.tracked)
+    if warm.size == 0:
+        return tracker.track(frame8, pts)
+    res = tracker.track(
+        frame8,
+        pts[warm],
+        initial=previous.points[warm],
+        max_level=level,
+        backward_from_step=True,
+    )
+    # Points the previous frame lost, and those the warm pass fails, start from scratch.
+    retry = np.ones(len(pts), bool)
+    retry[warm[res.tracked]] = False
+    return _merge(res, warm, tracker.track(frame8, pts[retry]), np.flatnonzero(retry))
+
+
+def _merge(
+    first: TrackResult, first_idx: np.ndarray, second: TrackResult, second_idx: np.ndarray
+) -> TrackResult:
+    """One TrackResult of ``first`` at ``first_idx`` overwritten by ``second`` at ``second_idx``."""
+    n = len(first_idx) + int(np.count_nonzero(~np.isin(second_idx, first_idx)))
+    points = np.zeros((n, 2), np.float32)
+    flow = np.zeros((n, 2), np.float32)
+    tracked = np.zeros(n, bool)
+    has_fb = first.fb_error is not None and second.fb_error is not None
+    fb = np.full(n, np.inf, np.float32) if has_fb else None
+    for res, idx in ((first, first_idx), (second, second_idx)):
+        points[idx], flow[idx], tracked[idx] = res.points, res.flow, res.tracked
+        if fb is not None:
+            fb[idx] = res.fb_error
+    return TrackResult(points=points, flow=flow, tracked=tracked, fb_error=fb)
+
+
 def _warm_track(
     tracker: PointTracker,
     frame8: np.ndarray,
     points: np.ndarray,
-    previous: TrackResult,
+    initial: np.ndarray,
     max_level: int,
 ) -> TrackResult:
-    """Track from the neighbouring frame's positions; failures are tracked from scratch."""
-    res = tracker.track(frame8, points, initial=previous.points, max_level=max_level)
+    """Track from ``initial`` positions (N, 2); the failures are tracked from scratch."""
+    res = tracker.track(frame8, points, initial=initial, max_level=max_level)
     retry = ~res.tracked
     if not retry.any():
         return res
