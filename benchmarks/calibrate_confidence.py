@@ -30,6 +30,7 @@ import argparse
 import csv
 import datetime as dt
 import gzip
+import io
 import json
 import os
 import sys
@@ -277,15 +278,22 @@ def main(argv: list[str] | None = None) -> int:
         allrows = split["train"] + split["heldout"]
         args.frames_csv.parent.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(dir=args.frames_csv.parent, suffix=".partial")
-        os.close(fd)
-        opener = gzip.open if args.frames_csv.suffix == ".gz" else open
-        # mtime=0: the same rows give the same bytes.
-        kw = {"mtime": 0} if opener is gzip.open else {}
-        with opener(tmp, "wt", newline="", encoding="utf-8", **kw) as fh:
-            w = csv.DictWriter(fh, fieldnames=list(allrows[0]))
-            w.writeheader()
-            w.writerows(allrows)
-        os.replace(tmp, args.frames_csv)
+        try:
+            with os.fdopen(fd, "wb") as raw:
+                # mtime=0: the same rows give the same bytes (gzip.open takes no mtime).
+                binary = (
+                    gzip.GzipFile(fileobj=raw, mode="wb", mtime=0)
+                    if args.frames_csv.suffix == ".gz"
+                    else raw
+                )
+                with io.TextIOWrapper(binary, encoding="utf-8", newline="") as fh:
+                    w = csv.DictWriter(fh, fieldnames=list(allrows[0]))
+                    w.writeheader()
+                    w.writerows(allrows)
+            os.replace(tmp, args.frames_csv)
+        finally:
+            if os.path.exists(tmp):
+                os.remove(tmp)
     print(json.dumps(doc, indent=2))
     print(f"wall {time.perf_counter() - t0:.0f} s", file=sys.stderr)
     return 0
