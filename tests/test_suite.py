@@ -433,7 +433,7 @@ def test_confidence_report(stress_suite, tmp_path):
     assert plain.split("### Table III")[1] == text.split("### Table III")[1]
     conf = text.split(start)[1].split("### Table III")[0]
     assert "syn-0+shift" not in plain and "`<sequence>+<case>`" in conf
-    assert "| static | n/a | n/a |" in conf
+    assert "| static | all | n/a | n/a |" in conf
     assert "| mrc | shift |" in conf and "| mrc | clean |" in conf
     assert "Per case" not in plain and "![Expected vs true error]" in plain
     write_reports(stress_suite, tmp_path, command="c", machine="m")
@@ -458,7 +458,7 @@ def test_confidence_report(stress_suite, tmp_path):
 def test_no_expected_error_no_calibration_plot(reports):
     # static and crd only (the suite fixture): every confidence cell is n/a, no figure
     text = (reports / "RESULTS.md").read_text()
-    assert "| crd | n/a | n/a | n/a |" in text and "Expected vs true error" not in text
+    assert "| crd | all | n/a | n/a |" in text and "Expected vs true error" not in text
     assert not (reports / "figures/confidence_calibration.png").exists()
     assert not (reports / "results/confidence_frames.csv").exists()
 
@@ -479,3 +479,27 @@ def test_cli_stress_option(tmp_path, capfd):
     bad = _parser().parse_args(["evaluate-suite", "--out", str(tmp_path), "--stress", "x"])
     with pytest.raises(InputError, match=r"^--stress: unknown failure case 'x'"):
         bad.func(bad)
+
+
+def test_held_out_rows_leave_out_the_calibration_seeds(stress_suite, tmp_path):
+    # syn-0 trained the shipped calibrations: no held-out row
+    text = render_markdown(stress_suite, command="c", machine="m")
+    assert "synthetic seeds 0-5" in text and "| mrc | held-out |" not in text
+    # the same runs as if they came from seed 7 (never seen): held-out is everything
+    as_seven = dataclasses.replace(
+        stress_suite,
+        sequences=tuple(dataclasses.replace(s, seed=7) for s in stress_suite.sequences),
+        stress_sequences=tuple(dataclasses.replace(s, seed=7)
+                               for s in stress_suite.stress_sequences))
+    write_reports(as_seven, tmp_path, command="c", machine="m")
+    rows = {(r["method"], r["case"]): r for r in _read_csv(tmp_path / "results/confidence.csv")}
+    assert {k: v for k, v in rows[("mrc", "held-out")].items() if k != "case"} == {
+        k: v for k, v in rows[("mrc", "all")].items() if k != "case"}
+    # only the clean sequence held out: its live frames alone
+    clean_only = dataclasses.replace(
+        stress_suite,
+        sequences=tuple(dataclasses.replace(s, seed=7) for s in stress_suite.sequences))
+    write_reports(clean_only, tmp_path, command="c", machine="m")
+    rows = {(r["method"], r["case"]): r for r in _read_csv(tmp_path / "results/confidence.csv")}
+    assert rows[("mrc", "held-out")]["frames"] == rows[("mrc", "clean")]["frames"]
+    assert "| mrc | held-out |" in (tmp_path / "RESULTS.md").read_text()

@@ -26,7 +26,7 @@ import io
 import math
 import os
 import platform
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -459,11 +459,41 @@ def _case_frames(info: SequenceInfo, res: VariantResult) -> np.ndarray:
     return np.isin(res.frames, info.stressed_frames)
 
 
-def _confidence_pool(result: SuiteResult, label: str) -> dict[str, dict[str, np.ndarray]]:
+def _calibration_seeds() -> dict[str, set[int]]:
+    """Phantom seeds the shipped calibrations were fitted on, by kind (``synthetic``,
+    ``realistic``), read from their ``source`` (``--train-seeds A-B --train-realistic
+    C-D``)."""
+    import re
+
+    from mrc.confidence import load_calibration
+    from mrc.experiments.suite import parse_seeds
+
+    seeds: dict[str, set[int]] = {"synthetic": set(), "realistic": set()}
+    for cal in load_calibration().values():
+        for kind, flag in (("synthetic", "--train-seeds"), ("realistic", "--train-realistic")):
+            found = re.search(rf"{flag} (\S+)", cal.source or "")
+            if found:
+                seeds[kind].update(parse_seeds(found.group(1).rstrip(";"), flag))
+    return seeds
+
+
+def _held_out(info: SequenceInfo, trained: dict[str, set[int]]) -> bool:
+    """A phantom seed the calibrations never saw (folders: unknown, so not held out)."""
+    return info.seed is not None and info.seed not in trained.get(info.kind, set())
+
+
+def _confidence_pool(
+    result: SuiteResult,
+    label: str,
+    keep: Callable[[SequenceInfo], bool] | None = None,
+) -> dict[str, dict[str, np.ndarray]]:
     """Per case (``"clean"`` and each failure kind): pooled ``md``, ``expected``,
-    ``flagged`` and ``lost`` of ``label`` over the runs in mm."""
+    ``flagged`` and ``lost`` of ``label`` over the runs in mm (of the sequences ``keep``
+    accepts)."""
     pools: dict[str, dict[str, list[np.ndarray]]] = {}
     for info in (*result.sequences, *result.stress_sequences):
+        if keep is not None and not keep(info):
+            continue
         res = result.get(info.name, label)
         if res is None or not res.ok or res.unit != "mm" or res.expected_error.size == 0:
             continue
@@ -477,11 +507,20 @@ def _confidence_pool(result: SuiteResult, label: str) -> dict[str, dict[str, np.
     return {case: {k: np.concatenate(v) for k, v in p.items()} for case, p in pools.items()}
 
 
+def _pooled_scores(pools: dict[str, dict[str, np.ndarray]]) -> dict[str, float]:
+    every = {k: np.concatenate([p[k] for p in pools.values()]) for k in
+             ("md", "expected", "flagged", "lost")}
+    return {**confidence_scores(every["md"], every["expected"], every["flagged"]),
+            "lost": int(every["lost"].sum())}
+
+
 def _confidence_rows(result: SuiteResult) -> list[tuple[str, str, dict[str, float] | None]]:
     """``(method, case, scores)``: ``"all"`` for every method of the tables (scores None
-    without an expected error), then each case of the methods that have one."""
+    without an expected error) and ``"held-out"`` (the phantom seeds the calibrations were
+    not fitted on) for those with one, then each case of the methods that have one."""
     rows: list[tuple[str, str, dict[str, float] | None]] = []
     per_case: list[tuple[str, str, dict[str, float] | None]] = []
+    trained = _calibration_seeds()
     for lab in result.methods:
         if not _has_expected_error(result, lab):
             rows.append((lab, "all", None))
@@ -490,11 +529,10 @@ def _confidence_rows(result: SuiteResult) -> list[tuple[str, str, dict[str, floa
         if not pools:
             rows.append((lab, "all", None))
             continue
-        every = {k: np.concatenate([p[k] for p in pools.values()]) for k in
-                 ("md", "expected", "flagged", "lost")}
-        rows.append((lab, "all", {**confidence_scores(every["md"], every["expected"],
-                                                      every["flagged"]),
-                                  "lost": int(every["lost"].sum())}))
+        rows.append((lab, "all", _pooled_scores(pools)))
+        held = _confidence_pool(result, lab, lambda info: _held_out(info, trained))
+        if held:
+            rows.append((lab, "held-out", _pooled_scores(held)))
         for case, p in pools.items():
             per_case.append((lab, case, {**confidence_scores(p["md"], p["expected"],
                                                              p["flagged"]),
@@ -549,9 +587,16 @@ def _confidence_lines(result: SuiteResult, figure: str | None) -> list[str]:
             "calibration yet); `-`: no such frame."]
     if result.stress_sequences:
         head += ["", _stress_description(result)]
-    table = [[lab, *_confidence_cells(sc)] for lab, case, sc in rows if case == "all"]
-    parts = [*head, "", _md_table(["method", *_CONF_COLUMNS], table)]
-    cases = [(lab, case, sc) for lab, case, sc in rows if case != "all"]
+    trained = _calibration_seeds()
+    seen = ", ".join(f"{kind} seeds {_seed_text(sorted(v))}" for kind, v in trained.items() if v)
+    if seen:
+        head += ["", f"The shipped calibrations were fitted on phantoms of this suite's kind "
+                 f"({seen}; `mrc/data/confidence.json`): rows `all` include those sequences, "
+                 f"rows `held-out` only the phantom seeds they never saw."]
+    main = ("all", "held-out")
+    table = [[lab, case, *_confidence_cells(sc)] for lab, case, sc in rows if case in main]
+    parts = [*head, "", _md_table(["method", "sequences", *_CONF_COLUMNS], table)]
+    cases = [(lab, case, sc) for lab, case, sc in rows if case not in main]
     if result.stress_sequences and cases:
         parts += ["", "Per case (clean: the live frames of the sequences as they are; a "
                   "failure case: its stressed frames; lost frames have no roadmap and are "
@@ -562,6 +607,18 @@ def _confidence_lines(result: SuiteResult, figure: str | None) -> list[str]:
     if figure is not None:
         parts += ["", f"![Expected vs true error]({figure})"]
     return parts
+
+
+def _seed_text(seeds: Sequence[int]) -> str:
+    """``[0, 1, 2, 5]`` -> ``"0-2, 5"``."""
+    parts, i = [], 0
+    while i < len(seeds):
+        j = i
+        while j + 1 < len(seeds) and seeds[j + 1] == seeds[j] + 1:
+            j += 1
+        parts.append(str(seeds[i]) if i == j else f"{seeds[i]}-{seeds[j]}")
+        i = j + 1
+    return ", ".join(parts)
 
 
 def _confidence_labels(result: SuiteResult) -> list[str]:

@@ -211,6 +211,7 @@ class SequenceInfo:
     stressed_frames: tuple[int, ...] = ()
     base: str = ""
     severity: float = 1.0
+    seed: int | None = None
 
 
 @dataclass(frozen=True)
@@ -566,6 +567,7 @@ def _loaded(
         reference=int(reference), contrast_frames=cf, diaphragm_visible=diaphragm,
         stress=spec.stress, stressed_frames=stressed,
         base=spec.name.rsplit("+", 1)[0] if spec.stress else "", severity=spec.severity,
+        seed=spec.seed,
     )
     return _Loaded(frames, int(reference), cf, mask, fov_mask, true_masks, info)
 
