@@ -401,3 +401,34 @@ def test_logger_draws_alarm_and_fallback_frames_and_converts_the_error(tmp_path,
     assert sorted(_per_frame(rows[p.low_confidence], "Clear:is_recursive")) == [3]
     tier = _per_frame(rows[p.fallback_tier], "Scalars:scalars")
     assert [np.ravel(tier[i])[0] for i in range(4)] == [0.0, 0.0, 1.0, 0.0]
+
+
+@pytest.mark.usefixtures("rerun_strict_mode")
+def test_viewer_run_threshold_flag_reaches_the_recording(phantom_dir, tmp_path, capsys):
+    out = tmp_path / "low.rrd"
+    code, text, err = _cli(viewer_main, ["run", phantom_dir, "--save", out,
+                                         "--confidence-threshold-mm", "0.05"], capsys)
+    assert code == 0, err
+    rows = _rows(out)
+    threshold = _per_frame(rows[confidence_threshold("mm")], "Scalars:scalars")
+    assert {float(np.ravel(v)[0]) for v in threshold.values()} == {0.05}
+    p = MethodPaths("mrc")
+    flag = _per_frame(rows[p.low_confidence_flag], "Scalars:scalars")
+    from mrc.io import load_sequence
+
+    contrasted = set(load_sequence(phantom_dir).contrast_frames)
+    n = sum(np.ravel(v)[0] == 1.0 for f, v in flag.items() if f not in contrasted)
+    assert n > 0 and f"{n} low-confidence (expected error > 0.05 mm)" in text
+    assert "> 0.05 mm: " in _text(rows[p.events])
+
+
+def test_viewer_run_refuses_a_mm_threshold_without_spacing(small_phantom, tmp_path, capsys):
+    npy = tmp_path / "seq.npy"
+    np.save(npy, small_phantom.frames[:20])
+    out = tmp_path / "x.rrd"
+    code, _, err = _cli(viewer_main, ["run", npy, "--mask", "auto", "--save", out,
+                                      "--confidence-threshold-mm", "1"], capsys)
+    assert code == 1 and err.count("\n") == 1
+    assert err.startswith("mrc-viewer: error: --confidence-threshold-mm: the sequence has no "
+                          "pixel spacing")
+    assert list(tmp_path.iterdir()) == [npy]
