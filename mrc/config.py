@@ -85,7 +85,13 @@ class MRCConfig:
         ``fb_max_error`` the backward pass is warm-started too (from the reference
         positions). Makes ``predict`` depend on the order of the frames: the first live
         frame, a frame after a lost one, and a frame after ``reset_live_tracking()`` start
-        cold (:class:`~mrc.engine.compensator.LiveCornerTracking`).
+        cold (:class:`~mrc.engine.compensator.LiveCornerTracking`). Not in the robust preset:
+        on synthetic seeds 0-2 and realistic seed 0 (60 frames) it moved the robust mean MD
+        by +14 % (+2.6 % with ``lk_warm_max_level=2``), over the 2 % allowed, as it lets
+        more marginal tracks pass the forward-backward check; the paper's preset gains
+        (-9.6 %). Tracking time at 512x512: -28 % (paper), -11 % (robust); none at
+        1024x1024, where the full-pyramid retry rebuilds both pyramids
+        (``benchmarks/bench_engine.py``).
     rho_th : float
         Pearson threshold of Algorithm 1 (paper: 0.9).
     gof : bool
