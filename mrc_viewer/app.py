@@ -42,7 +42,12 @@ __all__ = ["AppController", "UploadGuard", "build_app", "build_parser", "main"]
 log = logging.getLogger("mrc.app")
 
 PROG = "mrc-viewer app"
-_CLICK_MODES = ("set the reference frame", "flag 'roadmap off'", "do nothing")
+_CLICK_MODES = ("only show the frame", "pick the reference (next click, once)",
+                "flag 'roadmap off'")
+"""What a click on the viewer's timeline does. The default changes nothing: playing and
+scrubbing only move the status line's frame; the pick mode turns itself off after one
+reference is picked."""
+_NOT_THE_CURSOR = ("no sequence", "a run in progress", "from an earlier recording")
 _MULTIPART_SLACK = 1 << 20  # multipart headers around the files of one upload request
 
 
@@ -376,31 +381,36 @@ class AppController:
 
     def on_time(self, state, mode, evt: TimeUpdate, request: gr.Request):
         s = self.session(state, request)
-        skip = (s, gr.skip(), gr.skip(), gr.skip(), gr.skip(), gr.skip())
+        skip = (s, gr.skip(), gr.skip(), gr.skip(), gr.skip(), gr.skip(), gr.skip())
         t = float(evt.payload.time)
         why = "no sequence" if not s.loaded else "a run in progress" if s.running else (
             "playback" if s.playing and t != round(t) else
             s.gate.accept(getattr(evt.payload, "recording_id", None)))
         log.debug("viewer time_update %s (mode %s): %s", t, mode, why or "taken as a click")
+        if mode not in _CLICK_MODES[1:]:  # the default: nothing changes, whatever the event
+            # a late event only shows a frame the cursor passed: harmless here
+            if s.run is not None and why not in _NOT_THE_CURSOR:
+                return (s, cb.frame_verdict(s, cb.frame_of_time(s, t)), *skip[2:])
+            return skip
         if why:
             return skip
         frame = cb.frame_of_time(s, t)
         try:
-            if mode == _CLICK_MODES[1]:
+            if mode == _CLICK_MODES[2]:
                 flags = cb.toggle_flag(s, frame)
                 return (s, f"frame {frame} {'flagged' if frame in s.flags else 'unflagged'}"
                         " 'roadmap off'", gr.skip(), ", ".join(map(str, flags)) or "none",
-                        gr.skip(), gr.skip())
-            if mode != _CLICK_MODES[0] or frame == s.reference:
-                return skip
+                        gr.skip(), gr.skip(), gr.skip())
             if frame not in s.contrast_frames:
                 return (s, f"frame {frame} is not a contrasted frame "
                         f"({s.contrast_frames[0]}-{s.contrast_frames[-1]}): the reference "
-                        "is unchanged", gr.skip(), gr.skip(), gr.skip(), gr.skip())
-            text = cb.set_reference(s, frame)
+                        "is unchanged; click a contrasted frame", *skip[2:])
+            text = cb.set_reference(s, frame) if frame != s.reference else (
+                f"reference frame {frame} kept")
         except Exception as exc:
-            return (s, self.warn(exc), gr.skip(), gr.skip(), gr.skip(), gr.skip())
-        return (s, text, gr.update(value=s.reference), gr.skip(), *mask_updates(s))
+            return (s, self.warn(exc), *skip[2:])
+        return (s, text, gr.update(value=s.reference), gr.skip(), *mask_updates(s),
+                gr.update(value=_CLICK_MODES[0]))  # one pick, then back to viewing only
 
     def on_timeline(self, state, evt: TimelineChange, request: gr.Request):
         s = self.session(state, request)
@@ -481,7 +491,7 @@ class AppController:
         return s, message or gr.skip()
 
     def on_run(self, state, method, preset, rho, n_vascular, n_nonvascular, gof,
-               request: gr.Request, progress=gr.Progress()):
+               threshold_mm=None, request: gr.Request = None, progress=gr.Progress()):
         s = self.session(state, request)
         self.runs.started(s.session_id)
         try:
@@ -489,7 +499,7 @@ class AppController:
                                   nonvascular_corners=n_nonvascular, gof=gof)
             self.release_streams(request)
             yield from cb.run_live(s, method or "mrc", cfg, on_progress=lambda i, n: progress(
-                i / n, desc=f"frame {i}/{n}"))
+                i / n, desc=f"frame {i}/{n}"), confidence_threshold_mm=threshold_mm)
         except Exception as exc:
             s.last_error = self.warn(exc)
         finally:
@@ -643,6 +653,10 @@ def _run_tab(page: _Page) -> None:
             page["nn"] = gr.Number(value=500, precision=0, minimum=1,
                                    label="non-vascular corners (paper 500)")
         page["gof"] = gr.Checkbox(value=True, label="Gaussian outlier filter (paper: on)")
+        page["threshold_mm"] = gr.Number(
+            value=None, minimum=0, step=0.1, elem_id="confidence-threshold",
+            label="low-confidence alarm: expected error over, mm (empty: 1 mm; needs the "
+                  "pixel spacing)")
         page["run_btn"] = gr.Button("Run", variant="primary", elem_id="run")
         page["summary"] = gr.Markdown("No run yet.", elem_id="run-summary")
 
@@ -711,8 +725,8 @@ def _wire_reference(p: _Page, ctl: AppController) -> None:
         slider.change(ctl.on_range, [p.state, p.cf_first, p.cf_last],
                       [p.state, p.status, p.ref_slider, p.overlay, p.editor], **always)
     p.viewer.time_update(ctl.on_time, [p.state, p.click_mode],
-                         [p.state, p.status, p.ref_slider, p.flags_box, p.overlay, p.editor],
-                         **always)
+                         [p.state, p.status, p.ref_slider, p.flags_box, p.overlay, p.editor,
+                          p.click_mode], **always)
     p.viewer.timeline_change(ctl.on_timeline, [p.state], [p.state], **always)
     p.viewer.play(ctl.on_play, [p.state], [p.state], **always)
     p.viewer.pause(ctl.on_pause, [p.state], [p.state], **always)
@@ -735,7 +749,7 @@ def _wire_mask(p: _Page, ctl: AppController) -> None:
 
 
 def _wire_run(p: _Page, ctl: AppController) -> None:
-    settings = [p.method, p.preset, p.rho, p.nv, p.nn, p.gof]
+    settings = [p.method, p.preset, p.rho, p.nv, p.nn, p.gof, p.threshold_mm]
     (p.run_btn.click(ctl.on_run_requested, [p.state], [p.state, p.status], queue=False)
      .then(ctl.on_run, [p.state, *settings], [p.viewer], concurrency_limit=ctl.runs.limit,
            concurrency_id="run")

@@ -46,7 +46,7 @@ from mrc.errors import InputError, MRCError, SequenceError
 from mrc.inputs import build_config, save_mask, truth_beside
 from mrc.io import check_mask, load_mask, load_sequence
 from mrc.io.images import IMAGE_EXTENSIONS, VIDEO_EXTENSIONS
-from mrc.pipeline import METHODS, atomic_write, validate_run_spec
+from mrc.pipeline import METHODS, atomic_write, confidence_policy, validate_run_spec
 from mrc_viewer.recording import RunRecorder, RunSummary
 from mrc_viewer.review import Review, review_paths, save_review
 from mrc_viewer.sinks import APPLICATION_ID, partial_path
@@ -67,12 +67,14 @@ __all__ = [
     "build_config",
     "check_upload_name",
     "check_upload_size",
+    "confidence_line",
     "describe_error",
     "discard_uploads",
     "download_copies",
     "editor_value",
     "export_session",
     "frame_of_time",
+    "frame_verdict",
     "load_demo",
     "load_input",
     "load_uploads",
@@ -110,7 +112,15 @@ MASK_SUFFIXES = frozenset({".png", ".tif", ".tiff"})
 
 @dataclass
 class RunOutcome:
-    """What one run in the app produced."""
+    """What one run in the app produced.
+
+    ``expected_error`` (T,) is each frame's expected error in ``confidence_unit`` (mm, px
+    without pixel spacing; NaN where undefined: lost frames, the expected error off);
+    ``low_confidence`` (T,) the run loop's alarm (a fallback tier, or the expected error
+    over the threshold) with its ``confidence_reason``; ``live`` (T,) the frames the
+    method predicted. ``mask_file`` is the vessel mask the run used, saved as PNG when it
+    started: the export copies this file.
+    """
 
     method: str
     recording: Path
@@ -119,6 +129,16 @@ class RunOutcome:
     summary: RunSummary
     fps: float
     n_bytes: int
+    expected_error: np.ndarray | None = None
+    low_confidence: np.ndarray | None = None
+    confidence_reason: np.ndarray | None = None
+    live: np.ndarray | None = None
+    mask_file: Path | None = None
+
+    @property
+    def confidence(self):
+        """The method's :class:`~mrc_viewer.recording.MethodSummary` (counts, threshold)."""
+        return self.summary.methods[0]
 
     @property
     def accuracy(self):
@@ -1060,35 +1080,57 @@ def _recording_name(seq_name: str, method: str) -> str:
 
 
 def run_live(session: Session, method: str = "mrc", config: MRCConfig | None = None,
-             *, chunk_frames: int = 1, on_progress: Callable[[int, int], None] | None = None
-             ) -> Iterator[bytes]:
+             *, chunk_frames: int = 1, on_progress: Callable[[int, int], None] | None = None,
+             confidence_threshold_mm: float | None = None) -> Iterator[bytes]:
     """Learn on the contrasted frames, compensate every frame, stream the recording.
 
     Yields encoded Rerun bytes (for the embedded viewer) as frames are computed; the same
     recording is written to ``<session>/<sequence>-<method>.rrd`` (``.partial.rrd`` until
     it is complete). Entities are those of ``mrc-viewer run`` (:class:`RecordingLogger`).
+    The run loop gets the sequence's pixel spacing and the default confidence policy
+    (:func:`mrc.pipeline.confidence_policy`; ``confidence_threshold_mm`` replaces its 1 mm
+    threshold), so each frame's expected error and alarm reach the recording and
+    ``session.run``. The vessel mask the run uses is saved beside the recording
+    (``<sequence>-<method>.run-mask.png``) when it starts: the export copies that file.
     When the generator is done, ``session.run`` holds the :class:`RunOutcome`; the
     recording stream is released whatever happens, and a session closed during the run
     is released when it ends.
     """
     _check_run(session, method)
+    confidence_policy(True, threshold_mm=confidence_threshold_mm,
+                      has_spacing=session.seq.pixel_spacing_mm is not None)  # fail first
     dest = session.workdir / f"{_recording_name(session.seq.name, method)}.rrd"
+    mask_file = dest.with_name(f"{dest.name[:-4]}.run-mask.png")
+    mask_partial = dest.with_name(f"{dest.name[:-4]}.run-mask.partial.png")
+    mask = session.mask.copy()
+    save_mask(mask_partial, mask)
     live = _LiveRecording(session, f"{session.seq.name} · {method}", dest=dest)
     session.running = True
     recorder = None
     try:
-        recorder = _run_recorder(session, method, config, live.rec)
+        recorder = _run_recorder(session, method, config, live.rec, mask,
+                                 confidence_threshold_mm)
         fps = yield from _stream_steps(recorder, live, session.n_frames, chunk_frames,
                                        on_progress)
         if data := live.finish():
             yield data
         result = recorder.loop.result(method)
+        os.replace(mask_partial, mask_file)
+        spacing = session.seq.pixel_spacing_mm
+        error = result.expected_error_px * (1.0 if spacing is None else float(spacing))
+        live_frames = np.zeros(len(result.lost), bool)
+        live_frames[result.live_frames] = True
         session.run = RunOutcome(method=method, recording=dest, masks=result.masks,
                                  lost=result.lost, summary=recorder.summary, fps=fps,
-                                 n_bytes=live.n_bytes)
+                                 n_bytes=live.n_bytes, expected_error=error,
+                                 low_confidence=result.low_confidence,
+                                 confidence_reason=result.confidence_reason,
+                                 live=live_frames, mask_file=mask_file)
         session.flags = set()
     except BaseException:
         live.abort()
+        with contextlib.suppress(OSError):
+            mask_partial.unlink()
         raise
     finally:
         recorder = None
@@ -1108,12 +1150,14 @@ def _check_run(session: Session, method: str) -> None:
 
 
 def _run_recorder(session: Session, method: str, config: MRCConfig | None,
-                  rec: rr.RecordingStream) -> RunRecorder:
-    """The run loop of ``method`` on the session's inputs, logged to ``rec``."""
+                  rec: rr.RecordingStream, mask: np.ndarray,
+                  confidence_threshold_mm: float | None = None) -> RunRecorder:
+    """The run loop of ``method`` on the session's inputs and ``mask``, logged to ``rec``."""
     phase = session.phase
     recorder = RunRecorder(
         session.seq, reference=session.reference, contrast_frames=session.contrast_frames,
-        mask=session.mask, fov_mask=session.fov_mask, method=[method], config=config,
+        mask=mask, fov_mask=session.fov_mask, method=[method], config=config,
+        confidence=True, confidence_threshold_mm=confidence_threshold_mm,
         recording=rec, truth=session.truth,
         notes=[*session.notes, f"vessel mask: {session.mask_source}"],
         contrast_score=None if phase is None else phase.energy,
@@ -1162,7 +1206,43 @@ def run_summary(session: Session) -> str:
                      f"R {acc.r_mean:.3f} (median {acc.r_median:.3f}) over the live frames")
     else:
         lines.append("MD and R need ground truth (phantom); none for this sequence")
+    lines.append(confidence_line(run))
+    if s.refresh_advice:
+        lines.append(f"**{s.refresh_advice}**")
     return "  \n".join(lines)
+
+
+def confidence_line(run: RunOutcome) -> str:
+    """How many live frames are low-confidence, split fallback / expected error, and the
+    threshold (or that the expected error was off)."""
+    s = run.confidence
+    n_live = int(run.live.sum()) if run.live is not None else 0
+    if s.threshold is None:
+        over = "no expected error (this method has none, or it was off)"
+    else:
+        over = (f"expected error > {s.threshold:g} {s.confidence_unit}, median "
+                f"{s.expected_error_median:.2f} {s.confidence_unit}")
+    return (f"low confidence: **{s.n_low_confidence} of {n_live} live frames** "
+            f"({s.n_fallback} fallback, {s.n_expected_error} {over})")
+
+
+def frame_verdict(session: Session, frame: int) -> str:
+    """One line on ``frame`` of the last run: training, lost, or its expected error and
+    whether the alarm flagged it (with the reason)."""
+    run = session.run
+    if run is None or run.expected_error is None or not 0 <= frame < len(run.lost):
+        return f"frame {frame}"
+    unit = run.confidence.confidence_unit
+    if run.live is not None and not run.live[frame]:
+        return f"frame {frame}: contrasted (training) frame"
+    if run.lost[frame]:
+        return f"frame {frame}: **no roadmap (lost)**"
+    err = float(run.expected_error[frame])
+    text = (f"frame {frame}: expected error {err:.2f} {unit}" if np.isfinite(err)
+            else f"frame {frame}: no expected error")
+    if run.low_confidence[frame]:
+        return f"{text} · **LOW CONFIDENCE** ({run.confidence_reason[frame]})"
+    return text
 
 
 # ---------------------------------------------------------------------------- review
@@ -1193,16 +1273,27 @@ def save_session_review(session: Session, reviewer: str, grade: float, comment: 
     session.require_loaded()
     if session.run is None:
         raise InputError("review: run a method before grading it")
+    run = session.run
+    flagged = sorted(session.flags)
+    errors, lows, alarm = [], [], []
+    if run.expected_error is not None:
+        errors = [float(run.expected_error[f]) for f in flagged]
+        lows = [bool(run.low_confidence[f]) for f in flagged]
+        alarm = np.flatnonzero(run.low_confidence).tolist()
     review = Review(reviewer=reviewer or "", sequence=session.seq.name,
-                    method=session.run.method, grade=grade, comment=comment or "",
-                    flagged_frames=sorted(session.flags),
-                    recording=session.run.recording.name)
+                    method=run.method, grade=grade, comment=comment or "",
+                    flagged_frames=flagged, recording=run.recording.name,
+                    flagged_expected_error=errors, flagged_low_confidence=lows,
+                    low_confidence_frames=alarm,
+                    expected_error_unit=run.confidence.confidence_unit,
+                    confidence_threshold=run.confidence.threshold)
     return save_review(review, *review_paths(session.run.recording, review.reviewer))
 
 
 def export_session(session: Session, reviewer: str = "", *, out_dir: str | Path | None = None
                    ) -> list[Path]:
-    """Copy the recording, the mask PNG and the review (if saved) into ``recordings/``.
+    """Copy the recording, the mask PNG the run used and the review (if saved) into
+    ``recordings/`` (a mask edited after the run is not the run's: it is not exported).
 
     ``out_dir`` defaults to ``<app folder>/recordings``; every file is written atomically
     and named ``<sequence>-<method>-<UTC time>``.
@@ -1219,7 +1310,11 @@ def export_session(session: Session, reviewer: str = "", *, out_dir: str | Path 
         return lambda tmp: shutil.copyfile(src, tmp)
 
     written.append(atomic_write(out / f"{base}.rrd", copier(session.run.recording)))
-    written.append(save_mask(out / f"{base}-mask.png", session.mask))
+    mask_file = session.run.mask_file
+    if mask_file is None or not mask_file.is_file():
+        raise InputError("export: the vessel mask of the last run is gone from the session "
+                         "folder; run the method again, then export")
+    written.append(atomic_write(out / f"{base}-mask.png", copier(mask_file)))  # byte for byte
     for src in sorted(session.run.recording.parent.glob(
             f"{session.run.recording.name[:-4]}.review-*")):
         suffix = src.name.split(".review-", 1)[1]

@@ -2,6 +2,12 @@
 
 A review is one reviewer's grade of one method on one sequence (the grade of the paper's
 Table III, 0-5 in steps of 0.5), an optional comment and the frames flagged "roadmap off".
+Beside each flagged frame it keeps what the run itself said of that frame (issue 10): its
+expected error (``flagged_expected_error``, in ``expected_error_unit``; None where the run
+had none) and whether the run's alarm flagged it low-confidence
+(``flagged_low_confidence``); ``low_confidence_frames`` lists every frame the run flagged,
+with the ``confidence_threshold`` it used. Sheets saved before these fields read back with
+them empty.
 :func:`save_review` writes it as JSON and CSV beside the recording; :func:`merge_reviews`
 reads the files of several reviewers back into one table of mean grades per sequence and
 method, like Table III. From a shell::
@@ -40,7 +46,8 @@ __all__ = [
 
 REVIEW_FORMAT = "mrc-review"
 _CSV_FIELDS = ("reviewer", "sequence", "method", "grade", "comment", "flagged_frames",
-               "recording", "saved_utc")
+               "recording", "saved_utc", "flagged_expected_error", "flagged_low_confidence",
+               "low_confidence_frames", "expected_error_unit", "confidence_threshold")
 
 
 @dataclass
@@ -55,6 +62,11 @@ class Review:
     flagged_frames: list[int] = field(default_factory=list)
     recording: str = ""
     saved_utc: str = ""
+    flagged_expected_error: list[float | None] = field(default_factory=list)
+    flagged_low_confidence: list[bool] = field(default_factory=list)
+    low_confidence_frames: list[int] = field(default_factory=list)
+    expected_error_unit: str = ""
+    confidence_threshold: float | None = None
 
     def __post_init__(self) -> None:
         self.reviewer = self.reviewer.strip()
@@ -67,7 +79,41 @@ class Review:
         if not (0.0 <= grade <= 5.0) or not math.isclose(grade * 2, round(grade * 2)):
             raise InputError(f"grade: expected 0..5 in steps of 0.5, got {self.grade!r}")
         self.grade = grade
-        self.flagged_frames = sorted({int(f) for f in self.flagged_frames})
+        frames = [int(f) for f in self.flagged_frames]
+        errors, lows = list(self.flagged_expected_error), list(self.flagged_low_confidence)
+        for name, values in (("flagged_expected_error", errors),
+                             ("flagged_low_confidence", lows)):
+            if values and len(values) != len(frames):
+                raise InputError(f"{name}: expected one value per flagged frame "
+                                 f"({len(frames)}), got {len(values)}")
+        errors = [_optional_float(e) for e in errors] or [None] * len(frames)
+        lows = [bool(v) for v in lows] or [False] * len(frames)
+        by_frame = dict(zip(frames, zip(errors, lows, strict=True), strict=True))
+        self.flagged_frames = sorted(by_frame)
+        has_confidence = bool(self.flagged_expected_error or self.flagged_low_confidence)
+        self.flagged_expected_error = ([by_frame[f][0] for f in self.flagged_frames]
+                                       if has_confidence else [])
+        self.flagged_low_confidence = ([by_frame[f][1] for f in self.flagged_frames]
+                                       if has_confidence else [])
+        self.low_confidence_frames = sorted({int(f) for f in self.low_confidence_frames})
+        self.confidence_threshold = _optional_float(self.confidence_threshold)
+
+
+def _optional_float(value) -> float | None:
+    """A finite float, or None for None, "", NaN (undefined)."""
+    if value is None or (isinstance(value, str) and not value.strip()):
+        return None
+    out = float(value)
+    return None if math.isnan(out) else out
+
+
+def _join(values) -> str:
+    return ";".join("" if v is None else str(int(v)) if isinstance(v, bool) else f"{v:g}"
+                    if isinstance(v, float) else str(v) for v in values)
+
+
+def _split(text: str | None) -> list[str]:
+    return (text or "").split(";") if (text or "").strip() else []
 
 
 def _safe(text: str) -> str:
@@ -85,14 +131,17 @@ def review_paths(recording: str | Path, reviewer: str) -> tuple[Path, Path]:
 def save_review(review: Review, json_path: str | Path, csv_path: str | Path) -> tuple[Path, Path]:
     """Write ``review`` as JSON and as a one-row CSV, each atomically."""
     review.saved_utc = _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%dT%H:%M:%SZ")
-    doc = {"format": REVIEW_FORMAT, "version": 1, **asdict(review)}
+    doc = {"format": REVIEW_FORMAT, "version": 2, **asdict(review)}
     text = json.dumps(doc, indent=2, sort_keys=True) + "\n"
     atomic_write(json_path, lambda tmp: tmp.write_text(text, encoding="utf-8"))
     buf = io.StringIO()
     writer = csv.DictWriter(buf, fieldnames=_CSV_FIELDS, lineterminator="\n")
     writer.writeheader()
     row = asdict(review)
-    row["flagged_frames"] = ";".join(str(f) for f in review.flagged_frames)
+    for key in ("flagged_frames", "flagged_expected_error", "flagged_low_confidence",
+                "low_confidence_frames"):
+        row[key] = _join(row[key])
+    row["confidence_threshold"] = _join([review.confidence_threshold])
     writer.writerow(row)
     atomic_write(csv_path, lambda tmp: tmp.write_text(buf.getvalue(), encoding="utf-8"))
     return Path(json_path), Path(csv_path)
@@ -112,7 +161,14 @@ def load_review(path: str | Path) -> list[Review]:
                        grade=r["grade"], comment=r.get("comment", ""),
                        flagged_frames=[int(f) for f in (r.get("flagged_frames") or "").split(";")
                                        if f.strip()],
-                       recording=r.get("recording", ""), saved_utc=r.get("saved_utc", ""))
+                       recording=r.get("recording", ""), saved_utc=r.get("saved_utc", ""),
+                       flagged_expected_error=_split(r.get("flagged_expected_error")),
+                       flagged_low_confidence=[v.strip() == "1" for v in
+                                               _split(r.get("flagged_low_confidence"))],
+                       low_confidence_frames=[int(f) for f in
+                                              _split(r.get("low_confidence_frames"))],
+                       expected_error_unit=r.get("expected_error_unit") or "",
+                       confidence_threshold=r.get("confidence_threshold"))
                 for r in rows
             ]
         doc = json.loads(p.read_text(encoding="utf-8"))

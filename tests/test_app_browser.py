@@ -1,10 +1,13 @@
 """End to end: the app in headless Chromium (Playwright), against a server the test starts.
 
-Load the demo, change the reference by clicking the viewer's timeline, drop a vessel from
-the mask by clicking it in the viewer's reference view, drop one and add it back on the
-overlay image, paint one brush and one eraser stroke in the mask editor, run MRC, grade it,
-export; screenshots go to ``test-artifacts/`` and ``docs/images/app.png``. Skipped when
-``MRC_SKIP_BROWSER=1`` or Chromium is missing.
+Load the demo, change the reference by the pick mode and a click on the viewer's timeline
+(the mode then turns itself off), drop a vessel from the mask by clicking it in the viewer's
+reference view, drop one and add it back on the overlay image, paint one brush and one
+eraser stroke in the mask editor, run MRC (the summary counts the low-confidence live
+frames), scrub, step and play the cine (the status line shows the frame's expected error;
+reference, mask and flags unchanged), grade it, export (the exported mask is the run's,
+byte for byte); screenshots go to ``test-artifacts/`` and ``docs/images/app.png``. Skipped
+when ``MRC_SKIP_BROWSER=1`` or Chromium is missing.
 See /work/shared/notes/browser-testing.md for the launch flags and init scripts.
 """
 
@@ -28,6 +31,8 @@ CHROMIUM = Path("/usr/lib/chromium/chromium")
 REPO = Path(__file__).resolve().parents[1]
 ARTIFACTS = REPO / "test-artifacts"
 DOC_IMAGE = REPO / "docs" / "images" / "app.png"
+VIEW_MODE = "only show the frame"  # the click modes of mrc_viewer.app._CLICK_MODES
+PICK_MODE = "pick the reference (next click, once)"
 
 pytestmark = [
     pytest.mark.browser,
@@ -196,9 +201,12 @@ def test_app_end_to_end(app_server):
             page.screenshot(path=str(ARTIFACTS / "app-1-loaded.png"))
             assert _reference(page) == 6
 
-            # 2. reference by a click on the viewer's timeline (retried: clicks can drop)
+            # 2. reference by a deliberate act: the pick mode, then a click on the viewer's
+            # timeline (retried: clicks can drop); the mode turns itself off after the pick
+            page.get_by_role("tab", name="2 · Reference").click()
             how = "slider"
             for attempt in range(4):
+                page.get_by_label(PICK_MODE).check()
                 _click_timeline(page, 9 + (attempt % 2), 40)
                 try:
                     _wait_status(page, r"reference frame (?!6\b)\d+", 8000)
@@ -207,7 +215,6 @@ def test_app_end_to_end(app_server):
                 except Exception:
                     continue
             if how == "slider":  # fallback: the slider's number box
-                page.get_by_role("tab", name="2 · Reference").click()
                 box = page.locator("#ref-slider input[type=number]")
                 box.fill("9")
                 box.press("Enter")
@@ -215,6 +222,10 @@ def test_app_end_to_end(app_server):
             timings["reference_changed_by"] = how
             new_ref = _reference(page)
             assert new_ref != 6 and 0 <= new_ref <= 13
+            if how == "timeline click":  # one pick, then back to the mode that changes nothing
+                page.wait_for_function(
+                    "l => [...document.querySelectorAll('#click-mode input')].some("
+                    "i => i.checked && i.value === l)", arg=VIEW_MODE, timeout=10_000)
 
             # 3a. drop one vessel component by clicking it on the mask preview
             page.get_by_role("tab", name="3 · Mask").click()
@@ -314,13 +325,57 @@ def test_app_end_to_end(app_server):
             timings["run_s"] = time.monotonic() - t2
             text = page.locator("#run-summary").inner_text()
             timings["app_fps"] = float(re.search(r"([\d.]+) frames/s in the app", text).group(1))
+            low = re.search(r"low confidence: (\d+) of (\d+) live frames \((\d+) fallback, "
+                            r"(\d+) expected error > 1 mm", text)
+            assert low, f"no low-confidence count in the summary: {text!r}"
+            n_low, n_live, n_fallback, n_expected = map(int, low.groups())
+            assert n_live == 40 - 14 and n_low <= n_live  # the demo: 14 contrasted frames
+            assert n_fallback + n_expected == n_low
+            timings["low_confidence_live_frames"] = n_low
             page.wait_for_timeout(5000)
             page.screenshot(path=str(ARTIFACTS / "app-3-run.png"))
             DOC_IMAGE.parent.mkdir(parents=True, exist_ok=True)
             page.screenshot(path=str(DOC_IMAGE))
 
-            # 5. flag a frame by a timeline click in "flag" mode, then grade and save
+            # 4b. scrub, step and play the cine in the default mode: the status line follows
+            # the frame (its expected error); reference, mask and flags stay as they were
             page.get_by_role("tab", name="2 · Reference").click()
+            mask_before = mask_png.read_bytes()
+            run_mask = next(session_dir.glob("*.run-mask.png")).read_bytes()
+            ref_box = page.locator("#ref-slider input[type=number]")
+            assert int(ref_box.input_value()) == new_ref
+            box = page.locator("#viewer canvas").bounding_box()
+            y = box["y"] + box["height"] - 52
+            t5 = time.monotonic()
+            shown = False
+            for attempt in range(3):
+                page.mouse.move(_timeline_x(box, 15 + attempt, 40), y)
+                page.mouse.down()
+                for f in range(15 + attempt, 36, 2):
+                    page.mouse.move(_timeline_x(box, f, 40), y, steps=3)
+                    page.wait_for_timeout(60)
+                page.mouse.up()
+                for _ in range(4):
+                    page.keyboard.press("ArrowLeft")
+                    page.wait_for_timeout(100)
+                try:
+                    _wait_status(page, r"frame \d+: (expected error|no roadmap|contrasted)",
+                                 10_000)
+                    shown = True
+                    break
+                except Exception:
+                    continue
+            timings["frame_status_after_scrub_s"] = time.monotonic() - t5
+            page.keyboard.press("Space")  # play ...
+            page.wait_for_timeout(4000)
+            page.keyboard.press("Space")  # ... and pause
+            page.wait_for_timeout(4000)  # late events of the scrub and the playback arrive
+            assert shown, "scrubbing the timeline did not show the frame's expected error"
+            assert int(ref_box.input_value()) == new_ref, "viewing changed the reference"
+            assert mask_png.read_bytes() == mask_before, "viewing changed the mask"
+            assert page.locator("#flags textarea, #flags input").first.input_value() == "none"
+
+            # 5. flag a frame by a timeline click in "flag" mode, then grade and save
             page.get_by_label("flag 'roadmap off'").check()
             flagged = False
             for attempt in range(4):
@@ -367,6 +422,8 @@ def test_app_end_to_end(app_server):
     out = workdir / "recordings"
     rrds = list(out.glob("*.rrd"))
     assert len(rrds) == 1 and list(out.glob("*-mask.png"))
+    # the exported mask is the file of the mask the run used, byte for byte
+    assert next(out.glob("*-mask.png")).read_bytes() == run_mask
     review = json.loads(next(out.glob("*.review-dr-test.json")).read_text())
     assert review["grade"] == 4.5 and review["method"] == "mrc"
     assert review["reviewer"] == "dr-test"
