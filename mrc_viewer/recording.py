@@ -14,6 +14,7 @@ from __future__ import annotations
 import json
 import logging
 import math
+import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
@@ -66,11 +67,19 @@ _STAGES = ("track", "predict", "gof", "warp", "total")
 _TIER_CODE = {"": 0, "floor": 1, "affine": 2}
 
 
+# The recording whose run step is executing in this thread. Several runs (app sessions) can
+# log at once on the shared ``mrc`` logger; each handler keeps only the records emitted
+# while its own run's step executes, in whatever thread the step runs.
+_ACTIVE = threading.local()
+
+
 class RecordingLogHandler(rr.LoggingHandler):
     """Python logging into one given recording, as ``TextLog`` rows at ``entity``.
 
     ``rr.LoggingHandler`` writes to the thread's active recording; this one writes to the
-    stream it was given, so a run never leaks its log into another recording.
+    stream it was given, and only records emitted while that recording's run step
+    executes (:meth:`RunRecorder.steps` marks it), so a run never leaks its log into
+    another session's recording.
     """
 
     def __init__(self, recording: rr.RecordingStream, entity: str = LOGS) -> None:
@@ -79,6 +88,8 @@ class RecordingLogHandler(rr.LoggingHandler):
 
     def emit(self, record: logging.LogRecord) -> None:
         """Log ``record`` as a ``TextLog`` on the current frame."""
+        if getattr(_ACTIVE, "recording", None) is not self._recording:
+            return
         try:
             level = self.LVL2NAME.get(record.levelno) or rr.TextLogLevel(record.levelname)
             text = f"{record.name}: {record.getMessage()}"
@@ -799,9 +810,19 @@ class RunRecorder:
         if mrc_log.getEffectiveLevel() > logging.INFO:
             mrc_log.setLevel(logging.INFO)
         mrc_log.addHandler(handler)
+        steps = self._steps()
         try:
-            yield from self._steps()
+            while True:
+                _ACTIVE.recording = self.recording
+                try:
+                    step = next(steps)
+                except StopIteration:
+                    return
+                finally:
+                    _ACTIVE.recording = None
+                yield step
         finally:
+            steps.close()
             mrc_log.removeHandler(handler)
             mrc_log.setLevel(old_level)
 

@@ -497,3 +497,29 @@ def test_check_recording_path_checks_the_partial_file_too(tmp_path: Path) -> Non
     with pytest.raises(OutputError, match=r"r\.partial\.rrd: the partial file of --save is an "
                                           r"existing folder"):
         check_recording_path(dest, name="--save")
+
+
+def test_two_runs_at_once_keep_their_logs_apart(tmp_path: Path, phantom_dir: Path) -> None:
+    """Two sessions' runs interleaved: each recording holds only its own log lines."""
+    from mrc_viewer.recording import RunRecorder
+
+    seq = load_sequence(phantom_dir)
+    truth = load_truth(phantom_dir)
+    paths = {k: tmp_path / f"{k}.rrd" for k in ("a", "b")}
+    with file_recording(paths["a"]) as rec_a, file_recording(paths["b"]) as rec_b:
+        steppers = [
+            RunRecorder(
+                seq, reference=seq.reference, contrast_frames=seq.contrast_frames,
+                mask=seq.mask, fov_mask=seq.fov_mask, method="mrc", config=None,
+                recording=rec, truth=truth, notes=(f"note-of-run-{k}",),
+            ).steps()
+            for k, rec in (("a", rec_a), ("b", rec_b))
+        ]
+        done = [False, False]
+        while not all(done):
+            for j, it in enumerate(steppers):
+                if not done[j]:
+                    done[j] = next(it, StopIteration) is StopIteration
+    logs = {k: Rrd(p).entity_text(LOGS) for k, p in paths.items()}
+    assert "note-of-run-a" in logs["a"] and "note-of-run-b" not in logs["a"]
+    assert "note-of-run-b" in logs["b"] and "note-of-run-a" not in logs["b"]
