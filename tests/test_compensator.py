@@ -129,6 +129,38 @@ def test_pair_spread_is_the_weighted_std_of_the_pairs_the_prediction_used(small_
     assert np.isnan(got[~pred.vascular_valid]).all()
 
 
+def test_pair_spread_of_the_fallback_tiers():
+    from mrc.engine.predict import predict_vascular_flow
+    from mrc.phantom import make_phantom
+
+    ph = make_phantom(seed=0, n_frames=30, n_contrast=12)
+    cf = list(ph.contrast_frames)
+    comp = Compensator.fit(
+        ph.frames[cf],
+        cf.index(ph.reference),
+        ph.reference_mask,
+        MRCConfig.paper().replace(rho_th=0.995),
+        fov_mask=ph.fov_mask,
+    )
+    pred = comp.predict(ph.frames[-5])
+    nn = len(comp.nonvascular_corners)
+    floor = comp.model.floor
+    paired = np.isin(np.arange(nn), comp.model.pair_nonvascular)
+    # Every paper pair loses its corner: the floor tier fills the corners, with its spread.
+    tracked = pred.nonvascular_tracked & ~paired
+    out = comp.predict_from_flow(pred.nonvascular_flow, tracked)
+    assert out.fallback == "floor"
+    expected = predict_vascular_flow(floor, out.nonvascular_flow, tracked).spread
+    filled = np.isfinite(expected)
+    assert filled.any()
+    np.testing.assert_allclose(out.pair_spread_px[filled], expected[filled], rtol=1e-5, atol=1e-6)
+    # The affine tier has no pairs: its corners have no spread.
+    tracked &= ~np.isin(np.arange(nn), floor.pair_nonvascular)
+    affine = comp.predict_from_flow(pred.nonvascular_flow, tracked)
+    assert affine.fallback == "affine" and affine.vascular_valid.all()
+    assert np.isnan(affine.pair_spread_px).all()
+
+
 def test_baselines_have_no_pair_spread(small_phantom):
     from mrc.run import fit_method
 
