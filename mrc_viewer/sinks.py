@@ -24,9 +24,11 @@ from mrc.io.paths import OutputError, check_output_file, display_text, write_err
 
 __all__ = [
     "APPLICATION_ID",
+    "abort_partial",
     "check_recording_path",
     "default_recording_path",
     "file_recording",
+    "finish_partial",
     "partial_path",
 ]
 
@@ -112,13 +114,19 @@ def file_recording(
         _close(rec)
         raise
     except BaseException as exc:
-        with contextlib.suppress(Exception):  # the sink may be broken (disk full)
-            _close(rec)
-        tmp.unlink(missing_ok=True)
-        os_exc = _rerun_os_error(exc, tmp)
-        if os_exc is not None:
-            raise write_error(dest, os_exc, name="dest") from exc
+        abort_partial(rec, dest, exc)
         raise
+    finish_partial(rec, dest)
+
+
+def finish_partial(rec: rr.RecordingStream, dest: str | os.PathLike) -> None:
+    """Close ``rec`` (saving to :func:`partial_path` of ``dest``) and rename it to ``dest``.
+
+    A write failure (disk full, read-only, nothing written) removes the partial file and
+    is one :class:`mrc.io.OutputError`; ``dest`` is then untouched.
+    """
+    dest = Path(dest)
+    tmp = partial_path(dest)
     try:
         _close(rec)
     except Exception as exc:
@@ -134,6 +142,24 @@ def file_recording(
     except OSError as exc:
         tmp.unlink(missing_ok=True)
         raise write_error(dest, exc, name="dest") from exc
+
+
+def abort_partial(
+    rec: rr.RecordingStream, dest: str | os.PathLike, exc: BaseException | None = None
+) -> None:
+    """Close ``rec`` and remove the partial file of ``dest``; ``dest`` stays untouched.
+
+    Raises :class:`mrc.io.OutputError` when ``exc`` (what went wrong) was a write failure
+    of the recording, so the caller's error says so; returns otherwise.
+    """
+    dest = Path(dest)
+    tmp = partial_path(dest)
+    with contextlib.suppress(Exception):  # the sink may be broken (disk full)
+        _close(rec)
+    tmp.unlink(missing_ok=True)
+    os_exc = None if exc is None else _rerun_os_error(exc, tmp)
+    if os_exc is not None:
+        raise write_error(dest, os_exc, name="dest") from exc
 
 
 _OS_ERROR = re.compile(r"\(os error (\d+)\)")
