@@ -492,6 +492,7 @@ class AppController:
 
     def on_run(self, state, method, preset, rho, n_vascular, n_nonvascular, gof,
                threshold_mm=None, request: gr.Request = None, progress=gr.Progress()):
+        # an empty number box may arrive as 0: both mean the policy's default threshold
         s = self.session(state, request)
         self.runs.started(s.session_id)
         try:
@@ -499,7 +500,8 @@ class AppController:
                                   nonvascular_corners=n_nonvascular, gof=gof)
             self.release_streams(request)
             yield from cb.run_live(s, method or "mrc", cfg, on_progress=lambda i, n: progress(
-                i / n, desc=f"frame {i}/{n}"), confidence_threshold_mm=threshold_mm)
+                i / n, desc=f"frame {i}/{n}"),
+                confidence_threshold_mm=float(threshold_mm) if threshold_mm else None)
         except Exception as exc:
             s.last_error = self.warn(exc)
         finally:
@@ -655,8 +657,8 @@ def _run_tab(page: _Page) -> None:
         page["gof"] = gr.Checkbox(value=True, label="Gaussian outlier filter (paper: on)")
         page["threshold_mm"] = gr.Number(
             value=None, minimum=0, step=0.1, elem_id="confidence-threshold",
-            label="low-confidence alarm: expected error over, mm (empty: 1 mm; needs the "
-                  "pixel spacing)")
+            label="low-confidence alarm: expected error over, mm (empty or 0: 1 mm; needs "
+                  "the pixel spacing)")
         page["run_btn"] = gr.Button("Run", variant="primary", elem_id="run")
         page["summary"] = gr.Markdown("No run yet.", elem_id="run-summary")
 
