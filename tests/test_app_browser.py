@@ -320,8 +320,10 @@ def test_app_end_to_end(app_server):
             t2 = time.monotonic()
             page.click("#run")
             page.wait_for_function(
-                "document.querySelector('#run-summary').innerText.includes(' R ')",
+                "document.querySelector('#run-summary').innerText.includes(' R ') || "
+                "document.querySelector('#status').innerText.includes('Error')",
                 timeout=120_000)
+            assert "Error" not in _status(page), _status(page)
             timings["run_s"] = time.monotonic() - t2
             text = page.locator("#run-summary").inner_text()
             timings["app_fps"] = float(re.search(r"([\d.]+) frames/s in the app", text).group(1))
@@ -373,7 +375,10 @@ def test_app_end_to_end(app_server):
             assert shown, "scrubbing the timeline did not show the frame's expected error"
             assert int(ref_box.input_value()) == new_ref, "viewing changed the reference"
             assert mask_png.read_bytes() == mask_before, "viewing changed the mask"
-            assert page.locator("#flags textarea, #flags input").first.input_value() == "none"
+            page.get_by_role("tab", name="5 · Score & export").click()  # the flags box
+            flags_box = page.locator("#flags textarea, #flags input").first
+            assert flags_box.input_value(timeout=15_000) == "none", "viewing flagged frames"
+            page.get_by_role("tab", name="2 · Reference").click()
 
             # 5. flag a frame by a timeline click in "flag" mode, then grade and save
             page.get_by_label("flag 'roadmap off'").check()
