@@ -49,7 +49,7 @@ from mrc.io.images import IMAGE_EXTENSIONS, VIDEO_EXTENSIONS
 from mrc.pipeline import METHODS, atomic_write, confidence_policy, validate_run_spec
 from mrc_viewer.recording import RunRecorder, RunSummary
 from mrc_viewer.review import Review, review_paths, save_review
-from mrc_viewer.sinks import APPLICATION_ID, partial_path
+from mrc_viewer.sinks import APPLICATION_ID, abort_partial, finish_partial, partial_path
 
 __all__ = [
     "DEFAULT_MAX_RUNS",
@@ -953,19 +953,25 @@ class _LiveRecording:
         return data
 
     def finish(self) -> bytes:
-        """Flush and close the recording, rename the file into place; the last bytes."""
-        self.rec.flush()
-        self.rec.disconnect()
-        data = self.read()
+        """Flush and close the recording, rename the file into place; the last bytes.
+
+        The close-and-rename is :func:`mrc_viewer.sinks.finish_partial` (a full disk is
+        one OutputError and the partial file is removed).
+        """
         if self.tmp is not None:
-            os.replace(self.tmp, self.dest)
-        return data
+            finish_partial(self.rec, self.dest)
+        else:
+            self.rec.flush()
+            self.rec.disconnect()
+        return self.read()
 
     def abort(self) -> None:
         """Close the recording and remove its partial file."""
-        if self.rec is not None:
+        if self.rec is not None and self.tmp is not None:
+            abort_partial(self.rec, self.dest)
+        elif self.rec is not None:
             self.rec.disconnect()
-        if self.tmp is not None:
+        elif self.tmp is not None:
             self.tmp.unlink(missing_ok=True)
 
     def release(self) -> None:
