@@ -16,16 +16,13 @@ from __future__ import annotations
 import json
 import os
 import re
-import socket
-import subprocess
-import sys
 import time
-import urllib.request
 from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
+from _appserver import running_app
 
 CHROMIUM = Path("/usr/lib/chromium/chromium")
 REPO = Path(__file__).resolve().parents[1]
@@ -48,44 +45,13 @@ console.debug = () => {};
 """
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @pytest.fixture(scope="module")
 def app_server(tmp_path_factory):
     """``mrc-viewer app`` in a subprocess on a free loopback port; yields (url, workdir)."""
     workdir = tmp_path_factory.mktemp("appwork")
-    port = _free_port()
-    log_path = ARTIFACTS / "app-server.log"
     ARTIFACTS.mkdir(exist_ok=True)
-    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-    with open(log_path, "w") as log:
-        proc = subprocess.Popen(
-            [sys.executable, "-m", "mrc_viewer.cli", "app", "--workdir", str(workdir),
-             "--port", str(port), "--no-browser"],
-            cwd=workdir, stdout=log, stderr=subprocess.STDOUT, env=env)
-        url = f"http://127.0.0.1:{port}/"
-        try:
-            deadline = time.monotonic() + 60
-            while True:
-                try:
-                    urllib.request.urlopen(url, timeout=2).close()
-                    break
-                except OSError:
-                    if proc.poll() is not None or time.monotonic() > deadline:
-                        pytest.fail(f"the app did not start; see {log_path}")
-                    time.sleep(0.5)
-            yield url, workdir
-        finally:
-            proc.terminate()
-            try:
-                proc.wait(15)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
+    with running_app(workdir, ARTIFACTS / "app-server.log") as url:
+        yield url, workdir
 
 
 def _status(page) -> str:

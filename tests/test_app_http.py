@@ -7,11 +7,7 @@ a browser tab does); raw requests go through ``urllib``.
 
 from __future__ import annotations
 
-import os
 import socket
-import subprocess
-import sys
-import time
 import urllib.error
 import urllib.parse
 import urllib.request
@@ -19,48 +15,22 @@ import uuid
 from pathlib import Path
 
 import pytest
+from _appserver import running_app
 
 MAX_UPLOAD_MB = 1
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 @pytest.fixture(scope="module")
 def server(tmp_path_factory):
     """``mrc-viewer app --max-runs 1 --max-upload-mb 1``; yields (url, workdir)."""
     workdir = tmp_path_factory.mktemp("apphttp")
-    port = _free_port()
     log_path = workdir.parent / f"{workdir.name}-server.log"
-    with open(log_path, "w") as log:
-        proc = subprocess.Popen(
-            [sys.executable, "-m", "mrc_viewer.cli", "app", "--workdir", str(workdir),
-             "--port", str(port), "--no-browser", "--max-runs", "1",
-             "--max-upload-mb", str(MAX_UPLOAD_MB)],
-            cwd=tmp_path_factory.getbasetemp(), stdout=log, stderr=subprocess.STDOUT,
-            env={**os.environ, "PYTHONUNBUFFERED": "1"})
-        url = f"http://127.0.0.1:{port}/"
-        try:
-            deadline = time.monotonic() + 90
-            while True:
-                try:
-                    urllib.request.urlopen(url, timeout=2).close()
-                    break
-                except OSError:
-                    if proc.poll() is not None or time.monotonic() > deadline:
-                        pytest.fail(f"the app did not start:\n{log_path.read_text()[-3000:]}")
-                    time.sleep(0.5)
-            yield url, workdir
-        finally:
-            proc.terminate()
-            try:
-                proc.wait(15)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
+    with running_app(
+        workdir, log_path, cwd=tmp_path_factory.getbasetemp(), start_timeout_s=90,
+        log_tail=True,
+        extra_args=["--max-runs", "1", "--max-upload-mb", str(MAX_UPLOAD_MB)],
+    ) as url:
+        yield url, workdir
 
 
 @pytest.fixture
