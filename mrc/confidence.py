@@ -287,16 +287,13 @@ class FrameConfidence:
 
 
 class _ModelPairs:
-    """The per-pair lines of a fitted MRC model, flattened for per-frame use."""
+    """What a fitted MRC model learnt that the signals compare a live frame with: which
+    corners the pairs use, and the box of each non-vascular corner's training flows."""
 
     def __init__(self, comp: Compensator) -> None:
         model = comp.model
-        self.n_vascular = int(model.n_vascular)
-        self.n_nonvascular = int(model.n_nonvascular)
-        self.pv = np.asarray(model.pair_vascular, np.int64)
-        self.pn = np.asarray(model.pair_nonvascular, np.int64)
-        self.used_nonvascular = np.unique(self.pn)
-        self.modelled_vascular = np.bincount(self.pv, minlength=self.n_vascular) > 0
+        self.used_nonvascular = np.unique(np.asarray(model.pair_nonvascular, np.int64))
+        self.modelled_vascular = np.asarray(model.pairs_per_vascular) > 0
         tr = comp.training
         flows = np.asarray(tr.nonvascular_flows, np.float64)
         ok = np.asarray(tr.nonvascular_tracked, bool)
@@ -415,10 +412,14 @@ class ConfidenceAssessor:
         return out
 
     def assess(self, pred: Prediction) -> FrameConfidence:
-        """Expected error of one prediction; NaN on a lost frame or without calibration."""
-        sig = self.signals(pred)
+        """Expected error of one prediction; NaN on a lost frame or without calibration.
+
+        The signals are only computed where they are used: on a lost frame, or for a
+        method without a calibration (the baselines), they are all NaN.
+        """
         if pred.lost or self.calibration is None:
-            return FrameConfidence(float("nan"), sig, "")
+            return FrameConfidence(float("nan"), dict.fromkeys(SIGNALS, float("nan")), "")
+        sig = self.signals(pred)
         values = np.array([sig[s] for s in SIGNALS], np.float64)
         terms = self.calibration.vector() * np.nan_to_num(values, nan=0.0)
         err = float(self.calibration.intercept_px + terms.sum())
