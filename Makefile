@@ -5,7 +5,7 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 DEMO   ?= demo-data/phantom-seed0
 
-.PHONY: setup demo test lint bench clean app browser
+.PHONY: setup demo test lint bench clean app browser pacs
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -29,8 +29,15 @@ browser:
 		apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium; \
 	else echo "chromium is not installed and this is not root: the browser test will be skipped"; fi
 
+## Debian's Orthanc with its DICOMweb plugin: the real PACS of the PACS tests (root only).
+pacs:
+	@if command -v Orthanc >/dev/null && [ -e /usr/share/orthanc/plugins/libOrthancDicomWeb.so ]; then :; \
+	elif [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
+		apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq orthanc orthanc-dicomweb; \
+	else echo "orthanc is not installed and this is not root: the PACS tests will be skipped"; fi
+
 ## Lint and run the whole test suite.
-test: $(STAMP) browser
+test: $(STAMP) browser pacs
 	$(BIN)/ruff check .
 	$(BIN)/python -m pytest
 

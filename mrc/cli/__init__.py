@@ -385,11 +385,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--all-frames", action="store_true", help="score the contrasted frames too")
     p.set_defaults(func=_cmd_evaluate)
 
+    from mrc.cli.batch import add_batch_parser
     from mrc.cli.evaluate_real import add_evaluate_real_parser
+    from mrc.cli.pacs import add_pacs_parsers
     from mrc.cli.suite import add_suite_parser
 
     add_suite_parser(sub)
     add_evaluate_real_parser(sub)
+    add_batch_parser(sub)
+    add_pacs_parsers(sub)
     return parser
 
 
