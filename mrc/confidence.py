@@ -31,6 +31,19 @@ what the method learnt; none needs the truth):
     (breathing moves the liver smoothly; a ragged predicted field is suspect).
 ``fallback``
     1 when the frame came through a fallback tier (floor or affine), else 0.
+``motion_px``
+    How far the roadmap has to follow the tissue from the reference: the median norm of
+    the predicted vascular flows; for a method that predicts no points (the static
+    roadmap), the global shift between the reference and the live frame by phase
+    correlation (:func:`global_shift`), since a static roadmap's error is that motion.
+
+Every method has a calibration of its own (the baselines a simpler one: the signals its
+prediction carries). ``dense`` is MRC's model on DIS flows and has all of MRC's signals;
+``gpr`` has the extrapolation of its non-vascular inputs beyond the training flows (where
+the GP's predictive variance grows), the untracked and unpredicted shares (a corner whose
+combined variance passes ``v_th`` is not predicted) and the motion; ``crd`` the
+extrapolation of its predicted vessel motion beyond that of the contrasted frames'
+respiratory states and the motion; ``wssd`` the motion; ``static`` the frame's shift.
 
 The expected error is a non-negative linear combination of the signals,
 ``e = c0 + sum_i c_i s_i`` (pixels), calibrated on phantom runs with ground truth
@@ -54,6 +67,7 @@ from dataclasses import dataclass, field
 from importlib import resources
 from typing import Any
 
+import cv2
 import numpy as np
 
 from mrc.engine.compensator import Compensator, Prediction
@@ -67,6 +81,7 @@ __all__ = [
     "ConfidencePolicy",
     "FrameConfidence",
     "calibration_key",
+    "global_shift",
     "load_calibration",
     "refresh_advice",
 ]
@@ -79,6 +94,7 @@ SIGNALS: tuple[str, ...] = (
     "gof_rejection_rate",
     "field_residual_px",
     "fallback",
+    "motion_px",
 )
 
 #: What to tell a user when a signal is the main contributor of a flagged frame.
@@ -90,6 +106,7 @@ SIGNAL_LABELS: dict[str, str] = {
     "gof_rejection_rate": "many pairs rejected as outliers (GOF)",
     "field_residual_px": "the predicted vessel motion is not smooth",
     "fallback": "the roadmap came through a fallback tier",
+    "motion_px": "large motion from the reference frame",
 }
 
 
@@ -327,6 +344,118 @@ class _ModelPairs:
         return float(1.0 - valid[self.modelled_vascular].mean())
 
 
+class _FlowBox:
+    """The box of the training flows of some corners of a baseline, and how far a live
+    prediction's flows of those corners lie outside it (as ``_ModelPairs.extrapolation``).
+
+    Parameters
+    ----------
+    flows : ndarray, shape (k, N, 2)
+        Training flows (NaN where not tracked).
+    field : str
+        ``"nonvascular"`` (compared with ``Prediction.nonvascular_flow`` where tracked) or
+        ``"vascular"`` (``Prediction.vascular_flow`` where valid).
+    index : ndarray of int, optional
+        The corners compared (all by default).
+    """
+
+    def __init__(self, flows: np.ndarray, field: str, index: np.ndarray | None = None) -> None:
+        flows = np.asarray(flows, np.float64)
+        self.field = field
+        self.index = np.arange(flows.shape[1]) if index is None else np.asarray(index, np.int64)
+        with warnings.catch_warnings():  # all-NaN columns: corners never tracked
+            warnings.simplefilter("ignore", RuntimeWarning)
+            self.lo = np.nanmin(flows, axis=0)[self.index]
+            self.hi = np.nanmax(flows, axis=0)[self.index]
+
+    def extrapolation(self, pred: Prediction) -> float:
+        if self.field == "nonvascular":
+            d, ok = pred.nonvascular_flow, pred.nonvascular_tracked
+        else:
+            d, ok = pred.vascular_flow, pred.vascular_valid
+        d = np.asarray(d, np.float64)[self.index]
+        ok = np.asarray(ok, bool)[self.index] & np.isfinite(d).all(1)
+        ok &= np.isfinite(self.lo).all(1) & np.isfinite(self.hi).all(1)
+        if not ok.any():
+            return float("nan")
+        out = np.maximum(np.maximum(self.lo[ok] - d[ok], d[ok] - self.hi[ok]), 0.0)
+        return float(np.mean(np.hypot(out[:, 0], out[:, 1])))
+
+
+def _baseline_box(method: Any) -> _FlowBox | None:
+    """The training box of a baseline that learns a motion: GPR's non-vascular inputs, or
+    CRD's vessel motion at the contrasted frames' respiratory states; None otherwise."""
+    model = getattr(method, "model", None)
+    if hasattr(model, "x_train") and hasattr(model, "partners"):  # GPR
+        flows = model.x_train * model.x_std[..., None] + model.x_mean[..., None]  # (Nn, 2, k)
+        return _FlowBox(np.moveaxis(flows, -1, 0), "nonvascular", np.unique(model.partners))
+    states = getattr(method, "states", None)
+    if states is not None and hasattr(method, "affine_at"):  # CRD
+        corners = np.asarray(method.vascular_corners, np.float64)
+        finite = np.asarray(states, np.float64)
+        finite = finite[np.isfinite(finite)]
+        if not finite.size or not len(corners):
+            return None
+        flows = []
+        for state in (finite.min(), finite.max()):  # the flow is linear in the state
+            a = method.affine_at(float(state))
+            flows.append(corners @ a[:, :2].T + a[:, 2] - corners)
+        return _FlowBox(np.stack(flows), "vascular")
+    return None
+
+
+def global_shift(reference: np.ndarray, frame: np.ndarray, *, size: int = 128) -> float:
+    """Norm of the global translation reference -> ``frame`` by phase correlation, pixels.
+
+    Both images are reduced (area average) to at most ``size`` pixels on their long side
+    and compared with a Hann window (:func:`cv2.phaseCorrelate`); the shift is scaled back
+    to full-resolution pixels. Cost: about 0.5 ms at 512 x 512.
+
+    Parameters
+    ----------
+    reference, frame : ndarray, shape (H, W)
+        Any real dtype (a linear intensity window does not change the shift).
+    size : int, keyword-only
+        Long side after reduction.
+
+    Returns
+    -------
+    float
+
+    Examples
+    --------
+    >>> rng = np.random.default_rng(0)
+    >>> img = cv2.GaussianBlur(rng.random((256, 256)).astype(np.float32), (0, 0), 3)
+    >>> moved = np.roll(img, (8, -6), axis=(0, 1))
+    >>> round(global_shift(img, moved), 0)
+    10.0
+    """
+    ref = np.asarray(reference)
+    cur = np.asarray(frame)
+    if ref.ndim != 2 or ref.shape != cur.shape:
+        raise InputError(
+            f"global_shift: expected two (H, W) images of one shape, got {ref.shape} and "
+            f"{cur.shape}"
+        )
+    h, w = ref.shape
+    scale = max(1.0, max(h, w) / size)
+    dsize = (max(8, round(w / scale)), max(8, round(h / scale)))
+
+    def reduce(img: np.ndarray) -> np.ndarray:
+        return cv2.resize(img.astype(np.float32), dsize, interpolation=cv2.INTER_AREA)
+
+    window = cv2.createHanningWindow(dsize, cv2.CV_32F)
+    (dx, dy), _ = cv2.phaseCorrelate(reduce(ref), reduce(cur), window)
+    return float(np.hypot(dx * w / dsize[0], dy * h / dsize[1]))
+
+
+def _median_motion(pred: Prediction) -> float:
+    """Median norm of the valid predicted vascular flows (NaN without any)."""
+    flow = np.asarray(pred.vascular_flow, np.float64)
+    ok = np.asarray(pred.vascular_valid, bool) & np.isfinite(flow).all(1)
+    return float(np.median(np.hypot(flow[ok, 0], flow[ok, 1]))) if ok.any() else float("nan")
+
+
 def _median_spread(pred: Prediction) -> float:
     """Median of ``pred.pair_spread_px`` over the corners that have one (NaN if none)."""
     spread = np.asarray(pred.pair_spread_px)
@@ -362,6 +491,10 @@ class ConfidenceAssessor:
         (:func:`calibration_key`).
     calibrations : dict of str to Calibration, optional
         From :func:`load_calibration` (the shipped one by default).
+    reference_frame : ndarray, shape (H, W), optional, keyword-only
+        The reference frame. Only a method that predicts no points (the static roadmap)
+        needs it, with the live frame given to :meth:`assess`, for its ``motion_px``
+        (:func:`global_shift`); without both, its expected error is NaN.
 
     Examples
     --------
@@ -378,6 +511,8 @@ class ConfidenceAssessor:
         method: Any,
         name: str,
         calibrations: Mapping[str, Calibration] | None = None,
+        *,
+        reference_frame: np.ndarray | None = None,
     ) -> None:
         cals = load_calibration() if calibrations is None else calibrations
         self.name = name
@@ -385,16 +520,29 @@ class ConfidenceAssessor:
         self.calibration = cals.get(self.key)
         comp = method if isinstance(method, Compensator) else getattr(method, "compensator", None)
         self._pairs = _ModelPairs(comp) if isinstance(comp, Compensator) else None
+        self._box = None if self._pairs else _baseline_box(method)
         self._corners = np.asarray(method.vascular_corners, np.float64)
+        self._reference = None if reference_frame is None else np.asarray(reference_frame)
 
-    def signals(self, pred: Prediction) -> dict[str, float]:
-        """The signals of :data:`SIGNALS` for one prediction (NaN where undefined)."""
+    def signals(self, pred: Prediction, frame: np.ndarray | None = None) -> dict[str, float]:
+        """The signals of :data:`SIGNALS` for one prediction (NaN where undefined).
+
+        ``frame`` (the live frame) is read only for the ``motion_px`` of a method without
+        points, with the ``reference_frame`` the assessor was given.
+        """
         nan = float("nan")
         pairs = self._pairs
         has_nv = np.asarray(pred.nonvascular_tracked).size > 0
+        if len(self._corners):
+            motion = _median_motion(pred)
+        elif frame is not None and self._reference is not None:
+            motion = global_shift(self._reference, frame)
+        else:
+            motion = nan
+        box = pairs or self._box
         out = {
             "spread_px": _median_spread(pred),
-            "extrapolation_px": pairs.extrapolation(pred) if pairs else nan,
+            "extrapolation_px": box.extrapolation(pred) if box else nan,
             "untracked_share": pairs.untracked(pred)
             if pairs
             else (float(1.0 - np.mean(pred.nonvascular_tracked)) if has_nv else nan),
@@ -408,20 +556,26 @@ class ConfidenceAssessor:
             if len(self._corners)
             else nan,
             "fallback": 1.0 if pred.fallback else 0.0,
+            "motion_px": motion,
         }
         return out
 
-    def assess(self, pred: Prediction) -> FrameConfidence:
+    def assess(self, pred: Prediction, frame: np.ndarray | None = None) -> FrameConfidence:
         """Expected error of one prediction; NaN on a lost frame or without calibration.
 
         The signals are only computed where they are used: on a lost frame, or for a
-        method without a calibration (the baselines), they are all NaN.
+        method without a calibration, they are all NaN. The error is NaN too when every
+        signal the calibration weighs is undefined (the static roadmap without its frames:
+        nothing seen, nothing to say). ``frame`` is the live frame (see :meth:`signals`).
         """
         if pred.lost or self.calibration is None:
             return FrameConfidence(float("nan"), dict.fromkeys(SIGNALS, float("nan")), "")
-        sig = self.signals(pred)
+        sig = self.signals(pred, frame)
         values = np.array([sig[s] for s in SIGNALS], np.float64)
-        terms = self.calibration.vector() * np.nan_to_num(values, nan=0.0)
+        coef = self.calibration.vector()
+        if (coef > 0).any() and not np.isfinite(values[coef > 0]).any():
+            return FrameConfidence(float("nan"), sig, "")
+        terms = coef * np.nan_to_num(values, nan=0.0)
         err = float(self.calibration.intercept_px + terms.sum())
         reason = SIGNALS[int(np.argmax(terms))] if terms.max() > 0 else ""
         return FrameConfidence(err, sig, reason)
