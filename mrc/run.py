@@ -228,9 +228,11 @@ def judge(
     pred: Prediction,
     policy: ConfidencePolicy,
     pixel_spacing_mm: float | None,
+    frame: np.ndarray | None = None,
 ) -> FrameVerdict:
-    """Expected error of ``pred`` and whether it passes the policy's threshold."""
-    conf = assessor.assess(pred)
+    """Expected error of ``pred`` (live ``frame``: read by the static roadmap's estimate)
+    and whether it passes the policy's threshold."""
+    conf = assessor.assess(pred, frame)
     err = conf.expected_error_px
     if pixel_spacing_mm is None:
         threshold, value, unit = policy.threshold_px, err, "px"
@@ -384,7 +386,8 @@ class RunLoop:
             self._kept[name] = _Kept(t, (h, w), len(comp.vascular_corners))
             if self.confidence is not None:
                 self._assessors[name] = ConfidenceAssessor(
-                    comp, name, self.confidence.calibrations()
+                    comp, name, self.confidence.calibrations(),
+                    reference_frame=self.frames[self.reference],
                 )
             yield name, comp
 
@@ -416,7 +419,8 @@ class RunLoop:
                 verdict = None
                 if name in self._assessors:
                     verdict = judge(
-                        self._assessors[name], pred, self.confidence, self.pixel_spacing_mm
+                        self._assessors[name], pred, self.confidence, self.pixel_spacing_mm,
+                        self.frames[i],
                     )
                     self._verdicts[name] = verdict
                 self._kept[name].add(i, pred, verdict)
