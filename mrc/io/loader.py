@@ -292,7 +292,9 @@ def load_sequence(
     Parameters
     ----------
     path : str or Path
-        File or folder.
+        File or folder, or a DICOMweb series ``"dicomweb:URL/studies/S/series/R"``
+        (fetched into a local cache by :func:`mrc.pacs.load_dicomweb_sequence`; see
+        docs/PACS.md).
     pixel_mm : float, optional
         Pixel size in mm to use when the source states none (``spacing_source`` is then
         ``"--pixel-mm"``).
@@ -334,6 +336,13 @@ def load_sequence(
     """
     pixel_mm = _check_pixel_mm(pixel_mm)
     limit = resolve_memory_limit(memory_limit)
+    if isinstance(path, str) and path.strip().lower().startswith("dicomweb:"):
+        from mrc.pacs.dicomweb import load_dicomweb_sequence  # a thin dispatch (issue 15)
+
+        return load_dicomweb_sequence(
+            path, pixel_mm=pixel_mm, keep_identifiers=keep_identifiers,
+            memory_limit=memory_limit,
+        )
     if not str(path).strip():
         raise InputError("path: empty; give a DICOM file, video, image folder or .npy file")
     path = Path(path)
