@@ -32,7 +32,14 @@ from typing import Any
 
 from mrc.errors import InputError
 
-__all__ = ["PRESETS", "MRCConfig"]
+__all__ = ["DEFAULT_PRESET", "PRESETS", "MRCConfig"]
+
+#: The preset of the CLI, the app and the API when none is named: ``robust``. On phantoms
+#: built on real X-ray backgrounds the paper's method does worse than a static roadmap
+#: (its LK status flag passes bad tracks on low-contrast texture), the robust preset does
+#: not; docs/RESULTS.md gives the numbers. ``--preset paper`` / ``MRCConfig.paper()`` is the
+#: method exactly as published.
+DEFAULT_PRESET = "robust"
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -249,8 +256,17 @@ class MRCConfig:
 
     @classmethod
     def paper(cls) -> MRCConfig:
-        """The method as published (the default)."""
+        """The method as published (``--preset paper``).
+
+        The dataclass's field defaults are the paper's, so ``MRCConfig()`` equals this;
+        the default of the CLI, the app and the API is :meth:`default` (robust).
+        """
         return cls()
+
+    @classmethod
+    def default(cls) -> MRCConfig:
+        """The preset used when none is given: :data:`DEFAULT_PRESET` (``robust``)."""
+        return PRESETS[DEFAULT_PRESET]()
 
     @classmethod
     def robust(cls) -> MRCConfig:

@@ -16,7 +16,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from mrc.config import MRCConfig
+from mrc.config import DEFAULT_PRESET, MRCConfig
 from mrc.errors import InputError
 from mrc.pipeline import atomic_write, parse_frame_range
 
@@ -34,7 +34,7 @@ __all__ = [
 
 
 def build_config(
-    preset: str = "paper",
+    preset: str = DEFAULT_PRESET,
     *,
     rho_th: float | None = None,
     gof: bool | None = None,

@@ -356,7 +356,7 @@ class RunLoop:
         )
         self.mask = mask
         self.methods = list(dict.fromkeys(methods))
-        self.config = config or MRCConfig.paper()
+        self.config = config or MRCConfig.default()
         self.fov_mask = fov_mask
         self.fitted: dict[str, Method] = {}
         self._kept: dict[str, _Kept] = {}

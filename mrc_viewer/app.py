@@ -35,6 +35,7 @@ import gradio as gr
 from gradio_rerun import Rerun
 from gradio_rerun.events import SelectionChange, TimelineChange, TimeUpdate
 
+from mrc.config import DEFAULT_PRESET, PRESETS
 from mrc_viewer import app_session as cb
 
 __all__ = ["AppController", "UploadGuard", "build_app", "build_parser", "main"]
@@ -646,7 +647,10 @@ def _mask_tab(page: _Page) -> None:
 def _run_tab(page: _Page) -> None:
     with gr.Tab("4 · Run"):
         page["method"] = gr.Dropdown(cb.available_methods(), value="mrc", label="method")
-        page["preset"] = gr.Radio(["paper", "robust"], value="paper", label="preset")
+        page["preset"] = gr.Radio(
+            sorted(PRESETS), value=DEFAULT_PRESET, label="preset",
+            info="robust: the default (best measured); paper: the method exactly as published",
+        )
         page["rho"] = gr.Slider(0.0, 0.99, value=0.9, step=0.01,
                                 label="rho_th (Pearson threshold, paper 0.9)")
         with gr.Row():

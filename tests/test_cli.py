@@ -120,8 +120,11 @@ def test_phantom_on_a_real_background_and_fallback_counts(tmp_path, capsys):
     import json
 
     assert json.loads((seq / "meta.json").read_text())["real_background"] is True
+    # The paper preset: on this smooth synthetic texture the robust preset's
+    # forward-backward check drops nearly every track and the frames are lost instead.
     code, out, err = _run(
-        ["compensate", seq, "--rho-th", "0.99999", "--out", tmp_path / "r.npz"], capsys
+        ["compensate", seq, "--preset", "paper", "--rho-th", "0.99999", "--out",
+         tmp_path / "r.npz"], capsys
     )
     assert code == 0, err
     assert "the model fell back (floor)" in out
@@ -131,7 +134,7 @@ def test_phantom_on_a_real_background_and_fallback_counts(tmp_path, capsys):
     run, _ = load_run(tmp_path / "r.npz")
     assert run.low_confidence[run.live_frames].all()
     code, _, err = _run(
-        ["compensate", seq, "--rho-th", "0.99999", "--no-fallback", "--out",
+        ["compensate", seq, "--preset", "paper", "--rho-th", "0.99999", "--no-fallback", "--out",
          tmp_path / "s.npz"],
         capsys,
     )

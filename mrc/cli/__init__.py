@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from mrc.confidence import ConfidencePolicy
-from mrc.config import PRESETS, MRCConfig
+from mrc.config import DEFAULT_PRESET, PRESETS, MRCConfig
 from mrc.errors import InputError, MRCError
 from mrc.inputs import (
     RunInputs,
@@ -57,7 +57,10 @@ log = logging.getLogger("mrc")
 
 def _add_method_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--method", default="mrc", help="mrc (default) or a baseline")
-    p.add_argument("--preset", default="paper", choices=sorted(PRESETS), help="parameter preset")
+    p.add_argument(
+        "--preset", default=DEFAULT_PRESET, choices=sorted(PRESETS),
+        help=f"parameter preset (default {DEFAULT_PRESET}; 'paper' is the method as published)",
+    )
     p.add_argument("--rho-th", type=float, default=None, help="Pearson threshold (paper: 0.9)")
     p.add_argument("--gof", dest="gof", action="store_true", default=None, help="use GOF (paper)")
     p.add_argument("--no-gof", dest="gof", action="store_false", help="the paper's ablation")

@@ -6,7 +6,7 @@ import argparse
 from typing import Any
 
 from mrc.cli._flags import flag_names
-from mrc.config import PRESETS, MRCConfig
+from mrc.config import DEFAULT_PRESET, PRESETS, MRCConfig
 from mrc.errors import InputError
 from mrc.experiments.real import evaluate_real, parse_method_labels, save_overlay, write_csv
 from mrc.io.paths import check_output_files
@@ -98,9 +98,9 @@ def add_evaluate_real_parser(subparsers: Any) -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--preset",
-        default="paper",
+        default=DEFAULT_PRESET,
         choices=sorted(PRESETS),
-        help="parameter preset of the registered methods",
+        help=f"parameter preset of the registered methods (default {DEFAULT_PRESET})",
     )
     p.add_argument("--reference", default=None, help="reference frame (a training frame) or auto")
     p.add_argument(

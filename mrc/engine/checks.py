@@ -194,7 +194,7 @@ def check_fit_inputs(
     window: IntensityWindow | None,
 ) -> FitInputs:
     """Validate the inputs of a method's ``fit`` (MRC and every baseline)."""
-    config = config or MRCConfig.paper()
+    config = config or MRCConfig.default()
     if not isinstance(config, MRCConfig):
         raise InputError(f"config: expected an MRCConfig, got {type(config).__name__}")
     check_stack(contrast_frames)

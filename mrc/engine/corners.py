@@ -136,7 +136,7 @@ def detect_corners(
     >>> bool(mask[rows, cols].any())
     True
     """
-    config = config or MRCConfig.paper()
+    config = config or MRCConfig.default()
     check_image(reference, "reference", dtype=np.uint8)
     check_image(vessel_mask, "mask", reference.shape, why=" (the frame size)")
     if fov_mask is not None:

@@ -132,7 +132,7 @@ class ReferenceTracker:
     def __init__(self, reference: np.ndarray, config: MRCConfig | None = None) -> None:
         check_image(reference, "reference", dtype=np.uint8)
         self.reference = reference
-        self.config = config or MRCConfig.paper()
+        self.config = config or MRCConfig.default()
         self._lk = lk_parameters(self.config)
         # One keyword set per pyramid depth, built once (no per-call dict).
         self._lk_by_level = {

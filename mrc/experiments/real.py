@@ -798,7 +798,7 @@ def evaluate_real(
     name = str(getattr(seq_or_frames, "name", "") or "sequence")
     spacing = getattr(seq_or_frames, "pixel_spacing_mm", None)
     spacing = pixel_spacing_mm if spacing is None else float(spacing)
-    config = config or MRCConfig.paper()
+    config = config or MRCConfig.default()
     labels = parse_method_labels(methods)
     if "static" not in labels:
         labels = (*labels, "static")
