@@ -1,10 +1,13 @@
 """The ``mrc-viewer`` command: Rerun review recordings of MRC runs, and the app.
 
 ``mrc-viewer run INPUT [...]`` records a run (live to a viewer, or to an ``.rrd``);
+``mrc-viewer export RUN.npz INPUT --png DIR --mp4 FILE [...]`` writes PNG frames and an MP4
+cine of a saved run that open without Rerun (:mod:`mrc_viewer.exports`);
 ``mrc-viewer`` alone or ``mrc-viewer app [...]`` starts the app (:mod:`mrc_viewer.app`)
 when it is installed. Every user mistake ends as one line on stderr,
 ``mrc-viewer: error: ...``, and exit code 2 for a bad command line, 1 for a bad input or
-output (``--save`` is checked before any work starts), 130 when interrupted.
+output (``--save``, ``--png`` and ``--mp4`` are checked before any work starts), 130 when
+interrupted.
 """
 
 from __future__ import annotations
@@ -28,9 +31,9 @@ from mrc.cli import (
     report_error,
     run_input_paths,
 )
-from mrc.errors import MRCError
+from mrc.errors import InputError, MRCError
 from mrc.inputs import truth_beside
-from mrc.io.paths import display_text
+from mrc.io.paths import OutputError, display_text
 
 __all__ = ["build_parser", "main"]
 
@@ -85,8 +88,62 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--opacity", type=_opacity, default=0.5, metavar="A",
                    help="opacity of the roadmap overlay in the default layout (default 0.5)")
     rr.script_add_args(p)
+    _add_export_parser(sub)
     sub.add_parser("app", help="start the MRC app", add_help=False)
     return parser
+
+
+def _fps(text: str) -> float:
+    try:
+        f = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected frames per second, got {text!r}") from None
+    if not 0.0 < f <= 1000.0:  # also refuses NaN
+        raise argparse.ArgumentTypeError(f"expected frames per second in (0, 1000], got {f}")
+    return f
+
+
+def _window(text: str) -> str | tuple[float, float]:
+    from mrc_viewer.display import parse_window
+
+    try:
+        return parse_window(text)
+    except MRCError as exc:
+        raise argparse.ArgumentTypeError(str(exc).removeprefix("window: ")) from None
+
+
+def _add_export_parser(sub) -> None:
+    from mrc_viewer.display import PRESETS, STYLES
+
+    p = sub.add_parser(
+        "export",
+        help="PNG frames and an MP4 cine of a saved run (open without Rerun)",
+        description="Draw the roadmaps of RUN.npz (written by 'mrc compensate') on the "
+        "frames of INPUT (the sequence it was run on) and write them as PNG frames and/or "
+        "an MP4 cine. Low-confidence frames are drawn in violet with a badge; lost frames "
+        "show no roadmap and a 'tracking lost' badge.",
+    )
+    p.add_argument("run", metavar="RUN.npz", help="a run written by 'mrc compensate --out'")
+    p.add_argument("input", metavar="INPUT", help="the sequence the run was made from")
+    p.add_argument("--png", metavar="DIR", default=None,
+                   help="write one PNG per frame into the new folder DIR")
+    p.add_argument("--mp4", metavar="FILE", default=None, help="write an MP4 cine (FILE.mp4)")
+    p.add_argument("--fps", type=_fps, default=None, metavar="N",
+                   help="MP4 frame rate (default: the sequence's, else 15)")
+    p.add_argument("--window", type=_window, default="default", metavar="PRESET|C,W",
+                   help="display window: " + ", ".join(PRESETS) + " (default: default, as "
+                   "the recordings), or CENTER,WIDTH in the frames' grey levels")
+    p.add_argument("--invert", action="store_true", help="negative display")
+    p.add_argument("--style", choices=STYLES, default="outline",
+                   help="roadmap drawn as its outline (default) or filled")
+    p.add_argument("--opacity", type=_opacity, default=0.5, metavar="A",
+                   help="opacity of the roadmap colour (default 0.5)")
+    p.add_argument("--frames", default=None, metavar="A-B",
+                   help="export only frames A to B (inclusive; default all)")
+    p.add_argument("--side-by-side", nargs="+", default=[], metavar="RUN2.npz",
+                   help="more runs of the same sequence (other methods), tiled to the right")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace an earlier export in --png DIR (a folder of frame_*.png only)")
 
 
 def _run_app(argv: list[str]) -> int:
@@ -172,6 +229,46 @@ def _cmd_run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_export(args: argparse.Namespace) -> int:
+    from mrc.io import load_sequence
+    from mrc.io.paths import check_output_file, check_output_folder
+    from mrc.pipeline import parse_frame_range
+    from mrc_viewer.exports import export_mp4, export_png_frames, prepare_export
+
+    if args.png is None and args.mp4 is None:
+        print(f"{PROG}: error: export: nothing to write; give --png DIR and/or --mp4 FILE",
+              file=sys.stderr)
+        return 2
+    runs = [args.run, *args.side_by_side]
+    reads = [*runs, args.input]
+    if args.png is not None:  # before any work: a bad output must not cost a load
+        check_output_folder(args.png, inputs=reads, name="--png")
+    if args.mp4 is not None:
+        if Path(args.mp4).suffix.lower() != ".mp4":
+            raise OutputError(f"{display_text(args.mp4)}: --mp4: expected a .mp4 file name; "
+                              "name it NAME.mp4")
+        check_output_file(args.mp4, inputs=reads, name="--mp4")
+    seq = load_sequence(args.input)
+    frames_range = None
+    if args.frames is not None:
+        idx = parse_frame_range(args.frames, seq.n_frames, name="--frames")
+        if idx != tuple(range(idx[0], idx[-1] + 1)):
+            raise InputError(f"--frames: expected one range A-B, got {args.frames!r}")
+        frames_range = (idx[0], idx[-1])
+    plan = prepare_export(runs, seq, window=args.window, invert=args.invert, style=args.style,
+                          opacity=args.opacity, frames_range=frames_range)
+    c, w = plan.window
+    what = f"{len(plan.indices)} frames, {' | '.join(plan.labels)}, window {c:g},{w:g}"
+    if args.png is not None:
+        paths = export_png_frames(plan, None, args.png, overwrite=args.overwrite,
+                                  name="--png")
+        print(f"{seq.name}: wrote {len(paths)} PNG frames ({what}) to {display_text(args.png)}")
+    if args.mp4 is not None:
+        out = export_mp4(plan, seq, args.mp4, fps=args.fps, name="--mp4")
+        print(f"{seq.name}: wrote an MP4 cine ({what}) to {display_text(str(out))}")
+    return 0
+
+
 def main(argv: SequenceABC[str] | None = None) -> int:
     """Entry point of ``mrc-viewer``; returns the exit code."""
     argv = list(sys.argv[1:] if argv is None else argv)
@@ -179,9 +276,9 @@ def main(argv: SequenceABC[str] | None = None) -> int:
         return _run_app(argv[1:])
     parser = build_parser()
     args = parser.parse_args(argv)
-    if args.command != "run":
+    if args.command not in ("run", "export"):
         parser.print_usage(sys.stderr)
-        print(f"{PROG}: error: expected a command: run or app", file=sys.stderr)
+        print(f"{PROG}: error: expected a command: run, export or app", file=sys.stderr)
         return 2
     printable_streams()
     root = logging.getLogger()
@@ -192,7 +289,7 @@ def main(argv: SequenceABC[str] | None = None) -> int:
         handler.setLevel(logging.INFO if args.verbose else logging.WARNING)
         root.addHandler(handler)
     try:
-        return _cmd_run(args)
+        return _cmd_export(args) if args.command == "export" else _cmd_run(args)
     except (MRCError, OSError, MemoryError) as exc:
         return report_error(PROG, exc)
     except KeyboardInterrupt:

@@ -256,6 +256,7 @@ def export_png_frames(
     opacity: float = 0.5,
     frames_range: tuple[int, int] | None = None,
     overwrite: bool = False,
+    name: str = "out_dir",
 ) -> list[Path]:
     """Write one PNG per frame (RGB, 8 bits) into a folder, atomically.
 
@@ -269,6 +270,8 @@ def export_png_frames(
         one is refused unless `overwrite`, and even then only when it holds nothing but
         ``frame_*.png`` files (an earlier export): it is then replaced as a whole.
     overwrite : bool
+    name : str
+        The parameter that named `out_dir` in messages (the CLI passes ``--png``).
 
     Returns
     -------
@@ -284,18 +287,18 @@ def export_png_frames(
     mrc.errors.InputError
         As :func:`prepare_export`.
     """
-    out = check_output_folder(out_dir, inputs=_inputs_of(runs, frames), name="out_dir")
+    out = check_output_folder(out_dir, inputs=_inputs_of(runs, frames), name=name)
     shown = display_text(os.fspath(out))
     existing = sorted(p.name for p in out.iterdir()) if out.is_dir() else []
     if existing and not overwrite:
         raise OutputError(
-            f"{shown}: out_dir exists and is not empty ({len(existing)} entries); give a new "
+            f"{shown}: {name} exists and is not empty ({len(existing)} entries); give a new "
             "folder or ask to overwrite an earlier export (--overwrite)"
         )
     foreign = [n for n in existing if not _FRAME_NAME.fullmatch(n)]
     if foreign:
         raise OutputError(
-            f"{shown}: out_dir holds files that are not exported frames ({foreign[0]}); it is "
+            f"{shown}: {name} holds files that are not exported frames ({foreign[0]}); it is "
             "not replaced; give a new folder"
         )
     plan = _plan(runs, frames, dict(window=window, invert=invert, style=style,
@@ -304,7 +307,7 @@ def export_png_frames(
     try:
         tmp = Path(tempfile.mkdtemp(prefix=f".{out.name[:64]}.", suffix=".partial", dir=parent))
     except OSError as exc:
-        raise write_error(out, exc, name="out_dir") from exc
+        raise write_error(out, exc, name=name) from exc
     written: list[Path] = []
     try:
         for i, rgb in plan:
@@ -318,7 +321,7 @@ def export_png_frames(
     except BaseException as exc:
         shutil.rmtree(tmp, ignore_errors=True)
         if isinstance(exc, OSError) and not isinstance(exc, MRCError):
-            raise write_error(out, exc, name="out_dir") from exc
+            raise write_error(out, exc, name=name) from exc
         raise
     return written
 
@@ -367,6 +370,7 @@ def export_mp4(
     style: str = "outline",
     opacity: float = 0.5,
     frames_range: tuple[int, int] | None = None,
+    name: str = "out_path",
 ) -> Path:
     """Write the overlay cine as an MP4 (MPEG-4 Part 2, ``mp4v``), atomically.
 
@@ -379,6 +383,8 @@ def export_mp4(
         new one is complete.
     fps : float or None
         Frames per second; None: the sequence's frame rate (from its frame time), else 15.
+    name : str
+        The parameter that named `out_path` in messages (the CLI passes ``--mp4``).
 
     Returns
     -------
@@ -397,9 +403,9 @@ def export_mp4(
     out = Path(out_path)
     shown = display_text(os.fspath(out))
     if out.suffix.lower() != ".mp4":
-        raise OutputError(f"{shown}: out_path: expected a .mp4 file name, got "
+        raise OutputError(f"{shown}: {name}: expected a .mp4 file name, got "
                           f"{out.suffix or 'no extension'!r}; name it NAME.mp4")
-    out = check_output_file(out, inputs=_inputs_of(runs, frames), name="out_path")
+    out = check_output_file(out, inputs=_inputs_of(runs, frames), name=name)
     rate = _fps_of(frames, fps)
     plan = _plan(runs, frames, dict(window=window, invert=invert, style=style,
                                     opacity=opacity, frames_range=frames_range))
@@ -412,7 +418,7 @@ def export_mp4(
                                         dir=out.parent)
         os.close(fd)
     except OSError as exc:
-        raise write_error(out, exc, name="out_path") from exc
+        raise write_error(out, exc, name=name) from exc
     tmp = Path(tmp_name)
     try:
         writer = cv2.VideoWriter(os.fspath(tmp), cv2.VideoWriter_fourcc(*MP4_FOURCC), rate,
@@ -440,7 +446,7 @@ def export_mp4(
     except BaseException as exc:
         tmp.unlink(missing_ok=True)
         if isinstance(exc, OSError) and not isinstance(exc, MRCError):
-            raise write_error(out, exc, name="out_path") from exc
+            raise write_error(out, exc, name=name) from exc
         raise
     return out
 
