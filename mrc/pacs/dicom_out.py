@@ -1,0 +1,661 @@
+"""DICOM out: the roadmap as a Segmentation, a burned-in Secondary Capture, the review as SR.
+
+- :func:`build_segmentation`: a binary multi-frame DICOM Segmentation (one segment,
+  "Blood vessel", one frame per source frame), each frame referencing the source XA/RF
+  instance and its frame number (Derivation Image Sequence > Source Image Sequence >
+  Referenced Frame Number), Rows/Columns of the source and, when the run knows it, the
+  pixel spacing (Pixel Measures). Built with ``highdicom`` from a one-frame view of the
+  source (highdicom 0.28 builds a segmentation of a multi-frame image only when it has a
+  Frame of Reference, which projection X-ray has not), then given one frame per source
+  frame and a second dimension, Temporal Position Index (frame number).
+- :func:`build_secondary_capture`: the roadmap burned into the frames, a Multi-frame True
+  Colour Secondary Capture for viewers without segmentation support.
+- :func:`build_review_sr`: the clinician's grade, comment and flagged frames as a
+  Comprehensive SR (``highdicom``), referencing the source instance and the SEG.
+- :func:`export_dicom`: all of it for a run file (``OUT.npz``) and its source, written to a
+  folder (each file through a temporary name, then renamed) and optionally stored on a
+  DICOMweb server (STOW-RS).
+
+Identifiers: the derived objects carry the source's patient and study modules only with
+``keep_identifiers=True``; otherwise they are built from :func:`mrc.pacs.deid.deidentify`'s
+copy of the source (new UIDs, the same throughout one export; PS3.15 Annex E basic
+profile) and say so (Patient Identity Removed = YES).
+"""
+
+from __future__ import annotations
+
+import copy
+import logging
+import os
+import re
+import warnings
+from collections.abc import Callable, Iterator, Mapping
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pydicom
+from pydicom.dataset import Dataset, FileMetaDataset
+from pydicom.sequence import Sequence as DicomSequence
+from pydicom.uid import ExplicitVRLittleEndian, generate_uid
+
+from mrc.errors import InputError, SequenceError
+from mrc.pacs.deid import UIDMap, deidentify, mark_deidentified
+
+__all__ = [
+    "ExportResult",
+    "build_review_sr",
+    "build_secondary_capture",
+    "build_segmentation",
+    "export_dicom",
+    "read_segmentation_masks",
+    "read_source_dataset",
+]
+
+LOGGER = logging.getLogger("mrc.pacs")
+_MANUFACTURER = "MRC"
+_MODEL = "MRC roadmap"
+_PROJECTION_SOP_CLASSES = frozenset(
+    {"1.2.840.10008.5.1.4.1.1.12.1", "1.2.840.10008.5.1.4.1.1.12.1.1",
+     "1.2.840.10008.5.1.4.1.1.12.2", "1.2.840.10008.5.1.4.1.1.12.2.1"}
+)
+_MF_TRUE_COLOR_SC = "1.2.840.10008.5.1.4.1.1.7.4"
+_TEMPORAL_POSITION_INDEX = 0x00209128
+_FRAME_CONTENT_SEQUENCE = 0x00209111
+_FRAME_TIME = 0x00181063
+_CODES = {  # (value, scheme, meaning); 99MRC is this project's private coding scheme
+    "category": ("91723000", "SCT", "Anatomical structure"),
+    "vessel": ("59820001", "SCT", "Blood vessel"),
+    "family": ("123110", "DCM", "Artificial Intelligence"),
+    "report": ("MRC-REVIEW", "99MRC", "Roadmap review"),
+    "grade": ("MRC-GRADE", "99MRC", "Roadmap grade (0-5)"),
+    "comment": ("121106", "DCM", "Comment"),
+    "flagged": ("MRC-FLAGGED", "99MRC", "Frames with the roadmap off"),
+    "method": ("MRC-METHOD", "99MRC", "Roadmap method"),
+    "observer": ("121008", "DCM", "Person Observer Name"),
+    "source": ("121112", "DCM", "Source of Measurement"),
+    "seg": ("MRC-SEG", "99MRC", "Roadmap segmentation"),
+    "score": ("{score}", "UCUM", "score"),
+}
+
+
+def _code(key: str):
+    import highdicom as hd
+
+    value, scheme, meaning = _CODES[key]
+    return hd.sr.CodedConcept(value, scheme, meaning)
+
+
+@contextmanager
+def _quiet() -> Iterator[None]:
+    """highdicom and pydicom warn on odd source values (a one-part name, a non-conformant
+    UID) quoting them: record the warnings, log only their count (no values)."""
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        yield
+    if caught:
+        LOGGER.debug("DICOM export: %d library warning(s) about source values", len(caught))
+
+
+# --------------------------------------------------------------------------- source
+
+
+def read_source_dataset(source: str | os.PathLike, *, timeout_s: float | None = None) -> Dataset:
+    """The header of the run's source DICOM (a file, or a ``dicomweb:`` series), no pixels.
+
+    Raises
+    ------
+    SequenceError
+        Not a DICOM XA/RF image, a series of several instances (export needs the one
+        multi-frame instance), unreadable.
+    """
+    text = str(source)
+    if text.strip().lower().startswith("dicomweb:"):
+        from mrc.pacs.dicomweb import parse_address, retrieve_series
+
+        address = parse_address(text)
+        files = retrieve_series(address, timeout_s=timeout_s)
+        shown = address.redacted()
+    else:
+        path = Path(source)
+        files = [path] if path.is_file() else []
+        shown = str(path)
+        if not files:
+            raise SequenceError(
+                f"{shown}: source not found or not a file; give the DICOM file (or the "
+                "dicomweb: address) the run was computed from"
+            )
+    if len(files) != 1:
+        raise SequenceError(
+            f"{shown}: {len(files)} instances; DICOM export needs the run's one multi-frame "
+            "XA/RF instance"
+        )
+    try:
+        with _quiet():
+            ds = pydicom.dcmread(files[0], stop_before_pixels=True)
+    except Exception as exc:  # pydicom raises many kinds on damaged files
+        raise SequenceError(
+            f"{shown}: not a readable DICOM file ({type(exc).__name__}); give the DICOM file "
+            "the run was computed from"
+        ) from exc
+    sop_class = str(ds.get("SOPClassUID", ""))
+    if sop_class not in _PROJECTION_SOP_CLASSES:
+        raise SequenceError(
+            f"{shown}: (0008,0016) SOPClassUID is {sop_class or 'missing'}, expected an "
+            "X-Ray Angiographic or Radiofluoroscopic image; give the run's DICOM source"
+        )
+    return ds
+
+
+def _source_for_export(ds: Dataset, keep_identifiers: bool, uids: UIDMap) -> Dataset:
+    return copy.deepcopy(ds) if keep_identifiers else deidentify(ds, uids)
+
+
+def _n_frames(ds: Dataset) -> int:
+    try:
+        return int(ds.get("NumberOfFrames", 1) or 1)
+    except (TypeError, ValueError):
+        return 1
+
+
+def _check_masks(masks: np.ndarray, ds: Dataset) -> np.ndarray:
+    masks = np.asarray(masks)
+    rows, cols, n = int(ds.Rows), int(ds.Columns), _n_frames(ds)
+    if masks.ndim != 3 or masks.shape != (n, rows, cols):
+        raise InputError(
+            f"masks: shape {masks.shape} does not match the source ({n} frames of "
+            f"{rows}x{cols}); give the source the run was computed from"
+        )
+    return masks.astype(bool, copy=False)
+
+
+def _plain(ds: Dataset) -> Dataset:
+    """A plain pydicom copy of a highdicom object (its file meta kept), to edit freely."""
+    out = Dataset(ds)
+    meta = FileMetaDataset(ds.file_meta)
+    meta.MediaStorageSOPClassUID = ds.SOPClassUID
+    meta.MediaStorageSOPInstanceUID = ds.SOPInstanceUID
+    out.file_meta = meta
+    out.is_little_endian, out.is_implicit_VR = True, False
+    return out
+
+
+# --------------------------------------------------------------------------- SEG
+
+
+def build_segmentation(
+    source: Dataset,
+    masks: np.ndarray,
+    *,
+    pixel_spacing_mm: float | None = None,
+    keep_identifiers: bool = False,
+    uids: UIDMap | None = None,
+    series_number: int = 9100,
+    algorithm_version: str = "1",
+) -> Dataset:
+    """The roadmap of every frame as a binary multi-frame DICOM Segmentation.
+
+    Parameters
+    ----------
+    source : pydicom.dataset.Dataset
+        The source XA/RF instance (header only is enough); not modified.
+    masks : ndarray, shape (T, H, W), bool or uint8
+        The roadmap of every frame (``OUT.npz["masks"]``), T the source's NumberOfFrames.
+    pixel_spacing_mm : float, optional
+        Written as Pixel Measures > Pixel Spacing when known (the run's spacing).
+    keep_identifiers : bool
+        Keep the source's patient and study modules and UIDs; otherwise de-identify.
+    uids : UIDMap, optional
+        Shared by the objects of one export.
+    series_number : int
+        Of the new series.
+    algorithm_version : str
+        Segmentation Algorithm Identification > Algorithm Version.
+
+    Returns
+    -------
+    pydicom.dataset.Dataset
+        Frame i (0-based) is the roadmap of source frame i + 1 (Referenced Frame Number);
+        :func:`read_segmentation_masks` reads it back as (T, H, W) bool.
+    """
+    import highdicom as hd
+
+    uids = uids if uids is not None else UIDMap()
+    masks = _check_masks(masks, source)
+    src = _source_for_export(source, keep_identifiers, uids)
+    n, rows, cols = masks.shape
+    one = copy.deepcopy(src)
+    one.NumberOfFrames = 1
+    measures = Dataset()
+    measures.PixelSpacing = [pixel_spacing_mm or 1.0] * 2
+    group = Dataset()
+    group.PixelMeasuresSequence = DicomSequence([measures])
+    one.SharedFunctionalGroupsSequence = DicomSequence([group])
+    description = hd.seg.SegmentDescription(
+        segment_number=1,
+        segment_label="roadmap",
+        segmented_property_category=_code("category"),
+        segmented_property_type=_code("vessel"),
+        algorithm_type=hd.seg.SegmentAlgorithmTypeValues.AUTOMATIC,
+        algorithm_identification=hd.AlgorithmIdentificationSequence(
+            name="MRC", version=algorithm_version, family=_code("family")
+        ),
+    )
+    with _quiet():
+        seg = hd.seg.Segmentation(
+            source_images=[one],
+            pixel_array=np.zeros((1, rows, cols), bool),
+            segmentation_type=hd.seg.SegmentationTypeValues.BINARY,
+            segment_descriptions=[description],
+            series_instance_uid=generate_uid(),
+            series_number=series_number,
+            sop_instance_uid=generate_uid(),
+            instance_number=1,
+            manufacturer=_MANUFACTURER,
+            manufacturer_model_name=_MODEL,
+            software_versions=algorithm_version,
+            device_serial_number="0",
+            series_description="MRC roadmap",
+            content_description="Vascular roadmap of every frame",
+            omit_empty_frames=False,
+        )
+        seg = _plain(seg)
+        shared = seg.SharedFunctionalGroupsSequence[0]
+        if pixel_spacing_mm is None:
+            del shared.PixelMeasuresSequence
+        organisation = seg.DimensionOrganizationSequence[0].DimensionOrganizationUID
+        index = Dataset()
+        index.DimensionOrganizationUID = organisation
+        index.DimensionIndexPointer = _TEMPORAL_POSITION_INDEX
+        index.FunctionalGroupPointer = _FRAME_CONTENT_SEQUENCE
+        index.DimensionDescriptionLabel = "Temporal Position Index"
+        seg.DimensionIndexSequence.append(index)
+        template = seg.PerFrameFunctionalGroupsSequence[0]
+        items = []
+        for i in range(n):
+            item = copy.deepcopy(template)
+            ref = item.DerivationImageSequence[0].SourceImageSequence[0]
+            ref.ReferencedFrameNumber = i + 1
+            content = item.FrameContentSequence[0]
+            content.DimensionIndexValues = [1, i + 1]
+            content.TemporalPositionIndex = i + 1
+            items.append(item)
+        seg.PerFrameFunctionalGroupsSequence = DicomSequence(items)
+        seg.NumberOfFrames = n
+        packed = np.packbits(masks.reshape(-1), bitorder="little").tobytes()
+        seg.PixelData = packed + (b"\x00" if len(packed) % 2 else b"")
+        if not keep_identifiers:
+            mark_deidentified(seg)
+    return seg
+
+
+def read_segmentation_masks(seg: Dataset | str | os.PathLike) -> np.ndarray:
+    """The (T, H, W) bool roadmap of a SEG written by :func:`build_segmentation`.
+
+    Frames are put in source-frame order by their Referenced Frame Number.
+    """
+    ds = seg if isinstance(seg, Dataset) else pydicom.dcmread(seg)
+    n, rows, cols = _n_frames(ds), int(ds.Rows), int(ds.Columns)
+    bits = np.unpackbits(np.frombuffer(ds.PixelData, np.uint8), bitorder="little")
+    frames = bits[: n * rows * cols].reshape(n, rows, cols).astype(bool)
+    order = [
+        int(item.DerivationImageSequence[0].SourceImageSequence[0].ReferencedFrameNumber) - 1
+        for item in ds.PerFrameFunctionalGroupsSequence
+    ]
+    out = np.zeros_like(frames)
+    out[order] = frames
+    return out
+
+
+# --------------------------------------------------------------------------- SC
+
+
+def _new_instance(src: Dataset, sop_class: str, series_number: int, modality: str) -> Dataset:
+    """A new instance in the (possibly de-identified) source's patient and study."""
+    ds = Dataset()
+    for kw in ("PatientName", "PatientID", "PatientBirthDate", "PatientSex",
+               "PatientIdentityRemoved", "DeidentificationMethod",
+               "DeidentificationMethodCodeSequence", "StudyInstanceUID", "StudyDate",
+               "StudyTime", "ReferringPhysicianName", "StudyID", "AccessionNumber",
+               "SpecificCharacterSet"):
+        if kw in src:
+            ds[kw] = copy.deepcopy(src[kw])
+    for kw in ("PatientName", "PatientID", "PatientBirthDate", "PatientSex", "StudyDate",
+               "StudyTime", "ReferringPhysicianName", "StudyID", "AccessionNumber"):
+        if kw not in ds:
+            setattr(ds, kw, None)
+    ds.SOPClassUID = sop_class
+    ds.SOPInstanceUID = generate_uid()
+    ds.SeriesInstanceUID = generate_uid()
+    ds.SeriesNumber = series_number
+    ds.InstanceNumber = 1
+    ds.Modality = modality
+    ds.Manufacturer = _MANUFACTURER
+    meta = FileMetaDataset()
+    meta.MediaStorageSOPClassUID = sop_class
+    meta.MediaStorageSOPInstanceUID = ds.SOPInstanceUID
+    meta.TransferSyntaxUID = ExplicitVRLittleEndian
+    ds.file_meta = meta
+    return ds
+
+
+def build_secondary_capture(
+    source: Dataset,
+    frames: np.ndarray,
+    masks: np.ndarray,
+    *,
+    keep_identifiers: bool = False,
+    uids: UIDMap | None = None,
+    series_number: int = 9101,
+    colour: tuple[int, int, int] = (255, 40, 40),
+    opacity: float = 0.45,
+) -> Dataset:
+    """The roadmap burned into the frames: a Multi-frame True Colour Secondary Capture.
+
+    Parameters
+    ----------
+    source : pydicom.dataset.Dataset
+        The source instance (header); not modified.
+    frames : ndarray, shape (T, H, W), uint8
+        Display frames (e.g. :func:`mrc.io.sequence.to_display_uint8`).
+    masks : ndarray, shape (T, H, W)
+        The roadmap of every frame.
+    colour, opacity
+        The overlay's RGB colour and blending weight.
+    """
+    uids = uids if uids is not None else UIDMap()
+    masks = _check_masks(masks, source)
+    frames = np.asarray(frames)
+    if frames.shape != masks.shape or frames.dtype != np.uint8:
+        raise InputError(
+            f"frames: expected uint8 of shape {masks.shape}, got {frames.dtype} {frames.shape}"
+        )
+    with _quiet():
+        src = _source_for_export(source, keep_identifiers, uids)
+        ds = _new_instance(src, _MF_TRUE_COLOR_SC, series_number, "OT")
+        rgb = np.repeat(frames[..., None], 3, axis=-1).astype(np.float32)
+        tint = np.asarray(colour, np.float32)
+        rgb[masks] = (1 - opacity) * rgb[masks] + opacity * tint
+        ds.ConversionType = "WSD"
+        ds.ImageType = ["DERIVED", "SECONDARY"]
+        ds.SeriesDescription = "MRC roadmap (burned in)"
+        ds.BurnedInAnnotation = "NO"
+        ds.SamplesPerPixel = 3
+        ds.PhotometricInterpretation = "RGB"
+        ds.PlanarConfiguration = 0
+        ds.Rows, ds.Columns = int(masks.shape[1]), int(masks.shape[2])
+        ds.BitsAllocated, ds.BitsStored, ds.HighBit, ds.PixelRepresentation = 8, 8, 7, 0
+        ds.NumberOfFrames = int(masks.shape[0])
+        frame_time = source.get("FrameTime")
+        ds.FrameTime = frame_time if frame_time else 33.0
+        ds.FrameIncrementPointer = _FRAME_TIME
+        ref = Dataset()
+        ref.ReferencedSOPClassUID = src.SOPClassUID
+        ref.ReferencedSOPInstanceUID = src.SOPInstanceUID
+        ds.SourceImageSequence = DicomSequence([ref])
+        ds.PixelData = np.clip(np.rint(rgb), 0, 255).astype(np.uint8).tobytes()
+        if not keep_identifiers:
+            mark_deidentified(ds)
+    return ds
+
+
+# --------------------------------------------------------------------------- SR
+
+
+def _review_field(review: Any, name: str, default: Any = None) -> Any:
+    if isinstance(review, Mapping):
+        return review.get(name, default)
+    return getattr(review, name, default)
+
+
+def _scrub(text: str, source: Dataset) -> str:
+    """Remove the source's identifying values from free text (a comment may quote them)."""
+    values: set[str] = set()
+    for kw in ("PatientName", "PatientID", "AccessionNumber", "PatientBirthDate",
+               "InstitutionName", "ReferringPhysicianName", "PerformingPhysicianName"):
+        val = str(source.get(kw, "") or "")
+        values.add(val)
+        values.update(re.split(r"[\^ ]", val))
+    for val in sorted((v for v in values if len(v.strip()) >= 3), key=len, reverse=True):
+        text = re.sub(re.escape(val.strip()), "[removed]", text, flags=re.IGNORECASE)
+    return text
+
+
+def build_review_sr(
+    source: Dataset,
+    review: Any,
+    *,
+    segmentation: Dataset | None = None,
+    keep_identifiers: bool = False,
+    uids: UIDMap | None = None,
+    series_number: int = 9102,
+) -> Dataset:
+    """The clinician's review of a run as a Comprehensive SR referencing the run.
+
+    Parameters
+    ----------
+    source : pydicom.dataset.Dataset
+        The source instance (header); not modified.
+    review : mrc_viewer.review.Review or mapping
+        ``reviewer``, ``grade`` (0-5), ``comment``, ``flagged_frames`` (0-based) and
+        ``method`` are read.
+    segmentation : pydicom.dataset.Dataset, optional
+        The SEG of the same export, referenced from the report.
+    keep_identifiers : bool
+        As in :func:`build_segmentation`; when False, the comment is also cleared of the
+        source's patient name, ID and the like.
+    """
+    import highdicom as hd
+    from highdicom.sr import RelationshipTypeValues as Rel
+
+    uids = uids if uids is not None else UIDMap()
+    try:
+        grade = float(_review_field(review, "grade"))
+    except (TypeError, ValueError):
+        raise InputError(
+            f"review grade: expected a number 0..5, got {_review_field(review, 'grade')!r}"
+        ) from None
+    if not 0.0 <= grade <= 5.0:
+        raise InputError(f"review grade: expected 0..5, got {grade:g}")
+    comment = str(_review_field(review, "comment", "") or "")
+    if not keep_identifiers:
+        comment = _scrub(comment, source)
+    flagged = [int(f) for f in _review_field(review, "flagged_frames", []) or []]
+    reviewer = str(_review_field(review, "reviewer", "") or "").strip() or "unknown"
+    method = str(_review_field(review, "method", "") or "mrc")
+    with _quiet():
+        src = _source_for_export(source, keep_identifiers, uids)
+        items = [
+            hd.sr.PnameContentItem(name=_code("observer"), value=reviewer.replace(" ", "^"),
+                                   relationship_type=Rel.HAS_OBS_CONTEXT),
+            hd.sr.NumContentItem(name=_code("grade"), value=grade, unit=_code("score"),
+                                 relationship_type=Rel.CONTAINS),
+            hd.sr.TextContentItem(name=_code("method"), value=method,
+                                  relationship_type=Rel.CONTAINS),
+            hd.sr.TextContentItem(
+                name=_code("flagged"),
+                value=", ".join(str(f + 1) for f in flagged) or "none",
+                relationship_type=Rel.CONTAINS,
+            ),
+            hd.sr.ImageContentItem(
+                name=_code("source"), referenced_sop_class_uid=src.SOPClassUID,
+                referenced_sop_instance_uid=src.SOPInstanceUID,
+                relationship_type=Rel.CONTAINS,
+            ),
+        ]
+        if comment:
+            items.insert(2, hd.sr.TextContentItem(name=_code("comment"), value=comment,
+                                                  relationship_type=Rel.CONTAINS))
+        evidence = [src]
+        if segmentation is not None:
+            items.append(hd.sr.ImageContentItem(
+                name=_code("seg"), referenced_sop_class_uid=segmentation.SOPClassUID,
+                referenced_sop_instance_uid=segmentation.SOPInstanceUID,
+                relationship_type=Rel.CONTAINS,
+            ))
+            evidence.append(segmentation)
+        root = hd.sr.ContainerContentItem(name=_code("report"))
+        root.ContentSequence = hd.sr.ContentSequence(items)
+        sr = hd.sr.ComprehensiveSR(
+            evidence=evidence,
+            content=root,
+            series_instance_uid=generate_uid(),
+            series_number=series_number,
+            sop_instance_uid=generate_uid(),
+            instance_number=1,
+            manufacturer=_MANUFACTURER,
+            series_description="MRC roadmap review",
+            is_complete=True,
+        )
+        sr = _plain(sr)
+        if not keep_identifiers:
+            mark_deidentified(sr)
+    return sr
+
+
+# --------------------------------------------------------------------------- export
+
+
+@dataclass(frozen=True)
+class ExportResult:
+    """What :func:`export_dicom` wrote.
+
+    Attributes
+    ----------
+    paths : tuple of Path
+        The files written (SEG first, then SC and SR when asked).
+    datasets : tuple of pydicom.dataset.Dataset
+        The same objects in memory.
+    deidentified : bool
+        True when the objects were de-identified (the source was not opened with
+        identifiers kept).
+    stored : int
+        Objects stored on the DICOMweb server (0 without `stow_url`).
+    notes : tuple of str
+        Lines to show the user (what was written, whether de-identified).
+    """
+
+    paths: tuple[Path, ...]
+    datasets: tuple[Dataset, ...]
+    deidentified: bool
+    stored: int
+    notes: tuple[str, ...]
+
+
+def _write(ds: Dataset, path: Path) -> Path:
+    from mrc.pipeline import atomic_write
+
+    def write(tmp: Path) -> None:
+        with _quiet():
+            ds.save_as(tmp, enforce_file_format=True)
+
+    return atomic_write(path, write, name="--out")
+
+
+def _load_review(review: Any) -> Any:
+    if review is None or not isinstance(review, str | os.PathLike):
+        return review
+    import json
+
+    path = Path(review)
+    try:
+        doc = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, ValueError) as exc:
+        raise InputError(
+            f"{path}: cannot read the review ({type(exc).__name__}); give the JSON review "
+            "file the app saved"
+        ) from exc
+    if not isinstance(doc, dict) or doc.get("format") != "mrc-review":
+        raise InputError(f"{path}: not an MRC review file (expected format 'mrc-review')")
+    return doc
+
+
+def export_dicom(
+    run: str | os.PathLike,
+    source: str | os.PathLike,
+    out_dir: str | os.PathLike,
+    *,
+    keep_identifiers: bool = False,
+    review: Any = None,
+    secondary_capture: bool = False,
+    stow_url: str | None = None,
+    uid_salt: str | None = None,
+    progress: Callable[[str], None] | None = None,
+) -> ExportResult:
+    """Write a run (``OUT.npz``) as DICOM: SEG, optionally SC and SR; optionally STOW-RS.
+
+    Parameters
+    ----------
+    run : path-like
+        A run written by :func:`mrc.pipeline.save_run`.
+    source : path-like or str
+        The DICOM file or ``dicomweb:`` series the run was computed from.
+    out_dir : path-like
+        Folder for ``roadmap-seg.dcm``, ``roadmap-sc.dcm``, ``review-sr.dcm``.
+    keep_identifiers : bool
+        Keep the source's patient and study (the derived objects join the source's study in
+        the PACS). Default False: de-identified (PS3.15 Annex E basic profile, new UIDs).
+    review : path-like, mapping or Review, optional
+        The clinician's review (the app's JSON file or a ``Review``): adds the SR.
+    secondary_capture : bool
+        Add the burned-in multi-frame Secondary Capture.
+    stow_url : str, optional
+        DICOMweb root to store the objects on (STOW-RS).
+    uid_salt : str, optional
+        Makes the new UIDs of a de-identified export repeatable (see ``UIDMap``).
+    progress : callable, optional
+        Called with a short line per step.
+
+    Returns
+    -------
+    ExportResult
+    """
+    from mrc.io.paths import check_output_folder
+    from mrc.pipeline import load_run
+
+    say = progress or (lambda _line: None)
+    out = Path(out_dir)
+    inputs = [run] if str(source).lower().startswith("dicomweb:") else [run, source]
+    check_output_folder(out, inputs=inputs, name="out_dir")
+    result, spacing = load_run(run)
+    review_doc = _load_review(review)
+    ds = read_source_dataset(source)
+    uids = UIDMap(salt=uid_salt) if uid_salt else UIDMap()
+    masks = np.asarray(result.masks)
+    seg = build_segmentation(ds, masks, pixel_spacing_mm=spacing,
+                             keep_identifiers=keep_identifiers, uids=uids)
+    objects: list[tuple[str, Dataset]] = [("roadmap-seg.dcm", seg)]
+    say(f"segmentation: {masks.shape[0]} frames")
+    if secondary_capture:
+        from mrc.io import load_sequence
+        from mrc.io.sequence import to_display_uint8
+
+        seq = load_sequence(str(source))
+        frames = to_display_uint8(seq.frames, seq.window)
+        objects.append(("roadmap-sc.dcm", build_secondary_capture(
+            ds, frames, masks, keep_identifiers=keep_identifiers, uids=uids)))
+        say("secondary capture: burned-in roadmap")
+    if review_doc is not None:
+        objects.append(("review-sr.dcm", build_review_sr(
+            ds, review_doc, segmentation=seg, keep_identifiers=keep_identifiers, uids=uids)))
+        say("structured report: the review")
+    out.mkdir(parents=True, exist_ok=True)
+    paths = tuple(_write(obj, out / name) for name, obj in objects)
+    stored = 0
+    if stow_url:
+        from mrc.pacs.dicomweb import store_datasets
+
+        stored = store_datasets(stow_url, [obj for _, obj in objects])
+    notes = [f"wrote {', '.join(p.name for p in paths)} to {out}"]
+    notes.append(
+        "identifiers kept: the objects belong to the source's patient and study"
+        if keep_identifiers else
+        "de-identified (PS3.15 Annex E basic profile, new UIDs; Patient Identity Removed = "
+        "YES): pass keep_identifiers / --keep-identifiers to file them with the source study"
+    )
+    if stored:
+        notes.append(f"stored {stored} objects on {stow_url} (STOW-RS)")
+    return ExportResult(paths, tuple(obj for _, obj in objects), not keep_identifiers,
+                        stored, tuple(notes))
