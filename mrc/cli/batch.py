@@ -1,11 +1,120 @@
-"""``mrc batch``: any method over an archive of runs (issue 16; being written)."""
+"""``mrc batch``: any method over an archive of runs, on a Dask cluster (docs/BATCH.md)."""
 
 from __future__ import annotations
 
 import argparse
+import sys
+from typing import Any
+
+from mrc.config import DEFAULT_PRESET, PRESETS
+from mrc.errors import InputError
 
 __all__ = ["add_batch_parser"]
 
 
-def add_batch_parser(sub: argparse._SubParsersAction) -> None:
-    """Register ``mrc batch`` (not yet: this module is being written)."""
+def _methods(text: str) -> tuple[str, ...]:
+    from mrc.methods import METHODS
+
+    names = tuple(dict.fromkeys(s.strip() for s in text.split(",") if s.strip()))
+    unknown = [m for m in names if m not in METHODS]
+    if not names or unknown:
+        raise InputError(
+            f"--method: unknown method {(unknown or [''])[0]!r}; expected a comma list of "
+            f"{', '.join(METHODS)}"
+        )
+    return names
+
+
+def _positive(value: int | None, flag: str) -> None:
+    if value is not None and value < 1:
+        raise InputError(f"{flag}: expected a positive int, got {value}")
+
+
+def _cmd_batch(args: argparse.Namespace) -> int:
+    from dataclasses import replace
+
+    from mrc.batch.discover import discover_runs
+    from mrc.batch.runner import resolve_scheduler, run_batch
+    from mrc.cli import config_from_args
+    from mrc.io.paths import check_output_folder
+
+    out = check_output_folder(args.out, inputs=args.inputs, name="--out")
+    methods = _methods(args.method)
+    _positive(args.workers, "--workers")
+    if args.retries < 0:
+        raise InputError(f"--retries: expected 0 or more, got {args.retries}")
+    if args.pixel_mm is not None and not args.pixel_mm > 0:
+        raise InputError(f"--pixel-mm: expected a positive number of mm, got {args.pixel_mm}")
+    from mrc.cli._flags import flag_names
+
+    with flag_names({"scheduler": "--scheduler", "workers": "--workers"}):
+        scheduler = resolve_scheduler(args.scheduler)
+    if scheduler is not None and args.workers is not None:
+        raise InputError("--workers: sizes the local cluster only; leave it out with "
+                         "--scheduler (the cluster has its own workers)")
+    config = config_from_args(args)
+    runs = discover_runs(args.inputs, skip=[out])
+    if args.pixel_mm is not None:
+        runs = [r if r.pixel_mm is not None else replace(r, pixel_mm=args.pixel_mm)
+                for r in runs]
+    result = run_batch(
+        runs, methods, out, config=config, preset=args.preset, scheduler=scheduler,
+        workers=args.workers, dashboard=args.dashboard or False, retries=args.retries,
+        progress=not args.quiet,
+    )
+    n_ok = sum(r["status"] == "ok" for r in result.rows)
+    n_refused = sum(r["status"] == "refused" for r in result.rows)
+    print(f"mrc batch: {len(result.rows)} tasks: {n_ok} ok, {n_refused} refused, "
+          f"{result.n_failed} failed ({result.skipped} finished before, {result.ran} run now "
+          f"on {result.workers or 'no'} workers, {result.wall_s:.1f} s)")
+    for path in result.files:
+        print(f"wrote {path}")
+    if result.n_failed:
+        print(f"mrc: error: {result.n_failed} of {len(result.rows)} tasks failed; their rows in "
+              f"{out / 'results.csv'} say why (fix the inputs and run the same command again: "
+              "finished tasks are skipped)", file=sys.stderr)
+        return 1
+    return 0
+
+
+def add_batch_parser(sub: Any) -> argparse.ArgumentParser:
+    """Register ``mrc batch`` on the ``mrc`` subparsers (``set_defaults(func=...)``)."""
+    p = sub.add_parser(
+        "batch",
+        help="run methods over many runs (files, folders, a manifest) on a Dask cluster",
+        description="Run one or more methods over every run found in INPUTS, on an embedded "
+        "Dask LocalCluster or an existing scheduler; one task per (run, method), finished "
+        "tasks skipped on a re-run, failures recorded as rows. Writes OUT/results.parquet, "
+        "OUT/results.csv, OUT/runs/RUN/METHOD.npz and .log, OUT/batch.log.",
+    )
+    p.add_argument("inputs", nargs="+", metavar="INPUT",
+                   help="a run (DICOM, video, .npy/.npz, image), a folder (walked "
+                   "recursively: DICOM XA/RF, video, frame folders, phantom folders) or a "
+                   "manifest CSV (path[,reference,mask,contrast_frames,pixel_mm])")
+    p.add_argument("--method", default="mrc",
+                   help="comma list of methods (default mrc), e.g. mrc,static,wssd")
+    p.add_argument("--out", required=True, help="results folder")
+    p.add_argument("--preset", default=DEFAULT_PRESET, choices=sorted(PRESETS),
+                   help=f"parameter preset (default {DEFAULT_PRESET})")
+    p.add_argument("--rho-th", type=float, default=None, help="Pearson threshold")
+    p.add_argument("--gof", dest="gof", action="store_true", default=None, help="use GOF")
+    p.add_argument("--no-gof", dest="gof", action="store_false", help="the paper's ablation")
+    p.add_argument("--no-fallback", dest="fallback", action="store_false", default=None,
+                   help="no low-confidence fallback where the paper's model gives no roadmap")
+    p.add_argument("--vascular-corners", type=int, default=None, help="corner budget in the mask")
+    p.add_argument("--nonvascular-corners", type=int, default=None, help="corner budget outside")
+    p.add_argument("--pixel-mm", type=float, default=None,
+                   help="pixel spacing for runs whose files have none (a manifest's wins)")
+    p.add_argument("--scheduler", default=None, metavar="tcp://HOST:8786",
+                   help="an existing Dask scheduler (default $MRC_DASK_SCHEDULER, else a "
+                   "local cluster)")
+    p.add_argument("--workers", type=int, default=None,
+                   help="worker processes of the local cluster (default: one per core)")
+    p.add_argument("--dashboard", nargs="?", const=True, default=None, metavar="HOST:PORT",
+                   help="serve the local cluster's Dask dashboard (default 127.0.0.1:8787)")
+    p.add_argument("--retries", type=int, default=1,
+                   help="re-runs of a task that raised outside its own error handling "
+                   "(default 1; a killed worker's task is rescheduled up to 3 times)")
+    p.add_argument("--quiet", action="store_true", help="no progress lines")
+    p.set_defaults(func=_cmd_batch)
+    return p

@@ -7,6 +7,7 @@ import os
 import sys
 from typing import Any
 
+from mrc.batch.runner import resolve_scheduler
 from mrc.cli._flags import flag_names
 from mrc.errors import InputError
 from mrc.experiments.report import read_scores, write_reports
@@ -34,6 +35,7 @@ _FLAGS = {
     "path": "--scores",
     "stress": "--stress",
     "stress_severity": "--stress-severity",
+    "scheduler": "--scheduler",
 }
 
 
@@ -50,6 +52,8 @@ def _command_line(args: argparse.Namespace, seeds, realistic, methods, frames, c
               str(args.jobs)]
     if not args.ablation:
         parts.append("--no-ablation")
+    if args.scheduler:
+        parts += ["--scheduler", str(args.scheduler)]
     if args.scores:
         parts += ["--scores", str(args.scores)]
     if args.stress:
@@ -93,6 +97,8 @@ def _cmd_evaluate_suite(args: argparse.Namespace) -> int:
     if isinstance(args.jobs, int) and args.jobs < 1:
         raise InputError(f"--jobs: expected a positive int, got {args.jobs}")
     with flag_names(_FLAGS):
+        scheduler = resolve_scheduler(args.scheduler)
+    with flag_names(_FLAGS):
         methods = parse_methods(args.methods)
         specs = discover_folders(args.folders) if args.folders else []
         specs += phantom_specs(seeds, realistic, size=args.size, n_frames=frames,
@@ -108,11 +114,13 @@ def _cmd_evaluate_suite(args: argparse.Namespace) -> int:
     command = _command_line(args, seeds, realistic, methods, frames, contrast)
     print(f"mrc evaluate-suite: {len(specs)} sequences x {len(methods)} methods"
           f"{' + ablation' if args.ablation else ''}"
-          f"{f' + {n_stressed} failure-case sequences' if n_stressed else ''}, {args.jobs} jobs",
+          f"{f' + {n_stressed} failure-case sequences' if n_stressed else ''}, "
+          f"{f'on {scheduler}' if scheduler else f'{args.jobs} jobs'}",
           file=sys.stderr, flush=True)
     with flag_names(_FLAGS):
         result = run_suite(specs, methods, ablation=args.ablation, jobs=args.jobs,
-                           stress=kinds, stress_severity=args.stress_severity)
+                           stress=kinds, stress_severity=args.stress_severity,
+                           scheduler=scheduler)
     written = write_reports(result, args.out, command=command, scores=scores)
     for path in written:
         print(f"wrote {path}")
@@ -151,7 +159,11 @@ def add_suite_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--out", default="docs",
                    help="output folder: RESULTS.md, figures/*.png, results/*.csv")
     p.add_argument("--jobs", type=int, default=_default_jobs(),
-                   help="sequences run in parallel (default min(2, cpu count))")
+                   help="sequences run in parallel: Dask worker processes of a local cluster "
+                   "(default min(2, cpu count); 1 runs them in this process)")
+    p.add_argument("--scheduler", default=None, metavar="tcp://HOST:8786",
+                   help="run the sequences on an existing Dask cluster (default "
+                   "$MRC_DASK_SCHEDULER when --jobs > 1, else a local cluster)")
     p.add_argument("--scores", default=None,
                    help="clinicians' grades CSV: sequence,method,reviewer,grade[,comment]")
     p.add_argument("--stress", default=None,

@@ -13,8 +13,9 @@ methods that have an expected error (:mod:`mrc.confidence`), to score the low-co
 alarm where the training never saw the motion. They are kept apart from the paper's tables
 (:attr:`SuiteResult.stress_sequences`).
 
-Sequences run in parallel, one process per sequence; each process prints one progress line
-per finished sequence x method to stderr. A method that refuses a sequence
+Sequences run in parallel as Dask tasks, one per sequence (the machinery of ``mrc batch``,
+:mod:`mrc.batch.runner`: an embedded ``LocalCluster`` or an existing scheduler); one
+progress line per finished sequence x method goes to stderr. A method that refuses a sequence
 (:class:`~mrc.errors.UnsupportedMethodError`, e.g. CRD without a diaphragm) or cannot be
 fitted on it (another :class:`~mrc.errors.MRCError`) is recorded with its reason and shown
 as ``-`` in the tables; any other exception is a bug and propagates.
@@ -36,12 +37,10 @@ Examples
 from __future__ import annotations
 
 import math
-import multiprocessing
 import os
 import sys
 import time
 from collections.abc import Callable, Sequence
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -666,10 +665,15 @@ def evaluate_sequence(
     return data.info, results
 
 
-def _init_worker(threads: int) -> None:
+def _evaluate_task(item: tuple[SequenceSpec, tuple[str, ...], int]) -> tuple[
+        SequenceInfo, list[VariantResult]]:
+    """What a Dask worker runs: :func:`evaluate_sequence` with OpenCV limited to the
+    worker's share of the cores (progress lines are printed by the client)."""
     import cv2
 
+    spec, labels, threads = item
     cv2.setNumThreads(threads)
+    return evaluate_sequence(spec, labels, progress=False)
 
 
 def run_evaluations(
@@ -680,12 +684,17 @@ def run_evaluations(
     progress: bool = True,
     on_sequence: Callable[[int, int, SequenceInfo, float], None] | None = None,
     stress_labels: Sequence[str] | None = None,
+    scheduler: str | None = None,
 ) -> list[tuple[SequenceInfo, list[VariantResult]]]:
-    """:func:`evaluate_sequence` over many sequences, ``jobs`` processes at a time.
+    """:func:`evaluate_sequence` over many sequences, ``jobs`` Dask workers at a time.
 
-    Results come back in the order of ``specs``. With ``jobs > 1`` each worker process
-    runs one sequence at a time (spawned, OpenCV limited to ``cpu_count // jobs`` threads
-    so concurrent sequences do not oversubscribe the cores). ``stress_labels`` (default
+    Results come back in the order of ``specs``. With ``jobs > 1`` (or a ``scheduler``)
+    the sequences run as Dask tasks (:func:`mrc.batch.runner.open_client`, the machinery
+    of ``mrc batch``): on an embedded ``LocalCluster`` of ``jobs`` worker processes, one
+    sequence at a time each, OpenCV limited to ``cpu_count // jobs`` threads so concurrent
+    sequences do not oversubscribe the cores; or on the cluster of ``scheduler``
+    (``tcp://HOST:8786``; default ``$MRC_DASK_SCHEDULER`` when ``jobs > 1``). The
+    progress lines are printed here as the sequences finish. ``stress_labels`` (default
     ``labels``) are the rows run on the failure-case specs (``spec.stress``).
     """
     if isinstance(jobs, bool) or not isinstance(jobs, int) or jobs < 1:
@@ -697,10 +706,10 @@ def run_evaluations(
         )
     per_spec = [tuple(stress_labels if s.stress and stress_labels is not None else labels)
                 for s in specs]
-    if jobs == 1 or len(specs) == 1:
+    if scheduler is None and (jobs == 1 or len(specs) == 1):
         return _evaluate_here(specs, per_spec, progress=progress, on_sequence=on_sequence)
-    return _evaluate_in_pool(specs, per_spec, jobs=jobs, progress=progress,
-                             on_sequence=on_sequence)
+    return _evaluate_on_dask(specs, per_spec, jobs=jobs, scheduler=scheduler,
+                             progress=progress, on_sequence=on_sequence)
 
 
 def _evaluate_here(
@@ -721,41 +730,36 @@ def _evaluate_here(
     return out
 
 
-def _evaluate_in_pool(
+def _evaluate_on_dask(
     specs: Sequence[SequenceSpec],
     labels: Sequence[Sequence[str]],
     *,
     jobs: int,
+    scheduler: str | None,
     progress: bool,
     on_sequence: Callable[[int, int, SequenceInfo, float], None] | None,
 ) -> list[tuple[SequenceInfo, list[VariantResult]]]:
-    """:func:`evaluate_sequence` over the specs (``labels[i]`` on ``specs[i]``) in ``jobs``
-    spawned worker processes."""
+    """:func:`evaluate_sequence` over the specs (``labels[i]`` on ``specs[i]``), one Dask
+    task per sequence; the first task that raises stops the suite with its error."""
+    from mrc.batch.runner import cpu_count, open_client, resolve_scheduler, stream
+
+    address = resolve_scheduler(scheduler)
+    threads = 1 if address is not None else max(1, cpu_count() // jobs)
+    items = [(spec, tuple(labels[i]), threads) for i, spec in enumerate(specs)]
     out: list[Any] = [None] * len(specs)
     t_start = time.perf_counter()
-    threads = max(1, (os.cpu_count() or 1) // jobs)
-    ctx = multiprocessing.get_context("spawn")
-    with ProcessPoolExecutor(
-        max_workers=min(jobs, len(specs)), mp_context=ctx, initializer=_init_worker,
-        initargs=(threads,),
-    ) as pool:
-        futures = {
-            pool.submit(evaluate_sequence, spec, tuple(labels[i]), progress=progress): i
-            for i, spec in enumerate(specs)
-        }
-        pending = set(futures)
-        try:
-            while pending:
-                done, pending = wait(pending, return_when=FIRST_COMPLETED)
-                for fut in done:
-                    i = futures[fut]
-                    out[i] = fut.result()
-                    if on_sequence is not None:
-                        n_done = sum(r is not None for r in out)
-                        on_sequence(n_done, len(specs), out[i][0], time.perf_counter() - t_start)
-        except BaseException:
-            pool.shutdown(wait=True, cancel_futures=True)
-            raise
+    workers = None if address is not None else min(jobs, len(specs))
+    with open_client(address, workers=workers) as client:
+        for i, result, error in stream(client, _evaluate_task, items):
+            if error is not None:
+                raise error
+            out[i] = result
+            if progress:
+                for res in result[1]:
+                    print(_progress_line(res), file=sys.stderr, flush=True)
+            if on_sequence is not None:
+                n_done = sum(r is not None for r in out)
+                on_sequence(n_done, len(specs), result[0], time.perf_counter() - t_start)
     return out
 
 
@@ -771,6 +775,7 @@ def run_suite(
     progress: bool = True,
     stress: Sequence[str] | str | None = (),
     stress_severity: float = 1.0,
+    scheduler: str | None = None,
 ) -> SuiteResult:
     """Run every method (and the ablation rows) on every sequence.
 
@@ -783,7 +788,7 @@ def run_suite(
     ablation : bool
         Also run the rows of Table VI (:data:`ABLATION`).
     jobs : int
-        Worker processes.
+        Dask worker processes of the local cluster (1: in this process).
     progress : bool
         Progress lines on stderr.
     stress : sequence of str or str
@@ -793,6 +798,9 @@ def run_suite(
         (:func:`confidence_labels`). None by default.
     stress_severity : float
         Scale of the failures (> 0).
+    scheduler : str, optional
+        An existing Dask scheduler (``tcp://HOST:8786``) to run the sequences on, in place
+        of the local cluster (:func:`run_evaluations`).
 
     Returns
     -------
@@ -822,7 +830,8 @@ def run_suite(
 
     t0 = time.perf_counter()
     done = run_evaluations([*specs, *extra], labels, jobs=jobs, progress=progress,
-                           on_sequence=on_sequence, stress_labels=stress_labels)
+                           on_sequence=on_sequence, stress_labels=stress_labels,
+                           scheduler=scheduler)
     clean, stressed = done[:len(specs)], done[len(specs):]
     return SuiteResult(
         sequences=tuple(info for info, _ in clean),

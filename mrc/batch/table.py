@@ -1,0 +1,138 @@
+"""The batch's table of results: one row per (run, method), Parquet and CSV.
+
+``results.parquet`` (pyarrow) and ``results.csv`` hold the same rows with the columns of
+:data:`COLUMNS`, in the order of the batch's tasks; both are written through a temporary
+file and renamed into place, so a reader never sees half a table.
+
+Examples
+--------
+>>> list(COLUMNS)[:4]
+['run', 'method', 'status', 'error']
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+__all__ = ["COLUMNS", "read_table", "schema", "write_table"]
+
+#: Column name -> (pyarrow type name, description).
+COLUMNS: dict[str, tuple[str, str]] = {
+    "run": ("string", "run name (path relative to the walked input, or the manifest's)"),
+    "method": ("string", "method (mrc.methods.METHODS)"),
+    "status": ("string", "ok, refused (the method cannot run on it) or failed"),
+    "error": ("string", "one-line reason when not ok"),
+    "path": ("string", "the input file or folder"),
+    "kind": ("string", "phantom, dicom, dicom-series, video, array, frames, image, ..."),
+    "preset": ("string", "configuration preset"),
+    "n_frames": ("int64", "frames of the run"),
+    "n_live": ("int64", "live (not contrasted) frames"),
+    "n_lost": ("int64", "live frames the method reported lost"),
+    "n_low_confidence": ("int64", "live frames with a roadmap flagged low-confidence"),
+    "height": ("int64", "frame rows"),
+    "width": ("int64", "frame columns"),
+    "reference": ("int64", "reference frame"),
+    "contrast_frames": ("string", "contrasted frames, A-B ranges"),
+    "mask_auto": ("bool", "the vessel mask was segmented automatically"),
+    "pixel_spacing_mm": ("float64", "pixel spacing (NaN: none; MD in px)"),
+    "unit": ("string", "unit of MD and the expected error (mm or px)"),
+    "truth": ("bool", "scored against a phantom's truth"),
+    "md_mean": ("float64", "mean MD over live frames with a roadmap (truth only)"),
+    "md_median": ("float64", "median MD (truth only)"),
+    "r_mean": ("float64", "mean R over live frames, lost = 0 (truth only)"),
+    "r_median": ("float64", "median R (truth only)"),
+    "expected_error_mean": ("float64", "mean expected error of the live frames (NaN: none)"),
+    "model_fallback": ("string", "the model's fallback tier, if any"),
+    "load_s": ("float64", "reading the frames, seconds"),
+    "learning_s": ("float64", "the method's learning time, seconds"),
+    "ms_per_frame_median": ("float64", "median prediction time of a live frame, ms"),
+    "wall_s": ("float64", "the whole task on its worker, seconds"),
+    "worker": ("string", "host:pid that ran it"),
+    "started_at": ("string", "UTC, ISO 8601"),
+    "finished_at": ("string", "UTC, ISO 8601"),
+    "out": ("string", "OUT.npz, relative to the results folder"),
+    "log": ("string", "the task's log, relative to the results folder"),
+    "input_sha256": ("string", "content hash of the input"),
+    "config": ("string", "the configuration, JSON"),
+    "key": ("string", "the task's content hash (input, options, method, configuration)"),
+}
+
+
+def schema():
+    """The pyarrow schema of the table (every column nullable)."""
+    import pyarrow as pa
+
+    types = {"string": pa.string(), "int64": pa.int64(), "float64": pa.float64(),
+             "bool": pa.bool_()}
+    return pa.schema([pa.field(name, types[t]) for name, (t, _) in COLUMNS.items()])
+
+
+def _column(rows: Sequence[dict[str, Any]], name: str, kind: str) -> list[Any]:
+    out = []
+    for row in rows:
+        v = row.get(name)
+        if v is None:
+            out.append(float("nan") if kind == "float64" else None)
+        elif kind == "float64":
+            out.append(float(v))
+        elif kind == "int64":
+            out.append(int(v))
+        elif kind == "bool":
+            out.append(bool(v))
+        else:
+            out.append(str(v))
+    return out
+
+
+def write_table(rows: Sequence[dict[str, Any]], out_dir: str | os.PathLike) -> list[Path]:
+    """Write ``results.parquet`` and ``results.csv`` in ``out_dir`` (atomically).
+
+    Returns
+    -------
+    list of Path
+        The two files.
+    """
+    import pyarrow as pa
+    import pyarrow.csv as pacsv
+    import pyarrow.parquet as pq
+
+    from mrc.pipeline import atomic_write
+
+    sch = schema()
+    table = pa.table(
+        {name: pa.array(_column(rows, name, t), type=sch.field(name).type)
+         for name, (t, _) in COLUMNS.items()},
+        schema=sch,
+    )
+    out = Path(out_dir)
+    return [
+        atomic_write(out / "results.parquet", lambda tmp: pq.write_table(table, tmp),
+                     name="--out"),
+        atomic_write(out / "results.csv", lambda tmp: pacsv.write_csv(table, tmp),
+                     name="--out"),
+    ]
+
+
+def read_table(out_dir: str | os.PathLike):
+    """``results.parquet`` of a batch as a pyarrow Table.
+
+    Raises
+    ------
+    InputError
+        No table there (run ``mrc batch`` first) or not a Parquet file.
+    """
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from mrc.errors import InputError
+
+    path = Path(out_dir) / "results.parquet"
+    if not path.is_file():
+        raise InputError(f"{path}: no results table; run 'mrc batch ... --out {out_dir}'")
+    try:
+        return pq.read_table(path)
+    except (OSError, pa.ArrowException) as exc:
+        raise InputError(f"{path}: not a Parquet table ({exc}); run 'mrc batch' again") from exc
