@@ -28,7 +28,6 @@ import copy
 import logging
 import os
 import re
-import warnings
 from collections.abc import Callable, Iterator, Mapping
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -61,6 +60,9 @@ _PROJECTION_SOP_CLASSES = frozenset(
     {"1.2.840.10008.5.1.4.1.1.12.1", "1.2.840.10008.5.1.4.1.1.12.1.1",
      "1.2.840.10008.5.1.4.1.1.12.2", "1.2.840.10008.5.1.4.1.1.12.2.1"}
 )
+_TYPE2_PATIENT_STUDY = ("PatientName", "PatientID", "PatientBirthDate", "PatientSex",
+                        "StudyDate", "StudyTime", "ReferringPhysicianName", "StudyID",
+                        "AccessionNumber")
 _MF_TRUE_COLOR_SC = "1.2.840.10008.5.1.4.1.1.7.4"
 _TEMPORAL_POSITION_INDEX = 0x00209128
 _FRAME_CONTENT_SEQUENCE = 0x00209111
@@ -90,13 +92,12 @@ def _code(key: str):
 
 @contextmanager
 def _quiet() -> Iterator[None]:
-    """highdicom and pydicom warn on odd source values (a one-part name, a non-conformant
-    UID) quoting them: record the warnings, log only their count (no values)."""
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
+    """highdicom and pydicom warn (and log) on odd source values (a one-part name, a
+    non-conformant UID) quoting them: caught and re-logged redacted."""
+    from mrc.io._common import _quiet_pydicom
+
+    with _quiet_pydicom("DICOM export"):
         yield
-    if caught:
-        LOGGER.debug("DICOM export: %d library warning(s) about source values", len(caught))
 
 
 # --------------------------------------------------------------------------- source
@@ -150,7 +151,12 @@ def read_source_dataset(source: str | os.PathLike, *, timeout_s: float | None = 
 
 
 def _source_for_export(ds: Dataset, keep_identifiers: bool, uids: UIDMap) -> Dataset:
-    return copy.deepcopy(ds) if keep_identifiers else deidentify(ds, uids)
+    """The source as the derived objects see it: a copy, de-identified unless asked."""
+    out = copy.deepcopy(ds) if keep_identifiers else deidentify(ds, uids)
+    for kw in _TYPE2_PATIENT_STUDY:  # highdicom reads them; a source may lack some
+        if kw not in out:
+            setattr(out, kw, None)
+    return out
 
 
 def _n_frames(ds: Dataset) -> int:
@@ -224,7 +230,8 @@ def build_segmentation(
 
     uids = uids if uids is not None else UIDMap()
     masks = _check_masks(masks, source)
-    src = _source_for_export(source, keep_identifiers, uids)
+    with _quiet():
+        src = _source_for_export(source, keep_identifiers, uids)
     n, rows, cols = masks.shape
     one = copy.deepcopy(src)
     one.NumberOfFrames = 1
@@ -322,8 +329,7 @@ def _new_instance(src: Dataset, sop_class: str, series_number: int, modality: st
                "SpecificCharacterSet"):
         if kw in src:
             ds[kw] = copy.deepcopy(src[kw])
-    for kw in ("PatientName", "PatientID", "PatientBirthDate", "PatientSex", "StudyDate",
-               "StudyTime", "ReferringPhysicianName", "StudyID", "AccessionNumber"):
+    for kw in _TYPE2_PATIENT_STUDY:
         if kw not in ds:
             setattr(ds, kw, None)
     ds.SOPClassUID = sop_class
@@ -621,9 +627,19 @@ def export_dicom(
     check_output_folder(out, inputs=inputs, name="out_dir")
     result, spacing = load_run(run)
     review_doc = _load_review(review)
+    with _quiet():
+        return _export(result.masks, spacing, source, out, keep_identifiers=keep_identifiers,
+                       review=review_doc, secondary_capture=secondary_capture,
+                       stow_url=stow_url, uid_salt=uid_salt, say=say)
+
+
+def _export(masks, spacing, source, out: Path, *, keep_identifiers: bool, review: Any,
+            secondary_capture: bool, stow_url: str | None, uid_salt: str | None,
+            say: Callable[[str], None]) -> ExportResult:
+    review_doc = review
     ds = read_source_dataset(source)
     uids = UIDMap(salt=uid_salt) if uid_salt else UIDMap()
-    masks = np.asarray(result.masks)
+    masks = np.asarray(masks)
     seg = build_segmentation(ds, masks, pixel_spacing_mm=spacing,
                              keep_identifiers=keep_identifiers, uids=uids)
     objects: list[tuple[str, Dataset]] = [("roadmap-seg.dcm", seg)]

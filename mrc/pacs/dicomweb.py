@@ -293,8 +293,12 @@ def _http_error(exc: BaseException, base_url: str, what: str, timeout_s: float) 
 def _request(conn: _Connection, what: str, call: Callable[[], Any]) -> Any:
     import requests
 
+    from mrc.io._common import _quiet_pydicom
+
     try:
-        return call()
+        # pydicom warns and logs about non-conformant UIDs in the answers, quoting them.
+        with _quiet_pydicom(conn.base_url):
+            return call()
     except requests.exceptions.RequestException as exc:
         raise _http_error(exc, conn.base_url, what, conn.timeout_s) from exc
     except (ValueError, KeyError, TypeError) as exc:  # an answer that is not DICOM JSON
