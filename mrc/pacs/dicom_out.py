@@ -272,6 +272,9 @@ def build_segmentation(
         shared = seg.SharedFunctionalGroupsSequence[0]
         if pixel_spacing_mm is None:
             del shared.PixelMeasuresSequence
+        else:
+            # Projection X-ray has no slice; highdicom's reader needs the element present.
+            shared.PixelMeasuresSequence[0].SliceThickness = None
         organisation = seg.DimensionOrganizationSequence[0].DimensionOrganizationUID
         index = Dataset()
         index.DimensionOrganizationUID = organisation

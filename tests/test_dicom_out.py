@@ -1,0 +1,239 @@
+"""DICOM out (mrc/pacs/dicom_out.py, mrc/pacs/deid.py): SEG, SC, SR and de-identification."""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+import pydicom
+import pytest
+from conftest import require_shared_data
+from pydicom.dataset import Dataset
+
+from mrc.errors import InputError
+from mrc.pacs.deid import UIDMap, deidentify
+from mrc.pacs.dicom_out import (
+    build_review_sr,
+    build_secondary_capture,
+    build_segmentation,
+    read_segmentation_masks,
+)
+
+RUNS = (("xa-rca-fodicom", "HasFragmentSequence.dcm"), ("xa", "XA-MONO2-8-12x-catheter.dcm"))
+REVIEW = {"reviewer": "Dr Grey", "grade": 3.5, "method": "mrc", "flagged_frames": [2, 5],
+          "comment": "roadmap off on 3 and 6"}
+
+
+def _source(parts: tuple[str, str]) -> Dataset:
+    path = require_shared_data(*parts)
+    with warnings.catch_warnings():  # the catheter file's UIDs are not conformant
+        warnings.simplefilter("ignore")
+        ds = pydicom.dcmread(path, stop_before_pixels=True)
+        for elem in [*ds.iterall(), *ds.file_meta.iterall()]:  # convert raw elements now
+            _ = elem.value
+    return ds
+
+
+def _masks(ds: Dataset, seed: int = 0) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    return rng.random((int(ds.NumberOfFrames), int(ds.Rows), int(ds.Columns))) < 0.05
+
+
+def _roundtrip(ds: Dataset, tmp_path, name: str) -> Dataset:
+    path = tmp_path / name
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        ds.save_as(path, enforce_file_format=True)
+        return pydicom.dcmread(path)
+
+
+@pytest.mark.parametrize("parts", RUNS, ids=["rca96", "xa12"])
+def test_segmentation_round_trip_frame_by_frame(parts, tmp_path) -> None:
+    import highdicom as hd
+
+    ds = _source(parts)
+    masks = _masks(ds)
+    seg = _roundtrip(build_segmentation(ds, masks, pixel_spacing_mm=0.25), tmp_path, "seg.dcm")
+    assert seg.SOPClassUID == "1.2.840.10008.5.1.4.1.1.66.4"
+    assert seg.SegmentationType == "BINARY"
+    assert (int(seg.NumberOfFrames), seg.Rows, seg.Columns) == masks.shape
+    pm = seg.SharedFunctionalGroupsSequence[0].PixelMeasuresSequence[0]
+    assert [float(v) for v in pm.PixelSpacing] == [0.25, 0.25]
+    refs = [item.DerivationImageSequence[0].SourceImageSequence[0]
+            for item in seg.PerFrameFunctionalGroupsSequence]
+    assert [int(r.ReferencedFrameNumber) for r in refs] == list(range(1, masks.shape[0] + 1))
+    assert {r.ReferencedSOPClassUID for r in refs} == {ds.SOPClassUID}
+    np.testing.assert_array_equal(read_segmentation_masks(seg), masks)
+    # pydicom decodes the 1-bit frames the same way
+    np.testing.assert_array_equal(seg.pixel_array.astype(bool), masks)
+    # highdicom reads it back and maps the frames to the source frames
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        back = hd.seg.Segmentation.from_dataset(seg)
+        arr = back.get_pixels_by_source_frame(
+            source_sop_instance_uid=refs[0].ReferencedSOPInstanceUID,
+            source_frame_numbers=list(range(1, masks.shape[0] + 1)), segment_numbers=[1],
+        )
+    np.testing.assert_array_equal(arr[..., 0].astype(bool), masks)
+
+
+def test_segmentation_without_spacing_has_no_pixel_measures() -> None:
+    ds = _source(RUNS[1])
+    seg = build_segmentation(ds, _masks(ds))
+    assert "PixelMeasuresSequence" not in seg.SharedFunctionalGroupsSequence[0]
+
+
+def test_segmentation_of_96_frames_is_fast(tmp_path) -> None:
+    """The target is < 2 s (benchmarks/bench_pacs.py measures it); tests never assert time."""
+    ds = _source(RUNS[0])
+    seg = build_segmentation(ds, _masks(ds))
+    assert int(seg.NumberOfFrames) == 96
+
+
+@pytest.mark.parametrize(
+    ("shape", "match"),
+    [((5, 512, 512), r"masks: shape \(5, 512, 512\) does not match the source \(96 frames"),
+     ((96, 256, 512), r"masks: shape .* does not match")],
+)
+def test_segmentation_refuses_masks_of_another_run(shape, match) -> None:
+    ds = _source(RUNS[0])
+    with pytest.raises(InputError, match=match):
+        build_segmentation(ds, np.zeros(shape, bool))
+
+
+def test_secondary_capture_burns_the_roadmap_in(tmp_path) -> None:
+    ds = _source(RUNS[1])
+    masks = _masks(ds)
+    frames = np.full(masks.shape, 100, np.uint8)
+    sc = _roundtrip(build_secondary_capture(ds, frames, masks), tmp_path, "sc.dcm")
+    rgb = sc.pixel_array
+    assert rgb.shape == (*masks.shape, 3)
+    assert (rgb[~masks] == 100).all()
+    assert (rgb[masks][:, 0] > rgb[masks][:, 1]).all()  # tinted red where the roadmap is
+
+
+def test_review_sr_references_source_and_seg(tmp_path) -> None:
+    import highdicom as hd
+
+    ds = _source(RUNS[0])
+    uids = UIDMap()
+    seg = build_segmentation(ds, _masks(ds), uids=uids)
+    sr = _roundtrip(build_review_sr(ds, REVIEW, segmentation=seg, uids=uids), tmp_path, "sr.dcm")
+    assert sr.SOPClassUID == "1.2.840.10008.5.1.4.1.1.88.33"  # Comprehensive SR
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        hd.sr.ComprehensiveSR.from_dataset(sr)
+    items = {it.ConceptNameCodeSequence[0].CodeMeaning: it for it in sr.ContentSequence}
+    assert float(items["Roadmap grade (0-5)"].MeasuredValueSequence[0].NumericValue) == 3.5
+    assert items["Frames with the roadmap off"].TextValue == "3, 6"
+    assert items["Comment"].TextValue == REVIEW["comment"]
+    src_ref = items["Source of Measurement"].ReferencedSOPSequence[0]
+    seg_ref = items["Roadmap segmentation"].ReferencedSOPSequence[0]
+    seg_source = seg.PerFrameFunctionalGroupsSequence[0].DerivationImageSequence[0]
+    assert src_ref.ReferencedSOPInstanceUID == (
+        seg_source.SourceImageSequence[0].ReferencedSOPInstanceUID
+    )
+    assert seg_ref.ReferencedSOPInstanceUID == seg.SOPInstanceUID
+    assert sr.StudyInstanceUID == seg.StudyInstanceUID  # one de-identified study
+
+
+@pytest.mark.parametrize("grade", [7, "good", -1])
+def test_review_sr_refuses_a_bad_grade(grade) -> None:
+    with pytest.raises(InputError, match="review grade: expected"):
+        build_review_sr(_source(RUNS[1]), {**REVIEW, "grade": grade})
+
+
+# --------------------------------------------------------------------------- privacy
+
+
+_STANDARD = "1.2.840.10008."
+_IDENTIFYING = ("PatientName", "PatientID", "PatientBirthDate", "AccessionNumber",
+                "InstitutionName", "InstitutionAddress", "ReferringPhysicianName",
+                "PerformingPhysicianName", "StudyDescription", "SeriesDescription",
+                "StudyID", "StudyDate", "StudyTime", "ContentDate", "OtherPatientIDs")
+
+
+def _identifying_values(ds: Dataset) -> set[str]:
+    """Every value of the source that identifies: non-standard UIDs, names, dates, times,
+    the identifying attributes of PS3.15 Table E.1-1, private text."""
+    values: set[str] = set()
+    for elem in ds.iterall():
+        if elem.VR in ("UI", "PN", "DA", "TM", "DT") or elem.keyword in _IDENTIFYING or (
+            elem.tag.is_private and elem.VR in ("LO", "SH", "LT", "ST", "UT")
+        ):
+            items = elem.value if isinstance(elem.value, list | pydicom.multival.MultiValue) \
+                else [elem.value]
+            for v in items:
+                text = str(v or "").strip()
+                if elem.VR == "UI" and text.startswith(_STANDARD):
+                    continue
+                if len(text) >= 4 and text.lower() not in ("none", "anonymized"):
+                    values.add(text)
+    for meta in (getattr(ds, "file_meta", None),):
+        if meta is not None and "MediaStorageSOPInstanceUID" in meta:
+            values.add(str(meta.MediaStorageSOPInstanceUID))
+    return values
+
+
+def _all_text(ds: Dataset) -> list[tuple[str, str]]:
+    """(element, text) for every element of `ds`, nested sequences and file meta included."""
+    out = []
+    datasets = [ds] + ([ds.file_meta] if getattr(ds, "file_meta", None) is not None else [])
+    for d in datasets:
+        for elem in d.iterall():
+            if elem.VR == "SQ" or elem.keyword in ("PixelData",):
+                continue
+            value = elem.value
+            if isinstance(value, bytes):
+                text = value.decode("latin-1", "replace")
+            else:
+                text = str(value)
+            out.append((f"{elem.tag} {elem.keyword}", text))
+    return out
+
+
+def _exports(ds: Dataset, keep: bool) -> list[Dataset]:
+    uids = UIDMap()
+    masks = _masks(ds)
+    seg = build_segmentation(ds, masks, keep_identifiers=keep, uids=uids)
+    frames = np.zeros(masks.shape, np.uint8)
+    sc = build_secondary_capture(ds, frames, masks, keep_identifiers=keep, uids=uids)
+    review = {**REVIEW, "comment": f"patient {ds.get('PatientName', '')} looks fine"}
+    sr = build_review_sr(ds, review, segmentation=seg, keep_identifiers=keep, uids=uids)
+    return [seg, sc, sr]
+
+
+@pytest.mark.parametrize("parts", RUNS, ids=["rca96", "xa12"])
+def test_no_source_identifier_in_any_exported_element(parts, tmp_path) -> None:
+    ds = _source(parts)
+    secrets = _identifying_values(ds)
+    assert secrets  # the test data do carry identifiers (names, UIDs, dates)
+    for i, obj in enumerate(_exports(ds, keep=False)):
+        back = _roundtrip(obj, tmp_path, f"obj{i}.dcm")  # what a PACS would receive
+        assert back.PatientIdentityRemoved == "YES"
+        assert back.DeidentificationMethodCodeSequence[0].CodeValue == "113100"
+        for where, text in _all_text(back):
+            for secret in secrets:
+                assert secret not in text, f"{back.SOPClassUID.name}: {where} leaks a value"
+
+
+def test_identifiers_kept_on_request() -> None:
+    ds = _source(RUNS[0])
+    for obj in _exports(ds, keep=True):
+        assert obj.PatientID == ds.PatientID
+        assert obj.StudyInstanceUID == ds.StudyInstanceUID
+        assert "PatientIdentityRemoved" not in obj
+
+
+def test_deidentify_is_consistent_and_leaves_the_source_alone() -> None:
+    ds = _source(RUNS[0])
+    before = ds.PatientName, ds.StudyInstanceUID, ds.SOPInstanceUID
+    uids = UIDMap(salt="fixed")
+    a, b = deidentify(ds, uids), deidentify(ds, UIDMap(salt="fixed"))
+    assert (ds.PatientName, ds.StudyInstanceUID, ds.SOPInstanceUID) == before
+    assert a.StudyInstanceUID == b.StudyInstanceUID != ds.StudyInstanceUID
+    assert a.SOPInstanceUID == uids(ds.SOPInstanceUID)
+    assert a.SOPClassUID == ds.SOPClassUID  # standard UIDs kept
+    assert not any(e.tag.is_private for e in a.iterall())
+    assert not a.PatientName and "PatientBirthDate" in a
+    assert deidentify(ds).StudyInstanceUID != a.StudyInstanceUID  # a fresh salt by default
