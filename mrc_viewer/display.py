@@ -20,11 +20,14 @@ Named presets (:data:`PRESETS`, :func:`preset_window`):
     Nothing clipped: the dtype range for uint8 (0-255), the finite data range otherwise;
     the same span as the engine's tracking window (``IntensityWindow.from_frames``).
 ``contrast``
-    The 5 and 95 percentiles: a steeper ramp for faint vessels, guidewires and catheters
-    (the darkest and brightest 5 % of pixels saturate).
+    The 5 and 95 percentiles of the pixels inside the field of view (the collimator's
+    outside and burnt-in text left out; :func:`mrc.fov.detect_field_of_view` unless the
+    sequence brings its own): a steeper ramp for faint vessels, guidewires and catheters
+    (the darkest and brightest 5 % of the exposed pixels saturate).
 ``vessels``
-    The 0.5 and 60 percentiles: the grey levels go to the dark, dense end where contrasted
-    vessels and devices lie; bright lung and the collimator's outside saturate to white.
+    The 0.5 and 60 percentiles of the same pixels: the grey levels go to the dark, dense
+    end where contrasted vessels and devices lie; the brightest 40 % (lung) saturate to
+    white.
 ``file``
     The file's VOI window (DICOM WindowCenter/WindowWidth); an error when it has none.
 
@@ -72,8 +75,8 @@ PRESETS: dict[str, str] = {
     "default": "the file's VOI window when it has one, else auto (as the recordings)",
     "auto": "0.5-99.5 percentiles of the sequence",
     "full": "nothing clipped: dtype range for uint8, data range otherwise",
-    "contrast": "5-95 percentiles: steeper, for faint vessels and devices",
-    "vessels": "0.5-60 percentiles: grey levels spent on the dark (contrasted) end",
+    "contrast": "5-95 percentiles of the exposed pixels: steeper, for faint vessels, devices",
+    "vessels": "0.5-60 percentiles of the exposed pixels: levels spent on the dark end",
     "file": "the file's own VOI window (DICOM WindowCenter/WindowWidth)",
 }
 _PERCENTILES = {"auto": _DISPLAY_PERCENTILES, "contrast": (5.0, 95.0), "vessels": (0.5, 60.0)}
@@ -153,10 +156,17 @@ def _window_of_range(lo: float, hi: float) -> tuple[float, float]:
     return (lo + hi) / 2.0 + 0.5, hi - lo + 1.0
 
 
-def _percentiles(frames: np.ndarray, pct: tuple[float, float]) -> tuple[float, float]:
-    # The same subsample as to_display_uint8's robust window, so "auto" is its window.
+def _percentiles(
+    frames: np.ndarray, pct: tuple[float, float], fov_mask: np.ndarray | None = None
+) -> tuple[float, float]:
+    """Percentiles of the whole sequence, or of its pixels inside `fov_mask` (H, W).
+
+    The same subsample as to_display_uint8's robust window, so "auto" is its window.
+    """
     step = max(1, int(np.ceil(np.sqrt(frames.size / _MAX_WINDOW_SAMPLES))))
     sample = frames[..., ::step, ::step]
+    if fov_mask is not None and fov_mask[::step, ::step].any():
+        sample = sample[..., fov_mask[::step, ::step]]
     finite = sample[np.isfinite(sample)] if sample.dtype.kind == "f" else sample.ravel()
     if finite.size == 0:
         return 0.0, 1.0
@@ -167,7 +177,11 @@ def _percentiles(frames: np.ndarray, pct: tuple[float, float]) -> tuple[float, f
 
 
 def preset_window(
-    frames: np.ndarray, preset: str, *, file_window: tuple[float, float] | None = None
+    frames: np.ndarray,
+    preset: str,
+    *,
+    file_window: tuple[float, float] | None = None,
+    fov_mask: np.ndarray | None = None,
 ) -> tuple[float, float]:
     """The ``(center, width)`` of a named preset for a whole sequence.
 
@@ -182,6 +196,9 @@ def preset_window(
     file_window : tuple of (float, float) or None
         The file's VOI window (:attr:`mrc.io.Sequence.window`), used by ``default`` and
         ``file``.
+    fov_mask : ndarray, shape (H, W), bool, or None
+        The exposed field of view (:attr:`mrc.io.Sequence.fov_mask`), used by ``contrast``
+        and ``vessels``; None: detected (:func:`mrc.fov.detect_field_of_view`).
 
     Returns
     -------
@@ -216,7 +233,20 @@ def preset_window(
             return _window_of_range(0.0, 1.0)
         return _window_of_range(float(finite.min()), float(finite.max()))
     pct = _PERCENTILES["auto" if preset == "default" else preset]
-    return _window_of_range(*_percentiles(arr, pct))
+    fov = None
+    if preset in ("contrast", "vessels"):
+        if fov_mask is None:
+            from mrc.fov import detect_field_of_view
+
+            fov = detect_field_of_view(arr)
+        else:
+            fov = np.asarray(fov_mask, bool)
+            if fov.shape != arr.shape[-2:]:
+                raise InputError(
+                    f"fov_mask: expected shape {arr.shape[-2:]} (the frames' (H, W)), got "
+                    f"{fov.shape}"
+                )
+    return _window_of_range(*_percentiles(arr, pct, fov))
 
 
 def parse_window(text: str) -> str | tuple[float, float]:
@@ -259,27 +289,49 @@ def _text_scale(width: int) -> tuple[float, int]:
     return scale, max(1, round(scale * 1.6))
 
 
+def _wrap(text: str, width_px: int, scale: float, thick: int) -> list[str]:
+    """Greedy word wrap of `text` to lines at most `width_px` wide (a long word stays)."""
+    lines: list[str] = []
+    for word in text.split(" "):
+        trial = f"{lines[-1]} {word}" if lines else word
+        fits = cv2.getTextSize(trial, cv2.FONT_HERSHEY_SIMPLEX, scale, thick)[0][0] <= width_px
+        if lines and fits:
+            lines[-1] = trial
+        else:
+            lines.append(word)
+    return lines
+
+
 def _put_label(img: np.ndarray, text: str, org: tuple[int, int], color: tuple[int, int, int],
-               *, bottom: bool = False) -> None:
-    """ASCII text on a dark box, top-left corner at ``org`` (bottom-left with `bottom`)."""
+               *, bottom: bool = False, wrap: bool = False) -> None:
+    """ASCII text on a dark box from ``org`` (its top-left, or bottom-left with `bottom`).
+
+    With `wrap`, text wider than the image is wrapped onto more lines (else it is cut at
+    the image's edge).
+    """
     text = text.encode("ascii", "replace").decode("ascii")
     h, w = img.shape[:2]
     scale, thick = _text_scale(w)
-    (tw, th), base = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, scale, thick)
     x, y = org
+    lines = _wrap(text, max(1, w - x - 12), scale, thick) if wrap else [text]
+    (_, th), base = cv2.getTextSize("Ag", cv2.FONT_HERSHEY_SIMPLEX, scale, thick)
+    step = th + base + 4
+    tw = max(cv2.getTextSize(t, cv2.FONT_HERSHEY_SIMPLEX, scale, thick)[0][0] for t in lines)
     if bottom:
-        y = y - th - base - 4
-    x2, y2 = min(w - 1, x + tw + 6), min(h - 1, y + th + base + 4)
+        y = y - step * len(lines)
+    x2, y2 = min(w - 1, x + tw + 6), min(h - 1, y + step * len(lines))
     cv2.rectangle(img, (x, y), (x2, y2), (0, 0, 0), cv2.FILLED)
-    cv2.putText(img, text, (x + 3, y + th + 2), cv2.FONT_HERSHEY_SIMPLEX, scale, color, thick,
-                cv2.LINE_AA)
+    for k, line in enumerate(lines):
+        cv2.putText(img, line, (x + 3, y + k * step + th + 2), cv2.FONT_HERSHEY_SIMPLEX, scale,
+                    color, thick, cv2.LINE_AA)
 
 
 def _badge(img: np.ndarray, text: str, color: tuple[int, int, int], inset: int) -> None:
     h, w = img.shape[:2]
     _, thick = _text_scale(w)
     cv2.rectangle(img, (inset, inset), (w - 1 - inset, h - 1 - inset), color, thick + 1)
-    _put_label(img, text, (inset + thick + 2, h - 1 - inset - thick - 2), color, bottom=True)
+    _put_label(img, text, (inset + thick + 2, h - 1 - inset - thick - 2), color, bottom=True,
+               wrap=True)
 
 
 def render_overlay(

@@ -164,7 +164,8 @@ def prepare_export(
         tiled left to right (side by side), in the order given.
     frames : mrc.io.Sequence or ndarray, shape (T, H, W)
         The sequence the runs were made from, at full bit depth (a Sequence also brings its
-        file's VOI window, for the ``default`` and ``file`` presets).
+        file's VOI window, for the ``default`` and ``file`` presets, and a phantom's field
+        of view, for ``contrast`` and ``vessels``).
     window : str or tuple of (float, float)
         A preset of :data:`mrc_viewer.display.PRESETS` or ``(center, width)``; computed
         over the whole sequence, whatever `frames_range` says.
@@ -220,7 +221,8 @@ def prepare_export(
             )
         indices = tuple(range(first, last + 1))
     if isinstance(window, str):
-        center, width = preset_window(arr, window, file_window=file_window)
+        center, width = preset_window(arr, window, file_window=file_window,
+                                      fov_mask=getattr(frames, "fov_mask", None))
     else:
         center, width = (float(v) for v in window)
     display = window_level(arr, center, width, invert=invert)

@@ -116,6 +116,19 @@ def test_presets():
     assert preset_window(frames, "vessels")[0] < preset_window(frames, "auto")[0]
     assert preset_window(frames, "file", file_window=(100.0, 50.0)) == (100.0, 50.0)
     assert preset_window(frames, "default", file_window=(100.0, 50.0)) == (100.0, 50.0)
+    # the contrast-oriented presets leave the collimator's black outside out
+    framed = np.zeros((4, 64, 64), np.uint16)
+    framed[:, 16:48, 16:48] = _frames(4, 32, 32)
+    inner = np.zeros((64, 64), bool)
+    inner[16:48, 16:48] = True
+    c, w = preset_window(framed, "auto")
+    assert c - w / 2 < 1
+    for preset in ("contrast", "vessels"):
+        c, w = preset_window(framed, preset, fov_mask=inner)
+        assert c - w / 2 > 200 and (c, w) == pytest.approx(preset_window(framed[:, 16:48, 16:48],
+                                                                          preset, fov_mask=None))
+    with pytest.raises(InputError, match=r"fov_mask: expected shape \(64, 64\)"):
+        preset_window(framed, "contrast", fov_mask=inner[:10])
     assert parse_window("vessels") == "vessels" and parse_window(" 10,20 ") == (10.0, 20.0)
 
 
@@ -149,28 +162,31 @@ def test_overlay_colours_match_the_recordings():
 
 
 def test_overlay_fill_outline_low_confidence_and_lost():
-    gray = np.full((64, 96), 100, np.uint8)
+    gray = np.full((200, 300), 100, np.uint8)
     mask = np.zeros_like(gray, bool)
-    mask[20:44, 30:70] = True
+    mask[60:140, 90:210] = True
     fill = render_overlay(gray, mask, style="fill", opacity=1.0)
-    assert fill.shape == (64, 96, 3) and fill.dtype == np.uint8
+    assert fill.shape == (200, 300, 3) and fill.dtype == np.uint8
     assert np.all(fill[mask] == ROADMAP_COLOR) and np.all(fill[~mask] == 100)
     half = render_overlay(gray, mask, style="fill", opacity=0.5)
-    assert half[30, 50].tolist() == [178, 90, 70]  # rint(0.5 * 100 + 0.5 * colour)
+    assert half[100, 150].tolist() == [178, 90, 70]  # rint(0.5 * 100 + 0.5 * colour)
     outline = render_overlay(gray, mask, style="outline", opacity=1.0, thickness=2)
     coloured = np.all(outline == ROADMAP_COLOR, axis=-1)
-    assert coloured[20, 50] and coloured[21, 50] and not coloured[22, 50]
-    assert not coloured[30, 50] and np.all(outline[30, 40:60] == 100)  # interior untouched
-    assert coloured.sum() == mask.sum() - mask[22:42, 32:68].sum()
+    assert coloured[60, 150] and coloured[61, 150] and not coloured[62, 150]
+    assert np.all(outline[100, 100:200] == 100)  # interior untouched
+    assert coloured.sum() == mask.sum() - mask[62:138, 92:208].sum()
     low = render_overlay(gray, mask, style="fill", opacity=1.0, low_confidence=True,
                          reason="expected error 1.31 mm > 1 mm")
-    assert np.all(low[30:34, 40:60] == LOW_CONFIDENCE_COLOR)
+    assert np.all(low[100:104, 120:180] == LOW_CONFIDENCE_COLOR)
     assert _colour_count(low, ROADMAP_COLOR) == 0
-    assert np.all(low[2, 10:90] == LOW_CONFIDENCE_COLOR)  # the violet frame, 2 px inside
+    assert np.all(low[2, 10:290] == LOW_CONFIDENCE_COLOR)  # the violet frame, 2 px inside
     lost = render_overlay(gray, mask, style="fill", opacity=1.0, lost=True)
     assert np.all(lost[mask] == 100)  # no roadmap at all
     assert _colour_count(lost, ROADMAP_COLOR) == _colour_count(lost, LOW_CONFIDENCE_COLOR) == 0
-    assert np.all(lost[0, 10:90] == LOST_COLOR)  # the red frame
+    assert np.all(lost[0, 10:290] == LOST_COLOR)  # the red frame
+    lost_low = render_overlay(gray, mask, style="fill", opacity=1.0, lost=True,
+                              low_confidence=True)
+    assert np.all(lost_low[mask] == 100) and _colour_count(lost_low, LOW_CONFIDENCE_COLOR) == 0
     np.testing.assert_array_equal(gray, 100)  # input untouched
 
 
