@@ -284,6 +284,7 @@ def test_png_export_refuses_non_empty_folders(tmp_path):
     assert (out / "notes.txt").read_text() == "mine"
     (tmp_path / "empty").mkdir()
     assert len(export_png_frames(run, frames, tmp_path / "empty")) == 6
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["empty", "out"]  # no .old/.partial
 
 
 # ---------------------------------------------------------------- MP4 export
