@@ -156,7 +156,22 @@ def _source_for_export(ds: Dataset, keep_identifiers: bool, uids: UIDMap) -> Dat
     for kw in _TYPE2_PATIENT_STUDY:  # highdicom reads them; a source may lack some
         if kw not in out:
             setattr(out, kw, None)
+    _conform_dates(out)
     return out
+
+
+def _conform_dates(ds: Dataset) -> None:
+    """Old ACR-NEMA style dates and times (``1994.10.16``, ``08:30:00``) in DICOM form, in
+    place; a value that still does not parse is emptied (highdicom refuses it)."""
+    for elem in ds:
+        if elem.VR not in ("DA", "TM") or not elem.value:
+            continue
+        text = str(elem.value).replace(".", "" if elem.VR == "DA" else ".").strip()
+        if elem.VR == "TM":
+            text = text.replace(":", "")
+        ok = re.fullmatch(r"\d{8}", text) if elem.VR == "DA" else re.fullmatch(
+            r"\d{2}(\d{2}(\d{2}(\.\d{1,6})?)?)?", text)
+        elem.value = text if ok else None
 
 
 def _n_frames(ds: Dataset) -> int:

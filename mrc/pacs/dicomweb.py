@@ -260,6 +260,9 @@ def connect(url: str, *, timeout_s: float | None = None) -> _Connection:
     timeout = _timeout_s(timeout_s)
     session = _session(base)
     client = DICOMwebClient(base, session=session, timeout=timeout, permissive_uid=True)
+    # Its default retries every failure 5 times with exponential back-off (a refused
+    # connection took a minute to report); one attempt, then a clear message.
+    client.set_http_retry_params(retry=False)
     return _Connection(base, client, session, timeout)
 
 
@@ -424,8 +427,10 @@ def find_series(
     return found
 
 
-def _series_instances(conn: _Connection, address: DicomwebAddress, shown: str) -> list[dict]:
-    """The instances of the series (QIDO-RS), checked to be XA/RF images."""
+def _series_instances(
+    conn: _Connection, address: DicomwebAddress, shown: str, *, projection_only: bool = True
+) -> list[dict]:
+    """The instances of the series (QIDO-RS), checked to be XA/RF images unless told."""
     series = _request(
         conn, "series query (QIDO-RS)",
         lambda: conn.client.search_for_series(
@@ -439,7 +444,7 @@ def _series_instances(conn: _Connection, address: DicomwebAddress, shown: str) -
             f"'mrc pacs find {conn.base_url}'"
         )
     modality = str(_value(series[0], _T_MODALITY) or "")
-    if modality and modality not in PROJECTION_MODALITIES:
+    if projection_only and modality and modality not in PROJECTION_MODALITIES:
         raise SequenceError(
             f"{shown}: (0008,0060) Modality is {modality!r}, expected XA or RF (an X-ray "
             "angiography or fluoroscopy run); pick an XA/RF series ('mrc pacs find')"
@@ -454,6 +459,8 @@ def _series_instances(conn: _Connection, address: DicomwebAddress, shown: str) -
     instances = [i for i in instances or [] if _value(i, _T_SOP_UID)]
     if not instances:
         raise SequenceError(f"{shown}: the series has no instances on the server")
+    if not projection_only:
+        return instances
     images = [i for i in instances if _value(i, _T_SOP_CLASS) in _PROJECTION_SOP_CLASSES]
     if not images:
         classes = sorted({str(_value(i, _T_SOP_CLASS)) for i in instances})
@@ -532,8 +539,12 @@ def _fetch_instance(
             f"{conn.base_url}: the instance retrieval (WADO-RS) gave {len(parts)} parts, "
             "expected one DICOM instance; check the server's DICOMweb plugin"
         )
+    data = parts[0]
+    if data[128:132] != b"DICM" and data[:2] == b"\x02\x00":
+        # File meta without the Part 10 preamble (how some servers store what they got).
+        data = b"\x00" * 128 + b"DICM" + data
     tmp = target.with_name(f".{target.name}.{os.getpid()}.tmp")
-    tmp.write_bytes(parts[0])
+    tmp.write_bytes(data)
     os.replace(tmp, target)
     return len(parts[0])
 
@@ -545,6 +556,7 @@ def retrieve_series(
     progress: Callable[[int, int, int], None] | None = None,
     timeout_s: float | None = None,
     keep_identifiers: bool = False,
+    projection_only: bool = True,
 ) -> list[Path]:
     """Fetch the XA/RF instances of a series into the local cache; their files.
 
@@ -565,6 +577,9 @@ def retrieve_series(
         Per request.
     keep_identifiers : bool
         Show the UIDs in messages (else ``<study>``/``<series>``).
+    projection_only : bool
+        Refuse a series that is not XA/RF (default); False fetches any series (e.g. the
+        SEG and SR stored back).
 
     Returns
     -------
@@ -575,7 +590,7 @@ def retrieve_series(
         address = parse_address(address)
     shown = address.shown(keep_identifiers)
     conn = connect(address.base_url, timeout_s=timeout_s)
-    instances = _series_instances(conn, address, shown)
+    instances = _series_instances(conn, address, shown, projection_only=projection_only)
     root = Path(cache_dir) if cache_dir is not None else default_cache_dir()
     folder = root / _key(address.base_url, address.study_uid, address.series_uid)
     try:
@@ -681,6 +696,9 @@ def store_datasets(url: str, datasets: list, *, timeout_s: float | None = None) 
         Unreachable server, timeout, HTTP 401/403, a refused or partly refused store.
     """
     conn = connect(url, timeout_s=timeout_s)
+    for ds in datasets:  # sent as Part 10 files, preamble included
+        if getattr(ds, "preamble", None) is None:
+            ds.preamble = b"\x00" * 128
     answer = _request(conn, "store (STOW-RS)", lambda: conn.client.store_instances(datasets))
     failed = answer.get("FailedSOPSequence") if answer is not None else None
     if failed:

@@ -1,0 +1,279 @@
+"""DICOMweb query/retrieve/store (mrc/pacs/dicomweb.py, mrc/cli/pacs.py) against a real PACS.
+
+The Orthanc tests start Debian's Orthanc with its DICOMweb plugin on 127.0.0.1 (a free port,
+a throw-away storage folder; tests/_orthanc.py) and skip with the reason when it is not
+installed ('make pacs' installs it as root, as CI does). The error tests use a tiny HTTP
+server of their own.
+"""
+
+from __future__ import annotations
+
+import http.server
+import json
+import socket
+import threading
+import time
+import warnings
+from collections.abc import Iterator
+from pathlib import Path
+from typing import ClassVar
+
+import numpy as np
+import pytest
+from _orthanc import orthanc_missing, running_orthanc, upload
+from conftest import require_shared_data
+
+from mrc.cli import main
+from mrc.errors import SequenceError
+from mrc.io import load_sequence
+from mrc.pacs import PacsError, find_series, parse_address
+from mrc.pacs.dicom_out import read_segmentation_masks
+
+RCA = ("xa-rca-fodicom", "HasFragmentSequence.dcm")
+XA = ("xa", "XA-MONO2-8-12x-catheter.dcm")
+
+
+# --------------------------------------------------------------------------- addresses
+
+
+def test_parse_address() -> None:
+    a = parse_address("dicomweb:https://pacs.example/dicom-web/studies/1.2.3/series/1.2.3.4/")
+    assert (a.base_url, a.study_uid, a.series_uid) == (
+        "https://pacs.example/dicom-web", "1.2.3", "1.2.3.4")
+    assert a.redacted() == "dicomweb:https://pacs.example/dicom-web/studies/<study>/series/<series>"
+    assert parse_address(a.spec()) == a
+
+
+@pytest.mark.parametrize(
+    "text",
+    ["dicomweb:", "dicomweb:ftp://h/studies/1/series/2", "dicomweb:http://h/studies/1.2.3",
+     "dicomweb:http://h/studies/1.2.3.4.5/series/x"],
+)
+def test_parse_address_refuses_malformed(text) -> None:
+    with pytest.raises(SequenceError, match="not a DICOMweb series address; expected") as info:
+        parse_address(text)
+    assert "1.2.3.4.5" not in str(info.value)  # UIDs are not echoed
+
+
+# --------------------------------------------------------------------------- HTTP errors
+
+
+class _Handler(http.server.BaseHTTPRequestHandler):
+    status = 200
+    delay_s = 0.0
+    seen: ClassVar[list[str]] = []
+
+    def do_GET(self) -> None:
+        type(self).seen.append(self.headers.get("Authorization", ""))
+        time.sleep(self.delay_s)
+        body = b"[]"
+        try:
+            self.send_response(self.status)
+            self.send_header("Content-Type", "application/dicom+json")
+            self.send_header("Content-Length", str(len(body)))
+            self.end_headers()
+            self.wfile.write(body)
+        except OSError:  # the client gave up (the timeout test)
+            pass
+
+    def log_message(self, *args) -> None:
+        pass
+
+
+@pytest.fixture
+def fake_server() -> Iterator[tuple[str, type[_Handler]]]:
+    handler = type("H", (_Handler,), {"seen": [], "status": 200, "delay_s": 0.0})
+    server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), handler)
+    thread = threading.Thread(target=server.serve_forever, daemon=True)
+    thread.start()
+    try:
+        yield f"http://127.0.0.1:{server.server_address[1]}/dicom-web", handler
+    finally:
+        server.shutdown()
+        server.server_close()
+
+
+def _closed_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def test_unreachable_server_is_one_clear_line(capsys) -> None:
+    url = f"http://127.0.0.1:{_closed_port()}/dicom-web"
+    with pytest.raises(PacsError, match=r"cannot reach the DICOMweb server .* check the URL"):
+        find_series(url)
+    assert main(["pacs", "find", url]) == 1
+    err = capsys.readouterr().err
+    assert err.startswith("mrc: error: ") and err.count("\n") == 1 and "Traceback" not in err
+
+
+@pytest.mark.parametrize(("status", "word"), [(401, "authentication required"),
+                                              (403, "access refused")])
+def test_401_403_name_the_remedy(fake_server, status, word) -> None:
+    url, handler = fake_server
+    handler.status = status
+    with pytest.raises(PacsError, match=rf"{word} \(HTTP {status}\).*MRC_DICOMWEB_TOKEN"):
+        find_series(url)
+
+
+def test_bearer_token_and_basic_auth_from_environment(fake_server, monkeypatch) -> None:
+    url, handler = fake_server
+    monkeypatch.setenv("MRC_DICOMWEB_TOKEN", "t0ken")
+    assert find_series(url, modality="XA") == []
+    monkeypatch.delenv("MRC_DICOMWEB_TOKEN")
+    monkeypatch.setenv("MRC_DICOMWEB_USER", "ann")
+    monkeypatch.setenv("MRC_DICOMWEB_PASSWORD", "pw")
+    find_series(url, modality="XA")
+    monkeypatch.delenv("MRC_DICOMWEB_USER")
+    find_series(url, modality="XA")
+    assert handler.seen == ["Bearer t0ken", "Basic YW5uOnB3", ""]
+
+
+def test_timeout_is_one_clear_line(fake_server) -> None:
+    url, handler = fake_server
+    handler.delay_s = 1.5
+    with pytest.raises(PacsError, match=r"no answer .* within 0.3 s.*MRC_DICOMWEB_TIMEOUT"):
+        find_series(url, timeout_s=0.3)
+
+
+def test_bad_study_date_is_refused(fake_server) -> None:
+    with pytest.raises(PacsError, match="study date: expected YYYYMMDD"):
+        find_series(fake_server[0], study_date="13/10/1994")
+
+
+# --------------------------------------------------------------------------- Orthanc
+
+
+@pytest.fixture(scope="module")
+def orthanc(tmp_path_factory):
+    reason = orthanc_missing()
+    if reason:
+        pytest.skip(reason)
+    rca, xa = require_shared_data(*RCA), require_shared_data(*XA)
+    with running_orthanc(tmp_path_factory.mktemp("orthanc")) as server:
+        for path in (rca, xa):
+            upload(server, path)
+        yield server
+
+
+@pytest.fixture
+def cache(tmp_path, monkeypatch) -> Path:
+    folder = tmp_path / "cache"
+    monkeypatch.setenv("MRC_DICOMWEB_CACHE", str(folder))
+    return folder
+
+
+def _series(orthanc, n_frames: int):
+    return next(s for s in find_series(orthanc.dicomweb) if s.n_frames == n_frames)
+
+
+def test_find_lists_xa_series_deidentified(orthanc, capsys) -> None:
+    series = find_series(orthanc.dicomweb)
+    assert sorted(s.n_frames for s in series) == [12, 96]
+    assert {s.modality for s in series} == {"XA"}
+    assert all(s.identifiers == {} for s in series)
+    assert main(["pacs", "find", orthanc.dicomweb]) == 0
+    out = capsys.readouterr().out
+    assert out.count("dicomweb:http://127.0.0.1:") == 2
+    for secret in ("Rubo", "556342B", "19951025", "Community Hospital", "1994.10.16",
+                   "19941013", "Cardiac Catheterization"):
+        assert secret not in out.replace(orthanc.dicomweb, "")
+    assert main(["pacs", "find", orthanc.dicomweb, "--show-identifiers"]) == 0
+    assert "556342B" in capsys.readouterr().out
+    assert find_series(orthanc.dicomweb, patient_id="556342B")[0].n_frames == 96
+    assert find_series(orthanc.dicomweb, modality="CT") == []
+
+
+def test_dicomweb_series_loads_like_the_file(orthanc, cache) -> None:
+    series = _series(orthanc, 96)
+    calls: list[tuple[int, int, int]] = []
+    from mrc.pacs import load_dicomweb_sequence
+
+    seq = load_dicomweb_sequence(series.spec, progress=lambda *a: calls.append(a))
+    disk = load_sequence(require_shared_data(*RCA))
+    np.testing.assert_array_equal(seq.frames, disk.frames)
+    assert seq.frame_time_ms == disk.frame_time_ms
+    assert seq.metadata["format"] == "dicomweb"
+    assert "<study>" in seq.source and series.address.study_uid not in seq.source
+    assert "identifiers" not in seq.metadata
+    assert calls and calls[-1][2] > 1_000_000  # progress in bytes
+    calls.clear()
+    again = load_sequence(series.spec)  # from the cache: nothing fetched
+    np.testing.assert_array_equal(again.frames, disk.frames)
+    kept = load_sequence(series.spec, keep_identifiers=True)
+    assert kept.metadata["identifiers"]["PatientID"] == "556342B"
+    assert len(list(cache.rglob("*.dcm"))) == 1
+
+
+def test_missing_series_and_non_xa_series(orthanc, cache, tmp_path) -> None:
+    series = _series(orthanc, 12)
+    missing = series.address.spec().replace(series.address.series_uid, "1.2.3.4.5.6")
+    with pytest.raises(SequenceError, match="no such series on the server; list the series"):
+        load_sequence(missing)
+    # a SEG series (stored back by the export) is not a run to compensate
+    run = tmp_path / "run.npz"
+    _compensate(series.spec, run)
+    assert main(["export-dicom", str(run), "--source", series.spec, "--out",
+                 str(tmp_path / "dcm"), "--stow", orthanc.dicomweb]) == 0
+    seg = next(s for s in find_series(orthanc.dicomweb, modality="SEG"))
+    with pytest.raises(SequenceError, match=r"Modality is 'SEG', expected XA or RF"):
+        load_sequence(seg.spec)
+
+
+def _compensate(spec: str, out: Path) -> None:
+    assert main(["compensate", spec, "--reference", "auto", "--mask", "auto",
+                 "--contrast-frames", "auto", "--out", str(out)]) == 0
+
+
+def test_round_trip_compensate_stow_retrieve(orthanc, cache, tmp_path, capsys) -> None:
+    """Find the run, compensate it from the PACS, store SEG + SR back, retrieve, compare."""
+    assert main(["pacs", "find", orthanc.dicomweb]) == 0
+    listing = capsys.readouterr().out
+    series = _series(orthanc, 12)
+    assert series.spec in listing
+    run = tmp_path / "OUT.npz"
+    _compensate(series.spec, run)
+    review = tmp_path / "review.json"
+    review.write_text(json.dumps({"format": "mrc-review", "version": 2, "reviewer": "Dr Grey",
+                                  "sequence": "xa", "method": "mrc", "grade": 4.0,
+                                  "comment": "good", "flagged_frames": [3]}))
+    out = tmp_path / "dicom"
+    assert main(["export-dicom", str(run), "--source", series.spec, "--out", str(out),
+                 "--review", str(review), "--stow", orthanc.dicomweb,
+                 "--keep-identifiers"]) == 0
+    printed = capsys.readouterr().out
+    assert "stored 2 objects" in printed and "identifiers kept" in printed
+    # the SEG and SR joined the source's study on the PACS
+    study = series.address.study_uid
+    seg_series = [s for s in find_series(orthanc.dicomweb, modality="SEG")
+                  if s.address.study_uid == study]
+    sr_series = [s for s in find_series(orthanc.dicomweb, modality="SR")
+                 if s.address.study_uid == study]
+    assert len(seg_series) == 1 and len(sr_series) == 1
+    import pydicom
+
+    from mrc.pacs import retrieve_series
+
+    (seg_file,) = retrieve_series(seg_series[0].address, cache_dir=tmp_path / "back",
+                                  projection_only=False)
+    seg = pydicom.dcmread(seg_file)
+    masks = np.load(run)["masks"].astype(bool)
+    back = read_segmentation_masks(seg)
+    assert back.shape == masks.shape
+    for i in range(masks.shape[0]):  # frame by frame
+        np.testing.assert_array_equal(back[i], masks[i], err_msg=f"frame {i}")
+    (source_file,) = retrieve_series(series.address)
+    ref = seg.PerFrameFunctionalGroupsSequence[-1].DerivationImageSequence[0]
+    with warnings.catch_warnings():  # the catheter file's UIDs are not conformant
+        warnings.simplefilter("ignore")
+        source = pydicom.dcmread(source_file, stop_before_pixels=True)
+        assert ref.SourceImageSequence[0].ReferencedSOPInstanceUID == source.SOPInstanceUID
+        assert seg.StudyInstanceUID == source.StudyInstanceUID
+    assert int(ref.SourceImageSequence[0].ReferencedFrameNumber) == masks.shape[0]
+    (sr_file,) = retrieve_series(sr_series[0].address, cache_dir=tmp_path / "back",
+                                 projection_only=False)
+    sr = pydicom.dcmread(sr_file)
+    assert str(sr.PatientName) == str(source.PatientName)
+    grades = [it for it in sr.ContentSequence if it.ValueType == "NUM"]
+    assert float(grades[0].MeasuredValueSequence[0].NumericValue) == 4.0
