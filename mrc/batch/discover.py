@@ -106,15 +106,19 @@ def _is_dicom(path: Path) -> bool:
 
 
 def _n_dicom_frames(path: Path) -> int:
-    """Number of Frames of a DICOM file (1 when absent or unreadable: then the worker's
-    loader reports the problem)."""
+    """Number of Frames of a DICOM file (1 when absent). A file that cannot be read or is no
+    image counts as a cine: a run of its own, so the worker's loader names its problem in
+    its row (and a series beside it is not spoilt)."""
     import pydicom
 
     try:
-        ds = pydicom.dcmread(path, stop_before_pixels=True, specific_tags=["NumberOfFrames"])
+        ds = pydicom.dcmread(path, stop_before_pixels=True,
+                             specific_tags=["NumberOfFrames", "Rows"])
+        if "Rows" not in ds:
+            return 2
         return int(getattr(ds, "NumberOfFrames", 1) or 1)
     except Exception:  # a damaged file becomes a failed row, not a failed walk
-        return 2  # read it as a run of its own so the loader names it
+        return 2
 
 
 def _walk(folder: Path, skip: set[Path]) -> Iterable[tuple[Path, str]]:

@@ -305,6 +305,7 @@ def run_batch(
     allowed_failures: int = 3,
     progress: bool = True,
     flush_s: float = 2.0,
+    cv_threads: int | None = None,
     fn: Callable[[BatchTask], dict[str, Any]] = run_task,
 ) -> BatchResult:
     """Run every method on every run on Dask; skip finished tasks; write the table.
@@ -330,6 +331,9 @@ def run_batch(
         One line per finished task on stderr.
     flush_s : float
         The table is rewritten at most this often while tasks finish (and at the end).
+    cv_threads : int, optional
+        OpenCV threads per task (default: the local cores shared out among the workers;
+        1 on a remote cluster).
     fn : callable
         The function a worker runs on a task (default :func:`~mrc.batch.task.run_task`;
         tests wrap it).
@@ -350,11 +354,13 @@ def run_batch(
             f"method: unknown method {unknown[0] if unknown else ''!r}; expected some of "
             f"{', '.join(METHODS)}"
         )
+    scheduler = resolve_scheduler(scheduler)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     n_workers = cpu_count() if workers is None else workers
-    cv_threads = max(1, cpu_count() // max(1, n_workers)) if scheduler is None else 1
+    if cv_threads is None:
+        cv_threads = max(1, cpu_count() // max(1, n_workers)) if scheduler is None else 1
     hasher = FileHasher(out / ".hash-cache.json")
     tasks = make_tasks(runs, methods, config, out, preset=preset, cv_threads=cv_threads,
                        hasher=hasher)

@@ -247,10 +247,12 @@ def _median(values: np.ndarray) -> float:
 
 
 def base_row(task: BatchTask) -> dict[str, Any]:
-    """The columns of a row known before the task runs (every other column empty)."""
+    """The columns of a row known before the task runs (every other one None, or NaN for
+    the float columns)."""
     from mrc.batch.table import COLUMNS
 
-    row: dict[str, Any] = dict.fromkeys(COLUMNS)
+    row: dict[str, Any] = {name: float("nan") if kind == "float64" else None
+                           for name, (kind, _) in COLUMNS.items()}
     row.update(
         key=task.key, run=task.run.name, path=task.run.path, kind=task.run.kind,
         method=task.method, preset=task.preset, input_sha256=task.input_sha256,
