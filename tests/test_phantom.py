@@ -289,6 +289,9 @@ def test_load_truth_errors(small: Phantom, tmp_path) -> None:
      r"n_contrast must be < n_frames \(10\).*got n_contrast=10"),
     ({"n_frames": 3}, r"n_frames must be in \[4, 9999\], got 3"),
     ({"realistic": "yes"}, r"realistic must be a bool"),
+    ({"live_breath_gain": 0.5}, r"live_breath_gain must be a number in \[1, 4\], got 0\.5"),
+    ({"sliding": 1.5}, r"sliding must be a number in \[0, 1\], got 1\.5"),
+    ({"sliding": True}, r"sliding must be a number"),
 ])
 def test_bad_arguments(kwargs: dict, match: str) -> None:
     with pytest.raises(InputError, match=match):
@@ -319,3 +322,31 @@ def test_lk_tracks_soft_tissue(ph: Phantom) -> None:
     assert np.linalg.norm(true, axis=1).max() > 10
     assert ok.mean() > 0.95
     assert np.median(err[ok]) < 0.5
+
+
+def test_deeper_live_breaths_leave_the_contrasted_range(small: Phantom) -> None:
+    deep = make_phantom(seed=3, n_frames=6, n_contrast=3, live_breath_gain=2.0)
+    # Contrasted frames and the reference unchanged; live motion deeper (ramped in).
+    np.testing.assert_array_equal(deep.frames[:3], small.frames[:3])
+    np.testing.assert_array_equal(deep.true_displacement[:3], small.true_displacement[:3])
+    s0 = small.respiratory_state - small.respiratory_state[small.reference]
+    s1 = deep.respiratory_state - deep.respiratory_state[deep.reference]
+    np.testing.assert_allclose(s1[3:], s0[3:] * (1.0 + np.clip((np.arange(3, 6) - 2) / 6, 0, 1)))
+    assert np.abs(deep.true_displacement[5]).max() > np.abs(small.true_displacement[5]).max()
+
+
+def test_sliding_tissue_keeps_the_truth(small: Phantom) -> None:
+    slide = make_phantom(seed=3, n_frames=6, n_contrast=3, sliding=1.0)
+    # The vessels (truth, masks) move as before; the tissue above the dome does not.
+    np.testing.assert_array_equal(slide.true_displacement, small.true_displacement)
+    np.testing.assert_array_equal(slide.true_masks, small.true_masks)
+    np.testing.assert_array_equal(slide.frames[slide.reference], small.frames[small.reference])
+    t = int(np.argmax(np.abs(small.true_displacement).reshape(6, -1).max(axis=1)))
+    changed = np.abs(slide.frames[t].astype(int) - small.frames[t]) > 20
+    rows = np.flatnonzero(changed.any(axis=1))
+    assert rows.size and rows.min() < 256  # above the dome, in the upper half
+
+
+def test_default_motion_options_are_bit_identical(small: Phantom) -> None:
+    same = make_phantom(seed=3, n_frames=6, n_contrast=3, live_breath_gain=1.0, sliding=0.0)
+    np.testing.assert_array_equal(same.frames, small.frames)

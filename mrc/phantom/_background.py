@@ -144,7 +144,8 @@ def estimate_noise(frames: np.ndarray, fov: np.ndarray, *, integer_valued: bool 
     Returns
     -------
     NoiseModel or None
-        None when there are too few pairs or too few flat pixels.
+        None when there are too few pairs or too few flat pixels, or when consecutive
+        frames are identical (nothing to measure).
 
     Notes
     -----
@@ -165,6 +166,9 @@ def estimate_noise(frames: np.ndarray, fov: np.ndarray, *, integer_valued: bool 
     diffs = frames[1:] - frames[:-1]
     sig = np.array([float(np.std(d[flat])) for d in diffs])
     quiet = np.argsort(sig)[:_QUIET_PAIRS]
+    if not (sig[quiet] > 0).all():
+        # Repeated (identical) frames show no noise to measure.
+        return None
     d = diffs[quiet]
     level = anatomy[flat]
     edges = np.percentile(level, np.linspace(0, 100, 6))

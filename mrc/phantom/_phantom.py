@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import importlib.resources
 import io
 import numbers
@@ -535,12 +536,14 @@ def _expose(layers: _Layers, layer: np.ndarray, ribs: np.ndarray, contrast_level
 
 
 def _render_frames(canvas: _Canvas, anatomy: _Anatomy, modes: _Modes, layers: _Layers,
-                   contrast_level: np.ndarray, reference: int, rng: np.random.Generator
-                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                   contrast_level: np.ndarray, reference: int, rng: np.random.Generator,
+                   sliding: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Every frame, its vessel mask and its displacement from the reference.
 
     Each frame's layers are the reference layers pulled back through the inverse of its
-    forward field (each inversion warm-started from the previous frame's).
+    forward field (each inversion warm-started from the previous frame's). With
+    ``sliding > 0`` the tissue texture above the diaphragm moves with its own field
+    (:func:`_sliding_field`), the vessels, catheter and stored truth with the liver's.
 
     Returns
     -------
@@ -555,7 +558,8 @@ def _render_frames(canvas: _Canvas, anatomy: _Anatomy, modes: _Modes, layers: _L
     displacement = np.empty((n_frames, h, w, 2), np.float32)
     a1, a2, a_rib = (s - s[reference] for s in anatomy.signals)
     bg, ribs = layers.background, layers.ribs
-    q = q_rib = None
+    q = q_rib = q_tissue = None
+    above = _above_diaphragm(canvas, anatomy) if sliding > 0 else None
     for t in range(n_frames):
         if t == reference:
             layer = layers.moving[crop]
@@ -566,10 +570,19 @@ def _render_frames(canvas: _Canvas, anatomy: _Anatomy, modes: _Modes, layers: _L
             displacement[t] = field[crop]
             q = invert_displacement(field, offset=pad, shape=(h, w), initial=q)
             layer = _warp(layers.moving, q)
+            q_t = q
+            if above is not None:
+                tissue_field = _sliding_field(field, modes.main, float(a_rib[t]), above,
+                                              sliding)
+                q_tissue = invert_displacement(tissue_field, offset=pad, shape=(h, w),
+                                               initial=q_tissue)
+                q_t = q_tissue
+                if bg is None:
+                    layer[..., 0] = _warp(layers.moving[..., 0], q_t)
             if bg is not None:
                 # Real texture: bicubic, so that moving it does not blur it (bilinear
                 # resampling at half-pixel shifts would smooth the live frames).
-                layer[..., 0] = _warp(bg.anatomy, q, cv2.INTER_CUBIC)
+                layer[..., 0] = _warp(bg.anatomy, q_t, cv2.INTER_CUBIC)
             if ribs is not None:
                 q_rib = invert_displacement(np.float32(a_rib[t]) * modes.rib, offset=pad,
                                             shape=(h, w), n_iter=6, tol=0.01, initial=q_rib)
@@ -582,10 +595,59 @@ def _render_frames(canvas: _Canvas, anatomy: _Anatomy, modes: _Modes, layers: _L
                                               float(contrast_level[t]), rng)
         frames[t] = np.clip(np.rint(intensity), 0, 255).astype(np.uint8)
     return frames, masks, displacement
+def _above_diaphragm(canvas: _Canvas, anatomy: _Anatomy) -> np.ndarray:
+    """Share (0..1) of each canvas pixel lying above the diaphragm, (Hp, Wp) float32.
+
+    A smooth step of width 12 px (512 scale) across the dome, so that the tissue field
+    stays invertible (its gradient across the boundary below 1).
+    """
+    hp, wp = canvas.shape
+    ydia = anatomy.diaphragm.y_at(np.arange(wp, dtype=np.float64))[None, :]
+    ys = np.arange(hp, dtype=np.float64)[:, None]
+    width = 12.0 * canvas.scale
+    return (1.0 / (1.0 + np.exp((ys - ydia) / (0.25 * width)))).astype(np.float32)
+
+
+def _sliding_field(field: np.ndarray, main: np.ndarray, a_lead: float, above: np.ndarray,
+                   sliding: float) -> np.ndarray:
+    """Tissue field of a frame when the tissue above the diaphragm slides.
+
+    Above the dome the tissue moves by ``(1 - sliding)`` of the liver's field plus
+    ``sliding / 2`` of the main mode driven by the ribs' phase-leading signal: less, and
+    earlier. Below it, as the liver. Shapes (Hp, Wp, 2) float32.
+    """
+    other = np.float32(0.5 * a_lead) * main - field
+    return field + (np.float32(sliding) * above)[..., None] * other
+
+
+def _deepen_live(signals: tuple[np.ndarray, np.ndarray, np.ndarray], reference: int,
+                 n_contrast: int, gain: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Breathing signals whose live breaths are ``gain`` times as deep (from the reference).
+
+    The gain ramps up linearly over the first 6 live frames (no jump at the end of the
+    contrast phase); the contrasted frames are unchanged.
+    """
+    t = np.arange(len(signals[0]), dtype=np.float64)
+    ramp = np.clip((t - (n_contrast - 1)) / 6.0, 0.0, 1.0)
+    g = 1.0 + (gain - 1.0) * ramp
+    return tuple(s[reference] + g * (s - s[reference]) for s in signals)  # type: ignore[return-value]
+
+
+def _check_motion_options(live_breath_gain: object, sliding: object) -> tuple[float, float]:
+    for name, value, lo, hi in (("live_breath_gain", live_breath_gain, 1.0, 4.0),
+                                ("sliding", sliding, 0.0, 1.0)):
+        if (isinstance(value, bool) or not isinstance(value, numbers.Real)
+                or not lo <= float(value) <= hi):
+            raise InputError(f"make_phantom: {name} must be a number in [{lo:g}, {hi:g}], "
+                             f"got {value!r}")
+    return float(live_breath_gain), float(sliding)  # type: ignore[arg-type]
+
+
 def make_phantom(*, seed: int = 0, size: int = 512, realistic: bool = False,
                  n_frames: int = 60, n_contrast: int = 14,
                  background: np.ndarray | None = None,
-                 background_fov: np.ndarray | None = None) -> Phantom:
+                 background_fov: np.ndarray | None = None,
+                 live_breath_gain: float = 1.0, sliding: float = 0.0) -> Phantom:
     """Render a deterministic fluoroscopy run of the liver with exact ground truth.
 
     The run starts with ``n_contrast`` contrasted frames (wash-in, peak at ``reference``,
@@ -628,6 +690,18 @@ def make_phantom(*, seed: int = 0, size: int = 512, realistic: bool = False,
         any semi-transparent leaf, wedge filter or marker fixed to the tube (these stay
         put). Default: the exposed region (:func:`mrc.fov.detect_field_of_view` of the
         background) eroded by 16 px at 512 (a collimator penumbra).
+    live_breath_gain : float
+        In [1, 4]; default 1 (the phantom as before, bit for bit). The live breaths are
+        this many times as deep as drawn (the breathing signals' departure from the
+        reference, ramped in over the first 6 live frames), so the live motion leaves the
+        range the contrasted frames saw. Truth, masks and ``respiratory_state`` follow.
+    sliding : float
+        In [0, 1]; default 0 (bit for bit as before). The tissue texture above the
+        diaphragm (lung base, thoracic wall; the real background's texture there) slides
+        against the liver: it moves by ``1 - sliding`` of the liver's field plus
+        ``sliding / 2`` of the main mode with the ribs' phase-leading breathing signal. The
+        vessels, catheter and truth move with the liver; corners above the dome do not
+        follow them.
 
     Returns
     -------
@@ -658,6 +732,7 @@ def make_phantom(*, seed: int = 0, size: int = 512, realistic: bool = False,
     """
     seed, size, realistic, n_frames, n_contrast = _validate(
         seed, size, realistic, n_frames, n_contrast)
+    live_breath_gain, sliding = _check_motion_options(live_breath_gain, sliding)
     bg_frames, bg_fov = _validate_background(background, background_fov, size)
     rng = np.random.default_rng(seed)
     rng_time, rng_anat, rng_tree, rng_noise = rng.spawn(4)
@@ -667,11 +742,15 @@ def make_phantom(*, seed: int = 0, size: int = 512, realistic: bool = False,
     anatomy = (_realistic_anatomy(rng_anat, rng_time, canvas, n_frames, reference) if realistic
                else _synthetic_anatomy(rng_anat, rng_tree, rng_time, canvas, n_frames,
                                        reference))
+    if live_breath_gain != 1.0:
+        anatomy = dataclasses.replace(anatomy, signals=_deepen_live(
+            anatomy.signals, reference, n_contrast, live_breath_gain))
     modes = _motion_modes(rng_anat, canvas, anatomy)
     layers = (_synthetic_layers(rng_anat, canvas, anatomy) if bg_frames is None
               else _background_layers(bg_frames, bg_fov, canvas, anatomy))
     frames, masks, displacement = _render_frames(canvas, anatomy, modes, layers,
-                                                 contrast_level, reference, rng_noise)
+                                                 contrast_level, reference, rng_noise,
+                                                 sliding)
 
     a_rib = anatomy.signals[2] - anatomy.signals[2][reference]
     rib_norm_max = float(np.linalg.norm(modes.rib[canvas.crop], axis=-1).max())
