@@ -430,32 +430,29 @@ def find_series(
 def _series_instances(
     conn: _Connection, address: DicomwebAddress, shown: str, *, projection_only: bool = True
 ) -> list[dict]:
-    """The instances of the series (QIDO-RS), checked to be XA/RF images unless told."""
-    series = _request(
-        conn, "series query (QIDO-RS)",
-        lambda: conn.client.search_for_series(
-            search_filters={"StudyInstanceUID": address.study_uid,
-                            "SeriesInstanceUID": address.series_uid},
+    """The instances of the series (QIDO-RS), checked to be XA/RF images unless told.
+
+    One instance-level query (the series' Modality included), so that opening a series
+    costs one round trip before the retrieval.
+    """
+    instances = _request(
+        conn, "instance query (QIDO-RS)",
+        lambda: conn.client.search_for_instances(
+            study_instance_uid=address.study_uid, series_instance_uid=address.series_uid,
+            fields=["NumberOfFrames", "Modality"],
         ),
     )
-    if not series:
+    if not instances:
         raise SequenceError(
             f"{shown}: no such series on the server; list the series with "
             f"'mrc pacs find {conn.base_url}'"
         )
-    modality = str(_value(series[0], _T_MODALITY) or "")
+    modality = str(_value(instances[0], _T_MODALITY) or "")
     if projection_only and modality and modality not in PROJECTION_MODALITIES:
         raise SequenceError(
             f"{shown}: (0008,0060) Modality is {modality!r}, expected XA or RF (an X-ray "
             "angiography or fluoroscopy run); pick an XA/RF series ('mrc pacs find')"
         )
-    instances = _request(
-        conn, "instance query (QIDO-RS)",
-        lambda: conn.client.search_for_instances(
-            study_instance_uid=address.study_uid, series_instance_uid=address.series_uid,
-            fields=["NumberOfFrames"],
-        ),
-    )
     instances = [i for i in instances or [] if _value(i, _T_SOP_UID)]
     if not instances:
         raise SequenceError(f"{shown}: the series has no instances on the server")
