@@ -31,6 +31,18 @@ what the method learnt; none needs the truth):
     (breathing moves the liver smoothly; a ragged predicted field is suspect).
 ``fallback``
     1 when the frame came through a fallback tier (floor or affine), else 0.
+``outlier_track_share``
+    Share of the modelled non-vascular corners tracked in the live frame whose flow lies
+    more than 2 px from the median flow of their 8 nearest modelled neighbours: a track
+    that LK reports as good but that left the tissue around it (the paper's preset has no
+    forward-backward check to drop it). Not used by the paper's algorithm; read only.
+``tissue_gap_px``
+    How far each predicted vascular flow departs from the live flow of the tissue around
+    it (the median flow of its 8 nearest modelled non-vascular corners that are tracked),
+    beyond the range of that departure on the contrasted frames; mean over the predicted
+    vascular corners. A whole-patient shift moves vessels and tissue alike while a linear
+    model scales it by the breathing slope; a bad track pulls a prediction but not the
+    neighbourhood's median. Read only (MRC and dense).
 ``motion_px``
     How far the roadmap has to follow the tissue from the reference: the median norm of
     the predicted vascular flows; for a method that predicts no points (the static
@@ -95,6 +107,8 @@ SIGNALS: tuple[str, ...] = (
     "field_residual_px",
     "fallback",
     "motion_px",
+    "outlier_track_share",
+    "tissue_gap_px",
 )
 
 #: What to tell a user when a signal is the main contributor of a flagged frame.
@@ -107,6 +121,8 @@ SIGNAL_LABELS: dict[str, str] = {
     "field_residual_px": "the predicted vessel motion is not smooth",
     "fallback": "the roadmap came through a fallback tier",
     "motion_px": "large motion from the reference frame",
+    "outlier_track_share": "tracks that disagree with their neighbours",
+    "tissue_gap_px": "the vessels are predicted to move unlike the tissue around them",
 }
 
 
@@ -126,6 +142,10 @@ class Calibration:
         Scores of the calibration on the held-out sequences (AUROC, Spearman, shares).
     source : str
         How the calibration was made (command, suites, date).
+    signal_max : dict of str to float
+        The largest value of each signal on the calibration's training frames: beyond it
+        the linear fit extrapolates from nothing it has seen (:attr:`FrameConfidence.beyond`).
+        Empty for a calibration written before it existed.
     """
 
     method: str
@@ -133,6 +153,7 @@ class Calibration:
     coefficients: dict[str, float]
     heldout: dict[str, Any] = field(default_factory=dict)
     source: str = ""
+    signal_max: dict[str, float] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         unknown = set(self.coefficients) - set(SIGNALS)
@@ -160,6 +181,7 @@ class Calibration:
             "coefficients": {s: float(self.coefficients.get(s, 0.0)) for s in SIGNALS},
             "heldout": self.heldout,
             "source": self.source,
+            "signal_max": {s: float(v) for s, v in self.signal_max.items()},
         }
 
     @classmethod
@@ -172,6 +194,7 @@ class Calibration:
                 coefficients={str(k): float(v) for k, v in data["coefficients"].items()},
                 heldout=dict(data.get("heldout", {})),
                 source=str(data.get("source", "")),
+                signal_max={str(k): float(v) for k, v in data.get("signal_max", {}).items()},
             )
         except (KeyError, TypeError, ValueError, AttributeError) as exc:
             raise InputError(
@@ -214,12 +237,19 @@ class ConfidencePolicy:
         new contrast injection). Default 5 (under a second at 7.5 frames/s).
     calibration_path : str or None
         A ``confidence.json`` of one's own (None: the one shipped with the package).
+    flag_beyond_range : bool
+        Also flag a frame whose signals pass their largest value on the calibration's
+        training frames (:attr:`FrameConfidence.beyond`), whatever its expected error: the
+        phantom calibration knows nothing there. Default True (not in the issue; on the
+        real runs the signals sit beyond the phantoms' range while the roadmap is far off,
+        docs/CONFIDENCE.md).
     """
 
     threshold_mm: float = 1.0
     threshold_px: float = 3.0
     refresh_after_frames: int = 5
     calibration_path: str | None = None
+    flag_beyond_range: bool = True
 
     def __post_init__(self) -> None:
         for name in ("threshold_mm", "threshold_px"):
@@ -292,11 +322,16 @@ class FrameConfidence:
     reason : str
         The signal with the largest share of the error (a key of :data:`SIGNALS`), ""
         when undefined.
+    beyond : tuple of str
+        The signals above their largest value on the calibration's training frames
+        (:attr:`Calibration.signal_max`): the expected error is then an extrapolation of
+        the fit, not a calibrated number (docs/CONFIDENCE.md, real runs).
     """
 
     expected_error_px: float
     signals: dict[str, float]
     reason: str = ""
+    beyond: tuple[str, ...] = ()
 
     def is_low(self, threshold_px: float) -> bool:
         """True when the expected error passes ``threshold_px``."""
@@ -449,6 +484,91 @@ def global_shift(reference: np.ndarray, frame: np.ndarray, *, size: int = 128) -
     return float(np.hypot(dx * w / dsize[0], dy * h / dsize[1]))
 
 
+_NEIGHBOURS = 8
+_OUTLIER_PX = 2.0
+
+
+class _Neighbours:
+    """The nearest modelled neighbours of each modelled non-vascular corner (fixed at
+    fitting), and the share of live tracks that disagree with theirs."""
+
+    def __init__(self, corners: np.ndarray, index: np.ndarray) -> None:
+        from scipy.spatial import cKDTree
+
+        self.index = np.asarray(index, np.int64)
+        pts = np.asarray(corners, np.float64)[self.index]
+        k = min(_NEIGHBOURS + 1, len(pts))
+        self.near = cKDTree(pts).query(pts, k=k)[1][:, 1:] if k > 1 else None
+
+    def outlier_share(self, pred: Prediction) -> float:
+        if self.near is None or not self.near.size:
+            return float("nan")
+        flow = np.asarray(pred.nonvascular_flow, np.float64)[self.index]
+        ok = np.asarray(pred.nonvascular_tracked, bool)[self.index] & np.isfinite(flow).all(1)
+        if np.count_nonzero(ok) < 2:
+            return float("nan")
+        near = np.where(ok[self.near, None], flow[self.near], np.nan)  # (N, K, 2)
+        with warnings.catch_warnings():  # a corner whose neighbours all failed
+            warnings.simplefilter("ignore", RuntimeWarning)
+            local = np.nanmedian(near, axis=1)
+        dev = np.hypot(*(flow - local).T)
+        judged = ok & np.isfinite(dev)
+        if not judged.any():
+            return float("nan")
+        return float(np.mean(dev[judged] > _OUTLIER_PX))
+
+
+def _local_median(flows: np.ndarray, ok: np.ndarray) -> np.ndarray:
+    """Median over the last-but-one axis of ``flows`` (..., K, 2) where ``ok`` (..., K)."""
+    masked = np.where(ok[..., None], flows, np.nan)
+    with warnings.catch_warnings():  # no tracked neighbour: NaN
+        warnings.simplefilter("ignore", RuntimeWarning)
+        return np.nanmedian(masked, axis=-2)
+
+
+class _TissueGap:
+    """Predicted vascular flow minus the local tissue flow, against its training range."""
+
+    def __init__(self, comp: Compensator, used_nonvascular: np.ndarray) -> None:
+        from scipy.spatial import cKDTree
+
+        used = np.asarray(used_nonvascular, np.int64)
+        self.vascular = np.flatnonzero(np.asarray(comp.model.pairs_per_vascular) > 0)
+        self.near = None
+        if not used.size or not self.vascular.size:
+            return
+        k = min(_NEIGHBOURS, used.size)
+        tree = cKDTree(np.asarray(comp.nonvascular_corners, np.float64)[used])
+        idx = tree.query(np.asarray(comp.vascular_corners, np.float64)[self.vascular], k=k)[1]
+        self.near = used[np.asarray(idx).reshape(len(self.vascular), k)]  # (V, K)
+        tr = comp.training
+        local = _local_median(
+            np.asarray(tr.nonvascular_flows, np.float64)[:, self.near],
+            np.asarray(tr.nonvascular_tracked, bool)[:, self.near],
+        )  # (k, V, 2)
+        vf = np.asarray(tr.vascular_flows, np.float64)[:, self.vascular]
+        ok = np.asarray(tr.vascular_tracked, bool)[:, self.vascular]
+        diff = np.where(ok[..., None], vf - local, np.nan)
+        with warnings.catch_warnings():  # a corner never tracked
+            warnings.simplefilter("ignore", RuntimeWarning)
+            self.lo, self.hi = np.nanmin(diff, axis=0), np.nanmax(diff, axis=0)  # (V, 2)
+
+    def gap(self, pred: Prediction) -> float:
+        if self.near is None:
+            return float("nan")
+        local = _local_median(
+            np.asarray(pred.nonvascular_flow, np.float64)[self.near],
+            np.asarray(pred.nonvascular_tracked, bool)[self.near],
+        )
+        d = np.asarray(pred.vascular_flow, np.float64)[self.vascular] - local
+        ok = np.asarray(pred.vascular_valid, bool)[self.vascular] & np.isfinite(d).all(1)
+        ok &= np.isfinite(self.lo).all(1) & np.isfinite(self.hi).all(1)
+        if not ok.any():
+            return float("nan")
+        out = np.maximum(np.maximum(self.lo[ok] - d[ok], d[ok] - self.hi[ok]), 0.0)
+        return float(np.mean(np.hypot(out[:, 0], out[:, 1])))
+
+
 def _median_motion(pred: Prediction) -> float:
     """Median norm of the valid predicted vascular flows (NaN without any)."""
     flow = np.asarray(pred.vascular_flow, np.float64)
@@ -521,6 +641,14 @@ class ConfidenceAssessor:
         comp = method if isinstance(method, Compensator) else getattr(method, "compensator", None)
         self._pairs = _ModelPairs(comp) if isinstance(comp, Compensator) else None
         self._box = None if self._pairs else _baseline_box(method)
+        self._gap = None
+        if self._pairs is not None:
+            self._near = _Neighbours(comp.nonvascular_corners, self._pairs.used_nonvascular)
+            self._gap = _TissueGap(comp, self._pairs.used_nonvascular)
+        elif self._box is not None and self._box.field == "nonvascular":
+            self._near = _Neighbours(method.nonvascular_corners, self._box.index)
+        else:
+            self._near = None
         self._corners = np.asarray(method.vascular_corners, np.float64)
         self._reference = None if reference_frame is None else np.asarray(reference_frame)
 
@@ -557,6 +685,8 @@ class ConfidenceAssessor:
             else nan,
             "fallback": 1.0 if pred.fallback else 0.0,
             "motion_px": motion,
+            "outlier_track_share": self._near.outlier_share(pred) if self._near else nan,
+            "tissue_gap_px": self._gap.gap(pred) if self._gap else nan,
         }
         return out
 
@@ -578,7 +708,9 @@ class ConfidenceAssessor:
         terms = coef * np.nan_to_num(values, nan=0.0)
         err = float(self.calibration.intercept_px + terms.sum())
         reason = SIGNALS[int(np.argmax(terms))] if terms.max() > 0 else ""
-        return FrameConfidence(err, sig, reason)
+        top = self.calibration.signal_max
+        beyond = tuple(k for k in SIGNALS if k in top and np.isfinite(sig[k]) and sig[k] > top[k])
+        return FrameConfidence(err, sig, reason, beyond)
 
 
 def refresh_advice(
