@@ -237,3 +237,65 @@ def test_deidentify_is_consistent_and_leaves_the_source_alone() -> None:
     assert not any(e.tag.is_private for e in a.iterall())
     assert not a.PatientName and "PatientBirthDate" in a
     assert deidentify(ds).StudyInstanceUID != a.StudyInstanceUID  # a fresh salt by default
+
+
+# --------------------------------------------------------------------------- export-dicom
+
+
+@pytest.fixture(scope="module")
+def xa_run(tmp_path_factory):
+    from mrc.cli import main
+
+    source = require_shared_data(*RUNS[1])
+    run = tmp_path_factory.mktemp("run") / "OUT.npz"
+    assert main(["compensate", str(source), "--reference", "auto", "--mask", "auto",
+                 "--contrast-frames", "auto", "--out", str(run)]) == 0
+    return run, source
+
+
+def test_export_dicom_writes_seg_sc_sr(xa_run, tmp_path, capsys) -> None:
+    import json
+
+    from mrc.cli import main
+
+    run, source = xa_run
+    review = tmp_path / "review.json"
+    review.write_text(json.dumps({"format": "mrc-review", "reviewer": "Dr Grey",
+                                  "grade": 2.5, "method": "mrc", "flagged_frames": []}))
+    out = tmp_path / "dicom"
+    capsys.readouterr()
+    assert main(["export-dicom", str(run), "--source", str(source), "--out", str(out),
+                 "--secondary-capture", "--review", str(review)]) == 0
+    printed = capsys.readouterr().out
+    assert "wrote roadmap-seg.dcm, roadmap-sc.dcm, review-sr.dcm" in printed
+    assert "de-identified (PS3.15 Annex E" in printed
+    assert sorted(p.name for p in out.iterdir()) == [
+        "review-sr.dcm", "roadmap-sc.dcm", "roadmap-seg.dcm"]  # no temporary file left
+    masks = np.load(run)["masks"].astype(bool)
+    np.testing.assert_array_equal(read_segmentation_masks(out / "roadmap-seg.dcm"), masks)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        study = {pydicom.dcmread(p).StudyInstanceUID for p in out.iterdir()}
+    assert len(study) == 1  # one consistent de-identified study
+
+
+def test_export_dicom_errors_are_one_line(xa_run, tmp_path, capsys) -> None:
+    from mrc.cli import main
+
+    run, _ = xa_run
+    rca = require_shared_data(*RUNS[0])
+    cases = [
+        (["--source", str(rca)], r"masks: shape \(12, 512, 512\) does not match the source "
+                                 r"\(96 frames of 512x512\); give the source"),
+        (["--source", str(tmp_path / "nope.dcm")], "source not found or not a file"),
+        (["--source", str(run)], "not a readable DICOM file"),
+        (["--source", str(rca), "--review", str(run)], "cannot read the review"),
+    ]
+    import re
+
+    for extra, match in cases:
+        capsys.readouterr()
+        code = main(["export-dicom", str(run), "--out", str(tmp_path / "o"), *extra])
+        err = capsys.readouterr().err
+        assert code == 1 and err.count("\n") == 1 and "Traceback" not in err, err
+        assert re.search(match, err), err
