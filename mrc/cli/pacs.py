@@ -27,8 +27,13 @@ def format_series(series: list, *, keep_identifiers: bool = False) -> list[str]:
 
 
 def _cmd_find(args: argparse.Namespace) -> int:
-    from mrc.pacs.dicomweb import find_series
+    from mrc.pacs.dicomweb import PacsError, configured_server, find_series
 
+    url = args.url or configured_server()
+    if not url:
+        raise PacsError("pacs find: no server URL; give one (e.g. "
+                        "http://127.0.0.1:8042/dicom-web) or set MRC_DICOMWEB_URL")
+    args.url = url
     series = find_series(
         args.url, patient_id=args.patient_id, study_date=args.study_date,
         modality=args.modality, keep_identifiers=args.show_identifiers, limit=args.limit,
@@ -62,7 +67,9 @@ def add_pacs_parsers(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("pacs", help="query a PACS over DICOMweb")
     pacs_sub = p.add_subparsers(dest="pacs_command", required=True)
     f = pacs_sub.add_parser("find", help="list the XA/RF series of a DICOMweb server (QIDO-RS)")
-    f.add_argument("url", help="DICOMweb root, e.g. http://127.0.0.1:8042/dicom-web")
+    f.add_argument("url", nargs="?", default=None,
+                   help="DICOMweb root, e.g. http://127.0.0.1:8042/dicom-web "
+                        "(default MRC_DICOMWEB_URL)")
     f.add_argument("--patient-id", default=None, help="only this Patient ID")
     f.add_argument("--study-date", default=None, help="YYYYMMDD or YYYYMMDD-YYYYMMDD")
     f.add_argument("--modality", action="append", default=None,

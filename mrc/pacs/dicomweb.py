@@ -13,8 +13,9 @@ objects back (STOW-RS).
 
 Authentication comes from the environment: ``MRC_DICOMWEB_TOKEN`` (a bearer token), or
 ``MRC_DICOMWEB_USER`` and ``MRC_DICOMWEB_PASSWORD`` (HTTP basic); none otherwise.
-``MRC_DICOMWEB_TIMEOUT`` (seconds, default 30) bounds every request; ``MRC_DICOMWEB_CACHE``
-moves the cache (default ``$XDG_CACHE_HOME/mrc/dicomweb`` or ``~/.cache/mrc/dicomweb``).
+``MRC_DICOMWEB_URL`` names the default server; ``MRC_DICOMWEB_TIMEOUT`` (seconds, default
+30) bounds every request; ``MRC_DICOMWEB_CACHE`` moves the cache (default
+``$XDG_CACHE_HOME/mrc/dicomweb`` or ``~/.cache/mrc/dicomweb``).
 
 Privacy: the study and series UIDs of an address are shown as ``<study>``/``<series>`` in
 messages, logs and ``Sequence.source`` unless ``keep_identifiers=True``. The cache holds the
@@ -41,6 +42,7 @@ __all__ = [
     "DicomwebAddress",
     "PacsError",
     "SeriesInfo",
+    "configured_server",
     "connect",
     "default_cache_dir",
     "find_series",
@@ -469,6 +471,16 @@ def _series_instances(
 
 
 # --------------------------------------------------------------------------- WADO-RS
+
+
+def configured_server() -> str | None:
+    """The DICOMweb root configured for this machine (``MRC_DICOMWEB_URL``), or None.
+
+    What ``mrc pacs find`` uses without a URL and what the app's "Open from PACS" panel
+    shows as its default server.
+    """
+    url = os.environ.get("MRC_DICOMWEB_URL", "").strip()
+    return url or None
 
 
 def default_cache_dir() -> Path:
