@@ -226,11 +226,13 @@ def _compensate(spec: str, out: Path) -> None:
                  "--contrast-frames", "auto", "--out", str(out)]) == 0
 
 
-def test_round_trip_compensate_stow_retrieve(orthanc, cache, tmp_path, capsys) -> None:
+@pytest.mark.parametrize("n_frames", [12, pytest.param(96, marks=pytest.mark.slow)])
+def test_round_trip_compensate_stow_retrieve(orthanc, cache, tmp_path, capsys,
+                                             n_frames) -> None:
     """Find the run, compensate it from the PACS, store SEG + SR back, retrieve, compare."""
     assert main(["pacs", "find", orthanc.dicomweb]) == 0
     listing = capsys.readouterr().out
-    series = _series(orthanc, 12)
+    series = _series(orthanc, n_frames)
     assert series.spec in listing
     run = tmp_path / "OUT.npz"
     _compensate(series.spec, run)
