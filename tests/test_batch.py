@@ -335,3 +335,38 @@ def test_row_files_are_json(batch):
     for row in result.rows:
         stored = json.loads((out / "rows" / f"{row['key']}.json").read_text())
         assert stored["status"] == "ok" and stored["key"] == row["key"]
+
+
+def test_real_run_protocol_scores_a_run_without_truth(archive, tmp_path):
+    runs = [r for r in discover_runs([archive]) if r.kind in ("frames", "dicom")]
+    result = run_batch(runs, ["static"], tmp_path / "out", config=CONFIG, preset="robust",
+                       workers=1, progress=False, real_protocol=True)
+    rows = {r["kind"]: r for r in result.rows}
+    frames = rows["frames"]
+    assert frames["status"] == "ok" and not frames["truth"], frames["error"]
+    assert frames["scoring"].startswith("real-run protocol: train ")
+    assert np.isfinite(frames["md_mean"]) and 0 <= frames["r_mean"] <= 1
+    # the real XA cine has no contrast rise: evaluate-real takes every frame as contrasted
+    xa = rows["dicom"]
+    assert xa["status"] == "ok" and xa["scoring"] == "real-run protocol: train 0-4, test 5-11"
+    assert np.isfinite(xa["md_mean"]) and xa["unit"] == "px"
+    plain = run_batch(runs, ["static"], tmp_path / "out", config=CONFIG, preset="robust",
+                      workers=1, progress=False)
+    assert plain.ran == 2  # another protocol is another task
+
+
+def test_an_existing_scheduler_runs_the_same_batch(tmp_path, monkeypatch):
+    """--scheduler / MRC_DASK_SCHEDULER: the batch goes to that cluster's workers."""
+    from mrc.phantom import write_phantom
+
+    write_phantom(_phantom(3), tmp_path / "in" / "p3")
+    runs = discover_runs([tmp_path / "in"])
+    with open_client(workers=1) as cluster:
+        monkeypatch.setenv("MRC_DASK_SCHEDULER", cluster.scheduler.address)
+        result = run_batch(runs, ["static"], tmp_path / "out", config=CONFIG,
+                           preset="robust", progress=False)
+        assert result.workers == 1 and result.rows[0]["status"] == "ok"
+        args = _parser().parse_args(["batch", str(tmp_path / "in"), "--out",
+                                     str(tmp_path / "o2"), "--workers", "2"])
+        with pytest.raises(InputError, match=r"^--workers: sizes the local cluster only"):
+            args.func(args)

@@ -228,6 +228,7 @@ def make_tasks(
     preset: str,
     cv_threads: int = 1,
     hasher: FileHasher | None = None,
+    real_protocol: bool = False,
 ) -> list[BatchTask]:
     """One task per (run, method), keyed by content hash (runs first, then methods)."""
     hasher = FileHasher() if hasher is None else hasher
@@ -238,10 +239,12 @@ def make_tasks(
         if run.mask is not None and run.mask != "auto":
             mask_digest = hasher.path(run.mask) or None
         for method in methods:
-            key = task_key(digest, mask_digest, run, method, config)
+            key = task_key(digest, mask_digest, run, method, config,
+                           real_protocol=real_protocol)
             tasks.append(BatchTask(key=key, run=run, method=method, preset=preset,
                                    config=config, out_dir=str(Path(out_dir).absolute()),
-                                   input_sha256=digest, cv_threads=cv_threads))
+                                   input_sha256=digest, cv_threads=cv_threads,
+                                   real_protocol=real_protocol))
     return tasks
 
 
@@ -284,7 +287,7 @@ def _progress_line(k: int, n: int, row: dict[str, Any], elapsed: float) -> str:
         return (f"{head}: all {row['n_frames']} frames contrasted, no live frame, learning "
                 f"{row['learning_s']:.2f} s {tail}")
     score = ""
-    if row.get("truth") and row.get("md_mean") is not None:
+    if row.get("scoring") and row["scoring"].startswith(("phantom", "real")):
         score = f", MD {row['md_mean']:.3f} {row['unit']}, R {row['r_mean']:.3f}"
     return (f"{head}: {row['n_live']} live frames, {row['n_lost']} lost{score}, "
             f"learning {row['learning_s']:.2f} s, {row['ms_per_frame_median']:.1f} ms/frame "
@@ -306,6 +309,7 @@ def run_batch(
     progress: bool = True,
     flush_s: float = 2.0,
     cv_threads: int | None = None,
+    real_protocol: bool = False,
     fn: Callable[[BatchTask], dict[str, Any]] = run_task,
 ) -> BatchResult:
     """Run every method on every run on Dask; skip finished tasks; write the table.
@@ -334,6 +338,9 @@ def run_batch(
     cv_threads : int, optional
         OpenCV threads per task (default: the local cores shared out among the workers;
         1 on a remote cluster).
+    real_protocol : bool
+        Score the runs without phantom truth by the real-run protocol of ``mrc
+        evaluate-real`` (its own training on the first contrasted frames: slower).
     fn : callable
         The function a worker runs on a task (default :func:`~mrc.batch.task.run_task`;
         tests wrap it).
@@ -363,7 +370,7 @@ def run_batch(
         cv_threads = max(1, cpu_count() // max(1, n_workers)) if scheduler is None else 1
     hasher = FileHasher(out / ".hash-cache.json")
     tasks = make_tasks(runs, methods, config, out, preset=preset, cv_threads=cv_threads,
-                       hasher=hasher)
+                       hasher=hasher, real_protocol=real_protocol)
     hasher.save()
     hash_s = time.perf_counter() - t0
     keys = [t.key for t in tasks]

@@ -76,6 +76,10 @@ class BatchTask:
         the loader's message).
     cv_threads : int
         OpenCV threads in the worker (1 when several workers share the cores).
+    real_protocol : bool
+        Score a run without phantom truth by the real-run protocol of ``mrc
+        evaluate-real`` (:func:`mrc.experiments.real.evaluate_real`: train on the first
+        contrasted frames, score the later ones against their automatic segmentation).
     """
 
     key: str
@@ -86,6 +90,7 @@ class BatchTask:
     out_dir: str
     input_sha256: str = ""
     cv_threads: int = 1
+    real_protocol: bool = False
 
     @property
     def stem(self) -> str:
@@ -157,10 +162,17 @@ class FileHasher:
 
 
 def task_key(
-    input_sha256: str, mask_sha256: str | None, run: RunSpec, method: str, config: MRCConfig
+    input_sha256: str,
+    mask_sha256: str | None,
+    run: RunSpec,
+    method: str,
+    config: MRCConfig,
+    *,
+    real_protocol: bool = False,
 ) -> str:
     """The content hash that identifies a task: input, mask, options, method, config."""
     doc = {
+        "real_protocol": bool(real_protocol),
         "version": TASK_VERSION,
         "name": run.name,
         "input": input_sha256 or f"unreadable:{run.path}",
@@ -378,8 +390,35 @@ def _run(task: BatchTask, out_dir: Path, notes: list[str]) -> dict[str, Any]:
         s = summarize(scores)
         cols.update(md_mean=float(s.md_mean), md_median=float(s.md_median),
                     r_mean=float(s.r_mean), r_median=float(s.r_median),
-                    unit=scores[0].unit)
+                    unit=scores[0].unit, scoring="phantom truth, live frames")
+    elif truth is None and task.real_protocol:
+        cols.update(_real_scores(seq, task, inputs, notes))
     return cols
+
+
+def _real_scores(seq: Any, task: BatchTask, inputs: Any, notes: list[str]) -> dict[str, Any]:
+    """MD and R of the real-run protocol (``mrc evaluate-real``), or a note why not."""
+    from mrc.errors import MRCError
+    from mrc.experiments.real import evaluate_real
+
+    try:
+        ev = evaluate_real(seq, methods=[task.method], config=task.config,
+                           contrast_frames=inputs.contrast_frames, fov_mask=inputs.fov_mask)
+    except MRCError as exc:
+        notes.append(f"real-run protocol not applicable: {error_text(exc)}")
+        return {"scoring": "none (real-run protocol not applicable)"}
+    res = ev.get(task.method)
+    if res is None or res.summary is None:
+        why = "no result" if res is None else (res.reason or "no scored frame")
+        notes.append(f"real-run protocol: {task.method}: {why}")
+        return {"scoring": "none (real-run protocol: no score)"}
+    s = res.summary
+    notes.extend(ev.notes)
+    return {
+        "md_mean": float(s.md_mean), "md_median": float(s.md_median),
+        "r_mean": float(s.r_mean), "r_median": float(s.r_median), "unit": ev.unit,
+        "scoring": f"real-run protocol: train {_ranges(ev.train)}, test {_ranges(ev.scored)}",
+    }
 
 
 def _ranges(idx: tuple[int, ...]) -> str:

@@ -52,6 +52,9 @@ def _cmd_batch(args: argparse.Namespace) -> int:
     if scheduler is not None and args.workers is not None:
         raise InputError("--workers: sizes the local cluster only; leave it out with "
                          "--scheduler (the cluster has its own workers)")
+    if scheduler is not None and (args.dashboard or args.dashboard_address):
+        raise InputError("--dashboard: serves the local cluster's dashboard only; an existing "
+                         "cluster's is its scheduler's (dask scheduler --dashboard-address)")
     config = config_from_args(args)
     runs = discover_runs(args.inputs, skip=[out])
     if args.pixel_mm is not None:
@@ -59,8 +62,8 @@ def _cmd_batch(args: argparse.Namespace) -> int:
                 for r in runs]
     result = run_batch(
         runs, methods, out, config=config, preset=args.preset, scheduler=scheduler,
-        workers=args.workers, dashboard=args.dashboard or False, retries=args.retries,
-        progress=not args.quiet,
+        workers=args.workers, dashboard=args.dashboard_address or args.dashboard,
+        retries=args.retries, progress=not args.quiet, real_protocol=args.real_protocol,
     )
     n_ok = sum(r["status"] == "ok" for r in result.rows)
     n_refused = sum(r["status"] == "refused" for r in result.rows)
@@ -110,11 +113,17 @@ def add_batch_parser(sub: Any) -> argparse.ArgumentParser:
                    "local cluster)")
     p.add_argument("--workers", type=int, default=None,
                    help="worker processes of the local cluster (default: one per core)")
-    p.add_argument("--dashboard", nargs="?", const=True, default=None, metavar="HOST:PORT",
-                   help="serve the local cluster's Dask dashboard (default 127.0.0.1:8787)")
+    p.add_argument("--dashboard", action="store_true",
+                   help="serve the local cluster's Dask dashboard on 127.0.0.1:8787")
+    p.add_argument("--dashboard-address", default=None, metavar="HOST:PORT",
+                   help="serve it there instead (implies --dashboard)")
     p.add_argument("--retries", type=int, default=1,
                    help="re-runs of a task that raised outside its own error handling "
                    "(default 1; a killed worker's task is rescheduled up to 3 times)")
+    p.add_argument("--real-protocol", action="store_true",
+                   help="score runs without phantom truth as 'mrc evaluate-real' does (train "
+                   "on the first contrasted frames, score the later ones against their "
+                   "automatic segmentation; slower)")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
     p.set_defaults(func=_cmd_batch)
     return p
