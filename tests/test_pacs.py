@@ -199,8 +199,9 @@ def test_dicomweb_series_loads_like_the_file(orthanc, cache) -> None:
     assert "identifiers" not in seq.metadata
     assert calls and calls[-1][2] > 1_000_000  # progress in bytes
     calls.clear()
-    again = load_sequence(series.spec)  # from the cache: nothing fetched
+    again = load_dicomweb_sequence(series.spec, progress=lambda *a: calls.append(a))
     np.testing.assert_array_equal(again.frames, disk.frames)
+    assert calls == []  # from the cache: nothing fetched
     kept = load_sequence(series.spec, keep_identifiers=True)
     assert kept.metadata["identifiers"]["PatientID"] == "556342B"
     assert len(list(cache.rglob("*.dcm"))) == 1

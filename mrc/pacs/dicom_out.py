@@ -49,6 +49,7 @@ __all__ = [
     "build_secondary_capture",
     "build_segmentation",
     "export_dicom",
+    "export_masks",
     "read_segmentation_masks",
     "read_source_dataset",
 ]
@@ -399,9 +400,12 @@ def build_secondary_capture(
     with _quiet():
         src = _source_for_export(source, keep_identifiers, uids)
         ds = _new_instance(src, _MF_TRUE_COLOR_SC, series_number, "OT")
-        rgb = np.repeat(frames[..., None], 3, axis=-1).astype(np.float32)
-        tint = np.asarray(colour, np.float32)
-        rgb[masks] = (1 - opacity) * rgb[masks] + opacity * tint
+        # One 256-entry table per channel: the blend of every grey level with the colour.
+        levels = np.arange(256, dtype=np.float64)
+        rgb = np.empty((*frames.shape, 3), np.uint8)
+        for c in range(3):
+            lut = np.clip(np.rint((1 - opacity) * levels + opacity * colour[c]), 0, 255)
+            rgb[..., c] = np.where(masks, lut.astype(np.uint8)[frames], frames)
         ds.ConversionType = "WSD"
         ds.ImageType = ["DERIVED", "SECONDARY"]
         ds.SeriesDescription = "MRC roadmap (burned in)"
@@ -419,7 +423,7 @@ def build_secondary_capture(
         ref.ReferencedSOPClassUID = src.SOPClassUID
         ref.ReferencedSOPInstanceUID = src.SOPInstanceUID
         ds.SourceImageSequence = DicomSequence([ref])
-        ds.PixelData = np.clip(np.rint(rgb), 0, 255).astype(np.uint8).tobytes()
+        ds.PixelData = rgb.tobytes()
         if not keep_identifiers:
             mark_deidentified(ds)
     return ds
@@ -645,10 +649,46 @@ def export_dicom(
     check_output_folder(out, inputs=inputs, name="out_dir")
     result, spacing = load_run(run)
     review_doc = _load_review(review)
+    return export_masks(result.masks, source, out, pixel_spacing_mm=spacing,
+                        keep_identifiers=keep_identifiers, review=review_doc,
+                        secondary_capture=secondary_capture, stow_url=stow_url,
+                        uid_salt=uid_salt, progress=say)
+
+
+def export_masks(
+    masks: np.ndarray,
+    source: str | os.PathLike,
+    out_dir: str | os.PathLike,
+    *,
+    pixel_spacing_mm: float | None = None,
+    keep_identifiers: bool = False,
+    review: Any = None,
+    secondary_capture: bool = False,
+    stow_url: str | None = None,
+    uid_salt: str | None = None,
+    progress: Callable[[str], None] | None = None,
+) -> ExportResult:
+    """:func:`export_dicom` for masks in memory (the app's export step, without a run file).
+
+    Parameters
+    ----------
+    masks : ndarray, shape (T, H, W)
+        The roadmap of every frame of `source`.
+    pixel_spacing_mm : float, optional
+        Written into the SEG's Pixel Measures.
+    source, out_dir, keep_identifiers, review, secondary_capture, stow_url, uid_salt, progress
+        As in :func:`export_dicom` (`review` may be a ``Review`` or a mapping).
+    """
+    from mrc.io.paths import check_output_folder
+
+    out = Path(out_dir)
+    inputs = [] if str(source).lower().startswith("dicomweb:") else [source]
+    check_output_folder(out, inputs=inputs, name="out_dir")
     with _quiet():
-        return _export(result.masks, spacing, source, out, keep_identifiers=keep_identifiers,
-                       review=review_doc, secondary_capture=secondary_capture,
-                       stow_url=stow_url, uid_salt=uid_salt, say=say)
+        return _export(np.asarray(masks), pixel_spacing_mm, source, out,
+                       keep_identifiers=keep_identifiers, review=_load_review(review),
+                       secondary_capture=secondary_capture, stow_url=stow_url,
+                       uid_salt=uid_salt, say=progress or (lambda _line: None))
 
 
 def _export(masks, spacing, source, out: Path, *, keep_identifiers: bool, review: Any,

@@ -687,12 +687,6 @@ def load_dicomweb_sequence(
     return dataclasses.replace(seq, name=name, source=shown, metadata=metadata)
 
 
-def source_files(spec: str, *, cache_dir: str | os.PathLike | None = None,
-                 timeout_s: float | None = None) -> list[Path]:
-    """The cached files of a ``dicomweb:`` series (fetched if missing), for DICOM export."""
-    return retrieve_series(spec, cache_dir=cache_dir, timeout_s=timeout_s)
-
-
 # --------------------------------------------------------------------------- STOW-RS
 
 
