@@ -108,7 +108,7 @@ def _clean(ds: Dataset, uids: UIDMap) -> None:
             continue
         keyword = elem.keyword
         if keyword in _EMPTIED:
-            elem.value = None if elem.VR != "SQ" else DicomSequence()
+            elem.value = "" if elem.VR != "SQ" else DicomSequence()
             continue
         if keyword in _REMOVED or (elem.VR in _REMOVED_VRS and tag.group != 0x0002):
             del ds[tag]
