@@ -222,6 +222,14 @@ def test_missing_series_and_non_xa_series(orthanc, cache, tmp_path) -> None:
         load_sequence(seg.spec)
 
 
+def test_series_above_the_memory_limit_is_refused_before_fetching(orthanc, cache) -> None:
+    series = _series(orthanc, 96)
+    with pytest.raises(SequenceError, match=r"<study>.*96 declared frames would take .* "
+                                            r"above the limit"):
+        load_sequence(series.spec, memory_limit="1M")
+    assert not list(cache.rglob("*.dcm"))
+
+
 def _compensate(spec: str, out: Path) -> None:
     assert main(["compensate", spec, "--reference", "auto", "--mask", "auto",
                  "--contrast-frames", "auto", "--out", str(out)]) == 0

@@ -441,7 +441,7 @@ def _series_instances(
         conn, "instance query (QIDO-RS)",
         lambda: conn.client.search_for_instances(
             study_instance_uid=address.study_uid, series_instance_uid=address.series_uid,
-            fields=["NumberOfFrames", "Modality"],
+            fields=["NumberOfFrames", "Modality", "Rows", "Columns", "BitsAllocated"],
         ),
     )
     if not instances:
@@ -468,6 +468,24 @@ def _series_instances(
             f"((0008,0016) SOPClassUID {', '.join(classes[:3])}); pick an XA/RF series"
         )
     return images
+
+
+def _check_declared_size(instances: list[dict], shown: str, memory_limit) -> None:
+    """Refuse a series whose declared frames exceed the memory limit (before fetching)."""
+    from mrc.io.limits import check_decoded_size, resolve_memory_limit
+
+    total, frames = 0, 0
+    for item in instances:
+        n = _int_or_none(_value(item, _T_N_FRAMES)) or 1
+        rows = _int_or_none(_value(item, "00280010"))
+        cols = _int_or_none(_value(item, "00280011"))
+        bits = _int_or_none(_value(item, "00280100"))
+        if not rows or not cols or not bits:
+            return  # not declared by this server: the reader checks after the retrieval
+        total += n * rows * cols * max(1, (bits + 7) // 8)
+        frames += n
+    check_decoded_size(shown, total, what=f"{frames} declared frames",
+                       limit=resolve_memory_limit(memory_limit))
 
 
 # --------------------------------------------------------------------------- WADO-RS
@@ -566,6 +584,7 @@ def retrieve_series(
     timeout_s: float | None = None,
     keep_identifiers: bool = False,
     projection_only: bool = True,
+    memory_limit: int | str | None = None,
 ) -> list[Path]:
     """Fetch the XA/RF instances of a series into the local cache; their files.
 
@@ -589,6 +608,10 @@ def retrieve_series(
     projection_only : bool
         Refuse a series that is not XA/RF (default); False fetches any series (e.g. the
         SEG and SR stored back).
+    memory_limit : int or str, optional
+        As in :func:`mrc.io.load_sequence`: when the server declares the frames' sizes
+        (NumberOfFrames, Rows, Columns, BitsAllocated), a series above the limit is refused
+        before anything is fetched.
 
     Returns
     -------
@@ -600,6 +623,8 @@ def retrieve_series(
     shown = address.shown(keep_identifiers)
     conn = connect(address.base_url, timeout_s=timeout_s)
     instances = _series_instances(conn, address, shown, projection_only=projection_only)
+    if projection_only:
+        _check_declared_size(instances, shown, memory_limit)
     root = Path(cache_dir) if cache_dir is not None else default_cache_dir()
     folder = root / _key(address.base_url, address.study_uid, address.series_uid)
     try:
@@ -668,7 +693,7 @@ def load_dicomweb_sequence(
     address = parse_address(spec)
     files = retrieve_series(
         address, cache_dir=cache_dir, progress=progress, timeout_s=timeout_s,
-        keep_identifiers=keep_identifiers,
+        keep_identifiers=keep_identifiers, memory_limit=memory_limit,
     )
     target = files[0] if len(files) == 1 else files[0].parent
     shown = address.shown(keep_identifiers)
