@@ -21,7 +21,7 @@ against the truth, write its row). Reported per worker count:
 Then the bare round trip of the scheduler: ``--noop`` empty tasks on the same cluster,
 their time per task (submit to result, all in flight), as a share of the median task.
 ``--cv-threads`` fixes OpenCV's threads per task (default: the cores shared out among the
-workers, as ``mrc batch`` does).
+workers, as ``mrc batch`` does); ``--noop 0`` skips the round trip.
 """
 
 from __future__ import annotations
@@ -99,7 +99,7 @@ def main() -> None:
             print(f"{w:>7} {res.cluster_s:>8.1f} {run_s:>7.1f} {tput:>9.1f} {tput / base:>7.2f}x "
                   f"{med:>7.2f} {over:>6.2f} s {100 * over / med:>4.1f}% "
                   f"{os.getloadavg()[0]:>5.2f}")
-        for w in args.workers:
+        for w in args.workers if args.noop else ():
             per = noop_round_trip(w, args.noop)
             print(f"scheduler round trip, {w} workers: {1e3 * per:.2f} ms per empty task "
                   f"({100 * per / statistics.median(medians):.3f}% of the median task)")

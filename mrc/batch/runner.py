@@ -421,6 +421,11 @@ def run_batch(
                         last_flush = time.perf_counter()
         final = [r for r in rows if r is not None]
         files = write_table(final, out)
+    except BaseException:
+        # Interrupted or stopped: what finished is in the table (and in rows/ for resume).
+        with contextlib.suppress(Exception):
+            write_table([r for r in rows if r is not None], out)
+        raise
     finally:
         log.close()
     return BatchResult(

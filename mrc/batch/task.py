@@ -94,8 +94,12 @@ class BatchTask:
 
     @property
     def stem(self) -> str:
-        """``runs/<run>/<method>`` relative to the output folder (no suffix)."""
-        return f"runs/{safe_name(self.run.name)}/{self.method}"
+        """``runs/<run>/<method>-<key[:8]>`` relative to the output folder (no suffix).
+
+        The key's prefix keeps the outputs of two configurations of one method apart, so
+        a finished task's ``OUT.npz`` is never another configuration's.
+        """
+        return f"runs/{safe_name(self.run.name)}/{self.method}-{self.key[:8]}"
 
 
 class FileHasher:
@@ -335,7 +339,6 @@ def run_task(task: BatchTask) -> dict[str, Any]:
 
 def _run(task: BatchTask, out_dir: Path, notes: list[str]) -> dict[str, Any]:
     """The work of :func:`run_task`; returns the result columns."""
-    from mrc.experiments._common import engine_log_quiet
     from mrc.inputs import resolve_run_inputs, save_mask, truth_beside
     from mrc.io import load_sequence
     from mrc.metrics import summarize
@@ -350,13 +353,11 @@ def _run(task: BatchTask, out_dir: Path, notes: list[str]) -> dict[str, Any]:
     notes.extend(inputs.notes)
     truth = truth_beside(spec.path)
     policy = confidence_policy(True)
-    with engine_log_quiet(False):
-        run = run_sequence(
-            seq.frames, reference=inputs.reference, contrast_frames=inputs.contrast_frames,
-            mask=inputs.mask, method=task.method, config=task.config,
-            fov_mask=inputs.fov_mask, pixel_spacing_mm=seq.pixel_spacing_mm,
-            confidence=policy,
-        )
+    run = run_sequence(
+        seq.frames, reference=inputs.reference, contrast_frames=inputs.contrast_frames,
+        mask=inputs.mask, method=task.method, config=task.config,
+        fov_mask=inputs.fov_mask, pixel_spacing_mm=seq.pixel_spacing_mm, confidence=policy,
+    )
     out = out_dir / f"{task.stem}.npz"
     save_run(out, run, pixel_spacing_mm=seq.pixel_spacing_mm, confidence=policy)
     if inputs.mask_is_auto:

@@ -88,7 +88,7 @@ def add_batch_parser(sub: Any) -> argparse.ArgumentParser:
         description="Run one or more methods over every run found in INPUTS, on an embedded "
         "Dask LocalCluster or an existing scheduler; one task per (run, method), finished "
         "tasks skipped on a re-run, failures recorded as rows. Writes OUT/results.parquet, "
-        "OUT/results.csv, OUT/runs/RUN/METHOD.npz and .log, OUT/batch.log.",
+        "OUT/results.csv, OUT/runs/RUN/METHOD-KEY.npz and .log, OUT/batch.log.",
     )
     p.add_argument("inputs", nargs="+", metavar="INPUT",
                    help="a run (DICOM, video, .npy/.npz, image), a folder (walked "
