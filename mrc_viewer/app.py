@@ -37,18 +37,14 @@ from gradio_rerun.events import SelectionChange, TimelineChange, TimeUpdate
 
 from mrc.config import DEFAULT_PRESET, PRESETS
 from mrc_viewer import app_session as cb
+from mrc_viewer import app_view
 
 __all__ = ["AppController", "UploadGuard", "build_app", "build_parser", "main"]
 
 log = logging.getLogger("mrc.app")
 
 PROG = "mrc-viewer app"
-_CLICK_MODES = ("only show the frame", "pick the reference (next click, once)",
-                "flag 'roadmap off'")
-"""What a click on the viewer's timeline does. The default changes nothing: playing and
-scrubbing only move the status line's frame; the pick mode turns itself off after one
-reference is picked."""
-_NOT_THE_CURSOR = ("no sequence", "a run in progress", "from an earlier recording")
+_NO_CURSOR = "move the viewer's time cursor to a frame first"
 _MULTIPART_SLACK = 1 << 20  # multipart headers around the files of one upload request
 
 
@@ -331,7 +327,11 @@ class AppController:
         s = self.session(state, request, reopen=True)
         if not files:
             return (s, gr.skip(), *[gr.skip()] * len(_LOADED))
-        paths = [getattr(f, "name", f) for f in files]
+        # the component may still list an earlier upload, whose file moved into the
+        # session when it was loaded: only files still in Gradio's cache are this upload
+        paths = [p for p in (getattr(f, "name", f) for f in files) if Path(p).is_file()]
+        if not paths:
+            return (s, gr.skip(), *[gr.skip()] * len(_LOADED))
 
         def load() -> str:
             try:
@@ -351,6 +351,18 @@ class AppController:
             return cb.load_input(s, cb.resolve_user_path(self.root, text), progress=progress)
 
         return self._finish_load(s, load)
+
+    def on_initial(self, state, text, request: gr.Request, progress=gr.Progress()):
+        """The app's INPUT argument, loaded into a session that has no sequence yet."""
+        if state is not None and state.loaded:
+            return (state, gr.skip(), *[gr.skip()] * len(_LOADED))
+        return self.on_path(state, text, request, progress)
+
+    def stream_initial(self, state, request: gr.Request):
+        """The preview of the INPUT argument, unless the viewer already shows this session."""
+        if state is None or not state.loaded or state.view.recording_id:
+            return
+        yield from self.stream_preview(state, request)
 
     def stream_preview(self, state, request: gr.Request):
         if state is None or not state.loaded:
@@ -373,45 +385,48 @@ class AppController:
     def on_range(self, state, first, last, request: gr.Request):
         s = self.session(state, request)
         if not s.loaded:
-            return (s, gr.skip(), gr.skip(), gr.skip(), gr.skip())
+            return (s, *[gr.skip()] * 6)
         try:
             text = cb.set_contrast_range(s, first, last)
+        except Exception as exc:  # the sliders show the range that holds
+            return (s, self.warn(exc), *range_values(s), gr.skip(), gr.skip(), gr.skip())
+        return (s, text, *range_values(s), gr.update(value=s.reference), *mask_updates(s))
+
+    def on_time(self, state, evt: TimeUpdate, request: gr.Request):
+        """The viewer's time cursor moved: it names the frame the buttons act on.
+
+        No viewer event is ever an input (playing, scrubbing, the viewer placing its
+        cursor on a recording it opens, late events while it catches up): the reference
+        changes by the slider or the "use frame N" button, a flag by the "flag frame N"
+        button, and each button's label shows the frame it will act on. Events of an
+        earlier recording (its id differs) are dropped.
+        """
+        s = self.session(state, request)
+        skip = (s, gr.skip(), gr.skip(), gr.skip())
+        if not s.loaded or s.gate.accept(getattr(evt.payload, "recording_id", None)) == (
+                "from an earlier recording"):
+            return skip
+        frame = cb.set_cursor(s, cb.frame_of_time(s, float(evt.payload.time)))
+        status = gr.skip() if s.running else cb.frame_verdict(s, frame)
+        return (s, status, *cursor_labels(s))
+
+    def on_use_cursor(self, state, request: gr.Request):
+        s = self.session(state, request)
+        try:
+            text = cb.use_cursor_as_reference(s)
         except Exception as exc:
             return (s, self.warn(exc), gr.skip(), gr.skip(), gr.skip())
         return (s, text, gr.update(value=s.reference), *mask_updates(s))
 
-    def on_time(self, state, mode, evt: TimeUpdate, request: gr.Request):
+    def on_flag_cursor(self, state, request: gr.Request):
         s = self.session(state, request)
-        skip = (s, gr.skip(), gr.skip(), gr.skip(), gr.skip(), gr.skip(), gr.skip())
-        t = float(evt.payload.time)
-        why = "no sequence" if not s.loaded else "a run in progress" if s.running else (
-            "playback" if s.playing and t != round(t) else
-            s.gate.accept(getattr(evt.payload, "recording_id", None)))
-        log.debug("viewer time_update %s (mode %s): %s", t, mode, why or "taken as a click")
-        if mode not in _CLICK_MODES[1:]:  # the default: nothing changes, whatever the event
-            # a late event only shows a frame the cursor passed: harmless here
-            if s.run is not None and why not in _NOT_THE_CURSOR:
-                return (s, cb.frame_verdict(s, cb.frame_of_time(s, t)), *skip[2:])
-            return skip
-        if why:
-            return skip
-        frame = cb.frame_of_time(s, t)
         try:
-            if mode == _CLICK_MODES[2]:
-                flags = cb.toggle_flag(s, frame)
-                return (s, f"frame {frame} {'flagged' if frame in s.flags else 'unflagged'}"
-                        " 'roadmap off'", gr.skip(), ", ".join(map(str, flags)) or "none",
-                        gr.skip(), gr.skip(), gr.skip())
-            if frame not in s.contrast_frames:
-                return (s, f"frame {frame} is not a contrasted frame "
-                        f"({s.contrast_frames[0]}-{s.contrast_frames[-1]}): the reference "
-                        "is unchanged; click a contrasted frame", *skip[2:])
-            text = cb.set_reference(s, frame) if frame != s.reference else (
-                f"reference frame {frame} kept")
+            flags = cb.toggle_flag_at_cursor(s)
         except Exception as exc:
-            return (s, self.warn(exc), *skip[2:])
-        return (s, text, gr.update(value=s.reference), gr.skip(), *mask_updates(s),
-                gr.update(value=_CLICK_MODES[0]))  # one pick, then back to viewing only
+            return (s, self.warn(exc), gr.skip())
+        verb = "flagged" if s.cursor in s.flags else "unflagged"
+        return (s, f"frame {s.cursor} {verb} 'roadmap off'",
+                ", ".join(map(str, flags)) or "none")
 
     def on_timeline(self, state, evt: TimelineChange, request: gr.Request):
         s = self.session(state, request)
@@ -492,7 +507,8 @@ class AppController:
         return s, message or gr.skip()
 
     def on_run(self, state, method, preset, rho, n_vascular, n_nonvascular, gof,
-               threshold_mm=None, request: gr.Request = None, progress=gr.Progress()):
+               threshold_mm=None, compare=(), request: gr.Request = None,
+               progress=gr.Progress()):
         # an empty number box may arrive as 0: both mean the policy's default threshold
         s = self.session(state, request)
         self.runs.started(s.session_id)
@@ -502,7 +518,8 @@ class AppController:
             self.release_streams(request)
             yield from cb.run_live(s, method or "mrc", cfg, on_progress=lambda i, n: progress(
                 i / n, desc=f"frame {i}/{n}"),
-                confidence_threshold_mm=float(threshold_mm) if threshold_mm else None)
+                confidence_threshold_mm=float(threshold_mm) if threshold_mm else None,
+                compare=tuple(compare or ()))
         except Exception as exc:
             s.last_error = self.warn(exc)
         finally:
@@ -521,6 +538,36 @@ class AppController:
     def on_preset(preset):
         cfg = cb.build_config(preset)
         return cfg.rho_th, cfg.max_vascular_corners, cfg.max_nonvascular_corners, cfg.gof
+
+    # ------------------------------------------------------------ view
+
+    def on_layers(self, state, shown, style, opacity, request: gr.Request):
+        """Layer toggles, roadmap style and opacity: a new blueprint, no data changed."""
+        s = self.session(state, request)
+        try:
+            app_view.set_layers(
+                s, corners="corners" in shown, flows="flows" in shown,
+                gof_rejected="GOF-rejected" in shown, training="training corners" in shown,
+                truth="true vessels (phantom)" in shown, style=style, opacity=float(opacity))
+        except Exception as exc:
+            self.warn(exc)
+            return
+        if s.running:
+            return  # the run's stream ends with the blueprint of its start; the next toggle
+        yield from app_view.view_stream(s, images=False)
+
+    def on_window(self, state, preset, center, width, invert, request: gr.Request):
+        """Window/level of the displayed frames (the data keep their full bit depth)."""
+        s = self.session(state, request)
+        if not s.loaded or s.running:
+            return
+        try:
+            text = app_view.set_window(s, preset, center, width, invert=bool(invert))
+        except Exception as exc:
+            self.warn(exc)
+            return
+        gr.Info(text)
+        yield from app_view.view_stream(s, images=True)
 
     # ------------------------------------------------------------ review
 
@@ -542,25 +589,71 @@ class AppController:
         return (s, "exported to recordings/: " + ", ".join(f.name for f in files),
                 [str(f) for f in offered])
 
+    def on_export_media(self, state, request: gr.Request):
+        s = self.session(state, request)
+        try:
+            files = cb.export_media(s)
+            mp4 = [f for f in files if f.suffix == ".mp4"]
+            offered = cb.download_copies(s, mp4)
+        except Exception as exc:
+            return s, self.warn(exc), gr.skip()
+        n_png = sum(f.suffix == ".png" for f in files)
+        folder = next((f.parent.name for f in files if f.suffix == ".png"), "")
+        return (s, f"exported to recordings/: {', '.join(f.name for f in mp4)} and {n_png} "
+                f"PNG frames in {folder}/", [str(f) for f in offered])
+
     # ------------------------------------------------------------ session end
 
-    def on_unload(self, request: gr.Request):
-        """The tab was closed or reloaded: its session ends (its run, if any, first)."""
+    def on_attach(self, saved_id, request: gr.Request):
+        """Page load: reattach to this browser's session (a reload, a second tab) or start one.
+
+        The session id lives in the browser's storage (``gr.BrowserState``, encrypted by
+        the server); a session that expired or belongs to an earlier server is not found
+        and a new one starts. Returns the session, the id to store, the status line, the
+        loaded controls and the summary.
+        """
         key = getattr(request, "session_hash", None)
-        if key:
-            self.registry.close_key(key, "the browser tab was closed")
+        s = self.registry.get(saved_id, key)
+        if s is None:
+            s = self.registry.new(key)
+            note = ("a new session" + (" (the previous one of this browser has expired)"
+                                       if saved_id else ""))
+            return (s, s.session_id, f"No sequence loaded ({note}).",
+                    *[gr.skip()] * len(_LOADED), gr.skip())
+        log.info("session %s reattached", s.session_id[:8])
+        if not s.loaded:
+            return (s, s.session_id, "No sequence loaded (session reattached).",
+                    *[gr.skip()] * len(_LOADED), gr.skip())
+        status = s.status()
+        if s.running:
+            status = ("**Reattached:** a run is in progress on the server; the viewer "
+                      "shows its recording when it ends.  \n" + status)
+        return (s, s.session_id, status, *loaded_updates(s), cb.run_summary(s))
+
+    def stream_attached(self, state, request: gr.Request):
+        """The viewer of a reattached tab: the last run (after a run in progress), or the
+        sequence."""
+        if state is None or not state.loaded:
+            return
+        self.release_streams(request)
+        yield from cb.reattach_recording(state)
+
+    def on_unload(self, request: gr.Request):
+        """The tab was closed or reloaded: its session stays until its idle expiry, so a
+        reload or another tab of the same browser reattaches to it (a run goes on)."""
+        key = getattr(request, "session_hash", None)
+        log.debug("tab %s closed; its session is kept until it expires", (key or "")[:8])
 
     def on_state_deleted(self, state) -> None:
-        """Gradio dropped the tab's state (expiry): close the session it held."""
-        if isinstance(state, cb.Session):
-            self.registry.close(state, "expired")
+        """Gradio dropped a tab's state: the session stays (the registry's idle expiry
+        closes it), since another tab or a reload may hold it."""
 
 
 # ---------------------------------------------------------------------------- page updates
 
 
 _LOADED = ("ref_slider", "cf_first", "cf_last", "thr", "min_size", "overlay", "editor",
-           "flags_box")
+           "flags_box", "use_cursor_btn", "flag_btn")
 
 
 def loaded_updates(s: cb.Session) -> tuple:
@@ -578,7 +671,24 @@ def loaded_updates(s: cb.Session) -> tuple:
         cb.mask_overlay(s),
         cb.editor_value(s),
         ", ".join(map(str, sorted(s.flags))) or "none",
+        *cursor_labels(s),
     )
+
+
+def range_values(s: cb.Session) -> tuple:
+    """The first/last contrasted frame sliders at the session's training range."""
+    cf = s.contrast_frames
+    return gr.update(value=cf[0]), gr.update(value=cf[-1])
+
+
+def cursor_labels(s: cb.Session) -> tuple:
+    """The labels of the two buttons that act on the frame under the viewer's cursor."""
+    if s.cursor is None:
+        return (gr.update(value=f"Use the frame under the cursor as the reference "
+                                f"({_NO_CURSOR})"),
+                gr.update(value=f"Flag the frame under the cursor ({_NO_CURSOR})"))
+    return (gr.update(value=f"Use frame {s.cursor} as the reference"),
+            gr.update(value=f"Flag / unflag frame {s.cursor} 'roadmap off'"))
 
 
 def mask_updates(s: cb.Session, *, editor: bool = True) -> tuple:
@@ -615,9 +725,11 @@ def _reference_tab(page: _Page) -> None:
         with gr.Row():
             page["cf_first"] = gr.Slider(0, 1, step=1, value=0, label="first contrasted frame")
             page["cf_last"] = gr.Slider(0, 1, step=1, value=1, label="last contrasted frame")
-        page["click_mode"] = gr.Radio(list(_CLICK_MODES), value=_CLICK_MODES[0],
-                                      label="a click on the viewer's timeline will",
-                                      elem_id="click-mode")
+        page["use_cursor_btn"] = gr.Button(
+            f"Use the frame under the cursor as the reference ({_NO_CURSOR})",
+            elem_id="use-cursor-reference")
+        gr.Markdown("Playing, scrubbing or clicking the viewer's timeline changes nothing: "
+                    "it only moves the cursor that this button acts on.")
 
 
 def _mask_tab(page: _Page) -> None:
@@ -646,7 +758,12 @@ def _mask_tab(page: _Page) -> None:
 
 def _run_tab(page: _Page) -> None:
     with gr.Tab("4 · Run"):
-        page["method"] = gr.Dropdown(cb.available_methods(), value="mrc", label="method")
+        page["method"] = gr.Dropdown(cb.available_methods(), value="mrc", label="method",
+                                     elem_id="method")
+        page["compare"] = gr.CheckboxGroup(
+            [m for m in cb.available_methods() if m != "mrc"], value=[],
+            label="side by side with (same inputs, same timeline; the method above is graded)",
+            elem_id="compare")
         page["preset"] = gr.Radio(
             sorted(PRESETS), value=DEFAULT_PRESET, label="preset",
             info="robust: the default (best measured); paper: the method exactly as published",
@@ -673,13 +790,22 @@ def _review_tab(page: _Page) -> None:
         page["grade"] = gr.Slider(0, 5, step=0.5, value=3, label="grade 0-5 (Table III)",
                                   elem_id="grade")
         page["comment"] = gr.Textbox(label="comment (optional)", lines=2)
-        page["flags_box"] = gr.Textbox(label="frames flagged 'roadmap off' (choose \"flag\" "
-                                       "in tab 2, click the timeline)", value="none",
-                                       interactive=False, elem_id="flags")
+        page["flag_btn"] = gr.Button(f"Flag the frame under the cursor ({_NO_CURSOR})",
+                                     elem_id="flag-cursor")
+        page["flags_box"] = gr.Textbox(label="frames flagged 'roadmap off' (move the viewer's "
+                                       "cursor to a frame, press the button above)",
+                                       value="none", interactive=False, elem_id="flags")
         page["save_btn"] = gr.Button("Save the review", elem_id="save-review")
         page["export_btn"] = gr.Button("Export recording, mask and review", elem_id="export")
+        page["media_btn"] = gr.Button("Export the overlay as PNG frames and an MP4 cine "
+                                      "(window and roadmap style as shown)",
+                                      elem_id="export-media")
         page["exported"] = gr.File(label="exported files", file_count="multiple",
                                    interactive=False, elem_id="exported")
+
+
+_LAYER_CHOICES = ("corners", "flows", "GOF-rejected", "training corners",
+                  "true vessels (phantom)")
 
 
 def _viewer_column(page: _Page) -> None:
@@ -687,6 +813,22 @@ def _viewer_column(page: _Page) -> None:
                            panel_states={"blueprint": "collapsed", "selection": "collapsed",
                                          "time": "expanded"})
     page["status"] = gr.Markdown("No sequence loaded.", elem_id="status")
+    with gr.Accordion("View: layers, roadmap style, window/level (display only)", open=True):
+        with gr.Row():
+            page["layers"] = gr.CheckboxGroup(
+                list(_LAYER_CHOICES), value=["true vessels (phantom)"], label="show",
+                elem_id="layers")
+            page["style"] = gr.Radio(["fill", "outline"], value="fill", label="roadmap",
+                                     elem_id="roadmap-style")
+            page["opacity"] = gr.Slider(0.05, 1.0, value=0.5, step=0.05,
+                                        label="roadmap opacity", elem_id="opacity")
+        with gr.Row():
+            page["window"] = gr.Dropdown([*app_view.WINDOW_PRESETS, "custom"],
+                                         value="default", label="window/level preset",
+                                         elem_id="window-preset")
+            page["center"] = gr.Number(value=None, label="centre (custom)", elem_id="w-center")
+            page["width"] = gr.Number(value=None, label="width (custom)", elem_id="w-width")
+            page["invert"] = gr.Checkbox(value=False, label="invert", elem_id="invert")
 
 
 _INTRO = ("## MRC · vascular respiratory motion compensation (dynamic roadmaps)\n"
@@ -715,12 +857,19 @@ def _wire_load(p: _Page, ctl: AppController, initial_input: str | None) -> None:
     loaded = dict(outputs=[p.state, p.status, *(p[k] for k in _LOADED)])
     preview = dict(fn=ctl.stream_preview, inputs=[p.state], outputs=[p.viewer])
     p.demo_btn.click(ctl.on_demo, [p.state], **loaded).then(**preview)
-    p.upload.upload(ctl.on_upload, [p.state, p.upload], **loaded).then(**preview)
+    (p.upload.upload(ctl.on_upload, [p.state, p.upload], **loaded)
+     .then(lambda: gr.update(value=None), None, [p.upload], queue=False)  # ready for the next
+     .then(**preview))
     p.path_btn.click(ctl.on_path, [p.state, p.path_box], **loaded).then(**preview)
     p.path_box.submit(ctl.on_path, [p.state, p.path_box], **loaded).then(**preview)
+    attached = (p.demo.load(ctl.on_attach, [p.saved_id],
+                            [p.state, p.saved_id, p.status, *(p[k] for k in _LOADED),
+                             p.summary])
+                .then(ctl.stream_attached, [p.state], [p.viewer]))
     if initial_input:
         start = gr.Textbox(initial_input, visible=False)
-        p.demo.load(ctl.on_path, [p.state, start], **loaded).then(**preview)
+        (attached.then(ctl.on_initial, [p.state, start], **loaded)
+         .then(ctl.stream_initial, [p.state], [p.viewer]))
 
 
 def _wire_reference(p: _Page, ctl: AppController) -> None:
@@ -728,11 +877,14 @@ def _wire_reference(p: _Page, ctl: AppController) -> None:
     p.ref_slider.change(ctl.on_reference, [p.state, p.ref_slider],
                         [p.state, p.status, p.ref_slider, p.overlay, p.editor], **always)
     for slider in (p.cf_first, p.cf_last):
-        slider.change(ctl.on_range, [p.state, p.cf_first, p.cf_last],
-                      [p.state, p.status, p.ref_slider, p.overlay, p.editor], **always)
-    p.viewer.time_update(ctl.on_time, [p.state, p.click_mode],
-                         [p.state, p.status, p.ref_slider, p.flags_box, p.overlay, p.editor,
-                          p.click_mode], **always)
+        slider.release(ctl.on_range, [p.state, p.cf_first, p.cf_last],
+                       [p.state, p.status, p.cf_first, p.cf_last, p.ref_slider, p.overlay,
+                        p.editor], **always)
+    p.viewer.time_update(ctl.on_time, [p.state],
+                         [p.state, p.status, p.use_cursor_btn, p.flag_btn], **always)
+    p.use_cursor_btn.click(ctl.on_use_cursor, [p.state],
+                           [p.state, p.status, p.ref_slider, p.overlay, p.editor])
+    p.flag_btn.click(ctl.on_flag_cursor, [p.state], [p.state, p.status, p.flags_box])
     p.viewer.timeline_change(ctl.on_timeline, [p.state], [p.state], **always)
     p.viewer.play(ctl.on_play, [p.state], [p.state], **always)
     p.viewer.pause(ctl.on_pause, [p.state], [p.state], **always)
@@ -755,7 +907,7 @@ def _wire_mask(p: _Page, ctl: AppController) -> None:
 
 
 def _wire_run(p: _Page, ctl: AppController) -> None:
-    settings = [p.method, p.preset, p.rho, p.nv, p.nn, p.gof, p.threshold_mm]
+    settings = [p.method, p.preset, p.rho, p.nv, p.nn, p.gof, p.threshold_mm, p.compare]
     (p.run_btn.click(ctl.on_run_requested, [p.state], [p.state, p.status], queue=False)
      .then(ctl.on_run, [p.state, *settings], [p.viewer], concurrency_limit=ctl.runs.limit,
            concurrency_id="run")
@@ -763,10 +915,25 @@ def _wire_run(p: _Page, ctl: AppController) -> None:
     p.preset.change(ctl.on_preset, [p.preset], [p.rho, p.nv, p.nn, p.gof])
 
 
+def _wire_view(p: _Page, ctl: AppController) -> None:
+    layers = dict(fn=ctl.on_layers, inputs=[p.state, p.layers, p.style, p.opacity],
+                  outputs=[p.viewer], trigger_mode="always_last")
+    p.layers.input(**layers)
+    p.style.input(**layers)
+    p.opacity.release(**layers)
+    window = dict(fn=ctl.on_window, inputs=[p.state, p.window, p.center, p.width, p.invert],
+                  outputs=[p.viewer], trigger_mode="always_last")
+    p.window.input(**window)
+    p.invert.input(**window)
+    p.center.submit(**window)
+    p.width.submit(**window)
+
+
 def _wire_review(p: _Page, ctl: AppController) -> None:
     p.save_btn.click(ctl.on_save, [p.state, p.reviewer, p.grade, p.comment],
                      [p.state, p.status])
     p.export_btn.click(ctl.on_export, [p.state, p.reviewer], [p.state, p.status, p.exported])
+    p.media_btn.click(ctl.on_export_media, [p.state], [p.state, p.status, p.exported])
 
 
 def build_app(root: str | os.PathLike = ".", *,
@@ -796,11 +963,13 @@ def build_app(root: str | os.PathLike = ".", *,
                    delete_cache=(cache_every, int(session_ttl_s))) as demo:
         page["demo"] = demo
         page["state"] = gr.State(None, delete_callback=ctl.on_state_deleted)
+        page["saved_id"] = gr.BrowserState(None, storage_key="mrc-session")
         _layout(page)
         _wire_load(page, ctl, initial_input)
         _wire_reference(page, ctl)
         _wire_mask(page, ctl)
         _wire_run(page, ctl)
+        _wire_view(page, ctl)
         _wire_review(page, ctl)
         demo.unload(ctl.on_unload)
     ctl.blocks = demo

@@ -46,7 +46,9 @@ from mrc.errors import InputError, MRCError, SequenceError
 from mrc.inputs import build_config, save_mask, truth_beside
 from mrc.io import check_mask, load_mask, load_sequence
 from mrc.io.images import IMAGE_EXTENSIONS, VIDEO_EXTENSIONS
+from mrc.io.paths import display_text
 from mrc.pipeline import METHODS, atomic_write, confidence_policy, validate_run_spec
+from mrc_viewer.app_view import ViewSettings, shown
 from mrc_viewer.recording import RunRecorder, RunSummary
 from mrc_viewer.review import Review, review_paths, save_review
 from mrc_viewer.sinks import APPLICATION_ID, abort_partial, finish_partial, partial_path
@@ -72,6 +74,7 @@ __all__ = [
     "discard_uploads",
     "download_copies",
     "editor_value",
+    "export_media",
     "export_session",
     "frame_of_time",
     "frame_verdict",
@@ -81,16 +84,20 @@ __all__ = [
     "mask_overlay",
     "new_session",
     "preview_recording",
+    "reattach_recording",
     "release_session",
     "resolve_user_path",
     "run_live",
     "save_session_review",
     "set_contrast_range",
+    "set_cursor",
     "set_reference",
     "suggest_mask",
     "toggle_component",
     "toggle_flag",
+    "toggle_flag_at_cursor",
     "upload_mask",
+    "use_cursor_as_reference",
 ]
 
 log = logging.getLogger("mrc.app")
@@ -119,7 +126,8 @@ class RunOutcome:
     ``low_confidence`` (T,) the run loop's alarm (a fallback tier, or the expected error
     over the threshold) with its ``confidence_reason``; ``live`` (T,) the frames the
     method predicted. ``mask_file`` is the vessel mask the run used, saved as PNG when it
-    started: the export copies this file.
+    started: the export copies this file. ``warnings`` are the engine's warnings during
+    the run (shown in the summary); ``recording_id`` the Rerun recording it streamed.
     """
 
     method: str
@@ -134,6 +142,15 @@ class RunOutcome:
     confidence_reason: np.ndarray | None = None
     live: np.ndarray | None = None
     mask_file: Path | None = None
+    warnings: tuple[str, ...] = ()
+    recording_id: str = ""
+    compared: tuple[str, ...] = ()
+    results: dict[str, Any] = field(default_factory=dict)  # method -> mrc.run.RunResult
+
+    @property
+    def methods(self) -> tuple[str, ...]:
+        """Every method of the run, the graded one first (side by side in the viewer)."""
+        return (self.method, *self.compared)
 
     @property
     def confidence(self):
@@ -226,6 +243,8 @@ class Session:
     playing: bool = False
     timeline: str = "frame"
     gate: ViewerEventGate = field(default_factory=ViewerEventGate)
+    cursor: int | None = None  # the frame under the viewer's time cursor (never an input)
+    view: ViewSettings = field(default_factory=ViewSettings)  # display only
     last_error: str = ""
     last_used: float = field(default_factory=time.time)
     closed: str = ""  # why the session was closed ("" while it is open)
@@ -398,6 +417,20 @@ class SessionRegistry:
     def open_sessions(self) -> list[Session]:
         with self._lock:
             return list(self._sessions.values())
+
+    def get(self, session_id: str | None, key: str | None = None) -> Session | None:
+        """The open session ``session_id`` (a reload or a second tab reattaching), now also
+        owned by the browser ``key``; None when there is none (closed, expired, unknown)."""
+        if not isinstance(session_id, str) or not session_id:
+            return None
+        with self._lock:
+            session = self._sessions.get(session_id)
+            if session is not None and key:
+                self._by_key[key] = session_id
+        if session is None or session.closed:
+            return None
+        session.touch()
+        return session
 
     def close(self, session: Session | None, reason: str) -> None:
         """Close ``session`` now, or when its run ends if one is in progress."""
@@ -630,6 +663,7 @@ def _set_sequence(session: Session, seq, truth, progress: Callable | None) -> st
         raise SequenceError(f"{seq.name}: need at least 3 frames, got shape {frames.shape}")
     session.seq, session.truth, session.run = seq, truth, None
     session.flags = set()
+    session.cursor = None
     session.notes = []
     if progress:
         progress(0.3, desc="detecting the contrast phase")
@@ -742,7 +776,9 @@ def set_contrast_range(session: Session, first: int, last: int) -> str:
     session.require_loaded()
     first, last = int(first), int(last)
     if first > last:
-        first, last = last, first
+        raise InputError(f"contrast frames: the first contrasted frame ({first}) is after the "
+                         f"last ({last}); the training range stays {session.contrast_frames[0]}-"
+                         f"{session.contrast_frames[-1]}: move the last slider first")
     cf = tuple(range(max(first, 0), min(last, session.n_frames - 1) + 1))
     if len(cf) < 3:
         raise InputError(f"contrast frames: need at least 3 contrasted frames, got {len(cf)}")
@@ -934,6 +970,7 @@ class _LiveRecording:
 
     def __init__(self, session: Session, name: str, *, dest: Path | None = None) -> None:
         recording_id = uuid.uuid4().hex
+        self.recording_id = recording_id
         self.rec: rr.RecordingStream | None = rr.RecordingStream(
             APPLICATION_ID, recording_id=recording_id)
         self.stream = self.rec.binary_stream()
@@ -1002,6 +1039,30 @@ def _send_blueprint(rec: rr.RecordingStream, blueprint: rrb.Blueprint) -> None:
         bp_stream.disconnect()
 
 
+def reattach_recording(session: Session, *, poll_s: float = 0.5,
+                       max_wait_s: float = 3600.0) -> Iterator[bytes]:
+    """What the viewer of a reattached tab (a reload, a second tab) should show.
+
+    The last run's recording (its file, as written), once a run in progress has ended
+    (the run goes on on the server while no tab shows it); else the loaded sequence
+    (:func:`preview_recording`); nothing when no sequence is loaded.
+    """
+    waited = 0.0
+    while session.running and waited < max_wait_s:
+        time.sleep(poll_s)
+        waited += poll_s
+    if session.closed or not session.loaded:
+        return
+    run = session.run
+    if run is not None and run.recording.is_file():
+        session.gate.begin(run.recording_id)
+        session.gate.end(session.gate.generation)
+        shown(session, run.recording_id, "run")
+        yield run.recording.read_bytes()
+        return
+    yield from preview_recording(session)
+
+
 def preview_recording(session: Session, *, chunk_frames: int = 10) -> Iterator[bytes]:
     """The loaded sequence for the viewer, at its frame rate, with the contrast energy.
 
@@ -1012,6 +1073,7 @@ def preview_recording(session: Session, *, chunk_frames: int = 10) -> Iterator[b
     """
     session.require_loaded()
     live = _LiveRecording(session, f"{session.seq.name} · sequence")
+    shown(session, live.recording_id, "preview")
     try:
         _log_preview_setup(session, live.rec)
         for i in range(session.n_frames):
@@ -1029,16 +1091,17 @@ def preview_recording(session: Session, *, chunk_frames: int = 10) -> Iterator[b
         live.release()
 
 
-def _log_preview_setup(session: Session, rec: rr.RecordingStream) -> None:
-    """Blueprint, reference image and mask, and the contrast series of the preview."""
-    from mrc_viewer.entities import REFERENCE_IMAGE, REFERENCE_MASK, annotation_context
-
+def _log_preview_blueprint(session: Session, rec: rr.RecordingStream) -> None:
+    """The preview's blueprint: the sequence, the reference with its mask, the contrast."""
     cf = session.contrast_frames
+    h, w = session.seq.frames.shape[1:]
+    bounds = rrb.VisualBounds2D(x_range=[-0.5, w - 0.5], y_range=[-0.5, h - 0.5])
     bp = rrb.Blueprint(
         rrb.Horizontal(
-            rrb.Spatial2DView(origin="/live", name="sequence"),
+            rrb.Spatial2DView(origin="/live", name="sequence", visual_bounds=bounds),
             rrb.Vertical(
-                rrb.Spatial2DView(origin="/reference", name="reference + mask (click a vessel)"),
+                rrb.Spatial2DView(origin="/reference", name="reference + mask (click a vessel)",
+                                  visual_bounds=bounds),
                 rrb.TimeSeriesView(origin="/contrast", name="contrast energy"),
             ),
             column_shares=[3, 2],
@@ -1050,6 +1113,13 @@ def _log_preview_setup(session: Session, rec: rr.RecordingStream) -> None:
         collapse_panels=False,
     )
     _send_blueprint(rec, bp)
+
+
+def _log_preview_setup(session: Session, rec: rr.RecordingStream) -> None:
+    """Blueprint, reference image and mask, and the contrast series of the preview."""
+    from mrc_viewer.entities import REFERENCE_IMAGE, REFERENCE_MASK, annotation_context
+
+    _log_preview_blueprint(session, rec)
     rec.log("/", annotation_context(), static=True)
     buf = cv2.imencode(".png", session.display[session.reference])[1]
     rec.log(REFERENCE_IMAGE, rr.EncodedImage(contents=buf.tobytes(), media_type="image/png"),
@@ -1068,7 +1138,7 @@ def _log_preview_setup(session: Session, rec: rr.RecordingStream) -> None:
     rec.send_columns("/contrast/threshold", indexes=idx, columns=rr.Scalars.columns(
         scalars=np.full(n, float(session.phase.threshold))))
     flag = np.zeros(n)
-    flag[list(cf)] = float(np.max(energy))
+    flag[list(session.contrast_frames)] = float(np.max(energy))
     rec.send_columns("/contrast/contrasted", indexes=idx,
                      columns=rr.Scalars.columns(scalars=np.where(flag > 0, flag, np.nan)))
 
@@ -1087,8 +1157,13 @@ def _recording_name(seq_name: str, method: str) -> str:
 
 def run_live(session: Session, method: str = "mrc", config: MRCConfig | None = None,
              *, chunk_frames: int = 1, on_progress: Callable[[int, int], None] | None = None,
-             confidence_threshold_mm: float | None = None) -> Iterator[bytes]:
+             confidence_threshold_mm: float | None = None,
+             compare: Sequence[str] = ()) -> Iterator[bytes]:
     """Learn on the contrasted frames, compensate every frame, stream the recording.
+
+    ``compare``: further methods run on the same inputs in the same loop and shown side
+    by side with ``method`` (one live view each, on the shared timeline); ``method`` is
+    the one graded.
 
     Yields encoded Rerun bytes (for the embedded viewer) as frames are computed; the same
     recording is written to ``<session>/<sequence>-<method>.rrd`` (``.partial.rrd`` until
@@ -1102,19 +1177,23 @@ def run_live(session: Session, method: str = "mrc", config: MRCConfig | None = N
     recording stream is released whatever happens, and a session closed during the run
     is released when it ends.
     """
-    _check_run(session, method)
+    compare = tuple(m for m in dict.fromkeys(compare or ()) if m != method)
+    for m in (method, *compare):
+        _check_run(session, m)
     confidence_policy(True, threshold_mm=confidence_threshold_mm,
                       has_spacing=session.seq.pixel_spacing_mm is not None)  # fail first
-    dest = session.workdir / f"{_recording_name(session.seq.name, method)}.rrd"
+    label = "+".join((method, *compare))
+    dest = session.workdir / f"{_recording_name(session.seq.name, label)}.rrd"
     mask_file = dest.with_name(f"{dest.name[:-4]}.run-mask.png")
     mask_partial = dest.with_name(f"{dest.name[:-4]}.run-mask.partial.png")
     mask = session.mask.copy()
     save_mask(mask_partial, mask)
-    live = _LiveRecording(session, f"{session.seq.name} · {method}", dest=dest)
+    live = _LiveRecording(session, f"{session.seq.name} · {label}", dest=dest)
+    shown(session, live.recording_id, "run")
     session.running = True
     recorder = None
     try:
-        recorder = _run_recorder(session, method, config, live.rec, mask,
+        recorder = _run_recorder(session, [method, *compare], config, live.rec, mask,
                                  confidence_threshold_mm)
         fps = yield from _stream_steps(recorder, live, session.n_frames, chunk_frames,
                                        on_progress)
@@ -1131,7 +1210,11 @@ def run_live(session: Session, method: str = "mrc", config: MRCConfig | None = N
                                  n_bytes=live.n_bytes, expected_error=error,
                                  low_confidence=result.low_confidence,
                                  confidence_reason=result.confidence_reason,
-                                 live=live_frames, mask_file=mask_file)
+                                 live=live_frames, mask_file=mask_file,
+                                 warnings=tuple(dict.fromkeys(recorder.warnings)),
+                                 recording_id=live.recording_id, compared=compare,
+                                 results={m: recorder.loop.result(m)
+                                          for m in (method, *compare)})
         session.flags = set()
     except BaseException:
         live.abort()
@@ -1155,14 +1238,14 @@ def _check_run(session: Session, method: str) -> None:
         raise InputError("mask: the vessel mask is empty; suggest, paint or upload one")
 
 
-def _run_recorder(session: Session, method: str, config: MRCConfig | None,
+def _run_recorder(session: Session, methods: Sequence[str], config: MRCConfig | None,
                   rec: rr.RecordingStream, mask: np.ndarray,
                   confidence_threshold_mm: float | None = None) -> RunRecorder:
-    """The run loop of ``method`` on the session's inputs and ``mask``, logged to ``rec``."""
+    """The run loop of ``methods`` on the session's inputs and ``mask``, logged to ``rec``."""
     phase = session.phase
     recorder = RunRecorder(
         session.seq, reference=session.reference, contrast_frames=session.contrast_frames,
-        mask=mask, fov_mask=session.fov_mask, method=[method], config=config,
+        mask=mask, fov_mask=session.fov_mask, method=list(methods), config=config,
         confidence=True, confidence_threshold_mm=confidence_threshold_mm,
         recording=rec, truth=session.truth,
         notes=[*session.notes, f"vessel mask: {session.mask_source}"],
@@ -1170,7 +1253,7 @@ def _run_recorder(session: Session, method: str, config: MRCConfig | None,
         contrast_threshold=None if phase is None else phase.threshold,
         display=session.display,
     )
-    bp = recorder.logger.blueprint()
+    bp = recorder.logger.blueprint(session.view.layers)
     if session.fps:
         bp.time_panel = rrb.TimePanel(timeline="frame", fps=session.fps)
     _send_blueprint(rec, bp)  # first in the stream, as the recorder would send it
@@ -1215,7 +1298,30 @@ def run_summary(session: Session) -> str:
     lines.append(confidence_line(run))
     if s.refresh_advice:
         lines.append(f"**{s.refresh_advice}**")
+    for other in run.summary.methods[1:]:
+        acc = other.accuracy
+        lines.append(f"side by side: **{other.method}**, {other.n_lost} frames lost, "
+                     f"{other.n_low_confidence} low-confidence"
+                     + (f", MD {acc.md_mean:.3f} {acc.unit}, R {acc.r_mean:.3f}"
+                        if acc is not None else ""))
+    if run.live is not None:
+        lines.append(f"training (contrasted) frames {_ranges(np.flatnonzero(~run.live))}; "
+                     f"live frames {_ranges(np.flatnonzero(run.live))}; no roadmap (lost): "
+                     f"{_ranges(np.flatnonzero(run.lost)) or 'none'}")
+    for text in run.warnings:
+        lines.append(f"**engine warning:** {display_text(text)}")
     return "  \n".join(lines)
+
+
+def _ranges(frames: Sequence[int]) -> str:
+    """``[0, 1, 2, 5, 7, 8]`` -> ``"0-2, 5, 7-8"``."""
+    out: list[str] = []
+    for f in map(int, frames):
+        if out and out[-1][1] == f - 1:
+            out[-1][1] = f
+        else:
+            out.append([f, f])
+    return ", ".join(str(a) if a == b else f"{a}-{b}" for a, b in out)
 
 
 def confidence_line(run: RunOutcome) -> str:
@@ -1263,6 +1369,45 @@ def frame_of_time(session: Session, value: float) -> int:
     return round(float(value))
 
 
+def set_cursor(session: Session, frame: int) -> int | None:
+    """The viewer's time cursor moved to ``frame`` (clamped; None without a sequence).
+
+    The cursor is never an input: it only names the frame the deliberate buttons ("use
+    this frame as the reference", "flag this frame") act on, and their labels show it.
+    """
+    if not session.loaded:
+        session.cursor = None
+        return None
+    session.cursor = int(np.clip(round(float(frame)), 0, session.n_frames - 1))
+    return session.cursor
+
+
+def use_cursor_as_reference(session: Session) -> str:
+    """The deliberate act: the frame under the viewer's cursor becomes the reference."""
+    session.require_loaded()
+    frame = session.cursor
+    if frame is None:
+        raise InputError("reference: move the viewer's time cursor to a contrasted frame "
+                         "first (click or scrub the timeline), then press the button")
+    cf = session.contrast_frames
+    if frame not in cf:
+        raise InputError(f"reference: frame {frame} is not a contrasted frame "
+                         f"({cf[0]}-{cf[-1]}); the reference stays {session.reference}")
+    if frame == session.reference:
+        return f"reference frame {frame} kept  \n" + session.status()
+    return set_reference(session, frame)
+
+
+def toggle_flag_at_cursor(session: Session) -> list[int]:
+    """The deliberate act: flag (or unflag) the frame under the viewer's cursor."""
+    session.require_loaded()
+    if session.run is None:
+        raise InputError("flag: run a method first; a flag marks a frame whose roadmap is off")
+    if session.cursor is None:
+        raise InputError("flag: move the viewer's time cursor to the frame first")
+    return toggle_flag(session, session.cursor)
+
+
 def toggle_flag(session: Session, frame: int) -> list[int]:
     """Mark frame ``frame`` "roadmap off" (or unmark it); returns the flagged frames."""
     session.require_loaded()
@@ -1279,6 +1424,9 @@ def save_session_review(session: Session, reviewer: str, grade: float, comment: 
     session.require_loaded()
     if session.run is None:
         raise InputError("review: run a method before grading it")
+    if not (reviewer or "").strip():
+        raise InputError("reviewer: the name is empty; type your name (or initials) above "
+                         "the grade, then save")
     run = session.run
     flagged = sorted(session.flags)
     errors, lows, alarm = [], [], []
@@ -1294,6 +1442,40 @@ def save_session_review(session: Session, reviewer: str, grade: float, comment: 
                     expected_error_unit=run.confidence.confidence_unit,
                     confidence_threshold=run.confidence.threshold)
     return save_review(review, *review_paths(session.run.recording, review.reviewer))
+
+
+def export_media(session: Session, *, png: bool = True, mp4: bool = True,
+                 out_dir: str | Path | None = None) -> list[Path]:
+    """The last run's overlays a colleague opens without Rerun: PNG frames and an MP4.
+
+    Drawn with the session's display window and roadmap style and opacity
+    (:mod:`mrc_viewer.exports`; every method of the run side by side), into
+    ``recordings/<sequence>-<methods>-<UTC time>-frames/`` and ``...-<UTC time>.mp4``,
+    each written whole or not at all. Returns the MP4 and the PNG files.
+    """
+    from mrc_viewer.exports import export_mp4, export_png_frames, prepare_export
+
+    session.require_loaded()
+    run = session.run
+    if run is None or not run.results:
+        raise InputError("export: run a method first")
+    if not (png or mp4):
+        raise InputError("export: choose PNG frames, an MP4 cine or both")
+    out = Path(out_dir) if out_dir is not None else session.root / "recordings"
+    out.mkdir(parents=True, exist_ok=True)
+    v = session.view
+    window = (v.center, v.width) if v.preset == "custom" else v.preset
+    plan = prepare_export([run.results[m] for m in run.methods], session.seq,
+                          window=window, invert=v.invert, style=v.layers.style,
+                          opacity=v.layers.opacity)
+    stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
+    base = f"{_recording_name(session.seq.name, '+'.join(run.methods))}-{stamp}"
+    written: list[Path] = []
+    if mp4:
+        written.append(export_mp4(plan, None, out / f"{base}.mp4", fps=session.fps))
+    if png:
+        written += export_png_frames(plan, None, out / f"{base}-frames")
+    return written
 
 
 def export_session(session: Session, reviewer: str = "", *, out_dir: str | Path | None = None
@@ -1363,8 +1545,15 @@ def discard_uploads(root: str | os.PathLike, paths: Sequence[str | os.PathLike])
     return n
 
 
+_ABS_PATH = re.compile(r"(?<![\w.~])/[^\s:'\"]+")
+
+
 def describe_error(exc: BaseException) -> str:
-    """One line for the page: the MRCError message, or the exception's type and text."""
-    if isinstance(exc, MRCError):
-        return str(exc)
-    return f"unexpected error ({type(exc).__name__}: {exc}); see the app's terminal"
+    """One line for the page: the MRCError message, or the exception's type and text.
+
+    No server path reaches the page: an absolute path is shown by its last part (the
+    file or folder name the user knows).
+    """
+    text = str(exc) if isinstance(exc, MRCError) else (
+        f"unexpected error ({type(exc).__name__}: {exc}); see the app's terminal")
+    return _ABS_PATH.sub(lambda m: Path(m[0]).name or m[0], text)

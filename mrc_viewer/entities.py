@@ -7,6 +7,7 @@ that reads a recording back rely on them, so change them only together with that
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 import rerun as rr
 import rerun.blueprint as rrb
@@ -25,6 +26,7 @@ __all__ = [
     "RUN_INFO",
     "SUMMARY",
     "ClassId",
+    "Layers",
     "MethodPaths",
     "annotation_context",
     "confidence_threshold",
@@ -106,6 +108,7 @@ class MethodPaths:
         self.root = f"/methods/{rr.escape_entity_path_part(method)}"
         r = self.root
         self.roadmap = f"{r}/roadmap"
+        self.roadmap_outline = f"{r}/roadmap_outline"
         self.lost = f"{r}/lost"
         self.low_confidence = f"{r}/low_confidence"
         self.events = f"{r}/events"
@@ -151,6 +154,7 @@ class MethodPaths:
         """Entities logged on every frame of the live loop."""
         return (
             self.roadmap,
+            self.roadmap_outline,
             self.vascular,
             self.nonvascular,
             self.failed,
@@ -167,13 +171,52 @@ class MethodPaths:
         )
 
 
+@dataclass(frozen=True, kw_only=True)
+class Layers:
+    """What the live views show: blueprint visibility, never a change to the data.
+
+    By default a live view shows the frame, the roadmap (filled, at ``opacity``) and the
+    true vessels of a phantom; the corners, the flows, the GOF-rejected pair predictions
+    and the training corners are logged but hidden (one toggle each: here, in the app, or
+    the eye icons of the viewer's blueprint panel). ``style`` ``"outline"`` draws the
+    roadmap as its contour (``roadmap_outline``) instead of a filled overlay.
+    """
+
+    corners: bool = False
+    flows: bool = False
+    gof_rejected: bool = False
+    training: bool = False
+    truth: bool = True
+    style: str = "fill"
+    opacity: float = 0.5
+
+    def __post_init__(self) -> None:
+        if self.style not in ("fill", "outline"):
+            raise ValueError(f"style: expected 'fill' or 'outline', got {self.style!r}")
+        if not 0.0 <= float(self.opacity) <= 1.0:
+            raise ValueError(f"opacity: expected a value in [0, 1], got {self.opacity}")
+
+    def visibility(self, p: MethodPaths) -> dict[str, bool]:
+        """Entity path -> visible, for one method's live view."""
+        return {
+            p.roadmap: self.style == "fill",
+            p.roadmap_outline: self.style == "outline",
+            p.vascular: self.corners, p.nonvascular: self.corners, p.failed: self.corners,
+            p.gof_rejected: self.gof_rejected,
+            p.vascular_flow: self.flows, p.nonvascular_flow: self.flows,
+            p.training_vascular: self.training, p.training_nonvascular: self.training,
+        }
+
+
 def make_blueprint(
     methods: Sequence[str],
     *,
     has_truth: bool,
-    opacity: float = 0.5,
+    opacity: float | None = None,
     md_unit: str = "mm",
     confidence_unit: str | None = None,
+    layers: Layers | None = None,
+    image_size: tuple[int, int] | None = None,
 ) -> rrb.Blueprint:
     """The default layout: live views on top, reference beside them, series below.
 
@@ -186,31 +229,49 @@ def make_blueprint(
     their own series tab. With ``confidence_unit`` (``"mm"`` or ``"px"``; None: the run
     has no expected error) the expected error of each method and the threshold are shown
     in the MD view (phantom runs) or in a view of their own.
+
+    ``layers`` (:class:`Layers`) says which overlays the live views show (``opacity``, if
+    given, replaces its opacity); ``image_size`` ``(width, height)`` fixes the views'
+    bounds to the image, so flow arrows pointing outside never shrink the frame.
     """
-    if not 0.0 <= opacity <= 1.0:
-        raise ValueError(f"opacity: expected a value in [0, 1], got {opacity}")
+    layers = layers or Layers()
+    if opacity is not None:
+        if not 0.0 <= opacity <= 1.0:
+            raise ValueError(f"opacity: expected a value in [0, 1], got {opacity}")
+        layers = Layers(**{**layers.__dict__, "opacity": float(opacity)})
+    opacity = layers.opacity
+    bounds = None
+    if image_size is not None:
+        w, h = image_size
+        bounds = rrb.VisualBounds2D(x_range=[-0.5, w - 0.5], y_range=[-0.5, h - 0.5])
     if confidence_unit not in (None, "mm", "px"):
         raise ValueError(f"confidence_unit: expected None, 'mm' or 'px', got {confidence_unit!r}")
     paths = [MethodPaths(m) for m in methods]
     seg = rr.SegmentationImage.from_fields(opacity=opacity).visualizer
     live_views = []
     for p in paths:
-        contents = [LIVE_IMAGE, p.roadmap, p.lost, p.low_confidence, f"{p.root}/points/**",
-                    f"{p.root}/flows/**", p.training_vascular, p.training_nonvascular]
-        overrides = {p.roadmap: seg()}
+        contents = [LIVE_IMAGE, p.roadmap, p.roadmap_outline, p.lost, p.low_confidence,
+                    f"{p.root}/points/**", f"{p.root}/flows/**", p.training_vascular,
+                    p.training_nonvascular]
+        overrides: dict = {path: rrb.EntityBehavior(visible=shown)
+                           for path, shown in layers.visibility(p).items()}
+        overrides[p.roadmap] = [seg(), rrb.EntityBehavior(visible=layers.style == "fill")]
         if has_truth:
             contents.append(LIVE_TRUTH)
-            overrides[LIVE_TRUTH] = seg()
+            overrides[LIVE_TRUTH] = [seg(), rrb.EntityBehavior(visible=layers.truth)]
         live_views.append(
             rrb.Spatial2DView(
-                name=f"live · {p.method}", origin="/", contents=contents, overrides=overrides
+                name=f"live · {p.method}", origin="/", contents=contents, overrides=overrides,
+                visual_bounds=bounds,
             )
         )
     reference = rrb.Spatial2DView(
         name="reference",
         origin="/",
         contents=[REFERENCE_IMAGE, REFERENCE_MASK, *(p.modelled for p in paths)],
-        overrides={REFERENCE_MASK: seg()},
+        overrides={REFERENCE_MASK: seg(),
+                   **{p.modelled: rrb.EntityBehavior(visible=layers.corners) for p in paths}},
+        visual_bounds=bounds,
     )
     tabs = rrb.Tabs(
         rrb.TextDocumentView(name="configuration", origin=RUN_INFO),

@@ -44,6 +44,7 @@ from mrc_viewer.entities import (
     RUN_INFO,
     SUMMARY,
     ClassId,
+    Layers,
     MethodPaths,
     annotation_context,
     confidence_threshold,
@@ -73,6 +74,15 @@ _TIER_CODE = {"": 0, "floor": 1, "affine": 2}
 _ACTIVE = threading.local()
 
 
+def _outline(mask: np.ndarray, class_id: int) -> rr.LineStrips2D:
+    """The contours of ``mask`` (H, W) bool as closed line strips, (x, y) pixel centres."""
+    contours, _ = cv2.findContours(mask.astype(np.uint8), cv2.RETR_LIST,
+                                   cv2.CHAIN_APPROX_SIMPLE)
+    strips = [np.vstack([c[:, 0], c[:1, 0]]).astype(np.float32) for c in contours if len(c) > 1]
+    return rr.LineStrips2D(strips, class_ids=[class_id] * len(strips), radii=rr.Radius.ui_points(
+        1.5), draw_order=1.5)
+
+
 class RecordingLogHandler(rr.LoggingHandler):
     """Python logging into one given recording, as ``TextLog`` rows at ``entity``.
 
@@ -82,9 +92,12 @@ class RecordingLogHandler(rr.LoggingHandler):
     another session's recording.
     """
 
-    def __init__(self, recording: rr.RecordingStream, entity: str = LOGS) -> None:
+    def __init__(self, recording: rr.RecordingStream, entity: str = LOGS,
+                 warnings: list[str] | None = None) -> None:
         super().__init__(entity)
         self._recording = recording
+        #: The messages of the warnings (and worse) it logged, for the app's page.
+        self.warnings: list[str] = [] if warnings is None else warnings
 
     def emit(self, record: logging.LogRecord) -> None:
         """Log ``record`` as a ``TextLog`` on the current frame."""
@@ -94,6 +107,8 @@ class RecordingLogHandler(rr.LoggingHandler):
             level = self.LVL2NAME.get(record.levelno) or rr.TextLogLevel(record.levelname)
             text = f"{record.name}: {record.getMessage()}"
             self._recording.log(self.path_prefix, rr.TextLog(text, level=level))
+            if record.levelno >= logging.WARNING:
+                self.warnings.append(record.getMessage())
         except Exception:  # a logging handler must never raise into the caller
             self.handleError(record)
 
@@ -262,11 +277,15 @@ class RecordingLogger:
 
     # ------------------------------------------------------------------ static content
 
-    def blueprint(self):
-        """The default blueprint of this recording (see :func:`make_blueprint`)."""
+    def blueprint(self, layers: Layers | None = None):
+        """The blueprint of this recording (see :func:`make_blueprint`): the default
+        layers at the logger's opacity, or ``layers``; the views bounded to the image."""
+        h, w = self.shape
         return make_blueprint(
-            self.methods, has_truth=self.has_truth, opacity=self.opacity, md_unit=self.md_unit,
+            self.methods, has_truth=self.has_truth,
+            opacity=self.opacity if layers is None else None, md_unit=self.md_unit,
             confidence_unit=None if self.confidence is None else self.confidence_unit,
+            layers=layers, image_size=(w, h),
         )
 
     @property
@@ -453,6 +472,7 @@ class RecordingLogger:
         low = (fallback_low or alarm) and not pred.lost
         if pred.lost:
             rec.log(p.roadmap, rr.Clear(recursive=False))
+            rec.log(p.roadmap_outline, rr.Clear(recursive=False))
             message = f"tracking lost: {pred.lost_reason or 'no confident roadmap'}"
             h, w = self.shape
             rec.log(p.lost, rr.Boxes2D(mins=[0.0, 0.0], sizes=[w - 1.0, h - 1.0],
@@ -463,6 +483,7 @@ class RecordingLogger:
             cls = ClassId.LOW_CONFIDENCE_ROADMAP if low else ClassId.ROADMAP
             seg = np.where(pred.mask, cls, 0).astype(np.uint8)
             rec.log(p.roadmap, rr.SegmentationImage(seg, draw_order=1.0))
+            rec.log(p.roadmap_outline, _outline(pred.mask, cls))
             if self._lost[method]:
                 rec.log(p.lost, rr.Clear(recursive=False))
         if low:
@@ -797,13 +818,15 @@ class RunRecorder:
             confidence=self.confidence, pixel_spacing_mm=spacing,
         )
         self.summary: RunSummary | None = None
+        #: The engine's warnings during :meth:`steps` (the app shows them on the page).
+        self.warnings: list[str] = []
 
     def _time(self, i: int) -> float | None:
         return None if self.times_s is None else float(self.times_s[i])
 
     def steps(self) -> Iterator[int | None]:
         """Run and log; yields None once every method is fitted, then each frame index."""
-        handler = RecordingLogHandler(self.recording)
+        handler = RecordingLogHandler(self.recording, warnings=self.warnings)
         handler.setLevel(logging.INFO)
         mrc_log = logging.getLogger("mrc")
         old_level = mrc_log.level

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 
 import cv2
@@ -82,6 +83,12 @@ def test_bad_file_gives_the_loader_message(tmp_path):
 
 def test_describe_error_of_unexpected_exception():
     assert cb.describe_error(RuntimeError("boom")).startswith("unexpected error (RuntimeError")
+
+
+def test_describe_error_shows_no_server_path():
+    text = cb.describe_error(InputError(
+        "/srv/app/mrc-sessions/0123abcd/input/run.dcm: folder holds 2 DICOM files; 1/2 ok"))
+    assert text == "run.dcm: folder holds 2 DICOM files; 1/2 ok"
 
 
 def test_path_traversal_rejected(tmp_path, phantom_dir):
@@ -177,6 +184,9 @@ def test_reference_and_contrast_range(tmp_path, phantom_dir):
     assert s.contrast_frames == (2, 3, 4, 5) and s.reference == 5
     with pytest.raises(InputError, match="at least 3"):
         cb.set_contrast_range(s, 4, 5)
+    with pytest.raises(InputError, match=r"first contrasted frame \(9\) is after the last"):
+        cb.set_contrast_range(s, 9, 3)  # never swapped silently
+    assert s.contrast_frames == (2, 3, 4, 5)
 
 
 def test_mask_threshold_component_toggle_and_autosave(tmp_path, phantom_dir):
@@ -279,13 +289,34 @@ def test_run_needs_a_mask_and_a_known_method(tmp_path, phantom_dir):
         next(cb.run_live(s))
 
 
-def test_build_config_defaults_are_the_paper():
-    assert cb.build_config() == cb.MRCConfig.paper()
+def test_build_config_default_is_the_robust_preset():
+    assert cb.build_config() == cb.MRCConfig.robust() == cb.MRCConfig.default()
+    assert cb.build_config("paper") == cb.MRCConfig.paper()
     cfg = cb.build_config("robust", rho_th=0.8, gof=False, vascular_corners=10)
     assert (cfg.rho_th, cfg.gof, cfg.max_vascular_corners, cfg.fb_max_error) == (
         0.8, False, 10, 1.0)
     with pytest.raises(MRCError, match="unknown preset"):
         cb.build_config("fast")
+
+
+def test_summary_shows_frames_and_engine_warnings(ran):
+    s, _ = ran
+    text = cb.run_summary(s)
+    live = np.flatnonzero(s.run.live)
+    assert f"live frames {live[0]}-{live[-1]}" in text and "no roadmap (lost): " in text
+    s.run = dataclasses.replace(s.run, warnings=("139 of 142 vascular corners will not be "
+                                                 "predicted",))
+    assert "**engine warning:** 139 of 142" in cb.run_summary(s)
+
+
+def test_flag_at_cursor(ran):
+    s, _ = ran
+    s.flags = set()
+    cb.set_cursor(s, 21.4)
+    assert cb.toggle_flag_at_cursor(s) == [21]
+    cb.set_cursor(s, 10_000)  # clamped to the last frame
+    assert s.cursor == s.n_frames - 1
+    s.flags = set()
 
 
 def test_score_flags_export_and_merge(ran, tmp_path, capsys):

@@ -23,7 +23,7 @@ import pytest
 
 from mrc.errors import InputError
 from mrc_viewer import app_session as cb
-from mrc_viewer.app import _CLICK_MODES, AppController
+from mrc_viewer.app import AppController
 from mrc_viewer.review import Review, load_review, save_review
 
 SEVERITY = 3.0
@@ -51,7 +51,8 @@ def shifted_run(shifted_dir, tmp_path_factory):
     s = cb.new_session(tmp_path_factory.mktemp("appconf"))
     cb.load_input(s, folder)
     mask_at_run = s.mask.copy()
-    list(cb.run_live(s, "mrc", cb.build_config()))
+    # the paper preset: the shift gives it errors over 1 mm (the robust default follows it)
+    list(cb.run_live(s, "mrc", cb.build_config("paper")))
     return s, stressed, mask_at_run
 
 
@@ -210,37 +211,45 @@ def _settled(s: cb.Session) -> None:
     s.gate = cb.ViewerEventGate(settle_s=0.0, seen=True)
 
 
-def test_default_mode_never_changes_reference_mask_or_flags(controller, shifted_run):
+def test_viewer_events_never_change_reference_mask_or_flags(controller, shifted_run):
     s, stressed, _ = shifted_run
     _settled(s)
     ref, mask, flags = s.reference, s.mask.copy(), set(s.flags)
     request = SimpleNamespace(session_hash=None)
-    mode = _CLICK_MODES[0]
-    outs = []
     s.playing = True
     for t in [*np.linspace(0, s.n_frames - 1, 25), float(s.contrast_frames[-1])]:
-        outs.append(controller.on_time(s, mode, _time_event(float(t)), request))
+        controller.on_time(s, _time_event(float(t)), request)
     s.playing = False
     for t in s.contrast_frames:  # scrubbing to whole frames, paused
-        outs.append(controller.on_time(s, mode, _time_event(float(t)), request))
+        controller.on_time(s, _time_event(float(t)), request)
     assert s.reference == ref and np.array_equal(s.mask, mask) and s.flags == flags
-    out = controller.on_time(s, mode, _time_event(float(stressed[0])), request)
+    out = controller.on_time(s, _time_event(float(stressed[0])), request)
     assert "LOW CONFIDENCE" in out[1]  # the status line shows the frame's alarm
+    assert out[2]["value"] == f"Use frame {stressed[0]} as the reference"  # the label says
+    assert s.cursor == stressed[0]
+    # an event of an earlier recording (a late one) does not even move the cursor
+    s.gate.recording_id = "current"
+    controller.on_time(s, _time_event(3.0, recording_id="an-earlier-one"), request)
+    assert s.cursor == stressed[0]
 
 
-def test_pick_mode_picks_one_reference_then_turns_itself_off(controller, tmp_path,
-                                                             phantom_dir):
+def test_buttons_use_the_cursor_frame_deliberately(controller, tmp_path, phantom_dir):
     s = cb.new_session(tmp_path)
     cb.load_input(s, phantom_dir)
-    _settled(s)
     request = SimpleNamespace(session_hash=None)
+    with pytest.warns(UserWarning, match="time cursor"):  # gr.Warning outside a page
+        out = controller.on_use_cursor(s, request)
+    assert "time cursor" in out[1]  # no cursor yet: says what to do
     target = next(f for f in s.contrast_frames if f != s.reference)
-    out = controller.on_time(s, _CLICK_MODES[1], _time_event(float(target)), request)
-    assert s.reference == target
-    assert out[-1]["value"] == _CLICK_MODES[0]  # the mode radio goes back to viewing
+    controller.on_time(s, _time_event(float(target)), request)
+    assert s.reference != target  # moving the cursor is not a pick
+    out = controller.on_use_cursor(s, request)
+    assert s.reference == target and out[2]["value"] == target
     live = next(f for f in range(s.n_frames) if f not in s.contrast_frames)
-    out = controller.on_time(s, _CLICK_MODES[1], _time_event(float(live)), request)
+    controller.on_time(s, _time_event(float(live)), request)
+    with pytest.warns(UserWarning, match="not a contrasted frame"):
+        out = controller.on_use_cursor(s, request)
     assert s.reference == target and "not a contrasted frame" in out[1]
-    s.playing = True  # a playback time between frames is never a pick
-    controller.on_time(s, _CLICK_MODES[1], _time_event(s.contrast_frames[0] + 0.4), request)
-    assert s.reference == target
+    with pytest.warns(UserWarning, match="run a method first"):
+        out = controller.on_flag_cursor(s, request)
+    assert "run a method first" in out[1] and not s.flags

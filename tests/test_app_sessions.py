@@ -167,3 +167,45 @@ def test_release_session_keeps_nothing_large(tmp_path, phantom_dir):
     assert all(getattr(s, name) is None for name in (
         "seq", "display", "truth", "phase", "fov_mask", "response", "mask", "run"))
     assert not s.workdir.exists()
+
+
+def test_a_reload_or_second_tab_reattaches(tmp_path, phantom_dir):
+    from types import SimpleNamespace
+
+    from mrc_viewer.app import AppController
+
+    registry = cb.SessionRegistry(tmp_path, ttl_s=60)
+    ctl = AppController(root=tmp_path, registry=registry, runs=cb.RunQueue())
+    first = ctl.on_attach(None, SimpleNamespace(session_hash="tab-1"))
+    s, saved = first[0], first[1]
+    assert saved == s.session_id and "new session" in first[2]
+    cb.load_input(s, phantom_dir)
+    list(cb.run_live(s, "mrc", cb.build_config()))
+    ctl.on_unload(SimpleNamespace(session_hash="tab-1"))  # the reload closes the tab
+    ctl.on_state_deleted(s)
+    again = ctl.on_attach(saved, SimpleNamespace(session_hash="tab-2"))
+    assert again[0] is s and again[1] == saved and s.workdir.is_dir()
+    assert s.seq.name in again[2] and "live frames" in again[-1]  # status and summary
+    shown = list(ctl.stream_attached(s, SimpleNamespace(session_hash="tab-2")))
+    assert shown == [s.run.recording.read_bytes()]  # the finished run, as written
+    assert s.gate.recording_id == s.run.recording_id == s.view.recording_id
+    registry.close(s, "idle for more than 1 min")
+    fresh = ctl.on_attach(saved, SimpleNamespace(session_hash="tab-3"))
+    assert fresh[0] is not s and "expired" in fresh[2]
+    assert ctl.on_attach("not-a-session", SimpleNamespace(session_hash="t"))[0] is not s
+
+
+def test_reattach_waits_for_a_run_in_progress(tmp_path, phantom_dir):
+    import threading
+
+    s = cb.new_session(tmp_path)
+    cb.load_input(s, phantom_dir)
+    s.running = True
+    out: list[bytes] = []
+    t = threading.Thread(target=lambda: out.extend(cb.reattach_recording(s, poll_s=0.05)))
+    t.start()
+    time.sleep(0.3)
+    assert t.is_alive() and not out  # nothing shown while the run goes on
+    s.running = False
+    t.join(30)
+    assert out  # then the viewer gets the sequence (no run finished here)

@@ -380,7 +380,7 @@ def test_dense_honours_locality_sigma(affine_seq):
     local = DenseFlowCompensator.fit(
         frames[:N_CONTRAST], 0, vessel, MRCConfig(locality_sigma_px=40.0)
     ).compensator
-    plain = DenseFlowCompensator.fit(frames[:N_CONTRAST], 0, vessel).compensator
+    plain = DenseFlowCompensator.fit(frames[:N_CONTRAST], 0, vessel, MRCConfig.paper()).compensator
     tr = local.training
     expected = fit_motion_model(
         tr.vascular_flows,

@@ -18,6 +18,7 @@ import rerun as rr
 
 from mrc.cli import main as mrc_main
 from mrc.confidence import ConfidencePolicy
+from mrc.config import MRCConfig
 from mrc.engine.compensator import Prediction, StageTimings
 from mrc.errors import InputError
 from mrc.pipeline import confidence_counts, confidence_policy, load_run, run_sequence, save_run
@@ -56,9 +57,11 @@ def shifted_dir(shifted, tmp_path_factory) -> Path:
 @pytest.fixture(scope="module")
 def shifted_run(shifted):
     ph, _ = shifted  # as the phantom folder gives it to the command lines
+    # The paper preset: the shift gives it errors over 1 mm that the alarm must catch; the
+    # robust preset (the default) follows the shift (expected 0.5-0.75 mm, not flagged).
     return run_sequence(ph.frames, reference=ph.reference, contrast_frames=ph.contrast_frames,
                         mask=ph.reference_mask, fov_mask=ph.fov_mask,
-                        pixel_spacing_mm=ph.pixel_spacing_mm)
+                        pixel_spacing_mm=ph.pixel_spacing_mm, config=MRCConfig.paper())
 
 
 def _cli(main, argv, capsys):
@@ -180,7 +183,8 @@ def test_compensate_flags_the_injected_shift_end_to_end(shifted, shifted_dir, tm
                                                         capsys):
     _, stressed = shifted
     out = tmp_path / "r.npz"
-    code, text, err = _cli(mrc_main, ["compensate", shifted_dir, "--out", out], capsys)
+    code, text, err = _cli(
+        mrc_main, ["compensate", shifted_dir, "--preset", "paper", "--out", out], capsys)
     assert code == 0, err
     run, _ = load_run(out)
     n = int(run.low_confidence[run.live_frames].sum())
@@ -201,7 +205,7 @@ def test_compensate_flags_the_injected_shift_end_to_end(shifted, shifted_dir, tm
 
 def test_compensate_threshold_and_no_confidence_flags(shifted_dir, tmp_path, capsys):
     out = tmp_path / "high.npz"
-    code, text, err = _cli(mrc_main, ["compensate", shifted_dir, "--out", out,
+    code, text, err = _cli(mrc_main, ["compensate", shifted_dir, "--preset", "paper", "--out", out,
                                       "--confidence-threshold-mm", "50"], capsys)
     assert code == 0, err
     assert "low-confidence" not in text and "refreshed" not in text
@@ -210,7 +214,7 @@ def test_compensate_threshold_and_no_confidence_flags(shifted_dir, tmp_path, cap
         assert np.isfinite(z["expected_error_mm"]).all()
 
     out = tmp_path / "off.npz"
-    code, text, err = _cli(mrc_main, ["compensate", shifted_dir, "--out", out,
+    code, text, err = _cli(mrc_main, ["compensate", shifted_dir, "--preset", "paper", "--out", out,
                                       "--no-confidence"], capsys)
     assert code == 0, err
     assert "low-confidence" not in text
@@ -227,7 +231,7 @@ def test_compensate_a_npy_without_spacing_flags_in_pixels(shifted, tmp_path, cap
 
     cv2.imwrite(str(mask), ph.reference_mask.astype(np.uint8) * 255)
     cf = f"{ph.contrast_frames[0]}-{ph.contrast_frames[-1]}"
-    base = ["compensate", npy, "--mask", mask, "--reference", ph.reference,
+    base = ["compensate", npy, "--preset", "paper", "--mask", mask, "--reference", ph.reference,
             "--contrast-frames", cf, "--fov", "none"]
     code, _, err = _cli(mrc_main, [*base, "--confidence-threshold-mm", "1",
                                    "--out", tmp_path / "x.npz"], capsys)
@@ -295,7 +299,8 @@ def test_recording_holds_the_expected_error_and_the_low_confidence_style(
     low = shifted_run.low_confidence
     n = int(low[shifted_run.live_frames].sum())
     out = tmp_path / "shift.rrd"
-    code, text, err = _cli(viewer_main, ["run", shifted_dir, "--save", out], capsys)
+    code, text, err = _cli(
+        viewer_main, ["run", shifted_dir, "--preset", "paper", "--save", out], capsys)
     assert code == 0, err
     assert f"{n} low-confidence (expected error > 1 mm)" in text
     assert "warning: mrc: " in text and "the roadmap should be refreshed" in text

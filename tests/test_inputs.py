@@ -52,7 +52,8 @@ def test_errors_name_the_parameter_not_a_flag(phantom_dir, kwargs, match):
 
 
 def test_build_config_and_truth_and_mask_round_trip(tmp_path, phantom_dir, small_phantom):
-    assert build_config() == MRCConfig.paper()
+    assert build_config() == MRCConfig.default() == MRCConfig.robust()
+    assert build_config("paper") == MRCConfig.paper()
     cfg = build_config("robust", rho_th=0.8, fallback=False, nonvascular_corners=50)
     assert (cfg.rho_th, cfg.fallback, cfg.max_nonvascular_corners) == (0.8, False, 50)
     assert cfg.fb_max_error == MRCConfig.robust().fb_max_error

@@ -1,0 +1,176 @@
+"""What the app's viewer shows, changed without touching a run's inputs or results.
+
+The layers of the live views (corners, flows, GOF-rejected points, training corners, the
+phantom's true vessels; the roadmap filled at an opacity or as its outline) are blueprint
+visibility: a toggle sends a new blueprint into the recording the viewer shows, and no
+logged data is deleted or changed. Window/level (a preset or a centre and width, and
+invert) changes only the 8-bit frames the viewer displays (``Session.display``): the
+sequence keeps its full bit depth and the engine tracks exactly what it tracked before
+(:mod:`mrc_viewer.display`). The re-windowed frames are logged again into the shown
+recording at the same frame times, so the viewer shows the newest rows; the ``.rrd`` file
+on disk keeps the window the run was recorded with.
+
+Convention: frame indices are positions in the whole sequence.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
+
+import numpy as np
+import rerun as rr
+import rerun.blueprint as rrb
+
+from mrc.errors import InputError
+from mrc_viewer.display import PRESETS as WINDOW_PRESETS
+from mrc_viewer.display import preset_window, window_level
+from mrc_viewer.entities import LIVE_IMAGE, REFERENCE_IMAGE, Layers, make_blueprint
+from mrc_viewer.sinks import APPLICATION_ID
+
+if TYPE_CHECKING:  # the session module imports this one
+    from mrc_viewer.app_session import Session
+
+__all__ = ["WINDOW_PRESETS", "ViewSettings", "set_layers", "set_window", "view_stream"]
+
+
+@dataclass
+class ViewSettings:
+    """One session's display settings (never an input of a run).
+
+    ``layers``: what the live views show (:class:`mrc_viewer.entities.Layers`);
+    ``preset`` the window/level preset (:data:`mrc_viewer.display.PRESETS`) or
+    ``"custom"`` with ``center`` and ``width`` in the sequence's grey levels; ``invert``
+    white vessels on black. ``recording_id`` and ``kind`` (``"preview"`` or ``"run"``)
+    name the recording the viewer shows.
+    """
+
+    layers: Layers = field(default_factory=Layers)
+    preset: str = "default"
+    center: float | None = None
+    width: float | None = None
+    invert: bool = False
+    recording_id: str = ""
+    kind: str = ""
+
+
+def _windowed(session: Session) -> np.ndarray:
+    """The sequence's frames through the session's window, (T, H, W) uint8."""
+    v = session.view
+    frames = session.seq.frames
+    if v.preset == "default" and not v.invert:
+        return session.seq.display_frames()
+    if v.preset == "custom":
+        center, width = v.center, v.width
+    else:
+        center, width = preset_window(frames, v.preset, file_window=session.seq.window)
+    return window_level(frames, center, width, invert=v.invert)
+
+
+def set_window(session: Session, preset: str, center: float | None = None,
+               width: float | None = None, *, invert: bool = False) -> str:
+    """Choose the display window; returns the status line. The data are not touched.
+
+    ``preset`` is one of :data:`mrc_viewer.display.PRESETS` or ``"custom"`` (then
+    ``center`` and ``width``, ``width >= 1``, in the sequence's grey levels).
+    """
+    session.require_loaded()
+    if preset != "custom" and preset not in WINDOW_PRESETS:
+        raise InputError(f"window: unknown preset {preset!r}; expected one of "
+                         f"{', '.join(WINDOW_PRESETS)} or custom")
+    if preset == "custom":
+        if center is None or width is None or not np.isfinite([center, width]).all() or (
+                width < 1):
+            raise InputError(f"window: a custom window needs a finite centre and a width of "
+                             f"at least 1, got centre {center}, width {width}")
+        center, width = float(center), float(width)
+    else:
+        center = width = None
+    old = dataclasses.replace(session.view)
+    session.view.preset, session.view.center, session.view.width = preset, center, width
+    session.view.invert = bool(invert)
+    try:
+        session.display = _windowed(session)
+    except Exception:
+        session.view = old
+        raise
+    c, w = (center, width) if preset == "custom" else preset_window(
+        session.seq.frames, preset if preset != "default" else "default",
+        file_window=session.seq.window)
+    return (f"display window {preset}: centre {c:g}, width {w:g}"
+            f"{', inverted' if invert else ''} (the frames the engine tracks are unchanged)")
+
+
+def set_layers(session: Session, **values) -> Layers:
+    """Change the layers shown (fields of :class:`~mrc_viewer.entities.Layers`)."""
+    try:
+        session.view.layers = Layers(**{**session.view.layers.__dict__, **values})
+    except (TypeError, ValueError) as exc:
+        raise InputError(f"layers: {exc}") from None
+    return session.view.layers
+
+
+def shown(session: Session, recording_id: str, kind: str) -> None:
+    """The viewer now shows ``recording_id`` (a ``"preview"`` or a ``"run"``)."""
+    session.view.recording_id, session.view.kind = recording_id, kind
+
+
+def run_blueprint(session: Session) -> rrb.Blueprint:
+    """The blueprint of the session's run recording with the session's layers."""
+    run = session.run
+    spacing = session.seq.pixel_spacing_mm
+    unit = "px" if spacing is None else "mm"
+    h, w = session.seq.frames.shape[1:]
+    bp = make_blueprint(run.methods, has_truth=session.truth is not None, md_unit=unit,
+                        confidence_unit=unit, layers=session.view.layers,
+                        image_size=(w, h))
+    if session.fps:
+        bp.time_panel = rrb.TimePanel(timeline="frame", fps=session.fps)
+    return bp
+
+
+def view_stream(session: Session, *, images: bool, chunk_frames: int = 16
+                ) -> Iterator[bytes]:
+    """Bytes for the viewer: the shown recording's new blueprint and (``images``) frames.
+
+    The bytes belong to the recording the viewer shows (same application and recording
+    id), so the viewer merges them into it: nothing logged before is removed. Nothing is
+    yielded when the viewer shows no recording of this session.
+    """
+    from mrc_viewer.app_session import _log_preview_blueprint, _send_blueprint
+
+    v = session.view
+    if not v.recording_id or not session.loaded:
+        return
+    rec = rr.RecordingStream(APPLICATION_ID, recording_id=v.recording_id)
+    stream = rec.binary_stream()
+    try:
+        if v.kind == "run" and session.run is not None:
+            _send_blueprint(rec, run_blueprint(session))
+        elif v.kind == "preview":
+            _log_preview_blueprint(session, rec)
+        if images:
+            import cv2
+
+            buf = cv2.imencode(".png", session.display[session.reference])[1]
+            rec.log(REFERENCE_IMAGE, rr.EncodedImage(contents=buf.tobytes(),
+                                                     media_type="image/png"), static=True)
+            times = session.seq.timestamps_ms()
+            for i in range(session.n_frames):
+                rec.set_time("frame", sequence=i)
+                if v.kind == "run" and times is not None:
+                    rec.set_time("time", duration=float(times[i]) / 1e3)
+                rec.log(LIVE_IMAGE, rr.Image(session.display[i]).compress(jpeg_quality=85))
+                if (i + 1) % chunk_frames == 0 and (data := stream.read()):
+                    yield data
+        rec.flush()
+        rec.disconnect()  # the stream's last bytes (its end) come after the disconnect
+        if data := stream.read():
+            yield data
+    finally:
+        rec.disconnect()
+        from rerun import bindings
+
+        bindings.flush_and_cleanup_orphaned_recordings()

@@ -1,0 +1,138 @@
+"""The app's display settings (mrc_viewer.app_view): layers and window/level change what the
+viewer shows, never the run's inputs or results; their bytes go into the shown recording."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import rerun as rr
+
+from mrc.errors import InputError
+from mrc_viewer import app_session as cb
+from mrc_viewer import app_view
+from mrc_viewer.entities import LIVE_IMAGE, Layers, MethodPaths, make_blueprint
+
+
+@pytest.fixture(scope="module")
+def ran(tmp_path_factory, phantom_dir):
+    s = cb.new_session(tmp_path_factory.mktemp("appview"))
+    cb.load_input(s, phantom_dir)
+    list(cb.run_live(s, "mrc", cb.build_config()))
+    return s
+
+
+def _read(tmp_path, chunks: list[bytes]):
+    """Recording ids, data chunks and blueprint chunks of streamed bytes.
+
+    Each piece a stream yields is a complete RRD stream of its own (the viewer takes them
+    one by one); rerun's file reader does not take them concatenated, so each is read.
+    """
+    ids, data, blueprint = set(), [], []
+    for k, piece in enumerate(chunks):
+        path = tmp_path / f"piece{k}.rrd"
+        path.write_bytes(piece)
+        reader = rr.chunk.RrdReader(path)
+        ids |= {r.recording_id for r in reader.recordings()}
+        data += list(reader.stream())
+        blueprint += [c for store in reader.blueprints() for c in reader.stream(store=store)]
+    return ids, data, blueprint
+
+
+def test_layers_default_hide_corners_flows_and_gof():
+    p = MethodPaths("mrc")
+    vis = Layers().visibility(p)
+    assert vis[p.roadmap] and not vis[p.roadmap_outline]
+    assert not any(vis[e] for e in (p.vascular, p.nonvascular, p.gof_rejected,
+                                    p.vascular_flow, p.nonvascular_flow, p.training_vascular))
+    out = Layers(style="outline", corners=True).visibility(p)
+    assert out[p.roadmap_outline] and not out[p.roadmap] and out[p.vascular]
+    with pytest.raises(ValueError, match="style"):
+        Layers(style="dots")
+    with pytest.raises(ValueError, match="opacity"):
+        make_blueprint(["mrc"], has_truth=False, opacity=1.5)
+
+
+def test_window_changes_the_display_not_the_data(ran):
+    s = ran
+    frames = s.seq.frames.copy()
+    before = s.display.copy()
+    masks = s.run.masks.copy()
+    text = app_view.set_window(s, "contrast")
+    assert "contrast" in text and "unchanged" in text
+    assert not np.array_equal(s.display, before)
+    np.testing.assert_array_equal(s.seq.frames, frames)  # full bit depth kept
+    np.testing.assert_array_equal(s.run.masks, masks)
+    app_view.set_window(s, "custom", 120.0, 60.0, invert=True)
+    inverted = s.display.copy()
+    app_view.set_window(s, "custom", 120.0, 60.0)
+    np.testing.assert_array_equal(inverted.astype(int), 255 - s.display.astype(int))
+    with pytest.raises(InputError, match="width of at least 1"):
+        app_view.set_window(s, "custom", 120.0, 0.0)
+    with pytest.raises(InputError, match="unknown preset"):
+        app_view.set_window(s, "bone")
+    assert s.view.preset == "custom" and s.view.width == 60.0  # a refused change left it
+    app_view.set_window(s, "default")
+    np.testing.assert_array_equal(s.display, before)
+
+
+def test_view_stream_goes_into_the_shown_recording(ran, tmp_path):
+    s = ran
+    assert s.view.kind == "run" and s.view.recording_id == s.run.recording_id
+    app_view.set_layers(s, corners=True, style="outline", opacity=0.8)
+    ids, data, blueprint = _read(tmp_path, list(app_view.view_stream(s, images=False)))
+    assert ids == {s.run.recording_id}
+    assert blueprint and not [c for c in data if c.entity_path == LIVE_IMAGE]
+    text = repr([c.to_record_batch().to_pylist() for c in blueprint])
+    assert "roadmap_outline" in text
+    ids, data, _ = _read(tmp_path, list(app_view.view_stream(s, images=True)))
+    assert ids == {s.run.recording_id}
+    frames = sorted(f for c in data if c.entity_path == LIVE_IMAGE and not c.is_static
+                    for f in c.to_record_batch().column("frame").to_pylist())
+    assert frames == list(range(s.n_frames))
+    with pytest.raises(InputError, match="layers"):
+        app_view.set_layers(s, opacity=3.0)
+    assert s.view.layers.opacity == 0.8
+
+
+def test_run_recording_has_the_roadmap_outline(ran):
+    s = ran
+    p = MethodPaths("mrc")
+    reader = rr.chunk.RrdReader(s.run.recording)
+    outline = [c for c in reader.stream() if c.entity_path == p.roadmap_outline
+               and not c.is_static]
+    assert outline
+    rows = [r for c in outline for r in c.to_record_batch().to_pylist()]
+    assert any(any(k.endswith("strips") and v for k, v in r.items()) for r in rows)
+
+
+def test_nothing_streams_without_a_shown_recording(tmp_path, phantom_dir):
+    s = cb.new_session(tmp_path)
+    cb.load_input(s, phantom_dir)
+    assert list(app_view.view_stream(s, images=True)) == []
+
+
+def test_side_by_side_run_and_media_export(tmp_path, phantom_dir):
+    import cv2
+
+    s = cb.new_session(tmp_path)
+    cb.load_input(s, phantom_dir)
+    list(cb.run_live(s, "mrc", cb.build_config(), compare=("static", "mrc")))
+    assert s.run.methods == ("mrc", "static") and set(s.run.results) == {"mrc", "static"}
+    assert "side by side: **static**" in cb.run_summary(s)
+    entities = {c.entity_path for c in rr.chunk.RrdReader(s.run.recording).stream()}
+    assert {MethodPaths(m).roadmap for m in ("mrc", "static")} <= entities
+    app_view.set_layers(s, style="outline")
+    files = cb.export_media(s, out_dir=tmp_path / "recordings")
+    mp4 = [f for f in files if f.suffix == ".mp4"]
+    pngs = [f for f in files if f.suffix == ".png"]
+    assert len(mp4) == 1 and len(pngs) == s.n_frames
+    h, w = s.seq.frames.shape[1:]
+    first = cv2.imread(str(pngs[0]))
+    assert first.shape[0] == h and first.shape[1] > 2 * w  # two methods, tiled
+    cap = cv2.VideoCapture(str(mp4[0]))
+    try:
+        assert int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) == s.n_frames
+    finally:
+        cap.release()
+    with pytest.raises(InputError, match="PNG frames, an MP4 cine or both"):
+        cb.export_media(s, png=False, mp4=False)
