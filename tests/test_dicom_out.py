@@ -287,7 +287,7 @@ def test_export_dicom_errors_are_one_line(xa_run, tmp_path, capsys) -> None:
     cases = [
         (["--source", str(rca)], r"masks: shape \(12, 512, 512\) does not match the source "
                                  r"\(96 frames of 512x512\); give the source"),
-        (["--source", str(tmp_path / "nope.dcm")], "source not found or not a file"),
+        (["--source", str(tmp_path / "nope.dcm")], "source not found, or a folder without"),
         (["--source", str(run)], "not a readable DICOM file"),
         (["--source", str(rca), "--review", str(run)], "cannot read the review"),
     ]
@@ -299,3 +299,55 @@ def test_export_dicom_errors_are_one_line(xa_run, tmp_path, capsys) -> None:
         err = capsys.readouterr().err
         assert code == 1 and err.count("\n") == 1 and "Traceback" not in err, err
         assert re.search(match, err), err
+
+
+def _single_frame_series(folder, n: int = 6):
+    """A folder of single-frame XA instances (uncompressed), named against their order."""
+    from pydicom.uid import ExplicitVRLittleEndian, generate_uid
+
+    folder.mkdir()
+    series, study = generate_uid(), generate_uid()
+    frames = np.random.default_rng(1).integers(0, 255, (n, 64, 80), dtype=np.uint8)
+    for i in range(n):
+        ds = Dataset()
+        ds.file_meta = pydicom.dataset.FileMetaDataset()
+        ds.file_meta.TransferSyntaxUID = ExplicitVRLittleEndian
+        ds.SOPClassUID = "1.2.840.10008.5.1.4.1.1.12.1"
+        ds.SOPInstanceUID = generate_uid()
+        ds.file_meta.MediaStorageSOPClassUID = ds.SOPClassUID
+        ds.file_meta.MediaStorageSOPInstanceUID = ds.SOPInstanceUID
+        ds.StudyInstanceUID, ds.SeriesInstanceUID = study, series
+        ds.PatientName, ds.PatientID, ds.Modality = "Doe^Jane", "ID-7788", "XA"
+        ds.InstanceNumber = i + 1
+        ds.Rows, ds.Columns = frames.shape[1:]
+        ds.SamplesPerPixel, ds.PhotometricInterpretation = 1, "MONOCHROME2"
+        ds.BitsAllocated, ds.BitsStored, ds.HighBit, ds.PixelRepresentation = 8, 8, 7, 0
+        ds.PixelData = frames[i].tobytes()
+        ds.save_as(folder / f"img{n - i:02d}.dcm", enforce_file_format=True)
+    return frames
+
+
+def test_series_of_single_frame_instances(tmp_path) -> None:
+    from mrc.pacs.dicom_out import export_masks, read_source_datasets
+
+    folder = tmp_path / "series"
+    frames = _single_frame_series(folder)
+    sources = read_source_datasets(folder)
+    assert [int(d.InstanceNumber) for d in sources] == list(range(1, 7))  # frame order
+    masks = frames > 200
+    seg = build_segmentation(sources, masks, keep_identifiers=True)
+    refs = [item.DerivationImageSequence[0].SourceImageSequence[0].ReferencedSOPInstanceUID
+            for item in seg.PerFrameFunctionalGroupsSequence]
+    assert refs == [d.SOPInstanceUID for d in sources]
+    assert len(seg.ReferencedSeriesSequence[0].ReferencedInstanceSequence) == 6
+    np.testing.assert_array_equal(read_segmentation_masks(seg), masks)
+    result = export_masks(masks, folder, tmp_path / "out", secondary_capture=True,
+                          review=REVIEW)
+    assert result.deidentified and len(result.paths) == 3
+    for path in result.paths:
+        text = path.read_bytes()
+        assert b"ID-7788" not in text and b"Doe" not in text
+        for d in sources:
+            assert d.SOPInstanceUID.encode() not in text
+    with pytest.raises(InputError, match=r"does not match the source \(6 single-frame"):
+        build_segmentation(sources, masks[:5])

@@ -28,7 +28,7 @@ import copy
 import logging
 import os
 import re
-from collections.abc import Callable, Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
@@ -51,7 +51,7 @@ __all__ = [
     "export_dicom",
     "export_masks",
     "read_segmentation_masks",
-    "read_source_dataset",
+    "read_source_datasets",
 ]
 
 LOGGER = logging.getLogger("mrc.pacs")
@@ -104,51 +104,73 @@ def _quiet() -> Iterator[None]:
 # --------------------------------------------------------------------------- source
 
 
-def read_source_dataset(source: str | os.PathLike, *, timeout_s: float | None = None) -> Dataset:
-    """The header of the run's source DICOM (a file, or a ``dicomweb:`` series), no pixels.
-
-    Raises
-    ------
-    SequenceError
-        Not a DICOM XA/RF image, a series of several instances (export needs the one
-        multi-frame instance), unreadable.
-    """
+def _source_files(source: str | os.PathLike, timeout_s: float | None) -> tuple[list[Path], str]:
     text = str(source)
     if text.strip().lower().startswith("dicomweb:"):
         from mrc.pacs.dicomweb import parse_address, retrieve_series
 
         address = parse_address(text)
-        files = retrieve_series(address, timeout_s=timeout_s)
-        shown = address.redacted()
-    else:
-        path = Path(source)
-        files = [path] if path.is_file() else []
-        shown = str(path)
-        if not files:
+        return retrieve_series(address, timeout_s=timeout_s), address.redacted()
+    path = Path(source)
+    if path.is_file():
+        return [path], str(path)
+    if path.is_dir():
+        from mrc.io.dicom import _is_dicom_file
+
+        files = sorted(
+            p for p in path.iterdir()
+            if p.is_file() and not p.name.startswith(".") and p.name.upper() != "DICOMDIR"
+            and _is_dicom_file(p)
+        )
+        if files:
+            return files, str(path)
+    raise SequenceError(
+        f"{path}: source not found, or a folder without DICOM files; give the DICOM file, "
+        "folder (or the dicomweb: address) the run was computed from"
+    )
+
+
+def read_source_datasets(
+    source: str | os.PathLike, *, timeout_s: float | None = None
+) -> list[Dataset]:
+    """The headers of the run's source DICOM, in frame order, without pixels.
+
+    A multi-frame file gives one dataset; a folder (or a ``dicomweb:`` series) of
+    single-frame instances gives one per frame, ordered as :func:`mrc.io.load_sequence`
+    orders them (Instance Number, then time, then name).
+
+    Raises
+    ------
+    SequenceError
+        Not DICOM, not an XA/RF image, unreadable.
+    """
+    files, shown = _source_files(source, timeout_s)
+    if len(files) > 1:
+        from mrc.io.dicom import read_dicom_series
+
+        _, files = read_dicom_series(files)  # the loader's frame order
+    datasets = []
+    for path in files:
+        try:
+            with _quiet():
+                ds = pydicom.dcmread(path, stop_before_pixels=True)
+        except Exception as exc:  # pydicom raises many kinds on damaged files
             raise SequenceError(
-                f"{shown}: source not found or not a file; give the DICOM file (or the "
-                "dicomweb: address) the run was computed from"
+                f"{shown}: not a readable DICOM file ({type(exc).__name__}); give the DICOM "
+                "file the run was computed from"
+            ) from exc
+        sop_class = str(ds.get("SOPClassUID", ""))
+        if sop_class not in _PROJECTION_SOP_CLASSES:
+            raise SequenceError(
+                f"{shown}: (0008,0016) SOPClassUID is {sop_class or 'missing'}, expected an "
+                "X-Ray Angiographic or Radiofluoroscopic image; give the run's DICOM source"
             )
-    if len(files) != 1:
-        raise SequenceError(
-            f"{shown}: {len(files)} instances; DICOM export needs the run's one multi-frame "
-            "XA/RF instance"
-        )
-    try:
-        with _quiet():
-            ds = pydicom.dcmread(files[0], stop_before_pixels=True)
-    except Exception as exc:  # pydicom raises many kinds on damaged files
-        raise SequenceError(
-            f"{shown}: not a readable DICOM file ({type(exc).__name__}); give the DICOM file "
-            "the run was computed from"
-        ) from exc
-    sop_class = str(ds.get("SOPClassUID", ""))
-    if sop_class not in _PROJECTION_SOP_CLASSES:
-        raise SequenceError(
-            f"{shown}: (0008,0016) SOPClassUID is {sop_class or 'missing'}, expected an "
-            "X-Ray Angiographic or Radiofluoroscopic image; give the run's DICOM source"
-        )
-    return ds
+        datasets.append(ds)
+    return datasets
+
+
+def _as_list(source: Dataset | Sequence[Dataset]) -> list[Dataset]:
+    return [source] if isinstance(source, Dataset) else list(source)
 
 
 def _source_for_export(ds: Dataset, keep_identifiers: bool, uids: UIDMap) -> Dataset:
@@ -182,15 +204,33 @@ def _n_frames(ds: Dataset) -> int:
         return 1
 
 
-def _check_masks(masks: np.ndarray, ds: Dataset) -> np.ndarray:
+def _check_masks(masks: np.ndarray, sources: list[Dataset]) -> np.ndarray:
     masks = np.asarray(masks)
-    rows, cols, n = int(ds.Rows), int(ds.Columns), _n_frames(ds)
+    first = sources[0]
+    rows, cols = int(first.Rows), int(first.Columns)
+    if len(sources) == 1:
+        n, what = _n_frames(first), "frames"
+    else:
+        n, what = len(sources), "single-frame instances"
+        if any(_n_frames(d) != 1 or (int(d.Rows), int(d.Columns)) != (rows, cols)
+               for d in sources):
+            raise InputError(
+                f"source: {len(sources)} instances that are not all single frames of "
+                f"{rows}x{cols}; give the run's one multi-frame instance or its series"
+            )
     if masks.ndim != 3 or masks.shape != (n, rows, cols):
         raise InputError(
-            f"masks: shape {masks.shape} does not match the source ({n} frames of "
+            f"masks: shape {masks.shape} does not match the source ({n} {what} of "
             f"{rows}x{cols}); give the source the run was computed from"
         )
     return masks.astype(bool, copy=False)
+
+
+def _reference(ds: Dataset) -> Dataset:
+    ref = Dataset()
+    ref.ReferencedSOPClassUID = ds.SOPClassUID
+    ref.ReferencedSOPInstanceUID = ds.SOPInstanceUID
+    return ref
 
 
 def _plain(ds: Dataset) -> Dataset:
@@ -221,8 +261,9 @@ def build_segmentation(
 
     Parameters
     ----------
-    source : pydicom.dataset.Dataset
-        The source XA/RF instance (header only is enough); not modified.
+    source : pydicom.dataset.Dataset or list of them
+        The source XA/RF instance (header only is enough), or the T single-frame instances
+        of the series in frame order (:func:`read_source_datasets`); not modified.
     masks : ndarray, shape (T, H, W), bool or uint8
         The roadmap of every frame (``OUT.npz["masks"]``), T the source's NumberOfFrames.
     pixel_spacing_mm : float, optional
@@ -245,11 +286,12 @@ def build_segmentation(
     import highdicom as hd
 
     uids = uids if uids is not None else UIDMap()
-    masks = _check_masks(masks, source)
+    sources = _as_list(source)
+    masks = _check_masks(masks, sources)
     with _quiet():
-        src = _source_for_export(source, keep_identifiers, uids)
+        srcs = [_source_for_export(d, keep_identifiers, uids) for d in sources]
     n, rows, cols = masks.shape
-    one = copy.deepcopy(src)
+    one = copy.deepcopy(srcs[0])
     one.NumberOfFrames = 1
     measures = Dataset()
     measures.PixelSpacing = [pixel_spacing_mm or 1.0] * 2
@@ -303,13 +345,23 @@ def build_segmentation(
         for i in range(n):
             item = copy.deepcopy(template)
             ref = item.DerivationImageSequence[0].SourceImageSequence[0]
-            ref.ReferencedFrameNumber = i + 1
+            if len(srcs) == 1:
+                ref.ReferencedFrameNumber = i + 1
+            else:  # frame i of the run is instance i of the series
+                ref.ReferencedSOPClassUID = srcs[i].SOPClassUID
+                ref.ReferencedSOPInstanceUID = srcs[i].SOPInstanceUID
+                if "NumberOfFrames" in srcs[i]:
+                    ref.ReferencedFrameNumber = 1
             content = item.FrameContentSequence[0]
             content.DimensionIndexValues = [1, i + 1]
             content.TemporalPositionIndex = i + 1
             items.append(item)
         seg.PerFrameFunctionalGroupsSequence = DicomSequence(items)
         seg.NumberOfFrames = n
+        if len(srcs) > 1:
+            seg.SourceImageSequence = DicomSequence([_reference(d) for d in srcs])
+            seg.ReferencedSeriesSequence[0].ReferencedInstanceSequence = DicomSequence(
+                [_reference(d) for d in srcs])
         packed = np.packbits(masks.reshape(-1), bitorder="little").tobytes()
         seg.PixelData = packed + (b"\x00" if len(packed) % 2 else b"")
         if not keep_identifiers:
@@ -320,14 +372,18 @@ def build_segmentation(
 def read_segmentation_masks(seg: Dataset | str | os.PathLike) -> np.ndarray:
     """The (T, H, W) bool roadmap of a SEG written by :func:`build_segmentation`.
 
-    Frames are put in source-frame order by their Referenced Frame Number.
+    Frames are put in source-frame order by their Temporal Position Index (else their
+    Referenced Frame Number).
     """
     ds = seg if isinstance(seg, Dataset) else pydicom.dcmread(seg)
     n, rows, cols = _n_frames(ds), int(ds.Rows), int(ds.Columns)
     bits = np.unpackbits(np.frombuffer(ds.PixelData, np.uint8), bitorder="little")
     frames = bits[: n * rows * cols].reshape(n, rows, cols).astype(bool)
     order = [
-        int(item.DerivationImageSequence[0].SourceImageSequence[0].ReferencedFrameNumber) - 1
+        int(item.FrameContentSequence[0].TemporalPositionIndex) - 1
+        if "TemporalPositionIndex" in item.FrameContentSequence[0]
+        else int(item.DerivationImageSequence[0].SourceImageSequence[0].ReferencedFrameNumber)
+        - 1
         for item in ds.PerFrameFunctionalGroupsSequence
     ]
     out = np.zeros_like(frames)
@@ -367,7 +423,7 @@ def _new_instance(src: Dataset, sop_class: str, series_number: int, modality: st
 
 
 def build_secondary_capture(
-    source: Dataset,
+    source: Dataset | Sequence[Dataset],
     frames: np.ndarray,
     masks: np.ndarray,
     *,
@@ -381,8 +437,9 @@ def build_secondary_capture(
 
     Parameters
     ----------
-    source : pydicom.dataset.Dataset
-        The source instance (header); not modified.
+    source : pydicom.dataset.Dataset or list of them
+        The source instance (header), or the series' single-frame instances in frame
+        order; not modified.
     frames : ndarray, shape (T, H, W), uint8
         Display frames (e.g. :func:`mrc.io.sequence.to_display_uint8`).
     masks : ndarray, shape (T, H, W)
@@ -391,15 +448,16 @@ def build_secondary_capture(
         The overlay's RGB colour and blending weight.
     """
     uids = uids if uids is not None else UIDMap()
-    masks = _check_masks(masks, source)
+    sources = _as_list(source)
+    masks = _check_masks(masks, sources)
     frames = np.asarray(frames)
     if frames.shape != masks.shape or frames.dtype != np.uint8:
         raise InputError(
             f"frames: expected uint8 of shape {masks.shape}, got {frames.dtype} {frames.shape}"
         )
     with _quiet():
-        src = _source_for_export(source, keep_identifiers, uids)
-        ds = _new_instance(src, _MF_TRUE_COLOR_SC, series_number, "OT")
+        srcs = [_source_for_export(d, keep_identifiers, uids) for d in sources]
+        ds = _new_instance(srcs[0], _MF_TRUE_COLOR_SC, series_number, "OT")
         # One 256-entry table per channel: the blend of every grey level with the colour.
         levels = np.arange(256, dtype=np.float64)
         rgb = np.empty((*frames.shape, 3), np.uint8)
@@ -416,13 +474,10 @@ def build_secondary_capture(
         ds.Rows, ds.Columns = int(masks.shape[1]), int(masks.shape[2])
         ds.BitsAllocated, ds.BitsStored, ds.HighBit, ds.PixelRepresentation = 8, 8, 7, 0
         ds.NumberOfFrames = int(masks.shape[0])
-        frame_time = source.get("FrameTime")
+        frame_time = sources[0].get("FrameTime")
         ds.FrameTime = frame_time if frame_time else 33.0
         ds.FrameIncrementPointer = _FRAME_TIME
-        ref = Dataset()
-        ref.ReferencedSOPClassUID = src.SOPClassUID
-        ref.ReferencedSOPInstanceUID = src.SOPInstanceUID
-        ds.SourceImageSequence = DicomSequence([ref])
+        ds.SourceImageSequence = DicomSequence([_reference(d) for d in srcs])
         ds.PixelData = rgb.tobytes()
         if not keep_identifiers:
             mark_deidentified(ds)
@@ -452,7 +507,7 @@ def _scrub(text: str, source: Dataset) -> str:
 
 
 def build_review_sr(
-    source: Dataset,
+    source: Dataset | Sequence[Dataset],
     review: Any,
     *,
     segmentation: Dataset | None = None,
@@ -464,8 +519,8 @@ def build_review_sr(
 
     Parameters
     ----------
-    source : pydicom.dataset.Dataset
-        The source instance (header); not modified.
+    source : pydicom.dataset.Dataset or list of them
+        The source instance (header), or the series' instances; not modified.
     review : mrc_viewer.review.Review or mapping
         ``reviewer``, ``grade`` (0-5), ``comment``, ``flagged_frames`` (0-based) and
         ``method`` are read.
@@ -489,12 +544,13 @@ def build_review_sr(
         raise InputError(f"review grade: expected 0..5, got {grade:g}")
     comment = str(_review_field(review, "comment", "") or "")
     if not keep_identifiers:
-        comment = _scrub(comment, source)
+        comment = _scrub(comment, _as_list(source)[0])
     flagged = [int(f) for f in _review_field(review, "flagged_frames", []) or []]
     reviewer = str(_review_field(review, "reviewer", "") or "").strip() or "unknown"
     method = str(_review_field(review, "method", "") or "mrc")
+    sources = _as_list(source)
     with _quiet():
-        src = _source_for_export(source, keep_identifiers, uids)
+        srcs = [_source_for_export(d, keep_identifiers, uids) for d in sources]
         items = [
             hd.sr.PnameContentItem(name=_code("observer"), value=reviewer.replace(" ", "^"),
                                    relationship_type=Rel.HAS_OBS_CONTEXT),
@@ -507,16 +563,16 @@ def build_review_sr(
                 value=", ".join(str(f + 1) for f in flagged) or "none",
                 relationship_type=Rel.CONTAINS,
             ),
-            hd.sr.ImageContentItem(
+            *(hd.sr.ImageContentItem(
                 name=_code("source"), referenced_sop_class_uid=src.SOPClassUID,
                 referenced_sop_instance_uid=src.SOPInstanceUID,
                 relationship_type=Rel.CONTAINS,
-            ),
+            ) for src in srcs),
         ]
         if comment:
             items.insert(2, hd.sr.TextContentItem(name=_code("comment"), value=comment,
                                                   relationship_type=Rel.CONTAINS))
-        evidence = [src]
+        evidence = list(srcs)
         if segmentation is not None:
             items.append(hd.sr.ImageContentItem(
                 name=_code("seg"), referenced_sop_class_uid=segmentation.SOPClassUID,
@@ -695,7 +751,7 @@ def _export(masks, spacing, source, out: Path, *, keep_identifiers: bool, review
             secondary_capture: bool, stow_url: str | None, uid_salt: str | None,
             say: Callable[[str], None]) -> ExportResult:
     review_doc = review
-    ds = read_source_dataset(source)
+    ds = read_source_datasets(source)
     uids = UIDMap(salt=uid_salt) if uid_salt else UIDMap()
     masks = np.asarray(masks)
     seg = build_segmentation(ds, masks, pixel_spacing_mm=spacing,
