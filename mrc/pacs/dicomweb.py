@@ -198,7 +198,12 @@ def _check_base_url(url: str) -> str:
 
 def _timeout_s(timeout_s: float | None) -> float:
     if timeout_s is not None:
-        value = float(timeout_s)
+        try:
+            value = float(timeout_s)
+        except (TypeError, ValueError):
+            raise PacsError(
+                f"timeout: expected a number of seconds, got {timeout_s!r}"
+            ) from None
     else:
         text = os.environ.get("MRC_DICOMWEB_TIMEOUT", "")
         try:
@@ -223,7 +228,7 @@ def _session(base_url: str):
         session.headers["Authorization"] = f"Bearer {token}"
     elif user:
         session.auth = (user, os.environ.get("MRC_DICOMWEB_PASSWORD", ""))
-    session.trust_env = False  # no proxy from the environment for a hospital-local server
+    # trust_env stays on: REQUESTS_CA_BUNDLE (a hospital CA), HTTPS_PROXY and NO_PROXY apply.
     return session
 
 
@@ -276,6 +281,11 @@ def _http_error(exc: BaseException, base_url: str, what: str, timeout_s: float) 
         return PacsError(
             f"{base_url}: no answer to the {what} within {timeout_s:g} s; check the server, "
             "or raise MRC_DICOMWEB_TIMEOUT"
+        )
+    if isinstance(exc, requests.exceptions.SSLError):
+        return PacsError(
+            f"{base_url}: the server's TLS certificate is not trusted ({what}); set "
+            "REQUESTS_CA_BUNDLE to the hospital's CA bundle, or check the URL"
         )
     if isinstance(exc, requests.exceptions.ConnectionError):
         return PacsError(
