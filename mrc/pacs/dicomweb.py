@@ -401,7 +401,9 @@ def find_series(
     )
     modalities = tuple(m.strip().upper() for m in modalities if m and m.strip())
     date = _check_date(study_date)
-    fields = ["NumberOfFrames", "NumberOfSeriesRelatedInstances", *_IDENTIFYING_FIELDS]
+    fields = ["NumberOfFrames", "NumberOfSeriesRelatedInstances"]
+    if keep_identifiers:  # asked for only when they will be shown
+        fields += list(_IDENTIFYING_FIELDS)
     found: list[SeriesInfo] = []
     for mod in modalities:
         filters: dict[str, Any] = {"Modality": mod}
