@@ -288,3 +288,11 @@ def test_round_trip_compensate_stow_retrieve(orthanc, cache, tmp_path, capsys,
     assert str(sr.PatientName) == str(source.PatientName)
     grades = [it for it in sr.ContentSequence if it.ValueType == "NUM"]
     assert float(grades[0].MeasuredValueSequence[0].NumericValue) == 4.0
+
+
+def test_unwritable_cache_is_one_clear_line(orthanc, tmp_path, monkeypatch) -> None:
+    blocker = tmp_path / "file"
+    blocker.write_text("not a folder")
+    monkeypatch.setenv("MRC_DICOMWEB_CACHE", str(blocker))
+    with pytest.raises(PacsError, match=r"cannot write the DICOMweb cache .* MRC_DICOMWEB_CACHE"):
+        load_sequence(_series(orthanc, 12).spec)

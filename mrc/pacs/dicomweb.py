@@ -640,9 +640,12 @@ def retrieve_series(
     root = Path(cache_dir) if cache_dir is not None else default_cache_dir()
     folder = root / _key(address.base_url, address.study_uid, address.series_uid)
     try:
-        folder.mkdir(parents=True, exist_ok=True)
-        os.chmod(root, 0o700)
-        os.chmod(folder, 0o700)
+        # Only the user may read the cached instances (they hold the identifiers); a cache
+        # root the user chose keeps its own mode.
+        root.mkdir(parents=True, exist_ok=True, mode=0o700)
+        folder.mkdir(exist_ok=True, mode=0o700)
+        if not os.access(folder, os.W_OK):
+            raise PermissionError(13, "not writable")
     except OSError as exc:
         raise PacsError(
             f"{root}: cannot write the DICOMweb cache ({exc.strerror or exc}); set "
