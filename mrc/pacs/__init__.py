@@ -1,4 +1,4 @@
-"""PACS access and DICOM out (issue 15).
+"""PACS access and DICOM out (issue 15; docs/PACS.md).
 
 - :mod:`mrc.pacs.dicomweb`: query (QIDO-RS), retrieve (WADO-RS, cached) and store
   (STOW-RS) over DICOMweb; ``dicomweb:`` addresses for :func:`mrc.io.load_sequence`.
@@ -10,10 +10,21 @@
 
 from __future__ import annotations
 
+from mrc.pacs.dicom_out import (
+    ExportResult,
+    build_review_sr,
+    build_secondary_capture,
+    build_segmentation,
+    export_dicom,
+    export_masks,
+    read_segmentation_masks,
+    read_source_datasets,
+)
 from mrc.pacs.dicomweb import (
     DicomwebAddress,
     PacsError,
     SeriesInfo,
+    configured_server,
     find_series,
     load_dicomweb_sequence,
     parse_address,
@@ -23,11 +34,20 @@ from mrc.pacs.dicomweb import (
 
 __all__ = [
     "DicomwebAddress",
+    "ExportResult",
     "PacsError",
     "SeriesInfo",
+    "build_review_sr",
+    "build_secondary_capture",
+    "build_segmentation",
+    "configured_server",
+    "export_dicom",
+    "export_masks",
     "find_series",
     "load_dicomweb_sequence",
     "parse_address",
+    "read_segmentation_masks",
+    "read_source_datasets",
     "retrieve_series",
     "store_datasets",
 ]
