@@ -50,8 +50,11 @@ def _cmd_find(args: argparse.Namespace) -> int:
 
 
 def _cmd_export(args: argparse.Namespace) -> int:
+    from mrc.io.paths import check_output_folder
     from mrc.pacs.dicom_out import export_dicom
 
+    reads = [args.run] if args.source.lower().startswith("dicomweb:") else [args.run, args.source]
+    check_output_folder(args.out, inputs=reads, name="--out")  # named as the user typed it
     result = export_dicom(
         args.run, args.source, args.out, keep_identifiers=args.keep_identifiers,
         review=args.review, secondary_capture=args.secondary_capture, stow_url=args.stow,
