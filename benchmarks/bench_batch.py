@@ -62,16 +62,21 @@ def main() -> None:
     ap.add_argument("--workers", type=int, nargs="+", default=[1, 2])
     ap.add_argument("--cv-threads", type=int, default=None)
     ap.add_argument("--noop", type=int, default=500)
+    ap.add_argument("--data", default=None,
+                    help="keep the phantom folders here and reuse them (default: a temp folder)")
     args = ap.parse_args()
 
     print(f"machine: {platform.processor() or platform.machine()}, {cpu_count()} cores usable, "
           f"load average {os.getloadavg()[0]:.2f} at start")
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp)
+        data = Path(args.data) if args.data else root / "in"
         for seed in range(args.runs):
-            ph = make_phantom(seed=seed, n_frames=args.frames, n_contrast=args.contrast)
-            write_phantom(ph, root / "in" / f"seed{seed:03d}")
-        runs = discover_runs([root / "in"])
+            folder = data / f"seed{seed:03d}-{args.frames}-{args.contrast}"
+            if not (folder / "truth.npz").is_file():
+                ph = make_phantom(seed=seed, n_frames=args.frames, n_contrast=args.contrast)
+                write_phantom(ph, folder)
+        runs = discover_runs([data])[: args.runs]
         config = MRCConfig.preset(DEFAULT_PRESET)
         print(f"{len(runs)} phantom runs of {args.frames} frames ({args.contrast} contrasted), "
               f"512x512, method {args.method} ({DEFAULT_PRESET})")

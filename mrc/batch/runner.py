@@ -394,6 +394,7 @@ def run_batch(
             with open_client(scheduler, workers=workers, dashboard=dashboard,
                              allowed_failures=allowed_failures) as client:
                 used_workers = len(client.scheduler_info(n_workers=-1)["workers"])
+                client.run(_warm_worker)
                 cluster_s = time.perf_counter() - t_cluster
                 if dashboard and progress:
                     print(f"mrc batch: dashboard at {client.dashboard_link}", file=sys.stderr)
@@ -432,6 +433,14 @@ def run_batch(
         rows=tuple(final), skipped=skipped, ran=len(todo), wall_s=time.perf_counter() - t0,
         cluster_s=cluster_s, hash_s=hash_s, workers=used_workers, files=tuple(files),
     )
+
+
+def _warm_worker() -> None:
+    """Import the engine in a worker once, before its first task (not inside a task's
+    time: the start-up of a worker is the cluster's, ``BatchResult.cluster_s``)."""
+    import mrc.inputs
+    import mrc.io
+    import mrc.pipeline  # noqa: F401
 
 
 def _failed_row(task: BatchTask, error: BaseException) -> dict[str, Any]:
