@@ -394,11 +394,11 @@ def stress_specs(
 
 def confidence_labels(labels: Sequence[str]) -> tuple[str, ...]:
     """The rows of ``labels`` whose method has an expected error (a calibration in
-    :func:`mrc.confidence.load_calibration`; the baselines have none yet).
+    :func:`mrc.confidence.load_calibration`; a method without one is left out).
 
     Examples
     --------
-    >>> confidence_labels(["mrc", "static", "mrc-robust"])
+    >>> confidence_labels(["mrc", "mrc-robust"])
     ('mrc', 'mrc-robust')
     """
     from mrc.confidence import calibration_key, load_calibration
