@@ -115,6 +115,34 @@ class MRCConfig:
     locality_sigma_px : float or None
         Not in the paper (None). Weights each selected pair by a Gaussian of the distance
         between its two corners (pixels), so nearby tissue dominates the prediction.
+    model_through_origin : bool
+        Not in the paper (False, both presets). Fit each pair's lines through the origin
+        (no intercept): the flows are zero at the reference by definition, and a free
+        intercept makes the slope noisier, which live breaths beyond the trained range
+        multiply (:func:`mrc.engine.model.fit_motion_model`).
+    nonvascular_subspace_rank : int or None
+        Not in the paper (None, both presets). Learn this many flow fields of the
+        non-vascular corners from the contrasted frames' tracks (leading singular vectors)
+        and, in every live frame, drop the tracks that depart from a robust fit of them by
+        more than ``nonvascular_subspace_px + nonvascular_subspace_rel * |fitted flow|``
+        (:mod:`mrc.engine.subspace`). Catches tracks that pass LK's status and the
+        forward-backward check but follow the static collimator edge, a static structure or
+        a wrong texture match, which make the worst frames when the live breath is deeper
+        than the contrasted ones (docs/ENGINE.md).
+    nonvascular_subspace_px : float
+        Absolute tolerance of that check, pixels (> 0).
+    nonvascular_subspace_rel : float
+        Relative tolerance of that check, share of the fitted flow (>= 0).
+    vascular_prior_neighbours : int or None
+        Not in the paper (None, both presets). A smoothness prior across neighbouring
+        vascular corners: a predicted vascular flow that departs from the median of its
+        this many nearest vascular corners' flows by more than ``vascular_prior_px +
+        vascular_prior_rel * |median|`` is replaced by the median
+        (:class:`mrc.engine.subspace.VascularNeighbours`).
+    vascular_prior_px : float
+        Absolute tolerance of the prior, pixels (> 0).
+    vascular_prior_rel : float
+        Relative tolerance of the prior, share of the median flow (>= 0).
     warp_sigma_px : float
         Spatial scale of the smooth dense displacement interpolated from the sparse vascular
         flows for mask mapping, pixels.
@@ -176,6 +204,13 @@ class MRCConfig:
     min_valid_vascular_fraction: float = 0.3
     min_tracked_nonvascular_fraction: float = 0.25
     locality_sigma_px: float | None = None
+    model_through_origin: bool = False
+    nonvascular_subspace_rank: int | None = None
+    nonvascular_subspace_px: float = 2.0
+    nonvascular_subspace_rel: float = 0.1
+    vascular_prior_neighbours: int | None = None
+    vascular_prior_px: float = 2.0
+    vascular_prior_rel: float = 0.1
     warp_sigma_px: float = 24.0
     warp_grid_step: int = 8
     fallback: bool = True
@@ -222,6 +257,28 @@ class MRCConfig:
                 f"MRCConfig.locality_sigma_px: expected None or > 0 pixels, got "
                 f"{self.locality_sigma_px!r}"
             )
+        for name in ("nonvascular_subspace_rank", "vascular_prior_neighbours"):
+            value = getattr(self, name)
+            if value is not None and (
+                isinstance(value, bool) or not isinstance(value, int) or value < 1
+            ):
+                raise InputError(
+                    f"MRCConfig.{name}: expected None or a positive int, got {value!r}"
+                )
+        for name, lo_ok in (
+            ("nonvascular_subspace_px", False),
+            ("nonvascular_subspace_rel", True),
+            ("vascular_prior_px", False),
+            ("vascular_prior_rel", True),
+        ):
+            value = getattr(self, name)
+            if (
+                isinstance(value, bool)
+                or not isinstance(value, (int, float))
+                or not (value >= 0 if lo_ok else value > 0)
+            ):
+                bound = ">= 0" if lo_ok else "> 0"
+                raise InputError(f"MRCConfig.{name}: expected a number {bound}, got {value!r}")
         if self.fb_max_error is not None and self.fb_max_error <= 0:
             raise InputError(
                 f"MRCConfig.fb_max_error: expected None or > 0 pixels, got {self.fb_max_error!r}"
@@ -235,7 +292,7 @@ class MRCConfig:
                 "MRCConfig: min_distance, lk_epsilon and warp_sigma_px must be > 0, got "
                 f"{self.min_distance!r}, {self.lk_epsilon!r}, {self.warp_sigma_px!r}"
             )
-        for name in ("fallback", "lk_warm_start", "lk_live_warm_start"):
+        for name in ("fallback", "lk_warm_start", "lk_live_warm_start", "model_through_origin"):
             value = getattr(self, name)
             if not isinstance(value, bool):
                 raise InputError(f"MRCConfig.{name}: expected True or False, got {value!r}")

@@ -30,6 +30,7 @@ from mrc.engine.predict import (
     too_few_predicted,
     too_few_tracked,
 )
+from mrc.engine.subspace import MotionSubspace, VascularNeighbours
 from mrc.engine.tracking import (
     PointTracker,
     ReferenceTracker,
@@ -308,6 +309,27 @@ class Compensator(LiveCornerTracking):
         self._mapper = MaskMapper(
             reference_mask, sigma_px=config.warp_sigma_px, step=config.warp_grid_step
         )
+        self._subspace = (
+            None
+            if config.nonvascular_subspace_rank is None
+            else MotionSubspace.fit(
+                training.nonvascular_flows,
+                training.nonvascular_tracked,
+                rank=config.nonvascular_subspace_rank,
+                px=config.nonvascular_subspace_px,
+                rel=config.nonvascular_subspace_rel,
+            )
+        )
+        self._vascular_prior = (
+            None
+            if config.vascular_prior_neighbours is None
+            else VascularNeighbours.of(
+                vascular_corners,
+                k=config.vascular_prior_neighbours,
+                px=config.vascular_prior_px,
+                rel=config.vascular_prior_rel,
+            )
+        )
 
     @property
     def learning_time_s(self) -> float:
@@ -445,12 +467,19 @@ class Compensator(LiveCornerTracking):
         flow_n, tracked = check_nonvascular_flow(
             nonvascular_flow, nonvascular_tracked, len(self.nonvascular_corners)
         )
+        if self._subspace is not None:
+            # Not in the paper (config.nonvascular_subspace_rank): drop the tracks that
+            # do not move as the contrasted frames' motion fields allow.
+            tracked = tracked & self._subspace.consistent(flow_n, tracked)
         tp = time.perf_counter()
         cfg = self.config
         paper = predict_vascular_flow(
             self.model, flow_n, tracked, gof=cfg.gof, n_sigma=cfg.gof_sigma
         )
         out = self._judge(flow_n, tracked, paper)
+        if self._vascular_prior is not None and not out.lost_reason:
+            # Not in the paper (config.vascular_prior_neighbours).
+            out.flow_v = self._vascular_prior.apply(out.flow_v, out.valid)
         t_warp = time.perf_counter()
         lost = bool(out.lost_reason)
         mask = (
@@ -690,6 +719,7 @@ def _learn_model(
             nonvascular_points=corners.nonvascular,
             fallback_rho_floor=config.fallback_rho_floor if config.fallback else None,
             fallback_max_pairs=config.fallback_max_pairs,
+            through_origin=config.model_through_origin,
         )
     except ModelError as exc:
         if not config.fallback:

@@ -306,6 +306,7 @@ def fit_motion_model(
     nonvascular_points: np.ndarray | None = None,
     fallback_rho_floor: float | None = None,
     fallback_max_pairs: int = 20,
+    through_origin: bool = False,
 ) -> MotionModel:
     """Learn the motion-related model from the contrasted frames (Algorithm 1).
 
@@ -339,6 +340,13 @@ def fit_motion_model(
         does, the floor selection is returned itself with ``fallback="floor"``.
     fallback_max_pairs : int
         Cap of floor pairs per vascular corner.
+    through_origin : bool
+        Not in the paper (False: the least squares of Eq. 2 with an intercept). Fit each
+        line through the origin (``intercept = 0``, ``slope = sum(d_n d_v) / sum(d_n^2)``):
+        both flows are zero at the reference by definition, and the contrasted frames
+        cover one side of it only, so a free intercept trades a smaller training residual
+        for a noisier slope, which the live frames beyond the trained range multiply.
+        The selection (rho) is unchanged.
 
     Returns
     -------
@@ -382,7 +390,7 @@ def fit_motion_model(
     floor_sel = None
     if fallback_rho_floor is not None:
         floor_sel = _top_pairs(rho, eligible & (rho > fallback_rho_floor), int(fallback_max_pairs))
-    locality = (locality_sigma_px, vascular_points, nonvascular_points)
+    locality = (locality_sigma_px, vascular_points, nonvascular_points, bool(through_origin))
     if not selected.any():
         message = (
             f"no (vascular, non-vascular) corner pair has a Pearson coefficient above rho_th="
@@ -441,6 +449,7 @@ def _build_model(
     locality_sigma_px: float | None,
     vascular_points: np.ndarray | None,
     nonvascular_points: np.ndarray | None,
+    through_origin: bool = False,
     *,
     fallback: str = "",
     note: str = "",
@@ -451,8 +460,14 @@ def _build_model(
     iv, jn = np.nonzero(selected)
     # Least squares of Eq. (2): a = cov(d_n, d_v) / var(d_n), b = mean(d_v) - a mean(d_n);
     # var_n > 0 for every selected pair (rho would be 0 otherwise).
-    slope = stats.cov[iv, jn] / stats.var_n[iv, jn]
-    intercept = stats.mean_v[iv, jn] - slope * stats.mean_n[iv, jn]
+    if through_origin:
+        # Raw second moments from the central ones: E[n v] and E[n^2] over the common frames.
+        mn, mv = stats.mean_n[iv, jn], stats.mean_v[iv, jn]
+        slope = (stats.cov[iv, jn] + mn * mv) / (stats.var_n[iv, jn] + mn * mn)
+        intercept = np.zeros_like(slope)
+    else:
+        slope = stats.cov[iv, jn] / stats.var_n[iv, jn]
+        intercept = stats.mean_v[iv, jn] - slope * stats.mean_n[iv, jn]
     r = rho[iv, jn]
     prior = r
     if locality_sigma_px is not None:

@@ -1,0 +1,205 @@
+"""Priors on the live motion: the contrasted frames' motion fields, smooth vessel motion.
+
+:class:`MotionSubspace`: the consistency of the live non-vascular tracks with the motion the
+contrasted frames showed. :class:`VascularNeighbours`: a smoothness prior across
+neighbouring vascular corners.
+
+Not in the paper (``MRCConfig.nonvascular_subspace_rank``, off in both presets). Breathing
+moves the soft tissue with a few spatial modes, so the non-vascular flows of any frame are
+close to a combination of a few fields. The fields are learnt from the contrasted frames'
+tracks (the leading right singular vectors of the ``(k, 2 N)`` matrix of flows: no centring,
+the reference has zero flow); in a live frame the combination is fitted robustly to the
+tracked corners (iteratively reweighted least squares, Tukey's biweight), and a track that
+departs from the fit by more than ``nonvascular_subspace_px`` pixels plus
+``nonvascular_subspace_rel`` of its fitted flow is dropped. The tracks this catches pass LK's
+status and the forward-backward check but follow something else: the static collimator edge
+where the tissue leaves the field of view, a static structure, or the texture locked on at
+a wrong position when the live motion is larger than any contrasted one. The fitted
+combination is linear in the fields, so it stays valid beyond the trained amplitude.
+
+Convention: points are ``(x, y)`` pixels, origin top-left; flows go reference -> frame.
+"""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["MotionSubspace", "VascularNeighbours"]
+
+_IRLS_ITERATIONS = 8
+_TUKEY_C = 4.685  # 95 % efficiency at the Gaussian
+
+
+@dataclass(frozen=True)
+class MotionSubspace:
+    """A few flow fields of the non-vascular corners learnt on the contrasted frames.
+
+    Attributes
+    ----------
+    basis : ndarray, shape (r, N_c, 2), float64
+        Orthonormal flow fields (as one vector each) over the checked corners.
+    checked : ndarray, shape (N,), int64
+        Indices of the corners tracked in every contrasted frame (the others are never
+        dropped by the check: there is no field for them).
+    n_corners : int
+        N, the number of non-vascular corners.
+    px, rel : float
+        Tolerance of the check: ``px + rel * |fitted flow|`` pixels.
+
+    Examples
+    --------
+    >>> t = np.linspace(0.0, 1.0, 6)[:, None, None]
+    >>> field = np.random.default_rng(0).normal(size=(1, 20, 2))
+    >>> sub = MotionSubspace.fit(5 * t * field, np.ones((6, 20), bool), rank=1)
+    >>> live = 8 * field[0]                # deeper than any training frame
+    >>> live[3] = 0.0                      # a track stuck on a static edge
+    >>> ok = sub.consistent(live, np.ones(20, bool))
+    >>> bool(ok[3]), int(ok.sum())
+    (False, 19)
+    """
+
+    basis: np.ndarray
+    checked: np.ndarray
+    n_corners: int
+    px: float = 2.0
+    rel: float = 0.1
+
+    @classmethod
+    def fit(
+        cls,
+        flows: np.ndarray,
+        tracked: np.ndarray,
+        *,
+        rank: int,
+        px: float = 2.0,
+        rel: float = 0.1,
+    ) -> MotionSubspace:
+        """Learn ``rank`` fields from training flows (k, N, 2) and their status (k, N)."""
+        flows = np.asarray(flows, np.float64)
+        k, n, _ = flows.shape
+        full = np.asarray(tracked, bool).all(axis=0) & np.isfinite(flows).all(axis=(0, 2))
+        checked = np.flatnonzero(full)
+        x = flows[:, checked].reshape(k, -1)
+        r = min(int(rank), k, x.shape[1])
+        if r == 0 or not np.any(x):
+            return cls(np.zeros((0, checked.size, 2)), checked, n, float(px), float(rel))
+        _, s, vt = np.linalg.svd(x, full_matrices=False)
+        keep = s[:r] > 1e-9 * max(float(s[0]), 1e-300)
+        basis = vt[:r][keep].reshape(-1, checked.size, 2)
+        return cls(basis, checked, n, float(px), float(rel))
+
+    @property
+    def rank(self) -> int:
+        """Number of fields r."""
+        return int(self.basis.shape[0])
+
+    def consistent(self, flow: np.ndarray, tracked: np.ndarray) -> np.ndarray:
+        """Which tracks agree with the robust fit of the fields, shape (N,), bool.
+
+        Parameters
+        ----------
+        flow : ndarray, shape (N, 2)
+            Live flows of the non-vascular corners.
+        tracked : ndarray, shape (N,), bool
+            Their tracking status; untracked corners take no part in the fit.
+
+        Returns
+        -------
+        ndarray, shape (N,), bool
+            False where a checked, tracked corner departs from the fit by more than the
+            tolerance; True elsewhere (unchecked corners, untracked ones, and every corner
+            when there are fewer tracked checked corners than ``2 * rank``).
+        """
+        ok = np.ones(self.n_corners, bool)
+        if self.rank == 0:
+            return ok
+        sel = np.asarray(tracked, bool)[self.checked]
+        f = np.asarray(flow, np.float64)[self.checked]
+        sel &= np.isfinite(f).all(axis=1)
+        if int(sel.sum()) < 2 * self.rank:
+            return ok
+        a = self.basis[:, sel].reshape(self.rank, -1).T  # (2 n_s, r)
+        b = f[sel].reshape(-1)
+        w = np.ones(int(sel.sum()))
+        for _ in range(_IRLS_ITERATIONS):
+            ww = np.repeat(w, 2)
+            coef, *_ = np.linalg.lstsq(a * ww[:, None], b * ww, rcond=None)
+            fit = (a @ coef).reshape(-1, 2)
+            res = np.linalg.norm(f[sel] - fit, axis=1)
+            scale = max(1.4826 * float(np.median(res)), self.px / _TUKEY_C * 2.0)
+            u = res / (_TUKEY_C * scale)
+            w_new = np.where(u < 1.0, (1.0 - u * u) ** 2, 0.0)
+            if not w_new.any():
+                break
+            w = w_new
+        fit_all = np.tensordot(coef, self.basis, axes=1)  # (n_c, 2)
+        res_all = np.linalg.norm(f - fit_all, axis=1)
+        bad = sel & (res_all > self.px + self.rel * np.linalg.norm(fit_all, axis=1))
+        ok[self.checked[bad]] = False
+        return ok
+
+
+@dataclass(frozen=True)
+class VascularNeighbours:
+    """A smoothness prior across neighbouring vascular corners.
+
+    Not in the paper (``MRCConfig.vascular_prior_neighbours``). A vessel moves with the
+    tissue around it, smoothly: a predicted vascular flow that departs from the median of
+    its ``k`` nearest vascular corners' flows by more than ``px + rel * |median|`` pixels is
+    replaced by that median (a corner predicted from a few bad pairs, e.g. where its
+    neighbourhood left the field of view).
+
+    Attributes
+    ----------
+    neighbours : ndarray, shape (N_v, k), int64
+        The ``k`` nearest other vascular corners of each corner (reference positions).
+    px, rel : float
+        Tolerance.
+
+    Examples
+    --------
+    >>> pts = np.array([[float(i), 0.0] for i in range(6)])
+    >>> prior = VascularNeighbours.of(pts, k=4)
+    >>> flow = np.ones((6, 2)); flow[2] = [9.0, 9.0]
+    >>> out = prior.apply(flow, np.ones(6, bool))
+    >>> out[2].tolist(), int((out == 1.0).all(axis=1).sum())
+    ([1.0, 1.0], 6)
+    """
+
+    neighbours: np.ndarray
+    px: float = 2.0
+    rel: float = 0.1
+
+    @classmethod
+    def of(
+        cls, points: np.ndarray, *, k: int, px: float = 2.0, rel: float = 0.1
+    ) -> VascularNeighbours:
+        """The ``k`` nearest neighbours of every reference corner ``(N_v, 2)``."""
+        pts = np.asarray(points, np.float64)
+        n = len(pts)
+        k = min(int(k), max(n - 1, 0))
+        if k == 0:
+            return cls(np.zeros((n, 0), np.int64), float(px), float(rel))
+        d2 = ((pts[:, None, :] - pts[None, :, :]) ** 2).sum(axis=-1)
+        np.fill_diagonal(d2, np.inf)
+        nb = np.argpartition(d2, k - 1, axis=1)[:, :k]
+        return cls(nb.astype(np.int64), float(px), float(rel))
+
+    def apply(self, flow: np.ndarray, valid: np.ndarray) -> np.ndarray:
+        """Flows ``(N_v, 2)`` with the outlying valid ones replaced (a new array)."""
+        out = np.array(flow, dtype=np.float64)
+        if self.neighbours.shape[1] == 0:
+            return out
+        nb = np.where(valid[:, None], out, np.nan)[self.neighbours]  # (N_v, k, 2)
+        nb_ok = np.isfinite(nb).all(axis=-1)
+        enough = nb_ok.sum(axis=1) >= max(2, self.neighbours.shape[1] // 2)
+        with np.errstate(invalid="ignore"), warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            med = np.nanmedian(nb, axis=1)
+        dev = np.linalg.norm(out - med, axis=1)
+        bad = valid & enough & (dev > self.px + self.rel * np.linalg.norm(med, axis=1))
+        out[bad] = med[bad]
+        return out

@@ -1,0 +1,121 @@
+"""The engine options of issue 13 (not in the paper, off in both presets).
+
+``nonvascular_subspace_rank`` (:class:`mrc.engine.subspace.MotionSubspace`),
+``vascular_prior_neighbours`` (:class:`mrc.engine.subspace.VascularNeighbours`) and
+``model_through_origin`` (:func:`mrc.engine.model.fit_motion_model`).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from mrc.config import MRCConfig
+from mrc.engine.compensator import Compensator
+from mrc.engine.model import fit_motion_model
+from mrc.engine.subspace import MotionSubspace, VascularNeighbours
+from mrc.errors import InputError
+from mrc.phantom import make_phantom
+
+OPTIONS = ("model_through_origin", "nonvascular_subspace_rank", "vascular_prior_neighbours")
+
+
+@pytest.fixture(scope="module")
+def ph():
+    return make_phantom(seed=2, n_frames=22, n_contrast=10)
+
+
+def test_options_are_off_in_both_presets() -> None:
+    for cfg in (MRCConfig.paper(), MRCConfig.robust()):
+        assert cfg.model_through_origin is False
+        assert cfg.nonvascular_subspace_rank is None
+        assert cfg.vascular_prior_neighbours is None
+
+
+@pytest.mark.parametrize(
+    ("changes", "match"),
+    [
+        ({"nonvascular_subspace_rank": 0}, r"nonvascular_subspace_rank: expected None or a pos"),
+        ({"nonvascular_subspace_rank": True}, r"nonvascular_subspace_rank"),
+        ({"nonvascular_subspace_rank": 2.0}, r"nonvascular_subspace_rank"),
+        ({"nonvascular_subspace_px": 0.0}, r"nonvascular_subspace_px: expected a number > 0"),
+        ({"nonvascular_subspace_rel": -0.1}, r"nonvascular_subspace_rel: expected a number >= 0"),
+        ({"vascular_prior_neighbours": -1}, r"vascular_prior_neighbours"),
+        ({"vascular_prior_px": "2"}, r"vascular_prior_px: expected a number > 0"),
+        ({"vascular_prior_rel": float("nan")}, r"vascular_prior_rel"),
+        ({"model_through_origin": 1}, r"model_through_origin: expected True or False"),
+    ],
+)
+def test_bad_values_are_refused(changes: dict, match: str) -> None:
+    with pytest.raises(InputError, match=match):
+        MRCConfig.robust().replace(**changes)
+
+
+def test_subspace_drops_a_track_stuck_on_a_static_edge() -> None:
+    rng = np.random.default_rng(0)
+    f1, f2 = rng.normal(size=(2, 40, 2))
+    a1 = np.linspace(0.0, 1.0, 8)
+    a2 = a1**2
+    train = a1[:, None, None] * f1 + a2[:, None, None] * f2
+    sub = MotionSubspace.fit(train, np.ones((8, 40), bool), rank=2)
+    live = 3.0 * f1 + 5.0 * f2  # beyond the trained amplitude, another mix of the fields
+    live[[4, 9]] = 0.0  # stuck on static structures
+    tracked = np.ones(40, bool)
+    tracked[11] = False  # untracked: not judged
+    live[11] = 50.0
+    ok = sub.consistent(live, tracked)
+    assert not ok[4] and not ok[9]
+    assert ok[11] and int(ok.sum()) == 38
+
+
+def test_subspace_leaves_unchecked_corners_alone() -> None:
+    train = np.ones((5, 10, 2)) * np.arange(5.0)[:, None, None]
+    tracked = np.ones((5, 10), bool)
+    tracked[2, 3] = False  # corner 3 failed once in training: no field for it
+    sub = MotionSubspace.fit(train, tracked, rank=1)
+    assert 3 not in sub.checked.tolist()
+    live = np.full((10, 2), 7.0)
+    live[3] = -40.0
+    assert sub.consistent(live, np.ones(10, bool)).all()
+
+
+def test_vascular_prior_replaces_an_isolated_outlier_only() -> None:
+    pts = np.stack(np.meshgrid(np.arange(5.0), np.arange(5.0)), -1).reshape(-1, 2) * 10
+    flow = np.column_stack([0.1 * pts[:, 0], np.full(25, 3.0)])  # smooth
+    flow[12] = [30.0, -20.0]
+    valid = np.ones(25, bool)
+    valid[0] = False
+    out = VascularNeighbours.of(pts, k=8).apply(flow, valid)
+    np.testing.assert_array_equal(np.delete(out, 12, 0), np.delete(flow, 12, 0))
+    assert np.linalg.norm(out[12] - [2.0, 3.0]) < 1.0
+
+
+def test_model_through_origin_has_no_intercept() -> None:
+    d_n = np.linspace(0.0, 4.0, 6)[:, None, None] * np.ones((1, 1, 2))
+    d_v = 2.0 * d_n + 0.5
+    free = fit_motion_model(d_v, d_n)
+    origin = fit_motion_model(d_v, d_n, through_origin=True)
+    np.testing.assert_allclose(free.slope, 2.0)
+    np.testing.assert_allclose(origin.intercept, 0.0)
+    n = d_n[:, 0, 0]
+    np.testing.assert_allclose(origin.slope, (n @ (2 * n + 0.5)) / (n @ n))
+
+
+@pytest.mark.parametrize(
+    "changes",
+    [
+        {"nonvascular_subspace_rank": 4},
+        {"vascular_prior_neighbours": 8},
+        {"model_through_origin": True},
+    ],
+)
+def test_each_option_runs_end_to_end(ph, changes) -> None:
+    base = MRCConfig.robust()
+    a = Compensator.fit(ph.frames[:10], ph.reference, ph.reference_mask, base)
+    b = Compensator.fit(ph.frames[:10], ph.reference, ph.reference_mask, base.replace(**changes))
+    pa, pb = a.predict(ph.frames[18]), b.predict(ph.frames[18])
+    assert not pb.lost and pb.mask.any()
+    # Corners and training tracks are shared; the option only acts where documented.
+    np.testing.assert_array_equal(a.vascular_corners, b.vascular_corners)
+    np.testing.assert_array_equal(pa.nonvascular_flow, pb.nonvascular_flow)
+    assert (pb.nonvascular_tracked <= pa.nonvascular_tracked).all()
