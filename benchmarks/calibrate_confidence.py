@@ -1,10 +1,12 @@
 """Calibrate the expected error of :mod:`mrc.confidence` on phantom runs with truth.
 
 For each phantom case (synthetic and realistic seeds) and each variant (clean and the
-failure cases of :mod:`mrc.phantom.stress`: bulk shift, noise burst, deeper breath), MRC is
-fitted with each preset and every live frame is predicted; the frame's signals and its true
-MD (pixels, against the phantom's true mask) are collected. The coefficients are fitted by
-non-negative least squares on the training seeds and scored on the held-out seeds:
+failure cases of :mod:`mrc.phantom.stress`: bulk shift, noise burst, deeper breath), each
+method is fitted (MRC with each preset, ``mrc/paper`` and ``mrc/robust``; the baselines
+``static``, ``wssd``, ``crd``, ``gpr``, ``dense`` with the paper preset, as the suite runs
+them) and every live frame is predicted; the frame's signals and its true MD (pixels,
+against the phantom's true mask) are collected. The coefficients are fitted as a quantile
+(or by non-negative least squares) on the training seeds and scored on the held-out seeds:
 
 - AUROC of the expected error for frames with true MD > 0.5 mm,
 - Spearman correlation of the expected and the true error,
@@ -20,6 +22,13 @@ Refit from the stored frames without running anything (seconds)::
 
     .venv/bin/python benchmarks/calibrate_confidence.py --out mrc/data/confidence.json \
         --from-csv docs/results/confidence_frames.csv.gz
+
+Collect some methods anew and keep the other rows of an earlier CSV, and refit only
+some calibrations (the others are kept from ``--out``)::
+
+    .venv/bin/python benchmarks/calibrate_confidence.py --out mrc/data/confidence.json \
+        --from-csv docs/results/confidence_frames.csv.gz --methods static,wssd,crd,gpr,dense \
+        --frames-csv docs/results/confidence_frames.csv.gz
 
 Deterministic for the given seeds.
 """
@@ -42,19 +51,42 @@ import numpy as np
 from scipy.optimize import linprog, nnls
 from scipy.stats import rankdata, spearmanr
 
-from mrc.confidence import SIGNALS, Calibration, ConfidenceAssessor, calibration_key
+from mrc.confidence import SIGNALS, Calibration, ConfidenceAssessor, load_calibration
 from mrc.config import MRCConfig
+from mrc.errors import UnsupportedMethodError
 from mrc.metrics import centerline, score_frame
 from mrc.phantom import make_phantom
 from mrc.phantom.stress import STRESS_KINDS, stress
 from mrc.run import fit_method
 
 PRESETS = ("paper", "robust")
+#: Calibration keys (:func:`mrc.confidence.calibration_key`): MRC per preset, the baselines.
+METHOD_KEYS = ("mrc/paper", "mrc/robust", "static", "wssd", "crd", "gpr", "dense")
 SEVERITIES = (1.0, 2.0)
 
 
-def collect(seed: int, realistic: bool, n_frames: int, n_contrast: int) -> list[dict]:
-    """Rows (one per live frame, variant and preset) of one phantom case."""
+def _method_and_config(key: str) -> tuple[str, MRCConfig]:
+    """The method name and configuration of a calibration key (baselines: the paper's
+    preset, as ``mrc evaluate-suite`` runs them)."""
+    name, _, preset = key.partition("/")
+    return name, MRCConfig.preset(preset or "paper")
+
+
+def collect(
+    seed: int,
+    realistic: bool,
+    n_frames: int,
+    n_contrast: int,
+    methods: tuple[str, ...] = METHOD_KEYS,
+    frame_step: int = 1,
+) -> list[dict]:
+    """Rows (one per live frame, variant and method) of one phantom case.
+
+    ``frame_step`` keeps every so many live frames (the others are not predicted: with
+    ``lk_live_warm_start`` off, as in both presets, a frame's prediction does not depend on
+    the frames before it). A method that refuses a variant
+    (``UnsupportedMethodError``: CRD without a diaphragm) gives no rows for it.
+    """
     ph = make_phantom(seed=seed, realistic=realistic, n_frames=n_frames, n_contrast=n_contrast)
     live = [i for i in range(ph.frames.shape[0]) if i not in ph.contrast_frames]
     rows = []
@@ -73,23 +105,32 @@ def collect(seed: int, realistic: bool, n_frames: int, n_contrast: int) -> list[
                 seed=seed,
                 severity=severity,
             )
-        lines = {i: centerline(masks[i]) for i in live}
-        for preset in PRESETS:
-            comp = fit_method(
-                "mrc",
-                frames,
-                reference=ph.reference,
-                contrast_frames=ph.contrast_frames,
-                mask=ph.reference_mask,
-                config=MRCConfig.preset(preset),
-                fov_mask=ph.fov_mask,
+        kept = set(live[::frame_step])
+        lines = {i: centerline(masks[i]) for i in kept}
+        for key in methods:
+            name, config = _method_and_config(key)
+            try:
+                comp = fit_method(
+                    name,
+                    frames,
+                    reference=ph.reference,
+                    contrast_frames=ph.contrast_frames,
+                    mask=ph.reference_mask,
+                    config=config,
+                    fov_mask=ph.fov_mask,
+                )
+            except UnsupportedMethodError:
+                continue
+            assessor = ConfidenceAssessor(  # signals only
+                comp, name, calibrations={}, reference_frame=frames[ph.reference]
             )
-            assessor = ConfidenceAssessor(comp, "mrc", calibrations={})  # signals only
             for i in live:
+                if i not in kept:  # every method predicts each frame on its own
+                    continue
                 t0 = time.perf_counter()
                 pred = comp.predict(frames[i])
                 t1 = time.perf_counter()
-                sig = assessor.signals(pred)
+                sig = assessor.signals(pred, frames[i])
                 t2 = time.perf_counter()
                 score = score_frame(
                     masks[i], pred.mask, pixel_spacing_mm=None, true_centerline=lines[i]
@@ -101,7 +142,8 @@ def collect(seed: int, realistic: bool, n_frames: int, n_contrast: int) -> list[
                         "realistic": int(realistic),
                         "kind": kind,
                         "severity": severity,
-                        "preset": preset,
+                        "method": key,
+                        "preset": key.partition("/")[2],
                         "frame": i,
                         "stressed": int(stressed[i]),
                         "lost": int(pred.lost),
@@ -116,7 +158,11 @@ def collect(seed: int, realistic: bool, n_frames: int, n_contrast: int) -> list[
 
 
 def read_rows(path: Path) -> list[dict]:
-    """Rows of a ``--frames-csv`` file, numbers parsed."""
+    """Rows of a ``--frames-csv`` file, numbers parsed.
+
+    Rows of files written before the baselines were calibrated have no ``method`` (it is
+    ``mrc/<preset>``); a signal they lack, or an empty cell, is NaN.
+    """
     ints = ("seed", "realistic", "frame", "stressed", "lost")
     opener = gzip.open if path.suffix == ".gz" else open
     with opener(path, "rt", newline="", encoding="utf-8") as fh:
@@ -125,8 +171,12 @@ def read_rows(path: Path) -> list[dict]:
         for k, v in r.items():
             if k in ints:
                 r[k] = int(v)
-            elif k not in ("case", "kind", "preset", "split"):
-                r[k] = float(v)
+            elif k not in ("case", "kind", "preset", "split", "method"):
+                r[k] = float(v) if v != "" else float("nan")
+        if not r.get("method"):
+            r["method"] = f"mrc/{r['preset']}"
+        for sig in SIGNALS:
+            r.setdefault(sig, float("nan"))
     return rows
 
 
@@ -184,13 +234,27 @@ def quantile_fit(x: np.ndarray, y: np.ndarray, q: float) -> np.ndarray:
     return res.x[:p]
 
 
-def calibrate(preset: str, train: list[dict], held: list[dict], args) -> Calibration:
-    """Fit one preset's coefficients on ``train`` (``args.quantile``), score on ``held``."""
-    x = np.c_[np.ones(len(train)), design(train)]
+def calibrate(
+    key: str, train: list[dict], held: list[dict], args, signals: tuple[str, ...] = SIGNALS
+) -> Calibration:
+    """Fit one method's coefficients on ``train`` (``args.quantile``), score on ``held``.
+
+    Only ``signals`` take part (the others get 0), and of those only the ones defined on
+    some training frame (a column of zeros would leave its coefficient arbitrary).
+    """
+    used = [j for j, s in enumerate(SIGNALS) if s in signals]
+    x_all = design(train)
+    used = [j for j in used if np.any(x_all[:, j] != 0)]
+    x = np.c_[np.ones(len(train)), x_all[:, used]]
     y = np.array([r["md_px"] for r in train])
-    coef = nnls(x, y)[0] if args.quantile is None else quantile_fit(x, y, args.quantile)
+    fit = nnls(x, y)[0] if args.quantile is None else quantile_fit(x, y, args.quantile)
+    coef = np.zeros(len(SIGNALS) + 1)
+    coef[0] = fit[0]
+    coef[1 + np.array(used, int)] = fit[1:]
+    steps = [r.get("frame_step", float("nan")) for r in train]
+    step = int(np.nanmax(steps)) if np.isfinite(steps).any() else 1
     cal = Calibration(
-        method=calibration_key("mrc", MRCConfig.preset(preset)),
+        method=key,
         intercept_px=float(coef[0]),
         coefficients={s: float(c) for s, c in zip(SIGNALS, coef[1:], strict=True)},
     )
@@ -205,13 +269,71 @@ def calibrate(preset: str, train: list[dict], held: list[dict], args) -> Calibra
         f"benchmarks/calibrate_confidence.py --train-seeds {args.train_seeds} "
         f"--heldout-seeds {args.heldout_seeds} --train-realistic {args.train_realistic} "
         f"--heldout-realistic {args.heldout_realistic} --frames {args.frames} "
-        f"--contrast {args.contrast} --quantile {args.quantile or 'mean'}; preset {preset}; "
+        f"--contrast {args.contrast} --quantile {args.quantile or 'mean'}"
+        f"{f' --frame-step {step}' if step > 1 else ''}; "
+        f"method {key} (signals {', '.join(SIGNALS[j] for j in used)}); "
         "variants clean and "
         f"{', '.join(STRESS_KINDS)} at severities {SEVERITIES}; {len(train)} training and "
         f"{len(held)} held-out frames (held-out: other seeds); "
         f"{dt.datetime.now(dt.UTC):%Y-%m-%d}"
     )
-    return Calibration(cal.method, cal.intercept_px, cal.coefficients, heldout, source)
+    raw = np.array([[r[s] for s in SIGNALS] for r in train], np.float64)
+    finite = np.isfinite(raw).any(axis=0)
+    # ``fallback`` is a flag, and a fallback frame is low-confidence anyway.
+    top = {
+        s: float(np.nanmax(raw[:, j]))
+        for j, s in enumerate(SIGNALS)
+        if finite[j] and s != "fallback"
+    }
+    expected_beyond = np.array(
+        [any(np.isfinite(r[s]) and r[s] > top[s] for s in top) for r in held], bool
+    )
+    md_mm = np.array([r["md_px"] * r["spacing_mm"] for r in held])
+    heldout["beyond_range_share"] = round(float(expected_beyond.mean()), 4) if held else None
+    heldout["beyond_range_share_md_lt_0.3mm"] = (
+        round(float(expected_beyond[md_mm < 0.3].mean()), 4) if (md_mm < 0.3).any() else None
+    )
+    return Calibration(cal.method, cal.intercept_px, cal.coefficients, heldout, source, top)
+
+
+#: The signals each calibration weighs (others get 0; the baselines: all they have). The
+#: robust calibration keeps the seven it was first fitted on; the paper preset's adds
+#: ``tissue_gap_px``, which lifts its held-out AUROC at severity 1 from 0.74 to 0.95
+#: (docs/CONFIDENCE.md).
+FIT_SIGNALS: dict[str, tuple[str, ...]] = {
+    "mrc/paper": (*SIGNALS[:7], "tissue_gap_px"),
+    "mrc/robust": SIGNALS[:7],
+    # An affine's quadratic-field residual is rounding noise (1e-7 px), not a signal.
+    "wssd": tuple(s for s in SIGNALS if s != "field_residual_px"),
+    "crd": tuple(s for s in SIGNALS if s != "field_residual_px"),
+}
+
+
+def _keys(text: str) -> tuple[str, ...]:
+    keys = tuple(k for k in text.split(",") if k)
+    bad = [k for k in keys if k not in METHOD_KEYS]
+    if bad:
+        raise SystemExit(f"--methods/--fit: unknown {bad}; expected from {METHOD_KEYS}")
+    return keys
+
+
+def _write_csv(path: Path, rows: list[dict]) -> None:
+    """All rows (the union of their columns, empty where a row lacks one), atomically."""
+    fields = list(dict.fromkeys(k for r in rows for k in r))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".partial")
+    try:
+        with os.fdopen(fd, "wb") as raw:
+            # mtime=0: the same rows give the same bytes (gzip.open takes no mtime).
+            binary = gzip.GzipFile(fileobj=raw, mode="wb", mtime=0) if path.suffix == ".gz" else raw
+            with io.TextIOWrapper(binary, encoding="utf-8", newline="") as fh:
+                w = csv.DictWriter(fh, fieldnames=fields, restval="")
+                w.writeheader()
+                w.writerows(rows)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -226,7 +348,31 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", type=Path, required=True, help="confidence.json to write")
     ap.add_argument("--frames-csv", type=Path, help="per-frame signals and truth (CSV)")
     ap.add_argument(
-        "--from-csv", type=Path, help="refit from a --frames-csv of an earlier run (no runs)"
+        "--from-csv",
+        type=Path,
+        action="append",
+        default=[],
+        help="rows of an earlier --frames-csv (repeatable; a later file's rows replace an "
+        "earlier one's of the same method and split); with --methods, only the methods not "
+        "collected anew are kept from them",
+    )
+    ap.add_argument(
+        "--methods",
+        type=_keys,
+        default=None,
+        help=f"calibration keys to run on the phantoms (default: all of {','.join(METHOD_KEYS)}"
+        " without --from-csv, none with it)",
+    )
+    ap.add_argument("--parts", default="train,heldout", help="which splits to run")
+    ap.add_argument(
+        "--frame-step", type=int, default=1, help="keep every so many live frames (rows)"
+    )
+    ap.add_argument(
+        "--fit",
+        type=_keys,
+        default=None,
+        help="calibrations to fit (default: every method with rows); the other calibrations "
+        "of --out are kept as they are; 'none' with --fit '' writes only the CSV",
     )
     ap.add_argument(
         "--quantile",
@@ -236,65 +382,81 @@ def main(argv: list[str] | None = None) -> int:
         "4 frames in 5); 'mean' fits the mean (NNLS)",
     )
     args = ap.parse_args(argv)
+    if args.methods is None:
+        args.methods = () if args.from_csv else METHOD_KEYS
+    args.collected = set(args.methods)
 
     def seeds(text: str) -> list[int]:
         a, _, b = text.partition("-")
         return list(range(int(a), int(b or a) + 1)) if text else []
 
     t0 = time.perf_counter()
-    split = {"train": [], "heldout": []}
-    if args.from_csv:
-        for r in read_rows(args.from_csv):
-            split[r["split"]].append(r)
-    for part, syn, real in () if args.from_csv else (
+    rows_by: dict[tuple[str, str], list[dict]] = {}
+    for path in args.from_csv:
+        got: dict[tuple[str, str], list[dict]] = {}
+        for r in read_rows(path):
+            if r["method"] not in args.collected:
+                got.setdefault((r["method"], r["split"]), []).append(r)
+        rows_by.update(got)
+    parts = set(args.parts.split(","))
+    for part, syn, real in (
         ("train", args.train_seeds, args.train_realistic),
         ("heldout", args.heldout_seeds, args.heldout_realistic),
     ):
+        if not args.methods or part not in parts:
+            continue
         for realistic, text in ((False, syn), (True, real)):
             for s in seeds(text):
-                rows = collect(s, realistic, args.frames, args.contrast)
+                rows = collect(
+                    s, realistic, args.frames, args.contrast, args.methods, args.frame_step
+                )
                 for r in rows:
                     r["split"] = part
-                split[part].extend(rows)
-                print(f"{part} {'real' if realistic else 'syn'}-{s}: {len(rows)} rows", flush=True)
+                    r["frame_step"] = args.frame_step
+                    rows_by.setdefault((r["method"], part), []).append(r)
+                print(
+                    f"{part} {'real' if realistic else 'syn'}-{s}: {len(rows)} rows "
+                    f"({time.perf_counter() - t0:.0f} s)",
+                    flush=True,
+                )
 
     def usable(rows: list[dict]) -> list[dict]:
         return [r for r in rows if not r["lost"] and np.isfinite(r["md_px"])]
 
-    train, held = usable(split["train"]), usable(split["heldout"])
-    cals = []
-    for preset in PRESETS:
-        tr = [r for r in train if r["preset"] == preset]
-        te = [r for r in held if r["preset"] == preset]
-        cals.append(calibrate(preset, tr, te, args))
-    doc = {"format": "mrc-confidence", "version": 1, "calibrations": [c.to_dict() for c in cals]}
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=args.out.parent, suffix=".partial")
-    with os.fdopen(fd, "w", encoding="utf-8") as fh:
-        json.dump(doc, fh, indent=2)
-        fh.write("\n")
-    os.replace(tmp, args.out)
-    if args.frames_csv and not args.from_csv:
-        allrows = split["train"] + split["heldout"]
-        args.frames_csv.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=args.frames_csv.parent, suffix=".partial")
-        try:
-            with os.fdopen(fd, "wb") as raw:
-                # mtime=0: the same rows give the same bytes (gzip.open takes no mtime).
-                binary = (
-                    gzip.GzipFile(fileobj=raw, mode="wb", mtime=0)
-                    if args.frames_csv.suffix == ".gz"
-                    else raw
-                )
-                with io.TextIOWrapper(binary, encoding="utf-8", newline="") as fh:
-                    w = csv.DictWriter(fh, fieldnames=list(allrows[0]))
-                    w.writeheader()
-                    w.writerows(allrows)
-            os.replace(tmp, args.frames_csv)
-        finally:
-            if os.path.exists(tmp):
-                os.remove(tmp)
-    print(json.dumps(doc, indent=2))
+    have = [k for k in METHOD_KEYS if (k, "train") in rows_by]
+    fit = have if args.fit is None else [k for k in args.fit if k in have]
+    old = {}
+    if args.out.exists():
+        old = {k: c for k, c in load_calibration(str(args.out)).items()}
+    cals = dict(old)
+    for key in fit:
+        tr = usable(rows_by.get((key, "train"), []))
+        te = usable(rows_by.get((key, "heldout"), []))
+        cals[key] = calibrate(key, tr, te, args, FIT_SIGNALS.get(key, SIGNALS))
+    order = [k for k in METHOD_KEYS if k in cals] + [k for k in cals if k not in METHOD_KEYS]
+    doc = {
+        "format": "mrc-confidence",
+        "version": 1,
+        "calibrations": [cals[k].to_dict() for k in order],
+    }
+    if fit:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=args.out.parent, suffix=".partial")
+        with os.fdopen(fd, "w", encoding="utf-8") as fh:
+            json.dump(doc, fh, indent=2)
+            fh.write("\n")
+        os.replace(tmp, args.out)
+    if args.frames_csv:
+        allrows = [r for key in METHOD_KEYS for part in ("train", "heldout")
+                   for r in rows_by.get((key, part), [])]
+        _write_csv(args.frames_csv, allrows)
+    for key in fit:
+        h = cals[key].heldout
+        print(
+            f"{key}: held-out {h['frames']} frames, AUROC {h['auroc_md_gt_0.5mm']}, "
+            f"Spearman {h['spearman']}, >1 mm flagged {h['flagged_share_md_gt_1mm']}, "
+            f"<0.3 mm flagged {h['flagged_share_md_lt_0.3mm']}"
+        )
     print(f"wall {time.perf_counter() - t0:.0f} s", file=sys.stderr)
     return 0
 

@@ -46,8 +46,9 @@ what the method learnt; none needs the truth):
 ``motion_px``
     How far the roadmap has to follow the tissue from the reference: the median norm of
     the predicted vascular flows; for a method that predicts no points (the static
-    roadmap), the global shift between the reference and the live frame by phase
-    correlation (:func:`global_shift`), since a static roadmap's error is that motion.
+    roadmap), the shift between the reference and the live frame around the vessel mask
+    by phase correlation (:func:`global_shift`), since a static roadmap's error is that
+    motion.
 
 Every method has a calibration of its own (the baselines a simpler one: the signals its
 prediction carries). ``dense`` is MRC's model on DIS flows and has all of MRC's signals;
@@ -439,12 +440,20 @@ def _baseline_box(method: Any) -> _FlowBox | None:
     return None
 
 
-def global_shift(reference: np.ndarray, frame: np.ndarray, *, size: int = 128) -> float:
-    """Norm of the global translation reference -> ``frame`` by phase correlation, pixels.
+def global_shift(
+    reference: np.ndarray,
+    frame: np.ndarray,
+    *,
+    size: int = 128,
+    region: np.ndarray | None = None,
+    margin_px: int = 40,
+) -> float:
+    """Norm of the translation reference -> ``frame`` by phase correlation, pixels.
 
-    Both images are reduced (area average) to at most ``size`` pixels on their long side
-    and compared with a Hann window (:func:`cv2.phaseCorrelate`); the shift is scaled back
-    to full-resolution pixels. Cost: about 0.5 ms at 512 x 512.
+    Both images (cropped to the bounding box of ``region`` grown by ``margin_px``, when
+    given) are reduced (area average) to at most ``size`` pixels on their long side and
+    compared with a Hann window (:func:`cv2.phaseCorrelate`); the shift is scaled back to
+    full-resolution pixels. Cost: about 0.5 ms at 512 x 512.
 
     Parameters
     ----------
@@ -452,6 +461,12 @@ def global_shift(reference: np.ndarray, frame: np.ndarray, *, size: int = 128) -
         Any real dtype (a linear intensity window does not change the shift).
     size : int, keyword-only
         Long side after reduction.
+    region : ndarray, shape (H, W), bool, optional, keyword-only
+        Where the motion matters (the static roadmap: its vessel mask, so that the shift
+        is the tissue's around the vessels, not the spine's). The whole image if None or
+        empty.
+    margin_px : int, keyword-only
+        Growth of the region's bounding box, pixels.
 
     Returns
     -------
@@ -472,6 +487,11 @@ def global_shift(reference: np.ndarray, frame: np.ndarray, *, size: int = 128) -
             f"global_shift: expected two (H, W) images of one shape, got {ref.shape} and "
             f"{cur.shape}"
         )
+    if region is not None and np.asarray(region).shape == ref.shape and np.any(region):
+        rows, cols = np.nonzero(region)
+        y0, x0 = max(0, rows.min() - margin_px), max(0, cols.min() - margin_px)
+        y1, x1 = rows.max() + margin_px + 1, cols.max() + margin_px + 1
+        ref, cur = ref[y0:y1, x0:x1], cur[y0:y1, x0:x1]
     h, w = ref.shape
     scale = max(1.0, max(h, w) / size)
     dsize = (max(8, round(w / scale)), max(8, round(h / scale)))
@@ -651,6 +671,7 @@ class ConfidenceAssessor:
             self._near = None
         self._corners = np.asarray(method.vascular_corners, np.float64)
         self._reference = None if reference_frame is None else np.asarray(reference_frame)
+        self._region = getattr(method, "reference_mask", None)
 
     def signals(self, pred: Prediction, frame: np.ndarray | None = None) -> dict[str, float]:
         """The signals of :data:`SIGNALS` for one prediction (NaN where undefined).
@@ -664,7 +685,7 @@ class ConfidenceAssessor:
         if len(self._corners):
             motion = _median_motion(pred)
         elif frame is not None and self._reference is not None:
-            motion = global_shift(self._reference, frame)
+            motion = global_shift(self._reference, frame, region=self._region)
         else:
             motion = nan
         box = pairs or self._box

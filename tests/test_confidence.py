@@ -13,6 +13,7 @@ from mrc.confidence import (
     ConfidenceAssessor,
     ConfidencePolicy,
     calibration_key,
+    global_shift,
     load_calibration,
     refresh_advice,
 )
@@ -46,11 +47,12 @@ def _expected(comp, frames, idx) -> np.ndarray:
 
 def test_shipped_calibration_is_valid_and_scored_on_held_out_sequences():
     cals = load_calibration()
-    assert set(cals) == {"mrc/paper", "mrc/robust"}
+    assert set(cals) == {"mrc/paper", "mrc/robust", "static", "wssd", "crd", "gpr", "dense"}
     for cal in cals.values():
         assert set(cal.coefficients) == set(SIGNALS)
         assert cal.intercept_px >= 0 and (cal.vector() >= 0).all()
-        assert cal.heldout["frames"] > 1000 and "held-out" in cal.source
+        assert cal.heldout["frames"] > 500 and "held-out" in cal.source
+        assert "--train-seeds 0-5" in cal.source  # the report reads the training seeds here
     # The targets, robust preset, on the held-out sequences with failure cases.
     held = cals["mrc/robust"].heldout
     assert held["auroc_md_gt_0.5mm"] >= 0.9 and held["spearman"] >= 0.7
@@ -155,17 +157,84 @@ def test_run_loop_without_confidence_keeps_nan_and_fallback_flags_only(case):
     assert run.refresh_advice() == ""
 
 
-def test_baselines_without_calibration_get_nan(case):
+def test_a_method_without_calibration_gets_nan(case):
+    ph, comp, _live = case
+    conf = ConfidenceAssessor(comp, "mrc", calibrations={}).assess(comp.predict(ph.frames[-1]))
+    assert np.isnan(conf.expected_error_px) and conf.reason == ""
+    assert all(np.isnan(v) for v in conf.signals.values())
+
+
+def test_global_shift_recovers_a_known_translation_and_is_zero_without_motion(case):
     ph, _comp, _live = case
-    static = fit_method(
-        "static",
-        ph.frames,
+    ref = ph.frames[ph.reference]
+    assert global_shift(ref, ref) < 0.1
+    moved = np.roll(ref, (12, -5), axis=(0, 1))  # 5 px left, 12 px down: 13 px
+    assert global_shift(ref, moved) == pytest.approx(13.0, abs=1.0)
+    with pytest.raises(InputError, match="global_shift"):
+        global_shift(ref, ref[:-1])
+
+
+def _fit(name, frames, ph):
+    return fit_method(
+        name,
+        frames,
         reference=ph.reference,
         contrast_frames=ph.contrast_frames,
         mask=ph.reference_mask,
+        fov_mask=ph.fov_mask,
+        config=MRCConfig.paper(),
     )
-    conf = ConfidenceAssessor(static, "static").assess(static.predict(ph.frames[-1]))
+
+
+@pytest.mark.parametrize("name", ["static", "wssd", "crd", "gpr", "dense"])
+def test_every_baseline_gets_an_expected_error_that_sees_a_bulk_shift(case, name):
+    ph, _comp, live = case
+    moved = live[len(live) // 2:]
+    frames, _masks = bulk_shift(ph.frames, ph.true_masks, moved, shift_px=(10.0, 24.0))
+    method = _fit(name, frames, ph)
+    assessor = ConfidenceAssessor(method, name, reference_frame=frames[ph.reference])
+    confs, errs = [], []
+    for i in live:
+        pred = method.predict(frames[i])
+        mask, flow = pred.mask.copy(), pred.vascular_flow.copy()
+        conf = assessor.assess(pred, frames[i])
+        # read-only: the assessment leaves the prediction as it was
+        np.testing.assert_array_equal(pred.mask, mask)
+        np.testing.assert_array_equal(pred.vascular_flow, flow)
+        confs.append(conf)
+        errs.append(conf.expected_error_px if not pred.lost else 99.0)
+    err = np.array(errs)
+    assert np.isfinite(err).all() and (err > 0).all()
+    hit = np.isin(live, moved)
+    assert np.median(err[hit]) > np.median(err[~hit])
+    assert {c.reason for c in confs} <= set(SIGNALS) | {""}
+
+
+def test_static_roadmap_without_its_frames_has_no_estimate(case):
+    ph, _comp, live = case
+    static = _fit("static", ph.frames, ph)
+    conf = ConfidenceAssessor(static, "static").assess(static.predict(ph.frames[live[0]]))
     assert np.isnan(conf.expected_error_px) and conf.reason == ""
+    assert np.isnan(conf.signals["motion_px"])
+
+
+def test_run_loop_gives_every_method_an_expected_error(case):
+    ph, _comp, _live = case
+    loop = RunLoop(
+        ph.frames[:20],
+        reference=ph.reference,
+        contrast_frames=ph.contrast_frames,
+        mask=ph.reference_mask,
+        methods=["mrc", "static", "wssd"],
+        config=MRCConfig.paper(),
+        pixel_spacing_mm=ph.pixel_spacing_mm,
+    )
+    list(loop.fit())
+    list(loop.predict())
+    for name in ("mrc", "static", "wssd"):
+        run = loop.result(name)
+        live = run.live_frames
+        assert np.isfinite(run.expected_error_px[live]).all(), name
 
 
 def test_refresh_advice_counts_live_frames_only():
@@ -213,3 +282,39 @@ def test_run_loop_predicts_only_the_frames_asked_for(case):
     assert np.isnan(run.expected_error_px[~done]).all()
     with pytest.raises(InputError, match="frames"):
         next(loop.predict([ph.frames.shape[0]]))
+
+
+def test_signals_beyond_the_calibrated_range_are_named_and_flagged(case):
+    ph, comp, live = case
+    pred = comp.predict(ph.frames[live[0]])
+    base = load_calibration()["mrc/robust"]
+    sig = ConfidenceAssessor(comp, "mrc", {"mrc/robust": base}).signals(pred)
+    low = {s: 0.5 * v for s, v in sig.items() if np.isfinite(v) and v > 0}
+    narrow = Calibration("mrc/robust", base.intercept_px, base.coefficients, signal_max=low)
+    conf = ConfidenceAssessor(comp, "mrc", {"mrc/robust": narrow}).assess(pred)
+    assert set(conf.beyond) == set(low) and conf.beyond
+    assert Calibration.from_dict(narrow.to_dict()).signal_max == pytest.approx(low)
+    from mrc.run import judge
+
+    verdict = judge(ConfidenceAssessor(comp, "mrc", {"mrc/robust": narrow}), pred,
+                    ConfidencePolicy(threshold_px=1e6), None)
+    assert verdict.low and "uncalibrated, beyond the phantoms" in verdict.reason
+    assert verdict.signal == conf.beyond[0]
+    quiet = judge(ConfidenceAssessor(comp, "mrc", {"mrc/robust": narrow}), pred,
+                  ConfidencePolicy(threshold_px=1e6, flag_beyond_range=False), None)
+    assert not quiet.low and quiet.reason == ""
+
+
+def test_tissue_gap_and_outlier_tracks_rise_under_a_bulk_shift_and_noise(case):
+    ph, _comp, live = case
+    paper = _fit("mrc", ph.frames, ph)
+    moved = live[len(live) // 2:]
+    shifted, _ = bulk_shift(ph.frames, ph.true_masks, moved, shift_px=(10.0, 24.0))
+    noisy = noise_burst(ph.frames, moved, 120.0, seed=0)
+    assessor = ConfidenceAssessor(paper, "mrc", calibrations={})
+
+    def median(frames, name):
+        return np.median([assessor.signals(paper.predict(frames[i]))[name] for i in moved])
+
+    assert median(shifted, "tissue_gap_px") > median(ph.frames, "tissue_gap_px") + 1.0
+    assert median(noisy, "outlier_track_share") > median(ph.frames, "outlier_track_share")

@@ -583,8 +583,10 @@ def _confidence_lines(result: SuiteResult, figure: str | None) -> list[str]:
             "Spearman correlation with the true MD, the share of the frames with MD > 1 mm "
             "that were flagged, the share of the frames with MD < 0.3 mm flagged by mistake, "
             "and the share of frames whose MD stays under the expected error (calibrated "
-            "as the 80th percentile). `n/a`: no expected error (the baselines have no "
-            "calibration yet); `-`: no such frame."]
+            "as the 80th percentile). The baselines have simpler estimates of their own "
+            "(the signals their predictions carry; the static roadmap: the frame's shift "
+            "from the reference). `n/a`: no expected error (a method without a "
+            "calibration); `-`: no such frame."]
     if result.stress_sequences:
         head += ["", _stress_description(result)]
     trained = _calibration_seeds()
