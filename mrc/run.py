@@ -209,7 +209,8 @@ class FrameVerdict:
     expected_error_px : float
         NaN where undefined.
     low : bool
-        The expected error passed the policy's threshold.
+        The expected error passed the policy's threshold, or (``flag_beyond_range``) a
+        signal passed the calibration's range (:attr:`FrameConfidence.beyond`).
     reason : str
         Why it is low ("" otherwise), for people: the error in mm (px without spacing)
         and the signal with the largest share of it.
@@ -240,9 +241,14 @@ def judge(
         threshold = policy.threshold_mm / pixel_spacing_mm
         value, unit = err * pixel_spacing_mm, "mm"
     low = conf.is_low(threshold)
-    if not low:
+    beyond = policy.flag_beyond_range and bool(conf.beyond)
+    if not (low or beyond):
         return FrameVerdict(err, False)
     limit = policy.threshold_px if pixel_spacing_mm is None else policy.threshold_mm
+    if not low:  # the signals left the range the calibration was fitted on
+        labels = "; ".join(SIGNAL_LABELS.get(s, s) for s in conf.beyond)
+        reason = f"expected error {value:.2f} {unit} uncalibrated, beyond the phantoms: {labels}"
+        return FrameVerdict(err, True, reason, conf.beyond[0])
     reason = (
         f"expected error {value:.2f} {unit} > {limit:g} {unit}: "
         f"{SIGNAL_LABELS.get(conf.reason, conf.reason)}"
