@@ -14,7 +14,9 @@ against the truth, write its row). Reported per worker count:
 - ``run s``: from the first submission to the last result (the batch minus start-up,
   hashing and the final table);
 - ``runs/min``: throughput over ``run s``, and the speed-up over the first worker count;
-- ``task s``: median of the tasks' own times on their workers;
+- ``task s``: median of the tasks' own times on their workers; ``cpu s`` the median CPU
+  time of a task (its worker process, all threads): ``task s / cpu s`` well above 1 means
+  the tasks waited for a core (a machine shared with other work);
 - ``overhead``: ``(workers x run s - sum of task times) / tasks``, per task and as a share
   of the median task: what the scheduler, the transfers and the idle tail cost.
 
@@ -81,7 +83,7 @@ def main() -> None:
         print(f"{len(runs)} phantom runs of {args.frames} frames ({args.contrast} contrasted), "
               f"512x512, method {args.method} ({DEFAULT_PRESET})")
         print(f"{'workers':>7} {'start s':>8} {'run s':>7} {'runs/min':>9} {'speed-up':>8} "
-              f"{'task s':>7} {'overhead/task':>14} {'load':>5}")
+              f"{'task s':>7} {'cpu s':>6} {'overhead/task':>14} {'load':>5}")
         base = None
         medians = []
         for w in args.workers:
@@ -95,6 +97,7 @@ def main() -> None:
             if bad:
                 raise SystemExit(f"{len(bad)} tasks failed: {bad[0]['error']}")
             task = [float(r["wall_s"]) for r in res.rows]
+            cpu = statistics.median(float(r["cpu_s"]) for r in res.rows)
             run_s = wall - res.cluster_s - res.hash_s
             tput = len(runs) / run_s * 60
             base = base or tput
@@ -102,7 +105,7 @@ def main() -> None:
             medians.append(med)
             over = (w * run_s - sum(task)) / len(task)
             print(f"{w:>7} {res.cluster_s:>8.1f} {run_s:>7.1f} {tput:>9.1f} {tput / base:>7.2f}x "
-                  f"{med:>7.2f} {over:>6.2f} s {100 * over / med:>4.1f}% "
+                  f"{med:>7.2f} {cpu:>6.2f} {over:>6.2f} s {100 * over / med:>4.1f}% "
                   f"{os.getloadavg()[0]:>5.2f}")
         for w in args.workers if args.noop else ():
             per = noop_round_trip(w, args.noop)

@@ -370,3 +370,15 @@ def test_an_existing_scheduler_runs_the_same_batch(tmp_path, monkeypatch):
                                      str(tmp_path / "o2"), "--workers", "2"])
         with pytest.raises(InputError, match=r"^--workers: sizes the local cluster only"):
             args.func(args)
+
+
+def test_dashboard_without_bokeh_is_refused_before_any_work(tmp_path):
+    import importlib.util
+
+    if importlib.util.find_spec("bokeh") is not None:
+        pytest.skip("bokeh is installed: the dashboard can be served")
+    (tmp_path / "in").mkdir()
+    args = _parser().parse_args(["batch", str(tmp_path / "in"), "--out", str(tmp_path / "o"),
+                                 "--dashboard"])
+    with pytest.raises(InputError, match=r"^--dashboard: Dask's dashboard needs bokeh"):
+        args.func(args)

@@ -42,6 +42,7 @@ from mrc.errors import InputError
 __all__ = [
     "SCHEDULER_ENV",
     "BatchResult",
+    "check_dashboard",
     "cpu_count",
     "make_tasks",
     "open_client",
@@ -80,6 +81,17 @@ def resolve_scheduler(scheduler: str | None) -> str | None:
             f"{where}: expected an address such as tcp://HOST:8786, got {address!r}"
         )
     return address
+
+
+def check_dashboard() -> None:
+    """Refuse the dashboard where Dask cannot serve it (bokeh not installed)."""
+    import importlib.util
+
+    if importlib.util.find_spec("bokeh") is None:
+        raise InputError(
+            "dashboard: Dask's dashboard needs bokeh, which is not installed; install it "
+            "(pip install 'bokeh>=3.1') or leave the dashboard out"
+        )
 
 
 @contextlib.contextmanager
@@ -136,6 +148,8 @@ def open_client(
     n = cpu_count() if workers is None else workers
     if isinstance(n, bool) or not isinstance(n, int) or n < 1:
         raise InputError(f"workers: expected a positive int, got {workers!r}")
+    if dashboard:
+        check_dashboard()
     # The scheduler always serves HTTP (health, metrics): on 127.0.0.1, on a free port
     # unless the dashboard is asked for.
     if dashboard is True:

@@ -51,6 +51,7 @@ COLUMNS: dict[str, tuple[str, str]] = {
     "learning_s": ("float64", "the method's learning time, seconds"),
     "ms_per_frame_median": ("float64", "median prediction time of a live frame, ms"),
     "wall_s": ("float64", "the whole task on its worker, seconds"),
+    "cpu_s": ("float64", "CPU time of the worker process during the task (all its threads)"),
     "worker": ("string", "host:pid that ran it"),
     "started_at": ("string", "UTC, ISO 8601"),
     "finished_at": ("string", "UTC, ISO 8601"),

@@ -296,7 +296,7 @@ def run_task(task: BatchTask) -> dict[str, Any]:
     """
     import cv2
 
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     cv2.setNumThreads(int(task.cv_threads))
     row = base_row(task)
     row.update(worker=f"{socket.gethostname()}:{os.getpid()}",
@@ -321,6 +321,7 @@ def run_task(task: BatchTask) -> dict[str, Any]:
         logger.removeHandler(handler)
         logger.setLevel(old_level)
     row["wall_s"] = time.perf_counter() - t0
+    row["cpu_s"] = time.process_time() - c0
     row["finished_at"] = _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")
     lines = [f"{task.run.name} {task.method} ({task.preset}): {row['status']}"]
     lines += [f"note: {n}" for n in notes] + handler.lines

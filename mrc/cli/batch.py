@@ -34,7 +34,7 @@ def _cmd_batch(args: argparse.Namespace) -> int:
     from dataclasses import replace
 
     from mrc.batch.discover import discover_runs
-    from mrc.batch.runner import resolve_scheduler, run_batch
+    from mrc.batch.runner import check_dashboard, resolve_scheduler, run_batch
     from mrc.cli import config_from_args
     from mrc.io.paths import check_output_folder
 
@@ -55,6 +55,9 @@ def _cmd_batch(args: argparse.Namespace) -> int:
     if scheduler is not None and (args.dashboard or args.dashboard_address):
         raise InputError("--dashboard: serves the local cluster's dashboard only; an existing "
                          "cluster's is its scheduler's (dask scheduler --dashboard-address)")
+    if args.dashboard or args.dashboard_address:
+        with flag_names({"dashboard": "--dashboard"}):
+            check_dashboard()
     config = config_from_args(args)
     runs = discover_runs(args.inputs, skip=[out])
     if args.pixel_mm is not None:
