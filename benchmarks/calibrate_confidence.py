@@ -279,11 +279,12 @@ def calibrate(
     )
     raw = np.array([[r[s] for s in SIGNALS] for r in train], np.float64)
     finite = np.isfinite(raw).any(axis=0)
-    # ``fallback`` is a flag, and a fallback frame is low-confidence anyway.
+    # Only the signals the fit weighs (beyond their range it extrapolates; the others are
+    # then not computed at all); ``fallback`` is a flag, a fallback frame is flagged anyway.
     top = {
         s: float(np.nanmax(raw[:, j]))
         for j, s in enumerate(SIGNALS)
-        if finite[j] and s != "fallback"
+        if finite[j] and s != "fallback" and cal.coefficients.get(s, 0.0) > 0
     }
     expected_beyond = np.array(
         [any(np.isfinite(r[s]) and r[s] > top[s] for s in top) for r in held], bool

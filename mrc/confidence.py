@@ -672,44 +672,73 @@ class ConfidenceAssessor:
         self._corners = np.asarray(method.vascular_corners, np.float64)
         self._reference = None if reference_frame is None else np.asarray(reference_frame)
         self._region = getattr(method, "reference_mask", None)
+        cal = self.calibration
+        self._needed = (
+            ()
+            if cal is None
+            else tuple(
+                k for k in SIGNALS if cal.coefficients.get(k, 0.0) > 0 or k in cal.signal_max
+            )
+        )
 
-    def signals(self, pred: Prediction, frame: np.ndarray | None = None) -> dict[str, float]:
+    def signals(
+        self,
+        pred: Prediction,
+        frame: np.ndarray | None = None,
+        only: Iterable[str] | None = None,
+    ) -> dict[str, float]:
         """The signals of :data:`SIGNALS` for one prediction (NaN where undefined).
 
         ``frame`` (the live frame) is read only for the ``motion_px`` of a method without
-        points, with the ``reference_frame`` the assessor was given.
+        points, with the ``reference_frame`` the assessor was given. ``only``: compute
+        just these (the others are NaN); :meth:`assess` asks for the ones its calibration
+        weighs or bounds, so that a signal it does not read costs nothing.
         """
         nan = float("nan")
         pairs = self._pairs
-        has_nv = np.asarray(pred.nonvascular_tracked).size > 0
-        if len(self._corners):
-            motion = _median_motion(pred)
-        elif frame is not None and self._reference is not None:
-            motion = global_shift(self._reference, frame, region=self._region)
-        else:
-            motion = nan
         box = pairs or self._box
-        out = {
-            "spread_px": _median_spread(pred),
-            "extrapolation_px": box.extrapolation(pred) if box else nan,
-            "untracked_share": pairs.untracked(pred)
-            if pairs
-            else (float(1.0 - np.mean(pred.nonvascular_tracked)) if has_nv else nan),
-            "unpredicted_share": pairs.unpredicted(pred)
-            if pairs
-            else (float(1.0 - np.mean(pred.vascular_valid)) if pred.vascular_valid.size else nan),
-            "gof_rejection_rate": float(pred.gof_rejection_rate),
-            "field_residual_px": _field_residual(
-                self._corners, np.asarray(pred.vascular_flow), np.asarray(pred.vascular_valid)
+        corners = self._corners
+
+        def motion() -> float:
+            if len(corners):
+                return _median_motion(pred)
+            if frame is not None and self._reference is not None:
+                return global_shift(self._reference, frame, region=self._region)
+            return nan
+
+        def untracked() -> float:
+            if pairs:
+                return pairs.untracked(pred)
+            tracked = np.asarray(pred.nonvascular_tracked)
+            return float(1.0 - np.mean(tracked)) if tracked.size else nan
+
+        def unpredicted() -> float:
+            if pairs:
+                return pairs.unpredicted(pred)
+            valid = np.asarray(pred.vascular_valid)
+            return float(1.0 - np.mean(valid)) if valid.size else nan
+
+        def residual() -> float:
+            if not len(corners):
+                return nan
+            return _field_residual(
+                corners, np.asarray(pred.vascular_flow), np.asarray(pred.vascular_valid)
             )
-            if len(self._corners)
-            else nan,
-            "fallback": 1.0 if pred.fallback else 0.0,
+
+        compute = {
+            "spread_px": lambda: _median_spread(pred),
+            "extrapolation_px": lambda: box.extrapolation(pred) if box else nan,
+            "untracked_share": untracked,
+            "unpredicted_share": unpredicted,
+            "gof_rejection_rate": lambda: float(pred.gof_rejection_rate),
+            "field_residual_px": residual,
+            "fallback": lambda: 1.0 if pred.fallback else 0.0,
             "motion_px": motion,
-            "outlier_track_share": self._near.outlier_share(pred) if self._near else nan,
-            "tissue_gap_px": self._gap.gap(pred) if self._gap else nan,
+            "outlier_track_share": lambda: self._near.outlier_share(pred) if self._near else nan,
+            "tissue_gap_px": lambda: self._gap.gap(pred) if self._gap else nan,
         }
-        return out
+        wanted = set(SIGNALS) if only is None else set(only)
+        return {k: compute[k]() if k in wanted else nan for k in SIGNALS}
 
     def assess(self, pred: Prediction, frame: np.ndarray | None = None) -> FrameConfidence:
         """Expected error of one prediction; NaN on a lost frame or without calibration.
@@ -721,7 +750,7 @@ class ConfidenceAssessor:
         """
         if pred.lost or self.calibration is None:
             return FrameConfidence(float("nan"), dict.fromkeys(SIGNALS, float("nan")), "")
-        sig = self.signals(pred, frame)
+        sig = self.signals(pred, frame, self._needed)
         values = np.array([sig[s] for s in SIGNALS], np.float64)
         coef = self.calibration.vector()
         if (coef > 0).any() and not np.isfinite(values[coef > 0]).any():
