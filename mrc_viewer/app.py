@@ -67,6 +67,9 @@ def build_parser() -> argparse.ArgumentParser:
                    "removed; reviews are kept in recordings/ (default 60)")
     p.add_argument("--max-runs", type=int, default=cb.DEFAULT_MAX_RUNS,
                    help="runs at once; further runs wait in a queue (default 2)")
+    p.add_argument("--pacs-url", default="",
+                   help="DICOMweb server of the 'Open from PACS' panel (default: "
+                   "MRC_DICOMWEB_URL)")
     return p
 
 
@@ -268,6 +271,7 @@ class AppController:
     runs: cb.RunQueue
     max_upload_bytes: int = cb.DEFAULT_MAX_UPLOAD_BYTES
     blocks: Any = None
+    pacs_url: str = ""
 
     # ------------------------------------------------------------ plumbing
 
@@ -358,6 +362,27 @@ class AppController:
             return (state, gr.skip(), *[gr.skip()] * len(_LOADED))
         return self.on_path(state, text, request, progress)
 
+    def on_pacs_search(self, state, url, patient_id, study_date, request: gr.Request):
+        """Search the DICOMweb server: the XA/RF series, listed without identifiers."""
+        s = self.session(state, request)
+        try:
+            rows = cb.search_pacs(url, patient_id=patient_id, study_date=study_date)
+        except Exception as exc:
+            return s, self.warn(exc), gr.update(choices=[], value=None)
+        s.pacs_rows = {cb.series_label(r) + f" · #{i + 1}": r.spec for i, r in enumerate(rows)}
+        choices = list(s.pacs_rows)
+        text = (f"PACS: {len(rows)} XA/RF series found (identifiers hidden)" if rows else
+                "PACS: no XA/RF series matches; widen the search")
+        return s, text, gr.update(choices=choices, value=choices[0] if choices else None)
+
+    def on_pacs_open(self, state, label, request: gr.Request, progress=gr.Progress()):
+        s = self.session(state, request, reopen=True)
+        spec = getattr(s, "pacs_rows", {}).get(label or "")
+        if not spec:
+            exc = cb.InputError("PACS: search the server and pick a series first")
+            return (s, self.warn(exc), *[gr.skip()] * len(_LOADED))
+        return self._finish_load(s, lambda: cb.load_pacs(s, spec, progress=progress))
+
     def stream_initial(self, state, request: gr.Request):
         """The preview of the INPUT argument, unless the viewer already shows this session."""
         if state is None or not state.loaded or state.view.recording_id:
@@ -407,7 +432,9 @@ class AppController:
                 "from an earlier recording"):
             return skip
         frame = cb.set_cursor(s, cb.frame_of_time(s, float(evt.payload.time)))
-        status = gr.skip() if s.running else cb.frame_verdict(s, frame)
+        # after a run the status line gives the frame's expected error; before, the status
+        # of the loaded sequence stays
+        status = gr.skip() if s.running or s.run is None else cb.frame_verdict(s, frame)
         return (s, status, *cursor_labels(s))
 
     def on_use_cursor(self, state, request: gr.Request):
@@ -589,6 +616,15 @@ class AppController:
         return (s, "exported to recordings/: " + ", ".join(f.name for f in files),
                 [str(f) for f in offered])
 
+    def on_export_dicom(self, state, reviewer, stow, url, request: gr.Request):
+        s = self.session(state, request)
+        try:
+            result = cb.export_dicom_objects(s, reviewer, stow_url=url if stow else None)
+        except Exception as exc:
+            return s, self.warn(exc), gr.skip()
+        return (s, "DICOM: " + "; ".join(result.notes),
+                [str(f) for f in cb.download_copies(s, list(result.paths))])
+
     def on_export_media(self, state, request: gr.Request):
         s = self.session(state, request)
         try:
@@ -716,6 +752,17 @@ def _load_tab(page: _Page) -> None:
             page["path_box"] = gr.Textbox(label="or a file/folder in the working folder",
                                           placeholder="e.g. data/run1.dcm", scale=4)
             page["path_btn"] = gr.Button("Open", scale=1)
+        with gr.Accordion("or open from a PACS (DICOMweb)", open=False):
+            page["pacs_url"] = gr.Textbox(page.get("pacs_default", ""),
+                                          label="DICOMweb server", elem_id="pacs-url",
+                                          placeholder="http://127.0.0.1:8042/dicom-web")
+            with gr.Row():
+                page["pacs_patient"] = gr.Textbox(label="patient ID (optional)")
+                page["pacs_date"] = gr.Textbox(label="study date (YYYYMMDD or a range)")
+            page["pacs_search"] = gr.Button("Search", elem_id="pacs-search")
+            page["pacs_series"] = gr.Dropdown([], label="series (identifiers hidden)",
+                                              elem_id="pacs-series")
+            page["pacs_open"] = gr.Button("Open the series", elem_id="pacs-open")
 
 
 def _reference_tab(page: _Page) -> None:
@@ -797,12 +844,39 @@ def _review_tab(page: _Page) -> None:
                                        value="none", interactive=False, elem_id="flags")
         page["save_btn"] = gr.Button("Save the review", elem_id="save-review")
         page["export_btn"] = gr.Button("Export recording, mask and review", elem_id="export")
+        with gr.Row():
+            page["dicom_btn"] = gr.Button("Export DICOM (SEG, burned-in SC, review SR)",
+                                          elem_id="export-dicom")
+            page["stow_box"] = gr.Checkbox(value=False, label="and store them on the PACS "
+                                           "(STOW-RS, the server of tab 1)")
         page["media_btn"] = gr.Button("Export the overlay as PNG frames and an MP4 cine "
                                       "(window and roadmap style as shown)",
                                       elem_id="export-media")
         page["exported"] = gr.File(label="exported files", file_count="multiple",
                                    interactive=False, elem_id="exported")
 
+
+_RENDER_CHECK_JS = """
+() => {
+  let name = "";
+  try {
+    const gl = document.createElement("canvas").getContext("webgl2")
+      || document.createElement("canvas").getContext("webgl");
+    if (!gl) { name = "none"; }
+    else {
+      const ext = gl.getExtension("WEBGL_debug_renderer_info");
+      name = ext ? gl.getParameter(ext.UNMASKED_RENDERER_WEBGL) : gl.getParameter(gl.RENDERER);
+    }
+  } catch (e) { name = "none"; }
+  if (name === "none" || /swiftshader|llvmpipe|softpipe|software|basic render/i.test(name)) {
+    return "**Note:** this browser renders the viewer in software (" + (name || "no GPU") +
+      "): playback runs slower than the acquisition frame rate; the results are the same. " +
+      "Turn on hardware acceleration in the browser, or open the exported MP4.";
+  }
+  return "";
+}
+"""
+"""The page's own check of the browser's renderer (no server round trip)."""
 
 _LAYER_CHOICES = ("corners", "flows", "GOF-rejected", "training corners",
                   "true vessels (phantom)")
@@ -813,6 +887,7 @@ def _viewer_column(page: _Page) -> None:
                            panel_states={"blueprint": "collapsed", "selection": "collapsed",
                                          "time": "expanded"})
     page["status"] = gr.Markdown("No sequence loaded.", elem_id="status")
+    page["render_note"] = gr.Markdown("", elem_id="render-note")
     with gr.Accordion("View: layers, roadmap style, window/level (display only)", open=True):
         with gr.Row():
             page["layers"] = gr.CheckboxGroup(
@@ -862,6 +937,10 @@ def _wire_load(p: _Page, ctl: AppController, initial_input: str | None) -> None:
      .then(**preview))
     p.path_btn.click(ctl.on_path, [p.state, p.path_box], **loaded).then(**preview)
     p.path_box.submit(ctl.on_path, [p.state, p.path_box], **loaded).then(**preview)
+    p.pacs_search.click(ctl.on_pacs_search, [p.state, p.pacs_url, p.pacs_patient, p.pacs_date],
+                        [p.state, p.status, p.pacs_series])
+    p.pacs_open.click(ctl.on_pacs_open, [p.state, p.pacs_series], **loaded).then(**preview)
+    p.demo.load(None, None, [p.render_note], js=_RENDER_CHECK_JS)
     attached = (p.demo.load(ctl.on_attach, [p.saved_id],
                             [p.state, p.saved_id, p.status, *(p[k] for k in _LOADED),
                              p.summary])
@@ -933,6 +1012,8 @@ def _wire_review(p: _Page, ctl: AppController) -> None:
     p.save_btn.click(ctl.on_save, [p.state, p.reviewer, p.grade, p.comment],
                      [p.state, p.status])
     p.export_btn.click(ctl.on_export, [p.state, p.reviewer], [p.state, p.status, p.exported])
+    p.dicom_btn.click(ctl.on_export_dicom, [p.state, p.reviewer, p.stow_box, p.pacs_url],
+                      [p.state, p.status, p.exported])
     p.media_btn.click(ctl.on_export_media, [p.state], [p.state, p.status, p.exported])
 
 
@@ -940,12 +1021,13 @@ def build_app(root: str | os.PathLike = ".", *,
               max_upload_bytes: int = cb.DEFAULT_MAX_UPLOAD_BYTES,
               initial_input: str | None = None,
               session_ttl_s: float = cb.DEFAULT_SESSION_TTL_S,
-              max_runs: int = cb.DEFAULT_MAX_RUNS) -> gr.Blocks:
+              max_runs: int = cb.DEFAULT_MAX_RUNS, pacs_url: str = "") -> gr.Blocks:
     """The Gradio Blocks of the app, serving sessions under ``root``.
 
     ``session_ttl_s``: a session idle this long is closed (folder removed, reviews kept);
-    ``max_runs``: runs at once, the others wait in Gradio's queue. The returned Blocks
-    carries ``mrc_root``, ``mrc_controller`` and ``mrc_launch_kwargs`` (what
+    ``max_runs``: runs at once, the others wait in Gradio's queue; ``pacs_url``: the
+    DICOMweb server the "Open from PACS" panel shows (default ``MRC_DICOMWEB_URL``). The
+    returned Blocks carries ``mrc_root``, ``mrc_controller`` and ``mrc_launch_kwargs`` (what
     :meth:`gradio.Blocks.launch` needs for the isolation: no allowed paths, the upload
     guard, the upload size limit).
     """
@@ -956,6 +1038,11 @@ def build_app(root: str | os.PathLike = ".", *,
     ctl = AppController(root=root, registry=registry, runs=runs,
                         max_upload_bytes=int(max_upload_bytes))
     page = _Page()
+    if not pacs_url:
+        from mrc.pacs.dicomweb import configured_server
+
+        pacs_url = configured_server() or ""
+    ctl.pacs_url = page["pacs_default"] = pacs_url
     # Gradio's cache (uploads, images and files sent to the page) is emptied of files
     # older than the session time-to-live, as often as the sweeper runs
     cache_every = int(max(60.0, min(session_ttl_s / 4, 3600.0)))
@@ -1024,7 +1111,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     max_bytes = int(args.max_upload_mb * 1024**2)
     logging.basicConfig(level=logging.INFO, format=f"{PROG}: %(message)s")
     app = build_app(root, max_upload_bytes=max_bytes, initial_input=args.input,
-                    session_ttl_s=args.session_ttl_min * 60, max_runs=args.max_runs)
+                    session_ttl_s=args.session_ttl_min * 60, max_runs=args.max_runs,
+                    pacs_url=args.pacs_url)
     app.queue(default_concurrency_limit=2)
     serve(app, host=args.host, port=args.port, open_browser=not args.no_browser)
     return 0

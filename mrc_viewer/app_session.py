@@ -74,12 +74,14 @@ __all__ = [
     "discard_uploads",
     "download_copies",
     "editor_value",
+    "export_dicom_objects",
     "export_media",
     "export_session",
     "frame_of_time",
     "frame_verdict",
     "load_demo",
     "load_input",
+    "load_pacs",
     "load_uploads",
     "mask_overlay",
     "new_session",
@@ -89,6 +91,8 @@ __all__ = [
     "resolve_user_path",
     "run_live",
     "save_session_review",
+    "search_pacs",
+    "series_label",
     "set_contrast_range",
     "set_cursor",
     "set_reference",
@@ -244,6 +248,8 @@ class Session:
     timeline: str = "frame"
     gate: ViewerEventGate = field(default_factory=ViewerEventGate)
     cursor: int | None = None  # the frame under the viewer's time cursor (never an input)
+    source: str = ""  # what the sequence was loaded from (a path, or a dicomweb: address)
+    pacs_rows: dict[str, str] = field(default_factory=dict)  # listed series: label -> spec
     view: ViewSettings = field(default_factory=ViewSettings)  # display only
     last_error: str = ""
     last_used: float = field(default_factory=time.time)
@@ -715,7 +721,47 @@ def load_input(session: Session, path: str | os.PathLike, *, progress: Callable 
     if progress:
         progress(0.05, desc=f"reading {path.name}")
     seq = load_sequence(path)
-    return _set_sequence(session, seq, truth_beside(path), progress)
+    text = _set_sequence(session, seq, truth_beside(path), progress)
+    session.source = str(path)
+    return text
+
+
+def search_pacs(url: str, *, patient_id: str = "", study_date: str = "") -> list:
+    """The XA/RF series of a DICOMweb server, identifiers hidden
+    (:func:`mrc.pacs.dicomweb.find_series`); each row's ``spec`` opens it."""
+    from mrc.pacs.dicomweb import find_series
+
+    if not (url or "").strip():
+        raise InputError("PACS: no server URL; type the DICOMweb root (e.g. "
+                         "http://127.0.0.1:8042/dicom-web) or start the app with --pacs-url")
+    return find_series(url.strip(), patient_id=(patient_id or "").strip() or None,
+                       study_date=(study_date or "").strip() or None)
+
+
+def series_label(row) -> str:
+    """One line for a series of :func:`search_pacs` (no identifier in it)."""
+    frames = f"{row.n_frames} frames" if row.n_frames else "frames unknown"
+    number = f"series {row.series_number}" if row.series_number is not None else "series"
+    return f"{row.modality} {number}, {frames}, {row.n_instances or '?'} instance(s)"
+
+
+def load_pacs(session: Session, spec: str, *, progress: Callable | None = None) -> str:
+    """Fetch a ``dicomweb:`` series into the session's own cache and load it.
+
+    The cache is inside the session folder, so it goes with the session; identifiers are
+    not kept (the derived objects of a DICOM export are then de-identified).
+    """
+    from mrc.pacs.dicomweb import load_dicomweb_sequence
+
+    def fetched(i: int, n: int, nbytes: int) -> None:
+        if progress:
+            progress(0.05 + 0.25 * i / max(n, 1), desc=f"retrieving {i}/{n} ({nbytes >> 20} MiB)")
+
+    seq = load_dicomweb_sequence(spec, cache_dir=session.workdir / "dicomweb-cache",
+                                 progress=fetched)
+    text = _set_sequence(session, seq, None, progress)
+    session.source = spec
+    return text
 
 
 def load_demo(session: Session, *, n_frames: int = 40, n_contrast: int = 14, seed: int = 0,
@@ -1476,6 +1522,36 @@ def export_media(session: Session, *, png: bool = True, mp4: bool = True,
     if png:
         written += export_png_frames(plan, None, out / f"{base}-frames")
     return written
+
+
+def export_dicom_objects(session: Session, reviewer: str = "", *,
+                         stow_url: str | None = None, out_dir: str | Path | None = None):
+    """The last run's roadmap as DICOM: a Segmentation, a burned-in Secondary Capture and,
+    when ``reviewer`` saved one, the review as a Structured Report, de-identified
+    (:func:`mrc.pacs.dicom_out.export_masks`), into ``recordings/<...>-dicom/``; stored on
+    ``stow_url`` (STOW-RS) when given. Needs a DICOM source (a file, a folder or a PACS
+    series). Returns the :class:`~mrc.pacs.dicom_out.ExportResult`.
+    """
+    from mrc.pacs.dicom_out import export_masks
+    from mrc_viewer.review import load_review
+
+    session.require_loaded()
+    run = session.run
+    if run is None:
+        raise InputError("export: run a method first")
+    review = None
+    if (reviewer or "").strip():
+        paths = review_paths(run.recording, reviewer.strip())
+        if paths[0].is_file():
+            review = load_review(paths[0])[0]
+    out = Path(out_dir) if out_dir is not None else session.root / "recordings"
+    stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
+    folder = out / f"{_recording_name(session.seq.name, run.method)}-{stamp}-dicom"
+    out.mkdir(parents=True, exist_ok=True)
+    return export_masks(run.masks, session.source, folder,
+                        pixel_spacing_mm=session.seq.pixel_spacing_mm, keep_identifiers=False,
+                        review=review, secondary_capture=True,
+                        stow_url=(stow_url or "").strip() or None)
 
 
 def export_session(session: Session, reviewer: str = "", *, out_dir: str | Path | None = None

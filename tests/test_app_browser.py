@@ -1,13 +1,17 @@
 """End to end: the app in headless Chromium (Playwright), against a server the test starts.
 
-Load the demo, change the reference by the pick mode and a click on the viewer's timeline
-(the mode then turns itself off), drop a vessel from the mask by clicking it in the viewer's
-reference view, drop one and add it back on the overlay image, paint one brush and one
-eraser stroke in the mask editor, run MRC (the summary counts the low-confidence live
-frames), scrub, step and play the cine (the status line shows the frame's expected error;
-reference, mask and flags unchanged), grade it, export (the exported mask is the run's,
-byte for byte); screenshots go to ``test-artifacts/`` and ``docs/images/app.png``. Skipped
-when ``MRC_SKIP_BROWSER=1`` or Chromium is missing.
+Load the demo; move the viewer's cursor by a timeline click (nothing changes) and take
+that frame as the reference by the deliberate button; drop a vessel from the mask by
+clicking it in the viewer's reference view, drop one and add it back on the overlay image,
+paint one brush and one eraser stroke in the mask editor; run MRC with the static roadmap
+side by side (the summary counts the low-confidence live frames and names both); scrub,
+step and play the cine (the status line shows the frame's expected error; reference, mask
+and flags unchanged); toggle a layer and change the window/level (the display changes, the
+recording and the mask do not); flag a frame by the button; grade, export the recording
+(the exported mask is the run's, byte for byte) and the PNG/MP4 overlay; reload the page
+during a second run (the session reattaches and shows the run when it ends); upload two
+cines one after the other in the same tab. Screenshots go to ``test-artifacts/`` and
+``docs/images/app.png``. Skipped when ``MRC_SKIP_BROWSER=1`` or Chromium is missing.
 See /work/shared/notes/browser-testing.md for the launch flags and init scripts.
 """
 
@@ -28,8 +32,6 @@ CHROMIUM = Path("/usr/lib/chromium/chromium")
 REPO = Path(__file__).resolve().parents[1]
 ARTIFACTS = REPO / "test-artifacts"
 DOC_IMAGE = REPO / "docs" / "images" / "app.png"
-VIEW_MODE = "only show the frame"  # the click modes of mrc_viewer.app._CLICK_MODES
-PICK_MODE = "pick the reference (next click, once)"
 
 pytestmark = [
     pytest.mark.browser,
@@ -82,6 +84,29 @@ def _click_timeline(page, frame: int, n_frames: int) -> None:
     page.mouse.move(x, y)
     page.wait_for_timeout(300)
     page.mouse.click(x, y)
+
+
+def _cursor_to(page, frame: int, n_frames: int, button: str, tries: int = 5) -> int:
+    """Click the viewer's timeline until ``button``'s label names a frame near ``frame``."""
+    label = page.locator(button)
+    for attempt in range(tries):
+        _click_timeline(page, frame + (attempt % 2), n_frames)
+        try:
+            page.wait_for_function(
+                "([sel, lo, hi]) => { const m = document.querySelector(sel).innerText"
+                ".match(/frame (\\d+)/); return m && +m[1] >= lo && +m[1] <= hi; }",
+                arg=[button, frame - 2, frame + 3], timeout=8000)
+            return int(re.search(r"frame (\d+)", label.inner_text()).group(1))
+        except Exception:
+            continue
+    raise AssertionError(f"no timeline click moved the cursor near frame {frame}: "
+                         f"{label.inner_text()!r}")
+
+
+def _viewer_shot(page) -> np.ndarray:
+    """The viewer's canvas as pixels (scrolled into view first)."""
+    png = page.locator("#viewer canvas").screenshot()
+    return cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR).astype(np.int16)
 
 
 def _poll_mask(page, path: Path, changed, timeout_s: float = 20.0) -> np.ndarray:
@@ -167,31 +192,16 @@ def test_app_end_to_end(app_server):
             page.screenshot(path=str(ARTIFACTS / "app-1-loaded.png"))
             assert _reference(page) == 6
 
-            # 2. reference by a deliberate act: the pick mode, then a click on the viewer's
-            # timeline (retried: clicks can drop); the mode turns itself off after the pick
+            # 2. a timeline click only moves the cursor; the button takes that frame
             page.get_by_role("tab", name="2 · Reference").click()
-            how = "slider"
-            for attempt in range(4):
-                page.get_by_label(PICK_MODE).check()
-                _click_timeline(page, 9 + (attempt % 2), 40)
-                try:
-                    _wait_status(page, r"reference frame (?!6\b)\d+", 8000)
-                    how = "timeline click"
-                    break
-                except Exception:
-                    continue
-            if how == "slider":  # fallback: the slider's number box
-                box = page.locator("#ref-slider input[type=number]")
-                box.fill("9")
-                box.press("Enter")
-                _wait_status(page, r"reference frame 9\b", 30_000)
-            timings["reference_changed_by"] = how
+            t_ref = time.monotonic()
+            cursor = _cursor_to(page, 9, 40, "#use-cursor-reference")
+            assert _reference(page) == 6, "a timeline click changed the reference"
+            page.click("#use-cursor-reference")
+            _wait_status(page, rf"reference frame {cursor}\b", 30_000)
+            timings["reference_by_button_s"] = time.monotonic() - t_ref
             new_ref = _reference(page)
-            assert new_ref != 6 and 0 <= new_ref <= 13
-            if how == "timeline click":  # one pick, then back to the mode that changes nothing
-                page.wait_for_function(
-                    "l => [...document.querySelectorAll('#click-mode input')].some("
-                    "i => i.checked && i.value === l)", arg=VIEW_MODE, timeout=10_000)
+            assert new_ref == cursor and new_ref != 6 and 0 <= new_ref <= 13
 
             # 3a. drop one vessel component by clicking it on the mask preview
             page.get_by_role("tab", name="3 · Mask").click()
@@ -283,6 +293,7 @@ def test_app_end_to_end(app_server):
 
             # 4. run: streamed into the viewer; the summary shows MD and R
             page.get_by_role("tab", name="4 · Run").click()
+            page.locator("#compare").get_by_label("static").check()  # side by side
             t2 = time.monotonic()
             page.click("#run")
             page.wait_for_function(
@@ -300,6 +311,7 @@ def test_app_end_to_end(app_server):
             assert n_live == 40 - 14 and n_low <= n_live  # the demo: 14 contrasted frames
             assert n_fallback + n_expected == n_low
             timings["low_confidence_live_frames"] = n_low
+            assert "side by side: **static**" in text or "side by side: static" in text, text
             page.wait_for_timeout(5000)
             page.screenshot(path=str(ARTIFACTS / "app-3-run.png"))
             DOC_IMAGE.parent.mkdir(parents=True, exist_ok=True)
@@ -334,9 +346,17 @@ def test_app_end_to_end(app_server):
                 except Exception:
                     continue
             timings["frame_status_after_scrub_s"] = time.monotonic() - t5
+            label = page.locator("#use-cursor-reference")
+            start = re.search(r"frame (\d+)", label.inner_text())
+            page.keyboard.press("Home")
             page.keyboard.press("Space")  # play ...
+            t_play = time.monotonic()
             page.wait_for_timeout(4000)
             page.keyboard.press("Space")  # ... and pause
+            played = re.search(r"frame (\d+)", label.inner_text())
+            if start and played:  # the cursor as the page last heard it (events may lag)
+                timings["playback_fps_seen_by_page"] = int(played[1]) / (
+                    time.monotonic() - t_play)
             page.wait_for_timeout(4000)  # late events of the scrub and the playback arrive
             assert shown, "scrubbing the timeline did not show the frame's expected error"
             assert int(ref_box.input_value()) == new_ref, "viewing changed the reference"
@@ -346,19 +366,34 @@ def test_app_end_to_end(app_server):
             assert flags_box.input_value(timeout=15_000) == "none", "viewing flagged frames"
             page.get_by_role("tab", name="2 · Reference").click()
 
-            # 5. flag a frame by a timeline click in "flag" mode, then grade and save
-            page.get_by_label("flag 'roadmap off'").check()
-            flagged = False
-            for attempt in range(4):
-                page.wait_for_timeout(2500)  # events right after a run are ignored briefly
-                _click_timeline(page, 25 + attempt, 40)
-                try:
-                    _wait_status(page, "flagged 'roadmap off'", 8000)
-                    flagged = True
-                    break
-                except Exception:
-                    continue
-            timings["flag_by_timeline"] = str(flagged)
+            # 4c. layers and window/level change what the viewer shows, not the data
+            rrd = next(session_dir.glob("*.rrd"))
+            rrd_bytes = rrd.read_bytes()
+            before_shot = _viewer_shot(page)
+            page.locator("#layers").get_by_label("corners", exact=True).check()
+            page.wait_for_timeout(5000)
+            after_layers = _viewer_shot(page)
+            timings["layers_changed_pixels"] = int(
+                (np.abs(after_layers - before_shot).max(axis=2) > 40).sum())
+            page.locator("#window-preset input").first.click()
+            page.get_by_role("option", name="contrast", exact=True).click()
+            page.wait_for_timeout(8000)
+            after_window = _viewer_shot(page)
+            timings["window_changed_pixels"] = int(
+                (np.abs(after_window - after_layers).max(axis=2) > 40).sum())
+            page.locator("#viewer canvas").scroll_into_view_if_needed()
+            page.screenshot(path=str(ARTIFACTS / "app-3b-view.png"))
+            assert timings["layers_changed_pixels"] > 50, "the corners toggle showed nothing"
+            assert timings["window_changed_pixels"] > 500, "the window did not change"
+            assert rrd.read_bytes() == rrd_bytes, "viewing changed the recording"
+            assert mask_png.read_bytes() == mask_before, "viewing changed the mask"
+
+            # 5. flag a frame by the button (the cursor moved by a timeline click)
+            page.get_by_role("tab", name="5 · Score & export").click()
+            flag_frame = _cursor_to(page, 25, 40, "#flag-cursor")
+            page.click("#flag-cursor")
+            _wait_status(page, f"frame {flag_frame} flagged 'roadmap off'", 30_000)
+            assert flags_box.input_value() == str(flag_frame)
             page.get_by_role("tab", name="5 · Score & export").click()
             page.fill("#reviewer textarea, #reviewer input", "dr-test")
             gbox = page.locator("#grade input[type=number]")
@@ -386,6 +421,38 @@ def test_app_end_to_end(app_server):
                     assert got.status == 403, (path, got.status)
             finally:
                 other.close()
+            page.click("#export-media")  # the overlay a colleague opens without Rerun
+            _wait_status(page, r"exported to recordings/: .*\.mp4 and 40 PNG frames", 120_000)
+
+            # 8. a reload during a run reattaches to the same session, which shows the run
+            # when it ends (the run goes on on the server)
+            page.get_by_role("tab", name="4 · Run").click()
+            page.locator("#compare").get_by_label("static").uncheck()
+            page.click("#run")
+            page.wait_for_timeout(1500)
+            t8 = time.monotonic()
+            page.reload()
+            page.wait_for_selector("#viewer canvas", timeout=90_000)
+            _wait_status(page, "demo-phantom: 40 frames", 60_000)
+            page.get_by_role("tab", name="4 · Run").click()
+            page.wait_for_function(
+                "document.querySelector('#run-summary').innerText.includes(' R ')",
+                timeout=120_000)
+            timings["reattached_summary_s"] = time.monotonic() - t8
+            sessions = [d for d in (workdir / "mrc-sessions").glob("[0-9a-f]*") if d.is_dir()]
+            assert sessions == [session_dir], "the reload started a new session"
+            assert "side by side" not in page.locator("#run-summary").inner_text()
+
+            # 9. two uploads one after the other in the same tab
+            frames = np.stack([cv2.imread(str(f), cv2.IMREAD_UNCHANGED) for f in
+                               sorted((session_dir / "demo-phantom").glob("frame_*.png"))])
+            for name, n in (("cine-a.npy", 30), ("cine-b.npy", 36)):
+                src = ARTIFACTS / name
+                np.save(src, np.asarray(frames[:n]))
+                page.get_by_role("tab", name="1 · Load").click()
+                page.locator("#upload input[type=file]").set_input_files(str(src))
+                _wait_status(page, f"{name[:-4]}: {n} frames", 90_000)
+                assert "Error" not in _status(page), _status(page)
         finally:
             browser.close()
 
@@ -398,8 +465,8 @@ def test_app_end_to_end(app_server):
     review = json.loads(next(out.glob("*.review-dr-test.json")).read_text())
     assert review["grade"] == 4.5 and review["method"] == "mrc"
     assert review["reviewer"] == "dr-test"
-    assert flagged, "no timeline click in flag mode reached the app (4 tries)"
-    assert review["flagged_frames"]
+    assert review["flagged_frames"] == [flag_frame]
+    assert list(out.glob("*.mp4")) and len(list(out.glob("*-frames/frame_*.png"))) == 40
     import rerun as rr
 
     store = rr.chunk.RrdReader(str(rrds[0])).store()
