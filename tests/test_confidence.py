@@ -193,7 +193,7 @@ def test_every_baseline_gets_an_expected_error_that_sees_a_bulk_shift(case, name
     frames, _masks = bulk_shift(ph.frames, ph.true_masks, moved, shift_px=(10.0, 24.0))
     method = _fit(name, frames, ph)
     assessor = ConfidenceAssessor(method, name, reference_frame=frames[ph.reference])
-    confs, errs = [], []
+    confs, errs, lost = [], [], []
     for i in live:
         pred = method.predict(frames[i])
         mask, flow = pred.mask.copy(), pred.vascular_flow.copy()
@@ -203,11 +203,11 @@ def test_every_baseline_gets_an_expected_error_that_sees_a_bulk_shift(case, name
         np.testing.assert_array_equal(pred.vascular_flow, flow)
         confs.append(conf)
         errs.append(conf.expected_error_px)
+        lost.append(pred.lost)
     err = np.array(errs)
     ok = np.isfinite(err)
     assert ok.sum() >= 3 and (err[ok] > 0).all()
-    # every frame that is not lost (its signals were computed) has an expected error
-    np.testing.assert_array_equal(ok, [np.isfinite(c.signals["fallback"]) for c in confs])
+    np.testing.assert_array_equal(ok, ~np.array(lost))  # an expected error unless lost
     hit = np.isin(live, moved)
     if (ok & hit).any():
         assert np.median(err[ok & hit]) > np.median(err[ok & ~hit])
