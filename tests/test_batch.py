@@ -372,13 +372,28 @@ def test_an_existing_scheduler_runs_the_same_batch(tmp_path, monkeypatch):
             args.func(args)
 
 
-def test_dashboard_without_bokeh_is_refused_before_any_work(tmp_path):
+def test_dashboard_without_bokeh_is_refused_before_any_work(tmp_path, monkeypatch):
     import importlib.util
 
-    if importlib.util.find_spec("bokeh") is not None:
-        pytest.skip("bokeh is installed: the dashboard can be served")
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec",  # an environment without bokeh
+                        lambda name, *a: None if name == "bokeh" else real(name, *a))
     (tmp_path / "in").mkdir()
     args = _parser().parse_args(["batch", str(tmp_path / "in"), "--out", str(tmp_path / "o"),
                                  "--dashboard"])
     with pytest.raises(InputError, match=r"^--dashboard: Dask's dashboard needs bokeh"):
         args.func(args)
+
+
+def test_dashboard_when_asked_is_served_on_localhost():
+    import socket
+    import urllib.request
+
+    with socket.socket() as sock:  # a free port for the dashboard
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    with open_client(workers=1, dashboard=f"127.0.0.1:{port}") as client:
+        link = client.dashboard_link
+        assert link.startswith(f"http://127.0.0.1:{port}/")
+        with urllib.request.urlopen(f"http://127.0.0.1:{port}/status", timeout=20) as resp:
+            assert resp.status == 200
