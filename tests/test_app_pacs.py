@@ -72,3 +72,20 @@ def test_pacs_panel_errors_are_one_line(tmp_path):
     with pytest.warns(UserWarning, match="pick a series first"):
         out = ctl.on_pacs_open(s, None, SimpleNamespace(session_hash=None))
     assert "pick a series first" in out[1]
+
+
+def test_batch_takes_a_dicomweb_series(orthanc, tmp_path, capsys):
+    from mrc.batch import read_table
+    from mrc.cli import main
+    from mrc.pacs.dicomweb import find_series
+
+    spec = find_series(orthanc.dicomweb)[0].spec
+    out = tmp_path / "results"
+    argv = ["batch", spec, "--method", "static", "--out", str(out), "--workers", "1"]
+    assert main(argv) == 0, capsys.readouterr().err
+    rows = read_table(out).to_pylist()
+    assert len(rows) == 1 and rows[0]["status"] == "ok" and rows[0]["n_frames"] == 12
+    assert rows[0]["run"].startswith("dicomweb/") and "1.2." not in rows[0]["run"]
+    capsys.readouterr()
+    assert main(argv) == 0  # again: the finished task is skipped
+    assert "1 already finished, 0 to run" in capsys.readouterr().err

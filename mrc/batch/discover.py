@@ -63,7 +63,8 @@ class RunSpec:
         The file or folder :func:`mrc.io.load_sequence` reads (absolute).
     kind : str
         ``"phantom"``, ``"dicom"``, ``"dicom-series"``, ``"video"``, ``"array"``,
-        ``"frames"`` or ``"image"``; ``"manifest"`` when a manifest named it.
+        ``"frames"`` or ``"image"``; ``"dicomweb"`` for a ``dicomweb:`` series (``path`` is
+        then its address); ``"manifest"`` when a manifest named it.
     reference, contrast_frames : str or None
         As :func:`mrc.inputs.resolve_run_inputs` takes them (None: the run's own or
         automatic).
@@ -222,6 +223,19 @@ def read_manifest(path: str | os.PathLike) -> list[RunSpec]:
     return specs
 
 
+def _dicomweb_run(text: str) -> RunSpec:
+    """A ``dicomweb:URL/studies/S/series/R`` input: one run, read by the worker over
+    DICOMweb (:func:`mrc.pacs.dicomweb.load_dicomweb_sequence`). Its name is a short hash of
+    the address (the UIDs are not shown)."""
+    import hashlib
+
+    from mrc.pacs.dicomweb import parse_address
+
+    spec = parse_address(text).spec()
+    return RunSpec(name=f"dicomweb/{hashlib.sha256(spec.encode()).hexdigest()[:12]}",
+                   path=spec, kind="dicomweb")
+
+
 def discover_runs(
     inputs: Sequence[str | os.PathLike], *, skip: Sequence[str | os.PathLike] = ()
 ) -> list[RunSpec]:
@@ -230,7 +244,7 @@ def discover_runs(
     Parameters
     ----------
     inputs : sequence of path-like
-        Files, folders (walked) and manifest CSVs (``.csv``).
+        Files, folders (walked), manifest CSVs (``.csv``) and ``dicomweb:`` series.
     skip : sequence of path-like
         Folders never walked (the batch's own output folder).
 
@@ -250,6 +264,9 @@ def discover_runs(
     skip_set = {Path(s).resolve() for s in skip}
     specs: list[RunSpec] = []
     for item in inputs:
+        if str(item).lower().startswith("dicomweb:"):
+            specs.append(_dicomweb_run(str(item)))
+            continue
         p = Path(item)
         if not p.exists():
             raise InputError(f"{p}: no such file or folder; check the path")

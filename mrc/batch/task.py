@@ -138,7 +138,13 @@ class FileHasher:
         return digest
 
     def path(self, path: str | os.PathLike) -> str:
-        """sha256 of a file, or of a folder's files; "" when it cannot be read."""
+        """sha256 of a file, or of a folder's files; "" when it cannot be read.
+
+        A ``dicomweb:`` series is keyed by its address: DICOM UIDs name content that never
+        changes (a changed series gets new UIDs).
+        """
+        if str(path).lower().startswith("dicomweb:"):
+            return hashlib.sha256(f"dicomweb\0{path}".encode()).hexdigest()
         p = Path(path)
         try:
             if p.is_file():

@@ -96,7 +96,8 @@ def add_batch_parser(sub: Any) -> argparse.ArgumentParser:
     p.add_argument("inputs", nargs="+", metavar="INPUT",
                    help="a run (DICOM, video, .npy/.npz, image), a folder (walked "
                    "recursively: DICOM XA/RF, video, frame folders, phantom folders) or a "
-                   "manifest CSV (path[,reference,mask,contrast_frames,pixel_mm])")
+                   "manifest CSV (path[,reference,mask,contrast_frames,pixel_mm]) or a "
+                   "dicomweb:URL/studies/S/series/R series")
     p.add_argument("--method", default="mrc",
                    help="comma list of methods (default mrc), e.g. mrc,static,wssd")
     p.add_argument("--out", required=True, help="results folder")
