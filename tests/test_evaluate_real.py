@@ -178,15 +178,17 @@ def test_expected_error_of_the_test_frames(tmp_path, small_phantom):
     ok = [k not in mrc.lost for k in ev.scored]
     assert np.all(np.isfinite(np.asarray(mrc.expected_error)[ok]))
     assert 0 < mrc.expected_error_mean < 5  # mm: a phantom's small motion
-    assert np.isnan(static.expected_error).all() and math.isnan(static.expected_error_mean)
+    # the static roadmap's estimate: its shift around the vessels (mrc.confidence)
+    assert np.isfinite(static.expected_error).all() and static.expected_error_mean >= 0
     text = "\n".join(ev.lines())
     mrc_line = next(line for line in ev.lines() if " mrc " in line)
     assert f"expected error {mrc.expected_error_mean:.2f} mm (" in mrc_line
-    assert "over 1 mm)" in mrc_line and "expected error" not in text.split(" static ")[1]
+    assert "over 1 mm)" in mrc_line and "expected error" in text.split(" static ")[1]
     rows = _rows(write_csv(tmp_path / "rows.csv", ev))
     got = [float(r["expected_error_mm"]) for r in rows if r["method"] == "mrc"]
     np.testing.assert_allclose(got, mrc.expected_error, atol=1e-4)
-    assert {r["expected_error_mm"] for r in rows if r["method"] == "static"} == {""}
+    got = [float(r["expected_error_mm"]) for r in rows if r["method"] == "static"]
+    np.testing.assert_allclose(got, static.expected_error, atol=1e-4)
 
 
 def test_cli_end_to_end(tmp_path, small_phantom, capsys):

@@ -360,13 +360,19 @@ def test_confidence_scores_rank_and_share():
          r"^stress_severity: expected a positive number"),
         (lambda: stress_specs(stress_specs(phantom_specs([0], []), ["shift"]), ["noise"]),
          r"^specs: syn-0\+shift is already a failure case"),
-        (lambda: run_suite(phantom_specs([0], []), ["static"], stress="shift"),
-         r"^stress: none of the methods \(static\) has an expected error"),
     ],
 )
 def test_bad_failure_cases_are_one_line_errors(call, match):
     with pytest.raises(InputError, match=match):
         call()
+
+
+def test_failure_cases_refused_when_no_method_has_a_calibration(monkeypatch):
+    import mrc.confidence
+
+    monkeypatch.setattr(mrc.confidence, "load_calibration", lambda path=None: {})
+    with pytest.raises(InputError, match=r"^stress: none of the methods \(static\) has an "):
+        run_suite(phantom_specs([0], []), ["static"], stress="shift")
 
 
 def test_failure_case_specs_and_labels():
@@ -376,9 +382,9 @@ def test_failure_case_specs_and_labels():
         "real-1+shift", "real-1+noise", "real-1+deeper"]
     assert {s.severity for s in specs} == {2.0} and specs[3].realistic
     assert parse_stress("none") == () and parse_stress("deeper,deeper") == ("deeper",)
-    # the baselines have no calibration yet: only MRC's rows run on the failure cases
+    # every method has a calibration: every row runs on the failure cases
     assert confidence_labels(["static", "mrc", "wssd", "mrc-robust", "dense"]) == (
-        "mrc", "mrc-robust")
+        "static", "mrc", "wssd", "mrc-robust", "dense")
 
 
 @pytest.fixture(scope="module")
@@ -397,9 +403,10 @@ def stress_suite() -> SuiteResult:
 def test_failure_cases_run_apart_from_the_paper_tables(clean_suite, stress_suite):
     assert [s.name for s in stress_suite.sequences] == ["syn-0"]
     assert [s.name for s in stress_suite.stress_sequences] == ["syn-0+shift", "syn-0+noise"]
-    assert stress_suite.stress_labels == ("mrc",)
-    assert [(r.sequence, r.label) for r in stress_suite.stress_results] == [
-        ("syn-0+shift", "mrc"), ("syn-0+noise", "mrc")]
+    assert stress_suite.stress_labels == ("mrc", "static")
+    assert sorted((r.sequence, r.label) for r in stress_suite.stress_results) == [
+        ("syn-0+noise", "mrc"), ("syn-0+noise", "static"), ("syn-0+shift", "mrc"),
+        ("syn-0+shift", "static")]
     shift = stress_suite.stress_sequences[0]
     live = [i for i in range(N_FRAMES) if i not in shift.contrast_frames]
     assert shift.stress == "shift" and shift.base == "syn-0"
@@ -418,8 +425,10 @@ def test_failure_cases_run_apart_from_the_paper_tables(clean_suite, stress_suite
     assert moved.expected_error[hit].mean() > clean.expected_error[hit].mean() + 0.25  # mm
     np.testing.assert_allclose(moved.expected_error[~hit], clean.expected_error[~hit])
     assert moved.low_confidence[hit].mean() > 0.5
-    assert not stress_suite.get("syn-0", "static").low_confidence.any()
-    assert np.isnan(stress_suite.get("syn-0", "static").expected_error).all()
+    # the static roadmap's estimate (its shift around the vessels) sees the shift too
+    static, static_moved = (stress_suite.get(n, "static") for n in ("syn-0", "syn-0+shift"))
+    assert np.isfinite(static.expected_error).all()
+    assert static_moved.expected_error[hit].mean() > static.expected_error[hit].mean()
 
 
 def test_confidence_report(stress_suite, tmp_path):
@@ -433,34 +442,39 @@ def test_confidence_report(stress_suite, tmp_path):
     assert plain.split("### Table III")[1] == text.split("### Table III")[1]
     conf = text.split(start)[1].split("### Table III")[0]
     assert "syn-0+shift" not in plain and "`<sequence>+<case>`" in conf
-    assert "| static | all | n/a | n/a |" in conf
+    assert "| static | all |" in conf and "| static | all | n/a | n/a |" not in conf
     assert "| mrc | shift |" in conf and "| mrc | clean |" in conf
     assert "Per case" not in plain and "![Expected vs true error]" in plain
     write_reports(stress_suite, tmp_path, command="c", machine="m")
     rows = _read_csv(tmp_path / "results/confidence.csv")
     assert [(r["method"], r["case"]) for r in rows] == [
         ("mrc", "all"), ("static", "all"), ("mrc", "clean"), ("mrc", "shift"),
-        ("mrc", "noise")]
-    assert rows[1]["auroc_md_gt_0.5mm"] == "-"
+        ("mrc", "noise"), ("static", "clean"), ("static", "shift"), ("static", "noise")]
+    assert rows[1]["auroc_md_gt_0.5mm"] != "-"  # the static roadmap has an expected error
     n_live = len(stress_suite.get("syn-0", "mrc").frames)
     n_hit = len(stress_suite.stress_sequences[0].stressed_frames)
     assert int(rows[2]["frames"]) == n_live - len(stress_suite.get("syn-0", "mrc").lost_frames)
     assert int(rows[0]["frames"]) + int(rows[0]["lost"]) == n_live + 2 * n_hit
     frames = _read_csv(tmp_path / "results/confidence_frames.csv")
-    assert len(frames) == 3 * n_live and {r["method"] for r in frames} == {"mrc"}
-    assert sum(int(r["pooled"]) for r in frames) == n_live + 2 * n_hit
+    assert len(frames) == 6 * n_live and {r["method"] for r in frames} == {"mrc", "static"}
+    assert sum(int(r["pooled"]) for r in frames) == 2 * (n_live + 2 * n_hit)
     shifted = [r for r in frames if r["case"] == "shift" and r["stressed"] == "1"]
-    assert len(shifted) == n_hit and all(r["base"] == "syn-0" for r in shifted)
+    assert len(shifted) == 2 * n_hit and all(r["base"] == "syn-0" for r in shifted)
     png = tmp_path / "figures/confidence_calibration.png"
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
-def test_no_expected_error_no_calibration_plot(reports):
-    # static and crd only (the suite fixture): every confidence cell is n/a, no figure
-    text = (reports / "RESULTS.md").read_text()
+def test_no_expected_error_no_calibration_plot(suite, tmp_path):
+    # every method has a calibration now; without an expected error (as for a method
+    # without one) every confidence cell is n/a and there is no figure
+    bare = dataclasses.replace(suite, results=tuple(
+        dataclasses.replace(r, expected_error=np.full(r.expected_error.shape, np.nan))
+        for r in suite.results))
+    write_reports(bare, tmp_path, command="c", machine="m")
+    text = (tmp_path / "RESULTS.md").read_text()
     assert "| crd | all | n/a | n/a |" in text and "Expected vs true error" not in text
-    assert not (reports / "figures/confidence_calibration.png").exists()
-    assert not (reports / "results/confidence_frames.csv").exists()
+    assert not (tmp_path / "figures/confidence_calibration.png").exists()
+    assert not (tmp_path / "results/confidence_frames.csv").exists()
 
 
 def test_cli_stress_option(tmp_path, capfd):
