@@ -499,6 +499,24 @@ class AppController:
                 return self._mask_call(s, lambda ss, p=pos: cb.toggle_component(ss, p[0], p[1]))
         return (s, gr.skip(), gr.skip(), gr.skip())
 
+    @staticmethod
+    def sync_threshold(state):
+        """The threshold slider and the minimum size at the session's values (a new
+        reference has its own response, hence its own range and Otsu threshold)."""
+        if state is None or not state.loaded:
+            return gr.skip(), gr.skip()
+        return threshold_updates(state)
+
+    def on_undo_mask(self, state, request: gr.Request):
+        s = self.session(state, request)
+        return self._mask_call(s, cb.undo_mask)
+
+    def stream_mask(self, state, request: gr.Request):
+        """The edited mask into the viewer's reference view (a preview only)."""
+        if state is None or not state.loaded or state.running:
+            return
+        yield from app_view.mask_stream(state)
+
     def on_paint(self, state, value, request: gr.Request):
         # the editor is not an output here: updating it would reload its layer and lose
         # strokes made while the event runs
@@ -539,18 +557,23 @@ class AppController:
         # an empty number box may arrive as 0: both mean the policy's default threshold
         s = self.session(state, request)
         self.runs.started(s.session_id)
+        handed_over = False
         try:
             cfg = cb.build_config(preset, rho_th=rho, vascular_corners=n_vascular,
                                   nonvascular_corners=n_nonvascular, gof=gof)
             self.release_streams(request)
-            yield from cb.run_live(s, method or "mrc", cfg, on_progress=lambda i, n: progress(
-                i / n, desc=f"frame {i}/{n}"),
+            handed_over = True  # from here the run's thread ends its slot in the queue
+            yield from cb.run_detached(
+                s, method or "mrc", cfg,
+                on_progress=lambda i, n: progress(i / n, desc=f"frame {i}/{n}"),
+                on_done=lambda: self.runs.finished(s.session_id),
                 confidence_threshold_mm=float(threshold_mm) if threshold_mm else None,
                 compare=tuple(compare or ()))
         except Exception as exc:
             s.last_error = self.warn(exc)
         finally:
-            self.runs.finished(s.session_id)
+            if not handed_over:
+                self.runs.finished(s.session_id)
 
     def after_run(self, state, request: gr.Request):
         s = self.session(state, request)
@@ -661,10 +684,18 @@ class AppController:
             return (s, s.session_id, "No sequence loaded (session reattached).",
                     *[gr.skip()] * len(_LOADED), gr.skip())
         status = s.status()
+        summary = cb.run_summary(s)
         if s.running:
             status = ("**Reattached:** a run is in progress on the server; the viewer "
                       "shows its recording when it ends.  \n" + status)
-        return (s, s.session_id, status, *loaded_updates(s), cb.run_summary(s))
+            summary = "A run is in progress on the server; its summary follows when it ends."
+        return (s, s.session_id, status, *loaded_updates(s), summary)
+
+    def after_attach(self, state, request: gr.Request):
+        """Once the reattached viewer has the last run: the status and the summary."""
+        if state is None or not state.loaded or state.closed:
+            return gr.skip(), gr.skip()
+        return state.status(), cb.run_summary(state)
 
     def stream_attached(self, state, request: gr.Request):
         """The viewer of a reattached tab: the last run (after a run in progress), or the
@@ -692,18 +723,23 @@ _LOADED = ("ref_slider", "cf_first", "cf_last", "thr", "min_size", "overlay", "e
            "flags_box", "use_cursor_btn", "flag_btn")
 
 
-def loaded_updates(s: cb.Session) -> tuple:
-    """Values of the controls that depend on the loaded sequence (in ``_LOADED`` order)."""
-    last = max(s.n_frames - 1, 1)
+def threshold_updates(s: cb.Session) -> tuple:
+    """The automatic mask's threshold slider (range of the response) and minimum size."""
     resp = s.response
     lo, hi = (float(resp.image.min()), float(resp.image.max())) if resp else (0.0, 1.0)
     threshold = s.threshold if s.threshold is not None else (resp.threshold if resp else 0.5)
+    return (gr.update(minimum=lo, maximum=hi, value=threshold, step=(hi - lo) / 200 or 0.001),
+            gr.update(value=s.min_size))
+
+
+def loaded_updates(s: cb.Session) -> tuple:
+    """Values of the controls that depend on the loaded sequence (in ``_LOADED`` order)."""
+    last = max(s.n_frames - 1, 1)
     return (
         gr.update(maximum=last, value=s.reference),
         gr.update(maximum=last, value=s.contrast_frames[0]),
         gr.update(maximum=last, value=s.contrast_frames[-1]),
-        gr.update(minimum=lo, maximum=hi, value=threshold, step=(hi - lo) / 200 or 0.001),
-        gr.update(value=s.min_size),
+        *threshold_updates(s),
         cb.mask_overlay(s),
         cb.editor_value(s),
         ", ".join(map(str, sorted(s.flags))) or "none",
@@ -798,7 +834,9 @@ def _mask_tab(page: _Page) -> None:
             layers=gr.LayerOptions(allow_additional_layers=False, layers=["mask"]),
             canvas_size=(512, 512), height=460,
         )
-        page["apply_btn"] = gr.Button("Use the painted mask", elem_id="apply-paint")
+        with gr.Row():
+            page["apply_btn"] = gr.Button("Use the painted mask", elem_id="apply-paint")
+            page["undo_btn"] = gr.Button("Undo the last mask change", elem_id="undo-mask")
         page["mask_file"] = gr.File(label="or upload a mask PNG (nonzero = vessel)",
                                     file_types=sorted(cb.MASK_SUFFIXES))
 
@@ -944,7 +982,8 @@ def _wire_load(p: _Page, ctl: AppController, initial_input: str | None) -> None:
     attached = (p.demo.load(ctl.on_attach, [p.saved_id],
                             [p.state, p.saved_id, p.status, *(p[k] for k in _LOADED),
                              p.summary])
-                .then(ctl.stream_attached, [p.state], [p.viewer]))
+                .then(ctl.stream_attached, [p.state], [p.viewer])
+                .then(ctl.after_attach, [p.state], [p.status, p.summary]))
     if initial_input:
         start = gr.Textbox(initial_input, visible=False)
         (attached.then(ctl.on_initial, [p.state, start], **loaded)
@@ -953,16 +992,18 @@ def _wire_load(p: _Page, ctl: AppController, initial_input: str | None) -> None:
 
 def _wire_reference(p: _Page, ctl: AppController) -> None:
     always = dict(trigger_mode="always_last")
+    sync = dict(fn=ctl.sync_threshold, inputs=[p.state], outputs=[p.thr, p.min_size])
     p.ref_slider.change(ctl.on_reference, [p.state, p.ref_slider],
-                        [p.state, p.status, p.ref_slider, p.overlay, p.editor], **always)
+                        [p.state, p.status, p.ref_slider, p.overlay, p.editor],
+                        **always).then(**sync)
     for slider in (p.cf_first, p.cf_last):
         slider.release(ctl.on_range, [p.state, p.cf_first, p.cf_last],
                        [p.state, p.status, p.cf_first, p.cf_last, p.ref_slider, p.overlay,
-                        p.editor], **always)
+                        p.editor], **always).then(**sync)
     p.viewer.time_update(ctl.on_time, [p.state],
                          [p.state, p.status, p.use_cursor_btn, p.flag_btn], **always)
     p.use_cursor_btn.click(ctl.on_use_cursor, [p.state],
-                           [p.state, p.status, p.ref_slider, p.overlay, p.editor])
+                           [p.state, p.status, p.ref_slider, p.overlay, p.editor]).then(**sync)
     p.flag_btn.click(ctl.on_flag_cursor, [p.state], [p.state, p.status, p.flags_box])
     p.viewer.timeline_change(ctl.on_timeline, [p.state], [p.state], **always)
     p.viewer.play(ctl.on_play, [p.state], [p.state], **always)
@@ -972,17 +1013,20 @@ def _wire_reference(p: _Page, ctl: AppController) -> None:
 def _wire_mask(p: _Page, ctl: AppController) -> None:
     mask_out = [p.state, p.status, p.overlay, p.editor]
     suggest = [p.state, p.thr, p.min_size]
-    p.suggest_btn.click(ctl.on_suggest, suggest, mask_out)
-    p.thr.release(ctl.on_suggest, suggest, mask_out, trigger_mode="always_last")
-    p.min_size.submit(ctl.on_suggest, suggest, mask_out)
-    p.overlay.select(ctl.on_overlay_click, [p.state], mask_out)
+    refresh = dict(fn=ctl.stream_mask, inputs=[p.state], outputs=[p.viewer])
+    sync = dict(fn=ctl.sync_threshold, inputs=[p.state], outputs=[p.thr, p.min_size])
+    p.suggest_btn.click(ctl.on_suggest, suggest, mask_out).then(**sync).then(**refresh)
+    p.thr.release(ctl.on_suggest, suggest, mask_out, trigger_mode="always_last").then(**refresh)
+    p.min_size.submit(ctl.on_suggest, suggest, mask_out).then(**refresh)
+    p.overlay.select(ctl.on_overlay_click, [p.state], mask_out).then(**refresh)
     p.viewer.selection_change(ctl.on_viewer_select, [p.state], mask_out,
-                              trigger_mode="always_last")
+                              trigger_mode="always_last").then(**refresh)
     paint_out = [p.state, p.status, p.overlay]
     p.editor.input(ctl.on_paint, [p.state, p.editor], paint_out, trigger_mode="always_last",
-                   show_progress="hidden")
-    p.apply_btn.click(ctl.on_apply_paint, [p.state, p.editor], paint_out)
-    p.mask_file.upload(ctl.on_mask_file, [p.state, p.mask_file], mask_out)
+                   show_progress="hidden").then(**refresh)
+    p.apply_btn.click(ctl.on_apply_paint, [p.state, p.editor], paint_out).then(**refresh)
+    p.mask_file.upload(ctl.on_mask_file, [p.state, p.mask_file], mask_out).then(**refresh)
+    p.undo_btn.click(ctl.on_undo_mask, [p.state], mask_out).then(**sync).then(**refresh)
 
 
 def _wire_run(p: _Page, ctl: AppController) -> None:

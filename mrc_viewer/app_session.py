@@ -89,6 +89,7 @@ __all__ = [
     "reattach_recording",
     "release_session",
     "resolve_user_path",
+    "run_detached",
     "run_live",
     "save_session_review",
     "search_pacs",
@@ -100,6 +101,7 @@ __all__ = [
     "toggle_component",
     "toggle_flag",
     "toggle_flag_at_cursor",
+    "undo_mask",
     "upload_mask",
     "use_cursor_as_reference",
 ]
@@ -239,6 +241,7 @@ class Session:
     mask: np.ndarray | None = None
     mask_source: str = ""
     mask_edits: int = 0
+    mask_undo: list = field(default_factory=list)  # (mask, source) before each change
     editor_sent: list[bytes] = field(default_factory=list)  # masks given to the editor
     notes: list[str] = field(default_factory=list)
     run: RunOutcome | None = None
@@ -351,7 +354,7 @@ def release_session(session: Session, reason: str) -> None:
     session.closed = reason
     session.seq = session.display = session.truth = session.phase = None
     session.fov_mask = session.response = session.mask = session.run = None
-    session.editor_sent = []
+    session.editor_sent, session.mask_undo = [], []
     _keep_reviews(session.workdir, session.root / "recordings" / REVIEWS_KEPT_DIR)
     for folder in (session.workdir, session.downloads):
         _remove_tree(folder)
@@ -670,6 +673,7 @@ def _set_sequence(session: Session, seq, truth, progress: Callable | None) -> st
     session.seq, session.truth, session.run = seq, truth, None
     session.flags = set()
     session.cursor = None
+    session.mask, session.mask_undo = None, []  # the last sequence's mask is not undoable
     session.notes = []
     if progress:
         progress(0.3, desc="detecting the contrast phase")
@@ -859,15 +863,34 @@ def _compute_response(session: Session) -> None:
                                             session.contrast_frames, fov_mask=session.fov_mask)
 
 
-def _set_mask(session: Session, mask: np.ndarray, source: str) -> None:
+_UNDO_DEPTH = 20
+
+
+def _set_mask(session: Session, mask: np.ndarray, source: str, *, undoable: bool = True
+              ) -> None:
+    """Make ``mask`` the session's mask, saved atomically; the previous one (whatever made
+    it: a phantom's own, a suggestion, an edit) goes to ``mask-history/`` and onto the
+    undo stack."""
     mask = np.asarray(mask, bool)
-    if session.mask is not None and session.mask_edits:
+    if session.mask is not None and undoable:
         history = session.workdir / "mask-history"
         save_mask(history / f"mask-{session.mask_edits:04d}.png", session.mask)
+        session.mask_undo.append((session.mask, session.mask_source))
+        del session.mask_undo[:-_UNDO_DEPTH]
     session.mask = mask
     session.mask_source = source
     session.mask_edits += 1
     save_mask(session.mask_path, mask)
+
+
+def undo_mask(session: Session) -> str:
+    """Go back to the mask before the last change (up to 20 changes); the status line."""
+    session.require_loaded()
+    if not session.mask_undo:
+        raise InputError("mask: nothing to undo (the mask has not changed since the load)")
+    mask, source = session.mask_undo.pop()
+    _set_mask(session, mask, source, undoable=False)
+    return f"mask change undone ({len(session.mask_undo)} more can be)  \n" + session.status()
 
 
 def suggest_mask(session: Session, *, threshold: float | None = None,
@@ -1273,6 +1296,61 @@ def run_live(session: Session, method: str = "mrc", config: MRCConfig | None = N
         session.running = False
         if session.closed.startswith("pending: "):
             release_session(session, session.closed.removeprefix("pending: "))
+
+
+def run_detached(session: Session, method: str = "mrc", config: MRCConfig | None = None,
+                 *, on_progress: Callable[[int, int], None] | None = None,
+                 on_done: Callable[[], None] | None = None, **kwargs) -> Iterator[bytes]:
+    """:func:`run_live` in a thread of its own, its bytes yielded here.
+
+    The run does not depend on the page: when the generator is closed (the tab was
+    reloaded or closed, Gradio cancelled the event) the run goes on to its end, writes its
+    recording and sets ``session.run``; a reattached tab then shows it. ``on_progress`` is
+    called here (in the caller's thread), ``on_done`` in the run's thread when the run has
+    ended, whatever the outcome. Errors of the run are raised here while it is attached.
+    """
+    import queue
+
+    messages: queue.Queue = queue.Queue()
+    attached = threading.Event()
+    attached.set()
+
+    def progress(i: int, n: int) -> None:
+        if attached.is_set():
+            messages.put(("progress", (i, n)))
+
+    def work() -> None:
+        try:
+            for chunk in run_live(session, method, config, on_progress=progress, **kwargs):
+                if attached.is_set():
+                    messages.put(("data", chunk))
+            messages.put(("done", None))
+        except BaseException as exc:
+            if not attached.is_set():
+                log.warning("run of %s in a detached session failed: %s", method, exc)
+            messages.put(("error", exc))
+        finally:
+            session.running = False
+            if on_done is not None:
+                on_done()
+
+    session.running = True  # before the thread starts: a reattach waits for it
+    threading.Thread(target=work, daemon=True,
+                     name=f"mrc-run-{session.session_id[:8]}").start()
+    try:
+        while True:
+            kind, value = messages.get()
+            if kind == "data":
+                yield value
+            elif kind == "progress":
+                if on_progress is not None:
+                    on_progress(*value)
+            elif kind == "done":
+                return
+            else:
+                raise value
+    finally:
+        attached.clear()
 
 
 def _check_run(session: Session, method: str) -> None:

@@ -33,7 +33,8 @@ from mrc_viewer.sinks import APPLICATION_ID
 if TYPE_CHECKING:  # the session module imports this one
     from mrc_viewer.app_session import Session
 
-__all__ = ["WINDOW_PRESETS", "ViewSettings", "set_layers", "set_window", "view_stream"]
+__all__ = ["WINDOW_PRESETS", "ViewSettings", "mask_stream", "set_layers", "set_window",
+           "view_stream"]
 
 
 @dataclass
@@ -167,6 +168,33 @@ def view_stream(session: Session, *, images: bool, chunk_frames: int = 16
                     yield data
         rec.flush()
         rec.disconnect()  # the stream's last bytes (its end) come after the disconnect
+        if data := stream.read():
+            yield data
+    finally:
+        rec.disconnect()
+        from rerun import bindings
+
+        bindings.flush_and_cleanup_orphaned_recordings()
+
+
+def mask_stream(session: Session) -> Iterator[bytes]:
+    """The session's current vessel mask into the shown preview's reference view.
+
+    Only a preview (the sequence before a run) is updated: the reference view of a run
+    shows the mask that run used, which a later edit does not change.
+    """
+    from mrc_viewer.entities import REFERENCE_MASK
+
+    v = session.view
+    if v.kind != "preview" or not v.recording_id or session.mask is None:
+        return
+    rec = rr.RecordingStream(APPLICATION_ID, recording_id=v.recording_id)
+    stream = rec.binary_stream()
+    try:
+        rec.log(REFERENCE_MASK, rr.SegmentationImage(
+            np.where(session.mask, 3, 0).astype(np.uint8)), static=True)
+        rec.flush()
+        rec.disconnect()
         if data := stream.read():
             yield data
     finally:

@@ -435,13 +435,13 @@ def test_app_end_to_end(app_server):
             page.wait_for_selector("#viewer canvas", timeout=90_000)
             _wait_status(page, "demo-phantom: 40 frames", 60_000)
             page.get_by_role("tab", name="4 · Run").click()
-            page.wait_for_function(
-                "document.querySelector('#run-summary').innerText.includes(' R ')",
+            page.wait_for_function(  # the new run's summary (no method side by side)
+                "(() => { const t = document.querySelector('#run-summary').innerText;"
+                " return t.includes(' R ') && !t.includes('side by side'); })()",
                 timeout=120_000)
             timings["reattached_summary_s"] = time.monotonic() - t8
             sessions = [d for d in (workdir / "mrc-sessions").glob("[0-9a-f]*") if d.is_dir()]
             assert sessions == [session_dir], "the reload started a new session"
-            assert "side by side" not in page.locator("#run-summary").inner_text()
 
             # 9. two uploads one after the other in the same tab
             frames = np.stack([cv2.imread(str(f), cv2.IMREAD_UNCHANGED) for f in

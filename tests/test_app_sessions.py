@@ -209,3 +209,20 @@ def test_reattach_waits_for_a_run_in_progress(tmp_path, phantom_dir):
     s.running = False
     t.join(30)
     assert out  # then the viewer gets the sequence (no run finished here)
+
+
+def test_a_run_goes_on_when_its_page_goes(tmp_path, phantom_dir):
+    import threading
+
+    s = cb.new_session(tmp_path)
+    cb.load_input(s, phantom_dir)
+    done = threading.Event()
+    stream = cb.run_detached(s, "mrc", cb.build_config(), on_done=done.set)
+    assert next(stream)  # the first bytes reached the page ...
+    stream.close()  # ... which then went (a reload): Gradio closes the generator
+    assert done.wait(120), "the run did not finish"
+    assert s.run is not None and s.run.recording.is_file() and not s.running
+    errors = cb.run_detached(s, "no-such-method", cb.build_config())
+    with pytest.raises(InputError, match="method: unknown"):
+        next(errors)  # an attached run's error reaches the page
+    assert not s.running

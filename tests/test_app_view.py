@@ -136,3 +136,46 @@ def test_side_by_side_run_and_media_export(tmp_path, phantom_dir):
         cap.release()
     with pytest.raises(InputError, match="PNG frames, an MP4 cine or both"):
         cb.export_media(s, png=False, mp4=False)
+
+
+def test_undo_restores_even_a_phantoms_own_mask_and_the_preview_shows_edits(
+        tmp_path, phantom_dir):
+    s = cb.new_session(tmp_path)
+    cb.load_input(s, phantom_dir)
+    own = s.mask.copy()
+    assert s.mask_source == "from the phantom folder"
+    with pytest.raises(InputError, match="nothing to undo"):
+        cb.undo_mask(s)
+    cb.suggest_mask(s)  # "suggest again" replaces the phantom's own mask ...
+    assert not np.array_equal(s.mask, own)
+    assert "undone" in cb.undo_mask(s)  # ... and one undo brings it back
+    np.testing.assert_array_equal(s.mask, own)
+    assert s.mask_source == "from the phantom folder"
+    from mrc.io import load_mask
+
+    np.testing.assert_array_equal(load_mask(s.mask_path, own.shape), own)  # saved too
+    list(cb.preview_recording(s))
+    ids, data, _ = _read(tmp_path, list(app_view.mask_stream(s)))
+    from mrc_viewer.entities import REFERENCE_MASK
+
+    assert ids == {s.view.recording_id}
+    assert [c.entity_path for c in data if not c.entity_path.startswith("/__")] == [
+        REFERENCE_MASK]
+    cb.load_input(s, phantom_dir)  # a new load: the last sequence's masks are not undoable
+    assert s.mask_undo == []
+
+
+def test_threshold_slider_follows_a_new_reference(tmp_path, phantom_dir):
+    from mrc_viewer.app import AppController
+
+    s = cb.new_session(tmp_path)
+    cb.load_input(s, phantom_dir)
+    cb.suggest_mask(s)
+    first = AppController.sync_threshold(s)[0]
+    other = next(f for f in s.contrast_frames if f != s.reference)
+    cb.set_reference(s, other)
+    thr, size = AppController.sync_threshold(s)
+    expected = s.threshold if s.threshold is not None else s.response.threshold
+    assert thr["value"] == expected and size["value"] == s.min_size
+    assert thr["maximum"] == pytest.approx(float(s.response.image.max()))
+    assert first["value"] != thr["value"] or first["maximum"] != thr["maximum"]
