@@ -46,7 +46,7 @@ import cv2
 import numpy as np
 
 from mrc.errors import InputError
-from mrc.io.sequence import _DISPLAY_PERCENTILES, _MAX_WINDOW_SAMPLES, to_display_uint8
+from mrc.io.sequence import _DISPLAY_PERCENTILES, sample_percentiles, to_display_uint8
 from mrc_viewer.entities import CLASSES, ClassId
 
 __all__ = [
@@ -159,21 +159,8 @@ def _window_of_range(lo: float, hi: float) -> tuple[float, float]:
 def _percentiles(
     frames: np.ndarray, pct: tuple[float, float], fov_mask: np.ndarray | None = None
 ) -> tuple[float, float]:
-    """Percentiles of the whole sequence, or of its pixels inside `fov_mask` (H, W).
-
-    The same subsample as to_display_uint8's robust window, so "auto" is its window.
-    """
-    step = max(1, int(np.ceil(np.sqrt(frames.size / _MAX_WINDOW_SAMPLES))))
-    sample = frames[..., ::step, ::step]
-    if fov_mask is not None and fov_mask[::step, ::step].any():
-        sample = sample[..., fov_mask[::step, ::step]]
-    finite = sample[np.isfinite(sample)] if sample.dtype.kind == "f" else sample.ravel()
-    if finite.size == 0:
-        return 0.0, 1.0
-    lo, hi = np.percentile(finite.astype(np.float64), pct)
-    if hi <= lo:
-        lo, hi = float(finite.min()), float(finite.max())
-    return float(lo), float(hi)
+    """The same subsample as to_display_uint8's robust window, so "auto" is its window."""
+    return sample_percentiles(frames, pct, fov_mask)
 
 
 def preset_window(

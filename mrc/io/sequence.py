@@ -10,7 +10,13 @@ import numpy as np
 from mrc.engine.checks import check_shape
 from mrc.engine.window import IntensityWindow
 
-__all__ = ["Sequence", "frame_timestamps_ms", "to_display_uint8", "to_tracking_uint8"]
+__all__ = [
+    "Sequence",
+    "frame_timestamps_ms",
+    "sample_percentiles",
+    "to_display_uint8",
+    "to_tracking_uint8",
+]
 
 # Robust display window when the file brings none: percentiles over the whole sequence.
 _DISPLAY_PERCENTILES = (0.5, 99.5)
@@ -154,17 +160,41 @@ def _check_stack(frames: np.ndarray) -> np.ndarray:
     return check_shape(frames, "frames", (None, None, None), layout="(T, H, W)")
 
 
-def _robust_window(frames: np.ndarray) -> tuple[float, float]:
-    """Low and high percentiles over the whole sequence (one window for all frames)."""
+def sample_percentiles(
+    frames: np.ndarray, pct: tuple[float, float], fov_mask: np.ndarray | None = None
+) -> tuple[float, float]:
+    """Two percentiles of a sequence's grey levels, on a regular subsample of its pixels.
+
+    Parameters
+    ----------
+    frames : ndarray, shape (T, H, W) or (H, W)
+        Never modified; NaN and infinities are left out.
+    pct : tuple of (float, float)
+        Low and high percentiles.
+    fov_mask : ndarray, shape (H, W), bool, optional
+        Only pixels inside it (when the subsample has any).
+
+    Returns
+    -------
+    lo, hi : float
+        The data range where the percentiles coincide; ``(0, 1)`` without finite pixels.
+    """
     step = max(1, int(np.ceil(np.sqrt(frames.size / _MAX_WINDOW_SAMPLES))))
-    sample = frames[:, ::step, ::step]
+    sample = frames[..., ::step, ::step]
+    if fov_mask is not None and fov_mask[::step, ::step].any():
+        sample = sample[..., fov_mask[::step, ::step]]
     finite = sample[np.isfinite(sample)] if sample.dtype.kind == "f" else sample.ravel()
     if finite.size == 0:
         return 0.0, 1.0
-    lo, hi = np.percentile(finite.astype(np.float64), _DISPLAY_PERCENTILES)
+    lo, hi = np.percentile(finite.astype(np.float64), pct)
     if hi <= lo:
         lo, hi = float(finite.min()), float(finite.max())
     return float(lo), float(hi)
+
+
+def _robust_window(frames: np.ndarray) -> tuple[float, float]:
+    """Low and high percentiles over the whole sequence (one window for all frames)."""
+    return sample_percentiles(frames, _DISPLAY_PERCENTILES)
 
 
 def to_display_uint8(frames: np.ndarray, window: tuple[float, float] | None = None) -> np.ndarray:
