@@ -19,6 +19,7 @@ import numpy as np
 
 from mrc.confidence import SIGNAL_LABELS, ConfidenceAssessor, ConfidencePolicy, refresh_advice
 from mrc.config import MRCConfig
+from mrc.engine.checks import check_pixel_spacing
 from mrc.engine.compensator import IntensityWindow, Prediction, check_stack
 from mrc.engine.model import FALLBACK_TIERS
 from mrc.errors import InputError
@@ -344,15 +345,7 @@ class RunLoop:
         pixel_spacing_mm: float | None = None,
         confidence: ConfidencePolicy | None = ConfidencePolicy(),  # noqa: B008 (frozen)
     ) -> None:
-        if pixel_spacing_mm is not None and not (
-            isinstance(pixel_spacing_mm, (int, float)) and np.isfinite(pixel_spacing_mm)
-            and pixel_spacing_mm > 0
-        ):
-            raise InputError(
-                f"pixel_spacing_mm: expected None or a positive number of mm, got "
-                f"{pixel_spacing_mm!r}"
-            )
-        self.pixel_spacing_mm = None if pixel_spacing_mm is None else float(pixel_spacing_mm)
+        self.pixel_spacing_mm = check_pixel_spacing(pixel_spacing_mm)
         self.confidence = confidence
         self._assessors: dict[str, ConfidenceAssessor] = {}
         self._verdicts: dict[str, FrameVerdict] = {}

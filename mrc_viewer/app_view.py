@@ -16,7 +16,7 @@ Convention: frame indices are positions in the whole sequence.
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
@@ -57,17 +57,20 @@ class ViewSettings:
     kind: str = ""
 
 
-def _windowed(session: Session) -> np.ndarray:
-    """The sequence's frames through the session's window, (T, H, W) uint8."""
+def _window(session: Session) -> tuple[float, float]:
+    """The (centre, width) of the session's window."""
     v = session.view
-    frames = session.seq.frames
+    if v.preset == "custom":
+        return v.center, v.width
+    return preset_window(session.seq.frames, v.preset, file_window=session.seq.window)
+
+
+def _windowed(session: Session, window: tuple[float, float]) -> np.ndarray:
+    """The sequence's frames through ``window``, (T, H, W) uint8."""
+    v = session.view
     if v.preset == "default" and not v.invert:
         return session.seq.display_frames()
-    if v.preset == "custom":
-        center, width = v.center, v.width
-    else:
-        center, width = preset_window(frames, v.preset, file_window=session.seq.window)
-    return window_level(frames, center, width, invert=v.invert)
+    return window_level(session.seq.frames, *window, invert=v.invert)
 
 
 def set_window(session: Session, preset: str, center: float | None = None,
@@ -93,13 +96,11 @@ def set_window(session: Session, preset: str, center: float | None = None,
     session.view.preset, session.view.center, session.view.width = preset, center, width
     session.view.invert = bool(invert)
     try:
-        session.display = _windowed(session)
+        c, w = _window(session)
+        session.display = _windowed(session, (c, w))
     except Exception:
         session.view = old
         raise
-    c, w = (center, width) if preset == "custom" else preset_window(
-        session.seq.frames, preset if preset != "default" else "default",
-        file_window=session.seq.window)
     return (f"display window {preset}: centre {c:g}, width {w:g}"
             f"{', inverted' if invert else ''} (the frames the engine tracks are unchanged)")
 
@@ -132,6 +133,27 @@ def run_blueprint(session: Session) -> rrb.Blueprint:
     return bp
 
 
+def _into_shown(session: Session, log: Callable[[rr.RecordingStream], Iterator[None]]
+                ) -> Iterator[bytes]:
+    """Run ``log`` on a stream of the shown recording (same application and recording id,
+    so the viewer merges it); yield its bytes at each step ``log`` yields and at the end."""
+    from rerun import bindings
+
+    rec = rr.RecordingStream(APPLICATION_ID, recording_id=session.view.recording_id)
+    stream = rec.binary_stream()
+    try:
+        for _ in log(rec):
+            if data := stream.read():
+                yield data
+        rec.flush()
+        rec.disconnect()  # the stream's last bytes (its end) come after the disconnect
+        if data := stream.read():
+            yield data
+    finally:
+        rec.disconnect()
+        bindings.flush_and_cleanup_orphaned_recordings()
+
+
 def view_stream(session: Session, *, images: bool, chunk_frames: int = 16
                 ) -> Iterator[bytes]:
     """Bytes for the viewer: the shown recording's new blueprint and (``images``) frames.
@@ -145,36 +167,29 @@ def view_stream(session: Session, *, images: bool, chunk_frames: int = 16
     v = session.view
     if not v.recording_id or not session.loaded:
         return
-    rec = rr.RecordingStream(APPLICATION_ID, recording_id=v.recording_id)
-    stream = rec.binary_stream()
-    try:
+
+    def log(rec: rr.RecordingStream) -> Iterator[None]:
         if v.kind == "run" and session.run is not None:
             _send_blueprint(rec, run_blueprint(session))
         elif v.kind == "preview":
             _log_preview_blueprint(session, rec)
-        if images:
-            import cv2
+        if not images:
+            return
+        import cv2
 
-            buf = cv2.imencode(".png", session.display[session.reference])[1]
-            rec.log(REFERENCE_IMAGE, rr.EncodedImage(contents=buf.tobytes(),
-                                                     media_type="image/png"), static=True)
-            times = session.seq.timestamps_ms()
-            for i in range(session.n_frames):
-                rec.set_time("frame", sequence=i)
-                if v.kind == "run" and times is not None:
-                    rec.set_time("time", duration=float(times[i]) / 1e3)
-                rec.log(LIVE_IMAGE, rr.Image(session.display[i]).compress(jpeg_quality=85))
-                if (i + 1) % chunk_frames == 0 and (data := stream.read()):
-                    yield data
-        rec.flush()
-        rec.disconnect()  # the stream's last bytes (its end) come after the disconnect
-        if data := stream.read():
-            yield data
-    finally:
-        rec.disconnect()
-        from rerun import bindings
+        buf = cv2.imencode(".png", session.display[session.reference])[1]
+        rec.log(REFERENCE_IMAGE, rr.EncodedImage(contents=buf.tobytes(),
+                                                 media_type="image/png"), static=True)
+        times = session.seq.timestamps_ms()
+        for i in range(session.n_frames):
+            rec.set_time("frame", sequence=i)
+            if v.kind == "run" and times is not None:
+                rec.set_time("time", duration=float(times[i]) / 1e3)
+            rec.log(LIVE_IMAGE, rr.Image(session.display[i]).compress(jpeg_quality=85))
+            if (i + 1) % chunk_frames == 0:
+                yield
 
-        bindings.flush_and_cleanup_orphaned_recordings()
+    yield from _into_shown(session, log)
 
 
 def mask_stream(session: Session) -> Iterator[bytes]:
@@ -188,17 +203,10 @@ def mask_stream(session: Session) -> Iterator[bytes]:
     v = session.view
     if v.kind != "preview" or not v.recording_id or session.mask is None:
         return
-    rec = rr.RecordingStream(APPLICATION_ID, recording_id=v.recording_id)
-    stream = rec.binary_stream()
-    try:
+
+    def log(rec: rr.RecordingStream) -> Iterator[None]:
         rec.log(REFERENCE_MASK, rr.SegmentationImage(
             np.where(session.mask, 3, 0).astype(np.uint8)), static=True)
-        rec.flush()
-        rec.disconnect()
-        if data := stream.read():
-            yield data
-    finally:
-        rec.disconnect()
-        from rerun import bindings
+        yield from ()
 
-        bindings.flush_and_cleanup_orphaned_recordings()
+    yield from _into_shown(session, log)

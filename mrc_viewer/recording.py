@@ -26,6 +26,7 @@ import rerun as rr
 
 from mrc.confidence import ConfidencePolicy
 from mrc.config import MRCConfig
+from mrc.engine.checks import check_pixel_spacing
 from mrc.engine.compensator import Prediction
 from mrc.errors import InputError
 from mrc.io.paths import display_text
@@ -250,16 +251,8 @@ class RecordingLogger:
             raise InputError(
                 f"confidence: expected None or a ConfidencePolicy, got {confidence!r}"
             )
-        if pixel_spacing_mm is not None and not (
-            isinstance(pixel_spacing_mm, (int, float)) and math.isfinite(pixel_spacing_mm)
-            and pixel_spacing_mm > 0
-        ):
-            raise InputError(
-                f"pixel_spacing_mm: expected None or a positive number of mm, got "
-                f"{pixel_spacing_mm!r}"
-            )
         self.confidence = confidence
-        self.pixel_spacing_mm = None if pixel_spacing_mm is None else float(pixel_spacing_mm)
+        self.pixel_spacing_mm = check_pixel_spacing(pixel_spacing_mm)
         #: Unit of the expected error and its threshold.
         self.confidence_unit = "px" if pixel_spacing_mm is None else "mm"
         self.recording = recording

@@ -25,6 +25,7 @@ __all__ = [
     "check_image",
     "check_live_frame",
     "check_nonvascular_flow",
+    "check_pixel_spacing",
     "check_points",
     "check_shape",
     "check_stack",
@@ -183,6 +184,21 @@ class FitInputs:
     mask: np.ndarray
     fov_mask: np.ndarray | None
     window: IntensityWindow
+
+
+def check_pixel_spacing(value, name: str = "pixel_spacing_mm") -> float | None:
+    """``value`` as a float pixel spacing in mm (None stays None), or an InputError.
+
+    Examples
+    --------
+    >>> check_pixel_spacing(0.3), check_pixel_spacing(None)
+    (0.3, None)
+    """
+    if value is not None and not (
+        isinstance(value, (int, float)) and np.isfinite(value) and value > 0
+    ):
+        raise InputError(f"{name}: expected None or a positive number of mm, got {value!r}")
+    return None if value is None else float(value)
 
 
 def check_fit_inputs(
