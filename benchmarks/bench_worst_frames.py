@@ -24,16 +24,22 @@ their ratios to the robust preset.
 from __future__ import annotations
 
 import argparse
+import contextlib
+import functools
 import sys
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
+from unittest import mock
 
 import cv2
 import numpy as np
 
+import mrc.engine.compensator
 from mrc.config import MRCConfig
 from mrc.engine.compensator import Compensator
+from mrc.engine.model import fit_motion_model
 from mrc.errors import MRCError
 from mrc.experiments.suite import parse_seeds
 from mrc.metrics import centerline, score_frame
@@ -149,6 +155,23 @@ class CaseResult:
     error: str = ""
 
 
+@contextlib.contextmanager
+def _model_options(config: MRCConfig) -> Iterator[None]:
+    """Forward the pair-model fields to ``fit_motion_model`` during ``Compensator.fit``.
+
+    ``mrc.engine.compensator._learn_model`` does not pass ``pair_model_2d`` /
+    ``pair_model_ridge`` yet (docs/ENGINE.md gives the one-line change). Keywords the
+    compensator passes itself override these, so this stays right once it does.
+    """
+    if not config.pair_model_2d:
+        yield
+        return
+    fit = functools.partial(fit_motion_model, pair_model_2d=True,
+                            pair_model_ridge=config.pair_model_ridge)
+    with mock.patch.object(mrc.engine.compensator, "fit_motion_model", fit):
+        yield
+
+
 def run_case(case: Case, config: MRCConfig) -> CaseResult:
     """Fit on the contrasted frames, predict and score every live frame."""
     live = range(case.n_contrast, len(case.frames))
@@ -156,8 +179,9 @@ def run_case(case: Case, config: MRCConfig) -> CaseResult:
     beyond = np.abs(case.state[case.n_contrast:]) / max(train, 1e-9)
     n = len(live)
     try:
-        comp = Compensator.fit(case.frames[: case.n_contrast], case.reference, case.mask,
-                               config, fov_mask=case.fov_mask)
+        with _model_options(config):
+            comp = Compensator.fit(case.frames[: case.n_contrast], case.reference, case.mask,
+                                   config, fov_mask=case.fov_mask)
     except MRCError as exc:
         nan = np.full(n, np.nan)
         return CaseResult(nan, np.ones(n, bool), np.zeros(n, bool), nan, beyond, str(exc))
@@ -242,10 +266,11 @@ def main(argv: list[str] | None = None) -> int:
         pooled[v] = (*_stats(md), float(np.nanmean(case_means)), lost, over,
                      float(np.nanmedian(ms)))
     ref = pooled.get("robust")
-    print(f"\n{'variant':>40s} {'mean':>6s} {'p95':>6s} {'max':>6s} {'caseavg':>7s} "
+    width = max(40, *map(len, variants))
+    print(f"\n{'variant':>{width}s} {'mean':>6s} {'p95':>6s} {'max':>6s} {'caseavg':>7s} "
           f"{'lost':>5s} {'>1.5':>5s} {'ms':>5s}" + ("  mean/rob p95/rob" if ref else ""))
     for v, (mean, p95, mx, cavg, lost, over, ms) in pooled.items():
-        line = (f"{v[:40]:>40s} {mean:6.3f} {p95:6.3f} {mx:6.3f} {cavg:7.3f} {lost:5d} "
+        line = (f"{v:>{width}s} {mean:6.3f} {p95:6.3f} {mx:6.3f} {cavg:7.3f} {lost:5d} "
                 f"{over:5d} {ms:5.1f}")
         if ref:
             line += f"  {mean / ref[0]:8.3f} {p95 / ref[1]:7.3f}"

@@ -120,6 +120,18 @@ class MRCConfig:
         (no intercept): the flows are zero at the reference by definition, and a free
         intercept makes the slope noisier, which live breaths beyond the trained range
         multiply (:func:`mrc.engine.model.fit_motion_model`).
+    pair_model_2d : bool
+        Not in the paper (False, both presets). Each selected pair maps the non-vascular
+        corner's whole 2-D flow to the vascular one, ``d_v = A d_n + b`` with ``A`` 2x2
+        (least squares over the contrasted frames; through the origin with
+        ``model_through_origin``), instead of one line per axis. The pairs and their
+        weights are the paper's. Two breathing modes that mix differently in the live
+        breaths than in the contrasted ones are followed by ``A`` and not by per-axis lines
+        (:func:`mrc.engine.model.fit_motion_model`, docs/ENGINE.md).
+    pair_model_ridge : float
+        Strength (>= 0, dimensionless: a share of the pair's non-vascular motion energy) of
+        the prior pulling ``A`` towards the paper's per-axis lines; a pair whose
+        non-vascular corner moved along one direction only keeps the paper's lines there.
     nonvascular_subspace_rank : int or None
         Not in the paper (None, both presets). Learn this many flow fields of the
         non-vascular corners from the contrasted frames' tracks (leading singular vectors)
@@ -205,6 +217,8 @@ class MRCConfig:
     min_tracked_nonvascular_fraction: float = 0.25
     locality_sigma_px: float | None = None
     model_through_origin: bool = False
+    pair_model_2d: bool = False
+    pair_model_ridge: float = 0.1
     nonvascular_subspace_rank: int | None = None
     nonvascular_subspace_px: float = 2.0
     nonvascular_subspace_rel: float = 0.1
@@ -292,7 +306,22 @@ class MRCConfig:
                 "MRCConfig: min_distance, lk_epsilon and warp_sigma_px must be > 0, got "
                 f"{self.min_distance!r}, {self.lk_epsilon!r}, {self.warp_sigma_px!r}"
             )
-        for name in ("fallback", "lk_warm_start", "lk_live_warm_start", "model_through_origin"):
+        ridge = self.pair_model_ridge
+        if (
+            isinstance(ridge, bool)
+            or not isinstance(ridge, (int, float))
+            or not 0.0 <= ridge < float("inf")
+        ):
+            raise InputError(
+                f"MRCConfig.pair_model_ridge: expected a finite number >= 0, got {ridge!r}"
+            )
+        for name in (
+            "fallback",
+            "lk_warm_start",
+            "lk_live_warm_start",
+            "model_through_origin",
+            "pair_model_2d",
+        ):
             value = getattr(self, name)
             if not isinstance(value, bool):
                 raise InputError(f"MRCConfig.{name}: expected True or False, got {value!r}")

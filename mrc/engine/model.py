@@ -13,6 +13,14 @@ Not in the paper: with ``fallback_rho_floor`` set, :func:`fit_motion_model` also
 :attr:`MotionModel.floor` and used only on frames the paper model cannot predict; when no
 pair passes ``rho_th`` at all, the floor selection *is* the model (``fallback="floor"``)
 instead of a :class:`~mrc.errors.ModelError`.
+
+Not in the paper either: with ``pair_model_2d`` each selected pair's map uses both axes of
+the non-vascular flow, ``d_v = A d_n + b`` with ``A`` a 2x2 matrix fitted by least squares
+and pulled towards the paper's diagonal ``diag(a_x, a_y)`` by a ridge prior. The selection
+(rho) and the weights are the paper's. Two breathing modes ``m(t)`` moving both corners
+linearly (``d_n = A_n m``, ``d_v = A_v m``) give ``d_v = A_v A_n^{-1} d_n`` exactly, a map
+that holds beyond the trained range, where per-axis lines need the modes to mix as they
+did in the contrasted frames.
 """
 
 from __future__ import annotations
@@ -52,7 +60,8 @@ class MotionModel:
     weight : ndarray, shape (P,), float64
         rho normalised over the pairs of the same vascular corner (W of Algorithm 1).
     slope, intercept : ndarray, shape (P, 2), float64
-        Per-axis least-squares lines (L^A and L^B), columns x and y.
+        Per-axis least-squares lines (L^A and L^B), columns x and y. With a 2-D pair model
+        (``cross`` set), the diagonal of ``A`` and ``b``.
     rho_th : float
         The threshold used.
     fallback : {"", "floor", "affine"}
@@ -67,6 +76,11 @@ class MotionModel:
         Only on a paper model fitted with ``fallback_rho_floor``: the floor selection (each
         vascular corner's best pairs with rho above the floor), used only on frames the
         paper model cannot predict. None otherwise.
+    cross : ndarray, shape (P, 2), float64, or None
+        Not in the paper (None there). The off-diagonal terms of a 2-D pair model
+        (``fit_motion_model(pair_model_2d=True)``): column 0 is ``A_xy`` (the x flow of the
+        vascular corner per pixel of y flow of the non-vascular one), column 1 ``A_yx``.
+        A pair then predicts ``slope * d + cross * d[::-1] + intercept`` per axis.
 
     Examples
     --------
@@ -89,9 +103,11 @@ class MotionModel:
     fallback: str = ""
     note: str = ""
     floor: MotionModel | None = field(default=None, repr=False, compare=False)
+    cross: np.ndarray | None = None
     groups: PairGroups = field(init=False, repr=False, compare=False)
     _slope_t: np.ndarray = field(init=False, repr=False, compare=False)
     _intercept_t: np.ndarray = field(init=False, repr=False, compare=False)
+    _cross_t: np.ndarray | None = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         # Axis-major copies and the group index make per-frame prediction a few
@@ -101,6 +117,8 @@ class MotionModel:
         )
         object.__setattr__(self, "_slope_t", np.ascontiguousarray(self.slope.T))
         object.__setattr__(self, "_intercept_t", np.ascontiguousarray(self.intercept.T))
+        cross_t = None if self.cross is None else np.ascontiguousarray(self.cross.T)
+        object.__setattr__(self, "_cross_t", cross_t)
 
     @classmethod
     def empty(
@@ -147,14 +165,23 @@ class MotionModel:
         Returns
         -------
         ndarray, shape (P, 2), float64
-            ``slope * F^n_q[pair_nonvascular] + intercept``.
+            ``slope * F^n_q[pair_nonvascular] + intercept``; with a 2-D pair model
+            (:attr:`cross`), ``A @ F^n_q[pair_nonvascular] + b``.
         """
         return self.predict_pairs_t(np.ascontiguousarray(np.asarray(nonvascular_flow).T)).T
 
     def predict_pairs_t(self, nonvascular_flow_t: np.ndarray) -> np.ndarray:
         """Axis-major :meth:`predict_pairs`: flows (2, N_n) -> predictions (2, P), float64."""
-        out = np.take(np.asarray(nonvascular_flow_t, np.float64), self.pair_nonvascular, axis=1)
-        out *= self._slope_t
+        flow_t = np.asarray(nonvascular_flow_t, np.float64)
+        out = np.take(flow_t, self.pair_nonvascular, axis=1)
+        if self._cross_t is not None:
+            # The other axis of the same corner: row 0 takes d_y, row 1 d_x.
+            other = np.take(flow_t[::-1], self.pair_nonvascular, axis=1)
+            other *= self._cross_t
+            out *= self._slope_t
+            out += other
+        else:
+            out *= self._slope_t
         out += self._intercept_t
         return out
 
@@ -166,7 +193,8 @@ class MotionModel:
         W : ndarray, shape (N_v, N_n)
             Normalised weights, zero for unselected pairs.
         LA, LB : ndarray, shape (N_v, N_n, 2)
-            Slopes and intercepts, zero for unselected pairs.
+            Slopes and intercepts, zero for unselected pairs (the diagonal of a 2-D pair
+            model; :attr:`cross` is not included).
         """
         w = np.zeros((self.n_vascular, self.n_nonvascular))
         la = np.zeros((self.n_vascular, self.n_nonvascular, 2))
@@ -307,6 +335,8 @@ def fit_motion_model(
     fallback_rho_floor: float | None = None,
     fallback_max_pairs: int = 20,
     through_origin: bool = False,
+    pair_model_2d: bool = False,
+    pair_model_ridge: float = 0.1,
 ) -> MotionModel:
     """Learn the motion-related model from the contrasted frames (Algorithm 1).
 
@@ -347,6 +377,19 @@ def fit_motion_model(
         cover one side of it only, so a free intercept trades a smaller training residual
         for a noisier slope, which the live frames beyond the trained range multiply.
         The selection (rho) is unchanged.
+    pair_model_2d : bool
+        Not in the paper (False). Fit each selected pair's map on both axes of the
+        non-vascular flow, ``d_v = A d_n + b`` with ``A`` 2x2, over the frames where both
+        corners are tracked (through the origin, ``b = 0``, with ``through_origin``). The
+        selection (rho) and the weights are the paper's; the result carries
+        :attr:`MotionModel.cross`. See :func:`_fit_pairs_2d` for the ridge prior.
+    pair_model_ridge : float
+        Strength (>= 0, dimensionless) of the prior pulling ``A`` towards the paper's
+        diagonal ``diag(a_x, a_y)``: the penalty ``lam |A - diag(a)|_F^2`` with ``lam`` this
+        value times the mean eigenvalue of the pair's non-vascular scatter matrix. Where the
+        non-vascular corner moved along one direction only in the contrasted frames (both
+        modes move it alike), the unseen direction keeps the paper's lines. 0 is plain
+        least squares; a large value gives the paper's lines.
 
     Returns
     -------
@@ -377,6 +420,16 @@ def fit_motion_model(
             f"fit_motion_model: fallback_rho_floor must be None or in [-1, 1), got "
             f"{fallback_rho_floor!r}"
         )
+    if (
+        isinstance(pair_model_ridge, bool)
+        or not isinstance(pair_model_ridge, (int, float))
+        or not pair_model_ridge >= 0
+        or not np.isfinite(pair_model_ridge)
+    ):
+        raise InputError(
+            f"fit_motion_model: pair_model_ridge must be a finite number >= 0, got "
+            f"{pair_model_ridge!r}"
+        )
     if isinstance(fallback_max_pairs, bool) or int(fallback_max_pairs) < 1:
         raise InputError(
             f"fit_motion_model: fallback_max_pairs must be a positive int, got "
@@ -391,6 +444,8 @@ def fit_motion_model(
     if fallback_rho_floor is not None:
         floor_sel = _top_pairs(rho, eligible & (rho > fallback_rho_floor), int(fallback_max_pairs))
     locality = (locality_sigma_px, vascular_points, nonvascular_points, bool(through_origin))
+    if pair_model_2d:
+        locality += ((v, n, mv, mn, float(pair_model_ridge)),)
     if not selected.any():
         message = (
             f"no (vascular, non-vascular) corner pair has a Pearson coefficient above rho_th="
@@ -450,6 +505,7 @@ def _build_model(
     vascular_points: np.ndarray | None,
     nonvascular_points: np.ndarray | None,
     through_origin: bool = False,
+    pair_2d: tuple | None = None,
     *,
     fallback: str = "",
     note: str = "",
@@ -468,6 +524,11 @@ def _build_model(
     else:
         slope = stats.cov[iv, jn] / stats.var_n[iv, jn]
         intercept = stats.mean_v[iv, jn] - slope * stats.mean_n[iv, jn]
+    cross = None
+    if pair_2d is not None:
+        slope, cross, intercept = _fit_pairs_2d(
+            *pair_2d[:4], iv, jn, slope, pair_2d[4], through_origin
+        )
     r = rho[iv, jn]
     prior = r
     if locality_sigma_px is not None:
@@ -497,7 +558,74 @@ def _build_model(
         fallback=fallback,
         note=note,
         floor=floor,
+        cross=cross,
     )
+
+
+def _fit_pairs_2d(
+    v: np.ndarray,
+    n: np.ndarray,
+    mv: np.ndarray | None,
+    mn: np.ndarray | None,
+    iv: np.ndarray,
+    jn: np.ndarray,
+    diagonal: np.ndarray,
+    ridge: float,
+    through_origin: bool,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """2-D least squares of the pairs ``(iv, jn)``: ``d_v = A d_n + b`` with a ridge prior.
+
+    For each pair, over the frames where both corners are tracked, with ``S_nn`` the 2x2
+    scatter matrix of the non-vascular flows and ``S_vn`` the cross scatter (centred on the
+    pair's means; raw with ``through_origin``), the minimiser of
+    ``sum |d_v - A d_n - b|^2 + lam |A - diag(a)|_F^2`` is
+    ``A = (S_vn + lam diag(a)) (S_nn + lam I)^{-1}`` and ``b = mean(d_v) - A mean(d_n)``
+    (``b = 0`` through the origin), with ``lam = ridge * trace(S_nn) / 2`` and ``a`` the
+    paper's per-axis slopes (``diagonal``, shape (P, 2)).
+
+    Returns
+    -------
+    slope, cross, intercept : ndarray, shape (P, 2), float64
+        ``(A_xx, A_yy)``, ``(A_xy, A_yx)`` and ``b``.
+    """
+    vp = v[:, iv]  # (k, P, 2)
+    np_ = n[:, jn]
+    w = np.ones(vp.shape[:2])
+    if mv is not None:
+        w = w * mv[:, iv]
+    if mn is not None:
+        w = w * mn[:, jn]
+    wsum = w.sum(axis=0)  # >= 3 for every selected pair (min_common_fraction)
+    if through_origin:
+        mean_v = mean_n = np.zeros(vp.shape[1:])
+    else:
+        mean_v = np.einsum("kp,kpa->pa", w, vp) / wsum[:, None]
+        mean_n = np.einsum("kp,kpa->pa", w, np_) / wsum[:, None]
+    cv = (vp - mean_v) * w[..., None]
+    cn = np_ - mean_n
+    s_nn = np.einsum("kpa,kpb->pab", cn * w[..., None], cn)
+    s_vn = np.einsum("kpa,kpb->pab", cv, cn)
+    lam = ridge * 0.5 * (s_nn[:, 0, 0] + s_nn[:, 1, 1])
+    m00, m11 = s_nn[:, 0, 0] + lam, s_nn[:, 1, 1] + lam
+    m01 = s_nn[:, 0, 1]
+    det = m00 * m11 - m01 * m01
+    # The paper's lines where the scatter is singular (a corner moved along one line and
+    # no ridge): the 2-D fit is undefined there.
+    ok = det > 1e-12 * np.maximum(m00 * m11, 1e-300)
+    safe = np.where(ok, det, 1.0)
+    n00 = s_vn[:, 0, 0] + lam * diagonal[:, 0]
+    n01 = s_vn[:, 0, 1]
+    n10 = s_vn[:, 1, 0]
+    n11 = s_vn[:, 1, 1] + lam * diagonal[:, 1]
+    # A = N M^{-1}, M symmetric: M^{-1} = [[m11, -m01], [-m01, m00]] / det.
+    a00 = (n00 * m11 - n01 * m01) / safe
+    a01 = (n01 * m00 - n00 * m01) / safe
+    a10 = (n10 * m11 - n11 * m01) / safe
+    a11 = (n11 * m00 - n10 * m01) / safe
+    slope = np.where(ok[:, None], np.stack([a00, a11], axis=1), diagonal)
+    cross = np.where(ok[:, None], np.stack([a01, a10], axis=1), 0.0)
+    intercept = mean_v - slope * mean_n - cross * mean_n[:, ::-1]
+    return slope, cross, intercept
 
 
 def _tracking_mask(
