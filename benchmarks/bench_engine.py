@@ -24,6 +24,7 @@ prediction loop as the number of frames grows.
 from __future__ import annotations
 
 import argparse
+import ast
 import gc
 import json
 import platform
@@ -42,7 +43,23 @@ def _median(xs: list[float]) -> float:
     return float(statistics.median(xs))
 
 
-def bench_size(size: int, preset: str, repeats: int, n_frames: int) -> dict:
+def _overrides(pairs: list[str]) -> dict[str, object]:
+    """``field=value`` strings as MRCConfig changes (values parsed as Python literals)."""
+    out: dict[str, object] = {}
+    for pair in pairs:
+        key, sep, val = pair.partition("=")
+        if not sep:
+            raise SystemExit(f"--set {pair!r}: expected field=value")
+        try:
+            out[key] = ast.literal_eval(val)
+        except (ValueError, SyntaxError):
+            out[key] = val
+    return out
+
+
+def bench_size(
+    size: int, preset: str, repeats: int, n_frames: int, variant: dict[str, object] | None = None
+) -> dict:
     ph = make_phantom(seed=0, size=size, n_frames=n_frames, n_contrast=14, realistic=True)
     scale = size // 512
     cfg = MRCConfig.preset(preset).replace(
@@ -63,14 +80,24 @@ def bench_size(size: int, preset: str, repeats: int, n_frames: int) -> dict:
     lk = lk_parameters(cfg)
     pts = comp.nonvascular_corners.reshape(-1, 1, 2)
     ref = comp.reference_frame
-    # The same model with warm-started live tracking (lk_live_warm_start), predicted on the
-    # same frames in the same loop.
+    # The variant (by default the preset with warm-started live tracking,
+    # lk_live_warm_start), predicted on the same frames in the same loop.
+    changes = {"lk_live_warm_start": True} if variant is None else variant
     warm = Compensator.fit(
         contrast,
         ph.contrast_frames.index(ph.reference),
         ph.reference_mask,
-        cfg.replace(lk_live_warm_start=True),
+        cfg.replace(**changes),
     )
+    warm_learn = []
+    for _ in range(repeats):
+        other = Compensator.fit(
+            contrast,
+            ph.contrast_frames.index(ph.reference),
+            ph.reference_mask,
+            cfg.replace(**changes),
+        )
+        warm_learn.append((other.training.track_s, other.training.fit_s))
     passes = 1 if cfg.fb_max_error is None else 2  # the forward-backward check tracks back
     live = [i for i in range(ph.frames.shape[0]) if i not in ph.contrast_frames]
     bare, pyramid = [], []
@@ -122,7 +149,10 @@ def bench_size(size: int, preset: str, repeats: int, n_frames: int) -> dict:
         "warm_predict_total_ms": _median(total["warm"]),
         "warm_ratio_total_over_lk": _median(total["warm"]) / _median(bare),
         "warm_stages_ms": {k: _median(v) for k, v in stages["warm"].items()},
+        "variant": {k: repr(v) for k, v in changes.items()},
         "learning_ms": _median([(a + b) * 1e3 for a, b in learn]),
+        "warm_learning_ms": _median([(a + b) * 1e3 for a, b in warm_learn]),
+        "warm_fit_ms": _median([b * 1e3 for _, b in warm_learn]),
         "fit_ms": _median([b * 1e3 for _, b in learn]),
         "k_contrast": len(ph.contrast_frames),
         "peak_mib_by_frames": memory,
@@ -136,9 +166,20 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--frames", type=int, default=60)
     ap.add_argument("--json", default=None, help="also write the results here")
+    ap.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="FIELD=VALUE",
+        help="the variant timed beside the preset: these MRCConfig changes "
+        "(default: lk_live_warm_start=True)",
+    )
     args = ap.parse_args()
+    variant = _overrides(args.set) if args.set else None
     print(f"# {platform.processor() or platform.machine()}, {cv2.getNumThreads()} OpenCV threads")
-    results = [bench_size(s, args.preset, args.repeats, args.frames) for s in args.sizes]
+    results = [
+        bench_size(s, args.preset, args.repeats, args.frames, variant) for s in args.sizes
+    ]
     for r in results:
         print(
             f"{r['size']}x{r['size']} {r['preset']}: Nv={r['n_vascular']} "
@@ -146,7 +187,8 @@ def main() -> None:
             f"  bare LK from scratch ({r['lk_passes']} pass(es)) {r['bare_lk_ms']:.2f} ms; "
             f"building the reference pyramid {r['reference_pyramid_ms']:.2f} ms"
         )
-        for label, key in (("predict", ""), ("predict, lk_live_warm_start", "warm_")):
+        changed = ", ".join(f"{k}={v}" for k, v in r["variant"].items())
+        for label, key in (("predict", ""), (f"predict, {changed}", "warm_")):
             st = r[f"{key}stages_ms"]
             print(
                 f"  {label} {r[f'{key}predict_total_ms']:.2f} ms "
@@ -156,7 +198,8 @@ def main() -> None:
             )
         print(
             f"  learning {r['learning_ms']:.1f} ms "
-            f"(fit {r['fit_ms']:.2f} ms, k={r['k_contrast']})\n"
+            f"(fit {r['fit_ms']:.2f} ms, k={r['k_contrast']}); with {changed}: "
+            f"{r['warm_learning_ms']:.1f} ms (fit {r['warm_fit_ms']:.2f} ms)\n"
             f"  peak MiB by live frames kept {r['peak_mib_by_frames']}"
         )
     if len(results) > 1:

@@ -720,6 +720,8 @@ def _learn_model(
             fallback_rho_floor=config.fallback_rho_floor if config.fallback else None,
             fallback_max_pairs=config.fallback_max_pairs,
             through_origin=config.model_through_origin,
+            pair_model_2d=config.pair_model_2d,
+            pair_model_ridge=config.pair_model_ridge,
         )
     except ModelError as exc:
         if not config.fallback:
