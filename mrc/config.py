@@ -83,22 +83,24 @@ class MRCConfig:
         (points that fail are tracked again from scratch): the same LK estimate, found
         with less work.
     lk_warm_max_level : int
-        Pyramid levels of a warm-started track (contrasted and live frames).
+        Pyramid levels of a warm-started track of the contrasted frames.
     lk_live_warm_start : bool
-        Not in the paper (False). Each live frame is still tracked from the reference (the
-        paper's estimate, no drift) but starts from the previous live frame's tracks with
-        ``lk_warm_max_level`` pyramid levels; points that fail (LK status, the image
-        border, the forward-backward check) are tracked again with the full pyramid. With
-        ``fb_max_error`` the backward pass is warm-started too (from the reference
-        positions). Makes ``predict`` depend on the order of the frames: the first live
-        frame, a frame after a lost one, and a frame after ``reset_live_tracking()`` start
-        cold (:class:`~mrc.engine.compensator.LiveCornerTracking`). Not in the robust preset:
-        on synthetic seeds 0-2 and realistic seed 0 (60 frames) it moved the robust mean MD
-        by +14 % (+2.6 % with ``lk_warm_max_level=2``), over the 2 % allowed, as it lets
-        more marginal tracks pass the forward-backward check; the paper's preset gains
-        (-9.6 %). Tracking time at 512x512: -28 % (paper), -11 % (robust); none at
-        1024x1024, where the full-pyramid retry rebuilds both pyramids
-        (``benchmarks/bench_engine.py``).
+        Not in the paper (False; True in the robust preset). Each live frame is still
+        tracked from the reference (the paper's estimate, no drift) but starts from the
+        previous live frame's tracks with ``lk_live_warm_max_level`` pyramid levels; points
+        that fail (LK status, the image border, the forward-backward check) and those the
+        previous frame lost are tracked again from scratch with the full pyramid. With
+        ``fb_max_error`` the backward pass is warm-started too, from the tracked positions
+        moved back by the step from the previous frame. Makes ``predict`` depend on the
+        order of the frames: the first live frame, a frame after a lost one, and a frame
+        after ``reset_live_tracking()`` start cold
+        (:class:`~mrc.engine.compensator.LiveCornerTracking`). Measured in
+        ``docs/ENGINE.md`` ("Warm-started live tracking"): faster, and more accurate on
+        breaths deeper than the contrasted ones, where a track started from scratch can
+        lock onto a static edge.
+    lk_live_warm_max_level : int
+        Pyramid levels of a warm-started live track (0: the base image only; the step
+        between two live frames is small).
     rho_th : float
         Pearson threshold of Algorithm 1 (paper: 0.9).
     gof : bool
@@ -210,6 +212,7 @@ class MRCConfig:
     lk_warm_start: bool = False
     lk_warm_max_level: int = 1
     lk_live_warm_start: bool = False
+    lk_live_warm_max_level: int = 0
     rho_th: float = 0.9
     gof: bool = True
     gof_sigma: float = 3.0
@@ -254,6 +257,7 @@ class MRCConfig:
             "fov_margin_px",
             "lk_max_level",
             "lk_warm_max_level",
+            "lk_live_warm_max_level",
         ):
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < 0:

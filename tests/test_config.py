@@ -35,6 +35,7 @@ def test_robust_differs_only_by_named_options():
         ({"fallback": "yes"}, "MRCConfig.fallback:"),
         ({"lk_warm_start": 1}, "MRCConfig.lk_warm_start: expected True or False"),
         ({"lk_live_warm_start": "on"}, "MRCConfig.lk_live_warm_start: expected True or False"),
+        ({"lk_live_warm_max_level": -1}, "MRCConfig.lk_live_warm_max_level: expected an int >= 0"),
         ({"fallback_rho_floor": 1.0}, "fallback_rho_floor"),
         ({"fallback_rho_floor": float("nan")}, "fallback_rho_floor"),
         ({"fallback_max_pairs": 0}, "fallback_max_pairs"),

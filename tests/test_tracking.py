@@ -122,12 +122,12 @@ def test_track_live_warm_starts_from_the_previous_frame(tex, fb):
     config = MRCConfig.paper().replace(lk_live_warm_start=True, fb_max_error=fb)
     ref = shifted(tex, 0.0, 0.0, SIZE)
     log = _CallLog(ReferenceTracker(ref, config))
-    assert log.live_warm_max_level == config.lk_warm_max_level
+    assert log.live_warm_max_level == config.lk_live_warm_max_level
     first = track_live(log, shifted(tex, 3.0, -2.0, SIZE), _grid())  # no previous: cold
     assert log.calls == [(len(_grid()), False, None)]
     frame = shifted(tex, 3.5, -2.5, SIZE)
     warm = track_live(log, frame, _grid(), first)
-    assert log.calls[1] == (len(_grid()), True, config.lk_warm_max_level)
+    assert log.calls[1] == (len(_grid()), True, config.lk_live_warm_max_level)
     assert log.backward_from_step[1]  # the backward pass does not start at its answer
     cold = ReferenceTracker(ref, config).track(frame, _grid())
     ok = warm.tracked & cold.tracked
@@ -140,7 +140,7 @@ def test_track_live_warm_starts_from_the_previous_frame(tex, fb):
 def test_track_live_retries_failed_points_with_the_full_pyramid(tex):
     from mrc.engine.tracking import TrackResult, track_live
 
-    config = MRCConfig.paper().replace(lk_live_warm_start=True, lk_warm_max_level=0)
+    config = MRCConfig.paper().replace(lk_live_warm_start=True, lk_live_warm_max_level=0)
     log = _CallLog(ReferenceTracker(shifted(tex, 0.0, 0.0, SIZE), config))
     frame = shifted(tex, 6.0, 4.0, SIZE)
     pts = _grid()

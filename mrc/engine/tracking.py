@@ -137,7 +137,11 @@ class ReferenceTracker:
         # One keyword set per pyramid depth, built once (no per-call dict).
         self._lk_by_level = {
             level: {**self._lk, "maxLevel": level}
-            for level in {self.config.lk_max_level, self.config.lk_warm_max_level}
+            for level in {
+                self.config.lk_max_level,
+                self.config.lk_warm_max_level,
+                self.config.lk_live_warm_max_level,
+            }
         }
 
     @property
@@ -147,8 +151,8 @@ class ReferenceTracker:
 
     @property
     def live_warm_max_level(self) -> int | None:
-        """``config.lk_warm_max_level`` with ``config.lk_live_warm_start``, else None."""
-        return self.config.lk_warm_max_level if self.config.lk_live_warm_start else None
+        """``config.lk_live_warm_max_level`` with ``config.lk_live_warm_start``, else None."""
+        return self.config.lk_live_warm_max_level if self.config.lk_live_warm_start else None
 
     def track(
         self,
