@@ -82,9 +82,9 @@ def collect(
 ) -> list[dict]:
     """Rows (one per live frame, variant and method) of one phantom case.
 
-    ``frame_step`` keeps every so many live frames (the others are not predicted: with
-    ``lk_live_warm_start`` off, as in both presets, a frame's prediction does not depend on
-    the frames before it). A method that refuses a variant
+    ``frame_step`` keeps every so many live frames as rows. Every live frame is predicted,
+    in order: with ``lk_live_warm_start`` (the robust preset) a frame's prediction starts
+    from the previous frame's tracks. A method that refuses a variant
     (``UnsupportedMethodError``: CRD without a diaphragm) gives no rows for it.
     """
     ph = make_phantom(seed=seed, realistic=realistic, n_frames=n_frames, n_contrast=n_contrast)
@@ -125,11 +125,11 @@ def collect(
                 comp, name, calibrations={}, reference_frame=frames[ph.reference]
             )
             for i in live:
-                if i not in kept:  # every method predicts each frame on its own
-                    continue
                 t0 = time.perf_counter()
                 pred = comp.predict(frames[i])
                 t1 = time.perf_counter()
+                if i not in kept:  # predicted for the warm start, not scored
+                    continue
                 sig = assessor.signals(pred, frames[i])
                 t2 = time.perf_counter()
                 score = score_frame(

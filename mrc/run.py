@@ -402,6 +402,9 @@ class RunLoop:
             predicted keeps an empty roadmap and a NaN expected error in :meth:`result`.
 
         The confidence of each prediction is in :meth:`verdict` while its frame is current.
+        A method with warm-started live tracking (``lk_live_warm_start``) starts each call
+        and each frame that does not follow the previous one cold
+        (``reset_live_tracking``), so no frame starts from an unrelated frame's tracks.
         """
         if not self.fitted:
             raise RuntimeError("RunLoop.predict: call fit() first")
@@ -410,10 +413,15 @@ class RunLoop:
         bad = [i for i in order if not 0 <= i < t]
         if bad:
             raise InputError(f"frames: indices {bad[:5]} fall outside 0..{t - 1}")
+        previous = None
         for i in order:
             preds = {}
             self._verdicts = {}
+            jump = previous is None or i != previous + 1
+            previous = i
             for name, comp in self.fitted.items():
+                if jump and hasattr(comp, "reset_live_tracking"):
+                    comp.reset_live_tracking()
                 pred = comp.predict(self.frames[i])
                 verdict = None
                 if name in self._assessors:

@@ -322,3 +322,31 @@ def test_tissue_gap_and_outlier_tracks_rise_under_a_bulk_shift_and_noise(case):
 
     assert median(shifted, "tissue_gap_px") > median(ph.frames, "tissue_gap_px") + 1.0
     assert median(noisy, "outlier_track_share") > median(ph.frames, "outlier_track_share")
+
+
+def test_run_loop_starts_a_warm_started_method_cold_after_a_jump(case, monkeypatch):
+    """With lk_live_warm_start, frames that do not follow the last one start cold."""
+    ph, _comp, _live = case
+    loop = RunLoop(
+        ph.frames,
+        reference=ph.reference,
+        contrast_frames=ph.contrast_frames,
+        mask=ph.reference_mask,
+        config=MRCConfig.robust().replace(lk_live_warm_start=True),
+        confidence=None,
+    )
+    list(loop.fit())
+    comp = loop.fitted["mrc"]
+    resets: list[int] = []
+    predict = comp.predict
+
+    def logged(frame):
+        resets.append(comp._live_previous is None)
+        return predict(frame)
+
+    monkeypatch.setattr(comp, "predict", logged)
+    list(loop.predict([20, 21, 22, 30, 31]))
+    # Cold: the first frame of the call and the jump to 30; warm: 21, 22 and 31.
+    assert resets == [True, False, False, True, False]
+    list(loop.predict([31]))  # a new call starts cold too
+    assert resets[-1] is True
