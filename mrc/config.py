@@ -360,7 +360,7 @@ class MRCConfig:
 
     @classmethod
     def robust(cls) -> MRCConfig:
-        """The paper's method plus two named improvements (not in the paper).
+        """The paper's method plus named improvements (none of them in the paper).
 
         ``fb_max_error=1.0``: a forward-backward check drops tracks that do not return to
         their start within 1 pixel, removing gross LK failures before the model sees them.
@@ -371,8 +371,23 @@ class MRCConfig:
         ``lk_warm_start=True``: the contrasted frames are tracked from their neighbour's
         tracks with fewer pyramid levels, which shortens learning
         (``benchmarks/bench_engine.py --preset robust``).
+        ``lk_live_warm_start=True``: each live frame's tracking starts from the previous
+        live frame's tracks (one pyramid level, ``lk_live_warm_max_level=0``), still
+        measured from the reference; ``predict`` then depends on the order of the frames.
+        ``nonvascular_subspace_rank=4`` and ``vascular_prior_neighbours=16``: live tracks
+        that do not move as the contrasted frames' motion fields allow are dropped, and a
+        vascular flow far from its neighbours' median is replaced by it. These three cut
+        the worst frames (breaths deeper than the contrasted ones); measured with
+        ``benchmarks/bench_worst_frames.py`` in ``docs/ENGINE.md``.
         """
-        return cls(fb_max_error=1.0, locality_sigma_px=40.0, lk_warm_start=True)
+        return cls(
+            fb_max_error=1.0,
+            locality_sigma_px=40.0,
+            lk_warm_start=True,
+            lk_live_warm_start=True,
+            nonvascular_subspace_rank=4,
+            vascular_prior_neighbours=16,
+        )
 
     @classmethod
     def preset(cls, name: str) -> MRCConfig:
