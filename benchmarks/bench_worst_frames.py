@@ -40,6 +40,8 @@ import mrc.engine.compensator
 from mrc.config import MRCConfig
 from mrc.engine.compensator import Compensator
 from mrc.engine.model import fit_motion_model
+from mrc.engine.predict import too_far_beyond
+from mrc.engine.subspace import TrainingRange
 from mrc.errors import MRCError
 from mrc.experiments.suite import parse_seeds
 from mrc.metrics import centerline, score_frame
@@ -153,6 +155,7 @@ class CaseResult:
     ms: np.ndarray        # (L,) predict wall time
     beyond: np.ndarray    # (L,) live respiratory state / largest contrasted one
     error: str = ""
+    ratio: np.ndarray | None = None  # (L,) TrainingRange.ratio of each live frame
 
 
 @contextlib.contextmanager
@@ -186,15 +189,22 @@ def run_case(case: Case, config: MRCConfig) -> CaseResult:
         nan = np.full(n, np.nan)
         return CaseResult(nan, np.ones(n, bool), np.zeros(n, bool), nan, beyond, str(exc))
     md, lost, low, ms = np.full(n, np.nan), np.zeros(n, bool), np.zeros(n, bool), np.zeros(n)
+    # max_beyond_range: the compensator does not check it yet (docs/ENGINE.md gives the
+    # change); the same test on its prediction, with the same TrainingRange, loses the frame.
+    tr = comp.training
+    span = TrainingRange.fit(tr.nonvascular_flows, tr.nonvascular_tracked)
+    ratio = np.full(n, np.nan)
     for j, i in enumerate(live):
         t0 = time.perf_counter()
         pred = comp.predict(case.frames[i])
         ms[j] = (time.perf_counter() - t0) * 1e3
-        lost[j], low[j] = pred.lost, pred.low_confidence
-        if not pred.lost:
+        ratio[j] = span.ratio(pred.nonvascular_flow, pred.nonvascular_tracked)
+        lost[j] = pred.lost or bool(too_far_beyond(config, ratio[j]))
+        low[j] = pred.low_confidence and not lost[j]
+        if not lost[j]:
             md[j] = score_frame(case.true_masks[i], pred.mask, pixel_spacing_mm=case.pixel_mm,
                                 true_centerline=centerline(case.true_masks[i])).md
-    return CaseResult(md, lost, low, ms, beyond)
+    return CaseResult(md, lost, low, ms, beyond, ratio=ratio)
 
 
 def _stats(md: np.ndarray) -> tuple[float, float, float]:
@@ -283,6 +293,9 @@ def main(argv: list[str] | None = None) -> int:
                     "L" if lo else f"{m:.2f}" + ("*" if lc else "")
                     for m, lo, lc in zip(r.md, r.lost, r.low_conf, strict=True)))
             print(f"{name} beyond: " + " ".join(f"{b:.2f}" for b in results[v][name].beyond))
+            r = results[v][name].ratio
+            if r is not None:
+                print(f"{name} ratio: " + " ".join(f"{b:.2f}" for b in r))
     return 0
 
 

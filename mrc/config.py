@@ -134,6 +134,12 @@ class MRCConfig:
         Strength (>= 0, dimensionless: a share of the pair's non-vascular motion energy) of
         the prior pulling ``A`` towards the paper's per-axis lines; a pair whose
         non-vascular corner moved along one direction only keeps the paper's lines there.
+    max_beyond_range : float or None
+        Not in the paper (None, both presets: never). A live frame is reported as lost
+        when its non-vascular corners moved (median over the tracked ones, along the
+        direction each moved most in the contrasted frames) more than this many times as
+        far as in any contrasted frame (> 1): the pair model extrapolates there
+        (:class:`mrc.engine.subspace.TrainingRange`, docs/ENGINE.md).
     nonvascular_subspace_rank : int or None
         Not in the paper (None, both presets). Learn this many flow fields of the
         non-vascular corners from the contrasted frames' tracks (leading singular vectors)
@@ -222,6 +228,7 @@ class MRCConfig:
     model_through_origin: bool = False
     pair_model_2d: bool = False
     pair_model_ridge: float = 0.1
+    max_beyond_range: float | None = None
     nonvascular_subspace_rank: int | None = None
     nonvascular_subspace_px: float = 2.0
     nonvascular_subspace_rel: float = 0.1
@@ -318,6 +325,15 @@ class MRCConfig:
         ):
             raise InputError(
                 f"MRCConfig.pair_model_ridge: expected a finite number >= 0, got {ridge!r}"
+            )
+        beyond = self.max_beyond_range
+        if beyond is not None and (
+            isinstance(beyond, bool)
+            or not isinstance(beyond, (int, float))
+            or not 1.0 < beyond < float("inf")
+        ):
+            raise InputError(
+                f"MRCConfig.max_beyond_range: expected None or a finite number > 1, got {beyond!r}"
             )
         for name in (
             "fallback",

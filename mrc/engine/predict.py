@@ -19,6 +19,7 @@ __all__ = [
     "active_pairs",
     "combine_pair_predictions",
     "predict_vascular_flow",
+    "too_far_beyond",
     "too_few_predicted",
     "too_few_tracked",
 ]
@@ -225,6 +226,29 @@ def too_few_predicted(
     ``what`` says what "predicted" means for the method, in the message.
     """
     return _too_few(vascular_valid, config.min_valid_vascular_fraction, what)
+
+
+def too_far_beyond(config: MRCConfig, ratio: float) -> str:
+    """Why a live frame is lost for moving too far beyond the contrasted frames; "" if not.
+
+    Not in the paper (``config.max_beyond_range``, None in both presets: never). ``ratio``
+    is :meth:`mrc.engine.subspace.TrainingRange.ratio` of the frame: how many times its
+    non-vascular corners moved as far as in any contrasted frame. A NaN ratio (nothing
+    measured) does not lose the frame.
+
+    Examples
+    --------
+    >>> too_far_beyond(MRCConfig(max_beyond_range=4.0), 5.2)
+    'the tissue moved 5.2 times as far as in any contrasted frame (maximum 4)'
+    >>> too_far_beyond(MRCConfig(), 5.2)
+    ''
+    """
+    limit = config.max_beyond_range
+    if limit is None or not np.isfinite(ratio) or ratio <= limit:
+        return ""
+    return (
+        f"the tissue moved {ratio:.1f} times as far as in any contrasted frame (maximum {limit:g})"
+    )
 
 
 def _too_few(flags: np.ndarray, minimum: float, what: str) -> str:

@@ -2,7 +2,8 @@
 
 :class:`MotionSubspace`: the consistency of the live non-vascular tracks with the motion the
 contrasted frames showed. :class:`VascularNeighbours`: a smoothness prior across
-neighbouring vascular corners.
+neighbouring vascular corners. :class:`TrainingRange`: how far beyond the contrasted
+frames' motion a live frame is.
 
 Not in the paper (``MRCConfig.nonvascular_subspace_rank``, off in both presets). Breathing
 moves the soft tissue with a few spatial modes, so the non-vascular flows of any frame are
@@ -27,7 +28,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["MotionSubspace", "VascularNeighbours"]
+__all__ = ["MotionSubspace", "TrainingRange", "VascularNeighbours"]
 
 _IRLS_ITERATIONS = 8
 _TUKEY_C = 4.685  # 95 % efficiency at the Gaussian
@@ -203,3 +204,67 @@ class VascularNeighbours:
         bad = valid & enough & (dev > self.px + self.rel * np.linalg.norm(med, axis=1))
         out[bad] = med[bad]
         return out
+
+
+@dataclass(frozen=True)
+class TrainingRange:
+    """The largest motion of each non-vascular corner on the contrasted frames.
+
+    Not in the paper (``MRCConfig.max_beyond_range``). A live frame whose tissue moved
+    several times as far as in any contrasted frame makes the model extrapolate (the pair
+    lines, Eq. 2, are fitted on a fraction of one inhale); how far is measured here, per
+    corner, along the direction it moved most in the contrasted frames.
+
+    Attributes
+    ----------
+    direction : ndarray, shape (N, 2), float64
+        Unit vector of each corner's largest contrasted flow (zero where not measured).
+    top : ndarray, shape (N,), float64
+        Norm of that flow, pixels; NaN where the corner was never tracked or moved less
+        than ``min_px`` (its ratio would be noise).
+
+    Examples
+    --------
+    >>> t = np.linspace(0.0, 1.0, 5)[:, None, None]
+    >>> train = 4.0 * t * np.array([[1.0, 0.0], [0.0, 2.0]])         # (5, 2, 2)
+    >>> rng = TrainingRange.fit(train, np.ones((5, 2), bool))
+    >>> rng.top.tolist()
+    [4.0, 8.0]
+    >>> rng.ratio(np.array([[12.0, 0.0], [0.0, 24.0]]), np.ones(2, bool))
+    3.0
+    """
+
+    direction: np.ndarray
+    top: np.ndarray
+
+    @classmethod
+    def fit(cls, flows: np.ndarray, tracked: np.ndarray, *, min_px: float = 1.0) -> TrainingRange:
+        """From the training flows (k, N, 2) and their status (k, N)."""
+        flows = np.asarray(flows, np.float64)
+        ok = np.asarray(tracked, bool) & np.isfinite(flows).all(axis=2)
+        norm = np.where(ok, np.linalg.norm(np.nan_to_num(flows), axis=2), -1.0)
+        best = np.argmax(norm, axis=0)
+        cols = np.arange(flows.shape[1])
+        top = norm[best, cols]
+        peak = np.nan_to_num(flows[best, cols])
+        measured = top >= min_px
+        direction = np.where(measured[:, None], peak / np.where(measured, top, 1.0)[:, None], 0.0)
+        return cls(direction, np.where(measured, top, np.nan))
+
+    def ratio(self, flow: np.ndarray, tracked: np.ndarray) -> float:
+        """Median over the tracked, measured corners of the live flow along each corner's
+        direction divided by its largest contrasted flow (absolute value); NaN when no
+        corner qualifies.
+
+        Parameters
+        ----------
+        flow : ndarray, shape (N, 2)
+            Live flows of the non-vascular corners.
+        tracked : ndarray, shape (N,), bool
+        """
+        f = np.asarray(flow, np.float64)
+        sel = np.asarray(tracked, bool) & np.isfinite(self.top) & np.isfinite(f).all(axis=1)
+        if not sel.any():
+            return float("nan")
+        along = np.einsum("na,na->n", f[sel], self.direction[sel]) / self.top[sel]
+        return float(abs(np.median(along)))
