@@ -18,7 +18,7 @@ Usage::
 
 Prints, per variant, each case's mean, p95 and max MD over its live frames with a roadmap,
 the frames lost, the frames above 1.5 mm that are not lost, and the pooled numbers with
-their ratios to the robust preset.
+their ratios to a reference variant (``--ref``, the robust preset by default).
 """
 
 from __future__ import annotations
@@ -70,6 +70,8 @@ def _variant(name: str) -> MRCConfig:
             changes[key] = True
         elif val in ("None", "none"):
             changes[key] = None
+        elif val in ("True", "False"):
+            changes[key] = val == "True"
         else:
             num = float(val)
             changes[key] = int(num) if num.is_integer() and "." not in val else num
@@ -221,6 +223,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--tune", action="store_true",
                    help="use the tuning seeds (synthetic 10-12, realistic 10) instead")
     p.add_argument("--variants", default="paper,robust")
+    p.add_argument("--ref", default="robust",
+                   help="the variant the pooled ratios are taken to (one of --variants)")
     p.add_argument("--cases", default="plain,deep,slide,stress,bg")
     p.add_argument("--frames", type=int, default=60)
     p.add_argument("--contrast", type=int, default=14)
@@ -275,10 +279,10 @@ def main(argv: list[str] | None = None) -> int:
         ms = np.concatenate([results[v][n].ms for n in names])
         pooled[v] = (*_stats(md), float(np.nanmean(case_means)), lost, over,
                      float(np.nanmedian(ms)))
-    ref = pooled.get("robust")
+    ref = pooled.get(args.ref)
     width = max(40, *map(len, variants))
     print(f"\n{'variant':>{width}s} {'mean':>6s} {'p95':>6s} {'max':>6s} {'caseavg':>7s} "
-          f"{'lost':>5s} {'>1.5':>5s} {'ms':>5s}" + ("  mean/rob p95/rob" if ref else ""))
+          f"{'lost':>5s} {'>1.5':>5s} {'ms':>5s}" + ("  mean/ref  p95/ref" if ref else ""))
     for v, (mean, p95, mx, cavg, lost, over, ms) in pooled.items():
         line = (f"{v:>{width}s} {mean:6.3f} {p95:6.3f} {mx:6.3f} {cavg:7.3f} {lost:5d} "
                 f"{over:5d} {ms:5.1f}")

@@ -588,35 +588,38 @@ def _fit_pairs_2d(
     slope, cross, intercept : ndarray, shape (P, 2), float64
         ``(A_xx, A_yy)``, ``(A_xy, A_yx)`` and ``b``.
     """
-    vp = v[:, iv]  # (k, P, 2)
-    np_ = n[:, jn]
-    w = np.ones(vp.shape[:2])
+    # Axis-major gathers, (2, k, P): the moments below are contiguous passes over memory.
+    vt = np.take(np.moveaxis(v, 2, 0), iv, axis=2)
+    nt = np.take(np.moveaxis(n, 2, 0), jn, axis=2)
+    w = np.ones(vt.shape[1:])
     if mv is not None:
-        w = w * mv[:, iv]
+        w = w * np.take(mv, iv, axis=1)
     if mn is not None:
-        w = w * mn[:, jn]
+        w = w * np.take(mn, jn, axis=1)
     wsum = w.sum(axis=0)  # >= 3 for every selected pair (min_common_fraction)
     if through_origin:
-        mean_v = mean_n = np.zeros(vp.shape[1:])
+        mean_v = mean_n = np.zeros((2, iv.size))
     else:
-        mean_v = np.einsum("kp,kpa->pa", w, vp) / wsum[:, None]
-        mean_n = np.einsum("kp,kpa->pa", w, np_) / wsum[:, None]
-    cv = (vp - mean_v) * w[..., None]
-    cn = np_ - mean_n
-    s_nn = np.einsum("kpa,kpb->pab", cn * w[..., None], cn)
-    s_vn = np.einsum("kpa,kpb->pab", cv, cn)
-    lam = ridge * 0.5 * (s_nn[:, 0, 0] + s_nn[:, 1, 1])
-    m00, m11 = s_nn[:, 0, 0] + lam, s_nn[:, 1, 1] + lam
-    m01 = s_nn[:, 0, 1]
+        mean_v = (vt * w).sum(axis=1) / wsum
+        mean_n = (nt * w).sum(axis=1) / wsum
+    cv = (vt - mean_v[:, None]) * w
+    cn = nt - mean_n[:, None]
+    cnw = cn * w
+    s_nn00, s_nn11 = (cnw[0] * cn[0]).sum(axis=0), (cnw[1] * cn[1]).sum(axis=0)
+    s_nn01 = (cnw[0] * cn[1]).sum(axis=0)
+    s_vn = [[(cv[a] * cn[b]).sum(axis=0) for b in (0, 1)] for a in (0, 1)]
+    lam = ridge * 0.5 * (s_nn00 + s_nn11)
+    m00, m11 = s_nn00 + lam, s_nn11 + lam
+    m01 = s_nn01
     det = m00 * m11 - m01 * m01
     # The paper's lines where the scatter is singular (a corner moved along one line and
     # no ridge): the 2-D fit is undefined there.
     ok = det > 1e-12 * np.maximum(m00 * m11, 1e-300)
     safe = np.where(ok, det, 1.0)
-    n00 = s_vn[:, 0, 0] + lam * diagonal[:, 0]
-    n01 = s_vn[:, 0, 1]
-    n10 = s_vn[:, 1, 0]
-    n11 = s_vn[:, 1, 1] + lam * diagonal[:, 1]
+    n00 = s_vn[0][0] + lam * diagonal[:, 0]
+    n01 = s_vn[0][1]
+    n10 = s_vn[1][0]
+    n11 = s_vn[1][1] + lam * diagonal[:, 1]
     # A = N M^{-1}, M symmetric: M^{-1} = [[m11, -m01], [-m01, m00]] / det.
     a00 = (n00 * m11 - n01 * m01) / safe
     a01 = (n01 * m00 - n00 * m01) / safe
@@ -624,6 +627,7 @@ def _fit_pairs_2d(
     a11 = (n11 * m00 - n10 * m01) / safe
     slope = np.where(ok[:, None], np.stack([a00, a11], axis=1), diagonal)
     cross = np.where(ok[:, None], np.stack([a01, a10], axis=1), 0.0)
+    mean_v, mean_n = mean_v.T, mean_n.T
     intercept = mean_v - slope * mean_n - cross * mean_n[:, ::-1]
     return slope, cross, intercept
 
