@@ -24,22 +24,16 @@ their ratios to a reference variant (``--ref``, the robust preset by default).
 from __future__ import annotations
 
 import argparse
-import contextlib
-import functools
 import sys
 import time
-from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from unittest import mock
 
 import cv2
 import numpy as np
 
-import mrc.engine.compensator
 from mrc.config import MRCConfig
 from mrc.engine.compensator import Compensator
-from mrc.engine.model import fit_motion_model
 from mrc.engine.predict import too_far_beyond
 from mrc.engine.subspace import TrainingRange
 from mrc.errors import MRCError
@@ -160,23 +154,6 @@ class CaseResult:
     ratio: np.ndarray | None = None  # (L,) TrainingRange.ratio of each live frame
 
 
-@contextlib.contextmanager
-def _model_options(config: MRCConfig) -> Iterator[None]:
-    """Forward the pair-model fields to ``fit_motion_model`` during ``Compensator.fit``.
-
-    ``mrc.engine.compensator._learn_model`` does not pass ``pair_model_2d`` /
-    ``pair_model_ridge`` yet (docs/ENGINE.md gives the one-line change). Keywords the
-    compensator passes itself override these, so this stays right once it does.
-    """
-    if not config.pair_model_2d:
-        yield
-        return
-    fit = functools.partial(fit_motion_model, pair_model_2d=True,
-                            pair_model_ridge=config.pair_model_ridge)
-    with mock.patch.object(mrc.engine.compensator, "fit_motion_model", fit):
-        yield
-
-
 def run_case(case: Case, config: MRCConfig) -> CaseResult:
     """Fit on the contrasted frames, predict and score every live frame."""
     live = range(case.n_contrast, len(case.frames))
@@ -184,15 +161,15 @@ def run_case(case: Case, config: MRCConfig) -> CaseResult:
     beyond = np.abs(case.state[case.n_contrast:]) / max(train, 1e-9)
     n = len(live)
     try:
-        with _model_options(config):
-            comp = Compensator.fit(case.frames[: case.n_contrast], case.reference, case.mask,
-                                   config, fov_mask=case.fov_mask)
+        comp = Compensator.fit(case.frames[: case.n_contrast], case.reference, case.mask,
+                               config, fov_mask=case.fov_mask)
     except MRCError as exc:
         nan = np.full(n, np.nan)
         return CaseResult(nan, np.ones(n, bool), np.zeros(n, bool), nan, beyond, str(exc))
     md, lost, low, ms = np.full(n, np.nan), np.zeros(n, bool), np.zeros(n, bool), np.zeros(n)
-    # max_beyond_range: the compensator does not check it yet (docs/ENGINE.md gives the
-    # change); the same test on its prediction, with the same TrainingRange, loses the frame.
+    # The measured ratio of every frame (printed with --per-frame). With max_beyond_range the
+    # same test is applied to the prediction here too, so that a compensator that does not
+    # check it yet is scored as one that does (it changes nothing where it does).
     tr = comp.training
     span = TrainingRange.fit(tr.nonvascular_flows, tr.nonvascular_tracked)
     ratio = np.full(n, np.nan)
