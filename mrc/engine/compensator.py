@@ -27,10 +27,11 @@ from mrc.engine.model import MotionModel, fit_motion_model
 from mrc.engine.predict import (
     VascularFlowPrediction,
     predict_vascular_flow,
+    too_far_beyond,
     too_few_predicted,
     too_few_tracked,
 )
-from mrc.engine.subspace import MotionSubspace, VascularNeighbours
+from mrc.engine.subspace import MotionSubspace, TrainingRange, VascularNeighbours
 from mrc.engine.tracking import (
     PointTracker,
     ReferenceTracker,
@@ -320,6 +321,11 @@ class Compensator(LiveCornerTracking):
                 rel=config.nonvascular_subspace_rel,
             )
         )
+        self._range = (
+            None
+            if config.max_beyond_range is None
+            else TrainingRange.fit(training.nonvascular_flows, training.nonvascular_tracked)
+        )
         self._vascular_prior = (
             None
             if config.vascular_prior_neighbours is None
@@ -514,6 +520,9 @@ class Compensator(LiveCornerTracking):
             why=[model.note] if model.fallback else [],
         )
         out.lost_reason = too_few_tracked(cfg, tracked)
+        if not out.lost_reason and self._range is not None:
+            # Not in the paper (config.max_beyond_range): lost rather than extrapolated.
+            out.lost_reason = too_far_beyond(cfg, self._range.ratio(flow_n, tracked))
         if out.lost_reason:
             return out
         reason = too_few_predicted(cfg, paper.valid[self._modelled])
