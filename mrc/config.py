@@ -134,6 +134,11 @@ class MRCConfig:
         Strength (>= 0, dimensionless: a share of the pair's non-vascular motion energy) of
         the prior pulling ``A`` towards the paper's per-axis lines; a pair whose
         non-vascular corner moved along one direction only keeps the paper's lines there.
+    pair_model_prior : {"lines", "identity"}
+        What that ridge pulls ``A`` towards: ``"lines"``, the paper's per-axis slopes;
+        ``"identity"``, ``I`` (the vessel moves as its partner's tissue, plus a fitted
+        offset), which does not carry the slopes' fitting error into breaths deeper than
+        the contrasted ones (docs/ENGINE.md).
     max_beyond_range : float or None
         Not in the paper (None, both presets: never). A live frame is reported as lost
         when its non-vascular corners moved (median over the tracked ones, along the
@@ -228,6 +233,7 @@ class MRCConfig:
     model_through_origin: bool = False
     pair_model_2d: bool = False
     pair_model_ridge: float = 0.1
+    pair_model_prior: str = "lines"
     max_beyond_range: float | None = None
     nonvascular_subspace_rank: int | None = None
     nonvascular_subspace_px: float = 2.0
@@ -325,6 +331,11 @@ class MRCConfig:
         ):
             raise InputError(
                 f"MRCConfig.pair_model_ridge: expected a finite number >= 0, got {ridge!r}"
+            )
+        if self.pair_model_prior not in ("lines", "identity"):
+            raise InputError(
+                f"MRCConfig.pair_model_prior: expected 'lines' or 'identity', got "
+                f"{self.pair_model_prior!r}"
             )
         beyond = self.max_beyond_range
         if beyond is not None and (

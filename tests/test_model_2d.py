@@ -161,3 +161,45 @@ def test_bad_ridge_is_refused(ridge: float) -> None:
     d_v, d_n, *_ = _two_modes()
     with pytest.raises(InputError, match="pair_model_ridge must be a finite number >= 0"):
         fit_motion_model(d_v, d_n, pair_model_2d=True, pair_model_ridge=ridge)
+
+
+def test_identity_prior_with_a_large_ridge_moves_the_vessel_with_its_partner() -> None:
+    d_v, d_n, *_ = _two_modes(seed=6)
+    m = fit_motion_model(
+        d_v, d_n, rho_th=-1.0, pair_model_2d=True, pair_model_ridge=1e9, pair_model_prior="identity"
+    )
+    np.testing.assert_allclose(m.slope, 1.0, atol=1e-6)
+    np.testing.assert_allclose(m.cross, 0.0, atol=1e-6)
+    offset = d_v.mean(axis=0)[m.pair_vascular] - d_n.mean(axis=0)[m.pair_nonvascular]
+    np.testing.assert_allclose(m.intercept, offset, atol=1e-6)
+
+
+def test_identity_prior_extrapolates_a_noisy_shared_motion_better_than_lines() -> None:
+    # Vessel and tissue move alike (a smooth field, near corners); the contrasted tracks
+    # are noisy and cover a small range, so the lines' slopes are off and the error grows
+    # with the live depth, the identity's does not.
+    rng = np.random.default_rng(7)
+    k, nv, nn = 14, 20, 20
+    field = rng.normal(size=(nn, 2)) * 2.0
+    amp = np.linspace(0.0, 1.0, k)[:, None, None]
+    d_n = amp * field + rng.normal(scale=0.15, size=(k, nn, 2))
+    d_v = amp * field[:nv] + rng.normal(scale=0.15, size=(k, nv, 2))
+    live = 4.0 * field
+    err = {}
+    for prior in ("lines", "identity"):
+        m = fit_motion_model(
+            d_v, d_n, rho_th=-1.0, pair_model_2d=True, pair_model_ridge=3.0, pair_model_prior=prior
+        )
+        own = m.pair_vascular == m.pair_nonvascular
+        pred = m.predict_pairs(live)[own]
+        err[prior] = float(np.median(np.linalg.norm(pred - live[m.pair_vascular[own]], axis=1)))
+    assert err["identity"] < 0.5 * err["lines"]
+
+
+def test_bad_prior_is_refused() -> None:
+    d_v, d_n, *_ = _two_modes()
+    with pytest.raises(InputError, match="pair_model_prior must be 'lines' or 'identity'"):
+        fit_motion_model(d_v, d_n, pair_model_2d=True, pair_model_prior="eye")
+    with pytest.raises(InputError, match=r"MRCConfig\.pair_model_prior: expected 'lines' or"):
+        MRCConfig.robust().replace(pair_model_prior="eye")
+    assert MRCConfig().pair_model_prior == MRCConfig.robust().pair_model_prior == "lines"

@@ -337,6 +337,7 @@ def fit_motion_model(
     through_origin: bool = False,
     pair_model_2d: bool = False,
     pair_model_ridge: float = 0.1,
+    pair_model_prior: str = "lines",
 ) -> MotionModel:
     """Learn the motion-related model from the contrasted frames (Algorithm 1).
 
@@ -390,6 +391,14 @@ def fit_motion_model(
         non-vascular corner moved along one direction only in the contrasted frames (both
         modes move it alike), the unseen direction keeps the paper's lines. 0 is plain
         least squares; a large value gives the paper's lines.
+    pair_model_prior : {"lines", "identity"}
+        What the ridge pulls ``A`` towards: ``"lines"``, the paper's per-axis slopes
+        ``diag(a_x, a_y)``; ``"identity"``, ``I``: the vessel moves as the tissue of its
+        partner corner (the respiratory field is smooth and the locality weighting makes
+        the partners near), with the offset ``b`` still fitted. The slopes of the lines are
+        fitted on a fraction of one inhale, and their error grows with the live breath's
+        depth; the identity has no such error, only the field's change between the two
+        corners, which the data term fits.
 
     Returns
     -------
@@ -430,6 +439,11 @@ def fit_motion_model(
             f"fit_motion_model: pair_model_ridge must be a finite number >= 0, got "
             f"{pair_model_ridge!r}"
         )
+    if pair_model_prior not in ("lines", "identity"):
+        raise InputError(
+            f"fit_motion_model: pair_model_prior must be 'lines' or 'identity', got "
+            f"{pair_model_prior!r}"
+        )
     if isinstance(fallback_max_pairs, bool) or int(fallback_max_pairs) < 1:
         raise InputError(
             f"fit_motion_model: fallback_max_pairs must be a positive int, got "
@@ -445,7 +459,7 @@ def fit_motion_model(
         floor_sel = _top_pairs(rho, eligible & (rho > fallback_rho_floor), int(fallback_max_pairs))
     locality = (locality_sigma_px, vascular_points, nonvascular_points, bool(through_origin))
     if pair_model_2d:
-        locality += ((v, n, mv, mn, float(pair_model_ridge)),)
+        locality += ((v, n, mv, mn, float(pair_model_ridge), pair_model_prior),)
     if not selected.any():
         message = (
             f"no (vascular, non-vascular) corner pair has a Pearson coefficient above rho_th="
@@ -527,7 +541,12 @@ def _build_model(
     cross = None
     if pair_2d is not None:
         slope, cross, intercept = _fit_pairs_2d(
-            *pair_2d[:4], iv, jn, slope, pair_2d[4], through_origin
+            *pair_2d[:4],
+            iv,
+            jn,
+            slope if pair_2d[5] == "lines" else np.ones_like(slope),
+            pair_2d[4],
+            through_origin,
         )
     r = rho[iv, jn]
     prior = r
