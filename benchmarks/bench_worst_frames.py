@@ -40,7 +40,6 @@ import mrc.engine.compensator
 from mrc.config import MRCConfig
 from mrc.engine.compensator import Compensator
 from mrc.engine.model import fit_motion_model
-from mrc.engine.predict import too_far_beyond
 from mrc.engine.subspace import TrainingRange
 from mrc.errors import MRCError
 from mrc.experiments.suite import parse_seeds
@@ -193,9 +192,9 @@ def run_case(case: Case, config: MRCConfig) -> CaseResult:
         nan = np.full(n, np.nan)
         return CaseResult(nan, np.ones(n, bool), np.zeros(n, bool), nan, beyond, str(exc))
     md, lost, low, ms = np.full(n, np.nan), np.zeros(n, bool), np.zeros(n, bool), np.zeros(n)
-    # The measured ratio of every frame (printed with --per-frame). With max_beyond_range the
-    # same test is applied to the prediction here too, so that a compensator that does not
-    # check it yet is scored as one that does (it changes nothing where it does).
+    # How far beyond the contrasted frames' motion each live frame is, as measured by
+    # max_beyond_range's TrainingRange (printed with --per-frame; the compensator applies
+    # max_beyond_range itself).
     tr = comp.training
     span = TrainingRange.fit(tr.nonvascular_flows, tr.nonvascular_tracked)
     ratio = np.full(n, np.nan)
@@ -204,9 +203,8 @@ def run_case(case: Case, config: MRCConfig) -> CaseResult:
         pred = comp.predict(case.frames[i])
         ms[j] = (time.perf_counter() - t0) * 1e3
         ratio[j] = span.ratio(pred.nonvascular_flow, pred.nonvascular_tracked)
-        lost[j] = pred.lost or bool(too_far_beyond(config, ratio[j]))
-        low[j] = pred.low_confidence and not lost[j]
-        if not lost[j]:
+        lost[j], low[j] = pred.lost, pred.low_confidence
+        if not pred.lost:
             md[j] = score_frame(case.true_masks[i], pred.mask, pixel_spacing_mm=case.pixel_mm,
                                 true_centerline=centerline(case.true_masks[i])).md
     return CaseResult(md, lost, low, ms, beyond, ratio=ratio)
