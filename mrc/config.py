@@ -101,6 +101,11 @@ class MRCConfig:
     lk_live_warm_max_level : int
         Pyramid levels of a warm-started live track (0: the base image only; the step
         between two live frames is small).
+    lk_live_warm_min_tracked : float
+        When fewer than this share of the warm-started live tracks pass (a sudden jump:
+        the patient moved, the table was shifted), the whole frame is tracked again from
+        scratch, so no track that a one-level pass settled wrongly is kept and carried
+        into the next frames (measured on the bulk-shift stress case, docs/ENGINE.md).
     rho_th : float
         Pearson threshold of Algorithm 1 (paper: 0.9).
     gof : bool
@@ -224,6 +229,7 @@ class MRCConfig:
     lk_warm_max_level: int = 1
     lk_live_warm_start: bool = False
     lk_live_warm_max_level: int = 0
+    lk_live_warm_min_tracked: float = 0.5
     rho_th: float = 0.9
     gof: bool = True
     gof_sigma: float = 3.0
@@ -314,7 +320,11 @@ class MRCConfig:
             raise InputError(
                 f"MRCConfig.fb_max_error: expected None or > 0 pixels, got {self.fb_max_error!r}"
             )
-        for name in ("min_valid_vascular_fraction", "min_tracked_nonvascular_fraction"):
+        for name in (
+            "min_valid_vascular_fraction",
+            "min_tracked_nonvascular_fraction",
+            "lk_live_warm_min_tracked",
+        ):
             value = getattr(self, name)
             if not 0.0 <= value <= 1.0:
                 raise InputError(f"MRCConfig.{name}: expected a fraction in [0, 1], got {value!r}")
@@ -399,20 +409,21 @@ class MRCConfig:
         tracks with fewer pyramid levels, which shortens learning
         (``benchmarks/bench_engine.py --preset robust``).
         ``lk_live_warm_start=True``: each live frame's tracking starts from the previous
-        live frame's tracks (one pyramid level, ``lk_live_warm_max_level=0``), still
-        measured from the reference; ``predict`` then depends on the order of the frames.
-        ``nonvascular_subspace_rank=4`` and ``vascular_prior_neighbours=16``: live tracks
-        that do not move as the contrasted frames' motion fields allow are dropped, and a
-        vascular flow far from its neighbours' median is replaced by it. These three cut
-        the worst frames (breaths deeper than the contrasted ones); measured with
-        ``benchmarks/bench_worst_frames.py`` in ``docs/ENGINE.md``.
+        live frame's tracks (the base image only, ``lk_live_warm_max_level=0``; the whole
+        frame again from scratch after a sudden jump), still measured from the reference;
+        ``predict`` then depends on the order of the frames. ``vascular_prior_neighbours=16``:
+        a vascular flow far from its neighbours' median is replaced by it. These two cut
+        the worst frames (breaths deeper than the contrasted ones, where a track started
+        from scratch locks onto a static edge), measured with
+        ``benchmarks/bench_worst_frames.py`` in ``docs/ENGINE.md``. The motion-subspace
+        check (``nonvascular_subspace_rank``) is left out: a bulk shift of the patient is
+        not in the contrasted frames' motion, and the check then drops the right tracks.
         """
         return cls(
             fb_max_error=1.0,
             locality_sigma_px=40.0,
             lk_warm_start=True,
             lk_live_warm_start=True,
-            nonvascular_subspace_rank=4,
             vascular_prior_neighbours=16,
         )
 

@@ -87,7 +87,9 @@ def test_clean_frames_stay_below_the_alarm(case):
 def test_signals_are_deterministic(case):
     ph, comp, live = case
     a = ConfidenceAssessor(comp, "mrc")
+    comp.reset_live_tracking()  # the same frame from the same state (warm start)
     s1 = a.signals(comp.predict(ph.frames[live[-1]]))
+    comp.reset_live_tracking()
     s2 = a.signals(comp.predict(ph.frames[live[-1]]))
     assert s1 == s2 and set(s1) == set(SIGNALS)
 

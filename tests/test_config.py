@@ -18,7 +18,13 @@ def test_robust_differs_only_by_named_options():
     diff = {
         k for k, v in MRCConfig.robust().to_dict().items() if MRCConfig.paper().to_dict()[k] != v
     }
-    assert diff == {"fb_max_error", "locality_sigma_px", "lk_warm_start"}
+    assert diff == {
+        "fb_max_error",
+        "locality_sigma_px",
+        "lk_warm_start",
+        "lk_live_warm_start",
+        "vascular_prior_neighbours",
+    }
 
 
 @pytest.mark.parametrize(

@@ -25,11 +25,12 @@ def ph():
     return make_phantom(seed=2, n_frames=22, n_contrast=10)
 
 
-def test_options_are_off_in_both_presets() -> None:
+def test_options_are_off_in_the_paper_preset_and_only_the_prior_in_robust() -> None:
     for cfg in (MRCConfig.paper(), MRCConfig.robust()):
         assert cfg.model_through_origin is False
         assert cfg.nonvascular_subspace_rank is None
-        assert cfg.vascular_prior_neighbours is None
+    assert MRCConfig.paper().vascular_prior_neighbours is None
+    assert MRCConfig.robust().vascular_prior_neighbours == 16
 
 
 @pytest.mark.parametrize(

@@ -100,6 +100,7 @@ class _CallLog:
         self._tracker = tracker
         self.warm_max_level = tracker.warm_max_level
         self.live_warm_max_level = tracker.live_warm_max_level
+        self.live_warm_min_tracked = tracker.live_warm_min_tracked
         self.calls = []
         self.backward_from_step = []
 
@@ -164,7 +165,7 @@ def test_track_live_retries_failed_points_with_the_full_pyramid(tex):
 def test_track_live_is_cold_without_the_option(tex):
     from mrc.engine.tracking import track_live
 
-    tracker = ReferenceTracker(shifted(tex, 0.0, 0.0, SIZE))
+    tracker = ReferenceTracker(shifted(tex, 0.0, 0.0, SIZE), MRCConfig.paper())
     assert tracker.live_warm_max_level is None
     log = _CallLog(tracker)
     frame = shifted(tex, 2.0, 1.0, SIZE)
@@ -172,3 +173,32 @@ def test_track_live_is_cold_without_the_option(tex):
     again = track_live(log, frame, _grid(), first)
     assert [c[1:] for c in log.calls] == [(False, None), (False, None)]
     assert np.array_equal(first.points, again.points)
+
+
+def test_track_live_starts_over_after_a_sudden_jump(tex):
+    """Fewer than lk_live_warm_min_tracked warm tracks pass: the whole frame goes cold."""
+    from mrc.engine.tracking import track_live
+
+    config = MRCConfig.robust()
+    log = _CallLog(ReferenceTracker(shifted(tex, 0.0, 0.0, SIZE), config))
+    pts = _grid()
+    first = track_live(log, shifted(tex, 1.0, 1.0, SIZE), pts)
+    assert first.tracked.mean() > 0.9
+    log.calls.clear()
+    # The image jumps by 25 px: a one-level pass from the last frame's tracks fails.
+    jumped = shifted(tex, 26.0, 1.0, SIZE)
+    res = track_live(log, jumped, pts, first)
+    assert log.calls[0][1:] == (True, 0)
+    assert log.calls[1] == (len(pts), False, None)  # every point, from scratch
+    assert len(log.calls) == 2
+    cold = ReferenceTracker(shifted(tex, 0.0, 0.0, SIZE), config).track(jumped, pts)
+    np.testing.assert_array_equal(res.tracked, cold.tracked)
+    np.testing.assert_allclose(res.points[res.tracked], cold.points[cold.tracked], atol=1e-4)
+    # Without the guard the frame keeps its warm tracks and retries only the failures.
+    log2 = _CallLog(
+        ReferenceTracker(
+            shifted(tex, 0.0, 0.0, SIZE), config.replace(lk_live_warm_min_tracked=0.0)
+        )
+    )
+    track_live(log2, jumped, pts, first)
+    assert log2.calls[1][0] < len(pts) or len(log2.calls) == 1

@@ -731,6 +731,7 @@ def _learn_model(
             through_origin=config.model_through_origin,
             pair_model_2d=config.pair_model_2d,
             pair_model_ridge=config.pair_model_ridge,
+            pair_model_prior=config.pair_model_prior,
         )
     except ModelError as exc:
         if not config.fallback:

@@ -77,10 +77,14 @@ class PointTracker(Protocol):
         ``max_level``).
     live_warm_max_level : int or None
         The same for live frames (:func:`track_live`).
+    live_warm_min_tracked : float
+        Share of the warm-started live tracks below which :func:`track_live` tracks the
+        whole frame again from scratch.
     """
 
     warm_max_level: int | None
     live_warm_max_level: int | None
+    live_warm_min_tracked: float
 
     def track(
         self,
@@ -148,6 +152,11 @@ class ReferenceTracker:
     def warm_max_level(self) -> int | None:
         """``config.lk_warm_max_level`` with ``config.lk_warm_start``, else None."""
         return self.config.lk_warm_max_level if self.config.lk_warm_start else None
+
+    @property
+    def live_warm_min_tracked(self) -> float:
+        """``config.lk_live_warm_min_tracked``: below this share the frame starts cold."""
+        return self.config.lk_live_warm_min_tracked
 
     @property
     def live_warm_max_level(self) -> int | None:
@@ -326,7 +335,9 @@ def track_live(
     tracks in flat texture pass the check and cost the robust preset 50 % MD on a realistic
     phantom). The points the previous frame lost and those the warm pass fails (LK
     status, the image border, the forward-backward check) are tracked from scratch with
-    the full pyramid, as :func:`track_contrasted` does.
+    the full pyramid, as :func:`track_contrasted` does. When fewer than
+    ``tracker.live_warm_min_tracked`` of the warm-started points pass (a sudden jump of
+    the whole image), every point is tracked again from scratch instead.
 
     Parameters
     ----------
@@ -371,6 +382,10 @@ def track_live(
         max_level=level,
         backward_from_step=True,
     )
+    if res.tracked.mean() < tracker.live_warm_min_tracked:
+        # A sudden jump: most warm tracks fail, and those that pass may have settled
+        # on a wrong match that the next frames would start from. Start over.
+        return tracker.track(frame8, pts)
     # Points the previous frame lost, and those the warm pass fails, start from scratch.
     retry = np.ones(len(pts), bool)
     retry[warm[res.tracked]] = False

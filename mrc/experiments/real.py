@@ -423,10 +423,15 @@ def _model_note(comp: Any) -> str:
 def _predict_frames(
     loop: RunLoop, method: str, frames: Sequence[int]
 ) -> tuple[RunResult, dict[int, str]]:
-    """Predict only ``frames`` (the scored test frames); the run and why frames were lost."""
+    """Predict up to the last of ``frames`` (the scored test frames), in order from the
+    first frame, as ``mrc compensate`` does: with warm-started live tracking (robust
+    preset) a frame's roadmap depends on the frames before it, so the scored roadmaps are
+    exactly those of a run. Returns the run and why scored frames were lost."""
     reasons: dict[int, str] = {}
-    for i, preds in loop.predict(frames):
-        if preds[method].lost:
+    scored = set(frames)
+    last = max(scored, default=-1)
+    for i, preds in loop.predict(range(last + 1)):
+        if i in scored and preds[method].lost:
             reasons[i] = preds[method].lost_reason
     return loop.result(method), reasons
 
