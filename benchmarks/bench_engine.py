@@ -4,6 +4,8 @@ Run on demand (not part of the tests)::
 
     .venv/bin/python benchmarks/bench_engine.py            # 512 and 1024, paper preset
     .venv/bin/python benchmarks/bench_engine.py --sizes 512 --preset robust
+    # the default preset beside itself without the live warm start
+    .venv/bin/python benchmarks/bench_engine.py --preset robust --set lk_live_warm_start=False
 
 For each frame size it builds the realistic phantom (real hepatic tree), fits MRC on the
 contrasted frames with about
@@ -11,8 +13,9 @@ contrasted frames with about
 
 * the bare Lucas-Kanade tracking of the non-vascular corners (one direct
   ``cv2.calcOpticalFlowPyrLK`` call with the same parameters: the floor), and
-* ``Compensator.predict`` (tracking + prediction + GOF + mask mapping), per stage, with
-  and without warm-started live tracking (``lk_live_warm_start``),
+* ``Compensator.predict`` (tracking + prediction + GOF + mask mapping), per stage, for the
+  preset and for a variant of it (``--set``; by default with warm-started live tracking,
+  ``lk_live_warm_start``),
 
 interleaved frame by frame so all see the same machine state, and reports medians and
 their ratios. With a forward-backward check (``--preset robust``) the bare floor is two
@@ -104,6 +107,7 @@ def bench_size(
     total = {"cold": [], "warm": []}
     stages = {v: {"track_ms": [], "predict_ms": [], "gof_ms": [], "warp_ms": []} for v in total}
     for _ in range(repeats):
+        comp.reset_live_tracking()  # each repeat starts cold, as a run does
         warm.reset_live_tracking()
         for i in live:
             frame = ph.frames[i]
