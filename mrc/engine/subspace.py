@@ -23,7 +23,6 @@ Convention: points are ``(x, y)`` pixels, origin top-left; flows go reference ->
 
 from __future__ import annotations
 
-import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -197,13 +196,28 @@ class VascularNeighbours:
         nb = np.where(valid[:, None], out, np.nan)[self.neighbours]  # (N_v, k, 2)
         nb_ok = np.isfinite(nb).all(axis=-1)
         enough = nb_ok.sum(axis=1) >= max(2, self.neighbours.shape[1] // 2)
-        with np.errstate(invalid="ignore"), warnings.catch_warnings():
-            warnings.simplefilter("ignore", RuntimeWarning)
-            med = np.nanmedian(nb, axis=1)
-        dev = np.linalg.norm(out - med, axis=1)
+        med = _nanmedian_rows(nb)
+        with np.errstate(invalid="ignore"):
+            dev = np.linalg.norm(out - med, axis=1)
         bad = valid & enough & (dev > self.px + self.rel * np.linalg.norm(med, axis=1))
         out[bad] = med[bad]
         return out
+
+
+def _nanmedian_rows(x: np.ndarray) -> np.ndarray:
+    """``np.nanmedian(x, axis=1)`` of ``(N, k, 2)`` without its per-row cost (all-NaN: NaN).
+
+    ``np.sort`` puts NaN last, so the median of the ``c`` finite values of a row is the
+    mean of its sorted values ``(c - 1) // 2`` and ``c // 2``.
+    """
+    srt = np.sort(x, axis=1)
+    count = np.isfinite(srt).sum(axis=1)  # (N, 2)
+    lo = np.clip((count - 1) // 2, 0, None)[:, None, :]
+    hi = np.clip(count // 2, 0, x.shape[1] - 1)[:, None, :]
+    med = 0.5 * (
+        np.take_along_axis(srt, lo, axis=1) + np.take_along_axis(srt, hi, axis=1)
+    )[:, 0, :]
+    return np.where(count > 0, med, np.nan)
 
 
 @dataclass(frozen=True)
