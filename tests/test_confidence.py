@@ -269,16 +269,22 @@ def test_bad_calibrations_and_policies_name_the_field(tmp_path):
         ConfidencePolicy(refresh_after_frames=0)
 
 
-def test_run_loop_predicts_only_the_frames_asked_for(case):
-    ph, _comp, live = case
+def _fitted_loop(ph, **options) -> RunLoop:
+    """A RunLoop on the whole phantom, fitted."""
     loop = RunLoop(
         ph.frames,
         reference=ph.reference,
         contrast_frames=ph.contrast_frames,
         mask=ph.reference_mask,
-        pixel_spacing_mm=ph.pixel_spacing_mm,
+        **options,
     )
     list(loop.fit())
+    return loop
+
+
+def test_run_loop_predicts_only_the_frames_asked_for(case):
+    ph, _comp, live = case
+    loop = _fitted_loop(ph, pixel_spacing_mm=ph.pixel_spacing_mm)
     assert [i for i, _ in loop.predict([live[2], live[0]])] == [live[2], live[0]]
     run = loop.result("mrc")
     done = np.zeros(ph.frames.shape[0], bool)
@@ -329,15 +335,9 @@ def test_tissue_gap_and_outlier_tracks_rise_under_a_bulk_shift_and_noise(case):
 def test_run_loop_starts_a_warm_started_method_cold_after_a_jump(case, monkeypatch):
     """With lk_live_warm_start, frames that do not follow the last one start cold."""
     ph, _comp, _live = case
-    loop = RunLoop(
-        ph.frames,
-        reference=ph.reference,
-        contrast_frames=ph.contrast_frames,
-        mask=ph.reference_mask,
-        config=MRCConfig.robust().replace(lk_live_warm_start=True),
-        confidence=None,
+    loop = _fitted_loop(
+        ph, config=MRCConfig.robust().replace(lk_live_warm_start=True), confidence=None
     )
-    list(loop.fit())
     comp = loop.fitted["mrc"]
     resets: list[int] = []
     predict = comp.predict
