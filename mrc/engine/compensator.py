@@ -221,8 +221,9 @@ class LiveCornerTracking:
     tracker ``_tracker`` and ``predict_from_flow``.
 
     With ``config.lk_live_warm_start`` (not in the paper; on in the robust preset, the
-    default; the tracker's ``live_warm_max_level``) the tracks of the last predicted frame are kept as state and
-    the next frame's tracking starts from them (:func:`~mrc.engine.tracking.track_live`):
+    default; the tracker's ``live_warm_max_level``) the tracks of the last predicted frame
+    are kept as state and the next frame's tracking starts from them
+    (:func:`~mrc.engine.tracking.track_live`):
     ``predict`` then depends on the order of the frames it is given (predict them in
     acquisition order). The first frame, a frame after a lost one and a frame after
     :meth:`reset_live_tracking` start cold. Without the option ``predict`` keeps no state.
