@@ -143,16 +143,22 @@ def test_run_loop_flags_frames_over_the_threshold_with_a_reason(case):
     assert np.median(run.expected_error_px[stressed]) > np.median(run.expected_error_px[calm])
 
 
-def test_run_loop_without_confidence_keeps_nan_and_fallback_flags_only(case):
-    ph, _comp, _live = case
+def _fitted_loop(ph, frames=None, **options) -> RunLoop:
+    """A RunLoop on the phantom's ``frames`` (default: all of them), fitted."""
     loop = RunLoop(
-        ph.frames[:20],
+        ph.frames if frames is None else frames,
         reference=ph.reference,
         contrast_frames=ph.contrast_frames,
         mask=ph.reference_mask,
-        confidence=None,
+        **options,
     )
     list(loop.fit())
+    return loop
+
+
+def test_run_loop_without_confidence_keeps_nan_and_fallback_flags_only(case):
+    ph, _comp, _live = case
+    loop = _fitted_loop(ph, ph.frames[:20], confidence=None)
     list(loop.predict())
     run = loop.result("mrc")
     assert np.isnan(run.expected_error_px).all()
@@ -226,16 +232,13 @@ def test_static_roadmap_without_its_frames_has_no_estimate(case):
 
 def test_run_loop_gives_every_method_an_expected_error(case):
     ph, _comp, _live = case
-    loop = RunLoop(
+    loop = _fitted_loop(
+        ph,
         ph.frames[:20],
-        reference=ph.reference,
-        contrast_frames=ph.contrast_frames,
-        mask=ph.reference_mask,
         methods=["mrc", "static", "wssd"],
         config=MRCConfig.paper(),
         pixel_spacing_mm=ph.pixel_spacing_mm,
     )
-    list(loop.fit())
     list(loop.predict())
     for name in ("mrc", "static", "wssd"):
         run = loop.result(name)
@@ -267,19 +270,6 @@ def test_bad_calibrations_and_policies_name_the_field(tmp_path):
         ConfidencePolicy(threshold_mm=0)
     with pytest.raises(InputError, match="refresh_after_frames"):
         ConfidencePolicy(refresh_after_frames=0)
-
-
-def _fitted_loop(ph, **options) -> RunLoop:
-    """A RunLoop on the whole phantom, fitted."""
-    loop = RunLoop(
-        ph.frames,
-        reference=ph.reference,
-        contrast_frames=ph.contrast_frames,
-        mask=ph.reference_mask,
-        **options,
-    )
-    list(loop.fit())
-    return loop
 
 
 def test_run_loop_predicts_only_the_frames_asked_for(case):

@@ -67,3 +67,20 @@ def test_too_far_beyond_loses_only_above_the_limit() -> None:
 def test_bad_limits_are_refused(value: object) -> None:
     with pytest.raises(InputError, match="max_beyond_range: expected None or a finite number > 1"):
         MRCConfig.robust().replace(max_beyond_range=value)
+
+
+def test_neighbour_median_equals_numpy_nanmedian():
+    """VascularNeighbours' one-sort median is np.nanmedian, bit for bit (all-NaN: NaN)."""
+    import warnings
+
+    from mrc.engine.subspace import _nanmedian_rows
+
+    rng = np.random.default_rng(0)
+    for _ in range(50):
+        x = rng.normal(size=(40, int(rng.integers(1, 20)), 2))
+        x[rng.random(x.shape[:2]) < rng.random()] = np.nan
+        x[rng.random(x.shape) < 0.05] = np.nan
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            expected = np.nanmedian(x, axis=1)
+        np.testing.assert_array_equal(_nanmedian_rows(x), expected)
