@@ -24,22 +24,16 @@ their ratios to a reference variant (``--ref``, the robust preset by default).
 from __future__ import annotations
 
 import argparse
-import contextlib
-import functools
 import sys
 import time
-from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from unittest import mock
 
 import cv2
 import numpy as np
 
-import mrc.engine.compensator
 from mrc.config import MRCConfig
 from mrc.engine.compensator import Compensator
-from mrc.engine.model import fit_motion_model
 from mrc.engine.subspace import TrainingRange
 from mrc.errors import MRCError
 from mrc.experiments.suite import parse_seeds
@@ -161,23 +155,6 @@ class CaseResult:
     ratio: np.ndarray | None = None  # (L,) TrainingRange.ratio of each live frame
 
 
-@contextlib.contextmanager
-def _pair_model_prior(config: MRCConfig) -> Iterator[None]:
-    """Forward ``pair_model_prior`` to ``fit_motion_model`` during ``Compensator.fit``.
-
-    ``mrc.engine.compensator._learn_model`` passes ``pair_model_2d`` and
-    ``pair_model_ridge`` but not ``pair_model_prior`` yet (docs/ENGINE.md gives the one-line
-    change). A keyword the compensator passes itself overrides this one, so this stays
-    right once it does.
-    """
-    if config.pair_model_prior == "lines":
-        yield
-        return
-    fit = functools.partial(fit_motion_model, pair_model_prior=config.pair_model_prior)
-    with mock.patch.object(mrc.engine.compensator, "fit_motion_model", fit):
-        yield
-
-
 def run_case(case: Case, config: MRCConfig) -> CaseResult:
     """Fit on the contrasted frames, predict and score every live frame."""
     live = range(case.n_contrast, len(case.frames))
@@ -185,9 +162,8 @@ def run_case(case: Case, config: MRCConfig) -> CaseResult:
     beyond = np.abs(case.state[case.n_contrast:]) / max(train, 1e-9)
     n = len(live)
     try:
-        with _pair_model_prior(config):
-            comp = Compensator.fit(case.frames[: case.n_contrast], case.reference, case.mask,
-                                   config, fov_mask=case.fov_mask)
+        comp = Compensator.fit(case.frames[: case.n_contrast], case.reference, case.mask,
+                               config, fov_mask=case.fov_mask)
     except MRCError as exc:
         nan = np.full(n, np.nan)
         return CaseResult(nan, np.ones(n, bool), np.zeros(n, bool), nan, beyond, str(exc))

@@ -399,3 +399,23 @@ def test_max_beyond_range_loses_a_frame_that_moved_far_beyond_the_contrasted_one
     # Without the option (both presets) the same frame is extrapolated, not lost.
     plain = Compensator.fit(contrast, ref, ph.reference_mask, MRCConfig.paper())
     assert not plain.predict_from_flow(3.0 * flows[deepest]).lost
+
+
+def test_the_pair_model_fields_reach_the_model(small_phantom):
+    """pair_model_2d / _ridge / _prior of the config change the compensator's prediction."""
+    ph = small_phantom
+    cf = list(ph.contrast_frames)
+    args = (ph.frames[cf], cf.index(ph.reference), ph.reference_mask)
+    live = ph.frames[len(ph.frames) - 1]
+    base = MRCConfig.paper().replace(pair_model_2d=True, pair_model_ridge=3.0)
+    flows = {
+        key: Compensator.fit(*args, cfg).predict(live).vascular_flow
+        for key, cfg in {
+            "paper": MRCConfig.paper(),
+            "2d": base,
+            "ridge": base.replace(pair_model_ridge=0.01),
+            "identity": base.replace(pair_model_prior="identity"),
+        }.items()
+    }
+    for a, b in (("paper", "2d"), ("2d", "ridge"), ("2d", "identity")):
+        assert not np.allclose(flows[a], flows[b], equal_nan=True), (a, b)
