@@ -136,8 +136,36 @@ def _reference_vessel_xy(page) -> tuple[float, float] | None:
     return x0 + xs[i] + 0.5, y0 + ys[i] + 0.5
 
 
-def _click_reference_vessel(page, expect: str, tries: int = 4) -> int:
-    """Hover then click a vessel in the viewer's reference view until ``expect`` shows."""
+def _edits(history: Path) -> int:
+    """How many times the app changed the mask: one ``mask-history/`` file per change."""
+    return len(list(history.glob("mask-*.png")))
+
+
+def _settle_edits(page, history: Path, quiet_s: float = 3.0, timeout_s: float = 30.0) -> int:
+    """The edit count once no edit has landed for ``quiet_s`` (late clicks have arrived)."""
+    deadline = time.monotonic() + timeout_s
+    count, since = _edits(history), time.monotonic()
+    while time.monotonic() < deadline:
+        page.wait_for_timeout(250)
+        now = _edits(history)
+        if now != count:
+            count, since = now, time.monotonic()
+        elif time.monotonic() - since >= quiet_s:
+            break
+    return count
+
+
+def _click_reference_vessel(page, history: Path, tries: int = 4,
+                            wait_s: float = 20.0) -> tuple[int, int]:
+    """Hover then click a vessel in the viewer's reference view until the app edits the mask.
+
+    An edit is counted by the app's own ``mask-history/`` (a status text that an earlier
+    edit already matched cannot pass for it). Under a loaded machine an edit from a viewer
+    click takes several seconds, so a click is repeated only after ``wait_s`` without one
+    (a quicker retry lets the late first click toggle the vessel back). Returns the clicks
+    and the edits that landed.
+    """
+    start = _settle_edits(page, history)
     for attempt in range(tries):
         xy = _reference_vessel_xy(page)
         assert xy is not None, "no vessel mask visible in the viewer's reference view"
@@ -146,13 +174,13 @@ def _click_reference_vessel(page, expect: str, tries: int = 4) -> int:
         page.mouse.move(*xy)
         page.wait_for_timeout(1000)  # the viewer needs a hover before a click selects
         page.mouse.click(*xy)
-        try:
-            _wait_status(page, expect, 8000)
-            return attempt + 1
-        except Exception:
-            continue
-    raise AssertionError(f"no click on the viewer's reference view gave {expect!r} "
-                         f"({tries} tries)")
+        deadline = time.monotonic() + wait_s
+        while time.monotonic() < deadline and _edits(history) == start:
+            page.wait_for_timeout(250)
+        if _edits(history) > start:
+            return attempt + 1, _settle_edits(page, history) - start
+    raise AssertionError(f"no click on the viewer's reference view edited the mask "
+                         f"({tries} tries, {wait_s:.0f} s each)")
 
 
 def _stroke(page, points) -> None:
@@ -246,10 +274,13 @@ def test_app_end_to_end(app_server):
             t3 = time.monotonic()
             # the viewer shows the mask of the load: its vessel may be dropped or, when the
             # overlay edits moved it, added from the new reference's response
-            tries = _click_reference_vessel(page, r"(dropped|added) the component at")
+            tries, edits = _click_reference_vessel(page, session_dir / "mask-history")
+            _wait_status(page, r"(dropped|added) the component at", 30_000)
             changed = _poll_mask(page, mask_png, lambda m: (m != before_v).any())
-            assert (changed != before_v).any(), "the viewer click did not change the mask"
+            if edits == 1:  # two late clicks toggle the vessel back: then only counted
+                assert (changed != before_v).any(), "the viewer click did not change the mask"
             timings["viewer_vessel_clicks"] = tries  # 1 when no click was dropped
+            timings["viewer_vessel_edits"] = edits
             timings["viewer_vessel_s"] = time.monotonic() - t3
 
             # 3c. one brush stroke and one eraser stroke in the editor change the saved mask
