@@ -32,6 +32,9 @@ from typing import Any
 
 from mrc.errors import InputError
 
+#: The ways the reference mask can be mapped (``MRCConfig.mask_mapping``).
+MASK_MAPPINGS = ("remap", "contour")
+
 __all__ = ["DEFAULT_PRESET", "PRESETS", "MRCConfig"]
 
 #: The preset of the CLI, the app and the API when none is named: ``robust``. On phantoms
@@ -84,6 +87,18 @@ class MRCConfig:
         with less work.
     lk_warm_max_level : int
         Pyramid levels of a warm-started track of the contrasted frames.
+    lk_warm_retry : bool
+        With ``lk_warm_start``: the contrasted-frame points that fail their warm-started
+        track (LK status, the image border, the forward-backward check) are tracked again
+        from scratch with the full pyramid (True, as before this field existed). False
+        keeps the warm result, failed, which shortens learning (the retry recovers few of
+        them; measured in ``docs/ENGINE.md``, "Learning").
+    lk_warm_from_reference : bool
+        With ``lk_warm_start``: the two contrasted frames next to the reference start
+        warm too, from the reference positions (the reference's own tracks, zero flow),
+        instead of from scratch with the full pyramid (False, as before this field
+        existed). The step between neighbouring contrasted frames is small, and those two
+        cold tracks were a third of the learning's tracking time.
     lk_live_warm_start : bool
         Not in the paper (False; True in the robust preset). Each live frame is still
         tracked from the reference (the paper's estimate, no drift) but starts from the
@@ -178,6 +193,13 @@ class MRCConfig:
         flows for mask mapping, pixels.
     warp_grid_step : int
         The dense displacement is computed on a grid of this step, then upsampled.
+    mask_mapping : {"remap", "contour"}
+        How the reference mask is mapped through that displacement
+        (:class:`~mrc.engine.warp.MaskMapper`). ``"remap"`` (as before this field
+        existed): every pixel near the mask is sampled backwards and thresholded.
+        ``"contour"``: the mask's boundary is moved forwards and filled; its cost grows
+        with the boundary's length rather than the area (measured in ``docs/ENGINE.md``,
+        "Mask mapping"). The paper does not say how its mapping M is computed.
     fallback : bool
         Not in the paper. Degrade instead of giving up (see the module docstring, "Faithful
         first"): only where the paper's method would give no roadmap (a ModelError at
@@ -227,6 +249,8 @@ class MRCConfig:
     fb_max_error: float | None = None
     lk_warm_start: bool = False
     lk_warm_max_level: int = 1
+    lk_warm_retry: bool = True
+    lk_warm_from_reference: bool = False
     lk_live_warm_start: bool = False
     lk_live_warm_max_level: int = 0
     lk_live_warm_min_tracked: float = 0.5
@@ -249,6 +273,7 @@ class MRCConfig:
     vascular_prior_rel: float = 0.1
     warp_sigma_px: float = 24.0
     warp_grid_step: int = 8
+    mask_mapping: str = "remap"
     fallback: bool = True
     fallback_rho_floor: float | None = 0.5
     fallback_max_pairs: int = 20
@@ -342,6 +367,11 @@ class MRCConfig:
             raise InputError(
                 f"MRCConfig.pair_model_ridge: expected a finite number >= 0, got {ridge!r}"
             )
+        if self.mask_mapping not in MASK_MAPPINGS:
+            raise InputError(
+                f"MRCConfig.mask_mapping: expected one of {', '.join(map(repr, MASK_MAPPINGS))}, "
+                f"got {self.mask_mapping!r}"
+            )
         if self.pair_model_prior not in ("lines", "identity"):
             raise InputError(
                 f"MRCConfig.pair_model_prior: expected 'lines' or 'identity', got "
@@ -359,6 +389,8 @@ class MRCConfig:
         for name in (
             "fallback",
             "lk_warm_start",
+            "lk_warm_retry",
+            "lk_warm_from_reference",
             "lk_live_warm_start",
             "model_through_origin",
             "pair_model_2d",

@@ -101,6 +101,8 @@ class _CallLog:
         self.warm_max_level = tracker.warm_max_level
         self.live_warm_max_level = tracker.live_warm_max_level
         self.live_warm_min_tracked = tracker.live_warm_min_tracked
+        self.warm_retry = tracker.warm_retry
+        self.warm_from_reference = tracker.warm_from_reference
         self.calls = []
         self.backward_from_step = []
 
@@ -160,6 +162,51 @@ def test_track_live_retries_failed_points_with_the_full_pyramid(tex):
     assert 15 <= log.calls[1][0] < len(pts) // 2
     assert res.tracked.mean() > 0.95
     np.testing.assert_allclose(np.median(res.flow[res.tracked], axis=0), (6.0, 4.0), atol=0.1)
+
+
+@pytest.mark.parametrize("from_reference", [False, True], ids=["cold-next", "warm-next"])
+def test_track_contrasted_next_to_the_reference_starts_warm_with_the_option(tex, from_reference):
+    from mrc.engine.tracking import track_contrasted
+
+    shifts = [(-2.0, 1.0), (-1.0, 0.5), (0.0, 0.0), (1.5, -1.0), (3.0, -2.0), (4.5, -3.0)]
+    frames = np.stack([shifted(tex, dx, dy, SIZE) for dx, dy in shifts])
+    config = MRCConfig.paper().replace(
+        lk_warm_start=True, lk_warm_max_level=1, lk_warm_from_reference=from_reference
+    )
+    log = _CallLog(ReferenceTracker(frames[2], config))
+    flows, tracked = track_contrasted(log, frames, 2, _grid())
+    n = len(_grid())
+    cold_full = [c for c in log.calls if c == (n, False, None)]
+    # Without the option the two neighbours of the reference (frames 3 and 1) start cold.
+    assert len(cold_full) == (0 if from_reference else 2)
+    assert log.calls[0] == ((n, True, 1) if from_reference else (n, False, None))
+    for m, shift in enumerate(shifts):
+        assert tracked[m].mean() > 0.95
+        np.testing.assert_allclose(np.median(flows[m][tracked[m]], axis=0), shift, atol=0.1)
+
+
+def test_warm_retry_tracks_the_failed_warm_tracks_again_from_scratch(tex):
+    from mrc.engine.tracking import track_contrasted
+
+    # A jump of 20 px between the reference's neighbour and the next frame: a warm pass on
+    # the base image only, from the neighbour's tracks, fails for many points.
+    shifts = [(0.0, 0.0), (0.5, 0.0), (16.5, 12.0)]
+    frames = np.stack([shifted(tex, dx, dy, SIZE) for dx, dy in shifts])
+    n = len(_grid())
+    runs = {}
+    for retry in (False, True):
+        config = MRCConfig.paper().replace(
+            lk_warm_start=True, lk_warm_max_level=0, lk_warm_retry=retry, fb_max_error=1.0
+        )
+        log = _CallLog(ReferenceTracker(frames[0], config))
+        runs[retry] = (log.calls, *track_contrasted(log, frames, 0, _grid()))
+    calls, flows, tracked = runs[False]
+    failed = int((~tracked[2]).sum())
+    assert calls == [(n, False, None), (n, True, 0)] and failed > 5  # no retry
+    calls, flows, tracked = runs[True]
+    assert calls == [(n, False, None), (n, True, 0), (failed, False, None)]
+    assert tracked[2].mean() > 0.95
+    np.testing.assert_allclose(np.median(flows[2][tracked[2]], axis=0), (16.5, 12.0), atol=0.1)
 
 
 def test_track_live_is_cold_without_the_option(tex):

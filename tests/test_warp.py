@@ -7,6 +7,7 @@ from mrc.engine.warp import MaskMapper, SparseField, dense_displacement, map_mas
 from mrc.errors import InputError
 
 SIZE = 200
+METHODS = pytest.mark.parametrize("method", ["remap", "contour"])
 
 
 def _tree():
@@ -14,37 +15,41 @@ def _tree():
     return m
 
 
+@METHODS
 @pytest.mark.parametrize("shift", [(3, 5), (-4, 2), (0, -7)])
-def test_known_shift_moves_mask_by_that_shift(shift):
+def test_known_shift_moves_mask_by_that_shift(shift, method):
     m = _tree()
     rng = np.random.default_rng(0)
     pts = rng.uniform(20, 180, (50, 2))
-    out = map_mask(m, pts, np.tile(np.asarray(shift, float), (50, 1)))
+    out = map_mask(m, pts, np.tile(np.asarray(shift, float), (50, 1)), method=method)
     expected = ndimage.shift(m.astype(float), (shift[1], shift[0]), order=0) > 0.5
     assert (out == expected).all()
 
 
-def test_zero_flow_is_identity():
+@METHODS
+def test_zero_flow_is_identity(method):
     m = _tree()
     pts = np.array([[50.0, 70.0], [150.0, 120.0]])
-    assert (map_mask(m, pts, np.zeros((2, 2))) == m).all()
+    assert (map_mask(m, pts, np.zeros((2, 2)), method=method) == m).all()
 
 
-def test_smooth_field_no_holes_no_speckle():
+@METHODS
+def test_smooth_field_no_holes_no_speckle(method):
     m = _tree()
     rng = np.random.default_rng(1)
     pts = rng.uniform(10, 190, (80, 2))
     flows = np.column_stack([2 + 0.03 * pts[:, 0], -1 + 0.04 * pts[:, 1]]) + rng.normal(
         0, 0.3, (80, 2)
     )
-    out = map_mask(m, pts, flows)
+    out = map_mask(m, pts, flows, method=method)
     assert ndimage.label(m)[1] == 1  # the two branches of the tree touch
     assert ndimage.label(out)[1] == 1  # no speckle: the mapped tree stays one component
     assert not (ndimage.binary_fill_holes(out) & ~out).any()  # no holes
     assert abs(out.sum() - m.sum()) / m.sum() < 0.1
 
 
-def test_non_uniform_field_maps_mask_points_where_the_field_sends_them():
+@METHODS
+def test_non_uniform_field_maps_mask_points_where_the_field_sends_them(method):
     rng = np.random.default_rng(2)
     pts = rng.uniform(0, SIZE, (80, 2))
 
@@ -53,7 +58,7 @@ def test_non_uniform_field_maps_mask_points_where_the_field_sends_them():
 
     mask = np.zeros((SIZE, SIZE), bool)
     mask[90:96, 30:170] = True
-    out = map_mask(mask, pts, field(pts))
+    out = map_mask(mask, pts, field(pts), method=method)
     rows, cols = np.nonzero(mask)
     src = np.column_stack([cols, rows]).astype(float)
     dst = np.round(src + field(src)).astype(int)  # forward-mapped mask pixels
@@ -64,12 +69,65 @@ def test_non_uniform_field_maps_mask_points_where_the_field_sends_them():
     np.testing.assert_allclose(centroid, (src + field(src)).mean(axis=0), atol=0.3)
 
 
-def test_nan_flows_are_ignored_and_all_nan_gives_empty():
+@METHODS
+def test_nan_flows_are_ignored_and_all_nan_gives_empty(method):
     m = _tree()
     pts = np.array([[50.0, 70.0], [150.0, 120.0]])
     flows = np.array([[2.0, 1.0], [np.nan, np.nan]])
     dense = dense_displacement(pts, flows, (SIZE, SIZE))
     np.testing.assert_allclose(dense, np.broadcast_to([2.0, 1.0], dense.shape), atol=1e-4)
-    assert not MaskMapper(m)(pts, np.full((2, 2), np.nan)).any()
+    assert not MaskMapper(m, method=method)(pts, np.full((2, 2), np.nan)).any()
+    assert not MaskMapper(np.zeros_like(m), method=method)(pts, flows).any()
     with pytest.raises(InputError):
         SparseField.from_points(pts[:1], np.array([[np.nan, 0]]), (SIZE, SIZE))
+
+
+def _ring_line_blob() -> np.ndarray:
+    """A ring (a mask with a hole), a one-pixel line and a blob."""
+    yy, xx = np.mgrid[:SIZE, :SIZE]
+    r = np.hypot(xx - 60, yy - 60)
+    m = (r >= 12) & (r <= 16)
+    m[150, 20:140] = True
+    m[140:170, 160:185] = True
+    return m
+
+
+@pytest.mark.parametrize("shift", [(0, 0), (3, -2), (-5, 7)])
+def test_contour_mapping_keeps_holes_and_thin_lines_exactly(shift):
+    m = _ring_line_blob()
+    assert ndimage.label(~m)[1] == 2  # the ring's hole is a hole
+    pts = np.array([[60.0, 60.0], [100.0, 150.0]])
+    out = map_mask(m, pts, np.tile(np.asarray(shift, float), (2, 1)), method="contour")
+    expected = np.roll(np.roll(m, shift[1], axis=0), shift[0], axis=1)
+    assert (out == expected).all()
+
+
+def test_contour_mapping_sub_pixel_shift_agrees_with_remap():
+    m = _tree()
+    pts = np.array([[50.0, 70.0], [150.0, 120.0]])
+    flows = np.tile([2.4, -1.6], (2, 1))
+    a = map_mask(m, pts, flows, method="remap")
+    b = map_mask(m, pts, flows, method="contour")
+    assert (a & b).sum() / (a | b).sum() > 0.9
+    # both move the mask to the pixels nearest the sub-pixel shift
+    for out in (a, b):
+        shift = np.array(ndimage.center_of_mass(out)) - np.array(ndimage.center_of_mass(m))
+        np.testing.assert_allclose(shift[::-1], [2.4, -1.6], atol=0.5)
+
+
+def test_contour_mapping_fills_the_union_where_two_parts_meet():
+    # Two blobs pushed into each other by a sharp field: the overlap stays filled (one
+    # fillPoly call over both polygons would cancel it by the even-odd rule).
+    m = np.zeros((SIZE, SIZE), bool)
+    m[90:110, 60:90] = True
+    m[90:110, 110:140] = True
+    pts = np.array([[75.0, 100.0], [125.0, 100.0]])
+    flows = np.array([[12.0, 0.0], [-12.0, 0.0]])
+    out = MaskMapper(m, sigma_px=10.0, step=1, method="contour")(pts, flows)
+    assert out[100, 95:105].all()
+    assert ndimage.label(out)[1] == 1
+
+
+def test_unknown_mapping_is_an_input_error():
+    with pytest.raises(InputError, match="MaskMapper method"):
+        MaskMapper(_tree(), method="nearest")

@@ -66,6 +66,8 @@ class DenseTracker:
     warm_max_level: int | None = None
     live_warm_max_level: int | None = None
     live_warm_min_tracked: float = 0.0
+    warm_retry: bool = True
+    warm_from_reference: bool = False
 
     def __init__(self, reference: np.ndarray) -> None:
         self.reference = check_image(reference, "reference", dtype=np.uint8)

@@ -431,7 +431,10 @@ class GPRCompensator(LiveCornerTracking, BaselineMethod):
         self.learning_time_s = learning_time_s
         self._tracker = tracker
         self._mapper = MaskMapper(
-            reference_mask, sigma_px=config.warp_sigma_px, step=config.warp_grid_step
+            reference_mask,
+            sigma_px=config.warp_sigma_px,
+            step=config.warp_grid_step,
+            method=config.mask_mapping,
         )
 
     @classmethod

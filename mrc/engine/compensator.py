@@ -309,7 +309,10 @@ class Compensator(LiveCornerTracking):
             else self._modelled | (self._floor.pairs_per_vascular > 0)
         )
         self._mapper = MaskMapper(
-            reference_mask, sigma_px=config.warp_sigma_px, step=config.warp_grid_step
+            reference_mask,
+            sigma_px=config.warp_sigma_px,
+            step=config.warp_grid_step,
+            method=config.mask_mapping,
         )
         self._subspace = (
             None

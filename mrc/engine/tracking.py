@@ -80,9 +80,17 @@ class PointTracker(Protocol):
     live_warm_min_tracked : float
         Share of the warm-started live tracks below which :func:`track_live` tracks the
         whole frame again from scratch.
+    warm_retry : bool
+        Whether :func:`track_contrasted` tracks the points a warm start failed again from
+        scratch.
+    warm_from_reference : bool
+        Whether the contrasted frames next to the reference start warm from the reference
+        positions (else from scratch).
     """
 
     warm_max_level: int | None
+    warm_retry: bool
+    warm_from_reference: bool
     live_warm_max_level: int | None
     live_warm_min_tracked: float
 
@@ -152,6 +160,16 @@ class ReferenceTracker:
     def warm_max_level(self) -> int | None:
         """``config.lk_warm_max_level`` with ``config.lk_warm_start``, else None."""
         return self.config.lk_warm_max_level if self.config.lk_warm_start else None
+
+    @property
+    def warm_retry(self) -> bool:
+        """``config.lk_warm_retry``: failed warm tracks of the contrasted frames start over."""
+        return self.config.lk_warm_retry
+
+    @property
+    def warm_from_reference(self) -> bool:
+        """``config.lk_warm_from_reference``: the reference's neighbours start warm."""
+        return self.config.lk_warm_from_reference
 
     @property
     def live_warm_min_tracked(self) -> float:
@@ -255,7 +273,10 @@ def track_contrasted(
     The frames are visited outwards from the reference. When the tracker warm-starts
     (:attr:`ReferenceTracker.warm_max_level`, from ``config.lk_warm_start``) each frame
     starts from its neighbour's tracks with that many pyramid levels, and the points that
-    fail are tracked again from scratch; otherwise every frame is tracked from scratch. The
+    fail are tracked again from scratch (unless :attr:`ReferenceTracker.warm_retry` is
+    False); the two frames next to the reference start from scratch, or from the reference
+    positions with :attr:`ReferenceTracker.warm_from_reference`. Without the warm start
+    every frame is tracked from scratch. The
     reference's own flow is zero and tracked by definition. MRC, GPR, CRD and the dense
     ablation all learn from these tracks.
 
@@ -299,16 +320,17 @@ def track_contrasted(
     flows = np.zeros((k, len(pts), 2), np.float32)
     tracked = np.ones((k, len(pts)), bool)
     warm = tracker.warm_max_level
+    from_reference = warm is not None and tracker.warm_from_reference
     for order in (range(reference + 1, k), range(reference - 1, -1, -1)):
-        previous = None
+        previous = pts if from_reference else None
         for m in order:
             frame8 = np.ascontiguousarray(frames8[m])
             if warm is not None and previous is not None:
-                res = _warm_track(tracker, frame8, pts, previous.points, warm)
+                res = _warm_track(tracker, frame8, pts, previous, warm, tracker.warm_retry)
             else:
                 res = tracker.track(frame8, pts)
             flows[m], tracked[m] = res.flow, res.tracked
-            previous = res
+            previous = res.points
     return flows, tracked
 
 
@@ -415,17 +437,11 @@ def _warm_track(
     points: np.ndarray,
     initial: np.ndarray,
     max_level: int,
+    retry: bool = True,
 ) -> TrackResult:
-    """Track from ``initial`` positions (N, 2); the failures are tracked from scratch."""
+    """Track from ``initial`` positions (N, 2); with ``retry`` the failures start over."""
     res = tracker.track(frame8, points, initial=initial, max_level=max_level)
-    retry = ~res.tracked
-    if not retry.any():
+    failed = np.flatnonzero(~res.tracked)
+    if not retry or failed.size == 0:
         return res
-    cold = tracker.track(frame8, points[retry])
-    pts, flow, ok = res.points.copy(), res.flow.copy(), res.tracked.copy()
-    pts[retry], flow[retry], ok[retry] = cold.points, cold.flow, cold.tracked
-    fb = None
-    if res.fb_error is not None and cold.fb_error is not None:
-        fb = res.fb_error.copy()
-        fb[retry] = cold.fb_error
-    return TrackResult(points=pts, flow=flow, tracked=ok, fb_error=fb)
+    return _merge(res, np.arange(len(points)), tracker.track(frame8, points[failed]), failed)

@@ -17,10 +17,11 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from mrc.config import MASK_MAPPINGS
 from mrc.engine.checks import check_image, check_points
 from mrc.errors import InputError
 
-__all__ = ["MaskMapper", "SparseField", "dense_displacement", "map_mask"]
+__all__ = ["MAPPINGS", "MaskMapper", "SparseField", "dense_displacement", "map_mask"]
 
 # Weight (relative to the densest cell) of the global mean flow in normalised convolution:
 # it only matters where no corner is near.
@@ -184,6 +185,13 @@ def _finite(points: np.ndarray, flows: np.ndarray) -> tuple[np.ndarray, np.ndarr
     return pts[keep], fl[keep]
 
 
+#: The ways :class:`MaskMapper` maps a mask (``MRCConfig.mask_mapping``).
+MAPPINGS = MASK_MAPPINGS
+
+# Sub-pixel bits of the contour vertices handed to cv2.fillPoly (1/16 px).
+_SHIFT = 4
+
+
 class MaskMapper:
     """Maps one reference vessel mask onto live frames; precomputes what never changes.
 
@@ -193,16 +201,33 @@ class MaskMapper:
         Reference vessel mask M_r.
     sigma_px, step : float, int
         Interpolation scale and coarse grid step of the displacement.
+    method : {"remap", "contour"}
+        ``"remap"``: every pixel of the mask's bounding box (grown by the largest flow) is
+        sampled backwards through the interpolated field, bilinearly, and thresholded at
+        one half. ``"contour"``: the boundary pixels of the mask (its outer and hole
+        contours, found once) are moved forwards through the field and the moved polygons
+        are filled at 1/16 pixel precision; its cost grows with the contour length, not
+        with the box's area, so a 1024x1024 frame costs less than twice a 512x512 one
+        (``benchmarks/bench_engine.py``). Both reproduce the mask exactly for an
+        integer shift; they differ by about a pixel's worth along the boundary otherwise
+        (``docs/ENGINE.md``, "Mask mapping").
 
     Convention
     ----------
     ``(x, y)`` pixels, reference -> frame.
     """
 
-    def __init__(self, mask: np.ndarray, *, sigma_px: float = 24.0, step: int = 8) -> None:
+    def __init__(
+        self, mask: np.ndarray, *, sigma_px: float = 24.0, step: int = 8, method: str = "remap"
+    ) -> None:
+        if method not in MAPPINGS:
+            raise InputError(
+                f"MaskMapper method: expected one of {', '.join(MAPPINGS)}, got {method!r}"
+            )
         self.mask = check_image(mask, "mask").astype(bool)
         self.sigma_px = float(sigma_px)
         self.step = int(step)
+        self.method = method
         self._src = np.where(self.mask, np.uint8(255), np.uint8(0))
         rows, cols = np.nonzero(self.mask)
         self._bbox = (
@@ -210,14 +235,21 @@ class MaskMapper:
             if rows.size
             else None
         )
+        if method == "contour":
+            self._outlines = _Outlines.of(self._src)
 
     def __call__(self, points: np.ndarray, flows: np.ndarray) -> np.ndarray:
         """The mapped mask, (H, W) bool; all False when no flow is finite."""
         h, w = self.mask.shape
-        out = np.zeros((h, w), bool)
         pts, fl = _finite(points, flows)
         if len(pts) == 0 or self._bbox is None:
-            return out
+            return np.zeros((h, w), bool)
+        if self.method == "contour":
+            forward = SparseField.from_points(
+                pts, fl, self.mask.shape, sigma_px=self.sigma_px, step=self.step
+            )
+            return self._outlines.fill(forward)
+        out = np.zeros((h, w), bool)
         # The backward field is interpolated directly where each corner lands (p + u, with
         # value -u): no inversion of the forward field is needed.
         backward = SparseField.from_points(
@@ -243,6 +275,75 @@ class MaskMapper:
         return out
 
 
+@dataclass(frozen=True)
+class _Outlines:
+    """The boundary pixels of a mask as polygons: outer contours, then hole contours.
+
+    ``x`` and ``y`` are (1, M) float32 rows of every vertex (one row, as ``cv2.remap``
+    samples them in one call); ``outer_ends`` and ``hole_ends`` are the end offsets of each
+    polygon in them.
+    """
+
+    x: np.ndarray
+    y: np.ndarray
+    outer_ends: np.ndarray
+    hole_ends: np.ndarray
+    shape: tuple[int, int]
+
+    @classmethod
+    def of(cls, mask8: np.ndarray) -> _Outlines:
+        contours, hierarchy = cv2.findContours(mask8, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_NONE)
+        if not contours:
+            empty = np.zeros((1, 0), np.float32)
+            none = np.zeros(0, np.int64)
+            return cls(
+                x=empty,
+                y=empty.copy(),
+                outer_ends=none,
+                hole_ends=none.copy(),
+                shape=(int(mask8.shape[0]), int(mask8.shape[1])),
+            )
+        # RETR_CCOMP: a contour without a parent is an outer boundary, one with a parent
+        # the boundary of a hole (traced along the mask pixels around it).
+        parents = hierarchy[0, :, 3]
+        outers = [c.reshape(-1, 2) for c, p in zip(contours, parents, strict=True) if p < 0]
+        holes = [c.reshape(-1, 2) for c, p in zip(contours, parents, strict=True) if p >= 0]
+        xy = np.concatenate(outers + holes).astype(np.float32)
+        ends = np.cumsum([len(c) for c in outers + holes])
+        return cls(
+            x=np.ascontiguousarray(xy[None, :, 0]),
+            y=np.ascontiguousarray(xy[None, :, 1]),
+            outer_ends=ends[: len(outers)],
+            hole_ends=ends[len(outers) :],
+            shape=(int(mask8.shape[0]), int(mask8.shape[1])),
+        )
+
+    def fill(self, forward: SparseField) -> np.ndarray:
+        """The polygons moved by ``forward`` (reference -> frame) and filled, (H, W) bool."""
+        dx, dy = forward.sample(self.x, self.y)
+        scale = np.float32(1 << _SHIFT)
+        moved = np.empty((self.x.shape[1], 2), np.int32)
+        np.rint((self.x[0] + dx[0]) * scale, out=moved[:, 0], casting="unsafe")
+        np.rint((self.y[0] + dy[0]) * scale, out=moved[:, 1], casting="unsafe")
+        ends = np.concatenate([self.outer_ends, self.hole_ends])
+        polygons = np.split(moved, ends[:-1])
+        outers, holes = polygons[: len(self.outer_ends)], polygons[len(self.outer_ends) :]
+        out = np.zeros(self.shape, np.uint8)
+        # One call per outer polygon: fillPoly fills a list by the even-odd rule, so two
+        # polygons that the field pushed into each other would cancel where they overlap.
+        for polygon in outers:
+            cv2.fillPoly(out, [polygon], 1, lineType=cv2.LINE_8, shift=_SHIFT)
+        if holes:
+            # A hole's contour runs along the mask pixels around it: clear what its polygon
+            # covers, then draw that boundary back.
+            hole = np.zeros(self.shape, np.uint8)
+            for polygon in holes:
+                cv2.fillPoly(hole, [polygon], 1, lineType=cv2.LINE_8, shift=_SHIFT)
+            cv2.polylines(hole, holes, True, 0, lineType=cv2.LINE_8, shift=_SHIFT)
+            out[hole.view(bool)] = 0
+        return out.view(bool)
+
+
 def map_mask(
     mask: np.ndarray,
     points: np.ndarray,
@@ -250,6 +351,7 @@ def map_mask(
     *,
     sigma_px: float = 24.0,
     step: int = 8,
+    method: str = "remap",
 ) -> np.ndarray:
     """Map the reference vessel mask onto a live frame (the paper's M(M_r, F~^v_q)).
 
@@ -269,6 +371,8 @@ def map_mask(
         Their predicted flows; NaN rows are ignored.
     sigma_px, step : float, int
         Interpolation scale and grid step.
+    method : {"remap", "contour"}
+        How the mask is mapped (:class:`MaskMapper`): by default as described above.
 
     Returns
     -------
@@ -290,4 +394,4 @@ def map_mask(
     >>> bool((out == np.roll(np.roll(m, 5, axis=0), 3, axis=1)).all())
     True
     """
-    return MaskMapper(mask, sigma_px=sigma_px, step=step)(points, flows)
+    return MaskMapper(mask, sigma_px=sigma_px, step=step, method=method)(points, flows)
