@@ -36,6 +36,7 @@ import time
 import tracemalloc
 
 import cv2
+import numpy as np
 
 from mrc import Compensator, MRCConfig
 from mrc.engine.tracking import lk_parameters
@@ -74,13 +75,27 @@ def bench_size(
         warp_grid_step=8 * scale,
     )
     contrast = ph.frames[list(ph.contrast_frames)]
-    learn = []
-    for _ in range(repeats):
-        comp = Compensator.fit(
-            contrast, ph.contrast_frames.index(ph.reference), ph.reference_mask, cfg
-        )
-        learn.append((comp.training.track_s, comp.training.fit_s))
     lk = lk_parameters(cfg)
+    passes = 1 if cfg.fb_max_error is None else 2  # the forward-backward check tracks back
+    r_index = ph.contrast_frames.index(ph.reference)
+    learn, learn_floor = [], []
+    for _ in range(repeats):
+        comp = Compensator.fit(contrast, r_index, ph.reference_mask, cfg)
+        learn.append((comp.training.track_s, comp.training.fit_s))
+        # The learning's floor: every corner through every other contrasted frame by bare
+        # from-scratch LK, with as many passes as the preset needs (no fit, no corners).
+        frames8 = comp.window.apply(contrast)
+        every = np.concatenate([comp.vascular_corners, comp.nonvascular_corners]).reshape(-1, 1, 2)
+        t0 = time.perf_counter()
+        for m in range(len(contrast)):
+            if m == r_index:
+                continue
+            nxt, _, _ = cv2.calcOpticalFlowPyrLK(
+                comp.reference_frame, frames8[m], every, None, **lk
+            )
+            if passes == 2:
+                cv2.calcOpticalFlowPyrLK(frames8[m], comp.reference_frame, nxt, None, **lk)
+        learn_floor.append((time.perf_counter() - t0) * 1e3)
     pts = comp.nonvascular_corners.reshape(-1, 1, 2)
     ref = comp.reference_frame
     # The variant (by default the preset with warm-started live tracking,
@@ -101,7 +116,6 @@ def bench_size(
             cfg.replace(**changes),
         )
         warm_learn.append((other.training.track_s, other.training.fit_s))
-    passes = 1 if cfg.fb_max_error is None else 2  # the forward-backward check tracks back
     live = [i for i in range(ph.frames.shape[0]) if i not in ph.contrast_frames]
     bare, pyramid = [], []
     total = {"cold": [], "warm": []}
@@ -155,6 +169,7 @@ def bench_size(
         "warm_stages_ms": {k: _median(v) for k, v in stages["warm"].items()},
         "variant": {k: repr(v) for k, v in changes.items()},
         "learning_ms": _median([(a + b) * 1e3 for a, b in learn]),
+        "learning_bare_lk_ms": _median(learn_floor),
         "warm_learning_ms": _median([(a + b) * 1e3 for a, b in warm_learn]),
         "warm_fit_ms": _median([b * 1e3 for _, b in warm_learn]),
         "fit_ms": _median([b * 1e3 for _, b in learn]),
@@ -202,7 +217,9 @@ def main() -> None:
             )
         print(
             f"  learning {r['learning_ms']:.1f} ms "
-            f"(fit {r['fit_ms']:.2f} ms, k={r['k_contrast']}); with {changed}: "
+            f"(x{r['learning_ms'] / r['learning_bare_lk_ms']:.2f} the bare LK of every corner "
+            f"through the other contrasted frames, {r['learning_bare_lk_ms']:.1f} ms; "
+            f"fit {r['fit_ms']:.2f} ms, k={r['k_contrast']}); with {changed}: "
             f"{r['warm_learning_ms']:.1f} ms (fit {r['warm_fit_ms']:.2f} ms)\n"
             f"  peak MiB by live frames kept {r['peak_mib_by_frames']}"
         )
@@ -210,6 +227,9 @@ def main() -> None:
         for key in ("", "warm_"):
             ratio = results[1][f"{key}predict_total_ms"] / results[0][f"{key}predict_total_ms"]
             print(f"1024/512 {key or 'cold_'}predict time ratio: {ratio:.2f}")
+            warp = (results[1][f"{key}stages_ms"]["warp_ms"]
+                    / results[0][f"{key}stages_ms"]["warp_ms"])
+            print(f"1024/512 {key or 'cold_'}mask mapping time ratio: {warp:.2f}")
     if args.json:
         with open(args.json, "w") as fh:
             json.dump(results, fh, indent=2)

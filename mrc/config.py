@@ -433,13 +433,16 @@ class MRCConfig:
 
         ``fb_max_error=1.0``: a forward-backward check drops tracks that do not return to
         their start within 1 pixel, removing gross LK failures before the model sees them.
-        ``locality_sigma_px=40``: pair weights decay with the distance between the two
+        ``locality_sigma_px=30``: pair weights decay with the distance between the two
         corners (tuned at 512x512; double it at 1024x1024), so the tissue next to a vessel,
         which shares its mix of breathing modes, dominates the prediction. The gains are
         measured by ``benchmarks/bench_accuracy.py`` and listed in ``docs/RESULTS.md``.
-        ``lk_warm_start=True``: the contrasted frames are tracked from their neighbour's
-        tracks with fewer pyramid levels, which shortens learning
-        (``benchmarks/bench_engine.py --preset robust``).
+        ``lk_warm_start=True`` with ``lk_warm_max_level=0`` and
+        ``lk_warm_from_reference=True``: each contrasted frame is tracked from its
+        neighbour's tracks (the reference's own positions for the two frames next to it)
+        on the base image only, the failures again from scratch, which shortens learning
+        (``benchmarks/bench_engine.py --preset robust``); with the shorter locality it also
+        lowered the worst frames (``docs/ENGINE.md``, "The robust preset of session 8").
         ``lk_live_warm_start=True``: each live frame's tracking starts from the previous
         live frame's tracks (the base image only, ``lk_live_warm_max_level=0``; the whole
         frame again from scratch after a sudden jump), still measured from the reference;
@@ -453,8 +456,10 @@ class MRCConfig:
         """
         return cls(
             fb_max_error=1.0,
-            locality_sigma_px=40.0,
+            locality_sigma_px=30.0,
             lk_warm_start=True,
+            lk_warm_max_level=0,
+            lk_warm_from_reference=True,
             lk_live_warm_start=True,
             vascular_prior_neighbours=16,
         )

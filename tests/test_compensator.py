@@ -74,7 +74,9 @@ def test_gof_drops_an_injected_outlier(small_phantom):
     comp = Compensator.fit(ph.frames[cf], cf.index(ph.reference), ph.reference_mask)
     clean = comp.predict(ph.frames[-1])
     flow = clean.nonvascular_flow.copy()
-    used = np.bincount(comp.model.pair_nonvascular, minlength=len(flow)).argmax()
+    # the most-paired corner among those tracked in this frame (an untracked one is unused)
+    pairs = np.bincount(comp.model.pair_nonvascular, minlength=len(flow))
+    used = np.where(clean.nonvascular_tracked, pairs, -1).argmax()
     flow[used] += 60.0  # one wildly wrong non-vascular track
     bad = comp.predict_from_flow(flow, clean.nonvascular_tracked)
     rejected_n = set(bad.gof_rejected_pairs[:, 1].tolist())

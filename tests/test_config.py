@@ -22,9 +22,18 @@ def test_robust_differs_only_by_named_options():
         "fb_max_error",
         "locality_sigma_px",
         "lk_warm_start",
+        "lk_warm_max_level",
+        "lk_warm_from_reference",
         "lk_live_warm_start",
         "vascular_prior_neighbours",
     }
+    robust = MRCConfig.robust()
+    assert (robust.locality_sigma_px, robust.lk_warm_max_level, robust.lk_warm_retry) == (
+        30.0,
+        0,
+        True,
+    )
+    assert robust.mask_mapping == "remap"
 
 
 @pytest.mark.parametrize(
