@@ -32,10 +32,11 @@ from typing import Any
 
 from mrc.errors import InputError
 
-#: The ways the reference mask can be mapped (``MRCConfig.mask_mapping``).
-MASK_MAPPINGS = ("remap", "contour")
+__all__ = ["DEFAULT_PRESET", "MASK_MAPPINGS", "PRESETS", "MRCConfig"]
 
-__all__ = ["DEFAULT_PRESET", "PRESETS", "MRCConfig"]
+#: The ways the reference mask can be mapped (``MRCConfig.mask_mapping``,
+#: :class:`mrc.engine.warp.MaskMapper`).
+MASK_MAPPINGS = ("remap", "contour")
 
 #: The preset of the CLI, the app and the API when none is named: ``robust``. On phantoms
 #: built on real X-ray backgrounds the paper's method does worse than a static roadmap
@@ -91,14 +92,15 @@ class MRCConfig:
         With ``lk_warm_start``: the contrasted-frame points that fail their warm-started
         track (LK status, the image border, the forward-backward check) are tracked again
         from scratch with the full pyramid (True, as before this field existed). False
-        keeps the warm result, failed, which shortens learning (the retry recovers few of
-        them; measured in ``docs/ENGINE.md``, "Learning").
+        keeps the warm result, failed, which shortens learning a little and costs accuracy
+        (measured in ``docs/ENGINE.md``, "The robust preset of session 8").
     lk_warm_from_reference : bool
         With ``lk_warm_start``: the two contrasted frames next to the reference start
         warm too, from the reference positions (the reference's own tracks, zero flow),
         instead of from scratch with the full pyramid (False, as before this field
-        existed). The step between neighbouring contrasted frames is small, and those two
-        cold tracks were a third of the learning's tracking time.
+        existed). The step between neighbouring contrasted frames is small, and a cold
+        full-pyramid pass costs several warm ones (``docs/ENGINE.md``, "Speed in session
+        8: learning").
     lk_live_warm_start : bool
         Not in the paper (False; True in the robust preset). Each live frame is still
         tracked from the reference (the paper's estimate, no drift) but starts from the

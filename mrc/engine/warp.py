@@ -21,7 +21,7 @@ from mrc.config import MASK_MAPPINGS
 from mrc.engine.checks import check_image, check_points
 from mrc.errors import InputError
 
-__all__ = ["MAPPINGS", "MaskMapper", "SparseField", "dense_displacement", "map_mask"]
+__all__ = ["MaskMapper", "SparseField", "dense_displacement", "map_mask"]
 
 # Weight (relative to the densest cell) of the global mean flow in normalised convolution:
 # it only matters where no corner is near.
@@ -185,9 +185,6 @@ def _finite(points: np.ndarray, flows: np.ndarray) -> tuple[np.ndarray, np.ndarr
     return pts[keep], fl[keep]
 
 
-#: The ways :class:`MaskMapper` maps a mask (``MRCConfig.mask_mapping``).
-MAPPINGS = MASK_MAPPINGS
-
 # Sub-pixel bits of the contour vertices handed to cv2.fillPoly (1/16 px).
 _SHIFT = 4
 
@@ -220,9 +217,9 @@ class MaskMapper:
     def __init__(
         self, mask: np.ndarray, *, sigma_px: float = 24.0, step: int = 8, method: str = "remap"
     ) -> None:
-        if method not in MAPPINGS:
+        if method not in MASK_MAPPINGS:
             raise InputError(
-                f"MaskMapper method: expected one of {', '.join(MAPPINGS)}, got {method!r}"
+                f"MaskMapper method: expected one of {', '.join(MASK_MAPPINGS)}, got {method!r}"
             )
         self.mask = check_image(mask, "mask").astype(bool)
         self.sigma_px = float(sigma_px)
