@@ -277,42 +277,35 @@ class _Outlines:
     """The boundary pixels of a mask as polygons: outer contours, then hole contours.
 
     ``x`` and ``y`` are (1, M) float32 rows of every vertex (one row, as ``cv2.remap``
-    samples them in one call); ``outer_ends`` and ``hole_ends`` are the end offsets of each
-    polygon in them.
+    samples them in one call); ``splits`` are the offsets where each polygon after the
+    first starts, and the first ``n_outer`` polygons are the outer ones.
     """
 
     x: np.ndarray
     y: np.ndarray
-    outer_ends: np.ndarray
-    hole_ends: np.ndarray
+    splits: np.ndarray
+    n_outer: int
     shape: tuple[int, int]
 
     @classmethod
     def of(cls, mask8: np.ndarray) -> _Outlines:
+        shape = (int(mask8.shape[0]), int(mask8.shape[1]))
         contours, hierarchy = cv2.findContours(mask8, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_NONE)
         if not contours:
             empty = np.zeros((1, 0), np.float32)
-            none = np.zeros(0, np.int64)
-            return cls(
-                x=empty,
-                y=empty.copy(),
-                outer_ends=none,
-                hole_ends=none.copy(),
-                shape=(int(mask8.shape[0]), int(mask8.shape[1])),
-            )
+            return cls(empty, empty.copy(), np.zeros(0, np.int64), 0, shape)
         # RETR_CCOMP: a contour without a parent is an outer boundary, one with a parent
         # the boundary of a hole (traced along the mask pixels around it).
         parents = hierarchy[0, :, 3]
         outers = [c.reshape(-1, 2) for c, p in zip(contours, parents, strict=True) if p < 0]
         holes = [c.reshape(-1, 2) for c, p in zip(contours, parents, strict=True) if p >= 0]
         xy = np.concatenate(outers + holes).astype(np.float32)
-        ends = np.cumsum([len(c) for c in outers + holes])
         return cls(
             x=np.ascontiguousarray(xy[None, :, 0]),
             y=np.ascontiguousarray(xy[None, :, 1]),
-            outer_ends=ends[: len(outers)],
-            hole_ends=ends[len(outers) :],
-            shape=(int(mask8.shape[0]), int(mask8.shape[1])),
+            splits=np.cumsum([len(c) for c in outers + holes])[:-1],
+            n_outer=len(outers),
+            shape=shape,
         )
 
     def fill(self, forward: SparseField) -> np.ndarray:
@@ -322,9 +315,8 @@ class _Outlines:
         moved = np.empty((self.x.shape[1], 2), np.int32)
         np.rint((self.x[0] + dx[0]) * scale, out=moved[:, 0], casting="unsafe")
         np.rint((self.y[0] + dy[0]) * scale, out=moved[:, 1], casting="unsafe")
-        ends = np.concatenate([self.outer_ends, self.hole_ends])
-        polygons = np.split(moved, ends[:-1])
-        outers, holes = polygons[: len(self.outer_ends)], polygons[len(self.outer_ends) :]
+        polygons = np.split(moved, self.splits)
+        outers, holes = polygons[: self.n_outer], polygons[self.n_outer :]
         out = np.zeros(self.shape, np.uint8)
         # One call per outer polygon: fillPoly fills a list by the even-odd rule, so two
         # polygons that the field pushed into each other would cancel where they overlap.
