@@ -118,3 +118,27 @@ def test_bad_fallback_arguments():
         fit_motion_model(base[:, None], base[:, None], fallback_rho_floor=1.0)
     with pytest.raises(InputError, match="fallback_max_pairs"):
         fit_motion_model(base[:, None], base[:, None], fallback_rho_floor=0.5, fallback_max_pairs=0)
+
+
+def test_pair_moments_match_a_direct_computation():
+    """The in-place, axis-first moments (and their flat-index gather) are the textbook ones
+    over the frames both corners are tracked in, pair by pair."""
+    from mrc.engine.model import _gather, _pair_stats
+
+    rng, base = _signals(k=10, seed=3)
+    nv, nn = 5, 7
+    v = base[:, None, :] * rng.uniform(0.5, 2.0, (1, nv, 2)) + rng.normal(0, 0.1, (10, nv, 2))
+    n = base[:, None, :] * rng.uniform(0.5, 2.0, (1, nn, 2)) + rng.normal(0, 0.1, (10, nn, 2))
+    mv, mn = rng.random((10, nv)) > 0.2, rng.random((10, nn)) > 0.2
+    for masks in ((mv, mn), (None, None)):
+        stats = _pair_stats(v, n, *masks)
+        iv, jn = np.nonzero(rng.random((nv, nn)) > 0.3)
+        got = {f: _gather(getattr(stats, f), iv, jn) for f in ("mean_v", "mean_n", "cov", "var_v")}
+        for p, (i, j) in enumerate(zip(iv, jn, strict=True)):
+            both = np.ones(10, bool) if masks[0] is None else mv[:, i] & mn[:, j]
+            a, b = v[both, i], n[both, j]
+            np.testing.assert_allclose(got["mean_v"][p], a.mean(0), rtol=1e-12)
+            np.testing.assert_allclose(got["mean_n"][p], b.mean(0), rtol=1e-12)
+            cov = ((a - a.mean(0)) * (b - b.mean(0))).mean(0)
+            np.testing.assert_allclose(got["cov"][p], cov, rtol=1e-9, atol=1e-12)
+            np.testing.assert_allclose(got["var_v"][p], a.var(0), rtol=1e-9, atol=1e-12)

@@ -209,7 +209,8 @@ class MotionModel:
 class _PairStats:
     """Moments of every (vascular, non-vascular) pair over their common tracked frames.
 
-    Arrays of shape (N_v, N_n, 2) except ``count`` (N_v, N_n).
+    Arrays of shape (2, N_v, N_n), axis first (each axis's plane is contiguous, so the
+    moments are computed in place without strided writes), except ``count`` (N_v, N_n).
     """
 
     count: np.ndarray
@@ -231,26 +232,35 @@ def _pair_stats(
     count = np.ascontiguousarray(mv.T) @ mn  # frames where both corners are tracked
     safe = np.maximum(count, 1.0)
     out = {
-        name: np.empty((*count.shape, 2)) for name in ("mean_v", "mean_n", "cov", "var_v", "var_n")
+        name: np.empty((2, *count.shape)) for name in ("mean_v", "mean_n", "cov", "var_v", "var_n")
     }
+    # Contiguous operands: numpy's matmul is ~10x slower on strided views here.
+    mvt = np.ascontiguousarray(mv.T)
     for axis in (0, 1):
         # Centre each corner on its own mean first: the moments below then lose no precision.
-        cv = v[..., axis] - (v[..., axis] * mv).sum(0) / np.maximum(mv.sum(0), 1.0)
-        cn = n[..., axis] - (n[..., axis] * mn).sum(0) / np.maximum(mn.sum(0), 1.0)
-        cv *= mv
-        cn *= mn
-        # Contiguous operands: numpy's matmul is ~10x slower on strided views here.
-        cvt, mvt = np.ascontiguousarray(cv.T), np.ascontiguousarray(mv.T)
-        sv, sn = cvt @ mn, mvt @ cn
-        mean_v, mean_n = sv / safe, sn / safe
-        out["cov"][..., axis] = (cvt @ cn) / safe - mean_v * mean_n
-        out["var_v"][..., axis] = np.maximum(((cvt * cvt) @ mn) / safe - mean_v**2, 0.0)
-        out["var_n"][..., axis] = np.maximum((mvt @ (cn * cn)) / safe - mean_n**2, 0.0)
-        # Back to absolute means for the intercepts.
         vbar = (v[..., axis] * mv).sum(0) / np.maximum(mv.sum(0), 1.0)
         nbar = (n[..., axis] * mn).sum(0) / np.maximum(mn.sum(0), 1.0)
-        out["mean_v"][..., axis] = mean_v + vbar[:, None]
-        out["mean_n"][..., axis] = mean_n + nbar[None, :]
+        cv = (v[..., axis] - vbar) * mv
+        cn = (n[..., axis] - nbar) * mn
+        cvt = np.ascontiguousarray(cv.T)
+        # In place, operation for operation: mean = sum / count, cov = E[vn] - mean mean,
+        # var = max(E[x^2] - mean^2, 0).
+        mean_v = np.divide(cvt @ mn, safe, out=out["mean_v"][axis])
+        mean_n = np.divide(mvt @ cn, safe, out=out["mean_n"][axis])
+        cov = np.matmul(cvt, cn, out=out["cov"][axis])
+        cov /= safe
+        cov -= mean_v * mean_n
+        var_v = np.matmul(cvt * cvt, mn, out=out["var_v"][axis])
+        var_v /= safe
+        var_v -= np.square(mean_v)
+        np.maximum(var_v, 0.0, out=var_v)
+        var_n = np.matmul(mvt, cn * cn, out=out["var_n"][axis])
+        var_n /= safe
+        var_n -= np.square(mean_n)
+        np.maximum(var_n, 0.0, out=var_n)
+        # Back to absolute means for the intercepts.
+        mean_v += vbar[:, None]
+        mean_n += nbar[None, :]
     return _PairStats(count=count, **out)
 
 
@@ -258,26 +268,27 @@ def _complete_stats(v: np.ndarray, n: np.ndarray) -> _PairStats:
     """Moments when every corner is tracked in every frame (the common case).
 
     Per-corner means and variances are broadcast views, so only the covariances take
-    (N_v, N_n, 2) memory.
+    (2, N_v, N_n) memory.
     """
     k, nv, _ = v.shape
     nn = n.shape[1]
     mean_v, mean_n = v.mean(axis=0), n.mean(axis=0)
     cv, cn = v - mean_v, n - mean_n
-    cov = np.empty((nv, nn, 2))
+    cov = np.empty((2, nv, nn))
     for axis in (0, 1):
         # Contiguous operands: numpy's matmul is ~10x slower on strided views here.
         a = np.ascontiguousarray(cv[..., axis].T)
         b = np.ascontiguousarray(cn[..., axis])
-        cov[..., axis] = a @ b / k
-    full = (nv, nn, 2)
+        np.matmul(a, b, out=cov[axis])
+        cov[axis] /= k
+    full = (2, nv, nn)
     return _PairStats(
         count=np.broadcast_to(np.float64(k), (nv, nn)),
-        mean_v=np.broadcast_to(mean_v[:, None, :], full),
-        mean_n=np.broadcast_to(mean_n[None, :, :], full),
+        mean_v=np.broadcast_to(mean_v.T[:, :, None], full),
+        mean_n=np.broadcast_to(mean_n.T[:, None, :], full),
         cov=cov,
-        var_v=np.broadcast_to((cv * cv).mean(axis=0)[:, None, :], full),
-        var_n=np.broadcast_to((cn * cn).mean(axis=0)[None, :, :], full),
+        var_v=np.broadcast_to((cv * cv).mean(axis=0).T[:, :, None], full),
+        var_n=np.broadcast_to((cn * cn).mean(axis=0).T[:, None, :], full),
     )
 
 
@@ -285,8 +296,8 @@ def _rho(stats: _PairStats) -> np.ndarray:
     denom = np.sqrt(stats.var_v * stats.var_n)
     defined = denom > _MIN_STD_PX**2
     r = np.divide(stats.cov, denom, out=np.zeros_like(stats.cov), where=defined)
-    r = np.clip(r, -1.0, 1.0)
-    return r[..., 0] * r[..., 1]
+    r = np.clip(r, -1.0, 1.0, out=r)
+    return r[0] * r[1]
 
 
 def pearson_matrix(
@@ -510,6 +521,23 @@ def _top_pairs(rho: np.ndarray, candidate: np.ndarray, max_pairs: int) -> np.nda
     return out
 
 
+def _gather(a: np.ndarray, iv: np.ndarray, jn: np.ndarray) -> np.ndarray:
+    """``a[:, iv, jn].T`` of a (2, N_v, N_n) moment array, shape (P, 2), C-contiguous.
+
+    ``np.take`` on flat indices is several times faster than fancy indexing (measured);
+    the per-corner moments of :func:`_complete_stats` are broadcast views, read from their
+    (2, N_v) or (2, N_n) base. The values are the same.
+    """
+    _, nv, nn = a.shape
+    if a.strides[2] == 0:
+        picked = np.take(a[:, :, 0], iv, axis=1)
+    elif a.strides[1] == 0:
+        picked = np.take(a[:, 0, :], jn, axis=1)
+    else:
+        picked = np.take(np.ascontiguousarray(a).reshape(2, nv * nn), iv * nn + jn, axis=1)
+    return np.ascontiguousarray(picked.T)
+
+
 def _build_model(
     stats: _PairStats,
     rho: np.ndarray,
@@ -530,14 +558,15 @@ def _build_model(
     iv, jn = np.nonzero(selected)
     # Least squares of Eq. (2): a = cov(d_n, d_v) / var(d_n), b = mean(d_v) - a mean(d_n);
     # var_n > 0 for every selected pair (rho would be 0 otherwise).
+    cov, var_n = _gather(stats.cov, iv, jn), _gather(stats.var_n, iv, jn)
+    mean_n, mean_v = _gather(stats.mean_n, iv, jn), _gather(stats.mean_v, iv, jn)
     if through_origin:
         # Raw second moments from the central ones: E[n v] and E[n^2] over the common frames.
-        mn, mv = stats.mean_n[iv, jn], stats.mean_v[iv, jn]
-        slope = (stats.cov[iv, jn] + mn * mv) / (stats.var_n[iv, jn] + mn * mn)
+        slope = (cov + mean_n * mean_v) / (var_n + mean_n * mean_n)
         intercept = np.zeros_like(slope)
     else:
-        slope = stats.cov[iv, jn] / stats.var_n[iv, jn]
-        intercept = stats.mean_v[iv, jn] - slope * stats.mean_n[iv, jn]
+        slope = cov / var_n
+        intercept = mean_v - slope * mean_n
     cross = None
     if pair_2d is not None:
         slope, cross, intercept = _fit_pairs_2d(
@@ -548,15 +577,15 @@ def _build_model(
             pair_2d[4],
             through_origin,
         )
-    r = rho[iv, jn]
+    r = np.take(rho.reshape(-1), iv * nn + jn)
     prior = r
     if locality_sigma_px is not None:
         if vascular_points is None or nonvascular_points is None:
             raise InputError("fit_motion_model: locality_sigma_px needs the corner positions")
         d2 = np.sum(
             (
-                np.asarray(vascular_points, np.float64)[iv]
-                - np.asarray(nonvascular_points, np.float64)[jn]
+                np.take(np.asarray(vascular_points, np.float64), iv, axis=0)
+                - np.take(np.asarray(nonvascular_points, np.float64), jn, axis=0)
             )
             ** 2,
             axis=1,
