@@ -20,8 +20,10 @@ contrasted frames with about
 interleaved frame by frame so all see the same machine state, and reports medians and
 their ratios. With a forward-backward check (``--preset robust``) the bare floor is two
 LK passes (forward, then back to the reference), as the preset needs. It also reports the
-learning time (tracking the contrasted frames and fitting) and the peak memory of the
-prediction loop as the number of frames grows.
+learning time (tracking the contrasted frames and fitting) beside two floors (the bare LK of
+every corner through the other contrasted frames from scratch, and the same started at the
+reference positions on the base image only, as the warm-started preset mostly tracks), and
+the peak memory of the prediction loop as the number of frames grows.
 """
 
 from __future__ import annotations
@@ -78,7 +80,8 @@ def bench_size(
     lk = lk_parameters(cfg)
     passes = 1 if cfg.fb_max_error is None else 2  # the forward-backward check tracks back
     r_index = ph.contrast_frames.index(ph.reference)
-    learn, learn_floor = [], []
+    learn, learn_floor, learn_warm_floor = [], [], []
+    warm_lk = {**lk, "maxLevel": 0, "flags": cv2.OPTFLOW_USE_INITIAL_FLOW}
     for _ in range(repeats):
         comp = Compensator.fit(contrast, r_index, ph.reference_mask, cfg)
         learn.append((comp.training.track_s, comp.training.fit_s))
@@ -96,6 +99,20 @@ def bench_size(
             if passes == 2:
                 cv2.calcOpticalFlowPyrLK(frames8[m], comp.reference_frame, nxt, None, **lk)
         learn_floor.append((time.perf_counter() - t0) * 1e3)
+        # The warm floor: the same bare calls started at the reference positions on the
+        # base image only (maxLevel 0), as a warm-started preset's tracks mostly are.
+        t0 = time.perf_counter()
+        for m in range(len(contrast)):
+            if m == r_index:
+                continue
+            nxt, _, _ = cv2.calcOpticalFlowPyrLK(
+                comp.reference_frame, frames8[m], every, every.copy(), **warm_lk
+            )
+            if passes == 2:
+                cv2.calcOpticalFlowPyrLK(
+                    frames8[m], comp.reference_frame, nxt, every.copy(), **warm_lk
+                )
+        learn_warm_floor.append((time.perf_counter() - t0) * 1e3)
     pts = comp.nonvascular_corners.reshape(-1, 1, 2)
     ref = comp.reference_frame
     # The variant (by default the preset with warm-started live tracking,
@@ -170,6 +187,7 @@ def bench_size(
         "variant": {k: repr(v) for k, v in changes.items()},
         "learning_ms": _median([(a + b) * 1e3 for a, b in learn]),
         "learning_bare_lk_ms": _median(learn_floor),
+        "learning_warm_lk_ms": _median(learn_warm_floor),
         "warm_learning_ms": _median([(a + b) * 1e3 for a, b in warm_learn]),
         "warm_fit_ms": _median([b * 1e3 for _, b in warm_learn]),
         "fit_ms": _median([b * 1e3 for _, b in learn]),
@@ -219,6 +237,7 @@ def main() -> None:
             f"  learning {r['learning_ms']:.1f} ms "
             f"(x{r['learning_ms'] / r['learning_bare_lk_ms']:.2f} the bare LK of every corner "
             f"through the other contrasted frames, {r['learning_bare_lk_ms']:.1f} ms; "
+            f"the same warm-started on the base image {r['learning_warm_lk_ms']:.1f} ms; "
             f"fit {r['fit_ms']:.2f} ms, k={r['k_contrast']}); with {changed}: "
             f"{r['warm_learning_ms']:.1f} ms (fit {r['warm_fit_ms']:.2f} ms)\n"
             f"  peak MiB by live frames kept {r['peak_mib_by_frames']}"
