@@ -190,6 +190,14 @@ class MRCConfig:
         Absolute tolerance of the prior, pixels (> 0).
     vascular_prior_rel : float
         Relative tolerance of the prior, share of the median flow (>= 0).
+    vascular_training_neighbours : int or None
+        Not in the paper (None, both presets). In each contrasted frame, a vascular
+        corner's track that departs by more than ``vascular_training_px`` from the median
+        track of this many nearest vascular corners (itself included) is replaced by that
+        median before the model is learnt; the training flows then hold the replaced ones
+        (:func:`mrc.engine.subspace.clean_vascular_training`).
+    vascular_training_px : float
+        Tolerance of that replacement, pixels (> 0).
     warp_sigma_px : float
         Spatial scale of the smooth dense displacement interpolated from the sparse vascular
         flows for mask mapping, pixels.
@@ -273,6 +281,8 @@ class MRCConfig:
     vascular_prior_neighbours: int | None = None
     vascular_prior_px: float = 2.0
     vascular_prior_rel: float = 0.1
+    vascular_training_neighbours: int | None = None
+    vascular_training_px: float = 1.0
     warp_sigma_px: float = 24.0
     warp_grid_step: int = 8
     mask_mapping: str = "remap"
@@ -321,7 +331,11 @@ class MRCConfig:
                 f"MRCConfig.locality_sigma_px: expected None or > 0 pixels, got "
                 f"{self.locality_sigma_px!r}"
             )
-        for name in ("nonvascular_subspace_rank", "vascular_prior_neighbours"):
+        for name in (
+            "nonvascular_subspace_rank",
+            "vascular_prior_neighbours",
+            "vascular_training_neighbours",
+        ):
             value = getattr(self, name)
             if value is not None and (
                 isinstance(value, bool) or not isinstance(value, int) or value < 1
@@ -334,6 +348,7 @@ class MRCConfig:
             ("nonvascular_subspace_rel", True),
             ("vascular_prior_px", False),
             ("vascular_prior_rel", True),
+            ("vascular_training_px", False),
         ):
             value = getattr(self, name)
             if (

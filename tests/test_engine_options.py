@@ -1,7 +1,8 @@
 """The engine options of issue 13 (not in the paper, off in both presets).
 
 ``nonvascular_subspace_rank`` (:class:`mrc.engine.subspace.MotionSubspace`),
-``vascular_prior_neighbours`` (:class:`mrc.engine.subspace.VascularNeighbours`) and
+``vascular_prior_neighbours`` (:class:`mrc.engine.subspace.VascularNeighbours`),
+``vascular_training_neighbours`` (:func:`mrc.engine.subspace.clean_vascular_training`) and
 ``model_through_origin`` (:func:`mrc.engine.model.fit_motion_model`).
 """
 
@@ -13,7 +14,7 @@ import pytest
 from mrc.config import MRCConfig
 from mrc.engine.compensator import Compensator
 from mrc.engine.model import fit_motion_model
-from mrc.engine.subspace import MotionSubspace, VascularNeighbours
+from mrc.engine.subspace import MotionSubspace, VascularNeighbours, clean_vascular_training
 from mrc.errors import InputError
 from mrc.phantom import make_phantom
 
@@ -29,6 +30,7 @@ def test_options_are_off_in_the_paper_preset_and_only_the_prior_in_robust() -> N
     for cfg in (MRCConfig.paper(), MRCConfig.robust()):
         assert cfg.model_through_origin is False
         assert cfg.nonvascular_subspace_rank is None
+        assert cfg.vascular_training_neighbours is None
     assert MRCConfig.paper().vascular_prior_neighbours is None
     assert MRCConfig.robust().vascular_prior_neighbours == 16
 
@@ -45,6 +47,8 @@ def test_options_are_off_in_the_paper_preset_and_only_the_prior_in_robust() -> N
         ({"vascular_prior_px": "2"}, r"vascular_prior_px: expected a number > 0"),
         ({"vascular_prior_rel": float("nan")}, r"vascular_prior_rel"),
         ({"model_through_origin": 1}, r"model_through_origin: expected True or False"),
+        ({"vascular_training_neighbours": 0}, r"vascular_training_neighbours: expected None"),
+        ({"vascular_training_px": 0.0}, r"vascular_training_px: expected a number > 0"),
     ],
 )
 def test_bad_values_are_refused(changes: dict, match: str) -> None:
@@ -91,6 +95,40 @@ def test_vascular_prior_replaces_an_isolated_outlier_only() -> None:
     assert np.linalg.norm(out[12] - [2.0, 3.0]) < 1.0
 
 
+def test_training_prior_replaces_the_track_that_left_its_vessel_only() -> None:
+    pts = np.column_stack([np.arange(12.0) * 4, np.zeros(12)])  # corners along one vessel
+    t = np.linspace(0.0, 1.0, 6)[:, None, None]
+    flows = (t * np.array([2.0, 6.0]) * (1 + 0.01 * pts[None, :, :1])).astype(np.float32)
+    flows[3, 5] += [0.0, -2.5]  # slid along the vessel in one contrasted frame
+    flows[4, 9] += [50.0, 0.0]  # a wild track that LK flagged as lost
+    tracked = np.ones((6, 12), bool)
+    tracked[4, 9] = False
+    out, replaced = clean_vascular_training(pts, flows, tracked, k=5, px=1.0)
+    assert replaced.sum() == 1 and replaced[3, 5]
+    assert np.linalg.norm(out[3, 5] - (flows[3, 4] + flows[3, 6]) / 2) < 0.2
+    np.testing.assert_array_equal(out[4, 9], flows[4, 9])  # untracked: left alone
+    np.testing.assert_array_equal(np.delete(out[3], 5, 0), np.delete(flows[3], 5, 0))
+
+
+def test_training_prior_reaches_the_model(ph) -> None:
+    """The compensator learns from the replaced tracks (fails if it drops the option)."""
+    base = MRCConfig.robust()
+    a = Compensator.fit(ph.frames[:10], ph.reference, ph.reference_mask, base)
+    cfg = base.replace(vascular_training_neighbours=9, vascular_training_px=0.05)
+    b = Compensator.fit(ph.frames[:10], ph.reference, ph.reference_mask, cfg)
+    want, replaced = clean_vascular_training(
+        a.vascular_corners,
+        a.training.vascular_flows,
+        a.training.vascular_tracked,
+        k=9,
+        px=0.05,
+    )
+    assert replaced.any()
+    np.testing.assert_array_equal(b.training.vascular_flows, want)
+    np.testing.assert_array_equal(b.training.nonvascular_flows, a.training.nonvascular_flows)
+    assert not np.array_equal(b.model.slope, a.model.slope)
+
+
 def test_model_through_origin_has_no_intercept() -> None:
     d_n = np.linspace(0.0, 4.0, 6)[:, None, None] * np.ones((1, 1, 2))
     d_v = 2.0 * d_n + 0.5
@@ -108,6 +146,7 @@ def test_model_through_origin_has_no_intercept() -> None:
         {"nonvascular_subspace_rank": 4},
         {"vascular_prior_neighbours": 8},
         {"model_through_origin": True},
+        {"vascular_training_neighbours": 9},
     ],
 )
 def test_each_option_runs_end_to_end(ph, changes) -> None:

@@ -31,7 +31,12 @@ from mrc.engine.predict import (
     too_few_predicted,
     too_few_tracked,
 )
-from mrc.engine.subspace import MotionSubspace, TrainingRange, VascularNeighbours
+from mrc.engine.subspace import (
+    MotionSubspace,
+    TrainingRange,
+    VascularNeighbours,
+    clean_vascular_training,
+)
 from mrc.engine.tracking import (
     PointTracker,
     ReferenceTracker,
@@ -416,6 +421,17 @@ class Compensator(LiveCornerTracking):
             inputs.reference,
             np.concatenate([corners.vascular, corners.nonvascular]),
         )
+        if config.vascular_training_neighbours is not None:
+            # Not in the paper (config.vascular_training_neighbours).
+            nv = len(corners.vascular)
+            flows = flows.copy()
+            flows[:, :nv], _ = clean_vascular_training(
+                corners.vascular,
+                flows[:, :nv],
+                tracked[:, :nv],
+                k=config.vascular_training_neighbours,
+                px=config.vascular_training_px,
+            )
         t1 = time.perf_counter()
         model, paper_error = _learn_model(flows, tracked, corners, config)
         t2 = time.perf_counter()

@@ -27,7 +27,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["MotionSubspace", "TrainingRange", "VascularNeighbours"]
+__all__ = ["MotionSubspace", "TrainingRange", "VascularNeighbours", "clean_vascular_training"]
 
 _IRLS_ITERATIONS = 8
 _TUKEY_C = 4.685  # 95 % efficiency at the Gaussian
@@ -202,6 +202,68 @@ class VascularNeighbours:
         bad = valid & enough & (dev > self.px + self.rel * np.linalg.norm(med, axis=1))
         out[bad] = med[bad]
         return out
+
+
+def clean_vascular_training(
+    points: np.ndarray, flows: np.ndarray, tracked: np.ndarray, *, k: int, px: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Replace the contrasted-frame tracks of vascular corners that leave their neighbours.
+
+    Not in the paper (``MRCConfig.vascular_training_neighbours``). In every contrasted
+    frame, a tracked vascular corner whose flow departs by more than ``px`` pixels from
+    the median flow of the ``k`` nearest vascular corners (itself included; untracked ones
+    left out) is given that median. A vessel moves smoothly, but its corners are tracked
+    on the contrasted frames while the contrast fills and washes out, and LK's status and
+    the forward-backward check pass tracks that slid along the vessel or onto the
+    background; the model would learn their error and multiply it on breaths deeper than
+    the contrasted ones.
+
+    Parameters
+    ----------
+    points : ndarray, shape (N_v, 2)
+        Reference positions ``(x, y)`` of the vascular corners.
+    flows : ndarray, shape (k_frames, N_v, 2)
+        Their training flows, reference -> contrasted frame.
+    tracked : ndarray, shape (k_frames, N_v), bool
+        Their tracking status; untracked flows are neither used nor changed.
+    k : int
+        Corners in each median, the corner itself included (>= 1).
+    px : float
+        Tolerance, pixels (> 0).
+
+    Returns
+    -------
+    flows : ndarray, shape (k_frames, N_v, 2), float32
+        A new array.
+    replaced : ndarray, shape (k_frames, N_v), bool
+        The flows that were replaced.
+
+    Examples
+    --------
+    >>> pts = np.array([[float(i), 0.0] for i in range(5)])
+    >>> fl = np.ones((1, 5, 2), np.float32); fl[0, 2] = [4.0, 1.0]
+    >>> out, replaced = clean_vascular_training(pts, fl, np.ones((1, 5), bool), k=3, px=1.0)
+    >>> out[0, 2].tolist(), replaced[0].tolist()
+    ([1.0, 1.0], [False, False, True, False, False])
+    """
+    pts = np.asarray(points, np.float64)
+    out = np.array(flows, dtype=np.float32)
+    ok = np.asarray(tracked, bool)
+    replaced = np.zeros(ok.shape, bool)
+    n = len(pts)
+    if n == 0:
+        return out, replaced
+    k = min(int(k), n)
+    d2 = ((pts[:, None, :] - pts[None, :, :]) ** 2).sum(axis=-1)
+    near = np.argsort(d2, axis=1, kind="stable")[:, :k]  # itself first (distance 0)
+    for m in range(out.shape[0]):
+        f = np.where(ok[m][:, None], out[m].astype(np.float64), np.nan)
+        med = _nanmedian_rows(f[near])
+        with np.errstate(invalid="ignore"):
+            bad = ok[m] & (np.linalg.norm(f - med, axis=1) > px)
+        out[m, bad] = med[bad]
+        replaced[m] = bad
+    return out, replaced
 
 
 def _nanmedian_rows(x: np.ndarray) -> np.ndarray:
