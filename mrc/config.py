@@ -191,7 +191,7 @@ class MRCConfig:
     vascular_prior_rel : float
         Relative tolerance of the prior, share of the median flow (>= 0).
     vascular_training_neighbours : int or None
-        Not in the paper (None; 9 in the robust preset). In each contrasted frame, a vascular
+        Not in the paper (None, both presets). In each contrasted frame, a vascular
         corner's track that departs by more than ``vascular_training_px`` from the median
         track of this many nearest vascular corners (itself included) is replaced by that
         median before the model is learnt; the training flows then hold the replaced ones
@@ -470,9 +470,6 @@ class MRCConfig:
         ``benchmarks/bench_worst_frames.py`` in ``docs/ENGINE.md``. The motion-subspace
         check (``nonvascular_subspace_rank``) is left out: a bulk shift of the patient is
         not in the contrasted frames' motion, and the check then drops the right tracks.
-        ``vascular_training_neighbours=9``: a vascular corner's contrasted-frame track more
-        than 1 px from the median of its 9 nearest is replaced by it before the model is
-        learnt (``docs/ENGINE.md``, "Session 9").
         """
         return cls(
             fb_max_error=1.0,
@@ -482,7 +479,6 @@ class MRCConfig:
             lk_warm_from_reference=True,
             lk_live_warm_start=True,
             vascular_prior_neighbours=16,
-            vascular_training_neighbours=9,
         )
 
     @classmethod

@@ -1,4 +1,4 @@
-"""The engine options of issue 13 (not in the paper; off in the paper preset).
+"""The engine options of issue 13 (not in the paper, off in both presets).
 
 ``nonvascular_subspace_rank`` (:class:`mrc.engine.subspace.MotionSubspace`),
 ``vascular_prior_neighbours`` (:class:`mrc.engine.subspace.VascularNeighbours`),
@@ -26,14 +26,13 @@ def ph():
     return make_phantom(seed=2, n_frames=22, n_contrast=10)
 
 
-def test_options_are_off_in_the_paper_preset_and_only_the_priors_in_robust() -> None:
+def test_options_are_off_in_the_paper_preset_and_only_the_prior_in_robust() -> None:
     for cfg in (MRCConfig.paper(), MRCConfig.robust()):
         assert cfg.model_through_origin is False
         assert cfg.nonvascular_subspace_rank is None
+        assert cfg.vascular_training_neighbours is None
     assert MRCConfig.paper().vascular_prior_neighbours is None
     assert MRCConfig.robust().vascular_prior_neighbours == 16
-    assert MRCConfig.paper().vascular_training_neighbours is None
-    assert MRCConfig.robust().vascular_training_neighbours == 9
 
 
 @pytest.mark.parametrize(
@@ -113,7 +112,7 @@ def test_training_prior_replaces_the_track_that_left_its_vessel_only() -> None:
 
 def test_training_prior_reaches_the_model(ph) -> None:
     """The compensator learns from the replaced tracks (fails if it drops the option)."""
-    base = MRCConfig.robust().replace(vascular_training_neighbours=None)
+    base = MRCConfig.robust()
     a = Compensator.fit(ph.frames[:10], ph.reference, ph.reference_mask, base)
     cfg = base.replace(vascular_training_neighbours=9, vascular_training_px=0.05)
     b = Compensator.fit(ph.frames[:10], ph.reference, ph.reference_mask, cfg)
@@ -147,7 +146,7 @@ def test_model_through_origin_has_no_intercept() -> None:
         {"nonvascular_subspace_rank": 4},
         {"vascular_prior_neighbours": 8},
         {"model_through_origin": True},
-        {"vascular_training_neighbours": 5},
+        {"vascular_training_neighbours": 9},
     ],
 )
 def test_each_option_runs_end_to_end(ph, changes) -> None:
