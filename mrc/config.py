@@ -190,6 +190,12 @@ class MRCConfig:
         Absolute tolerance of the prior, pixels (> 0).
     vascular_prior_rel : float
         Relative tolerance of the prior, share of the median flow (>= 0).
+    vascular_track_contrast_px : float or None
+        Not in the paper (None, both presets). The vascular corners are tracked through
+        the contrasted frames on local-contrast-normalised copies of them
+        (:func:`mrc.engine.window.local_contrast` at this Gaussian scale, pixels, > 0),
+        the non-vascular corners and the live frames as before: LK assumes constant
+        brightness, and the vessels' grey levels change while the contrast fills.
     vascular_training_neighbours : int or None
         Not in the paper (None, both presets). In each contrasted frame, a vascular
         corner's track that departs by more than ``vascular_training_px`` from the median
@@ -281,6 +287,7 @@ class MRCConfig:
     vascular_prior_neighbours: int | None = None
     vascular_prior_px: float = 2.0
     vascular_prior_rel: float = 0.1
+    vascular_track_contrast_px: float | None = None
     vascular_training_neighbours: int | None = None
     vascular_training_px: float = 1.0
     warp_sigma_px: float = 24.0
@@ -326,6 +333,16 @@ class MRCConfig:
             raise InputError(f"MRCConfig.rho_th: expected -1 <= rho_th < 1, got {self.rho_th!r}")
         if self.gof_sigma <= 0:
             raise InputError(f"MRCConfig.gof_sigma: expected > 0, got {self.gof_sigma!r}")
+        contrast_px = self.vascular_track_contrast_px
+        if contrast_px is not None and (
+            isinstance(contrast_px, bool)
+            or not isinstance(contrast_px, (int, float))
+            or not 0 < contrast_px < float("inf")
+        ):
+            raise InputError(
+                f"MRCConfig.vascular_track_contrast_px: expected None or a finite number > 0 "
+                f"pixels, got {contrast_px!r}"
+            )
         if self.locality_sigma_px is not None and self.locality_sigma_px <= 0:
             raise InputError(
                 f"MRCConfig.locality_sigma_px: expected None or > 0 pixels, got "

@@ -45,7 +45,7 @@ from mrc.engine.tracking import (
     track_live,
 )
 from mrc.engine.warp import MaskMapper
-from mrc.engine.window import IntensityWindow
+from mrc.engine.window import IntensityWindow, local_contrast
 from mrc.errors import ModelError
 
 __all__ = [
@@ -415,12 +415,18 @@ class Compensator(LiveCornerTracking):
         t0 = time.perf_counter()
         corners = detect_corners(inputs.reference8, inputs.mask, config, fov_mask=inputs.fov_mask)
         tracker = ReferenceTracker(inputs.reference8, config)
-        flows, tracked = track_contrasted(
-            tracker,
-            inputs.frames8,
-            inputs.reference,
-            np.concatenate([corners.vascular, corners.nonvascular]),
-        )
+        if config.vascular_track_contrast_px is None:
+            flows, tracked = track_contrasted(
+                tracker,
+                inputs.frames8,
+                inputs.reference,
+                np.concatenate([corners.vascular, corners.nonvascular]),
+            )
+        else:
+            # Not in the paper (config.vascular_track_contrast_px): the vascular corners on
+            # local-contrast copies of the contrasted frames. LK tracks each point on its
+            # own, so the non-vascular tracks are those of the joint call.
+            flows, tracked = _track_split(tracker, inputs.frames8, inputs.reference, corners)
         if config.vascular_training_neighbours is not None:
             # Not in the paper (config.vascular_training_neighbours).
             nv = len(corners.vascular)
@@ -725,6 +731,22 @@ class Compensator(LiveCornerTracking):
             f"{self.config.fallback_ransac_px:g} px)"
         )
         return flow_v, np.ones_like(valid), note
+
+
+def _track_split(
+    tracker: ReferenceTracker, frames8: np.ndarray, reference: int, corners: CornerSet
+) -> tuple[np.ndarray, np.ndarray]:
+    """The training tracks (k, N_v + N_n, 2) with the vascular corners tracked on
+    :func:`~mrc.engine.window.local_contrast` copies of the contrasted frames (``tracker``,
+    on the reference, tracks the non-vascular ones)."""
+    config = tracker.config
+    sigma = float(config.vascular_track_contrast_px)
+    contrast8 = np.stack([local_contrast(f, sigma) for f in frames8])
+    fv, tv = track_contrasted(
+        ReferenceTracker(contrast8[reference], config), contrast8, reference, corners.vascular
+    )
+    fn, tn = track_contrasted(tracker, frames8, reference, corners.nonvascular)
+    return np.concatenate([fv, fn], axis=1), np.concatenate([tv, tn], axis=1)
 
 
 def _learn_model(

@@ -9,9 +9,49 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
-__all__ = ["IntensityWindow"]
+__all__ = ["IntensityWindow", "local_contrast"]
+
+# Grey-level variance (8-bit units squared) added under the local standard deviation, so
+# flat regions are not amplified into noise; and the output's mid grey and scale.
+_LOCAL_CONTRAST_FLOOR = 4.0
+_LOCAL_CONTRAST_MID = 128.0
+_LOCAL_CONTRAST_SCALE = 40.0
+
+
+def local_contrast(frame8: np.ndarray, sigma_px: float) -> np.ndarray:
+    """A frame with its local mean removed and its local contrast equalised, uint8.
+
+    ``128 + 40 (I - G*I) / sqrt(G*(I - G*I)^2 + 4)``, ``G`` a Gaussian of ``sigma_px``,
+    clipped to [0, 255] and truncated. The vessel's edges then look alike in the
+    contrasted frames while the contrast fills and washes out, which brightness-constant
+    Lucas-Kanade needs (``MRCConfig.vascular_track_contrast_px``, docs/ENGINE.md).
+
+    Parameters
+    ----------
+    frame8 : ndarray, shape (H, W), uint8
+    sigma_px : float
+        Scale of the local mean and contrast, pixels (> 0).
+
+    Returns
+    -------
+    ndarray, shape (H, W), uint8
+
+    Examples
+    --------
+    >>> f = np.full((32, 32), 90, np.uint8); f[:, 16:] = 150
+    >>> g = local_contrast(f, 4.0)            # an edge: dark side, bright side
+    >>> int(g[0, 15]), int(g[0, 16])
+    (65, 190)
+    """
+    f = np.asarray(frame8, np.float32)
+    mean = cv2.GaussianBlur(f, (0, 0), float(sigma_px))
+    d = f - mean
+    sd = np.sqrt(cv2.GaussianBlur(d * d, (0, 0), float(sigma_px)) + _LOCAL_CONTRAST_FLOOR)
+    out = _LOCAL_CONTRAST_MID + _LOCAL_CONTRAST_SCALE * d / sd
+    return np.clip(out, 0, 255).astype(np.uint8)
 
 
 @dataclass(frozen=True)
