@@ -2,12 +2,14 @@
 
 ``nonvascular_subspace_rank`` (:class:`mrc.engine.subspace.MotionSubspace`),
 ``vascular_prior_neighbours`` (:class:`mrc.engine.subspace.VascularNeighbours`),
-``vascular_training_neighbours`` (:func:`mrc.engine.subspace.clean_vascular_training`) and
+``vascular_training_neighbours`` (:func:`mrc.engine.subspace.clean_vascular_training`),
+``vascular_track_contrast_px`` (:func:`mrc.engine.window.local_contrast`) and
 ``model_through_origin`` (:func:`mrc.engine.model.fit_motion_model`).
 """
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import pytest
 
@@ -15,6 +17,8 @@ from mrc.config import MRCConfig
 from mrc.engine.compensator import Compensator
 from mrc.engine.model import fit_motion_model
 from mrc.engine.subspace import MotionSubspace, VascularNeighbours, clean_vascular_training
+from mrc.engine.tracking import ReferenceTracker, track_contrasted
+from mrc.engine.window import local_contrast
 from mrc.errors import InputError
 from mrc.phantom import make_phantom
 
@@ -31,6 +35,7 @@ def test_options_are_off_in_the_paper_preset_and_only_the_prior_in_robust() -> N
         assert cfg.model_through_origin is False
         assert cfg.nonvascular_subspace_rank is None
         assert cfg.vascular_training_neighbours is None
+        assert cfg.vascular_track_contrast_px is None
     assert MRCConfig.paper().vascular_prior_neighbours is None
     assert MRCConfig.robust().vascular_prior_neighbours == 16
 
@@ -49,6 +54,9 @@ def test_options_are_off_in_the_paper_preset_and_only_the_prior_in_robust() -> N
         ({"model_through_origin": 1}, r"model_through_origin: expected True or False"),
         ({"vascular_training_neighbours": 0}, r"vascular_training_neighbours: expected None"),
         ({"vascular_training_px": 0.0}, r"vascular_training_px: expected a number > 0"),
+        ({"vascular_track_contrast_px": 0.0}, r"vascular_track_contrast_px: expected None"),
+        ({"vascular_track_contrast_px": True}, r"vascular_track_contrast_px"),
+        ({"vascular_track_contrast_px": float("inf")}, r"vascular_track_contrast_px"),
     ],
 )
 def test_bad_values_are_refused(changes: dict, match: str) -> None:
@@ -129,6 +137,37 @@ def test_training_prior_reaches_the_model(ph) -> None:
     assert not np.array_equal(b.model.slope, a.model.slope)
 
 
+def test_local_contrast_is_blind_to_brightness_and_contrast() -> None:
+    rng = np.random.default_rng(1)
+    tex = cv2.GaussianBlur(rng.normal(0, 1, (64, 64)).astype(np.float32), (0, 0), 2.0)
+    tex = tex / tex.std()
+    dim = np.clip(100 + 8 * tex, 0, 255).astype(np.uint8)  # the vessel before the contrast
+    bright = np.clip(60 + 24 * tex, 0, 255).astype(np.uint8)  # darker and 3x the contrast
+    a, b = local_contrast(dim, 4.0), local_contrast(bright, 4.0)
+    assert a.dtype == np.uint8 and a.shape == dim.shape
+    inner = (slice(8, -8), slice(8, -8))
+    assert np.abs(a[inner].astype(int) - b[inner]).mean() < 3.0
+    assert np.abs(dim[inner].astype(int) - bright[inner]).mean() > 20.0
+
+
+def test_contrast_tracking_reaches_the_vascular_training_tracks_only(ph) -> None:
+    base = MRCConfig.robust()
+    a = Compensator.fit(ph.frames[:10], ph.reference, ph.reference_mask, base)
+    cfg = base.replace(vascular_track_contrast_px=4.0)
+    b = Compensator.fit(ph.frames[:10], ph.reference, ph.reference_mask, cfg)
+    np.testing.assert_array_equal(b.training.nonvascular_flows, a.training.nonvascular_flows)
+    np.testing.assert_array_equal(b.training.nonvascular_tracked, a.training.nonvascular_tracked)
+    frames8 = b.window.apply(ph.frames[:10])
+    contrast8 = np.stack([local_contrast(f, 4.0) for f in frames8])
+    want, ok = track_contrasted(
+        ReferenceTracker(contrast8[ph.reference], cfg), contrast8, ph.reference,
+        b.vascular_corners,
+    )
+    np.testing.assert_array_equal(b.training.vascular_flows, want)
+    np.testing.assert_array_equal(b.training.vascular_tracked, ok)
+    assert not np.array_equal(b.training.vascular_flows, a.training.vascular_flows)
+
+
 def test_model_through_origin_has_no_intercept() -> None:
     d_n = np.linspace(0.0, 4.0, 6)[:, None, None] * np.ones((1, 1, 2))
     d_v = 2.0 * d_n + 0.5
@@ -147,6 +186,7 @@ def test_model_through_origin_has_no_intercept() -> None:
         {"vascular_prior_neighbours": 8},
         {"model_through_origin": True},
         {"vascular_training_neighbours": 9},
+        {"vascular_track_contrast_px": 4.0},
     ],
 )
 def test_each_option_runs_end_to_end(ph, changes) -> None:
