@@ -333,16 +333,7 @@ class MRCConfig:
             raise InputError(f"MRCConfig.rho_th: expected -1 <= rho_th < 1, got {self.rho_th!r}")
         if self.gof_sigma <= 0:
             raise InputError(f"MRCConfig.gof_sigma: expected > 0, got {self.gof_sigma!r}")
-        contrast_px = self.vascular_track_contrast_px
-        if contrast_px is not None and (
-            isinstance(contrast_px, bool)
-            or not isinstance(contrast_px, (int, float))
-            or not 0 < contrast_px < float("inf")
-        ):
-            raise InputError(
-                f"MRCConfig.vascular_track_contrast_px: expected None or a finite number > 0 "
-                f"pixels, got {contrast_px!r}"
-            )
+        self._check_optional_above("vascular_track_contrast_px", 0.0)
         if self.locality_sigma_px is not None and self.locality_sigma_px <= 0:
             raise InputError(
                 f"MRCConfig.locality_sigma_px: expected None or > 0 pixels, got "
@@ -411,15 +402,7 @@ class MRCConfig:
                 f"MRCConfig.pair_model_prior: expected 'lines' or 'identity', got "
                 f"{self.pair_model_prior!r}"
             )
-        beyond = self.max_beyond_range
-        if beyond is not None and (
-            isinstance(beyond, bool)
-            or not isinstance(beyond, (int, float))
-            or not 1.0 < beyond < float("inf")
-        ):
-            raise InputError(
-                f"MRCConfig.max_beyond_range: expected None or a finite number > 1, got {beyond!r}"
-            )
+        self._check_optional_above("max_beyond_range", 1.0)
         for name in (
             "fallback",
             "lk_warm_start",
@@ -446,6 +429,18 @@ class MRCConfig:
             raise InputError(f"MRCConfig.fallback_ransac_px: expected > 0 pixels, got {ransac!r}")
         if self.lk_win_size % 2 == 0:
             raise InputError(f"MRCConfig.lk_win_size: expected an odd size, got {self.lk_win_size}")
+
+    def _check_optional_above(self, name: str, low: float) -> None:
+        """Field ``name`` must be None or a finite number above ``low``."""
+        value = getattr(self, name)
+        if value is not None and (
+            isinstance(value, bool)
+            or not isinstance(value, (int, float))
+            or not low < value < float("inf")
+        ):
+            raise InputError(
+                f"MRCConfig.{name}: expected None or a finite number > {low:g}, got {value!r}"
+            )
 
     @classmethod
     def paper(cls) -> MRCConfig:
