@@ -191,7 +191,7 @@ class MRCConfig:
     vascular_prior_rel : float
         Relative tolerance of the prior, share of the median flow (>= 0).
     vascular_track_contrast_px : float or None
-        Not in the paper (None, both presets). The vascular corners are tracked through
+        Not in the paper (None; 4.0 in the robust preset). The vascular corners are tracked through
         the contrasted frames on local-contrast-normalised copies of them
         (:func:`mrc.engine.window.local_contrast` at this Gaussian scale, pixels, > 0),
         the non-vascular corners and the live frames as before: LK assumes constant
@@ -482,6 +482,12 @@ class MRCConfig:
         ``benchmarks/bench_worst_frames.py`` in ``docs/ENGINE.md``. The motion-subspace
         check (``nonvascular_subspace_rank``) is left out: a bulk shift of the patient is
         not in the contrasted frames' motion, and the check then drops the right tracks.
+        ``vascular_track_contrast_px=4.0``: the vascular corners are tracked through the
+        contrasted frames on local-contrast-normalised copies, so the contrast filling and
+        washing out of the vessel does not bend their training tracks (Lucas-Kanade assumes
+        constant brightness). On held-out phantoms it lowered the mean / 95th-percentile MD
+        from 0.153 / 0.337 to 0.142 / 0.311 mm (``benchmarks/bench_worst_frames.py``,
+        ``docs/ENGINE.md``, "Session 9").
         """
         return cls(
             fb_max_error=1.0,
@@ -491,6 +497,7 @@ class MRCConfig:
             lk_warm_from_reference=True,
             lk_live_warm_start=True,
             vascular_prior_neighbours=16,
+            vascular_track_contrast_px=4.0,
         )
 
     @classmethod

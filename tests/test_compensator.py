@@ -69,9 +69,12 @@ def test_prediction_fields_and_model_exposed(small_phantom):
 
 
 def test_gof_drops_an_injected_outlier(small_phantom):
+    """The paper's GOF, against the paper's model without it (same preset, GOF off)."""
     ph = small_phantom
     cf = list(ph.contrast_frames)
-    comp = Compensator.fit(ph.frames[cf], cf.index(ph.reference), ph.reference_mask)
+    comp = Compensator.fit(
+        ph.frames[cf], cf.index(ph.reference), ph.reference_mask, MRCConfig.paper()
+    )
     clean = comp.predict(ph.frames[-1])
     flow = clean.nonvascular_flow.copy()
     # the most-paired corner among those tracked in this frame (an untracked one is unused)

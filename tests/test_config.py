@@ -26,6 +26,7 @@ def test_robust_differs_only_by_named_options():
         "lk_warm_from_reference",
         "lk_live_warm_start",
         "vascular_prior_neighbours",
+        "vascular_track_contrast_px",
     }
     robust = MRCConfig.robust()
     assert (robust.locality_sigma_px, robust.lk_warm_max_level, robust.lk_warm_retry) == (

@@ -30,14 +30,15 @@ def ph():
     return make_phantom(seed=2, n_frames=22, n_contrast=10)
 
 
-def test_options_are_off_in_the_paper_preset_and_only_the_prior_in_robust() -> None:
+def test_options_are_off_in_the_paper_preset_and_two_in_robust() -> None:
     for cfg in (MRCConfig.paper(), MRCConfig.robust()):
         assert cfg.model_through_origin is False
         assert cfg.nonvascular_subspace_rank is None
         assert cfg.vascular_training_neighbours is None
-        assert cfg.vascular_track_contrast_px is None
     assert MRCConfig.paper().vascular_prior_neighbours is None
+    assert MRCConfig.paper().vascular_track_contrast_px is None
     assert MRCConfig.robust().vascular_prior_neighbours == 16
+    assert MRCConfig.robust().vascular_track_contrast_px == 4.0
 
 
 @pytest.mark.parametrize(
@@ -151,7 +152,7 @@ def test_local_contrast_is_blind_to_brightness_and_contrast() -> None:
 
 
 def test_contrast_tracking_reaches_the_vascular_training_tracks_only(ph) -> None:
-    base = MRCConfig.robust()
+    base = MRCConfig.robust().replace(vascular_track_contrast_px=None)
     a = Compensator.fit(ph.frames[:10], ph.reference, ph.reference_mask, base)
     cfg = base.replace(vascular_track_contrast_px=4.0)
     b = Compensator.fit(ph.frames[:10], ph.reference, ph.reference_mask, cfg)
@@ -190,7 +191,7 @@ def test_model_through_origin_has_no_intercept() -> None:
     ],
 )
 def test_each_option_runs_end_to_end(ph, changes) -> None:
-    base = MRCConfig.robust()
+    base = MRCConfig.robust().replace(vascular_track_contrast_px=None)
     a = Compensator.fit(ph.frames[:10], ph.reference, ph.reference_mask, base)
     b = Compensator.fit(ph.frames[:10], ph.reference, ph.reference_mask, base.replace(**changes))
     pa, pb = a.predict(ph.frames[18]), b.predict(ph.frames[18])
