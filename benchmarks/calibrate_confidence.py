@@ -63,6 +63,10 @@ PRESETS = ("paper", "robust")
 #: Calibration keys (:func:`mrc.confidence.calibration_key`): MRC per preset, the baselines.
 METHOD_KEYS = ("mrc/paper", "mrc/robust", "static", "wssd", "crd", "gpr", "dense")
 SEVERITIES = (1.0, 2.0)
+#: The training seeds also see severity 3: a method good enough to stay under 1 mm at
+#: severity 2 on the training seeds leaves the fit no failures to learn from
+#: (docs/CONFIDENCE.md, "Session 10"); the held-out scores stay at ``SEVERITIES``.
+TRAIN_SEVERITIES = (1.0, 2.0, 3.0)
 
 
 def _method_and_config(key: str) -> tuple[str, MRCConfig]:
@@ -79,8 +83,11 @@ def collect(
     n_contrast: int,
     methods: tuple[str, ...] = METHOD_KEYS,
     frame_step: int = 1,
+    severities: tuple[float, ...] = SEVERITIES,
 ) -> list[dict]:
     """Rows (one per live frame, variant and method) of one phantom case.
+
+    Every failure case of :data:`STRESS_KINDS` is run at each of ``severities``.
 
     ``frame_step`` keeps every so many live frames as rows. Every live frame is predicted,
     in order: with ``lk_live_warm_start`` (the robust preset) a frame's prediction starts
@@ -90,7 +97,7 @@ def collect(
     ph = make_phantom(seed=seed, realistic=realistic, n_frames=n_frames, n_contrast=n_contrast)
     live = [i for i in range(ph.frames.shape[0]) if i not in ph.contrast_frames]
     rows = []
-    variants = [("clean", 0.0)] + [(k, sev) for k in STRESS_KINDS for sev in SEVERITIES]
+    variants = [("clean", 0.0)] + [(k, sev) for k in STRESS_KINDS for sev in severities]
     for kind, severity in variants:
         if kind == "clean":
             frames, masks = ph.frames, ph.true_masks
@@ -252,6 +259,8 @@ def calibrate(
     coef[0] = fit[0]
     coef[1 + np.array(used, int)] = fit[1:]
     steps = [r.get("frame_step", float("nan")) for r in train]
+    train_sev = sorted({float(r["severity"]) for r in train if r["kind"] != "clean"})
+    held_sev = sorted({float(r["severity"]) for r in held if r["kind"] != "clean"})
     step = int(np.nanmax(steps)) if np.isfinite(steps).any() else 1
     cal = Calibration(
         method=key,
@@ -273,7 +282,8 @@ def calibrate(
         f"{f' --frame-step {step}' if step > 1 else ''}; "
         f"method {key} (signals {', '.join(SIGNALS[j] for j in used)}); "
         "variants clean and "
-        f"{', '.join(STRESS_KINDS)} at severities {SEVERITIES}; {len(train)} training and "
+        f"{', '.join(STRESS_KINDS)} at severities {_sev(train_sev)} (training), "
+        f"{_sev(held_sev)} (held out); {len(train)} training and "
         f"{len(held)} held-out frames (held-out: other seeds); "
         f"{dt.datetime.now(dt.UTC):%Y-%m-%d}"
     )
@@ -297,17 +307,35 @@ def calibrate(
     return Calibration(cal.method, cal.intercept_px, cal.coefficients, heldout, source, top)
 
 
-#: The signals each calibration weighs (others get 0; the baselines: all they have). The
-#: robust calibration keeps the seven it was first fitted on; the paper preset's adds
-#: ``tissue_gap_px``, which lifts its held-out AUROC at severity 1 from 0.74 to 0.95
-#: (docs/CONFIDENCE.md).
+def _sev(values: list[float]) -> str:
+    return ", ".join(f"{v:g}" for v in values) or "none"
+
+
+#: The signals each calibration weighs (others get 0; the baselines: all they have). Both
+#: MRC presets weigh the seven original signals and ``tissue_gap_px``, which lifts the
+#: paper preset's held-out AUROC at severity 1 from 0.74 to 0.95 and, with the robust
+#: preset's contrast-blind vessel tracks, flags its frames over 1 mm (docs/CONFIDENCE.md).
 FIT_SIGNALS: dict[str, tuple[str, ...]] = {
     "mrc/paper": (*SIGNALS[:7], "tissue_gap_px"),
-    "mrc/robust": SIGNALS[:7],
+    "mrc/robust": (*SIGNALS[:7], "tissue_gap_px"),
     # An affine's quadratic-field residual is rounding noise (1e-7 px), not a signal.
     "wssd": tuple(s for s in SIGNALS if s != "field_residual_px"),
     "crd": tuple(s for s in SIGNALS if s != "field_residual_px"),
 }
+
+
+def _severities(text: str) -> tuple[float, ...]:
+    try:
+        values = tuple(float(t) for t in text.split(",") if t.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"--train-severities: expected comma-separated numbers (e.g. 1,2,3), got {text!r}"
+        ) from None
+    if not values or min(values) <= 0:
+        raise argparse.ArgumentTypeError(
+            f"--train-severities: expected at least one severity above 0, got {text!r}"
+        )
+    return values
 
 
 def _keys(text: str) -> tuple[str, ...]:
@@ -346,6 +374,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--frames", type=int, default=60)
     ap.add_argument("--contrast", type=int, default=14)
     ap.add_argument("--threshold-mm", type=float, default=1.0)
+    ap.add_argument(
+        "--train-severities",
+        type=_severities,
+        default=TRAIN_SEVERITIES,
+        help="failure-case severities of the training seeds (comma-separated; default "
+        f"{_sev(list(TRAIN_SEVERITIES))}; the held-out seeds run {_sev(list(SEVERITIES))})",
+    )
     ap.add_argument("--out", type=Path, required=True, help="confidence.json to write")
     ap.add_argument("--frames-csv", type=Path, help="per-frame signals and truth (CSV)")
     ap.add_argument(
@@ -409,7 +444,13 @@ def main(argv: list[str] | None = None) -> int:
         for realistic, text in ((False, syn), (True, real)):
             for s in seeds(text):
                 rows = collect(
-                    s, realistic, args.frames, args.contrast, args.methods, args.frame_step
+                    s,
+                    realistic,
+                    args.frames,
+                    args.contrast,
+                    args.methods,
+                    args.frame_step,
+                    args.train_severities if part == "train" else SEVERITIES,
                 )
                 for r in rows:
                     r["split"] = part
