@@ -113,7 +113,8 @@ VARIANTS: dict[str, Variant] = {
             "mrc",
             "robust",
             description="MRC + forward-backward check + locality weighting + warm-started "
-            "training tracks (ours, not in the paper)",
+            "and contrast-blind training tracks + live warm start + neighbour prior "
+            "(the robust preset; ours, not in the paper)",
         ),
         Variant(
             "mrc-nogof",
