@@ -4,14 +4,17 @@ Run on demand (not part of the tests)::
 
     .venv/bin/python benchmarks/bench_default_preset.py \\
         --background ../shared/data/xa-rca-fodicom/HasFragmentSequence.dcm \\
-        --background-frames 0-12 [--seeds 0-2] [--frames 60] [--json out.json]
+        --background-frames 0-12 [--seeds 0-2] [--frames 60] [--json out.json] \
+        [--variants robust+vascular_track_contrast_px=None,robust+locality_sigma_px=20.0]
 
 For each seed, one phantom of the built-in generator (synthetic texture) and, with
 ``--background``, one built on the real run's frames without contrast (real texture, noise
 and collimator; docs/PHANTOM-REALISM.md). Each is run with MRC's ``paper`` and ``robust``
 presets and the static roadmap through the one run loop (:class:`mrc.run.RunLoop`), and
 scored against the phantom's truth on the live frames: mean, 95th percentile and maximum
-MD (mm) and mean R. The mean over the cases of each kind is printed last.
+MD (mm) and mean R. ``--variants`` adds MRC rows with other configurations, written as in
+``bench_worst_frames.py`` (a preset, then ``+field=value`` changes), side by side on the
+same phantoms. The mean over the cases of each kind is printed last.
 """
 
 from __future__ import annotations
@@ -21,6 +24,7 @@ import json
 from pathlib import Path
 
 import numpy as np
+from bench_worst_frames import _variant
 
 from mrc.config import MRCConfig
 from mrc.metrics import score_frame
@@ -50,9 +54,9 @@ def _phantoms(args) -> list[tuple[str, object]]:
     return out
 
 
-def _score(ph, method: str, preset: str) -> dict[str, float]:
+def _score(ph, method: str, config: MRCConfig) -> dict[str, float]:
     loop = RunLoop(ph.frames, reference=ph.reference, contrast_frames=ph.contrast_frames,
-                   mask=ph.reference_mask, methods=[method], config=MRCConfig.preset(preset),
+                   mask=ph.reference_mask, methods=[method], config=config,
                    fov_mask=ph.fov_mask, pixel_spacing_mm=ph.pixel_spacing_mm, confidence=None)
     list(loop.fit())
     list(loop.predict())
@@ -77,24 +81,30 @@ def main() -> None:
     p.add_argument("--background", default=None)
     p.add_argument("--background-frames", default="0-12")
     p.add_argument("--json", default=None)
+    p.add_argument("--variants", default="",
+                   help="more MRC rows, comma-separated: preset+field=value+... "
+                        "(e.g. robust+vascular_track_contrast_px=None)")
     args = p.parse_args()
+    runs = [(m, f"mrc/{preset}" if m == "mrc" else m, MRCConfig.preset(preset))
+            for m, preset in _RUNS]
+    runs += [("mrc", f"mrc/{v}", _variant(v)) for v in args.variants.split(",") if v]
     a, _, b = args.seeds.partition("-")
     args.seeds = list(range(int(a), int(b or a) + 1))
     rows = []
     for name, ph in _phantoms(args):
-        for method, preset in _RUNS:
-            row = {"case": name, "method": method if method != "mrc" else f"mrc/{preset}",
-                   **_score(ph, method, preset)}
+        for method, label, config in runs:
+            row = {"case": name, "method": label, **_score(ph, method, config)}
             rows.append(row)
-            print(f"{name:20s} {row['method']:11s} MD mean {row['md_mean']:.3f} "
+            print(f"{name:20s} {label:11s} MD mean {row['md_mean']:.3f} "
                   f"p95 {row['md_p95']:.3f} max {row['md_max']:.3f} mm, R {row['r_mean']:.3f}"
                   f", lost {row['lost']}", flush=True)
     print("\nmean over cases:")
     for kind in ("synthetic", "real-background"):
-        for label in ("mrc/paper", "mrc/robust", "static"):
+        for _, label, _ in runs:
             sel = [r for r in rows if r["case"].startswith(kind) and r["method"] == label]
-            if sel:
-                md, p95 = np.mean([r["md_mean"] for r in sel]), np.mean([r["md_p95"] for r in sel])
+            if not sel:  # no --background: no real-background cases
+                continue
+            md, p95 = np.mean([r["md_mean"] for r in sel]), np.mean([r["md_p95"] for r in sel])
             top, r_mean = max(r["md_max"] for r in sel), np.mean([r["r_mean"] for r in sel])
             print(f"  {kind:16s} {label:11s} MD mean {md:.3f} mm, p95 {p95:.3f}, max "
                   f"{top:.3f}, R {r_mean:.3f}")
