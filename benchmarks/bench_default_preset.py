@@ -4,7 +4,7 @@ Run on demand (not part of the tests)::
 
     .venv/bin/python benchmarks/bench_default_preset.py \\
         --background ../shared/data/xa-rca-fodicom/HasFragmentSequence.dcm \\
-        --background-frames 0-12 [--seeds 0-2] [--frames 60] [--json out.json] \
+        --background-frames 0-12 [--seeds 0-2] [--frames 60] [--json out.json] \\
         [--variants robust+vascular_track_contrast_px=None,robust+locality_sigma_px=20.0]
 
 For each seed, one phantom of the built-in generator (synthetic texture) and, with

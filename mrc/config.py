@@ -191,8 +191,8 @@ class MRCConfig:
     vascular_prior_rel : float
         Relative tolerance of the prior, share of the median flow (>= 0).
     vascular_track_contrast_px : float or None
-        Not in the paper (None; 4.0 in the robust preset). The vascular corners are tracked through
-        the contrasted frames on local-contrast-normalised copies of them
+        Not in the paper (None; 4.0 in the robust preset). The vascular corners are tracked
+        through the contrasted frames on local-contrast-normalised copies of them
         (:func:`mrc.engine.window.local_contrast` at this Gaussian scale, pixels, > 0),
         the non-vascular corners and the live frames as before: LK assumes constant
         brightness, and the vessels' grey levels change while the contrast fills.
