@@ -19,6 +19,7 @@ import numpy as np
 
 from mrc.confidence import SIGNAL_LABELS, ConfidenceAssessor, ConfidencePolicy, refresh_advice
 from mrc.config import MRCConfig
+from mrc.engine._blas import single_threaded_blas
 from mrc.engine.checks import check_pixel_spacing
 from mrc.engine.compensator import IntensityWindow, Prediction, check_stack
 from mrc.engine.model import FALLBACK_TIERS
@@ -90,7 +91,10 @@ def fit_method(
     reference, cf = validate_run_spec(frames.shape[0], reference, contrast_frames)
     window = IntensityWindow.from_frames(frames)
     stack = frames[list(cf)]
-    return cls.fit(stack, cf.index(reference), mask, config, fov_mask=fov_mask, window=window)
+    # Every method's learning keeps BLAS on one thread (mrc.engine._blas: an idle OpenBLAS
+    # worker would spin into the live frames).
+    with single_threaded_blas():
+        return cls.fit(stack, cf.index(reference), mask, config, fov_mask=fov_mask, window=window)
 
 
 @dataclass(frozen=True)

@@ -14,6 +14,7 @@ import cv2
 import numpy as np
 
 from mrc.config import MRCConfig
+from mrc.engine._blas import single_threaded_blas
 from mrc.engine.checks import (
     FitInputs,
     check_fit_inputs,
@@ -45,7 +46,7 @@ from mrc.engine.tracking import (
     track_live,
 )
 from mrc.engine.warp import MaskMapper
-from mrc.engine.window import IntensityWindow, local_contrast
+from mrc.engine.window import IntensityWindow, local_contrast_frames
 from mrc.errors import ModelError
 
 __all__ = [
@@ -411,6 +412,12 @@ class Compensator(LiveCornerTracking):
         .. [1] Yang et al., Sec. III-B and III-C, Algorithm 1.
         """
         inputs = check_fit_inputs(contrast_frames, reference, mask, config, fov_mask, window)
+        with single_threaded_blas():
+            return cls._fit(inputs)
+
+    @classmethod
+    def _fit(cls, inputs: FitInputs) -> Compensator:
+        """:meth:`fit` on checked inputs."""
         config = inputs.config
         t0 = time.perf_counter()
         corners = detect_corners(inputs.reference8, inputs.mask, config, fov_mask=inputs.fov_mask)
@@ -740,8 +747,7 @@ def _track_split(
     :func:`~mrc.engine.window.local_contrast` copies of the contrasted frames (``tracker``,
     on the reference, tracks the non-vascular ones)."""
     config = tracker.config
-    sigma = float(config.vascular_track_contrast_px)
-    contrast8 = np.stack([local_contrast(f, sigma) for f in frames8])
+    contrast8 = local_contrast_frames(frames8, float(config.vascular_track_contrast_px))
     fv, tv = track_contrasted(
         ReferenceTracker(contrast8[reference], config), contrast8, reference, corners.vascular
     )

@@ -7,12 +7,13 @@ frame gets the same 8-bit image wherever it is converted.
 
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
-__all__ = ["IntensityWindow", "local_contrast"]
+__all__ = ["IntensityWindow", "local_contrast", "local_contrast_frames"]
 
 # Grey-level variance (8-bit units squared) added under the local standard deviation, so
 # flat regions are not amplified into noise; and the output's mid grey and scale.
@@ -28,6 +29,7 @@ def local_contrast(frame8: np.ndarray, sigma_px: float) -> np.ndarray:
     clipped to [0, 255] and truncated. The vessel's edges then look alike in the
     contrasted frames while the contrast fills and washes out, which brightness-constant
     Lucas-Kanade needs (``MRCConfig.vascular_track_contrast_px``, docs/ENGINE.md).
+    :func:`local_contrast_frames` does the same to a stack, on several threads.
 
     Parameters
     ----------
@@ -46,12 +48,86 @@ def local_contrast(frame8: np.ndarray, sigma_px: float) -> np.ndarray:
     >>> int(g[0, 15]), int(g[0, 16])
     (65, 190)
     """
-    f = np.asarray(frame8, np.float32)
-    mean = cv2.GaussianBlur(f, (0, 0), float(sigma_px))
-    d = f - mean
-    sd = np.sqrt(cv2.GaussianBlur(d * d, (0, 0), float(sigma_px)) + _LOCAL_CONTRAST_FLOOR)
-    out = _LOCAL_CONTRAST_MID + _LOCAL_CONTRAST_SCALE * d / sd
-    return np.clip(out, 0, 255).astype(np.uint8)
+    frame8 = np.asarray(frame8)
+    out = np.empty(frame8.shape, np.uint8)
+    _local_contrast_into(frame8, float(sigma_px), out, _scratch(frame8.shape))
+    return out
+
+
+def local_contrast_frames(
+    frames8: np.ndarray, sigma_px: float, *, workers: int | None = None
+) -> np.ndarray:
+    """:func:`local_contrast` of every frame of a stack, bit for bit, on several threads.
+
+    OpenCV runs a float Gaussian blur on one core, so the frames are split between
+    ``workers`` threads (OpenCV and NumPy release the GIL), each with its own scratch
+    buffers, reused from frame to frame.
+
+    Parameters
+    ----------
+    frames8 : ndarray, shape (k, H, W), uint8
+    sigma_px : float
+        Scale of the local mean and contrast, pixels (> 0).
+    workers : int, optional
+        Threads; by default ``cv2.getNumThreads()`` (1 where a batch worker limits
+        OpenCV to one thread), never more than ``k``.
+
+    Returns
+    -------
+    ndarray, shape (k, H, W), uint8
+
+    Examples
+    --------
+    >>> f = np.full((2, 32, 32), 90, np.uint8); f[:, :, 16:] = 150
+    >>> bool((local_contrast_frames(f, 4.0) == local_contrast(f[0], 4.0)).all())
+    True
+    """
+    frames8 = np.asarray(frames8)
+    k = frames8.shape[0]
+    out = np.empty(frames8.shape, np.uint8)
+    n = max(1, min(k, cv2.getNumThreads() if workers is None else int(workers)))
+    sigma = float(sigma_px)
+
+    def run(chunk: range) -> None:
+        scratch = _scratch(frames8.shape[1:])
+        for m in chunk:
+            _local_contrast_into(frames8[m], sigma, out[m], scratch)
+
+    chunks = [range(i, k, n) for i in range(n)]
+    if n == 1:
+        run(chunks[0])
+        return out
+    with ThreadPoolExecutor(max_workers=n, thread_name_prefix="mrc-local-contrast") as pool:
+        for done in [pool.submit(run, chunk) for chunk in chunks]:
+            done.result()
+    return out
+
+
+def _scratch(shape: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Three float32 buffers of ``shape`` for :func:`_local_contrast_into`."""
+    return tuple(np.empty(shape, np.float32) for _ in range(3))
+
+
+def _local_contrast_into(
+    frame8: np.ndarray,
+    sigma_px: float,
+    out: np.ndarray,
+    scratch: tuple[np.ndarray, np.ndarray, np.ndarray],
+) -> None:
+    """:func:`local_contrast` of ``frame8`` written to ``out`` (uint8, same shape)."""
+    f, blur, d = scratch
+    np.copyto(f, frame8, casting="unsafe")
+    cv2.GaussianBlur(f, (0, 0), sigma_px, dst=blur)
+    np.subtract(f, blur, out=d)
+    np.multiply(d, d, out=f)
+    cv2.GaussianBlur(f, (0, 0), sigma_px, dst=blur)
+    np.add(blur, np.float32(_LOCAL_CONTRAST_FLOOR), out=blur)
+    np.sqrt(blur, out=blur)  # the local standard deviation
+    np.multiply(d, np.float32(_LOCAL_CONTRAST_SCALE), out=d)
+    np.divide(d, blur, out=d)
+    np.add(d, np.float32(_LOCAL_CONTRAST_MID), out=d)
+    np.clip(d, 0, 255, out=d)
+    np.copyto(out, d, casting="unsafe")  # truncates, as astype(np.uint8)
 
 
 @dataclass(frozen=True)
