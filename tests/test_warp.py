@@ -102,17 +102,64 @@ def test_contour_mapping_keeps_holes_and_thin_lines_exactly(shift):
     assert (out == expected).all()
 
 
-def test_contour_mapping_sub_pixel_shift_agrees_with_remap():
-    m = _tree()
+@pytest.mark.parametrize("shift", [(2.4, -1.6), (0.3, 0.3), (-0.2, 0.7), (5.9, 3.1)])
+def test_contour_mapping_of_a_sub_pixel_shift_is_the_remap_one(shift):
+    # A uniform field: both methods draw the same boundary, the level one half of the
+    # bilinear mask, so they differ only by OpenCV's 1/32 px sampling grid in the remap.
+    m = _tree() | _ring_line_blob()
     pts = np.array([[50.0, 70.0], [150.0, 120.0]])
-    flows = np.tile([2.4, -1.6], (2, 1))
+    flows = np.tile(shift, (2, 1))
     a = map_mask(m, pts, flows, method="remap")
     b = map_mask(m, pts, flows, method="contour")
-    assert (a & b).sum() / (a | b).sum() > 0.9
-    # both move the mask to the pixels nearest the sub-pixel shift
-    for out in (a, b):
-        shift = np.array(ndimage.center_of_mass(out)) - np.array(ndimage.center_of_mass(m))
-        np.testing.assert_allclose(shift[::-1], [2.4, -1.6], atol=0.5)
+    # Where they differ, the bilinear mask at the pixel's source is within 1/16 of one
+    # half: marching squares joins the level's crossings of a cell's edges by a straight
+    # chord, which the level's hyperbola in a corner cell leaves by at most that much.
+    rows, cols = np.nonzero(a != b)
+    at_source = ndimage.map_coordinates(
+        m.astype(float), [rows - shift[1], cols - shift[0]], order=1
+    )
+    assert np.all(np.abs(at_source - 0.5) <= 0.0625 + 1e-6)
+    assert rows.size <= 0.005 * m.sum()
+    # and it moves the mask by the sub-pixel shift (session 10's contour fill rounded the
+    # rows and left a (0.3, 0.3) shift in place)
+    moved = np.array(ndimage.center_of_mass(b)) - np.array(ndimage.center_of_mass(m))
+    np.testing.assert_allclose(moved[::-1], shift, atol=0.5)
+
+
+def test_contour_mapping_moves_the_mask_by_a_shift_under_half_a_pixel():
+    # Session 10's contour fill rounded the moved rows and left this mask in place; the
+    # boundary pixels of its oblique lines move, as in the remap.
+    m = _tree()
+    pts = np.array([[50.0, 70.0], [150.0, 120.0]])
+    flows = np.tile([0.3, 0.3], (2, 1))
+    moved = {}
+    for method in ("remap", "contour"):
+        out = map_mask(m, pts, flows, method=method)
+        moved[method] = np.array(ndimage.center_of_mass(out)) - np.array(ndimage.center_of_mass(m))
+    assert (moved["contour"] > 0.1).all()
+    np.testing.assert_allclose(moved["contour"], moved["remap"], atol=0.02)
+
+
+def test_contour_mapping_follows_a_smooth_field_as_remap_does():
+    m = _tree()
+    rng = np.random.default_rng(5)
+    pts = rng.uniform(10, 190, (80, 2))
+    flows = np.column_stack([2 + 0.03 * pts[:, 0], -1 + 0.04 * pts[:, 1]])
+    a = map_mask(m, pts, flows, method="remap")
+    b = map_mask(m, pts, flows, method="contour")
+    # the forward and the backward interpolation of the flows differ by hundredths of a
+    # pixel: a few boundary pixels, not a band
+    assert (a != b).sum() <= 0.02 * m.sum()
+
+
+def test_contour_mapping_of_a_mask_on_the_image_border():
+    m = np.zeros((40, 50), bool)
+    m[0:12, 0:9] = True  # touches the top and left edges
+    m[30:40, 45:50] = True  # the bottom-right corner
+    pts = np.array([[5.0, 5.0], [47.0, 35.0]])
+    for shift in [(0, 0), (2, 1), (-3, -2)]:
+        out = map_mask(m, pts, np.tile(np.asarray(shift, float), (2, 1)), method="contour")
+        assert (out == map_mask(m, pts, np.tile(np.asarray(shift, float), (2, 1)))).all()
 
 
 def test_contour_mapping_fills_the_union_where_two_parts_meet():

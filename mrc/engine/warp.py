@@ -16,6 +16,7 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+from skimage.measure import find_contours
 
 from mrc.config import MASK_MAPPINGS
 from mrc.engine.checks import check_image, check_points
@@ -185,10 +186,6 @@ def _finite(points: np.ndarray, flows: np.ndarray) -> tuple[np.ndarray, np.ndarr
     return pts[keep], fl[keep]
 
 
-# Sub-pixel bits of the contour vertices handed to cv2.fillPoly (1/16 px).
-_SHIFT = 4
-
-
 class MaskMapper:
     """Maps one reference vessel mask onto live frames; precomputes what never changes.
 
@@ -201,13 +198,15 @@ class MaskMapper:
     method : {"remap", "contour"}
         ``"remap"``: every pixel of the mask's bounding box (grown by the largest flow) is
         sampled backwards through the interpolated field, bilinearly, and thresholded at
-        one half. ``"contour"``: the boundary pixels of the mask (its outer and hole
-        contours, found once) are moved forwards through the field and the moved polygons
-        are filled at 1/16 pixel precision; its cost grows with the contour length, not
-        with the box's area, so a 1024x1024 frame costs less than twice a 512x512 one
-        (``benchmarks/bench_engine.py``). Both reproduce the mask exactly for an
-        integer shift; they differ by about a pixel's worth along the boundary otherwise
-        (``docs/ENGINE.md``, "Mask mapping").
+        one half. ``"contour"``: the boundary that sample draws, the level one half of
+        the bilinear mask (its outer and hole outlines by marching squares, found once),
+        is moved forwards through the interpolated field and filled at the pixel centres
+        (non-zero winding); its cost grows with the outline's length, not with the box's
+        area, so a 1024x1024 frame costs less than twice a 512x512 one
+        (``benchmarks/bench_engine.py``). Both reproduce the mask exactly for an integer
+        shift. Otherwise they differ only where the forward and the backward
+        interpolation of the flows disagree, a few hundredths of a pixel along the
+        boundary (``docs/ENGINE.md``, "Mask mapping").
 
     Convention
     ----------
@@ -233,7 +232,7 @@ class MaskMapper:
             else None
         )
         if method == "contour":
-            self._outlines = _Outlines.of(self._src)
+            self._outlines = _Outlines.of(self.mask)
 
     def __call__(self, points: np.ndarray, flows: np.ndarray) -> np.ndarray:
         """The mapped mask, (H, W) bool; all False when no flow is finite."""
@@ -274,63 +273,93 @@ class MaskMapper:
 
 @dataclass(frozen=True)
 class _Outlines:
-    """The boundary pixels of a mask as polygons: outer contours, then hole contours.
+    """The level one half of the bilinearly interpolated mask, as closed rings.
 
-    ``x`` and ``y`` are (1, M) float32 rows of every vertex (one row, as ``cv2.remap``
-    samples them in one call); ``splits`` are the offsets where each polygon after the
-    first starts, and the first ``n_outer`` polygons are the outer ones.
+    Marching squares (:func:`skimage.measure.find_contours`) on the mask padded by one
+    background pixel, so every ring closes; ``x``, ``y`` are (1, M) float32 rows of every
+    vertex (one row, as ``cv2.remap`` samples them in one call) and ``nxt`` the index of
+    each vertex's successor along its ring. Outer rings and the rings of holes wind in
+    opposite senses, so the non-zero winding rule fills the mask and leaves its holes.
     """
 
     x: np.ndarray
     y: np.ndarray
-    splits: np.ndarray
-    n_outer: int
+    nxt: np.ndarray
     shape: tuple[int, int]
 
     @classmethod
-    def of(cls, mask8: np.ndarray) -> _Outlines:
-        shape = (int(mask8.shape[0]), int(mask8.shape[1]))
-        contours, hierarchy = cv2.findContours(mask8, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_NONE)
-        if not contours:
+    def of(cls, mask: np.ndarray) -> _Outlines:
+        shape = (int(mask.shape[0]), int(mask.shape[1]))
+        rings = find_contours(
+            np.pad(mask, 1).astype(np.float32),
+            0.5,
+            fully_connected="high",
+            positive_orientation="high",
+        )
+        # Each ring repeats its first vertex at the end: drop it, and link the last to the
+        # first instead. The padding shifted every vertex by one pixel.
+        rings = [r[:-1] - 1.0 for r in rings if len(r) > 2]
+        if not rings:
             empty = np.zeros((1, 0), np.float32)
-            return cls(empty, empty.copy(), np.zeros(0, np.int64), 0, shape)
-        # RETR_CCOMP: a contour without a parent is an outer boundary, one with a parent
-        # the boundary of a hole (traced along the mask pixels around it).
-        parents = hierarchy[0, :, 3]
-        outers = [c.reshape(-1, 2) for c, p in zip(contours, parents, strict=True) if p < 0]
-        holes = [c.reshape(-1, 2) for c, p in zip(contours, parents, strict=True) if p >= 0]
-        xy = np.concatenate(outers + holes).astype(np.float32)
+            return cls(empty, empty.copy(), np.zeros(0, np.int64), shape)
+        rc = np.concatenate(rings).astype(np.float32)
+        lengths = np.array([len(r) for r in rings])
+        starts = np.cumsum(lengths) - lengths
+        nxt = np.arange(len(rc)) + 1
+        nxt[starts + lengths - 1] = starts
         return cls(
-            x=np.ascontiguousarray(xy[None, :, 0]),
-            y=np.ascontiguousarray(xy[None, :, 1]),
-            splits=np.cumsum([len(c) for c in outers + holes])[:-1],
-            n_outer=len(outers),
+            x=np.ascontiguousarray(rc[None, :, 1]),
+            y=np.ascontiguousarray(rc[None, :, 0]),
+            nxt=nxt,
             shape=shape,
         )
 
     def fill(self, forward: SparseField) -> np.ndarray:
-        """The polygons moved by ``forward`` (reference -> frame) and filled, (H, W) bool."""
+        """The rings moved by ``forward`` (reference -> frame) and filled, (H, W) bool.
+
+        A pixel is in when its centre is inside (or on) the moved rings: the scan lines
+        are the rows of pixel centres, each ring edge crosses the rows in
+        ``[min(y0, y1), max(y0, y1))``, and a row is filled from ``ceil`` of a crossing
+        to ``floor`` of the next wherever the winding number between them is not zero.
+        """
+        h, w = self.shape
+        if self.nxt.size == 0:
+            return np.zeros((h, w), bool)
         dx, dy = forward.sample(self.x, self.y)
-        scale = np.float32(1 << _SHIFT)
-        moved = np.empty((self.x.shape[1], 2), np.int32)
-        np.rint((self.x[0] + dx[0]) * scale, out=moved[:, 0], casting="unsafe")
-        np.rint((self.y[0] + dy[0]) * scale, out=moved[:, 1], casting="unsafe")
-        polygons = np.split(moved, self.splits)
-        outers, holes = polygons[: self.n_outer], polygons[self.n_outer :]
-        out = np.zeros(self.shape, np.uint8)
-        # One call per outer polygon: fillPoly fills a list by the even-odd rule, so two
-        # polygons that the field pushed into each other would cancel where they overlap.
-        for polygon in outers:
-            cv2.fillPoly(out, [polygon], 1, lineType=cv2.LINE_8, shift=_SHIFT)
-        if holes:
-            # A hole's contour runs along the mask pixels around it: clear what its polygon
-            # covers, then draw that boundary back.
-            hole = np.zeros(self.shape, np.uint8)
-            for polygon in holes:
-                cv2.fillPoly(hole, [polygon], 1, lineType=cv2.LINE_8, shift=_SHIFT)
-            cv2.polylines(hole, holes, True, 0, lineType=cv2.LINE_8, shift=_SHIFT)
-            out[hole.view(bool)] = 0
-        return out.view(bool)
+        x = self.x[0] + dx[0].astype(np.float64)
+        y = self.y[0] + dy[0].astype(np.float64)
+        x1, y1 = x[self.nxt], y[self.nxt]
+        # The rows each edge crosses, clipped to the image: a row is kept or dropped with
+        # all its crossings, so every kept row's winding numbers still add up to zero.
+        k0 = np.clip(np.ceil(np.minimum(y, y1)), 0, h).astype(np.int64)
+        k1 = np.clip(np.ceil(np.maximum(y, y1)), 0, h).astype(np.int64)
+        n = k1 - k0
+        edges = np.flatnonzero(n > 0)
+        out = np.zeros(h * w, bool)
+        if edges.size == 0:
+            return out.reshape(h, w)
+        n = n[edges]
+        ends = np.cumsum(n)
+        e = np.repeat(edges, n)
+        row = np.repeat(k0[edges] - (ends - n), n) + np.arange(ends[-1])
+        xa, ya = x[e], y[e]
+        cross = xa + (row - ya) * ((x1[e] - xa) / (y1[e] - ya))
+        sense = np.where(y1[e] > ya, 1, -1)
+        # Crossings by row, then by x (the rows are integers below h, so the key is exact
+        # to far below a pixel); the running winding number is zero at each row's end.
+        order = np.argsort(row * (4.0 * w + 8.0) + cross)
+        row, cross = row[order], cross[order]
+        inside = np.flatnonzero(np.cumsum(sense[order])[:-1] != 0)
+        first = np.maximum(np.ceil(cross[inside]), 0).astype(np.int64)
+        last = np.minimum(np.floor(cross[inside + 1]), w - 1).astype(np.int64)
+        length = last - first + 1
+        keep = length > 0
+        first, length, span_row = first[keep], length[keep], row[inside][keep]
+        if length.size:
+            ends = np.cumsum(length)
+            start = span_row * w + first - (ends - length)
+            out[np.repeat(start, length) + np.arange(ends[-1])] = True
+        return out.reshape(h, w)
 
 
 def map_mask(
