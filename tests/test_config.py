@@ -27,6 +27,7 @@ def test_robust_differs_only_by_named_options():
         "lk_live_warm_start",
         "vascular_prior_neighbours",
         "vascular_track_contrast_px",
+        "mask_mapping",
     }
     robust = MRCConfig.robust()
     assert (robust.locality_sigma_px, robust.lk_warm_max_level, robust.lk_warm_retry) == (
@@ -34,7 +35,7 @@ def test_robust_differs_only_by_named_options():
         0,
         True,
     )
-    assert robust.mask_mapping == "remap"
+    assert (robust.mask_mapping, MRCConfig.paper().mask_mapping) == ("contour", "remap")
 
 
 @pytest.mark.parametrize(
