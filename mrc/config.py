@@ -213,11 +213,9 @@ class MRCConfig:
         How the reference mask is mapped through that displacement
         (:class:`~mrc.engine.warp.MaskMapper`). ``"remap"`` (as before this field
         existed): every pixel near the mask is sampled backwards and thresholded.
-        ``"contour"``: the boundary that sample draws (the level one half of the bilinear
-        mask) is moved forwards and filled at the pixel centres; its cost grows with the
-        boundary's length rather than the area, and it differs from ``"remap"`` by a few
-        hundredths of a pixel along the boundary (measured in ``docs/ENGINE.md``, "Mask
-        mapping"). The paper does not say how its mapping M is computed.
+        ``"contour"``: the mask's boundary is moved forwards and filled; its cost grows
+        with the boundary's length rather than the area (measured in ``docs/ENGINE.md``,
+        "Mask mapping"). The paper does not say how its mapping M is computed.
     fallback : bool
         Not in the paper. Degrade instead of giving up (see the module docstring, "Faithful
         first"): only where the paper's method would give no roadmap (a ModelError at
@@ -489,10 +487,7 @@ class MRCConfig:
         washing out of the vessel does not bend their training tracks (Lucas-Kanade assumes
         constant brightness). On held-out phantoms it lowered the mean / 95th-percentile MD
         from 0.153 / 0.337 to 0.142 / 0.311 mm (``benchmarks/bench_worst_frames.py``,
-        ``docs/ENGINE.md``, "Session 9"). ``mask_mapping="contour"``: the mask's
-        sub-pixel boundary is moved and filled instead of every pixel of its box sampled,
-        so a 1024x1024 frame maps in 1.7x the 512x512 time instead of 2.1-2.3x, and the
-        held-out mean MD is 0.141 instead of 0.142 mm (``docs/ENGINE.md``, "Session 11").
+        ``docs/ENGINE.md``, "Session 9").
         """
         return cls(
             fb_max_error=1.0,
@@ -503,7 +498,6 @@ class MRCConfig:
             lk_live_warm_start=True,
             vascular_prior_neighbours=16,
             vascular_track_contrast_px=4.0,
-            mask_mapping="contour",
         )
 
     @classmethod

@@ -27,7 +27,6 @@ def test_robust_differs_only_by_named_options():
         "lk_live_warm_start",
         "vascular_prior_neighbours",
         "vascular_track_contrast_px",
-        "mask_mapping",
     }
     robust = MRCConfig.robust()
     assert (robust.locality_sigma_px, robust.lk_warm_max_level, robust.lk_warm_retry) == (
@@ -35,7 +34,7 @@ def test_robust_differs_only_by_named_options():
         0,
         True,
     )
-    assert (robust.mask_mapping, MRCConfig.paper().mask_mapping) == ("contour", "remap")
+    assert robust.mask_mapping == "remap"
 
 
 @pytest.mark.parametrize(
