@@ -213,9 +213,13 @@ class MRCConfig:
         How the reference mask is mapped through that displacement
         (:class:`~mrc.engine.warp.MaskMapper`). ``"remap"`` (as before this field
         existed): every pixel near the mask is sampled backwards and thresholded.
-        ``"contour"``: the mask's boundary is moved forwards and filled; its cost grows
-        with the boundary's length rather than the area (measured in ``docs/ENGINE.md``,
-        "Mask mapping"). The paper does not say how its mapping M is computed.
+        ``"contour"``: the boundary that sample draws (the level one half of the bilinear
+        mask) is moved forwards and filled at the pixel centres; its cost grows with the
+        boundary's length rather than the area, and it differs from ``"remap"`` by a few
+        hundredths of a pixel along the boundary, but a single wild vascular flow
+        stretches the vessel under it where the remap's backward sample sends it off the
+        image (``docs/ENGINE.md``, "Session 11"). The paper does not say how its mapping
+        M is computed.
     fallback : bool
         Not in the paper. Degrade instead of giving up (see the module docstring, "Faithful
         first"): only where the paper's method would give no roadmap (a ModelError at
