@@ -190,6 +190,11 @@ class MRCConfig:
         Absolute tolerance of the prior, pixels (> 0).
     vascular_prior_rel : float
         Relative tolerance of the prior, share of the median flow (>= 0).
+    vascular_prior_min_valid : int or None
+        The fewest predicted neighbours the prior compares a corner with (>= 2); None
+        (both presets): half of ``vascular_prior_neighbours``, at least 2. A corner at a
+        branch's end whose neighbourhood is mostly unpredicted otherwise keeps whatever its
+        few pairs predict (``docs/ENGINE.md``, "Session 11").
     vascular_track_contrast_px : float or None
         Not in the paper (None; 4.0 in the robust preset). The vascular corners are tracked
         through the contrasted frames on local-contrast-normalised copies of them
@@ -291,6 +296,7 @@ class MRCConfig:
     vascular_prior_neighbours: int | None = None
     vascular_prior_px: float = 2.0
     vascular_prior_rel: float = 0.1
+    vascular_prior_min_valid: int | None = None
     vascular_track_contrast_px: float | None = None
     vascular_training_neighbours: int | None = None
     vascular_training_px: float = 1.0
@@ -347,14 +353,15 @@ class MRCConfig:
             "nonvascular_subspace_rank",
             "vascular_prior_neighbours",
             "vascular_training_neighbours",
+            "vascular_prior_min_valid",
         ):
             value = getattr(self, name)
+            least = 2 if name == "vascular_prior_min_valid" else 1
             if value is not None and (
-                isinstance(value, bool) or not isinstance(value, int) or value < 1
+                isinstance(value, bool) or not isinstance(value, int) or value < least
             ):
-                raise InputError(
-                    f"MRCConfig.{name}: expected None or a positive int, got {value!r}"
-                )
+                what = "a positive int" if least == 1 else f"an int >= {least}"
+                raise InputError(f"MRCConfig.{name}: expected None or {what}, got {value!r}")
         for name, lo_ok in (
             ("nonvascular_subspace_px", False),
             ("nonvascular_subspace_rel", True),

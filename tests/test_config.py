@@ -59,6 +59,9 @@ def test_robust_differs_only_by_named_options():
         ({"fallback_rho_floor": float("nan")}, "fallback_rho_floor"),
         ({"fallback_max_pairs": 0}, "fallback_max_pairs"),
         ({"fallback_ransac_px": 0.0}, "fallback_ransac_px"),
+        ({"vascular_prior_min_valid": 1}, "vascular_prior_min_valid: expected None or an int >= 2"),
+        ({"vascular_prior_min_valid": True}, "vascular_prior_min_valid"),
+        ({"vascular_prior_min_valid": 2.5}, "vascular_prior_min_valid"),
     ],
 )
 def test_bad_values_are_rejected(changes, match):

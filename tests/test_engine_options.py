@@ -104,6 +104,22 @@ def test_vascular_prior_replaces_an_isolated_outlier_only() -> None:
     assert np.linalg.norm(out[12] - [2.0, 3.0]) < 1.0
 
 
+def test_vascular_prior_min_valid_reaches_a_corner_with_few_predicted_neighbours() -> None:
+    # The end of a branch: of its 8 nearest corners only 3 are predicted, and its own pairs
+    # predict a wild flow (docs/ENGINE.md, "Session 11", real-2).
+    pts = np.column_stack([np.arange(10.0) * 8, np.zeros(10)])
+    flow = np.tile([1.0, 13.0], (10, 1))
+    flow[9] = [0.5, 192.0]
+    valid = np.zeros(10, bool)
+    valid[[6, 7, 8, 9]] = True
+    default = VascularNeighbours.of(pts, k=8).apply(flow, valid)  # needs 4 of 8
+    np.testing.assert_array_equal(default, flow)
+    out = VascularNeighbours.of(pts, k=8, min_valid=3).apply(flow, valid)
+    np.testing.assert_array_equal(out[9], [1.0, 13.0])
+    np.testing.assert_array_equal(np.delete(out, 9, 0), np.delete(flow, 9, 0))
+    assert MRCConfig.robust().vascular_prior_min_valid in (None, 3)
+
+
 def test_training_prior_replaces_the_track_that_left_its_vessel_only() -> None:
     pts = np.column_stack([np.arange(12.0) * 4, np.zeros(12)])  # corners along one vessel
     t = np.linspace(0.0, 1.0, 6)[:, None, None]

@@ -344,6 +344,7 @@ class Compensator(LiveCornerTracking):
                 k=config.vascular_prior_neighbours,
                 px=config.vascular_prior_px,
                 rel=config.vascular_prior_rel,
+                min_valid=config.vascular_prior_min_valid,
             )
         )
 

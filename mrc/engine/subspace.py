@@ -158,6 +158,9 @@ class VascularNeighbours:
         The ``k`` nearest other vascular corners of each corner (reference positions).
     px, rel : float
         Tolerance.
+    min_valid : int or None
+        The fewest valid neighbours a corner is compared with; None: half of ``k``, at
+        least 2.
 
     Examples
     --------
@@ -172,21 +175,29 @@ class VascularNeighbours:
     neighbours: np.ndarray
     px: float = 2.0
     rel: float = 0.1
+    min_valid: int | None = None
 
     @classmethod
     def of(
-        cls, points: np.ndarray, *, k: int, px: float = 2.0, rel: float = 0.1
+        cls,
+        points: np.ndarray,
+        *,
+        k: int,
+        px: float = 2.0,
+        rel: float = 0.1,
+        min_valid: int | None = None,
     ) -> VascularNeighbours:
         """The ``k`` nearest neighbours of every reference corner ``(N_v, 2)``."""
         pts = np.asarray(points, np.float64)
         n = len(pts)
         k = min(int(k), max(n - 1, 0))
+        least = None if min_valid is None else int(min_valid)
         if k == 0:
-            return cls(np.zeros((n, 0), np.int64), float(px), float(rel))
+            return cls(np.zeros((n, 0), np.int64), float(px), float(rel), least)
         d2 = ((pts[:, None, :] - pts[None, :, :]) ** 2).sum(axis=-1)
         np.fill_diagonal(d2, np.inf)
         nb = np.argpartition(d2, k - 1, axis=1)[:, :k]
-        return cls(nb.astype(np.int64), float(px), float(rel))
+        return cls(nb.astype(np.int64), float(px), float(rel), least)
 
     def apply(self, flow: np.ndarray, valid: np.ndarray) -> np.ndarray:
         """Flows ``(N_v, 2)`` with the outlying valid ones replaced (a new array)."""
@@ -195,7 +206,8 @@ class VascularNeighbours:
             return out
         nb = np.where(valid[:, None], out, np.nan)[self.neighbours]  # (N_v, k, 2)
         nb_ok = np.isfinite(nb).all(axis=-1)
-        enough = nb_ok.sum(axis=1) >= max(2, self.neighbours.shape[1] // 2)
+        least = max(2, self.neighbours.shape[1] // 2) if self.min_valid is None else self.min_valid
+        enough = nb_ok.sum(axis=1) >= least
         med = _nanmedian_rows(nb)
         with np.errstate(invalid="ignore"):
             dev = np.linalg.norm(out - med, axis=1)
