@@ -192,7 +192,8 @@ class MRCConfig:
         Relative tolerance of the prior, share of the median flow (>= 0).
     vascular_prior_min_valid : int or None
         The fewest predicted neighbours the prior compares a corner with (>= 2); None
-        (both presets): half of ``vascular_prior_neighbours``, at least 2. A corner at a
+        (the paper preset; 3 in the robust preset): half of ``vascular_prior_neighbours``,
+        at least 2. A corner at a
         branch's end whose neighbourhood is mostly unpredicted otherwise keeps whatever its
         few pairs predict (``docs/ENGINE.md``, "Session 11").
     vascular_track_contrast_px : float or None
@@ -221,10 +222,11 @@ class MRCConfig:
         ``"contour"``: the boundary that sample draws (the level one half of the bilinear
         mask) is moved forwards and filled at the pixel centres; its cost grows with the
         boundary's length rather than the area, and it differs from ``"remap"`` by a few
-        hundredths of a pixel along the boundary, but a single wild vascular flow
-        stretches the vessel under it where the remap's backward sample sends it off the
-        image (``docs/ENGINE.md``, "Session 11"). The paper does not say how its mapping
-        M is computed.
+        hundredths of a pixel along the boundary (the robust preset's). A single wild
+        vascular flow stretches the vessel under it where the remap's backward sample
+        sends it off the image (``docs/ENGINE.md``, "Session 11"), which the robust
+        preset's ``vascular_prior_min_valid`` prevents. The paper does not say how its
+        mapping M is computed.
     fallback : bool
         Not in the paper. Degrade instead of giving up (see the module docstring, "Faithful
         first"): only where the paper's method would give no roadmap (a ModelError at
@@ -498,7 +500,12 @@ class MRCConfig:
         washing out of the vessel does not bend their training tracks (Lucas-Kanade assumes
         constant brightness). On held-out phantoms it lowered the mean / 95th-percentile MD
         from 0.153 / 0.337 to 0.142 / 0.311 mm (``benchmarks/bench_worst_frames.py``,
-        ``docs/ENGINE.md``, "Session 9").
+        ``docs/ENGINE.md``, "Session 9"). ``vascular_prior_min_valid=3``: the prior also
+        reaches a corner with only 3 of its 16 neighbours predicted (a branch's end, whose
+        few pairs can predict a wild flow). ``mask_mapping="contour"``: the mask's sub-pixel
+        boundary is moved and filled instead of every pixel of its box sampled, so a
+        1024x1024 frame maps in 1.7x the 512x512 time instead of 2.1-2.3x, and the
+        held-out mean MD is 0.141 instead of 0.142 mm (``docs/ENGINE.md``, "Session 11").
         """
         return cls(
             fb_max_error=1.0,
@@ -509,6 +516,8 @@ class MRCConfig:
             lk_live_warm_start=True,
             vascular_prior_neighbours=16,
             vascular_track_contrast_px=4.0,
+            vascular_prior_min_valid=3,
+            mask_mapping="contour",
         )
 
     @classmethod

@@ -27,6 +27,8 @@ def test_robust_differs_only_by_named_options():
         "lk_live_warm_start",
         "vascular_prior_neighbours",
         "vascular_track_contrast_px",
+        "vascular_prior_min_valid",
+        "mask_mapping",
     }
     robust = MRCConfig.robust()
     assert (robust.locality_sigma_px, robust.lk_warm_max_level, robust.lk_warm_retry) == (
@@ -34,7 +36,11 @@ def test_robust_differs_only_by_named_options():
         0,
         True,
     )
-    assert robust.mask_mapping == "remap"
+    assert (robust.mask_mapping, MRCConfig.paper().mask_mapping) == ("contour", "remap")
+    assert (robust.vascular_prior_min_valid, MRCConfig.paper().vascular_prior_min_valid) == (
+        3,
+        None,
+    )
 
 
 @pytest.mark.parametrize(

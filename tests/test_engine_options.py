@@ -117,7 +117,7 @@ def test_vascular_prior_min_valid_reaches_a_corner_with_few_predicted_neighbours
     out = VascularNeighbours.of(pts, k=8, min_valid=3).apply(flow, valid)
     np.testing.assert_array_equal(out[9], [1.0, 13.0])
     np.testing.assert_array_equal(np.delete(out, 9, 0), np.delete(flow, 9, 0))
-    assert MRCConfig.robust().vascular_prior_min_valid in (None, 3)
+    assert MRCConfig.robust().vascular_prior_min_valid == 3
 
 
 def test_training_prior_replaces_the_track_that_left_its_vessel_only() -> None:
