@@ -178,3 +178,29 @@ def test_contour_mapping_fills_the_union_where_two_parts_meet():
 def test_unknown_mapping_is_an_input_error():
     with pytest.raises(InputError, match="MaskMapper method"):
         MaskMapper(_tree(), method="nearest")
+
+
+def test_contour_mapping_of_an_outline_longer_than_opencvs_remap_row():
+    # 65 536 one-pixel blobs: 262 144 outline vertices, more than the 32 767 columns
+    # cv2.remap takes in one row (session 8's contour mapping stopped with an OpenCV error).
+    m = np.zeros((1024, 1024), bool)
+    m[::4, ::4] = True
+    pts = np.array([[100.0, 100.0], [900.0, 900.0]])
+    flows = np.tile([3.0, -2.0], (2, 1))
+    out = MaskMapper(m, method="contour")(pts, flows)
+    assert (out == MaskMapper(m)(pts, flows)).all()
+    assert out.sum() == 255 * 256  # the blobs of row 0 leave the image
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_contour_outlines_close_and_fill_the_mask_itself(seed):
+    # Random masks with holes, saddles (diagonal neighbours) and pixels on the border:
+    # every outline vertex starts one segment and ends another, and the unmoved outlines
+    # fill exactly the mask.
+    from mrc.engine.warp import _Outlines
+
+    m = np.random.default_rng(seed).random((60, 70)) < 0.45
+    outlines = _Outlines.of(m)
+    np.testing.assert_array_equal(np.sort(outlines.nxt), np.arange(outlines.n))
+    pts = np.array([[10.0, 10.0], [50.0, 40.0]])
+    assert (MaskMapper(m, method="contour")(pts, np.zeros((2, 2))) == m).all()

@@ -16,7 +16,6 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
-from skimage.measure import find_contours
 
 from mrc.config import MASK_MAPPINGS
 from mrc.engine.checks import check_image, check_points
@@ -271,63 +270,123 @@ class MaskMapper:
         return out
 
 
+# Marching squares on a binary mask. A cell joins pixels (i, j), (i, j+1), (i+1, j+1) and
+# (i+1, j) of the mask; its case is TL*8 + TR*4 + BR*2 + BL*1. The level one half crosses
+# an edge whose two pixels differ, at its midpoint: T (0.5, 0), R (1, 0.5), B (0.5, 1),
+# L (0, 0.5) in the cell's (x, y). _CELL_SEGMENTS[case] lists the case's one or two
+# segments as (from edge, to edge), -1 where there is none, oriented so that the mask is on
+# the left of each (x right, y down): outer outlines and holes then wind in opposite senses.
+# The two saddles (5, 10) join the mask's pixels through the cell, as the bilinear sample
+# does (its value at the centre is one half, which the remap's threshold keeps).
+_EDGE_MIDPOINTS = np.array([[0.5, 0.0], [1.0, 0.5], [0.5, 1.0], [0.0, 0.5]])
+
+
+def _cell_segments() -> np.ndarray:
+    corners = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]])  # TL TR BR BL
+    table = np.full((16, 2, 2), -1, np.int64)
+    for case in range(16):
+        high = np.array([case & 8, case & 4, case & 2, case & 1], bool)
+        crossed = [e for e in range(4) if high[e] != high[(e + 1) % 4]]  # T R B L
+        if not crossed:
+            continue
+        # A point on the mask's side of the segments: the centre in a saddle, else the
+        # centroid of the mask's corners.
+        if case in (5, 10):
+            pairs, inside = ([(3, 0), (1, 2)] if case == 5 else [(0, 1), (2, 3)]), (0.5, 0.5)
+        else:
+            pairs, inside = [tuple(crossed)], corners[high].mean(axis=0)
+        for slot, (e0, e1) in enumerate(pairs):
+            d = _EDGE_MIDPOINTS[e1] - _EDGE_MIDPOINTS[e0]
+            w = np.asarray(inside) - _EDGE_MIDPOINTS[e0]
+            table[case, slot] = (e0, e1) if d[0] * w[1] - d[1] * w[0] > 0 else (e1, e0)
+    table.flags.writeable = False
+    return table
+
+
+_CELL_SEGMENTS = _cell_segments()
+
+# The most points in a row of the blocks handed to cv2.remap (it takes fewer than 32767
+# columns).
+_SAMPLE_COLUMNS = 32000
+
+
 @dataclass(frozen=True)
 class _Outlines:
-    """The level one half of the bilinearly interpolated mask, as closed rings.
+    """The level one half of the bilinearly interpolated mask, as oriented segments.
 
-    Marching squares (:func:`skimage.measure.find_contours`) on the mask padded by one
-    background pixel, so every ring closes; ``x``, ``y`` are (1, M) float32 rows of every
-    vertex (one row, as ``cv2.remap`` samples them in one call) and ``nxt`` the index of
-    each vertex's successor along its ring. Outer rings and the rings of holes wind in
-    opposite senses, so the non-zero winding rule fills the mask and leaves its holes.
+    Marching squares on the mask padded by one background pixel (so every outline closes),
+    vectorised, with the saddles joined as the bilinear sample joins them. ``x``, ``y`` are
+    the outlines' vertices in a float32 block of at most :data:`_SAMPLE_COLUMNS` columns
+    (padded by less than a row; ``cv2.remap`` samples it in one call), ``n`` how many there
+    are, and ``nxt`` each
+    vertex's successor: every edge midpoint on the level is where one cell's segment ends
+    and the next cell's begins, so the segments are the edges ``v -> nxt[v]``. The mask
+    lies left of every segment, so the non-zero winding rule fills the mask and leaves
+    its holes.
     """
 
     x: np.ndarray
     y: np.ndarray
+    n: int
     nxt: np.ndarray
     shape: tuple[int, int]
 
     @classmethod
     def of(cls, mask: np.ndarray) -> _Outlines:
         shape = (int(mask.shape[0]), int(mask.shape[1]))
-        rings = find_contours(
-            np.pad(mask, 1).astype(np.float32),
-            0.5,
-            fully_connected="high",
-            positive_orientation="high",
-        )
-        # Each ring repeats its first vertex at the end: drop it, and link the last to the
-        # first instead. The padding shifted every vertex by one pixel.
-        rings = [r[:-1] - 1.0 for r in rings if len(r) > 2]
-        if not rings:
+        rows, cols = np.nonzero(mask)
+        if rows.size == 0:
             empty = np.zeros((1, 0), np.float32)
-            return cls(empty, empty.copy(), np.zeros(0, np.int64), shape)
-        rc = np.concatenate(rings).astype(np.float32)
-        lengths = np.array([len(r) for r in rings])
-        starts = np.cumsum(lengths) - lengths
-        nxt = np.arange(len(rc)) + 1
-        nxt[starts + lengths - 1] = starts
-        return cls(
-            x=np.ascontiguousarray(rc[None, :, 1]),
-            y=np.ascontiguousarray(rc[None, :, 0]),
-            nxt=nxt,
-            shape=shape,
-        )
+            return cls(empty, empty.copy(), 0, np.zeros(0, np.int64), shape)
+        r0, c0 = int(rows.min()), int(cols.min())
+        # The mask's box, padded: p[i, j] is the mask's pixel (r0 - 1 + i, c0 - 1 + j).
+        p = np.pad(mask[r0 : int(rows.max()) + 1, c0 : int(cols.max()) + 1], 1).view(np.uint8)
+        case = (p[:-1, :-1] << 3) | (p[:-1, 1:] << 2) | (p[1:, 1:] << 1) | p[1:, :-1]
+        ci, cj = np.nonzero((case != 0) & (case != 15))
+        segs = _CELL_SEGMENTS[case[ci, cj]]  # (cells, 2, 2)
+        used = segs[:, :, 0] >= 0
+        cell = np.nonzero(used)[0]
+        e0, e1 = segs[used][:, 0], segs[used][:, 1]
+        # Each edge midpoint once: an id per edge of the padded grid (the horizontal edges,
+        # then the vertical ones), from the cell and the side.
+        nr, nc = case.shape
+        def edge_id(i: np.ndarray, j: np.ndarray, e: np.ndarray) -> np.ndarray:
+            horizontal = (i + (e == 2)) * nc + j
+            vertical = (nr + 1) * nc + i * (nc + 1) + j + (e == 1)
+            return np.where((e == 0) | (e == 2), horizontal, vertical)
+
+        i, j = ci[cell], cj[cell]
+        ids = np.concatenate([edge_id(i, j, e0), edge_id(i, j, e1)])
+        xs = np.concatenate([j + _EDGE_MIDPOINTS[e0, 0], j + _EDGE_MIDPOINTS[e1, 0]])
+        ys = np.concatenate([i + _EDGE_MIDPOINTS[e0, 1], i + _EDGE_MIDPOINTS[e1, 1]])
+        _, first, index = np.unique(ids, return_index=True, return_inverse=True)
+        n = len(first)
+        rows_ = -(-n // _SAMPLE_COLUMNS)
+        block = (rows_, -(-n // rows_))
+        bx = np.zeros(block[0] * block[1], np.float32)
+        by = np.zeros_like(bx)
+        bx[:n] = xs[first] + (c0 - 1)
+        by[:n] = ys[first] + (r0 - 1)
+        # Each vertex begins exactly one segment (n equals the number of segments).
+        m = len(cell)
+        nxt = np.empty(n, np.int64)
+        nxt[index[:m]] = index[m:]
+        return cls(x=bx.reshape(block), y=by.reshape(block), n=n, nxt=nxt, shape=shape)
 
     def fill(self, forward: SparseField) -> np.ndarray:
-        """The rings moved by ``forward`` (reference -> frame) and filled, (H, W) bool.
+        """The outlines moved by ``forward`` (reference -> frame) and filled, (H, W) bool.
 
-        A pixel is in when its centre is inside (or on) the moved rings: the scan lines
-        are the rows of pixel centres, each ring edge crosses the rows in
+        A pixel is in when its centre is inside (or on) the moved outlines: the scan lines
+        are the rows of pixel centres, each segment crosses the rows in
         ``[min(y0, y1), max(y0, y1))``, and a row is filled from ``ceil`` of a crossing
         to ``floor`` of the next wherever the winding number between them is not zero.
         """
         h, w = self.shape
-        if self.nxt.size == 0:
+        if self.n == 0:
             return np.zeros((h, w), bool)
         dx, dy = forward.sample(self.x, self.y)
-        x = self.x[0] + dx[0].astype(np.float64)
-        y = self.y[0] + dy[0].astype(np.float64)
+        x = self.x.ravel()[: self.n] + dx.ravel()[: self.n].astype(np.float64)
+        y = self.y.ravel()[: self.n] + dy.ravel()[: self.n].astype(np.float64)
         x1, y1 = x[self.nxt], y[self.nxt]
         # The rows each edge crosses, clipped to the image: a row is kept or dropped with
         # all its crossings, so every kept row's winding numbers still add up to zero.
