@@ -193,9 +193,8 @@ class MRCConfig:
     vascular_prior_min_valid : int or None
         The fewest predicted neighbours the prior compares a corner with (>= 2); None
         (the paper preset; 3 in the robust preset): half of ``vascular_prior_neighbours``,
-        at least 2. A corner at a
-        branch's end whose neighbourhood is mostly unpredicted otherwise keeps whatever its
-        few pairs predict (``docs/ENGINE.md``, "Session 11").
+        at least 2. A corner at a branch's end whose neighbourhood is mostly unpredicted
+        otherwise keeps whatever its few pairs predict (``docs/ENGINE.md``, "Session 11").
     vascular_track_contrast_px : float or None
         Not in the paper (None; 4.0 in the robust preset). The vascular corners are tracked
         through the contrasted frames on local-contrast-normalised copies of them

@@ -203,9 +203,10 @@ class MaskMapper:
         (non-zero winding); its cost grows with the outline's length, not with the box's
         area, so a 1024x1024 frame costs less than twice a 512x512 one
         (``benchmarks/bench_engine.py``). Both reproduce the mask exactly for an integer
-        shift. Otherwise they differ only where the forward and the backward
-        interpolation of the flows disagree, a few hundredths of a pixel along the
-        boundary (``docs/ENGINE.md``, "Mask mapping").
+        shift. Otherwise they differ where the forward and the backward interpolation of
+        the flows disagree and where marching squares' chords leave the bilinear level
+        (by at most 1/16 of the mask's value), a few hundredths of a pixel along the
+        boundary (``docs/ENGINE.md``, "Session 11").
 
     Convention
     ----------
@@ -274,8 +275,9 @@ class MaskMapper:
 # (i+1, j) of the mask; its case is TL*8 + TR*4 + BR*2 + BL*1. The level one half crosses
 # an edge whose two pixels differ, at its midpoint: T (0.5, 0), R (1, 0.5), B (0.5, 1),
 # L (0, 0.5) in the cell's (x, y). _CELL_SEGMENTS[case] lists the case's one or two
-# segments as (from edge, to edge), -1 where there is none, oriented so that the mask is on
-# the left of each (x right, y down): outer outlines and holes then wind in opposite senses.
+# segments as (from edge, to edge), -1 where there is none, all oriented with the mask on
+# the same side (the right, as the image is seen, x right and y down): outer outlines and
+# holes then wind in opposite senses.
 # The two saddles (5, 10) join the mask's pixels through the cell, as the bilinear sample
 # does (its value at the centre is one half, which the remap's threshold keeps).
 _EDGE_MIDPOINTS = np.array([[0.5, 0.0], [1.0, 0.5], [0.5, 1.0], [0.0, 0.5]])
@@ -318,11 +320,10 @@ class _Outlines:
     vectorised, with the saddles joined as the bilinear sample joins them. ``x``, ``y`` are
     the outlines' vertices in a float32 block of at most :data:`_SAMPLE_COLUMNS` columns
     (padded by less than a row; ``cv2.remap`` samples it in one call), ``n`` how many there
-    are, and ``nxt`` each
-    vertex's successor: every edge midpoint on the level is where one cell's segment ends
-    and the next cell's begins, so the segments are the edges ``v -> nxt[v]``. The mask
-    lies left of every segment, so the non-zero winding rule fills the mask and leaves
-    its holes.
+    are, and ``nxt`` each vertex's successor: every edge midpoint on the level is where one
+    cell's segment ends and the next cell's begins, so the segments are the edges
+    ``v -> nxt[v]``. The mask lies on the same side of every segment, so the non-zero
+    winding rule fills the mask and leaves its holes.
     """
 
     x: np.ndarray
