@@ -17,6 +17,7 @@ setup: $(STAMP)
 
 ## Generate the built-in phantom, run MRC on it, write recordings/demo.rrd, print the summary.
 demo: $(STAMP)
+	mkdir -p $(dir $(DEMO))
 	$(BIN)/mrc phantom $(DEMO) --seed 0
 	$(BIN)/mrc compensate $(DEMO) --out $(DEMO)/mrc-run.npz
 	$(BIN)/mrc evaluate $(DEMO)/mrc-run.npz $(DEMO)
@@ -43,6 +44,7 @@ test: $(STAMP) browser pacs
 
 ## Open the clinician's browser app on the demo phantom.
 app: $(STAMP)
+	mkdir -p $(dir $(DEMO))
 	test -f $(DEMO)/meta.json || $(BIN)/mrc phantom $(DEMO) --seed 0
 	$(BIN)/mrc-viewer app $(DEMO)
 
