@@ -25,6 +25,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from mrc._extras import require
 from mrc.batch.discover import RunSpec
 from mrc.batch.task import (
     BatchTask,
@@ -127,8 +128,9 @@ def open_client(
     ------
     distributed.Client
     """
-    import dask
-    from distributed import Client, LocalCluster
+    dask = require("batch", "dask")
+    distributed = require("batch", "distributed")
+    Client, LocalCluster = distributed.Client, distributed.LocalCluster
 
     address = resolve_scheduler(scheduler)
     if address is not None:
@@ -216,7 +218,7 @@ def stream(
         What the task raised (after its retries), or ``KilledWorker`` when its workers
         kept dying.
     """
-    from distributed import as_completed
+    as_completed = require("batch", "distributed").as_completed
 
     futures = {}
     for i, item in enumerate(items):

@@ -17,6 +17,8 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from mrc._extras import require
+
 __all__ = ["COLUMNS", "read_table", "schema", "write_table"]
 
 #: Column name -> (pyarrow type name, description).
@@ -65,7 +67,7 @@ COLUMNS: dict[str, tuple[str, str]] = {
 
 def schema():
     """The pyarrow schema of the table (every column nullable)."""
-    import pyarrow as pa
+    pa = require("batch", "pyarrow")
 
     types = {"string": pa.string(), "int64": pa.int64(), "float64": pa.float64(),
              "bool": pa.bool_()}
@@ -97,9 +99,9 @@ def write_table(rows: Sequence[dict[str, Any]], out_dir: str | os.PathLike) -> l
     list of Path
         The two files.
     """
-    import pyarrow as pa
-    import pyarrow.csv as pacsv
-    import pyarrow.parquet as pq
+    pa = require("batch", "pyarrow")
+    pacsv = require("batch", "pyarrow.csv")
+    pq = require("batch", "pyarrow.parquet")
 
     from mrc.pipeline import atomic_write
 
@@ -126,8 +128,8 @@ def read_table(out_dir: str | os.PathLike):
     InputError
         No table there (run ``mrc batch`` first) or not a Parquet file.
     """
-    import pyarrow as pa
-    import pyarrow.parquet as pq
+    pa = require("batch", "pyarrow")
+    pq = require("batch", "pyarrow.parquet")
 
     from mrc.errors import InputError
 

@@ -40,6 +40,7 @@ from pydicom.dataset import Dataset, FileMetaDataset
 from pydicom.sequence import Sequence as DicomSequence
 from pydicom.uid import ExplicitVRLittleEndian, generate_uid
 
+from mrc._extras import require
 from mrc.errors import InputError, SequenceError
 from mrc.pacs.deid import UIDMap, deidentify, mark_deidentified
 
@@ -85,7 +86,7 @@ _CODES = {  # (value, scheme, meaning); 99MRC is this project's private coding s
 
 
 def _code(key: str):
-    import highdicom as hd
+    hd = require("pacs", "highdicom")
 
     value, scheme, meaning = _CODES[key]
     return hd.sr.CodedConcept(value, scheme, meaning)
@@ -283,7 +284,7 @@ def build_segmentation(
         Frame i (0-based) is the roadmap of source frame i + 1 (Referenced Frame Number);
         :func:`read_segmentation_masks` reads it back as (T, H, W) bool.
     """
-    import highdicom as hd
+    hd = require("pacs", "highdicom")
 
     uids = uids if uids is not None else UIDMap()
     sources = _as_list(source)
@@ -530,8 +531,8 @@ def build_review_sr(
         As in :func:`build_segmentation`; when False, the comment is also cleared of the
         source's patient name, ID and the like.
     """
-    import highdicom as hd
-    from highdicom.sr import RelationshipTypeValues as Rel
+    hd = require("pacs", "highdicom")
+    Rel = require("pacs", "highdicom.sr").RelationshipTypeValues
 
     uids = uids if uids is not None else UIDMap()
     try:

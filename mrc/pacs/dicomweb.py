@@ -36,6 +36,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from mrc._extras import require
 from mrc.errors import MRCError, SequenceError
 
 __all__ = [
@@ -257,7 +258,7 @@ def _tty_progress(index: int, count: int, got: int) -> None:
 
 def connect(url: str, *, timeout_s: float | None = None) -> _Connection:
     """A DICOMweb connection to `url` (its root), authenticated from the environment."""
-    from dicomweb_client import DICOMwebClient
+    DICOMwebClient = require("pacs", "dicomweb_client").DICOMwebClient
 
     chatty = logging.getLogger("dicomweb_client")
     if _CHATTER not in chatty.filters:
