@@ -40,6 +40,7 @@ from pydicom.dataset import Dataset, FileMetaDataset
 from pydicom.sequence import Sequence as DicomSequence
 from pydicom.uid import ExplicitVRLittleEndian, generate_uid
 
+from mrc import __version__
 from mrc._extras import require
 from mrc.errors import InputError, SequenceError
 from mrc.pacs.deid import UIDMap, deidentify, mark_deidentified
@@ -82,6 +83,17 @@ _CODES = {  # (value, scheme, meaning); 99MRC is this project's private coding s
     "source": ("121112", "DCM", "Source of Measurement"),
     "seg": ("MRC-SEG", "99MRC", "Roadmap segmentation"),
     "score": ("{score}", "UCUM", "score"),
+}
+_PRIVATE_SCHEME = ("99MRC", "MRC roadmap review codes", "MRC project")  # designator, name, org
+# Transfer syntaxes whose pixels went through lossy compression -> (0028,2114) method.
+# JPEG 2000 and HTJ2K may be either; counted as lossy unless the source says "00".
+_LOSSY_SYNTAXES = {
+    "1.2.840.10008.1.2.4.50": "ISO_10918_1", "1.2.840.10008.1.2.4.51": "ISO_10918_1",
+    "1.2.840.10008.1.2.4.81": "ISO_14495_1", "1.2.840.10008.1.2.4.91": "ISO_15444_1",
+    "1.2.840.10008.1.2.4.93": "ISO_15444_2", "1.2.840.10008.1.2.4.203": "ISO_15444_15",
+    "1.2.840.10008.1.2.4.100": "ISO_13818_2", "1.2.840.10008.1.2.4.101": "ISO_13818_2",
+    **{f"1.2.840.10008.1.2.4.{n}": "ISO_14496_10" for n in range(102, 107)},
+    "1.2.840.10008.1.2.4.107": "ISO_23008_2", "1.2.840.10008.1.2.4.108": "ISO_23008_2",
 }
 
 
@@ -256,7 +268,7 @@ def build_segmentation(
     keep_identifiers: bool = False,
     uids: UIDMap | None = None,
     series_number: int = 9100,
-    algorithm_version: str = "1",
+    algorithm_version: str = __version__,
 ) -> Dataset:
     """The roadmap of every frame as a binary multi-frame DICOM Segmentation.
 
@@ -276,7 +288,8 @@ def build_segmentation(
     series_number : int
         Of the new series.
     algorithm_version : str
-        Segmentation Algorithm Identification > Algorithm Version.
+        Segmentation Algorithm Identification > Algorithm Version and Software Versions
+        (default: this MRC's version, ``mrc.__version__``).
 
     Returns
     -------
@@ -331,9 +344,11 @@ def build_segmentation(
         shared = seg.SharedFunctionalGroupsSequence[0]
         if pixel_spacing_mm is None:
             del shared.PixelMeasuresSequence
-        else:
-            # Projection X-ray has no slice; highdicom's reader needs the element present.
-            shared.PixelMeasuresSequence[0].SliceThickness = None
+        elif "SliceThickness" in shared.PixelMeasuresSequence[0]:
+            # Type 1C, required only with a Frame of Reference (PS3.3 C.7.6.16.2.1), which
+            # projection X-ray has not: an empty one is an error, a made-up one a lie.
+            del shared.PixelMeasuresSequence[0].SliceThickness
+        _conform_general_image(seg, srcs[0])
         organisation = seg.DimensionOrganizationSequence[0].DimensionOrganizationUID
         index = Dataset()
         index.DimensionOrganizationUID = organisation
@@ -395,6 +410,52 @@ def read_segmentation_masks(seg: Dataset | str | os.PathLike) -> np.ndarray:
 # --------------------------------------------------------------------------- SC
 
 
+def _conform_general_image(ds: Dataset, src: Dataset) -> None:
+    """The Type 2C attributes of General Series and General Image that projection X-ray
+    derivatives need (no Image Orientation (Patient)), and the study's description, so
+    that every object of one export describes the study alike (dcentvfy). In place.
+
+    (0020,0020) Patient Orientation and (0020,0060) Laterality take the source's value
+    (the same view of the same body part), else stay empty (Type 2).
+    """
+    for kw in ("PatientOrientation", "Laterality"):
+        if kw not in ds or ds[kw].is_empty:
+            value = src.get(kw)
+            setattr(ds, kw, copy.deepcopy(value) if value else None)
+    if "StudyDescription" in src:
+        ds.StudyDescription = copy.deepcopy(src.StudyDescription)
+    elif "StudyDescription" in ds:
+        del ds.StudyDescription
+
+
+def _lossy_marking(sources: Sequence[Dataset]) -> tuple[str, list[str], list[str]]:
+    """(0028,2110) Lossy Image Compression of an image made from the sources' pixels, with
+    the (0028,2112) ratios and (0028,2114) methods known (PS3.3 C.7.6.1.1.5: once "01",
+    a derived image stays "01")."""
+    flag, ratios, methods = "00", [], []
+    for src in sources:
+        said = str(src.get("LossyImageCompression", "") or "").strip()
+        syntax = str(getattr(getattr(src, "file_meta", None), "TransferSyntaxUID", "") or "")
+        by_syntax = _LOSSY_SYNTAXES.get(syntax)
+        if said == "01" or (by_syntax and said != "00"):
+            flag = "01"
+            for value in _multi(src.get("LossyImageCompressionRatio")):
+                if value not in ratios:
+                    ratios.append(value)
+            given = _multi(src.get("LossyImageCompressionMethod"))
+            for value in given or ([by_syntax] if by_syntax else []):
+                if value not in methods:
+                    methods.append(value)
+    return flag, ratios, methods
+
+
+def _multi(value: Any) -> list[str]:
+    if value is None or value == "":
+        return []
+    items = value if isinstance(value, list | pydicom.multival.MultiValue) else [value]
+    return [str(v) for v in items if str(v).strip()]
+
+
 def _new_instance(src: Dataset, sop_class: str, series_number: int, modality: str) -> Dataset:
     """A new instance in the (possibly de-identified) source's patient and study."""
     ds = Dataset()
@@ -402,7 +463,7 @@ def _new_instance(src: Dataset, sop_class: str, series_number: int, modality: st
                "PatientIdentityRemoved", "DeidentificationMethod",
                "DeidentificationMethodCodeSequence", "StudyInstanceUID", "StudyDate",
                "StudyTime", "ReferringPhysicianName", "StudyID", "AccessionNumber",
-               "SpecificCharacterSet"):
+               "IssuerOfPatientID", "SpecificCharacterSet"):
         if kw in src:
             ds[kw] = copy.deepcopy(src[kw])
     for kw in _TYPE2_PATIENT_STUDY:
@@ -415,6 +476,7 @@ def _new_instance(src: Dataset, sop_class: str, series_number: int, modality: st
     ds.InstanceNumber = 1
     ds.Modality = modality
     ds.Manufacturer = _MANUFACTURER
+    ds.SoftwareVersions = __version__
     meta = FileMetaDataset()
     meta.MediaStorageSOPClassUID = sop_class
     meta.MediaStorageSOPInstanceUID = ds.SOPInstanceUID
@@ -479,6 +541,14 @@ def build_secondary_capture(
         ds.FrameTime = frame_time if frame_time else 33.0
         ds.FrameIncrementPointer = _FRAME_TIME
         ds.SourceImageSequence = DicomSequence([_reference(d) for d in srcs])
+        _conform_general_image(ds, srcs[0])
+        # The display frames are the source's pixels: a lossy source makes a lossy SC.
+        lossy, ratios, methods = _lossy_marking(sources)
+        ds.LossyImageCompression = lossy
+        if ratios:
+            ds.LossyImageCompressionRatio = ratios
+        if methods:
+            ds.LossyImageCompressionMethod = methods
         ds.PixelData = rgb.tobytes()
         if not keep_identifiers:
             mark_deidentified(ds)
@@ -582,6 +652,7 @@ def build_review_sr(
             ))
             evidence.append(segmentation)
         root = hd.sr.ContainerContentItem(name=_code("report"))
+        scheme = require("pacs", "highdicom.coding_schemes").CodingSchemeIdentificationItem
         root.ContentSequence = hd.sr.ContentSequence(items)
         sr = hd.sr.ComprehensiveSR(
             evidence=evidence,
@@ -593,8 +664,13 @@ def build_review_sr(
             manufacturer=_MANUFACTURER,
             series_description="MRC roadmap review",
             is_complete=True,
+            coding_schemes=[scheme(designator=_PRIVATE_SCHEME[0], name=_PRIVATE_SCHEME[1],
+                                   responsible_organization=_PRIVATE_SCHEME[2])],
         )
         sr = _plain(sr)
+        if "StudyDescription" in srcs[0]:
+            sr.StudyDescription = copy.deepcopy(srcs[0].StudyDescription)
+        sr.SoftwareVersions = __version__
         if not keep_identifiers:
             mark_deidentified(sr)
     return sr
