@@ -16,6 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
+from mrc import __version__
+from mrc._extras import require_command
 from mrc.confidence import ConfidencePolicy
 from mrc.config import DEFAULT_PRESET, PRESETS, MRCConfig
 from mrc.errors import InputError, MRCError
@@ -349,6 +351,7 @@ def build_parser() -> argparse.ArgumentParser:
         prog="mrc", description="Motion-Related Compensation of vascular roadmaps (Yang et al.)"
     )
     parser.add_argument("-v", "--verbose", action="store_true", help="more output")
+    parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
     sub = parser.add_subparsers(dest="command", required=True)
 
     p = sub.add_parser("phantom", help="write a phantom sequence with ground truth")
@@ -439,6 +442,7 @@ def main(argv: SequenceABC[str] | None = None) -> int:
         level=logging.INFO if args.verbose else logging.WARNING, format="mrc: %(message)s"
     )
     try:
+        require_command(args.command)  # a missing extra stops before any work
         return int(args.func(args))
     except (MRCError, OSError, MemoryError) as exc:
         return report_error("mrc", exc)
