@@ -1,24 +1,64 @@
-"""Rerun review recordings of MRC runs (``mrc-viewer run``) and, later, the app.
+"""Rerun review recordings of MRC runs (``mrc-viewer run``), exports and the browser app.
 
 The engine (:mod:`mrc`) never imports rerun; this package turns its results into entities.
+It needs the ``viewer`` extra (``pip install 'mrc[viewer]'``; the app needs ``app``). The
+names below are imported on first use, so ``import mrc_viewer`` alone loads no Rerun and
+``mrc-viewer`` can say in one line which extra is missing.
 """
 
-from mrc_viewer.recording import (
-    MethodSummary,
-    RecordingLogger,
-    RecordingLogHandler,
-    RunSummary,
-    record_run,
-)
-from mrc_viewer.sinks import default_recording_path, file_recording, partial_path
+from __future__ import annotations
+
+import importlib
+from typing import TYPE_CHECKING, Any
+
+from mrc import __version__
 
 __all__ = [
     "MethodSummary",
     "RecordingLogHandler",
     "RecordingLogger",
     "RunSummary",
+    "__version__",
     "default_recording_path",
     "file_recording",
     "partial_path",
     "record_run",
 ]
+
+# Public name -> the submodule that defines it.
+_LAZY = {
+    "MethodSummary": "mrc_viewer.recording",
+    "RecordingLogHandler": "mrc_viewer.recording",
+    "RecordingLogger": "mrc_viewer.recording",
+    "RunSummary": "mrc_viewer.recording",
+    "record_run": "mrc_viewer.recording",
+    "default_recording_path": "mrc_viewer.sinks",
+    "file_recording": "mrc_viewer.sinks",
+    "partial_path": "mrc_viewer.sinks",
+}
+
+if TYPE_CHECKING:
+    from mrc_viewer.recording import (
+        MethodSummary,
+        RecordingLogger,
+        RecordingLogHandler,
+        RunSummary,
+        record_run,
+    )
+    from mrc_viewer.sinks import default_recording_path, file_recording, partial_path
+
+
+def __getattr__(name: str) -> Any:
+    module = _LAZY.get(name)
+    if module is None:
+        raise AttributeError(f"module 'mrc_viewer' has no attribute {name!r}")
+    from mrc._extras import require
+
+    require("viewer", "rerun")
+    value = getattr(importlib.import_module(module), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(__all__))

@@ -4,24 +4,22 @@
 ``mrc-viewer export RUN.npz INPUT --png DIR --mp4 FILE [...]`` writes PNG frames and an MP4
 cine of a saved run that open without Rerun (:mod:`mrc_viewer.exports`);
 ``mrc-viewer`` alone or ``mrc-viewer app [...]`` starts the app (:mod:`mrc_viewer.app`)
-when it is installed. Every user mistake ends as one line on stderr,
-``mrc-viewer: error: ...``, and exit code 2 for a bad command line, 1 for a bad input or
-output (``--save``, ``--png`` and ``--mp4`` are checked before any work starts), 130 when
-interrupted.
+(the ``viewer`` and ``app`` extras; without one it says which to install). Every user
+mistake ends as one line on stderr, ``mrc-viewer: error: ...``, and exit code 2 for a bad
+command line, 1 for a bad input or output (``--save``, ``--png`` and ``--mp4`` are checked
+before any work starts), 130 when interrupted.
 """
 
 from __future__ import annotations
 
 import argparse
-import importlib
-import importlib.util
 import logging
 import sys
 from collections.abc import Sequence as SequenceABC
 from pathlib import Path
 
-import rerun as rr
-
+from mrc import __version__
+from mrc._extras import require
 from mrc.cli import (
     add_run_args,
     confidence_from_args,
@@ -65,7 +63,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog=PROG, description="Rerun review recordings of MRC runs, and the MRC app"
     )
+    rr = require("viewer", "rerun")
     parser.add_argument("-v", "--verbose", action="store_true", help="more output")
+    parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
     sub = parser.add_subparsers(dest="command")
     p = sub.add_parser(
         "run",
@@ -147,12 +147,12 @@ def _add_export_parser(sub) -> None:
 
 
 def _run_app(argv: list[str]) -> int:
-    if importlib.util.find_spec("mrc_viewer.app") is None:
-        print(f"{PROG}: error: the app is not installed (no module mrc_viewer.app); "
-              f"use '{PROG} run INPUT' to record a run", file=sys.stderr)
-        return 1
     try:
-        app = importlib.import_module("mrc_viewer.app")
+        for module in ("gradio", "gradio_rerun", "rerun"):
+            require("app", module)
+        app = require("app", "mrc_viewer.app")
+    except MRCError as exc:
+        return report_error(PROG, exc)
     except ImportError as exc:
         print(f"{PROG}: error: the app cannot start: {exc}", file=sys.stderr)
         return 1
@@ -160,6 +160,8 @@ def _run_app(argv: list[str]) -> int:
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
+    rr = require("viewer", "rerun")
+
     from mrc.io import load_sequence
     from mrc_viewer.recording import parse_methods, record_run
     from mrc_viewer.sinks import (
@@ -272,9 +274,15 @@ def _cmd_export(args: argparse.Namespace) -> int:
 def main(argv: SequenceABC[str] | None = None) -> int:
     """Entry point of ``mrc-viewer``; returns the exit code."""
     argv = list(sys.argv[1:] if argv is None else argv)
+    if argv == ["--version"]:  # without the viewer extra too
+        print(f"{PROG} {__version__}")
+        return 0
     if not argv or argv[0] == "app":
         return _run_app(argv[1:])
-    parser = build_parser()
+    try:
+        parser = build_parser()
+    except MRCError as exc:  # the viewer extra is not installed
+        return report_error(PROG, exc)
     args = parser.parse_args(argv)
     if args.command not in ("run", "export"):
         parser.print_usage(sys.stderr)
