@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+import copy
+import re
+import shutil
+import subprocess
 import warnings
 
 import numpy as np
@@ -59,6 +63,7 @@ def test_segmentation_round_trip_frame_by_frame(parts, tmp_path) -> None:
     assert (int(seg.NumberOfFrames), seg.Rows, seg.Columns) == masks.shape
     pm = seg.SharedFunctionalGroupsSequence[0].PixelMeasuresSequence[0]
     assert [float(v) for v in pm.PixelSpacing] == [0.25, 0.25]
+    assert "SliceThickness" not in pm  # Type 1C: only with a Frame of Reference
     refs = [item.DerivationImageSequence[0].SourceImageSequence[0]
             for item in seg.PerFrameFunctionalGroupsSequence]
     assert [int(r.ReferencedFrameNumber) for r in refs] == list(range(1, masks.shape[0] + 1))
@@ -66,10 +71,15 @@ def test_segmentation_round_trip_frame_by_frame(parts, tmp_path) -> None:
     np.testing.assert_array_equal(read_segmentation_masks(seg), masks)
     # pydicom decodes the 1-bit frames the same way
     np.testing.assert_array_equal(seg.pixel_array.astype(bool), masks)
-    # highdicom reads it back and maps the frames to the source frames
+    # highdicom reads it back and maps the frames to the source frames; highdicom 0.28's
+    # reader wants a Slice Thickness in Pixel Measures, which the standard leaves out here,
+    # so it is given one on a copy (docs/PACS.md)
+    seg_for_highdicom = copy.deepcopy(seg)
+    seg_for_highdicom.SharedFunctionalGroupsSequence[0].PixelMeasuresSequence[0] \
+        .SliceThickness = 1.0
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        back = hd.seg.Segmentation.from_dataset(seg)
+        back = hd.seg.Segmentation.from_dataset(seg_for_highdicom)
         arr = back.get_pixels_by_source_frame(
             source_sop_instance_uid=refs[0].ReferencedSOPInstanceUID,
             source_frame_numbers=list(range(1, masks.shape[0] + 1)), segment_numbers=[1],
@@ -77,10 +87,22 @@ def test_segmentation_round_trip_frame_by_frame(parts, tmp_path) -> None:
     np.testing.assert_array_equal(arr[..., 0].astype(bool), masks)
 
 
-def test_segmentation_without_spacing_has_no_pixel_measures() -> None:
+def test_segmentation_without_spacing_has_no_pixel_measures(tmp_path) -> None:
+    import highdicom as hd
+
     ds = _source(RUNS[1])
-    seg = build_segmentation(ds, _masks(ds))
+    masks = _masks(ds)
+    seg = _roundtrip(build_segmentation(ds, masks), tmp_path, "seg.dcm")
     assert "PixelMeasuresSequence" not in seg.SharedFunctionalGroupsSequence[0]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        back = hd.seg.Segmentation.from_dataset(seg)  # as it is, no copy needed
+        arr = back.get_pixels_by_source_frame(
+            source_sop_instance_uid=seg.PerFrameFunctionalGroupsSequence[0]
+            .DerivationImageSequence[0].SourceImageSequence[0].ReferencedSOPInstanceUID,
+            source_frame_numbers=list(range(1, masks.shape[0] + 1)), segment_numbers=[1],
+        )
+    np.testing.assert_array_equal(arr[..., 0].astype(bool), masks)
 
 
 def test_segmentation_of_96_frames_is_fast(tmp_path) -> None:
@@ -351,3 +373,111 @@ def test_series_of_single_frame_instances(tmp_path) -> None:
             assert d.SOPInstanceUID.encode() not in text
     with pytest.raises(InputError, match=r"does not match the source \(6 single-frame"):
         build_segmentation(sources, masks[:5])
+
+
+# --------------------------------------------------------------------------- conformance
+
+
+@pytest.fixture(scope="session")
+def dicom3tools() -> dict[str, str]:
+    """dciodvfy and dcentvfy (Debian's dicom3tools, installed by 'make test' as root)."""
+    tools = {name: shutil.which(name) for name in ("dciodvfy", "dcentvfy")}
+    missing = [name for name, path in tools.items() if path is None]
+    if missing:
+        pytest.skip(f"dicom3tools is not installed ({', '.join(missing)} not found; Debian "
+                    "package 'dicom3tools', which 'make test' installs as root)")
+    return tools
+
+
+def _errors(tool: str, *paths) -> list[str]:
+    """The "Error" lines of a dicom3tools verifier (its warnings are not counted)."""
+    done = subprocess.run([tool, *(["-new"] if tool.endswith("dciodvfy") else []),
+                           *map(str, paths)], capture_output=True, text=True, timeout=120,
+                          check=False)
+    return [line for line in (done.stdout + done.stderr).splitlines()
+            if line.startswith("Error")]
+
+
+def _inherited(tools: dict[str, str], source) -> set[str]:
+    """The source's own non-conformant UIDs (the catheter file's 999.999... ones): with
+    identifiers kept the objects must reference the source by them, as they are."""
+    return {m for line in _errors(tools["dciodvfy"], source)
+            for m in re.findall(r"\[UI\] = <([^>]+)>|UID = <([^>]+)>", line)
+            for m in m if m}
+
+
+@pytest.mark.parametrize("spacing", [None, 0.25], ids=["no-spacing", "spacing"])
+@pytest.mark.parametrize("keep", [False, True], ids=["deid", "keep"])
+@pytest.mark.parametrize("parts", RUNS, ids=["rca96", "xa12"])
+def test_every_object_passes_dciodvfy_and_the_set_dcentvfy(dicom3tools, parts, keep,
+                                                           spacing, tmp_path) -> None:
+    ds = _source(parts)
+    uids = UIDMap()
+    masks = _masks(ds)
+    seg = build_segmentation(ds, masks, pixel_spacing_mm=spacing, keep_identifiers=keep,
+                             uids=uids)
+    sc = build_secondary_capture(ds, np.zeros(masks.shape, np.uint8), masks,
+                                 keep_identifiers=keep, uids=uids)
+    sr = build_review_sr(ds, REVIEW, segmentation=seg, keep_identifiers=keep, uids=uids)
+    allowed = _inherited(dicom3tools, require_shared_data(*parts)) if keep else set()
+    paths = []
+    for name, obj in (("seg.dcm", seg), ("sc.dcm", sc), ("sr.dcm", sr)):
+        _roundtrip(obj, tmp_path, name)
+        paths.append(tmp_path / name)
+        errors = [e for e in _errors(dicom3tools["dciodvfy"], tmp_path / name)
+                  if not any(f"<{uid}>" in e for uid in allowed)]
+        assert errors == [], f"{name}: dciodvfy: {errors}"
+    assert _errors(dicom3tools["dcentvfy"], *paths) == []
+
+
+def test_a_single_frame_series_export_passes_dciodvfy(dicom3tools, tmp_path) -> None:
+    from mrc.pacs.dicom_out import export_masks
+
+    frames = _single_frame_series(tmp_path / "series")
+    for keep in (False, True):
+        result = export_masks(frames > 200, tmp_path / "series", tmp_path / f"out-{keep}",
+                              pixel_spacing_mm=0.3, secondary_capture=True, review=REVIEW,
+                              keep_identifiers=keep)
+        for path in result.paths:
+            assert _errors(dicom3tools["dciodvfy"], path) == [], path.name
+        assert _errors(dicom3tools["dcentvfy"], *result.paths) == []
+
+
+def test_conditional_attributes_of_the_derived_objects() -> None:
+    """Patient Orientation (Type 2C) on SEG and SC, Laterality on the SC, the study's
+    description on all, the private coding scheme identified in the SR."""
+    ds = _source(RUNS[1])  # the catheter run has a Study Description
+    masks = _masks(ds)
+    seg = build_segmentation(ds, masks, keep_identifiers=True)
+    sc = build_secondary_capture(ds, np.zeros(masks.shape, np.uint8), masks,
+                                 keep_identifiers=True)
+    sr = build_review_sr(ds, REVIEW, segmentation=seg, keep_identifiers=True)
+    for obj in (seg, sc):
+        assert "PatientOrientation" in obj
+    assert "Laterality" in sc
+    assert {o.StudyDescription for o in (seg, sc, sr)} == {ds.StudyDescription}
+    (scheme,) = sr.CodingSchemeIdentificationSequence
+    used = {it.ConceptNameCodeSequence[0].CodingSchemeDesignator for it in sr.ContentSequence}
+    assert scheme.CodingSchemeDesignator == "99MRC" and "99MRC" in used
+    assert scheme.CodingSchemeName
+
+
+@pytest.mark.parametrize(("parts", "flag", "method"),
+                         [(RUNS[0], "01", ["ISO_10918_1"]), (RUNS[1], "00", None)],
+                         ids=["jpeg-baseline", "jpeg-lossless"])
+def test_secondary_capture_of_a_lossy_source_says_lossy(parts, flag, method) -> None:
+    ds = _source(parts)
+    masks = _masks(ds)
+    sc = build_secondary_capture(ds, np.zeros(masks.shape, np.uint8), masks)
+    assert sc.LossyImageCompression == flag
+    got = sc.get("LossyImageCompressionMethod")
+    assert (list(got) if isinstance(got, pydicom.multival.MultiValue) else
+            [got] if got else None) == method
+    with warnings.catch_warnings():  # the catheter file's UIDs are not conformant
+        warnings.simplefilter("ignore")
+        said = copy.deepcopy(ds)  # the source's own statement wins, ratio included
+    said.LossyImageCompression, said.LossyImageCompressionRatio = "01", "8.5"
+    said.LossyImageCompressionMethod = "ISO_15444_1"
+    sc = build_secondary_capture(said, np.zeros(masks.shape, np.uint8), masks)
+    assert sc.LossyImageCompression == "01" and float(sc.LossyImageCompressionRatio) == 8.5
+    assert sc.LossyImageCompressionMethod == "ISO_15444_1"

@@ -302,10 +302,10 @@ def build_segmentation(
     uids = uids if uids is not None else UIDMap()
     sources = _as_list(source)
     masks = _check_masks(masks, sources)
-    with _quiet():
-        srcs = [_source_for_export(d, keep_identifiers, uids) for d in sources]
     n, rows, cols = masks.shape
-    one = copy.deepcopy(srcs[0])
+    with _quiet():  # copying re-validates a source's odd values (UIDs), quoting them
+        srcs = [_source_for_export(d, keep_identifiers, uids) for d in sources]
+        one = copy.deepcopy(srcs[0])
     one.NumberOfFrames = 1
     measures = Dataset()
     measures.PixelSpacing = [pixel_spacing_mm or 1.0] * 2
@@ -348,7 +348,7 @@ def build_segmentation(
             # Type 1C, required only with a Frame of Reference (PS3.3 C.7.6.16.2.1), which
             # projection X-ray has not: an empty one is an error, a made-up one a lie.
             del shared.PixelMeasuresSequence[0].SliceThickness
-        _conform_general_image(seg, srcs[0])
+        _conform_general_image(seg, srcs[0], laterality=False)
         organisation = seg.DimensionOrganizationSequence[0].DimensionOrganizationUID
         index = Dataset()
         index.DimensionOrganizationUID = organisation
@@ -410,15 +410,16 @@ def read_segmentation_masks(seg: Dataset | str | os.PathLike) -> np.ndarray:
 # --------------------------------------------------------------------------- SC
 
 
-def _conform_general_image(ds: Dataset, src: Dataset) -> None:
+def _conform_general_image(ds: Dataset, src: Dataset, *, laterality: bool) -> None:
     """The Type 2C attributes of General Series and General Image that projection X-ray
     derivatives need (no Image Orientation (Patient)), and the study's description, so
     that every object of one export describes the study alike (dcentvfy). In place.
 
-    (0020,0020) Patient Orientation and (0020,0060) Laterality take the source's value
-    (the same view of the same body part), else stay empty (Type 2).
+    (0020,0020) Patient Orientation and, with `laterality` (the SC; the SEG IOD leaves the
+    series' Laterality out), (0020,0060) Laterality take the source's value (the same view
+    of the same body part), else stay empty (Type 2).
     """
-    for kw in ("PatientOrientation", "Laterality"):
+    for kw in ("PatientOrientation", "Laterality")[: 2 if laterality else 1]:
         if kw not in ds or ds[kw].is_empty:
             value = src.get(kw)
             setattr(ds, kw, copy.deepcopy(value) if value else None)
@@ -541,7 +542,7 @@ def build_secondary_capture(
         ds.FrameTime = frame_time if frame_time else 33.0
         ds.FrameIncrementPointer = _FRAME_TIME
         ds.SourceImageSequence = DicomSequence([_reference(d) for d in srcs])
-        _conform_general_image(ds, srcs[0])
+        _conform_general_image(ds, srcs[0], laterality=True)
         # The display frames are the source's pixels: a lossy source makes a lossy SC.
         lossy, ratios, methods = _lossy_marking(sources)
         ds.LossyImageCompression = lossy
