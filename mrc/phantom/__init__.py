@@ -3,7 +3,9 @@
 The oracle of every accuracy test: :func:`make_phantom` renders contrasted then live frames
 of a breathing abdomen (soft-tissue texture, lung and diaphragm, ribs, static spine, table
 edge and ruler, collimator, quantum noise) with a hepatic artery tree and a catheter, and
-returns the true vessel mask and the true forward displacement of every frame. Given the
+returns the true vessel mask and the true forward displacement of every frame. With
+``heart_rate_bpm`` the tree and the tissue over it also beat (a coronary-like cardiac
+deformation composed with the breathing; R-wave frames in the metadata). Given the
 before-contrast frames of a real run (``background=``) it draws the same tree and motion on
 that real X-ray background instead (real texture, ribs, collimator; noise and vessel
 contrast measured on real runs). :func:`write_phantom` stores a phantom as a folder (whole or

@@ -40,6 +40,10 @@ class Truth:
     contrast_frames : tuple of int
     pixel_spacing_mm : float
     frame_time_ms : float
+    heart_rate_bpm : float or None
+        Mean heart rate of a beating phantom; None when it does not beat.
+    r_wave_frames : tuple of int
+        0-based frames where an R wave falls; empty when it does not beat.
     """
 
     masks: np.ndarray
@@ -48,6 +52,8 @@ class Truth:
     contrast_frames: tuple[int, ...]
     pixel_spacing_mm: float
     frame_time_ms: float
+    heart_rate_bpm: float | None = None
+    r_wave_frames: tuple[int, ...] = ()
 
 
 def _png(image: np.ndarray) -> bytes:
@@ -134,6 +140,9 @@ def _write_files(phantom: Phantom, folder: pathlib.Path) -> None:
     }
     if phantom.real_background:
         meta["real_background"] = True
+    if phantom.heart_rate_bpm is not None:
+        meta["heart_rate_bpm"] = phantom.heart_rate_bpm
+        meta["r_wave_frames"] = list(phantom.r_wave_frames)
     (folder / "meta.json").write_text(json.dumps(meta, indent=2) + "\n")
 
 
@@ -182,7 +191,8 @@ def write_phantom(phantom: Phantom, out_dir: str | os.PathLike[str]) -> pathlib.
     Writes ``frame_0000.png``... (8-bit), ``mask.png`` (reference vessel mask, 0/255),
     ``fov.png`` (collimator mask, 0/255), ``truth.npz`` (``masks`` uint8 (T, H, W),
     ``displacement`` float32 (T, H, W, 2)) and, last, ``meta.json`` (with
-    ``"real_background": true`` when the frames were drawn on a real background).
+    ``"real_background": true`` when the frames were drawn on a real background, and
+    ``"heart_rate_bpm"`` and ``"r_wave_frames"`` (0-based) when the phantom beats).
 
     The folder appears whole or not at all: the files are written into a temporary
     sibling folder (``.NAME.<random>.partial``), which is renamed to ``out_dir`` at the end
@@ -285,11 +295,17 @@ def load_truth(folder: str | os.PathLike[str]) -> Truth:
         contrast_frames = tuple(int(i) for i in meta["contrast_frames"])
         spacing = float(meta["pixel_spacing_mm"])
         frame_time = float(meta["frame_time_ms"])
+        heart_rate = meta.get("heart_rate_bpm")
+        heart_rate = None if heart_rate is None else float(heart_rate)
+        r_waves = tuple(int(i) for i in meta.get("r_wave_frames", ()))
     except (KeyError, TypeError, ValueError) as exc:
         raise SequenceError(f"load_truth: {meta_path} lacks or garbles a field ({exc})") from None
     if not 0 <= reference < masks.shape[0]:
         raise SequenceError(f"load_truth: {meta_path} reference {reference} is outside "
                             f"0..{masks.shape[0] - 1}")
+    if any(not 0 <= i < masks.shape[0] for i in r_waves):
+        raise SequenceError(f"load_truth: {meta_path} r_wave_frames {list(r_waves)} fall "
+                            f"outside 0..{masks.shape[0] - 1}")
     return Truth(masks=masks.astype(bool), displacement=displacement, reference=reference,
                  contrast_frames=contrast_frames, pixel_spacing_mm=spacing,
-                 frame_time_ms=frame_time)
+                 frame_time_ms=frame_time, heart_rate_bpm=heart_rate, r_wave_frames=r_waves)

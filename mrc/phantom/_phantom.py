@@ -1,4 +1,5 @@
-"""The phantom generator: layers in reference space, warped by known respiratory motion."""
+"""The phantom generator: layers in reference space, warped by known respiratory (and
+cardiac) motion."""
 
 from __future__ import annotations
 
@@ -25,6 +26,15 @@ from mrc.phantom._anatomy import (
     tree_from_graph,
 )
 from mrc.phantom._background import Background, prepare_background
+from mrc.phantom._cardiac import (
+    Heartbeat,
+    HeartGeometry,
+    cardiac_field,
+    compose_fields,
+    heart_geometry,
+    make_heartbeat,
+    r_wave_frames,
+)
 from mrc.phantom._motion import BreathingPattern, invert_displacement, make_breathing
 
 __all__ = ["Phantom", "make_phantom"]
@@ -104,6 +114,19 @@ class Phantom:
         a real background, whose ribs move with the soft tissue).
     real_background : bool
         The frames are drawn on a real X-ray background (``make_phantom(background=...)``).
+    heart_rate_bpm : float or None
+        Mean heart rate of a beating phantom (``make_phantom(heart_rate_bpm=...)``); None
+        when it does not beat.
+    r_wave_frames : tuple of int
+        0-based frames where an R wave falls (rounded to the nearest frame), increasing;
+        ``reference`` is one of them (an end-diastolic reference). Empty when not beating.
+    cardiac_phase : ndarray, shape (T,), float64, or None
+        Phase of every frame in its R-R interval, in [0, 1): 0 at the R wave (exact, not
+        rounded to frames). None when not beating.
+    heart_weight : ndarray, shape (H, W), float32, or None
+        Share of the cardiac motion the scene follows at each reference pixel: 1 over the
+        heart (an ellipse holding the whole vessel tree), 0 where the scene breathes only;
+        ribs, spine and collimator never beat. None when not beating.
     """
 
     frames: np.ndarray
@@ -125,6 +148,10 @@ class Phantom:
     catheter_mask: np.ndarray
     rib_displacement_max_px: float
     real_background: bool = False
+    heart_rate_bpm: float | None = None
+    r_wave_frames: tuple[int, ...] = ()
+    cardiac_phase: np.ndarray | None = None
+    heart_weight: np.ndarray | None = None
 
     @property
     def size(self) -> int:
@@ -135,6 +162,11 @@ class Phantom:
     def n_frames(self) -> int:
         """Number of frames ``T``."""
         return int(self.frames.shape[0])
+
+    @property
+    def r_wave_pointer(self) -> tuple[int, ...]:
+        """R wave frames numbered from 1, as DICOM R Wave Pointer (0028,6040) holds them."""
+        return tuple(i + 1 for i in self.r_wave_frames)
 
 
 def _check_int(name: str, value: object, lo: int, hi: int | None = None) -> int:
@@ -349,6 +381,19 @@ class _Modes:
 
 
 @dataclass(frozen=True)
+class _Cardiac:
+    """The beat of a beating phantom: the heart's modes and the waveforms from the reference.
+
+    ``contraction`` and ``twist`` are (T,) float64, 0 at the reference (an R wave).
+    """
+
+    heartbeat: Heartbeat
+    geometry: HeartGeometry
+    contraction: np.ndarray
+    twist: np.ndarray
+
+
+@dataclass(frozen=True)
 class _Layers:
     """The rendered scene at the reference: what moves and what stays.
 
@@ -537,13 +582,16 @@ def _expose(layers: _Layers, layer: np.ndarray, ribs: np.ndarray, contrast_level
 
 def _render_frames(canvas: _Canvas, anatomy: _Anatomy, modes: _Modes, layers: _Layers,
                    contrast_level: np.ndarray, reference: int, rng: np.random.Generator,
-                   sliding: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                   sliding: float = 0.0, cardiac: _Cardiac | None = None
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Every frame, its vessel mask and its displacement from the reference.
 
     Each frame's layers are the reference layers pulled back through the inverse of its
     forward field (each inversion warm-started from the previous frame's). With
     ``sliding > 0`` the tissue texture above the diaphragm moves with its own field
     (:func:`_sliding_field`), the vessels, catheter and stored truth with the liver's.
+    With ``cardiac`` the forward field is the beat composed with the breathing
+    (:func:`mrc.phantom._cardiac.compose_fields`); the ribs keep their own field.
 
     Returns
     -------
@@ -567,6 +615,9 @@ def _render_frames(canvas: _Canvas, anatomy: _Anatomy, modes: _Modes, layers: _L
             displacement[t] = 0.0
         else:
             field = np.float32(a1[t]) * modes.main + np.float32(a2[t]) * modes.lagged
+            if cardiac is not None:
+                field = compose_fields(cardiac_field(cardiac.geometry, cardiac.contraction[t],
+                                                     cardiac.twist[t]), field)
             displacement[t] = field[crop]
             q = invert_displacement(field, offset=pad, shape=(h, w), initial=q)
             layer = _warp(layers.moving, q)
@@ -643,11 +694,59 @@ def _check_motion_options(live_breath_gain: object, sliding: object) -> tuple[fl
     return float(live_breath_gain), float(sliding)  # type: ignore[arg-type]
 
 
+_HEART_RATE_RANGE = (30.0, 180.0)
+_CARDIAC_AMPLITUDE_RANGE = (0.5, 12.0)
+_CARDIAC_AMPLITUDE_MM = 6.0
+
+
+def _check_cardiac_options(heart_rate_bpm: object, cardiac_amplitude_mm: object
+                           ) -> tuple[float | None, float]:
+    lo, hi = _CARDIAC_AMPLITUDE_RANGE
+    if (isinstance(cardiac_amplitude_mm, bool)
+            or not isinstance(cardiac_amplitude_mm, numbers.Real)
+            or not lo <= float(cardiac_amplitude_mm) <= hi):
+        raise InputError(f"make_phantom: cardiac_amplitude_mm must be a number in "
+                         f"[{lo:g}, {hi:g}] (mm), got {cardiac_amplitude_mm!r}")
+    amplitude = float(cardiac_amplitude_mm)
+    if heart_rate_bpm is None:
+        if amplitude != _CARDIAC_AMPLITUDE_MM:
+            raise InputError("make_phantom: cardiac_amplitude_mm needs heart_rate_bpm (a "
+                             "phantom without a heart rate does not beat)")
+        return None, amplitude
+    lo, hi = _HEART_RATE_RANGE
+    if (isinstance(heart_rate_bpm, bool) or not isinstance(heart_rate_bpm, numbers.Real)
+            or not lo <= float(heart_rate_bpm) <= hi):
+        raise InputError(f"make_phantom: heart_rate_bpm must be None (no heartbeat) or a "
+                         f"number in [{lo:g}, {hi:g}] (beats per minute), got "
+                         f"{heart_rate_bpm!r}")
+    return float(heart_rate_bpm), amplitude
+
+
+def _make_cardiac(rng: np.random.Generator, canvas: _Canvas, anatomy: _Anatomy,
+                  layers: _Layers, n_frames: int, reference: int, heart_rate_bpm: float,
+                  amplitude_mm: float) -> _Cardiac:
+    """The heartbeat (an R wave on the reference frame) and the heart around the tree."""
+    rng_beat, rng_heart = rng.spawn(2)
+    dt = FRAME_TIME_MS / 1000.0
+    times = np.arange(n_frames) * dt
+    heartbeat = make_heartbeat(rng_beat, heart_rate_bpm=heart_rate_bpm, t_start=-dt,
+                               t_end=times[-1] + dt, t_anchor=reference * dt)
+    geometry = heart_geometry(rng_heart, layers.moving[..., 2] >= 0.5,
+                              amplitude_px=amplitude_mm / anatomy.pixel_mm,
+                              min_falloff_px=60.0 * canvas.scale)
+    contraction, twist = heartbeat.evaluate(times)
+    return _Cardiac(heartbeat=heartbeat, geometry=geometry,
+                    contraction=contraction - contraction[reference],
+                    twist=twist - twist[reference])
+
+
 def make_phantom(*, seed: int = 0, size: int = 512, realistic: bool = False,
                  n_frames: int = 60, n_contrast: int = 14,
                  background: np.ndarray | None = None,
                  background_fov: np.ndarray | None = None,
-                 live_breath_gain: float = 1.0, sliding: float = 0.0) -> Phantom:
+                 live_breath_gain: float = 1.0, sliding: float = 0.0,
+                 heart_rate_bpm: float | None = None,
+                 cardiac_amplitude_mm: float = _CARDIAC_AMPLITUDE_MM) -> Phantom:
     """Render a deterministic fluoroscopy run of the liver with exact ground truth.
 
     The run starts with ``n_contrast`` contrasted frames (wash-in, peak at ``reference``,
@@ -702,6 +801,29 @@ def make_phantom(*, seed: int = 0, size: int = 512, realistic: bool = False,
         ``sliding / 2`` of the main mode with the ribs' phase-leading breathing signal. The
         vessels, catheter and truth move with the liver; corners above the dome do not
         follow them.
+    heart_rate_bpm : float, optional
+        In [30, 180]; default None: no heartbeat (the phantom as before, bit for bit). The
+        vessels, the catheter inside the heart and the tissue over the heart (the real
+        background's texture there) beat at this mean rate on top of the breathing, with a
+        smooth non-rigid field (:mod:`mrc.phantom._cardiac`): a contraction toward a centre
+        that moves along the heart's long axis, plus a twist, with an asymmetric waveform
+        (fast systole after the R wave, slower diastolic relaxation) and a beat-to-beat
+        variability of the R-R interval of 3 % (SD). The heart is an ellipse holding the
+        whole vessel tree; its weight falls smoothly to 0 outside it, where the tissue
+        breathes only, as ribs, spine, table and collimator always do. An R wave falls on
+        ``reference`` (an end-diastolic reference); ``r_wave_frames``, ``cardiac_phase``
+        and ``heart_weight`` describe the beat, and ``true_displacement`` and
+        ``true_masks`` are exactly the composed motion. At 7.5 frames/s the default
+        ``n_contrast=14`` contrasted frames span 1.87 s, 2.2 beats at 70 bpm; they cover
+        one whole R-R interval when ``n_contrast * 0.1333 > 60 / heart_rate_bpm`` (at
+        least 8 frames at 60 bpm, 11 at 40 bpm). Randomness from a fifth child of
+        ``seed``'s generator, so breathing, anatomy and noise are those of the same
+        ``seed`` without a heartbeat.
+    cardiac_amplitude_mm : float
+        In [0.5, 12]; default 6 mm, needs ``heart_rate_bpm``. Largest displacement of a
+        vessel point between end-diastole and end-systole in a beat of nominal depth (the
+        peak-to-peak cardiac motion of the most mobile vessel point, in the image plane; 3
+        to 8 mm is typical of coronary arteries).
 
     Returns
     -------
@@ -733,6 +855,8 @@ def make_phantom(*, seed: int = 0, size: int = 512, realistic: bool = False,
     seed, size, realistic, n_frames, n_contrast = _validate(
         seed, size, realistic, n_frames, n_contrast)
     live_breath_gain, sliding = _check_motion_options(live_breath_gain, sliding)
+    heart_rate_bpm, cardiac_amplitude_mm = _check_cardiac_options(heart_rate_bpm,
+                                                                  cardiac_amplitude_mm)
     bg_frames, bg_fov = _validate_background(background, background_fov, size)
     rng = np.random.default_rng(seed)
     rng_time, rng_anat, rng_tree, rng_noise = rng.spawn(4)
@@ -748,9 +872,12 @@ def make_phantom(*, seed: int = 0, size: int = 512, realistic: bool = False,
     modes = _motion_modes(rng_anat, canvas, anatomy)
     layers = (_synthetic_layers(rng_anat, canvas, anatomy) if bg_frames is None
               else _background_layers(bg_frames, bg_fov, canvas, anatomy))
+    cardiac = (None if heart_rate_bpm is None else
+               _make_cardiac(rng.spawn(1)[0], canvas, anatomy, layers, n_frames, reference,
+                             heart_rate_bpm, cardiac_amplitude_mm))
     frames, masks, displacement = _render_frames(canvas, anatomy, modes, layers,
                                                  contrast_level, reference, rng_noise,
-                                                 sliding)
+                                                 sliding, cardiac)
 
     a_rib = anatomy.signals[2] - anatomy.signals[2][reference]
     rib_norm_max = float(np.linalg.norm(modes.rib[canvas.crop], axis=-1).max())
@@ -777,7 +904,21 @@ def make_phantom(*, seed: int = 0, size: int = 512, realistic: bool = False,
         rib_displacement_max_px=(float(np.abs(a_rib).max()) * rib_norm_max
                                  if layers.background is None else 0.0),
         real_background=layers.background is not None,
+        **({} if cardiac is None else _cardiac_attributes(cardiac, canvas, n_frames,
+                                                          heart_rate_bpm)),
     )
+
+
+def _cardiac_attributes(cardiac: _Cardiac, canvas: _Canvas, n_frames: int,
+                        heart_rate_bpm: float | None) -> dict[str, object]:
+    """The beating phantom's own :class:`Phantom` attributes."""
+    dt = FRAME_TIME_MS / 1000.0
+    return {
+        "heart_rate_bpm": heart_rate_bpm,
+        "r_wave_frames": r_wave_frames(cardiac.heartbeat, dt, n_frames),
+        "cardiac_phase": cardiac.heartbeat.phase(np.arange(n_frames) * dt),
+        "heart_weight": cardiac.geometry.weight[canvas.crop].copy(),
+    }
 
 
 def _render_on_background(bg: Background, layer: np.ndarray, anatomy_ref: np.ndarray,
