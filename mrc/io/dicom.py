@@ -77,6 +77,7 @@ _ALLOWED_KEYWORDS = (
     "FieldOfViewShape",
     "FieldOfViewDimensions",
     "IntensifierSize",
+    "HeartRate",
 )
 
 # Explicit opt-in only (``keep_identifiers=True``).
@@ -447,6 +448,105 @@ def _rescale(ds: Dataset, n_frames: int) -> list[tuple[float, float]]:
         inter = _first_float(_find(ds, "RescaleIntercept", frame=i)[0])
         out.append((1.0 if slope is None else slope, 0.0 if inter is None else inter))
     return out * (n_frames if len(out) == 1 else 1)
+
+
+# --------------------------------------------------------------------------- heartbeat
+
+# A multiplex group or channel whose label or source code names one of these is an ECG.
+_ECG_WORDS = ("ecg", "ekg", "electrocardio", "lead")
+
+
+def _r_wave_frames(ds: Dataset, n_frames: int, path: Path) -> list[int] | None:
+    """0-based frame indices from (0028,6040) R Wave Pointer, None when absent.
+
+    The element holds DICOM frame numbers, and frame numbers of a multi-frame image
+    start at 1 (PS3.3 C.7.6.6, Multi-frame Module: the first frame is frame 1), so
+    frame number ``n`` is index ``n - 1``. Values outside ``1..NumberOfFrames`` are
+    dropped with a warning.
+    """
+    if "RWavePointer" not in ds:
+        return None
+    try:
+        raw = ds["RWavePointer"].value
+        values = [int(v) for v in (raw if isinstance(raw, MultiValue | list | tuple) else [raw])]
+    except Exception as exc:  # informative, never fatal
+        LOGGER.warning("%s: (0028,6040) RWavePointer unreadable (%s); ignored", path,
+                       _describe(exc))
+        return None
+    kept = sorted({v - 1 for v in values if 1 <= v <= n_frames})
+    if len(kept) < len(set(values)):
+        LOGGER.warning(
+            "%s: (0028,6040) RWavePointer values %s outside the frame numbers 1..%d; dropped",
+            path, sorted(v for v in set(values) if not 1 <= v <= n_frames)[:8], n_frames,
+        )
+    return kept or None
+
+
+def _is_ecg_group(item: Dataset) -> int | None:
+    """Index of the first ECG channel of a (5400,0100) multiplex group, or None."""
+    label = str(item.get("MultiplexGroupLabel", "") or "").lower()
+    channels = item.get("ChannelDefinitionSequence") or []
+    for i, ch in enumerate(channels):
+        words = [label, str(ch.get("ChannelLabel", "") or "").lower()]
+        for src in ch.get("ChannelSourceSequence") or []:
+            words.append(str(src.get("CodeMeaning", "") or "").lower())
+        if any(w in text for text in words for w in _ECG_WORDS):
+            return i
+    if any(w in label for w in _ECG_WORDS):
+        return 0
+    return None
+
+
+def _ecg_r_wave_frames(
+    ds: Dataset, frame_time: float | np.ndarray | None, n_frames: int, path: Path
+) -> list[float] | None:
+    """R waves of the ECG in (5400,0100) Waveform Sequence, as fractional frame positions.
+
+    Sample ``k`` of a multiplex group is at ``MultiplexGroupTimeOffset + 1000 k / fs`` ms
+    ((0018,1068), (003A,001A)); frame ``i`` at ``FrameDelay + t_i`` ms ((0018,1066), and
+    ``t_i`` from (0018,1063) FrameTime or (0018,1065) FrameTimeVector). Both are taken
+    relative to the same reference time of the instance (an assumption: the acquisition
+    start); absent offsets count as 0. An R peak maps to
+    the frame position interpolated between the frame times, and is kept within half a
+    frame of the run. None without an ECG or a frame time; a damaged waveform is logged
+    and ignored (metadata is never fatal).
+    """
+    groups = ds.get("WaveformSequence")
+    if not groups or frame_time is None or n_frames < 2:
+        return None
+    from mrc.cardiac import detect_r_peaks
+    from mrc.io.sequence import frame_timestamps_ms
+
+    times = frame_timestamps_ms(frame_time, n_frames)
+    delay = _first_float(ds.get("FrameDelay")) or 0.0
+    times = times + delay
+    half = 0.5 * float(np.median(np.diff(times)))
+    for index, item in enumerate(groups):
+        channel = _is_ecg_group(item)
+        if channel is None:
+            continue
+        try:
+            fs = _first_float(item.get("SamplingFrequency"))
+            if fs is None or fs <= 0:
+                raise ValueError("(003A,001A) SamplingFrequency missing or not positive")
+            samples = np.asarray(ds.waveform_array(index), dtype=np.float64)[:, channel]
+            offset = _first_float(item.get("MultiplexGroupTimeOffset")) or 0.0
+            peaks = detect_r_peaks(samples, fs)
+        except Exception as exc:
+            LOGGER.warning("%s: ECG in (5400,0100) WaveformSequence item %d unreadable (%s); "
+                           "ignored", path, index + 1, _describe(exc))
+            continue
+        t_peaks = offset + peaks * 1000.0 / fs
+        inside = (t_peaks >= times[0] - half) & (t_peaks <= times[-1] + half)
+        frames = np.interp(t_peaks[inside], times, np.arange(n_frames, dtype=np.float64),
+                           left=np.nan, right=np.nan)
+        # Within half a frame outside the run: extrapolate with the end intervals.
+        first, last = times[1] - times[0], times[-1] - times[-2]
+        t_in = t_peaks[inside]
+        frames = np.where(t_in < times[0], (t_in - times[0]) / first, frames)
+        frames = np.where(t_in > times[-1], n_frames - 1 + (t_in - times[-1]) / last, frames)
+        return [round(float(v), 3) for v in frames] or None
+    return None
 
 
 # --------------------------------------------------------------------------- pixels
@@ -907,6 +1007,13 @@ def _parts_from_dataset(
             meta["n_frames"] = int(n_frames)
             meta["frame_time_source"] = ft_source
             meta["pixel_processing"] = notes
+            if n_frames > 1:
+                r_waves = _r_wave_frames(ds, n_frames, path)
+                if r_waves is not None:
+                    meta["r_wave_frames"] = r_waves
+                ecg = _ecg_r_wave_frames(ds, frame_time, n_frames, path)
+                if ecg is not None:
+                    meta["ecg_r_wave_frames"] = ecg
             if rc is not None:
                 meta["pixel_spacing_row_col_mm"] = [float(v) for v in rc]
                 if abs(rc[0] - rc[1]) > 0.01 * max(rc):

@@ -127,6 +127,7 @@ def _load_phantom(folder: Path, meta: dict, pixel_mm: float | None, limit) -> Se
         if k in meta and isinstance(meta[k], str | int | float | bool | list)
     }
     metadata["n_frames"] = t
+    metadata.update(_phantom_heartbeat(folder, meta, t))
     return Sequence(
         frames=frames,
         pixel_spacing_mm=spacing_mm,
@@ -142,6 +143,42 @@ def _load_phantom(folder: Path, meta: dict, pixel_mm: float | None, limit) -> Se
         mask=mask,
         fov_mask=fov,
     )
+
+
+def _phantom_heartbeat(folder: Path, meta: dict, n_frames: int) -> dict:
+    """``r_wave_frames`` (0-based) and ``heart_rate_bpm`` of a beating phantom's meta.json.
+
+    Absent keys give nothing (a respiratory phantom has no heartbeat); bad values are
+    refused, naming the key.
+    """
+    out: dict = {}
+    if meta.get("r_wave_frames") is not None:
+        raw = meta["r_wave_frames"]
+        if not isinstance(raw, list) or not all(
+            isinstance(v, int) and not isinstance(v, bool) for v in raw
+        ):
+            raise _error(
+                folder / "meta.json", f"r_wave_frames must be a list of frame indices; got "
+                f"{str(raw)[:60]}", "write the phantom again with 'mrc phantom'",
+            )
+        if any(not 0 <= v < n_frames for v in raw):
+            raise _error(
+                folder / "meta.json",
+                f"r_wave_frames {raw[:8]} outside the frames 0..{n_frames - 1}",
+                "write the phantom again with 'mrc phantom'",
+            )
+        out["r_wave_frames"] = sorted(set(raw))
+    if meta.get("heart_rate_bpm") is not None:
+        bpm = meta["heart_rate_bpm"]
+        if isinstance(bpm, bool) or not isinstance(bpm, int | float) or not (
+            math.isfinite(bpm) and bpm >= 0
+        ):
+            raise _error(
+                folder / "meta.json", f"heart_rate_bpm must be a number >= 0; got {bpm!r}",
+                "write the phantom again with 'mrc phantom'",
+            )
+        out["heart_rate_bpm"] = float(bpm)
+    return out
 
 
 def _from_dicom_parts(parts, path: Path, pixel_mm: float | None, name: str) -> Sequence:

@@ -1,0 +1,697 @@
+"""Cardiac phase of every frame: from the file's heartbeat, or estimated from the images.
+
+The phase of a frame is its position in the heart cycle, the fraction of the R-R interval
+elapsed since the last R wave: 0 at an R wave, rising linearly to 1 at the next one. Three
+sources, in the order ``mode="auto"`` tries them:
+
+1. the heartbeat the file carries, read by the loader into ``Sequence.metadata``:
+   ``"r_wave_frames"`` from DICOM (0028,6040) R Wave Pointer (or a phantom folder's
+   ``meta.json``), or ``"ecg_r_wave_frames"``, the R peaks of an ECG in the DICOM
+   (5400,0100) Waveform Sequence mapped onto the frames (see :mod:`mrc.io.dicom`);
+2. the images: the periodic part of the image motion in the cardiac band, 40-180 bpm
+   (:func:`estimate_from_images`); its phase is 0 at an image landmark of each cycle, a
+   constant offset from the true R wave (which a phase-matched library does not need);
+3. nothing: a run without a periodic cardiac component (the respiratory phantom, a liver
+   run) is reported as ``source="none"``, phase NaN, and changes nothing downstream.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import cv2
+import numpy as np
+from scipy.signal import find_peaks
+
+from mrc.engine.checks import check_shape
+from mrc.errors import InputError
+
+__all__ = [
+    "CARDIAC_MODES",
+    "CardiacPhase",
+    "cardiac_phase",
+    "detect_r_peaks",
+    "estimate_from_images",
+    "phase_from_r_waves",
+]
+
+CARDIAC_MODES = ("auto", "dicom", "image", "off")
+
+# Heart rates the image estimate looks for (bpm); outside it is not a heartbeat.
+_BAND_BPM = (40.0, 180.0)
+# Frame time assumed when neither the caller nor the file states one (30 fps cine).
+_DEFAULT_FRAME_TIME_MS = 33.0
+# Image side after downsampling: the cardiac motion is coarse, and 64x64 keeps it < 50 ms.
+_GRID = 64
+# Temporal trends slower than this (contrast arrival, breathing, table) are removed.
+_HIGHPASS_BPM = 30.0
+# A heartbeat is declared when the frame autocorrelation has a local maximum inside the
+# band at least this high ...
+_MIN_AUTOCORRELATION = 0.2
+# ... and at least this far above its lowest value at shorter lags (a real oscillation,
+# not a slow decay).
+_MIN_PROMINENCE = 0.15
+# Among peaks this close to the highest, the shortest lag is the period (not a multiple).
+_SUBHARMONIC_RATIO = 0.85
+# The period is at most this fraction of the run, i.e. three cycles are seen: at longer
+# lags few frame pairs remain and harmonics of breathing give spurious peaks.
+_MAX_LAG_FRACTION = 1.0 / 3.0
+# Principal components searched for the most periodic signal (the phase landmark).
+_N_COMPONENTS = 6
+# Landmarks spaced by less than this fraction of the period are one cycle.
+_MIN_SPACING = 0.6
+# Detected landmarks whose median spacing is off the period by more than this are replaced
+# by a regular grid at the period.
+_MAX_SPACING_ERROR = 0.25
+
+_FILE_SOURCES = {
+    "r_wave_frames": ("dicom-r-wave", "(0028,6040) R Wave Pointer"),
+    "ecg_r_wave_frames": ("dicom-ecg", "the ECG in (5400,0100) Waveform Sequence"),
+}
+
+
+@dataclass(frozen=True, eq=False)
+class CardiacPhase:
+    """The cardiac phase of every frame of a run, with where it comes from.
+
+    Attributes
+    ----------
+    phase : ndarray, shape (T,), float64
+        Fraction of the R-R interval at each frame, in [0, 1); NaN where unknown (all NaN
+        without a heartbeat).
+    r_waves : tuple of float
+        Frame positions (0-based) of the R waves: whole frames from DICOM R Wave Pointer,
+        fractional from an ECG or from the images (where they mark an image landmark of
+        the cycle, a constant offset from the electrical R wave).
+    period_frames : float
+        Median R-R interval in frames; NaN without a heartbeat.
+    source : str
+        ``"dicom-r-wave"``, ``"dicom-ecg"``, ``"phantom"``, ``"image"``, ``"none"`` (no
+        heartbeat found) or ``"off"`` (not asked for).
+    note : str
+        One sentence for a person: the source, the period in frames (ms and bpm when the
+        frame time is known) and how confident the estimate is.
+
+    Examples
+    --------
+    >>> cp = CardiacPhase(np.array([0.0, 0.5]), (0.0,), 2.0, "image", "demo")
+    >>> cp.has_heartbeat, cp.period_ms(33.0), round(cp.heart_rate_bpm(33.0), 1)
+    (True, 66.0, 909.1)
+    """
+
+    phase: np.ndarray
+    r_waves: tuple[float, ...]
+    period_frames: float
+    source: str
+    note: str
+
+    @property
+    def has_heartbeat(self) -> bool:
+        """True when a period is known and some frame has a phase."""
+        return bool(math.isfinite(self.period_frames) and np.isfinite(self.phase).any())
+
+    def period_ms(self, frame_time_ms: float | np.ndarray | None) -> float:
+        """Median R-R interval in ms; NaN without a heartbeat or a frame time.
+
+        Parameters
+        ----------
+        frame_time_ms : float, ndarray of shape (T,), or None
+            As :attr:`mrc.io.Sequence.frame_time_ms`: an interval, or per-frame timestamps
+            (their median interval is used).
+        """
+        ft = _frame_interval(frame_time_ms)
+        if ft is None or not math.isfinite(self.period_frames):
+            return math.nan
+        return float(self.period_frames * ft)
+
+    def heart_rate_bpm(self, frame_time_ms: float | np.ndarray | None) -> float:
+        """Heart rate in beats per minute; NaN without a heartbeat or a frame time."""
+        ms = self.period_ms(frame_time_ms)
+        return 60000.0 / ms if math.isfinite(ms) and ms > 0 else math.nan
+
+
+# --------------------------------------------------------------------------- helpers
+
+
+def _frame_interval(frame_time_ms: float | np.ndarray | None) -> float | None:
+    """A constant frame interval in ms from a float or timestamps; None when unknown."""
+    if frame_time_ms is None:
+        return None
+    if isinstance(frame_time_ms, np.ndarray):
+        if frame_time_ms.ndim != 1 or frame_time_ms.shape[0] < 2:
+            return None
+        steps = np.diff(frame_time_ms.astype(np.float64))
+        value = float(np.median(steps))
+    else:
+        value = float(frame_time_ms)
+    return value if math.isfinite(value) and value > 0 else None
+
+
+def _check_frame_time(frame_time_ms: Any, n_frames: int) -> float | np.ndarray | None:
+    if frame_time_ms is None:
+        return None
+    if isinstance(frame_time_ms, np.ndarray) and frame_time_ms.ndim == 1:
+        if frame_time_ms.shape[0] != n_frames or not np.all(np.diff(frame_time_ms) > 0):
+            raise InputError(
+                f"frame_time_ms: timestamps must be increasing, one per frame ({n_frames}); "
+                f"got shape {frame_time_ms.shape}"
+            )
+        return frame_time_ms
+    try:
+        value = float(frame_time_ms)
+    except (TypeError, ValueError) as exc:
+        raise InputError(
+            f"frame_time_ms: expected a positive number of ms or timestamps of shape "
+            f"({n_frames},); got {frame_time_ms!r}"
+        ) from exc
+    if not math.isfinite(value) or value <= 0:
+        raise InputError(f"frame_time_ms: expected a positive number of ms; got {value!r}")
+    return value
+
+
+def _rate_text(period_frames: float, frame_time_ms: float | None) -> str:
+    """``"28.5 frames (940 ms, 64 bpm)"``, or without the brackets when time is unknown."""
+    text = f"{period_frames:.1f} frames"
+    if frame_time_ms is not None and math.isfinite(period_frames) and period_frames > 0:
+        ms = period_frames * frame_time_ms
+        text += f" ({ms:.0f} ms, {60000.0 / ms:.0f} bpm)"
+    return text
+
+
+def _nan_phase(n_frames: int, source: str, note: str) -> CardiacPhase:
+    return CardiacPhase(np.full(n_frames, np.nan), (), math.nan, source, note)
+
+
+# --------------------------------------------------------------------------- R waves
+
+
+def phase_from_r_waves(
+    r_waves: Sequence[float] | np.ndarray,
+    n_frames: int,
+    *,
+    period_frames: float | None = None,
+) -> np.ndarray:
+    """Cardiac phase of every frame from the frame positions of the R waves.
+
+    Between two R waves the phase rises linearly from 0 to 1. Before the first and after
+    the last R wave it is extrapolated with the median R-R interval when there are at
+    least two R waves; with a single R wave, with `period_frames` (e.g. the period the
+    images give); with neither, only a frame on the R wave itself has a phase (0).
+
+    Parameters
+    ----------
+    r_waves : sequence of float
+        Frame positions (0-based, may be fractional and outside ``0..T-1``); sorted and
+        de-duplicated here.
+    n_frames : int
+        ``T``.
+    period_frames : float, optional
+        Period in frames for a single R wave; ignored when there are two or more.
+
+    Returns
+    -------
+    ndarray, shape (T,), float64
+        Phase in [0, 1), NaN where unknown.
+
+    Raises
+    ------
+    InputError
+        `n_frames` is not a positive integer, an R wave is not a finite number, or
+        `period_frames` is not positive.
+
+    Examples
+    --------
+    >>> phase_from_r_waves([2, 6], 8).tolist()
+    [0.5, 0.75, 0.0, 0.25, 0.5, 0.75, 0.0, 0.25]
+    """
+    if isinstance(n_frames, bool) or not isinstance(n_frames, int | np.integer) or n_frames < 1:
+        raise InputError(f"phase_from_r_waves: n_frames must be a positive int; got {n_frames!r}")
+    try:
+        r = np.asarray(r_waves, dtype=np.float64).reshape(-1)
+    except (TypeError, ValueError) as exc:
+        raise InputError(
+            f"phase_from_r_waves: r_waves must be frame positions (numbers); got {r_waves!r}"
+        ) from exc
+    if not np.isfinite(r).all():
+        raise InputError(
+            f"phase_from_r_waves: r_waves must be finite frame positions; got {r.tolist()[:8]}"
+        )
+    if period_frames is not None and not (
+        math.isfinite(float(period_frames)) and float(period_frames) > 0
+    ):
+        raise InputError(
+            f"phase_from_r_waves: period_frames must be a positive number of frames; "
+            f"got {period_frames!r}"
+        )
+    r = np.unique(r)
+    t = np.arange(n_frames, dtype=np.float64)
+    phase = np.full(n_frames, np.nan)
+    if r.size == 0:
+        return phase
+    period = float(np.median(np.diff(r))) if r.size >= 2 else period_frames
+    if r.size >= 2:
+        inside = (t >= r[0]) & (t <= r[-1])
+        k = np.clip(np.searchsorted(r, t[inside], side="right") - 1, 0, r.size - 2)
+        phase[inside] = (t[inside] - r[k]) / (r[k + 1] - r[k])
+    if period is not None:
+        before, after = t < r[0], t > r[-1]
+        phase[before] = np.mod((t[before] - r[0]) / period, 1.0)
+        phase[after] = np.mod((t[after] - r[-1]) / period, 1.0)
+        if r.size == 1:
+            phase[t == r[0]] = 0.0
+    elif r.size == 1:
+        phase[t == r[0]] = 0.0
+    # A phase of exactly 1 (the next R wave, or rounding in mod) is 0 of the next cycle.
+    phase[phase >= 1.0] = 0.0
+    return phase
+
+
+def detect_r_peaks(ecg: np.ndarray, sampling_hz: float) -> np.ndarray:
+    """R peaks of one ECG lead.
+
+    A light Pan-Tompkins: the QRS energy (squared derivative summed over 100 ms) gives
+    candidate beats at least 250 ms apart (at most 240 bpm) and above 30 % of its 99th
+    percentile; each R peak is then the largest deflection of the lead within 80 ms of
+    the candidate, with the lead's polarity (an inverted lead has negative R waves),
+    refined to a fraction of a sample by a parabola.
+
+    Parameters
+    ----------
+    ecg : ndarray, shape (N,)
+        Samples of one lead, any unit.
+    sampling_hz : float
+        Sampling frequency (003A,001A).
+
+    Returns
+    -------
+    ndarray, shape (K,), float64
+        Sample positions of the R peaks, increasing.
+
+    Raises
+    ------
+    InputError
+        `ecg` is not 1-D or `sampling_hz` is not positive.
+
+    Examples
+    --------
+    >>> fs = 250.0
+    >>> x = np.zeros(1000)
+    >>> x[[100, 350, 600, 850]] = 1.0
+    >>> detect_r_peaks(x, fs).round().tolist()
+    [100.0, 350.0, 600.0, 850.0]
+    """
+    x = np.asarray(ecg, dtype=np.float64)
+    if x.ndim != 1:
+        raise InputError(f"detect_r_peaks: ecg must have shape (N,); got {x.shape}")
+    if not (math.isfinite(float(sampling_hz)) and float(sampling_hz) > 0):
+        raise InputError(
+            f"detect_r_peaks: sampling_hz must be positive; got {sampling_hz!r}"
+        )
+    fs = float(sampling_hz)
+    if x.size < 3 or not np.isfinite(x).all() or np.ptp(x) == 0:
+        return np.zeros(0)
+    x = x - np.median(x)
+    width = max(1, round(0.1 * fs))
+    energy = np.convolve(np.gradient(x) ** 2, np.ones(width) / width, mode="same")
+    height = 0.3 * float(np.percentile(energy, 99))
+    cand, _ = find_peaks(energy, height=height, distance=max(1, round(0.25 * fs)))
+    sign = 1.0 if np.percentile(x, 99.5) >= -np.percentile(x, 0.5) else -1.0
+    half = max(1, round(0.08 * fs))
+    peaks: list[float] = []
+    for c in cand:
+        lo, hi = max(0, c - half), min(x.size, c + half + 1)
+        j = lo + int(np.argmax(sign * x[lo:hi]))
+        peaks.append(j + _parabola_offset(sign * x, j))
+    return np.unique(np.asarray(peaks, dtype=np.float64))
+
+
+def _parabola_offset(y: np.ndarray, j: int) -> float:
+    """Sub-sample offset in (-0.5, 0.5) of the maximum of `y` near index `j`."""
+    if j <= 0 or j >= y.size - 1:
+        return 0.0
+    a, b, c = float(y[j - 1]), float(y[j]), float(y[j + 1])
+    den = a - 2.0 * b + c
+    if den >= 0:
+        return 0.0
+    return float(np.clip(0.5 * (a - c) / den, -0.5, 0.5))
+
+
+# --------------------------------------------------------------------------- images
+
+
+def _downsample_log(
+    frames: np.ndarray, fov_mask: np.ndarray | None
+) -> np.ndarray:
+    """Frames at ``_GRID`` x ``_GRID``, log domain, pixels inside the FOV: (T, P) float64."""
+    t, h, w = frames.shape
+    gh, gw = min(_GRID, h), min(_GRID, w)
+    small = np.empty((t, gh, gw), np.float32)
+    for i in range(t):
+        small[i] = cv2.resize(
+            np.asarray(frames[i], dtype=np.float32), (gw, gh), interpolation=cv2.INTER_AREA
+        )
+    keep = np.ones((gh, gw), bool)
+    if fov_mask is not None:
+        cover = cv2.resize(fov_mask.astype(np.float32), (gw, gh), interpolation=cv2.INTER_AREA)
+        keep = cover >= 0.99
+        if not keep.any():
+            raise InputError(
+                f"fov_mask: no {h // gh}x{w // gw} cell lies wholly inside it "
+                f"({int(fov_mask.sum())} of {h * w} pixels are True); pass a larger field "
+                f"of view or none"
+            )
+    x = small[:, keep].astype(np.float64)
+    lo, hi = float(x.min()), float(x.max())
+    # X-ray attenuation is multiplicative: in the log domain an overlying structure adds.
+    return np.log1p((x - lo) * (1000.0 / (hi - lo if hi > lo else 1.0)))
+
+
+def _highpass(x: np.ndarray, frame_time_ms: float) -> np.ndarray:
+    """Remove from every pixel's time course its DCT components below ``_HIGHPASS_BPM``.
+
+    The DCT basis reflects at the ends, so a contrast step or a breathing drift leaves no
+    edge artefact, as a moving average would.
+    """
+    t = x.shape[0]
+    duration_min = t * frame_time_ms / 60000.0
+    n_slow = max(1, math.floor(2.0 * duration_min * _HIGHPASS_BPM) + 1)
+    n_slow = min(n_slow, t)
+    k = np.arange(n_slow)[None, :]
+    basis = np.cos(np.pi * (np.arange(t)[:, None] + 0.5) * k / t)
+    basis /= np.linalg.norm(basis, axis=0)
+    return x - basis @ (basis.T @ x)
+
+
+def _frame_autocorrelation(gram: np.ndarray) -> np.ndarray:
+    """Mean correlation between frames ``tau`` apart, for every lag: shape (T,)."""
+    d = np.sqrt(np.clip(np.diag(gram), 0.0, None))
+    d[d == 0] = np.inf
+    corr = gram / np.outer(d, d)
+    return np.array([float(np.mean(np.diagonal(corr, k))) for k in range(gram.shape[0])])
+
+
+def _find_period(acf: np.ndarray, lo: int, hi: int) -> tuple[float, int, float, float] | None:
+    """``(period, lag, peak, prominence)`` of the cardiac peak of `acf`, None without one."""
+    best: list[tuple[int, float, float]] = []
+    for j in range(max(lo, 1), min(hi, acf.size - 2) + 1):
+        if acf[j] >= acf[j - 1] and acf[j] > acf[j + 1]:
+            prominence = float(acf[j] - acf[1:j].min()) if j > 1 else 0.0
+            if acf[j] >= _MIN_AUTOCORRELATION and prominence >= _MIN_PROMINENCE:
+                best.append((j, float(acf[j]), prominence))
+    if not best:
+        return None
+    top = max(v for _, v, _ in best)
+    j, value, prominence = next(b for b in best if b[1] >= _SUBHARMONIC_RATIO * top)
+    return j + _parabola_offset(acf, j), j, value, prominence
+
+
+def _periodic_signal(x: np.ndarray, gram: np.ndarray, lag: int) -> np.ndarray:
+    """The combination of leading principal components most alike ``lag`` frames apart.
+
+    Maximises the lag-``lag`` autocovariance of ``Z w`` over unit `w`, where ``Z`` holds
+    the scores of the ``_N_COMPONENTS`` leading components, shape (T,).
+    """
+    vals, vecs = np.linalg.eigh(gram)
+    order = np.argsort(vals)[::-1][: min(_N_COMPONENTS, gram.shape[0])]
+    scores = vecs[:, order] * np.sqrt(np.clip(vals[order], 0.0, None))
+    a, b = scores[:-lag], scores[lag:]
+    lagged = 0.5 * (a.T @ b + b.T @ a)
+    w_vals, w_vecs = np.linalg.eigh(lagged)
+    s = scores @ w_vecs[:, int(np.argmax(w_vals))]
+    s = s - s.mean()
+    # The sign of an eigenvector is arbitrary: take the one with the sharper maxima (the
+    # fast systolic excursion), i.e. positive skewness, so the landmark is reproducible.
+    if np.mean(s**3) < 0:
+        s = -s
+    return s
+
+
+def _landmarks(s: np.ndarray, period: float) -> tuple[np.ndarray, str]:
+    """One landmark (the maximum) per cycle of `s`, and how it was found."""
+    peaks, _ = find_peaks(s, distance=max(1, int(_MIN_SPACING * period)))
+    found = np.array([p + _parabola_offset(s, int(p)) for p in peaks], np.float64)
+    if found.size >= 2:
+        spacing = float(np.median(np.diff(found)))
+        if abs(spacing - period) <= _MAX_SPACING_ERROR * period:
+            return found, "one landmark per cycle (the maximum of the most periodic component)"
+    # A regular grid at the period, placed where the cycle-folded signal peaks.
+    t = np.arange(s.size)
+    bins = max(2, round(period))
+    fold = np.mod(t, period) / period
+    idx = np.minimum((fold * bins).astype(int), bins - 1)
+    mean_cycle = np.bincount(idx, weights=s, minlength=bins) / np.maximum(
+        np.bincount(idx, minlength=bins), 1
+    )
+    offset = (int(np.argmax(mean_cycle)) + 0.5) / bins * period
+    grid = np.arange(offset, s.size, period)
+    return grid, "a regular grid at the period (landmarks per cycle were not consistent)"
+
+
+def estimate_from_images(
+    frames: np.ndarray,
+    *,
+    frame_time_ms: float | np.ndarray | None = None,
+    fov_mask: np.ndarray | None = None,
+) -> CardiacPhase:
+    """Estimate the cardiac phase from the periodic part of the image motion (no ECG).
+
+    Each frame is reduced to 64 x 64 (inside `fov_mask`), taken to the log domain, and
+    every pixel's time course loses its components slower than 30 bpm (contrast arrival,
+    breathing drift, table motion). The mean correlation between frames ``tau`` apart,
+    ``r(tau)``, is searched for a local maximum at a lag inside the cardiac band 40-180 bpm
+    (and at most a third of the run, so that three cycles are seen). **Criterion**: a heartbeat is
+    declared when that peak is at least 0.2 and at least 0.15 above the lowest ``r`` at
+    shorter lags; otherwise the run is reported as ``source="none"`` (phase NaN). The
+    period is the peak's lag refined by a parabola (the shortest lag whose peak is within
+    85 % of the highest, so that two cycles are not taken for one).
+
+    The phase comes from the combination of the six leading principal components of the
+    stack that is most alike one period apart: one landmark per cycle (its maximum, with
+    the sign that makes the maxima sharp) serves as the "R wave". These landmarks lie a
+    constant offset from the electrical R wave (a mechanical event follows it), which is
+    fine for matching frames by phase, not for timing against an ECG.
+
+    Parameters
+    ----------
+    frames : ndarray, shape (T, H, W)
+        Any numeric dtype; never modified.
+    frame_time_ms : float or ndarray of shape (T,), optional
+        Frame interval in ms, or timestamps (their median interval is used). Unknown:
+        33 ms is assumed, and the note says so.
+    fov_mask : ndarray, shape (H, W), bool, optional
+        Exposed field of view; only 64 x 64 cells wholly inside it are used.
+
+    Returns
+    -------
+    CardiacPhase
+        ``source`` ``"image"`` or ``"none"``.
+
+    Raises
+    ------
+    InputError
+        `frames` is not (T, H, W), `fov_mask` has the wrong shape or leaves no cell, or
+        `frame_time_ms` is not positive.
+
+    Examples
+    --------
+    >>> rng = np.random.default_rng(0)
+    >>> cp = estimate_from_images(rng.normal(100, 5, (40, 32, 32)), frame_time_ms=33.0)
+    >>> cp.source, cp.has_heartbeat
+    ('none', False)
+    """
+    frames = check_shape(np.asarray(frames), "frames", (None, None, None), layout="(T, H, W)")
+    t = int(frames.shape[0])
+    ft_in = _check_frame_time(frame_time_ms, t)
+    if fov_mask is not None:
+        fov_mask = check_shape(np.asarray(fov_mask), "fov_mask", frames.shape[1:],
+                               layout="(H, W)").astype(bool)
+    ft = _frame_interval(ft_in)
+    assumed = ""
+    if ft is None:
+        ft = _DEFAULT_FRAME_TIME_MS
+        assumed = f" (frame time unknown: {ft:.0f} ms assumed)"
+    elif isinstance(ft_in, np.ndarray):
+        assumed = f" (variable frame rate: median interval {ft:.1f} ms used)"
+    lo = max(2, math.floor(60000.0 / _BAND_BPM[1] / ft))
+    hi = min(math.ceil(60000.0 / _BAND_BPM[0] / ft), int(_MAX_LAG_FRACTION * t))
+    if hi < lo + 1 or t < 8:
+        return _nan_phase(
+            t, "none",
+            f"no heartbeat estimated: {t} frames ({t * ft / 1000.0:.1f} s){assumed} are too "
+            f"few to see three heart cycles at 40-180 bpm (at least "
+            f"{3 * (lo + 1)} frames needed)",
+        )
+    x = _highpass(_downsample_log(frames, fov_mask), ft)
+    gram = x @ x.T
+    acf = _frame_autocorrelation(gram)
+    found = _find_period(acf, lo, hi)
+    if found is None:
+        j = lo + int(np.argmax(acf[lo: hi + 1]))
+        return _nan_phase(
+            t, "none",
+            f"no heartbeat in the images{assumed}: the frame autocorrelation has no peak in "
+            f"the cardiac band 40-180 bpm of at least {_MIN_AUTOCORRELATION} rising "
+            f"{_MIN_PROMINENCE} above the shorter lags (highest {acf[j]:.2f} at {j} frames)",
+        )
+    period, lag, value, prominence = found
+    s = _periodic_signal(x, gram, lag)
+    r_waves, how = _landmarks(s, period)
+    phase = phase_from_r_waves(r_waves, t, period_frames=period)
+    period_frames = float(np.median(np.diff(r_waves))) if r_waves.size >= 2 else period
+    note = (
+        f"cardiac phase estimated from the images{assumed}: period "
+        f"{_rate_text(period_frames, ft)}, frame autocorrelation {value:.2f} at "
+        f"{period:.1f} frames (needs {_MIN_AUTOCORRELATION}, prominence {prominence:.2f}); "
+        f"phase 0 at {how}, a constant offset from the R wave"
+    )
+    return CardiacPhase(phase, tuple(float(v) for v in r_waves), period_frames, "image", note)
+
+
+# --------------------------------------------------------------------------- entry point
+
+
+def _file_r_waves(
+    metadata: Mapping[str, Any], n_frames: int
+) -> tuple[list[float], str, str] | None:
+    """``(r_waves, source, what)`` from the loader's metadata, None when it has none."""
+    phantom = metadata.get("format") == "mrc-phantom"
+    for key, (source, what) in _FILE_SOURCES.items():
+        values = metadata.get(key)
+        if values is None or (key == "ecg_r_wave_frames" and phantom):
+            continue
+        try:
+            r = [float(v) for v in values]
+        except (TypeError, ValueError) as exc:
+            raise InputError(
+                f"metadata[{key!r}]: expected frame positions (numbers); got {values!r}"
+            ) from exc
+        r = [v for v in r if math.isfinite(v) and -1.0 < v < n_frames + 1.0]
+        if r:
+            if phantom:
+                return r, "phantom", "the phantom's meta.json (r_wave_frames)"
+            return r, source, what
+    return None
+
+
+def _file_period(metadata: Mapping[str, Any], ft: float | None) -> float | None:
+    """Period in frames from a heart rate the file states (phantom or (0018,1088))."""
+    for key in ("heart_rate_bpm", "HeartRate"):
+        bpm = metadata.get(key)
+        try:
+            bpm = float(bpm) if bpm is not None else None
+        except (TypeError, ValueError):
+            bpm = None
+        if bpm and math.isfinite(bpm) and bpm > 0 and ft is not None:
+            return 60000.0 / bpm / ft
+    return None
+
+
+def cardiac_phase(
+    seq_or_frames: Any,
+    *,
+    mode: str = "auto",
+    frame_time_ms: float | np.ndarray | None = None,
+    fov_mask: np.ndarray | None = None,
+    metadata: Mapping[str, Any] | None = None,
+) -> CardiacPhase:
+    """The cardiac phase of every frame, from the file's heartbeat or from the images.
+
+    Parameters
+    ----------
+    seq_or_frames : Sequence or ndarray of shape (T, H, W)
+        A :class:`mrc.io.Sequence` (its ``frames``, ``frame_time_ms``, ``fov_mask`` and
+        ``metadata`` are used unless given here) or bare frames.
+    mode : {"auto", "dicom", "image", "off"}
+        ``"auto"``: the file's heartbeat when there is one, else the image estimate.
+        ``"dicom"``: the file's heartbeat only (R Wave Pointer, ECG, or a phantom's
+        ``r_wave_frames``); InputError when there is none. ``"image"``: the image
+        estimate, whatever the file says. ``"off"``: no phase (``source="off"``).
+    frame_time_ms : float or ndarray of shape (T,), optional
+        Frame interval or timestamps in ms (default: the sequence's).
+    fov_mask : ndarray, shape (H, W), bool, optional
+        Field of view for the image estimate (default: the sequence's).
+    metadata : mapping, optional
+        Loader metadata with ``"r_wave_frames"`` (0-based frame numbers) and/or
+        ``"ecg_r_wave_frames"`` (fractional), optionally ``"heart_rate_bpm"`` or
+        ``"HeartRate"`` (default: the sequence's).
+
+    Returns
+    -------
+    CardiacPhase
+
+    Raises
+    ------
+    InputError
+        `mode` is not one of :data:`CARDIAC_MODES`; ``mode="dicom"`` and the file has no
+        heartbeat; bad frames, mask or frame time.
+
+    Examples
+    --------
+    >>> frames = np.zeros((10, 8, 8), np.uint8)
+    >>> cp = cardiac_phase(frames, metadata={"r_wave_frames": [2, 6]}, frame_time_ms=100.0)
+    >>> cp.source, cp.period_frames, cp.phase[:4].tolist()
+    ('dicom-r-wave', 4.0, [0.5, 0.75, 0.0, 0.25])
+    """
+    if not isinstance(mode, str) or mode not in CARDIAC_MODES:
+        raise InputError(
+            f"cardiac_phase: mode must be one of {', '.join(map(repr, CARDIAC_MODES))}; "
+            f"got {mode!r}"
+        )
+    if hasattr(seq_or_frames, "frames") and hasattr(seq_or_frames, "metadata"):
+        frames = seq_or_frames.frames
+        frame_time_ms = seq_or_frames.frame_time_ms if frame_time_ms is None else frame_time_ms
+        fov_mask = getattr(seq_or_frames, "fov_mask", None) if fov_mask is None else fov_mask
+        metadata = seq_or_frames.metadata if metadata is None else metadata
+    else:
+        frames = seq_or_frames
+    frames = check_shape(np.asarray(frames), "frames", (None, None, None), layout="(T, H, W)")
+    t = int(frames.shape[0])
+    ft_in = _check_frame_time(frame_time_ms, t)
+    ft = _frame_interval(ft_in)
+    metadata = {} if metadata is None else metadata
+    if mode == "off":
+        return _nan_phase(t, "off", "cardiac phase off (not asked for): every frame is NaN")
+    if mode == "image":
+        return estimate_from_images(frames, frame_time_ms=ft_in, fov_mask=fov_mask)
+    from_file = _file_r_waves(metadata, t)
+    if from_file is None:
+        if mode == "dicom":
+            raise InputError(
+                "cardiac_phase: mode 'dicom' needs a heartbeat in the file, and it has none: "
+                "no (0028,6040) R Wave Pointer, no ECG in (5400,0100) Waveform Sequence "
+                "(nor r_wave_frames in a phantom's meta.json); use mode 'auto' or 'image' "
+                "to estimate the phase from the images"
+            )
+        return estimate_from_images(frames, frame_time_ms=ft_in, fov_mask=fov_mask)
+    r, source, what = from_file
+    if len(r) >= 2:
+        phase = phase_from_r_waves(r, t)
+        period = float(np.median(np.diff(np.unique(r))))
+        note = (
+            f"cardiac phase from {what}: {len(r)} R waves, median period "
+            f"{_rate_text(period, ft)}"
+        )
+        return CardiacPhase(phase, tuple(float(v) for v in r), period, source, note)
+    period = _file_period(metadata, ft)
+    how = "the heart rate the file states"
+    if period is None and mode == "auto":
+        est = estimate_from_images(frames, frame_time_ms=ft_in, fov_mask=fov_mask)
+        if est.has_heartbeat:
+            period, how = est.period_frames, "the image estimate"
+    if period is None:
+        phase = phase_from_r_waves(r, t)
+        note = (
+            f"cardiac phase from {what}: a single R wave (frame {r[0]:g}) and no period "
+            f"(no heart rate in the file{', none in the images' if mode == 'auto' else ''}):"
+            f" only that frame has a phase"
+        )
+        return CardiacPhase(phase, (float(r[0]),), math.nan, source, note)
+    phase = phase_from_r_waves(r, t, period_frames=period)
+    note = (
+        f"cardiac phase from {what}: a single R wave (frame {r[0]:g}) with the period of "
+        f"{how}, {_rate_text(period, ft)}"
+    )
+    return CardiacPhase(phase, (float(r[0]),), float(period), source, note)
