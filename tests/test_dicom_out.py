@@ -15,7 +15,7 @@ from conftest import require_shared_data
 from pydicom.dataset import Dataset
 
 from mrc.errors import InputError
-from mrc.pacs.deid import UIDMap, deidentify
+from mrc.pacs.deid import Pseudonyms, UIDMap, deidentify
 from mrc.pacs.dicom_out import (
     build_review_sr,
     build_secondary_capture,
@@ -26,6 +26,15 @@ from mrc.pacs.dicom_out import (
 RUNS = (("xa-rca-fodicom", "HasFragmentSequence.dcm"), ("xa", "XA-MONO2-8-12x-catheter.dcm"))
 REVIEW = {"reviewer": "Dr Grey", "grade": 3.5, "method": "mrc", "flagged_frames": [2, 5],
           "comment": "roadmap off on 3 and 6"}
+
+
+@pytest.fixture(autouse=True)
+def site_key(tmp_path, monkeypatch):
+    """The pseudonym key file of a throw-away site (never the user's own)."""
+    monkeypatch.delenv("MRC_PSEUDONYM_KEY", raising=False)
+    path = tmp_path / "site" / "pseudonym.key"
+    monkeypatch.setenv("MRC_PSEUDONYM_KEY_FILE", str(path))
+    return path
 
 
 def _source(parts: tuple[str, str]) -> Dataset:
@@ -291,6 +300,7 @@ def test_export_dicom_writes_seg_sc_sr(xa_run, tmp_path, capsys) -> None:
     printed = capsys.readouterr().out
     assert "wrote roadmap-seg.dcm, roadmap-sc.dcm, review-sr.dcm" in printed
     assert "de-identified (PS3.15 Annex E" in printed
+    assert "pseudonymous Patient ID and Name (HMAC-SHA256 with the site key" in printed
     assert sorted(p.name for p in out.iterdir()) == [
         "review-sr.dcm", "roadmap-sc.dcm", "roadmap-seg.dcm"]  # no temporary file left
     masks = np.load(run)["masks"].astype(bool)
@@ -481,3 +491,65 @@ def test_secondary_capture_of_a_lossy_source_says_lossy(parts, flag, method) -> 
     sc = build_secondary_capture(said, np.zeros(masks.shape, np.uint8), masks)
     assert sc.LossyImageCompression == "01" and float(sc.LossyImageCompressionRatio) == 8.5
     assert sc.LossyImageCompressionMethod == "ISO_15444_1"
+
+
+# --------------------------------------------------------------------------- pseudonyms
+
+
+def _other_patient(ds: Dataset, patient_id: str, issuer: str | None = None) -> Dataset:
+    other = copy.deepcopy(ds)
+    other.PatientID = patient_id
+    if issuer is not None:
+        other.IssuerOfPatientID = issuer
+    return other
+
+
+def test_one_patient_one_pseudonym_two_patients_two(site_key) -> None:
+    ds = _source(RUNS[0])
+    masks = _masks(ds)
+    first = build_segmentation(ds, masks)
+    again = build_segmentation(ds, masks, uids=UIDMap())  # another export, another day
+    other = build_segmentation(_other_patient(ds, "556342C"), masks)
+    assert re.fullmatch(r"MRC-[0-9A-F]{24}", first.PatientID)
+    assert str(first.PatientName) == first.PatientID
+    assert again.PatientID == first.PatientID != other.PatientID
+    assert again.StudyInstanceUID != first.StudyInstanceUID  # UIDs stay new per export
+    assert ds.PatientID not in first.PatientID
+    assert list(first.DeidentificationMethod)[1].startswith("Patient ID and Name: HMAC")
+    assert site_key.is_file() and (site_key.stat().st_mode & 0o777) == 0o600
+
+
+def test_pseudonyms_depend_on_issuer_and_key(monkeypatch) -> None:
+    ds = _source(RUNS[0])
+    key = Pseudonyms(b"0123456789abcdef-site-a", "test")
+    same = _other_patient(ds, ds.PatientID, issuer="Hospital B")
+    assert key.patient_id(ds) != key.patient_id(same)  # the same number, another issuer
+    assert Pseudonyms(b"0123456789abcdef-site-b", "t").patient_id(ds) != key.patient_id(ds)
+    monkeypatch.setenv("MRC_PSEUDONYM_KEY", "0123456789abcdef-site-a")
+    site = Pseudonyms.from_site()
+    assert site.origin == "MRC_PSEUDONYM_KEY" and site.patient_id(ds) == key.patient_id(ds)
+    assert "site-a" not in repr(site)
+    out = deidentify(ds, pseudonyms=site)
+    assert out.PatientID == key.patient_id(ds) and ds.PatientID == "556342B"
+    assert deidentify(ds).PatientID == ""  # no pseudonyms asked: emptied
+    nobody = Dataset()
+    nobody.PatientID, nobody.PatientName = "", ""
+    assert key.patient_id(nobody) is None
+    anonymous = _source(RUNS[1])  # no Patient ID: keyed on name and birth date
+    assert key.patient_id(anonymous).startswith("MRC-")
+
+
+def test_the_site_key_file_is_created_once_and_kept_private(site_key, monkeypatch) -> None:
+    first = Pseudonyms.from_site()
+    assert first.created and first.origin == str(site_key)
+    assert "created now: keep it and back it up" in first.note()
+    again = Pseudonyms.from_site()
+    assert not again.created and again.key == first.key
+    site_key.chmod(0o644)
+    with pytest.raises(InputError, match=r"readable by other users \(mode 644\); run 'chmod 600 "):
+        Pseudonyms.from_site()
+    site_key.chmod(0o600)
+    monkeypatch.setenv("MRC_PSEUDONYM_KEY", "short")
+    with pytest.raises(InputError, match=r"MRC_PSEUDONYM_KEY: the pseudonym key has 5 "
+                                         r"characters, expected at least 16"):
+        Pseudonyms.from_site()

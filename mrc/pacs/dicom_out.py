@@ -43,7 +43,7 @@ from pydicom.uid import ExplicitVRLittleEndian, generate_uid
 from mrc import __version__
 from mrc._extras import require
 from mrc.errors import InputError, SequenceError
-from mrc.pacs.deid import UIDMap, deidentify, mark_deidentified
+from mrc.pacs.deid import Pseudonyms, UIDMap, deidentify, mark_deidentified
 
 __all__ = [
     "ExportResult",
@@ -186,9 +186,14 @@ def _as_list(source: Dataset | Sequence[Dataset]) -> list[Dataset]:
     return [source] if isinstance(source, Dataset) else list(source)
 
 
-def _source_for_export(ds: Dataset, keep_identifiers: bool, uids: UIDMap) -> Dataset:
-    """The source as the derived objects see it: a copy, de-identified unless asked."""
-    out = copy.deepcopy(ds) if keep_identifiers else deidentify(ds, uids)
+def _source_for_export(ds: Dataset, keep_identifiers: bool, uids: UIDMap,
+                       pseudonyms: Pseudonyms | None) -> Dataset:
+    """The source as the derived objects see it: a copy, de-identified unless asked (with
+    the patient's pseudonym; the site's key when `pseudonyms` is None)."""
+    if keep_identifiers:
+        out = copy.deepcopy(ds)
+    else:
+        out = deidentify(ds, uids, pseudonyms=pseudonyms or Pseudonyms.from_site())
     for kw in _TYPE2_PATIENT_STUDY:  # highdicom reads them; a source may lack some
         if kw not in out:
             setattr(out, kw, None)
@@ -267,6 +272,7 @@ def build_segmentation(
     pixel_spacing_mm: float | None = None,
     keep_identifiers: bool = False,
     uids: UIDMap | None = None,
+    pseudonyms: Pseudonyms | None = None,
     series_number: int = 9100,
     algorithm_version: str = __version__,
 ) -> Dataset:
@@ -285,6 +291,9 @@ def build_segmentation(
         Keep the source's patient and study modules and UIDs; otherwise de-identify.
     uids : UIDMap, optional
         Shared by the objects of one export.
+    pseudonyms : mrc.pacs.deid.Pseudonyms, optional
+        The patient's pseudonymous ID and name when de-identifying; default the site's key
+        (``Pseudonyms.from_site()``: ``MRC_PSEUDONYM_KEY`` or the key file).
     series_number : int
         Of the new series.
     algorithm_version : str
@@ -304,7 +313,7 @@ def build_segmentation(
     masks = _check_masks(masks, sources)
     n, rows, cols = masks.shape
     with _quiet():  # copying re-validates a source's odd values (UIDs), quoting them
-        srcs = [_source_for_export(d, keep_identifiers, uids) for d in sources]
+        srcs = [_source_for_export(d, keep_identifiers, uids, pseudonyms) for d in sources]
         one = copy.deepcopy(srcs[0])
     one.NumberOfFrames = 1
     measures = Dataset()
@@ -493,6 +502,7 @@ def build_secondary_capture(
     *,
     keep_identifiers: bool = False,
     uids: UIDMap | None = None,
+    pseudonyms: Pseudonyms | None = None,
     series_number: int = 9101,
     colour: tuple[int, int, int] = (255, 40, 40),
     opacity: float = 0.45,
@@ -520,7 +530,7 @@ def build_secondary_capture(
             f"frames: expected uint8 of shape {masks.shape}, got {frames.dtype} {frames.shape}"
         )
     with _quiet():
-        srcs = [_source_for_export(d, keep_identifiers, uids) for d in sources]
+        srcs = [_source_for_export(d, keep_identifiers, uids, pseudonyms) for d in sources]
         ds = _new_instance(srcs[0], _MF_TRUE_COLOR_SC, series_number, "OT")
         # One 256-entry table per channel: the blend of every grey level with the colour.
         levels = np.arange(256, dtype=np.float64)
@@ -585,6 +595,7 @@ def build_review_sr(
     segmentation: Dataset | None = None,
     keep_identifiers: bool = False,
     uids: UIDMap | None = None,
+    pseudonyms: Pseudonyms | None = None,
     series_number: int = 9102,
 ) -> Dataset:
     """The clinician's review of a run as a Comprehensive SR referencing the run.
@@ -622,7 +633,7 @@ def build_review_sr(
     method = str(_review_field(review, "method", "") or "mrc")
     sources = _as_list(source)
     with _quiet():
-        srcs = [_source_for_export(d, keep_identifiers, uids) for d in sources]
+        srcs = [_source_for_export(d, keep_identifiers, uids, pseudonyms) for d in sources]
         items = [
             hd.sr.PnameContentItem(name=_code("observer"), value=reviewer.replace(" ", "^"),
                                    relationship_type=Rel.HAS_OBS_CONTEXT),
@@ -832,8 +843,10 @@ def _export(masks, spacing, source, out: Path, *, keep_identifiers: bool, review
     ds = read_source_datasets(source)
     uids = UIDMap(salt=uid_salt) if uid_salt else UIDMap()
     masks = np.asarray(masks)
+    pseudonyms = None if keep_identifiers else Pseudonyms.from_site()
     seg = build_segmentation(ds, masks, pixel_spacing_mm=spacing,
-                             keep_identifiers=keep_identifiers, uids=uids)
+                             keep_identifiers=keep_identifiers, uids=uids,
+                             pseudonyms=pseudonyms)
     objects: list[tuple[str, Dataset]] = [("roadmap-seg.dcm", seg)]
     say(f"segmentation: {masks.shape[0]} frames")
     if secondary_capture:
@@ -843,11 +856,13 @@ def _export(masks, spacing, source, out: Path, *, keep_identifiers: bool, review
         seq = load_sequence(str(source))
         frames = to_display_uint8(seq.frames, seq.window)
         objects.append(("roadmap-sc.dcm", build_secondary_capture(
-            ds, frames, masks, keep_identifiers=keep_identifiers, uids=uids)))
+            ds, frames, masks, keep_identifiers=keep_identifiers, uids=uids,
+            pseudonyms=pseudonyms)))
         say("secondary capture: burned-in roadmap")
     if review_doc is not None:
         objects.append(("review-sr.dcm", build_review_sr(
-            ds, review_doc, segmentation=seg, keep_identifiers=keep_identifiers, uids=uids)))
+            ds, review_doc, segmentation=seg, keep_identifiers=keep_identifiers, uids=uids,
+            pseudonyms=pseudonyms)))
         say("structured report: the review")
     out.mkdir(parents=True, exist_ok=True)
     paths = tuple(_write(obj, out / name) for name, obj in objects)
@@ -863,6 +878,8 @@ def _export(masks, spacing, source, out: Path, *, keep_identifiers: bool, review
         "de-identified (PS3.15 Annex E basic profile, new UIDs; Patient Identity Removed = "
         "YES): pass keep_identifiers / --keep-identifiers to file them with the source study"
     )
+    if pseudonyms is not None:
+        notes.append(pseudonyms.note())
     if stored:
         notes.append(f"stored {stored} objects on {stow_url} (STOW-RS)")
     return ExportResult(paths, tuple(obj for _, obj in objects), not keep_identifiers,
