@@ -3,14 +3,19 @@ PYTHON ?= python3
 VENV   ?= .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
+DOCS_STAMP := $(VENV)/.installed-docs
 DEMO   ?= demo-data/phantom-seed0
+# Extra arguments of `make app`, e.g. APP_ARGS='--port 7861 --no-browser'.
+APP_ARGS ?=
 
-.PHONY: setup demo test lint bench clean app browser pacs
+.PHONY: setup demo test lint bench clean app browser pacs dicom3tools docs
 
+# Every extra (viewer, app, pacs, batch, plots) and the test tools; `pip install mrc`
+# alone is the engine and the mrc command (docs/INSTALL.md).
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet -e '.[test]'
+	$(BIN)/python -m pip install --quiet -e '.[all,test]'
 	touch $(STAMP)
 
 setup: $(STAMP)
@@ -37,8 +42,15 @@ pacs:
 		apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq orthanc orthanc-dicomweb; \
 	else echo "orthanc is not installed and this is not root: the PACS tests will be skipped"; fi
 
+## Debian's dicom3tools (dciodvfy, dcentvfy): the DICOM validators of the export tests (root only).
+dicom3tools:
+	@if command -v dciodvfy >/dev/null && command -v dcentvfy >/dev/null; then :; \
+	elif [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
+		apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq dicom3tools; \
+	else echo "dicom3tools is not installed and this is not root: the DICOM validator tests will be skipped"; fi
+
 ## Lint and run the whole test suite.
-test: $(STAMP) browser pacs
+test: $(STAMP) browser pacs dicom3tools
 	$(BIN)/ruff check .
 	$(BIN)/python -m pytest
 
@@ -46,13 +58,22 @@ test: $(STAMP) browser pacs
 app: $(STAMP)
 	mkdir -p $(dir $(DEMO))
 	test -f $(DEMO)/meta.json || $(BIN)/mrc phantom $(DEMO) --seed 0
-	$(BIN)/mrc-viewer app $(DEMO)
+	$(BIN)/mrc-viewer app $(DEMO) $(APP_ARGS)
 
 lint: $(STAMP)
 	$(BIN)/ruff check .
+
+$(DOCS_STAMP): $(STAMP)
+	$(BIN)/python -m pip install --quiet -e '.[all,docs]'
+	touch $(DOCS_STAMP)
+
+## The API reference from the docstrings (Sphinx + numpydoc, warnings are errors): docs/_build/html.
+docs: $(DOCS_STAMP)
+	$(BIN)/python -m sphinx -W --keep-going -q -b html docs/api docs/_build/html
+	@echo "wrote docs/_build/html/index.html"
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/bench_engine.py
 
 clean:
-	rm -rf $(VENV) demo-data .pytest_cache .ruff_cache
+	rm -rf $(VENV) demo-data .pytest_cache .ruff_cache docs/_build

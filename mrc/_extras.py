@@ -69,10 +69,10 @@ def require(extra: str, module: str) -> ModuleType:
         top = module.split(".", 1)[0]
         if exc.name is None or exc.name.split(".", 1)[0] != top:
             raise  # a dependency of an installed package is broken: not a missing extra
-        what = EXTRAS.get(extra, f"the {extra!r} extra")
+        what = f" ({EXTRAS[extra]})" if extra in EXTRAS else ""
         raise MissingExtraError(
-            f"{what} needs the {extra!r} extra (no module {exc.name!r}); install it with "
-            f"pip install 'mrc[{extra}]'",
+            f"this needs the {extra!r} extra{what}, which is not installed (no module "
+            f"{exc.name!r}); install it with: pip install 'mrc[{extra}]'",
             name=exc.name,
         ) from None
 
