@@ -27,7 +27,9 @@ from mrc.errors import (
     UnsupportedMethodError,
 )
 
-__version__ = "0.1.0"
+# The package version, the one place it is written (pyproject.toml reads it); reported by
+# mrc --version, mrc-viewer --version and the DICOM exports' Software Versions.
+__version__ = "0.2.0"
 
 __all__ = [
     "Compensator",
