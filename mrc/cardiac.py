@@ -59,6 +59,10 @@ _SUBHARMONIC_RATIO = 0.85
 # The period is at most this fraction of the run, i.e. three cycles are seen: at longer
 # lags few frame pairs remain and harmonics of breathing give spurious peaks.
 _MAX_LAG_FRACTION = 1.0 / 3.0
+# Lags up to this fraction of the run are searched for a slower periodicity that beats
+# the candidate by this margin (then the candidate is a harmonic of breathing).
+_MAX_SLOW_LAG_FRACTION = 0.6
+_HARMONIC_MARGIN = 0.1
 # Principal components searched for the most periodic signal (the phase landmark).
 _N_COMPONENTS = 6
 # Landmarks spaced by less than this fraction of the period are one cycle.
@@ -364,9 +368,10 @@ def _downsample_log(
                 f"of view or none"
             )
     x = small[:, keep].astype(np.float64)
-    lo, hi = float(x.min()), float(x.max())
     # X-ray attenuation is multiplicative: in the log domain an overlying structure adds.
-    return np.log1p((x - lo) * (1000.0 / (hi - lo if hi > lo else 1.0)))
+    # Grey levels are taken as intensities from 0 (signed data: from their minimum).
+    lo = min(0.0, float(x.min()))
+    return np.log1p(x - lo)
 
 
 def _highpass(x: np.ndarray, frame_time_ms: float) -> np.ndarray:
@@ -405,6 +410,11 @@ def _find_period(acf: np.ndarray, lo: int, hi: int) -> tuple[float, int, float, 
         return None
     top = max(v for _, v, _ in best)
     j, value, prominence = next(b for b in best if b[1] >= _SUBHARMONIC_RATIO * top)
+    # A slower periodicity (a breath) correlating better than the candidate means the
+    # candidate is one of its harmonics: a heartbeat's own multiples decay instead.
+    far = acf[int(1.5 * j): int(_MAX_SLOW_LAG_FRACTION * acf.size) + 1]
+    if far.size and float(far.max()) > value + _HARMONIC_MARGIN:
+        return None
     return j + _parabola_offset(acf, j), j, value, prominence
 
 
@@ -462,11 +472,13 @@ def estimate_from_images(
     every pixel's time course loses its components slower than 30 bpm (contrast arrival,
     breathing drift, table motion). The mean correlation between frames ``tau`` apart,
     ``r(tau)``, is searched for a local maximum at a lag inside the cardiac band 40-180 bpm
-    (and at most a third of the run, so that three cycles are seen). **Criterion**: a heartbeat is
-    declared when that peak is at least 0.2 and at least 0.15 above the lowest ``r`` at
-    shorter lags; otherwise the run is reported as ``source="none"`` (phase NaN). The
-    period is the peak's lag refined by a parabola (the shortest lag whose peak is within
-    85 % of the highest, so that two cycles are not taken for one).
+    (and at most a third of the run, so that three cycles are seen). **Criterion**: a
+    heartbeat is declared when that peak is at least 0.2, at least 0.15 above the lowest
+    ``r`` at shorter lags, and not beaten by more than 0.1 at any lag from 1.5 periods to
+    60 % of the run (a slower periodicity, breathing, whose harmonic it would be);
+    otherwise the run is reported as ``source="none"`` (phase NaN). The period is the
+    peak's lag refined by a parabola (the shortest lag whose peak is within 85 % of the
+    highest, so that two cycles are not taken for one).
 
     The phase comes from the combination of the six leading principal components of the
     stack that is most alike one period apart: one landmark per cycle (its maximum, with
@@ -534,7 +546,8 @@ def estimate_from_images(
             t, "none",
             f"no heartbeat in the images{assumed}: the frame autocorrelation has no peak in "
             f"the cardiac band 40-180 bpm of at least {_MIN_AUTOCORRELATION} rising "
-            f"{_MIN_PROMINENCE} above the shorter lags (highest {acf[j]:.2f} at {j} frames)",
+            f"{_MIN_PROMINENCE} above the shorter lags and not a harmonic of a slower "
+            f"motion (highest {acf[j]:.2f} at {j} frames)",
         )
     period, lag, value, prominence = found
     s = _periodic_signal(x, gram, lag)
