@@ -20,6 +20,7 @@ from mrc.pacs.dicom_out import (
     build_review_sr,
     build_secondary_capture,
     build_segmentation,
+    person_name,
     read_segmentation_masks,
 )
 
@@ -553,3 +554,68 @@ def test_the_site_key_file_is_created_once_and_kept_private(site_key, monkeypatc
     with pytest.raises(InputError, match=r"MRC_PSEUDONYM_KEY: the pseudonym key has 5 "
                                          r"characters, expected at least 16"):
         Pseudonyms.from_site()
+
+
+# --------------------------------------------------------------------------- names, text
+
+
+@pytest.mark.parametrize(("given", "expected"), [
+    ("Dr Jane Grey", "Grey^Jane^^Dr"),
+    ("Jane Grey", "Grey^Jane"),
+    ("Grey, Jane", "Grey^Jane"),
+    ("Jane Grey, MD", "Grey^Jane^^^MD"),
+    ("Prof. Anna Maria van der Berg PhD", "van der Berg^Anna^Maria^Prof.^PhD"),
+    ("Grey", "Grey"),
+    ("Grey^Jane^^Dr", "Grey^Jane^^Dr"),  # already split: kept
+    ({"family": "Grey", "given": "Jane", "prefix": "Dr"}, "Grey^Jane^^Dr"),
+    ("  Jane   Grey ", "Grey^Jane"),
+])
+def test_person_names_by_the_ps3_5_components(given, expected) -> None:
+    assert person_name(given) == expected
+
+
+@pytest.mark.parametrize(("given", "match"), [
+    ("a^b^c^d^e^f", r"person name: 6 components"),
+    ("x" * 70, r"the longest 70 characters"),
+    ({"surname": "Grey"}, r"unknown components \['surname'\]"),
+])
+def test_person_names_refused(given, match) -> None:
+    with pytest.raises(InputError, match=match):
+        person_name(given)
+
+
+def test_review_sr_stores_the_reviewer_by_components() -> None:
+    ds = _source(RUNS[0])
+    sr = build_review_sr(ds, {**REVIEW, "reviewer": "Dr Jane Grey"})
+    observer = next(it for it in sr.ContentSequence if it.ValueType == "PNAME")
+    name = observer.PersonName
+    assert (name.family_name, name.given_name, name.name_prefix) == ("Grey", "Jane", "Dr")
+
+
+_DATED = [  # the RCA run: born 19951025, studied 19941013
+    "1995-10-25", "25.10.1995", "19941013", "1994-10-13", "13.10.1994", "13/10/1994",
+    "10/13/1994", "13.10.94", "13 Oct 1994", "October 13, 1994", "13th of October 1994",
+    "1994.10.13", "2021-03-04", "04.03.2021",  # any date, not only the source's
+]
+
+
+@pytest.mark.parametrize("date", _DATED)
+def test_the_comment_loses_every_form_of_a_date(date) -> None:
+    ds = _source(RUNS[0])
+    comment = f"seen on {date}: roadmap off on frames 3-6 at 7.5 fps, v1.2"
+    sr = build_review_sr(ds, {**REVIEW, "comment": comment})
+    text = next(it.TextValue for it in sr.ContentSequence
+                if it.ConceptNameCodeSequence[0].CodeMeaning == "Comment")
+    assert date not in text and "[removed]" in text, text
+    assert "frames 3-6 at 7.5 fps, v1.2" in text  # no other number is touched
+    kept = build_review_sr(ds, {**REVIEW, "comment": comment}, keep_identifiers=True)
+    assert any(date in str(it.get("TextValue", "")) for it in kept.ContentSequence)
+
+
+def test_the_comment_loses_the_source_acr_nema_dates() -> None:
+    ds = _source(RUNS[1])  # StudyDate and ContentDate 1994.10.16
+    comment = "study of 16.10.1994 (1994.10.16, 16 Oct 94, 941016 no: 19941016)"
+    sr = build_review_sr(ds, {**REVIEW, "comment": comment})
+    text = next(it.TextValue for it in sr.ContentSequence
+                if it.ConceptNameCodeSequence[0].CodeMeaning == "Comment")
+    assert not re.search(r"16\.10\.1994|1994\.10\.16|16 Oct 94|941016", text), text

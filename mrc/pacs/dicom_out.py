@@ -52,6 +52,7 @@ __all__ = [
     "build_segmentation",
     "export_dicom",
     "export_masks",
+    "person_name",
     "read_segmentation_masks",
     "read_source_datasets",
 ]
@@ -575,16 +576,168 @@ def _review_field(review: Any, name: str, default: Any = None) -> Any:
     return getattr(review, name, default)
 
 
-def _scrub(text: str, source: Dataset) -> str:
-    """Remove the source's identifying values from free text (a comment may quote them)."""
+_PREFIXES = frozenset({"dr", "prof", "professor", "mr", "mrs", "ms", "miss", "mx", "sir",
+                       "dame", "rev", "pr", "doc", "drs", "mme", "mlle", "m", "hr", "fr"})
+_SUFFIXES = frozenset({"jr", "sr", "ii", "iii", "iv", "v", "phd", "md", "dm", "msc", "bsc",
+                       "mba", "frcr", "frcs", "mrcp", "facc", "rn", "do", "dds"})
+# Lowercase particles that belong to the family name ("van der Berg", "de la Cruz").
+_PARTICLES = frozenset({"van", "von", "der", "den", "de", "del", "della", "di", "da", "dos",
+                        "du", "la", "le", "ter", "ten", "zu", "bin", "al"})
+_PN_COMPONENTS = ("family", "given", "middle", "prefix", "suffix")
+
+
+def person_name(value: Any) -> str:
+    """A Person Name (PN) value by the component rules of PS3.5 6.2.1.
+
+    Parameters
+    ----------
+    value : str or mapping
+        ``"Dr Jane Grey"`` (prefixes such as Dr, Prof, Mrs at the start, suffixes such as
+        Jr, PhD at the end, the last word the family name with its particles, the first
+        the given name, the rest middle names), ``"Grey, Jane"`` (family name first), an
+        already-split DICOM value ``"Grey^Jane^^Dr"`` (kept as it is), or a mapping with
+        keys among ``family``, ``given``, ``middle``, ``prefix``, ``suffix``.
+
+    Returns
+    -------
+    str
+        ``family^given^middle^prefix^suffix``, trailing empty components removed.
+
+    Raises
+    ------
+    InputError
+        More than five components, or one longer than 64 characters.
+
+    Examples
+    --------
+    >>> person_name("Dr Jane Grey"), person_name("Grey, Jane"), person_name("Grey^Jane")
+    ('Grey^Jane^^Dr', 'Grey^Jane', 'Grey^Jane')
+    >>> person_name("Prof. Anna Maria van der Berg PhD")
+    'van der Berg^Anna^Maria^Prof.^PhD'
+    >>> person_name({"family": "Grey", "given": "Jane", "prefix": "Dr"})
+    'Grey^Jane^^Dr'
+    """
+    if isinstance(value, Mapping):
+        unknown = set(value) - set(_PN_COMPONENTS)
+        if unknown:
+            raise InputError(f"person name: unknown components {sorted(unknown)}; expected "
+                             f"{', '.join(_PN_COMPONENTS)}")
+        parts = [str(value.get(k, "") or "").strip() for k in _PN_COMPONENTS]
+    else:
+        text = " ".join(str(value or "").split())
+        if "^" in text:
+            parts = [p.strip() for p in text.split("^")]
+        else:
+            parts = _split_name(text)
+    if len(parts) > 5 or any(len(p) > 64 for p in parts):
+        raise InputError(
+            f"person name: {len(parts)} components, the longest {max(map(len, parts))} "
+            "characters; expected at most 5 (family^given^middle^prefix^suffix) of 64"
+        )
+    while parts and not parts[-1]:
+        parts.pop()
+    return "^".join(parts)
+
+
+def _split_name(text: str) -> list[str]:
+    def bare(word: str) -> str:
+        return word.strip(".,").lower()
+
+    family, _, rest = text.partition(",")
+    words = rest.replace(",", " ").split()
+    if words and all(bare(w) in _SUFFIXES for w in words):  # "Jane Grey, MD"
+        text = " ".join([family, *words])
+    elif "," in text:  # "Family, Given Middle"
+        suffix = [w for w in words if bare(w) in _SUFFIXES]
+        words = [w for w in words if bare(w) not in _SUFFIXES]
+        prefix = [w for w in words if bare(w) in _PREFIXES]
+        words = [w for w in words if bare(w) not in _PREFIXES]
+        return [family.strip(), " ".join(words[:1]), " ".join(words[1:]), " ".join(prefix),
+                " ".join(suffix)]
+    words = text.split()
+    prefix, suffix = [], []
+    while len(words) > 1 and bare(words[0]) in _PREFIXES:
+        prefix.append(words.pop(0))
+    while len(words) > 1 and bare(words[-1]) in _SUFFIXES:
+        suffix.insert(0, words.pop())
+    if not words:
+        return ["", "", "", " ".join(prefix), " ".join(suffix)]
+    start = len(words) - 1
+    while start > 1 and words[start - 1] in _PARTICLES:  # lowercase as written
+        start -= 1
+    family = " ".join(words[start:])
+    given, middle = words[:start][:1], words[:start][1:]
+    return [family, " ".join(given), " ".join(middle), " ".join(prefix), " ".join(suffix)]
+
+
+_MONTHS = ("January", "February", "March", "April", "May", "June", "July", "August",
+           "September", "October", "November", "December")
+_MONTH = r"(?:" + "|".join(f"{m[:3]}(?:{m[3:]})?" for m in _MONTHS) + r"|Sept)\.?"
+_DAY, _MON_NUM = r"(?:0?[1-9]|[12]\d|3[01])", r"(?:0?[1-9]|1[0-2])"
+_YEAR = r"(?:1[89]\d\d|20\d\d)"
+# Any date written in free text: ISO and year first (1995-10-25, 1995.10.25, 1995/10/25),
+# day or month first (25.10.1995, 25/10/1995, 10/25/1995), compact (19941013), and with
+# the month's name (25 Oct 1995, October 25, 1995, 25th of October 1995).
+_DATE_PATTERNS = [
+    re.compile(rf"(?<![\w.]){_YEAR}[-./]{_MON_NUM}[-./]{_DAY}(?![\w]|\.\d)"),
+    re.compile(rf"(?<![\w.]){_DAY}[-./]{_DAY}[-./]{_YEAR}(?![\w]|\.\d)"),
+    re.compile(r"(?<!\w)" + _YEAR + r"(?:0[1-9]|1[0-2])(?:0[1-9]|[12]\d|3[01])(?!\w)"),
+    re.compile(rf"(?<!\w){_DAY}(?:st|nd|rd|th)?(?:\s+of)?[\s-]+{_MONTH}[\s,-]+{_YEAR}(?!\w)",
+               re.IGNORECASE),
+    re.compile(rf"(?<!\w){_MONTH}\s+{_DAY}(?:st|nd|rd|th)?,?\s+{_YEAR}(?!\w)",
+               re.IGNORECASE),
+]
+_SOURCE_DATES = ("StudyDate", "SeriesDate", "AcquisitionDate", "ContentDate",
+                 "InstanceCreationDate", "PatientBirthDate", "PerformedProcedureStepStartDate")
+_SOURCE_DATETIMES = ("AcquisitionDateTime", "FrameAcquisitionDateTime")
+
+
+def _date_forms(value: str) -> set[str]:
+    """The ways a text may write the DICOM date `value` (``19941013``, ``1994.10.13``):
+    with two-digit years and without leading zeros as well."""
+    digits = re.sub(r"\D", "", str(value))[:8]
+    if len(digits) != 8:
+        return set()
+    y, m, d = digits[:4], digits[4:6], digits[6:]
+    if not (1 <= int(m) <= 12 and 1 <= int(d) <= 31):
+        return set()
+    forms = {digits, y[2:] + m + d, d + m + y, d + m + y[2:], m + d + y}
+    for dd in {d, d.lstrip("0")}:
+        for mm in {m, m.lstrip("0")}:
+            for yy in (y, y[2:]):
+                for sep in "-./ ":
+                    forms.update({sep.join((yy, mm, dd)), sep.join((dd, mm, yy)),
+                                  sep.join((mm, dd, yy))})
+        month = _MONTHS[int(m) - 1]
+        for name in (month, month[:3]):
+            forms.update({f"{dd} {name} {y}", f"{name} {dd}, {y}", f"{name} {dd} {y}",
+                          f"{dd}-{name}-{y}", f"{dd}. {name} {y}", f"{dd} {name} {y[2:]}"})
+    return {f for f in forms if len(f) >= 6}
+
+
+def _scrub(text: str, sources: Dataset | Sequence[Dataset]) -> str:
+    """Remove the source's identifying values from free text (a comment may quote them):
+    names, IDs, institution, every date in the usual forms, and the source's own dates
+    (study, series, acquisition, content, birth) in every form."""
     values: set[str] = set()
-    for kw in ("PatientName", "PatientID", "AccessionNumber", "PatientBirthDate",
-               "InstitutionName", "ReferringPhysicianName", "PerformingPhysicianName"):
-        val = str(source.get(kw, "") or "")
-        values.add(val)
-        values.update(re.split(r"[\^ ]", val))
+    for source in _as_list(sources):
+        for kw in ("PatientName", "PatientID", "AccessionNumber", "InstitutionName",
+                   "ReferringPhysicianName", "PerformingPhysicianName", "StudyID",
+                   "OtherPatientIDs"):
+            val = str(source.get(kw, "") or "")
+            values.add(val)
+            values.update(re.split(r"[\^ ]", val))
+        for kw in _SOURCE_DATES:
+            values.update(_date_forms(str(source.get(kw, "") or "")))
+        for kw in _SOURCE_DATETIMES:
+            values.update(_date_forms(str(source.get(kw, "") or "")[:8]))
     for val in sorted((v for v in values if len(v.strip()) >= 3), key=len, reverse=True):
-        text = re.sub(re.escape(val.strip()), "[removed]", text, flags=re.IGNORECASE)
+        # a date's digits only where no digit touches them (1.1.94 is not in 11.1.945)
+        edge = (r"(?<!\d)", r"(?!\d)") if val[:1].isdigit() else ("", "")
+        text = re.sub(edge[0] + re.escape(val.strip()) + edge[1], "[removed]", text,
+                      flags=re.IGNORECASE)
+    for pattern in _DATE_PATTERNS:
+        text = pattern.sub("[removed]", text)
     return text
 
 
@@ -627,15 +780,15 @@ def build_review_sr(
         raise InputError(f"review grade: expected 0..5, got {grade:g}")
     comment = str(_review_field(review, "comment", "") or "")
     if not keep_identifiers:
-        comment = _scrub(comment, _as_list(source)[0])
+        comment = _scrub(comment, source)
     flagged = [int(f) for f in _review_field(review, "flagged_frames", []) or []]
-    reviewer = str(_review_field(review, "reviewer", "") or "").strip() or "unknown"
+    reviewer = person_name(_review_field(review, "reviewer", "") or "") or "unknown"
     method = str(_review_field(review, "method", "") or "mrc")
     sources = _as_list(source)
     with _quiet():
         srcs = [_source_for_export(d, keep_identifiers, uids, pseudonyms) for d in sources]
         items = [
-            hd.sr.PnameContentItem(name=_code("observer"), value=reviewer.replace(" ", "^"),
+            hd.sr.PnameContentItem(name=_code("observer"), value=reviewer,
                                    relationship_type=Rel.HAS_OBS_CONTEXT),
             hd.sr.NumContentItem(name=_code("grade"), value=grade, unit=_code("score"),
                                  relationship_type=Rel.CONTAINS),
