@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import os
 import re
 import shutil
 import subprocess
@@ -619,3 +620,84 @@ def test_the_comment_loses_the_source_acr_nema_dates() -> None:
     text = next(it.TextValue for it in sr.ContentSequence
                 if it.ConceptNameCodeSequence[0].CodeMeaning == "Comment")
     assert not re.search(r"16\.10\.1994|1994\.10\.16|16 Oct 94|941016", text), text
+
+
+# --------------------------------------------------------------------------- export sets
+
+
+def _dead_pid() -> int:
+    import sys
+
+    proc = subprocess.Popen([sys.executable, "-c", "pass"])
+    proc.wait()
+    return proc.pid
+
+
+def test_a_re_export_leaves_only_its_own_set(tmp_path) -> None:
+    from mrc.pacs.dicom_out import export_masks
+
+    frames = _single_frame_series(tmp_path / "series")
+    masks = frames > 200
+    out = tmp_path / "out"
+    first = export_masks(masks, tmp_path / "series", out, secondary_capture=True,
+                         review=REVIEW)
+    assert sorted(p.name for p in out.iterdir()) == [
+        "review-sr.dcm", "roadmap-sc.dcm", "roadmap-seg.dcm"]
+    assert not [n for n in first.notes if n.startswith("removed")]
+    (out / "notes.txt").write_text("mine")
+    again = export_masks(masks, tmp_path / "series", out)  # the SEG alone
+    assert sorted(p.name for p in out.iterdir()) == ["notes.txt", "roadmap-seg.dcm"]
+    assert "removed roadmap-sc.dcm, review-sr.dcm of an earlier export (not in this set)" \
+        in again.notes
+    seg = pydicom.dcmread(out / "roadmap-seg.dcm")
+    assert seg.SOPInstanceUID == again.datasets[0].SOPInstanceUID
+
+
+@pytest.mark.parametrize("fresh", [True, False], ids=["fresh-folder", "earlier-set"])
+def test_a_failed_export_leaves_the_folder_as_it_was(tmp_path, monkeypatch, fresh) -> None:
+    import mrc.pacs.dicom_out as dicom_out
+
+    frames = _single_frame_series(tmp_path / "series")
+    masks = frames > 200
+    out = tmp_path / "out"
+    if not fresh:
+        dicom_out.export_masks(masks, tmp_path / "series", out, secondary_capture=True)
+    before = {p.name: p.read_bytes() for p in out.iterdir()} if not fresh else None
+    real, calls = dicom_out._save, []
+
+    def fail_second(ds, path):
+        calls.append(path)
+        if len(calls) == 2:
+            raise OSError(28, "No space left on device")
+        real(ds, path)
+
+    monkeypatch.setattr(dicom_out, "_save", fail_second)
+    from mrc.io.paths import OutputError
+
+    with pytest.raises(OutputError, match=r"out: cannot write \(disk full"):
+        dicom_out.export_masks(masks, tmp_path / "series", out, secondary_capture=True,
+                               review=REVIEW)
+    if fresh:
+        assert not out.exists()
+    else:
+        assert {p.name: p.read_bytes() for p in out.iterdir()} == before
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]
+
+
+def test_stale_temporaries_of_an_interrupted_export_are_removed(tmp_path) -> None:
+    from mrc.pacs.dicom_out import export_masks
+
+    frames = _single_frame_series(tmp_path / "series")
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "keep.txt").write_text("mine")
+    dead, alive = _dead_pid(), os.getppid()
+    stale = [out / f".roadmap-seg.dcm.{dead}.0a1b2c3d.tmp",
+             tmp_path / f".out.{dead}.0a1b2c3d.partial"]
+    stale[0].write_bytes(b"half")
+    stale[1].mkdir()
+    running = out / f".roadmap-sc.dcm.{alive}.0a1b2c3d.tmp"  # another export, still running
+    running.write_bytes(b"busy")
+    result = export_masks(frames > 200, tmp_path / "series", out)
+    assert "removed 2 temporary file(s) of an interrupted export" in result.notes
+    assert not any(p.exists() for p in stale) and running.exists()

@@ -13,8 +13,9 @@
 - :func:`build_review_sr`: the clinician's grade, comment and flagged frames as a
   Comprehensive SR (``highdicom``), referencing the source instance and the SEG.
 - :func:`export_dicom`: all of it for a run file (``OUT.npz``) and its source, written to a
-  folder (each file through a temporary name, then renamed) and optionally stored on a
-  DICOMweb server (STOW-RS).
+  folder as one set (a fresh folder renamed into place, or every file through a temporary
+  name, then renamed, and the files of an earlier set that this one lacks removed) and
+  optionally stored on a DICOMweb server (STOW-RS).
 
 Identifiers: the derived objects carry the source's patient and study modules only with
 ``keep_identifiers=True``; otherwise they are built from :func:`mrc.pacs.deid.deidentify`'s
@@ -42,10 +43,11 @@ from pydicom.uid import ExplicitVRLittleEndian, generate_uid
 
 from mrc import __version__
 from mrc._extras import require
-from mrc.errors import InputError, SequenceError
+from mrc.errors import InputError, MRCError, SequenceError
 from mrc.pacs.deid import Pseudonyms, UIDMap, deidentify, mark_deidentified
 
 __all__ = [
+    "SET_NAMES",
     "ExportResult",
     "build_review_sr",
     "build_secondary_capture",
@@ -870,14 +872,104 @@ class ExportResult:
     notes: tuple[str, ...]
 
 
-def _write(ds: Dataset, path: Path) -> Path:
-    from mrc.pipeline import atomic_write
+#: The files of one export set; a re-export removes those its own set does not contain.
+SET_NAMES = ("roadmap-seg.dcm", "roadmap-sc.dcm", "review-sr.dcm")
 
-    def write(tmp: Path) -> None:
-        with _quiet():
-            ds.save_as(tmp, enforce_file_format=True)
 
-    return atomic_write(path, write, name="--out")
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except OSError:  # another user's process: alive
+        return True
+    return True
+
+
+def _remove_stale(out: Path) -> int:
+    """Remove what an interrupted export of `out` left (its process gone): the hidden
+    ``.NAME.<pid>.<random>.tmp`` files in `out` and ``.OUT.<pid>.<random>.partial``
+    folders beside it. The number removed."""
+    import shutil
+
+    removed = 0
+    candidates = [(p, False) for name in SET_NAMES
+                  for p in (out.glob(f".{name}.*.tmp") if out.is_dir() else [])]
+    candidates += [(p, True) for p in out.parent.glob(f".{out.name}.*.partial")]
+    for path, folder in candidates:
+        match = re.search(r"\.(\d+)\.[0-9a-f]+\.(?:tmp|partial)$", path.name)
+        if match is None or int(match.group(1)) == os.getpid() or _pid_alive(
+                int(match.group(1))):
+            continue
+        try:
+            shutil.rmtree(path) if folder else path.unlink()
+            removed += 1
+        except OSError:
+            pass
+    return removed
+
+
+def _save(ds: Dataset, path: Path) -> None:
+    with _quiet():
+        ds.save_as(path, enforce_file_format=True)
+
+
+def _write_set(objects: list[tuple[str, Dataset]], out: Path) -> tuple[list[Path], list[str],
+                                                                      int]:
+    """Write one export set so that `out` holds this set and no file of an earlier one.
+
+    Into a missing or empty `out`: the set is written to a hidden sibling folder
+    (``.OUT.<pid>.<random>.partial``) renamed to `out` when complete. Into a folder that
+    holds other files: every file of the set is written to a hidden temporary in `out`
+    first, then each is renamed into place, then the files of :data:`SET_NAMES` that this
+    set does not contain are removed. A failure before the renames leaves `out` as it
+    was. Returns (paths, names removed, stale temporaries removed).
+    """
+    import secrets
+    import shutil
+
+    from mrc.io.paths import write_error
+
+    stale = _remove_stale(out)
+    tag = f"{os.getpid()}.{secrets.token_hex(4)}"
+    names = [name for name, _ in objects]
+    fresh = not out.exists() or (out.is_dir() and not any(out.iterdir()))
+    if fresh:
+        staging = out.parent / f".{out.name}.{tag}.partial"
+        try:
+            staging.mkdir()
+            for name, obj in objects:
+                _save(obj, staging / name)
+            os.replace(staging, out)  # POSIX: an empty `out` is replaced
+        except BaseException as exc:
+            shutil.rmtree(staging, ignore_errors=True)
+            if isinstance(exc, OSError) and not isinstance(exc, MRCError):
+                raise write_error(out, exc, name="--out") from exc
+            raise
+        return [out / n for n in names], [], stale
+    temps: list[tuple[Path, Path]] = []
+    try:
+        for name, obj in objects:
+            tmp = out / f".{name}.{tag}.tmp"
+            temps.append((tmp, out / name))
+            _save(obj, tmp)
+        for tmp, dest in temps:
+            os.replace(tmp, dest)
+    except BaseException as exc:
+        for tmp, _ in temps:
+            tmp.unlink(missing_ok=True)
+        if isinstance(exc, OSError) and not isinstance(exc, MRCError):
+            raise write_error(out, exc, name="--out") from exc
+        raise
+    removed = []
+    for name in SET_NAMES:
+        if name not in names and (out / name).is_file():
+            try:
+                (out / name).unlink()
+            except OSError as exc:
+                raise write_error(out / name, exc, name="--out") from exc
+            removed.append(name)
+    return [dest for _, dest in temps], removed, stale
 
 
 def _load_review(review: Any) -> Any:
@@ -1017,14 +1109,18 @@ def _export(masks, spacing, source, out: Path, *, keep_identifiers: bool, review
             ds, review_doc, segmentation=seg, keep_identifiers=keep_identifiers, uids=uids,
             pseudonyms=pseudonyms)))
         say("structured report: the review")
-    out.mkdir(parents=True, exist_ok=True)
-    paths = tuple(_write(obj, out / name) for name, obj in objects)
+    written, removed, stale = _write_set(objects, out)
+    paths = tuple(written)
     stored = 0
     if stow_url:
         from mrc.pacs.dicomweb import store_datasets
 
         stored = store_datasets(stow_url, [obj for _, obj in objects])
     notes = [f"wrote {', '.join(p.name for p in paths)} to {out}"]
+    if removed:
+        notes.append(f"removed {', '.join(removed)} of an earlier export (not in this set)")
+    if stale:
+        notes.append(f"removed {stale} temporary file(s) of an interrupted export")
     notes.append(
         "identifiers kept: the objects belong to the source's patient and study"
         if keep_identifiers else
