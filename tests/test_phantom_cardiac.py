@@ -212,7 +212,9 @@ def test_beating_on_a_real_style_background() -> None:
                                                  - still.true_displacement[i]).max()))
     for i in (t, on_bg.reference):
         assert _iou_of_warped_reference(on_bg, on_bg.true_displacement[i], i) > 0.9
-    beats = (on_bg.heart_weight == 1) & on_bg.fov_mask & ~on_bg.true_masks[t]
+    tubes = on_bg.true_masks[t] | on_bg.reference_mask | on_bg.catheter_mask
+    beats = ((on_bg.heart_weight == 1) & on_bg.fov_mask
+             & ~(cv2.dilate(tubes.astype(np.uint8), disk(9)) > 0))
     diff = np.abs(on_bg.frames[t].astype(np.int16) - still.frames[t])
     assert diff[beats].mean() > 2.0
 
