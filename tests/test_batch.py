@@ -129,6 +129,78 @@ def test_parquet_table_reads_back_with_columns_and_types(batch):
     assert csv.column_names == list(COLUMNS) and csv.num_rows == 6
 
 
+def _rows_for_sql() -> list[dict]:
+    """Rows as run_task makes them: NaN for a float it could not compute, ISO timestamps."""
+    rows = []
+    for i, (run, method, md, status) in enumerate([
+        ("a", "mrc", 0.5, "ok"), ("b", "mrc", float("nan"), "ok"), ("a", "static", 2.0, "ok"),
+        ("b", "static", 3.0, "ok"), ("c", "mrc", float("nan"), "failed"),
+    ]):
+        row = {name: float("nan") if kind == "float64" else None
+               for name, (kind, _) in COLUMNS.items()}
+        row.update(run=run, method=method, status=status, md_mean=md, n_frames=12,
+                   started_at=f"2026-01-0{i + 1}T10:00:00+00:00",
+                   finished_at=f"2026-01-0{i + 1}T10:00:30+00:00")
+        rows.append(row)
+    return rows
+
+
+def test_table_for_sql_nulls_timestamps_and_metadata(tmp_path):
+    import datetime as dt
+
+    import pyarrow.parquet as pq
+
+    from mrc.batch import write_table
+    from mrc.batch.table import UNITS
+
+    write_table(_rows_for_sql(), tmp_path)
+    table = pq.read_table(tmp_path / "results.parquet")
+    assert table.schema.field("started_at").type == pa.timestamp("ms", tz="UTC")
+    assert table.column("started_at")[0].as_py() == dt.datetime(2026, 1, 1, 10, tzinfo=dt.UTC)
+    md = table.column("md_mean")
+    assert md.null_count == 2 and not any(v != v for v in md.to_pylist() if v is not None)
+    assert table.column("pixel_spacing_mm").null_count == 5  # none given: null, not NaN
+    field = table.schema.field("md_mean")
+    assert field.metadata[b"description"].startswith(b"mean MD")
+    assert b"mm, or px" in field.metadata[b"unit"]
+    assert table.schema.field("wall_s").metadata[b"unit"] == b"s"
+    assert set(UNITS) <= set(COLUMNS)
+    assert all(b"description" in f.metadata for f in table.schema)
+
+
+def test_duckdb_aggregates_the_table(tmp_path):
+    duckdb = pytest.importorskip("duckdb", reason="DuckDB is not installed (the [test] extra)")
+    from mrc.batch import write_table
+
+    write_table(_rows_for_sql(), tmp_path)
+    path = str(tmp_path / "results.parquet").replace("'", "''")
+    con = duckdb.connect()
+    means = dict(con.execute(
+        f"select method, avg(md_mean) from read_parquet('{path}') where status = 'ok' "
+        "group by method order by method").fetchall())
+    assert means == {"mrc": 0.5, "static": 2.5}  # the run without an MD is skipped
+    span = con.execute(f"select typeof(started_at), max(finished_at - started_at) "
+                       f"from read_parquet('{path}') group by 1").fetchone()
+    assert span[0] == "TIMESTAMP WITH TIME ZONE" and span[1].total_seconds() == 30
+    csv = str(tmp_path / "results.csv").replace("'", "''")
+    back = dict(con.execute(f"select method, avg(md_mean) from read_csv_auto('{csv}') "
+                            "where status = 'ok' group by method").fetchall())
+    assert back == means  # the CSV has empty cells, not NaN, for the missing values
+
+
+def test_duckdb_aggregates_a_real_batch(batch):
+    duckdb = pytest.importorskip("duckdb", reason="DuckDB is not installed (the [test] extra)")
+    _, out, _ = batch
+    path = str(out / "results.parquet").replace("'", "''")
+    means = duckdb.connect().execute(
+        f"select method, avg(md_mean), count(md_mean), count(*) from read_parquet('{path}') "
+        "where status = 'ok' group by method").fetchall()
+    assert {m for m, *_ in means} == {"mrc", "static"}
+    for method, mean, scored, n in means:
+        assert mean is not None and np.isfinite(mean), method
+        assert scored < n  # the frame folder has no truth: null, skipped by avg
+
+
 def test_resume_skips_finished_work(batch, archive):
     runs, out, first = batch
     again = run_batch(runs, ["mrc", "static"], out, config=CONFIG, preset="robust",

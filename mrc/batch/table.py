@@ -4,6 +4,11 @@
 :data:`COLUMNS`, in the order of the batch's tasks; both are written through a temporary
 file and renamed into place, so a reader never sees half a table.
 
+For SQL (DuckDB, Spark, pandas): ``started_at`` and ``finished_at`` are UTC timestamps
+(``timestamp[ms, tz=UTC]``; Parquet has no seconds unit), a missing value is a null,
+never NaN (so ``avg(md_mean)`` averages the rows that have one), and every field of the
+Parquet schema carries its ``description`` and ``unit`` (:data:`UNITS`) as field metadata.
+
 Examples
 --------
 >>> list(COLUMNS)[:4]
@@ -19,7 +24,7 @@ from typing import Any
 
 from mrc._extras import require
 
-__all__ = ["COLUMNS", "read_table", "schema", "write_table"]
+__all__ = ["COLUMNS", "UNITS", "read_table", "schema", "write_table"]
 
 #: Column name -> (pyarrow type name, description).
 COLUMNS: dict[str, tuple[str, str]] = {
@@ -39,7 +44,7 @@ COLUMNS: dict[str, tuple[str, str]] = {
     "reference": ("int64", "reference frame"),
     "contrast_frames": ("string", "contrasted frames, A-B ranges"),
     "mask_auto": ("bool", "the vessel mask was segmented automatically"),
-    "pixel_spacing_mm": ("float64", "pixel spacing (NaN: none; MD in px)"),
+    "pixel_spacing_mm": ("float64", "pixel spacing (null: none; MD in px)"),
     "unit": ("string", "unit of MD and the expected error (mm or px)"),
     "truth": ("bool", "the run has a phantom's truth"),
     "scoring": ("string", "what MD and R were scored against (truth, real-run protocol)"),
@@ -47,7 +52,7 @@ COLUMNS: dict[str, tuple[str, str]] = {
     "md_median": ("float64", "median MD"),
     "r_mean": ("float64", "mean R over the scored frames, lost = 0"),
     "r_median": ("float64", "median R"),
-    "expected_error_mean": ("float64", "mean expected error of the live frames (NaN: none)"),
+    "expected_error_mean": ("float64", "mean expected error of the live frames (null: none)"),
     "model_fallback": ("string", "the model's fallback tier, if any"),
     "load_s": ("float64", "reading the frames, seconds"),
     "learning_s": ("float64", "the method's learning time, seconds"),
@@ -55,8 +60,8 @@ COLUMNS: dict[str, tuple[str, str]] = {
     "wall_s": ("float64", "the whole task on its worker, seconds"),
     "cpu_s": ("float64", "CPU time of the worker process during the task (all its threads)"),
     "worker": ("string", "host:pid that ran it"),
-    "started_at": ("string", "UTC, ISO 8601"),
-    "finished_at": ("string", "UTC, ISO 8601"),
+    "started_at": ("timestamp", "when the task started on its worker, UTC"),
+    "finished_at": ("timestamp", "when the task finished, UTC"),
     "out": ("string", "OUT.npz, relative to the results folder"),
     "log": ("string", "the task's log, relative to the results folder"),
     "input_sha256": ("string", "content hash of the input"),
@@ -65,23 +70,60 @@ COLUMNS: dict[str, tuple[str, str]] = {
 }
 
 
+_ROW_UNIT = "the row's unit column (mm, or px without a pixel spacing)"
+#: Column name -> unit of its values (columns without one are absent).
+UNITS: dict[str, str] = {
+    "n_frames": "frames", "n_live": "frames", "n_lost": "frames",
+    "n_low_confidence": "frames", "height": "px", "width": "px", "reference": "frame index",
+    "pixel_spacing_mm": "mm", "md_mean": _ROW_UNIT, "md_median": _ROW_UNIT,
+    "r_mean": "fraction (0-1)", "r_median": "fraction (0-1)",
+    "expected_error_mean": _ROW_UNIT, "load_s": "s", "learning_s": "s",
+    "ms_per_frame_median": "ms", "wall_s": "s", "cpu_s": "s", "started_at": "UTC",
+    "finished_at": "UTC",
+}
+
+
 def schema():
-    """The pyarrow schema of the table (every column nullable)."""
+    """The pyarrow schema of the table: every column nullable, its description and unit
+    in the field's metadata (``b"description"``, ``b"unit"``)."""
     pa = require("batch", "pyarrow")
 
     types = {"string": pa.string(), "int64": pa.int64(), "float64": pa.float64(),
-             "bool": pa.bool_()}
-    return pa.schema([pa.field(name, types[t]) for name, (t, _) in COLUMNS.items()])
+             "bool": pa.bool_(), "timestamp": pa.timestamp("ms", tz="UTC")}
+    fields = []
+    for name, (t, description) in COLUMNS.items():
+        meta = {"description": description}
+        if name in UNITS:
+            meta["unit"] = UNITS[name]
+        fields.append(pa.field(name, types[t], metadata=meta))
+    return pa.schema(fields, metadata={
+        "description": "mrc batch: one row per (run, method); docs/BATCH.md"})
+
+
+def _timestamp(value: Any) -> Any:
+    import datetime as dt
+
+    if isinstance(value, dt.datetime):
+        stamp = value
+    else:
+        stamp = dt.datetime.fromisoformat(str(value).strip().replace("Z", "+00:00"))
+    if stamp.tzinfo is None:  # the batch writes UTC
+        stamp = stamp.replace(tzinfo=dt.UTC)
+    return stamp.astimezone(dt.UTC)
 
 
 def _column(rows: Sequence[dict[str, Any]], name: str, kind: str) -> list[Any]:
     out = []
     for row in rows:
         v = row.get(name)
-        if v is None:
-            out.append(float("nan") if kind == "float64" else None)
+        if v is None or (isinstance(v, float) and v != v) or (
+                kind not in ("string", "bool") and isinstance(v, str) and not v.strip()):
+            out.append(None)  # NaN is missing: null, which SQL's aggregates skip
+        elif kind == "timestamp":
+            out.append(_timestamp(v))
         elif kind == "float64":
-            out.append(float(v))
+            f = float(v)
+            out.append(f if f == f else None)
         elif kind == "int64":
             out.append(int(v))
         elif kind == "bool":
