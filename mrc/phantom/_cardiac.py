@@ -7,8 +7,8 @@ it), is
 
     C_t(p) = w(p) [c(t) (k_r (o - p) + u a) + r(t) k_t R90 (p - o)]
 
-with ``w`` the heart's weight (1 over an ellipse holding the whole vessel tree, falling
-smoothly to 0 outside it), ``o`` the centre of contraction, ``a`` the heart's long axis
+with ``w`` the heart's weight (1 over the vessel tree's convex hull, falling smoothly to 0
+outside it), ``o`` the centre of contraction, ``a`` the heart's long axis
 (base -> apex), ``c(t)`` the contraction and ``r(t)`` the twist waveform of the beat
 (0 at end-diastole, about 1 at end-systole): a radial contraction toward a centre that
 itself moves along the long axis, plus a twist about it. Each beat has its own R-R
@@ -188,10 +188,10 @@ class HeartGeometry:
     Attributes
     ----------
     weight : ndarray, shape (Hp, Wp), float32
-        Share of the cardiac motion each canvas point follows: 1 over an ellipse holding
-        the whole vessel tree (the heart, whose surface the vessels lie on), 0 outside it
-        beyond a cosine fall-off at least ``4 *`` the amplitude wide (so that the field
-        stays invertible).
+        Share of the cardiac motion each canvas point follows: 1 over the vessel tree's
+        convex hull (the heart, whose surface the vessels lie on), falling to 0 with the
+        distance to it over a cosine fall-off at least ``4 *`` the amplitude wide (so that
+        the field stays invertible), 0 beyond.
     contraction : ndarray, shape (Hp, Wp, 2), float32
         ``w (k_r (o - p) + u a)``: displacement ``(dx, dy)`` in pixels at a contraction of 1.
     twist : ndarray, shape (Hp, Wp, 2), float32
@@ -224,7 +224,7 @@ def heart_geometry(rng: np.random.Generator, vessels: np.ndarray, *, amplitude_p
         Largest displacement of a vessel pixel at a contraction and twist of 1 (end-systole
         of a beat of nominal depth), pixels; the modes are scaled to give exactly this.
     min_falloff_px : float
-        Narrowest width of the weight's fall-off outside the ellipse, pixels.
+        Width of the weight's fall-off outside the convex hull, pixels (at least).
 
     Returns
     -------
@@ -239,8 +239,7 @@ def heart_geometry(rng: np.random.Generator, vessels: np.ndarray, *, amplitude_p
     vy, vx = np.nonzero(vessels)
     pts = np.stack([vx, vy], axis=1).astype(np.float64)
     mean = pts.mean(axis=0)
-    cov = np.cov(pts, rowvar=False)
-    evals, evecs = np.linalg.eigh(cov)
+    evals, evecs = np.linalg.eigh(np.cov(pts, rowvar=False))
     sig = np.sqrt(np.maximum(evals, 1.0))
     # Centre of contraction near the tree's centre; heart axis from the base (up, image
     # centre) toward the apex (down, to the image right), 20-60 degrees below horizontal.
@@ -251,13 +250,16 @@ def heart_geometry(rng: np.random.Generator, vessels: np.ndarray, *, amplitude_p
     share_t = rng.uniform(0.1, 0.2)
     sense = float(rng.choice([-1.0, 1.0]))
 
-    ys, xs = np.mgrid[0:hp, 0:wp].astype(np.float64)
-    rel = np.stack([xs - mean[0], ys - mean[1]], axis=-1) @ evecs / sig
-    m = np.sqrt(np.sum(rel ** 2, axis=-1))           # Mahalanobis distance to the tree
-    r_in = float(m[vy, vx].max())
+    # The heart's silhouette: the tree's convex hull (the arteries lie on the heart's
+    # surface), then a cosine fall-off with the distance to it.
+    hull = cv2.convexHull(np.stack([vx, vy], axis=1).astype(np.int32))
+    inside = np.zeros((hp, wp), np.uint8)
+    cv2.fillConvexPoly(inside, hull, 1)
+    dist = cv2.distanceTransform(1 - inside, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
     falloff = max(float(min_falloff_px), 4.0 * float(amplitude_px))
-    weight = 1.0 - _ramp((m - r_in) / (falloff / float(sig[0])))
+    weight = 1.0 - _ramp(dist.astype(np.float64) / falloff)
 
+    ys, xs = np.mgrid[0:hp, 0:wp].astype(np.float64)
     dx, dy = xs - centre[0], ys - centre[1]
     r_max = float(np.hypot(dx[vy, vx], dy[vy, vx]).max())
     contraction = np.stack([-share_c / r_max * dx + (1.0 - share_c - share_t) * axis[0],

@@ -125,7 +125,7 @@ class Phantom:
         rounded to frames). None when not beating.
     heart_weight : ndarray, shape (H, W), float32, or None
         Share of the cardiac motion the scene follows at each reference pixel: 1 over the
-        heart (an ellipse holding the whole vessel tree), 0 where the scene breathes only;
+        heart (the vessel tree's convex hull), 0 where the scene breathes only;
         ribs, spine and collimator never beat. None when not beating.
     """
 
@@ -808,8 +808,8 @@ def make_phantom(*, seed: int = 0, size: int = 512, realistic: bool = False,
         smooth non-rigid field (:mod:`mrc.phantom._cardiac`): a contraction toward a centre
         that moves along the heart's long axis, plus a twist, with an asymmetric waveform
         (fast systole after the R wave, slower diastolic relaxation) and a beat-to-beat
-        variability of the R-R interval of 3 % (SD). The heart is an ellipse holding the
-        whole vessel tree; its weight falls smoothly to 0 outside it, where the tissue
+        variability of the R-R interval of 3 % (SD). The heart is the vessel tree's convex
+        hull; its weight falls smoothly to 0 outside it, where the tissue
         breathes only, as ribs, spine, table and collimator always do. An R wave falls on
         ``reference`` (an end-diastolic reference); ``r_wave_frames``, ``cardiac_phase``
         and ``heart_weight`` describe the beat, and ``true_displacement`` and
@@ -851,6 +851,10 @@ def make_phantom(*, seed: int = 0, size: int = 512, realistic: bool = False,
     ((8, 512, 512), 'uint8', (8, 512, 512, 2))
     >>> bool((ph.true_displacement[ph.reference] == 0).all())
     True
+    >>> beat = make_phantom(seed=1, n_frames=8, n_contrast=4, heart_rate_bpm=70.0)
+    >>> beat.reference in beat.r_wave_frames, beat.r_wave_pointer == tuple(
+    ...     i + 1 for i in beat.r_wave_frames)
+    (True, True)
     """
     seed, size, realistic, n_frames, n_contrast = _validate(
         seed, size, realistic, n_frames, n_contrast)
