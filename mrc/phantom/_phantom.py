@@ -816,7 +816,7 @@ def make_phantom(*, seed: int = 0, size: int = 512, realistic: bool = False,
         ``true_masks`` are exactly the composed motion. At 7.5 frames/s the default
         ``n_contrast=14`` contrasted frames span 1.87 s, 2.2 beats at 70 bpm; they cover
         one whole R-R interval when ``n_contrast * 0.1333 > 60 / heart_rate_bpm`` (at
-        least 8 frames at 60 bpm, 11 at 40 bpm). Randomness from a fifth child of
+        least 8 frames at 60 bpm, 12 at 40 bpm). Randomness from a fifth child of
         ``seed``'s generator, so breathing, anatomy and noise are those of the same
         ``seed`` without a heartbeat.
     cardiac_amplitude_mm : float
