@@ -12,6 +12,7 @@ import importlib
 from typing import TYPE_CHECKING, Any
 
 from mrc import __version__
+from mrc_viewer import _privacy  # noqa: F401  (usage analytics off before rerun/gradio load)
 
 __all__ = [
     "MethodSummary",

@@ -1113,11 +1113,13 @@ def build_app(root: str | os.PathLike = ".", *,
 def _launch_kwargs(root: Path, max_upload_bytes: int) -> dict:
     from starlette.middleware import Middleware
 
+    from mrc_viewer._privacy import csp_middleware
+
     upload_dir = root / cb.SESSIONS_DIR / cb.GRADIO_DIR
     return dict(
         max_file_size=max_upload_bytes, allowed_paths=[], show_error=False, footer_links=[],
         app_kwargs={"middleware": [Middleware(UploadGuard, max_bytes=max_upload_bytes,
-                                              upload_dir=upload_dir)]},
+                                              upload_dir=upload_dir), csp_middleware()]},
     )
 
 
