@@ -6,7 +6,8 @@ installed with its dependencies from the package index this machine's pip is con
 with into a new virtual environment that sees no other site-packages. There ``import mrc``,
 ``mrc phantom``, ``mrc compensate`` and ``mrc evaluate`` must work while Gradio, Dask,
 Rerun and the PACS clients are not installed at all; the commands that need an extra say
-which one in one line.
+which one in one line (slow). The same messages are also checked here, fast, with one
+module hidden from this environment.
 """
 
 from __future__ import annotations
@@ -25,13 +26,11 @@ from pathlib import Path
 import pytest
 
 import mrc
-from mrc._extras import EXTRAS
+from mrc._extras import EXTRAS, MissingExtraError, require
 
 ROOT = Path(__file__).resolve().parents[1]
 OPTIONAL = ("gradio", "gradio_rerun", "rerun", "dask", "distributed", "pyarrow", "bokeh",
             "highdicom", "dicomweb_client", "matplotlib")
-
-pytestmark = pytest.mark.slow
 
 # Run by the clean environment's Python: the CLI in-process, then what it imported.
 _PROBE = textwrap.dedent("""
@@ -98,6 +97,7 @@ def clean_install(tmp_path_factory) -> dict:
             "bin": env_dir / "bin", "work": work}
 
 
+@pytest.mark.slow
 def test_wheel_and_sdist_carry_the_package_data(clean_install):
     dist = clean_install["dist"]
     (sdist,) = dist.glob("mrc-*.tar.gz")
@@ -112,6 +112,7 @@ def test_wheel_and_sdist_carry_the_package_data(clean_install):
     assert "README.md" in in_sdist and "pyproject.toml" in in_sdist
 
 
+@pytest.mark.slow
 def test_engine_runs_without_any_extra(clean_install):
     probe = clean_install["probe"]
     assert probe["codes"] == [0, 0, 0]
@@ -121,6 +122,7 @@ def test_engine_runs_without_any_extra(clean_install):
     assert probe["version"] == probe["metadata_version"] == mrc.__version__
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     ("command", "extra"),
     [
@@ -142,9 +144,71 @@ def test_a_missing_extra_is_named_in_one_line(clean_install, command, extra):
     assert f"pip install 'mrc[{extra}]'" in lines[0]
 
 
+@pytest.mark.slow
 def test_versions_are_reported(clean_install):
     for exe in ("mrc", "mrc-viewer"):
         proc = _run([str(clean_install["bin"] / exe), "--version"], cwd=clean_install["work"],
                     timeout=60)
         assert proc.returncode == 0, proc.stderr
         assert proc.stdout.strip() == f"{exe} {mrc.__version__}"
+
+
+# In this environment, with one module hidden (fast; the clean install above is the proof).
+
+def test_require_names_the_extra_to_install(monkeypatch):
+    monkeypatch.setitem(sys.modules, "gradio", None)
+    with pytest.raises(MissingExtraError, match=r"pip install 'mrc\[app\]'") as info:
+        require("app", "gradio")
+    assert isinstance(info.value, ImportError) and info.value.name == "gradio"
+
+
+def test_require_passes_a_broken_dependency_through(tmp_path, monkeypatch):
+    (tmp_path / "mrc_probe_broken.py").write_text("import mrc_probe_no_such_dependency\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    with pytest.raises(ModuleNotFoundError) as info:
+        require("viewer", "mrc_probe_broken")
+    assert not isinstance(info.value, MissingExtraError)
+    assert info.value.name == "mrc_probe_no_such_dependency"
+
+
+@pytest.mark.parametrize(
+    ("hidden", "argv", "extra"),
+    [
+        ("distributed", ["batch", "IN", "--out", "OUT"], "batch"),
+        ("highdicom", ["export-dicom", "run.npz", "--source", "x.dcm", "--out", "OUT"], "pacs"),
+        ("matplotlib", ["evaluate-suite", "--out", "OUT"], "plots"),
+    ],
+)
+def test_mrc_stops_before_any_work_without_the_extra(monkeypatch, tmp_path, capsys, hidden,
+                                                      argv, extra):
+    from mrc.cli import main
+
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setitem(sys.modules, hidden, None)
+    assert main(argv) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("mrc: error: ")
+    assert f"pip install 'mrc[{extra}]'" in err[0]
+    assert not (tmp_path / "OUT").exists()
+
+
+@pytest.mark.parametrize(("hidden", "argv", "extra"),
+                         [("rerun", ["run", "seq"], "viewer"), ("gradio", ["app"], "app")])
+def test_mrc_viewer_names_the_missing_extra(monkeypatch, capsys, hidden, argv, extra):
+    from mrc_viewer.cli import main
+
+    monkeypatch.setitem(sys.modules, hidden, None)
+    assert main(argv) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("mrc-viewer: error: ")
+    assert f"pip install 'mrc[{extra}]'" in err[0]
+
+
+def test_import_mrc_viewer_loads_no_rerun():
+    code = ("import sys, mrc, mrc_viewer; "
+            "assert mrc_viewer.__version__ == mrc.__version__; "
+            "print(sorted(m for m in ('rerun', 'gradio', 'dask', 'highdicom') "
+            "if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True, timeout=120).stdout
+    assert out.strip() == "[]"
