@@ -37,6 +37,20 @@ def line_mask(size: int, p0: tuple[int, int], p1: tuple[int, int], width: int = 
     return m.astype(bool)
 
 
+@pytest.fixture(scope="session", autouse=True)
+def _throwaway_pseudonym_key(tmp_path_factory):
+    """The whole session (and its subprocesses) uses a throw-away pseudonym key file.
+
+    A de-identified export creates the site's key file when none exists; without this,
+    a test would write the developer's own ``~/.config/mrc/pseudonym.key``.
+    """
+    with pytest.MonkeyPatch.context() as mp:
+        mp.delenv("MRC_PSEUDONYM_KEY", raising=False)
+        mp.setenv("MRC_PSEUDONYM_KEY_FILE",
+                  str(tmp_path_factory.mktemp("site") / "pseudonym.key"))
+        yield
+
+
 @pytest.fixture(scope="session")
 def texture256() -> np.ndarray:
     return textured_image(256, seed=1)
