@@ -24,6 +24,7 @@ import cv2
 import numpy as np
 import rerun as rr
 
+import mrc
 from mrc.confidence import ConfidencePolicy
 from mrc.config import MRCConfig
 from mrc.engine.checks import check_pixel_spacing
@@ -364,6 +365,7 @@ class RecordingLogger:
             f"| contrasted frames | {cf[0]}-{cf[-1]} ({len(cf)}) |",
             f"| methods | {', '.join(self.methods)} |",
             f"| live image | {self._image_codec()} |",
+            f"| software | mrc {mrc.__version__} |",
         ]
         if notes:
             lines += ["", "## Chosen automatically", "", *(f"- {n}" for n in notes)]
@@ -380,6 +382,9 @@ class RecordingLogger:
             RUN_INFO, rr.TextDocument("\n".join(lines), media_type=rr.MediaType.MARKDOWN),
             static=True,
         )
+        # a recording property, so a reader (or the viewer's recording panel) finds which
+        # version made the recording without parsing the document
+        self.recording.send_property("mrc", rr.AnyValues(software_version=mrc.__version__))
 
     def log_reference(self, image: np.ndarray, mask: np.ndarray) -> None:
         """Static reference frame (display uint8) and its vessel mask."""

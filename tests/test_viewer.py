@@ -202,6 +202,15 @@ def test_configuration_summary_and_logs(phantom_run) -> None:
     assert "mrc.viewer: mrc: learnt in" in logs
 
 
+def test_recording_carries_the_software_version(phantom_run) -> None:
+    import mrc
+
+    _, _, rrd = phantom_run
+    assert f"| software | mrc {mrc.__version__} |" in rrd.entity_text(RUN_INFO)
+    props = rrd.entity_text(f"{rr.RECORDING_PROPERTIES_PATH}/mrc")
+    assert "software_version" in props and mrc.__version__ in props
+
+
 def test_blueprint_is_sent_with_the_recording(phantom_run) -> None:
     _, _, rrd = phantom_run
     assert len(rrd.blueprints) == 1
