@@ -24,6 +24,7 @@ from mrc.errors import InputError, SequenceError
 from mrc.methods import METHODS, Method
 from mrc.metrics import FrameScore, centerline, score_frame
 from mrc.run import RunLoop, RunResult, fit_method, validate_run_spec
+from mrc.summary import frame_counts
 
 __all__ = [
     "METHODS",
@@ -205,7 +206,9 @@ def confidence_counts(run: RunResult) -> tuple[int, int, int]:
     """Low-confidence live frames of a run: ``(all, by the expected error only, fallback)``.
 
     Lost frames are never counted (they have no roadmap). A fallback frame whose expected
-    error also passed the threshold counts as fallback.
+    error also passed the threshold counts as fallback. What the command line, the
+    recordings, the app, the batch table and the exports report is
+    :func:`mrc.summary.frame_counts`, over every frame, contrasted ones included.
 
     Returns
     -------
@@ -276,6 +279,11 @@ def atomic_write(
     return dest
 
 
+#: The counts :func:`save_run` writes (attributes of :class:`mrc.summary.FrameCounts`).
+_COUNT_KEYS = ("n_frames", "n_live", "n_lost", "n_lost_live", "n_lost_contrast",
+               "n_low_confidence", "n_low_confidence_live", "n_low_confidence_contrast")
+
+
 def save_run(
     path: str | os.PathLike,
     run: RunResult,
@@ -308,6 +316,12 @@ def save_run(
         :meth:`RunResult.refresh_advice` with ``confidence.refresh_after_frames`` (the
         default 5 when ``confidence`` is None), "" when there is none.
 
+    And the counts of every frame's roadmap state (:func:`mrc.summary.frame_counts`, the
+    same the command line, the recordings, the app, the batch table and the exports
+    report), int64 scalars: ``n_frames``, ``n_live``, ``n_lost`` (every frame without a
+    roadmap), ``n_lost_live``, ``n_lost_contrast``, ``n_low_confidence`` (every frame with
+    a low-confidence roadmap), ``n_low_confidence_live``, ``n_low_confidence_contrast``.
+
     Everything is stored without pickling.
     """
     spacing = np.nan if pixel_spacing_mm is None else float(pixel_spacing_mm)
@@ -320,6 +334,8 @@ def save_run(
             threshold_px = confidence.threshold_mm / spacing
     run_length = (ConfidencePolicy.refresh_after_frames if confidence is None
                   else confidence.refresh_after_frames)
+    counts = frame_counts(run)
+    count_keys = {name: np.int64(getattr(counts, name)) for name in _COUNT_KEYS}
 
     def write(tmp: Path) -> None:
         with open(tmp, "wb") as fh:
@@ -346,6 +362,7 @@ def save_run(
                 confidence_threshold_mm=np.float64(threshold_mm),
                 confidence_threshold_px=np.float64(threshold_px),
                 refresh_advice=np.str_(run.refresh_advice(run_length)),
+                **count_keys,
             )
 
     return atomic_write(path, write)

@@ -33,7 +33,6 @@ from mrc.io.paths import check_output_file, check_output_folder, display_text
 from mrc.metrics import summarize
 from mrc.pipeline import (
     atomic_write,
-    confidence_counts,
     confidence_policy,
     load_run,
     parse_frame_range,
@@ -41,6 +40,7 @@ from mrc.pipeline import (
     save_run,
     score_run,
 )
+from mrc.summary import frame_counts
 
 __all__ = [
     "add_run_args",
@@ -150,17 +150,10 @@ def confidence_from_args(
 
 
 def confidence_text(run) -> str:
-    """``", N low-confidence (J by the expected error only, F fallback: ...)"`` or ""."""
-    n_low, n_expected, n_fallback = confidence_counts(run)
-    if not n_low:
-        return ""
-    live = run.live_frames
-    low = run.low_confidence[live] & ~run.lost[live]
-    tiers = {t: int((low & (run.fallback[live] == t)).sum()) for t in ("floor", "affine")}
-    return (
-        f", {n_low} low-confidence ({n_expected} by the expected error only, {n_fallback} "
-        f"fallback: {tiers['floor']} floor, {tiers['affine']} affine)"
-    )
+    """``", N low-confidence (L live, C contrasted; J by the expected error only, F
+    fallback: ...)"`` over every frame (:func:`mrc.summary.frame_counts`), or ""."""
+    text = frame_counts(run).low_confidence_text()
+    return f", {text}" if text else ""
 
 
 def run_input_paths(args: argparse.Namespace) -> list[str]:
@@ -266,7 +259,6 @@ def _cmd_compensate(args: argparse.Namespace) -> int:
         save_mask(mask_path, inputs.mask)
         print(f"{seq.name}: saved the automatic vessel mask to {mask_path} (edit it, pass --mask)")
     live = run.live_frames
-    n_lost = int(run.lost[live].sum())
     if len(live):
         line = f"{seq.name}: {args.method} on {len(live)} live frames"
         timed = live
@@ -277,7 +269,8 @@ def _cmd_compensate(args: argparse.Namespace) -> int:
         timed = np.arange(len(run.lost))
     line += (
         f", learning {run.learning_time_s:.3f} s, "
-        f"{np.median(run.ms_per_frame[timed]):.1f} ms/frame (median), {n_lost} frames lost"
+        f"{np.median(run.ms_per_frame[timed]):.1f} ms/frame (median), "
+        f"{frame_counts(run).lost_text()}"
     )
     line += confidence_text(run)
     if run.model_fallback:
