@@ -162,7 +162,11 @@ def run_input_paths(args: argparse.Namespace) -> list[str]:
 
 
 def inputs_from_args(seq, args: argparse.Namespace) -> RunInputs:
-    """:func:`mrc.inputs.resolve_run_inputs` with the values of the run flags."""
+    """:func:`mrc.inputs.resolve_run_inputs` with the values of the run flags (a single
+    image is refused first, naming the input: :func:`mrc.io.check_run_frames`)."""
+    from mrc.io import check_run_frames
+
+    check_run_frames(seq)
     return resolve_run_inputs(
         seq,
         reference=args.reference,

@@ -11,7 +11,7 @@ from mrc.io.dicom import deidentified_metadata
 from mrc.io.images import check_mask, load_mask
 from mrc.io.limits import ENV_VAR as MEMORY_LIMIT_ENV
 from mrc.io.limits import resolve_memory_limit
-from mrc.io.loader import SUPPORTED_FORMATS, load_sequence
+from mrc.io.loader import MIN_RUN_FRAMES, SUPPORTED_FORMATS, check_run_frames, load_sequence
 from mrc.io.paths import (
     OutputError,
     check_input_path,
@@ -23,6 +23,7 @@ from mrc.io.sequence import Sequence, frame_timestamps_ms, to_display_uint8, to_
 
 __all__ = [
     "MEMORY_LIMIT_ENV",
+    "MIN_RUN_FRAMES",
     "SUPPORTED_FORMATS",
     "OutputError",
     "Sequence",
@@ -31,6 +32,7 @@ __all__ = [
     "check_output_file",
     "check_output_files",
     "check_output_folder",
+    "check_run_frames",
     "deidentified_metadata",
     "frame_timestamps_ms",
     "load_mask",

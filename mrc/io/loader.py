@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mrc.errors import InputError, MRCError
+from mrc.errors import InputError, MRCError, SequenceError
 from mrc.io._common import LOGGER, _describe, _error, _natural_key
 from mrc.io.dicom import _is_dicom_file, read_dicom, read_dicom_series
 from mrc.io.images import (
@@ -25,7 +25,11 @@ from mrc.io.limits import resolve_memory_limit
 from mrc.io.paths import check_input_path, display_text
 from mrc.io.sequence import Sequence
 
-__all__ = ["SUPPORTED_FORMATS", "load_sequence"]
+__all__ = ["MIN_RUN_FRAMES", "SUPPORTED_FORMATS", "check_run_frames", "load_sequence"]
+
+#: Frames a run needs: at least 3 contrasted frames to learn from (mrc.run.validate_run_spec,
+#: mrc.auto.detect_contrast_phase).
+MIN_RUN_FRAMES = 3
 
 SUPPORTED_FORMATS = (
     "DICOM XA/RF cines (X-Ray Angiographic, X-Ray Radiofluoroscopic, Enhanced XA/XRF; "
@@ -290,6 +294,35 @@ def _check_finite(frames: np.ndarray, path: Path) -> None:
                 f"{row}, column {col} ({n_bad_frames} of {frames.shape[0]} frames have some)",
                 "replace them by numbers (e.g. numpy.nan_to_num) or drop those frames",
             )
+
+
+def check_run_frames(seq: Sequence, *, min_frames: int = MIN_RUN_FRAMES) -> None:
+    """Refuse, naming the input, a sequence too short for a run (a single image).
+
+    Raises
+    ------
+    mrc.errors.SequenceError
+        ``seq`` has fewer than `min_frames` frames; the message starts with the path it
+        was read from.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> one = Sequence(np.zeros((1, 4, 4), np.uint8), source="x.png")
+    >>> check_run_frames(one)  # doctest: +ELLIPSIS
+    Traceback (most recent call last):
+    ...
+    mrc.errors.SequenceError: x.png: a single image (1 frame), not a cine: ...
+    """
+    n = int(seq.frames.shape[0])
+    if n >= min_frames:
+        return
+    what = "a single image (1 frame), not a cine" if n == 1 else f"only {n} frames"
+    raise SequenceError(
+        f"{display_text(str(seq.source or seq.name))}: {what}: a run needs at least "
+        f"{min_frames} frames (contrasted ones to learn from, then live ones); load the whole "
+        "XA/RF run (a multi-frame file, or the folder of its frames)"
+    )
 
 
 def load_sequence(
