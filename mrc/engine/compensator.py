@@ -126,6 +126,10 @@ class Prediction:
         (unmodelled, affine-filled, lost pairs) and everywhere for methods without pairs
         (the baselines). Read by :mod:`mrc.confidence`. None when constructing means all
         NaN.
+    library_frame : int
+        Not in the paper. For the cardiac-gated method (:mod:`mrc.engine.gated`): the
+        position among the contrasted frames of the library roadmap this frame was given;
+        -1 for every other method.
     """
 
     mask: np.ndarray
@@ -148,6 +152,7 @@ class Prediction:
     fallback: str = ""
     confidence_reason: str = ""
     pair_spread_px: np.ndarray | None = None
+    library_frame: int = -1
 
     def __post_init__(self) -> None:
         if self.pair_spread_px is None:
