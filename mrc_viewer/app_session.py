@@ -1411,7 +1411,7 @@ def run_summary(session: Session) -> str:
     lines = [
         f"**{run.method}** on **{session.seq.name}**: learning {s.learning_time_s:.2f} s, "
         f"{s.median_ms:.1f} ms/frame (median, live frames), {run.fps:.1f} frames/s in the app "
-        f"(acquisition {session.fps or float('nan'):.1f} frames/s), {s.n_lost} frames lost",
+        f"(acquisition {session.fps or float('nan'):.1f} frames/s), {s.lost_text()}",
     ]
     acc = run.accuracy
     if acc is not None:
@@ -1424,7 +1424,7 @@ def run_summary(session: Session) -> str:
         lines.append(f"**{s.refresh_advice}**")
     for other in run.summary.methods[1:]:
         acc = other.accuracy
-        lines.append(f"side by side: **{other.method}**, {other.n_lost} frames lost, "
+        lines.append(f"side by side: **{other.method}**, {other.lost_text()}, "
                      f"{other.n_low_confidence} low-confidence"
                      + (f", MD {acc.md_mean:.3f} {acc.unit}, R {acc.r_mean:.3f}"
                         if acc is not None else ""))
@@ -1449,17 +1449,21 @@ def _ranges(frames: Sequence[int]) -> str:
 
 
 def confidence_line(run: RunOutcome) -> str:
-    """How many live frames are low-confidence, split fallback / expected error, and the
-    threshold (or that the expected error was off)."""
+    """How many frames are low-confidence (every frame, split live / contrasted and
+    fallback / expected error, :func:`mrc.summary.frame_counts`), and the threshold (or
+    that the expected error was off)."""
     s = run.confidence
-    n_live = int(run.live.sum()) if run.live is not None else 0
+    c = s.counts
     if s.threshold is None:
         over = "no expected error (this method has none, or it was off)"
     else:
         over = (f"expected error > {s.threshold:g} {s.confidence_unit}, median "
                 f"{s.expected_error_median:.2f} {s.confidence_unit}")
-    return (f"low confidence: **{s.n_low_confidence} of {n_live} live frames** "
-            f"({s.n_fallback} fallback, {s.n_expected_error} {over})")
+    phases = ("" if c is None else f"{c.n_low_confidence_live} live, "
+              f"{c.n_low_confidence_contrast} contrasted; ")
+    n = "" if c is None else f" of {c.n_frames} frames"
+    return (f"low confidence: **{s.n_low_confidence}{n}** "
+            f"({phases}{s.n_fallback} fallback, {s.n_expected_error} {over})")
 
 
 def frame_verdict(session: Session, frame: int) -> str:
@@ -1626,10 +1630,15 @@ def export_dicom_objects(session: Session, reviewer: str = "", *,
     stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
     folder = out / f"{_recording_name(session.seq.name, run.method)}-{stamp}-dicom"
     out.mkdir(parents=True, exist_ok=True)
+    result = run.results.get(run.method)
     return export_masks(run.masks, session.source, folder,
                         pixel_spacing_mm=session.seq.pixel_spacing_mm, keep_identifiers=False,
                         review=review, secondary_capture=True,
-                        stow_url=(stow_url or "").strip() or None)
+                        stow_url=(stow_url or "").strip() or None, lost=run.lost,
+                        contrast_frames=(() if run.live is None
+                                         else np.flatnonzero(~run.live).tolist()),
+                        low_confidence=run.low_confidence,
+                        fallback=None if result is None else result.fallback)
 
 
 def export_session(session: Session, reviewer: str = "", *, out_dir: str | Path | None = None

@@ -34,7 +34,8 @@ Named presets (:data:`PRESETS`, :func:`preset_window`):
 Overlays (:func:`render_overlay`) draw one frame's roadmap on the windowed image in the
 recordings' colours (:data:`mrc_viewer.entities.CLASSES`): class 1 (orange-red) for a
 confident roadmap, class 4 (violet) with a violet "low confidence" badge for a
-low-confidence one, and for a lost frame **no roadmap** and a red "tracking lost" badge.
+low-confidence one, and for a lost frame **no roadmap** and a red "NO ROADMAP (tracking
+lost)" badge.
 """
 
 from __future__ import annotations
@@ -47,6 +48,7 @@ import numpy as np
 
 from mrc.errors import InputError
 from mrc.io.sequence import _DISPLAY_PERCENTILES, sample_percentiles, to_display_uint8
+from mrc.summary import LOST_TEXT
 from mrc_viewer.entities import CLASSES, ClassId
 
 __all__ = [
@@ -351,8 +353,10 @@ def render_overlay(
         Draw the roadmap in the violet of class 4 (:data:`LOW_CONFIDENCE_COLOR`), whatever
         `color` says, framed by a violet badge "low confidence[: reason]".
     lost : bool
-        Tracking lost: **no roadmap** is drawn, only a red frame and a "tracking lost[:
-        reason]" badge (:data:`LOST_COLOR`); a lost frame is never shown as a roadmap.
+        Tracking lost: **no roadmap** is drawn, only a red frame and a "NO ROADMAP
+        (tracking lost)[: reason]" badge (:data:`mrc.summary.LOST_TEXT`, in
+        :data:`LOST_COLOR`, as the burned-in DICOM SC has it); a lost frame is never shown
+        as a roadmap.
     color : tuple of 3 int
         RGB of a confident roadmap; default class 1 of the recordings.
     frame_index : int or None
@@ -414,7 +418,7 @@ def render_overlay(
         px = out[drawn].astype(np.float32)
         out[drawn] = np.rint((1 - a) * px + a * rgb).astype(np.uint8)
     if lost:
-        _badge(out, f"tracking lost: {reason}" if reason else "tracking lost", LOST_COLOR, 0)
+        _badge(out, f"{LOST_TEXT}: {reason}" if reason else LOST_TEXT, LOST_COLOR, 0)
     elif low_confidence:
         _badge(out, f"low confidence: {reason}" if reason else "low confidence",
                LOW_CONFIDENCE_COLOR, 2)

@@ -32,8 +32,9 @@ from mrc.engine.compensator import Prediction
 from mrc.errors import InputError
 from mrc.io.paths import display_text
 from mrc.metrics import FrameScore, SequenceSummary, summarize
-from mrc.pipeline import Method, confidence_counts, confidence_policy, score_run
+from mrc.pipeline import Method, confidence_policy, score_run
 from mrc.run import FrameVerdict, RunLoop
+from mrc.summary import FrameCounts, frame_counts
 from mrc_viewer.entities import (
     CONTRAST_SCORE,
     CONTRAST_THRESHOLD,
@@ -119,10 +120,13 @@ class RecordingLogHandler(rr.LoggingHandler):
 class MethodSummary:
     """What one method did over the sequence.
 
-    ``n_lost`` and ``n_low_confidence`` count live frames: without a roadmap, and with a
-    low-confidence roadmap (a fallback tier, or an expected error over the threshold);
-    ``n_fallback`` and ``n_expected_error`` split the latter (a fallback frame whose
-    expected error also passed counts as fallback). ``expected_error_median`` (in
+    ``counts`` is :func:`mrc.summary.frame_counts` of the run: every frame, contrasted
+    ones included, the same count the command line, ``OUT.npz``, the app, the batch table
+    and the exports report. ``n_lost`` and ``n_low_confidence`` are its frames without a
+    roadmap, and with a low-confidence roadmap (a fallback or gated tier, or an expected
+    error over the threshold); ``n_fallback`` and ``n_expected_error`` split the latter
+    (a fallback frame whose expected error also passed counts as fallback).
+    ``expected_error_median`` (in
     ``confidence_unit``) is the median over the live frames where it is defined (NaN if
     none); ``threshold`` the low-confidence threshold in that unit (None: the expected
     error was off); ``refresh_advice`` "" or the call for a new contrast injection.
@@ -141,9 +145,10 @@ class MethodSummary:
     confidence_unit: str = "mm"
     threshold: float | None = None
     refresh_advice: str = ""
+    counts: FrameCounts | None = None
 
     def confidence_text(self) -> str:
-        """``"N low-confidence (...)"`` or "" when no live frame was low-confidence."""
+        """``"N low-confidence (...)"`` or "" when no frame was low-confidence."""
         n = self.n_low_confidence
         if not n:
             return ""
@@ -155,6 +160,11 @@ class MethodSummary:
             return f"{n} low-confidence (fallback)"
         return f"{n} low-confidence ({self.n_fallback} fallback, {self.n_expected_error} {over})"
 
+    def lost_text(self) -> str:
+        """``"N of T frames lost (L live, C contrasted)"`` (``"N frames lost"`` without
+        :attr:`counts`)."""
+        return self.counts.lost_text() if self.counts else f"{self.n_lost} frames lost"
+
     @property
     def median_ms(self) -> float:
         """Median prediction time over the live frames, ms (NaN if none)."""
@@ -165,7 +175,7 @@ class MethodSummary:
         """One human-readable line."""
         text = (
             f"{self.method}: learning {self.learning_time_s:.3f} s, "
-            f"{self.median_ms:.1f} ms/frame (median over live frames), {self.n_lost} frames lost"
+            f"{self.median_ms:.1f} ms/frame (median over live frames), {self.lost_text()}"
         )
         if self.n_low_confidence:
             text += f", {self.confidence_text()}"
@@ -592,7 +602,8 @@ class RecordingLogger:
         threshold = self.threshold
         lines = ["# Summary", "", f"{summary.n_frames} frames; loop "
                  f"{summary.median_loop_ms:.1f} ms/frame (median, all methods and logging)", "",
-                 "| method | learning s | ms/frame (median, live) | frames lost | "
+                 "| method | learning s | ms/frame (median, live) | "
+                 "frames lost (live / contrasted) | "
                  "low confidence (fallback / expected error only) | "
                  f"expected error (median, live, {unit}) | MD | R |",
                  "| --- | --- | --- | --- | --- | --- | --- | --- |"]
@@ -602,10 +613,15 @@ class RecordingLogger:
                   else f"{acc.md_mean:.3f} {acc.unit} (median {acc.md_median:.3f})")
             r = "—" if acc is None else f"{acc.r_mean:.3f} (median {acc.r_median:.3f})"
             low = f"{ms.n_low_confidence} ({ms.n_fallback} / {ms.n_expected_error})"
+            c = ms.counts
+            lost = (f"{ms.n_lost}" if c is None
+                    else f"{c.n_lost} of {c.n_frames} ({c.n_lost_live} / {c.n_lost_contrast})")
             lines.append(f"| {ms.method} | {ms.learning_time_s:.3f} | {ms.median_ms:.1f} | "
-                         f"{ms.n_lost} | {low} | {_fmt(ms.expected_error_median)} | {md} | "
+                         f"{lost} | {low} | {_fmt(ms.expected_error_median)} | {md} | "
                          f"{r} |")
-        lines.append("")
+        lines += ["", "Frames are counted over the whole run, contrasted (training) frames "
+                  "included: a lost frame has no roadmap; the others have one, confident or "
+                  "low-confidence.", ""]
         if threshold is None:
             lines.append("Expected error: off (only fallback frames are low-confidence).")
         else:
@@ -897,8 +913,9 @@ class RunRecorder:
             s = MethodSummary(m, res.learning_time_s)
             s.ms_per_frame = res.ms_per_frame.tolist()
             s.live_ms = res.ms_per_frame[live].tolist()
-            s.n_lost = int(res.lost[live].sum())
-            s.n_low_confidence, s.n_expected_error, s.n_fallback = confidence_counts(res)
+            s.counts = counts = frame_counts(res)
+            s.n_lost, s.n_low_confidence = counts.n_lost, counts.n_low_confidence
+            s.n_expected_error, s.n_fallback = counts.n_expected_error, counts.n_fallback
             s.confidence_unit = logger.confidence_unit
             s.threshold = logger.threshold
             if len(live) and np.isfinite(res.expected_error_px[live]).any():

@@ -335,13 +335,14 @@ def test_app_end_to_end(app_server):
             timings["run_s"] = time.monotonic() - t2
             text = page.locator("#run-summary").inner_text()
             timings["app_fps"] = float(re.search(r"([\d.]+) frames/s in the app", text).group(1))
-            low = re.search(r"low confidence: (\d+) of (\d+) live frames \((\d+) fallback, "
-                            r"(\d+) expected error > 1 mm", text)
+            low = re.search(r"low confidence: (\d+) of (\d+) frames \((\d+) live, (\d+) "
+                            r"contrasted; (\d+) fallback, (\d+) expected error > 1 mm", text)
             assert low, f"no low-confidence count in the summary: {text!r}"
-            n_low, n_live, n_fallback, n_expected = map(int, low.groups())
-            assert n_live == 40 - 14 and n_low <= n_live  # the demo: 14 contrasted frames
-            assert n_fallback + n_expected == n_low
-            timings["low_confidence_live_frames"] = n_low
+            n_low, n_frames, n_live_low, n_contrast_low, n_fallback, n_expected = map(
+                int, low.groups())
+            assert n_frames == 40 and n_contrast_low <= 14  # the demo: 14 contrasted frames
+            assert n_live_low + n_contrast_low == n_low == n_fallback + n_expected
+            timings["low_confidence_live_frames"] = n_live_low
             assert "side by side: **static**" in text or "side by side: static" in text, text
             page.wait_for_timeout(5000)
             page.screenshot(path=str(ARTIFACTS / "app-3-run.png"))

@@ -66,21 +66,22 @@ def test_run_passes_spacing_and_policy_and_keeps_the_alarm(shifted_run):
     assert run.low_confidence[stressed].all()  # every shifted frame passes 1 mm
     assert (run.expected_error[stressed] > 1.0).all()
     assert np.isfinite(run.expected_error[stressed]).all()
-    live = np.flatnonzero(run.live)
-    assert conf.n_low_confidence == int(run.low_confidence[live].sum())
+    # every frame is counted, contrasted ones included (mrc.summary.frame_counts)
+    assert conf.n_low_confidence == int((run.low_confidence & ~run.lost).sum())
     assert conf.n_fallback + conf.n_expected_error == conf.n_low_confidence
 
 
-def test_summary_counts_the_low_confidence_live_frames(shifted_run):
+def test_summary_counts_the_low_confidence_frames(shifted_run):
     s, stressed, _ = shifted_run
     conf = s.run.confidence
     text = cb.run_summary(s)
-    n_live = int(s.run.live.sum())
-    m = re.search(r"low confidence: \*\*(\d+) of (\d+) live frames\*\* \((\d+) fallback, "
-                  r"(\d+) expected error > 1 mm", text)
+    low = s.run.low_confidence & ~s.run.lost
+    m = re.search(r"low confidence: \*\*(\d+) of (\d+) frames\*\* \((\d+) live, (\d+) "
+                  r"contrasted; (\d+) fallback, (\d+) expected error > 1 mm", text)
     assert m, text
-    assert [int(g) for g in m.groups()] == [conf.n_low_confidence, n_live, conf.n_fallback,
-                                            conf.n_expected_error]
+    assert [int(g) for g in m.groups()] == [
+        conf.n_low_confidence, s.n_frames, int(low[s.run.live].sum()),
+        int(low[~s.run.live].sum()), conf.n_fallback, conf.n_expected_error]
     assert conf.n_low_confidence >= len(stressed)
     assert conf.refresh_advice and conf.refresh_advice in text  # a run of flagged frames
 

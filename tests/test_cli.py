@@ -128,9 +128,13 @@ def test_phantom_on_a_real_background_and_fallback_counts(tmp_path, capsys):
     )
     assert code == 0, err
     assert "the model fell back (floor)" in out
-    m = re.search(r"14 low-confidence \(0 by the expected error only, 14 fallback: (\d+) floor, "
-                  r"(\d+) affine\)", out)
-    assert m and int(m[1]) + int(m[2]) == 14, out
+    # every frame is counted (mrc.summary.frame_counts): 14 live and 10 contrasted
+    m = re.search(r"(\d+) low-confidence \(14 live, (\d+) contrasted; 0 by the expected error "
+                  r"only, (\d+) fallback: ([^)]*)\)", out)
+    assert m, out
+    tiers = dict(t.split(" ")[::-1] for t in m[4].split(", "))
+    assert int(m[1]) == 14 + int(m[2]) == int(m[3]) == sum(map(int, tiers.values())), out
+    assert set(tiers) <= {"floor", "affine"}, out
     run, _ = load_run(tmp_path / "r.npz")
     assert run.low_confidence[run.live_frames].all()
     code, _, err = _run(

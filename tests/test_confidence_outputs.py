@@ -187,10 +187,11 @@ def test_compensate_flags_the_injected_shift_end_to_end(shifted, shifted_dir, tm
         mrc_main, ["compensate", shifted_dir, "--preset", "paper", "--out", out], capsys)
     assert code == 0, err
     run, _ = load_run(out)
-    n = int(run.low_confidence[run.live_frames].sum())
-    assert n >= stressed.sum() and run.low_confidence[stressed].all()
-    assert (f", {n} low-confidence ({n} by the expected error only, 0 fallback: 0 floor, "
-            f"0 affine)") in text
+    low = run.low_confidence & ~run.lost
+    n, n_live = int(low.sum()), int(low[run.live_frames].sum())
+    assert n_live >= stressed.sum() and run.low_confidence[stressed].all()
+    assert (f", {n} low-confidence ({n_live} live, {n - n_live} contrasted; {n} by the "
+            "expected error only, 0 fallback)") in text
     assert f"shift: warning: {run.refresh_advice()}\n" in text
     assert "the roadmap should be refreshed" in text
     with np.load(out, allow_pickle=False) as z:
@@ -297,7 +298,7 @@ def test_recording_holds_the_expected_error_and_the_low_confidence_style(
 ):
     ph, _ = shifted
     low = shifted_run.low_confidence
-    n = int(low[shifted_run.live_frames].sum())
+    n = int((low & ~shifted_run.lost).sum())  # every frame, contrasted ones included
     out = tmp_path / "shift.rrd"
     code, text, err = _cli(
         viewer_main, ["run", shifted_dir, "--preset", "paper", "--save", out], capsys)
@@ -419,10 +420,7 @@ def test_viewer_run_threshold_flag_reaches_the_recording(phantom_dir, tmp_path, 
     assert {float(np.ravel(v)[0]) for v in threshold.values()} == {0.05}
     p = MethodPaths("mrc")
     flag = _per_frame(rows[p.low_confidence_flag], "Scalars:scalars")
-    from mrc.io import load_sequence
-
-    contrasted = set(load_sequence(phantom_dir).contrast_frames)
-    n = sum(np.ravel(v)[0] == 1.0 for f, v in flag.items() if f not in contrasted)
+    n = sum(np.ravel(v)[0] == 1.0 for v in flag.values())  # every frame, contrasted too
     assert n > 0 and f"{n} low-confidence (expected error > 0.05 mm)" in text
     assert "> 0.05 mm: " in _text(rows[p.events])
 

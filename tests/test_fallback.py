@@ -354,7 +354,7 @@ def test_record_run_logs_the_low_confidence_series(phantom_dir: Path, tmp_path: 
             recording=rec,
         )
     (ms,) = summary.methods
-    assert ms.n_low_confidence == 20 - len(seq.contrast_frames) and ms.n_lost == 0
+    assert ms.n_low_confidence == 20 and ms.n_lost == 0  # every frame, contrasted too
     assert "low-confidence (fallback)" in ms.line()
     by_entity = _chunks(out)
     p = MethodPaths("mrc")

@@ -300,12 +300,14 @@ def _progress_line(k: int, n: int, row: dict[str, Any], elapsed: float) -> str:
     if row["status"] != "ok":
         return f"{head}: {row['status']}: {row['error']} {tail}"
     if not row["n_live"]:
-        return (f"{head}: all {row['n_frames']} frames contrasted, no live frame, learning "
+        return (f"{head}: all {row['n_frames']} frames contrasted, no live frame, "
+                f"{row['n_lost']} of {row['n_frames']} frames lost, learning "
                 f"{row['learning_s']:.2f} s {tail}")
     score = ""
     if row.get("scoring") and row["scoring"].startswith(("phantom", "real")):
         score = f", MD {row['md_mean']:.3f} {row['unit']}, R {row['r_mean']:.3f}"
-    return (f"{head}: {row['n_live']} live frames, {row['n_lost']} lost{score}, "
+    return (f"{head}: {row['n_live']} live frames, {row['n_lost']} of {row['n_frames']} "
+            f"frames lost{score}, "
             f"learning {row['learning_s']:.2f} s, {row['ms_per_frame_median']:.1f} ms/frame "
             f"{tail}")
 

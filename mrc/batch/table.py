@@ -37,8 +37,12 @@ COLUMNS: dict[str, tuple[str, str]] = {
     "preset": ("string", "configuration preset"),
     "n_frames": ("int64", "frames of the run"),
     "n_live": ("int64", "live (not contrasted) frames"),
-    "n_lost": ("int64", "live frames the method reported lost"),
-    "n_low_confidence": ("int64", "live frames with a roadmap flagged low-confidence"),
+    "n_lost": ("int64", "frames without a roadmap (tracking lost), every phase: "
+               "n_lost_live + n_lost_contrast"),
+    "n_lost_live": ("int64", "live frames without a roadmap"),
+    "n_lost_contrast": ("int64", "contrasted (training) frames without a roadmap"),
+    "n_low_confidence": ("int64", "frames with a roadmap flagged low-confidence, every "
+                         "phase (never a lost one)"),
     "height": ("int64", "frame rows"),
     "width": ("int64", "frame columns"),
     "reference": ("int64", "reference frame"),
@@ -73,8 +77,9 @@ COLUMNS: dict[str, tuple[str, str]] = {
 _ROW_UNIT = "the row's unit column (mm, or px without a pixel spacing)"
 #: Column name -> unit of its values (columns without one are absent).
 UNITS: dict[str, str] = {
-    "n_frames": "frames", "n_live": "frames", "n_lost": "frames",
-    "n_low_confidence": "frames", "height": "px", "width": "px", "reference": "frame index",
+    "n_frames": "frames", "n_live": "frames", "n_lost": "frames", "n_lost_live": "frames",
+    "n_lost_contrast": "frames", "n_low_confidence": "frames", "height": "px", "width": "px",
+    "reference": "frame index",
     "pixel_spacing_mm": "mm", "md_mean": _ROW_UNIT, "md_median": _ROW_UNIT,
     "r_mean": "fraction (0-1)", "r_median": "fraction (0-1)",
     "expected_error_mean": _ROW_UNIT, "load_s": "s", "learning_s": "s",

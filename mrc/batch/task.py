@@ -51,7 +51,7 @@ __all__ = [
 ]
 
 #: Bumped when a task's outputs change meaning, so old rows are not taken as finished.
-TASK_VERSION = 1
+TASK_VERSION = 2  # 2: n_lost and n_low_confidence count every frame (mrc.summary)
 _CHUNK = 1 << 20
 
 
@@ -350,6 +350,7 @@ def _run(task: BatchTask, out_dir: Path, notes: list[str]) -> dict[str, Any]:
     from mrc.io import load_sequence
     from mrc.metrics import summarize
     from mrc.pipeline import confidence_policy, run_sequence, save_run, score_run
+    from mrc.summary import frame_counts
 
     spec = task.run
     t_load = time.perf_counter()
@@ -373,11 +374,14 @@ def _run(task: BatchTask, out_dir: Path, notes: list[str]) -> dict[str, Any]:
     spacing = seq.pixel_spacing_mm
     unit = "px" if spacing is None else "mm"
     expected = run.expected_error_px[live] * (1.0 if spacing is None else spacing)
+    counts = frame_counts(run)
     cols: dict[str, Any] = {
-        "n_frames": int(seq.frames.shape[0]),
-        "n_live": len(live),
-        "n_lost": int(run.lost[live].sum()),
-        "n_low_confidence": int((run.low_confidence[live] & ~run.lost[live]).sum()),
+        "n_frames": counts.n_frames,
+        "n_live": counts.n_live,
+        "n_lost": counts.n_lost,
+        "n_lost_live": counts.n_lost_live,
+        "n_lost_contrast": counts.n_lost_contrast,
+        "n_low_confidence": counts.n_low_confidence,
         "height": int(seq.frames.shape[1]),
         "width": int(seq.frames.shape[2]),
         "reference": int(inputs.reference),

@@ -45,6 +45,7 @@ from mrc import __version__
 from mrc._extras import require
 from mrc.errors import InputError, MRCError, SequenceError
 from mrc.pacs.deid import Pseudonyms, UIDMap, deidentify, mark_deidentified
+from mrc.summary import LOST_TEXT, FrameCounts, count_frames
 
 __all__ = [
     "SET_NAMES",
@@ -81,12 +82,14 @@ _CODES = {  # (value, scheme, meaning); 99MRC is this project's private coding s
     "grade": ("MRC-GRADE", "99MRC", "Roadmap grade (0-5)"),
     "comment": ("121106", "DCM", "Comment"),
     "flagged": ("MRC-FLAGGED", "99MRC", "Frames with the roadmap off"),
+    "lost": ("MRC-LOST", "99MRC", "Frames without a roadmap (tracking lost)"),
     "method": ("MRC-METHOD", "99MRC", "Roadmap method"),
     "observer": ("121008", "DCM", "Person Observer Name"),
     "source": ("121112", "DCM", "Source of Measurement"),
     "seg": ("MRC-SEG", "99MRC", "Roadmap segmentation"),
     "score": ("{score}", "UCUM", "score"),
 }
+_LOST_RGB = (255, 40, 40)  # the exports' and recordings' red of a lost frame
 _PRIVATE_SCHEME = ("99MRC", "MRC roadmap review codes", "MRC project")  # designator, name, org
 # Transfer syntaxes whose pixels went through lossy compression -> (0028,2114) method.
 # JPEG 2000 and HTJ2K may be either; counted as lossy unless the source says "00".
@@ -498,6 +501,34 @@ def _new_instance(src: Dataset, sop_class: str, series_number: int, modality: st
     return ds
 
 
+def _check_lost(lost: np.ndarray | None, n_frames: int) -> np.ndarray:
+    """``lost`` as (T,) bool (all False when None), or one InputError."""
+    if lost is None:
+        return np.zeros(n_frames, bool)
+    out = np.asarray(lost, bool).reshape(-1)
+    if out.shape != (n_frames,):
+        raise InputError(
+            f"lost: expected one flag per frame, shape ({n_frames},), got {np.shape(lost)}"
+        )
+    return out
+
+
+def _burn_lost(rgb: np.ndarray) -> None:
+    """Burn a red border and :data:`mrc.summary.LOST_TEXT` into one (H, W, 3) frame."""
+    import cv2
+
+    h, w = rgb.shape[:2]
+    scale = max(0.35, min(1.2, w / 900.0))
+    thick = max(1, round(scale * 1.6))
+    cv2.rectangle(rgb, (0, 0), (w - 1, h - 1), _LOST_RGB, thick + 1)
+    (tw, th), base = cv2.getTextSize(LOST_TEXT, cv2.FONT_HERSHEY_SIMPLEX, scale, thick)
+    x, y = thick + 4, h - thick - 6 - base
+    cv2.rectangle(rgb, (x - 3, y - th - 3), (min(w - 1, x + tw + 3), y + base + 2), (0, 0, 0),
+                  cv2.FILLED)
+    cv2.putText(rgb, LOST_TEXT, (x, y), cv2.FONT_HERSHEY_SIMPLEX, scale, _LOST_RGB, thick,
+                cv2.LINE_AA)
+
+
 def build_secondary_capture(
     source: Dataset | Sequence[Dataset],
     frames: np.ndarray,
@@ -509,6 +540,7 @@ def build_secondary_capture(
     series_number: int = 9101,
     colour: tuple[int, int, int] = (255, 40, 40),
     opacity: float = 0.45,
+    lost: np.ndarray | None = None,
 ) -> Dataset:
     """The roadmap burned into the frames: a Multi-frame True Colour Secondary Capture.
 
@@ -523,10 +555,16 @@ def build_secondary_capture(
         The roadmap of every frame.
     colour, opacity
         The overlay's RGB colour and blending weight.
+    lost : ndarray, shape (T,), bool, optional
+        Frames without a roadmap (tracking lost): no roadmap is drawn on them, and a red
+        border with :data:`mrc.summary.LOST_TEXT` is burned in (Burned In Annotation stays
+        NO: it is about text that identifies the patient, and this text does not).
     """
     uids = uids if uids is not None else UIDMap()
     sources = _as_list(source)
     masks = _check_masks(masks, sources)
+    lost = _check_lost(lost, masks.shape[0])
+    masks = np.where(lost[:, None, None], False, masks.astype(bool))
     frames = np.asarray(frames)
     if frames.shape != masks.shape or frames.dtype != np.uint8:
         raise InputError(
@@ -541,10 +579,12 @@ def build_secondary_capture(
         for c in range(3):
             lut = np.clip(np.rint((1 - opacity) * levels + opacity * colour[c]), 0, 255)
             rgb[..., c] = np.where(masks, lut.astype(np.uint8)[frames], frames)
+        for i in np.flatnonzero(lost):
+            _burn_lost(rgb[i])
         ds.ConversionType = "WSD"
         ds.ImageType = ["DERIVED", "SECONDARY"]
         ds.SeriesDescription = "MRC roadmap (burned in)"
-        ds.BurnedInAnnotation = "NO"
+        ds.BurnedInAnnotation = "NO"  # (0028,0301): nothing burned in identifies anyone
         ds.SamplesPerPixel = 3
         ds.PhotometricInterpretation = "RGB"
         ds.PlanarConfiguration = 0
@@ -743,6 +783,20 @@ def _scrub(text: str, sources: Dataset | Sequence[Dataset]) -> str:
     return text
 
 
+def _lost_value(counts: FrameCounts) -> str:
+    """``"8-12 (5 of 12 frames: 0 live, 5 contrasted)"``: 1-based, as the flagged frames."""
+    frames = [f + 1 for f in counts.lost_frames]
+    parts: list[list[int]] = []
+    for f in frames:
+        if parts and parts[-1][1] == f - 1:
+            parts[-1][1] = f
+        else:
+            parts.append([f, f])
+    listed = ", ".join(str(a) if a == b else f"{a}-{b}" for a, b in parts) or "none"
+    return (f"{listed} ({counts.n_lost} of {counts.n_frames} frames: {counts.n_lost_live} "
+            f"live, {counts.n_lost_contrast} contrasted)")
+
+
 def build_review_sr(
     source: Dataset | Sequence[Dataset],
     review: Any,
@@ -752,6 +806,7 @@ def build_review_sr(
     uids: UIDMap | None = None,
     pseudonyms: Pseudonyms | None = None,
     series_number: int = 9102,
+    counts: FrameCounts | None = None,
 ) -> Dataset:
     """The clinician's review of a run as a Comprehensive SR referencing the run.
 
@@ -767,6 +822,9 @@ def build_review_sr(
     keep_identifiers : bool
         As in :func:`build_segmentation`; when False, the comment is also cleared of the
         source's patient name, ID and the like.
+    counts : mrc.summary.FrameCounts, optional
+        The run's frame counts: the report then lists the frames without a roadmap
+        (1-based, "none" when none) and how many of how many they are.
     """
     hd = require("pacs", "highdicom")
     Rel = require("pacs", "highdicom.sr").RelationshipTypeValues
@@ -801,6 +859,11 @@ def build_review_sr(
                 value=", ".join(str(f + 1) for f in flagged) or "none",
                 relationship_type=Rel.CONTAINS,
             ),
+            *([] if counts is None else [hd.sr.TextContentItem(
+                name=_code("lost"),
+                value=_lost_value(counts),
+                relationship_type=Rel.CONTAINS,
+            )]),
             *(hd.sr.ImageContentItem(
                 name=_code("source"), referenced_sop_class_uid=src.SOPClassUID,
                 referenced_sop_instance_uid=src.SOPInstanceUID,
@@ -1042,7 +1105,9 @@ def export_dicom(
     return export_masks(result.masks, source, out, pixel_spacing_mm=spacing,
                         keep_identifiers=keep_identifiers, review=review_doc,
                         secondary_capture=secondary_capture, stow_url=stow_url,
-                        uid_salt=uid_salt, progress=say)
+                        uid_salt=uid_salt, progress=say, lost=result.lost,
+                        contrast_frames=result.contrast_frames,
+                        low_confidence=result.low_confidence, fallback=result.fallback)
 
 
 def export_masks(
@@ -1057,6 +1122,10 @@ def export_masks(
     stow_url: str | None = None,
     uid_salt: str | None = None,
     progress: Callable[[str], None] | None = None,
+    lost: np.ndarray | None = None,
+    contrast_frames: Sequence[int] = (),
+    low_confidence: np.ndarray | None = None,
+    fallback: np.ndarray | None = None,
 ) -> ExportResult:
     """:func:`export_dicom` for masks in memory (the app's export step, without a run file).
 
@@ -1068,6 +1137,11 @@ def export_masks(
         Written into the SEG's Pixel Measures.
     source, out_dir, keep_identifiers, review, secondary_capture, stow_url, uid_salt, progress
         As in :func:`export_dicom` (`review` may be a ``Review`` or a mapping).
+    lost : ndarray, shape (T,), bool, optional
+        The run's frames without a roadmap (``RunResult.lost``): their SEG frames are
+        empty, the SC burns in "NO ROADMAP (tracking lost)", the SR and the notes count
+        them (:func:`mrc.summary.count_frames`, with `contrast_frames`, `low_confidence`
+        and `fallback`).
     """
     from mrc.io.paths import check_output_folder
 
@@ -1075,19 +1149,30 @@ def export_masks(
     inputs = [] if str(source).lower().startswith("dicomweb:") else [source]
     check_output_folder(out, inputs=inputs, name="out_dir")
     with _quiet():
-        return _export(np.asarray(masks), pixel_spacing_mm, source, out,
+        masks = np.asarray(masks)
+        counts = None
+        if lost is not None:
+            counts = count_frames(_check_lost(lost, masks.shape[0]),
+                                  contrast_frames=contrast_frames,
+                                  low_confidence=low_confidence, fallback=fallback)
+        return _export(masks, pixel_spacing_mm, source, out,
                        keep_identifiers=keep_identifiers, review=_load_review(review),
                        secondary_capture=secondary_capture, stow_url=stow_url,
-                       uid_salt=uid_salt, say=progress or (lambda _line: None))
+                       uid_salt=uid_salt, say=progress or (lambda _line: None),
+                       counts=counts)
 
 
 def _export(masks, spacing, source, out: Path, *, keep_identifiers: bool, review: Any,
             secondary_capture: bool, stow_url: str | None, uid_salt: str | None,
-            say: Callable[[str], None]) -> ExportResult:
+            say: Callable[[str], None], counts: FrameCounts | None = None) -> ExportResult:
     review_doc = review
     ds = read_source_datasets(source)
     uids = UIDMap(salt=uid_salt) if uid_salt else UIDMap()
     masks = np.asarray(masks)
+    lost = np.zeros(masks.shape[0], bool)
+    if counts is not None:
+        lost[list(counts.lost_frames)] = True
+        masks = np.where(lost[:, None, None], False, masks.astype(bool))  # no roadmap
     pseudonyms = None if keep_identifiers else Pseudonyms.from_site()
     seg = build_segmentation(ds, masks, pixel_spacing_mm=spacing,
                              keep_identifiers=keep_identifiers, uids=uids,
@@ -1102,12 +1187,12 @@ def _export(masks, spacing, source, out: Path, *, keep_identifiers: bool, review
         frames = to_display_uint8(seq.frames, seq.window)
         objects.append(("roadmap-sc.dcm", build_secondary_capture(
             ds, frames, masks, keep_identifiers=keep_identifiers, uids=uids,
-            pseudonyms=pseudonyms)))
+            pseudonyms=pseudonyms, lost=lost)))
         say("secondary capture: burned-in roadmap")
     if review_doc is not None:
         objects.append(("review-sr.dcm", build_review_sr(
             ds, review_doc, segmentation=seg, keep_identifiers=keep_identifiers, uids=uids,
-            pseudonyms=pseudonyms)))
+            pseudonyms=pseudonyms, counts=counts)))
         say("structured report: the review")
     written, removed, stale = _write_set(objects, out)
     paths = tuple(written)
@@ -1121,6 +1206,14 @@ def _export(masks, spacing, source, out: Path, *, keep_identifiers: bool, review
         notes.append(f"removed {', '.join(removed)} of an earlier export (not in this set)")
     if stale:
         notes.append(f"removed {stale} temporary file(s) of an interrupted export")
+    if counts is not None:
+        marked = ["their SEG frames are empty"]
+        if secondary_capture:
+            marked.append(f"the SC says {LOST_TEXT}")
+        if review_doc is not None:
+            marked.append("the SR lists them")
+        notes.append(f"{counts.lost_text()}" + (
+            f": {', '.join(marked)}" if counts.n_lost else ""))
     notes.append(
         "identifiers kept: the objects belong to the source's patient and study"
         if keep_identifiers else
