@@ -322,7 +322,8 @@ def _k_truncated_header(tmp: Path) -> BadCase:
 def _k_truncated_before_pixels(tmp: Path) -> BadCase:
     data = _dcm_bytes(tmp, "whole.dcm")
     cut = data.rfind(b"\xe0\x7f\x10\x00")
-    return _case(_write(tmp, "nopix.dcm", data[:cut]), r"truncated")
+    return _case(_write(tmp, "nopix.dcm", data[:cut]),
+                 r"no \(7FE0,0010\) PixelData in an image object .*or the file was cut short")
 
 
 def _k_truncated_pixels(tmp: Path) -> BadCase:

@@ -618,6 +618,47 @@ def test_bad_inputs_raise_one_line_sequence_error(tmp_path: Path, make, match: s
     assert "\n" not in str(info.value)
 
 
+@pytest.mark.parametrize("sop", ["1.2.840.10008.5.1.4.1.1.7", "1.2.840.10008.5.1.4.1.1.7.2"])
+def test_a_secondary_capture_of_a_ct_is_a_flat_image_not_a_volume(tmp_path: Path, sop) -> None:
+    frames = _frames(3)
+    seq = load_sequence(_save(_dataset(frames, sop=sop, modality="CT"), tmp_path / "sc.dcm"))
+    np.testing.assert_array_equal(seq.frames, frames)
+
+
+def test_an_image_object_without_pixel_data_is_not_called_truncated(tmp_path: Path) -> None:
+    ds = _dataset(_frames(2))
+    del ds.PixelData
+    path = _save(ds, tmp_path / "header.dcm")
+    with pytest.raises(SequenceError, match=r"header\.dcm: no \(7FE0,0010\) PixelData in an "
+                       r"image object \(X-Ray Angiographic Image Storage\): it was stored "
+                       r"without its pixels") as info:
+        load_sequence(path)
+    assert not str(info.value).startswith(f"{path}: truncated")
+
+
+@pytest.mark.parametrize("kind", ["dcm", "png", "folder"])
+def test_a_single_image_is_refused_naming_the_file(tmp_path: Path, kind, capsys) -> None:
+    from mrc.cli import main as mrc_main
+    from mrc.io import check_run_frames
+
+    frame = _frames(1)
+    if kind == "dcm":
+        path = _save(_dataset(frame), tmp_path / "still.dcm")
+    elif kind == "png":
+        path = tmp_path / "still.png"
+        cv2.imwrite(str(path), frame[0])
+    else:
+        path = tmp_path / "still"
+        path.mkdir()
+        _save(_dataset(frame[0]), path / "a.dcm")
+    seq = load_sequence(path)
+    with pytest.raises(SequenceError, match=rf"^{path}: a single image \(1 frame\), not a cine"):
+        check_run_frames(seq)
+    assert mrc_main(["compensate", str(path), "--out", str(tmp_path / "r.npz")]) == 1
+    err = capsys.readouterr().err
+    assert err.startswith(f"mrc: error: {path}: a single image (1 frame)") and err.count("\n") == 1
+
+
 # --------------------------------------------------------------------------- fuzzing
 
 

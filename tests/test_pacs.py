@@ -130,6 +130,52 @@ def test_bearer_token_and_basic_auth_from_environment(fake_server, monkeypatch) 
     assert handler.seen == ["Bearer t0ken", "Basic YW5uOnB3", ""]
 
 
+class _SeriesHandler(_Handler):
+    """A QIDO-RS server with two series and no series-level NumberOfFrames: one of four
+    single-frame instances (no NumberOfFrames at all), one of a 12-frame instance."""
+
+    def do_GET(self) -> None:
+        def tag(vr, value):
+            return {"vr": vr, "Value": [value]}
+
+        def series(uid, number, n):
+            return {"0020000D": tag("UI", "1.2.3"), "0020000E": tag("UI", uid),
+                    "00080060": tag("CS", "XA"), "00200011": tag("IS", number),
+                    "00201209": tag("IS", n)}
+
+        if "/instances" in self.path:
+            multi = "/series/1.2.3.2/" in self.path
+            items = ([{"00280008": tag("IS", 12)}] if multi else [{} for _ in range(4)])
+        elif "Modality=XA" in self.path:
+            items = [series("1.2.3.1", 1, 4), series("1.2.3.2", 2, 1)]
+        else:
+            items = []
+        body = json.dumps(items).encode()
+        self.send_response(200)
+        self.send_header("Content-Type", "application/dicom+json")
+        self.send_header("Content-Length", str(len(body)))
+        self.end_headers()
+        self.wfile.write(body)
+
+
+def test_find_counts_the_frames_of_single_frame_instances(capsys) -> None:
+    server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), _SeriesHandler)
+    thread = threading.Thread(target=server.serve_forever, daemon=True)
+    thread.start()
+    try:
+        url = f"http://127.0.0.1:{server.server_address[1]}/dicom-web"
+        found = find_series(url)
+        assert [(s.series_number, s.n_instances, s.n_frames) for s in found] == [
+            (1, 4, 4), (2, 1, 12)]
+        assert main(["pacs", "find", url]) == 0
+    finally:
+        server.shutdown()
+        server.server_close()
+    out = capsys.readouterr().out
+    assert "4 instance(s), 4 frames" in out and "1 instance(s), 12 frames" in out
+    assert "? frames" not in out
+
+
 def test_timeout_is_one_clear_line(fake_server) -> None:
     url, handler = fake_server
     handler.delay_s = 1.5

@@ -135,6 +135,10 @@ _REMEDY_BY_PREFIX = (
     ("1.2.840.10008.1.2.5", "pip install pylibjpeg pylibjpeg-rle"),  # RLE
 )
 
+# Secondary Capture (single-frame and the multi-frame families, .7 and .7.x): a flat image
+# whatever its Modality says (a CT or MR screenshot is not a volume).
+_SECONDARY_CAPTURE_PREFIX = "1.2.840.10008.5.1.4.1.1.7"
+
 # Where a DICOM image's pixels are: a dataset without them, from a file whose meta says it
 # is an image, was cut short (the pixel data come last).
 _PIXEL_KEYWORDS = ("PixelData", "FloatPixelData", "DoubleFloatPixelData")
@@ -600,11 +604,23 @@ def _check_image(ds: Dataset, path: Path) -> None:
     """Refuse what is not a 2D grey-level projection cine (no pixels, colour, volume)."""
     sop, sop_name = _sop_class_name(ds)
     if not any(k in ds for k in _PIXEL_KEYWORDS):
-        if "Image Storage" in sop_name or "Rows" in ds:
+        if len(ds) == 0 and "Image Storage" in sop_name:  # only the file meta was read
             raise _error(
                 path,
-                f"truncated: the file ends before its (7FE0,0010) PixelData ({sop_name})",
+                f"truncated: the file ends inside its header, before any data element "
+                f"({sop_name})",
                 "the file is incomplete; copy or export it again",
+            )
+        if "Image Storage" in sop_name or "Rows" in ds:
+            # The file reads to its end without an error: an image object stored without
+            # its pixels (a header-only export), or one cut short exactly where they begin.
+            # Nothing in the bytes tells the two apart, so both are named.
+            raise _error(
+                path,
+                f"no (7FE0,0010) PixelData in an image object ({sop_name}): it was stored "
+                "without its pixels (a header-only export), or the file was cut short "
+                "right before them",
+                "export the image again with its pixel data, or copy the file again",
             )
         raise _error(
             path,
@@ -612,7 +628,8 @@ def _check_image(ds: Dataset, path: Path) -> None:
             "pass an XA/RF image file (not a report, presentation state or DICOMDIR)",
         )
     modality = str(ds.get("Modality", "") or "").upper()
-    if sop in _VOLUME_SOP_CLASSES or modality in _VOLUME_MODALITIES:
+    flat = sop == _SECONDARY_CAPTURE_PREFIX or sop.startswith(_SECONDARY_CAPTURE_PREFIX + ".")
+    if sop in _VOLUME_SOP_CLASSES or (modality in _VOLUME_MODALITIES and not flat):
         raise _error(
             path,
             f"3D volume ({sop_name}, Modality {modality or 'unknown'})",

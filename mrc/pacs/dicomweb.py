@@ -438,8 +438,32 @@ def find_series(
                     identifiers=ids,
                 )
             )
+    found = [_count_frames(conn, s) if s.n_frames is None else s for s in found]
     found.sort(key=lambda s: (s.modality, s.address.study_uid, s.series_number or 0))
     return found
+
+
+def _count_frames(conn: _Connection, info: SeriesInfo) -> SeriesInfo:
+    """``info`` with its frames counted over its instances (QIDO-RS, one request).
+
+    (0028,0008) NumberOfFrames is an instance attribute: most servers give none at the
+    series level, and a series of single-frame instances has none at all (one frame each).
+    Left unknown (None) when the query fails.
+    """
+    import dataclasses
+
+    a = info.address
+    try:
+        instances = conn.client.search_for_instances(
+            study_instance_uid=a.study_uid, series_instance_uid=a.series_uid,
+            fields=["NumberOfFrames"],
+        )
+    except Exception:  # a listing must not fail on one series' count
+        return info
+    if not instances:
+        return info
+    n = sum(max(1, _int_or_none(_value(item, _T_N_FRAMES)) or 1) for item in instances)
+    return dataclasses.replace(info, n_frames=n, n_instances=info.n_instances or len(instances))
 
 
 def _series_instances(
