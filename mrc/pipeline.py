@@ -152,6 +152,7 @@ def run_sequence(
     pixel_spacing_mm: float | None = None,
     confidence: bool | ConfidencePolicy | None = True,
     confidence_threshold_mm: float | None = None,
+    cardiac_phase: np.ndarray | None = None,
 ) -> RunResult:
     """Fit ``method`` and predict every frame of the sequence.
 
@@ -173,6 +174,8 @@ def run_sequence(
     confidence_threshold_mm : float, optional
         A frame is low-confidence when its expected error passes this (default 1 mm).
         Needs ``pixel_spacing_mm`` (see :func:`confidence_policy`).
+    cardiac_phase : ndarray, shape (T,), float, optional
+        The cardiac phase of every frame (:mod:`mrc.cardiac`), for the gated method.
 
     Returns
     -------
@@ -193,6 +196,7 @@ def run_sequence(
         fov_mask=fov_mask,
         pixel_spacing_mm=pixel_spacing_mm,
         confidence=policy,
+        cardiac_phase=cardiac_phase,
     )
     for _ in loop.fit():
         pass
@@ -227,9 +231,11 @@ def atomic_write(
 ) -> Path:
     """Write a file through a temporary sibling and rename it into place.
 
-    ``write`` receives the temporary path ``.<name>.<random>.tmp`` in the destination's
-    folder (created with its parents if missing); if it raises, the temporary file is
-    removed and the destination is untouched.
+    ``write`` receives the temporary path ``.<name>.<pid>.<random>.tmp`` in the
+    destination's folder (created with its parents if missing); if it raises, the
+    temporary file is removed and the destination is untouched. The temporaries of the
+    same destination that a killed run left (their process gone) are removed first
+    (:func:`mrc.io.paths.remove_stale_temporaries`).
 
     Parameters
     ----------
@@ -253,13 +259,14 @@ def atomic_write(
         an ``OSError``. The previous file, if any, is unchanged.
     """
     from mrc.errors import MRCError
-    from mrc.io.paths import write_error
+    from mrc.io.paths import remove_stale_temporaries, temporary_prefix, write_error
 
     dest = Path(path)
     try:
         dest.parent.mkdir(parents=True, exist_ok=True)
+        remove_stale_temporaries(dest)
         fd, tmp_name = tempfile.mkstemp(
-            prefix=f".{dest.name[:64]}.", suffix=".tmp", dir=dest.parent
+            prefix=temporary_prefix(dest), suffix=".tmp", dir=dest.parent
         )
     except OSError as exc:
         raise write_error(dest, exc, name=name) from exc

@@ -595,3 +595,71 @@ def test_a_real_read_only_mount_is_refused_before_any_work(
         assert err.count("read-only file system") == 3 and "Traceback" not in err
     finally:
         subprocess.run(["umount", str(mnt)], check=False)
+
+
+# --------------------------------------------------------------------------- interrupts
+
+_ROOT = Path(__file__).resolve().parents[1]
+
+
+def _entry(code: str, *args: str) -> subprocess.Popen:
+    """``python -c code args`` with the source tree first on the path (as installed)."""
+    env = {**os.environ, "PYTHONPATH": str(_ROOT)}
+    return subprocess.Popen([sys.executable, "-c", code, *args], cwd=_ROOT, env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+@pytest.mark.parametrize(("entry", "prog"), [("mrc", "mrc"), ("mrc_viewer", "mrc-viewer")])
+def test_ctrl_c_inside_a_start_up_import_is_one_line(entry: str, prog: str) -> None:
+    # A KeyboardInterrupt raised inside the import of numpy, as a Ctrl-C there does.
+    code = (
+        "import builtins, sys, _mrc_entry\n"
+        "real = builtins.__import__\n"
+        "def imp(name, *a, **k):\n"
+        "    if name == 'numpy':\n"
+        "        raise KeyboardInterrupt\n"
+        "    return real(name, *a, **k)\n"
+        "builtins.__import__ = imp\n"
+        f"sys.exit(_mrc_entry.{entry}())\n"
+    )
+    p = _entry(code, "--version")
+    out, err = p.communicate(timeout=120)
+    assert (p.returncode, err, out) == (130, f"{prog}: interrupted\n", "")
+
+
+@pytest.mark.parametrize(("entry", "prog"), [("mrc", "mrc"), ("mrc_viewer", "mrc-viewer")])
+def test_sigint_during_start_up_is_one_line_and_130(entry: str, prog: str, phantom_dir,
+                                                    tmp_path: Path) -> None:
+    import signal
+
+    args = (["compensate", str(phantom_dir), "--out", str(tmp_path / "r.npz")] if entry == "mrc"
+            else ["run", str(phantom_dir), "--save", str(tmp_path / "r.rrd")])
+    code = ("import sys, _mrc_entry\nprint('ready', flush=True)\n"
+            f"sys.exit(_mrc_entry.{entry}())\n")
+    p = _entry(code, *args)
+    assert p.stdout.readline() == "ready\n"
+    p.send_signal(signal.SIGINT)  # the entry point is importing numpy, OpenCV, ...
+    _, err = p.communicate(timeout=120)
+    assert p.returncode == 130, err
+    assert err == f"{prog}: interrupted\n", err
+    assert not list(tmp_path.glob(".*.tmp"))
+
+
+def test_a_killed_runs_temporaries_of_the_same_output_are_removed(tmp_path: Path) -> None:
+    from mrc.pipeline import atomic_write
+
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"],
+                          capture_output=True, text=True, check=True)
+    pid = int(dead.stdout)  # a process that has ended
+    out = tmp_path / "run.npz"
+    stale = tmp_path / f".run.npz.{pid}.k1ll3d.tmp"
+    mine = tmp_path / f".run.npz.{os.getpid()}.running.tmp"  # this process: kept
+    alive = tmp_path / ".run.npz.1.other.tmp"  # pid 1 is alive: kept
+    other = tmp_path / f".other.npz.{pid}.k1ll3d.tmp"  # another output: kept
+    for p in (stale, mine, alive, other):
+        p.write_bytes(b"partial")
+    names: list[str] = []
+    atomic_write(out, lambda tmp: (names.append(tmp.name), tmp.write_bytes(b"done")))
+    assert out.read_bytes() == b"done"
+    assert not stale.exists() and mine.exists() and alive.exists() and other.exists()
+    assert names[0].startswith(f".run.npz.{os.getpid()}.") and names[0].endswith(".tmp")

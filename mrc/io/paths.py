@@ -22,12 +22,60 @@ from __future__ import annotations
 import contextlib
 import errno
 import os
+import re
 import stat
 import tempfile
 from collections.abc import Iterable, Mapping
 from pathlib import Path
 
 from mrc.errors import MRCError, SequenceError
+
+_TMP_REST = re.compile(r"(\d+)\.[^.]+\.tmp")  # what follows ".<name>." in a temporary
+
+
+def pid_alive(pid: int) -> bool:
+    """Whether process `pid` exists (another user's process counts as alive)."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except OSError:  # EPERM: someone else's process
+        return True
+    return True
+
+
+def temporary_prefix(dest: str | os.PathLike) -> str:
+    """``.<name>.<pid>.``: how a temporary sibling of `dest` is named (then a random part and
+    ``.tmp``), so that a later run can tell whose it is (:func:`remove_stale_temporaries`)."""
+    return f".{Path(dest).name[:64]}.{os.getpid()}."
+
+
+def remove_stale_temporaries(dest: str | os.PathLike) -> int:
+    """Remove the temporaries of `dest` that a killed run left (their process gone).
+
+    Only ``.<name>.<pid>.<random>.tmp`` siblings (:func:`temporary_prefix`) whose pid is
+    not this process and not alive are removed; an unreadable folder removes nothing.
+    Returns how many were removed.
+    """
+    dest = Path(dest)
+    prefix = f".{dest.name[:64]}."
+    removed = 0
+    try:
+        names = [p for p in dest.parent.iterdir() if p.name.startswith(prefix)]
+    except OSError:
+        return 0
+    for path in names:
+        match = _TMP_REST.fullmatch(path.name[len(prefix):])
+        if match is None:
+            continue
+        pid = int(match.group(1))
+        if pid == os.getpid() or pid_alive(pid):
+            continue
+        with contextlib.suppress(OSError):
+            if path.is_file() and not path.is_symlink():
+                path.unlink()
+                removed += 1
+    return removed
 
 __all__ = [
     "OutputError",
@@ -38,7 +86,10 @@ __all__ = [
     "display_text",
     "is_valid_utf8",
     "os_error_message",
+    "pid_alive",
+    "remove_stale_temporaries",
     "same_file",
+    "temporary_prefix",
     "write_error",
 ]
 

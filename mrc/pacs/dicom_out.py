@@ -939,21 +939,13 @@ class ExportResult:
 SET_NAMES = ("roadmap-seg.dcm", "roadmap-sc.dcm", "review-sr.dcm")
 
 
-def _pid_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except OSError:  # another user's process: alive
-        return True
-    return True
-
-
 def _remove_stale(out: Path) -> int:
     """Remove what an interrupted export of `out` left (its process gone): the hidden
     ``.NAME.<pid>.<random>.tmp`` files in `out` and ``.OUT.<pid>.<random>.partial``
     folders beside it. The number removed."""
     import shutil
+
+    from mrc.io.paths import pid_alive
 
     removed = 0
     candidates = [(p, False) for name in SET_NAMES
@@ -961,7 +953,7 @@ def _remove_stale(out: Path) -> int:
     candidates += [(p, True) for p in out.parent.glob(f".{out.name}.*.partial")]
     for path, folder in candidates:
         match = re.search(r"\.(\d+)\.[0-9a-f]+\.(?:tmp|partial)$", path.name)
-        if match is None or int(match.group(1)) == os.getpid() or _pid_alive(
+        if match is None or int(match.group(1)) == os.getpid() or pid_alive(
                 int(match.group(1))):
             continue
         try:
