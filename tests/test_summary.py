@@ -70,7 +70,7 @@ def xa_run(tmp_path_factory) -> tuple[Path, Path, str]:
     out = tmp_path_factory.mktemp("xa") / "out.npz"
     buf = io.StringIO()
     with contextlib.redirect_stdout(buf):
-        assert mrc_main(["compensate", str(src), "--out", str(out)]) == 0
+        assert mrc_main(["compensate", str(src), "--method", "mrc", "--out", str(out)]) == 0
     return src, out, buf.getvalue()
 
 
@@ -123,7 +123,7 @@ def test_recording_summary(xa_run, tmp_path: Path, capsys) -> None:
     src, out, _ = xa_run
     run, n, n_live, n_contrast = _expected(out)
     rrd = tmp_path / "xa.rrd"
-    assert viewer_main(["run", str(src), "--save", str(rrd)]) == 0
+    assert viewer_main(["run", str(src), "--method", "mrc", "--save", str(rrd)]) == 0
     printed = capsys.readouterr().out
     t = len(run.lost)
     assert f"| {n} of {t} ({n_live} / {n_contrast}) |" in _summary_text(rrd)
