@@ -33,6 +33,7 @@ __all__ = [
     "CARDIAC_MODES",
     "CardiacPhase",
     "cardiac_phase",
+    "cycle_note",
     "detect_r_peaks",
     "estimate_from_images",
     "phase_from_r_waves",
@@ -670,6 +671,12 @@ def cardiac_phase(
     if mode == "image":
         return estimate_from_images(frames, frame_time_ms=ft_in, fov_mask=fov_mask)
     from_file = _file_r_waves(metadata, t)
+    if from_file is None and mode == "auto" and metadata.get("format") == "mrc-phantom":
+        # A phantom folder states its heartbeat exactly: none written means none made.
+        return _nan_phase(
+            t, "none", "no heartbeat: the phantom folder's meta.json has no r_wave_frames "
+            "(a breathing-only phantom)"
+        )
     if from_file is None:
         if mode == "dicom":
             raise InputError(
@@ -708,3 +715,47 @@ def cardiac_phase(
         f"{how}, {_rate_text(period, ft)}"
     )
     return CardiacPhase(phase, (float(r[0]),), float(period), source, note)
+
+
+def cycle_note(heart: CardiacPhase, frames: Sequence[int]) -> str:
+    """A warning when ``frames`` (the learning frames) do not cover one heart cycle.
+
+    A phase-matched library needs a roadmap for every phase: the learning frames'
+    phases should leave no gap wider than a tenth of the cycle.
+
+    Parameters
+    ----------
+    heart : CardiacPhase
+    frames : sequence of int
+        The learning (contrasted) frames.
+
+    Returns
+    -------
+    str
+        ``""`` when they cover the cycle (or there is no heartbeat), else the warning.
+
+    Examples
+    --------
+    >>> heart = CardiacPhase(np.arange(40) / 20 % 1, (0.0, 20.0), 20.0, "dicom-r-wave", "")
+    >>> cycle_note(heart, range(0, 20))
+    ''
+    >>> cycle_note(heart, range(0, 8))[:44]
+    'the learning frames cover 40 % of the heart '
+    """
+    if not heart.has_heartbeat:
+        return ""
+    ph = np.sort(heart.phase[np.asarray(list(frames), int)])
+    ph = ph[np.isfinite(ph)]
+    if ph.size == 0:
+        return "the learning frames have no cardiac phase: no roadmap is matched by phase"
+    gaps = np.diff(np.concatenate([ph, ph[:1] + 1.0]))
+    widest = float(gaps.max())
+    # A gap of one frame interval is the sampling itself, not a missing phase.
+    step = 1.0 / max(float(heart.period_frames), 1.0)
+    if widest <= max(0.1, 1.5 * step) + 1e-9:
+        return ""
+    return (
+        f"the learning frames cover {100 * min(1.0, 1 - widest + step):.0f} % of the heart "
+        f"cycle (a gap of {widest:.2f} of the cycle without a roadmap): learn "
+        "over at least one heart cycle for a roadmap in every phase"
+    )

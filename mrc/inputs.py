@@ -109,6 +109,13 @@ class RunInputs:
     mask_is_auto: bool
     contrast_score: np.ndarray | None = None
     contrast_threshold: float | None = None
+    cardiac: Any = None
+
+    @property
+    def cardiac_phase(self) -> np.ndarray | None:
+        """The phase of every frame (T,) when the run has a heartbeat, else None."""
+        heart = self.cardiac
+        return heart.phase if heart is not None and heart.has_heartbeat else None
 
 
 def resolve_run_inputs(
@@ -118,6 +125,7 @@ def resolve_run_inputs(
     contrast_frames: str | SequenceABC[int] | None = None,
     mask: str | Path | np.ndarray | None = None,
     fov: str | Path | np.ndarray | None = None,
+    cardiac: str = "off",
 ) -> RunInputs:
     """Reference, contrasted frames, mask and field of view: given, from the sequence, or auto.
 
@@ -136,6 +144,10 @@ def resolve_run_inputs(
         A mask PNG, an array, or ``"auto"``.
     fov : str, Path, ndarray (H, W) bool, or None
         A mask PNG, an array, ``"auto"`` or ``"none"`` (no field of view).
+    cardiac : {"off", "auto", "dicom", "image"}
+        The cardiac phase of every frame (:func:`mrc.cardiac.cardiac_phase` ``mode``),
+        noted, with a warning when the contrasted frames do not cover a heart cycle;
+        ``"off"`` (default) leaves ``RunInputs.cardiac`` None.
 
     Returns
     -------
@@ -199,6 +211,16 @@ def resolve_run_inputs(
     else:
         mask = _load_mask(mask, seq.frames.shape[1:], "mask")
 
+    heart = None
+    if cardiac != "off":
+        from mrc.cardiac import cardiac_phase, cycle_note
+
+        heart = cardiac_phase(seq, mode=cardiac, fov_mask=fov_mask)
+        notes.append(heart.note)
+        covered = cycle_note(heart, contrast)
+        if covered:
+            notes.append(f"warning: {covered}")
+
     return RunInputs(
         reference=reference,
         contrast_frames=tuple(contrast),
@@ -208,6 +230,7 @@ def resolve_run_inputs(
         mask_is_auto=mask_is_auto,
         contrast_score=energy,
         contrast_threshold=None if phase is None else phase.threshold,
+        cardiac=heart,
     )
 
 

@@ -6,23 +6,24 @@ registry is written out here, not filled by importing a package, so what is regi
 what this file says.
 
 >>> sorted(METHODS)
-['crd', 'dense', 'gpr', 'mrc', 'static', 'wssd']
+['crd', 'dense', 'gated', 'gpr', 'mrc', 'static', 'wssd']
 >>> get_method("mrc").method_name
 'mrc'
 """
 
 from __future__ import annotations
 
-from typing import Protocol, runtime_checkable
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
 from mrc.baselines import BASELINES
 from mrc.config import MRCConfig
 from mrc.engine.compensator import Compensator, IntensityWindow, Prediction
+from mrc.engine.gated import GatedCompensator
 from mrc.errors import UnsupportedMethodError
 
-__all__ = ["METHODS", "Method", "get_method"]
+__all__ = ["AUTO_METHOD", "METHODS", "Method", "get_method", "resolve_method"]
 
 
 @runtime_checkable
@@ -78,8 +79,52 @@ class Method(Protocol):
         ...
 
 
-#: Method classes by ``method_name``: MRC first, then the baselines.
-METHODS: dict[str, type[Method]] = {"mrc": Compensator, **BASELINES}
+#: Method classes by ``method_name``: MRC first, the cardiac-gated method, then the baselines.
+METHODS: dict[str, type[Method]] = {
+    "mrc": Compensator, "gated": GatedCompensator, **BASELINES
+}
+
+
+#: The method name that picks one per run (:func:`resolve_method`): the default of the CLIs.
+AUTO_METHOD = "auto"
+
+
+def resolve_method(name: str, heart: Any = None) -> tuple[str, str]:
+    """The method a run uses, and why, for a name that may be ``"auto"``.
+
+    ``"auto"`` picks the cardiac-gated method (``"gated"``) when the run has a heartbeat
+    (``heart``, a :class:`mrc.cardiac.CardiacPhase`, says so) and MRC otherwise; any
+    other name is checked and used as it is.
+
+    Parameters
+    ----------
+    name : str
+        ``"auto"`` or a key of :data:`METHODS`.
+    heart : CardiacPhase, optional
+        The run's cardiac phase (None: unknown, treated as no heartbeat).
+
+    Returns
+    -------
+    (method, why) : (str, str)
+        A key of :data:`METHODS` and one sentence for the user.
+
+    Examples
+    --------
+    >>> resolve_method("auto")
+    ('mrc', 'auto: mrc (no heartbeat found: the motion is taken to be breathing)')
+    >>> resolve_method("static")[0]
+    'static'
+    """
+    if name != AUTO_METHOD:
+        get_method(name)
+        return name, f"{name} (as asked)"
+    if heart is not None and heart.has_heartbeat:
+        return "gated", (
+            f"auto: gated (the run beats with the heart: {heart.note}; a roadmap library over "
+            "the heart cycle, moved by MRC)"
+        )
+    why = "no heartbeat found" if heart is None else (heart.note or "no heartbeat found")
+    return "mrc", f"auto: mrc ({why}: the motion is taken to be breathing)"
 
 
 def get_method(name: str) -> type[Method]:
@@ -88,5 +133,6 @@ def get_method(name: str) -> type[Method]:
         return METHODS[name]
     except (KeyError, TypeError):
         raise UnsupportedMethodError(
-            f"method: unknown method {name!r}; expected one of {', '.join(sorted(METHODS))}"
+            f"method: unknown method {name!r}; expected {AUTO_METHOD!r} or one of "
+            f"{', '.join(sorted(METHODS))}"
         ) from None

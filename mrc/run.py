@@ -22,6 +22,7 @@ from mrc.config import MRCConfig
 from mrc.engine._blas import single_threaded_blas
 from mrc.engine.checks import check_pixel_spacing
 from mrc.engine.compensator import IntensityWindow, Prediction, check_stack
+from mrc.engine.gated import GATED_TIERS
 from mrc.engine.model import FALLBACK_TIERS
 from mrc.errors import InputError
 from mrc.methods import Method, get_method
@@ -29,8 +30,11 @@ from mrc.methods import Method, get_method
 __all__ = ["FrameVerdict", "RunLoop", "RunResult", "fit_method", "judge", "validate_run_spec"]
 
 
+#: Every frame tier a run can hold: MRC's (:data:`mrc.engine.model.FALLBACK_TIERS`) and the
+#: gated method's (:data:`mrc.engine.gated.GATED_TIERS`).
+FRAME_TIERS = tuple(dict.fromkeys((*FALLBACK_TIERS, *GATED_TIERS)))
 # Fixed-width unicode: saved into .npz without pickling.
-_TIER_DTYPE = f"<U{max(len(t) for t in FALLBACK_TIERS)}"
+_TIER_DTYPE = f"<U{max(len(t) for t in FRAME_TIERS)}"
 
 
 def validate_run_spec(
@@ -64,6 +68,7 @@ def fit_method(
     mask: np.ndarray,
     config: MRCConfig | None = None,
     fov_mask: np.ndarray | None = None,
+    cardiac_phase: np.ndarray | None = None,
 ) -> Method:
     """Fit ``method`` on the contrasted frames of a sequence.
 
@@ -81,6 +86,10 @@ def fit_method(
         Vessel mask of the reference frame.
     config : MRCConfig, optional
     fov_mask : ndarray, shape (H, W), bool, optional
+    cardiac_phase : ndarray, shape (T,), float, optional
+        Cardiac phase of every frame in [0, 1) (:attr:`mrc.cardiac.CardiacPhase.phase`; NaN
+        where unknown). Given to the methods that use it (``uses_cardiac_phase``: the gated
+        method), ignored by the others.
 
     Returns
     -------
@@ -93,8 +102,26 @@ def fit_method(
     stack = frames[list(cf)]
     # Every method's learning keeps BLAS on one thread (mrc.engine._blas: an idle OpenBLAS
     # worker would spin into the live frames).
+    extra = {}
+    if getattr(cls, "uses_cardiac_phase", False):
+        extra["frame_phase"] = None if cardiac_phase is None else _phase_of(cardiac_phase, frames)[
+            list(cf)
+        ]
     with single_threaded_blas():
-        return cls.fit(stack, cf.index(reference), mask, config, fov_mask=fov_mask, window=window)
+        return cls.fit(
+            stack, cf.index(reference), mask, config, fov_mask=fov_mask, window=window, **extra
+        )
+
+
+def _phase_of(cardiac_phase: np.ndarray, frames: np.ndarray) -> np.ndarray:
+    """``cardiac_phase`` checked against the sequence: (T,) float64."""
+    t = frames.shape[0]
+    phase = np.asarray(cardiac_phase, np.float64)
+    if phase.shape != (t,):
+        raise InputError(
+            f"cardiac_phase: expected one phase per frame, shape ({t},), got {phase.shape}"
+        )
+    return phase
 
 
 @dataclass(frozen=True)
@@ -167,10 +194,10 @@ class RunResult:
                 f"confidence_reason must have shape ({t},), got {low.shape}, {tiers.shape}, "
                 f"{err.shape} and {why.shape}"
             )
-        if not np.isin(tiers, FALLBACK_TIERS).all():
+        if not np.isin(tiers, FRAME_TIERS).all():
             raise InputError(
-                f"RunResult: fallback tiers must be one of {FALLBACK_TIERS}, got "
-                f"{sorted(set(tiers.tolist()) - set(FALLBACK_TIERS))}"
+                f"RunResult: fallback tiers must be one of {FRAME_TIERS}, got "
+                f"{sorted(set(tiers.tolist()) - set(FRAME_TIERS))}"
             )
         object.__setattr__(self, "low_confidence", low)
         object.__setattr__(self, "fallback", tiers)
@@ -322,6 +349,9 @@ class RunLoop:
     confidence : ConfidencePolicy or None, optional
         How low-confidence frames are found (:mod:`mrc.confidence`; defaults); None skips
         the expected error (NaN) and flags only fallback frames.
+    cardiac_phase : ndarray, shape (T,), float, optional
+        Cardiac phase of every frame in [0, 1) (:mod:`mrc.cardiac`), given to the methods
+        that use it (the gated method); None or NaN where unknown.
 
     Examples
     --------
@@ -348,7 +378,9 @@ class RunLoop:
         fov_mask: np.ndarray | None = None,
         pixel_spacing_mm: float | None = None,
         confidence: ConfidencePolicy | None = ConfidencePolicy(),  # noqa: B008 (frozen)
+        cardiac_phase: np.ndarray | None = None,
     ) -> None:
+        self.cardiac_phase = None if cardiac_phase is None else _phase_of(cardiac_phase, frames)
         self.pixel_spacing_mm = check_pixel_spacing(pixel_spacing_mm)
         self.confidence = confidence
         self._assessors: dict[str, ConfidenceAssessor] = {}
@@ -384,6 +416,7 @@ class RunLoop:
                 mask=self.mask,
                 config=self.config,
                 fov_mask=self.fov_mask,
+                cardiac_phase=self.cardiac_phase,
             )
             self.fitted[name] = comp
             self._kept[name] = _Kept(t, (h, w), len(comp.vascular_corners))
@@ -426,7 +459,10 @@ class RunLoop:
             for name, comp in self.fitted.items():
                 if jump and hasattr(comp, "reset_live_tracking"):
                     comp.reset_live_tracking()
-                pred = comp.predict(self.frames[i])
+                if self.cardiac_phase is not None and getattr(comp, "uses_cardiac_phase", False):
+                    pred = comp.predict(self.frames[i], phase=float(self.cardiac_phase[i]))
+                else:
+                    pred = comp.predict(self.frames[i])
                 verdict = None
                 if name in self._assessors:
                     verdict = judge(

@@ -18,6 +18,7 @@ import numpy as np
 
 from mrc import __version__
 from mrc._extras import require_command
+from mrc.cardiac import CARDIAC_MODES
 from mrc.confidence import ConfidencePolicy
 from mrc.config import DEFAULT_PRESET, PRESETS, MRCConfig
 from mrc.errors import InputError, MRCError
@@ -30,6 +31,7 @@ from mrc.inputs import (
     truth_beside,
 )
 from mrc.io.paths import check_output_file, check_output_folder, display_text
+from mrc.methods import AUTO_METHOD, resolve_method
 from mrc.metrics import summarize
 from mrc.pipeline import (
     atomic_write,
@@ -58,7 +60,16 @@ log = logging.getLogger("mrc")
 
 
 def _add_method_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--method", default="mrc", help="mrc (default) or a baseline")
+    p.add_argument(
+        "--method", default=AUTO_METHOD,
+        help="auto (default: gated when the run beats with the heart, else mrc), mrc, gated "
+        "or a baseline",
+    )
+    p.add_argument(
+        "--cardiac-phase", default=None, choices=CARDIAC_MODES,
+        help="where the cardiac phase comes from: auto (the file's R waves or ECG, else the "
+        "images), dicom, image or off (default: auto for --method auto/gated, else off)",
+    )
     p.add_argument(
         "--preset", default=DEFAULT_PRESET, choices=sorted(PRESETS),
         help=f"parameter preset (default {DEFAULT_PRESET}; 'paper' is the method as published)",
@@ -173,7 +184,18 @@ def inputs_from_args(seq, args: argparse.Namespace) -> RunInputs:
         contrast_frames=args.contrast_frames,
         mask=args.mask,
         fov=args.fov,
+        cardiac=cardiac_mode(args),
     )
+
+
+def cardiac_mode(args: argparse.Namespace) -> str:
+    """The cardiac-phase mode of a run: as given, else auto for the methods that use it."""
+    given = getattr(args, "cardiac_phase", None)
+    if given is not None:
+        return given
+    methods = args.method if isinstance(args.method, list) else [args.method]
+    names = {m.strip() for item in methods for m in str(item).split(",")}
+    return "auto" if names & {AUTO_METHOD, "gated"} else "off"
 
 
 def _background_frames(args: argparse.Namespace) -> tuple[np.ndarray, np.ndarray | None]:
@@ -217,6 +239,7 @@ def _cmd_phantom(args: argparse.Namespace) -> int:
         n_contrast=args.contrast,
         background=background,
         background_fov=background_fov,
+        heart_rate_bpm=args.heart_rate,
     )
     out = write_phantom(ph, args.out_dir)
     print(
@@ -245,6 +268,8 @@ def _cmd_compensate(args: argparse.Namespace) -> int:
     inputs = inputs_from_args(seq, args)
     for note in inputs.notes:
         print(f"{seq.name}: {note}")
+    method, why = resolve_method(args.method, inputs.cardiac)
+    print(f"{seq.name}: method {why}")
     truth = truth_beside(args.input)  # a damaged truth.npz fails before the run, not after
     policy = confidence_from_args(args, seq.pixel_spacing_mm)
     run = run_sequence(
@@ -252,7 +277,8 @@ def _cmd_compensate(args: argparse.Namespace) -> int:
         reference=inputs.reference,
         contrast_frames=inputs.contrast_frames,
         mask=inputs.mask,
-        method=args.method,
+        method=method,
+        cardiac_phase=inputs.cardiac_phase,
         config=config,
         fov_mask=inputs.fov_mask,
         pixel_spacing_mm=seq.pixel_spacing_mm,
@@ -264,11 +290,11 @@ def _cmd_compensate(args: argparse.Namespace) -> int:
         print(f"{seq.name}: saved the automatic vessel mask to {mask_path} (edit it, pass --mask)")
     live = run.live_frames
     if len(live):
-        line = f"{seq.name}: {args.method} on {len(live)} live frames"
+        line = f"{seq.name}: {method} on {len(live)} live frames"
         timed = live
     else:
         line = (
-            f"{seq.name}: {args.method}: all {len(run.lost)} frames are contrasted, no live frame"
+            f"{seq.name}: {method}: all {len(run.lost)} frames are contrasted, no live frame"
         )
         timed = np.arange(len(run.lost))
     line += (
@@ -360,6 +386,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--realistic", action="store_true", help="real hepatic tree and breathing (TACE case)"
+    )
+    p.add_argument(
+        "--heart-rate", type=float, default=None, metavar="BPM",
+        help="a beating phantom: the vessels beat with the heart at BPM on top of breathing "
+        "(R waves in meta.json); default: breathing only",
     )
     p.add_argument(
         "--background",

@@ -500,6 +500,7 @@ def _run_method(
     truth: _Truth,
     spacing: float | None,
     keep_masks: bool,
+    cardiac_phase: np.ndarray | None = None,
 ) -> MethodResult:
     """Fit one row on the training frames (:class:`~mrc.run.RunLoop`) and score it."""
     method, cfg = _resolve(label, config)
@@ -514,6 +515,7 @@ def _run_method(
             config=cfg,
             fov_mask=fov_mask,
             pixel_spacing_mm=spacing,
+            cardiac_phase=cardiac_phase,
         )
         for _ in loop.fit():
             pass
@@ -710,6 +712,29 @@ def _segment_truth(
     return _Truth(ref_mask, per_frame, scored, description)
 
 
+def _cardiac(
+    seq_or_frames: Any,
+    frames: np.ndarray,
+    mode: str,
+    fov: np.ndarray | None,
+    train: tuple[int, ...],
+    notes: list[str],
+) -> np.ndarray | None:
+    """The cardiac phase of every frame (None without a heartbeat), with a note."""
+    from mrc.cardiac import cardiac_phase, cycle_note
+
+    heart = cardiac_phase(
+        seq_or_frames if hasattr(seq_or_frames, "frames") else frames, mode=mode, fov_mask=fov
+    )
+    notes.append(f"cardiac phase: {heart.note}")
+    if not heart.has_heartbeat:
+        return None
+    covered = cycle_note(heart, train)
+    if covered:
+        notes.append(covered)
+    return heart.phase
+
+
 def _limit_notes(seq_or_frames: Any, spacing: float | None, train: tuple[int, ...]) -> list[str]:
     """What limits the evaluation: no pixel spacing, training shorter than a breath."""
     notes = []
@@ -740,6 +765,7 @@ def evaluate_real(
     contrast_frames: Sequence[int] | str | None = None,
     keep_masks: bool = False,
     progress: bool = False,
+    cardiac: str = "auto",
 ) -> RealEvaluation:
     """Train on the first part of the contrast phase, score the roadmaps of the rest.
 
@@ -774,6 +800,9 @@ def evaluate_real(
         Keep the predicted roadmaps of the test frames (``MethodResult.masks``).
     progress : bool
         Log one line per finished method (``mrc`` logger, INFO).
+    cardiac : {"auto", "dicom", "image", "off"}
+        Where the cardiac phase of every frame comes from (:func:`mrc.cardiac.cardiac_phase`
+        ``mode``), for the methods that use it (the gated method); noted either way.
 
     Returns
     -------
@@ -819,10 +848,12 @@ def evaluate_real(
         frames, phase=phase, train=tr, test=te, reference=reference, fov=fov, notes=notes
     )
     notes += _limit_notes(seq_or_frames, spacing, tr)
+    heart = _cardiac(seq_or_frames, frames, cardiac, fov, tr, notes)
 
     results = _run_methods(
         labels, frames, name=name, reference=reference, train=tr, config=config, fov_mask=fov,
         truth=truth, spacing=spacing, keep_masks=keep_masks, progress=progress,
+        cardiac_phase=heart,
     )
     return RealEvaluation(
         name=name,

@@ -1,0 +1,499 @@
+"""The cardiac-gated roadmap: a library of roadmaps over the heart cycle, corrected by MRC.
+
+Not in the paper. The paper models breathing only; a coronary cine also beats with the
+heart, and the vessels' cardiac motion is not a linear function of the motion of what
+surrounds them over a few contrasted frames. The commercial dynamic coronary roadmap
+answers it with a library: one roadmap per contrasted frame over (at least) one heart
+cycle, the live frame given the roadmap of its cardiac phase, shifted by what moved since
+(breathing, table). :class:`GatedCompensator` is that method built on MRC's own tracks:
+
+1. **Learning.** MRC is fitted on the contrasted frames
+   (:class:`~mrc.engine.compensator.Compensator`). Its training tracks give, for every
+   contrasted frame ``j``, where the reference's vascular corners lie in that frame (they
+   are tracked on visible vessels) and where its non-vascular corners lie. The roadmap of
+   frame ``j`` is the reference mask carried there by the vascular tracks
+   (:class:`~mrc.engine.warp.MaskMapper`), fused with frame ``j``'s own vessels near it
+   (the vesselness of the frame, inside a band around the carried mask: branches that
+   fill after the reference are in the library).
+2. **Live frame.** The non-vascular corners are tracked from the reference into the frame
+   (as MRC does). The library frame whose non-vascular corners lie most alike, up to a
+   common shift, is the one in the same cardiac phase (and, when the file's ECG or R
+   waves give the phase, among the frames of that phase); the median of the residual
+   shifts is the breathing and table motion since, and moves that frame's roadmap.
+3. **Tiers.** A frame whose non-vascular tracking is too thin still gets a roadmap, marked
+   low-confidence: the library frame of its cardiac phase (``fallback="phase"``) or, with
+   no phase, the one that looks most alike outside the vessels (``fallback="image"``),
+   neither shifted. A frame is lost only when nothing at all predicts it.
+
+Convention: points are ``(x, y)`` pixels, origin top-left; flows go reference -> frame.
+
+Examples
+--------
+>>> from mrc.phantom import make_phantom
+>>> ph = make_phantom(seed=0, n_frames=24, n_contrast=10)
+>>> gated = GatedCompensator.fit(ph.frames[:10], ph.reference, ph.reference_mask)
+>>> pred = gated.predict(ph.frames[20])
+>>> pred.mask.shape == ph.frames.shape[1:], pred.lost
+(True, False)
+"""
+
+from __future__ import annotations
+
+import time
+import warnings
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from mrc.config import MRCConfig
+from mrc.engine.checks import check_live_frame, check_shape
+from mrc.engine.compensator import Compensator, IntensityWindow, Prediction, StageTimings
+from mrc.engine.tracking import track_live
+from mrc.engine.warp import MaskMapper
+from mrc.errors import InputError
+
+__all__ = ["GATED_TIERS", "GatedCompensator", "GatingConfig", "RoadmapLibrary"]
+
+#: Fallback tiers of the gated method, best first ("" the tracked library match).
+GATED_TIERS = ("", "shift", "phase", "image")
+
+_EMPTY = np.empty((0, 2), np.float32)
+# A library frame whose vascular corners were followed this well is preferred.
+_GOOD_TRACKING = 0.85
+
+
+@dataclass(frozen=True)
+class GatingConfig:
+    """Parameters of the gated method (not in the paper; MRC's own are in MRCConfig).
+
+    Attributes
+    ----------
+    min_tracked : int
+        Fewest non-vascular corners tracked in both the live frame and a library frame
+        for the tracked match; below it the frame falls to the phase or image tier.
+    phase_window : float
+        With a known cardiac phase, library frames within this fraction of the R-R
+        interval of the live frame's phase are the candidates (the nearest one when none).
+    correction : {"mrc", "shift"}
+        How the library roadmap is moved to the live frame: ``"mrc"``, by the difference
+        of MRC's predictions of each vascular corner from the live frame's and the library
+        frame's non-vascular tracks (the median shift where MRC predicts no corner);
+        ``"shift"``, by the median shift of the non-vascular corners alone.
+    thumbnail : int
+        Side of the thumbnails of the image tier.
+    """
+
+    min_tracked: int = 8
+    phase_window: float = 0.1
+    correction: str = "mrc"
+    thumbnail: int = 64
+
+    def __post_init__(self) -> None:
+        if int(self.min_tracked) < 1:
+            raise InputError(f"GatingConfig.min_tracked: expected >= 1, got {self.min_tracked}")
+        if not 0.0 < float(self.phase_window) <= 0.5:
+            raise InputError(
+                f"GatingConfig.phase_window: expected a fraction in (0, 0.5], got "
+                f"{self.phase_window}"
+            )
+        if self.correction not in ("mrc", "shift"):
+            raise InputError(
+                f"GatingConfig.correction: expected 'mrc' or 'shift', got {self.correction!r}"
+            )
+
+
+def _disk(r: int) -> np.ndarray:
+    return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
+
+
+def _smooth_tracks(points: np.ndarray, flows: np.ndarray, k: int = 8) -> np.ndarray:
+    """Vascular tracks ``(k_frames, N_v, 2)`` with those that leave their neighbours dropped.
+
+    The vessels move smoothly along their length: a track more than ``max(2 px, 30 %)``
+    away from the median flow of its ``k`` nearest tracked neighbours in that frame has
+    slipped (LK on a crossing, a faint branch) and is set to NaN (MRC fills it).
+    """
+    out = np.array(flows, np.float64)
+    n = len(points)
+    if n <= k:
+        return out
+    p = np.asarray(points, np.float64)
+    d2 = ((p[:, None] - p[None]) ** 2).sum(axis=2)
+    np.fill_diagonal(d2, np.inf)
+    near = np.argsort(d2, axis=1)[:, :k]
+    for f in out:
+        with np.errstate(invalid="ignore"), warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)  # all neighbours lost: NaN
+            nb = np.nanmedian(f[near], axis=1)
+        dev = np.linalg.norm(f - nb, axis=1)
+        tol = np.maximum(2.0, 0.3 * np.linalg.norm(nb, axis=1))
+        f[np.isfinite(dev) & (dev > tol)] = np.nan
+    return out
+
+
+def _thumb(frame8: np.ndarray, side: int, keep: np.ndarray) -> np.ndarray:
+    """Zero-mean, unit-norm thumbnail of a frame, zero where ``keep`` (side x side) is False."""
+    t = cv2.resize(frame8, (side, side), interpolation=cv2.INTER_AREA).astype(np.float32)
+    t = np.where(keep, t - t[keep].mean(), 0.0)
+    n = float(np.linalg.norm(t))
+    return (t / n if n > 0 else t).astype(np.float32)
+
+
+@dataclass(frozen=True)
+class RoadmapLibrary:
+    """One roadmap per contrasted frame, and what matches a live frame to one of them.
+
+    The roadmap of library frame ``j`` is :attr:`tree` carried by :attr:`vascular_flows`
+    ``[j]``; it is drawn when a live frame is matched to ``j`` (moved on to that frame).
+
+    Attributes
+    ----------
+    tree : ndarray, shape (H, W), bool
+        The vessels of the reference frame (the mask the method was given).
+    reference : int
+        Position of the reference among the contrasted frames.
+    vascular_flows : ndarray, shape (k, N_v, 2), float64
+        Where each vascular corner lies in each contrasted frame, reference -> frame: its
+        training track, or MRC's prediction for that frame where the track failed (NaN
+        where neither exists).
+    nonvascular_flows : ndarray, shape (k, N_n, 2), float64
+        Non-vascular training tracks (NaN where not tracked).
+    mrc_flows : ndarray, shape (k, N_v, 2), float64
+        MRC's prediction of each vascular corner from frame ``j``'s non-vascular tracks
+        (NaN where MRC predicts none): the baseline of the ``"mrc"`` correction.
+    phase : ndarray, shape (k,), float64
+        Cardiac phase of each contrasted frame in [0, 1) (NaN when unknown).
+    quality : ndarray, shape (k,), float64
+        Share of the vascular corners whose track in that frame is kept (tracked and
+        consistent with its neighbours): how well its roadmap was followed.
+    thumbnails : ndarray, shape (k, s, s), float32
+        Normalised thumbnails outside the vessels (the image tier).
+    keep : ndarray, shape (s, s), bool
+        Where the thumbnails are compared (inside the field of view, away from vessels).
+    """
+
+    tree: np.ndarray
+    reference: int
+    vascular_flows: np.ndarray
+    nonvascular_flows: np.ndarray
+    mrc_flows: np.ndarray
+    phase: np.ndarray
+    quality: np.ndarray
+    thumbnails: np.ndarray
+    keep: np.ndarray
+
+    @property
+    def size(self) -> int:
+        """Number of library frames ``k``."""
+        return int(self.vascular_flows.shape[0])
+
+    @property
+    def has_phase(self) -> bool:
+        """Whether the library frames have a cardiac phase."""
+        return bool(np.isfinite(self.phase).any())
+
+    def candidates(self, phase: float | None, window: float) -> np.ndarray:
+        """Library frames within ``window`` of ``phase`` (all when the phase is unknown)."""
+        if phase is None or not np.isfinite(phase) or not self.has_phase:
+            return np.arange(self.size)
+        d = np.abs(self.phase - float(phase)) % 1.0
+        d = np.where(np.isfinite(d), np.minimum(d, 1.0 - d), np.inf)
+        near = np.flatnonzero(d <= window)
+        if not near.size:
+            return np.array([int(np.argmin(d))])
+        # Of the frames of that phase, those whose roadmap was followed well.
+        good = self.quality[near] >= min(_GOOD_TRACKING, float(self.quality[near].max()))
+        return near[good]
+
+    def match_tracks(
+        self, flow: np.ndarray, tracked: np.ndarray, candidates: np.ndarray, min_tracked: int
+    ) -> tuple[int, np.ndarray, int] | None:
+        """The candidate whose non-vascular corners lie most alike, up to a common shift.
+
+        Returns
+        -------
+        (j, shift, n) or None
+            Library frame, the median residual shift ``(dx, dy)`` from it to the live frame
+            and the corners it was measured on; None when no candidate shares
+            ``min_tracked`` tracked corners with the live frame.
+        """
+        live = np.where(tracked[:, None], flow, np.nan)
+        resid = live[None] - self.nonvascular_flows[candidates]  # (c, Nn, 2)
+        ok = np.isfinite(resid).all(axis=2)
+        n = ok.sum(axis=1)
+        usable = n >= min_tracked
+        if not usable.any():
+            return None
+        r = np.where(ok[usable][..., None], resid[usable], np.nan)
+        shift = np.nanmedian(r, axis=1)
+        cost = np.nanmedian(np.linalg.norm(r - shift[:, None], axis=2), axis=1)
+        best = int(np.argmin(cost))
+        idx = np.flatnonzero(usable)[best]
+        return int(candidates[idx]), shift[best].astype(np.float64), int(n[idx])
+
+    def match_image(self, frame8: np.ndarray, candidates: np.ndarray) -> int:
+        """The candidate whose thumbnail outside the vessels correlates best."""
+        t = _thumb(frame8, self.keep.shape[0], self.keep)
+        score = np.tensordot(self.thumbnails[candidates], t, axes=([1, 2], [0, 1]))
+        return int(candidates[int(np.argmax(score))])
+
+
+class GatedCompensator:
+    """Cardiac-gated roadmap library with MRC's tracks (module docstring).
+
+    Use :meth:`fit`; the constructor is internal.
+
+    Attributes
+    ----------
+    mrc : Compensator
+        The MRC fitted on the same contrasted frames (its tracks and tracker).
+    library : RoadmapLibrary
+    gating : GatingConfig
+    """
+
+    method_name = "gated"
+    #: The run loop gives this method the cardiac phase of each frame (mrc.cardiac).
+    uses_cardiac_phase = True
+
+    def __init__(self, *, mrc: Compensator, library: RoadmapLibrary, gating: GatingConfig,
+                 library_s: float) -> None:
+        self.mrc = mrc
+        self.library = library
+        self.gating = gating
+        self._library_s = library_s
+        self.config = mrc.config
+        self.window: IntensityWindow = mrc.window
+        self.reference_mask = mrc.reference_mask
+        self.vascular_corners = mrc.vascular_corners
+        self.nonvascular_corners = mrc.nonvascular_corners
+        self.fov_mask = mrc.fov_mask
+        self.training = mrc.training
+        self.model = mrc.model
+        p = self.vascular_corners.astype(np.float64)
+        sigma = 2.0 * float(mrc.config.warp_sigma_px)
+        d2 = ((p[:, None, :] - p[None, :, :]) ** 2).sum(axis=2)
+        self._neighbour_weights = np.exp(-d2 / (2.0 * sigma**2))
+        self._mapper = MaskMapper(
+            library.tree,
+            sigma_px=mrc.config.warp_sigma_px,
+            step=mrc.config.warp_grid_step,
+            method=mrc.config.mask_mapping,
+        )
+
+    @property
+    def learning_time_s(self) -> float:
+        """MRC's learning plus the library's roadmaps, seconds."""
+        return self.mrc.learning_time_s + self._library_s
+
+    @property
+    def model_fallback(self) -> str:
+        """MRC's model tier (the library does not depend on it)."""
+        return self.mrc.model_fallback
+
+    @property
+    def model_note(self) -> str:
+        """Why MRC's model fell back (``""`` otherwise)."""
+        return self.mrc.model_note
+
+    @classmethod
+    def fit(
+        cls,
+        contrast_frames: np.ndarray,
+        reference: int,
+        mask: np.ndarray,
+        config: MRCConfig | None = None,
+        *,
+        fov_mask: np.ndarray | None = None,
+        window: IntensityWindow | None = None,
+        frame_phase: np.ndarray | None = None,
+        gating: GatingConfig | None = None,
+    ) -> GatedCompensator:
+        """Fit MRC on the contrasted frames and build the roadmap library.
+
+        Parameters
+        ----------
+        contrast_frames, reference, mask, config, fov_mask, window
+            As :meth:`mrc.engine.compensator.Compensator.fit`.
+        frame_phase : ndarray, shape (k,), float, optional
+            Cardiac phase of each contrasted frame in [0, 1) (:mod:`mrc.cardiac`); NaN or
+            None when unknown (the library is then matched on the tracks alone).
+        gating : GatingConfig, optional
+
+        Returns
+        -------
+        GatedCompensator
+        """
+        gating = gating or GatingConfig()
+        comp = Compensator.fit(
+            contrast_frames, reference, mask, config, fov_mask=fov_mask, window=window
+        )
+        t0 = time.perf_counter()
+        k = contrast_frames.shape[0]
+        if frame_phase is None:
+            phase = np.full(k, np.nan)
+        else:
+            phase = check_shape(
+                np.asarray(frame_phase, np.float64), "frame_phase", (k,), layout=f"({k},)"
+            ).copy()
+        tr = comp.training
+        nflows = np.where(tr.nonvascular_tracked[..., None], tr.nonvascular_flows, np.nan)
+        mrc_flows = np.full((k, len(comp.vascular_corners), 2), np.nan)
+        for j in range(k):
+            pred = comp.predict_from_flow(tr.nonvascular_flows[j], tr.nonvascular_tracked[j])
+            if not pred.lost:
+                mrc_flows[j] = pred.vascular_flow
+        vflows = _smooth_tracks(
+            comp.vascular_corners,
+            np.where(tr.vascular_tracked[..., None], tr.vascular_flows, np.nan),
+        )
+        quality = np.isfinite(vflows).all(axis=2).mean(axis=1) if vflows.shape[1] else np.ones(k)
+        quality[reference] = 1.0
+        vflows = np.where(np.isfinite(vflows), vflows, mrc_flows)
+        vflows[reference] = 0.0
+        frames8 = comp.window.apply(contrast_frames)
+        side = int(gating.thumbnail)
+        away = cv2.dilate(comp.reference_mask.astype(np.uint8), _disk(12)) == 0
+        if fov_mask is not None:
+            away &= fov_mask
+        keep = cv2.resize(away.astype(np.uint8), (side, side), interpolation=cv2.INTER_AREA) > 0
+        if not keep.any():
+            keep = np.ones((side, side), bool)
+        library = RoadmapLibrary(
+            tree=comp.reference_mask,
+            reference=int(reference),
+            vascular_flows=vflows,
+            nonvascular_flows=nflows,
+            mrc_flows=mrc_flows,
+            phase=phase,
+            quality=quality,
+            thumbnails=np.stack([_thumb(f, side, keep) for f in frames8]),
+            keep=keep,
+        )
+        return cls(mrc=comp, library=library, gating=gating,
+                   library_s=time.perf_counter() - t0)
+
+    def reset_live_tracking(self) -> None:
+        """Forget the previous live frame (MRC's warm-started live tracking)."""
+        self.mrc.reset_live_tracking()
+
+    def predict(self, frame: np.ndarray, *, phase: float | None = None) -> Prediction:
+        """Roadmap of a live frame ``(H, W)``.
+
+        Parameters
+        ----------
+        frame : ndarray, shape (H, W)
+            The dtype family of the contrasted frames.
+        phase : float, optional
+            Its cardiac phase in [0, 1) (:mod:`mrc.cardiac`); None or NaN when unknown.
+
+        Returns
+        -------
+        Prediction
+            ``library_frame`` names the library roadmap used; ``fallback`` its tier
+            (:data:`GATED_TIERS`), with ``low_confidence`` set for every tier but ``""``.
+        """
+        t0 = time.perf_counter()
+        frame8 = check_live_frame(frame, self.reference_mask.shape, self.window)
+        mrc = self.mrc
+        warm = getattr(mrc._tracker, "live_warm_max_level", None) is not None
+        res = track_live(
+            mrc._tracker, frame8, self.nonvascular_corners, mrc._live_previous if warm else None
+        )
+        t1 = time.perf_counter()
+        lib, g = self.library, self.gating
+        known = phase is not None and bool(np.isfinite(phase)) and lib.has_phase
+        cand = lib.candidates(phase if known else None, g.phase_window)
+        found = lib.match_tracks(res.flow, res.tracked, cand, g.min_tracked)
+        n_tracked = int(np.count_nonzero(res.tracked))
+        if found is not None:
+            j, shift, n_used = found
+            delta, tier, why = self._breathing(j, res.flow, res.tracked, shift)
+        else:
+            j = lib.match_image(frame8, cand)
+            n_used, delta = 0, np.zeros((len(self.vascular_corners), 2))
+            tier = "phase" if known else "image"
+            source = (
+                f"the cardiac phase {phase:.2f}" if known else "the most alike contrasted frame"
+            )
+            why = (f"roadmap of {source}, not moved: {n_tracked} non-vascular corners tracked "
+                   f"(fewer than {g.min_tracked} shared with the library)")
+        if warm:
+            mrc._live_previous = res if found is not None else None
+        t2 = time.perf_counter()
+        vflow = (lib.vascular_flows[j] + delta).astype(np.float32)
+        mask = self._map(j, vflow)
+        t3 = time.perf_counter()
+        valid = np.isfinite(vflow).all(axis=1)
+        norms = np.linalg.norm(vflow[valid], axis=1)
+        return Prediction(
+            mask=mask,
+            vascular_points=(self.vascular_corners + vflow).astype(np.float32),
+            vascular_flow=vflow,
+            vascular_valid=valid,
+            nonvascular_points=(self.nonvascular_corners + res.flow).astype(np.float32),
+            nonvascular_flow=res.flow.astype(np.float32),
+            nonvascular_tracked=res.tracked.copy(),
+            failed_points=self.nonvascular_corners[~res.tracked].astype(np.float32),
+            gof_rejected_pairs=np.empty((0, 2), np.int32),
+            gof_rejected_points=_EMPTY,
+            n_inlier_pairs=n_used,
+            gof_rejection_rate=0.0,
+            mean_displacement=float(norms.mean()) if norms.size else float("nan"),
+            timings=StageTimings(
+                track_ms=(t1 - t0) * 1e3,
+                predict_ms=(t2 - t1) * 1e3,
+                gof_ms=0.0,
+                warp_ms=(t3 - t2) * 1e3,
+                total_ms=(t3 - t0) * 1e3,
+            ),
+            low_confidence=bool(tier),
+            fallback=tier,
+            confidence_reason=why,
+            library_frame=int(j),
+        )
+
+    def _breathing(
+        self, j: int, flow: np.ndarray, tracked: np.ndarray, shift: np.ndarray
+    ) -> tuple[np.ndarray, str, str]:
+        """Motion of each vascular corner from library frame ``j`` to the live frame.
+
+        MRC's model predicts each vascular corner from the non-vascular corners, once from
+        the live frame's tracks and once from frame ``j``'s: in the same cardiac phase the
+        difference is the breathing and table motion between the two. Where MRC predicts
+        no corner, the non-vascular corners' median residual ``shift`` moves it (tier
+        ``"shift"`` when MRC predicts none at all).
+        """
+        nv = len(self.vascular_corners)
+        delta = np.broadcast_to(shift, (nv, 2)).astype(np.float64)
+        if self.gating.correction == "shift":
+            return delta.copy(), "", ""
+        live = self.mrc.predict_from_flow(flow, tracked)
+        if live.lost:
+            return delta.copy(), "shift", (
+                f"library roadmap moved by the median shift of the non-vascular corners: MRC "
+                f"lost the frame ({live.lost_reason})"
+            )
+        d = live.vascular_flow.astype(np.float64) - self.library.mrc_flows[j]
+        ok = np.isfinite(d).all(axis=1)
+        if not ok.any():
+            return delta.copy(), "shift", (
+                "library roadmap moved by the median shift of the non-vascular corners: MRC "
+                "predicts no vascular corner in both frames"
+            )
+        out = d
+        if not ok.all():
+            # Corners MRC does not predict move as their predicted neighbours do.
+            w = self._neighbour_weights[~ok][:, ok]
+            total = w.sum(axis=1)
+            fill = np.where(total[:, None] > 1e-6, (w @ d[ok]) / np.maximum(total, 1e-12)[:, None],
+                            shift)
+            out = d.copy()
+            out[~ok] = fill
+        return out, "", ""
+
+    def _map(self, j: int, vflow: np.ndarray) -> np.ndarray:
+        """The library's whole roadmap carried to the live frame by the corners' flows."""
+        if j == self.library.reference and not np.any(np.nan_to_num(vflow)):
+            return self.library.tree.copy()
+        return self._mapper(self.vascular_corners, vflow)
