@@ -32,6 +32,7 @@ from mrc.cli import (
 from mrc.errors import InputError, MRCError
 from mrc.inputs import truth_beside
 from mrc.io.paths import OutputError, display_text
+from mrc.methods import AUTO_METHOD, resolve_method
 
 __all__ = ["build_parser", "main"]
 
@@ -80,8 +81,9 @@ def build_parser() -> argparse.ArgumentParser:
         "--method",
         action="append",
         default=None,
-        help="mrc (default) or a baseline; repeat it or give a comma list (mrc,static) "
-        "to compare methods side by side",
+        help="auto (default: gated when the run beats with the heart, else mrc), mrc, gated "
+        "or a baseline; repeat it or give a comma list (mrc,static) to compare methods side "
+        "by side",
     )
     p.add_argument("--jpeg", type=_jpeg_quality, default=None, metavar="Q",
                    help="JPEG-compress the live image at quality Q (default: lossless PNG)")
@@ -177,7 +179,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
         check_recording_path(args.save, inputs=reads, name="--save")
     seq = load_sequence(args.input, pixel_mm=args.pixel_mm)
     config = config_from_args(args)
-    methods = parse_methods(args.method or ["mrc"])
+    methods = parse_methods(args.method or [AUTO_METHOD])
+    args.method = methods
     out = None
     if not streaming:
         out = Path(args.save) if args.save else default_recording_path(seq.name, methods)
@@ -186,6 +189,10 @@ def _cmd_run(args: argparse.Namespace) -> int:
     inputs = inputs_from_args(seq, args)
     for note in inputs.notes:
         print(f"{seq.name}: {note}")
+    if AUTO_METHOD in methods:
+        method, why = resolve_method(AUTO_METHOD, inputs.cardiac)
+        print(f"{seq.name}: method {why}")
+        methods = list(dict.fromkeys(method if m == AUTO_METHOD else m for m in methods))
     truth = truth_beside(args.input)
     policy = confidence_from_args(args, seq.pixel_spacing_mm)
     run_kwargs = dict(
@@ -194,6 +201,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
         fov_mask=inputs.fov_mask, method=methods, config=config, truth=truth,
         jpeg_quality=args.jpeg, opacity=args.opacity, notes=inputs.notes,
         contrast_score=inputs.contrast_score, contrast_threshold=inputs.contrast_threshold,
+        cardiac_phase=inputs.cardiac_phase,
     )
     name = display_text(f"{seq.name} · {', '.join(methods)}")
     if streaming:

@@ -45,6 +45,8 @@ LOOP_MS = "/timing/loop_ms"
 # Per-frame contrast score of the automatic contrast phase (why frames were chosen).
 CONTRAST_SCORE = "/sequence/contrast_score"
 CONTRAST_THRESHOLD = "/sequence/contrast_threshold"
+# The cardiac phase of every frame in [0, 1) (mrc.cardiac), when the run beats.
+CARDIAC_PHASE = "/sequence/cardiac_phase"
 # The low-confidence threshold of the expected error (same for every method), as a series
 # beside each method's expected error: ``/confidence/threshold_mm`` (``_px`` without spacing).
 CONFIDENCE_THRESHOLD = "/confidence/threshold"
@@ -129,6 +131,8 @@ class MethodPaths:
         self.lost_flag = f"{r}/tracking/lost"
         self.low_confidence_flag = f"{r}/tracking/low_confidence"
         self.fallback_tier = f"{r}/tracking/fallback_tier"
+        # The gated method only: which contrasted frame's roadmap the frame was given.
+        self.library_frame = f"{r}/tracking/library_frame"
         self.accuracy = f"{r}/accuracy"
         self.confidence = f"{r}/confidence"
 

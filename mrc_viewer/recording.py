@@ -36,6 +36,7 @@ from mrc.pipeline import Method, confidence_policy, score_run
 from mrc.run import FrameVerdict, RunLoop
 from mrc.summary import FrameCounts, frame_counts
 from mrc_viewer.entities import (
+    CARDIAC_PHASE,
     CONTRAST_SCORE,
     CONTRAST_THRESHOLD,
     LIVE_IMAGE,
@@ -68,7 +69,7 @@ log = logging.getLogger("mrc.viewer")
 
 _STAGES = ("track", "predict", "gof", "warp", "total")
 # Series value of each fallback tier (see mrc.engine.model.FALLBACK_TIERS).
-_TIER_CODE = {"": 0, "floor": 1, "affine": 2}
+_TIER_CODE = {"": 0, "floor": 1, "affine": 2, "shift": 3, "phase": 4, "image": 5}
 
 
 # The recording whose run step is executing in this thread. Several runs (app sessions) can
@@ -539,6 +540,8 @@ class RecordingLogger:
         rec.log(p.low_confidence_flag, rr.Scalars(float(low)))
         tier = getattr(pred, "fallback", "") if low and fallback_low else ""
         rec.log(p.fallback_tier, rr.Scalars(float(_TIER_CODE.get(tier, 0))))
+        if pred.library_frame >= 0:
+            rec.log(p.library_frame, rr.Scalars(float(pred.library_frame)))
 
     def log_loop_ms(self, ms: float) -> None:
         """Wall time of the current frame of the loop (every method and the logging)."""
@@ -560,6 +563,20 @@ class RecordingLogger:
             rec.log(CONTRAST_THRESHOLD, rr.SeriesLines(names="threshold"), static=True)
             rec.send_columns(CONTRAST_THRESHOLD, indexes=indexes,
                              columns=rr.Scalars.columns(scalars=np.full(score.size, threshold)))
+
+    def log_cardiac_phase(self, phase: np.ndarray, times_s: np.ndarray | None = None) -> None:
+        """The cardiac phase of every frame (NaN where unknown) as a series, sent as columns."""
+        phase = np.asarray(phase, np.float64)
+        frames = np.flatnonzero(np.isfinite(phase)).astype(np.int64)
+        if not frames.size:
+            return
+        indexes = [rr.TimeColumn("frame", sequence=frames)]
+        if times_s is not None:
+            indexes.append(rr.TimeColumn("time", duration=np.asarray(times_s)[frames]))
+        rec = self.recording
+        rec.log(CARDIAC_PHASE, rr.SeriesLines(names="cardiac phase"), static=True)
+        rec.send_columns(CARDIAC_PHASE, indexes=indexes,
+                         columns=rr.Scalars.columns(scalars=phase[frames]))
 
     def log_confidence_threshold(self, n_frames: int,
                                  times_s: np.ndarray | None = None) -> None:
@@ -722,6 +739,7 @@ def record_run(
     contrast_threshold: float | None = None,
     confidence: bool | ConfidencePolicy | None = True,
     confidence_threshold_mm: float | None = None,
+    cardiac_phase: np.ndarray | None = None,
 ) -> RunSummary:
     """Fit each method, predict every frame and log everything to ``recording``.
 
@@ -759,6 +777,9 @@ def record_run(
         low-confidence and no expected error is logged.
     confidence_threshold_mm : float, optional
         The alarm's threshold (default 1 mm; needs the sequence's pixel spacing).
+    cardiac_phase : ndarray, shape (T,), optional
+        The cardiac phase of every frame (:mod:`mrc.cardiac`): given to the gated method
+        and logged as the series ``/sequence/cardiac_phase``.
 
     Returns
     -------
@@ -770,7 +791,7 @@ def record_run(
         jpeg_quality=jpeg_quality, lossless=lossless, opacity=opacity, notes=notes,
         send_blueprint=send_blueprint, contrast_score=contrast_score,
         contrast_threshold=contrast_threshold, confidence=confidence,
-        confidence_threshold_mm=confidence_threshold_mm,
+        confidence_threshold_mm=confidence_threshold_mm, cardiac_phase=cardiac_phase,
     )
     for i in recorder.steps():
         if i is not None and on_frame is not None:
@@ -806,8 +827,10 @@ class RunRecorder:
                  contrast_threshold: float | None = None,
                  display: np.ndarray | None = None,
                  confidence: bool | ConfidencePolicy | None = True,
-                 confidence_threshold_mm: float | None = None) -> None:
+                 confidence_threshold_mm: float | None = None,
+                 cardiac_phase: np.ndarray | None = None) -> None:
         self.seq = seq
+        self.cardiac_phase = cardiac_phase
         self.methods = parse_methods(method)
         spacing = seq.pixel_spacing_mm
         self.confidence = confidence_policy(
@@ -815,7 +838,8 @@ class RunRecorder:
         )
         self.loop = RunLoop(seq.frames, reference=reference, contrast_frames=contrast_frames,
                             mask=mask, methods=self.methods, config=config, fov_mask=fov_mask,
-                            pixel_spacing_mm=spacing, confidence=self.confidence)
+                            pixel_spacing_mm=spacing, confidence=self.confidence,
+                            cardiac_phase=cardiac_phase)
         self.recording = recording
         self.true_masks = _true_masks(truth, seq.frames.shape)
         self.notes = tuple(notes)
@@ -882,6 +906,8 @@ class RunRecorder:
         )
         if self.contrast[0] is not None:
             logger.log_contrast_score(*self.contrast, self.times_s)
+        if self.cardiac_phase is not None:
+            logger.log_cardiac_phase(self.cardiac_phase, self.times_s)
         logger.log_reference(self.display[reference], loop.mask)
         for note in self.notes:
             log.info("%s: %s", seq.name, note)

@@ -199,7 +199,7 @@ class RoadmapLibrary:
             return np.arange(self.size)
         d = np.abs(self.phase - float(phase)) % 1.0
         d = np.where(np.isfinite(d), np.minimum(d, 1.0 - d), np.inf)
-        near = np.flatnonzero(d <= window)
+        near = np.flatnonzero(d <= window + 1e-9)
         if not near.size:
             return np.array([int(np.argmin(d))])
         # Of the frames of that phase, those whose roadmap was followed well.

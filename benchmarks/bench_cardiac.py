@@ -1,0 +1,116 @@
+"""Beating phantoms: the gated method against MRC, the dense baseline and the static roadmap.
+
+Each phantom beats at ``--heart-rate`` on top of its breathing (``make_phantom(...,
+heart_rate_bpm=...)``, exact truth). Every method runs on the robust preset over the same
+frames; the gated method twice: with the phantom's own R waves (as a file's R Wave Pointer
+would give them) and with the phase estimated from the images (``mrc.cardiac``). MD is
+scored on the live frames against the true masks (mm); times are medians over live frames
+on this machine (compare ratios measured side by side, not times across machines).
+
+Usage::
+
+    python benchmarks/bench_cardiac.py [--seeds 0 1 2] [--heart-rate 72] [--realistic]
+        [--csv docs/results/cardiac.csv]
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from mrc.cardiac import cardiac_phase
+from mrc.config import MRCConfig
+from mrc.experiments._common import engine_log_quiet
+from mrc.metrics import score_frame
+from mrc.phantom import make_phantom
+from mrc.run import RunLoop
+
+ROWS = ("gated", "gated-image", "mrc", "dense", "static")
+
+
+def run_phantom(seed: int, heart_rate: float, realistic: bool) -> list[dict]:
+    """Every row of one beating phantom."""
+    ph = make_phantom(seed=seed, heart_rate_bpm=heart_rate, realistic=realistic)
+    image = cardiac_phase(ph.frames, mode="image", frame_time_ms=ph.frame_time_ms,
+                          fov_mask=ph.fov_mask)
+    out = []
+    for row in ROWS:
+        method = "gated" if row.startswith("gated") else row
+        phase = (
+            ph.cardiac_phase if row == "gated"
+            else (image.phase if image.has_heartbeat else None) if row == "gated-image"
+            else None
+        )
+        loop = RunLoop(
+            ph.frames, reference=ph.reference, contrast_frames=ph.contrast_frames,
+            mask=ph.reference_mask, methods=[method], config=MRCConfig.robust(),
+            fov_mask=ph.fov_mask, pixel_spacing_mm=ph.pixel_spacing_mm, confidence=None,
+            cardiac_phase=phase,
+        )
+        with engine_log_quiet(True):
+            list(loop.fit())
+            list(loop.predict())
+        res = loop.result(method)
+        live = res.live_frames
+        md = np.array([
+            score_frame(ph.true_masks[i], res.masks[i], pixel_spacing_mm=ph.pixel_spacing_mm).md
+            for i in live
+        ])
+        out.append({
+            "seed": seed, "realistic": realistic, "heart_rate_bpm": heart_rate, "row": row,
+            "phase_source": (
+                "phantom r waves" if row == "gated"
+                else image.source if row == "gated-image" else ""
+            ),
+            "md_mean_mm": float(np.nanmean(md)), "md_median_mm": float(np.nanmedian(md)),
+            "md_max_mm": float(np.nanmax(md)),
+            "n_live": len(live), "n_lost": int(res.lost[live].sum()),
+            "n_low_confidence": int(res.low_confidence[live].sum()),
+            "ms_per_frame_median": float(np.median(res.ms_per_frame[live])),
+            "learning_s": float(res.learning_time_s),
+        })
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    ap.add_argument("--heart-rate", type=float, default=72.0)
+    ap.add_argument("--realistic", action="store_true", help="real hepatic tree backgrounds")
+    ap.add_argument("--csv", type=Path, default=None, help="write the rows here")
+    args = ap.parse_args(argv)
+    rows = []
+    t0 = time.perf_counter()
+    for seed in args.seeds:
+        rows += run_phantom(seed, args.heart_rate, args.realistic)
+    print(f"{len(args.seeds)} beating phantoms at {args.heart_rate:g} bpm "
+          f"({'realistic' if args.realistic else 'synthetic'}), {time.perf_counter() - t0:.0f} s")
+    print("| row | mean MD (mm) | median MD | max MD | lost | low-confidence | ms/frame | "
+          "learning (s) |")
+    print("|---|---|---|---|---|---|---|---|")
+    for row in ROWS:
+        sel = [r for r in rows if r["row"] == row]
+        print(f"| {row} | {np.mean([r['md_mean_mm'] for r in sel]):.3f} | "
+              f"{np.median([r['md_median_mm'] for r in sel]):.3f} | "
+              f"{np.max([r['md_max_mm'] for r in sel]):.3f} | "
+              f"{sum(r['n_lost'] for r in sel)}/{sum(r['n_live'] for r in sel)} | "
+              f"{sum(r['n_low_confidence'] for r in sel)} | "
+              f"{np.median([r['ms_per_frame_median'] for r in sel]):.1f} | "
+              f"{np.median([r['learning_s'] for r in sel]):.2f} |")
+    if args.csv:
+        args.csv.parent.mkdir(parents=True, exist_ok=True)
+        with args.csv.open("w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=list(rows[0]))
+            w.writeheader()
+            w.writerows(rows)
+        print(f"wrote {args.csv}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,201 @@
+"""The cardiac-gated method (mrc.engine.gated), the automatic method choice and their plumbing.
+
+The beating phantom is the oracle: its R waves give the exact cardiac phase and its truth
+the exact vessels of every frame.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from mrc.cardiac import CardiacPhase, cycle_note
+from mrc.config import MRCConfig
+from mrc.engine.gated import GatedCompensator, GatingConfig, RoadmapLibrary
+from mrc.errors import InputError, UnsupportedMethodError
+from mrc.methods import METHODS, resolve_method
+from mrc.metrics import score_frame
+from mrc.phantom import make_phantom, write_phantom
+from mrc.run import RunLoop
+
+
+@pytest.fixture(scope="module")
+def beating():
+    """A phantom beating at 72 bpm on top of its breathing (seed 1, 40 frames)."""
+    return make_phantom(seed=1, heart_rate_bpm=72.0, n_frames=40)
+
+
+def _run(ph, methods, phase):
+    loop = RunLoop(
+        ph.frames, reference=ph.reference, contrast_frames=ph.contrast_frames,
+        mask=ph.reference_mask, methods=methods, config=MRCConfig.robust(),
+        fov_mask=ph.fov_mask, pixel_spacing_mm=ph.pixel_spacing_mm, confidence=None,
+        cardiac_phase=phase,
+    )
+    list(loop.fit())
+    preds = {i: p for i, p in loop.predict()}
+    return loop, preds
+
+
+def _md(ph, result) -> float:
+    live = result.live_frames
+    return float(np.nanmean([
+        score_frame(ph.true_masks[i], result.masks[i], pixel_spacing_mm=ph.pixel_spacing_mm).md
+        for i in live
+    ]))
+
+
+@pytest.fixture(scope="module")
+def beating_run(beating):
+    return _run(beating, ["gated", "mrc", "static"], beating.cardiac_phase)
+
+
+def test_registered():
+    assert METHODS["gated"] is GatedCompensator
+    assert GatedCompensator.uses_cardiac_phase
+
+
+def test_gated_follows_the_beat_better_than_mrc(beating, beating_run):
+    loop, _ = beating_run
+    gated, mrc, static = (_md(beating, loop.result(m)) for m in ("gated", "mrc", "static"))
+    assert gated < 0.3, gated  # mm, the issue's target on the beating phantom
+    assert gated < mrc, (gated, mrc)
+    assert gated < 0.25 * static, (gated, static)
+    assert not loop.result("gated").lost.any()
+
+
+def test_library_frame_is_of_the_live_phase(beating, beating_run):
+    """With the phase given, every live frame gets a library frame of its phase."""
+    _, preds = beating_run
+    cf = list(beating.contrast_frames)
+    lib_phase = beating.cardiac_phase[cf]
+    window = GatingConfig().phase_window
+    for i in np.flatnonzero(~np.isin(np.arange(len(beating.frames)), cf)):
+        j = preds[int(i)]["gated"].library_frame
+        assert 0 <= j < len(cf)
+        d = abs(lib_phase[j] - beating.cardiac_phase[i]) % 1.0
+        nearest = np.min(np.minimum(np.abs(lib_phase - beating.cardiac_phase[i]) % 1.0,
+                                    1 - np.abs(lib_phase - beating.cardiac_phase[i]) % 1.0))
+        assert min(d, 1 - d) <= max(window, nearest) + 1e-9
+    assert preds[0]["mrc"].library_frame == -1
+
+
+def test_candidates_are_circular_and_prefer_well_tracked_frames():
+    lib = RoadmapLibrary(
+        tree=np.zeros((4, 4), bool), reference=0,
+        vascular_flows=np.zeros((5, 1, 2)), nonvascular_flows=np.zeros((5, 1, 2)),
+        mrc_flows=np.zeros((5, 1, 2)), phase=np.array([0.0, 0.2, 0.4, 0.6, 0.97]),
+        quality=np.array([1.0, 1.0, 1.0, 1.0, 0.5]),
+        thumbnails=np.zeros((5, 2, 2), np.float32), keep=np.ones((2, 2), bool),
+    )
+    # 0.05 is near 0.0 and, across the R wave, near 0.97: the worse-tracked one is dropped.
+    assert lib.candidates(0.05, 0.1).tolist() == [0]
+    assert lib.candidates(0.3, 0.1).tolist() == [1, 2]
+    assert lib.candidates(0.52, 0.05).tolist() == [3]  # none within: the nearest
+    assert lib.candidates(None, 0.1).tolist() == [0, 1, 2, 3, 4]
+
+
+def test_a_frame_mrc_cannot_predict_gets_a_low_confidence_roadmap(beating):
+    """A blank live frame: no corner is tracked, yet a roadmap of its phase is drawn."""
+    cf = list(beating.contrast_frames)
+    g = GatedCompensator.fit(
+        beating.frames[cf], cf.index(beating.reference), beating.reference_mask,
+        MRCConfig.robust(), fov_mask=beating.fov_mask,
+        frame_phase=beating.cardiac_phase[cf],
+    )
+    blank = np.full_like(beating.frames[30], 128)
+    with_phase = g.predict(blank, phase=float(beating.cardiac_phase[30]))
+    assert not with_phase.lost and with_phase.mask.any()
+    assert with_phase.low_confidence and with_phase.fallback == "phase"
+    assert "cardiac phase" in with_phase.confidence_reason
+    without = g.predict(blank)
+    assert not without.lost and without.mask.any()
+    assert without.low_confidence and without.fallback == "image"
+    # A good frame is confident and drawn near the truth.
+    good = g.predict(beating.frames[30], phase=float(beating.cardiac_phase[30]))
+    assert not good.low_confidence and good.fallback == ""
+    md = score_frame(beating.true_masks[30], good.mask,
+                     pixel_spacing_mm=beating.pixel_spacing_mm).md
+    assert md < 0.5
+
+
+def test_gating_config_is_checked():
+    with pytest.raises(InputError, match="phase_window"):
+        GatingConfig(phase_window=0.8)
+    with pytest.raises(InputError, match="correction"):
+        GatingConfig(correction="affine")
+    with pytest.raises(InputError, match="min_tracked"):
+        GatingConfig(min_tracked=0)
+
+
+def test_frame_phase_shape_is_checked(beating):
+    cf = list(beating.contrast_frames)
+    with pytest.raises(InputError, match="frame_phase"):
+        GatedCompensator.fit(beating.frames[cf], 0, beating.reference_mask,
+                             frame_phase=np.zeros(3))
+    with pytest.raises(InputError, match="cardiac_phase"):
+        RunLoop(beating.frames, reference=beating.reference,
+                contrast_frames=beating.contrast_frames, mask=beating.reference_mask,
+                methods=["gated"], cardiac_phase=np.zeros(3))
+
+
+def _heart(has: bool) -> CardiacPhase:
+    if has:
+        return CardiacPhase(np.arange(30) / 10 % 1, (0.0, 10.0, 20.0), 10.0, "dicom-r-wave",
+                            "cardiac phase from (0028,6040) R Wave Pointer")
+    return CardiacPhase(np.full(30, np.nan), (), np.nan, "none", "no heartbeat found")
+
+
+def test_auto_picks_gated_with_a_heartbeat_and_mrc_without():
+    method, why = resolve_method("auto", _heart(True))
+    assert method == "gated" and "R Wave Pointer" in why
+    method, why = resolve_method("auto", _heart(False))
+    assert method == "mrc" and "no heartbeat" in why
+    assert resolve_method("auto", None)[0] == "mrc"
+    assert resolve_method("static", _heart(True))[0] == "static"
+    with pytest.raises(UnsupportedMethodError, match="'auto' or one of"):
+        resolve_method("nope")
+
+
+def test_cycle_note_warns_when_learning_misses_part_of_the_cycle():
+    heart = _heart(True)
+    assert cycle_note(heart, range(0, 10)) == ""
+    assert "cover" in cycle_note(heart, range(0, 5))
+    assert cycle_note(_heart(False), range(0, 5)) == ""
+
+
+@pytest.mark.slow
+def test_cli_prints_the_automatic_choice(tmp_path, beating, capsys):
+    from mrc.cli import main
+
+    beat = write_phantom(beating, tmp_path / "beating")
+    assert main(["compensate", str(beat), "--out", str(tmp_path / "b.npz")]) == 0
+    out = capsys.readouterr().out
+    assert "method auto: gated (the run beats with the heart" in out
+    assert "cardiac phase from the phantom's meta.json" in out
+    assert "gated on " in out
+    still = write_phantom(make_phantom(seed=2, n_frames=20, n_contrast=8), tmp_path / "still")
+    assert main(["compensate", str(still), "--out", str(tmp_path / "s.npz")]) == 0
+    out = capsys.readouterr().out
+    assert "method auto: mrc (no heartbeat" in out
+    # An explicit method is used as asked and reads no cardiac phase.
+    assert main(["compensate", str(beat), "--method", "mrc", "--out",
+                 str(tmp_path / "m.npz")]) == 0
+    out = capsys.readouterr().out
+    assert "method mrc (as asked)" in out and "cardiac phase" not in out
+
+
+@pytest.mark.slow
+def test_recording_has_the_phase_timeline_and_library_frames(tmp_path, beating):
+    rr = pytest.importorskip("rerun")
+    from mrc_viewer.cli import main
+
+    beat = write_phantom(beating, tmp_path / "beating")
+    out = tmp_path / "rec.rrd"
+    assert main(["run", str(beat), "--save", str(out)]) == 0
+    rows: dict[str, int] = {}
+    for chunk in rr.chunk.RrdReader(out).stream():
+        if not chunk.is_static:
+            rows[chunk.entity_path] = rows.get(chunk.entity_path, 0) + chunk.num_rows
+    assert rows.get("/sequence/cardiac_phase") == len(beating.frames)
+    assert rows.get("/methods/gated/tracking/library_frame") == len(beating.frames)
