@@ -356,8 +356,10 @@ def _run(task: BatchTask, out_dir: Path, notes: list[str]) -> dict[str, Any]:
     t_load = time.perf_counter()
     seq = load_sequence(spec.path, pixel_mm=spec.pixel_mm)
     load_s = time.perf_counter() - t_load
+    # The gated method is given the run's cardiac phase (mrc.cardiac); others read none.
     inputs = resolve_run_inputs(seq, reference=spec.reference,
-                                contrast_frames=spec.contrast_frames, mask=spec.mask)
+                                contrast_frames=spec.contrast_frames, mask=spec.mask,
+                                cardiac="auto" if task.method == "gated" else "off")
     notes.extend(inputs.notes)
     truth = truth_beside(spec.path)
     policy = confidence_policy(True)
@@ -365,6 +367,7 @@ def _run(task: BatchTask, out_dir: Path, notes: list[str]) -> dict[str, Any]:
         seq.frames, reference=inputs.reference, contrast_frames=inputs.contrast_frames,
         mask=inputs.mask, method=task.method, config=task.config,
         fov_mask=inputs.fov_mask, pixel_spacing_mm=seq.pixel_spacing_mm, confidence=policy,
+        cardiac_phase=inputs.cardiac_phase,
     )
     out = out_dir / f"{task.stem}.npz"
     save_run(out, run, pixel_spacing_mm=seq.pixel_spacing_mm, confidence=policy)

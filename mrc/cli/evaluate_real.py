@@ -58,6 +58,7 @@ def _cmd_evaluate_real(args: argparse.Namespace) -> int:
             contrast_frames=contrast,
             keep_masks=args.image is not None,
             progress=bool(getattr(args, "verbose", False)),
+            cardiac=args.cardiac_phase,
         )
     for line in ev.lines():
         print(line)
@@ -93,8 +94,13 @@ def add_evaluate_real_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument(
         "--method",
         default="mrc,static",
-        help="comma-separated methods (mrc, static, wssd, crd, gpr, dense, "
+        help="comma-separated methods (mrc, gated, static, wssd, crd, gpr, dense, "
         "mrc-robust...) or 'all' (default: mrc,static)",
+    )
+    p.add_argument(
+        "--cardiac-phase", default="auto", choices=("auto", "dicom", "image", "off"),
+        help="the cardiac phase given to the gated method: the file's R waves or ECG, else "
+        "the images (auto, default), the file's only, the images' only, or none",
     )
     p.add_argument(
         "--preset",

@@ -48,6 +48,7 @@ from mrc.confidence import ConfidencePolicy
 from mrc.config import PRESETS, MRCConfig
 from mrc.errors import InputError, MRCError, UnsupportedMethodError
 from mrc.experiments._common import engine_log_quiet
+from mrc.methods import METHODS
 from mrc.metrics import FrameScore, SequenceSummary, centerline, score_frame, summarize
 from mrc.run import RunLoop, RunResult
 
@@ -802,7 +803,8 @@ def evaluate_real(
         Log one line per finished method (``mrc`` logger, INFO).
     cardiac : {"auto", "dicom", "image", "off"}
         Where the cardiac phase of every frame comes from (:func:`mrc.cardiac.cardiac_phase`
-        ``mode``), for the methods that use it (the gated method); noted either way.
+        ``mode``), for the methods that use it (the gated method); read and noted only when
+        one of ``methods`` uses it.
 
     Returns
     -------
@@ -848,7 +850,11 @@ def evaluate_real(
         frames, phase=phase, train=tr, test=te, reference=reference, fov=fov, notes=notes
     )
     notes += _limit_notes(seq_or_frames, spacing, tr)
-    heart = _cardiac(seq_or_frames, frames, cardiac, fov, tr, notes)
+    uses_phase = any(
+        getattr(METHODS.get(_resolve(label, config)[0]), "uses_cardiac_phase", False)
+        for label in labels
+    )
+    heart = _cardiac(seq_or_frames, frames, cardiac, fov, tr, notes) if uses_phase else None
 
     results = _run_methods(
         labels, frames, name=name, reference=reference, train=tr, config=config, fov_mask=fov,
