@@ -17,11 +17,17 @@ answer at all, and always marks what it produced as low-confidence:
   such floor pairs;
 * tier 2, ``"affine"``: when the floor gives nothing either (or still too few corners),
   the missing vascular flows come from a RANSAC affine fit of the tracked non-vascular
-  corners' flows.
+  corners' flows;
+* tier 3, ``"global"`` (``fallback_global``, the robust preset only): a frame whose
+  non-vascular tracking is too thin for the paper (``min_tracked_nonvascular_fraction``)
+  goes through the tiers above instead of being lost, and where the affine fit fails too,
+  one global motion moves the roadmap: a similarity fit of the tracked corners, or a
+  phase correlation of the frame with the reference.
 
 Wherever the paper's own model produces a roadmap, the result is bit-for-bit the paper's.
-A frame whose non-vascular tracking failed stays ``lost`` (no roadmap). ``fallback=False``
-restores the strict behaviour (ModelError, lost frames).
+Without ``fallback_global`` a frame whose non-vascular tracking failed stays ``lost`` (no
+roadmap); with it, a frame is lost only when no tier predicts anything.
+``fallback=False`` restores the strict behaviour (ModelError, lost frames).
 """
 
 from __future__ import annotations
@@ -81,6 +87,19 @@ class MRCConfig:
         Forward-backward check: a track is kept only if tracking it back to the reference
         lands within this many pixels of where it started. ``None`` (paper) keeps every
         point with LK status 1.
+    fb_noise_scale : float or None
+        Not in the paper (None; 10 in the robust preset). With ``fb_max_error``, the
+        forward-backward threshold follows the tracking noise of the run: at learning, the
+        non-vascular corners are tracked from the reference into its neighbouring
+        contrasted frames (motion there is small, so their forward-backward error is the
+        image noise, texture and compression of the run as Lucas-Kanade sees them), and
+        the threshold is ``fb_noise_scale`` times the median of those errors, at most
+        ``fb_noise_max_px``, and never below ``fb_max_error``
+        (:func:`mrc.engine.tracking.fb_threshold_of_run`; the value used is
+        ``Compensator.fb_threshold_px``).
+    fb_noise_max_px : float
+        The largest threshold ``fb_noise_scale`` may give, pixels (> 0; a value below
+        ``fb_max_error`` leaves ``fb_max_error``).
     lk_warm_start : bool
         Not in the paper (False). Track the contrasted frames outwards from the reference,
         each starting from its neighbour's tracks with ``lk_warm_max_level`` pyramid levels
@@ -241,6 +260,21 @@ class MRCConfig:
         Tier 1: at most this many floor pairs per vascular corner, the highest rho first.
     fallback_ransac_px : float
         Tier 2: RANSAC reprojection threshold of the affine fit, pixels.
+    fallback_global : bool
+        Not in the paper (False; True in the robust preset). With ``fallback``: a live
+        frame with fewer than ``min_tracked_nonvascular_fraction`` of its non-vascular
+        corners tracked goes through the tiers (the pairs still tracked, floor, affine)
+        instead of being lost, and a frame no earlier tier predicts gets tier 3,
+        ``"global"``: one motion of the whole roadmap, a RANSAC similarity of the tracked
+        non-vascular corners (3 or more), else the translation that phase correlation of
+        the frame with the reference finds inside the field of view, else the median flow
+        of the one or two corners tracked. Such a frame is ``low_confidence`` with
+        ``fallback="global"``; it is lost only when nothing is tracked and the phase
+        correlation finds no peak (a blank or pure-noise frame).
+    fallback_global_min_response : float
+        Tier 3: the smallest phase-correlation peak (``cv2.phaseCorrelate``'s response,
+        in (0, 1]) taken as a match. Measured: 0.17-1.2 between frames of a run, 0.005-0.02
+        against pure noise.
 
     References
     ----------
@@ -273,6 +307,8 @@ class MRCConfig:
     lk_max_iter: int = 30
     lk_epsilon: float = 0.01
     fb_max_error: float | None = None
+    fb_noise_scale: float | None = None
+    fb_noise_max_px: float = 3.0
     lk_warm_start: bool = False
     lk_warm_max_level: int = 1
     lk_warm_retry: bool = True
@@ -308,6 +344,8 @@ class MRCConfig:
     fallback_rho_floor: float | None = 0.5
     fallback_max_pairs: int = 20
     fallback_ransac_px: float = 3.0
+    fallback_global: bool = False
+    fallback_global_min_response: float = 0.05
 
     def __post_init__(self) -> None:
         positive_int = (
@@ -415,8 +453,22 @@ class MRCConfig:
                 f"{self.pair_model_prior!r}"
             )
         self._check_optional_above("max_beyond_range", 1.0)
+        self._check_optional_above("fb_noise_scale", 0.0)
+        cap = self.fb_noise_max_px
+        if isinstance(cap, bool) or not isinstance(cap, (int, float)) or not 0 < cap < float("inf"):
+            raise InputError(f"MRCConfig.fb_noise_max_px: expected > 0 pixels, got {cap!r}")
+        response = self.fallback_global_min_response
+        if (
+            isinstance(response, bool)
+            or not isinstance(response, (int, float))
+            or not 0.0 < response <= 1.0
+        ):
+            raise InputError(
+                f"MRCConfig.fallback_global_min_response: expected 0 < r <= 1, got {response!r}"
+            )
         for name in (
             "fallback",
+            "fallback_global",
             "lk_warm_start",
             "lk_warm_retry",
             "lk_warm_from_reference",
@@ -505,6 +557,13 @@ class MRCConfig:
         boundary is moved and filled instead of every pixel of its box sampled, so a
         1024x1024 frame maps in 1.7x the 512x512 time instead of 2.1-2.3x, and the
         held-out mean MD is 0.141 instead of 0.142 mm (``docs/ENGINE.md``, "Session 11").
+        ``fb_noise_scale=10`` (cap ``fb_noise_max_px=3``): the forward-backward threshold is
+        ten times the run's tracking noise when that passes 1 px; the phantoms measure
+        0.004-0.006 px (1 px kept), the shared RCA cine 0.016-0.095 px (1 px kept), the
+        12-frame XA catheter cine 0.48 px (3 px). ``fallback_global=True``: a live frame
+        with too few tracked non-vascular corners goes through the fallback tiers, the
+        last one a global motion, and is lost only when nothing predicts it
+        (``docs/ENGINE.md``, "Fallback tiers").
         """
         return cls(
             fb_max_error=1.0,
@@ -517,6 +576,8 @@ class MRCConfig:
             vascular_track_contrast_px=4.0,
             vascular_prior_min_valid=3,
             mask_mapping="contour",
+            fb_noise_scale=10.0,
+            fallback_global=True,
         )
 
     @classmethod

@@ -69,7 +69,7 @@ log = logging.getLogger("mrc.viewer")
 
 _STAGES = ("track", "predict", "gof", "warp", "total")
 # Series value of each fallback tier (see mrc.engine.model.FALLBACK_TIERS).
-_TIER_CODE = {"": 0, "floor": 1, "affine": 2, "shift": 3, "phase": 4, "image": 5}
+_TIER_CODE = {"": 0, "floor": 1, "affine": 2, "shift": 3, "phase": 4, "image": 5, "global": 6}
 
 
 # The recording whose run step is executing in this thread. Several runs (app sessions) can

@@ -29,6 +29,8 @@ def test_robust_differs_only_by_named_options():
         "vascular_track_contrast_px",
         "vascular_prior_min_valid",
         "mask_mapping",
+        "fb_noise_scale",
+        "fallback_global",
     }
     robust = MRCConfig.robust()
     assert (robust.locality_sigma_px, robust.lk_warm_max_level, robust.lk_warm_retry) == (
@@ -41,6 +43,8 @@ def test_robust_differs_only_by_named_options():
         3,
         None,
     )
+    assert (robust.fallback_global, MRCConfig.paper().fallback_global) == (True, False)
+    assert (robust.fb_noise_scale, MRCConfig.paper().fb_noise_scale) == (10.0, None)
 
 
 @pytest.mark.parametrize(
@@ -68,6 +72,11 @@ def test_robust_differs_only_by_named_options():
         ({"vascular_prior_min_valid": 1}, "vascular_prior_min_valid: expected None or an int >= 2"),
         ({"vascular_prior_min_valid": True}, "vascular_prior_min_valid"),
         ({"vascular_prior_min_valid": 2.5}, "vascular_prior_min_valid"),
+        ({"fb_noise_scale": 0.0}, "MRCConfig.fb_noise_scale: expected None or a finite"),
+        ({"fb_noise_max_px": 0.0}, "MRCConfig.fb_noise_max_px: expected > 0 pixels"),
+        ({"fallback_global": 1}, "MRCConfig.fallback_global: expected True or False"),
+        ({"fallback_global_min_response": 0.0}, "fallback_global_min_response: expected 0 < r"),
+        ({"fallback_global_min_response": 1.5}, "fallback_global_min_response"),
     ],
 )
 def test_bad_values_are_rejected(changes, match):

@@ -217,6 +217,84 @@ def test_failed_tracking_is_still_lost(sparse_comp):
     assert "non-vascular corners were tracked" in out.lost_reason
 
 
+# --------------------------------------------------------------------------- tier 3, global
+
+
+@pytest.fixture(scope="module")
+def robust_comp(phantom):
+    """The robust preset (``fallback_global`` on) and its roadmap of a live frame."""
+    comp = _fit(phantom, MRCConfig.robust())
+    assert comp.config.fallback_global
+    pred = comp.predict(phantom.frames[-5])
+    comp.reset_live_tracking()
+    assert not pred.low_confidence and not pred.lost
+    return comp, pred
+
+
+def _iou(a, b):
+    return (a & b).sum() / (a | b).sum()
+
+
+def test_frame_with_two_tracked_corners_gets_a_global_roadmap(robust_comp, phantom):
+    comp, pred = robust_comp
+    tracked = np.zeros_like(pred.nonvascular_tracked)
+    tracked[np.flatnonzero(pred.nonvascular_tracked)[:2]] = True  # all but two fail
+    out = comp.predict_from_flow(pred.nonvascular_flow, tracked)
+    assert not out.lost and out.low_confidence and out.fallback == "global"
+    assert out.confidence_reason.startswith(
+        "fallback global: only 0% of the non-vascular corners were tracked (minimum 25%)"
+    )
+    assert "median flow of 2 tracked non-vascular corners" in out.confidence_reason
+    assert out.vascular_valid.all() and _iou(out.mask, pred.mask) > 0.5
+    # The paper preset's loss policy: the same frame is lost.
+    strict = _fit(phantom, comp.config.replace(fallback_global=False))
+    lost = strict.predict_from_flow(pred.nonvascular_flow, tracked)
+    assert lost.lost and not lost.mask.any() and lost.fallback == ""
+
+
+def test_frame_with_nothing_tracked_is_registered_by_phase_correlation(robust_comp, phantom):
+    comp, pred = robust_comp
+    frame = phantom.frames[-5]
+    shifted = np.roll(frame, (4, -6), axis=(0, 1))  # 6 px left, 4 px down
+    untracked = np.zeros_like(pred.nonvascular_tracked)
+    out = comp.predict_from_flow(
+        pred.nonvascular_flow, untracked, frame8=comp.window.apply(shifted)
+    )
+    assert not out.lost and out.fallback == "global" and out.low_confidence
+    assert "phase correlation of the frame with the reference" in out.confidence_reason
+    moved = np.roll(phantom.reference_mask, (4, -6), axis=(0, 1))
+    true_shift = _iou(out.mask, moved)
+    assert true_shift > 0.6 and true_shift > _iou(out.mask, phantom.reference_mask) + 0.2
+    # Without the image there is nothing to register: lost.
+    assert comp.predict_from_flow(pred.nonvascular_flow, untracked).lost
+
+
+def test_mostly_blank_live_frame_is_not_lost(robust_comp, phantom):
+    comp, _ = robust_comp
+    frame = phantom.frames[-5]
+    blanked = np.full_like(frame, int(frame.mean()))
+    blanked[200:260, 200:260] = frame[200:260, 200:260]
+    out = comp.predict(blanked)
+    comp.reset_live_tracking()
+    assert out.nonvascular_tracked.mean() < comp.config.min_tracked_nonvascular_fraction
+    assert not out.lost and out.low_confidence and out.fallback == "global"
+
+
+@pytest.mark.parametrize("kind", ["blank", "noise"])
+def test_blank_or_noise_frame_stays_lost(robust_comp, kind):
+    comp, pred = robust_comp
+    shape, dtype = pred.mask.shape, np.uint8
+    rng = np.random.default_rng(3)
+    frame = (
+        np.full(shape, 120, dtype) if kind == "blank" else rng.integers(0, 256, shape).astype(dtype)
+    )
+    out = comp.predict(frame)
+    comp.reset_live_tracking()
+    assert out.lost or out.low_confidence
+    assert out.lost and not out.mask.any(), out.confidence_reason
+    assert "phase correlation with the reference found no peak" in out.lost_reason
+
+
 @pytest.mark.parametrize("preset", ["paper", "robust"])
 def test_presets_on_a_normal_phantom_are_untouched(phantom, preset):
     cfg = MRCConfig.preset(preset)
@@ -362,3 +440,44 @@ def test_record_run_logs_the_low_confidence_series(phantom_dir: Path, tmp_path: 
     assert _series(by_entity[p.fallback_tier], "scalars") == dict.fromkeys(range(20), 1.0)
     events = repr([c.to_record_batch().to_pylist() for c in by_entity[p.events]])
     assert "model fallback 'floor'" in events
+
+
+# --------------------------------------------------------------------------- noise-adapted check
+
+
+def test_forward_backward_threshold_grows_with_the_noise_of_the_run(phantom):
+    from mrc.engine.corners import detect_corners
+    from mrc.engine.tracking import fb_threshold_of_run
+
+    cf = list(phantom.contrast_frames)
+    ref = cf.index(phantom.reference)
+    clean = phantom.frames[cf].astype(np.float64)
+    cfg = MRCConfig.robust()
+    assert cfg.fb_noise_scale is not None and cfg.fb_max_error is not None
+    corners = detect_corners(
+        clean[ref].astype(np.uint8), phantom.reference_mask, cfg, fov_mask=phantom.fov_mask
+    )
+    rng = np.random.default_rng(0)
+    noises, thresholds = [], []
+    for sigma in (0.0, 6.0, 12.0, 24.0):
+        frames8 = np.clip(clean + rng.normal(0, sigma, clean.shape), 0, 255).astype(np.uint8)
+        thr, noise = fb_threshold_of_run(frames8[ref], frames8, ref, corners.nonvascular, cfg)
+        noises.append(noise)
+        thresholds.append(thr)
+    assert np.all(np.diff(noises) > 0), noises
+    # The clean phantom keeps the preset's fixed threshold; noisy runs get more, up to the cap.
+    assert thresholds[0] == cfg.fb_max_error
+    assert np.all(np.diff(thresholds) >= 0) and thresholds[-1] > cfg.fb_max_error, thresholds
+    assert max(thresholds) <= max(cfg.fb_noise_max_px, cfg.fb_max_error)
+    # The compensator's tracker uses it; the paper preset has no check to adapt.
+    noisy = phantom.frames[cf].astype(np.float64) + rng.normal(0, 24.0, clean.shape)
+    comp = Compensator.fit(
+        np.clip(noisy, 0, 255).astype(np.uint8),
+        ref,
+        phantom.reference_mask,
+        cfg,
+        fov_mask=phantom.fov_mask,
+    )
+    assert comp.fb_threshold_px > cfg.fb_max_error and comp.config == cfg
+    paper = fb_threshold_of_run(frames8[ref], frames8, ref, corners.nonvascular, MRCConfig.paper())
+    assert paper[0] is None and np.isnan(paper[1])

@@ -42,6 +42,7 @@ from mrc.engine.tracking import (
     PointTracker,
     ReferenceTracker,
     TrackResult,
+    fb_threshold_of_run,
     track_contrasted,
     track_live,
 )
@@ -112,10 +113,11 @@ class Prediction:
         Not in the paper. True when the roadmap came through a fallback tier (the paper's
         method gave no answer for this frame): usable, but not the paper's prediction.
         Never True on a lost frame.
-    fallback : {"", "floor", "affine"}
+    fallback : {"", "floor", "affine", "global"}
         The deepest fallback tier used: ``""`` the paper's method, ``"floor"`` pairs
         above ``fallback_rho_floor`` (tier 1), ``"affine"`` a RANSAC affine fit of the
-        non-vascular flows (tier 2). See :class:`~mrc.config.MRCConfig`.
+        non-vascular flows (tier 2), ``"global"`` one similarity or translation of the
+        whole roadmap (tier 3, ``fallback_global``). See :class:`~mrc.config.MRCConfig`.
     confidence_reason : str
         Why the frame is low-confidence (which tier and why); "" otherwise.
     pair_spread_px : ndarray, shape (N_v,), float32
@@ -246,6 +248,8 @@ class LiveCornerTracking:
     _tracker: PointTracker
     predict_from_flow: Callable[..., Prediction]
     _live_previous: TrackResult | None = None
+    #: Whether ``predict_from_flow`` takes the windowed live frame (``frame8=``).
+    _uses_live_image = False
 
     def predict(self, frame: np.ndarray) -> Prediction:
         """Roadmap of a live frame ``(H, W)``, the dtype family of the contrasted frames."""
@@ -256,7 +260,10 @@ class LiveCornerTracking:
             self._tracker, frame8, self.nonvascular_corners, self._live_previous if warm else None
         )
         t1 = time.perf_counter()
-        pred = self.predict_from_flow(res.flow, res.tracked, track_ms=(t1 - t0) * 1e3, t_start=t0)
+        image = {"frame8": frame8} if self._uses_live_image else {}
+        pred = self.predict_from_flow(
+            res.flow, res.tracked, track_ms=(t1 - t0) * 1e3, t_start=t0, **image
+        )
         if warm:
             self._live_previous = None if pred.lost else res
         return pred
@@ -287,6 +294,7 @@ class Compensator(LiveCornerTracking):
     """
 
     method_name = "mrc"
+    _uses_live_image = True
 
     def __init__(
         self,
@@ -314,6 +322,11 @@ class Compensator(LiveCornerTracking):
         self._tracker = tracker
         self._modelled = model.pairs_per_vascular > 0
         self._floor = model.floor if config.fallback else None
+        self._global = (
+            _GlobalRegistration(reference_frame, fov_mask, config)
+            if config.fallback and config.fallback_global
+            else None
+        )
         self._floor_covered = (
             self._modelled
             if self._floor is None
@@ -357,6 +370,15 @@ class Compensator(LiveCornerTracking):
     def learning_time_s(self) -> float:
         """Tracking of the contrasted frames plus model fitting, seconds."""
         return self.training.track_s + self.training.fit_s
+
+    @property
+    def fb_threshold_px(self) -> float | None:
+        """The forward-backward threshold the tracking uses, pixels (None: no check).
+
+        ``config.fb_max_error``, or the run's own with ``config.fb_noise_scale``
+        (:func:`~mrc.engine.tracking.fb_threshold_of_run`).
+        """
+        return self._tracker.config.fb_max_error
 
     @property
     def unmodelled(self) -> np.ndarray:
@@ -427,7 +449,23 @@ class Compensator(LiveCornerTracking):
         config = inputs.config
         t0 = time.perf_counter()
         corners = detect_corners(inputs.reference8, inputs.mask, config, fov_mask=inputs.fov_mask)
-        tracker = ReferenceTracker(inputs.reference8, config)
+        fb_threshold, fb_noise = fb_threshold_of_run(
+            inputs.reference8, inputs.frames8, inputs.reference, corners.nonvascular, config
+        )
+        if fb_threshold != config.fb_max_error:
+            # Not in the paper (config.fb_noise_scale): the tracker checks the run's own
+            # threshold; self.config stays the one given.
+            log.info(
+                "forward-backward threshold %.2f px (tracking noise %.3f px)",
+                fb_threshold,
+                fb_noise,
+            )
+        tracker = ReferenceTracker(
+            inputs.reference8,
+            config
+            if fb_threshold == config.fb_max_error
+            else config.replace(fb_max_error=fb_threshold),
+        )
         if config.vascular_track_contrast_px is None:
             flows, tracked = track_contrasted(
                 tracker,
@@ -477,6 +515,7 @@ class Compensator(LiveCornerTracking):
         *,
         track_ms: float = 0.0,
         t_start: float | None = None,
+        frame8: np.ndarray | None = None,
     ) -> Prediction:
         """Predict the roadmap from given non-vascular flows (no image tracking).
 
@@ -491,6 +530,9 @@ class Compensator(LiveCornerTracking):
         t_start : float, keyword-only, optional
             ``time.perf_counter()`` when the frame's tracking started (``total_ms`` then
             counts from there); by default ``total_ms`` is this call plus ``track_ms``.
+        frame8 : ndarray, shape (H, W), uint8, keyword-only, optional
+            The windowed live frame (:meth:`predict` passes it): the global tier's phase
+            correlation needs it; without it that tier uses the tracked corners only.
 
         Returns
         -------
@@ -505,7 +547,10 @@ class Compensator(LiveCornerTracking):
         the floor pairs (tier 1, ``"floor"``), then, if still too few, by a RANSAC affine fit
         of the tracked non-vascular corners (tier 2, ``"affine"``); the result is marked
         ``low_confidence`` with the tier and the reason. Too few tracked non-vascular
-        corners is still ``lost``.
+        corners is still ``lost``, except with ``config.fallback_global``: such a frame
+        goes through the same tiers, and a frame no tier predicts gets one global motion
+        (tier 3, ``"global"``, :meth:`_fill_from_global`); it is lost only when that fails
+        too.
         """
         includes_tracking = t_start is not None
         t_start = time.perf_counter() if t_start is None else t_start
@@ -521,7 +566,7 @@ class Compensator(LiveCornerTracking):
         paper = predict_vascular_flow(
             self.model, flow_n, tracked, gof=cfg.gof, n_sigma=cfg.gof_sigma
         )
-        out = self._judge(flow_n, tracked, paper)
+        out = self._judge(flow_n, tracked, paper, frame8)
         if self._vascular_prior is not None and not out.lost_reason:
             # Not in the paper (config.vascular_prior_neighbours).
             out.flow_v = self._vascular_prior.apply(out.flow_v, out.valid)
@@ -543,12 +588,17 @@ class Compensator(LiveCornerTracking):
         return self._assemble(flow_n, tracked, paper, out, mask, timings)
 
     def _judge(
-        self, flow_n: np.ndarray, tracked: np.ndarray, paper: VascularFlowPrediction
+        self,
+        flow_n: np.ndarray,
+        tracked: np.ndarray,
+        paper: VascularFlowPrediction,
+        frame8: np.ndarray | None = None,
     ) -> _Outcome:
         """The loss policy: the paper's prediction, degraded or lost, and why.
 
         A fallback model (learning found no paper pair) makes every frame low-confidence;
-        otherwise only the frames the paper's model cannot predict go through the tiers.
+        otherwise only the frames the paper's model cannot predict go through the tiers
+        (with ``fallback_global``, also those with too few tracked non-vascular corners).
         """
         model, cfg = self.model, self.config
         out = _Outcome(
@@ -558,19 +608,22 @@ class Compensator(LiveCornerTracking):
             tier=model.fallback,
             why=[model.note] if model.fallback else [],
         )
-        out.lost_reason = too_few_tracked(cfg, tracked)
-        if not out.lost_reason and self._range is not None:
+        thin = too_few_tracked(cfg, tracked)
+        if thin and self._global is None:
+            out.lost_reason = thin
+            return out
+        if self._range is not None:
             # Not in the paper (config.max_beyond_range): lost rather than extrapolated.
             out.lost_reason = too_far_beyond(cfg, self._range.ratio(flow_n, tracked))
-        if out.lost_reason:
-            return out
+            if out.lost_reason:
+                return out
         reason = too_few_predicted(cfg, paper.valid[self._modelled])
         if reason and not cfg.fallback:
             out.lost_reason = reason
-        elif reason:
-            if model.fallback != "affine":
-                out.why.append(reason)
-            self._degrade(flow_n, tracked, out)
+        elif reason or thin:
+            # Not in the paper (config.fallback_global for a thin frame): through the tiers.
+            out.why.extend(r for r in (thin, "" if model.fallback == "affine" else reason) if r)
+            self._degrade(flow_n, tracked, out, frame8)
             out.lost_reason = "; ".join(out.why) if out.failed else ""
         return out
 
@@ -635,11 +688,18 @@ class Compensator(LiveCornerTracking):
         extra_pairs, extra_points = out.extra_rejected
         return np.concatenate([pairs, extra_pairs]), np.concatenate([points, extra_points])
 
-    def _degrade(self, flow_n: np.ndarray, tracked: np.ndarray, out: _Outcome) -> None:
+    def _degrade(
+        self,
+        flow_n: np.ndarray,
+        tracked: np.ndarray,
+        out: _Outcome,
+        frame8: np.ndarray | None = None,
+    ) -> None:
         """Fill the vascular corners the paper's model cannot predict, tier by tier.
 
         Tier 1 (when a floor selection exists) takes the floor pairs; tier 2, when the
-        corners covered are still under ``min_valid_vascular_fraction``, the affine fit.
+        corners covered are still under ``min_valid_vascular_fraction``, the affine fit;
+        tier 3 (``fallback_global``), when that fails, one global motion.
         ``out`` is updated in place; ``out.failed`` when no tier gives a roadmap.
         """
         cfg = self.config
@@ -658,12 +718,30 @@ class Compensator(LiveCornerTracking):
             if frac >= cfg.min_valid_vascular_fraction:
                 return
         affine = self._fill_from_affine(flow_n, tracked, out.flow_v, out.valid)
-        if isinstance(affine, str):
-            out.why.append(f"affine fallback failed: {affine}")
-            out.failed = True
-        else:
+        if not isinstance(affine, str):
             out.flow_v, out.valid, note = affine
             out.tier = "affine"
+            out.why.append(note)
+            return
+        out.why.append(f"affine fallback failed: {affine}")
+        if self._global is None:
+            out.failed = True
+            return
+        found = self._global.fill(
+            self.nonvascular_corners,
+            flow_n,
+            tracked,
+            self.vascular_corners,
+            out.flow_v,
+            out.valid,
+            frame8,
+        )
+        if isinstance(found, str):
+            out.why.append(f"global fallback failed: {found}")
+            out.failed = True
+        else:
+            out.flow_v, out.valid, note = found
+            out.tier = "global"
             out.why.append(note)
 
     def _fill_from_floor(self, flow_n: np.ndarray, tracked: np.ndarray, out: _Outcome) -> int:
@@ -743,6 +821,116 @@ class Compensator(LiveCornerTracking):
             f"{n_in} of {n_ok} tracked non-vascular corners (RANSAC "
             f"{self.config.fallback_ransac_px:g} px)"
         )
+        return flow_v, np.ones_like(valid), note
+
+
+class _GlobalRegistration:
+    """Tier 3 (``config.fallback_global``): one motion of the whole roadmap.
+
+    Built once on the windowed reference: the phase correlation works on the field of
+    view's inner box (eroded by ``fov_margin_px``, the outside set to the mean), mean
+    removed, under a Hann window, so the static collimator edge does not pull the peak to
+    zero shift.
+    """
+
+    def __init__(self, reference8: np.ndarray, fov_mask: np.ndarray | None, config: MRCConfig):
+        self.config = config
+        inner = np.ones(reference8.shape, bool) if fov_mask is None else fov_mask
+        r = int(config.fov_margin_px)
+        if r and fov_mask is not None:
+            disk = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
+            inner = cv2.erode(inner.astype(np.uint8), disk).astype(bool)
+        ys, xs = np.nonzero(inner)
+        self._box: tuple[slice, slice] | None = None
+        if ys.size < 64 * 64:
+            return
+        self._box = (slice(ys.min(), ys.max() + 1), slice(xs.min(), xs.max() + 1))
+        self._inside = inner[self._box]
+        h, w = self._inside.shape
+        self._hann = cv2.createHanningWindow((w, h), cv2.CV_32F)
+        self._reference = self._prepare(reference8)
+
+    def _prepare(self, frame8: np.ndarray) -> np.ndarray:
+        assert self._box is not None
+        crop = frame8[self._box].astype(np.float32)
+        inside = crop[self._inside]
+        return np.where(self._inside, crop - np.float32(inside.mean()), np.float32(0.0))
+
+    def phase_shift(self, frame8: np.ndarray) -> tuple[np.ndarray, float] | str:
+        """Translation ``(dx, dy)`` reference -> frame and the peak response, or why not."""
+        if self._box is None:
+            return "the field of view is too small for a phase correlation"
+        (dx, dy), response = cv2.phaseCorrelate(self._reference, self._prepare(frame8), self._hann)
+        least = self.config.fallback_global_min_response
+        if not np.isfinite(response) or response < least or not np.isfinite([dx, dy]).all():
+            return (
+                f"phase correlation with the reference found no peak (response "
+                f"{response:.3f} < fallback_global_min_response={least:g})"
+            )
+        return np.array([dx, dy]), float(response)
+
+    def fill(
+        self,
+        corners_n: np.ndarray,
+        flow_n: np.ndarray,
+        tracked: np.ndarray,
+        corners_v: np.ndarray,
+        flow_v: np.ndarray,
+        valid: np.ndarray,
+        frame8: np.ndarray | None,
+    ) -> tuple[np.ndarray, np.ndarray, str] | str:
+        """The vascular corners without a prediction moved by one global motion.
+
+        A RANSAC similarity (``cv2.estimateAffinePartial2D``, ``fallback_ransac_px``) of 3
+        or more tracked non-vascular corners; else the phase-correlation translation of
+        ``frame8`` (when given); else the median flow of the one or two corners tracked.
+
+        Returns
+        -------
+        (flow_v, valid, note) or str
+            As :meth:`Compensator._fill_from_affine`.
+        """
+        ok = tracked & np.isfinite(flow_n).all(axis=1)
+        n_ok = int(ok.sum())
+        pts = corners_v.astype(np.float64)
+        fill = ~valid
+        moved = None
+        if n_ok >= 3:
+            src = corners_n[ok].astype(np.float32)
+            dst = (src + flow_n[ok]).astype(np.float32)
+            sim, inliers = cv2.estimateAffinePartial2D(
+                src,
+                dst,
+                method=cv2.RANSAC,
+                ransacReprojThreshold=float(self.config.fallback_ransac_px),
+                maxIters=2000,
+                confidence=0.995,
+                refineIters=10,
+            )
+            n_in = 0 if inliers is None else int(np.count_nonzero(inliers))
+            if sim is not None and n_in >= 3 and np.isfinite(sim).all():
+                moved = pts @ sim[:, :2].T + sim[:, 2]
+                how = f"a similarity fit of {n_in} of {n_ok} tracked non-vascular corners"
+        why = f"{n_ok} tracked non-vascular corners"
+        if moved is None and frame8 is not None:
+            found = self.phase_shift(frame8)
+            if isinstance(found, str):
+                why = f"{why}; {found}"
+            else:
+                shift, response = found
+                moved = pts + shift
+                how = (
+                    f"the phase correlation of the frame with the reference "
+                    f"({shift[0]:+.1f}, {shift[1]:+.1f}) px, response {response:.2f}"
+                )
+        if moved is None and n_ok >= 1:
+            shift = np.median(flow_n[ok].astype(np.float64), axis=0)
+            moved = pts + shift
+            how = f"the median flow of {n_ok} tracked non-vascular corners"
+        if moved is None:
+            return why
+        flow_v = np.where(fill[:, None], moved - pts, flow_v)
+        note = f"{int(fill.sum())} vascular corners moved by {how}"
         return flow_v, np.ones_like(valid), note
 
 

@@ -36,8 +36,9 @@ from mrc.errors import InputError, ModelError
 __all__ = ["FALLBACK_TIERS", "MotionModel", "fit_motion_model", "pearson_matrix"]
 
 #: Fallback tiers, in order: "" (the paper's method), "floor" (pairs above the lower
-#: ``fallback_rho_floor``), "affine" (a robust affine fit of the non-vascular flows).
-FALLBACK_TIERS = ("", "floor", "affine")
+#: ``fallback_rho_floor``), "affine" (a robust affine fit of the non-vascular flows),
+#: "global" (one similarity or translation of the whole roadmap, ``fallback_global``).
+FALLBACK_TIERS = ("", "floor", "affine", "global")
 
 # Standard deviations below this (pixels) make a Pearson coefficient undefined: a corner
 # that does not move carries no correlation information.

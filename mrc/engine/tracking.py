@@ -18,6 +18,7 @@ __all__ = [
     "PointTracker",
     "ReferenceTracker",
     "TrackResult",
+    "fb_threshold_of_run",
     "lk_parameters",
     "track_contrasted",
     "track_live",
@@ -332,6 +333,80 @@ def track_contrasted(
             flows[m], tracked[m] = res.flow, res.tracked
             previous = res.points
     return flows, tracked
+
+
+def fb_threshold_of_run(
+    reference8: np.ndarray,
+    frames8: np.ndarray,
+    reference: int,
+    points: np.ndarray,
+    config: MRCConfig,
+) -> tuple[float | None, float]:
+    """The forward-backward threshold of a run, from its tracking noise.
+
+    Not in the paper (``config.fb_noise_scale``). ``points`` are tracked from the
+    reference into its neighbouring contrasted frames (``reference - 1`` and
+    ``reference + 1`` where they exist) the way :func:`track_contrasted` tracks them
+    there, with no forward-backward threshold; the median forward-backward error of the
+    tracks with LK status 1 is the run's tracking noise (the motion between neighbouring
+    frames is small, so it measures the image noise, texture and compression through
+    Lucas-Kanade). The threshold is ``fb_noise_scale`` times that noise, at most
+    ``fb_noise_max_px``, and never below ``fb_max_error``.
+
+    Parameters
+    ----------
+    reference8 : ndarray, shape (H, W), uint8
+    frames8 : ndarray, shape (k, H, W), uint8
+        The contrasted frames, windowed.
+    reference : int
+        Index of the reference in ``frames8``.
+    points : ndarray, shape (N, 2), float32
+        Reference positions ``(x, y)`` (the non-vascular corners).
+    config : MRCConfig
+
+    Returns
+    -------
+    threshold : float or None
+        The threshold to use, pixels: ``config.fb_max_error`` unchanged when
+        ``fb_noise_scale`` or ``fb_max_error`` is None, or when nothing could be measured
+        (a single contrasted frame, no track).
+    noise : float
+        The median forward-backward error measured, pixels; NaN when not measured.
+
+    Examples
+    --------
+    >>> rng = np.random.default_rng(0)
+    >>> ref = cv2.GaussianBlur(rng.integers(0, 255, (128, 128)).astype(np.uint8), (0, 0), 2)
+    >>> frames = np.stack([ref, np.roll(ref, 1, axis=1)])
+    >>> cfg = MRCConfig.robust().replace(fb_noise_scale=10.0)
+    >>> thr, noise = fb_threshold_of_run(ref, frames, 0, [[64.0, 64.0]], cfg)
+    >>> thr, bool(noise < 0.1)
+    (1.0, True)
+    """
+    base = config.fb_max_error
+    if base is None or config.fb_noise_scale is None:
+        return base, float("nan")
+    pts = _check_points32(points)
+    neighbours = [m for m in (reference - 1, reference + 1) if 0 <= m < frames8.shape[0]]
+    if not neighbours or len(pts) == 0:
+        return base, float("nan")
+    probe = ReferenceTracker(reference8, config.replace(fb_max_error=float("inf")))
+    warm = probe.warm_max_level if probe.warm_from_reference else None
+    errors = []
+    for m in neighbours:
+        frame8 = np.ascontiguousarray(frames8[m])
+        if warm is None:
+            res = probe.track(frame8, pts)
+        else:
+            res = probe.track(frame8, pts, initial=pts, max_level=warm)
+        assert res.fb_error is not None
+        errors.append(res.fb_error[res.tracked])
+    fb = np.concatenate(errors)
+    if fb.size == 0:
+        return base, float("nan")
+    noise = float(np.median(fb))
+    threshold = max(base, min(config.fb_noise_scale * noise, config.fb_noise_max_px))
+    return threshold, noise
 
 
 def _check_points32(points: np.ndarray) -> np.ndarray:
