@@ -36,6 +36,7 @@ from gradio_rerun import Rerun
 from gradio_rerun.events import SelectionChange, TimelineChange, TimeUpdate
 
 from mrc.config import DEFAULT_PRESET, PRESETS
+from mrc.methods import AUTO_METHOD
 from mrc_viewer import app_session as cb
 from mrc_viewer import app_view
 
@@ -564,7 +565,7 @@ class AppController:
             self.release_streams(request)
             handed_over = True  # from here the run's thread ends its slot in the queue
             yield from cb.run_detached(
-                s, method or "mrc", cfg,
+                s, method or AUTO_METHOD, cfg,
                 on_progress=lambda i, n: progress(i / n, desc=f"frame {i}/{n}"),
                 on_done=lambda: self.runs.finished(s.session_id),
                 confidence_threshold_mm=float(threshold_mm) if threshold_mm else None,
@@ -843,10 +844,12 @@ def _mask_tab(page: _Page) -> None:
 
 def _run_tab(page: _Page) -> None:
     with gr.Tab("4 · Run"):
-        page["method"] = gr.Dropdown(cb.available_methods(), value="mrc", label="method",
-                                     elem_id="method")
+        page["method"] = gr.Dropdown(
+            cb.method_choices(), value=AUTO_METHOD, label="method", elem_id="method",
+            info="automatic: gated (a roadmap library over the heart cycle) when the "
+                 "sequence beats with the heart, MRC otherwise; the summary says which and why")
         page["compare"] = gr.CheckboxGroup(
-            [m for m in cb.available_methods() if m != "mrc"], value=[],
+            cb.available_methods(), value=[],
             label="side by side with (same inputs, same timeline; the method above is graded)",
             elem_id="compare")
         page["preset"] = gr.Radio(

@@ -41,12 +41,14 @@ from rerun import bindings as _rr_bindings
 from scipy import ndimage
 
 from mrc import auto
+from mrc.cardiac import CardiacPhase, cardiac_phase, cycle_note
 from mrc.config import MRCConfig
 from mrc.errors import InputError, MRCError, SequenceError
 from mrc.inputs import build_config, save_mask, truth_beside
 from mrc.io import check_mask, load_mask, load_sequence
 from mrc.io.images import IMAGE_EXTENSIONS, VIDEO_EXTENSIONS
 from mrc.io.paths import display_text
+from mrc.methods import AUTO_METHOD, resolve_method
 from mrc.pipeline import METHODS, atomic_write, confidence_policy, validate_run_spec
 from mrc_viewer.app_view import ViewSettings, shown
 from mrc_viewer.recording import RunRecorder, RunSummary
@@ -84,6 +86,7 @@ __all__ = [
     "load_pacs",
     "load_uploads",
     "mask_overlay",
+    "method_choices",
     "new_session",
     "preview_recording",
     "reattach_recording",
@@ -134,6 +137,9 @@ class RunOutcome:
     method predicted. ``mask_file`` is the vessel mask the run used, saved as PNG when it
     started: the export copies this file. ``warnings`` are the engine's warnings during
     the run (shown in the summary); ``recording_id`` the Rerun recording it streamed.
+    ``method`` is the method the run used: for the automatic choice, the one it resolved to
+    (:func:`mrc.methods.resolve_method`), and ``method_note`` says which and why (``""``
+    for a method chosen by name).
     """
 
     method: str
@@ -152,6 +158,7 @@ class RunOutcome:
     recording_id: str = ""
     compared: tuple[str, ...] = ()
     results: dict[str, Any] = field(default_factory=dict)  # method -> mrc.run.RunResult
+    method_note: str = ""
 
     @property
     def methods(self) -> tuple[str, ...]:
@@ -232,6 +239,8 @@ class Session:
     display: np.ndarray | None = None
     truth: Any = None
     phase: auto.ContrastPhase | None = None
+    cardiac: CardiacPhase | None = None  # of the loaded sequence (mode auto)
+    cardiac_error: str = ""  # why it could not be estimated ("" when it was)
     contrast_frames: tuple[int, ...] = ()
     reference: int = 0
     fov_mask: np.ndarray | None = None
@@ -301,6 +310,7 @@ class Session:
         ]
         if self.phase is not None:
             lines.append(_score_line(self.phase, cf))
+        lines.extend(self.cardiac_notes(markdown=True))
         if self.mask is not None:
             lines.append(f"vessel mask: {int(self.mask.sum())} pixels ({self.mask_source}), "
                          f"{self.mask.mean():.1%} of the image")
@@ -308,6 +318,17 @@ class Session:
             if warning:
                 lines.append(f"**warning:** {warning}")
         return "  \n".join(lines)
+
+    def cardiac_notes(self, *, markdown: bool = False) -> list[str]:
+        """The cardiac phase's note and, when the contrasted frames leave part of the heart
+        cycle without a roadmap, the warning (:func:`mrc.cardiac.cycle_note`)."""
+        if self.cardiac is None:
+            return [self.cardiac_error] if self.cardiac_error else []
+        notes = [self.cardiac.note]
+        gap = cycle_note(self.cardiac, self.contrast_frames) if self.contrast_frames else ""
+        if gap:
+            notes.append(f"{'**warning:**' if markdown else 'warning:'} {gap}")
+        return notes
 
     @property
     def fps(self) -> float | None:
@@ -686,6 +707,7 @@ def _set_sequence(session: Session, seq, truth, progress: Callable | None) -> st
         fov = detect_field_of_view(frames)
         session.fov_mask = None if fov.all() else fov
     session.phase = auto.detect_contrast_phase(frames, fov_mask=session.fov_mask)
+    _estimate_heart(session)
     if seq.contrast_frames is not None:
         session.contrast_frames = tuple(int(i) for i in seq.contrast_frames)
         session.notes.append(
@@ -716,6 +738,18 @@ def _set_sequence(session: Session, seq, truth, progress: Callable | None) -> st
     else:
         suggest_mask(session)
     return session.status()
+
+
+def _estimate_heart(session: Session) -> None:
+    """The loaded sequence's cardiac phase (:func:`mrc.cardiac.cardiac_phase`, mode
+    ``auto``: the file's heartbeat, else the image estimate), for the automatic method
+    choice and the gated method; a sequence it cannot be estimated on still loads, and
+    ``cardiac_error`` says why (a run that needs the phase is then refused with it)."""
+    session.cardiac, session.cardiac_error = None, ""
+    try:
+        session.cardiac = cardiac_phase(session.seq, mode="auto", fov_mask=session.fov_mask)
+    except MRCError as exc:
+        session.cardiac_error = f"cardiac phase not estimated: {describe_error(exc)}"
 
 
 def load_input(session: Session, path: str | os.PathLike, *, progress: Callable | None = None
@@ -1220,19 +1254,53 @@ def available_methods() -> list[str]:
     return list(METHODS)
 
 
+#: The label of the automatic choice in the method drop-down.
+AUTO_LABEL = "Automatic (gated when the run beats, else MRC)"
+
+
+def method_choices() -> list[tuple[str, str]]:
+    """The method drop-down's ``(label, value)`` pairs: the automatic choice first (the
+    default, :func:`mrc.methods.resolve_method`), then every registered method."""
+    return [(AUTO_LABEL, AUTO_METHOD), *((m, m) for m in available_methods())]
+
+
+def _resolve_run_method(session: Session, method: str, compare: Sequence[str]
+                        ) -> tuple[str, tuple[str, ...], str, bool]:
+    """The method a run uses, the methods beside it, the line saying which and why (for
+    the automatic choice; ``""`` for a method chosen by name), and whether the run uses
+    the cardiac phase (the automatic choice or the gated method, as ``mrc-viewer run``)."""
+    session.require_loaded()
+    uses_heart = method == AUTO_METHOD or "gated" in (method, *compare)
+    if uses_heart and session.cardiac is None and session.cardiac_error:
+        raise InputError(f"method: {session.cardiac_error}; the automatic choice and the "
+                         "gated method need it: choose another method")
+    note = ""
+    if method == AUTO_METHOD:
+        method, why = resolve_method(AUTO_METHOD, session.cardiac)
+        note = f"method {why}"
+    compare = tuple(m for m in dict.fromkeys(compare or ()) if m != method)
+    return method, compare, note, uses_heart
+
+
 def _recording_name(seq_name: str, method: str) -> str:
     return re.sub(r"[^A-Za-z0-9._+-]+", "_", f"{seq_name}-{method}")
 
 
-def run_live(session: Session, method: str = "mrc", config: MRCConfig | None = None,
+def run_live(session: Session, method: str = AUTO_METHOD, config: MRCConfig | None = None,
              *, chunk_frames: int = 1, on_progress: Callable[[int, int], None] | None = None,
              confidence_threshold_mm: float | None = None,
              compare: Sequence[str] = ()) -> Iterator[bytes]:
     """Learn on the contrasted frames, compensate every frame, stream the recording.
 
-    ``compare``: further methods run on the same inputs in the same loop and shown side
-    by side with ``method`` (one live view each, on the shared timeline); ``method`` is
-    the one graded.
+    ``method``: a registered method, or ``"auto"`` (the default): ``gated`` when the
+    loaded sequence beats with the heart (``session.cardiac``), ``mrc`` otherwise
+    (:func:`mrc.methods.resolve_method`); the run, its recording's name and
+    ``session.run.method`` are the resolved method's, and ``session.run.method_note``
+    says which and why. ``compare``: further methods run on the same inputs in the same
+    loop and shown side by side with ``method`` (one live view each, on the shared
+    timeline); ``method`` is the one graded. The automatic choice and the gated method
+    get the cardiac phase (logged as ``/sequence/cardiac_phase``, its note among the
+    recording's notes); a method chosen by name other than ``gated`` runs without it.
 
     Yields encoded Rerun bytes (for the embedded viewer) as frames are computed; the same
     recording is written to ``<session>/<sequence>-<method>.rrd`` (``.partial.rrd`` until
@@ -1246,7 +1314,7 @@ def run_live(session: Session, method: str = "mrc", config: MRCConfig | None = N
     recording stream is released whatever happens, and a session closed during the run
     is released when it ends.
     """
-    compare = tuple(m for m in dict.fromkeys(compare or ()) if m != method)
+    method, compare, method_note, uses_heart = _resolve_run_method(session, method, compare)
     for m in (method, *compare):
         _check_run(session, m)
     confidence_policy(True, threshold_mm=confidence_threshold_mm,
@@ -1263,7 +1331,8 @@ def run_live(session: Session, method: str = "mrc", config: MRCConfig | None = N
     recorder = None
     try:
         recorder = _run_recorder(session, [method, *compare], config, live.rec, mask,
-                                 confidence_threshold_mm)
+                                 confidence_threshold_mm, uses_heart=uses_heart,
+                                 method_note=method_note)
         fps = yield from _stream_steps(recorder, live, session.n_frames, chunk_frames,
                                        on_progress)
         if data := live.finish():
@@ -1283,7 +1352,8 @@ def run_live(session: Session, method: str = "mrc", config: MRCConfig | None = N
                                  warnings=tuple(dict.fromkeys(recorder.warnings)),
                                  recording_id=live.recording_id, compared=compare,
                                  results={m: recorder.loop.result(m)
-                                          for m in (method, *compare)})
+                                          for m in (method, *compare)},
+                                 method_note=method_note)
         session.flags = set()
     except BaseException:
         live.abort()
@@ -1298,7 +1368,7 @@ def run_live(session: Session, method: str = "mrc", config: MRCConfig | None = N
             release_session(session, session.closed.removeprefix("pending: "))
 
 
-def run_detached(session: Session, method: str = "mrc", config: MRCConfig | None = None,
+def run_detached(session: Session, method: str = AUTO_METHOD, config: MRCConfig | None = None,
                  *, on_progress: Callable[[int, int], None] | None = None,
                  on_done: Callable[[], None] | None = None, **kwargs) -> Iterator[bytes]:
     """:func:`run_live` in a thread of its own, its bytes yielded here.
@@ -1356,7 +1426,7 @@ def run_detached(session: Session, method: str = "mrc", config: MRCConfig | None
 def _check_run(session: Session, method: str) -> None:
     session.require_loaded()
     if method not in available_methods():
-        raise InputError(f"method: unknown {method!r}; expected one of "
+        raise InputError(f"method: unknown {method!r}; expected {AUTO_METHOD!r} or one of "
                          f"{', '.join(available_methods())}")
     if session.mask is None or not session.mask.any():
         raise InputError("mask: the vessel mask is empty; suggest, paint or upload one")
@@ -1364,15 +1434,22 @@ def _check_run(session: Session, method: str) -> None:
 
 def _run_recorder(session: Session, methods: Sequence[str], config: MRCConfig | None,
                   rec: rr.RecordingStream, mask: np.ndarray,
-                  confidence_threshold_mm: float | None = None) -> RunRecorder:
-    """The run loop of ``methods`` on the session's inputs and ``mask``, logged to ``rec``."""
+                  confidence_threshold_mm: float | None = None, *, uses_heart: bool = False,
+                  method_note: str = "") -> RunRecorder:
+    """The run loop of ``methods`` on the session's inputs and ``mask``, logged to ``rec``
+    (with the cardiac phase and its notes when ``uses_heart``)."""
     phase = session.phase
+    heart = session.cardiac if uses_heart else None
+    notes = [*session.notes, *(session.cardiac_notes() if uses_heart else ())]
+    if method_note:
+        notes.append(method_note)
     recorder = RunRecorder(
         session.seq, reference=session.reference, contrast_frames=session.contrast_frames,
         mask=mask, fov_mask=session.fov_mask, method=list(methods), config=config,
         confidence=True, confidence_threshold_mm=confidence_threshold_mm,
         recording=rec, truth=session.truth,
-        notes=[*session.notes, f"vessel mask: {session.mask_source}"],
+        notes=[*notes, f"vessel mask: {session.mask_source}"],
+        cardiac_phase=heart.phase if heart is not None and heart.has_heartbeat else None,
         contrast_score=None if phase is None else phase.energy,
         contrast_threshold=None if phase is None else phase.threshold,
         display=session.display,
@@ -1413,6 +1490,8 @@ def run_summary(session: Session) -> str:
         f"{s.median_ms:.1f} ms/frame (median, live frames), {run.fps:.1f} frames/s in the app "
         f"(acquisition {session.fps or float('nan'):.1f} frames/s), {s.lost_text()}",
     ]
+    if run.method_note:
+        lines.append(display_text(run.method_note))
     acc = run.accuracy
     if acc is not None:
         lines.append(f"MD {acc.md_mean:.3f} {acc.unit} (median {acc.md_median:.3f}), "
@@ -1450,20 +1529,25 @@ def _ranges(frames: Sequence[int]) -> str:
 
 def confidence_line(run: RunOutcome) -> str:
     """How many frames are low-confidence (every frame, split live / contrasted and
-    fallback / expected error, :func:`mrc.summary.frame_counts`), and the threshold (or
-    that the expected error was off)."""
+    fallback / expected error, :func:`mrc.summary.frame_counts`: MRC's fallbacks and the
+    gated method's tiers ``shift``/``phase``/``image`` are fallback), the threshold (or
+    that the expected error was off), and the fallback frames by tier when there are any."""
     s = run.confidence
     c = s.counts
     if s.threshold is None:
         over = "no expected error (this method has none, or it was off)"
     else:
-        over = (f"expected error > {s.threshold:g} {s.confidence_unit}, median "
-                f"{s.expected_error_median:.2f} {s.confidence_unit}")
+        median = (f"median {s.expected_error_median:.2f} {s.confidence_unit}"
+                  if np.isfinite(s.expected_error_median)
+                  else "none defined on the live frames")
+        over = f"expected error > {s.threshold:g} {s.confidence_unit}, {median}"
     phases = ("" if c is None else f"{c.n_low_confidence_live} live, "
               f"{c.n_low_confidence_contrast} contrasted; ")
     n = "" if c is None else f" of {c.n_frames} frames"
+    tiers = "" if c is None or not c.tiers else (
+        "; by tier: " + ", ".join(f"{k} {t}" for t, k in c.tiers))
     return (f"low confidence: **{s.n_low_confidence}{n}** "
-            f"({phases}{s.n_fallback} fallback, {s.n_expected_error} {over})")
+            f"({phases}{s.n_fallback} fallback, {s.n_expected_error} {over}){tiers}")
 
 
 def frame_verdict(session: Session, frame: int) -> str:

@@ -13,6 +13,7 @@ import rerun as rr
 
 from mrc.errors import InputError, MRCError, SequenceError
 from mrc.io import load_mask
+from mrc.summary import frame_counts
 from mrc_viewer import app_session as cb
 from mrc_viewer.review import main as review_main
 from mrc_viewer.review import merge_reviews
@@ -39,12 +40,24 @@ def demo(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def ran(tmp_path_factory, phantom_dir):
-    """A session that loaded the phantom folder and ran MRC."""
+    """A session that loaded the phantom folder (breathing only) and ran the default
+    method: the automatic choice, which is MRC on this phantom."""
     root = tmp_path_factory.mktemp("apprun")
     s = cb.new_session(root)
     cb.load_input(s, phantom_dir)
-    chunks = list(cb.run_live(s, "mrc", cb.build_config()))
+    chunks = list(cb.run_live(s, config=cb.build_config()))
     return s, chunks
+
+
+@pytest.fixture(scope="module")
+def beating_dir(tmp_path_factory):
+    """A phantom beating at 72 bpm on top of its breathing (seed 1, 30 frames), as a folder
+    whose meta.json holds its R waves."""
+    from mrc.phantom import make_phantom, write_phantom
+
+    out = tmp_path_factory.mktemp("beating") / "beat"
+    write_phantom(make_phantom(seed=1, heart_rate_bpm=72, n_frames=30), out)
+    return out
 
 
 def test_load_demo_suggests_reference_contrast_and_mask(demo):
@@ -277,6 +290,84 @@ def test_run_produces_recording_and_predictions(ran):
     assert rows["/methods/mrc/roadmap"] == rows["/methods/mrc/accuracy/r"] == s.n_frames
 
 
+def test_default_method_on_a_breathing_run_is_mrc_without_a_cardiac_phase(ran):
+    s, _ = ran
+    assert s.cardiac is not None and not s.cardiac.has_heartbeat
+    assert "no heartbeat" in s.status()
+    assert s.run.method == "mrc" and s.run.recording.name.endswith("-mrc.rrd")
+    assert s.run.method_note.startswith("method auto: mrc (no heartbeat")
+    assert s.run.method_note in cb.run_summary(s).split("  \n")
+    assert "/sequence/cardiac_phase" not in _rows_per_entity(s.run.recording)
+
+
+def test_default_method_on_a_beating_run_is_gated_with_the_cardiac_phase(
+        tmp_path, beating_dir, monkeypatch):
+    from mrc.engine.gated import GatedCompensator
+
+    phases: list = []  # the phase each of the gated method's predictions was given
+    predict = GatedCompensator.predict
+
+    def spy(self, frame, *args, **kwargs):
+        phases.append(kwargs.get("phase"))
+        return predict(self, frame, *args, **kwargs)
+
+    monkeypatch.setattr(GatedCompensator, "predict", spy)
+    s = cb.new_session(tmp_path)
+    status = cb.load_input(s, beating_dir)
+    assert "cardiac phase from the phantom's meta.json" in status
+    assert s.cardiac.has_heartbeat
+    list(cb.run_live(s, config=cb.build_config()))
+    run = s.run
+    assert run.method == "gated" and run.recording.name.endswith("-gated.rrd")
+    assert run.method_note.startswith("method auto: gated (the run beats with the heart")
+    assert run.method_note in cb.run_summary(s).split("  \n")
+    rows = _rows_per_entity(run.recording)
+    assert rows["/sequence/cardiac_phase"] == s.n_frames
+    assert rows["/methods/gated/roadmap"] == s.n_frames
+    np.testing.assert_allclose(np.array(phases, float), s.cardiac.phase)  # every frame
+    # The same sequence with MRC chosen by name: no cardiac phase, no method line.
+    phases.clear()
+    list(cb.run_live(s, "mrc", cb.build_config()))
+    assert s.run.method == "mrc" and s.run.method_note == ""
+    assert "method " not in cb.run_summary(s)
+    assert "/sequence/cardiac_phase" not in _rows_per_entity(s.run.recording)
+    assert not phases
+
+
+def test_gated_tiers_count_as_low_confidence_in_the_summary(ran):
+    s, _ = ran
+    res = s.run.results["mrc"]
+    tiers = np.array(["shift", "phase", "image", *[""] * (len(res.lost) - 3)])
+    low = res.low_confidence.copy()
+    low[:3] = True
+    res = dataclasses.replace(res, fallback=tiers, low_confidence=low)
+    summary = dataclasses.replace(s.run.summary.methods[0], counts=frame_counts(res))
+    text = cb.confidence_line(dataclasses.replace(
+        s.run, summary=dataclasses.replace(s.run.summary, methods=[summary])))
+    assert "by tier: 1 image, 1 phase, 1 shift" in text
+
+
+def test_method_choices_offer_automatic_first():
+    choices = cb.method_choices()
+    assert choices[0] == (cb.AUTO_LABEL, "auto") and "gated" in cb.AUTO_LABEL
+    assert [v for _, v in choices[1:]] == cb.available_methods()
+    assert "gated" in cb.available_methods()
+
+
+def test_a_run_needing_the_cardiac_phase_is_refused_when_it_failed(tmp_path, phantom_dir,
+                                                                   monkeypatch):
+    def fail(*args, **kwargs):
+        raise InputError("frame_time_ms: expected a positive interval")
+
+    monkeypatch.setattr(cb, "cardiac_phase", fail)
+    s = cb.new_session(tmp_path)
+    status = cb.load_input(s, phantom_dir)  # the sequence still loads
+    assert "cardiac phase not estimated: frame_time_ms" in status and s.cardiac is None
+    for method, compare in (("auto", ()), ("gated", ()), ("mrc", ("gated",))):
+        with pytest.raises(InputError, match="need it: choose another method"):
+            next(cb.run_live(s, method, compare=compare))
+
+
 def test_run_needs_a_mask_and_a_known_method(tmp_path, phantom_dir):
     s = cb.new_session(tmp_path)
     with pytest.raises(InputError, match="no sequence loaded"):
@@ -410,12 +501,15 @@ def test_build_app_and_cli_arguments(tmp_path):
             "async def build():\n"
             "    return build_app(sys.argv[1], initial_input='demo', max_runs=3)\n"
             "b = asyncio.run(build())\n"
-            "print('root', b.mrc_root)\n")
+            "print('root', b.mrc_root)\n"
+            "m = next(c for c in b.blocks.values() if getattr(c, 'elem_id', '') == 'method')\n"
+            "print('method', m.value, m.choices[0][1])\n")
     out = subprocess.run([sys.executable, "-W", "error", "-c", code, str(tmp_path)],
                          capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr[-2000:]
     assert "Warning" not in out.stderr and "Exception ignored" not in out.stderr, out.stderr
     assert f"root {tmp_path.resolve()}" in out.stdout
+    assert "method auto auto" in out.stdout  # the automatic choice, first and the default
     assert (tmp_path / "mrc-sessions" / ".gradio").is_dir()
     args = app.build_parser().parse_args([])
     assert (args.host, args.port, args.no_browser) == ("127.0.0.1", 7860, False)
