@@ -120,7 +120,7 @@ def affine_seq():
 
 def test_registry_has_every_baseline():
     assert set(BASELINES) == {"static", "wssd", "crd", "gpr", "dense"}
-    assert set(METHODS) == {"mrc", *BASELINES}
+    assert set(METHODS) == {"mrc", "gated", *BASELINES}
     assert METHODS["mrc"] is Compensator
     for name, cls in BASELINES.items():
         assert cls.method_name == name

@@ -233,10 +233,15 @@ def test_live_warm_start_keeps_the_previous_tracks_and_starts_cold_after_a_loss(
         assert calls[0] is False
 
 
-def test_lost_tracking_is_reported_not_drawn(small_phantom):
+@pytest.mark.parametrize("preset", ["paper", "robust-without-global"])
+def test_lost_tracking_is_reported_not_drawn(small_phantom, preset):
+    """Without the global tier (the paper; MRCConfig.fallback_global off) too few tracked
+    corners is a lost frame: reported, never drawn. With it, see tests/test_fallback.py."""
     ph = small_phantom
     cf = list(ph.contrast_frames)
-    comp = Compensator.fit(ph.frames[cf], cf.index(ph.reference), ph.reference_mask)
+    config = (MRCConfig.paper() if preset == "paper"
+              else MRCConfig.robust().replace(fallback_global=False))
+    comp = Compensator.fit(ph.frames[cf], cf.index(ph.reference), ph.reference_mask, config)
     nn = len(comp.nonvascular_corners)
     tracked = np.zeros(nn, bool)
     tracked[: nn // 10] = True
