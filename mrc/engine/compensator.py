@@ -516,6 +516,7 @@ class Compensator(LiveCornerTracking):
         track_ms: float = 0.0,
         t_start: float | None = None,
         frame8: np.ndarray | None = None,
+        map_mask: bool = True,
     ) -> Prediction:
         """Predict the roadmap from given non-vascular flows (no image tracking).
 
@@ -533,6 +534,9 @@ class Compensator(LiveCornerTracking):
         frame8 : ndarray, shape (H, W), uint8, keyword-only, optional
             The windowed live frame (:meth:`predict` passes it): the global tier's phase
             correlation needs it; without it that tier uses the tracked corners only.
+        map_mask : bool, keyword-only
+            Map the reference mask (default). False leaves ``mask`` empty and skips the
+            mapping, for a caller that needs the vascular flows only (the gated method).
 
         Returns
         -------
@@ -574,7 +578,7 @@ class Compensator(LiveCornerTracking):
         lost = bool(out.lost_reason)
         mask = (
             np.zeros_like(self.reference_mask)
-            if lost
+            if lost or not map_mask
             else self._mapper(self.vascular_corners, out.flow_v)
         )
         t_end = time.perf_counter()

@@ -340,7 +340,9 @@ class GatedCompensator:
         nflows = np.where(tr.nonvascular_tracked[..., None], tr.nonvascular_flows, np.nan)
         mrc_flows = np.full((k, len(comp.vascular_corners), 2), np.nan)
         for j in range(k):
-            pred = comp.predict_from_flow(tr.nonvascular_flows[j], tr.nonvascular_tracked[j])
+            pred = comp.predict_from_flow(
+                tr.nonvascular_flows[j], tr.nonvascular_tracked[j], map_mask=False
+            )
             if not pred.lost:
                 mrc_flows[j] = pred.vascular_flow
         vflows = _smooth_tracks(
@@ -468,11 +470,12 @@ class GatedCompensator:
         delta = np.broadcast_to(shift, (nv, 2)).astype(np.float64)
         if self.gating.correction == "shift":
             return delta.copy(), "", ""
-        live = self.mrc.predict_from_flow(flow, tracked)
-        if live.lost:
+        live = self.mrc.predict_from_flow(flow, tracked, map_mask=False)
+        if live.lost or live.fallback:
+            why = live.lost_reason if live.lost else f"{live.fallback} tier"
             return delta.copy(), "shift", (
-                f"library roadmap moved by the median shift of the non-vascular corners: MRC "
-                f"lost the frame ({live.lost_reason})"
+                f"library roadmap moved by the median shift of the non-vascular corners: MRC's "
+                f"model gives no prediction of its own ({why})"
             )
         d = live.vascular_flow.astype(np.float64) - self.library.mrc_flows[j]
         ok = np.isfinite(d).all(axis=1)
