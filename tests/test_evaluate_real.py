@@ -60,7 +60,7 @@ def test_default_split_takes_the_first_part_of_the_phase():
 
 
 def test_method_labels():
-    assert parse_method_labels("all") == ("mrc", "static", "wssd", "crd", "gpr", "dense")
+    assert parse_method_labels("all") == ("mrc", "gated", "static", "wssd", "crd", "gpr", "dense")
     assert parse_method_labels("mrc,mrc-robust,mrc") == ("mrc", "mrc-robust")
     with pytest.raises(InputError, match=r"^methods: unknown method 'nope'"):
         parse_method_labels("mrc,nope")

@@ -70,7 +70,7 @@ TRAIN_SHARE = 0.4
 # The paper's premise: motion over a breathing cycle (3-6 s at rest).
 _BREATH_S = 3.0
 # Order of the registered methods under ``methods="all"``.
-_ALL_ORDER = ("mrc", "static", "wssd", "crd", "gpr", "dense")
+_ALL_ORDER = ("mrc", "gated", "static", "wssd", "crd", "gpr", "dense")
 
 
 @dataclass(frozen=True)
@@ -543,14 +543,20 @@ def _run_methods(
     **run: Any,
 ) -> tuple[MethodResult, ...]:
     """:func:`_run_method` for each label in turn (``run``: its keyword arguments), the
-    engine's warnings silenced unless ``progress``; logs one line per method."""
+    engine's warnings silenced unless ``progress``; logs one line per method, and counts
+    the methods on stderr (:func:`mrc._progress.progress`: a bar on a terminal, plain
+    lines elsewhere)."""
+    from mrc._progress import progress as show_progress
+
     results = []
-    with engine_log_quiet(not progress):
+    with engine_log_quiet(not progress), \
+            show_progress(len(labels), "mrc evaluate-real", unit="method") as bar:
         for label in labels:
             t0 = time.perf_counter()
             res = _run_method(label, frames, **run)
             results.append(res)
             log.info("%s: %s %s (%.1f s)", name, label, res.status, time.perf_counter() - t0)
+            bar.advance()
     return tuple(results)
 
 
