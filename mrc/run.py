@@ -147,9 +147,11 @@ class RunResult:
         Frames whose roadmap came through a fallback tier (``Prediction.low_confidence``);
         all False when omitted (older run files, methods without a fallback).
     fallback : ndarray, shape (T,), str
-        Fallback tier of each frame, one of :data:`mrc.engine.model.FALLBACK_TIERS`: ``""`` the
-        paper's method (or a lost frame), ``"floor"`` tier 1, ``"affine"`` tier 2; all
-        ``""`` when omitted.
+        Fallback tier of each frame, one of :data:`FRAME_TIERS`: ``""`` the method's own
+        prediction (or a lost frame); MRC's ``"floor"``, ``"affine"`` and ``"global"``
+        (:data:`mrc.engine.model.FALLBACK_TIERS`); the gated method's ``"shift"``,
+        ``"phase"`` and ``"image"`` (:data:`mrc.engine.gated.GATED_TIERS`); all ``""``
+        when omitted.
     model_fallback : str
         ``""`` when the method learnt the paper's model; ``"floor"`` or ``"affine"`` when
         learning fell back (then every frame is low-confidence).
