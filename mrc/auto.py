@@ -43,6 +43,7 @@ __all__ = [
     "contrast_score",
     "default_min_size",
     "detect_contrast_phase",
+    "fuse_filled_phase",
     "mask_area_note",
     "pick_reference",
     "respiratory_shift",
@@ -81,6 +82,8 @@ _DARKNESS_SIGMA_512 = 8.0
 _MIN_DARKNESS = 0.0
 # Share of a mask component that must be tubular (vesselness above the growing cut).
 _MIN_TUBE_SHARE = 0.1
+# Smoothing of the coarse flow that carries a frame's vessels to the reference (px at 512).
+_FUSE_FLOW_SIGMA_512 = 16.0
 # The usual area of a vessel mask, as a share of the field of view.
 MASK_AREA_RANGE = (0.01, 0.15)
 
@@ -503,6 +506,23 @@ def _darkness(log_img: np.ndarray) -> np.ndarray:
     return (diff / noise).astype(np.float32)
 
 
+def _coarse_flow(ref_log: np.ndarray, other_log: np.ndarray, inner: np.ndarray) -> np.ndarray:
+    """DIS optical flow (H, W, 2) from one log image to another, both heavily blurred.
+
+    Blurred images: the flow follows breathing and the heart, not the vessels. The flow
+    at a reference pixel ``p`` is where ``p`` lies in the other image, minus ``p``.
+    """
+    lo, hi = np.percentile(ref_log[inner], (0.5, 99.5))
+
+    def to8(x: np.ndarray) -> np.ndarray:
+        b = cv2.GaussianBlur(x, (0, 0), 4.0)
+        return np.clip((b - lo) / max(hi - lo, 1e-6) * 255, 0, 255).astype(np.uint8)
+
+    return cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM).calc(
+        to8(ref_log), to8(other_log), None
+    )
+
+
 def _subtraction_z(
     frames: np.ndarray, ref: np.ndarray, others: list[int], inner: np.ndarray
 ) -> tuple[np.ndarray, int]:
@@ -516,15 +536,7 @@ def _subtraction_z(
     cost = [float(np.mean(np.abs(blur(_log_image(frames[i]), 3.0) - ref_b)[inner])) for i in others]
     match = others[int(np.argmin(cost))]
     matched = _log_image(frames[match])
-    lo, hi = np.percentile(ref[inner], (0.5, 99.5))
-
-    def to8(x: np.ndarray) -> np.ndarray:
-        return np.clip((blur(x, 4.0) - lo) / max(hi - lo, 1e-6) * 255, 0, 255).astype(np.uint8)
-
-    # Blurred images: the flow follows breathing and the heart, not the vessels.
-    flow = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM).calc(
-        to8(ref), to8(matched), None
-    )
+    flow = _coarse_flow(ref, matched, inner)
     yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
     warped = cv2.remap(
         matched,
@@ -689,6 +701,123 @@ def segment_vessels(
             "threshold or min_size"
         )
     return mask
+
+
+@dataclass(frozen=True)
+class FusedMask:
+    """The reference's vessel mask with the vessels seen over the filled phase.
+
+    Attributes
+    ----------
+    mask : ndarray, shape (H, W), bool
+        The reference mask and the branches added to it.
+    added : ndarray, shape (H, W), bool
+        What was added (branches that fill after, or fade before, the reference).
+    frames : tuple of int
+        The contrasted frames whose vessels were carried to the reference.
+    note : str
+        One sentence for the user.
+    """
+
+    mask: np.ndarray
+    added: np.ndarray
+    frames: tuple[int, ...]
+    note: str
+
+
+def fuse_filled_phase(
+    frames: np.ndarray,
+    reference: int,
+    contrast_frames: tuple[int, ...] | list[int],
+    mask: np.ndarray,
+    *,
+    fov_mask: np.ndarray | None = None,
+    n_frames: int = 8,
+    min_votes: int = 2,
+) -> FusedMask:
+    """The whole tree: the reference mask with the vessels seen over the filled phase.
+
+    A branch that fills after the reference frame (or whose contrast has left it) is not in
+    the reference's segmentation. ``n_frames`` contrasted frames, evenly spread over the
+    contrast phase, are segmented as the reference is (:func:`vessel_response`,
+    :func:`segment_vessels`) and carried back to the reference by the coarse optical flow
+    between the two (heavily blurred log images: the heart's and the breathing's motion, not
+    the vessels'). A pixel seen in at least ``min_votes`` of them, outside the reference
+    mask, joins it when its component touches the reference's tree (grown from it, not a
+    stray response elsewhere).
+
+    Parameters
+    ----------
+    frames : ndarray, shape (T, H, W)
+    reference : int
+    contrast_frames : sequence of int
+    mask : ndarray, shape (H, W), bool
+        The reference's vessel mask.
+    fov_mask : ndarray, shape (H, W), bool, optional
+    n_frames : int
+        How many other contrasted frames are segmented (at most).
+    min_votes : int
+        In how many of them a pixel must be a vessel.
+
+    Returns
+    -------
+    FusedMask
+
+    Convention: the flow at a reference pixel ``p`` is ``(dx, dy)``: ``p`` lies at ``p +
+    flow`` in the other frame.
+    """
+    frames = np.asarray(frames)
+    check_shape(frames, "frames", (None, None, None), layout="(T, H, W)")
+    t, h, w = frames.shape
+    mask = check_image(mask, "mask", (h, w)).astype(bool)
+    if int(n_frames) < 1 or int(min_votes) < 1:
+        raise InputError(
+            f"fuse_filled_phase: n_frames and min_votes must be >= 1, got {n_frames} and "
+            f"{min_votes}"
+        )
+    contrast = tuple(sorted({int(i) for i in contrast_frames}))
+    pool = [i for i in contrast if i != int(reference) and 0 <= i < t]
+    if len(pool) > n_frames:
+        pool = [pool[round(k)] for k in np.linspace(0, len(pool) - 1, int(n_frames))]
+    inner = _inner_fov(fov_mask, (h, w), margin=4)
+    if not inner.any():
+        inner = np.ones((h, w), bool)
+    ref_log = _log_image(frames[reference])
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+    votes = np.zeros((h, w), np.int32)
+    used = []
+    min_size = default_min_size((h, w))
+    for i in pool:
+        try:
+            seg = segment_vessels(
+                vessel_response(frames, i, contrast, fov_mask=fov_mask), min_size=min_size
+            )
+        except InputError:
+            continue
+        # Smoothed further: a vessel that fills between the two frames must not pull the
+        # flow around itself (the motion to undo is the heart's and the breathing's).
+        flow = cv2.GaussianBlur(_coarse_flow(ref_log, _log_image(frames[i]), inner), (0, 0),
+                                _FUSE_FLOW_SIGMA_512 * max(h, w) / 512)
+        back = cv2.remap(seg.astype(np.uint8), xx + flow[..., 0], yy + flow[..., 1],
+                         cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+        votes += back.astype(bool)
+        used.append(i)
+    seen = (votes >= int(min_votes)) & ~mask
+    if fov_mask is not None:
+        seen &= fov_mask
+    near = cv2.dilate(mask.astype(np.uint8), _disk(2)).astype(bool)
+    labels, _n = ndi.label(seen | (near & (votes >= int(min_votes))))
+    touching = np.unique(labels[near & (labels > 0)])
+    added = np.isin(labels, touching[touching > 0]) & seen
+    if added.any():
+        added = remove_small_objects(added, max_size=max(1, min_size // 4))
+    fused = mask | added
+    note = (
+        f"vessel mask fused over {len(used)} filled frames: {int(added.sum())} pixels of "
+        f"branches seen in at least {min_votes} of them added to the reference's "
+        f"{int(mask.sum())}"
+    )
+    return FusedMask(fused, added, tuple(used), note)
 
 
 def mask_area_note(mask: np.ndarray, fov_mask: np.ndarray | None = None) -> str | None:

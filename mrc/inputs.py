@@ -126,6 +126,7 @@ def resolve_run_inputs(
     mask: str | Path | np.ndarray | None = None,
     fov: str | Path | np.ndarray | None = None,
     cardiac: str = "off",
+    mask_fusion: int | None = None,
 ) -> RunInputs:
     """Reference, contrasted frames, mask and field of view: given, from the sequence, or auto.
 
@@ -148,6 +149,10 @@ def resolve_run_inputs(
         The cardiac phase of every frame (:func:`mrc.cardiac.cardiac_phase` ``mode``),
         noted, with a warning when the contrasted frames do not cover a heart cycle;
         ``"off"`` (default) leaves ``RunInputs.cardiac`` None.
+    mask_fusion : int, optional
+        For an automatic mask only: also segment this many other contrasted frames and add
+        the branches seen in at least two of them, carried to the reference
+        (:func:`mrc.auto.fuse_filled_phase`); None (default) segments the reference alone.
 
     Returns
     -------
@@ -203,6 +208,12 @@ def resolve_run_inputs(
             f"vessel mask segmented automatically from the {response.kind} image{matched} "
             f"({int(mask.sum())} pixels, {mask.mean():.1%} of the image)"
         )
+        if mask_fusion is not None:
+            fused = auto.fuse_filled_phase(
+                seq.frames, reference, contrast, mask, fov_mask=fov_mask, n_frames=mask_fusion
+            )
+            mask = fused.mask
+            notes.append(fused.note)
         warning = auto.mask_area_note(mask, fov_mask)
         if warning:
             notes.append(f"warning: {warning}")

@@ -1,7 +1,9 @@
 """Automatic contrast phase, reference and vessel mask against the phantom's truth."""
 
+import cv2
 import numpy as np
 import pytest
+from conftest import textured_image
 from scipy import ndimage as ndi
 
 from mrc import auto
@@ -178,3 +180,42 @@ def test_mask_area_note():
 def test_shape_errors_name_the_parameter(call, match):
     with pytest.raises(InputError, match=match):
         call()
+
+
+# --- the whole tree: vessels seen over the filled phase ---------------------------------------
+
+
+@pytest.fixture(scope="module")
+def late_branch():
+    """12 frames (384x384): 0-3 without contrast, a trunk from frame 4, a branch off it from frame 8
+    only, and a stray tube in frame 6 only (static anatomy, light noise)."""
+    rng = np.random.default_rng(0)
+    bg = cv2.GaussianBlur(textured_image(256, seed=3, sigma=8.0), (0, 0), 2).astype(np.float32)
+    frames = []
+    for t in range(12):
+        f = bg.copy()
+        dark = float(f.mean() - 60)
+        if t >= 4:
+            cv2.line(f, (40, 128), (220, 128), dark, 5)
+        if t >= 8:
+            cv2.line(f, (130, 128), (130, 230), dark, 4)
+        if t == 6:
+            cv2.line(f, (30, 30), (90, 40), dark, 4)
+        f += rng.normal(0, 2, f.shape)
+        frames.append(np.clip(f, 0, 255).astype(np.uint8))
+    branch = np.zeros(bg.shape, np.uint8)
+    cv2.line(branch, (130, 140), (130, 225), 1, 3)
+    return np.stack(frames), tuple(range(4, 12)), branch.astype(bool)
+
+
+def test_fused_mask_holds_the_branch_that_fills_late(late_branch):
+    frames, contrast, branch = late_branch
+    ref = auto.segment_vessels(auto.vessel_response(frames, 5, contrast), min_size=16)
+    fused = auto.fuse_filled_phase(frames, 5, contrast, ref, n_frames=8, min_votes=2)
+    assert fused.mask[ref].all()  # nothing of the reference is lost
+    assert ref[branch].mean() < 0.2  # the reference does not see the branch ...
+    assert fused.mask[branch].mean() > 0.45  # ... the fused mask holds most of it
+    assert not fused.mask[25:45, 30:90].any()  # a tube seen in one frame only is not added
+    assert len(fused.frames) == 7 and "added to the reference's" in fused.note
+    with pytest.raises(InputError, match="n_frames and min_votes"):
+        auto.fuse_filled_phase(frames, 5, contrast, ref, n_frames=0)

@@ -116,6 +116,11 @@ def add_run_args(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--fov", default=None, help="field-of-view mask PNG, 'auto' or 'none'")
     p.add_argument(
+        "--mask-fuse", type=int, default=None, metavar="N",
+        help="with an automatic mask: add the branches seen in at least 2 of N other "
+        "contrasted frames, carried to the reference (the whole tree; default: off)",
+    )
+    p.add_argument(
         "--pixel-mm", type=float, default=None, help="pixel spacing when the file has none"
     )
     _add_method_args(p)
@@ -185,6 +190,7 @@ def inputs_from_args(seq, args: argparse.Namespace) -> RunInputs:
         mask=args.mask,
         fov=args.fov,
         cardiac=cardiac_mode(args),
+        mask_fusion=getattr(args, "mask_fuse", None),
     )
 
 
