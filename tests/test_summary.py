@@ -1,9 +1,10 @@
 """One count of every frame's roadmap state (mrc/summary.py), the same on every surface.
 
-The shared 12-frame XA run with the default preset has every frame contrasted and loses
-tracking on some of them: those frames are counted by the command line, ``OUT.npz``, the
-recording's summary, the app's summary, the batch table and the DICOM, PNG and MP4
-exports alike.
+The shared 12-frame XA run, one of its frames blanked and run without the
+fallback tiers (``--no-fallback``), has every frame contrasted and loses tracking on some
+of them: those frames are counted by the command
+line, ``OUT.npz``, the recording's summary, the app's summary, the batch table and the
+DICOM, PNG and MP4 exports alike.
 """
 
 from __future__ import annotations
@@ -65,12 +66,28 @@ def xa_run(tmp_path_factory) -> tuple[Path, Path, str]:
     """``mrc compensate`` of the shared XA file: (source, OUT.npz, what it printed)."""
     import contextlib
     import io
+    import warnings
 
-    src = require_shared_data(*XA)
-    out = tmp_path_factory.mktemp("xa") / "out.npz"
+    import pydicom
+    from pydicom.uid import ExplicitVRLittleEndian
+
+    folder = tmp_path_factory.mktemp("xa")
+    ds = pydicom.dcmread(require_shared_data(*XA))
+    frames = ds.pixel_array.copy()
+    # One blank frame (the detector's output lost): nothing can be tracked in it, and the
+    # contrast phase is still every frame.
+    frames[10] = 128
+    ds.PixelData = frames.tobytes()
+    ds.file_meta.TransferSyntaxUID = ExplicitVRLittleEndian
+    src = folder / "xa-noisy.dcm"
+    with warnings.catch_warnings():  # the 1994 file's own UIDs are not conformant
+        warnings.simplefilter("ignore", UserWarning)
+        ds.save_as(src, enforce_file_format=True)
+    out = folder / "out.npz"
     buf = io.StringIO()
     with contextlib.redirect_stdout(buf):
-        assert mrc_main(["compensate", str(src), "--method", "mrc", "--out", str(out)]) == 0
+        assert mrc_main(["compensate", str(src), "--method", "mrc", "--no-fallback",
+                         "--out", str(out)]) == 0
     return src, out, buf.getvalue()
 
 
@@ -123,7 +140,8 @@ def test_recording_summary(xa_run, tmp_path: Path, capsys) -> None:
     src, out, _ = xa_run
     run, n, n_live, n_contrast = _expected(out)
     rrd = tmp_path / "xa.rrd"
-    assert viewer_main(["run", str(src), "--method", "mrc", "--save", str(rrd)]) == 0
+    assert viewer_main(["run", str(src), "--method", "mrc", "--no-fallback",
+                                "--save", str(rrd)]) == 0
     printed = capsys.readouterr().out
     t = len(run.lost)
     assert f"| {n} of {t} ({n_live} / {n_contrast}) |" in _summary_text(rrd)
@@ -137,7 +155,7 @@ def test_app_summary(xa_run, tmp_path: Path) -> None:
     run, n, n_live, n_contrast = _expected(out)
     s = cb.new_session(tmp_path / "app")
     cb.load_input(s, src)
-    list(cb.run_live(s, "mrc", cb.build_config("robust")))
+    list(cb.run_live(s, "mrc", cb.build_config("robust", fallback=False)))
     t = len(run.lost)
     assert np.array_equal(s.run.lost, run.lost)
     text = cb.run_summary(s)
@@ -154,8 +172,8 @@ def test_batch_table(xa_run, tmp_path: Path) -> None:
 
     src, out, _ = xa_run
     _, n, n_live, n_contrast = _expected(out)
-    (task,) = make_tasks(discover_runs([src]), ["mrc"], MRCConfig.robust(), tmp_path,
-                         preset="robust")
+    (task,) = make_tasks(discover_runs([src]), ["mrc"],
+                         MRCConfig.robust().replace(fallback=False), tmp_path, preset="custom")
     row = run_task(task)
     assert row["status"] == "ok", row["error"]
     write_table([row], tmp_path)
