@@ -181,11 +181,6 @@ def _cmd_run(args: argparse.Namespace) -> int:
     config = config_from_args(args)
     methods = parse_methods(args.method or [AUTO_METHOD])
     args.method = methods
-    out = None
-    if not streaming:
-        out = Path(args.save) if args.save else default_recording_path(seq.name, methods)
-        if not args.save:
-            check_recording_path(out, inputs=reads, name="the recording", create_parents=True)
     inputs = inputs_from_args(seq, args)
     for note in inputs.notes:
         print(f"{seq.name}: {note}")
@@ -193,6 +188,11 @@ def _cmd_run(args: argparse.Namespace) -> int:
         method, why = resolve_method(AUTO_METHOD, inputs.cardiac)
         print(f"{seq.name}: method {why}")
         methods = list(dict.fromkeys(method if m == AUTO_METHOD else m for m in methods))
+    out = None
+    if not streaming:  # named after the methods that run (before any fitting)
+        out = Path(args.save) if args.save else default_recording_path(seq.name, methods)
+        if not args.save:
+            check_recording_path(out, inputs=reads, name="the recording", create_parents=True)
     truth = truth_beside(args.input)
     policy = confidence_from_args(args, seq.pixel_spacing_mm)
     run_kwargs = dict(
