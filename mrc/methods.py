@@ -23,7 +23,7 @@ from mrc.engine.compensator import Compensator, IntensityWindow, Prediction
 from mrc.engine.gated import GatedCompensator
 from mrc.errors import UnsupportedMethodError
 
-__all__ = ["AUTO_METHOD", "METHODS", "Method", "get_method", "resolve_method"]
+__all__ = ["AUTO_METHOD", "FILE_HEARTBEATS", "METHODS", "Method", "get_method", "resolve_method"]
 
 
 @runtime_checkable
@@ -87,14 +87,20 @@ METHODS: dict[str, type[Method]] = {
 
 #: The method name that picks one per run (:func:`resolve_method`): the default of the CLIs.
 AUTO_METHOD = "auto"
+#: Heartbeat sources (:attr:`mrc.cardiac.CardiacPhase.source`) that ``auto`` gates on: the
+#: file's R waves or ECG, or a beating phantom's. The image estimate alone does not.
+FILE_HEARTBEATS = ("dicom-r-wave", "dicom-ecg", "phantom")
 
 
 def resolve_method(name: str, heart: Any = None) -> tuple[str, str]:
     """The method a run uses, and why, for a name that may be ``"auto"``.
 
-    ``"auto"`` picks the cardiac-gated method (``"gated"``) when the run has a heartbeat
-    (``heart``, a :class:`mrc.cardiac.CardiacPhase`, says so) and MRC otherwise; any
-    other name is checked and used as it is.
+    ``"auto"`` picks the cardiac-gated method (``"gated"``) when the run's file times its
+    heartbeat (``heart``, a :class:`mrc.cardiac.CardiacPhase` from R Wave Pointer, an ECG
+    or a beating phantom: :data:`FILE_HEARTBEATS`) and MRC otherwise, also when the
+    heartbeat is only estimated from the images (on the beating phantoms the gated library
+    without a reliable phase is less accurate than MRC; docs/CARDIAC.md); any other name
+    is checked and used as it is.
 
     Parameters
     ----------
@@ -118,10 +124,15 @@ def resolve_method(name: str, heart: Any = None) -> tuple[str, str]:
     if name != AUTO_METHOD:
         get_method(name)
         return name, f"{name} (as asked)"
-    if heart is not None and heart.has_heartbeat:
+    if heart is not None and heart.has_heartbeat and heart.source in FILE_HEARTBEATS:
         return "gated", (
             f"auto: gated (the run beats with the heart: {heart.note}; a roadmap library over "
             "the heart cycle, moved by MRC)"
+        )
+    if heart is not None and heart.has_heartbeat:
+        return "mrc", (
+            f"auto: mrc ({heart.note}; the images alone do not time the beat reliably enough "
+            "for the gated library: --method gated uses it anyway)"
         )
     why = "no heartbeat found" if heart is None else (heart.note or "no heartbeat found")
     return "mrc", f"auto: mrc ({why}: the motion is taken to be breathing)"

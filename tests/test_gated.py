@@ -6,6 +6,8 @@ the exact vessels of every frame.
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -152,6 +154,9 @@ def test_auto_picks_gated_with_a_heartbeat_and_mrc_without():
     method, why = resolve_method("auto", _heart(False))
     assert method == "mrc" and "no heartbeat" in why
     assert resolve_method("auto", None)[0] == "mrc"
+    estimated = dataclasses.replace(_heart(True), source="image", note="estimated")
+    method, why = resolve_method("auto", estimated)
+    assert method == "mrc" and "--method gated uses it anyway" in why
     assert resolve_method("static", _heart(True))[0] == "static"
     with pytest.raises(UnsupportedMethodError, match="'auto' or one of"):
         resolve_method("nope")
