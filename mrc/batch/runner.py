@@ -10,12 +10,13 @@ a task that raises is retried ``retries`` times.
 
 :func:`run_batch` is ``mrc batch``: one task per (run, method) (:mod:`mrc.batch.task`),
 finished tasks skipped, rows streamed into the table (:mod:`mrc.batch.table`) with a
-progress line per task.
+line per task and a progress bar (:mod:`mrc._progress`) on stderr.
 """
 
 from __future__ import annotations
 
 import contextlib
+import functools
 import logging
 import os
 import sys
@@ -26,6 +27,8 @@ from pathlib import Path
 from typing import Any
 
 from mrc._extras import require
+from mrc._progress import progress as show_progress
+from mrc._progress import silenced
 from mrc.batch.discover import RunSpec
 from mrc.batch.task import (
     BatchTask,
@@ -350,7 +353,8 @@ def run_batch(
         Times a task that raised (outside :func:`~mrc.batch.task.run_task`'s own
         handling: e.g. its row could not be written) is run again.
     progress : bool
-        One line per finished task on stderr.
+        One line per finished task on stderr, and the progress of the tasks
+        (:func:`mrc._progress.progress`: a bar on a terminal, plain lines elsewhere).
     flush_s : float
         The table is rewritten at most this often while tasks finish (and at the end).
     cv_threads : int, optional
@@ -420,24 +424,29 @@ def run_batch(
                 last_flush = time.perf_counter()
                 items = [tasks[i] for i in todo]
                 done = 0
-                for j, result, error in stream(client, fn, items,
-                                               keys=[f"mrc-batch-{t.key}" for t in items],
-                                               retries=retries):
-                    task = items[j]
-                    row = result if error is None else _failed_row(task, error)
-                    if error is not None:
-                        write_row(out, row)
-                    row["_ran"] = True
-                    rows[todo[j]] = row
-                    done += 1
-                    line = _progress_line(done, len(todo), row, time.perf_counter() - t_run)
-                    log.write(line + "\n")
-                    log.flush()
-                    if progress:
-                        print(line, file=sys.stderr, flush=True)
-                    if time.perf_counter() - last_flush > flush_s:
-                        write_table([r for r in rows if r is not None], out)
-                        last_flush = time.perf_counter()
+                with show_progress(len(todo), "mrc batch", unit="task",
+                                   enabled=progress) as bar:
+                    for j, result, error in stream(client, functools.partial(_silenced, fn),
+                                                   items,
+                                                   keys=[f"mrc-batch-{t.key}" for t in items],
+                                                   retries=retries):
+                        task = items[j]
+                        row = result if error is None else _failed_row(task, error)
+                        if error is not None:
+                            write_row(out, row)
+                        row["_ran"] = True
+                        rows[todo[j]] = row
+                        done += 1
+                        line = _progress_line(done, len(todo), row,
+                                              time.perf_counter() - t_run)
+                        log.write(line + "\n")
+                        log.flush()
+                        if progress:
+                            bar.note(line)
+                        bar.advance()
+                        if time.perf_counter() - last_flush > flush_s:
+                            write_table([r for r in rows if r is not None], out)
+                            last_flush = time.perf_counter()
         final = [r for r in rows if r is not None]
         files = write_table(final, out)
     except BaseException:
@@ -451,6 +460,13 @@ def run_batch(
         rows=tuple(final), skipped=skipped, ran=len(todo), wall_s=time.perf_counter() - t0,
         cluster_s=cluster_s, hash_s=hash_s, workers=used_workers, files=tuple(files),
     )
+
+
+def _silenced(fn: Callable[[Any], Any], item: Any) -> Any:
+    """``fn(item)`` without its own progress display (a worker's stderr is the terminal
+    of the client's bar, or a log)."""
+    with silenced():
+        return fn(item)
 
 
 def _warm_worker() -> None:

@@ -38,7 +38,6 @@ from __future__ import annotations
 
 import math
 import os
-import sys
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
@@ -47,6 +46,8 @@ from typing import Any
 
 import numpy as np
 
+from mrc._progress import Progress, silenced, write
+from mrc._progress import progress as show_progress
 from mrc.config import MRCConfig
 from mrc.errors import InputError, MRCError, UnsupportedMethodError
 from mrc.experiments._common import engine_log_quiet
@@ -637,7 +638,11 @@ def _run_variant(data: _Loaded, variant: Variant) -> VariantResult:
 
 
 def evaluate_sequence(
-    spec: SequenceSpec, labels: Sequence[str], *, progress: bool = True
+    spec: SequenceSpec,
+    labels: Sequence[str],
+    *,
+    progress: bool = True,
+    on_result: Callable[[VariantResult], None] | None = None,
 ) -> tuple[SequenceInfo, list[VariantResult]]:
     """Run every row ``labels`` on one sequence and score its live frames.
 
@@ -648,6 +653,8 @@ def evaluate_sequence(
         Keys of :data:`VARIANTS`.
     progress : bool
         Print one line per finished method to stderr.
+    on_result : callable, optional
+        Called with each method's result as it finishes.
 
     Returns
     -------
@@ -662,7 +669,9 @@ def evaluate_sequence(
             res = _run_variant(data, VARIANTS[label])
             results.append(res)
             if progress:
-                print(_progress_line(res), file=sys.stderr, flush=True)
+                write(_progress_line(res))
+            if on_result is not None:
+                on_result(res)
     return data.info, results
 
 
@@ -674,7 +683,8 @@ def _evaluate_task(item: tuple[SequenceSpec, tuple[str, ...], int]) -> tuple[
 
     spec, labels, threads = item
     cv2.setNumThreads(threads)
-    return evaluate_sequence(spec, labels, progress=False)
+    with silenced():  # the client shows the suite's progress
+        return evaluate_sequence(spec, labels, progress=False)
 
 
 def run_evaluations(
@@ -695,7 +705,9 @@ def run_evaluations(
     sequence at a time each, OpenCV limited to ``cpu_count // jobs`` threads so concurrent
     sequences do not oversubscribe the cores; or on the cluster of ``scheduler``
     (``tcp://HOST:8786``; default ``$MRC_DASK_SCHEDULER`` when ``jobs > 1``). The
-    progress lines are printed here as the sequences finish. ``stress_labels`` (default
+    progress lines are printed here as the sequences finish, with the progress of the
+    (sequence, method) runs (:func:`mrc._progress.progress`: a bar on a terminal, plain
+    lines elsewhere). ``stress_labels`` (default
     ``labels``) are the rows run on the failure-case specs (``spec.stress``).
     """
     if isinstance(jobs, bool) or not isinstance(jobs, int) or jobs < 1:
@@ -707,10 +719,13 @@ def run_evaluations(
         )
     per_spec = [tuple(stress_labels if s.stress and stress_labels is not None else labels)
                 for s in specs]
-    if scheduler is None and (jobs == 1 or len(specs) == 1):
-        return _evaluate_here(specs, per_spec, progress=progress, on_sequence=on_sequence)
-    return _evaluate_on_dask(specs, per_spec, jobs=jobs, scheduler=scheduler,
-                             progress=progress, on_sequence=on_sequence)
+    total = sum(len(lab) for lab in per_spec)
+    with show_progress(total, "mrc evaluate-suite", unit="run", enabled=progress) as bar:
+        if scheduler is None and (jobs == 1 or len(specs) == 1):
+            return _evaluate_here(specs, per_spec, progress=progress, on_sequence=on_sequence,
+                                  bar=bar)
+        return _evaluate_on_dask(specs, per_spec, jobs=jobs, scheduler=scheduler,
+                                 progress=progress, on_sequence=on_sequence, bar=bar)
 
 
 def _evaluate_here(
@@ -719,13 +734,20 @@ def _evaluate_here(
     *,
     progress: bool,
     on_sequence: Callable[[int, int, SequenceInfo, float], None] | None,
+    bar: Progress,
 ) -> list[tuple[SequenceInfo, list[VariantResult]]]:
     """:func:`evaluate_sequence` over the specs (``labels[i]`` on ``specs[i]``), one after
-    the other, in this process."""
+    the other, in this process; ``bar`` counts the (sequence, method) runs."""
+
+    def on_result(res: VariantResult) -> None:
+        if progress:
+            bar.note(_progress_line(res))
+        bar.advance()
+
     out = []
     t_start = time.perf_counter()
     for spec, spec_labels in zip(specs, labels, strict=True):
-        out.append(evaluate_sequence(spec, spec_labels, progress=progress))
+        out.append(evaluate_sequence(spec, spec_labels, progress=False, on_result=on_result))
         if on_sequence is not None:
             on_sequence(len(out), len(specs), out[-1][0], time.perf_counter() - t_start)
     return out
@@ -739,9 +761,11 @@ def _evaluate_on_dask(
     scheduler: str | None,
     progress: bool,
     on_sequence: Callable[[int, int, SequenceInfo, float], None] | None,
+    bar: Progress,
 ) -> list[tuple[SequenceInfo, list[VariantResult]]]:
     """:func:`evaluate_sequence` over the specs (``labels[i]`` on ``specs[i]``), one Dask
-    task per sequence; the first task that raises stops the suite with its error."""
+    task per sequence; the first task that raises stops the suite with its error. ``bar``
+    counts the (sequence, method) runs."""
     from mrc.batch.runner import cpu_count, open_client, resolve_scheduler, stream
 
     address = resolve_scheduler(scheduler)
@@ -757,7 +781,8 @@ def _evaluate_on_dask(
             out[i] = result
             if progress:
                 for res in result[1]:
-                    print(_progress_line(res), file=sys.stderr, flush=True)
+                    bar.note(_progress_line(res))
+            bar.advance(len(result[1]))
             if on_sequence is not None:
                 n_done = sum(r is not None for r in out)
                 on_sequence(n_done, len(specs), result[0], time.perf_counter() - t_start)
@@ -826,8 +851,7 @@ def run_suite(
 
     def on_sequence(n_done: int, n_all: int, info: SequenceInfo, elapsed: float) -> None:
         if progress:
-            print(f"[{n_done}/{n_all}] {info.name} done ({elapsed:.0f} s elapsed)",
-                  file=sys.stderr, flush=True)
+            write(f"[{n_done}/{n_all}] {info.name} done ({elapsed:.0f} s elapsed)")
 
     t0 = time.perf_counter()
     done = run_evaluations([*specs, *extra], labels, jobs=jobs, progress=progress,

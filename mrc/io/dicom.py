@@ -1133,17 +1133,23 @@ def read_dicom_series(
     limit = (
         memory_limit if isinstance(memory_limit, tuple) else resolve_memory_limit(memory_limit)
     )
+    from mrc._progress import progress
+
     parts: list[tuple[Path, _DicomParts]] = []
     used = 0
-    for p in paths:
-        x = read_dicom(p, keep_identifiers=keep_identifiers, memory_limit=limit)
-        used += x.frames.nbytes
-        parts.append((p, x))
-        if len(paths) > 1:  # the frames, then their stack: twice the frames' bytes
-            check_decoded_size(
-                p.parent, 2 * used * len(paths) // len(parts),
-                what=f"{len(paths)} DICOM files like {p.name}", limit=limit,
-            )
+    # A series of a few files reads in a blink; one of more than 20 is counted on stderr.
+    with progress(len(paths), "mrc: reading DICOM files", unit="file",
+                  enabled=len(paths) > 20) as bar:
+        for p in paths:
+            x = read_dicom(p, keep_identifiers=keep_identifiers, memory_limit=limit)
+            used += x.frames.nbytes
+            parts.append((p, x))
+            if len(paths) > 1:  # the frames, then their stack: twice the frames' bytes
+                check_decoded_size(
+                    p.parent, 2 * used * len(paths) // len(parts),
+                    what=f"{len(paths)} DICOM files like {p.name}", limit=limit,
+                )
+            bar.advance()
     if len(parts) == 1:
         return parts[0][1], [parts[0][0]]
     multi = [p for p, x in parts if x.frames.shape[0] > 1]

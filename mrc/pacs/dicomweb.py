@@ -29,7 +29,6 @@ import hashlib
 import logging
 import os
 import re
-import sys
 import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
@@ -37,6 +36,7 @@ from pathlib import Path
 from typing import Any
 
 from mrc._extras import require
+from mrc._progress import progress as show_progress
 from mrc.errors import MRCError, SequenceError
 
 __all__ = [
@@ -249,11 +249,6 @@ class _DropChatter(logging.Filter):
 
 
 _CHATTER = _DropChatter()
-
-
-def _tty_progress(index: int, count: int, got: int) -> None:
-    sys.stderr.write(f"\rmrc: fetching instance {index + 1}/{count}: {got / 1e6:.1f} MB ")
-    sys.stderr.flush()
 
 
 def connect(url: str, *, timeout_s: float | None = None) -> _Connection:
@@ -637,7 +632,8 @@ def retrieve_series(
         Default :func:`default_cache_dir`.
     progress : callable, optional
         ``progress(instance_index, n_instances, bytes_of_this_instance)`` while fetching;
-        default a progress line on stderr when it is a terminal.
+        default the instances counted on stderr (:func:`mrc._progress.progress`: a bar on
+        a terminal, plain lines elsewhere).
     timeout_s : float, optional
         Per request.
     keep_identifiers : bool
@@ -676,21 +672,27 @@ def retrieve_series(
             f"{root}: cannot write the DICOMweb cache ({exc.strerror or exc}); set "
             "MRC_DICOMWEB_CACHE to a writable folder"
         ) from exc
-    if progress is None and sys.stderr.isatty():
-        progress = _tty_progress
     files: list[Path] = []
     fetched = n_cached = 0
     start = time.perf_counter()
-    for i, item in enumerate(instances):
-        sop = str(_value(item, _T_SOP_UID))
-        target = folder / f"{_key(sop)}.dcm"
-        if target.is_file():
-            n_cached += 1
-        else:
-            fetched += _fetch_instance(conn, address, sop, target, progress, i, len(instances))
-        files.append(target)
-    if fetched and progress is _tty_progress:
-        sys.stderr.write("\n")
+    # The caller's progress, else ours: instances counted, this one's bytes after the count.
+    with show_progress(len(instances), "mrc: DICOMweb retrieve", unit="instance",
+                       enabled=progress is None) as bar:
+
+        def show_bytes(index: int, count: int, got: int) -> None:
+            bar.status(f"{got / 1e6:.1f} MB")
+
+        report = show_bytes if progress is None else progress
+        for i, item in enumerate(instances):
+            sop = str(_value(item, _T_SOP_UID))
+            target = folder / f"{_key(sop)}.dcm"
+            if target.is_file():
+                n_cached += 1
+            else:
+                fetched += _fetch_instance(conn, address, sop, target, report, i,
+                                           len(instances))
+            files.append(target)
+            bar.advance()
     keep = {f.name for f in files}
     for stale in folder.glob("*.dcm"):
         if stale.name not in keep:
