@@ -804,15 +804,7 @@ class Compensator(LiveCornerTracking):
             return f"only {n_ok} tracked non-vascular corners (need 3)"
         src = self.nonvascular_corners[ok].astype(np.float32)
         dst = (src + flow_n[ok]).astype(np.float32)
-        affine, inliers = cv2.estimateAffine2D(
-            src,
-            dst,
-            method=cv2.RANSAC,
-            ransacReprojThreshold=float(self.config.fallback_ransac_px),
-            maxIters=2000,
-            confidence=0.995,
-            refineIters=10,
-        )
+        affine, inliers = _ransac(cv2.estimateAffine2D, src, dst, self.config.fallback_ransac_px)
         n_in = 0 if inliers is None else int(np.count_nonzero(inliers))
         if affine is None or n_in < 3 or not np.isfinite(affine).all():
             return f"RANSAC found no affine map ({n_in} inliers of {n_ok} corners)"
@@ -902,14 +894,8 @@ class _GlobalRegistration:
         if n_ok >= 3:
             src = corners_n[ok].astype(np.float32)
             dst = (src + flow_n[ok]).astype(np.float32)
-            sim, inliers = cv2.estimateAffinePartial2D(
-                src,
-                dst,
-                method=cv2.RANSAC,
-                ransacReprojThreshold=float(self.config.fallback_ransac_px),
-                maxIters=2000,
-                confidence=0.995,
-                refineIters=10,
+            sim, inliers = _ransac(
+                cv2.estimateAffinePartial2D, src, dst, self.config.fallback_ransac_px
             )
             n_in = 0 if inliers is None else int(np.count_nonzero(inliers))
             if sim is not None and n_in >= 3 and np.isfinite(sim).all():
@@ -936,6 +922,20 @@ class _GlobalRegistration:
         flow_v = np.where(fill[:, None], moved - pts, flow_v)
         note = f"{int(fill.sum())} vascular corners moved by {how}"
         return flow_v, np.ones_like(valid), note
+
+
+def _ransac(estimate, src: np.ndarray, dst: np.ndarray, px: float):
+    """``estimate`` (cv2.estimateAffine2D or its partial form) by RANSAC at ``px`` pixels:
+    (2x3 matrix or None, inlier mask or None)."""
+    return estimate(
+        src,
+        dst,
+        method=cv2.RANSAC,
+        ransacReprojThreshold=float(px),
+        maxIters=2000,
+        confidence=0.995,
+        refineIters=10,
+    )
 
 
 def _track_split(
