@@ -547,36 +547,32 @@ class RecordingLogger:
         """Wall time of the current frame of the loop (every method and the logging)."""
         self.recording.log(LOOP_MS, rr.Scalars(float(ms)))
 
+    def _send_series(self, entity: str, name: str, frames: np.ndarray, values: np.ndarray,
+                     times_s: np.ndarray | None) -> None:
+        """A named series of ``values`` at ``frames`` (and their times), sent as columns."""
+        indexes = [rr.TimeColumn("frame", sequence=frames)]
+        if times_s is not None:
+            indexes.append(rr.TimeColumn("time", duration=np.asarray(times_s)[frames]))
+        self.recording.log(entity, rr.SeriesLines(names=name), static=True)
+        self.recording.send_columns(entity, indexes=indexes,
+                                    columns=rr.Scalars.columns(scalars=values))
+
     def log_contrast_score(self, score: np.ndarray, threshold: float | None,
                            times_s: np.ndarray | None = None) -> None:
         """The per-frame contrast score (and its threshold) as series, sent as columns."""
         score = np.asarray(score, np.float64)
         frames = np.arange(score.size, dtype=np.int64)
-        indexes = [rr.TimeColumn("frame", sequence=frames)]
-        if times_s is not None:
-            indexes.append(rr.TimeColumn("time", duration=np.asarray(times_s)[frames]))
-        rec = self.recording
-        rec.log(CONTRAST_SCORE, rr.SeriesLines(names="contrast score"), static=True)
-        rec.send_columns(CONTRAST_SCORE, indexes=indexes,
-                         columns=rr.Scalars.columns(scalars=score))
+        self._send_series(CONTRAST_SCORE, "contrast score", frames, score, times_s)
         if threshold is not None:
-            rec.log(CONTRAST_THRESHOLD, rr.SeriesLines(names="threshold"), static=True)
-            rec.send_columns(CONTRAST_THRESHOLD, indexes=indexes,
-                             columns=rr.Scalars.columns(scalars=np.full(score.size, threshold)))
+            self._send_series(CONTRAST_THRESHOLD, "threshold", frames,
+                              np.full(score.size, threshold), times_s)
 
     def log_cardiac_phase(self, phase: np.ndarray, times_s: np.ndarray | None = None) -> None:
         """The cardiac phase of every frame (NaN where unknown) as a series, sent as columns."""
         phase = np.asarray(phase, np.float64)
         frames = np.flatnonzero(np.isfinite(phase)).astype(np.int64)
-        if not frames.size:
-            return
-        indexes = [rr.TimeColumn("frame", sequence=frames)]
-        if times_s is not None:
-            indexes.append(rr.TimeColumn("time", duration=np.asarray(times_s)[frames]))
-        rec = self.recording
-        rec.log(CARDIAC_PHASE, rr.SeriesLines(names="cardiac phase"), static=True)
-        rec.send_columns(CARDIAC_PHASE, indexes=indexes,
-                         columns=rr.Scalars.columns(scalars=phase[frames]))
+        if frames.size:
+            self._send_series(CARDIAC_PHASE, "cardiac phase", frames, phase[frames], times_s)
 
     def log_confidence_threshold(self, n_frames: int,
                                  times_s: np.ndarray | None = None) -> None:
