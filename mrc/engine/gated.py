@@ -10,20 +10,21 @@ cycle, the live frame given the roadmap of its cardiac phase, shifted by what mo
 1. **Learning.** MRC is fitted on the contrasted frames
    (:class:`~mrc.engine.compensator.Compensator`). Its training tracks give, for every
    contrasted frame ``j``, where the reference's vascular corners lie in that frame (they
-   are tracked on visible vessels) and where its non-vascular corners lie. The roadmap of
-   frame ``j`` is the reference mask carried there by the vascular tracks
-   (:class:`~mrc.engine.warp.MaskMapper`), fused with frame ``j``'s own vessels near it
-   (the vesselness of the frame, inside a band around the carried mask: branches that
-   fill after the reference are in the library).
+   are tracked on visible vessels; a track that leaves its neighbours is dropped and MRC's
+   prediction for that frame fills it) and where its non-vascular corners lie. The
+   roadmap of frame ``j`` is the reference mask carried there by those positions.
 2. **Live frame.** The non-vascular corners are tracked from the reference into the frame
-   (as MRC does). The library frame whose non-vascular corners lie most alike, up to a
-   common shift, is the one in the same cardiac phase (and, when the file's ECG or R
-   waves give the phase, among the frames of that phase); the median of the residual
-   shifts is the breathing and table motion since, and moves that frame's roadmap.
-3. **Tiers.** A frame whose non-vascular tracking is too thin still gets a roadmap, marked
-   low-confidence: the library frame of its cardiac phase (``fallback="phase"``) or, with
-   no phase, the one that looks most alike outside the vessels (``fallback="image"``),
-   neither shifted. A frame is lost only when nothing at all predicts it.
+   (as MRC does). Among the library frames of the live frame's cardiac phase (all of them
+   when the phase is unknown), the one whose non-vascular corners lie most alike, up to a
+   common shift, is chosen. MRC's model predicts each vascular corner from the live
+   frame's tracks and from that frame's: in the same phase the difference is the
+   breathing and table motion since, and moves the library frame's roadmap.
+3. **Tiers.** A frame still gets a roadmap, marked low-confidence, when MRC gives no
+   prediction of its own (``fallback="shift"``: moved by the median shift of the
+   non-vascular corners) or its non-vascular tracking is too thin (the library frame of
+   its cardiac phase, ``fallback="phase"``, or with no phase the one that looks most alike
+   outside the vessels, ``fallback="image"``, neither moved). A frame is lost only when
+   nothing at all predicts it.
 
 Convention: points are ``(x, y)`` pixels, origin top-left; flows go reference -> frame.
 
@@ -46,11 +47,11 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from mrc._morphology import disk as _disk
 from mrc.config import MRCConfig
 from mrc.engine.checks import check_live_frame, check_shape
 from mrc.engine.compensator import Compensator, IntensityWindow, Prediction, StageTimings
 from mrc.engine.tracking import track_live
-from mrc.engine.warp import MaskMapper
 from mrc.errors import InputError
 
 __all__ = ["GATED_TIERS", "GatedCompensator", "GatingConfig", "RoadmapLibrary"]
@@ -103,8 +104,10 @@ class GatingConfig:
             )
 
 
-def _disk(r: int) -> np.ndarray:
-    return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
+def _squared_distances(points: np.ndarray) -> np.ndarray:
+    """Squared distances between all ``points`` (N, 2): (N, N) float64."""
+    p = np.asarray(points, np.float64)
+    return ((p[:, None] - p[None]) ** 2).sum(axis=2)
 
 
 def _smooth_tracks(points: np.ndarray, flows: np.ndarray, k: int = 8) -> np.ndarray:
@@ -118,8 +121,7 @@ def _smooth_tracks(points: np.ndarray, flows: np.ndarray, k: int = 8) -> np.ndar
     n = len(points)
     if n <= k:
         return out
-    p = np.asarray(points, np.float64)
-    d2 = ((p[:, None] - p[None]) ** 2).sum(axis=2)
+    d2 = _squared_distances(points)
     np.fill_diagonal(d2, np.inf)
     near = np.argsort(d2, axis=1)[:, :k]
     for f in out:
@@ -150,7 +152,8 @@ class RoadmapLibrary:
     Attributes
     ----------
     tree : ndarray, shape (H, W), bool
-        The vessels of the reference frame (the mask the method was given).
+        The vessels of the reference frame: the mask the method was given (MRC's reference
+        mask, mapped by MRC's own mask mapper).
     reference : int
         Position of the reference among the contrasted frames.
     vascular_flows : ndarray, shape (k, N_v, 2), float64
@@ -270,16 +273,12 @@ class GatedCompensator:
         self.fov_mask = mrc.fov_mask
         self.training = mrc.training
         self.model = mrc.model
-        p = self.vascular_corners.astype(np.float64)
         sigma = 2.0 * float(mrc.config.warp_sigma_px)
-        d2 = ((p[:, None, :] - p[None, :, :]) ** 2).sum(axis=2)
-        self._neighbour_weights = np.exp(-d2 / (2.0 * sigma**2))
-        self._mapper = MaskMapper(
-            library.tree,
-            sigma_px=mrc.config.warp_sigma_px,
-            step=mrc.config.warp_grid_step,
-            method=mrc.config.mask_mapping,
+        self._neighbour_weights = np.exp(
+            -_squared_distances(self.vascular_corners) / (2.0 * sigma**2)
         )
+        # The library's tree is the reference mask: MRC's own mapper maps it.
+        self._mapper = mrc._mapper
 
     @property
     def learning_time_s(self) -> float:
