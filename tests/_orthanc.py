@@ -4,7 +4,9 @@
 HTTP port, the DICOM port disabled, no remote access, no authentication), starts
 ``Orthanc CONFIG.json``, polls ``/system`` until it answers and kills it afterwards.
 ``orthanc_missing()`` gives the reason to skip when Orthanc or its plugin is not installed
-(``make pacs`` installs both as root, as CI does).
+(``make pacs`` installs both as root, as CI does). ``upload`` stores a file (REST),
+``patients`` and ``study_modalities`` read what the PACS holds, ``patient_copy`` makes a
+file another patient's run.
 """
 
 from __future__ import annotations
@@ -22,7 +24,8 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
-__all__ = ["Orthanc", "orthanc_missing", "running_orthanc", "upload"]
+__all__ = ["Orthanc", "orthanc_missing", "patient_copy", "patients", "running_orthanc",
+           "study_modalities", "upload"]
 
 PLUGIN_DIR = Path("/usr/share/orthanc/plugins")
 _PLUGIN = PLUGIN_DIR / "libOrthancDicomWeb.so"
@@ -117,3 +120,40 @@ def upload(orthanc: Orthanc, path: Path) -> dict:
     )
     with urllib.request.urlopen(req, timeout=60) as r:
         return json.loads(r.read())
+
+
+def patients(orthanc: Orthanc) -> dict[str, int]:
+    """PatientID -> number of studies, for every patient record of the Orthanc."""
+    with urllib.request.urlopen(f"{orthanc.url}/patients?expand", timeout=30) as r:
+        records = json.loads(r.read())
+    return {p["MainDicomTags"].get("PatientID", ""): len(p["Studies"]) for p in records}
+
+
+def study_modalities(orthanc: Orthanc, study_uid: str) -> list[str]:
+    """The modalities of the series of the study `study_uid`, sorted (REST
+    ``/tools/find``); one study of that UID is expected."""
+    query = json.dumps({"Level": "Study", "Query": {"StudyInstanceUID": study_uid}}).encode()
+    req = urllib.request.Request(f"{orthanc.url}/tools/find", data=query, method="POST",
+                                 headers={"Content-Type": "application/json"})
+    with urllib.request.urlopen(req, timeout=30) as r:
+        (study,) = json.loads(r.read())
+    with urllib.request.urlopen(f"{orthanc.url}/studies/{study}/series", timeout=30) as r:
+        return sorted(s["MainDicomTags"]["Modality"] for s in json.loads(r.read()))
+
+
+def patient_copy(source: Path, target: Path, patient_id: str, name: str) -> Path:
+    """The source file as another patient's run (new study, series and instance UIDs, the
+    same pixels), written to `target`."""
+    import warnings
+
+    import pydicom
+    from pydicom.uid import generate_uid
+
+    with warnings.catch_warnings():  # the catheter file's UIDs are not conformant
+        warnings.simplefilter("ignore")
+        ds = pydicom.dcmread(source)
+        ds.PatientID, ds.PatientName = patient_id, name
+        ds.StudyInstanceUID, ds.SeriesInstanceUID = generate_uid(), generate_uid()
+        ds.SOPInstanceUID = ds.file_meta.MediaStorageSOPInstanceUID = generate_uid()
+        ds.save_as(target)
+    return target

@@ -5,13 +5,13 @@ from __future__ import annotations
 import copy
 import os
 import re
-import shutil
 import subprocess
 import warnings
 
 import numpy as np
 import pydicom
 import pytest
+from _dicom3tools import dicom3tools_missing, find_dicom3tools, inherited_uids, verifier_errors
 from conftest import require_shared_data
 from pydicom.dataset import Dataset
 
@@ -301,7 +301,9 @@ def test_export_dicom_writes_seg_sc_sr(xa_run, tmp_path, capsys) -> None:
                  "--secondary-capture", "--review", str(review)]) == 0
     printed = capsys.readouterr().out
     assert "wrote roadmap-seg.dcm, roadmap-sc.dcm, review-sr.dcm" in printed
-    assert "de-identified (PS3.15 Annex E" in printed
+    line = next(n for n in printed.splitlines() if n.startswith("de-identified as MRC-"))
+    assert "(PS3.15 Annex E basic profile" in line and "files are de-identified unless" in line
+    assert "filed with" not in printed
     assert "pseudonymous Patient ID and Name (HMAC-SHA256 with the site key" in printed
     assert sorted(p.name for p in out.iterdir()) == [
         "review-sr.dcm", "roadmap-sc.dcm", "roadmap-seg.dcm"]  # no temporary file left
@@ -333,6 +335,87 @@ def test_export_dicom_errors_are_one_line(xa_run, tmp_path, capsys) -> None:
         err = capsys.readouterr().err
         assert code == 1 and err.count("\n") == 1 and "Traceback" not in err, err
         assert re.search(match, err), err
+
+
+_SRC = "dicomweb:http://127.0.0.1:8042/dicom-web/studies/1.2.3/series/1.2.3.4"
+
+
+@pytest.mark.parametrize(("source", "stow", "keep", "expected", "reason"), [
+    # stored back where the run came from, however the root is spelt
+    (_SRC, "http://127.0.0.1:8042/dicom-web", None, True, "same-server"),
+    (_SRC, "dicomweb:HTTP://127.0.0.1:8042//dicom-web/", None, True, "same-server"),
+    (_SRC.replace("8042", "80"), "http://127.0.0.1/dicom-web", None, True, "same-server"),
+    (_SRC, "http://user:secret@127.0.0.1:8042/dicom-web", None, True, "same-server"),
+    # another server, port, root or scheme: to share, so de-identified
+    (_SRC, "http://127.0.0.1:8043/dicom-web", None, False, "other-server"),
+    (_SRC, "http://127.0.0.1:8042/other-web", None, False, "other-server"),
+    (_SRC, "http://127.0.0.1:8042/DICOM-WEB", None, False, "other-server"),
+    (_SRC, "https://127.0.0.1:8042/dicom-web", None, False, "other-server"),
+    (_SRC, "http://localhost:8042/dicom-web", None, False, "other-server"),
+    (_SRC, "http://pacs.example/dicom-web", None, False, "other-server"),
+    # files only, or a source that is a file
+    (_SRC, None, None, False, "files"),
+    ("cine.dcm", None, None, False, "files"),
+    ("cine.dcm", "http://127.0.0.1:8042/dicom-web", None, False, "file-source"),
+    # the user's choice wins
+    (_SRC, "http://127.0.0.1:8042/dicom-web", False, False, "asked"),
+    (_SRC, "http://pacs.example/dicom-web", True, True, "asked"),
+    ("cine.dcm", None, True, True, "asked"),
+], ids=["same", "same-spelt-otherwise", "same-default-port", "same-credentials",
+        "other-port", "other-root", "other-root-case", "other-scheme", "localhost",
+        "other-host", "files", "file-files", "file-source", "deidentify", "keep-other",
+        "keep-files"])
+def test_decide_identifiers(source, stow, keep, expected, reason) -> None:
+    from mrc.pacs.dicom_out import decide_identifiers
+
+    decision = decide_identifiers(source, stow, keep)
+    assert (decision.keep, decision.reason) == (expected, reason)
+    if stow is not None:
+        assert "secret" not in decision.stow_server and "@" not in decision.stow_server
+    if source == _SRC:
+        assert decision.source_server == "http://127.0.0.1:8042/dicom-web"
+        assert decision.study_uid == "1.2.3"
+
+
+@pytest.mark.parametrize(("stow", "match"), [
+    ("ftp://127.0.0.1/dicom-web", r"--stow: ftp://127.0.0.1/dicom-web is not a DICOMweb "
+                                  r"server URL; expected a DICOMweb root http\(s\)://HOST"),
+    ("127.0.0.1:8042/dicom-web", "is not a DICOMweb server URL"),
+    ("http://127.0.0.1:port/dicom-web", "is not a DICOMweb server URL"),
+    ("http://user:secret@/dicom-web", r"--stow: http:///dicom-web is not"),
+    ("http://127.0.0.1:8042/dicom-web?x=1", r"--stow: a DICOMweb root has no \?query"),
+])
+def test_decide_identifiers_refuses_a_bad_stow_url(stow, match) -> None:
+    from mrc.pacs.dicom_out import decide_identifiers
+
+    with pytest.raises(InputError, match=match):
+        decide_identifiers(_SRC, stow, None, name="--stow")
+
+
+def test_export_dicom_identifier_flags(xa_run, tmp_path, capsys) -> None:
+    """--keep-identifiers and --deidentify exclude each other; a bad --stow is one line
+    naming the flag, before anything is written; --deidentify and --keep-identifiers say
+    which they did."""
+    from mrc.cli import main
+
+    run, source = xa_run
+    base = ["export-dicom", str(run), "--source", str(source)]
+    with pytest.raises(SystemExit) as exit_info:
+        main([*base, "--out", str(tmp_path / "a"), "--keep-identifiers", "--deidentify"])
+    assert exit_info.value.code == 2
+    assert "--deidentify: not allowed with argument --keep-identifiers" in (
+        capsys.readouterr().err)
+    assert main([*base, "--out", str(tmp_path / "b"), "--stow", "ftp://pacs"]) == 1
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "--stow: ftp://pacs is not a DICOMweb server URL" in err
+    assert not (tmp_path / "b").exists()
+    assert main([*base, "--out", str(tmp_path / "c"), "--deidentify"]) == 0
+    assert "as asked (keep_identifiers=False / --deidentify)" in capsys.readouterr().out
+    assert main([*base, "--out", str(tmp_path / "d"), "--keep-identifiers"]) == 0
+    printed = capsys.readouterr().out
+    assert ("identifiers kept, as asked (keep_identifiers / --keep-identifiers): the objects "
+            "belong to the source's patient and study 999.999.1.19941016.083000") in printed
+    assert "filed with" not in printed and "de-identified" not in printed
 
 
 def _single_frame_series(folder, n: int = 6):
@@ -393,29 +476,10 @@ def test_series_of_single_frame_instances(tmp_path) -> None:
 @pytest.fixture(scope="session")
 def dicom3tools() -> dict[str, str]:
     """dciodvfy and dcentvfy (Debian's dicom3tools, installed by 'make test' as root)."""
-    tools = {name: shutil.which(name) for name in ("dciodvfy", "dcentvfy")}
-    missing = [name for name, path in tools.items() if path is None]
-    if missing:
-        pytest.skip(f"dicom3tools is not installed ({', '.join(missing)} not found; Debian "
-                    "package 'dicom3tools', which 'make test' installs as root)")
-    return tools
-
-
-def _errors(tool: str, *paths) -> list[str]:
-    """The "Error" lines of a dicom3tools verifier (its warnings are not counted)."""
-    done = subprocess.run([tool, *(["-new"] if tool.endswith("dciodvfy") else []),
-                           *map(str, paths)], capture_output=True, text=True, timeout=120,
-                          check=False)
-    return [line for line in (done.stdout + done.stderr).splitlines()
-            if line.startswith("Error")]
-
-
-def _inherited(tools: dict[str, str], source) -> set[str]:
-    """The source's own non-conformant UIDs (the catheter file's 999.999... ones): with
-    identifiers kept the objects must reference the source by them, as they are."""
-    return {m for line in _errors(tools["dciodvfy"], source)
-            for m in re.findall(r"\[UI\] = <([^>]+)>|UID = <([^>]+)>", line)
-            for m in m if m}
+    reason = dicom3tools_missing()
+    if reason:
+        pytest.skip(reason)
+    return find_dicom3tools()
 
 
 @pytest.mark.parametrize("spacing", [None, 0.25], ids=["no-spacing", "spacing"])
@@ -431,15 +495,16 @@ def test_every_object_passes_dciodvfy_and_the_set_dcentvfy(dicom3tools, parts, k
     sc = build_secondary_capture(ds, np.zeros(masks.shape, np.uint8), masks,
                                  keep_identifiers=keep, uids=uids)
     sr = build_review_sr(ds, REVIEW, segmentation=seg, keep_identifiers=keep, uids=uids)
-    allowed = _inherited(dicom3tools, require_shared_data(*parts)) if keep else set()
+    allowed = (inherited_uids(dicom3tools["dciodvfy"], require_shared_data(*parts)) if keep
+               else set())
     paths = []
     for name, obj in (("seg.dcm", seg), ("sc.dcm", sc), ("sr.dcm", sr)):
         _roundtrip(obj, tmp_path, name)
         paths.append(tmp_path / name)
-        errors = [e for e in _errors(dicom3tools["dciodvfy"], tmp_path / name)
+        errors = [e for e in verifier_errors(dicom3tools["dciodvfy"], tmp_path / name)
                   if not any(f"<{uid}>" in e for uid in allowed)]
         assert errors == [], f"{name}: dciodvfy: {errors}"
-    assert _errors(dicom3tools["dcentvfy"], *paths) == []
+    assert verifier_errors(dicom3tools["dcentvfy"], *paths) == []
 
 
 def test_a_single_frame_series_export_passes_dciodvfy(dicom3tools, tmp_path) -> None:
@@ -451,8 +516,8 @@ def test_a_single_frame_series_export_passes_dciodvfy(dicom3tools, tmp_path) -> 
                               pixel_spacing_mm=0.3, secondary_capture=True, review=REVIEW,
                               keep_identifiers=keep)
         for path in result.paths:
-            assert _errors(dicom3tools["dciodvfy"], path) == [], path.name
-        assert _errors(dicom3tools["dcentvfy"], *result.paths) == []
+            assert verifier_errors(dicom3tools["dciodvfy"], path) == [], path.name
+        assert verifier_errors(dicom3tools["dcentvfy"], *result.paths) == []
 
 
 def test_conditional_attributes_of_the_derived_objects() -> None:

@@ -51,12 +51,14 @@ def _cmd_find(args: argparse.Namespace) -> int:
 
 def _cmd_export(args: argparse.Namespace) -> int:
     from mrc.io.paths import check_output_folder
-    from mrc.pacs.dicom_out import export_dicom
+    from mrc.pacs.dicom_out import decide_identifiers, export_dicom
 
+    keep = True if args.keep_identifiers else False if args.deidentify else None
+    decide_identifiers(args.source, args.stow, keep, name="--stow")  # named as typed
     reads = [args.run] if args.source.lower().startswith("dicomweb:") else [args.run, args.source]
     check_output_folder(args.out, inputs=reads, name="--out")  # named as the user typed it
     result = export_dicom(
-        args.run, args.source, args.out, keep_identifiers=args.keep_identifiers,
+        args.run, args.source, args.out, keep_identifiers=keep,
         review=args.review, secondary_capture=args.secondary_capture, stow_url=args.stow,
         uid_salt=args.uid_salt,
     )
@@ -96,9 +98,15 @@ def add_pacs_parsers(sub: argparse._SubParsersAction) -> None:
     e.add_argument("--secondary-capture", action="store_true",
                    help="also the roadmap burned into the frames (multi-frame SC)")
     e.add_argument("--stow", default=None, metavar="URL",
-                   help="also store the objects on this DICOMweb root (STOW-RS)")
-    e.add_argument("--keep-identifiers", action="store_true",
-                   help="keep the source's patient and study (default: de-identified)")
+                   help="also store the objects on this DICOMweb root (STOW-RS); when it is "
+                        "the server the dicomweb: --source came from, they are filed with "
+                        "the source study (identifiers kept) unless --deidentify")
+    who = e.add_mutually_exclusive_group()
+    who.add_argument("--keep-identifiers", action="store_true",
+                     help="keep the source's patient and study (default: only when --stow "
+                          "is the source's server; de-identified otherwise)")
+    who.add_argument("--deidentify", action="store_true",
+                     help="de-identify, even when --stow is the server the source came from")
     e.add_argument("--uid-salt", default=None,
                    help="secret that makes the new UIDs of de-identified exports repeatable")
     e.set_defaults(func=_cmd_export)

@@ -20,7 +20,10 @@
 Identifiers: the derived objects carry the source's patient and study modules only with
 ``keep_identifiers=True``; otherwise they are built from :func:`mrc.pacs.deid.deidentify`'s
 copy of the source (new UIDs, the same throughout one export; PS3.15 Annex E basic
-profile) and say so (Patient Identity Removed = YES).
+profile) and say so (Patient Identity Removed = YES). :func:`export_dicom` decides when
+not told (:func:`decide_identifiers`): a result stored back on the DICOMweb server its
+``dicomweb:`` source came from is filed with the source study; anything else (files only,
+another server, a source that is a file) is de-identified.
 """
 
 from __future__ import annotations
@@ -29,6 +32,7 @@ import copy
 import logging
 import os
 import re
+import urllib.parse
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -50,9 +54,11 @@ from mrc.summary import LOST_TEXT, FrameCounts, count_frames
 __all__ = [
     "SET_NAMES",
     "ExportResult",
+    "IdentifierDecision",
     "build_review_sr",
     "build_secondary_capture",
     "build_segmentation",
+    "decide_identifiers",
     "export_dicom",
     "export_masks",
     "person_name",
@@ -920,12 +926,15 @@ class ExportResult:
     datasets : tuple of pydicom.dataset.Dataset
         The same objects in memory.
     deidentified : bool
-        True when the objects were de-identified (the source was not opened with
-        identifiers kept).
+        True when the objects were de-identified, False when they keep the source's
+        patient and study (``decision.keep``).
     stored : int
         Objects stored on the DICOMweb server (0 without `stow_url`).
     notes : tuple of str
-        Lines to show the user (what was written, whether de-identified).
+        Lines to show the user (what was written; filed with the source study or
+        de-identified, and why).
+    decision : IdentifierDecision or None
+        Why identifiers were kept or not (:func:`decide_identifiers`).
     """
 
     paths: tuple[Path, ...]
@@ -933,6 +942,177 @@ class ExportResult:
     deidentified: bool
     stored: int
     notes: tuple[str, ...]
+    decision: IdentifierDecision | None = None
+
+
+@dataclass(frozen=True)
+class IdentifierDecision:
+    """Whether one export keeps the source's patient and study, and why.
+
+    Attributes
+    ----------
+    keep : bool
+        True: the objects carry the source's patient and study modules and UIDs (a PACS
+        files them with the source study); False: de-identified.
+    reason : str
+        ``"asked"`` (`keep_identifiers` given, True or False), ``"same-server"`` (the
+        store goes to the server the ``dicomweb:`` source came from), ``"other-server"``
+        (it goes to another one), ``"file-source"`` (stored, but the source is a file or
+        folder, so nothing says the server holds it), ``"files"`` (no store).
+    source_server : str or None
+        The normalised DICOMweb root of a ``dicomweb:`` source (no credentials).
+    stow_server : str or None
+        The normalised root the objects are stored on, None without a store.
+    study_uid : str or None
+        The source study of a ``dicomweb:`` source (its address).
+    """
+
+    keep: bool
+    reason: str
+    source_server: str | None = None
+    stow_server: str | None = None
+    study_uid: str | None = None
+
+
+def _normalise_server(url: str, name: str) -> str:
+    """A DICOMweb root in one spelling, to compare two: scheme and host in lower case, no
+    default port (80, 443), no credentials, no repeated or trailing slash; the path keeps
+    its case (RFC 3986 6.2.2). ``dicomweb:`` in front is allowed.
+
+    Examples
+    --------
+    >>> _normalise_server("HTTP://Pacs.Example:80//dicom-web/", "stow_url")
+    'http://pacs.example/dicom-web'
+    """
+    text = str(url or "").strip()
+    if text.lower().startswith("dicomweb:"):
+        text = text[len("dicomweb:"):]
+    expected = ("expected a DICOMweb root http(s)://HOST[:PORT]/ROOT, e.g. "
+                "http://127.0.0.1:8042/dicom-web")
+    try:
+        parts = urllib.parse.urlsplit(text)
+        port = parts.port
+    except ValueError:
+        parts, port = None, None
+    if parts is None or parts.scheme.lower() not in ("http", "https") or not parts.hostname:
+        shown = re.sub(r"//[^/@\s]*@", "//", text)  # never show credentials
+        raise InputError(f"{name}: {shown or 'empty'} is not a DICOMweb server URL; {expected}")
+    if parts.query or parts.fragment:
+        raise InputError(f"{name}: a DICOMweb root has no ?query or #fragment; {expected}")
+    scheme = parts.scheme.lower()
+    host = parts.hostname.lower()
+    host = f"[{host}]" if ":" in host else host
+    default = 80 if scheme == "http" else 443
+    netloc = host if port in (None, default) else f"{host}:{port}"
+    path = re.sub(r"/+", "/", parts.path).rstrip("/")
+    return f"{scheme}://{netloc}{path}"
+
+
+def decide_identifiers(
+    source: str | os.PathLike,
+    stow_url: str | None,
+    keep_identifiers: bool | None = None,
+    *,
+    name: str = "stow_url",
+) -> IdentifierDecision:
+    """Keep the source's patient and study, or de-identify: what :func:`export_dicom` does.
+
+    With `keep_identifiers` True or False, that. Left None: kept only when the objects
+    are stored (`stow_url`) on the DICOMweb server the ``dicomweb:`` `source` came from
+    (the same root once normalised: scheme and host case, default port, trailing slash,
+    credentials ignored), so that the result is filed with the source study on the PACS
+    that holds it; de-identified for files only, another server, or a source that is a
+    file or folder (files and other servers are for sharing).
+
+    Parameters
+    ----------
+    source : path-like or str
+        The run's source: a DICOM file or folder, or a ``dicomweb:`` series address.
+    stow_url : str or None
+        The DICOMweb root the objects are to be stored on (STOW-RS), None for files only.
+    keep_identifiers : bool or None
+        The user's explicit choice (``--keep-identifiers`` True, ``--deidentify`` False).
+    name : str
+        How `stow_url` is named in errors (``--stow`` from the command line).
+
+    Returns
+    -------
+    IdentifierDecision
+
+    Raises
+    ------
+    InputError
+        `stow_url` is not an http(s) URL (named by `name`).
+    SequenceError
+        A ``dicomweb:`` source that is not a series address.
+
+    Examples
+    --------
+    >>> src = "dicomweb:http://127.0.0.1:8042/dicom-web/studies/1.2.3/series/1.2.3.4"
+    >>> d = decide_identifiers(src, "http://127.0.0.1:8042/dicom-web/")
+    >>> d.keep, d.reason, d.study_uid
+    (True, 'same-server', '1.2.3')
+    >>> decide_identifiers(src, "http://127.0.0.1:8043/dicom-web").reason
+    'other-server'
+    >>> decide_identifiers(src, None).keep, decide_identifiers("cine.dcm", None, True).keep
+    (False, True)
+    """
+    stow = _normalise_server(stow_url, name) if stow_url else None
+    text = str(source).strip()
+    origin = study = None
+    if text.lower().startswith("dicomweb:"):
+        from mrc.pacs.dicomweb import parse_address
+
+        address = parse_address(text)
+        origin = _normalise_server(address.base_url, "source")
+        study = address.study_uid
+    if keep_identifiers is not None:
+        return IdentifierDecision(bool(keep_identifiers), "asked", origin, stow, study)
+    if stow is None:
+        return IdentifierDecision(False, "files", origin, None, study)
+    if origin is None:
+        return IdentifierDecision(False, "file-source", None, stow, None)
+    if origin != stow:
+        return IdentifierDecision(False, "other-server", origin, stow, study)
+    return IdentifierDecision(True, "same-server", origin, stow, study)
+
+
+def _decision_notes(decision: IdentifierDecision, seg: Dataset, study_uid: str, out: Path,
+                    stored: int, pseudonyms: Pseudonyms | None) -> list[str]:
+    """The lines that say which the export did: filed with the source study (where) or
+    de-identified (as which pseudonym), and why, with the flag that does the other."""
+    server = decision.stow_server
+    if decision.keep:
+        why = ("as asked (keep_identifiers / --keep-identifiers)" if decision.reason == "asked"
+               else "as it is the server the run was loaded from (keep_identifiers=False "
+                    "/ --deidentify to de-identify)")
+        if stored:
+            lines = [f"filed with the source study {study_uid} on {server}: identifiers "
+                     f"kept, {why}",
+                     f"the files in {out} keep the patient's identifiers too (the PACS's "
+                     "copy; de-identify files to share with --deidentify)"]
+        else:
+            lines = [f"identifiers kept, {why}: the objects belong to the source's patient "
+                     f"and study {study_uid}"]
+        return lines
+    pseudonym = str(seg.get("PatientID", "") or "")
+    head = (f"de-identified as {pseudonym}" if pseudonym.startswith("MRC-") else
+            "de-identified with an empty Patient ID and Name, the source naming no patient")
+    why = {
+        "asked": "as asked (keep_identifiers=False / --deidentify)",
+        "files": "files are de-identified unless asked (keep_identifiers / "
+                 "--keep-identifiers keeps the source's patient and study)",
+        "file-source": f"the source is a file, not a series of {server} (keep_identifiers "
+                       "/ --keep-identifiers files them with the source study)",
+        "other-server": f"{server} is not the server the run was loaded from "
+                        f"({decision.source_server}; keep_identifiers / --keep-identifiers "
+                        "files them with the source study)",
+    }[decision.reason]
+    lines = [f"{head} (PS3.15 Annex E basic profile, new UIDs; Patient Identity Removed = "
+             f"YES): {why}"]
+    if pseudonyms is not None:
+        lines.append(pseudonyms.note())
+    return lines
 
 
 #: The files of one export set; a re-export removes those its own set does not contain.
@@ -1050,7 +1230,7 @@ def export_dicom(
     source: str | os.PathLike,
     out_dir: str | os.PathLike,
     *,
-    keep_identifiers: bool = False,
+    keep_identifiers: bool | None = None,
     review: Any = None,
     secondary_capture: bool = False,
     stow_url: str | None = None,
@@ -1067,9 +1247,11 @@ def export_dicom(
         The DICOM file or ``dicomweb:`` series the run was computed from.
     out_dir : path-like
         Folder for ``roadmap-seg.dcm``, ``roadmap-sc.dcm``, ``review-sr.dcm``.
-    keep_identifiers : bool
-        Keep the source's patient and study (the derived objects join the source's study in
-        the PACS). Default False: de-identified (PS3.15 Annex E basic profile, new UIDs).
+    keep_identifiers : bool or None
+        True: keep the source's patient and study (the derived objects join the source's
+        study in the PACS); False: de-identify (PS3.15 Annex E basic profile, new UIDs, the
+        patient's pseudonym). None (default): decided by :func:`decide_identifiers`, kept
+        only when `stow_url` is the DICOMweb server the ``dicomweb:`` `source` came from.
     review : path-like, mapping or Review, optional
         The clinician's review (the app's JSON file or a ``Review``): adds the SR.
     secondary_capture : bool
@@ -1084,12 +1266,15 @@ def export_dicom(
     Returns
     -------
     ExportResult
+        Its notes say which it did: ``filed with the source study <uid> on <server>`` or
+        ``de-identified as <pseudonym>``, and why (``ExportResult.decision``).
     """
     from mrc.io.paths import check_output_folder
     from mrc.pipeline import load_run
 
     say = progress or (lambda _line: None)
     out = Path(out_dir)
+    decide_identifiers(source, stow_url, keep_identifiers)  # a bad stow_url before any work
     inputs = [run] if str(source).lower().startswith("dicomweb:") else [run, source]
     check_output_folder(out, inputs=inputs, name="out_dir")
     result, spacing = load_run(run)
@@ -1108,7 +1293,7 @@ def export_masks(
     out_dir: str | os.PathLike,
     *,
     pixel_spacing_mm: float | None = None,
-    keep_identifiers: bool = False,
+    keep_identifiers: bool | None = None,
     review: Any = None,
     secondary_capture: bool = False,
     stow_url: str | None = None,
@@ -1138,6 +1323,7 @@ def export_masks(
     from mrc.io.paths import check_output_folder
 
     out = Path(out_dir)
+    decision = decide_identifiers(source, stow_url, keep_identifiers)
     inputs = [] if str(source).lower().startswith("dicomweb:") else [source]
     check_output_folder(out, inputs=inputs, name="out_dir")
     with _quiet():
@@ -1148,16 +1334,18 @@ def export_masks(
                                   contrast_frames=contrast_frames,
                                   low_confidence=low_confidence, fallback=fallback)
         return _export(masks, pixel_spacing_mm, source, out,
-                       keep_identifiers=keep_identifiers, review=_load_review(review),
+                       decision=decision, review=_load_review(review),
                        secondary_capture=secondary_capture, stow_url=stow_url,
                        uid_salt=uid_salt, say=progress or (lambda _line: None),
                        counts=counts)
 
 
-def _export(masks, spacing, source, out: Path, *, keep_identifiers: bool, review: Any,
-            secondary_capture: bool, stow_url: str | None, uid_salt: str | None,
-            say: Callable[[str], None], counts: FrameCounts | None = None) -> ExportResult:
+def _export(masks, spacing, source, out: Path, *, decision: IdentifierDecision,
+            review: Any, secondary_capture: bool, stow_url: str | None,
+            uid_salt: str | None, say: Callable[[str], None],
+            counts: FrameCounts | None = None) -> ExportResult:
     review_doc = review
+    keep_identifiers = decision.keep
     ds = read_source_datasets(source)
     uids = UIDMap(salt=uid_salt) if uid_salt else UIDMap()
     masks = np.asarray(masks)
@@ -1175,7 +1363,12 @@ def _export(masks, spacing, source, out: Path, *, keep_identifiers: bool, review
         from mrc.io import load_sequence
         from mrc.io.sequence import to_display_uint8
 
-        seq = load_sequence(str(source))
+        if str(source).strip().lower().startswith("dicomweb:"):
+            from mrc.pacs.dicomweb import load_dicomweb_sequence  # from the cache just filled
+
+            seq = load_dicomweb_sequence(str(source))
+        else:
+            seq = load_sequence(source)
         frames = to_display_uint8(seq.frames, seq.window)
         objects.append(("roadmap-sc.dcm", build_secondary_capture(
             ds, frames, masks, keep_identifiers=keep_identifiers, uids=uids,
@@ -1206,15 +1399,9 @@ def _export(masks, spacing, source, out: Path, *, keep_identifiers: bool, review
             marked.append("the SR lists them")
         notes.append(f"{counts.lost_text()}" + (
             f": {', '.join(marked)}" if counts.n_lost else ""))
-    notes.append(
-        "identifiers kept: the objects belong to the source's patient and study"
-        if keep_identifiers else
-        "de-identified (PS3.15 Annex E basic profile, new UIDs; Patient Identity Removed = "
-        "YES): pass keep_identifiers / --keep-identifiers to file them with the source study"
-    )
-    if pseudonyms is not None:
-        notes.append(pseudonyms.note())
+    notes += _decision_notes(decision, seg, str(ds[0].get("StudyInstanceUID", "") or "?"),
+                             out, stored, pseudonyms)
     if stored:
-        notes.append(f"stored {stored} objects on {stow_url} (STOW-RS)")
+        notes.append(f"stored {stored} objects on {decision.stow_server} (STOW-RS)")
     return ExportResult(paths, tuple(obj for _, obj in objects), not keep_identifiers,
-                        stored, tuple(notes))
+                        stored, tuple(notes), decision)
