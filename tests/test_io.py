@@ -250,6 +250,13 @@ def test_bad_pixel_mm(tmp_path: Path, bad: object) -> None:
         load_sequence(tmp_path, pixel_mm=bad)  # type: ignore[arg-type]
 
 
+def test_a_dicomweb_address_is_refused_naming_open_sequence() -> None:
+    # mrc.io reads local paths only; the dispatch to mrc.pacs is mrc.sources'
+    with pytest.raises(InputError, match=r"path: a dicomweb: series address.*"
+                                         r"mrc\.sources\.open_sequence"):
+        load_sequence("dicomweb:http://127.0.0.1:9/dicom-web/studies/1.2/series/1.2.3")
+
+
 @pytest.mark.parametrize(
     ("elements", "expected"),
     [

@@ -24,10 +24,11 @@ from _orthanc import orthanc_missing, running_orthanc, upload
 from conftest import require_shared_data
 
 from mrc.cli import main
-from mrc.errors import SequenceError
+from mrc.errors import MRCError, SequenceError
 from mrc.io import load_sequence
 from mrc.pacs import PacsError, find_series, parse_address
 from mrc.pacs.dicom_out import read_segmentation_masks
+from mrc.sources import is_dicomweb, open_sequence
 
 RCA = ("xa-rca-fodicom", "HasFragmentSequence.dcm")
 XA = ("xa", "XA-MONO2-8-12x-catheter.dcm")
@@ -53,6 +54,21 @@ def test_parse_address_refuses_malformed(text) -> None:
     with pytest.raises(SequenceError, match="not a DICOMweb series address; expected") as info:
         parse_address(text)
     assert "1.2.3.4.5" not in str(info.value)  # UIDs are not echoed
+
+
+def test_is_dicomweb_is_the_one_address_test(tmp_path) -> None:
+    assert is_dicomweb(" DICOMweb:http://h/studies/1.2.3/series/1.2.3.4")
+    assert not is_dicomweb("cine.dcm") and not is_dicomweb(Path("dicomweb:x"))
+    np.save(tmp_path / "cine.npy", np.zeros((3, 8, 8), np.uint8))
+    assert open_sequence(tmp_path / "cine.npy").frames.shape == (3, 8, 8)
+
+
+@pytest.mark.parametrize("bad", [{"pixel_mm": -1.0}, {"memory_limit": "lots"}])
+def test_open_sequence_refuses_bad_values_before_any_fetch(bad) -> None:
+    # port 9 (discard) is never asked: the values are checked first
+    with pytest.raises(MRCError, match=r"pixel_mm must be|memory_limit") as info:
+        open_sequence("dicomweb:http://127.0.0.1:9/dicom-web/studies/1.2/series/1.2.3", **bad)
+    assert not isinstance(info.value, PacsError)
 
 
 # --------------------------------------------------------------------------- HTTP errors
@@ -257,7 +273,7 @@ def test_dicomweb_series_loads_like_the_file(orthanc, cache) -> None:
     again = load_dicomweb_sequence(series.spec, progress=lambda *a: calls.append(a))
     np.testing.assert_array_equal(again.frames, disk.frames)
     assert calls == []  # from the cache: nothing fetched
-    kept = load_sequence(series.spec, keep_identifiers=True)
+    kept = open_sequence(series.spec, keep_identifiers=True)
     assert kept.metadata["identifiers"]["PatientID"] == "556342B"
     assert len(list(cache.rglob("*.dcm"))) == 1
 
@@ -266,22 +282,23 @@ def test_missing_series_and_non_xa_series(orthanc, cache, tmp_path) -> None:
     series = _series(orthanc, 12)
     missing = series.address.spec().replace(series.address.series_uid, "1.2.3.4.5.6")
     with pytest.raises(SequenceError, match="no such series on the server; list the series"):
-        load_sequence(missing)
-    # a SEG series (stored back by the export) is not a run to compensate
+        open_sequence(missing)
+    # a SEG series (stored back by the export) is not a run to compensate; de-identified,
+    # so that it stays out of the source study the round trip below counts the SEGs of
     run = tmp_path / "run.npz"
     _compensate(series.spec, run)
     assert main(["export-dicom", str(run), "--source", series.spec, "--out",
-                 str(tmp_path / "dcm"), "--stow", orthanc.dicomweb]) == 0
+                 str(tmp_path / "dcm"), "--stow", orthanc.dicomweb, "--deidentify"]) == 0
     seg = next(s for s in find_series(orthanc.dicomweb, modality="SEG"))
     with pytest.raises(SequenceError, match=r"Modality is 'SEG', expected XA or RF"):
-        load_sequence(seg.spec)
+        open_sequence(seg.spec)
 
 
 def test_series_above_the_memory_limit_is_refused_before_fetching(orthanc, cache) -> None:
     series = _series(orthanc, 96)
     with pytest.raises(SequenceError, match=r"<study>.*96 declared frames would take .* "
                                             r"above the limit"):
-        load_sequence(series.spec, memory_limit="1M")
+        open_sequence(series.spec, memory_limit="1M")
     assert not list(cache.rglob("*.dcm"))
 
 
@@ -350,7 +367,7 @@ def test_unwritable_cache_is_one_clear_line(orthanc, tmp_path, monkeypatch) -> N
     blocker.write_text("not a folder")
     monkeypatch.setenv("MRC_DICOMWEB_CACHE", str(blocker))
     with pytest.raises(PacsError, match=r"cannot write the DICOMweb cache .* MRC_DICOMWEB_CACHE"):
-        load_sequence(_series(orthanc, 12).spec)
+        open_sequence(_series(orthanc, 12).spec)
 
 
 def _patient_copy(source: Path, target: Path, patient_id: str, name: str) -> Path:

@@ -32,6 +32,7 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 
 from mrc.errors import InputError
+from mrc.sources import is_dicomweb
 
 __all__ = ["RunSpec", "discover_runs", "read_manifest", "safe_name"]
 
@@ -225,7 +226,7 @@ def read_manifest(path: str | os.PathLike) -> list[RunSpec]:
 
 def _dicomweb_run(text: str) -> RunSpec:
     """A ``dicomweb:URL/studies/S/series/R`` input: one run, read by the worker over
-    DICOMweb (:func:`mrc.pacs.dicomweb.load_dicomweb_sequence`). Its name is a short hash of
+    DICOMweb (:func:`mrc.sources.open_sequence`). Its name is a short hash of
     the address (the UIDs are not shown)."""
     import hashlib
 
@@ -264,8 +265,8 @@ def discover_runs(
     skip_set = {Path(s).resolve() for s in skip}
     specs: list[RunSpec] = []
     for item in inputs:
-        if str(item).lower().startswith("dicomweb:"):
-            specs.append(_dicomweb_run(str(item)))
+        if is_dicomweb(item):
+            specs.append(_dicomweb_run(item))
             continue
         p = Path(item)
         if not p.exists():

@@ -37,6 +37,7 @@ import numpy as np
 
 from mrc.batch.discover import RunSpec, safe_name
 from mrc.config import MRCConfig
+from mrc.sources import is_dicomweb
 
 __all__ = [
     "BatchTask",
@@ -143,7 +144,7 @@ class FileHasher:
         A ``dicomweb:`` series is keyed by its address: DICOM UIDs name content that never
         changes (a changed series gets new UIDs).
         """
-        if str(path).lower().startswith("dicomweb:"):
+        if is_dicomweb(path):
             return hashlib.sha256(f"dicomweb\0{path}".encode()).hexdigest()
         p = Path(path)
         try:
@@ -347,14 +348,14 @@ def run_task(task: BatchTask) -> dict[str, Any]:
 def _run(task: BatchTask, out_dir: Path, notes: list[str]) -> dict[str, Any]:
     """The work of :func:`run_task`; returns the result columns."""
     from mrc.inputs import resolve_run_inputs, save_mask, truth_beside
-    from mrc.io import load_sequence
     from mrc.metrics import summarize
     from mrc.pipeline import confidence_policy, run_sequence, save_run, score_run
+    from mrc.sources import open_sequence
     from mrc.summary import frame_counts
 
     spec = task.run
     t_load = time.perf_counter()
-    seq = load_sequence(spec.path, pixel_mm=spec.pixel_mm)
+    seq = open_sequence(spec.path, pixel_mm=spec.pixel_mm)
     load_s = time.perf_counter() - t_load
     # The gated method is given the run's cardiac phase (mrc.cardiac); others read none.
     inputs = resolve_run_inputs(seq, reference=spec.reference,

@@ -206,10 +206,11 @@ def cardiac_mode(args: argparse.Namespace) -> str:
 
 def _background_frames(args: argparse.Namespace) -> tuple[np.ndarray, np.ndarray | None]:
     """Real frames without contrast for ``mrc phantom --background``, as uint8 (K, H, W)."""
-    from mrc.io import load_mask, load_sequence
+    from mrc.io import load_mask
     from mrc.io.sequence import to_display_uint8
+    from mrc.sources import open_sequence
 
-    seq = load_sequence(args.background)
+    seq = open_sequence(args.background)
     n = seq.frames.shape[0]
     idx = (
         parse_frame_range(args.background_frames, n, name="--background-frames")
@@ -257,12 +258,12 @@ def _cmd_phantom(args: argparse.Namespace) -> int:
 
 
 def _cmd_compensate(args: argparse.Namespace) -> int:
-    from mrc.io import load_sequence
+    from mrc.sources import open_sequence
 
     reads = run_input_paths(args)
     if args.out:  # before any work: a bad --out must not cost a whole run
         check_output_file(args.out, inputs=reads, name="--out")
-    seq = load_sequence(args.input, pixel_mm=args.pixel_mm)
+    seq = open_sequence(args.input, pixel_mm=args.pixel_mm)
     config = config_from_args(args)
     out = Path(args.out) if args.out else Path(f"{seq.name}-{args.method}.npz")
     mask_path = out.with_name(f"{out.stem}-mask.png")

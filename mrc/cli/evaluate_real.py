@@ -24,13 +24,13 @@ _FLAGS = {
 
 
 def _cmd_evaluate_real(args: argparse.Namespace) -> int:
-    from mrc.io import load_sequence
     from mrc.pipeline import parse_frame_range
+    from mrc.sources import open_sequence
 
     # Before any work: a bad --csv/--image fails before the sequence is read.
     check_output_files({"--csv": args.csv, "--image": args.image}, inputs=[args.input])
 
-    seq = load_sequence(args.input, pixel_mm=args.pixel_mm)
+    seq = open_sequence(args.input, pixel_mm=args.pixel_mm)
     n = seq.frames.shape[0]
     train = None if args.train is None else parse_frame_range(args.train, n, name="--train")
     test = None if args.test is None else parse_frame_range(args.test, n, name="--test")

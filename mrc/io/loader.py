@@ -22,10 +22,12 @@ from mrc.io.images import (
     read_video,
 )
 from mrc.io.limits import resolve_memory_limit
-from mrc.io.paths import check_input_path, display_text
+from mrc.io.paths import check_input_path, display_text, is_dicomweb
 from mrc.io.sequence import Sequence
 
-__all__ = ["MIN_RUN_FRAMES", "SUPPORTED_FORMATS", "check_run_frames", "load_sequence"]
+__all__ = [
+    "MIN_RUN_FRAMES", "SUPPORTED_FORMATS", "check_pixel_mm", "check_run_frames", "load_sequence"
+]
 
 #: Frames a run needs: at least 3 contrasted frames to learn from (mrc.run.validate_run_spec,
 #: mrc.auto.detect_contrast_phase).
@@ -46,7 +48,8 @@ _ARRAY_EXTENSIONS = frozenset({".npy", ".npz"})
 _BITS_BY_DTYPE = {"uint8": 8, "int8": 8, "uint16": 16, "int16": 16}
 
 
-def _check_pixel_mm(pixel_mm: float | None) -> float | None:
+def check_pixel_mm(pixel_mm: float | None) -> float | None:
+    """`pixel_mm` as a float (None stays None); InputError unless a positive number."""
     if pixel_mm is None:
         return None
     try:
@@ -362,9 +365,9 @@ def load_sequence(
     Parameters
     ----------
     path : str or Path
-        File or folder, or a DICOMweb series ``"dicomweb:URL/studies/S/series/R"``
-        (fetched into a local cache by :func:`mrc.pacs.load_dicomweb_sequence`; see
-        docs/PACS.md).
+        A local file or folder. A DICOMweb series (``"dicomweb:URL/studies/S/series/R"``)
+        is opened by :func:`mrc.sources.open_sequence`, which fetches it and reads the
+        cache through this function (docs/PACS.md).
     pixel_mm : float, optional
         Pixel size in mm to use when the source states none (``spacing_source`` is then
         ``"--pixel-mm"``).
@@ -393,7 +396,8 @@ def load_sequence(
         different sizes, mixed image formats in a folder, empty folder, unreadable video,
         declared frames above the memory limit, NaN or infinite pixels (frame named).
     InputError
-        `pixel_mm` or `memory_limit` is not a positive number.
+        `pixel_mm` or `memory_limit` is not a positive number; `path` is a ``dicomweb:``
+        address (:func:`mrc.sources.open_sequence` opens those).
 
     Examples
     --------
@@ -404,14 +408,12 @@ def load_sequence(
     >>> seq.frames.shape, seq.pixel_spacing_mm, seq.spacing_source
     ((3, 8, 8), 0.2, '--pixel-mm')
     """
-    pixel_mm = _check_pixel_mm(pixel_mm)
+    pixel_mm = check_pixel_mm(pixel_mm)
     limit = resolve_memory_limit(memory_limit)
-    if isinstance(path, str) and path.strip().lower().startswith("dicomweb:"):
-        from mrc.pacs.dicomweb import load_dicomweb_sequence  # a thin dispatch (issue 15)
-
-        return load_dicomweb_sequence(
-            path, pixel_mm=pixel_mm, keep_identifiers=keep_identifiers,
-            memory_limit=memory_limit,
+    if is_dicomweb(path):
+        raise InputError(
+            "path: a dicomweb: series address, not a local file or folder; load it with "
+            "mrc.sources.open_sequence (which fetches it over DICOMweb)"
         )
     if not str(path).strip():
         raise InputError("path: empty; give a DICOM file, video, image folder or .npy file")

@@ -78,12 +78,14 @@ def remove_stale_temporaries(dest: str | os.PathLike) -> int:
     return removed
 
 __all__ = [
+    "DICOMWEB_SCHEME",
     "OutputError",
     "check_input_path",
     "check_output_file",
     "check_output_files",
     "check_output_folder",
     "display_text",
+    "is_dicomweb",
     "is_valid_utf8",
     "os_error_message",
     "pid_alive",
@@ -101,6 +103,28 @@ _DEVICE_ALLOWED = ("/dev/shm",)  # a plain tmpfs
 _FRAME_SUFFIXES = frozenset(
     {".png", ".tif", ".tiff", ".jpg", ".jpeg", ".bmp", ".gif", ".dcm", ".dicom", ".dic", ".ima"}
 )
+
+
+#: The prefix of a DICOMweb series address (case-insensitive, leading blanks ignored).
+DICOMWEB_SCHEME = "dicomweb:"
+
+
+def is_dicomweb(spec: object) -> bool:
+    """Whether `spec` is a DICOMweb series address (a string starting ``dicomweb:``).
+
+    The one test of an address; its public name is :func:`mrc.sources.is_dicomweb` (it is
+    defined here, the lowest layer that asks, so that :mod:`mrc.io` can refuse an address
+    without importing the layer above). A :class:`~pathlib.Path` is always a local path:
+    it cannot hold a URL intact.
+
+    Examples
+    --------
+    >>> is_dicomweb(" DICOMweb:http://127.0.0.1:8042/dicom-web/studies/1/series/2")
+    True
+    >>> is_dicomweb("cine.dcm"), is_dicomweb(Path("dicomweb:x"))
+    (False, False)
+    """
+    return isinstance(spec, str) and spec.strip().lower().startswith(DICOMWEB_SCHEME)
 
 
 class OutputError(MRCError, OSError):

@@ -1,7 +1,7 @@
 """PACS access and DICOM out (issue 15; docs/PACS.md).
 
 - :mod:`mrc.pacs.dicomweb`: query (QIDO-RS), retrieve (WADO-RS, cached) and store
-  (STOW-RS) over DICOMweb; ``dicomweb:`` addresses for :func:`mrc.io.load_sequence`.
+  (STOW-RS) over DICOMweb; ``dicomweb:`` addresses for :func:`mrc.sources.open_sequence`.
 - :mod:`mrc.pacs.deid`: PS3.15 Annex E basic-profile de-identification with consistent
   new UIDs.
 - :mod:`mrc.pacs.dicom_out`: the roadmap as a DICOM Segmentation, a burned-in multi-frame

@@ -8,8 +8,8 @@ A series is named by a ``dicomweb:`` address::
 ``dicomweb-client``), de-identified unless asked; :func:`load_dicomweb_sequence` fetches one
 series (WADO-RS, original transfer syntax, with progress) into a local cache and reads it
 with :func:`mrc.io.load_sequence`, so everything the file reader checks (XA/RF, decoders,
-memory limit, spacing, frame time) applies unchanged; :func:`store_datasets` sends derived
-objects back (STOW-RS).
+memory limit, spacing, frame time) applies unchanged; :func:`mrc.sources.open_sequence`
+sends an address here. :func:`store_datasets` sends derived objects back (STOW-RS).
 
 Authentication comes from the environment: ``MRC_DICOMWEB_TOKEN`` (a bearer token), or
 ``MRC_DICOMWEB_USER`` and ``MRC_DICOMWEB_PASSWORD`` (HTTP basic); none otherwise.
@@ -715,7 +715,7 @@ def load_dicomweb_sequence(
     progress: Callable[[int, int, int], None] | None = None,
     timeout_s: float | None = None,
 ):
-    """Load a ``dicomweb:`` series as a :class:`~mrc.io.Sequence` (what ``load_sequence`` calls).
+    """Load a ``dicomweb:`` series as a :class:`~mrc.io.Sequence` (what ``open_sequence`` calls).
 
     The series is fetched with :func:`retrieve_series` and read by
     :func:`mrc.io.load_sequence` from the cache (one multi-frame instance, or a series of
@@ -730,8 +730,11 @@ def load_dicomweb_sequence(
         Malformed address, missing series, a series that is not XA/RF, and every error of
         reading the DICOM itself.
     """
-    from mrc.io.loader import load_sequence
+    from mrc.io.limits import resolve_memory_limit
+    from mrc.io.loader import check_pixel_mm, load_sequence
 
+    check_pixel_mm(pixel_mm)  # bad values are refused before anything is fetched
+    resolve_memory_limit(memory_limit)
     address = parse_address(spec)
     files = retrieve_series(
         address, cache_dir=cache_dir, progress=progress, timeout_s=timeout_s,
