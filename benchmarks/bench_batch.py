@@ -37,7 +37,7 @@ import time
 from pathlib import Path
 
 from mrc.batch import discover_runs, open_client, run_batch
-from mrc.batch.runner import cpu_count
+from mrc.batch.cluster import cpu_count
 from mrc.config import DEFAULT_PRESET, MRCConfig
 from mrc.phantom import make_phantom, write_phantom
 

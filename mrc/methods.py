@@ -3,7 +3,9 @@
 MRC (:class:`~mrc.engine.compensator.Compensator`) and the baselines (:mod:`mrc.baselines`)
 implement :class:`Method`; :data:`METHODS` maps each ``method_name`` to its class. The
 registry is written out here, not filled by importing a package, so what is registered is
-what this file says.
+what this file says. :data:`VARIANTS` names a method with a configuration (``mrc-robust``,
+``dense-nogof``: the suite's rows) and :func:`parse_labels` is the one validator of method
+names and labels.
 
 >>> sorted(METHODS)
 ['crd', 'dense', 'gated', 'gpr', 'mrc', 'static', 'wssd']
@@ -13,6 +15,8 @@ what this file says.
 
 from __future__ import annotations
 
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
@@ -21,9 +25,22 @@ from mrc.baselines import BASELINES
 from mrc.config import MRCConfig
 from mrc.engine.compensator import Compensator, IntensityWindow, Prediction
 from mrc.engine.gated import GatedCompensator
-from mrc.errors import UnsupportedMethodError
+from mrc.errors import InputError, UnsupportedMethodError
 
-__all__ = ["AUTO_METHOD", "FILE_HEARTBEATS", "METHODS", "Method", "get_method", "resolve_method"]
+__all__ = [
+    "ABLATION",
+    "ALL_METHODS",
+    "AUTO_METHOD",
+    "DEFAULT_METHODS",
+    "FILE_HEARTBEATS",
+    "METHODS",
+    "VARIANTS",
+    "Method",
+    "Variant",
+    "get_method",
+    "parse_labels",
+    "resolve_method",
+]
 
 
 @runtime_checkable
@@ -147,3 +164,149 @@ def get_method(name: str) -> type[Method]:
             f"method: unknown method {name!r}; expected {AUTO_METHOD!r} or one of "
             f"{', '.join(sorted(METHODS))}"
         ) from None
+
+
+# --------------------------------------------------------------------------- labels
+
+
+@dataclass(frozen=True)
+class Variant:
+    """A method label: a registered method with a configuration (a row of the suite's tables).
+
+    Attributes
+    ----------
+    label : str
+        The name it is asked for by (``"mrc"``, ``"mrc-robust"``, ``"dense-nogof"``...).
+    method : str
+        Key of :data:`METHODS`.
+    preset : str
+        :class:`~mrc.config.MRCConfig` preset name.
+    changes : tuple of (str, Any)
+        Fields changed from the preset.
+    description : str
+    """
+
+    label: str
+    method: str
+    preset: str = "paper"
+    changes: tuple[tuple[str, Any], ...] = ()
+    description: str = ""
+
+    def config(self) -> MRCConfig:
+        """The configuration this label runs with."""
+        cfg = MRCConfig.preset(self.preset)
+        return cfg.replace(**dict(self.changes)) if self.changes else cfg
+
+
+#: Every label beyond the bare method names, by label (``mrc evaluate-suite``'s rows,
+#: ``mrc evaluate-real``'s methods).
+VARIANTS: dict[str, Variant] = {
+    v.label: v
+    for v in (
+        Variant("mrc", "mrc", description="MRC as published (sparse flow, GOF; paper preset)"),
+        Variant(
+            "mrc-robust",
+            "mrc",
+            "robust",
+            description="MRC + forward-backward check + locality weighting + warm-started "
+            "and contrast-blind training tracks + live warm start + neighbour prior "
+            "(the robust preset; ours, not in the paper)",
+        ),
+        Variant(
+            "mrc-nogof",
+            "mrc",
+            changes=(("gof", False),),
+            description="ablation: sparse flow without GOF",
+        ),
+        Variant("static", "static", description="static roadmap (no compensation)"),
+        Variant("wssd", "wssd", description="WSSD (Zhu et al. 2010)"),
+        Variant("crd", "crd", description="CRD (Wagner et al. 2021), needs the diaphragm"),
+        Variant("gpr", "gpr", description="GPR in place of the linear model (supplement)"),
+        Variant("dense", "dense", description="ablation: dense flow (DIS) with GOF"),
+        Variant(
+            "dense-nogof",
+            "dense",
+            changes=(("gof", False),),
+            description="ablation: dense flow (DIS) without GOF",
+        ),
+    )
+}
+
+#: Rows of the suite's main tables unless ``methods`` says otherwise.
+DEFAULT_METHODS = ("mrc", "mrc-robust", "static", "wssd", "crd", "gpr", "dense")
+
+#: Table VI: (paper's row name, variant label).
+ABLATION = (
+    ("sparse with GOF", "mrc"),
+    ("sparse without GOF", "mrc-nogof"),
+    ("dense with GOF", "dense"),
+    ("dense without GOF", "dense-nogof"),
+)
+
+#: The label that stands for every registered method (:func:`parse_labels` with
+#: ``expand_all``).
+ALL_METHODS = "all"
+
+
+def parse_labels(
+    text: str | Sequence[str],
+    *,
+    known: Iterable[str] | None = None,
+    name: str = "methods",
+    expand_all: bool = False,
+) -> tuple[str, ...]:
+    """Method labels from ``"a,b"`` (or a sequence of such texts): in order, each once.
+
+    The one validator of method names: the suite's rows, ``mrc evaluate-real``'s methods,
+    ``mrc batch``'s methods all go through it, with one message.
+
+    Parameters
+    ----------
+    text : str or sequence of str
+        Comma-separated labels (blanks around them ignored).
+    known : iterable of str, optional
+        The labels accepted, in the order the message lists them; default every key of
+        :data:`METHODS` and of :data:`VARIANTS` (sorted).
+    name : str
+        The parameter named in the message.
+    expand_all : bool
+        Accept :data:`ALL_METHODS` (``"all"``): every registered method, MRC first.
+
+    Returns
+    -------
+    tuple of str
+
+    Raises
+    ------
+    InputError
+        No label, or a label not in `known`.
+
+    Examples
+    --------
+    >>> parse_labels("mrc, static,mrc")
+    ('mrc', 'static')
+    >>> parse_labels("nope", known=METHODS, name="method")  # doctest: +ELLIPSIS
+    Traceback (most recent call last):
+    ...
+    mrc.errors.InputError: method: unknown method 'nope'; expected some of mrc, gated, ...
+    """
+    choices = list(known) if known is not None else sorted(set(METHODS) | set(VARIANTS))
+    allowed = set(choices)
+    some = f"{ALL_METHODS!r} or some of" if expand_all else "some of"
+    items = [text] if isinstance(text, str) else list(text)
+    labels: list[str] = []
+    for part in (p.strip() for item in items for p in str(item).split(",")):
+        if not part:
+            continue
+        if expand_all and part == ALL_METHODS:
+            labels += list(METHODS)
+        elif part in allowed:
+            labels.append(part)
+        else:
+            raise InputError(
+                f"{name}: unknown method {part!r}; expected {some} {', '.join(choices)}"
+            )
+    if not labels:
+        one = f"{ALL_METHODS!r} or one or more" if expand_all else "one or more"
+        raise InputError(f"{name}: expected {one} of {', '.join(choices)}, got none")
+    return tuple(dict.fromkeys(labels))

@@ -18,7 +18,7 @@ import pytest
 from conftest import require_shared_data
 
 from mrc.batch import COLUMNS, discover_runs, open_client, read_manifest, read_table, run_batch
-from mrc.batch.runner import resolve_scheduler
+from mrc.batch.cluster import resolve_scheduler
 from mrc.batch.table import schema
 from mrc.batch.task import run_task
 from mrc.cli.batch import add_batch_parser

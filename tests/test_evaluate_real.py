@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import csv
 import math
+from functools import partial
 
 import numpy as np
 import pytest
@@ -15,10 +16,10 @@ from mrc.errors import InputError, MRCError
 from mrc.experiments.real import (
     default_split,
     evaluate_real,
-    parse_method_labels,
     save_overlay,
     write_csv,
 )
+from mrc.methods import parse_labels
 
 RCA = ("xa-rca-fodicom", "HasFragmentSequence.dcm")
 # The first 46 frames of the RCA run: 18 before the contrast, 28 contrasted (fast enough).
@@ -60,10 +61,13 @@ def test_default_split_takes_the_first_part_of_the_phase():
 
 
 def test_method_labels():
-    assert parse_method_labels("all") == ("mrc", "gated", "static", "wssd", "crd", "gpr", "dense")
-    assert parse_method_labels("mrc,mrc-robust,mrc") == ("mrc", "mrc-robust")
-    with pytest.raises(InputError, match=r"^methods: unknown method 'nope'"):
-        parse_method_labels("mrc,nope")
+    labels = partial(parse_labels, expand_all=True)
+    assert labels("all") == ("mrc", "gated", "static", "wssd", "crd", "gpr", "dense")
+    assert labels("mrc,mrc-robust,mrc") == ("mrc", "mrc-robust")
+    with pytest.raises(InputError, match=r"^methods: unknown method 'nope'; expected 'all' or"):
+        labels("mrc,nope")
+    with pytest.raises(InputError, match=r"^methods: expected 'all' or one or more of .*none"):
+        labels(" ,")
 
 
 def test_rca_defaults_train_in_phase_test_after(rca_eval):

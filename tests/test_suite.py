@@ -20,13 +20,11 @@ from mrc.experiments.report import (
     write_reports,
 )
 from mrc.experiments.suite import (
-    ABLATION,
     SequenceInfo,
     SuiteResult,
     VariantResult,
     confidence_labels,
     discover_folders,
-    parse_methods,
     parse_seeds,
     parse_stress,
     phantom_specs,
@@ -34,6 +32,7 @@ from mrc.experiments.suite import (
     run_suite,
     stress_specs,
 )
+from mrc.methods import ABLATION, VARIANTS, parse_labels
 
 N_FRAMES = 24
 N_CONTRAST = 10
@@ -258,8 +257,8 @@ def test_lost_frames_count_r_zero_and_leave_md(tmp_path):
 @pytest.mark.parametrize(
     ("call", "match"),
     [
-        (lambda: parse_methods("mrc,foo"), "^methods: unknown method 'foo'"),
-        (lambda: parse_methods(" , "), "^methods: expected one or more"),
+        (lambda: parse_labels("mrc,foo", known=VARIANTS), "^methods: unknown method 'foo'"),
+        (lambda: parse_labels(" , ", known=VARIANTS), "^methods: expected one or more"),
         (lambda: parse_seeds("0-x", "seeds"), "^seeds: expected seeds as A-B"),
         (lambda: parse_seeds("4-1", "seeds"), "^seeds: range '4-1' ends before it starts"),
         (lambda: parse_seeds("-2", "realistic_seeds"), "^realistic_seeds: expected seeds"),

@@ -1,12 +1,4 @@
-"""Running tasks on Dask: an embedded ``LocalCluster`` or an existing scheduler.
-
-:func:`open_client` gives a :class:`distributed.Client`: on ``scheduler`` (or the
-``MRC_DASK_SCHEDULER`` environment variable), else on a ``LocalCluster`` of worker
-processes sized to the machine, bound to 127.0.0.1, its dashboard off unless asked for
-(then on 127.0.0.1 too). :func:`stream` submits one task per item and yields the results
-as they finish. A worker process killed mid-task is restarted by its nanny and the task
-rescheduled, up to ``allowed_failures`` times (``distributed.scheduler.allowed-failures``);
-a task that raises is retried ``retries`` times.
+"""``mrc batch`` on Dask (the cluster and the task stream: :mod:`mrc.batch.cluster`).
 
 :func:`run_batch` is ``mrc batch``: one task per (run, method) (:mod:`mrc.batch.task`),
 finished tasks skipped, rows streamed into the table (:mod:`mrc.batch.table`) with a
@@ -17,18 +9,17 @@ from __future__ import annotations
 
 import contextlib
 import functools
-import logging
 import os
 import sys
 import time
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from mrc._extras import require
 from mrc._progress import progress as show_progress
 from mrc._progress import silenced
+from mrc.batch.cluster import cpu_count, open_client, resolve_scheduler, stream
 from mrc.batch.discover import RunSpec
 from mrc.batch.task import (
     BatchTask,
@@ -43,200 +34,7 @@ from mrc.batch.task import (
 from mrc.config import MRCConfig
 from mrc.errors import InputError
 
-__all__ = [
-    "SCHEDULER_ENV",
-    "BatchResult",
-    "check_dashboard",
-    "cpu_count",
-    "make_tasks",
-    "open_client",
-    "resolve_scheduler",
-    "run_batch",
-    "stream",
-]
-
-#: Environment variable naming an existing scheduler (``tcp://HOST:8786``).
-SCHEDULER_ENV = "MRC_DASK_SCHEDULER"
-_SCHEMES = ("tcp://", "tls://", "ucx://", "ws://", "wss://", "inproc://")
-
-
-def cpu_count() -> int:
-    """The cores this process may use."""
-    try:
-        return max(1, len(os.sched_getaffinity(0)))
-    except AttributeError:  # not on Linux
-        return max(1, os.cpu_count() or 1)
-
-
-def resolve_scheduler(scheduler: str | None) -> str | None:
-    """The scheduler address given, else ``$MRC_DASK_SCHEDULER``, else None (local).
-
-    Examples
-    --------
-    >>> resolve_scheduler("tcp://10.0.0.5:8786")
-    'tcp://10.0.0.5:8786'
-    """
-    address = scheduler if scheduler else os.environ.get(SCHEDULER_ENV, "").strip() or None
-    if address is None:
-        return None
-    if not address.startswith(_SCHEMES) or address.split("://", 1)[1] == "":
-        where = "scheduler" if scheduler else SCHEDULER_ENV
-        raise InputError(
-            f"{where}: expected an address such as tcp://HOST:8786, got {address!r}"
-        )
-    return address
-
-
-def check_dashboard() -> None:
-    """Refuse the dashboard where Dask cannot serve it (bokeh not installed)."""
-    import importlib.util
-
-    if importlib.util.find_spec("bokeh") is None:
-        raise InputError(
-            "dashboard: Dask's dashboard needs bokeh, which is not installed; install it "
-            "(pip install 'bokeh>=3.1') or leave the dashboard out"
-        )
-
-
-@contextlib.contextmanager
-def open_client(
-    scheduler: str | None = None,
-    *,
-    workers: int | None = None,
-    threads_per_worker: int = 1,
-    dashboard: bool | str = False,
-    allowed_failures: int = 3,
-    timeout_s: float = 20.0,
-) -> Iterator[Any]:
-    """A Dask client, on an existing scheduler or an embedded ``LocalCluster``.
-
-    Parameters
-    ----------
-    scheduler : str, optional
-        ``tcp://HOST:8786``; default ``$MRC_DASK_SCHEDULER``, else a local cluster.
-    workers : int, optional
-        Worker processes of the local cluster (default: the cores this process may use).
-    threads_per_worker : int
-        Task threads per worker process (1: one task per process, the engine's OpenCV
-        calls then use the process's share of the cores).
-    dashboard : bool or str
-        Serve the local cluster's dashboard: True for 127.0.0.1:8787, or ``HOST:PORT``.
-    allowed_failures : int
-        Times a task may be running on a worker that dies before it is given up
-        (``KilledWorker``); local cluster only (a remote scheduler has its own setting).
-    timeout_s : float
-        How long to wait for a remote scheduler.
-
-    Yields
-    ------
-    distributed.Client
-    """
-    dask = require("batch", "dask")
-    distributed = require("batch", "distributed")
-    Client, LocalCluster = distributed.Client, distributed.LocalCluster
-
-    address = resolve_scheduler(scheduler)
-    if address is not None:
-        try:
-            client = Client(address, timeout=timeout_s)
-        except (OSError, TimeoutError) as exc:
-            raise InputError(
-                f"scheduler: cannot reach {address} ({type(exc).__name__}); start one with "
-                "'dask scheduler' and 'dask worker ADDRESS', or leave --scheduler out for a "
-                "local cluster"
-            ) from exc
-        try:
-            yield client
-        finally:
-            client.close()
-        return
-    n = cpu_count() if workers is None else workers
-    if isinstance(n, bool) or not isinstance(n, int) or n < 1:
-        raise InputError(f"workers: expected a positive int, got {workers!r}")
-    if dashboard:
-        check_dashboard()
-    # The scheduler always serves HTTP (health, metrics): on 127.0.0.1, on a free port
-    # unless the dashboard is asked for.
-    if dashboard is True:
-        dashboard_address = "127.0.0.1:8787"
-    elif dashboard:
-        dashboard_address = str(dashboard)
-    else:
-        dashboard_address = "127.0.0.1:0"
-    config = {
-        "distributed.scheduler.allowed-failures": int(allowed_failures),
-        # The engine's tasks hold the GIL in OpenCV/numpy for seconds: not a problem.
-        "distributed.admin.tick.limit": "60s",
-        "distributed.worker.daemon": False,
-    }
-    with dask.config.set(config), _quiet_dask():
-        cluster = LocalCluster(
-            n_workers=n, threads_per_worker=threads_per_worker, processes=True,
-            host="127.0.0.1", dashboard_address=dashboard_address,
-            scheduler_kwargs={"dashboard": bool(dashboard)}, silence_logs=logging.ERROR,
-        )
-        try:
-            client = Client(cluster)
-        except BaseException:
-            cluster.close()
-            raise
-        try:
-            yield client
-        finally:
-            client.close()
-            cluster.close()
-
-
-@contextlib.contextmanager
-def _quiet_dask() -> Iterator[None]:
-    """Dask's own INFO lines (workers starting, closing) off the terminal while it runs."""
-    loggers = [logging.getLogger(n) for n in ("distributed", "tornado", "bokeh")]
-    levels = [lg.level for lg in loggers]
-    for lg in loggers:
-        lg.setLevel(logging.ERROR)
-    try:
-        yield
-    finally:
-        for lg, level in zip(loggers, levels, strict=True):
-            lg.setLevel(level)
-
-
-def stream(
-    client: Any,
-    fn: Callable[[Any], Any],
-    items: Sequence[Any],
-    *,
-    keys: Sequence[str] | None = None,
-    retries: int = 0,
-) -> Iterator[tuple[int, Any, BaseException | None]]:
-    """Run ``fn(item)`` on the cluster, one task per item; yield them as they finish.
-
-    Yields
-    ------
-    index : int
-        Position of the item in ``items``.
-    result : object
-        ``fn(item)``, or None when it failed.
-    error : BaseException or None
-        What the task raised (after its retries), or ``KilledWorker`` when its workers
-        kept dying.
-    """
-    as_completed = require("batch", "distributed").as_completed
-
-    futures = {}
-    for i, item in enumerate(items):
-        fut = client.submit(fn, item, key=None if keys is None else keys[i], pure=False,
-                            retries=retries)
-        futures[fut] = i
-    for fut in as_completed(list(futures)):
-        i = futures[fut]
-        try:
-            result, error = fut.result(), None
-        except Exception as exc:  # handed to the caller
-            result, error = None, exc
-        fut.release()
-        yield i, result, error
-
+__all__ = ["BatchResult", "make_tasks", "run_batch"]
 
 def make_tasks(
     runs: Sequence[RunSpec],
@@ -348,7 +146,7 @@ def run_batch(
     preset : str
         The preset name ``config`` came from (written in the table).
     scheduler, workers, dashboard, allowed_failures
-        See :func:`open_client`.
+        See :func:`mrc.batch.cluster.open_client`.
     retries : int
         Times a task that raised (outside :func:`~mrc.batch.task.run_task`'s own
         handling: e.g. its row could not be written) is run again.
@@ -372,17 +170,11 @@ def run_batch(
     BatchResult
     """
     from mrc.batch.table import write_table
-    from mrc.methods import METHODS
+    from mrc.methods import METHODS, parse_labels
 
     if not runs:
         raise InputError("INPUTS: no runs to process")
-    methods = tuple(dict.fromkeys(methods))
-    unknown = [m for m in methods if m not in METHODS]
-    if not methods or unknown:
-        raise InputError(
-            f"method: unknown method {unknown[0] if unknown else ''!r}; expected some of "
-            f"{', '.join(METHODS)}"
-        )
+    methods = parse_labels(methods, known=METHODS, name="method")
     scheduler = resolve_scheduler(scheduler)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)

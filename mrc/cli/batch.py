@@ -12,19 +12,6 @@ from mrc.errors import InputError
 __all__ = ["add_batch_parser"]
 
 
-def _methods(text: str) -> tuple[str, ...]:
-    from mrc.methods import METHODS
-
-    names = tuple(dict.fromkeys(s.strip() for s in text.split(",") if s.strip()))
-    unknown = [m for m in names if m not in METHODS]
-    if not names or unknown:
-        raise InputError(
-            f"--method: unknown method {(unknown or [''])[0]!r}; expected a comma list of "
-            f"{', '.join(METHODS)}"
-        )
-    return names
-
-
 def _positive(value: int | None, flag: str) -> None:
     if value is not None and value < 1:
         raise InputError(f"{flag}: expected a positive int, got {value}")
@@ -33,13 +20,15 @@ def _positive(value: int | None, flag: str) -> None:
 def _cmd_batch(args: argparse.Namespace) -> int:
     from dataclasses import replace
 
+    from mrc.batch.cluster import check_dashboard, resolve_scheduler
     from mrc.batch.discover import discover_runs
-    from mrc.batch.runner import check_dashboard, resolve_scheduler, run_batch
+    from mrc.batch.runner import run_batch
     from mrc.cli import config_from_args
     from mrc.io.paths import check_output_folder
+    from mrc.methods import METHODS, parse_labels
 
     out = check_output_folder(args.out, inputs=args.inputs, name="--out")
-    methods = _methods(args.method)
+    methods = parse_labels(args.method, known=METHODS, name="--method")
     _positive(args.workers, "--workers")
     if args.retries < 0:
         raise InputError(f"--retries: expected 0 or more, got {args.retries}")

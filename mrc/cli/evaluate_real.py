@@ -8,8 +8,9 @@ from typing import Any
 from mrc.cli._flags import flag_names
 from mrc.config import DEFAULT_PRESET, PRESETS, MRCConfig
 from mrc.errors import InputError
-from mrc.experiments.real import evaluate_real, parse_method_labels, save_overlay, write_csv
+from mrc.experiments.real import evaluate_real, save_overlay, write_csv
 from mrc.io.paths import check_output_files
+from mrc.methods import parse_labels
 
 __all__ = ["add_evaluate_real_parser"]
 
@@ -52,7 +53,7 @@ def _cmd_evaluate_real(args: argparse.Namespace) -> int:
             seq,
             train=train,
             test=test,
-            methods=parse_method_labels(args.method),
+            methods=parse_labels(args.method, expand_all=True),
             config=MRCConfig.preset(args.preset),
             reference=reference,
             contrast_frames=contrast,

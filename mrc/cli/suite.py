@@ -7,15 +7,12 @@ import os
 import sys
 from typing import Any
 
-from mrc.batch.runner import resolve_scheduler
+from mrc.batch.cluster import resolve_scheduler
 from mrc.cli._flags import flag_names
 from mrc.errors import InputError
 from mrc.experiments.report import read_scores, write_reports
 from mrc.experiments.suite import (
-    DEFAULT_METHODS,
-    VARIANTS,
     discover_folders,
-    parse_methods,
     parse_seeds,
     parse_stress,
     phantom_specs,
@@ -23,6 +20,7 @@ from mrc.experiments.suite import (
     stress_specs,
 )
 from mrc.io.paths import check_output_folder
+from mrc.methods import DEFAULT_METHODS, VARIANTS, parse_labels
 
 __all__ = ["add_suite_parser"]
 
@@ -99,7 +97,7 @@ def _cmd_evaluate_suite(args: argparse.Namespace) -> int:
     with flag_names(_FLAGS):
         scheduler = resolve_scheduler(args.scheduler)
     with flag_names(_FLAGS):
-        methods = parse_methods(args.methods)
+        methods = parse_labels(args.methods, known=VARIANTS)
         specs = discover_folders(args.folders) if args.folders else []
         specs += phantom_specs(seeds, realistic, size=args.size, n_frames=frames,
                                n_contrast=contrast)

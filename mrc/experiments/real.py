@@ -48,7 +48,7 @@ from mrc.confidence import ConfidencePolicy
 from mrc.config import PRESETS, MRCConfig
 from mrc.errors import InputError, MRCError, UnsupportedMethodError
 from mrc.experiments._common import engine_log_quiet
-from mrc.methods import METHODS
+from mrc.methods import METHODS, VARIANTS, parse_labels
 from mrc.metrics import FrameScore, SequenceSummary, centerline, score_frame, summarize
 from mrc.run import RunLoop, RunResult
 
@@ -58,7 +58,6 @@ __all__ = [
     "RealEvaluation",
     "default_split",
     "evaluate_real",
-    "parse_method_labels",
     "save_overlay",
     "write_csv",
 ]
@@ -69,8 +68,6 @@ log = logging.getLogger("mrc")
 TRAIN_SHARE = 0.4
 # The paper's premise: motion over a breathing cycle (3-6 s at rest).
 _BREATH_S = 3.0
-# Order of the registered methods under ``methods="all"``.
-_ALL_ORDER = ("mrc", "gated", "static", "wssd", "crd", "gpr", "dense")
 
 
 @dataclass(frozen=True)
@@ -82,7 +79,7 @@ class MethodResult:
     label : str
         Row name (``"mrc"``, ``"mrc-robust"``, ``"static"``...).
     method : str
-        Key of :data:`mrc.pipeline.METHODS`.
+        Key of :data:`mrc.methods.METHODS`.
     preset : str
         Configuration preset name (``"paper"``, ``"robust"``) or ``"custom"``.
     status : str
@@ -339,50 +336,12 @@ def _check_split(train: tuple[int, ...], test: tuple[int, ...]) -> None:
         )
 
 
-def parse_method_labels(text: str | Sequence[str]) -> tuple[str, ...]:
-    """Method labels from ``"a,b"``: registered methods or rows of
-    :data:`mrc.experiments.suite.VARIANTS`.
-
-    ``"all"`` is every registered method (``mrc`` with the chosen preset and each
-    baseline); labels such as ``mrc-robust`` name a method with its own preset.
-
-    Examples
-    --------
-    >>> parse_method_labels("mrc, static")
-    ('mrc', 'static')
-    """
-    from mrc.experiments.suite import VARIANTS
-    from mrc.methods import METHODS as registry
-
-    items = text.split(",") if isinstance(text, str) else list(text)
-    labels: list[str] = []
-    for item in (s.strip() for s in items):
-        if not item:
-            continue
-        if item == "all":
-            labels += [k for k in _ALL_ORDER if k in registry]
-            labels += sorted(k for k in registry if k not in _ALL_ORDER)
-        elif item in registry or item in VARIANTS:
-            labels.append(item)
-        else:
-            known = sorted(set(registry) | set(VARIANTS))
-            raise InputError(
-                f"methods: unknown method {item!r}; expected 'all' or some of {', '.join(known)}"
-            )
-    if not labels:
-        raise InputError("methods: expected one or more methods, got none")
-    return tuple(dict.fromkeys(labels))
-
-
 def _preset_name(cfg: MRCConfig) -> str:
     return next((name for name, make in PRESETS.items() if make() == cfg), "custom")
 
 
 def _resolve(label: str, config: MRCConfig) -> tuple[str, MRCConfig]:
     """(registered method, configuration) of a label."""
-    from mrc.experiments.suite import VARIANTS
-    from mrc.methods import METHODS
-
     if label in METHODS:
         return label, config
     if label in VARIANTS:
@@ -788,7 +747,7 @@ def evaluate_real(
         Scored frames. Default: the contrasted frames after the last training frame.
     methods : sequence of str or str
         Registered methods (``"mrc"``, ``"static"``, ``"wssd"``, ``"crd"``, ``"gpr"``,
-        ``"dense"``), rows of :data:`mrc.experiments.suite.VARIANTS` (``"mrc-robust"``...) or
+        ``"dense"``), rows of :data:`mrc.methods.VARIANTS` (``"mrc-robust"``...) or
         ``"all"``. ``static`` is added when missing (the yardstick).
     config : MRCConfig, optional
         Configuration of the registered methods (the paper preset by default); a
@@ -841,7 +800,7 @@ def evaluate_real(
     spacing = getattr(seq_or_frames, "pixel_spacing_mm", None)
     spacing = pixel_spacing_mm if spacing is None else float(spacing)
     config = config or MRCConfig.default()
-    labels = parse_method_labels(methods)
+    labels = parse_labels(methods, expand_all=True)
     if "static" not in labels:
         labels = (*labels, "static")
     notes: list[str] = []

@@ -33,7 +33,8 @@ import numpy as np
 
 from mrc.confidence import ConfidencePolicy
 from mrc.errors import InputError
-from mrc.experiments.suite import ABLATION, VARIANTS, SequenceInfo, SuiteResult, VariantResult
+from mrc.experiments.suite import SequenceInfo, SuiteResult, VariantResult
+from mrc.methods import ABLATION, VARIANTS
 from mrc.pipeline import atomic_write
 
 __all__ = [

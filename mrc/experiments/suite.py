@@ -14,7 +14,7 @@ alarm where the training never saw the motion. They are kept apart from the pape
 (:attr:`SuiteResult.stress_sequences`).
 
 Sequences run in parallel as Dask tasks, one per sequence (the machinery of ``mrc batch``,
-:mod:`mrc.batch.runner`: an embedded ``LocalCluster`` or an existing scheduler); one
+:mod:`mrc.batch.cluster`: an embedded ``LocalCluster`` or an existing scheduler); one
 progress line per finished sequence x method goes to stderr. A method that refuses a sequence
 (:class:`~mrc.errors.UnsupportedMethodError`, e.g. CRD without a diaphragm) or cannot be
 fitted on it (another :class:`~mrc.errors.MRCError`) is recorded with its reason and shown
@@ -26,8 +26,6 @@ Examples
 --------
 >>> parse_seeds("0-2,5", "seeds")
 (0, 1, 2, 5)
->>> VARIANTS["mrc-robust"].config().fb_max_error
-1.0
 >>> parse_stress("shift,noise")
 ('shift', 'noise')
 >>> [s.name for s in stress_specs(phantom_specs([0], []), ["shift"])]
@@ -48,24 +46,19 @@ import numpy as np
 
 from mrc._progress import Progress, silenced, write
 from mrc._progress import progress as show_progress
-from mrc.config import MRCConfig
 from mrc.errors import InputError, MRCError, UnsupportedMethodError
 from mrc.experiments._common import engine_log_quiet
+from mrc.methods import ABLATION, DEFAULT_METHODS, VARIANTS, Variant, parse_labels
 from mrc.phantom.stress import STRESS_KINDS
 
 __all__ = [
-    "ABLATION",
-    "DEFAULT_METHODS",
-    "VARIANTS",
     "SequenceInfo",
     "SequenceSpec",
     "SuiteResult",
-    "Variant",
     "VariantResult",
     "confidence_labels",
     "discover_folders",
     "evaluate_sequence",
-    "parse_methods",
     "parse_seeds",
     "parse_stress",
     "phantom_specs",
@@ -73,80 +66,6 @@ __all__ = [
     "run_suite",
     "stress_specs",
 ]
-
-
-@dataclass(frozen=True)
-class Variant:
-    """One row of the result tables: a registered method with a configuration.
-
-    Attributes
-    ----------
-    label : str
-        Row name in the tables (``"mrc"``, ``"mrc-robust"``, ``"dense-nogof"``...).
-    method : str
-        Key of :data:`mrc.pipeline.METHODS`.
-    preset : str
-        :class:`~mrc.config.MRCConfig` preset name.
-    changes : tuple of (str, Any)
-        Fields changed from the preset.
-    description : str
-    """
-
-    label: str
-    method: str
-    preset: str = "paper"
-    changes: tuple[tuple[str, Any], ...] = ()
-    description: str = ""
-
-    def config(self) -> MRCConfig:
-        """The configuration this row runs with."""
-        cfg = MRCConfig.preset(self.preset)
-        return cfg.replace(**dict(self.changes)) if self.changes else cfg
-
-
-#: Every row the suite knows, by label.
-VARIANTS: dict[str, Variant] = {
-    v.label: v
-    for v in (
-        Variant("mrc", "mrc", description="MRC as published (sparse flow, GOF; paper preset)"),
-        Variant(
-            "mrc-robust",
-            "mrc",
-            "robust",
-            description="MRC + forward-backward check + locality weighting + warm-started "
-            "and contrast-blind training tracks + live warm start + neighbour prior "
-            "(the robust preset; ours, not in the paper)",
-        ),
-        Variant(
-            "mrc-nogof",
-            "mrc",
-            changes=(("gof", False),),
-            description="ablation: sparse flow without GOF",
-        ),
-        Variant("static", "static", description="static roadmap (no compensation)"),
-        Variant("wssd", "wssd", description="WSSD (Zhu et al. 2010)"),
-        Variant("crd", "crd", description="CRD (Wagner et al. 2021), needs the diaphragm"),
-        Variant("gpr", "gpr", description="GPR in place of the linear model (supplement)"),
-        Variant("dense", "dense", description="ablation: dense flow (DIS) with GOF"),
-        Variant(
-            "dense-nogof",
-            "dense",
-            changes=(("gof", False),),
-            description="ablation: dense flow (DIS) without GOF",
-        ),
-    )
-}
-
-#: Rows of the main tables unless ``methods`` says otherwise.
-DEFAULT_METHODS = ("mrc", "mrc-robust", "static", "wssd", "crd", "gpr", "dense")
-
-#: Table VI: (paper's row name, variant label).
-ABLATION = (
-    ("sparse with GOF", "mrc"),
-    ("sparse without GOF", "mrc-nogof"),
-    ("dense with GOF", "dense"),
-    ("dense without GOF", "dense-nogof"),
-)
 
 
 @dataclass(frozen=True)
@@ -324,20 +243,6 @@ def parse_seeds(text: str | None, name: str) -> tuple[int, ...]:
     if min(seeds) < 0:
         raise InputError(f"{name}: seeds must be >= 0, got {min(seeds)}")
     return tuple(sorted(seeds))
-
-
-def parse_methods(text: str | Sequence[str]) -> tuple[str, ...]:
-    """Validate a comma-separated list (or sequence) of row labels of :data:`VARIANTS`."""
-    items = text.split(",") if isinstance(text, str) else list(text)
-    labels = [s.strip() for s in items if s.strip()]
-    if not labels:
-        raise InputError(f"methods: expected one or more of {', '.join(VARIANTS)}, got none")
-    unknown = [lab for lab in labels if lab not in VARIANTS]
-    if unknown:
-        raise InputError(
-            f"methods: unknown method {unknown[0]!r}; expected some of {', '.join(VARIANTS)}"
-        )
-    return tuple(dict.fromkeys(labels))
 
 
 def parse_stress(text: str | Sequence[str] | None) -> tuple[str, ...]:
@@ -650,7 +555,7 @@ def evaluate_sequence(
     ----------
     spec : SequenceSpec
     labels : sequence of str
-        Keys of :data:`VARIANTS`.
+        Keys of :data:`mrc.methods.VARIANTS`.
     progress : bool
         Print one line per finished method to stderr.
     on_result : callable, optional
@@ -700,7 +605,7 @@ def run_evaluations(
     """:func:`evaluate_sequence` over many sequences, ``jobs`` Dask workers at a time.
 
     Results come back in the order of ``specs``. With ``jobs > 1`` (or a ``scheduler``)
-    the sequences run as Dask tasks (:func:`mrc.batch.runner.open_client`, the machinery
+    the sequences run as Dask tasks (:func:`mrc.batch.cluster.open_client`, the machinery
     of ``mrc batch``): on an embedded ``LocalCluster`` of ``jobs`` worker processes, one
     sequence at a time each, OpenCV limited to ``cpu_count // jobs`` threads so concurrent
     sequences do not oversubscribe the cores; or on the cluster of ``scheduler``
@@ -766,7 +671,7 @@ def _evaluate_on_dask(
     """:func:`evaluate_sequence` over the specs (``labels[i]`` on ``specs[i]``), one Dask
     task per sequence; the first task that raises stops the suite with its error. ``bar``
     counts the (sequence, method) runs."""
-    from mrc.batch.runner import cpu_count, open_client, resolve_scheduler, stream
+    from mrc.batch.cluster import cpu_count, open_client, resolve_scheduler, stream
 
     address = resolve_scheduler(scheduler)
     threads = 1 if address is not None else max(1, cpu_count() // jobs)
@@ -810,9 +715,9 @@ def run_suite(
     specs : sequence of SequenceSpec
         From :func:`phantom_specs` and/or :func:`discover_folders`.
     methods : sequence of str
-        Rows of the main tables (keys of :data:`VARIANTS`).
+        Rows of the main tables (keys of :data:`mrc.methods.VARIANTS`).
     ablation : bool
-        Also run the rows of Table VI (:data:`ABLATION`).
+        Also run the rows of Table VI (:data:`mrc.methods.ABLATION`).
     jobs : int
         Dask worker processes of the local cluster (1: in this process).
     progress : bool
@@ -832,7 +737,7 @@ def run_suite(
     -------
     SuiteResult
     """
-    methods = parse_methods(methods)
+    methods = parse_labels(methods, known=VARIANTS)
     kinds = parse_stress(stress)
     extra = stress_specs(specs, kinds, severity=stress_severity)
     stress_labels = confidence_labels(methods) if kinds else ()
