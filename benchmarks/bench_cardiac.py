@@ -23,9 +23,9 @@ from pathlib import Path
 
 import numpy as np
 
+from mrc._logs import engine_log_quiet
 from mrc.cardiac import cardiac_phase
 from mrc.config import MRCConfig
-from mrc.experiments._common import engine_log_quiet
 from mrc.metrics import score_frame
 from mrc.phantom import make_phantom
 from mrc.run import RunLoop

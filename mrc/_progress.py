@@ -253,9 +253,9 @@ def progress(
     if mode is None:
         mode = progress_mode(stream) if enabled else "off"
     elif mode not in _MODES:
-        raise InputError(f"mode: expected one of {', '.join(_MODES)}, got {mode!r}")
+        raise InputError(f"mode: expected one of {', '.join(_MODES)}, got {mode!r}", param="mode")
     if isinstance(total, bool) or not isinstance(total, int) or total < 0:
-        raise InputError(f"total: expected an int >= 0, got {total!r}")
+        raise InputError(f"total: expected an int >= 0, got {total!r}", param="total")
     if not enabled or total == 0 or mode == "off":
         return Progress(total, desc, unit=unit, stream=stream)
     if mode == "plain":

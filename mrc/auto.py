@@ -329,7 +329,8 @@ def detect_contrast_phase(
     t = frames.shape[0]
     if t < min_frames:
         raise InputError(
-            f"frames: need at least {min_frames} frames to find a contrast phase, got {t}"
+            f"frames: need at least {min_frames} frames to find a contrast phase, got {t}",
+            param="frames",
         )
     score = contrast_score(frames, fov_mask=fov_mask)
     peak = int(np.argmax(score))
@@ -588,7 +589,10 @@ def vessel_response(
     check_shape(frames, "frames", (None, None, None), layout="(T, H, W)")
     t, h, w = frames.shape
     if not 0 <= int(reference) < t:
-        raise InputError(f"reference: frame {reference} is out of range for {t} frames")
+        raise InputError(
+            f"reference: frame {reference} is out of range for {t} frames",
+            param="reference",
+        )
     ref_log = _log_image(frames[reference])
     support = _vesselness_of_log(ref_log, None, fov_mask)
     darkness = _darkness(ref_log)

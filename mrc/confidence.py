@@ -256,10 +256,13 @@ class ConfidencePolicy:
         for name in ("threshold_mm", "threshold_px"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not value > 0:
-                raise InputError(f"{name}: expected a positive number, got {value!r}")
+                raise InputError(f"{name}: expected a positive number, got {value!r}", param=name)
         n = self.refresh_after_frames
         if isinstance(n, bool) or not isinstance(n, int) or n < 1:
-            raise InputError(f"refresh_after_frames: expected an int >= 1, got {n!r}")
+            raise InputError(
+                f"refresh_after_frames: expected an int >= 1, got {n!r}",
+                param="refresh_after_frames",
+            )
 
     def calibrations(self) -> dict[str, Calibration]:
         """The calibrations this policy uses (read once per path)."""
@@ -788,7 +791,7 @@ def refresh_advice(
     True
     """
     if run_length < 1:
-        raise InputError(f"run_length: expected >= 1, got {run_length!r}")
+        raise InputError(f"run_length: expected >= 1, got {run_length!r}", param="run_length")
     start, n, best = -1, 0, None
     for i, (low, is_live) in enumerate(zip(low_confidence, live, strict=True)):
         if not is_live:

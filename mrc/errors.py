@@ -24,7 +24,27 @@ class MRCError(Exception):
 
 
 class InputError(MRCError, ValueError):
-    """An argument (array, parameter, mask) is not what the function expects."""
+    """An argument (array, parameter, mask) is not what the function expects.
+
+    Parameters
+    ----------
+    *args
+        The message (one line, starting with the parameter: ``"jobs: expected ..."``).
+    param : str, optional
+        The parameter the error is about (``"jobs"``), for callers that name it in their own
+        terms: the command line turns it into its flag (``--jobs``) without reading the
+        message. None when the error is not about one parameter.
+
+    Examples
+    --------
+    >>> exc = InputError("jobs: expected a positive int, got 0", param="jobs")
+    >>> exc.param, str(exc)
+    ('jobs', 'jobs: expected a positive int, got 0')
+    """
+
+    def __init__(self, *args: object, param: str | None = None) -> None:
+        super().__init__(*args)
+        self.param = param
 
 
 class SequenceError(InputError):

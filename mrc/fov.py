@@ -80,7 +80,10 @@ def detect_field_of_view(
         arr = arr[np.newaxis]
     check_shape(arr, "frames", (None, None, None), layout="(T, H, W) or (H, W)")
     if min(arr.shape) == 0:
-        raise InputError(f"frames: expected a non-empty stack, got shape {np.shape(frames)}")
+        raise InputError(
+            f"frames: expected a non-empty stack, got shape {np.shape(frames)}",
+            param="frames",
+        )
     if margin_px < 0:
         raise InputError(f"margin_px must be >= 0; got {margin_px}")
     t, h, w = arr.shape

@@ -18,7 +18,8 @@ import numpy as np
 
 from mrc.config import DEFAULT_PRESET, MRCConfig
 from mrc.errors import InputError
-from mrc.pipeline import atomic_write, parse_frame_range
+from mrc.frames import parse_frame_range
+from mrc.pipeline import atomic_write
 
 if TYPE_CHECKING:
     from mrc.io import Sequence
@@ -89,10 +90,10 @@ def input_paths(
 
 def truth_beside(path: str | Path):
     """The phantom truth of a phantom folder (``truth.npz`` inside), else None."""
-    p = Path(path)
-    if p.is_dir() and (p / "truth.npz").is_file():
-        from mrc.phantom import load_truth
+    from mrc.phantom import is_phantom_folder, load_truth
 
+    p = Path(path)
+    if is_phantom_folder(p) and (p / "truth.npz").is_file():
         return load_truth(p)
     return None
 
@@ -191,7 +192,8 @@ def resolve_run_inputs(
             reference = int(reference)
         except ValueError:
             raise InputError(
-                f"reference: expected a frame index or 'auto', got {reference!r}"
+                f"reference: expected a frame index or 'auto', got {reference!r}",
+                param="reference",
             ) from None
 
     mask_is_auto = _is_auto(mask) and (
@@ -260,7 +262,8 @@ def _load_mask(value: str | Path | np.ndarray, shape: tuple[int, ...], name: str
         if value.shape != tuple(shape) or value.dtype != bool:
             raise InputError(
                 f"{name}: expected a bool array of shape {tuple(shape)}, got "
-                f"{value.dtype} {value.shape}"
+                f"{value.dtype} {value.shape}",
+                param=name,
             )
         return value
     return load_mask(value, shape)

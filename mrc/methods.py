@@ -304,9 +304,10 @@ def parse_labels(
             labels.append(part)
         else:
             raise InputError(
-                f"{name}: unknown method {part!r}; expected {some} {', '.join(choices)}"
+                f"{name}: unknown method {part!r}; expected {some} {', '.join(choices)}",
+                param=name,
             )
     if not labels:
         one = f"{ALL_METHODS!r} or one or more" if expand_all else "one or more"
-        raise InputError(f"{name}: expected {one} of {', '.join(choices)}, got none")
+        raise InputError(f"{name}: expected {one} of {', '.join(choices)}, got none", param=name)
     return tuple(dict.fromkeys(labels))

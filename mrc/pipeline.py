@@ -21,6 +21,7 @@ from mrc.confidence import ConfidencePolicy
 from mrc.config import MRCConfig
 from mrc.engine.compensator import Prediction
 from mrc.errors import InputError, SequenceError
+from mrc.frames import parse_frame_range
 from mrc.methods import METHODS, Method
 from mrc.metrics import FrameScore, centerline, score_frame
 from mrc.run import RunLoop, RunResult, fit_method, validate_run_spec
@@ -41,40 +42,6 @@ __all__ = [
     "score_run",
     "validate_run_spec",
 ]
-
-
-def parse_frame_range(
-    text: str, n_frames: int, *, name: str = "contrast_frames"
-) -> tuple[int, ...]:
-    """Parse ``"A-B"`` (inclusive), ``"A,B,C"`` or ``"A"`` into sorted frame indices.
-
-    Examples
-    --------
-    >>> parse_frame_range("0-3", 10)
-    (0, 1, 2, 3)
-    """
-    parts: list[int] = []
-    for chunk in text.split(","):
-        chunk = chunk.strip()
-        try:
-            bounds = [int(v) for v in chunk.split("-", 1)]
-        except ValueError:
-            raise InputError(
-                f"{name}: expected A-B or a comma-separated list of frame indices, got {text!r}"
-            ) from None
-        if len(bounds) == 2:
-            if bounds[1] < bounds[0]:
-                raise InputError(f"{name}: range {chunk!r} ends before it starts")
-            parts.extend(range(bounds[0], bounds[1] + 1))
-        else:
-            parts.append(bounds[0])
-    idx = tuple(sorted(set(parts)))
-    bad = [i for i in idx if not 0 <= i < n_frames]
-    if bad:
-        raise InputError(
-            f"{name}: frame {bad[0]} is out of range for {n_frames} frames (0..{n_frames - 1})"
-        )
-    return idx
 
 
 def confidence_policy(
@@ -110,7 +77,8 @@ def confidence_policy(
         if threshold_mm is not None:
             raise InputError(
                 f"confidence_threshold_mm: given ({threshold_mm!r}) but the expected error is "
-                "turned off (confidence=False); drop one of the two"
+                "turned off (confidence=False); drop one of the two",
+                param="confidence_threshold_mm",
             )
         return None
     if confidence is True:
@@ -119,7 +87,8 @@ def confidence_policy(
         policy = confidence
     else:
         raise InputError(
-            f"confidence: expected True, False or a ConfidencePolicy, got {confidence!r}"
+            f"confidence: expected True, False or a ConfidencePolicy, got {confidence!r}",
+            param="confidence",
         )
     if threshold_mm is None:
         return policy
@@ -127,14 +96,16 @@ def confidence_policy(
         np.isfinite(threshold_mm) and threshold_mm > 0
     ):
         raise InputError(
-            f"confidence_threshold_mm: expected a positive number of mm, got {threshold_mm!r}"
+            f"confidence_threshold_mm: expected a positive number of mm, got {threshold_mm!r}",
+            param="confidence_threshold_mm",
         )
     if not has_spacing:
         raise InputError(
             f"confidence_threshold_mm: {threshold_mm!r} mm given but the sequence has no pixel "
             "spacing, so the expected error is in pixels (threshold "
             f"{policy.threshold_px:g} px); give the pixel spacing (pixel_mm) or leave the "
-            "threshold out"
+            "threshold out",
+            param="confidence_threshold_mm",
         )
     return dataclasses.replace(policy, threshold_mm=float(threshold_mm))
 

@@ -49,12 +49,14 @@ def validate_run_spec(
     if not 0 <= reference < n_frames:
         raise InputError(
             f"reference: frame {reference} is out of range for {n_frames} frames "
-            f"(0..{n_frames - 1})"
+            f"(0..{n_frames - 1})",
+            param="reference",
         )
     if reference not in cf:
         raise InputError(
             f"reference: frame {reference} is not one of the contrasted frames "
-            f"{cf[0]}..{cf[-1]}; pick a contrasted frame"
+            f"{cf[0]}..{cf[-1]}; pick a contrasted frame",
+            param="reference",
         )
     return int(reference), cf
 
@@ -119,7 +121,8 @@ def _phase_of(cardiac_phase: np.ndarray, frames: np.ndarray) -> np.ndarray:
     phase = np.asarray(cardiac_phase, np.float64)
     if phase.shape != (t,):
         raise InputError(
-            f"cardiac_phase: expected one phase per frame, shape ({t},), got {phase.shape}"
+            f"cardiac_phase: expected one phase per frame, shape ({t},), got {phase.shape}",
+            param="cardiac_phase",
         )
     return phase
 
@@ -451,7 +454,7 @@ class RunLoop:
         order = range(t) if frames is None else [int(i) for i in frames]
         bad = [i for i in order if not 0 <= i < t]
         if bad:
-            raise InputError(f"frames: indices {bad[:5]} fall outside 0..{t - 1}")
+            raise InputError(f"frames: indices {bad[:5]} fall outside 0..{t - 1}", param="frames")
         previous = None
         for i in order:
             preds = {}

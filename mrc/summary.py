@@ -182,7 +182,10 @@ def count_frames(
     cf = [int(i) for i in contrast_frames]
     bad = [i for i in cf if not 0 <= i < t]
     if bad:
-        raise InputError(f"contrast_frames: {bad[:5]} fall outside 0..{t - 1}")
+        raise InputError(
+            f"contrast_frames: {bad[:5]} fall outside 0..{t - 1}",
+            param="contrast_frames",
+        )
     contrast[cf] = True
     low = low & ~lost
     by_tier = Counter(tiers[low & (tiers != "")].tolist())

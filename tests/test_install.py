@@ -106,7 +106,8 @@ def test_wheel_and_sdist_carry_the_package_data(clean_install):
         in_sdist = {n.split("/", 1)[1] for n in tar.getnames() if "/" in n}
     with zipfile.ZipFile(wheel) as whl:
         in_wheel = set(whl.namelist())
-    for data in ("mrc/data/confidence.json", "mrc/phantom/data/liver_tace_dataset1.npz"):
+    for data in ("mrc/data/confidence.json", "mrc/phantom/data/liver_tace_dataset1.npz",
+                 "mrc/py.typed"):
         assert data in in_sdist
         assert data in in_wheel
     assert "README.md" in in_sdist and "pyproject.toml" in in_sdist

@@ -342,7 +342,7 @@ class CRDCompensator(BaselineMethod):
         t0 = time.perf_counter()
         inp = check_fit_inputs(contrast_frames, reference, mask, config, fov_mask, window)
         if not 0.0 < min_ncc < 1.0:
-            raise InputError(f"min_ncc: expected 0 < min_ncc < 1, got {min_ncc!r}")
+            raise InputError(f"min_ncc: expected 0 < min_ncc < 1, got {min_ncc!r}", param="min_ncc")
         edge, why = find_diaphragm(inp.reference8, inp.fov_mask, min_contrast=min_contrast)
         if edge is None:
             raise UnsupportedMethodError(

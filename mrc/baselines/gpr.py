@@ -193,9 +193,12 @@ def fit_gpr_model(
     """
     v, n = check_training_flows(vascular_flows, nonvascular_flows, "fit_gpr_model")
     if noise_std_px <= 0:
-        raise InputError(f"noise_std_px: expected > 0, got {noise_std_px!r}")
+        raise InputError(f"noise_std_px: expected > 0, got {noise_std_px!r}", param="noise_std_px")
     if n_partners is not None and n_partners < 1:
-        raise InputError(f"n_partners: expected None or >= 1, got {n_partners!r}")
+        raise InputError(
+            f"n_partners: expected None or >= 1, got {n_partners!r}",
+            param="n_partners",
+        )
     ok_v = _tracked_throughout(vascular_tracked, v, "vascular_tracked")
     ok_n = _tracked_throughout(nonvascular_tracked, n, "nonvascular_tracked")
     if not ok_n.any():
@@ -482,7 +485,8 @@ class GPRCompensator(LiveCornerTracking, BaselineMethod):
         inp = check_fit_inputs(contrast_frames, reference, mask, config, fov_mask, window)
         if variance_threshold_px2 <= 0:
             raise InputError(
-                f"variance_threshold_px2: expected > 0, got {variance_threshold_px2!r}"
+                f"variance_threshold_px2: expected > 0, got {variance_threshold_px2!r}",
+                param="variance_threshold_px2",
             )
         cfg = inp.config
         corners = detect_corners(inp.reference8, inp.mask, cfg, fov_mask=inp.fov_mask)

@@ -340,7 +340,10 @@ class WSSDCompensator(BaselineMethod):
         t0 = time.perf_counter()
         inp = check_fit_inputs(contrast_frames, reference, mask, config, fov_mask, window)
         if static_scale_px <= 0:
-            raise InputError(f"static_scale_px: expected > 0, got {static_scale_px!r}")
+            raise InputError(
+                f"static_scale_px: expected > 0, got {static_scale_px!r}",
+                param="static_scale_px",
+            )
         cfg = inp.config
         grow = cfg.vessel_dilation_px + cfg.nonvascular_margin_px + 2
         region = cv2.dilate(inp.mask.astype(np.uint8), _disk(grow)) == 0

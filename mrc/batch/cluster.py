@@ -60,7 +60,8 @@ def resolve_scheduler(scheduler: str | None) -> str | None:
     if not address.startswith(_SCHEMES) or address.split("://", 1)[1] == "":
         where = "scheduler" if scheduler else SCHEDULER_ENV
         raise InputError(
-            f"{where}: expected an address such as tcp://HOST:8786, got {address!r}"
+            f"{where}: expected an address such as tcp://HOST:8786, got {address!r}",
+            param=where,
         )
     return address
 
@@ -72,7 +73,8 @@ def check_dashboard() -> None:
     if importlib.util.find_spec("bokeh") is None:
         raise InputError(
             "dashboard: Dask's dashboard needs bokeh, which is not installed; install it "
-            "(pip install 'bokeh>=3.1') or leave the dashboard out"
+            "(pip install 'bokeh>=3.1') or leave the dashboard out",
+            param="dashboard",
         )
 
 
@@ -121,7 +123,8 @@ def open_client(
             raise InputError(
                 f"scheduler: cannot reach {address} ({type(exc).__name__}); start one with "
                 "'dask scheduler' and 'dask worker ADDRESS', or leave --scheduler out for a "
-                "local cluster"
+                "local cluster",
+                param="scheduler",
             ) from exc
         try:
             yield client
@@ -130,7 +133,7 @@ def open_client(
         return
     n = cpu_count() if workers is None else workers
     if isinstance(n, bool) or not isinstance(n, int) or n < 1:
-        raise InputError(f"workers: expected a positive int, got {workers!r}")
+        raise InputError(f"workers: expected a positive int, got {workers!r}", param="workers")
     if dashboard:
         check_dashboard()
     # The scheduler always serves HTTP (health, metrics): on 127.0.0.1, on a free port

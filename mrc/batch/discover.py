@@ -14,11 +14,6 @@ A manifest CSV has a ``path`` column and optional ``reference``, ``mask``,
 ``contrast_frames`` and ``pixel_mm`` columns (aliases: ``contrast frames``, ``spacing``,
 ``pixel_spacing_mm``); relative paths are read from the CSV's folder; an empty cell means
 "automatic" (or the file's own spacing).
-
-Examples
---------
->>> safe_name("liver/run 1.dcm")
-'liver_run_1.dcm'
 """
 
 from __future__ import annotations
@@ -26,7 +21,6 @@ from __future__ import annotations
 import csv
 import math
 import os
-import re
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -34,7 +28,7 @@ from pathlib import Path
 from mrc.errors import InputError
 from mrc.sources import is_dicomweb
 
-__all__ = ["RunSpec", "discover_runs", "read_manifest", "safe_name"]
+__all__ = ["RunSpec", "discover_runs", "read_manifest"]
 
 _DICOM_EXTENSIONS = frozenset({".dcm", ".dicom", ".dic", ".ima"})
 _ARRAY_EXTENSIONS = frozenset({".npy", ".npz"})
@@ -84,19 +78,6 @@ class RunSpec:
     pixel_mm: float | None = None
 
 
-def safe_name(name: str) -> str:
-    """A file-name-safe form of a run name (``/`` and odd characters become ``_``)."""
-    return re.sub(r"[^A-Za-z0-9._-]+", "_", name).strip("._") or "run"
-
-
-def _is_phantom(folder: Path) -> bool:
-    meta = folder / "meta.json"
-    if not meta.is_file():
-        return False
-    try:
-        return '"mrc-phantom"' in meta.read_text(encoding="utf-8", errors="replace")[:4096]
-    except OSError:
-        return False
 
 
 def _is_dicom(path: Path) -> bool:
@@ -127,8 +108,9 @@ def _walk(folder: Path, skip: set[Path]) -> Iterable[tuple[Path, str]]:
     """(path, kind) of every run under ``folder``, in natural name order."""
     from mrc.io._common import _natural_key
     from mrc.io.images import IMAGE_EXTENSIONS, VIDEO_EXTENSIONS
+    from mrc.phantom import is_phantom_folder
 
-    if _is_phantom(folder):
+    if is_phantom_folder(folder):
         yield folder, "phantom"
         return
     try:

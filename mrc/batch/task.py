@@ -25,7 +25,6 @@ from __future__ import annotations
 import datetime as _dt
 import hashlib
 import json
-import logging
 import os
 import socket
 import time
@@ -35,8 +34,10 @@ from typing import Any
 
 import numpy as np
 
-from mrc.batch.discover import RunSpec, safe_name
+from mrc._logs import capture_engine_log
+from mrc.batch.discover import RunSpec
 from mrc.config import MRCConfig
+from mrc.frames import format_frame_ranges, safe_name
 from mrc.sources import is_dicomweb
 
 __all__ = [
@@ -285,15 +286,6 @@ def base_row(task: BatchTask) -> dict[str, Any]:
     return row
 
 
-class _Collect(logging.Handler):
-    def __init__(self) -> None:
-        super().__init__(logging.INFO)
-        self.lines: list[str] = []
-
-    def emit(self, record: logging.LogRecord) -> None:
-        self.lines.append(f"{record.levelname.lower()}: {record.getMessage()}")
-
-
 def run_task(task: BatchTask) -> dict[str, Any]:
     """Run one method on one run; write ``OUT.npz``, its log and its row; return the row.
 
@@ -309,29 +301,22 @@ def run_task(task: BatchTask) -> dict[str, Any]:
     row.update(worker=f"{socket.gethostname()}:{os.getpid()}",
                started_at=_dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"))
     out_dir = Path(task.out_dir)
-    logger = logging.getLogger("mrc")
-    handler = _Collect()
-    old_level = logger.level
-    logger.addHandler(handler)
-    logger.setLevel(logging.INFO)
     notes: list[str] = []
-    try:
-        row.update(_run(task, out_dir, notes))
-        row["status"] = "ok"
-    except Exception as exc:  # one failed run must not stop the batch
-        from mrc.errors import UnsupportedMethodError
+    with capture_engine_log() as logged:
+        try:
+            row.update(_run(task, out_dir, notes))
+            row["status"] = "ok"
+        except Exception as exc:  # one failed run must not stop the batch
+            from mrc.errors import UnsupportedMethodError
 
-        row["status"] = "refused" if isinstance(exc, UnsupportedMethodError) else "failed"
-        row["error"] = error_text(exc)
-        row["out"] = ""
-    finally:
-        logger.removeHandler(handler)
-        logger.setLevel(old_level)
+            row["status"] = "refused" if isinstance(exc, UnsupportedMethodError) else "failed"
+            row["error"] = error_text(exc)
+            row["out"] = ""
     row["wall_s"] = time.perf_counter() - t0
     row["cpu_s"] = time.process_time() - c0
     row["finished_at"] = _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")
     lines = [f"{task.run.name} {task.method} ({task.preset}): {row['status']}"]
-    lines += [f"note: {n}" for n in notes] + handler.lines
+    lines += [f"note: {n}" for n in notes] + logged
     if row["error"]:
         lines.append(f"error: {row['error']}")
     try:
@@ -389,7 +374,7 @@ def _run(task: BatchTask, out_dir: Path, notes: list[str]) -> dict[str, Any]:
         "height": int(seq.frames.shape[1]),
         "width": int(seq.frames.shape[2]),
         "reference": int(inputs.reference),
-        "contrast_frames": _ranges(inputs.contrast_frames),
+        "contrast_frames": format_frame_ranges(inputs.contrast_frames),
         "mask_auto": bool(inputs.mask_is_auto),
         "pixel_spacing_mm": float("nan") if spacing is None else float(spacing),
         "unit": unit,
@@ -433,16 +418,6 @@ def _real_scores(seq: Any, task: BatchTask, inputs: Any, notes: list[str]) -> di
     return {
         "md_mean": float(s.md_mean), "md_median": float(s.md_median),
         "r_mean": float(s.r_mean), "r_median": float(s.r_median), "unit": ev.unit,
-        "scoring": f"real-run protocol: train {_ranges(ev.train)}, test {_ranges(ev.scored)}",
+        "scoring": f"real-run protocol: train {format_frame_ranges(ev.train)}, "
+                   f"test {format_frame_ranges(ev.scored)}",
     }
-
-
-def _ranges(idx: tuple[int, ...]) -> str:
-    """``(0, 1, 2, 5)`` -> ``"0-2,5"``."""
-    parts: list[str] = []
-    for i in idx:
-        if parts and parts[-1].split("-")[-1] == str(i - 1):
-            parts[-1] = f"{parts[-1].split('-')[0]}-{i}"
-        else:
-            parts.append(str(i))
-    return ",".join(parts)

@@ -153,7 +153,8 @@ def confidence_from_args(
         if threshold is not None and not getattr(args, "confidence", True):
             raise InputError(
                 "confidence_threshold_mm: cannot be used with --no-confidence; drop one of "
-                "the two"
+                "the two",
+                param="confidence_threshold_mm",
             )
         policy = confidence_policy(getattr(args, "confidence", True), threshold_mm=threshold)
     if threshold is not None and pixel_spacing_mm is None:

@@ -12,18 +12,20 @@ __all__ = ["flag_names"]
 
 @contextlib.contextmanager
 def flag_names(flags: Mapping[str, str]) -> Iterator[None]:
-    """Re-raise an :class:`~mrc.errors.InputError` that names a parameter as its flag.
+    """Re-raise an :class:`~mrc.errors.InputError` about a parameter as one about its flag.
 
-    Library errors start with the parameter they are about (``"methods: unknown method
-    'x'"``); on the command line the user typed a flag, so ``flags`` maps parameter names to
-    flags (``{"methods": "--methods"}``) and the message is re-raised as ``"--methods:
-    unknown method 'x'"``. Any other error passes unchanged.
+    Library errors carry the parameter they are about (``InputError.param``, ``"methods"``)
+    and start with it (``"methods: unknown method 'x'"``); on the command line the user
+    typed a flag, so ``flags`` maps parameter names to flags (``{"methods": "--methods"}``)
+    and the error is re-raised as ``"--methods: unknown method 'x'"`` (``param`` the
+    flag). An error without a mapped ``param`` passes unchanged; the message is never
+    parsed to find the parameter.
 
     Examples
     --------
     >>> try:
     ...     with flag_names({"jobs": "--jobs"}):
-    ...         raise InputError("jobs: expected a positive int, got 0")
+    ...         raise InputError("jobs: expected a positive int, got 0", param="jobs")
     ... except InputError as exc:
     ...     print(exc)
     --jobs: expected a positive int, got 0
@@ -31,7 +33,9 @@ def flag_names(flags: Mapping[str, str]) -> Iterator[None]:
     try:
         yield
     except InputError as exc:
-        param, sep, rest = str(exc).partition(": ")
-        if not sep or param not in flags:
+        param = exc.param
+        if param is None or param not in flags:
             raise
-        raise InputError(f"{flags[param]}: {rest}") from exc
+        text, prefix = str(exc), f"{param}: "
+        rest = text[len(prefix):] if text.startswith(prefix) else text
+        raise InputError(f"{flags[param]}: {rest}", param=flags[param]) from exc

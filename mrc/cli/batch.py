@@ -14,7 +14,7 @@ __all__ = ["add_batch_parser"]
 
 def _positive(value: int | None, flag: str) -> None:
     if value is not None and value < 1:
-        raise InputError(f"{flag}: expected a positive int, got {value}")
+        raise InputError(f"{flag}: expected a positive int, got {value}", param=flag)
 
 
 def _cmd_batch(args: argparse.Namespace) -> int:

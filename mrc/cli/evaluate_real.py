@@ -25,7 +25,7 @@ _FLAGS = {
 
 
 def _cmd_evaluate_real(args: argparse.Namespace) -> int:
-    from mrc.pipeline import parse_frame_range
+    from mrc.frames import parse_frame_range
     from mrc.sources import open_sequence
 
     # Before any work: a bad --csv/--image fails before the sequence is read.

@@ -68,24 +68,31 @@ def check_shape(
         e is None or s == e for s, e in zip(arr.shape, expected, strict=True)
     )
     if not fits:
-        raise InputError(f"{name}: expected shape {layout}{why}, got shape {arr.shape}")
+        raise InputError(f"{name}: expected shape {layout}{why}, got shape {arr.shape}", param=name)
     return arr
 
 
 def check_stack(frames: np.ndarray, name: str = "contrast_frames") -> None:
     """Validate an image stack ``(k, H, W)`` of finite grey levels, or raise InputError."""
     if not isinstance(frames, np.ndarray):
-        raise InputError(f"{name}: expected a numpy array (k, H, W), got {type(frames).__name__}")
+        raise InputError(
+            f"{name}: expected a numpy array (k, H, W), got {type(frames).__name__}",
+            param=name,
+        )
     check_shape(frames, name, (None, None, None), layout="(k, H, W)")
     if frames.dtype == bool or frames.dtype.kind not in "uif":
-        raise InputError(f"{name}: expected integer or float grey levels, got dtype {frames.dtype}")
+        raise InputError(
+            f"{name}: expected integer or float grey levels, got dtype {frames.dtype}",
+            param=name,
+        )
     if min(frames.shape[1:]) < MIN_FRAME_SIDE:
         raise InputError(
             f"{name}: frames of {frames.shape[1:]} pixels are too small "
-            f"(need >= {MIN_FRAME_SIDE}x{MIN_FRAME_SIDE})"
+            f"(need >= {MIN_FRAME_SIDE}x{MIN_FRAME_SIDE})",
+            param=name,
         )
     if frames.dtype.kind == "f" and not np.isfinite(frames).all():
-        raise InputError(f"{name}: contains NaN or infinite values")
+        raise InputError(f"{name}: contains NaN or infinite values", param=name)
 
 
 def check_image(
@@ -100,7 +107,8 @@ def check_image(
     if dtype is not None and (not isinstance(image, np.ndarray) or image.dtype != dtype):
         found = getattr(image, "dtype", type(image).__name__)
         raise InputError(
-            f"{name}: expected an (H, W) {np.dtype(dtype).name} image, got dtype {found}"
+            f"{name}: expected an (H, W) {np.dtype(dtype).name} image, got dtype {found}",
+            param=name,
         )
     if shape is None:
         return check_shape(image, name, (None, None), layout="(H, W)")
@@ -165,11 +173,15 @@ def check_vessel_mask(mask: np.ndarray, shape: tuple[int, ...], name: str = "mas
         values = np.unique(mask)
         if not np.isin(values, (0, 1, 255)).all():
             raise InputError(
-                f"{name}: expected a binary mask (bool, 0/1 or 0/255), found values {values[:6]}"
+                f"{name}: expected a binary mask (bool, 0/1 or 0/255), found values {values[:6]}",
+                param=name,
             )
         mask = mask > 0
     if not mask.any():
-        raise InputError(f"{name}: the vessel mask is empty; draw or segment the vessels first")
+        raise InputError(
+            f"{name}: the vessel mask is empty; draw or segment the vessels first",
+            param=name,
+        )
     return mask
 
 
@@ -197,7 +209,10 @@ def check_pixel_spacing(value, name: str = "pixel_spacing_mm") -> float | None:
     if value is not None and not (
         isinstance(value, (int, float)) and np.isfinite(value) and value > 0
     ):
-        raise InputError(f"{name}: expected None or a positive number of mm, got {value!r}")
+        raise InputError(
+            f"{name}: expected None or a positive number of mm, got {value!r}",
+            param=name,
+        )
     return None if value is None else float(value)
 
 
@@ -212,18 +227,28 @@ def check_fit_inputs(
     """Validate the inputs of a method's ``fit`` (MRC and every baseline)."""
     config = config or MRCConfig.default()
     if not isinstance(config, MRCConfig):
-        raise InputError(f"config: expected an MRCConfig, got {type(config).__name__}")
+        raise InputError(
+            f"config: expected an MRCConfig, got {type(config).__name__}",
+            param="config",
+        )
     check_stack(contrast_frames)
     k = contrast_frames.shape[0]
     if isinstance(reference, bool) or not isinstance(reference, (int, np.integer)):
-        raise InputError(f"reference: expected an int frame index, got {reference!r}")
+        raise InputError(
+            f"reference: expected an int frame index, got {reference!r}",
+            param="reference",
+        )
     if not 0 <= reference < k:
         raise InputError(
             f"reference: index {reference} is out of range for {k} contrasted frames "
-            f"(expected 0..{k - 1})"
+            f"(expected 0..{k - 1})",
+            param="reference",
         )
     if k < 3:
-        raise InputError(f"contrast_frames: need at least 3 contrasted frames, got {k}")
+        raise InputError(
+            f"contrast_frames: need at least 3 contrasted frames, got {k}",
+            param="contrast_frames",
+        )
     shape = contrast_frames.shape[1:]
     vessel = check_vessel_mask(mask, shape)
     fov = None if fov_mask is None else check_vessel_mask(fov_mask, shape, "fov_mask")

@@ -44,10 +44,11 @@ from typing import Any
 import numpy as np
 from scipy import ndimage
 
+from mrc._logs import engine_log_quiet
 from mrc.confidence import ConfidencePolicy
 from mrc.config import PRESETS, MRCConfig
 from mrc.errors import InputError, MRCError, UnsupportedMethodError
-from mrc.experiments._common import engine_log_quiet
+from mrc.frames import format_frame_ranges, parse_frame_range
 from mrc.methods import METHODS, VARIANTS, parse_labels
 from mrc.metrics import FrameScore, SequenceSummary, centerline, score_frame, summarize
 from mrc.run import RunLoop, RunResult
@@ -288,7 +289,8 @@ def default_split(
     if len(ph) < 4:
         raise InputError(
             f"train: the contrast phase has only {len(ph)} frames; need at least 4 (3 to train, "
-            "1 to test): give the training and test frames explicitly"
+            "1 to test): give the training and test frames explicitly",
+            param="train",
         )
     n = min(len(ph) - 1, max(3, math.ceil(share * len(ph))))
     return ph[:n], ph[n:]
@@ -296,43 +298,39 @@ def default_split(
 
 def _as_frames(value: Any, n: int, name: str) -> tuple[int, ...]:
     if isinstance(value, str):
-        from mrc.pipeline import parse_frame_range
-
         return parse_frame_range(value, n, name=name)
     try:
         idx = sorted({int(i) for i in value})
     except (TypeError, ValueError):
-        raise InputError(f"{name}: expected frame indices (or 'A-B'), got {value!r}") from None
+        raise InputError(
+            f"{name}: expected frame indices (or 'A-B'), got {value!r}",
+            param=name,
+        ) from None
     bad = [i for i in idx if not 0 <= i < n]
     if bad:
-        raise InputError(f"{name}: frame {bad[0]} is out of range for {n} frames (0..{n - 1})")
+        raise InputError(
+            f"{name}: frame {bad[0]} is out of range for {n} frames (0..{n - 1})",
+            param=name,
+        )
     return tuple(idx)
 
 
 def _ranges(idx: Sequence[int]) -> str:
-    """``(0, 1, 2, 5)`` -> ``"0-2,5"``."""
-    parts: list[str] = []
-    idx = list(idx)
-    i = 0
-    while i < len(idx):
-        j = i
-        while j + 1 < len(idx) and idx[j + 1] == idx[j] + 1:
-            j += 1
-        parts.append(str(idx[i]) if i == j else f"{idx[i]}-{idx[j]}")
-        i = j + 1
-    return ",".join(parts) or "none"
+    """``(0, 1, 2, 5)`` -> ``"0-2,5"`` (``"none"`` for no frame)."""
+    return format_frame_ranges(idx, empty="none")
 
 
 def _check_split(train: tuple[int, ...], test: tuple[int, ...]) -> None:
     if len(train) < 3:
-        raise InputError(f"train: need at least 3 training frames, got {len(train)}")
+        raise InputError(f"train: need at least 3 training frames, got {len(train)}", param="train")
     if not test:
-        raise InputError("test: no test frame; give at least one frame to predict")
+        raise InputError("test: no test frame; give at least one frame to predict", param="test")
     both = sorted(set(train) & set(test))
     if both:
         raise InputError(
             f"test: frame(s) {_ranges(both)} are also training frames; train and test must "
-            "not overlap"
+            "not overlap",
+            param="test",
         )
 
 
@@ -347,7 +345,7 @@ def _resolve(label: str, config: MRCConfig) -> tuple[str, MRCConfig]:
     if label in VARIANTS:
         v = VARIANTS[label]
         return v.method, v.config()
-    raise InputError(f"methods: unknown method {label!r}")
+    raise InputError(f"methods: unknown method {label!r}", param="methods")
 
 
 # --- the evaluation ------------------------------------------------------------------------
@@ -529,14 +527,15 @@ def _given_frames(
     tr = None if train is None else _as_frames(train, n, "train")
     te = None if test is None else _as_frames(test, n, "test")
     if tr is not None and len(tr) < 3:
-        raise InputError(f"train: need at least 3 training frames, got {len(tr)}")
+        raise InputError(f"train: need at least 3 training frames, got {len(tr)}", param="train")
     if tr is not None and te is not None:
         _check_split(tr, te)
     if te is not None and not te:
-        raise InputError("test: no test frame; give at least one frame to predict")
+        raise InputError("test: no test frame; give at least one frame to predict", param="test")
     if reference is not None and tr is not None and int(reference) not in tr:
         raise InputError(
-            f"reference: frame {int(reference)} is not one of the training frames {_ranges(tr)}"
+            f"reference: frame {int(reference)} is not one of the training frames {_ranges(tr)}",
+            param="reference",
         )
     return tr, te
 
@@ -556,7 +555,8 @@ def _field_of_view(
         notes.append(f"field of view detected ({fov_mask.mean():.0%} of the image)")
     elif np.asarray(fov_mask).shape != frames.shape[1:]:
         raise InputError(
-            f"fov_mask: expected shape {frames.shape[1:]}, got {np.asarray(fov_mask).shape}"
+            f"fov_mask: expected shape {frames.shape[1:]}, got {np.asarray(fov_mask).shape}",
+            param="fov_mask",
         )
     return np.asarray(fov_mask, bool)
 
@@ -577,7 +577,7 @@ def _contrast_phase(
         return phase, ph.kind, ph.energy
     phase = _as_frames(contrast_frames, frames.shape[0], "contrast_frames")
     if not phase:
-        raise InputError("contrast_frames: no frame given")
+        raise InputError("contrast_frames: no frame given", param="contrast_frames")
     return phase, "given", None
 
 
@@ -593,7 +593,8 @@ def _complete_split(
         if not te:
             raise InputError(
                 f"test: no contrasted frame after the training frames (phase "
-                f"{_ranges(phase)}, train {_ranges(tr)}); give the test frames"
+                f"{_ranges(phase)}, train {_ranges(tr)}); give the test frames",
+                param="test",
             )
     _check_split(tr, te)
     return tr, te
@@ -616,7 +617,8 @@ def _pick_reference(
     reference = int(reference)
     if reference not in train:
         raise InputError(
-            f"reference: frame {reference} is not one of the training frames {_ranges(train)}"
+            f"reference: frame {reference} is not one of the training frames {_ranges(train)}",
+            param="reference",
         )
     return reference
 
@@ -665,7 +667,10 @@ def _segment_truth(
         notes.append(f"no vessel segmented in test frame(s) {_ranges(empty)}: not scored")
     scored = tuple(k for k in test if k in per_frame)
     if not scored:
-        raise InputError(f"test: no vessel segmented in any test frame ({_ranges(test)})")
+        raise InputError(
+            f"test: no vessel segmented in any test frame ({_ranges(test)})",
+            param="test",
+        )
     if "vesselness" in kinds:
         notes.append(
             "no frame without contrast to subtract: the vessels are segmented from the "
@@ -795,7 +800,7 @@ def evaluate_real(
     """
     frames = np.asarray(getattr(seq_or_frames, "frames", seq_or_frames))
     if frames.ndim != 3:
-        raise InputError(f"frames: expected (T, H, W), got shape {frames.shape}")
+        raise InputError(f"frames: expected (T, H, W), got shape {frames.shape}", param="frames")
     name = str(getattr(seq_or_frames, "name", "") or "sequence")
     spacing = getattr(seq_or_frames, "pixel_spacing_mm", None)
     spacing = pixel_spacing_mm if spacing is None else float(spacing)
@@ -980,7 +985,10 @@ def save_overlay(
 
     frame = _worst_static_frame(ev) if frame is None else frame
     if frame not in ev.scored:
-        raise InputError(f"frame: {frame} is not a scored test frame ({_ranges(ev.scored)})")
+        raise InputError(
+            f"frame: {frame} is not a scored test frame ({_ranges(ev.scored)})",
+            param="frame",
+        )
     j = ev.scored.index(frame)
     base = _display_bgr(frames[frame])
     truth = ev.truth_masks[j]
@@ -991,7 +999,10 @@ def save_overlay(
     for label in labels:
         res = ev.get(label)
         if res is None or not res.ok or res.masks is None:
-            raise InputError(f"labels: no roadmap kept for {label!r} (run it with keep_masks=True)")
+            raise InputError(
+                f"labels: no roadmap kept for {label!r} (run it with keep_masks=True)",
+                param="labels",
+            )
         both = _outlined(base, res.masks[j], _RED)
         _draw_contours(both, truth, _GREEN)
         s = res.scores[j]

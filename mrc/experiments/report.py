@@ -34,6 +34,7 @@ import numpy as np
 from mrc.confidence import ConfidencePolicy
 from mrc.errors import InputError
 from mrc.experiments.suite import SequenceInfo, SuiteResult, VariantResult
+from mrc.frames import format_frame_ranges
 from mrc.methods import ABLATION, VARIANTS
 from mrc.pipeline import atomic_write
 
@@ -129,16 +130,17 @@ def _score_rows(p: Path) -> list[tuple[int, dict[str, str]]]:
     try:
         text = p.read_text(encoding="utf-8-sig")
     except FileNotFoundError:
-        raise InputError(f"path: score sheet {p} not found") from None
+        raise InputError(f"path: score sheet {p} not found", param="path") from None
     except (OSError, UnicodeDecodeError) as exc:
-        raise InputError(f"path: cannot read the score sheet {p} ({exc})") from None
+        raise InputError(f"path: cannot read the score sheet {p} ({exc})", param="path") from None
     reader = csv.DictReader(io.StringIO(text))
     header = [h.strip() for h in (reader.fieldnames or [])]
     missing = [c for c in _SCORE_COLUMNS if c not in header]
     if missing:
         raise InputError(
             f"path: score sheet {p} lacks column(s) {', '.join(missing)}; expected a header "
-            "sequence,method,reviewer,grade[,comment]"
+            "sequence,method,reviewer,grade[,comment]",
+            param="path",
         )
     rows = []
     for n, raw in enumerate(reader, start=2):
@@ -591,7 +593,8 @@ def _confidence_lines(result: SuiteResult, figure: str | None) -> list[str]:
     if result.stress_sequences:
         head += ["", _stress_description(result)]
     trained = _calibration_seeds()
-    seen = ", ".join(f"{kind} seeds {_seed_text(sorted(v))}" for kind, v in trained.items() if v)
+    seen = ", ".join(f"{kind} seeds {format_frame_ranges(sorted(v), sep=', ')}"
+                     for kind, v in trained.items() if v)
     if seen:
         head += ["", f"The shipped calibrations were fitted on phantoms of this suite's kind "
                  f"({seen}; `mrc/data/confidence.json`): rows `all` include those sequences, "
@@ -610,18 +613,6 @@ def _confidence_lines(result: SuiteResult, figure: str | None) -> list[str]:
     if figure is not None:
         parts += ["", f"![Expected vs true error]({figure})"]
     return parts
-
-
-def _seed_text(seeds: Sequence[int]) -> str:
-    """``[0, 1, 2, 5]`` -> ``"0-2, 5"``."""
-    parts, i = [], 0
-    while i < len(seeds):
-        j = i
-        while j + 1 < len(seeds) and seeds[j + 1] == seeds[j] + 1:
-            j += 1
-        parts.append(str(seeds[i]) if i == j else f"{seeds[i]}-{seeds[j]}")
-        i = j + 1
-    return ", ".join(parts)
 
 
 def _confidence_labels(result: SuiteResult) -> list[str]:

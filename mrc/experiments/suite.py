@@ -44,10 +44,10 @@ from typing import Any
 
 import numpy as np
 
+from mrc._logs import engine_log_quiet
 from mrc._progress import Progress, silenced, write
 from mrc._progress import progress as show_progress
 from mrc.errors import InputError, MRCError, UnsupportedMethodError
-from mrc.experiments._common import engine_log_quiet
 from mrc.methods import ABLATION, DEFAULT_METHODS, VARIANTS, Variant, parse_labels
 from mrc.phantom.stress import STRESS_KINDS
 
@@ -235,13 +235,14 @@ def parse_seeds(text: str | None, name: str) -> tuple[int, ...]:
             a, b = (int(v) for v in chunk.split("-", 1)) if "-" in chunk else (int(chunk),) * 2
         except ValueError:
             raise InputError(
-                f"{name}: expected seeds as A-B, A,B,C or 'none' (integers >= 0), got {text!r}"
+                f"{name}: expected seeds as A-B, A,B,C or 'none' (integers >= 0), got {text!r}",
+                param=name,
             ) from None
         if b < a:
-            raise InputError(f"{name}: range {chunk!r} ends before it starts")
+            raise InputError(f"{name}: range {chunk!r} ends before it starts", param=name)
         seeds.update(range(a, b + 1))
     if min(seeds) < 0:
-        raise InputError(f"{name}: seeds must be >= 0, got {min(seeds)}")
+        raise InputError(f"{name}: seeds must be >= 0, got {min(seeds)}", param=name)
     return tuple(sorted(seeds))
 
 
@@ -269,7 +270,8 @@ def parse_stress(text: str | Sequence[str] | None) -> tuple[str, ...]:
         else:
             raise InputError(
                 f"stress: unknown failure case {item!r}; expected some of "
-                f"{', '.join(STRESS_KINDS)}, 'all' or 'none'"
+                f"{', '.join(STRESS_KINDS)}, 'all' or 'none'",
+                param="stress",
             )
     return tuple(dict.fromkeys(kinds))
 
@@ -291,10 +293,13 @@ def stress_specs(
     kinds = parse_stress(kinds)
     if (isinstance(severity, bool) or not isinstance(severity, (int, float))
             or not math.isfinite(severity) or severity <= 0):
-        raise InputError(f"stress_severity: expected a positive number, got {severity!r}")
+        raise InputError(
+            f"stress_severity: expected a positive number, got {severity!r}",
+            param="stress_severity",
+        )
     stressed = [s for s in specs if s.stress]
     if stressed:
-        raise InputError(f"specs: {stressed[0].name} is already a failure case")
+        raise InputError(f"specs: {stressed[0].name} is already a failure case", param="specs")
     return [replace(s, name=f"{s.name}+{k}", stress=k, severity=float(severity))
             for s in specs for k in kinds]
 
@@ -325,11 +330,12 @@ def phantom_specs(
 ) -> list[SequenceSpec]:
     """Specs of synthetic (``syn-S``) then realistic (``real-S``) phantom sequences."""
     if size not in (512, 1024):
-        raise InputError(f"size: expected 512 or 1024, got {size}")
+        raise InputError(f"size: expected 512 or 1024, got {size}", param="size")
     if not 3 <= n_contrast < n_frames:
         raise InputError(
             f"n_contrast: need 3 <= n_contrast < n_frames, got n_contrast={n_contrast} and "
-            f"n_frames={n_frames}"
+            f"n_frames={n_frames}",
+            param="n_contrast",
         )
     common = {"size": size, "n_frames": n_frames, "n_contrast": n_contrast}
     return [SequenceSpec(f"syn-{s}", seed=s, **common) for s in seeds] + [
@@ -338,7 +344,10 @@ def phantom_specs(
 
 
 def _is_sequence_folder(p: Path) -> bool:
-    return p.is_dir() and (p / "truth.npz").is_file() and (p / "meta.json").is_file()
+    """A phantom folder with its truth (:func:`mrc.phantom.is_phantom_folder`)."""
+    from mrc.phantom import is_phantom_folder
+
+    return is_phantom_folder(p) and (p / "truth.npz").is_file()
 
 
 def discover_folders(folders: Sequence[str | os.PathLike]) -> list[SequenceSpec]:
@@ -616,11 +625,12 @@ def run_evaluations(
     ``labels``) are the rows run on the failure-case specs (``spec.stress``).
     """
     if isinstance(jobs, bool) or not isinstance(jobs, int) or jobs < 1:
-        raise InputError(f"jobs: expected a positive int, got {jobs!r}")
+        raise InputError(f"jobs: expected a positive int, got {jobs!r}", param="jobs")
     if not specs:
         raise InputError(
             "specs: no sequences to evaluate; give phantom seeds (phantom_specs) or phantom "
-            "folders (discover_folders)"
+            "folders (discover_folders)",
+            param="specs",
         )
     per_spec = [tuple(stress_labels if s.stress and stress_labels is not None else labels)
                 for s in specs]
@@ -744,7 +754,8 @@ def run_suite(
     if kinds and not stress_labels:
         raise InputError(
             f"stress: none of the methods ({', '.join(methods)}) has an expected error to "
-            f"score on the failure cases; add mrc or mrc-robust"
+            f"score on the failure cases; add mrc or mrc-robust",
+            param="stress",
         )
     names = [s.name for s in specs]
     dup = next((n for n in names if names.count(n) > 1), None)

@@ -46,18 +46,19 @@ def parse_size(text: str | int | float, *, name: str = "memory_limit") -> int:
     (536870912, 2147483648, 1000)
     """
     if isinstance(text, bool):
-        raise InputError(f"{name}: expected a size in bytes (e.g. 8G), got {text!r}")
+        raise InputError(f"{name}: expected a size in bytes (e.g. 8G), got {text!r}", param=name)
     if isinstance(text, int | float):
         value = float(text)
     else:
         m = _SIZE.match(str(text))
         if m is None:
             raise InputError(
-                f"{name}: expected a size such as 4096, 512M or 8G, got {str(text)[:40]!r}"
+                f"{name}: expected a size such as 4096, 512M or 8G, got {str(text)[:40]!r}",
+                param=name,
             )
         value = float(m.group(1)) * _UNITS[m.group(2).upper()]
     if not value > 0 or value != value or value == float("inf"):
-        raise InputError(f"{name}: expected a positive size, got {text!r}")
+        raise InputError(f"{name}: expected a positive size, got {text!r}", param=name)
     return int(value)
 
 

@@ -413,13 +413,17 @@ def load_sequence(
     if is_dicomweb(path):
         raise InputError(
             "path: a dicomweb: series address, not a local file or folder; load it with "
-            "mrc.sources.open_sequence (which fetches it over DICOMweb)"
+            "mrc.sources.open_sequence (which fetches it over DICOMweb)",
+            param="path",
         )
     if not str(path).strip():
-        raise InputError("path: empty; give a DICOM file, video, image folder or .npy file")
+        raise InputError(
+            "path: empty; give a DICOM file, video, image folder or .npy file",
+            param="path",
+        )
     path = Path(path)
     if "\x00" in str(path):
-        raise InputError("path: contains a NUL character; give a file or folder name")
+        raise InputError("path: contains a NUL character; give a file or folder name", param="path")
     check_input_path(path)
     try:
         if path.is_dir():

@@ -21,11 +21,17 @@ True
 """
 
 from mrc.phantom._background import unshadowed_fov
-from mrc.phantom._io import Truth, check_phantom_folder, load_truth, write_phantom
+from mrc.phantom._io import (
+    Truth,
+    check_phantom_folder,
+    is_phantom_folder,
+    load_truth,
+    write_phantom,
+)
 from mrc.phantom._motion import invert_displacement
 from mrc.phantom._phantom import Phantom, make_phantom
 from mrc.phantom._realism import HALFWIDTH_BINS, Realism, measure_realism, noise_std
 
 __all__ = ["HALFWIDTH_BINS", "Phantom", "Realism", "Truth", "check_phantom_folder",
-           "invert_displacement", "load_truth", "make_phantom", "measure_realism", "noise_std",
-           "unshadowed_fov", "write_phantom"]
+           "invert_displacement", "is_phantom_folder", "load_truth", "make_phantom",
+           "measure_realism", "noise_std", "unshadowed_fov", "write_phantom"]

@@ -17,7 +17,15 @@ import numpy as np
 from mrc.errors import InputError, SequenceError
 from mrc.phantom._phantom import Phantom
 
-__all__ = ["FORMAT", "VERSION", "Truth", "check_phantom_folder", "load_truth", "write_phantom"]
+__all__ = [
+    "FORMAT",
+    "VERSION",
+    "Truth",
+    "check_phantom_folder",
+    "is_phantom_folder",
+    "load_truth",
+    "write_phantom",
+]
 
 FORMAT = "mrc-phantom"
 VERSION = 1
@@ -68,9 +76,15 @@ def _is_phantom_file(name: str) -> bool:
     return name in _PHANTOM_FILES or _FRAME_RE.match(name) is not None
 
 
-def _is_phantom_folder(folder: pathlib.Path) -> bool:
+def is_phantom_folder(folder: str | os.PathLike[str]) -> bool:
+    """Whether `folder` is a phantom folder: its ``meta.json`` says ``format: "mrc-phantom"``.
+
+    The one test of a phantom folder (the batch's walk, the suite's folders, the truth
+    beside a run, the writer's refusal to replace anything else use it); False for a
+    file, a missing folder or an unreadable ``meta.json``.
+    """
     try:
-        meta = json.loads((folder / "meta.json").read_text())
+        meta = json.loads((pathlib.Path(folder) / "meta.json").read_text())
     except (OSError, UnicodeDecodeError, json.JSONDecodeError):
         return False
     return isinstance(meta, dict) and meta.get("format") == FORMAT
@@ -108,11 +122,11 @@ def check_phantom_folder(out_dir: str | os.PathLike[str]) -> pathlib.Path:
         return out
     if not out.is_dir():
         raise InputError(f"out_dir: {out} exists and is not a folder; give a new folder, an "
-                         "empty one or a phantom folder to replace")
-    if any(out.iterdir()) and not _is_phantom_folder(out):
+                         "empty one or a phantom folder to replace", param="out_dir")
+    if any(out.iterdir()) and not is_phantom_folder(out):
         raise InputError(f"out_dir: {out} is a folder that is neither empty nor a phantom "
                          f"folder (no meta.json of format {FORMAT!r}); nothing was written; "
-                         "give a new or empty folder")
+                         "give a new or empty folder", param="out_dir")
     return out
 
 

@@ -76,7 +76,7 @@ def noise_burst(
 ) -> np.ndarray:
     """Add Gaussian noise of ``sigma`` grey levels to frames ``frames_idx`` (clipped)."""
     if frames.ndim != 3:
-        raise InputError(f"frames: expected (T, H, W), got shape {frames.shape}")
+        raise InputError(f"frames: expected (T, H, W), got shape {frames.shape}", param="frames")
     rng = np.random.default_rng(seed)
     out = frames.copy()
     info = np.iinfo(frames.dtype) if frames.dtype.kind in "ui" else None
@@ -146,7 +146,7 @@ def stress(
         Which frames were changed.
     """
     if not severity > 0:
-        raise InputError(f"severity: expected > 0, got {severity!r}")
+        raise InputError(f"severity: expected > 0, got {severity!r}", param="severity")
     live = [int(i) for i in live]
     idx = live[len(live) // 2 :]
     stressed = np.zeros(frames.shape[0], bool)
