@@ -19,7 +19,7 @@ import numpy as np
 from mrc.config import DEFAULT_PRESET, MRCConfig
 from mrc.errors import InputError
 from mrc.frames import parse_frame_range
-from mrc.pipeline import atomic_write
+from mrc.io.paths import atomic_write
 
 if TYPE_CHECKING:
     from mrc.io import Sequence

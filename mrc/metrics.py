@@ -7,7 +7,9 @@ millimetres when a pixel spacing is given, else in pixels.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 from scipy import ndimage
@@ -16,13 +18,18 @@ from skimage.morphology import skeletonize
 from mrc.engine.checks import check_image
 from mrc.errors import InputError
 
+if TYPE_CHECKING:
+    from mrc.run import RunResult
+
 __all__ = [
     "FrameScore",
     "SequenceSummary",
     "centerline",
+    "confidence_counts",
     "coverage_ratio",
     "mean_distance",
     "score_frame",
+    "score_run",
     "summarize",
 ]
 
@@ -181,3 +188,52 @@ def summarize(scores: list[FrameScore]) -> SequenceSummary:
         r_median=float(np.median(r)),
         unit=scores[0].unit,
     )
+
+
+def confidence_counts(run: RunResult) -> tuple[int, int, int]:
+    """Low-confidence live frames of a run: ``(all, by the expected error only, fallback)``.
+
+    Lost frames are never counted (they have no roadmap). A fallback frame whose expected
+    error also passed the threshold counts as fallback. What the command line, the
+    recordings, the app, the batch table and the exports report is
+    :func:`mrc.summary.frame_counts`, over every frame, contrasted ones included.
+
+    Returns
+    -------
+    tuple of int
+        ``n_low == n_expected_only + n_fallback``.
+    """
+    live = np.zeros(len(run.lost), bool)
+    live[run.live_frames] = True
+    low = run.low_confidence & ~run.lost & live
+    fallback = low & (run.fallback != "")
+    return int(low.sum()), int((low & ~fallback).sum()), int(fallback.sum())
+
+
+def score_run(
+    masks: np.ndarray,
+    true_masks: np.ndarray,
+    frames: Sequence[int],
+    *,
+    pixel_spacing_mm: float | None,
+    lost: np.ndarray | None = None,
+) -> list[FrameScore]:
+    """R and MD of the given frames of a run against the true masks."""
+    if masks.shape != true_masks.shape:
+        raise InputError(
+            f"the run has masks of shape {masks.shape} but the truth has {true_masks.shape}: "
+            "they are not from the same sequence"
+        )
+    scores = []
+    for i in frames:
+        pred = masks[i] if lost is None or not lost[i] else np.zeros_like(masks[i])
+        scores.append(
+            score_frame(
+                true_masks[i],
+                pred,
+                pixel_spacing_mm=pixel_spacing_mm,
+                frame=int(i),
+                true_centerline=centerline(true_masks[i]),
+            )
+        )
+    return scores

@@ -1,17 +1,19 @@
 """The one run loop: fit each method on the contrasted frames, then predict every frame.
 
-:func:`mrc.pipeline.run_sequence` (the command line), the Rerun recorder
+:func:`run_sequence` (the command line, the batch, the suite), the Rerun recorder
 (:func:`mrc_viewer.recording.record_run`) and the browser app drive this loop and observe
 it; none of them writes its own. It validates the run, fits the methods in order, predicts
 frame after frame (all methods on one frame before the next), and keeps per method what a
-:class:`~mrc.pipeline.RunResult` holds.
+:class:`RunResult` holds. :func:`confidence_policy` makes the policy of a run from plain
+values.
 
 Convention: frame indices are positions in the whole sequence.
 """
 
 from __future__ import annotations
 
-from collections.abc import Iterator, Sequence
+import dataclasses
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -27,7 +29,16 @@ from mrc.engine.model import FALLBACK_TIERS
 from mrc.errors import InputError
 from mrc.methods import Method, get_method
 
-__all__ = ["FrameVerdict", "RunLoop", "RunResult", "fit_method", "judge", "validate_run_spec"]
+__all__ = [
+    "FrameVerdict",
+    "RunLoop",
+    "RunResult",
+    "confidence_policy",
+    "fit_method",
+    "judge",
+    "run_sequence",
+    "validate_run_spec",
+]
 
 
 #: Every frame tier a run can hold: MRC's (:data:`mrc.engine.model.FALLBACK_TIERS`) and the
@@ -504,3 +515,136 @@ class RunLoop:
             expected_error_px=kept.expected_px.copy(),
             confidence_reason=np.array(kept.reason, dtype=str),
         )
+
+
+def confidence_policy(
+    confidence: bool | ConfidencePolicy | None = True,
+    *,
+    threshold_mm: float | None = None,
+    has_spacing: bool = True,
+) -> ConfidencePolicy | None:
+    """The :class:`~mrc.confidence.ConfidencePolicy` a run uses, from plain values.
+
+    Parameters
+    ----------
+    confidence : bool, ConfidencePolicy or None
+        True (default): the default policy (1 mm, or 3 px without pixel spacing); a
+        policy: that one; False or None: no expected error (only fallback frames are
+        low-confidence).
+    threshold_mm : float, optional
+        Replaces the policy's ``threshold_mm`` (> 0). Refused when ``confidence`` is off,
+        and when ``has_spacing`` is False.
+    has_spacing : bool
+        Whether the run has a pixel spacing. Without one the expected error is in pixels
+        and a mm threshold would mean nothing: ``threshold_mm`` is then refused (give the
+        spacing, or a policy with ``threshold_px``).
+
+    Examples
+    --------
+    >>> confidence_policy(threshold_mm=0.5).threshold_mm
+    0.5
+    >>> confidence_policy(False) is None
+    True
+    """
+    if confidence is None or confidence is False:
+        if threshold_mm is not None:
+            raise InputError(
+                f"confidence_threshold_mm: given ({threshold_mm!r}) but the expected error is "
+                "turned off (confidence=False); drop one of the two",
+                param="confidence_threshold_mm",
+            )
+        return None
+    if confidence is True:
+        policy = ConfidencePolicy()
+    elif isinstance(confidence, ConfidencePolicy):
+        policy = confidence
+    else:
+        raise InputError(
+            f"confidence: expected True, False or a ConfidencePolicy, got {confidence!r}",
+            param="confidence",
+        )
+    if threshold_mm is None:
+        return policy
+    if isinstance(threshold_mm, bool) or not isinstance(threshold_mm, (int, float)) or not (
+        np.isfinite(threshold_mm) and threshold_mm > 0
+    ):
+        raise InputError(
+            f"confidence_threshold_mm: expected a positive number of mm, got {threshold_mm!r}",
+            param="confidence_threshold_mm",
+        )
+    if not has_spacing:
+        raise InputError(
+            f"confidence_threshold_mm: {threshold_mm!r} mm given but the sequence has no pixel "
+            "spacing, so the expected error is in pixels (threshold "
+            f"{policy.threshold_px:g} px); give the pixel spacing (pixel_mm) or leave the "
+            "threshold out",
+            param="confidence_threshold_mm",
+        )
+    return dataclasses.replace(policy, threshold_mm=float(threshold_mm))
+
+
+def run_sequence(
+    frames: np.ndarray,
+    *,
+    reference: int,
+    contrast_frames: Sequence[int],
+    mask: np.ndarray,
+    method: str = "mrc",
+    config: MRCConfig | None = None,
+    fov_mask: np.ndarray | None = None,
+    on_frame: Callable[[int, Prediction], None] | None = None,
+    pixel_spacing_mm: float | None = None,
+    confidence: bool | ConfidencePolicy | None = True,
+    confidence_threshold_mm: float | None = None,
+    cardiac_phase: np.ndarray | None = None,
+) -> RunResult:
+    """Fit ``method`` and predict every frame of the sequence.
+
+    Every frame gets an expected error and a low-confidence flag (:mod:`mrc.confidence`,
+    docs/CONFIDENCE.md) unless ``confidence`` is False.
+
+    Parameters
+    ----------
+    frames : ndarray, shape (T, H, W)
+    reference, contrast_frames, mask, method, config, fov_mask
+        See :func:`fit_method`.
+    on_frame : callable, optional
+        Called with ``(index, prediction)`` after each frame (progress, logging).
+    pixel_spacing_mm : float, optional
+        The sequence's pixel spacing (``Sequence.pixel_spacing_mm``): the confidence
+        threshold is then in mm; without it in px (``ConfidencePolicy.threshold_px``).
+    confidence : bool or ConfidencePolicy
+        See :func:`confidence_policy`.
+    confidence_threshold_mm : float, optional
+        A frame is low-confidence when its expected error passes this (default 1 mm).
+        Needs ``pixel_spacing_mm`` (see :func:`confidence_policy`).
+    cardiac_phase : ndarray, shape (T,), float, optional
+        The cardiac phase of every frame (:mod:`mrc.cardiac`), for the gated method.
+
+    Returns
+    -------
+    RunResult
+        ``expected_error_px`` NaN everywhere and ``low_confidence`` only on fallback
+        frames when ``confidence`` is False.
+    """
+    policy = confidence_policy(
+        confidence, threshold_mm=confidence_threshold_mm, has_spacing=pixel_spacing_mm is not None
+    )
+    loop = RunLoop(
+        frames,
+        reference=reference,
+        contrast_frames=contrast_frames,
+        mask=mask,
+        methods=[method],
+        config=config,
+        fov_mask=fov_mask,
+        pixel_spacing_mm=pixel_spacing_mm,
+        confidence=policy,
+        cardiac_phase=cardiac_phase,
+    )
+    for _ in loop.fit():
+        pass
+    for i, preds in loop.predict():
+        if on_frame is not None:
+            on_frame(i, preds[method])
+    return loop.result(method)

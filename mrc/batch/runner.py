@@ -266,7 +266,8 @@ def _warm_worker() -> None:
     time: the start-up of a worker is the cluster's, ``BatchResult.cluster_s``)."""
     import mrc.inputs
     import mrc.io
-    import mrc.pipeline  # noqa: F401
+    import mrc.io.runs
+    import mrc.run  # noqa: F401
 
 
 def _failed_row(task: BatchTask, error: BaseException) -> dict[str, Any]:

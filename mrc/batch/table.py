@@ -150,7 +150,7 @@ def write_table(rows: Sequence[dict[str, Any]], out_dir: str | os.PathLike) -> l
     pacsv = require("batch", "pyarrow.csv")
     pq = require("batch", "pyarrow.parquet")
 
-    from mrc.pipeline import atomic_write
+    from mrc.io.paths import atomic_write
 
     sch = schema()
     table = pa.table(

@@ -2,8 +2,8 @@
 
 The worker loads the frames itself (nothing but the path travels through the scheduler),
 resolves the reference, contrasted frames and mask (given or automatic,
-:func:`mrc.inputs.resolve_run_inputs`), runs the method (:func:`mrc.pipeline.run_sequence`),
-saves ``OUT.npz`` (:func:`mrc.pipeline.save_run`) and its log, scores the roadmaps against
+:func:`mrc.inputs.resolve_run_inputs`), runs the method (:func:`mrc.run.run_sequence`),
+saves ``OUT.npz`` (:func:`mrc.io.runs.save_run`) and its log, scores the roadmaps against
 the phantom truth when there is one, and writes its row of results
 (``rows/<key>.json``, atomically) before returning it. A task that fails returns (and
 writes) a row with ``status`` ``"failed"`` and a one-line ``error``; a method that refuses
@@ -165,7 +165,7 @@ class FileHasher:
         """Write the cache (atomically; a failure to write it only costs a re-hash)."""
         if self.cache_path is None:
             return
-        from mrc.pipeline import atomic_write
+        from mrc.io.paths import atomic_write
 
         try:
             atomic_write(self.cache_path, lambda tmp: tmp.write_text(json.dumps(self._cache)))
@@ -226,7 +226,7 @@ def row_path(out_dir: str | os.PathLike, key: str) -> Path:
 
 def write_row(out_dir: str | os.PathLike, row: dict[str, Any]) -> Path:
     """Write a task's row atomically (a retried task replaces its row: no duplicates)."""
-    from mrc.pipeline import atomic_write
+    from mrc.io.paths import atomic_write
 
     text = json.dumps(row, allow_nan=True, default=_plain)
     return atomic_write(row_path(out_dir, row["key"]), lambda tmp: tmp.write_text(text),
@@ -320,7 +320,7 @@ def run_task(task: BatchTask) -> dict[str, Any]:
     if row["error"]:
         lines.append(f"error: {row['error']}")
     try:
-        from mrc.pipeline import atomic_write
+        from mrc.io.paths import atomic_write
 
         text = "\n".join(lines) + "\n"
         atomic_write(out_dir / row["log"], lambda tmp: tmp.write_text(text), name="log")
@@ -333,8 +333,9 @@ def run_task(task: BatchTask) -> dict[str, Any]:
 def _run(task: BatchTask, out_dir: Path, notes: list[str]) -> dict[str, Any]:
     """The work of :func:`run_task`; returns the result columns."""
     from mrc.inputs import resolve_run_inputs, save_mask, truth_beside
-    from mrc.metrics import summarize
-    from mrc.pipeline import confidence_policy, run_sequence, save_run, score_run
+    from mrc.io.runs import save_run
+    from mrc.metrics import score_run, summarize
+    from mrc.run import confidence_policy, run_sequence
     from mrc.sources import open_sequence
     from mrc.summary import frame_counts
 

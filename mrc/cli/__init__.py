@@ -22,6 +22,7 @@ from mrc.cardiac import CARDIAC_MODES
 from mrc.confidence import ConfidencePolicy
 from mrc.config import DEFAULT_PRESET, PRESETS, MRCConfig
 from mrc.errors import InputError, MRCError
+from mrc.frames import parse_frame_range
 from mrc.inputs import (
     RunInputs,
     build_config,
@@ -30,18 +31,11 @@ from mrc.inputs import (
     save_mask,
     truth_beside,
 )
-from mrc.io.paths import check_output_file, check_output_folder, display_text
+from mrc.io.paths import atomic_write, check_output_file, check_output_folder, display_text
+from mrc.io.runs import load_run, save_run
 from mrc.methods import AUTO_METHOD, resolve_method
-from mrc.metrics import summarize
-from mrc.pipeline import (
-    atomic_write,
-    confidence_policy,
-    load_run,
-    parse_frame_range,
-    run_sequence,
-    save_run,
-    score_run,
-)
+from mrc.metrics import score_run, summarize
+from mrc.run import confidence_policy, run_sequence
 from mrc.summary import frame_counts
 
 __all__ = [

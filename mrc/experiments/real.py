@@ -859,7 +859,7 @@ def write_csv(path: str | Path, ev: RealEvaluation) -> Path:
 
     A method that did not run gets one row with its status and reason and no frame.
     """
-    from mrc.pipeline import atomic_write
+    from mrc.io.paths import atomic_write
 
     unit = ev.unit
     static = ev.get("static")
@@ -981,7 +981,7 @@ def save_overlay(
     """
     import cv2
 
-    from mrc.pipeline import atomic_write
+    from mrc.io.paths import atomic_write
 
     frame = _worst_static_frame(ev) if frame is None else frame
     if frame not in ev.scored:

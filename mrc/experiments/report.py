@@ -35,8 +35,8 @@ from mrc.confidence import ConfidencePolicy
 from mrc.errors import InputError
 from mrc.experiments.suite import SequenceInfo, SuiteResult, VariantResult
 from mrc.frames import format_frame_ranges
+from mrc.io.paths import atomic_write
 from mrc.methods import ABLATION, VARIANTS
-from mrc.pipeline import atomic_write
 
 __all__ = [
     "BEGIN_MARKER",

@@ -505,7 +505,8 @@ def _progress_line(res: VariantResult) -> str:
 
 
 def _run_variant(data: _Loaded, variant: Variant) -> VariantResult:
-    from mrc.pipeline import run_sequence, score_run
+    from mrc.metrics import score_run
+    from mrc.run import run_sequence
 
     t0 = time.perf_counter()
     name = data.info.name

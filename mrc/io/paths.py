@@ -25,7 +25,7 @@ import os
 import re
 import stat
 import tempfile
-from collections.abc import Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from pathlib import Path
 
 from mrc.errors import MRCError, SequenceError
@@ -80,6 +80,7 @@ def remove_stale_temporaries(dest: str | os.PathLike) -> int:
 __all__ = [
     "DICOMWEB_SCHEME",
     "OutputError",
+    "atomic_write",
     "check_input_path",
     "check_output_file",
     "check_output_files",
@@ -236,7 +237,7 @@ def write_error(path: str | os.PathLike[str], exc: OSError, *, name: str = "path
     -------
     OutputError
         To raise ``from exc``. The message says the previous file (if any) is unchanged,
-        which holds for writes through :func:`mrc.pipeline.atomic_write`.
+        which holds for writes through :func:`atomic_write`.
     """
     reason = _describe_os_error(exc)
     if exc.errno in (errno.ENOSPC, errno.EDQUOT, errno.EFBIG):
@@ -558,3 +559,60 @@ def check_output_files(
                 )
         checked[name] = p
     return checked
+
+
+def atomic_write(
+    path: str | os.PathLike, write: Callable[[Path], None], *, name: str = "path"
+) -> Path:
+    """Write a file through a temporary sibling and rename it into place.
+
+    ``write`` receives the temporary path ``.<name>.<pid>.<random>.tmp`` in the
+    destination's folder (created with its parents if missing); if it raises, the
+    temporary file is removed and the destination is untouched. The temporaries of the
+    same destination that a killed run left (their process gone) are removed first
+    (:func:`mrc.io.paths.remove_stale_temporaries`).
+
+    Parameters
+    ----------
+    path : path-like
+        The destination.
+    write : callable
+        Writes the whole file at the path it is given.
+    name : str
+        The parameter that named the destination, used in error messages.
+
+    Returns
+    -------
+    Path
+        The destination.
+
+    Raises
+    ------
+    mrc.io.OutputError
+        An :class:`OSError` while writing (disk full, read-only folder or file system,
+        permission, the destination is a folder), as one line naming the file; it is also
+        an ``OSError``. The previous file, if any, is unchanged.
+    """
+    dest = Path(path)
+    try:
+        dest.parent.mkdir(parents=True, exist_ok=True)
+        remove_stale_temporaries(dest)
+        fd, tmp_name = tempfile.mkstemp(
+            prefix=temporary_prefix(dest), suffix=".tmp", dir=dest.parent
+        )
+    except OSError as exc:
+        raise write_error(dest, exc, name=name) from exc
+    os.close(fd)
+    tmp = Path(tmp_name)
+    try:
+        write(tmp)
+        os.replace(tmp, dest)
+    except OSError as exc:
+        tmp.unlink(missing_ok=True)
+        if isinstance(exc, MRCError):
+            raise
+        raise write_error(dest, exc, name=name) from exc
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    return dest
