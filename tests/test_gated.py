@@ -121,6 +121,31 @@ def test_a_frame_mrc_cannot_predict_gets_a_low_confidence_roadmap(beating):
     assert md < 0.5
 
 
+def test_a_library_frame_followed_badly_gives_way_to_mrc(beating):
+    """A library roadmap whose tracks slipped (quality below min_quality) is not drawn:
+    the live frame gets MRC's own prediction, named as library frame -1."""
+    cf = list(beating.contrast_frames)
+    g = GatedCompensator.fit(
+        beating.frames[cf], cf.index(beating.reference), beating.reference_mask,
+        MRCConfig.robust(), fov_mask=beating.fov_mask,
+        frame_phase=beating.cardiac_phase[cf],
+    )
+    frame, phase = beating.frames[30], float(beating.cardiac_phase[30])
+    kept = g.predict(frame, phase=phase)
+    assert kept.library_frame >= 0
+    g.reset_live_tracking()
+    g.library = dataclasses.replace(g.library, quality=np.full(len(cf), 0.5))
+    own = g.predict(frame, phase=phase)
+    assert own.library_frame == -1 and own.fallback == "" and not own.lost
+    g.reset_live_tracking()
+    mrc = g.mrc.predict(frame)
+    assert np.array_equal(own.mask, mrc.mask)
+    # min_quality 0 keeps the library roadmap however it was followed.
+    g.gating = GatingConfig(min_quality=0.0)
+    g.reset_live_tracking()
+    assert g.predict(frame, phase=phase).library_frame >= 0
+
+
 def test_gating_config_is_checked():
     with pytest.raises(InputError, match="phase_window"):
         GatingConfig(phase_window=0.8)
@@ -128,6 +153,8 @@ def test_gating_config_is_checked():
         GatingConfig(correction="affine")
     with pytest.raises(InputError, match="min_tracked"):
         GatingConfig(min_tracked=0)
+    with pytest.raises(InputError, match="min_quality"):
+        GatingConfig(min_quality=1.5)
 
 
 def test_frame_phase_shape_is_checked(beating):

@@ -83,12 +83,18 @@ class GatingConfig:
         ``"shift"``, by the median shift of the non-vascular corners alone.
     thumbnail : int
         Side of the thumbnails of the image tier.
+    min_quality : float
+        A live frame matched to a library frame whose roadmap was followed on fewer than
+        this share of the vascular corners (:attr:`RoadmapLibrary.quality`: early
+        contrast, a phase where the tracks slipped) gets MRC's own prediction from the
+        live frame instead (``library_frame`` -1). 0 keeps every library roadmap.
     """
 
     min_tracked: int = 8
     phase_window: float = 0.1
     correction: str = "mrc"
     thumbnail: int = 64
+    min_quality: float = 0.8
 
     def __post_init__(self) -> None:
         if int(self.min_tracked) < 1:
@@ -97,6 +103,10 @@ class GatingConfig:
             raise InputError(
                 f"GatingConfig.phase_window: expected a fraction in (0, 0.5], got "
                 f"{self.phase_window}"
+            )
+        if not 0.0 <= float(self.min_quality) <= 1.0:
+            raise InputError(
+                f"GatingConfig.min_quality: expected a share in [0, 1], got {self.min_quality}"
             )
         if self.correction not in ("mrc", "shift"):
             raise InputError(
@@ -407,9 +417,13 @@ class GatedCompensator:
         cand = lib.candidates(phase if known else None, g.phase_window)
         found = lib.match_tracks(res.flow, res.tracked, cand, g.min_tracked)
         n_tracked = int(np.count_nonzero(res.tracked))
+        own: Prediction | None = None
         if found is not None:
             j, shift, n_used = found
-            delta, tier, why = self._breathing(j, res.flow, res.tracked, shift)
+            delta, tier, why, live = self._breathing(j, res.flow, res.tracked, shift)
+            if live is not None and not tier and lib.quality[j] < g.min_quality:
+                # That phase's roadmap was not followed: MRC's own prediction instead.
+                own = live
         else:
             j = lib.match_image(frame8, cand)
             n_used, delta = 0, np.zeros((len(self.vascular_corners), 2))
@@ -422,8 +436,12 @@ class GatedCompensator:
         if warm:
             mrc._live_previous = res if found is not None else None
         t2 = time.perf_counter()
-        vflow = (lib.vascular_flows[j] + delta).astype(np.float32)
-        mask = self._map(j, vflow)
+        if own is not None:
+            j, vflow = -1, own.vascular_flow.astype(np.float32)
+            mask = self._mapper(self.vascular_corners, vflow)
+        else:
+            vflow = (lib.vascular_flows[j] + delta).astype(np.float32)
+            mask = self._map(j, vflow)
         t3 = time.perf_counter()
         valid = np.isfinite(vflow).all(axis=1)
         norms = np.linalg.norm(vflow[valid], axis=1)
@@ -456,33 +474,34 @@ class GatedCompensator:
 
     def _breathing(
         self, j: int, flow: np.ndarray, tracked: np.ndarray, shift: np.ndarray
-    ) -> tuple[np.ndarray, str, str]:
+    ) -> tuple[np.ndarray, str, str, Prediction | None]:
         """Motion of each vascular corner from library frame ``j`` to the live frame.
 
         MRC's model predicts each vascular corner from the non-vascular corners, once from
         the live frame's tracks and once from frame ``j``'s: in the same cardiac phase the
         difference is the breathing and table motion between the two. Where MRC predicts
         no corner, the non-vascular corners' median residual ``shift`` moves it (tier
-        ``"shift"`` when MRC predicts none at all).
+        ``"shift"`` when MRC predicts none at all). Returns the motion, the tier, why, and
+        MRC's live prediction when it has one of its own (None otherwise).
         """
         nv = len(self.vascular_corners)
         delta = np.broadcast_to(shift, (nv, 2)).astype(np.float64)
         if self.gating.correction == "shift":
-            return delta.copy(), "", ""
+            return delta.copy(), "", "", None
         live = self.mrc.predict_from_flow(flow, tracked, map_mask=False)
         if live.lost or live.fallback:
             why = live.lost_reason if live.lost else f"{live.fallback} tier"
             return delta.copy(), "shift", (
                 f"library roadmap moved by the median shift of the non-vascular corners: MRC's "
                 f"model gives no prediction of its own ({why})"
-            )
+            ), None
         d = live.vascular_flow.astype(np.float64) - self.library.mrc_flows[j]
         ok = np.isfinite(d).all(axis=1)
         if not ok.any():
             return delta.copy(), "shift", (
                 "library roadmap moved by the median shift of the non-vascular corners: MRC "
                 "predicts no vascular corner in both frames"
-            )
+            ), None
         out = d
         if not ok.all():
             # Corners MRC does not predict move as their predicted neighbours do.
@@ -492,7 +511,7 @@ class GatedCompensator:
                             shift)
             out = d.copy()
             out[~ok] = fill
-        return out, "", ""
+        return out, "", "", live
 
     def _map(self, j: int, vflow: np.ndarray) -> np.ndarray:
         """The library's whole roadmap carried to the live frame by the corners' flows."""
