@@ -255,7 +255,7 @@ def _load_mask(value: str | Path | np.ndarray, shape: tuple[int, ...], name: str
     from mrc.io import load_mask
 
     if isinstance(value, np.ndarray):
-        from mrc.engine.compensator import check_vessel_mask
+        from mrc.engine.checks import check_vessel_mask
 
         if name == "mask":
             return check_vessel_mask(value, tuple(shape), name=name)

@@ -22,10 +22,11 @@ import numpy as np
 from mrc.confidence import SIGNAL_LABELS, ConfidenceAssessor, ConfidencePolicy, refresh_advice
 from mrc.config import MRCConfig
 from mrc.engine._blas import single_threaded_blas
-from mrc.engine.checks import check_pixel_spacing
-from mrc.engine.compensator import IntensityWindow, Prediction, check_stack
+from mrc.engine.checks import check_pixel_spacing, check_stack
 from mrc.engine.gated import GATED_TIERS
 from mrc.engine.model import FALLBACK_TIERS
+from mrc.engine.prediction import Prediction
+from mrc.engine.window import IntensityWindow
 from mrc.errors import InputError
 from mrc.methods import Method, get_method
 

@@ -123,7 +123,8 @@ def test_bad_fallback_arguments():
 def test_pair_moments_match_a_direct_computation():
     """The in-place, axis-first moments (and their flat-index gather) are the textbook ones
     over the frames both corners are tracked in, pair by pair."""
-    from mrc.engine.model import _gather, _pair_stats
+    from mrc.engine.model import _gather
+    from mrc.engine.pearson import pair_stats
 
     rng, base = _signals(k=10, seed=3)
     nv, nn = 5, 7
@@ -131,7 +132,7 @@ def test_pair_moments_match_a_direct_computation():
     n = base[:, None, :] * rng.uniform(0.5, 2.0, (1, nn, 2)) + rng.normal(0, 0.1, (10, nn, 2))
     mv, mn = rng.random((10, nv)) > 0.2, rng.random((10, nn)) > 0.2
     for masks in ((mv, mn), (None, None)):
-        stats = _pair_stats(v, n, *masks)
+        stats = pair_stats(v, n, *masks)
         iv, jn = np.nonzero(rng.random((nv, nn)) > 0.3)
         got = {f: _gather(getattr(stats, f), iv, jn) for f in ("mean_v", "mean_n", "cov", "var_v")}
         for p, (i, j) in enumerate(zip(iv, jn, strict=True)):

@@ -16,7 +16,7 @@ import time
 import cv2
 import numpy as np
 
-from mrc.engine.compensator import Prediction, StageTimings
+from mrc.engine.prediction import Prediction, StageTimings
 
 __all__: list[str] = []
 

@@ -27,8 +27,8 @@ import numpy as np
 from mrc.baselines._common import BaselineMethod, apply_affine, make_prediction, warp_mask_affine
 from mrc.config import MRCConfig
 from mrc.engine.checks import check_fit_inputs, check_live_frame
-from mrc.engine.compensator import Prediction
 from mrc.engine.corners import detect_corners
+from mrc.engine.prediction import Prediction
 from mrc.engine.tracking import ReferenceTracker, track_contrasted
 from mrc.engine.window import IntensityWindow
 from mrc.errors import InputError, UnsupportedMethodError

@@ -26,9 +26,10 @@ import numpy as np
 from mrc.baselines._common import BaselineMethod, even_subsample
 from mrc.config import MRCConfig
 from mrc.engine.checks import check_fit_inputs, check_image, check_live_frame, check_shape
-from mrc.engine.compensator import Compensator, Prediction, TrainingResult
+from mrc.engine.compensator import Compensator
 from mrc.engine.corners import corner_regions
 from mrc.engine.model import fit_motion_model
+from mrc.engine.prediction import Prediction, TrainingResult
 from mrc.engine.tracking import TrackResult, track_contrasted
 from mrc.engine.window import IntensityWindow
 from mrc.errors import InputError, NotEnoughCornersError

@@ -37,11 +37,11 @@ from mrc.engine.checks import (
     check_shape,
     check_training_flows,
 )
-from mrc.engine.compensator import LiveCornerTracking, Prediction
 from mrc.engine.corners import detect_corners
-from mrc.engine.model import pearson_matrix
+from mrc.engine.pearson import pearson_matrix
 from mrc.engine.predict import too_few_predicted, too_few_tracked
-from mrc.engine.tracking import ReferenceTracker, track_contrasted
+from mrc.engine.prediction import Prediction
+from mrc.engine.tracking import LiveCornerTracking, ReferenceTracker, track_contrasted
 from mrc.engine.warp import MaskMapper
 from mrc.engine.window import IntensityWindow
 from mrc.errors import InputError, ModelError

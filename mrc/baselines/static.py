@@ -12,7 +12,7 @@ import numpy as np
 from mrc.baselines._common import EMPTY_POINTS, BaselineMethod, make_prediction
 from mrc.config import MRCConfig
 from mrc.engine.checks import check_fit_inputs, check_live_frame
-from mrc.engine.compensator import Prediction
+from mrc.engine.prediction import Prediction
 from mrc.engine.window import IntensityWindow
 
 __all__ = ["StaticRoadmap"]

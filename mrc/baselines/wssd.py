@@ -31,7 +31,7 @@ from mrc.baselines._common import (
 )
 from mrc.config import MRCConfig
 from mrc.engine.checks import check_fit_inputs, check_live_frame
-from mrc.engine.compensator import Prediction
+from mrc.engine.prediction import Prediction
 from mrc.engine.window import IntensityWindow
 from mrc.errors import InputError
 

@@ -1,5 +1,9 @@
 """MRC end to end: learn on the contrasted frames, predict the roadmap of live frames.
 
+:class:`Compensator` is the method; what it returns is :mod:`mrc.engine.prediction`'s, its
+fallback tiers are :mod:`mrc.engine.fallback`'s and its live tracking
+(:class:`~mrc.engine.tracking.LiveCornerTracking`) is shared with GPR and the dense ablation.
+
 Convention: points are ``(x, y)`` pixels, origin top-left; flows go reference -> frame.
 """
 
@@ -7,10 +11,7 @@ from __future__ import annotations
 
 import logging
 import time
-from collections.abc import Callable
-from dataclasses import dataclass, field
 
-import cv2
 import numpy as np
 
 from mrc.config import MRCConfig
@@ -18,12 +19,12 @@ from mrc.engine._blas import single_threaded_blas
 from mrc.engine.checks import (
     FitInputs,
     check_fit_inputs,
-    check_live_frame,
     check_nonvascular_flow,
     check_stack,
     check_vessel_mask,
 )
 from mrc.engine.corners import CornerSet, detect_corners
+from mrc.engine.fallback import FallbackTiers, GlobalRegistration, Outcome
 from mrc.engine.model import MotionModel, fit_motion_model
 from mrc.engine.predict import (
     VascularFlowPrediction,
@@ -32,6 +33,7 @@ from mrc.engine.predict import (
     too_few_predicted,
     too_few_tracked,
 )
+from mrc.engine.prediction import Prediction, StageTimings, TrainingResult
 from mrc.engine.subspace import (
     MotionSubspace,
     TrainingRange,
@@ -39,12 +41,11 @@ from mrc.engine.subspace import (
     clean_vascular_training,
 )
 from mrc.engine.tracking import (
+    LiveCornerTracking,
     PointTracker,
     ReferenceTracker,
-    TrackResult,
     fb_threshold_of_run,
     track_contrasted,
-    track_live,
 )
 from mrc.engine.warp import MaskMapper
 from mrc.engine.window import IntensityWindow, local_contrast_frames
@@ -66,218 +67,7 @@ __all__ = [
 log = logging.getLogger("mrc")
 
 
-@dataclass(frozen=True)
-class StageTimings:
-    """Wall time of each stage of one prediction, milliseconds."""
-
-    track_ms: float
-    predict_ms: float
-    gof_ms: float
-    warp_ms: float
-    total_ms: float
-
-
-@dataclass(frozen=True)
-class Prediction:
-    """The roadmap of one live frame and everything that produced it.
-
-    Attributes
-    ----------
-    mask : ndarray, shape (H, W), bool
-        Predicted roadmap; all False when ``lost``.
-    vascular_points : ndarray, shape (N_v, 2), float32
-        Predicted positions of the vascular corners (NaN where not predicted).
-    vascular_flow : ndarray, shape (N_v, 2), float32
-        Predicted flows (NaN where not predicted).
-    vascular_valid : ndarray, shape (N_v,), bool
-    nonvascular_points : ndarray, shape (N_n, 2), float32
-        Tracked positions of the non-vascular corners.
-    nonvascular_flow : ndarray, shape (N_n, 2), float32
-    nonvascular_tracked : ndarray, shape (N_n,), bool
-    failed_points : ndarray, shape (F, 2), float32
-        Reference positions of the non-vascular corners that failed tracking.
-    gof_rejected_pairs : ndarray, shape (R, 2), int32
-        ``(vascular index, non-vascular index)`` of the pairs removed by GOF.
-    gof_rejected_points : ndarray, shape (R, 2), float32
-        Where each rejected pair predicted its vascular corner.
-    n_inlier_pairs : int
-    gof_rejection_rate : float
-        Rejected / (rejected + inliers); 0 without GOF.
-    mean_displacement : float
-        Mean norm of the valid vascular flows, pixels (NaN when none).
-    timings : StageTimings
-    lost : bool
-        True when tracking is too poor for any roadmap (the mask is empty).
-    lost_reason : str
-    low_confidence : bool
-        Not in the paper. True when the roadmap came through a fallback tier (the paper's
-        method gave no answer for this frame): usable, but not the paper's prediction.
-        Never True on a lost frame.
-    fallback : {"", "floor", "affine", "global"}
-        The deepest fallback tier used: ``""`` the paper's method, ``"floor"`` pairs
-        above ``fallback_rho_floor`` (tier 1), ``"affine"`` a RANSAC affine fit of the
-        non-vascular flows (tier 2), ``"global"`` one similarity or translation of the
-        whole roadmap (tier 3, ``fallback_global``). See :class:`~mrc.config.MRCConfig`.
-    confidence_reason : str
-        Why the frame is low-confidence (which tier and why); "" otherwise.
-    pair_spread_px : ndarray, shape (N_v,), float32
-        Not in the paper. Weighted standard deviation ``sqrt(var_x + var_y)`` of the
-        per-pair predictions of each vascular corner over the pairs its prediction used
-        (after tracking and GOF, with the renormalised weights of Eq. 7; floor pairs for a
-        corner filled by the floor tier), pixels; NaN where no pair predicted the corner
-        (unmodelled, affine-filled, lost pairs) and everywhere for methods without pairs
-        (the baselines). Read by :mod:`mrc.confidence`. None when constructing means all
-        NaN.
-    library_frame : int
-        Not in the paper. For the cardiac-gated method (:mod:`mrc.engine.gated`): the
-        position among the contrasted frames of the library roadmap this frame was given;
-        -1 for every other method.
-    """
-
-    mask: np.ndarray
-    vascular_points: np.ndarray
-    vascular_flow: np.ndarray
-    vascular_valid: np.ndarray
-    nonvascular_points: np.ndarray
-    nonvascular_flow: np.ndarray
-    nonvascular_tracked: np.ndarray
-    failed_points: np.ndarray
-    gof_rejected_pairs: np.ndarray
-    gof_rejected_points: np.ndarray
-    n_inlier_pairs: int
-    gof_rejection_rate: float
-    mean_displacement: float
-    timings: StageTimings
-    lost: bool = False
-    lost_reason: str = ""
-    low_confidence: bool = False
-    fallback: str = ""
-    confidence_reason: str = ""
-    pair_spread_px: np.ndarray | None = None
-    library_frame: int = -1
-
-    def __post_init__(self) -> None:
-        if self.pair_spread_px is None:
-            n = len(self.vascular_valid)
-            object.__setattr__(self, "pair_spread_px", np.full(n, np.nan, np.float32))
-
-
-@dataclass(frozen=True)
-class TrainingResult:
-    """Tracking of the contrasted frames used to learn the model.
-
-    Attributes
-    ----------
-    vascular_flows : ndarray, shape (k, N_v, 2), float32
-    nonvascular_flows : ndarray, shape (k, N_n, 2), float32
-    vascular_tracked : ndarray, shape (k, N_v), bool
-    nonvascular_tracked : ndarray, shape (k, N_n), bool
-    pairs_per_vascular : ndarray, shape (N_v,), int
-        Selected pairs of each vascular corner (0: unmodelled).
-    track_s, fit_s : float
-        Time spent tracking the contrasted frames and fitting the model.
-    """
-
-    vascular_flows: np.ndarray
-    nonvascular_flows: np.ndarray
-    vascular_tracked: np.ndarray
-    nonvascular_tracked: np.ndarray
-    pairs_per_vascular: np.ndarray
-    track_s: float
-    fit_s: float
-
-    @classmethod
-    def from_tracks(
-        cls,
-        flows: np.ndarray,
-        tracked: np.ndarray,
-        n_vascular: int,
-        model: MotionModel,
-        *,
-        track_s: float,
-        fit_s: float,
-    ) -> TrainingResult:
-        """Split tracks ``(k, N_v + N_n, 2)`` / ``(k, N_v + N_n)``, vascular corners first."""
-        return cls(
-            vascular_flows=flows[:, :n_vascular],
-            nonvascular_flows=flows[:, n_vascular:],
-            vascular_tracked=tracked[:, :n_vascular],
-            nonvascular_tracked=tracked[:, n_vascular:],
-            pairs_per_vascular=model.pairs_per_vascular,
-            track_s=track_s,
-            fit_s=fit_s,
-        )
-
-
-@dataclass
-class _Outcome:
-    """What the loss policy and the fallback tiers made of one live frame."""
-
-    flow_v: np.ndarray
-    valid: np.ndarray
-    spread: np.ndarray
-    tier: str = ""
-    why: list[str] = field(default_factory=list)
-    lost_reason: str = ""
-    extra_inlier: int = 0
-    extra_rejected: tuple[np.ndarray, np.ndarray] | None = None
-    failed: bool = False
-
-
-class LiveCornerTracking:
-    """``predict`` of the methods that track their non-vascular corners into a live frame.
-
-    MRC, GPR and the dense ablation (through MRC): the frame is checked against the
-    reference size and windowed, the reference's non-vascular corners are tracked into it,
-    and ``predict_from_flow(flow, tracked, track_ms=..., t_start=...)`` makes the roadmap.
-    A subclass provides ``window``, ``reference_mask``, ``nonvascular_corners``, the
-    tracker ``_tracker`` and ``predict_from_flow``.
-
-    With ``config.lk_live_warm_start`` (not in the paper; on in the robust preset, the
-    default; the tracker's ``live_warm_max_level``) the tracks of the last predicted frame
-    are kept as state and the next frame's tracking starts from them
-    (:func:`~mrc.engine.tracking.track_live`):
-    ``predict`` then depends on the order of the frames it is given (predict them in
-    acquisition order). The first frame, a frame after a lost one and a frame after
-    :meth:`reset_live_tracking` start cold. Without the option ``predict`` keeps no state.
-    """
-
-    window: IntensityWindow
-    reference_mask: np.ndarray
-    nonvascular_corners: np.ndarray
-    _tracker: PointTracker
-    predict_from_flow: Callable[..., Prediction]
-    _live_previous: TrackResult | None = None
-    #: Whether ``predict_from_flow`` takes the windowed live frame (``frame8=``).
-    _uses_live_image = False
-
-    def predict(self, frame: np.ndarray) -> Prediction:
-        """Roadmap of a live frame ``(H, W)``, the dtype family of the contrasted frames."""
-        t0 = time.perf_counter()
-        frame8 = check_live_frame(frame, self.reference_mask.shape, self.window)
-        warm = getattr(self._tracker, "live_warm_max_level", None) is not None
-        res = track_live(
-            self._tracker, frame8, self.nonvascular_corners, self._live_previous if warm else None
-        )
-        t1 = time.perf_counter()
-        image = {"frame8": frame8} if self._uses_live_image else {}
-        pred = self.predict_from_flow(
-            res.flow, res.tracked, track_ms=(t1 - t0) * 1e3, t_start=t0, **image
-        )
-        if warm:
-            self._live_previous = None if pred.lost else res
-        return pred
-
-    def reset_live_tracking(self) -> None:
-        """Forget the previous live frame: the next :meth:`predict` tracks it cold.
-
-        Only matters with ``config.lk_live_warm_start`` (e.g. before jumping to a frame
-        that does not follow the last one predicted).
-        """
-        self._live_previous = None
-
-
-class Compensator(LiveCornerTracking):
+class Compensator(LiveCornerTracking, FallbackTiers):
     """The MRC method: a model learnt on contrasted frames that maps the roadmap.
 
     Use :meth:`fit`; the constructor is internal. :meth:`predict` (Algorithm 2) tracks
@@ -323,7 +113,7 @@ class Compensator(LiveCornerTracking):
         self._modelled = model.pairs_per_vascular > 0
         self._floor = model.floor if config.fallback else None
         self._global = (
-            _GlobalRegistration(reference_frame, fov_mask, config)
+            GlobalRegistration(reference_frame, fov_mask, config)
             if config.fallback and config.fallback_global
             else None
         )
@@ -597,7 +387,7 @@ class Compensator(LiveCornerTracking):
         tracked: np.ndarray,
         paper: VascularFlowPrediction,
         frame8: np.ndarray | None = None,
-    ) -> _Outcome:
+    ) -> Outcome:
         """The loss policy: the paper's prediction, degraded or lost, and why.
 
         A fallback model (learning found no paper pair) makes every frame low-confidence;
@@ -605,7 +395,7 @@ class Compensator(LiveCornerTracking):
         (with ``fallback_global``, also those with too few tracked non-vascular corners).
         """
         model, cfg = self.model, self.config
-        out = _Outcome(
+        out = Outcome(
             paper.flow,
             paper.valid,
             paper.spread,
@@ -636,7 +426,7 @@ class Compensator(LiveCornerTracking):
         flow_n: np.ndarray,
         tracked: np.ndarray,
         paper: VascularFlowPrediction,
-        out: _Outcome,
+        out: Outcome,
         mask: np.ndarray,
         timings: StageTimings,
     ) -> Prediction:
@@ -675,7 +465,7 @@ class Compensator(LiveCornerTracking):
         )
 
     def _rejected_pairs(
-        self, paper: VascularFlowPrediction, out: _Outcome
+        self, paper: VascularFlowPrediction, out: Outcome
     ) -> tuple[np.ndarray, np.ndarray]:
         """GOF-rejected pairs ``(R, 2)`` (vascular, non-vascular) and where they predicted.
 
@@ -691,252 +481,6 @@ class Compensator(LiveCornerTracking):
             return pairs, points
         extra_pairs, extra_points = out.extra_rejected
         return np.concatenate([pairs, extra_pairs]), np.concatenate([points, extra_points])
-
-    def _degrade(
-        self,
-        flow_n: np.ndarray,
-        tracked: np.ndarray,
-        out: _Outcome,
-        frame8: np.ndarray | None = None,
-    ) -> None:
-        """Fill the vascular corners the paper's model cannot predict, tier by tier.
-
-        Tier 1 (when a floor selection exists) takes the floor pairs; tier 2, when the
-        corners covered are still under ``min_valid_vascular_fraction``, the affine fit;
-        tier 3 (``fallback_global``), when that fails, one global motion.
-        ``out`` is updated in place; ``out.failed`` when no tier gives a roadmap.
-        """
-        cfg = self.config
-        if self._floor is not None:
-            n_filled = self._fill_from_floor(flow_n, tracked, out)
-            out.tier = "floor"
-            out.why.append(
-                f"{n_filled} vascular corners predicted from pairs with rho > "
-                f"fallback_rho_floor={cfg.fallback_rho_floor:g}"
-                if n_filled
-                else f"no pair with rho > fallback_rho_floor={cfg.fallback_rho_floor:g} "
-                "could predict a missing corner"
-            )
-            covered = self._floor_covered
-            frac = float(out.valid[covered].mean()) if covered.any() else 0.0
-            if frac >= cfg.min_valid_vascular_fraction:
-                return
-        affine = self._fill_from_affine(flow_n, tracked, out.flow_v, out.valid)
-        if not isinstance(affine, str):
-            out.flow_v, out.valid, note = affine
-            out.tier = "affine"
-            out.why.append(note)
-            return
-        out.why.append(f"affine fallback failed: {affine}")
-        if self._global is None:
-            out.failed = True
-            return
-        found = self._global.fill(
-            self.nonvascular_corners,
-            flow_n,
-            tracked,
-            self.vascular_corners,
-            out.flow_v,
-            out.valid,
-            frame8,
-        )
-        if isinstance(found, str):
-            out.why.append(f"global fallback failed: {found}")
-            out.failed = True
-        else:
-            out.flow_v, out.valid, note = found
-            out.tier = "global"
-            out.why.append(note)
-
-    def _fill_from_floor(self, flow_n: np.ndarray, tracked: np.ndarray, out: _Outcome) -> int:
-        """Tier 1: predict the corners without a paper prediction from the floor pairs.
-
-        The floor pairs go through the same Algorithm 2 (tracked pairs, GOF when on,
-        weighted mean); corners the paper's model predicts keep its prediction. ``out``
-        gains the filled flows, the floor pairs used for them (``extra_inlier``) and the
-        GOF-rejected floor pairs of the filled corners with where they predicted them
-        (``extra_rejected``, shapes (R, 2) int and (R, 2) float64).
-
-        Returns
-        -------
-        int
-            Vascular corners filled.
-        """
-        fm = self._floor
-        assert fm is not None
-        cfg = self.config
-        floor = predict_vascular_flow(fm, flow_n, tracked, gof=cfg.gof, n_sigma=cfg.gof_sigma)
-        fill = floor.valid & ~out.valid
-        out.flow_v = np.where(fill[:, None], floor.flow, out.flow_v)
-        out.spread = np.where(fill, floor.spread, out.spread)
-        out.valid = out.valid | fill
-        of_filled = fill[fm.pair_vascular]
-        rej = np.flatnonzero(floor.rejected & of_filled)
-        out.extra_rejected = (
-            np.stack([fm.pair_vascular[rej], fm.pair_nonvascular[rej]], axis=1),
-            self.vascular_corners[fm.pair_vascular[rej]] + floor.pair_predictions[rej],
-        )
-        out.extra_inlier = int((floor.inlier & of_filled).sum())
-        return int(fill.sum())
-
-    def _fill_from_affine(
-        self,
-        flow_n: np.ndarray,
-        tracked: np.ndarray,
-        flow_v: np.ndarray,
-        valid: np.ndarray,
-    ) -> tuple[np.ndarray, np.ndarray, str] | str:
-        """Tier 2: predict the corners still without a prediction by a robust affine fit.
-
-        The affine map reference -> frame is fitted by RANSAC (threshold
-        ``fallback_ransac_px``, then refined on the inliers) to the tracked non-vascular
-        corners and applied to the vascular corners.
-
-        Returns
-        -------
-        (flow_v, valid, note) or str
-            The filled flows (N_v, 2), their validity (all True) and a note; or why the fit
-            failed.
-        """
-        ok = tracked & np.isfinite(flow_n).all(axis=1)
-        n_ok = int(ok.sum())
-        if n_ok < 3:
-            return f"only {n_ok} tracked non-vascular corners (need 3)"
-        src = self.nonvascular_corners[ok].astype(np.float32)
-        dst = (src + flow_n[ok]).astype(np.float32)
-        affine, inliers = _ransac(cv2.estimateAffine2D, src, dst, self.config.fallback_ransac_px)
-        n_in = 0 if inliers is None else int(np.count_nonzero(inliers))
-        if affine is None or n_in < 3 or not np.isfinite(affine).all():
-            return f"RANSAC found no affine map ({n_in} inliers of {n_ok} corners)"
-        pts = self.vascular_corners.astype(np.float64)
-        moved = pts @ affine[:, :2].T + affine[:, 2]
-        fill = ~valid
-        flow_v = np.where(fill[:, None], moved - pts, flow_v)
-        note = (
-            f"{int(fill.sum())} vascular corners predicted by an affine fit of "
-            f"{n_in} of {n_ok} tracked non-vascular corners (RANSAC "
-            f"{self.config.fallback_ransac_px:g} px)"
-        )
-        return flow_v, np.ones_like(valid), note
-
-
-class _GlobalRegistration:
-    """Tier 3 (``config.fallback_global``): one motion of the whole roadmap.
-
-    Built once on the windowed reference: the phase correlation works on the field of
-    view's inner box (eroded by ``fov_margin_px``, the outside set to the mean), mean
-    removed, under a Hann window, so the static collimator edge does not pull the peak to
-    zero shift.
-    """
-
-    def __init__(self, reference8: np.ndarray, fov_mask: np.ndarray | None, config: MRCConfig):
-        self.config = config
-        inner = np.ones(reference8.shape, bool) if fov_mask is None else fov_mask
-        r = int(config.fov_margin_px)
-        if r and fov_mask is not None:
-            disk = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
-            inner = cv2.erode(inner.astype(np.uint8), disk).astype(bool)
-        ys, xs = np.nonzero(inner)
-        self._box: tuple[slice, slice] | None = None
-        if ys.size < 64 * 64:
-            return
-        self._box = (slice(ys.min(), ys.max() + 1), slice(xs.min(), xs.max() + 1))
-        self._inside = inner[self._box]
-        h, w = self._inside.shape
-        self._hann = cv2.createHanningWindow((w, h), cv2.CV_32F)
-        self._reference = self._prepare(reference8)
-
-    def _prepare(self, frame8: np.ndarray) -> np.ndarray:
-        assert self._box is not None
-        crop = frame8[self._box].astype(np.float32)
-        inside = crop[self._inside]
-        return np.where(self._inside, crop - np.float32(inside.mean()), np.float32(0.0))
-
-    def phase_shift(self, frame8: np.ndarray) -> tuple[np.ndarray, float] | str:
-        """Translation ``(dx, dy)`` reference -> frame and the peak response, or why not."""
-        if self._box is None:
-            return "the field of view is too small for a phase correlation"
-        (dx, dy), response = cv2.phaseCorrelate(self._reference, self._prepare(frame8), self._hann)
-        least = self.config.fallback_global_min_response
-        if not np.isfinite(response) or response < least or not np.isfinite([dx, dy]).all():
-            return (
-                f"phase correlation with the reference found no peak (response "
-                f"{response:.3f} < fallback_global_min_response={least:g})"
-            )
-        return np.array([dx, dy]), float(response)
-
-    def fill(
-        self,
-        corners_n: np.ndarray,
-        flow_n: np.ndarray,
-        tracked: np.ndarray,
-        corners_v: np.ndarray,
-        flow_v: np.ndarray,
-        valid: np.ndarray,
-        frame8: np.ndarray | None,
-    ) -> tuple[np.ndarray, np.ndarray, str] | str:
-        """The vascular corners without a prediction moved by one global motion.
-
-        A RANSAC similarity (``cv2.estimateAffinePartial2D``, ``fallback_ransac_px``) of 3
-        or more tracked non-vascular corners; else the phase-correlation translation of
-        ``frame8`` (when given); else the median flow of the one or two corners tracked.
-
-        Returns
-        -------
-        (flow_v, valid, note) or str
-            As :meth:`Compensator._fill_from_affine`.
-        """
-        ok = tracked & np.isfinite(flow_n).all(axis=1)
-        n_ok = int(ok.sum())
-        pts = corners_v.astype(np.float64)
-        fill = ~valid
-        moved = None
-        if n_ok >= 3:
-            src = corners_n[ok].astype(np.float32)
-            dst = (src + flow_n[ok]).astype(np.float32)
-            sim, inliers = _ransac(
-                cv2.estimateAffinePartial2D, src, dst, self.config.fallback_ransac_px
-            )
-            n_in = 0 if inliers is None else int(np.count_nonzero(inliers))
-            if sim is not None and n_in >= 3 and np.isfinite(sim).all():
-                moved = pts @ sim[:, :2].T + sim[:, 2]
-                how = f"a similarity fit of {n_in} of {n_ok} tracked non-vascular corners"
-        why = f"{n_ok} tracked non-vascular corners"
-        if moved is None and frame8 is not None:
-            found = self.phase_shift(frame8)
-            if isinstance(found, str):
-                why = f"{why}; {found}"
-            else:
-                shift, response = found
-                moved = pts + shift
-                how = (
-                    f"the phase correlation of the frame with the reference "
-                    f"({shift[0]:+.1f}, {shift[1]:+.1f}) px, response {response:.2f}"
-                )
-        if moved is None and n_ok >= 1:
-            shift = np.median(flow_n[ok].astype(np.float64), axis=0)
-            moved = pts + shift
-            how = f"the median flow of {n_ok} tracked non-vascular corners"
-        if moved is None:
-            return why
-        flow_v = np.where(fill[:, None], moved - pts, flow_v)
-        note = f"{int(fill.sum())} vascular corners moved by {how}"
-        return flow_v, np.ones_like(valid), note
-
-
-def _ransac(estimate, src: np.ndarray, dst: np.ndarray, px: float):
-    """``estimate`` (cv2.estimateAffine2D or its partial form) by RANSAC at ``px`` pixels:
-    (2x3 matrix or None, inlier mask or None)."""
-    return estimate(
-        src,
-        dst,
-        method=cv2.RANSAC,
-        ransacReprojThreshold=float(px),
-        maxIters=2000,
-        confidence=0.995,
-        refineIters=10,
-    )
-
 
 def _track_split(
     tracker: ReferenceTracker, frames8: np.ndarray, reference: int, corners: CornerSet

@@ -1,7 +1,8 @@
 """The motion-related model (Algorithm 1 of the paper), vectorised and sparse.
 
 For every (vascular corner i, non-vascular corner j) pair the Pearson coefficient of their
-flows over the k contrasted frames is the product of the x and y coefficients (Eq. 1). The
+flows over the k contrasted frames is the product of the x and y coefficients (Eq. 1,
+:mod:`mrc.engine.pearson`). The
 pairs above ``rho_th`` get a per-axis least-squares line ``d_v = a * d_n + b`` (Eq. 2) and
 a weight equal to their coefficient, normalised over the selected pairs of the vascular
 corner. Only selected pairs are stored, so the model stays small and fast when most pairs
@@ -31,6 +32,7 @@ import numpy as np
 
 from mrc.engine.checks import check_shape, check_training_flows
 from mrc.engine.outliers import PairGroups
+from mrc.engine.pearson import PairStats, pair_rho, pair_stats, pearson_matrix
 from mrc.errors import InputError, ModelError
 
 __all__ = ["FALLBACK_TIERS", "MotionModel", "fit_motion_model", "pearson_matrix"]
@@ -39,11 +41,6 @@ __all__ = ["FALLBACK_TIERS", "MotionModel", "fit_motion_model", "pearson_matrix"
 #: ``fallback_rho_floor``), "affine" (a robust affine fit of the non-vascular flows),
 #: "global" (one similarity or translation of the whole roadmap, ``fallback_global``).
 FALLBACK_TIERS = ("", "floor", "affine", "global")
-
-# Standard deviations below this (pixels) make a Pearson coefficient undefined: a corner
-# that does not move carries no correlation information.
-_MIN_STD_PX = 1e-6
-
 
 @dataclass(frozen=True)
 class MotionModel:
@@ -206,133 +203,6 @@ class MotionModel:
         return w, la, lb
 
 
-@dataclass(frozen=True)
-class _PairStats:
-    """Moments of every (vascular, non-vascular) pair over their common tracked frames.
-
-    Arrays of shape (2, N_v, N_n), axis first (each axis's plane is contiguous, so the
-    moments are computed in place without strided writes), except ``count`` (N_v, N_n).
-    """
-
-    count: np.ndarray
-    mean_v: np.ndarray
-    mean_n: np.ndarray
-    cov: np.ndarray
-    var_v: np.ndarray
-    var_n: np.ndarray
-
-
-def _pair_stats(
-    v: np.ndarray, n: np.ndarray, mv: np.ndarray | None, mn: np.ndarray | None
-) -> _PairStats:
-    """Pairwise-complete moments; v (k, Nv, 2), n (k, Nn, 2), masks (k, Nv) / (k, Nn)."""
-    if (mv is None or mv.all()) and (mn is None or mn.all()):
-        return _complete_stats(v, n)
-    mv = np.ones(v.shape[:2]) if mv is None else mv.astype(np.float64)
-    mn = np.ones(n.shape[:2]) if mn is None else mn.astype(np.float64)
-    count = np.ascontiguousarray(mv.T) @ mn  # frames where both corners are tracked
-    safe = np.maximum(count, 1.0)
-    out = {
-        name: np.empty((2, *count.shape)) for name in ("mean_v", "mean_n", "cov", "var_v", "var_n")
-    }
-    # Contiguous operands: numpy's matmul is ~10x slower on strided views here.
-    mvt = np.ascontiguousarray(mv.T)
-    for axis in (0, 1):
-        # Centre each corner on its own mean first: the moments below then lose no precision.
-        vbar = (v[..., axis] * mv).sum(0) / np.maximum(mv.sum(0), 1.0)
-        nbar = (n[..., axis] * mn).sum(0) / np.maximum(mn.sum(0), 1.0)
-        cv = (v[..., axis] - vbar) * mv
-        cn = (n[..., axis] - nbar) * mn
-        cvt = np.ascontiguousarray(cv.T)
-        # In place, operation for operation: mean = sum / count, cov = E[vn] - mean mean,
-        # var = max(E[x^2] - mean^2, 0).
-        mean_v = np.divide(cvt @ mn, safe, out=out["mean_v"][axis])
-        mean_n = np.divide(mvt @ cn, safe, out=out["mean_n"][axis])
-        cov = np.matmul(cvt, cn, out=out["cov"][axis])
-        cov /= safe
-        cov -= mean_v * mean_n
-        var_v = np.matmul(cvt * cvt, mn, out=out["var_v"][axis])
-        var_v /= safe
-        var_v -= np.square(mean_v)
-        np.maximum(var_v, 0.0, out=var_v)
-        var_n = np.matmul(mvt, cn * cn, out=out["var_n"][axis])
-        var_n /= safe
-        var_n -= np.square(mean_n)
-        np.maximum(var_n, 0.0, out=var_n)
-        # Back to absolute means for the intercepts.
-        mean_v += vbar[:, None]
-        mean_n += nbar[None, :]
-    return _PairStats(count=count, **out)
-
-
-def _complete_stats(v: np.ndarray, n: np.ndarray) -> _PairStats:
-    """Moments when every corner is tracked in every frame (the common case).
-
-    Per-corner means and variances are broadcast views, so only the covariances take
-    (2, N_v, N_n) memory.
-    """
-    k, nv, _ = v.shape
-    nn = n.shape[1]
-    mean_v, mean_n = v.mean(axis=0), n.mean(axis=0)
-    cv, cn = v - mean_v, n - mean_n
-    cov = np.empty((2, nv, nn))
-    for axis in (0, 1):
-        # Contiguous operands: numpy's matmul is ~10x slower on strided views here.
-        a = np.ascontiguousarray(cv[..., axis].T)
-        b = np.ascontiguousarray(cn[..., axis])
-        np.matmul(a, b, out=cov[axis])
-        cov[axis] /= k
-    full = (2, nv, nn)
-    return _PairStats(
-        count=np.broadcast_to(np.float64(k), (nv, nn)),
-        mean_v=np.broadcast_to(mean_v.T[:, :, None], full),
-        mean_n=np.broadcast_to(mean_n.T[:, None, :], full),
-        cov=cov,
-        var_v=np.broadcast_to((cv * cv).mean(axis=0).T[:, :, None], full),
-        var_n=np.broadcast_to((cn * cn).mean(axis=0).T[:, None, :], full),
-    )
-
-
-def _rho(stats: _PairStats) -> np.ndarray:
-    denom = np.sqrt(stats.var_v * stats.var_n)
-    defined = denom > _MIN_STD_PX**2
-    r = np.divide(stats.cov, denom, out=np.zeros_like(stats.cov), where=defined)
-    r = np.clip(r, -1.0, 1.0, out=r)
-    return r[0] * r[1]
-
-
-def pearson_matrix(
-    vascular_flows: np.ndarray,
-    nonvascular_flows: np.ndarray,
-    vascular_tracked: np.ndarray | None = None,
-    nonvascular_tracked: np.ndarray | None = None,
-) -> np.ndarray:
-    """Pearson coefficient of every pair, x-coefficient times y-coefficient (Eq. 1).
-
-    Parameters
-    ----------
-    vascular_flows : ndarray, shape (k, N_v, 2)
-        Training flows D^v of the vascular corners over the k contrasted frames.
-    nonvascular_flows : ndarray, shape (k, N_n, 2)
-        Training flows D^n of the non-vascular corners.
-    vascular_tracked, nonvascular_tracked : ndarray, shape (k, N_v) / (k, N_n), bool, optional
-        Frames in which each corner was tracked; a pair's coefficient uses the frames where
-        both are tracked (pairwise-complete). All frames when omitted.
-
-    Returns
-    -------
-    ndarray, shape (N_v, N_n), float64
-        rho_ij in [-1, 1]; 0 where a corner does not move along an axis (undefined).
-
-    References
-    ----------
-    .. [1] Yang et al., Eq. (1).
-    """
-    v = np.asarray(vascular_flows, dtype=np.float64)
-    n = np.asarray(nonvascular_flows, dtype=np.float64)
-    return _rho(_pair_stats(v, n, vascular_tracked, nonvascular_tracked))
-
-
 def fit_motion_model(
     vascular_flows: np.ndarray,
     nonvascular_flows: np.ndarray,
@@ -461,8 +331,8 @@ def fit_motion_model(
             f"fit_motion_model: fallback_max_pairs must be a positive int, got "
             f"{fallback_max_pairs!r}"
         )
-    stats = _pair_stats(v, n, mv, mn)
-    rho = _rho(stats)
+    stats = pair_stats(v, n, mv, mn)
+    rho = pair_rho(stats)
     min_common = max(3, int(np.ceil(min_common_fraction * k)))
     eligible = stats.count >= min_common
     selected = (rho > rho_th) & eligible
@@ -526,8 +396,9 @@ def _gather(a: np.ndarray, iv: np.ndarray, jn: np.ndarray) -> np.ndarray:
     """``a[:, iv, jn].T`` of a (2, N_v, N_n) moment array, shape (P, 2), C-contiguous.
 
     ``np.take`` on flat indices is several times faster than fancy indexing (measured);
-    the per-corner moments of :func:`_complete_stats` are broadcast views, read from their
-    (2, N_v) or (2, N_n) base. The values are the same.
+    the per-corner moments of :func:`mrc.engine.pearson.pair_stats` (every corner tracked
+    in every frame) are broadcast views, read from their (2, N_v) or (2, N_n) base. The
+    values are the same.
     """
     _, nv, nn = a.shape
     if a.strides[2] == 0:
@@ -540,7 +411,7 @@ def _gather(a: np.ndarray, iv: np.ndarray, jn: np.ndarray) -> np.ndarray:
 
 
 def _build_model(
-    stats: _PairStats,
+    stats: PairStats,
     rho: np.ndarray,
     selected: np.ndarray,
     rho_th: float,

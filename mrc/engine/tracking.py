@@ -5,6 +5,8 @@ Convention: points are ``(x, y)`` pixels, origin top-left; flows go reference ->
 
 from __future__ import annotations
 
+import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -12,7 +14,9 @@ import cv2
 import numpy as np
 
 from mrc.config import MRCConfig
-from mrc.engine.checks import check_image, check_shape
+from mrc.engine.checks import check_image, check_live_frame, check_shape
+from mrc.engine.prediction import Prediction
+from mrc.engine.window import IntensityWindow
 
 __all__ = [
     "PointTracker",
@@ -520,3 +524,56 @@ def _warm_track(
     if not retry or failed.size == 0:
         return res
     return _merge(res, np.arange(len(points)), tracker.track(frame8, points[failed]), failed)
+
+
+class LiveCornerTracking:
+    """``predict`` of the methods that track their non-vascular corners into a live frame.
+
+    MRC, GPR and the dense ablation (through MRC): the frame is checked against the
+    reference size and windowed, the reference's non-vascular corners are tracked into it,
+    and ``predict_from_flow(flow, tracked, track_ms=..., t_start=...)`` makes the roadmap.
+    A subclass provides ``window``, ``reference_mask``, ``nonvascular_corners``, the
+    tracker ``_tracker`` and ``predict_from_flow``.
+
+    With ``config.lk_live_warm_start`` (not in the paper; on in the robust preset, the
+    default; the tracker's ``live_warm_max_level``) the tracks of the last predicted frame
+    are kept as state and the next frame's tracking starts from them
+    (:func:`~mrc.engine.tracking.track_live`):
+    ``predict`` then depends on the order of the frames it is given (predict them in
+    acquisition order). The first frame, a frame after a lost one and a frame after
+    :meth:`reset_live_tracking` start cold. Without the option ``predict`` keeps no state.
+    """
+
+    window: IntensityWindow
+    reference_mask: np.ndarray
+    nonvascular_corners: np.ndarray
+    _tracker: PointTracker
+    predict_from_flow: Callable[..., Prediction]
+    _live_previous: TrackResult | None = None
+    #: Whether ``predict_from_flow`` takes the windowed live frame (``frame8=``).
+    _uses_live_image = False
+
+    def predict(self, frame: np.ndarray) -> Prediction:
+        """Roadmap of a live frame ``(H, W)``, the dtype family of the contrasted frames."""
+        t0 = time.perf_counter()
+        frame8 = check_live_frame(frame, self.reference_mask.shape, self.window)
+        warm = getattr(self._tracker, "live_warm_max_level", None) is not None
+        res = track_live(
+            self._tracker, frame8, self.nonvascular_corners, self._live_previous if warm else None
+        )
+        t1 = time.perf_counter()
+        image = {"frame8": frame8} if self._uses_live_image else {}
+        pred = self.predict_from_flow(
+            res.flow, res.tracked, track_ms=(t1 - t0) * 1e3, t_start=t0, **image
+        )
+        if warm:
+            self._live_previous = None if pred.lost else res
+        return pred
+
+    def reset_live_tracking(self) -> None:
+        """Forget the previous live frame: the next :meth:`predict` tracks it cold.
+
+        Only matters with ``config.lk_live_warm_start`` (e.g. before jumping to a frame
+        that does not follow the last one predicted).
+        """
+        self._live_previous = None
