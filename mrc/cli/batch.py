@@ -23,7 +23,7 @@ def _cmd_batch(args: argparse.Namespace) -> int:
     from mrc.batch.cluster import check_dashboard, resolve_scheduler
     from mrc.batch.discover import discover_runs
     from mrc.batch.runner import run_batch
-    from mrc.cli import config_from_args
+    from mrc.cli._run_args import config_from_args
     from mrc.io.paths import check_output_folder
     from mrc.methods import METHODS, parse_labels
 
