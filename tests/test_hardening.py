@@ -270,7 +270,7 @@ def test_disk_full_in_compensate_is_one_line(
     def full(*_a, **_k):
         raise OSError(errno.ENOSPC, "No space left on device")
 
-    monkeypatch.setattr("mrc.pipeline.np.savez_compressed", full)
+    monkeypatch.setattr("mrc.io.runs.np.savez_compressed", full)
     code = mrc.cli.main(["compensate", str(phantom_dir), "--out", str(out)])
     err = capsys.readouterr().err
     assert code == 1 and "Traceback" not in err
