@@ -24,10 +24,13 @@ from pathlib import Path
 
 import numpy as np
 
-from mrc_viewer import app_session as cb
+from mrc.inputs import build_config
+from mrc_viewer.app.live import preview_recording, run_live
+from mrc_viewer.app.loading import load_demo
+from mrc_viewer.app.session import Session, new_session
 
 
-def _one_run(session: cb.Session, preset: str) -> dict[str, float]:
+def _one_run(session: Session, preset: str) -> dict[str, float]:
     first_live = min(i for i in range(session.n_frames) if i not in session.contrast_frames)
     marks: dict[str, float] = {}
     seen_live = False
@@ -39,7 +42,7 @@ def _one_run(session: cb.Session, preset: str) -> dict[str, float]:
             seen_live = True
             marks.setdefault("first_live_computed_s", time.perf_counter() - t0)
 
-    for chunk in cb.run_live(session, "mrc", cb.build_config(preset), on_progress=progress):
+    for chunk in run_live(session, "mrc", build_config(preset), on_progress=progress):
         now = time.perf_counter() - t0
         marks.setdefault("first_bytes_s", now)
         if seen_live and "first_roadmap_streamed_s" not in marks and chunk:
@@ -56,11 +59,11 @@ def main() -> None:
     parser.add_argument("--json", default=None)
     args = parser.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
-        s = cb.new_session(tmp)
+        s = new_session(tmp)
         t = time.perf_counter()
-        cb.load_demo(s)
+        load_demo(s)
         load_s = time.perf_counter() - t
-        list(cb.preview_recording(s))
+        list(preview_recording(s))
         runs = [_one_run(s, args.preset) for _ in range(args.repeats)]
     keys = runs[0].keys()
     med = {k: float(np.median([r[k] for r in runs])) for k in keys}

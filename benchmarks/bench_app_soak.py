@@ -153,7 +153,12 @@ def soak_http(n_runs: int, n_sessions: int, max_runs: int | None, verbose: bool)
 
 
 def soak_session(n_runs: int, n_sessions: int, verbose: bool) -> dict:
-    from mrc_viewer import app_session as cb
+    from mrc.inputs import build_config
+    from mrc_viewer.app.live import preview_recording, run_live
+    from mrc_viewer.app.loading import load_demo
+    from mrc_viewer.app.registry import release_session
+    from mrc_viewer.app.session import new_session
+
 
     meter = _Meter(os.getpid())
     rss0 = meter.proc.memory_info().rss / 2**20
@@ -161,13 +166,13 @@ def soak_session(n_runs: int, n_sessions: int, verbose: bool) -> dict:
     errors: list[str] = []
 
     def one(label: str, root: str) -> None:
-        s = cb.new_session(root)
-        cb.load_demo(s)
-        list(cb.preview_recording(s))
+        s = new_session(root)
+        load_demo(s)
+        list(preview_recording(s))
         for i in range(n_runs):
             t0 = time.perf_counter()
             try:
-                for _ in cb.run_live(s, "mrc", cb.build_config()):
+                for _ in run_live(s, "mrc", build_config()):
                     pass
             except Exception as exc:
                 errors.append(f"{label} run {i}: {type(exc).__name__}: {exc}")
@@ -177,7 +182,7 @@ def soak_session(n_runs: int, n_sessions: int, verbose: bool) -> dict:
             if verbose:
                 print(f"{label} run {i + 1:3d}: {times[-1]:6.2f} s, RSS {rss:7.1f} MiB",
                       flush=True)
-        cb.release_session(s, "benchmark done")
+        release_session(s, "benchmark done")
 
     with tempfile.TemporaryDirectory(prefix="mrc-soak-") as tmp:
         threads = [threading.Thread(target=one, args=(f"session {k + 1}", tmp))

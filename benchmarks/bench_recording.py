@@ -31,8 +31,8 @@ import numpy as np
 
 from mrc.io import load_sequence
 from mrc.phantom import load_truth, make_phantom, write_phantom
-from mrc_viewer.recording import record_run
-from mrc_viewer.sinks import file_recording
+from mrc_viewer.record.recorder import record_run
+from mrc_viewer.record.sinks import file_recording
 
 
 def record_once(folder: Path, mode: str, confidence: bool, r: int) -> dict:

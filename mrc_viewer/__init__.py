@@ -1,5 +1,11 @@
 """Rerun review recordings of MRC runs (``mrc-viewer run``), exports and the browser app.
 
+Layout: :mod:`mrc_viewer.record` writes Rerun (entities, sinks, the logger, the run
+recorder, the app's preview) and knows nothing of Gradio; :mod:`mrc_viewer.app` is the
+Gradio app (session logic, layout, controller); the top level holds what needs neither
+(:mod:`~mrc_viewer.display`, :mod:`~mrc_viewer.exports`, :mod:`~mrc_viewer.review`) and the
+``mrc-viewer`` command (:mod:`~mrc_viewer.cli`).
+
 The engine (:mod:`mrc`) never imports rerun; this package turns its results into entities.
 It needs the ``viewer`` extra (``pip install 'mrc[viewer]'``; the app needs ``app``). The
 names below are imported on first use, so ``import mrc_viewer`` alone loads no Rerun and
@@ -28,25 +34,21 @@ __all__ = [
 
 # Public name -> the submodule that defines it.
 _LAZY = {
-    "MethodSummary": "mrc_viewer.recording",
-    "RecordingLogHandler": "mrc_viewer.recording",
-    "RecordingLogger": "mrc_viewer.recording",
-    "RunSummary": "mrc_viewer.recording",
-    "record_run": "mrc_viewer.recording",
-    "default_recording_path": "mrc_viewer.sinks",
-    "file_recording": "mrc_viewer.sinks",
-    "partial_path": "mrc_viewer.sinks",
+    "MethodSummary": "mrc_viewer.record.summary",
+    "RecordingLogHandler": "mrc_viewer.record.recorder",
+    "RecordingLogger": "mrc_viewer.record.logger",
+    "RunSummary": "mrc_viewer.record.summary",
+    "record_run": "mrc_viewer.record.recorder",
+    "default_recording_path": "mrc_viewer.record.sinks",
+    "file_recording": "mrc_viewer.record.sinks",
+    "partial_path": "mrc_viewer.record.sinks",
 }
 
 if TYPE_CHECKING:
-    from mrc_viewer.recording import (
-        MethodSummary,
-        RecordingLogger,
-        RecordingLogHandler,
-        RunSummary,
-        record_run,
-    )
-    from mrc_viewer.sinks import default_recording_path, file_recording, partial_path
+    from mrc_viewer.record.logger import RecordingLogger
+    from mrc_viewer.record.recorder import RecordingLogHandler, record_run
+    from mrc_viewer.record.sinks import default_recording_path, file_recording, partial_path
+    from mrc_viewer.record.summary import MethodSummary, RunSummary
 
 
 def __getattr__(name: str) -> Any:

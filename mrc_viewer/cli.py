@@ -165,8 +165,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
     rr = require("viewer", "rerun")
 
     from mrc.io import load_sequence
-    from mrc_viewer.recording import parse_methods, record_run
-    from mrc_viewer.sinks import (
+    from mrc_viewer.record.recorder import parse_methods, record_run
+    from mrc_viewer.record.sinks import (
         APPLICATION_ID,
         check_recording_path,
         default_recording_path,
@@ -221,7 +221,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
             with file_recording(out, recording_name=name) as rec:
                 summary = record_run(seq, recording=rec, **run_kwargs)
         except KeyboardInterrupt:
-            from mrc_viewer.sinks import partial_path
+            from mrc_viewer.record.sinks import partial_path
 
             print(f"{PROG}: interrupted; partial recording kept at {partial_path(out)}",
                   file=sys.stderr)

@@ -32,7 +32,7 @@ Named presets (:data:`PRESETS`, :func:`preset_window`):
     The file's VOI window (DICOM WindowCenter/WindowWidth); an error when it has none.
 
 Overlays (:func:`render_overlay`) draw one frame's roadmap on the windowed image in the
-recordings' colours (:data:`mrc_viewer.entities.CLASSES`): class 1 (orange-red) for a
+recordings' colours (:data:`mrc_viewer.record.entities.CLASSES`): class 1 (orange-red) for a
 confident roadmap, class 4 (violet) with a violet "low confidence" badge for a
 low-confidence one, and for a lost frame **no roadmap** and a red "NO ROADMAP (tracking
 lost)" badge.
@@ -49,7 +49,7 @@ import numpy as np
 from mrc.errors import InputError
 from mrc.io.sequence import _DISPLAY_PERCENTILES, sample_percentiles, to_display_uint8
 from mrc.summary import LOST_TEXT
-from mrc_viewer.entities import CLASSES, ClassId
+from mrc_viewer.palette import CLASSES, ClassId
 
 __all__ = [
     "LOST_COLOR",

@@ -11,10 +11,40 @@ import numpy as np
 import pytest
 import rerun as rr
 
+import mrc_viewer.app.loading as loading
+from mrc.config import MRCConfig
 from mrc.errors import InputError, MRCError, SequenceError
+from mrc.inputs import build_config
 from mrc.io import load_mask
 from mrc.summary import frame_counts
-from mrc_viewer import app_session as cb
+from mrc_viewer.app.cursor import frame_of_time, set_cursor, toggle_flag, toggle_flag_at_cursor
+from mrc_viewer.app.editing import (
+    apply_painting,
+    editor_value,
+    set_contrast_range,
+    set_reference,
+    suggest_mask,
+    toggle_component,
+    upload_mask,
+)
+from mrc_viewer.app.live import (
+    AUTO_LABEL,
+    available_methods,
+    method_choices,
+    preview_recording,
+    run_live,
+)
+from mrc_viewer.app.loading import load_demo, load_input, load_uploads
+from mrc_viewer.app.outputs import export_session, save_session_review
+from mrc_viewer.app.session import describe_error, new_session
+from mrc_viewer.app.summary import confidence_line, run_summary
+from mrc_viewer.app.uploads import (
+    MASK_SUFFIXES,
+    check_upload_name,
+    discard_uploads,
+    resolve_user_path,
+)
+from mrc_viewer.record.sinks import partial_path
 from mrc_viewer.review import main as review_main
 from mrc_viewer.review import merge_reviews
 
@@ -33,8 +63,8 @@ def _rows_per_entity(rrd) -> dict[str, int]:
 @pytest.fixture(scope="module")
 def demo(tmp_path_factory):
     """One loaded demo session (the built-in phantom), shared by the read-only tests."""
-    s = cb.new_session(tmp_path_factory.mktemp("app"))
-    cb.load_demo(s)
+    s = new_session(tmp_path_factory.mktemp("app"))
+    load_demo(s)
     return s
 
 
@@ -43,9 +73,9 @@ def ran(tmp_path_factory, phantom_dir):
     """A session that loaded the phantom folder (breathing only) and ran the default
     method: the automatic choice, which is MRC on this phantom."""
     root = tmp_path_factory.mktemp("apprun")
-    s = cb.new_session(root)
-    cb.load_input(s, phantom_dir)
-    chunks = list(cb.run_live(s, config=cb.build_config()))
+    s = new_session(root)
+    load_input(s, phantom_dir)
+    chunks = list(run_live(s, config=build_config()))
     return s, chunks
 
 
@@ -70,14 +100,14 @@ def test_load_demo_suggests_reference_contrast_and_mask(demo):
 
 
 def test_load_phantom_folder_and_auto_reference(tmp_path, phantom_dir, small_phantom):
-    s = cb.new_session(tmp_path)
-    text = cb.load_input(s, phantom_dir)
+    s = new_session(tmp_path)
+    text = load_input(s, phantom_dir)
     assert s.contrast_frames == tuple(small_phantom.contrast_frames)
     assert f"reference frame {small_phantom.reference}" in text
     # a plain array has no stored reference: detected phase and pick_reference
     np.save(tmp_path / "cine.npy", small_phantom.frames)
-    s2 = cb.new_session(tmp_path)
-    cb.load_input(s2, tmp_path / "cine.npy")
+    s2 = new_session(tmp_path)
+    load_input(s2, tmp_path / "cine.npy")
     assert s2.contrast_frames == s2.phase.frames
     assert s2.reference in s2.contrast_frames
     assert any("picked near end-expiration" in n for n in s2.notes)
@@ -86,20 +116,20 @@ def test_load_phantom_folder_and_auto_reference(tmp_path, phantom_dir, small_pha
 def test_bad_file_gives_the_loader_message(tmp_path):
     bad = tmp_path / "broken.dcm"
     bad.write_bytes(b"not a dicom at all")
-    s = cb.new_session(tmp_path)
+    s = new_session(tmp_path)
     with pytest.raises(SequenceError) as info:
-        cb.load_input(s, bad)
-    text = cb.describe_error(info.value)
+        load_input(s, bad)
+    text = describe_error(info.value)
     assert "broken.dcm" in text and "\n" not in text and "Traceback" not in text
     assert not s.loaded
 
 
 def test_describe_error_of_unexpected_exception():
-    assert cb.describe_error(RuntimeError("boom")).startswith("unexpected error (RuntimeError")
+    assert describe_error(RuntimeError("boom")).startswith("unexpected error (RuntimeError")
 
 
 def test_describe_error_shows_no_server_path():
-    text = cb.describe_error(InputError(
+    text = describe_error(InputError(
         "/srv/app/mrc-sessions/0123abcd/input/run.dcm: folder holds 2 DICOM files; 1/2 ok"))
     assert text == "run.dcm: folder holds 2 DICOM files; 1/2 ok"
 
@@ -109,42 +139,42 @@ def test_path_traversal_rejected(tmp_path, phantom_dir):
     root.mkdir()
     (root / "inside.npy").write_bytes(b"")
     with pytest.raises(InputError, match="outside the app's working folder"):
-        cb.resolve_user_path(root, "../")
+        resolve_user_path(root, "../")
     with pytest.raises(InputError, match="outside the app's working folder"):
-        cb.resolve_user_path(root, str(phantom_dir))
+        resolve_user_path(root, str(phantom_dir))
     (root / "link").symlink_to(phantom_dir)
     with pytest.raises(InputError, match="outside"):
-        cb.resolve_user_path(root, "link")
-    assert cb.resolve_user_path(root, "inside.npy") == (root / "inside.npy").resolve()
+        resolve_user_path(root, "link")
+    assert resolve_user_path(root, "inside.npy") == (root / "inside.npy").resolve()
     with pytest.raises(SequenceError, match="no such file"):
-        cb.resolve_user_path(root, "missing.dcm")
+        resolve_user_path(root, "missing.dcm")
     with pytest.raises(InputError, match="NUL byte or a control character"):
-        cb.resolve_user_path(root, "inside.npy\x00.png")
+        resolve_user_path(root, "inside.npy\x00.png")
     with pytest.raises(InputError, match="control character"):
-        cb.resolve_user_path(root, "in\tside.npy")
-    other = cb.new_session(root)  # another session's files cannot be opened by path
+        resolve_user_path(root, "in\tside.npy")
+    other = new_session(root)  # another session's files cannot be opened by path
     (other.workdir / "input").mkdir()
     (other.workdir / "input" / "cine.npy").write_bytes(b"")
     for text in ("mrc-sessions", f"mrc-sessions/{other.session_id}/input/cine.npy"):
         with pytest.raises(InputError, match="sessions' own folders"):
-            cb.resolve_user_path(root, text)
+            resolve_user_path(root, text)
 
 
 def test_upload_moves_into_session_and_limits_size(tmp_path, small_phantom):
     src = tmp_path / "up" / "..x y.npy"
     src.parent.mkdir()
     np.save(src, small_phantom.frames[:20])
-    s = cb.new_session(tmp_path / "root")
-    cb.load_uploads(s, [src])
+    s = new_session(tmp_path / "root")
+    load_uploads(s, [src])
     assert (s.workdir / "input" / "x_y.npy").is_file()
     assert not src.exists()  # moved, not copied: a large cine is not stored twice
     assert s.seq.frames.shape[0] == 20
     np.save(src, small_phantom.frames[:20])
     with pytest.raises(InputError, match="over the limit"):
-        cb.load_uploads(s, [src], max_bytes=10)
+        load_uploads(s, [src], max_bytes=10)
     assert src.is_file() and (s.workdir / "input" / "x_y.npy").is_file()  # nothing moved
     with pytest.raises(InputError, match="same name"):
-        cb.load_uploads(s, [src, src], names=["a b.npy", "a_b.npy"])
+        load_uploads(s, [src, src], names=["a b.npy", "a_b.npy"])
 
 
 @pytest.mark.parametrize(("name", "match"), [
@@ -160,19 +190,19 @@ def test_upload_moves_into_session_and_limits_size(tmp_path, small_phantom):
 ])
 def test_upload_names_refused(name, match):
     with pytest.raises(InputError, match=match):
-        cb.check_upload_name(name)
+        check_upload_name(name)
 
 
 @pytest.mark.parametrize("name", ["IM0001", "run1.DCM", "cine.mp4", "f.npz", "frame_01.tif",
                                   "..x y.npy"])
 def test_upload_names_accepted(name):
-    assert cb.check_upload_name(name) == name
+    assert check_upload_name(name) == name
 
 
 def test_mask_upload_names_are_images_only():
-    assert cb.check_upload_name("m.png", suffixes=cb.MASK_SUFFIXES) == "m.png"
+    assert check_upload_name("m.png", suffixes=MASK_SUFFIXES) == "m.png"
     with pytest.raises(InputError, match="not a type"):
-        cb.check_upload_name("m.npy", suffixes=cb.MASK_SUFFIXES)
+        check_upload_name("m.npy", suffixes=MASK_SUFFIXES)
 
 
 def test_discard_uploads_only_inside_gradio_folder(tmp_path):
@@ -181,35 +211,35 @@ def test_discard_uploads_only_inside_gradio_folder(tmp_path):
     inside, outside = gradio / "x.dcm", tmp_path / "keep.dcm"
     inside.write_bytes(b"x")
     outside.write_bytes(b"x")
-    assert cb.discard_uploads(tmp_path, [inside, outside]) == 1
+    assert discard_uploads(tmp_path, [inside, outside]) == 1
     assert not inside.exists() and not gradio.exists() and outside.is_file()
 
 
 def test_reference_and_contrast_range(tmp_path, phantom_dir):
-    s = cb.new_session(tmp_path)
-    cb.load_input(s, phantom_dir)
-    cb.suggest_mask(s)  # automatic mask: it follows the reference
-    cb.set_reference(s, 9)
+    s = new_session(tmp_path)
+    load_input(s, phantom_dir)
+    suggest_mask(s)  # automatic mask: it follows the reference
+    set_reference(s, 9)
     assert s.reference == 9 and s.mask_source.startswith("automatic")
     with pytest.raises(InputError, match="not one of the contrasted frames"):
-        cb.set_reference(s, 30)
-    cb.set_contrast_range(s, 2, 5)
+        set_reference(s, 30)
+    set_contrast_range(s, 2, 5)
     assert s.contrast_frames == (2, 3, 4, 5) and s.reference == 5
     with pytest.raises(InputError, match="at least 3"):
-        cb.set_contrast_range(s, 4, 5)
+        set_contrast_range(s, 4, 5)
     with pytest.raises(InputError, match=r"first contrasted frame \(9\) is after the last"):
-        cb.set_contrast_range(s, 9, 3)  # never swapped silently
+        set_contrast_range(s, 9, 3)  # never swapped silently
     assert s.contrast_frames == (2, 3, 4, 5)
 
 
 def test_mask_threshold_component_toggle_and_autosave(tmp_path, phantom_dir):
-    s = cb.new_session(tmp_path)
-    cb.load_input(s, phantom_dir)
-    cb.suggest_mask(s)
+    s = new_session(tmp_path)
+    load_input(s, phantom_dir)
+    suggest_mask(s)
     base = s.mask.copy()
-    cb.suggest_mask(s, threshold=s.response.threshold * 2)
+    suggest_mask(s, threshold=s.response.threshold * 2)
     assert s.mask.sum() < base.sum()
-    cb.suggest_mask(s, threshold=s.response.threshold, min_size=s.min_size)
+    suggest_mask(s, threshold=s.response.threshold, min_size=s.min_size)
     np.testing.assert_array_equal(s.mask, base)
     # drop the component under a click, then add it back by clicking it again
     from scipy import ndimage
@@ -217,28 +247,28 @@ def test_mask_threshold_component_toggle_and_autosave(tmp_path, phantom_dir):
     labels, _ = ndimage.label(s.mask)
     rows, cols = np.nonzero(labels == 1)
     x, y = cols[len(cols) // 2], rows[len(rows) // 2]
-    cb.toggle_component(s, x, y)
+    toggle_component(s, x, y)
     assert not s.mask[y, x] and s.mask.sum() == base.sum() - (labels == 1).sum()
     saved = load_mask(s.mask_path, s.seq.frames.shape)
     np.testing.assert_array_equal(saved, s.mask)  # autosaved, complete
     assert len(list((s.workdir / "mask-history").glob("mask-*.png"))) >= 1
-    cb.toggle_component(s, x, y)
+    toggle_component(s, x, y)
     assert s.mask[y, x]
     np.testing.assert_array_equal(s.mask, base)  # the component comes back whole
     sizes = np.bincount(labels.ravel())[1:]
     rows, cols = np.nonzero(labels == np.argmin(sizes) + 1)  # also a small, grown one
     x, y = cols[len(cols) // 2], rows[len(rows) // 2]
-    cb.toggle_component(s, x, y)
-    cb.toggle_component(s, x, y)
+    toggle_component(s, x, y)
+    toggle_component(s, x, y)
     np.testing.assert_array_equal(s.mask, base)
     with pytest.raises(InputError, match="outside"):
-        cb.toggle_component(s, 9999, 3)
+        toggle_component(s, 9999, 3)
 
 
 def test_painting_merges_layers(tmp_path, phantom_dir):
-    s = cb.new_session(tmp_path)
-    cb.load_input(s, phantom_dir)
-    value = cb.editor_value(s)
+    s = new_session(tmp_path)
+    load_input(s, phantom_dir)
+    value = editor_value(s)
     layer = value["layers"][0]
     assert layer.shape == (512, 512, 4)
     np.testing.assert_array_equal(layer[..., 3] > 0, s.mask)
@@ -247,32 +277,32 @@ def test_painting_merges_layers(tmp_path, phantom_dir):
     painted[s.mask & (np.arange(512)[:, None] < 256)] = 0  # eraser on the top half
     extra = np.zeros_like(layer)
     extra[100:105, 400:405] = (0, 0, 255, 200)
-    cb.apply_painting(s, {"background": value["background"], "layers": [painted, extra],
-                          "composite": None})
+    apply_painting(s, {"background": value["background"], "layers": [painted, extra],
+                       "composite": None})
     assert s.mask[20, 20] and s.mask[102, 402]
     assert not s.mask[:256][value["layers"][0][:256, :, 3] > 0].any()
     np.testing.assert_array_equal(load_mask(s.mask_path, (512, 512)), s.mask)
     with pytest.raises(InputError, match="nothing to apply"):
-        cb.apply_painting(s, {"background": None, "layers": [], "composite": None})
+        apply_painting(s, {"background": None, "layers": [], "composite": None})
 
 
 def test_upload_mask_and_wrong_size(tmp_path, phantom_dir):
-    s = cb.new_session(tmp_path)
-    cb.load_input(s, phantom_dir)
+    s = new_session(tmp_path)
+    load_input(s, phantom_dir)
     good = tmp_path / "m.png"
     m = np.zeros((512, 512), np.uint8)
     m[200:220, 100:300] = 255
     cv2.imwrite(str(good), m)
-    cb.upload_mask(s, good)
+    upload_mask(s, good)
     assert s.mask.sum() == 20 * 200 and s.mask_source.startswith("uploaded")
     bad = tmp_path / "small.png"
     cv2.imwrite(str(bad), np.zeros((64, 64), np.uint8))
     with pytest.raises(SequenceError, match=r"differs from the frames' \(512, 512\)"):
-        cb.upload_mask(s, bad)
+        upload_mask(s, bad)
 
 
 def test_preview_recording_streams_bytes(demo, tmp_path):
-    chunks = list(cb.preview_recording(demo))
+    chunks = list(preview_recording(demo))
     assert len(chunks) >= 4 and all(isinstance(c, bytes) for c in chunks)
 
 
@@ -280,10 +310,10 @@ def test_run_produces_recording_and_predictions(ran):
     s, chunks = ran
     assert len(chunks) > s.n_frames // 2 and all(isinstance(c, bytes) for c in chunks)
     run = s.run
-    assert run.recording.is_file() and not cb.partial_path(run.recording).exists()
+    assert run.recording.is_file() and not partial_path(run.recording).exists()
     assert run.masks.shape == s.seq.frames.shape and run.masks[-1].any()
     assert run.accuracy is not None and np.isfinite(run.accuracy.md_mean)
-    assert "MD" in cb.run_summary(s) and " R " in cb.run_summary(s)
+    assert "MD" in run_summary(s) and " R " in run_summary(s)
     rows = _rows_per_entity(run.recording)
     # one live image, true mask, roadmap and accuracy value per frame
     assert rows["/live/image"] == rows["/live/truth"] == s.n_frames
@@ -296,7 +326,7 @@ def test_default_method_on_a_breathing_run_is_mrc_without_a_cardiac_phase(ran):
     assert "no heartbeat" in s.status()
     assert s.run.method == "mrc" and s.run.recording.name.endswith("-mrc.rrd")
     assert s.run.method_note.startswith("method auto: mrc (no heartbeat")
-    assert s.run.method_note in cb.run_summary(s).split("  \n")
+    assert s.run.method_note in run_summary(s).split("  \n")
     assert "/sequence/cardiac_phase" not in _rows_per_entity(s.run.recording)
 
 
@@ -312,24 +342,24 @@ def test_default_method_on_a_beating_run_is_gated_with_the_cardiac_phase(
         return predict(self, frame, *args, **kwargs)
 
     monkeypatch.setattr(GatedCompensator, "predict", spy)
-    s = cb.new_session(tmp_path)
-    status = cb.load_input(s, beating_dir)
+    s = new_session(tmp_path)
+    status = load_input(s, beating_dir)
     assert "cardiac phase from the phantom's meta.json" in status
     assert s.cardiac.has_heartbeat
-    list(cb.run_live(s, config=cb.build_config()))
+    list(run_live(s, config=build_config()))
     run = s.run
     assert run.method == "gated" and run.recording.name.endswith("-gated.rrd")
     assert run.method_note.startswith("method auto: gated (the run beats with the heart")
-    assert run.method_note in cb.run_summary(s).split("  \n")
+    assert run.method_note in run_summary(s).split("  \n")
     rows = _rows_per_entity(run.recording)
     assert rows["/sequence/cardiac_phase"] == s.n_frames
     assert rows["/methods/gated/roadmap"] == s.n_frames
     np.testing.assert_allclose(np.array(phases, float), s.cardiac.phase)  # every frame
     # The same sequence with MRC chosen by name: no cardiac phase, no method line.
     phases.clear()
-    list(cb.run_live(s, "mrc", cb.build_config()))
+    list(run_live(s, "mrc", build_config()))
     assert s.run.method == "mrc" and s.run.method_note == ""
-    assert "method " not in cb.run_summary(s)
+    assert "method " not in run_summary(s)
     assert "/sequence/cardiac_phase" not in _rows_per_entity(s.run.recording)
     assert not phases
 
@@ -342,16 +372,16 @@ def test_gated_tiers_count_as_low_confidence_in_the_summary(ran):
     low[:3] = True
     res = dataclasses.replace(res, fallback=tiers, low_confidence=low)
     summary = dataclasses.replace(s.run.summary.methods[0], counts=frame_counts(res))
-    text = cb.confidence_line(dataclasses.replace(
+    text = confidence_line(dataclasses.replace(
         s.run, summary=dataclasses.replace(s.run.summary, methods=[summary])))
     assert "by tier: 1 image, 1 phase, 1 shift" in text
 
 
 def test_method_choices_offer_automatic_first():
-    choices = cb.method_choices()
-    assert choices[0] == (cb.AUTO_LABEL, "auto") and "gated" in cb.AUTO_LABEL
-    assert [v for _, v in choices[1:]] == cb.available_methods()
-    assert "gated" in cb.available_methods()
+    choices = method_choices()
+    assert choices[0] == (AUTO_LABEL, "auto") and "gated" in AUTO_LABEL
+    assert [v for _, v in choices[1:]] == available_methods()
+    assert "gated" in available_methods()
 
 
 def test_a_run_needing_the_cardiac_phase_is_refused_when_it_failed(tmp_path, phantom_dir,
@@ -359,67 +389,67 @@ def test_a_run_needing_the_cardiac_phase_is_refused_when_it_failed(tmp_path, pha
     def fail(*args, **kwargs):
         raise InputError("frame_time_ms: expected a positive interval")
 
-    monkeypatch.setattr(cb, "cardiac_phase", fail)
-    s = cb.new_session(tmp_path)
-    status = cb.load_input(s, phantom_dir)  # the sequence still loads
+    monkeypatch.setattr(loading, "cardiac_phase", fail)
+    s = new_session(tmp_path)
+    status = load_input(s, phantom_dir)  # the sequence still loads
     assert "cardiac phase not estimated: frame_time_ms" in status and s.cardiac is None
     for method, compare in (("auto", ()), ("gated", ()), ("mrc", ("gated",))):
         with pytest.raises(InputError, match="need it: choose another method"):
-            next(cb.run_live(s, method, compare=compare))
+            next(run_live(s, method, compare=compare))
 
 
 def test_run_needs_a_mask_and_a_known_method(tmp_path, phantom_dir):
-    s = cb.new_session(tmp_path)
+    s = new_session(tmp_path)
     with pytest.raises(InputError, match="no sequence loaded"):
-        next(cb.run_live(s))
-    cb.load_input(s, phantom_dir)
+        next(run_live(s))
+    load_input(s, phantom_dir)
     with pytest.raises(InputError, match="unknown"):
-        next(cb.run_live(s, "nope"))
+        next(run_live(s, "nope"))
     s.mask = np.zeros_like(s.mask)
     with pytest.raises(InputError, match="empty"):
-        next(cb.run_live(s))
+        next(run_live(s))
 
 
 def test_build_config_default_is_the_robust_preset():
-    assert cb.build_config() == cb.MRCConfig.robust() == cb.MRCConfig.default()
-    assert cb.build_config("paper") == cb.MRCConfig.paper()
-    cfg = cb.build_config("robust", rho_th=0.8, gof=False, vascular_corners=10)
+    assert build_config() == MRCConfig.robust() == MRCConfig.default()
+    assert build_config("paper") == MRCConfig.paper()
+    cfg = build_config("robust", rho_th=0.8, gof=False, vascular_corners=10)
     assert (cfg.rho_th, cfg.gof, cfg.max_vascular_corners, cfg.fb_max_error) == (
         0.8, False, 10, 1.0)
     with pytest.raises(MRCError, match="unknown preset"):
-        cb.build_config("fast")
+        build_config("fast")
 
 
 def test_summary_shows_frames_and_engine_warnings(ran):
     s, _ = ran
-    text = cb.run_summary(s)
+    text = run_summary(s)
     live = np.flatnonzero(s.run.live)
     assert f"live frames {live[0]}-{live[-1]}" in text and "no roadmap (lost): " in text
     s.run = dataclasses.replace(s.run, warnings=("139 of 142 vascular corners will not be "
                                                  "predicted",))
-    assert "**engine warning:** 139 of 142" in cb.run_summary(s)
+    assert "**engine warning:** 139 of 142" in run_summary(s)
 
 
 def test_flag_at_cursor(ran):
     s, _ = ran
     s.flags = set()
-    cb.set_cursor(s, 21.4)
-    assert cb.toggle_flag_at_cursor(s) == [21]
-    cb.set_cursor(s, 10_000)  # clamped to the last frame
+    set_cursor(s, 21.4)
+    assert toggle_flag_at_cursor(s) == [21]
+    set_cursor(s, 10_000)  # clamped to the last frame
     assert s.cursor == s.n_frames - 1
     s.flags = set()
 
 
 def test_score_flags_export_and_merge(ran, tmp_path, capsys):
     s, _ = ran
-    assert cb.toggle_flag(s, 20) == [20]
-    assert cb.toggle_flag(s, 22) == [20, 22]
-    assert cb.toggle_flag(s, 22) == [20]
+    assert toggle_flag(s, 20) == [20]
+    assert toggle_flag(s, 22) == [20, 22]
+    assert toggle_flag(s, 22) == [20]
     with pytest.raises(InputError, match=r"steps of 0\.5"):
-        cb.save_session_review(s, "dr a", 4.2)
+        save_session_review(s, "dr a", 4.2)
     with pytest.raises(InputError, match="reviewer"):
-        cb.save_session_review(s, " ", 4)
-    js, cs = cb.save_session_review(s, "dr a", 4.5, "good")
+        save_session_review(s, " ", 4)
+    js, cs = save_session_review(s, "dr a", 4.5, "good")
     assert js.parent == s.run.recording.parent
     doc = json.loads(js.read_text())
     assert doc["grade"] == 4.5 and doc["flagged_frames"] == [20] and doc["method"] == "mrc"
@@ -427,7 +457,7 @@ def test_score_flags_export_and_merge(ran, tmp_path, capsys):
         row = next(csv.DictReader(fh))
     assert row["reviewer"] == "dr a" and row["flagged_frames"] == "20"
     assert not list(js.parent.glob(".*.tmp"))  # atomic: no temporary left behind
-    js2, _ = cb.save_session_review(s, "dr b", 3.5)
+    js2, _ = save_session_review(s, "dr b", 3.5)
     rows = merge_reviews([js, cs, js2])
     assert len(rows) == 1
     assert rows[0]["n_reviewers"] == 2 and rows[0]["mean_grade"] == pytest.approx(4.0)
@@ -442,7 +472,7 @@ def test_score_flags_export_and_merge(ran, tmp_path, capsys):
             {"sequence": name, "method": "mrc", "n_reviewers": "2", "mean_grade": "4.000",
              "grades": "dr a=4.5;dr b=3.5"}]
 
-    files = cb.export_session(s, "dr a", out_dir=tmp_path / "recordings")
+    files = export_session(s, "dr a", out_dir=tmp_path / "recordings")
     names = [f.name for f in files]
     assert any(n.endswith(".rrd") for n in names) and any(n.endswith("-mask.png") for n in names)
     assert any(".review-dr_a.json" in n for n in names)
@@ -454,32 +484,32 @@ def test_score_flags_export_and_merge(ran, tmp_path, capsys):
 
 
 def test_export_and_review_need_a_run(tmp_path, phantom_dir):
-    s = cb.new_session(tmp_path)
-    cb.load_input(s, phantom_dir)
+    s = new_session(tmp_path)
+    load_input(s, phantom_dir)
     with pytest.raises(InputError, match="run"):
-        cb.save_session_review(s, "dr a", 3)
+        save_session_review(s, "dr a", 3)
     with pytest.raises(InputError, match="run"):
-        cb.export_session(s)
+        export_session(s)
 
 
 def test_two_sessions_are_independent(tmp_path, phantom_dir, small_phantom):
-    a, b = cb.new_session(tmp_path), cb.new_session(tmp_path)
+    a, b = new_session(tmp_path), new_session(tmp_path)
     assert a.workdir != b.workdir and a.workdir.parent == b.workdir.parent
-    cb.load_input(a, phantom_dir)
+    load_input(a, phantom_dir)
     np.save(tmp_path / "other.npy", small_phantom.frames[:12])
-    cb.load_input(b, tmp_path / "other.npy")
+    load_input(b, tmp_path / "other.npy")
     assert a.seq.frames.shape[0] == 40 and b.seq.frames.shape[0] == 12
-    cb.toggle_component(a, *np.argwhere(a.mask)[0][::-1])
+    toggle_component(a, *np.argwhere(a.mask)[0][::-1])
     np.testing.assert_array_equal(cv2.imread(str(a.mask_path), 0) > 0, a.mask)
     np.testing.assert_array_equal(cv2.imread(str(b.mask_path), 0) > 0, b.mask)
     assert not np.array_equal(a.mask, b.mask)
 
 
 def test_frame_of_time(demo):
-    assert cb.frame_of_time(demo, 7.4) == 7
+    assert frame_of_time(demo, 7.4) == 7
     demo.timeline = "time"
     try:
-        assert cb.frame_of_time(demo, 3 * demo.seq.frame_time_ms / 1e3) == 3
+        assert frame_of_time(demo, 3 * demo.seq.frame_time_ms / 1e3) == 3
     finally:
         demo.timeline = "frame"
 
@@ -488,7 +518,7 @@ def test_build_app_and_cli_arguments(tmp_path):
     import subprocess
     import sys
 
-    from mrc_viewer import app
+    from mrc_viewer.app import cli as app
 
     # build_app sets GRADIO_TEMP_DIR for its process: build the Blocks in a child process.
     # Outside a running event loop gradio.utils.safe_get_lock/safe_get_stop_event (gradio

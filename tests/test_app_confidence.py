@@ -22,8 +22,14 @@ import numpy as np
 import pytest
 
 from mrc.errors import InputError
-from mrc_viewer import app_session as cb
-from mrc_viewer.app import AppController
+from mrc.inputs import build_config
+from mrc_viewer.app.controller import AppController
+from mrc_viewer.app.live import run_live
+from mrc_viewer.app.loading import load_input
+from mrc_viewer.app.outputs import export_session, save_session_review
+from mrc_viewer.app.registry import RunQueue, SessionRegistry
+from mrc_viewer.app.session import Session, ViewerEventGate, new_session
+from mrc_viewer.app.summary import frame_verdict, run_summary
 from mrc_viewer.review import Review, load_review, save_review
 
 SEVERITY = 3.0
@@ -48,11 +54,11 @@ def shifted_dir(small_phantom, tmp_path_factory) -> tuple[Path, np.ndarray]:
 def shifted_run(shifted_dir, tmp_path_factory):
     """A session that loaded the shifted phantom and ran MRC (default threshold)."""
     folder, stressed = shifted_dir
-    s = cb.new_session(tmp_path_factory.mktemp("appconf"))
-    cb.load_input(s, folder)
+    s = new_session(tmp_path_factory.mktemp("appconf"))
+    load_input(s, folder)
     mask_at_run = s.mask.copy()
     # the paper preset: the shift gives it errors over 1 mm (the robust default follows it)
-    list(cb.run_live(s, "mrc", cb.build_config("paper")))
+    list(run_live(s, "mrc", build_config("paper")))
     return s, stressed, mask_at_run
 
 
@@ -74,7 +80,7 @@ def test_run_passes_spacing_and_policy_and_keeps_the_alarm(shifted_run):
 def test_summary_counts_the_low_confidence_frames(shifted_run):
     s, stressed, _ = shifted_run
     conf = s.run.confidence
-    text = cb.run_summary(s)
+    text = run_summary(s)
     low = s.run.low_confidence & ~s.run.lost
     m = re.search(r"low confidence: \*\*(\d+) of (\d+) frames\*\* \((\d+) live, (\d+) "
                   r"contrasted; (\d+) fallback, (\d+) expected error > 1 mm", text)
@@ -90,13 +96,13 @@ def test_frame_verdict_on_the_status_line(shifted_run):
     s, stressed, _ = shifted_run
     run = s.run
     bad = int(stressed[0])
-    text = cb.frame_verdict(s, bad)
+    text = frame_verdict(s, bad)
     assert f"expected error {run.expected_error[bad]:.2f} mm" in text
     assert "LOW CONFIDENCE" in text and run.confidence_reason[bad] in text
     good = next(i for i in np.flatnonzero(run.live) if not run.low_confidence[i])
-    assert "LOW CONFIDENCE" not in cb.frame_verdict(s, int(good))
-    assert "training" in cb.frame_verdict(s, s.contrast_frames[0])
-    assert cb.frame_verdict(s, s.n_frames) == f"frame {s.n_frames}"  # out of range: no claim
+    assert "LOW CONFIDENCE" not in frame_verdict(s, int(good))
+    assert "training" in frame_verdict(s, s.contrast_frames[0])
+    assert frame_verdict(s, s.n_frames) == f"frame {s.n_frames}"  # out of range: no claim
 
 
 def test_review_records_expected_error_and_alarm_of_flagged_frames(shifted_run, tmp_path):
@@ -106,7 +112,7 @@ def test_review_records_expected_error_and_alarm_of_flagged_frames(shifted_run, 
     bad = int(stressed[-1])
     s.flags = {bad, good}
     try:
-        js, cs = cb.save_session_review(s, "dr c", 3.0)
+        js, cs = save_session_review(s, "dr c", 3.0)
     finally:
         s.flags = set()
     doc = json.loads(js.read_text())
@@ -161,17 +167,17 @@ def test_review_confidence_lists_follow_their_frames(tmp_path):
 
 def test_threshold_control_reaches_the_run(shifted_dir, tmp_path):
     folder, _ = shifted_dir
-    s = cb.new_session(tmp_path)
-    cb.load_input(s, folder)
-    list(cb.run_live(s, "mrc", cb.build_config(), confidence_threshold_mm=100.0))
+    s = new_session(tmp_path)
+    load_input(s, folder)
+    list(run_live(s, "mrc", build_config(), confidence_threshold_mm=100.0))
     conf = s.run.confidence
     assert conf.threshold == pytest.approx(100.0) and conf.n_expected_error == 0
-    assert "expected error > 100 mm" in cb.run_summary(s)
+    assert "expected error > 100 mm" in run_summary(s)
     with pytest.raises(InputError, match="threshold_mm"):
-        next(cb.run_live(s, "mrc", confidence_threshold_mm=-1.0))
+        next(run_live(s, "mrc", confidence_threshold_mm=-1.0))
     s.seq = dataclasses.replace(s.seq, pixel_spacing_mm=None)
     with pytest.raises(InputError, match="spacing"):
-        next(cb.run_live(s, "mrc", confidence_threshold_mm=0.5))
+        next(run_live(s, "mrc", confidence_threshold_mm=0.5))
     assert s.run.confidence.threshold == pytest.approx(100.0)  # the refused run left it
 
 
@@ -186,7 +192,7 @@ def test_exported_mask_is_the_runs_mask_byte_for_byte(shifted_run, tmp_path):
     try:
         s.mask = np.zeros_like(s.mask)  # edited after the run: not the run's mask
         s.mask[:40, :40] = True
-        files = cb.export_session(s, out_dir=tmp_path / "recordings")
+        files = export_session(s, out_dir=tmp_path / "recordings")
     finally:
         s.mask = saved
     exported = next(f for f in files if f.name.endswith("-mask.png"))
@@ -203,13 +209,13 @@ def _time_event(t: float, recording_id: str | None = None):
 
 @pytest.fixture()
 def controller(tmp_path):
-    registry = cb.SessionRegistry(tmp_path)
-    return AppController(root=tmp_path, registry=registry, runs=cb.RunQueue())
+    registry = SessionRegistry(tmp_path)
+    return AppController(root=tmp_path, registry=registry, runs=RunQueue())
 
 
-def _settled(s: cb.Session) -> None:
+def _settled(s: Session) -> None:
     """The viewer has opened the session's recording and settled: every event is a click."""
-    s.gate = cb.ViewerEventGate(settle_s=0.0, seen=True)
+    s.gate = ViewerEventGate(settle_s=0.0, seen=True)
 
 
 def test_viewer_events_never_change_reference_mask_or_flags(controller, shifted_run):
@@ -235,8 +241,8 @@ def test_viewer_events_never_change_reference_mask_or_flags(controller, shifted_
 
 
 def test_buttons_use_the_cursor_frame_deliberately(controller, tmp_path, phantom_dir):
-    s = cb.new_session(tmp_path)
-    cb.load_input(s, phantom_dir)
+    s = new_session(tmp_path)
+    load_input(s, phantom_dir)
     request = SimpleNamespace(session_hash=None)
     with pytest.warns(UserWarning, match="time cursor"):  # gr.Warning outside a page
         out = controller.on_use_cursor(s, request)

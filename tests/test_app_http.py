@@ -173,15 +173,15 @@ def test_finished_viewer_streams_of_a_tab_are_released(tmp_path):
     import gradio as gr
     from gradio.route_utils import MediaStream
 
-    from mrc_viewer import app_session as cb
-    from mrc_viewer.app import AppController
+    from mrc_viewer.app.controller import AppController
+    from mrc_viewer.app.registry import RunQueue, SessionRegistry
 
     async def build():  # inside a running loop: gradio opens no loop of its own
         return gr.Blocks()
 
     blocks = asyncio.run(build())
-    ctl = AppController(root=tmp_path, registry=cb.SessionRegistry(tmp_path),
-                        runs=cb.RunQueue(1), blocks=blocks)
+    ctl = AppController(root=tmp_path, registry=SessionRegistry(tmp_path),
+                        runs=RunQueue(1), blocks=blocks)
     done, streaming, other = MediaStream(), MediaStream(), MediaStream()
     done.end_stream()
     other.end_stream()
@@ -194,15 +194,16 @@ def test_finished_viewer_streams_of_a_tab_are_released(tmp_path):
 
 
 def test_a_closed_session_says_so_until_a_load_starts_a_new_one(tmp_path):
-    from mrc_viewer import app_session as cb
-    from mrc_viewer.app import AppController
+    from mrc.errors import InputError
+    from mrc_viewer.app.controller import AppController
+    from mrc_viewer.app.registry import RunQueue, SessionRegistry
 
-    ctl = AppController(root=tmp_path, registry=cb.SessionRegistry(tmp_path),
-                        runs=cb.RunQueue(1))
+    ctl = AppController(root=tmp_path, registry=SessionRegistry(tmp_path),
+                        runs=RunQueue(1))
     s = ctl.session(None)
     ctl.registry.close(s, "idle for more than 60 min")
     assert ctl.session(s) is s  # an action in the old tab: the closed session
-    with pytest.raises(cb.InputError, match="session was closed"):
+    with pytest.raises(InputError, match="session was closed"):
         s.require_loaded()
     fresh = ctl.session(s, reopen=True)  # a load
     assert fresh is not s and not fresh.closed and fresh.workdir.is_dir()

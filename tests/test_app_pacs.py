@@ -11,8 +11,13 @@ from _orthanc import orthanc_missing, running_orthanc, upload
 from conftest import require_shared_data
 
 from mrc.errors import InputError
-from mrc_viewer import app_session as cb
-from mrc_viewer.app import AppController
+from mrc.inputs import build_config
+from mrc_viewer.app.controller import AppController
+from mrc_viewer.app.live import run_live
+from mrc_viewer.app.loading import search_pacs
+from mrc_viewer.app.outputs import export_dicom_objects, save_session_review
+from mrc_viewer.app.registry import RunQueue, SessionRegistry
+from mrc_viewer.app.session import new_session
 
 XA = ("xa", "XA-MONO2-8-12x-catheter.dcm")
 
@@ -34,8 +39,8 @@ def test_search_open_run_and_export_to_the_pacs(orthanc, tmp_path):
     from mrc.pacs.dicom_out import read_segmentation_masks
     from mrc.pacs.dicomweb import find_series
 
-    registry = cb.SessionRegistry(tmp_path)
-    ctl = AppController(root=tmp_path, registry=registry, runs=cb.RunQueue())
+    registry = SessionRegistry(tmp_path)
+    ctl = AppController(root=tmp_path, registry=registry, runs=RunQueue())
     request = SimpleNamespace(session_hash="tab")
     s = registry.new("tab")
     s, text, choices = ctl.on_pacs_search(s, orthanc.dicomweb, "", "", request)
@@ -48,27 +53,27 @@ def test_search_open_run_and_export_to_the_pacs(orthanc, tmp_path):
     assert out[0].loaded and out[0].n_frames == 12, out[1]
     assert (s.workdir / "dicomweb-cache").is_dir()  # the cache goes with the session
     assert s.source.startswith("dicomweb:")
-    list(cb.run_live(s, "mrc", cb.build_config()))
-    cb.save_session_review(s, "dr a", 4.0, "fine")
+    list(run_live(s, "mrc", build_config()))
+    save_session_review(s, "dr a", 4.0, "fine")
     before = len(find_series(orthanc.dicomweb, modality=("SEG", "SR", "OT")))
-    result = cb.export_dicom_objects(s, "dr a", stow_url=orthanc.dicomweb,
-                                     out_dir=tmp_path / "recordings")
+    result = export_dicom_objects(s, "dr a", stow_url=orthanc.dicomweb,
+                                  out_dir=tmp_path / "recordings")
     assert result.deidentified and result.stored == len(result.paths) == 3
     np.testing.assert_array_equal(read_segmentation_masks(result.paths[0]), s.run.masks)
     assert len(find_series(orthanc.dicomweb, modality=("SEG", "SR", "OT"))) > before
 
 
 def test_pacs_panel_errors_are_one_line(tmp_path):
-    s = cb.new_session(tmp_path)
+    s = new_session(tmp_path)
     with pytest.raises(InputError, match="no server URL"):
-        cb.search_pacs("  ")
+        search_pacs("  ")
     from mrc.errors import MRCError
 
     with pytest.raises(MRCError) as info:
-        cb.search_pacs("http://127.0.0.1:9/dicom-web")  # nothing listens on port 9
+        search_pacs("http://127.0.0.1:9/dicom-web")  # nothing listens on port 9
     assert "\n" not in str(info.value)
-    ctl = AppController(root=tmp_path, registry=cb.SessionRegistry(tmp_path),
-                        runs=cb.RunQueue())
+    ctl = AppController(root=tmp_path, registry=SessionRegistry(tmp_path),
+                        runs=RunQueue())
     with pytest.warns(UserWarning, match="pick a series first"):
         out = ctl.on_pacs_open(s, None, SimpleNamespace(session_hash=None))
     assert "pick a series first" in out[1]

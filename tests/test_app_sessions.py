@@ -10,7 +10,12 @@ import numpy as np
 import pytest
 
 from mrc.errors import InputError
-from mrc_viewer import app_session as cb
+from mrc.inputs import build_config
+from mrc_viewer.app.editing import set_reference
+from mrc_viewer.app.live import preview_recording, reattach_recording, run_detached, run_live
+from mrc_viewer.app.loading import load_input
+from mrc_viewer.app.registry import RunQueue, SessionRegistry, release_session
+from mrc_viewer.app.session import GRADIO_DIR, REVIEWS_KEPT_DIR, ViewerEventGate, new_session
 
 
 def _threads() -> int:
@@ -19,36 +24,36 @@ def _threads() -> int:
 
 @pytest.fixture
 def registry(tmp_path):
-    reg = cb.SessionRegistry(tmp_path, ttl_s=60)
+    reg = SessionRegistry(tmp_path, ttl_s=60)
     yield reg
     reg.stop()
 
 
 def test_session_ids_are_long_and_random(tmp_path):
-    a, b = cb.new_session(tmp_path), cb.new_session(tmp_path)
+    a, b = new_session(tmp_path), new_session(tmp_path)
     assert len(a.session_id) == 32 and a.session_id != b.session_id
     assert a.workdir.name == a.session_id
 
 
 def test_close_removes_folder_and_memory_keeps_reviews(registry, phantom_dir):
-    queue = cb.RunQueue(1)
+    queue = RunQueue(1)
     registry.on_close = lambda closed: queue.finished(closed.session_id)
     s = registry.new("tab-1")
     queue.request("someone else")
     queue.request(s.session_id)  # waiting for a run when its tab closes
-    cb.load_input(s, phantom_dir)
+    load_input(s, phantom_dir)
     (s.workdir / "run-mrc.review-dr_a.json").write_text("{}")
     s.downloads.mkdir(parents=True)
     (s.downloads / "x.rrd").write_bytes(b"x")
     registry.close_key("tab-1", "the browser tab was closed")
     assert not s.workdir.exists() and not s.downloads.exists()
     assert s.seq is None and s.mask is None and s.display is None
-    kept = registry.root / "recordings" / cb.REVIEWS_KEPT_DIR
+    kept = registry.root / "recordings" / REVIEWS_KEPT_DIR
     assert [p.name for p in kept.iterdir()] == [f"{s.session_id}-run-mrc.review-dr_a.json"]
     assert registry.open_sessions() == []
     assert queue.request("a third") == 1  # the closed session left the queue (else 2)
     with pytest.raises(InputError, match=r"session was closed .*tab was closed"):
-        cb.set_reference(s, 3)
+        set_reference(s, 3)
 
 
 def test_idle_sessions_expire_and_stale_folders_go(registry):
@@ -62,7 +67,7 @@ def test_idle_sessions_expire_and_stale_folders_go(registry):
     os.utime(stale, (old, old))
     young = registry.sessions_dir / ("e" * 32)
     young.mkdir()
-    gradio = registry.sessions_dir / cb.GRADIO_DIR
+    gradio = registry.sessions_dir / GRADIO_DIR
     gradio.mkdir()
     (gradio / "tmpabandoned").write_bytes(b"x")
     os.utime(gradio / "tmpabandoned", (old, old))
@@ -78,7 +83,7 @@ def test_idle_sessions_expire_and_stale_folders_go(registry):
 
 
 def test_sweeper_thread_runs_at_start(tmp_path):
-    reg = cb.SessionRegistry(tmp_path, ttl_s=0.4)
+    reg = SessionRegistry(tmp_path, ttl_s=0.4)
     s = reg.new()
     s.last_used -= 10
     reg.start()
@@ -92,13 +97,13 @@ def test_sweeper_thread_runs_at_start(tmp_path):
     finally:
         reg.stop()
     with pytest.raises(InputError, match="session_ttl_s"):
-        cb.SessionRegistry(tmp_path, ttl_s=0)
+        SessionRegistry(tmp_path, ttl_s=0)
 
 
 def test_session_closed_during_a_run_is_released_when_it_ends(registry, phantom_dir):
     s = registry.new("tab")
-    cb.load_input(s, phantom_dir)
-    run = cb.run_live(s, "mrc", cb.build_config())
+    load_input(s, phantom_dir)
+    run = run_live(s, "mrc", build_config())
     next(run)  # the run is in progress
     registry.close_key("tab", "the browser tab was closed")
     assert s.workdir.is_dir() and s.closed.startswith("pending")
@@ -111,19 +116,19 @@ def test_session_closed_during_a_run_is_released_when_it_ends(registry, phantom_
 def test_preview_and_runs_release_their_recording_streams(tmp_path, phantom_dir):
     # rerun-sdk keeps two threads (and ~1 MB) per recording and per blueprint sent until
     # released: a session that previews and runs repeatedly must not grow
-    s = cb.new_session(tmp_path)
-    cb.load_input(s, phantom_dir)
-    list(cb.preview_recording(s))
-    list(cb.run_live(s, "mrc", cb.build_config()))
+    s = new_session(tmp_path)
+    load_input(s, phantom_dir)
+    list(preview_recording(s))
+    list(run_live(s, "mrc", build_config()))
     before = _threads()
     for _ in range(2):
-        list(cb.preview_recording(s))
-        list(cb.run_live(s, "mrc", cb.build_config()))
+        list(preview_recording(s))
+        list(run_live(s, "mrc", build_config()))
     assert _threads() <= before
 
 
 def test_run_queue_positions():
-    q = cb.RunQueue(2)
+    q = RunQueue(2)
     assert q.request("a") == 0 and q.request("b") == 0  # two slots free
     assert q.request("c") == 1 and q.request("d") == 2
     q.started("a")
@@ -137,11 +142,11 @@ def test_run_queue_positions():
     assert q.position("d") == 0
     for bad in (0, 1.5, True):
         with pytest.raises(InputError, match="max_runs"):
-            cb.RunQueue(bad)
+            RunQueue(bad)
 
 
 def test_gate_drops_stale_opening_and_catch_up_events():
-    gate = cb.ViewerEventGate(settle_s=2.0)
+    gate = ViewerEventGate(settle_s=2.0)
     g1 = gate.begin("rec-1")
     assert gate.accept("rec-1", now=0.0) == "while the recording streams in"
     gate.end(g1, now=10.0)
@@ -159,11 +164,11 @@ def test_gate_drops_stale_opening_and_catch_up_events():
 
 
 def test_release_session_keeps_nothing_large(tmp_path, phantom_dir):
-    s = cb.new_session(tmp_path)
-    cb.load_input(s, phantom_dir)
-    list(cb.run_live(s, "mrc", cb.build_config()))
+    s = new_session(tmp_path)
+    load_input(s, phantom_dir)
+    list(run_live(s, "mrc", build_config()))
     assert isinstance(s.run.masks, np.ndarray)
-    cb.release_session(s, "test")
+    release_session(s, "test")
     assert all(getattr(s, name) is None for name in (
         "seq", "display", "truth", "phase", "fov_mask", "response", "mask", "run"))
     assert not s.workdir.exists()
@@ -172,15 +177,15 @@ def test_release_session_keeps_nothing_large(tmp_path, phantom_dir):
 def test_a_reload_or_second_tab_reattaches(tmp_path, phantom_dir):
     from types import SimpleNamespace
 
-    from mrc_viewer.app import AppController
+    from mrc_viewer.app.controller import AppController
 
-    registry = cb.SessionRegistry(tmp_path, ttl_s=60)
-    ctl = AppController(root=tmp_path, registry=registry, runs=cb.RunQueue())
+    registry = SessionRegistry(tmp_path, ttl_s=60)
+    ctl = AppController(root=tmp_path, registry=registry, runs=RunQueue())
     first = ctl.on_attach(None, SimpleNamespace(session_hash="tab-1"))
     s, saved = first[0], first[1]
     assert saved == s.session_id and "new session" in first[2]
-    cb.load_input(s, phantom_dir)
-    list(cb.run_live(s, "mrc", cb.build_config()))
+    load_input(s, phantom_dir)
+    list(run_live(s, "mrc", build_config()))
     ctl.on_unload(SimpleNamespace(session_hash="tab-1"))  # the reload closes the tab
     ctl.on_state_deleted(s)
     again = ctl.on_attach(saved, SimpleNamespace(session_hash="tab-2"))
@@ -198,11 +203,11 @@ def test_a_reload_or_second_tab_reattaches(tmp_path, phantom_dir):
 def test_reattach_waits_for_a_run_in_progress(tmp_path, phantom_dir):
     import threading
 
-    s = cb.new_session(tmp_path)
-    cb.load_input(s, phantom_dir)
+    s = new_session(tmp_path)
+    load_input(s, phantom_dir)
     s.running = True
     out: list[bytes] = []
-    t = threading.Thread(target=lambda: out.extend(cb.reattach_recording(s, poll_s=0.05)))
+    t = threading.Thread(target=lambda: out.extend(reattach_recording(s, poll_s=0.05)))
     t.start()
     time.sleep(0.3)
     assert t.is_alive() and not out  # nothing shown while the run goes on
@@ -214,15 +219,15 @@ def test_reattach_waits_for_a_run_in_progress(tmp_path, phantom_dir):
 def test_a_run_goes_on_when_its_page_goes(tmp_path, phantom_dir):
     import threading
 
-    s = cb.new_session(tmp_path)
-    cb.load_input(s, phantom_dir)
+    s = new_session(tmp_path)
+    load_input(s, phantom_dir)
     done = threading.Event()
-    stream = cb.run_detached(s, "mrc", cb.build_config(), on_done=done.set)
+    stream = run_detached(s, "mrc", build_config(), on_done=done.set)
     assert next(stream)  # the first bytes reached the page ...
     stream.close()  # ... which then went (a reload): Gradio closes the generator
     assert done.wait(120), "the run did not finish"
     assert s.run is not None and s.run.recording.is_file() and not s.running
-    errors = cb.run_detached(s, "no-such-method", cb.build_config())
+    errors = run_detached(s, "no-such-method", build_config())
     with pytest.raises(InputError, match="method: unknown"):
         next(errors)  # an attached run's error reaches the page
     assert not s.running

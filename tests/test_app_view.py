@@ -8,16 +8,22 @@ import pytest
 import rerun as rr
 
 from mrc.errors import InputError
-from mrc_viewer import app_session as cb
-from mrc_viewer import app_view
-from mrc_viewer.entities import LIVE_IMAGE, Layers, MethodPaths, make_blueprint
+from mrc.inputs import build_config
+from mrc_viewer.app.editing import set_reference, suggest_mask, undo_mask
+from mrc_viewer.app.live import preview_recording, run_live
+from mrc_viewer.app.loading import load_input
+from mrc_viewer.app.outputs import export_media
+from mrc_viewer.app.session import new_session
+from mrc_viewer.app.summary import run_summary
+from mrc_viewer.app.view import mask_stream, set_layers, set_window, view_stream
+from mrc_viewer.record.entities import LIVE_IMAGE, Layers, MethodPaths, make_blueprint
 
 
 @pytest.fixture(scope="module")
 def ran(tmp_path_factory, phantom_dir):
-    s = cb.new_session(tmp_path_factory.mktemp("appview"))
-    cb.load_input(s, phantom_dir)
-    list(cb.run_live(s, "mrc", cb.build_config()))
+    s = new_session(tmp_path_factory.mktemp("appview"))
+    load_input(s, phantom_dir)
+    list(run_live(s, "mrc", build_config()))
     return s
 
 
@@ -57,40 +63,40 @@ def test_window_changes_the_display_not_the_data(ran):
     frames = s.seq.frames.copy()
     before = s.display.copy()
     masks = s.run.masks.copy()
-    text = app_view.set_window(s, "contrast")
+    text = set_window(s, "contrast")
     assert "contrast" in text and "unchanged" in text
     assert not np.array_equal(s.display, before)
     np.testing.assert_array_equal(s.seq.frames, frames)  # full bit depth kept
     np.testing.assert_array_equal(s.run.masks, masks)
-    app_view.set_window(s, "custom", 120.0, 60.0, invert=True)
+    set_window(s, "custom", 120.0, 60.0, invert=True)
     inverted = s.display.copy()
-    app_view.set_window(s, "custom", 120.0, 60.0)
+    set_window(s, "custom", 120.0, 60.0)
     np.testing.assert_array_equal(inverted.astype(int), 255 - s.display.astype(int))
     with pytest.raises(InputError, match="width of at least 1"):
-        app_view.set_window(s, "custom", 120.0, 0.0)
+        set_window(s, "custom", 120.0, 0.0)
     with pytest.raises(InputError, match="unknown preset"):
-        app_view.set_window(s, "bone")
+        set_window(s, "bone")
     assert s.view.preset == "custom" and s.view.width == 60.0  # a refused change left it
-    app_view.set_window(s, "default")
+    set_window(s, "default")
     np.testing.assert_array_equal(s.display, before)
 
 
 def test_view_stream_goes_into_the_shown_recording(ran, tmp_path):
     s = ran
     assert s.view.kind == "run" and s.view.recording_id == s.run.recording_id
-    app_view.set_layers(s, corners=True, style="outline", opacity=0.8)
-    ids, data, blueprint = _read(tmp_path, list(app_view.view_stream(s, images=False)))
+    set_layers(s, corners=True, style="outline", opacity=0.8)
+    ids, data, blueprint = _read(tmp_path, list(view_stream(s, images=False)))
     assert ids == {s.run.recording_id}
     assert blueprint and not [c for c in data if c.entity_path == LIVE_IMAGE]
     text = repr([c.to_record_batch().to_pylist() for c in blueprint])
     assert "roadmap_outline" in text
-    ids, data, _ = _read(tmp_path, list(app_view.view_stream(s, images=True)))
+    ids, data, _ = _read(tmp_path, list(view_stream(s, images=True)))
     assert ids == {s.run.recording_id}
     frames = sorted(f for c in data if c.entity_path == LIVE_IMAGE and not c.is_static
                     for f in c.to_record_batch().column("frame").to_pylist())
     assert frames == list(range(s.n_frames))
     with pytest.raises(InputError, match="layers"):
-        app_view.set_layers(s, opacity=3.0)
+        set_layers(s, opacity=3.0)
     assert s.view.layers.opacity == 0.8
 
 
@@ -106,23 +112,23 @@ def test_run_recording_has_the_roadmap_outline(ran):
 
 
 def test_nothing_streams_without_a_shown_recording(tmp_path, phantom_dir):
-    s = cb.new_session(tmp_path)
-    cb.load_input(s, phantom_dir)
-    assert list(app_view.view_stream(s, images=True)) == []
+    s = new_session(tmp_path)
+    load_input(s, phantom_dir)
+    assert list(view_stream(s, images=True)) == []
 
 
 def test_side_by_side_run_and_media_export(tmp_path, phantom_dir):
     import cv2
 
-    s = cb.new_session(tmp_path)
-    cb.load_input(s, phantom_dir)
-    list(cb.run_live(s, "mrc", cb.build_config(), compare=("static", "mrc")))
+    s = new_session(tmp_path)
+    load_input(s, phantom_dir)
+    list(run_live(s, "mrc", build_config(), compare=("static", "mrc")))
     assert s.run.methods == ("mrc", "static") and set(s.run.results) == {"mrc", "static"}
-    assert "side by side: **static**" in cb.run_summary(s)
+    assert "side by side: **static**" in run_summary(s)
     entities = {c.entity_path for c in rr.chunk.RrdReader(s.run.recording).stream()}
     assert {MethodPaths(m).roadmap for m in ("mrc", "static")} <= entities
-    app_view.set_layers(s, style="outline")
-    files = cb.export_media(s, out_dir=tmp_path / "recordings")
+    set_layers(s, style="outline")
+    files = export_media(s, out_dir=tmp_path / "recordings")
     mp4 = [f for f in files if f.suffix == ".mp4"]
     pngs = [f for f in files if f.suffix == ".png"]
     assert len(mp4) == 1 and len(pngs) == s.n_frames
@@ -135,45 +141,45 @@ def test_side_by_side_run_and_media_export(tmp_path, phantom_dir):
     finally:
         cap.release()
     with pytest.raises(InputError, match="PNG frames, an MP4 cine or both"):
-        cb.export_media(s, png=False, mp4=False)
+        export_media(s, png=False, mp4=False)
 
 
 def test_undo_restores_even_a_phantoms_own_mask_and_the_preview_shows_edits(
         tmp_path, phantom_dir):
-    s = cb.new_session(tmp_path)
-    cb.load_input(s, phantom_dir)
+    s = new_session(tmp_path)
+    load_input(s, phantom_dir)
     own = s.mask.copy()
     assert s.mask_source == "from the phantom folder"
     with pytest.raises(InputError, match="nothing to undo"):
-        cb.undo_mask(s)
-    cb.suggest_mask(s)  # "suggest again" replaces the phantom's own mask ...
+        undo_mask(s)
+    suggest_mask(s)  # "suggest again" replaces the phantom's own mask ...
     assert not np.array_equal(s.mask, own)
-    assert "undone" in cb.undo_mask(s)  # ... and one undo brings it back
+    assert "undone" in undo_mask(s)  # ... and one undo brings it back
     np.testing.assert_array_equal(s.mask, own)
     assert s.mask_source == "from the phantom folder"
     from mrc.io import load_mask
 
     np.testing.assert_array_equal(load_mask(s.mask_path, own.shape), own)  # saved too
-    list(cb.preview_recording(s))
-    ids, data, _ = _read(tmp_path, list(app_view.mask_stream(s)))
-    from mrc_viewer.entities import REFERENCE_MASK
+    list(preview_recording(s))
+    ids, data, _ = _read(tmp_path, list(mask_stream(s)))
+    from mrc_viewer.record.entities import REFERENCE_MASK
 
     assert ids == {s.view.recording_id}
     assert [c.entity_path for c in data if not c.entity_path.startswith("/__")] == [
         REFERENCE_MASK]
-    cb.load_input(s, phantom_dir)  # a new load: the last sequence's masks are not undoable
+    load_input(s, phantom_dir)  # a new load: the last sequence's masks are not undoable
     assert s.mask_undo == []
 
 
 def test_threshold_slider_follows_a_new_reference(tmp_path, phantom_dir):
-    from mrc_viewer.app import AppController
+    from mrc_viewer.app.controller import AppController
 
-    s = cb.new_session(tmp_path)
-    cb.load_input(s, phantom_dir)
-    cb.suggest_mask(s)
+    s = new_session(tmp_path)
+    load_input(s, phantom_dir)
+    suggest_mask(s)
     first = AppController.sync_threshold(s)[0]
     other = next(f for f in s.contrast_frames if f != s.reference)
-    cb.set_reference(s, other)
+    set_reference(s, other)
     thr, size = AppController.sync_threshold(s)
     expected = s.threshold if s.threshold is not None else s.response.threshold
     assert thr["value"] == expected and size["value"] == s.min_size

@@ -24,9 +24,9 @@ from mrc.errors import InputError
 from mrc.pipeline import confidence_counts, confidence_policy, load_run, run_sequence, save_run
 from mrc.run import FrameVerdict
 from mrc_viewer.cli import main as viewer_main
-from mrc_viewer.entities import SUMMARY, ClassId, MethodPaths, confidence_threshold
-from mrc_viewer.recording import RecordingLogger
-from mrc_viewer.sinks import file_recording
+from mrc_viewer.record.entities import SUMMARY, ClassId, MethodPaths, confidence_threshold
+from mrc_viewer.record.logger import RecordingLogger
+from mrc_viewer.record.sinks import file_recording
 
 SEVERITY = 3.0
 NEW_KEYS = ("expected_error_px", "expected_error_mm", "confidence_reason",

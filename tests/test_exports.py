@@ -24,8 +24,8 @@ from mrc_viewer.display import (
     render_overlay,
     window_level,
 )
-from mrc_viewer.entities import CLASSES, ClassId
 from mrc_viewer.exports import export_mp4, export_png_frames, prepare_export
+from mrc_viewer.record.entities import CLASSES, ClassId
 
 # ---------------------------------------------------------------- helpers
 

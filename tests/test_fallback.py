@@ -21,9 +21,10 @@ from mrc.errors import ModelError
 from mrc.metrics import summarize
 from mrc.phantom import make_phantom
 from mrc.pipeline import load_run, run_sequence, save_run, score_run
-from mrc_viewer.entities import ClassId, MethodPaths
-from mrc_viewer.recording import RecordingLogger, record_run
-from mrc_viewer.sinks import file_recording
+from mrc_viewer.record.entities import ClassId, MethodPaths
+from mrc_viewer.record.logger import RecordingLogger
+from mrc_viewer.record.recorder import record_run
+from mrc_viewer.record.sinks import file_recording
 
 OLD_MESSAGE = r"no \(vascular, non-vascular\) corner pair has a Pearson coefficient above rho_th"
 

@@ -295,7 +295,7 @@ def test_disk_full_in_the_phantom_writer_is_one_line(
 def test_disk_full_when_the_recording_is_renamed(
     phantom_dir: Path, tmp_path: Path, monkeypatch, capsys
 ) -> None:
-    import mrc_viewer.sinks as sinks
+    import mrc_viewer.record.sinks as sinks
 
     real_replace = os.replace
 
@@ -513,7 +513,7 @@ def test_concurrent_decodes_restore_the_logger_and_stderr(tmp_path: Path) -> Non
 
 
 def test_rerun_write_failures_become_os_errors(tmp_path: Path, monkeypatch) -> None:
-    from mrc_viewer.sinks import _rerun_os_error
+    from mrc_viewer.record.sinks import _rerun_os_error
 
     exc = RuntimeError("Failed to encode LogMsg: Failed to write: No space left on device "
                        "(os error 28)")

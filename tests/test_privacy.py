@@ -12,7 +12,7 @@ import pytest
 
 _CHILD = """
 import json, os, sys
-import mrc_viewer.recording  # what 'mrc-viewer run' and the app import first
+import mrc_viewer.record.recorder  # what 'mrc-viewer run' and the app import first
 import rerun as rr
 rec = rr.RecordingStream("mrc")
 rec.save(sys.argv[1])
@@ -84,7 +84,7 @@ def test_every_app_response_limits_the_page_to_its_own_server():
 def test_the_app_server_carries_the_policy(tmp_path):
     pytest.importorskip("gradio", reason="the app extra is not installed")
     from mrc_viewer._privacy import ContentSecurityPolicy
-    from mrc_viewer.app import _launch_kwargs
+    from mrc_viewer.app.layout import launch_kwargs as _launch_kwargs
 
     middleware = _launch_kwargs(Path(tmp_path), 1 << 20)["app_kwargs"]["middleware"]
     assert ContentSecurityPolicy in [m.cls for m in middleware]

@@ -121,7 +121,7 @@ def test_cli_line_and_out_npz(xa_run) -> None:
 def _summary_text(path: Path) -> str:
     import rerun as rr
 
-    from mrc_viewer.entities import SUMMARY
+    from mrc_viewer.record.entities import SUMMARY
 
     texts = []
     for chunk in rr.chunk.RrdReader(path).stream():
@@ -149,16 +149,21 @@ def test_recording_summary(xa_run, tmp_path: Path, capsys) -> None:
 
 
 def test_app_summary(xa_run, tmp_path: Path) -> None:
-    from mrc_viewer import app_session as cb
+    from mrc.inputs import build_config
+    from mrc_viewer.app.live import run_live
+    from mrc_viewer.app.loading import load_input
+    from mrc_viewer.app.session import new_session
+    from mrc_viewer.app.summary import run_summary
+
 
     src, out, _ = xa_run
     run, n, n_live, n_contrast = _expected(out)
-    s = cb.new_session(tmp_path / "app")
-    cb.load_input(s, src)
-    list(cb.run_live(s, "mrc", cb.build_config("robust", fallback=False)))
+    s = new_session(tmp_path / "app")
+    load_input(s, src)
+    list(run_live(s, "mrc", build_config("robust", fallback=False)))
     t = len(run.lost)
     assert np.array_equal(s.run.lost, run.lost)
-    text = cb.run_summary(s)
+    text = run_summary(s)
     assert f"{n} of {t} frames lost ({n_live} live, {n_contrast} contrasted)" in text
 
 

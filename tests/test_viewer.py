@@ -30,7 +30,7 @@ from mrc.errors import InputError
 from mrc.io import load_sequence
 from mrc.phantom import load_truth
 from mrc_viewer.cli import main
-from mrc_viewer.entities import (
+from mrc_viewer.record.entities import (
     LIVE_IMAGE,
     LIVE_TRUTH,
     LOGS,
@@ -41,8 +41,9 @@ from mrc_viewer.entities import (
     SUMMARY,
     MethodPaths,
 )
-from mrc_viewer.recording import RecordingLogger, record_run
-from mrc_viewer.sinks import default_recording_path, file_recording, partial_path
+from mrc_viewer.record.logger import RecordingLogger
+from mrc_viewer.record.recorder import record_run
+from mrc_viewer.record.sinks import default_recording_path, file_recording, partial_path
 
 SECRETS = ("Doe^Jane", "12345", "General Hospital")
 
@@ -458,7 +459,7 @@ def test_rerun_cli_verifies_the_recording(phantom_run) -> None:
 
 
 def test_contrast_score_is_logged_when_the_phase_is_automatic(phantom_dir, tmp_path) -> None:
-    from mrc_viewer.entities import CONTRAST_SCORE, CONTRAST_THRESHOLD
+    from mrc_viewer.record.entities import CONTRAST_SCORE, CONTRAST_THRESHOLD
 
     out = tmp_path / "auto.rrd"
     argv = ["run", str(phantom_dir), "--contrast-frames", "auto", "--save", str(out)]
@@ -470,7 +471,7 @@ def test_contrast_score_is_logged_when_the_phase_is_automatic(phantom_dir, tmp_p
 
 
 def test_no_contrast_score_when_the_phase_is_given(phantom_run) -> None:
-    from mrc_viewer.entities import CONTRAST_SCORE
+    from mrc_viewer.record.entities import CONTRAST_SCORE
 
     _, _, rrd = phantom_run  # a phantom folder brings its own contrast frames
     assert not rrd.by_entity[CONTRAST_SCORE]
@@ -479,7 +480,7 @@ def test_no_contrast_score_when_the_phase_is_given(phantom_run) -> None:
 def test_file_recording_removes_its_partial_file_when_setup_fails(tmp_path: Path,
                                                                   monkeypatch) -> None:
     from mrc.io import OutputError
-    from mrc_viewer.sinks import file_recording, partial_path
+    from mrc_viewer.record.sinks import file_recording, partial_path
 
     def refuse(self, name):
         raise RuntimeError("the viewer refused the name")
@@ -499,7 +500,7 @@ def test_file_recording_removes_its_partial_file_when_setup_fails(tmp_path: Path
 
 def test_check_recording_path_checks_the_partial_file_too(tmp_path: Path) -> None:
     from mrc.io import OutputError
-    from mrc_viewer.sinks import check_recording_path, partial_path
+    from mrc_viewer.record.sinks import check_recording_path, partial_path
 
     dest = tmp_path / "r.rrd"
     partial_path(dest).mkdir()
@@ -510,7 +511,7 @@ def test_check_recording_path_checks_the_partial_file_too(tmp_path: Path) -> Non
 
 def test_two_runs_at_once_keep_their_logs_apart(tmp_path: Path, phantom_dir: Path) -> None:
     """Two sessions' runs interleaved: each recording holds only its own log lines."""
-    from mrc_viewer.recording import RunRecorder
+    from mrc_viewer.record.recorder import RunRecorder
 
     seq = load_sequence(phantom_dir)
     truth = load_truth(phantom_dir)

@@ -1,9 +1,8 @@
-"""Turn an MRC run into a Rerun recording: images, roadmaps, corners, flows and series.
+"""Engine results as Rerun entities: :class:`RecordingLogger`.
 
 :class:`RecordingLogger` maps engine results (a :class:`mrc.Prediction`, a fitted method,
-frame scores) onto the entities of :mod:`mrc_viewer.entities`, into any
-``rr.RecordingStream`` (file, viewer, memory or binary stream). :func:`record_run` is the
-work function behind ``mrc-viewer run``: fit, predict every frame, log as it goes.
+frame scores) onto the entities of :mod:`mrc_viewer.record.entities`, into any
+``rr.RecordingStream`` (file, viewer, memory or binary stream).
 
 Convention: frame indices are positions in the whole sequence; points are ``(x, y)``
 pixels, origin top-left; flows go reference -> frame.
@@ -12,36 +11,29 @@ pixels, origin top-left; flows go reference -> frame.
 from __future__ import annotations
 
 import json
-import logging
-import math
-import threading
-import time
-from collections.abc import Callable, Iterator, Sequence
-from dataclasses import dataclass, field
+from collections.abc import Sequence
 from typing import Any
 
 import cv2
 import numpy as np
 import rerun as rr
+import rerun.blueprint as rrb
 
 import mrc
 from mrc.confidence import ConfidencePolicy
-from mrc.config import MRCConfig
 from mrc.engine.checks import check_pixel_spacing
 from mrc.engine.compensator import Prediction
 from mrc.errors import InputError
 from mrc.io.paths import display_text
-from mrc.metrics import FrameScore, SequenceSummary, summarize
-from mrc.pipeline import Method, confidence_policy, score_run
-from mrc.run import FrameVerdict, RunLoop
-from mrc.summary import FrameCounts, frame_counts
-from mrc_viewer.entities import (
+from mrc.metrics import FrameScore
+from mrc.pipeline import Method
+from mrc.run import FrameVerdict
+from mrc_viewer.record.entities import (
     CARDIAC_PHASE,
     CONTRAST_SCORE,
     CONTRAST_THRESHOLD,
     LIVE_IMAGE,
     LIVE_TRUTH,
-    LOGS,
     LOOP_MS,
     REFERENCE_IMAGE,
     REFERENCE_MASK,
@@ -54,28 +46,13 @@ from mrc_viewer.entities import (
     confidence_threshold,
     make_blueprint,
 )
+from mrc_viewer.record.sinks import send_blueprint
+from mrc_viewer.record.summary import RunSummary, fmt_value
 
-__all__ = [
-    "MethodSummary",
-    "RecordingLogHandler",
-    "RecordingLogger",
-    "RunRecorder",
-    "RunSummary",
-    "parse_methods",
-    "record_run",
-]
-
-log = logging.getLogger("mrc.viewer")
-
+__all__ = ["RecordingLogger"]
 _STAGES = ("track", "predict", "gof", "warp", "total")
 # Series value of each fallback tier (see mrc.engine.model.FALLBACK_TIERS).
 _TIER_CODE = {"": 0, "floor": 1, "affine": 2, "shift": 3, "phase": 4, "image": 5, "global": 6}
-
-
-# The recording whose run step is executing in this thread. Several runs (app sessions) can
-# log at once on the shared ``mrc`` logger; each handler keeps only the records emitted
-# while its own run's step executes, in whatever thread the step runs.
-_ACTIVE = threading.local()
 
 
 def _outline(mask: np.ndarray, class_id: int) -> rr.LineStrips2D:
@@ -85,122 +62,6 @@ def _outline(mask: np.ndarray, class_id: int) -> rr.LineStrips2D:
     strips = [np.vstack([c[:, 0], c[:1, 0]]).astype(np.float32) for c in contours if len(c) > 1]
     return rr.LineStrips2D(strips, class_ids=[class_id] * len(strips), radii=rr.Radius.ui_points(
         1.5), draw_order=1.5)
-
-
-class RecordingLogHandler(rr.LoggingHandler):
-    """Python logging into one given recording, as ``TextLog`` rows at ``entity``.
-
-    ``rr.LoggingHandler`` writes to the thread's active recording; this one writes to the
-    stream it was given, and only records emitted while that recording's run step
-    executes (:meth:`RunRecorder.steps` marks it), so a run never leaks its log into
-    another session's recording.
-    """
-
-    def __init__(self, recording: rr.RecordingStream, entity: str = LOGS,
-                 warnings: list[str] | None = None) -> None:
-        super().__init__(entity)
-        self._recording = recording
-        #: The messages of the warnings (and worse) it logged, for the app's page.
-        self.warnings: list[str] = [] if warnings is None else warnings
-
-    def emit(self, record: logging.LogRecord) -> None:
-        """Log ``record`` as a ``TextLog`` on the current frame."""
-        if getattr(_ACTIVE, "recording", None) is not self._recording:
-            return
-        try:
-            level = self.LVL2NAME.get(record.levelno) or rr.TextLogLevel(record.levelname)
-            text = f"{record.name}: {record.getMessage()}"
-            self._recording.log(self.path_prefix, rr.TextLog(text, level=level))
-            if record.levelno >= logging.WARNING:
-                self.warnings.append(record.getMessage())
-        except Exception:  # a logging handler must never raise into the caller
-            self.handleError(record)
-
-
-@dataclass
-class MethodSummary:
-    """What one method did over the sequence.
-
-    ``counts`` is :func:`mrc.summary.frame_counts` of the run: every frame, contrasted
-    ones included, the same count the command line, ``OUT.npz``, the app, the batch table
-    and the exports report. ``n_lost`` and ``n_low_confidence`` are its frames without a
-    roadmap, and with a low-confidence roadmap (a fallback or gated tier, or an expected
-    error over the threshold); ``n_fallback`` and ``n_expected_error`` split the latter
-    (a fallback frame whose expected error also passed counts as fallback).
-    ``expected_error_median`` (in
-    ``confidence_unit``) is the median over the live frames where it is defined (NaN if
-    none); ``threshold`` the low-confidence threshold in that unit (None: the expected
-    error was off); ``refresh_advice`` "" or the call for a new contrast injection.
-    """
-
-    method: str
-    learning_time_s: float
-    ms_per_frame: list[float] = field(default_factory=list)
-    live_ms: list[float] = field(default_factory=list)
-    n_lost: int = 0
-    n_low_confidence: int = 0
-    accuracy: SequenceSummary | None = None
-    n_fallback: int = 0
-    n_expected_error: int = 0
-    expected_error_median: float = float("nan")
-    confidence_unit: str = "mm"
-    threshold: float | None = None
-    refresh_advice: str = ""
-    counts: FrameCounts | None = None
-
-    def confidence_text(self) -> str:
-        """``"N low-confidence (...)"`` or "" when no frame was low-confidence."""
-        n = self.n_low_confidence
-        if not n:
-            return ""
-        over = (f"expected error > {self.threshold:g} {self.confidence_unit}"
-                if self.threshold is not None else "expected error")
-        if n == self.n_expected_error:
-            return f"{n} low-confidence ({over})"
-        if not self.n_expected_error:
-            return f"{n} low-confidence (fallback)"
-        return f"{n} low-confidence ({self.n_fallback} fallback, {self.n_expected_error} {over})"
-
-    def lost_text(self) -> str:
-        """``"N of T frames lost (L live, C contrasted)"`` (``"N frames lost"`` without
-        :attr:`counts`)."""
-        return self.counts.lost_text() if self.counts else f"{self.n_lost} frames lost"
-
-    @property
-    def median_ms(self) -> float:
-        """Median prediction time over the live frames, ms (NaN if none)."""
-        values = self.live_ms or self.ms_per_frame
-        return float(np.median(values)) if values else float("nan")
-
-    def line(self) -> str:
-        """One human-readable line."""
-        text = (
-            f"{self.method}: learning {self.learning_time_s:.3f} s, "
-            f"{self.median_ms:.1f} ms/frame (median over live frames), {self.lost_text()}"
-        )
-        if self.n_low_confidence:
-            text += f", {self.confidence_text()}"
-        return text + (f"; {self.accuracy.line()}" if self.accuracy is not None else "")
-
-
-@dataclass
-class RunSummary:
-    """What :func:`record_run` recorded."""
-
-    n_frames: int
-    methods: list[MethodSummary]
-    loop_ms: list[float] = field(default_factory=list)
-
-    @property
-    def median_loop_ms(self) -> float:
-        """Median wall time of one frame of the loop (all methods and logging), ms."""
-        return float(np.median(self.loop_ms)) if self.loop_ms else float("nan")
-
-
-def _fmt(value: Any) -> str:
-    if isinstance(value, float):
-        return "—" if math.isnan(value) else f"{value:.4g}"
-    return str(value)
 
 
 class RecordingLogger:
@@ -301,9 +162,11 @@ class RecordingLogger:
         return (self.confidence.threshold_px if self.pixel_spacing_mm is None
                 else self.confidence.threshold_mm)
 
-    def send_blueprint(self) -> None:
-        """Send the default blueprint (active and default) with the recording."""
-        self.recording.send_blueprint(self.blueprint(), make_active=True, make_default=True)
+    def send_blueprint(self, blueprint: rrb.Blueprint | None = None) -> None:
+        """Send ``blueprint`` (default: :meth:`blueprint`) as the recording's active and
+        default blueprint, through :func:`mrc_viewer.record.sinks.send_blueprint` (no
+        leaked stream)."""
+        send_blueprint(self.recording, self.blueprint() if blueprint is None else blueprint)
 
     def log_setup(self) -> None:
         """Static annotation context and the names of every time series."""
@@ -370,7 +233,7 @@ class RecordingLogger:
             "| | |",
             "| --- | --- |",
             f"| frames | {shape[0]} x {shape[1]} x {shape[2]} ({dtype}) |",
-            f"| pixel spacing | {_fmt(pixel_spacing_mm)} mm ({spacing_source}) |",
+            f"| pixel spacing | {fmt_value(pixel_spacing_mm)} mm ({spacing_source}) |",
             f"| frame time | {ft} |",
             f"| reference frame | {reference} |",
             f"| contrasted frames | {cf[0]}-{cf[-1]} ({len(cf)}) |",
@@ -383,7 +246,7 @@ class RecordingLogger:
         lines += ["", "## Sequence metadata (de-identified)", ""]
         if metadata:
             lines += ["| field | value |", "| --- | --- |"]
-            lines += [f"| {k} | {_fmt(v)} |" for k, v in sorted(metadata.items())]
+            lines += [f"| {k} | {fmt_value(v)} |" for k, v in sorted(metadata.items())]
         else:
             lines.append("none")
         for m, cfg in configs.items():
@@ -630,7 +493,7 @@ class RecordingLogger:
             lost = (f"{ms.n_lost}" if c is None
                     else f"{c.n_lost} of {c.n_frames} ({c.n_lost_live} / {c.n_lost_contrast})")
             lines.append(f"| {ms.method} | {ms.learning_time_s:.3f} | {ms.median_ms:.1f} | "
-                         f"{lost} | {low} | {_fmt(ms.expected_error_median)} | {md} | "
+                         f"{lost} | {low} | {fmt_value(ms.expected_error_median)} | {md} | "
                          f"{r} |")
         lines += ["", "Frames are counted over the whole run, contrasted (training) frames "
                   "included: a lost frame has no roadmap; the others have one, confident or "
@@ -686,276 +549,3 @@ class RecordingLogger:
         self.recording.log(entity, rr.Arrows2D(
             origins=o, vectors=np.asarray(vectors, np.float32).reshape(-1, 2),
             class_ids=np.full(len(o), class_id, np.uint16)))
-
-
-def parse_methods(method: str | Sequence[str]) -> list[str]:
-    """Method names from ``"mrc"``, ``"mrc,static"`` or a list of either, in order, unique."""
-    names = [method] if isinstance(method, str) else list(method)
-    out: list[str] = []
-    for name in names:
-        for part in str(name).split(","):
-            part = part.strip()
-            if part and part not in out:
-                out.append(part)
-    if not out:
-        raise InputError("method: no method given")
-    return out
-
-
-def _true_masks(truth: Any, shape: tuple[int, ...]) -> np.ndarray | None:
-    if truth is None:
-        return None
-    masks = np.asarray(getattr(truth, "masks", truth))
-    if masks.shape != tuple(shape):
-        raise InputError(
-            f"truth: expected true masks of shape {tuple(shape)} (the sequence), "
-            f"got {masks.shape}; is it the truth of another sequence?"
-        )
-    return masks.astype(bool, copy=False)
-
-
-def record_run(
-    seq,
-    *,
-    reference: int,
-    contrast_frames: Sequence[int],
-    mask: np.ndarray,
-    fov_mask: np.ndarray | None,
-    method: str | Sequence[str],
-    config: MRCConfig | None,
-    recording: rr.RecordingStream,
-    truth: Any = None,
-    jpeg_quality: int | None = None,
-    lossless: str = "png",
-    opacity: float = 0.5,
-    notes: Sequence[str] = (),
-    send_blueprint: bool | Any = True,
-    on_frame: Callable[[int, RecordingLogger], None] | None = None,
-    contrast_score: np.ndarray | None = None,
-    contrast_threshold: float | None = None,
-    confidence: bool | ConfidencePolicy | None = True,
-    confidence_threshold_mm: float | None = None,
-    cardiac_phase: np.ndarray | None = None,
-) -> RunSummary:
-    """Fit each method, predict every frame and log everything to ``recording``.
-
-    Parameters
-    ----------
-    seq : mrc.io.Sequence
-        The sequence (only its file stem ``seq.name`` and de-identified metadata are logged).
-    reference, contrast_frames, mask, fov_mask, config
-        As for :func:`mrc.run.fit_method`.
-    method : str or sequence of str
-        One method, several, or a comma list (``"mrc,static"``); side by side in one
-        recording.
-    recording : rr.RecordingStream
-        Destination; its sinks are set up by the caller.
-    truth : mrc.phantom.Truth or ndarray (T, H, W), optional
-        True masks (phantom): logged per frame and used to score MD and R.
-    jpeg_quality : int, optional
-        JPEG quality of the live image; default lossless.
-    lossless : {"png", "raw"}
-    opacity : float
-        Opacity of the roadmap overlay in the default blueprint.
-    notes : sequence of str
-        What was chosen automatically (from :func:`mrc.inputs.resolve_run_inputs`).
-    send_blueprint : bool or rerun.blueprint.Blueprint
-        Send the default blueprint with the recording, or this one.
-    on_frame : callable, optional
-        Called with ``(frame index, logger)`` after each frame is logged.
-    contrast_score : ndarray, shape (T,), optional
-        Per-frame contrast score of the automatic contrast phase
-        (:attr:`mrc.auto.ContrastPhase.energy`), logged as a series with its threshold.
-    contrast_threshold : float, optional
-    confidence : bool or mrc.confidence.ConfidencePolicy
-        The expected error of every frame and the low-confidence alarm (default on; see
-        :func:`mrc.pipeline.confidence_policy`); False: only fallback frames are
-        low-confidence and no expected error is logged.
-    confidence_threshold_mm : float, optional
-        The alarm's threshold (default 1 mm; needs the sequence's pixel spacing).
-    cardiac_phase : ndarray, shape (T,), optional
-        The cardiac phase of every frame (:mod:`mrc.cardiac`): given to the gated method
-        and logged as the series ``/sequence/cardiac_phase``.
-
-    Returns
-    -------
-    RunSummary
-    """
-    recorder = RunRecorder(
-        seq, reference=reference, contrast_frames=contrast_frames, mask=mask,
-        fov_mask=fov_mask, method=method, config=config, recording=recording, truth=truth,
-        jpeg_quality=jpeg_quality, lossless=lossless, opacity=opacity, notes=notes,
-        send_blueprint=send_blueprint, contrast_score=contrast_score,
-        contrast_threshold=contrast_threshold, confidence=confidence,
-        confidence_threshold_mm=confidence_threshold_mm, cardiac_phase=cardiac_phase,
-    )
-    for i in recorder.steps():
-        if i is not None and on_frame is not None:
-            on_frame(i, recorder.logger)
-    return recorder.summary
-
-
-class RunRecorder:
-    """The run loop (:class:`mrc.run.RunLoop`) observed by a :class:`RecordingLogger`.
-
-    :func:`record_run` and the browser app drive :meth:`steps`; it logs the set-up, each
-    method's training, every frame and, at the end, the scores and the summary. The
-    parameters are those of :func:`record_run`; ``display`` replaces the sequence's own
-    display frames (T, H, W) uint8 when given. The run loop gets the sequence's pixel
-    spacing and the confidence policy, so each frame's expected error and alarm
-    (:meth:`mrc.run.RunLoop.verdict`) reach the recording.
-
-    Attributes
-    ----------
-    loop : mrc.run.RunLoop
-        Per-method results (:meth:`mrc.run.RunLoop.result`) once :meth:`steps` is done.
-    logger : RecordingLogger
-    summary : RunSummary or None
-        Set when :meth:`steps` is done.
-    """
-
-    def __init__(self, seq, *, reference: int, contrast_frames: Sequence[int],
-                 mask: np.ndarray, fov_mask: np.ndarray | None, method: str | Sequence[str],
-                 config: MRCConfig | None, recording: rr.RecordingStream, truth: Any = None,
-                 jpeg_quality: int | None = None, lossless: str = "png",
-                 opacity: float = 0.5, notes: Sequence[str] = (),
-                 send_blueprint: bool | Any = True, contrast_score: np.ndarray | None = None,
-                 contrast_threshold: float | None = None,
-                 display: np.ndarray | None = None,
-                 confidence: bool | ConfidencePolicy | None = True,
-                 confidence_threshold_mm: float | None = None,
-                 cardiac_phase: np.ndarray | None = None) -> None:
-        self.seq = seq
-        self.cardiac_phase = cardiac_phase
-        self.methods = parse_methods(method)
-        spacing = seq.pixel_spacing_mm
-        self.confidence = confidence_policy(
-            confidence, threshold_mm=confidence_threshold_mm, has_spacing=spacing is not None
-        )
-        self.loop = RunLoop(seq.frames, reference=reference, contrast_frames=contrast_frames,
-                            mask=mask, methods=self.methods, config=config, fov_mask=fov_mask,
-                            pixel_spacing_mm=spacing, confidence=self.confidence,
-                            cardiac_phase=cardiac_phase)
-        self.recording = recording
-        self.true_masks = _true_masks(truth, seq.frames.shape)
-        self.notes = tuple(notes)
-        self.send_blueprint = send_blueprint
-        self.contrast = (contrast_score, contrast_threshold)
-        self.display = seq.display_frames() if display is None else display
-        ts_ms = seq.timestamps_ms()
-        self.times_s = None if ts_ms is None else np.asarray(ts_ms, np.float64) / 1e3
-        h, w = seq.frames.shape[1:]
-        self.logger = RecordingLogger(
-            recording, methods=self.methods, shape=(h, w), jpeg_quality=jpeg_quality,
-            lossless=lossless, opacity=opacity, has_truth=self.true_masks is not None,
-            md_unit="px" if seq.pixel_spacing_mm is None else "mm",
-            confidence=self.confidence, pixel_spacing_mm=spacing,
-        )
-        self.summary: RunSummary | None = None
-        #: The engine's warnings during :meth:`steps` (the app shows them on the page).
-        self.warnings: list[str] = []
-
-    def _time(self, i: int) -> float | None:
-        return None if self.times_s is None else float(self.times_s[i])
-
-    def steps(self) -> Iterator[int | None]:
-        """Run and log; yields None once every method is fitted, then each frame index."""
-        handler = RecordingLogHandler(self.recording, warnings=self.warnings)
-        handler.setLevel(logging.INFO)
-        mrc_log = logging.getLogger("mrc")
-        old_level = mrc_log.level
-        if mrc_log.getEffectiveLevel() > logging.INFO:
-            mrc_log.setLevel(logging.INFO)
-        mrc_log.addHandler(handler)
-        steps = self._steps()
-        try:
-            while True:
-                _ACTIVE.recording = self.recording
-                try:
-                    step = next(steps)
-                except StopIteration:
-                    return
-                finally:
-                    _ACTIVE.recording = None
-                yield step
-        finally:
-            steps.close()
-            mrc_log.removeHandler(handler)
-            mrc_log.setLevel(old_level)
-
-    def _steps(self) -> Iterator[int | None]:
-        seq, loop, logger = self.seq, self.loop, self.logger
-        frames, reference, cf = seq.frames, loop.reference, loop.contrast_frames
-        if self.send_blueprint is True:
-            logger.send_blueprint()
-        elif self.send_blueprint:
-            self.recording.send_blueprint(self.send_blueprint, make_active=True,
-                                          make_default=True)
-        logger.log_setup()
-        logger.log_confidence_threshold(frames.shape[0], self.times_s)
-        logger.log_run_info(
-            name=seq.name, shape=frames.shape, dtype=str(frames.dtype),
-            metadata=dict(seq.metadata), reference=reference, contrast_frames=cf,
-            configs={m: loop.config.to_dict() for m in self.methods},
-            pixel_spacing_mm=seq.pixel_spacing_mm, spacing_source=seq.spacing_source,
-            frame_time_ms=seq.frame_time_ms, notes=self.notes,
-        )
-        if self.contrast[0] is not None:
-            logger.log_contrast_score(*self.contrast, self.times_s)
-        if self.cardiac_phase is not None:
-            logger.log_cardiac_phase(self.cardiac_phase, self.times_s)
-        logger.log_reference(self.display[reference], loop.mask)
-        for note in self.notes:
-            log.info("%s: %s", seq.name, note)
-
-        logger.set_time(reference, self._time(reference))
-        for m, comp in loop.fit():
-            log.info("%s: learnt in %.3f s", m, comp.learning_time_s)
-            logger.log_training(m, comp, cf)
-            logger.set_time(reference, self._time(reference))
-        yield None
-
-        run = RunSummary(n_frames=frames.shape[0], methods=[])
-        t0 = time.perf_counter()
-        for i, preds in loop.predict():
-            true_mask = None if self.true_masks is None else self.true_masks[i]
-            logger.log_frame(i, self.display[i], true_mask, self._time(i))
-            for m, pred in preds.items():
-                logger.log_prediction(m, i, pred, loop.verdict(m))
-            loop_ms = (time.perf_counter() - t0) * 1e3
-            logger.log_loop_ms(loop_ms)
-            run.loop_ms.append(loop_ms)
-            yield i
-            t0 = time.perf_counter()
-
-        live = loop.live_frames
-        spacing = seq.pixel_spacing_mm
-        for m in self.methods:
-            res = loop.result(m)
-            s = MethodSummary(m, res.learning_time_s)
-            s.ms_per_frame = res.ms_per_frame.tolist()
-            s.live_ms = res.ms_per_frame[live].tolist()
-            s.counts = counts = frame_counts(res)
-            s.n_lost, s.n_low_confidence = counts.n_lost, counts.n_low_confidence
-            s.n_expected_error, s.n_fallback = counts.n_expected_error, counts.n_fallback
-            s.confidence_unit = logger.confidence_unit
-            s.threshold = logger.threshold
-            if len(live) and np.isfinite(res.expected_error_px[live]).any():
-                scale = 1.0 if spacing is None else spacing
-                s.expected_error_median = float(np.nanmedian(res.expected_error_px[live]) * scale)
-            policy = self.confidence or ConfidencePolicy()
-            s.refresh_advice = res.refresh_advice(policy.refresh_after_frames)
-            if s.refresh_advice:
-                self.recording.log(logger.paths[m].events, rr.TextLog(
-                    f"{m}: {s.refresh_advice}", level=rr.TextLogLevel.WARN))
-            if self.true_masks is not None:
-                scores = score_run(res.masks, self.true_masks, range(frames.shape[0]),
-                                   pixel_spacing_mm=seq.pixel_spacing_mm, lost=res.lost)
-                logger.log_scores(m, scores, self.times_s)
-                if len(live):
-                    s.accuracy = summarize([scores[i] for i in live])
-            run.methods.append(s)
-        logger.log_summary(run)
-        for s in run.methods:
-            log.info("%s", s.line())
-        self.summary = run

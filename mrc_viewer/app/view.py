@@ -17,44 +17,20 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
 
 import numpy as np
 import rerun as rr
-import rerun.blueprint as rrb
 
 from mrc.errors import InputError
+from mrc_viewer.app.live import run_blueprint
+from mrc_viewer.app.session import Session
 from mrc_viewer.display import PRESETS as WINDOW_PRESETS
 from mrc_viewer.display import preset_window, window_level
-from mrc_viewer.entities import LIVE_IMAGE, REFERENCE_IMAGE, Layers, make_blueprint
-from mrc_viewer.sinks import APPLICATION_ID
+from mrc_viewer.record.entities import LIVE_IMAGE, REFERENCE_IMAGE, Layers
+from mrc_viewer.record.preview import log_preview_mask, send_preview_blueprint
+from mrc_viewer.record.sinks import APPLICATION_ID, send_blueprint
 
-if TYPE_CHECKING:  # the session module imports this one
-    from mrc_viewer.app_session import Session
-
-__all__ = ["WINDOW_PRESETS", "ViewSettings", "mask_stream", "set_layers", "set_window",
-           "view_stream"]
-
-
-@dataclass
-class ViewSettings:
-    """One session's display settings (never an input of a run).
-
-    ``layers``: what the live views show (:class:`mrc_viewer.entities.Layers`);
-    ``preset`` the window/level preset (:data:`mrc_viewer.display.PRESETS`) or
-    ``"custom"`` with ``center`` and ``width`` in the sequence's grey levels; ``invert``
-    white vessels on black. ``recording_id`` and ``kind`` (``"preview"`` or ``"run"``)
-    name the recording the viewer shows.
-    """
-
-    layers: Layers = field(default_factory=Layers)
-    preset: str = "default"
-    center: float | None = None
-    width: float | None = None
-    invert: bool = False
-    recording_id: str = ""
-    kind: str = ""
+__all__ = ["mask_stream", "set_layers", "set_window", "view_stream"]
 
 
 def _window(session: Session) -> tuple[float, float]:
@@ -106,31 +82,12 @@ def set_window(session: Session, preset: str, center: float | None = None,
 
 
 def set_layers(session: Session, **values) -> Layers:
-    """Change the layers shown (fields of :class:`~mrc_viewer.entities.Layers`)."""
+    """Change the layers shown (fields of :class:`~mrc_viewer.record.entities.Layers`)."""
     try:
         session.view.layers = Layers(**{**session.view.layers.__dict__, **values})
     except (TypeError, ValueError) as exc:
         raise InputError(f"layers: {exc}") from None
     return session.view.layers
-
-
-def shown(session: Session, recording_id: str, kind: str) -> None:
-    """The viewer now shows ``recording_id`` (a ``"preview"`` or a ``"run"``)."""
-    session.view.recording_id, session.view.kind = recording_id, kind
-
-
-def run_blueprint(session: Session) -> rrb.Blueprint:
-    """The blueprint of the session's run recording with the session's layers."""
-    run = session.run
-    spacing = session.seq.pixel_spacing_mm
-    unit = "px" if spacing is None else "mm"
-    h, w = session.seq.frames.shape[1:]
-    bp = make_blueprint(run.methods, has_truth=session.truth is not None, md_unit=unit,
-                        confidence_unit=unit, layers=session.view.layers,
-                        image_size=(w, h))
-    if session.fps:
-        bp.time_panel = rrb.TimePanel(timeline="frame", fps=session.fps)
-    return bp
 
 
 def _into_shown(session: Session, log: Callable[[rr.RecordingStream], Iterator[None]]
@@ -162,17 +119,16 @@ def view_stream(session: Session, *, images: bool, chunk_frames: int = 16
     id), so the viewer merges them into it: nothing logged before is removed. Nothing is
     yielded when the viewer shows no recording of this session.
     """
-    from mrc_viewer.app_session import _log_preview_blueprint, _send_blueprint
-
     v = session.view
     if not v.recording_id or not session.loaded:
         return
 
     def log(rec: rr.RecordingStream) -> Iterator[None]:
         if v.kind == "run" and session.run is not None:
-            _send_blueprint(rec, run_blueprint(session))
+            send_blueprint(rec, run_blueprint(session))
         elif v.kind == "preview":
-            _log_preview_blueprint(session, rec)
+            send_preview_blueprint(rec, session.seq.frames.shape[1:], fps=session.fps,
+                                   contrast_frames=session.contrast_frames)
         if not images:
             return
         import cv2
@@ -198,15 +154,12 @@ def mask_stream(session: Session) -> Iterator[bytes]:
     Only a preview (the sequence before a run) is updated: the reference view of a run
     shows the mask that run used, which a later edit does not change.
     """
-    from mrc_viewer.entities import REFERENCE_MASK
-
     v = session.view
     if v.kind != "preview" or not v.recording_id or session.mask is None:
         return
 
     def log(rec: rr.RecordingStream) -> Iterator[None]:
-        rec.log(REFERENCE_MASK, rr.SegmentationImage(
-            np.where(session.mask, 3, 0).astype(np.uint8)), static=True)
+        log_preview_mask(rec, session.mask)
         yield from ()
 
     yield from _into_shown(session, log)

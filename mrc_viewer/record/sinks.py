@@ -19,17 +19,14 @@ from contextlib import contextmanager
 from pathlib import Path
 
 import rerun as rr
+import rerun.blueprint as rrb
+from rerun import bindings as _rr_bindings
 
 from mrc.io.paths import OutputError, check_output_file, display_text, write_error
 
 __all__ = [
-    "APPLICATION_ID",
-    "abort_partial",
-    "check_recording_path",
-    "default_recording_path",
-    "file_recording",
-    "finish_partial",
-    "partial_path",
+    "APPLICATION_ID", "abort_partial", "check_recording_path", "default_recording_path",
+    "file_recording", "finish_partial", "partial_path", "send_blueprint",
 ]
 
 APPLICATION_ID = "mrc"
@@ -189,6 +186,28 @@ def _rerun_os_error(exc: BaseException, path: Path) -> OSError | None:
         code = errno.ENOSPC if full else errno.EIO
         return OSError(code, os.strerror(code), os.fspath(path))
     return None
+
+
+def send_blueprint(rec: rr.RecordingStream, blueprint: rrb.BlueprintLike) -> None:
+    """``rec.send_blueprint(blueprint)`` (active and default), without its leak.
+
+    rerun-sdk 0.39's ``send_blueprint`` logs the blueprint into a temporary blueprint
+    stream that it never disconnects: two threads and about 1 MB stay per call. This is
+    the same sequence of calls (``rerun.blueprint.api.create_in_memory_blueprint``) with
+    the temporary stream disconnected. Every recording of the project (``mrc-viewer run``,
+    the app's runs, previews and view changes) sends its blueprint through here.
+    """
+    app_id = rec.get_application_id()
+    bp_stream = rr.RecordingStream._from_native(_rr_bindings.new_blueprint(
+        application_id=app_id, make_default=False, make_thread_default=False,
+        default_enabled=True))
+    try:
+        bp_stream.set_time("blueprint", sequence=0)
+        blueprint.to_blueprint()._log_to_stream(bp_stream)
+        storage = bp_stream.memory_recording().storage
+        _rr_bindings.send_blueprint(storage, True, True, recording=rec.to_native())
+    finally:
+        bp_stream.disconnect()
 
 
 def _close(rec: rr.RecordingStream) -> None:

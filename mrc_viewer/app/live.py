@@ -1,0 +1,404 @@
+"""The recordings the app streams to its viewer: the loaded sequence, and runs.
+
+:func:`preview_recording` streams the sequence before a run
+(:mod:`mrc_viewer.record.preview`); :func:`run_live` runs the methods on the session's
+inputs through :class:`~mrc_viewer.record.recorder.RunRecorder`, streaming the recording
+as frames are computed and writing it to the session folder; :func:`run_detached` runs it
+in a thread of its own so a reload does not stop it; :func:`reattach_recording` is what a
+reattached tab shows. :func:`run_blueprint` is the app's one run blueprint.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import os
+import threading
+import time
+import uuid
+from collections.abc import Callable, Iterator, Sequence
+from pathlib import Path
+
+import numpy as np
+import rerun as rr
+import rerun.blueprint as rrb
+from rerun import bindings as _rr_bindings
+
+from mrc.config import MRCConfig
+from mrc.errors import InputError
+from mrc.inputs import save_mask
+from mrc.methods import AUTO_METHOD, resolve_method
+from mrc.pipeline import METHODS, confidence_policy
+from mrc_viewer.app.registry import release_session
+from mrc_viewer.app.session import RunOutcome, Session, recording_name
+from mrc_viewer.record.entities import make_blueprint
+from mrc_viewer.record.preview import log_preview_frame, log_preview_setup
+from mrc_viewer.record.recorder import RunRecorder
+from mrc_viewer.record.sinks import APPLICATION_ID, abort_partial, finish_partial, partial_path
+
+__all__ = [
+    "AUTO_LABEL", "LiveRecording", "available_methods", "method_choices", "preview_recording",
+    "reattach_recording", "run_blueprint", "run_detached", "run_live",
+]
+
+log = logging.getLogger("mrc.app")
+
+
+class LiveRecording:
+    """A recording streamed to the viewer as bytes, and to ``dest`` when given.
+
+    The file is written as ``<dest stem>.partial.rrd`` and renamed to ``dest`` by
+    :meth:`finish`; :meth:`abort` removes it. Each recording opens a generation of the
+    session's :class:`ViewerEventGate`. :meth:`release` must end every use: rerun-sdk
+    0.39 keeps two threads and about 1 MB per recording stream until
+    ``flush_and_cleanup_orphaned_recordings`` runs after the last reference is gone.
+    """
+
+    def __init__(self, session: Session, name: str, *, dest: Path | None = None) -> None:
+        recording_id = uuid.uuid4().hex
+        self.recording_id = recording_id
+        self.rec: rr.RecordingStream | None = rr.RecordingStream(
+            APPLICATION_ID, recording_id=recording_id)
+        self.stream = self.rec.binary_stream()
+        self.dest = dest
+        self.tmp = None if dest is None else partial_path(dest)
+        if self.tmp is not None:
+            self.rec.set_sinks(rr.FileSink(str(self.tmp)), self.stream)
+        self.rec.send_recording_name(name)
+        self.n_bytes = 0
+        self._gate = session.gate
+        self._generation = session.gate.begin(recording_id)
+
+    def read(self) -> bytes:
+        """The bytes logged since the last read (may be empty)."""
+        data = self.stream.read() or b""
+        self.n_bytes += len(data)
+        return data
+
+    def finish(self) -> bytes:
+        """Flush and close the recording, rename the file into place; the last bytes.
+
+        The close-and-rename is :func:`mrc_viewer.record.sinks.finish_partial` (a full disk is
+        one OutputError and the partial file is removed).
+        """
+        if self.tmp is not None:
+            finish_partial(self.rec, self.dest)
+        else:
+            self.rec.flush()
+            self.rec.disconnect()
+        return self.read()
+
+    def abort(self) -> None:
+        """Close the recording and remove its partial file."""
+        if self.rec is not None and self.tmp is not None:
+            abort_partial(self.rec, self.dest)
+        elif self.rec is not None:
+            self.rec.disconnect()
+        elif self.tmp is not None:
+            self.tmp.unlink(missing_ok=True)
+
+    def release(self) -> None:
+        """Drop the recording and free what rerun keeps of it; the viewer may settle."""
+        self.rec = self.stream = None  # (the recorder holding it is dropped first)
+        _rr_bindings.flush_and_cleanup_orphaned_recordings()
+        self._gate.end(self._generation)
+
+
+def reattach_recording(session: Session, *, poll_s: float = 0.5,
+                       max_wait_s: float = 3600.0) -> Iterator[bytes]:
+    """What the viewer of a reattached tab (a reload, a second tab) should show.
+
+    The last run's recording (its file, as written), once a run in progress has ended
+    (the run goes on on the server while no tab shows it); else the loaded sequence
+    (:func:`preview_recording`); nothing when no sequence is loaded.
+    """
+    waited = 0.0
+    while session.running and waited < max_wait_s:
+        time.sleep(poll_s)
+        waited += poll_s
+    if session.closed or not session.loaded:
+        return
+    run = session.run
+    if run is not None and run.recording.is_file():
+        session.gate.begin(run.recording_id)
+        session.gate.end(session.gate.generation)
+        session.show(run.recording_id, "run")
+        yield run.recording.read_bytes()
+        return
+    yield from preview_recording(session)
+
+
+def preview_inputs(session: Session) -> dict:
+    """What the preview shows of the loaded sequence, as
+    :func:`mrc_viewer.record.preview.log_preview_setup` takes it."""
+    return dict(reference_image=session.display[session.reference], mask=session.mask,
+                energy=session.phase.energy, threshold=session.phase.threshold,
+                contrast_frames=session.contrast_frames, fps=session.fps)
+
+
+def preview_recording(session: Session, *, chunk_frames: int = 10) -> Iterator[bytes]:
+    """The loaded sequence for the viewer, at its frame rate, with the contrast energy.
+
+    Entities: ``/live/image`` per frame, ``/reference/image`` and ``/reference/vessel_mask``
+    (click a vessel there to keep or drop it), ``/contrast/energy``, ``/contrast/threshold``
+    and ``/contrast/contrasted`` (1 on the training frames) as time series. Only the
+    ``frame`` timeline: a click on it is a frame index.
+    """
+    session.require_loaded()
+    live = LiveRecording(session, f"{session.seq.name} · sequence")
+    session.show(live.recording_id, "preview")
+    try:
+        log_preview_setup(live.rec, **preview_inputs(session))
+        for i in range(session.n_frames):
+            log_preview_frame(live.rec, i, session.display[i])
+            if (i + 1) % chunk_frames == 0 and (data := live.read()):
+                yield data
+        if data := live.finish():
+            yield data
+    except BaseException:
+        live.abort()
+        raise
+    finally:
+        live.release()
+
+
+def available_methods() -> list[str]:
+    """Names of the registered methods, ``mrc`` first (the registry's order)."""
+    return list(METHODS)
+
+
+#: The label of the automatic choice in the method drop-down.
+AUTO_LABEL = "Automatic (gated when the run beats, else MRC)"
+
+
+def method_choices() -> list[tuple[str, str]]:
+    """The method drop-down's ``(label, value)`` pairs: the automatic choice first (the
+    default, :func:`mrc.methods.resolve_method`), then every registered method."""
+    return [(AUTO_LABEL, AUTO_METHOD), *((m, m) for m in available_methods())]
+
+
+def _resolve_run_method(session: Session, method: str, compare: Sequence[str]
+                        ) -> tuple[str, tuple[str, ...], str, bool]:
+    """The method a run uses, the methods beside it, the line saying which and why (for
+    the automatic choice; ``""`` for a method chosen by name), and whether the run uses
+    the cardiac phase (the automatic choice or the gated method, as ``mrc-viewer run``)."""
+    session.require_loaded()
+    uses_heart = method == AUTO_METHOD or "gated" in (method, *compare)
+    if uses_heart and session.cardiac is None and session.cardiac_error:
+        raise InputError(f"method: {session.cardiac_error}; the automatic choice and the "
+                         "gated method need it: choose another method")
+    note = ""
+    if method == AUTO_METHOD:
+        method, why = resolve_method(AUTO_METHOD, session.cardiac)
+        note = f"method {why}"
+    compare = tuple(m for m in dict.fromkeys(compare or ()) if m != method)
+    return method, compare, note, uses_heart
+
+
+def run_live(session: Session, method: str = AUTO_METHOD, config: MRCConfig | None = None,
+             *, chunk_frames: int = 1, on_progress: Callable[[int, int], None] | None = None,
+             confidence_threshold_mm: float | None = None,
+             compare: Sequence[str] = ()) -> Iterator[bytes]:
+    """Learn on the contrasted frames, compensate every frame, stream the recording.
+
+    ``method``: a registered method, or ``"auto"`` (the default): ``gated`` when the
+    loaded sequence beats with the heart (``session.cardiac``), ``mrc`` otherwise
+    (:func:`mrc.methods.resolve_method`); the run, its recording's name and
+    ``session.run.method`` are the resolved method's, and ``session.run.method_note``
+    says which and why. ``compare``: further methods run on the same inputs in the same
+    loop and shown side by side with ``method`` (one live view each, on the shared
+    timeline); ``method`` is the one graded. The automatic choice and the gated method
+    get the cardiac phase (logged as ``/sequence/cardiac_phase``, its note among the
+    recording's notes); a method chosen by name other than ``gated`` runs without it.
+
+    Yields encoded Rerun bytes (for the embedded viewer) as frames are computed; the same
+    recording is written to ``<session>/<sequence>-<method>.rrd`` (``.partial.rrd`` until
+    it is complete). Entities are those of ``mrc-viewer run`` (:class:`RecordingLogger`).
+    The run loop gets the sequence's pixel spacing and the default confidence policy
+    (:func:`mrc.pipeline.confidence_policy`; ``confidence_threshold_mm`` replaces its 1 mm
+    threshold), so each frame's expected error and alarm reach the recording and
+    ``session.run``. The vessel mask the run uses is saved beside the recording
+    (``<sequence>-<method>.run-mask.png``) when it starts: the export copies that file.
+    When the generator is done, ``session.run`` holds the :class:`RunOutcome`; the
+    recording stream is released whatever happens, and a session closed during the run
+    is released when it ends.
+    """
+    method, compare, method_note, uses_heart = _resolve_run_method(session, method, compare)
+    for m in (method, *compare):
+        _check_run(session, m)
+    confidence_policy(True, threshold_mm=confidence_threshold_mm,
+                      has_spacing=session.seq.pixel_spacing_mm is not None)  # fail first
+    label = "+".join((method, *compare))
+    dest = session.workdir / f"{recording_name(session.seq.name, label)}.rrd"
+    mask_file = dest.with_name(f"{dest.name[:-4]}.run-mask.png")
+    mask_partial = dest.with_name(f"{dest.name[:-4]}.run-mask.partial.png")
+    mask = session.mask.copy()
+    save_mask(mask_partial, mask)
+    live = LiveRecording(session, f"{session.seq.name} · {label}", dest=dest)
+    session.show(live.recording_id, "run")
+    session.running = True
+    recorder = None
+    try:
+        recorder = _run_recorder(session, [method, *compare], config, live.rec, mask,
+                                 confidence_threshold_mm, uses_heart=uses_heart,
+                                 method_note=method_note)
+        fps = yield from _stream_steps(recorder, live, session.n_frames, chunk_frames,
+                                       on_progress)
+        if data := live.finish():
+            yield data
+        result = recorder.loop.result(method)
+        os.replace(mask_partial, mask_file)
+        spacing = session.seq.pixel_spacing_mm
+        error = result.expected_error_px * (1.0 if spacing is None else float(spacing))
+        live_frames = np.zeros(len(result.lost), bool)
+        live_frames[result.live_frames] = True
+        session.run = RunOutcome(method=method, recording=dest, masks=result.masks,
+                                 lost=result.lost, summary=recorder.summary, fps=fps,
+                                 n_bytes=live.n_bytes, expected_error=error,
+                                 low_confidence=result.low_confidence,
+                                 confidence_reason=result.confidence_reason,
+                                 live=live_frames, mask_file=mask_file,
+                                 warnings=tuple(dict.fromkeys(recorder.warnings)),
+                                 recording_id=live.recording_id, compared=compare,
+                                 results={m: recorder.loop.result(m)
+                                          for m in (method, *compare)},
+                                 method_note=method_note)
+        session.flags = set()
+    except BaseException:
+        live.abort()
+        with contextlib.suppress(OSError):
+            mask_partial.unlink()
+        raise
+    finally:
+        recorder = None
+        live.release()
+        session.running = False
+        if session.closed.startswith("pending: "):
+            release_session(session, session.closed.removeprefix("pending: "))
+
+
+def run_detached(session: Session, method: str = AUTO_METHOD, config: MRCConfig | None = None,
+                 *, on_progress: Callable[[int, int], None] | None = None,
+                 on_done: Callable[[], None] | None = None, **kwargs) -> Iterator[bytes]:
+    """:func:`run_live` in a thread of its own, its bytes yielded here.
+
+    The run does not depend on the page: when the generator is closed (the tab was
+    reloaded or closed, Gradio cancelled the event) the run goes on to its end, writes its
+    recording and sets ``session.run``; a reattached tab then shows it. ``on_progress`` is
+    called here (in the caller's thread), ``on_done`` in the run's thread when the run has
+    ended, whatever the outcome. Errors of the run are raised here while it is attached.
+    """
+    import queue
+
+    messages: queue.Queue = queue.Queue()
+    attached = threading.Event()
+    attached.set()
+
+    def progress(i: int, n: int) -> None:
+        if attached.is_set():
+            messages.put(("progress", (i, n)))
+
+    def work() -> None:
+        try:
+            for chunk in run_live(session, method, config, on_progress=progress, **kwargs):
+                if attached.is_set():
+                    messages.put(("data", chunk))
+            messages.put(("done", None))
+        except BaseException as exc:
+            if not attached.is_set():
+                log.warning("run of %s in a detached session failed: %s", method, exc)
+            messages.put(("error", exc))
+        finally:
+            session.running = False
+            if on_done is not None:
+                on_done()
+
+    session.running = True  # before the thread starts: a reattach waits for it
+    threading.Thread(target=work, daemon=True,
+                     name=f"mrc-run-{session.session_id[:8]}").start()
+    try:
+        while True:
+            kind, value = messages.get()
+            if kind == "data":
+                yield value
+            elif kind == "progress":
+                if on_progress is not None:
+                    on_progress(*value)
+            elif kind == "done":
+                return
+            else:
+                raise value
+    finally:
+        attached.clear()
+
+
+def _check_run(session: Session, method: str) -> None:
+    session.require_loaded()
+    if method not in available_methods():
+        raise InputError(f"method: unknown {method!r}; expected {AUTO_METHOD!r} or one of "
+                         f"{', '.join(available_methods())}")
+    if session.mask is None or not session.mask.any():
+        raise InputError("mask: the vessel mask is empty; suggest, paint or upload one")
+
+
+def _run_recorder(session: Session, methods: Sequence[str], config: MRCConfig | None,
+                  rec: rr.RecordingStream, mask: np.ndarray,
+                  confidence_threshold_mm: float | None = None, *, uses_heart: bool = False,
+                  method_note: str = "") -> RunRecorder:
+    """The run loop of ``methods`` on the session's inputs and ``mask``, logged to ``rec``
+    (with the cardiac phase and its notes when ``uses_heart``)."""
+    phase = session.phase
+    heart = session.cardiac if uses_heart else None
+    notes = [*session.notes, *(session.cardiac_notes() if uses_heart else ())]
+    if method_note:
+        notes.append(method_note)
+    recorder = RunRecorder(
+        session.seq, reference=session.reference, contrast_frames=session.contrast_frames,
+        mask=mask, fov_mask=session.fov_mask, method=list(methods), config=config,
+        confidence=True, confidence_threshold_mm=confidence_threshold_mm,
+        recording=rec, truth=session.truth,
+        notes=[*notes, f"vessel mask: {session.mask_source}"],
+        cardiac_phase=heart.phase if heart is not None and heart.has_heartbeat else None,
+        contrast_score=None if phase is None else phase.energy,
+        contrast_threshold=None if phase is None else phase.threshold,
+        display=session.display, send_blueprint=run_blueprint(session, methods),
+    )
+    return recorder
+
+
+def _stream_steps(recorder: RunRecorder, live: LiveRecording, n_frames: int,
+                  chunk_frames: int, on_progress: Callable[[int, int], None] | None
+                  ) -> Iterator[bytes]:
+    """Drive the recorder, yielding the bytes logged; returns the frames/s of the loop."""
+    t_start = t_end = time.perf_counter()
+    for i in recorder.steps():
+        if i is None:  # fitted: the reference and the training are in the stream
+            t_start = time.perf_counter()
+        else:
+            t_end = time.perf_counter()
+            if on_progress:
+                on_progress(i + 1, n_frames)
+        if (i is None or (i + 1) % chunk_frames == 0) and (data := live.read()):
+            yield data
+    return n_frames / max(t_end - t_start, 1e-9)
+
+
+def run_blueprint(session: Session, methods: Sequence[str] | None = None) -> rrb.Blueprint:
+    """The blueprint of a run recording of the session: ``methods`` side by side (default:
+    those of the last run), the session's layers, its frame rate in the time panel.
+
+    The one builder of the app's run blueprint: the run sends it first in its stream
+    (:class:`~mrc_viewer.record.recorder.RunRecorder`), and a change of the layers sends
+    it again with the new ones (:func:`mrc_viewer.app.view.view_stream`). The app's runs
+    always judge confidence, so the expected error has its series view.
+    """
+    methods = session.run.methods if methods is None else tuple(methods)
+    spacing = session.seq.pixel_spacing_mm
+    unit = "px" if spacing is None else "mm"
+    h, w = session.seq.frames.shape[1:]
+    bp = make_blueprint(methods, has_truth=session.truth is not None, md_unit=unit,
+                        confidence_unit=unit, layers=session.view.layers,
+                        image_size=(w, h))
+    if session.fps:
+        bp.time_panel = rrb.TimePanel(timeline="frame", fps=session.fps)
+    return bp

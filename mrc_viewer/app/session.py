@@ -1,0 +1,329 @@
+"""The state of one browser tab (:class:`Session`), as plain Python (no Gradio).
+
+One :class:`Session` per browser tab, each with its own working folder under
+``<app folder>/mrc-sessions/<id>/`` (``id``: 32 random hex digits, never shown to another
+session). The session functions of :mod:`mrc_viewer.app` take the session and plain
+values, change it, and return what the page shows; user mistakes raise
+:class:`mrc.errors.MRCError` with a one-line message (:func:`describe_error`).
+:class:`ViewSettings` holds what the viewer shows (never an input of a run);
+:class:`ViewerEventGate` tells a click on the viewer's timeline from the viewer's own time
+changes; :class:`RunOutcome` is what a run produced.
+
+This module imports nothing of the app's view, streams or layout.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import time
+import uuid
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from mrc import auto
+from mrc.cardiac import CardiacPhase, cycle_note
+from mrc.errors import InputError, MRCError
+from mrc_viewer.record.entities import Layers
+from mrc_viewer.record.summary import RunSummary
+
+__all__ = [
+    "GRADIO_DIR",
+    "REVIEWS_KEPT_DIR",
+    "SESSIONS_DIR",
+    "RunOutcome",
+    "Session",
+    "ViewSettings",
+    "ViewerEventGate",
+    "describe_error",
+    "new_session",
+    "recording_name",
+]
+
+
+SESSIONS_DIR = "mrc-sessions"
+GRADIO_DIR = ".gradio"  # Gradio's upload and output cache, inside SESSIONS_DIR
+REVIEWS_KEPT_DIR = "reviews-of-closed-sessions"  # under recordings/
+
+
+@dataclass
+class RunOutcome:
+    """What one run in the app produced.
+
+    ``expected_error`` (T,) is each frame's expected error in ``confidence_unit`` (mm, px
+    without pixel spacing; NaN where undefined: lost frames, the expected error off);
+    ``low_confidence`` (T,) the run loop's alarm (a fallback tier, or the expected error
+    over the threshold) with its ``confidence_reason``; ``live`` (T,) the frames the
+    method predicted. ``mask_file`` is the vessel mask the run used, saved as PNG when it
+    started: the export copies this file. ``warnings`` are the engine's warnings during
+    the run (shown in the summary); ``recording_id`` the Rerun recording it streamed.
+    ``method`` is the method the run used: for the automatic choice, the one it resolved to
+    (:func:`mrc.methods.resolve_method`), and ``method_note`` says which and why (``""``
+    for a method chosen by name).
+    """
+
+    method: str
+    recording: Path
+    masks: np.ndarray
+    lost: np.ndarray
+    summary: RunSummary
+    fps: float
+    n_bytes: int
+    expected_error: np.ndarray | None = None
+    low_confidence: np.ndarray | None = None
+    confidence_reason: np.ndarray | None = None
+    live: np.ndarray | None = None
+    mask_file: Path | None = None
+    warnings: tuple[str, ...] = ()
+    recording_id: str = ""
+    compared: tuple[str, ...] = ()
+    results: dict[str, Any] = field(default_factory=dict)  # method -> mrc.run.RunResult
+    method_note: str = ""
+
+    @property
+    def methods(self) -> tuple[str, ...]:
+        """Every method of the run, the graded one first (side by side in the viewer)."""
+        return (self.method, *self.compared)
+
+    @property
+    def confidence(self):
+        """The method's :class:`~mrc_viewer.record.summary.MethodSummary` (counts, threshold)."""
+        return self.summary.methods[0]
+
+    @property
+    def accuracy(self):
+        """MD and R of the live frames (phantom only), or None."""
+        return self.summary.methods[0].accuracy
+
+
+@dataclass
+class ViewerEventGate:
+    """Tells a click on the viewer's timeline from the viewer's own time changes.
+
+    The embedded viewer reports a ``time_update`` when the user clicks its timeline, but
+    also when it opens a recording (the cursor is placed) and while it catches up with
+    streamed data, sometimes seconds late. A recording streamed into the viewer opens a new
+    generation (:meth:`begin`, :meth:`end`). An event is taken as a click only when it
+    comes from the recording of the current generation, that recording is no longer
+    streaming, the viewer has already reported it once (its first event places the
+    cursor), and no other event of it arrived within ``settle_s`` (the viewer catching up
+    sends bursts; each event pushes the settling time on).
+    """
+
+    settle_s: float = 2.0
+    generation: int = 0
+    recording_id: str = ""
+    streaming: bool = False
+    seen: bool = False
+    quiet_until: float = 0.0
+
+    def begin(self, recording_id: str) -> int:
+        """A new recording streams into the viewer; returns its generation."""
+        self.generation += 1
+        self.recording_id = recording_id
+        self.streaming, self.seen, self.quiet_until = True, False, float("inf")
+        return self.generation
+
+    def end(self, generation: int, *, now: float | None = None) -> None:
+        """The stream of ``generation`` is complete (an older generation changes nothing)."""
+        if generation == self.generation:
+            self.streaming = False
+            self.quiet_until = (time.monotonic() if now is None else now) + self.settle_s
+
+    def accept(self, recording_id: str | None, *, now: float | None = None) -> str:
+        """Why an event of ``recording_id`` is not a click, or "" when it is one."""
+        now = time.monotonic() if now is None else now
+        if recording_id and self.recording_id and recording_id != self.recording_id:
+            return "from an earlier recording"
+        if self.streaming:
+            self.seen = True
+            return "while the recording streams in"
+        if not self.seen:
+            self.seen = True
+            self.quiet_until = max(self.quiet_until, now + self.settle_s)
+            return "the viewer opening the recording"
+        if now < self.quiet_until:
+            self.quiet_until = now + self.settle_s
+            return "the viewer catching up"
+        return ""
+
+
+@dataclass
+class ViewSettings:
+    """One session's display settings (never an input of a run).
+
+    ``layers``: what the live views show (:class:`mrc_viewer.record.entities.Layers`);
+    ``preset`` the window/level preset (:data:`mrc_viewer.display.PRESETS`) or
+    ``"custom"`` with ``center`` and ``width`` in the sequence's grey levels; ``invert``
+    white vessels on black. ``recording_id`` and ``kind`` (``"preview"`` or ``"run"``)
+    name the recording the viewer shows.
+    """
+
+    layers: Layers = field(default_factory=Layers)
+    preset: str = "default"
+    center: float | None = None
+    width: float | None = None
+    invert: bool = False
+    recording_id: str = ""
+    kind: str = ""
+
+
+@dataclass
+class Session:
+    """State of one browser tab."""
+
+    root: Path
+    workdir: Path
+    session_id: str = ""
+    seq: Any = None
+    display: np.ndarray | None = None
+    truth: Any = None
+    phase: auto.ContrastPhase | None = None
+    cardiac: CardiacPhase | None = None  # of the loaded sequence (mode auto)
+    cardiac_error: str = ""  # why it could not be estimated ("" when it was)
+    contrast_frames: tuple[int, ...] = ()
+    reference: int = 0
+    fov_mask: np.ndarray | None = None
+    response: auto.VesselResponse | None = None
+    threshold: float | None = None
+    min_size: int = 100
+    mask: np.ndarray | None = None
+    mask_source: str = ""
+    mask_edits: int = 0
+    mask_undo: list = field(default_factory=list)  # (mask, source) before each change
+    editor_sent: list[bytes] = field(default_factory=list)  # masks given to the editor
+    notes: list[str] = field(default_factory=list)
+    run: RunOutcome | None = None
+    flags: set[int] = field(default_factory=set)
+    running: bool = False
+    playing: bool = False
+    timeline: str = "frame"
+    gate: ViewerEventGate = field(default_factory=ViewerEventGate)
+    cursor: int | None = None  # the frame under the viewer's time cursor (never an input)
+    source: str = ""  # what the sequence was loaded from (a path, or a dicomweb: address)
+    pacs_rows: dict[str, str] = field(default_factory=dict)  # listed series: label -> spec
+    view: ViewSettings = field(default_factory=ViewSettings)  # display only
+    last_error: str = ""
+    last_used: float = field(default_factory=time.time)
+    closed: str = ""  # why the session was closed ("" while it is open)
+
+    @property
+    def loaded(self) -> bool:
+        return self.seq is not None
+
+    @property
+    def n_frames(self) -> int:
+        return 0 if self.seq is None else int(self.seq.frames.shape[0])
+
+    @property
+    def mask_path(self) -> Path:
+        return self.workdir / "mask.png"
+
+    @property
+    def downloads(self) -> Path:
+        """This session's files for the browser (inside Gradio's upload folder)."""
+        return self.root / SESSIONS_DIR / GRADIO_DIR / f"mrc-{self.session_id}"
+
+    def show(self, recording_id: str, kind: str) -> None:
+        """The viewer now shows ``recording_id`` (a ``"preview"`` or a ``"run"``)."""
+        self.view.recording_id, self.view.kind = recording_id, kind
+
+    def touch(self) -> None:
+        """Mark the session used now (idle expiry counts from here)."""
+        self.last_used = time.time()
+
+    def require_loaded(self) -> None:
+        if self.closed:
+            raise InputError(f"this session was closed ({self.closed}): load the sequence "
+                             "again to start a new one")
+        if self.seq is None:
+            raise InputError("no sequence loaded: load a file, a folder or the demo first")
+
+    def status(self) -> str:
+        """A short markdown description of the session."""
+        if self.seq is None:
+            return "No sequence loaded."
+        t, h, w = self.seq.frames.shape
+        fps = self.fps
+        cf = self.contrast_frames
+        lines = [
+            f"**{self.seq.name}**: {t} frames of {w}x{h}"
+            + (f" at {fps:.1f} frames/s" if fps else " (frame rate unknown)"),
+            f"contrasted (training) frames {cf[0]}-{cf[-1]}; reference frame {self.reference}"
+            if cf else "no contrasted frames",
+        ]
+        if self.phase is not None:
+            lines.append(_score_line(self.phase, cf))
+        lines.extend(self.cardiac_notes(markdown=True))
+        if self.mask is not None:
+            lines.append(f"vessel mask: {int(self.mask.sum())} pixels ({self.mask_source}), "
+                         f"{self.mask.mean():.1%} of the image")
+            warning = auto.mask_area_note(self.mask, self.fov_mask)
+            if warning:
+                lines.append(f"**warning:** {warning}")
+        return "  \n".join(lines)
+
+    def cardiac_notes(self, *, markdown: bool = False) -> list[str]:
+        """The cardiac phase's note and, when the contrasted frames leave part of the heart
+        cycle without a roadmap, the warning (:func:`mrc.cardiac.cycle_note`)."""
+        if self.cardiac is None:
+            return [self.cardiac_error] if self.cardiac_error else []
+        notes = [self.cardiac.note]
+        gap = cycle_note(self.cardiac, self.contrast_frames) if self.contrast_frames else ""
+        if gap:
+            notes.append(f"{'**warning:**' if markdown else 'warning:'} {gap}")
+        return notes
+
+    @property
+    def fps(self) -> float | None:
+        ft = None if self.seq is None else self.seq.frame_time_ms
+        if ft is None:
+            return None
+        ft = float(np.median(ft)) if isinstance(ft, np.ndarray) else float(ft)
+        return 1000.0 / ft if ft > 0 else None
+
+
+def _score_line(phase: auto.ContrastPhase, chosen: tuple[int, ...]) -> str:
+    """The per-frame contrast score as a one-line sparkline, chosen frames marked."""
+    bars = " ▁▂▃▄▅▆▇█"
+    score = np.asarray(phase.energy, float)
+    top = float(score.max()) or 1.0
+    chosen_set = set(chosen)
+    spark = "".join(bars[min(8, int(8 * v / top + 0.5))] for v in score)
+    marks = "".join("^" if i in chosen_set else "·" for i in range(score.size))
+    return (f"contrast score per frame (why these frames; threshold {phase.threshold:.3g}):"
+            f"  \n`{spark}`  \n`{marks}`")
+
+
+def new_session(root: str | os.PathLike) -> Session:
+    """A fresh session with its own working folder ``root/mrc-sessions/<id>/``.
+
+    ``id`` is 32 random hex digits (``uuid4``): the folder name cannot be guessed from
+    another session.
+    """
+    root = Path(root).resolve()
+    session_id = uuid.uuid4().hex
+    workdir = root / SESSIONS_DIR / session_id
+    workdir.mkdir(parents=True)
+    return Session(root=root, workdir=workdir, session_id=session_id)
+
+
+def recording_name(seq_name: str, method: str) -> str:
+    return re.sub(r"[^A-Za-z0-9._+-]+", "_", f"{seq_name}-{method}")
+
+
+_ABS_PATH = re.compile(r"(?<![\w.~])/[^\s:'\"]+")
+
+
+def describe_error(exc: BaseException) -> str:
+    """One line for the page: the MRCError message, or the exception's type and text.
+
+    No server path reaches the page: an absolute path is shown by its last part (the
+    file or folder name the user knows).
+    """
+    text = str(exc) if isinstance(exc, MRCError) else (
+        f"unexpected error ({type(exc).__name__}: {exc}); see the app's terminal")
+    return _ABS_PATH.sub(lambda m: Path(m[0]).name or m[0], text)
