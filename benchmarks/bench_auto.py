@@ -19,8 +19,8 @@ import time
 import numpy as np
 
 from mrc import auto
+from mrc.frames import parse_frame_range
 from mrc.phantom import make_phantom
-from mrc.pipeline import parse_frame_range
 
 
 def main() -> None:

@@ -27,8 +27,8 @@ import numpy as np
 from bench_worst_frames import _variant
 
 from mrc.config import MRCConfig
+from mrc.frames import parse_frame_range
 from mrc.metrics import score_frame
-from mrc.pipeline import parse_frame_range
 from mrc.run import RunLoop
 
 _RUNS = (("mrc", "paper"), ("mrc", "robust"), ("static", "paper"))

@@ -6,7 +6,7 @@ Run on demand (not part of the tests)::
     .venv/bin/python benchmarks/bench_exports.py --repeats 5 --side-by-side 2
 
 It writes the demo phantom (seed 0, 60 frames of 512x512), runs MRC on it (``mrc
-compensate``'s :func:`mrc.pipeline.run_sequence` + :func:`mrc.pipeline.save_run`), then
+compensate``'s :func:`mrc.run.run_sequence` + :func:`mrc.io.runs.save_run`), then
 times, end to end from the saved ``OUT.npz``: preparing the export (loading the run,
 windowing the whole sequence), the PNG folder (render, encode, write, rename) and the MP4
 (render, encode, read back, rename). Reports the median over ``--repeats`` and the sizes.
@@ -25,8 +25,9 @@ import time
 from pathlib import Path
 
 from mrc.io import load_sequence
+from mrc.io.runs import save_run
 from mrc.phantom import make_phantom, write_phantom
-from mrc.pipeline import run_sequence, save_run
+from mrc.run import run_sequence
 from mrc_viewer.exports import export_mp4, export_png_frames, prepare_export
 
 

@@ -21,8 +21,8 @@ from mrc.config import MRCConfig
 from mrc.engine.compensator import Compensator, Prediction
 from mrc.errors import InputError, UnsupportedMethodError
 from mrc.methods import METHODS
-from mrc.metrics import score_frame, summarize
-from mrc.pipeline import run_sequence, score_run
+from mrc.metrics import score_frame, score_run, summarize
+from mrc.run import run_sequence
 
 SIZE = 256
 N_FRAMES = 24

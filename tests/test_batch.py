@@ -102,8 +102,8 @@ def test_batch_over_a_mixed_folder_with_two_methods(batch):
     assert frames["unit"] == "px"  # a frame folder has no spacing
     xa = rows[("archive/dicom/xa.dcm", "static")]
     assert xa["n_frames"] == 12 and xa["kind"] == "dicom"
-    # per task: OUT.npz readable by mrc.pipeline.load_run, and its log
-    from mrc.pipeline import load_run
+    # per task: OUT.npz readable by mrc.io.runs.load_run, and its log
+    from mrc.io.runs import load_run
 
     for row in result.rows:
         run, _ = load_run(out / row["out"])

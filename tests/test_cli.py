@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from mrc.cli import main
-from mrc.pipeline import load_run
+from mrc.io.runs import load_run
 
 
 def _run(argv, capsys):

@@ -4,8 +4,8 @@ from conftest import line_mask, shifted, textured_image
 
 from mrc import Compensator, MRCConfig
 from mrc.errors import InputError, NotEnoughCornersError
-from mrc.metrics import score_frame, summarize
-from mrc.pipeline import run_sequence, score_run
+from mrc.metrics import score_frame, score_run, summarize
+from mrc.run import run_sequence
 
 SIZE = 256
 

@@ -155,7 +155,7 @@ def test_phantom_explicit_split_and_csv(tmp_path, small_phantom):
 
 def test_roadmaps_are_those_of_the_run_loop(small_phantom):
     # evaluate-real has no predict loop of its own: its roadmaps are mrc compensate's.
-    from mrc.pipeline import run_sequence
+    from mrc.run import run_sequence
 
     ev = evaluate_real(small_phantom, train="0-7", test="8-13", methods="mrc", reference=5,
                        keep_masks=True)
