@@ -2,8 +2,10 @@
 
 Each phantom beats at ``--heart-rate`` on top of its breathing (``make_phantom(...,
 heart_rate_bpm=...)``, exact truth). Every method runs on the robust preset over the same
-frames; the gated method twice: with the phantom's own R waves (as a file's R Wave Pointer
-would give them) and with the phase estimated from the images (``mrc.cardiac``). MD is
+frames; the gated method three times: with the phantom's own R waves (as a file's R Wave
+Pointer would give them), with them and ``GatingConfig(correction="mrc")`` (``gated-mrc``:
+its time is the prediction's own, ``Prediction.timings``), and with the phase estimated
+from the images (``mrc.cardiac``). MD is
 scored on the live frames against the true masks (mm); times are medians over live frames
 on this machine (compare ratios measured side by side, not times across machines).
 
@@ -26,11 +28,27 @@ import numpy as np
 from mrc._logs import engine_log_quiet
 from mrc.cardiac import cardiac_phase
 from mrc.config import MRCConfig
+from mrc.engine.gated import GatedCompensator, GatingConfig
 from mrc.metrics import score_frame
 from mrc.phantom import make_phantom
 from mrc.run import RunLoop
 
-ROWS = ("gated", "gated-image", "mrc", "dense", "static")
+ROWS = ("gated", "gated-mrc", "gated-image", "mrc", "dense", "static")
+
+
+def _gated_mrc(ph) -> dict:
+    """The gated method with GatingConfig(correction="mrc"), phase from the R waves: masks
+    of the live frames (in order, warm-started as a run), ms a frame, learning s."""
+    cf = list(ph.contrast_frames)
+    with engine_log_quiet(True):
+        g = GatedCompensator.fit(
+            ph.frames[cf], cf.index(ph.reference), ph.reference_mask, MRCConfig.robust(),
+            fov_mask=ph.fov_mask, frame_phase=ph.cardiac_phase[cf],
+            gating=GatingConfig(correction="mrc"),
+        )
+        live = [i for i in range(len(ph.frames)) if i not in cf]
+        preds = {i: g.predict(ph.frames[i], phase=float(ph.cardiac_phase[i])) for i in live}
+    return {"live": live, "preds": preds, "learning_s": g.learning_time_s}
 
 
 def run_phantom(seed: int, heart_rate: float, realistic: bool) -> list[dict]:
@@ -40,6 +58,23 @@ def run_phantom(seed: int, heart_rate: float, realistic: bool) -> list[dict]:
                           fov_mask=ph.fov_mask)
     out = []
     for row in ROWS:
+        if row == "gated-mrc":
+            r = _gated_mrc(ph)
+            live, preds = r["live"], r["preds"]
+            md = np.array([score_frame(ph.true_masks[i], preds[i].mask,
+                                       pixel_spacing_mm=ph.pixel_spacing_mm).md for i in live])
+            out.append({
+                "seed": seed, "realistic": realistic, "heart_rate_bpm": heart_rate, "row": row,
+                "phase_source": "phantom r waves",
+                "md_mean_mm": float(np.nanmean(md)), "md_median_mm": float(np.nanmedian(md)),
+                "md_max_mm": float(np.nanmax(md)),
+                "n_live": len(live), "n_lost": sum(preds[i].lost for i in live),
+                "n_low_confidence": sum(preds[i].low_confidence for i in live),
+                "ms_per_frame_median": float(np.median([preds[i].timings.total_ms
+                                                        for i in live])),
+                "learning_s": float(r["learning_s"]),
+            })
+            continue
         method = "gated" if row.startswith("gated") else row
         phase = (
             ph.cardiac_phase if row == "gated"

@@ -66,6 +66,31 @@ def test_gated_follows_the_beat_better_than_mrc(beating, beating_run):
     assert not loop.result("gated").lost.any()
 
 
+def test_dense_correction_moves_the_library_closer_than_mrcs_difference(beating, beating_run):
+    """The default correction (DIS flow from the library frame, of the same phase, to the
+    live frame) against MRC's difference and the non-vascular median shift."""
+    assert GatingConfig().correction == "dis"
+    loop, _ = beating_run
+    dis = _md(beating, loop.result("gated"))
+    per = {}
+    for corr in ("mrc", "shift"):
+        cf = list(beating.contrast_frames)
+        g = GatedCompensator.fit(
+            beating.frames[cf], cf.index(beating.reference), beating.reference_mask,
+            MRCConfig.robust(), fov_mask=beating.fov_mask,
+            frame_phase=beating.cardiac_phase[cf], gating=GatingConfig(correction=corr),
+        )
+        assert g.library.frames8 is None  # only the dense correction keeps the frames
+        live = [i for i in range(len(beating.frames)) if i not in cf]
+        per[corr] = float(np.mean([
+            score_frame(beating.true_masks[i],
+                        g.predict(beating.frames[i], phase=float(beating.cardiac_phase[i])).mask,
+                        pixel_spacing_mm=beating.pixel_spacing_mm).md
+            for i in live
+        ]))
+    assert dis < 0.95 * per["mrc"] < per["shift"], (dis, per)
+
+
 def test_library_frame_is_of_the_live_phase(beating, beating_run):
     """With the phase given, every live frame gets a library frame of its phase."""
     _, preds = beating_run

@@ -16,15 +16,18 @@ cycle, the live frame given the roadmap of its cardiac phase, shifted by what mo
 2. **Live frame.** The non-vascular corners are tracked from the reference into the frame
    (as MRC does). Among the library frames of the live frame's cardiac phase (all of them
    when the phase is unknown), the one whose non-vascular corners lie most alike, up to a
-   common shift, is chosen. MRC's model predicts each vascular corner from the live
-   frame's tracks and from that frame's: in the same phase the difference is the
-   breathing and table motion since, and moves the library frame's roadmap.
-3. **Tiers.** A frame still gets a roadmap, marked low-confidence, when MRC gives no
-   prediction of its own (``fallback="shift"``: moved by the median shift of the
-   non-vascular corners) or its non-vascular tracking is too thin (the library frame of
-   its cardiac phase, ``fallback="phase"``, or with no phase the one that looks most alike
-   outside the vessels, ``fallback="image"``, neither moved). A frame is lost only when
-   nothing at all predicts it.
+   common shift, is chosen. In the same phase, what moved since is the breathing and the
+   table: the dense optical flow from that library frame to the live frame (DIS, the
+   default ``GatingConfig.correction="dis"``), or the difference of MRC's predictions of
+   each vascular corner from the two frames' tracks (``"mrc"``), moves the library
+   frame's roadmap. A library frame whose roadmap was followed badly
+   (``GatingConfig.min_quality``) gives way to MRC's own prediction.
+3. **Tiers.** A frame still gets a roadmap, marked low-confidence, when the correction
+   has nothing to move it by (``fallback="shift"``, with ``"mrc"`` only: moved by the
+   median shift of the non-vascular corners) or its non-vascular tracking is too thin
+   (the library frame of its cardiac phase, ``fallback="phase"``, or with no phase the
+   one that looks most alike outside the vessels, ``fallback="image"``, neither moved).
+   A frame is lost only when nothing at all predicts it.
 
 Convention: points are ``(x, y)`` pixels, origin top-left; flows go reference -> frame.
 
@@ -54,10 +57,12 @@ from mrc.engine.compensator import Compensator, IntensityWindow, Prediction, Sta
 from mrc.engine.tracking import track_live
 from mrc.errors import InputError
 
-__all__ = ["GATED_TIERS", "GatedCompensator", "GatingConfig", "RoadmapLibrary"]
+__all__ = ["CORRECTIONS", "GATED_TIERS", "GatedCompensator", "GatingConfig", "RoadmapLibrary"]
 
 #: Fallback tiers of the gated method, best first ("" the tracked library match).
 GATED_TIERS = ("", "shift", "phase", "image")
+#: How a library roadmap is moved to the live frame (GatingConfig.correction).
+CORRECTIONS = ("dis", "mrc", "shift")
 
 _EMPTY = np.empty((0, 2), np.float32)
 # A library frame whose vascular corners were followed this well is preferred.
@@ -76,11 +81,16 @@ class GatingConfig:
     phase_window : float
         With a known cardiac phase, library frames within this fraction of the R-R
         interval of the live frame's phase are the candidates (the nearest one when none).
-    correction : {"mrc", "shift"}
-        How the library roadmap is moved to the live frame: ``"mrc"``, by the difference
-        of MRC's predictions of each vascular corner from the live frame's and the library
-        frame's non-vascular tracks (the median shift where MRC predicts no corner);
-        ``"shift"``, by the median shift of the non-vascular corners alone.
+    correction : {"dis", "mrc", "shift"}
+        How the library roadmap is moved to the live frame. ``"dis"`` (the default): by
+        the dense optical flow (``cv2.DISOpticalFlow``, preset FAST) from the library
+        frame to the live frame, read where each vascular corner lies in the library
+        frame. The two frames are of one cardiac phase, so that flow is the breathing and
+        table motion between them: smooth, and carried by the whole background. ``"mrc"``:
+        by the difference of MRC's predictions of each vascular corner from the live
+        frame's and the library frame's non-vascular tracks (the median shift where MRC
+        predicts no corner). ``"shift"``: by the median shift of the non-vascular corners
+        alone.
     thumbnail : int
         Side of the thumbnails of the image tier.
     min_quality : float
@@ -92,7 +102,7 @@ class GatingConfig:
 
     min_tracked: int = 8
     phase_window: float = 0.1
-    correction: str = "mrc"
+    correction: str = "dis"
     thumbnail: int = 64
     min_quality: float = 0.8
 
@@ -108,9 +118,10 @@ class GatingConfig:
             raise InputError(
                 f"GatingConfig.min_quality: expected a share in [0, 1], got {self.min_quality}"
             )
-        if self.correction not in ("mrc", "shift"):
+        if self.correction not in CORRECTIONS:
             raise InputError(
-                f"GatingConfig.correction: expected 'mrc' or 'shift', got {self.correction!r}"
+                f"GatingConfig.correction: expected one of {', '.join(CORRECTIONS)}, got "
+                f"{self.correction!r}"
             )
 
 
@@ -184,6 +195,9 @@ class RoadmapLibrary:
         Normalised thumbnails outside the vessels (the image tier).
     keep : ndarray, shape (s, s), bool
         Where the thumbnails are compared (inside the field of view, away from vessels).
+    frames8 : ndarray, shape (k, H, W), uint8, optional
+        The contrasted frames in the display window: the source of the ``"dis"``
+        correction's flow (None for the other corrections).
     """
 
     tree: np.ndarray
@@ -195,6 +209,7 @@ class RoadmapLibrary:
     quality: np.ndarray
     thumbnails: np.ndarray
     keep: np.ndarray
+    frames8: np.ndarray | None = None
 
     @property
     def size(self) -> int:
@@ -289,6 +304,7 @@ class GatedCompensator:
         )
         # The library's tree is the reference mask: MRC's own mapper maps it.
         self._mapper = mrc._mapper
+        self._dis: cv2.DISOpticalFlow | None = None  # made on first use (not picklable)
 
     @property
     def learning_time_s(self) -> float:
@@ -380,6 +396,7 @@ class GatedCompensator:
             quality=quality,
             thumbnails=np.stack([_thumb(f, side, keep) for f in frames8]),
             keep=keep,
+            frames8=frames8 if gating.correction == "dis" else None,
         )
         return cls(mrc=comp, library=library, gating=gating,
                    library_s=time.perf_counter() - t0)
@@ -420,7 +437,7 @@ class GatedCompensator:
         own: Prediction | None = None
         if found is not None:
             j, shift, n_used = found
-            delta, tier, why, live = self._breathing(j, res.flow, res.tracked, shift)
+            delta, tier, why, live = self._breathing(j, res.flow, res.tracked, shift, frame8)
             if live is not None and not tier and lib.quality[j] < g.min_quality:
                 # That phase's roadmap was not followed: MRC's own prediction instead.
                 own = live
@@ -473,7 +490,8 @@ class GatedCompensator:
         )
 
     def _breathing(
-        self, j: int, flow: np.ndarray, tracked: np.ndarray, shift: np.ndarray
+        self, j: int, flow: np.ndarray, tracked: np.ndarray, shift: np.ndarray,
+        frame8: np.ndarray,
     ) -> tuple[np.ndarray, str, str, Prediction | None]:
         """Motion of each vascular corner from library frame ``j`` to the live frame.
 
@@ -481,14 +499,19 @@ class GatedCompensator:
         the live frame's tracks and once from frame ``j``'s: in the same cardiac phase the
         difference is the breathing and table motion between the two. Where MRC predicts
         no corner, the non-vascular corners' median residual ``shift`` moves it (tier
-        ``"shift"`` when MRC predicts none at all). Returns the motion, the tier, why, and
-        MRC's live prediction when it has one of its own (None otherwise).
+        ``"shift"`` when MRC predicts none at all). With the ``"dis"`` correction the
+        motion is the dense flow from frame ``j`` to the live frame ``frame8`` instead
+        (its own prediction: no tier). Returns the motion, the tier, why, and MRC's live
+        prediction when it has one of its own (None otherwise).
         """
         nv = len(self.vascular_corners)
         delta = np.broadcast_to(shift, (nv, 2)).astype(np.float64)
         if self.gating.correction == "shift":
             return delta.copy(), "", "", None
         live = self.mrc.predict_from_flow(flow, tracked, map_mask=False)
+        if self.gating.correction == "dis":
+            own = None if live.lost or live.fallback else live
+            return self._dense_motion(j, frame8), "", "", own
         if live.lost or live.fallback:
             why = live.lost_reason if live.lost else f"{live.fallback} tier"
             return delta.copy(), "shift", (
@@ -512,6 +535,23 @@ class GatedCompensator:
             out = d.copy()
             out[~ok] = fill
         return out, "", "", live
+
+    def _dense_motion(self, j: int, frame8: np.ndarray) -> np.ndarray:
+        """DIS flow from library frame ``j`` to ``frame8`` at its vascular corners: (N_v, 2).
+
+        Read bilinearly where each corner lies in frame ``j`` (clipped to the image; a
+        corner with no position there takes the reference's).
+        """
+        if self._dis is None:
+            self._dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_FAST)
+        flow = self._dis.calc(self.library.frames8[j], frame8, None)
+        h, w = frame8.shape
+        at = self.vascular_corners + np.nan_to_num(self.library.vascular_flows[j])
+        x = np.clip(at[:, 0], 0, w - 1).astype(np.float32)[None]
+        y = np.clip(at[:, 1], 0, h - 1).astype(np.float32)[None]
+        return np.stack(
+            [cv2.remap(flow[..., c], x, y, cv2.INTER_LINEAR)[0] for c in (0, 1)], axis=1
+        ).astype(np.float64)
 
     def _map(self, j: int, vflow: np.ndarray) -> np.ndarray:
         """The library's whole roadmap carried to the live frame by the corners' flows."""
