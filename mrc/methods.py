@@ -224,6 +224,14 @@ VARIANTS: dict[str, Variant] = {
         Variant("gpr", "gpr", description="GPR in place of the linear model (supplement)"),
         Variant("dense", "dense", description="ablation: dense flow (DIS) with GOF"),
         Variant(
+            "gated",
+            "gated",
+            "robust",
+            description="cardiac-gated roadmap library on the robust preset's tracks, moved "
+            "by dense flow from the library frame of the live phase (ours, not in the paper; "
+            "the phase from the sequence's R waves, none without)",
+        ),
+        Variant(
             "dense-nogof",
             "dense",
             changes=(("gof", False),),

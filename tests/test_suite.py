@@ -516,3 +516,23 @@ def test_held_out_rows_leave_out_the_calibration_seeds(stress_suite, tmp_path):
     rows = {(r["method"], r["case"]): r for r in _read_csv(tmp_path / "results/confidence.csv")}
     assert rows[("mrc", "held-out")]["frames"] == rows[("mrc", "clean")]["frames"]
     assert "| mrc | held-out |" in (tmp_path / "RESULTS.md").read_text()
+
+
+def test_beating_seeds_run_the_gated_method_on_their_r_waves():
+    """beat-S rows: a beating phantom whose R-wave phase reaches the methods that use it
+    (without it the gated library would be matched on the corners alone)."""
+    from mrc.experiments.suite import _load, evaluate_sequence
+    from mrc.phantom import make_phantom
+
+    (spec,) = phantom_specs([], [], n_frames=30, n_contrast=12, beating_seeds=[1])
+    assert spec.name == "beat-1" and spec.kind == "beating" and spec.heart_rate_bpm == 72.0
+    data = _load(spec)
+    truth = make_phantom(seed=1, n_frames=30, n_contrast=12, heart_rate_bpm=72.0)
+    np.testing.assert_array_equal(data.cardiac_phase, truth.cardiac_phase)
+    assert _load(phantom_specs([1], [], n_frames=30, n_contrast=12)[0]).cardiac_phase is None
+    _, (gated, static) = evaluate_sequence(spec, ["gated", "static"], progress=False)
+    assert gated.ok and not gated.lost_frames
+    assert gated.md.mean() < 0.3 and gated.md.mean() < 0.25 * static.md.mean()
+    assert "beating" in (
+        add_suite_parser(argparse.ArgumentParser().add_subparsers()).format_help()
+    )

@@ -45,6 +45,9 @@ def _command_line(args: argparse.Namespace, seeds, realistic, methods, frames, c
     parts = ["mrc", "evaluate-suite", *args.folders]
     parts += ["--seeds", ",".join(map(str, seeds)) if seeds else "none"]
     parts += ["--realistic-seeds", ",".join(map(str, realistic)) if realistic else "none"]
+    if args.beating_seeds is not None:
+        beating = parse_seeds(args.beating_seeds, "--beating-seeds")
+        parts += ["--beating-seeds", ",".join(map(str, beating)) if beating else "none"]
     parts += ["--methods", ",".join(methods), "--frames", str(frames), "--contrast",
               str(contrast), "--size", str(args.size), "--out", str(args.out), "--jobs",
               str(args.jobs)]
@@ -99,11 +102,12 @@ def _cmd_evaluate_suite(args: argparse.Namespace) -> int:
     with flag_names(_FLAGS):
         methods = parse_labels(args.methods, known=VARIANTS)
         specs = discover_folders(args.folders) if args.folders else []
+        beating = parse_seeds(args.beating_seeds, "--beating-seeds")
         specs += phantom_specs(seeds, realistic, size=args.size, n_frames=frames,
-                               n_contrast=contrast)
+                               n_contrast=contrast, beating_seeds=beating)
         if not specs:
-            raise InputError("no sequences to evaluate (give FOLDER, --seeds or "
-                             "--realistic-seeds)")
+            raise InputError("no sequences to evaluate (give FOLDER, --seeds, "
+                             "--realistic-seeds or --beating-seeds)")
         kinds = parse_stress(args.stress)
         n_stressed = len(stress_specs(specs, kinds, severity=args.stress_severity))
         # Read the grades before the long run so a bad sheet fails fast.
@@ -145,6 +149,9 @@ def add_suite_parser(subparsers: Any) -> argparse.ArgumentParser:
                    "when FOLDER is given)")
     p.add_argument("--realistic-seeds", default=None,
                    help="realistic phantom seeds (default 0-2; none when FOLDER is given)")
+    p.add_argument("--beating-seeds", default=None,
+                   help="beating phantom seeds (synthetic, 72 bpm on top of the breathing, "
+                   "R waves in the metadata; default none): rows beat-S")
     p.add_argument("--methods", default=",".join(DEFAULT_METHODS),
                    help=f"rows of the tables, from {', '.join(VARIANTS)} "
                    f"(default {','.join(DEFAULT_METHODS)})")

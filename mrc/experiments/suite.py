@@ -90,6 +90,9 @@ class SequenceSpec:
         frames (:func:`stress_specs`).
     severity : float
         Scale of that failure (``mrc.phantom.stress.stress``'s ``severity``).
+    heart_rate_bpm : float or None
+        A beating phantom (``make_phantom(heart_rate_bpm=...)``) at this heart rate; None
+        for breathing only.
     """
 
     name: str
@@ -101,12 +104,15 @@ class SequenceSpec:
     path: str | None = None
     stress: str = ""
     severity: float = 1.0
+    heart_rate_bpm: float | None = None
 
     @property
     def kind(self) -> str:
-        """``"synthetic"``, ``"realistic"`` or ``"folder"``."""
+        """``"synthetic"``, ``"realistic"``, ``"beating"`` or ``"folder"``."""
         if self.path is not None:
             return "folder"
+        if self.heart_rate_bpm is not None:
+            return "beating"
         return "realistic" if self.realistic else "synthetic"
 
 
@@ -327,8 +333,11 @@ def phantom_specs(
     size: int = 512,
     n_frames: int = 60,
     n_contrast: int = 14,
+    beating_seeds: Sequence[int] = (),
+    heart_rate_bpm: float = 72.0,
 ) -> list[SequenceSpec]:
-    """Specs of synthetic (``syn-S``) then realistic (``real-S``) phantom sequences."""
+    """Specs of synthetic (``syn-S``), realistic (``real-S``) then beating (``beat-S``:
+    synthetic, beating at ``heart_rate_bpm`` on top of the breathing) phantom sequences."""
     if size not in (512, 1024):
         raise InputError(f"size: expected 512 or 1024, got {size}", param="size")
     if not 3 <= n_contrast < n_frames:
@@ -340,6 +349,9 @@ def phantom_specs(
     common = {"size": size, "n_frames": n_frames, "n_contrast": n_contrast}
     return [SequenceSpec(f"syn-{s}", seed=s, **common) for s in seeds] + [
         SequenceSpec(f"real-{s}", seed=s, realistic=True, **common) for s in realistic_seeds
+    ] + [
+        SequenceSpec(f"beat-{s}", seed=s, heart_rate_bpm=float(heart_rate_bpm), **common)
+        for s in beating_seeds
     ]
 
 
@@ -389,17 +401,20 @@ class _Loaded:
     fov_mask: np.ndarray | None
     true_masks: np.ndarray
     info: SequenceInfo
+    cardiac_phase: np.ndarray | None = None
 
 
 def _load_phantom(spec: SequenceSpec) -> _Loaded:
     """Render a phantom seed in memory."""
     from mrc.phantom import make_phantom
 
+    beat = {} if spec.heart_rate_bpm is None else {"heart_rate_bpm": spec.heart_rate_bpm}
     ph = make_phantom(
         seed=spec.seed, size=spec.size, realistic=spec.realistic,
-        n_frames=spec.n_frames, n_contrast=spec.n_contrast,
+        n_frames=spec.n_frames, n_contrast=spec.n_contrast, **beat,
     )
-    source = f"make_phantom(seed={spec.seed}, realistic={spec.realistic}, size={spec.size})"
+    source = f"make_phantom(seed={spec.seed}, realistic={spec.realistic}, size={spec.size}"
+    source += f", heart_rate_bpm={spec.heart_rate_bpm:g})" if beat else ")"
     frames, true_masks, stressed = _stressed(
         spec, ph.frames, ph.true_masks, ph.true_displacement, ph.contrast_frames)
     return _loaded(
@@ -407,6 +422,7 @@ def _load_phantom(spec: SequenceSpec) -> _Loaded:
         mask=ph.reference_mask, fov_mask=ph.fov_mask, true_masks=true_masks,
         spacing=ph.pixel_spacing_mm, source=source + _stress_note(spec),
         diaphragm=bool(ph.diaphragm_visible), stressed=stressed,
+        cardiac_phase=ph.cardiac_phase if beat else None,
     )
 
 
@@ -453,7 +469,20 @@ def _load_folder(spec: SequenceSpec) -> _Loaded:
         contrast_frames=seq.contrast_frames, mask=seq.mask, fov_mask=seq.fov_mask,
         true_masks=true_masks, spacing=seq.pixel_spacing_mm or t.pixel_spacing_mm,
         source=str(spec.path) + _stress_note(spec), diaphragm=None, stressed=stressed,
+        cardiac_phase=_file_heartbeat(seq),
     )
+
+
+def _file_heartbeat(seq: Any) -> np.ndarray | None:
+    """The cardiac phase a folder's file times (a beating phantom's R waves), else None:
+    the suite never gates on an image estimate (as ``--method auto``)."""
+    from mrc.cardiac import cardiac_phase
+
+    try:
+        heart = cardiac_phase(seq, mode="dicom")
+    except InputError:
+        return None
+    return heart.phase if heart.has_heartbeat else None
 
 
 def _loaded(
@@ -469,6 +498,7 @@ def _loaded(
     source: str,
     diaphragm: bool | None,
     stressed: tuple[int, ...] = (),
+    cardiac_phase: np.ndarray | None = None,
 ) -> _Loaded:
     """Check the truth against the frames and describe the sequence."""
     if true_masks.shape != frames.shape:
@@ -484,7 +514,7 @@ def _loaded(
         base=spec.name.rsplit("+", 1)[0] if spec.stress else "", severity=spec.severity,
         seed=spec.seed,
     )
-    return _Loaded(frames, int(reference), cf, mask, fov_mask, true_masks, info)
+    return _Loaded(frames, int(reference), cf, mask, fov_mask, true_masks, info, cardiac_phase)
 
 
 def _load(spec: SequenceSpec) -> _Loaded:
@@ -521,7 +551,7 @@ def _run_variant(data: _Loaded, variant: Variant) -> VariantResult:
             data.frames, reference=data.reference, contrast_frames=data.contrast_frames,
             mask=data.mask, method=variant.method, config=variant.config(),
             fov_mask=data.fov_mask, on_frame=on_frame,
-            pixel_spacing_mm=data.info.pixel_spacing_mm,
+            pixel_spacing_mm=data.info.pixel_spacing_mm, cardiac_phase=data.cardiac_phase,
         )
     except UnsupportedMethodError as exc:
         return VariantResult(name, variant.label, "refused", str(exc),
