@@ -89,6 +89,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="JPEG-compress the live image at quality Q (default: lossless PNG)")
     p.add_argument("--opacity", type=_opacity, default=0.5, metavar="A",
                    help="opacity of the roadmap overlay in the default layout (default 0.5)")
+    p.add_argument("--no-raw", dest="raw_frames", action="store_false",
+                   help="leave out the raw frames (full bit depth, /live/raw, lossless, "
+                   "hidden by default) that are logged beside the 8-bit display frames")
     rr.script_add_args(p)
     _add_export_parser(sub)
     sub.add_parser("app", help="start the MRC app", add_help=False)
@@ -201,7 +204,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
         fov_mask=inputs.fov_mask, method=methods, config=config, truth=truth,
         jpeg_quality=args.jpeg, opacity=args.opacity, notes=inputs.notes,
         contrast_score=inputs.contrast_score, contrast_threshold=inputs.contrast_threshold,
-        cardiac_phase=inputs.cardiac_phase,
+        cardiac_phase=inputs.cardiac_phase, raw_frames=args.raw_frames,
     )
     name = display_text(f"{seq.name} · {', '.join(methods)}")
     if streaming:

@@ -32,6 +32,7 @@ from mrc.phantom import load_truth
 from mrc_viewer.cli import main
 from mrc_viewer.record.entities import (
     LIVE_IMAGE,
+    LIVE_RAW,
     LIVE_TRUTH,
     LOGS,
     LOOP_MS,
@@ -40,6 +41,7 @@ from mrc_viewer.record.entities import (
     RUN_INFO,
     SUMMARY,
     MethodPaths,
+    make_blueprint,
 )
 from mrc_viewer.record.logger import RecordingLogger
 from mrc_viewer.record.recorder import record_run
@@ -533,3 +535,81 @@ def test_two_runs_at_once_keep_their_logs_apart(tmp_path: Path, phantom_dir: Pat
     logs = {k: Rrd(p).entity_text(LOGS) for k, p in paths.items()}
     assert "note-of-run-a" in logs["a"] and "note-of-run-b" not in logs["a"]
     assert "note-of-run-b" in logs["b"] and "note-of-run-a" not in logs["b"]
+
+
+# --------------------------------------------------------------------------- raw frames
+
+
+def _raw_rows(rrd: Rrd) -> dict[int, np.ndarray]:
+    """Frame -> the decoded raw frame of every temporal ``/live/raw`` row."""
+    out: dict[int, np.ndarray] = {}
+    for c in rrd.by_entity[LIVE_RAW]:
+        if c.is_static:
+            continue
+        batch = c.to_record_batch()
+        blob = next(n for n in batch.schema.names if n.endswith("blob"))
+        for frame, cell in zip(batch.column("frame").to_pylist(), batch.column(blob).to_pylist(),
+                               strict=True):
+            data = np.frombuffer(bytes(cell[0]), np.uint8)
+            out[frame] = cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
+    return out
+
+
+@pytest.mark.parametrize("bits", [12, 8])
+def test_the_raw_frame_is_kept_at_full_bit_depth(tmp_path: Path, small_phantom, bits) -> None:
+    from mrc.io.sequence import Sequence
+
+    ph = small_phantom
+    frames = ph.frames
+    if bits == 12:  # 12-bit data in uint16, as a DICOM cine stores it; odd low bits
+        frames = frames.astype(np.uint16) * 16 + np.arange(frames.shape[0],
+                                                           dtype=np.uint16)[:, None, None] % 16
+    seq = Sequence(frames=frames, name="raw12", source="test", pixel_spacing_mm=0.35,
+                   frame_time_ms=ph.frame_time_ms, bits_stored=bits)
+    out = tmp_path / "raw.rrd"
+    with file_recording(out) as rec:
+        record_run(seq, reference=ph.reference, contrast_frames=ph.contrast_frames,
+                   mask=ph.reference_mask, fov_mask=None, method="static", config=None,
+                   recording=rec)
+    rrd = Rrd(out)
+    raw = _raw_rows(rrd)
+    display = seq.display_frames()
+    assert sorted(raw) == list(range(seq.n_frames))  # every frame, on the frame timeline
+    assert rrd.frames(LIVE_RAW) == rrd.frames(LIVE_IMAGE)
+    for i, image in raw.items():
+        assert image.dtype == frames.dtype and image.shape == frames.shape[1:]
+        np.testing.assert_array_equal(image, frames[i])  # lossless, as stored
+        assert not np.array_equal(image, display[i])  # not the 8-bit display window
+    if bits == 12:
+        assert max(int(im.max()) for im in raw.values()) > 255
+    doc = rrd.entity_text(RUN_INFO)
+    assert f"{LIVE_RAW}: {frames.dtype}, {bits}-bit as stored, lossless (PNG)" in doc
+
+
+def test_the_raw_frame_is_hidden_by_default_and_can_be_left_out(tmp_path: Path,
+                                                               small_phantom) -> None:
+    bp = make_blueprint(["mrc"], has_truth=False)
+    views = []
+
+    def walk(node) -> None:
+        views.append(node)
+        for child in getattr(node, "contents", None) or ():
+            if hasattr(child, "contents") or hasattr(child, "visible"):
+                walk(child)
+
+    walk(bp.root_container)
+    raw_views = [v for v in views if getattr(v, "contents", None) == [LIVE_RAW]]
+    assert len(raw_views) == 1 and raw_views[0].visible is False
+    live = [v for v in views if str(getattr(v, "name", "")).startswith("live")]
+    assert live and all(LIVE_RAW not in v.contents for v in live)
+
+    from mrc.io.sequence import Sequence
+
+    ph = small_phantom
+    seq = Sequence(frames=ph.frames, name="noraw", source="test", pixel_spacing_mm=0.35)
+    out = tmp_path / "noraw.rrd"
+    with file_recording(out) as rec:
+        record_run(seq, reference=ph.reference, contrast_frames=ph.contrast_frames,
+                   mask=ph.reference_mask, fov_mask=None, method="static", config=None,
+                   recording=rec, raw_frames=False)
+    assert not Rrd(out).by_entity[LIVE_RAW]

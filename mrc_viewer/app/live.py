@@ -362,6 +362,7 @@ def _run_recorder(session: Session, methods: Sequence[str], config: MRCConfig | 
         contrast_score=None if phase is None else phase.energy,
         contrast_threshold=None if phase is None else phase.threshold,
         display=session.display, send_blueprint=run_blueprint(session, methods),
+        raw_frames=False,  # streamed to the browser's viewer: the 8-bit frames only
     )
     return recorder
 

@@ -24,6 +24,9 @@ __all__ = [
 #: Sequence-level entities (shared by every method of a recording).
 LIVE_IMAGE = "/live/image"
 LIVE_TRUTH = "/live/truth"
+# The frame as stored (full bit depth, e.g. uint16 12-bit), beside the 8-bit display frame
+# LIVE_IMAGE; in a hidden view of the blueprint. Not logged when it equals the display frame.
+LIVE_RAW = "/live/raw"
 REFERENCE_IMAGE = "/reference/image"
 REFERENCE_MASK = "/reference/vessel_mask"
 RUN_INFO = "/info/run"
@@ -182,9 +185,10 @@ def make_blueprint(
     One live view per method (image, predicted roadmap at ``opacity``, true mask in
     phantom runs, corners and flows); the reference frame with its vessel mask and the
     modelled corners beside them, above tabs with the run's configuration, the summary,
-    the pairs per vascular corner and the log; time series of stage timings, tracking and
-    (with truth) accuracy below. Low-confidence roadmaps (a fallback tier, or an expected
-    error over the threshold) are drawn in their own class colour with a badge, and have
+    the pairs per vascular corner, the log and (hidden) the raw frame at full bit depth;
+    time series of stage timings, tracking and (with truth) accuracy below. Low-confidence
+    roadmaps (a fallback tier, or an expected error over the threshold) are drawn in their
+    own class colour with a badge, and have
     their own series tab. With ``confidence_unit`` (``"mm"`` or ``"px"``; None: the run
     has no expected error) the expected error of each method and the threshold are shown
     in the MD view (phantom runs) or in a view of their own.
@@ -238,6 +242,9 @@ def make_blueprint(
         *(rrb.BarChartView(name=f"pairs per vascular corner · {p.method}", origin=p.pairs_chart)
           for p in paths),
         rrb.TextLogView(name="log", contents=[f"{LOGS}/**", *(p.events for p in paths)]),
+        # hidden: the eye icon in the blueprint panel shows it (for debugging the tracking)
+        rrb.Spatial2DView(name="raw frame (full bit depth)", origin="/", contents=[LIVE_RAW],
+                          visual_bounds=bounds, visible=False),
     )
     top = rrb.Horizontal(
         *live_views,

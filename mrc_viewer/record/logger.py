@@ -33,6 +33,7 @@ from mrc_viewer.record.entities import (
     CONTRAST_SCORE,
     CONTRAST_THRESHOLD,
     LIVE_IMAGE,
+    LIVE_RAW,
     LIVE_TRUTH,
     LOOP_MS,
     REFERENCE_IMAGE,
@@ -215,8 +216,12 @@ class RecordingLogger:
         spacing_source: str = "none",
         frame_time_ms: Any = None,
         notes: Sequence[str] = (),
+        raw_frame: str = "",
     ) -> None:
         """Static markdown document: sequence, metadata, inputs and configuration.
+
+        ``raw_frame`` says how the raw frame is logged (:meth:`raw_codec`); empty: the row
+        is left out.
 
         ``name`` must be the sequence's file stem and ``metadata`` its de-identified
         metadata: nothing else about the source (e.g. its absolute path) is logged.
@@ -239,6 +244,7 @@ class RecordingLogger:
             f"| contrasted frames | {cf[0]}-{cf[-1]} ({len(cf)}) |",
             f"| methods | {', '.join(self.methods)} |",
             f"| live image | {self._image_codec()} |",
+            *([f"| raw frame | {raw_frame} |"] if raw_frame else []),
             f"| software | mrc {mrc.__version__} |",
         ]
         if notes:
@@ -321,6 +327,39 @@ class RecordingLogger:
         if true_mask is not None:
             seg = np.where(true_mask, ClassId.TRUE_VESSELS, 0).astype(np.uint8)
             self.recording.log(LIVE_TRUTH, rr.SegmentationImage(seg, draw_order=0.5))
+
+    def log_raw_frame(self, frame: int, raw: np.ndarray, time_s: float | None = None) -> None:
+        """The frame as stored, (H, W) at full bit depth, at :data:`LIVE_RAW`.
+
+        ``uint8`` and ``uint16`` frames (8- to 16-bit data) are stored as lossless PNG, so
+        the pixels read back exactly; other dtypes (``int16``, ``float32`` after a rescale)
+        as an uncompressed image. See :meth:`raw_codec`.
+        """
+        raw = np.asarray(raw)
+        if raw.ndim != 2 or raw.shape != self.shape:
+            raise InputError(f"raw: expected a ({self.shape[0]}, {self.shape[1]}) frame, got "
+                             f"{raw.shape} {raw.dtype}")
+        self._set_frame(frame, time_s)
+        if raw.dtype in (np.uint8, np.uint16):
+            # run-length strategy at level 1: as fast as the display frame's PNG and 15-25%
+            # smaller on X-ray frames (levels 6-9 gain 2-5% at 5-30x the time)
+            ok, buf = cv2.imencode(".png", np.ascontiguousarray(raw), [
+                cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_STRATEGY,
+                cv2.IMWRITE_PNG_STRATEGY_RLE])
+            if ok:
+                self.recording.log(LIVE_RAW, rr.EncodedImage(contents=buf.tobytes(),
+                                                             media_type="image/png"))
+                return
+        self.recording.log(LIVE_RAW, rr.Image(raw))
+
+    @staticmethod
+    def raw_codec(dtype: np.dtype, bits_stored: int | None = None) -> str:
+        """How :meth:`log_raw_frame` stores frames of ``dtype``, for the run's document."""
+        dtype = np.dtype(dtype)
+        bits = f", {bits_stored}-bit" if bits_stored else ""
+        how = ("lossless (PNG)" if dtype in (np.uint8, np.uint16)
+               else "lossless (uncompressed)")
+        return f"{LIVE_RAW}: {dtype}{bits} as stored, {how}; hidden view"
 
     def log_prediction(self, method: str, frame: int, pred: Prediction,
                        verdict: FrameVerdict | None = None) -> None:

@@ -25,9 +25,7 @@ from mrc.metrics import summarize
 from mrc.pipeline import confidence_policy, score_run
 from mrc.run import RunLoop
 from mrc.summary import frame_counts
-from mrc_viewer.record.entities import (
-    LOGS,
-)
+from mrc_viewer.record.entities import LIVE_IMAGE, LOGS
 from mrc_viewer.record.logger import RecordingLogger
 from mrc_viewer.record.summary import MethodSummary, RunSummary
 
@@ -98,6 +96,12 @@ def _true_masks(truth: Any, shape: tuple[int, ...]) -> np.ndarray | None:
     return masks.astype(bool, copy=False)
 
 
+def _raw_differs(frames: np.ndarray, display: np.ndarray) -> bool:
+    """Whether the frames as stored are not the display frames (then both are logged)."""
+    return not (frames.dtype == np.uint8 and frames.shape == display.shape
+                and np.array_equal(frames, display))
+
+
 def record_run(
     seq,
     *,
@@ -120,6 +124,7 @@ def record_run(
     confidence: bool | ConfidencePolicy | None = True,
     confidence_threshold_mm: float | None = None,
     cardiac_phase: np.ndarray | None = None,
+    raw_frames: bool = True,
 ) -> RunSummary:
     """Fit each method, predict every frame and log everything to ``recording``.
 
@@ -160,6 +165,10 @@ def record_run(
     cardiac_phase : ndarray, shape (T,), optional
         The cardiac phase of every frame (:mod:`mrc.cardiac`): given to the gated method
         and logged as the series ``/sequence/cardiac_phase``.
+    raw_frames : bool
+        Log every frame as stored (full bit depth, ``/live/raw``, lossless, in a hidden
+        view) beside the 8-bit display frame (default); not logged when the two are the
+        same pixels (8-bit data the display window leaves unchanged).
 
     Returns
     -------
@@ -172,6 +181,7 @@ def record_run(
         send_blueprint=send_blueprint, contrast_score=contrast_score,
         contrast_threshold=contrast_threshold, confidence=confidence,
         confidence_threshold_mm=confidence_threshold_mm, cardiac_phase=cardiac_phase,
+        raw_frames=raw_frames,
     )
     for i in recorder.steps():
         if i is not None and on_frame is not None:
@@ -208,7 +218,7 @@ class RunRecorder:
                  display: np.ndarray | None = None,
                  confidence: bool | ConfidencePolicy | None = True,
                  confidence_threshold_mm: float | None = None,
-                 cardiac_phase: np.ndarray | None = None) -> None:
+                 cardiac_phase: np.ndarray | None = None, raw_frames: bool = True) -> None:
         self.seq = seq
         self.cardiac_phase = cardiac_phase
         self.methods = parse_methods(method)
@@ -226,6 +236,11 @@ class RunRecorder:
         self.send_blueprint = send_blueprint
         self.contrast = (contrast_score, contrast_threshold)
         self.display = seq.display_frames() if display is None else display
+        self._raw_requested = bool(raw_frames)
+        #: The frames as stored, logged beside the display frames; None when they are the
+        #: display frames themselves (uint8 that the display window leaves unchanged) or
+        #: ``raw_frames`` is False.
+        self.raw = seq.frames if raw_frames and _raw_differs(seq.frames, self.display) else None
         ts_ms = seq.timestamps_ms()
         self.times_s = None if ts_ms is None else np.asarray(ts_ms, np.float64) / 1e3
         h, w = seq.frames.shape[1:]
@@ -282,6 +297,10 @@ class RunRecorder:
             configs={m: loop.config.to_dict() for m in self.methods},
             pixel_spacing_mm=seq.pixel_spacing_mm, spacing_source=seq.spacing_source,
             frame_time_ms=seq.frame_time_ms, notes=self.notes,
+            raw_frame=(logger.raw_codec(self.raw.dtype, getattr(seq, "bits_stored", None))
+                       if self.raw is not None else
+                       f"the live image ({LIVE_IMAGE}: the display window leaves it unchanged)"
+                       if self._raw_requested else ""),
         )
         if self.contrast[0] is not None:
             logger.log_contrast_score(*self.contrast, self.times_s)
@@ -303,6 +322,8 @@ class RunRecorder:
         for i, preds in loop.predict():
             true_mask = None if self.true_masks is None else self.true_masks[i]
             logger.log_frame(i, self.display[i], true_mask, self._time(i))
+            if self.raw is not None:
+                logger.log_raw_frame(i, self.raw[i], self._time(i))
             for m, pred in preds.items():
                 logger.log_prediction(m, i, pred, loop.verdict(m))
             loop_ms = (time.perf_counter() - t0) * 1e3
