@@ -21,8 +21,9 @@ from mrc.confidence import ConfidencePolicy
 from mrc.config import MRCConfig
 from mrc.engine.compensator import Prediction, StageTimings
 from mrc.errors import InputError
-from mrc.pipeline import confidence_counts, confidence_policy, load_run, run_sequence, save_run
-from mrc.run import FrameVerdict
+from mrc.io.runs import load_run, save_run
+from mrc.metrics import confidence_counts
+from mrc.run import FrameVerdict, confidence_policy, run_sequence
 from mrc_viewer.cli import main as viewer_main
 from mrc_viewer.record.entities import SUMMARY, ClassId, MethodPaths, confidence_threshold
 from mrc_viewer.record.logger import RecordingLogger

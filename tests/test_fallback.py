@@ -18,9 +18,10 @@ import rerun as rr
 from mrc import Compensator, MRCConfig
 from mrc.engine.model import fit_motion_model
 from mrc.errors import ModelError
-from mrc.metrics import summarize
+from mrc.io.runs import load_run, save_run
+from mrc.metrics import score_run, summarize
 from mrc.phantom import make_phantom
-from mrc.pipeline import load_run, run_sequence, save_run, score_run
+from mrc.run import run_sequence
 from mrc_viewer.record.entities import ClassId, MethodPaths
 from mrc_viewer.record.logger import RecordingLogger
 from mrc_viewer.record.recorder import record_run

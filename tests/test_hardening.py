@@ -38,7 +38,7 @@ import mrc_viewer.cli
 from mrc.errors import InputError, MRCError, SequenceError
 from mrc.io import OutputError, check_output_file, check_output_folder, load_sequence
 from mrc.io.limits import default_memory_limit, parse_size, resolve_memory_limit
-from mrc.pipeline import atomic_write
+from mrc.io.paths import atomic_write
 
 ROOT = Path(__file__).resolve().parents[1]
 # The corpus runs under a fixed limit so that its "too large" kinds are refused on any
@@ -646,7 +646,7 @@ def test_sigint_during_start_up_is_one_line_and_130(entry: str, prog: str, phant
 
 
 def test_a_killed_runs_temporaries_of_the_same_output_are_removed(tmp_path: Path) -> None:
-    from mrc.pipeline import atomic_write
+    from mrc.io.paths import atomic_write
 
     dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"],
                           capture_output=True, text=True, check=True)

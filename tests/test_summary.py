@@ -19,7 +19,7 @@ from conftest import require_shared_data
 
 from mrc.cli import main as mrc_main
 from mrc.errors import InputError
-from mrc.pipeline import load_run
+from mrc.io.runs import load_run
 from mrc.summary import LOST_TEXT, count_frames, frame_counts
 
 XA = ("xa", "XA-MONO2-8-12x-catheter.dcm")

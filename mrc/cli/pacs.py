@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import argparse
 
+from mrc.sources import is_dicomweb
+
 __all__ = ["add_pacs_parsers", "format_series"]
 
 
@@ -55,7 +57,7 @@ def _cmd_export(args: argparse.Namespace) -> int:
 
     keep = True if args.keep_identifiers else False if args.deidentify else None
     decide_identifiers(args.source, args.stow, keep, name="--stow")  # named as typed
-    reads = [args.run] if args.source.lower().startswith("dicomweb:") else [args.run, args.source]
+    reads = [args.run] if is_dicomweb(args.source) else [args.run, args.source]
     check_output_folder(args.out, inputs=reads, name="--out")  # named as the user typed it
     result = export_dicom(
         args.run, args.source, args.out, keep_identifiers=keep,

@@ -48,6 +48,7 @@ from pydicom.uid import ExplicitVRLittleEndian, generate_uid
 from mrc import __version__
 from mrc._extras import require
 from mrc.errors import InputError, MRCError, SequenceError
+from mrc.io.paths import is_dicomweb
 from mrc.pacs.deid import Pseudonyms, UIDMap, deidentify, mark_deidentified
 from mrc.summary import LOST_TEXT, FrameCounts, count_frames
 
@@ -131,7 +132,7 @@ def _quiet() -> Iterator[None]:
 
 def _source_files(source: str | os.PathLike, timeout_s: float | None) -> tuple[list[Path], str]:
     text = str(source)
-    if text.strip().lower().startswith("dicomweb:"):
+    if is_dicomweb(text):
         from mrc.pacs.dicomweb import parse_address, retrieve_series
 
         address = parse_address(text)
@@ -1060,7 +1061,7 @@ def decide_identifiers(
     stow = _normalise_server(stow_url, name) if stow_url else None
     text = str(source).strip()
     origin = study = None
-    if text.lower().startswith("dicomweb:"):
+    if is_dicomweb(text):
         from mrc.pacs.dicomweb import parse_address
 
         address = parse_address(text)
@@ -1242,7 +1243,7 @@ def export_dicom(
     Parameters
     ----------
     run : path-like
-        A run written by :func:`mrc.pipeline.save_run`.
+        A run written by :func:`mrc.io.runs.save_run`.
     source : path-like or str
         The DICOM file or ``dicomweb:`` series the run was computed from.
     out_dir : path-like
@@ -1270,12 +1271,12 @@ def export_dicom(
         ``de-identified as <pseudonym>``, and why (``ExportResult.decision``).
     """
     from mrc.io.paths import check_output_folder
-    from mrc.pipeline import load_run
+    from mrc.io.runs import load_run
 
     say = progress or (lambda _line: None)
     out = Path(out_dir)
     decide_identifiers(source, stow_url, keep_identifiers)  # a bad stow_url before any work
-    inputs = [run] if str(source).lower().startswith("dicomweb:") else [run, source]
+    inputs = [run] if is_dicomweb(str(source)) else [run, source]
     check_output_folder(out, inputs=inputs, name="out_dir")
     result, spacing = load_run(run)
     review_doc = _load_review(review)
@@ -1324,7 +1325,7 @@ def export_masks(
 
     out = Path(out_dir)
     decision = decide_identifiers(source, stow_url, keep_identifiers)
-    inputs = [] if str(source).lower().startswith("dicomweb:") else [source]
+    inputs = [] if is_dicomweb(str(source)) else [source]
     check_output_folder(out, inputs=inputs, name="out_dir")
     with _quiet():
         masks = np.asarray(masks)
@@ -1363,7 +1364,7 @@ def _export(masks, spacing, source, out: Path, *, decision: IdentifierDecision,
         from mrc.io import load_sequence
         from mrc.io.sequence import to_display_uint8
 
-        if str(source).strip().lower().startswith("dicomweb:"):
+        if is_dicomweb(str(source)):
             from mrc.pacs.dicomweb import load_dicomweb_sequence  # from the cache just filled
 
             seq = load_dicomweb_sequence(str(source))
