@@ -6,6 +6,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from mrc.frames import format_frame_ranges
 from mrc.io.paths import display_text
 from mrc_viewer.app.session import RunOutcome, Session
 
@@ -43,21 +44,15 @@ def run_summary(session: Session) -> str:
     if run.live is not None:
         lines.append(f"training (contrasted) frames {_ranges(np.flatnonzero(~run.live))}; "
                      f"live frames {_ranges(np.flatnonzero(run.live))}; no roadmap (lost): "
-                     f"{_ranges(np.flatnonzero(run.lost)) or 'none'}")
+                     f"{_ranges(np.flatnonzero(run.lost), empty='none')}")
     for text in run.warnings:
         lines.append(f"**engine warning:** {display_text(text)}")
     return "  \n".join(lines)
 
 
-def _ranges(frames: Sequence[int]) -> str:
-    """``[0, 1, 2, 5, 7, 8]`` -> ``"0-2, 5, 7-8"``."""
-    out: list[str] = []
-    for f in map(int, frames):
-        if out and out[-1][1] == f - 1:
-            out[-1][1] = f
-        else:
-            out.append([f, f])
-    return ", ".join(str(a) if a == b else f"{a}-{b}" for a, b in out)
+def _ranges(frames: Sequence[int], *, empty: str = "") -> str:
+    """``[0, 1, 2, 5, 7, 8]`` -> ``"0-2, 5, 7-8"`` (:func:`mrc.frames.format_frame_ranges`)."""
+    return format_frame_ranges(frames, sep=", ", empty=empty)
 
 
 def confidence_line(run: RunOutcome) -> str:
