@@ -20,7 +20,7 @@ from typing import ClassVar
 
 import numpy as np
 import pytest
-from _orthanc import orthanc_missing, running_orthanc, upload
+from _orthanc import orthanc_missing, patient_copy, patients, running_orthanc, upload
 from conftest import require_shared_data
 
 from mrc.cli import main
@@ -370,47 +370,23 @@ def test_unwritable_cache_is_one_clear_line(orthanc, tmp_path, monkeypatch) -> N
         open_sequence(_series(orthanc, 12).spec)
 
 
-def _patient_copy(source: Path, target: Path, patient_id: str, name: str) -> Path:
-    """The source file as another patient's run (new UIDs, the same pixels)."""
-    import pydicom
-    from pydicom.uid import generate_uid
-
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        ds = pydicom.dcmread(source)
-        ds.PatientID, ds.PatientName = patient_id, name
-        ds.StudyInstanceUID, ds.SeriesInstanceUID = generate_uid(), generate_uid()
-        ds.SOPInstanceUID = ds.file_meta.MediaStorageSOPInstanceUID = generate_uid()
-        ds.save_as(target)
-    return target
-
-
-def _orthanc_patients(orthanc) -> dict[str, int]:
-    """PatientID -> number of studies, for every patient record of the Orthanc."""
-    import urllib.request
-
-    with urllib.request.urlopen(f"{orthanc.url}/patients?expand", timeout=30) as r:
-        patients = json.loads(r.read())
-    return {p["MainDicomTags"].get("PatientID", ""): len(p["Studies"]) for p in patients}
-
-
 def test_two_deidentified_patients_stay_two_in_the_pacs(orthanc, site_key, tmp_path) -> None:
     """De-identified SEGs of two patients land under two pseudonymous patients; the same
     patient exported twice lands under the same one."""
     from mrc.pacs.dicom_out import export_masks
 
     rca = require_shared_data(*RCA)
-    sources = [_patient_copy(rca, tmp_path / f"p{i}.dcm", pid, name) for i, (pid, name) in
+    sources = [patient_copy(rca, tmp_path / f"p{i}.dcm", pid, name) for i, (pid, name) in
                enumerate([("PAT-A-1001", "Doe^Jane"), ("PAT-B-2002", "Roe^Richard")])]
     masks = np.zeros((96, 512, 512), bool)
-    before = set(_orthanc_patients(orthanc))
+    before = set(patients(orthanc))
     ids = []
     for i, source in enumerate([*sources, sources[0]]):
         result = export_masks(masks, source, tmp_path / f"out{i}", stow_url=orthanc.dicomweb)
         assert result.deidentified and result.stored == 1
         ids.append(result.datasets[0].PatientID)
     assert ids[0] == ids[2] != ids[1]
-    after = _orthanc_patients(orthanc)
+    after = patients(orthanc)
     new = {pid: n for pid, n in after.items() if pid not in before}
     assert set(new) == {ids[0], ids[1]}  # two patients, neither under the source's ID
     assert new[ids[0]] == 2 and new[ids[1]] == 1  # each export is its own new study
