@@ -1,7 +1,7 @@
 """The one run loop: fit each method on the contrasted frames, then predict every frame.
 
 :func:`run_sequence` (the command line, the batch, the suite), the Rerun recorder
-(:func:`mrc_viewer.recording.record_run`) and the browser app drive this loop and observe
+(:func:`mrc_viewer.record.recorder.record_run`) and the browser app drive this loop and observe
 it; none of them writes its own. It validates the run, fits the methods in order, predicts
 frame after frame (all methods on one frame before the next), and keeps per method what a
 :class:`RunResult` holds. :func:`confidence_policy` makes the policy of a run from plain

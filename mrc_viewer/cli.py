@@ -167,7 +167,7 @@ def _run_app(argv: list[str]) -> int:
 def _cmd_run(args: argparse.Namespace) -> int:
     rr = require("viewer", "rerun")
 
-    from mrc.io import load_sequence
+    from mrc.sources import open_sequence
     from mrc_viewer.record.recorder import parse_methods, record_run
     from mrc_viewer.record.sinks import (
         APPLICATION_ID,
@@ -180,7 +180,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
     reads = run_input_paths(args)
     if args.save and not streaming:  # before any work: a bad --save must not cost a run
         check_recording_path(args.save, inputs=reads, name="--save")
-    seq = load_sequence(args.input, pixel_mm=args.pixel_mm)
+    seq = open_sequence(args.input, pixel_mm=args.pixel_mm)
     config = config_from_args(args)
     methods = parse_methods(args.method or [AUTO_METHOD])
     args.method = methods
@@ -243,9 +243,9 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
 
 def _cmd_export(args: argparse.Namespace) -> int:
-    from mrc.io import load_sequence
+    from mrc.frames import parse_frame_range
     from mrc.io.paths import check_output_file, check_output_folder
-    from mrc.pipeline import parse_frame_range
+    from mrc.sources import open_sequence
     from mrc_viewer.exports import export_mp4, export_png_frames, prepare_export
 
     if args.png is None and args.mp4 is None:
@@ -261,7 +261,7 @@ def _cmd_export(args: argparse.Namespace) -> int:
             raise OutputError(f"{display_text(args.mp4)}: --mp4: expected a .mp4 file name; "
                               "name it NAME.mp4")
         check_output_file(args.mp4, inputs=reads, name="--mp4")
-    seq = load_sequence(args.input)
+    seq = open_sequence(args.input)
     frames_range = None
     if args.frames is not None:
         idx = parse_frame_range(args.frames, seq.n_frames, name="--frames")

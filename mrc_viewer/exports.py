@@ -1,6 +1,6 @@
 """Exports a colleague can open without Rerun: PNG frames and an MP4 cine of a run.
 
-A run saved by ``mrc compensate`` (``OUT.npz``, :func:`mrc.pipeline.load_run`) or a
+A run saved by ``mrc compensate`` (``OUT.npz``, :func:`mrc.io.runs.load_run`) or a
 :class:`mrc.run.RunResult`, plus the sequence it was run on (:func:`mrc.io.load_sequence`),
 become one overlay image per frame (:func:`mrc_viewer.display.render_overlay`: the
 windowed frame, the roadmap, the low-confidence and lost badges of the recordings, a label
@@ -78,7 +78,7 @@ def frame_file_name(index: int, n_frames: int) -> str:
 def _load(run: RunLike) -> tuple[RunResult, str]:
     if isinstance(run, RunResult):
         return run, ""
-    from mrc.pipeline import load_run
+    from mrc.io.runs import load_run
 
     result, _ = load_run(run)
     return result, Path(run).stem

@@ -31,7 +31,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 from mrc.errors import InputError, MRCError
-from mrc.pipeline import atomic_write
+from mrc.io.paths import atomic_write
 
 __all__ = [
     "REVIEW_FORMAT",

@@ -3,6 +3,7 @@ the session's own cache, run, export SEG/SC/SR and store them back (STOW-RS)."""
 
 from __future__ import annotations
 
+import warnings
 from types import SimpleNamespace
 
 import numpy as np
@@ -58,9 +59,19 @@ def test_search_open_run_and_export_to_the_pacs(orthanc, tmp_path):
     before = len(find_series(orthanc.dicomweb, modality=("SEG", "SR", "OT")))
     result = export_dicom_objects(s, "dr a", stow_url=orthanc.dicomweb,
                                   out_dir=tmp_path / "recordings")
-    assert result.deidentified and result.stored == len(result.paths) == 3
+    # Stored back on the series' own PACS: filed with the source study, as the CLI does.
+    assert not result.deidentified and result.decision.reason == "same-server"
+    assert any("filed with the source study" in n for n in result.notes), result.notes
+    assert result.stored == len(result.paths) == 3
+    with warnings.catch_warnings():  # the shared file's UIDs are not conformant
+        warnings.simplefilter("ignore")
+        seg = pydicom.dcmread(result.paths[0], stop_before_pixels=True)
+        assert str(seg.StudyInstanceUID) == str(shared.StudyInstanceUID)
     np.testing.assert_array_equal(read_segmentation_masks(result.paths[0]), s.run.masks)
     assert len(find_series(orthanc.dicomweb, modality=("SEG", "SR", "OT"))) > before
+    # Files only (no store): de-identified.
+    files = export_dicom_objects(s, "dr a", out_dir=tmp_path / "files-only")
+    assert files.deidentified and files.stored == 0
 
 
 def test_pacs_panel_errors_are_one_line(tmp_path):

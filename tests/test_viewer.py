@@ -285,11 +285,11 @@ def test_logger_rejects_bad_options(kwargs: dict, match: str) -> None:
 
 
 def test_several_methods_side_by_side(tmp_path: Path, phantom_dir: Path, monkeypatch) -> None:
-    from mrc import pipeline
+    from mrc import methods
 
-    others = sorted(set(pipeline.METHODS) - {"mrc"})
+    others = sorted(set(methods.METHODS) - {"mrc"})
     if not others:  # only MRC registered today: a second name for it exercises the path
-        monkeypatch.setitem(pipeline.METHODS, "mrc_copy", pipeline.METHODS["mrc"])
+        monkeypatch.setitem(methods.METHODS, "mrc_copy", methods.METHODS["mrc"])
         others = ["mrc_copy"]
     second = next((m for m in others if m == "mrc_copy"), others[0])
     seq = load_sequence(phantom_dir)

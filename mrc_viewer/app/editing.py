@@ -19,7 +19,7 @@ from mrc import auto
 from mrc.errors import InputError
 from mrc.inputs import save_mask
 from mrc.io import load_mask
-from mrc.pipeline import validate_run_spec
+from mrc.run import validate_run_spec
 from mrc_viewer.app.session import Session
 
 __all__ = [

@@ -27,8 +27,8 @@ from rerun import bindings as _rr_bindings
 from mrc.config import MRCConfig
 from mrc.errors import InputError
 from mrc.inputs import save_mask
-from mrc.methods import AUTO_METHOD, resolve_method
-from mrc.pipeline import METHODS, confidence_policy
+from mrc.methods import AUTO_METHOD, METHODS, resolve_method
+from mrc.run import confidence_policy
 from mrc_viewer.app.registry import release_session
 from mrc_viewer.app.session import RunOutcome, Session, recording_name
 from mrc_viewer.record.entities import make_blueprint
@@ -215,7 +215,7 @@ def run_live(session: Session, method: str = AUTO_METHOD, config: MRCConfig | No
     recording is written to ``<session>/<sequence>-<method>.rrd`` (``.partial.rrd`` until
     it is complete). Entities are those of ``mrc-viewer run`` (:class:`RecordingLogger`).
     The run loop gets the sequence's pixel spacing and the default confidence policy
-    (:func:`mrc.pipeline.confidence_policy`; ``confidence_threshold_mm`` replaces its 1 mm
+    (:func:`mrc.run.confidence_policy`; ``confidence_threshold_mm`` replaces its 1 mm
     threshold), so each frame's expected error and alarm reach the recording and
     ``session.run``. The vessel mask the run uses is saved beside the recording
     (``<sequence>-<method>.run-mask.png``) when it starts: the export copies that file.

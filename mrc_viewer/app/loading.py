@@ -15,7 +15,8 @@ from mrc import auto
 from mrc.cardiac import cardiac_phase
 from mrc.errors import InputError, MRCError, SequenceError
 from mrc.inputs import truth_beside
-from mrc.io import check_mask, load_sequence
+from mrc.io import check_mask
+from mrc.sources import open_sequence
 from mrc_viewer.app.editing import compute_response, set_mask, suggest_mask
 from mrc_viewer.app.session import Session, describe_error
 from mrc_viewer.app.uploads import (
@@ -95,11 +96,11 @@ def _estimate_heart(session: Session) -> None:
 
 def load_input(session: Session, path: str | os.PathLike, *, progress: Callable | None = None
                ) -> str:
-    """Load any input :func:`mrc.io.load_sequence` takes and suggest reference and mask."""
+    """Load any input :func:`mrc.sources.open_sequence` takes and suggest reference and mask."""
     path = Path(path)
     if progress:
         progress(0.05, desc=f"reading {path.name}")
-    seq = load_sequence(path)
+    seq = open_sequence(path)
     text = _set_sequence(session, seq, truth_beside(path), progress)
     session.source = str(path)
     return text

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from mrc.errors import InputError
-from mrc.pipeline import atomic_write
+from mrc.io.paths import atomic_write
 from mrc_viewer.app.session import Session, recording_name
 from mrc_viewer.review import Review, review_paths, save_review
 
@@ -87,10 +87,14 @@ def export_media(session: Session, *, png: bool = True, mp4: bool = True,
 def export_dicom_objects(session: Session, reviewer: str = "", *,
                          stow_url: str | None = None, out_dir: str | Path | None = None):
     """The last run's roadmap as DICOM: a Segmentation, a burned-in Secondary Capture and,
-    when ``reviewer`` saved one, the review as a Structured Report, de-identified
+    when ``reviewer`` saved one, the review as a Structured Report
     (:func:`mrc.pacs.dicom_out.export_masks`), into ``recordings/<...>-dicom/``; stored on
-    ``stow_url`` (STOW-RS) when given. Needs a DICOM source (a file, a folder or a PACS
-    series). Returns the :class:`~mrc.pacs.dicom_out.ExportResult`.
+    ``stow_url`` (STOW-RS) when given. De-identified, except when they are stored back on
+    the server the session's ``dicomweb:`` series came from: they are then filed with the
+    source study, as ``mrc export-dicom --stow`` does
+    (:func:`mrc.pacs.dicom_out.decide_identifiers`; the notes say which). Needs a DICOM
+    source (a file, a folder or a PACS series). Returns the
+    :class:`~mrc.pacs.dicom_out.ExportResult`.
     """
     from mrc.pacs.dicom_out import export_masks
     from mrc_viewer.review import load_review
@@ -110,7 +114,7 @@ def export_dicom_objects(session: Session, reviewer: str = "", *,
     out.mkdir(parents=True, exist_ok=True)
     result = run.results.get(run.method)
     return export_masks(run.masks, session.source, folder,
-                        pixel_spacing_mm=session.seq.pixel_spacing_mm, keep_identifiers=False,
+                        pixel_spacing_mm=session.seq.pixel_spacing_mm, keep_identifiers=None,
                         review=review, secondary_capture=True,
                         stow_url=(stow_url or "").strip() or None, lost=run.lost,
                         contrast_frames=(() if run.live is None

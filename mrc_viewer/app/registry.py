@@ -17,7 +17,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 from mrc.errors import InputError
-from mrc.pipeline import atomic_write
+from mrc.io.paths import atomic_write
 from mrc_viewer.app.session import GRADIO_DIR, REVIEWS_KEPT_DIR, SESSIONS_DIR, Session, new_session
 
 __all__ = [

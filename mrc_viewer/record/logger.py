@@ -25,8 +25,8 @@ from mrc.engine.checks import check_pixel_spacing
 from mrc.engine.compensator import Prediction
 from mrc.errors import InputError
 from mrc.io.paths import display_text
+from mrc.methods import Method
 from mrc.metrics import FrameScore
-from mrc.pipeline import Method
 from mrc.run import FrameVerdict
 from mrc_viewer.record.entities import (
     CARDIAC_PHASE,

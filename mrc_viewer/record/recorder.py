@@ -21,9 +21,8 @@ import rerun as rr
 from mrc.confidence import ConfidencePolicy
 from mrc.config import MRCConfig
 from mrc.errors import InputError
-from mrc.metrics import summarize
-from mrc.pipeline import confidence_policy, score_run
-from mrc.run import RunLoop
+from mrc.metrics import score_run, summarize
+from mrc.run import RunLoop, confidence_policy
 from mrc.summary import frame_counts
 from mrc_viewer.record.entities import LIVE_IMAGE, LOGS
 from mrc_viewer.record.logger import RecordingLogger
@@ -158,7 +157,7 @@ def record_run(
     contrast_threshold : float, optional
     confidence : bool or mrc.confidence.ConfidencePolicy
         The expected error of every frame and the low-confidence alarm (default on; see
-        :func:`mrc.pipeline.confidence_policy`); False: only fallback frames are
+        :func:`mrc.run.confidence_policy`); False: only fallback frames are
         low-confidence and no expected error is logged.
     confidence_threshold_mm : float, optional
         The alarm's threshold (default 1 mm; needs the sequence's pixel spacing).
