@@ -613,3 +613,12 @@ def test_the_raw_frame_is_hidden_by_default_and_can_be_left_out(tmp_path: Path,
                    mask=ph.reference_mask, fov_mask=None, method="static", config=None,
                    recording=rec, raw_frames=False)
     assert not Rrd(out).by_entity[LIVE_RAW]
+
+
+def test_a_dicomweb_input_goes_to_the_pacs_layer(tmp_path: Path, capsys) -> None:
+    """mrc-viewer run opens a dicomweb: address through mrc.sources.open_sequence: the
+    error is the server's (nothing listens on port 9), not the local loader's refusal."""
+    spec = "dicomweb:http://127.0.0.1:9/dicom-web/studies/1.2/series/1.2.3"
+    assert main(["run", spec, "--save", str(tmp_path / "x.rrd")]) != 0
+    err = capsys.readouterr().err
+    assert "cannot reach the DICOMweb server" in err and "open_sequence" not in err, err
