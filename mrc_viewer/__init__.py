@@ -34,10 +34,10 @@ __all__ = [
 
 # Public name -> the submodule that defines it.
 _LAZY = {
-    "MethodSummary": "mrc_viewer.record.summary",
+    "MethodSummary": "mrc.summary",
     "RecordingLogHandler": "mrc_viewer.record.recorder",
     "RecordingLogger": "mrc_viewer.record.logger",
-    "RunSummary": "mrc_viewer.record.summary",
+    "RunSummary": "mrc.summary",
     "record_run": "mrc_viewer.record.recorder",
     "default_recording_path": "mrc_viewer.record.sinks",
     "file_recording": "mrc_viewer.record.sinks",
@@ -45,10 +45,10 @@ _LAZY = {
 }
 
 if TYPE_CHECKING:
+    from mrc.summary import MethodSummary, RunSummary
     from mrc_viewer.record.logger import RecordingLogger
     from mrc_viewer.record.recorder import RecordingLogHandler, record_run
     from mrc_viewer.record.sinks import default_recording_path, file_recording, partial_path
-    from mrc_viewer.record.summary import MethodSummary, RunSummary
 
 
 def __getattr__(name: str) -> Any:

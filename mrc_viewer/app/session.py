@@ -27,8 +27,8 @@ import numpy as np
 from mrc import auto
 from mrc.cardiac import CardiacPhase, cycle_note
 from mrc.errors import InputError, MRCError
+from mrc.summary import RunSummary
 from mrc_viewer.record.entities import Layers
-from mrc_viewer.record.summary import RunSummary
 
 __all__ = [
     "GRADIO_DIR",
@@ -90,7 +90,7 @@ class RunOutcome:
 
     @property
     def confidence(self):
-        """The method's :class:`~mrc_viewer.record.summary.MethodSummary` (counts, threshold)."""
+        """The method's :class:`~mrc.summary.MethodSummary` (counts, threshold)."""
         return self.summary.methods[0]
 
     @property

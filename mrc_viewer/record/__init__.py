@@ -8,7 +8,6 @@
   engine results onto entities;
 - :mod:`~mrc_viewer.record.recorder`: the run loop observed by a logger
   (:func:`~mrc_viewer.record.recorder.record_run`, behind ``mrc-viewer run`` and the app);
-- :mod:`~mrc_viewer.record.summary`: the run's summary (counts, timings, accuracy);
 - :mod:`~mrc_viewer.record.preview`: the app's recording of a sequence before a run.
 
 Nothing here imports Gradio or the app.

@@ -11,6 +11,7 @@ pixels, origin top-left; flows go reference -> frame.
 from __future__ import annotations
 
 import json
+import math
 from collections.abc import Sequence
 from typing import Any
 
@@ -28,6 +29,7 @@ from mrc.io.paths import display_text
 from mrc.methods import Method
 from mrc.metrics import FrameScore
 from mrc.run import FrameVerdict
+from mrc.summary import RunSummary
 from mrc_viewer.record.entities import (
     CARDIAC_PHASE,
     CONTRAST_SCORE,
@@ -48,9 +50,14 @@ from mrc_viewer.record.entities import (
     make_blueprint,
 )
 from mrc_viewer.record.sinks import send_blueprint
-from mrc_viewer.record.summary import RunSummary, fmt_value
 
 __all__ = ["RecordingLogger"]
+
+
+def fmt_value(value: Any) -> str:
+    if isinstance(value, float):
+        return "—" if math.isnan(value) else f"{value:.4g}"
+    return str(value)
 _STAGES = ("track", "predict", "gof", "warp", "total")
 # Series value of each fallback tier (see mrc.engine.model.FALLBACK_TIERS).
 _TIER_CODE = {"": 0, "floor": 1, "affine": 2, "shift": 3, "phase": 4, "image": 5, "global": 6}

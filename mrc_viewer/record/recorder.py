@@ -23,10 +23,9 @@ from mrc.config import MRCConfig
 from mrc.errors import InputError
 from mrc.metrics import score_run, summarize
 from mrc.run import RunLoop, confidence_policy
-from mrc.summary import frame_counts
+from mrc.summary import MethodSummary, RunSummary, frame_counts
 from mrc_viewer.record.entities import LIVE_IMAGE, LOGS
 from mrc_viewer.record.logger import RecordingLogger
-from mrc_viewer.record.summary import MethodSummary, RunSummary
 
 __all__ = ["RecordingLogHandler", "RunRecorder", "parse_methods", "record_run"]
 
