@@ -23,6 +23,8 @@ from mrc.errors import (
     ModelError,
     MRCError,
     NotEnoughCornersError,
+    OutputError,
+    PacsError,
     SequenceError,
     UnsupportedMethodError,
 )
@@ -39,6 +41,8 @@ __all__ = [
     "MRCError",
     "ModelError",
     "NotEnoughCornersError",
+    "OutputError",
+    "PacsError",
     "Prediction",
     "SequenceError",
     "StageTimings",

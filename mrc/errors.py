@@ -14,6 +14,8 @@ __all__ = [
     "MRCError",
     "ModelError",
     "NotEnoughCornersError",
+    "OutputError",
+    "PacsError",
     "SequenceError",
     "UnsupportedMethodError",
 ]
@@ -61,3 +63,14 @@ class ModelError(MRCError, ValueError):
 
 class UnsupportedMethodError(MRCError, ValueError):
     """A method cannot run on this sequence (e.g. CRD without a visible diaphragm)."""
+
+
+class OutputError(MRCError, OSError):
+    """An output path cannot be written (checked up front, or failed during the write).
+
+    Also an :class:`OSError`, so code that caught the write's own error keeps working.
+    """
+
+
+class PacsError(MRCError):
+    """The DICOMweb server cannot be reached, refuses us, or answers something unusable."""

@@ -28,7 +28,7 @@ import tempfile
 from collections.abc import Callable, Iterable, Mapping
 from pathlib import Path
 
-from mrc.errors import MRCError, SequenceError
+from mrc.errors import MRCError, OutputError, SequenceError
 
 _TMP_REST = re.compile(r"(\d+)\.[^.]+\.tmp")  # what follows ".<name>." in a temporary
 
@@ -126,13 +126,6 @@ def is_dicomweb(spec: object) -> bool:
     (False, False)
     """
     return isinstance(spec, str) and spec.strip().lower().startswith(DICOMWEB_SCHEME)
-
-
-class OutputError(MRCError, OSError):
-    """An output path cannot be written (checked up front, or failed during the write).
-
-    Also an :class:`OSError`, so code that caught the write's own error keeps working.
-    """
 
 
 def display_text(text: str) -> str:

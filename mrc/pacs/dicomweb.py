@@ -37,7 +37,7 @@ from typing import Any
 
 from mrc._extras import require
 from mrc._progress import progress as show_progress
-from mrc.errors import MRCError, SequenceError
+from mrc.errors import PacsError, SequenceError
 
 __all__ = [
     "DicomwebAddress",
@@ -91,10 +91,6 @@ _IDENTIFYING_FIELDS = {
     "SeriesDescription": "0008103E",
     "InstitutionName": "00080080",
 }
-
-
-class PacsError(MRCError):
-    """The DICOMweb server cannot be reached, refuses us, or answers something unusable."""
 
 
 @dataclass(frozen=True)
