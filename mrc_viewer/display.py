@@ -47,7 +47,7 @@ import cv2
 import numpy as np
 
 from mrc.errors import InputError
-from mrc.io.sequence import _DISPLAY_PERCENTILES, sample_percentiles, to_display_uint8
+from mrc.io.sequence import DISPLAY_PERCENTILES, sample_percentiles, to_display_uint8
 from mrc.summary import LOST_TEXT
 from mrc_viewer.palette import CLASSES, ClassId
 
@@ -81,7 +81,7 @@ PRESETS: dict[str, str] = {
     "vessels": "0.5-60 percentiles of the exposed pixels: levels spent on the dark end",
     "file": "the file's own VOI window (DICOM WindowCenter/WindowWidth)",
 }
-_PERCENTILES = {"auto": _DISPLAY_PERCENTILES, "contrast": (5.0, 95.0), "vessels": (0.5, 60.0)}
+_PERCENTILES = {"auto": DISPLAY_PERCENTILES, "contrast": (5.0, 95.0), "vessels": (0.5, 60.0)}
 
 #: Overlay styles of :func:`render_overlay`.
 STYLES = ("outline", "fill")

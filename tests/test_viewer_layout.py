@@ -105,8 +105,6 @@ def test_no_private_name_crosses_a_module() -> None:
                              for a in node.names if a.name.startswith("_")
                              and not a.name.startswith("__")
                              and (node.module, a.name) != ("mrc_viewer", "_privacy")]
-    # mrc.io.sequence._DISPLAY_PERCENTILES is the engine's (mrc/ keeps it private for now)
-    crossing = [c for c in crossing if not c.endswith("mrc.io.sequence._DISPLAY_PERCENTILES")]
     assert not crossing, crossing
 
 

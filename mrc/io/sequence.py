@@ -11,6 +11,7 @@ from mrc.engine.checks import check_shape
 from mrc.engine.window import IntensityWindow
 
 __all__ = [
+    "DISPLAY_PERCENTILES",
     "Sequence",
     "frame_timestamps_ms",
     "sample_percentiles",
@@ -18,8 +19,8 @@ __all__ = [
     "to_tracking_uint8",
 ]
 
-# Robust display window when the file brings none: percentiles over the whole sequence.
-_DISPLAY_PERCENTILES = (0.5, 99.5)
+#: Robust display window when the file brings none: percentiles over the whole sequence.
+DISPLAY_PERCENTILES = (0.5, 99.5)
 # Pixels sampled at most to estimate the robust display window (speed on long 1024^2 cines).
 _MAX_WINDOW_SAMPLES = 4_000_000
 
@@ -194,7 +195,7 @@ def sample_percentiles(
 
 def _robust_window(frames: np.ndarray) -> tuple[float, float]:
     """Low and high percentiles over the whole sequence (one window for all frames)."""
-    return sample_percentiles(frames, _DISPLAY_PERCENTILES)
+    return sample_percentiles(frames, DISPLAY_PERCENTILES)
 
 
 def to_display_uint8(frames: np.ndarray, window: tuple[float, float] | None = None) -> np.ndarray:
