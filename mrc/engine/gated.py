@@ -438,8 +438,12 @@ class GatedCompensator:
         if found is not None:
             j, shift, n_used = found
             delta, tier, why, live = self._breathing(j, res.flow, res.tracked, shift, frame8)
-            if live is not None and not tier and lib.quality[j] < g.min_quality:
-                # That phase's roadmap was not followed: MRC's own prediction instead.
+            if not tier and lib.quality[j] < g.min_quality:
+                # That phase's roadmap was not followed: MRC's own prediction instead
+                # (the dense correction asks MRC only here, off the common path).
+                if g.correction == "dis":
+                    live = self.mrc.predict_from_flow(res.flow, res.tracked, map_mask=False)
+                    live = None if live.lost or live.fallback else live
                 own = live
         else:
             j = lib.match_image(frame8, cand)
@@ -502,16 +506,15 @@ class GatedCompensator:
         ``"shift"`` when MRC predicts none at all). With the ``"dis"`` correction the
         motion is the dense flow from frame ``j`` to the live frame ``frame8`` instead
         (its own prediction: no tier). Returns the motion, the tier, why, and MRC's live
-        prediction when it has one of its own (None otherwise).
+        prediction when the ``"mrc"`` correction made one of its own (None otherwise).
         """
         nv = len(self.vascular_corners)
         delta = np.broadcast_to(shift, (nv, 2)).astype(np.float64)
         if self.gating.correction == "shift":
             return delta.copy(), "", "", None
-        live = self.mrc.predict_from_flow(flow, tracked, map_mask=False)
         if self.gating.correction == "dis":
-            own = None if live.lost or live.fallback else live
-            return self._dense_motion(j, frame8), "", "", own
+            return self._dense_motion(j, frame8), "", "", None
+        live = self.mrc.predict_from_flow(flow, tracked, map_mask=False)
         if live.lost or live.fallback:
             why = live.lost_reason if live.lost else f"{live.fallback} tier"
             return delta.copy(), "shift", (
