@@ -112,7 +112,7 @@ class MRCConfig:
         track (LK status, the image border, the forward-backward check) are tracked again
         from scratch with the full pyramid (True, as before this field existed). False
         keeps the warm result, failed, which shortens learning a little and costs accuracy
-        (measured in ``docs/ENGINE.md``, "The robust preset of session 8").
+        (measured in ``docs/ENGINE.md``, "Presets").
     lk_warm_from_reference : bool
         With ``lk_warm_start``: the two contrasted frames next to the reference start
         warm too, from the reference positions (the reference's own tracks, zero flow),
@@ -213,7 +213,7 @@ class MRCConfig:
         The fewest predicted neighbours the prior compares a corner with (>= 2); None
         (the paper preset; 3 in the robust preset): half of ``vascular_prior_neighbours``,
         at least 2. A corner at a branch's end whose neighbourhood is mostly unpredicted
-        otherwise keeps whatever its few pairs predict (``docs/ENGINE.md``, "Session 11").
+        otherwise keeps whatever its few pairs predict (``docs/ENGINE.md``, "Presets").
     vascular_track_contrast_px : float or None
         Not in the paper (None; 4.0 in the robust preset). The vascular corners are tracked
         through the contrasted frames on local-contrast-normalised copies of them
@@ -242,7 +242,7 @@ class MRCConfig:
         boundary's length rather than the area, and it differs from ``"remap"`` by a few
         hundredths of a pixel along the boundary (the robust preset's). A single wild
         vascular flow stretches the vessel under it where the remap's backward sample
-        sends it off the image (``docs/ENGINE.md``, "Session 11"), which the robust
+        sends it off the image (``docs/ENGINE.md``, "Presets"), which the robust
         preset's ``vascular_prior_min_valid`` prevents. The paper does not say how its
         mapping M is computed.
     fallback : bool
@@ -535,7 +535,7 @@ class MRCConfig:
         neighbour's tracks (the reference's own positions for the two frames next to it)
         on the base image only, the failures again from scratch, which shortens learning
         (``benchmarks/bench_engine.py --preset robust``); with the shorter locality it also
-        lowered the worst frames (``docs/ENGINE.md``, "The robust preset of session 8").
+        lowered the worst frames (``docs/ENGINE.md``, "Presets").
         ``lk_live_warm_start=True``: each live frame's tracking starts from the previous
         live frame's tracks (the base image only, ``lk_live_warm_max_level=0``; the whole
         frame again from scratch after a sudden jump), still measured from the reference;
@@ -551,12 +551,12 @@ class MRCConfig:
         washing out of the vessel does not bend their training tracks (Lucas-Kanade assumes
         constant brightness). On held-out phantoms it lowered the mean / 95th-percentile MD
         from 0.153 / 0.337 to 0.142 / 0.311 mm (``benchmarks/bench_worst_frames.py``,
-        ``docs/ENGINE.md``, "Session 9"). ``vascular_prior_min_valid=3``: the prior also
+        ``docs/ENGINE.md``, "Presets"). ``vascular_prior_min_valid=3``: the prior also
         reaches a corner with only 3 of its 16 neighbours predicted (a branch's end, whose
         few pairs can predict a wild flow). ``mask_mapping="contour"``: the mask's sub-pixel
         boundary is moved and filled instead of every pixel of its box sampled, so a
         1024x1024 frame maps in 1.7x the 512x512 time instead of 2.1-2.3x, and the
-        held-out mean MD is 0.141 instead of 0.142 mm (``docs/ENGINE.md``, "Session 11").
+        held-out mean MD is 0.141 instead of 0.142 mm (``docs/ENGINE.md``, "Presets").
         ``fb_noise_scale=10`` (cap ``fb_noise_max_px=3``): the forward-backward threshold is
         ten times the run's tracking noise when that passes 1 px; the phantoms measure
         0.004-0.006 px (1 px kept), the shared RCA cine 0.016-0.095 px (1 px kept), the

@@ -3,7 +3,7 @@
 NumPy's OpenBLAS runs a matrix product of the model's size (300 x 14 x 500) on every
 core, and its idle workers then spin for about 0.1 s, taking a core from whatever runs
 next: the Lucas-Kanade and blur threads of the next fit, the first live frames, or another
-batch worker. One thread is as fast for these products (docs/ENGINE.md, "Session 11").
+batch worker. One thread is as fast for these products (docs/ENGINE.md, "Speed").
 """
 
 from __future__ import annotations

@@ -206,7 +206,7 @@ class MaskMapper:
         shift. Otherwise they differ where the forward and the backward interpolation of
         the flows disagree and where marching squares' chords leave the bilinear level
         (by at most 1/16 of the mask's value), a few hundredths of a pixel along the
-        boundary (``docs/ENGINE.md``, "Session 11").
+        boundary (``docs/ENGINE.md``, "Presets").
 
     Convention
     ----------
