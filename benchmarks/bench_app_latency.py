@@ -9,7 +9,7 @@ as the Run button does, on the demo phantom (40 frames of 512x512, 14 contrasted
 times, from the call: the first bytes (blueprint, set-up), the end of learning (the
 reference and training corners streamed), the first live frame's roadmap streamed, and the
 whole run. What the browser adds (transfer, software rendering) is not counted here; the
-browser test (tests/test_app_browser.py) writes its own wall times and the playback rate
+browser test (tests/mrc_viewer/app/test_app_browser.py) writes its own wall times and the playback rate
 to ``test-artifacts/app-browser-timings.json``. Medians over ``--repeats`` runs.
 """
 

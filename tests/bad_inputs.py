@@ -7,7 +7,7 @@ arguments of ``mrc compensate`` / ``mrc-viewer run`` and what the one-line error
 ``benchmarks/bench_fuzz.py`` uses the DICOM builders and the mutation helpers.
 
 The DICOM builders (:func:`random_frames`, :func:`dicom_dataset`, :func:`save_dicom`) are
-shared with ``tests/test_io.py``.
+shared with ``tests/mrc/io/test_io.py``.
 """
 
 from __future__ import annotations

@@ -23,7 +23,14 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from bad_inputs import (
+
+import mrc.cli
+import mrc_viewer.cli
+from mrc.errors import InputError, MRCError, SequenceError
+from mrc.io import OutputError, check_output_file, check_output_folder, load_sequence
+from mrc.io.limits import default_memory_limit, parse_size, resolve_memory_limit
+from mrc.io.paths import atomic_write
+from tests.bad_inputs import (
     CORPUS,
     BadCase,
     dicom_dataset,
@@ -32,13 +39,6 @@ from bad_inputs import (
     random_frames,
     save_dicom,
 )
-
-import mrc.cli
-import mrc_viewer.cli
-from mrc.errors import InputError, MRCError, SequenceError
-from mrc.io import OutputError, check_output_file, check_output_folder, load_sequence
-from mrc.io.limits import default_memory_limit, parse_size, resolve_memory_limit
-from mrc.io.paths import atomic_write
 
 ROOT = Path(__file__).resolve().parents[1]
 # The corpus runs under a fixed limit so that its "too large" kinds are refused on any

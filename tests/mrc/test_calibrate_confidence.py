@@ -1,0 +1,78 @@
+"""The calibration script's training severities (benchmarks/calibrate_confidence.py)."""
+
+import argparse
+import importlib.util
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from mrc.confidence import SIGNALS
+
+_PATH = Path(__file__).resolve().parents[2] / "benchmarks" / "calibrate_confidence.py"
+
+
+@pytest.fixture(scope="module")
+def cc():
+    spec = importlib.util.spec_from_file_location("calibrate_confidence", _PATH)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_training_severities_default_to_one_more_than_held_out(cc) -> None:
+    assert cc.TRAIN_SEVERITIES == (1.0, 2.0, 3.0)
+    assert cc.SEVERITIES == (1.0, 2.0)
+    assert cc._severities("1, 2,3") == (1.0, 2.0, 3.0)
+
+
+@pytest.mark.parametrize("text", ["", "1,x", "0,1", "-2"])
+def test_bad_training_severities_are_refused_by_name(cc, text) -> None:
+    with pytest.raises(argparse.ArgumentTypeError, match="--train-severities"):
+        cc._severities(text)
+
+
+def _rows(rng, n, severities, split):
+    rows = []
+    for j in range(n):
+        sig = {s: 0.0 for s in SIGNALS}
+        sig["spread_px"] = float(rng.uniform(0, 4))
+        sig["tissue_gap_px"] = float(rng.uniform(0, 4))
+        kind = "clean" if j % 4 == 0 else "shift"
+        md = 0.2 + 0.5 * sig["tissue_gap_px"] + float(rng.uniform(0, 0.2))
+        rows.append(
+            {
+                **sig,
+                "kind": kind,
+                "severity": 0.0 if kind == "clean" else severities[j % len(severities)],
+                "md_px": md,
+                "spacing_mm": 0.5,
+                "confidence_ms": 0.5,
+                "predict_ms": 8.0,
+                "frame_step": 1,
+                "split": split,
+            }
+        )
+    return rows
+
+
+def test_the_fit_records_both_splits_severities_and_weighs_the_tissue_gap(cc) -> None:
+    rng = np.random.default_rng(0)
+    train = _rows(rng, 200, (1.0, 2.0, 3.0), "train")
+    held = _rows(rng, 120, (1.0, 2.0), "heldout")
+    args = SimpleNamespace(
+        quantile=0.9,
+        threshold_mm=1.0,
+        train_seeds="0-5",
+        heldout_seeds="6-9",
+        train_realistic="0-2",
+        heldout_realistic="3-4",
+        frames=60,
+        contrast=14,
+    )
+    cal = cc.calibrate("mrc/robust", train, held, args, cc.FIT_SIGNALS["mrc/robust"])
+    assert "severities 1, 2, 3 (training), 1, 2 (held out)" in cal.source
+    assert "tissue_gap_px" in cc.FIT_SIGNALS["mrc/robust"]
+    assert cal.coefficients["tissue_gap_px"] == pytest.approx(0.5, abs=0.05)
+    assert cal.heldout["spearman"] > 0.9
