@@ -278,12 +278,14 @@ def build_parser() -> argparse.ArgumentParser:
     from mrc.cli.batch import add_batch_parser
     from mrc.cli.evaluate_real import add_evaluate_real_parser
     from mrc.cli.pacs import add_pacs_parsers
+    from mrc.cli.study import add_study_parser
     from mrc.cli.suite import add_suite_parser
 
     add_suite_parser(sub)
     add_evaluate_real_parser(sub)
     add_batch_parser(sub)
     add_pacs_parsers(sub)
+    add_study_parser(sub)
     return parser
 
 

@@ -166,8 +166,8 @@ class Study:
         if (folder / STUDY_FILE).exists():
             raise InputError(f"{folder}: a study exists here already; open it (mrc study "
                              "status) or choose another folder", param="folder")
-        folder.mkdir(parents=True, exist_ok=True)
         url = database_url(folder, db)
+        folder.mkdir(parents=True, exist_ok=True)
         sessions = connect(url, create=True)
 
         def work(s: Session) -> int:
