@@ -425,12 +425,15 @@ def pick_reference(
     contrast_frames: tuple[int, ...] | list[int],
     *,
     energy: np.ndarray | None = None,
+    fov_mask: np.ndarray | None = None,
 ) -> int:
     """Best-filled frame near end-expiration among the contrasted frames.
 
     Among the contrasted frames whose contrast score is within 85 % of the best (the
     well-filled part of the phase, never the wash-in), take the most cranial one
-    (end-expiration is the most reproducible breathing state).
+    (end-expiration is the most reproducible breathing state). With a field of view, the
+    breathing shift is measured inside it only: the collimator's edge and the blank outside
+    do not move with breathing and would pull the estimate towards no shift.
 
     Parameters
     ----------
@@ -438,7 +441,10 @@ def pick_reference(
     contrast_frames : sequence of int
     energy : ndarray, shape (T,), optional
         The contrast score of every frame (:attr:`ContrastPhase.energy`); computed when
-        omitted.
+        omitted (inside ``fov_mask``).
+    fov_mask : ndarray, shape (H, W), bool, optional
+        The exposed region (:func:`mrc.fov.detect_field_of_view`); None: the whole image
+        for the shift (and a detected one for a computed score).
 
     Returns
     -------
@@ -448,10 +454,23 @@ def pick_reference(
     cf = tuple(int(i) for i in contrast_frames)
     if not cf:
         raise InputError("pick_reference: no contrasted frames given")
-    energy = (contrast_score(frames) if energy is None else np.asarray(energy))[list(cf)]
+    frames = np.asarray(frames)
+    if fov_mask is not None:
+        fov_mask = np.asarray(fov_mask, bool)
+        check_shape(fov_mask, "fov_mask", frames.shape[1:], layout="(H, W)")
+    if energy is None:
+        energy = contrast_score(frames, fov_mask=fov_mask)
+    energy = np.asarray(energy)[list(cf)]
     lo, hi = energy.min(), energy.max()
     good = energy >= lo + 0.85 * (hi - lo) if hi > lo else np.ones(len(cf), bool)
-    shift = respiratory_shift(frames, cf)
+    chosen = frames[list(cf)]
+    if fov_mask is not None and not fov_mask.all():
+        inner = _inner_fov(fov_mask, fov_mask.shape, max(2, max(fov_mask.shape) // 64))
+        if inner.any():
+            chosen = chosen.astype(np.float32)
+            for frame in chosen:  # the outside takes the inside's level: no edge there
+                frame[~inner] = np.median(frame[inner])
+    shift = respiratory_shift(chosen, list(range(len(cf))))
     candidates = np.flatnonzero(good)
     return cf[int(candidates[np.argmin(shift[candidates])])]
 

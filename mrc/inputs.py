@@ -18,7 +18,7 @@ import numpy as np
 
 from mrc.config import DEFAULT_PRESET, MRCConfig
 from mrc.errors import InputError
-from mrc.frames import parse_frame_range
+from mrc.frames import format_frame_ranges, parse_frame_range
 from mrc.io.paths import atomic_write
 
 if TYPE_CHECKING:
@@ -100,7 +100,15 @@ def truth_beside(path: str | Path):
 
 @dataclass(frozen=True)
 class RunInputs:
-    """What a run needs besides the frames, and how each was chosen."""
+    """What a run needs besides the frames, and how each was chosen.
+
+    ``phase`` is the detected contrast phase (:class:`mrc.auto.ContrastPhase`) when it was
+    detected (automatic contrasted frames, or ``score_contrast``), else None;
+    ``contrast_score`` and ``contrast_threshold`` are its score and threshold.
+    ``response`` is the vessel response (:class:`mrc.auto.VesselResponse`) of the reference
+    an automatic mask was segmented from, and ``mask_min_size`` the smallest component it
+    kept (None when the mask was given or the sequence's own).
+    """
 
     reference: int
     contrast_frames: tuple[int, ...]
@@ -111,6 +119,9 @@ class RunInputs:
     contrast_score: np.ndarray | None = None
     contrast_threshold: float | None = None
     cardiac: Any = None
+    phase: Any = None
+    response: Any = None
+    mask_min_size: int | None = None
 
     @property
     def cardiac_phase(self) -> np.ndarray | None:
@@ -128,6 +139,7 @@ def resolve_run_inputs(
     fov: str | Path | np.ndarray | None = None,
     cardiac: str = "off",
     mask_fusion: int | None = None,
+    score_contrast: bool = False,
 ) -> RunInputs:
     """Reference, contrasted frames, mask and field of view: given, from the sequence, or auto.
 
@@ -154,6 +166,10 @@ def resolve_run_inputs(
         For an automatic mask only: also segment this many other contrasted frames and add
         the branches seen in at least two of them, carried to the reference
         (:func:`mrc.auto.fuse_filled_phase`); None (default) segments the reference alone.
+    score_contrast : bool
+        Also detect the contrast phase when the contrasted frames are given or the
+        sequence's own (noted beside them; ``RunInputs.phase``): the app shows the score.
+        The automatic reference then uses that score.
 
     Returns
     -------
@@ -163,27 +179,36 @@ def resolve_run_inputs(
 
     n = seq.frames.shape[0]
     notes: list[str] = []
-    energy = None
     fov_mask = _resolve_fov(seq, fov, notes)
     phase = None
-    if _is_auto(contrast_frames) and (
+    contrast_auto = _is_auto(contrast_frames) and (
         contrast_frames == "auto" or seq.contrast_frames is None
-    ):
+    )
+    if contrast_auto or score_contrast:
         phase = auto.detect_contrast_phase(seq.frames, fov_mask=fov_mask)
-        energy = phase.energy
+    if contrast_auto:
         contrast = phase.frames
         notes.append(
             f"contrast frames {contrast[0]}-{contrast[-1]} detected automatically ({phase.note})"
         )
-    elif contrast_frames is None:
-        contrast = tuple(seq.contrast_frames)
-    elif isinstance(contrast_frames, str):
-        contrast = parse_frame_range(contrast_frames, n, name="contrast_frames")
     else:
-        contrast = tuple(sorted({int(i) for i in contrast_frames}))
+        if contrast_frames is None:
+            contrast = tuple(int(i) for i in seq.contrast_frames)
+            origin = "from the phantom folder"
+        elif isinstance(contrast_frames, str):
+            contrast = parse_frame_range(contrast_frames, n, name="contrast_frames")
+            origin = "as given"
+        else:
+            contrast, origin = tuple(sorted({int(i) for i in contrast_frames})), "given"
+        if phase is not None:
+            notes.append(
+                f"contrast frames {format_frame_ranges(contrast)} {origin} (detected "
+                f"automatically: {phase.frames[0]}-{phase.frames[-1]}, {phase.note})"
+            )
+    energy = None if phase is None else phase.energy
 
     if _is_auto(reference) and (reference == "auto" or seq.reference is None):
-        reference = auto.pick_reference(seq.frames, contrast, energy=energy)
+        reference = auto.pick_reference(seq.frames, contrast, energy=energy, fov_mask=fov_mask)
         notes.append(f"reference frame {reference} picked automatically")
     elif reference is None:
         reference = int(seq.reference)
@@ -199,6 +224,7 @@ def resolve_run_inputs(
     mask_is_auto = _is_auto(mask) and (
         (isinstance(mask, str) and mask == "auto") or seq.mask is None
     )
+    response = min_size = None
     if mask_is_auto:
         response = auto.vessel_response(seq.frames, reference, contrast, fov_mask=fov_mask)
         min_size = auto.default_min_size(seq.frames.shape)
@@ -244,6 +270,9 @@ def resolve_run_inputs(
         contrast_score=energy,
         contrast_threshold=None if phase is None else phase.threshold,
         cardiac=heart,
+        phase=phase,
+        response=response,
+        mask_min_size=min_size,
     )
 
 

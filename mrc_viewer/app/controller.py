@@ -71,9 +71,21 @@ from mrc_viewer.app.uploads import (
 )
 from mrc_viewer.app.view import mask_stream, set_layers, set_window, view_stream
 
-__all__ = ["AppController"]
+__all__ = ["AppController", "viewer_mask_edit"]
+
+#: Said before an edit made in the viewer's reference view after a run.
+NEXT_RUN_NOTE = ("**this edit is for the next run:** the viewer's reference view shows the "
+                 "mask the last run used; the overlay in tab 3 shows the mask now")
 
 log = logging.getLogger("mrc.app")
+
+
+def viewer_mask_edit(session: Session, x: float, y: float) -> str:
+    """A click on the viewer's reference view: :func:`toggle_component` at ``(x, y)``; after
+    a run the text says first that the edit is the next run's (the view shows the mask the
+    run used, not the one edited)."""
+    text = toggle_component(session, x, y)
+    return f"{NEXT_RUN_NOTE}  \n{text}" if session.run is not None else text
 
 
 @dataclass
@@ -146,10 +158,17 @@ class AppController:
     # ------------------------------------------------------------ load
 
     def _finish_load(self, s: Session, load: Callable[[], str]):
+        """Load, then the page's controls at the new input; a load that fails changes no
+        control, the viewer keeps what it shows and the status says which input is still
+        loaded (the session kept it whole)."""
         try:
             text = load()
         except Exception as exc:  # the loader's one-line message, never a traceback
-            return (s, self.warn(exc), *[gr.skip()] * len(LOADED))
+            s.preview_due = False
+            kept = (f"still loaded, unchanged: **{s.seq.name}** ({s.n_frames} frames)"
+                    if s.loaded else "no sequence loaded")
+            return (s, f"{self.warn(exc)}  \n{kept}", *[gr.skip()] * len(LOADED))
+        s.preview_due = True
         return (s, text, *loaded_updates(s))
 
     def on_demo(self, state, request: gr.Request, progress=gr.Progress()):
@@ -219,8 +238,11 @@ class AppController:
         yield from self.stream_preview(state, request)
 
     def stream_preview(self, state, request: gr.Request):
-        if state is None or not state.loaded:
+        """The loaded sequence into the viewer, once after each successful load (a failed
+        load leaves the viewer as it is)."""
+        if state is None or not state.loaded or not state.preview_due:
             return
+        state.preview_due = False
         self.release_streams(request)
         yield from preview_recording(state)
 
@@ -325,7 +347,7 @@ class AppController:
             path = getattr(item, "entity_path", "") or ""
             pos = getattr(item, "position", None)
             if path.startswith("/reference") and pos is not None and not s.running:
-                return self._mask_call(s, lambda ss, p=pos: toggle_component(ss, p[0], p[1]))
+                return self._mask_call(s, lambda ss, p=pos: viewer_mask_edit(ss, p[0], p[1]))
         return (s, gr.skip(), gr.skip(), gr.skip())
 
     @staticmethod
@@ -456,6 +478,8 @@ class AppController:
             js, cs = save_session_review(s, reviewer, grade, comment)
         except Exception as exc:
             return s, self.warn(exc)
+        s.reviewer = reviewer.strip()
+        s.review = {"grade": grade, "comment": comment or ""}  # a reload shows it again
         return s, f"review saved: {js.name} and {cs.name}"
 
     def on_export(self, state, reviewer, request: gr.Request):
@@ -507,18 +531,18 @@ class AppController:
             note = ("a new session" + (" (the previous one of this browser has expired)"
                                        if saved_id else ""))
             return (s, s.session_id, f"No sequence loaded ({note}).",
-                    *[gr.skip()] * len(LOADED), gr.skip())
+                    *[gr.skip()] * len(LOADED))
         log.info("session %s reattached", s.session_id[:8])
         if not s.loaded:
             return (s, s.session_id, "No sequence loaded (session reattached).",
-                    *[gr.skip()] * len(LOADED), gr.skip())
+                    *[gr.skip()] * len(LOADED))
         status = s.status()
-        summary = run_summary(s)
+        summary = None
         if s.running:
             status = ("**Reattached:** a run is in progress on the server; the viewer "
                       "shows its recording when it ends.  \n" + status)
             summary = "A run is in progress on the server; its summary follows when it ends."
-        return (s, s.session_id, status, *loaded_updates(s), summary)
+        return (s, s.session_id, status, *loaded_updates(s, summary=summary))
 
     def after_attach(self, state, request: gr.Request):
         """Once the reattached viewer has the last run: the status and the summary."""

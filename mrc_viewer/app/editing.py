@@ -23,8 +23,9 @@ from mrc.run import validate_run_spec
 from mrc_viewer.app.session import Session
 
 __all__ = [
-    "apply_painting", "compute_response", "editor_value", "mask_overlay", "set_contrast_range",
-    "set_mask", "set_reference", "suggest_mask", "toggle_component", "undo_mask", "upload_mask",
+    "apply_painting", "automatic_mask_source", "compute_response", "editor_value",
+    "mask_overlay", "set_contrast_range", "set_mask", "set_reference", "suggest_mask",
+    "toggle_component", "undo_mask", "upload_mask",
 ]
 
 
@@ -111,13 +112,25 @@ def suggest_mask(session: Session, *, threshold: float | None = None,
     session.threshold = session.response.threshold if threshold is None else float(threshold)
     mask = auto.segment_vessels(session.response, threshold=session.threshold,
                                 min_size=session.min_size)
-    set_mask(session, mask, f"automatic, {session.response.kind} image, threshold "
-              f"{session.threshold:.4g}, min size {session.min_size}")
+    set_mask(session, mask, automatic_mask_source(session.response, session.threshold,
+                                                  session.min_size))
     return session.status()
 
 
+def automatic_mask_source(response: auto.VesselResponse, threshold: float, min_size: int
+                          ) -> str:
+    """How an automatic mask was made (``Session.mask_source``; it starts with
+    ``"automatic"``, so a new reference suggests its own)."""
+    return (f"automatic, {response.kind} image, threshold {threshold:.4g}, "
+            f"min size {min_size}")
+
+
 def toggle_component(session: Session, x: float, y: float) -> str:
-    """Drop the mask component at ``(x, y)``, or add the vessel component found there."""
+    """Drop the mask component at ``(x, y)``, or add the vessel component found there.
+
+    The status line starts with what happened (the component, the pixels it changed); a
+    click whose vessel is already in the mask says so, changes nothing and is no undo step.
+    """
     session.require_loaded()
     if session.mask is None:
         raise InputError("mask: suggest or upload a mask first")
@@ -153,8 +166,15 @@ def toggle_component(session: Session, x: float, y: float) -> str:
         labels, _ = ndimage.label(cand)
         mask |= labels == labels[row, col]
         what = "added"
+    changed = int((mask != session.mask).sum())
+    if not changed:  # the vessel found beside the click is already in the mask
+        return (f"mask unchanged: the vessel nearest to ({round(float(x))}, "
+                f"{round(float(y))}) is at ({col}, {row}) and already in the mask; click on "
+                "it to drop it  \n" + session.status())
     set_mask(session, mask, f"edited ({what} the component at {col}, {row})")
-    return session.status()
+    sign = "-" if what == "dropped" else "+"
+    return (f"mask: {what} the component at ({col}, {row}), {sign}{changed} pixels  \n"
+            + session.status())
 
 
 def _rgb(image: np.ndarray) -> np.ndarray:

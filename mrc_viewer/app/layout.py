@@ -27,7 +27,7 @@ from mrc_viewer.app.registry import (
     SessionRegistry,
 )
 from mrc_viewer.app.session import GRADIO_DIR, SESSIONS_DIR
-from mrc_viewer.app.updates import LOADED, NO_CURSOR
+from mrc_viewer.app.updates import LAYER_CHOICES, LOADED, NO_CURSOR
 from mrc_viewer.app.uploads import DEFAULT_MAX_UPLOAD_BYTES, MASK_SUFFIXES, UploadGuard
 from mrc_viewer.display import PRESETS as WINDOW_PRESETS
 
@@ -191,10 +191,6 @@ _RENDER_CHECK_JS = """
 """The page's own check of the browser's renderer (no server round trip)."""
 
 
-_LAYER_CHOICES = ("corners", "flows", "GOF-rejected", "training corners",
-                  "true vessels (phantom)")
-
-
 def _viewer_column(page: _Page) -> None:
     page["viewer"] = Rerun(streaming=True, height=760, elem_id="viewer",
                            panel_states={"blueprint": "collapsed", "selection": "collapsed",
@@ -203,9 +199,8 @@ def _viewer_column(page: _Page) -> None:
     page["render_note"] = gr.Markdown("", elem_id="render-note")
     with gr.Accordion("View: layers, roadmap style, window/level (display only)", open=True):
         with gr.Row():
-            page["layers"] = gr.CheckboxGroup(
-                list(_LAYER_CHOICES), value=["true vessels (phantom)"], label="show",
-                elem_id="layers")
+            page["layers"] = gr.CheckboxGroup(  # each load sets them (the phantom's truth)
+                list(LAYER_CHOICES.values()), value=[], label="show", elem_id="layers")
             page["style"] = gr.Radio(["fill", "outline"], value="fill", label="roadmap",
                                      elem_id="roadmap-style")
             page["opacity"] = gr.Slider(0.05, 1.0, value=0.5, step=0.05,
@@ -252,8 +247,7 @@ def _wire_load(p: _Page, ctl: AppController, initial_input: str | None) -> None:
     p.pacs_open.click(ctl.on_pacs_open, [p.state, p.pacs_series], **loaded).then(**preview)
     p.demo.load(None, None, [p.render_note], js=_RENDER_CHECK_JS)
     attached = (p.demo.load(ctl.on_attach, [p.saved_id],
-                            [p.state, p.saved_id, p.status, *(p[k] for k in LOADED),
-                             p.summary])
+                            [p.state, p.saved_id, p.status, *(p[k] for k in LOADED)])
                 .then(ctl.stream_attached, [p.state], [p.viewer])
                 .then(ctl.after_attach, [p.state], [p.status, p.summary]))
     if initial_input:

@@ -242,6 +242,7 @@ def run_live(session: Session, method: str = AUTO_METHOD, config: MRCConfig | No
         recorder = _run_recorder(session, [method, *compare], config, live.rec, mask,
                                  confidence_threshold_mm, uses_heart=uses_heart,
                                  method_note=method_note)
+        lost_reason = _collect_lost_reasons(recorder.loop, method, session.n_frames)
         fps = yield from _stream_steps(recorder, live, session.n_frames, chunk_frames,
                                        on_progress)
         if data := live.finish():
@@ -262,7 +263,7 @@ def run_live(session: Session, method: str = AUTO_METHOD, config: MRCConfig | No
                                  recording_id=live.recording_id, compared=compare,
                                  results={m: recorder.loop.result(m)
                                           for m in (method, *compare)},
-                                 method_note=method_note)
+                                 method_note=method_note, lost_reason=lost_reason)
         session.flags = set()
     except BaseException:
         live.abort()
@@ -365,6 +366,24 @@ def _run_recorder(session: Session, methods: Sequence[str], config: MRCConfig | 
         raw_frames=False,  # streamed to the browser's viewer: the 8-bit frames only
     )
     return recorder
+
+
+def _collect_lost_reasons(loop, method: str, n_frames: int) -> np.ndarray:
+    """An array (T,) filled, as ``loop`` predicts, with why ``method`` has no roadmap on
+    each frame (``Prediction.lost_reason``; "" elsewhere): the run's result does not keep
+    it, the summary and the status line give it."""
+    reasons = np.full(n_frames, "", dtype=object)
+    predict = loop.predict
+
+    def predict_and_keep(*args, **kwargs):
+        for i, preds in predict(*args, **kwargs):
+            pred = preds.get(method)
+            if pred is not None and pred.lost:
+                reasons[i] = pred.lost_reason or "no confident roadmap"
+            yield i, preds
+
+    loop.predict = predict_and_keep  # this loop only (an attribute of the instance)
+    return reasons
 
 
 def _stream_steps(recorder: RunRecorder, live: LiveRecording, n_frames: int,

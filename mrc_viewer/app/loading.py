@@ -1,97 +1,95 @@
 """Loading a sequence into a session: a path, uploads, a PACS series or the demo phantom.
 
-A loaded sequence gets its field of view, contrast phase, reference frame, cardiac phase
-and a suggested vessel mask, each with a note saying how it was chosen.
+A loaded sequence gets its field of view, contrast phase, reference frame and a suggested
+vessel mask from :func:`mrc.inputs.resolve_run_inputs` (each with its note), and its
+cardiac phase. A load replaces everything of the previous input, or, when it fails,
+nothing.
 """
 
 from __future__ import annotations
 
 import os
 import shutil
+import uuid
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
 from mrc import auto
 from mrc.cardiac import cardiac_phase
-from mrc.errors import InputError, MRCError, SequenceError
-from mrc.inputs import truth_beside
-from mrc.io import check_mask
+from mrc.errors import InputError, MRCError
+from mrc.inputs import resolve_run_inputs, truth_beside
+from mrc.io import check_run_frames
 from mrc.sources import open_sequence
-from mrc_viewer.app.editing import compute_response, set_mask, suggest_mask
-from mrc_viewer.app.session import Session, describe_error
+from mrc_viewer.app.editing import automatic_mask_source, set_mask
+from mrc_viewer.app.session import Session, ViewSettings, describe_error
 from mrc_viewer.app.uploads import (
     DEFAULT_MAX_UPLOAD_BYTES,
     check_upload_name,
     check_upload_size,
     safe_name,
 )
+from mrc_viewer.record.entities import Layers
 
 __all__ = ["load_demo", "load_input", "load_pacs", "load_uploads", "search_pacs", "series_label"]
 
 
-def _set_sequence(session: Session, seq, truth, progress: Callable | None) -> str:
-    frames = seq.frames
-    if frames.ndim != 3 or frames.shape[0] < 3:
-        raise SequenceError(f"{seq.name}: need at least 3 frames, got shape {frames.shape}")
-    session.seq, session.truth, session.run = seq, truth, None
-    session.flags = set()
-    session.cursor = None
-    session.mask, session.mask_undo = None, []  # the last sequence's mask is not undoable
-    session.notes = []
-    if progress:
-        progress(0.3, desc="detecting the contrast phase")
-    session.display = seq.display_frames()
-    if seq.fov_mask is not None:
-        session.fov_mask = seq.fov_mask
-    else:
-        from mrc.fov import detect_field_of_view
+def _set_sequence(session: Session, seq, truth, source: str,
+                  progress: Callable | None) -> str:
+    """Make ``seq`` the session's input, or leave the previous input whole.
 
-        fov = detect_field_of_view(frames)
-        session.fov_mask = None if fov.all() else fov
-    session.phase = auto.detect_contrast_phase(frames, fov_mask=session.fov_mask)
-    _estimate_heart(session)
-    if seq.contrast_frames is not None:
-        session.contrast_frames = tuple(int(i) for i in seq.contrast_frames)
-        session.notes.append(
-            f"contrasted frames {session.contrast_frames[0]}-{session.contrast_frames[-1]} "
-            f"from the phantom folder (detected: {session.phase.frames[0]}-"
-            f"{session.phase.frames[-1]})")
-    else:
-        session.contrast_frames = tuple(session.phase.frames)
-        session.notes.append(f"contrasted frames {session.contrast_frames[0]}-"
-                             f"{session.contrast_frames[-1]} detected automatically: "
-                             f"{session.phase.note}")
+    The automatic choices are :func:`mrc.inputs.resolve_run_inputs`' (field of view,
+    contrasted frames with the contrast score, reference, vessel mask; a phantom folder's
+    own where it has them) and so are their notes. Everything is computed before the
+    session changes; then every field of the previous input is replaced
+    (:meth:`Session.replace_input`): its vessel response, mask and undo steps, reference,
+    contrasted frames, flags, run, cursor and view. A load that fails at any point leaves
+    the previous input as it was.
+    """
+    if session.running:
+        raise InputError(f"load: a run is in progress on {session.seq.name}; wait for its "
+                         "summary, then load the next input")
+    check_run_frames(seq)
     if progress:
-        progress(0.6, desc="picking the reference frame")
-    if seq.reference is not None:
-        session.reference = int(seq.reference)
-        session.notes.append(f"reference frame {session.reference} from the phantom folder")
+        progress(0.3, desc="contrasted frames, reference and vessel mask")
+    inputs = resolve_run_inputs(seq, score_contrast=True)
+    display = seq.display_frames()
+    response = inputs.response
+    if response is None:  # the phantom's own mask: the response serves the editing tools
+        response = auto.vessel_response(seq.frames, inputs.reference, inputs.contrast_frames,
+                                        fov_mask=inputs.fov_mask)
+    if inputs.mask_is_auto:
+        min_size, threshold = inputs.mask_min_size, response.threshold
+        mask_source = automatic_mask_source(response, threshold, min_size)
     else:
-        session.reference = auto.pick_reference(frames, session.contrast_frames,
-                                                energy=session.phase.energy)
-        session.notes.append(f"reference frame {session.reference} picked near end-expiration")
-    session.min_size = auto.default_min_size(frames.shape)
+        min_size, threshold = auto.default_min_size(seq.frames.shape), None
+        mask_source = "from the phantom folder"
     if progress:
-        progress(0.8, desc="suggesting the vessel mask")
-    if seq.mask is not None:
-        compute_response(session)
-        set_mask(session, check_mask(seq.mask, frames.shape, source="mask.png"),
-                  "from the phantom folder")
-    else:
-        suggest_mask(session)
+        progress(0.8, desc="estimating the cardiac phase")
+    cardiac, cardiac_error = _estimate_heart(seq, inputs.fov_mask)
+    previous = session.input_state()
+    session.replace_input(
+        seq=seq, display=display, truth=truth, phase=inputs.phase, cardiac=cardiac,
+        cardiac_error=cardiac_error, contrast_frames=tuple(inputs.contrast_frames),
+        reference=int(inputs.reference), fov_mask=inputs.fov_mask, response=response,
+        threshold=threshold, min_size=min_size, notes=list(inputs.notes), source=source,
+        view=ViewSettings(layers=Layers(truth=truth is not None)))
+    try:
+        set_mask(session, inputs.mask, mask_source)  # no undo step: a new input
+    except BaseException:
+        session.replace_input(**previous)
+        raise
     return session.status()
 
 
-def _estimate_heart(session: Session) -> None:
-    """The loaded sequence's cardiac phase (:func:`mrc.cardiac.cardiac_phase`, mode
-    ``auto``: the file's heartbeat, else the image estimate), for the automatic method
-    choice and the gated method; a sequence it cannot be estimated on still loads, and
-    ``cardiac_error`` says why (a run that needs the phase is then refused with it)."""
-    session.cardiac, session.cardiac_error = None, ""
+def _estimate_heart(seq, fov_mask) -> tuple:
+    """The sequence's cardiac phase (:func:`mrc.cardiac.cardiac_phase`, mode ``auto``: the
+    file's heartbeat, else the image estimate), for the automatic method choice and the
+    gated method, and "" or why it could not be estimated: such a sequence still loads (a
+    run that needs the phase is then refused with the reason)."""
     try:
-        session.cardiac = cardiac_phase(session.seq, mode="auto", fov_mask=session.fov_mask)
+        return cardiac_phase(seq, mode="auto", fov_mask=fov_mask), ""
     except MRCError as exc:
-        session.cardiac_error = f"cardiac phase not estimated: {describe_error(exc)}"
+        return None, f"cardiac phase not estimated: {describe_error(exc)}"
 
 
 def load_input(session: Session, path: str | os.PathLike, *, progress: Callable | None = None
@@ -101,9 +99,7 @@ def load_input(session: Session, path: str | os.PathLike, *, progress: Callable 
     if progress:
         progress(0.05, desc=f"reading {path.name}")
     seq = open_sequence(path)
-    text = _set_sequence(session, seq, truth_beside(path), progress)
-    session.source = str(path)
-    return text
+    return _set_sequence(session, seq, truth_beside(path), str(path), progress)
 
 
 def search_pacs(url: str, *, patient_id: str = "", study_date: str = "") -> list:
@@ -139,9 +135,7 @@ def load_pacs(session: Session, spec: str, *, progress: Callable | None = None) 
 
     seq = load_dicomweb_sequence(spec, cache_dir=session.workdir / "dicomweb-cache",
                                  progress=fetched)
-    text = _set_sequence(session, seq, None, progress)
-    session.source = spec
-    return text
+    return _set_sequence(session, seq, None, spec, progress)
 
 
 def load_demo(session: Session, *, n_frames: int = 40, n_contrast: int = 14, seed: int = 0,
@@ -166,7 +160,10 @@ def load_uploads(session: Session, files: Sequence[str | os.PathLike], *,
     folder. The names (``names``, the browser's, else the files' own) are checked by
     :func:`check_upload_name` and the total size against ``max_bytes`` first; refused
     files are left where they are (the layout deletes its temporary copies). Accepted
-    files are moved (renamed: no copy of a large cine) into ``<session>/input/``.
+    files are moved (renamed: no copy of a large cine) into a folder of their own,
+    ``<session>/upload-<random>/``; it replaces the previous upload's only once it has
+    loaded (a refused or unreadable upload leaves the loaded input and its files as they
+    were).
     """
     files = [Path(f) for f in files or []]
     if not files:
@@ -177,13 +174,21 @@ def load_uploads(session: Session, files: Sequence[str | os.PathLike], *,
     for name in names:
         check_upload_name(name)
     check_upload_size(sum(f.stat().st_size for f in files), max_bytes)
-    dest = session.workdir / "input"
-    if dest.exists():
-        shutil.rmtree(dest)
-    dest.mkdir()
+    # a folder of its own per upload: the previous input's files stay until this one loads
+    staging = session.workdir / f"upload-{uuid.uuid4().hex[:8]}"
+    dest = staging / "input" if len(files) > 1 else staging
+    dest.mkdir(parents=True)
     targets = [dest / safe_name(n) for n in names]
-    if len(set(targets)) != len(targets):
-        raise InputError("upload: two files have the same name; rename one")
-    for f, target in zip(files, targets, strict=True):
-        shutil.move(f, target)
-    return load_input(session, dest if len(files) > 1 else targets[0], progress=progress)
+    try:
+        if len(set(targets)) != len(targets):
+            raise InputError("upload: two files have the same name; rename one")
+        for f, target in zip(files, targets, strict=True):
+            shutil.move(f, target)
+        text = load_input(session, dest if len(files) > 1 else targets[0], progress=progress)
+    except BaseException:
+        shutil.rmtree(staging, ignore_errors=True)
+        raise
+    for old in session.workdir.glob("upload-*"):  # earlier uploads, no longer loaded
+        if old != staging:
+            shutil.rmtree(old, ignore_errors=True)
+    return text

@@ -18,7 +18,7 @@ import os
 import re
 import time
 import uuid
-from dataclasses import dataclass, field
+from dataclasses import MISSING, dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
@@ -32,6 +32,7 @@ from mrc_viewer.record.entities import Layers
 
 __all__ = [
     "GRADIO_DIR",
+    "INPUT_FIELDS",
     "REVIEWS_KEPT_DIR",
     "SESSIONS_DIR",
     "RunOutcome",
@@ -82,6 +83,7 @@ class RunOutcome:
     compared: tuple[str, ...] = ()
     results: dict[str, Any] = field(default_factory=dict)  # method -> mrc.run.RunResult
     method_note: str = ""
+    lost_reason: np.ndarray | None = None  # (T,) str: why a frame has no roadmap ("")
 
     @property
     def methods(self) -> tuple[str, ...]:
@@ -171,9 +173,26 @@ class ViewSettings:
     kind: str = ""
 
 
+#: The fields of a :class:`Session` that belong to the loaded input: a load replaces every
+#: one of them (:meth:`Session.replace_input`), so nothing of the previous input (its
+#: vessel response, mask, reference, contrasted frames, flags, recording, view) survives.
+INPUT_FIELDS = (
+    "seq", "display", "truth", "phase", "cardiac", "cardiac_error", "contrast_frames",
+    "reference", "fov_mask", "response", "threshold", "min_size", "mask", "mask_source",
+    "mask_undo", "notes", "run", "flags", "cursor", "source", "view", "timeline", "playing",
+    "last_error", "review",
+)
+
+
 @dataclass
 class Session:
-    """State of one browser tab."""
+    """State of one browser tab.
+
+    The fields of :data:`INPUT_FIELDS` belong to the loaded input; the others to the tab
+    (its folder, its event gate, the masks given to the editor, whose late echoes of an
+    earlier input must still be recognised, and the counter that names mask-history
+    files).
+    """
 
     root: Path
     workdir: Path
@@ -206,6 +225,9 @@ class Session:
     source: str = ""  # what the sequence was loaded from (a path, or a dicomweb: address)
     pacs_rows: dict[str, str] = field(default_factory=dict)  # listed series: label -> spec
     view: ViewSettings = field(default_factory=ViewSettings)  # display only
+    review: dict[str, Any] = field(default_factory=dict)  # grade, comment as last saved
+    reviewer: str = ""  # the name last saved (kept across inputs)
+    preview_due: bool = False  # a load succeeded: the viewer gets its preview next
     last_error: str = ""
     last_used: float = field(default_factory=time.time)
     closed: str = ""  # why the session was closed ("" while it is open)
@@ -226,6 +248,31 @@ class Session:
     def downloads(self) -> Path:
         """This session's files for the browser (inside Gradio's upload folder)."""
         return self.root / SESSIONS_DIR / GRADIO_DIR / f"mrc-{self.session_id}"
+
+    def replace_input(self, **values: Any) -> None:
+        """Make ``values`` the loaded input: every field of :data:`INPUT_FIELDS` not given
+        goes back to its default, so nothing of the previous input is left.
+
+        A field outside :data:`INPUT_FIELDS` is refused (``TypeError``): the tab's own
+        state is not an input's.
+        """
+        unknown = set(values) - set(INPUT_FIELDS)
+        if unknown:
+            raise TypeError(f"replace_input: not input fields: {sorted(unknown)}")
+        defaults = {f.name: f for f in fields(self) if f.name in INPUT_FIELDS}
+        for name, spec in defaults.items():
+            if name in values:
+                value = values[name]
+            elif spec.default_factory is not MISSING:
+                value = spec.default_factory()
+            else:
+                value = spec.default
+            setattr(self, name, value)
+
+    def input_state(self) -> dict[str, Any]:
+        """The loaded input's fields (:data:`INPUT_FIELDS`), to put back with
+        :meth:`replace_input` when a load fails."""
+        return {name: getattr(self, name) for name in INPUT_FIELDS}
 
     def show(self, recording_id: str, kind: str) -> None:
         """The viewer now shows ``recording_id`` (a ``"preview"`` or a ``"run"``)."""
@@ -255,6 +302,7 @@ class Session:
             f"contrasted (training) frames {cf[0]}-{cf[-1]}; reference frame {self.reference}"
             if cf else "no contrasted frames",
         ]
+        lines.extend(f"chosen: {note}" for note in self.notes)
         if self.phase is not None:
             lines.append(_score_line(self.phase, cf))
         lines.extend(self.cardiac_notes(markdown=True))

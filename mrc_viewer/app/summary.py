@@ -1,16 +1,23 @@
-"""What the page says about a run: its summary, its confidence, one frame's verdict."""
+"""What the page says about a run: its summary, its confidence, one frame's verdict.
+
+Every count is the run's :class:`mrc.summary.FrameCounts` (:func:`mrc.summary.frame_counts`,
+the counts of the command line and the recording): one number per kind, and they add up
+(``frames = contrasted + live = confident + low-confidence + lost``).
+"""
 
 from __future__ import annotations
 
+import re
 from collections.abc import Sequence
 
 import numpy as np
 
 from mrc.frames import format_frame_ranges
 from mrc.io.paths import display_text
+from mrc.summary import FrameCounts
 from mrc_viewer.app.session import RunOutcome, Session
 
-__all__ = ["confidence_line", "frame_verdict", "run_summary"]
+__all__ = ["confidence_line", "count_line", "frame_verdict", "lost_lines", "run_summary"]
 
 
 def run_summary(session: Session) -> str:
@@ -19,13 +26,18 @@ def run_summary(session: Session) -> str:
     if run is None:
         return "No run yet."
     s = run.summary.methods[0]
+    rate = (f"acquisition {session.fps:.1f} frames/s" if session.fps
+            else "acquisition frame rate unknown")
+    speed = (f"{s.median_ms:.1f} ms/frame (median, live frames)" if np.isfinite(s.median_ms)
+             else "no live frame timed")
     lines = [
         f"**{run.method}** on **{session.seq.name}**: learning {s.learning_time_s:.2f} s, "
-        f"{s.median_ms:.1f} ms/frame (median, live frames), {run.fps:.1f} frames/s in the app "
-        f"(acquisition {session.fps or float('nan'):.1f} frames/s), {s.lost_text()}",
+        f"{speed}, {run.fps:.1f} frames/s in the app ({rate})",
     ]
     if run.method_note:
         lines.append(display_text(run.method_note))
+    if s.counts is not None:
+        lines.append(count_line(s.counts))
     acc = run.accuracy
     if acc is not None:
         lines.append(f"MD {acc.md_mean:.3f} {acc.unit} (median {acc.md_median:.3f}), "
@@ -35,6 +47,7 @@ def run_summary(session: Session) -> str:
     lines.append(confidence_line(run))
     if s.refresh_advice:
         lines.append(f"**{s.refresh_advice}**")
+    lines.extend(lost_lines(run))
     for other in run.summary.methods[1:]:
         acc = other.accuracy
         lines.append(f"side by side: **{other.method}**, {other.lost_text()}, "
@@ -42,12 +55,31 @@ def run_summary(session: Session) -> str:
                      + (f", MD {acc.md_mean:.3f} {acc.unit}, R {acc.r_mean:.3f}"
                         if acc is not None else ""))
     if run.live is not None:
-        lines.append(f"training (contrasted) frames {_ranges(np.flatnonzero(~run.live))}; "
-                     f"live frames {_ranges(np.flatnonzero(run.live))}; no roadmap (lost): "
-                     f"{_ranges(np.flatnonzero(run.lost), empty='none')}")
+        live, lost = run.live, np.asarray(run.lost, bool)
+        lines.append(f"training (contrasted) frames {_ranges(np.flatnonzero(~live), empty='none')}"
+                     f"; live frames {_ranges(np.flatnonzero(live), empty='none')}; no roadmap "
+                     f"(lost): live {_ranges(np.flatnonzero(lost & live), empty='none')}, "
+                     f"contrasted {_ranges(np.flatnonzero(lost & ~live), empty='none')}")
     for text in run.warnings:
         lines.append(f"**engine warning:** {display_text(text)}")
     return "  \n".join(lines)
+
+
+def count_line(c: FrameCounts) -> str:
+    """Every frame of the run counted once per split: by phase, then by roadmap state.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from mrc.summary import count_frames
+    >>> count_line(count_frames(np.array([0, 0, 1, 1, 0, 1], bool), contrast_frames=(0, 1, 2)))
+    'frames: **6** = 3 contrasted (training) + 3 live; 3 with a roadmap (3 confident, 0 \
+low-confidence), 3 without (lost: 2 live, 1 contrasted)'
+    """
+    return (f"frames: **{c.n_frames}** = {c.n_contrast} contrasted (training) + {c.n_live} "
+            f"live; {c.n_roadmap} with a roadmap ({c.n_confident} confident, "
+            f"{c.n_low_confidence} low-confidence), {c.n_lost} without (lost: "
+            f"{c.n_lost_live} live, {c.n_lost_contrast} contrasted)")
 
 
 def _ranges(frames: Sequence[int], *, empty: str = "") -> str:
@@ -65,8 +97,8 @@ def confidence_line(run: RunOutcome) -> str:
     if s.threshold is None:
         over = "no expected error (this method has none, or it was off)"
     else:
-        median = (f"median {s.expected_error_median:.2f} {s.confidence_unit}"
-                  if np.isfinite(s.expected_error_median)
+        median = (f"median {s.expected_error_median:.2f} {s.confidence_unit} on the live "
+                  "frames with a roadmap" if np.isfinite(s.expected_error_median)
                   else "none defined on the live frames")
         over = f"expected error > {s.threshold:g} {s.confidence_unit}, {median}"
     phases = ("" if c is None else f"{c.n_low_confidence_live} live, "
@@ -78,9 +110,52 @@ def confidence_line(run: RunOutcome) -> str:
             f"({phases}{s.n_fallback} fallback, {s.n_expected_error} {over}){tiers}")
 
 
+# What to try when frames have no roadmap, by what the reason says.
+_ADVICE = (
+    ("tracked", "the tissue around the vessels could not be followed into these frames "
+                "(breathing beyond the contrasted frames, the table moved, or too little "
+                "texture): take contrasted frames that span a whole breath (tab 2), or run "
+                "the dense or gated method side by side"),
+    ("predicted", "too few vascular corners had a correlated tissue corner: lower rho_th "
+                  "(tab 4), or check that the vessel mask covers the vessels (tab 3)"),
+    ("as far", "the tissue moved beyond the breathing seen in the contrasted frames: take "
+               "contrasted frames that span a deeper breath (tab 2)"),
+)
+_DEFAULT_ADVICE = ("check the contrasted frames (tab 2) and the vessel mask (tab 3), then run "
+                   "again")
+
+
+def lost_lines(run: RunOutcome) -> list[str]:
+    """Why frames have no roadmap and what to try, one line per reason (frames grouped
+    by the reason's words, its numbers aside); none when every frame has a roadmap.
+
+    A frame without a roadmap shows no overlay (never a wrong one)."""
+    lost = np.asarray(run.lost, bool)
+    if not lost.any():
+        return []
+    reasons = run.lost_reason if run.lost_reason is not None else np.full(len(lost), "")
+    groups: dict[str, list[int]] = {}
+    examples: dict[str, str] = {}
+    for i in np.flatnonzero(lost):
+        why = str(reasons[i]) or "no confident roadmap"
+        key = re.sub(r"\d+(\.\d+)?", "#", why)
+        groups.setdefault(key, []).append(int(i))
+        examples.setdefault(key, why)
+    lines = []
+    for key, frames in groups.items():
+        why = display_text(examples[key])
+        advice = next((a for word, a in _ADVICE if word in why), _DEFAULT_ADVICE)
+        lines.append(f"**no roadmap on {len(frames)} frame(s)** ({_ranges(frames)}): {why} "
+                     f"(e.g. frame {frames[0]}); try: {advice}")
+    if run.live is not None and not run.live.any():
+        lines.append("**no live frame**: every frame is in the contrasted (training) range; "
+                     "narrow it in tab 2 to keep frames to predict")
+    return lines
+
+
 def frame_verdict(session: Session, frame: int) -> str:
-    """One line on ``frame`` of the last run: training, lost, or its expected error and
-    whether the alarm flagged it (with the reason)."""
+    """One line on ``frame`` of the last run: training, lost (and why), or its expected
+    error and whether the alarm flagged it (with the reason)."""
     run = session.run
     if run is None or run.expected_error is None or not 0 <= frame < len(run.lost):
         return f"frame {frame}"
@@ -88,7 +163,9 @@ def frame_verdict(session: Session, frame: int) -> str:
     if run.live is not None and not run.live[frame]:
         return f"frame {frame}: contrasted (training) frame"
     if run.lost[frame]:
-        return f"frame {frame}: **no roadmap (lost)**"
+        why = "" if run.lost_reason is None else str(run.lost_reason[frame])
+        return f"frame {frame}: **no roadmap (lost)**" + (f": {display_text(why)}" if why
+                                                          else "")
     err = float(run.expected_error[frame])
     text = (f"frame {frame}: expected error {err:.2f} {unit}" if np.isfinite(err)
             else f"frame {frame}: no expected error")

@@ -10,16 +10,23 @@ import gradio as gr
 
 from mrc_viewer.app.editing import editor_value, mask_overlay
 from mrc_viewer.app.session import Session
+from mrc_viewer.app.summary import run_summary
 
 __all__ = [
-    "LOADED", "NO_CURSOR", "cursor_labels", "loaded_updates", "mask_updates", "range_values",
-    "threshold_updates",
+    "LAYER_CHOICES", "LOADED", "NO_CURSOR", "cursor_labels", "loaded_updates", "mask_updates",
+    "range_values", "review_updates", "threshold_updates", "view_updates",
 ]
 
 
 NO_CURSOR = "move the viewer's time cursor to a frame first"
 LOADED = ("ref_slider", "cf_first", "cf_last", "thr", "min_size", "overlay", "editor",
-           "flags_box", "use_cursor_btn", "flag_btn")
+          "flags_box", "use_cursor_btn", "flag_btn", "layers", "style", "opacity", "window",
+          "center", "width", "invert", "reviewer", "grade", "comment", "summary")
+
+#: The layer check boxes of the View panel, by :class:`~mrc_viewer.record.entities.Layers`
+#: field.
+LAYER_CHOICES = {"corners": "corners", "flows": "flows", "gof_rejected": "GOF-rejected",
+                 "training": "training corners", "truth": "true vessels (phantom)"}
 
 
 def threshold_updates(s: Session) -> tuple:
@@ -31,8 +38,27 @@ def threshold_updates(s: Session) -> tuple:
             gr.update(value=s.min_size))
 
 
-def loaded_updates(s: Session) -> tuple:
-    """Values of the controls that depend on the loaded sequence (in ``LOADED`` order)."""
+def view_updates(s: Session) -> tuple:
+    """The View panel at the session's settings (what the viewer and the exports use)."""
+    v = s.view
+    shown = [label for name, label in LAYER_CHOICES.items() if getattr(v.layers, name)]
+    return (gr.update(value=shown), gr.update(value=v.layers.style),
+            gr.update(value=v.layers.opacity), gr.update(value=v.preset),
+            gr.update(value=v.center), gr.update(value=v.width), gr.update(value=v.invert))
+
+
+def review_updates(s: Session) -> tuple:
+    """The review form as last saved for this input (the reviewer's name stays across
+    inputs; a form never saved keeps what is typed in it)."""
+    r = s.review
+    return (gr.update(value=s.reviewer) if s.reviewer else gr.skip(),
+            gr.update(value=r.get("grade", 3)), gr.update(value=r.get("comment", "")))
+
+
+def loaded_updates(s: Session, *, summary: str | None = None) -> tuple:
+    """Values of the controls that depend on the loaded sequence (in ``LOADED`` order):
+    the reference and mask controls, the View panel, the review form and the summary
+    (``summary``, else the last run's, or "No run yet.")."""
     last = max(s.n_frames - 1, 1)
     return (
         gr.update(maximum=last, value=s.reference),
@@ -43,6 +69,9 @@ def loaded_updates(s: Session) -> tuple:
         editor_value(s),
         ", ".join(map(str, sorted(s.flags))) or "none",
         *cursor_labels(s),
+        *view_updates(s),
+        *review_updates(s),
+        run_summary(s) if summary is None else summary,
     )
 
 

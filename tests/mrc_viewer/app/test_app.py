@@ -14,7 +14,7 @@ import rerun as rr
 import mrc_viewer.app.loading as loading
 from mrc.config import MRCConfig
 from mrc.errors import InputError, MRCError, SequenceError
-from mrc.inputs import build_config
+from mrc.inputs import build_config, resolve_run_inputs
 from mrc.io import load_mask
 from mrc.summary import frame_counts
 from mrc_viewer.app.cursor import frame_of_time, set_cursor, toggle_flag, toggle_flag_at_cursor
@@ -110,7 +110,10 @@ def test_load_phantom_folder_and_auto_reference(tmp_path, phantom_dir, small_pha
     load_input(s2, tmp_path / "cine.npy")
     assert s2.contrast_frames == s2.phase.frames
     assert s2.reference in s2.contrast_frames
-    assert any("picked near end-expiration" in n for n in s2.notes)
+    # the notes are those of the command line's policy (mrc.inputs.resolve_run_inputs)
+    expected = resolve_run_inputs(s2.seq, score_contrast=True)
+    assert s2.notes == list(expected.notes) and s2.reference == expected.reference
+    assert any(f"reference frame {s2.reference} picked automatically" in n for n in s2.notes)
 
 
 def test_bad_file_gives_the_loader_message(tmp_path):
@@ -166,13 +169,14 @@ def test_upload_moves_into_session_and_limits_size(tmp_path, small_phantom):
     np.save(src, small_phantom.frames[:20])
     s = new_session(tmp_path / "root")
     load_uploads(s, [src])
-    assert (s.workdir / "input" / "x_y.npy").is_file()
+    stored = next(s.workdir.glob("upload-*")) / "x_y.npy"
+    assert stored.is_file() and s.source == str(stored)
     assert not src.exists()  # moved, not copied: a large cine is not stored twice
     assert s.seq.frames.shape[0] == 20
     np.save(src, small_phantom.frames[:20])
     with pytest.raises(InputError, match="over the limit"):
         load_uploads(s, [src], max_bytes=10)
-    assert src.is_file() and (s.workdir / "input" / "x_y.npy").is_file()  # nothing moved
+    assert src.is_file() and stored.is_file()  # nothing moved
     with pytest.raises(InputError, match="same name"):
         load_uploads(s, [src, src], names=["a b.npy", "a_b.npy"])
 
