@@ -95,6 +95,8 @@ def build_parser() -> argparse.ArgumentParser:
     rr.script_add_args(p)
     _add_export_parser(sub)
     sub.add_parser("app", help="start the MRC app", add_help=False)
+    sub.add_parser("study", help="a reader study: a reader's blinded page, review imports",
+                   add_help=False)
     return parser
 
 
@@ -290,6 +292,10 @@ def main(argv: SequenceABC[str] | None = None) -> int:
         return 0
     if not argv or argv[0] == "app":
         return _run_app(argv[1:])
+    if argv[0] == "study":  # a reader's page and review imports (mrc_viewer.study.cli)
+        from mrc_viewer.study.cli import main as study_main
+
+        return study_main(argv[1:])
     try:
         parser = build_parser()
     except MRCError as exc:  # the viewer extra is not installed
@@ -297,7 +303,7 @@ def main(argv: SequenceABC[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.command not in ("run", "export"):
         parser.print_usage(sys.stderr)
-        print(f"{PROG}: error: expected a command: run, export or app", file=sys.stderr)
+        print(f"{PROG}: error: expected a command: run, export, app or study", file=sys.stderr)
         return 2
     printable_streams()
     root = logging.getLogger()
