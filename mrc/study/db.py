@@ -74,7 +74,9 @@ def database_url(folder: str | os.PathLike, db: str | None = None) -> URL:
 
 def public_url(url: URL) -> str:
     """The URL without its password (what the study folder may keep and print)."""
-    return url.set(password=None).render_as_string(hide_password=False)
+    bare = URL.create(url.drivername, username=url.username, host=url.host, port=url.port,
+                      database=url.database, query=url.query)
+    return bare.render_as_string(hide_password=False)
 
 
 def _sqlite_engine(url: URL) -> Engine:

@@ -69,7 +69,8 @@ def build_reader_page(page: ReaderPage, n_panels: int) -> gr.Blocks:
     with gr.Blocks(title="Reader study", analytics_enabled=False) as demo:
         state = gr.State({})
         header = gr.Markdown()
-        image = gr.Image(type="numpy", interactive=False, show_label=False, format="png")
+        image = gr.Image(type="numpy", interactive=False, show_label=False, format="png",
+                         buttons=["fullscreen"])
         slider = gr.Slider(0, 1, step=1, value=0, label="Frame")
         status = gr.Markdown()
         panel_parts = []
