@@ -160,7 +160,8 @@ def weighted_kappa(a, b, *, weights: str = "quadratic") -> dict[str, float]:
     ib = np.rint(np.asarray(b, float) * 2).astype(int)
     table = np.zeros((len(GRADE_LEVELS), len(GRADE_LEVELS)))
     np.add.at(table, (ia, ib), 1)
-    res = cohens_kappa(table, wt=None if weights == "none" else weights)
+    with _quiet():  # a degenerate table (variance ~ -1e-14) has no interval: NaN
+        res = cohens_kappa(table, wt=None if weights == "none" else weights)
     return {"kappa": float(res.kappa), "ci_low": float(res.kappa_low),
             "ci_high": float(res.kappa_upp), "n": len(ia)}
 

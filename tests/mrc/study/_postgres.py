@@ -86,7 +86,8 @@ def running_postgres(*, timeout_s: float = 60.0) -> Iterator[str]:
                 break
             except OSError:
                 if time.monotonic() > deadline:
-                    raise RuntimeError(f"PostgreSQL did not listen: {log.read_text()[-2000:]}")
+                    tail = log.read_text()[-2000:]
+                    raise RuntimeError(f"PostgreSQL did not listen: {tail}") from None
                 time.sleep(0.2)
         yield f"postgresql://postgres@127.0.0.1:{port}/postgres"
     except subprocess.CalledProcessError as exc:

@@ -4,6 +4,7 @@ it can be started; see ``_postgres.py``) and small studies."""
 from __future__ import annotations
 
 import itertools
+from pathlib import Path
 
 import pytest
 
@@ -40,3 +41,45 @@ def db(request):
     if request.param == "sqlite":
         return None
     return request.getfixturevalue("postgres_url")
+
+
+STUDY_METHODS = ("wssd", "static")
+
+
+@pytest.fixture(scope="session")
+def study_phantoms(tmp_path_factory):
+    """Two short phantom folders (the cases of the prepared studies)."""
+    from mrc.phantom import make_phantom, write_phantom
+
+    base = tmp_path_factory.mktemp("study-phantoms")
+    out = []
+    for seed in (0, 1):
+        ph = make_phantom(seed=seed, n_frames=20, n_contrast=8)
+        out.append(write_phantom(ph, base / f"ph{seed}"))
+    return out
+
+
+@pytest.fixture(scope="session")
+def prepared_template(tmp_path_factory, study_phantoms):
+    """A side-by-side study of both phantoms x wssd, static, prepared by the run loop,
+    with readers 'dr a' and 'dr b' and half the cases repeated (never modified)."""
+    from mrc.study.prepare import prepare_study
+    from mrc.study.store import CaseSpec, Study
+
+    folder = tmp_path_factory.mktemp("prepared") / "st"
+    with Study.create(folder, name="prepared", methods=STUDY_METHODS, seed=2,
+                      side_by_side=True, repeat_fraction=0.5) as study:
+        study.add_cases([CaseSpec(p.name, str(p)) for p in study_phantoms])
+        for reader in ("dr a", "dr b"):
+            study.add_reader(reader)
+        result = prepare_study(study)
+    assert (result.ok, result.failed, result.refused) == (4, 0, 0)
+    return folder
+
+
+@pytest.fixture
+def prepared_study(tmp_path, prepared_template):
+    """A copy of the prepared study to change."""
+    import shutil
+
+    return Path(shutil.copytree(prepared_template, tmp_path / "st"))

@@ -14,8 +14,6 @@ import threading
 import time
 from pathlib import Path
 
-import pytest
-
 from mrc.study.store import CaseSpec, Study
 
 READERS = [f"reader {k}" for k in range(4)]

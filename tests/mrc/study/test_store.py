@@ -194,6 +194,6 @@ def test_review_files_import_as_unblinded_grades(tmp_path, db):
     # and the imported case is never shown to the readers
     assert "dr c" in study.readers()
     assert all("old run" not in i.source for i in study.reader_items("dr a"))
-    with pytest.raises(InputError, match="reviews: 'gpr' .* is not a method of this study"):
+    with pytest.raises(InputError, match=r"reviews: 'gpr' .* is not a method of this study"):
         study.import_reviews([_Review("dr c", "case0", "gpr", 3.0)])
     study.close()
