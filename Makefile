@@ -8,9 +8,9 @@ DEMO   ?= demo-data/phantom-seed0
 # Extra arguments of `make app`, e.g. APP_ARGS='--port 7861 --no-browser'.
 APP_ARGS ?=
 
-.PHONY: setup demo test lint bench clean app browser pacs dicom3tools docs
+.PHONY: setup demo test lint bench clean app browser pacs dicom3tools postgres docs
 
-# Every extra (viewer, app, pacs, batch, plots) and the test tools; `pip install mrc`
+# Every extra (viewer, app, pacs, batch, plots, study) and the test tools; `pip install mrc`
 # alone is the engine and the mrc command (docs/INSTALL.md).
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -49,8 +49,16 @@ dicom3tools:
 		apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq dicom3tools; \
 	else echo "dicom3tools is not installed and this is not root: the DICOM validator tests will be skipped"; fi
 
+## Debian's PostgreSQL server: the real database of the reader-study tests (root only; the
+## tests start their own throw-away server, never the system's).
+postgres:
+	@if ls /usr/lib/postgresql/*/bin/initdb >/dev/null 2>&1; then :; \
+	elif [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
+		apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq postgresql; \
+	else echo "postgresql is not installed and this is not root: the PostgreSQL study tests will be skipped"; fi
+
 ## Lint and run the whole test suite.
-test: $(STAMP) browser pacs dicom3tools
+test: $(STAMP) browser pacs dicom3tools postgres
 	$(BIN)/ruff check .
 	$(BIN)/python -m pytest
 

@@ -23,7 +23,16 @@ from pathlib import Path
 
 __all__ = ["BIN", "postgres_missing", "running_postgres"]
 
-BIN = Path(os.environ.get("MRC_PG_BIN", "/usr/lib/postgresql/15/bin"))
+def _bin() -> Path:
+    """``$MRC_PG_BIN``, else the newest Debian PostgreSQL installed (``/usr/lib/postgresql``)."""
+    if os.environ.get("MRC_PG_BIN"):
+        return Path(os.environ["MRC_PG_BIN"])
+    found = sorted(Path("/usr/lib/postgresql").glob("*/bin/initdb"),
+                   key=lambda p: int(p.parts[-3]) if p.parts[-3].isdigit() else 0)
+    return found[-1].parent if found else Path("/usr/lib/postgresql/15/bin")
+
+
+BIN = _bin()
 
 
 def _as_user() -> list[str]:
