@@ -467,9 +467,14 @@ def pick_reference(
     if fov_mask is not None and not fov_mask.all():
         inner = _inner_fov(fov_mask, fov_mask.shape, max(2, max(fov_mask.shape) // 64))
         if inner.any():
-            chosen = chosen.astype(np.float32)
-            for frame in chosen:  # the outside takes the inside's level: no edge there
-                frame[~inner] = np.median(frame[inner])
+            # cropped to the field of view, the outside at the inside's level: no edge
+            # there, and the phase correlation's window falls on the exposed region
+            rows, cols = np.flatnonzero(inner.any(axis=1)), np.flatnonzero(inner.any(axis=0))
+            box = (slice(rows[0], rows[-1] + 1), slice(cols[0], cols[-1] + 1))
+            chosen = chosen[:, box[0], box[1]].astype(np.float32)
+            outside = ~inner[box]
+            for frame in chosen:
+                frame[outside] = np.median(frame[~outside])
     shift = respiratory_shift(chosen, list(range(len(cf))))
     candidates = np.flatnonzero(good)
     return cf[int(candidates[np.argmin(shift[candidates])])]

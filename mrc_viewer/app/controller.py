@@ -71,13 +71,26 @@ from mrc_viewer.app.uploads import (
 )
 from mrc_viewer.app.view import mask_stream, set_layers, set_window, view_stream
 
-__all__ = ["AppController", "viewer_mask_edit"]
+__all__ = ["AppController", "run_state", "viewer_mask_edit"]
 
 #: Said before an edit made in the viewer's reference view after a run.
 NEXT_RUN_NOTE = ("**this edit is for the next run:** the viewer's reference view shows the "
                  "mask the last run used; the overlay in tab 3 shows the mask now")
 
 log = logging.getLogger("mrc.app")
+
+
+def run_state(i: int, n: int) -> str:
+    """The run's progress in words: learning (``i`` 0), then frame ``i`` of ``n``.
+
+    Examples
+    --------
+    >>> run_state(0, 40), run_state(7, 40)
+    ('learning on the contrasted frames', 'predicting and streaming frame 7 of 40')
+    """
+    if i <= 0:
+        return "learning on the contrasted frames"
+    return f"predicting and streaming frame {i} of {n}"
 
 
 def viewer_mask_edit(session: Session, x: float, y: float) -> str:
@@ -416,7 +429,7 @@ class AppController:
             handed_over = True  # from here the run's thread ends its slot in the queue
             yield from run_detached(
                 s, method or AUTO_METHOD, cfg,
-                on_progress=lambda i, n: progress(i / n, desc=f"frame {i}/{n}"),
+                on_progress=lambda i, n: progress(i / n, desc=run_state(i, n)),
                 on_done=lambda: self.runs.finished(s.session_id),
                 confidence_threshold_mm=float(threshold_mm) if threshold_mm else None,
                 compare=tuple(compare or ()))
@@ -432,8 +445,9 @@ class AppController:
             return s, s.last_error, gr.skip()
         if s.run is None:
             return s, gr.skip(), gr.skip()
-        return (s, f"recorded {s.run.recording.name} ({s.run.n_bytes / 1e6:.1f} MB)",
-                run_summary(s))
+        return (s, f"**done on the server**: {s.n_frames} frames at {s.run.fps:.1f} frames/s, "
+                f"recorded {s.run.recording.name} ({s.run.n_bytes / 1e6:.1f} MB); the viewer "
+                "may still be drawing the last frames (it catches up)", run_summary(s))
 
     @staticmethod
     def on_preset(preset):
@@ -442,12 +456,13 @@ class AppController:
 
     # ------------------------------------------------------------ view
 
-    def on_layers(self, state, shown, style, opacity, request: gr.Request):
-        """Layer toggles, roadmap style and opacity: a new blueprint, no data changed."""
+    def on_layers(self, state, layout, shown, style, opacity, request: gr.Request):
+        """Layout, layer toggles, roadmap style and opacity: a new blueprint, no data
+        changed."""
         s = self.session(state, request)
         try:
             set_layers(
-                s, corners="corners" in shown, flows="flows" in shown,
+                s, layout=layout, corners="corners" in shown, flows="flows" in shown,
                 gof_rejected="GOF-rejected" in shown, training="training corners" in shown,
                 truth="true vessels (phantom)" in shown, style=style, opacity=float(opacity))
         except Exception as exc:

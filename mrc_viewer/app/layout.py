@@ -19,7 +19,7 @@ from gradio_rerun import Rerun
 from mrc.config import DEFAULT_PRESET, PRESETS
 from mrc.methods import AUTO_METHOD
 from mrc_viewer.app.controller import AppController
-from mrc_viewer.app.live import available_methods, method_choices
+from mrc_viewer.app.live import LAYOUTS, available_methods, method_choices
 from mrc_viewer.app.registry import (
     DEFAULT_MAX_RUNS,
     DEFAULT_SESSION_TTL_S,
@@ -54,11 +54,14 @@ def _load_tab(page: _Page) -> None:
         page["demo_btn"] = gr.Button("Load the demo phantom", variant="primary",
                                      elem_id="load-demo")
         page["upload"] = gr.File(label="or upload a cine (DICOM, video, PNG/TIFF frames, "
-                                 ".npy/.npz; several files = one folder)",
+                                 ".npy/.npz; a .zip of a folder; several files = one folder)",
                                  file_count="multiple", elem_id="upload")
         with gr.Row():
-            page["path_box"] = gr.Textbox(label="or a file/folder in the working folder",
-                                          placeholder="e.g. data/run1.dcm", scale=4)
+            page["path_box"] = gr.Textbox(
+                label=f"or a file, a folder or a .zip inside the working folder "
+                      f"{page.get('workdir', '')} (--workdir)",
+                placeholder="e.g. data/run1.dcm, data/run7/ or data/run7.zip", scale=4,
+                elem_id="path-box")
             page["path_btn"] = gr.Button("Open", scale=1)
         with gr.Accordion("or open from a PACS (DICOMweb)", open=False):
             page["pacs_url"] = gr.Textbox(page.get("pacs_default", ""),
@@ -158,9 +161,9 @@ def _review_tab(page: _Page) -> None:
         page["export_btn"] = gr.Button("Export recording, mask and review", elem_id="export")
         with gr.Row():
             page["dicom_btn"] = gr.Button("Export DICOM (SEG, burned-in SC, review SR)",
-                                          elem_id="export-dicom")
+                                          elem_id="export-dicom", visible=False)
             page["stow_box"] = gr.Checkbox(value=False, label="and store them on the PACS "
-                                           "(STOW-RS, the server of tab 1)")
+                                           "(STOW-RS, the server of tab 1)", visible=False)
         page["media_btn"] = gr.Button("Export the overlay as PNG frames and an MP4 cine "
                                       "(window and roadmap style as shown)",
                                       elem_id="export-media")
@@ -197,7 +200,13 @@ def _viewer_column(page: _Page) -> None:
                                          "time": "expanded"})
     page["status"] = gr.Markdown("No sequence loaded.", elem_id="status")
     page["render_note"] = gr.Markdown("", elem_id="render-note")
-    with gr.Accordion("View: layers, roadmap style, window/level (display only)", open=True):
+    with gr.Accordion("View: layout, layers, roadmap style, window/level (display only)",
+                      open=True):
+        page["layout"] = gr.Radio(
+            list(LAYOUTS), value="reading", label="layout of a run", elem_id="layout",
+            info="reading: the live frame with its roadmap large, the reference and the "
+                 "expected error beside it; debugging: every timing, tracking and contrast "
+                 "series, the configuration and the log")
         with gr.Row():
             page["layers"] = gr.CheckboxGroup(  # each load sets them (the phantom's truth)
                 list(LAYER_CHOICES.values()), value=[], label="show", elem_id="layers")
@@ -305,8 +314,9 @@ def _wire_run(p: _Page, ctl: AppController) -> None:
 
 
 def _wire_view(p: _Page, ctl: AppController) -> None:
-    layers = dict(fn=ctl.on_layers, inputs=[p.state, p.layers, p.style, p.opacity],
+    layers = dict(fn=ctl.on_layers, inputs=[p.state, p.layout, p.layers, p.style, p.opacity],
                   outputs=[p.viewer], trigger_mode="always_last")
+    p.layout.input(**layers)
     p.layers.input(**layers)
     p.style.input(**layers)
     p.opacity.release(**layers)
@@ -353,6 +363,7 @@ def build_app(root: str | os.PathLike = ".", *,
 
         pacs_url = configured_server() or ""
     ctl.pacs_url = page["pacs_default"] = pacs_url
+    page["workdir"] = str(root)  # the path box names the folder it accepts
     # Gradio's cache (uploads, images and files sent to the page) is emptied of files
     # older than the session time-to-live, as often as the sweeper runs
     cache_every = int(max(60.0, min(session_ttl_s / 4, 3600.0)))

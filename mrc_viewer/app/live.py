@@ -37,8 +37,17 @@ from mrc_viewer.record.recorder import RunRecorder
 from mrc_viewer.record.sinks import APPLICATION_ID, abort_partial, finish_partial, partial_path
 
 __all__ = [
-    "AUTO_LABEL", "LiveRecording", "available_methods", "method_choices", "preview_recording",
-    "reattach_recording", "run_blueprint", "run_detached", "run_live",
+    "AUTO_LABEL",
+    "LAYOUTS",
+    "LiveRecording",
+    "available_methods",
+    "method_choices",
+    "preview_recording",
+    "reading_layout",
+    "reattach_recording",
+    "run_blueprint",
+    "run_detached",
+    "run_live",
 ]
 
 log = logging.getLogger("mrc.app")
@@ -391,6 +400,8 @@ def _stream_steps(recorder: RunRecorder, live: LiveRecording, n_frames: int,
                   ) -> Iterator[bytes]:
     """Drive the recorder, yielding the bytes logged; returns the frames/s of the loop."""
     t_start = t_end = time.perf_counter()
+    if on_progress:
+        on_progress(0, n_frames)  # learning on the contrasted frames
     for i in recorder.steps():
         if i is None:  # fitted: the reference and the training are in the stream
             t_start = time.perf_counter()
@@ -407,6 +418,11 @@ def run_blueprint(session: Session, methods: Sequence[str] | None = None) -> rrb
     """The blueprint of a run recording of the session: ``methods`` side by side (default:
     those of the last run), the session's layers, its frame rate in the time panel.
 
+    ``session.view.layout`` ``"reading"`` (the default) gives the live views most of the
+    viewer (:func:`reading_layout`); ``"debugging"`` is the recordings' own layout
+    (:func:`mrc_viewer.record.entities.make_blueprint`: the timing, tracking and contrast
+    series, the configuration, the log).
+
     The one builder of the app's run blueprint: the run sends it first in its stream
     (:class:`~mrc_viewer.record.recorder.RunRecorder`), and a change of the layers sends
     it again with the new ones (:func:`mrc_viewer.app.view.view_stream`). The app's runs
@@ -419,6 +435,30 @@ def run_blueprint(session: Session, methods: Sequence[str] | None = None) -> rrb
     bp = make_blueprint(methods, has_truth=session.truth is not None, md_unit=unit,
                         confidence_unit=unit, layers=session.view.layers,
                         image_size=(w, h))
+    if session.view.layout == "reading":
+        bp = reading_layout(bp, len(methods))
     if session.fps:
         bp.time_panel = rrb.TimePanel(timeline="frame", fps=session.fps)
     return bp
+
+
+#: The layouts of a run in the app's viewer (``ViewSettings.layout``).
+LAYOUTS = ("reading", "debugging")
+
+
+def reading_layout(debugging: rrb.Blueprint, n_live: int) -> rrb.Blueprint:
+    """The layout a clinician reads, made of the views of ``debugging`` (the recordings'
+    layout of ``n_live`` live views, :func:`mrc_viewer.record.entities.make_blueprint`):
+    the live views take three quarters of the width and the whole height; beside them, the
+    reference as a small view above the per-frame confidence (the expected error, with
+    the true MD on a phantom). The timing, tracking and contrast series, the configuration
+    and the log are in the debugging layout.
+    """
+    top, series = debugging.root_container.contents
+    live_views, (reference, _tabs) = top.contents[:n_live], top.contents[n_live].contents
+    confidence = series.contents[-1]  # expected error (and MD), else the tracking tabs
+    side = rrb.Vertical(reference, confidence, row_shares=[1, 1])
+    return rrb.Blueprint(
+        rrb.Horizontal(*live_views, side, column_shares=[3] * n_live + [1]),
+        collapse_panels=False,
+    )

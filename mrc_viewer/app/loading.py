@@ -9,6 +9,7 @@ nothing.
 from __future__ import annotations
 
 import os
+import re
 import shutil
 import uuid
 from collections.abc import Callable, Sequence
@@ -30,7 +31,10 @@ from mrc_viewer.app.uploads import (
 )
 from mrc_viewer.record.entities import Layers
 
-__all__ = ["load_demo", "load_input", "load_pacs", "load_uploads", "search_pacs", "series_label"]
+__all__ = [
+    "extract_zip", "folder_name", "load_demo", "load_input", "load_pacs", "load_uploads",
+    "search_pacs", "series_label",
+]
 
 
 def _set_sequence(session: Session, seq, truth, source: str,
@@ -94,12 +98,78 @@ def _estimate_heart(seq, fov_mask) -> tuple:
 
 def load_input(session: Session, path: str | os.PathLike, *, progress: Callable | None = None
                ) -> str:
-    """Load any input :func:`mrc.sources.open_sequence` takes and suggest reference and mask."""
+    """Load any input :func:`mrc.sources.open_sequence` takes, or a zip archive of one
+    (:func:`extract_zip`, into the session folder), and suggest reference and mask."""
     path = Path(path)
+    if path.suffix.lower() == ".zip" and path.is_file():
+        if path.parent.parent == session.workdir and path.parent.name.startswith("upload-"):
+            target = extract_zip(path, path.parent)  # an upload: its own folder holds it
+            path.unlink()
+            return load_input(session, target, progress=progress)
+        staging = session.workdir / f"upload-{uuid.uuid4().hex[:8]}"
+        return _load_staged(session, staging, lambda: load_input(
+            session, extract_zip(path, staging), progress=progress))
     if progress:
         progress(0.05, desc=f"reading {path.name}")
     seq = open_sequence(path)
     return _set_sequence(session, seq, truth_beside(path), str(path), progress)
+
+
+def extract_zip(path: str | os.PathLike, dest: str | os.PathLike, *,
+                max_bytes: int = DEFAULT_MAX_UPLOAD_BYTES) -> Path:
+    """The files of a zip archive in one folder ``dest/<archive name>/``; returns what to
+    load: that folder, or its only file.
+
+    Every member's name is checked (:func:`check_upload_name`: no absolute path, no
+    ``..``, a type the app reads; folders inside are flattened, macOS's ``__MACOSX/`` and
+    hidden files left out) and the declared sizes together against ``max_bytes`` before a
+    byte is written.
+    """
+    import zipfile
+    from pathlib import PurePosixPath
+
+    path = Path(path)
+    folder = Path(dest) / (safe_name(path.stem) or "upload")
+    try:
+        with zipfile.ZipFile(path) as archive:
+            members = []
+            for info in archive.infolist():
+                parts = PurePosixPath(info.filename.replace("\\", "/")).parts
+                if info.is_dir() or not parts or parts[0] == "__MACOSX" or (
+                        parts[-1].startswith(".")):
+                    continue
+                if info.filename.startswith(("/", "\\")) or ".." in parts:
+                    raise InputError(f"upload: {path.name} holds {info.filename!r}, a path "
+                                     "outside the archive; zip the frames themselves")
+                check_upload_name(parts[-1])
+                members.append((info, folder / safe_name(parts[-1])))
+            if not members:
+                raise InputError(f"upload: {path.name} holds no file the app reads")
+            check_upload_size(sum(info.file_size for info, _ in members), max_bytes)
+            if len({target for _, target in members}) != len(members):
+                raise InputError(f"upload: {path.name} holds two files of the same name in "
+                                 "different folders; zip one run per archive")
+            folder.mkdir(parents=True)
+            for info, target in members:
+                with archive.open(info) as src, open(target, "wb") as out:
+                    shutil.copyfileobj(src, out)
+    except zipfile.BadZipFile as exc:
+        raise InputError(f"upload: {path.name} is not a readable zip archive ({exc})") from None
+    return members[0][1] if len(members) == 1 else folder
+
+
+def _load_staged(session: Session, staging: Path, load: Callable[[], str]) -> str:
+    """``load`` an input stored in ``staging``: on success the earlier uploads' folders go
+    (no longer loaded), on failure ``staging`` goes and the loaded input keeps its files."""
+    try:
+        text = load()
+    except BaseException:
+        shutil.rmtree(staging, ignore_errors=True)
+        raise
+    for old in session.workdir.glob("upload-*"):
+        if old != staging:
+            shutil.rmtree(old, ignore_errors=True)
+    return text
 
 
 def search_pacs(url: str, *, patient_id: str = "", study_date: str = "") -> list:
@@ -156,8 +226,9 @@ def load_uploads(session: Session, files: Sequence[str | os.PathLike], *,
                  names: Sequence[str] | None = None) -> str:
     """Move uploaded files into the session folder and load them.
 
-    One file is loaded as is (DICOM, video, array, image); several are one image/DICOM
-    folder. The names (``names``, the browser's, else the files' own) are checked by
+    One file is loaded as is (DICOM, video, array, image, a zip archive of a folder);
+    several are one image/DICOM folder, named by :func:`folder_name`. The names
+    (``names``, the browser's, else the files' own) are checked by
     :func:`check_upload_name` and the total size against ``max_bytes`` first; refused
     files are left where they are (the layout deletes its temporary copies). Accepted
     files are moved (renamed: no copy of a large cine) into a folder of their own,
@@ -176,19 +247,33 @@ def load_uploads(session: Session, files: Sequence[str | os.PathLike], *,
     check_upload_size(sum(f.stat().st_size for f in files), max_bytes)
     # a folder of its own per upload: the previous input's files stay until this one loads
     staging = session.workdir / f"upload-{uuid.uuid4().hex[:8]}"
-    dest = staging / "input" if len(files) > 1 else staging
+    dest = staging / folder_name(names) if len(files) > 1 else staging
     dest.mkdir(parents=True)
     targets = [dest / safe_name(n) for n in names]
-    try:
+
+    def load() -> str:
         if len(set(targets)) != len(targets):
             raise InputError("upload: two files have the same name; rename one")
         for f, target in zip(files, targets, strict=True):
             shutil.move(f, target)
-        text = load_input(session, dest if len(files) > 1 else targets[0], progress=progress)
-    except BaseException:
-        shutil.rmtree(staging, ignore_errors=True)
-        raise
-    for old in session.workdir.glob("upload-*"):  # earlier uploads, no longer loaded
-        if old != staging:
-            shutil.rmtree(old, ignore_errors=True)
-    return text
+        return load_input(session, dest if len(files) > 1 else targets[0], progress=progress)
+
+    return _load_staged(session, staging, load)
+
+
+def folder_name(names: Sequence[str]) -> str:
+    """The name of a folder of uploaded frames: what their names share, without the frame
+    number (``run7_000.png``, ``run7_001.png`` -> ``run7``), else ``upload``.
+
+    Examples
+    --------
+    >>> folder_name(["run7_000.png", "run7_001.png"]), folder_name(["a.dcm", "b.dcm"])
+    ('run7', 'upload')
+    """
+    stems = [Path(n).stem for n in names]
+    shared = stems[0] if stems else ""
+    for stem in stems[1:]:  # the characters every name starts with
+        while not stem.startswith(shared):
+            shared = shared[:-1]
+    shared = re.sub(r"[-_. ]*\d*$", "", shared)  # the frame number's start
+    return safe_name(shared) if shared else "upload"

@@ -103,6 +103,10 @@ def export_dicom_objects(session: Session, reviewer: str = "", *,
     run = session.run
     if run is None:
         raise InputError("export: run a method first")
+    if not session.has_dicom_source:
+        raise InputError(f"DICOM export: {session.seq.name} was not loaded from DICOM, so "
+                         "there are no DICOM frames to reference; export the recording or "
+                         "the MP4 instead, or load the run's DICOM file")
     review = None
     if (reviewer or "").strip():
         paths = review_paths(run.recording, reviewer.strip())

@@ -160,8 +160,9 @@ class ViewSettings:
     ``layers``: what the live views show (:class:`mrc_viewer.record.entities.Layers`);
     ``preset`` the window/level preset (:data:`mrc_viewer.display.PRESETS`) or
     ``"custom"`` with ``center`` and ``width`` in the sequence's grey levels; ``invert``
-    white vessels on black. ``recording_id`` and ``kind`` (``"preview"`` or ``"run"``)
-    name the recording the viewer shows.
+    white vessels on black; ``layout`` a run's layout in the viewer, ``"reading"`` (the live
+    views large) or ``"debugging"`` (every series). ``recording_id`` and ``kind``
+    (``"preview"`` or ``"run"``) name the recording the viewer shows.
     """
 
     layers: Layers = field(default_factory=Layers)
@@ -169,6 +170,7 @@ class ViewSettings:
     center: float | None = None
     width: float | None = None
     invert: bool = False
+    layout: str = "reading"
     recording_id: str = ""
     kind: str = ""
 
@@ -239,6 +241,16 @@ class Session:
     @property
     def n_frames(self) -> int:
         return 0 if self.seq is None else int(self.seq.frames.shape[0])
+
+    @property
+    def has_dicom_source(self) -> bool:
+        """The input was DICOM (a file, a folder, a PACS series): a DICOM export can
+        reference its frames."""
+        if self.seq is None:
+            return False
+        meta = self.seq.metadata or {}
+        return self.source.startswith("dicomweb:") or "SOPClassName" in meta or (
+            "Modality" in meta)
 
     @property
     def mask_path(self) -> Path:

@@ -66,20 +66,20 @@ def run_summary(session: Session) -> str:
 
 
 def count_line(c: FrameCounts) -> str:
-    """Every frame of the run counted once per split: by phase, then by roadmap state.
+    """Every frame of the run counted once per split: by phase, then by roadmap state (the
+    lost frames in the command line's words, :meth:`mrc.summary.FrameCounts.lost_text`).
 
     Examples
     --------
     >>> import numpy as np
     >>> from mrc.summary import count_frames
     >>> count_line(count_frames(np.array([0, 0, 1, 1, 0, 1], bool), contrast_frames=(0, 1, 2)))
-    'frames: **6** = 3 contrasted (training) + 3 live; 3 with a roadmap (3 confident, 0 \
-low-confidence), 3 without (lost: 2 live, 1 contrasted)'
+    'frames: **6** = 3 contrasted (training) + 3 live; 3 of 6 frames lost (2 live, 1 \
+contrasted); 3 with a roadmap: 3 confident, 0 low-confidence'
     """
     return (f"frames: **{c.n_frames}** = {c.n_contrast} contrasted (training) + {c.n_live} "
-            f"live; {c.n_roadmap} with a roadmap ({c.n_confident} confident, "
-            f"{c.n_low_confidence} low-confidence), {c.n_lost} without (lost: "
-            f"{c.n_lost_live} live, {c.n_lost_contrast} contrasted)")
+            f"live; {c.lost_text()}; {c.n_roadmap} with a roadmap: {c.n_confident} "
+            f"confident, {c.n_low_confidence} low-confidence")
 
 
 def _ranges(frames: Sequence[int], *, empty: str = "") -> str:

@@ -20,8 +20,10 @@ __all__ = [
 
 NO_CURSOR = "move the viewer's time cursor to a frame first"
 LOADED = ("ref_slider", "cf_first", "cf_last", "thr", "min_size", "overlay", "editor",
-          "flags_box", "use_cursor_btn", "flag_btn", "layers", "style", "opacity", "window",
-          "center", "width", "invert", "reviewer", "grade", "comment", "summary")
+          "flags_box", "use_cursor_btn", "flag_btn", "layout", "layers", "style", "opacity",
+          "window",
+          "center", "width", "invert", "reviewer", "grade", "comment", "summary", "dicom_btn",
+          "stow_box")
 
 #: The layer check boxes of the View panel, by :class:`~mrc_viewer.record.entities.Layers`
 #: field.
@@ -42,7 +44,7 @@ def view_updates(s: Session) -> tuple:
     """The View panel at the session's settings (what the viewer and the exports use)."""
     v = s.view
     shown = [label for name, label in LAYER_CHOICES.items() if getattr(v.layers, name)]
-    return (gr.update(value=shown), gr.update(value=v.layers.style),
+    return (gr.update(value=v.layout), gr.update(value=shown), gr.update(value=v.layers.style),
             gr.update(value=v.layers.opacity), gr.update(value=v.preset),
             gr.update(value=v.center), gr.update(value=v.width), gr.update(value=v.invert))
 
@@ -57,8 +59,9 @@ def review_updates(s: Session) -> tuple:
 
 def loaded_updates(s: Session, *, summary: str | None = None) -> tuple:
     """Values of the controls that depend on the loaded sequence (in ``LOADED`` order):
-    the reference and mask controls, the View panel, the review form and the summary
-    (``summary``, else the last run's, or "No run yet.")."""
+    the reference and mask controls, the View panel, the review form, the summary
+    (``summary``, else the last run's, or "No run yet.") and the DICOM export (shown for
+    a DICOM input only)."""
     last = max(s.n_frames - 1, 1)
     return (
         gr.update(maximum=last, value=s.reference),
@@ -72,6 +75,8 @@ def loaded_updates(s: Session, *, summary: str | None = None) -> tuple:
         *view_updates(s),
         *review_updates(s),
         run_summary(s) if summary is None else summary,
+        # a DICOM export references the input's DICOM frames: offered for DICOM inputs only
+        gr.update(visible=s.has_dicom_source), gr.update(visible=s.has_dicom_source),
     )
 
 

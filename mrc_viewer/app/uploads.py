@@ -34,8 +34,9 @@ _DICOM_SUFFIXES = frozenset({".dcm", ".dicom", ".dic", ".ima"})
 
 
 UPLOAD_SUFFIXES = frozenset(
-    _DICOM_SUFFIXES | {".npy", ".npz"} | IMAGE_EXTENSIONS | VIDEO_EXTENSIONS | {""})
-"""File name endings an upload may have ("" is a DICOM file without an extension)."""
+    _DICOM_SUFFIXES | {".npy", ".npz", ".zip"} | IMAGE_EXTENSIONS | VIDEO_EXTENSIONS | {""})
+"""File name endings an upload may have ("" is a DICOM file without an extension; a zip
+archive holds a folder of frames or DICOM files)."""
 
 
 MASK_SUFFIXES = frozenset({".png", ".tif", ".tiff"})

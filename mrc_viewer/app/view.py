@@ -22,7 +22,7 @@ import numpy as np
 import rerun as rr
 
 from mrc.errors import InputError
-from mrc_viewer.app.live import run_blueprint
+from mrc_viewer.app.live import LAYOUTS, run_blueprint
 from mrc_viewer.app.session import Session
 from mrc_viewer.display import PRESETS as WINDOW_PRESETS
 from mrc_viewer.display import preset_window, window_level
@@ -81,8 +81,13 @@ def set_window(session: Session, preset: str, center: float | None = None,
             f"{', inverted' if invert else ''} (the frames the engine tracks are unchanged)")
 
 
-def set_layers(session: Session, **values) -> Layers:
-    """Change the layers shown (fields of :class:`~mrc_viewer.record.entities.Layers`)."""
+def set_layers(session: Session, *, layout: str | None = None, **values) -> Layers:
+    """Change the layers shown (fields of :class:`~mrc_viewer.record.entities.Layers`)
+    and, when given, the run's ``layout`` (:data:`mrc_viewer.app.live.LAYOUTS`)."""
+    if layout is not None:
+        if layout not in LAYOUTS:
+            raise InputError(f"layout: expected one of {', '.join(LAYOUTS)}, got {layout!r}")
+        session.view.layout = layout
     try:
         session.view.layers = Layers(**{**session.view.layers.__dict__, **values})
     except (TypeError, ValueError) as exc:

@@ -7,7 +7,7 @@ from scipy import ndimage as ndi
 
 from mrc import auto
 from mrc.errors import InputError
-from tests.conftest import textured_image
+from tests.conftest import shifted, textured_image
 
 
 def _dice(a, b):
@@ -37,6 +37,26 @@ def test_reference_is_well_contrasted(phantom):
     ref = auto.pick_reference(phantom.frames, phase.frames, energy=phase.energy)
     assert ref in phase.frames
     assert phantom.contrast_level[ref] >= 0.8
+
+
+@pytest.mark.parametrize("seed", [0, 1, 6])
+def test_reference_breathing_shift_is_measured_inside_the_field_of_view(seed):
+    """Tissue moving inside a round field of view, a strong static pattern outside it (a
+    collimator, a grid): only inside the field of view does the most cranial frame show."""
+    size, dys = 256, [0.0, 3.0, -4.0, 2.0, -1.0, 5.0]  # frame 2 is the most cranial
+    yy, xx = np.mgrid[:size, :size]
+    fov = (yy - size / 2) ** 2 + (xx - size / 2) ** 2 < (0.35 * size) ** 2
+    rng = np.random.default_rng(seed)
+    tissue = textured_image(size + 64, seed=seed, sigma=3.0)
+    static = (textured_image(size - 128, seed=100 + seed, sigma=2.0).astype(np.float32) - 128)
+    frames = np.stack([
+        np.where(fov, 0.3 * shifted(tissue, 0.0, dy, size).astype(np.float32), 3 * static + 128)
+        for dy in dys]).astype(np.float32)
+    frames += rng.normal(0, 2, frames.shape).astype(np.float32)
+    energy = np.ones(len(dys))  # every frame as well filled
+    assert auto.pick_reference(frames, range(6), energy=energy, fov_mask=fov) == 2
+    with pytest.raises(ValueError, match="fov_mask"):
+        auto.pick_reference(frames, range(6), energy=energy, fov_mask=fov[:10])
 
 
 def test_auto_mask_dice_against_true_mask(phantom):

@@ -70,3 +70,18 @@ def test_input_paths_lists_what_a_run_reads(tmp_path):
     assert input_paths("c.npy", mask="m.png", fov="none") == ["c.npy", "m.png"]
     assert input_paths("c.npy", mask="auto", fov=Path("f.png")) == ["c.npy", "f.png"]
     assert input_paths("c.npy", mask=np.ones((2, 2), bool)) == ["c.npy"]
+
+
+def test_score_contrast_and_what_the_app_needs(phantom_dir, small_phantom):
+    seq = load_sequence(phantom_dir)
+    got = resolve_run_inputs(seq, score_contrast=True)
+    assert got.contrast_frames == tuple(small_phantom.contrast_frames)  # the folder's own
+    assert got.phase is not None and got.contrast_score is got.phase.energy
+    assert got.contrast_threshold == got.phase.threshold
+    assert [n for n in got.notes if n.startswith("contrast frames")] == [
+        f"contrast frames 0-13 from the phantom folder (detected automatically: "
+        f"{got.phase.frames[0]}-{got.phase.frames[-1]}, {got.phase.note})"]
+    assert got.response is None and got.mask_min_size is None  # the folder's own mask
+    plain = resolve_run_inputs(seq, mask="auto", reference="auto")
+    assert plain.phase is None and plain.response.image.shape == (512, 512)
+    assert plain.mask_min_size == 100 and plain.mask.any()

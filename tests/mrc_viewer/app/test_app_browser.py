@@ -10,7 +10,9 @@ and flags unchanged); toggle a layer and change the window/level (the display ch
 recording and the mask do not); flag a frame by the button; grade, export the recording
 (the exported mask is the run's, byte for byte) and the PNG/MP4 overlay; reload the page
 during a second run (the session reattaches and shows the run when it ends); upload two
-cines one after the other in the same tab. Screenshots go to ``test-artifacts/`` and
+cines one after the other in the same tab (two frame sizes: each has its own automatic
+mask, never the previous one's, and the last, of another size, runs); after the reload the
+View panel and the review form show what they showed. Screenshots go to ``test-artifacts/`` and
 ``docs/images/app.png``. Skipped when ``MRC_SKIP_BROWSER=1`` or Chromium is missing.
 See /work/shared/notes/browser-testing.md for the launch flags and init scripts.
 """
@@ -475,17 +477,61 @@ def test_app_end_to_end(app_server):
             timings["reattached_summary_s"] = time.monotonic() - t8
             sessions = [d for d in (workdir / "mrc-sessions").glob("[0-9a-f]*") if d.is_dir()]
             assert sessions == [session_dir], "the reload started a new session"
+            # the reload shows the view and the review form as they were (the export uses
+            # the session's: what is on screen)
+            assert page.locator("#window-preset input").first.input_value() == "contrast"
+            assert page.locator("#layers").get_by_label("corners", exact=True).is_checked()
+            page.get_by_role("tab", name="5 · Score & export").click()
+            assert page.locator("#reviewer textarea, #reviewer input").first.input_value() == (
+                "dr-test")
+            assert float(page.locator("#grade input[type=number]").input_value()) == 4.5
 
-            # 9. two uploads one after the other in the same tab
+            # 9. three uploads one after the other in the same tab, of two frame sizes: each
+            # gets its own automatic mask (never the previous input's), worded by the
+            # command line's policy; the last, of another size, loads and runs
+            from mrc.inputs import resolve_run_inputs
+            from mrc.io import load_sequence
+
             frames = np.stack([cv2.imread(str(f), cv2.IMREAD_UNCHANGED) for f in
                                sorted((session_dir / "demo-phantom").glob("frame_*.png"))])
-            for name, n in (("cine-a.npy", 30), ("cine-b.npy", 36)):
+            cines = (("cine-a.npy", frames[:30]), ("cine-b.npy", frames[:36, :, ::-1]),
+                     ("cine-c.npy", frames[:36, 40:440, 20:468]))
+            previous = mask_png.read_bytes()
+            for name, cine in cines:
                 src = ARTIFACTS / name
-                np.save(src, np.asarray(frames[:n]))
+                np.save(src, np.ascontiguousarray(cine))
+                expected = resolve_run_inputs(load_sequence(src), score_contrast=True).mask
                 page.get_by_role("tab", name="1 · Load").click()
                 page.locator("#upload input[type=file]").set_input_files(str(src))
-                _wait_status(page, f"{name[:-4]}: {n} frames", 90_000)
-                assert "Error" not in _status(page), _status(page)
+                h, w = cine.shape[1:]
+                _wait_status(page, f"{name[:-4]}: {len(cine)} frames of {w}x{h}", 90_000)
+                status = _status(page)
+                assert "Error" not in status, status
+                assert "chosen: vessel mask segmented automatically" in status, status
+                saved = cv2.imread(str(mask_png), cv2.IMREAD_GRAYSCALE) > 0
+                assert saved.shape == (h, w) and np.array_equal(saved, expected), (
+                    f"{name}: the saved mask is not this input's automatic mask")
+                assert mask_png.read_bytes() != previous, f"{name}: the previous mask kept"
+                previous = mask_png.read_bytes()
+                page.get_by_role("tab", name="3 · Mask").click()
+                page.wait_for_function(  # the overlay on the page shows this input's mask
+                    "([w, h]) => { const i = document.querySelector('#mask-overlay img');"
+                    " return i && i.naturalWidth === w && i.naturalHeight === h; }",
+                    arg=[w, h], timeout=30_000)
+                page.get_by_role("button", name="Suggest the mask again").click()
+                _wait_status(page, r"pixels \(automatic", 30_000)
+                again = cv2.imread(str(mask_png), cv2.IMREAD_GRAYSCALE) > 0
+                dice = 2 * (again & expected).sum() / (again.sum() + expected.sum())
+                assert dice > 0.9, f"{name}: the suggestion is not its own (Dice {dice:.2f})"
+            page.get_by_role("tab", name="4 · Run").click()
+            page.click("#run")
+            page.wait_for_function(
+                "document.querySelector('#run-summary').innerText.includes('cine-c') || "
+                "document.querySelector('#status').innerText.includes('Error')",
+                timeout=180_000)
+            assert "Error" not in _status(page), _status(page)
+            text = page.locator("#run-summary").inner_text()
+            assert "frames: 36 = " in text and "acquisition frame rate unknown" in text, text
         finally:
             browser.close()
 

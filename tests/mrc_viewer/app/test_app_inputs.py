@@ -162,23 +162,28 @@ def test_the_page_says_which_input_is_still_loaded(tmp_path, phantom_dir):
 
 
 def test_summary_counts_add_up_and_match_the_cli(tmp_path, small_phantom):
-    """A plain cine whose last live frames are noise, on the paper preset (no fallback):
-    frames without a roadmap, their reason and advice, and no frame rate."""
+    """The phantom with its last 6 live frames blank (the shutter closed), on the paper
+    preset (no fallback): frames without a roadmap, their reason and advice; and a frame
+    rate the file does not give."""
+    import dataclasses
+
+    from mrc.phantom import write_phantom
+
     frames = small_phantom.frames.copy()
-    rng = np.random.default_rng(0)
-    frames[-6:] = rng.integers(0, 255, frames[-6:].shape, dtype=np.uint8)
-    np.save(tmp_path / "noisy.npy", frames)
+    frames[-6:] = 128
+    write_phantom(dataclasses.replace(small_phantom, frames=frames), tmp_path / "blank")
     s = new_session(tmp_path)
-    load_input(s, tmp_path / "noisy.npy")
+    load_input(s, tmp_path / "blank")
     list(run_live(s, "mrc", build_config("paper")))
+    s.seq = dataclasses.replace(s.seq, frame_time_ms=None)  # e.g. a folder of frames
     text = run_summary(s)
     c = frame_counts(s.run.results["mrc"])  # what the command line counts
-    assert c.n_lost_live >= 1
+    assert c.n_lost_live == 6
     assert count_line(c) in text
     got = re.search(r"frames: \*\*(\d+)\*\* = (\d+) contrasted \(training\) \+ (\d+) live; "
-                    r"(\d+) with a roadmap \((\d+) confident, (\d+) low-confidence\), (\d+) "
-                    r"without \(lost: (\d+) live, (\d+) contrasted\)", text)
-    n, n_c, n_l, n_r, n_ok, n_low, n_lost, lost_l, lost_c = map(int, got.groups())
+                    r"(\d+) of \d+ frames lost \((\d+) live, (\d+) contrasted\); (\d+) with a "
+                    r"roadmap: (\d+) confident, (\d+) low-confidence", text)
+    n, n_c, n_l, n_lost, lost_l, lost_c, n_r, n_ok, n_low = map(int, got.groups())
     assert (n, n_c, n_l, n_lost, lost_l, lost_c, n_low) == (
         c.n_frames, c.n_contrast, c.n_live, c.n_lost, c.n_lost_live, c.n_lost_contrast,
         c.n_low_confidence)
@@ -246,3 +251,80 @@ def test_reattach_restores_the_view_and_the_review_form(tmp_path, phantom_dir):
     assert (values["reviewer"]["value"], values["grade"]["value"],
             values["comment"]["value"]) == ("dr-a", 1.5, "too far off")
     assert "static" in values["summary"]
+
+
+def test_a_zip_or_a_folder_of_frames_is_named_after_itself(tmp_path, small_phantom):
+    import zipfile
+
+    import cv2
+
+    run = tmp_path / "run7"
+    run.mkdir()
+    for i, frame in enumerate(small_phantom.frames[:20]):
+        cv2.imwrite(str(run / f"run7_{i:03d}.png"), frame)
+    archive = tmp_path / "LCA run 7.zip"
+    with zipfile.ZipFile(archive, "w") as zf:
+        for f in sorted(run.glob("*.png")):
+            zf.write(f, f"run7/{f.name}")  # a folder inside the archive
+        zf.writestr("__MACOSX/run7/._run7_000.png", b"resource fork")
+    s = new_session(tmp_path / "root")
+    load_uploads(s, [archive])
+    assert s.seq.name == "LCA_run_7" and s.n_frames == 20
+    names = [f.name for f in sorted(run.glob("*.png"))]
+    copies = []
+    for f in sorted(run.glob("*.png")):
+        copies.append(tmp_path / "picked" / f.name)
+        copies[-1].parent.mkdir(exist_ok=True)
+        shutil.copy(f, copies[-1])
+    load_uploads(s, copies, names=names)  # several files picked: one folder
+    assert s.seq.name == "run7" and len(list(s.workdir.glob("upload-*"))) == 1
+    (tmp_path / "root" / "data").mkdir()
+    shutil.copy(archive, tmp_path / "root" / "data" / "run.zip")
+    load_input(s, tmp_path / "root" / "data" / "run.zip")  # the path box takes a zip too
+    assert s.seq.name == "run" and (tmp_path / "root" / "data" / "run.zip").is_file()
+    bad = tmp_path / "evil.zip"
+    with zipfile.ZipFile(bad, "w") as zf:
+        zf.writestr("../../outside.png", b"x")
+    with pytest.raises(InputError, match="outside the archive"):
+        load_uploads(s, [bad])
+    assert s.seq.name == "run" and not (tmp_path / "outside.png").exists()
+    bomb = tmp_path / "big.zip"
+    with zipfile.ZipFile(bomb, "w", zipfile.ZIP_DEFLATED) as zf:
+        zf.writestr("a.png", b"\0" * 2_000_000)
+    with pytest.raises(InputError, match="over the limit"):
+        load_uploads(s, [bomb], max_bytes=1_000_000)
+
+
+def test_dicom_export_is_offered_for_a_dicom_input_only(tmp_path, phantom_dir):
+    from mrc_viewer.app.outputs import export_dicom_objects
+    from mrc_viewer.app.updates import loaded_updates
+
+    s = new_session(tmp_path)
+    load_input(s, phantom_dir)
+    values = dict(zip(LOADED, loaded_updates(s), strict=True))
+    assert values["dicom_btn"]["visible"] is False and values["stow_box"]["visible"] is False
+    list(run_live(s, "static", build_config()))
+    with pytest.raises(InputError, match="not loaded from DICOM"):
+        export_dicom_objects(s)
+    s.seq.metadata["SOPClassName"] = "X-Ray Angiographic Image Storage"
+    assert dict(zip(LOADED, loaded_updates(s), strict=True))["dicom_btn"]["visible"] is True
+
+
+def test_reading_layout_gives_the_live_views_most_of_the_viewer(tmp_path, phantom_dir):
+    from mrc_viewer.app.live import run_blueprint
+
+    s = new_session(tmp_path)
+    load_input(s, phantom_dir)
+    assert s.view.layout == "reading"  # the default
+    for methods in (["mrc"], ["mrc", "static"]):
+        root = run_blueprint(s, methods).root_container
+        shares = root.column_shares
+        assert type(root).__name__ == "Horizontal" and len(shares) == len(methods) + 1
+        assert sum(shares[:-1]) / sum(shares) >= 2 / 3  # the whole height, >= 2/3 width
+        live = [v.name for v in root.contents[:-1]]
+        assert live == [f"live · {m}" for m in methods]
+    set_layers(s, layout="debugging")
+    root = run_blueprint(s, ["mrc"]).root_container
+    assert type(root).__name__ == "Vertical"  # the recordings' layout, every series
+    with pytest.raises(InputError, match="layout: expected one of reading, debugging"):
+        set_layers(s, layout="poster")
