@@ -61,7 +61,7 @@ from mrc.run import fit_method
 
 PRESETS = ("paper", "robust")
 #: Calibration keys (:func:`mrc.confidence.calibration_key`): MRC per preset, the baselines.
-METHOD_KEYS = ("mrc/paper", "mrc/robust", "static", "wssd", "crd", "gpr", "dense")
+METHOD_KEYS = ("mrc/paper", "mrc/robust", "static", "wssd", "crd", "gpr", "dense", "gated")
 SEVERITIES = (1.0, 2.0)
 #: The training seeds also see severity 3: a method good enough to stay under 1 mm at
 #: severity 2 on the training seeds leaves the fit no failures to learn from
@@ -71,8 +71,11 @@ TRAIN_SEVERITIES = (1.0, 2.0, 3.0)
 
 def _method_and_config(key: str) -> tuple[str, MRCConfig]:
     """The method name and configuration of a calibration key (baselines: the paper's
-    preset, as ``mrc evaluate-suite`` runs them)."""
+    preset, as ``mrc evaluate-suite`` runs them; the gated method: the default preset, as
+    ``mrc compensate`` runs it on a run that times a heartbeat)."""
     name, _, preset = key.partition("/")
+    if name == "gated":
+        return name, MRCConfig.default()
     return name, MRCConfig.preset(preset or "paper")
 
 
@@ -84,6 +87,7 @@ def collect(
     methods: tuple[str, ...] = METHOD_KEYS,
     frame_step: int = 1,
     severities: tuple[float, ...] = SEVERITIES,
+    heart_rate_bpm: float | None = None,
 ) -> list[dict]:
     """Rows (one per live frame, variant and method) of one phantom case.
 
@@ -93,8 +97,14 @@ def collect(
     in order: with ``lk_live_warm_start`` (the robust preset) a frame's prediction starts
     from the previous frame's tracks. A method that refuses a variant
     (``UnsupportedMethodError``: CRD without a diaphragm) gives no rows for it.
+    ``heart_rate_bpm``: beating phantoms (``make_phantom(heart_rate_bpm=)``); the gated
+    method is given their cardiac phase.
     """
-    ph = make_phantom(seed=seed, realistic=realistic, n_frames=n_frames, n_contrast=n_contrast)
+    ph = make_phantom(
+        seed=seed, realistic=realistic, n_frames=n_frames, n_contrast=n_contrast,
+        heart_rate_bpm=heart_rate_bpm,
+    )
+    phase = ph.cardiac_phase if heart_rate_bpm is not None else None
     live = [i for i in range(ph.frames.shape[0]) if i not in ph.contrast_frames]
     rows = []
     variants = [("clean", 0.0)] + [(k, sev) for k in STRESS_KINDS for sev in severities]
@@ -125,6 +135,7 @@ def collect(
                     mask=ph.reference_mask,
                     config=config,
                     fov_mask=ph.fov_mask,
+                    cardiac_phase=phase,
                 )
             except UnsupportedMethodError:
                 continue
@@ -133,7 +144,10 @@ def collect(
             )
             for i in live:
                 t0 = time.perf_counter()
-                pred = comp.predict(frames[i])
+                if phase is not None and getattr(comp, "uses_cardiac_phase", False):
+                    pred = comp.predict(frames[i], phase=float(phase[i]))
+                else:
+                    pred = comp.predict(frames[i])
                 t1 = time.perf_counter()
                 if i not in kept:  # predicted for the warm start, not scored
                     continue
@@ -142,9 +156,10 @@ def collect(
                 score = score_frame(
                     masks[i], pred.mask, pixel_spacing_mm=None, true_centerline=lines[i]
                 )
+                beat = "" if heart_rate_bpm is None else f"-beat{heart_rate_bpm:g}"
                 rows.append(
                     {
-                        "case": f"{'real' if realistic else 'syn'}-{seed}",
+                        "case": f"{'real' if realistic else 'syn'}-{seed}{beat}",
                         "seed": seed,
                         "realistic": int(realistic),
                         "kind": kind,
@@ -261,6 +276,7 @@ def calibrate(
     steps = [r.get("frame_step", float("nan")) for r in train]
     train_sev = sorted({float(r["severity"]) for r in train if r["kind"] != "clean"})
     held_sev = sorted({float(r["severity"]) for r in held if r["kind"] != "clean"})
+    bpm = getattr(args, "heart_rate_bpm", None)
     step = int(np.nanmax(steps)) if np.isfinite(steps).any() else 1
     cal = Calibration(
         method=key,
@@ -279,7 +295,8 @@ def calibrate(
         f"--heldout-seeds {args.heldout_seeds} --train-realistic {args.train_realistic} "
         f"--heldout-realistic {args.heldout_realistic} --frames {args.frames} "
         f"--contrast {args.contrast} --quantile {args.quantile or 'mean'}"
-        f"{f' --frame-step {step}' if step > 1 else ''}; "
+        f"{f' --frame-step {step}' if step > 1 else ''}"
+        f"{f' --heart-rate-bpm {bpm:g}' if bpm else ''}; "
         f"method {key} (signals {', '.join(SIGNALS[j] for j in used)}); "
         "variants clean and "
         f"{', '.join(STRESS_KINDS)} at severities {_sev(train_sev)} (training), "
@@ -321,6 +338,9 @@ FIT_SIGNALS: dict[str, tuple[str, ...]] = {
     # An affine's quadratic-field residual is rounding noise (1e-7 px), not a signal.
     "wssd": tuple(s for s in SIGNALS if s != "field_residual_px"),
     "crd": tuple(s for s in SIGNALS if s != "field_residual_px"),
+    # The gated method: MRC's tracks (no pair spread: it combines no pairs) and how far the
+    # library roadmap had to be moved; not the still corners (read by the advice only).
+    "gated": tuple(s for s in SIGNALS if s not in ("spread_px", "still_motion_px")),
 }
 
 
@@ -375,6 +395,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--contrast", type=int, default=14)
     ap.add_argument("--threshold-mm", type=float, default=1.0)
     ap.add_argument(
+        "--heart-rate-bpm",
+        type=float,
+        default=None,
+        help="beating phantoms at this heart rate (the gated method's calibration: 70)",
+    )
+    ap.add_argument(
         "--train-severities",
         type=_severities,
         default=TRAIN_SEVERITIES,
@@ -418,8 +444,9 @@ def main(argv: list[str] | None = None) -> int:
         "4 frames in 5); 'mean' fits the mean (NNLS)",
     )
     args = ap.parse_args(argv)
-    if args.methods is None:
-        args.methods = () if args.from_csv else METHOD_KEYS
+    if args.methods is None:  # the gated method is calibrated on beating phantoms only
+        default = METHOD_KEYS if args.heart_rate_bpm else METHOD_KEYS[:-1]
+        args.methods = () if args.from_csv else default
     args.collected = set(args.methods)
 
     def seeds(text: str) -> list[int]:
@@ -451,6 +478,7 @@ def main(argv: list[str] | None = None) -> int:
                     args.methods,
                     args.frame_step,
                     args.train_severities if part == "train" else SEVERITIES,
+                    args.heart_rate_bpm,
                 )
                 for r in rows:
                     r["split"] = part

@@ -43,6 +43,16 @@ what the method learnt; none needs the truth):
     vascular corners. A whole-patient shift moves vessels and tissue alike while a linear
     model scales it by the breathing slope; a bad track pulls a prediction but not the
     neighbourhood's median. Read only (MRC and dense).
+``still_motion_px``
+    Median norm of the live flows of the tracked non-vascular corners that stayed still on
+    the contrasted frames (training flow range under 1 px on both axes: spine, table,
+    ruler): breathing does not move them, a shift of the whole patient does. MRC, dense
+    and gated; read by the re-injection advice (:mod:`mrc.alarm`).
+``library_correction_px``
+    The gated method: median norm of how far the chosen library roadmap was moved to the
+    live frame (the breathing correction, ``Prediction.vascular_flow`` minus the library
+    frame's flows); NaN when MRC's own prediction replaced the library's. A live frame far
+    from every library state needs a large correction.
 ``motion_px``
     How far the roadmap has to follow the tissue from the reference: the median norm of
     the predicted vascular flows; for a method that predicts no points (the static
@@ -83,6 +93,7 @@ from typing import Any
 import cv2
 import numpy as np
 
+from mrc.alarm import ConformalScale, _is_prob
 from mrc.engine.compensator import Compensator, Prediction
 from mrc.errors import InputError
 
@@ -110,6 +121,8 @@ SIGNALS: tuple[str, ...] = (
     "motion_px",
     "outlier_track_share",
     "tissue_gap_px",
+    "still_motion_px",
+    "library_correction_px",
 )
 
 #: What to tell a user when a signal is the main contributor of a flagged frame.
@@ -124,6 +137,8 @@ SIGNAL_LABELS: dict[str, str] = {
     "motion_px": "large motion from the reference frame",
     "outlier_track_share": "tracks that disagree with their neighbours",
     "tissue_gap_px": "the vessels are predicted to move unlike the tissue around them",
+    "still_motion_px": "anatomy that was still on the contrasted frames moves (a bulk shift)",
+    "library_correction_px": "the live frame is far from every library roadmap",
 }
 
 
@@ -147,6 +162,12 @@ class Calibration:
         The largest value of each signal on the calibration's training frames: beyond it
         the linear fit extrapolates from nothing it has seen (:attr:`FrameConfidence.beyond`).
         Empty for a calibration written before it existed.
+    conformal : ConformalScale or None
+        The ratio true / fitted error on held-out families of cases
+        (:class:`mrc.alarm.ConformalScale`, ``benchmarks/bench_alarm.py``): the scale of the
+        expected error and the probability that the error passes the alarm's threshold.
+        None for a calibration written before it existed (the fitted error is then the
+        expected error, and no probability is given).
     """
 
     method: str
@@ -155,6 +176,7 @@ class Calibration:
     heldout: dict[str, Any] = field(default_factory=dict)
     source: str = ""
     signal_max: dict[str, float] = field(default_factory=dict)
+    conformal: ConformalScale | None = None
 
     def __post_init__(self) -> None:
         unknown = set(self.coefficients) - set(SIGNALS)
@@ -176,7 +198,7 @@ class Calibration:
 
     def to_dict(self) -> dict[str, Any]:
         """Plain dictionary (for ``confidence.json``)."""
-        return {
+        out = {
             "method": self.method,
             "intercept_px": float(self.intercept_px),
             "coefficients": {s: float(self.coefficients.get(s, 0.0)) for s in SIGNALS},
@@ -184,6 +206,9 @@ class Calibration:
             "source": self.source,
             "signal_max": {s: float(v) for s, v in self.signal_max.items()},
         }
+        if self.conformal is not None:
+            out["conformal"] = self.conformal.to_dict()
+        return out
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> Calibration:
@@ -196,6 +221,9 @@ class Calibration:
                 heldout=dict(data.get("heldout", {})),
                 source=str(data.get("source", "")),
                 signal_max={str(k): float(v) for k, v in data.get("signal_max", {}).items()},
+                conformal=(
+                    ConformalScale.from_dict(data["conformal"]) if data.get("conformal") else None
+                ),
             )
         except (KeyError, TypeError, ValueError, AttributeError) as exc:
             raise InputError(
@@ -226,16 +254,37 @@ def calibration_key(name: str, config: Any) -> str:
 class ConfidencePolicy:
     """When a frame's roadmap is low-confidence, and when to ask for a new injection.
 
+    The alarm reads "the error is above X mm with probability p": X is ``threshold_mm``
+    (``threshold_px`` without pixel spacing), p is ``probability`` (:mod:`mrc.alarm`).
+
     Attributes
     ----------
     threshold_mm : float
-        A frame is low-confidence when its expected error passes this (runs with a pixel
-        spacing). Default 1 mm.
+        X: a frame is low-confidence when its error passes this with probability
+        ``probability`` or more (runs with a pixel spacing). Default 1 mm.
     threshold_px : float
         The same for runs without a pixel spacing (default 3 px, about 1 mm at 0.35 mm/px).
+    probability : float
+        p, in (0, 1): flag a frame when ``P(error > X) >= p``, read from the calibration's
+        conformal scale (:class:`mrc.alarm.ConformalScale`). The expected error is then the
+        bound the error passes with probability p (the ``1 - p`` quantile), so a frame is
+        flagged exactly when its expected error passes X. Default 0.2 (one frame in five
+        over X may go unflagged, docs/CONFIDENCE.md). A calibration without a conformal
+        scale ignores it (its fitted error is the expected error).
+    hold_frames : int
+        Sticky alarm: a frame stays low-confidence while one of the ``hold_frames`` frames
+        before it was (>= 0; 0 turns it off). Default 8 (1.07 s at 7.5 frames/s: a heartbeat
+        at 56 bpm or faster), so that a roadmap that went wrong does not flicker back to
+        confident for a frame.
+    release_fraction : float
+        In [0, 1]: a frame whose expected error is at most this fraction of X releases a
+        held alarm early (default 0.5; 0: only ``hold_frames`` releases it). A roadmap that
+        a deep breath takes off at inspiration only is then not flagged at expiration,
+        where it is good again (docs/CONFIDENCE.md, the alarm's held-out families).
     refresh_after_frames : int
         This many low-confidence live frames in a row call for refreshing the roadmap (a
-        new contrast injection). Default 5 (under a second at 7.5 frames/s).
+        new contrast injection), with the reason (:func:`mrc.alarm.reinjection_advice`).
+        Default 5 (under a second at 7.5 frames/s).
     calibration_path : str or None
         A ``confidence.json`` of one's own (None: the one shipped with the package).
     flag_beyond_range : bool
@@ -244,6 +293,15 @@ class ConfidencePolicy:
         phantom calibration knows nothing there. Default True (not in the issue; on the
         real runs the signals sit beyond the phantoms' range while the roadmap is far off,
         docs/CONFIDENCE.md).
+
+    Examples
+    --------
+    >>> ConfidencePolicy(threshold_mm=1.5, probability=0.1).probability
+    0.1
+    >>> ConfidencePolicy(probability=1.0)  # doctest: +ELLIPSIS
+    Traceback (most recent call last):
+    ...
+    mrc.errors.InputError: probability: expected a probability p in (0, 1) ... got 1.0
     """
 
     threshold_mm: float = 1.0
@@ -251,18 +309,34 @@ class ConfidencePolicy:
     refresh_after_frames: int = 5
     calibration_path: str | None = None
     flag_beyond_range: bool = True
+    probability: float = 0.2
+    hold_frames: int = 8
+    release_fraction: float = 0.5
 
     def __post_init__(self) -> None:
         for name in ("threshold_mm", "threshold_px"):
             value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or not value > 0:
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not (
+                np.isfinite(value) and value > 0
+            ):
                 raise InputError(f"{name}: expected a positive number, got {value!r}", param=name)
-        n = self.refresh_after_frames
-        if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+        if not _is_prob(self.probability):
             raise InputError(
-                f"refresh_after_frames: expected an int >= 1, got {n!r}",
-                param="refresh_after_frames",
+                "probability: expected a probability p in (0, 1) (flag a frame when "
+                f"P(error > X) >= p), got {self.probability!r}",
+                param="probability",
             )
+        r = self.release_fraction
+        if isinstance(r, bool) or not isinstance(r, (int, float)) or not 0.0 <= r <= 1.0:
+            raise InputError(
+                f"release_fraction: expected a number in [0, 1] (a fraction of the threshold "
+                f"X), got {r!r}",
+                param="release_fraction",
+            )
+        for name, low in (("refresh_after_frames", 1), ("hold_frames", 0)):
+            n = getattr(self, name)
+            if isinstance(n, bool) or not isinstance(n, int) or n < low:
+                raise InputError(f"{name}: expected an int >= {low}, got {n!r}", param=name)
 
     def calibrations(self) -> dict[str, Calibration]:
         """The calibrations this policy uses (read once per path)."""
@@ -340,6 +414,18 @@ class FrameConfidence:
     def is_low(self, threshold_px: float) -> bool:
         """True when the expected error passes ``threshold_px``."""
         return bool(np.isfinite(self.expected_error_px) and self.expected_error_px > threshold_px)
+
+
+#: Signals the re-injection advice reads (:data:`mrc.alarm.CAUSE_SIGNALS`) that cost next
+#: to nothing; an assessment computes them whatever its calibration weighs.
+ADVICE_SIGNALS: tuple[str, ...] = (
+    "spread_px",
+    "extrapolation_px",
+    "untracked_share",
+    "unpredicted_share",
+    "still_motion_px",
+    "library_correction_px",
+)
 
 
 class _ModelPairs:
@@ -592,6 +678,47 @@ class _TissueGap:
         return float(np.mean(np.hypot(out[:, 0], out[:, 1])))
 
 
+#: A non-vascular corner whose training flows span less than this (px, each axis) is still.
+_STILL_PX = 1.0
+_NAN = float("nan")  # one object: undefined signals of two assessments compare equal
+
+
+class _StillCorners:
+    """The non-vascular corners that did not move on the contrasted frames."""
+
+    def __init__(self, comp: Compensator) -> None:
+        tr = comp.training
+        flows = np.asarray(tr.nonvascular_flows, np.float64)
+        ok = np.asarray(tr.nonvascular_tracked, bool)
+        masked = np.where(ok[..., None], flows, np.nan)
+        with warnings.catch_warnings():  # corners never tracked
+            warnings.simplefilter("ignore", RuntimeWarning)
+            lo, hi = np.nanmin(masked, axis=0), np.nanmax(masked, axis=0)
+            still = np.isfinite(lo).all(1) & ((hi - lo) < _STILL_PX).all(1)
+            still &= (np.abs(np.nanmedian(masked, axis=0)) < _STILL_PX).all(1)
+        self.index = np.flatnonzero(still)
+
+    def motion(self, pred: Prediction) -> float:
+        if self.index.size < 3:
+            return _NAN
+        flow = np.asarray(pred.nonvascular_flow, np.float64)[self.index]
+        ok = np.asarray(pred.nonvascular_tracked, bool)[self.index] & np.isfinite(flow).all(1)
+        if np.count_nonzero(ok) < 3:
+            return _NAN
+        return float(np.median(np.hypot(flow[ok, 0], flow[ok, 1])))
+
+
+def _library_correction(library: Any, pred: Prediction) -> float:
+    """Median norm of the gated prediction's flows minus its library frame's (NaN when
+    the library frame is unknown: MRC's own prediction)."""
+    j = int(pred.library_frame)
+    if library is None or not 0 <= j < len(library.vascular_flows):
+        return _NAN
+    d = np.asarray(pred.vascular_flow, np.float64) - np.asarray(library.vascular_flows[j])
+    ok = np.asarray(pred.vascular_valid, bool) & np.isfinite(d).all(1)
+    return float(np.median(np.hypot(d[ok, 0], d[ok, 1]))) if ok.any() else float("nan")
+
+
 def _median_motion(pred: Prediction) -> float:
     """Median norm of the valid predicted vascular flows (NaN without any)."""
     flow = np.asarray(pred.vascular_flow, np.float64)
@@ -662,7 +789,11 @@ class ConfidenceAssessor:
         self.key = calibration_key(name, getattr(method, "config", None))
         self.calibration = cals.get(self.key)
         comp = method if isinstance(method, Compensator) else getattr(method, "compensator", None)
+        if comp is None:  # the gated method: its MRC's tracks and model
+            comp = getattr(method, "mrc", None)
         self._pairs = _ModelPairs(comp) if isinstance(comp, Compensator) else None
+        self._still = _StillCorners(comp) if isinstance(comp, Compensator) else None
+        self._library = getattr(method, "library", None)
         self._box = None if self._pairs else _baseline_box(method)
         self._gap = None
         if self._pairs is not None:
@@ -680,7 +811,9 @@ class ConfidenceAssessor:
             ()
             if cal is None
             else tuple(
-                k for k in SIGNALS if cal.coefficients.get(k, 0.0) > 0 or k in cal.signal_max
+                k
+                for k in SIGNALS
+                if cal.coefficients.get(k, 0.0) > 0 or k in cal.signal_max or k in ADVICE_SIGNALS
             )
         )
 
@@ -739,6 +872,8 @@ class ConfidenceAssessor:
             "motion_px": motion,
             "outlier_track_share": lambda: self._near.outlier_share(pred) if self._near else nan,
             "tissue_gap_px": lambda: self._gap.gap(pred) if self._gap else nan,
+            "still_motion_px": lambda: self._still.motion(pred) if self._still else nan,
+            "library_correction_px": lambda: _library_correction(self._library, pred),
         }
         wanted = set(SIGNALS) if only is None else set(only)
         return {k: compute[k]() if k in wanted else nan for k in SIGNALS}

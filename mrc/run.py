@@ -19,7 +19,8 @@ from typing import Any
 
 import numpy as np
 
-from mrc.confidence import SIGNAL_LABELS, ConfidenceAssessor, ConfidencePolicy, refresh_advice
+from mrc.alarm import ReinjectionAdvice, StickyAlarm, abnormal_causes, reinjection_advice
+from mrc.confidence import SIGNAL_LABELS, ConfidenceAssessor, ConfidencePolicy
 from mrc.config import MRCConfig
 from mrc.engine._blas import single_threaded_blas
 from mrc.engine.checks import check_pixel_spacing, check_stack
@@ -177,7 +178,20 @@ class RunResult:
         undefined (lost frames, a method without a calibration, older run files).
     confidence_reason : ndarray, shape (T,), str
         Why a frame is low-confidence: the fallback tier, or the expected error with the
-        signal that tripped; "" on confident frames.
+        signal that tripped, or the earlier frame whose alarm still holds (sticky); "" on
+        confident frames.
+    error_probability : ndarray, shape (T,), float64
+        ``P(error > X)`` of each frame, X the policy's threshold (:mod:`mrc.alarm`); NaN
+        where undefined (no conformal scale, the expected error off, older run files).
+    alarm_causes : ndarray, shape (T,), str
+        The causes of :data:`mrc.alarm.CAUSES` whose signals are abnormal in each frame,
+        comma-separated, main cause first ("" when none or not assessed).
+    confidence_probability : float
+        p, the probability the alarm asks for (``ConfidencePolicy.probability``); NaN when
+        the expected error is off or unknown.
+    confidence_hold_frames : int
+        How many frames a flag holds (``ConfidencePolicy.hold_frames``); 0 when off or
+        unknown.
     """
 
     masks: np.ndarray
@@ -196,9 +210,23 @@ class RunResult:
     model_note: str = ""
     expected_error_px: np.ndarray | None = None
     confidence_reason: np.ndarray | None = None
+    error_probability: np.ndarray | None = None
+    alarm_causes: np.ndarray | None = None
+    confidence_probability: float = float("nan")
+    confidence_hold_frames: int = 0
 
     def __post_init__(self) -> None:
         t = len(self.lost)
+        prob = np.full(t, np.nan) if self.error_probability is None else self.error_probability
+        causes = np.full(t, "") if self.alarm_causes is None else self.alarm_causes
+        prob, causes = np.asarray(prob, np.float64), np.asarray(causes, dtype=str)
+        if prob.shape != (t,) or causes.shape != (t,):
+            raise InputError(
+                f"RunResult: error_probability and alarm_causes must have shape ({t},), got "
+                f"{prob.shape} and {causes.shape}"
+            )
+        object.__setattr__(self, "error_probability", prob)
+        object.__setattr__(self, "alarm_causes", causes)
         low = np.zeros(t, bool) if self.low_confidence is None else self.low_confidence
         tiers = np.full(t, "", _TIER_DTYPE) if self.fallback is None else self.fallback
         err = np.full(t, np.nan) if self.expected_error_px is None else self.expected_error_px
@@ -223,16 +251,19 @@ class RunResult:
 
     def refresh_advice(self, run_length: int = ConfidencePolicy.refresh_after_frames) -> str:
         """A call for a new contrast injection after ``run_length`` low-confidence live
-        frames in a row ("" when none)."""
-        found = refresh_advice(self.low_confidence, np.isin(
-            np.arange(len(self.lost)), self.live_frames), run_length)
-        if found is None:
-            return ""
-        first, n = found
-        return (
-            f"{n} low-confidence live frames in a row from frame {first}: the roadmap should "
-            "be refreshed (a new contrast injection)"
-        )
+        frames in a row, with why and since when ("" when none; :meth:`reinjection`)."""
+        found = self.reinjection(run_length)
+        return "" if found is None else found.message()
+
+    def reinjection(
+        self, run_length: int = ConfidencePolicy.refresh_after_frames
+    ) -> ReinjectionAdvice | None:
+        """The first :class:`~mrc.alarm.ReinjectionAdvice` of the run (None when none): the
+        ``run_length``-th low-confidence live frame in a row, the cause its frames'
+        signals point to (:attr:`alarm_causes`) and the frame that cause began."""
+        live = np.isin(np.arange(len(self.lost)), self.live_frames)
+        causes = [tuple(c for c in str(v).split(",") if c) for v in self.alarm_causes]
+        return reinjection_advice(self.low_confidence, live, causes, run_length)
 
     @property
     def n_low_confidence(self) -> int:
@@ -256,21 +287,34 @@ class FrameVerdict:
     Attributes
     ----------
     expected_error_px : float
-        NaN where undefined.
+        The error the frame passes with probability p (the calibration's fitted error times
+        the ``1 - p`` quantile of its conformal scale, :mod:`mrc.alarm`; the fitted error
+        itself for a calibration without one). NaN where undefined.
     low : bool
-        The expected error passed the policy's threshold, or (``flag_beyond_range``) a
-        signal passed the calibration's range (:attr:`FrameConfidence.beyond`).
+        The expected error passed the policy's threshold X (``P(error > X) >= p``), or
+        (``flag_beyond_range``) a signal passed the calibration's range
+        (:attr:`FrameConfidence.beyond`), or (sticky) an earlier frame's alarm holds.
     reason : str
         Why it is low ("" otherwise), for people: the error in mm (px without spacing)
         and the signal with the largest share of it.
     signal : str
         That signal's key in :data:`mrc.confidence.SIGNALS` ("" when not low).
+    probability : float
+        ``P(error > X)`` (NaN without a conformal scale).
+    causes : tuple of str
+        :func:`mrc.alarm.abnormal_causes` of the frame's signals.
+    held_from : int
+        The frame whose alarm this frame's holds (sticky), -1 when the frame is judged on
+        its own.
     """
 
     expected_error_px: float
     low: bool
     reason: str = ""
     signal: str = ""
+    probability: float = float("nan")
+    causes: tuple[str, ...] = ()
+    held_from: int = -1
 
 
 def judge(
@@ -280,29 +324,39 @@ def judge(
     pixel_spacing_mm: float | None,
     frame: np.ndarray | None = None,
 ) -> FrameVerdict:
-    """Expected error of ``pred`` (live ``frame``: read by the static roadmap's estimate)
-    and whether it passes the policy's threshold."""
+    """Expected error of ``pred`` (live ``frame``: read by the static roadmap's estimate),
+    ``P(error > X)`` and whether the frame is flagged on its own (not sticky: the run loop
+    holds the alarm, :class:`mrc.alarm.StickyAlarm`)."""
     conf = assessor.assess(pred, frame)
-    err = conf.expected_error_px
+    raw = conf.expected_error_px
     if pixel_spacing_mm is None:
-        threshold, value, unit = policy.threshold_px, err, "px"
+        threshold, unit, scale_mm = policy.threshold_px, "px", 1.0
     else:
-        threshold = policy.threshold_mm / pixel_spacing_mm
-        value, unit = err * pixel_spacing_mm, "mm"
-    low = conf.is_low(threshold)
+        threshold, unit, scale_mm = policy.threshold_mm / pixel_spacing_mm, "mm", pixel_spacing_mm
+    cal = assessor.calibration
+    scale = None if cal is None else cal.conformal
+    if scale is None or not np.isfinite(raw):
+        err, prob = raw, float("nan")
+    else:
+        err = float(scale.bound(raw, 1.0 - policy.probability))
+        prob = float(scale.probability_above(raw, threshold))
+    causes = abnormal_causes(conf.signals, conf.beyond) if np.isfinite(raw) else ()
+    value = err * scale_mm
+    low = bool(np.isfinite(err) and err > threshold)
     beyond = policy.flag_beyond_range and bool(conf.beyond)
     if not (low or beyond):
-        return FrameVerdict(err, False)
+        return FrameVerdict(err, False, probability=prob, causes=causes)
     limit = policy.threshold_px if pixel_spacing_mm is None else policy.threshold_mm
     if not low:  # the signals left the range the calibration was fitted on
         labels = "; ".join(SIGNAL_LABELS.get(s, s) for s in conf.beyond)
         reason = f"expected error {value:.2f} {unit} uncalibrated, beyond the phantoms: {labels}"
-        return FrameVerdict(err, True, reason, conf.beyond[0])
+        return FrameVerdict(err, True, reason, conf.beyond[0], prob, causes)
+    chance = "" if not np.isfinite(prob) else f" (P(error > {limit:g} {unit}) = {prob:.0%})"
     reason = (
-        f"expected error {value:.2f} {unit} > {limit:g} {unit}: "
+        f"expected error {value:.2f} {unit} > {limit:g} {unit}{chance}: "
         f"{SIGNAL_LABELS.get(conf.reason, conf.reason)}"
     )
-    return FrameVerdict(err, True, reason, conf.reason)
+    return FrameVerdict(err, True, reason, conf.reason, prob, causes)
 
 
 class _Kept:
@@ -317,6 +371,8 @@ class _Kept:
         self.ms = np.zeros(n_frames)
         self.flows = np.full((n_frames, n_corners, 2), np.nan, np.float32)
         self.expected_px = np.full(n_frames, np.nan)
+        self.probability = np.full(n_frames, np.nan)
+        self.causes = [""] * n_frames
         self.reason = [""] * n_frames
 
     def add(self, i: int, pred: Prediction, conf: FrameVerdict | None = None) -> None:
@@ -330,6 +386,8 @@ class _Kept:
             self.flows[i] = pred.vascular_flow
         if conf is not None:
             self.expected_px[i] = conf.expected_error_px
+            self.probability[i] = conf.probability
+            self.causes[i] = ",".join(conf.causes)
             if conf.low:
                 self.low_confidence[i] = True
                 self.reason[i] = "; ".join(r for r in (pred.confidence_reason, conf.reason) if r)
@@ -402,6 +460,7 @@ class RunLoop:
         self.confidence = confidence
         self._assessors: dict[str, ConfidenceAssessor] = {}
         self._verdicts: dict[str, FrameVerdict] = {}
+        self._alarms: dict[str, StickyAlarm] = {}
         self.frames = frames
         self.reference, self.contrast_frames = validate_run_spec(
             frames.shape[0], reference, contrast_frames
@@ -486,10 +545,35 @@ class RunLoop:
                         self._assessors[name], pred, self.confidence, self.pixel_spacing_mm,
                         self.frames[i],
                     )
+                    verdict = self._hold(name, i, verdict, pred, jump)
                     self._verdicts[name] = verdict
                 self._kept[name].add(i, pred, verdict)
                 preds[name] = pred
             yield i, preds
+
+    def _hold(
+        self, name: str, i: int, verdict: FrameVerdict, pred: Prediction, jump: bool
+    ) -> FrameVerdict:
+        """The sticky alarm (:class:`mrc.alarm.StickyAlarm`): a frame after a flagged one
+        (its own verdict, or a fallback tier) stays flagged for ``hold_frames`` frames,
+        unless its expected error falls to ``release_fraction`` of the threshold."""
+        policy = self.confidence
+        if name not in self._alarms:
+            limit_px = (policy.threshold_px if self.pixel_spacing_mm is None
+                        else policy.threshold_mm / self.pixel_spacing_mm)
+            self._alarms[name] = StickyAlarm(policy.hold_frames, policy.release_fraction * limit_px)
+        alarm = self._alarms[name]
+        if jump:
+            alarm.reset()
+        low, held = alarm.update(i, verdict.low or pred.low_confidence, verdict.expected_error_px)
+        if not low or held is None:
+            return verdict
+        ago = i - held
+        reason = (
+            f"held: low-confidence at frame {held}, {ago} frame{'s' if ago > 1 else ''} ago "
+            f"(the alarm holds {self.confidence.hold_frames} frames)"
+        )
+        return dataclasses.replace(verdict, low=True, reason=reason, signal="", held_from=held)
 
     def verdict(self, name: str) -> FrameVerdict | None:
         """The confidence of method ``name`` on the frame :meth:`predict` just yielded."""
@@ -515,6 +599,12 @@ class RunLoop:
             model_note=comp.model_note,
             expected_error_px=kept.expected_px.copy(),
             confidence_reason=np.array(kept.reason, dtype=str),
+            error_probability=kept.probability.copy(),
+            alarm_causes=np.array(kept.causes, dtype=str),
+            confidence_probability=(
+                float("nan") if self.confidence is None else float(self.confidence.probability)
+            ),
+            confidence_hold_frames=0 if self.confidence is None else self.confidence.hold_frames,
         )
 
 

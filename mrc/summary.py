@@ -229,7 +229,12 @@ class MethodSummary:
     ``expected_error_median`` (in
     ``confidence_unit``) is the median over the live frames where it is defined (NaN if
     none); ``threshold`` the low-confidence threshold in that unit (None: the expected
-    error was off); ``refresh_advice`` "" or the call for a new contrast injection.
+    error was off); ``refresh_advice`` "" or the call for a new contrast injection (with
+    why and since which frame). ``probability`` is the alarm's p (flagged when
+    ``P(error > threshold) >= p``, :mod:`mrc.alarm`; None: the expected error was off) and
+    ``hold_frames`` how many frames a flag holds; ``reinjection_cause`` and
+    ``reinjection_onset`` the advice's cause (:data:`mrc.alarm.CAUSES`) and the frame it
+    began ("" and -1 without advice).
     """
 
     method: str
@@ -246,6 +251,10 @@ class MethodSummary:
     threshold: float | None = None
     refresh_advice: str = ""
     counts: FrameCounts | None = None
+    probability: float | None = None
+    hold_frames: int = 0
+    reinjection_cause: str = ""
+    reinjection_onset: int = -1
 
     def confidence_text(self) -> str:
         """``"N low-confidence (...)"`` or "" when no frame was low-confidence."""

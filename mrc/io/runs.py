@@ -61,7 +61,21 @@ def save_run(
         converted with it); both NaN when ``confidence`` is None (not given, or off).
     ``refresh_advice`` str
         :meth:`RunResult.refresh_advice` with ``confidence.refresh_after_frames`` (the
-        default 5 when ``confidence`` is None), "" when there is none.
+        default 5 when ``confidence`` is None), "" when there is none; it says why and
+        since which frame.
+    ``error_probability`` (T,) float64
+        ``P(error > X)`` of each frame, X the threshold (:mod:`mrc.alarm`); NaN where
+        undefined.
+    ``confidence_probability`` float64
+        p: a frame is flagged when ``P(error > X) >= p`` (NaN when the run had no
+        expected error).
+    ``confidence_hold_frames`` int64
+        How many frames a flag holds (sticky alarm; 0 when off).
+    ``alarm_causes`` (T,) str
+        The abnormal causes of each frame (:data:`mrc.alarm.CAUSES`, comma-separated).
+    ``reinjection_frame``, ``reinjection_onset`` int64, ``reinjection_cause`` str
+        The re-injection advice: the frame it is given at, the frame its cause began and
+        the cause (-1, -1 and "" when none).
 
     And the counts of every frame's roadmap state (:func:`mrc.summary.frame_counts`, the
     same the command line, the recordings, the app, the batch table and the exports
@@ -81,6 +95,7 @@ def save_run(
             threshold_px = confidence.threshold_mm / spacing
     run_length = (ConfidencePolicy.refresh_after_frames if confidence is None
                   else confidence.refresh_after_frames)
+    advice = run.reinjection(run_length)
     counts = frame_counts(run)
     count_keys = {name: np.int64(getattr(counts, name)) for name in _COUNT_KEYS}
 
@@ -108,7 +123,14 @@ def save_run(
                 confidence_reason=np.asarray(run.confidence_reason, dtype=str),
                 confidence_threshold_mm=np.float64(threshold_mm),
                 confidence_threshold_px=np.float64(threshold_px),
-                refresh_advice=np.str_(run.refresh_advice(run_length)),
+                refresh_advice=np.str_("" if advice is None else advice.message()),
+                error_probability=run.error_probability,
+                confidence_probability=np.float64(run.confidence_probability),
+                confidence_hold_frames=np.int64(run.confidence_hold_frames),
+                alarm_causes=np.asarray(run.alarm_causes, dtype=str),
+                reinjection_frame=np.int64(-1 if advice is None else advice.frame),
+                reinjection_onset=np.int64(-1 if advice is None else advice.onset),
+                reinjection_cause=np.str_("" if advice is None else advice.cause),
                 **count_keys,
             )
 
@@ -121,7 +143,8 @@ def load_run(path: str | os.PathLike) -> tuple[RunResult, float | None]:
     Files written before the fallback existed (no ``low_confidence``, ``fallback``,
     ``model_fallback``, ``model_note``) load with no low-confidence frame; files written
     before the expected error (no ``expected_error_px``, ``confidence_reason``) load with
-    NaN expected errors and empty reasons.
+    NaN expected errors and empty reasons; files written before the alarm's probability
+    (no ``error_probability``, ``alarm_causes``) with NaN and "".
     """
     p = Path(path)
     if not p.exists():
@@ -152,6 +175,17 @@ def load_run(path: str | os.PathLike) -> tuple[RunResult, float | None]:
                 ),
                 confidence_reason=(
                     z["confidence_reason"] if "confidence_reason" in z else None
+                ),
+                error_probability=(
+                    z["error_probability"] if "error_probability" in z else None
+                ),
+                alarm_causes=z["alarm_causes"] if "alarm_causes" in z else None,
+                confidence_probability=(
+                    float(z["confidence_probability"])
+                    if "confidence_probability" in z else float("nan")
+                ),
+                confidence_hold_frames=(
+                    int(z["confidence_hold_frames"]) if "confidence_hold_frames" in z else 0
                 ),
             )
     except Exception as exc:  # numpy and zipfile raise many types on a damaged file

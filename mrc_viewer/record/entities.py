@@ -15,7 +15,8 @@ import rerun.blueprint as rrb
 from mrc_viewer.palette import CLASSES, ClassId
 
 __all__ = [
-    "CLASSES", "CONFIDENCE_THRESHOLD", "CONTRAST_SCORE", "CONTRAST_THRESHOLD", "LIVE_IMAGE",
+    "CLASSES", "CONFIDENCE_HOLD", "CONFIDENCE_PROBABILITY", "CONFIDENCE_THRESHOLD",
+    "CONTRAST_SCORE", "CONTRAST_THRESHOLD", "LIVE_IMAGE",
     "LIVE_TRUTH", "LOGS", "LOOP_MS", "REFERENCE_IMAGE", "REFERENCE_MASK", "RUN_INFO", "SUMMARY",
     "ClassId", "Layers", "MethodPaths", "annotation_context", "confidence_threshold",
     "make_blueprint",
@@ -41,6 +42,11 @@ CARDIAC_PHASE = "/sequence/cardiac_phase"
 # The low-confidence threshold of the expected error (same for every method), as a series
 # beside each method's expected error: ``/confidence/threshold_mm`` (``_px`` without spacing).
 CONFIDENCE_THRESHOLD = "/confidence/threshold"
+# The alarm's rule "error above X with probability p" (mrc.alarm), static: p and the number
+# of frames a flag holds, as scalars at ``/confidence/probability`` and
+# ``/confidence/hold_frames``.
+CONFIDENCE_PROBABILITY = "/confidence/probability"
+CONFIDENCE_HOLD = "/confidence/hold_frames"
 # The app's preview of a loaded sequence (before a run, record/preview.py): its contrast
 # energy, the threshold and the chosen training frames, as time series.
 PREVIEW_ENERGY = "/contrast/energy"
@@ -105,6 +111,11 @@ class MethodPaths:
     def expected_error(self, unit: str) -> str:
         """Expected error series (:mod:`mrc.confidence`); ``unit`` ``"mm"`` or ``"px"``."""
         return f"{self.confidence}/expected_error_{unit}"
+
+    @property
+    def error_probability(self) -> str:
+        """``P(error > X)`` series of each frame (:mod:`mrc.alarm`)."""
+        return f"{self.confidence}/error_probability"
 
     @property
     def r(self) -> str:

@@ -32,6 +32,8 @@ from mrc.run import FrameVerdict
 from mrc.summary import RunSummary
 from mrc_viewer.record.entities import (
     CARDIAC_PHASE,
+    CONFIDENCE_HOLD,
+    CONFIDENCE_PROBABILITY,
     CONTRAST_SCORE,
     CONTRAST_THRESHOLD,
     LIVE_IMAGE,
@@ -203,10 +205,17 @@ class RecordingLogger:
                 rec.log(p.expected_error(unit),
                         rr.SeriesLines(names=f"{m} expected error {unit}", widths=2.0),
                         static=True)
+                rec.log(p.error_probability,
+                        rr.SeriesLines(names=f"{m} P(error > {self.threshold:g} {unit})"),
+                        static=True)
         if self.confidence is not None:
             rec.log(confidence_threshold(self.confidence_unit),
                     rr.SeriesLines(names=f"low-confidence threshold {self.confidence_unit}",
                                    colors=[(190, 90, 255)]),
+                    static=True)
+            rec.log(CONFIDENCE_PROBABILITY, rr.Scalars(float(self.confidence.probability)),
+                    static=True)
+            rec.log(CONFIDENCE_HOLD, rr.Scalars(float(self.confidence.hold_frames)),
                     static=True)
 
     def log_run_info(
@@ -425,6 +434,7 @@ class RecordingLogger:
             if self.pixel_spacing_mm is not None:
                 err *= self.pixel_spacing_mm
             rec.log(p.expected_error(self.confidence_unit), rr.Scalars(err))
+            rec.log(p.error_probability, rr.Scalars(float(verdict.probability)))
 
         valid = np.asarray(pred.vascular_valid, bool)
         tracked = np.asarray(pred.nonvascular_tracked, bool)
@@ -547,9 +557,12 @@ class RecordingLogger:
         if threshold is None:
             lines.append("Expected error: off (only fallback frames are low-confidence).")
         else:
+            p = self.confidence.probability
             lines.append(f"A roadmap is low-confidence when it comes through a fallback tier "
                          f"or its expected error passes {threshold:g} {unit} "
-                         "(docs/CONFIDENCE.md).")
+                         "(docs/CONFIDENCE.md): its error is above "
+                         f"{threshold:g} {unit} with probability {p:.0%} or more; a flag "
+                         f"holds {self.confidence.hold_frames} frames.")
         for ms in summary.methods:
             if ms.refresh_advice:
                 lines += ["", f"**{ms.method}: {ms.refresh_advice}.**"]

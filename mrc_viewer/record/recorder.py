@@ -346,7 +346,13 @@ class RunRecorder:
                 scale = 1.0 if spacing is None else spacing
                 s.expected_error_median = float(np.nanmedian(res.expected_error_px[live]) * scale)
             policy = self.confidence or ConfidencePolicy()
-            s.refresh_advice = res.refresh_advice(policy.refresh_after_frames)
+            advice = res.reinjection(policy.refresh_after_frames)
+            s.refresh_advice = "" if advice is None else advice.message()
+            if advice is not None:
+                s.reinjection_cause, s.reinjection_onset = advice.cause, advice.onset
+            if self.confidence is not None:
+                s.probability = float(self.confidence.probability)
+                s.hold_frames = int(self.confidence.hold_frames)
             if s.refresh_advice:
                 self.recording.log(logger.paths[m].events, rr.TextLog(
                     f"{m}: {s.refresh_advice}", level=rr.TextLogLevel.WARN))

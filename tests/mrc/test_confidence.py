@@ -47,12 +47,16 @@ def _expected(comp, frames, idx) -> np.ndarray:
 
 def test_shipped_calibration_is_valid_and_scored_on_held_out_sequences():
     cals = load_calibration()
-    assert set(cals) == {"mrc/paper", "mrc/robust", "static", "wssd", "crd", "gpr", "dense"}
-    for cal in cals.values():
+    assert set(cals) == {"mrc/paper", "mrc/robust", "static", "wssd", "crd", "gpr", "dense",
+                         "gated"}
+    for key, cal in cals.items():
         assert set(cal.coefficients) == set(SIGNALS)
         assert cal.intercept_px >= 0 and (cal.vector() >= 0).all()
         assert cal.heldout["frames"] > 300 and "held-out" in cal.source
-        assert "--train-seeds 0-5" in cal.source  # the report reads the training seeds here
+        # The report reads the training seeds here; the gated method's are beating phantoms.
+        seeds = "--train-seeds 0-3" if key == "gated" else "--train-seeds 0-5"
+        assert seeds in cal.source
+    assert "--heart-rate-bpm 70" in cals["gated"].source
     # The issue's targets, robust preset, on the held-out sequences with failure cases.
     held = cals["mrc/robust"].heldout
     assert held["auroc_md_gt_0.5mm"] >= 0.9 and held["spearman"] >= 0.7
@@ -342,3 +346,98 @@ def test_run_loop_starts_a_warm_started_method_cold_after_a_jump(case, monkeypat
     assert resets == [True, False, False, True, False]
     list(loop.predict([31]))  # a new call starts cold too
     assert resets[-1] is True
+
+
+@pytest.fixture(scope="module")
+def noisy_frame_loop_inputs(tmp_path_factory):
+    """One noise-burst frame (20) in a clean run, and a calibration that sees only it: the
+    expected error is 10 px per share of lost tracks (about 9.5 px on frame 20, under 1 px
+    elsewhere; the alarm's threshold without spacing is 3 px)."""
+    ph = make_phantom(seed=3, n_frames=34, n_contrast=14)
+    frames = noise_burst(ph.frames, [20], 150.0, seed=0)
+    path = tmp_path_factory.mktemp("cal") / "confidence.json"
+    cal = Calibration("mrc/robust", 0.0, {"untracked_share": 10.0})
+    path.write_text(json.dumps({"calibrations": [cal.to_dict()]}))
+    return ph, frames, str(path)
+
+
+def _alarm_run(inputs, **policy):
+    ph, frames, path = inputs
+    loop = _fitted_loop(ph, frames, config=MRCConfig.robust(),
+                        confidence=ConfidencePolicy(calibration_path=path, **policy))
+    list(loop.predict())
+    return loop.result("mrc")
+
+
+def test_the_alarm_is_sticky_for_hold_frames_and_says_so(noisy_frame_loop_inputs):
+    alone = _alarm_run(noisy_frame_loop_inputs, hold_frames=0)
+    live = alone.live_frames
+    assert np.flatnonzero(alone.low_confidence[live]).tolist() == [20 - 14]  # frame 20 only
+    held = _alarm_run(noisy_frame_loop_inputs, hold_frames=3, release_fraction=0.0)
+    assert np.flatnonzero(held.low_confidence).tolist() == [20, 21, 22, 23]
+    assert held.confidence_reason[21] == (
+        "held: low-confidence at frame 20, 1 frame ago (the alarm holds 3 frames)")
+    assert held.confidence_reason[23].startswith("held: low-confidence at frame 20, 3 frames")
+    assert held.confidence_hold_frames == 3
+    # The frames after the burst are clearly good (under half of X): they release it.
+    released = _alarm_run(noisy_frame_loop_inputs, hold_frames=3, release_fraction=0.5)
+    assert np.flatnonzero(released.low_confidence).tolist() == [20]
+
+
+def test_the_run_loop_scales_the_fitted_error_by_the_conformal_quantile(case):
+    from mrc.run import judge
+
+    ph, comp, live = case
+    assessor = ConfidenceAssessor(comp, "mrc")
+    scale = assessor.calibration.conformal
+    assert scale is not None
+    pred = comp.predict(ph.frames[live[-1]])
+    raw = assessor.assess(pred).expected_error_px
+    for p in (0.1, 0.2, 0.4):
+        verdict = judge(assessor, pred, ConfidencePolicy(probability=p), ph.pixel_spacing_mm)
+        assert verdict.expected_error_px == pytest.approx(raw * scale.quantile(1 - p))
+        x_px = 1.0 / ph.pixel_spacing_mm
+        assert verdict.probability == pytest.approx(scale.probability_above(raw, x_px))
+    # A lower p asks for more certainty that the error is small: a larger expected error.
+    low_p = judge(assessor, pred, ConfidencePolicy(probability=0.05), ph.pixel_spacing_mm)
+    high_p = judge(assessor, pred, ConfidencePolicy(probability=0.5), ph.pixel_spacing_mm)
+    assert low_p.expected_error_px > high_p.expected_error_px
+
+
+def test_gated_has_an_expected_error_and_a_probability():
+    ph = make_phantom(seed=1, n_frames=26, n_contrast=12, heart_rate_bpm=70.0)
+    loop = RunLoop(ph.frames, reference=ph.reference, contrast_frames=ph.contrast_frames,
+                   mask=ph.reference_mask, methods=["gated"], fov_mask=ph.fov_mask,
+                   pixel_spacing_mm=ph.pixel_spacing_mm, cardiac_phase=ph.cardiac_phase)
+    list(loop.fit())
+    assert loop._assessors["gated"].key == "gated"
+    list(loop.predict())
+    res = loop.result("gated")
+    live = res.live_frames
+    assert np.isfinite(res.expected_error_px[live]).all()
+    assert (res.expected_error_px[live] > 0).all()
+    assert np.isfinite(res.error_probability[live]).all()
+    # Its own signals: MRC's tracks and how far the library roadmap was moved.
+    conf = loop._assessors["gated"].assess(loop.fitted["gated"].predict(
+        ph.frames[live[-1]], phase=float(ph.cardiac_phase[live[-1]])))
+    assert np.isfinite(conf.signals["tissue_gap_px"])
+    assert np.isfinite(conf.signals["library_correction_px"])
+
+
+def test_reinjection_advice_names_a_bulk_shift_and_when_it_began():
+    ph = make_phantom(seed=20, n_frames=34, n_contrast=14, realistic=True)
+    live = [i for i in range(ph.frames.shape[0]) if i not in ph.contrast_frames]
+    start = live[len(live) // 2]
+    frames, _ = bulk_shift(ph.frames, ph.true_masks, live[len(live) // 2:], (-20.0, 26.0))
+    loop = _fitted_loop(ph, frames, config=MRCConfig.paper(), fov_mask=ph.fov_mask,
+                        pixel_spacing_mm=ph.pixel_spacing_mm)
+    list(loop.predict())
+    res = loop.result("mrc")
+    advice = res.reinjection(5)
+    assert advice.cause == "bulk_shift"
+    assert advice.onset == start and advice.first >= start
+    assert advice.frames_ago == advice.frame - start >= 4
+    assert "bulk shift" in res.refresh_advice(5)
+    assert f"began {advice.frames_ago} frames ago (frame {start})" in res.refresh_advice(5)
+    # Before the shift no frame names it.
+    assert not any("bulk_shift" in c for c in res.alarm_causes[live[0]:start])

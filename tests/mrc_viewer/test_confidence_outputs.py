@@ -31,7 +31,9 @@ from mrc_viewer.record.sinks import file_recording
 
 SEVERITY = 3.0
 NEW_KEYS = ("expected_error_px", "expected_error_mm", "confidence_reason",
-            "confidence_threshold_mm", "confidence_threshold_px", "refresh_advice")
+            "confidence_threshold_mm", "confidence_threshold_px", "refresh_advice",
+            "error_probability", "confidence_probability", "confidence_hold_frames",
+            "alarm_causes", "reinjection_frame", "reinjection_onset", "reinjection_cause")
 
 
 @pytest.fixture(scope="module")
@@ -86,10 +88,18 @@ def test_the_shift_is_flagged_by_the_expected_error(shifted, shifted_run):
     assert (n_low, n_expected, n_fallback) == (flagged, flagged, 0)
     assert flagged >= stressed.sum()
     reasons = run.confidence_reason[run.low_confidence]
-    assert all(re.match(r"expected error \d\.\d\d mm > 1 mm: ", r) for r in reasons), reasons
+    own = r"expected error \d\.\d\d mm > 1 mm \(P\(error > 1 mm\) = \d+%\): "
+    held = r"held: low-confidence at frame \d+, \d+ frames? ago"
+    assert all(re.match(f"{own}|{held}", r) for r in reasons), reasons
+    assert any(re.match(own, r) for r in reasons)
     assert not any(run.confidence_reason[~run.low_confidence])
+    # Every frame's alarm says how likely an error over X is (the paper preset's estimate).
+    assert np.isfinite(run.error_probability[live]).all()
+    assert (run.error_probability[run.low_confidence & live] > 0.0).all()
+    assert run.confidence_probability == 0.2 and run.confidence_hold_frames == 8
     assert re.fullmatch(r"\d+ low-confidence live frames in a row from frame \d+: the roadmap "
-                        r"should be refreshed \(a new contrast injection\)", run.refresh_advice())
+                        r"should be refreshed \(a new contrast injection\); why: .+, which "
+                        r"began \d+ frames ago \(frame \d+\)", run.refresh_advice())
 
 
 def test_flags_round_trip_through_out_npz(shifted, shifted_run, tmp_path: Path):
@@ -110,7 +120,22 @@ def test_flags_round_trip_through_out_npz(shifted, shifted_run, tmp_path: Path):
         assert float(z["confidence_threshold_mm"]) == 1.0
         assert float(z["confidence_threshold_px"]) == pytest.approx(1.0 / spacing)
         assert str(z["refresh_advice"]) == run.refresh_advice() != ""
+        # The alarm's rule and the advice, for the app: X mm, p, the hold, why and when.
+        np.testing.assert_array_equal(z["error_probability"], run.error_probability)
+        assert float(z["confidence_probability"]) == 0.2
+        assert int(z["confidence_hold_frames"]) == 8
+        assert z["alarm_causes"].tolist() == run.alarm_causes.tolist()
+        advice = run.reinjection()
+        assert (int(z["reinjection_frame"]), int(z["reinjection_onset"]),
+                str(z["reinjection_cause"])) == (advice.frame, advice.onset, advice.cause)
+        # The shift, by name: motion beyond the trained range (the small phantom has too
+        # few still corners for a bulk shift to show as one, test_confidence.py has one).
+        assert str(z["reinjection_cause"]) in ("bulk_shift", "beyond_range")
     back, back_spacing = load_run(out)
+    np.testing.assert_array_equal(back.error_probability, run.error_probability)
+    assert back.alarm_causes.tolist() == run.alarm_causes.tolist()
+    assert back.refresh_advice() == run.refresh_advice()
+    assert (back.confidence_probability, back.confidence_hold_frames) == (0.2, 8)
     assert back_spacing == spacing
     np.testing.assert_array_equal(back.expected_error_px, run.expected_error_px)
     np.testing.assert_array_equal(back.low_confidence, run.low_confidence)
@@ -152,6 +177,8 @@ def test_older_run_files_load_without_the_expected_error(shifted_run, tmp_path: 
     assert back.expected_error_px.shape == (t,) and np.isnan(back.expected_error_px).all()
     assert back.confidence_reason.tolist() == [""] * t
     np.testing.assert_array_equal(back.low_confidence, shifted_run.low_confidence)
+    assert np.isnan(back.error_probability).all() and back.alarm_causes.tolist() == [""] * t
+    assert np.isnan(back.confidence_probability) and back.confidence_hold_frames == 0
 
 
 @pytest.mark.parametrize(
@@ -255,7 +282,9 @@ def test_compensate_a_npy_without_spacing_flags_in_pixels(shifted, tmp_path, cap
         assert float(z["confidence_threshold_px"]) == 3.0
     flagged = run.low_confidence & ~run.lost
     assert flagged[stressed].all() and "low-confidence" in text
-    assert all(" px > 3 px: " in r for r in run.confidence_reason[stressed])
+    assert all(re.search(r" px > 3 px( \(P\(error > 3 px\) = \d+%\))?: |^held: ", r)
+               for r in run.confidence_reason[stressed])
+    assert any(" px > 3 px (P(error > 3 px) = " in r for r in run.confidence_reason[stressed])
 
 
 # --------------------------------------------------------------------------- recordings
@@ -328,7 +357,8 @@ def test_recording_holds_the_expected_error_and_the_low_confidence_style(
     assert sorted(badge) == np.flatnonzero(low).tolist()
     first = int(np.flatnonzero(low)[0])
     assert badge[first] == [f"low confidence: {shifted_run.confidence_reason[first]}"]
-    assert re.fullmatch(r"low confidence: expected error \d\.\d\d mm > 1 mm: .+", badge[first][0])
+    assert re.fullmatch(r"low confidence: expected error \d\.\d\d mm > 1 mm \(P\(error > 1 mm\) = "
+                        r"\d+%\): .+", badge[first][0])
     events = _text(rows[p.events])
     assert f"frame {first}: low confidence: expected error" in events
     assert "the roadmap should be refreshed" in events
@@ -423,7 +453,7 @@ def test_viewer_run_threshold_flag_reaches_the_recording(phantom_dir, tmp_path, 
     flag = _per_frame(rows[p.low_confidence_flag], "Scalars:scalars")
     n = sum(np.ravel(v)[0] == 1.0 for v in flag.values())  # every frame, contrasted too
     assert n > 0 and f"{n} low-confidence (expected error > 0.05 mm)" in text
-    assert "> 0.05 mm: " in _text(rows[p.events])
+    assert "> 0.05 mm (P(error > 0.05 mm) = " in _text(rows[p.events])
 
 
 def test_viewer_run_refuses_a_mm_threshold_without_spacing(small_phantom, tmp_path, capsys):

@@ -1,0 +1,366 @@
+"""Does the low-confidence alarm fire on cases unlike the calibration set? (issue 32)
+
+Held-out **families** of phantom runs, each a kind of case the expected error's fit
+(``benchmarks/calibrate_confidence.py``: synthetic seeds 0-5 and realistic seeds 0-2, with
+the step failures of :mod:`mrc.phantom.stress`) never saw, all on seeds 20-21:
+
+``deep-breath``
+    Live breaths 3x as deep as drawn (``make_phantom(live_breath_gain=3)``): breathing far
+    beyond the contrasted range.
+``bulk-drift``
+    The whole patient drifts on the table from a third of the live frames on, ramped over 6
+    frames to (-8, 14) px (another direction, and gradual, unlike the calibration's step).
+``dose-drop``
+    The real hepatic tree; on the second half of the live frames the image contrast falls
+    to 45 % about the frame mean and quantum noise of 30 grey levels is added.
+``beating``
+    Beating phantoms (70 and 90 bpm, 6 mm peak-to-peak cardiac motion), synthetic tree at
+    seed 20, the real hepatic tree at seed 21; the gated method gets their cardiac phase.
+``sliding``
+    The real hepatic tree with the texture above the diaphragm sliding against the liver
+    (``sliding=0.8``) and live breaths 2x as deep.
+``real-background``
+    The phantom drawn on the real coronary run's frames before contrast (frames 0-12 of
+    ``xa-rca-fodicom``), real hepatic tree, live breaths 2.5x as deep.
+``bulk-jump``
+    The real hepatic tree; the whole patient jumps by (-20, 26) px (about 10 mm, up and to
+    the left: the calibration's shifts go down and to the right) at the middle of the live
+    frames and stays there.
+``dose-cut``
+    A severe dose drop on the synthetic tree: contrast 25 % about the frame mean and noise
+    of 50 grey levels on the second half of the live frames.
+``suite``
+    The calibration's own held-out rows (synthetic seeds 6-9, realistic 3-4, clean and
+    every step failure at severities 1-2: ``docs/results/confidence_frames.csv.gz``;
+    the gated method's from ``--gated-csv``).
+
+Every method (``mrc`` with both presets, ``gated``, the five baselines) runs every live
+frame in order; each frame's signals and true MD are kept (``--frames-csv``). Then, for each
+family F, the conformal scale (:mod:`mrc.alarm`) is fitted on the **other** families' rows
+(leave one family out; each family weighs the same) and the alarm is judged on F as the
+run loop judges it (error above ``--x-mm`` with probability at least ``--p``, or a fallback
+tier; held over ``--hold`` frames unless the expected error falls to ``--release`` X):
+
+- ``flag_gt_1mm``: share of the frames with true MD > 1 mm flagged (target >= 0.8),
+- ``flag_lt_0.3mm``: share of the frames with true MD < 0.3 mm flagged (target <= 0.1),
+- ``auroc_0.5mm``, ``auroc_1mm``: AUROC of the expected error for frames with MD > 0.5 mm
+  (the project's convention, docs/CONFIDENCE.md) and > 1 mm (target >= 0.9; NaN where a
+  family has no such frame, or only such frames),
+- ``p90_ratio``: 90th percentile of true MD / expected error (target <= 2).
+
+Run (about 15 min on 2 cores; ``--from-csv`` skips the runs, seconds)::
+
+    .venv/bin/python benchmarks/bench_alarm.py --frames-csv docs/results/alarm_frames.csv.gz \\
+        --gated-csv docs/results/confidence_frames_gated.csv.gz --out docs/results/alarm.csv
+    .venv/bin/python benchmarks/bench_alarm.py --from-csv docs/results/alarm_frames.csv.gz \\
+        --gated-csv docs/results/confidence_frames_gated.csv.gz --out docs/results/alarm.csv
+
+``--write-calibration mrc/data/confidence.json`` stores the conformal scales fitted on all
+families in the shipped calibration. Deterministic for the seeds.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from calibrate_confidence import (
+    _method_and_config,
+    _write_csv,
+    auroc,
+    read_rows,
+)
+
+from mrc.alarm import ConformalScale, fit_conformal, hold_alarm
+from mrc.confidence import SIGNALS, ConfidenceAssessor, load_calibration
+from mrc.errors import UnsupportedMethodError
+from mrc.metrics import centerline, score_frame
+from mrc.phantom import make_phantom
+from mrc.phantom.stress import bulk_shift
+from mrc.run import fit_method
+
+METHOD_KEYS = ("mrc/paper", "mrc/robust", "gated", "static", "wssd", "crd", "gpr", "dense")
+FAMILIES = ("deep-breath", "bulk-drift", "dose-drop", "beating", "sliding", "real-background",
+            "bulk-jump", "dose-cut")
+SEEDS = (20, 21)
+RCA = "xa-rca-fodicom/HasFragmentSequence.dcm"
+
+
+def _rca_background(data: Path) -> tuple[np.ndarray, np.ndarray]:
+    from bench_phantom_realism import rca_background_fov
+
+    from mrc.io import load_sequence
+
+    frames = load_sequence(data / RCA).frames[0:13]
+    return frames, rca_background_fov(frames)
+
+
+def make_case(family: str, seed: int, n_frames: int, data: Path):
+    """The phantom of one case: (phantom, frames, true masks, cardiac phase or None)."""
+    kw: dict = {"seed": seed, "n_frames": n_frames, "n_contrast": 14}
+    if family == "deep-breath":
+        kw["live_breath_gain"] = 3.0
+    elif family in ("dose-drop", "bulk-jump"):
+        kw["realistic"] = True
+    elif family == "beating":
+        kw.update(heart_rate_bpm=70.0 if seed % 2 == 0 else 90.0, realistic=seed % 2 == 1)
+    elif family == "sliding":
+        kw.update(realistic=True, sliding=0.8, live_breath_gain=2.0)
+    elif family == "real-background":
+        bg, fov = _rca_background(data)
+        kw.update(realistic=True, background=bg, background_fov=fov, live_breath_gain=2.5)
+    ph = make_phantom(**kw)
+    frames, masks = ph.frames, ph.true_masks
+    live = [i for i in range(len(frames)) if i not in ph.contrast_frames]
+    if family == "bulk-drift":
+        start = live[len(live) // 3]
+        for i in live:
+            ramp = min(1.0, max(0.0, (i - start + 1) / 6.0))
+            if ramp > 0:
+                frames, masks = bulk_shift(frames, masks, [i], (-8.0 * ramp, 14.0 * ramp))
+    elif family == "bulk-jump":
+        frames, masks = bulk_shift(frames, masks, live[len(live) // 2:], (-20.0, 26.0))
+    elif family in ("dose-drop", "dose-cut"):
+        gain, sigma = (0.45, 30.0) if family == "dose-drop" else (0.25, 50.0)
+        rng = np.random.default_rng(seed + 1000)
+        frames = frames.copy()
+        for i in live[len(live) // 2:]:
+            f = frames[i].astype(np.float64)
+            f = f.mean() + gain * (f - f.mean()) + rng.normal(0.0, sigma, f.shape)
+            frames[i] = np.clip(np.rint(f), 0, 255).astype(frames.dtype)
+    phase = ph.cardiac_phase if ph.heart_rate_bpm is not None else None
+    return ph, frames, masks, phase, live
+
+
+def collect(family: str, seed: int, n_frames: int, data: Path, methods) -> list[dict]:
+    """One row per live frame and method of one case (signals and true MD, pixels)."""
+    ph, frames, masks, phase, live = make_case(family, seed, n_frames, data)
+    lines = {i: centerline(masks[i]) for i in live}
+    rows = []
+    for key in methods:
+        name, config = _method_and_config(key)
+        try:
+            comp = fit_method(
+                name, frames, reference=ph.reference, contrast_frames=ph.contrast_frames,
+                mask=ph.reference_mask, config=config, fov_mask=ph.fov_mask,
+                cardiac_phase=phase,
+            )
+        except UnsupportedMethodError:
+            continue
+        assessor = ConfidenceAssessor(comp, name, calibrations={},
+                                      reference_frame=frames[ph.reference])
+        for i in live:
+            if phase is not None and getattr(comp, "uses_cardiac_phase", False):
+                pred = comp.predict(frames[i], phase=float(phase[i]))
+            else:
+                pred = comp.predict(frames[i])
+            sig = assessor.signals(pred, frames[i])
+            score = score_frame(masks[i], pred.mask, pixel_spacing_mm=None,
+                                true_centerline=lines[i])
+            rows.append({
+                "family": family, "case": f"{family}-{seed}", "seed": seed, "method": key,
+                "frame": i, "lost": int(pred.lost), "md_px": score.md,
+                "spacing_mm": ph.pixel_spacing_mm, "fallback_tier": pred.fallback, **sig,
+            })
+    return rows
+
+
+def _suite_rows(paths: list[Path]) -> list[dict]:
+    """The calibration's held-out rows as the ``suite`` family."""
+    out = []
+    for path in paths:
+        for r in read_rows(path):
+            if r["split"] != "heldout":
+                continue
+            r = dict(r)
+            r["family"] = "suite"
+            r["case"] = f"suite-{r['case']}-{r['kind']}-{r['severity']:g}"
+            r.setdefault("fallback_tier", "")
+            out.append(r)
+    return out
+
+
+def _read(path: Path) -> list[dict]:
+    import gzip
+
+    opener = gzip.open if path.suffix == ".gz" else open
+    with opener(path, "rt", newline="", encoding="utf-8") as fh:
+        rows = list(csv.DictReader(fh))
+    for r in rows:
+        for k, v in r.items():
+            if k in ("seed", "frame", "lost"):
+                r[k] = int(v)
+            elif k not in ("family", "case", "method", "fallback_tier"):
+                r[k] = float(v) if v != "" else float("nan")
+        for s in SIGNALS:
+            r.setdefault(s, float("nan"))
+    return rows
+
+
+def beyond_range(rows: list[dict], cals) -> np.ndarray:
+    """Whether a row has a signal above its calibration's training range
+    (:attr:`mrc.confidence.FrameConfidence.beyond`; the run loop flags it)."""
+    out = np.zeros(len(rows), bool)
+    for j, r in enumerate(rows):
+        cal = cals.get(r["method"])
+        if cal is not None:
+            out[j] = any(np.isfinite(r.get(s, np.nan)) and r[s] > top
+                         for s, top in cal.signal_max.items())
+    return out
+
+
+def raw_error(rows: list[dict], cals) -> np.ndarray:
+    """The fit's expected error (pixels, before the conformal scale) of every row."""
+    out = np.full(len(rows), np.nan)
+    for j, r in enumerate(rows):
+        cal = cals.get(r["method"])
+        if cal is None:
+            continue
+        x = np.array([r.get(s, np.nan) for s in SIGNALS], np.float64)
+        coef = cal.vector()
+        if (coef > 0).any() and not np.isfinite(x[coef > 0]).any():
+            continue
+        out[j] = cal.intercept_px + coef @ np.nan_to_num(x, nan=0.0)
+    return out
+
+
+def evaluate(
+    rows, raw, scale: ConformalScale, x_mm: float, p: float, hold: int, release: float,
+    beyond: np.ndarray | None = None,
+) -> dict:
+    """The alarm's scores on ``rows`` (one family, one method) with ``scale``, as the run
+    loop flags frames: the expected error (the ``1 - p`` bound) over X, a fallback tier or
+    a signal ``beyond`` the calibrated range, held over ``hold`` frames unless the
+    expected error falls to ``release`` X."""
+    md_mm = np.array([r["md_px"] * r["spacing_mm"] for r in rows])
+    sp = np.array([r["spacing_mm"] for r in rows])
+    expected_mm = scale.bound(raw, 1.0 - p) * sp
+    fallback = np.array([r.get("fallback_tier", "") != "" for r in rows])
+    raw_low = (expected_mm > x_mm) | fallback
+    if beyond is not None:
+        raw_low |= beyond
+    low = np.zeros(len(rows), bool)
+    for case in dict.fromkeys(r["case"] for r in rows):
+        idx = np.array([j for j, r in enumerate(rows) if r["case"] == case])
+        idx = idx[np.argsort([rows[j]["frame"] for j in idx])]
+        low[idx] = hold_alarm(raw_low[idx], hold, expected_mm[idx], release * x_mm)
+    big, small = md_mm > 1.0, md_mm < 0.3
+    ratio = md_mm / expected_mm
+    return {
+        "frames": len(rows),
+        "frames_gt_1mm": int(big.sum()),
+        "frames_gt_0.5mm": int((md_mm > 0.5).sum()),
+        "frames_lt_0.3mm": int(small.sum()),
+        "flag_gt_1mm": float(low[big].mean()) if big.any() else float("nan"),
+        "flag_lt_0.3mm": float(low[small].mean()) if small.any() else float("nan"),
+        "auroc_1mm": auroc(expected_mm, big),
+        "auroc_0.5mm": auroc(expected_mm, md_mm > 0.5),
+        "p90_ratio": float(np.percentile(ratio[np.isfinite(ratio)], 90)),
+        "fallback_frames": int(fallback.sum()),
+        "md_max_mm": float(md_mm.max()),
+    }
+
+
+def write_scales(path: Path, scales: dict[str, ConformalScale]) -> None:
+    """Store each method's conformal scale in its calibration of ``path`` (in place)."""
+    doc = json.loads(path.read_text("utf-8"))
+    for entry in doc["calibrations"]:
+        if entry["method"] in scales:
+            entry["conformal"] = scales[entry["method"]].to_dict()
+    path.write_text(json.dumps(doc, indent=2) + "\n", "utf-8")
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--frames", type=int, default=48, help="frames per phantom run")
+    ap.add_argument("--data", type=Path, default=Path("/work/shared/data"))
+    ap.add_argument("--frames-csv", type=Path, help="write the per-frame rows here")
+    ap.add_argument("--from-csv", type=Path, help="rows of an earlier --frames-csv")
+    ap.add_argument("--suite-csv", type=Path,
+                    default=Path("docs/results/confidence_frames.csv.gz"))
+    ap.add_argument("--gated-csv", type=Path, default=None,
+                    help="the gated calibration's rows (its held-out ones join 'suite')")
+    ap.add_argument("--methods", default=",".join(METHOD_KEYS))
+    ap.add_argument("--families", default=",".join(FAMILIES))
+    ap.add_argument("--x-mm", type=float, default=1.0)
+    ap.add_argument("--p", type=float, default=0.2)
+    ap.add_argument("--hold", type=int, default=8)
+    ap.add_argument("--release", type=float, default=0.5, help="release fraction of X")
+    ap.add_argument("--calibration", default=None, help="confidence.json (shipped by default)")
+    ap.add_argument("--out", type=Path, help="per-family table (CSV)")
+    ap.add_argument("--write-calibration", type=Path, default=None)
+    args = ap.parse_args(argv)
+    methods = tuple(m for m in args.methods.split(",") if m)
+    t0 = time.perf_counter()
+    if args.from_csv:
+        rows = _read(args.from_csv)
+    else:
+        rows = []
+        for family in [f for f in args.families.split(",") if f]:
+            for seed in SEEDS:
+                got = collect(family, seed, args.frames, args.data, methods)
+                rows += got
+                print(f"{family}-{seed}: {len(got)} rows ({time.perf_counter() - t0:.0f} s)",
+                      flush=True)
+        if args.frames_csv:
+            _write_csv(args.frames_csv, rows)
+    suite = [args.suite_csv] + ([args.gated_csv] if args.gated_csv else [])
+    rows += _suite_rows([p for p in suite if p.exists()])
+    rows = [r for r in rows if r["method"] in methods and not r["lost"]
+            and np.isfinite(r["md_px"])]
+    cals = load_calibration(args.calibration)
+    raw = raw_error(rows, cals)
+    beyond = beyond_range(rows, cals)
+    families = list(dict.fromkeys(r["family"] for r in rows))
+    table = []
+    scales = {}
+    for key in methods:
+        sel = np.array([j for j, r in enumerate(rows) if r["method"] == key and
+                        np.isfinite(raw[j])], int)
+        if not sel.size:
+            continue
+        fam = np.array([rows[j]["family"] for j in sel])
+        md = np.array([rows[j]["md_px"] for j in sel])
+        scales[key] = fit_conformal(
+            raw[sel], md, groups=fam,
+            source=f"benchmarks/bench_alarm.py (each family weighs the same), families "
+            f"{', '.join(sorted(set(fam)))}: {sel.size} frames",
+        )
+        for f in families:
+            test = sel[fam == f]
+            if not test.size:
+                continue
+            train = fam != f
+            scale = fit_conformal(raw[sel][train], md[train], groups=fam[train])
+            res = evaluate([rows[j] for j in test], raw[test], scale, args.x_mm, args.p,
+                           args.hold, args.release, beyond[test])
+            table.append({"method": key, "family": f, **res})
+    cols = list(table[0])
+    print(" ".join(f"{c:>13}" for c in cols))
+    for t in table:
+        print(" ".join(f"{v:>13.3f}" if isinstance(v, float) else f"{v!s:>13}"
+                       for v in t.values()))
+    if args.out:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        with open(args.out, "w", newline="", encoding="utf-8") as fh:
+            w = csv.DictWriter(fh, fieldnames=cols)
+            w.writeheader()
+            for t in table:
+                w.writerow({k: (round(v, 4) if isinstance(v, float) else v)
+                            for k, v in t.items()})
+    if args.write_calibration:
+        write_scales(args.write_calibration, scales)
+    print(f"wall {time.perf_counter() - t0:.0f} s", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
