@@ -101,7 +101,7 @@ def report_markdown(study: Study, df: pd.DataFrame, figures: list[str]) -> str:
     inter = stats.inter_reader(df)
     lines += ["", "## Agreement between readers", ""]
     if inter["icc"] is None:
-        lines.append("Needs two readers or more.")
+        lines.append("Needs the grades of two readers or more.")
     else:
         i = inter["icc"]
         lines.append(f"ICC(A,1) (two-way random, absolute agreement, single reader) "

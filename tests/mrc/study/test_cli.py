@@ -124,3 +124,13 @@ def test_a_bad_share_is_refused_by_the_parser(tmp_path, capsys):
         main(["study", "create", str(tmp_path / "st"), "--method", "mrc", "--repeat", "2"])
     assert info.value.code == 2
     assert "--repeat: expected a share in [0, 1], got 2.0" in capsys.readouterr().err
+
+
+def test_a_missing_study_extra_is_named_in_one_line(tmp_path, capsys, monkeypatch):
+    import sys
+
+    monkeypatch.setitem(sys.modules, "sqlalchemy", None)  # as if not installed
+    assert main(["study", "status", str(tmp_path)]) == 1
+    (line,) = capsys.readouterr().err.strip().splitlines()
+    assert line.startswith("mrc: error: this needs the 'study' extra")
+    assert "pip install 'mrc[study]'" in line

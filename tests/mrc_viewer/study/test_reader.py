@@ -90,3 +90,27 @@ def test_an_unknown_reader_is_refused_up_front(prepared_study):
     with Study.open(prepared_study) as study, \
             pytest.raises(InputError, match="reader: 'dr z' is not a reader of this study"):
         ReaderPage(study, "dr z")
+
+
+def test_one_method_per_showing_shows_one_labelled_roadmap(tmp_path, prepared_template):
+    from mrc.study.store import CaseSpec
+
+    with Study.open(prepared_template) as source:  # its run files, taken as a batch's
+        made: dict[str, list] = {}
+        for r in source.renditions():
+            made.setdefault((r["case"], r["source"]), []).append(
+                (r["method"], str(source.run_path(r["run_file"]))))
+    with Study.create(tmp_path / "single", name="single", methods=STUDY_METHODS,
+                      seed=9) as study:
+        study.add_cases([CaseSpec(c, src, None, tuple(runs))
+                         for (c, src), runs in made.items()])
+        study.add_reader("dr a")
+        page = ReaderPage(study, "dr a")
+        views = [page.show(i) for i in range(1, 5)]
+        assert [v.total for v in views] == [4] * 4
+        assert all(len(v.panels) == 1 for v in views)
+        assert views[0].image.shape[1] < 2 * views[0].image.shape[0]  # one panel wide
+        page.save(1, [PanelAnswer(views[0].panels[0].label, "2.5", "no", [], "")],
+                  shown_at=0.0, now=8.0)
+        (row,) = study.grade_rows()
+        assert row["time_spent_s"] == 8.0 and row["grade"] == 2.5
