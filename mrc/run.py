@@ -613,6 +613,8 @@ def confidence_policy(
     *,
     threshold_mm: float | None = None,
     has_spacing: bool = True,
+    probability: float | None = None,
+    hold_frames: int | None = None,
 ) -> ConfidencePolicy | None:
     """The :class:`~mrc.confidence.ConfidencePolicy` a run uses, from plain values.
 
@@ -629,20 +631,35 @@ def confidence_policy(
         Whether the run has a pixel spacing. Without one the expected error is in pixels
         and a mm threshold would mean nothing: ``threshold_mm`` is then refused (give the
         spacing, or a policy with ``threshold_px``).
+    probability, hold_frames : optional
+        Replace the policy's ``probability`` (p of "the error is above X with probability
+        p") and ``hold_frames`` (the sticky alarm), checked by
+        :class:`~mrc.confidence.ConfidencePolicy`. Refused when ``confidence`` is off.
 
     Examples
     --------
     >>> confidence_policy(threshold_mm=0.5).threshold_mm
     0.5
+    >>> confidence_policy(probability=0.1, hold_frames=4).probability
+    0.1
     >>> confidence_policy(False) is None
     True
     """
+    given = {k: v for k, v in (("probability", probability), ("hold_frames", hold_frames))
+             if v is not None}
     if confidence is None or confidence is False:
         if threshold_mm is not None:
             raise InputError(
                 f"confidence_threshold_mm: given ({threshold_mm!r}) but the expected error is "
                 "turned off (confidence=False); drop one of the two",
                 param="confidence_threshold_mm",
+            )
+        if given:
+            name = next(iter(given))
+            raise InputError(
+                f"{name}: given ({given[name]!r}) but the expected error is turned off "
+                "(confidence=False); drop one of the two",
+                param=name,
             )
         return None
     if confidence is True:
@@ -654,6 +671,8 @@ def confidence_policy(
             f"confidence: expected True, False or a ConfidencePolicy, got {confidence!r}",
             param="confidence",
         )
+    if given:
+        policy = dataclasses.replace(policy, **given)
     if threshold_mm is None:
         return policy
     if isinstance(threshold_mm, bool) or not isinstance(threshold_mm, (int, float)) or not (
@@ -688,6 +707,7 @@ def run_sequence(
     confidence: bool | ConfidencePolicy | None = True,
     confidence_threshold_mm: float | None = None,
     cardiac_phase: np.ndarray | None = None,
+    confidence_probability: float | None = None,
 ) -> RunResult:
     """Fit ``method`` and predict every frame of the sequence.
 
@@ -711,6 +731,9 @@ def run_sequence(
         Needs ``pixel_spacing_mm`` (see :func:`confidence_policy`).
     cardiac_phase : ndarray, shape (T,), float, optional
         The cardiac phase of every frame (:mod:`mrc.cardiac`), for the gated method.
+    confidence_probability : float, optional
+        p: a frame is low-confidence when its error passes the threshold with probability
+        p or more (default 0.2, :attr:`~mrc.confidence.ConfidencePolicy.probability`).
 
     Returns
     -------
@@ -719,7 +742,8 @@ def run_sequence(
         frames when ``confidence`` is False.
     """
     policy = confidence_policy(
-        confidence, threshold_mm=confidence_threshold_mm, has_spacing=pixel_spacing_mm is not None
+        confidence, threshold_mm=confidence_threshold_mm, has_spacing=pixel_spacing_mm is not None,
+        probability=confidence_probability,
     )
     loop = RunLoop(
         frames,

@@ -151,3 +151,17 @@ def test_a_calibration_without_conformal_keeps_the_fitted_error(tmp_path):
     assert all(c.conformal is None for c in plain.values())
     doubled = fit_conformal(np.ones(200), np.full(200, 2.0))
     assert doubled.bound(0.5, 0.8) == pytest.approx(1.0)
+
+
+def test_confidence_policy_takes_p_and_the_hold_as_plain_values():
+    from mrc.run import confidence_policy
+
+    policy = confidence_policy(probability=0.1, hold_frames=3, threshold_mm=1.5)
+    assert (policy.probability, policy.hold_frames, policy.threshold_mm) == (0.1, 3, 1.5)
+    with pytest.raises(InputError, match="probability: expected a probability"):
+        confidence_policy(probability=1.5)
+    with pytest.raises(InputError, match="hold_frames: expected an int >= 0"):
+        confidence_policy(hold_frames=-2)
+    with pytest.raises(InputError, match="probability: given"):
+        confidence_policy(False, probability=0.1)
+    assert confidence_policy(True).probability == 0.2
