@@ -107,7 +107,6 @@ def build_reader_page(page: ReaderPage, n_panels: int) -> gr.Blocks:
             s = {**s, "frame": int(k)}
             return s, page.frame(int(s.get("index", 1)), int(k))
 
-        slider.release(on_frame, [state, slider], [state, image])
         slider.change(on_frame, [state, slider], [state, image])
 
         for k, part in enumerate(panel_parts):
