@@ -213,7 +213,8 @@ class AppController:
         def load() -> str:
             if (text or "").strip() == "demo":
                 return load_demo(s, progress=progress)
-            return load_input(s, resolve_user_path(self.root, text), progress=progress)
+            return load_input(s, resolve_user_path(self.root, text), progress=progress,
+                              max_bytes=self.max_upload_bytes)
 
         return self._finish_load(s, load)
 

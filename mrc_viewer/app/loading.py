@@ -96,19 +96,21 @@ def _estimate_heart(seq, fov_mask) -> tuple:
         return None, f"cardiac phase not estimated: {describe_error(exc)}"
 
 
-def load_input(session: Session, path: str | os.PathLike, *, progress: Callable | None = None
-               ) -> str:
+def load_input(session: Session, path: str | os.PathLike, *, progress: Callable | None = None,
+               max_bytes: int = DEFAULT_MAX_UPLOAD_BYTES) -> str:
     """Load any input :func:`mrc.sources.open_sequence` takes, or a zip archive of one
-    (:func:`extract_zip`, into the session folder), and suggest reference and mask."""
+    (:func:`extract_zip`, into the session folder, at most ``max_bytes`` unpacked), and
+    suggest reference and mask."""
     path = Path(path)
     if path.suffix.lower() == ".zip" and path.is_file():
         if path.parent.parent == session.workdir and path.parent.name.startswith("upload-"):
-            target = extract_zip(path, path.parent)  # an upload: its own folder holds it
+            # an upload: its own folder holds it
+            target = extract_zip(path, path.parent, max_bytes=max_bytes)
             path.unlink()
             return load_input(session, target, progress=progress)
         staging = session.workdir / f"upload-{uuid.uuid4().hex[:8]}"
         return _load_staged(session, staging, lambda: load_input(
-            session, extract_zip(path, staging), progress=progress))
+            session, extract_zip(path, staging, max_bytes=max_bytes), progress=progress))
     if progress:
         progress(0.05, desc=f"reading {path.name}")
     seq = open_sequence(path)
@@ -256,7 +258,8 @@ def load_uploads(session: Session, files: Sequence[str | os.PathLike], *,
             raise InputError("upload: two files have the same name; rename one")
         for f, target in zip(files, targets, strict=True):
             shutil.move(f, target)
-        return load_input(session, dest if len(files) > 1 else targets[0], progress=progress)
+        return load_input(session, dest if len(files) > 1 else targets[0], progress=progress,
+                          max_bytes=max_bytes)
 
     return _load_staged(session, staging, load)
 

@@ -268,8 +268,10 @@ def test_a_zip_or_a_folder_of_frames_is_named_after_itself(tmp_path, small_phant
             zf.write(f, f"run7/{f.name}")  # a folder inside the archive
         zf.writestr("__MACOSX/run7/._run7_000.png", b"resource fork")
     s = new_session(tmp_path / "root")
-    load_uploads(s, [archive])
-    assert s.seq.name == "LCA_run_7" and s.n_frames == 20
+    (tmp_path / "root" / "data").mkdir()
+    shutil.copy(archive, tmp_path / "root" / "data" / "run.zip")
+    load_uploads(s, [archive])  # moved into the session, then unpacked there
+    assert s.seq.name == "LCA_run_7" and s.n_frames == 20 and not archive.exists()
     names = [f.name for f in sorted(run.glob("*.png"))]
     copies = []
     for f in sorted(run.glob("*.png")):
@@ -278,8 +280,6 @@ def test_a_zip_or_a_folder_of_frames_is_named_after_itself(tmp_path, small_phant
         shutil.copy(f, copies[-1])
     load_uploads(s, copies, names=names)  # several files picked: one folder
     assert s.seq.name == "run7" and len(list(s.workdir.glob("upload-*"))) == 1
-    (tmp_path / "root" / "data").mkdir()
-    shutil.copy(archive, tmp_path / "root" / "data" / "run.zip")
     load_input(s, tmp_path / "root" / "data" / "run.zip")  # the path box takes a zip too
     assert s.seq.name == "run" and (tmp_path / "root" / "data" / "run.zip").is_file()
     bad = tmp_path / "evil.zip"

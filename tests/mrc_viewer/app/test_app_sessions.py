@@ -178,6 +178,7 @@ def test_a_reload_or_second_tab_reattaches(tmp_path, phantom_dir):
     from types import SimpleNamespace
 
     from mrc_viewer.app.controller import AppController
+    from mrc_viewer.app.updates import LOADED
 
     registry = SessionRegistry(tmp_path, ttl_s=60)
     ctl = AppController(root=tmp_path, registry=registry, runs=RunQueue())
@@ -190,7 +191,8 @@ def test_a_reload_or_second_tab_reattaches(tmp_path, phantom_dir):
     ctl.on_state_deleted(s)
     again = ctl.on_attach(saved, SimpleNamespace(session_hash="tab-2"))
     assert again[0] is s and again[1] == saved and s.workdir.is_dir()
-    assert s.seq.name in again[2] and "live frames" in again[-1]  # status and summary
+    summary = dict(zip(LOADED, again[3:], strict=True))["summary"]
+    assert s.seq.name in again[2] and "live frames" in summary  # status and summary
     shown = list(ctl.stream_attached(s, SimpleNamespace(session_hash="tab-2")))
     assert shown == [s.run.recording.read_bytes()]  # the finished run, as written
     assert s.gate.recording_id == s.run.recording_id == s.view.recording_id
