@@ -48,15 +48,17 @@ tier; held over ``--hold`` frames unless the expected error falls to ``--release
   family has no such frame, or only such frames),
 - ``p90_ratio``: 90th percentile of true MD / expected error (target <= 2).
 
-Run (about 15 min on 2 cores; ``--from-csv`` skips the runs, seconds)::
+Run (about 10 min on 2 cores; ``--from-csv`` skips the runs, seconds)::
 
     .venv/bin/python benchmarks/bench_alarm.py --frames-csv docs/results/alarm_frames.csv.gz \\
         --gated-csv docs/results/confidence_frames_gated.csv.gz --out docs/results/alarm.csv
     .venv/bin/python benchmarks/bench_alarm.py --from-csv docs/results/alarm_frames.csv.gz \\
         --gated-csv docs/results/confidence_frames_gated.csv.gz --out docs/results/alarm.csv
 
-``--write-calibration mrc/data/confidence.json`` stores the conformal scales fitted on all
-families in the shipped calibration. Deterministic for the seeds.
+The frames whose roadmap came through a fallback tier get a scale of their own where the
+families have 10 of them or more (Mondrian split by tier). ``--write-calibration
+mrc/data/confidence.json`` stores the scales fitted on all families in the shipped
+calibration. Deterministic for the seeds.
 """
 
 from __future__ import annotations
@@ -232,9 +234,28 @@ def raw_error(rows: list[dict], cals) -> np.ndarray:
     return out
 
 
+def is_fallback(row: dict) -> bool:
+    """Whether a row's roadmap came through a fallback tier."""
+    return bool(row.get("fallback_tier", "")) or row.get("fallback", 0.0) == 1.0
+
+
+def fit_scales(raw, md, fam, tier, keep, source: str = ""):
+    """The conformal scales of the rows ``keep``, split by tier (Mondrian): the method's own
+    predictions', and the fallback tiers' where there are 10 rows or more (else None, and
+    the first scale serves)."""
+    own = fit_conformal(raw[keep & ~tier], md[keep & ~tier], groups=fam[keep & ~tier],
+                        source=source)
+    k = keep & tier
+    back = None
+    if k.sum() >= 10:
+        back = fit_conformal(raw[k], md[k], groups=fam[k],
+                             source=source + "; fallback tiers only")
+    return own, back
+
+
 def evaluate(
     rows, raw, scale: ConformalScale, x_mm: float, p: float, hold: int, release: float,
-    beyond: np.ndarray | None = None,
+    beyond: np.ndarray | None = None, fallback_scale: ConformalScale | None = None,
 ) -> dict:
     """The alarm's scores on ``rows`` (one family, one method) with ``scale``, as the run
     loop flags frames: the expected error (the ``1 - p`` bound) over X, a fallback tier or
@@ -242,8 +263,10 @@ def evaluate(
     expected error falls to ``release`` X."""
     md_mm = np.array([r["md_px"] * r["spacing_mm"] for r in rows])
     sp = np.array([r["spacing_mm"] for r in rows])
+    fallback = np.array([is_fallback(r) for r in rows])
     expected_mm = scale.bound(raw, 1.0 - p) * sp
-    fallback = np.array([r.get("fallback_tier", "") != "" for r in rows])
+    if fallback_scale is not None:
+        expected_mm[fallback] = fallback_scale.bound(raw[fallback], 1.0 - p) * sp[fallback]
     raw_low = (expected_mm > x_mm) | fallback
     if beyond is not None:
         raw_low |= beyond
@@ -269,12 +292,17 @@ def evaluate(
     }
 
 
-def write_scales(path: Path, scales: dict[str, ConformalScale]) -> None:
-    """Store each method's conformal scale in its calibration of ``path`` (in place)."""
+def write_scales(path: Path, scales: dict[str, tuple]) -> None:
+    """Store each method's conformal scales (its own predictions', the fallback tiers' or
+    None) in its calibration of ``path`` (in place)."""
     doc = json.loads(path.read_text("utf-8"))
     for entry in doc["calibrations"]:
         if entry["method"] in scales:
-            entry["conformal"] = scales[entry["method"]].to_dict()
+            own, back = scales[entry["method"]]
+            entry["conformal"] = own.to_dict()
+            entry.pop("conformal_fallback", None)
+            if back is not None:
+                entry["conformal_fallback"] = back.to_dict()
     path.write_text(json.dumps(doc, indent=2) + "\n", "utf-8")
 
 
@@ -329,19 +357,20 @@ def main(argv: list[str] | None = None) -> int:
             continue
         fam = np.array([rows[j]["family"] for j in sel])
         md = np.array([rows[j]["md_px"] for j in sel])
-        scales[key] = fit_conformal(
-            raw[sel], md, groups=fam,
-            source=f"benchmarks/bench_alarm.py (each family weighs the same), families "
+        tier = np.array([is_fallback(rows[j]) for j in sel])
+
+        scales[key] = fit_scales(
+            raw[sel], md, fam, tier, np.ones(sel.size, bool),
+            f"benchmarks/bench_alarm.py (each family weighs the same), families "
             f"{', '.join(sorted(set(fam)))}: {sel.size} frames",
         )
         for f in families:
             test = sel[fam == f]
             if not test.size:
                 continue
-            train = fam != f
-            scale = fit_conformal(raw[sel][train], md[train], groups=fam[train])
+            scale, back = fit_scales(raw[sel], md, fam, tier, fam != f)
             res = evaluate([rows[j] for j in test], raw[test], scale, args.x_mm, args.p,
-                           args.hold, args.release, beyond[test])
+                           args.hold, args.release, beyond[test], back)
             table.append({"method": key, "family": f, **res})
     cols = list(table[0])
     print(" ".join(f"{c:>13}" for c in cols))

@@ -168,6 +168,10 @@ class Calibration:
         expected error and the probability that the error passes the alarm's threshold.
         None for a calibration written before it existed (the fitted error is then the
         expected error, and no probability is given).
+    conformal_fallback : ConformalScale or None
+        The same ratio on the frames whose roadmap came through a fallback tier (where the
+        fitted error's signals mostly are undefined: every track lost), used for those
+        frames; None where the families had too few of them (then :attr:`conformal`).
     """
 
     method: str
@@ -177,6 +181,7 @@ class Calibration:
     source: str = ""
     signal_max: dict[str, float] = field(default_factory=dict)
     conformal: ConformalScale | None = None
+    conformal_fallback: ConformalScale | None = None
 
     def __post_init__(self) -> None:
         unknown = set(self.coefficients) - set(SIGNALS)
@@ -208,6 +213,8 @@ class Calibration:
         }
         if self.conformal is not None:
             out["conformal"] = self.conformal.to_dict()
+        if self.conformal_fallback is not None:
+            out["conformal_fallback"] = self.conformal_fallback.to_dict()
         return out
 
     @classmethod
@@ -223,6 +230,11 @@ class Calibration:
                 signal_max={str(k): float(v) for k, v in data.get("signal_max", {}).items()},
                 conformal=(
                     ConformalScale.from_dict(data["conformal"]) if data.get("conformal") else None
+                ),
+                conformal_fallback=(
+                    ConformalScale.from_dict(data["conformal_fallback"])
+                    if data.get("conformal_fallback")
+                    else None
                 ),
             )
         except (KeyError, TypeError, ValueError, AttributeError) as exc:

@@ -335,6 +335,8 @@ def judge(
         threshold, unit, scale_mm = policy.threshold_mm / pixel_spacing_mm, "mm", pixel_spacing_mm
     cal = assessor.calibration
     scale = None if cal is None else cal.conformal
+    if cal is not None and pred.fallback and cal.conformal_fallback is not None:
+        scale = cal.conformal_fallback  # a fallback tier's roadmap: its own scale
     if scale is None or not np.isfinite(raw):
         err, prob = raw, float("nan")
     else:

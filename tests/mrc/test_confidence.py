@@ -441,3 +441,28 @@ def test_reinjection_advice_names_a_bulk_shift_and_when_it_began():
     assert f"began {advice.frames_ago} frames ago (frame {start})" in res.refresh_advice(5)
     # Before the shift no frame names it.
     assert not any("bulk_shift" in c for c in res.alarm_causes[live[0]:start])
+
+
+def test_a_fallback_frame_takes_the_fallback_tiers_scale(case):
+    import dataclasses
+
+    from mrc.alarm import LEVELS, ConformalScale
+    from mrc.run import judge
+
+    ph, comp, live = case
+    assessor = ConfidenceAssessor(comp, "mrc")
+    assessor.calibration = dataclasses.replace(
+        assessor.calibration,
+        conformal=ConformalScale((1.0,) * len(LEVELS), 100),
+        conformal_fallback=ConformalScale((3.0,) * len(LEVELS), 100),
+    )
+    pred = comp.predict(ph.frames[live[0]])
+    raw = assessor.assess(pred).expected_error_px
+    policy = ConfidencePolicy()
+    own = judge(assessor, pred, policy, ph.pixel_spacing_mm)
+    tier = judge(assessor, dataclasses.replace(pred, fallback="floor", low_confidence=True),
+                 policy, ph.pixel_spacing_mm)
+    assert own.expected_error_px == pytest.approx(raw)
+    assert tier.expected_error_px == pytest.approx(3.0 * raw)
+    shipped = load_calibration()
+    assert shipped["mrc/robust"].conformal_fallback is not None  # its dose drops lose tracks
