@@ -76,7 +76,10 @@ regression with ``c_i >= 0``): a bound the frame's error stays under four times 
 rather than a mean that a safety alarm would cross too late. The coefficients and their
 held-out scores ship in ``mrc/data/confidence.json`` and are described in
 ``docs/CONFIDENCE.md``. The reason given for a flagged frame is the signal with the
-largest share ``c_i s_i`` of the error.
+largest share ``c_i s_i`` of the error. That fitted error is then scaled by the conformal
+scale of its calibration (:mod:`mrc.alarm`, measured on families of cases held out from
+each other) into the expected error the run loop reports, and the probability that the
+error passes the alarm's threshold (:func:`mrc.run.judge`).
 
 Conventions: flows go reference -> frame, ``(x, y)`` pixels, as everywhere in the engine.
 """
