@@ -3,8 +3,9 @@
 Each phantom beats at ``--heart-rate`` on top of its breathing (``make_phantom(...,
 heart_rate_bpm=...)``, exact truth). Every method runs on the robust preset over the same
 frames; the gated method three times: with the phantom's own R waves (as a file's R Wave
-Pointer would give them), with them and ``GatingConfig(correction="mrc")`` (``gated-mrc``:
-its time is the prediction's own, ``Prediction.timings``), and with the phase estimated
+Pointer would give them), with them and ``GatingConfig(correction="mrc")`` (``gated-mrc``) or
+``GatingConfig(own_vessels=True)`` (``gated-own``; the times of these two rows are the
+predictions' own, ``Prediction.timings``), and with the phase estimated
 from the images (``mrc.cardiac``). MD is
 scored on the live frames against the true masks (mm); times are medians over live frames
 on this machine (compare ratios measured side by side, not times across machines).
@@ -33,18 +34,21 @@ from mrc.metrics import score_frame
 from mrc.phantom import make_phantom
 from mrc.run import RunLoop
 
-ROWS = ("gated", "gated-mrc", "gated-image", "mrc", "dense", "static")
+ROWS = ("gated", "gated-own", "gated-mrc", "gated-image", "mrc", "dense", "static")
+#: The rows that fit the gated method directly with their own GatingConfig.
+GATINGS = {"gated-mrc": GatingConfig(correction="mrc"),
+           "gated-own": GatingConfig(own_vessels=True)}
 
 
-def _gated_mrc(ph) -> dict:
-    """The gated method with GatingConfig(correction="mrc"), phase from the R waves: masks
+def _gated_with(ph, gating: GatingConfig) -> dict:
+    """The gated method with ``gating``, phase from the R waves: masks
     of the live frames (in order, warm-started as a run), ms a frame, learning s."""
     cf = list(ph.contrast_frames)
     with engine_log_quiet(True):
         g = GatedCompensator.fit(
             ph.frames[cf], cf.index(ph.reference), ph.reference_mask, MRCConfig.robust(),
             fov_mask=ph.fov_mask, frame_phase=ph.cardiac_phase[cf],
-            gating=GatingConfig(correction="mrc"),
+            gating=gating,
         )
         live = [i for i in range(len(ph.frames)) if i not in cf]
         preds = {i: g.predict(ph.frames[i], phase=float(ph.cardiac_phase[i])) for i in live}
@@ -58,8 +62,8 @@ def run_phantom(seed: int, heart_rate: float, realistic: bool) -> list[dict]:
                           fov_mask=ph.fov_mask)
     out = []
     for row in ROWS:
-        if row == "gated-mrc":
-            r = _gated_mrc(ph)
+        if row in GATINGS:
+            r = _gated_with(ph, GATINGS[row])
             live, preds = r["live"], r["preds"]
             md = np.array([score_frame(ph.true_masks[i], preds[i].mask,
                                        pixel_spacing_mm=ph.pixel_spacing_mm).md for i in live])

@@ -54,6 +54,7 @@ from mrc._morphology import disk as _disk
 from mrc.config import MRCConfig
 from mrc.engine.checks import check_live_frame, check_shape
 from mrc.engine.compensator import Compensator, IntensityWindow, Prediction, StageTimings
+from mrc.engine.own_vessels import own_vessels, splat_mask
 from mrc.engine.tracking import track_live
 from mrc.errors import InputError
 
@@ -98,6 +99,16 @@ class GatingConfig:
         this share of the vascular corners (:attr:`RoadmapLibrary.quality`: early
         contrast, a phase where the tracks slipped) gets MRC's own prediction from the
         live frame instead (``library_frame`` -1). 0 keeps every library roadmap.
+    own_vessels : bool
+        Fuse each library roadmap with that frame's own vessels that the carried
+        reference mask lacks (:func:`mrc.engine.own_vessels.own_vessels`: branches that
+        filled after the first contrasted frame, connected to the tree and seen in the
+        neighbouring frame too), moved to the live frame by the same dense flow. With the
+        ``"dis"`` correction only (the other corrections have no flow field to move them).
+        Off by default: on the shared RCA run it brings the roadmap closer to the vessels
+        (0.90x against 0.93x the static MD) but adds parts the scoring segmentation does
+        not hold (MD back 7.60 against 7.00 px, static 7.77), changes nothing on the
+        beating phantoms and adds about a second of learning (docs/CARDIAC.md).
     """
 
     min_tracked: int = 8
@@ -105,6 +116,7 @@ class GatingConfig:
     correction: str = "dis"
     thumbnail: int = 64
     min_quality: float = 0.8
+    own_vessels: bool = False
 
     def __post_init__(self) -> None:
         if int(self.min_tracked) < 1:
@@ -198,6 +210,9 @@ class RoadmapLibrary:
     frames8 : ndarray, shape (k, H, W), uint8, optional
         The contrasted frames in the display window: the source of the ``"dis"``
         correction's flow (None for the other corrections).
+    own : ndarray, shape (k, H, W), bool, optional
+        Each library frame's own vessels beyond the carried tree
+        (:attr:`GatingConfig.own_vessels`; None when off).
     """
 
     tree: np.ndarray
@@ -210,6 +225,7 @@ class RoadmapLibrary:
     thumbnails: np.ndarray
     keep: np.ndarray
     frames8: np.ndarray | None = None
+    own: np.ndarray | None = None
 
     @property
     def size(self) -> int:
@@ -305,6 +321,7 @@ class GatedCompensator:
         # The library's tree is the reference mask: MRC's own mapper maps it.
         self._mapper = mrc._mapper
         self._dis: cv2.DISOpticalFlow | None = None  # made on first use (not picklable)
+        self._flow: np.ndarray | None = None  # the last dense flow (library -> live frame)
 
     @property
     def learning_time_s(self) -> float:
@@ -386,6 +403,14 @@ class GatedCompensator:
         keep = cv2.resize(away.astype(np.uint8), (side, side), interpolation=cv2.INTER_AREA) > 0
         if not keep.any():
             keep = np.ones((side, side), bool)
+        own = None
+        if gating.own_vessels and gating.correction == "dis":
+            trees = np.stack([
+                comp.reference_mask if j == reference else
+                comp._mapper(comp.vascular_corners, vflows[j].astype(np.float32))
+                for j in range(k)
+            ])
+            own = own_vessels(frames8, trees, fov_mask=fov_mask)
         library = RoadmapLibrary(
             tree=comp.reference_mask,
             reference=int(reference),
@@ -397,6 +422,7 @@ class GatedCompensator:
             thumbnails=np.stack([_thumb(f, side, keep) for f in frames8]),
             keep=keep,
             frames8=frames8 if gating.correction == "dis" else None,
+            own=own if own is not None and own.any() else None,
         )
         return cls(mrc=comp, library=library, gating=gating,
                    library_s=time.perf_counter() - t0)
@@ -463,6 +489,9 @@ class GatedCompensator:
         else:
             vflow = (lib.vascular_flows[j] + delta).astype(np.float32)
             mask = self._map(j, vflow)
+            if lib.own is not None and lib.own[j].any():
+                # That frame's own vessels, by the same dense flow (unmoved on a tier).
+                mask |= lib.own[j] if tier else splat_mask(lib.own[j], self._flow)
         t3 = time.perf_counter()
         valid = np.isfinite(vflow).all(axis=1)
         norms = np.linalg.norm(vflow[valid], axis=1)
@@ -548,6 +577,7 @@ class GatedCompensator:
         if self._dis is None:
             self._dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_FAST)
         flow = self._dis.calc(self.library.frames8[j], frame8, None)
+        self._flow = flow
         h, w = frame8.shape
         at = self.vascular_corners + np.nan_to_num(self.library.vascular_flows[j])
         x = np.clip(at[:, 0], 0, w - 1).astype(np.float32)[None]

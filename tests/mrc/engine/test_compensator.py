@@ -236,7 +236,8 @@ def test_live_warm_start_keeps_the_previous_tracks_and_starts_cold_after_a_loss(
 @pytest.mark.parametrize("preset", ["paper", "robust-without-global"])
 def test_lost_tracking_is_reported_not_drawn(small_phantom, preset):
     """Without the global tier (the paper; MRCConfig.fallback_global off) too few tracked
-    corners is a lost frame: reported, never drawn. With it, see tests/mrc/engine/test_fallback.py."""
+    corners is a lost frame: reported, never drawn. With it, see
+    tests/mrc/engine/test_fallback.py."""
     ph = small_phantom
     cf = list(ph.contrast_frames)
     config = (MRCConfig.paper() if preset == "paper"
