@@ -26,6 +26,7 @@ EXTRAS: dict[str, str] = {
     "pacs": "DICOMweb and DICOM SEG/SR out (mrc pacs, export-dicom, dicomweb: inputs)",
     "batch": "batch runs on Dask and their Parquet table (mrc batch, --jobs)",
     "plots": "the figures of mrc evaluate-suite",
+    "study": "reader studies and their database (mrc study, mrc-viewer study)",
 }
 
 # The extras a command needs before it starts any work (a long run must not fail at its end).
@@ -34,6 +35,7 @@ COMMAND_EXTRAS: dict[str, tuple[tuple[str, str], ...]] = {
     "evaluate-suite": (("plots", "matplotlib"),),
     "export-dicom": (("pacs", "highdicom"),),
     "pacs": (("pacs", "dicomweb_client"),),
+    "study": (("study", "sqlalchemy"),),
 }
 
 

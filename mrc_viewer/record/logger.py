@@ -51,6 +51,7 @@ from mrc_viewer.record.entities import (
     confidence_threshold,
     make_blueprint,
 )
+from mrc_viewer.record.raw import raw_codec, raw_image
 from mrc_viewer.record.sinks import send_blueprint
 
 __all__ = ["RecordingLogger"]
@@ -356,26 +357,9 @@ class RecordingLogger:
             raise InputError(f"raw: expected a ({self.shape[0]}, {self.shape[1]}) frame, got "
                              f"{raw.shape} {raw.dtype}")
         self._set_frame(frame, time_s)
-        if raw.dtype in (np.uint8, np.uint16):
-            # run-length strategy at level 1: as fast as the display frame's PNG and 15-25%
-            # smaller on X-ray frames (levels 6-9 gain 2-5% at 5-30x the time)
-            ok, buf = cv2.imencode(".png", np.ascontiguousarray(raw), [
-                cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_STRATEGY,
-                cv2.IMWRITE_PNG_STRATEGY_RLE])
-            if ok:
-                self.recording.log(LIVE_RAW, rr.EncodedImage(contents=buf.tobytes(),
-                                                             media_type="image/png"))
-                return
-        self.recording.log(LIVE_RAW, rr.Image(raw))
+        self.recording.log(LIVE_RAW, raw_image(raw))
 
-    @staticmethod
-    def raw_codec(dtype: np.dtype, bits_stored: int | None = None) -> str:
-        """How :meth:`log_raw_frame` stores frames of ``dtype``, for the run's document."""
-        dtype = np.dtype(dtype)
-        bits = f", {bits_stored}-bit" if bits_stored else ""
-        how = ("lossless (PNG)" if dtype in (np.uint8, np.uint16)
-               else "lossless (uncompressed)")
-        return f"{LIVE_RAW}: {dtype}{bits} as stored, {how}; hidden view"
+    raw_codec = staticmethod(raw_codec)
 
     def log_prediction(self, method: str, frame: int, pred: Prediction,
                        verdict: FrameVerdict | None = None) -> None:
