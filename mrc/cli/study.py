@@ -4,8 +4,8 @@
 ``--db postgresql://...``), ``add`` runs and readers (runs are prepared at once: every
 method through the run loop, unless ``--no-prepare``; ``--batch`` takes the run files of
 an ``mrc batch`` results folder), ``prepare`` what is left, ``status``, ``export`` the
-grades (CSV, Parquet) and ``report`` the statistics. Readers grade in their own page,
-``mrc-viewer study serve STUDY --reader NAME``.
+grades (CSV, Parquet) and ``report`` the statistics (``report.md`` and ``report.html``).
+Readers grade in their own page, ``mrc-viewer study serve STUDY --reader NAME``.
 """
 
 from __future__ import annotations
@@ -247,7 +247,8 @@ def add_study_parser(sub: Any) -> argparse.ArgumentParser:
     q.add_argument("--out", required=True, metavar="DIR", help="output folder")
     q.set_defaults(func=_run(_cmd_export, (*_DATABASE, "pandas")))
 
-    q = cmds.add_parser("report", help="statistics, figures and the export: report.md")
+    q = cmds.add_parser("report", help="statistics, figures and the export: report.md and "
+                        "report.html (one page, figures embedded)")
     common(q)
     q.add_argument("--out", required=True, metavar="DIR", help="output folder")
     q.set_defaults(func=_run(_cmd_report, _STATISTICS))

@@ -3,7 +3,10 @@ one-line errors naming the flag."""
 
 from __future__ import annotations
 
+import base64
 import csv
+import html.parser
+import re
 import shutil
 
 import numpy as np
@@ -54,7 +57,7 @@ def test_export_and_report_write_the_tables_and_figures(prepared_study, capsys):
     _grade_everything(prepared_study, "dr b", base=2.5)
     out = prepared_study.parent / "out"
     assert main(["study", "report", str(prepared_study), "--out", str(out)]) == 0
-    for name in ("report.md", "mean_grade.png", "fit_for_use.png", "grades.csv",
+    for name in ("report.md", "report.html", "mean_grade.png", "fit_for_use.png", "grades.csv",
                  "grades.parquet"):
         assert (out / name).is_file(), name
     assert (out / "mean_grade.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
@@ -134,3 +137,92 @@ def test_a_missing_study_extra_is_named_in_one_line(tmp_path, capsys, monkeypatc
     (line,) = capsys.readouterr().err.strip().splitlines()
     assert line.startswith("mrc: error: this needs the 'study' extra")
     assert "pip install 'mrc[study]'" in line
+
+
+class _Page(html.parser.HTMLParser):
+    """What a report page holds: its tables (cell texts), headings, images, resources."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.tables: list[list[list[str]]] = []
+        self.headings: list[str] = []
+        self.images: list[str] = []
+        self.tags: set[str] = set()
+        self.links: list[str] = []
+        self._cell: list[str] | None = None
+        self._heading: list[str] | None = None
+
+    def handle_starttag(self, tag, attrs):
+        self.tags.add(tag)
+        a = dict(attrs)
+        self.links += [v for k, v in attrs if k in ("href", "src") and v]
+        if tag == "img":
+            self.images.append(a["src"])
+        elif tag == "table":
+            self.tables.append([])
+        elif tag == "tr":
+            self.tables[-1].append([])
+        elif tag in ("td", "th"):
+            self._cell = []
+        elif tag in ("h1", "h2"):
+            self._heading = []
+
+    def handle_endtag(self, tag):
+        if tag in ("td", "th"):
+            self.tables[-1][-1].append("".join(self._cell))
+            self._cell = None
+        elif tag in ("h1", "h2"):
+            self.headings.append("".join(self._heading))
+            self._heading = None
+
+    def handle_data(self, data):
+        for part in (self._cell, self._heading):
+            if part is not None:
+                part.append(data)
+
+
+def _markdown_tables(text: str) -> list[list[list[str]]]:
+    tables, current = [], None
+    for line in text.splitlines():
+        if line.startswith("|"):
+            if current is None:
+                current = []
+                tables.append(current)
+            if not line.startswith("| --- |") and not line.startswith("|" + " --- |"):
+                cells = re.split(r"(?<!\\)\|", line.strip()[1:-1])
+                current.append([c.strip().replace("\\|", "|") for c in cells])
+        else:
+            current = None
+    return tables
+
+
+def test_the_html_report_holds_the_markdown_report_and_its_figures(prepared_study):
+    """report.html: the tables and headings of report.md, the figures embedded (the PNG
+    files' bytes), every text escaped, nothing fetched from elsewhere."""
+    with Study.open(prepared_study) as study:
+        study.add_reader("dr <b>c</b> | x")  # a name that HTML and Markdown must escape
+    _grade_everything(prepared_study, "dr a")
+    _grade_everything(prepared_study, "dr b", base=2.5)
+    out = prepared_study.parent / "out"
+    assert main(["study", "report", str(prepared_study), "--out", str(out)]) == 0
+    text = (out / "report.html").read_text(encoding="utf-8")
+    md = (out / "report.md").read_text(encoding="utf-8")
+    page = _Page()
+    page.feed(text)
+    page.close()
+    assert text.startswith("<!DOCTYPE html>")
+    assert page.tables and page.tables == _markdown_tables(md)
+    assert ["dr <b>c</b> | x", "3", "0"] in page.tables[0]  # the name as text, escaped
+    assert "b" not in page.tags and "script" not in page.tags and "link" not in page.tags
+    assert page.headings == [line.lstrip("# ") for line in md.splitlines()
+                             if line.startswith("#")]
+    assert len(page.images) == 2 and all(s.startswith("data:image/png;base64,")
+                                         for s in page.images)
+    embedded = [base64.b64decode(s.split(",", 1)[1]) for s in page.images]
+    assert embedded == [(out / n).read_bytes() for n in ("mean_grade.png", "fit_for_use.png")]
+    assert all(link.startswith("data:") for link in page.links)
+    assert "http://" not in text and "https://" not in text and "url(" not in text
+    # the paragraphs too: every sentence of the Markdown is in the page's text
+    for line in md.splitlines():
+        if line and not line.startswith(("|", "#", "![")):
+            assert html.escape(line) in text, line
