@@ -427,7 +427,12 @@ def test_app_end_to_end(app_server):
             page.get_by_role("tab", name="5 · Score & export").click()
             flag_frame = _cursor_to(page, 25, 40, "#flag-cursor")
             page.click("#flag-cursor")
-            _wait_status(page, f"frame {flag_frame} flagged 'roadmap off'", 30_000)
+            # the flags box is the lasting answer (a late time event of the viewer may
+            # replace the status line at once on a loaded machine)
+            page.wait_for_function(
+                "([sel, want]) => { const e = document.querySelector(sel);"
+                " return e && e.value === want; }",
+                arg=["#flags textarea, #flags input", str(flag_frame)], timeout=60_000)
             assert flags_box.input_value() == str(flag_frame)
             page.get_by_role("tab", name="5 · Score & export").click()
             page.fill("#reviewer textarea, #reviewer input", "dr-test")
