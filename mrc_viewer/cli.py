@@ -22,6 +22,7 @@ from mrc import __version__
 from mrc._extras import require
 from mrc.cli import (
     add_run_args,
+    alarm_text,
     confidence_from_args,
     config_from_args,
     inputs_from_args,
@@ -233,6 +234,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
             return 130
         where = str(out)
     if not args.stdout:
+        print(f"{seq.name}: alarm: {alarm_text(policy, seq.pixel_spacing_mm)}")
         for s in summary.methods:
             print(f"{seq.name}: {s.line()}")
             if s.refresh_advice:

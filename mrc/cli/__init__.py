@@ -20,6 +20,7 @@ from mrc import __version__
 from mrc._extras import require_command
 from mrc.cli._run_args import (  # the run flags, shared with mrc-viewer run
     add_run_args,
+    alarm_text,
     confidence_from_args,
     confidence_text,
     config_from_args,
@@ -39,6 +40,7 @@ from mrc.summary import frame_counts
 
 __all__ = [
     "add_run_args",
+    "alarm_text",
     "confidence_from_args",
     "confidence_text",
     "config_from_args",
@@ -167,6 +169,7 @@ def _cmd_compensate(args: argparse.Namespace) -> int:
         )
         summary = summarize(scores)
         line += f"; {summary.line()}"
+    print(f"{seq.name}: alarm: {alarm_text(policy, seq.pixel_spacing_mm)}")
     print(line)
     advice = run.refresh_advice(
         ConfidencePolicy.refresh_after_frames if policy is None else policy.refresh_after_frames

@@ -21,6 +21,7 @@ from mrc.summary import frame_counts
 
 __all__ = [
     "add_run_args",
+    "alarm_text",
     "cardiac_mode",
     "confidence_from_args",
     "confidence_text",
@@ -28,6 +29,12 @@ __all__ = [
     "inputs_from_args",
     "run_input_paths",
 ]
+
+
+#: The parameters of :func:`mrc.run.confidence_policy` and the flags that give them.
+_CONFIDENCE_FLAGS = {"confidence_threshold_mm": "--confidence-threshold-mm",
+                     "probability": "--confidence-probability",
+                     "hold_frames": "--confidence-hold"}
 
 
 def _add_method_args(p: argparse.ArgumentParser) -> None:
@@ -64,6 +71,22 @@ def _add_method_args(p: argparse.ArgumentParser) -> None:
         metavar="MM",
         help="a frame is low-confidence when its expected error passes MM (default 1 mm; "
         "needs a pixel spacing, else the threshold is 3 px)",
+    )
+    p.add_argument(
+        "--confidence-probability",
+        type=float,
+        default=None,
+        metavar="P",
+        help="p of the alarm: a frame is low-confidence when its error is above the "
+        "threshold with probability P or more, 0 < P < 1 (default 0.2)",
+    )
+    p.add_argument(
+        "--confidence-hold",
+        type=int,
+        default=None,
+        metavar="N",
+        help="a flag holds the next N frames unless the expected error falls to half the "
+        "threshold (default 8, a heartbeat at 7.5 frames/s; 0: no hold)",
     )
     p.add_argument(
         "--no-confidence",
@@ -114,20 +137,30 @@ def confidence_from_args(
 ) -> ConfidencePolicy | None:
     """The confidence policy the flags ask for (None with ``--no-confidence``).
 
-    Refuses ``--confidence-threshold-mm`` together with ``--no-confidence``, and for a
-    sequence without pixel spacing (its expected error is in pixels).
+    ``--confidence-threshold-mm`` (X), ``--confidence-probability`` (p) and
+    ``--confidence-hold`` (the sticky alarm) go to :func:`mrc.run.confidence_policy`,
+    which checks them; a bad value is refused naming its flag. Refuses each of them
+    together with ``--no-confidence``, and the threshold for a sequence without pixel
+    spacing (its expected error is in pixels).
     """
     from mrc.cli._flags import flag_names
 
     threshold = getattr(args, "confidence_threshold_mm", None)
-    with flag_names({"confidence_threshold_mm": "--confidence-threshold-mm"}):
-        if threshold is not None and not getattr(args, "confidence", True):
-            raise InputError(
-                "confidence_threshold_mm: cannot be used with --no-confidence; drop one of "
-                "the two",
-                param="confidence_threshold_mm",
-            )
-        policy = confidence_policy(getattr(args, "confidence", True), threshold_mm=threshold)
+    values = {"confidence_threshold_mm": threshold,
+              "probability": getattr(args, "confidence_probability", None),
+              "hold_frames": getattr(args, "confidence_hold", None)}
+    with flag_names(_CONFIDENCE_FLAGS):
+        if not getattr(args, "confidence", True):
+            given = [name for name, value in values.items() if value is not None]
+            if given:
+                raise InputError(
+                    f"{given[0]}: cannot be used with --no-confidence; drop one of the two",
+                    param=given[0],
+                )
+        policy = confidence_policy(
+            getattr(args, "confidence", True), threshold_mm=threshold,
+            probability=values["probability"], hold_frames=values["hold_frames"],
+        )
     if threshold is not None and pixel_spacing_mm is None:
         raise InputError(
             f"--confidence-threshold-mm: the sequence has no pixel spacing, so the expected "
@@ -135,6 +168,37 @@ def confidence_from_args(
             "leave the threshold out"
         )
     return policy
+
+
+def alarm_text(policy: ConfidencePolicy | None, pixel_spacing_mm: float | None) -> str:
+    """The alarm's rule in words, as the CLIs print it before a run's summary.
+
+    Examples
+    --------
+    >>> print(alarm_text(ConfidencePolicy(), 0.3))  # doctest: +NORMALIZE_WHITESPACE
+    a roadmap is flagged when its error is above 1 mm with probability 20% or more (also
+    a fallback tier, or a signal beyond the calibrated range); a flag holds 8 frames
+    unless the expected error falls to 0.5 mm
+    >>> alarm_text(ConfidencePolicy(probability=0.1, hold_frames=0), None)[:70]
+    'a roadmap is flagged when its error is above 3 px with probability 10%'
+    >>> alarm_text(ConfidencePolicy(probability=0.125), 0.3)[50:76]
+    'with probability 12.5% or '
+    >>> alarm_text(None, 0.3)
+    'off: no expected error, only fallback frames are flagged'
+    """
+    if policy is None:
+        return "off: no expected error, only fallback frames are flagged"
+    x, unit = ((policy.threshold_px, "px") if pixel_spacing_mm is None
+               else (policy.threshold_mm, "mm"))
+    beyond = ", or a signal beyond the calibrated range" if policy.flag_beyond_range else ""
+    text = (f"a roadmap is flagged when its error is above {x:g} {unit} with probability "
+            f"{100 * policy.probability:g}% or more (also a fallback tier{beyond}); ")
+    if not policy.hold_frames:
+        return text + "no hold"
+    text += f"a flag holds {policy.hold_frames} frames"
+    if policy.release_fraction > 0:
+        text += f" unless the expected error falls to {policy.release_fraction * x:g} {unit}"
+    return text
 
 
 def confidence_text(run) -> str:

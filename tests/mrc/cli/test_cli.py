@@ -87,6 +87,18 @@ def test_auto_mask_is_saved_next_to_the_run(tmp_path, capsys, phantom_dir):
          "--confidence-threshold-mm: expected a positive number of mm"),
         (["compensate", "{seq}", "--no-confidence", "--confidence-threshold-mm", "1"],
          "--confidence-threshold-mm: cannot be used with --no-confidence"),
+        (["compensate", "{seq}", "--confidence-probability", "1"],
+         r"--confidence-probability: expected a probability p in \(0, 1\) .*got 1\.0$"),
+        (["compensate", "{seq}", "--confidence-probability", "0"],
+         r"--confidence-probability: expected a probability p in \(0, 1\)"),
+        (["compensate", "{seq}", "--confidence-probability", "nan"],
+         r"--confidence-probability: expected a probability p in \(0, 1\)"),
+        (["compensate", "{seq}", "--confidence-hold", "-1"],
+         "--confidence-hold: expected an int >= 0, got -1$"),
+        (["compensate", "{seq}", "--no-confidence", "--confidence-probability", "0.1"],
+         "--confidence-probability: cannot be used with --no-confidence"),
+        (["compensate", "{seq}", "--no-confidence", "--confidence-hold", "2"],
+         "--confidence-hold: cannot be used with --no-confidence"),
     ],
 )
 def test_bad_inputs_are_one_line_errors(argv, match, tmp_path, capsys, phantom_dir):
@@ -193,3 +205,78 @@ def test_phantom_refuses_a_foreign_folder_before_any_work(tmp_path, capsys, monk
     code, _, err = _run(["phantom", folder], capsys)
     assert code == 1 and "neither empty nor a phantom folder" in err
     assert (folder / "notes.txt").read_text() == "keep me"
+
+
+def test_the_alarm_flags_reach_the_run_and_its_summary(tmp_path, capsys, phantom_dir):
+    """--confidence-probability (p) and --confidence-hold go to the run loop, OUT.npz and
+    the printed rule; a smaller p gives a larger expected error (a higher quantile)."""
+    runs = {}
+    for p, hold in ((0.05, 3), (0.5, 0)):
+        out_path = tmp_path / f"p{p}.npz"
+        code, out, err = _run(
+            ["compensate", phantom_dir, "--confidence-threshold-mm", "0.5",
+             "--confidence-probability", p, "--confidence-hold", hold, "--out", out_path],
+            capsys,
+        )
+        assert code == 0, err
+        rule = ("alarm: a roadmap is flagged when its error is above 0.5 mm with probability "
+                f"{p:.0%}")
+        assert rule in out, out
+        assert (f"a flag holds {hold} frames unless the expected error falls to 0.25 mm"
+                if hold else "; no hold") in out, out
+        with np.load(out_path) as z:
+            assert float(z["confidence_probability"]) == p
+            assert int(z["confidence_hold_frames"]) == hold
+            assert float(z["confidence_threshold_mm"]) == 0.5
+        runs[p], _ = load_run(out_path)
+    live = runs[0.05].live_frames
+    high, low = runs[0.05].expected_error_px[live], runs[0.5].expected_error_px[live]
+    ok = np.isfinite(high) & np.isfinite(low)
+    assert ok.sum() >= len(live) // 2
+    assert (high[ok] > low[ok]).all()
+
+
+def test_the_default_alarm_is_printed(tmp_path, capsys, phantom_dir):
+    code, out, err = _run(["compensate", phantom_dir, "--method", "static", "--out",
+                           tmp_path / "s.npz"], capsys)
+    assert code == 0, err
+    assert ("alarm: a roadmap is flagged when its error is above 1 mm with probability 20% or "
+            "more (also a fallback tier, or a signal beyond the calibrated range); a flag holds "
+            "8 frames unless the expected error falls to 0.5 mm") in out, out
+    code, out, err = _run(["compensate", phantom_dir, "--method", "static", "--no-confidence",
+                           "--out", tmp_path / "n.npz"], capsys)
+    assert code == 0, err
+    assert "alarm: off: no expected error, only fallback frames are flagged" in out
+
+
+def test_mrc_viewer_run_takes_the_alarm_flags(tmp_path, capsys, phantom_dir, monkeypatch):
+    """The run flags are shared (mrc/cli/_run_args.py): the recorder gets p and the hold,
+    the rule is printed, a bad value is one line naming the flag."""
+    pytest.importorskip("rerun")
+    import mrc_viewer.record.recorder as recorder
+    from mrc_viewer.cli import main as viewer_main
+
+    policies = []
+    real = recorder.record_run
+
+    def spy(*args, **kwargs):
+        policies.append(kwargs["confidence"])
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(recorder, "record_run", spy)
+    code = viewer_main(["run", str(phantom_dir), "--method", "static", "--save",
+                        str(tmp_path / "r.rrd"), "--confidence-probability", "0.1",
+                        "--confidence-hold", "2"])
+    out = capsys.readouterr().out
+    assert code == 0
+    (policy,) = policies
+    assert (policy.probability, policy.hold_frames, policy.threshold_mm) == (0.1, 2, 1.0)
+    assert ("alarm: a roadmap is flagged when its error is above 1 mm with probability 10% or "
+            "more" in out), out
+    assert "a flag holds 2 frames" in out
+    code = viewer_main(["run", str(phantom_dir), "--method", "static", "--save",
+                        str(tmp_path / "s.rrd"), "--confidence-hold", "-3"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 1 and err == ["mrc-viewer: error: --confidence-hold: expected an int >= 0, "
+                                 "got -3"]
+    assert len(policies) == 1
