@@ -46,6 +46,7 @@ def make_tasks(
     cv_threads: int = 1,
     hasher: FileHasher | None = None,
     real_protocol: bool = False,
+    confidence: tuple[tuple[str, float], ...] = (),
 ) -> list[BatchTask]:
     """One task per (run, method), keyed by content hash (runs first, then methods)."""
     hasher = FileHasher() if hasher is None else hasher
@@ -57,12 +58,26 @@ def make_tasks(
             mask_digest = hasher.path(run.mask) or None
         for method in methods:
             key = task_key(digest, mask_digest, run, method, config,
-                           real_protocol=real_protocol)
+                           real_protocol=real_protocol, confidence=confidence)
             tasks.append(BatchTask(key=key, run=run, method=method, preset=preset,
                                    config=config, out_dir=str(Path(out_dir).absolute()),
                                    input_sha256=digest, cv_threads=cv_threads,
-                                   real_protocol=real_protocol))
+                                   real_protocol=real_protocol, confidence=confidence))
     return tasks
+
+
+def _confidence_items(values: dict[str, float] | None) -> tuple[tuple[str, float], ...]:
+    """The alarm's given values, checked (:func:`mrc.run.confidence_policy`), as sorted
+    pairs."""
+    from mrc.run import confidence_policy
+
+    given = {k: v for k, v in (values or {}).items() if v is not None}
+    unknown = sorted(set(given) - {"threshold_mm", "probability", "hold_frames"})
+    if unknown:
+        raise InputError(f"confidence: unknown value(s) {', '.join(unknown)}; expected "
+                         "threshold_mm, probability, hold_frames", param="confidence")
+    confidence_policy(True, **given)
+    return tuple(sorted(given.items()))
 
 
 @dataclass(frozen=True)
@@ -129,6 +144,7 @@ def run_batch(
     flush_s: float = 2.0,
     cv_threads: int | None = None,
     real_protocol: bool = False,
+    confidence: dict[str, float] | None = None,
     fn: Callable[[BatchTask], dict[str, Any]] = run_task,
 ) -> BatchResult:
     """Run every method on every run on Dask; skip finished tasks; write the table.
@@ -161,6 +177,10 @@ def run_batch(
     real_protocol : bool
         Score the runs without phantom truth by the real-run protocol of ``mrc
         evaluate-real`` (its own training on the first contrasted frames: slower).
+    confidence : dict, optional
+        The alarm's values (``threshold_mm``, ``probability``, ``hold_frames`` of
+        :func:`mrc.run.confidence_policy`, checked there); None: the default policy. They
+        are part of each task's key.
     fn : callable
         The function a worker runs on a task (default :func:`~mrc.batch.task.run_task`;
         tests wrap it).
@@ -184,7 +204,8 @@ def run_batch(
         cv_threads = max(1, cpu_count() // max(1, n_workers)) if scheduler is None else 1
     hasher = FileHasher(out / ".hash-cache.json")
     tasks = make_tasks(runs, methods, config, out, preset=preset, cv_threads=cv_threads,
-                       hasher=hasher, real_protocol=real_protocol)
+                       hasher=hasher, real_protocol=real_protocol,
+                       confidence=_confidence_items(confidence))
     hasher.save()
     hash_s = time.perf_counter() - t0
     keys = [t.key for t in tasks]

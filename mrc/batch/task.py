@@ -82,6 +82,9 @@ class BatchTask:
         Score a run without phantom truth by the real-run protocol of ``mrc
         evaluate-real`` (:func:`mrc.experiments.real.evaluate_real`: train on the first
         contrasted frames, score the later ones against their automatic segmentation).
+    confidence : tuple of (str, float) pairs
+        The alarm's values given for the batch (``threshold_mm``, ``probability``,
+        ``hold_frames`` of :func:`mrc.run.confidence_policy`); empty: the default policy.
     """
 
     key: str
@@ -93,6 +96,7 @@ class BatchTask:
     input_sha256: str = ""
     cv_threads: int = 1
     real_protocol: bool = False
+    confidence: tuple[tuple[str, float], ...] = ()
 
     @property
     def stem(self) -> str:
@@ -181,8 +185,10 @@ def task_key(
     config: MRCConfig,
     *,
     real_protocol: bool = False,
+    confidence: tuple[tuple[str, float], ...] = (),
 ) -> str:
-    """The content hash that identifies a task: input, mask, options, method, config."""
+    """The content hash that identifies a task: input, mask, options, method, config (and
+    the alarm's values when given: the default policy keeps the keys of before)."""
     doc = {
         "real_protocol": bool(real_protocol),
         "version": TASK_VERSION,
@@ -195,6 +201,8 @@ def task_key(
         "method": method,
         "config": config.to_dict(),
     }
+    if confidence:
+        doc["confidence"] = dict(confidence)
     text = json.dumps(doc, sort_keys=True, default=str, separators=(",", ":"))
     return hashlib.sha256(text.encode()).hexdigest()
 
@@ -349,7 +357,8 @@ def _run(task: BatchTask, out_dir: Path, notes: list[str]) -> dict[str, Any]:
                                 cardiac="auto" if task.method == "gated" else "off")
     notes.extend(inputs.notes)
     truth = truth_beside(spec.path)
-    policy = confidence_policy(True)
+    policy = confidence_policy(True, has_spacing=seq.pixel_spacing_mm is not None,
+                               **dict(task.confidence))
     run = run_sequence(
         seq.frames, reference=inputs.reference, contrast_frames=inputs.contrast_frames,
         mask=inputs.mask, method=task.method, config=task.config,

@@ -48,6 +48,15 @@ def _cmd_batch(args: argparse.Namespace) -> int:
         with flag_names({"dashboard": "--dashboard"}):
             check_dashboard()
     config = config_from_args(args)
+    confidence = {"threshold_mm": args.confidence_threshold_mm,
+                  "probability": args.confidence_probability,
+                  "hold_frames": args.confidence_hold}
+    with flag_names({"confidence_threshold_mm": "--confidence-threshold-mm",
+                     "probability": "--confidence-probability",
+                     "hold_frames": "--confidence-hold"}):
+        from mrc.run import confidence_policy
+
+        confidence_policy(True, **{k: v for k, v in confidence.items() if v is not None})
     runs = discover_runs(args.inputs, skip=[out])
     if args.pixel_mm is not None:
         runs = [r if r.pixel_mm is not None else replace(r, pixel_mm=args.pixel_mm)
@@ -56,6 +65,7 @@ def _cmd_batch(args: argparse.Namespace) -> int:
         runs, methods, out, config=config, preset=args.preset, scheduler=scheduler,
         workers=args.workers, dashboard=args.dashboard_address or args.dashboard,
         retries=args.retries, progress=not args.quiet, real_protocol=args.real_protocol,
+        confidence=confidence,
     )
     n_ok = sum(r["status"] == "ok" for r in result.rows)
     n_refused = sum(r["status"] == "refused" for r in result.rows)
@@ -99,6 +109,13 @@ def add_batch_parser(sub: Any) -> argparse.ArgumentParser:
                    help="no low-confidence fallback where the paper's model gives no roadmap")
     p.add_argument("--vascular-corners", type=int, default=None, help="corner budget in the mask")
     p.add_argument("--nonvascular-corners", type=int, default=None, help="corner budget outside")
+    p.add_argument("--confidence-threshold-mm", type=float, default=None, metavar="MM",
+                   help="the alarm's X: a frame is flagged when its error is above MM with "
+                   "probability p (default 1 mm; a run without pixel spacing then fails)")
+    p.add_argument("--confidence-probability", type=float, default=None, metavar="P",
+                   help="the alarm's p, 0 < P < 1 (default 0.2)")
+    p.add_argument("--confidence-hold", type=int, default=None, metavar="N",
+                   help="a flag holds the next N frames (default 8; 0: no hold)")
     p.add_argument("--pixel-mm", type=float, default=None,
                    help="pixel spacing for runs whose files have none (a manifest's wins)")
     p.add_argument("--scheduler", default=None, metavar="tcp://HOST:8786",

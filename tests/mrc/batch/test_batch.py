@@ -217,6 +217,31 @@ def test_resume_skips_finished_work(batch, archive):
     assert changed.rows[0]["key"] not in {r["key"] for r in first.rows}
 
 
+def test_the_alarms_values_reach_the_run_and_make_another_task(tmp_path):
+    from mrc.phantom import write_phantom
+
+    write_phantom(_phantom(3), tmp_path / "in" / "p")
+    runs = discover_runs([tmp_path / "in"])
+    out = tmp_path / "out"
+    default = run_batch(runs, ["static"], out, config=CONFIG, preset="robust", workers=1,
+                        progress=False)
+    given = run_batch(runs, ["static"], out, config=CONFIG, preset="robust", workers=1,
+                      progress=False, confidence={"probability": 0.05, "hold_frames": 0})
+    assert given.ran == 1 and given.rows[0]["key"] != default.rows[0]["key"]
+    a = np.load(out / default.rows[0]["out"])
+    b = np.load(out / given.rows[0]["out"])
+    assert float(a["confidence_probability"]) == pytest.approx(0.2)
+    assert float(b["confidence_probability"]) == pytest.approx(0.05)
+    assert int(b["confidence_hold_frames"]) == 0
+    # A smaller p is a larger bound on the error: the same roadmaps, a larger expected error.
+    live = ~np.isin(np.arange(N_FRAMES), a["contrast_frames"])
+    assert np.array_equal(a["masks"], b["masks"])
+    assert (b["expected_error_px"][live] > a["expected_error_px"][live]).all()
+    with pytest.raises(InputError, match="probability"):
+        run_batch(runs, ["static"], out, config=CONFIG, preset="robust", workers=1,
+                  progress=False, confidence={"probability": 2.0})
+
+
 def test_changed_input_content_runs_again(tmp_path):
     from mrc.phantom import write_phantom
 
@@ -382,6 +407,9 @@ def test_local_cluster_binds_to_localhost():
         (["--workers", "0"], r"^--workers: expected a positive int"),
         (["--scheduler", "localhost"], r"^--scheduler: expected an address"),
         (["--pixel-mm", "0"], r"^--pixel-mm: expected a positive number"),
+        (["--confidence-probability", "1.5"], r"^--confidence-probability: expected a prob"),
+        (["--confidence-hold", "-1"], r"^--confidence-hold: "),
+        (["--confidence-threshold-mm", "0"], r"^--confidence-threshold-mm: expected a pos"),
     ],
 )
 def test_cli_rejects_bad_arguments_before_running(tmp_path, argv, match):
