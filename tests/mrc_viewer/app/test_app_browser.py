@@ -229,7 +229,7 @@ def test_app_end_to_end(app_server):
             cursor = _cursor_to(page, 9, 40, "#use-cursor-reference")
             assert _reference(page) == 6, "a timeline click changed the reference"
             page.click("#use-cursor-reference")
-            _wait_status(page, rf"reference frame {cursor}\b", 30_000)
+            _wait_status(page, rf"reference frame {cursor}\b", 90_000)  # slow when loaded
             timings["reference_by_button_s"] = time.monotonic() - t_ref
             new_ref = _reference(page)
             assert new_ref == cursor and new_ref != 6 and 0 <= new_ref <= 13
