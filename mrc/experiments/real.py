@@ -606,12 +606,14 @@ def _pick_reference(
     reference: int | None,
     energy: np.ndarray | None,
     notes: list[str],
+    fov: np.ndarray | None = None,
 ) -> int:
-    """The given reference (checked against the training frames), else picked among them."""
+    """The given reference (checked against the training frames), else picked among them
+    (:func:`mrc.auto.pick_reference`, with the field of view, as ``mrc compensate``)."""
     from mrc import auto
 
     if reference is None:
-        reference = auto.pick_reference(frames, train, energy=energy)
+        reference = auto.pick_reference(frames, train, energy=energy, fov_mask=fov)
         notes.append(f"reference frame {reference} picked automatically among the training frames")
         return int(reference)
     reference = int(reference)
@@ -815,7 +817,7 @@ def evaluate_real(
     fov = _field_of_view(seq_or_frames, fov_mask, frames, notes)
     phase, kind, energy = _contrast_phase(frames, contrast_frames, fov, notes)
     tr, te = _complete_split(phase, tr, te)
-    reference = _pick_reference(frames, tr, reference, energy, notes)
+    reference = _pick_reference(frames, tr, reference, energy, notes, fov)
     truth = _segment_truth(
         frames, phase=phase, train=tr, test=te, reference=reference, fov=fov, notes=notes
     )
