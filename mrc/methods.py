@@ -144,7 +144,7 @@ def resolve_method(name: str, heart: Any = None) -> tuple[str, str]:
     if heart is not None and heart.has_heartbeat and heart.source in FILE_HEARTBEATS:
         return "gated", (
             f"auto: gated (the run beats with the heart: {heart.note}; a roadmap library over "
-            "the heart cycle, moved by MRC)"
+            "the heart cycle, moved by the breathing between like phases)"
         )
     if heart is not None and heart.has_heartbeat:
         return "mrc", (
