@@ -45,32 +45,28 @@ CARDIAC_MODES = ("auto", "dicom", "image", "off")
 _BAND_BPM = (40.0, 180.0)
 # Frame time assumed when neither the caller nor the file states one (30 fps cine).
 _DEFAULT_FRAME_TIME_MS = 33.0
-# Image side after downsampling: the cardiac motion is coarse, and 64x64 keeps it < 50 ms.
-_GRID = 64
+# Image side (at most) for the motion estimate: the cardiac motion is coarse.
+_GRID = 128
+# Blur (px at that side) so that the flow follows the anatomy, not vessels or noise.
+_BLUR_SIGMA = 2.0
 # Temporal trends slower than this (contrast arrival, breathing, table) are removed.
 _HIGHPASS_BPM = 30.0
-# A heartbeat is declared when the frame autocorrelation has a local maximum inside the
-# band at least this high ...
-_MIN_AUTOCORRELATION = 0.2
-# ... and at least this far above its lowest value at shorter lags (a real oscillation,
-# not a slow decay).
-_MIN_PROMINENCE = 0.15
-# Among peaks this close to the highest, the shortest lag is the period (not a multiple).
-_SUBHARMONIC_RATIO = 0.85
-# The period is at most this fraction of the run, i.e. three cycles are seen: at longer
-# lags few frame pairs remain and harmonics of breathing give spurious peaks.
-_MAX_LAG_FRACTION = 1.0 / 3.0
-# Lags up to this fraction of the run are searched for a slower periodicity that beats
-# the candidate by this margin (then the candidate is a harmonic of breathing).
-_MAX_SLOW_LAG_FRACTION = 0.6
-_HARMONIC_MARGIN = 0.1
-# Principal components searched for the most periodic signal (the phase landmark).
-_N_COMPONENTS = 6
+# Leading spatial patterns of the slow motion (breathing) projected out of the fast part.
+_N_BREATHING_MODES = 3
+# Periodogram length (zero-padded) for a fine peak position.
+_NFFT = 2048
+# The band stops short of the Nyquist rate, where the sampling folds motion back.
+_MAX_NYQUIST_SHARE = 0.9
+# A heartbeat is declared when this share of the cardiac band's power lies within one
+# resolution cell of its peak (measured: 0.45-0.87 on beating phantoms and 0.62 on the
+# shared RCA run, at most 0.28 on breathing-only phantoms; docs/CARDIAC.md) ...
+_MIN_CONCENTRATION = 0.37
+# ... and the run holds at least this many of its cycles.
+_MIN_CYCLES = 3.0
 # Landmarks spaced by less than this fraction of the period are one cycle.
 _MIN_SPACING = 0.6
-# Detected landmarks whose median spacing is off the period by more than this are replaced
-# by a regular grid at the period.
-_MAX_SPACING_ERROR = 0.25
+# A landmark's maximum rises by at least this share of the smoothed speed's range.
+_MIN_LANDMARK_PROMINENCE = 0.25
 
 _FILE_SOURCES = {
     "r_wave_frames": ("dicom-r-wave", "(0028,6040) R Wave Pointer"),
@@ -347,12 +343,18 @@ def _parabola_offset(y: np.ndarray, j: int) -> float:
 # --------------------------------------------------------------------------- images
 
 
-def _downsample_log(
-    frames: np.ndarray, fov_mask: np.ndarray | None
-) -> np.ndarray:
-    """Frames at ``_GRID`` x ``_GRID``, log domain, pixels inside the FOV: (T, P) float64."""
+def _image_motion(frames: np.ndarray, fov_mask: np.ndarray | None) -> np.ndarray:
+    """Dense motion of heavily blurred frames from the middle frame: (T, 2 P) float64.
+
+    Each frame is shrunk to at most ``_GRID`` px a side, taken to the log domain (X-ray
+    attenuation is multiplicative: an overlying structure adds) and blurred by
+    ``_BLUR_SIGMA`` px, so that the flow follows the anatomy (heart, diaphragm), not a
+    vessel filling or the noise. DIS optical flow from the middle frame to every frame is
+    kept at the P cells wholly inside `fov_mask`.
+    """
     t, h, w = frames.shape
-    gh, gw = min(_GRID, h), min(_GRID, w)
+    scale = min(1.0, _GRID / max(h, w))
+    gh, gw = max(8, round(h * scale)), max(8, round(w * scale))
     small = np.empty((t, gh, gw), np.float32)
     for i in range(t):
         small[i] = cv2.resize(
@@ -368,97 +370,107 @@ def _downsample_log(
                 f"({int(fov_mask.sum())} of {h * w} pixels are True); pass a larger field "
                 f"of view or none"
             )
-    x = small[:, keep].astype(np.float64)
-    # X-ray attenuation is multiplicative: in the log domain an overlying structure adds.
     # Grey levels are taken as intensities from 0 (signed data: from their minimum).
-    lo = min(0.0, float(x.min()))
-    return np.log1p(x - lo)
+    small = np.log1p(small - min(0.0, float(small.min())))
+    for i in range(t):
+        small[i] = cv2.GaussianBlur(small[i], (0, 0), _BLUR_SIGMA)
+    # Each frame is stretched on its own, so that an exposure ramp (the first frames of a
+    # cine) is not taken for motion.
+    u8 = np.empty(small.shape, np.uint8)
+    for i in range(t):
+        lo, hi = np.percentile(small[i][keep], [1.0, 99.0])
+        u8[i] = np.clip((small[i] - lo) * (255.0 / max(float(hi - lo), 1e-9)), 0, 255)
+    dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)
+    ref = u8[t // 2]
+    flow = np.stack([dis.calc(ref, u8[i], None)[keep] for i in range(t)])
+    return flow.reshape(t, -1).astype(np.float64)
 
 
-def _highpass(x: np.ndarray, frame_time_ms: float) -> np.ndarray:
-    """Remove from every pixel's time course its DCT components below ``_HIGHPASS_BPM``.
+def _dct_lowpass_basis(t: int, frame_time_ms: float) -> np.ndarray:
+    """Orthonormal DCT-II basis (T, n) of the time courses slower than ``_HIGHPASS_BPM``.
 
     The DCT basis reflects at the ends, so a contrast step or a breathing drift leaves no
     edge artefact, as a moving average would.
     """
-    t = x.shape[0]
     duration_min = t * frame_time_ms / 60000.0
-    n_slow = max(1, math.floor(2.0 * duration_min * _HIGHPASS_BPM) + 1)
-    n_slow = min(n_slow, t)
+    n_slow = min(t, max(1, math.floor(2.0 * duration_min * _HIGHPASS_BPM) + 1))
     k = np.arange(n_slow)[None, :]
     basis = np.cos(np.pi * (np.arange(t)[:, None] + 0.5) * k / t)
-    basis /= np.linalg.norm(basis, axis=0)
-    return x - basis @ (basis.T @ x)
+    return basis / np.linalg.norm(basis, axis=0)
 
 
-def _frame_autocorrelation(gram: np.ndarray) -> np.ndarray:
-    """Mean correlation between frames ``tau`` apart, for every lag: shape (T,)."""
-    d = np.sqrt(np.clip(np.diag(gram), 0.0, None))
-    d[d == 0] = np.inf
-    corr = gram / np.outer(d, d)
-    return np.array([float(np.mean(np.diagonal(corr, k))) for k in range(gram.shape[0])])
+def _cardiac_motion(motion: np.ndarray, frame_time_ms: float) -> np.ndarray:
+    """The motion less its slow part and less the breathing's spatial modes: (T, 2 P).
 
-
-def _find_period(acf: np.ndarray, lo: int, hi: int) -> tuple[float, int, float, float] | None:
-    """``(period, lag, peak, prominence)`` of the cardiac peak of `acf`, None without one."""
-    best: list[tuple[int, float, float]] = []
-    for j in range(max(lo, 1), min(hi, acf.size - 2) + 1):
-        if acf[j] >= acf[j - 1] and acf[j] > acf[j + 1]:
-            prominence = float(acf[j] - acf[1:j].min()) if j > 1 else 0.0
-            if acf[j] >= _MIN_AUTOCORRELATION and prominence >= _MIN_PROMINENCE:
-                best.append((j, float(acf[j]), prominence))
-    if not best:
-        return None
-    top = max(v for _, v, _ in best)
-    j, value, prominence = next(b for b in best if b[1] >= _SUBHARMONIC_RATIO * top)
-    # A slower periodicity (a breath) correlating better than the candidate means the
-    # candidate is one of its harmonics: a heartbeat's own multiples decay instead.
-    far = acf[int(1.5 * j): int(_MAX_SLOW_LAG_FRACTION * acf.size) + 1]
-    if far.size and float(far.max()) > value + _HARMONIC_MARGIN:
-        return None
-    return j + _parabola_offset(acf, j), j, value, prominence
-
-
-def _periodic_signal(x: np.ndarray, gram: np.ndarray, lag: int) -> np.ndarray:
-    """The combination of leading principal components most alike ``lag`` frames apart.
-
-    Maximises the lag-``lag`` autocovariance of ``Z w`` over unit `w`, where ``Z`` holds
-    the scores of the ``_N_COMPONENTS`` leading components, shape (T,).
+    The slow part (below ``_HIGHPASS_BPM``: breathing, table, contrast arrival) gives the
+    breathing's ``_N_BREATHING_MODES`` leading spatial patterns; they are projected out of
+    the fast part too, where the breathing's harmonics (an irregular, non-sinusoidal
+    breath) lie in the same patterns. What is left moves with the heart.
     """
-    vals, vecs = np.linalg.eigh(gram)
-    order = np.argsort(vals)[::-1][: min(_N_COMPONENTS, gram.shape[0])]
-    scores = vecs[:, order] * np.sqrt(np.clip(vals[order], 0.0, None))
-    a, b = scores[:-lag], scores[lag:]
-    lagged = 0.5 * (a.T @ b + b.T @ a)
-    w_vals, w_vecs = np.linalg.eigh(lagged)
-    s = scores @ w_vecs[:, int(np.argmax(w_vals))]
-    s = s - s.mean()
-    # The sign of an eigenvector is arbitrary: take the one with the sharper maxima (the
-    # fast systolic excursion), i.e. positive skewness, so the landmark is reproducible.
-    if np.mean(s**3) < 0:
-        s = -s
-    return s
+    x = motion - motion.mean(axis=0)
+    basis = _dct_lowpass_basis(x.shape[0], frame_time_ms)
+    slow = basis @ (basis.T @ x)
+    fast = x - slow
+    _, _, vt = np.linalg.svd(slow, full_matrices=False)
+    modes = vt[:_N_BREATHING_MODES]
+    return fast - (fast @ modes.T) @ modes
 
 
-def _landmarks(s: np.ndarray, period: float) -> tuple[np.ndarray, str]:
-    """One landmark (the maximum) per cycle of `s`, and how it was found."""
-    peaks, _ = find_peaks(s, distance=max(1, int(_MIN_SPACING * period)))
-    found = np.array([p + _parabola_offset(s, int(p)) for p in peaks], np.float64)
+def _spectrum(x: np.ndarray, frame_time_ms: float) -> tuple[np.ndarray, np.ndarray]:
+    """``(bpm, power)``: the Hann-windowed periodogram summed over the columns of `x`."""
+    t = x.shape[0]
+    nfft = max(_NFFT, 1 << math.ceil(math.log2(t)))
+    coef = np.fft.rfft(x * np.hanning(t)[:, None], n=nfft, axis=0)
+    power = np.einsum("ij,ij->i", coef.real, coef.real) + np.einsum("ij,ij->i", coef.imag,
+                                                                      coef.imag)
+    return np.fft.rfftfreq(nfft, frame_time_ms / 1000.0) * 60.0, power
+
+
+def _find_rate(
+    bpm: np.ndarray, power: np.ndarray, cell_bpm: float
+) -> tuple[float, float] | None:
+    """``(rate_bpm, concentration)`` of the cardiac peak, None when the band has no power.
+
+    The peak is the highest power in the band; its concentration is the share of the
+    band's power within one frequency resolution cell (``cell_bpm``) of it.
+    """
+    nyquist = float(bpm[-1])
+    band = (bpm >= _BAND_BPM[0]) & (bpm <= min(_BAND_BPM[1], _MAX_NYQUIST_SHARE * nyquist))
+    total = float(power[band].sum())
+    if not band.any() or total <= 0:
+        return None
+    j = int(np.argmax(np.where(band, power, -1.0)))
+    near = band & (np.abs(bpm - bpm[j]) <= cell_bpm)
+    return float(bpm[j]) + _parabola_offset(power, j) * float(bpm[1] - bpm[0]), float(
+        power[near].sum() / total
+    )
+
+
+def _landmarks(speed: np.ndarray, period: float) -> tuple[np.ndarray, str]:
+    """One landmark per cycle: the fastest cardiac motion (systole), and how it was found.
+
+    ``speed[i]`` is the cardiac motion between frames i and i + 1, so a maximum there lies
+    at frame i + 0.5. It is smoothed over a sixth of the period (the systolic burst), and
+    its maxima at least ``_MIN_SPACING`` periods apart and rising by a quarter of its range
+    are the landmarks; with fewer than two, a regular grid at the period.
+    """
+    width = max(1, round(period / 6.0))
+    smooth = np.convolve(speed, np.ones(width) / width, mode="same")
+    peaks, _ = find_peaks(smooth, distance=max(1, int(_MIN_SPACING * period)),
+                          prominence=_MIN_LANDMARK_PROMINENCE * float(np.ptp(smooth)))
+    found = np.array([p + 0.5 + _parabola_offset(smooth, int(p)) for p in peaks], np.float64)
     if found.size >= 2:
-        spacing = float(np.median(np.diff(found)))
-        if abs(spacing - period) <= _MAX_SPACING_ERROR * period:
-            return found, "one landmark per cycle (the maximum of the most periodic component)"
-    # A regular grid at the period, placed where the cycle-folded signal peaks.
-    t = np.arange(s.size)
+        return found, "the fastest cardiac motion of each cycle (systole)"
+    # A regular grid at the period, placed where the cycle-folded speed peaks.
+    t = np.arange(speed.size) + 0.5
     bins = max(2, round(period))
-    fold = np.mod(t, period) / period
-    idx = np.minimum((fold * bins).astype(int), bins - 1)
-    mean_cycle = np.bincount(idx, weights=s, minlength=bins) / np.maximum(
+    idx = np.minimum((np.mod(t, period) / period * bins).astype(int), bins - 1)
+    mean_cycle = np.bincount(idx, weights=speed, minlength=bins) / np.maximum(
         np.bincount(idx, minlength=bins), 1
     )
     offset = (int(np.argmax(mean_cycle)) + 0.5) / bins * period
-    grid = np.arange(offset, s.size, period)
-    return grid, "a regular grid at the period (landmarks per cycle were not consistent)"
+    grid = np.arange(offset, speed.size + 1, period)
+    return grid, "a regular grid at the period (no clear fastest motion per cycle)"
 
 
 def estimate_from_images(
@@ -469,23 +481,28 @@ def estimate_from_images(
 ) -> CardiacPhase:
     """Estimate the cardiac phase from the periodic part of the image motion (no ECG).
 
-    Each frame is reduced to 64 x 64 (inside `fov_mask`), taken to the log domain, and
-    every pixel's time course loses its components slower than 30 bpm (contrast arrival,
-    breathing drift, table motion). The mean correlation between frames ``tau`` apart,
-    ``r(tau)``, is searched for a local maximum at a lag inside the cardiac band 40-180 bpm
-    (and at most a third of the run, so that three cycles are seen). **Criterion**: a
-    heartbeat is declared when that peak is at least 0.2, at least 0.15 above the lowest
-    ``r`` at shorter lags, and not beaten by more than 0.1 at any lag from 1.5 periods to
-    60 % of the run (a slower periodicity, breathing, whose harmonic it would be);
-    otherwise the run is reported as ``source="none"`` (phase NaN). The period is the
-    peak's lag refined by a parabola (the shortest lag whose peak is within 85 % of the
-    highest, so that two cycles are not taken for one).
+    1. **Motion.** Every frame is shrunk to at most 128 px a side, taken to the log
+       domain and blurred (sigma 2 px there); the DIS optical flow from the middle frame
+       to each frame, inside `fov_mask`, is the motion of the anatomy.
+    2. **Breathing removed.** Each flow component loses its time course slower than
+       30 bpm (breathing, table, contrast arrival); the three leading spatial patterns of
+       that slow part are projected out of the rest, which removes the breathing's
+       harmonics (they move in the breathing's patterns). What is left is the heart's.
+    3. **Periodogram and significance.** The Hann-windowed periodogram of what is left,
+       summed over the flow, is searched for its highest peak in the cardiac band
+       40-180 bpm. **Criterion**: a heartbeat is declared when at least 37 % of the
+       band's power lies within one frequency resolution cell (60000 / (T dt) bpm) of the
+       peak and the run holds at least three of its cycles; otherwise the run is reported
+       as ``source="none"`` (phase NaN).
+    4. **Period and phase.** The period is the peak's (refined by a parabola). One
+       landmark per cycle, the fastest cardiac motion (systole: the maximum of the
+       frame-to-frame change of what is left, smoothed over a sixth of the period), is
+       phase 0; between landmarks the phase rises linearly, so an irregular rhythm is
+       followed. Without two clear landmarks, a regular grid at the period.
 
-    The phase comes from the combination of the six leading principal components of the
-    stack that is most alike one period apart: one landmark per cycle (its maximum, with
-    the sign that makes the maxima sharp) serves as the "R wave". These landmarks lie a
-    constant offset from the electrical R wave (a mechanical event follows it), which is
-    fine for matching frames by phase, not for timing against an ECG.
+    The landmarks follow the R wave by the electromechanical delay (a constant offset,
+    which a phase-matched library does not need); on the shared right-coronary run they
+    fall within a few frames of its R Wave Pointer (docs/CARDIAC.md).
 
     Parameters
     ----------
@@ -495,7 +512,7 @@ def estimate_from_images(
         Frame interval in ms, or timestamps (their median interval is used). Unknown:
         33 ms is assumed, and the note says so.
     fov_mask : ndarray, shape (H, W), bool, optional
-        Exposed field of view; only 64 x 64 cells wholly inside it are used.
+        Exposed field of view; only flow cells wholly inside it are used.
 
     Returns
     -------
@@ -528,40 +545,48 @@ def estimate_from_images(
         assumed = f" (frame time unknown: {ft:.0f} ms assumed)"
     elif isinstance(ft_in, np.ndarray):
         assumed = f" (variable frame rate: median interval {ft:.1f} ms used)"
-    lo = max(2, math.floor(60000.0 / _BAND_BPM[1] / ft))
-    hi = min(math.ceil(60000.0 / _BAND_BPM[0] / ft), int(_MAX_LAG_FRACTION * t))
-    if hi < lo + 1 or t < 8:
+    # Three cycles at the fastest rate of the band, and at least 8 frames.
+    need = max(8, math.ceil(_MIN_CYCLES * 60000.0 / _BAND_BPM[1] / ft))
+    if t < need:
         return _nan_phase(
             t, "none",
             f"no heartbeat estimated: {t} frames ({t * ft / 1000.0:.1f} s){assumed} are too "
-            f"few to see three heart cycles at 40-180 bpm (at least "
-            f"{3 * (lo + 1)} frames needed)",
+            f"few to see three heart cycles at 40-180 bpm (at least {need} frames needed)",
         )
-    x = _highpass(_downsample_log(frames, fov_mask), ft)
-    gram = x @ x.T
-    acf = _frame_autocorrelation(gram)
-    found = _find_period(acf, lo, hi)
+    motion = _image_motion(frames, fov_mask)
+    heart = _cardiac_motion(motion, ft)
+    bpm, power = _spectrum(heart, ft)
+    cell = 60000.0 / (t * ft)
+    found = _find_rate(bpm, power, cell)
     if found is None:
-        j = lo + int(np.argmax(acf[lo: hi + 1]))
+        return _nan_phase(t, "none", f"no heartbeat in the images{assumed}: no motion left "
+                          "once the breathing is removed")
+    rate, concentration = found
+    period = 60000.0 / rate / ft
+    cycles = t / period
+    if concentration < _MIN_CONCENTRATION or cycles < _MIN_CYCLES:
+        why = (
+            f"{cycles:.1f} cycles of it in the run (3 needed)"
+            if concentration >= _MIN_CONCENTRATION
+            else f"{concentration:.0%} of the band's power at it (needs "
+                 f"{_MIN_CONCENTRATION:.0%})"
+        )
         return _nan_phase(
             t, "none",
-            f"no heartbeat in the images{assumed}: the frame autocorrelation has no peak in "
-            f"the cardiac band 40-180 bpm of at least {_MIN_AUTOCORRELATION} rising "
-            f"{_MIN_PROMINENCE} above the shorter lags and not a harmonic of a slower "
-            f"motion (highest {acf[j]:.2f} at {j} frames)",
+            f"no heartbeat in the images{assumed}: once the breathing is removed, the motion's "
+            f"highest peak in the cardiac band 40-180 bpm ({rate:.0f} bpm, "
+            f"{period:.1f} frames) is not a heartbeat: {why}",
         )
-    period, lag, value, prominence = found
-    s = _periodic_signal(x, gram, lag)
-    r_waves, how = _landmarks(s, period)
+    speed = np.sqrt(np.mean(np.diff(heart, axis=0) ** 2, axis=1))
+    r_waves, how = _landmarks(speed, period)
     phase = phase_from_r_waves(r_waves, t, period_frames=period)
-    period_frames = float(np.median(np.diff(r_waves))) if r_waves.size >= 2 else period
     note = (
         f"cardiac phase estimated from the images{assumed}: period "
-        f"{_rate_text(period_frames, ft)}, frame autocorrelation {value:.2f} at "
-        f"{period:.1f} frames (needs {_MIN_AUTOCORRELATION}, prominence {prominence:.2f}); "
-        f"phase 0 at {how}, a constant offset from the R wave"
+        f"{_rate_text(period, ft)}, {concentration:.0%} of the cardiac band's motion at "
+        f"{rate:.0f} bpm once the breathing is removed (needs {_MIN_CONCENTRATION:.0%}); "
+        f"phase 0 at {how}, a constant offset after the R wave"
     )
-    return CardiacPhase(phase, tuple(float(v) for v in r_waves), period_frames, "image", note)
+    return CardiacPhase(phase, tuple(float(v) for v in r_waves), period, "image", note)
 
 
 # --------------------------------------------------------------------------- entry point
