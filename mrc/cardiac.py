@@ -350,7 +350,8 @@ def _image_motion(frames: np.ndarray, fov_mask: np.ndarray | None) -> np.ndarray
     attenuation is multiplicative: an overlying structure adds) and blurred by
     ``_BLUR_SIGMA`` px, so that the flow follows the anatomy (heart, diaphragm), not a
     vessel filling or the noise. DIS optical flow from the middle frame to every frame is
-    kept at the P cells wholly inside `fov_mask`.
+    kept at every cell P; `fov_mask` (its cells wholly inside) sets each frame's grey-level
+    stretch.
     """
     t, h, w = frames.shape
     scale = min(1.0, _GRID / max(h, w))
@@ -382,7 +383,9 @@ def _image_motion(frames: np.ndarray, fov_mask: np.ndarray | None) -> np.ndarray
         u8[i] = np.clip((small[i] - lo) * (255.0 / max(float(hi - lo), 1e-9)), 0, 255)
     dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)
     ref = u8[t // 2]
-    flow = np.stack([dis.calc(ref, u8[i], None)[keep] for i in range(t)])
+    # The flow is kept everywhere: outside the field it is about 0, and the significance
+    # criterion was measured so (restricted to the field, a breathing-only phantom passed it).
+    flow = np.stack([dis.calc(ref, u8[i], None) for i in range(t)])
     return flow.reshape(t, -1).astype(np.float64)
 
 
@@ -460,7 +463,12 @@ def _landmarks(speed: np.ndarray, period: float) -> tuple[np.ndarray, str]:
                           prominence=_MIN_LANDMARK_PROMINENCE * float(np.ptp(smooth)))
     found = np.array([p + 0.5 + _parabola_offset(smooth, int(p)) for p in peaks], np.float64)
     if found.size >= 2:
-        return found, "the fastest cardiac motion of each cycle (systole)"
+        # A beat whose systole was not clear leaves a gap of n periods: split it evenly.
+        filled = [found[0]]
+        for b in found[1:]:
+            n = max(1, round((b - filled[-1]) / period))
+            filled += [filled[-1] + (b - filled[-1]) * k / n for k in range(1, n + 1)]
+        return np.asarray(filled), "the fastest cardiac motion of each cycle (systole)"
     # A regular grid at the period, placed where the cycle-folded speed peaks.
     t = np.arange(speed.size) + 0.5
     bins = max(2, round(period))
@@ -483,7 +491,7 @@ def estimate_from_images(
 
     1. **Motion.** Every frame is shrunk to at most 128 px a side, taken to the log
        domain and blurred (sigma 2 px there); the DIS optical flow from the middle frame
-       to each frame, inside `fov_mask`, is the motion of the anatomy.
+       to each frame is the motion of the anatomy.
     2. **Breathing removed.** Each flow component loses its time course slower than
        30 bpm (breathing, table, contrast arrival); the three leading spatial patterns of
        that slow part are projected out of the rest, which removes the breathing's
