@@ -375,12 +375,9 @@ def _image_motion(frames: np.ndarray, fov_mask: np.ndarray | None) -> np.ndarray
     small = np.log1p(small - min(0.0, float(small.min())))
     for i in range(t):
         small[i] = cv2.GaussianBlur(small[i], (0, 0), _BLUR_SIGMA)
-    # Each frame is stretched on its own, so that an exposure ramp (the first frames of a
-    # cine) is not taken for motion.
-    u8 = np.empty(small.shape, np.uint8)
-    for i in range(t):
-        lo, hi = np.percentile(small[i][keep], [1.0, 99.0])
-        u8[i] = np.clip((small[i] - lo) * (255.0 / max(float(hi - lo), 1e-9)), 0, 255)
+    # One grey-level stretch for the whole run (inside the field of view).
+    lo, hi = np.percentile(small[:, keep], [1.0, 99.0])
+    u8 = np.clip((small - lo) * (255.0 / max(float(hi - lo), 1e-9)), 0, 255).astype(np.uint8)
     dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)
     ref = u8[t // 2]
     # The flow is kept everywhere: outside the field it is about 0, and the significance
