@@ -106,9 +106,9 @@ class GatingConfig:
         neighbouring frame too), moved to the live frame by the same dense flow. With the
         ``"dis"`` correction only (the other corrections have no flow field to move them).
         Off by default: on the shared RCA run it brings the roadmap closer to the vessels
-        (0.90x against 0.93x the static MD) but adds parts the scoring segmentation does
-        not hold (MD back 7.60 against 7.00 px, static 7.77), changes nothing on the
-        beating phantoms and adds about a second of learning (docs/CARDIAC.md).
+        (0.90x against 0.94x the static MD) but adds parts the scoring segmentation does
+        not hold (MD back 7.08 against 6.30 px, static 7.17), changes nothing on the
+        beating phantoms and triples the learning (docs/CARDIAC.md).
     """
 
     min_tracked: int = 8
