@@ -94,11 +94,34 @@ def format_frame_ranges(frames: Iterable[int], *, sep: str = ",", empty: str = "
     return sep.join(parts) or empty
 
 
-def safe_name(name: str, *, default: str = "run") -> str:
+def safe_name(name: str, *, default: str = "run", keep: str = "", strip: str = "._") -> str:
     """A file-name-safe form of a name: ``/`` and odd characters become ``_``.
 
-    Only ``A-Z a-z 0-9 . _ -`` are kept; leading and trailing dots and underscores go (no
-    hidden file, no ``..``); `default` when nothing is left.
+    The one rule for every file name made from a name (a run, an upload, a recording, a
+    reviewer): each run of characters other than ``A-Z a-z 0-9 . _ -`` (and `keep`)
+    becomes one ``_``, then the characters of `strip` go from both ends (by default dots
+    and underscores: no hidden file, no ``..``); `default` when nothing is left.
+
+    Parameters
+    ----------
+    name : str
+        Any text (a sequence's name, an upload's file name, a reviewer's name).
+    default : str
+        The name when nothing is left (``"upload"``, ``"x"``).
+    keep : str
+        More characters kept as they are: ``"+"`` where names are joined by it (a
+        recording of several methods, ``HasFragmentSequence-mrc+static``) and in reviewers'
+        names, whose review files already on disk must keep their names.
+    strip : str
+        The characters removed from both ends. A review file's name only loses ``_``
+        around the reviewer (``"_"``): its name follows ``<recording>.review-``, so a dot
+        there hides nothing, and the reviews saved before (``Dr.O+Brien``, ``J. Smith
+        Jr.``) are found under the names they were saved with.
+
+    Returns
+    -------
+    str
+        Never empty (`default` when nothing is left), no ``/``.
 
     Examples
     --------
@@ -106,5 +129,8 @@ def safe_name(name: str, *, default: str = "run") -> str:
     'liver_run_1.dcm'
     >>> safe_name("..")
     'run'
+    >>> safe_name("J. Smith Jr.", keep="+", strip="_", default="x")
+    'J._Smith_Jr.'
     """
-    return re.sub(r"[^A-Za-z0-9._-]+", "_", name).strip("._") or default
+    unsafe = f"[^A-Za-z0-9._{re.escape(keep)}-]+"
+    return re.sub(unsafe, "_", name).strip(strip) or default

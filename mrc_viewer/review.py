@@ -24,13 +24,13 @@ import datetime as _dt
 import io
 import json
 import math
-import re
 import sys
 from collections.abc import Iterable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 from mrc.errors import InputError, MRCError
+from mrc.frames import safe_name
 from mrc.io.paths import atomic_write
 
 __all__ = [
@@ -116,15 +116,17 @@ def _split(text: str | None) -> list[str]:
     return (text or "").split(";") if (text or "").strip() else []
 
 
-def _safe(text: str) -> str:
-    return re.sub(r"[^A-Za-z0-9._+-]+", "_", text).strip("_") or "x"
-
-
 def review_paths(recording: str | Path, reviewer: str) -> tuple[Path, Path]:
-    """``<recording stem>.review-<reviewer>.json`` and ``.csv`` beside the recording."""
+    """``<recording stem>.review-<reviewer>.json`` and ``.csv`` beside the recording.
+
+    The reviewer's name is made safe by :func:`mrc.frames.safe_name` keeping ``+`` and the
+    dots at its ends (``"J. Smith Jr."`` -> ``J._Smith_Jr.``): the names reviews have been
+    saved under, so that a review saved before is found again (the app's DICOM export looks
+    it up by the reviewer's name).
+    """
     rec = Path(recording)
     stem = rec.name[:-4] if rec.name.endswith(".rrd") else rec.name
-    base = f"{stem}.review-{_safe(reviewer)}"
+    base = f"{stem}.review-{safe_name(reviewer, keep='+', strip='_', default='x')}"
     return rec.with_name(f"{base}.json"), rec.with_name(f"{base}.csv")
 
 

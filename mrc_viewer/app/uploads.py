@@ -17,6 +17,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from mrc.errors import InputError, SequenceError
+from mrc.frames import safe_name as frame_safe_name
 from mrc.io.images import IMAGE_EXTENSIONS, VIDEO_EXTENSIONS
 from mrc_viewer.app.session import GRADIO_DIR, SESSIONS_DIR
 
@@ -110,8 +111,9 @@ def resolve_user_path(root: str | os.PathLike, text: str) -> Path:
 
 
 def safe_name(name: str) -> str:
-    base = re.sub(r"[^A-Za-z0-9._-]+", "_", Path(name).name).lstrip(".")
-    return base or "upload"
+    """The name an upload is stored under: its own file name (without the folder Gradio
+    kept it in) by :func:`mrc.frames.safe_name`, ``"upload"`` when nothing is left."""
+    return frame_safe_name(Path(name).name, default="upload")
 
 
 def discard_uploads(root: str | os.PathLike, paths: Sequence[str | os.PathLike]) -> int:

@@ -22,6 +22,7 @@ import rerun as rr
 import rerun.blueprint as rrb
 from rerun import bindings as _rr_bindings
 
+from mrc.frames import safe_name
 from mrc.io.paths import OutputError, check_output_file, display_text, write_error
 
 __all__ = [
@@ -38,8 +39,8 @@ def default_recording_path(
     """``recordings/<sequence>-<method[+method]>-<UTC time>.rrd`` relative to the cwd."""
     now = now or _dt.datetime.now(_dt.UTC)
     stamp = now.astimezone(_dt.UTC).strftime("%Y%m%dT%H%M%SZ")
-    safe = re.sub(r"[^A-Za-z0-9._+-]+", "_", f"{sequence_name}-{'+'.join(methods)}")
-    return Path("recordings") / f"{safe.lstrip('.')[:120] or 'run'}-{stamp}.rrd"
+    safe = safe_name(f"{sequence_name}-{'+'.join(methods)}", keep="+")
+    return Path("recordings") / f"{safe[:120]}-{stamp}.rrd"
 
 
 def check_recording_path(

@@ -38,3 +38,18 @@ def test_safe_name() -> None:
     assert safe_name("liver/run 1.dcm") == "liver_run_1.dcm"
     assert safe_name("..") == "run" and safe_name("", default="upload") == "upload"
     assert safe_name(".hidden") == "hidden"
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "text", "expected"),
+    [
+        ({}, "seq-mrc+static", "seq-mrc_static"),  # '+' only where a caller keeps it
+        ({"keep": "+"}, "seq-mrc+static", "seq-mrc+static"),
+        ({"keep": "+"}, "_x._", "x"),
+        ({"keep": "+", "strip": "_", "default": "x"}, "J. Smith Jr.", "J._Smith_Jr."),
+        ({"keep": "+", "strip": "_", "default": "x"}, "  _x_ ", "x"),
+        ({"keep": "+", "strip": "_", "default": "x"}, "\u00e9", "x"),
+    ],
+)
+def test_safe_name_keep_and_strip(kwargs: dict, text: str, expected: str) -> None:
+    assert safe_name(text, **kwargs) == expected
