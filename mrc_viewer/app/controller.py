@@ -52,10 +52,11 @@ from mrc_viewer.app.outputs import (
     save_session_review,
 )
 from mrc_viewer.app.registry import RunQueue, SessionRegistry
-from mrc_viewer.app.session import Session, describe_error
+from mrc_viewer.app.session import AlarmSettings, Session, describe_error
 from mrc_viewer.app.summary import frame_verdict, run_summary
 from mrc_viewer.app.updates import (
     LOADED,
+    alarm_updates,
     cursor_labels,
     loaded_updates,
     mask_updates,
@@ -416,14 +417,28 @@ class AppController:
         message = self.runs.busy_message(self.runs.request(s.session_id))
         return s, message or gr.skip()
 
+    def on_alarm(self, state, threshold_mm, probability_pct, hold_frames,
+                 request: gr.Request):
+        """The alarm controls changed: the next run's :class:`AlarmSettings`, described
+        under them; values that do not hold are refused with a message and the controls go
+        back to the settings that hold."""
+        s = self.session(state, request)
+        try:
+            s.alarm = AlarmSettings.from_controls(threshold_mm, probability_pct, hold_frames)
+        except Exception as exc:
+            return (s, self.warn(exc), *alarm_updates(s))
+        return (s, gr.skip(), *[gr.skip()] * 3, alarm_updates(s)[-1])
+
     def on_run(self, state, method, preset, rho, n_vascular, n_nonvascular, gof,
-               threshold_mm=None, compare=(), request: gr.Request = None,
-               progress=gr.Progress()):
-        # an empty number box may arrive as 0: both mean the policy's default threshold
+               threshold_mm=None, probability_pct=None, hold_frames=None, compare=(),
+               request: gr.Request = None, progress=gr.Progress()):
+        """Run with the settings on the page: the alarm controls as shown become the
+        session's (:class:`AlarmSettings`; an empty X box, or 0, is the default X)."""
         s = self.session(state, request)
         self.runs.started(s.session_id)
         handed_over = False
         try:
+            s.alarm = AlarmSettings.from_controls(threshold_mm, probability_pct, hold_frames)
             cfg = build_config(preset, rho_th=rho, vascular_corners=n_vascular,
                                nonvascular_corners=n_nonvascular, gof=gof)
             self.release_streams(request)
@@ -432,8 +447,7 @@ class AppController:
                 s, method or AUTO_METHOD, cfg,
                 on_progress=lambda i, n: progress(i / n, desc=run_state(i, n)),
                 on_done=lambda: self.runs.finished(s.session_id),
-                confidence_threshold_mm=float(threshold_mm) if threshold_mm else None,
-                compare=tuple(compare or ()))
+                alarm=s.alarm, compare=tuple(compare or ()))
         except Exception as exc:
             s.last_error = self.warn(exc)
         finally:

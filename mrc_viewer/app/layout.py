@@ -26,7 +26,8 @@ from mrc_viewer.app.registry import (
     RunQueue,
     SessionRegistry,
 )
-from mrc_viewer.app.session import GRADIO_DIR, SESSIONS_DIR
+from mrc_viewer.app.session import GRADIO_DIR, SESSIONS_DIR, AlarmSettings
+from mrc_viewer.app.summary import next_alarm_line
 from mrc_viewer.app.updates import LAYER_CHOICES, LOADED, NO_CURSOR
 from mrc_viewer.app.uploads import DEFAULT_MAX_UPLOAD_BYTES, MASK_SUFFIXES, UploadGuard
 from mrc_viewer.display import PRESETS as WINDOW_PRESETS
@@ -138,10 +139,20 @@ def _run_tab(page: _Page) -> None:
             page["nn"] = gr.Number(value=500, precision=0, minimum=1,
                                    label="non-vascular corners (paper 500)")
         page["gof"] = gr.Checkbox(value=True, label="Gaussian outlier filter (paper: on)")
-        page["threshold_mm"] = gr.Number(
-            value=None, minimum=0, step=0.1, elem_id="confidence-threshold",
-            label="low-confidence alarm: expected error over, mm (empty or 0: 1 mm; needs "
-                  "the pixel spacing)")
+        with gr.Group():
+            gr.Markdown("**Low-confidence alarm**: a frame is flagged when its error is above "
+                        "X with probability p or more, and the flag holds for the next frames")
+            with gr.Row():
+                page["threshold_mm"] = gr.Number(
+                    value=None, minimum=0, step=0.1, elem_id="confidence-threshold",
+                    label="X, mm (empty or 0: 1 mm; needs the pixel spacing, else 3 px)")
+                page["probability"] = gr.Slider(
+                    1, 99, value=round(AlarmSettings().probability * 100), step=1,
+                    elem_id="confidence-probability", label="p, %")
+                page["hold"] = gr.Number(
+                    value=AlarmSettings().hold_frames, precision=0, minimum=0,
+                    elem_id="confidence-hold", label="held, frames (0: not held)")
+            page["alarm_text"] = gr.Markdown(next_alarm_line(AlarmSettings()), elem_id="alarm-text")
         page["run_btn"] = gr.Button("Run", variant="primary", elem_id="run")
         page["summary"] = gr.Markdown("No run yet.", elem_id="run-summary")
 
@@ -305,12 +316,20 @@ def _wire_mask(p: _Page, ctl: AppController) -> None:
 
 
 def _wire_run(p: _Page, ctl: AppController) -> None:
-    settings = [p.method, p.preset, p.rho, p.nv, p.nn, p.gof, p.threshold_mm, p.compare]
+    alarm = [p.threshold_mm, p.probability, p.hold]
+    settings = [p.method, p.preset, p.rho, p.nv, p.nn, p.gof, *alarm, p.compare]
     (p.run_btn.click(ctl.on_run_requested, [p.state], [p.state, p.status], queue=False)
      .then(ctl.on_run, [p.state, *settings], [p.viewer], concurrency_limit=ctl.runs.limit,
            concurrency_id="run")
      .then(ctl.after_run, [p.state], [p.state, p.status, p.summary]))
     p.preset.change(ctl.on_preset, [p.preset], [p.rho, p.nv, p.nn, p.gof])
+    on_alarm = dict(fn=ctl.on_alarm, inputs=[p.state, *alarm],
+                    outputs=[p.state, p.status, *alarm, p.alarm_text],
+                    trigger_mode="always_last")
+    for box in (p.threshold_mm, p.hold):  # when typed in, not at each keystroke
+        box.submit(**on_alarm)
+        box.blur(**on_alarm)
+    p.probability.release(**on_alarm)
 
 
 def _wire_view(p: _Page, ctl: AppController) -> None:

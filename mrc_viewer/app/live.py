@@ -24,13 +24,13 @@ import rerun as rr
 import rerun.blueprint as rrb
 from rerun import bindings as _rr_bindings
 
+from mrc.confidence import ConfidencePolicy
 from mrc.config import MRCConfig
 from mrc.errors import InputError
 from mrc.inputs import save_mask
 from mrc.methods import AUTO_METHOD, METHODS, resolve_method
-from mrc.run import confidence_policy
 from mrc_viewer.app.registry import release_session
-from mrc_viewer.app.session import RunOutcome, Session, recording_name
+from mrc_viewer.app.session import AlarmSettings, RunOutcome, Session, recording_name
 from mrc_viewer.record.entities import make_blueprint
 from mrc_viewer.record.preview import log_preview_frame, log_preview_setup
 from mrc_viewer.record.recorder import RunRecorder
@@ -206,7 +206,7 @@ def _resolve_run_method(session: Session, method: str, compare: Sequence[str]
 
 def run_live(session: Session, method: str = AUTO_METHOD, config: MRCConfig | None = None,
              *, chunk_frames: int = 1, on_progress: Callable[[int, int], None] | None = None,
-             confidence_threshold_mm: float | None = None,
+             alarm: AlarmSettings | None = None,
              compare: Sequence[str] = ()) -> Iterator[bytes]:
     """Learn on the contrasted frames, compensate every frame, stream the recording.
 
@@ -223,11 +223,12 @@ def run_live(session: Session, method: str = AUTO_METHOD, config: MRCConfig | No
     Yields encoded Rerun bytes (for the embedded viewer) as frames are computed; the same
     recording is written to ``<session>/<sequence>-<method>.rrd`` (``.partial.rrd`` until
     it is complete). Entities are those of ``mrc-viewer run`` (:class:`RecordingLogger`).
-    The run loop gets the sequence's pixel spacing and the default confidence policy
-    (:func:`mrc.run.confidence_policy`; ``confidence_threshold_mm`` replaces its 1 mm
-    threshold), so each frame's expected error and alarm reach the recording and
-    ``session.run``. The vessel mask the run uses is saved beside the recording
-    (``<sequence>-<method>.run-mask.png``) when it starts: the export copies that file.
+    The run loop gets the sequence's pixel spacing and the confidence policy of ``alarm``
+    (default: ``session.alarm``, the page's alarm controls; :meth:`AlarmSettings.policy`,
+    decided once here, before any file is written), so each frame's expected error and
+    alarm reach the recording and ``session.run``. The vessel mask the run uses is saved
+    beside the recording (``<sequence>-<method>.run-mask.png``) when it starts: the export
+    copies that file.
     When the generator is done, ``session.run`` holds the :class:`RunOutcome`; the
     recording stream is released whatever happens, and a session closed during the run
     is released when it ends.
@@ -235,8 +236,8 @@ def run_live(session: Session, method: str = AUTO_METHOD, config: MRCConfig | No
     method, compare, method_note, uses_heart = _resolve_run_method(session, method, compare)
     for m in (method, *compare):
         _check_run(session, m)
-    confidence_policy(True, threshold_mm=confidence_threshold_mm,
-                      has_spacing=session.seq.pixel_spacing_mm is not None)  # fail first
+    alarm = session.alarm if alarm is None else alarm
+    policy = alarm.policy(has_spacing=session.seq.pixel_spacing_mm is not None)  # fail first
     label = "+".join((method, *compare))
     dest = session.workdir / f"{recording_name(session.seq.name, label)}.rrd"
     mask_file = dest.with_name(f"{dest.name[:-4]}.run-mask.png")
@@ -249,8 +250,7 @@ def run_live(session: Session, method: str = AUTO_METHOD, config: MRCConfig | No
     recorder = None
     try:
         recorder = _run_recorder(session, [method, *compare], config, live.rec, mask,
-                                 confidence_threshold_mm, uses_heart=uses_heart,
-                                 method_note=method_note)
+                                 policy, uses_heart=uses_heart, method_note=method_note)
         lost_reason = _collect_lost_reasons(recorder.loop, method, session.n_frames)
         fps = yield from _stream_steps(recorder, live, session.n_frames, chunk_frames,
                                        on_progress)
@@ -352,11 +352,10 @@ def _check_run(session: Session, method: str) -> None:
 
 
 def _run_recorder(session: Session, methods: Sequence[str], config: MRCConfig | None,
-                  rec: rr.RecordingStream, mask: np.ndarray,
-                  confidence_threshold_mm: float | None = None, *, uses_heart: bool = False,
-                  method_note: str = "") -> RunRecorder:
+                  rec: rr.RecordingStream, mask: np.ndarray, policy: ConfidencePolicy, *,
+                  uses_heart: bool = False, method_note: str = "") -> RunRecorder:
     """The run loop of ``methods`` on the session's inputs and ``mask``, logged to ``rec``
-    (with the cardiac phase and its notes when ``uses_heart``)."""
+    (with the cardiac phase and its notes when ``uses_heart``), judged by ``policy``."""
     phase = session.phase
     heart = session.cardiac if uses_heart else None
     notes = [*session.notes, *(session.cardiac_notes() if uses_heart else ())]
@@ -365,8 +364,7 @@ def _run_recorder(session: Session, methods: Sequence[str], config: MRCConfig | 
     recorder = RunRecorder(
         session.seq, reference=session.reference, contrast_frames=session.contrast_frames,
         mask=mask, fov_mask=session.fov_mask, method=list(methods), config=config,
-        confidence=True, confidence_threshold_mm=confidence_threshold_mm,
-        recording=rec, truth=session.truth,
+        confidence=policy, recording=rec, truth=session.truth,
         notes=[*notes, f"vessel mask: {session.mask_source}"],
         cardiac_phase=heart.phase if heart is not None and heart.has_heartbeat else None,
         contrast_score=None if phase is None else phase.energy,

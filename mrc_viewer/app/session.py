@@ -7,7 +7,9 @@ values, change it, and return what the page shows; user mistakes raise
 :class:`mrc.errors.MRCError` with a one-line message (:func:`describe_error`).
 :class:`ViewSettings` holds what the viewer shows (never an input of a run);
 :class:`ViewerEventGate` tells a click on the viewer's timeline from the viewer's own time
-changes; :class:`RunOutcome` is what a run produced.
+changes; :class:`AlarmSettings` is the low-confidence alarm the next run uses (the one
+place the app decides a run's :class:`~mrc.confidence.ConfidencePolicy`);
+:class:`RunOutcome` is what a run produced.
 
 This module imports nothing of the app's view, streams or layout.
 """
@@ -26,7 +28,9 @@ import numpy as np
 
 from mrc import auto
 from mrc.cardiac import CardiacPhase, cycle_note
+from mrc.confidence import ConfidencePolicy
 from mrc.errors import InputError, MRCError
+from mrc.run import confidence_policy
 from mrc.summary import RunSummary
 from mrc_viewer.record.entities import Layers
 
@@ -35,6 +39,7 @@ __all__ = [
     "INPUT_FIELDS",
     "REVIEWS_KEPT_DIR",
     "SESSIONS_DIR",
+    "AlarmSettings",
     "RunOutcome",
     "Session",
     "ViewSettings",
@@ -48,6 +53,59 @@ __all__ = [
 SESSIONS_DIR = "mrc-sessions"
 GRADIO_DIR = ".gradio"  # Gradio's upload and output cache, inside SESSIONS_DIR
 REVIEWS_KEPT_DIR = "reviews-of-closed-sessions"  # under recordings/
+
+
+@dataclass(frozen=True)
+class AlarmSettings:
+    """The low-confidence alarm of the next run: "the error is above X with probability p",
+    held over ``hold_frames`` frames (:class:`mrc.confidence.ConfidencePolicy`).
+
+    ``threshold_mm`` is X in mm (None: the policy's default, 1 mm, or 3 px for a sequence
+    without pixel spacing, whose expected error is in pixels); ``probability`` is p, in
+    (0, 1); ``hold_frames`` (>= 0) how long a flag holds (0: each frame on its own). A tab
+    keeps its settings across inputs, as it keeps the reviewer's name, and a reload shows
+    them again. The values are checked by :meth:`policy`, as the command line's
+    ``--confidence-threshold-mm``, ``--confidence-probability`` and ``--confidence-hold``.
+
+    Examples
+    --------
+    >>> AlarmSettings(threshold_mm=0.5, probability=0.1).policy(has_spacing=True).threshold_mm
+    0.5
+    >>> AlarmSettings(probability=1.5).policy(has_spacing=True)  # doctest: +ELLIPSIS
+    Traceback (most recent call last):
+    ...
+    mrc.errors.InputError: probability: expected a probability p in (0, 1) ... got 1.5
+    """
+
+    threshold_mm: float | None = None
+    probability: float = ConfidencePolicy.probability
+    hold_frames: int = ConfidencePolicy.hold_frames
+
+    @classmethod
+    def from_controls(cls, threshold_mm: float | None, probability_pct: float | None,
+                      hold_frames: float | None) -> AlarmSettings:
+        """The settings of the page's controls: X in mm (empty or 0: the default), p in
+        per cent (empty: the default), the hold in frames (a whole number; empty: the
+        default); checked as a run checks them (a mm threshold without pixel spacing is
+        refused by the run, which knows the sequence)."""
+        default = cls()
+        x = float(threshold_mm) if threshold_mm else None
+        p = default.probability if probability_pct is None else float(probability_pct) / 100.0
+        hold = default.hold_frames if hold_frames is None else hold_frames
+        if isinstance(hold, float):
+            if not hold.is_integer():
+                raise InputError(f"hold_frames: expected a whole number of frames (>= 0), got "
+                                 f"{hold:g}", param="hold_frames")
+            hold = int(hold)
+        settings = cls(threshold_mm=x, probability=p, hold_frames=hold)
+        settings.policy(has_spacing=True)
+        return settings
+
+    def policy(self, *, has_spacing: bool) -> ConfidencePolicy:
+        """The policy a run with (``has_spacing``) or without a pixel spacing uses
+        (:func:`mrc.run.confidence_policy`); a mm threshold without spacing is refused."""
+        return confidence_policy(True, threshold_mm=self.threshold_mm, has_spacing=has_spacing,
+                                 probability=self.probability, hold_frames=self.hold_frames)
 
 
 @dataclass
@@ -229,6 +287,7 @@ class Session:
     view: ViewSettings = field(default_factory=ViewSettings)  # display only
     review: dict[str, Any] = field(default_factory=dict)  # grade, comment as last saved
     reviewer: str = ""  # the name last saved (kept across inputs)
+    alarm: AlarmSettings = field(default_factory=AlarmSettings)  # the next run's (kept)
     preview_due: bool = False  # a load succeeded: the viewer gets its preview next
     last_error: str = ""
     last_used: float = field(default_factory=time.time)

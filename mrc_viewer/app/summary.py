@@ -12,12 +12,22 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from mrc.errors import MRCError
 from mrc.frames import format_frame_ranges
 from mrc.io.paths import display_text
-from mrc.summary import FrameCounts
-from mrc_viewer.app.session import RunOutcome, Session
+from mrc.summary import FrameCounts, MethodSummary
+from mrc_viewer.app.session import AlarmSettings, RunOutcome, Session, describe_error
 
-__all__ = ["confidence_line", "count_line", "frame_verdict", "lost_lines", "run_summary"]
+__all__ = [
+    "alarm_line",
+    "alarm_text",
+    "confidence_line",
+    "count_line",
+    "frame_verdict",
+    "lost_lines",
+    "next_alarm_line",
+    "run_summary",
+]
 
 
 def run_summary(session: Session) -> str:
@@ -45,6 +55,7 @@ def run_summary(session: Session) -> str:
     else:
         lines.append("MD and R need ground truth (phantom); none for this sequence")
     lines.append(confidence_line(run))
+    lines.append(alarm_line(s))
     if s.refresh_advice:
         lines.append(f"**{s.refresh_advice}**")
     lines.extend(lost_lines(run))
@@ -108,6 +119,57 @@ def confidence_line(run: RunOutcome) -> str:
         "; by tier: " + ", ".join(f"{k} {t}" for t, k in c.tiers))
     return (f"low confidence: **{s.n_low_confidence}{n}** "
             f"({phases}{s.n_fallback} fallback, {s.n_expected_error} {over}){tiers}")
+
+
+def alarm_text(threshold: float | str, unit: str, probability: float,
+               hold_frames: int) -> str:
+    """The alarm in words: "the error is above X with probability p", and its hold.
+
+    ``threshold`` is X in ``unit`` (or X already in words, ``unit`` then "").
+
+    Examples
+    --------
+    >>> alarm_text(1.0, "mm", 0.2, 8)
+    'alarm: error above 1 mm with probability ≥ 20 %, held 8 frames'
+    >>> alarm_text(3.0, "px", 0.05, 0)
+    'alarm: error above 3 px with probability ≥ 5 %, not held (each frame on its own)'
+    """
+    x = f"{threshold:g} {unit}" if unit else str(threshold)
+    held = (f"held {hold_frames} frame{'s' if hold_frames != 1 else ''}" if hold_frames
+            else "not held (each frame on its own)")
+    return f"alarm: error above {x} with probability ≥ {probability * 100:g} %, {held}"
+
+
+def alarm_line(s: MethodSummary) -> str:
+    """The alarm a run used (:func:`alarm_text` of its summary), or that it had none
+    (the expected error off: only fallback tiers flag a frame)."""
+    if s.probability is None or s.threshold is None:
+        return "alarm: fallback tiers only (no expected error)"
+    return alarm_text(s.threshold, s.confidence_unit, s.probability, s.hold_frames)
+
+
+def next_alarm_line(alarm: AlarmSettings, seq=None) -> str:
+    """The alarm the next run uses (``alarm``: the page's alarm controls), in the unit of
+    the loaded sequence ``seq`` (both units before a load); what a run would refuse (a mm
+    threshold for a sequence without pixel spacing), said in words.
+
+    Examples
+    --------
+    >>> next_alarm_line(AlarmSettings())
+    'alarm: error above 1 mm (3 px without pixel spacing) with probability ≥ 20 %, held 8 frames'
+    """
+    has_spacing = seq is None or seq.pixel_spacing_mm is not None
+    try:
+        policy = alarm.policy(has_spacing=has_spacing)
+    except MRCError as exc:
+        return f"**{describe_error(exc)}**"
+    if seq is None and alarm.threshold_mm is None:
+        x = f"{policy.threshold_mm:g} mm ({policy.threshold_px:g} px without pixel spacing)"
+    elif has_spacing:
+        x = f"{policy.threshold_mm:g} mm"
+    else:
+        x = f"{policy.threshold_px:g} px (the sequence has no pixel spacing)"
+    return alarm_text(x, "", policy.probability, policy.hold_frames)
 
 
 # What to try when frames have no roadmap, by what the reason says.

@@ -10,11 +10,11 @@ import gradio as gr
 
 from mrc_viewer.app.editing import editor_value, mask_overlay
 from mrc_viewer.app.session import Session
-from mrc_viewer.app.summary import run_summary
+from mrc_viewer.app.summary import next_alarm_line, run_summary
 
 __all__ = [
-    "LAYER_CHOICES", "LOADED", "NO_CURSOR", "cursor_labels", "loaded_updates", "mask_updates",
-    "range_values", "review_updates", "threshold_updates", "view_updates",
+    "LAYER_CHOICES", "LOADED", "NO_CURSOR", "alarm_updates", "cursor_labels", "loaded_updates",
+    "mask_updates", "range_values", "review_updates", "threshold_updates", "view_updates",
 ]
 
 
@@ -23,7 +23,7 @@ LOADED = ("ref_slider", "cf_first", "cf_last", "thr", "min_size", "overlay", "ed
           "flags_box", "use_cursor_btn", "flag_btn", "layout", "layers", "style", "opacity",
           "window",
           "center", "width", "invert", "reviewer", "grade", "comment", "summary", "dicom_btn",
-          "stow_box")
+          "stow_box", "threshold_mm", "probability", "hold", "alarm_text")
 
 #: The layer check boxes of the View panel, by :class:`~mrc_viewer.record.entities.Layers`
 #: field.
@@ -57,11 +57,19 @@ def review_updates(s: Session) -> tuple:
             gr.update(value=r.get("grade", 3)), gr.update(value=r.get("comment", "")))
 
 
+def alarm_updates(s: Session) -> tuple:
+    """The alarm controls at the session's settings (X in mm, empty for the default; p in
+    per cent; the hold in frames) and the line that says the alarm the next run uses."""
+    a = s.alarm
+    return (gr.update(value=a.threshold_mm), gr.update(value=round(a.probability * 100, 6)),
+            gr.update(value=a.hold_frames), gr.update(value=next_alarm_line(s.alarm, s.seq)))
+
+
 def loaded_updates(s: Session, *, summary: str | None = None) -> tuple:
     """Values of the controls that depend on the loaded sequence (in ``LOADED`` order):
     the reference and mask controls, the View panel, the review form, the summary
-    (``summary``, else the last run's, or "No run yet.") and the DICOM export (shown for
-    a DICOM input only)."""
+    (``summary``, else the last run's, or "No run yet."), the DICOM export (shown for
+    a DICOM input only) and the alarm controls (kept across inputs)."""
     last = max(s.n_frames - 1, 1)
     return (
         gr.update(maximum=last, value=s.reference),
@@ -77,6 +85,7 @@ def loaded_updates(s: Session, *, summary: str | None = None) -> tuple:
         run_summary(s) if summary is None else summary,
         # a DICOM export references the input's DICOM frames: offered for DICOM inputs only
         gr.update(visible=s.has_dicom_source), gr.update(visible=s.has_dicom_source),
+        *alarm_updates(s),
     )
 
 

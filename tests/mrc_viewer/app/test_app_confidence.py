@@ -6,7 +6,9 @@ the pixel spacing and the confidence policy, the summary counts the flagged live
 the status line of a frame says its expected error and the alarm, the score sheet keeps
 both beside the clinician's flags (older sheets still read), the threshold control is
 passed through; timeline events in the default mode change nothing, the pick mode picks
-one reference and turns itself off; the exported mask is the file the run used.
+one reference and turns itself off; the exported mask is the file the run used. The alarm's
+X, p and hold (issue 32) are the page's controls: checked, kept by the tab, restored on a
+reload, passed to the run and said in the summary.
 """
 
 from __future__ import annotations
@@ -28,11 +30,13 @@ from mrc_viewer.app.live import run_live
 from mrc_viewer.app.loading import load_input
 from mrc_viewer.app.outputs import export_session, save_session_review
 from mrc_viewer.app.registry import RunQueue, SessionRegistry
-from mrc_viewer.app.session import Session, ViewerEventGate, new_session
-from mrc_viewer.app.summary import frame_verdict, run_summary
+from mrc_viewer.app.session import AlarmSettings, Session, ViewerEventGate, new_session
+from mrc_viewer.app.summary import frame_verdict, next_alarm_line, run_summary
+from mrc_viewer.app.updates import LOADED
 from mrc_viewer.review import Review, load_review, save_review
 
 SEVERITY = 3.0
+REQUEST = SimpleNamespace(session_hash=None)
 
 
 @pytest.fixture(scope="module")
@@ -169,16 +173,86 @@ def test_threshold_control_reaches_the_run(shifted_dir, tmp_path):
     folder, _ = shifted_dir
     s = new_session(tmp_path)
     load_input(s, folder)
-    list(run_live(s, "mrc", build_config(), confidence_threshold_mm=100.0))
+    list(run_live(s, "mrc", build_config(), alarm=AlarmSettings(threshold_mm=100.0)))
     conf = s.run.confidence
     assert conf.threshold == pytest.approx(100.0) and conf.n_expected_error == 0
     assert "expected error > 100 mm" in run_summary(s)
     with pytest.raises(InputError, match="threshold_mm"):
-        next(run_live(s, "mrc", confidence_threshold_mm=-1.0))
+        next(run_live(s, "mrc", alarm=AlarmSettings(threshold_mm=-1.0)))
     s.seq = dataclasses.replace(s.seq, pixel_spacing_mm=None)
     with pytest.raises(InputError, match="spacing"):
-        next(run_live(s, "mrc", confidence_threshold_mm=0.5))
+        next(run_live(s, "mrc", alarm=AlarmSettings(threshold_mm=0.5)))
     assert s.run.confidence.threshold == pytest.approx(100.0)  # the refused run left it
+
+
+def test_the_default_alarm_is_said_in_the_summary(shifted_run):
+    s, _, _ = shifted_run
+    res = s.run.results["mrc"]
+    assert (res.confidence_probability, res.confidence_hold_frames) == (0.2, 8)
+    assert ("alarm: error above 1 mm with probability ≥ 20 %, held 8 frames"
+            in run_summary(s).split("  \n"))
+
+
+def test_alarm_probability_and_hold_reach_the_run(shifted_run, shifted_dir, tmp_path):
+    s0, stressed, _ = shifted_run
+    s = new_session(tmp_path)
+    load_input(s, shifted_dir[0])
+    alarm = AlarmSettings(threshold_mm=0.5, probability=0.05, hold_frames=0)
+    list(run_live(s, "mrc", build_config("paper"), alarm=alarm))
+    res = s.run.results["mrc"]
+    assert (res.confidence_probability, res.confidence_hold_frames) == (0.05, 0)
+    assert s.run.confidence.threshold == pytest.approx(0.5)
+    assert ("alarm: error above 0.5 mm with probability ≥ 5 %, not held (each frame on its "
+            "own)" in run_summary(s).split("  \n"))
+    assert not any("held:" in str(r) for r in s.run.confidence_reason)  # nothing held
+    # p = 5 % asks for a bound passed less often than p = 20 %: a larger expected error
+    both = np.isfinite(s.run.expected_error) & np.isfinite(s0.run.expected_error)
+    assert both[stressed].all()
+    assert (s.run.expected_error[both] >= s0.run.expected_error[both] - 1e-9).all()
+    assert (s.run.expected_error[both] > s0.run.expected_error[both]).any()
+
+
+def test_alarm_controls_are_checked_kept_and_restored(controller, phantom_dir):
+    s = controller.registry.new(None)
+    load_input(s, phantom_dir)
+    out = controller.on_alarm(s, 0.8, 10, 4, REQUEST)
+    assert s.alarm == AlarmSettings(threshold_mm=0.8, probability=0.1, hold_frames=4)
+    assert out[-1]["value"] == "alarm: error above 0.8 mm with probability ≥ 10 %, held 4 frames"
+    for p, hold, match in ((100, 4, "probability"), (0, 4, "probability"),
+                           (10, 2.5, "hold_frames"), (10, -1, "hold_frames")):
+        with pytest.warns(UserWarning, match=match):
+            out = controller.on_alarm(s, 0.8, p, hold, REQUEST)
+        assert match in out[1]
+        assert (out[2]["value"], out[3]["value"], out[4]["value"]) == (0.8, 10, 4)  # held
+    assert s.alarm.probability == pytest.approx(0.1)
+    # empty or 0 is the default X; a reload shows the controls as set
+    controller.on_alarm(s, 0, 10.0, 4.0, REQUEST)
+    assert s.alarm == AlarmSettings(threshold_mm=None, probability=0.1, hold_frames=4)
+    controller.on_alarm(s, 0.8, 10.0, 4.0, REQUEST)
+    values = dict(zip(LOADED, controller.on_attach(s.session_id, REQUEST)[3:], strict=True))
+    assert (values["threshold_mm"]["value"], values["probability"]["value"],
+            values["hold"]["value"]) == (0.8, 10, 4)
+    assert values["alarm_text"]["value"].startswith("alarm: error above 0.8 mm")
+    load_input(s, phantom_dir)  # a tab's setting: a new input keeps it
+    assert s.alarm.threshold_mm == pytest.approx(0.8)
+    # Run takes the controls as shown, and the run uses them
+    chunks = list(controller.on_run(s, "static", "robust", 0.9, 300, 500, True, 2.0, 30, 3, (),
+                                    REQUEST, progress=lambda *a, **k: None))
+    assert chunks and s.last_error == ""
+    assert s.alarm == AlarmSettings(threshold_mm=2.0, probability=0.3, hold_frames=3)
+    res = s.run.results["static"]
+    assert (res.confidence_probability, res.confidence_hold_frames) == (0.3, 3)
+    assert "alarm: error above 2 mm with probability ≥ 30 %, held 3 frames" in run_summary(s)
+
+
+def test_next_alarm_line_names_the_unit_and_what_a_run_refuses():
+    no_spacing = SimpleNamespace(pixel_spacing_mm=None)
+    assert next_alarm_line(AlarmSettings(), no_spacing).startswith(
+        "alarm: error above 3 px (the sequence has no pixel spacing)")
+    text = next_alarm_line(AlarmSettings(threshold_mm=0.5), no_spacing)
+    assert text.startswith("**") and "no pixel spacing" in text
+    assert next_alarm_line(AlarmSettings(hold_frames=1), SimpleNamespace(pixel_spacing_mm=0.3)
+                           ) == "alarm: error above 1 mm with probability ≥ 20 %, held 1 frame"
 
 
 def test_exported_mask_is_the_runs_mask_byte_for_byte(shifted_run, tmp_path):
@@ -222,7 +296,7 @@ def test_viewer_events_never_change_reference_mask_or_flags(controller, shifted_
     s, stressed, _ = shifted_run
     _settled(s)
     ref, mask, flags = s.reference, s.mask.copy(), set(s.flags)
-    request = SimpleNamespace(session_hash=None)
+    request = REQUEST
     s.playing = True
     for t in [*np.linspace(0, s.n_frames - 1, 25), float(s.contrast_frames[-1])]:
         controller.on_time(s, _time_event(float(t)), request)
@@ -243,7 +317,7 @@ def test_viewer_events_never_change_reference_mask_or_flags(controller, shifted_
 def test_buttons_use_the_cursor_frame_deliberately(controller, tmp_path, phantom_dir):
     s = new_session(tmp_path)
     load_input(s, phantom_dir)
-    request = SimpleNamespace(session_hash=None)
+    request = REQUEST
     with pytest.warns(UserWarning, match="time cursor"):  # gr.Warning outside a page
         out = controller.on_use_cursor(s, request)
     assert "time cursor" in out[1]  # no cursor yet: says what to do
