@@ -109,6 +109,13 @@ class GatingConfig:
         (0.90x against 0.94x the static MD) but adds parts the scoring segmentation does
         not hold (MD back 7.08 against 6.30 px, static 7.17), changes nothing on the
         beating phantoms and triples the learning (docs/CARDIAC.md).
+    flow_margin : int or None
+        The ``"dis"`` correction's dense flow is computed only in the box that holds the
+        tree in every library frame, widened by this many pixels on each side (clipped to
+        the image; None: the whole frame). The flow is read at the vascular corners only,
+        and the margin leaves the breathing room around them; the default (48 px) measures
+        the same motion as the whole frame on the beating phantoms in under half the time
+        (docs/CARDIAC.md). The library keeps its frames cropped to that box.
     """
 
     min_tracked: int = 8
@@ -117,6 +124,7 @@ class GatingConfig:
     thumbnail: int = 64
     min_quality: float = 0.8
     own_vessels: bool = False
+    flow_margin: int | None = 48
 
     def __post_init__(self) -> None:
         if int(self.min_tracked) < 1:
@@ -129,6 +137,10 @@ class GatingConfig:
         if not 0.0 <= float(self.min_quality) <= 1.0:
             raise InputError(
                 f"GatingConfig.min_quality: expected a share in [0, 1], got {self.min_quality}"
+            )
+        if self.flow_margin is not None and int(self.flow_margin) < 0:
+            raise InputError(
+                f"GatingConfig.flow_margin: expected None or >= 0 pixels, got {self.flow_margin}"
             )
         if self.correction not in CORRECTIONS:
             raise InputError(
@@ -165,6 +177,27 @@ def _smooth_tracks(points: np.ndarray, flows: np.ndarray, k: int = 8) -> np.ndar
         tol = np.maximum(2.0, 0.3 * np.linalg.norm(nb, axis=1))
         f[np.isfinite(dev) & (dev > tol)] = np.nan
     return out
+
+
+def _flow_box(
+    tree: np.ndarray, positions: np.ndarray, margin: int | None
+) -> tuple[int, int, int, int]:
+    """``(x0, y0, x1, y1)``: the box holding ``tree`` (H, W) and every corner position
+    ``(k, N, 2)`` (NaN ignored), widened by ``margin`` px and clipped (the frame: None)."""
+    h, w = tree.shape
+    if margin is None:
+        return 0, 0, w, h
+    ys, xs = np.nonzero(tree)
+    p = positions.reshape(-1, 2)
+    p = p[np.isfinite(p).all(axis=1)]
+    x = np.concatenate([xs, p[:, 0]]) if xs.size else p[:, 0]
+    y = np.concatenate([ys, p[:, 1]]) if ys.size else p[:, 1]
+    if not x.size:
+        return 0, 0, w, h
+    m = int(margin)
+    x0, x1 = max(0, int(np.floor(x.min())) - m), min(w, int(np.ceil(x.max())) + 1 + m)
+    y0, y1 = max(0, int(np.floor(y.min())) - m), min(h, int(np.ceil(y.max())) + 1 + m)
+    return x0, y0, x1, y1
 
 
 def _thumb(frame8: np.ndarray, side: int, keep: np.ndarray) -> np.ndarray:
@@ -207,12 +240,15 @@ class RoadmapLibrary:
         Normalised thumbnails outside the vessels (the image tier).
     keep : ndarray, shape (s, s), bool
         Where the thumbnails are compared (inside the field of view, away from vessels).
-    frames8 : ndarray, shape (k, H, W), uint8, optional
-        The contrasted frames in the display window: the source of the ``"dis"``
-        correction's flow (None for the other corrections).
+    frames8 : ndarray, shape (k, h, w), uint8, optional
+        The contrasted frames in the display window, cropped to :attr:`flow_box`: the
+        source of the ``"dis"`` correction's flow (None for the other corrections).
     own : ndarray, shape (k, H, W), bool, optional
         Each library frame's own vessels beyond the carried tree
         (:attr:`GatingConfig.own_vessels`; None when off).
+    flow_box : tuple of int, optional
+        ``(x0, y0, x1, y1)``, end exclusive: where the dense flow is computed
+        (:attr:`GatingConfig.flow_margin`); None: the whole frame.
     """
 
     tree: np.ndarray
@@ -226,6 +262,7 @@ class RoadmapLibrary:
     keep: np.ndarray
     frames8: np.ndarray | None = None
     own: np.ndarray | None = None
+    flow_box: tuple[int, int, int, int] | None = None
 
     @property
     def size(self) -> int:
@@ -322,6 +359,7 @@ class GatedCompensator:
         self._mapper = mrc._mapper
         self._dis: cv2.DISOpticalFlow | None = None  # made on first use (not picklable)
         self._flow: np.ndarray | None = None  # the last dense flow (library -> live frame)
+        self._flow_box: np.ndarray | None = None  # the same in RoadmapLibrary.flow_box only
 
     @property
     def learning_time_s(self) -> float:
@@ -403,8 +441,11 @@ class GatedCompensator:
         keep = cv2.resize(away.astype(np.uint8), (side, side), interpolation=cv2.INTER_AREA) > 0
         if not keep.any():
             keep = np.ones((side, side), bool)
+        dense = gating.correction == "dis"
+        box = _flow_box(comp.reference_mask, comp.vascular_corners[None] + vflows,
+                        gating.flow_margin)
         own = None
-        if gating.own_vessels and gating.correction == "dis":
+        if gating.own_vessels and dense:
             trees = np.stack([
                 comp.reference_mask if j == reference else
                 comp._mapper(comp.vascular_corners, vflows[j].astype(np.float32))
@@ -421,8 +462,10 @@ class GatedCompensator:
             quality=quality,
             thumbnails=np.stack([_thumb(f, side, keep) for f in frames8]),
             keep=keep,
-            frames8=frames8 if gating.correction == "dis" else None,
+            frames8=np.ascontiguousarray(frames8[:, box[1]:box[3], box[0]:box[2]]) if dense
+            else None,
             own=own if own is not None and own.any() else None,
+            flow_box=box,
         )
         return cls(mrc=comp, library=library, gating=gating,
                    library_s=time.perf_counter() - t0)
@@ -491,7 +534,8 @@ class GatedCompensator:
             mask = self._map(j, vflow)
             if lib.own is not None and lib.own[j].any():
                 # That frame's own vessels, by the same dense flow (unmoved on a tier).
-                mask |= lib.own[j] if tier else splat_mask(lib.own[j], self._flow)
+                mask |= lib.own[j] if tier else splat_mask(
+                    lib.own[j], self._full_flow(mask.shape))
         t3 = time.perf_counter()
         valid = np.isfinite(vflow).all(axis=1)
         norms = np.linalg.norm(vflow[valid], axis=1)
@@ -571,20 +615,39 @@ class GatedCompensator:
     def _dense_motion(self, j: int, frame8: np.ndarray) -> np.ndarray:
         """DIS flow from library frame ``j`` to ``frame8`` at its vascular corners: (N_v, 2).
 
-        Read bilinearly where each corner lies in frame ``j`` (clipped to the image; a
-        corner with no position there takes the reference's).
+        Computed in :attr:`RoadmapLibrary.flow_box` and read bilinearly where each corner
+        lies in frame ``j`` (clipped to the box; a corner with no position there takes the
+        reference's).
         """
         if self._dis is None:
             self._dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_FAST)
-        flow = self._dis.calc(self.library.frames8[j], frame8, None)
-        self._flow = flow
-        h, w = frame8.shape
+        x0, y0, x1, y1 = self._box(frame8.shape)
+        flow = self._dis.calc(
+            self.library.frames8[j], np.ascontiguousarray(frame8[y0:y1, x0:x1]), None
+        )
+        self._flow_box = flow
+        self._flow = None  # the whole frame's field, made only when asked (_full_flow)
         at = self.vascular_corners + np.nan_to_num(self.library.vascular_flows[j])
-        x = np.clip(at[:, 0], 0, w - 1).astype(np.float32)[None]
-        y = np.clip(at[:, 1], 0, h - 1).astype(np.float32)[None]
+        x = np.clip(at[:, 0] - x0, 0, x1 - x0 - 1).astype(np.float32)[None]
+        y = np.clip(at[:, 1] - y0, 0, y1 - y0 - 1).astype(np.float32)[None]
         return np.stack(
             [cv2.remap(flow[..., c], x, y, cv2.INTER_LINEAR)[0] for c in (0, 1)], axis=1
         ).astype(np.float64)
+
+    def _box(self, shape: tuple[int, int]) -> tuple[int, int, int, int]:
+        """The library's flow box, or the whole frame of ``shape`` (H, W)."""
+        box = self.library.flow_box
+        return (0, 0, shape[1], shape[0]) if box is None else box
+
+    def _full_flow(self, shape: tuple[int, int]) -> np.ndarray:
+        """The last dense flow (library frame -> live frame) on the whole frame (H, W, 2):
+        zero outside :attr:`RoadmapLibrary.flow_box`."""
+        if self._flow is None:
+            x0, y0, x1, y1 = self._box(shape)
+            full = np.zeros((*shape, 2), np.float32)
+            full[y0:y1, x0:x1] = self._flow_box
+            self._flow = full
+        return self._flow
 
     def _map(self, j: int, vflow: np.ndarray) -> np.ndarray:
         """The library's whole roadmap carried to the live frame by the corners' flows."""

@@ -180,6 +180,44 @@ def test_gating_config_is_checked():
         GatingConfig(min_tracked=0)
     with pytest.raises(InputError, match="min_quality"):
         GatingConfig(min_quality=1.5)
+    with pytest.raises(InputError, match="flow_margin"):
+        GatingConfig(flow_margin=-1)
+
+
+def _gated_md(ph, gating):
+    cf = list(ph.contrast_frames)
+    g = GatedCompensator.fit(
+        ph.frames[cf], cf.index(ph.reference), ph.reference_mask, MRCConfig.robust(),
+        fov_mask=ph.fov_mask, frame_phase=ph.cardiac_phase[cf], gating=gating,
+    )
+    live = [i for i in range(len(ph.frames)) if i not in cf]
+    preds = [g.predict(ph.frames[i], phase=float(ph.cardiac_phase[i])) for i in live]
+    md = float(np.mean([
+        score_frame(ph.true_masks[i], p.mask, pixel_spacing_mm=ph.pixel_spacing_mm).md
+        for i, p in zip(live, preds, strict=True)
+    ]))
+    return g, md
+
+
+def test_the_dense_correction_in_the_tree_box_moves_the_roadmap_as_the_whole_frame(beating):
+    """The default flow_margin computes the dense flow in the box around the tree only
+    (the library keeps its frames cropped) and measures the same breathing as the whole
+    frame's flow; reading the cropped flow at uncropped positions would be far off."""
+    assert GatingConfig().flow_margin == 48
+    boxed, md_boxed = _gated_md(beating, GatingConfig())
+    whole, md_whole = _gated_md(beating, GatingConfig(flow_margin=None))
+    h, w = beating.frames.shape[1:]
+    x0, y0, x1, y1 = boxed.library.flow_box
+    assert boxed.library.frames8.shape[1:] == (y1 - y0, x1 - x0)
+    assert (x1 - x0) * (y1 - y0) < 0.6 * h * w  # the phantom's tree is compact
+    ys, xs = np.nonzero(beating.reference_mask)  # the tree and its margin are inside
+    assert x0 <= max(0, xs.min() - 48) and x1 >= min(w, xs.max() + 49)
+    assert y0 <= max(0, ys.min() - 48) and y1 >= min(h, ys.max() + 49)
+    assert whole.library.flow_box == (0, 0, w, h)
+    assert whole.library.frames8.shape[1:] == (h, w)
+    assert md_boxed < 0.3 and md_boxed <= 1.05 * md_whole + 0.005, (md_boxed, md_whole)
+    _, md_shift = _gated_md(beating, GatingConfig(correction="shift"))
+    assert md_boxed < md_shift, (md_boxed, md_shift)
 
 
 def test_frame_phase_shape_is_checked(beating):

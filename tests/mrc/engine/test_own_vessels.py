@@ -101,7 +101,7 @@ def test_the_gated_roadmap_holds_its_library_frames_own_vessels(beating):
     fit.reset_live_tracking()
     after = fit.predict(ph.frames[live], phase=float(ph.cardiac_phase[live]))
     assert after.library_frame == j
-    moved = splat_mask(extra[j], fit._flow)
+    moved = splat_mask(extra[j], fit._full_flow(extra[j].shape))
     assert moved.any() and (after.mask & moved).sum() == moved.sum()
     assert (after.mask & ~moved).sum() == before.mask.sum()
 
