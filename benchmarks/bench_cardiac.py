@@ -3,8 +3,9 @@
 Each phantom beats at ``--heart-rate`` on top of its breathing (``make_phantom(...,
 heart_rate_bpm=...)``, exact truth). Every method runs on the robust preset over the same
 frames; the gated method three times: with the phantom's own R waves (as a file's R Wave
-Pointer would give them), with them and ``GatingConfig(flow_scale=1.0)`` (``gated-full``: the
-dense flow at full resolution), ``GatingConfig(correction="mrc")`` (``gated-mrc``) or
+Pointer would give them), with them and ``GatingConfig(flow_margin=None)`` (``gated-full``: the
+dense flow on the whole frame, not only around the tree),
+``GatingConfig(correction="mrc")`` (``gated-mrc``) or
 ``GatingConfig(own_vessels=True)`` (``gated-own``; the times of these three rows are the
 predictions' own, ``Prediction.timings``), and with the phase estimated
 from the images (``mrc.cardiac``). MD is
@@ -37,7 +38,7 @@ from mrc.run import RunLoop
 
 ROWS = ("gated", "gated-full", "gated-own", "gated-mrc", "gated-image", "mrc", "dense", "static")
 #: The rows that fit the gated method directly with their own GatingConfig.
-GATINGS = {"gated-full": GatingConfig(flow_scale=1.0),
+GATINGS = {"gated-full": GatingConfig(flow_margin=None),
            "gated-mrc": GatingConfig(correction="mrc"),
            "gated-own": GatingConfig(own_vessels=True)}
 
