@@ -28,8 +28,12 @@ __all__ = [
     "RunInputs",
     "build_config",
     "input_paths",
+    "resolve_contrast_frames",
+    "resolve_field_of_view",
+    "resolve_reference",
     "resolve_run_inputs",
     "save_mask",
+    "segment_frame",
     "truth_beside",
 ]
 
@@ -175,60 +179,29 @@ def resolve_run_inputs(
     -------
     RunInputs
     """
-    from mrc import auto
-
-    n = seq.frames.shape[0]
     notes: list[str] = []
-    fov_mask = _resolve_fov(seq, fov, notes)
-    phase = None
-    contrast_auto = _is_auto(contrast_frames) and (
-        contrast_frames == "auto" or seq.contrast_frames is None
+    fov_mask, note = resolve_field_of_view(seq.frames, fov, own=seq.fov_mask)
+    notes += [note] if note else []
+    contrast, phase, note = resolve_contrast_frames(
+        seq.frames, contrast_frames, own=seq.contrast_frames, fov_mask=fov_mask,
+        score_contrast=score_contrast,
     )
-    if contrast_auto or score_contrast:
-        phase = auto.detect_contrast_phase(seq.frames, fov_mask=fov_mask)
-    if contrast_auto:
-        contrast = phase.frames
-        notes.append(
-            f"contrast frames {contrast[0]}-{contrast[-1]} detected automatically ({phase.note})"
-        )
-    else:
-        if contrast_frames is None:
-            contrast = tuple(int(i) for i in seq.contrast_frames)
-            origin = "from the phantom folder"
-        elif isinstance(contrast_frames, str):
-            contrast = parse_frame_range(contrast_frames, n, name="contrast_frames")
-            origin = "as given"
-        else:
-            contrast, origin = tuple(sorted({int(i) for i in contrast_frames})), "given"
-        if phase is not None:
-            notes.append(
-                f"contrast frames {format_frame_ranges(contrast)} {origin} (detected "
-                f"automatically: {phase.frames[0]}-{phase.frames[-1]}, {phase.note})"
-            )
+    notes += [note] if note else []
     energy = None if phase is None else phase.energy
-
-    if _is_auto(reference) and (reference == "auto" or seq.reference is None):
-        reference = auto.pick_reference(seq.frames, contrast, energy=energy, fov_mask=fov_mask)
-        notes.append(f"reference frame {reference} picked automatically")
-    elif reference is None:
-        reference = int(seq.reference)
-    else:
-        try:
-            reference = int(reference)
-        except ValueError:
-            raise InputError(
-                f"reference: expected a frame index or 'auto', got {reference!r}",
-                param="reference",
-            ) from None
+    reference, note = resolve_reference(
+        seq.frames, reference, contrast, own=seq.reference, energy=energy, fov_mask=fov_mask
+    )
+    notes += [note] if note else []
 
     mask_is_auto = _is_auto(mask) and (
         (isinstance(mask, str) and mask == "auto") or seq.mask is None
     )
     response = min_size = None
     if mask_is_auto:
-        response = auto.vessel_response(seq.frames, reference, contrast, fov_mask=fov_mask)
-        min_size = auto.default_min_size(seq.frames.shape)
-        mask = auto.segment_vessels(response, min_size=min_size)
+        from mrc import auto
+
+        mask, response, min_size = segment_frame(seq.frames, reference, contrast,
+                                                 fov_mask=fov_mask)
         matched = (
             f" minus frame {response.matched_frame}" if response.matched_frame is not None else ""
         )
@@ -276,6 +249,206 @@ def resolve_run_inputs(
     )
 
 
+def resolve_field_of_view(
+    frames: np.ndarray,
+    fov: str | Path | np.ndarray | None = None,
+    *,
+    own: np.ndarray | None = None,
+) -> tuple[np.ndarray | None, str]:
+    """The field of view of a run: given, the sequence's own, or detected; and its note.
+
+    One step of :func:`resolve_run_inputs`, also taken by ``mrc evaluate-real``.
+
+    Parameters
+    ----------
+    frames : ndarray, shape (T, H, W)
+    fov : str, Path, ndarray (H, W) bool, or None
+        A mask PNG, an array, ``"auto"`` (detect) or ``"none"`` (no field of view); None
+        takes `own`, else detects.
+    own : ndarray, shape (H, W), bool, optional
+        The sequence's own field of view (a phantom folder's).
+
+    Returns
+    -------
+    fov_mask : ndarray, shape (H, W), bool, or None
+        None: no field of view (``"none"``, or a detection that found the whole image).
+    note : str
+        ``"field of view detected (74% of the image)"`` when detected, else ``""``.
+    """
+    if isinstance(fov, str) and fov == "none":
+        return None, ""
+    if fov is None and own is not None:
+        return own, ""
+    if _is_auto(fov):
+        from mrc.fov import detect_field_of_view
+
+        detected = detect_field_of_view(frames)
+        if detected.all():
+            return None, ""
+        return detected, f"field of view detected ({detected.mean():.0%} of the image)"
+    return _load_mask(fov, frames.shape[1:], "fov"), ""
+
+
+def resolve_contrast_frames(
+    frames: np.ndarray,
+    contrast_frames: str | SequenceABC[int] | None = None,
+    *,
+    own: SequenceABC[int] | None = None,
+    fov_mask: np.ndarray | None = None,
+    score_contrast: bool = False,
+) -> tuple[tuple[int, ...], Any, str]:
+    """The contrasted frames of a run: given, the sequence's own, or detected; and the note.
+
+    One step of :func:`resolve_run_inputs`, also taken by ``mrc evaluate-real`` (for its
+    contrast phase, which it then splits into training and test frames).
+
+    Parameters
+    ----------
+    frames : ndarray, shape (T, H, W)
+    contrast_frames : str, sequence of int, or None
+        ``"A-B"``, ``"A,B,C"``, indices, or ``"auto"``; None takes `own`, else detects.
+    own : sequence of int, optional
+        The sequence's own contrasted frames (a phantom folder's).
+    fov_mask : ndarray, shape (H, W), bool, optional
+        Where the contrast is scored (:func:`mrc.auto.detect_contrast_phase`).
+    score_contrast : bool
+        Detect the contrast phase even when the frames are given or `own` (noted beside
+        them).
+
+    Returns
+    -------
+    contrast_frames : tuple of int
+        Those given, sorted; the sequence's own as they are; the detected ones.
+    phase : mrc.auto.ContrastPhase or None
+        The detected phase (None when nothing was detected).
+    note : str
+        What was detected (``""`` when nothing was).
+    """
+    from mrc import auto
+
+    phase = None
+    contrast_auto = _is_auto(contrast_frames) and (contrast_frames == "auto" or own is None)
+    if contrast_auto or score_contrast:
+        phase = auto.detect_contrast_phase(frames, fov_mask=fov_mask)
+    if contrast_auto:
+        contrast = phase.frames
+        return contrast, phase, (
+            f"contrast frames {contrast[0]}-{contrast[-1]} detected automatically ({phase.note})"
+        )
+    if contrast_frames is None:
+        contrast = tuple(int(i) for i in own)
+        origin = "from the phantom folder"
+    elif isinstance(contrast_frames, str):
+        contrast = parse_frame_range(contrast_frames, frames.shape[0], name="contrast_frames")
+        origin = "as given"
+    else:
+        contrast, origin = tuple(sorted({int(i) for i in contrast_frames})), "given"
+    if phase is None:
+        return contrast, None, ""
+    return contrast, phase, (
+        f"contrast frames {format_frame_ranges(contrast)} {origin} (detected "
+        f"automatically: {phase.frames[0]}-{phase.frames[-1]}, {phase.note})"
+    )
+
+
+def resolve_reference(
+    frames: np.ndarray,
+    reference: int | str | None,
+    contrast_frames: SequenceABC[int],
+    *,
+    own: int | None = None,
+    energy: np.ndarray | None = None,
+    fov_mask: np.ndarray | None = None,
+) -> tuple[int, str]:
+    """The reference frame of a run: given, the sequence's own, or picked; and the note.
+
+    One step of :func:`resolve_run_inputs`, also taken by ``mrc evaluate-real`` (which
+    picks among its training frames).
+
+    Parameters
+    ----------
+    frames : ndarray, shape (T, H, W)
+    reference : int, str or None
+        A frame index (an int or its text) or ``"auto"``; None takes `own`, else picks.
+    contrast_frames : sequence of int
+        The frames the automatic reference is picked among
+        (:func:`mrc.auto.pick_reference`).
+    own : int, optional
+        The sequence's own reference (a phantom folder's).
+    energy : ndarray, shape (T,), optional
+        The contrast score of every frame (``ContrastPhase.energy``), when detected.
+    fov_mask : ndarray, shape (H, W), bool, optional
+        The field of view the pick looks inside.
+
+    Returns
+    -------
+    reference : int
+    note : str
+        ``"reference frame 39 picked automatically"`` when picked, else ``""``.
+
+    Raises
+    ------
+    InputError
+        `reference` is neither a frame index nor ``"auto"`` (``param="reference"``).
+    """
+    if _is_auto(reference) and (reference == "auto" or own is None):
+        from mrc import auto
+
+        picked = auto.pick_reference(frames, contrast_frames, energy=energy, fov_mask=fov_mask)
+        return picked, f"reference frame {picked} picked automatically"
+    if reference is None:
+        return int(own), ""
+    try:
+        return int(reference), ""
+    except ValueError:
+        raise InputError(
+            f"reference: expected a frame index or 'auto', got {reference!r}",
+            param="reference",
+        ) from None
+
+
+def segment_frame(
+    frames: np.ndarray,
+    frame: int,
+    contrast_frames: SequenceABC[int],
+    *,
+    fov_mask: np.ndarray | None = None,
+) -> tuple[np.ndarray, Any, int]:
+    """The automatic vessel mask of one frame: the vessel response, segmented.
+
+    :func:`mrc.auto.vessel_response` of `frame` (gated by its subtraction from a frame
+    outside `contrast_frames`), then :func:`mrc.auto.segment_vessels` keeping components
+    of at least :func:`mrc.auto.default_min_size` pixels. The automatic mask of
+    :func:`resolve_run_inputs` (of the reference), and the truth of ``mrc evaluate-real``
+    (of each test frame).
+
+    Parameters
+    ----------
+    frames : ndarray, shape (T, H, W)
+    frame : int
+    contrast_frames : sequence of int
+        The contrasted frames (the others can be subtracted).
+    fov_mask : ndarray, shape (H, W), bool, optional
+
+    Returns
+    -------
+    mask : ndarray, shape (H, W), bool
+    response : mrc.auto.VesselResponse
+    min_size : int
+        The smallest component kept, pixels.
+
+    Raises
+    ------
+    InputError
+        Nothing segmented (:func:`mrc.auto.segment_vessels`).
+    """
+    from mrc import auto
+
+    response = auto.vessel_response(frames, frame, contrast_frames, fov_mask=fov_mask)
+    min_size = auto.default_min_size(frames.shape)
+    return auto.segment_vessels(response, min_size=min_size), response, min_size
+
+
 def _is_auto(value: object) -> bool:
     return value is None or (isinstance(value, str) and value == "auto")
 
@@ -296,25 +469,6 @@ def _load_mask(value: str | Path | np.ndarray, shape: tuple[int, ...], name: str
             )
         return value
     return load_mask(value, shape)
-
-
-def _resolve_fov(
-    seq: Sequence, fov: str | Path | np.ndarray | None, notes: list[str]
-) -> np.ndarray | None:
-    """The field of view given, the sequence's, or detected (then noted); "none": no FOV."""
-    if isinstance(fov, str) and fov == "none":
-        return None
-    if fov is None and seq.fov_mask is not None:
-        return seq.fov_mask
-    if _is_auto(fov):
-        from mrc.fov import detect_field_of_view
-
-        fov = detect_field_of_view(seq.frames)
-        if fov.all():
-            return None
-        notes.append(f"field of view detected ({fov.mean():.0%} of the image)")
-        return fov
-    return _load_mask(fov, seq.frames.shape[1:], "fov")
 
 
 def save_mask(path: str | Path, mask: np.ndarray) -> Path:

@@ -49,6 +49,12 @@ from mrc.confidence import ConfidencePolicy
 from mrc.config import PRESETS, MRCConfig
 from mrc.errors import InputError, MRCError, UnsupportedMethodError
 from mrc.frames import format_frame_ranges, parse_frame_range
+from mrc.inputs import (
+    resolve_contrast_frames,
+    resolve_field_of_view,
+    resolve_reference,
+    segment_frame,
+)
 from mrc.methods import METHODS, VARIANTS, parse_labels
 from mrc.metrics import FrameScore, SequenceSummary, centerline, score_frame, summarize
 from mrc.run import RunLoop, RunResult
@@ -543,22 +549,21 @@ def _given_frames(
 def _field_of_view(
     seq_or_frames: Any, fov_mask: np.ndarray | None, frames: np.ndarray, notes: list[str]
 ) -> np.ndarray | None:
-    """The given field of view, the sequence's, or the detected one (None: everything)."""
+    """The given field of view, the sequence's, or the detected one (None: everything):
+    :func:`mrc.inputs.resolve_field_of_view`, as a run chooses it."""
     if fov_mask is None:
         fov_mask = getattr(seq_or_frames, "fov_mask", None)
-    if fov_mask is None:
-        from mrc.fov import detect_field_of_view
-
-        fov_mask = detect_field_of_view(frames)
-        if fov_mask.all():
-            return None
-        notes.append(f"field of view detected ({fov_mask.mean():.0%} of the image)")
-    elif np.asarray(fov_mask).shape != frames.shape[1:]:
-        raise InputError(
-            f"fov_mask: expected shape {frames.shape[1:]}, got {np.asarray(fov_mask).shape}",
-            param="fov_mask",
-        )
-    return np.asarray(fov_mask, bool)
+    if fov_mask is not None:
+        if np.asarray(fov_mask).shape != frames.shape[1:]:
+            raise InputError(
+                f"fov_mask: expected shape {frames.shape[1:]}, got {np.asarray(fov_mask).shape}",
+                param="fov_mask",
+            )
+        fov_mask = np.asarray(fov_mask, bool)
+    fov, note = resolve_field_of_view(frames, fov_mask)
+    if note:
+        notes.append(note)
+    return fov
 
 
 def _contrast_phase(
@@ -567,12 +572,11 @@ def _contrast_phase(
     fov: np.ndarray | None,
     notes: list[str],
 ) -> tuple[tuple[int, ...], str, np.ndarray | None]:
-    """The contrast phase (given or detected), its kind and the contrast energy (or None)."""
-    from mrc import auto
-
+    """The contrast phase (given, or detected by :func:`mrc.inputs.resolve_contrast_frames`
+    as a run's), its kind and the contrast energy (or None)."""
     if contrast_frames is None:
-        ph = auto.detect_contrast_phase(frames, fov_mask=fov)
-        phase = tuple(ph.frames)
+        detected, ph, _ = resolve_contrast_frames(frames, "auto", fov_mask=fov)
+        phase = tuple(detected)
         notes.append(f"contrast phase {_ranges(phase)} detected ({ph.kind}): {ph.note}")
         return phase, ph.kind, ph.energy
     phase = _as_frames(contrast_frames, frames.shape[0], "contrast_frames")
@@ -609,11 +613,9 @@ def _pick_reference(
     fov: np.ndarray | None = None,
 ) -> int:
     """The given reference (checked against the training frames), else picked among them
-    (:func:`mrc.auto.pick_reference`, with the field of view, as ``mrc compensate``)."""
-    from mrc import auto
-
+    (:func:`mrc.inputs.resolve_reference`, with the field of view, as a run's)."""
     if reference is None:
-        reference = auto.pick_reference(frames, train, energy=energy, fov_mask=fov)
+        reference, _ = resolve_reference(frames, "auto", train, energy=energy, fov_mask=fov)
         notes.append(f"reference frame {reference} picked automatically among the training frames")
         return int(reference)
     reference = int(reference)
@@ -637,8 +639,6 @@ def _segment_truth(
 ) -> _Truth:
     """Segment the reference frame and every test frame (the frames without a vessel are
     left unscored, with a note)."""
-    from mrc import auto
-
     contrasted = tuple(sorted(set(phase) | set(train) | set(test)))
     outside = sorted((set(train) | set(test)) - set(phase))
     if outside:
@@ -646,19 +646,18 @@ def _segment_truth(
             f"frames {_ranges(outside)} lie outside the contrast phase; they are segmented as "
             "contrasted frames"
         )
-    min_size = auto.default_min_size(frames.shape[1:])
 
-    def segment(k: int) -> tuple[np.ndarray, str]:
-        response = auto.vessel_response(frames, k, contrasted, fov_mask=fov)
-        return auto.segment_vessels(response, min_size=min_size), response.kind
+    def segment(k: int) -> tuple[np.ndarray, str, int]:
+        mask, response, min_size = segment_frame(frames, k, contrasted, fov_mask=fov)
+        return mask, response.kind, min_size
 
-    ref_mask, ref_kind = segment(reference)
+    ref_mask, ref_kind, min_size = segment(reference)
     per_frame: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
     kinds: set[str] = {ref_kind}
     empty: list[int] = []
     for k in test:
         try:
-            m, kind_k = segment(k)
+            m, kind_k, _ = segment(k)
         except InputError:
             empty.append(k)
             continue

@@ -7,7 +7,16 @@ import pytest
 
 from mrc.config import MRCConfig
 from mrc.errors import InputError
-from mrc.inputs import build_config, resolve_run_inputs, save_mask, truth_beside
+from mrc.inputs import (
+    build_config,
+    resolve_contrast_frames,
+    resolve_field_of_view,
+    resolve_reference,
+    resolve_run_inputs,
+    save_mask,
+    segment_frame,
+    truth_beside,
+)
 from mrc.io import load_mask, load_sequence
 
 
@@ -85,3 +94,29 @@ def test_score_contrast_and_what_the_app_needs(phantom_dir, small_phantom):
     plain = resolve_run_inputs(seq, mask="auto", reference="auto")
     assert plain.phase is None and plain.response.image.shape == (512, 512)
     assert plain.mask_min_size == 100 and plain.mask.any()
+
+
+def test_the_steps_make_the_policy(phantom_dir, small_phantom):
+    """resolve_run_inputs is its steps (which mrc evaluate-real takes one by one)."""
+    seq = load_sequence(phantom_dir)
+    got = resolve_run_inputs(seq, contrast_frames="auto", reference="auto", mask="auto",
+                             fov="auto")
+    fov, fov_note = resolve_field_of_view(seq.frames, "auto")
+    contrast, phase, contrast_note = resolve_contrast_frames(seq.frames, "auto", fov_mask=fov)
+    ref, ref_note = resolve_reference(seq.frames, "auto", contrast, energy=phase.energy,
+                                      fov_mask=fov)
+    mask, response, min_size = segment_frame(seq.frames, ref, contrast, fov_mask=fov)
+    assert (got.contrast_frames, got.reference, got.mask_min_size) == (contrast, ref, min_size)
+    assert (got.fov_mask is None) == (fov is None)
+    np.testing.assert_array_equal(got.mask, mask)
+    np.testing.assert_array_equal(got.response.image, response.image)
+    assert got.notes[: 3 - (not fov_note)] == tuple(n for n in (fov_note, contrast_note,
+                                                                ref_note) if n)
+    assert ref_note == f"reference frame {ref} picked automatically"
+    # The sequence's own values when nothing is given; "none": no field of view.
+    own = small_phantom.reference_mask
+    given, note = resolve_field_of_view(seq.frames, None, own=own)
+    assert given is own and note == ""
+    assert resolve_field_of_view(seq.frames, "none", own=own) == (None, "")
+    assert resolve_reference(seq.frames, None, contrast, own=4) == (4, "")
+    assert resolve_contrast_frames(seq.frames, None, own=[1, 2, 3]) == ((1, 2, 3), None, "")
