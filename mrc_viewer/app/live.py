@@ -5,7 +5,9 @@
 inputs through :class:`~mrc_viewer.record.recorder.RunRecorder`, streaming the recording
 as frames are computed and writing it to the session folder; :func:`run_detached` runs it
 in a thread of its own so a reload does not stop it; :func:`reattach_recording` is what a
-reattached tab shows. :func:`run_blueprint` is the app's one run blueprint.
+reattached tab shows; :func:`stream_into_shown` adds to the recording the viewer shows
+(:mod:`mrc_viewer.app.view`). Every one streams through :meth:`LiveRecording.stream`.
+:func:`run_blueprint` is the app's one run blueprint.
 """
 
 from __future__ import annotations
@@ -16,8 +18,9 @@ import os
 import threading
 import time
 import uuid
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Generator, Iterator, Sequence
 from pathlib import Path
+from typing import TypeVar
 
 import numpy as np
 import rerun as rr
@@ -48,47 +51,74 @@ __all__ = [
     "run_blueprint",
     "run_detached",
     "run_live",
+    "stream_into_shown",
 ]
 
 log = logging.getLogger("mrc.app")
+
+T = TypeVar("T")
 
 
 class LiveRecording:
     """A recording streamed to the viewer as bytes, and to ``dest`` when given.
 
     The file is written as ``<dest stem>.partial.rrd`` and renamed to ``dest`` by
-    :meth:`finish`; :meth:`abort` removes it. Each recording opens a generation of the
-    session's :class:`ViewerEventGate`. :meth:`release` must end every use: rerun-sdk
-    0.39 keeps two threads and about 1 MB per recording stream until
+    :meth:`finish`; :meth:`abort` removes it. Each new recording opens a generation of the
+    session's :class:`ViewerEventGate`. With ``into`` (a recording id: the one the viewer
+    shows) the bytes belong to that recording instead, so the viewer merges them into it:
+    no name, no file, no new generation (the viewer opens nothing). :meth:`stream` drives
+    what logs into it. :meth:`release` must end every use: rerun-sdk 0.39 keeps two
+    threads and about 1 MB per recording stream until
     ``flush_and_cleanup_orphaned_recordings`` runs after the last reference is gone.
     """
 
-    def __init__(self, session: Session, name: str, *, dest: Path | None = None) -> None:
-        recording_id = uuid.uuid4().hex
+    def __init__(self, session: Session, name: str = "", *, dest: Path | None = None,
+                 into: str | None = None) -> None:
+        recording_id = into or uuid.uuid4().hex
         self.recording_id = recording_id
         self.rec: rr.RecordingStream | None = rr.RecordingStream(
             APPLICATION_ID, recording_id=recording_id)
-        self.stream = self.rec.binary_stream()
-        self.dest = dest
-        self.tmp = None if dest is None else partial_path(dest)
+        self._bytes = self.rec.binary_stream()
+        self.dest = None if into else dest
+        self.tmp = None if self.dest is None else partial_path(self.dest)
         if self.tmp is not None:
-            self.rec.set_sinks(rr.FileSink(str(self.tmp)), self.stream)
-        self.rec.send_recording_name(name)
+            self.rec.set_sinks(rr.FileSink(str(self.tmp)), self._bytes)
+        if not into:
+            self.rec.send_recording_name(name)
         self.n_bytes = 0
         self._gate = session.gate
-        self._generation = session.gate.begin(recording_id)
+        self._generation = None if into else session.gate.begin(recording_id)
 
     def read(self) -> bytes:
         """The bytes logged since the last read (may be empty)."""
-        data = self.stream.read() or b""
+        data = self._bytes.read() or b""
         self.n_bytes += len(data)
         return data
+
+    def stream(self, steps: Generator[bool, None, T]) -> Generator[bytes, None, T]:
+        """Drive ``steps`` (a generator that logs into :attr:`rec`), yielding the bytes
+        logged each time it yields True, then the last bytes (:meth:`finish`); returns
+        what ``steps`` returns. The one loop that streams the app's recordings to the
+        viewer (a preview, a run, a change of the shown one); the caller aborts on an
+        error and releases."""
+        while True:
+            try:
+                flush = next(steps)
+            except StopIteration as stop:
+                value = stop.value
+                break
+            if flush and (data := self.read()):
+                yield data
+        if data := self.finish():
+            yield data
+        return value
 
     def finish(self) -> bytes:
         """Flush and close the recording, rename the file into place; the last bytes.
 
         The close-and-rename is :func:`mrc_viewer.record.sinks.finish_partial` (a full disk is
-        one OutputError and the partial file is removed).
+        one OutputError and the partial file is removed). A stream's last bytes (its end)
+        come after the disconnect.
         """
         if self.tmp is not None:
             finish_partial(self.rec, self.dest)
@@ -108,9 +138,26 @@ class LiveRecording:
 
     def release(self) -> None:
         """Drop the recording and free what rerun keeps of it; the viewer may settle."""
-        self.rec = self.stream = None  # (the recorder holding it is dropped first)
+        self.rec = self._bytes = None  # (the recorder holding it is dropped first)
         _rr_bindings.flush_and_cleanup_orphaned_recordings()
-        self._gate.end(self._generation)
+        if self._generation is not None:
+            self._gate.end(self._generation)
+
+
+def stream_into_shown(session: Session,
+                      log: Callable[[rr.RecordingStream], Generator[bool, None, None]]
+                      ) -> Iterator[bytes]:
+    """Run ``log`` on a stream of the recording the viewer shows (same application and
+    recording id, so the viewer merges it: nothing logged before is removed); its bytes
+    each time ``log`` yields True and at the end (:meth:`LiveRecording.stream`)."""
+    live = LiveRecording(session, into=session.view.recording_id)
+    try:
+        yield from live.stream(log(live.rec))
+    except BaseException:
+        live.abort()
+        raise
+    finally:
+        live.release()
 
 
 def reattach_recording(session: Session, *, poll_s: float = 0.5,
@@ -156,14 +203,15 @@ def preview_recording(session: Session, *, chunk_frames: int = 10) -> Iterator[b
     session.require_loaded()
     live = LiveRecording(session, f"{session.seq.name} · sequence")
     session.show(live.recording_id, "preview")
-    try:
+
+    def steps() -> Iterator[bool]:
         log_preview_setup(live.rec, **preview_inputs(session))
         for i in range(session.n_frames):
             log_preview_frame(live.rec, i, session.display[i])
-            if (i + 1) % chunk_frames == 0 and (data := live.read()):
-                yield data
-        if data := live.finish():
-            yield data
+            yield (i + 1) % chunk_frames == 0
+
+    try:
+        yield from live.stream(steps())
     except BaseException:
         live.abort()
         raise
@@ -252,26 +300,17 @@ def run_live(session: Session, method: str = AUTO_METHOD, config: MRCConfig | No
         recorder = _run_recorder(session, [method, *compare], config, live.rec, mask,
                                  policy, uses_heart=uses_heart, method_note=method_note)
         lost_reason = _collect_lost_reasons(recorder.loop, method, session.n_frames)
-        fps = yield from _stream_steps(recorder, live, session.n_frames, chunk_frames,
-                                       on_progress)
-        if data := live.finish():
-            yield data
-        result = recorder.loop.result(method)
+        fps = yield from live.stream(_run_steps(recorder, session.n_frames, chunk_frames,
+                                                on_progress))
         os.replace(mask_partial, mask_file)
-        spacing = session.seq.pixel_spacing_mm
-        error = result.expected_error_px * (1.0 if spacing is None else float(spacing))
-        live_frames = np.zeros(len(result.lost), bool)
-        live_frames[result.live_frames] = True
-        session.run = RunOutcome(method=method, recording=dest, masks=result.masks,
-                                 lost=result.lost, summary=recorder.summary, fps=fps,
-                                 n_bytes=live.n_bytes, expected_error=error,
-                                 low_confidence=result.low_confidence,
-                                 confidence_reason=result.confidence_reason,
-                                 live=live_frames, mask_file=mask_file,
-                                 warnings=tuple(dict.fromkeys(recorder.warnings)),
-                                 recording_id=live.recording_id, compared=compare,
+        session.run = RunOutcome(method=method, recording=dest, summary=recorder.summary,
                                  results={m: recorder.loop.result(m)
                                           for m in (method, *compare)},
+                                 fps=fps, n_bytes=live.n_bytes,
+                                 pixel_spacing_mm=session.seq.pixel_spacing_mm,
+                                 mask_file=mask_file,
+                                 warnings=tuple(dict.fromkeys(recorder.warnings)),
+                                 recording_id=live.recording_id, compared=compare,
                                  method_note=method_note, lost_reason=lost_reason)
         session.flags = set()
     except BaseException:
@@ -393,10 +432,11 @@ def _collect_lost_reasons(loop, method: str, n_frames: int) -> np.ndarray:
     return reasons
 
 
-def _stream_steps(recorder: RunRecorder, live: LiveRecording, n_frames: int,
-                  chunk_frames: int, on_progress: Callable[[int, int], None] | None
-                  ) -> Iterator[bytes]:
-    """Drive the recorder, yielding the bytes logged; returns the frames/s of the loop."""
+def _run_steps(recorder: RunRecorder, n_frames: int, chunk_frames: int,
+               on_progress: Callable[[int, int], None] | None) -> Generator[bool, None, float]:
+    """Drive the recorder (for :meth:`LiveRecording.stream`: True when the bytes logged
+    should go to the viewer, once fitted and every ``chunk_frames`` frames); returns the
+    frames/s of the loop."""
     t_start = t_end = time.perf_counter()
     if on_progress:
         on_progress(0, n_frames)  # learning on the contrasted frames
@@ -407,8 +447,7 @@ def _stream_steps(recorder: RunRecorder, live: LiveRecording, n_frames: int,
             t_end = time.perf_counter()
             if on_progress:
                 on_progress(i + 1, n_frames)
-        if (i is None or (i + 1) % chunk_frames == 0) and (data := live.read()):
-            yield data
+        yield i is None or (i + 1) % chunk_frames == 0
     return n_frames / max(t_end - t_start, 1e-9)
 
 

@@ -35,11 +35,9 @@ def save_session_review(session: Session, reviewer: str, grade: float, comment: 
                          "the grade, then save")
     run = session.run
     flagged = sorted(session.flags)
-    errors, lows, alarm = [], [], []
-    if run.expected_error is not None:
-        errors = [float(run.expected_error[f]) for f in flagged]
-        lows = [bool(run.low_confidence[f]) for f in flagged]
-        alarm = np.flatnonzero(run.low_confidence).tolist()
+    errors = [float(run.expected_error[f]) for f in flagged]
+    lows = [bool(run.low_confidence[f]) for f in flagged]
+    alarm = np.flatnonzero(run.low_confidence).tolist()
     review = Review(reviewer=reviewer or "", sequence=session.seq.name,
                     method=run.method, grade=grade, comment=comment or "",
                     flagged_frames=flagged, recording=run.recording.name,
@@ -116,15 +114,12 @@ def export_dicom_objects(session: Session, reviewer: str = "", *,
     stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
     folder = out / f"{recording_name(session.seq.name, run.method)}-{stamp}-dicom"
     out.mkdir(parents=True, exist_ok=True)
-    result = run.results.get(run.method)
     return export_masks(run.masks, session.source, folder,
                         pixel_spacing_mm=session.seq.pixel_spacing_mm, keep_identifiers=None,
                         review=review, secondary_capture=True,
                         stow_url=(stow_url or "").strip() or None, lost=run.lost,
-                        contrast_frames=(() if run.live is None
-                                         else np.flatnonzero(~run.live).tolist()),
-                        low_confidence=run.low_confidence,
-                        fallback=None if result is None else result.fallback)
+                        contrast_frames=np.flatnonzero(~run.live).tolist(),
+                        low_confidence=run.low_confidence, fallback=run.result.fallback)
 
 
 def export_session(session: Session, reviewer: str = "", *, out_dir: str | Path | None = None

@@ -30,7 +30,7 @@ from mrc import auto
 from mrc.cardiac import CardiacPhase, cycle_note
 from mrc.confidence import ConfidencePolicy
 from mrc.errors import InputError, MRCError
-from mrc.run import confidence_policy
+from mrc.run import RunResult, confidence_policy
 from mrc.summary import RunSummary
 from mrc_viewer.record.entities import Layers
 
@@ -110,43 +110,80 @@ class AlarmSettings:
 
 @dataclass
 class RunOutcome:
-    """What one run in the app produced.
+    """What one run in the app produced: the run loop's results, and what the app adds.
 
-    ``expected_error`` (T,) is each frame's expected error in ``confidence_unit`` (mm, px
-    without pixel spacing; NaN where undefined: lost frames, the expected error off);
-    ``low_confidence`` (T,) the run loop's alarm (a fallback tier, or the expected error
-    over the threshold) with its ``confidence_reason``; ``live`` (T,) the frames the
-    method predicted. ``mask_file`` is the vessel mask the run used, saved as PNG when it
-    started: the export copies this file. ``warnings`` are the engine's warnings during
-    the run (shown in the summary); ``recording_id`` the Rerun recording it streamed.
-    ``method`` is the method the run used: for the automatic choice, the one it resolved to
-    (:func:`mrc.methods.resolve_method`), and ``method_note`` says which and why (``""``
-    for a method chosen by name).
+    ``results`` holds the :class:`mrc.run.RunResult` of every method of the run (the
+    graded ``method`` and those ``compared`` beside it); the per-frame arrays of the graded
+    one are read from its result (:attr:`result`, :attr:`masks`, :attr:`lost`, ...), not
+    copied. ``method`` is the method the run used: for the automatic choice, the one it
+    resolved to (:func:`mrc.methods.resolve_method`), and ``method_note`` says which and
+    why (``""`` for a method chosen by name). ``lost_reason`` (T,) says why the graded
+    method has no roadmap on a frame (``Prediction.lost_reason``; "" elsewhere): the
+    :class:`~mrc.run.RunResult` does not keep it, the app collects it as the run predicts.
+    ``mask_file`` is the vessel mask the run used, saved as PNG when it started: the export
+    copies this file. ``warnings`` are the engine's warnings during the run (shown in the
+    summary); ``recording_id`` the Rerun recording it streamed; ``pixel_spacing_mm`` the
+    sequence's (the unit of :attr:`expected_error`).
     """
 
     method: str
     recording: Path
-    masks: np.ndarray
-    lost: np.ndarray
     summary: RunSummary
+    results: dict[str, RunResult]
     fps: float
     n_bytes: int
-    expected_error: np.ndarray | None = None
-    low_confidence: np.ndarray | None = None
-    confidence_reason: np.ndarray | None = None
-    live: np.ndarray | None = None
+    pixel_spacing_mm: float | None = None
     mask_file: Path | None = None
     warnings: tuple[str, ...] = ()
     recording_id: str = ""
     compared: tuple[str, ...] = ()
-    results: dict[str, Any] = field(default_factory=dict)  # method -> mrc.run.RunResult
     method_note: str = ""
-    lost_reason: np.ndarray | None = None  # (T,) str: why a frame has no roadmap ("")
+    lost_reason: np.ndarray | None = None
 
     @property
     def methods(self) -> tuple[str, ...]:
         """Every method of the run, the graded one first (side by side in the viewer)."""
         return (self.method, *self.compared)
+
+    @property
+    def result(self) -> RunResult:
+        """The graded method's :class:`~mrc.run.RunResult`."""
+        return self.results[self.method]
+
+    @property
+    def masks(self) -> np.ndarray:
+        """(T, H, W) bool: the graded method's roadmap of every frame."""
+        return self.result.masks
+
+    @property
+    def lost(self) -> np.ndarray:
+        """(T,) bool: frames without a roadmap."""
+        return self.result.lost
+
+    @property
+    def low_confidence(self) -> np.ndarray:
+        """(T,) bool: the run loop's alarm (a fallback tier, or the expected error over
+        the threshold, or a flag held)."""
+        return self.result.low_confidence
+
+    @property
+    def confidence_reason(self) -> np.ndarray:
+        """(T,) str: why a frame is low-confidence ("" elsewhere)."""
+        return self.result.confidence_reason
+
+    @property
+    def expected_error(self) -> np.ndarray:
+        """(T,) float64: each frame's expected error in the summary's
+        ``confidence_unit`` (mm; px without pixel spacing), NaN where undefined."""
+        scale = 1.0 if self.pixel_spacing_mm is None else float(self.pixel_spacing_mm)
+        return self.result.expected_error_px * scale
+
+    @property
+    def live(self) -> np.ndarray:
+        """(T,) bool: the frames the method predicted (not contrasted)."""
+        live = np.zeros(len(self.result.lost), bool)
+        live[self.result.live_frames] = True
+        return live
 
     @property
     def confidence(self):

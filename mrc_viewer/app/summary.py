@@ -219,7 +219,7 @@ def frame_verdict(session: Session, frame: int) -> str:
     """One line on ``frame`` of the last run: training, lost (and why), or its expected
     error and whether the alarm flagged it (with the reason)."""
     run = session.run
-    if run is None or run.expected_error is None or not 0 <= frame < len(run.lost):
+    if run is None or not 0 <= frame < len(run.lost):
         return f"frame {frame}"
     unit = run.confidence.confidence_unit
     if run.live is not None and not run.live[frame]:

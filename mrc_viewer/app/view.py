@@ -16,19 +16,19 @@ Convention: frame indices are positions in the whole sequence.
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 
 import numpy as np
 import rerun as rr
 
 from mrc.errors import InputError
-from mrc_viewer.app.live import LAYOUTS, run_blueprint
+from mrc_viewer.app.live import LAYOUTS, run_blueprint, stream_into_shown
 from mrc_viewer.app.session import Session
 from mrc_viewer.display import PRESETS as WINDOW_PRESETS
 from mrc_viewer.display import preset_window, window_level
 from mrc_viewer.record.entities import LIVE_IMAGE, REFERENCE_IMAGE, Layers
 from mrc_viewer.record.preview import log_preview_mask, send_preview_blueprint
-from mrc_viewer.record.sinks import APPLICATION_ID, send_blueprint
+from mrc_viewer.record.sinks import send_blueprint
 
 __all__ = ["mask_stream", "set_layers", "set_window", "view_stream"]
 
@@ -95,27 +95,6 @@ def set_layers(session: Session, *, layout: str | None = None, **values) -> Laye
     return session.view.layers
 
 
-def _into_shown(session: Session, log: Callable[[rr.RecordingStream], Iterator[None]]
-                ) -> Iterator[bytes]:
-    """Run ``log`` on a stream of the shown recording (same application and recording id,
-    so the viewer merges it); yield its bytes at each step ``log`` yields and at the end."""
-    from rerun import bindings
-
-    rec = rr.RecordingStream(APPLICATION_ID, recording_id=session.view.recording_id)
-    stream = rec.binary_stream()
-    try:
-        for _ in log(rec):
-            if data := stream.read():
-                yield data
-        rec.flush()
-        rec.disconnect()  # the stream's last bytes (its end) come after the disconnect
-        if data := stream.read():
-            yield data
-    finally:
-        rec.disconnect()
-        bindings.flush_and_cleanup_orphaned_recordings()
-
-
 def view_stream(session: Session, *, images: bool, chunk_frames: int = 16
                 ) -> Iterator[bytes]:
     """Bytes for the viewer: the shown recording's new blueprint and (``images``) frames.
@@ -128,7 +107,7 @@ def view_stream(session: Session, *, images: bool, chunk_frames: int = 16
     if not v.recording_id or not session.loaded:
         return
 
-    def log(rec: rr.RecordingStream) -> Iterator[None]:
+    def log(rec: rr.RecordingStream) -> Iterator[bool]:
         if v.kind == "run" and session.run is not None:
             send_blueprint(rec, run_blueprint(session))
         elif v.kind == "preview":
@@ -147,10 +126,9 @@ def view_stream(session: Session, *, images: bool, chunk_frames: int = 16
             if v.kind == "run" and times is not None:
                 rec.set_time("time", duration=float(times[i]) / 1e3)
             rec.log(LIVE_IMAGE, rr.Image(session.display[i]).compress(jpeg_quality=85))
-            if (i + 1) % chunk_frames == 0:
-                yield
+            yield (i + 1) % chunk_frames == 0
 
-    yield from _into_shown(session, log)
+    yield from stream_into_shown(session, log)
 
 
 def mask_stream(session: Session) -> Iterator[bytes]:
@@ -163,8 +141,8 @@ def mask_stream(session: Session) -> Iterator[bytes]:
     if v.kind != "preview" or not v.recording_id or session.mask is None:
         return
 
-    def log(rec: rr.RecordingStream) -> Iterator[None]:
+    def log(rec: rr.RecordingStream) -> Iterator[bool]:
         log_preview_mask(rec, session.mask)
         yield from ()
 
-    yield from _into_shown(session, log)
+    yield from stream_into_shown(session, log)

@@ -324,6 +324,23 @@ def test_run_produces_recording_and_predictions(ran):
     assert rows["/methods/mrc/roadmap"] == rows["/methods/mrc/accuracy/r"] == s.n_frames
 
 
+def test_run_outcome_holds_the_run_result(ran):
+    s, _ = ran
+    run = s.run
+    res = run.result
+    assert res is run.results["mrc"] and res.method == "mrc"
+    # the graded method's arrays are its result's, not copies
+    assert run.masks is res.masks and run.lost is res.lost
+    assert run.low_confidence is res.low_confidence
+    assert run.confidence_reason is res.confidence_reason
+    assert np.array_equal(run.expected_error, res.expected_error_px * s.seq.pixel_spacing_mm,
+                          equal_nan=True)
+    assert np.array_equal(np.flatnonzero(run.live), res.live_frames)
+    # what the result does not keep: why a frame has no roadmap, one entry per frame
+    assert run.lost_reason.shape == run.lost.shape
+    assert all(bool(why) == lost for why, lost in zip(run.lost_reason, run.lost, strict=True))
+
+
 def test_default_method_on_a_breathing_run_is_mrc_without_a_cardiac_phase(ran):
     s, _ = ran
     assert s.cardiac is not None and not s.cardiac.has_heartbeat

@@ -1,7 +1,10 @@
-"""The app's display settings (mrc_viewer.app_view): layers and window/level change what the
-viewer shows, never the run's inputs or results; their bytes go into the shown recording."""
+"""The app's display settings (mrc_viewer.app.view): layers and window/level change what the
+viewer shows, never the run's inputs or results; their bytes go into the shown recording,
+through the one streaming loop of the app (mrc_viewer.app.live.LiveRecording.stream)."""
 
 from __future__ import annotations
+
+import dataclasses
 
 import numpy as np
 import pytest
@@ -10,7 +13,7 @@ import rerun as rr
 from mrc.errors import InputError
 from mrc.inputs import build_config
 from mrc_viewer.app.editing import set_reference, suggest_mask, undo_mask
-from mrc_viewer.app.live import preview_recording, run_live
+from mrc_viewer.app.live import LiveRecording, preview_recording, run_live
 from mrc_viewer.app.loading import load_input
 from mrc_viewer.app.outputs import export_media
 from mrc_viewer.app.session import new_session
@@ -98,6 +101,47 @@ def test_view_stream_goes_into_the_shown_recording(ran, tmp_path):
     with pytest.raises(InputError, match="layers"):
         set_layers(s, opacity=3.0)
     assert s.view.layers.opacity == 0.8
+
+
+def test_one_streaming_loop_for_new_and_shown_recordings(ran, tmp_path):
+    s = ran
+    gate = dataclasses.replace(s.gate)
+    generation = s.gate.generation
+
+    def steps(rec, n):
+        for i in range(n):
+            rec.set_time("frame", sequence=i)
+            rec.log("/probe", rr.Scalars(float(i)))
+            yield i % 2 == 1  # bytes go to the viewer every second step
+        return "done"
+
+    def drive(live, n):
+        chunks = []
+        gen = live.stream(steps(live.rec, n))
+        while True:
+            try:
+                chunks.append(next(gen))
+            except StopIteration as stop:
+                live.release()
+                return chunks, stop.value
+
+    merged = LiveRecording(s, into=s.view.recording_id)  # into the shown one
+    assert merged.recording_id == s.run.recording_id and s.gate.generation == generation
+    reads, read = [], merged.read
+    merged.read = lambda: reads.append(1) or read()
+    chunks, value = drive(merged, 4)
+    assert value == "done" and chunks and len(reads) == 3  # steps 1 and 3, then the end
+    ids, data, _ = _read(tmp_path, chunks)
+    assert ids == {s.run.recording_id}
+    assert sorted(f for c in data if c.entity_path == "/probe"
+                  for f in c.to_record_batch().column("frame").to_pylist()) == [0, 1, 2, 3]
+    assert s.gate.generation == generation  # a merge opens no new generation of the gate
+    new = LiveRecording(s, "probe", dest=tmp_path / "probe.rrd")
+    assert new.recording_id != s.run.recording_id and s.gate.generation == generation + 1
+    chunks, _ = drive(new, 2)
+    assert chunks and (tmp_path / "probe.rrd").is_file()  # written, renamed into place
+    assert not s.gate.streaming
+    s.gate = gate
 
 
 def test_run_recording_has_the_roadmap_outline(ran):
