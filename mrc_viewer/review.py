@@ -136,17 +136,22 @@ def save_review(review: Review, json_path: str | Path, csv_path: str | Path) -> 
     doc = {"format": REVIEW_FORMAT, "version": 2, **asdict(review)}
     text = json.dumps(doc, indent=2, sort_keys=True) + "\n"
     atomic_write(json_path, lambda tmp: tmp.write_text(text, encoding="utf-8"))
-    buf = io.StringIO()
-    writer = csv.DictWriter(buf, fieldnames=_CSV_FIELDS, lineterminator="\n")
-    writer.writeheader()
     row = asdict(review)
     for key in ("flagged_frames", "flagged_expected_error", "flagged_low_confidence",
                 "low_confidence_frames"):
         row[key] = _join(row[key])
     row["confidence_threshold"] = _join([review.confidence_threshold])
-    writer.writerow(row)
-    atomic_write(csv_path, lambda tmp: tmp.write_text(buf.getvalue(), encoding="utf-8"))
+    _write_csv(csv_path, _CSV_FIELDS, [row])
     return Path(json_path), Path(csv_path)
+
+
+def _write_csv(path: str | Path, fields: Sequence[str], rows: Iterable[dict]) -> Path:
+    """A header and `rows` as UTF-8 CSV with ``\\n`` line ends, written atomically."""
+    buf = io.StringIO()
+    writer = csv.DictWriter(buf, fieldnames=fields, lineterminator="\n")
+    writer.writeheader()
+    writer.writerows(rows)
+    return atomic_write(path, lambda tmp: tmp.write_text(buf.getvalue(), encoding="utf-8"))
 
 
 def load_review(path: str | Path) -> list[Review]:
@@ -237,14 +242,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         rows = merge_reviews(args.files)
         if args.csv:
-            buf = io.StringIO()
-            w = csv.writer(buf, lineterminator="\n")
-            w.writerow(["sequence", "method", "n_reviewers", "mean_grade", "grades"])
-            for r in rows:
-                w.writerow([r["sequence"], r["method"], r["n_reviewers"],
-                            f"{r['mean_grade']:.3f}",
-                            ";".join(f"{k}={v:g}" for k, v in r["grades"].items())])
-            atomic_write(args.csv, lambda tmp: tmp.write_text(buf.getvalue(), encoding="utf-8"))
+            _write_csv(args.csv, ("sequence", "method", "n_reviewers", "mean_grade", "grades"),
+                       ({**r, "mean_grade": f"{r['mean_grade']:.3f}",
+                         "grades": ";".join(f"{k}={v:g}" for k, v in r["grades"].items())}
+                        for r in rows))
     except MRCError as exc:
         print(f"mrc_viewer.review: error: {exc}", file=sys.stderr)
         return 1

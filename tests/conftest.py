@@ -82,6 +82,25 @@ def require_shared_data(*parts: str) -> Path:
     return path
 
 
+#: The real 12-frame XA catheter run under ../shared/data (xa/SOURCE.md).
+XA_CATHETER = ("xa", "XA-MONO2-8-12x-catheter.dcm")
+
+
+@pytest.fixture(scope="module")
+def orthanc_xa(tmp_path_factory):
+    """A throw-away Orthanc with DICOMweb (``tests/_orthanc.py``) holding the XA catheter
+    run, for the tests of a module; skipped with the reason where Orthanc cannot start."""
+    from tests._orthanc import orthanc_missing, running_orthanc, upload
+
+    reason = orthanc_missing()
+    if reason:
+        pytest.skip(reason)
+    xa = require_shared_data(*XA_CATHETER)
+    with running_orthanc(tmp_path_factory.mktemp("orthanc")) as server:
+        upload(server, xa)
+        yield server
+
+
 @pytest.fixture()
 def rerun_strict_mode():
     """Rerun's strict mode on for the test (a bad log call raises instead of warning)."""

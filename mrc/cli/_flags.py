@@ -1,13 +1,79 @@
-"""Library errors in command-line terms (private to :mod:`mrc.cli`)."""
+"""Library errors in command-line terms, and the small argparse checks (private to
+:mod:`mrc.cli`)."""
 
 from __future__ import annotations
 
+import argparse
 import contextlib
-from collections.abc import Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping
+from typing import TypeVar
 
 from mrc.errors import InputError
 
-__all__ = ["flag_names"]
+__all__ = ["bounded", "flag_map", "flag_names"]
+
+_Number = TypeVar("_Number", int, float)
+
+
+def bounded(
+    kind: Callable[[str], _Number], low: _Number, high: _Number, *, what: str = "a number"
+) -> Callable[[str], _Number]:
+    """An argparse ``type=``: the text as `kind`, refused outside ``low..high`` (inclusive).
+
+    The one range check of the command lines: the message names `what` and the range
+    (``[0, 1]`` for a float, ``1..100`` for an int) and the text or value refused, and
+    argparse prefixes the flag.
+
+    Parameters
+    ----------
+    kind : int or float
+    low, high : int or float
+        The range, both ends allowed.
+    what : str
+        What the value is, with its article (``"a share"``).
+
+    Returns
+    -------
+    callable
+        ``str -> kind``, raising :class:`argparse.ArgumentTypeError`.
+
+    Examples
+    --------
+    >>> share = bounded(float, 0.0, 1.0, what="a share")
+    >>> share("0.25")
+    0.25
+    >>> share("2")
+    Traceback (most recent call last):
+    ...
+    argparse.ArgumentTypeError: expected a share in [0, 1], got 2.0
+    """
+    span = f"[{low:g}, {high:g}]" if kind is float else f"{low}..{high}"
+
+    def parse(text: str) -> _Number:
+        try:
+            value = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected {what} in {span}, got {text!r}") from None
+        if not low <= value <= high:
+            raise argparse.ArgumentTypeError(f"expected {what} in {span}, got {value}")
+        return value
+
+    return parse
+
+
+def flag_map(*params: str, **renamed: str) -> dict[str, str]:
+    """The flags of library parameters, for :func:`flag_names`.
+
+    A parameter's flag is ``--`` and its name with dashes (``contrast_frames`` ->
+    ``--contrast-frames``) unless `renamed` gives it another (``methods="--method"``, or a
+    positional argument's name).
+
+    Examples
+    --------
+    >>> flag_map("train", "contrast_frames", methods="--method")
+    {'train': '--train', 'contrast_frames': '--contrast-frames', 'methods': '--method'}
+    """
+    return {**{p: "--" + p.replace("_", "-") for p in params}, **renamed}
 
 
 @contextlib.contextmanager

@@ -20,6 +20,7 @@ from mrc.run import confidence_policy
 from mrc.summary import frame_counts
 
 __all__ = [
+    "CONFIDENCE_FLAGS",
     "add_run_args",
     "alarm_text",
     "cardiac_mode",
@@ -32,9 +33,9 @@ __all__ = [
 
 
 #: The parameters of :func:`mrc.run.confidence_policy` and the flags that give them.
-_CONFIDENCE_FLAGS = {"confidence_threshold_mm": "--confidence-threshold-mm",
-                     "probability": "--confidence-probability",
-                     "hold_frames": "--confidence-hold"}
+CONFIDENCE_FLAGS = {"confidence_threshold_mm": "--confidence-threshold-mm",
+                    "probability": "--confidence-probability",
+                    "hold_frames": "--confidence-hold"}
 
 
 def _add_method_args(p: argparse.ArgumentParser) -> None:
@@ -149,7 +150,7 @@ def confidence_from_args(
     values = {"confidence_threshold_mm": threshold,
               "probability": getattr(args, "confidence_probability", None),
               "hold_frames": getattr(args, "confidence_hold", None)}
-    with flag_names(_CONFIDENCE_FLAGS):
+    with flag_names(CONFIDENCE_FLAGS):
         if not getattr(args, "confidence", True):
             given = [name for name, value in values.items() if value is not None]
             if given:

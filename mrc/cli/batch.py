@@ -23,7 +23,7 @@ def _cmd_batch(args: argparse.Namespace) -> int:
     from mrc.batch.cluster import check_dashboard, resolve_scheduler
     from mrc.batch.discover import discover_runs
     from mrc.batch.runner import run_batch
-    from mrc.cli._run_args import config_from_args
+    from mrc.cli._run_args import CONFIDENCE_FLAGS, config_from_args
     from mrc.io.paths import check_output_folder
     from mrc.methods import METHODS, parse_labels
 
@@ -51,9 +51,7 @@ def _cmd_batch(args: argparse.Namespace) -> int:
     confidence = {"threshold_mm": args.confidence_threshold_mm,
                   "probability": args.confidence_probability,
                   "hold_frames": args.confidence_hold}
-    with flag_names({"confidence_threshold_mm": "--confidence-threshold-mm",
-                     "probability": "--confidence-probability",
-                     "hold_frames": "--confidence-hold"}):
+    with flag_names(CONFIDENCE_FLAGS):
         from mrc.run import confidence_policy
 
         confidence_policy(True, **{k: v for k, v in confidence.items() if v is not None})

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
-from mrc.cli._flags import flag_names
+from mrc.cli._flags import flag_map, flag_names
 from mrc.config import DEFAULT_PRESET, PRESETS, MRCConfig
 from mrc.errors import InputError
 from mrc.experiments.real import evaluate_real, save_overlay, write_csv
@@ -15,13 +15,7 @@ from mrc.methods import parse_labels
 __all__ = ["add_evaluate_real_parser"]
 
 # The library's parameter names and the flags that set them.
-_FLAGS = {
-    "methods": "--method",
-    "train": "--train",
-    "test": "--test",
-    "reference": "--reference",
-    "contrast_frames": "--contrast-frames",
-}
+_FLAGS = flag_map("train", "test", "reference", "contrast_frames", methods="--method")
 
 
 def _cmd_evaluate_real(args: argparse.Namespace) -> int:

@@ -17,14 +17,14 @@ from pathlib import Path
 from typing import Any
 
 from mrc._extras import require
-from mrc.cli._flags import flag_names
+from mrc.cli._flags import bounded, flag_map, flag_names
 from mrc.config import DEFAULT_PRESET, PRESETS
 from mrc.errors import InputError
 
 __all__ = ["add_study_parser"]
 
-_FLAGS = {"db": "--db", "methods": "--method", "repeat_fraction": "--repeat",
-          "name": "--name", "reader": "--reader", "folder": "STUDY", "inputs": "INPUT"}
+_FLAGS = flag_map("db", "name", "reader", methods="--method", repeat_fraction="--repeat",
+                  folder="STUDY", inputs="INPUT")
 
 
 def _open(args: argparse.Namespace):
@@ -158,16 +158,6 @@ def _cmd_report(args: argparse.Namespace) -> int:
     return 0
 
 
-def _share(text: str) -> float:
-    try:
-        x = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a share in [0, 1], got {text!r}") from None
-    if not 0.0 <= x <= 1.0:
-        raise argparse.ArgumentTypeError(f"expected a share in [0, 1], got {x}")
-    return x
-
-
 _DATABASE = ("sqlalchemy", "alembic")
 _STATISTICS = (*_DATABASE, "pandas", "scipy", "statsmodels", "pingouin")
 
@@ -211,7 +201,8 @@ def add_study_parser(sub: Any) -> argparse.ArgumentParser:
     q.add_argument("--seed", type=int, default=0, help="seed of every reader's order")
     q.add_argument("--side-by-side", action="store_true",
                    help="all methods of a case in one showing, labels in random order")
-    q.add_argument("--repeat", type=_share, default=0.0, metavar="SHARE",
+    q.add_argument("--repeat", type=bounded(float, 0.0, 1.0, what="a share"), default=0.0,
+                   metavar="SHARE",
                    help="share of the showings shown again at the end (intra-reader "
                    "agreement; default 0)")
     q.add_argument("--description", default="", help="a line about the study")

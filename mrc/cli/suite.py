@@ -8,7 +8,7 @@ import sys
 from typing import Any
 
 from mrc.batch.cluster import resolve_scheduler
-from mrc.cli._flags import flag_names
+from mrc.cli._flags import flag_map, flag_names
 from mrc.errors import InputError
 from mrc.experiments.report import read_scores, write_reports
 from mrc.experiments.suite import (
@@ -25,16 +25,8 @@ from mrc.methods import DEFAULT_METHODS, VARIANTS, parse_labels
 __all__ = ["add_suite_parser"]
 
 # The library's parameter names and the flags that set them.
-_FLAGS = {
-    "methods": "--methods",
-    "size": "--size",
-    "n_contrast": "--contrast",
-    "jobs": "--jobs",
-    "path": "--scores",
-    "stress": "--stress",
-    "stress_severity": "--stress-severity",
-    "scheduler": "--scheduler",
-}
+_FLAGS = flag_map("methods", "size", "jobs", "stress", "stress_severity", "scheduler",
+                  n_contrast="--contrast", path="--scores")
 
 
 def _default_jobs() -> int:

@@ -48,3 +48,21 @@ def test_a_review_saved_before_is_found_again(tmp_path: Path) -> None:
     assert json_path == old_json and json_path.is_file()
     (found,) = load_review(json_path)
     assert (found.reviewer, found.grade, found.flagged_frames) == ("J. Smith Jr.", 4.5, [3])
+
+
+def test_review_and_table_csv_bytes(tmp_path: Path) -> None:
+    from mrc_viewer.review import main
+
+    a = Review(reviewer='Dr, "A"', sequence="s;1", method="mrc", grade=4.5,
+               comment="two\nlines", flagged_frames=[3, 1])
+    json_a, csv_a = save_review(a, tmp_path / "a.json", tmp_path / "a.csv")
+    json_b, _ = save_review(Review(reviewer="b", sequence="s;1", method="mrc", grade=3),
+                            tmp_path / "b.json", tmp_path / "b.csv")
+    assert csv_a.read_bytes() == (
+        b"reviewer,sequence,method,grade,comment,flagged_frames,recording,saved_utc,"
+        b"flagged_expected_error,flagged_low_confidence,low_confidence_frames,"
+        b"expected_error_unit,confidence_threshold\n"
+        b'"Dr, ""A""",s;1,mrc,4.5,"two\nlines",1;3,,' + a.saved_utc.encode() + b",,,,,\n")
+    assert main([str(json_a), str(json_b), "--csv", str(tmp_path / "t.csv")]) == 0
+    assert (tmp_path / "t.csv").read_bytes() == (
+        b'sequence,method,n_reviewers,mean_grade,grades\ns;1,mrc,2,3.750,"Dr, ""A""=4.5;b=3"\n')

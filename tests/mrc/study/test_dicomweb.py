@@ -6,42 +6,26 @@ tests start it), skipped with the reason when it is not installed ('make pacs' a
 
 from __future__ import annotations
 
-import pytest
-
 from mrc.cli import main
 from mrc.io.runs import load_run
 from mrc.study.store import Study
-from tests._orthanc import orthanc_missing, running_orthanc, upload
-from tests.conftest import require_shared_data
-
-XA = ("xa", "XA-MONO2-8-12x-catheter.dcm")
+from tests.conftest import XA_CATHETER, require_shared_data
 
 
-@pytest.fixture(scope="module")
-def orthanc(tmp_path_factory):
-    reason = orthanc_missing()
-    if reason:
-        pytest.skip(reason)
-    xa = require_shared_data(*XA)
-    with running_orthanc(tmp_path_factory.mktemp("orthanc")) as server:
-        upload(server, xa)
-        yield server
-
-
-def test_a_dicomweb_series_is_a_case_prepared_and_shown_from_the_pacs(orthanc, tmp_path,
+def test_a_dicomweb_series_is_a_case_prepared_and_shown_from_the_pacs(orthanc_xa, tmp_path,
                                                                        monkeypatch, capsys):
     from mrc.io import load_sequence
     from mrc.pacs import find_series
 
     monkeypatch.setenv("MRC_DICOMWEB_CACHE", str(tmp_path / "cache"))
-    (series,) = find_series(orthanc.dicomweb)
+    (series,) = find_series(orthanc_xa.dicomweb)
     st = tmp_path / "st"
     assert main(["study", "create", str(st), "--method", "static,wssd"]) == 0
     assert main(["study", "add", str(st), series.spec, "--reader", "dr a"]) == 0
     out = capsys.readouterr().out
     assert "1 cases added" in out
     assert "prepared 1 cases: 2 run files, 0 refused, 0 failed" in out, out
-    disk = load_sequence(require_shared_data(*XA))
+    disk = load_sequence(require_shared_data(*XA_CATHETER))
     with Study.open(st) as study:
         (case,) = {r["case"] for r in study.renditions()}
         assert case.startswith("dicomweb/") and series.address.study_uid not in case
