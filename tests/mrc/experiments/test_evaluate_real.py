@@ -94,6 +94,34 @@ def test_rca_defaults_train_in_phase_test_after(rca_eval):
     assert "mrc" in text and "MD/static" in text
 
 
+def test_rca_choices_are_those_of_a_run(rca_frames, rca_eval):
+    """evaluate-real's field of view, contrast phase, reference (among its training frames)
+    and masks are mrc.inputs' steps, as mrc compensate and the app choose them."""
+    from mrc.inputs import (
+        resolve_contrast_frames,
+        resolve_field_of_view,
+        resolve_reference,
+        segment_frame,
+    )
+
+    ev = rca_eval
+    fov, note = resolve_field_of_view(rca_frames, "auto")
+    assert note in ev.notes
+    phase_frames, phase, _ = resolve_contrast_frames(rca_frames, "auto", fov_mask=fov)
+    assert ev.phase == tuple(phase_frames) and ev.phase_kind == phase.kind
+    reference, _ = resolve_reference(rca_frames, "auto", ev.train, energy=phase.energy,
+                                     fov_mask=fov)
+    assert ev.reference == reference
+    assert f"reference frame {reference} picked automatically among the training frames" \
+        in ev.notes
+    contrasted = sorted(set(ev.phase) | set(ev.train) | set(ev.test))
+    np.testing.assert_array_equal(
+        ev.reference_mask, segment_frame(rca_frames, reference, contrasted, fov_mask=fov)[0])
+    k = ev.scored[-1]
+    np.testing.assert_array_equal(
+        ev.truth_masks[-1], segment_frame(rca_frames, k, contrasted, fov_mask=fov)[0])
+
+
 def test_rca_overlay_image(tmp_path, rca_frames, rca_eval):
     import cv2
 
