@@ -44,7 +44,6 @@ Examples
 from __future__ import annotations
 
 import time
-import warnings
 from dataclasses import dataclass
 
 import cv2
@@ -54,6 +53,7 @@ from mrc._morphology import disk as _disk
 from mrc.config import MRCConfig
 from mrc.engine.checks import check_live_frame, check_shape
 from mrc.engine.compensator import Compensator, IntensityWindow, Prediction, StageTimings
+from mrc.engine.library import RoadmapLibrary, smooth_tracks, squared_distances, thumbnail, tree_box
 from mrc.engine.own_vessels import own_vessels, splat_mask
 from mrc.engine.tracking import track_live
 from mrc.errors import InputError
@@ -66,8 +66,6 @@ GATED_TIERS = ("", "shift", "phase", "image")
 CORRECTIONS = ("dis", "mrc", "shift")
 
 _EMPTY = np.empty((0, 2), np.float32)
-# A library frame whose vascular corners were followed this well is preferred.
-_GOOD_TRACKING = 0.85
 
 
 @dataclass(frozen=True)
@@ -149,177 +147,6 @@ class GatingConfig:
             )
 
 
-def _squared_distances(points: np.ndarray) -> np.ndarray:
-    """Squared distances between all ``points`` (N, 2): (N, N) float64."""
-    p = np.asarray(points, np.float64)
-    return ((p[:, None] - p[None]) ** 2).sum(axis=2)
-
-
-def _smooth_tracks(points: np.ndarray, flows: np.ndarray, k: int = 8) -> np.ndarray:
-    """Vascular tracks ``(k_frames, N_v, 2)`` with those that leave their neighbours dropped.
-
-    The vessels move smoothly along their length: a track more than ``max(2 px, 30 %)``
-    away from the median flow of its ``k`` nearest tracked neighbours in that frame has
-    slipped (LK on a crossing, a faint branch) and is set to NaN (MRC fills it).
-    """
-    out = np.array(flows, np.float64)
-    n = len(points)
-    if n <= k:
-        return out
-    d2 = _squared_distances(points)
-    np.fill_diagonal(d2, np.inf)
-    near = np.argsort(d2, axis=1)[:, :k]
-    for f in out:
-        with np.errstate(invalid="ignore"), warnings.catch_warnings():
-            warnings.simplefilter("ignore", RuntimeWarning)  # all neighbours lost: NaN
-            nb = np.nanmedian(f[near], axis=1)
-        dev = np.linalg.norm(f - nb, axis=1)
-        tol = np.maximum(2.0, 0.3 * np.linalg.norm(nb, axis=1))
-        f[np.isfinite(dev) & (dev > tol)] = np.nan
-    return out
-
-
-def _flow_box(
-    tree: np.ndarray, positions: np.ndarray, margin: int | None
-) -> tuple[int, int, int, int]:
-    """``(x0, y0, x1, y1)``: the box holding ``tree`` (H, W) and every corner position
-    ``(k, N, 2)`` (NaN ignored), widened by ``margin`` px and clipped (the frame: None)."""
-    h, w = tree.shape
-    if margin is None:
-        return 0, 0, w, h
-    ys, xs = np.nonzero(tree)
-    p = positions.reshape(-1, 2)
-    p = p[np.isfinite(p).all(axis=1)]
-    x = np.concatenate([xs, p[:, 0]]) if xs.size else p[:, 0]
-    y = np.concatenate([ys, p[:, 1]]) if ys.size else p[:, 1]
-    if not x.size:
-        return 0, 0, w, h
-    m = int(margin)
-    x0, x1 = max(0, int(np.floor(x.min())) - m), min(w, int(np.ceil(x.max())) + 1 + m)
-    y0, y1 = max(0, int(np.floor(y.min())) - m), min(h, int(np.ceil(y.max())) + 1 + m)
-    return x0, y0, x1, y1
-
-
-def _thumb(frame8: np.ndarray, side: int, keep: np.ndarray) -> np.ndarray:
-    """Zero-mean, unit-norm thumbnail of a frame, zero where ``keep`` (side x side) is False."""
-    t = cv2.resize(frame8, (side, side), interpolation=cv2.INTER_AREA).astype(np.float32)
-    t = np.where(keep, t - t[keep].mean(), 0.0)
-    n = float(np.linalg.norm(t))
-    return (t / n if n > 0 else t).astype(np.float32)
-
-
-@dataclass(frozen=True)
-class RoadmapLibrary:
-    """One roadmap per contrasted frame, and what matches a live frame to one of them.
-
-    The roadmap of library frame ``j`` is :attr:`tree` carried by :attr:`vascular_flows`
-    ``[j]``; it is drawn when a live frame is matched to ``j`` (moved on to that frame).
-
-    Attributes
-    ----------
-    tree : ndarray, shape (H, W), bool
-        The vessels of the reference frame: the mask the method was given (MRC's reference
-        mask, mapped by MRC's own mask mapper).
-    reference : int
-        Position of the reference among the contrasted frames.
-    vascular_flows : ndarray, shape (k, N_v, 2), float64
-        Where each vascular corner lies in each contrasted frame, reference -> frame: its
-        training track, or MRC's prediction for that frame where the track failed (NaN
-        where neither exists).
-    nonvascular_flows : ndarray, shape (k, N_n, 2), float64
-        Non-vascular training tracks (NaN where not tracked).
-    mrc_flows : ndarray, shape (k, N_v, 2), float64
-        MRC's prediction of each vascular corner from frame ``j``'s non-vascular tracks
-        (NaN where MRC predicts none): the baseline of the ``"mrc"`` correction.
-    phase : ndarray, shape (k,), float64
-        Cardiac phase of each contrasted frame in [0, 1) (NaN when unknown).
-    quality : ndarray, shape (k,), float64
-        Share of the vascular corners whose track in that frame is kept (tracked and
-        consistent with its neighbours): how well its roadmap was followed.
-    thumbnails : ndarray, shape (k, s, s), float32
-        Normalised thumbnails outside the vessels (the image tier).
-    keep : ndarray, shape (s, s), bool
-        Where the thumbnails are compared (inside the field of view, away from vessels).
-    frames8 : ndarray, shape (k, h, w), uint8, optional
-        The contrasted frames in the display window, cropped to :attr:`flow_box`: the
-        source of the ``"dis"`` correction's flow (None for the other corrections).
-    own : ndarray, shape (k, H, W), bool, optional
-        Each library frame's own vessels beyond the carried tree
-        (:attr:`GatingConfig.own_vessels`; None when off).
-    flow_box : tuple of int, optional
-        ``(x0, y0, x1, y1)``, end exclusive: where the dense flow is computed
-        (:attr:`GatingConfig.flow_margin`); None: the whole frame.
-    """
-
-    tree: np.ndarray
-    reference: int
-    vascular_flows: np.ndarray
-    nonvascular_flows: np.ndarray
-    mrc_flows: np.ndarray
-    phase: np.ndarray
-    quality: np.ndarray
-    thumbnails: np.ndarray
-    keep: np.ndarray
-    frames8: np.ndarray | None = None
-    own: np.ndarray | None = None
-    flow_box: tuple[int, int, int, int] | None = None
-
-    @property
-    def size(self) -> int:
-        """Number of library frames ``k``."""
-        return int(self.vascular_flows.shape[0])
-
-    @property
-    def has_phase(self) -> bool:
-        """Whether the library frames have a cardiac phase."""
-        return bool(np.isfinite(self.phase).any())
-
-    def candidates(self, phase: float | None, window: float) -> np.ndarray:
-        """Library frames within ``window`` of ``phase`` (all when the phase is unknown)."""
-        if phase is None or not np.isfinite(phase) or not self.has_phase:
-            return np.arange(self.size)
-        d = np.abs(self.phase - float(phase)) % 1.0
-        d = np.where(np.isfinite(d), np.minimum(d, 1.0 - d), np.inf)
-        near = np.flatnonzero(d <= window + 1e-9)
-        if not near.size:
-            return np.array([int(np.argmin(d))])
-        # Of the frames of that phase, those whose roadmap was followed well.
-        good = self.quality[near] >= min(_GOOD_TRACKING, float(self.quality[near].max()))
-        return near[good]
-
-    def match_tracks(
-        self, flow: np.ndarray, tracked: np.ndarray, candidates: np.ndarray, min_tracked: int
-    ) -> tuple[int, np.ndarray, int] | None:
-        """The candidate whose non-vascular corners lie most alike, up to a common shift.
-
-        Returns
-        -------
-        (j, shift, n) or None
-            Library frame, the median residual shift ``(dx, dy)`` from it to the live frame
-            and the corners it was measured on; None when no candidate shares
-            ``min_tracked`` tracked corners with the live frame.
-        """
-        live = np.where(tracked[:, None], flow, np.nan)
-        resid = live[None] - self.nonvascular_flows[candidates]  # (c, Nn, 2)
-        ok = np.isfinite(resid).all(axis=2)
-        n = ok.sum(axis=1)
-        usable = n >= min_tracked
-        if not usable.any():
-            return None
-        r = np.where(ok[usable][..., None], resid[usable], np.nan)
-        shift = np.nanmedian(r, axis=1)
-        cost = np.nanmedian(np.linalg.norm(r - shift[:, None], axis=2), axis=1)
-        best = int(np.argmin(cost))
-        idx = np.flatnonzero(usable)[best]
-        return int(candidates[idx]), shift[best].astype(np.float64), int(n[idx])
-
-    def match_image(self, frame8: np.ndarray, candidates: np.ndarray) -> int:
-        """The candidate whose thumbnail outside the vessels correlates best."""
-        t = _thumb(frame8, self.keep.shape[0], self.keep)
-        score = np.tensordot(self.thumbnails[candidates], t, axes=([1, 2], [0, 1]))
-        return int(candidates[int(np.argmax(score))])
-
-
 class GatedCompensator:
     """Cardiac-gated roadmap library with MRC's tracks (module docstring).
 
@@ -353,13 +180,13 @@ class GatedCompensator:
         self.model = mrc.model
         sigma = 2.0 * float(mrc.config.warp_sigma_px)
         self._neighbour_weights = np.exp(
-            -_squared_distances(self.vascular_corners) / (2.0 * sigma**2)
+            -squared_distances(self.vascular_corners) / (2.0 * sigma**2)
         )
         # The library's tree is the reference mask: MRC's own mapper maps it.
         self._mapper = mrc._mapper
         self._dis: cv2.DISOpticalFlow | None = None  # made on first use (not picklable)
         self._flow: np.ndarray | None = None  # the last dense flow (library -> live frame)
-        self._flow_box: np.ndarray | None = None  # the same in RoadmapLibrary.flow_box only
+        self._box_flow: np.ndarray | None = None  # the same in RoadmapLibrary.flow_box only
 
     @property
     def learning_time_s(self) -> float:
@@ -425,7 +252,7 @@ class GatedCompensator:
             )
             if not pred.lost:
                 mrc_flows[j] = pred.vascular_flow
-        vflows = _smooth_tracks(
+        vflows = smooth_tracks(
             comp.vascular_corners,
             np.where(tr.vascular_tracked[..., None], tr.vascular_flows, np.nan),
         )
@@ -442,7 +269,7 @@ class GatedCompensator:
         if not keep.any():
             keep = np.ones((side, side), bool)
         dense = gating.correction == "dis"
-        box = _flow_box(comp.reference_mask, comp.vascular_corners[None] + vflows,
+        box = tree_box(comp.reference_mask, comp.vascular_corners[None] + vflows,
                         gating.flow_margin)
         own = None
         if gating.own_vessels and dense:
@@ -460,7 +287,7 @@ class GatedCompensator:
             mrc_flows=mrc_flows,
             phase=phase,
             quality=quality,
-            thumbnails=np.stack([_thumb(f, side, keep) for f in frames8]),
+            thumbnails=np.stack([thumbnail(f, side, keep) for f in frames8]),
             keep=keep,
             frames8=np.ascontiguousarray(frames8[:, box[1]:box[3], box[0]:box[2]]) if dense
             else None,
@@ -625,7 +452,7 @@ class GatedCompensator:
         flow = self._dis.calc(
             self.library.frames8[j], np.ascontiguousarray(frame8[y0:y1, x0:x1]), None
         )
-        self._flow_box = flow
+        self._box_flow = flow
         self._flow = None  # the whole frame's field, made only when asked (_full_flow)
         at = self.vascular_corners + np.nan_to_num(self.library.vascular_flows[j])
         x = np.clip(at[:, 0] - x0, 0, x1 - x0 - 1).astype(np.float32)[None]
@@ -645,7 +472,7 @@ class GatedCompensator:
         if self._flow is None:
             x0, y0, x1, y1 = self._box(shape)
             full = np.zeros((*shape, 2), np.float32)
-            full[y0:y1, x0:x1] = self._flow_box
+            full[y0:y1, x0:x1] = self._box_flow
             self._flow = full
         return self._flow
 

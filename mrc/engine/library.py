@@ -1,0 +1,194 @@
+"""The gated method's roadmap library: one roadmap per contrasted frame over the heart cycle.
+
+Not in the paper. :class:`RoadmapLibrary` holds, for every contrasted frame, where the
+reference's vascular and non-vascular corners lie, its cardiac phase, how well its roadmap
+was followed and what a live frame is matched on (tracks, thumbnails, the frames of the
+dense correction). :class:`~mrc.engine.gated.GatedCompensator` builds it and draws from it
+(docs/CARDIAC.md).
+
+Convention: points are ``(x, y)`` pixels, origin top-left; flows go reference -> frame.
+"""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+__all__ = ["RoadmapLibrary"]
+
+# A library frame whose vascular corners were followed this well is preferred.
+_GOOD_TRACKING = 0.85
+
+
+def squared_distances(points: np.ndarray) -> np.ndarray:
+    """Squared distances between all ``points`` (N, 2): (N, N) float64."""
+    p = np.asarray(points, np.float64)
+    return ((p[:, None] - p[None]) ** 2).sum(axis=2)
+
+
+def smooth_tracks(points: np.ndarray, flows: np.ndarray, k: int = 8) -> np.ndarray:
+    """Vascular tracks ``(k_frames, N_v, 2)`` with those that leave their neighbours dropped.
+
+    The vessels move smoothly along their length: a track more than ``max(2 px, 30 %)``
+    away from the median flow of its ``k`` nearest tracked neighbours in that frame has
+    slipped (LK on a crossing, a faint branch) and is set to NaN (MRC fills it).
+    """
+    out = np.array(flows, np.float64)
+    n = len(points)
+    if n <= k:
+        return out
+    d2 = squared_distances(points)
+    np.fill_diagonal(d2, np.inf)
+    near = np.argsort(d2, axis=1)[:, :k]
+    for f in out:
+        with np.errstate(invalid="ignore"), warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)  # all neighbours lost: NaN
+            nb = np.nanmedian(f[near], axis=1)
+        dev = np.linalg.norm(f - nb, axis=1)
+        tol = np.maximum(2.0, 0.3 * np.linalg.norm(nb, axis=1))
+        f[np.isfinite(dev) & (dev > tol)] = np.nan
+    return out
+
+
+def tree_box(
+    tree: np.ndarray, positions: np.ndarray, margin: int | None
+) -> tuple[int, int, int, int]:
+    """``(x0, y0, x1, y1)``: the box holding ``tree`` (H, W) and every corner position
+    ``(k, N, 2)`` (NaN ignored), widened by ``margin`` px and clipped (the frame: None)."""
+    h, w = tree.shape
+    if margin is None:
+        return 0, 0, w, h
+    ys, xs = np.nonzero(tree)
+    p = positions.reshape(-1, 2)
+    p = p[np.isfinite(p).all(axis=1)]
+    x = np.concatenate([xs, p[:, 0]]) if xs.size else p[:, 0]
+    y = np.concatenate([ys, p[:, 1]]) if ys.size else p[:, 1]
+    if not x.size:
+        return 0, 0, w, h
+    m = int(margin)
+    x0, x1 = max(0, int(np.floor(x.min())) - m), min(w, int(np.ceil(x.max())) + 1 + m)
+    y0, y1 = max(0, int(np.floor(y.min())) - m), min(h, int(np.ceil(y.max())) + 1 + m)
+    return x0, y0, x1, y1
+
+
+def thumbnail(frame8: np.ndarray, side: int, keep: np.ndarray) -> np.ndarray:
+    """Zero-mean, unit-norm thumbnail of a frame, zero where ``keep`` (side x side) is False."""
+    t = cv2.resize(frame8, (side, side), interpolation=cv2.INTER_AREA).astype(np.float32)
+    t = np.where(keep, t - t[keep].mean(), 0.0)
+    n = float(np.linalg.norm(t))
+    return (t / n if n > 0 else t).astype(np.float32)
+
+
+@dataclass(frozen=True)
+class RoadmapLibrary:
+    """One roadmap per contrasted frame, and what matches a live frame to one of them.
+
+    The roadmap of library frame ``j`` is :attr:`tree` carried by :attr:`vascular_flows`
+    ``[j]``; it is drawn when a live frame is matched to ``j`` (moved on to that frame).
+
+    Attributes
+    ----------
+    tree : ndarray, shape (H, W), bool
+        The vessels of the reference frame: the mask the method was given (MRC's reference
+        mask, mapped by MRC's own mask mapper).
+    reference : int
+        Position of the reference among the contrasted frames.
+    vascular_flows : ndarray, shape (k, N_v, 2), float64
+        Where each vascular corner lies in each contrasted frame, reference -> frame: its
+        training track, or MRC's prediction for that frame where the track failed (NaN
+        where neither exists).
+    nonvascular_flows : ndarray, shape (k, N_n, 2), float64
+        Non-vascular training tracks (NaN where not tracked).
+    mrc_flows : ndarray, shape (k, N_v, 2), float64
+        MRC's prediction of each vascular corner from frame ``j``'s non-vascular tracks
+        (NaN where MRC predicts none): the baseline of the ``"mrc"`` correction.
+    phase : ndarray, shape (k,), float64
+        Cardiac phase of each contrasted frame in [0, 1) (NaN when unknown).
+    quality : ndarray, shape (k,), float64
+        Share of the vascular corners whose track in that frame is kept (tracked and
+        consistent with its neighbours): how well its roadmap was followed.
+    thumbnails : ndarray, shape (k, s, s), float32
+        Normalised thumbnails outside the vessels (the image tier).
+    keep : ndarray, shape (s, s), bool
+        Where the thumbnails are compared (inside the field of view, away from vessels).
+    frames8 : ndarray, shape (k, h, w), uint8, optional
+        The contrasted frames in the display window, cropped to :attr:`flow_box`: the
+        source of the ``"dis"`` correction's flow (None for the other corrections).
+    own : ndarray, shape (k, H, W), bool, optional
+        Each library frame's own vessels beyond the carried tree
+        (:attr:`GatingConfig.own_vessels`; None when off).
+    flow_box : tuple of int, optional
+        ``(x0, y0, x1, y1)``, end exclusive: where the dense flow is computed
+        (:attr:`GatingConfig.flow_margin`); None: the whole frame.
+    """
+
+    tree: np.ndarray
+    reference: int
+    vascular_flows: np.ndarray
+    nonvascular_flows: np.ndarray
+    mrc_flows: np.ndarray
+    phase: np.ndarray
+    quality: np.ndarray
+    thumbnails: np.ndarray
+    keep: np.ndarray
+    frames8: np.ndarray | None = None
+    own: np.ndarray | None = None
+    flow_box: tuple[int, int, int, int] | None = None
+
+    @property
+    def size(self) -> int:
+        """Number of library frames ``k``."""
+        return int(self.vascular_flows.shape[0])
+
+    @property
+    def has_phase(self) -> bool:
+        """Whether the library frames have a cardiac phase."""
+        return bool(np.isfinite(self.phase).any())
+
+    def candidates(self, phase: float | None, window: float) -> np.ndarray:
+        """Library frames within ``window`` of ``phase`` (all when the phase is unknown)."""
+        if phase is None or not np.isfinite(phase) or not self.has_phase:
+            return np.arange(self.size)
+        d = np.abs(self.phase - float(phase)) % 1.0
+        d = np.where(np.isfinite(d), np.minimum(d, 1.0 - d), np.inf)
+        near = np.flatnonzero(d <= window + 1e-9)
+        if not near.size:
+            return np.array([int(np.argmin(d))])
+        # Of the frames of that phase, those whose roadmap was followed well.
+        good = self.quality[near] >= min(_GOOD_TRACKING, float(self.quality[near].max()))
+        return near[good]
+
+    def match_tracks(
+        self, flow: np.ndarray, tracked: np.ndarray, candidates: np.ndarray, min_tracked: int
+    ) -> tuple[int, np.ndarray, int] | None:
+        """The candidate whose non-vascular corners lie most alike, up to a common shift.
+
+        Returns
+        -------
+        (j, shift, n) or None
+            Library frame, the median residual shift ``(dx, dy)`` from it to the live frame
+            and the corners it was measured on; None when no candidate shares
+            ``min_tracked`` tracked corners with the live frame.
+        """
+        live = np.where(tracked[:, None], flow, np.nan)
+        resid = live[None] - self.nonvascular_flows[candidates]  # (c, Nn, 2)
+        ok = np.isfinite(resid).all(axis=2)
+        n = ok.sum(axis=1)
+        usable = n >= min_tracked
+        if not usable.any():
+            return None
+        r = np.where(ok[usable][..., None], resid[usable], np.nan)
+        shift = np.nanmedian(r, axis=1)
+        cost = np.nanmedian(np.linalg.norm(r - shift[:, None], axis=2), axis=1)
+        best = int(np.argmin(cost))
+        idx = np.flatnonzero(usable)[best]
+        return int(candidates[idx]), shift[best].astype(np.float64), int(n[idx])
+
+    def match_image(self, frame8: np.ndarray, candidates: np.ndarray) -> int:
+        """The candidate whose thumbnail outside the vessels correlates best."""
+        t = thumbnail(frame8, self.keep.shape[0], self.keep)
+        score = np.tensordot(self.thumbnails[candidates], t, axes=([1, 2], [0, 1]))
+        return int(candidates[int(np.argmax(score))])
