@@ -582,8 +582,8 @@ class AppController:
 
     def stream_attached(self, state, request: gr.Request):
         """The viewer of a reattached tab: the last run (after a run in progress), or the
-        sequence."""
-        if state is None or not state.loaded:
+        sequence; before any load, the page's own text (what to load)."""
+        if state is None:
             return
         self.release_streams(request)
         yield from reattach_recording(state)

@@ -26,7 +26,7 @@ from mrc_viewer.app.registry import (
     RunQueue,
     SessionRegistry,
 )
-from mrc_viewer.app.session import GRADIO_DIR, SESSIONS_DIR, AlarmSettings
+from mrc_viewer.app.session import GRADIO_DIR, ROADMAP_OPACITY, SESSIONS_DIR, AlarmSettings
 from mrc_viewer.app.summary import next_alarm_line
 from mrc_viewer.app.updates import LAYER_CHOICES, LOADED, NO_CURSOR
 from mrc_viewer.app.uploads import DEFAULT_MAX_UPLOAD_BYTES, MASK_SUFFIXES, UploadGuard
@@ -220,10 +220,11 @@ def _viewer_column(page: _Page) -> None:
                  "series, the configuration and the log")
         with gr.Row():
             page["layers"] = gr.CheckboxGroup(  # each load sets them (the phantom's truth)
-                list(LAYER_CHOICES.values()), value=[], label="show", elem_id="layers")
+                [label for name, label in LAYER_CHOICES.items() if name != "truth"],
+                value=[], label="show", elem_id="layers")
             page["style"] = gr.Radio(["fill", "outline"], value="fill", label="roadmap",
                                      elem_id="roadmap-style")
-            page["opacity"] = gr.Slider(0.05, 1.0, value=0.5, step=0.05,
+            page["opacity"] = gr.Slider(0.05, 1.0, value=ROADMAP_OPACITY, step=0.05,
                                         label="roadmap opacity", elem_id="opacity")
         with gr.Row():
             page["window"] = gr.Dropdown([*WINDOW_PRESETS, "custom"],

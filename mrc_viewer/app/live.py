@@ -6,7 +6,8 @@ inputs through :class:`~mrc_viewer.record.recorder.RunRecorder`, streaming the r
 as frames are computed and writing it to the session folder; :func:`run_detached` runs it
 in a thread of its own so a reload does not stop it; :func:`reattach_recording` is what a
 reattached tab shows; :func:`stream_into_shown` adds to the recording the viewer shows
-(:mod:`mrc_viewer.app.view`). Every one streams through :meth:`LiveRecording.stream`.
+(:mod:`mrc_viewer.app.view`); :func:`welcome_recording` is what the viewer shows before a
+load. Every one streams through :meth:`LiveRecording.stream`.
 :func:`run_blueprint` is the app's one run blueprint.
 """
 
@@ -34,14 +35,21 @@ from mrc.inputs import save_mask
 from mrc.methods import AUTO_METHOD, METHODS, resolve_method
 from mrc_viewer.app.registry import release_session
 from mrc_viewer.app.session import AlarmSettings, RunOutcome, Session, recording_name
-from mrc_viewer.record.entities import make_blueprint
+from mrc_viewer.record.entities import MethodPaths, make_blueprint
 from mrc_viewer.record.preview import log_preview_frame, log_preview_setup
 from mrc_viewer.record.recorder import RunRecorder
-from mrc_viewer.record.sinks import APPLICATION_ID, abort_partial, finish_partial, partial_path
+from mrc_viewer.record.sinks import (
+    APPLICATION_ID,
+    abort_partial,
+    finish_partial,
+    partial_path,
+    send_blueprint,
+)
 
 __all__ = [
     "AUTO_LABEL",
     "LAYOUTS",
+    "WELCOME",
     "LiveRecording",
     "available_methods",
     "method_choices",
@@ -52,11 +60,14 @@ __all__ = [
     "run_detached",
     "run_live",
     "stream_into_shown",
+    "welcome_recording",
 ]
 
 log = logging.getLogger("mrc.app")
 
 T = TypeVar("T")
+
+WELCOME_DOC = "/welcome"
 
 
 class LiveRecording:
@@ -166,13 +177,17 @@ def reattach_recording(session: Session, *, poll_s: float = 0.5,
 
     The last run's recording (its file, as written), once a run in progress has ended
     (the run goes on on the server while no tab shows it); else the loaded sequence
-    (:func:`preview_recording`); nothing when no sequence is loaded.
+    (:func:`preview_recording`); the page's own text when no sequence is loaded
+    (:func:`welcome_recording`); nothing for a closed session.
     """
     waited = 0.0
     while session.running and waited < max_wait_s:
         time.sleep(poll_s)
         waited += poll_s
-    if session.closed or not session.loaded:
+    if session.closed:
+        return
+    if not session.loaded:
+        yield from welcome_recording(session)
         return
     run = session.run
     if run is not None and run.recording.is_file():
@@ -182,6 +197,38 @@ def reattach_recording(session: Session, *, poll_s: float = 0.5,
         yield run.recording.read_bytes()
         return
     yield from preview_recording(session)
+
+
+#: What the viewer shows before a sequence is loaded (the page's own words, not the viewer's).
+WELCOME = (
+    "## No sequence loaded\n\n"
+    "Load a sequence on the left (tab **1 · Load**): the demo phantom, an upload (DICOM, "
+    "video, frames, .npy/.npz, a .zip of a folder), a path inside the working folder or a "
+    "PACS series. It plays here; check the reference (tab 2) and the vessel mask (tab 3), "
+    "then **Run** (tab 4)."
+)
+
+
+def welcome_recording(session: Session) -> Iterator[bytes]:
+    """The viewer before a load: :data:`WELCOME` in a text view (the viewer would otherwise
+    show its own start page). ``session.view.kind`` is then ``"welcome"``."""
+    live = LiveRecording(session, "MRC · no sequence loaded")
+    session.show(live.recording_id, "welcome")
+
+    def steps() -> Iterator[bool]:
+        live.rec.log(WELCOME_DOC, rr.TextDocument(WELCOME, media_type=rr.MediaType.MARKDOWN),
+                     static=True)
+        send_blueprint(live.rec, rrb.Blueprint(
+            rrb.TextDocumentView(name="MRC", origin=WELCOME_DOC), collapse_panels=True))
+        yield True
+
+    try:
+        yield from live.stream(steps())
+    except BaseException:
+        live.abort()
+        raise
+    finally:
+        live.release()
 
 
 def preview_inputs(session: Session) -> dict:
@@ -458,7 +505,8 @@ def run_blueprint(session: Session, methods: Sequence[str] | None = None) -> rrb
     ``session.view.layout`` ``"reading"`` (the default) gives the live views most of the
     viewer (:func:`reading_layout`); ``"debugging"`` is the recordings' own layout
     (:func:`mrc_viewer.record.entities.make_blueprint`: the timing, tracking and contrast
-    series, the configuration, the log).
+    series, the configuration, the log). The roadmap outline is drawn without labels in
+    either (one label per contour would cover the image).
 
     The one builder of the app's run blueprint: the run sends it first in its stream
     (:class:`~mrc_viewer.record.recorder.RunRecorder`), and a change of the layers sends
@@ -472,8 +520,12 @@ def run_blueprint(session: Session, methods: Sequence[str] | None = None) -> rrb
     bp = make_blueprint(methods, has_truth=session.truth is not None, md_unit=unit,
                         confidence_unit=unit, layers=session.view.layers,
                         image_size=(w, h))
+    for view in bp.root_container.contents[0].contents[:len(methods)]:  # the live views
+        # the outline's strips carry the roadmap's class: without this the viewer writes
+        # the class label at every contour, overlapping and cut, over the image
+        view.defaults.append(rr.LineStrips2D.from_fields(show_labels=False))
     if session.view.layout == "reading":
-        bp = reading_layout(bp, len(methods))
+        bp = reading_layout(bp, methods)
     if session.fps:
         bp.time_panel = rrb.TimePanel(timeline="frame", fps=session.fps)
     return bp
@@ -483,18 +535,25 @@ def run_blueprint(session: Session, methods: Sequence[str] | None = None) -> rrb
 LAYOUTS = ("reading", "debugging")
 
 
-def reading_layout(debugging: rrb.Blueprint, n_live: int) -> rrb.Blueprint:
+def reading_layout(debugging: rrb.Blueprint, methods: Sequence[str]) -> rrb.Blueprint:
     """The layout a clinician reads, made of the views of ``debugging`` (the recordings'
-    layout of ``n_live`` live views, :func:`mrc_viewer.record.entities.make_blueprint`):
+    layout of one live view per method, :func:`mrc_viewer.record.entities.make_blueprint`):
     the live views take three quarters of the width and the whole height; beside them, the
-    reference as a small view above the per-frame confidence (the expected error, with
-    the true MD on a phantom). The timing, tracking and contrast series, the configuration
-    and the log are in the debugging layout.
+    reference as a small view, the per-frame confidence (the expected error, with the true
+    MD on a phantom) and the frames without a roadmap or with a low-confidence one (the
+    recordings' ``tracking/lost`` and ``tracking/low_confidence`` series, 1 on such a
+    frame: their marks line up with the time cursor). The timing, tracking and contrast
+    series, the configuration and the log are in the debugging layout.
     """
+    n_live = len(methods)
     top, series = debugging.root_container.contents
     live_views, (reference, _tabs) = top.contents[:n_live], top.contents[n_live].contents
     confidence = series.contents[-1]  # expected error (and MD), else the tracking tabs
-    side = rrb.Vertical(reference, confidence, row_shares=[1, 1])
+    paths = [MethodPaths(m) for m in methods]
+    flags = rrb.TimeSeriesView(
+        name="no roadmap · low confidence (1 on the frame)",
+        contents=[e for p in paths for e in (p.lost_flag, p.low_confidence_flag)])
+    side = rrb.Vertical(reference, confidence, flags, row_shares=[2, 2, 1])
     return rrb.Blueprint(
         rrb.Horizontal(*live_views, side, column_shares=[3] * n_live + [1]),
         collapse_panels=False,

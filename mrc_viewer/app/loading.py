@@ -29,7 +29,6 @@ from mrc_viewer.app.uploads import (
     check_upload_size,
     safe_name,
 )
-from mrc_viewer.record.entities import Layers
 
 __all__ = [
     "extract_zip", "folder_name", "load_demo", "load_input", "load_pacs", "load_uploads",
@@ -76,7 +75,7 @@ def _set_sequence(session: Session, seq, truth, source: str,
         cardiac_error=cardiac_error, contrast_frames=tuple(inputs.contrast_frames),
         reference=int(inputs.reference), fov_mask=inputs.fov_mask, response=response,
         threshold=threshold, min_size=min_size, notes=list(inputs.notes), source=source,
-        view=ViewSettings(layers=Layers(truth=truth is not None)))
+        view=ViewSettings.for_input(has_truth=truth is not None))
     try:
         set_mask(session, inputs.mask, mask_source)  # no undo step: a new input
     except BaseException:

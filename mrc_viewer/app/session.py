@@ -38,6 +38,7 @@ __all__ = [
     "GRADIO_DIR",
     "INPUT_FIELDS",
     "REVIEWS_KEPT_DIR",
+    "ROADMAP_OPACITY",
     "SESSIONS_DIR",
     "AlarmSettings",
     "RunOutcome",
@@ -248,19 +249,30 @@ class ViewerEventGate:
         return ""
 
 
+#: The app's roadmap opacity by default: low enough that the vessel under a filled roadmap
+#: stays visible (the recordings' own blueprint keeps 0.5).
+ROADMAP_OPACITY = 0.3
+
+
+def _app_layers(*, truth: bool = False) -> Layers:
+    return Layers(truth=truth, opacity=ROADMAP_OPACITY)
+
+
 @dataclass
 class ViewSettings:
     """One session's display settings (never an input of a run).
 
-    ``layers``: what the live views show (:class:`mrc_viewer.record.entities.Layers`);
-    ``preset`` the window/level preset (:data:`mrc_viewer.display.PRESETS`) or
-    ``"custom"`` with ``center`` and ``width`` in the sequence's grey levels; ``invert``
-    white vessels on black; ``layout`` a run's layout in the viewer, ``"reading"`` (the live
-    views large) or ``"debugging"`` (every series). ``recording_id`` and ``kind``
-    (``"preview"`` or ``"run"``) name the recording the viewer shows.
+    ``layers``: what the live views show (:class:`mrc_viewer.record.entities.Layers`; the
+    app's default roadmap opacity is :data:`ROADMAP_OPACITY`, the true vessels only for a
+    phantom, :meth:`for_input`); ``preset`` the window/level preset
+    (:data:`mrc_viewer.display.PRESETS`) or ``"custom"`` with ``center`` and ``width`` in
+    the sequence's grey levels; ``invert`` white vessels on black; ``layout`` a run's
+    layout in the viewer, ``"reading"`` (the live views large) or ``"debugging"`` (every
+    series). ``recording_id`` and ``kind`` (``"preview"``, ``"run"``, or ``"welcome"``,
+    the page's own text before a load) name the recording the viewer shows.
     """
 
-    layers: Layers = field(default_factory=Layers)
+    layers: Layers = field(default_factory=_app_layers)
     preset: str = "default"
     center: float | None = None
     width: float | None = None
@@ -268,6 +280,12 @@ class ViewSettings:
     layout: str = "reading"
     recording_id: str = ""
     kind: str = ""
+
+    @classmethod
+    def for_input(cls, *, has_truth: bool) -> ViewSettings:
+        """The settings a newly loaded input starts with: the true vessels shown only when
+        it has them (a phantom)."""
+        return cls(layers=_app_layers(truth=has_truth))
 
 
 #: The fields of a :class:`Session` that belong to the loaded input: a load replaces every

@@ -13,7 +13,8 @@ from mrc_viewer.app.session import Session
 from mrc_viewer.app.summary import next_alarm_line, run_summary
 
 __all__ = [
-    "LAYER_CHOICES", "LOADED", "NO_CURSOR", "alarm_updates", "cursor_labels", "loaded_updates",
+    "LAYER_CHOICES", "LOADED", "NO_CURSOR", "alarm_updates", "cursor_labels", "layer_choices",
+    "loaded_updates",
     "mask_updates", "range_values", "review_updates", "threshold_updates", "view_updates",
 ]
 
@@ -40,11 +41,21 @@ def threshold_updates(s: Session) -> tuple:
             gr.update(value=s.min_size))
 
 
+def layer_choices(s: Session) -> list[str]:
+    """The layer check boxes offered: "true vessels (phantom)" only for an input that has
+    them (a phantom); a real run has no true vessels to show."""
+    return [label for name, label in LAYER_CHOICES.items()
+            if name != "truth" or s.truth is not None]
+
+
 def view_updates(s: Session) -> tuple:
     """The View panel at the session's settings (what the viewer and the exports use)."""
     v = s.view
-    shown = [label for name, label in LAYER_CHOICES.items() if getattr(v.layers, name)]
-    return (gr.update(value=v.layout), gr.update(value=shown), gr.update(value=v.layers.style),
+    offered = layer_choices(s)
+    shown = [label for name, label in LAYER_CHOICES.items()
+             if getattr(v.layers, name) and label in offered]
+    return (gr.update(value=v.layout), gr.update(choices=offered, value=shown),
+            gr.update(value=v.layers.style),
             gr.update(value=v.layers.opacity), gr.update(value=v.preset),
             gr.update(value=v.center), gr.update(value=v.width), gr.update(value=v.invert))
 

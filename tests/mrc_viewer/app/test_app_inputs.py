@@ -10,6 +10,7 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
+import rerun.blueprint as rrb
 from scipy import ndimage
 
 import mrc_viewer.app.loading as loading
@@ -27,7 +28,7 @@ from mrc_viewer.app.session import INPUT_FIELDS, ViewSettings, new_session
 from mrc_viewer.app.summary import count_line, lost_lines, run_summary
 from mrc_viewer.app.updates import LOADED
 from mrc_viewer.app.view import set_layers, set_window
-from mrc_viewer.record.entities import Layers
+from mrc_viewer.record.entities import MethodPaths
 
 REQUEST = SimpleNamespace(session_hash=None)
 
@@ -78,7 +79,7 @@ def test_second_input_never_gets_the_first_inputs_mask(tmp_path, cines):
     assert s.contrast_frames == expected.contrast_frames
     # nothing of the first input is left: undo steps, flags, cursor, run, view
     assert s.mask_undo == [] and s.flags == set() and s.cursor is None and s.run is None
-    assert s.view == ViewSettings(layers=Layers(truth=False))
+    assert s.view == ViewSettings.for_input(has_truth=False)
     suggest_mask(s)  # "suggest the mask again" gives the new input's mask too
     np.testing.assert_array_equal(s.mask, expected.mask)
     assert "chosen: vessel mask segmented automatically" in s.status()
@@ -323,8 +324,58 @@ def test_reading_layout_gives_the_live_views_most_of_the_viewer(tmp_path, phanto
         assert sum(shares[:-1]) / sum(shares) >= 2 / 3  # the whole height, >= 2/3 width
         live = [v.name for v in root.contents[:-1]]
         assert live == [f"live · {m}" for m in methods]
+        # beside them: the reference, the expected error and the frames marked on the time
+        # axis without a roadmap or with a low-confidence one
+        flags = root.contents[-1].contents[-1]
+        assert isinstance(flags, rrb.TimeSeriesView) and flags.contents == [
+            e for m in methods for e in (MethodPaths(m).lost_flag,
+                                         MethodPaths(m).low_confidence_flag)]
     set_layers(s, layout="debugging")
     root = run_blueprint(s, ["mrc"]).root_container
     assert type(root).__name__ == "Vertical"  # the recordings' layout, every series
     with pytest.raises(InputError, match="layout: expected one of reading, debugging"):
         set_layers(s, layout="poster")
+
+
+def test_true_vessels_are_offered_for_a_phantom_only(tmp_path, phantom_dir, cines):
+    from mrc_viewer.app.updates import loaded_updates
+
+    s = new_session(tmp_path)
+    load_input(s, cines["a"])  # a plain cine: no truth
+    values = dict(zip(LOADED, loaded_updates(s), strict=True))
+    assert "true vessels (phantom)" not in values["layers"]["choices"]
+    assert values["layers"]["value"] == [] and not s.view.layers.truth
+    list(run_live(s, "static", build_config()))
+    live = run_blueprint_views(s)
+    assert all("/live/truth" not in str(v.contents) for v in live)
+    load_input(s, phantom_dir)
+    values = dict(zip(LOADED, loaded_updates(s), strict=True))
+    assert "true vessels (phantom)" in values["layers"]["choices"]
+    assert values["layers"]["value"] == ["true vessels (phantom)"]
+
+
+def run_blueprint_views(s):
+    """The live views of the session's run blueprint."""
+    from mrc_viewer.app.live import run_blueprint
+
+    return run_blueprint(s).root_container.contents[:len(s.run.methods)]
+
+
+def test_the_empty_viewer_says_what_to_load(tmp_path, phantom_dir):
+    import rerun as rr
+
+    ctl = AppController(root=tmp_path, registry=SessionRegistry(tmp_path), runs=RunQueue())
+    s = ctl.registry.new(None)
+    chunks = list(ctl.stream_attached(s, REQUEST))  # a page opened before any load
+    assert chunks and s.view.kind == "welcome"
+    path = tmp_path / "welcome.rrd"
+    path.write_bytes(b"".join(chunks))
+    reader = rr.chunk.RrdReader(path)
+    texts = [r["TextDocument:text"][0] for c in reader.stream() if c.entity_path == "/welcome"
+             for r in c.to_record_batch().to_pylist()]
+    assert texts and texts[0].startswith("## No sequence loaded") and "Load a sequence" in texts[0]
+    assert reader.blueprints()  # its own layout: the text, not the viewer's start page
+    load_input(s, phantom_dir)
+    assert s.view.kind == "" and list(ctl.stream_preview(s, REQUEST)) == []  # not due yet
+    s.preview_due = True
+    assert list(ctl.stream_preview(s, REQUEST)) and s.view.kind == "preview"

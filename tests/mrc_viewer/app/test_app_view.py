@@ -16,7 +16,7 @@ from mrc_viewer.app.editing import set_reference, suggest_mask, undo_mask
 from mrc_viewer.app.live import LiveRecording, preview_recording, run_live
 from mrc_viewer.app.loading import load_input
 from mrc_viewer.app.outputs import export_media
-from mrc_viewer.app.session import new_session
+from mrc_viewer.app.session import ROADMAP_OPACITY, ViewSettings, new_session
 from mrc_viewer.app.summary import run_summary
 from mrc_viewer.app.view import mask_stream, set_layers, set_window, view_stream
 from mrc_viewer.record.entities import LIVE_IMAGE, Layers, MethodPaths, make_blueprint
@@ -142,6 +142,24 @@ def test_one_streaming_loop_for_new_and_shown_recordings(ran, tmp_path):
     assert chunks and (tmp_path / "probe.rrd").is_file()  # written, renamed into place
     assert not s.gate.streaming
     s.gate = gate
+
+
+def test_outline_without_labels_and_a_fill_that_shows_the_vessel(ran, tmp_path):
+    s = ran
+    assert new_session(tmp_path).view.layers.opacity == ROADMAP_OPACITY < 0.5
+    assert ViewSettings.for_input(has_truth=True).layers.opacity == ROADMAP_OPACITY  # a load
+    old = s.view.layers
+    try:
+        set_layers(s, style="outline", opacity=ROADMAP_OPACITY)
+        _, _, blueprint = _read(tmp_path, list(view_stream(s, images=False)))
+    finally:
+        s.view.layers = old
+    rows = [r for c in blueprint for r in c.to_record_batch().to_pylist()]
+    # each live view draws line strips (the roadmap's outline) without their class label
+    quiet = [r for r in rows if r.get("LineStrips2D:show_labels") == [False]]
+    assert len(quiet) == len(s.run.methods)
+    opacities = [r["SegmentationImage:opacity"] for r in rows if "SegmentationImage:opacity" in r]
+    assert [pytest.approx(ROADMAP_OPACITY)] in opacities
 
 
 def test_run_recording_has_the_roadmap_outline(ran):
