@@ -33,6 +33,7 @@ __all__ = [
     "AUTO_METHOD",
     "DEFAULT_METHODS",
     "FILE_HEARTBEATS",
+    "GATED_HEARTBEATS",
     "METHODS",
     "VARIANTS",
     "Method",
@@ -104,20 +105,22 @@ METHODS: dict[str, type[Method]] = {
 
 #: The method name that picks one per run (:func:`resolve_method`): the default of the CLIs.
 AUTO_METHOD = "auto"
-#: Heartbeat sources (:attr:`mrc.cardiac.CardiacPhase.source`) that ``auto`` gates on: the
-#: file's R waves or ECG, or a beating phantom's. The image estimate alone does not.
+#: Heartbeat sources (:attr:`mrc.cardiac.CardiacPhase.source`) that the file times: its R
+#: waves or ECG, or a beating phantom's.
 FILE_HEARTBEATS = ("dicom-r-wave", "dicom-ecg", "phantom")
+#: Heartbeat sources that ``auto`` gates on: the file's, and the estimate from the images
+#: (on the shared RCA run read as a GIF, without its R waves, the gated library with the
+#: image phase beats MRC; docs/CARDIAC.md).
+GATED_HEARTBEATS = (*FILE_HEARTBEATS, "image")
 
 
 def resolve_method(name: str, heart: Any = None) -> tuple[str, str]:
     """The method a run uses, and why, for a name that may be ``"auto"``.
 
-    ``"auto"`` picks the cardiac-gated method (``"gated"``) when the run's file times its
-    heartbeat (``heart``, a :class:`mrc.cardiac.CardiacPhase` from R Wave Pointer, an ECG
-    or a beating phantom: :data:`FILE_HEARTBEATS`) and MRC otherwise, also when the
-    heartbeat is only estimated from the images (on the beating phantoms the gated library
-    without a reliable phase is less accurate than MRC; docs/CARDIAC.md); any other name
-    is checked and used as it is.
+    ``"auto"`` picks the cardiac-gated method (``"gated"``) when the run beats with the heart
+    (``heart``, a :class:`mrc.cardiac.CardiacPhase` from R Wave Pointer, an ECG, a beating
+    phantom or, without these, estimated from the images: :data:`GATED_HEARTBEATS`) and MRC
+    otherwise (no heartbeat: breathing only); any other name is checked and used as it is.
 
     Parameters
     ----------
@@ -141,15 +144,15 @@ def resolve_method(name: str, heart: Any = None) -> tuple[str, str]:
     if name != AUTO_METHOD:
         get_method(name)
         return name, f"{name} (as asked)"
-    if heart is not None and heart.has_heartbeat and heart.source in FILE_HEARTBEATS:
+    if heart is not None and heart.has_heartbeat and heart.source in GATED_HEARTBEATS:
         return "gated", (
             f"auto: gated (the run beats with the heart: {heart.note}; a roadmap library over "
             "the heart cycle, moved by the breathing between like phases)"
         )
     if heart is not None and heart.has_heartbeat:
         return "mrc", (
-            f"auto: mrc ({heart.note}; the images alone do not time the beat reliably enough "
-            "for the gated library: --method gated uses it anyway)"
+            f"auto: mrc ({heart.note}; a heartbeat of source {heart.source!r} is not one the "
+            "gated library is used on: --method gated uses it anyway)"
         )
     why = "no heartbeat found" if heart is None else (heart.note or "no heartbeat found")
     return "mrc", f"auto: mrc ({why}: the motion is taken to be breathing)"

@@ -244,8 +244,12 @@ def test_auto_picks_gated_with_a_heartbeat_and_mrc_without():
     method, why = resolve_method("auto", _heart(False))
     assert method == "mrc" and "no heartbeat" in why
     assert resolve_method("auto", None)[0] == "mrc"
-    estimated = dataclasses.replace(_heart(True), source="image", note="estimated")
+    estimated = dataclasses.replace(_heart(True), source="image",
+                                    note="cardiac phase estimated from the images")
     method, why = resolve_method("auto", estimated)
+    assert method == "gated" and "estimated from the images" in why
+    unknown = dataclasses.replace(_heart(True), source="elsewhere", note="from elsewhere")
+    method, why = resolve_method("auto", unknown)
     assert method == "mrc" and "--method gated uses it anyway" in why
     assert resolve_method("static", _heart(True))[0] == "static"
     with pytest.raises(UnsupportedMethodError, match="'auto' or one of"):
