@@ -21,7 +21,6 @@ from __future__ import annotations
 import argparse
 import csv
 import datetime as _dt
-import io
 import json
 import math
 import sys
@@ -31,7 +30,7 @@ from pathlib import Path
 
 from mrc.errors import InputError, MRCError
 from mrc.frames import safe_name
-from mrc.io.paths import atomic_write
+from mrc.io.paths import atomic_write, write_csv_atomic
 
 __all__ = [
     "REVIEW_FORMAT",
@@ -141,17 +140,8 @@ def save_review(review: Review, json_path: str | Path, csv_path: str | Path) -> 
                 "low_confidence_frames"):
         row[key] = _join(row[key])
     row["confidence_threshold"] = _join([review.confidence_threshold])
-    _write_csv(csv_path, _CSV_FIELDS, [row])
+    write_csv_atomic(csv_path, _CSV_FIELDS, [row], lineterminator="\n")
     return Path(json_path), Path(csv_path)
-
-
-def _write_csv(path: str | Path, fields: Sequence[str], rows: Iterable[dict]) -> Path:
-    """A header and `rows` as UTF-8 CSV with ``\\n`` line ends, written atomically."""
-    buf = io.StringIO()
-    writer = csv.DictWriter(buf, fieldnames=fields, lineterminator="\n")
-    writer.writeheader()
-    writer.writerows(rows)
-    return atomic_write(path, lambda tmp: tmp.write_text(buf.getvalue(), encoding="utf-8"))
 
 
 def load_review(path: str | Path) -> list[Review]:
@@ -242,10 +232,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         rows = merge_reviews(args.files)
         if args.csv:
-            _write_csv(args.csv, ("sequence", "method", "n_reviewers", "mean_grade", "grades"),
-                       ({**r, "mean_grade": f"{r['mean_grade']:.3f}",
-                         "grades": ";".join(f"{k}={v:g}" for k, v in r["grades"].items())}
-                        for r in rows))
+            write_csv_atomic(
+                args.csv, ("sequence", "method", "n_reviewers", "mean_grade", "grades"),
+                ({**r, "mean_grade": f"{r['mean_grade']:.3f}",
+                  "grades": ";".join(f"{k}={v:g}" for k, v in r["grades"].items())}
+                 for r in rows),
+                lineterminator="\n")
     except MRCError as exc:
         print(f"mrc_viewer.review: error: {exc}", file=sys.stderr)
         return 1

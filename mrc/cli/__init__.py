@@ -8,7 +8,6 @@ work starts), 130 when interrupted; no traceback (docs/HARDENING.md).
 from __future__ import annotations
 
 import argparse
-import csv
 import logging
 import sys
 from collections.abc import Sequence as SequenceABC
@@ -31,7 +30,12 @@ from mrc.confidence import ConfidencePolicy
 from mrc.errors import MRCError
 from mrc.frames import parse_frame_range
 from mrc.inputs import save_mask, truth_beside
-from mrc.io.paths import atomic_write, check_output_file, check_output_folder, display_text
+from mrc.io.paths import (
+    check_output_file,
+    check_output_folder,
+    display_text,
+    write_csv_atomic,
+)
 from mrc.io.runs import load_run, save_run
 from mrc.methods import resolve_method
 from mrc.metrics import score_run, summarize
@@ -215,14 +219,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
             )
     summary = summarize(scores)
     print(f"{display_text(Path(args.run).name)} ({run.method}): {summary.line()}")
-
-    def write(tmp: Path) -> None:
-        with open(tmp, "w", newline="") as fh:
-            writer = csv.DictWriter(fh, fieldnames=list(rows[0]))
-            writer.writeheader()
-            writer.writerows(rows)
-
-    atomic_write(csv_path, write, name="--csv")
+    write_csv_atomic(csv_path, list(rows[0]), rows, name="--csv")
     print(f"wrote {csv_path}")
     return 0
 

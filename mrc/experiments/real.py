@@ -32,7 +32,6 @@ Examples
 
 from __future__ import annotations
 
-import csv
 import logging
 import math
 import time
@@ -856,11 +855,11 @@ def evaluate_real(
 
 def write_csv(path: str | Path, ev: RealEvaluation) -> Path:
     """Per-frame rows (method, frame, lost, low-confidence, expected error, MD, R, reverse MD,
-    static MD), written atomically.
+    static MD), written atomically (CRLF line ends).
 
     A method that did not run gets one row with its status and reason and no frame.
     """
-    from mrc.io.paths import atomic_write
+    from mrc.io.paths import write_csv_atomic
 
     unit = ev.unit
     static = ev.get("static")
@@ -905,14 +904,7 @@ def write_csv(path: str | Path, ev: RealEvaluation) -> Path:
                     "reason": why.get(s.frame, ""),
                 }
             )
-
-    def write(tmp: Path) -> None:
-        with open(tmp, "w", newline="") as fh:
-            writer = csv.DictWriter(fh, fieldnames=fields)
-            writer.writeheader()
-            writer.writerows(rows)
-
-    return atomic_write(path, write)
+    return write_csv_atomic(path, fields, rows)
 
 
 _GREEN = (0, 200, 0)  # BGR: the segmented vessels

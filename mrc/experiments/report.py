@@ -35,7 +35,7 @@ from mrc.confidence import ConfidencePolicy
 from mrc.errors import InputError
 from mrc.experiments.suite import SequenceInfo, SuiteResult, VariantResult
 from mrc.frames import format_frame_ranges
-from mrc.io.paths import atomic_write
+from mrc.io.paths import atomic_write, write_csv_atomic
 from mrc.methods import ABLATION, VARIANTS
 
 __all__ = [
@@ -265,12 +265,8 @@ def _md_table(header: Sequence[str], rows: Iterable[Sequence[str]]) -> str:
     return "\n".join(lines)
 
 
-def _csv_text(header: Sequence[str], rows: Iterable[Sequence[object]]) -> str:
-    buf = io.StringIO()
-    w = csv.writer(buf, lineterminator="\n")
-    w.writerow(header)
-    w.writerows(rows)
-    return buf.getvalue()
+#: A CSV file's header and rows (written by :func:`mrc.io.paths.write_csv_atomic`).
+_Table = tuple[list[str], list[list[object]]]
 
 
 # --- machine -----------------------------------------------------------------------------
@@ -658,7 +654,7 @@ def _confidence_figure(result: SuiteResult, path: Path) -> Path:
     return atomic_write(path, write)
 
 
-def _confidence_csv(result: SuiteResult) -> str:
+def _confidence_csv(result: SuiteResult) -> _Table:
     out = []
     for lab, case, sc in _confidence_rows(result):
         if sc is None:
@@ -668,12 +664,12 @@ def _confidence_csv(result: SuiteResult) -> str:
                     _csv_num(sc["spearman"]), _csv_num(sc["flagged_gt_1mm"]),
                     _csv_num(sc["flagged_lt_0.3mm"]), _csv_num(sc["under_expected"]),
                     _csv_num(sc["md_mean"]), sc["lost"], f"{_THRESHOLD_MM:g}"])
-    return _csv_text(["method", "case", "frames", "frames_md_gt_1mm", "auroc_md_gt_0.5mm",
-                      "spearman", "flagged_share_md_gt_1mm", "flagged_share_md_lt_0.3mm",
-                      "share_md_under_expected", "md_mean_mm", "lost", "threshold_mm"], out)
+    return (["method", "case", "frames", "frames_md_gt_1mm", "auroc_md_gt_0.5mm",
+             "spearman", "flagged_share_md_gt_1mm", "flagged_share_md_lt_0.3mm",
+             "share_md_under_expected", "md_mean_mm", "lost", "threshold_mm"], out)
 
 
-def _confidence_frames_csv(result: SuiteResult) -> str:
+def _confidence_frames_csv(result: SuiteResult) -> _Table:
     """One row per live frame of every run of a method with an expected error; ``pooled``
     says whether the confidence tables count it (lost frames have no roadmap)."""
     labels = set(_confidence_labels(result))
@@ -693,9 +689,8 @@ def _confidence_frames_csv(result: SuiteResult) -> str:
                              int(pooled[j]), _csv_num(res.md[j]),
                              _csv_num(res.expected_error[j]), int(res.low_confidence[j]),
                              reasons[j]])
-    return _csv_text(["sequence", "base", "case", "method", "frame", "stressed", "lost",
-                      "pooled", "md_mm", "expected_error_mm", "low_confidence",
-                      "reason"], rows)
+    return (["sequence", "base", "case", "method", "frame", "stressed", "lost",
+             "pooled", "md_mm", "expected_error_mm", "low_confidence", "reason"], rows)
 
 
 # --- Markdown ----------------------------------------------------------------------------
@@ -930,8 +925,8 @@ def _write_text(path: Path, text: str) -> Path:
     return atomic_write(path, write)
 
 
-def _sequences_csv(result: SuiteResult) -> str:
-    return _csv_text(
+def _sequences_csv(result: SuiteResult) -> _Table:
+    return (
         ["sequence", "kind", "source", "frames", "height", "width", "live_frames",
          "pixel_spacing_mm", "reference", "contrast_frames", "diaphragm_visible"],
         [[s.name, s.kind, s.source, s.shape[0], s.shape[1], s.shape[2], s.n_live,
@@ -941,7 +936,7 @@ def _sequences_csv(result: SuiteResult) -> str:
          for s in result.sequences])
 
 
-def _runs_csv(result: SuiteResult) -> str:
+def _runs_csv(result: SuiteResult) -> _Table:
     runs = []
     for res in result.results:
         runs.append([
@@ -952,13 +947,13 @@ def _runs_csv(result: SuiteResult) -> str:
             _csv_num(float(res.pred_s.mean()) if res.pred_s.size else float("nan")),
             _csv_num(_median(res.pred_s)), f"{res.wall_s:.3f}", res.reason,
         ])
-    return _csv_text(
+    return (
         ["sequence", "method", "status", "live_frames", "lost", "no_roadmap", "md_mean_mm",
          "md_median_mm", "r_mean", "r_median", "learning_time_s", "pred_s_mean",
          "pred_s_median", "wall_s", "reason"], runs)
 
 
-def _frame_csvs(result: SuiteResult) -> tuple[str, str]:
+def _frame_csvs(result: SuiteResult) -> tuple[_Table, _Table]:
     """``frames.csv`` (one row per scored frame) and ``lost_frames.csv``."""
     frames, lost = [], []
     for res in result.results:
@@ -970,41 +965,41 @@ def _frame_csvs(result: SuiteResult) -> tuple[str, str]:
         reasons = res.lost_reasons or ("",) * len(res.lost_frames)
         lost += [[res.sequence, res.label, f, why]
                  for f, why in zip(res.lost_frames, reasons, strict=True)]
-    return (_csv_text(["sequence", "method", "frame", "lost", "md_mm", "r", "pred_s"], frames),
-            _csv_text(["sequence", "method", "frame", "reason"], lost))
+    return ((["sequence", "method", "frame", "lost", "md_mm", "r", "pred_s"], frames),
+            (["sequence", "method", "frame", "reason"], lost))
 
 
-def _ablation_csv(result: SuiteResult) -> str:
+def _ablation_csv(result: SuiteResult) -> _Table:
     rows = []
     for name, lab in ABLATION:
         ov = _overall(result, lab)
         rows.append([name, lab, _csv_num(ov["md_mean"]), _csv_num(ov["r_mean"]),
                      _csv_num(ov["pred_s"]), _csv_num(ov["learning_s"]), ov["n_seq"]])
-    return _csv_text(["row", "method", "md_mm", "r", "prediction_time_s", "learning_time_s",
-                      "sequences"], rows)
+    return (["row", "method", "md_mm", "r", "prediction_time_s", "learning_time_s",
+             "sequences"], rows)
 
 
-def _csv_files(result: SuiteResult, scores) -> dict[str, str]:
+def _csv_files(result: SuiteResult, scores) -> dict[str, _Table]:
     methods = list(result.methods)
     seqs = [s.name for s in result.sequences]
     files = {"sequences.csv": _sequences_csv(result), "runs.csv": _runs_csv(result)}
     files["frames.csv"], files["lost_frames.csv"] = _frame_csvs(result)
     for key, name, digits in (("md", "md.csv", 3), ("r", "r.csv", 3)):
         header, _, rows = _wide(result, methods, key, digits, "pooled")
-        files[name] = _csv_text(header, rows)
+        files[name] = (header, rows)
     for key, name in (("learning", "learning_time.csv"), ("pred", "prediction_time.csv")):
         header, _, rows = _wide(result, methods, key, 3, "mean")
-        files[name] = _csv_text(header, rows)
+        files[name] = (header, rows)
     if result.ablation:
         files["ablation.csv"] = _ablation_csv(result)
     files["confidence.csv"] = _confidence_csv(result)
     if _confidence_labels(result):
         files["confidence_frames.csv"] = _confidence_frames_csv(result)
     if scores:
-        files["table3_scores.csv"] = _csv_text(
+        files["table3_scores.csv"] = (
             ["method", *seqs, "mean"],
             [[lab, *(_csv_num(v) for v in vals)] for lab, vals in _grade_rows(result, scores)])
-    files["score_sheet_template.csv"] = _csv_text(
+    files["score_sheet_template.csv"] = (
         ["sequence", "method", "reviewer", "grade", "comment"],
         [[s, lab, "", "", ""] for s in seqs for lab in methods])
     return files
@@ -1027,8 +1022,9 @@ def write_reports(
     """
     out = Path(out_dir)
     written = []
-    for name, text in _csv_files(result, scores).items():
-        written.append(_write_text(out / "results" / name, text))
+    for name, (header, rows) in _csv_files(result, scores).items():
+        written.append(write_csv_atomic(out / "results" / name, header, rows,
+                                        lineterminator="\n"))
     labels = list(result.methods)
     written.append(_box_figure(result, labels, "md", "MD [mm]", "MD",
                                out / "figures" / "md_boxplot.png"))

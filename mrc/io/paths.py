@@ -12,7 +12,9 @@ written (read-only folder or file system, permission), that is not a regular fil
 inputs (same resolved path, or the same inode and device: a hard link or a symbolic link
 to the input), or a frame-like file inside an input folder (it would become a frame of
 the next run). :func:`write_error` turns an :class:`OSError` raised while writing (disk
-full, read-only) into one :class:`OutputError`.
+full, read-only) into one :class:`OutputError`. :func:`atomic_write` writes a file through a
+temporary sibling, and :func:`write_csv_atomic` a CSV table through it (every CSV the
+package writes).
 
 Library errors name the parameter (``out``, ``csv``...), never a command-line flag.
 """
@@ -20,12 +22,13 @@ Library errors name the parameter (``out``, ``csv``...), never a command-line fl
 from __future__ import annotations
 
 import contextlib
+import csv
 import errno
 import os
 import re
 import stat
 import tempfile
-from collections.abc import Callable, Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from pathlib import Path
 
 from mrc.errors import MRCError, OutputError, SequenceError
@@ -93,6 +96,7 @@ __all__ = [
     "remove_stale_temporaries",
     "same_file",
     "temporary_prefix",
+    "write_csv_atomic",
     "write_error",
 ]
 
@@ -609,3 +613,66 @@ def atomic_write(
         tmp.unlink(missing_ok=True)
         raise
     return dest
+
+
+def write_csv_atomic(
+    path: str | os.PathLike,
+    fieldnames: Sequence[str],
+    rows: Iterable[Mapping[str, object] | Sequence[object]],
+    *,
+    lineterminator: str = "\r\n",
+    name: str = "path",
+) -> Path:
+    r"""Write a header and ``rows`` as a UTF-8 CSV file, atomically.
+
+    The file goes through :func:`atomic_write`: if a row cannot be written, or ``rows``
+    raises, the destination is untouched. Values are written as :mod:`csv` writes them
+    (``str`` of each; ``None`` as an empty field; a field with a comma, quote or line
+    break quoted).
+
+    Parameters
+    ----------
+    path : path-like
+        The destination.
+    fieldnames : sequence of str
+        The header, and the order of the fields.
+    rows : iterable of mapping or sequence
+        One item a row: a mapping from field name to value (a field it lacks is empty, a
+        key not in ``fieldnames`` is a :class:`ValueError`), or a sequence of values in
+        the order of ``fieldnames``.
+    lineterminator : str
+        The end of each row (a line break inside a field is kept as it is): ``"\r\n"``
+        (the :mod:`csv` module's and RFC 4180's) or ``"\n"``. Each caller keeps the one
+        its files have always had.
+    name : str
+        As in :func:`atomic_write` (the parameter or flag that named ``path``).
+
+    Returns
+    -------
+    Path
+        ``path``, written.
+
+    Raises
+    ------
+    mrc.io.OutputError
+        As :func:`atomic_write`; the previous file, if any, is unchanged.
+
+    Examples
+    --------
+    >>> import tempfile
+    >>> folder = Path(tempfile.mkdtemp())
+    >>> out = write_csv_atomic(folder / "t.csv", ["a", "b"], [{"a": 1}, [2, "x,y"]],
+    ...                        lineterminator="\n")
+    >>> out.read_bytes()
+    b'a,b\n1,\n2,"x,y"\n'
+    """
+
+    def write(tmp: Path) -> None:
+        with open(tmp, "w", encoding="utf-8", newline="") as fh:
+            plain = csv.writer(fh, lineterminator=lineterminator)
+            named = csv.DictWriter(fh, fieldnames=fieldnames, lineterminator=lineterminator)
+            plain.writerow(fieldnames)
+            for row in rows:
+                (named.writerow if isinstance(row, Mapping) else plain.writerow)(row)
+
+    return atomic_write(path, write, name=name)

@@ -12,8 +12,6 @@ written atomically.
 
 from __future__ import annotations
 
-import csv
-import io
 import math
 import os
 from pathlib import Path
@@ -22,7 +20,7 @@ from typing import Any
 import pandas as pd
 
 from mrc._extras import require
-from mrc.io.paths import atomic_write
+from mrc.io.paths import atomic_write, write_csv_atomic
 from mrc.study import stats
 from mrc.study.store import Study
 
@@ -38,12 +36,9 @@ def export_grades(rows: list[dict[str, Any]], out: str | os.PathLike) -> list[Pa
     """``grades.csv`` (and ``grades.parquet`` with pyarrow) in the folder ``out``."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    buf = io.StringIO()
-    w = csv.DictWriter(buf, fieldnames=EXPORT_COLUMNS, lineterminator="\n")
-    w.writeheader()
-    w.writerows({k: r.get(k) for k in EXPORT_COLUMNS} for r in rows)
     paths = [out / "grades.csv"]
-    atomic_write(paths[0], lambda tmp: tmp.write_text(buf.getvalue(), encoding="utf-8"))
+    exported = ({k: r.get(k) for k in EXPORT_COLUMNS} for r in rows)
+    write_csv_atomic(paths[0], EXPORT_COLUMNS, exported, lineterminator="\n")
     try:
         import pyarrow  # noqa: F401
     except ImportError:

@@ -35,6 +35,11 @@ def test_phantom_compensate_evaluate_round_trip(tmp_path, capsys):
         rows = list(csv.DictReader(fh))
     assert len(rows) == 14 and {"frame", "phase", "md_mm", "r"} <= set(rows[0])
     assert all(r["phase"] == "live" for r in rows)
+    # The bytes: CRLF line ends (the csv module's), as the file has always had them.
+    raw = (tmp_path / "scores.csv").read_bytes()
+    assert raw.startswith(b"frame,phase,lost,low_confidence,md_mm,r,expected_error_mm,"
+                          b"confidence_reason\r\n10,live,False,False,")
+    assert raw.endswith(b"\r\n") and raw.count(b"\r\n") == 15 == raw.count(b"\n")
 
 
 def test_flags_override_phantom_defaults_and_no_gof(tmp_path, capsys, phantom_dir):

@@ -179,6 +179,13 @@ def test_phantom_explicit_split_and_csv(tmp_path, small_phantom):
     assert [int(r["frame"]) for r in mrc_rows] == list(ev.scored)
     assert "md_mm" in rows[0] and "static_md_mm" in rows[0]
     assert not list(tmp_path.glob(".*.tmp"))
+    # The bytes: CRLF line ends, a method that did not run on a row of its own.
+    raw = out.read_bytes()
+    assert raw.startswith(b"method,status,frame,lost,low_confidence,expected_error_mm,md_mm,r,"
+                          b"md_back_mm,static_md_mm,ms,reason\r\nmrc,ok,8,")
+    assert raw.count(b"\r\n") == len(rows) + 1 == raw.count(b"\n")
+    if not crd.ok:
+        assert f"\r\ncrd,{crd.status},,,,,,,,,,".encode() in raw
 
 
 def test_roadmaps_are_those_of_the_run_loop(small_phantom):

@@ -111,6 +111,14 @@ def test_reports_write_every_file(reports):
         assert (reports / name).is_file(), name
     assert (reports / "figures/md_boxplot.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert not list(reports.rglob("*.tmp"))
+    # The bytes: LF line ends in every table, as they have always been.
+    for path in (reports / "results").glob("*.csv"):
+        raw = path.read_bytes()
+        assert raw.endswith(b"\n") and b"\r" not in raw, path.name
+    assert (reports / "results/score_sheet_template.csv").read_bytes() == (
+        b"sequence,method,reviewer,grade,comment\n" + b"".join(
+            f"{s},{m},,,\n".encode() for s in ("syn-0", "below-dome")
+            for m in ("static", "crd")))
 
 
 def test_tables_have_the_right_rows_and_columns(reports):
