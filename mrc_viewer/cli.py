@@ -23,6 +23,7 @@ from mrc._extras import require
 from mrc.cli import (
     add_run_args,
     alarm_text,
+    bounded,
     confidence_from_args,
     config_from_args,
     inputs_from_args,
@@ -40,24 +41,9 @@ __all__ = ["build_parser", "main"]
 PROG = "mrc-viewer"
 
 
-def _jpeg_quality(text: str) -> int:
-    try:
-        q = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a quality 1..100, got {text!r}") from None
-    if not 1 <= q <= 100:
-        raise argparse.ArgumentTypeError(f"expected a quality in 1..100, got {q}")
-    return q
-
-
-def _opacity(text: str) -> float:
-    try:
-        a = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number in [0, 1], got {text!r}") from None
-    if not 0.0 <= a <= 1.0:
-        raise argparse.ArgumentTypeError(f"expected a number in [0, 1], got {a}")
-    return a
+# argparse types, through the command lines' one range check.
+_jpeg_quality = bounded(int, 1, 100, what="a quality")
+_opacity = bounded(float, 0.0, 1.0)
 
 
 def build_parser() -> argparse.ArgumentParser:

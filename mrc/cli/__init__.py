@@ -17,6 +17,7 @@ import numpy as np
 
 from mrc import __version__
 from mrc._extras import require_command
+from mrc.cli._flags import bounded  # the range check of flags, shared with mrc-viewer
 from mrc.cli._run_args import (  # the run flags, shared with mrc-viewer run
     add_run_args,
     alarm_text,
@@ -45,6 +46,7 @@ from mrc.summary import frame_counts
 __all__ = [
     "add_run_args",
     "alarm_text",
+    "bounded",
     "confidence_from_args",
     "confidence_text",
     "config_from_args",
