@@ -15,7 +15,6 @@ import contextlib
 import json
 import os
 import shutil
-import socket
 import subprocess
 import time
 import urllib.error
@@ -23,6 +22,8 @@ import urllib.request
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
+
+from tests.conftest import free_port
 
 __all__ = ["Orthanc", "orthanc_missing", "patient_copy", "patients", "running_orthanc",
            "study_modalities", "upload"]
@@ -56,12 +57,6 @@ def orthanc_missing() -> str | None:
     return None
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 @contextlib.contextmanager
 def running_orthanc(tmp: Path, *, timeout_s: float = 60.0) -> Iterator[Orthanc]:
     """Start Orthanc with a throw-away storage under `tmp`; stop it on exit."""
@@ -69,14 +64,14 @@ def running_orthanc(tmp: Path, *, timeout_s: float = 60.0) -> Iterator[Orthanc]:
     if binary is None:
         raise RuntimeError(orthanc_missing())
     tmp.mkdir(parents=True, exist_ok=True)
-    port = _free_port()
+    port = free_port()
     config = {
         "Name": "MRC-test",
         "StorageDirectory": str(tmp / "storage"),
         "IndexDirectory": str(tmp / "index"),
         "HttpPort": port,
         "DicomServerEnabled": False,
-        "DicomPort": _free_port(),
+        "DicomPort": free_port(),
         "RemoteAccessAllowed": False,
         "AuthenticationEnabled": False,
         "HttpBindAddress": "127.0.0.1",

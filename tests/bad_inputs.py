@@ -6,8 +6,9 @@ arguments of ``mrc compensate`` / ``mrc-viewer run`` and what the one-line error
 ``tests/test_hardening.py`` runs the whole corpus through both commands;
 ``benchmarks/bench_fuzz.py`` uses the DICOM builders and the mutation helpers.
 
-The DICOM builders (:func:`random_frames`, :func:`dicom_dataset`, :func:`save_dicom`) are
-shared with ``tests/mrc/io/test_io.py``.
+The DICOM builders (:func:`random_frames`, :func:`dicom_dataset`, :func:`save_dicom`) and
+the bad PNG folders (:func:`png_folder_two_sizes`, :func:`png_folder_colour`) are shared
+with ``tests/mrc/io/test_io.py``.
 """
 
 from __future__ import annotations
@@ -40,6 +41,8 @@ __all__ = [
     "dicom_dataset",
     "jpeg_baseline_dicom",
     "mutate",
+    "png_folder_colour",
+    "png_folder_two_sizes",
     "png_header_only",
     "random_frames",
     "random_mutations",
@@ -539,21 +542,31 @@ def _k_npy_no_frames(tmp: Path) -> BadCase:
     return _case(p, r"no frames")
 
 
-def _k_png_sizes(tmp: Path) -> BadCase:
+def png_folder_two_sizes(tmp: Path) -> Path:
+    """``tmp/pngs``: ``f1.png`` (16x20) and ``f2.png`` (8x8), grey frames of two sizes."""
     f = tmp / "pngs"
     f.mkdir()
     cv2.imwrite(str(f / "f1.png"), random_frames(1)[0])
     cv2.imwrite(str(f / "f2.png"), random_frames(1, 8, 8)[0])
-    return _case(f, r"frames of different sizes")
+    return f
 
 
-def _k_png_colour(tmp: Path) -> BadCase:
+def png_folder_colour(tmp: Path) -> Path:
+    """``tmp/colour``: one colour PNG, ``f1.png`` (8x8, red)."""
     f = tmp / "colour"
     f.mkdir()
     img = np.zeros((8, 8, 3), np.uint8)
     img[..., 2] = 200
     cv2.imwrite(str(f / "f1.png"), img)
-    return BadCase(input=str(f), shown="f1.png", match=r"colour image")
+    return f
+
+
+def _k_png_sizes(tmp: Path) -> BadCase:
+    return _case(png_folder_two_sizes(tmp), r"frames of different sizes")
+
+
+def _k_png_colour(tmp: Path) -> BadCase:
+    return BadCase(input=str(png_folder_colour(tmp)), shown="f1.png", match=r"colour image")
 
 
 def _k_png_transparent(tmp: Path) -> BadCase:

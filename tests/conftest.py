@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import socket
 from pathlib import Path
 
 import cv2
@@ -136,3 +137,24 @@ def lk_error_against_truth(
     xi, yi = np.rint(p0[:, 0]).astype(int), np.rint(p0[:, 1]).astype(int)
     true = ph.true_displacement[t, yi, xi]
     return status.ravel() == 1, np.linalg.norm(p1 - p0 - true, axis=1), true
+
+
+def live_frames(ph) -> list[int]:
+    """A phantom's live frames: every frame not in its contrast phase, in order."""
+    return [i for i in range(ph.frames.shape[0]) if i not in ph.contrast_frames]
+
+
+def run_phantom(ph, config=None):
+    """:func:`mrc.run.run_sequence` on a phantom: its reference, contrast phase, reference
+    mask and field of view, with ``config`` (``None``: the default)."""
+    from mrc.run import run_sequence
+
+    return run_sequence(ph.frames, reference=ph.reference, contrast_frames=ph.contrast_frames,
+                        mask=ph.reference_mask, config=config, fov_mask=ph.fov_mask)
+
+
+def free_port() -> int:
+    """A TCP port free on 127.0.0.1 now (for a throw-away server the tests start)."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])

@@ -29,6 +29,15 @@ class _Terminal(io.StringIO):
         return True
 
 
+def _count_evenly(n: int, step_s: float, **kwargs: object) -> None:
+    """A count to ``n`` in steps of one, ``step_s`` seconds apart on a hand-moved clock."""
+    clock = _Clock()
+    with progress(n, "mrc test", clock=clock, **kwargs) as bar:
+        for _ in range(n):
+            clock.t += step_s
+            bar.advance()
+
+
 @pytest.fixture
 def plain_env(monkeypatch):
     """As in CI: CI set, no MRC_PROGRESS."""
@@ -41,11 +50,7 @@ def _counts(err: str, desc: str) -> list[int]:
 
 
 def test_plain_lines_give_count_rate_and_time_left(plain_env, capsys):
-    clock = _Clock()
-    with progress(4, "mrc test", unit="task", clock=clock, interval_s=5.0) as bar:
-        for _ in range(4):
-            clock.t += 10.0
-            bar.advance()
+    _count_evenly(4, 10.0, unit="task", interval_s=5.0)
     out, err = capsys.readouterr()
     assert out == ""
     assert err.splitlines() == [
@@ -67,11 +72,7 @@ def test_fast_rates_are_per_second_and_long_times_have_hours(plain_env, capsys):
 
 
 def test_plain_lines_are_throttled(plain_env, capsys):
-    clock = _Clock()
-    with progress(20, "mrc test", unit="file", clock=clock, interval_s=5.0) as bar:
-        for _ in range(20):
-            clock.t += 1.0
-            bar.advance()
+    _count_evenly(20, 1.0, unit="file", interval_s=5.0)
     assert _counts(capsys.readouterr().err, "mrc test") == [0, 5, 10, 15, 20]
 
 

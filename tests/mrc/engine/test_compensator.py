@@ -4,8 +4,7 @@ import pytest
 from mrc import Compensator, MRCConfig
 from mrc.errors import InputError, NotEnoughCornersError
 from mrc.metrics import score_frame, score_run, summarize
-from mrc.run import run_sequence
-from tests.conftest import line_mask, shifted, textured_image
+from tests.conftest import line_mask, live_frames, run_phantom, shifted, textured_image
 
 SIZE = 256
 
@@ -266,19 +265,12 @@ def phantom_runs():
     out = {name: [] for name in (*configs, "static")}
     for seed in (0, 1, 2):
         ph = make_phantom(seed=seed)  # the default 60 frames: 14 contrasted, 46 live
-        live = [i for i in range(ph.frames.shape[0]) if i not in ph.contrast_frames]
+        live = live_frames(ph)
         score = dict(pixel_spacing_mm=ph.pixel_spacing_mm)
         static = np.repeat(ph.reference_mask[None], ph.frames.shape[0], axis=0)
         out["static"].append(summarize(score_run(static, ph.true_masks, live, **score)))
         for name, cfg in configs.items():
-            run = run_sequence(
-                ph.frames,
-                reference=ph.reference,
-                contrast_frames=ph.contrast_frames,
-                mask=ph.reference_mask,
-                config=cfg,
-                fov_mask=ph.fov_mask,
-            )
+            run = run_phantom(ph, cfg)
             out[name].append(
                 summarize(score_run(run.masks, ph.true_masks, live, lost=run.lost, **score))
             )

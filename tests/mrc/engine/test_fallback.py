@@ -21,11 +21,11 @@ from mrc.errors import ModelError
 from mrc.io.runs import load_run, save_run
 from mrc.metrics import score_run, summarize
 from mrc.phantom import make_phantom
-from mrc.run import run_sequence
 from mrc_viewer.record.entities import ClassId, MethodPaths
 from mrc_viewer.record.logger import RecordingLogger
 from mrc_viewer.record.recorder import record_run
 from mrc_viewer.record.sinks import file_recording
+from tests.conftest import live_frames, run_phantom
 
 OLD_MESSAGE = r"no \(vascular, non-vascular\) corner pair has a Pearson coefficient above rho_th"
 
@@ -46,24 +46,9 @@ def _fit(ph, config):
     )
 
 
-def _run(ph, config):
-    return run_sequence(
-        ph.frames,
-        reference=ph.reference,
-        contrast_frames=ph.contrast_frames,
-        mask=ph.reference_mask,
-        config=config,
-        fov_mask=ph.fov_mask,
-    )
-
-
-def _live(ph):
-    return [i for i in range(ph.frames.shape[0]) if i not in ph.contrast_frames]
-
-
 def _md(ph, masks, lost=None):
     scores = score_run(
-        masks, ph.true_masks, _live(ph), pixel_spacing_mm=ph.pixel_spacing_mm, lost=lost
+        masks, ph.true_masks, live_frames(ph), pixel_spacing_mm=ph.pixel_spacing_mm, lost=lost
     )
     return summarize(scores)
 
@@ -135,7 +120,7 @@ def test_no_pair_above_rho_th_gives_low_confidence_floor_roadmaps(phantom):
     cfg = MRCConfig.paper().replace(rho_th=0.9999)
     comp = _fit(phantom, cfg)
     assert comp.model_fallback == "floor" and comp.model.n_pairs > 0
-    run = _run(phantom, cfg)
+    run = run_phantom(phantom, cfg)
     assert run.model_fallback == "floor" and "rho_th=0.9999" in run.model_note
     assert not run.lost.any()
     assert run.low_confidence.all() and set(run.fallback.tolist()) == {"floor"}
@@ -161,7 +146,7 @@ def test_affine_tier_when_the_floor_gives_nothing(phantom, floor):
     pred = comp.predict(phantom.frames[-5])
     assert pred.low_confidence and pred.fallback == "affine" and not pred.lost
     assert "affine fit" in pred.confidence_reason and pred.vascular_valid.all()
-    run = _run(phantom, cfg)
+    run = run_phantom(phantom, cfg)
     assert run.low_confidence.all() and set(run.fallback.tolist()) == {"affine"}
     static = np.repeat(phantom.reference_mask[None], phantom.frames.shape[0], axis=0)
     assert _md(phantom, run.masks).md_mean < _md(phantom, static).md_mean / 2
@@ -301,10 +286,10 @@ def test_blank_or_noise_frame_stays_lost(robust_comp, kind):
 def test_presets_on_a_normal_phantom_are_untouched(phantom, preset):
     cfg = MRCConfig.preset(preset)
     assert cfg.fallback
-    run = _run(phantom, cfg)
+    run = run_phantom(phantom, cfg)
     assert run.n_low_confidence == 0 and run.model_fallback == ""
     assert set(run.fallback.tolist()) == {""} and not run.lost.any()
-    strict = _run(phantom, cfg.replace(fallback=False))
+    strict = run_phantom(phantom, cfg.replace(fallback=False))
     np.testing.assert_array_equal(run.masks, strict.masks)
     np.testing.assert_array_equal(run.vascular_flows, strict.vascular_flows)
 
@@ -313,7 +298,7 @@ def test_presets_on_a_normal_phantom_are_untouched(phantom, preset):
 
 
 def test_flags_reach_the_run_file(phantom, tmp_path: Path):
-    run = _run(phantom, MRCConfig.paper().replace(rho_th=0.9999))
+    run = run_phantom(phantom, MRCConfig.paper().replace(rho_th=0.9999))
     out = save_run(tmp_path / "OUT.npz", run, pixel_spacing_mm=phantom.pixel_spacing_mm)
     with np.load(out, allow_pickle=False) as z:
         assert z["low_confidence"].dtype == bool and z["low_confidence"].shape == (30,)
@@ -327,7 +312,7 @@ def test_flags_reach_the_run_file(phantom, tmp_path: Path):
 
 
 def test_old_run_files_load_without_the_flags(phantom, tmp_path: Path):
-    run = _run(phantom, MRCConfig.paper())
+    run = run_phantom(phantom, MRCConfig.paper())
     path = save_run(tmp_path / "new.npz", run)
     with np.load(path, allow_pickle=False) as z:
         old = {

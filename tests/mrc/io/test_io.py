@@ -40,6 +40,8 @@ from tests.bad_inputs import (
     dicom_dataset,
     jpeg_baseline_dicom,
     mutate,
+    png_folder_colour,
+    png_folder_two_sizes,
     random_frames,
     save_dicom,
 )
@@ -556,23 +558,6 @@ def _bad_sizes_dicom(tmp: Path) -> Path:
     return folder
 
 
-def _bad_sizes_png(tmp: Path) -> Path:
-    folder = tmp / "pngs"
-    folder.mkdir()
-    cv2.imwrite(str(folder / "f1.png"), _frames(1)[0])
-    cv2.imwrite(str(folder / "f2.png"), _frames(1, 8, 8)[0])
-    return folder
-
-
-def _bad_colour_png(tmp: Path) -> Path:
-    folder = tmp / "colour"
-    folder.mkdir()
-    img = np.zeros((8, 8, 3), np.uint8)
-    img[..., 2] = 200
-    cv2.imwrite(str(folder / "f1.png"), img)
-    return folder
-
-
 def _bad_empty(tmp: Path) -> Path:
     (tmp / "empty").mkdir()
     (tmp / "empty" / "readme.txt").write_text("nothing here")
@@ -608,15 +593,16 @@ BAD_INPUTS = [
     ),
     (_bad_truncated, r"short\.dcm: truncated pixel data: \d+ bytes of \d+ expected"),
     (_bad_sizes_dicom, r"mixed: frames of different sizes: a\.dcm .* but b\.dcm"),
-    (_bad_sizes_png, r"pngs: frames of different sizes: f1\.png .* but f2\.png"),
-    (_bad_colour_png, r"f1\.png: colour image"),
+    (png_folder_two_sizes, r"pngs: frames of different sizes: f1\.png .* but f2\.png"),
+    (png_folder_colour, r"f1\.png: colour image"),
     (_bad_empty, r"empty: empty folder"),
     (_bad_video, r"broken\.mp4: (cannot open video|video has no readable frames)"),
     (_bad_npz_keys, r"many\.npz: no 'frames' array among 2 arrays"),
 ]
 
 
-@pytest.mark.parametrize(("make", "match"), BAD_INPUTS, ids=[m.__name__[5:] for m, _ in BAD_INPUTS])
+@pytest.mark.parametrize(("make", "match"), BAD_INPUTS,
+                         ids=[m.__name__.removeprefix("_bad_") for m, _ in BAD_INPUTS])
 def test_bad_inputs_raise_one_line_sequence_error(tmp_path: Path, make, match: str) -> None:
     path = make(tmp_path)
     with pytest.raises(SequenceError, match=match) as info:

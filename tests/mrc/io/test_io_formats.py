@@ -29,6 +29,14 @@ def _write(path: Path, img: np.ndarray, *params: int) -> None:
     assert cv2.imwrite(str(path), img, list(params))
 
 
+def _image_folder(folder: Path, images: dict[str, np.ndarray]) -> Path:
+    """A new folder holding each image under its file name (the format from the suffix)."""
+    folder.mkdir()
+    for name, img in images.items():
+        _write(folder / name, img)
+    return folder
+
+
 def _save_gif(path: Path, frames: list[np.ndarray], **kwargs: object) -> None:
     pil = pytest.importorskip("PIL.Image")
     images = [pil.fromarray(f) for f in frames]
@@ -213,11 +221,8 @@ def test_folder_of_multipage_tiffs_concatenates_in_natural_order(tmp_path: Path)
 
 def test_mixed_formats_folder_is_refused(tmp_path: Path) -> None:
     arr = _frames(3)
-    folder = tmp_path / "mixed"
-    folder.mkdir()
-    _write(folder / "f1.png", arr[0])
-    _write(folder / "f2.png", arr[1])
-    _write(folder / "snapshot.jpg", arr[2])
+    folder = _image_folder(tmp_path / "mixed",
+                           {"f1.png": arr[0], "f2.png": arr[1], "snapshot.jpg": arr[2]})
     with pytest.raises(
         SequenceError,
         match=r"mixed: mixed image formats in one folder: 2 PNG \(f1\.png, \.\.\.\), "
@@ -228,18 +233,13 @@ def test_mixed_formats_folder_is_refused(tmp_path: Path) -> None:
 
 def test_jpg_and_jpeg_are_one_format(tmp_path: Path) -> None:
     arr = _frames(2)
-    folder = tmp_path / "jp"
-    folder.mkdir()
-    _write(folder / "a1.jpg", arr[0])
-    _write(folder / "a2.jpeg", arr[1])
+    folder = _image_folder(tmp_path / "jp", {"a1.jpg": arr[0], "a2.jpeg": arr[1]})
     assert load_sequence(folder).frames.shape == (2, 24, 32)
 
 
 def test_jpeg_frames_of_different_sizes_are_refused(tmp_path: Path) -> None:
-    folder = tmp_path / "sizes"
-    folder.mkdir()
-    _write(folder / "f1.jpg", _frames(1)[0])
-    _write(folder / "f2.jpg", _frames(1, 16, 16)[0])
+    folder = _image_folder(tmp_path / "sizes",
+                           {"f1.jpg": _frames(1)[0], "f2.jpg": _frames(1, 16, 16)[0]})
     with pytest.raises(
         SequenceError, match=r"sizes: frames of different sizes: f1\.jpg .* f2\.jpg"
     ):

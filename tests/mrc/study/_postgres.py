@@ -21,6 +21,8 @@ import time
 from collections.abc import Iterator
 from pathlib import Path
 
+from tests.conftest import free_port
+
 __all__ = ["BIN", "postgres_missing", "running_postgres"]
 
 def _bin() -> Path:
@@ -59,12 +61,6 @@ def postgres_missing() -> str | None:
     return None
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 @contextlib.contextmanager
 def running_postgres(*, timeout_s: float = 60.0) -> Iterator[str]:
     """Start a server; yield the URL of its ``postgres`` database (user ``postgres``)."""
@@ -78,7 +74,7 @@ def running_postgres(*, timeout_s: float = 60.0) -> Iterator[str]:
         os.chown(base, pw.pw_uid, pw.pw_gid)
     data = base / "data"
     log = base / "server.log"
-    port = _free_port()
+    port = free_port()
     try:
         subprocess.run([*as_user, str(BIN / "initdb"), "-D", str(data), "-U", "postgres",
                         "--auth=trust", "--encoding=UTF8", "--no-sync"],
