@@ -14,8 +14,8 @@ from mrc_viewer.app.summary import next_alarm_line, run_summary
 
 __all__ = [
     "LAYER_CHOICES", "LOADED", "NO_CURSOR", "alarm_updates", "cursor_labels", "layer_choices",
-    "loaded_updates",
-    "mask_updates", "range_values", "review_updates", "threshold_updates", "view_updates",
+    "loaded_updates", "mask_updates", "range_values", "review_updates", "threshold_updates",
+    "view_updates",
 ]
 
 
