@@ -260,10 +260,14 @@ class Kind:
     make: Callable[[Path], BadCase]
 
 
-def _good_npy(tmp: Path, name: str = "good.npy") -> Path:
+def _npy(tmp: Path, name: str, arr: np.ndarray, **kw) -> Path:
     p = tmp / name
-    np.save(p, random_frames(6, 32, 32, seed=3))
+    np.save(p, arr, **kw)
     return p
+
+
+def _good_npy(tmp: Path, name: str = "good.npy") -> Path:
+    return _npy(tmp, name, random_frames(6, 32, 32, seed=3))
 
 
 def _case(p: Path, match: str, **kw) -> BadCase:
@@ -353,21 +357,15 @@ def _k_no_photometric(tmp: Path) -> BadCase:
 
 
 def _k_bits12(tmp: Path) -> BadCase:
-    ds = dicom_dataset(random_frames())
-    ds.BitsAllocated = 12
-    return _case(save_dicom(ds, tmp / "bits12.dcm"), r"BitsAllocated 12")
+    return _case(_dcm(tmp, "bits12.dcm", BitsAllocated=12), r"BitsAllocated 12")
 
 
 def _k_rows_zero(tmp: Path) -> BadCase:
-    ds = dicom_dataset(random_frames())
-    ds.Rows = 0
-    return _case(save_dicom(ds, tmp / "rows0.dcm"), r"Rows 0")
+    return _case(_dcm(tmp, "rows0.dcm", Rows=0), r"Rows 0")
 
 
 def _k_bits_stored_bad(tmp: Path) -> BadCase:
-    ds = dicom_dataset(random_frames())
-    ds.BitsStored = 40
-    return _case(save_dicom(ds, tmp / "stored40.dcm"), r"BitsStored 40")
+    return _case(_dcm(tmp, "stored40.dcm", BitsStored=40), r"BitsStored 40")
 
 
 def _k_htj2k(tmp: Path) -> BadCase:
@@ -451,55 +449,42 @@ def _k_proc(tmp: Path) -> BadCase:
 
 
 def _k_npy_4d(tmp: Path) -> BadCase:
-    p = tmp / "vol.npy"
-    np.save(p, np.zeros((2, 3, 4, 5), np.uint8))
-    return _case(p, r"\(4D\)")
+    return _case(_npy(tmp, "vol.npy", np.zeros((2, 3, 4, 5), np.uint8)), r"\(4D\)")
 
 
 def _k_npy_2d(tmp: Path) -> BadCase:
-    p = tmp / "img.npy"
-    np.save(p, np.zeros((4, 5), np.uint8))
-    return _case(p, r"\(T, H, W\) expected")
+    return _case(_npy(tmp, "img.npy", np.zeros((4, 5), np.uint8)), r"\(T, H, W\) expected")
 
 
 def _k_npy_all_nan(tmp: Path) -> BadCase:
-    p = tmp / "nan.npy"
-    np.save(p, np.full((4, 16, 16), np.nan, np.float32))
-    return _case(p, r"frame 0 has 256 NaN or infinite pixels \(all of it\)")
+    return _case(_npy(tmp, "nan.npy", np.full((4, 16, 16), np.nan, np.float32)),
+                 r"frame 0 has 256 NaN or infinite pixels \(all of it\)")
 
 
 def _k_npy_nan_patch(tmp: Path) -> BadCase:
     a = random_frames(5, 32, 32).astype(np.float32)
     a[3, 4:8, 10:12] = np.nan
-    p = tmp / "patch.npy"
-    np.save(p, a)
-    return _case(p, r"frame 3 has 8 NaN or infinite pixels, first at row 4, column 10")
+    return _case(_npy(tmp, "patch.npy", a),
+                 r"frame 3 has 8 NaN or infinite pixels, first at row 4, column 10")
 
 
 def _k_npy_inf(tmp: Path) -> BadCase:
     a = random_frames(4, 16, 16).astype(np.float64)
     a[2, 0, 0] = np.inf
-    p = tmp / "inf.npy"
-    np.save(p, a)
-    return _case(p, r"frame 2 has 1 NaN or infinite")
+    return _case(_npy(tmp, "inf.npy", a), r"frame 2 has 1 NaN or infinite")
 
 
 def _k_npy_object(tmp: Path) -> BadCase:
-    p = tmp / "obj.npy"
-    np.save(p, np.array([[[{"a": 1}]]], dtype=object), allow_pickle=True)
-    return _case(p, r"not numeric")
+    return _case(_npy(tmp, "obj.npy", np.array([[[{"a": 1}]]], dtype=object), allow_pickle=True),
+                 r"not numeric")
 
 
 def _k_npy_bool(tmp: Path) -> BadCase:
-    p = tmp / "bool.npy"
-    np.save(p, np.zeros((2, 4, 4), bool))
-    return _case(p, r"not numeric")
+    return _case(_npy(tmp, "bool.npy", np.zeros((2, 4, 4), bool)), r"not numeric")
 
 
 def _k_npy_complex(tmp: Path) -> BadCase:
-    p = tmp / "cplx.npy"
-    np.save(p, np.zeros((2, 4, 4), np.complex64))
-    return _case(p, r"not numeric")
+    return _case(_npy(tmp, "cplx.npy", np.zeros((2, 4, 4), np.complex64)), r"not numeric")
 
 
 def _k_npy_huge_header(tmp: Path) -> BadCase:
@@ -537,9 +522,7 @@ def _k_npz_empty(tmp: Path) -> BadCase:
 
 
 def _k_npy_no_frames(tmp: Path) -> BadCase:
-    p = tmp / "noframes.npy"
-    np.save(p, np.zeros((0, 8, 8), np.uint8))
-    return _case(p, r"no frames")
+    return _case(_npy(tmp, "noframes.npy", np.zeros((0, 8, 8), np.uint8)), r"no frames")
 
 
 def png_folder_two_sizes(tmp: Path) -> Path:
@@ -710,18 +693,21 @@ def _k_mask_missing(tmp: Path) -> BadCase:
                    shown="nomask.png", match=r"mask file does not exist")
 
 
+def _flag_image_case(tmp: Path, flag: str, name: str, img: np.ndarray, match: str) -> BadCase:
+    """Good frames with ``flag`` naming the image ``img``, written as ``name``."""
+    m = tmp / name
+    cv2.imwrite(str(m), img)
+    return BadCase(input=str(_good_npy(tmp)), extra=(flag, str(m)), shown=name, match=match)
+
+
 def _k_mask_size(tmp: Path) -> BadCase:
-    m = tmp / "small.png"
-    cv2.imwrite(str(m), np.full((8, 8), 255, np.uint8))
-    return BadCase(input=str(_good_npy(tmp)), extra=("--mask", str(m)), shown="small.png",
-                   match=r"mask shape \(8, 8\) differs")
+    return _flag_image_case(tmp, "--mask", "small.png", np.full((8, 8), 255, np.uint8),
+                            r"mask shape \(8, 8\) differs")
 
 
 def _k_mask_empty(tmp: Path) -> BadCase:
-    m = tmp / "blank.png"
-    cv2.imwrite(str(m), np.zeros((32, 32), np.uint8))
-    return BadCase(input=str(_good_npy(tmp)), extra=("--mask", str(m)), shown="blank.png",
-                   match=r"mask is empty")
+    return _flag_image_case(tmp, "--mask", "blank.png", np.zeros((32, 32), np.uint8),
+                            r"mask is empty")
 
 
 def _k_mask_corrupt(tmp: Path) -> BadCase:
@@ -738,10 +724,8 @@ def _k_mask_fifo(tmp: Path) -> BadCase:
 
 
 def _k_fov_size(tmp: Path) -> BadCase:
-    m = tmp / "fov.png"
-    cv2.imwrite(str(m), np.full((9, 9), 255, np.uint8))
-    return BadCase(input=str(_good_npy(tmp)), extra=("--fov", str(m)), shown="fov.png",
-                   match=r"differs from the frames")
+    return _flag_image_case(tmp, "--fov", "fov.png", np.full((9, 9), 255, np.uint8),
+                            r"differs from the frames")
 
 
 def _k_out_is_input(tmp: Path) -> BadCase:
