@@ -645,9 +645,11 @@ def cardiac_phase(
 
     Parameters
     ----------
-    seq_or_frames : Sequence or ndarray of shape (T, H, W)
+    seq_or_frames : Sequence, Phantom or ndarray of shape (T, H, W)
         A :class:`mrc.io.Sequence` (its ``frames``, ``frame_time_ms``, ``fov_mask`` and
-        ``metadata`` are used unless given here) or bare frames.
+        ``metadata`` are used unless given here), a :class:`mrc.phantom.Phantom` (the
+        same, its heartbeat from ``r_wave_frames`` and ``heart_rate_bpm`` as its folder's
+        ``meta.json`` gives it) or bare frames.
     mode : {"auto", "dicom", "image", "off"}
         ``"auto"``: the file's heartbeat when there is one, else the image estimate.
         ``"dicom"``: the file's heartbeat only (R Wave Pointer, ECG, or a phantom's
@@ -684,11 +686,19 @@ def cardiac_phase(
             f"cardiac_phase: mode must be one of {', '.join(map(repr, CARDIAC_MODES))}; "
             f"got {mode!r}"
         )
-    if hasattr(seq_or_frames, "frames") and hasattr(seq_or_frames, "metadata"):
+    if hasattr(seq_or_frames, "frames") and not isinstance(seq_or_frames, np.ndarray):
         frames = seq_or_frames.frames
-        frame_time_ms = seq_or_frames.frame_time_ms if frame_time_ms is None else frame_time_ms
+        if frame_time_ms is None:
+            frame_time_ms = getattr(seq_or_frames, "frame_time_ms", None)
         fov_mask = getattr(seq_or_frames, "fov_mask", None) if fov_mask is None else fov_mask
-        metadata = seq_or_frames.metadata if metadata is None else metadata
+        if metadata is None:
+            metadata = getattr(seq_or_frames, "metadata", None)
+        if metadata is None and hasattr(seq_or_frames, "r_wave_frames"):
+            # An in-memory phantom: its heartbeat as its folder's meta.json would state it.
+            metadata = {"format": "mrc-phantom"}
+            if getattr(seq_or_frames, "heart_rate_bpm", None) is not None:
+                metadata["r_wave_frames"] = list(seq_or_frames.r_wave_frames)
+                metadata["heart_rate_bpm"] = seq_or_frames.heart_rate_bpm
     else:
         frames = seq_or_frames
     frames = check_shape(np.asarray(frames), "frames", (None, None, None), layout="(T, H, W)")

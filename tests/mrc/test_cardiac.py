@@ -313,3 +313,21 @@ def test_cardiac_phase_is_frozen_plain_data() -> None:
     cp = CardiacPhase(np.zeros(2), (0.0,), 2.0, "image", "n")
     with pytest.raises(AttributeError):
         cp.source = "none"  # type: ignore[misc]
+
+
+def test_an_in_memory_phantom_states_its_heartbeat_as_its_folder_does():
+    """A Phantom object (not a Sequence: no metadata) gives its R waves, and a breathing
+    one says it has none, as its folder's meta.json would; before, its frames were read
+    as a 0-d array and the call failed."""
+    from mrc.phantom import make_phantom
+
+    beating = make_phantom(seed=0, n_frames=24, n_contrast=10, heart_rate_bpm=72.0)
+    heart = cardiac_phase(beating)
+    assert heart.source == "phantom" and heart.has_heartbeat
+    assert heart.r_waves == tuple(float(r) for r in beating.r_wave_frames)
+    r = [round(v) for v in beating.r_wave_frames]
+    np.testing.assert_allclose(heart.phase[r], 0.0, atol=0.05)  # phase 0 at each R wave
+    breathing = make_phantom(seed=0, n_frames=24, n_contrast=10)
+    heart = cardiac_phase(breathing)
+    assert heart.source == "none" and not heart.has_heartbeat
+    assert "breathing-only" in heart.note

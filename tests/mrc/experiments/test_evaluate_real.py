@@ -308,3 +308,14 @@ def test_cli_checks_the_outputs_before_any_work(tmp_path, outputs, match):
     with pytest.raises(OutputError, match=match):
         _cli(["evaluate-real", str(src), *outputs(src, tmp_path)])
     assert sorted(p.name for p in tmp_path.iterdir()) == ["not-a-sequence.npy"]
+
+
+def test_the_gated_method_on_an_in_memory_beating_phantom():
+    """evaluate_real with a Phantom object reads its R waves for the gated method."""
+    from mrc.phantom import make_phantom
+
+    ph = make_phantom(seed=0, n_frames=24, n_contrast=10, heart_rate_bpm=72.0)
+    ev = evaluate_real(ph, train="0-5", test="6-9", methods="gated,static")
+    gated = ev.get("gated")
+    assert gated is not None and gated.ok, gated
+    assert any("cardiac phase from the phantom" in n for n in ev.notes), ev.notes
