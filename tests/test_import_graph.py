@@ -17,7 +17,7 @@ import pytest
 ROOT = Path(__file__).resolve().parent.parent
 PACKAGES = ("mrc", "mrc_viewer")
 #: Most lines a module of these packages may have (issue 30).
-MAX_LINES = {"mrc/engine": 600}
+MAX_LINES = {"mrc/engine": 600, "mrc_viewer": 600}
 
 
 def _module_name(path: Path) -> str:
@@ -184,7 +184,7 @@ def test_no_module_over_the_line_limit(folder: str) -> None:
     limit = MAX_LINES[folder]
     sizes = {
         str(p.relative_to(ROOT)): len(p.read_text(encoding="utf-8").splitlines())
-        for p in sorted((ROOT / folder).glob("*.py"))
+        for p in sorted((ROOT / folder).rglob("*.py"))
     }
     over = {path: n for path, n in sizes.items() if n > limit}
     assert not over, f"modules over {limit} lines: {over}"
