@@ -17,21 +17,14 @@ from mrc_viewer.app.loading import search_pacs
 from mrc_viewer.app.outputs import export_dicom_objects, save_session_review
 from mrc_viewer.app.registry import RunQueue, SessionRegistry
 from mrc_viewer.app.session import new_session
-from tests._orthanc import orthanc_missing, running_orthanc, upload
+from tests.conftest import XA_CATHETER as XA
 from tests.conftest import require_shared_data
-
-XA = ("xa", "XA-MONO2-8-12x-catheter.dcm")
 
 
 @pytest.fixture(scope="module")
-def orthanc(tmp_path_factory):
-    reason = orthanc_missing()
-    if reason:
-        pytest.skip(reason)
-    xa = require_shared_data(*XA)
-    with running_orthanc(tmp_path_factory.mktemp("orthanc-app")) as server:
-        upload(server, xa)
-        yield server
+def orthanc(orthanc_xa):
+    """The shared fixture's Orthanc holding the XA catheter run (tests/conftest.py)."""
+    return orthanc_xa
 
 
 def test_search_open_run_and_export_to_the_pacs(orthanc, tmp_path):
