@@ -67,12 +67,15 @@ _TIER_CODE = {"": 0, "floor": 1, "affine": 2, "shift": 3, "phase": 4, "image": 5
 
 
 def _outline(mask: np.ndarray, class_id: int) -> rr.LineStrips2D:
-    """The contours of ``mask`` (H, W) bool as closed line strips, (x, y) pixel centres."""
+    """The contours of ``mask`` (H, W) bool as closed line strips, (x, y) pixel centres.
+
+    Without labels: the strips carry the roadmap's class, and the viewer would otherwise
+    write the class label at every contour, overlapping and cut, over the image."""
     contours, _ = cv2.findContours(mask.astype(np.uint8), cv2.RETR_LIST,
                                    cv2.CHAIN_APPROX_SIMPLE)
     strips = [np.vstack([c[:, 0], c[:1, 0]]).astype(np.float32) for c in contours if len(c) > 1]
     return rr.LineStrips2D(strips, class_ids=[class_id] * len(strips), radii=rr.Radius.ui_points(
-        1.5), draw_order=1.5)
+        1.5), draw_order=1.5, show_labels=False)
 
 
 class RecordingLogger:

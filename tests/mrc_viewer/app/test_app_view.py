@@ -171,6 +171,10 @@ def test_run_recording_has_the_roadmap_outline(ran):
     assert outline
     rows = [r for c in outline for r in c.to_record_batch().to_pylist()]
     assert any(any(k.endswith("strips") and v for k, v in r.items()) for r in rows)
+    # the recording's own outline has no labels either (opened without the app's blueprint)
+    labelled = [r.get("LineStrips2D:show_labels") for r in rows
+                if any(k.endswith("strips") and v for k, v in r.items())]
+    assert labelled and all(v == [False] for v in labelled), labelled
 
 
 def test_nothing_streams_without_a_shown_recording(tmp_path, phantom_dir):
