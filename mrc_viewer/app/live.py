@@ -111,7 +111,7 @@ class LiveRecording:
         logged each time it yields True, then the last bytes (:meth:`finish`); returns
         what ``steps`` returns. The one loop that streams the app's recordings to the
         viewer (a preview, a run, a change of the shown one); the caller aborts on an
-        error and releases."""
+        error and releases (``with live:``)."""
         while True:
             try:
                 flush = next(steps)
@@ -147,6 +147,18 @@ class LiveRecording:
         elif self.tmp is not None:
             self.tmp.unlink(missing_ok=True)
 
+    def __enter__(self) -> LiveRecording:
+        return self
+
+    def __exit__(self, exc_type: type[BaseException] | None, *_: object) -> None:
+        """On an error (a closed stream's GeneratorExit too) :meth:`abort`; then always
+        :meth:`release`."""
+        try:
+            if exc_type is not None:
+                self.abort()
+        finally:
+            self.release()
+
     def release(self) -> None:
         """Drop the recording and free what rerun keeps of it; the viewer may settle."""
         self.rec = self._bytes = None  # (the recorder holding it is dropped first)
@@ -161,14 +173,8 @@ def stream_into_shown(session: Session,
     """Run ``log`` on a stream of the recording the viewer shows (same application and
     recording id, so the viewer merges it: nothing logged before is removed); its bytes
     each time ``log`` yields True and at the end (:meth:`LiveRecording.stream`)."""
-    live = LiveRecording(session, into=session.view.recording_id)
-    try:
+    with LiveRecording(session, into=session.view.recording_id) as live:
         yield from live.stream(log(live.rec))
-    except BaseException:
-        live.abort()
-        raise
-    finally:
-        live.release()
 
 
 def reattach_recording(session: Session, *, poll_s: float = 0.5,
@@ -222,13 +228,8 @@ def welcome_recording(session: Session) -> Iterator[bytes]:
             rrb.TextDocumentView(name="MRC", origin=WELCOME_DOC), collapse_panels=True))
         yield True
 
-    try:
+    with live:
         yield from live.stream(steps())
-    except BaseException:
-        live.abort()
-        raise
-    finally:
-        live.release()
 
 
 def preview_inputs(session: Session) -> dict:
@@ -257,13 +258,8 @@ def preview_recording(session: Session, *, chunk_frames: int = 10) -> Iterator[b
             log_preview_frame(live.rec, i, session.display[i])
             yield (i + 1) % chunk_frames == 0
 
-    try:
+    with live:
         yield from live.stream(steps())
-    except BaseException:
-        live.abort()
-        raise
-    finally:
-        live.release()
 
 
 def available_methods() -> list[str]:
