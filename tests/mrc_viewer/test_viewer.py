@@ -22,8 +22,7 @@ import pyarrow as pa
 import pydicom
 import pytest
 import rerun as rr
-from pydicom.dataset import Dataset, FileMetaDataset
-from pydicom.uid import ExplicitVRLittleEndian, XRayAngiographicImageStorage, generate_uid
+from pydicom.uid import generate_uid
 
 from mrc.engine.compensator import Prediction, StageTimings
 from mrc.errors import InputError
@@ -46,6 +45,7 @@ from mrc_viewer.record.entities import (
 from mrc_viewer.record.logger import RecordingLogger
 from mrc_viewer.record.recorder import record_run
 from mrc_viewer.record.sinks import default_recording_path, file_recording, partial_path
+from tests.bad_inputs import dicom_dataset, save_dicom
 
 SECRETS = ("Doe^Jane", "12345", "General Hospital")
 
@@ -119,24 +119,17 @@ def phantom_run(phantom_dir: Path, tmp_path_factory) -> tuple[Path, int, Rrd]:
 
 def _xa_dicom(path: Path, frames: np.ndarray) -> Path:
     """A multi-frame XA DICOM carrying patient and institution identifiers."""
-    ds = Dataset()
-    ds.file_meta = FileMetaDataset()
-    ds.file_meta.TransferSyntaxUID = ExplicitVRLittleEndian
-    ds.file_meta.MediaStorageSOPClassUID = XRayAngiographicImageStorage
-    ds.file_meta.MediaStorageSOPInstanceUID = generate_uid()
-    ds.SOPClassUID = XRayAngiographicImageStorage
-    ds.SOPInstanceUID = ds.file_meta.MediaStorageSOPInstanceUID
-    ds.StudyInstanceUID = generate_uid()
-    ds.SeriesInstanceUID = generate_uid()
-    ds.Modality = "XA"
-    ds.set_pixel_data(frames, "MONOCHROME2", 8)
-    ds.NumberOfFrames = frames.shape[0]
-    ds.FrameTime = 66.7
-    ds.ImagerPixelSpacing = [0.3, 0.3]
-    ds.PatientName = "Doe^Jane"
-    ds.PatientID = "12345"
-    ds.InstitutionName = "General Hospital"
-    ds.save_as(path, enforce_file_format=True)
+    ds = dicom_dataset(
+        frames,
+        bits_stored=8,
+        SeriesInstanceUID=generate_uid(),
+        FrameTime=66.7,
+        ImagerPixelSpacing=[0.3, 0.3],
+        PatientName="Doe^Jane",
+        PatientID="12345",
+        InstitutionName="General Hospital",
+    )
+    save_dicom(ds, path)
     assert pydicom.dcmread(path).PatientName == "Doe^Jane"
     return path
 
