@@ -24,29 +24,26 @@ import argparse
 import json
 import os
 import platform
-import socket
 import subprocess
 import sys
 import tempfile
 import threading
 import time
-import urllib.request
 from pathlib import Path
 
 import numpy as np
 import psutil
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the repository: tests/
+
+from tests._appserver import free_port, stop_process, wait_until_serving
+from tests._threads import run_in_threads
+
 RUN_ARGS = ("mrc", "paper", 0.9, 300, 500, True)
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def _start_server(workdir: Path, max_runs: int | None) -> tuple[subprocess.Popen, str]:
-    port = _free_port()
+    port = free_port()
     log = open(workdir / "server.log", "w")  # closed by _stop_server
     cmd = [sys.executable, "-m", "mrc_viewer.cli", "app", "--workdir", str(workdir),
            "--port", str(port), "--no-browser"]
@@ -56,25 +53,14 @@ def _start_server(workdir: Path, max_runs: int | None) -> tuple[subprocess.Popen
                             env={**os.environ, "PYTHONUNBUFFERED": "1"})
     proc.mrc_log = log
     url = f"http://127.0.0.1:{port}/"
-    deadline = time.monotonic() + 120
-    while True:
-        try:
-            urllib.request.urlopen(url, timeout=2).close()
-            return proc, url
-        except OSError:
-            if proc.poll() is not None or time.monotonic() > deadline:
-                _stop_server(proc)
-                raise SystemExit(f"the app did not start; see {workdir / 'server.log'}") from None
-            time.sleep(0.5)
+    if not wait_until_serving(url, proc, 120):
+        _stop_server(proc)
+        raise SystemExit(f"the app did not start; see {workdir / 'server.log'}")
+    return proc, url
 
 
 def _stop_server(proc: subprocess.Popen) -> None:
-    proc.terminate()
-    try:
-        proc.wait(20)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        proc.wait()
+    stop_process(proc, 20)
     proc.mrc_log.close()
 
 
@@ -135,14 +121,10 @@ def soak_http(n_runs: int, n_sessions: int, max_runs: int | None, verbose: bool)
             rss0 = meter.proc.memory_info().rss / 2**20
             times: list[float] = []
             errors: list[str] = []
-            threads = [threading.Thread(target=_http_session, args=(
-                url, n_runs, meter, times, errors, f"session {k + 1}", verbose))
-                for k in range(n_sessions)]
             t0 = time.perf_counter()
-            for t in threads:
-                t.start()
-            for t in threads:
-                t.join()
+            run_in_threads(_http_session, [
+                (url, n_runs, meter, times, errors, f"session {k + 1}", verbose)
+                for k in range(n_sessions)])
             wall = time.perf_counter() - t0
             sessions_left = sum(1 for p in (Path(tmp) / "mrc-sessions").iterdir()
                                 if not p.name.startswith("."))
@@ -185,13 +167,8 @@ def soak_session(n_runs: int, n_sessions: int, verbose: bool) -> dict:
         release_session(s, "benchmark done")
 
     with tempfile.TemporaryDirectory(prefix="mrc-soak-") as tmp:
-        threads = [threading.Thread(target=one, args=(f"session {k + 1}", tmp))
-                   for k in range(n_sessions)]
         t0 = time.perf_counter()
-        for t in threads:
-            t.start()
-        for t in threads:
-            t.join()
+        run_in_threads(one, [(f"session {k + 1}", tmp) for k in range(n_sessions)])
         wall = time.perf_counter() - t0
     return dict(rss_start_mib=rss0, samples=meter.samples, times_s=times, errors=errors,
                 wall_s=wall)

@@ -1,4 +1,8 @@
-"""Start ``mrc-viewer app`` in a subprocess on a free loopback port (shared by app tests)."""
+"""Start ``mrc-viewer app`` in a subprocess on a free loopback port (shared by app tests).
+
+The polling and stopping helpers serve the reader-page tests and
+``benchmarks/bench_app_soak.py`` too.
+"""
 
 from __future__ import annotations
 
@@ -20,6 +24,33 @@ def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
+
+
+def wait_until_serving(
+    url: str, proc: subprocess.Popen, timeout_s: float, *, poll_s: float = 0.5
+) -> bool:
+    """Poll ``url`` until it answers (True), or until ``proc`` exits or ``timeout_s`` passes
+    (False)."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            urllib.request.urlopen(url, timeout=2).close()
+            return True
+        except OSError:
+            if proc.poll() is not None or time.monotonic() > deadline:
+                return False
+            time.sleep(poll_s)
+
+
+def stop_process(proc: subprocess.Popen, timeout_s: float = 15.0) -> None:
+    """Terminate ``proc`` if it still runs, kill it after ``timeout_s``, and reap it."""
+    if proc.poll() is None:
+        proc.terminate()
+    try:
+        proc.wait(timeout_s)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()
 
 
 @contextmanager
@@ -47,21 +78,9 @@ def running_app(
             cwd=cwd or workdir, stdout=log, stderr=subprocess.STDOUT, env=env)
         url = f"http://127.0.0.1:{port}/"
         try:
-            deadline = time.monotonic() + start_timeout_s
-            while True:
-                try:
-                    urllib.request.urlopen(url, timeout=2).close()
-                    break
-                except OSError:
-                    if proc.poll() is not None or time.monotonic() > deadline:
-                        why = log_path.read_text()[-3000:] if log_tail else f"see {log_path}"
-                        pytest.fail(f"the app did not start: {why}")
-                    time.sleep(0.5)
+            if not wait_until_serving(url, proc, start_timeout_s):
+                why = log_path.read_text()[-3000:] if log_tail else f"see {log_path}"
+                pytest.fail(f"the app did not start: {why}")
             yield url
         finally:
-            proc.terminate()
-            try:
-                proc.wait(15)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
+            stop_process(proc)

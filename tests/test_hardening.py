@@ -30,6 +30,7 @@ from mrc.errors import InputError, MRCError, SequenceError
 from mrc.io import OutputError, check_output_file, check_output_folder, load_sequence
 from mrc.io.limits import default_memory_limit, parse_size, resolve_memory_limit
 from mrc.io.paths import atomic_write
+from tests._threads import run_in_threads
 from tests.bad_inputs import (
     CORPUS,
     BadCase,
@@ -485,8 +486,6 @@ def test_a_decoder_that_aborts_the_process_is_contained(tmp_path: Path, monkeypa
 def test_concurrent_decodes_restore_the_logger_and_stderr(tmp_path: Path) -> None:
     """The app loads in several threads: the silencing never leaves fd 2 or pydicom's
     logger changed behind it."""
-    import threading
-
     paths = [jpeg_baseline_dicom(tmp_path / f"{i}.dcm", random_frames(4, 64, 64, seed=i),
                                  corrupt="scan" if i % 2 else None) for i in range(6)]
     before = os.fstat(2)
@@ -501,11 +500,7 @@ def test_concurrent_decodes_restore_the_logger_and_stderr(tmp_path: Path) -> Non
             except BaseException as exc:  # pragma: no cover - reported below
                 errors.append(exc)
 
-    threads = [threading.Thread(target=load, args=(p,)) for p in paths]
-    for t in threads:
-        t.start()
-    for t in threads:
-        t.join(timeout=120)
+    run_in_threads(load, [(p,) for p in paths], timeout_s=120)
     assert not errors
     after = os.fstat(2)
     assert (after.st_ino, after.st_dev) == (before.st_ino, before.st_dev)

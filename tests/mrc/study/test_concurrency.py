@@ -15,6 +15,7 @@ import time
 from pathlib import Path
 
 from mrc.study.store import CaseSpec, Study
+from tests._threads import run_in_threads
 
 READERS = [f"reader {k}" for k in range(4)]
 N_CASES = 30
@@ -75,11 +76,7 @@ def test_four_reader_threads_at_once_lose_nothing(tmp_path, db):
         except Exception as exc:  # reported below, with the others
             errors.append(exc)
 
-    threads = [threading.Thread(target=run, args=(r,)) for r in READERS]
-    for t in threads:
-        t.start()
-    for t in threads:
-        t.join(timeout=300)
+    run_in_threads(run, [(r,) for r in READERS], timeout_s=300)
     assert not errors, errors
     assert results == [N_CASES * 2] * len(READERS)
     _check_everything_read_back(folder, db)

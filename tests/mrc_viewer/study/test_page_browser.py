@@ -9,8 +9,6 @@ import re
 import signal
 import subprocess
 import sys
-import time
-import urllib.request
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -18,7 +16,7 @@ from pathlib import Path
 import pytest
 
 from mrc.study.store import Study
-from tests._appserver import free_port
+from tests._appserver import free_port, stop_process, wait_until_serving
 from tests.mrc_viewer.study.conftest import STUDY_METHODS
 
 CHROMIUM = Path("/usr/lib/chromium/chromium")
@@ -45,24 +43,11 @@ def reader_server(study: Path, reader: str, log: Path) -> Iterator[tuple[str, su
                                 env=env, cwd=study.parent)
     url = f"http://127.0.0.1:{port}/"
     try:
-        deadline = time.monotonic() + 90
-        while True:
-            try:
-                urllib.request.urlopen(url, timeout=2).close()
-                break
-            except OSError:
-                if proc.poll() is not None or time.monotonic() > deadline:
-                    pytest.fail(f"the reader page did not start: {log.read_text()[-3000:]}")
-                time.sleep(0.3)
+        if not wait_until_serving(url, proc, 90, poll_s=0.3):
+            pytest.fail(f"the reader page did not start: {log.read_text()[-3000:]}")
         yield url, proc
     finally:
-        if proc.poll() is None:
-            proc.terminate()
-            try:
-                proc.wait(15)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
+        stop_process(proc)
 
 
 # Every byte the page's scripts receive, streams included (Gradio's event stream stays open,
