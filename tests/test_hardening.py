@@ -19,6 +19,7 @@ import re
 import shutil
 import subprocess
 import sys
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -523,12 +524,12 @@ def test_rerun_write_failures_become_os_errors(tmp_path: Path, monkeypatch) -> N
     assert _rerun_os_error(RuntimeError("something else"), tmp_path) is None
 
 
-@pytest.fixture()
-def tiny_disk(tmp_path: Path):
-    """A 200 KiB tmpfs, filled up (root only, where mounting is allowed): a real full disk."""
-    mnt = tmp_path / "tiny"
+@contextlib.contextmanager
+def _tmpfs(mnt: Path, options: str) -> Iterator[Path]:
+    """A tmpfs mounted at the new folder ``mnt`` with ``options`` until the block ends
+    (root only, where mounting is allowed; the test is skipped elsewhere)."""
     mnt.mkdir()
-    res = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=200k", "tmpfs", str(mnt)],
+    res = subprocess.run(["mount", "-t", "tmpfs", "-o", options, "tmpfs", str(mnt)],
                          capture_output=True)
     if res.returncode != 0:
         pytest.skip("cannot mount a tmpfs here (needs root and CAP_SYS_ADMIN)")
@@ -536,6 +537,13 @@ def tiny_disk(tmp_path: Path):
         yield mnt
     finally:
         subprocess.run(["umount", str(mnt)], check=False)
+
+
+@pytest.fixture()
+def tiny_disk(tmp_path: Path):
+    """A 200 KiB tmpfs, filled up (root only, where mounting is allowed): a real full disk."""
+    with _tmpfs(tmp_path / "tiny", "size=200k") as mnt:
+        yield mnt
 
 
 def test_a_real_full_disk_keeps_every_previous_output(
@@ -572,13 +580,7 @@ def test_a_real_full_disk_keeps_every_previous_output(
 def test_a_real_read_only_mount_is_refused_before_any_work(
     tmp_path: Path, good_npy: Path, monkeypatch, capsys
 ) -> None:
-    mnt = tmp_path / "ro"
-    mnt.mkdir()
-    res = subprocess.run(["mount", "-t", "tmpfs", "-o", "ro,size=64k", "tmpfs", str(mnt)],
-                         capture_output=True)
-    if res.returncode != 0:
-        pytest.skip("cannot mount a tmpfs here (needs root and CAP_SYS_ADMIN)")
-    try:
+    with _tmpfs(tmp_path / "ro", "ro,size=64k") as mnt:
         def refuse(*_a, **_k):
             raise AssertionError("the sequence was read before the output was checked")
 
@@ -588,8 +590,6 @@ def test_a_real_read_only_mount_is_refused_before_any_work(
         assert mrc.cli.main(["phantom", str(mnt / "ph")]) == 1
         err = capsys.readouterr().err
         assert err.count("read-only file system") == 3 and "Traceback" not in err
-    finally:
-        subprocess.run(["umount", str(mnt)], check=False)
 
 
 # --------------------------------------------------------------------------- interrupts
