@@ -28,7 +28,7 @@ from pydicom.errors import InvalidDicomError
 from pydicom.multival import MultiValue
 from pydicom.uid import UID
 
-from mrc.errors import MRCError
+from mrc.errors import MRCError, SequenceError
 from mrc.io._common import LOGGER, _describe, _error, _natural_key, _quiet_pydicom
 from mrc.io._quiet import QUIET_LOCK, quiet_stderr
 from mrc.io.limits import check_decoded_size, format_bytes, resolve_memory_limit
@@ -893,8 +893,7 @@ def _decode(
     except MRCError:
         raise
     except MemoryError as exc:
-        raise _error(path, "not enough memory to decode the pixel data",
-                     "close other programs or load a shorter sequence") from exc
+        raise _out_of_memory(path, "decode the pixel data") from exc
     except Exception as exc:
         LOGGER.debug("%s: pixel decoding failed: %s", path, _describe(exc))
         ts = ds.file_meta.get("TransferSyntaxUID") if hasattr(ds, "file_meta") else None
@@ -964,6 +963,26 @@ def _decode(
     return np.ascontiguousarray(arr), notes, (float(lo_o), float(hi_o))
 
 
+def _out_of_memory(path: Path, doing: str) -> SequenceError:
+    """The error of a MemoryError raised while trying to `doing` (e.g. "read the file")."""
+    return _error(path, f"not enough memory to {doing}",
+                  "close other programs or load a shorter sequence")
+
+
+@contextlib.contextmanager
+def _read_failures(path: Path, what: str, remedy: str) -> Iterator[None]:
+    """Any failure but an :class:`MRCError` while reading the DICOM `what` ("file" or
+    "image") becomes one: out of memory, or "cannot read DICOM `what`" with `remedy`."""
+    try:
+        yield
+    except MRCError:
+        raise
+    except MemoryError as exc:
+        raise _out_of_memory(path, f"read the {what}") from exc
+    except Exception as exc:
+        raise _error(path, f"cannot read DICOM {what} ({_describe(exc)})", remedy) from exc
+
+
 def _read_dataset(path: Path, limit: tuple[int, str]) -> Dataset:
     """Read a DICOM file (pydicom warnings logged redacted); SequenceError if not DICOM.
 
@@ -974,7 +993,11 @@ def _read_dataset(path: Path, limit: tuple[int, str]) -> Dataset:
     size = path.stat().st_size
     if size > limit[0]:
         check_decoded_size(path, size, what=f"a DICOM file of {format_bytes(size)}", limit=limit)
-    with _quiet_pydicom(path), _silenced_decoders(path):
+    with (
+        _quiet_pydicom(path),
+        _silenced_decoders(path),
+        _read_failures(path, "file", "the file is damaged or not DICOM; copy or export it again"),
+    ):
         try:
             return pydicom.dcmread(path)
         except InvalidDicomError as exc:
@@ -989,89 +1012,71 @@ def _read_dataset(path: Path, limit: tuple[int, str]) -> Dataset:
                 "not a DICOM file (no 'DICM' preamble) and not a known format by extension",
                 "supported: DICOM, .mp4/.avi/.mov, .png/.tif/.tiff, .npy/.npz, or a folder",
             ) from exc
-        except MRCError:
-            raise
         except EOFError as exc:
             raise _error(
                 path, "truncated: the file ends inside its header",
                 "the file is incomplete; copy or export it again",
-            ) from exc
-        except MemoryError as exc:
-            raise _error(path, "not enough memory to read the file",
-                         "close other programs or load a shorter sequence") from exc
-        except Exception as exc:
-            raise _error(
-                path, f"cannot read DICOM file ({_describe(exc)})",
-                "the file is damaged or not DICOM; copy or export it again",
             ) from exc
 
 
 def _parts_from_dataset(
     ds: Dataset, path: Path, *, keep_identifiers: bool, limit: tuple[int, str]
 ) -> _DicomParts:
-    with _quiet_pydicom(path):
-        try:
-            _check_image(ds, path)
-            frames, notes, (lo_o, hi_o) = _decode(ds, path, limit)
-            n_frames = frames.shape[0]
-            spacing, source, rc = _spacing(ds)
-            frame_time, ft_source = _frame_time(ds, n_frames)
-            window = _window(ds)
-            photometric = str(ds.PhotometricInterpretation).upper()
-            if window is not None and photometric == "MONOCHROME1":
-                window = (lo_o + hi_o - window[0], window[1])
-            meta = deidentified_metadata(ds, keep_identifiers=keep_identifiers)
-            meta["n_frames"] = int(n_frames)
-            meta["frame_time_source"] = ft_source
-            meta["pixel_processing"] = notes
-            if n_frames > 1:
-                r_waves = _r_wave_frames(ds, n_frames, path)
-                if r_waves is not None:
-                    meta["r_wave_frames"] = r_waves
-                ecg = _ecg_r_wave_frames(ds, frame_time, n_frames, path)
-                if ecg is not None:
-                    meta["ecg_r_wave_frames"] = ecg
-            if rc is not None:
-                meta["pixel_spacing_row_col_mm"] = [float(v) for v in rc]
-                if abs(rc[0] - rc[1]) > 0.01 * max(rc):
-                    LOGGER.warning(
-                        "%s: non-square pixels %.4g x %.4g mm (row x col); using the mean %.4g mm",
-                        path,
-                        rc[0],
-                        rc[1],
-                        spacing,
-                    )
-            inst = _first_float(ds.get("InstanceNumber"))
-            t_acq = _parse_tm(ds.get("AcquisitionTime")) or _parse_tm(ds.get("ContentTime"))
-            return _DicomParts(
-                frames=frames,
-                bits_stored=_int_element(
-                    ds, "BitsStored", path, default=_int_element(ds, "BitsAllocated", path,
-                                                                 default=8)
-                ),
-                window=window,
-                spacing_mm=spacing,
-                spacing_source=source,
-                frame_time_ms=frame_time,
-                metadata=meta,
-                sort_key=(
-                    inst if inst is not None else math.inf,
-                    t_acq if t_acq is not None else math.inf,
-                    _natural_key(path.name),
-                ),
-                series=str(ds.get("SeriesInstanceUID", "") or ""),
-                time_s=t_acq,
-            )
-        except MRCError:
-            raise
-        except MemoryError as exc:
-            raise _error(path, "not enough memory to read the image",
-                         "close other programs or load a shorter sequence") from exc
-        except Exception as exc:
-            raise _error(
-                path, f"cannot read DICOM image ({_describe(exc)})",
-                "the file is damaged; copy or export it again",
-            ) from exc
+    with (
+        _quiet_pydicom(path),
+        _read_failures(path, "image", "the file is damaged; copy or export it again"),
+    ):
+        _check_image(ds, path)
+        frames, notes, (lo_o, hi_o) = _decode(ds, path, limit)
+        n_frames = frames.shape[0]
+        spacing, source, rc = _spacing(ds)
+        frame_time, ft_source = _frame_time(ds, n_frames)
+        window = _window(ds)
+        photometric = str(ds.PhotometricInterpretation).upper()
+        if window is not None and photometric == "MONOCHROME1":
+            window = (lo_o + hi_o - window[0], window[1])
+        meta = deidentified_metadata(ds, keep_identifiers=keep_identifiers)
+        meta["n_frames"] = int(n_frames)
+        meta["frame_time_source"] = ft_source
+        meta["pixel_processing"] = notes
+        if n_frames > 1:
+            r_waves = _r_wave_frames(ds, n_frames, path)
+            if r_waves is not None:
+                meta["r_wave_frames"] = r_waves
+            ecg = _ecg_r_wave_frames(ds, frame_time, n_frames, path)
+            if ecg is not None:
+                meta["ecg_r_wave_frames"] = ecg
+        if rc is not None:
+            meta["pixel_spacing_row_col_mm"] = [float(v) for v in rc]
+            if abs(rc[0] - rc[1]) > 0.01 * max(rc):
+                LOGGER.warning(
+                    "%s: non-square pixels %.4g x %.4g mm (row x col); using the mean %.4g mm",
+                    path,
+                    rc[0],
+                    rc[1],
+                    spacing,
+                )
+        inst = _first_float(ds.get("InstanceNumber"))
+        t_acq = _parse_tm(ds.get("AcquisitionTime")) or _parse_tm(ds.get("ContentTime"))
+        return _DicomParts(
+            frames=frames,
+            bits_stored=_int_element(
+                ds, "BitsStored", path, default=_int_element(ds, "BitsAllocated", path,
+                                                             default=8)
+            ),
+            window=window,
+            spacing_mm=spacing,
+            spacing_source=source,
+            frame_time_ms=frame_time,
+            metadata=meta,
+            sort_key=(
+                inst if inst is not None else math.inf,
+                t_acq if t_acq is not None else math.inf,
+                _natural_key(path.name),
+            ),
+            series=str(ds.get("SeriesInstanceUID", "") or ""),
+            time_s=t_acq,
+        )
 
 
 def read_dicom(
