@@ -344,6 +344,12 @@ def detect_contrast_phase(
     # An injection fills the vessels for several frames; a one- or two-frame spike (a
     # device moving, a flash) is not one.
     n_high = int(np.sum(score >= base + 0.5 * rise))
+
+    def phase(indices: range, kind: str, note: str) -> ContrastPhase:
+        # Both outcomes report the same score and its statistics.
+        return ContrastPhase(frames=tuple(indices), energy=score, threshold=float(thr),
+                             peak=peak, baseline=base, kind=kind, note=note)
+
     if (
         rise < _PHASE_MIN_RISE * score[peak]
         or rise < 2 * _PHASE_NOISE_K * noise
@@ -354,18 +360,12 @@ def detect_contrast_phase(
             if n_high < min_frames and rise >= _PHASE_MIN_RISE * score[peak]
             else f"the score rises only {rise / max(base, 1e-12):.1f} times its baseline"
         )
-        return ContrastPhase(
-            frames=tuple(range(t)),
-            energy=score,
-            threshold=float(thr),
-            peak=peak,
-            baseline=base,
-            kind="uniform",
-            note=(
-                f"no contrast injection found in the {t} frames ({why}): contrast is in "
-                "every frame or in none; all frames are taken as contrasted, so there is no "
-                "live frame; give the contrasted frames if this is wrong"
-            ),
+        return phase(
+            range(t),
+            "uniform",
+            f"no contrast injection found in the {t} frames ({why}): contrast is in "
+            "every frame or in none; all frames are taken as contrasted, so there is no "
+            "live frame; give the contrasted frames if this is wrong",
         )
     above = score > thr
     lo = hi = peak
@@ -378,17 +378,11 @@ def detect_contrast_phase(
             lo -= 1
         else:
             hi += 1
-    return ContrastPhase(
-        frames=tuple(range(lo, hi + 1)),
-        energy=score,
-        threshold=float(thr),
-        peak=peak,
-        baseline=base,
-        kind="rise",
-        note=(
-            f"contrast score above {thr:.3g} (baseline {base:.3g}, peak "
-            f"{score[peak]:.3g} at frame {peak}) from frame {lo} to {hi}"
-        ),
+    return phase(
+        range(lo, hi + 1),
+        "rise",
+        f"contrast score above {thr:.3g} (baseline {base:.3g}, peak "
+        f"{score[peak]:.3g} at frame {peak}) from frame {lo} to {hi}",
     )
 
 
