@@ -180,11 +180,28 @@ class RoadmapLibrary:
         usable = n >= min_tracked
         if not usable.any():
             return None
-        r = np.where(ok[usable][..., None], resid[usable], np.nan)
-        shift = np.nanmedian(r, axis=1)
-        cost = np.nanmedian(np.linalg.norm(r - shift[:, None], axis=2), axis=1)
+        rows = np.flatnonzero(usable)
+        if rows.size == 1:
+            # One usable candidate: it is the match, and only its shift is needed.
+            c = int(rows[0])
+            shift = np.median(resid[c][ok[c]], axis=0)
+            return int(candidates[c]), shift.astype(np.float64), int(n[c])
+        if ok[rows].all():
+            # Every corner shared (the common case): one median over the whole block.
+            r = resid[rows]
+            shift = np.median(r, axis=1)
+            cost = np.median(np.linalg.norm(r - shift[:, None], axis=2), axis=1)
+        else:
+            # A corner lacks both coordinates or neither, so each candidate's medians are
+            # over its shared corners (what np.nanmedian gives, at a fraction of its cost).
+            shift = np.empty((rows.size, 2))
+            cost = np.empty(rows.size)
+            for k, c in enumerate(rows):
+                r = resid[c][ok[c]]
+                shift[k] = np.median(r, axis=0)
+                cost[k] = np.median(np.linalg.norm(r - shift[k], axis=1))
         best = int(np.argmin(cost))
-        idx = np.flatnonzero(usable)[best]
+        idx = rows[best]
         return int(candidates[idx]), shift[best].astype(np.float64), int(n[idx])
 
     def match_image(self, frame8: np.ndarray, candidates: np.ndarray) -> int:

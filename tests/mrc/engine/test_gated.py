@@ -122,6 +122,30 @@ def test_candidates_are_circular_and_prefer_well_tracked_frames():
     assert lib.candidates(None, 0.1).tolist() == [0, 1, 2, 3, 4]
 
 
+@pytest.mark.parametrize("n_candidates", [1, 2, 4])
+def test_match_tracks_takes_medians_over_the_shared_corners_only(n_candidates):
+    rng = np.random.default_rng(n_candidates)
+    k, nn = 5, 40
+    nflows = rng.normal(size=(k, nn, 2))
+    nflows[rng.random((k, nn)) < 0.25] = np.nan  # corners lost in some library frames
+    nflows[3] += 5.0  # frame 3: the non-vascular corners lie far from the live frame's
+    lib = RoadmapLibrary(
+        tree=np.zeros((4, 4), bool), reference=0,
+        vascular_flows=np.zeros((k, 1, 2)), nonvascular_flows=nflows,
+        mrc_flows=np.zeros((k, 1, 2)), phase=np.full(k, np.nan), quality=np.ones(k),
+        thumbnails=np.zeros((k, 2, 2), np.float32), keep=np.ones((2, 2), bool),
+    )
+    flow = np.nan_to_num(nflows[1]) + rng.normal(scale=0.01, size=(nn, 2)) + [0.5, -0.25]
+    tracked = rng.random(nn) < 0.8
+    cand = np.array([1, 3, 0, 2][:n_candidates])
+    j, shift, n = lib.match_tracks(flow, tracked, cand, 8)
+    shared = tracked & np.isfinite(nflows[1]).all(axis=1)
+    assert j == 1  # the frame the live corners lie as in, up to a common shift
+    assert n == int(shared.sum())
+    np.testing.assert_array_equal(shift, np.median(flow[shared] - nflows[1][shared], axis=0))
+    assert lib.match_tracks(flow, np.zeros(nn, bool), cand, 8) is None  # nothing shared
+
+
 def test_a_frame_mrc_cannot_predict_gets_a_low_confidence_roadmap(beating):
     """A blank live frame: no corner is tracked, yet a roadmap of its phase is drawn."""
     cf = list(beating.contrast_frames)
