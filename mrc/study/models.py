@@ -30,7 +30,7 @@ from sqlalchemy import (
     Text,
     UniqueConstraint,
 )
-from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
+from sqlalchemy.orm import DeclarativeBase, Mapped, declared_attr, mapped_column, relationship
 
 __all__ = [
     "Assignment",
@@ -53,7 +53,25 @@ def utc_now() -> _dt.datetime:
 
 
 class Base(DeclarativeBase):
-    """The declarative base of the study tables."""
+    """The declarative base of the study tables: each has an integer primary key ``id``."""
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, sort_order=-2)
+
+
+def _parent(table: str) -> Mapped[int]:
+    """The foreign key of a row to the ``table`` row it belongs to (deleted with it)."""
+    return mapped_column(ForeignKey(f"{table}.id", ondelete="CASCADE"))
+
+
+class _NamedInStudy:
+    """A row of one study whose ``name`` is unique in the study (``uq_<table>_name``)."""
+
+    study_id: Mapped[int] = mapped_column(ForeignKey("study.id", ondelete="CASCADE"),
+                                          sort_order=-1)
+
+    @declared_attr.directive
+    def __table_args__(cls) -> tuple[UniqueConstraint]:
+        return (UniqueConstraint("study_id", "name", name=f"uq_{cls.__tablename__}_name"),)
 
 
 class Study(Base):
@@ -61,7 +79,6 @@ class Study(Base):
 
     __tablename__ = "study"
 
-    id: Mapped[int] = mapped_column(Integer, primary_key=True)
     name: Mapped[str] = mapped_column(String(200), unique=True)
     created_utc: Mapped[_dt.datetime] = mapped_column(DateTime(timezone=True), default=utc_now)
     seed: Mapped[int] = mapped_column(Integer)
@@ -74,27 +91,21 @@ class Study(Base):
     readers: Mapped[list[Reader]] = relationship(back_populates="study", order_by="Reader.id")
 
 
-class Method(Base):
+class Method(_NamedInStudy, Base):
     """A method of the study (a key of :data:`mrc.methods.METHODS`, or an imported name)."""
 
     __tablename__ = "method"
-    __table_args__ = (UniqueConstraint("study_id", "name", name="uq_method_name"),)
 
-    id: Mapped[int] = mapped_column(Integer, primary_key=True)
-    study_id: Mapped[int] = mapped_column(ForeignKey("study.id", ondelete="CASCADE"))
     name: Mapped[str] = mapped_column(String(100))
 
     study: Mapped[Study] = relationship(back_populates="methods")
 
 
-class Case(Base):
+class Case(_NamedInStudy, Base):
     """A run of the study: where its frames come from and how it was prepared."""
 
     __tablename__ = "case"
-    __table_args__ = (UniqueConstraint("study_id", "name", name="uq_case_name"),)
 
-    id: Mapped[int] = mapped_column(Integer, primary_key=True)
-    study_id: Mapped[int] = mapped_column(ForeignKey("study.id", ondelete="CASCADE"))
     name: Mapped[str] = mapped_column(String(200))
     source: Mapped[str] = mapped_column(Text)
     pixel_mm: Mapped[float | None] = mapped_column(Float, nullable=True)
@@ -115,9 +126,8 @@ class Rendition(Base):
     __tablename__ = "rendition"
     __table_args__ = (UniqueConstraint("case_id", "method_id", name="uq_rendition"),)
 
-    id: Mapped[int] = mapped_column(Integer, primary_key=True)
-    case_id: Mapped[int] = mapped_column(ForeignKey("case.id", ondelete="CASCADE"))
-    method_id: Mapped[int] = mapped_column(ForeignKey("method.id", ondelete="CASCADE"))
+    case_id: Mapped[int] = _parent("case")
+    method_id: Mapped[int] = _parent("method")
     run_file: Mapped[str] = mapped_column(Text, default="")
     status: Mapped[str] = mapped_column(String(20), default="pending")
     error: Mapped[str] = mapped_column(Text, default="")
@@ -126,14 +136,11 @@ class Rendition(Base):
     method: Mapped[Method] = relationship()
 
 
-class Reader(Base):
+class Reader(_NamedInStudy, Base):
     """A clinician who grades; their order comes from ``seed``."""
 
     __tablename__ = "reader"
-    __table_args__ = (UniqueConstraint("study_id", "name", name="uq_reader_name"),)
 
-    id: Mapped[int] = mapped_column(Integer, primary_key=True)
-    study_id: Mapped[int] = mapped_column(ForeignKey("study.id", ondelete="CASCADE"))
     name: Mapped[str] = mapped_column(String(100))
     seed: Mapped[int] = mapped_column(Integer)
     added_utc: Mapped[_dt.datetime] = mapped_column(DateTime(timezone=True), default=utc_now)
@@ -149,9 +156,8 @@ class Assignment(Base):
     __tablename__ = "assignment"
     __table_args__ = (UniqueConstraint("reader_id", "position", name="uq_assignment_position"),)
 
-    id: Mapped[int] = mapped_column(Integer, primary_key=True)
-    reader_id: Mapped[int] = mapped_column(ForeignKey("reader.id", ondelete="CASCADE"))
-    case_id: Mapped[int] = mapped_column(ForeignKey("case.id", ondelete="CASCADE"))
+    reader_id: Mapped[int] = _parent("reader")
+    case_id: Mapped[int] = _parent("case")
     position: Mapped[int] = mapped_column(Integer)
     repeat_of: Mapped[int | None] = mapped_column(
         ForeignKey("assignment.id", ondelete="CASCADE"), nullable=True)
@@ -170,9 +176,8 @@ class Label(Base):
     __table_args__ = (UniqueConstraint("assignment_id", "label", name="uq_label"),
                       UniqueConstraint("assignment_id", "method_id", name="uq_label_method"))
 
-    id: Mapped[int] = mapped_column(Integer, primary_key=True)
-    assignment_id: Mapped[int] = mapped_column(ForeignKey("assignment.id", ondelete="CASCADE"))
-    method_id: Mapped[int] = mapped_column(ForeignKey("method.id", ondelete="CASCADE"))
+    assignment_id: Mapped[int] = _parent("assignment")
+    method_id: Mapped[int] = _parent("method")
     label: Mapped[str] = mapped_column(String(4))
     panel: Mapped[int] = mapped_column(Integer)
 
@@ -190,8 +195,7 @@ class Grade(Base):
         CheckConstraint("time_spent_s >= 0", name="ck_grade_time"),
     )
 
-    id: Mapped[int] = mapped_column(Integer, primary_key=True)
-    label_id: Mapped[int] = mapped_column(ForeignKey("label.id", ondelete="CASCADE"))
+    label_id: Mapped[int] = _parent("label")
     grade: Mapped[float] = mapped_column(Float)
     #: None where it was not asked (a grade imported from a review file).
     fit_for_use: Mapped[bool | None] = mapped_column(Boolean, nullable=True)
@@ -210,8 +214,7 @@ class FrameFlag(Base):
     __tablename__ = "frame_flag"
     __table_args__ = (UniqueConstraint("grade_id", "frame", name="uq_frame_flag"),)
 
-    id: Mapped[int] = mapped_column(Integer, primary_key=True)
-    grade_id: Mapped[int] = mapped_column(ForeignKey("grade.id", ondelete="CASCADE"))
+    grade_id: Mapped[int] = _parent("grade")
     frame: Mapped[int] = mapped_column(Integer)
 
     grade: Mapped[Grade] = relationship(back_populates="flags")
