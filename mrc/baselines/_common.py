@@ -58,6 +58,38 @@ def apply_affine(affine: np.ndarray, points: np.ndarray) -> np.ndarray:
     return pts @ a[:, :2].T + a[:, 2]
 
 
+def affine_prediction(
+    affine: np.ndarray,
+    reference_mask: np.ndarray,
+    vascular_corners: np.ndarray,
+    *,
+    lost_reason: str,
+    t_start: float,
+    t_tracked: float,
+) -> Prediction:
+    """The prediction of a global-affine method: ``reference_mask`` and its corners moved
+    by ``affine`` (2, 3); a lost frame's mask is not warped (it is emptied).
+
+    ``t_start`` and ``t_tracked`` are :func:`time.perf_counter` readings at the start of
+    the frame and at the end of its tracking; what happened since is the prediction stage.
+    Convention: ``affine`` maps reference ``(x, y)`` to frame ``(x, y)``.
+    """
+    flow = apply_affine(affine, vascular_corners) - vascular_corners
+    t_predicted = time.perf_counter()
+    mask = reference_mask if lost_reason else warp_mask_affine(reference_mask, affine)
+    t_warped = time.perf_counter()
+    return make_prediction(
+        mask=mask,
+        vascular_ref=vascular_corners,
+        vascular_flow=flow,
+        t_start=t_start,
+        track_ms=(t_tracked - t_start) * 1e3,
+        predict_ms=(t_predicted - t_tracked) * 1e3,
+        warp_ms=(t_warped - t_predicted) * 1e3,
+        lost_reason=lost_reason,
+    )
+
+
 def mask_grid_points(mask: np.ndarray, step: int) -> np.ndarray:
     """Pixels of ``mask`` on a regular grid of ``step`` pixels, (N, 2) float32 ``(x, y)``.
 

@@ -24,7 +24,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from mrc.baselines._common import BaselineMethod, apply_affine, make_prediction, warp_mask_affine
+from mrc.baselines._common import BaselineMethod, affine_prediction
 from mrc.config import MRCConfig
 from mrc.engine.checks import check_fit_inputs, check_live_frame
 from mrc.engine.corners import detect_corners
@@ -414,18 +414,6 @@ class CRDCompensator(BaselineMethod):
             reason = "the diaphragm left the search range of its profile"
         elif ncc < self.min_ncc:
             reason = f"the diaphragm profile matches poorly (correlation {ncc:.2f})"
-        a = self.affine_at(state)
-        flow = apply_affine(a, self.vascular_corners) - self.vascular_corners
-        t2 = time.perf_counter()
-        mask = self.reference_mask if reason else warp_mask_affine(self.reference_mask, a)
-        t3 = time.perf_counter()
-        return make_prediction(
-            mask=mask,
-            vascular_ref=self.vascular_corners,
-            vascular_flow=flow,
-            t_start=t0,
-            track_ms=(t1 - t0) * 1e3,
-            predict_ms=(t2 - t1) * 1e3,
-            warp_ms=(t3 - t2) * 1e3,
-            lost_reason=reason,
-        )
+        return affine_prediction(self.affine_at(state), self.reference_mask,
+                                 self.vascular_corners, lost_reason=reason, t_start=t0,
+                                 t_tracked=t1)

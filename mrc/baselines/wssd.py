@@ -21,14 +21,7 @@ import cv2
 import numpy as np
 
 from mrc._morphology import disk as _disk
-from mrc.baselines._common import (
-    EMPTY_POINTS,
-    BaselineMethod,
-    apply_affine,
-    make_prediction,
-    mask_grid_points,
-    warp_mask_affine,
-)
+from mrc.baselines._common import BaselineMethod, affine_prediction, mask_grid_points
 from mrc.config import MRCConfig
 from mrc.engine.checks import check_fit_inputs, check_live_frame
 from mrc.engine.prediction import Prediction
@@ -402,19 +395,5 @@ class WSSDCompensator(BaselineMethod):
             reason = f"the WSSD alignment diverged (affine determinant {det:.3g})"
         elif np.abs(a[:, 2]).max() > 0.5 * max(h, w):
             reason = f"the WSSD alignment diverged (shift {a[:, 2].round(1).tolist()} px)"
-        flow = apply_affine(a, self.vascular_corners) - self.vascular_corners
-        t2 = time.perf_counter()
-        mask = warp_mask_affine(self.reference_mask, a) if not reason else self.reference_mask
-        t3 = time.perf_counter()
-        return make_prediction(
-            mask=mask,
-            vascular_ref=self.vascular_corners,
-            vascular_flow=flow,
-            nonvascular_ref=EMPTY_POINTS,
-            nonvascular_flow=EMPTY_POINTS,
-            t_start=t0,
-            track_ms=(t1 - t0) * 1e3,
-            predict_ms=(t2 - t1) * 1e3,
-            warp_ms=(t3 - t2) * 1e3,
-            lost_reason=reason,
-        )
+        return affine_prediction(a, self.reference_mask, self.vascular_corners,
+                                 lost_reason=reason, t_start=t0, t_tracked=t1)
