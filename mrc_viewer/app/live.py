@@ -37,7 +37,7 @@ from mrc_viewer.app.registry import release_session
 from mrc_viewer.app.session import AlarmSettings, RunOutcome, Session, recording_name
 from mrc_viewer.record.entities import MethodPaths, make_blueprint
 from mrc_viewer.record.preview import log_preview_frame, log_preview_setup
-from mrc_viewer.record.recorder import RunRecorder
+from mrc_viewer.record.recorder import FITTED, SET_UP, RunRecorder
 from mrc_viewer.record.sinks import (
     APPLICATION_ID,
     abort_partial,
@@ -478,19 +478,24 @@ def _collect_lost_reasons(loop, method: str, n_frames: int) -> np.ndarray:
 def _run_steps(recorder: RunRecorder, n_frames: int, chunk_frames: int,
                on_progress: Callable[[int, int], None] | None) -> Generator[bool, None, float]:
     """Drive the recorder (for :meth:`LiveRecording.stream`: True when the bytes logged
-    should go to the viewer, once fitted and every ``chunk_frames`` frames); returns the
-    frames/s of the loop."""
+    should go to the viewer: once set up, before learning, so the viewer lays out the run
+    and shows the reference while the methods learn; once fitted; and every
+    ``chunk_frames`` frames); returns the frames/s of the loop. The progress counts the
+    frames logged (the recorder may log the first live frame before the training frames
+    before it)."""
     t_start = t_end = time.perf_counter()
+    done = 0
     if on_progress:
         on_progress(0, n_frames)  # learning on the contrasted frames
     for i in recorder.steps():
-        if i is None:  # fitted: the reference and the training are in the stream
+        if i == FITTED:  # the training is in the stream
             t_start = time.perf_counter()
-        else:
+        elif i != SET_UP:
+            done += 1
             t_end = time.perf_counter()
             if on_progress:
-                on_progress(i + 1, n_frames)
-        yield i is None or (i + 1) % chunk_frames == 0
+                on_progress(done, n_frames)
+        yield isinstance(i, str) or done % chunk_frames == 0
     return n_frames / max(t_end - t_start, 1e-9)
 
 

@@ -383,7 +383,7 @@ class RecordingLogger:
             rec.log(p.training_nonvascular, rr.Clear(recursive=False))
         fallback_low = bool(getattr(pred, "low_confidence", False))
         alarm = verdict is not None and verdict.low
-        low = (fallback_low or alarm) and not pred.lost
+        _, low = self.roadmap_state(pred, verdict)
         if pred.lost:
             rec.log(p.roadmap, rr.Clear(recursive=False))
             rec.log(p.roadmap_outline, rr.Clear(recursive=False))
@@ -448,6 +448,30 @@ class RecordingLogger:
         rec.log(p.fallback_tier, rr.Scalars(float(_TIER_CODE.get(tier, 0))))
         if pred.library_frame >= 0:
             rec.log(p.library_frame, rr.Scalars(float(pred.library_frame)))
+
+    @staticmethod
+    def roadmap_state(pred: Prediction, verdict: FrameVerdict | None = None
+                      ) -> tuple[bool, bool]:
+        """``(lost, low-confidence)`` of a frame's roadmap as :meth:`log_prediction` draws
+        it: lost (no roadmap, the banner), or low-confidence (a fallback tier or the
+        alarm of ``verdict``; the badge)."""
+        lost = bool(pred.lost)
+        low = bool(getattr(pred, "low_confidence", False)
+                   or (verdict is not None and verdict.low))
+        return lost, low and not lost
+
+    @property
+    def previous_frame(self) -> dict[str, tuple[bool, bool]]:
+        """Per method, the :meth:`roadmap_state` of the frame logged last: the next
+        :meth:`log_prediction` clears its banner or badge. A caller that logs frames out of
+        order sets it to the state of the frame before the one it logs next, so every frame
+        clears what the frame before it drew."""
+        return {m: (self._lost[m], self._low[m]) for m in self.methods}
+
+    @previous_frame.setter
+    def previous_frame(self, state: dict[str, tuple[bool, bool]]) -> None:
+        for m in self.methods:
+            self._lost[m], self._low[m] = (bool(v) for v in state[m])
 
     def log_loop_ms(self, ms: float) -> None:
         """Wall time of the current frame of the loop (every method and the logging)."""

@@ -27,9 +27,16 @@ from mrc.summary import MethodSummary, RunSummary, frame_counts
 from mrc_viewer.record.entities import LIVE_IMAGE, LOGS
 from mrc_viewer.record.logger import RecordingLogger
 
-__all__ = ["RecordingLogHandler", "RunRecorder", "parse_methods", "record_run"]
+__all__ = ["FITTED", "SET_UP", "RecordingLogHandler", "RunRecorder", "parse_methods",
+           "record_run"]
 
 log = logging.getLogger("mrc.viewer")
+
+#: What :meth:`RunRecorder.steps` yields before the frames: the set-up is logged (the
+#: blueprint, the run's document, the series' names, the reference and its mask), then
+#: every method is fitted (its training logged). A live stream flushes at both, so the
+#: viewer lays out the run and shows the reference while the methods learn.
+SET_UP, FITTED = "set-up", "fitted"
 
 
 # The recording whose run step is executing in this thread. Several runs (app sessions) can
@@ -182,7 +189,7 @@ def record_run(
         raw_frames=raw_frames,
     )
     for i in recorder.steps():
-        if i is not None and on_frame is not None:
+        if isinstance(i, int) and on_frame is not None:
             on_frame(i, recorder.logger)
     return recorder.summary
 
@@ -195,7 +202,10 @@ class RunRecorder:
     parameters are those of :func:`record_run`; ``display`` replaces the sequence's own
     display frames (T, H, W) uint8 when given. The run loop gets the sequence's pixel
     spacing and the confidence policy, so each frame's expected error and alarm
-    (:meth:`mrc.run.RunLoop.verdict`) reach the recording.
+    (:meth:`mrc.run.RunLoop.verdict`) reach the recording. With ``first_live_early`` (the
+    default) the contrasted frames before the first live one are logged just after it
+    (:meth:`_predict_and_log`: the same rows, the first live roadmap sooner in a live
+    viewer); False logs every frame as it is predicted.
 
     Attributes
     ----------
@@ -216,8 +226,10 @@ class RunRecorder:
                  display: np.ndarray | None = None,
                  confidence: bool | ConfidencePolicy | None = True,
                  confidence_threshold_mm: float | None = None,
-                 cardiac_phase: np.ndarray | None = None, raw_frames: bool = True) -> None:
+                 cardiac_phase: np.ndarray | None = None, raw_frames: bool = True,
+                 first_live_early: bool = True) -> None:
         self.seq = seq
+        self.first_live_early = bool(first_live_early)
         self.cardiac_phase = cardiac_phase
         self.methods = parse_methods(method)
         spacing = seq.pixel_spacing_mm
@@ -255,8 +267,9 @@ class RunRecorder:
     def _time(self, i: int) -> float | None:
         return None if self.times_s is None else float(self.times_s[i])
 
-    def steps(self) -> Iterator[int | None]:
-        """Run and log; yields None once every method is fitted, then each frame index."""
+    def steps(self) -> Iterator[int | str]:
+        """Run and log; yields :data:`SET_UP` once the set-up is logged, :data:`FITTED`
+        once every method is fitted, then each frame index."""
         handler = RecordingLogHandler(self.recording, warnings=self.warnings)
         handler.setLevel(logging.INFO)
         mrc_log = logging.getLogger("mrc")
@@ -280,7 +293,62 @@ class RunRecorder:
             mrc_log.removeHandler(handler)
             mrc_log.setLevel(old_level)
 
-    def _steps(self) -> Iterator[int | None]:
+    def _log_step(self, i: int, preds: dict, verdicts: dict, engine_ms: float,
+                  loop_ms: dict[int, float]) -> None:
+        """Log frame ``i``: its image, each method's prediction with its verdict, and the
+        frame's loop time (``engine_ms`` of prediction plus the logging)."""
+        logger, t = self.logger, time.perf_counter()
+        true_mask = None if self.true_masks is None else self.true_masks[i]
+        logger.log_frame(i, self.display[i], true_mask, self._time(i))
+        if self.raw is not None:
+            logger.log_raw_frame(i, self.raw[i], self._time(i))
+        for m, pred in preds.items():
+            logger.log_prediction(m, i, pred, verdicts[m])
+        loop_ms[i] = engine_ms + (time.perf_counter() - t) * 1e3
+        logger.log_loop_ms(loop_ms[i])
+
+    def _predict_and_log(self, loop_ms: dict[int, float]) -> Iterator[int]:
+        """Predict every frame in order (the roadmaps depend on it: warm-started tracking,
+        the alarm's hold) and log it; yields each frame index once it is logged.
+
+        The contrasted frames before the first live one (a run whose contrast comes
+        first) are predicted, kept and logged just after that live frame, so the first
+        live roadmap reaches a live viewer without waiting for the logging of the training
+        frames. Each frame is logged as it would be in order: its prediction, its verdict
+        and the state of the frame before it (:attr:`RecordingLogger.previous_frame`); the
+        engine's log lines keep their frames.
+        """
+        loop, logger = self.loop, self.logger
+        live = loop.live_frames
+        first_live = int(live[0]) if len(live) and self.first_live_early else -1
+        ahead: list[tuple[int, dict, dict, float]] = []  # predicted, not yet logged
+        t0 = time.perf_counter()
+        for i, preds in loop.predict():
+            verdicts = {m: loop.verdict(m) for m in preds}
+            engine_ms = (time.perf_counter() - t0) * 1e3
+            if i < first_live:
+                ahead.append((i, preds, verdicts, engine_ms))
+                # the engine's log of the next frame goes where it would in order: at
+                # this frame, the last one logged by then
+                logger.set_time(i, self._time(i))
+            else:
+                if ahead and i == first_live:
+                    before = logger.previous_frame  # as before the first frame
+                    _, last, last_verdicts, _ = ahead[-1]
+                    logger.previous_frame = {
+                        m: logger.roadmap_state(last[m], last_verdicts[m]) for m in last}
+                self._log_step(i, preds, verdicts, engine_ms, loop_ms)
+                yield i
+                if ahead and i == first_live:
+                    after, logger.previous_frame = logger.previous_frame, before
+                    for step in ahead:
+                        self._log_step(*step, loop_ms)
+                        yield step[0]
+                    logger.previous_frame, ahead = after, []
+                    logger.set_time(i, self._time(i))
+            t0 = time.perf_counter()
+
+    def _steps(self) -> Iterator[int | str]:
         seq, loop, logger = self.seq, self.loop, self.logger
         frames, reference, cf = seq.frames, loop.reference, loop.contrast_frames
         if self.send_blueprint is True:
@@ -307,28 +375,19 @@ class RunRecorder:
         logger.log_reference(self.display[reference], loop.mask)
         for note in self.notes:
             log.info("%s: %s", seq.name, note)
+        yield SET_UP
 
         logger.set_time(reference, self._time(reference))
         for m, comp in loop.fit():
             log.info("%s: learnt in %.3f s", m, comp.learning_time_s)
             logger.log_training(m, comp, cf)
             logger.set_time(reference, self._time(reference))
-        yield None
+        yield FITTED
 
         run = RunSummary(n_frames=frames.shape[0], methods=[])
-        t0 = time.perf_counter()
-        for i, preds in loop.predict():
-            true_mask = None if self.true_masks is None else self.true_masks[i]
-            logger.log_frame(i, self.display[i], true_mask, self._time(i))
-            if self.raw is not None:
-                logger.log_raw_frame(i, self.raw[i], self._time(i))
-            for m, pred in preds.items():
-                logger.log_prediction(m, i, pred, loop.verdict(m))
-            loop_ms = (time.perf_counter() - t0) * 1e3
-            logger.log_loop_ms(loop_ms)
-            run.loop_ms.append(loop_ms)
-            yield i
-            t0 = time.perf_counter()
+        loop_ms: dict[int, float] = {}
+        yield from self._predict_and_log(loop_ms)
+        run.loop_ms = [loop_ms[i] for i in sorted(loop_ms)]
 
         live = loop.live_frames
         spacing = seq.pixel_spacing_mm
