@@ -169,6 +169,8 @@ def _cmd_compensate(args: argparse.Namespace) -> int:
     line += confidence_text(run)
     if run.model_fallback:
         print(f"{seq.name}: warning: the model fell back ({run.model_fallback}): {run.model_note}")
+    elif run.model_note:  # the gated method following MRC's own prediction, and why
+        print(f"{seq.name}: {method}: {run.model_note}")
     if truth is not None and len(live):
         scores = score_run(
             run.masks, truth.masks, live, pixel_spacing_mm=seq.pixel_spacing_mm, lost=run.lost

@@ -22,7 +22,13 @@ cycle, the live frame given the roadmap of its cardiac phase, shifted by what mo
    each vascular corner from the two frames' tracks (``"mrc"``), moves the library
    frame's roadmap. A library frame whose roadmap was followed badly
    (``GatingConfig.min_quality``) gives way to MRC's own prediction.
-3. **Tiers.** A frame still gets a roadmap, marked low-confidence, when the correction
+3. **MRC first where its model holds.** When MRC's model predicts most of the tree's
+   vascular corners (``GatingConfig.mrc_share``: each has a non-vascular partner at
+   Pearson > 0.9 over the contrasted frames, beat included), the surroundings carry the
+   vessels' whole motion and MRC follows the beat itself: each live frame takes MRC's own
+   prediction, and the library serves the frames MRC loses or predicts only by a fallback
+   tier.
+4. **Tiers.** A frame still gets a roadmap, marked low-confidence, when the correction
    has nothing to move it by (``fallback="shift"``, with ``"mrc"`` only: moved by the
    median shift of the non-vascular corners) or its non-vascular tracking is too thin
    (the library frame of its cardiac phase, ``fallback="phase"``, or with no phase the
@@ -43,8 +49,9 @@ Examples
 
 from __future__ import annotations
 
+import logging
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
@@ -66,6 +73,8 @@ GATED_TIERS = ("", "shift", "phase", "image")
 CORRECTIONS = ("dis", "mrc", "shift")
 
 _EMPTY = np.empty((0, 2), np.float32)
+
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -114,6 +123,20 @@ class GatingConfig:
         and the margin leaves the breathing room around them; the default (48 px) measures
         the same motion as the whole frame on the beating phantoms in under half the time
         (docs/CARDIAC.md). The library keeps its frames cropped to that box.
+    mrc_share : float or None
+        When MRC's model (the paper's, no fallback model) predicts at least this share of
+        the tree's vascular corners, each live frame takes MRC's own prediction and the
+        library serves only the frames MRC loses or predicts by a fallback tier
+        (:attr:`GatedCompensator.follows_mrc`). A corner is predicted when a non-vascular
+        corner moved with it at Pearson > ``MRCConfig.rho_th`` over the contrasted
+        frames, beat included: where that holds for most of the tree, the surroundings
+        carry the vessels' cardiac motion too (a liver run near the heart), and MRC's learnt
+        relation follows it better than the library's dense flow, which measures the
+        background's own motion. On 13 realistic beating phantoms (real hepatic tree and
+        backgrounds, 72 and 100 bpm) MRC predicts 78-92 % of the corners and its MD is
+        0.74x the library's; on 12 synthetic ones 54-80 %, the library's MD 0.66x MRC's
+        (equal at 80 %); on the shared right-coronary run 32 %. The default, 0.76, lies
+        between the families (docs/CARDIAC.md). None: the library always.
     """
 
     min_tracked: int = 8
@@ -123,6 +146,7 @@ class GatingConfig:
     min_quality: float = 0.8
     own_vessels: bool = False
     flow_margin: int | None = 48
+    mrc_share: float | None = 0.76
 
     def __post_init__(self) -> None:
         if int(self.min_tracked) < 1:
@@ -139,6 +163,11 @@ class GatingConfig:
         if self.flow_margin is not None and int(self.flow_margin) < 0:
             raise InputError(
                 f"GatingConfig.flow_margin: expected None or >= 0 pixels, got {self.flow_margin}"
+            )
+        if self.mrc_share is not None and not 0.0 <= float(self.mrc_share) <= 1.0:
+            raise InputError(
+                f"GatingConfig.mrc_share: expected None or a share in [0, 1], got "
+                f"{self.mrc_share}"
             )
         if self.correction not in CORRECTIONS:
             raise InputError(
@@ -158,6 +187,9 @@ class GatedCompensator:
         The MRC fitted on the same contrasted frames (its tracks and tracker).
     library : RoadmapLibrary
     gating : GatingConfig
+    mrc_share : float
+        Share of the tree's vascular corners that MRC's model predicts (0 when MRC's
+        model fell back).
     """
 
     method_name = "gated"
@@ -169,6 +201,10 @@ class GatedCompensator:
         self.mrc = mrc
         self.library = library
         self.gating = gating
+        predicted = np.isfinite(library.mrc_flows[library.reference]).all(axis=1)
+        self.mrc_share = (
+            float(predicted.mean()) if predicted.size and not mrc.model_fallback else 0.0
+        )
         self._library_s = library_s
         self.config = mrc.config
         self.window: IntensityWindow = mrc.window
@@ -189,6 +225,13 @@ class GatedCompensator:
         self._box_flow: np.ndarray | None = None  # the same in RoadmapLibrary.flow_box only
 
     @property
+    def follows_mrc(self) -> bool:
+        """Whether live frames take MRC's own prediction first (:attr:`mrc_share` at least
+        :attr:`GatingConfig.mrc_share`)."""
+        limit = self.gating.mrc_share
+        return limit is not None and self.mrc_share >= float(limit)
+
+    @property
     def learning_time_s(self) -> float:
         """MRC's learning plus the library's roadmaps, seconds."""
         return self.mrc.learning_time_s + self._library_s
@@ -200,8 +243,21 @@ class GatedCompensator:
 
     @property
     def model_note(self) -> str:
-        """Why MRC's model fell back (``""`` otherwise)."""
+        """Why MRC's model fell back, or that MRC follows the beat (``""`` otherwise)."""
+        if self.follows_mrc:
+            return self.choice_note
         return self.mrc.model_note
+
+    @property
+    def choice_note(self) -> str:
+        """Which of MRC and the library draws the live frames, and why (one sentence)."""
+        share = f"MRC's model predicts {self.mrc_share:.0%} of the tree's vascular corners"
+        if self.follows_mrc:
+            return (
+                f"{share} (at least GatingConfig.mrc_share {self.gating.mrc_share:g}): MRC's "
+                "own prediction follows the beat; the library serves the frames MRC loses"
+            )
+        return f"{share}: the library over the heart cycle draws the live frames"
 
     @classmethod
     def fit(
@@ -294,8 +350,10 @@ class GatedCompensator:
             own=own if own is not None and own.any() else None,
             flow_box=box,
         )
-        return cls(mrc=comp, library=library, gating=gating,
-                   library_s=time.perf_counter() - t0)
+        gated = cls(mrc=comp, library=library, gating=gating,
+                    library_s=time.perf_counter() - t0)
+        log.info("gated: %s", gated.choice_note)
+        return gated
 
     def reset_live_tracking(self) -> None:
         """Forget the previous live frame (MRC's warm-started live tracking)."""
@@ -318,6 +376,11 @@ class GatedCompensator:
             (:data:`GATED_TIERS`), with ``low_confidence`` set for every tier but ``""``.
         """
         t0 = time.perf_counter()
+        if self.follows_mrc:
+            first = self.mrc.predict(frame)
+            if not (first.lost or first.fallback):
+                return replace(first, library_frame=-1)
+            # MRC cannot predict this frame: the library and its tiers instead.
         frame8 = check_live_frame(frame, self.reference_mask.shape, self.window)
         mrc = self.mrc
         warm = getattr(mrc._tracker, "live_warm_max_level", None) is not None

@@ -195,9 +195,36 @@ def test_a_library_frame_followed_badly_gives_way_to_mrc(beating):
     assert g.predict(frame, phase=phase).library_frame >= 0
 
 
+def test_where_mrcs_model_holds_mrc_draws_and_the_library_takes_what_it_loses(beating):
+    cf = list(beating.contrast_frames)
+    g = GatedCompensator.fit(
+        beating.frames[cf], cf.index(beating.reference), beating.reference_mask,
+        MRCConfig.robust(), fov_mask=beating.fov_mask,
+        frame_phase=beating.cardiac_phase[cf], gating=GatingConfig(mrc_share=0.0),
+    )
+    assert g.follows_mrc and "own prediction follows the beat" in g.model_note
+    frame, phase = beating.frames[30], float(beating.cardiac_phase[30])
+    got = g.predict(frame, phase=phase)
+    g.reset_live_tracking()
+    want = g.mrc.predict(frame)
+    assert got.library_frame == -1 and got.fallback == "" and np.array_equal(got.mask, want.mask)
+    # A frame MRC cannot predict: the library's phase tier, not MRC's own fallback.
+    blank = g.predict(np.full_like(frame, 128), phase=phase)
+    assert not blank.lost and blank.fallback == "phase" and blank.library_frame >= 0
+    # This synthetic phantom's tree is mostly unexplained by MRC's model: by default the
+    # library draws it.
+    assert g.mrc_share < GatingConfig().mrc_share
+    g.gating = GatingConfig()
+    g.reset_live_tracking()
+    assert not g.follows_mrc and "library over the heart cycle" in g.choice_note
+    assert g.predict(frame, phase=phase).library_frame >= 0
+
+
 def test_gating_config_is_checked():
     with pytest.raises(InputError, match="phase_window"):
         GatingConfig(phase_window=0.8)
+    with pytest.raises(InputError, match="mrc_share"):
+        GatingConfig(mrc_share=1.5)
     with pytest.raises(InputError, match="correction"):
         GatingConfig(correction="affine")
     with pytest.raises(InputError, match="min_tracked"):
@@ -306,6 +333,20 @@ def test_cli_prints_the_automatic_choice(tmp_path, beating, capsys):
                  str(tmp_path / "m.npz")]) == 0
     out = capsys.readouterr().out
     assert "method mrc (as asked)" in out and "cardiac phase" not in out
+    assert "own prediction follows the beat" not in out
+
+
+def test_cli_says_when_mrc_follows_the_beat(tmp_path, capsys):
+    """The real hepatic tree beating on real backgrounds: MRC's model predicts most of the
+    tree, so the gated method draws MRC's own prediction, and says so."""
+    from mrc.cli import main
+
+    ph = make_phantom(seed=1, heart_rate_bpm=72.0, n_frames=40, realistic=True)
+    beat = write_phantom(ph, tmp_path / "liver")
+    assert main(["compensate", str(beat), "--out", str(tmp_path / "g.npz")]) == 0
+    out = capsys.readouterr().out
+    assert "method auto: gated" in out
+    assert "gated: MRC's model predicts 9" in out and "own prediction follows the beat" in out
 
 
 @pytest.mark.slow
