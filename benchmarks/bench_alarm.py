@@ -33,13 +33,20 @@ the step failures of :mod:`mrc.phantom.stress`) never saw, all on seeds 20-21:
     The calibration's own held-out rows (synthetic seeds 6-9, realistic 3-4, clean and
     every step failure at severities 1-2: ``docs/results/confidence_frames.csv.gz``;
     the gated method's from ``--gated-csv``).
+``tracks-lost``
+    The held-out rows of the fallback tiers' calibration (the same held-out seeds, every
+    live track taken away: ``calibrate_confidence.py --tracks-lost``, ``--fallback-csv``);
+    the robust preset and the gated method only.
 
 Every method (``mrc`` with both presets, ``gated``, the five baselines) runs every live
 frame in order; each frame's signals and true MD are kept (``--frames-csv``). Then, for each
 family F, the conformal scale (:mod:`mrc.alarm`) is fitted on the **other** families' rows
 (leave one family out; each family weighs the same) and the alarm is judged on F as the
-run loop judges it (error above ``--x-mm`` with probability at least ``--p``, or a fallback
-tier; held over ``--hold`` frames unless the expected error falls to ``--release`` X):
+run loop judges it (error above ``--x-mm`` with probability at least ``--p``; held over
+``--hold`` frames unless the expected error falls to ``--release`` X). A frame through a
+fallback tier is judged on its own expected error where the method has a fallback
+calibration (``"<method>/fallback"``: the robust preset, the gated method), and flagged by
+its tier otherwise (the paper's preset) or with ``--flag-fallback``:
 
 - ``flag_gt_1mm``: share of the frames with true MD > 1 mm flagged (target >= 0.8),
 - ``flag_lt_0.3mm``: share of the frames with true MD < 0.3 mm flagged (target <= 0.1),
@@ -56,7 +63,8 @@ Run (about 10 min on 2 cores; ``--from-csv`` skips the runs, seconds)::
         --gated-csv docs/results/confidence_frames_gated.csv.gz --out docs/results/alarm.csv
 
 The frames whose roadmap came through a fallback tier get a scale of their own where the
-families have 10 of them or more (Mondrian split by tier). ``--write-calibration
+families have 10 of them or more (Mondrian split by tier), on their fallback calibration's
+fitted error. ``--write-calibration
 mrc/data/confidence.json`` stores the scales fitted on all families in the shipped
 calibration. Deterministic for the seeds.
 """
@@ -82,7 +90,7 @@ from calibrate_confidence import (
 )
 
 from mrc.alarm import ConformalScale, fit_conformal, hold_alarm
-from mrc.confidence import SIGNALS, ConfidenceAssessor, load_calibration
+from mrc.confidence import FALLBACK_SUFFIX, SIGNALS, ConfidenceAssessor, load_calibration
 from mrc.errors import UnsupportedMethodError
 from mrc.metrics import centerline, score_frame
 from mrc.phantom import make_phantom
@@ -175,15 +183,15 @@ def collect(family: str, seed: int, n_frames: int, data: Path, methods) -> list[
     return rows
 
 
-def _suite_rows(paths: list[Path]) -> list[dict]:
-    """The calibration's held-out rows as the ``suite`` family."""
+def _suite_rows(paths: list[Path], family: str = "suite") -> list[dict]:
+    """The calibration's held-out rows as the ``suite`` family (or ``family``)."""
     out = []
     for path in paths:
         for r in read_rows(path):
             if r["split"] != "heldout":
                 continue
             r = dict(r)
-            r["family"] = "suite"
+            r["family"] = family
             r["case"] = f"suite-{r['case']}-{r['kind']}-{r['severity']:g}"
             r.setdefault("fallback_tier", "")
             out.append(r)
@@ -207,12 +215,26 @@ def _read(path: Path) -> list[dict]:
     return rows
 
 
+def calibration_of(row: dict, cals):
+    """The calibration that assesses a row: its method's fallback calibration for a frame
+    through a fallback tier where there is one (:class:`mrc.confidence.ConfidenceAssessor`)."""
+    if is_fallback(row) and row["method"] + FALLBACK_SUFFIX in cals:
+        return cals[row["method"] + FALLBACK_SUFFIX]
+    return cals.get(row["method"])
+
+
+def judged_fallback(rows: list[dict], cals) -> np.ndarray:
+    """Whether a row is a fallback tier's frame judged on its own expected error."""
+    return np.array([is_fallback(r) and r["method"] + FALLBACK_SUFFIX in cals for r in rows],
+                    bool)
+
+
 def beyond_range(rows: list[dict], cals) -> np.ndarray:
     """Whether a row has a signal above its calibration's training range
     (:attr:`mrc.confidence.FrameConfidence.beyond`; the run loop flags it)."""
     out = np.zeros(len(rows), bool)
     for j, r in enumerate(rows):
-        cal = cals.get(r["method"])
+        cal = calibration_of(r, cals)
         if cal is not None:
             out[j] = any(np.isfinite(r.get(s, np.nan)) and r[s] > top
                          for s, top in cal.signal_max.items())
@@ -223,7 +245,7 @@ def raw_error(rows: list[dict], cals) -> np.ndarray:
     """The fit's expected error (pixels, before the conformal scale) of every row."""
     out = np.full(len(rows), np.nan)
     for j, r in enumerate(rows):
-        cal = cals.get(r["method"])
+        cal = calibration_of(r, cals)
         if cal is None:
             continue
         x = np.array([r.get(s, np.nan) for s in SIGNALS], np.float64)
@@ -256,18 +278,21 @@ def fit_scales(raw, md, fam, tier, keep, source: str = ""):
 def evaluate(
     rows, raw, scale: ConformalScale, x_mm: float, p: float, hold: int, release: float,
     beyond: np.ndarray | None = None, fallback_scale: ConformalScale | None = None,
+    judged: np.ndarray | None = None,
 ) -> dict:
     """The alarm's scores on ``rows`` (one family, one method) with ``scale``, as the run
-    loop flags frames: the expected error (the ``1 - p`` bound) over X, a fallback tier or
-    a signal ``beyond`` the calibrated range, held over ``hold`` frames unless the
-    expected error falls to ``release`` X."""
+    loop flags frames: the expected error (the ``1 - p`` bound) over X, a fallback tier
+    (except where ``judged``: on its own expected error) or a signal ``beyond`` the
+    calibrated range, held over ``hold`` frames unless the expected error falls to
+    ``release`` X."""
     md_mm = np.array([r["md_px"] * r["spacing_mm"] for r in rows])
     sp = np.array([r["spacing_mm"] for r in rows])
     fallback = np.array([is_fallback(r) for r in rows])
     expected_mm = scale.bound(raw, 1.0 - p) * sp
     if fallback_scale is not None:
         expected_mm[fallback] = fallback_scale.bound(raw[fallback], 1.0 - p) * sp[fallback]
-    raw_low = (expected_mm > x_mm) | fallback
+    by_tier = fallback if judged is None else fallback & ~(judged & np.isfinite(expected_mm))
+    raw_low = (expected_mm > x_mm) | by_tier
     if beyond is not None:
         raw_low |= beyond
     low = np.zeros(len(rows), bool)
@@ -316,6 +341,13 @@ def main(argv: list[str] | None = None) -> int:
                     default=Path("docs/results/confidence_frames.csv.gz"))
     ap.add_argument("--gated-csv", type=Path, default=None,
                     help="the gated calibration's rows (its held-out ones join 'suite')")
+    ap.add_argument(
+        "--fallback-csv", type=Path, action="append", default=None,
+        help="the fallback calibration's rows (--tracks-lost; their held-out ones are the "
+        "'tracks-lost' family; default docs/results/confidence_frames_fallback*.csv.gz)",
+    )
+    ap.add_argument("--flag-fallback", action="store_true",
+                    help="flag every fallback tier's frame (ConfidencePolicy.flag_fallback)")
     ap.add_argument("--methods", default=",".join(METHOD_KEYS))
     ap.add_argument("--families", default=",".join(FAMILIES))
     ap.add_argument("--x-mm", type=float, default=1.0)
@@ -342,11 +374,16 @@ def main(argv: list[str] | None = None) -> int:
             _write_csv(args.frames_csv, rows)
     suite = [args.suite_csv] + ([args.gated_csv] if args.gated_csv else [])
     rows += _suite_rows([p for p in suite if p.exists()])
+    fallback_csv = (sorted(Path("docs/results").glob("confidence_frames_fallback*.csv.gz"))
+                    if args.fallback_csv is None else args.fallback_csv)
+    rows += _suite_rows([p for p in fallback_csv if p.exists()], "tracks-lost")
     rows = [r for r in rows if r["method"] in methods and not r["lost"]
             and np.isfinite(r["md_px"])]
     cals = load_calibration(args.calibration)
     raw = raw_error(rows, cals)
     beyond = beyond_range(rows, cals)
+    judged = (np.zeros(len(rows), bool) if args.flag_fallback
+              else judged_fallback(rows, cals))
     families = list(dict.fromkeys(r["family"] for r in rows))
     table = []
     scales = {}
@@ -370,7 +407,7 @@ def main(argv: list[str] | None = None) -> int:
                 continue
             scale, back = fit_scales(raw[sel], md, fam, tier, fam != f)
             res = evaluate([rows[j] for j in test], raw[test], scale, args.x_mm, args.p,
-                           args.hold, args.release, beyond[test], back)
+                           args.hold, args.release, beyond[test], back, judged[test])
             table.append({"method": key, "family": f, **res})
     cols = list(table[0])
     print(" ".join(f"{c:>13}" for c in cols))

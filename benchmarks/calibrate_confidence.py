@@ -30,6 +30,24 @@ some calibrations (the others are kept from ``--out``)::
         --from-csv docs/results/confidence_frames.csv.gz --methods static,wssd,crd,gpr,dense \
         --frames-csv docs/results/confidence_frames.csv.gz
 
+The frames a method's fallback tiers predict (every track lost: a dose cut, the tissue
+out of the field) have a calibration of their own, ``"<method>/fallback"``
+(:data:`mrc.confidence.FALLBACK_SUFFIX`), fitted on the same phantom seeds with every live
+track taken away (``--tracks-lost``: the robust preset's tiers then move the roadmap by
+one global motion, the gated method's draw the most alike library roadmap unmoved)::
+
+    .venv/bin/python benchmarks/calibrate_confidence.py --methods mrc/robust --tracks-lost \
+        --fit '' --out mrc/data/confidence.json \
+        --frames-csv docs/results/confidence_frames_fallback.csv.gz
+    .venv/bin/python benchmarks/calibrate_confidence.py --methods gated --tracks-lost \
+        --heart-rate-bpm 70 --train-seeds 0-3 --heldout-seeds 6-7 --train-realistic 0-1 \
+        --heldout-realistic 3 --fit '' --out mrc/data/confidence.json \
+        --frames-csv docs/results/confidence_frames_fallback_gated.csv.gz
+    .venv/bin/python benchmarks/calibrate_confidence.py --out mrc/data/confidence.json \
+        --fit-fallback mrc/robust,gated --quantile 0.9 \
+        --fallback-csv docs/results/confidence_frames_fallback.csv.gz \
+        --fallback-csv docs/results/confidence_frames_fallback_gated.csv.gz
+
 Deterministic for the given seeds.
 """
 
@@ -46,13 +64,23 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from unittest import mock
 
 import numpy as np
 from scipy.optimize import linprog, nnls
 from scipy.stats import rankdata, spearmanr
 
-from mrc.confidence import SIGNALS, Calibration, ConfidenceAssessor, load_calibration
+from mrc.confidence import (
+    FALLBACK_SUFFIX,
+    SIGNALS,
+    Calibration,
+    ConfidenceAssessor,
+    load_calibration,
+)
 from mrc.config import MRCConfig
+from mrc.engine import gated as gated_engine
+from mrc.engine.checks import check_live_frame
+from mrc.engine.tracking import TrackResult
 from mrc.errors import UnsupportedMethodError
 from mrc.metrics import centerline, score_frame
 from mrc.phantom import make_phantom
@@ -179,6 +207,84 @@ def collect(
     return rows
 
 
+#: The methods whose fallback tiers have a calibration of their own (the paper's preset
+#: keeps every fallback frame flagged, its outputs unchanged).
+FALLBACK_METHODS = ("mrc/robust", "gated")
+
+
+def _lost_tracks(tracker, frame8, points, previous=None) -> TrackResult:
+    """A live tracking that lost every point (the gated method's tiers, forced)."""
+    pts = np.asarray(points, np.float32)
+    return TrackResult(pts.copy(), np.zeros_like(pts), np.zeros(len(pts), bool))
+
+
+def collect_tracks_lost(
+    seed: int,
+    realistic: bool,
+    n_frames: int,
+    n_contrast: int,
+    methods: tuple[str, ...] = FALLBACK_METHODS,
+    frame_step: int = 1,
+    heart_rate_bpm: float | None = None,
+) -> list[dict]:
+    """Rows of one phantom case with every live track taken away (``kind`` "tracks_lost").
+
+    The method is fitted on the clean run; each kept live frame is then predicted as if
+    its tracking had lost every non-vascular corner: MRC through
+    ``Compensator.predict_from_flow`` with nothing tracked (its fallback tiers: with the
+    robust preset, one global motion by the phase correlation of the frame), the gated
+    method with its live tracking replaced by one that tracks nothing (its image tier:
+    the most alike library roadmap, unmoved; the cardiac phase is not given). The images
+    are the clean ones: what the rows measure is what a tier cannot see, not the noise.
+    """
+    ph = make_phantom(
+        seed=seed, realistic=realistic, n_frames=n_frames, n_contrast=n_contrast,
+        heart_rate_bpm=heart_rate_bpm,
+    )
+    live = [i for i in range(ph.frames.shape[0]) if i not in ph.contrast_frames]
+    kept = live[::frame_step]
+    lines = {i: centerline(ph.true_masks[i]) for i in kept}
+    rows = []
+    for key in methods:
+        if key not in FALLBACK_METHODS:
+            continue
+        name, config = _method_and_config(key)
+        comp = fit_method(
+            name, ph.frames, reference=ph.reference, contrast_frames=ph.contrast_frames,
+            mask=ph.reference_mask, config=config, fov_mask=ph.fov_mask,
+        )
+        assessor = ConfidenceAssessor(
+            comp, name, calibrations={}, reference_frame=ph.frames[ph.reference]
+        )
+        for i in kept:
+            t0 = time.perf_counter()
+            if name == "gated":
+                with mock.patch.object(gated_engine, "track_live", _lost_tracks):
+                    pred = comp.predict(ph.frames[i])
+            else:
+                n = len(comp.nonvascular_corners)
+                frame8 = check_live_frame(ph.frames[i], comp.reference_mask.shape, comp.window)
+                pred = comp.predict_from_flow(
+                    np.zeros((n, 2), np.float32), np.zeros(n, bool), frame8=frame8
+                )
+            t1 = time.perf_counter()
+            sig = assessor.signals(pred, ph.frames[i])
+            t2 = time.perf_counter()
+            score = score_frame(
+                ph.true_masks[i], pred.mask, pixel_spacing_mm=None, true_centerline=lines[i]
+            )
+            beat = "" if heart_rate_bpm is None else f"-beat{heart_rate_bpm:g}"
+            rows.append({
+                "case": f"{'real' if realistic else 'syn'}-{seed}{beat}", "seed": seed,
+                "realistic": int(realistic), "kind": "tracks_lost", "severity": 1.0,
+                "method": key, "preset": key.partition("/")[2], "frame": i, "stressed": 1,
+                "lost": int(pred.lost), "md_px": score.md, "spacing_mm": ph.pixel_spacing_mm,
+                "predict_ms": 1e3 * (t1 - t0), "confidence_ms": 1e3 * (t2 - t1),
+                "fallback_tier": pred.fallback, **sig,
+            })
+    return rows
+
+
 def read_rows(path: Path) -> list[dict]:
     """Rows of a ``--frames-csv`` file, numbers parsed.
 
@@ -193,7 +299,7 @@ def read_rows(path: Path) -> list[dict]:
         for k, v in r.items():
             if k in ints:
                 r[k] = int(v)
-            elif k not in ("case", "kind", "preset", "split", "method"):
+            elif k not in ("case", "kind", "preset", "split", "method", "fallback_tier"):
                 r[k] = float(v) if v != "" else float("nan")
         if not r.get("method"):
             r["method"] = f"mrc/{r['preset']}"
@@ -287,6 +393,8 @@ def calibrate(
     heldout = scores(held, expected, args.threshold_mm)
     for kind in ("clean", *STRESS_KINDS):
         sel = [j for j, r in enumerate(held) if r["kind"] == kind]
+        if not sel:
+            continue
         heldout[f"kind_{kind}"] = scores([held[j] for j in sel], expected[sel], args.threshold_mm)
     heldout["median_confidence_ms"] = round(float(np.median([r["confidence_ms"] for r in held])), 3)
     heldout["median_predict_ms"] = round(float(np.median([r["predict_ms"] for r in held])), 3)
@@ -322,6 +430,31 @@ def calibrate(
         round(float(expected_beyond[md_mm < 0.3].mean()), 4) if (md_mm < 0.3).any() else None
     )
     return Calibration(cal.method, cal.intercept_px, cal.coefficients, heldout, source, top)
+
+
+#: What a fallback tier's expected error weighs: how far its roadmap lies from the nearest
+#: contrasted frame's, and how far the live motion lies from that frame's.
+FALLBACK_FIT_SIGNALS: tuple[str, ...] = ("fallback_residual_px", "fallback_state_gap_px")
+
+
+def calibrate_fallback(key: str, train: list[dict], held: list[dict], args) -> Calibration:
+    """The ``"<key>/fallback"`` calibration: fitted on the training rows whose roadmap came
+    through a fallback tier (``--tracks-lost``), scored on the held-out ones."""
+    cal = calibrate(key + FALLBACK_SUFFIX, train, held, args, FALLBACK_FIT_SIGNALS)
+
+    def cases(rows: list[dict]) -> str:
+        return ", ".join(sorted({r["case"] for r in rows}))
+
+    used = [s for s in FALLBACK_FIT_SIGNALS if cal.coefficients.get(s, 0.0) > 0]
+    source = (
+        f"benchmarks/calibrate_confidence.py --fit-fallback {key} --quantile "
+        f"{args.quantile or 'mean'}; the frames of {key}'s fallback tiers with every live "
+        f"track taken away (--tracks-lost), training {cases(train)} ({len(train)} frames), "
+        f"held out {cases(held)} ({len(held)} frames); signals "
+        f"{', '.join(used) or 'none'}; {dt.datetime.now(dt.UTC):%Y-%m-%d}"
+    )
+    return Calibration(cal.method, cal.intercept_px, cal.coefficients, cal.heldout, source,
+                       cal.signal_max)
 
 
 def _sev(values: list[float]) -> str:
@@ -427,6 +560,20 @@ def main(argv: list[str] | None = None) -> int:
     )
     ap.add_argument("--parts", default="train,heldout", help="which splits to run")
     ap.add_argument(
+        "--tracks-lost", action="store_true",
+        help="collect the fallback tiers' rows instead: every live track taken away "
+        f"(methods {', '.join(FALLBACK_METHODS)})",
+    )
+    ap.add_argument(
+        "--fit-fallback", type=_keys, default=(),
+        help="fit the '<method>/fallback' calibrations of these methods from the rows of "
+        "--fallback-csv and those collected with --tracks-lost",
+    )
+    ap.add_argument(
+        "--fallback-csv", type=Path, action="append", default=[],
+        help="rows of an earlier --tracks-lost --frames-csv (repeatable)",
+    )
+    ap.add_argument(
         "--frame-step", type=int, default=1, help="keep every so many live frames (rows)"
     )
     ap.add_argument(
@@ -446,7 +593,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if args.methods is None:  # the gated method is calibrated on beating phantoms only
         default = METHOD_KEYS if args.heart_rate_bpm else METHOD_KEYS[:-1]
-        args.methods = () if args.from_csv else default
+        args.methods = () if args.from_csv or args.fallback_csv else default
     args.collected = set(args.methods)
 
     def seeds(text: str) -> list[int]:
@@ -470,16 +617,22 @@ def main(argv: list[str] | None = None) -> int:
             continue
         for realistic, text in ((False, syn), (True, real)):
             for s in seeds(text):
-                rows = collect(
-                    s,
-                    realistic,
-                    args.frames,
-                    args.contrast,
-                    args.methods,
-                    args.frame_step,
-                    args.train_severities if part == "train" else SEVERITIES,
-                    args.heart_rate_bpm,
-                )
+                if args.tracks_lost:
+                    rows = collect_tracks_lost(
+                        s, realistic, args.frames, args.contrast, args.methods,
+                        args.frame_step, args.heart_rate_bpm,
+                    )
+                else:
+                    rows = collect(
+                        s,
+                        realistic,
+                        args.frames,
+                        args.contrast,
+                        args.methods,
+                        args.frame_step,
+                        args.train_severities if part == "train" else SEVERITIES,
+                        args.heart_rate_bpm,
+                    )
                 for r in rows:
                     r["split"] = part
                     r["frame_step"] = args.frame_step
@@ -499,11 +652,24 @@ def main(argv: list[str] | None = None) -> int:
     if args.out.exists():
         old = {k: c for k, c in load_calibration(str(args.out)).items()}
     cals = dict(old)
+    fit = [] if args.tracks_lost else fit  # those rows are for the fallback fit only
     for key in fit:
         tr = usable(rows_by.get((key, "train"), []))
         te = usable(rows_by.get((key, "heldout"), []))
         cals[key] = calibrate(key, tr, te, args, FIT_SIGNALS.get(key, SIGNALS))
-    order = [k for k in METHOD_KEYS if k in cals] + [k for k in cals if k not in METHOD_KEYS]
+    tiers = [r for path in args.fallback_csv for r in read_rows(path)]
+    if args.tracks_lost:
+        tiers += [r for rows in rows_by.values() for r in rows]
+    tiers = [r for r in usable(tiers) if r.get("fallback") == 1.0]
+    for key in args.fit_fallback:
+        tr = [r for r in tiers if r["method"] == key and r["split"] == "train"]
+        te = [r for r in tiers if r["method"] == key and r["split"] == "heldout"]
+        if not tr:
+            raise SystemExit(f"--fit-fallback {key}: no fallback-tier training rows")
+        cals[key + FALLBACK_SUFFIX] = calibrate_fallback(key, tr, te, args)
+        fit.append(key + FALLBACK_SUFFIX)
+    order = [k for m in METHOD_KEYS for k in (m, m + FALLBACK_SUFFIX) if k in cals]
+    order += [k for k in cals if k not in order]
     doc = {
         "format": "mrc-confidence",
         "version": 1,

@@ -48,6 +48,19 @@ what the method learnt; none needs the truth):
     the contrasted frames (training flow range under 1 px on both axes: spine, table,
     ruler): breathing does not move them, a shift of the whole patient does. MRC, dense
     and gated; read by the re-injection advice (:mod:`mrc.alarm`).
+``fallback_residual_px``
+    A frame whose roadmap came through a fallback tier (one motion of the whole roadmap,
+    an affine, a library roadmap drawn unmoved): how far its vascular flows lie from those
+    of the contrasted frame nearest in motion, median over the vascular corners. The live
+    motion is the phase-correlation shift reference -> frame around the vessel mask
+    (:func:`global_shift`), or, where that correlation has no peak (a response under
+    0.15), the roadmap's own median flow. A translation leaves the non-rigid part of the
+    breathing motion, which grows with the breath; a library roadmap drawn unmoved leaves
+    the motion between its frame and the live one. NaN on the method's own predictions.
+``fallback_state_gap_px``
+    The same frames: how far that live shift lies from the nearest contrasted frame's
+    median vascular flow (a motion beyond every contrasted state, or a shift the
+    tier did not apply).
 ``library_correction_px``
     The gated method: median norm of how far the chosen library roadmap was moved to the
     live frame (the breathing correction, ``Prediction.vascular_flow`` minus the library
@@ -101,6 +114,7 @@ from mrc.engine.compensator import Compensator, Prediction
 from mrc.errors import InputError
 
 __all__ = [
+    "FALLBACK_SUFFIX",
     "SIGNALS",
     "SIGNAL_LABELS",
     "Calibration",
@@ -110,6 +124,7 @@ __all__ = [
     "calibration_key",
     "global_shift",
     "load_calibration",
+    "phase_shift",
     "refresh_advice",
 ]
 
@@ -126,6 +141,8 @@ SIGNALS: tuple[str, ...] = (
     "tissue_gap_px",
     "still_motion_px",
     "library_correction_px",
+    "fallback_residual_px",
+    "fallback_state_gap_px",
 )
 
 #: What to tell a user when a signal is the main contributor of a flagged frame.
@@ -142,7 +159,13 @@ SIGNAL_LABELS: dict[str, str] = {
     "tissue_gap_px": "the vessels are predicted to move unlike the tissue around them",
     "still_motion_px": "anatomy that was still on the contrasted frames moves (a bulk shift)",
     "library_correction_px": "the live frame is far from every library roadmap",
+    "fallback_residual_px": "a fallback tier's roadmap far from the nearest contrasted frame's",
+    "fallback_state_gap_px": "the live motion lies between or beyond the contrasted frames'",
 }
+
+#: The calibration of the frames a method's fallback tiers predicted is stored under its
+#: key plus this suffix (``"mrc/robust/fallback"``, ``"gated/fallback"``).
+FALLBACK_SUFFIX = "/fallback"
 
 
 @dataclass(frozen=True)
@@ -172,9 +195,10 @@ class Calibration:
         None for a calibration written before it existed (the fitted error is then the
         expected error, and no probability is given).
     conformal_fallback : ConformalScale or None
-        The same ratio on the frames whose roadmap came through a fallback tier (where the
-        fitted error's signals mostly are undefined: every track lost), used for those
-        frames; None where the families had too few of them (then :attr:`conformal`).
+        The same ratio on the frames whose roadmap came through a fallback tier, used for
+        those frames (their fitted error is the ``"<method>/fallback"`` calibration's, where
+        there is one: :data:`FALLBACK_SUFFIX`); None where the families had too few of them
+        (then :attr:`conformal`).
     """
 
     method: str
@@ -308,6 +332,11 @@ class ConfidencePolicy:
         phantom calibration knows nothing there. Default True (not in the issue; on the
         real runs the signals sit beyond the phantoms' range while the roadmap is far off,
         docs/CONFIDENCE.md).
+    flag_fallback : bool
+        Flag every frame whose roadmap came through a fallback tier, whatever its expected
+        error. Default False: such a frame is flagged when its own expected error passes X
+        (the ``"<method>/fallback"`` calibration, :data:`FALLBACK_SUFFIX`); a method
+        without one (the paper's preset) still has every fallback frame flagged.
 
     Examples
     --------
@@ -327,6 +356,7 @@ class ConfidencePolicy:
     probability: float = 0.2
     hold_frames: int = 8
     release_fraction: float = 0.5
+    flag_fallback: bool = False
 
     def __post_init__(self) -> None:
         for name in ("threshold_mm", "threshold_px"):
@@ -348,6 +378,11 @@ class ConfidencePolicy:
                 f"X), got {r!r}",
                 param="release_fraction",
             )
+        for name in ("flag_beyond_range", "flag_fallback"):
+            if not isinstance(getattr(self, name), bool):
+                raise InputError(
+                    f"{name}: expected True or False, got {getattr(self, name)!r}", param=name
+                )
         for name, low in (("refresh_after_frames", 1), ("hold_frames", 0)):
             n = getattr(self, name)
             if isinstance(n, bool) or not isinstance(n, int) or n < low:
@@ -584,6 +619,30 @@ def global_shift(
     >>> round(global_shift(img, moved), 0)
     10.0
     """
+    (dx, dy), _ = phase_shift(reference, frame, size=size, region=region, margin_px=margin_px)
+    return float(np.hypot(dx, dy))
+
+
+def phase_shift(
+    reference: np.ndarray,
+    frame: np.ndarray,
+    *,
+    size: int = 128,
+    region: np.ndarray | None = None,
+    margin_px: int = 40,
+) -> tuple[np.ndarray, float]:
+    """The translation ``(dx, dy)`` reference -> ``frame`` of :func:`global_shift` (full
+    resolution pixels, shape (2,), float64) and the phase correlation's peak response
+    (about 0.6-1 between two views of one scene, under 0.1 between unrelated images).
+
+    Convention: ``(x, y)`` pixels, reference -> frame.
+
+    >>> rng = np.random.default_rng(0)
+    >>> img = cv2.GaussianBlur(rng.random((256, 256)).astype(np.float32), (0, 0), 3)
+    >>> shift, response = phase_shift(img, np.roll(img, (8, -6), axis=(0, 1)))
+    >>> np.round(shift).tolist(), bool(response > 0.5)
+    ([-6.0, 8.0], True)
+    """
     ref = np.asarray(reference)
     cur = np.asarray(frame)
     if ref.ndim != 2 or ref.shape != cur.shape:
@@ -604,8 +663,8 @@ def global_shift(
         return cv2.resize(img.astype(np.float32), dsize, interpolation=cv2.INTER_AREA)
 
     window = cv2.createHanningWindow(dsize, cv2.CV_32F)
-    (dx, dy), _ = cv2.phaseCorrelate(reduce(ref), reduce(cur), window)
-    return float(np.hypot(dx * w / dsize[0], dy * h / dsize[1]))
+    (dx, dy), response = cv2.phaseCorrelate(reduce(ref), reduce(cur), window)
+    return np.array([dx * w / dsize[0], dy * h / dsize[1]], np.float64), float(response)
 
 
 _NEIGHBOURS = 8
@@ -723,6 +782,56 @@ class _StillCorners:
         return float(np.median(np.hypot(flow[ok, 0], flow[ok, 1])))
 
 
+#: A phase correlation peak under this is noise (unrelated images peak at 0.02-0.1).
+_MIN_RESPONSE = 0.15
+
+
+class _FallbackStates:
+    """Where the vascular corners lay on each contrasted frame, to tell how far a fallback
+    tier's roadmap lies from the nearest of them (``fallback_residual_px``,
+    ``fallback_state_gap_px``).
+
+    Parameters
+    ----------
+    flows : ndarray, shape (k, N_v, 2)
+        The contrasted frames' vascular flows (NaN where unknown): MRC's training tracks,
+        the gated method's library roadmaps.
+    """
+
+    def __init__(self, flows: np.ndarray) -> None:
+        self.flows = np.asarray(flows, np.float64)
+        with warnings.catch_warnings():  # a frame without a known corner
+            warnings.simplefilter("ignore", RuntimeWarning)
+            self.centre = np.nanmedian(self.flows, axis=1)  # (k, 2)
+        self.ok = np.isfinite(self.centre).all(1)
+
+    def residuals(self, pred: Prediction, shift: np.ndarray | None) -> tuple[float, float]:
+        """(residual, gap) of one fallback prediction; ``shift`` the live frame's own
+        estimate of its motion (None: the roadmap's median flow)."""
+        flow = np.asarray(pred.vascular_flow, np.float64)
+        ok = np.asarray(pred.vascular_valid, bool) & np.isfinite(flow).all(1)
+        if not ok.any() or not self.ok.any():
+            return _NAN, _NAN
+        live = np.median(flow[ok], axis=0) if shift is None else np.asarray(shift, np.float64)
+        dist = np.where(self.ok, np.hypot(*(self.centre - live).T), np.inf)
+        k = int(np.argmin(dist))
+        d = np.hypot(*(self.flows[k][ok] - flow[ok]).T)
+        d = d[np.isfinite(d)]
+        return (float(np.median(d)) if d.size else _NAN), float(dist[k])
+
+
+def _training_states(method: Any, comp: Compensator | None) -> _FallbackStates | None:
+    """The contrasted frames' vascular flows of a method with fallback tiers."""
+    library = getattr(method, "library", None)
+    if library is not None and hasattr(library, "vascular_flows"):
+        return _FallbackStates(library.vascular_flows)
+    if isinstance(comp, Compensator):
+        tr = comp.training
+        ok = np.asarray(tr.vascular_tracked, bool)[..., None]
+        return _FallbackStates(np.where(ok, np.asarray(tr.vascular_flows, np.float64), np.nan))
+    return None
+
+
 def _library_correction(library: Any, pred: Prediction) -> float:
     """Median norm of the gated prediction's flows minus its library frame's (NaN when
     the library frame is unknown: MRC's own prediction)."""
@@ -821,16 +930,20 @@ class ConfidenceAssessor:
         self._corners = np.asarray(method.vascular_corners, np.float64)
         self._reference = None if reference_frame is None else np.asarray(reference_frame)
         self._region = getattr(method, "reference_mask", None)
-        cal = self.calibration
-        self._needed = (
-            ()
-            if cal is None
-            else tuple(
-                k
-                for k in SIGNALS
-                if cal.coefficients.get(k, 0.0) > 0 or k in cal.signal_max or k in ADVICE_SIGNALS
-            )
+        self._states = _training_states(method, comp)
+        #: The calibration of the frames the method's fallback tiers predicted (None: such
+        #: frames use :attr:`calibration`, and the run loop flags them whatever their error).
+        self.fallback_calibration = (
+            cals.get(self.key + FALLBACK_SUFFIX) if self.calibration is not None else None
         )
+        self._needed = _needed(self.calibration)
+        self._needed_fallback = _needed(self.fallback_calibration)
+
+    @property
+    def judges_fallback(self) -> bool:
+        """Whether a fallback tier's frame gets an expected error of its own (from
+        :attr:`fallback_calibration`), so that the alarm can judge it on that error."""
+        return self.fallback_calibration is not None
 
     def signals(
         self,
@@ -876,6 +989,23 @@ class ConfidenceAssessor:
                 corners, np.asarray(pred.vascular_flow), np.asarray(pred.vascular_valid)
             )
 
+        fb: dict[str, float] = {}
+
+        def fallback(key: str) -> float:
+            # Only a fallback tier's roadmap: one phase correlation (0.5 ms) for both.
+            if not pred.fallback or self._states is None:
+                return _NAN
+            if not fb:
+                shift = None
+                if frame is not None and self._reference is not None:
+                    found, response = phase_shift(self._reference, frame, region=self._region)
+                    if response >= _MIN_RESPONSE and np.isfinite(found).all():
+                        shift = found
+                fb["fallback_residual_px"], fb["fallback_state_gap_px"] = (
+                    self._states.residuals(pred, shift)
+                )
+            return fb[key]
+
         compute = {
             "spread_px": lambda: _median_spread(pred),
             "extrapolation_px": lambda: box.extrapolation(pred) if box else nan,
@@ -889,6 +1019,8 @@ class ConfidenceAssessor:
             "tissue_gap_px": lambda: self._gap.gap(pred) if self._gap else nan,
             "still_motion_px": lambda: self._still.motion(pred) if self._still else nan,
             "library_correction_px": lambda: _library_correction(self._library, pred),
+            "fallback_residual_px": lambda: fallback("fallback_residual_px"),
+            "fallback_state_gap_px": lambda: fallback("fallback_state_gap_px"),
         }
         wanted = set(SIGNALS) if only is None else set(only)
         return {k: compute[k]() if k in wanted else nan for k in SIGNALS}
@@ -900,20 +1032,37 @@ class ConfidenceAssessor:
         method without a calibration, they are all NaN. The error is NaN too when every
         signal the calibration weighs is undefined (the static roadmap without its frames:
         nothing seen, nothing to say). ``frame`` is the live frame (see :meth:`signals`).
+        A frame whose roadmap came through a fallback tier is assessed with
+        :attr:`fallback_calibration` where there is one.
         """
         if pred.lost or self.calibration is None:
             return FrameConfidence(float("nan"), dict.fromkeys(SIGNALS, float("nan")), "")
-        sig = self.signals(pred, frame, self._needed)
+        cal, needed = self.calibration, self._needed
+        if pred.fallback and self.fallback_calibration is not None:
+            cal, needed = self.fallback_calibration, self._needed_fallback
+        sig = self.signals(pred, frame, needed)
         values = np.array([sig[s] for s in SIGNALS], np.float64)
-        coef = self.calibration.vector()
+        coef = cal.vector()
         if (coef > 0).any() and not np.isfinite(values[coef > 0]).any():
             return FrameConfidence(float("nan"), sig, "")
         terms = coef * np.nan_to_num(values, nan=0.0)
-        err = float(self.calibration.intercept_px + terms.sum())
+        err = float(cal.intercept_px + terms.sum())
         reason = SIGNALS[int(np.argmax(terms))] if terms.max() > 0 else ""
-        top = self.calibration.signal_max
+        top = cal.signal_max
         beyond = tuple(k for k in SIGNALS if k in top and np.isfinite(sig[k]) and sig[k] > top[k])
         return FrameConfidence(err, sig, reason, beyond)
+
+
+def _needed(cal: Calibration | None) -> tuple[str, ...]:
+    """The signals an assessment with ``cal`` computes: those it weighs or bounds, and
+    those the re-injection advice reads."""
+    if cal is None:
+        return ()
+    return tuple(
+        k
+        for k in SIGNALS
+        if cal.coefficients.get(k, 0.0) > 0 or k in cal.signal_max or k in ADVICE_SIGNALS
+    )
 
 
 def refresh_advice(

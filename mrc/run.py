@@ -160,8 +160,11 @@ class RunResult:
     method : str
     config : dict
     low_confidence : ndarray, shape (T,), bool
-        Frames whose roadmap came through a fallback tier (``Prediction.low_confidence``);
-        all False when omitted (older run files, methods without a fallback).
+        Low-confidence frames: a fallback tier's roadmap (``Prediction.low_confidence``)
+        unless the method's calibration gives such a frame an expected error of its own
+        (``ConfidencePolicy.flag_fallback``), an expected error over the threshold, a
+        signal beyond the calibrated range, or held from a flagged frame; all False when
+        omitted (older run files, methods without a fallback).
     fallback : ndarray, shape (T,), str
         Fallback tier of each frame, one of :data:`FRAME_TIERS`: ``""`` the method's own
         prediction (or a lost frame); MRC's ``"floor"``, ``"affine"`` and ``"global"``
@@ -306,6 +309,10 @@ class FrameVerdict:
     held_from : int
         The frame whose alarm this frame's holds (sticky), -1 when the frame is judged on
         its own.
+    fallback_judged : bool
+        A fallback tier's frame judged on an expected error of its own
+        (:attr:`mrc.confidence.ConfidenceAssessor.judges_fallback`, unless
+        ``ConfidencePolicy.flag_fallback``): the tier alone does not flag it.
     """
 
     expected_error_px: float
@@ -315,6 +322,7 @@ class FrameVerdict:
     probability: float = float("nan")
     causes: tuple[str, ...] = ()
     held_from: int = -1
+    fallback_judged: bool = False
 
 
 def judge(
@@ -346,19 +354,21 @@ def judge(
     value = err * scale_mm
     low = bool(np.isfinite(err) and err > threshold)
     beyond = policy.flag_beyond_range and bool(conf.beyond)
+    own = bool(pred.fallback) and assessor.judges_fallback and not policy.flag_fallback
+    own = own and bool(np.isfinite(err))  # an undefined error leaves it to the tier
     if not (low or beyond):
-        return FrameVerdict(err, False, probability=prob, causes=causes)
+        return FrameVerdict(err, False, probability=prob, causes=causes, fallback_judged=own)
     limit = policy.threshold_px if pixel_spacing_mm is None else policy.threshold_mm
     if not low:  # the signals left the range the calibration was fitted on
         labels = "; ".join(SIGNAL_LABELS.get(s, s) for s in conf.beyond)
         reason = f"expected error {value:.2f} {unit} uncalibrated, beyond the phantoms: {labels}"
-        return FrameVerdict(err, True, reason, conf.beyond[0], prob, causes)
+        return FrameVerdict(err, True, reason, conf.beyond[0], prob, causes, -1, own)
     chance = "" if not np.isfinite(prob) else f" (P(error > {limit:g} {unit}) = {prob:.0%})"
     reason = (
         f"expected error {value:.2f} {unit} > {limit:g} {unit}{chance}: "
         f"{SIGNAL_LABELS.get(conf.reason, conf.reason)}"
     )
-    return FrameVerdict(err, True, reason, conf.reason, prob, causes)
+    return FrameVerdict(err, True, reason, conf.reason, prob, causes, -1, own)
 
 
 class _Kept:
@@ -380,9 +390,10 @@ class _Kept:
     def add(self, i: int, pred: Prediction, conf: FrameVerdict | None = None) -> None:
         self.packed[i] = np.packbits(pred.mask)
         self.lost[i] = pred.lost
-        self.low_confidence[i] = pred.low_confidence
+        judged = conf is not None and conf.fallback_judged  # not flagged by the tier alone
+        self.low_confidence[i] = pred.low_confidence and not judged
         self.fallback[i] = pred.fallback
-        self.reason[i] = pred.confidence_reason
+        self.reason[i] = "" if judged else pred.confidence_reason
         self.ms[i] = pred.timings.total_ms
         if self.flows.shape[1]:
             self.flows[i] = pred.vascular_flow
@@ -567,7 +578,8 @@ class RunLoop:
         alarm = self._alarms[name]
         if jump:
             alarm.reset()
-        low, held = alarm.update(i, verdict.low or pred.low_confidence, verdict.expected_error_px)
+        tier_low = pred.low_confidence and not verdict.fallback_judged
+        low, held = alarm.update(i, verdict.low or tier_low, verdict.expected_error_px)
         if not low or held is None:
             return verdict
         ago = i - held

@@ -137,7 +137,12 @@ def test_reinjection_advice_says_why_and_since_when():
 def test_every_shipped_calibration_has_a_conformal_scale():
     cals = load_calibration()
     assert "gated" in cals
+    for key in ("mrc/robust", "gated"):  # their fallback tiers' frames: a scale of their own
+        assert cals[key].conformal_fallback is not None
+        assert cals[key].conformal_fallback.n >= 100
     for key, cal in cals.items():
+        if key.endswith("/fallback"):  # scaled by its method's conformal_fallback
+            continue
         assert cal.conformal is not None, key
         assert cal.conformal.n >= 100 and "families" in cal.conformal.source
         # The scale that transfers is no smaller than the fit's own (fitted as a high

@@ -76,3 +76,29 @@ def test_the_fit_records_both_splits_severities_and_weighs_the_tissue_gap(cc) ->
     assert "tissue_gap_px" in cc.FIT_SIGNALS["mrc/robust"]
     assert cal.coefficients["tissue_gap_px"] == pytest.approx(0.5, abs=0.05)
     assert cal.heldout["spearman"] > 0.9
+
+
+def test_the_fallback_fit_weighs_only_what_a_tier_could_not_see(cc) -> None:
+    rng = np.random.default_rng(1)
+    rows = []
+    for j in range(240):
+        sig = {s: float("nan") for s in SIGNALS}
+        sig["untracked_share"], sig["fallback"] = 1.0, 1.0
+        sig["spread_px"] = float(rng.uniform(0, 4))  # no pair on such a frame: ignored
+        sig["fallback_residual_px"] = float(rng.uniform(0, 6))
+        sig["fallback_state_gap_px"] = float(rng.uniform(0, 2))
+        md = 0.1 + 0.6 * sig["fallback_residual_px"] + float(rng.uniform(0, 0.1))
+        rows.append({**sig, "kind": "tracks_lost", "severity": 1.0, "md_px": md,
+                     "spacing_mm": 0.3, "confidence_ms": 0.5, "predict_ms": 5.0,
+                     "frame_step": 1, "split": "train" if j < 160 else "heldout",
+                     "case": f"syn-{j % 6 if j < 160 else 6 + j % 4}"})
+    args = SimpleNamespace(quantile=0.9, threshold_mm=1.0, train_seeds="0-5",
+                           heldout_seeds="6-9", train_realistic="0-2",
+                           heldout_realistic="3-4", frames=60, contrast=14)
+    cal = cc.calibrate_fallback("mrc/robust", rows[:160], rows[160:], args)
+    assert cal.method == "mrc/robust/fallback"
+    weighed = {s for s, c in cal.coefficients.items() if c > 0}
+    assert weighed <= set(cc.FALLBACK_FIT_SIGNALS)
+    assert cal.coefficients["fallback_residual_px"] == pytest.approx(0.6, abs=0.05)
+    assert "--tracks-lost" in cal.source and "held out syn-6" in cal.source
+    assert set(cal.signal_max) <= weighed

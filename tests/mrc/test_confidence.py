@@ -47,9 +47,14 @@ def _expected(comp, frames, idx) -> np.ndarray:
 
 def test_shipped_calibration_is_valid_and_scored_on_held_out_sequences():
     cals = load_calibration()
+    tiers = {"mrc/robust/fallback", "gated/fallback"}  # the frames of their fallback tiers
     assert set(cals) == {"mrc/paper", "mrc/robust", "static", "wssd", "crd", "gpr", "dense",
-                         "gated"}
+                         "gated"} | tiers
+    for key in tiers:
+        assert "--tracks-lost" in cals[key].source and cals[key].heldout["frames"] >= 100
     for key, cal in cals.items():
+        if key in tiers:
+            continue
         assert set(cal.coefficients) == set(SIGNALS)
         assert cal.intercept_px >= 0 and (cal.vector() >= 0).all()
         assert cal.heldout["frames"] > 300 and "held-out" in cal.source
@@ -460,9 +465,102 @@ def test_a_fallback_frame_takes_the_fallback_tiers_scale(case):
     raw = assessor.assess(pred).expected_error_px
     policy = ConfidencePolicy()
     own = judge(assessor, pred, policy, ph.pixel_spacing_mm)
-    tier = judge(assessor, dataclasses.replace(pred, fallback="floor", low_confidence=True),
-                 policy, ph.pixel_spacing_mm)
+    floor = dataclasses.replace(pred, fallback="floor", low_confidence=True)
+    tier = judge(assessor, floor, policy, ph.pixel_spacing_mm)
+    raw_tier = assessor.assess(floor).expected_error_px  # the fallback calibration's
     assert own.expected_error_px == pytest.approx(raw)
-    assert tier.expected_error_px == pytest.approx(3.0 * raw)
+    assert tier.expected_error_px == pytest.approx(3.0 * raw_tier)
+    assert raw_tier != pytest.approx(raw)
     shipped = load_calibration()
     assert shipped["mrc/robust"].conformal_fallback is not None  # its dose drops lose tracks
+
+
+def _tracks_lost(comp, frame):
+    """The robust preset's prediction of ``frame`` had every live track been lost."""
+    from mrc.engine.checks import check_live_frame
+
+    n = len(comp.nonvascular_corners)
+    frame8 = check_live_frame(frame, comp.reference_mask.shape, comp.window)
+    return comp.predict_from_flow(np.zeros((n, 2), np.float32), np.zeros(n, bool),
+                                  frame8=frame8)
+
+
+def test_a_fallback_frame_has_an_expected_error_of_its_own(case):
+    ph, comp, live = case
+    assessor = ConfidenceAssessor(comp, "mrc", reference_frame=ph.frames[ph.reference])
+    assert assessor.judges_fallback and assessor.fallback_calibration.method == (
+        "mrc/robust/fallback")
+    own = assessor.signals(comp.predict(ph.frames[live[0]]), ph.frames[live[0]])
+    assert np.isnan(own["fallback_residual_px"]) and np.isnan(own["fallback_state_gap_px"])
+    errors, truth = [], []
+    for i in live:
+        pred = _tracks_lost(comp, ph.frames[i])
+        assert pred.fallback == "global"
+        conf = assessor.assess(pred, ph.frames[i])
+        assert np.isfinite(conf.signals["fallback_residual_px"])
+        assert conf.signals["fallback_state_gap_px"] >= 0.0
+        errors.append(conf.expected_error_px)
+        mask = ph.true_masks[i]
+        truth.append(np.count_nonzero(mask ^ pred.mask) / max(1, np.count_nonzero(mask)))
+    # Its own error, not one typical value: it follows how far the roadmap is off.
+    assert np.ptp(errors) > 0.5
+    assert np.corrcoef(errors, truth)[0, 1] > 0.5
+
+
+def test_a_roadmap_on_a_contrasted_frame_has_no_fallback_residual():
+    import dataclasses
+
+    from mrc.confidence import _FallbackStates
+
+    rng = np.random.default_rng(0)
+    flows = rng.normal(0.0, 2.0, (5, 30, 2)) + np.arange(5)[:, None, None] * [3.0, 1.0]
+    states = _FallbackStates(flows)
+    pred = dataclasses.replace(_tracks_lost_template(30), vascular_flow=flows[3].astype(
+        np.float32), vascular_valid=np.ones(30, bool))
+    res, gap = states.residuals(pred, None)
+    assert res == pytest.approx(0.0, abs=1e-5) and gap == pytest.approx(0.0, abs=1e-5)
+    centre = np.median(flows[3], axis=0)
+    live = centre + np.array([3.0, -4.0])  # 5 px from frame 3's motion
+    _res, gap = states.residuals(pred, live)
+    nearest = np.hypot(*(np.median(flows, axis=1) - live).T).min()
+    assert gap == pytest.approx(nearest) and gap <= 5.0 + 1e-9
+
+
+def _tracks_lost_template(n):
+    from mrc.engine.prediction import Prediction, StageTimings
+
+    z = np.zeros((n, 2), np.float32)
+    return Prediction(
+        mask=np.zeros((4, 4), bool), vascular_points=z, vascular_flow=z,
+        vascular_valid=np.ones(n, bool), nonvascular_points=z[:0], nonvascular_flow=z[:0],
+        nonvascular_tracked=np.zeros(0, bool), failed_points=z[:0],
+        gof_rejected_pairs=np.zeros((0, 2), np.int32), gof_rejected_points=z[:0],
+        n_inlier_pairs=0, gof_rejection_rate=0.0, mean_displacement=0.0,
+        timings=StageTimings(0, 0, 0, 0, 0), low_confidence=True, fallback="global",
+    )
+
+
+@pytest.mark.parametrize("flag_fallback", [False, True])
+def test_the_run_loop_judges_a_fallback_frame_on_its_own_error(case, monkeypatch,
+                                                                flag_fallback):
+    ph, _comp, live = case
+    policy = ConfidencePolicy(flag_fallback=flag_fallback, hold_frames=0)
+    loop = _fitted_loop(ph, ph.frames, confidence=policy, config=MRCConfig.robust(),
+                        pixel_spacing_mm=ph.pixel_spacing_mm)
+    comp = loop.fitted["mrc"]
+    lost = {ph.frames[i].__array_interface__["data"][0] for i in live[len(live) // 2:]}
+    real = comp.predict
+    monkeypatch.setattr(comp, "predict", lambda f: _tracks_lost(comp, f) if (
+        f.__array_interface__["data"][0] in lost) else real(f))
+    list(loop.predict())
+    run = loop.result("mrc")
+    tier = run.fallback == "global"
+    assert tier.sum() == len(lost) and np.isfinite(run.expected_error_px[tier]).all()
+    limit = 1.0 / ph.pixel_spacing_mm
+    if flag_fallback:
+        assert run.low_confidence[tier].all()
+    else:  # flagged exactly where its own expected error passes X
+        np.testing.assert_array_equal(run.low_confidence[tier],
+                                      run.expected_error_px[tier] > limit)
+        quiet = tier & ~run.low_confidence
+        assert all(r == "" for r in run.confidence_reason[quiet])
