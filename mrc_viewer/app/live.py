@@ -453,6 +453,9 @@ def _run_recorder(session: Session, methods: Sequence[str], config: MRCConfig | 
         contrast_threshold=None if phase is None else phase.threshold,
         display=session.display, send_blueprint=run_blueprint(session, methods),
         raw_frames=False,  # streamed to the browser's viewer: the 8-bit frames only
+        # lossless and uncompressed: no PNG to encode per frame here nor to decode in the
+        # viewer when it plays the run (the stream's own compression still applies)
+        lossless="raw",
     )
     return recorder
 

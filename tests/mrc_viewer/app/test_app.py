@@ -324,6 +324,24 @@ def test_run_produces_recording_and_predictions(ran):
     assert rows["/methods/mrc/roadmap"] == rows["/methods/mrc/accuracy/r"] == s.n_frames
 
 
+def test_run_logs_its_live_frames_uncompressed_and_lossless(ran):
+    """The run's live image is the display frame as it is (no PNG to encode per frame on
+    the server, nor to decode in the viewer when it plays the run): every frame reads back
+    pixel for pixel."""
+    s, _ = ran
+    frames = {}
+    for chunk in rr.chunk.RrdReader(str(s.run.recording)).store().stream():
+        if chunk.entity_path != "/live/image" or chunk.is_static:
+            continue
+        batch = chunk.to_record_batch()
+        assert "Image:buffer" in batch.schema.names, batch.schema.names  # not an EncodedImage
+        for f, buf in zip(batch.column("frame").to_pylist(),
+                          batch.column("Image:buffer").to_pylist(), strict=True):
+            frames[f] = np.asarray(buf[0], np.uint8).reshape(s.display.shape[1:])
+    assert sorted(frames) == list(range(s.n_frames))
+    assert all(np.array_equal(frames[i], s.display[i]) for i in frames)
+
+
 def test_run_outcome_holds_the_run_result(ran):
     s, _ = ran
     run = s.run
