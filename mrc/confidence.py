@@ -80,6 +80,10 @@ the GP's predictive variance grows), the untracked and unpredicted shares (a cor
 combined variance passes ``v_th`` is not predicted) and the motion; ``crd`` the
 extrapolation of its predicted vessel motion beyond that of the contrasted frames'
 respiratory states and the motion; ``wssd`` the motion; ``static`` the frame's shift.
+The frames a fallback tier predicted (every track lost: the other signals are undefined)
+have a calibration of their own where the method has one (``"<key>/fallback"``, the robust
+preset and the gated method): on ``fallback_residual_px`` and ``fallback_state_gap_px``,
+fitted on the calibration's phantoms with every live track taken away.
 
 The expected error is a non-negative linear combination of the signals,
 ``e = c0 + sum_i c_i s_i`` (pixels), calibrated on phantom runs with ground truth
