@@ -563,4 +563,4 @@ def test_the_run_loop_judges_a_fallback_frame_on_its_own_error(case, monkeypatch
         np.testing.assert_array_equal(run.low_confidence[tier],
                                       run.expected_error_px[tier] > limit)
         quiet = tier & ~run.low_confidence
-        assert all(r == "" for r in run.confidence_reason[quiet])
+        assert quiet.any() and all(r == "" for r in run.confidence_reason[quiet])
