@@ -2,11 +2,12 @@
 
 Each phantom beats at ``--heart-rate`` on top of its breathing (``make_phantom(...,
 heart_rate_bpm=...)``, exact truth). Every method runs on the robust preset over the same
-frames; the gated method three times: with the phantom's own R waves (as a file's R Wave
-Pointer would give them), with them and ``GatingConfig(flow_margin=None)`` (``gated-full``: the
-dense flow on the whole frame, not only around the tree),
+frames; the gated method with the phantom's own R waves (as a file's R Wave
+Pointer would give them), with them and ``GatingConfig(flow_scale=1)`` (``gated-fine``: the
+dense flow at full resolution), ``GatingConfig(flow_margin=None, flow_scale=1)``
+(``gated-full``: at full resolution on the whole frame, not only around the tree),
 ``GatingConfig(correction="mrc")`` (``gated-mrc``) or
-``GatingConfig(own_vessels=True)`` (``gated-own``; the times of these three rows are the
+``GatingConfig(own_vessels=True)`` (``gated-own``; the times of these four rows are the
 predictions' own, ``Prediction.timings``), and with the phase estimated
 from the images (``mrc.cardiac``). MD is
 scored on the live frames against the true masks (mm); times are medians over live frames
@@ -36,9 +37,11 @@ from mrc.metrics import score_frame
 from mrc.phantom import make_phantom
 from mrc.run import RunLoop
 
-ROWS = ("gated", "gated-full", "gated-own", "gated-mrc", "gated-image", "mrc", "dense", "static")
+ROWS = ("gated", "gated-fine", "gated-full", "gated-own", "gated-mrc", "gated-image", "mrc",
+        "dense", "static")
 #: The rows that fit the gated method directly with their own GatingConfig.
-GATINGS = {"gated-full": GatingConfig(flow_margin=None),
+GATINGS = {"gated-fine": GatingConfig(flow_scale=1),
+           "gated-full": GatingConfig(flow_margin=None, flow_scale=1),
            "gated-mrc": GatingConfig(correction="mrc"),
            "gated-own": GatingConfig(own_vessels=True)}
 

@@ -1,10 +1,12 @@
 """A gated live frame against an MRC live frame, timed side by side.
 
 The gated method (``mrc.engine.gated``, robust preset, phase from the R waves) with its
-dense flow in the box around the tree (the default ``GatingConfig.flow_margin``) and on the
-whole frame (``flow_margin=None``), and MRC (robust preset), are fitted on the same beating
-phantoms; every live frame is then predicted by the three in turn, so that a change of the
-machine's load falls on all three alike. Prints the median milliseconds of each and its
+defaults (the dense flow in the box around the tree, ``GatingConfig.flow_margin``, on frames
+shrunk by ``GatingConfig.flow_scale`` 2), at full resolution (``flow_scale=1``,
+``gated-fine``) and on the whole frame (``flow_margin=None, flow_scale=1``,
+``gated-full``), and MRC (robust preset), are fitted on the same beating phantoms;
+every live frame is then predicted by the four in turn, so that a change of the machine's
+load falls on all alike. Prints the median milliseconds of each and its
 ratio to MRC's (the cardiac issue's target: the gated frame within 1.2x MRC's).
 
 Usage::
@@ -26,7 +28,7 @@ from mrc.engine.compensator import Compensator
 from mrc.engine.gated import GatedCompensator, GatingConfig
 from mrc.phantom import make_phantom
 
-ROWS = ("mrc", "gated", "gated-full")
+ROWS = ("mrc", "gated", "gated-fine", "gated-full")
 
 
 def time_phantom(seed: int, heart_rate: float) -> dict[str, list[float]]:
@@ -41,7 +43,8 @@ def time_phantom(seed: int, heart_rate: float) -> dict[str, list[float]]:
                                    fov_mask=ph.fov_mask),
         }
         for row, gating in (("gated", GatingConfig()),
-                            ("gated-full", GatingConfig(flow_margin=None))):
+                            ("gated-fine", GatingConfig(flow_scale=1)),
+                            ("gated-full", GatingConfig(flow_margin=None, flow_scale=1))):
             fitted[row] = GatedCompensator.fit(
                 ph.frames[cf], ref, ph.reference_mask, MRCConfig.robust(),
                 fov_mask=ph.fov_mask, frame_phase=ph.cardiac_phase[cf], gating=gating,

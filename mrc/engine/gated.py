@@ -123,6 +123,13 @@ class GatingConfig:
         and the margin leaves the breathing room around them; the default (48 px) measures
         the same motion as the whole frame on the beating phantoms in under half the time
         (docs/CARDIAC.md). The library keeps its frames cropped to that box.
+    flow_scale : {1, 2}
+        The ``"dis"`` correction's dense flow is computed on the frames shrunk by this
+        factor (area averaging), with DIS's finest scale lowered by as many octaves, so that
+        its patches cover the same part of the anatomy and its flow the same grid as at
+        full resolution, in about half the time. The default (2) draws the beating
+        phantoms' roadmaps within 3 % of full resolution's and the shared RCA run's within
+        1 % (docs/CARDIAC.md); 1 computes it at full resolution.
     mrc_share : float or None
         When MRC's model (the paper's, no fallback model) predicts at least this share of
         the tree's vascular corners, each live frame takes MRC's own prediction and the
@@ -146,6 +153,7 @@ class GatingConfig:
     min_quality: float = 0.8
     own_vessels: bool = False
     flow_margin: int | None = 48
+    flow_scale: int = 2
     mrc_share: float | None = 0.76
 
     def __post_init__(self) -> None:
@@ -163,6 +171,10 @@ class GatingConfig:
         if self.flow_margin is not None and int(self.flow_margin) < 0:
             raise InputError(
                 f"GatingConfig.flow_margin: expected None or >= 0 pixels, got {self.flow_margin}"
+            )
+        if self.flow_scale not in (1, 2):
+            raise InputError(
+                f"GatingConfig.flow_scale: expected 1 or 2, got {self.flow_scale!r}"
             )
         if self.mrc_share is not None and not 0.0 <= float(self.mrc_share) <= 1.0:
             raise InputError(
@@ -345,8 +357,9 @@ class GatedCompensator:
             quality=quality,
             thumbnails=np.stack([thumbnail(f, side, keep) for f in frames8]),
             keep=keep,
-            frames8=np.ascontiguousarray(frames8[:, box[1]:box[3], box[0]:box[2]]) if dense
-            else None,
+            frames8=np.stack([
+                _shrink(f[box[1]:box[3], box[0]:box[2]], gating.flow_scale) for f in frames8
+            ]) if dense else None,
             own=own if own is not None and own.any() else None,
             flow_box=box,
         )
@@ -505,24 +518,33 @@ class GatedCompensator:
     def _dense_motion(self, j: int, frame8: np.ndarray) -> np.ndarray:
         """DIS flow from library frame ``j`` to ``frame8`` at its vascular corners: (N_v, 2).
 
-        Computed in :attr:`RoadmapLibrary.flow_box` and read bilinearly where each corner
-        lies in frame ``j`` (clipped to the box; a corner with no position there takes the
+        Computed in :attr:`RoadmapLibrary.flow_box`, on the frames shrunk by
+        :attr:`GatingConfig.flow_scale`, and read bilinearly where each corner lies in
+        frame ``j`` (clipped to the box; a corner with no position there takes the
         reference's).
         """
+        scale = self.gating.flow_scale
         if self._dis is None:
             self._dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_FAST)
+            # The same patches over the anatomy, on a grid of shrunk pixels.
+            self._dis.setFinestScale(max(0, self._dis.getFinestScale() - (scale - 1)))
         x0, y0, x1, y1 = self._box(frame8.shape)
-        flow = self._dis.calc(
-            self.library.frames8[j], np.ascontiguousarray(frame8[y0:y1, x0:x1]), None
-        )
+        live = _shrink(frame8[y0:y1, x0:x1], scale)
+        flow = self._dis.calc(self.library.frames8[j], live, None)
+        if scale != 1:
+            flow *= scale
         self._box_flow = flow
         self._flow = None  # the whole frame's field, made only when asked (_full_flow)
         at = self.vascular_corners + np.nan_to_num(self.library.vascular_flows[j])
-        x = np.clip(at[:, 0] - x0, 0, x1 - x0 - 1).astype(np.float32)[None]
-        y = np.clip(at[:, 1] - y0, 0, y1 - y0 - 1).astype(np.float32)[None]
-        return np.stack(
-            [cv2.remap(flow[..., c], x, y, cv2.INTER_LINEAR)[0] for c in (0, 1)], axis=1
-        ).astype(np.float64)
+        # A shrunk pixel u covers [scale * u, scale * (u + 1)): its centre is at
+        # scale * u + (scale - 1) / 2 in the box.
+        off = (scale - 1) / 2.0
+        x = ((np.clip(at[:, 0] - x0, 0, x1 - x0 - 1) - off) / scale).astype(np.float32)[None]
+        y = ((np.clip(at[:, 1] - y0, 0, y1 - y0 - 1) - off) / scale).astype(np.float32)[None]
+        return np.stack([
+            cv2.remap(flow[..., c], x, y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)[0]
+            for c in (0, 1)
+        ], axis=1).astype(np.float64)
 
     def _box(self, shape: tuple[int, int]) -> tuple[int, int, int, int]:
         """The library's flow box, or the whole frame of ``shape`` (H, W)."""
@@ -534,8 +556,11 @@ class GatedCompensator:
         zero outside :attr:`RoadmapLibrary.flow_box`."""
         if self._flow is None:
             x0, y0, x1, y1 = self._box(shape)
+            box = self._box_flow
+            if box.shape[:2] != (y1 - y0, x1 - x0):  # computed on shrunk frames
+                box = cv2.resize(box, (x1 - x0, y1 - y0), interpolation=cv2.INTER_LINEAR)
             full = np.zeros((*shape, 2), np.float32)
-            full[y0:y1, x0:x1] = self._box_flow
+            full[y0:y1, x0:x1] = box
             self._flow = full
         return self._flow
 
@@ -544,3 +569,12 @@ class GatedCompensator:
         if j == self.library.reference and not np.any(np.nan_to_num(vflow)):
             return self.library.tree.copy()
         return self._mapper(self.vascular_corners, vflow)
+
+
+def _shrink(image: np.ndarray, scale: int) -> np.ndarray:
+    """``image`` (h, w) shrunk by the integer ``scale`` (area averaging), contiguous."""
+    if scale == 1:
+        return np.ascontiguousarray(image)
+    h, w = image.shape[:2]
+    size = (max(1, w // scale), max(1, h // scale))
+    return cv2.resize(np.ascontiguousarray(image), size, interpolation=cv2.INTER_AREA)

@@ -255,8 +255,8 @@ def test_the_dense_correction_in_the_tree_box_moves_the_roadmap_as_the_whole_fra
     (the library keeps its frames cropped) and measures the same breathing as the whole
     frame's flow; reading the cropped flow at uncropped positions would be far off."""
     assert GatingConfig().flow_margin == 48
-    boxed, md_boxed = _gated_md(beating, GatingConfig())
-    whole, md_whole = _gated_md(beating, GatingConfig(flow_margin=None))
+    boxed, md_boxed = _gated_md(beating, GatingConfig(flow_scale=1))
+    whole, md_whole = _gated_md(beating, GatingConfig(flow_margin=None, flow_scale=1))
     h, w = beating.frames.shape[1:]
     x0, y0, x1, y1 = boxed.library.flow_box
     assert boxed.library.frames8.shape[1:] == (y1 - y0, x1 - x0)
@@ -269,6 +269,21 @@ def test_the_dense_correction_in_the_tree_box_moves_the_roadmap_as_the_whole_fra
     assert md_boxed < 0.3 and md_boxed <= 1.05 * md_whole + 0.005, (md_boxed, md_whole)
     _, md_shift = _gated_md(beating, GatingConfig(correction="shift"))
     assert md_boxed < md_shift, (md_boxed, md_shift)
+
+
+def test_the_dense_flow_on_shrunk_frames_measures_the_full_resolution_motion(beating):
+    """The default flow_scale computes the flow on frames shrunk by 2 (the library keeps
+    them shrunk) and reads it, doubled, where each corner lies: the same breathing as at
+    full resolution. An unscaled flow, or one read at unshrunk positions, is far off."""
+    assert GatingConfig().flow_scale == 2
+    half, md_half = _gated_md(beating, GatingConfig())
+    fine, md_fine = _gated_md(beating, GatingConfig(flow_scale=1))
+    assert half.library.flow_box == fine.library.flow_box
+    h, w = fine.library.frames8.shape[1:]
+    assert half.library.frames8.shape[1:] == (h // 2, w // 2)
+    assert md_half < 0.3 and md_half <= 1.05 * md_fine + 0.005, (md_half, md_fine)
+    with pytest.raises(InputError, match="flow_scale"):
+        GatingConfig(flow_scale=3)
 
 
 def test_frame_phase_shape_is_checked(beating):
