@@ -114,7 +114,7 @@ class GatingConfig:
         ``"dis"`` correction only (the other corrections have no flow field to move them).
         Off by default: on the shared RCA run it brings the roadmap closer to the vessels
         (0.90x against 0.94x the static MD) but adds parts the scoring segmentation does
-        not hold (MD back 7.08 against 6.26 px, static 7.17), changes nothing on the
+        not hold (MD back 7.09 against 6.31 px, static 7.17), changes little on the
         beating phantoms and triples the learning (docs/CARDIAC.md).
     flow_margin : int or None
         The ``"dis"`` correction's dense flow is computed only in the box that holds the
