@@ -17,13 +17,12 @@ import argparse
 import sys
 
 import numpy as np
+from bench_cardiac import robust_run  # benchmarks/, beside this script
 
 from mrc._logs import engine_log_quiet
 from mrc.cardiac import cardiac_phase
-from mrc.config import MRCConfig
 from mrc.metrics import score_frame
 from mrc.phantom import make_phantom
-from mrc.run import RunLoop
 
 #: (row, method, whether it gets the false beat)
 ROWS = (("mrc", "mrc", False), ("gated, no phase", "gated", False),
@@ -31,16 +30,7 @@ ROWS = (("mrc", "mrc", False), ("gated, no phase", "gated", False),
 
 
 def _md(ph, method: str, phase: np.ndarray | None) -> list[float]:
-    loop = RunLoop(
-        ph.frames, reference=ph.reference, contrast_frames=ph.contrast_frames,
-        mask=ph.reference_mask, methods=[method], config=MRCConfig.robust(),
-        fov_mask=ph.fov_mask, pixel_spacing_mm=ph.pixel_spacing_mm, confidence=None,
-        cardiac_phase=phase,
-    )
-    with engine_log_quiet(True):
-        list(loop.fit())
-        list(loop.predict())
-    res = loop.result(method)
+    res = robust_run(ph, method, phase)
     return [score_frame(ph.true_masks[i], res.masks[i],
                         pixel_spacing_mm=ph.pixel_spacing_mm).md for i in res.live_frames]
 

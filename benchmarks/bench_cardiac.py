@@ -22,7 +22,6 @@ Usage::
 from __future__ import annotations
 
 import argparse
-import csv
 import sys
 import time
 from pathlib import Path
@@ -33,9 +32,10 @@ from mrc._logs import engine_log_quiet
 from mrc.cardiac import cardiac_phase
 from mrc.config import MRCConfig
 from mrc.engine.gated import GatedCompensator, GatingConfig
+from mrc.io.paths import write_csv_atomic
 from mrc.metrics import score_frame
 from mrc.phantom import make_phantom
-from mrc.run import RunLoop
+from mrc.run import RunLoop, RunResult
 
 ROWS = ("gated", "gated-fine", "gated-full", "gated-own", "gated-mrc", "gated-image", "mrc",
         "dense", "static")
@@ -59,6 +59,21 @@ def _gated_with(ph, gating: GatingConfig) -> dict:
         live = [i for i in range(len(ph.frames)) if i not in cf]
         preds = {i: g.predict(ph.frames[i], phase=float(ph.cardiac_phase[i])) for i in live}
     return {"live": live, "preds": preds, "learning_s": g.learning_time_s}
+
+
+def robust_run(ph, method: str, phase: np.ndarray | None) -> RunResult:
+    """``method`` on the robust preset over every frame of the phantom ``ph``, as a run
+    (no alarm), with the cardiac phase ``phase`` (None: none)."""
+    loop = RunLoop(
+        ph.frames, reference=ph.reference, contrast_frames=ph.contrast_frames,
+        mask=ph.reference_mask, methods=[method], config=MRCConfig.robust(),
+        fov_mask=ph.fov_mask, pixel_spacing_mm=ph.pixel_spacing_mm, confidence=None,
+        cardiac_phase=phase,
+    )
+    with engine_log_quiet(True):
+        list(loop.fit())
+        list(loop.predict())
+    return loop.result(method)
 
 
 def run_phantom(seed: int, heart_rate: float, realistic: bool) -> list[dict]:
@@ -91,16 +106,7 @@ def run_phantom(seed: int, heart_rate: float, realistic: bool) -> list[dict]:
             else (image.phase if image.has_heartbeat else None) if row == "gated-image"
             else None
         )
-        loop = RunLoop(
-            ph.frames, reference=ph.reference, contrast_frames=ph.contrast_frames,
-            mask=ph.reference_mask, methods=[method], config=MRCConfig.robust(),
-            fov_mask=ph.fov_mask, pixel_spacing_mm=ph.pixel_spacing_mm, confidence=None,
-            cardiac_phase=phase,
-        )
-        with engine_log_quiet(True):
-            list(loop.fit())
-            list(loop.predict())
-        res = loop.result(method)
+        res = robust_run(ph, method, phase)
         live = res.live_frames
         md = np.array([
             score_frame(ph.true_masks[i], res.masks[i], pixel_spacing_mm=ph.pixel_spacing_mm).md
@@ -149,10 +155,7 @@ def main(argv: list[str] | None = None) -> int:
               f"{np.median([r['learning_s'] for r in sel]):.2f} |")
     if args.csv:
         args.csv.parent.mkdir(parents=True, exist_ok=True)
-        with args.csv.open("w", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=list(rows[0]))
-            w.writeheader()
-            w.writerows(rows)
+        write_csv_atomic(args.csv, list(rows[0]), rows)
         print(f"wrote {args.csv}")
     return 0
 

@@ -15,7 +15,6 @@ Usage::
 from __future__ import annotations
 
 import argparse
-import csv
 import sys
 import time
 from pathlib import Path
@@ -23,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from mrc.cardiac import cardiac_phase
+from mrc.io.paths import write_csv_atomic
 from mrc.phantom import make_phantom
 
 RCA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "xa-rca-fodicom" / (
@@ -95,10 +95,7 @@ def main(argv: list[str] | None = None) -> int:
               f"{rca[0]['r_wave_error_frames']:.1f} frames from the pointer's (mean |error|)")
     if args.csv:
         args.csv.parent.mkdir(parents=True, exist_ok=True)
-        with args.csv.open("w", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=list(rows[0]))
-            w.writeheader()
-            w.writerows(rows)
+        write_csv_atomic(args.csv, list(rows[0]), rows)
     return 0
 
 
