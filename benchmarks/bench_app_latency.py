@@ -5,6 +5,7 @@ Run on demand (not part of the tests)::
     .venv/bin/python benchmarks/bench_app_latency.py [--repeats 5] [--preset robust]
     .venv/bin/python benchmarks/bench_app_latency.py --input cine.dcm --repeats 3
     .venv/bin/python benchmarks/bench_app_latency.py --method mrc   # a method by name
+    .venv/bin/python benchmarks/bench_app_latency.py --repeats 1 --browser  # and the page
 
 Calls the app's own run function as the Run button does
 (:func:`mrc_viewer.app.live.run_detached`: the run in a thread of its own, its bytes handed
@@ -14,19 +15,20 @@ else MRC), in this process, on the demo phantom (40 frames of 512x512, 14 contra
 the first bytes (blueprint, set-up), the end of learning, the first live frame's roadmap
 computed and streamed (the bytes that hold it reach the page's stream), and the whole run.
 The run's time is split by stage, measured by wrapping the functions that do each (in this
-process only): **encoding** (the frames' JPEG/PNG encoding, ``RecordingLogger._image``),
+process only): **encoding** (the live frames' image encoding, ``RecordingLogger._image``),
 **logging** (the rest of logging a frame and its predictions into the recording),
 **streaming** (reading the recording's bytes for the viewer, ``LiveRecording.read``),
 **run thread** (the time the bytes wait between the run's thread and the page's stream,
 summed over the chunks, and the longest wait) and **engine** (fit and prediction,
-``RunLoop.fit`` and ``RunLoop.predict``). Then what the viewer gets per frame: the bytes
-streamed per live frame (median), the log calls per frame (one entity each) and the rate the
-app computes and streams, beside the acquisition rate, and the rate the stream would allow
-at that many bytes per frame (``stream_frames_per_s``: frames per second of the stream's
-own time, encoding, logging and reading). What the browser adds (transfer, decoding,
-software rendering) is not counted here; the browser test
-(tests/mrc_viewer/app/test_app_browser.py) writes its own wall times and the playback rate
-to ``test-artifacts/app-browser-timings.json``. Medians over ``--repeats`` runs.
+``RunLoop.fit`` and ``RunLoop.predict``). Then what the viewer gets: the bytes streamed
+after learning per frame, the chunks (each one segment the page fetches), the log calls
+per frame (one entity each), the rate the app computes and streams beside the acquisition
+rate, and the rate the stream alone allows (``stream_frames_per_s``: frames per second of
+encoding, logging and reading). Medians over ``--repeats`` runs.
+
+``--browser`` also drives the page in headless Chromium (:func:`browser_playback`): what
+the browser adds (fetching the segments, ingesting and drawing them; software rendering
+where the machine has no GPU, which the page names) and the playback rate.
 """
 
 from __future__ import annotations
@@ -34,6 +36,7 @@ from __future__ import annotations
 import argparse
 import json
 import platform
+import sys
 import tempfile
 import time
 from collections import defaultdict
@@ -193,7 +196,8 @@ def _one_run(session: Session, method: str, preset: str) -> dict[str, float]:
     marks["run_thread_max_wait_s"] = float(np.max(waits))
     marks["app_frames_per_s"] = session.n_frames / marks["run_s"]
     marks["streamed_mb"] = session.run.n_bytes / 1e6
-    marks["kb_per_frame"] = float(np.median(frame_bytes)) / 1e3 if frame_bytes else 0.0
+    marks["kb_per_frame"] = float(np.sum(frame_bytes)) / session.n_frames / 1e3
+    marks["chunks_streamed"] = len(waits)
     marks["log_calls_per_frame"] = counts["frame_logs"] / session.n_frames
     stream_s = totals["encoding_s"] + totals["logging_s"] + totals["streaming_s"]
     marks["stream_frames_per_s"] = session.n_frames / max(stream_s, 1e-9)
@@ -202,7 +206,136 @@ def _one_run(session: Session, method: str, preset: str) -> dict[str, float]:
 
 REPORTED = ("first_bytes_s", "learning_s", "first_live_computed_s", "first_roadmap_streamed_s",
             "run_s", *STAGES, "run_thread_max_wait_s", "app_frames_per_s", "streamed_mb",
-            "kb_per_frame", "log_calls_per_frame", "stream_frames_per_s")
+            "kb_per_frame", "chunks_streamed", "log_calls_per_frame", "stream_frames_per_s")
+
+
+CHROMIUM = Path("/usr/lib/chromium/chromium")
+_COUNT_FRAMES_JS = """
+() => { window.__mrcFrames = 0;
+        const tick = () => { window.__mrcFrames++; requestAnimationFrame(tick); };
+        requestAnimationFrame(tick); }
+"""
+
+
+# The run's summary reached the page (the status line moves on with the cursor).
+_DONE_JS = "() => document.querySelector('#run-summary').innerText.includes('frames:')"
+
+
+def _coloured_pixels(page) -> int:
+    """Pixels of colour (not grey) in the middle of the viewer's canvas: where the run's
+    live view draws its roadmap (the preview's sequence view there is grey)."""
+    import cv2
+
+    png = page.locator("#viewer canvas").screenshot()
+    img = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR).astype(np.int16)
+    h, w = img.shape[:2]
+    mid = img[int(0.1 * h):int(0.7 * h), int(0.25 * w):int(0.7 * w)]
+    return int(((mid.max(axis=2) - mid.min(axis=2)) > 40).sum())
+
+
+def _cursor(page) -> int | None:
+    import re
+
+    m = re.search(r"frame (\d+)", page.locator("#use-cursor-reference").inner_text())
+    return int(m[1]) if m else None
+
+
+def browser_playback(source: str | None, *, play_s: float, log_dir: Path) -> dict:
+    """The app in headless Chromium (Playwright): load ``source`` (the demo when None) by
+    the page, press Run (the default method), and time from the click: the first roadmap
+    drawn in the viewer (canvas screenshots, about every 0.5 s), the run's summary on the
+    page and the stream's segments fetched by the page; then play the run from frame 0 for
+    ``play_s`` seconds and report the frames per second the cursor advanced (as the page
+    hears it, once the events have settled) and the frames the browser drew per second
+    meanwhile (``requestAnimationFrame``)."""
+    import re
+    import shutil
+
+    from playwright.sync_api import sync_playwright
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the repository: tests/
+    from tests._appserver import running_app
+
+    out: dict = {}
+    with tempfile.TemporaryDirectory() as tmp, \
+            running_app(Path(tmp), log_dir / "bench-app-server.log") as url, \
+            sync_playwright() as pw:
+        if source:
+            (Path(tmp) / "data").mkdir()
+            shutil.copy(source, Path(tmp) / "data" / Path(source).name)
+        browser = pw.chromium.launch(executable_path=str(CHROMIUM), headless=True,
+                                     args=["--disable-dev-shm-usage", "--disable-quic"])
+        try:
+            ctx = browser.new_context(viewport={"width": 1600, "height": 1000})
+            ctx.add_init_script("Object.defineProperty(navigator, 'gpu', {get: () => "
+                                "undefined, configurable: true}); console.debug = () => {};")
+            ctx.route("**/*", lambda route: route.continue_()
+                      if route.request.url.startswith("http://127.0.0.1:") else route.abort())
+            page = ctx.new_page()
+            page.set_default_timeout(180_000)
+            page.goto(url)
+            page.wait_for_selector("#viewer canvas")
+            if source:
+                page.fill("#path-box textarea, #path-box input", f"data/{Path(source).name}")
+                page.keyboard.press("Enter")
+            else:
+                page.click("#load-demo")
+            page.wait_for_function(
+                "document.querySelector('#status').innerText.includes('frames')")
+            status = page.locator("#status").inner_text()
+            n_frames = int(re.search(r"(\d+) frames", status)[1])
+            page.wait_for_timeout(10_000)  # the preview streams in and renders
+            out["render_note"] = page.locator("#render-note").inner_text().strip()
+            base = _coloured_pixels(page)
+            page.get_by_role("tab", name="4 · Run").click()
+            segments: list[tuple[float, int]] = []  # (time after Run, bytes) per fetched one
+            page.on("response", lambda r: segments.append(
+                (time.monotonic() - t0, int(r.headers.get("content-length", 0))))
+                if "/stream/" in r.url and "playlist" not in r.url else None)
+            t0 = time.monotonic()
+            page.click("#run")
+            while "first_roadmap_on_page_s" not in out and time.monotonic() - t0 < 300:
+                if _coloured_pixels(page) > base + 200:
+                    out["first_roadmap_on_page_s"] = time.monotonic() - t0
+                    page.screenshot(path=str(log_dir / "bench-app-first-roadmap.png"))
+                if page.evaluate(_DONE_JS):
+                    out.setdefault("summary_on_page_s", time.monotonic() - t0)
+                page.wait_for_timeout(500)  # a screenshot is a render: not back to back
+            page.wait_for_function(_DONE_JS)
+            out.setdefault("summary_on_page_s", time.monotonic() - t0)
+            settled = len(segments)  # the viewer catches up: no segment for 5 s
+            for _ in range(120):
+                page.wait_for_timeout(5000)
+                if len(segments) == settled:
+                    break
+                settled = len(segments)
+            out["segments_fetched"] = len(segments)
+            if segments:
+                out["first_segment_fetched_s"] = segments[0][0]
+                out["last_segment_fetched_s"] = segments[-1][0]
+            page.screenshot(path=str(log_dir / "bench-app-run.png"))
+            page.get_by_role("tab", name="2 · Reference").click()  # the cursor's label
+            box = page.locator("#viewer canvas").bounding_box()
+            page.mouse.click(box["x"] + 0.233 * box["width"], box["y"] + box["height"] - 52)
+            page.keyboard.press("Home")
+            page.wait_for_timeout(3000)
+            start = _cursor(page)
+            page.evaluate(_COUNT_FRAMES_JS)
+            t_play = time.monotonic()
+            page.keyboard.press("Space")
+            page.wait_for_timeout(int(play_s * 1000))
+            drawn = page.evaluate("window.__mrcFrames")
+            page.keyboard.press("Space")
+            played_s = time.monotonic() - t_play
+            page.wait_for_timeout(8000)  # the last time events reach the page
+            end = _cursor(page)
+            out.update(n_frames=n_frames, play_s=played_s, cursor_from=start, cursor_to=end,
+                       browser_frames_per_s=drawn / played_s)
+            if start is not None and end is not None:
+                out["cursor_frames_per_s"] = (end - start) / played_s
+        finally:
+            browser.close()
+    return out
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -213,6 +346,11 @@ def main(argv: list[str] | None = None) -> None:
                         help="the method drop-down's value (default: auto, as on the page)")
     parser.add_argument("--input", default=None, help="a sequence to load (default: the demo)")
     parser.add_argument("--json", default=None)
+    parser.add_argument("--browser", action="store_true",
+                        help="also the page in headless Chromium: first roadmap drawn, "
+                             "playback rate (needs Playwright and Chromium)")
+    parser.add_argument("--play-s", type=float, default=2.0,
+                        help="seconds of playback measured in the browser")
     args = parser.parse_args(argv)
     with tempfile.TemporaryDirectory() as tmp:
         s = new_session(tmp)
@@ -236,9 +374,18 @@ def main(argv: list[str] | None = None) -> None:
         if values:
             print(f"  {k:28s} median {med[k]:.3f}  (min {min(values):.3f}, "
                   f"max {max(values):.3f})")
+    page = None
+    if args.browser:
+        page = browser_playback(args.input, play_s=args.play_s, log_dir=Path(tempfile.gettempdir()))
+        print("  in headless Chromium, 1600x1000 (" + (page.get("render_note") or
+                                                        "hardware rendering") + ")")
+        for k, v in page.items():
+            if k != "render_note":
+                print(f"  {k:28s} {v:.3f}" if isinstance(v, float) else f"  {k:28s} {v}")
     if args.json:
         Path(args.json).write_text(json.dumps({"median": med, "runs": runs, "method": ran,
-                                               "acquisition_fps": s.fps}, indent=2))
+                                               "acquisition_fps": s.fps, "browser": page},
+                                              indent=2))
 
 
 if __name__ == "__main__":

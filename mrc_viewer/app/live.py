@@ -48,6 +48,7 @@ from mrc_viewer.record.sinks import (
 
 __all__ = [
     "AUTO_LABEL",
+    "FLUSH_S",
     "LAYOUTS",
     "WELCOME",
     "LiveRecording",
@@ -240,13 +241,37 @@ def preview_inputs(session: Session) -> dict:
                 contrast_frames=session.contrast_frames, fps=session.fps)
 
 
-def preview_recording(session: Session, *, chunk_frames: int = 10) -> Iterator[bytes]:
+#: Seconds between two flushes of a recording streamed to the viewer. Each flush is one
+#: segment the page fetches and the viewer ingests and draws: with software rendering a
+#: draw of the page's viewer takes a good part of a second or more, so a segment per frame
+#: would leave the viewer far behind the run; a run still flushes at once when set up
+#: and when its first frame is logged.
+FLUSH_S = 0.5
+
+
+def _flush_clock(flush_s: float) -> Callable[[bool], bool]:
+    """``due(now=False)``: True at most once every ``flush_s`` seconds, or when ``now``."""
+    last = time.perf_counter()
+
+    def due(now: bool = False) -> bool:
+        nonlocal last
+        t = time.perf_counter()
+        if not now and t - last < flush_s:
+            return False
+        last = t
+        return True
+
+    return due
+
+
+def preview_recording(session: Session, *, flush_s: float = FLUSH_S) -> Iterator[bytes]:
     """The loaded sequence for the viewer, at its frame rate, with the contrast energy.
 
     Entities: ``/live/image`` per frame, ``/reference/image`` and ``/reference/vessel_mask``
     (click a vessel there to keep or drop it), ``/contrast/energy``, ``/contrast/threshold``
     and ``/contrast/contrasted`` (1 on the training frames) as time series. Only the
-    ``frame`` timeline: a click on it is a frame index.
+    ``frame`` timeline: a click on it is a frame index. The bytes come every ``flush_s``
+    seconds and at the end.
     """
     session.require_loaded()
     live = LiveRecording(session, f"{session.seq.name} · sequence")
@@ -254,9 +279,10 @@ def preview_recording(session: Session, *, chunk_frames: int = 10) -> Iterator[b
 
     def steps() -> Iterator[bool]:
         log_preview_setup(live.rec, **preview_inputs(session))
+        due = _flush_clock(flush_s)
         for i in range(session.n_frames):
             log_preview_frame(live.rec, i, session.display[i])
-            yield (i + 1) % chunk_frames == 0
+            yield due()
 
     with live:
         yield from live.stream(steps())
@@ -296,7 +322,8 @@ def _resolve_run_method(session: Session, method: str, compare: Sequence[str]
 
 
 def run_live(session: Session, method: str = AUTO_METHOD, config: MRCConfig | None = None,
-             *, chunk_frames: int = 1, on_progress: Callable[[int, int], None] | None = None,
+             *, flush_s: float = FLUSH_S,
+             on_progress: Callable[[int, int], None] | None = None,
              alarm: AlarmSettings | None = None,
              compare: Sequence[str] = ()) -> Iterator[bytes]:
     """Learn on the contrasted frames, compensate every frame, stream the recording.
@@ -311,7 +338,10 @@ def run_live(session: Session, method: str = AUTO_METHOD, config: MRCConfig | No
     get the cardiac phase (logged as ``/sequence/cardiac_phase``, its note among the
     recording's notes); a method chosen by name other than ``gated`` runs without it.
 
-    Yields encoded Rerun bytes (for the embedded viewer) as frames are computed; the same
+    Yields encoded Rerun bytes (for the embedded viewer) as frames are computed: once set
+    up (the layout and the reference, before learning), once the first frame is logged (the
+    first live one, :class:`~mrc_viewer.record.recorder.RunRecorder`), then every
+    ``flush_s`` seconds and at the end (:data:`FLUSH_S`); the same
     recording is written to ``<session>/<sequence>-<method>.rrd`` (``.partial.rrd`` until
     it is complete). Entities are those of ``mrc-viewer run`` (:class:`RecordingLogger`).
     The run loop gets the sequence's pixel spacing and the confidence policy of ``alarm``
@@ -343,7 +373,7 @@ def run_live(session: Session, method: str = AUTO_METHOD, config: MRCConfig | No
         recorder = _run_recorder(session, [method, *compare], config, live.rec, mask,
                                  policy, uses_heart=uses_heart, method_note=method_note)
         lost_reason = _collect_lost_reasons(recorder.loop, method, session.n_frames)
-        fps = yield from live.stream(_run_steps(recorder, session.n_frames, chunk_frames,
+        fps = yield from live.stream(_run_steps(recorder, session.n_frames, flush_s,
                                                 on_progress))
         os.replace(mask_partial, mask_file)
         session.run = RunOutcome(method=method, recording=dest, summary=recorder.summary,
@@ -478,27 +508,27 @@ def _collect_lost_reasons(loop, method: str, n_frames: int) -> np.ndarray:
     return reasons
 
 
-def _run_steps(recorder: RunRecorder, n_frames: int, chunk_frames: int,
+def _run_steps(recorder: RunRecorder, n_frames: int, flush_s: float,
                on_progress: Callable[[int, int], None] | None) -> Generator[bool, None, float]:
     """Drive the recorder (for :meth:`LiveRecording.stream`: True when the bytes logged
     should go to the viewer: once set up, before learning, so the viewer lays out the run
-    and shows the reference while the methods learn; once fitted; and every
-    ``chunk_frames`` frames); returns the frames/s of the loop. The progress counts the
-    frames logged (the recorder may log the first live frame before the training frames
-    before it)."""
+    and shows the reference while the methods learn; once the first frame is logged (the
+    recorder logs the first live frame first); then at most every ``flush_s`` seconds);
+    returns the frames/s of the loop. The progress counts the frames logged, every one."""
     t_start = t_end = time.perf_counter()
     done = 0
+    due = _flush_clock(flush_s)
     if on_progress:
         on_progress(0, n_frames)  # learning on the contrasted frames
     for i in recorder.steps():
-        if i == FITTED:  # the training is in the stream
+        if i == FITTED:  # the training goes with the first frame
             t_start = time.perf_counter()
         elif i != SET_UP:
             done += 1
             t_end = time.perf_counter()
             if on_progress:
                 on_progress(done, n_frames)
-        yield isinstance(i, str) or done % chunk_frames == 0
+        yield i != FITTED and due(i == SET_UP or done == 1)
     return n_frames / max(t_end - t_start, 1e-9)
 
 

@@ -305,14 +305,17 @@ def test_upload_mask_and_wrong_size(tmp_path, phantom_dir):
         upload_mask(s, bad)
 
 
-def test_preview_recording_streams_bytes(demo, tmp_path):
-    chunks = list(preview_recording(demo))
-    assert len(chunks) >= 4 and all(isinstance(c, bytes) for c in chunks)
+def test_preview_recording_streams_bytes_every_flush_s(demo, tmp_path):
+    """Every ``flush_s`` seconds (0: after every frame; the end then adds nothing) and at
+    the end."""
+    chunks = list(preview_recording(demo, flush_s=0.0))
+    assert len(chunks) == demo.n_frames and all(isinstance(c, bytes) for c in chunks)
+    assert len(list(preview_recording(demo, flush_s=3600.0))) == 1
 
 
 def test_run_produces_recording_and_predictions(ran):
     s, chunks = ran
-    assert len(chunks) > s.n_frames // 2 and all(isinstance(c, bytes) for c in chunks)
+    assert len(chunks) >= 3 and all(isinstance(c, bytes) for c in chunks)
     run = s.run
     assert run.recording.is_file() and not partial_path(run.recording).exists()
     assert run.masks.shape == s.seq.frames.shape and run.masks[-1].any()
@@ -322,6 +325,20 @@ def test_run_produces_recording_and_predictions(ran):
     # one live image, true mask, roadmap and accuracy value per frame
     assert rows["/live/image"] == rows["/live/truth"] == s.n_frames
     assert rows["/methods/mrc/roadmap"] == rows["/methods/mrc/accuracy/r"] == s.n_frames
+
+
+@pytest.mark.parametrize(("flush_s", "extra"), [(3600.0, 0), (0.0, None)])
+def test_run_streams_at_set_up_first_frame_and_every_flush_s(tmp_path, phantom_dir, flush_s,
+                                                             extra):
+    """The bytes reach the viewer once set up (before learning), once the first frame is
+    logged, then every ``flush_s`` seconds (0: after every frame) and at the end; never
+    once fitted alone (the training goes with the first frame)."""
+    s = new_session(tmp_path)
+    load_input(s, phantom_dir)
+    chunks = list(run_live(s, "mrc", build_config(), flush_s=flush_s))
+    n_after_first = s.n_frames - 1 if extra is None else extra
+    assert len(chunks) == 1 + 1 + n_after_first + 1
+    assert all(chunks)
 
 
 def test_run_logs_its_live_frames_uncompressed_and_lossless(ran):
