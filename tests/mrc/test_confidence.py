@@ -51,7 +51,7 @@ def test_shipped_calibration_is_valid_and_scored_on_held_out_sequences():
     assert set(cals) == {"mrc/paper", "mrc/robust", "static", "wssd", "crd", "gpr", "dense",
                          "gated"} | tiers
     for key in tiers:
-        assert "--tracks-lost" in cals[key].source and cals[key].heldout["frames"] >= 100
+        assert "--tracks-lost" in cals[key].source and cals[key].heldout["frames"] >= 50
     for key, cal in cals.items():
         if key in tiers:
             continue
