@@ -178,8 +178,10 @@ def alarm_text(policy: ConfidencePolicy | None, pixel_spacing_mm: float | None) 
     --------
     >>> print(alarm_text(ConfidencePolicy(), 0.3))  # doctest: +NORMALIZE_WHITESPACE
     a roadmap is flagged when its error is above 1 mm with probability 20% or more (also
-    a fallback tier, or a signal beyond the calibrated range); a flag holds 8 frames
-    unless the expected error falls to 0.5 mm
+    a fallback tier without an expected error of its own, or a signal beyond the
+    calibrated range); a flag holds 8 frames unless the expected error falls to 0.5 mm
+    >>> alarm_text(ConfidencePolicy(flag_fallback=True), 0.3)[79:117]
+    '(also every fallback tier, or a signal'
     >>> alarm_text(ConfidencePolicy(probability=0.1, hold_frames=0), None)[:70]
     'a roadmap is flagged when its error is above 3 px with probability 10%'
     >>> alarm_text(ConfidencePolicy(probability=0.125), 0.3)[50:76]
@@ -192,8 +194,10 @@ def alarm_text(policy: ConfidencePolicy | None, pixel_spacing_mm: float | None) 
     x, unit = ((policy.threshold_px, "px") if pixel_spacing_mm is None
                else (policy.threshold_mm, "mm"))
     beyond = ", or a signal beyond the calibrated range" if policy.flag_beyond_range else ""
+    tier = ("every fallback tier" if policy.flag_fallback
+            else "a fallback tier without an expected error of its own")
     text = (f"a roadmap is flagged when its error is above {x:g} {unit} with probability "
-            f"{100 * policy.probability:g}% or more (also a fallback tier{beyond}); ")
+            f"{100 * policy.probability:g}% or more (also {tier}{beyond}); ")
     if not policy.hold_frames:
         return text + "no hold"
     text += f"a flag holds {policy.hold_frames} frames"

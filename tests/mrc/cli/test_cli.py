@@ -246,7 +246,8 @@ def test_the_default_alarm_is_printed(tmp_path, capsys, phantom_dir):
                            tmp_path / "s.npz"], capsys)
     assert code == 0, err
     assert ("alarm: a roadmap is flagged when its error is above 1 mm with probability 20% or "
-            "more (also a fallback tier, or a signal beyond the calibrated range); a flag holds "
+            "more (also a fallback tier without an expected error of its own, or a signal "
+            "beyond the calibrated range); a flag holds "
             "8 frames unless the expected error falls to 0.5 mm") in out, out
     code, out, err = _run(["compensate", phantom_dir, "--method", "static", "--no-confidence",
                            "--out", tmp_path / "n.npz"], capsys)
