@@ -467,6 +467,9 @@ class GatedCompensator:
             fallback=tier,
             confidence_reason=why,
             library_frame=int(j),
+            # MRC's own prediction in place of a badly followed library roadmap: its pairs'
+            # spread, which the expected error reads (NaN otherwise).
+            pair_spread_px=None if own is None else own.pair_spread_px,
         )
 
     def _breathing(

@@ -189,6 +189,8 @@ def test_a_library_frame_followed_badly_gives_way_to_mrc(beating):
     g.reset_live_tracking()
     mrc = g.mrc.predict(frame)
     assert np.array_equal(own.mask, mrc.mask)
+    assert np.isfinite(own.pair_spread_px).any()  # MRC's pairs' spread comes with it
+    np.testing.assert_array_equal(own.pair_spread_px, mrc.pair_spread_px)
     # min_quality 0 keeps the library roadmap however it was followed.
     g.gating = GatingConfig(min_quality=0.0)
     g.reset_live_tracking()
