@@ -316,9 +316,16 @@ def browser_playback(source: str | None, *, play_s: float, log_dir: Path) -> dic
             page.screenshot(path=str(log_dir / "bench-app-run.png"))
             page.get_by_role("tab", name="2 · Reference").click()  # the cursor's label
             box = page.locator("#viewer canvas").bounding_box()
-            page.mouse.click(box["x"] + 0.233 * box["width"], box["y"] + box["height"] - 52)
-            page.keyboard.press("Home")
-            page.wait_for_timeout(3000)
+            for _ in range(5):  # the cursor to frame 0, as the page hears it
+                page.mouse.click(box["x"] + 0.233 * box["width"], box["y"] + box["height"] - 52)
+                page.keyboard.press("Home")
+                try:
+                    page.wait_for_function(
+                        "() => /frame [0-2]\\b/.test(document.querySelector("
+                        "'#use-cursor-reference').innerText)", timeout=20_000)
+                    break
+                except Exception:
+                    continue
             start = _cursor(page)
             page.evaluate(_COUNT_FRAMES_JS)
             t_play = time.monotonic()

@@ -32,6 +32,7 @@ from mrc_viewer.app.live import (
     available_methods,
     method_choices,
     preview_recording,
+    run_blueprint,
     run_live,
 )
 from mrc_viewer.app.loading import load_demo, load_input, load_uploads
@@ -339,6 +340,25 @@ def test_run_streams_at_set_up_first_frame_and_every_flush_s(tmp_path, phantom_d
     n_after_first = s.n_frames - 1 if extra is None else extra
     assert len(chunks) == 1 + 1 + n_after_first + 1
     assert all(chunks)
+
+
+def test_run_plays_at_the_acquisition_rate(ran):
+    """The run's blueprint plays the ``frame`` timeline at the acquisition rate, and every
+    live frame also sits on the ``time`` timeline at its acquisition time (frame / rate)."""
+    s, _ = ran
+    assert s.fps and s.fps > 0
+    panel = run_blueprint(s).time_panel
+    assert panel.timeline == "frame" and panel.fps == pytest.approx(s.fps)
+    times = {}
+    for chunk in rr.chunk.RrdReader(str(s.run.recording)).store().stream():
+        if chunk.entity_path == "/live/image" and not chunk.is_static:
+            batch = chunk.to_record_batch()
+            for f, t in zip(batch.column("frame").to_pylist(),
+                            batch.column("time").to_pylist(), strict=True):
+                times[f] = t.total_seconds()
+    assert sorted(times) == list(range(s.n_frames))
+    assert [times[i] for i in range(s.n_frames)] == pytest.approx(
+        [i / s.fps for i in range(s.n_frames)], abs=1e-6)
 
 
 def test_run_logs_its_live_frames_uncompressed_and_lossless(ran):
