@@ -6,6 +6,7 @@
   partial file, a viewer) and the one blueprint sender;
 - :mod:`~mrc_viewer.record.logger`: :class:`~mrc_viewer.record.logger.RecordingLogger`,
   engine results onto entities;
+- :mod:`~mrc_viewer.record.documents`: the recording's markdown summary;
 - :mod:`~mrc_viewer.record.recorder`: the run loop observed by a logger
   (:func:`~mrc_viewer.record.recorder.record_run`, behind ``mrc-viewer run`` and the app);
 - :mod:`~mrc_viewer.record.preview`: the app's recording of a sequence before a run.

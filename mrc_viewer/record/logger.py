@@ -11,7 +11,6 @@ pixels, origin top-left; flows go reference -> frame.
 from __future__ import annotations
 
 import json
-import math
 from collections.abc import Sequence
 from typing import Any
 
@@ -30,6 +29,7 @@ from mrc.methods import Method
 from mrc.metrics import FrameScore
 from mrc.run import FrameVerdict
 from mrc.summary import RunSummary
+from mrc_viewer.record.documents import fmt_value, summary_document
 from mrc_viewer.record.entities import (
     CARDIAC_PHASE,
     CONFIDENCE_HOLD,
@@ -57,10 +57,6 @@ from mrc_viewer.record.sinks import send_blueprint
 __all__ = ["RecordingLogger"]
 
 
-def fmt_value(value: Any) -> str:
-    if isinstance(value, float):
-        return "—" if math.isnan(value) else f"{value:.4g}"
-    return str(value)
 _STAGES = ("track", "predict", "gof", "warp", "total")
 # Series value of each fallback tier (see mrc.engine.model.FALLBACK_TIERS).
 _TIER_CODE = {"": 0, "floor": 1, "affine": 2, "shift": 3, "phase": 4, "image": 5, "global": 6}
@@ -452,26 +448,16 @@ class RecordingLogger:
     @staticmethod
     def roadmap_state(pred: Prediction, verdict: FrameVerdict | None = None
                       ) -> tuple[bool, bool]:
-        """``(lost, low-confidence)`` of a frame's roadmap as :meth:`log_prediction` draws
-        it: lost (no roadmap, the banner), or low-confidence (a fallback tier or the
-        alarm of ``verdict``; the badge)."""
-        lost = bool(pred.lost)
-        low = bool(getattr(pred, "low_confidence", False)
-                   or (verdict is not None and verdict.low))
-        return lost, low and not lost
+        """``(lost, low-confidence)`` of a roadmap as :meth:`log_prediction` draws it."""
+        low = bool(getattr(pred, "low_confidence", False) or (verdict and verdict.low))
+        return bool(pred.lost), low and not pred.lost
 
-    @property
-    def previous_frame(self) -> dict[str, tuple[bool, bool]]:
-        """Per method, the :meth:`roadmap_state` of the frame logged last: the next
-        :meth:`log_prediction` clears its banner or badge. A caller that logs frames out of
-        order sets it to the state of the frame before the one it logs next, so every frame
-        clears what the frame before it drew."""
+    def previous_frame(self, state: dict | None = None) -> dict[str, tuple[bool, bool]]:
+        """Per method the :meth:`roadmap_state` of the frame logged last, whose banner or
+        badge the next frame clears; ``state`` sets it first (frames logged out of order)."""
+        for m, (lost, low) in (state or {}).items():
+            self._lost[m], self._low[m] = bool(lost), bool(low)
         return {m: (self._lost[m], self._low[m]) for m in self.methods}
-
-    @previous_frame.setter
-    def previous_frame(self, state: dict[str, tuple[bool, bool]]) -> None:
-        for m in self.methods:
-            self._lost[m], self._low[m] = (bool(v) for v in state[m])
 
     def log_loop_ms(self, ms: float) -> None:
         """Wall time of the current frame of the loop (every method and the logging)."""
@@ -540,47 +526,11 @@ class RecordingLogger:
             columns=rr.Scalars.columns(scalars=np.array([s.r for s in scores], np.float64)))
 
     def log_summary(self, summary: RunSummary) -> None:
-        """Static markdown summary of the run."""
-        unit = self.confidence_unit
-        threshold = self.threshold
-        lines = ["# Summary", "", f"{summary.n_frames} frames; loop "
-                 f"{summary.median_loop_ms:.1f} ms/frame (median, all methods and logging)", "",
-                 "| method | learning s | ms/frame (median, live) | "
-                 "frames lost (live / contrasted) | "
-                 "low confidence (fallback / expected error only) | "
-                 f"expected error (median, live, {unit}) | MD | R |",
-                 "| --- | --- | --- | --- | --- | --- | --- | --- |"]
-        for ms in summary.methods:
-            acc = ms.accuracy
-            md = ("—" if acc is None
-                  else f"{acc.md_mean:.3f} {acc.unit} (median {acc.md_median:.3f})")
-            r = "—" if acc is None else f"{acc.r_mean:.3f} (median {acc.r_median:.3f})"
-            low = f"{ms.n_low_confidence} ({ms.n_fallback} / {ms.n_expected_error})"
-            c = ms.counts
-            lost = (f"{ms.n_lost}" if c is None
-                    else f"{c.n_lost} of {c.n_frames} ({c.n_lost_live} / {c.n_lost_contrast})")
-            lines.append(f"| {ms.method} | {ms.learning_time_s:.3f} | {ms.median_ms:.1f} | "
-                         f"{lost} | {low} | {fmt_value(ms.expected_error_median)} | {md} | "
-                         f"{r} |")
-        lines += ["", "Frames are counted over the whole run, contrasted (training) frames "
-                  "included: a lost frame has no roadmap; the others have one, confident or "
-                  "low-confidence.", ""]
-        if threshold is None:
-            lines.append("Expected error: off (only fallback frames are low-confidence).")
-        else:
-            p = self.confidence.probability
-            lines.append(f"A roadmap is low-confidence when it comes through a fallback tier "
-                         f"or its expected error passes {threshold:g} {unit} "
-                         "(docs/CONFIDENCE.md): its error is above "
-                         f"{threshold:g} {unit} with probability {p:.0%} or more; a flag "
-                         f"holds {self.confidence.hold_frames} frames.")
-        for ms in summary.methods:
-            if ms.refresh_advice:
-                lines += ["", f"**{ms.method}: {ms.refresh_advice}.**"]
-        self.recording.log(
-            SUMMARY, rr.TextDocument("\n".join(lines), media_type=rr.MediaType.MARKDOWN),
-            static=True,
-        )
+        """Static markdown summary of the run (:func:`summary_document`)."""
+        doc = summary_document(summary, unit=self.confidence_unit, threshold=self.threshold,
+                               policy=self.confidence)
+        self.recording.log(SUMMARY, rr.TextDocument(doc, media_type=rr.MediaType.MARKDOWN),
+                           static=True)
 
     # ------------------------------------------------------------------ helpers
 

@@ -315,7 +315,7 @@ class RunRecorder:
         first) are predicted, kept and logged just after that live frame, so the first
         live roadmap reaches a live viewer without waiting for the logging of the training
         frames. Each frame is logged as it would be in order: its prediction, its verdict
-        and the state of the frame before it (:attr:`RecordingLogger.previous_frame`); the
+        and the state of the frame before it (:meth:`RecordingLogger.previous_frame`); the
         engine's log lines keep their frames.
         """
         loop, logger = self.loop, self.logger
@@ -333,18 +333,20 @@ class RunRecorder:
                 logger.set_time(i, self._time(i))
             else:
                 if ahead and i == first_live:
-                    before = logger.previous_frame  # as before the first frame
+                    before = logger.previous_frame()  # as before the first frame
                     _, last, last_verdicts, _ = ahead[-1]
-                    logger.previous_frame = {
-                        m: logger.roadmap_state(last[m], last_verdicts[m]) for m in last}
+                    logger.previous_frame(
+                        {m: logger.roadmap_state(last[m], last_verdicts[m]) for m in last})
                 self._log_step(i, preds, verdicts, engine_ms, loop_ms)
                 yield i
                 if ahead and i == first_live:
-                    after, logger.previous_frame = logger.previous_frame, before
+                    after = logger.previous_frame()
+                    logger.previous_frame(before)
                     for step in ahead:
                         self._log_step(*step, loop_ms)
                         yield step[0]
-                    logger.previous_frame, ahead = after, []
+                    logger.previous_frame(after)
+                    ahead = []
                     logger.set_time(i, self._time(i))
             t0 = time.perf_counter()
 
