@@ -378,6 +378,7 @@ class RecordingLogger:
             rec.log(p.training_vascular, rr.Clear(recursive=False))
             rec.log(p.training_nonvascular, rr.Clear(recursive=False))
         fallback_low = bool(getattr(pred, "low_confidence", False))
+        tier_low = _tier_low(pred, verdict)
         alarm = verdict is not None and verdict.low
         _, low = self.roadmap_state(pred, verdict)
         if pred.lost:
@@ -398,7 +399,7 @@ class RecordingLogger:
                 rec.log(p.lost, rr.Clear(recursive=False))
         if low:
             reasons = []
-            if fallback_low:
+            if tier_low:
                 reasons.append(pred.confidence_reason or f"fallback {pred.fallback}")
             if alarm:
                 reasons.append(verdict.reason or "expected error over the threshold")
@@ -448,8 +449,11 @@ class RecordingLogger:
     @staticmethod
     def roadmap_state(pred: Prediction, verdict: FrameVerdict | None = None
                       ) -> tuple[bool, bool]:
-        """``(lost, low-confidence)`` of a roadmap as :meth:`log_prediction` draws it."""
-        low = bool(getattr(pred, "low_confidence", False) or (verdict and verdict.low))
+        """``(lost, low-confidence)`` of a roadmap as :meth:`log_prediction` draws it: a
+        fallback tier's frame is low by its tier unless the run loop judged it on an
+        expected error of its own (``verdict.fallback_judged``), and any frame is low when
+        ``verdict.low``."""
+        low = _tier_low(pred, verdict) or bool(verdict is not None and verdict.low)
         return bool(pred.lost), low and not pred.lost
 
     def previous_frame(self, state: dict | None = None) -> dict[str, tuple[bool, bool]]:
@@ -569,3 +573,10 @@ class RecordingLogger:
         self.recording.log(entity, rr.Arrows2D(
             origins=o, vectors=np.asarray(vectors, np.float32).reshape(-1, 2),
             class_ids=np.full(len(o), class_id, np.uint16)))
+
+
+def _tier_low(pred: Prediction, verdict: FrameVerdict | None) -> bool:
+    """Whether a prediction is low-confidence by its fallback tier alone (not when the run
+    loop judged that frame on an expected error of its own)."""
+    judged = verdict is not None and verdict.fallback_judged
+    return bool(getattr(pred, "low_confidence", False)) and not judged
