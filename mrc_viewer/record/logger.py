@@ -322,6 +322,9 @@ class RecordingLogger:
             rec.log(p.events, rr.TextLog(
                 f"model fallback {comp.model_fallback!r} (every roadmap is low-confidence): "
                 f"{comp.model_note}", level=rr.TextLogLevel.WARN))
+        choice = getattr(comp, "choice_note", "")  # the gated method: library or MRC
+        if choice:
+            rec.log(p.events, rr.TextLog(f"{method}: {choice}", level=rr.TextLogLevel.INFO))
         rec.log(p.modelled, rr.Points2D(
             corners_v,
             class_ids=np.where(modelled, ClassId.MODELLED, ClassId.UNMODELLED).astype(np.uint16),

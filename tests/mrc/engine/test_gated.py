@@ -375,8 +375,13 @@ def test_recording_has_the_phase_timeline_and_library_frames(tmp_path, beating):
     out = tmp_path / "rec.rrd"
     assert main(["run", str(beat), "--save", str(out)]) == 0
     rows: dict[str, int] = {}
+    texts = []
     for chunk in rr.chunk.RrdReader(out).stream():
         if not chunk.is_static:
             rows[chunk.entity_path] = rows.get(chunk.entity_path, 0) + chunk.num_rows
+        if chunk.entity_path.endswith("/events"):
+            texts.append(repr(chunk.to_record_batch().to_pylist()))
+    # Which of the library and MRC draws, and why, is in the method's events.
+    assert any("the library over the heart cycle draws the live frames" in t for t in texts)
     assert rows.get("/sequence/cardiac_phase") == len(beating.frames)
     assert rows.get("/methods/gated/tracking/library_frame") == len(beating.frames)
