@@ -141,8 +141,9 @@ class GatingConfig:
         relation follows it better than the library's dense flow, which measures the
         background's own motion. On 13 realistic beating phantoms (real hepatic tree and
         backgrounds, 72 and 100 bpm) MRC predicts 78-92 % of the corners and its MD is
-        0.74x the library's (median); on 12 synthetic ones 54-80 %, the library's MD 0.70x
-        MRC's (0.97x at 80 %); on the shared right-coronary run 32 %. The default, 0.76, lies
+        0.73x the library's (median); on 12 synthetic ones 54-80 %, the library's MD 0.71x
+        MRC's (0.99x at 80 %); on the shared right-coronary run 32 %
+        (``benchmarks/bench_mrc_share.py``). The default, 0.76, lies
         between the families (docs/CARDIAC.md). None: the library always.
     """
 
