@@ -37,6 +37,7 @@ __all__ = [
     "RunResult",
     "confidence_policy",
     "fit_method",
+    "flagged_by_tier",
     "judge",
     "run_sequence",
     "validate_run_spec",
@@ -325,6 +326,14 @@ class FrameVerdict:
     fallback_judged: bool = False
 
 
+def flagged_by_tier(pred: Prediction, verdict: FrameVerdict | None) -> bool:
+    """Whether ``pred`` is low-confidence by its fallback tier alone: a tier's frame is,
+    unless the run loop judged it on an expected error of its own
+    (``verdict.fallback_judged``)."""
+    judged = verdict is not None and verdict.fallback_judged
+    return bool(getattr(pred, "low_confidence", False)) and not judged
+
+
 def judge(
     assessor: ConfidenceAssessor,
     pred: Prediction,
@@ -578,7 +587,7 @@ class RunLoop:
         alarm = self._alarms[name]
         if jump:
             alarm.reset()
-        tier_low = pred.low_confidence and not verdict.fallback_judged
+        tier_low = flagged_by_tier(pred, verdict)
         low, held = alarm.update(i, verdict.low or tier_low, verdict.expected_error_px)
         if not low or held is None:
             return verdict

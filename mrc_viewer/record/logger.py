@@ -27,7 +27,7 @@ from mrc.errors import InputError
 from mrc.io.paths import display_text
 from mrc.methods import Method
 from mrc.metrics import FrameScore
-from mrc.run import FrameVerdict
+from mrc.run import FrameVerdict, flagged_by_tier
 from mrc.summary import RunSummary
 from mrc_viewer.record.documents import fmt_value, summary_document
 from mrc_viewer.record.entities import (
@@ -381,7 +381,7 @@ class RecordingLogger:
             rec.log(p.training_vascular, rr.Clear(recursive=False))
             rec.log(p.training_nonvascular, rr.Clear(recursive=False))
         fallback_low = bool(getattr(pred, "low_confidence", False))
-        tier_low = _tier_low(pred, verdict)
+        tier_low = flagged_by_tier(pred, verdict)
         alarm = verdict is not None and verdict.low
         _, low = self.roadmap_state(pred, verdict)
         if pred.lost:
@@ -456,7 +456,7 @@ class RecordingLogger:
         fallback tier's frame is low by its tier unless the run loop judged it on an
         expected error of its own (``verdict.fallback_judged``), and any frame is low when
         ``verdict.low``."""
-        low = _tier_low(pred, verdict) or bool(verdict is not None and verdict.low)
+        low = flagged_by_tier(pred, verdict) or bool(verdict is not None and verdict.low)
         return bool(pred.lost), low and not pred.lost
 
     def previous_frame(self, state: dict | None = None) -> dict[str, tuple[bool, bool]]:
@@ -576,10 +576,3 @@ class RecordingLogger:
         self.recording.log(entity, rr.Arrows2D(
             origins=o, vectors=np.asarray(vectors, np.float32).reshape(-1, 2),
             class_ids=np.full(len(o), class_id, np.uint16)))
-
-
-def _tier_low(pred: Prediction, verdict: FrameVerdict | None) -> bool:
-    """Whether a prediction is low-confidence by its fallback tier alone (not when the run
-    loop judged that frame on an expected error of its own)."""
-    judged = verdict is not None and verdict.fallback_judged
-    return bool(getattr(pred, "low_confidence", False)) and not judged
