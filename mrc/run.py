@@ -13,7 +13,7 @@ Convention: frame indices are positions in the whole sequence.
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -449,6 +449,13 @@ class RunLoop:
     cardiac_phase : ndarray, shape (T,), float, optional
         Cardiac phase of every frame in [0, 1) (:mod:`mrc.cardiac`), given to the methods
         that use it (the gated method); None or NaN where unknown.
+    fitted : mapping of str to fitted method, optional
+        Methods already fitted (:func:`fit_method`) on exactly these frames,
+        reference, contrasted frames, mask, configuration, field of view and cardiac
+        phase, for example while the user was still checking the mask: :meth:`fit` yields
+        them without fitting them again. Their live tracking is reset before the first
+        frame predicted. The caller vouches for the inputs; a name not in ``methods`` is
+        refused.
 
     Examples
     --------
@@ -476,6 +483,7 @@ class RunLoop:
         pixel_spacing_mm: float | None = None,
         confidence: ConfidencePolicy | None = ConfidencePolicy(),  # noqa: B008 (frozen)
         cardiac_phase: np.ndarray | None = None,
+        fitted: Mapping[str, Method] | None = None,
     ) -> None:
         self.cardiac_phase = None if cardiac_phase is None else _phase_of(cardiac_phase, frames)
         self.pixel_spacing_mm = check_pixel_spacing(pixel_spacing_mm)
@@ -492,6 +500,13 @@ class RunLoop:
         self.config = config or MRCConfig.default()
         self.fov_mask = fov_mask
         self.fitted: dict[str, Method] = {}
+        self._prefitted: dict[str, Method] = dict(fitted or {})
+        extra = sorted(set(self._prefitted) - set(self.methods))
+        if extra:
+            raise InputError(
+                f"fitted: methods {extra} are not among the methods run {self.methods}",
+                param="fitted",
+            )
         self._kept: dict[str, _Kept] = {}
         live = np.ones(frames.shape[0], bool)
         live[list(self.contrast_frames)] = False
@@ -506,7 +521,7 @@ class RunLoop:
         """Fit each method in turn; yields ``(name, fitted method)`` as each is ready."""
         t, h, w = self.frames.shape
         for name in self.methods:
-            comp = fit_method(
+            comp = self._prefitted.get(name) or fit_method(
                 name,
                 self.frames,
                 reference=self.reference,
