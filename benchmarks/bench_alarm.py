@@ -90,7 +90,13 @@ from calibrate_confidence import (
 )
 
 from mrc.alarm import ConformalScale, fit_conformal, hold_alarm
-from mrc.confidence import FALLBACK_SUFFIX, SIGNALS, ConfidenceAssessor, load_calibration
+from mrc.confidence import (
+    FALLBACK_SUFFIX,
+    SIGNALS,
+    ConfidenceAssessor,
+    calibration_key,
+    load_calibration,
+)
 from mrc.errors import UnsupportedMethodError
 from mrc.metrics import centerline, score_frame
 from mrc.phantom import make_phantom
@@ -102,6 +108,10 @@ FAMILIES = ("deep-breath", "bulk-drift", "dose-drop", "beating", "sliding", "rea
             "bulk-jump", "dose-cut")
 SEEDS = (20, 21)
 RCA = "xa-rca-fodicom/HasFragmentSequence.dcm"
+#: The calibration of the gated method's MRC (its configuration's, ``mrc/robust``): the
+#: gated frames that MRC draws are judged with it, as the run loop judges them
+#: (:meth:`mrc.confidence.ConfidenceAssessor.assessor_of`).
+GATED_MRC_KEY = calibration_key("mrc", _method_and_config("gated")[1])
 
 
 def _rca_background(data: Path) -> tuple[np.ndarray, np.ndarray]:
@@ -178,7 +188,8 @@ def collect(family: str, seed: int, n_frames: int, data: Path, methods) -> list[
             rows.append({
                 "family": family, "case": f"{family}-{seed}", "seed": seed, "method": key,
                 "frame": i, "lost": int(pred.lost), "md_px": score.md,
-                "spacing_mm": ph.pixel_spacing_mm, "fallback_tier": pred.fallback, **sig,
+                "spacing_mm": ph.pixel_spacing_mm, "fallback_tier": pred.fallback,
+                "library_frame": int(pred.library_frame), **sig,
             })
     return rows
 
@@ -215,12 +226,34 @@ def _read(path: Path) -> list[dict]:
     return rows
 
 
-def calibration_of(row: dict, cals):
+def drawn_by_mrc(row: dict) -> bool:
+    """Whether a gated row's roadmap is its MRC's own prediction (``library_frame`` -1, no
+    tier; :meth:`mrc.confidence.ConfidenceAssessor.drawn_by_mrc`). Rows written without
+    ``library_frame`` tell it by their ``library_correction_px``, undefined exactly there."""
+    if row["method"] != "gated" or is_fallback(row):
+        return False
+    j = row.get("library_frame", float("nan"))
+    if j == "" or not np.isfinite(float(j)):
+        return not np.isfinite(row.get("library_correction_px", np.nan))
+    return int(j) == -1
+
+
+def scale_key(row: dict, cals, mrc_key: str | None = GATED_MRC_KEY) -> str:
+    """The calibration whose fit and conformal scale judge a row: ``mrc_key`` for a gated
+    row MRC drew (where that calibration exists; None: the gated method's own, the rule
+    before), else the row's method."""
+    if mrc_key is not None and mrc_key in cals and drawn_by_mrc(row):
+        return mrc_key
+    return row["method"]
+
+
+def calibration_of(row: dict, cals, mrc_key: str | None = GATED_MRC_KEY):
     """The calibration that assesses a row: its method's fallback calibration for a frame
-    through a fallback tier where there is one (:class:`mrc.confidence.ConfidenceAssessor`)."""
+    through a fallback tier where there is one, MRC's for a gated frame MRC drew
+    (:class:`mrc.confidence.ConfidenceAssessor`)."""
     if is_fallback(row) and row["method"] + FALLBACK_SUFFIX in cals:
         return cals[row["method"] + FALLBACK_SUFFIX]
-    return cals.get(row["method"])
+    return cals.get(scale_key(row, cals, mrc_key))
 
 
 def judged_fallback(rows: list[dict], cals) -> np.ndarray:
@@ -229,23 +262,23 @@ def judged_fallback(rows: list[dict], cals) -> np.ndarray:
                     bool)
 
 
-def beyond_range(rows: list[dict], cals) -> np.ndarray:
+def beyond_range(rows: list[dict], cals, mrc_key: str | None = GATED_MRC_KEY) -> np.ndarray:
     """Whether a row has a signal above its calibration's training range
     (:attr:`mrc.confidence.FrameConfidence.beyond`; the run loop flags it)."""
     out = np.zeros(len(rows), bool)
     for j, r in enumerate(rows):
-        cal = calibration_of(r, cals)
+        cal = calibration_of(r, cals, mrc_key)
         if cal is not None:
             out[j] = any(np.isfinite(r.get(s, np.nan)) and r[s] > top
                          for s, top in cal.signal_max.items())
     return out
 
 
-def raw_error(rows: list[dict], cals) -> np.ndarray:
+def raw_error(rows: list[dict], cals, mrc_key: str | None = GATED_MRC_KEY) -> np.ndarray:
     """The fit's expected error (pixels, before the conformal scale) of every row."""
     out = np.full(len(rows), np.nan)
     for j, r in enumerate(rows):
-        cal = calibration_of(r, cals)
+        cal = calibration_of(r, cals, mrc_key)
         if cal is None:
             continue
         x = np.array([r.get(s, np.nan) for s in SIGNALS], np.float64)
@@ -278,19 +311,23 @@ def fit_scales(raw, md, fam, tier, keep, source: str = ""):
 def evaluate(
     rows, raw, scale: ConformalScale, x_mm: float, p: float, hold: int, release: float,
     beyond: np.ndarray | None = None, fallback_scale: ConformalScale | None = None,
-    judged: np.ndarray | None = None,
+    judged: np.ndarray | None = None, mrc_scale: ConformalScale | None = None,
+    by_mrc: np.ndarray | None = None,
 ) -> dict:
     """The alarm's scores on ``rows`` (one family, one method) with ``scale``, as the run
     loop flags frames: the expected error (the ``1 - p`` bound) over X, a fallback tier
     (except where ``judged``: on its own expected error) or a signal ``beyond`` the
     calibrated range, held over ``hold`` frames unless the expected error falls to
-    ``release`` X."""
+    ``release`` X. The rows ``by_mrc`` (gated frames MRC drew) take ``mrc_scale``, the
+    scale of MRC's calibration."""
     md_mm = np.array([r["md_px"] * r["spacing_mm"] for r in rows])
     sp = np.array([r["spacing_mm"] for r in rows])
     fallback = np.array([is_fallback(r) for r in rows])
     expected_mm = scale.bound(raw, 1.0 - p) * sp
     if fallback_scale is not None:
         expected_mm[fallback] = fallback_scale.bound(raw[fallback], 1.0 - p) * sp[fallback]
+    if mrc_scale is not None and by_mrc is not None and by_mrc.any():
+        expected_mm[by_mrc] = mrc_scale.bound(raw[by_mrc], 1.0 - p) * sp[by_mrc]
     by_tier = fallback if judged is None else fallback & ~(judged & np.isfinite(expected_mm))
     raw_low = (expected_mm > x_mm) | by_tier
     if beyond is not None:
@@ -313,6 +350,7 @@ def evaluate(
         "auroc_0.5mm": auroc(expected_mm, md_mm > 0.5),
         "p90_ratio": float(np.percentile(ratio[np.isfinite(ratio)], 90)),
         "fallback_frames": int(fallback.sum()),
+        "mrc_frames": 0 if by_mrc is None else int(by_mrc.sum()),
         "md_max_mm": float(md_mm.max()),
     }
 
@@ -348,6 +386,9 @@ def main(argv: list[str] | None = None) -> int:
     )
     ap.add_argument("--flag-fallback", action="store_true",
                     help="flag every fallback tier's frame (ConfidencePolicy.flag_fallback)")
+    ap.add_argument("--gated-as-library", action="store_true",
+                    help="judge the gated frames its MRC drew with the gated calibration "
+                    f"(the rule before; default: with {GATED_MRC_KEY}'s, as the run loop)")
     ap.add_argument("--methods", default=",".join(METHOD_KEYS))
     ap.add_argument("--families", default=",".join(FAMILIES))
     ap.add_argument("--x-mm", type=float, default=1.0)
@@ -377,11 +418,15 @@ def main(argv: list[str] | None = None) -> int:
     fallback_csv = (sorted(Path("docs/results").glob("confidence_frames_fallback*.csv.gz"))
                     if args.fallback_csv is None else args.fallback_csv)
     rows += _suite_rows([p for p in fallback_csv if p.exists()], "tracks-lost")
-    rows = [r for r in rows if r["method"] in methods and not r["lost"]
+    mrc_key = None if args.gated_as_library else GATED_MRC_KEY
+    # The gated frames MRC drew take MRC's scale, fitted on MRC's own rows.
+    wanted = set(methods) | ({mrc_key} if "gated" in methods and mrc_key else set())
+    rows = [r for r in rows if r["method"] in wanted and not r["lost"]
             and np.isfinite(r["md_px"])]
     cals = load_calibration(args.calibration)
-    raw = raw_error(rows, cals)
-    beyond = beyond_range(rows, cals)
+    raw = raw_error(rows, cals, mrc_key)
+    beyond = beyond_range(rows, cals, mrc_key)
+    by_mrc = np.array([scale_key(r, cals, mrc_key) != r["method"] for r in rows], bool)
     judged = (np.zeros(len(rows), bool) if args.flag_fallback
               else judged_fallback(rows, cals))
     families = list(dict.fromkeys(r["family"] for r in rows))
@@ -395,19 +440,31 @@ def main(argv: list[str] | None = None) -> int:
         fam = np.array([rows[j]["family"] for j in sel])
         md = np.array([rows[j]["md_px"] for j in sel])
         tier = np.array([is_fallback(rows[j]) for j in sel])
-
+        own = ~by_mrc[sel]  # the rows its own calibration's scale is fitted on
         scales[key] = fit_scales(
-            raw[sel], md, fam, tier, np.ones(sel.size, bool),
+            raw[sel], md, fam, tier, own,
             f"benchmarks/bench_alarm.py (each family weighs the same), families "
-            f"{', '.join(sorted(set(fam)))}: {sel.size} frames",
+            f"{', '.join(sorted(set(fam[own])))}: {int(own.sum())} frames"
+            + (f" (the frames its MRC drew take {mrc_key}'s)" if (~own).any() else ""),
         )
+        # MRC's scale (its own predictions', not its tiers') for the frames its MRC drew.
+        mrc_sel = np.array([j for j, r in enumerate(rows) if r["method"] == mrc_key
+                            and not is_fallback(r) and np.isfinite(raw[j])], int)
+        mrc_sel = mrc_sel if (~own).any() else sel[:0]
+        mrc_fam = np.array([rows[j]["family"] for j in mrc_sel])
+        mrc_md = np.array([rows[j]["md_px"] for j in mrc_sel])
         for f in families:
             test = sel[fam == f]
             if not test.size:
                 continue
-            scale, back = fit_scales(raw[sel], md, fam, tier, fam != f)
+            scale, back = fit_scales(raw[sel], md, fam, tier, own & (fam != f))
+            mrc_scale = None
+            if mrc_sel.size:
+                mrc_scale = fit_conformal(raw[mrc_sel][mrc_fam != f], mrc_md[mrc_fam != f],
+                                          groups=mrc_fam[mrc_fam != f])
             res = evaluate([rows[j] for j in test], raw[test], scale, args.x_mm, args.p,
-                           args.hold, args.release, beyond[test], back, judged[test])
+                           args.hold, args.release, beyond[test], back, judged[test],
+                           mrc_scale, by_mrc[test])
             table.append({"method": key, "family": f, **res})
     cols = list(table[0])
     print(" ".join(f"{c:>13}" for c in cols))

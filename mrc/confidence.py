@@ -458,12 +458,17 @@ class FrameConfidence:
         The signals above their largest value on the calibration's training frames
         (:attr:`Calibration.signal_max`): the expected error is then an extrapolation of
         the fit, not a calibrated number (docs/CONFIDENCE.md, real runs).
+    calibration : str
+        The key of the calibration that assessed the frame (``"gated"``,
+        ``"gated/fallback"``, ``"mrc/robust"`` for a gated frame MRC drew: see
+        :meth:`ConfidenceAssessor.assessor_of`); "" when none did.
     """
 
     expected_error_px: float
     signals: dict[str, float]
     reason: str = ""
     beyond: tuple[str, ...] = ()
+    calibration: str = ""
 
     def is_low(self, threshold_px: float) -> bool:
         """True when the expected error passes ``threshold_px``."""
@@ -942,6 +947,37 @@ class ConfidenceAssessor:
         )
         self._needed = _needed(self.calibration)
         self._needed_fallback = _needed(self.fallback_calibration)
+        #: The assessor of the gated method's frames that its MRC drew
+        #: (:meth:`drawn_by_mrc`): MRC's calibration for its MRC's configuration
+        #: (:func:`calibration_key`), with MRC's signals. None for a method without a
+        #: library, or where that calibration is missing (the method's own then serves).
+        self.mrc_assessor: ConfidenceAssessor | None = None
+        inner = getattr(method, "mrc", None)
+        if (self._library is not None and isinstance(inner, Compensator)
+                and self.calibration is not None
+                and calibration_key("mrc", inner.config) in cals):
+            self.mrc_assessor = ConfidenceAssessor(inner, "mrc", cals,
+                                                   reference_frame=reference_frame)
+
+    def drawn_by_mrc(self, pred: Prediction) -> bool:
+        """Whether ``pred`` is the gated method's frame drawn by its MRC's own prediction
+        (``Prediction.library_frame`` -1, no tier: MRC's model follows the tree,
+        ``GatedCompensator.follows_mrc``, or a badly followed library roadmap gave way), to
+        be judged as MRC's roadmap by :attr:`mrc_assessor`."""
+        return (
+            self.mrc_assessor is not None
+            and not pred.lost
+            and not pred.fallback
+            and int(pred.library_frame) == -1
+        )
+
+    def assessor_of(self, pred: Prediction) -> ConfidenceAssessor:
+        """The assessor that judges ``pred``: :attr:`mrc_assessor` for a gated frame its
+        MRC drew (:meth:`drawn_by_mrc`), else this one. Its :attr:`calibration` holds the
+        conformal scale the run loop applies (:func:`mrc.run.judge`)."""
+        if self.drawn_by_mrc(pred):
+            return self.mrc_assessor  # type: ignore[return-value]
+        return self
 
     @property
     def judges_fallback(self) -> bool:
@@ -1037,8 +1073,11 @@ class ConfidenceAssessor:
         signal the calibration weighs is undefined (the static roadmap without its frames:
         nothing seen, nothing to say). ``frame`` is the live frame (see :meth:`signals`).
         A frame whose roadmap came through a fallback tier is assessed with
-        :attr:`fallback_calibration` where there is one.
+        :attr:`fallback_calibration` where there is one; a gated frame drawn by its MRC's
+        own prediction by :attr:`mrc_assessor` (:meth:`assessor_of`).
         """
+        if self.drawn_by_mrc(pred):
+            return self.mrc_assessor.assess(pred, frame)  # type: ignore[union-attr]
         if pred.lost or self.calibration is None:
             return FrameConfidence(float("nan"), dict.fromkeys(SIGNALS, float("nan")), "")
         cal, needed = self.calibration, self._needed
@@ -1048,13 +1087,13 @@ class ConfidenceAssessor:
         values = np.array([sig[s] for s in SIGNALS], np.float64)
         coef = cal.vector()
         if (coef > 0).any() and not np.isfinite(values[coef > 0]).any():
-            return FrameConfidence(float("nan"), sig, "")
+            return FrameConfidence(float("nan"), sig, "", calibration=cal.method)
         terms = coef * np.nan_to_num(values, nan=0.0)
         err = float(cal.intercept_px + terms.sum())
         reason = SIGNALS[int(np.argmax(terms))] if terms.max() > 0 else ""
         top = cal.signal_max
         beyond = tuple(k for k in SIGNALS if k in top and np.isfinite(sig[k]) and sig[k] > top[k])
-        return FrameConfidence(err, sig, reason, beyond)
+        return FrameConfidence(err, sig, reason, beyond, cal.method)
 
 
 def _needed(cal: Calibration | None) -> tuple[str, ...]:

@@ -343,7 +343,12 @@ def judge(
 ) -> FrameVerdict:
     """Expected error of ``pred`` (live ``frame``: read by the static roadmap's estimate),
     ``P(error > X)`` and whether the frame is flagged on its own (not sticky: the run loop
-    holds the alarm, :class:`mrc.alarm.StickyAlarm`)."""
+    holds the alarm, :class:`mrc.alarm.StickyAlarm`).
+
+    A gated frame drawn by its MRC's own prediction is judged as MRC's roadmap: MRC's
+    calibration, signals and conformal scale
+    (:meth:`mrc.confidence.ConfidenceAssessor.assessor_of`)."""
+    assessor = assessor.assessor_of(pred)
     conf = assessor.assess(pred, frame)
     raw = conf.expected_error_px
     if pixel_spacing_mm is None:

@@ -427,6 +427,59 @@ def test_gated_has_an_expected_error_and_a_probability():
         ph.frames[live[-1]], phase=float(ph.cardiac_phase[live[-1]])))
     assert np.isfinite(conf.signals["tissue_gap_px"])
     assert np.isfinite(conf.signals["library_correction_px"])
+    assert conf.calibration == "gated"  # a library roadmap: the gated calibration's
+
+
+def test_a_gated_frame_that_mrc_drew_is_judged_as_mrcs_roadmap():
+    import dataclasses
+
+    from mrc.alarm import LEVELS, ConformalScale
+    from mrc.run import judge
+
+    ph = make_phantom(seed=0, n_frames=24, n_contrast=10)
+    gated = fit_method("gated", ph.frames, reference=ph.reference,
+                       contrast_frames=ph.contrast_frames, mask=ph.reference_mask,
+                       fov_mask=ph.fov_mask)
+    assert gated.follows_mrc  # MRC's model predicts most of the tree: MRC draws the frames
+    cals = load_calibration()
+    # Scales that tell the calibrations apart: the gated one's x1, MRC's x3.
+    cals = {**cals,
+            "gated": dataclasses.replace(cals["gated"],
+                                         conformal=ConformalScale((1.0,) * len(LEVELS), 9)),
+            "mrc/robust": dataclasses.replace(cals["mrc/robust"],
+                                              conformal=ConformalScale((3.0,) * len(LEVELS), 9))}
+    assessor = ConfidenceAssessor(gated, "gated", cals, reference_frame=ph.frames[ph.reference])
+    own = ConfidenceAssessor(gated.mrc, "mrc", cals)
+    frame = ph.frames[20]
+    pred = gated.predict(frame)
+    assert pred.library_frame == -1 and not pred.fallback
+    assert assessor.drawn_by_mrc(pred) and assessor.assessor_of(pred) is assessor.mrc_assessor
+    conf = assessor.assess(pred, frame)
+    mrc_conf = own.assess(pred, frame)
+    assert conf.calibration == "mrc/robust"
+    assert conf.expected_error_px == pytest.approx(mrc_conf.expected_error_px)
+    # The gated calibration on the same signals gives another error: MRC's is the one used.
+    gated_cal = cals["gated"]
+    x = np.nan_to_num([conf.signals[k] for k in SIGNALS], nan=0.0)
+    assert gated_cal.intercept_px + gated_cal.vector() @ x != pytest.approx(
+        conf.expected_error_px)
+    verdict = judge(assessor, pred, ConfidencePolicy(), ph.pixel_spacing_mm, frame)
+    assert verdict.expected_error_px == pytest.approx(3.0 * mrc_conf.expected_error_px)
+    # A library roadmap (library_frame >= 0) keeps the gated calibration and its scale.
+    library = dataclasses.replace(pred, library_frame=0)
+    assert not assessor.drawn_by_mrc(library)
+    assert assessor.assess(library, frame).calibration == "gated"
+    raw = assessor.assess(library, frame).expected_error_px
+    assert judge(assessor, library, ConfidencePolicy(), ph.pixel_spacing_mm,
+                 frame).expected_error_px == pytest.approx(raw)
+    # A fallback tier's frame keeps the gated method's fallback calibration.
+    tier = dataclasses.replace(pred, fallback="image", low_confidence=True)
+    assert assessor.assess(tier, frame).calibration == "gated/fallback"
+    # Without MRC's calibration the gated one judges every frame.
+    alone = ConfidenceAssessor(gated, "gated", {"gated": cals["gated"]})
+    assert alone.mrc_assessor is None and alone.assess(pred, frame).calibration == "gated"
+    # MRC itself has no library: nothing to delegate.
+    assert own.mrc_assessor is None and not own.drawn_by_mrc(pred)
 
 
 def test_reinjection_advice_names_a_bulk_shift_and_when_it_began():

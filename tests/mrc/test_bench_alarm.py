@@ -1,0 +1,79 @@
+"""The alarm benchmark's offline scoring (benchmarks/bench_alarm.py) judges each row as the
+run loop judges its frame: a gated frame that its MRC drew with MRC's calibration."""
+
+import importlib.util
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mrc.alarm import LEVELS, ConformalScale
+from mrc.confidence import SIGNALS, load_calibration
+
+_PATH = Path(__file__).resolve().parents[2] / "benchmarks" / "bench_alarm.py"
+
+
+@pytest.fixture(scope="module")
+def ba():
+    spec = importlib.util.spec_from_file_location("bench_alarm", _PATH)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def _row(method="gated", **values):
+    row = {"method": method, "family": "f", "case": "f-0", "frame": 0, "md_px": 1.0,
+           "spacing_mm": 0.5, "fallback_tier": "", **dict.fromkeys(SIGNALS, np.nan)}
+    row.update(spread_px=0.8, tissue_gap_px=1.5, field_residual_px=0.4,
+               outlier_track_share=0.1, untracked_share=0.2)
+    row.update(values)
+    return row
+
+
+def test_a_gated_row_drawn_by_mrc_is_told_by_its_library_frame_or_correction(ba):
+    assert ba.GATED_MRC_KEY == "mrc/robust"  # the gated method's MRC runs the default preset
+    assert ba.drawn_by_mrc(_row(library_frame=-1))
+    assert not ba.drawn_by_mrc(_row(library_frame=3, library_correction_px=np.nan))
+    # Rows written without library_frame: the library correction is undefined exactly there.
+    assert ba.drawn_by_mrc(_row())
+    assert not ba.drawn_by_mrc(_row(library_correction_px=0.7))
+    assert not ba.drawn_by_mrc(_row(fallback_tier="image"))  # a tier: the library's
+    assert not ba.drawn_by_mrc(_row("mrc/robust", library_frame=-1))
+
+
+def test_raw_error_and_range_of_a_row_mrc_drew_are_mrcs(ba):
+    cals = load_calibration()
+    rows = [_row(library_frame=-1), _row(library_frame=2, library_correction_px=0.5),
+            _row("mrc/robust", library_frame=-1)]
+    raw = ba.raw_error(rows, cals)
+
+    def fitted(cal, row):
+        x = np.nan_to_num([row[s] for s in SIGNALS], nan=0.0)
+        return cal.intercept_px + cal.vector() @ x
+
+    assert raw[0] == pytest.approx(fitted(cals["mrc/robust"], rows[0]))
+    assert raw[0] == pytest.approx(raw[2])  # the same signals, the same calibration
+    assert raw[1] == pytest.approx(fitted(cals["gated"], rows[1]))
+    # The rule before (--gated-as-library): the gated calibration for both.
+    before = ba.raw_error(rows, cals, mrc_key=None)
+    assert before[0] == pytest.approx(fitted(cals["gated"], rows[0]))
+    assert before[0] != pytest.approx(raw[0])
+    assert [ba.scale_key(r, cals) for r in rows] == ["mrc/robust", "gated", "mrc/robust"]
+    # Beyond the range: MRC's signal_max for the row MRC drew.
+    top = cals["mrc/robust"].signal_max["tissue_gap_px"]
+    far = _row(library_frame=-1, tissue_gap_px=top + 1.0)
+    assert ba.beyond_range([far], cals)[0]
+    assert top + 1.0 < cals["gated"].signal_max["tissue_gap_px"]
+    assert not ba.beyond_range([far], cals, mrc_key=None)[0]
+
+
+def test_evaluate_gives_the_rows_mrc_drew_mrcs_scale(ba):
+    rows = [dict(_row(library_frame=-1), frame=0), dict(_row(library_frame=1), frame=1)]
+    raw = np.array([1.0, 1.0])
+    one = ConformalScale((1.0,) * len(LEVELS), 10)
+    three = ConformalScale((3.0,) * len(LEVELS), 10)
+    by_mrc = np.array([True, False])
+    res = ba.evaluate(rows, raw, one, 1.0, 0.2, 0, 0.5, mrc_scale=three, by_mrc=by_mrc)
+    # md 0.5 mm on both; expected 1.5 mm (MRC's scale) and 0.5 mm (the method's own).
+    assert res["mrc_frames"] == 1
+    assert res["p90_ratio"] == pytest.approx(np.percentile([0.5 / 1.5, 0.5 / 0.5], 90))
