@@ -308,6 +308,25 @@ def fit_scales(raw, md, fam, tier, keep, source: str = ""):
     return own, back
 
 
+def pooled_fallback_scale(
+    rows: list[dict], raw: np.ndarray, pool: np.ndarray, leave: str | None = None,
+    source: str = "",
+) -> ConformalScale | None:
+    """The conformal scale of the fallback tiers' frames ``pool`` of every method that
+    judges them on a fallback calibration of its own (``--fallback-scale pooled``): the
+    ratio true / fitted error of a tier's fit on a family it never saw, each method's
+    family weighing the same; the rows of family ``leave`` left out (None where fewer
+    than 10 rows remain)."""
+    keep = pool.copy()
+    if leave is not None:
+        keep &= np.array([r["family"] != leave for r in rows], bool)
+    if keep.sum() < 10:
+        return None
+    md = np.array([r["md_px"] for r in rows])
+    groups = np.array([f"{r['method']}:{r['family']}" for r in rows])
+    return fit_conformal(raw[keep], md[keep], groups=groups[keep], source=source)
+
+
 def evaluate(
     rows, raw, scale: ConformalScale, x_mm: float, p: float, hold: int, release: float,
     beyond: np.ndarray | None = None, fallback_scale: ConformalScale | None = None,
@@ -386,6 +405,11 @@ def main(argv: list[str] | None = None) -> int:
     )
     ap.add_argument("--flag-fallback", action="store_true",
                     help="flag every fallback tier's frame (ConfidencePolicy.flag_fallback)")
+    ap.add_argument(
+        "--fallback-scale", choices=("pooled", "method"), default="pooled",
+        help="the fallback tiers' frames of the methods with a fallback calibration share "
+        "one conformal scale (pooled, the default) or each method has its own (method)",
+    )
     ap.add_argument("--gated-as-library", action="store_true",
                     help="judge the gated frames its MRC drew with the gated calibration "
                     f"(the rule before; default: with {GATED_MRC_KEY}'s, as the run loop)")
@@ -419,17 +443,30 @@ def main(argv: list[str] | None = None) -> int:
                     if args.fallback_csv is None else args.fallback_csv)
     rows += _suite_rows([p for p in fallback_csv if p.exists()], "tracks-lost")
     mrc_key = None if args.gated_as_library else GATED_MRC_KEY
-    # The gated frames MRC drew take MRC's scale, fitted on MRC's own rows.
+    cals = load_calibration(args.calibration)
+    # The gated frames MRC drew take MRC's scale, fitted on MRC's own rows; the fallback
+    # frames share one scale over the methods with a fallback calibration.
     wanted = set(methods) | ({mrc_key} if "gated" in methods and mrc_key else set())
+    pooling = [m for m in METHOD_KEYS if m + FALLBACK_SUFFIX in cals]
+    if args.fallback_scale == "pooled" and wanted & set(pooling):
+        wanted |= set(pooling)
     rows = [r for r in rows if r["method"] in wanted and not r["lost"]
             and np.isfinite(r["md_px"])]
-    cals = load_calibration(args.calibration)
     raw = raw_error(rows, cals, mrc_key)
     beyond = beyond_range(rows, cals, mrc_key)
     by_mrc = np.array([scale_key(r, cals, mrc_key) != r["method"] for r in rows], bool)
     judged = (np.zeros(len(rows), bool) if args.flag_fallback
               else judged_fallback(rows, cals))
     families = list(dict.fromkeys(r["family"] for r in rows))
+    pool = np.zeros(len(rows), bool)
+    if args.fallback_scale == "pooled":
+        pool = np.array([is_fallback(r) and r["method"] in pooling for r in rows], bool)
+        pool &= np.isfinite(raw)
+
+    def pooled(leave: str | None = None, source: str = "") -> ConformalScale | None:
+        """The fallback frames' scale, every method's and family's rows but ``leave``'s."""
+        return pooled_fallback_scale(rows, raw, pool, leave, source)
+
     table = []
     scales = {}
     for key in methods:
@@ -447,6 +484,12 @@ def main(argv: list[str] | None = None) -> int:
             f"{', '.join(sorted(set(fam[own])))}: {int(own.sum())} frames"
             + (f" (the frames its MRC drew take {mrc_key}'s)" if (~own).any() else ""),
         )
+        shared = pool[sel].any()
+        if shared:
+            scales[key] = (scales[key][0], pooled(source=(
+                "benchmarks/bench_alarm.py, the fallback tiers' frames of "
+                f"{', '.join(sorted({rows[j]['method'] for j in np.flatnonzero(pool)}))} "
+                "(each method's family weighs the same)")))
         # MRC's scale (its own predictions', not its tiers') for the frames its MRC drew.
         mrc_sel = np.array([j for j, r in enumerate(rows) if r["method"] == mrc_key
                             and not is_fallback(r) and np.isfinite(raw[j])], int)
@@ -458,6 +501,8 @@ def main(argv: list[str] | None = None) -> int:
             if not test.size:
                 continue
             scale, back = fit_scales(raw[sel], md, fam, tier, own & (fam != f))
+            if shared:
+                back = pooled(f)
             mrc_scale = None
             if mrc_sel.size:
                 mrc_scale = fit_conformal(raw[mrc_sel][mrc_fam != f], mrc_md[mrc_fam != f],

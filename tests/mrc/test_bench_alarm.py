@@ -77,3 +77,29 @@ def test_evaluate_gives_the_rows_mrc_drew_mrcs_scale(ba):
     # md 0.5 mm on both; expected 1.5 mm (MRC's scale) and 0.5 mm (the method's own).
     assert res["mrc_frames"] == 1
     assert res["p90_ratio"] == pytest.approx(np.percentile([0.5 / 1.5, 0.5 / 0.5], 90))
+
+
+def test_the_fallback_frames_share_one_scale_and_leave_the_scored_family_out(ba):
+    def rows_of(method, family, ratio, n):
+        return [dict(_row(method, fallback_tier="image"), family=family, md_px=ratio)
+                for _ in range(n)]
+
+    rows = (rows_of("mrc/robust", "a", 1.0, 30) + rows_of("gated", "b", 3.0, 20)
+            + rows_of("gated", "a", 2.0, 10) + rows_of("gated", "c", 9.0, 10))
+    raw = np.ones(len(rows))
+    pool = np.array([r["family"] != "c" for r in rows])  # "c": not a judged fallback row
+    # Each method's family weighs the same: 1, 2 and 3 a third each.
+    both = ba.pooled_fallback_scale(rows, raw, pool)
+    assert both.quantile(0.5) == pytest.approx(2.0)
+    assert both.quantile(1.0) == pytest.approx(3.0)
+    # Scoring family "a", neither method's rows of it are seen.
+    assert ba.pooled_fallback_scale(rows, raw, pool, "a").quantile(0.0) == pytest.approx(3.0)
+    assert ba.pooled_fallback_scale(rows, raw, pool & (raw > 2), None) is None  # too few
+
+
+def test_the_shipped_fallback_scale_is_shared_by_the_methods_that_judge_their_tiers():
+    cals = load_calibration()
+    robust, gated = cals["mrc/robust"].conformal_fallback, cals["gated"].conformal_fallback
+    assert robust is not None and robust == gated
+    assert "gated, mrc/robust" in robust.source
+    assert cals["mrc/paper"].conformal_fallback is None  # flagged by its tier, as before
