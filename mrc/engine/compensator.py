@@ -44,7 +44,8 @@ from mrc.engine.tracking import (
     LiveCornerTracking,
     PointTracker,
     ReferenceTracker,
-    fb_threshold_of_run,
+    TrackResult,
+    probe_fb_threshold,
     track_contrasted,
 )
 from mrc.engine.warp import MaskMapper
@@ -239,9 +240,10 @@ class Compensator(LiveCornerTracking, FallbackTiers):
         config = inputs.config
         t0 = time.perf_counter()
         corners = detect_corners(inputs.reference8, inputs.mask, config, fov_mask=inputs.fov_mask)
-        fb_threshold, fb_noise = fb_threshold_of_run(
+        probe = probe_fb_threshold(
             inputs.reference8, inputs.frames8, inputs.reference, corners.nonvascular, config
         )
+        fb_threshold, fb_noise = probe.threshold, probe.noise
         if fb_threshold != config.fb_max_error:
             # Not in the paper (config.fb_noise_scale): the tracker checks the run's own
             # threshold; self.config stays the one given.
@@ -267,7 +269,15 @@ class Compensator(LiveCornerTracking, FallbackTiers):
             # Not in the paper (config.vascular_track_contrast_px): the vascular corners on
             # local-contrast copies of the contrasted frames. LK tracks each point on its
             # own, so the non-vascular tracks are those of the joint call.
-            flows, tracked = _track_split(tracker, inputs.frames8, inputs.reference, corners)
+            # The probe's tracks of the reference's neighbours are the non-vascular tracks'
+            # first pass there (bit for bit), so those frames are not tracked twice.
+            flows, tracked = _track_split(
+                tracker,
+                inputs.frames8,
+                inputs.reference,
+                corners,
+                probe.first_pass(tracker.config.fb_max_error),
+            )
         if config.vascular_training_neighbours is not None:
             # Not in the paper (config.vascular_training_neighbours).
             nv = len(corners.vascular)
@@ -482,18 +492,26 @@ class Compensator(LiveCornerTracking, FallbackTiers):
         extra_pairs, extra_points = out.extra_rejected
         return np.concatenate([pairs, extra_pairs]), np.concatenate([points, extra_points])
 
+
 def _track_split(
-    tracker: ReferenceTracker, frames8: np.ndarray, reference: int, corners: CornerSet
+    tracker: ReferenceTracker,
+    frames8: np.ndarray,
+    reference: int,
+    corners: CornerSet,
+    nonvascular_first_pass: dict[int, TrackResult] | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """The training tracks (k, N_v + N_n, 2) with the vascular corners tracked on
     :func:`~mrc.engine.window.local_contrast` copies of the contrasted frames (``tracker``,
-    on the reference, tracks the non-vascular ones)."""
+    on the reference, tracks the non-vascular ones, with ``nonvascular_first_pass`` as
+    :func:`~mrc.engine.tracking.track_contrasted`'s ``first_pass``)."""
     config = tracker.config
     contrast8 = local_contrast_frames(frames8, float(config.vascular_track_contrast_px))
     fv, tv = track_contrasted(
         ReferenceTracker(contrast8[reference], config), contrast8, reference, corners.vascular
     )
-    fn, tn = track_contrasted(tracker, frames8, reference, corners.nonvascular)
+    fn, tn = track_contrasted(
+        tracker, frames8, reference, corners.nonvascular, first_pass=nonvascular_first_pass
+    )
     return np.concatenate([fv, fn], axis=1), np.concatenate([tv, tn], axis=1)
 
 

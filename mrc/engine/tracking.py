@@ -6,8 +6,8 @@ Convention: points are ``(x, y)`` pixels, origin top-left; flows go reference ->
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
-from dataclasses import dataclass
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
 from typing import Protocol
 
 import cv2
@@ -17,13 +17,16 @@ from mrc.config import MRCConfig
 from mrc.engine.checks import check_image, check_live_frame, check_shape
 from mrc.engine.prediction import Prediction
 from mrc.engine.window import IntensityWindow
+from mrc.errors import InputError
 
 __all__ = [
+    "FbProbe",
     "PointTracker",
     "ReferenceTracker",
     "TrackResult",
     "fb_threshold_of_run",
     "lk_parameters",
+    "probe_fb_threshold",
     "track_contrasted",
     "track_live",
 ]
@@ -272,6 +275,8 @@ def track_contrasted(
     frames8: np.ndarray,
     reference: int,
     points: np.ndarray,
+    *,
+    first_pass: Mapping[int, TrackResult] | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Track reference ``points`` into every contrasted frame (the training tracks).
 
@@ -295,6 +300,12 @@ def track_contrasted(
         Index of the reference frame in ``frames8``.
     points : ndarray, shape (N, 2), float32
         Reference positions ``(x, y)``.
+    first_pass : mapping of int to TrackResult, keyword-only, optional
+        Frames already tracked: the result of the first tracking call this function
+        would make on that frame (from the neighbour's tracks, or from scratch), made by
+        the same tracker on the same points; the retry of its failures still follows.
+        :class:`FbProbe` gives those of the reference's neighbours
+        (:meth:`FbProbe.first_pass`), so the non-vascular tracks do not track them twice.
 
     Returns
     -------
@@ -326,17 +337,72 @@ def track_contrasted(
     tracked = np.ones((k, len(pts)), bool)
     warm = tracker.warm_max_level
     from_reference = warm is not None and tracker.warm_from_reference
+    known = {} if first_pass is None else first_pass
     for order in (range(reference + 1, k), range(reference - 1, -1, -1)):
         previous = pts if from_reference else None
         for m in order:
             frame8 = np.ascontiguousarray(frames8[m])
+            first = known.get(m)
+            if first is not None and len(first.points) != len(pts):
+                raise InputError(
+                    f"track_contrasted: first_pass[{m}] has {len(first.points)} points, "
+                    f"expected {len(pts)} (the points given)"
+                )
             if warm is not None and previous is not None:
-                res = _warm_track(tracker, frame8, pts, previous, warm, tracker.warm_retry)
+                res = _warm_track(
+                    tracker, frame8, pts, previous, warm, tracker.warm_retry, first=first
+                )
             else:
-                res = tracker.track(frame8, pts)
+                res = tracker.track(frame8, pts) if first is None else first
             flows[m], tracked[m] = res.flow, res.tracked
             previous = res.points
     return flows, tracked
+
+
+@dataclass(frozen=True)
+class FbProbe:
+    """The run's forward-backward threshold and the neighbour tracks it was measured on.
+
+    Made by :func:`probe_fb_threshold`.
+
+    Attributes
+    ----------
+    threshold : float or None
+        The threshold to use, pixels (see :func:`fb_threshold_of_run`).
+    noise : float
+        The median forward-backward error measured, pixels; NaN when not measured.
+    tracks : dict of int to TrackResult
+        The probe's tracks of the reference's neighbours, by index in the contrasted
+        frames, with no forward-backward threshold (empty when nothing was tracked).
+    """
+
+    threshold: float | None
+    noise: float
+    tracks: dict[int, TrackResult] = field(default_factory=dict)
+
+    def first_pass(self, fb_max_error: float | None) -> dict[int, TrackResult]:
+        """The probe's tracks as a tracker checking ``fb_max_error`` would have made them.
+
+        The probe tracks the neighbours exactly as :func:`track_contrasted`'s first call
+        on them does, with an infinite threshold; ``tracked`` is narrowed to
+        ``fb_error < fb_max_error`` here (the other conditions are the same), bit for bit
+        what that call gives. Pass the result as ``track_contrasted(first_pass=...)``
+        with a tracker on the same reference, config and points.
+
+        Parameters
+        ----------
+        fb_max_error : float or None
+            The tracker's ``config.fb_max_error``; None (no check) gives no tracks, since
+            a tracker without the check makes no backward pass.
+        """
+        if fb_max_error is None:
+            return {}
+        out = {}
+        for m, res in self.tracks.items():
+            assert res.fb_error is not None
+            tracked = res.tracked & (res.fb_error < fb_max_error)
+            out[m] = TrackResult(res.points, res.flow, tracked, res.fb_error)
+        return out
 
 
 def fb_threshold_of_run(
@@ -355,7 +421,8 @@ def fb_threshold_of_run(
     tracks with LK status 1 is the run's tracking noise (the motion between neighbouring
     frames is small, so it measures the image noise, texture and compression through
     Lucas-Kanade). The threshold is ``fb_noise_scale`` times that noise, at most
-    ``fb_noise_max_px``, and never below ``fb_max_error``.
+    ``fb_noise_max_px``, and never below ``fb_max_error``. :func:`probe_fb_threshold`
+    does the same and also keeps those tracks.
 
     Parameters
     ----------
@@ -387,30 +454,67 @@ def fb_threshold_of_run(
     >>> thr, bool(noise < 0.1)
     (1.0, True)
     """
+    probe = probe_fb_threshold(reference8, frames8, reference, points, config)
+    return probe.threshold, probe.noise
+
+
+def probe_fb_threshold(
+    reference8: np.ndarray,
+    frames8: np.ndarray,
+    reference: int,
+    points: np.ndarray,
+    config: MRCConfig,
+) -> FbProbe:
+    """:func:`fb_threshold_of_run`, with the neighbour tracks it measured the noise on.
+
+    Not in the paper (``config.fb_noise_scale``). The tracks are those of
+    :func:`track_contrasted`'s first call on the reference's neighbours, so the learning
+    reuses them (:meth:`FbProbe.first_pass`) instead of tracking those frames twice.
+
+    Parameters
+    ----------
+    reference8, frames8, reference, points, config
+        As :func:`fb_threshold_of_run`.
+
+    Returns
+    -------
+    FbProbe
+
+    Examples
+    --------
+    >>> rng = np.random.default_rng(0)
+    >>> ref = cv2.GaussianBlur(rng.integers(0, 255, (128, 128)).astype(np.uint8), (0, 0), 2)
+    >>> frames = np.stack([ref, np.roll(ref, 1, axis=1)])
+    >>> probe = probe_fb_threshold(ref, frames, 0, [[64.0, 64.0]], MRCConfig.robust())
+    >>> probe.threshold, sorted(probe.tracks), bool(probe.first_pass(1.0)[1].tracked[0])
+    (1.0, [1], True)
+    """
     base = config.fb_max_error
     if base is None or config.fb_noise_scale is None:
-        return base, float("nan")
+        return FbProbe(base, float("nan"))
     pts = _check_points32(points)
     neighbours = [m for m in (reference - 1, reference + 1) if 0 <= m < frames8.shape[0]]
     if not neighbours or len(pts) == 0:
-        return base, float("nan")
+        return FbProbe(base, float("nan"))
     probe = ReferenceTracker(reference8, config.replace(fb_max_error=float("inf")))
     warm = probe.warm_max_level if probe.warm_from_reference else None
-    errors = []
+    tracks = {}
     for m in neighbours:
         frame8 = np.ascontiguousarray(frames8[m])
         if warm is None:
-            res = probe.track(frame8, pts)
+            tracks[m] = probe.track(frame8, pts)
         else:
-            res = probe.track(frame8, pts, initial=pts, max_level=warm)
+            tracks[m] = probe.track(frame8, pts, initial=pts, max_level=warm)
+    errors = []
+    for res in tracks.values():
         assert res.fb_error is not None
         errors.append(res.fb_error[res.tracked])
     fb = np.concatenate(errors)
     if fb.size == 0:
-        return base, float("nan")
+        return FbProbe(base, float("nan"), tracks)
     noise = float(np.median(fb))
     threshold = max(base, min(config.fb_noise_scale * noise, config.fb_noise_max_px))
-    return threshold, noise
+    return FbProbe(threshold, noise, tracks)
 
 
 def _check_points32(points: np.ndarray) -> np.ndarray:
@@ -517,9 +621,17 @@ def _warm_track(
     initial: np.ndarray,
     max_level: int,
     retry: bool = True,
+    first: TrackResult | None = None,
 ) -> TrackResult:
-    """Track from ``initial`` positions (N, 2); with ``retry`` the failures start over."""
-    res = tracker.track(frame8, points, initial=initial, max_level=max_level)
+    """Track from ``initial`` positions (N, 2); with ``retry`` the failures start over.
+
+    ``first``: that warm call's result, already made (then it is not tracked again).
+    """
+    res = (
+        tracker.track(frame8, points, initial=initial, max_level=max_level)
+        if first is None
+        else first
+    )
     failed = np.flatnonzero(~res.tracked)
     if not retry or failed.size == 0:
         return res

@@ -422,3 +422,51 @@ def test_the_pair_model_fields_reach_the_model(small_phantom):
     }
     for a, b in (("paper", "2d"), ("2d", "ridge"), ("2d", "identity")):
         assert not np.allclose(flows[a], flows[b], equal_nan=True), (a, b)
+
+
+@pytest.mark.parametrize("noise", [0.0, 24.0], ids=["clean", "noisy"])
+def test_reusing_the_probe_tracks_leaves_the_fit_bit_for_bit_the_same(
+    small_phantom, monkeypatch, noise
+):
+    """The robust preset's learning reuses the forward-backward probe's tracks of the
+    reference's neighbours (tracking them once, not twice): the training tracks and the
+    roadmaps are exactly those of the learning that tracks them again, also when the run's
+    threshold is above the preset's (the noisy copy)."""
+    from mrc.engine.tracking import FbProbe
+
+    ph = small_phantom
+    cf = list(ph.contrast_frames)
+    frames = ph.frames[cf].astype(np.float64)
+    frames += np.random.default_rng(0).normal(0.0, noise, frames.shape)
+    args = (np.clip(frames, 0, 255).astype(np.uint8), cf.index(ph.reference), ph.reference_mask)
+    reused = Compensator.fit(*args, MRCConfig.robust())
+    assert (reused.fb_threshold_px > 1.0) == (noise > 0)
+    monkeypatch.setattr(FbProbe, "first_pass", lambda self, fb_max_error: {})
+    again = Compensator.fit(*args, MRCConfig.robust())
+    for name in ("vascular_flows", "nonvascular_flows", "vascular_tracked", "nonvascular_tracked"):
+        a, b = getattr(reused.training, name), getattr(again.training, name)
+        assert a.tobytes() == b.tobytes(), name
+    for i in live_frames(ph)[::5]:
+        a, b = reused.predict(ph.frames[i]), again.predict(ph.frames[i])
+        assert a.mask.tobytes() == b.mask.tobytes()
+        assert a.vascular_flow.tobytes() == b.vascular_flow.tobytes()
+
+
+def test_the_paper_presets_fit_learns_from_the_papers_own_tracks(small_phantom):
+    """The paper preset's training tracks are bare cold LK of every corner into every
+    contrasted frame (no probe, no warm start, no reuse), bit for bit."""
+    from mrc.engine.tracking import ReferenceTracker, track_contrasted
+
+    ph = small_phantom
+    cf = list(ph.contrast_frames)
+    r = cf.index(ph.reference)
+    comp = Compensator.fit(ph.frames[cf], r, ph.reference_mask, MRCConfig.paper())
+    frames8 = comp.window.apply(ph.frames[cf])
+    points = np.concatenate([comp.vascular_corners, comp.nonvascular_corners])
+    flows, tracked = track_contrasted(
+        ReferenceTracker(frames8[r], MRCConfig.paper()), frames8, r, points
+    )
+    nv = len(comp.vascular_corners)
+    assert comp.training.vascular_flows.tobytes() == flows[:, :nv].tobytes()
+    assert comp.training.nonvascular_flows.tobytes() == flows[:, nv:].tobytes()
+    assert comp.training.nonvascular_tracked.tobytes() == tracked[:, nv:].tobytes()

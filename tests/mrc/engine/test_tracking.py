@@ -249,3 +249,49 @@ def test_track_live_starts_over_after_a_sudden_jump(tex):
     )
     track_live(log2, jumped, pts, first)
     assert log2.calls[1][0] < len(pts) or len(log2.calls) == 1
+
+
+# --------------------------------------------------------------------------- reused probe tracks
+
+
+@pytest.mark.parametrize("threshold", [1.0, 0.05], ids=["preset", "tight"])
+def test_probe_first_pass_is_the_trackers_own_first_call(tex, threshold):
+    """The probe's neighbour tracks, narrowed to the tracker's threshold, equal bit for bit
+    what the tracker's first call on those frames gives (so learning need not make it)."""
+    from mrc.engine.tracking import probe_fb_threshold
+
+    shifts = [(-1.0, 0.5), (0.0, 0.0), (1.5, -1.0), (3.0, -2.0)]
+    frames = np.stack([shifted(tex, dx, dy, SIZE) for dx, dy in shifts])
+    frames[0] = np.clip(frames[0].astype(int) + 9 * (np.arange(SIZE) % 3), 0, 255)  # noise
+    config = MRCConfig.robust()
+    probe = probe_fb_threshold(frames[1], frames, 1, _grid(), config)
+    assert sorted(probe.tracks) == [0, 2] and probe.threshold == config.fb_max_error
+    tracker = ReferenceTracker(frames[1], config.replace(fb_max_error=threshold))
+    first = probe.first_pass(threshold)
+    for m in (0, 2):
+        own = tracker.track(frames[m], _grid(), initial=_grid(), max_level=0)
+        for name in ("points", "flow", "tracked", "fb_error"):
+            assert getattr(first[m], name).tobytes() == getattr(own, name).tobytes(), name
+    assert first[0].tracked.sum() < probe.tracks[0].tracked.sum() or threshold == 1.0
+    assert probe.first_pass(None) == {}
+
+
+@pytest.mark.parametrize("from_reference", [False, True], ids=["cold-next", "warm-next"])
+def test_track_contrasted_with_the_probes_first_pass_is_bit_for_bit_the_same(tex, from_reference):
+    from mrc.engine.tracking import probe_fb_threshold, track_contrasted
+
+    shifts = [(-2.0, 1.0), (-1.0, 0.5), (0.0, 0.0), (1.5, -1.0), (16.5, 12.0)]
+    frames = np.stack([shifted(tex, dx, dy, SIZE) for dx, dy in shifts])
+    config = MRCConfig.robust().replace(lk_warm_from_reference=from_reference)
+    probe = probe_fb_threshold(frames[2], frames, 2, _grid(), config)
+    want = track_contrasted(ReferenceTracker(frames[2], config), frames, 2, _grid())
+    log = _CallLog(ReferenceTracker(frames[2], config))
+    got = track_contrasted(log, frames, 2, _grid(), first_pass=probe.first_pass(1.0))
+    for a, b in zip(want, got, strict=True):
+        assert a.tobytes() == b.tobytes()
+    # Frames 1 and 3 are not tracked again; 0 and 4 are (4 retries its failed warm tracks).
+    n = len(_grid())
+    assert (n, True, 0) in log.calls
+    assert len([c for c in log.calls if c[0] == n]) == 2
+    with pytest.raises(InputError, match=r"first_pass\[3\] has 64 points, expected 63"):
+        track_contrasted(log, frames, 2, _grid()[1:], first_pass=probe.first_pass(1.0))
