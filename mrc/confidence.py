@@ -83,7 +83,10 @@ respiratory states and the motion; ``wssd`` the motion; ``static`` the frame's s
 The frames a fallback tier predicted (every track lost: the other signals are undefined)
 have a calibration of their own where the method has one (``"<key>/fallback"``, the robust
 preset and the gated method): on ``fallback_residual_px`` and ``fallback_state_gap_px``,
-fitted on the calibration's phantoms with every live track taken away.
+fitted on the calibration's phantoms with every live track taken away. A frame of the
+gated method that its MRC drew (``Prediction.library_frame`` -1) is MRC's roadmap and is
+assessed as MRC's, with the calibration of its MRC's configuration
+(:meth:`ConfidenceAssessor.assessor_of`).
 
 The expected error is a non-negative linear combination of the signals,
 ``e = c0 + sum_i c_i s_i`` (pixels), calibrated on phantom runs with ground truth
