@@ -26,6 +26,15 @@ per frame (one entity each), the rate the app computes and streams beside the ac
 rate, and the rate the stream alone allows (``stream_frames_per_s``: frames per second of
 encoding, logging and reading). Medians over ``--repeats`` runs.
 
+Each run is timed in three cases (``--cases``), as the app learns before Run in the
+background (:mod:`mrc_viewer.app.prefit`): **settled**, Run pressed once the background fit
+of the inputs has ended (a user looking at the mask for a few seconds); **at-once**, Run
+pressed as the inputs settle (the run waits for the background fit just asked for, which
+then starts without its settling delay); **in-the-run**, no background fit (the run learns
+itself, as a run on inputs changed at the last moment). ``learning_s`` is the engine's own
+learning time of the graded method in that run (in the background or in the run), so a
+loaded machine shows in it; ``background_fit_s`` the background fit's wall time.
+
 ``--browser`` also drives the page in headless Chromium (:func:`browser_playback`): what
 the browser adds (fetching the segments, ingesting and drawing them; software rendering
 where the machine has no GPU, which the page names) and the playback rate.
@@ -52,7 +61,8 @@ from mrc.methods import AUTO_METHOD
 from mrc.run import RunLoop
 from mrc_viewer.app.live import LiveRecording, preview_recording, run_detached
 from mrc_viewer.app.loading import load_demo, load_input
-from mrc_viewer.app.session import Session, new_session
+from mrc_viewer.app.prefit import pin_blas_threads, schedule_fit
+from mrc_viewer.app.session import RunSettings, Session, new_session
 from mrc_viewer.record.logger import RecordingLogger
 
 STAGES = ("encoding_s", "logging_s", "streaming_s", "run_thread_s", "engine_s")
@@ -159,7 +169,27 @@ def _first_live_clocks(live: set[int], marks: dict[str, float], t0: float):
         RunLoop.predict, RecordingLogger.log_prediction = predict, log_prediction
 
 
-def _one_run(session: Session, method: str, preset: str) -> dict[str, float]:
+CASES = ("settled", "at-once", "in-the-run")
+
+
+def _before_run(session: Session, method: str, preset: str, case: str):
+    """The session's background fit as in ``case`` (see the module's docstring): the job,
+    or None for ``in-the-run``."""
+    if session.prefit is not None:  # the previous run's fits: this run starts afresh
+        session.prefit.cancel()
+        session.prefit = None
+    if case == "in-the-run":
+        return None
+    session.run_settings = RunSettings(method, build_config(preset), ())
+    job = schedule_fit(session)
+    if case == "settled":
+        job.done.wait()
+    return job
+
+
+def _one_run(session: Session, method: str, preset: str, case: str = "in-the-run"
+             ) -> dict[str, float]:
+    job = _before_run(session, method, preset, case)
     live = set(range(session.n_frames)) - set(session.contrast_frames)
     marks: dict[str, float] = {}
     totals: dict[str, float] = defaultdict(float)
@@ -201,12 +231,15 @@ def _one_run(session: Session, method: str, preset: str) -> dict[str, float]:
     marks["log_calls_per_frame"] = counts["frame_logs"] / session.n_frames
     stream_s = totals["encoding_s"] + totals["logging_s"] + totals["streaming_s"]
     marks["stream_frames_per_s"] = session.n_frames / max(stream_s, 1e-9)
+    if job is not None:
+        marks["background_fit_s"] = job.fit_s
     return marks
 
 
-REPORTED = ("first_bytes_s", "learning_s", "first_live_computed_s", "first_roadmap_streamed_s",
-            "run_s", *STAGES, "run_thread_max_wait_s", "app_frames_per_s", "streamed_mb",
-            "kb_per_frame", "chunks_streamed", "log_calls_per_frame", "stream_frames_per_s")
+REPORTED = ("first_bytes_s", "learning_s", "background_fit_s", "first_live_computed_s",
+            "first_roadmap_streamed_s", "run_s", *STAGES, "run_thread_max_wait_s",
+            "app_frames_per_s", "streamed_mb", "kb_per_frame", "chunks_streamed",
+            "log_calls_per_frame", "stream_frames_per_s")
 
 
 CHROMIUM = Path("/usr/lib/chromium/chromium")
@@ -358,7 +391,14 @@ def main(argv: list[str] | None = None) -> None:
                              "playback rate (needs Playwright and Chromium)")
     parser.add_argument("--play-s", type=float, default=2.0,
                         help="seconds of playback measured in the browser")
+    parser.add_argument("--cases", default=",".join(CASES),
+                        help=f"when Run is pressed, comma-separated (default: {','.join(CASES)})")
     args = parser.parse_args(argv)
+    cases = [c for c in args.cases.split(",") if c]
+    unknown = sorted(set(cases) - set(CASES))
+    if unknown:
+        parser.error(f"--cases: unknown {unknown}; expected some of {', '.join(CASES)}")
+    pin_blas_threads()  # as the app's server does
     with tempfile.TemporaryDirectory() as tmp:
         s = new_session(tmp)
         t = time.perf_counter()
@@ -368,19 +408,26 @@ def main(argv: list[str] | None = None) -> None:
             load_demo(s)
         load_s = time.perf_counter() - t
         list(preview_recording(s))
-        runs = [_one_run(s, args.method, args.preset) for _ in range(args.repeats)]
+        by_case: dict[str, list[dict]] = {c: [] for c in cases}
+        for _ in range(args.repeats):  # the cases interleaved: the machine's load shared
+            for case in cases:
+                by_case[case].append(_one_run(s, args.method, args.preset, case))
         ran = s.run.method
-    med = {k: float(np.median([r[k] for r in runs if k in r])) for k in runs[0]}
     rate = f"{s.fps:.1f} frames/s" if s.fps else "unknown"
     print(f"{s.seq.name}: {s.n_frames} frames of {s.seq.frames.shape[2]}x"
           f"{s.seq.frames.shape[1]} ({len(s.contrast_frames)} contrasted), acquisition {rate}, "
           f"method {args.method} (ran {ran}), preset {args.preset}, {args.repeats} runs, "
           f"{platform.processor() or platform.machine()}; load {load_s:.2f} s")
-    for k in REPORTED:
-        values = [r[k] for r in runs if k in r]
-        if values:
-            print(f"  {k:28s} median {med[k]:.3f}  (min {min(values):.3f}, "
-                  f"max {max(values):.3f})")
+    medians = {}
+    for case, runs in by_case.items():
+        med = medians[case] = {k: float(np.median([r[k] for r in runs if k in r]))
+                               for k in runs[0]}
+        print(f" Run {case}:")
+        for k in REPORTED:
+            values = [r[k] for r in runs if k in r]
+            if values:
+                print(f"  {k:28s} median {med[k]:.3f}  (min {min(values):.3f}, "
+                      f"max {max(values):.3f})")
     page = None
     if args.browser:
         page = browser_playback(args.input, play_s=args.play_s, log_dir=Path(tempfile.gettempdir()))
@@ -390,9 +437,9 @@ def main(argv: list[str] | None = None) -> None:
             if k != "render_note":
                 print(f"  {k:28s} {v:.3f}" if isinstance(v, float) else f"  {k:28s} {v}")
     if args.json:
-        Path(args.json).write_text(json.dumps({"median": med, "runs": runs, "method": ran,
-                                               "acquisition_fps": s.fps, "browser": page},
-                                              indent=2))
+        Path(args.json).write_text(json.dumps({"median": medians, "runs": by_case,
+                                               "method": ran, "acquisition_fps": s.fps,
+                                               "browser": page}, indent=2))
 
 
 if __name__ == "__main__":

@@ -17,16 +17,24 @@ import gradio as gr
 from gradio_rerun import Rerun
 
 from mrc.config import DEFAULT_PRESET, PRESETS
+from mrc.inputs import build_config
 from mrc.methods import AUTO_METHOD
 from mrc_viewer.app.controller import AppController
 from mrc_viewer.app.live import LAYOUTS, available_methods, method_choices
+from mrc_viewer.app.prefit import pin_blas_threads, schedule_fit
 from mrc_viewer.app.registry import (
     DEFAULT_MAX_RUNS,
     DEFAULT_SESSION_TTL_S,
     RunQueue,
     SessionRegistry,
 )
-from mrc_viewer.app.session import GRADIO_DIR, ROADMAP_OPACITY, SESSIONS_DIR, AlarmSettings
+from mrc_viewer.app.session import (
+    GRADIO_DIR,
+    ROADMAP_OPACITY,
+    SESSIONS_DIR,
+    AlarmSettings,
+    RunSettings,
+)
 from mrc_viewer.app.summary import next_alarm_line
 from mrc_viewer.app.updates import LAYER_CHOICES, LOADED, NO_CURSOR
 from mrc_viewer.app.uploads import DEFAULT_MAX_UPLOAD_BYTES, MASK_SUFFIXES, UploadGuard
@@ -254,43 +262,74 @@ def _layout(page: _Page) -> None:
             _viewer_column(page)
 
 
+def _learn(state) -> None:
+    """The inputs may have settled: the next run's learning starts in the background
+    (:func:`mrc_viewer.app.prefit.schedule_fit`; nothing when it already has it)."""
+    schedule_fit(state)
+
+
+def _learn_settings(state, method, preset, rho, n_vascular, n_nonvascular, gof,
+                    compare) -> None:
+    """The run controls changed: what the Run button would run, learnt in the background.
+    Values that do not hold (a box being typed in) change nothing: Run reports them."""
+    if state is None:
+        return
+    try:
+        config = build_config(preset, rho_th=rho, vascular_corners=n_vascular,
+                              nonvascular_corners=n_nonvascular, gof=gof)
+    except Exception:
+        return
+    state.run_settings = RunSettings(method or AUTO_METHOD, config, tuple(compare or ()))
+    schedule_fit(state)
+
+
+#: Chained after every event that may change a run's inputs.
+_LEARN = dict(fn=_learn, outputs=None, queue=False, show_progress="hidden")
+
+
 def _wire_load(p: _Page, ctl: AppController, initial_input: str | None) -> None:
     loaded = dict(outputs=[p.state, p.status, *(p[k] for k in LOADED)])
     preview = dict(fn=ctl.stream_preview, inputs=[p.state], outputs=[p.viewer])
-    p.demo_btn.click(ctl.on_demo, [p.state], **loaded).then(**preview)
+    learn = dict(_LEARN, inputs=[p.state])
+    p.demo_btn.click(ctl.on_demo, [p.state], **loaded).then(**learn).then(**preview)
     (p.upload.upload(ctl.on_upload, [p.state, p.upload], **loaded)
      .then(lambda: gr.update(value=None), None, [p.upload], queue=False)  # ready for the next
-     .then(**preview))
-    p.path_btn.click(ctl.on_path, [p.state, p.path_box], **loaded).then(**preview)
-    p.path_box.submit(ctl.on_path, [p.state, p.path_box], **loaded).then(**preview)
+     .then(**learn).then(**preview))
+    p.path_btn.click(ctl.on_path, [p.state, p.path_box], **loaded).then(**learn).then(**preview)
+    p.path_box.submit(ctl.on_path, [p.state, p.path_box], **loaded).then(**learn).then(
+        **preview)
     p.pacs_search.click(ctl.on_pacs_search, [p.state, p.pacs_url, p.pacs_patient, p.pacs_date],
                         [p.state, p.status, p.pacs_series])
-    p.pacs_open.click(ctl.on_pacs_open, [p.state, p.pacs_series], **loaded).then(**preview)
+    p.pacs_open.click(ctl.on_pacs_open, [p.state, p.pacs_series], **loaded).then(**learn).then(
+        **preview)
     p.demo.load(None, None, [p.render_note], js=_RENDER_CHECK_JS)
     attached = (p.demo.load(ctl.on_attach, [p.saved_id],
                             [p.state, p.saved_id, p.status, *(p[k] for k in LOADED)])
+                .then(**learn)
                 .then(ctl.stream_attached, [p.state], [p.viewer])
                 .then(ctl.after_attach, [p.state], [p.status, p.summary]))
     if initial_input:
         start = gr.Textbox(initial_input, visible=False)
-        (attached.then(ctl.on_initial, [p.state, start], **loaded)
+        (attached.then(ctl.on_initial, [p.state, start], **loaded).then(**learn)
          .then(ctl.stream_initial, [p.state], [p.viewer]))
 
 
 def _wire_reference(p: _Page, ctl: AppController) -> None:
     always = dict(trigger_mode="always_last")
     sync = dict(fn=ctl.sync_threshold, inputs=[p.state], outputs=[p.thr, p.min_size])
+    learn = dict(_LEARN, inputs=[p.state])
     p.ref_slider.change(ctl.on_reference, [p.state, p.ref_slider],
                         [p.state, p.status, p.ref_slider, p.overlay, p.editor],
-                        **always).then(**sync)
+                        **always).then(**learn).then(**sync)
     for slider in (p.cf_first, p.cf_last):
         slider.release(ctl.on_range, [p.state, p.cf_first, p.cf_last],
                        [p.state, p.status, p.cf_first, p.cf_last, p.ref_slider, p.overlay,
-                        p.editor], **always).then(**sync)
+                        p.editor], **always).then(**learn).then(**sync)
     p.viewer.time_update(ctl.on_time, [p.state],
                          [p.state, p.status, p.use_cursor_btn, p.flag_btn], **always)
     p.use_cursor_btn.click(ctl.on_use_cursor, [p.state],
-                           [p.state, p.status, p.ref_slider, p.overlay, p.editor]).then(**sync)
+                           [p.state, p.status, p.ref_slider, p.overlay, p.editor]
+                           ).then(**learn).then(**sync)
     p.flag_btn.click(ctl.on_flag_cursor, [p.state], [p.state, p.status, p.flags_box])
     p.viewer.timeline_change(ctl.on_timeline, [p.state], [p.state], **always)
     p.viewer.play(ctl.on_play, [p.state], [p.state], **always)
@@ -302,18 +341,24 @@ def _wire_mask(p: _Page, ctl: AppController) -> None:
     suggest = [p.state, p.thr, p.min_size]
     refresh = dict(fn=ctl.stream_mask, inputs=[p.state], outputs=[p.viewer])
     sync = dict(fn=ctl.sync_threshold, inputs=[p.state], outputs=[p.thr, p.min_size])
-    p.suggest_btn.click(ctl.on_suggest, suggest, mask_out).then(**sync).then(**refresh)
-    p.thr.release(ctl.on_suggest, suggest, mask_out, trigger_mode="always_last").then(**refresh)
-    p.min_size.submit(ctl.on_suggest, suggest, mask_out).then(**refresh)
-    p.overlay.select(ctl.on_overlay_click, [p.state], mask_out).then(**refresh)
+    learn = dict(_LEARN, inputs=[p.state])
+    (p.suggest_btn.click(ctl.on_suggest, suggest, mask_out).then(**learn).then(**sync)
+     .then(**refresh))
+    p.thr.release(ctl.on_suggest, suggest, mask_out, trigger_mode="always_last").then(
+        **learn).then(**refresh)
+    p.min_size.submit(ctl.on_suggest, suggest, mask_out).then(**learn).then(**refresh)
+    p.overlay.select(ctl.on_overlay_click, [p.state], mask_out).then(**learn).then(**refresh)
     p.viewer.selection_change(ctl.on_viewer_select, [p.state], mask_out,
-                              trigger_mode="always_last").then(**refresh)
+                              trigger_mode="always_last").then(**learn).then(**refresh)
     paint_out = [p.state, p.status, p.overlay]
     p.editor.input(ctl.on_paint, [p.state, p.editor], paint_out, trigger_mode="always_last",
-                   show_progress="hidden").then(**refresh)
-    p.apply_btn.click(ctl.on_apply_paint, [p.state, p.editor], paint_out).then(**refresh)
-    p.mask_file.upload(ctl.on_mask_file, [p.state, p.mask_file], mask_out).then(**refresh)
-    p.undo_btn.click(ctl.on_undo_mask, [p.state], mask_out).then(**sync).then(**refresh)
+                   show_progress="hidden").then(**learn).then(**refresh)
+    p.apply_btn.click(ctl.on_apply_paint, [p.state, p.editor], paint_out).then(**learn).then(
+        **refresh)
+    p.mask_file.upload(ctl.on_mask_file, [p.state, p.mask_file], mask_out).then(
+        **learn).then(**refresh)
+    p.undo_btn.click(ctl.on_undo_mask, [p.state], mask_out).then(**learn).then(**sync).then(
+        **refresh)
 
 
 def _wire_run(p: _Page, ctl: AppController) -> None:
@@ -324,6 +369,10 @@ def _wire_run(p: _Page, ctl: AppController) -> None:
            concurrency_id="run")
      .then(ctl.after_run, [p.state], [p.state, p.status, p.summary]))
     p.preset.change(ctl.on_preset, [p.preset], [p.rho, p.nv, p.nn, p.gof])
+    learn = dict(fn=_learn_settings, inputs=[p.state, *settings[:6], p.compare], outputs=None,
+                 queue=False, show_progress="hidden", trigger_mode="always_last")
+    for control in (p.method, p.compare, p.preset, p.rho, p.nv, p.nn, p.gof):
+        control.change(**learn)
     on_alarm = dict(fn=ctl.on_alarm, inputs=[p.state, *alarm],
                     outputs=[p.state, p.status, *alarm, p.alarm_text],
                     trigger_mode="always_last")
@@ -372,6 +421,7 @@ def build_app(root: str | os.PathLike = ".", *,
     guard, the upload size limit).
     """
     root = _prepare_workdir(Path(root))
+    pin_blas_threads()  # the runs and the background fits share the process
     runs = RunQueue(max_runs)
     registry = SessionRegistry(root, ttl_s=session_ttl_s,
                                on_close=lambda s: runs.finished(s.session_id))

@@ -32,9 +32,23 @@ from mrc.confidence import ConfidencePolicy
 from mrc.config import MRCConfig
 from mrc.errors import InputError
 from mrc.inputs import save_mask
-from mrc.methods import AUTO_METHOD, METHODS, resolve_method
+from mrc.methods import AUTO_METHOD, METHODS
+from mrc_viewer.app.prefit import (
+    keep_run_fits,
+    resolve_run_methods,
+    run_cardiac_phase,
+    run_fit_spec,
+    schedule_fit,
+    take_fit,
+)
 from mrc_viewer.app.registry import release_session
-from mrc_viewer.app.session import AlarmSettings, RunOutcome, Session, recording_name
+from mrc_viewer.app.session import (
+    AlarmSettings,
+    RunOutcome,
+    RunSettings,
+    Session,
+    recording_name,
+)
 from mrc_viewer.record.entities import MethodPaths, make_blueprint
 from mrc_viewer.record.preview import log_preview_frame, log_preview_setup
 from mrc_viewer.record.recorder import FITTED, SET_UP, RunRecorder
@@ -303,24 +317,6 @@ def method_choices() -> list[tuple[str, str]]:
     return [(AUTO_LABEL, AUTO_METHOD), *((m, m) for m in available_methods())]
 
 
-def _resolve_run_method(session: Session, method: str, compare: Sequence[str]
-                        ) -> tuple[str, tuple[str, ...], str, bool]:
-    """The method a run uses, the methods beside it, the line saying which and why (for
-    the automatic choice; ``""`` for a method chosen by name), and whether the run uses
-    the cardiac phase (the automatic choice or the gated method, as ``mrc-viewer run``)."""
-    session.require_loaded()
-    uses_heart = method == AUTO_METHOD or "gated" in (method, *compare)
-    if uses_heart and session.cardiac is None and session.cardiac_error:
-        raise InputError(f"method: {session.cardiac_error}; the automatic choice and the "
-                         "gated method need it: choose another method")
-    note = ""
-    if method == AUTO_METHOD:
-        method, why = resolve_method(AUTO_METHOD, session.cardiac)
-        note = f"method {why}"
-    compare = tuple(m for m in dict.fromkeys(compare or ()) if m != method)
-    return method, compare, note, uses_heart
-
-
 def run_live(session: Session, method: str = AUTO_METHOD, config: MRCConfig | None = None,
              *, flush_s: float = FLUSH_S,
              on_progress: Callable[[int, int], None] | None = None,
@@ -354,9 +350,12 @@ def run_live(session: Session, method: str = AUTO_METHOD, config: MRCConfig | No
     recording stream is released whatever happens, and a session closed during the run
     is released when it ends.
     """
-    method, compare, method_note, uses_heart = _resolve_run_method(session, method, compare)
+    session.run_settings = RunSettings(method, config, tuple(compare or ()))  # the page's
+    method, compare, method_note, uses_heart = resolve_run_methods(session, method, compare)
     for m in (method, *compare):
         _check_run(session, m)
+    spec = run_fit_spec(session, method, compare, config)
+    taken = take_fit(session, spec)  # learnt in the background on these inputs, or None
     alarm = session.alarm if alarm is None else alarm
     policy = alarm.policy(has_spacing=session.seq.pixel_spacing_mm is not None)  # fail first
     label = "+".join((method, *compare))
@@ -371,10 +370,11 @@ def run_live(session: Session, method: str = AUTO_METHOD, config: MRCConfig | No
     recorder = None
     try:
         recorder = _run_recorder(session, [method, *compare], config, live.rec, mask,
-                                 policy, uses_heart=uses_heart, method_note=method_note)
-        lost_reason = _collect_lost_reasons(recorder.loop, method, session.n_frames)
+                                 policy, uses_heart=uses_heart, method_note=method_note,
+                                 fitted=None if taken is None else taken.result)
         fps = yield from live.stream(_run_steps(recorder, session.n_frames, flush_s,
                                                 on_progress))
+        keep_run_fits(session, spec, recorder.loop.fitted, taken)
         os.replace(mask_partial, mask_file)
         session.run = RunOutcome(method=method, recording=dest, summary=recorder.summary,
                                  results={m: recorder.loop.result(m)
@@ -384,7 +384,8 @@ def run_live(session: Session, method: str = AUTO_METHOD, config: MRCConfig | No
                                  mask_file=mask_file,
                                  warnings=tuple(dict.fromkeys(recorder.warnings)),
                                  recording_id=live.recording_id, compared=compare,
-                                 method_note=method_note, lost_reason=lost_reason)
+                                 method_note=method_note,
+                                 lost_reason=recorder.lost_reason[method])
         session.flags = set()
     except BaseException:
         live.abort()
@@ -397,6 +398,8 @@ def run_live(session: Session, method: str = AUTO_METHOD, config: MRCConfig | No
         session.running = False
         if session.closed.startswith("pending: "):
             release_session(session, session.closed.removeprefix("pending: "))
+        else:
+            schedule_fit(session)  # edits made during the run: the next run's learning
 
 
 def run_detached(session: Session, method: str = AUTO_METHOD, config: MRCConfig | None = None,
@@ -465,11 +468,12 @@ def _check_run(session: Session, method: str) -> None:
 
 def _run_recorder(session: Session, methods: Sequence[str], config: MRCConfig | None,
                   rec: rr.RecordingStream, mask: np.ndarray, policy: ConfidencePolicy, *,
-                  uses_heart: bool = False, method_note: str = "") -> RunRecorder:
+                  uses_heart: bool = False, method_note: str = "",
+                  fitted: Callable | None = None) -> RunRecorder:
     """The run loop of ``methods`` on the session's inputs and ``mask``, logged to ``rec``
-    (with the cardiac phase and its notes when ``uses_heart``), judged by ``policy``."""
+    (with the cardiac phase and its notes when ``uses_heart``), judged by ``policy``;
+    ``fitted`` gives the methods learnt beforehand (:mod:`mrc_viewer.app.prefit`)."""
     phase = session.phase
-    heart = session.cardiac if uses_heart else None
     notes = [*session.notes, *(session.cardiac_notes() if uses_heart else ())]
     if method_note:
         notes.append(method_note)
@@ -478,7 +482,7 @@ def _run_recorder(session: Session, methods: Sequence[str], config: MRCConfig | 
         mask=mask, fov_mask=session.fov_mask, method=list(methods), config=config,
         confidence=policy, recording=rec, truth=session.truth,
         notes=[*notes, f"vessel mask: {session.mask_source}"],
-        cardiac_phase=heart.phase if heart is not None and heart.has_heartbeat else None,
+        cardiac_phase=run_cardiac_phase(session, uses_heart), fitted=fitted,
         contrast_score=None if phase is None else phase.energy,
         contrast_threshold=None if phase is None else phase.threshold,
         display=session.display, send_blueprint=run_blueprint(session, methods),
@@ -488,24 +492,6 @@ def _run_recorder(session: Session, methods: Sequence[str], config: MRCConfig | 
         lossless="raw",
     )
     return recorder
-
-
-def _collect_lost_reasons(loop, method: str, n_frames: int) -> np.ndarray:
-    """An array (T,) filled, as ``loop`` predicts, with why ``method`` has no roadmap on
-    each frame (``Prediction.lost_reason``; "" elsewhere): the run's result does not keep
-    it, the summary and the status line give it."""
-    reasons = np.full(n_frames, "", dtype=object)
-    predict = loop.predict
-
-    def predict_and_keep(*args, **kwargs):
-        for i, preds in predict(*args, **kwargs):
-            pred = preds.get(method)
-            if pred is not None and pred.lost:
-                reasons[i] = pred.lost_reason or "no confident roadmap"
-            yield i, preds
-
-    loop.predict = predict_and_keep  # this loop only (an attribute of the instance)
-    return reasons
 
 
 def _run_steps(recorder: RunRecorder, n_frames: int, flush_s: float,

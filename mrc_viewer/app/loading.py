@@ -45,8 +45,9 @@ def _set_sequence(session: Session, seq, truth, source: str,
     own where it has them) and so are their notes. Everything is computed before the
     session changes; then every field of the previous input is replaced
     (:meth:`Session.replace_input`): its vessel response, mask and undo steps, reference,
-    contrasted frames, flags, run, cursor and view. A load that fails at any point leaves
-    the previous input as it was.
+    contrasted frames, flags, run, cursor and view, and its background fit is cancelled
+    (:mod:`mrc_viewer.app.prefit`). A load that fails at any point leaves the previous
+    input as it was.
     """
     if session.running:
         raise InputError(f"load: a run is in progress on {session.seq.name}; wait for its "
@@ -81,6 +82,8 @@ def _set_sequence(session: Session, seq, truth, source: str,
     except BaseException:
         session.replace_input(**previous)
         raise
+    if previous["prefit"] is not None:  # the previous input's learning, in flight or done
+        previous["prefit"].cancel()
     return session.status()
 
 

@@ -41,6 +41,9 @@ def release_session(session: Session, reason: str) -> None:
     when the run ends.
     """
     session.closed = reason
+    if session.prefit is not None:
+        session.prefit.cancel()
+    session.prefit = None
     session.seq = session.display = session.truth = session.phase = None
     session.fov_mask = session.response = session.mask = session.run = None
     session.editor_sent, session.mask_undo = [], []

@@ -29,7 +29,10 @@ import numpy as np
 from mrc import auto
 from mrc.cardiac import CardiacPhase, cycle_note
 from mrc.confidence import ConfidencePolicy
+from mrc.config import DEFAULT_PRESET, MRCConfig
 from mrc.errors import InputError, MRCError
+from mrc.inputs import build_config
+from mrc.methods import AUTO_METHOD
 from mrc.run import RunResult, confidence_policy
 from mrc.summary import RunSummary
 from mrc_viewer.record.entities import Layers
@@ -42,6 +45,7 @@ __all__ = [
     "SESSIONS_DIR",
     "AlarmSettings",
     "RunOutcome",
+    "RunSettings",
     "Session",
     "ViewSettings",
     "ViewerEventGate",
@@ -107,6 +111,22 @@ class AlarmSettings:
         (:func:`mrc.run.confidence_policy`); a mm threshold without spacing is refused."""
         return confidence_policy(True, threshold_mm=self.threshold_mm, has_spacing=has_spacing,
                                  probability=self.probability, hold_frames=self.hold_frames)
+
+
+def _default_config() -> MRCConfig:
+    return build_config(DEFAULT_PRESET)
+
+
+@dataclass(frozen=True)
+class RunSettings:
+    """What the Run button would run, as the page's run controls last said: the method
+    drop-down's value (``"auto"`` or a method), the configuration of the preset and the
+    boxes (:func:`mrc.inputs.build_config`) and the methods side by side. The background
+    fit (:mod:`mrc_viewer.app.prefit`) learns with them; a tab keeps them across inputs."""
+
+    method: str = AUTO_METHOD
+    config: MRCConfig = field(default_factory=_default_config)
+    compare: tuple[str, ...] = ()
 
 
 @dataclass
@@ -295,7 +315,7 @@ INPUT_FIELDS = (
     "seq", "display", "truth", "phase", "cardiac", "cardiac_error", "contrast_frames",
     "reference", "fov_mask", "response", "threshold", "min_size", "mask", "mask_source",
     "mask_undo", "notes", "run", "flags", "cursor", "source", "view", "timeline", "playing",
-    "last_error", "review",
+    "last_error", "review", "prefit",
 )
 
 
@@ -343,6 +363,8 @@ class Session:
     review: dict[str, Any] = field(default_factory=dict)  # grade, comment as last saved
     reviewer: str = ""  # the name last saved (kept across inputs)
     alarm: AlarmSettings = field(default_factory=AlarmSettings)  # the next run's (kept)
+    run_settings: RunSettings = field(default_factory=RunSettings)  # the Run button's (kept)
+    prefit: Any = None  # the background fit of this input (mrc_viewer.app.prefit.FitJob)
     preview_due: bool = False  # a load succeeded: the viewer gets its preview next
     last_error: str = ""
     last_used: float = field(default_factory=time.time)

@@ -9,10 +9,11 @@ recording through :class:`RecordingLogHandler`.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import threading
 import time
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -21,14 +22,15 @@ import rerun as rr
 from mrc.confidence import ConfidencePolicy
 from mrc.config import MRCConfig
 from mrc.errors import InputError
+from mrc.methods import Method
 from mrc.metrics import score_run, summarize
 from mrc.run import RunLoop, confidence_policy
 from mrc.summary import MethodSummary, RunSummary, frame_counts
 from mrc_viewer.record.entities import LIVE_IMAGE, LOGS
 from mrc_viewer.record.logger import RecordingLogger
 
-__all__ = ["FITTED", "SET_UP", "RecordingLogHandler", "RunRecorder", "parse_methods",
-           "record_run"]
+__all__ = ["FITTED", "SET_UP", "Prefitted", "RecordingLogHandler", "RunRecorder", "engine_log",
+           "parse_methods", "record_run"]
 
 log = logging.getLogger("mrc.viewer")
 
@@ -37,6 +39,42 @@ log = logging.getLogger("mrc.viewer")
 #: every method is fitted (its training logged). A live stream flushes at both, so the
 #: viewer lays out the run and shows the reference while the methods learn.
 SET_UP, FITTED = "set-up", "fitted"
+
+
+#: Methods fitted before the run on exactly its inputs (:func:`mrc.run.fit_method`), and the
+#: engine's log records emitted while they were fitted (logged into the run's recording as
+#: if emitted at its learning); what ``RunRecorder(fitted=...)`` gets from its callable.
+Prefitted = tuple[Mapping[str, Method], Sequence[logging.LogRecord]]
+
+_LEVEL_LOCK = threading.Lock()
+_LEVEL_USERS: list[int] = []  # the ``mrc`` logger's level before the first user lowered it
+
+
+@contextlib.contextmanager
+def engine_log(handler: logging.Handler) -> Iterator[None]:
+    """``handler`` on the ``mrc`` logger, which passes INFO records while it is there.
+
+    Several runs and background fits use it at once, in their own threads: the level is
+    lowered by the first and put back by the last (a save-and-restore per user would leave
+    it lowered, or put it back under another user's feet).
+    """
+    log_ = logging.getLogger("mrc")
+    with _LEVEL_LOCK:
+        if not _LEVEL_USERS:
+            _LEVEL_USERS.append(log_.level)
+            if log_.getEffectiveLevel() > logging.INFO:
+                log_.setLevel(logging.INFO)
+        else:
+            _LEVEL_USERS.append(_LEVEL_USERS[0])
+        log_.addHandler(handler)
+    try:
+        yield
+    finally:
+        with _LEVEL_LOCK:
+            log_.removeHandler(handler)
+            level = _LEVEL_USERS.pop()
+            if not _LEVEL_USERS:
+                log_.setLevel(level)
 
 
 # The recording whose run step is executing in this thread. Several runs (app sessions) can
@@ -205,7 +243,12 @@ class RunRecorder:
     (:meth:`mrc.run.RunLoop.verdict`) reach the recording. With ``first_live_early`` (the
     default) the contrasted frames before the first live one are logged just after it
     (:meth:`_predict_and_log`: the same rows, the first live roadmap sooner in a live
-    viewer); False logs every frame as it is predicted.
+    viewer); False logs every frame as it is predicted. ``fitted``, called when the run
+    would learn (after the set-up is logged: it may wait, for a fit still in progress),
+    gives methods fitted beforehand on exactly these inputs (:data:`Prefitted`, or None):
+    the run loop uses them without fitting again (``RunLoop(fitted=...)``), their log
+    records are logged then, and the run fits the others; an exception it raises is the
+    run's, as a fit's would be.
 
     Attributes
     ----------
@@ -227,7 +270,8 @@ class RunRecorder:
                  confidence: bool | ConfidencePolicy | None = True,
                  confidence_threshold_mm: float | None = None,
                  cardiac_phase: np.ndarray | None = None, raw_frames: bool = True,
-                 first_live_early: bool = True) -> None:
+                 first_live_early: bool = True,
+                 fitted: Callable[[], Prefitted | None] | None = None) -> None:
         self.seq = seq
         self.first_live_early = bool(first_live_early)
         self.cardiac_phase = cardiac_phase
@@ -236,10 +280,18 @@ class RunRecorder:
         self.confidence = confidence_policy(
             confidence, threshold_mm=confidence_threshold_mm, has_spacing=spacing is not None
         )
-        self.loop = RunLoop(seq.frames, reference=reference, contrast_frames=contrast_frames,
-                            mask=mask, methods=self.methods, config=config, fov_mask=fov_mask,
-                            pixel_spacing_mm=spacing, confidence=self.confidence,
-                            cardiac_phase=cardiac_phase)
+        self._loop_args = dict(
+            reference=reference, contrast_frames=contrast_frames, mask=mask,
+            methods=self.methods, config=config, fov_mask=fov_mask, pixel_spacing_mm=spacing,
+            confidence=self.confidence, cardiac_phase=cardiac_phase)
+        self.loop = RunLoop(seq.frames, **self._loop_args)
+        self._fitted = fitted
+        #: The methods the run did not fit itself (given by ``fitted``), once it has learnt.
+        self.prefitted: tuple[str, ...] = ()
+        #: Why each method has no roadmap on a frame (``Prediction.lost_reason``; "" where
+        #: it has one), (T,) object arrays filled as the frames are predicted.
+        self.lost_reason = {m: np.full(seq.frames.shape[0], "", dtype=object)
+                            for m in self.methods}
         self.recording = recording
         self.true_masks = _true_masks(truth, seq.frames.shape)
         self.notes = tuple(notes)
@@ -270,28 +322,22 @@ class RunRecorder:
     def steps(self) -> Iterator[int | str]:
         """Run and log; yields :data:`SET_UP` once the set-up is logged, :data:`FITTED`
         once every method is fitted, then each frame index."""
-        handler = RecordingLogHandler(self.recording, warnings=self.warnings)
+        self._handler = handler = RecordingLogHandler(self.recording, warnings=self.warnings)
         handler.setLevel(logging.INFO)
-        mrc_log = logging.getLogger("mrc")
-        old_level = mrc_log.level
-        if mrc_log.getEffectiveLevel() > logging.INFO:
-            mrc_log.setLevel(logging.INFO)
-        mrc_log.addHandler(handler)
         steps = self._steps()
-        try:
-            while True:
-                _ACTIVE.recording = self.recording
-                try:
-                    step = next(steps)
-                except StopIteration:
-                    return
-                finally:
-                    _ACTIVE.recording = None
-                yield step
-        finally:
-            steps.close()
-            mrc_log.removeHandler(handler)
-            mrc_log.setLevel(old_level)
+        with engine_log(handler):
+            try:
+                while True:
+                    _ACTIVE.recording = self.recording
+                    try:
+                        step = next(steps)
+                    except StopIteration:
+                        return
+                    finally:
+                        _ACTIVE.recording = None
+                    yield step
+            finally:
+                steps.close()
 
     def _log_step(self, i: int, preds: dict, verdicts: dict, engine_ms: float,
                   loop_ms: dict[int, float]) -> None:
@@ -325,6 +371,9 @@ class RunRecorder:
         t0 = time.perf_counter()
         for i, preds in loop.predict():
             verdicts = {m: loop.verdict(m) for m in preds}
+            for m, pred in preds.items():
+                if pred.lost:
+                    self.lost_reason[m][i] = pred.lost_reason or "no confident roadmap"
             engine_ms = (time.perf_counter() - t0) * 1e3
             if i < first_live:
                 ahead.append((i, preds, verdicts, engine_ms))
@@ -349,6 +398,20 @@ class RunRecorder:
                     ahead = []
                     logger.set_time(i, self._time(i))
             t0 = time.perf_counter()
+
+    def _take_prefitted(self) -> RunLoop:
+        """The run loop with the methods ``fitted`` gives (their log records logged now, in
+        this run's step), or the loop as made."""
+        given = self._fitted() if self._fitted is not None else None
+        if given is None:
+            return self.loop
+        methods, records = given
+        for record in records:
+            self._handler.handle(record)
+        fitted = {m: comp for m, comp in methods.items() if m in self.methods}
+        self.prefitted = tuple(fitted)
+        self.loop = RunLoop(self.seq.frames, **self._loop_args, fitted=fitted)
+        return self.loop
 
     def _steps(self) -> Iterator[int | str]:
         seq, loop, logger = self.seq, self.loop, self.logger
@@ -380,8 +443,10 @@ class RunRecorder:
         yield SET_UP
 
         logger.set_time(reference, self._time(reference))
+        loop = self._take_prefitted()
         for m, comp in loop.fit():
-            log.info("%s: learnt in %.3f s", m, comp.learning_time_s)
+            log.info("%s: learnt in %.3f s%s", m, comp.learning_time_s,
+                     " before Run (in the background)" if m in self.prefitted else "")
             logger.log_training(m, comp, cf)
             logger.set_time(reference, self._time(reference))
         yield FITTED
