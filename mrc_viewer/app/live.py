@@ -346,6 +346,10 @@ def run_live(session: Session, method: str = AUTO_METHOD, config: MRCConfig | No
     alarm reach the recording and ``session.run``. The vessel mask the run uses is saved
     beside the recording (``<sequence>-<method>.run-mask.png``) when it starts: the export
     copies that file.
+    Methods learnt in the background on exactly these inputs (:mod:`mrc_viewer.app.prefit`,
+    :func:`~mrc_viewer.app.prefit.take_fit`) are used without fitting again, once a fit in
+    progress has ended; a fit of other inputs is dropped; what the run fitted is kept for
+    the next run on the same inputs.
     When the generator is done, ``session.run`` holds the :class:`RunOutcome`; the
     recording stream is released whatever happens, and a session closed during the run
     is released when it ends.
@@ -367,7 +371,7 @@ def run_live(session: Session, method: str = AUTO_METHOD, config: MRCConfig | No
     live = LiveRecording(session, f"{session.seq.name} · {label}", dest=dest)
     session.show(live.recording_id, "run")
     session.running = True
-    recorder = None
+    recorder, done = None, False
     try:
         recorder = _run_recorder(session, [method, *compare], config, live.rec, mask,
                                  policy, uses_heart=uses_heart, method_note=method_note,
@@ -387,6 +391,7 @@ def run_live(session: Session, method: str = AUTO_METHOD, config: MRCConfig | No
                                  method_note=method_note,
                                  lost_reason=recorder.lost_reason[method])
         session.flags = set()
+        done = True
     except BaseException:
         live.abort()
         with contextlib.suppress(OSError):
@@ -398,8 +403,8 @@ def run_live(session: Session, method: str = AUTO_METHOD, config: MRCConfig | No
         session.running = False
         if session.closed.startswith("pending: "):
             release_session(session, session.closed.removeprefix("pending: "))
-        else:
-            schedule_fit(session)  # edits made during the run: the next run's learning
+        elif done:  # edits made during the run: the next run's learning
+            schedule_fit(session)
 
 
 def run_detached(session: Session, method: str = AUTO_METHOD, config: MRCConfig | None = None,
