@@ -86,6 +86,7 @@ from calibrate_confidence import (
     _method_and_config,
     _write_csv,
     auroc,
+    drawn_by_mrc,
     read_rows,
 )
 
@@ -224,18 +225,6 @@ def _read(path: Path) -> list[dict]:
         for s in SIGNALS:
             r.setdefault(s, float("nan"))
     return rows
-
-
-def drawn_by_mrc(row: dict) -> bool:
-    """Whether a gated row's roadmap is its MRC's own prediction (``library_frame`` -1, no
-    tier; :meth:`mrc.confidence.ConfidenceAssessor.drawn_by_mrc`). Rows written without
-    ``library_frame`` tell it by their ``library_correction_px``, undefined exactly there."""
-    if row["method"] != "gated" or is_fallback(row):
-        return False
-    j = row.get("library_frame", float("nan"))
-    if j == "" or not np.isfinite(float(j)):
-        return not np.isfinite(row.get("library_correction_px", np.nan))
-    return int(j) == -1
 
 
 def scale_key(row: dict, cals, mrc_key: str | None = GATED_MRC_KEY) -> str:

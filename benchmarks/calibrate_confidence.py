@@ -201,6 +201,8 @@ def collect(
                         "spacing_mm": ph.pixel_spacing_mm,
                         "predict_ms": 1e3 * (t1 - t0),
                         "confidence_ms": 1e3 * (t2 - t1),
+                        "fallback_tier": pred.fallback,
+                        "library_frame": int(pred.library_frame),
                         **sig,
                     }
                 )
@@ -280,7 +282,8 @@ def collect_tracks_lost(
                 "method": key, "preset": key.partition("/")[2], "frame": i, "stressed": 1,
                 "lost": int(pred.lost), "md_px": score.md, "spacing_mm": ph.pixel_spacing_mm,
                 "predict_ms": 1e3 * (t1 - t0), "confidence_ms": 1e3 * (t2 - t1),
-                "fallback_tier": pred.fallback, **sig,
+                "fallback_tier": pred.fallback, "library_frame": int(pred.library_frame),
+                **sig,
             })
     return rows
 
@@ -306,6 +309,27 @@ def read_rows(path: Path) -> list[dict]:
         for sig in SIGNALS:
             r.setdefault(sig, float("nan"))
     return rows
+
+
+def drawn_by_mrc(row: dict) -> bool:
+    """Whether a gated row's roadmap is its MRC's own prediction (``library_frame`` -1, no
+    tier; :meth:`mrc.confidence.ConfidenceAssessor.drawn_by_mrc`): such a frame is judged
+    with MRC's calibration, so the ``gated`` fit leaves it out. Rows written without
+    ``library_frame`` tell it by their ``library_correction_px``, undefined exactly there."""
+    if row["method"] != "gated" or row.get("fallback_tier", "") or row.get("fallback") == 1.0:
+        return False
+    j = row.get("library_frame", float("nan"))
+    if j == "" or not np.isfinite(float(j)):
+        return not np.isfinite(row.get("library_correction_px", np.nan))
+    return int(j) == -1
+
+
+def fit_rows(rows: list[dict]) -> list[dict]:
+    """The rows a calibration is fitted and scored on: not lost, with a finite MD, and not
+    a gated frame its MRC drew (:func:`drawn_by_mrc`: judged with MRC's calibration, so the
+    ``gated`` calibration is fitted on the library's roadmaps only)."""
+    return [r for r in rows if not r["lost"] and np.isfinite(r["md_px"])
+            and not drawn_by_mrc(r)]
 
 
 def design(rows: list[dict]) -> np.ndarray:
@@ -654,8 +678,8 @@ def main(argv: list[str] | None = None) -> int:
     cals = dict(old)
     fit = [] if args.tracks_lost else fit  # those rows are for the fallback fit only
     for key in fit:
-        tr = usable(rows_by.get((key, "train"), []))
-        te = usable(rows_by.get((key, "heldout"), []))
+        tr = fit_rows(rows_by.get((key, "train"), []))
+        te = fit_rows(rows_by.get((key, "heldout"), []))
         cals[key] = calibrate(key, tr, te, args, FIT_SIGNALS.get(key, SIGNALS))
     tiers = [r for path in args.fallback_csv for r in read_rows(path)]
     if args.tracks_lost:

@@ -102,3 +102,18 @@ def test_the_fallback_fit_weighs_only_what_a_tier_could_not_see(cc) -> None:
     assert cal.coefficients["fallback_residual_px"] == pytest.approx(0.6, abs=0.05)
     assert "--tracks-lost" in cal.source and "held out syn-6" in cal.source
     assert set(cal.signal_max) <= weighed
+
+
+def test_the_gated_fit_leaves_out_the_frames_its_mrc_drew(cc) -> None:
+    base = {"method": "gated", "lost": 0, "md_px": 1.0, "fallback_tier": "",
+            "fallback": 0.0, "library_correction_px": 0.4}
+    library = dict(base, library_frame=3)
+    mrc = dict(base, library_frame=-1, library_correction_px=float("nan"))
+    old_mrc = dict(base, library_correction_px=float("nan"))  # written without the column
+    tier = dict(base, fallback_tier="image", fallback=1.0, library_frame=2)
+    robust = dict(base, method="mrc/robust", library_frame=-1)
+    lost = dict(library, lost=1)
+    assert [cc.drawn_by_mrc(r) for r in (library, mrc, old_mrc, tier, robust)] == [
+        False, True, True, False, False]
+    kept = cc.fit_rows([library, mrc, old_mrc, tier, robust, lost])
+    assert kept == [library, tier, robust]
