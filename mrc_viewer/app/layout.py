@@ -268,6 +268,11 @@ def _learn(state) -> None:
     schedule_fit(state)
 
 
+def _learn_loaded(state) -> None:
+    """A sequence was loaded: its learning starts at once (a load comes alone)."""
+    schedule_fit(state, settle_s=0.0)
+
+
 def _learn_settings(state, method, preset, rho, n_vascular, n_nonvascular, gof,
                     compare) -> None:
     """The run controls changed: what the Run button would run, learnt in the background.
@@ -290,7 +295,7 @@ _LEARN = dict(fn=_learn, outputs=None, queue=False, show_progress="hidden")
 def _wire_load(p: _Page, ctl: AppController, initial_input: str | None) -> None:
     loaded = dict(outputs=[p.state, p.status, *(p[k] for k in LOADED)])
     preview = dict(fn=ctl.stream_preview, inputs=[p.state], outputs=[p.viewer])
-    learn = dict(_LEARN, inputs=[p.state])
+    learn = dict(_LEARN, fn=_learn_loaded, inputs=[p.state])
     p.demo_btn.click(ctl.on_demo, [p.state], **loaded).then(**learn).then(**preview)
     (p.upload.upload(ctl.on_upload, [p.state, p.upload], **loaded)
      .then(lambda: gr.update(value=None), None, [p.upload], queue=False)  # ready for the next

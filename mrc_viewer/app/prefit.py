@@ -17,10 +17,11 @@ drops the previous input's fit, in flight or done.
 One worker thread per process (:class:`FitWorker`) fits one job at a time, never in a
 Gradio or server thread; a newer job of a session replaces its older one not yet started
 (a started one runs to its end and is thrown away), and a job waits ``settle_s`` after it
-was asked for (edits come in bursts) unless a run waits for it. The worker reads only the
-job's own copies of the inputs, never the session. An exception of the fit is kept and
-raised by the run that takes it, where a fit of its own would have raised it. The
-engine's log records of the fit are kept too, and logged into that run's recording.
+was asked for (edits come in bursts; a load comes alone and starts at once) unless a run
+waits for it. The worker reads only the job's own copies of the inputs, never the
+session. An exception of the fit is kept and raised by the run that takes it, where a fit
+of its own would have raised it. The engine's log records of the fit are kept too, and
+logged into that run's recording.
 
 BLAS: the engine's learning limits BLAS to one thread for its duration
 (:mod:`mrc.engine._blas`, a process-wide setting saved and restored by each fit); two fits
@@ -243,10 +244,11 @@ class FitWorker:
         self._jobs: list[FitJob] = []
         self._thread: threading.Thread | None = None
 
-    def submit(self, spec: FitSpec, owner: str) -> FitJob:
-        """Queue a fit of ``spec`` for ``owner`` (a session id); the owner's jobs not yet
-        started are cancelled."""
-        job = FitJob(spec, owner, settle_s=self.settle_s, worker=self)
+    def submit(self, spec: FitSpec, owner: str, *, settle_s: float | None = None) -> FitJob:
+        """Queue a fit of ``spec`` for ``owner`` (a session id), to start ``settle_s``
+        from now (default: the worker's); the owner's jobs not yet started are cancelled."""
+        job = FitJob(spec, owner, settle_s=self.settle_s if settle_s is None else settle_s,
+                     worker=self)
         with self._cond:
             for old in self._jobs:
                 if old.owner == owner:
@@ -298,8 +300,10 @@ def worker() -> FitWorker:
         return _WORKER
 
 
-def schedule_fit(session: Session | None) -> FitJob | None:
-    """Start (after :data:`FIT_SETTLE_S`) the fit a Run with the session's
+def schedule_fit(session: Session | None, *, settle_s: float | None = None
+                 ) -> FitJob | None:
+    """Start (after ``settle_s``, by default :data:`FIT_SETTLE_S`; 0 after a load, which
+    comes alone) the fit a Run with the session's
     :class:`~mrc_viewer.app.session.RunSettings` would do now, unless the session already
     has it (done, in progress or waiting); a fit of other inputs is dropped. Nothing while
     a run is in progress (its end schedules again) or when no run could start (no
@@ -317,7 +321,7 @@ def schedule_fit(session: Session | None) -> FitJob | None:
             return job
         if job is not None:
             job.cancel()
-        session.prefit = worker().submit(spec, session.session_id)
+        session.prefit = worker().submit(spec, session.session_id, settle_s=settle_s)
         return session.prefit
 
 

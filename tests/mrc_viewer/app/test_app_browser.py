@@ -537,6 +537,9 @@ def test_app_end_to_end(app_server):
             assert "Error" not in _status(page), _status(page)
             text = page.locator("#run-summary").inner_text()
             assert "frames: 36 = " in text and "acquisition frame rate unknown" in text, text
+            # the page's events started the learning before Run, and the run used it
+            server_log = (ARTIFACTS / "app-server.log").read_text()
+            assert "before Run (in the background)" in server_log, "no run used the learning"
         finally:
             browser.close()
 

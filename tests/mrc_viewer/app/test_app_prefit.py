@@ -72,6 +72,12 @@ def test_a_settled_fit_is_used_by_run_and_gives_the_same_run(demo, fits, tmp_pat
     np.testing.assert_allclose(used.expected_error, run.expected_error, equal_nan=True)
 
 
+def test_a_load_starts_its_fit_without_settling(demo, fits):
+    job = schedule_fit(demo, settle_s=0.0)  # as the page does after a load
+    assert job.done.wait(30) and not job.urgent  # nobody hurried it
+    assert job.state == "ready" and fits == [("background", "mrc")]
+
+
 def test_run_pressed_at_once_waits_for_the_fit_in_progress(demo, fits):
     job = schedule_fit(demo)  # settling for FIT_SETTLE_S: the run hurries it
     assert job.state == "waiting"
