@@ -246,3 +246,29 @@ def test_the_beat_is_carried_by_the_breathing() -> None:
     np.testing.assert_allclose(d[inner], expected[inner], atol=1e-5)
     np.testing.assert_array_equal(compose_fields(np.zeros_like(breathing), breathing),
                                   breathing)
+
+
+def test_still_tissue_beats_the_vessels_not_the_texture(beat: Phantom,
+                                                        small_phantom: Phantom) -> None:
+    """beating_tissue=False: the same beating truth, but away from the vessels and the
+    catheter every frame is the breathing-only phantom's, pixel for pixel."""
+    still = make_phantom(seed=0, n_frames=40, n_contrast=14, heart_rate_bpm=HR,
+                         beating_tissue=False)
+    assert np.array_equal(still.true_displacement, beat.true_displacement)
+    assert np.array_equal(still.true_masks, beat.true_masks)
+    es = _end_systole(beat, small_phantom)
+    near = cv2.dilate((beat.true_masks.any(axis=0) | small_phantom.true_masks.any(axis=0)
+                       | beat.catheter_mask).astype(np.uint8), disk(10)) > 0
+    heart = (beat.heart_weight > 0.99) & beat.fov_mask & ~near
+    assert heart.sum() > 1000
+    for t in (es, 39):
+        assert np.array_equal(still.frames[t][heart], small_phantom.frames[t][heart]), t
+    # With the default the texture over the heart beats: those pixels differ.
+    assert not np.array_equal(beat.frames[es][heart], small_phantom.frames[es][heart])
+
+
+def test_still_tissue_needs_a_heartbeat() -> None:
+    with pytest.raises(InputError, match="beating_tissue=False needs heart_rate_bpm"):
+        make_phantom(seed=0, n_frames=5, n_contrast=3, beating_tissue=False)
+    with pytest.raises(InputError, match="beating_tissue must be True or False"):
+        make_phantom(seed=0, n_frames=5, n_contrast=3, heart_rate_bpm=70, beating_tissue=1)
