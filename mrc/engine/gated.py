@@ -20,8 +20,8 @@ cycle, the live frame given the roadmap of its cardiac phase, shifted by what mo
    table: the dense optical flow from that library frame to the live frame (DIS, the
    default ``GatingConfig.correction="dis"``), or the difference of MRC's predictions of
    each vascular corner from the two frames' tracks (``"mrc"``), moves the library
-   frame's roadmap. A library frame whose roadmap was followed badly
-   (``GatingConfig.min_quality``) gives way to MRC's own prediction.
+   frame's roadmap. With ``GatingConfig.min_quality`` above 0, a library frame whose
+   roadmap was followed badly gives way to MRC's own prediction.
 3. **MRC first where its model holds.** When MRC's model predicts most of the tree's
    vascular corners (``GatingConfig.mrc_share``: each has a non-vascular partner at
    Pearson > 0.9 over the contrasted frames, beat included), the surroundings carry the
@@ -105,7 +105,12 @@ class GatingConfig:
         A live frame matched to a library frame whose roadmap was followed on fewer than
         this share of the vascular corners (:attr:`RoadmapLibrary.quality`: early
         contrast, a phase where the tracks slipped) gets MRC's own prediction from the
-        live frame instead (``library_frame`` -1). 0 keeps every library roadmap.
+        live frame instead (``library_frame`` -1). The default, 0, keeps every library
+        roadmap: on every beating phantom family and on the shared RCA run a badly
+        followed library roadmap still lies closer to the vessels than MRC's prediction
+        (with 0.8, the RCA run's MD is 0.94x static's against 0.92x; on the beating
+        phantoms whose texture breathes only, ``make_phantom(beating_tissue=False)``,
+        0.41-0.98 mm against 0.38-0.63; docs/CARDIAC.md).
     own_vessels : bool
         Fuse each library roadmap with that frame's own vessels that the carried
         reference mask lacks (:func:`mrc.engine.own_vessels.own_vessels`: branches that
@@ -151,7 +156,7 @@ class GatingConfig:
     phase_window: float = 0.1
     correction: str = "dis"
     thumbnail: int = 64
-    min_quality: float = 0.8
+    min_quality: float = 0.0
     own_vessels: bool = False
     flow_margin: int | None = 48
     flow_scale: int = 2
@@ -411,7 +416,7 @@ class GatedCompensator:
         if found is not None:
             j, shift, n_used = found
             delta, tier, why, live = self._breathing(j, res.flow, res.tracked, shift, frame8)
-            if not tier and lib.quality[j] < g.min_quality:
+            if not tier and g.min_quality > 0 and lib.quality[j] < g.min_quality:
                 # That phase's roadmap was not followed: MRC's own prediction instead
                 # (the dense correction asks MRC only here, off the common path).
                 if g.correction == "dis":

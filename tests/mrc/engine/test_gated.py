@@ -171,13 +171,13 @@ def test_a_frame_mrc_cannot_predict_gets_a_low_confidence_roadmap(beating):
 
 
 def test_a_library_frame_followed_badly_gives_way_to_mrc(beating):
-    """A library roadmap whose tracks slipped (quality below min_quality) is not drawn:
-    the live frame gets MRC's own prediction, named as library frame -1."""
+    """With min_quality, a library roadmap whose tracks slipped (quality below it) is not
+    drawn: the live frame gets MRC's own prediction, named as library frame -1."""
     cf = list(beating.contrast_frames)
     g = GatedCompensator.fit(
         beating.frames[cf], cf.index(beating.reference), beating.reference_mask,
         MRCConfig.robust(), fov_mask=beating.fov_mask,
-        frame_phase=beating.cardiac_phase[cf],
+        frame_phase=beating.cardiac_phase[cf], gating=GatingConfig(min_quality=0.8),
     )
     frame, phase = beating.frames[30], float(beating.cardiac_phase[30])
     kept = g.predict(frame, phase=phase)
@@ -191,8 +191,8 @@ def test_a_library_frame_followed_badly_gives_way_to_mrc(beating):
     assert np.array_equal(own.mask, mrc.mask)
     assert np.isfinite(own.pair_spread_px).any()  # MRC's pairs' spread comes with it
     np.testing.assert_array_equal(own.pair_spread_px, mrc.pair_spread_px)
-    # min_quality 0 keeps the library roadmap however it was followed.
-    g.gating = GatingConfig(min_quality=0.0)
+    # min_quality 0 (the default) keeps the library roadmap however it was followed.
+    g.gating = GatingConfig()
     g.reset_live_tracking()
     assert g.predict(frame, phase=phase).library_frame >= 0
 
