@@ -23,7 +23,12 @@ LK passes (forward, then back to the reference), as the preset needs. It also re
 learning time (tracking the contrasted frames and fitting) beside two floors (the bare LK of
 every corner through the other contrasted frames from scratch, and the same started at the
 reference positions on the base image only, as the warm-started preset mostly tracks), and
-the peak memory of the prediction loop as the number of frames grows.
+the peak memory of the prediction loop as the number of frames grows. With
+``vascular_track_contrast_px`` (the robust preset) a third floor is the warm-started bare
+LK of exactly the tracks the preset learns from: the vascular corners on the
+local-contrast copies of the frames, the non-vascular ones on the frames. One more fit,
+not timed, counts the learning's LK calls and where its time goes (corners, the
+forward-backward probe, the local-contrast copies, warm and cold LK calls, the fit).
 """
 
 from __future__ import annotations
@@ -40,8 +45,10 @@ import tracemalloc
 import cv2
 import numpy as np
 
+import mrc.engine.compensator as compensator_module
 from mrc import Compensator, MRCConfig
 from mrc.engine.tracking import lk_parameters
+from mrc.engine.window import local_contrast_frames
 from mrc.phantom import make_phantom
 
 
@@ -63,6 +70,70 @@ def _overrides(pairs: list[str]) -> dict[str, object]:
     return out
 
 
+def _warm_floor_ms(
+    pairs: list[tuple[np.ndarray, np.ndarray, np.ndarray]], r_index: int, lk: dict, passes: int
+) -> float:
+    """Bare LK of each ``(reference8, frames8, points)`` through every other frame, started
+    at the reference positions on the base image only, milliseconds."""
+    warm_lk = {**lk, "maxLevel": 0, "flags": cv2.OPTFLOW_USE_INITIAL_FLOW}
+    t0 = time.perf_counter()
+    for ref8, frames8, pts in pairs:
+        for m in range(len(frames8)):
+            if m == r_index:
+                continue
+            nxt, _, _ = cv2.calcOpticalFlowPyrLK(ref8, frames8[m], pts, pts.copy(), **warm_lk)
+            if passes == 2:
+                cv2.calcOpticalFlowPyrLK(frames8[m], ref8, nxt, pts.copy(), **warm_lk)
+    return (time.perf_counter() - t0) * 1e3
+
+
+def _learning_profile(contrast: np.ndarray, r_index: int, mask: np.ndarray, cfg) -> dict:
+    """One untimed fit with its LK calls counted and its stages timed, milliseconds.
+
+    LK calls are "warm" (started from given positions, ``OPTFLOW_USE_INITIAL_FLOW``) or
+    "cold" (from scratch, the full pyramid: the retries of failed warm tracks in a
+    warm-started preset), each with its number of calls, points and time.
+    """
+    lk_calls: dict[str, list[float]] = {"warm": [0, 0, 0.0], "cold": [0, 0, 0.0]}
+    stages: dict[str, float] = {}
+    bare_lk = cv2.calcOpticalFlowPyrLK
+
+    def counted_lk(prev, nxt, pts, guess, **kw):
+        t0 = time.perf_counter()
+        out = bare_lk(prev, nxt, pts, guess, **kw)
+        row = lk_calls["warm" if kw.get("flags", 0) else "cold"]
+        row[0], row[1], row[2] = row[0] + 1, row[1] + len(pts), row[2] + time.perf_counter() - t0
+        return out
+
+    def timed(name, fn):
+        def call(*args, **kwargs):
+            t0 = time.perf_counter()
+            out = fn(*args, **kwargs)
+            stages[name] = stages.get(name, 0.0) + (time.perf_counter() - t0) * 1e3
+            return out
+
+        return call
+
+    names = ("detect_corners", "probe_fb_threshold", "local_contrast_frames", "_learn_model")
+    saved = {name: getattr(compensator_module, name) for name in names}
+    cv2.calcOpticalFlowPyrLK = counted_lk
+    for name, fn in saved.items():
+        setattr(compensator_module, name, timed(name, fn))
+    try:
+        comp = Compensator.fit(contrast, r_index, mask, cfg)
+    finally:
+        cv2.calcOpticalFlowPyrLK = bare_lk
+        for name, fn in saved.items():
+            setattr(compensator_module, name, fn)
+    return {
+        "learning_ms": comp.learning_time_s * 1e3,
+        "stages_ms": stages,
+        "lk_calls": {k: int(v[0]) for k, v in lk_calls.items()},
+        "lk_points": {k: int(v[1]) for k, v in lk_calls.items()},
+        "lk_ms": {k: v[2] * 1e3 for k, v in lk_calls.items()},
+    }
+
+
 def bench_size(
     size: int, preset: str, repeats: int, n_frames: int, variant: dict[str, object] | None = None
 ) -> dict:
@@ -80,8 +151,8 @@ def bench_size(
     lk = lk_parameters(cfg)
     passes = 1 if cfg.fb_max_error is None else 2  # the forward-backward check tracks back
     r_index = ph.contrast_frames.index(ph.reference)
-    learn, learn_floor, learn_warm_floor = [], [], []
-    warm_lk = {**lk, "maxLevel": 0, "flags": cv2.OPTFLOW_USE_INITIAL_FLOW}
+    learn, learn_floor, learn_warm_floor, learn_split_floor = [], [], [], []
+    contrast_px = cfg.vascular_track_contrast_px
     for _ in range(repeats):
         comp = Compensator.fit(contrast, r_index, ph.reference_mask, cfg)
         learn.append((comp.training.track_s, comp.training.fit_s))
@@ -101,18 +172,26 @@ def bench_size(
         learn_floor.append((time.perf_counter() - t0) * 1e3)
         # The warm floor: the same bare calls started at the reference positions on the
         # base image only (maxLevel 0), as a warm-started preset's tracks mostly are.
-        t0 = time.perf_counter()
-        for m in range(len(contrast)):
-            if m == r_index:
-                continue
-            nxt, _, _ = cv2.calcOpticalFlowPyrLK(
-                comp.reference_frame, frames8[m], every, every.copy(), **warm_lk
-            )
-            if passes == 2:
-                cv2.calcOpticalFlowPyrLK(
-                    frames8[m], comp.reference_frame, nxt, every.copy(), **warm_lk
+        learn_warm_floor.append(
+            _warm_floor_ms([(comp.reference_frame, frames8, every)], r_index, lk, passes)
+        )
+        if contrast_px is not None:
+            # The split floor: the tracks the preset learns from, the vascular corners on
+            # the local-contrast copies (made beforehand, not timed here).
+            contrast8 = local_contrast_frames(frames8, float(contrast_px))
+            nv = len(comp.vascular_corners)
+            learn_split_floor.append(
+                _warm_floor_ms(
+                    [
+                        (contrast8[r_index], contrast8, every[:nv].copy()),
+                        (comp.reference_frame, frames8, every[nv:].copy()),
+                    ],
+                    r_index,
+                    lk,
+                    passes,
                 )
-        learn_warm_floor.append((time.perf_counter() - t0) * 1e3)
+            )
+    profile = _learning_profile(contrast, r_index, ph.reference_mask, cfg)
     pts = comp.nonvascular_corners.reshape(-1, 1, 2)
     ref = comp.reference_frame
     # The variant (by default the preset with warm-started live tracking,
@@ -188,6 +267,8 @@ def bench_size(
         "learning_ms": _median([(a + b) * 1e3 for a, b in learn]),
         "learning_bare_lk_ms": _median(learn_floor),
         "learning_warm_lk_ms": _median(learn_warm_floor),
+        "learning_split_lk_ms": _median(learn_split_floor) if learn_split_floor else None,
+        "learning_profile": profile,
         "warm_learning_ms": _median([(a + b) * 1e3 for a, b in warm_learn]),
         "warm_fit_ms": _median([b * 1e3 for _, b in warm_learn]),
         "fit_ms": _median([b * 1e3 for _, b in learn]),
@@ -240,6 +321,24 @@ def main() -> None:
             f"the same warm-started on the base image {r['learning_warm_lk_ms']:.1f} ms; "
             f"fit {r['fit_ms']:.2f} ms, k={r['k_contrast']}); with {changed}: "
             f"{r['warm_learning_ms']:.1f} ms (fit {r['warm_fit_ms']:.2f} ms)\n"
+            f"  learning / the warm floor: x{r['learning_ms'] / r['learning_warm_lk_ms']:.2f}"
+        )
+        if r["learning_split_lk_ms"] is not None:
+            print(
+                f"  the warm floor of the tracks it learns from (vascular on the "
+                f"local-contrast copies) {r['learning_split_lk_ms']:.1f} ms; learning "
+                f"x{r['learning_ms'] / r['learning_split_lk_ms']:.2f} that"
+            )
+        prof = r["learning_profile"]
+        calls = ", ".join(
+            f"{k} {prof['lk_calls'][k]} calls / {prof['lk_points'][k]} points "
+            f"{prof['lk_ms'][k]:.1f} ms"
+            for k in ("warm", "cold")
+        )
+        stages = ", ".join(f"{k} {v:.1f} ms" for k, v in prof["stages_ms"].items())
+        print(
+            f"  one more fit, profiled: learning {prof['learning_ms']:.1f} ms; LK {calls}; "
+            f"{stages}\n"
             f"  peak MiB by live frames kept {r['peak_mib_by_frames']}"
         )
     if len(results) > 1:
