@@ -267,6 +267,11 @@ def bench_size(
         "learning_ms": _median([(a + b) * 1e3 for a, b in learn]),
         "learning_bare_lk_ms": _median(learn_floor),
         "learning_warm_lk_ms": _median(learn_warm_floor),
+        # Each fit over the floor measured right after it: steadier than the ratio of the
+        # medians on a machine whose load changes between repeats.
+        "learning_over_warm_lk": _median(
+            [(a + b) * 1e3 / f for (a, b), f in zip(learn, learn_warm_floor, strict=True)]
+        ),
         "learning_split_lk_ms": _median(learn_split_floor) if learn_split_floor else None,
         "learning_profile": profile,
         "warm_learning_ms": _median([(a + b) * 1e3 for a, b in warm_learn]),
@@ -321,7 +326,8 @@ def main() -> None:
             f"the same warm-started on the base image {r['learning_warm_lk_ms']:.1f} ms; "
             f"fit {r['fit_ms']:.2f} ms, k={r['k_contrast']}); with {changed}: "
             f"{r['warm_learning_ms']:.1f} ms (fit {r['warm_fit_ms']:.2f} ms)\n"
-            f"  learning / the warm floor: x{r['learning_ms'] / r['learning_warm_lk_ms']:.2f}"
+            f"  learning / the warm floor: x{r['learning_ms'] / r['learning_warm_lk_ms']:.2f} "
+            f"(median of each fit's own ratio x{r['learning_over_warm_lk']:.2f})"
         )
         if r["learning_split_lk_ms"] is not None:
             print(
