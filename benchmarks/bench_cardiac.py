@@ -12,11 +12,13 @@ predictions' own, ``Prediction.timings``), and with the phase estimated
 from the images (``mrc.cardiac``). MD is
 scored on the live frames against the true masks (mm); times are medians over live frames
 on this machine (compare ratios measured side by side, not times across machines).
+With ``--still-tissue`` the phantoms' texture breathes only and only the vessels and the
+catheter beat (``make_phantom(beating_tissue=False)``).
 
 Usage::
 
     python benchmarks/bench_cardiac.py [--seeds 0 1 2] [--heart-rate 72] [--realistic]
-        [--csv docs/results/cardiac.csv]
+        [--still-tissue] [--csv docs/results/cardiac.csv]
 """
 
 from __future__ import annotations
@@ -76,9 +78,11 @@ def robust_run(ph, method: str, phase: np.ndarray | None) -> RunResult:
     return loop.result(method)
 
 
-def run_phantom(seed: int, heart_rate: float, realistic: bool) -> list[dict]:
+def run_phantom(seed: int, heart_rate: float, realistic: bool,
+                beating_tissue: bool = True) -> list[dict]:
     """Every row of one beating phantom."""
-    ph = make_phantom(seed=seed, heart_rate_bpm=heart_rate, realistic=realistic)
+    ph = make_phantom(seed=seed, heart_rate_bpm=heart_rate, realistic=realistic,
+                      beating_tissue=beating_tissue)
     image = cardiac_phase(ph.frames, mode="image", frame_time_ms=ph.frame_time_ms,
                           fov_mask=ph.fov_mask)
     out = []
@@ -89,7 +93,8 @@ def run_phantom(seed: int, heart_rate: float, realistic: bool) -> list[dict]:
             md = np.array([score_frame(ph.true_masks[i], preds[i].mask,
                                        pixel_spacing_mm=ph.pixel_spacing_mm).md for i in live])
             out.append({
-                "seed": seed, "realistic": realistic, "heart_rate_bpm": heart_rate, "row": row,
+                "seed": seed, "realistic": realistic, "heart_rate_bpm": heart_rate,
+                "beating_tissue": beating_tissue, "row": row,
                 "phase_source": "phantom r waves",
                 "md_mean_mm": float(np.nanmean(md)), "md_median_mm": float(np.nanmedian(md)),
                 "md_max_mm": float(np.nanmax(md)),
@@ -113,7 +118,8 @@ def run_phantom(seed: int, heart_rate: float, realistic: bool) -> list[dict]:
             for i in live
         ])
         out.append({
-            "seed": seed, "realistic": realistic, "heart_rate_bpm": heart_rate, "row": row,
+            "seed": seed, "realistic": realistic, "heart_rate_bpm": heart_rate,
+            "beating_tissue": beating_tissue, "row": row,
             "phase_source": (
                 "phantom r waves" if row == "gated"
                 else image.source if row == "gated-image" else ""
@@ -133,14 +139,18 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     ap.add_argument("--heart-rate", type=float, default=72.0)
     ap.add_argument("--realistic", action="store_true", help="real hepatic tree backgrounds")
+    ap.add_argument("--still-tissue", action="store_true",
+                    help="the texture breathes only; the vessels and catheter beat")
     ap.add_argument("--csv", type=Path, default=None, help="write the rows here")
     args = ap.parse_args(argv)
     rows = []
     t0 = time.perf_counter()
     for seed in args.seeds:
-        rows += run_phantom(seed, args.heart_rate, args.realistic)
+        rows += run_phantom(seed, args.heart_rate, args.realistic, not args.still_tissue)
     print(f"{len(args.seeds)} beating phantoms at {args.heart_rate:g} bpm "
-          f"({'realistic' if args.realistic else 'synthetic'}), {time.perf_counter() - t0:.0f} s")
+          f"({'realistic' if args.realistic else 'synthetic'}"
+          f"{', texture breathing only' if args.still_tissue else ''}), "
+          f"{time.perf_counter() - t0:.0f} s")
     print("| row | mean MD (mm) | median MD | max MD | lost | low-confidence | ms/frame | "
           "learning (s) |")
     print("|---|---|---|---|---|---|---|---|")
