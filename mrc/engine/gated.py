@@ -118,9 +118,10 @@ class GatingConfig:
         neighbouring frame too), moved to the live frame by the same dense flow. With the
         ``"dis"`` correction only (the other corrections have no flow field to move them).
         Off by default: on the shared RCA run it brings the roadmap closer to the vessels
-        (0.90x against 0.94x the static MD) but adds parts the scoring segmentation does
-        not hold (MD back 7.09 against 6.31 px, static 7.17), changes little on the
-        beating phantoms and triples the learning (docs/CARDIAC.md).
+        (0.86x against 0.92x the static MD) but adds parts the scoring segmentation does
+        not hold (MD back 6.94 against 6.05 px, static 7.17); the beating phantoms have no
+        branch that fills late (the same MD with and without it), and it triples the
+        learning (docs/CARDIAC.md).
     flow_margin : int or None
         The ``"dis"`` correction's dense flow is computed only in the box that holds the
         tree in every library frame, widened by this many pixels on each side (clipped to

@@ -839,9 +839,9 @@ def make_phantom(*, seed: int = 0, size: int = 512, realistic: bool = False,
         texture breathes only, everywhere, and only the vessels and the catheter beat. An
         X-ray projects the chest through the heart: most of the texture over it is ribs,
         spine, lung and the thoracic wall, which do not beat, while the heart muscle itself
-        is nearly uniform. On the shared right-coronary run MRC's model predicts 32 % of
-        the tree's corners (its non-vascular corners rarely move with the beat); with the
-        beating texture the phantoms give 54-92 %. Needs ``heart_rate_bpm``.
+        is nearly uniform. Nothing outside the vessels and the catheter then shows the
+        beat (docs/CARDIAC.md: every method is several times further from the vessels
+        than with the beating texture). Needs ``heart_rate_bpm``.
 
     Returns
     -------
