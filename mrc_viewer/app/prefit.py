@@ -155,13 +155,14 @@ class FitJob:
     """
 
     def __init__(self, spec: FitSpec, owner: str = "", *, settle_s: float = FIT_SETTLE_S,
-                 worker: FitWorker | None = None) -> None:
+                 worker: FitWorker | None = None, fitted: dict | None = None,
+                 records: Sequence[logging.LogRecord] = ()) -> None:
         self.spec, self.owner = spec, owner
         self.not_before = time.monotonic() + settle_s
         self.urgent = self.started = self.cancelled = False
         self.done = threading.Event()
-        self.fitted: dict = {}
-        self.records: list[logging.LogRecord] = []
+        self.fitted: dict = dict(fitted or {})  # methods fitted already are not fitted again
+        self.records: list[logging.LogRecord] = list(records)  # and their log records
         self.error: BaseException | None = None
         self.fit_s = 0.0
         self._worker = worker
@@ -173,6 +174,10 @@ class FitJob:
         job.started, job.fitted = True, dict(fitted)
         job.done.set()
         return job
+
+    def covers(self, spec: FitSpec) -> bool:
+        """:meth:`matches` ``spec`` and fits (or fitted) every one of its methods."""
+        return self.matches(spec) and set(spec.methods) <= set(self.spec.methods)
 
     @property
     def state(self) -> str:
@@ -219,6 +224,8 @@ class FitJob:
                 for name in spec.methods:
                     if self.cancelled:
                         break
+                    if name in self.fitted:
+                        continue
                     self.fitted[name] = fit_method(
                         name, spec.frames, reference=spec.reference,
                         contrast_frames=spec.contrast_frames, mask=spec.mask,
@@ -244,11 +251,14 @@ class FitWorker:
         self._jobs: list[FitJob] = []
         self._thread: threading.Thread | None = None
 
-    def submit(self, spec: FitSpec, owner: str, *, settle_s: float | None = None) -> FitJob:
+    def submit(self, spec: FitSpec, owner: str, *, settle_s: float | None = None,
+               fitted: dict | None = None, records: Sequence[logging.LogRecord] = ()
+               ) -> FitJob:
         """Queue a fit of ``spec`` for ``owner`` (a session id), to start ``settle_s``
-        from now (default: the worker's); the owner's jobs not yet started are cancelled."""
+        from now (default: the worker's), with the methods of ``fitted`` already fitted
+        (and their log ``records``); the owner's jobs not yet started are cancelled."""
         job = FitJob(spec, owner, settle_s=self.settle_s if settle_s is None else settle_s,
-                     worker=self)
+                     worker=self, fitted=fitted, records=records)
         with self._cond:
             for old in self._jobs:
                 if old.owner == owner:
@@ -317,11 +327,15 @@ def schedule_fit(session: Session | None, *, settle_s: float | None = None
         return None
     with _SESSION_LOCK:
         job = session.prefit
-        if job is not None and job.matches(spec):
+        if job is not None and job.covers(spec):
             return job
+        kept, records = None, ()  # a method added beside (same inputs): keep the others
+        if job is not None and job.matches(spec) and job.state == "ready":
+            kept, records = job.fitted, tuple(job.records)
         if job is not None:
             job.cancel()
-        session.prefit = worker().submit(spec, session.session_id, settle_s=settle_s)
+        session.prefit = worker().submit(spec, session.session_id, settle_s=settle_s,
+                                         fitted=kept, records=records)
         return session.prefit
 
 

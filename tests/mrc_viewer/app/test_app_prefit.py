@@ -102,6 +102,19 @@ def test_a_changed_input_drops_the_stale_fit_and_the_run_fits_itself(demo, fits)
     assert demo.prefit is not job and demo.prefit.matches(spec)  # the run's own, kept
 
 
+def test_a_method_added_beside_is_fitted_alone(demo, fits):
+    job = schedule_fit(demo, settle_s=0.0)
+    job.done.wait(30)
+    demo.run_settings = RunSettings("auto", ROBUST, ("static",))
+    beside = schedule_fit(demo, settle_s=0.0)
+    assert beside is not job and beside.covers(run_fit_spec(demo, "auto", ("static",), ROBUST))
+    beside.done.wait(30)
+    assert fits == [("background", "mrc"), ("background", "static")]  # mrc not again
+    assert beside.fitted["mrc"] is not None and set(beside.fitted) == {"mrc", "static"}
+    list(run_live(demo, "auto", ROBUST, compare=("static",)))
+    assert len(fits) == 2  # the run learnt nothing
+
+
 @pytest.mark.parametrize("change", ["reference", "config", "method"])
 def test_the_key_holds_what_the_fit_depends_on(demo, change):
     spec = run_fit_spec(demo, "auto", (), ROBUST)
