@@ -124,7 +124,7 @@ def run_fit_spec(session: Session, method: str, compare: Sequence[str],
     """The inputs a run of ``method`` (``"auto"`` resolved) and ``compare`` with ``config``
     would fit on now (raises as the run would for a phase it needs and lacks)."""
     method, compare, _note, uses_heart = resolve_run_methods(session, method, compare)
-    if session.mask is None:
+    if session.mask is None or not session.mask.any():
         raise InputError("mask: the vessel mask is empty; suggest, paint or upload one")
     return FitSpec(frames=session.seq.frames, reference=session.reference,
                    contrast_frames=tuple(session.contrast_frames), mask=session.mask.copy(),

@@ -181,6 +181,8 @@ def test_no_fit_while_a_run_is_in_progress_and_none_without_a_mask(demo):
     demo.running = True
     assert schedule_fit(demo) is None
     demo.running = False
+    demo.mask = np.zeros_like(demo.mask)  # a run would refuse it: nothing to learn
+    assert schedule_fit(demo) is None
     demo.mask = None
     assert schedule_fit(demo) is None
 
