@@ -95,7 +95,7 @@ class MRCConfig:
         image noise, texture and compression of the run as Lucas-Kanade sees them), and
         the threshold is ``fb_noise_scale`` times the median of those errors, at most
         ``fb_noise_max_px``, and never below ``fb_max_error``
-        (:func:`mrc.engine.tracking.fb_threshold_of_run`; the value used is
+        (:func:`mrc.engine.fb_threshold.fb_threshold_of_run`; the value used is
         ``Compensator.fb_threshold_px``).
     fb_noise_max_px : float
         The largest threshold ``fb_noise_scale`` may give, pixels (> 0; a value below

@@ -25,6 +25,7 @@ from mrc.engine.checks import (
 )
 from mrc.engine.corners import CornerSet, detect_corners
 from mrc.engine.fallback import FallbackTiers, GlobalRegistration, Outcome
+from mrc.engine.fb_threshold import probe_fb_threshold
 from mrc.engine.model import MotionModel, fit_motion_model
 from mrc.engine.predict import (
     VascularFlowPrediction,
@@ -45,7 +46,6 @@ from mrc.engine.tracking import (
     PointTracker,
     ReferenceTracker,
     TrackResult,
-    probe_fb_threshold,
     track_contrasted,
 )
 from mrc.engine.warp import MaskMapper
@@ -167,7 +167,7 @@ class Compensator(LiveCornerTracking, FallbackTiers):
         """The forward-backward threshold the tracking uses, pixels (None: no check).
 
         ``config.fb_max_error``, or the run's own with ``config.fb_noise_scale``
-        (:func:`~mrc.engine.tracking.fb_threshold_of_run`).
+        (:func:`~mrc.engine.fb_threshold.fb_threshold_of_run`).
         """
         return self._tracker.config.fb_max_error
 

@@ -432,7 +432,7 @@ def test_reusing_the_probe_tracks_leaves_the_fit_bit_for_bit_the_same(
     reference's neighbours (tracking them once, not twice): the training tracks and the
     roadmaps are exactly those of the learning that tracks them again, also when the run's
     threshold is above the preset's (the noisy copy)."""
-    from mrc.engine.tracking import FbProbe
+    from mrc.engine.fb_threshold import FbProbe
 
     ph = small_phantom
     cf = list(ph.contrast_frames)

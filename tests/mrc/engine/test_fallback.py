@@ -434,7 +434,7 @@ def test_record_run_logs_the_low_confidence_series(phantom_dir: Path, tmp_path: 
 
 def test_forward_backward_threshold_grows_with_the_noise_of_the_run(phantom):
     from mrc.engine.corners import detect_corners
-    from mrc.engine.tracking import fb_threshold_of_run
+    from mrc.engine.fb_threshold import fb_threshold_of_run
 
     cf = list(phantom.contrast_frames)
     ref = cf.index(phantom.reference)

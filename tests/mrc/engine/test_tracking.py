@@ -258,7 +258,7 @@ def test_track_live_starts_over_after_a_sudden_jump(tex):
 def test_probe_first_pass_is_the_trackers_own_first_call(tex, threshold):
     """The probe's neighbour tracks, narrowed to the tracker's threshold, equal bit for bit
     what the tracker's first call on those frames gives (so learning need not make it)."""
-    from mrc.engine.tracking import probe_fb_threshold
+    from mrc.engine.fb_threshold import probe_fb_threshold
 
     shifts = [(-1.0, 0.5), (0.0, 0.0), (1.5, -1.0), (3.0, -2.0)]
     frames = np.stack([shifted(tex, dx, dy, SIZE) for dx, dy in shifts])
@@ -278,7 +278,8 @@ def test_probe_first_pass_is_the_trackers_own_first_call(tex, threshold):
 
 @pytest.mark.parametrize("from_reference", [False, True], ids=["cold-next", "warm-next"])
 def test_track_contrasted_with_the_probes_first_pass_is_bit_for_bit_the_same(tex, from_reference):
-    from mrc.engine.tracking import probe_fb_threshold, track_contrasted
+    from mrc.engine.fb_threshold import probe_fb_threshold
+    from mrc.engine.tracking import track_contrasted
 
     shifts = [(-2.0, 1.0), (-1.0, 0.5), (0.0, 0.0), (1.5, -1.0), (16.5, 12.0)]
     frames = np.stack([shifted(tex, dx, dy, SIZE) for dx, dy in shifts])
