@@ -209,3 +209,38 @@ class RoadmapLibrary:
         t = thumbnail(frame8, self.keep.shape[0], self.keep)
         score = np.tensordot(self.thumbnails[candidates], t, axes=([1, 2], [0, 1]))
         return int(candidates[int(np.argmax(score))])
+
+
+# Black top-hat radius (px at 512x512) of the "vessel-dis" library flow: the vessels kept,
+# the background texture (ribs, lung, the spine's edges) removed.
+_VESSEL_TOPHAT_512 = 6
+
+
+def vessel_flows(frames8: np.ndarray, reference: int, points: np.ndarray) -> np.ndarray:
+    """Motion of ``points`` (N, 2) from frame ``reference`` to every frame ``(k, H, W)``
+    (uint8): the DIS flow between the frames' black top-hats, which keep what is darker
+    than its surroundings and thinner than the top-hat's disk (the vessels, the catheter)
+    and remove the background texture, read bilinearly at the points. Returns (k, N, 2)
+    float64, zero for the reference."""
+    h, w = frames8.shape[1:]
+    r = max(2, round(_VESSEL_TOPHAT_512 * max(h, w) / 512))
+    disk = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
+
+    def tophat(f: np.ndarray) -> np.ndarray:
+        t = cv2.GaussianBlur(cv2.morphologyEx(f, cv2.MORPH_BLACKHAT, disk).astype(np.float32),
+                             (0, 0), 1.0)
+        return cv2.normalize(t, None, 0, 255, cv2.NORM_MINMAX).astype(np.uint8)
+
+    dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)
+    ref = tophat(frames8[reference])
+    x = np.asarray(points[:, 0], np.float32)[None]
+    y = np.asarray(points[:, 1], np.float32)[None]
+    out = np.zeros((frames8.shape[0], len(points), 2))
+    for j, frame in enumerate(frames8):
+        if j == reference:
+            continue
+        flow = dis.calc(ref, tophat(frame), None)
+        out[j] = np.stack([cv2.remap(flow[..., c], x, y, cv2.INTER_LINEAR,
+                                     borderMode=cv2.BORDER_REPLICATE)[0] for c in (0, 1)],
+                          axis=1)
+    return out

@@ -8,12 +8,14 @@ from __future__ import annotations
 
 import dataclasses
 
+import cv2
 import numpy as np
 import pytest
 
 from mrc.cardiac import CardiacPhase, cycle_note
 from mrc.config import MRCConfig
 from mrc.engine.gated import GatedCompensator, GatingConfig, RoadmapLibrary
+from mrc.engine.library import vessel_flows
 from mrc.errors import InputError, UnsupportedMethodError
 from mrc.methods import METHODS, resolve_method
 from mrc.metrics import score_frame
@@ -235,6 +237,47 @@ def test_gating_config_is_checked():
         GatingConfig(min_quality=1.5)
     with pytest.raises(InputError, match="flow_margin"):
         GatingConfig(flow_margin=-1)
+    with pytest.raises(InputError, match="library_flow: expected one of tracks, vessel-dis"):
+        GatingConfig(library_flow="lk")
+
+
+def test_vessel_flows_follow_vessels_moving_over_a_still_background():
+    """Dark loops of vessel (no aperture problem) move; the textured background stays."""
+    rng = np.random.default_rng(0)
+    background = cv2.GaussianBlur(rng.uniform(60, 200, (256, 256)).astype(np.float32), (0, 0), 3)
+    points = np.array([[70.0, 80.0], [180.0, 70.0], [90.0, 180.0], [170.0, 170.0]])
+    frames = []
+    for dx, dy in ((0, 0), (3, -2), (-4, 1)):
+        f = background.copy()
+        for x, y in points:
+            cv2.circle(f, (int(x) + dx, int(y) + dy), 7, 20.0, 3)
+        frames.append(np.clip(f, 0, 255).astype(np.uint8))
+    flows = vessel_flows(np.stack(frames), 0, points)
+    assert flows.shape == (3, 4, 2) and not flows[0].any()
+    np.testing.assert_allclose(flows[1], np.broadcast_to([3, -2], (4, 2)), atol=0.6)
+    np.testing.assert_allclose(flows[2], np.broadcast_to([-4, 1], (4, 2)), atol=0.6)
+
+
+def test_vessel_dis_library_follows_vessels_that_beat_under_a_still_texture():
+    ph = make_phantom(seed=0, heart_rate_bpm=72.0, n_frames=20, beating_tissue=False)
+    cf = list(ph.contrast_frames)
+
+    def library_error(flow):
+        g = GatedCompensator.fit(
+            ph.frames[cf], cf.index(ph.reference), ph.reference_mask, MRCConfig.robust(),
+            fov_mask=ph.fov_mask, frame_phase=ph.cardiac_phase[cf],
+            gating=GatingConfig(library_flow=flow),
+        )
+        v = g.vascular_corners
+        xi, yi = np.rint(v[:, 0]).astype(int), np.rint(v[:, 1]).astype(int)
+        return np.mean([
+            np.nanmedian(np.linalg.norm(g.library.vascular_flows[j]
+                                     - ph.true_displacement[f][yi, xi], axis=1))
+            for j, f in enumerate(cf)
+        ])
+
+    tracks, vessels = library_error("tracks"), library_error("vessel-dis")
+    assert vessels < 0.7 * tracks, (vessels, tracks)
 
 
 def _gated_md(ph, gating):
