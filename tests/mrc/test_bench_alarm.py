@@ -1,24 +1,17 @@
 """The alarm benchmark's offline scoring (benchmarks/bench_alarm.py) judges each row as the
 run loop judges its frame: a gated frame that its MRC drew with MRC's calibration."""
 
-import importlib.util
-from pathlib import Path
-
 import numpy as np
 import pytest
 
 from mrc.alarm import LEVELS, ConformalScale
 from mrc.confidence import SIGNALS, load_calibration
-
-_PATH = Path(__file__).resolve().parents[2] / "benchmarks" / "bench_alarm.py"
+from tests._benchmarks import load_benchmark
 
 
 @pytest.fixture(scope="module")
 def ba():
-    spec = importlib.util.spec_from_file_location("bench_alarm", _PATH)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_benchmark("bench_alarm")
 
 
 def _row(method="gated", **values):

@@ -1,24 +1,18 @@
 """The calibration script's training severities (benchmarks/calibrate_confidence.py)."""
 
 import argparse
-import importlib.util
-from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
 import pytest
 
 from mrc.confidence import SIGNALS
-
-_PATH = Path(__file__).resolve().parents[2] / "benchmarks" / "calibrate_confidence.py"
+from tests._benchmarks import load_benchmark
 
 
 @pytest.fixture(scope="module")
 def cc():
-    spec = importlib.util.spec_from_file_location("calibrate_confidence", _PATH)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_benchmark("calibrate_confidence")
 
 
 def test_training_severities_default_to_one_more_than_held_out(cc) -> None:

@@ -1,22 +1,15 @@
 """The hindsight bounds of benchmarks/bench_real_bounds.py: MD of shifted roadmaps."""
 
-import importlib.util
-from pathlib import Path
-
 import numpy as np
 import pytest
 
 from mrc.metrics import centerline, mean_distance
-
-_PATH = Path(__file__).resolve().parents[3] / "benchmarks" / "bench_real_bounds.py"
+from tests._benchmarks import load_benchmark
 
 
 @pytest.fixture(scope="module")
 def bb():
-    spec = importlib.util.spec_from_file_location("bench_real_bounds", _PATH)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_benchmark("bench_real_bounds")
 
 
 def _tree(shape=(96, 96)):
