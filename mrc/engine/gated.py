@@ -214,18 +214,20 @@ class GatedCompensator:
             )
             if not pred.lost:
                 mrc_flows[j] = pred.vascular_flow
-        vflows = smooth_tracks(
-            comp.vascular_corners,
-            np.where(tr.vascular_tracked[..., None], tr.vascular_flows, np.nan),
-        )
-        quality = np.isfinite(vflows).all(axis=2).mean(axis=1) if vflows.shape[1] else np.ones(k)
-        quality[reference] = 1.0
-        vflows = np.where(np.isfinite(vflows), vflows, mrc_flows)
-        vflows[reference] = 0.0
         frames8 = comp.window.apply(contrast_frames)
         if gating.library_flow == "vessel-dis":
             vflows = vessel_flows(frames8, reference, comp.vascular_corners)
             quality = np.ones(k)
+        else:
+            vflows = smooth_tracks(
+                comp.vascular_corners,
+                np.where(tr.vascular_tracked[..., None], tr.vascular_flows, np.nan),
+            )
+            quality = (np.isfinite(vflows).all(axis=2).mean(axis=1) if vflows.shape[1]
+                       else np.ones(k))
+            quality[reference] = 1.0
+            vflows = np.where(np.isfinite(vflows), vflows, mrc_flows)
+            vflows[reference] = 0.0
         side = int(gating.thumbnail)
         away = cv2.dilate(comp.reference_mask.astype(np.uint8), _disk(12)) == 0
         if fov_mask is not None:
@@ -307,7 +309,7 @@ class GatedCompensator:
         if found is not None:
             j, shift, n_used = found
             delta, tier, why, live = self._breathing(j, res.flow, res.tracked, shift, frame8)
-            if not tier and g.min_quality > 0 and lib.quality[j] < g.min_quality:
+            if not tier and lib.quality[j] < g.min_quality:
                 # That phase's roadmap was not followed: MRC's own prediction instead
                 # (the dense correction asks MRC only here, off the common path).
                 if g.correction == "dis":
