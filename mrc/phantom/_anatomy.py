@@ -19,6 +19,7 @@ __all__ = ["Diaphragm", "VesselTree", "render_ribs", "render_static", "render_ti
            "render_tree", "render_tree_profile", "synthetic_tree", "tree_from_graph"]
 
 _SS = 4  # supersampling factor of the vessel and catheter rasterisation
+_SHIFT = 4  # fractional bits of the fixed-point coordinates given to cv2.line
 
 
 @dataclass(frozen=True)
@@ -118,16 +119,30 @@ def render_tissue(rng: np.random.Generator, shape: tuple[int, int], scale: float
     return (mu + texture).astype(np.float32)
 
 
+def _fixed_point(pts: np.ndarray) -> np.ndarray:
+    """Canvas points ``(n, 2)`` as OpenCV fixed-point coordinates of the supersampled canvas.
+
+    Convention: a canvas pixel centre ``(x, y)`` maps to the centre of its ``_SS x _SS``
+    block, in units of ``1 / 2**_SHIFT`` supersampled pixels (``shift=_SHIFT`` in cv2).
+    """
+    one = 1 << _SHIFT
+    return np.round(pts * _SS * one + (_SS - 1) / 2 * one).astype(np.int64)
+
+
+def _thin_first(tree: VesselTree) -> list[int]:
+    """Segment indices by increasing mean radius: a parent drawn last wins at a junction."""
+    return sorted(range(len(tree.segments)), key=lambda i: float(tree.segments[i][1].mean()))
+
+
 def _draw_polyline_tapered(canvas: np.ndarray, pts: np.ndarray, radii: np.ndarray,
                            value: int | np.ndarray) -> None:
-    shift = 4
-    p = np.round(pts * _SS * (1 << shift) + (_SS - 1) / 2 * (1 << shift)).astype(np.int64)
+    p = _fixed_point(pts)
     values = np.broadcast_to(np.asarray(value), (len(pts),))
     for i in range(len(pts) - 1):
         r = 0.5 * (radii[i] + radii[i + 1])
         thickness = max(1, round(2 * r * _SS))
         cv2.line(canvas, (int(p[i, 0]), int(p[i, 1])), (int(p[i + 1, 0]), int(p[i + 1, 1])),
-                 int(values[i]), thickness=thickness, lineType=cv2.LINE_8, shift=shift)
+                 int(values[i]), thickness=thickness, lineType=cv2.LINE_8, shift=_SHIFT)
 
 
 def render_tree(tree: VesselTree, shape: tuple[int, int], scale: float
@@ -160,9 +175,7 @@ def render_tree(tree: VesselTree, shape: tuple[int, int], scale: float
     cov = np.zeros(big, np.uint8)
     thick = np.zeros(big, np.uint8)
     r_max = 5.0 * scale
-    # Thin first, thick last: a parent overwrites its children at the junction.
-    order = sorted(range(len(tree.segments)), key=lambda i: float(tree.segments[i][1].mean()))
-    for i in order:
+    for i in _thin_first(tree):
         pts, radii = tree.segments[i]
         _draw_polyline_tapered(cov, pts, radii, 255)
         level = np.round(255 * (0.35 + 0.65 * np.clip(radii / r_max, 0, 1))).astype(np.int64)
@@ -432,16 +445,15 @@ def render_static(rng: np.random.Generator, shape: tuple[int, int], scale: float
 def _path_length(polylines: list[tuple[np.ndarray, np.ndarray]], big: tuple[int, int]
                  ) -> np.ndarray:
     """Chord length through the nearest tube, supersampled pixels, shape ``big``."""
-    shift = 4
     centre = np.full(big, 255, np.uint8)
     rad = np.zeros(big, np.float32)
     for pts, radii in polylines:
-        p = np.round(pts * _SS * (1 << shift) + (_SS - 1) / 2 * (1 << shift)).astype(np.int64)
+        p = _fixed_point(pts)
         for i in range(len(pts) - 1):
             a, b = (int(p[i, 0]), int(p[i, 1])), (int(p[i + 1, 0]), int(p[i + 1, 1]))
-            cv2.line(centre, a, b, 0, thickness=1, lineType=cv2.LINE_8, shift=shift)
+            cv2.line(centre, a, b, 0, thickness=1, lineType=cv2.LINE_8, shift=_SHIFT)
             r = float(0.5 * (radii[i] + radii[i + 1]) * _SS)
-            cv2.line(rad, a, b, r, thickness=1, lineType=cv2.LINE_8, shift=shift)
+            cv2.line(rad, a, b, r, thickness=1, lineType=cv2.LINE_8, shift=_SHIFT)
     if not (centre == 0).any():
         return np.zeros(big, np.float32)
     dist, labels = cv2.distanceTransformWithLabels(centre, cv2.DIST_L2, 5,
@@ -484,8 +496,7 @@ def render_tree_profile(tree: VesselTree, shape: tuple[int, int], scale: float,
     del scale  # the radii are already in canvas pixels
     h, w = shape
     big = (h * _SS, w * _SS)
-    order = sorted(range(len(tree.segments)), key=lambda i: float(tree.segments[i][1].mean()))
-    vessels = _path_length([tree.segments[i] for i in order], big)
+    vessels = _path_length([tree.segments[i] for i in _thin_first(tree)], big)
     cath_r = np.full(len(tree.catheter), float(catheter_radius))
     catheter = _path_length([(tree.catheter, cath_r)], big)
 
