@@ -334,6 +334,15 @@ def _check_not_an_input(p: Path, inputs: Iterable[str | os.PathLike[str]], name:
             )
 
 
+def _refuse_system_output(p: Path, name: str, shown: str) -> None:
+    """Refuse an output `p` under ``/proc``, ``/sys`` or ``/dev`` (``/dev/shm`` allowed)."""
+    root = _system_root(os.path.realpath(p), devices=True)
+    if root is not None:
+        raise OutputError(
+            f"{shown}: {name} is under {root}, a system folder; write {name} to a folder on disk"
+        )
+
+
 def _probe_writable(folder: Path, name: str, shown: str) -> None:
     """Create and remove a temporary file in `folder` (what the write will need)."""
     try:
@@ -409,11 +418,7 @@ def check_output_file(
             f"{shown}: {name} is not valid UTF-8 and cannot be written by Rerun; choose a "
             f"UTF-8 file name for {name}"
         )
-    root = _system_root(os.path.realpath(p), devices=True)
-    if root is not None:
-        raise OutputError(
-            f"{shown}: {name} is under {root}, a system folder; write {name} to a folder on disk"
-        )
+    _refuse_system_output(p, name, shown)
     if os.path.lexists(p) or p.exists():
         try:
             st = p.stat()
@@ -488,11 +493,7 @@ def check_output_folder(
     shown = display_text(os.fspath(p))
     if not os.fspath(p).strip():
         raise OutputError(f"{name}: empty folder name; give a folder for {name}")
-    root = _system_root(os.path.realpath(p), devices=True)
-    if root is not None:
-        raise OutputError(
-            f"{shown}: {name} is under {root}, a system folder; write {name} to a folder on disk"
-        )
+    _refuse_system_output(p, name, shown)
     for inp in inputs:
         if inp is not None and same_file(p, inp):
             raise OutputError(
