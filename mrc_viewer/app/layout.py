@@ -390,16 +390,12 @@ def _wire_run(p: _Page, ctl: AppController) -> None:
 def _wire_view(p: _Page, ctl: AppController) -> None:
     layers = dict(fn=ctl.on_layers, inputs=[p.state, p.layout, p.layers, p.style, p.opacity],
                   outputs=[p.viewer], trigger_mode="always_last")
-    p.layout.input(**layers)
-    p.layers.input(**layers)
-    p.style.input(**layers)
-    p.opacity.release(**layers)
+    for listen in (p.layout.input, p.layers.input, p.style.input, p.opacity.release):
+        listen(**layers)
     window = dict(fn=ctl.on_window, inputs=[p.state, p.window, p.center, p.width, p.invert],
                   outputs=[p.viewer], trigger_mode="always_last")
-    p.window.input(**window)
-    p.invert.input(**window)
-    p.center.submit(**window)
-    p.width.submit(**window)
+    for listen in (p.window.input, p.invert.input, p.center.submit, p.width.submit):
+        listen(**window)
 
 
 def _wire_review(p: _Page, ctl: AppController) -> None:
