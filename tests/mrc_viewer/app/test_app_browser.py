@@ -20,7 +20,6 @@ See /work/shared/notes/browser-testing.md for the launch flags and init scripts.
 from __future__ import annotations
 
 import json
-import os
 import re
 import time
 from pathlib import Path
@@ -30,19 +29,13 @@ import numpy as np
 import pytest
 
 from tests._appserver import running_app
+from tests._browser import BROWSER_MARKS, launch_chromium
 
-CHROMIUM = Path("/usr/lib/chromium/chromium")
 REPO = Path(__file__).resolve().parents[3]
 ARTIFACTS = REPO / "test-artifacts"
 DOC_IMAGE = REPO / "docs" / "images" / "app.png"
 
-pytestmark = [
-    pytest.mark.browser,
-    pytest.mark.skipif(os.environ.get("MRC_SKIP_BROWSER") == "1",
-                       reason="MRC_SKIP_BROWSER=1: browser tests switched off"),
-    pytest.mark.skipif(not CHROMIUM.is_file(),
-                       reason=f"Chromium not installed at {CHROMIUM} (apt-get install chromium)"),
-]
+pytestmark = BROWSER_MARKS
 
 _INIT_SCRIPT = """
 Object.defineProperty(navigator, 'gpu', {get: () => undefined, configurable: true});
@@ -200,8 +193,7 @@ def test_app_end_to_end(app_server):
     url, workdir = app_server
     timings: dict[str, float | str] = {}
     with sync_playwright() as pw:
-        browser = pw.chromium.launch(executable_path=str(CHROMIUM), headless=True,
-                                     args=["--disable-dev-shm-usage", "--disable-quic"])
+        browser = launch_chromium(pw, "--disable-quic")
         try:
             ctx = browser.new_context(viewport={"width": 1600, "height": 1000})
             ctx.add_init_script(_INIT_SCRIPT)

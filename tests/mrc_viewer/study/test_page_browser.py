@@ -17,19 +17,13 @@ import pytest
 
 from mrc.study.store import Study
 from tests._appserver import free_port, stop_process, wait_until_serving
+from tests._browser import BROWSER_MARKS, launch_chromium
 from tests.mrc_viewer.study.conftest import STUDY_METHODS
 
-CHROMIUM = Path("/usr/lib/chromium/chromium")
 REPO = Path(__file__).resolve().parents[3]
 ASSETS = ("javascript", "css", "font", "image/", "wasm")
 
-pytestmark = [
-    pytest.mark.browser,
-    pytest.mark.skipif(os.environ.get("MRC_SKIP_BROWSER") == "1",
-                       reason="MRC_SKIP_BROWSER=1: browser tests switched off"),
-    pytest.mark.skipif(not CHROMIUM.is_file(),
-                       reason=f"Chromium not installed at {CHROMIUM} (apt-get install chromium)"),
-]
+pytestmark = BROWSER_MARKS
 
 
 @contextmanager
@@ -121,8 +115,7 @@ def test_the_page_is_blind_saves_and_resumes_after_a_kill(prepared_study, study_
 
     log = tmp_path / "server.log"
     with sync_playwright() as pw:
-        browser = pw.chromium.launch(executable_path=str(CHROMIUM), headless=True,
-                                     args=["--disable-dev-shm-usage"])
+        browser = launch_chromium(pw)
         try:
             with reader_server(prepared_study, "dr a", log) as (url, proc):
                 page = browser.new_page(viewport={"width": 1400, "height": 1100})
