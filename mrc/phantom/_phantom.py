@@ -127,6 +127,9 @@ class Phantom:
         Share of the cardiac motion the scene follows at each reference pixel: 1 over the
         heart (the vessel tree's convex hull), 0 where the scene breathes only;
         ribs, spine and collimator never beat. None when not beating.
+    filling_frames : float
+        Frames the contrast takes to fill the tree from the catheter tip to its farthest
+        branch (``make_phantom(filling_frames=...)``); 0 when the whole tree fills at once.
     """
 
     frames: np.ndarray
@@ -152,6 +155,7 @@ class Phantom:
     r_wave_frames: tuple[int, ...] = ()
     cardiac_phase: np.ndarray | None = None
     heart_weight: np.ndarray | None = None
+    filling_frames: float = 0.0
 
     @property
     def size(self) -> int:
@@ -583,7 +587,8 @@ def _expose(layers: _Layers, layer: np.ndarray, ribs: np.ndarray, contrast_level
 
 def _render_frames(canvas: _Canvas, anatomy: _Anatomy, modes: _Modes, layers: _Layers,
                    contrast_level: np.ndarray, reference: int, rng: np.random.Generator,
-                   sliding: float = 0.0, cardiac: _Cardiac | None = None
+                   sliding: float = 0.0, cardiac: _Cardiac | None = None,
+                   filling: tuple[np.ndarray, float] | None = None
                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Every frame, its vessel mask and its displacement from the reference.
 
@@ -592,7 +597,10 @@ def _render_frames(canvas: _Canvas, anatomy: _Anatomy, modes: _Modes, layers: _L
     ``sliding > 0`` the tissue texture above the diaphragm moves with its own field
     (:func:`_sliding_field`), the vessels, catheter and stored truth with the liver's.
     With ``cardiac`` the forward field is the beat composed with the breathing
-    (:func:`mrc.phantom._cardiac.compose_fields`); the ribs keep their own field.
+    (:func:`mrc.phantom._cardiac.compose_fields`); the ribs keep their own field. With
+    ``filling`` (the canvas arrival map of :func:`_arrival_map` and the frames the front
+    takes to cross it) each vessel pixel's attenuation is scaled by how far the contrast
+    has reached it (:func:`_filled_share`); the masks stay the whole tree.
 
     Returns
     -------
@@ -647,6 +655,10 @@ def _render_frames(canvas: _Canvas, anatomy: _Anatomy, modes: _Modes, layers: _L
                                             shape=(h, w), n_iter=6, tol=0.01, initial=q_rib)
                 rib_t = _warp(ribs, q_rib)
         masks[t] = layer[..., 2] >= 0.5
+        if filling is not None and contrast_level[t] > 0:
+            arrival = filling[0][crop] if t == reference else _warp(filling[0], q)
+            layer = layer.copy() if t == reference else layer
+            layer[..., 1] *= _filled_share(arrival, t, filling[1])
         if bg is None:
             intensity = _expose(layers, layer, rib_t, float(contrast_level[t]), rng)
         else:
@@ -654,6 +666,40 @@ def _render_frames(canvas: _Canvas, anatomy: _Anatomy, modes: _Modes, layers: _L
                                               float(contrast_level[t]), rng)
         frames[t] = np.clip(np.rint(intensity), 0, 255).astype(np.uint8)
     return frames, masks, displacement
+def _arrival_map(coverage: np.ndarray, tip: np.ndarray) -> np.ndarray:
+    """Share (0..1) of the way along the tree from the catheter tip, per canvas pixel.
+
+    The geodesic distance inside the vessels (coverage > 0.05, 8-connected) from the vessel
+    pixel nearest to ``tip`` (x, y), over its largest value; a pixel outside the vessels
+    takes its nearest vessel pixel's, and a piece the front cannot reach counts as
+    farthest. ``coverage`` is (Hp, Wp) float32; returns (Hp, Wp) float32.
+    """
+    from scipy import ndimage
+    from skimage.graph import MCP_Geometric
+
+    inside = coverage > 0.05
+    ys, xs = np.nonzero(inside)
+    start = int(np.argmin((xs - tip[0]) ** 2 + (ys - tip[1]) ** 2))
+    dist, _ = MCP_Geometric(np.where(inside, 1.0, np.inf)).find_costs(
+        [(int(ys[start]), int(xs[start]))])
+    reached = inside & np.isfinite(dist)
+    far = float(dist[reached].max()) if reached.any() else 1.0
+    share = np.where(reached, dist / max(far, 1e-9), 1.0)
+    rows, cols = ndimage.distance_transform_edt(~inside, return_distances=False,
+                                                return_indices=True)
+    return share[rows, cols].astype(np.float32)
+
+
+def _filled_share(arrival: np.ndarray, t: int, filling_frames: float) -> np.ndarray:
+    """How much of each pixel's lumen holds contrast in frame ``t`` (0..1, float32).
+
+    The front leaves the catheter tip in frame 0 and reaches a pixel whose arrival share is
+    ``a`` in frame ``a * filling_frames``; the lumen fills over the frame before.
+    """
+    return np.clip(np.float32(t + 1) - arrival * np.float32(filling_frames), 0.0,
+                   1.0).astype(np.float32)
+
+
 def _above_diaphragm(canvas: _Canvas, anatomy: _Anatomy) -> np.ndarray:
     """Share (0..1) of each canvas pixel lying above the diaphragm, (Hp, Wp) float32.
 
@@ -755,7 +801,7 @@ def make_phantom(*, seed: int = 0, size: int = 512, realistic: bool = False,
                  live_breath_gain: float = 1.0, sliding: float = 0.0,
                  heart_rate_bpm: float | None = None,
                  cardiac_amplitude_mm: float = _CARDIAC_AMPLITUDE_MM,
-                 beating_tissue: bool = True) -> Phantom:
+                 beating_tissue: bool = True, filling_frames: float = 0.0) -> Phantom:
     """Render a deterministic fluoroscopy run of the liver with exact ground truth.
 
     The run starts with ``n_contrast`` contrasted frames (wash-in, peak at ``reference``,
@@ -842,6 +888,17 @@ def make_phantom(*, seed: int = 0, size: int = 512, realistic: bool = False,
         is nearly uniform. Nothing outside the vessels and the catheter then shows the
         beat (docs/CARDIAC.md: every method is several times further from the vessels
         than with the beating texture). Needs ``heart_rate_bpm``.
+    filling_frames : float
+        In [0, ``n_contrast`` - 1]; default 0: the whole tree fills at once (the phantom as
+        before, bit for bit). Otherwise the contrast front leaves the catheter tip in the
+        first contrasted frame and reaches the farthest branch (along the tree) this many
+        frames later, as a bolus fills a real tree; the wash-out stays one curve. Branches
+        beyond the front are not opacified, so the reference frame (at the peak, about 0.4
+        of the contrast phase) shows only the part of the tree filled by then, while the
+        masks and ``reference_mask`` stay the whole tree: what an automatic mask of the
+        reference misses, and what fusing the filled phase (:func:`mrc.auto.fuse_filled_phase`)
+        can add, is measured against the truth (docs/REAL.md). Anatomy, motion and noise
+        are those of the same ``seed`` without it.
 
     Returns
     -------
@@ -885,6 +942,11 @@ def make_phantom(*, seed: int = 0, size: int = 512, realistic: bool = False,
     if not beating_tissue and heart_rate_bpm is None:
         raise InputError("make_phantom: beating_tissue=False needs heart_rate_bpm (a phantom "
                          "without a heart rate does not beat)")
+    if (isinstance(filling_frames, bool) or not isinstance(filling_frames, numbers.Real)
+            or not 0.0 <= float(filling_frames) <= n_contrast - 1):
+        raise InputError(f"make_phantom: filling_frames must be a number in [0, "
+                         f"{n_contrast - 1}] (n_contrast - 1), got {filling_frames!r}")
+    filling_frames = float(filling_frames)
     bg_frames, bg_fov = _validate_background(background, background_fov, size)
     rng = np.random.default_rng(seed)
     rng_time, rng_anat, rng_tree, rng_noise = rng.spawn(4)
@@ -903,9 +965,11 @@ def make_phantom(*, seed: int = 0, size: int = 512, realistic: bool = False,
     cardiac = (None if heart_rate_bpm is None else
                _make_cardiac(rng.spawn(1)[0], canvas, anatomy, layers, n_frames, reference,
                              heart_rate_bpm, cardiac_amplitude_mm, bool(beating_tissue)))
+    filling = (None if filling_frames == 0.0 else
+               (_arrival_map(layers.moving[..., 2], anatomy.tree.catheter[-1]), filling_frames))
     frames, masks, displacement = _render_frames(canvas, anatomy, modes, layers,
                                                  contrast_level, reference, rng_noise,
-                                                 sliding, cardiac)
+                                                 sliding, cardiac, filling)
 
     a_rib = anatomy.signals[2] - anatomy.signals[2][reference]
     rib_norm_max = float(np.linalg.norm(modes.rib[canvas.crop], axis=-1).max())
@@ -932,6 +996,7 @@ def make_phantom(*, seed: int = 0, size: int = 512, realistic: bool = False,
         rib_displacement_max_px=(float(np.abs(a_rib).max()) * rib_norm_max
                                  if layers.background is None else 0.0),
         real_background=layers.background is not None,
+        filling_frames=filling_frames,
         **({} if cardiac is None else _cardiac_attributes(cardiac, canvas, n_frames,
                                                           heart_rate_bpm)),
     )
