@@ -73,8 +73,11 @@ from __future__ import annotations
 
 import argparse
 import csv
+import io
 import json
+import os
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -83,10 +86,12 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from calibrate_confidence import (
+    DEFAULT_LIBRARY_FLOW,
     _method_and_config,
     _write_csv,
     auroc,
     drawn_by_mrc,
+    library_flow,
     read_rows,
 )
 
@@ -98,6 +103,7 @@ from mrc.confidence import (
     calibration_key,
     load_calibration,
 )
+from mrc.engine.gating import LIBRARY_FLOWS
 from mrc.errors import UnsupportedMethodError
 from mrc.metrics import centerline, score_frame
 from mrc.phantom import make_phantom
@@ -105,8 +111,16 @@ from mrc.phantom.stress import bulk_shift
 from mrc.run import fit_method
 
 METHOD_KEYS = ("mrc/paper", "mrc/robust", "gated", "static", "wssd", "crd", "gpr", "dense")
-FAMILIES = ("deep-breath", "bulk-drift", "dose-drop", "beating", "sliding", "real-background",
-            "bulk-jump", "dose-cut")
+FAMILIES = (
+    "deep-breath",
+    "bulk-drift",
+    "dose-drop",
+    "beating",
+    "sliding",
+    "real-background",
+    "bulk-jump",
+    "dose-cut",
+)
 SEEDS = (20, 21)
 RCA = "xa-rca-fodicom/HasFragmentSequence.dcm"
 #: The calibration of the gated method's MRC (its configuration's, ``mrc/robust``): the
@@ -148,12 +162,12 @@ def make_case(family: str, seed: int, n_frames: int, data: Path):
             if ramp > 0:
                 frames, masks = bulk_shift(frames, masks, [i], (-8.0 * ramp, 14.0 * ramp))
     elif family == "bulk-jump":
-        frames, masks = bulk_shift(frames, masks, live[len(live) // 2:], (-20.0, 26.0))
+        frames, masks = bulk_shift(frames, masks, live[len(live) // 2 :], (-20.0, 26.0))
     elif family in ("dose-drop", "dose-cut"):
         gain, sigma = (0.45, 30.0) if family == "dose-drop" else (0.25, 50.0)
         rng = np.random.default_rng(seed + 1000)
         frames = frames.copy()
-        for i in live[len(live) // 2:]:
+        for i in live[len(live) // 2 :]:
             f = frames[i].astype(np.float64)
             f = f.mean() + gain * (f - f.mean()) + rng.normal(0.0, sigma, f.shape)
             frames[i] = np.clip(np.rint(f), 0, 255).astype(frames.dtype)
@@ -170,28 +184,44 @@ def collect(family: str, seed: int, n_frames: int, data: Path, methods) -> list[
         name, config = _method_and_config(key)
         try:
             comp = fit_method(
-                name, frames, reference=ph.reference, contrast_frames=ph.contrast_frames,
-                mask=ph.reference_mask, config=config, fov_mask=ph.fov_mask,
+                name,
+                frames,
+                reference=ph.reference,
+                contrast_frames=ph.contrast_frames,
+                mask=ph.reference_mask,
+                config=config,
+                fov_mask=ph.fov_mask,
                 cardiac_phase=phase,
             )
         except UnsupportedMethodError:
             continue
-        assessor = ConfidenceAssessor(comp, name, calibrations={},
-                                      reference_frame=frames[ph.reference])
+        assessor = ConfidenceAssessor(
+            comp, name, calibrations={}, reference_frame=frames[ph.reference]
+        )
         for i in live:
             if phase is not None and getattr(comp, "uses_cardiac_phase", False):
                 pred = comp.predict(frames[i], phase=float(phase[i]))
             else:
                 pred = comp.predict(frames[i])
             sig = assessor.signals(pred, frames[i])
-            score = score_frame(masks[i], pred.mask, pixel_spacing_mm=None,
-                                true_centerline=lines[i])
-            rows.append({
-                "family": family, "case": f"{family}-{seed}", "seed": seed, "method": key,
-                "frame": i, "lost": int(pred.lost), "md_px": score.md,
-                "spacing_mm": ph.pixel_spacing_mm, "fallback_tier": pred.fallback,
-                "library_frame": int(pred.library_frame), **sig,
-            })
+            score = score_frame(
+                masks[i], pred.mask, pixel_spacing_mm=None, true_centerline=lines[i]
+            )
+            rows.append(
+                {
+                    "family": family,
+                    "case": f"{family}-{seed}",
+                    "seed": seed,
+                    "method": key,
+                    "frame": i,
+                    "lost": int(pred.lost),
+                    "md_px": score.md,
+                    "spacing_mm": ph.pixel_spacing_mm,
+                    "fallback_tier": pred.fallback,
+                    "library_frame": int(pred.library_frame),
+                    **sig,
+                }
+            )
     return rows
 
 
@@ -247,8 +277,7 @@ def calibration_of(row: dict, cals, mrc_key: str | None = GATED_MRC_KEY):
 
 def judged_fallback(rows: list[dict], cals) -> np.ndarray:
     """Whether a row is a fallback tier's frame judged on its own expected error."""
-    return np.array([is_fallback(r) and r["method"] + FALLBACK_SUFFIX in cals for r in rows],
-                    bool)
+    return np.array([is_fallback(r) and r["method"] + FALLBACK_SUFFIX in cals for r in rows], bool)
 
 
 def beyond_range(rows: list[dict], cals, mrc_key: str | None = GATED_MRC_KEY) -> np.ndarray:
@@ -258,8 +287,9 @@ def beyond_range(rows: list[dict], cals, mrc_key: str | None = GATED_MRC_KEY) ->
     for j, r in enumerate(rows):
         cal = calibration_of(r, cals, mrc_key)
         if cal is not None:
-            out[j] = any(np.isfinite(r.get(s, np.nan)) and r[s] > top
-                         for s, top in cal.signal_max.items())
+            out[j] = any(
+                np.isfinite(r.get(s, np.nan)) and r[s] > top for s, top in cal.signal_max.items()
+            )
     return out
 
 
@@ -287,18 +317,21 @@ def fit_scales(raw, md, fam, tier, keep, source: str = ""):
     """The conformal scales of the rows ``keep``, split by tier (Mondrian): the method's own
     predictions', and the fallback tiers' where there are 10 rows or more (else None, and
     the first scale serves)."""
-    own = fit_conformal(raw[keep & ~tier], md[keep & ~tier], groups=fam[keep & ~tier],
-                        source=source)
+    own = fit_conformal(
+        raw[keep & ~tier], md[keep & ~tier], groups=fam[keep & ~tier], source=source
+    )
     k = keep & tier
     back = None
     if k.sum() >= 10:
-        back = fit_conformal(raw[k], md[k], groups=fam[k],
-                             source=source + "; fallback tiers only")
+        back = fit_conformal(raw[k], md[k], groups=fam[k], source=source + "; fallback tiers only")
     return own, back
 
 
 def pooled_fallback_scale(
-    rows: list[dict], raw: np.ndarray, pool: np.ndarray, leave: str | None = None,
+    rows: list[dict],
+    raw: np.ndarray,
+    pool: np.ndarray,
+    leave: str | None = None,
     source: str = "",
 ) -> ConformalScale | None:
     """The conformal scale of the fallback tiers' frames ``pool`` of every method that
@@ -317,9 +350,17 @@ def pooled_fallback_scale(
 
 
 def evaluate(
-    rows, raw, scale: ConformalScale, x_mm: float, p: float, hold: int, release: float,
-    beyond: np.ndarray | None = None, fallback_scale: ConformalScale | None = None,
-    judged: np.ndarray | None = None, mrc_scale: ConformalScale | None = None,
+    rows,
+    raw,
+    scale: ConformalScale,
+    x_mm: float,
+    p: float,
+    hold: int,
+    release: float,
+    beyond: np.ndarray | None = None,
+    fallback_scale: ConformalScale | None = None,
+    judged: np.ndarray | None = None,
+    mrc_scale: ConformalScale | None = None,
     by_mrc: np.ndarray | None = None,
 ) -> dict:
     """The alarm's scores on ``rows`` (one family, one method) with ``scale``, as the run
@@ -363,9 +404,22 @@ def evaluate(
     }
 
 
+def _write_text(path: Path, text: str) -> None:
+    """``text`` into ``path`` through a temporary file renamed over it."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".partial")
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8", newline="") as fh:
+            fh.write(text)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+
+
 def write_scales(path: Path, scales: dict[str, tuple]) -> None:
     """Store each method's conformal scales (its own predictions', the fallback tiers' or
-    None) in its calibration of ``path`` (in place)."""
+    None) in its calibration of ``path`` (in place, through a temporary file)."""
     doc = json.loads(path.read_text("utf-8"))
     for entry in doc["calibrations"]:
         if entry["method"] in scales:
@@ -374,7 +428,12 @@ def write_scales(path: Path, scales: dict[str, tuple]) -> None:
             entry.pop("conformal_fallback", None)
             if back is not None:
                 entry["conformal_fallback"] = back.to_dict()
-    path.write_text(json.dumps(doc, indent=2) + "\n", "utf-8")
+    _write_text(path, json.dumps(doc, indent=2) + "\n")
+
+
+def merge_rows(kept: list[dict], fresh: list[dict], recollected: set[str]) -> list[dict]:
+    """The rows of ``kept`` but those of the methods ``recollected``, then ``fresh``."""
+    return [r for r in kept if r["method"] not in recollected] + list(fresh)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -383,26 +442,53 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--data", type=Path, default=Path("/work/shared/data"))
     ap.add_argument("--frames-csv", type=Path, help="write the per-frame rows here")
     ap.add_argument("--from-csv", type=Path, help="rows of an earlier --frames-csv")
-    ap.add_argument("--suite-csv", type=Path,
-                    default=Path("docs/results/confidence_frames.csv.gz"))
-    ap.add_argument("--gated-csv", type=Path, default=None,
-                    help="the gated calibration's rows (its held-out ones join 'suite')")
+    ap.add_argument("--suite-csv", type=Path, default=Path("docs/results/confidence_frames.csv.gz"))
     ap.add_argument(
-        "--fallback-csv", type=Path, action="append", default=None,
+        "--gated-csv",
+        type=Path,
+        default=None,
+        help="the gated calibration's rows (its held-out ones join 'suite')",
+    )
+    ap.add_argument(
+        "--fallback-csv",
+        type=Path,
+        action="append",
+        default=None,
         help="the fallback calibration's rows (--tracks-lost; their held-out ones are the "
         "'tracks-lost' family; default docs/results/confidence_frames_fallback*.csv.gz)",
     )
-    ap.add_argument("--flag-fallback", action="store_true",
-                    help="flag every fallback tier's frame (ConfidencePolicy.flag_fallback)")
     ap.add_argument(
-        "--fallback-scale", choices=("pooled", "method"), default="pooled",
+        "--flag-fallback",
+        action="store_true",
+        help="flag every fallback tier's frame (ConfidencePolicy.flag_fallback)",
+    )
+    ap.add_argument(
+        "--fallback-scale",
+        choices=("pooled", "method"),
+        default="pooled",
         help="the fallback tiers' frames of the methods with a fallback calibration share "
         "one conformal scale (pooled, the default) or each method has its own (method)",
     )
-    ap.add_argument("--gated-as-library", action="store_true",
-                    help="judge the gated frames its MRC drew with the gated calibration "
-                    f"(the rule before; default: with {GATED_MRC_KEY}'s, as the run loop)")
+    ap.add_argument(
+        "--gated-as-library",
+        action="store_true",
+        help="judge the gated frames its MRC drew with the gated calibration "
+        f"(the rule before; default: with {GATED_MRC_KEY}'s, as the run loop)",
+    )
     ap.add_argument("--methods", default=",".join(METHOD_KEYS))
+    ap.add_argument(
+        "--recollect",
+        default="",
+        help="with --from-csv: run these methods (comma-separated) on the families anew and "
+        "keep the other methods' rows of --from-csv (--frames-csv writes them all)",
+    )
+    ap.add_argument(
+        "--library-flow",
+        choices=LIBRARY_FLOWS,
+        default=DEFAULT_LIBRARY_FLOW,
+        help="where the gated method's library roadmaps come from (GatingConfig."
+        f"library_flow; default {DEFAULT_LIBRARY_FLOW!r}, the GatingConfig default)",
+    )
     ap.add_argument("--families", default=",".join(FAMILIES))
     ap.add_argument("--x-mm", type=float, default=1.0)
     ap.add_argument("--p", type=float, default=0.2)
@@ -414,22 +500,31 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     methods = tuple(m for m in args.methods.split(",") if m)
     t0 = time.perf_counter()
-    if args.from_csv:
-        rows = _read(args.from_csv)
-    else:
-        rows = []
-        for family in [f for f in args.families.split(",") if f]:
-            for seed in SEEDS:
-                got = collect(family, seed, args.frames, args.data, methods)
-                rows += got
-                print(f"{family}-{seed}: {len(got)} rows ({time.perf_counter() - t0:.0f} s)",
-                      flush=True)
+    recollect = tuple(m for m in args.recollect.split(",") if m)
+    if recollect and not args.from_csv:
+        raise SystemExit("--recollect: needs --from-csv (the rows it keeps)")
+    rows = _read(args.from_csv) if args.from_csv else []
+    if recollect or not args.from_csv:
+        fresh = []
+        with library_flow(args.library_flow):
+            for family in [f for f in args.families.split(",") if f]:
+                for seed in SEEDS:
+                    got = collect(family, seed, args.frames, args.data, recollect or methods)
+                    fresh += got
+                    print(
+                        f"{family}-{seed}: {len(got)} rows ({time.perf_counter() - t0:.0f} s)",
+                        flush=True,
+                    )
+        rows = merge_rows(rows, fresh, set(recollect or methods))
         if args.frames_csv:
             _write_csv(args.frames_csv, rows)
     suite = [args.suite_csv] + ([args.gated_csv] if args.gated_csv else [])
     rows += _suite_rows([p for p in suite if p.exists()])
-    fallback_csv = (sorted(Path("docs/results").glob("confidence_frames_fallback*.csv.gz"))
-                    if args.fallback_csv is None else args.fallback_csv)
+    fallback_csv = (
+        sorted(Path("docs/results").glob("confidence_frames_fallback*.csv.gz"))
+        if args.fallback_csv is None
+        else args.fallback_csv
+    )
     rows += _suite_rows([p for p in fallback_csv if p.exists()], "tracks-lost")
     mrc_key = None if args.gated_as_library else GATED_MRC_KEY
     cals = load_calibration(args.calibration)
@@ -439,13 +534,11 @@ def main(argv: list[str] | None = None) -> int:
     pooling = [m for m in METHOD_KEYS if m + FALLBACK_SUFFIX in cals]
     if args.fallback_scale == "pooled" and wanted & set(pooling):
         wanted |= set(pooling)
-    rows = [r for r in rows if r["method"] in wanted and not r["lost"]
-            and np.isfinite(r["md_px"])]
+    rows = [r for r in rows if r["method"] in wanted and not r["lost"] and np.isfinite(r["md_px"])]
     raw = raw_error(rows, cals, mrc_key)
     beyond = beyond_range(rows, cals, mrc_key)
     by_mrc = np.array([scale_key(r, cals, mrc_key) != r["method"] for r in rows], bool)
-    judged = (np.zeros(len(rows), bool) if args.flag_fallback
-              else judged_fallback(rows, cals))
+    judged = np.zeros(len(rows), bool) if args.flag_fallback else judged_fallback(rows, cals)
     families = list(dict.fromkeys(r["family"] for r in rows))
     pool = np.zeros(len(rows), bool)
     if args.fallback_scale == "pooled":
@@ -459,8 +552,9 @@ def main(argv: list[str] | None = None) -> int:
     table = []
     scales = {}
     for key in methods:
-        sel = np.array([j for j, r in enumerate(rows) if r["method"] == key and
-                        np.isfinite(raw[j])], int)
+        sel = np.array(
+            [j for j, r in enumerate(rows) if r["method"] == key and np.isfinite(raw[j])], int
+        )
         if not sel.size:
             continue
         fam = np.array([rows[j]["family"] for j in sel])
@@ -468,20 +562,36 @@ def main(argv: list[str] | None = None) -> int:
         tier = np.array([is_fallback(rows[j]) for j in sel])
         own = ~by_mrc[sel]  # the rows its own calibration's scale is fitted on
         scales[key] = fit_scales(
-            raw[sel], md, fam, tier, own,
+            raw[sel],
+            md,
+            fam,
+            tier,
+            own,
             f"benchmarks/bench_alarm.py (each family weighs the same), families "
             f"{', '.join(sorted(set(fam[own])))}: {int(own.sum())} frames"
             + (f" (the frames its MRC drew take {mrc_key}'s)" if (~own).any() else ""),
         )
         shared = pool[sel].any()
         if shared:
-            scales[key] = (scales[key][0], pooled(source=(
-                "benchmarks/bench_alarm.py, the fallback tiers' frames of "
-                f"{', '.join(sorted({rows[j]['method'] for j in np.flatnonzero(pool)}))} "
-                "(each method's family weighs the same)")))
+            scales[key] = (
+                scales[key][0],
+                pooled(
+                    source=(
+                        "benchmarks/bench_alarm.py, the fallback tiers' frames of "
+                        f"{', '.join(sorted({rows[j]['method'] for j in np.flatnonzero(pool)}))} "
+                        "(each method's family weighs the same)"
+                    )
+                ),
+            )
         # MRC's scale (its own predictions', not its tiers') for the frames its MRC drew.
-        mrc_sel = np.array([j for j, r in enumerate(rows) if r["method"] == mrc_key
-                            and not is_fallback(r) and np.isfinite(raw[j])], int)
+        mrc_sel = np.array(
+            [
+                j
+                for j, r in enumerate(rows)
+                if r["method"] == mrc_key and not is_fallback(r) and np.isfinite(raw[j])
+            ],
+            int,
+        )
         mrc_sel = mrc_sel if (~own).any() else sel[:0]
         mrc_fam = np.array([rows[j]["family"] for j in mrc_sel])
         mrc_md = np.array([rows[j]["md_px"] for j in mrc_sel])
@@ -494,25 +604,36 @@ def main(argv: list[str] | None = None) -> int:
                 back = pooled(f)
             mrc_scale = None
             if mrc_sel.size:
-                mrc_scale = fit_conformal(raw[mrc_sel][mrc_fam != f], mrc_md[mrc_fam != f],
-                                          groups=mrc_fam[mrc_fam != f])
-            res = evaluate([rows[j] for j in test], raw[test], scale, args.x_mm, args.p,
-                           args.hold, args.release, beyond[test], back, judged[test],
-                           mrc_scale, by_mrc[test])
+                mrc_scale = fit_conformal(
+                    raw[mrc_sel][mrc_fam != f], mrc_md[mrc_fam != f], groups=mrc_fam[mrc_fam != f]
+                )
+            res = evaluate(
+                [rows[j] for j in test],
+                raw[test],
+                scale,
+                args.x_mm,
+                args.p,
+                args.hold,
+                args.release,
+                beyond[test],
+                back,
+                judged[test],
+                mrc_scale,
+                by_mrc[test],
+            )
             table.append({"method": key, "family": f, **res})
     cols = list(table[0])
     print(" ".join(f"{c:>13}" for c in cols))
     for t in table:
-        print(" ".join(f"{v:>13.3f}" if isinstance(v, float) else f"{v!s:>13}"
-                       for v in t.values()))
+        print(" ".join(f"{v:>13.3f}" if isinstance(v, float) else f"{v!s:>13}" for v in t.values()))
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)
-        with open(args.out, "w", newline="", encoding="utf-8") as fh:
-            w = csv.DictWriter(fh, fieldnames=cols)
-            w.writeheader()
-            for t in table:
-                w.writerow({k: (round(v, 4) if isinstance(v, float) else v)
-                            for k, v in t.items()})
+        buf = io.StringIO()
+        w = csv.DictWriter(buf, fieldnames=cols)
+        w.writeheader()
+        for t in table:
+            w.writerow({k: (round(v, 4) if isinstance(v, float) else v) for k, v in t.items()})
+        _write_text(args.out, buf.getvalue())
     if args.write_calibration:
         write_scales(args.write_calibration, scales)
     print(f"wall {time.perf_counter() - t0:.0f} s", file=sys.stderr)

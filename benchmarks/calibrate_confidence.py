@@ -54,8 +54,10 @@ Deterministic for the given seeds.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import csv
 import datetime as dt
+import functools
 import gzip
 import io
 import json
@@ -63,6 +65,7 @@ import os
 import sys
 import tempfile
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from unittest import mock
 
@@ -80,6 +83,7 @@ from mrc.confidence import (
 from mrc.config import MRCConfig
 from mrc.engine import gated as gated_engine
 from mrc.engine.checks import check_live_frame
+from mrc.engine.gating import LIBRARY_FLOWS, GatingConfig
 from mrc.engine.tracking import TrackResult
 from mrc.errors import UnsupportedMethodError
 from mrc.metrics import centerline, score_frame
@@ -95,6 +99,42 @@ SEVERITIES = (1.0, 2.0)
 #: severity 2 on the training seeds leaves the fit no failures to learn from
 #: (docs/CONFIDENCE.md, "Session 10"); the held-out scores stay at ``SEVERITIES``.
 TRAIN_SEVERITIES = (1.0, 2.0, 3.0)
+
+
+#: Where the gated method's library roadmaps come from unless ``--library-flow`` says
+#: otherwise (:attr:`mrc.engine.gating.GatingConfig.library_flow`).
+DEFAULT_LIBRARY_FLOW = GatingConfig().library_flow
+
+
+@contextlib.contextmanager
+def library_flow(flow: str | None = None) -> Iterator[None]:
+    """The gated method fitted with ``GatingConfig(library_flow=flow)`` inside the block.
+
+    :func:`mrc.run.fit_method` fits the gated method with the default
+    :class:`~mrc.engine.gating.GatingConfig`; inside the block that default has
+    ``library_flow=flow`` (its other fields unchanged). None or the default flow changes
+    nothing.
+
+    Parameters
+    ----------
+    flow : {"tracks", "vessel-dis"} or None
+
+    Raises
+    ------
+    ValueError
+        ``flow`` is not one of :data:`mrc.engine.gating.LIBRARY_FLOWS`.
+    """
+    if flow is None or flow == DEFAULT_LIBRARY_FLOW:
+        yield
+        return
+    if flow not in LIBRARY_FLOWS:
+        raise ValueError(
+            f"--library-flow: expected one of {', '.join(LIBRARY_FLOWS)}, got {flow!r}"
+        )
+    with mock.patch.object(
+        gated_engine, "GatingConfig", functools.partial(GatingConfig, library_flow=flow)
+    ):
+        yield
 
 
 def _method_and_config(key: str) -> tuple[str, MRCConfig]:
@@ -129,7 +169,10 @@ def collect(
     method is given their cardiac phase.
     """
     ph = make_phantom(
-        seed=seed, realistic=realistic, n_frames=n_frames, n_contrast=n_contrast,
+        seed=seed,
+        realistic=realistic,
+        n_frames=n_frames,
+        n_contrast=n_contrast,
         heart_rate_bpm=heart_rate_bpm,
     )
     phase = ph.cardiac_phase if heart_rate_bpm is not None else None
@@ -240,7 +283,10 @@ def collect_tracks_lost(
     are the clean ones: what the rows measure is what a tier cannot see, not the noise.
     """
     ph = make_phantom(
-        seed=seed, realistic=realistic, n_frames=n_frames, n_contrast=n_contrast,
+        seed=seed,
+        realistic=realistic,
+        n_frames=n_frames,
+        n_contrast=n_contrast,
         heart_rate_bpm=heart_rate_bpm,
     )
     live = [i for i in range(ph.frames.shape[0]) if i not in ph.contrast_frames]
@@ -252,8 +298,13 @@ def collect_tracks_lost(
             continue
         name, config = _method_and_config(key)
         comp = fit_method(
-            name, ph.frames, reference=ph.reference, contrast_frames=ph.contrast_frames,
-            mask=ph.reference_mask, config=config, fov_mask=ph.fov_mask,
+            name,
+            ph.frames,
+            reference=ph.reference,
+            contrast_frames=ph.contrast_frames,
+            mask=ph.reference_mask,
+            config=config,
+            fov_mask=ph.fov_mask,
         )
         assessor = ConfidenceAssessor(
             comp, name, calibrations={}, reference_frame=ph.frames[ph.reference]
@@ -276,15 +327,27 @@ def collect_tracks_lost(
                 ph.true_masks[i], pred.mask, pixel_spacing_mm=None, true_centerline=lines[i]
             )
             beat = "" if heart_rate_bpm is None else f"-beat{heart_rate_bpm:g}"
-            rows.append({
-                "case": f"{'real' if realistic else 'syn'}-{seed}{beat}", "seed": seed,
-                "realistic": int(realistic), "kind": "tracks_lost", "severity": 1.0,
-                "method": key, "preset": key.partition("/")[2], "frame": i, "stressed": 1,
-                "lost": int(pred.lost), "md_px": score.md, "spacing_mm": ph.pixel_spacing_mm,
-                "predict_ms": 1e3 * (t1 - t0), "confidence_ms": 1e3 * (t2 - t1),
-                "fallback_tier": pred.fallback, "library_frame": int(pred.library_frame),
-                **sig,
-            })
+            rows.append(
+                {
+                    "case": f"{'real' if realistic else 'syn'}-{seed}{beat}",
+                    "seed": seed,
+                    "realistic": int(realistic),
+                    "kind": "tracks_lost",
+                    "severity": 1.0,
+                    "method": key,
+                    "preset": key.partition("/")[2],
+                    "frame": i,
+                    "stressed": 1,
+                    "lost": int(pred.lost),
+                    "md_px": score.md,
+                    "spacing_mm": ph.pixel_spacing_mm,
+                    "predict_ms": 1e3 * (t1 - t0),
+                    "confidence_ms": 1e3 * (t2 - t1),
+                    "fallback_tier": pred.fallback,
+                    "library_frame": int(pred.library_frame),
+                    **sig,
+                }
+            )
     return rows
 
 
@@ -328,8 +391,7 @@ def fit_rows(rows: list[dict]) -> list[dict]:
     """The rows a calibration is fitted and scored on: not lost, with a finite MD, and not
     a gated frame its MRC drew (:func:`drawn_by_mrc`: judged with MRC's calibration, so the
     ``gated`` calibration is fitted on the library's roadmaps only)."""
-    return [r for r in rows if not r["lost"] and np.isfinite(r["md_px"])
-            and not drawn_by_mrc(r)]
+    return [r for r in rows if not r["lost"] and np.isfinite(r["md_px"]) and not drawn_by_mrc(r)]
 
 
 def design(rows: list[dict]) -> np.ndarray:
@@ -407,6 +469,8 @@ def calibrate(
     train_sev = sorted({float(r["severity"]) for r in train if r["kind"] != "clean"})
     held_sev = sorted({float(r["severity"]) for r in held if r["kind"] != "clean"})
     bpm = getattr(args, "heart_rate_bpm", None)
+    flow = getattr(args, "library_flow", DEFAULT_LIBRARY_FLOW)
+    flow = flow if key.startswith("gated") else DEFAULT_LIBRARY_FLOW
     step = int(np.nanmax(steps)) if np.isfinite(steps).any() else 1
     cal = Calibration(
         method=key,
@@ -428,7 +492,8 @@ def calibrate(
         f"--heldout-realistic {args.heldout_realistic} --frames {args.frames} "
         f"--contrast {args.contrast} --quantile {args.quantile or 'mean'}"
         f"{f' --frame-step {step}' if step > 1 else ''}"
-        f"{f' --heart-rate-bpm {bpm:g}' if bpm else ''}; "
+        f"{f' --heart-rate-bpm {bpm:g}' if bpm else ''}"
+        f"{f' --library-flow {flow}' if flow != DEFAULT_LIBRARY_FLOW else ''}; "
         f"method {key} (signals {', '.join(SIGNALS[j] for j in used)}); "
         "variants clean and "
         f"{', '.join(STRESS_KINDS)} at severities {_sev(train_sev)} (training), "
@@ -477,8 +542,9 @@ def calibrate_fallback(key: str, train: list[dict], held: list[dict], args) -> C
         f"held out {cases(held)} ({len(held)} frames); signals "
         f"{', '.join(used) or 'none'}; {dt.datetime.now(dt.UTC):%Y-%m-%d}"
     )
-    return Calibration(cal.method, cal.intercept_px, cal.coefficients, cal.heldout, source,
-                       cal.signal_max)
+    return Calibration(
+        cal.method, cal.intercept_px, cal.coefficients, cal.heldout, source, cal.signal_max
+    )
 
 
 def _sev(values: list[float]) -> str:
@@ -542,6 +608,31 @@ def _write_csv(path: Path, rows: list[dict]) -> None:
             os.remove(tmp)
 
 
+def _collect_case(args, part: str, seed: int, realistic: bool) -> list[dict]:
+    """The rows of one phantom case of ``part`` as ``args`` ask (the fallback tiers' rows
+    with ``--tracks-lost``)."""
+    if args.tracks_lost:
+        return collect_tracks_lost(
+            seed,
+            realistic,
+            args.frames,
+            args.contrast,
+            args.methods,
+            args.frame_step,
+            args.heart_rate_bpm,
+        )
+    return collect(
+        seed,
+        realistic,
+        args.frames,
+        args.contrast,
+        args.methods,
+        args.frame_step,
+        args.train_severities if part == "train" else SEVERITIES,
+        args.heart_rate_bpm,
+    )
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--train-seeds", default="0-5", help="synthetic training seeds")
@@ -556,6 +647,13 @@ def main(argv: list[str] | None = None) -> int:
         type=float,
         default=None,
         help="beating phantoms at this heart rate (the gated method's calibration: 70)",
+    )
+    ap.add_argument(
+        "--library-flow",
+        choices=LIBRARY_FLOWS,
+        default=DEFAULT_LIBRARY_FLOW,
+        help="where the gated method's library roadmaps come from (GatingConfig."
+        f"library_flow; default {DEFAULT_LIBRARY_FLOW!r}, the GatingConfig default)",
     )
     ap.add_argument(
         "--train-severities",
@@ -584,17 +682,23 @@ def main(argv: list[str] | None = None) -> int:
     )
     ap.add_argument("--parts", default="train,heldout", help="which splits to run")
     ap.add_argument(
-        "--tracks-lost", action="store_true",
+        "--tracks-lost",
+        action="store_true",
         help="collect the fallback tiers' rows instead: every live track taken away "
         f"(methods {', '.join(FALLBACK_METHODS)})",
     )
     ap.add_argument(
-        "--fit-fallback", type=_keys, default=(),
+        "--fit-fallback",
+        type=_keys,
+        default=(),
         help="fit the '<method>/fallback' calibrations of these methods from the rows of "
         "--fallback-csv and those collected with --tracks-lost",
     )
     ap.add_argument(
-        "--fallback-csv", type=Path, action="append", default=[],
+        "--fallback-csv",
+        type=Path,
+        action="append",
+        default=[],
         help="rows of an earlier --tracks-lost --frames-csv (repeatable)",
     )
     ap.add_argument(
@@ -641,22 +745,8 @@ def main(argv: list[str] | None = None) -> int:
             continue
         for realistic, text in ((False, syn), (True, real)):
             for s in seeds(text):
-                if args.tracks_lost:
-                    rows = collect_tracks_lost(
-                        s, realistic, args.frames, args.contrast, args.methods,
-                        args.frame_step, args.heart_rate_bpm,
-                    )
-                else:
-                    rows = collect(
-                        s,
-                        realistic,
-                        args.frames,
-                        args.contrast,
-                        args.methods,
-                        args.frame_step,
-                        args.train_severities if part == "train" else SEVERITIES,
-                        args.heart_rate_bpm,
-                    )
+                with library_flow(args.library_flow):
+                    rows = _collect_case(args, part, s, realistic)
                 for r in rows:
                     r["split"] = part
                     r["frame_step"] = args.frame_step
@@ -707,8 +797,12 @@ def main(argv: list[str] | None = None) -> int:
             fh.write("\n")
         os.replace(tmp, args.out)
     if args.frames_csv:
-        allrows = [r for key in METHOD_KEYS for part in ("train", "heldout")
-                   for r in rows_by.get((key, part), [])]
+        allrows = [
+            r
+            for key in METHOD_KEYS
+            for part in ("train", "heldout")
+            for r in rows_by.get((key, part), [])
+        ]
         _write_csv(args.frames_csv, allrows)
     for key in fit:
         h = cals[key].heldout

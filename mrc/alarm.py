@@ -76,8 +76,7 @@ CAUSE_LABELS: dict[str, str] = {
 #: and the extrapolation say nothing; a bulk shift loses at most 30 % of the tracks on the
 #: alarm's held-out families, a dose drop 45-65 % (median over its frames).
 CAUSE_SIGNALS: dict[str, dict[str, float]] = {
-    "tracking": {"untracked_share": 0.4, "unpredicted_share": 0.2,
-                 "outlier_track_share": 0.35},
+    "tracking": {"untracked_share": 0.4, "unpredicted_share": 0.2, "outlier_track_share": 0.35},
     "bulk_shift": {"still_motion_px": 3.0},
     "beyond_range": {"extrapolation_px": 2.0, "library_correction_px": 6.0},
     "uncertain": {"spread_px": 1.5, "tissue_gap_px": 1.0},
@@ -105,9 +104,12 @@ class ConformalScale:
 
     def __post_init__(self) -> None:
         r = np.asarray(self.ratios, np.float64)
-        if r.shape != (len(LEVELS),) or not np.isfinite(r).all() or (r < 0).any() or (
-            np.diff(r) < 0
-        ).any():
+        if (
+            r.shape != (len(LEVELS),)
+            or not np.isfinite(r).all()
+            or (r < 0).any()
+            or (np.diff(r) < 0).any()
+        ):
             raise InputError(
                 f"ConformalScale.ratios: expected {len(LEVELS)} finite non-negative "
                 f"non-decreasing quantiles, got {r.shape} {r[:3]}..."
@@ -121,8 +123,11 @@ class ConformalScale:
 
     def bound(self, raw_px: np.ndarray | float, level: float) -> np.ndarray | float:
         """The error the frame stays under with probability ``level``: raw * quantile."""
-        return np.asarray(raw_px, np.float64) * self.quantile(level) if np.ndim(
-            raw_px) else float(raw_px) * self.quantile(level)
+        return (
+            np.asarray(raw_px, np.float64) * self.quantile(level)
+            if np.ndim(raw_px)
+            else float(raw_px) * self.quantile(level)
+        )
 
     def probability_above(
         self, raw_px: np.ndarray | float, x_px: np.ndarray | float
@@ -140,22 +145,29 @@ class ConformalScale:
         # Survival at t: 1 - F(t), F from the quantile table (flat steps: take the last).
         cdf = np.interp(t, r, LEVELS, left=0.0, right=1.0)
         hi = np.searchsorted(r, t, side="right")
-        cdf = np.where((hi > 0) & (hi < len(r)) & (r[np.clip(hi - 1, 0, len(r) - 1)] == t),
-                       np.asarray(LEVELS)[np.clip(hi - 1, 0, len(r) - 1)], cdf)
+        cdf = np.where(
+            (hi > 0) & (hi < len(r)) & (r[np.clip(hi - 1, 0, len(r) - 1)] == t),
+            np.asarray(LEVELS)[np.clip(hi - 1, 0, len(r) - 1)],
+            cdf,
+        )
         out = np.where(np.isfinite(raw), 1.0 - cdf, np.nan)
         return out if np.ndim(out) else float(out)
 
     def to_dict(self) -> dict[str, Any]:
         """Plain dictionary (for ``confidence.json``)."""
-        return {"ratios": [round(float(v), 5) for v in self.ratios], "n": int(self.n),
-                "source": self.source}
+        return {
+            "ratios": [round(float(v), 5) for v in self.ratios],
+            "n": int(self.n),
+            "source": self.source,
+        }
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> ConformalScale:
         """Inverse of :meth:`to_dict`."""
         try:
-            return cls(tuple(float(v) for v in data["ratios"]), int(data["n"]),
-                       str(data.get("source", "")))
+            return cls(
+                tuple(float(v) for v in data["ratios"]), int(data["n"]), str(data.get("source", ""))
+            )
         except (KeyError, TypeError, ValueError) as exc:
             raise InputError(f"confidence calibration: bad 'conformal' entry ({exc!r})") from None
 
@@ -429,5 +441,9 @@ def reinjection_advice(
 
 
 def _is_prob(value: Any) -> bool:
-    return not isinstance(value, bool) and isinstance(value, (int, float)) and math.isfinite(
-        value) and 0.0 < value < 1.0
+    return (
+        not isinstance(value, bool)
+        and isinstance(value, (int, float))
+        and math.isfinite(value)
+        and 0.0 < value < 1.0
+    )

@@ -107,6 +107,7 @@ Conventions: flows go reference -> frame, ``(x, y)`` pixels, as everywhere in th
 from __future__ import annotations
 
 import json
+import os
 import warnings
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
@@ -121,6 +122,7 @@ from mrc.engine.compensator import Compensator, Prediction
 from mrc.errors import InputError
 
 __all__ = [
+    "CALIBRATION_ENV",
     "FALLBACK_SUFFIX",
     "SIGNALS",
     "SIGNAL_LABELS",
@@ -368,8 +370,10 @@ class ConfidencePolicy:
     def __post_init__(self) -> None:
         for name in ("threshold_mm", "threshold_px"):
             value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or not (
-                np.isfinite(value) and value > 0
+            if (
+                isinstance(value, bool)
+                or not isinstance(value, (int, float))
+                or not (np.isfinite(value) and value > 0)
             ):
                 raise InputError(f"{name}: expected a positive number, got {value!r}", param=name)
         if not _is_prob(self.probability):
@@ -409,18 +413,38 @@ def _cached_calibration(path: str | None) -> dict[str, Calibration]:
 _CALIBRATIONS: dict[str | None, dict[str, Calibration]] = {}
 
 
+#: Environment variable naming a ``confidence.json`` to use in place of the shipped one
+#: wherever no path is given (``load_calibration()``, ``ConfidencePolicy()``, so also
+#: ``mrc evaluate-real`` and ``mrc compensate``): a calibration fitted apart, tried
+#: without installing it. Read when a calibration is first loaded in the process.
+CALIBRATION_ENV = "MRC_CONFIDENCE_CALIBRATION"
+
+
 def load_calibration(path: str | None = None) -> dict[str, Calibration]:
     """Calibrations by method name, from ``path`` or the one shipped with the package.
 
     Parameters
     ----------
     path : str, optional
-        A ``confidence.json`` written by ``benchmarks/calibrate_confidence.py``.
+        A ``confidence.json`` written by ``benchmarks/calibrate_confidence.py``. Default:
+        the file named by the environment variable ``MRC_CONFIDENCE_CALIBRATION``
+        (:data:`CALIBRATION_ENV`) where it is set and not empty, else the shipped one.
 
     Returns
     -------
     dict of str to Calibration
+
+    Raises
+    ------
+    InputError
+        The file cannot be read or is not a calibration (naming the file, and the
+        environment variable when the path came from it).
     """
+    if path is None and os.environ.get(CALIBRATION_ENV):
+        try:
+            return load_calibration(os.environ[CALIBRATION_ENV])
+        except InputError as exc:
+            raise InputError(f"{CALIBRATION_ENV}={exc}") from None
     if path is None:
         text = resources.files("mrc").joinpath("data/confidence.json").read_text("utf-8")
         where = "mrc/data/confidence.json"
@@ -956,11 +980,15 @@ class ConfidenceAssessor:
         #: library, or where that calibration is missing (the method's own then serves).
         self.mrc_assessor: ConfidenceAssessor | None = None
         inner = getattr(method, "mrc", None)
-        if (self._library is not None and isinstance(inner, Compensator)
-                and self.calibration is not None
-                and calibration_key("mrc", inner.config) in cals):
-            self.mrc_assessor = ConfidenceAssessor(inner, "mrc", cals,
-                                                   reference_frame=reference_frame)
+        if (
+            self._library is not None
+            and isinstance(inner, Compensator)
+            and self.calibration is not None
+            and calibration_key("mrc", inner.config) in cals
+        ):
+            self.mrc_assessor = ConfidenceAssessor(
+                inner, "mrc", cals, reference_frame=reference_frame
+            )
 
     def drawn_by_mrc(self, pred: Prediction) -> bool:
         """Whether ``pred`` is the gated method's frame drawn by its MRC's own prediction
@@ -1044,8 +1072,8 @@ class ConfidenceAssessor:
                     found, response = phase_shift(self._reference, frame, region=self._region)
                     if response >= _MIN_RESPONSE and np.isfinite(found).all():
                         shift = found
-                fb["fallback_residual_px"], fb["fallback_state_gap_px"] = (
-                    self._states.residuals(pred, shift)
+                fb["fallback_residual_px"], fb["fallback_state_gap_px"] = self._states.residuals(
+                    pred, shift
                 )
             return fb[key]
 

@@ -65,10 +65,19 @@ def test_conformal_scale_is_checked_and_round_trips():
 
 @pytest.mark.parametrize(
     ("field", "value"),
-    [("probability", 0.0), ("probability", 1.0), ("probability", -0.1),
-     ("probability", float("nan")), ("probability", True), ("probability", "0.2"),
-     ("hold_frames", -1), ("hold_frames", 2.0), ("hold_frames", True),
-     ("threshold_mm", float("nan")), ("threshold_mm", float("inf"))],
+    [
+        ("probability", 0.0),
+        ("probability", 1.0),
+        ("probability", -0.1),
+        ("probability", float("nan")),
+        ("probability", True),
+        ("probability", "0.2"),
+        ("hold_frames", -1),
+        ("hold_frames", 2.0),
+        ("hold_frames", True),
+        ("threshold_mm", float("nan")),
+        ("threshold_mm", float("inf")),
+    ],
 )
 def test_policy_x_and_p_are_validated_by_name(field, value):
     with pytest.raises(InputError, match=field):
@@ -97,9 +106,10 @@ def test_hold_alarm_and_sticky_alarm_agree_and_hold_the_stated_frames():
 
 def test_abnormal_causes_name_each_failure():
     assert abnormal_causes({"still_motion_px": 5.0, "extrapolation_px": 3.0}) == (
-        "bulk_shift", "beyond_range")
-    assert abnormal_causes({"extrapolation_px": 3.0, "still_motion_px": 0.3}) == (
-        "beyond_range",)
+        "bulk_shift",
+        "beyond_range",
+    )
+    assert abnormal_causes({"extrapolation_px": 3.0, "still_motion_px": 0.3}) == ("beyond_range",)
     assert abnormal_causes({"untracked_share": 0.6}) == ("tracking",)
     # Tracks lost first: what the survivors say about the still anatomy is not trusted.
     assert abnormal_causes({"untracked_share": 0.6, "still_motion_px": 9.0})[0] == "tracking"

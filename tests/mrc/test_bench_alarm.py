@@ -15,10 +15,23 @@ def ba():
 
 
 def _row(method="gated", **values):
-    row = {"method": method, "family": "f", "case": "f-0", "frame": 0, "md_px": 1.0,
-           "spacing_mm": 0.5, "fallback_tier": "", **dict.fromkeys(SIGNALS, np.nan)}
-    row.update(spread_px=0.8, tissue_gap_px=1.5, field_residual_px=0.4,
-               outlier_track_share=0.1, untracked_share=0.2)
+    row = {
+        "method": method,
+        "family": "f",
+        "case": "f-0",
+        "frame": 0,
+        "md_px": 1.0,
+        "spacing_mm": 0.5,
+        "fallback_tier": "",
+        **dict.fromkeys(SIGNALS, np.nan),
+    }
+    row.update(
+        spread_px=0.8,
+        tissue_gap_px=1.5,
+        field_residual_px=0.4,
+        outlier_track_share=0.1,
+        untracked_share=0.2,
+    )
     row.update(values)
     return row
 
@@ -36,8 +49,11 @@ def test_a_gated_row_drawn_by_mrc_is_told_by_its_library_frame_or_correction(ba)
 
 def test_raw_error_and_range_of_a_row_mrc_drew_are_mrcs(ba):
     cals = load_calibration()
-    rows = [_row(library_frame=-1), _row(library_frame=2, library_correction_px=0.5),
-            _row("mrc/robust", library_frame=-1)]
+    rows = [
+        _row(library_frame=-1),
+        _row(library_frame=2, library_correction_px=0.5),
+        _row("mrc/robust", library_frame=-1),
+    ]
     raw = ba.raw_error(rows, cals)
 
     def fitted(cal, row):
@@ -74,11 +90,16 @@ def test_evaluate_gives_the_rows_mrc_drew_mrcs_scale(ba):
 
 def test_the_fallback_frames_share_one_scale_and_leave_the_scored_family_out(ba):
     def rows_of(method, family, ratio, n):
-        return [dict(_row(method, fallback_tier="image"), family=family, md_px=ratio)
-                for _ in range(n)]
+        return [
+            dict(_row(method, fallback_tier="image"), family=family, md_px=ratio) for _ in range(n)
+        ]
 
-    rows = (rows_of("mrc/robust", "a", 1.0, 30) + rows_of("gated", "b", 3.0, 20)
-            + rows_of("gated", "a", 2.0, 10) + rows_of("gated", "c", 9.0, 10))
+    rows = (
+        rows_of("mrc/robust", "a", 1.0, 30)
+        + rows_of("gated", "b", 3.0, 20)
+        + rows_of("gated", "a", 2.0, 10)
+        + rows_of("gated", "c", 9.0, 10)
+    )
     raw = np.ones(len(rows))
     pool = np.array([r["family"] != "c" for r in rows])  # "c": not a judged fallback row
     # Each method's family weighs the same: 1, 2 and 3 a third each.
@@ -96,3 +117,33 @@ def test_the_shipped_fallback_scale_is_shared_by_the_methods_that_judge_their_ti
     assert robust is not None and robust == gated
     assert "gated, mrc/robust" in robust.source
     assert cals["mrc/paper"].conformal_fallback is None  # flagged by its tier, as before
+
+
+def test_recollected_methods_replace_their_rows_and_keep_the_others(ba):
+    kept = [_row("gated", md_px=9.0), _row("mrc/robust", md_px=1.0), _row("gated", md_px=8.0)]
+    fresh = [_row("gated", md_px=0.5)]
+    merged = ba.merge_rows(kept, fresh, {"gated"})
+    assert [(r["method"], r["md_px"]) for r in merged] == [("mrc/robust", 1.0), ("gated", 0.5)]
+
+
+def test_recollect_needs_the_rows_it_keeps(ba):
+    with pytest.raises(SystemExit, match="--recollect: needs --from-csv"):
+        ba.main(["--recollect", "gated"])
+
+
+def test_the_families_are_run_with_the_library_flow_given(ba, monkeypatch, tmp_path):
+    from mrc.engine import gated
+
+    seen = []
+
+    def fake_collect(family, seed, n_frames, data, methods):
+        seen.append((methods, gated.GatingConfig().library_flow))
+        raise KeyboardInterrupt  # stop after the first case
+
+    monkeypatch.setattr(ba, "collect", fake_collect)
+    with pytest.raises(KeyboardInterrupt):
+        ba.main(["--methods", "gated", "--library-flow", "vessel-dis"])
+    assert seen == [(("gated",), "vessel-dis")]
+    assert gated.GatingConfig().library_flow == ba.DEFAULT_LIBRARY_FLOW
+    with pytest.raises(SystemExit):
+        ba.main(["--library-flow", "lk"])

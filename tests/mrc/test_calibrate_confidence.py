@@ -82,13 +82,30 @@ def test_the_fallback_fit_weighs_only_what_a_tier_could_not_see(cc) -> None:
         sig["fallback_residual_px"] = float(rng.uniform(0, 6))
         sig["fallback_state_gap_px"] = float(rng.uniform(0, 2))
         md = 0.1 + 0.6 * sig["fallback_residual_px"] + float(rng.uniform(0, 0.1))
-        rows.append({**sig, "kind": "tracks_lost", "severity": 1.0, "md_px": md,
-                     "spacing_mm": 0.3, "confidence_ms": 0.5, "predict_ms": 5.0,
-                     "frame_step": 1, "split": "train" if j < 160 else "heldout",
-                     "case": f"syn-{j % 6 if j < 160 else 6 + j % 4}"})
-    args = SimpleNamespace(quantile=0.9, threshold_mm=1.0, train_seeds="0-5",
-                           heldout_seeds="6-9", train_realistic="0-2",
-                           heldout_realistic="3-4", frames=60, contrast=14)
+        rows.append(
+            {
+                **sig,
+                "kind": "tracks_lost",
+                "severity": 1.0,
+                "md_px": md,
+                "spacing_mm": 0.3,
+                "confidence_ms": 0.5,
+                "predict_ms": 5.0,
+                "frame_step": 1,
+                "split": "train" if j < 160 else "heldout",
+                "case": f"syn-{j % 6 if j < 160 else 6 + j % 4}",
+            }
+        )
+    args = SimpleNamespace(
+        quantile=0.9,
+        threshold_mm=1.0,
+        train_seeds="0-5",
+        heldout_seeds="6-9",
+        train_realistic="0-2",
+        heldout_realistic="3-4",
+        frames=60,
+        contrast=14,
+    )
     cal = cc.calibrate_fallback("mrc/robust", rows[:160], rows[160:], args)
     assert cal.method == "mrc/robust/fallback"
     weighed = {s for s, c in cal.coefficients.items() if c > 0}
@@ -99,8 +116,14 @@ def test_the_fallback_fit_weighs_only_what_a_tier_could_not_see(cc) -> None:
 
 
 def test_the_gated_fit_leaves_out_the_frames_its_mrc_drew(cc) -> None:
-    base = {"method": "gated", "lost": 0, "md_px": 1.0, "fallback_tier": "",
-            "fallback": 0.0, "library_correction_px": 0.4}
+    base = {
+        "method": "gated",
+        "lost": 0,
+        "md_px": 1.0,
+        "fallback_tier": "",
+        "fallback": 0.0,
+        "library_correction_px": 0.4,
+    }
     library = dict(base, library_frame=3)
     mrc = dict(base, library_frame=-1, library_correction_px=float("nan"))
     old_mrc = dict(base, library_correction_px=float("nan"))  # written without the column
@@ -108,6 +131,65 @@ def test_the_gated_fit_leaves_out_the_frames_its_mrc_drew(cc) -> None:
     robust = dict(base, method="mrc/robust", library_frame=-1)
     lost = dict(library, lost=1)
     assert [cc.drawn_by_mrc(r) for r in (library, mrc, old_mrc, tier, robust)] == [
-        False, True, True, False, False]
+        False,
+        True,
+        True,
+        False,
+        False,
+    ]
     kept = cc.fit_rows([library, mrc, old_mrc, tier, robust, lost])
     assert kept == [library, tier, robust]
+
+
+def test_library_flow_sets_the_gated_default_inside_the_block_only(cc) -> None:
+    from mrc.engine import gated
+    from mrc.engine.gating import GatingConfig
+
+    assert cc.DEFAULT_LIBRARY_FLOW == GatingConfig().library_flow
+    with cc.library_flow("vessel-dis"):
+        inside = gated.GatingConfig()
+        assert inside.library_flow == "vessel-dis"
+        assert inside.mrc_share == GatingConfig().mrc_share  # the other fields as they are
+    assert gated.GatingConfig is GatingConfig
+    with cc.library_flow(None):
+        assert gated.GatingConfig is GatingConfig
+    with pytest.raises(ValueError, match="--library-flow: expected one of"), cc.library_flow("lk"):
+        pass
+
+
+def test_the_gated_fit_is_fitted_with_the_flow_given(cc) -> None:
+    from mrc.phantom import make_phantom
+    from mrc.run import fit_method
+
+    ph = make_phantom(seed=0, n_frames=12, n_contrast=8, heart_rate_bpm=70.0)
+    kw = dict(
+        reference=ph.reference,
+        contrast_frames=ph.contrast_frames,
+        mask=ph.reference_mask,
+        fov_mask=ph.fov_mask,
+        cardiac_phase=ph.cardiac_phase,
+    )
+    with cc.library_flow("vessel-dis"):
+        comp = fit_method("gated", ph.frames, **kw)
+    assert comp.gating.library_flow == "vessel-dis"
+
+
+def test_the_calibration_source_names_a_library_flow_other_than_the_default(cc) -> None:
+    rng = np.random.default_rng(1)
+    rows = _rows(rng, 80, (1.0, 2.0), "train")
+    args = SimpleNamespace(
+        quantile=0.9,
+        threshold_mm=1.0,
+        train_seeds="0-3",
+        heldout_seeds="6-7",
+        train_realistic="0-1",
+        heldout_realistic="3",
+        frames=60,
+        contrast=14,
+        heart_rate_bpm=70.0,
+        library_flow="vessel-dis",
+    )
+    assert "--library-flow vessel-dis" in cc.calibrate("gated", rows, rows, args).source
+    assert "--library-flow" not in cc.calibrate("mrc/robust", rows, rows, args).source
+    args.library_flow = cc.DEFAULT_LIBRARY_FLOW
+    assert "--library-flow" not in cc.calibrate("gated", rows, rows, args).source

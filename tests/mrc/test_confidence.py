@@ -48,8 +48,10 @@ def _expected(comp, frames, idx) -> np.ndarray:
 def test_shipped_calibration_is_valid_and_scored_on_held_out_sequences():
     cals = load_calibration()
     tiers = {"mrc/robust/fallback", "gated/fallback"}  # the frames of their fallback tiers
-    assert set(cals) == {"mrc/paper", "mrc/robust", "static", "wssd", "crd", "gpr", "dense",
-                         "gated"} | tiers
+    assert (
+        set(cals)
+        == {"mrc/paper", "mrc/robust", "static", "wssd", "crd", "gpr", "dense", "gated"} | tiers
+    )
     for key in tiers:
         assert "--tracks-lost" in cals[key].source and cals[key].heldout["frames"] >= 50
     for key, cal in cals.items():
@@ -206,7 +208,7 @@ def _fit(name, frames, ph):
 @pytest.mark.parametrize("name", ["static", "wssd", "crd", "gpr", "dense"])
 def test_every_baseline_gets_an_expected_error_that_sees_a_bulk_shift(case, name):
     ph, _comp, live = case
-    moved = live[len(live) // 2:]
+    moved = live[len(live) // 2 :]
     frames, _masks = bulk_shift(ph.frames, ph.true_masks, moved, shift_px=(10.0, 24.0))
     method = _fit(name, frames, ph)
     assessor = ConfidenceAssessor(method, name, reference_frame=frames[ph.reference])
@@ -307,19 +309,27 @@ def test_signals_beyond_the_calibrated_range_are_named_and_flagged(case):
     assert Calibration.from_dict(narrow.to_dict()).signal_max == pytest.approx(low)
     from mrc.run import judge
 
-    verdict = judge(ConfidenceAssessor(comp, "mrc", {"mrc/robust": narrow}), pred,
-                    ConfidencePolicy(threshold_px=1e6), None)
+    verdict = judge(
+        ConfidenceAssessor(comp, "mrc", {"mrc/robust": narrow}),
+        pred,
+        ConfidencePolicy(threshold_px=1e6),
+        None,
+    )
     assert verdict.low and "uncalibrated, beyond the phantoms" in verdict.reason
     assert verdict.signal == conf.beyond[0]
-    quiet = judge(ConfidenceAssessor(comp, "mrc", {"mrc/robust": narrow}), pred,
-                  ConfidencePolicy(threshold_px=1e6, flag_beyond_range=False), None)
+    quiet = judge(
+        ConfidenceAssessor(comp, "mrc", {"mrc/robust": narrow}),
+        pred,
+        ConfidencePolicy(threshold_px=1e6, flag_beyond_range=False),
+        None,
+    )
     assert not quiet.low and quiet.reason == ""
 
 
 def test_tissue_gap_and_outlier_tracks_rise_under_a_bulk_shift_and_noise(case):
     ph, _comp, live = case
     paper = _fit("mrc", ph.frames, ph)
-    moved = live[len(live) // 2:]
+    moved = live[len(live) // 2 :]
     shifted, _ = bulk_shift(ph.frames, ph.true_masks, moved, shift_px=(10.0, 24.0))
     noisy = noise_burst(ph.frames, moved, 120.0, seed=0)
     assessor = ConfidenceAssessor(paper, "mrc", calibrations={})
@@ -368,8 +378,12 @@ def noisy_frame_loop_inputs(tmp_path_factory):
 
 def _alarm_run(inputs, **policy):
     ph, frames, path = inputs
-    loop = _fitted_loop(ph, frames, config=MRCConfig.robust(),
-                        confidence=ConfidencePolicy(calibration_path=path, **policy))
+    loop = _fitted_loop(
+        ph,
+        frames,
+        config=MRCConfig.robust(),
+        confidence=ConfidencePolicy(calibration_path=path, **policy),
+    )
     list(loop.predict())
     return loop.result("mrc")
 
@@ -381,7 +395,8 @@ def test_the_alarm_is_sticky_for_hold_frames_and_says_so(noisy_frame_loop_inputs
     held = _alarm_run(noisy_frame_loop_inputs, hold_frames=3, release_fraction=0.0)
     assert np.flatnonzero(held.low_confidence).tolist() == [20, 21, 22, 23]
     assert held.confidence_reason[21] == (
-        "held: low-confidence at frame 20, 1 frame ago (the alarm holds 3 frames)")
+        "held: low-confidence at frame 20, 1 frame ago (the alarm holds 3 frames)"
+    )
     assert held.confidence_reason[23].startswith("held: low-confidence at frame 20, 3 frames")
     assert held.confidence_hold_frames == 3
     # The frames after the burst are clearly good (under half of X): they release it.
@@ -411,9 +426,16 @@ def test_the_run_loop_scales_the_fitted_error_by_the_conformal_quantile(case):
 
 def test_gated_has_an_expected_error_and_a_probability():
     ph = make_phantom(seed=1, n_frames=26, n_contrast=12, heart_rate_bpm=70.0)
-    loop = RunLoop(ph.frames, reference=ph.reference, contrast_frames=ph.contrast_frames,
-                   mask=ph.reference_mask, methods=["gated"], fov_mask=ph.fov_mask,
-                   pixel_spacing_mm=ph.pixel_spacing_mm, cardiac_phase=ph.cardiac_phase)
+    loop = RunLoop(
+        ph.frames,
+        reference=ph.reference,
+        contrast_frames=ph.contrast_frames,
+        mask=ph.reference_mask,
+        methods=["gated"],
+        fov_mask=ph.fov_mask,
+        pixel_spacing_mm=ph.pixel_spacing_mm,
+        cardiac_phase=ph.cardiac_phase,
+    )
     list(loop.fit())
     assert loop._assessors["gated"].key == "gated"
     list(loop.predict())
@@ -423,8 +445,9 @@ def test_gated_has_an_expected_error_and_a_probability():
     assert (res.expected_error_px[live] > 0).all()
     assert np.isfinite(res.error_probability[live]).all()
     # Its own signals: MRC's tracks and how far the library roadmap was moved.
-    conf = loop._assessors["gated"].assess(loop.fitted["gated"].predict(
-        ph.frames[live[-1]], phase=float(ph.cardiac_phase[live[-1]])))
+    conf = loop._assessors["gated"].assess(
+        loop.fitted["gated"].predict(ph.frames[live[-1]], phase=float(ph.cardiac_phase[live[-1]]))
+    )
     assert np.isfinite(conf.signals["tissue_gap_px"])
     assert np.isfinite(conf.signals["library_correction_px"])
     assert conf.calibration == "gated"  # a library roadmap: the gated calibration's
@@ -437,17 +460,26 @@ def test_a_gated_frame_that_mrc_drew_is_judged_as_mrcs_roadmap():
     from mrc.run import judge
 
     ph = make_phantom(seed=0, n_frames=24, n_contrast=10)
-    gated = fit_method("gated", ph.frames, reference=ph.reference,
-                       contrast_frames=ph.contrast_frames, mask=ph.reference_mask,
-                       fov_mask=ph.fov_mask)
+    gated = fit_method(
+        "gated",
+        ph.frames,
+        reference=ph.reference,
+        contrast_frames=ph.contrast_frames,
+        mask=ph.reference_mask,
+        fov_mask=ph.fov_mask,
+    )
     assert gated.follows_mrc  # MRC's model predicts most of the tree: MRC draws the frames
     cals = load_calibration()
     # Scales that tell the calibrations apart: the gated one's x1, MRC's x3.
-    cals = {**cals,
-            "gated": dataclasses.replace(cals["gated"],
-                                         conformal=ConformalScale((1.0,) * len(LEVELS), 9)),
-            "mrc/robust": dataclasses.replace(cals["mrc/robust"],
-                                              conformal=ConformalScale((3.0,) * len(LEVELS), 9))}
+    cals = {
+        **cals,
+        "gated": dataclasses.replace(
+            cals["gated"], conformal=ConformalScale((1.0,) * len(LEVELS), 9)
+        ),
+        "mrc/robust": dataclasses.replace(
+            cals["mrc/robust"], conformal=ConformalScale((3.0,) * len(LEVELS), 9)
+        ),
+    }
     assessor = ConfidenceAssessor(gated, "gated", cals, reference_frame=ph.frames[ph.reference])
     own = ConfidenceAssessor(gated.mrc, "mrc", cals)
     frame = ph.frames[20]
@@ -461,8 +493,7 @@ def test_a_gated_frame_that_mrc_drew_is_judged_as_mrcs_roadmap():
     # The gated calibration on the same signals gives another error: MRC's is the one used.
     gated_cal = cals["gated"]
     x = np.nan_to_num([conf.signals[k] for k in SIGNALS], nan=0.0)
-    assert gated_cal.intercept_px + gated_cal.vector() @ x != pytest.approx(
-        conf.expected_error_px)
+    assert gated_cal.intercept_px + gated_cal.vector() @ x != pytest.approx(conf.expected_error_px)
     verdict = judge(assessor, pred, ConfidencePolicy(), ph.pixel_spacing_mm, frame)
     assert verdict.expected_error_px == pytest.approx(3.0 * mrc_conf.expected_error_px)
     # A library roadmap (library_frame >= 0) keeps the gated calibration and its scale.
@@ -470,8 +501,9 @@ def test_a_gated_frame_that_mrc_drew_is_judged_as_mrcs_roadmap():
     assert not assessor.drawn_by_mrc(library)
     assert assessor.assess(library, frame).calibration == "gated"
     raw = assessor.assess(library, frame).expected_error_px
-    assert judge(assessor, library, ConfidencePolicy(), ph.pixel_spacing_mm,
-                 frame).expected_error_px == pytest.approx(raw)
+    assert judge(
+        assessor, library, ConfidencePolicy(), ph.pixel_spacing_mm, frame
+    ).expected_error_px == pytest.approx(raw)
     # A fallback tier's frame keeps the gated method's fallback calibration.
     tier = dataclasses.replace(pred, fallback="image", low_confidence=True)
     assert assessor.assess(tier, frame).calibration == "gated/fallback"
@@ -486,9 +518,14 @@ def test_reinjection_advice_names_a_bulk_shift_and_when_it_began():
     ph = make_phantom(seed=20, n_frames=34, n_contrast=14, realistic=True)
     live = [i for i in range(ph.frames.shape[0]) if i not in ph.contrast_frames]
     start = live[len(live) // 2]
-    frames, _ = bulk_shift(ph.frames, ph.true_masks, live[len(live) // 2:], (-20.0, 26.0))
-    loop = _fitted_loop(ph, frames, config=MRCConfig.paper(), fov_mask=ph.fov_mask,
-                        pixel_spacing_mm=ph.pixel_spacing_mm)
+    frames, _ = bulk_shift(ph.frames, ph.true_masks, live[len(live) // 2 :], (-20.0, 26.0))
+    loop = _fitted_loop(
+        ph,
+        frames,
+        config=MRCConfig.paper(),
+        fov_mask=ph.fov_mask,
+        pixel_spacing_mm=ph.pixel_spacing_mm,
+    )
     list(loop.predict())
     res = loop.result("mrc")
     advice = res.reinjection(5)
@@ -498,7 +535,7 @@ def test_reinjection_advice_names_a_bulk_shift_and_when_it_began():
     assert "bulk shift" in res.refresh_advice(5)
     assert f"began {advice.frames_ago} frames ago (frame {start})" in res.refresh_advice(5)
     # Before the shift no frame names it.
-    assert not any("bulk_shift" in c for c in res.alarm_causes[live[0]:start])
+    assert not any("bulk_shift" in c for c in res.alarm_causes[live[0] : start])
 
 
 def test_a_fallback_frame_takes_the_fallback_tiers_scale(case):
@@ -534,15 +571,15 @@ def _tracks_lost(comp, frame):
 
     n = len(comp.nonvascular_corners)
     frame8 = check_live_frame(frame, comp.reference_mask.shape, comp.window)
-    return comp.predict_from_flow(np.zeros((n, 2), np.float32), np.zeros(n, bool),
-                                  frame8=frame8)
+    return comp.predict_from_flow(np.zeros((n, 2), np.float32), np.zeros(n, bool), frame8=frame8)
 
 
 def test_a_fallback_frame_has_an_expected_error_of_its_own(case):
     ph, comp, live = case
     assessor = ConfidenceAssessor(comp, "mrc", reference_frame=ph.frames[ph.reference])
     assert assessor.judges_fallback and assessor.fallback_calibration.method == (
-        "mrc/robust/fallback")
+        "mrc/robust/fallback"
+    )
     own = assessor.signals(comp.predict(ph.frames[live[0]]), ph.frames[live[0]])
     assert np.isnan(own["fallback_residual_px"]) and np.isnan(own["fallback_state_gap_px"])
     errors, truth = [], []
@@ -568,8 +605,11 @@ def test_a_roadmap_on_a_contrasted_frame_has_no_fallback_residual():
     rng = np.random.default_rng(0)
     flows = rng.normal(0.0, 2.0, (5, 30, 2)) + np.arange(5)[:, None, None] * [3.0, 1.0]
     states = _FallbackStates(flows)
-    pred = dataclasses.replace(_tracks_lost_template(30), vascular_flow=flows[3].astype(
-        np.float32), vascular_valid=np.ones(30, bool))
+    pred = dataclasses.replace(
+        _tracks_lost_template(30),
+        vascular_flow=flows[3].astype(np.float32),
+        vascular_valid=np.ones(30, bool),
+    )
     res, gap = states.residuals(pred, None)
     assert res == pytest.approx(0.0, abs=1e-5) and gap == pytest.approx(0.0, abs=1e-5)
     centre = np.median(flows[3], axis=0)
@@ -584,27 +624,44 @@ def _tracks_lost_template(n):
 
     z = np.zeros((n, 2), np.float32)
     return Prediction(
-        mask=np.zeros((4, 4), bool), vascular_points=z, vascular_flow=z,
-        vascular_valid=np.ones(n, bool), nonvascular_points=z[:0], nonvascular_flow=z[:0],
-        nonvascular_tracked=np.zeros(0, bool), failed_points=z[:0],
-        gof_rejected_pairs=np.zeros((0, 2), np.int32), gof_rejected_points=z[:0],
-        n_inlier_pairs=0, gof_rejection_rate=0.0, mean_displacement=0.0,
-        timings=StageTimings(0, 0, 0, 0, 0), low_confidence=True, fallback="global",
+        mask=np.zeros((4, 4), bool),
+        vascular_points=z,
+        vascular_flow=z,
+        vascular_valid=np.ones(n, bool),
+        nonvascular_points=z[:0],
+        nonvascular_flow=z[:0],
+        nonvascular_tracked=np.zeros(0, bool),
+        failed_points=z[:0],
+        gof_rejected_pairs=np.zeros((0, 2), np.int32),
+        gof_rejected_points=z[:0],
+        n_inlier_pairs=0,
+        gof_rejection_rate=0.0,
+        mean_displacement=0.0,
+        timings=StageTimings(0, 0, 0, 0, 0),
+        low_confidence=True,
+        fallback="global",
     )
 
 
 @pytest.mark.parametrize("flag_fallback", [False, True])
-def test_the_run_loop_judges_a_fallback_frame_on_its_own_error(case, monkeypatch,
-                                                                flag_fallback):
+def test_the_run_loop_judges_a_fallback_frame_on_its_own_error(case, monkeypatch, flag_fallback):
     ph, _comp, live = case
     policy = ConfidencePolicy(flag_fallback=flag_fallback, hold_frames=0)
-    loop = _fitted_loop(ph, ph.frames, confidence=policy, config=MRCConfig.robust(),
-                        pixel_spacing_mm=ph.pixel_spacing_mm)
+    loop = _fitted_loop(
+        ph,
+        ph.frames,
+        confidence=policy,
+        config=MRCConfig.robust(),
+        pixel_spacing_mm=ph.pixel_spacing_mm,
+    )
     comp = loop.fitted["mrc"]
-    lost = {ph.frames[i].__array_interface__["data"][0] for i in live[len(live) // 2:]}
+    lost = {ph.frames[i].__array_interface__["data"][0] for i in live[len(live) // 2 :]}
     real = comp.predict
-    monkeypatch.setattr(comp, "predict", lambda f: _tracks_lost(comp, f) if (
-        f.__array_interface__["data"][0] in lost) else real(f))
+    monkeypatch.setattr(
+        comp,
+        "predict",
+        lambda f: _tracks_lost(comp, f) if (f.__array_interface__["data"][0] in lost) else real(f),
+    )
     list(loop.predict())
     run = loop.result("mrc")
     tier = run.fallback == "global"
@@ -613,7 +670,25 @@ def test_the_run_loop_judges_a_fallback_frame_on_its_own_error(case, monkeypatch
     if flag_fallback:
         assert run.low_confidence[tier].all()
     else:  # flagged exactly where its own expected error passes X
-        np.testing.assert_array_equal(run.low_confidence[tier],
-                                      run.expected_error_px[tier] > limit)
+        np.testing.assert_array_equal(run.low_confidence[tier], run.expected_error_px[tier] > limit)
         quiet = tier & ~run.low_confidence
         assert quiet.any() and all(r == "" for r in run.confidence_reason[quiet])
+
+
+def test_the_calibration_env_variable_replaces_the_shipped_file(tmp_path, monkeypatch):
+    from importlib import resources
+
+    from mrc.confidence import CALIBRATION_ENV
+
+    shipped = load_calibration()
+    own = json.loads(resources.files("mrc").joinpath("data/confidence.json").read_text("utf-8"))
+    own["calibrations"] = [e for e in own["calibrations"] if e["method"] == "gated"]
+    path = tmp_path / "own.json"
+    path.write_text(json.dumps(own))
+    monkeypatch.setenv(CALIBRATION_ENV, str(path))
+    assert set(load_calibration()) == {"gated"}
+    monkeypatch.setenv(CALIBRATION_ENV, str(tmp_path / "missing.json"))
+    with pytest.raises(InputError, match=f"{CALIBRATION_ENV}=.*missing.json: cannot read"):
+        load_calibration()
+    monkeypatch.setenv(CALIBRATION_ENV, "")
+    assert set(load_calibration()) == set(shipped)
