@@ -129,6 +129,8 @@ class GatedCompensator:
         self._dis: cv2.DISOpticalFlow | None = None  # made on first use (not picklable)
         self._flow: np.ndarray | None = None  # the last dense flow (library -> live frame)
         self._box_flow: np.ndarray | None = None  # the same in RoadmapLibrary.flow_box only
+        # Where the dense flow is read, by library frame and box (_flow_samples).
+        self._samples: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}
 
     @property
     def follows_mrc(self) -> bool:
@@ -386,12 +388,12 @@ class GatedCompensator:
         (its own prediction: no tier). Returns the motion, the tier, why, and MRC's live
         prediction when the ``"mrc"`` correction made one of its own (None otherwise).
         """
+        if self.gating.correction == "dis":
+            return self._dense_motion(j, frame8), "", "", None
         nv = len(self.vascular_corners)
         delta = np.broadcast_to(shift, (nv, 2)).astype(np.float64)
         if self.gating.correction == "shift":
             return delta.copy(), "", "", None
-        if self.gating.correction == "dis":
-            return self._dense_motion(j, frame8), "", "", None
         live = self.mrc.predict_from_flow(flow, tracked, map_mask=False)
         if live.lost or live.fallback:
             why = live.lost_reason if live.lost else f"{live.fallback} tier"
@@ -437,16 +439,30 @@ class GatedCompensator:
             flow *= scale
         self._box_flow = flow
         self._flow = None  # the whole frame's field, made only when asked (_full_flow)
-        at = self.vascular_corners + np.nan_to_num(self.library.vascular_flows[j])
-        # A shrunk pixel u covers [scale * u, scale * (u + 1)): its centre is at
-        # scale * u + (scale - 1) / 2 in the box.
-        off = (scale - 1) / 2.0
-        x = ((np.clip(at[:, 0] - x0, 0, x1 - x0 - 1) - off) / scale).astype(np.float32)[None]
-        y = ((np.clip(at[:, 1] - y0, 0, y1 - y0 - 1) - off) / scale).astype(np.float32)[None]
-        return np.stack([
-            cv2.remap(flow[..., c], x, y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)[0]
-            for c in (0, 1)
-        ], axis=1).astype(np.float64)
+        x, y = self._flow_samples(j, (x0, y0, x1, y1))
+        out = np.empty((len(self.vascular_corners), 2))
+        for c in (0, 1):
+            out[:, c] = cv2.remap(flow[..., c], x, y, cv2.INTER_LINEAR,
+                                  borderMode=cv2.BORDER_REPLICATE)[0]
+        return out
+
+    def _flow_samples(
+        self, j: int, box: tuple[int, int, int, int]
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Where :meth:`_dense_motion` reads the flow for library frame ``j``: the maps
+        ``(x, y)``, each (1, N_v) float32, in the shrunk box (the same at every frame)."""
+        key = (j, box)
+        if key not in self._samples:
+            scale = self.gating.flow_scale
+            x0, y0, x1, y1 = box
+            at = self.vascular_corners + np.nan_to_num(self.library.vascular_flows[j])
+            # A shrunk pixel u covers [scale * u, scale * (u + 1)): its centre is at
+            # scale * u + (scale - 1) / 2 in the box.
+            off = (scale - 1) / 2.0
+            x = ((np.clip(at[:, 0] - x0, 0, x1 - x0 - 1) - off) / scale).astype(np.float32)
+            y = ((np.clip(at[:, 1] - y0, 0, y1 - y0 - 1) - off) / scale).astype(np.float32)
+            self._samples[key] = (x[None], y[None])
+        return self._samples[key]
 
     def _box(self, shape: tuple[int, int]) -> tuple[int, int, int, int]:
         """The library's flow box, or the whole frame of ``shape`` (H, W)."""

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import warnings
 from dataclasses import dataclass
+from functools import cached_property
 
 import cv2
 import numpy as np
@@ -72,6 +73,16 @@ def tree_box(
     x0, x1 = max(0, int(np.floor(x.min())) - m), min(w, int(np.ceil(x.max())) + 1 + m)
     y0, y1 = max(0, int(np.floor(y.min())) - m), min(h, int(np.ceil(y.max())) + 1 + m)
     return x0, y0, x1, y1
+
+
+def _medians(values: np.ndarray, counts: np.ndarray) -> np.ndarray:
+    """Median over axis 1 of ``values`` (c, N) or (c, N, 2) of each row's ``counts[i]``
+    finite values, the others NaN: what ``np.median`` gives on each row's finite values
+    (the middle one, or the mean of the middle two), for all rows in one sort. A median
+    of zero may differ from ``np.median``'s in its sign only."""
+    s = np.sort(values, axis=1)  # NaN last
+    i = np.arange(len(counts))
+    return (s[i, (counts - 1) // 2] + s[i, counts // 2]) / 2
 
 
 def thumbnail(frame8: np.ndarray, side: int, keep: np.ndarray) -> np.ndarray:
@@ -143,7 +154,7 @@ class RoadmapLibrary:
         """Number of library frames ``k``."""
         return int(self.vascular_flows.shape[0])
 
-    @property
+    @cached_property
     def has_phase(self) -> bool:
         """Whether the library frames have a cardiac phase."""
         return bool(np.isfinite(self.phase).any())
@@ -173,36 +184,36 @@ class RoadmapLibrary:
             and the corners it was measured on; None when no candidate shares
             ``min_tracked`` tracked corners with the live frame.
         """
-        live = np.where(tracked[:, None], flow, np.nan)
-        resid = live[None] - self.nonvascular_flows[candidates]  # (c, Nn, 2)
-        ok = np.isfinite(resid).all(axis=2)
+        # NaN in both coordinates where a corner is not tracked (live frame) or has no
+        # track (library frame): the residual is finite exactly on the shared corners.
+        live_ok = tracked & np.isfinite(flow).all(axis=1)
+        live = np.where(live_ok[:, None], flow, np.nan)
+        ok = live_ok & self._nonvascular_ok[candidates]  # (c, Nn)
         n = ok.sum(axis=1)
-        usable = n >= min_tracked
-        if not usable.any():
+        rows = np.flatnonzero(n >= min_tracked)
+        if not rows.size:
             return None
-        rows = np.flatnonzero(usable)
+        # Each usable candidate's medians over its shared corners, all candidates at once.
+        resid = live - self._nonvascular_nan[candidates[rows]]  # (u, Nn, 2)
+        counts = n[rows]
+        shift = _medians(resid, counts)
         if rows.size == 1:
             # One usable candidate: it is the match, and only its shift is needed.
-            c = int(rows[0])
-            shift = np.median(resid[c][ok[c]], axis=0)
-            return int(candidates[c]), shift.astype(np.float64), int(n[c])
-        if ok[rows].all():
-            # Every corner shared (the common case): one median over the whole block.
-            r = resid[rows]
-            shift = np.median(r, axis=1)
-            cost = np.median(np.linalg.norm(r - shift[:, None], axis=2), axis=1)
-        else:
-            # A corner lacks both coordinates or neither, so each candidate's medians are
-            # over its shared corners (what np.nanmedian gives, at a fraction of its cost).
-            shift = np.empty((rows.size, 2))
-            cost = np.empty(rows.size)
-            for k, c in enumerate(rows):
-                r = resid[c][ok[c]]
-                shift[k] = np.median(r, axis=0)
-                cost[k] = np.median(np.linalg.norm(r - shift[k], axis=1))
+            return int(candidates[rows[0]]), shift[0].astype(np.float64), int(counts[0])
+        d = resid - shift[:, None]
+        cost = _medians(np.sqrt(d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1]), counts)
         best = int(np.argmin(cost))
-        idx = rows[best]
-        return int(candidates[idx]), shift[best].astype(np.float64), int(n[idx])
+        return int(candidates[rows[best]]), shift[best].astype(np.float64), int(counts[best])
+
+    @cached_property
+    def _nonvascular_ok(self) -> np.ndarray:
+        """Where :attr:`nonvascular_flows` has both coordinates: (k, N_n) bool."""
+        return np.isfinite(self.nonvascular_flows).all(axis=2)
+
+    @cached_property
+    def _nonvascular_nan(self) -> np.ndarray:
+        """:attr:`nonvascular_flows`, NaN in both coordinates where either is."""
+        return np.where(self._nonvascular_ok[..., None], self.nonvascular_flows, np.nan)
 
     def match_image(self, frame8: np.ndarray, candidates: np.ndarray) -> int:
         """The candidate whose thumbnail outside the vessels correlates best."""
