@@ -25,6 +25,7 @@ if TYPE_CHECKING:
     from mrc.io import Sequence
 
 __all__ = [
+    "MASK_FUSION_FRAMES",
     "RunInputs",
     "build_config",
     "input_paths",
@@ -111,7 +112,8 @@ class RunInputs:
     ``contrast_score`` and ``contrast_threshold`` are its score and threshold.
     ``response`` is the vessel response (:class:`mrc.auto.VesselResponse`) of the reference
     an automatic mask was segmented from, and ``mask_min_size`` the smallest component it
-    kept (None when the mask was given or the sequence's own).
+    kept (None when the mask was given or the sequence's own); ``mask_fused`` the
+    :class:`mrc.auto.FusedMask` an automatic mask was fused into (None when it was not).
     """
 
     reference: int
@@ -126,12 +128,19 @@ class RunInputs:
     phase: Any = None
     response: Any = None
     mask_min_size: int | None = None
+    mask_fused: Any = None
 
     @property
     def cardiac_phase(self) -> np.ndarray | None:
         """The phase of every frame (T,) when the run has a heartbeat, else None."""
         heart = self.cardiac
         return heart.phase if heart is not None and heart.has_heartbeat else None
+
+
+#: How many other contrasted frames an automatic mask is fused over by default
+#: (:func:`mrc.auto.fuse_filled_phase`): the branches that fill before or after the
+#: reference join its tree. docs/CARDIAC.md, "The whole tree in the mask".
+MASK_FUSION_FRAMES = 8
 
 
 def resolve_run_inputs(
@@ -142,7 +151,7 @@ def resolve_run_inputs(
     mask: str | Path | np.ndarray | None = None,
     fov: str | Path | np.ndarray | None = None,
     cardiac: str = "off",
-    mask_fusion: int | None = None,
+    mask_fusion: int | None = MASK_FUSION_FRAMES,
     score_contrast: bool = False,
 ) -> RunInputs:
     """Reference, contrasted frames, mask and field of view: given, from the sequence, or auto.
@@ -166,10 +175,11 @@ def resolve_run_inputs(
         The cardiac phase of every frame (:func:`mrc.cardiac.cardiac_phase` ``mode``),
         noted, with a warning when the contrasted frames do not cover a heart cycle;
         ``"off"`` (default) leaves ``RunInputs.cardiac`` None.
-    mask_fusion : int, optional
+    mask_fusion : int or None
         For an automatic mask only: also segment this many other contrasted frames and add
         the branches seen in at least two of them, carried to the reference
-        (:func:`mrc.auto.fuse_filled_phase`); None (default) segments the reference alone.
+        (:func:`mrc.auto.fuse_filled_phase`; default :data:`MASK_FUSION_FRAMES`); 0 or
+        None segments the reference alone.
     score_contrast : bool
         Also detect the contrast phase when the contrasted frames are given or the
         sequence's own (noted beside them; ``RunInputs.phase``): the app shows the score.
@@ -196,7 +206,7 @@ def resolve_run_inputs(
     mask_is_auto = _is_auto(mask) and (
         (isinstance(mask, str) and mask == "auto") or seq.mask is None
     )
-    response = min_size = None
+    response = min_size = fused = None
     if mask_is_auto:
         from mrc import auto
 
@@ -209,7 +219,7 @@ def resolve_run_inputs(
             f"vessel mask segmented automatically from the {response.kind} image{matched} "
             f"({int(mask.sum())} pixels, {mask.mean():.1%} of the image)"
         )
-        if mask_fusion is not None:
+        if mask_fusion:
             fused = auto.fuse_filled_phase(
                 seq.frames, reference, contrast, mask, fov_mask=fov_mask, n_frames=mask_fusion
             )
@@ -246,6 +256,7 @@ def resolve_run_inputs(
         phase=phase,
         response=response,
         mask_min_size=min_size,
+        mask_fused=fused,
     )
 
 

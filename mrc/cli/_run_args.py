@@ -14,7 +14,13 @@ from mrc.cardiac import CARDIAC_MODES
 from mrc.confidence import ConfidencePolicy
 from mrc.config import DEFAULT_PRESET, PRESETS, MRCConfig
 from mrc.errors import InputError
-from mrc.inputs import RunInputs, build_config, input_paths, resolve_run_inputs
+from mrc.inputs import (
+    MASK_FUSION_FRAMES,
+    RunInputs,
+    build_config,
+    input_paths,
+    resolve_run_inputs,
+)
 from mrc.methods import AUTO_METHOD
 from mrc.run import confidence_policy
 from mrc.summary import frame_counts
@@ -36,6 +42,19 @@ __all__ = [
 CONFIDENCE_FLAGS = {"confidence_threshold_mm": "--confidence-threshold-mm",
                     "probability": "--confidence-probability",
                     "hold_frames": "--confidence-hold"}
+
+
+def fusion_frames(text: str) -> int:
+    """``--mask-fuse``: a count of frames, 0 or more."""
+    try:
+        n = int(text)
+    except ValueError:
+        n = -1
+    if n < 0:
+        raise argparse.ArgumentTypeError(
+            f"expected a number of frames, 0 or more (0: the reference's segmentation "
+            f"alone), got {text!r}")
+    return n
 
 
 def _add_method_args(p: argparse.ArgumentParser) -> None:
@@ -111,9 +130,10 @@ def add_run_args(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--fov", default=None, help="field-of-view mask PNG, 'auto' or 'none'")
     p.add_argument(
-        "--mask-fuse", type=int, default=None, metavar="N",
+        "--mask-fuse", type=fusion_frames, default=MASK_FUSION_FRAMES, metavar="N",
         help="with an automatic mask: add the branches seen in at least 2 of N other "
-        "contrasted frames, carried to the reference (the whole tree; default: off)",
+        f"contrasted frames, carried to the reference (the whole tree; default "
+        f"{MASK_FUSION_FRAMES}; 0: the reference's segmentation alone)",
     )
     p.add_argument(
         "--pixel-mm", type=float, default=None, help="pixel spacing when the file has none"
@@ -231,7 +251,7 @@ def inputs_from_args(seq, args: argparse.Namespace) -> RunInputs:
         mask=args.mask,
         fov=args.fov,
         cardiac=cardiac_mode(args),
-        mask_fusion=getattr(args, "mask_fuse", None),
+        mask_fusion=getattr(args, "mask_fuse", MASK_FUSION_FRAMES),
     )
 
 

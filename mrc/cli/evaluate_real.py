@@ -6,6 +6,7 @@ import argparse
 from typing import Any
 
 from mrc.cli._flags import flag_map, flag_names
+from mrc.cli._run_args import fusion_frames
 from mrc.config import DEFAULT_PRESET, PRESETS, MRCConfig
 from mrc.errors import InputError
 from mrc.experiments.real import evaluate_real, save_overlay, write_csv
@@ -54,6 +55,7 @@ def _cmd_evaluate_real(args: argparse.Namespace) -> int:
             keep_masks=args.image is not None,
             progress=bool(getattr(args, "verbose", False)),
             cardiac=args.cardiac_phase,
+            mask_fusion=args.mask_fuse,
         )
     for line in ev.lines():
         print(line)
@@ -114,6 +116,11 @@ def add_evaluate_real_parser(subparsers: Any) -> argparse.ArgumentParser:
         type=float,
         default=None,
         help="pixel spacing when the file has none (else MD in px)",
+    )
+    p.add_argument(
+        "--mask-fuse", type=fusion_frames, default=0, metavar="N",
+        help="fuse the reference mask over N other training frames, as mrc compensate's "
+        "automatic mask is (default 0: the reference's own segmentation)",
     )
     p.add_argument("--csv", default=None, help="per-frame CSV (OUT.csv)")
     p.add_argument(

@@ -32,6 +32,7 @@ Examples
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import time
@@ -44,6 +45,7 @@ import numpy as np
 from scipy import ndimage
 
 from mrc._logs import engine_log_quiet
+from mrc.auto import fuse_filled_phase
 from mrc.confidence import ConfidencePolicy
 from mrc.config import PRESETS, MRCConfig
 from mrc.errors import InputError, MRCError, UnsupportedMethodError
@@ -737,6 +739,7 @@ def evaluate_real(
     keep_masks: bool = False,
     progress: bool = False,
     cardiac: str = "auto",
+    mask_fusion: int = 0,
 ) -> RealEvaluation:
     """Train on the first part of the contrast phase, score the roadmaps of the rest.
 
@@ -775,6 +778,11 @@ def evaluate_real(
         Where the cardiac phase of every frame comes from (:func:`mrc.cardiac.cardiac_phase`
         ``mode``), for the methods that use it (the gated method); read and noted only when
         one of ``methods`` uses it.
+    mask_fusion : int
+        0 (default): the reference mask is the reference's own segmentation. Otherwise it
+        is fused over this many other training frames (:func:`mrc.auto.fuse_filled_phase`,
+        as ``mrc compensate``'s automatic mask is over the contrasted frames); the test
+        frames never enter it. Every method and the static roadmap start from that mask.
 
     Returns
     -------
@@ -819,6 +827,11 @@ def evaluate_real(
     truth = _segment_truth(
         frames, phase=phase, train=tr, test=te, reference=reference, fov=fov, notes=notes
     )
+    if mask_fusion:
+        fused = fuse_filled_phase(frames, reference, tr, truth.reference_mask, fov_mask=fov,
+                                  n_frames=int(mask_fusion))
+        truth = dataclasses.replace(truth, reference_mask=fused.mask)
+        notes.append(f"{fused.note} (training frames only)")
     notes += _limit_notes(seq_or_frames, spacing, tr)
     uses_phase = any(
         getattr(METHODS.get(_resolve(label, config)[0]), "uses_cardiac_phase", False)

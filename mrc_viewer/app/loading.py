@@ -64,6 +64,9 @@ def _set_sequence(session: Session, seq, truth, source: str,
     if inputs.mask_is_auto:
         min_size, threshold = inputs.mask_min_size, response.threshold
         mask_source = automatic_mask_source(response, threshold, min_size)
+        if inputs.mask_fused is not None:
+            mask_source += (f", fused over {len(inputs.mask_fused.frames)} filled frames "
+                            f"(+{int(inputs.mask_fused.added.sum())} px)")
     else:
         min_size, threshold = auto.default_min_size(seq.frames.shape), None
         mask_source = "from the phantom folder"

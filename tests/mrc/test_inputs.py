@@ -8,6 +8,7 @@ import pytest
 from mrc.config import MRCConfig
 from mrc.errors import InputError
 from mrc.inputs import (
+    MASK_FUSION_FRAMES,
     build_config,
     resolve_contrast_frames,
     resolve_field_of_view,
@@ -106,9 +107,13 @@ def test_the_steps_make_the_policy(phantom_dir, small_phantom):
     ref, ref_note = resolve_reference(seq.frames, "auto", contrast, energy=phase.energy,
                                       fov_mask=fov)
     mask, response, min_size = segment_frame(seq.frames, ref, contrast, fov_mask=fov)
+    from mrc.auto import fuse_filled_phase
+
+    fused = fuse_filled_phase(seq.frames, ref, contrast, mask, fov_mask=fov,
+                              n_frames=MASK_FUSION_FRAMES)
     assert (got.contrast_frames, got.reference, got.mask_min_size) == (contrast, ref, min_size)
     assert (got.fov_mask is None) == (fov is None)
-    np.testing.assert_array_equal(got.mask, mask)
+    np.testing.assert_array_equal(got.mask, fused.mask)
     np.testing.assert_array_equal(got.response.image, response.image)
     assert got.notes[: 3 - (not fov_note)] == tuple(n for n in (fov_note, contrast_note,
                                                                 ref_note) if n)
@@ -120,3 +125,27 @@ def test_the_steps_make_the_policy(phantom_dir, small_phantom):
     assert resolve_field_of_view(seq.frames, "none", own=own) == (None, "")
     assert resolve_reference(seq.frames, None, contrast, own=4) == (4, "")
     assert resolve_contrast_frames(seq.frames, None, own=[1, 2, 3]) == ((1, 2, 3), None, "")
+
+
+def test_an_automatic_mask_is_fused_over_the_filled_phase(tmp_path):
+    """A tree that fills from the catheter tip outward: the reference's own segmentation
+    misses the late branches, the default fused mask holds more of the true tree, and
+    ``mask_fusion=0`` is the reference's segmentation alone. A given mask is never fused."""
+    from mrc.metrics import centerline
+    from mrc.phantom import make_phantom, write_phantom
+
+    ph = make_phantom(seed=1, n_frames=20, n_contrast=14, filling_frames=12)
+    write_phantom(ph, tmp_path / "filling")
+    seq = load_sequence(tmp_path / "filling")
+    fused = resolve_run_inputs(seq, mask="auto")
+    alone = resolve_run_inputs(seq, mask="auto", mask_fusion=0)
+    assert alone.mask_fused is None
+    assert not any("fused" in n for n in alone.notes)
+    assert fused.mask_fused is not None and fused.mask_fused.added.any()
+    assert fused.notes[-1].startswith(f"vessel mask fused over {MASK_FUSION_FRAMES} filled")
+    assert not (alone.mask & ~fused.mask).any()          # it keeps the reference's own
+    tree = centerline(ph.reference_mask)
+    assert fused.mask[tree].mean() > alone.mask[tree].mean() + 0.1
+    given = resolve_run_inputs(seq)                        # the folder's own mask
+    assert given.mask_fused is None
+    np.testing.assert_array_equal(given.mask, ph.reference_mask)

@@ -319,3 +319,18 @@ def test_the_gated_method_on_an_in_memory_beating_phantom():
     gated = ev.get("gated")
     assert gated is not None and gated.ok, gated
     assert any("cardiac phase from the phantom" in n for n in ev.notes), ev.notes
+
+
+def test_mask_fusion_over_the_training_frames_only(small_phantom):
+    """``mask_fusion`` fuses the reference mask over the training frames (never a test
+    frame), and every method starts from it: the static roadmap is that mask."""
+    base = evaluate_real(small_phantom, train="0-9", test="10-13", methods="static",
+                         reference=5, keep_masks=True)
+    ev = evaluate_real(small_phantom, train="0-9", test="10-13", methods="static",
+                       reference=5, keep_masks=True, mask_fusion=4)
+    note = [n for n in ev.notes if n.startswith("vessel mask fused over 4 filled frames")]
+    assert len(note) == 1 and note[0].endswith("(training frames only)")
+    assert not any("fused" in n for n in base.notes)
+    assert not (base.reference_mask & ~ev.reference_mask).any()
+    static = ev.get("static")
+    assert np.array_equal(static.masks[0], ev.reference_mask)
