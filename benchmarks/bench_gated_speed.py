@@ -7,11 +7,14 @@ shrunk by ``GatingConfig.flow_scale`` 2), at full resolution (``flow_scale=1``,
 ``gated-full``), and MRC (robust preset), are fitted on the same beating phantoms;
 every live frame is then predicted by the four in turn (the order reversed every other
 frame), so that a change of the machine's load falls on all alike. Prints the median
-milliseconds of each, wall and CPU (the process's, OpenCV's threads included: steadier on
-a shared machine), and their ratio to MRC's (the cardiac issue's target: the gated frame
-within 1.2x MRC's), then where each frame's time goes (``Prediction.timings``: the
-tracking; MRC's model and the gated method's library match and dense correction; the
-roadmap's warp).
+milliseconds of each, wall and CPU (the process's, OpenCV's threads included: the wall
+time when the machine is loaded; more than it when OpenCV's threads find a free core, as
+its tracking's then do and the dense flow's, here mostly serial, do not), and their ratio
+to MRC's (the cardiac issue's target: the gated frame within 1.2x MRC's), then where each
+frame's time goes (``Prediction.timings``: the tracking; MRC's model and the gated
+method's library match and dense correction; the roadmap's warp). On a shared machine
+the ratios move by several hundredths from run to run: compare code side by side in one
+process.
 
 Usage::
 
