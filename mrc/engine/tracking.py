@@ -14,6 +14,7 @@ import cv2
 import numpy as np
 
 from mrc.config import MRCConfig
+from mrc.engine.cancel import check_cancelled
 from mrc.engine.checks import check_image, check_live_frame, check_shape
 from mrc.engine.prediction import Prediction
 from mrc.engine.window import IntensityWindow
@@ -312,6 +313,12 @@ def track_contrasted(
     tracked : ndarray, shape (k, N), bool
         :attr:`TrackResult.tracked` of each frame (True at the reference).
 
+    Raises
+    ------
+    mrc.engine.cancel.FitCancelled
+        Inside :func:`mrc.engine.cancel.cancellable`, before a frame, once its check is
+        true.
+
     Convention
     ----------
     ``(x, y)`` pixels, origin top-left; flows go reference -> frame.
@@ -339,6 +346,7 @@ def track_contrasted(
     for order in (range(reference + 1, k), range(reference - 1, -1, -1)):
         previous = pts if from_reference else None
         for m in order:
+            check_cancelled()
             frame8 = np.ascontiguousarray(frames8[m])
             first = known.get(m)
             if first is not None and len(first.points) != len(pts):

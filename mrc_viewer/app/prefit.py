@@ -16,7 +16,8 @@ drops the previous input's fit, in flight or done.
 
 One worker thread per process (:class:`FitWorker`) fits one job at a time, never in a
 Gradio or server thread; a newer job of a session replaces its older one not yet started
-(a started one runs to its end and is thrown away), and a job waits ``settle_s`` after it
+(a started one stops before its next contrasted frame,
+:mod:`mrc.engine.cancel`, and is thrown away), and a job waits ``settle_s`` after it
 was asked for (edits come in bursts; a load comes alone and starts at once) unless a run
 waits for it. The worker reads only the job's own copies of the inputs, never the
 session. An exception of the fit is kept and raised by the run that takes it, where a fit
@@ -42,6 +43,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from mrc.config import MRCConfig
+from mrc.engine.cancel import FitCancelled, cancellable
 from mrc.errors import InputError
 from mrc.methods import AUTO_METHOD, resolve_method
 from mrc.run import fit_method
@@ -194,7 +196,8 @@ class FitJob:
 
     def cancel(self) -> None:
         """Drop the job: not started, it never runs; done, its methods are released; in
-        progress, its result is thrown away when it ends."""
+        progress, it stops before its next contrasted frame
+        (:func:`mrc.engine.cancel.cancellable`) and its result is thrown away."""
         self.cancelled = True
         if not self.started:
             self.done.set()
@@ -220,7 +223,7 @@ class FitJob:
         spec, t0 = self.spec, time.perf_counter()
         handler = _ThreadRecords(self.records)
         try:
-            with engine_log(handler):
+            with engine_log(handler), cancellable(lambda: self.cancelled):
                 for name in spec.methods:
                     if self.cancelled:
                         break
@@ -231,6 +234,8 @@ class FitJob:
                         contrast_frames=spec.contrast_frames, mask=spec.mask,
                         config=spec.config, fov_mask=spec.fov_mask,
                         cardiac_phase=spec.cardiac_phase)
+        except FitCancelled:
+            pass  # dropped while fitting: nothing to keep, nothing to report
         except Exception as exc:  # the run that takes the job raises it
             self.error = exc
             log.debug("background fit of %s failed: %s", spec.methods, exc)

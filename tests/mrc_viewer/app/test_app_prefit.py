@@ -232,3 +232,30 @@ def test_engine_log_puts_the_level_back_whatever_the_order(monkeypatch):
     assert log_.level == logging.INFO
     b.__exit__(None, None, None)
     assert log_.level == logging.WARNING
+
+
+def test_a_fit_cancelled_while_learning_stops_before_its_next_frame(demo, monkeypatch):
+    """A started fit whose inputs changed does not run to its end: it stops at the next
+    contrasted frame it would track, and nothing of it is kept or reported."""
+    import mrc.engine.tracking as tracking
+    from mrc.engine.cancel import check_cancelled
+
+    checks: list[int] = []
+    inside, go_on = threading.Event(), threading.Event()
+
+    def counting():
+        checks.append(1)
+        if len(checks) == 3:  # inside the first method's tracking of the contrasted frames
+            inside.set()
+            go_on.wait(30)
+        check_cancelled()
+
+    monkeypatch.setattr(tracking, "check_cancelled", counting)
+    job = FitWorker(settle_s=0.0).submit(run_fit_spec(demo, "auto", (), ROBUST), "a")
+    assert inside.wait(60)
+    job.cancel()
+    go_on.set()
+    assert job.done.wait(60)
+    assert len(checks) == 3  # not one more frame tracked
+    assert job.result() is None and job.error is None and job.fitted == {}
+    assert job.state == "cancelled"
