@@ -28,7 +28,7 @@ def test_tree_and_stray_shares():
 def test_summary_averages_by_kind_filling_and_mask():
     rows = [
         {"kind": "synthetic", "filling_frames": 12.0, "mask": m, "tree_share": t,
-         "stray_share": 0.1, "static_md_mm": 1.0, "mrc_md_mm": md, "mask_s": 1.0}
+         "stray_share": 0.1, "static_md_mm": 1.0, "md_mm": md, "mask_s": 1.0}
         for m, t, md in (("reference", 0.4, 3.0), ("reference", 0.6, 5.0),
                          ("fused-8", 0.9, 1.0), ("fused-8", 0.8, 2.0))
     ]
