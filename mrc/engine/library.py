@@ -18,6 +18,8 @@ from functools import cached_property
 import cv2
 import numpy as np
 
+from mrc.engine.cancel import check_cancelled
+
 __all__ = ["RoadmapLibrary"]
 
 # A library frame whose vascular corners were followed this well is preferred.
@@ -250,6 +252,7 @@ def vessel_flows(frames8: np.ndarray, reference: int, points: np.ndarray) -> np.
     for j, frame in enumerate(frames8):
         if j == reference:
             continue
+        check_cancelled()
         flow = dis.calc(ref, tophat(frame), None)
         out[j] = np.stack([cv2.remap(flow[..., c], x, y, cv2.INTER_LINEAR,
                                      borderMode=cv2.BORDER_REPLICATE)[0] for c in (0, 1)],

@@ -37,6 +37,7 @@ from skimage.filters import apply_hysteresis_threshold
 
 from mrc._morphology import disk
 from mrc.auto import default_min_size
+from mrc.engine.cancel import check_cancelled
 
 __all__ = ["own_vessels", "splat_mask"]
 
@@ -140,6 +141,7 @@ def own_vessels(
     band = disk(max(1, round(band_px * scale)))
     candidates = np.zeros_like(out)
     for j in range(1, k):
+        check_cancelled()
         z = _subtraction_z(frames8[0], frames8[j], inner, dis, sigma)
         grown = apply_hysteresis_threshold(z, z_low, z_high)
         tree8 = trees[j].astype(np.uint8)
