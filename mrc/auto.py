@@ -84,6 +84,10 @@ _MIN_DARKNESS = 0.0
 _MIN_TUBE_SHARE = 0.1
 # Smoothing of the coarse flow that carries a frame's vessels to the reference (px at 512).
 _FUSE_FLOW_SIGMA_512 = 16.0
+# Half-width (px at 512) of the band along the reference tree's edge inside which fused
+# pixels are the tree's own edge seen a little off (the heartbeat the coarse flow does not
+# undo), not a branch: a fused component counts only for what reaches beyond it.
+_FUSE_EDGE_BAND_512 = 4.0
 # The usual area of a vessel mask, as a share of the field of view.
 MASK_AREA_RANGE = (0.01, 0.15)
 
@@ -766,7 +770,10 @@ def fuse_filled_phase(
     between the two (heavily blurred log images: the heart's and the breathing's motion, not
     the vessels'). A pixel seen in at least ``min_votes`` of them, outside the reference
     mask, joins it when its component touches the reference's tree (grown from it, not a
-    stray response elsewhere).
+    stray response elsewhere) and reaches beyond a band of 4 px (at 512 px) along the
+    tree's edge: within the band it is the tree's own edge seen a little off in another
+    phase of the heartbeat, not a branch. Of such a component, what lies beyond the band
+    is added, with the part of the band that joins it to the tree.
 
     Parameters
     ----------
@@ -831,8 +838,14 @@ def fuse_filled_phase(
     labels, _n = ndi.label(seen | (near & (votes >= int(min_votes))))
     touching = np.unique(labels[near & (labels > 0)])
     added = np.isin(labels, touching[touching > 0]) & seen
-    if added.any():
-        added = remove_small_objects(added, max_size=max(1, min_size // 4))
+    band_r = max(1, round(_FUSE_EDGE_BAND_512 * max(h, w) / 512))
+    band = cv2.dilate(mask.astype(np.uint8), _disk(band_r)).astype(bool)
+    beyond = added & ~band
+    if beyond.any():
+        beyond = remove_small_objects(beyond, max_size=max(1, min_size // 4))
+    # The band's part of a kept component: what joins the branch to the tree.
+    joins = added & band & cv2.dilate(beyond.astype(np.uint8), _disk(band_r + 1)).astype(bool)
+    added = beyond | joins
     fused = mask | added
     note = (
         f"vessel mask fused over {len(used)} filled frames: {int(added.sum())} pixels of "

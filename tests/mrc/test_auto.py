@@ -237,3 +237,29 @@ def test_fused_mask_holds_the_branch_that_fills_late(late_branch):
     assert len(fused.frames) == 7 and "added to the reference's" in fused.note
     with pytest.raises(InputError, match="n_frames and min_votes"):
         auto.fuse_filled_phase(frames, 5, contrast, ref, n_frames=0)
+
+
+def test_fused_mask_adds_branches_not_the_trees_edge_seen_off():
+    """The trunk seen 2 px off in the later frames (a heartbeat the coarse flow does not
+    undo) is the tree's own edge: not added; the branch that fills late is."""
+    rng = np.random.default_rng(1)
+    bg = cv2.GaussianBlur(textured_image(256, seed=3, sigma=8.0), (0, 0), 2).astype(np.float32)
+    frames = []
+    for t in range(12):
+        f = bg.copy()
+        dark = float(f.mean() - 60)
+        if t >= 4:
+            y = 128 if t < 8 else 130
+            cv2.line(f, (40, y), (220, y), dark, 5)
+        if t >= 8:
+            cv2.line(f, (130, 130), (130, 230), dark, 4)
+        f += rng.normal(0, 2, f.shape)
+        frames.append(np.clip(f, 0, 255).astype(np.uint8))
+    frames = np.stack(frames)
+    contrast = tuple(range(4, 12))
+    ref = auto.segment_vessels(auto.vessel_response(frames, 5, contrast), min_size=16)
+    fused = auto.fuse_filled_phase(frames, 5, contrast, ref, n_frames=8, min_votes=2)
+    branch = np.zeros(ref.shape, np.uint8)
+    cv2.line(branch, (130, 142), (130, 225), 1, 3)
+    assert fused.mask[branch.astype(bool)].mean() > 0.45
+    assert not fused.added[:, 40:110].any() and not fused.added[:, 150:220].any()
