@@ -179,7 +179,8 @@ def resolve_run_inputs(
         For an automatic mask only: also segment this many other contrasted frames and add
         the branches seen in at least two of them, carried to the reference
         (:func:`mrc.auto.fuse_filled_phase`; default :data:`MASK_FUSION_FRAMES`); 0 or
-        None segments the reference alone.
+        None segments the reference alone, and so does a run without a frame free of
+        contrast (its mask is the vesselness alone: every dark tube), with a note.
     score_contrast : bool
         Also detect the contrast phase when the contrasted frames are given or the
         sequence's own (noted beside them; ``RunInputs.phase``): the app shows the score.
@@ -219,7 +220,14 @@ def resolve_run_inputs(
             f"vessel mask segmented automatically from the {response.kind} image{matched} "
             f"({int(mask.sum())} pixels, {mask.mean():.1%} of the image)"
         )
-        if mask_fusion:
+        if mask_fusion and response.kind == "vesselness":
+            # No frame without contrast: every dark tube is a "vessel" in every frame, and
+            # fusing would add the devices and wires that move between them.
+            notes.append(
+                "vessel mask not fused over the other contrasted frames: with no frame "
+                "without contrast to subtract, their dark tubes are not branches that filled"
+            )
+        elif mask_fusion:
             fused = auto.fuse_filled_phase(
                 seq.frames, reference, contrast, mask, fov_mask=fov_mask, n_frames=mask_fusion
             )

@@ -149,3 +149,17 @@ def test_an_automatic_mask_is_fused_over_the_filled_phase(tmp_path):
     given = resolve_run_inputs(seq)                        # the folder's own mask
     assert given.mask_fused is None
     np.testing.assert_array_equal(given.mask, ph.reference_mask)
+
+
+def test_a_run_without_a_contrast_free_frame_is_not_fused():
+    """The real catheter run has no frame without contrast: its mask is the vesselness
+    alone (every dark tube), so nothing is fused into it, and the notes say why."""
+    from tests.conftest import XA_CATHETER, require_shared_data
+
+    seq = load_sequence(require_shared_data(*XA_CATHETER))
+    got = resolve_run_inputs(seq, mask="auto")
+    assert got.response.kind == "vesselness" and got.mask_fused is None
+    assert any(n.startswith("vessel mask not fused over the other contrasted frames")
+               for n in got.notes)
+    alone = resolve_run_inputs(seq, mask="auto", mask_fusion=0)
+    np.testing.assert_array_equal(got.mask, alone.mask)
