@@ -63,6 +63,16 @@ def _wait_status(page, pattern: str, timeout_ms: int) -> str:
     return _status(page)
 
 
+def _run_and_wait(page, summary_has: str, timeout_ms: int) -> None:
+    """Click Run; wait for a summary with ``summary_has`` or an Error; assert no Error."""
+    page.click("#run")
+    page.wait_for_function(
+        "s => document.querySelector('#run-summary').innerText.includes(s) || "
+        "document.querySelector('#status').innerText.includes('Error')",
+        arg=summary_has, timeout=timeout_ms)
+    assert "Error" not in _status(page), _status(page)
+
+
 def _reference(page) -> int:
     return int(re.search(r"reference frame (\d+)", _status(page)).group(1))
 
@@ -321,12 +331,7 @@ def test_app_end_to_end(app_server):
             page.get_by_role("tab", name="4 · Run").click()
             page.locator("#compare").get_by_label("static").check()  # side by side
             t2 = time.monotonic()
-            page.click("#run")
-            page.wait_for_function(
-                "document.querySelector('#run-summary').innerText.includes(' R ') || "
-                "document.querySelector('#status').innerText.includes('Error')",
-                timeout=120_000)
-            assert "Error" not in _status(page), _status(page)
+            _run_and_wait(page, " R ", 120_000)
             timings["run_s"] = time.monotonic() - t2
             text = page.locator("#run-summary").inner_text()
             timings["app_fps"] = float(re.search(r"([\d.]+) frames/s in the app", text).group(1))
@@ -521,12 +526,7 @@ def test_app_end_to_end(app_server):
                 dice = 2 * (again & expected).sum() / (again.sum() + expected.sum())
                 assert dice > 0.9, f"{name}: the suggestion is not its own (Dice {dice:.2f})"
             page.get_by_role("tab", name="4 · Run").click()
-            page.click("#run")
-            page.wait_for_function(
-                "document.querySelector('#run-summary').innerText.includes('cine-c') || "
-                "document.querySelector('#status').innerText.includes('Error')",
-                timeout=180_000)
-            assert "Error" not in _status(page), _status(page)
+            _run_and_wait(page, "cine-c", 180_000)
             text = page.locator("#run-summary").inner_text()
             assert "frames: 36 = " in text and "acquisition frame rate unknown" in text, text
             # the page's events started the learning before Run, and the run used it
