@@ -86,11 +86,12 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from calibrate_confidence import (
-    DEFAULT_LIBRARY_FLOW,
     _method_and_config,
     _write_csv,
+    add_library_flow_arg,
     auroc,
     drawn_by_mrc,
+    fit_case,
     library_flow,
     read_rows,
 )
@@ -103,12 +104,10 @@ from mrc.confidence import (
     calibration_key,
     load_calibration,
 )
-from mrc.engine.gating import LIBRARY_FLOWS
 from mrc.errors import UnsupportedMethodError
 from mrc.metrics import centerline, score_frame
 from mrc.phantom import make_phantom
 from mrc.phantom.stress import bulk_shift
-from mrc.run import fit_method
 
 METHOD_KEYS = ("mrc/paper", "mrc/robust", "gated", "static", "wssd", "crd", "gpr", "dense")
 FAMILIES = (
@@ -181,18 +180,9 @@ def collect(family: str, seed: int, n_frames: int, data: Path, methods) -> list[
     lines = {i: centerline(masks[i]) for i in live}
     rows = []
     for key in methods:
-        name, config = _method_and_config(key)
+        name = key.partition("/")[0]
         try:
-            comp = fit_method(
-                name,
-                frames,
-                reference=ph.reference,
-                contrast_frames=ph.contrast_frames,
-                mask=ph.reference_mask,
-                config=config,
-                fov_mask=ph.fov_mask,
-                cardiac_phase=phase,
-            )
+            comp = fit_case(key, ph, frames, phase)
         except UnsupportedMethodError:
             continue
         assessor = ConfidenceAssessor(
@@ -482,13 +472,7 @@ def main(argv: list[str] | None = None) -> int:
         help="with --from-csv: run these methods (comma-separated) on the families anew and "
         "keep the other methods' rows of --from-csv (--frames-csv writes them all)",
     )
-    ap.add_argument(
-        "--library-flow",
-        choices=LIBRARY_FLOWS,
-        default=DEFAULT_LIBRARY_FLOW,
-        help="where the gated method's library roadmaps come from (GatingConfig."
-        f"library_flow; default {DEFAULT_LIBRARY_FLOW!r}, the GatingConfig default)",
-    )
+    add_library_flow_arg(ap)
     ap.add_argument("--families", default=",".join(FAMILIES))
     ap.add_argument("--x-mm", type=float, default=1.0)
     ap.add_argument("--p", type=float, default=0.2)

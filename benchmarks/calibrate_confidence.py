@@ -147,6 +147,40 @@ def _method_and_config(key: str) -> tuple[str, MRCConfig]:
     return name, MRCConfig.preset(preset or "paper")
 
 
+def fit_case(key: str, ph, frames: np.ndarray, phase: np.ndarray | None = None):
+    """The method of calibration key ``key`` fitted on a phantom case (its reference,
+    contrasted frames, mask and field of view; ``frames`` may be stressed), with the
+    cardiac ``phase`` of every frame when given; raises what the fit raises."""
+    name, config = _method_and_config(key)
+    return fit_method(
+        name, frames, reference=ph.reference, contrast_frames=ph.contrast_frames,
+        mask=ph.reference_mask, config=config, fov_mask=ph.fov_mask,
+        **({} if phase is None else {"cardiac_phase": phase}),
+    )
+
+
+def _timed_fields(key: str, i: int, stressed: int, pred, score, ph, t: tuple, sig: dict
+                  ) -> dict:
+    """The columns of a calibration row from ``method`` on: the frame, its prediction's
+    outcome and true MD, the times ``t = (t0, t1, t2)`` around predict and assess, and the
+    signals ``sig``."""
+    t0, t1, t2 = t
+    return {
+        "method": key,
+        "preset": key.partition("/")[2],
+        "frame": i,
+        "stressed": stressed,
+        "lost": int(pred.lost),
+        "md_px": score.md,
+        "spacing_mm": ph.pixel_spacing_mm,
+        "predict_ms": 1e3 * (t1 - t0),
+        "confidence_ms": 1e3 * (t2 - t1),
+        "fallback_tier": pred.fallback,
+        "library_frame": int(pred.library_frame),
+        **sig,
+    }
+
+
 def collect(
     seed: int,
     realistic: bool,
@@ -196,18 +230,9 @@ def collect(
         kept = set(live[::frame_step])
         lines = {i: centerline(masks[i]) for i in kept}
         for key in methods:
-            name, config = _method_and_config(key)
+            name = key.partition("/")[0]
             try:
-                comp = fit_method(
-                    name,
-                    frames,
-                    reference=ph.reference,
-                    contrast_frames=ph.contrast_frames,
-                    mask=ph.reference_mask,
-                    config=config,
-                    fov_mask=ph.fov_mask,
-                    cardiac_phase=phase,
-                )
+                comp = fit_case(key, ph, frames, phase)
             except UnsupportedMethodError:
                 continue
             assessor = ConfidenceAssessor(  # signals only
@@ -235,18 +260,8 @@ def collect(
                         "realistic": int(realistic),
                         "kind": kind,
                         "severity": severity,
-                        "method": key,
-                        "preset": key.partition("/")[2],
-                        "frame": i,
-                        "stressed": int(stressed[i]),
-                        "lost": int(pred.lost),
-                        "md_px": score.md,
-                        "spacing_mm": ph.pixel_spacing_mm,
-                        "predict_ms": 1e3 * (t1 - t0),
-                        "confidence_ms": 1e3 * (t2 - t1),
-                        "fallback_tier": pred.fallback,
-                        "library_frame": int(pred.library_frame),
-                        **sig,
+                        **_timed_fields(key, i, int(stressed[i]), pred, score, ph,
+                                        (t0, t1, t2), sig),
                     }
                 )
     return rows
@@ -296,16 +311,8 @@ def collect_tracks_lost(
     for key in methods:
         if key not in FALLBACK_METHODS:
             continue
-        name, config = _method_and_config(key)
-        comp = fit_method(
-            name,
-            ph.frames,
-            reference=ph.reference,
-            contrast_frames=ph.contrast_frames,
-            mask=ph.reference_mask,
-            config=config,
-            fov_mask=ph.fov_mask,
-        )
+        name = key.partition("/")[0]
+        comp = fit_case(key, ph, ph.frames)
         assessor = ConfidenceAssessor(
             comp, name, calibrations={}, reference_frame=ph.frames[ph.reference]
         )
@@ -334,18 +341,7 @@ def collect_tracks_lost(
                     "realistic": int(realistic),
                     "kind": "tracks_lost",
                     "severity": 1.0,
-                    "method": key,
-                    "preset": key.partition("/")[2],
-                    "frame": i,
-                    "stressed": 1,
-                    "lost": int(pred.lost),
-                    "md_px": score.md,
-                    "spacing_mm": ph.pixel_spacing_mm,
-                    "predict_ms": 1e3 * (t1 - t0),
-                    "confidence_ms": 1e3 * (t2 - t1),
-                    "fallback_tier": pred.fallback,
-                    "library_frame": int(pred.library_frame),
-                    **sig,
+                    **_timed_fields(key, i, 1, pred, score, ph, (t0, t1, t2), sig),
                 }
             )
     return rows
@@ -611,25 +607,19 @@ def _write_csv(path: Path, rows: list[dict]) -> None:
 def _collect_case(args, part: str, seed: int, realistic: bool) -> list[dict]:
     """The rows of one phantom case of ``part`` as ``args`` ask (the fallback tiers' rows
     with ``--tracks-lost``)."""
+    case = (seed, realistic, args.frames, args.contrast, args.methods, args.frame_step)
     if args.tracks_lost:
-        return collect_tracks_lost(
-            seed,
-            realistic,
-            args.frames,
-            args.contrast,
-            args.methods,
-            args.frame_step,
-            args.heart_rate_bpm,
-        )
-    return collect(
-        seed,
-        realistic,
-        args.frames,
-        args.contrast,
-        args.methods,
-        args.frame_step,
-        args.train_severities if part == "train" else SEVERITIES,
-        args.heart_rate_bpm,
+        return collect_tracks_lost(*case, args.heart_rate_bpm)
+    severities = args.train_severities if part == "train" else SEVERITIES
+    return collect(*case, severities, args.heart_rate_bpm)
+
+
+def add_library_flow_arg(ap: argparse.ArgumentParser) -> None:
+    """``--library-flow``, shared with ``bench_alarm.py``."""
+    ap.add_argument(
+        "--library-flow", choices=LIBRARY_FLOWS, default=DEFAULT_LIBRARY_FLOW,
+        help="where the gated method's library roadmaps come from (GatingConfig."
+        f"library_flow; default {DEFAULT_LIBRARY_FLOW!r}, the GatingConfig default)",
     )
 
 
@@ -648,13 +638,7 @@ def main(argv: list[str] | None = None) -> int:
         default=None,
         help="beating phantoms at this heart rate (the gated method's calibration: 70)",
     )
-    ap.add_argument(
-        "--library-flow",
-        choices=LIBRARY_FLOWS,
-        default=DEFAULT_LIBRARY_FLOW,
-        help="where the gated method's library roadmaps come from (GatingConfig."
-        f"library_flow; default {DEFAULT_LIBRARY_FLOW!r}, the GatingConfig default)",
-    )
+    add_library_flow_arg(ap)
     ap.add_argument(
         "--train-severities",
         type=_severities,

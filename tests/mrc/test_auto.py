@@ -203,27 +203,37 @@ def test_shape_errors_name_the_parameter(call, match):
 # --- the whole tree: vessels seen over the filled phase ---------------------------------------
 
 
-@pytest.fixture(scope="module")
-def late_branch():
-    """12 frames (384x384): 0-3 without contrast, a trunk from frame 4, a branch off it from frame 8
-    only, and a stray tube in frame 6 only (static anatomy, light noise)."""
-    rng = np.random.default_rng(0)
+def _tube_frames(draw, seed: int) -> np.ndarray:
+    """12 frames (256x256) of a static textured background, light noise, and the tubes
+    ``draw(frame, t, dark)`` draws in frame ``t`` (uint8, (12, 256, 256))."""
+    rng = np.random.default_rng(seed)
     bg = cv2.GaussianBlur(textured_image(256, seed=3, sigma=8.0), (0, 0), 2).astype(np.float32)
     frames = []
     for t in range(12):
         f = bg.copy()
-        dark = float(f.mean() - 60)
+        draw(f, t, float(f.mean() - 60))
+        f += rng.normal(0, 2, f.shape)
+        frames.append(np.clip(f, 0, 255).astype(np.uint8))
+    return np.stack(frames)
+
+
+@pytest.fixture(scope="module")
+def late_branch():
+    """12 frames: 0-3 without contrast, a trunk from frame 4, a branch off it from frame 8
+    only, and a stray tube in frame 6 only (static anatomy, light noise)."""
+
+    def draw(f, t, dark):
         if t >= 4:
             cv2.line(f, (40, 128), (220, 128), dark, 5)
         if t >= 8:
             cv2.line(f, (130, 128), (130, 230), dark, 4)
         if t == 6:
             cv2.line(f, (30, 30), (90, 40), dark, 4)
-        f += rng.normal(0, 2, f.shape)
-        frames.append(np.clip(f, 0, 255).astype(np.uint8))
-    branch = np.zeros(bg.shape, np.uint8)
+
+    frames = _tube_frames(draw, seed=0)
+    branch = np.zeros(frames.shape[1:], np.uint8)
     cv2.line(branch, (130, 140), (130, 225), 1, 3)
-    return np.stack(frames), tuple(range(4, 12)), branch.astype(bool)
+    return frames, tuple(range(4, 12)), branch.astype(bool)
 
 
 def test_fused_mask_holds_the_branch_that_fills_late(late_branch):
@@ -242,20 +252,14 @@ def test_fused_mask_holds_the_branch_that_fills_late(late_branch):
 def test_fused_mask_adds_branches_not_the_trees_edge_seen_off():
     """The trunk seen 2 px off in the later frames (a heartbeat the coarse flow does not
     undo) is the tree's own edge: not added; the branch that fills late is."""
-    rng = np.random.default_rng(1)
-    bg = cv2.GaussianBlur(textured_image(256, seed=3, sigma=8.0), (0, 0), 2).astype(np.float32)
-    frames = []
-    for t in range(12):
-        f = bg.copy()
-        dark = float(f.mean() - 60)
+
+    def draw(f, t, dark):
         if t >= 4:
-            y = 128 if t < 8 else 130
-            cv2.line(f, (40, y), (220, y), dark, 5)
+            cv2.line(f, (40, 128 if t < 8 else 130), (220, 128 if t < 8 else 130), dark, 5)
         if t >= 8:
             cv2.line(f, (130, 130), (130, 230), dark, 4)
-        f += rng.normal(0, 2, f.shape)
-        frames.append(np.clip(f, 0, 255).astype(np.uint8))
-    frames = np.stack(frames)
+
+    frames = _tube_frames(draw, seed=1)
     contrast = tuple(range(4, 12))
     ref = auto.segment_vessels(auto.vessel_response(frames, 5, contrast), min_size=16)
     fused = auto.fuse_filled_phase(frames, 5, contrast, ref, n_frames=8, min_votes=2)

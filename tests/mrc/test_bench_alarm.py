@@ -1,6 +1,8 @@
 """The alarm benchmark's offline scoring (benchmarks/bench_alarm.py) judges each row as the
 run loop judges its frame: a gated frame that its MRC drew with MRC's calibration."""
 
+import sys
+
 import numpy as np
 import pytest
 
@@ -144,6 +146,7 @@ def test_the_families_are_run_with_the_library_flow_given(ba, monkeypatch, tmp_p
     with pytest.raises(KeyboardInterrupt):
         ba.main(["--methods", "gated", "--library-flow", "vessel-dis"])
     assert seen == [(("gated",), "vessel-dis")]
-    assert gated.GatingConfig().library_flow == ba.DEFAULT_LIBRARY_FLOW
+    default = sys.modules["calibrate_confidence"].DEFAULT_LIBRARY_FLOW  # bench_alarm's import
+    assert gated.GatingConfig().library_flow == default
     with pytest.raises(SystemExit):
         ba.main(["--library-flow", "lk"])

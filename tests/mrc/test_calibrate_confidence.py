@@ -27,6 +27,13 @@ def test_bad_training_severities_are_refused_by_name(cc, text) -> None:
         cc._severities(text)
 
 
+def _args(**changes) -> SimpleNamespace:
+    """The command-line arguments calibrate() reads, with ``changes``."""
+    args = {"quantile": 0.9, "threshold_mm": 1.0, "train_seeds": "0-5", "heldout_seeds": "6-9",
+            "train_realistic": "0-2", "heldout_realistic": "3-4", "frames": 60, "contrast": 14}
+    return SimpleNamespace(**{**args, **changes})
+
+
 def _rows(rng, n, severities, split):
     rows = []
     for j in range(n):
@@ -55,16 +62,7 @@ def test_the_fit_records_both_splits_severities_and_weighs_the_tissue_gap(cc) ->
     rng = np.random.default_rng(0)
     train = _rows(rng, 200, (1.0, 2.0, 3.0), "train")
     held = _rows(rng, 120, (1.0, 2.0), "heldout")
-    args = SimpleNamespace(
-        quantile=0.9,
-        threshold_mm=1.0,
-        train_seeds="0-5",
-        heldout_seeds="6-9",
-        train_realistic="0-2",
-        heldout_realistic="3-4",
-        frames=60,
-        contrast=14,
-    )
+    args = _args()
     cal = cc.calibrate("mrc/robust", train, held, args, cc.FIT_SIGNALS["mrc/robust"])
     assert "severities 1, 2, 3 (training), 1, 2 (held out)" in cal.source
     assert "tissue_gap_px" in cc.FIT_SIGNALS["mrc/robust"]
@@ -96,16 +94,7 @@ def test_the_fallback_fit_weighs_only_what_a_tier_could_not_see(cc) -> None:
                 "case": f"syn-{j % 6 if j < 160 else 6 + j % 4}",
             }
         )
-    args = SimpleNamespace(
-        quantile=0.9,
-        threshold_mm=1.0,
-        train_seeds="0-5",
-        heldout_seeds="6-9",
-        train_realistic="0-2",
-        heldout_realistic="3-4",
-        frames=60,
-        contrast=14,
-    )
+    args = _args()
     cal = cc.calibrate_fallback("mrc/robust", rows[:160], rows[160:], args)
     assert cal.method == "mrc/robust/fallback"
     weighed = {s for s, c in cal.coefficients.items() if c > 0}
@@ -177,18 +166,8 @@ def test_the_gated_fit_is_fitted_with_the_flow_given(cc) -> None:
 def test_the_calibration_source_names_a_library_flow_other_than_the_default(cc) -> None:
     rng = np.random.default_rng(1)
     rows = _rows(rng, 80, (1.0, 2.0), "train")
-    args = SimpleNamespace(
-        quantile=0.9,
-        threshold_mm=1.0,
-        train_seeds="0-3",
-        heldout_seeds="6-7",
-        train_realistic="0-1",
-        heldout_realistic="3",
-        frames=60,
-        contrast=14,
-        heart_rate_bpm=70.0,
-        library_flow="vessel-dis",
-    )
+    args = _args(train_seeds="0-3", heldout_seeds="6-7", train_realistic="0-1",
+                 heldout_realistic="3", heart_rate_bpm=70.0, library_flow="vessel-dis")
     assert "--library-flow vessel-dis" in cc.calibrate("gated", rows, rows, args).source
     assert "--library-flow" not in cc.calibrate("mrc/robust", rows, rows, args).source
     args.library_flow = cc.DEFAULT_LIBRARY_FLOW
