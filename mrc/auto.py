@@ -773,7 +773,10 @@ def fuse_filled_phase(
     stray response elsewhere) and reaches beyond a band of 4 px (at 512 px) along the
     tree's edge: within the band it is the tree's own edge seen a little off in another
     phase of the heartbeat, not a branch. Of such a component, what lies beyond the band
-    is added, with the part of the band that joins it to the tree.
+    is added, with the part of the band that joins it to the tree. A frame whose vessel
+    response is the vesselness alone (no frame without contrast to subtract: every dark
+    tube, the moving devices and wires among them) does not vote; with none that votes
+    the mask comes back unchanged, ``frames`` empty, and the note says why.
 
     Parameters
     ----------
@@ -818,9 +821,12 @@ def fuse_filled_phase(
     min_size = default_min_size((h, w))
     for i in pool:
         try:
-            seg = segment_vessels(
-                vessel_response(frames, i, contrast, fov_mask=fov_mask), min_size=min_size
-            )
+            response = vessel_response(frames, i, contrast, fov_mask=fov_mask)
+            if response.kind == "vesselness":
+                # No frame without contrast to subtract: every dark tube is a "vessel" in
+                # every frame, and the devices and wires that move between them would vote.
+                continue
+            seg = segment_vessels(response, min_size=min_size)
         except InputError:
             continue
         # Smoothed further: a vessel that fills between the two frames must not pull the
@@ -851,6 +857,9 @@ def fuse_filled_phase(
         f"vessel mask fused over {len(used)} filled frames: {int(added.sum())} pixels of "
         f"branches seen in at least {min_votes} of them added to the reference's "
         f"{int(mask.sum())}"
+    ) if used else (
+        "vessel mask not fused over the other contrasted frames: with no frame without "
+        "contrast to subtract, their dark tubes are not branches that filled"
     )
     return FusedMask(fused, added, tuple(used), note)
 

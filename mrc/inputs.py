@@ -220,19 +220,13 @@ def resolve_run_inputs(
             f"vessel mask segmented automatically from the {response.kind} image{matched} "
             f"({int(mask.sum())} pixels, {mask.mean():.1%} of the image)"
         )
-        if mask_fusion and response.kind == "vesselness":
-            # No frame without contrast: every dark tube is a "vessel" in every frame, and
-            # fusing would add the devices and wires that move between them.
-            notes.append(
-                "vessel mask not fused over the other contrasted frames: with no frame "
-                "without contrast to subtract, their dark tubes are not branches that filled"
-            )
-        elif mask_fusion:
+        if mask_fusion:
             fused = auto.fuse_filled_phase(
                 seq.frames, reference, contrast, mask, fov_mask=fov_mask, n_frames=mask_fusion
             )
             mask = fused.mask
             notes.append(fused.note)
+            fused = fused if fused.frames else None  # not fused: no frame could vote
         warning = auto.mask_area_note(mask, fov_mask)
         if warning:
             notes.append(f"warning: {warning}")
